@@ -1,0 +1,49 @@
+//! # dejavu
+//!
+//! The user's front door to dejavu: model tools (`models`, `inspect`, `classify`, `describe`,
+//! `bench`), offline evaluation (`eval`), and the running system (`up`, `watch`, `query`,
+//! `stats`, `profile`). Each subcommand lives in its own module under `cmd/`.
+
+mod cmd;
+
+use clap::{Parser, Subcommand};
+
+/// dejavu: "have I been here before?" - CNN place recognition for loop closure.
+#[derive(Parser)]
+#[command(name = "dejavu", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List bundled and found models, with where each came from.
+    Models(cmd::models::Args),
+    /// Per layer: name, type, output CxHxW and descriptor dimension.
+    Inspect(cmd::inspect::Args),
+    /// Top-5 labels with probabilities for each image.
+    Classify(cmd::classify::Args),
+    /// Write L2-normalised descriptors of one or more layers to .npy / .npz.
+    Describe(cmd::describe::Args),
+    /// Time the forward pass: median and p90 ms/image, GFLOP/s.
+    Bench(cmd::bench::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Models(a) => cmd::models::run(a),
+        Command::Inspect(a) => cmd::inspect::run(a),
+        Command::Classify(a) => cmd::classify::run(a),
+        Command::Describe(a) => cmd::describe::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

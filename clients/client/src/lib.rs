@@ -1,0 +1,3 @@
+//! # dejavu-client
+//!
+//! The client library a SLAM backend links: connect, subscribe to loop closures, query the map.

@@ -1,0 +1,65 @@
+//! # dejavu-engine
+//!
+//! Runs a [`dejavu_net::Model`]: the [`Backend`] trait that every backend (CPU here, wgpu in
+//! `dejavu-engine-wgpu`) answers to, the CPU backend, and the [`Extractor`] that turns images
+//! into L2-normalised whole-image descriptors taken from any set of named layers ("taps").
+
+use dejavu_net::Model;
+
+/// Which backend runs the network.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum BackendKind {
+    #[default]
+    Cpu,
+    /// A hardware GPU through wgpu; an error when there is none.
+    Gpu,
+    /// A hardware GPU when present, else the CPU backend.
+    Auto,
+    /// wgpu on a software adapter (lavapipe / llvmpipe): for tests only, it is slow.
+    Software,
+}
+
+/// A network runner. `forward` takes `batch` images laid out N x C x H x W (the model's input
+/// size) and returns, for each name in `taps` in that order, the blob of that name for the whole
+/// batch (`batch * shape.len()` values, image-major, each image C,H,W order). It computes no
+/// layer past the deepest requested tap.
+pub trait Backend: Send {
+    /// Human-readable backend description ("cpu (2 threads)", "wgpu: NVIDIA H100 (Vulkan)").
+    fn name(&self) -> String;
+    fn forward(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<Vec<f32>>, EngineError>;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error("model {model}: unknown layer or blob '{name}'; valid taps: {valid}")]
+    UnknownTap { model: String, name: String, valid: String },
+    #[error("model {model}: input has {got} values, expected {expected} ({batch} image(s) of {shape})")]
+    InputSize { model: String, got: usize, expected: usize, batch: usize, shape: String },
+    #[error("model {model}: {message}")]
+    Invalid { model: String, message: String },
+    #[error("backend {backend}: {message}")]
+    Backend { backend: String, message: String },
+}
+
+/// Descriptors of one layer for a set of images: `rows x dim`, each row L2-normalised.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Descriptors {
+    pub layer: String,
+    pub dim: usize,
+    pub data: Vec<f32>,
+}
+
+impl Descriptors {
+    pub fn rows(&self) -> usize {
+        self.data.len().checked_div(self.dim).unwrap_or(0)
+    }
+    pub fn row(&self, i: usize) -> Option<&[f32]> {
+        self.data.get(i * self.dim..(i + 1) * self.dim)
+    }
+}
+
+/// Keeps the model's metadata beside a backend and turns images into descriptors.
+pub struct Extractor {
+    pub model: Model,
+    pub backend: Box<dyn Backend>,
+}

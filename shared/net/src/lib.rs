@@ -1,0 +1,16 @@
+//! # dejavu-net
+//!
+//! Network definitions for the dejavu CNN engine: the Caffe `deploy.prototxt` parser, the
+//! layer graph and shape inference, weight files (safetensors and binary `.caffemodel`), and the
+//! model registry with its search path. Nothing here runs a network; `dejavu-engine` does.
+
+pub mod graph;
+pub mod model;
+pub mod weights;
+
+pub use graph::{
+    ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, NetDef, PoolMethod, PoolParams,
+    RoundMode, Shape,
+};
+pub use model::{Model, Preprocess, ResizeMode, WeightsOrigin};
+pub use weights::{Tensor, Weights};

@@ -1,0 +1,48 @@
+//! A loadable model: its network definition, its weights (or a clearly labelled seeded random
+//! stand-in for architecture-only definitions), its input preprocessing and class labels.
+
+use crate::graph::NetDef;
+use crate::weights::Weights;
+
+/// How an image becomes the network input.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Preprocess {
+    pub input_w: usize,
+    pub input_h: usize,
+    /// Subtracted from each channel, in B, G, R order, on the 0..255 scale.
+    pub mean_bgr: [f32; 3],
+    /// Multiplied in after mean subtraction (1.0 for Caffe nets, 1/255 for the Places SqueezeNet).
+    pub scale: f32,
+    pub resize: ResizeMode,
+}
+
+/// Whole-image resize (the paper's choice and the default) or resize-shorter-side + centre crop.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ResizeMode {
+    #[default]
+    Whole,
+    CenterCrop,
+}
+
+/// Where a model's weights came from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum WeightsOrigin {
+    /// Real pretrained weights read from this file.
+    Pretrained(std::path::PathBuf),
+    /// Architecture-only definition filled with seeded random weights: valid for `inspect` and
+    /// `bench` only, never for descriptors anyone should trust.
+    SeededRandom(u64),
+}
+
+#[derive(Clone, Debug)]
+pub struct Model {
+    /// Registry name (`squeezenet`, `alexnet`, ...) or the folder it was loaded from.
+    pub name: String,
+    pub net: NetDef,
+    pub weights: Weights,
+    pub weights_origin: WeightsOrigin,
+    pub preprocess: Preprocess,
+    pub labels: Option<Vec<String>>,
+    /// Where the definition was found (bundled, a search-path folder, a user folder).
+    pub source: String,
+}

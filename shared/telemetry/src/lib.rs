@@ -1,0 +1,3 @@
+//! # dejavu-telemetry
+//!
+//! Telemetry: tracing set-up, per-stage latency histograms (hdrhistogram) and their report.

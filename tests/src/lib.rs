@@ -1,0 +1,3 @@
+//! # dejavu-tests
+//!
+//! Integration tests across the real dejavu processes.
