@@ -4,13 +4,17 @@
 //! layer graph and shape inference, weight files (safetensors and binary `.caffemodel`), and the
 //! model registry with its search path. Nothing here runs a network; `dejavu-engine` does.
 
+pub mod error;
 pub mod graph;
 pub mod model;
+pub mod shapes;
 pub mod weights;
 
+pub use error::NetError;
 pub use graph::{
     ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, NetDef, PoolMethod, PoolParams,
     RoundMode, Shape,
 };
 pub use model::{Model, Preprocess, ResizeMode, WeightsOrigin};
 pub use weights::{Tensor, Weights};
+pub use shapes::{BlobShapes, Tap};
