@@ -1,3 +1,37 @@
 //! # dejavu-index
 //!
-//! The map: descriptor records, the durable append-only map file, exact nearest-neighbour search as a matrix product.
+//! The map: descriptor records, the durable append-only map file, exact nearest-neighbour search
+//! as a matrix product.
+//!
+//! - [`knn`] / [`knn_single_run`]: exact k-NN by Euclidean distance over row-major f32 matrices
+//!   ([`MatRef`]), batched as GEMM blocks (`gemm` crate) and spread over threads (rayon), with
+//!   bounded memory; algorithm in `docs/algorithms/search.md`.
+//! - [`Map`]: the in-memory map (records `seq, timestamp_ns, descriptor`, contiguous storage),
+//!   with [`Map::detect_loop`] implementing the loop-closure rule shared with `dejavu eval`.
+//! - [`MapFile`] / [`DurableMap`]: the append-only, checksummed map file with configurable
+//!   [`FlushPolicy`]; format and guarantees in `docs/MAPFILE.md`.
+
+mod file;
+mod map;
+mod search;
+
+pub use file::{record_len, DurableMap, FlushPolicy, FlushPolicyParseError, InsertError, LoadReport, MapFile, MapFileError, TornTail, FORMAT_VERSION, MAGIC};
+pub use map::{Map, MapError, MapSpec, Match, RecordRef};
+pub use search::{knn, knn_single_run, MatRef, Neighbour};
+
+/// Errors of the search functions: malformed matrices.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum IndexError {
+    /// A matrix was declared with 0 values per row.
+    #[error("matrix dim is 0")]
+    ZeroDim,
+    /// The data length is not rows × dim.
+    #[error("matrix data holds {len} values, not rows {rows} × dim {dim}")]
+    Shape { len: usize, rows: usize, dim: usize },
+    /// A value is NaN or infinite.
+    #[error("matrix value at row {row}, column {col} is {value} (NaN and infinities are not allowed)")]
+    NonFinite { row: usize, col: usize, value: f32 },
+    /// Queries and references have different dims.
+    #[error("queries are {queries}-d but references are {refs}-d")]
+    DimMismatch { queries: usize, refs: usize },
+}

@@ -1,0 +1,248 @@
+//! The in-memory map: descriptor records in insertion order, stored contiguously so that a
+//! search over the map is one GEMM (a GEMV for one query) over a single slice.
+
+use crate::search::{knn_with_norms, squared_norms, MatRef};
+use crate::IndexError;
+
+/// What a map holds: descriptors of one layer of one model, each `dim` values long.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MapSpec {
+    /// Model name (e.g. `squeezenet1_1`).
+    pub model: String,
+    /// Layer (tap) name (e.g. `pool5`).
+    pub layer: String,
+    /// Descriptor length.
+    pub dim: usize,
+}
+
+/// A stored record, borrowed from the map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecordRef<'a> {
+    /// Frame sequence number (strictly increasing along the map).
+    pub seq: u64,
+    /// Capture time stamp, nanoseconds (the producer's clock; not interpreted here).
+    pub timestamp_ns: u64,
+    /// The descriptor.
+    pub descriptor: &'a [f32],
+}
+
+/// One match found in the map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Match {
+    /// Sequence number of the matched record.
+    pub seq: u64,
+    /// Its time stamp.
+    pub timestamp_ns: u64,
+    /// Euclidean distance to the query descriptor.
+    pub distance: f32,
+}
+
+/// Errors of map operations. Each carries the values that made the operation fail.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MapError {
+    /// The descriptor's length is not the map's dim.
+    #[error("descriptor for seq {seq} has {got} values but map {model}/{layer} holds {expected}-d descriptors")]
+    WrongDim { seq: u64, got: usize, expected: usize, model: String, layer: String },
+    /// The descriptor holds NaN or an infinity.
+    #[error("descriptor for seq {seq} has non-finite value {value} at position {position}")]
+    NonFinite { seq: u64, position: usize, value: f32 },
+    /// A record with this seq is already in the map.
+    #[error("seq {seq} is already in the map (map holds {len} records, seqs {first}..={last})")]
+    DuplicateSeq { seq: u64, len: usize, first: u64, last: u64 },
+    /// Seqs must increase along the map.
+    #[error("seq {seq} arrives after seq {last}: seqs must increase along the map")]
+    OutOfOrder { seq: u64, last: u64 },
+    /// No record with this seq.
+    #[error("seq {seq} is not in the map ({len} records{range})", range = range_text(*first_last))]
+    UnknownSeq { seq: u64, len: usize, first_last: Option<(u64, u64)> },
+    /// The map's dim is 0.
+    #[error("map {model}/{layer}: dim must be at least 1")]
+    ZeroDim { model: String, layer: String },
+    /// A query descriptor is malformed (wrong dim, NaN).
+    #[error("query descriptor: {0}")]
+    Query(#[from] IndexError),
+}
+
+fn range_text(first_last: Option<(u64, u64)>) -> String {
+    match first_last {
+        Some((a, b)) => format!(", seqs {a}..={b}"),
+        None => String::new(),
+    }
+}
+
+/// The map: records `(seq, timestamp_ns, descriptor)` in insertion order, seqs strictly
+/// increasing, descriptors finite and `spec.dim` long (checked once, on append).
+#[derive(Debug, Clone)]
+pub struct Map {
+    spec: MapSpec,
+    seqs: Vec<u64>,
+    stamps: Vec<u64>,
+    data: Vec<f32>,
+    norms: Vec<f32>,
+}
+
+impl Map {
+    /// An empty map.
+    pub fn new(spec: MapSpec) -> Result<Self, MapError> {
+        if spec.dim == 0 {
+            return Err(MapError::ZeroDim { model: spec.model, layer: spec.layer });
+        }
+        Ok(Self { spec, seqs: Vec::new(), stamps: Vec::new(), data: Vec::new(), norms: Vec::new() })
+    }
+
+    /// What the map holds.
+    pub fn spec(&self) -> &MapSpec {
+        &self.spec
+    }
+    /// Descriptor length.
+    pub fn dim(&self) -> usize {
+        self.spec.dim
+    }
+    /// Number of records.
+    pub fn len(&self) -> usize {
+        self.seqs.len()
+    }
+    /// True when the map holds no record.
+    pub fn is_empty(&self) -> bool {
+        self.seqs.is_empty()
+    }
+    /// Seq of the first and last records.
+    pub fn seq_range(&self) -> Option<(u64, u64)> {
+        Some((*self.seqs.first()?, *self.seqs.last()?))
+    }
+    /// Bytes of descriptor storage in use.
+    pub fn descriptor_bytes(&self) -> usize {
+        self.data.len() * std::mem::size_of::<f32>()
+    }
+
+    /// Checks that `append(seq, _, descriptor)` would succeed, without changing the map.
+    pub fn check_append(&self, seq: u64, descriptor: &[f32]) -> Result<(), MapError> {
+        if descriptor.len() != self.spec.dim {
+            return Err(MapError::WrongDim {
+                seq,
+                got: descriptor.len(),
+                expected: self.spec.dim,
+                model: self.spec.model.clone(),
+                layer: self.spec.layer.clone(),
+            });
+        }
+        if let Some(position) = descriptor.iter().position(|v| !v.is_finite()) {
+            let value = descriptor.get(position).copied().unwrap_or(f32::NAN);
+            return Err(MapError::NonFinite { seq, position, value });
+        }
+        if let Some((first, last)) = self.seq_range()
+            && seq <= last
+        {
+            if self.position(seq).is_some() {
+                return Err(MapError::DuplicateSeq { seq, len: self.len(), first, last });
+            }
+            return Err(MapError::OutOfOrder { seq, last });
+        }
+        Ok(())
+    }
+
+    /// Appends a record; fails (leaving the map unchanged) on a wrong dim, a NaN or infinite
+    /// value, a seq already present, or a seq not greater than the last one.
+    pub fn append(&mut self, seq: u64, timestamp_ns: u64, descriptor: &[f32]) -> Result<(), MapError> {
+        self.check_append(seq, descriptor)?;
+        self.seqs.push(seq);
+        self.stamps.push(timestamp_ns);
+        self.data.extend_from_slice(descriptor);
+        let one = MatRef::shape_checked(descriptor, 1, self.spec.dim)?;
+        self.norms.extend(squared_norms(one));
+        Ok(())
+    }
+
+    /// Position (insertion index) of the record with this seq.
+    pub fn position(&self, seq: u64) -> Option<usize> {
+        self.seqs.binary_search(&seq).ok()
+    }
+
+    /// The record at insertion index `i`.
+    pub fn record_at(&self, i: usize) -> Option<RecordRef<'_>> {
+        let d = self.spec.dim;
+        Some(RecordRef {
+            seq: *self.seqs.get(i)?,
+            timestamp_ns: *self.stamps.get(i)?,
+            descriptor: self.data.get(i * d..(i + 1) * d)?,
+        })
+    }
+
+    /// The record with this seq.
+    pub fn get(&self, seq: u64) -> Option<RecordRef<'_>> {
+        self.record_at(self.position(seq)?)
+    }
+
+    /// All records in insertion (= seq) order.
+    pub fn records(&self) -> impl ExactSizeIterator<Item = RecordRef<'_>> + '_ {
+        self.seqs
+            .iter()
+            .zip(&self.stamps)
+            .zip(self.data.chunks_exact(self.spec.dim))
+            .map(|((&seq, &timestamp_ns), descriptor)| RecordRef { seq, timestamp_ns, descriptor })
+    }
+
+    /// All descriptors as one `len × dim` matrix (row `i` = record at insertion index `i`).
+    pub fn descriptors(&self) -> MatRef<'_> {
+        // The map's invariant: data.len() == len * dim, dim >= 1, every value finite.
+        MatRef::trusted(&self.data, self.len(), self.spec.dim)
+    }
+
+    fn unknown(&self, seq: u64) -> MapError {
+        MapError::UnknownSeq { seq, len: self.len(), first_last: self.seq_range() }
+    }
+
+    fn to_matches(&self, list: Vec<crate::Neighbour>) -> Vec<Match> {
+        list.into_iter()
+            .filter_map(|n| {
+                Some(Match { seq: *self.seqs.get(n.index)?, timestamp_ns: *self.stamps.get(n.index)?, distance: n.distance })
+            })
+            .collect()
+    }
+
+    /// Searches the records of insertion index `< end` accepted by `allowed(index)`.
+    fn search(&self, query: &[f32], k: usize, end: usize, allowed: impl Fn(usize) -> bool + Sync) -> Result<Vec<Match>, MapError> {
+        let q = MatRef::new(query, 1, query.len())?;
+        let mut lists = knn_with_norms(q, self.descriptors(), &self.norms, k, |_| end, |_, r| allowed(r))?;
+        Ok(self.to_matches(lists.pop().unwrap_or_default()))
+    }
+
+    /// The `k` records nearest to stored record `seq`, other than those whose seq is within
+    /// `exclude_window` of it in either direction (`|s − seq| <= exclude_window`; the record
+    /// itself is always excluded). Sorted by distance, ties by lower seq.
+    pub fn knn_by_seq(&self, seq: u64, k: usize, exclude_window: u64) -> Result<Vec<Match>, MapError> {
+        let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
+        let seqs = &self.seqs;
+        self.search(rec.descriptor, k, self.len(), |r| seqs.get(r).is_some_and(|&s| s.abs_diff(seq) > exclude_window))
+    }
+
+    /// The `k` records nearest to `descriptor` ("where am I?"), over the whole map.
+    pub fn knn_by_descriptor(&self, descriptor: &[f32], k: usize) -> Result<Vec<Match>, MapError> {
+        if descriptor.len() != self.spec.dim {
+            return Err(MapError::Query(IndexError::DimMismatch { queries: descriptor.len(), refs: self.spec.dim }));
+        }
+        self.search(descriptor, k, self.len(), |_| true)
+    }
+
+    /// Number of records that `seq` may match under the loop-closure rule: those with
+    /// `s + exclude_window < seq` (a prefix of the map, since seqs increase).
+    pub fn loop_candidates(&self, seq: u64, exclude_window: u64) -> usize {
+        self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq)
+    }
+
+    /// The loop-closure rule, the same as `dejavu eval`'s single-run matching: the nearest
+    /// neighbour of stored record `seq` among records with `s + exclude_window < seq` (strictly
+    /// older, and not among the `exclude_window` seqs just before), accepted when its distance is
+    /// `<= threshold`. `Ok(None)` when there is no candidate or the nearest is farther.
+    /// With dense seqs `0, 1, 2, ...` this is exactly `knn_single_run(.., exclude_recent = exclude_window)`.
+    pub fn detect_loop(&self, seq: u64, exclude_window: u64, threshold: f32) -> Result<Option<Match>, MapError> {
+        Ok(self.nearest_older(seq, exclude_window)?.filter(|m| m.distance <= threshold))
+    }
+
+    /// The nearest neighbour under the loop-closure rule, whatever its distance.
+    pub fn nearest_older(&self, seq: u64, exclude_window: u64) -> Result<Option<Match>, MapError> {
+        let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
+        let end = self.loop_candidates(seq, exclude_window);
+        Ok(self.search(rec.descriptor, 1, end, |r| r < end)?.into_iter().next())
+    }
+}

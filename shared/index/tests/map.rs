@@ -1,0 +1,102 @@
+//! In-memory map: the loop-closure rule against the batch search, queries, validation.
+
+use dejavu_index::{knn, knn_single_run, Map, MapError, MapSpec, MatRef};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn normalised(rows: usize, dim: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v: Vec<f32> = (0..rows * dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    for r in v.chunks_exact_mut(dim) {
+        let n = r.iter().map(|x| x * x).sum::<f32>().sqrt();
+        r.iter_mut().for_each(|x| *x /= n);
+    }
+    v
+}
+
+fn map_of(data: &[f32], dim: usize) -> Map {
+    let mut m = Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim }).expect("map");
+    for (s, d) in data.chunks_exact(dim).enumerate() {
+        m.append(s as u64, 7 * s as u64, d).expect("append");
+    }
+    m
+}
+
+#[test]
+fn incremental_detect_loop_equals_batch_single_run() {
+    let (n, dim, w) = (400, 48, 25);
+    let data = normalised(n, dim, 11);
+    let batch = knn_single_run(MatRef::new(&data, n, dim).expect("mat"), 1, w).expect("knn");
+    // Grow the map one frame at a time, as the mapper does, and test each new frame.
+    let mut m = Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim }).expect("map");
+    for (s, d) in data.chunks_exact(dim).enumerate() {
+        m.append(s as u64, 0, d).expect("append");
+        let online = m.nearest_older(s as u64, w as u64).expect("search");
+        match (online, batch[s].first()) {
+            (None, None) => {}
+            (Some(a), Some(b)) => {
+                assert_eq!(a.seq, b.index as u64, "frame {s}");
+                assert!((a.distance - b.distance).abs() <= 1e-6, "frame {s}: {} vs {}", a.distance, b.distance);
+            }
+            (a, b) => panic!("frame {s}: online {a:?} vs batch {b:?}"),
+        }
+        // Threshold acceptance: accepted exactly when distance <= threshold.
+        if let Some(b) = batch[s].first() {
+            assert_eq!(m.detect_loop(s as u64, w as u64, b.distance).expect("detect").map(|x| x.seq), Some(b.index as u64));
+            assert_eq!(m.detect_loop(s as u64, w as u64, b.distance - 1e-4).expect("detect"), None);
+        }
+    }
+    assert!(batch.iter().skip(w + 1).all(|l| l.len() == 1));
+}
+
+#[test]
+fn exclusion_window_uses_seq_not_position() {
+    // Sparse seqs: 0, 10, 20, ...: with window 15, seq 40 may match 0, 10, 20 (s + 15 < 40) but not 30.
+    let dim = 4;
+    let mut m = Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim }).expect("map");
+    let near = [1.0, 0.0, 0.0, 0.0];
+    for (i, s) in [0u64, 10, 20, 30, 40].iter().enumerate() {
+        let d = if i == 3 || i == 4 { near } else { [0.0, 1.0, 0.0, 0.0] };
+        m.append(*s, 0, &d).expect("append");
+    }
+    assert_eq!(m.loop_candidates(40, 15), 3);
+    let hit = m.nearest_older(40, 15).expect("search").expect("candidate");
+    assert_ne!(hit.seq, 30);
+    assert_eq!(m.nearest_older(40, 9).expect("search").map(|h| h.seq), Some(30));
+    assert_eq!(m.nearest_older(10, 10).expect("search"), None);
+    assert_eq!(m.nearest_older(0, 0).expect("search"), None);
+}
+
+#[test]
+fn knn_by_seq_and_by_descriptor() {
+    let (n, dim) = (120, 16);
+    let data = normalised(n, dim, 12);
+    let m = map_of(&data, dim);
+    let all = MatRef::new(&data, n, dim).expect("mat");
+    // By seq 60, window 5: all frames with |s - 60| > 5, both directions.
+    let got = m.knn_by_seq(60, 4, 5).expect("knn");
+    let q = MatRef::new(&data[60 * dim..61 * dim], 1, dim).expect("q");
+    let want = knn(q, all, 4, |_, r| r.abs_diff(60) > 5).expect("knn");
+    assert_eq!(got.iter().map(|x| x.seq).collect::<Vec<_>>(), want[0].iter().map(|x| x.index as u64).collect::<Vec<_>>());
+    assert!(got.iter().all(|x| x.timestamp_ns == 7 * x.seq));
+    // By descriptor: its own record comes first, at distance 0.
+    let got = m.knn_by_descriptor(&data[33 * dim..34 * dim], 3).expect("knn");
+    assert_eq!(got[0].seq, 33);
+    assert_eq!(got[0].distance, 0.0);
+    assert_eq!(got.len(), 3);
+}
+
+#[test]
+fn bad_queries_and_appends() {
+    let m = map_of(&normalised(5, 3, 13), 3);
+    assert!(matches!(m.knn_by_seq(99, 1, 0), Err(MapError::UnknownSeq { seq: 99, len: 5, .. })));
+    assert!(m.knn_by_seq(99, 1, 0).expect_err("unknown").to_string().contains("seqs 0..=4"));
+    assert!(matches!(m.detect_loop(99, 0, 1.0), Err(MapError::UnknownSeq { .. })));
+    assert!(matches!(m.knn_by_descriptor(&[1.0, 2.0], 1), Err(MapError::Query(_))));
+    assert!(matches!(m.knn_by_descriptor(&[1.0, f32::NAN, 0.0], 1), Err(MapError::Query(_))));
+    let mut m = m;
+    assert!(matches!(m.append(2, 0, &[0.0; 3]), Err(MapError::DuplicateSeq { seq: 2, .. })));
+    assert!(matches!(m.append(9, 0, &[0.0; 4]), Err(MapError::WrongDim { got: 4, expected: 3, .. })));
+    assert_eq!(m.len(), 5);
+    assert!(matches!(Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim: 0 }), Err(MapError::ZeroDim { .. })));
+}

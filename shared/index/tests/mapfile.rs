@@ -1,0 +1,307 @@
+//! Map file tests: round trip, recovery rules, header validation, flush policies.
+
+use std::fs::OpenOptions;
+use std::io::Write;
+use std::path::Path;
+
+use dejavu_index::{record_len, DurableMap, FlushPolicy, InsertError, MapError, MapFile, MapFileError, MapSpec};
+
+fn spec(dim: usize) -> MapSpec {
+    MapSpec { model: "squeezenet1_1".into(), layer: "pool5".into(), dim }
+}
+
+fn desc(seq: u64, dim: usize) -> Vec<f32> {
+    (0..dim).map(|i| ((seq as f32 + 1.0) * (i as f32 + 0.5)).sin()).collect()
+}
+
+/// Creates a map file with `n` records (seqs 0..n) and closes it.
+fn write_map(path: &Path, dim: usize, n: u64, policy: FlushPolicy) {
+    let (mut m, report) = DurableMap::open(path, &spec(dim), policy).expect("open");
+    assert!(report.created);
+    for s in 0..n {
+        m.insert(s, 1000 + s, &desc(s, dim)).expect("insert");
+    }
+}
+
+fn header_len(path: &Path, dim: usize, n: u64) -> u64 {
+    std::fs::metadata(path).expect("stat").len() - n * record_len(dim) as u64
+}
+
+#[test]
+fn round_trip_every_policy() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (i, policy) in ["every_record", "every_n:3", "interval:5ms", "never"].iter().enumerate() {
+        let policy: FlushPolicy = policy.parse().expect("policy");
+        let path = dir.path().join(format!("map{i}.djv"));
+        write_map(&path, 7, 10, policy);
+        let (reopened, map, report) = MapFile::open(&path, &spec(7), policy).expect("reopen");
+        assert!(!report.created);
+        assert_eq!(report.records, 10);
+        assert_eq!(report.torn_tail, None);
+        assert_eq!(map.len(), 10);
+        for (s, rec) in map.records().enumerate() {
+            assert_eq!(rec.seq, s as u64);
+            assert_eq!(rec.timestamp_ns, 1000 + s as u64);
+            assert_eq!(rec.descriptor, desc(s as u64, 7).as_slice());
+        }
+        drop(reopened);
+        let (ro, ro_report) = MapFile::load(&path).expect("load");
+        assert_eq!(ro.len(), 10);
+        assert_eq!(ro_report.created_unix_ns, report.created_unix_ns);
+        assert_eq!(ro.spec(), &spec(7));
+    }
+}
+
+#[test]
+fn appending_after_reopen_continues_the_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    write_map(&path, 4, 3, FlushPolicy::EveryRecord);
+    let (mut m, _) = DurableMap::open(&path, &spec(4), FlushPolicy::EveryRecord).expect("reopen");
+    assert!(matches!(m.insert(2, 0, &desc(2, 4)), Err(InsertError::Rejected(MapError::DuplicateSeq { seq: 2, .. }))));
+    m.insert(3, 1003, &desc(3, 4)).expect("insert");
+    drop(m);
+    let (map, _) = MapFile::load(&path).expect("load");
+    assert_eq!(map.records().map(|r| r.seq).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+}
+
+#[test]
+fn torn_tail_is_reported_saved_and_cut() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    let dim = 5;
+    write_map(&path, dim, 4, FlushPolicy::EveryRecord);
+    let full = std::fs::metadata(&path).expect("stat").len();
+    // A crash in the middle of writing record 4: only part of it reached the file.
+    let partial = &[0xAB; 13];
+    OpenOptions::new().append(true).open(&path).expect("open").write_all(partial).expect("write");
+    let before = std::fs::read(&path).expect("read");
+
+    // Read-only load reports the tail and leaves the file alone.
+    let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!(map.len(), 4);
+    let tail = report.torn_tail.clone().expect("torn tail");
+    assert_eq!((tail.offset, tail.bytes, tail.saved_to.clone()), (full, 13, None));
+    assert_eq!(std::fs::read(&path).expect("read"), before);
+
+    // Opening for writing saves the tail beside the file, then truncates to the last good record.
+    let (mut m, report) = DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect("open");
+    let tail = report.torn_tail.expect("torn tail");
+    assert_eq!(tail.bytes, 13);
+    let saved = tail.saved_to.expect("saved");
+    assert_eq!(std::fs::read(&saved).expect("read saved"), partial);
+    assert_eq!(std::fs::metadata(&path).expect("stat").len(), full);
+    m.insert(4, 1004, &desc(4, dim)).expect("insert");
+    drop(m);
+    let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!(map.len(), 5);
+    assert_eq!(report.torn_tail, None);
+}
+
+#[test]
+fn bad_checksum_on_last_records_is_a_torn_tail() {
+    // Power loss with unsynced records: whole-sized but garbage (zeroed) records at the end.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    let dim = 3;
+    write_map(&path, dim, 3, FlushPolicy::Never);
+    let full = std::fs::metadata(&path).expect("stat").len();
+    let zeros = vec![0u8; 2 * record_len(dim)];
+    OpenOptions::new().append(true).open(&path).expect("open").write_all(&zeros).expect("write");
+    let (_, map, report) = MapFile::open(&path, &spec(dim), FlushPolicy::Never).expect("open");
+    assert_eq!(map.len(), 3);
+    assert_eq!(report.torn_tail.map(|t| (t.offset, t.bytes)), Some((full, zeros.len() as u64)));
+    assert_eq!(std::fs::metadata(&path).expect("stat").len(), full);
+}
+
+#[test]
+fn flipped_byte_in_the_middle_refuses_and_leaves_file_untouched() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    let dim = 6;
+    write_map(&path, dim, 5, FlushPolicy::EveryRecord);
+    let h = header_len(&path, dim, 5);
+    // Flip one bit inside record 2's descriptor.
+    let at = h + 2 * record_len(dim) as u64 + 20;
+    let mut bytes = std::fs::read(&path).expect("read");
+    bytes[at as usize] ^= 0x10;
+    std::fs::write(&path, &bytes).expect("write");
+    for result in [MapFile::open(&path, &spec(dim), FlushPolicy::EveryRecord).map(|_| ()), MapFile::load(&path).map(|_| ())] {
+        match result {
+            Err(e @ MapFileError::Corrupt { index: 2, valid_before: 2, .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains("map.djv") && msg.contains("record 2"), "{msg}");
+            }
+            other => panic!("expected Corrupt at record 2, got {other:?}"),
+        }
+    }
+    assert_eq!(std::fs::read(&path).expect("read"), bytes, "file must not be modified");
+}
+
+#[test]
+fn header_problems_refuse_and_leave_file_untouched() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dim = 4;
+    let good = dir.path().join("good.djv");
+    write_map(&good, dim, 2, FlushPolicy::EveryRecord);
+    let original = std::fs::read(&good).expect("read");
+
+    let cases: Vec<(&str, Box<dyn Fn(&mut Vec<u8>)>)> = vec![
+        ("magic", Box::new(|b: &mut Vec<u8>| b[0] = b'X')),
+        ("version", Box::new(|b: &mut Vec<u8>| b[8] = 9)),
+        ("checksum", Box::new(|b: &mut Vec<u8>| b[40] ^= 1)),
+        ("short", Box::new(|b: &mut Vec<u8>| b.truncate(20))),
+        ("empty", Box::new(|b: &mut Vec<u8>| b.clear())),
+    ];
+    for (name, corrupt) in cases {
+        let path = dir.path().join(format!("{name}.djv"));
+        let mut bytes = original.clone();
+        corrupt(&mut bytes);
+        std::fs::write(&path, &bytes).expect("write");
+        let err = MapFile::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect_err(name);
+        let ok = match name {
+            "magic" => matches!(err, MapFileError::NotAMapFile { .. }),
+            "version" => matches!(err, MapFileError::UnsupportedVersion { found: 9, .. }),
+            _ => matches!(err, MapFileError::BadHeader { .. }),
+        };
+        assert!(ok, "{name}: {err:?}");
+        assert!(err.to_string().contains(&format!("{name}.djv")), "{name}: {err}");
+        assert_eq!(std::fs::read(&path).expect("read"), bytes, "{name}: file must not be modified");
+    }
+}
+
+#[test]
+fn config_mismatch_names_file_and_both_values() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    write_map(&path, 4, 2, FlushPolicy::EveryRecord);
+    let before = std::fs::read(&path).expect("read");
+    let mut other_layer = spec(4);
+    other_layer.layer = "fire9".into();
+    let mut other_model = spec(4);
+    other_model.model = "googlenet".into();
+    for (want, field, a, b) in [(spec(8), "dim", "4", "8"), (other_layer, "layer", "pool5", "fire9"), (other_model, "model", "squeezenet1_1", "googlenet")] {
+        match MapFile::open(&path, &want, FlushPolicy::EveryRecord) {
+            Err(e @ MapFileError::Mismatch { .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains("map.djv") && msg.contains(field) && msg.contains(a) && msg.contains(b), "{msg}");
+            }
+            other => panic!("expected Mismatch on {field}, got {other:?}"),
+        }
+    }
+    assert_eq!(std::fs::read(&path).expect("read"), before);
+}
+
+#[test]
+fn wrong_dim_and_nan_inserts_are_rejected_and_not_written() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    let (mut m, _) = DurableMap::open(&path, &spec(3), FlushPolicy::EveryRecord).expect("open");
+    let len0 = m.file().len_bytes();
+    assert!(matches!(m.insert(0, 0, &[1.0, 2.0]), Err(InsertError::Rejected(MapError::WrongDim { got: 2, expected: 3, .. }))));
+    assert!(matches!(m.insert(0, 0, &[1.0, f32::NAN, 2.0]), Err(InsertError::Rejected(MapError::NonFinite { position: 1, .. }))));
+    assert!(matches!(m.insert(0, 0, &[f32::INFINITY, 0.0, 2.0]), Err(InsertError::Rejected(MapError::NonFinite { position: 0, .. }))));
+    m.insert(5, 0, &[1.0, 0.0, 0.0]).expect("insert");
+    assert!(matches!(m.insert(4, 0, &[1.0, 0.0, 0.0]), Err(InsertError::Rejected(MapError::OutOfOrder { seq: 4, last: 5 }))));
+    assert_eq!(m.file().len_bytes(), len0 + record_len(3) as u64);
+    assert_eq!(std::fs::metadata(&path).expect("stat").len(), len0 + record_len(3) as u64);
+}
+
+#[test]
+fn duplicate_seqs_in_a_file_refuse_to_load() {
+    // A file with two records of the same seq (not something dejavu writes: e.g. two files
+    // concatenated by hand) is refused, naming the record.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    let dim = 2;
+    write_map(&path, dim, 3, FlushPolicy::EveryRecord);
+    let h = header_len(&path, dim, 3) as usize;
+    let mut bytes = std::fs::read(&path).expect("read");
+    let rec1 = bytes[h + record_len(dim)..h + 2 * record_len(dim)].to_vec();
+    bytes.extend_from_slice(&rec1);
+    std::fs::write(&path, &bytes).expect("write");
+    match MapFile::open(&path, &spec(dim), FlushPolicy::EveryRecord) {
+        Err(e @ MapFileError::Corrupt { index: 3, valid_before: 3, .. }) => assert!(e.to_string().contains("seq 1"), "{e}"),
+        other => panic!("expected Corrupt at record 3, got {other:?}"),
+    }
+    assert_eq!(std::fs::read(&path).expect("read"), bytes);
+}
+
+#[test]
+fn a_second_writer_is_locked_out() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    let (_m, _) = DurableMap::open(&path, &spec(2), FlushPolicy::EveryRecord).expect("open");
+    assert!(matches!(DurableMap::open(&path, &spec(2), FlushPolicy::EveryRecord), Err(MapFileError::Locked { .. })));
+    // Read-only inspection is still possible.
+    assert!(MapFile::load(&path).is_ok());
+}
+
+#[test]
+fn flush_policy_text() {
+    for (text, p) in [
+        ("every_record", FlushPolicy::EveryRecord),
+        ("every_n:32", FlushPolicy::EveryN(32)),
+        ("interval:250ms", FlushPolicy::Interval(std::time::Duration::from_millis(250))),
+        ("never", FlushPolicy::Never),
+    ] {
+        assert_eq!(text.parse::<FlushPolicy>(), Ok(p));
+        assert_eq!(p.to_string(), text);
+    }
+    assert_eq!("interval:250".parse::<FlushPolicy>(), Ok(FlushPolicy::Interval(std::time::Duration::from_millis(250))));
+    for bad in ["every_n:0", "interval:0ms", "sometimes", "every_n:x"] {
+        let e = bad.parse::<FlushPolicy>().expect_err(bad);
+        assert!(e.to_string().contains(bad));
+    }
+}
+
+/// Kill safety: a child process appends records (acknowledging each on stdout) and is
+/// SIGKILLed mid-stream; every acknowledged record is in the reopened file, with no duplicate.
+#[test]
+fn kill_safety_acknowledged_records_survive_sigkill() {
+    if let Ok(path) = std::env::var("DEJAVU_INDEX_KILL_CHILD") {
+        // Child: append forever, acknowledging each insert.
+        let (mut m, _) = DurableMap::open(&path, &spec(64), FlushPolicy::Never).expect("child open");
+        let mut out = std::io::stdout();
+        let start = m.map().seq_range().map_or(0, |(_, last)| last + 1);
+        for s in start.. {
+            m.insert(s, s, &desc(s, 64)).expect("child insert");
+            writeln!(out, "ACK {s}").expect("ack");
+            out.flush().expect("flush");
+        }
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("map.djv");
+    let exe = std::env::current_exe().expect("exe");
+    for round in 0..3 {
+        let mut child = std::process::Command::new(&exe)
+            .args(["--exact", "kill_safety_acknowledged_records_survive_sigkill", "--nocapture", "--test-threads=1"])
+            .env("DEJAVU_INDEX_KILL_CHILD", &path)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .expect("spawn");
+        let stdout = child.stdout.take().expect("stdout");
+        let mut last_ack = None;
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stdout).lines() {
+            let line = line.expect("line");
+            if let Some(s) = line.strip_prefix("ACK ") {
+                last_ack = Some(s.trim().parse::<u64>().expect("seq"));
+                if last_ack >= Some(200 * (round + 1)) {
+                    child.kill().expect("kill");
+                    break;
+                }
+            }
+        }
+        let _ = child.wait();
+        let last_ack = last_ack.expect("child acknowledged something");
+        let (map, _report) = MapFile::load(&path).expect("reload after kill");
+        let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+        assert!(seqs.len() as u64 > last_ack, "round {round}: ack {last_ack} but {} records", seqs.len());
+        assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "round {round}: seqs not dense/unique");
+        for r in map.records() {
+            assert_eq!(r.descriptor, desc(r.seq, 64).as_slice());
+        }
+    }
+}
