@@ -1,0 +1,131 @@
+//! PR-curve plots (PNG and SVG, plotters) with one curve per descriptor/layer, a legend and
+//! labelled axes. The font (DejaVu Sans, Bitstream Vera licence in `assets/LICENSE-DejaVu.txt`)
+//! is compiled in, so no system font is needed.
+
+use std::path::Path;
+use std::sync::Once;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::error::{EvalError, Result};
+use crate::metrics::PrCurve;
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+static REGISTER: Once = Once::new();
+const FAMILY: &str = "sans-serif";
+
+/// One curve of a plot.
+#[derive(Clone, Debug)]
+pub struct Curve {
+    pub label: String,
+    pub curve: PrCurve,
+}
+
+fn register_font() {
+    REGISTER.call_once(|| {
+        // The font is compiled in; a failure here would be a broken build, and plotters then
+        // reports the missing font on first use.
+        let _ = plotters::style::register_font(FAMILY, FontStyle::Normal, FONT);
+    });
+}
+
+/// Draws `curves` into `path.png` and `path.svg` (`stem` without extension).
+pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
+    register_font();
+    let png = stem.with_extension("png");
+    let svg = stem.with_extension("svg");
+    let size = (1200, 720);
+    {
+        let root = BitMapBackend::new(&png, size).into_drawing_area();
+        draw(&root, title, curves).map_err(|message| EvalError::Output { path: png.clone(), message })?;
+        root.present().map_err(|e| EvalError::Output { path: png.clone(), message: e.to_string() })?;
+    }
+    {
+        let root = SVGBackend::new(&svg, size).into_drawing_area();
+        draw(&root, title, curves).map_err(|message| EvalError::Output { path: svg.clone(), message })?;
+        root.present().map_err(|e| EvalError::Output { path: svg.clone(), message: e.to_string() })?;
+    }
+    Ok(())
+}
+
+fn colour(i: usize, n: usize) -> RGBColor {
+    let hsl = HSLColor((i as f64 / n.max(1) as f64) * 0.9, 0.75, 0.42);
+    let (r, g, b) = hsl.rgb();
+    RGBColor(r, g, b)
+}
+
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, curves: &[Curve]) -> std::result::Result<(), String> {
+    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
+    root.fill(&WHITE).map_err(e)?;
+    let (w, _) = root.dim_in_pixel();
+    let (plot, legend) = root.split_horizontally(w.saturating_sub(380));
+    let mut chart = ChartBuilder::on(&plot)
+        .caption(title, (FAMILY, 22))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..1f64, 0f64..1.02f64)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc("recall")
+        .y_desc("precision")
+        .label_style((FAMILY, 15))
+        .axis_desc_style((FAMILY, 18))
+        .x_labels(11)
+        .y_labels(11)
+        .draw()
+        .map_err(e)?;
+    let n = curves.len();
+    for (i, c) in curves.iter().enumerate() {
+        let col = colour(i, n);
+        // Step curve: precision holds until the next recall level.
+        let mut pts: Vec<(f64, f64)> = Vec::with_capacity(c.curve.points.len() * 2 + 1);
+        let mut prev_r = 0.0;
+        for p in &c.curve.points {
+            if pts.is_empty() {
+                pts.push((0.0, p.precision));
+            }
+            pts.push((prev_r, p.precision));
+            pts.push((p.recall, p.precision));
+            prev_r = p.recall;
+        }
+        chart.draw_series(LineSeries::new(pts, col.stroke_width(2))).map_err(e)?;
+    }
+    legend.fill(&WHITE).map_err(e)?;
+    let row = 22i32;
+    let top = 50i32;
+    legend
+        .draw(&Text::new("descriptor / layer (AP)", (8, top - 28), (FAMILY, 16).into_font()))
+        .map_err(e)?;
+    for (i, c) in curves.iter().enumerate() {
+        let y = top + row * i as i32;
+        let col = colour(i, n);
+        legend.draw(&PathElement::new(vec![(8, y + 8), (38, y + 8)], col.stroke_width(3))).map_err(e)?;
+        let label = format!("{} ({:.3})", c.label, c.curve.average_precision());
+        legend.draw(&Text::new(label, (46, y), (FAMILY, 14).into_font())).map_err(e)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn writes_png_and_svg_with_text() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let c = PrCurve::from_scores(&[(0.1, true), (0.2, false), (0.3, true)], 3);
+        let curves = vec![
+            Curve { label: "cnn squeezenet pool5".into(), curve: c.clone() },
+            Curve { label: "gist".into(), curve: c },
+        ];
+        let stem = dir.path().join("pr_test_pairing");
+        write_pr_plot(&stem, "test: pairing", &curves).expect("plot");
+        let png = std::fs::read(stem.with_extension("png")).expect("png");
+        assert_eq!(png.get(1..4), Some(&b"PNG"[..]));
+        let svg = std::fs::read_to_string(stem.with_extension("svg")).expect("svg");
+        assert!(svg.contains("recall") && svg.contains("precision") && svg.contains("gist"));
+    }
+}

@@ -1,0 +1,144 @@
+//! The matching protocol of the paper and its scoring: each query's nearest neighbours by
+//! Euclidean distance on L2-normalised descriptors (exact, batched as a matrix product by
+//! `dejavu-index`) - single-run among frames earlier than `i - exclude_recent`, two-run among
+//! all references - then PR curve, AP, recall at 100 % precision and recall@1/5/10.
+
+use dejavu_index::{MatRef, Neighbour};
+
+use crate::dataset::Dataset;
+use crate::error::{EvalError, Result};
+use crate::groundtruth::GroundTruth;
+use crate::manifest::Layout;
+use crate::metrics::{PrCurve, recall_at_k};
+
+/// Neighbours kept per query (enough for recall@10).
+pub const TOP_K: usize = 10;
+
+/// Summary of one (dataset, pairing, descriptor) evaluation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scores {
+    pub curve: PrCurve,
+    pub ap: f64,
+    pub recall_at_100p: f64,
+    pub recall_at_1: f64,
+    pub recall_at_5: f64,
+    pub recall_at_10: f64,
+    /// Queries that had at least one allowed reference.
+    pub matched_queries: usize,
+    /// Queries with a true allowed reference (the recall denominator).
+    pub positives: usize,
+}
+
+/// A descriptor matrix: `rows x dim`, row-major, rows L2-normalised.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DescriptorMatrix {
+    pub dim: usize,
+    pub data: Vec<f32>,
+}
+
+impl DescriptorMatrix {
+    pub fn rows(&self) -> usize {
+        self.data.len().checked_div(self.dim).unwrap_or(0)
+    }
+
+    fn as_ref(&self, what: &str) -> Result<MatRef<'_>> {
+        MatRef::new(&self.data, self.rows(), self.dim)
+            .map_err(|e| EvalError::Descriptors { what: what.to_string(), message: e.to_string() })
+    }
+}
+
+/// The `TOP_K` nearest allowed references of every query (`refs` is `None` for a single run).
+pub fn search(dataset: &Dataset, queries: &DescriptorMatrix, refs: Option<&DescriptorMatrix>) -> Result<Vec<Vec<Neighbour>>> {
+    let what = format!("{} {}", dataset.manifest.name, dataset.manifest.pairing);
+    let err = |e: dejavu_index::IndexError| EvalError::Descriptors { what: what.clone(), message: e.to_string() };
+    if queries.rows() != dataset.queries.len() {
+        return Err(EvalError::Descriptors {
+            what,
+            message: format!("{} query descriptors for {} query images", queries.rows(), dataset.queries.len()),
+        });
+    }
+    match (&dataset.manifest.layout, refs) {
+        (Layout::SingleRun { exclude_recent, .. }, _) => {
+            dejavu_index::knn_single_run(queries.as_ref(&what)?, TOP_K, *exclude_recent).map_err(err)
+        }
+        (Layout::TwoRun { .. }, Some(refs)) => {
+            if refs.rows() != dataset.references.len() {
+                return Err(EvalError::Descriptors {
+                    what,
+                    message: format!("{} reference descriptors for {} reference images", refs.rows(), dataset.references.len()),
+                });
+            }
+            dejavu_index::knn(queries.as_ref(&what)?, refs.as_ref(&what)?, TOP_K, |_, _| true).map_err(err)
+        }
+        (Layout::TwoRun { .. }, None) => {
+            Err(EvalError::Descriptors { what, message: "a two-run dataset needs reference descriptors".into() })
+        }
+    }
+}
+
+/// Scores the neighbours against the ground truth widened by `tolerance` frames.
+pub fn score(dataset: &Dataset, neighbours: &[Vec<Neighbour>], tolerance: usize) -> Scores {
+    let truth = dataset.truth.with_tolerance(tolerance);
+    let exclude = match dataset.manifest.layout {
+        Layout::SingleRun { exclude_recent, .. } => Some(exclude_recent),
+        Layout::TwoRun { .. } => None,
+    };
+    score_with(&truth, exclude, neighbours)
+}
+
+/// As [`score`] with the truth already widened; `exclude_recent` is `Some` for a single run (a
+/// true pair inside the excluded window cannot be found, so it does not count as a loop).
+pub fn score_with(truth: &GroundTruth, exclude_recent: Option<usize>, neighbours: &[Vec<Neighbour>]) -> Scores {
+    let mut scored = Vec::new();
+    let mut ranks = Vec::new();
+    let mut positives = 0;
+    for (q, nn) in neighbours.iter().enumerate() {
+        let has_loop = truth
+            .matches
+            .get(q)
+            .is_some_and(|m| m.iter().any(|&r| exclude_recent.is_none_or(|ex| (r as usize) + ex < q)));
+        positives += usize::from(has_loop);
+        let Some(best) = nn.first() else { continue };
+        scored.push((best.distance, truth.is_match(q, best.index)));
+        ranks.push(nn.iter().position(|n| truth.is_match(q, n.index)));
+    }
+    let curve = PrCurve::from_scores(&scored, positives);
+    Scores {
+        ap: curve.average_precision(),
+        recall_at_100p: curve.recall_at_full_precision(),
+        recall_at_1: recall_at_k(&ranks, positives, 1),
+        recall_at_5: recall_at_k(&ranks, positives, 5),
+        recall_at_10: recall_at_k(&ranks, positives, 10),
+        matched_queries: scored.len(),
+        positives,
+        curve,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::manifest::Kind;
+
+    fn n(index: usize, distance: f32) -> Neighbour {
+        Neighbour { index, distance }
+    }
+
+    // Single run of 6 frames, exclude_recent 1. Truth: 3~0, 5~1, 5~4 (4 is inside the window of 5).
+    // Frame 4 has truth? none. Neighbours: q2 -> 0 (d .5, wrong: no loop), q3 -> 0 (d .1, right),
+    // q5 -> 2 (d .3, wrong) then 1. Positives: q3 (0 < 3-1) and q5 (1 < 5-1) = 2.
+    // Sorted: .1 T, .3 F, .5 F: AP = .5*1 = .5; R@100P .5; R@1 .5; R@5 1 (q5's 2nd is right).
+    #[test]
+    fn single_run_scoring_by_hand() {
+        let truth = crate::groundtruth::parse_text("3 0\n5 1\n5 4\n", std::path::Path::new("t"), false, Kind::SingleRun, 6, 6)
+            .expect("gt");
+        let nn = vec![vec![], vec![], vec![n(0, 0.5)], vec![n(0, 0.1)], vec![], vec![n(2, 0.3), n(1, 0.4)]];
+        let s = score_with(&truth, Some(1), &nn);
+        assert_eq!(s.positives, 2);
+        assert_eq!(s.matched_queries, 3);
+        assert!((s.ap - 0.5).abs() < 1e-12);
+        assert!((s.recall_at_100p - 0.5).abs() < 1e-12);
+        assert!((s.recall_at_1 - 0.5).abs() < 1e-12);
+        assert!((s.recall_at_5 - 1.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,286 @@
+//! Result rows, `results.csv` and `report.md` (the paper's Table I: AP with rows = dataset and
+//! pairing, columns = layers; Table III: extraction time per image).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+/// Exactly the columns of `results.csv`.
+pub const CSV_HEADER: &str = "dataset,pairing,descriptor,model,layer,dim,ap,recall_at_100p,recall_at_1,ms_per_image";
+
+/// One evaluated (dataset, pairing, descriptor) combination.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ResultRow {
+    pub dataset: String,
+    pub pairing: String,
+    /// `cnn`, or a hand-crafted method (`gist`, `bovw`, `vlad`, `fv`).
+    pub descriptor: String,
+    /// Model name for `cnn` rows, empty for hand-crafted ones.
+    pub model: String,
+    /// Layer (blob) name for `cnn` rows, empty for hand-crafted ones.
+    pub layer: String,
+    pub dim: usize,
+    pub ap: f64,
+    pub recall_at_100p: f64,
+    pub recall_at_1: f64,
+    pub recall_at_5: f64,
+    pub recall_at_10: f64,
+    pub ms_per_image: f64,
+    /// Name of the synthetic photometric transform applied to the queries, if any.
+    pub synthetic: Option<String>,
+}
+
+impl ResultRow {
+    /// The curve/column label: `model layer` for CNN rows, the method for hand-crafted ones.
+    pub fn label(&self) -> String {
+        if self.descriptor == "cnn" { format!("{} {}", self.model, self.layer) } else { self.descriptor.clone() }
+    }
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
+}
+
+/// `results.csv`: the header and one line per row.
+pub fn to_csv(rows: &[ResultRow]) -> String {
+    let mut out = String::from(CSV_HEADER);
+    out.push('\n');
+    for r in rows {
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2}",
+            csv_field(&r.dataset),
+            csv_field(&r.pairing),
+            csv_field(&r.descriptor),
+            csv_field(&r.model),
+            csv_field(&r.layer),
+            r.dim,
+            r.ap,
+            r.recall_at_100p,
+            r.recall_at_1,
+            r.ms_per_image
+        );
+    }
+    out
+}
+
+/// Facts about the run printed at the top of the report.
+#[derive(Clone, Debug, Default)]
+pub struct RunInfo {
+    pub command: String,
+    pub backend: String,
+    pub wall_seconds: f64,
+    pub notes: Vec<String>,
+}
+
+/// `report.md`: Table I per model (rows = dataset / pairing, columns = layers, best per row in
+/// bold), the hand-crafted table, recall details, the synthetic lighting table and Table III.
+pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
+    let mut md = String::new();
+    let _ = writeln!(md, "# dejavu evaluation report\n");
+    if !info.command.is_empty() {
+        let _ = writeln!(md, "Command: `{}`\n", info.command);
+    }
+    if !info.backend.is_empty() {
+        let _ = writeln!(md, "Backend: {}; wall time {:.1} s.\n", info.backend, info.wall_seconds);
+    }
+    for n in &info.notes {
+        let _ = writeln!(md, "{n}\n");
+    }
+    let _ = writeln!(
+        md,
+        "AP = area under the non-interpolated precision-recall curve (nearest neighbour per query, \
+         threshold swept over its distance; recall over queries that have a true loop). \
+         See docs/MANIFEST.md and docs/algorithms/evaluation.md.\n"
+    );
+    let real: Vec<&ResultRow> = rows.iter().filter(|r| r.synthetic.is_none()).collect();
+    let synthetic: Vec<&ResultRow> = rows.iter().filter(|r| r.synthetic.is_some()).collect();
+
+    // Table I, one per model.
+    let mut models: Vec<&str> = Vec::new();
+    for r in real.iter().filter(|r| r.descriptor == "cnn") {
+        if !models.contains(&r.model.as_str()) {
+            models.push(&r.model);
+        }
+    }
+    for m in &models {
+        let these: Vec<&ResultRow> = real.iter().copied().filter(|r| r.descriptor == "cnn" && r.model == *m).collect();
+        let _ = writeln!(md, "## Table I - AP per layer: {m}\n");
+        table(&mut md, &these, |r| r.layer.clone(), |r| r.ap, true);
+        let _ = writeln!(md, "Descriptor dimension per layer: {}\n", dims(&these));
+    }
+    let hand: Vec<&ResultRow> = real.iter().copied().filter(|r| r.descriptor != "cnn").collect();
+    if !hand.is_empty() {
+        let _ = writeln!(md, "## Table I - AP of the hand-crafted descriptors\n");
+        table(&mut md, &hand, |r| r.descriptor.clone(), |r| r.ap, true);
+    }
+    if !real.is_empty() {
+        let _ = writeln!(md, "## Best descriptor per dataset and pairing\n");
+        let _ = writeln!(md, "| dataset | pairing | best | dim | AP | R@100P | R@1 | R@5 | R@10 |");
+        let _ = writeln!(md, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |");
+        for ((d, p), group) in group_rows(&real) {
+            let Some(best) = group.iter().max_by(|a, b| a.ap.total_cmp(&b.ap)) else { continue };
+            let _ = writeln!(
+                md,
+                "| {d} | {p} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                best.label(),
+                best.dim,
+                best.ap,
+                best.recall_at_100p,
+                best.recall_at_1,
+                best.recall_at_5,
+                best.recall_at_10
+            );
+        }
+        let _ = writeln!(md);
+    }
+    if !synthetic.is_empty() {
+        let _ = writeln!(md, "## SYNTHETIC lighting suite - AP per transform (not real data)\n");
+        let _ = writeln!(
+            md,
+            "Queries transformed by seeded photometric transforms (dejavu_image::photometric); the \
+             references are untouched. Rows: dataset / pairing / transform; columns: descriptor.\n"
+        );
+        let _ = writeln!(md, "| dataset | pairing | transform (synthetic) | {} |", column_names(&synthetic).join(" | "));
+        let cols = column_names(&synthetic);
+        let _ = writeln!(md, "| --- | --- | --- |{}", " ---: |".repeat(cols.len()));
+        let mut groups: BTreeMap<(String, String, String), Vec<&ResultRow>> = BTreeMap::new();
+        for r in &synthetic {
+            let t = r.synthetic.clone().unwrap_or_default();
+            groups.entry((r.dataset.clone(), base_pairing(&r.pairing), t)).or_default().push(r);
+        }
+        for ((d, p, t), g) in groups {
+            let cells: Vec<String> = cols
+                .iter()
+                .map(|c| g.iter().find(|r| &r.label() == c).map_or("-".to_string(), |r| format!("{:.3}", r.ap)))
+                .collect();
+            let _ = writeln!(md, "| {d} | {p} | {t} | {} |", cells.join(" | "));
+        }
+        let _ = writeln!(md);
+    }
+    // Table III.
+    let _ = writeln!(md, "## Table III - extraction time per image\n");
+    let _ = writeln!(
+        md,
+        "Wall time of extraction (decode + resize + forward pass computing every requested layer in one \
+         pass, or the hand-crafted pipeline) divided by the number of images, measured on the cold run \
+         and kept in the descriptor cache.\n"
+    );
+    let _ = writeln!(md, "| descriptor | model | ms / image |");
+    let _ = writeln!(md, "| --- | --- | ---: |");
+    let mut seen: BTreeMap<(String, String), f64> = BTreeMap::new();
+    for r in &real {
+        let e = seen.entry((r.descriptor.clone(), r.model.clone())).or_insert(0.0);
+        *e = e.max(r.ms_per_image);
+    }
+    for ((d, m), ms) in seen {
+        let _ = writeln!(md, "| {d} | {} | {ms:.1} |", if m.is_empty() { "-" } else { &m });
+    }
+    md
+}
+
+/// A synthetic pairing label is `<pairing> [synthetic: <transform>]`.
+fn base_pairing(p: &str) -> String {
+    p.split(" [synthetic").next().unwrap_or(p).to_string()
+}
+
+fn group_rows<'a>(rows: &[&'a ResultRow]) -> Vec<((String, String), Vec<&'a ResultRow>)> {
+    let mut order: Vec<(String, String)> = Vec::new();
+    let mut groups: BTreeMap<(String, String), Vec<&ResultRow>> = BTreeMap::new();
+    for r in rows {
+        let key = (r.dataset.clone(), r.pairing.clone());
+        if !groups.contains_key(&key) {
+            order.push(key.clone());
+        }
+        groups.entry(key).or_default().push(r);
+    }
+    order.into_iter().filter_map(|k| groups.remove(&k).map(|g| (k, g))).collect()
+}
+
+fn column_names(rows: &[&ResultRow]) -> Vec<String> {
+    let mut cols: Vec<String> = Vec::new();
+    for r in rows {
+        let l = r.label();
+        if !cols.contains(&l) {
+            cols.push(l);
+        }
+    }
+    cols
+}
+
+fn dims(rows: &[&ResultRow]) -> String {
+    let mut seen: Vec<String> = Vec::new();
+    for r in rows {
+        let s = format!("{} {}", r.layer, r.dim);
+        if !seen.contains(&s) {
+            seen.push(s);
+        }
+    }
+    seen.join(", ")
+}
+
+fn table(md: &mut String, rows: &[&ResultRow], col: impl Fn(&ResultRow) -> String, val: impl Fn(&ResultRow) -> f64, bold_best: bool) {
+    let mut cols: Vec<String> = Vec::new();
+    for r in rows {
+        let c = col(r);
+        if !cols.contains(&c) {
+            cols.push(c);
+        }
+    }
+    let _ = writeln!(md, "| dataset | pairing | {} |", cols.join(" | "));
+    let _ = writeln!(md, "| --- | --- |{}", " ---: |".repeat(cols.len()));
+    for ((d, p), group) in group_rows(rows) {
+        let best = group.iter().map(|r| val(r)).fold(f64::NEG_INFINITY, f64::max);
+        let cells: Vec<String> = cols
+            .iter()
+            .map(|c| match group.iter().find(|r| &col(r) == c) {
+                Some(r) if bold_best && val(r) == best => format!("**{:.3}**", val(r)),
+                Some(r) => format!("{:.3}", val(r)),
+                None => "-".into(),
+            })
+            .collect();
+        let _ = writeln!(md, "| {d} | {p} | {} |", cells.join(" | "));
+    }
+    let _ = writeln!(md);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(d: &str, p: &str, layer: &str, ap: f64) -> ResultRow {
+        ResultRow {
+            dataset: d.into(),
+            pairing: p.into(),
+            descriptor: "cnn".into(),
+            model: "squeezenet".into(),
+            layer: layer.into(),
+            dim: 10,
+            ap,
+            recall_at_100p: 0.1,
+            recall_at_1: 0.5,
+            recall_at_5: 0.6,
+            recall_at_10: 0.7,
+            ms_per_image: 12.345,
+            synthetic: None,
+        }
+    }
+
+    #[test]
+    fn csv_has_exact_columns() {
+        let csv = to_csv(&[row("gp", "a->b tol2", "fire6/concat", 0.81149)]);
+        let mut lines = csv.lines();
+        assert_eq!(lines.next(), Some(CSV_HEADER));
+        assert_eq!(lines.next(), Some("gp,a->b tol2,cnn,squeezenet,fire6/concat,10,0.8115,0.1000,0.5000,12.35"));
+        assert_eq!(csv_field("a,b"), "\"a,b\"");
+    }
+
+    #[test]
+    fn markdown_table_bolds_best_layer() {
+        let rows = vec![row("gp", "x", "pool3", 0.3), row("gp", "x", "pool5", 0.7), row("lip6", "single-run", "pool5", 0.2)];
+        let md = to_markdown(&rows, &RunInfo::default());
+        assert!(md.contains("| dataset | pairing | pool3 | pool5 |"), "{md}");
+        assert!(md.contains("| gp | x | 0.300 | **0.700** |"), "{md}");
+        assert!(md.contains("| lip6 | single-run | - | **0.200** |"), "{md}");
+        assert!(md.contains("Table III"));
+    }
+}
