@@ -4,3 +4,5 @@
 //! becomes three channels), Pillow-compatible bilinear resizing (antialiased when shrinking),
 //! conversion to the network's BGR, mean-subtracted, scaled C,H,W input, and seeded photometric
 //! transforms for the synthetic lighting suite.
+
+pub mod photometric;
