@@ -7,6 +7,7 @@
 pub mod error;
 pub mod graph;
 pub mod model;
+pub mod prototxt;
 pub mod shapes;
 pub mod weights;
 
