@@ -247,26 +247,34 @@ fn triangle_filter(m: &mut [f32], w: usize, h: usize, b: usize) {
     }
 }
 
-/// `out = anticausal_box(causal_box(input))`, both of width `b`.
+/// `out = anticausal_box(causal_box(input))`, both of width `b`, the input being zero outside.
 fn box_pair(input: &[f32], tmp: &mut Vec<f32>, out: &mut [f32], b: usize) {
     let n = input.len();
+    let ext = n + b - 1; // the causal sums reach b - 1 samples past the end
     tmp.clear();
-    tmp.resize(n, 0.0);
+    tmp.resize(ext, 0.0);
     let mut acc = 0.0f32;
-    for i in 0..n {
-        acc += input[i];
+    for i in 0..ext {
+        if let Some(v) = input.get(i) {
+            acc += v;
+        }
         if i >= b {
-            acc -= input[i - b];
+            if let Some(v) = input.get(i - b) {
+                acc -= v;
+            }
         }
         tmp[i] = acc;
     }
     let mut acc = 0.0f32;
-    for i in (0..n).rev() {
+    for i in (0..ext).rev() {
         acc += tmp[i];
-        if i + b < n {
+        if i + b < ext {
             acc -= tmp[i + b];
         }
-        out[i] = acc;
+        if let Some(o) = out.get_mut(i) {
+            // Running sums of non-negative values: clamp the rounding residue at zero.
+            *o = acc.max(0.0);
+        }
     }
 }
 
