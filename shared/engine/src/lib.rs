@@ -4,6 +4,12 @@
 //! `dejavu-engine-wgpu`) answers to, the CPU backend, and the [`Extractor`] that turns images
 //! into L2-normalised whole-image descriptors taken from any set of named layers ("taps").
 
+pub mod cpu;
+mod extract;
+
+pub use cpu::CpuBackend;
+pub use extract::{Extractor, l2_normalize};
+
 use dejavu_net::Model;
 
 /// Which backend runs the network.
@@ -58,8 +64,36 @@ impl Descriptors {
     }
 }
 
-/// Keeps the model's metadata beside a backend and turns images into descriptors.
-pub struct Extractor {
-    pub model: Model,
-    pub backend: Box<dyn Backend>,
+/// Convolution and inner-product FLOPs (2 per multiply-add) per image of a forward that stops
+/// at the deepest of `taps` (all layers when `taps` is empty), counted from the layer shapes.
+/// Element-wise layers, pooling and LRN are not counted.
+pub fn flops(model: &Model, taps: &[&str]) -> Result<u64, EngineError> {
+    let net = &model.net;
+    let shapes = net.blob_shapes().map_err(|e| EngineError::Invalid { model: model.name.clone(), message: e.to_string() })?;
+    let mut last = if taps.is_empty() { net.layers.len().saturating_sub(1) } else { 0 };
+    for &t in taps {
+        let tap = shapes.resolve_tap(net, t).map_err(|_| EngineError::UnknownTap {
+            model: model.name.clone(),
+            name: t.to_owned(),
+            valid: shapes.tap_names().join(", "),
+        })?;
+        last = last.max(tap.after_layer);
+    }
+    let mut total = 0u64;
+    for (i, layer) in net.layers.iter().enumerate().take(last + 1) {
+        let (Some(inp), Some(out)) = (
+            shapes.layer_inputs.get(i).and_then(|v| v.first()),
+            shapes.layer_outputs.get(i).and_then(|v| v.first()),
+        ) else {
+            continue;
+        };
+        total += match &layer.kind {
+            dejavu_net::LayerKind::Convolution(p) => {
+                2 * (out.len() * (inp.c / p.group.max(1)) * p.kernel_h * p.kernel_w) as u64
+            }
+            dejavu_net::LayerKind::InnerProduct(p) => 2 * (inp.len() * p.num_output) as u64,
+            _ => 0,
+        };
+    }
+    Ok(total)
 }

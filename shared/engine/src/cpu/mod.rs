@@ -1,0 +1,629 @@
+//! The CPU backend: a network planned once into a list of fused steps over preallocated
+//! buffers, run on a rayon pool of its own.
+//!
+//! Planning (in [`CpuBackend::new`]):
+//! - every blob gets a view `(buffer, channel offset)`; a Concat whose inputs are produced only
+//!   for it gets them written straight into its own buffer (no copy);
+//! - BatchNorm and Scale that follow a convolution or inner product in place are folded into its
+//!   weights and bias, and a following in-place (leaky) ReLU is fused into its output pass;
+//! - in-place Dropout is dropped; buffers are allocated once per batch size and reused.
+//!
+//! Running: a batch of two or more images is split across the pool's threads image by image
+//! (each GEMM single-threaded, one im2col scratch per thread); a single image runs layer by
+//! layer with the GEMM itself (and pooling, channel by channel) spread over the threads.
+//! A forward runs no step past the one that completes the deepest requested tap.
+
+pub mod conv;
+pub mod lrn;
+pub mod ops;
+pub mod pool;
+
+use std::collections::HashMap;
+
+use dejavu_net::{BlobShapes, ConvParams, Layer, LayerKind, Model, NetDef, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use crate::{Backend, EngineError};
+use conv::ConvKernel;
+use lrn::LrnKernel;
+use ops::FcKernel;
+use pool::PoolKernel;
+
+/// Where a blob lives: `shape.len()` values per image starting at `off` within each image's
+/// `img_len` slice of buffer `buf`.
+#[derive(Clone, Copy, Debug)]
+struct BlobView {
+    buf: usize,
+    off: usize,
+    shape: Shape,
+}
+
+#[derive(Debug)]
+enum Op {
+    Conv(ConvKernel),
+    Fc(FcKernel),
+    Pool(PoolKernel),
+    Lrn(LrnKernel),
+    Relu(f32),
+    Affine { scale: Vec<f32>, shift: Vec<f32> },
+    Softmax,
+    Concat,
+}
+
+#[derive(Debug)]
+struct Step {
+    /// Net layer indices computed by this step, in order.
+    layers: Vec<usize>,
+    op: Op,
+    srcs: Vec<usize>,
+    dst: usize,
+}
+
+impl Step {
+    fn flops(&self) -> u64 {
+        match &self.op {
+            Op::Conv(k) => k.flops(),
+            Op::Fc(k) => k.flops(),
+            _ => 0,
+        }
+    }
+}
+
+/// The CPU backend (im2col + GEMM convolutions, see the module docs).
+pub struct CpuBackend {
+    model: String,
+    net: NetDef,
+    shapes: BlobShapes,
+    threads: usize,
+    pool: rayon::ThreadPool,
+    blobs: Vec<BlobView>,
+    /// Blob name -> blob id, as of the end of the network.
+    blob_ids: HashMap<String, usize>,
+    steps: Vec<Step>,
+    /// Per net layer: how many steps must run for its output to be complete.
+    run_until: Vec<usize>,
+    /// Per net layer: whether the state right after it exists (false when fused with a later
+    /// layer that writes the same blob).
+    observable: Vec<bool>,
+    buf_len: Vec<usize>,
+    buffers: Vec<Vec<f32>>,
+    scratch: Vec<Vec<f32>>,
+    scratch_len: usize,
+    batch: usize,
+    input: usize,
+}
+
+impl CpuBackend {
+    /// Plans `model` for `threads` worker threads (0: one per core).
+    pub fn new(model: &Model, threads: usize) -> Result<Self, EngineError> {
+        let threads = if threads == 0 {
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        } else {
+            threads
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("dejavu-cpu-{i}"))
+            .build()
+            .map_err(|e| EngineError::Backend { backend: "cpu".into(), message: format!("cannot start {threads} threads: {e}") })?;
+        let shapes = model.net.blob_shapes().map_err(|e| invalid(model, e.to_string()))?;
+        let mut p = Planner { model, shapes: &shapes, blobs: Vec::new(), ids: HashMap::new(), steps: Vec::new(), layer_step: Vec::new(), input: None };
+        for (i, layer) in model.net.layers.iter().enumerate() {
+            p.layer(i, layer)?;
+        }
+        let Some(input) = p.input else {
+            return Err(invalid(model, "the network declares no input".into()));
+        };
+        let Planner { mut blobs, ids, mut steps, layer_step, .. } = p;
+        alias_concats(&mut blobs, &mut steps, input);
+        validate_aliasing(model, &blobs, &steps)?;
+
+        let mut run_until = Vec::with_capacity(layer_step.len());
+        let mut observable = Vec::with_capacity(layer_step.len());
+        let mut acc = 0;
+        for (i, s) in layer_step.iter().enumerate() {
+            if let Some(s) = *s {
+                acc = acc.max(s + 1);
+            }
+            run_until.push(acc);
+            let obs = match s {
+                Some(s) => steps.get(*s).and_then(|st| st.layers.last()) == Some(&i),
+                None => true,
+            };
+            observable.push(obs);
+        }
+        let nbuf = blobs.iter().map(|b| b.buf + 1).max().unwrap_or(0);
+        let mut buf_len = vec![0usize; nbuf];
+        for b in &blobs {
+            if let Some(l) = buf_len.get_mut(b.buf) {
+                *l = (*l).max(b.off + b.shape.len());
+            }
+        }
+        let scratch_len = steps
+            .iter()
+            .map(|s| match &s.op {
+                Op::Conv(k) => k.scratch_len(),
+                Op::Lrn(k) => k.scratch_len(),
+                _ => 0,
+            })
+            .max()
+            .unwrap_or(0);
+        Ok(Self {
+            model: model.name.clone(),
+            net: model.net.clone(),
+            shapes,
+            threads,
+            pool,
+            blobs,
+            blob_ids: ids,
+            steps,
+            run_until,
+            observable,
+            buffers: vec![Vec::new(); nbuf],
+            buf_len,
+            scratch: (0..threads).map(|_| vec![0.0; scratch_len]).collect(),
+            scratch_len,
+            batch: 0,
+            input,
+        })
+    }
+
+    /// Worker threads of this backend's pool.
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Number of planned steps (after fusion), for diagnostics.
+    pub fn step_count(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// How many planned steps a forward for these taps runs.
+    pub fn steps_for(&self, taps: &[&str]) -> Result<usize, EngineError> {
+        Ok(self.resolve(taps)?.1)
+    }
+
+    /// Convolution and inner-product FLOPs (2 per multiply-add) per image for these taps.
+    pub fn flops_per_image(&self, taps: &[&str]) -> Result<u64, EngineError> {
+        let (_, n) = self.resolve(taps)?;
+        Ok(self.steps.iter().take(n).map(Step::flops).sum())
+    }
+
+    /// Resolves taps to blob ids and the number of steps to run.
+    fn resolve(&self, taps: &[&str]) -> Result<(Vec<usize>, usize), EngineError> {
+        let mut ids = Vec::with_capacity(taps.len());
+        let mut steps = 0;
+        for &name in taps {
+            let tap = self.shapes.resolve_tap(&self.net, name).map_err(|_| EngineError::UnknownTap {
+                model: self.model.clone(),
+                name: name.to_owned(),
+                valid: self.shapes.tap_names().join(", "),
+            })?;
+            if !self.observable.get(tap.after_layer).copied().unwrap_or(false) {
+                return Err(EngineError::Invalid {
+                    model: self.model.clone(),
+                    message: format!(
+                        "tap '{name}' is the state of blob '{}' inside a fused step (BatchNorm/Scale/ReLU folded into the layer before); tap the blob '{}' instead",
+                        tap.blob, tap.blob
+                    ),
+                });
+            }
+            let Some(&id) = self.blob_ids.get(&tap.blob) else {
+                return Err(invalid_name(&self.model, format!("tap '{name}': blob '{}' has no buffer", tap.blob)));
+            };
+            ids.push(id);
+            steps = steps.max(self.run_until.get(tap.after_layer).copied().unwrap_or(self.steps.len()));
+        }
+        Ok((ids, steps))
+    }
+
+    fn ensure_batch(&mut self, batch: usize) {
+        if self.batch == batch {
+            return;
+        }
+        for (buf, &len) in self.buffers.iter_mut().zip(&self.buf_len) {
+            *buf = vec![0.0; len * batch];
+        }
+        self.batch = batch;
+    }
+
+    fn run_step(&self, i: usize, dst_data: &mut [f32], scratch: &mut [Vec<f32>], batch: usize) {
+        let Some(step) = self.steps.get(i) else { return };
+        let dv = self.blobs[step.dst];
+        let dst_len = self.buf_len[dv.buf];
+        let src_view = step.srcs.first().map(|&s| self.blobs[s]);
+        // Copy the source of an out-of-place element-wise step into its destination first.
+        if matches!(step.op, Op::Relu(_) | Op::Affine { .. } | Op::Softmax)
+            && let Some(sv) = src_view
+            && (sv.buf != dv.buf || sv.off != dv.off)
+        {
+            let src = &self.buffers[sv.buf];
+            let sl = self.buf_len[sv.buf];
+            for n in 0..batch {
+                dst_data[n * dst_len + dv.off..n * dst_len + dv.off + dv.shape.len()]
+                    .copy_from_slice(&src[n * sl + sv.off..n * sl + sv.off + sv.shape.len()]);
+            }
+        }
+        let src: &[f32] = src_view.map(|sv| self.buffers[sv.buf].as_slice()).unwrap_or(&[]);
+        let (src_len, src_off, src_n) = src_view.map(|sv| (self.buf_len[sv.buf], sv.off, sv.shape.len())).unwrap_or((0, 0, 0));
+        let x_of = |n: usize| &src[n * src_len + src_off..n * src_len + src_off + src_n];
+        let threads = self.threads;
+        match &step.op {
+            Op::Fc(k) => {
+                k.run(&src[src_off..], src_len, dst_data, dst_len, dv.off, batch, threads);
+            }
+            Op::Concat => {
+                let mut off = dv.off;
+                for &s in &step.srcs {
+                    let sv = self.blobs[s];
+                    let plane = sv.shape.len();
+                    if sv.buf != dv.buf {
+                        let sb = &self.buffers[sv.buf];
+                        let sl = self.buf_len[sv.buf];
+                        for n in 0..batch {
+                            dst_data[n * dst_len + off..n * dst_len + off + plane]
+                                .copy_from_slice(&sb[n * sl + sv.off..n * sl + sv.off + plane]);
+                        }
+                    }
+                    off += plane;
+                }
+            }
+            op => {
+                let f = |n: usize, y: &mut [f32], scr: &mut [f32], par: Parallelism| match op {
+                    Op::Conv(k) => k.run(x_of(n), y, scr, par),
+                    Op::Pool(k) => {
+                        let (ip, op_) = (k.input.h * k.input.w, k.output.h * k.output.w);
+                        if matches!(par, Parallelism::None) {
+                            for (yc, xc) in y.chunks_exact_mut(op_).zip(x_of(n).chunks_exact(ip)) {
+                                k.run_plane(xc, yc);
+                            }
+                        } else {
+                            y.par_chunks_exact_mut(op_)
+                                .zip(x_of(n).par_chunks_exact(ip))
+                                .with_min_len(8)
+                                .for_each(|(yc, xc)| k.run_plane(xc, yc));
+                        }
+                    }
+                    Op::Lrn(k) => k.run(x_of(n), y, scr),
+                    Op::Relu(s) => ops::relu(y, *s),
+                    Op::Affine { scale, shift } => ops::channel_affine(y, dv.shape.h * dv.shape.w, scale, shift),
+                    Op::Softmax => ops::softmax(y, dv.shape.c, dv.shape.h * dv.shape.w),
+                    Op::Fc(_) | Op::Concat => {}
+                };
+                let len = dv.shape.len();
+                if batch >= 2 && threads >= 2 {
+                    let per = batch.div_ceil(threads);
+                    dst_data
+                        .par_chunks_mut(per * dst_len)
+                        .zip(scratch.par_iter_mut())
+                        .enumerate()
+                        .for_each(|(g, (chunk, scr))| {
+                            for (j, img) in chunk.chunks_mut(dst_len).enumerate() {
+                                f(g * per + j, &mut img[dv.off..dv.off + len], scr, Parallelism::None);
+                            }
+                        });
+                } else if let Some(scr) = scratch.first_mut() {
+                    for n in 0..batch {
+                        f(n, &mut dst_data[n * dst_len + dv.off..n * dst_len + dv.off + len], scr, Parallelism::Rayon(threads));
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Backend for CpuBackend {
+    fn name(&self) -> String {
+        format!("cpu ({} thread{})", self.threads, if self.threads == 1 { "" } else { "s" })
+    }
+
+    fn forward(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<Vec<f32>>, EngineError> {
+        let (ids, nsteps) = self.resolve(taps)?;
+        let iv = self.blobs[self.input];
+        let expected = batch * iv.shape.len();
+        if input.len() != expected {
+            return Err(EngineError::InputSize {
+                model: self.model.clone(),
+                got: input.len(),
+                expected,
+                batch,
+                shape: iv.shape.to_string(),
+            });
+        }
+        if batch == 0 {
+            return Ok(vec![Vec::new(); taps.len()]);
+        }
+        self.ensure_batch(batch);
+        {
+            let il = self.buf_len[iv.buf];
+            let buf = &mut self.buffers[iv.buf];
+            for (n, img) in input.chunks_exact(iv.shape.len()).enumerate() {
+                buf[n * il + iv.off..n * il + iv.off + iv.shape.len()].copy_from_slice(img);
+            }
+        }
+        let mut scratch = std::mem::take(&mut self.scratch);
+        if scratch.iter().any(|s| s.len() < self.scratch_len) {
+            scratch = (0..self.threads).map(|_| vec![0.0; self.scratch_len]).collect();
+        }
+        for i in 0..nsteps {
+            let Some(step) = self.steps.get(i) else { break };
+            let buf = self.blobs[step.dst].buf;
+            let mut dst = std::mem::take(&mut self.buffers[buf]);
+            let this = &*self;
+            this.pool.install(|| this.run_step(i, &mut dst, &mut scratch, batch));
+            self.buffers[buf] = dst;
+        }
+        self.scratch = scratch;
+        let mut out = Vec::with_capacity(ids.len());
+        for id in ids {
+            let v = self.blobs[id];
+            let l = self.buf_len[v.buf];
+            let buf = &self.buffers[v.buf];
+            let mut o = Vec::with_capacity(batch * v.shape.len());
+            for n in 0..batch {
+                o.extend_from_slice(&buf[n * l + v.off..n * l + v.off + v.shape.len()]);
+            }
+            out.push(o);
+        }
+        Ok(out)
+    }
+}
+
+fn invalid(model: &Model, message: String) -> EngineError {
+    EngineError::Invalid { model: model.name.clone(), message }
+}
+
+fn invalid_name(model: &str, message: String) -> EngineError {
+    EngineError::Invalid { model: model.to_owned(), message }
+}
+
+struct Planner<'a> {
+    model: &'a Model,
+    shapes: &'a BlobShapes,
+    blobs: Vec<BlobView>,
+    ids: HashMap<String, usize>,
+    steps: Vec<Step>,
+    layer_step: Vec<Option<usize>>,
+    input: Option<usize>,
+}
+
+impl Planner<'_> {
+    fn new_blob(&mut self, name: &str, shape: Shape) -> usize {
+        let id = self.blobs.len();
+        self.blobs.push(BlobView { buf: id, off: 0, shape });
+        self.ids.insert(name.to_owned(), id);
+        id
+    }
+
+    fn err(&self, layer: &Layer, problem: String) -> EngineError {
+        invalid(self.model, format!("layer '{}' ({}): {problem}", layer.name, layer.kind.type_name()))
+    }
+
+    fn weights(&self, layer: &Layer) -> Result<&[Tensor], EngineError> {
+        self.model.weights.layer(&layer.name).ok_or_else(|| self.err(layer, "has no weights".into()))
+    }
+
+    fn tensor<'t>(&self, layer: &Layer, blobs: &'t [Tensor], i: usize, len: usize, what: &str) -> Result<&'t [f32], EngineError> {
+        let Some(t) = blobs.get(i) else {
+            return Err(self.err(layer, format!("weight blob {i} ({what}) is missing")));
+        };
+        if t.data.len() != len {
+            return Err(self.err(layer, format!("weight blob {i} ({what}) has {} values (shape {:?}), expected {len}", t.data.len(), t.shape)));
+        }
+        Ok(&t.data)
+    }
+
+    fn push(&mut self, i: usize, op: Op, srcs: Vec<usize>, dst: usize) {
+        self.layer_step.push(Some(self.steps.len()));
+        self.steps.push(Step { layers: vec![i], op, srcs, dst });
+    }
+
+    /// Fuses layer `i` into the last step when that step wrote `blob` and can absorb it.
+    fn try_fuse(&mut self, i: usize, blob: usize, kind: &LayerKind, affine: Option<(&[f32], &[f32])>) -> bool {
+        let n = self.steps.len();
+        let Some(last) = self.steps.last_mut() else { return false };
+        if last.dst != blob {
+            return false;
+        }
+        let fused = match (&mut last.op, kind, affine) {
+            (Op::Conv(ConvKernel { weights, bias, relu: None, .. }) | Op::Fc(FcKernel { weights, bias, relu: None, .. }), _, Some((a, b))) => {
+                let k = weights.len() / bias.len().max(1);
+                for (o, (row, bo)) in weights.chunks_exact_mut(k).zip(bias.iter_mut()).enumerate() {
+                    let (ao, sh) = (a[o], b[o]);
+                    row.iter_mut().for_each(|w| *w *= ao);
+                    *bo = *bo * ao + sh;
+                }
+                true
+            }
+            (Op::Affine { scale, shift }, _, Some((a, b))) => {
+                for ((s, t), (&ai, &bi)) in scale.iter_mut().zip(shift.iter_mut()).zip(a.iter().zip(b)) {
+                    *s *= ai;
+                    *t = *t * ai + bi;
+                }
+                true
+            }
+            (Op::Conv(ConvKernel { relu: r @ None, .. }) | Op::Fc(FcKernel { relu: r @ None, .. }), LayerKind::ReLU { negative_slope }, None) => {
+                *r = Some(*negative_slope);
+                true
+            }
+            _ => false,
+        };
+        if fused {
+            last.layers.push(i);
+            self.layer_step.push(Some(n - 1));
+        }
+        fused
+    }
+
+    fn layer(&mut self, i: usize, layer: &Layer) -> Result<(), EngineError> {
+        let out_shape = self
+            .shapes
+            .layer_outputs
+            .get(i)
+            .and_then(|v| v.first())
+            .copied()
+            .ok_or_else(|| self.err(layer, "no inferred output shape".into()))?;
+        let Some(top) = layer.tops.first() else {
+            return Err(self.err(layer, "has no top".into()));
+        };
+        let src = match layer.bottoms.first() {
+            Some(b) => Some(*self.ids.get(b).ok_or_else(|| self.err(layer, format!("unknown bottom '{b}'")))?),
+            None => None,
+        };
+        let in_place = layer.bottoms.first() == Some(top);
+        let need_src = || src.ok_or_else(|| self.err(layer, "has no bottom".into()));
+        match &layer.kind {
+            LayerKind::Input(_) => {
+                let id = self.new_blob(top, out_shape);
+                if self.input.is_none() {
+                    self.input = Some(id);
+                }
+                self.layer_step.push(None);
+            }
+            LayerKind::Convolution(p) => {
+                let s = need_src()?;
+                let input = self.blobs[s].shape;
+                let k = input.c / p.group.max(1) * p.kernel_h * p.kernel_w;
+                let w = self.weights(layer)?;
+                let weights = self.tensor(layer, w, 0, p.num_output * k, "kernel")?.to_vec();
+                let bias = if p.bias_term { self.tensor(layer, w, 1, p.num_output, "bias")?.to_vec() } else { vec![0.0; p.num_output] };
+                let kernel = ConvKernel { p: ConvParams { ..p.clone() }, input, output: out_shape, weights, bias, relu: None };
+                let d = self.new_blob(top, out_shape);
+                self.push(i, Op::Conv(kernel), vec![s], d);
+            }
+            LayerKind::InnerProduct(p) => {
+                let s = need_src()?;
+                let inputs = self.blobs[s].shape.len();
+                let w = self.weights(layer)?;
+                let weights = self.tensor(layer, w, 0, p.num_output * inputs, "weights")?.to_vec();
+                let bias = if p.bias_term { self.tensor(layer, w, 1, p.num_output, "bias")?.to_vec() } else { vec![0.0; p.num_output] };
+                let d = self.new_blob(top, out_shape);
+                self.push(i, Op::Fc(FcKernel { inputs, outputs: p.num_output, weights, bias, relu: None }), vec![s], d);
+            }
+            LayerKind::Pooling(pp) => {
+                let s = need_src()?;
+                let k = PoolKernel::new(pp, self.blobs[s].shape).map_err(|e| self.err(layer, e))?;
+                let d = self.new_blob(top, out_shape);
+                self.push(i, Op::Pool(k), vec![s], d);
+            }
+            LayerKind::Lrn(lp) => {
+                let s = need_src()?;
+                let k = LrnKernel { p: lp.clone(), shape: self.blobs[s].shape };
+                // Even in place, LRN writes a fresh blob (it reads neighbouring channels).
+                let d = self.new_blob(top, out_shape);
+                self.push(i, Op::Lrn(k), vec![s], d);
+            }
+            LayerKind::Concat => {
+                let mut srcs = Vec::with_capacity(layer.bottoms.len());
+                for b in &layer.bottoms {
+                    srcs.push(*self.ids.get(b).ok_or_else(|| self.err(layer, format!("unknown bottom '{b}'")))?);
+                }
+                let d = self.new_blob(top, out_shape);
+                self.push(i, Op::Concat, srcs, d);
+            }
+            LayerKind::Dropout => {
+                let s = need_src()?;
+                if !in_place {
+                    self.ids.insert(top.clone(), s);
+                }
+                self.layer_step.push(None);
+            }
+            LayerKind::ReLU { .. } | LayerKind::BatchNorm { .. } | LayerKind::Scale { .. } | LayerKind::Softmax => {
+                let s = need_src()?;
+                let c = out_shape.c;
+                let affine: Option<(Vec<f32>, Vec<f32>)> = match &layer.kind {
+                    LayerKind::BatchNorm { eps } => {
+                        let w = self.weights(layer)?;
+                        let mean = self.tensor(layer, w, 0, c, "mean")?;
+                        let var = self.tensor(layer, w, 1, c, "variance")?;
+                        let sf = match w.get(2).and_then(|t| t.data.first()) {
+                            Some(&f) if f != 0.0 => 1.0 / f,
+                            Some(_) => 0.0,
+                            None => 1.0,
+                        };
+                        let scale: Vec<f32> = var.iter().map(|v| 1.0 / (v * sf + eps).sqrt()).collect();
+                        let shift = mean.iter().zip(&scale).map(|(m, a)| -m * sf * a).collect();
+                        Some((scale, shift))
+                    }
+                    LayerKind::Scale { bias_term } => {
+                        let w = self.weights(layer)?;
+                        let gamma = self.tensor(layer, w, 0, c, "scale")?.to_vec();
+                        let beta = if *bias_term { self.tensor(layer, w, 1, c, "bias")?.to_vec() } else { vec![0.0; c] };
+                        Some((gamma, beta))
+                    }
+                    _ => None,
+                };
+                if in_place && self.try_fuse(i, s, &layer.kind, affine.as_ref().map(|(a, b)| (a.as_slice(), b.as_slice()))) {
+                    return Ok(());
+                }
+                let d = if in_place { s } else { self.new_blob(top, out_shape) };
+                let op = match (&layer.kind, affine) {
+                    (LayerKind::ReLU { negative_slope }, _) => Op::Relu(*negative_slope),
+                    (LayerKind::Softmax, _) => Op::Softmax,
+                    (_, Some((scale, shift))) => Op::Affine { scale, shift },
+                    _ => return Err(self.err(layer, "unsupported element-wise layer".into())),
+                };
+                self.push(i, op, vec![s], d);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Lets producers of a Concat's inputs write straight into the Concat's buffer.
+fn alias_concats(blobs: &mut [BlobView], steps: &mut [Step], input: usize) {
+    for ci in 0..steps.len() {
+        if !matches!(steps[ci].op, Op::Concat) {
+            continue;
+        }
+        let d = steps[ci].dst;
+        let srcs = steps[ci].srcs.clone();
+        let mut off = blobs[d].off;
+        for &s in &srcs {
+            let len = blobs[s].shape.len();
+            let own_buffer = blobs.iter().enumerate().all(|(j, b)| j == s || b.buf != blobs[s].buf);
+            let once = srcs.iter().filter(|&&x| x == s).count() == 1;
+            let writers_ok = steps.iter().enumerate().all(|(j, st)| {
+                if st.dst != s && st.dst != d {
+                    return true;
+                }
+                if st.dst == d {
+                    return j == ci; // nothing modifies the concat output afterwards
+                }
+                j < ci && !matches!(st.op, Op::Concat) && st.srcs.iter().all(|x| !srcs.contains(x) || *x == s && st.srcs.len() == 1 && st.dst == s)
+            });
+            if s != input && own_buffer && once && writers_ok {
+                let old = blobs[s].buf;
+                blobs[s].buf = blobs[d].buf;
+                blobs[s].off = off;
+                debug_assert!(blobs.iter().all(|b| b.buf != old), "aliased buffer still in use");
+            }
+            off += len;
+        }
+    }
+}
+
+/// Every step reads blobs that live in other buffers than the one it writes, except in-place
+/// element-wise steps and Concat inputs aliased into their slot.
+fn validate_aliasing(model: &Model, blobs: &[BlobView], steps: &[Step]) -> Result<(), EngineError> {
+    for st in steps {
+        let dv = blobs[st.dst];
+        for &s in &st.srcs {
+            let sv = blobs[s];
+            if sv.buf != dv.buf {
+                continue;
+            }
+            let ok = match st.op {
+                Op::Relu(_) | Op::Affine { .. } | Op::Softmax => s == st.dst,
+                Op::Concat => true,
+                _ => false,
+            };
+            if !ok {
+                let names: Vec<&str> = st.layers.iter().filter_map(|&i| model.net.layers.get(i)).map(|l| l.name.as_str()).collect();
+                return Err(invalid(model, format!("planner error: step {names:?} reads and writes the same buffer")));
+            }
+        }
+    }
+    Ok(())
+}
