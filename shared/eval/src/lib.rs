@@ -14,9 +14,11 @@ pub mod error;
 pub mod groundtruth;
 pub mod manifest;
 pub mod metrics;
+pub mod output;
 pub mod plot;
 pub mod protocol;
 pub mod report;
+pub mod run;
 
 pub use dataset::Dataset;
 pub use error::{EvalError, Result};

@@ -47,33 +47,54 @@ impl DescriptorMatrix {
     }
 }
 
-/// The `TOP_K` nearest allowed references of every query (`refs` is `None` for a single run).
+/// The `TOP_K` nearest allowed references of every query (`refs` is `None` for a single run,
+/// whose frames are their own references).
 pub fn search(dataset: &Dataset, queries: &DescriptorMatrix, refs: Option<&DescriptorMatrix>) -> Result<Vec<Vec<Neighbour>>> {
-    let what = format!("{} {}", dataset.manifest.name, dataset.manifest.pairing);
-    let err = |e: dejavu_index::IndexError| EvalError::Descriptors { what: what.clone(), message: e.to_string() };
-    if queries.rows() != dataset.queries.len() {
+    match (&dataset.manifest.layout, refs) {
+        (Layout::SingleRun { exclude_recent, .. }, None) => {
+            let what = what(dataset);
+            check_rows(&what, "query", queries, dataset.queries.len())?;
+            dejavu_index::knn_single_run(queries.as_ref(&what)?, TOP_K, *exclude_recent).map_err(|e| index_err(&what, e))
+        }
+        (_, Some(refs)) => search_against(dataset, queries, refs),
+        (Layout::TwoRun { .. }, None) => Err(EvalError::Descriptors {
+            what: what(dataset),
+            message: "a two-run dataset needs reference descriptors".into(),
+        }),
+    }
+}
+
+/// As [`search`] with separate query and reference matrices also for a single run (queries
+/// transformed by the synthetic lighting suite, references untouched): query `i` may match
+/// reference `j` only if `j < i - exclude_recent`.
+pub fn search_against(dataset: &Dataset, queries: &DescriptorMatrix, refs: &DescriptorMatrix) -> Result<Vec<Vec<Neighbour>>> {
+    let what = what(dataset);
+    check_rows(&what, "query", queries, dataset.queries.len())?;
+    check_rows(&what, "reference", refs, dataset.reference_images().len())?;
+    let (q, r) = (queries.as_ref(&what)?, refs.as_ref(&what)?);
+    let found = match dataset.manifest.layout {
+        Layout::SingleRun { exclude_recent, .. } => dejavu_index::knn(q, r, TOP_K, |qi, rj| rj + exclude_recent < qi),
+        Layout::TwoRun { .. } => dejavu_index::knn(q, r, TOP_K, |_, _| true),
+    };
+    found.map_err(|e| index_err(&what, e))
+}
+
+fn what(dataset: &Dataset) -> String {
+    format!("{} {}", dataset.manifest.name, dataset.manifest.pairing)
+}
+
+fn index_err(what: &str, e: dejavu_index::IndexError) -> EvalError {
+    EvalError::Descriptors { what: what.to_string(), message: e.to_string() }
+}
+
+fn check_rows(what: &str, role: &str, m: &DescriptorMatrix, images: usize) -> Result<()> {
+    if m.rows() != images {
         return Err(EvalError::Descriptors {
-            what,
-            message: format!("{} query descriptors for {} query images", queries.rows(), dataset.queries.len()),
+            what: what.to_string(),
+            message: format!("{} {role} descriptors for {images} {role} images", m.rows()),
         });
     }
-    match (&dataset.manifest.layout, refs) {
-        (Layout::SingleRun { exclude_recent, .. }, _) => {
-            dejavu_index::knn_single_run(queries.as_ref(&what)?, TOP_K, *exclude_recent).map_err(err)
-        }
-        (Layout::TwoRun { .. }, Some(refs)) => {
-            if refs.rows() != dataset.references.len() {
-                return Err(EvalError::Descriptors {
-                    what,
-                    message: format!("{} reference descriptors for {} reference images", refs.rows(), dataset.references.len()),
-                });
-            }
-            dejavu_index::knn(queries.as_ref(&what)?, refs.as_ref(&what)?, TOP_K, |_, _| true).map_err(err)
-        }
-        (Layout::TwoRun { .. }, None) => {
-            Err(EvalError::Descriptors { what, message: "a two-run dataset needs reference descriptors".into() })
-        }
-    }
+    Ok(())
 }
 
 /// Scores the neighbours against the ground truth widened by `tolerance` frames.

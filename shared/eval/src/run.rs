@@ -1,0 +1,252 @@
+//! The evaluation run: for every dataset and describer, extract (or load from the cache) the
+//! descriptors of every image set, match, score at every tolerance, and collect result rows and
+//! PR curves. With `lighting`, the queries are also run through the SYNTHETIC photometric suite
+//! (`dejavu_image::photometric`) and matched against the untouched references.
+
+use std::time::Instant;
+
+use image::RgbImage;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+
+use dejavu_image::photometric::{self, Transform};
+
+use crate::cache::{self, Cache};
+use crate::dataset::Dataset;
+use crate::error::{EvalError, Result};
+use crate::manifest::Kind;
+use crate::plot::Curve;
+use crate::protocol::{self, DescriptorMatrix};
+use crate::report::ResultRow;
+
+/// Seed of the synthetic lighting suite (image `i` uses `LIGHTING_SEED + i`).
+pub const LIGHTING_SEED: u64 = 20150801;
+
+/// Something that turns images into L2-normalised whole-image descriptors: the CNN (one row per
+/// image for each requested layer) or a hand-crafted method (one unnamed layer `""`).
+pub trait Describer {
+    /// `cnn` or the hand-crafted method (`gist`, `bovw`, `vlad`, `fv`).
+    fn descriptor(&self) -> String;
+    /// The model name for CNN rows, empty otherwise.
+    fn model(&self) -> String;
+    /// Everything besides the layer and the images that changes the output (model name and
+    /// weights, preprocessing, vocabulary...): part of the cache key.
+    fn cache_id(&self) -> String;
+    /// The layers it is asked for (`[""]` for a single-output describer).
+    fn layers(&self) -> Vec<String>;
+    /// Images per [`Describer::describe`] call.
+    fn batch_size(&self) -> usize;
+    /// Descriptors of `layers` for `images`, one matrix per layer, rows in image order.
+    fn describe(&mut self, images: &[RgbImage], layers: &[String]) -> Result<Vec<DescriptorMatrix>>;
+}
+
+/// Decodes an image file to 8-bit RGB (grey becomes three channels).
+pub fn decode(path: &std::path::Path) -> Result<RgbImage> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| EvalError::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| EvalError::io(path, e))?
+        .decode()
+        .map_err(|e| EvalError::Images { path: path.to_path_buf(), message: format!("cannot decode: {e}") })?;
+    Ok(img.to_rgb8())
+}
+
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub cache: Cache,
+    /// Replaces the manifest's main tolerance.
+    pub tolerance: Option<usize>,
+    /// Also run the synthetic lighting suite on the queries.
+    pub lighting: bool,
+    /// Show progress bars.
+    pub progress: bool,
+}
+
+/// A plot to draw: one per (dataset, pairing).
+#[derive(Clone, Debug)]
+pub struct PlotSpec {
+    pub dataset: String,
+    pub pairing: String,
+    pub curves: Vec<Curve>,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct Evaluation {
+    pub rows: Vec<ResultRow>,
+    pub plots: Vec<PlotSpec>,
+}
+
+/// The cache keys of one image set for one describer, and whether each layer is present.
+struct SetKeys {
+    hashes: Vec<[u8; 32]>,
+}
+
+fn progress_bar(show: bool, len: usize, msg: String) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len as u64);
+    if let Ok(style) = ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} {per_sec} eta {eta}") {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_message(msg);
+    pb
+}
+
+/// Makes sure every layer of `describer` is cached for `images` (under `transform`), extracting
+/// the missing layers in one pass. Returns the hashes that key the set.
+fn ensure_cached(
+    describer: &mut dyn Describer,
+    images: &[std::path::PathBuf],
+    transform: Option<&Transform>,
+    label: &str,
+    opts: &Options,
+) -> Result<SetKeys> {
+    let hashes = cache::hash_files(images)?;
+    let id = describer.cache_id();
+    let tname = transform.map(|t| t.name).unwrap_or("");
+    let missing: Vec<String> = describer
+        .layers()
+        .into_iter()
+        .filter(|l| !opts.cache.contains(&cache::key(&id, l, tname, &hashes)))
+        .collect();
+    if missing.is_empty() {
+        return Ok(SetKeys { hashes });
+    }
+    let pb = progress_bar(opts.progress, images.len(), label.to_string());
+    let start = Instant::now();
+    let mut writers: Vec<Option<cache::CacheWriter>> = missing.iter().map(|_| None).collect();
+    let batch = describer.batch_size().max(1);
+    for (chunk_no, chunk) in images.chunks(batch).enumerate() {
+        let decoded: Vec<RgbImage> = chunk
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let img = decode(p)?;
+                Ok(match transform {
+                    Some(t) => t.op.apply(&img, LIGHTING_SEED + (chunk_no * batch + i) as u64),
+                    None => img,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let out = describer.describe(&decoded, &missing)?;
+        if out.len() != missing.len() {
+            return Err(EvalError::Descriptors {
+                what: label.to_string(),
+                message: format!("asked for {} layers, got {}", missing.len(), out.len()),
+            });
+        }
+        for ((m, w), layer) in out.iter().zip(writers.iter_mut()).zip(&missing) {
+            if m.rows() != chunk.len() {
+                return Err(EvalError::Descriptors {
+                    what: format!("{label} layer {layer}"),
+                    message: format!("{} rows for {} images", m.rows(), chunk.len()),
+                });
+            }
+            let writer = match w {
+                Some(w) => w,
+                None => w.insert(opts.cache.writer(&cache::key(&id, layer, tname, &hashes), m.dim)?),
+            };
+            writer.append(&m.data)?;
+        }
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+    let ms = start.elapsed().as_secs_f64() * 1000.0 / images.len().max(1) as f64;
+    for w in writers.into_iter().flatten() {
+        w.finish(ms)?;
+    }
+    Ok(SetKeys { hashes })
+}
+
+fn load(opts: &Options, id: &str, layer: &str, transform: &str, keys: &SetKeys) -> Result<cache::Cached> {
+    let key = cache::key(id, layer, transform, &keys.hashes);
+    opts.cache.load(&key)?.ok_or_else(|| EvalError::Cache {
+        path: opts.cache.dir().join(&key),
+        message: format!("entry for layer '{layer}' vanished while the run was using it"),
+    })
+}
+
+/// Evaluates every describer on every dataset.
+pub fn evaluate(datasets: &[Dataset], describers: &mut [Box<dyn Describer>], opts: &Options) -> Result<Evaluation> {
+    let mut eval = Evaluation::default();
+    let suite = if opts.lighting { photometric::suite() } else { Vec::new() };
+    for d in datasets {
+        let m = &d.manifest;
+        let main_tol = opts.tolerance.unwrap_or(m.tolerance);
+        let mut tolerances = vec![main_tol];
+        tolerances.extend(m.extra_tolerances.iter().copied().filter(|t| *t != main_tol));
+        let plot_start = eval.plots.len();
+        for t in &tolerances {
+            eval.plots.push(PlotSpec { dataset: m.name.clone(), pairing: m.pairing_label(*t), curves: Vec::new() });
+        }
+        for describer in describers.iter_mut() {
+            let id = describer.cache_id();
+            let who = match describer.model() {
+                m if m.is_empty() => describer.descriptor(),
+                m => m,
+            };
+            let set_label = |role: &str| format!("{who} {}/{role}", m.name);
+            // Extract (or find cached) every image set.
+            let q_keys = ensure_cached(describer.as_mut(), &d.queries, None, &set_label("queries"), opts)?;
+            let r_keys = match d.kind() {
+                Kind::SingleRun => None,
+                Kind::TwoRun => Some(ensure_cached(describer.as_mut(), &d.references, None, &set_label("references"), opts)?),
+            };
+            let mut lit_keys = Vec::new();
+            for t in &suite {
+                let label = set_label(&format!("queries [synthetic {}]", t.name));
+                lit_keys.push(ensure_cached(describer.as_mut(), &d.queries, Some(t), &label, opts)?);
+            }
+            for layer in describer.layers() {
+                let q = load(opts, &id, &layer, "", &q_keys)?;
+                let r = match &r_keys {
+                    Some(k) => Some(load(opts, &id, &layer, "", k)?),
+                    None => None,
+                };
+                let ms = match &r {
+                    Some(r) => {
+                        let (nq, nr) = (d.queries.len() as f64, d.references.len() as f64);
+                        (q.ms_per_image * nq + r.ms_per_image * nr) / (nq + nr).max(1.0)
+                    }
+                    None => q.ms_per_image,
+                };
+                let neighbours = protocol::search(d, &q.matrix, r.as_ref().map(|r| &r.matrix))?;
+                let row = |pairing: String, s: &protocol::Scores, synthetic: Option<String>| ResultRow {
+                    dataset: m.name.clone(),
+                    pairing,
+                    descriptor: describer.descriptor(),
+                    model: describer.model(),
+                    layer: layer.clone(),
+                    dim: q.matrix.dim,
+                    ap: s.ap,
+                    recall_at_100p: s.recall_at_100p,
+                    recall_at_1: s.recall_at_1,
+                    recall_at_5: s.recall_at_5,
+                    recall_at_10: s.recall_at_10,
+                    ms_per_image: ms,
+                    synthetic,
+                };
+                for (i, t) in tolerances.iter().enumerate() {
+                    let s = protocol::score(d, &neighbours, *t);
+                    let r = row(m.pairing_label(*t), &s, None);
+                    if let Some(p) = eval.plots.get_mut(plot_start + i) {
+                        p.curves.push(Curve { label: r.label(), curve: s.curve.clone() });
+                    }
+                    eval.rows.push(r);
+                }
+                // Synthetic lighting: transformed queries against untouched references (for a
+                // single run, the untouched frames themselves).
+                for (t, keys) in suite.iter().zip(&lit_keys) {
+                    let lq = load(opts, &id, &layer, t.name, keys)?;
+                    let refs = r.as_ref().map_or(&q.matrix, |r| &r.matrix);
+                    let nn = protocol::search_against(d, &lq.matrix, refs)?;
+                    let s = protocol::score(d, &nn, main_tol);
+                    let pairing = format!("{} [synthetic: {}]", m.pairing_label(main_tol), t.name);
+                    eval.rows.push(row(pairing, &s, Some(t.name.to_string())));
+                }
+            }
+        }
+    }
+    Ok(eval)
+}
