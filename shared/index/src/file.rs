@@ -314,7 +314,7 @@ fn check_spec(found: &MapSpec, want: &MapSpec, path: &Path) -> Result<(), MapFil
 }
 
 /// Parses one record buffer; `None` when its checksum fails.
-fn decode_record<'b>(buf: &'b [u8], values: &mut Vec<f32>) -> Option<(u64, u64)> {
+fn decode_record(buf: &[u8], values: &mut Vec<f32>) -> Option<(u64, u64)> {
     let (body, crc) = buf.split_at_checked(buf.len().checked_sub(4)?)?;
     if crc32c::crc32c(body) != u32::from_le_bytes(crc.try_into().ok()?) {
         return None;
@@ -420,11 +420,8 @@ impl Flusher {
         let thread = std::thread::Builder::new()
             .name("map-flush".into())
             .spawn(move || {
-                loop {
-                    match rx.recv_timeout(every) {
-                        Err(RecvTimeoutError::Timeout) => {}
-                        _ => break,
-                    }
+                // Wakes every `every`; any message or a dropped sender means stop.
+                while let Err(RecvTimeoutError::Timeout) = rx.recv_timeout(every) {
                     if d.swap(false, std::sync::atomic::Ordering::AcqRel)
                         && let Err(err) = file.sync_data()
                         && let Ok(mut slot) = e.lock()

@@ -384,7 +384,7 @@ mod tests {
         let (nq, nr, dim) = (QUERY_BLOCK + 37, REF_BLOCK * 2 + 5, 19);
         let q = random(nq, dim, 1, false);
         let r = random(nr, dim, 2, false);
-        let got = knn(MatRef::new(&q, nq, dim).unwrap(), MatRef::new(&r, nr, dim).unwrap(), 5, |_, _| true).unwrap();
+        let got = knn(MatRef::new(&q, nq, dim).expect("valid test input"), MatRef::new(&r, nr, dim).expect("valid test input"), 5, |_, _| true).expect("valid test input");
         assert_same(&got, &brute(&q, &r, dim, 5, |_, _| true));
     }
 
@@ -393,8 +393,8 @@ mod tests {
         let (nq, nr, dim) = (50, 700, 64);
         let q = random(nq, dim, 3, true);
         let r = random(nr, dim, 4, true);
-        let allowed = |q: usize, r: usize| (q + r) % 3 != 0;
-        let got = knn(MatRef::new(&q, nq, dim).unwrap(), MatRef::new(&r, nr, dim).unwrap(), 3, allowed).unwrap();
+        let allowed = |q: usize, r: usize| !(q + r).is_multiple_of(3);
+        let got = knn(MatRef::new(&q, nq, dim).expect("valid test input"), MatRef::new(&r, nr, dim).expect("valid test input"), 3, allowed).expect("valid test input");
         assert_same(&got, &brute(&q, &r, dim, 3, allowed));
     }
 
@@ -402,7 +402,7 @@ mod tests {
     fn single_run_rule() {
         let (n, dim, w) = (300, 16, 10);
         let d = random(n, dim, 5, true);
-        let got = knn_single_run(MatRef::new(&d, n, dim).unwrap(), 2, w).unwrap();
+        let got = knn_single_run(MatRef::new(&d, n, dim).expect("valid test input"), 2, w).expect("valid test input");
         let want = brute(&d, &d, dim, 2, |q, r| r + w < q);
         assert_same(&got, &want);
         assert!(got[..=w].iter().all(Vec::is_empty));
@@ -419,7 +419,7 @@ mod tests {
         // rows 1 and 3 identical: equal distances to any query.
         let r = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0];
         let q = [0.0, 1.0, 0.0, 0.0];
-        let got = knn(MatRef::new(&q, 1, dim).unwrap(), MatRef::new(&r, 4, dim).unwrap(), 4, |_, _| true).unwrap();
+        let got = knn(MatRef::new(&q, 1, dim).expect("valid test input"), MatRef::new(&r, 4, dim).expect("valid test input"), 4, |_, _| true).expect("valid test input");
         let idx: Vec<usize> = got[0].iter().map(|n| n.index).collect();
         assert_eq!(idx, vec![1, 3, 0, 2]);
         assert_eq!(got[0][0].distance, 0.0);
@@ -431,12 +431,12 @@ mod tests {
         let dim = 3;
         let r = random(4, dim, 6, false);
         let q = random(2, dim, 7, false);
-        let (qm, rm) = (MatRef::new(&q, 2, dim).unwrap(), MatRef::new(&r, 4, dim).unwrap());
-        let got = knn(qm, rm, 10, |_, _| true).unwrap();
+        let (qm, rm) = (MatRef::new(&q, 2, dim).expect("valid test input"), MatRef::new(&r, 4, dim).expect("valid test input"));
+        let got = knn(qm, rm, 10, |_, _| true).expect("valid test input");
         assert!(got.iter().all(|l| l.len() == 4));
-        assert!(knn(qm, rm, 0, |_, _| true).unwrap().iter().all(Vec::is_empty));
-        let empty = MatRef::new(&[], 0, dim).unwrap();
-        assert!(knn(qm, empty, 3, |_, _| true).unwrap().iter().all(Vec::is_empty));
+        assert!(knn(qm, rm, 0, |_, _| true).expect("valid test input").iter().all(Vec::is_empty));
+        let empty = MatRef::new(&[], 0, dim).expect("valid test input");
+        assert!(knn(qm, empty, 3, |_, _| true).expect("valid test input").iter().all(Vec::is_empty));
     }
 
     #[test]
@@ -452,7 +452,7 @@ mod tests {
         assert!(matches!(MatRef::new(&[0.0; 5], 2, 3), Err(IndexError::Shape { .. })));
         assert!(matches!(MatRef::new(&[], 0, 0), Err(IndexError::ZeroDim)));
         let a = [0.0f32; 6];
-        let (q, r) = (MatRef::new(&a, 2, 3).unwrap(), MatRef::new(&a, 3, 2).unwrap());
+        let (q, r) = (MatRef::new(&a, 2, 3).expect("valid test input"), MatRef::new(&a, 3, 2).expect("valid test input"));
         assert!(matches!(knn(q, r, 1, |_, _| true), Err(IndexError::DimMismatch { queries: 3, refs: 2 })));
     }
 }

@@ -146,7 +146,8 @@ fn header_problems_refuse_and_leave_file_untouched() {
     write_map(&good, dim, 2, FlushPolicy::EveryRecord);
     let original = std::fs::read(&good).expect("read");
 
-    let cases: Vec<(&str, Box<dyn Fn(&mut Vec<u8>)>)> = vec![
+    type Corruption = Box<dyn Fn(&mut Vec<u8>)>;
+    let cases: Vec<(&str, Corruption)> = vec![
         ("magic", Box::new(|b: &mut Vec<u8>| b[0] = b'X')),
         ("version", Box::new(|b: &mut Vec<u8>| b[8] = 9)),
         ("checksum", Box::new(|b: &mut Vec<u8>| b[40] ^= 1)),

@@ -421,6 +421,13 @@ pub fn render_table(summaries: &[StageSummary]) -> String {
     out
 }
 
+impl StatsSnapshot {
+    /// An all-zero snapshot.
+    pub fn zeroed_value() -> Self {
+        bytemuck::Zeroable::zeroed()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -541,17 +548,11 @@ mod tests {
         let after = now_ns();
         let text = String::from_utf8_lossy(&out.stdout);
         let stamp: u64 = text
-            .lines()
-            .find_map(|l| l.strip_prefix("STAMP="))
-            .and_then(|v| v.trim().parse().ok())
+            .split("STAMP=")
+            .nth(1)
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
             .unwrap_or_else(|| panic!("child printed no stamp: {text}"));
         assert!(before <= stamp && stamp <= after, "{before} <= {stamp} <= {after}");
-    }
-}
-
-impl StatsSnapshot {
-    /// An all-zero snapshot.
-    pub fn zeroed_value() -> Self {
-        bytemuck::Zeroable::zeroed()
     }
 }

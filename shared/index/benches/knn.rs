@@ -1,0 +1,53 @@
+//! Exact k-NN over maps of 10 000 descriptors of 9216-d (squeezenet/AlexNet pool5 size) and
+//! 1000-d: one query (the mapper's per-frame loop test) and a batch of 100 (offline evaluation).
+//!
+//! `cargo bench -p dejavu-index --bench knn`
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use dejavu_index::{knn, Map, MapSpec, MatRef};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::hint::black_box;
+use std::time::Duration;
+
+const MAP_ROWS: usize = 10_000;
+
+fn normalised(rows: usize, dim: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v: Vec<f32> = (0..rows * dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    for r in v.chunks_exact_mut(dim) {
+        let n = r.iter().map(|x| x * x).sum::<f32>().sqrt();
+        r.iter_mut().for_each(|x| *x /= n);
+    }
+    v
+}
+
+fn bench(c: &mut Criterion) {
+    for dim in [9216usize, 1000] {
+        let refs = normalised(MAP_ROWS, dim, 1);
+        let queries = normalised(100, dim, 2);
+        let r = MatRef::new(&refs, MAP_ROWS, dim).expect("refs");
+        let mut map = Map::new(MapSpec { model: "bench".into(), layer: "bench".into(), dim }).expect("map");
+        for (s, d) in refs.chunks_exact(dim).enumerate() {
+            map.append(s as u64, 0, d).expect("append");
+        }
+        let mut g = c.benchmark_group(format!("knn_{MAP_ROWS}x{dim}"));
+        g.sample_size(10).measurement_time(Duration::from_secs(if dim > 5000 { 8 } else { 4 })).warm_up_time(Duration::from_secs(1));
+        for nq in [1usize, 100] {
+            let q = MatRef::new(&queries[..nq * dim], nq, dim).expect("queries");
+            g.throughput(Throughput::Elements(nq as u64));
+            g.bench_with_input(BenchmarkId::new("knn_k1", nq), &q, |b, q| b.iter(|| black_box(knn(*q, r, 1, |_, _| true).expect("knn"))));
+        }
+        // The mapper's path: one query against the map's contiguous storage with cached norms.
+        g.throughput(Throughput::Elements(1));
+        let one = &queries[..dim];
+        g.bench_function("map_knn_by_descriptor_k1", |b| b.iter(|| black_box(map.knn_by_descriptor(one, 1).expect("knn"))));
+        g.bench_function("map_detect_loop_last_frame", |b| {
+            b.iter(|| black_box(map.detect_loop((MAP_ROWS - 1) as u64, 100, 1.0).expect("detect")))
+        });
+        g.finish();
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
