@@ -89,9 +89,16 @@ impl Fft2 {
         std::mem::swap(buf, tmp);
     }
 
-    /// Spectrum `[kx][ky]` -> unnormalised inverse `[y][x]` (in `buf`); rows `kx` with
-    /// `active[kx] == false` must be zero and are skipped.
-    fn inverse(&self, buf: &mut Vec<Complex32>, tmp: &mut Vec<Complex32>, scratch: &mut [Complex32], active: Option<&[bool]>) {
+    /// Spectrum `[kx][ky]` -> unnormalised inverse `[y][x]` (in `buf`), valid for the rows `y` in
+    /// `rows` only; rows `kx` with `active[kx] == false` must be zero and are skipped.
+    fn inverse(
+        &self,
+        buf: &mut Vec<Complex32>,
+        tmp: &mut Vec<Complex32>,
+        scratch: &mut [Complex32],
+        active: Option<&[bool]>,
+        rows: std::ops::Range<usize>,
+    ) {
         let n = self.n;
         match active {
             None => self.inv.process_with_scratch(buf, scratch),
@@ -104,7 +111,8 @@ impl Fft2 {
             }
         }
         transpose(buf, tmp, n);
-        self.inv.process_with_scratch(tmp, scratch);
+        let (start, end) = (rows.start.min(n) * n, rows.end.min(n) * n);
+        self.inv.process_with_scratch(&mut tmp[start..end], scratch);
         std::mem::swap(buf, tmp);
     }
 }
@@ -282,8 +290,16 @@ impl Gist {
                 || (Vec::with_capacity(n * n), Vec::with_capacity(n * n), self.gabor.scratch()),
                 |(buf, tmp, scratch), f| {
                     buf.clear();
-                    buf.extend(spec.iter().zip(&f.g).map(|(c, g)| c * *g));
-                    self.gabor.inverse(buf, tmp, scratch, Some(&f.active));
+                    buf.resize(n * n, Complex32::default());
+                    for (kx, on) in f.active.iter().enumerate() {
+                        if *on {
+                            let r = kx * n..(kx + 1) * n;
+                            for ((o, c), g) in buf[r.clone()].iter_mut().zip(&spec[r.clone()]).zip(&f.g[r]) {
+                                *o = c * *g;
+                            }
+                        }
+                    }
+                    self.gabor.inverse(buf, tmp, scratch, Some(&f.active), be..be + s);
                     // Block means of |output| over the unpadded image, column-major blocks.
                     let mut v = vec![0.0f32; nb * nb];
                     for bx in 0..nb {
@@ -291,7 +307,7 @@ impl Gist {
                             let mut acc = 0.0f32;
                             for y in edges[by]..edges[by + 1] {
                                 let row = &buf[(y + be) * n + be..(y + be) * n + be + s];
-                                acc += row[edges[bx]..edges[bx + 1]].iter().map(|c| c.norm()).sum::<f32>();
+                                acc += row[edges[bx]..edges[bx + 1]].iter().map(|c| c.norm_sqr().sqrt()).sum::<f32>();
                             }
                             let cnt = ((edges[by + 1] - edges[by]) * (edges[bx + 1] - edges[bx])) as f32;
                             v[bx * nb + by] = acc / cnt / (n * n) as f32;
@@ -320,7 +336,7 @@ impl Gist {
             let mut buf: Vec<Complex32> = data.iter().map(|v| Complex32::new(*v, 0.0)).collect();
             self.pre.forward(&mut buf, tmp, scratch);
             buf.iter_mut().zip(&self.pre_gauss).for_each(|(c, g)| *c *= *g * scale);
-            self.pre.inverse(&mut buf, tmp, scratch, None);
+            self.pre.inverse(&mut buf, tmp, scratch, None, 0..np);
             buf
         };
         let low = lowpass(&p, &mut tmp, &mut scratch);

@@ -110,18 +110,16 @@ impl DenseSift {
         let sigma = ((b as f32 / self.params.magnif).powi(2) - 0.25).max(0.0).sqrt();
         let smooth = gaussian_blur(grey.data(), w, h, sigma);
         let mut maps = orientation_maps(&smooth, w, h);
-        for m in &mut maps {
-            triangle_filter(m, w, h, b);
-        }
+        triangle_filter(&mut maps, w, h, b);
         let norm = 1.0 / (b * b) as f32; // triangle filter weights b - |d| per axis
         let half = (CELLS as f32 - 1.0) / 2.0;
         let win: Vec<f32> = (0..CELLS)
             .map(|i| {
                 let u = (i as f32 - half) / self.params.window_sigma;
-                (-0.5 * u * u).exp()
+                (-0.5 * u * u).exp() * norm.sqrt()
             })
             .collect();
-        let off = (3 * b) / 2; // c - first cell centre (b is even for 1.5 b to be whole; else floor)
+        let off = (3 * b) / 2; // centre - first cell centre
         let mut out = Vec::with_capacity(xs.len() * ys.len() * SIFT_DIM);
         let mut d = [0.0f32; SIFT_DIM];
         for &cy in ys {
@@ -130,10 +128,11 @@ impl DenseSift {
                 for (j, wy) in win.iter().enumerate() {
                     let row = (y0 + j * b) * w;
                     for (i, wx) in win.iter().enumerate() {
-                        let p = row + x0 + i * b;
+                        let p = (row + x0 + i * b) * ORIENTATIONS;
                         let cell = (j * CELLS + i) * ORIENTATIONS;
-                        for (o, m) in maps.iter().enumerate() {
-                            d[cell + o] = m[p] * wx * wy * norm;
+                        let ww = wx * wy;
+                        for (dv, m) in d[cell..cell + ORIENTATIONS].iter_mut().zip(&maps[p..p + ORIENTATIONS]) {
+                            *dv = m * ww;
                         }
                     }
                 }
@@ -161,9 +160,10 @@ pub fn normalise_sift(d: &mut [f32], threshold: f32) -> bool {
     true
 }
 
-/// The 8 orientation maps: gradient magnitude split linearly between the two nearest bins.
-fn orientation_maps(img: &[f32], w: usize, h: usize) -> Vec<Vec<f32>> {
-    let mut maps = vec![vec![0.0f32; w * h]; ORIENTATIONS];
+/// The 8 orientation maps, interleaved (`[(y * w + x) * 8 + o]`): gradient magnitude split
+/// linearly between the two nearest bins.
+fn orientation_maps(img: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let mut maps = vec![0.0f32; w * h * ORIENTATIONS];
     let bin = std::f32::consts::TAU / ORIENTATIONS as f32;
     for y in 0..h {
         let up = y.saturating_sub(1);
@@ -185,8 +185,9 @@ fn orientation_maps(img: &[f32], w: usize, h: usize) -> Vec<Vec<f32>> {
             let frac = t - f;
             let b0 = (f as usize) % ORIENTATIONS;
             let b1 = (b0 + 1) % ORIENTATIONS;
-            maps[b0][y * w + x] += m * (1.0 - frac);
-            maps[b1][y * w + x] += m * frac;
+            let px = (y * w + x) * ORIENTATIONS;
+            maps[px + b0] += m * (1.0 - frac);
+            maps[px + b1] += m * frac;
         }
     }
     maps
@@ -223,57 +224,55 @@ fn gaussian_blur(img: &[f32], w: usize, h: usize, sigma: f32) -> Vec<f32> {
     out
 }
 
-/// In place: separable triangle filter with weights `b - |d|`, `|d| < b`, zero outside the image.
-/// Built from a causal and an anti-causal running box sum of width `b`.
+/// In place: separable triangle filter with weights `b - |d|`, `|d| < b`, zero outside the image,
+/// on `c`-channel interleaved rows (`[(y * w + x) * c + ch]`). Each axis is a causal then an
+/// anti-causal running box sum of width `b`; the vertical pass works on whole rows.
 fn triangle_filter(m: &mut [f32], w: usize, h: usize, b: usize) {
-    let mut line = Vec::with_capacity(w.max(h));
-    let mut tmp = Vec::with_capacity(w.max(h));
-    for y in 0..h {
-        let row = &mut m[y * w..(y + 1) * w];
-        line.clear();
-        line.extend_from_slice(row);
-        box_pair(&line, &mut tmp, row, b);
+    let c = m.len() / (w * h);
+    // Horizontal: each row is w "pixels" of c channels.
+    let mut tmp = Vec::new();
+    for row in m.chunks_exact_mut(w * c) {
+        box_pair(row, &mut tmp, w, c, b);
     }
-    let mut col = vec![0.0f32; h];
-    let mut res = vec![0.0f32; h];
-    for x in 0..w {
-        for y in 0..h {
-            col[y] = m[y * w + x];
-        }
-        box_pair(&col, &mut tmp, &mut res, b);
-        for y in 0..h {
-            m[y * w + x] = res[y];
-        }
-    }
+    // Vertical: "pixels" are whole rows of w * c values.
+    box_pair(m, &mut tmp, h, w * c, b);
 }
 
-/// `out = anticausal_box(causal_box(input))`, both of width `b`, the input being zero outside.
-fn box_pair(input: &[f32], tmp: &mut Vec<f32>, out: &mut [f32], b: usize) {
-    let n = input.len();
-    let ext = n + b - 1; // the causal sums reach b - 1 samples past the end
+/// `line` (n items of `c` values) <- anticausal_box(causal_box(line)), both of width `b`, zero
+/// outside. `tmp` is scratch.
+fn box_pair(line: &mut [f32], tmp: &mut Vec<f32>, n: usize, c: usize, b: usize) {
+    let ext = n + b - 1; // the causal sums reach b - 1 items past the end
     tmp.clear();
-    tmp.resize(ext, 0.0);
-    let mut acc = 0.0f32;
+    tmp.resize(ext * c, 0.0);
+    let mut acc = vec![0.0f32; c];
     for i in 0..ext {
-        if let Some(v) = input.get(i) {
-            acc += v;
-        }
-        if i >= b {
-            if let Some(v) = input.get(i - b) {
-                acc -= v;
+        if i < n {
+            for (a, v) in acc.iter_mut().zip(&line[i * c..(i + 1) * c]) {
+                *a += v;
             }
         }
-        tmp[i] = acc;
-    }
-    let mut acc = 0.0f32;
-    for i in (0..ext).rev() {
-        acc += tmp[i];
-        if i + b < ext {
-            acc -= tmp[i + b];
+        if i >= b && i - b < n {
+            for (a, v) in acc.iter_mut().zip(&line[(i - b) * c..(i - b + 1) * c]) {
+                *a -= v;
+            }
         }
-        if let Some(o) = out.get_mut(i) {
+        tmp[i * c..(i + 1) * c].copy_from_slice(&acc);
+    }
+    acc.iter_mut().for_each(|a| *a = 0.0);
+    for i in (0..ext).rev() {
+        for (a, v) in acc.iter_mut().zip(&tmp[i * c..(i + 1) * c]) {
+            *a += v;
+        }
+        if i + b < ext {
+            for (a, v) in acc.iter_mut().zip(&tmp[(i + b) * c..(i + b + 1) * c]) {
+                *a -= v;
+            }
+        }
+        if i < n {
             // Running sums of non-negative values: clamp the rounding residue at zero.
-            *o = acc.max(0.0);
+            for (o, a) in line[i * c..(i + 1) * c].iter_mut().zip(&acc) {
+                *o = a.max(0.0);
+            }
         }
     }
 }
@@ -353,6 +352,12 @@ mod tests {
         let src: Vec<f32> = (0..w * h).map(|i| ((i * 37) % 11) as f32).collect();
         let mut m = src.clone();
         triangle_filter(&mut m, w, h, b);
+        // Same through the 8-channel interleaved path (channel 3 carries the data).
+        let mut inter = vec![0.0f32; w * h * 8];
+        for (i, v) in src.iter().enumerate() {
+            inter[i * 8 + 3] = *v;
+        }
+        triangle_filter(&mut inter, w, h, b);
         for y in 0..h {
             for x in 0..w {
                 let mut s = 0.0;
@@ -366,6 +371,8 @@ mod tests {
                     }
                 }
                 assert!((m[y * w + x] - s).abs() < 1e-3, "({x},{y}) {} vs {s}", m[y * w + x]);
+                assert!((inter[(y * w + x) * 8 + 3] - s).abs() < 1e-3);
+                assert_eq!(inter[(y * w + x) * 8 + 2], 0.0);
             }
         }
     }
