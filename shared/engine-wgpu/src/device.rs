@@ -38,26 +38,32 @@ pub fn list_adapters() -> Vec<String> {
     adapters.iter().map(|a| describe(&a.get_info())).collect()
 }
 
+/// Preference of an adapter for `choice` (lower is better), `None` when it is the wrong kind.
+fn rank(choice: AdapterChoice, info: &wgpu::AdapterInfo) -> Option<u32> {
+    let kind = match (choice, info.device_type) {
+        (AdapterChoice::Hardware, wgpu::DeviceType::DiscreteGpu) => 0,
+        (AdapterChoice::Hardware, wgpu::DeviceType::IntegratedGpu) => 1,
+        (AdapterChoice::Hardware, wgpu::DeviceType::VirtualGpu) => 2,
+        (AdapterChoice::Software, wgpu::DeviceType::Cpu) => 0,
+        _ => return None,
+    };
+    Some(kind * 2 + u32::from(info.backend == wgpu::Backend::Gl))
+}
+
 /// Picks the best adapter of the wanted kind: hardware prefers discrete over integrated over
 /// virtual GPUs; both prefer Vulkan / Metal / DX12 over GL.
 fn pick(choice: AdapterChoice) -> Result<wgpu::Adapter, GpuError> {
-    let adapters = pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()));
-    let rank = |info: &wgpu::AdapterInfo| -> Option<u32> {
-        let kind = match (choice, info.device_type) {
-            (AdapterChoice::Hardware, wgpu::DeviceType::DiscreteGpu) => 0,
-            (AdapterChoice::Hardware, wgpu::DeviceType::IntegratedGpu) => 1,
-            (AdapterChoice::Hardware, wgpu::DeviceType::VirtualGpu) => 2,
-            (AdapterChoice::Software, wgpu::DeviceType::Cpu) => 0,
-            _ => return None,
-        };
-        let api = u32::from(info.backend == wgpu::Backend::Gl);
-        Some(kind * 2 + api)
-    };
+    // Vulkan / Metal / DX12 first; the GL path (llvmpipe through EGL) only when they give none.
+    let inst = instance();
+    let mut adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::PRIMARY));
+    if !adapters.iter().any(|a| rank(choice, &a.get_info()).is_some()) {
+        adapters.extend(pollster::block_on(inst.enumerate_adapters(wgpu::Backends::GL)));
+    }
     let mut found = String::new();
     for a in &adapters {
         let _ = write!(found, "{}; ", describe(&a.get_info()));
     }
-    let best = adapters.into_iter().filter_map(|a| rank(&a.get_info()).map(|r| (r, a))).min_by_key(|(r, _)| *r);
+    let best = adapters.into_iter().filter_map(|a| rank(choice, &a.get_info()).map(|r| (r, a))).min_by_key(|(r, _)| *r);
     match best {
         Some((_, a)) => Ok(a),
         None => Err(GpuError::NoAdapter {

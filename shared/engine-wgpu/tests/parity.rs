@@ -13,14 +13,22 @@ use dejavu_net::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// The software adapter, or a hardware GPU when `DEJAVU_TEST_ADAPTER=hardware` (gpu-bench.sh).
+fn choice() -> AdapterChoice {
+    match std::env::var("DEJAVU_TEST_ADAPTER").as_deref() {
+        Ok("hardware") => AdapterChoice::Hardware,
+        _ => AdapterChoice::Software,
+    }
+}
+
 fn have_adapter() -> bool {
-    match probe(AdapterChoice::Software) {
+    match probe(choice()) {
         Ok(a) => {
-            eprintln!("software adapter: {a}");
+            eprintln!("adapter: {a}");
             true
         }
         Err(e) => {
-            eprintln!("SKIPPED: no software wgpu adapter can be created here: {e}");
+            eprintln!("SKIPPED: no {:?} wgpu adapter can be created here: {e}", choice());
             false
         }
     }
@@ -137,7 +145,7 @@ fn check(m: &Model, taps: &[&str], batch: usize, gpu: &mut WgpuBackend) {
 }
 
 fn run(m: &Model, taps: &[&str], batches: &[usize]) {
-    let mut gpu = WgpuBackend::new(m, AdapterChoice::Software).expect("wgpu backend on the software adapter");
+    let mut gpu = WgpuBackend::new(m, choice()).expect("wgpu backend on the software adapter");
     for &b in batches {
         check(m, taps, b, &mut gpu);
     }
@@ -278,7 +286,7 @@ fn split_weights_and_sub_batches_under_a_small_binding_limit() {
         ],
         6,
     );
-    let mut gpu = WgpuBackend::with_binding_limit(&m, AdapterChoice::Software, 64 * 1024).expect("wgpu backend");
+    let mut gpu = WgpuBackend::with_binding_limit(&m, choice(), 64 * 1024).expect("wgpu backend");
     check(&m, &["fc1", "pool1"], 3, &mut gpu);
     let t = gpu.last_timings().expect("timings recorded");
     assert_eq!(t.sub_batches, 3, "one image per sub-batch under a 64 kB binding limit");
@@ -299,7 +307,7 @@ fn forward_stops_at_the_deepest_tap_and_rejects_bad_input() {
         ],
         8,
     );
-    let mut gpu = WgpuBackend::new(&m, AdapterChoice::Software).expect("wgpu backend");
+    let mut gpu = WgpuBackend::new(&m, choice()).expect("wgpu backend");
     gpu.forward(&vec![0.5; input_len(&m)], 1, &["conv1"]).expect("forward");
     let t = gpu.last_timings().expect("timings").clone();
     if gpu.has_timestamps() {

@@ -25,14 +25,22 @@ fn shared_models() -> Option<PathBuf> {
     }
 }
 
+/// The software adapter, or a hardware GPU when `DEJAVU_TEST_ADAPTER=hardware` (gpu-bench.sh).
+fn choice() -> AdapterChoice {
+    match std::env::var("DEJAVU_TEST_ADAPTER").as_deref() {
+        Ok("hardware") => AdapterChoice::Hardware,
+        _ => AdapterChoice::Software,
+    }
+}
+
 fn have_adapter() -> bool {
-    match probe(AdapterChoice::Software) {
+    match probe(choice()) {
         Ok(a) => {
-            eprintln!("software adapter: {a}");
+            eprintln!("adapter: {a}");
             true
         }
         Err(e) => {
-            eprintln!("SKIPPED: no software wgpu adapter can be created here: {e}");
+            eprintln!("SKIPPED: no {:?} wgpu adapter can be created here: {e}", choice());
             false
         }
     }
@@ -93,7 +101,7 @@ fn squeezenet_golden_input_matches_reference_and_cpu() {
     let dir = models.join("squeezenet_v1.1_imagenet");
     let m = squeezenet(&dir);
     let x = npy(&dir.join("golden/cat_input_bgr_meansub.npy"));
-    let mut gpu = WgpuBackend::new(&m, AdapterChoice::Software).expect("wgpu backend");
+    let mut gpu = WgpuBackend::new(&m, choice()).expect("wgpu backend");
     let got = gpu.forward(&x, 1, &["pool10", "prob"]).expect("gpu forward");
     let mut cpu = CpuBackend::new(&m, 2).expect("cpu backend");
     let cpu_out = cpu.forward(&x, 1, &["pool10", "prob"]).expect("cpu forward");
@@ -150,7 +158,7 @@ fn corridor_descriptors_give_the_same_nearest_neighbours() {
     let (refs, queries) = (pick("ref"), pick("query"));
     let input: Vec<f32> = refs.iter().chain(&queries).flat_map(|p| preprocess(p)).collect();
     let taps = ["fire9/concat", "pool10"];
-    let mut gpu = WgpuBackend::new(&m, AdapterChoice::Software).expect("wgpu backend");
+    let mut gpu = WgpuBackend::new(&m, choice()).expect("wgpu backend");
     let mut cpu = CpuBackend::new(&m, 2).expect("cpu backend");
     let mut g = Vec::new();
     for chunk in input.chunks(10 * 3 * 227 * 227) {
