@@ -444,7 +444,8 @@ impl Drop for Flusher {
     }
 }
 
-/// An open map file, for appending. Holds an exclusive advisory lock on the file while open.
+/// An open map file, for appending (owned by a [`DurableMap`], which is the way to open one and
+/// write to it). Holds an exclusive advisory lock on the file while open.
 pub struct MapFile {
     path: PathBuf,
     file: File,
@@ -482,7 +483,7 @@ impl MapFile {
     /// (bytes after the last good record with no valid record after them) is copied to
     /// `<path>.torn-<unix-ns>` and then cut off, and reported in the [`LoadReport`]; a corrupt
     /// record followed by a valid one is an error and the file is left as it is.
-    pub fn open(path: impl AsRef<Path>, spec: &MapSpec, policy: FlushPolicy) -> Result<(MapFile, Map, LoadReport), MapFileError> {
+    pub(crate) fn open(path: impl AsRef<Path>, spec: &MapSpec, policy: FlushPolicy) -> Result<(MapFile, Map, LoadReport), MapFileError> {
         let path = path.as_ref();
         if let FlushPolicy::EveryN(0) | FlushPolicy::Interval(Duration::ZERO) = policy {
             return Err(MapFileError::BadHeader { path: path.to_path_buf(), reason: format!("flush policy {policy} is not allowed") });
@@ -545,9 +546,9 @@ impl MapFile {
 
     /// Appends one record and applies the flush policy; when this returns `Ok` the record is
     /// acknowledged (see `docs/MAPFILE.md` for what that guarantees under each policy). The
-    /// caller validates the record first ([`Map::check_append`]); [`DurableMap`] does both.
+    /// caller validates the record first ([`Map::check_append`]), as [`DurableMap::insert`] does.
     /// A failed write is undone (the file is cut back to its last record boundary).
-    pub fn append(&mut self, seq: u64, timestamp_ns: u64, descriptor: &[f32]) -> Result<(), MapFileError> {
+    pub(crate) fn append(&mut self, seq: u64, timestamp_ns: u64, descriptor: &[f32]) -> Result<(), MapFileError> {
         if let Some(reason) = &self.poisoned {
             return Err(MapFileError::Poisoned { path: self.path.clone(), reason: reason.clone() });
         }
@@ -674,7 +675,16 @@ pub struct DurableMap {
 }
 
 impl DurableMap {
-    /// Opens or creates the map file (see [`MapFile::open`]) and loads its records.
+    /// Opens the map file at `path` for appending, creating it (with its header) when absent,
+    /// and loads its records into memory.
+    ///
+    /// An existing file must have this format's magic and version and a header whose model,
+    /// layer and dim equal `spec`; otherwise the error names the file and both values, and the
+    /// file is not modified. A torn tail (bytes after the last good record with no valid record
+    /// after them) is copied to `<path>.torn-<unix-ns>` and then cut off, and reported in the
+    /// [`LoadReport`]; a corrupt record followed by a valid one is an error and the file is left
+    /// as it is. The file stays locked (exclusive `flock`) until the `DurableMap` is dropped.
+    /// Rules and guarantees: `docs/MAPFILE.md`.
     pub fn open(path: impl AsRef<Path>, spec: &MapSpec, policy: FlushPolicy) -> Result<(Self, LoadReport), MapFileError> {
         let (file, map, report) = MapFile::open(path, spec, policy)?;
         Ok((Self { map, file }, report))

@@ -34,7 +34,8 @@ fn round_trip_every_policy() {
         let policy: FlushPolicy = policy.parse().expect("policy");
         let path = dir.path().join(format!("map{i}.djv"));
         write_map(&path, 7, 10, policy);
-        let (reopened, map, report) = MapFile::open(&path, &spec(7), policy).expect("reopen");
+        let (reopened, report) = DurableMap::open(&path, &spec(7), policy).expect("reopen");
+        let map = reopened.map();
         assert!(!report.created);
         assert_eq!(report.records, 10);
         assert_eq!(report.torn_tail, None);
@@ -108,8 +109,8 @@ fn bad_checksum_on_last_records_is_a_torn_tail() {
     let full = std::fs::metadata(&path).expect("stat").len();
     let zeros = vec![0u8; 2 * record_len(dim)];
     OpenOptions::new().append(true).open(&path).expect("open").write_all(&zeros).expect("write");
-    let (_, map, report) = MapFile::open(&path, &spec(dim), FlushPolicy::Never).expect("open");
-    assert_eq!(map.len(), 3);
+    let (m, report) = DurableMap::open(&path, &spec(dim), FlushPolicy::Never).expect("open");
+    assert_eq!(m.map().len(), 3);
     assert_eq!(report.torn_tail.map(|t| (t.offset, t.bytes)), Some((full, zeros.len() as u64)));
     assert_eq!(std::fs::metadata(&path).expect("stat").len(), full);
 }
@@ -126,7 +127,7 @@ fn flipped_byte_in_the_middle_refuses_and_leaves_file_untouched() {
     let mut bytes = std::fs::read(&path).expect("read");
     bytes[at as usize] ^= 0x10;
     std::fs::write(&path, &bytes).expect("write");
-    for result in [MapFile::open(&path, &spec(dim), FlushPolicy::EveryRecord).map(|_| ()), MapFile::load(&path).map(|_| ())] {
+    for result in [DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).map(|_| ()), MapFile::load(&path).map(|_| ())] {
         match result {
             Err(e @ MapFileError::Corrupt { index: 2, valid_before: 2, .. }) => {
                 let msg = e.to_string();
@@ -159,7 +160,7 @@ fn header_problems_refuse_and_leave_file_untouched() {
         let mut bytes = original.clone();
         corrupt(&mut bytes);
         std::fs::write(&path, &bytes).expect("write");
-        let err = MapFile::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect_err(name);
+        let err = DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect_err(name);
         let ok = match name {
             "magic" => matches!(err, MapFileError::NotAMapFile { .. }),
             "version" => matches!(err, MapFileError::UnsupportedVersion { found: 9, .. }),
@@ -182,7 +183,7 @@ fn config_mismatch_names_file_and_both_values() {
     let mut other_model = spec(4);
     other_model.model = "googlenet".into();
     for (want, field, a, b) in [(spec(8), "dim", "4", "8"), (other_layer, "layer", "pool5", "fire9"), (other_model, "model", "squeezenet1_1", "googlenet")] {
-        match MapFile::open(&path, &want, FlushPolicy::EveryRecord) {
+        match DurableMap::open(&path, &want, FlushPolicy::EveryRecord) {
             Err(e @ MapFileError::Mismatch { .. }) => {
                 let msg = e.to_string();
                 assert!(msg.contains("map.djv") && msg.contains(field) && msg.contains(a) && msg.contains(b), "{msg}");
@@ -221,7 +222,7 @@ fn duplicate_seqs_in_a_file_refuse_to_load() {
     let rec1 = bytes[h + record_len(dim)..h + 2 * record_len(dim)].to_vec();
     bytes.extend_from_slice(&rec1);
     std::fs::write(&path, &bytes).expect("write");
-    match MapFile::open(&path, &spec(dim), FlushPolicy::EveryRecord) {
+    match DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord) {
         Err(e @ MapFileError::Corrupt { index: 3, valid_before: 3, .. }) => assert!(e.to_string().contains("seq 1"), "{e}"),
         other => panic!("expected Corrupt at record 3, got {other:?}"),
     }

@@ -8,7 +8,8 @@
 //! - [`StageHistograms`]: one nanosecond-resolution histogram per stage, plus a frame counter
 //!   for frames/s; [`StageHistograms::snapshot`] gives a fixed-size `#[repr(C)]`
 //!   [`StatsSnapshot`] a service can send over shared memory to `dejavu stats`.
-//! - [`render_table`]: the markdown latency table (stage | count | p50 | p90 | p99 | max | mean).
+//! - [`render_table`]: the markdown latency table (stage | count | p50 | p90 | p99 | max | mean);
+//!   [`render_summary`]: that table plus frames/s, from a snapshot.
 //! - [`now_ns`]: `CLOCK_MONOTONIC` in nanoseconds, comparable across processes on one machine
 //!   (unlike `std::time::Instant`), for stamps carried in messages.
 
@@ -297,6 +298,17 @@ impl StageHistograms {
         }
     }
 
+    /// Runs `f` inside a `tracing` debug span named `stage` (field `stage = name`) and records
+    /// its duration (measured with [`now_ns`]) as one sample of `stage`.
+    pub fn time<T>(&mut self, stage: Stage, f: impl FnOnce() -> T) -> T {
+        let span = tracing::debug_span!("stage", stage = stage.name());
+        let _entered = span.enter();
+        let t0 = now_ns();
+        let out = f();
+        self.record_ns(stage, elapsed_ns(t0, now_ns()));
+        out
+    }
+
     /// Counts one frame through the pipeline at stamp `at_ns` ([`now_ns`]).
     pub fn record_frame(&mut self, at_ns: u64) {
         if self.frames == 0 || at_ns < self.first_frame_ns {
@@ -428,6 +440,20 @@ impl StatsSnapshot {
     }
 }
 
+/// [`render_table`] of the timed stages of `snapshot`, followed by a frames/s line.
+pub fn render_summary(snapshot: &StatsSnapshot) -> String {
+    let mut out = render_table(&snapshot.timed());
+    match snapshot.frames_per_second() {
+        Some(fps) => {
+            let _ = writeln!(out, "\n{} frames, {fps:.2} frames/s", snapshot.frames);
+        }
+        None => {
+            let _ = writeln!(out, "\n{} frames", snapshot.frames);
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -515,7 +541,26 @@ mod tests {
         assert!(lines[2].starts_with("| transport | 1 | 11.5 µs |"), "{t}");
         assert!(lines[3].starts_with("| CNN forward | 1 | 155 ms |"), "{t}");
         assert_eq!(format_ns(999), "999 ns");
+        let mut snap = h.snapshot();
+        snap.frames = 11;
+        snap.first_frame_ns = 1_000_000_000;
+        snap.last_frame_ns = 3_000_000_000;
+        let text = render_summary(&snap);
+        assert!(text.contains("| transport |") && text.ends_with("11 frames, 5.00 frames/s\n"), "{text}");
         assert_eq!(format_ns(2_410_000_000), "2.41 s");
+    }
+
+    #[test]
+    fn time_records_the_closure() {
+        let mut h = StageHistograms::new();
+        let v = h.time(Stage::Search, || {
+            std::thread::sleep(Duration::from_millis(3));
+            7
+        });
+        assert_eq!(v, 7);
+        let s = h.summary(Stage::Search);
+        assert_eq!(s.count, 1);
+        assert!(s.max_ns >= 3_000_000, "{s:?}");
     }
 
     #[test]
