@@ -4,10 +4,12 @@
 //! layer graph and shape inference, weight files (safetensors and binary `.caffemodel`), and the
 //! model registry with its search path. Nothing here runs a network; `dejavu-engine` does.
 
+pub mod caffemodel;
 pub mod error;
 pub mod graph;
 pub mod model;
 pub mod prototxt;
+pub mod registry;
 pub mod shapes;
 pub mod weights;
 
@@ -18,4 +20,7 @@ pub use graph::{
 };
 pub use model::{Model, Preprocess, ResizeMode, WeightsOrigin};
 pub use weights::{Tensor, Weights};
+pub use prototxt::{load_prototxt, parse_prototxt};
+pub use registry::{list_models, load_model, load_model_dir, ModelEntry, SearchDir, SearchPath, WeightsStatus};
 pub use shapes::{BlobShapes, Tap};
+pub use weights::{param_specs, BlobSpec, ParamSpec};

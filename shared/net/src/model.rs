@@ -46,3 +46,20 @@ pub struct Model {
     /// Where the definition was found (bundled, a search-path folder, a user folder).
     pub source: String,
 }
+
+impl Model {
+    /// True for real pretrained weights, false for seeded random stand-ins.
+    pub fn is_pretrained(&self) -> bool {
+        matches!(self.weights_origin, WeightsOrigin::Pretrained(_))
+    }
+
+    /// A one-line label for output: "pretrained (path)" or "SEEDED RANDOM WEIGHTS (...)".
+    pub fn weights_label(&self) -> String {
+        match &self.weights_origin {
+            WeightsOrigin::Pretrained(p) => format!("pretrained ({})", p.display()),
+            WeightsOrigin::SeededRandom(seed) => format!(
+                "SEEDED RANDOM WEIGHTS (seed {seed}; architecture only: valid for inspect and bench, not for descriptors)"
+            ),
+        }
+    }
+}
