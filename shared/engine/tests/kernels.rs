@@ -12,7 +12,6 @@ use dejavu_net::{
     ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, Model, NetDef, PoolMethod, PoolParams, Preprocess,
     ResizeMode, RoundMode, Shape, Tensor, Weights, WeightsOrigin,
 };
-use gemm::Parallelism;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -84,9 +83,14 @@ fn grouped_strided_padded_conv_matches_naive() {
         let kern = ConvKernel { p: p.clone(), input, output: oshape, weights: w, bias: b, relu: None };
         let mut y = vec![f32::NAN; oshape.len()];
         let mut scratch = vec![0.0; kern.scratch_len()];
-        kern.run(&x, &mut y, &mut scratch, Parallelism::None);
-        let e = rel_err(&y, &want);
-        assert!(e < 1e-5, "conv {input} {p:?}: rel err {e}");
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().expect("pool");
+        // Serial, row bands across threads, and (few rows) output channels across threads.
+        for threads in [1, 2, 3, 8] {
+            y.fill(f32::NAN);
+            pool.install(|| kern.run(&x, &mut y, &mut scratch, threads));
+            let e = rel_err(&y, &want);
+            assert!(e < 1e-5, "conv {input} {p:?} threads {threads}: rel err {e}");
+        }
     }
 }
 

@@ -8,6 +8,7 @@
 
 use dejavu_net::{ConvParams, Shape};
 use gemm::Parallelism;
+use rayon::prelude::*;
 
 /// A convolution ready to run: weights as `[C_out, K]` rows (BatchNorm/Scale possibly folded in).
 #[derive(Clone, Debug)]
@@ -46,58 +47,122 @@ impl ConvKernel {
         2 * (self.output.c * self.k() * self.n()) as u64
     }
 
-    /// Runs one image: `x` is `C_in*H*W`, `y` is `C_out*OH*OW`, `scratch` at least `scratch_len()`.
-    pub fn run(&self, x: &[f32], y: &mut [f32], scratch: &mut [f32], par: Parallelism) {
+    /// Runs one image: `x` is `C_in*H*W`, `y` is `C_out*OH*OW`, `scratch` at least
+    /// `scratch_len()`. With `threads > 1` (on the current rayon pool) the output rows are split
+    /// into `threads` bands, each unrolled and multiplied on its own thread (or, for outputs of
+    /// few rows, the output channels are split).
+    pub fn run(&self, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
+        let (oh, ow) = (self.output.h, self.output.w);
+        let n = self.n();
+        assert!(
+            x.len() >= self.input.len() && y.len() >= self.output.len() && scratch.len() >= self.scratch_len(),
+            "conv: buffer too short"
+        );
+        let yp = SendPtr(y.as_mut_ptr());
+        if threads <= 1 {
+            // SAFETY: one band covering the whole output; scratch holds K x N.
+            unsafe { self.band(x, &yp, scratch, 0, oh) };
+        } else if oh >= 2 * threads {
+            let rows = oh.div_ceil(threads);
+            let parts = oh.div_ceil(rows);
+            let chunk = if self.is_pointwise() { 0 } else { self.k() * rows * ow };
+            rayon::scope(|sc| {
+                let mut rest: &mut [f32] = scratch;
+                for part in 0..parts {
+                    let (mine, tail) = rest.split_at_mut(chunk.min(rest.len()));
+                    rest = tail;
+                    let yp = &yp;
+                    let r0 = part * rows;
+                    let r1 = (r0 + rows).min(oh);
+                    // SAFETY: bands write disjoint output columns [r0*OW, r1*OW) of every
+                    // channel and use disjoint scratch.
+                    sc.spawn(move |_| unsafe { self.band(x, yp, mine, r0, r1) });
+                }
+            });
+        } else {
+            // Few output rows: unroll once, split the output channels of each group.
+            let groups = self.p.group;
+            let cin_g = self.input.c / groups;
+            let cout_g = self.output.c / groups;
+            let k = self.k();
+            let in_plane = self.input.h * self.input.w;
+            for g in 0..groups {
+                let xg = &x[g * cin_g * in_plane..(g + 1) * cin_g * in_plane];
+                let col: &[f32] = if self.is_pointwise() {
+                    xg
+                } else {
+                    im2col(xg, cin_g, self.input, &self.p, self.output, &mut scratch[..k * n], n, 0, oh);
+                    &scratch[..k * n]
+                };
+                let per = cout_g.div_ceil(threads).max(1);
+                let yp = &yp;
+                (0..cout_g.div_ceil(per)).into_par_iter().for_each(|part| {
+                    let o0 = part * per;
+                    let o1 = (o0 + per).min(cout_g);
+                    let co = g * cout_g + o0;
+                    // SAFETY: parts write disjoint output channels of y (asserted length).
+                    unsafe {
+                        let dst = yp.0.add(co * n);
+                        matmul_raw(o1 - o0, n, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), n, dst, n);
+                        let ys = std::slice::from_raw_parts_mut(dst, (o1 - o0) * n);
+                        bias_act(ys, n, &self.bias[co..g * cout_g + o1], self.relu);
+                    }
+                });
+            }
+        }
+    }
+
+    /// Computes output rows `[r0, r1)` of every channel.
+    ///
+    /// # Safety
+    /// `y` points to `C_out * OH * OW` writable floats and no other thread writes these rows;
+    /// `scratch` holds at least `K * (r1 - r0) * OW` floats (unless pointwise).
+    unsafe fn band(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize) {
         let groups = self.p.group;
         let cin_g = self.input.c / groups;
         let cout_g = self.output.c / groups;
         let k = self.k();
         let n = self.n();
+        let ow = self.output.w;
+        let (c0, cols) = (r0 * ow, (r1 - r0) * ow);
         let in_plane = self.input.h * self.input.w;
         for g in 0..groups {
             let xg = &x[g * cin_g * in_plane..(g + 1) * cin_g * in_plane];
-            let col: &[f32] = if self.is_pointwise() {
-                xg
+            let (col, ldb) = if self.is_pointwise() {
+                (&xg[c0..], n)
             } else {
-                let col = &mut scratch[..k * n];
-                im2col(xg, cin_g, self.input, &self.p, self.output, col);
-                col
+                im2col(xg, cin_g, self.input, &self.p, self.output, &mut scratch[..k * cols], cols, r0, r1);
+                (&scratch[..k * cols], cols)
             };
-            let wg = &self.weights[g * cout_g * k..(g + 1) * cout_g * k];
-            let yg = &mut y[g * cout_g * n..(g + 1) * cout_g * n];
-            matmul(cout_g, n, k, wg, col, yg, par);
+            let co = g * cout_g;
+            // SAFETY: rows co..co+cout_g, columns c0..c0+cols of y (the caller's contract).
+            unsafe {
+                let dst = y.0.add(co * n + c0);
+                matmul_raw(cout_g, cols, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), ldb, dst, n);
+                for o in 0..cout_g {
+                    let row = std::slice::from_raw_parts_mut(dst.add(o * n), cols);
+                    bias_act(row, cols, &self.bias[co + o..co + o + 1], self.relu);
+                }
+            }
         }
-        bias_act(y, n, &self.bias, self.relu);
     }
 }
 
-/// `c (m x n) = a (m x k) * b (k x n)`, all row-major and contiguous.
-pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32], par: Parallelism) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n, "matmul: operand too short");
-    // SAFETY: the asserts above bound every access gemm makes for these sizes and strides;
-    // `c` does not alias `a` or `b` (distinct borrows).
+struct SendPtr(*mut f32);
+// SAFETY: only used to hand disjoint parts of one output to scoped worker threads.
+unsafe impl Sync for SendPtr {}
+unsafe impl Send for SendPtr {}
+
+/// `c (m x n, row stride ldc) = a (m x k, stride lda) * b (k x n, stride ldb)`, single-threaded.
+///
+/// # Safety
+/// The three matrices must lie in valid memory for these sizes and strides; `c` must not alias
+/// `a` or `b`, and no other thread may access `c`'s elements meanwhile.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn matmul_raw(m: usize, n: usize, k: usize, a: *const f32, lda: usize, b: *const f32, ldb: usize, c: *mut f32, ldc: usize) {
+    // SAFETY: forwarded from the caller.
     unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        );
+        gemm::gemm(m, n, k, c, 1, ldc as isize, false, a, 1, lda as isize, b, 1, ldb as isize, 0.0, 1.0, false, false, false, Parallelism::None);
     }
 }
 
@@ -118,12 +183,16 @@ pub fn bias_act(y: &mut [f32], plane: usize, bias: &[f32], relu: Option<f32>) {
 }
 
 /// Unrolls `channels` input planes into the `K x N` column matrix `col`.
-pub fn im2col(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32]) {
+///
+/// Only output rows `[r0, r1)` are unrolled, into a matrix of `ldc` columns (`(r1 - r0) * OW`
+/// for a band, `N` for the whole image).
+#[allow(clippy::too_many_arguments)]
+pub fn im2col(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
     let (h, w) = (input.h as isize, input.w as isize);
-    let (oh, ow) = (output.h, output.w);
+    let ow = output.w;
     let (sh, sw) = (p.stride_h as isize, p.stride_w as isize);
     let (ph, pw) = (p.pad_h as isize, p.pad_w as isize);
-    let n = oh * ow;
+    let n = ldc;
     let mut row = 0;
     for c in 0..channels {
         let plane = &x[c * input.h * input.w..(c + 1) * input.h * input.w];
@@ -136,9 +205,9 @@ pub fn im2col(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: 
                 let hi_raw = (w + pw - kj + sw - 1) / sw; // first invalid column
                 let hi = hi_raw.clamp(0, ow as isize) as usize;
                 let lo = lo.min(hi);
-                for o in 0..oh {
+                for o in r0..r1 {
                     let ih = o as isize * sh - ph + ki;
-                    let d = &mut dst[o * ow..(o + 1) * ow];
+                    let d = &mut dst[(o - r0) * ow..(o - r0 + 1) * ow];
                     if ih < 0 || ih >= h {
                         d.fill(0.0);
                         continue;

@@ -271,7 +271,7 @@ impl CpuBackend {
             }
             op => {
                 let f = |n: usize, y: &mut [f32], scr: &mut [f32], par: Parallelism| match op {
-                    Op::Conv(k) => k.run(x_of(n), y, scr, par),
+                    Op::Conv(k) => k.run(x_of(n), y, scr, if matches!(par, Parallelism::None) { 1 } else { threads }),
                     Op::Pool(k) => {
                         let (ip, op_) = (k.input.h * k.input.w, k.output.h * k.output.w);
                         if matches!(par, Parallelism::None) {
@@ -319,6 +319,28 @@ impl Backend for CpuBackend {
     }
 
     fn forward(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<Vec<f32>>, EngineError> {
+        self.forward_timed(input, batch, taps, None)
+    }
+}
+
+impl CpuBackend {
+    /// Runs one forward and returns, per planned step, its layer names, milliseconds for the
+    /// whole batch and achieved GFLOP/s (profiling: `dejavu bench --profile`).
+    pub fn profile_steps(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<(String, f64, f64)>, EngineError> {
+        let mut times = Vec::new();
+        self.forward_timed(input, batch, taps, Some(&mut times))?;
+        Ok(times
+            .into_iter()
+            .filter_map(|(i, ms)| {
+                let st = self.steps.get(i)?;
+                let names: Vec<&str> = st.layers.iter().filter_map(|&l| self.net.layers.get(l)).map(|l| l.name.as_str()).collect();
+                let gf = st.flops() as f64 * batch as f64 / (ms * 1e6);
+                Some((names.join("+"), ms, gf))
+            })
+            .collect())
+    }
+
+    fn forward_timed(&mut self, input: &[f32], batch: usize, taps: &[&str], mut times: Option<&mut Vec<(usize, f64)>>) -> Result<Vec<Vec<f32>>, EngineError> {
         let (ids, nsteps) = self.resolve(taps)?;
         let iv = self.blobs[self.input];
         let expected = batch * iv.shape.len();
@@ -350,9 +372,13 @@ impl Backend for CpuBackend {
             let Some(step) = self.steps.get(i) else { break };
             let buf = self.blobs[step.dst].buf;
             let mut dst = std::mem::take(&mut self.buffers[buf]);
+            let t0 = times.is_some().then(std::time::Instant::now);
             let this = &*self;
             this.pool.install(|| this.run_step(i, &mut dst, &mut scratch, batch));
             self.buffers[buf] = dst;
+            if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
+                t.push((i, t0.elapsed().as_secs_f64() * 1e3));
+            }
         }
         self.scratch = scratch;
         let mut out = Vec::with_capacity(ids.len());

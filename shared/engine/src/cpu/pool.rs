@@ -42,42 +42,69 @@ impl PoolKernel {
         })
     }
 
-    /// Pools one channel plane `x` (`H x W`) into `y` (`OH x OW`).
+    /// Pools one channel plane `x` (`H x W`) into `y` (`OH x OW`): for each output row, the
+    /// window's input rows are first reduced element-wise into one row (vectorisable), then each
+    /// output takes its window's span of that row.
     pub fn run_plane(&self, x: &[f32], y: &mut [f32]) {
+        ROW.with(|row| {
+            let mut row = row.borrow_mut();
+            if row.len() < self.input.w {
+                row.resize(self.input.w, 0.0);
+            }
+            self.run_plane_with(x, y, &mut row[..self.input.w]);
+        });
+    }
+
+    fn run_plane_with(&self, x: &[f32], y: &mut [f32], row: &mut [f32]) {
         let (h, w) = (self.input.h, self.input.w);
+        let ow_n = self.output.w;
         for oh in 0..self.output.h {
             let hs = (oh * self.sh) as isize - self.ph as isize;
             let he = (hs + self.kh as isize).min((h + self.ph) as isize);
             let hs0 = hs.max(0) as usize;
-            let he0 = he.min(h as isize) as usize;
-            for ow in 0..self.output.w {
+            let he0 = (he.min(h as isize) as usize).max(hs0);
+            let yr = &mut y[oh * ow_n..(oh + 1) * ow_n];
+            match self.method {
+                PoolMethod::Max => {
+                    if he0 > hs0 {
+                        row.copy_from_slice(&x[hs0 * w..hs0 * w + w]);
+                        for r in hs0 + 1..he0 {
+                            for (a, &b) in row.iter_mut().zip(&x[r * w..r * w + w]) {
+                                *a = if b > *a { b } else { *a };
+                            }
+                        }
+                    } else {
+                        row.fill(f32::MIN);
+                    }
+                }
+                PoolMethod::Ave => {
+                    row.fill(0.0);
+                    for r in hs0..he0 {
+                        for (a, &b) in row.iter_mut().zip(&x[r * w..r * w + w]) {
+                            *a += b;
+                        }
+                    }
+                }
+            }
+            for (ow, out) in yr.iter_mut().enumerate() {
                 let ws = (ow * self.sw) as isize - self.pw as isize;
                 let we = (ws + self.kw as isize).min((w + self.pw) as isize);
                 let ws0 = ws.max(0) as usize;
-                let we0 = we.min(w as isize) as usize;
-                let v = match self.method {
-                    PoolMethod::Max => {
-                        let mut m = f32::MIN;
-                        for r in hs0..he0 {
-                            for &v in &x[r * w + ws0..r * w + we0] {
-                                m = m.max(v);
-                            }
-                        }
-                        m
-                    }
+                let we0 = (we.min(w as isize) as usize).max(ws0);
+                let span = &row[ws0..we0];
+                *out = match self.method {
+                    PoolMethod::Max => span.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m }),
                     PoolMethod::Ave => {
                         let size = ((he - hs) * (we - ws)) as f32;
-                        let mut s = 0.0f32;
-                        for r in hs0..he0 {
-                            for &v in &x[r * w + ws0..r * w + we0] {
-                                s += v;
-                            }
-                        }
-                        s / size
+                        span.iter().sum::<f32>() / size
                     }
                 };
-                y[oh * self.output.w + ow] = v;
             }
         }
     }
+}
+
+thread_local! {
+    /// One input row of reductions per thread, grown once to the widest input seen.
+    static ROW: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
