@@ -115,6 +115,14 @@ impl Map {
         self.data.len() * std::mem::size_of::<f32>()
     }
 
+    /// Reserves room for `additional` more records (avoids re-allocating a large map while it grows).
+    pub fn reserve(&mut self, additional: usize) {
+        self.seqs.reserve(additional);
+        self.stamps.reserve(additional);
+        self.norms.reserve(additional);
+        self.data.reserve(additional.saturating_mul(self.spec.dim));
+    }
+
     /// Checks that `append(seq, _, descriptor)` would succeed, without changing the map.
     pub fn check_append(&self, seq: u64, descriptor: &[f32]) -> Result<(), MapError> {
         if descriptor.len() != self.spec.dim {

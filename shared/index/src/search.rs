@@ -108,12 +108,22 @@ pub struct Neighbour {
     pub distance: f32,
 }
 
-/// Squared L2 norms of every row (accumulated in f64).
+/// Squared L2 norms of every row, accumulated in f64 over 8 independent lanes (so the loop
+/// vectorises), rows in parallel.
 pub(crate) fn squared_norms(m: MatRef<'_>) -> Vec<f32> {
-    m.data
-        .chunks_exact(m.dim)
-        .map(|r| r.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>() as f32)
-        .collect()
+    m.data.par_chunks_exact(m.dim).with_min_len(64).map(|r| sum_sq(r) as f32).collect()
+}
+
+fn sum_sq(r: &[f32]) -> f64 {
+    let mut lanes = [0.0f64; 8];
+    let chunks = r.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (acc, &v) in lanes.iter_mut().zip(c) {
+            *acc += f64::from(v) * f64::from(v);
+        }
+    }
+    lanes.iter().sum::<f64>() + tail.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>()
 }
 
 /// Exact squared Euclidean distance, accumulated in f64.
