@@ -1,5 +1,341 @@
 //! # dejavu-mapper
 //!
-//! Map/index process: stores descriptors, detects loop closures, publishes them and answers queries.
+//! Map/index process: subscribes to descriptors, appends them to the durable map (dejavu-index
+//! `DurableMap`, the file format is in docs/MAPFILE.md), tests each new frame for a loop closure
+//! (nearest neighbour among frames older than the exclusion window, accepted under the distance
+//! threshold: `Map::detect_loop`, the same rule as `dejavu eval`), publishes `LoopClosure`s and
+//! `MapAck`s, and answers request-response queries (best k for a stored seq, best k for a sent
+//! descriptor, statistics with per-stage latency summaries).
+//!
+//! A restarted mapper reloads the map file; descriptors replayed from the service history whose
+//! seq is already stored are acknowledged as duplicates and not appended again. A map file that
+//! cannot be read (bad magic, header, or a corrupt record followed by valid ones) stops the
+//! mapper with an error naming the file; the file is left as it is. Bad descriptors (wrong dim,
+//! NaN, other protocol version) and bad queries are logged / answered with an error status; the
+//! mapper keeps running.
 
-fn main() {}
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use clap::Parser;
+use dejavu_index::{DurableMap, FlushPolicy, MapFile, MapSpec};
+use dejavu_protocol::names::update_event;
+use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
+use dejavu_protocol::{
+    ACK_DUPLICATE, ACK_DURABLE, Config, DescriptorHeader, FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, Name, PROTOCOL_VERSION, Ports,
+    QueryKind, ResponseHeader, now_ns, status,
+};
+use dejavu_telemetry::{Stage, StageHistograms};
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use tracing::{debug, info, info_span, warn};
+
+#[derive(Parser)]
+#[command(name = "dejavu-mapper", version, about = "Store descriptors, detect loop closures, answer queries")]
+struct Args {
+    /// Pipeline configuration (TOML).
+    #[arg(long)]
+    config: PathBuf,
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    if let Err(e) = dejavu_telemetry::init_tracing("mapper") {
+        eprintln!("[mapper] warning: {e}");
+    }
+    match run(&args.config) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+struct Mapper {
+    cfg: Config,
+    map: Option<DurableMap>,
+    hist: StageHistograms,
+    closures_pub: ClosurePublisher,
+    acks_pub: AckPublisher,
+    updates: IpcNotifier,
+    closures: u64,
+    rejected: u64,
+    received: u64,
+    model: String,
+}
+
+/// Opens an existing map file (refusing a corrupt one, untouched), or returns None when absent.
+fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    // Read-only first: a file we cannot read is never opened for writing.
+    let (map, _) = MapFile::load(path).with_context(|| format!("map file {}: refusing to start (the file is left untouched)", path.display()))?;
+    let spec = map.spec().clone();
+    let (dm, report) = DurableMap::open(path, &spec, policy).with_context(|| format!("map file {}", path.display()))?;
+    info!("{report}");
+    Ok(Some(dm))
+}
+
+fn run(config: &Path) -> Result<()> {
+    let cfg = Config::load(config)?;
+    let map = open_existing(&cfg.mapper.map_file, cfg.mapper.flush)?;
+    if let Some(m) = &map
+        && m.map().spec().layer != cfg.mapper.layer
+    {
+        return Err(anyhow!(
+            "map file {} holds layer '{}' but mapper.layer is '{}': use another map_file",
+            cfg.mapper.map_file.display(),
+            m.map().spec().layer,
+            cfg.mapper.layer
+        ));
+    }
+    let ports = Ports::new(&cfg, "dejavu-mapper")?;
+    let sub = ports.descriptor_subscriber()?;
+    let desc_ready = ports.listener(&ports.names.descriptors_ready())?;
+    let server = ports.query_server()?;
+    let query_ready = ports.listener(&ports.names.query_ready())?;
+    let mut m = Mapper {
+        model: map.as_ref().map(|m| m.map().spec().model.clone()).unwrap_or_default(),
+        map,
+        hist: StageHistograms::new(),
+        closures_pub: ports.closure_publisher()?,
+        acks_pub: ports.ack_publisher()?,
+        updates: ports.notifier(&ports.names.map_updates())?,
+        closures: 0,
+        rejected: 0,
+        received: 0,
+        cfg: cfg.clone(),
+    };
+    let ws = ports.waitset()?;
+    let _g1 = ws.attach_notification(&desc_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
+    let _g2 = ws.attach_notification(&query_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
+    info!(
+        records = m.map.as_ref().map_or(0, |d| d.map().len()),
+        map_file = %cfg.mapper.map_file.display(),
+        layer = %cfg.mapper.layer,
+        threshold = cfg.mapper.threshold,
+        exclude_window = cfg.mapper.exclude_window,
+        flush = %cfg.mapper.flush,
+        "mapper started"
+    );
+    loop {
+        // history replayed at connect arrives without an event: always drain before waiting
+        while let Some(sample) = sub.receive().map_err(|e| anyhow!("descriptors receive: {e:?}"))? {
+            let recv = now_ns();
+            m.on_descriptor(sample.user_header(), sample.payload(), recv)?;
+        }
+        while let Some(req) = server.receive().map_err(|e| anyhow!("query receive: {e:?}"))? {
+            m.on_query(&req)?;
+        }
+        let r = ws
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
+            .map_err(|e| anyhow!("waitset: {e:?}"))?;
+        let _ = desc_ready.try_wait(|_| {});
+        let _ = query_ready.try_wait(|_| {});
+        if matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
+            break;
+        }
+    }
+    if let Some(d) = m.map.as_mut() {
+        d.sync().context("final map sync")?;
+    }
+    info!(records = m.map.as_ref().map_or(0, |d| d.map().len()), closures = m.closures, rejected = m.rejected, "mapper stopped");
+    Ok(())
+}
+
+type ActiveRequest<'a> = iceoryx2::active_request::ActiveRequest<dejavu_protocol::Ipc, [f32], dejavu_protocol::QueryHeader, [Match], ResponseHeader>;
+
+impl Mapper {
+    fn ack(&self, seq: u64, flags: u32) -> Result<()> {
+        let len = self.map.as_ref().map_or(0, |d| d.map().len() as u64);
+        self.acks_pub
+            .send_copy(MapAck { version: PROTOCOL_VERSION, flags, seq, map_len: len })
+            .map_err(|e| anyhow!("ack publish: {e:?}"))?;
+        Ok(())
+    }
+
+    fn notify(&self, id: usize) {
+        if let Err(e) = self.updates.notify_with_custom_event_id(EventId::new(id)) {
+            warn!("map/updates notify: {e:?}");
+        }
+    }
+
+    fn on_descriptor(&mut self, h: &DescriptorHeader, payload: &[f32], recv: u64) -> Result<()> {
+        let _span = info_span!("descriptor", seq = h.seq).entered();
+        if h.check_version().is_ok() && h.is_end_of_stream() {
+            if let Some(d) = self.map.as_mut() {
+                d.sync().context("map sync at end of stream")?;
+            }
+            info!(seq = h.seq, records = self.map.as_ref().map_or(0, |d| d.map().len()), "end of stream");
+            self.ack(h.seq, FLAG_END_OF_STREAM | ACK_DURABLE)?;
+            self.notify(update_event::ACK);
+            return Ok(());
+        }
+        if h.layer.as_str() != self.cfg.mapper.layer {
+            debug!(layer = %h.layer, "not the mapped layer; ignored");
+            return Ok(());
+        }
+        self.received += 1;
+        let expected = self.map.as_ref().map(|d| d.map().dim());
+        if let Err(e) = h.validate(payload, expected.or(Some(h.dim as usize).filter(|&d| d <= self.cfg.transport.max_descriptor_dim))) {
+            self.rejected += 1;
+            warn!("descriptor rejected: {e}");
+            return Ok(());
+        }
+        if self.map.is_none() {
+            let spec = MapSpec { model: h.model.as_str().to_owned(), layer: h.layer.as_str().to_owned(), dim: payload.len() };
+            let (dm, report) = DurableMap::open(&self.cfg.mapper.map_file, &spec, self.cfg.mapper.flush)
+                .with_context(|| format!("map file {}", self.cfg.mapper.map_file.display()))?;
+            info!("{report}");
+            self.model = spec.model;
+            self.map = Some(dm);
+        }
+        let Some(dm) = self.map.as_mut() else { return Ok(()) };
+        if h.model.as_str() != self.model {
+            self.rejected += 1;
+            warn!(seq = h.seq, "descriptor rejected: model '{}' but the map holds '{}'", h.model, self.model);
+            return Ok(());
+        }
+        if dm.map().get(h.seq).is_some() {
+            debug!(seq = h.seq, "already in the map (replayed); not appended again");
+            self.ack(h.seq, ACK_DUPLICATE | ACK_DURABLE)?;
+            return Ok(());
+        }
+        let t0 = now_ns();
+        if let Err(e) = dm.insert(h.seq, h.stamp_ns, payload) {
+            self.rejected += 1;
+            warn!("descriptor seq {} not stored: {e}", h.seq);
+            if matches!(e, dejavu_index::InsertError::File(_)) {
+                return Err(anyhow!("map file {}: {e}", self.cfg.mapper.map_file.display()));
+            }
+            return Ok(());
+        }
+        let t1 = now_ns();
+        self.hist.record_ns(Stage::IndexInsert, t1 - t0);
+        let durable = if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
+        let found = dm.map().detect_loop(h.seq, self.cfg.mapper.exclude_window, self.cfg.mapper.threshold);
+        let t2 = now_ns();
+        self.hist.record_ns(Stage::Search, t2 - t1);
+        self.ack(h.seq, durable)?;
+        match found {
+            Ok(Some(best)) => {
+                let c = LoopClosure {
+                    version: PROTOCOL_VERSION,
+                    query_seq: h.seq,
+                    match_seq: best.seq,
+                    distance: best.distance,
+                    query_stamp_ns: h.stamp_ns,
+                    match_stamp_ns: best.timestamp_ns,
+                    frame_sent_ns: h.frame_sent_ns,
+                    sent_ns: now_ns(),
+                    layer: Name::truncated(h.layer.as_str()),
+                    ..Default::default()
+                };
+                self.closures_pub.send_copy(c).map_err(|e| anyhow!("closure publish: {e:?}"))?;
+                self.closures += 1;
+                info!(query = h.seq, matched = best.seq, distance = best.distance, "loop closure");
+                self.notify(update_event::CLOSURE);
+            }
+            Ok(None) => self.notify(update_event::ACK),
+            Err(e) => warn!("loop test for seq {}: {e}", h.seq),
+        }
+        let done = now_ns();
+        // stages stamped upstream, carried in the header
+        self.hist.record_ns(Stage::Decode, h.decode_ns);
+        if h.frame_publish_ns > 0 {
+            self.hist.record_ns(Stage::FramePublish, h.frame_publish_ns);
+        }
+        self.hist.record_ns(Stage::Transport, h.frame_received_ns.saturating_sub(h.frame_sent_ns));
+        self.hist.record_ns(Stage::Preprocess, h.preprocess_ns);
+        self.hist.record_ns(Stage::Forward, h.forward_ns);
+        if h.prev_publish_ns > 0 {
+            self.hist.record_ns(Stage::DescriptorPublish, h.prev_publish_ns);
+        }
+        self.hist.record_ns(Stage::EndToEnd, done.saturating_sub(h.frame_sent_ns));
+        self.hist.record_frame(recv);
+        Ok(())
+    }
+
+    fn stats(&self) -> (MapStats, Vec<dejavu_protocol::StageStat>) {
+        let (frames, dim, first, last, layer) = match &self.map {
+            Some(d) => {
+                let (f, l) = d.map().seq_range().unwrap_or((0, 0));
+                (d.map().len() as u64, d.map().dim() as u32, f, l, d.map().spec().layer.clone())
+            }
+            None => (0, 0, 0, 0, self.cfg.mapper.layer.clone()),
+        };
+        let s = MapStats {
+            frames,
+            closures: self.closures,
+            rejected: self.rejected,
+            received: self.received,
+            dim,
+            first_seq: first,
+            last_seq: last,
+            frames_per_s: self.hist.frames_per_second().unwrap_or(0.0),
+            model: Name::truncated(&self.model),
+            layer: Name::truncated(&layer),
+            ..Default::default()
+        };
+        (s, self.hist.summaries().into_iter().map(Into::into).collect())
+    }
+
+    fn on_query(&mut self, req: &ActiveRequest<'_>) -> Result<()> {
+        let q = *req.user_header();
+        let t0 = now_ns();
+        let result: Result<Vec<Match>, (u32, String)> = (|| {
+            q.check_version().map_err(|e| (status::VERSION, e.to_string()))?;
+            let kind = QueryKind::from_code(q.kind).ok_or((status::BAD_REQUEST, format!("unknown query kind {}", q.kind)))?;
+            if kind == QueryKind::Stats {
+                return Ok(Vec::new());
+            }
+            if q.k == 0 || q.k > self.cfg.mapper.k_max {
+                return Err((status::BAD_REQUEST, format!("k = {} must be 1..={} (mapper.k_max)", q.k, self.cfg.mapper.k_max)));
+            }
+            let Some(dm) = self.map.as_ref() else {
+                return Err((status::UNKNOWN_SEQ, format!("the map is empty; no seq {}", q.seq)));
+            };
+            let found = match kind {
+                QueryKind::BySeq => dm.map().knn_by_seq(q.seq, q.k as usize, self.cfg.mapper.exclude_window).map_err(|e| (status::UNKNOWN_SEQ, e.to_string()))?,
+                _ => {
+                    let d = req.payload();
+                    if d.len() != dm.map().dim() {
+                        return Err((status::WRONG_DIM, format!("descriptor has {} values, the map holds {}-d descriptors", d.len(), dm.map().dim())));
+                    }
+                    if let Some(i) = d.iter().position(|v| !v.is_finite()) {
+                        return Err((status::NOT_FINITE, format!("descriptor value {i} is not finite")));
+                    }
+                    dm.map().knn_by_descriptor(d, q.k as usize).map_err(|e| (status::BAD_REQUEST, e.to_string()))?
+                }
+            };
+            Ok(found.into_iter().map(|m| Match { seq: m.seq, stamp_ns: m.timestamp_ns, distance: m.distance, _pad: 0 }).collect())
+        })();
+        if q.kind != QueryKind::Stats.code() {
+            self.hist.record_ns(Stage::Search, now_ns() - t0);
+        }
+        let (stats, stages) = self.stats();
+        let (mut header, matches) = match result {
+            Ok(v) => (ResponseHeader::ok(), v),
+            Err((code, msg)) => {
+                warn!("query {:?} seq {} refused: {msg}", q.kind, q.seq);
+                (ResponseHeader::error(code, &msg), Vec::new())
+            }
+        };
+        header.stats = stats;
+        header.stage_count = stages.len().min(header.stages.len()) as u32;
+        for (slot, s) in header.stages.iter_mut().zip(stages) {
+            *slot = s;
+        }
+        let mut resp = req.loan_slice_uninit(matches.len()).map_err(|e| anyhow!("loan response: {e:?}"))?;
+        *resp.user_header_mut() = header;
+        let resp = resp.write_from_fn(|i| matches.get(i).copied().unwrap_or_default());
+        if let Err(e) = resp.send() {
+            warn!("response not delivered (client gone?): {e:?}");
+        }
+        self.notify(update_event::RESPONSE);
+        Ok(())
+    }
+}

@@ -1,3 +1,49 @@
 //! # dejavu-protocol
 //!
-//! The iceoryx2 protocol: every service name, service setting and message layout (repr(C) headers with a protocol version).
+//! The one place that defines how dejavu's processes talk over iceoryx2:
+//!
+//! * [`names`]: every service name, derived from a configurable prefix so that test runs and
+//!   several pipelines on one machine are isolated from each other;
+//! * [`messages`]: the `#[repr(C)]` message headers (each with [`PROTOCOL_VERSION`]) that travel
+//!   as iceoryx2 user headers in front of `[u8]` pixel or `[f32]` descriptor slices;
+//! * [`config`]: the TOML configuration of a whole pipeline (sources, model, mapper, transport),
+//!   with unknown keys and bad values rejected by name;
+//! * [`ports`]: open/create helpers used by every process, so that service settings (buffer
+//!   sizes, history, maximum slice lengths, port counts) cannot diverge between processes.
+//!
+//! A process that opens a service with other settings or payload types than the ones here fails
+//! at open time (iceoryx2 reports `IncompatibleTypes` / `DoesNotSupportRequestedAmountOf...`); a
+//! message whose header carries another protocol version is refused with
+//! [`ProtocolError::VersionMismatch`].
+
+pub mod config;
+pub mod messages;
+pub mod names;
+pub mod ports;
+
+pub use config::{Config, ConfigError};
+pub use messages::*;
+pub use ports::{Ipc, Ports, PortsError};
+
+/// Version of the message layouts in [`messages`]. Bump on any layout change.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// A message that cannot be accepted.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ProtocolError {
+    #[error("{what} seq {seq}: protocol version {got}, this build speaks version {expected}")]
+    VersionMismatch { what: &'static str, seq: u64, got: u32, expected: u32 },
+    #[error("frame seq {seq}: unknown pixel format code {code} (known: 1 = rgb8, 2 = gray8)")]
+    UnknownPixelFormat { seq: u64, code: u32 },
+    #[error("frame seq {seq}: impossible size {width}x{height} ({format}) for a payload of {payload} bytes (limit {max} bytes)")]
+    FrameSize { seq: u64, width: u32, height: u32, format: &'static str, payload: usize, max: usize },
+    #[error("descriptor seq {seq} layer {layer}: dim {got}, expected {expected}")]
+    DescriptorDim { seq: u64, layer: String, got: usize, expected: usize },
+    #[error("descriptor seq {seq} layer {layer}: value {index} is not finite ({value})")]
+    NotFinite { seq: u64, layer: String, index: usize, value: f32 },
+    #[error("text '{text}' is {len} bytes, longer than the {max}-byte field")]
+    TextTooLong { text: String, len: usize, max: usize },
+}
+
+/// CLOCK_MONOTONIC nanoseconds, comparable between processes (the stamps in every header).
+pub use dejavu_telemetry::now_ns;

@@ -1,0 +1,322 @@
+//! The configuration of a whole pipeline, one TOML file read by every process
+//! (`configs/default.toml` documents every key). Unknown keys are rejected by serde
+//! (`deny_unknown_fields`), bad values by [`Config::validate`], both naming the key.
+//! Relative paths are resolved against the directory of the config file.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config {path}: cannot read: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config {path}: key `{key}`: {message}")]
+    Invalid { path: PathBuf, key: &'static str, message: String },
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    #[serde(default)]
+    pub system: SystemConfig,
+    pub source: SourceConfig,
+    #[serde(default)]
+    pub model: ModelConfig,
+    pub mapper: MapperConfig,
+    #[serde(default)]
+    pub transport: TransportConfig,
+    /// The file this was read from (empty for [`Config::parse`] without a file).
+    #[serde(skip)]
+    pub path: PathBuf,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SystemConfig {
+    /// Prefix of every service name: pipelines with different prefixes never see each other.
+    pub prefix: String,
+    /// The iceoryx2 configuration file (loaded explicitly by path).
+    pub iceoryx2_config: PathBuf,
+    /// `tracing` filter for the services (RUST_LOG syntax), overridden by `RUST_LOG`.
+    pub log: String,
+    /// Supervisor: restarts of one service before `dejavu up` gives up.
+    pub max_restarts: u32,
+    /// Supervisor: first restart delay; doubles on each consecutive crash.
+    pub restart_backoff_ms: u64,
+    pub restart_backoff_max_ms: u64,
+}
+
+impl Default for SystemConfig {
+    fn default() -> Self {
+        Self {
+            prefix: "dejavu".into(),
+            iceoryx2_config: "iceoryx2.toml".into(),
+            log: "info".into(),
+            max_restarts: 5,
+            restart_backoff_ms: 200,
+            restart_backoff_max_ms: 5000,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceConfig {
+    /// Image folders, read one after the other, each in file-name order (e.g. a reference run
+    /// then a query run).
+    #[serde(default)]
+    pub folders: Vec<PathBuf>,
+    /// A dataset manifest (`configs/datasets/*.toml`): its traversal (single-run `images`, or
+    /// `reference` then `query`). Exclusive with `folders`.
+    #[serde(default)]
+    pub manifest: Option<PathBuf>,
+    /// Frames per second; 0 = as fast as the pipeline takes them (back-pressure).
+    #[serde(default)]
+    pub fps: f64,
+    /// Start again from the first image when the last was sent (never ends).
+    #[serde(default, rename = "loop")]
+    pub repeat: bool,
+    /// Stop after this many frames (0 = no limit).
+    #[serde(default)]
+    pub max_frames: u64,
+    /// Frames published but not yet consumed by the extractor before ingest waits.
+    #[serde(default = "default_in_flight")]
+    pub in_flight: u32,
+}
+
+fn default_in_flight() -> u32 {
+    2
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// A model name from the registry (`dejavu models`), or a path.
+    pub name: String,
+    /// Layers whose descriptors the extractor publishes.
+    pub layers: Vec<String>,
+    /// "cpu", "gpu" or "auto".
+    pub backend: String,
+    /// CPU threads (0 = all cores).
+    pub threads: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self { name: "squeezenet".into(), layers: vec!["pool5".into()], backend: "cpu".into(), threads: 0 }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapperConfig {
+    /// The layer stored in the map and used for loop closure (one of `model.layers`).
+    pub layer: String,
+    /// The durable map file (created when absent, reloaded on restart).
+    pub map_file: PathBuf,
+    /// Flush (fsync) policy of the map file: "every_record", "every_n:N", "interval:MSms" or
+    /// "never" (dejavu-index `FlushPolicy`; guarantees in docs/MAPFILE.md).
+    #[serde(default = "default_flush")]
+    pub flush: dejavu_index::FlushPolicy,
+    /// Frames just before the query that may not be matched (the same rule as `dejavu eval`).
+    pub exclude_window: u64,
+    /// A nearest neighbour closer than this Euclidean distance is a loop closure.
+    pub threshold: f32,
+    /// Largest k a query may ask for.
+    #[serde(default = "default_k_max")]
+    pub k_max: u32,
+}
+
+fn default_flush() -> dejavu_index::FlushPolicy {
+    dejavu_index::FlushPolicy::EveryRecord
+}
+fn default_k_max() -> u32 {
+    64
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TransportConfig {
+    /// Largest frame a publisher can loan: max_frame_width * max_frame_height * 3 bytes.
+    pub max_frame_width: u32,
+    pub max_frame_height: u32,
+    /// Frames a subscriber buffers (the oldest is overwritten when full).
+    pub frame_buffer: usize,
+    /// Descriptors the mapper buffers.
+    pub descriptor_buffer: usize,
+    /// Descriptors kept for a late-joining or restarted mapper (it skips seqs it already has).
+    pub descriptor_history: usize,
+    /// Largest descriptor (f32 values).
+    pub max_descriptor_dim: usize,
+    /// Closures and acks a client buffers.
+    pub client_buffer: usize,
+    /// Closures and acks replayed to a newly connected client.
+    pub client_history: usize,
+    /// Clients (watch, query, stats, tests) connected at once.
+    pub max_clients: usize,
+}
+
+impl Default for TransportConfig {
+    fn default() -> Self {
+        Self {
+            max_frame_width: 1920,
+            max_frame_height: 1080,
+            frame_buffer: 4,
+            descriptor_buffer: 64,
+            descriptor_history: 64,
+            max_descriptor_dim: 65536,
+            client_buffer: 1024,
+            client_history: 0,
+            max_clients: 16,
+        }
+    }
+}
+
+impl TransportConfig {
+    pub fn max_frame_bytes(&self) -> usize {
+        self.max_frame_width as usize * self.max_frame_height as usize * 3
+    }
+}
+
+impl Config {
+    /// Reads, parses and validates `path`; relative paths inside become relative to its folder.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses `text` as if read from `path`.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let mut c: Config = toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.to_owned(), message: e.to_string() })?;
+        c.path = path.to_owned();
+        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        fix(&mut c.system.iceoryx2_config);
+        c.source.folders.iter_mut().for_each(fix);
+        if let Some(m) = c.source.manifest.as_mut() {
+            fix(m);
+        }
+        fix(&mut c.mapper.map_file);
+        c.validate()?;
+        Ok(c)
+    }
+
+    fn invalid(&self, key: &'static str, message: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid { path: self.path.clone(), key, message: message.into() }
+    }
+
+    /// Checks every value; the error names the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let p = &self.system.prefix;
+        if p.is_empty() || p.len() > 100 || !p.chars().all(|c| c.is_ascii_alphanumeric() || "_-/.".contains(c)) {
+            return Err(self.invalid("system.prefix", format!("'{p}' must be 1-100 characters of [A-Za-z0-9_-/.]")));
+        }
+        if self.system.restart_backoff_ms == 0 || self.system.restart_backoff_max_ms < self.system.restart_backoff_ms {
+            return Err(self.invalid("system.restart_backoff_ms", "must be > 0 and <= system.restart_backoff_max_ms"));
+        }
+        let s = &self.source;
+        match (s.folders.is_empty(), &s.manifest) {
+            (true, None) => return Err(self.invalid("source.folders", "give `source.folders` or `source.manifest`")),
+            (false, Some(_)) => return Err(self.invalid("source.manifest", "give either `source.folders` or `source.manifest`, not both")),
+            _ => {}
+        }
+        if !s.fps.is_finite() || s.fps < 0.0 {
+            return Err(self.invalid("source.fps", format!("{} must be a number >= 0 (0 = as fast as the pipeline takes)", s.fps)));
+        }
+        if s.in_flight == 0 {
+            return Err(self.invalid("source.in_flight", "must be >= 1"));
+        }
+        let m = &self.model;
+        if m.name.is_empty() {
+            return Err(self.invalid("model.name", "must not be empty"));
+        }
+        if m.layers.is_empty() || m.layers.len() > u16::MAX as usize {
+            return Err(self.invalid("model.layers", "give at least one layer"));
+        }
+        if !["cpu", "gpu", "auto"].contains(&m.backend.as_str()) {
+            return Err(self.invalid("model.backend", format!("'{}' is not one of cpu, gpu, auto", m.backend)));
+        }
+        let mp = &self.mapper;
+        if !m.layers.contains(&mp.layer) {
+            return Err(self.invalid("mapper.layer", format!("'{}' is not in model.layers {:?}", mp.layer, m.layers)));
+        }
+        if !mp.threshold.is_finite() || mp.threshold <= 0.0 {
+            return Err(self.invalid("mapper.threshold", format!("{} must be a finite distance > 0", mp.threshold)));
+        }
+        if mp.k_max == 0 {
+            return Err(self.invalid("mapper.k_max", "must be >= 1"));
+        }
+        let t = &self.transport;
+        if t.max_frame_width == 0 || t.max_frame_height == 0 || t.max_frame_bytes() > 1 << 30 {
+            return Err(self.invalid("transport.max_frame_width", "frame limits must be > 0 and at most 1 GiB per frame"));
+        }
+        for (key, v) in [
+            ("transport.frame_buffer", t.frame_buffer),
+            ("transport.descriptor_buffer", t.descriptor_buffer),
+            ("transport.max_descriptor_dim", t.max_descriptor_dim),
+            ("transport.client_buffer", t.client_buffer),
+            ("transport.max_clients", t.max_clients),
+        ] {
+            if v == 0 {
+                return Err(self.invalid(key, "must be >= 1"));
+            }
+        }
+        if t.descriptor_history > t.descriptor_buffer || t.client_history > t.client_buffer {
+            return Err(self.invalid("transport.descriptor_history", "a history may not exceed its buffer (descriptor_buffer / client_buffer)"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MIN: &str = r#"
+[source]
+folders = ["imgs"]
+[mapper]
+layer = "pool5"
+map_file = "run/map.djm"
+exclude_window = 10
+threshold = 1.0
+"#;
+
+    #[test]
+    fn minimal_config_resolves_paths() {
+        let c = Config::parse(MIN, Path::new("/x/configs/a.toml")).expect("valid");
+        assert_eq!(c.source.folders, vec![PathBuf::from("/x/configs/imgs")]);
+        assert_eq!(c.mapper.map_file, PathBuf::from("/x/configs/run/map.djm"));
+        assert_eq!(c.system.iceoryx2_config, PathBuf::from("/x/configs/iceoryx2.toml"));
+        assert_eq!(c.system.prefix, "dejavu");
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let text = MIN.replace("threshold = 1.0", "threshold = 1.0\nthreshhold = 2");
+        let e = Config::parse(&text, Path::new("a.toml")).expect_err("unknown key").to_string();
+        assert!(e.contains("threshhold"), "{e}");
+    }
+
+    #[test]
+    fn bad_values_are_named() {
+        for (from, to, key) in [
+            ("threshold = 1.0", "threshold = -1.0", "mapper.threshold"),
+            ("layer = \"pool5\"", "layer = \"fc7\"", "mapper.layer"),
+            ("folders = [\"imgs\"]", "folders = []", "source.folders"),
+            ("[mapper]", "[model]\nbackend = \"tpu\"\n[mapper]", "model.backend"),
+            ("[source]", "[transport]\nframe_buffer = 0\n[source]", "transport.frame_buffer"),
+            ("threshold = 1.0", "threshold = 1.0\nflush = \"sometimes\"", "flush"),
+        ] {
+            let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml")).expect_err(key).to_string();
+            assert!(e.contains(key), "{key}: {e}");
+        }
+    }
+}

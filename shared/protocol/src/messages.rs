@@ -1,0 +1,530 @@
+//! Message layouts. Every header is `#[repr(C)]`, plain old data (no pointers, no Rust enums
+//! whose discriminant could be invalid when read from shared memory), and starts with a
+//! `version` field checked by the receiver with `check_version`.
+//!
+//! | service | payload | user header |
+//! | --- | --- | --- |
+//! | frames | `[u8]` pixels, row-major, `width * height * channels` bytes | [`FrameHeader`] |
+//! | descriptors | `[f32]` one L2-normalised descriptor of `dim` values | [`DescriptorHeader`] |
+//! | closures | [`LoopClosure`] | none |
+//! | acks | [`MapAck`] | none |
+//! | query (request) | `[f32]` descriptor (only for [`QueryKind::ByDescriptor`]) | [`QueryHeader`] |
+//! | query (response) | `[Match]` best matches, nearest first | [`ResponseHeader`] |
+
+use core::fmt;
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::{PROTOCOL_VERSION, ProtocolError};
+
+/// A fixed-capacity UTF-8 string that can live in shared memory.
+#[repr(C)]
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct FixedStr<const N: usize> {
+    len: u32,
+    bytes: [u8; N],
+}
+
+// SAFETY: plain old data, repr(C), no pointers.
+unsafe impl<const N: usize> ZeroCopySend for FixedStr<N> {}
+
+impl<const N: usize> Default for FixedStr<N> {
+    fn default() -> Self {
+        Self { len: 0, bytes: [0; N] }
+    }
+}
+
+impl<const N: usize> FixedStr<N> {
+    /// Copies `text`; an error when it does not fit.
+    pub fn new(text: &str) -> Result<Self, ProtocolError> {
+        let b = text.as_bytes();
+        if b.len() > N {
+            return Err(ProtocolError::TextTooLong { text: text.to_owned(), len: b.len(), max: N });
+        }
+        let mut s = Self::default();
+        s.bytes[..b.len()].copy_from_slice(b);
+        s.len = b.len() as u32;
+        Ok(s)
+    }
+
+    /// Copies as much of `text` as fits, cutting at a character boundary (for error messages).
+    pub fn truncated(text: &str) -> Self {
+        let mut end = text.len().min(N);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        let mut s = Self::default();
+        s.bytes[..end].copy_from_slice(&text.as_bytes()[..end]);
+        s.len = end as u32;
+        s
+    }
+
+    /// The text; invalid contents (a corrupt or hostile writer) read as `"<invalid>"`.
+    pub fn as_str(&self) -> &str {
+        self.bytes
+            .get(..self.len as usize)
+            .and_then(|b| core::str::from_utf8(b).ok())
+            .unwrap_or("<invalid>")
+    }
+}
+
+impl<const N: usize> fmt::Debug for FixedStr<N> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{:?}", self.as_str())
+    }
+}
+
+impl<const N: usize> fmt::Display for FixedStr<N> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Short names (model, layer).
+pub type Name = FixedStr<48>;
+/// Error texts in responses.
+pub type Text = FixedStr<200>;
+
+fn check(what: &'static str, seq: u64, got: u32) -> Result<(), ProtocolError> {
+    if got == PROTOCOL_VERSION {
+        Ok(())
+    } else {
+        Err(ProtocolError::VersionMismatch { what, seq, got, expected: PROTOCOL_VERSION })
+    }
+}
+
+/// Pixel layouts a frame may carry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PixelFormat {
+    /// 3 bytes per pixel, R, G, B.
+    Rgb8,
+    /// 1 byte per pixel.
+    Gray8,
+}
+
+impl PixelFormat {
+    pub const fn code(self) -> u32 {
+        match self {
+            PixelFormat::Rgb8 => 1,
+            PixelFormat::Gray8 => 2,
+        }
+    }
+    pub const fn from_code(code: u32) -> Option<Self> {
+        match code {
+            1 => Some(PixelFormat::Rgb8),
+            2 => Some(PixelFormat::Gray8),
+            _ => None,
+        }
+    }
+    pub const fn channels(self) -> usize {
+        match self {
+            PixelFormat::Rgb8 => 3,
+            PixelFormat::Gray8 => 1,
+        }
+    }
+    pub const fn name(self) -> &'static str {
+        match self {
+            PixelFormat::Rgb8 => "rgb8",
+            PixelFormat::Gray8 => "gray8",
+        }
+    }
+}
+
+/// Flag bit: the last message of a finite stream (no payload); receivers drain and forward it.
+pub const FLAG_END_OF_STREAM: u32 = 1;
+
+/// In front of every frame's pixel slice.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::FrameHeader")]
+pub struct FrameHeader {
+    pub version: u32,
+    /// [`FLAG_END_OF_STREAM`] or 0.
+    pub flags: u32,
+    /// Frame number, from 0, unique in a run (also across `loop` passes).
+    pub seq: u64,
+    /// When ingest started reading this frame (CLOCK_MONOTONIC ns): the frame's timestamp.
+    pub stamp_ns: u64,
+    /// Time spent decoding the image into the loaned sample.
+    pub decode_ns: u64,
+    /// Stamped right before `send()` (CLOCK_MONOTONIC ns); the receiver's transport latency is
+    /// its receive time minus this.
+    pub sent_ns: u64,
+    /// Duration of the previous frame's `send()` call (a sender cannot carry its own).
+    pub prev_publish_ns: u64,
+    pub width: u32,
+    pub height: u32,
+    /// [`PixelFormat::code`].
+    pub pixel_format: u32,
+    /// Index of the source image (traversal order) for traceability.
+    pub source_index: u32,
+}
+
+impl FrameHeader {
+    pub fn new(seq: u64) -> Self {
+        Self { version: PROTOCOL_VERSION, seq, ..Default::default() }
+    }
+    pub fn end_of_stream(seq: u64) -> Self {
+        Self { flags: FLAG_END_OF_STREAM, ..Self::new(seq) }
+    }
+    pub fn is_end_of_stream(&self) -> bool {
+        self.flags & FLAG_END_OF_STREAM != 0
+    }
+    pub fn check_version(&self) -> Result<(), ProtocolError> {
+        check("frame", self.seq, self.version)
+    }
+    /// Checks version, pixel format and that the payload holds exactly `width * height *
+    /// channels` bytes, within `max_bytes`. Returns the pixel format.
+    pub fn validate(&self, payload_len: usize, max_bytes: usize) -> Result<PixelFormat, ProtocolError> {
+        self.check_version()?;
+        let Some(format) = PixelFormat::from_code(self.pixel_format) else {
+            return Err(ProtocolError::UnknownPixelFormat { seq: self.seq, code: self.pixel_format });
+        };
+        let need = (self.width as usize)
+            .checked_mul(self.height as usize)
+            .and_then(|p| p.checked_mul(format.channels()));
+        match need {
+            Some(n) if n > 0 && n == payload_len && n <= max_bytes => Ok(format),
+            _ => Err(ProtocolError::FrameSize {
+                seq: self.seq,
+                width: self.width,
+                height: self.height,
+                format: format.name(),
+                payload: payload_len,
+                max: max_bytes,
+            }),
+        }
+    }
+}
+
+/// In front of every descriptor slice: the stamps of every stage the frame went through.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::DescriptorHeader")]
+pub struct DescriptorHeader {
+    pub version: u32,
+    pub flags: u32,
+    pub seq: u64,
+    /// The frame's timestamp ([`FrameHeader::stamp_ns`]).
+    pub stamp_ns: u64,
+    pub model: Name,
+    pub layer: Name,
+    /// Number of `f32` in the payload.
+    pub dim: u32,
+    /// Index of this layer among the extractor's configured layers, and their count.
+    pub layer_index: u16,
+    pub layer_count: u16,
+    // stage timings (ns), carried from the frame and added by the extractor
+    pub decode_ns: u64,
+    /// Duration of a frame `send()` in ingest (the previous frame's: see [`FrameHeader::prev_publish_ns`]).
+    pub frame_publish_ns: u64,
+    /// [`FrameHeader::sent_ns`].
+    pub frame_sent_ns: u64,
+    /// When the extractor received the frame.
+    pub frame_received_ns: u64,
+    pub preprocess_ns: u64,
+    pub forward_ns: u64,
+    /// Duration of the extractor's previous descriptor `send()` call.
+    pub prev_publish_ns: u64,
+    /// Stamped right before `send()`.
+    pub sent_ns: u64,
+}
+
+impl DescriptorHeader {
+    pub fn new(seq: u64) -> Self {
+        Self { version: PROTOCOL_VERSION, seq, ..Default::default() }
+    }
+    pub fn check_version(&self) -> Result<(), ProtocolError> {
+        check("descriptor", self.seq, self.version)
+    }
+    pub fn is_end_of_stream(&self) -> bool {
+        self.flags & FLAG_END_OF_STREAM != 0
+    }
+    /// Checks version, `dim` against the payload and `expected_dim`, and that every value is finite.
+    pub fn validate(&self, payload: &[f32], expected_dim: Option<usize>) -> Result<(), ProtocolError> {
+        self.check_version()?;
+        let layer = || self.layer.as_str().to_owned();
+        if payload.len() != self.dim as usize {
+            return Err(ProtocolError::DescriptorDim { seq: self.seq, layer: layer(), got: payload.len(), expected: self.dim as usize });
+        }
+        if let Some(e) = expected_dim
+            && e != payload.len()
+        {
+            return Err(ProtocolError::DescriptorDim { seq: self.seq, layer: layer(), got: payload.len(), expected: e });
+        }
+        if let Some((index, &value)) = payload.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(ProtocolError::NotFinite { seq: self.seq, layer: layer(), index, value });
+        }
+        Ok(())
+    }
+}
+
+/// A detected loop closure: frame `query_seq` revisits the place of frame `match_seq`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::LoopClosure")]
+pub struct LoopClosure {
+    pub version: u32,
+    pub _pad: u32,
+    pub query_seq: u64,
+    pub match_seq: u64,
+    /// Euclidean distance between the two L2-normalised descriptors.
+    pub distance: f32,
+    pub _pad2: u32,
+    pub query_stamp_ns: u64,
+    pub match_stamp_ns: u64,
+    /// When the query frame was published by ingest.
+    pub frame_sent_ns: u64,
+    /// Stamped right before this closure was sent.
+    pub sent_ns: u64,
+    pub layer: Name,
+}
+
+impl LoopClosure {
+    pub fn check_version(&self) -> Result<(), ProtocolError> {
+        check("closure", self.query_seq, self.version)
+    }
+}
+
+/// Flag bit of [`MapAck`]: the record is on disk (fsynced) under the configured flush policy.
+pub const ACK_DURABLE: u32 = 2;
+/// Flag bit of [`MapAck`]: the seq was already in the map (a replayed descriptor), nothing appended.
+pub const ACK_DUPLICATE: u32 = 4;
+
+/// Sent by the mapper after each descriptor is appended to the map (and after end of stream).
+/// What an ack guarantees depends on the flush policy: see `docs/algorithms/pipeline.md`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::MapAck")]
+pub struct MapAck {
+    pub version: u32,
+    /// [`FLAG_END_OF_STREAM`], [`ACK_DURABLE`], [`ACK_DUPLICATE`].
+    pub flags: u32,
+    pub seq: u64,
+    /// Records in the map after this insert.
+    pub map_len: u64,
+}
+
+impl MapAck {
+    pub fn check_version(&self) -> Result<(), ProtocolError> {
+        check("ack", self.seq, self.version)
+    }
+    pub fn is_end_of_stream(&self) -> bool {
+        self.flags & FLAG_END_OF_STREAM != 0
+    }
+}
+
+/// What a query asks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum QueryKind {
+    /// Best `k` matches of the stored frame `seq` (among frames outside its exclusion window).
+    BySeq,
+    /// Best `k` matches of the descriptor in the request payload ("where am I?").
+    ByDescriptor,
+    /// Map statistics and per-stage latency summaries; no matches.
+    Stats,
+}
+
+impl QueryKind {
+    pub const fn code(self) -> u32 {
+        match self {
+            QueryKind::BySeq => 1,
+            QueryKind::ByDescriptor => 2,
+            QueryKind::Stats => 3,
+        }
+    }
+    pub const fn from_code(code: u32) -> Option<Self> {
+        match code {
+            1 => Some(QueryKind::BySeq),
+            2 => Some(QueryKind::ByDescriptor),
+            3 => Some(QueryKind::Stats),
+            _ => None,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::QueryHeader")]
+pub struct QueryHeader {
+    pub version: u32,
+    /// [`QueryKind::code`].
+    pub kind: u32,
+    pub seq: u64,
+    pub k: u32,
+    /// Length of the descriptor payload (ByDescriptor).
+    pub dim: u32,
+}
+
+impl QueryHeader {
+    pub fn new(kind: QueryKind, seq: u64, k: u32, dim: u32) -> Self {
+        Self { version: PROTOCOL_VERSION, kind: kind.code(), seq, k, dim }
+    }
+    pub fn check_version(&self) -> Result<(), ProtocolError> {
+        check("query", self.seq, self.version)
+    }
+}
+
+/// One match in a response.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::Match")]
+pub struct Match {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub distance: f32,
+    pub _pad: u32,
+}
+
+/// Status codes of a [`ResponseHeader`].
+pub mod status {
+    pub const OK: u32 = 0;
+    pub const BAD_REQUEST: u32 = 1;
+    pub const UNKNOWN_SEQ: u32 = 2;
+    pub const WRONG_DIM: u32 = 3;
+    pub const NOT_FINITE: u32 = 4;
+    pub const VERSION: u32 = 5;
+    pub const INTERNAL: u32 = 6;
+
+    pub fn name(code: u32) -> &'static str {
+        match code {
+            OK => "ok",
+            BAD_REQUEST => "bad request",
+            UNKNOWN_SEQ => "unknown seq",
+            WRONG_DIM => "wrong dim",
+            NOT_FINITE => "not finite",
+            VERSION => "protocol version",
+            INTERNAL => "internal error",
+            _ => "unknown status",
+        }
+    }
+}
+
+/// Maximum number of stage summaries a stats response carries.
+pub const MAX_STAGES: usize = 16;
+const _: () = assert!(dejavu_telemetry::Stage::COUNT <= MAX_STAGES);
+
+/// Latency summary of one stage, in nanoseconds: the wire twin of
+/// [`dejavu_telemetry::StageSummary`] (same fields).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::StageStat")]
+pub struct StageStat {
+    /// [`dejavu_telemetry::Stage`] as `u32`.
+    pub stage: u32,
+    pub reserved: u32,
+    pub count: u64,
+    pub min_ns: u64,
+    pub p50_ns: u64,
+    pub p90_ns: u64,
+    pub p99_ns: u64,
+    pub max_ns: u64,
+    pub mean_ns: f64,
+}
+
+impl From<dejavu_telemetry::StageSummary> for StageStat {
+    fn from(s: dejavu_telemetry::StageSummary) -> Self {
+        Self { stage: s.stage, reserved: 0, count: s.count, min_ns: s.min_ns, p50_ns: s.p50_ns, p90_ns: s.p90_ns, p99_ns: s.p99_ns, max_ns: s.max_ns, mean_ns: s.mean_ns }
+    }
+}
+
+impl From<StageStat> for dejavu_telemetry::StageSummary {
+    fn from(s: StageStat) -> Self {
+        Self { stage: s.stage, reserved: 0, count: s.count, min_ns: s.min_ns, p50_ns: s.p50_ns, p90_ns: s.p90_ns, p99_ns: s.p99_ns, max_ns: s.max_ns, mean_ns: s.mean_ns }
+    }
+}
+
+/// Map statistics, filled in every response.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::MapStats")]
+pub struct MapStats {
+    /// Records in the map (including those reloaded from the file).
+    pub frames: u64,
+    /// Loop closures published by this mapper process.
+    pub closures: u64,
+    /// Descriptors refused (wrong dim, NaN, version) by this mapper process.
+    pub rejected: u64,
+    /// Descriptors received by this mapper process.
+    pub received: u64,
+    pub dim: u32,
+    pub _pad: u32,
+    pub first_seq: u64,
+    pub last_seq: u64,
+    /// Frames per second through the mapper (first to last received).
+    pub frames_per_s: f64,
+    pub model: Name,
+    pub layer: Name,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("dejavu::ResponseHeader")]
+pub struct ResponseHeader {
+    pub version: u32,
+    /// One of [`status`].
+    pub status: u32,
+    pub message: Text,
+    pub stats: MapStats,
+    pub stage_count: u32,
+    pub _pad: u32,
+    pub stages: [StageStat; MAX_STAGES],
+}
+
+impl ResponseHeader {
+    pub fn ok() -> Self {
+        Self { version: PROTOCOL_VERSION, ..Default::default() }
+    }
+    pub fn error(status: u32, message: &str) -> Self {
+        Self { version: PROTOCOL_VERSION, status, message: Text::truncated(message), ..Default::default() }
+    }
+    pub fn check_version(&self) -> Result<(), ProtocolError> {
+        check("response", 0, self.version)
+    }
+    pub fn stages(&self) -> &[StageStat] {
+        self.stages.get(..self.stage_count as usize).unwrap_or(&self.stages)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fixed_str_round_trip_and_limits() {
+        let s = Name::new("pool5").expect("fits");
+        assert_eq!(s.as_str(), "pool5");
+        assert!(matches!(FixedStr::<4>::new("conv3"), Err(ProtocolError::TextTooLong { len: 5, max: 4, .. })));
+        assert_eq!(FixedStr::<4>::truncated("héllo").as_str(), "hél");
+        let mut bad = Name::default();
+        bad.len = 1000;
+        assert_eq!(bad.as_str(), "<invalid>");
+    }
+
+    #[test]
+    fn frame_validation() {
+        let mut h = FrameHeader::new(7);
+        h.width = 4;
+        h.height = 2;
+        h.pixel_format = PixelFormat::Rgb8.code();
+        assert_eq!(h.validate(24, 100), Ok(PixelFormat::Rgb8));
+        assert!(matches!(h.validate(23, 100), Err(ProtocolError::FrameSize { .. })));
+        assert!(matches!(h.validate(24, 10), Err(ProtocolError::FrameSize { .. })));
+        h.width = u32::MAX;
+        h.height = u32::MAX;
+        assert!(matches!(h.validate(24, 100), Err(ProtocolError::FrameSize { .. })));
+        h.pixel_format = 9;
+        assert_eq!(h.validate(24, 100), Err(ProtocolError::UnknownPixelFormat { seq: 7, code: 9 }));
+        h.version = 99;
+        assert!(matches!(h.validate(24, 100), Err(ProtocolError::VersionMismatch { got: 99, .. })));
+    }
+
+    #[test]
+    fn descriptor_validation() {
+        let h = DescriptorHeader { dim: 3, layer: Name::new("pool5").expect("fits"), ..DescriptorHeader::new(1) };
+        assert_eq!(h.validate(&[0.0, 1.0, 0.0], Some(3)), Ok(()));
+        assert!(matches!(h.validate(&[0.0, 1.0], Some(3)), Err(ProtocolError::DescriptorDim { .. })));
+        assert!(matches!(h.validate(&[0.0, 1.0, 0.0], Some(4)), Err(ProtocolError::DescriptorDim { expected: 4, .. })));
+        assert!(matches!(h.validate(&[0.0, f32::NAN, 0.0], None), Err(ProtocolError::NotFinite { index: 1, .. })));
+    }
+}

@@ -1,0 +1,338 @@
+//! Open-or-create helpers for every service, with the settings taken from one
+//! [`TransportConfig`](crate::config::TransportConfig). Every process goes through these, so the
+//! settings of a service are the same in each of them.
+
+use std::path::Path;
+
+use iceoryx2::node::NodeState;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{client::Client, server::Server};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+
+use crate::config::Config;
+use crate::messages::*;
+use crate::names::Names;
+
+/// The iceoryx2 service type every dejavu process uses: inter-process, single-threaded ports.
+pub type Ipc = ipc::Service;
+
+pub type FramePublisher = Publisher<Ipc, [u8], FrameHeader>;
+pub type FrameSubscriber = Subscriber<Ipc, [u8], FrameHeader>;
+pub type DescriptorPublisher = Publisher<Ipc, [f32], DescriptorHeader>;
+pub type DescriptorSubscriber = Subscriber<Ipc, [f32], DescriptorHeader>;
+pub type ClosurePublisher = Publisher<Ipc, LoopClosure, ()>;
+pub type ClosureSubscriber = Subscriber<Ipc, LoopClosure, ()>;
+pub type AckPublisher = Publisher<Ipc, MapAck, ()>;
+pub type AckSubscriber = Subscriber<Ipc, MapAck, ()>;
+pub type QueryClient = Client<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
+pub type QueryServer = Server<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
+pub type IpcNotifier = Notifier<Ipc>;
+pub type IpcListener = Listener<Ipc>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PortsError {
+    #[error("iceoryx2 config {path}: {message}")]
+    Iceoryx2Config { path: String, message: String },
+    #[error("iceoryx2 node '{node}': {message}")]
+    Node { node: String, message: String },
+    #[error("service '{service}': cannot {what}: {message}")]
+    Service { service: String, what: &'static str, message: String },
+}
+
+fn serr(service: &str, what: &'static str) -> impl FnOnce(&dyn core::fmt::Debug) -> PortsError {
+    let service = service.to_owned();
+    move |e| PortsError::Service { service, what, message: format!("{e:?}") }
+}
+
+macro_rules! tryp {
+    ($e:expr, $service:expr, $what:expr) => {
+        $e.map_err(|e| serr($service, $what)(&e))?
+    };
+}
+
+/// Loads the iceoryx2 configuration file given in the dejavu config (never a lookup from cwd).
+pub fn iceoryx2_config(path: &Path) -> Result<iceoryx2::config::Config, PortsError> {
+    let shown = path.display().to_string();
+    let fp = FilePath::new(shown.as_bytes())
+        .map_err(|e| PortsError::Iceoryx2Config { path: shown.clone(), message: format!("not a valid path: {e:?}") })?;
+    if !path.is_file() {
+        return Err(PortsError::Iceoryx2Config { path: shown, message: "file not found".into() });
+    }
+    iceoryx2::config::Config::from_file(&fp).map_err(|e| PortsError::Iceoryx2Config { path: shown, message: format!("{e:?}") })
+}
+
+/// Removes the resources of nodes (processes) that died without cleaning up, e.g. after
+/// `kill -9`. Returns (cleaned, failed).
+pub fn cleanup_dead_nodes(config: &iceoryx2::config::Config) -> (usize, usize) {
+    let (mut cleaned, mut failed) = (0, 0);
+    let _ = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            match view.try_remove_stale_resources() {
+                Ok(_) => cleaned += 1,
+                Err(_) => failed += 1,
+            }
+        }
+        CallbackProgression::Continue
+    });
+    (cleaned, failed)
+}
+
+/// One process's connection to a pipeline: its node, the service names and the settings.
+pub struct Ports {
+    pub node: Node<Ipc>,
+    pub names: Names,
+    pub config: Config,
+}
+
+impl Ports {
+    /// Creates the node `node_name` with the iceoryx2 config named in `config`. SIGINT/SIGTERM
+    /// are caught by iceoryx2 and reported by waits as termination requests.
+    pub fn new(config: &Config, node_name: &str) -> Result<Self, PortsError> {
+        let ice = iceoryx2_config(&config.system.iceoryx2_config)?;
+        let nerr = |message: String| PortsError::Node { node: node_name.to_owned(), message };
+        let name = NodeName::new(node_name).map_err(|e| nerr(format!("bad name: {e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&ice)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Ipc>()
+            .map_err(|e| nerr(format!("{e:?}")))?;
+        Ok(Self { node, names: Names::new(config.system.prefix.clone()), config: config.clone() })
+    }
+
+    fn sname(name: &str) -> Result<ServiceName, PortsError> {
+        ServiceName::new(name).map_err(|e| serr(name, "name")(&e))
+    }
+
+    fn max_nodes(&self) -> usize {
+        self.config.transport.max_clients + 8
+    }
+
+    /// A WaitSet that returns on SIGINT / SIGTERM.
+    pub fn waitset(&self) -> Result<WaitSet<Ipc>, PortsError> {
+        WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Ipc>()
+            .map_err(|e| serr("waitset", "create")(&e))
+    }
+
+    pub fn event(&self, name: &str) -> Result<event::PortFactory<Ipc>, PortsError> {
+        let n = self.config.transport.max_clients + 8;
+        Ok(tryp!(
+            self.node
+                .service_builder(&Self::sname(name)?)
+                .event()
+                .max_nodes(self.max_nodes())
+                .max_listeners(n)
+                .max_notifiers(n)
+                .open_or_create(),
+            name,
+            "open or create event service"
+        ))
+    }
+
+    pub fn notifier(&self, name: &str) -> Result<IpcNotifier, PortsError> {
+        Ok(tryp!(self.event(name)?.notifier_builder().create(), name, "create notifier"))
+    }
+
+    pub fn listener(&self, name: &str) -> Result<IpcListener, PortsError> {
+        Ok(tryp!(self.event(name)?.listener_builder().create(), name, "create listener"))
+    }
+
+    fn frames(&self) -> Result<publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>, PortsError> {
+        let t = &self.config.transport;
+        let name = self.names.frames();
+        Ok(tryp!(
+            self.node
+                .service_builder(&Self::sname(&name)?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<FrameHeader>()
+                .max_publishers(2)
+                .max_subscribers(4)
+                .max_nodes(self.max_nodes())
+                .history_size(0)
+                .subscriber_max_buffer_size(t.frame_buffer)
+                .subscriber_max_borrowed_samples(2)
+                .enable_safe_overflow(true)
+                .open_or_create(),
+            &name,
+            "open or create"
+        ))
+    }
+
+    pub fn frame_publisher(&self) -> Result<FramePublisher, PortsError> {
+        let name = self.names.frames();
+        Ok(tryp!(
+            self.frames()?
+                .publisher_builder()
+                .initial_max_slice_len(self.config.transport.max_frame_bytes())
+                .allocation_strategy(AllocationStrategy::Static)
+                .max_loaned_samples(2)
+                .create(),
+            &name,
+            "create publisher"
+        ))
+    }
+
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, PortsError> {
+        let name = self.names.frames();
+        Ok(tryp!(self.frames()?.subscriber_builder().buffer_size(self.config.transport.frame_buffer).create(), &name, "create subscriber"))
+    }
+
+    fn descriptors(&self) -> Result<publish_subscribe::PortFactory<Ipc, [f32], DescriptorHeader>, PortsError> {
+        let t = &self.config.transport;
+        let name = self.names.descriptors();
+        Ok(tryp!(
+            self.node
+                .service_builder(&Self::sname(&name)?)
+                .publish_subscribe::<[f32]>()
+                .user_header::<DescriptorHeader>()
+                .max_publishers(4)
+                .max_subscribers(4)
+                .max_nodes(self.max_nodes())
+                .history_size(t.descriptor_history)
+                .subscriber_max_buffer_size(t.descriptor_buffer)
+                .subscriber_max_borrowed_samples(2)
+                .enable_safe_overflow(true)
+                .open_or_create(),
+            &name,
+            "open or create"
+        ))
+    }
+
+    pub fn descriptor_publisher(&self) -> Result<DescriptorPublisher, PortsError> {
+        let name = self.names.descriptors();
+        Ok(tryp!(
+            self.descriptors()?
+                .publisher_builder()
+                .initial_max_slice_len(self.config.transport.max_descriptor_dim)
+                .allocation_strategy(AllocationStrategy::Static)
+                .max_loaned_samples(2)
+                .create(),
+            &name,
+            "create publisher"
+        ))
+    }
+
+    pub fn descriptor_subscriber(&self) -> Result<DescriptorSubscriber, PortsError> {
+        let name = self.names.descriptors();
+        Ok(tryp!(
+            self.descriptors()?.subscriber_builder().buffer_size(self.config.transport.descriptor_buffer).create(),
+            &name,
+            "create subscriber"
+        ))
+    }
+
+    fn small<T: core::fmt::Debug + ZeroCopySend>(&self, name: &str) -> Result<publish_subscribe::PortFactory<Ipc, T, ()>, PortsError> {
+        let t = &self.config.transport;
+        Ok(tryp!(
+            self.node
+                .service_builder(&Self::sname(name)?)
+                .publish_subscribe::<T>()
+                .max_publishers(2)
+                .max_subscribers(t.max_clients)
+                .max_nodes(self.max_nodes())
+                .history_size(t.client_history)
+                .subscriber_max_buffer_size(t.client_buffer)
+                .subscriber_max_borrowed_samples(2)
+                .enable_safe_overflow(true)
+                .open_or_create(),
+            name,
+            "open or create"
+        ))
+    }
+
+    pub fn closure_publisher(&self) -> Result<ClosurePublisher, PortsError> {
+        let name = self.names.closures();
+        Ok(tryp!(self.small::<LoopClosure>(&name)?.publisher_builder().create(), &name, "create publisher"))
+    }
+
+    pub fn closure_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
+        let name = self.names.closures();
+        Ok(tryp!(
+            self.small::<LoopClosure>(&name)?.subscriber_builder().buffer_size(self.config.transport.client_buffer).create(),
+            &name,
+            "create subscriber"
+        ))
+    }
+
+    pub fn ack_publisher(&self) -> Result<AckPublisher, PortsError> {
+        let name = self.names.acks();
+        Ok(tryp!(self.small::<MapAck>(&name)?.publisher_builder().create(), &name, "create publisher"))
+    }
+
+    pub fn ack_subscriber(&self) -> Result<AckSubscriber, PortsError> {
+        let name = self.names.acks();
+        Ok(tryp!(
+            self.small::<MapAck>(&name)?.subscriber_builder().buffer_size(self.config.transport.client_buffer).create(),
+            &name,
+            "create subscriber"
+        ))
+    }
+
+    fn query(&self) -> Result<request_response::PortFactory<Ipc, [f32], QueryHeader, [Match], ResponseHeader>, PortsError> {
+        let name = self.names.query();
+        Ok(tryp!(
+            self.node
+                .service_builder(&Self::sname(&name)?)
+                .request_response::<[f32], [Match]>()
+                .request_user_header::<QueryHeader>()
+                .response_user_header::<ResponseHeader>()
+                .max_servers(2)
+                .max_clients(self.config.transport.max_clients)
+                .max_nodes(self.max_nodes())
+                .max_active_requests_per_client(2)
+                .max_response_buffer_size(2)
+                .enable_safe_overflow_for_requests(true)
+                .enable_safe_overflow_for_responses(true)
+                .open_or_create(),
+            &name,
+            "open or create"
+        ))
+    }
+
+    pub fn query_client(&self) -> Result<QueryClient, PortsError> {
+        let name = self.names.query();
+        Ok(tryp!(
+            self.query()?
+                .client_builder()
+                .initial_max_slice_len(self.config.transport.max_descriptor_dim)
+                .allocation_strategy(AllocationStrategy::Static)
+                .create(),
+            &name,
+            "create client"
+        ))
+    }
+
+    pub fn query_server(&self) -> Result<QueryServer, PortsError> {
+        let name = self.names.query();
+        Ok(tryp!(
+            self.query()?
+                .server_builder()
+                .initial_max_slice_len(self.config.mapper.k_max as usize)
+                .allocation_strategy(AllocationStrategy::Static)
+                .create(),
+            &name,
+            "create server"
+        ))
+    }
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_iceoryx2_config_loads() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/iceoryx2.toml");
+        let c = iceoryx2_config(&p).expect("configs/iceoryx2.toml loads");
+        assert!(c.global.node.cleanup_dead_nodes_on_creation);
+        let e = iceoryx2_config(Path::new("/nonexistent/iceoryx2.toml")).expect_err("missing file");
+        assert!(e.to_string().contains("/nonexistent/iceoryx2.toml"), "{e}");
+    }
+}
