@@ -198,7 +198,7 @@ fn main() {
                     && let Some(t) = gpu.last_timings()
                 {
                     let mut layers = t.layers.clone();
-                    layers.sort_by(|x, y| y.1.cmp(&x.1));
+                    layers.sort_by_key(|y| std::cmp::Reverse(y.1));
                     let top: Vec<String> = layers.iter().take(5).map(|(l, d)| format!("{l} {:.3} ms", d.as_secs_f64() * 1e3)).collect();
                     if !top.is_empty() {
                         note(&bar, format!("{} batch {batch}: slowest layers (device): {}", s.name, top.join(", ")));

@@ -19,6 +19,10 @@ const WG: u32 = 256;
 const MAX_GROUPS: u32 = 65535;
 /// Floats in one kernel parameter block (the largest kernel `Params` struct).
 const PARAM_WORDS: usize = 24;
+/// Largest batch the matrix-vector inner-product kernel takes (`MAXB` in fc.wgsl), and its
+/// output rows per workgroup (`ROWS`).
+const FC_MAX_BATCH: usize = 8;
+const FC_ROWS: usize = 8;
 /// Instances (buffer sets) kept per backend before the cache is emptied.
 const MAX_INSTANCES: usize = 8;
 
@@ -48,6 +52,7 @@ struct Chunk {
 struct Kernels {
     conv_module: wgpu::ShaderModule,
     conv: HashMap<(usize, usize), wgpu::ComputePipeline>,
+    fc: wgpu::ComputePipeline,
     pool: wgpu::ComputePipeline,
     lrn: wgpu::ComputePipeline,
     eltwise: wgpu::ComputePipeline,
@@ -240,6 +245,7 @@ impl Kernels {
         let pipe = |m: &wgpu::ShaderModule, label: &str| pipeline(device, m, label, &[]);
         let conv_module = module("conv", include_str!("wgsl/conv.wgsl"));
         Self {
+            fc: pipe(&module("fc", include_str!("wgsl/fc.wgsl")), "fc"),
             pool: pipe(&module("pool", include_str!("wgsl/pool.wgsl")), "pool"),
             lrn: pipe(&module("lrn", include_str!("wgsl/lrn.wgsl")), "lrn"),
             eltwise: pipe(&module("eltwise", include_str!("wgsl/eltwise.wgsl")), "eltwise"),
@@ -342,8 +348,30 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
                 let cin_g = i.c / geom.group;
                 let cout_g = o.c / geom.group;
                 let n = batch * o.h * o.w;
+                // A whole-input kernel with a 1x1 output is a matrix-vector product per image.
+                let gemv = batch <= FC_MAX_BATCH && o.h == 1 && o.w == 1 && geom.kh == i.h && geom.kw == i.w && geom.ph == 0 && geom.pw == 0 && geom.group == 1;
                 for (ci, c) in chunks.iter().enumerate() {
                     let m_first = c.group * cout_g + c.r0;
+                    if gemv {
+                        let words = [
+                            u(geom.k()),
+                            u(c.rows),
+                            u(batch),
+                            u(src.off),
+                            u(view_stride(src)?),
+                            u(dst.off + m_first),
+                            u(view_stride(dst)?),
+                            u(m_first),
+                            u32::from(relu.is_some()),
+                            f(relu.unwrap_or(0.0)),
+                        ];
+                        let groups = [u(c.rows.div_ceil(FC_ROWS)), 1, 1];
+                        if groups[0] > MAX_GROUPS {
+                            return Err(GpuError::Limit { adapter: gpu.describe(), message: format!("layer '{layer}' needs {groups:?} workgroups") }.into());
+                        }
+                        push(kernels.fc.clone(), &words, vec![Bind::Buf(phys(src)?), Bind::Weights(wi, ci), Bind::Post(post_idx), Bind::Buf(phys(dst)?), Bind::Params], groups);
+                        continue;
+                    }
                     let words = [
                         u(cin_g),
                         u(i.h),

@@ -454,3 +454,131 @@ fn assign_buffers(roots: &[usize], steps: &[Step], input: usize, pinned: &BTreeS
     }
     (phys_of_root, phys)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dejavu_net::{ConvParams, Layer, NetDef, Preprocess, ResizeMode, Weights, WeightsOrigin};
+
+    fn layer(name: &str, kind: LayerKind, bottoms: &[&str], top: &str) -> Layer {
+        Layer { name: name.into(), kind, bottoms: bottoms.iter().map(|s| s.to_string()).collect(), tops: vec![top.into()] }
+    }
+
+    fn conv(n: usize, k: usize) -> LayerKind {
+        LayerKind::Convolution(ConvParams {
+            num_output: n,
+            kernel_h: k,
+            kernel_w: k,
+            stride_h: 1,
+            stride_w: 1,
+            pad_h: k / 2,
+            pad_w: k / 2,
+            group: 1,
+            bias_term: false,
+        })
+    }
+
+    fn model(layers: Vec<Layer>) -> (Model, BlobShapes) {
+        let net = NetDef { name: "t".into(), layers };
+        let shapes = net.blob_shapes().expect("valid net");
+        // Planning reads only biases and batch-norm / scale blobs; these nets have none.
+        let weights = Weights::default();
+        let m = Model {
+            name: "t".into(),
+            net,
+            weights,
+            weights_origin: WeightsOrigin::SeededRandom(1),
+            preprocess: Preprocess { input_w: 8, input_h: 8, mean_bgr: [0.0; 3], scale: 1.0, resize: ResizeMode::Whole },
+            labels: None,
+            source: "test".into(),
+        };
+        (m, shapes)
+    }
+
+    fn plan_for(m: &Model, s: &BlobShapes, taps: &[&str]) -> Plan {
+        let t = resolve_taps(m, s, taps).expect("taps resolve");
+        build(m, s, &t).expect("plan builds")
+    }
+
+    fn fire() -> Vec<Layer> {
+        vec![
+            layer("data", LayerKind::Input(Shape::new(3, 8, 8)), &[], "data"),
+            layer("sq", conv(4, 1), &["data"], "sq"),
+            layer("sq_relu", LayerKind::ReLU { negative_slope: 0.0 }, &["sq"], "sq"),
+            layer("e1", conv(5, 1), &["sq"], "e1"),
+            layer("e1_relu", LayerKind::ReLU { negative_slope: 0.0 }, &["e1"], "e1"),
+            layer("e3", conv(6, 3), &["sq"], "e3"),
+            layer("cat", LayerKind::Concat, &["e1", "e3", "data"], "cat"),
+            layer("next", conv(2, 1), &["cat"], "next"),
+            layer("next2", conv(2, 1), &["next"], "next2"),
+            layer("next3", conv(2, 1), &["next2"], "next3"),
+        ]
+    }
+
+    #[test]
+    fn relu_fuses_and_convolutions_write_into_the_concat() {
+        let (m, s) = model(fire());
+        let p = plan_for(&m, &s, &["cat"]);
+        let kinds: Vec<&str> = p
+            .steps
+            .iter()
+            .map(|st| match &st.op {
+                Op::Conv { relu: Some(_), .. } => "conv+relu",
+                Op::Conv { .. } => "conv",
+                Op::Copy { .. } => "copy",
+                _ => "other",
+            })
+            .collect();
+        // sq+relu, e1+relu, e3 written in place; only the input blob is copied into the concat.
+        assert_eq!(kinds, ["conv+relu", "conv+relu", "conv", "copy"]);
+        let cat = p.taps[0];
+        for st in &p.steps[1..] {
+            let dst = match &st.op {
+                Op::Conv { dst, .. } | Op::Copy { dst, .. } => *dst,
+                other => panic!("unexpected {other:?}"),
+            };
+            assert_eq!(dst.root, cat.root, "{} writes into the concat root", st.layer);
+        }
+        let offs: Vec<usize> = p.steps[1..].iter().map(|st| match &st.op {
+            Op::Conv { dst, .. } | Op::Copy { dst, .. } => dst.off,
+            _ => 0,
+        }).collect();
+        assert_eq!(offs, [0, 5 * 64, 11 * 64]);
+    }
+
+    #[test]
+    fn plan_stops_at_the_deepest_tap_and_shares_dead_buffers() {
+        let (m, s) = model(fire());
+        let short = plan_for(&m, &s, &["e1"]);
+        assert!(short.steps.iter().all(|st| st.layer != "e3" && st.layer != "next"), "nothing past the tap runs");
+        let long = plan_for(&m, &s, &["next3"]);
+        // next and next3 are alive at disjoint times: they may share one buffer.
+        assert!(long.phys.len() < long.roots.len(), "some roots share buffers: {:?}", long.phys_of_root);
+        // A root is never shared with one alive at the same step.
+        for st in &long.steps {
+            let (r, w) = (st.op.reads(), st.op.writes());
+            for a in &r {
+                for b in &w {
+                    if a != b {
+                        assert_ne!(long.phys_of_root[*a], long.phys_of_root[*b], "step {} reads and writes one buffer", st.layer);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_layer_tap_before_an_in_place_relu_blocks_fusion() {
+        let (m, s) = model(fire());
+        // The blob "sq" is the value after its in-place ReLU; the conv layer's own name (here
+        // different from its top) is the value before it.
+        let mut layers = fire();
+        layers[1].name = "sq_conv".into();
+        let (m2, s2) = model(layers);
+        let p = plan_for(&m2, &s2, &["sq_conv", "sq"]);
+        assert!(matches!(p.steps.first().map(|s| &s.op), Some(Op::Conv { relu: None, .. })), "no fusion across a tap");
+        assert!(p.steps.iter().any(|s| matches!(s.op, Op::Eltwise { .. })), "ReLU runs on its own");
+        let fused = plan_for(&m, &s, &["sq"]);
+        assert!(matches!(fused.steps.first().map(|s| &s.op), Some(Op::Conv { relu: Some(_), .. })));
+    }
+}

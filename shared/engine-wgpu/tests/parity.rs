@@ -242,7 +242,8 @@ fn inner_product_softmax_dropout() {
         ],
         4,
     );
-    run(&m, &["fc1", "fc2", "prob"], &[1, 5]);
+    // Batches up to 8 take the matrix-vector kernel, larger ones the GEMM tile.
+    run(&m, &["fc1", "fc2", "prob"], &[1, 5, 8, 9]);
 }
 
 #[test]
