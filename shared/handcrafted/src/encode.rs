@@ -1,6 +1,8 @@
 //! The three aggregations of local descriptors into one image vector.
 
-use crate::linalg::{l2_normalise, matmul_tn, signed_sqrt};
+use rayon::prelude::*;
+
+use crate::linalg::{l2_normalise, signed_sqrt};
 use crate::{Gmm, KMeans};
 
 /// Bag of visual words: each descriptor votes for its nearest word (hard assignment); the
@@ -37,14 +39,18 @@ pub fn vlad_encode(descs: &[f32], centres: &KMeans) -> Vec<f32> {
     v
 }
 
+/// Posteriors below this are ignored when accumulating Fisher-vector statistics (VLFeat
+/// `vl_fisher` skips small posteriors in the same way; typically one to a few components per
+/// descriptor remain).
+pub const FV_MIN_POSTERIOR: f32 = 1e-4;
+
 /// Improved Fisher vector (Perronnin et al. 2010): gradients with respect to the means and the
 /// (diagonal) variances of the GMM, `[u_1 .. u_k, v_1 .. v_k]`, each `d` long,
 ///
 /// `u_k = 1/(n sqrt w_k) sum_i g_ik (x_i - m_k) / sigma_k`,
 /// `v_k = 1/(n sqrt(2 w_k)) sum_i g_ik ((x_i - m_k)^2 / sigma_k^2 - 1)`,
 ///
-/// then signed square root and L2. Computed from the statistics `sum g`, `sum g x`, `sum g x^2`
-/// (one matrix product).
+/// then signed square root and L2. Posteriors below [`FV_MIN_POSTERIOR`] are skipped.
 pub fn fisher_encode(descs: &[f32], gmm: &Gmm) -> Vec<f32> {
     let (k, d) = (gmm.k(), gmm.dim());
     let n = descs.len() / d;
@@ -53,30 +59,48 @@ pub fn fisher_encode(descs: &[f32], gmm: &Gmm) -> Vec<f32> {
         return fv;
     }
     let post = gmm.posteriors(descs);
-    let mut z = Vec::with_capacity(n * (2 * d + 1));
-    for x in descs.chunks_exact(d) {
-        z.push(1.0);
-        z.extend_from_slice(x);
-        z.extend(x.iter().map(|v| v * v));
-    }
-    let st = matmul_tn(&post, n, k, &z, 2 * d + 1); // k x (1 + d + d)
     let (means, vars, weights) = (gmm.means(), gmm.vars(), gmm.weights());
-    let inv_n = 1.0 / n as f64;
+    let inv_sd: Vec<f32> = vars.iter().map(|v| 1.0 / v.sqrt()).collect();
+    // Per fixed-size chunk of descriptors (in parallel), sums of g * u and g * (u^2 - 1) with
+    // u = (x - m) / sigma; chunks are then added in order, so the result is deterministic.
+    const CHUNK: usize = 1024;
+    let partial: Vec<Vec<f32>> = descs
+        .par_chunks(CHUNK * d)
+        .zip(post.par_chunks(CHUNK * k))
+        .map(|(xs, gs)| {
+            let mut acc = vec![0.0f32; 2 * k * d];
+            for (x, g) in xs.chunks_exact(d).zip(gs.chunks_exact(k)) {
+                for (j, &gj) in g.iter().enumerate() {
+                    if gj < FV_MIN_POSTERIOR {
+                        continue;
+                    }
+                    let m = &means[j * d..(j + 1) * d];
+                    let is = &inv_sd[j * d..(j + 1) * d];
+                    let (mu_part, var_part) = acc.split_at_mut(k * d);
+                    let au = &mut mu_part[j * d..(j + 1) * d];
+                    let av = &mut var_part[j * d..(j + 1) * d];
+                    for t in 0..d {
+                        let u = (x[t] - m[t]) * is[t];
+                        au[t] += gj * u;
+                        av[t] += gj * (u * u - 1.0);
+                    }
+                }
+            }
+            acc
+        })
+        .collect();
+    for p in partial {
+        for (f, v) in fv.iter_mut().zip(p) {
+            *f += v;
+        }
+    }
+    let inv_n = 1.0 / n as f32;
     for j in 0..k {
-        let row = &st[j * (2 * d + 1)..(j + 1) * (2 * d + 1)];
-        let s0 = f64::from(row[0]);
-        let w = f64::from(weights[j]);
+        let w = weights[j];
         let cu = inv_n / w.sqrt();
         let cv = inv_n / (2.0 * w).sqrt();
-        for t in 0..d {
-            let s1 = f64::from(row[1 + t]);
-            let s2 = f64::from(row[1 + d + t]);
-            let m = f64::from(means[j * d + t]);
-            let var = f64::from(vars[j * d + t]);
-            let sd = var.sqrt();
-            fv[j * d + t] = (cu * (s1 - m * s0) / sd) as f32;
-            fv[k * d + j * d + t] = (cv * ((s2 - 2.0 * m * s1 + m * m * s0) / var - s0)) as f32;
-        }
+        fv[j * d..(j + 1) * d].iter_mut().for_each(|v| *v *= cu);
+        fv[k * d + j * d..k * d + (j + 1) * d].iter_mut().for_each(|v| *v *= cv);
     }
     signed_sqrt(&mut fv);
     l2_normalise(&mut fv);
@@ -126,5 +150,16 @@ mod tests {
         let fv = fisher_encode(&[0.0, 0.0], &g);
         assert!(fv[0].abs() < 1e-3 && fv[1].abs() < 1e-3, "{fv:?}");
         assert!(fisher_encode(&[], &g).iter().all(|v| *v == 0.0));
+        // Hand computation for one descriptor far from component 1: g = (1, ~0).
+        let x = [1.0f32, -2.0];
+        let fv = fisher_encode(&x, &g);
+        let c = 1.0 / 0.5f32.sqrt();
+        let raw = [c * 1.0, c * -2.0, 0.0, 0.0, c / 2f32.sqrt() * 0.0, c / 2f32.sqrt() * 3.0, 0.0, 0.0];
+        let mut want: Vec<f32> = raw.iter().map(|v: &f32| v.signum() * v.abs().sqrt()).collect();
+        let nn = norm(&want);
+        want.iter_mut().for_each(|v| *v /= nn);
+        for (a, b) in fv.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-3, "{fv:?} vs {want:?}");
+        }
     }
 }
