@@ -163,6 +163,12 @@ impl WgpuBackend {
         self.last.as_ref()
     }
 
+    /// How many storage buffers hold the weights of convolution / inner-product `layer` (more
+    /// than one when they exceed the device's binding limit or the layer is grouped).
+    pub fn weight_bindings(&self, layer: &str) -> Option<usize> {
+        self.weights.get(layer).map(Vec::len)
+    }
+
     /// Whether the adapter gives device timestamps.
     pub fn has_timestamps(&self) -> bool {
         self.gpu.timestamps

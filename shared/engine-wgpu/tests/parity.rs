@@ -323,3 +323,27 @@ fn forward_stops_at_the_deepest_tap_and_rejects_bad_input() {
     let err = gpu.forward(&vec![0.0; input_len(&m)], 1, &["nope"]).expect_err("unknown tap");
     assert!(err.to_string().contains("nope"), "{err}");
 }
+
+#[test]
+fn alexnet_fc6_weights_split_across_storage_bindings() {
+    // AlexNet's fc6 weights (4096 x 9216 floats, 151 MB) exceed lavapipe's 128 MiB binding.
+    let proto = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models/prototxt/bvlc_alexnet.prototxt");
+    let proto = std::env::var_os("DEJAVU_SHARED").map(|s| std::path::PathBuf::from(s).join("models/prototxt/bvlc_alexnet.prototxt")).unwrap_or(proto);
+    if !proto.is_file() {
+        eprintln!("SKIPPED: {} not found (../shared beside the repository)", proto.display());
+        return;
+    }
+    if !have_adapter() {
+        return;
+    }
+    let net = dejavu_net::prototxt::load_prototxt(&proto).expect("alexnet prototxt");
+    let m = model("alexnet", net.layers, 9);
+    let mut gpu = WgpuBackend::new(&m, choice()).expect("wgpu backend");
+    let limit = gpu.limits().max_storage_buffer_binding_size.min(gpu.limits().max_buffer_size);
+    let chunks = gpu.weight_bindings("fc6").expect("fc6 uploaded");
+    eprintln!("binding limit {limit} bytes: fc6 weights in {chunks} buffer(s)");
+    if limit < 4096 * 9216 * 4 {
+        assert!(chunks > 1, "fc6 must be split under a {limit}-byte binding limit");
+    }
+    check(&m, &["pool5", "fc6", "fc7"], 1, &mut gpu);
+}
