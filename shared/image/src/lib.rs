@@ -5,4 +5,14 @@
 //! conversion to the network's BGR, mean-subtracted, scaled C,H,W input, and seeded photometric
 //! transforms for the synthetic lighting suite.
 
+pub mod decode;
+pub mod error;
+pub mod input;
 pub mod photometric;
+pub mod resize;
+
+pub use decode::{decode_rgb, load_rgb};
+pub use error::ImageError;
+pub use image::RgbImage;
+pub use input::{resize_plan, resize_rgb, to_input, Preprocessor};
+pub use resize::Resampler;

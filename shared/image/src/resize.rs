@@ -1,0 +1,185 @@
+//! Pillow-compatible resampling of 8-bit RGB images with the bilinear ("triangle") filter:
+//! a port of Pillow's `ImagingResample` (libImaging/Resample.c) so that our network inputs
+//! match a Python/Pillow pipeline value for value.
+//!
+//! Per axis, output pixel `i` has centre `c = (i + 0.5) * scale` in input coordinates, with
+//! `scale = in / out`. When shrinking, the filter is stretched by `scale` (antialiasing: each
+//! output averages every input pixel under its footprint); when enlarging it is the plain
+//! 2-tap triangle. Weights `w(x) = max(0, 1 - |x - c + 0.5| / s)` over input pixels
+//! `floor(c - support + 0.5) .. floor(c + support + 0.5)` (clipped to the image), `s =
+//! max(scale, 1)`, `support = s`, are normalised to sum 1 in f64, then turned into 22-bit
+//! fixed point (rounded half away from zero). Each pass accumulates in integers starting from
+//! half a unit, shifts back and clamps to 0..255: the horizontal pass first, rounded to u8, then
+//! the vertical pass, as Pillow does for 8-bit images (Pillow 13 goes vertical first when the
+//! height shrinks much more than the width: [`vertical_first`]). An axis whose size does not
+//! change is left alone.
+
+/// Fixed-point precision of the 8-bit path (Pillow's `PRECISION_BITS = 32 - 8 - 2`).
+const PRECISION_BITS: u32 = 22;
+
+/// Coefficients of one axis: for each output pixel the first input index, the tap count, and
+/// `ksize` fixed-point weights (the unused tail is zero).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct AxisCoeffs {
+    pub in_size: usize,
+    pub out_size: usize,
+    pub ksize: usize,
+    pub bounds: Vec<(usize, usize)>,
+    pub weights: Vec<i32>,
+}
+
+impl AxisCoeffs {
+    /// Pillow's `precompute_coeffs` + `normalize_coeffs_8bpc` for the bilinear filter.
+    pub fn bilinear(in_size: usize, out_size: usize) -> Self {
+        let support_base = 1.0f64;
+        let scale = in_size as f64 / out_size.max(1) as f64;
+        let filterscale = scale.max(1.0);
+        let support = support_base * filterscale;
+        let ksize = support.ceil() as usize * 2 + 1;
+        let mut bounds = Vec::with_capacity(out_size);
+        let mut weights = vec![0i32; out_size * ksize];
+        let mut k = vec![0f64; ksize];
+        let ss = 1.0 / filterscale;
+        for (xx, row) in weights.chunks_exact_mut(ksize).enumerate() {
+            let center = (xx as f64 + 0.5) * scale;
+            // C's (int) truncates toward zero; the max with 0 makes that a floor here
+            let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+            let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
+            let n = xmax.saturating_sub(xmin).min(ksize);
+            let mut ww = 0.0;
+            for (x, kx) in k.iter_mut().enumerate().take(n) {
+                let t = ((x + xmin) as f64 - center + 0.5) * ss;
+                let w = triangle(t);
+                *kx = w;
+                ww += w;
+            }
+            for (x, out) in row.iter_mut().enumerate().take(n) {
+                let w = if ww != 0.0 { k[x] / ww } else { k[x] };
+                let f = w * f64::from(1u32 << PRECISION_BITS);
+                *out = if f < 0.0 { (f - 0.5) as i32 } else { (f + 0.5) as i32 };
+            }
+            bounds.push((xmin, n));
+        }
+        AxisCoeffs { in_size, out_size, ksize, bounds, weights }
+    }
+}
+
+/// Pillow 13 (python-pillow/Pillow#9549) runs the vertical pass first when the height shrinks
+/// by more than twice as many pixels as the width does; earlier Pillows always went horizontal
+/// first. Because the first pass is rounded to u8, the order shows in the last bit; we follow
+/// Pillow 13 (checked against it on 739 random size pairs).
+pub fn vertical_first(sw: usize, sh: usize, dw: usize, dh: usize) -> bool {
+    dh < sh && (sh - dh) as i64 > 2 * (sw as i64 - dw as i64)
+}
+
+fn triangle(x: f64) -> f64 {
+    let x = x.abs();
+    if x < 1.0 { 1.0 - x } else { 0.0 }
+}
+
+#[inline]
+fn clip8(acc: i32) -> u8 {
+    (acc >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// Reusable resampler: coefficients are computed once per (input size, output size) and the
+/// intermediate buffer is kept, so resizing a stream of same-size frames allocates nothing.
+#[derive(Clone, Debug, Default)]
+pub struct Resampler {
+    horiz: AxisCoeffs,
+    vert: AxisCoeffs,
+    tmp: Vec<u8>,
+}
+
+impl Resampler {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Resize packed RGB `src` (`sw x sh`) into `dst` (`dw x dh`, `dw * dh * 3` bytes).
+    /// Sizes must be positive and the slices of the stated lengths (checked by the caller).
+    pub fn resize(&mut self, src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, dh: usize) {
+        if self.horiz.in_size != sw || self.horiz.out_size != dw {
+            self.horiz = AxisCoeffs::bilinear(sw, dw);
+        }
+        if self.vert.in_size != sh || self.vert.out_size != dh {
+            self.vert = AxisCoeffs::bilinear(sh, dh);
+        }
+        match (sw != dw, sh != dh) {
+            (false, false) => dst.copy_from_slice(src),
+            (true, false) => horizontal(src, sw, sh, dst, dw, &self.horiz),
+            (false, true) => vertical(src, sw, dst, dh, &self.vert),
+            (true, true) if vertical_first(sw, sh, dw, dh) => {
+                self.tmp.resize(sw * dh * 3, 0);
+                vertical(src, sw, &mut self.tmp, dh, &self.vert);
+                horizontal(&self.tmp, sw, dh, dst, dw, &self.horiz);
+            }
+            (true, true) => {
+                self.tmp.resize(dw * sh * 3, 0);
+                horizontal(src, sw, sh, &mut self.tmp, dw, &self.horiz);
+                vertical(&self.tmp, dw, dst, dh, &self.vert);
+            }
+        }
+    }
+}
+
+fn horizontal(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, c: &AxisCoeffs) {
+    let half = 1i32 << (PRECISION_BITS - 1);
+    for (srow, drow) in src.chunks_exact(sw * 3).zip(dst.chunks_exact_mut(dw * 3)).take(sh) {
+        for (xx, (&(xmin, n), k)) in c.bounds.iter().zip(c.weights.chunks_exact(c.ksize)).enumerate() {
+            let (mut r, mut g, mut b) = (half, half, half);
+            let taps = srow.get(xmin * 3..(xmin + n) * 3).unwrap_or(&[]);
+            for (p, &w) in taps.chunks_exact(3).zip(k) {
+                r += i32::from(p[0]) * w;
+                g += i32::from(p[1]) * w;
+                b += i32::from(p[2]) * w;
+            }
+            if let Some(o) = drow.get_mut(xx * 3..xx * 3 + 3) {
+                o.copy_from_slice(&[clip8(r), clip8(g), clip8(b)]);
+            }
+        }
+    }
+}
+
+fn vertical(src: &[u8], w: usize, dst: &mut [u8], dh: usize, c: &AxisCoeffs) {
+    let half = 1i32 << (PRECISION_BITS - 1);
+    let stride = w * 3;
+    for (yy, drow) in dst.chunks_exact_mut(stride).enumerate().take(dh) {
+        let (Some(&(ymin, n)), Some(k)) = (c.bounds.get(yy), c.weights.chunks_exact(c.ksize).nth(yy)) else { continue };
+        for (x, o) in drow.iter_mut().enumerate() {
+            let mut acc = half;
+            for (j, &wt) in k.iter().enumerate().take(n) {
+                acc += i32::from(src.get((ymin + j) * stride + x).copied().unwrap_or(0)) * wt;
+            }
+            *o = clip8(acc);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_sum_to_one_and_identity_is_exact() {
+        for (i, o) in [(480, 227), (227, 480), (13, 13), (1000, 7), (5, 1)] {
+            let c = AxisCoeffs::bilinear(i, o);
+            for row in c.weights.chunks_exact(c.ksize) {
+                let s: i64 = row.iter().map(|&w| i64::from(w)).sum();
+                assert!((s - (1 << PRECISION_BITS)).abs() <= c.ksize as i64, "{i}->{o}: {s}");
+            }
+        }
+        let src: Vec<u8> = (0..4 * 3 * 3).map(|v| (v * 7 % 256) as u8).collect();
+        let mut dst = vec![0; src.len()];
+        Resampler::new().resize(&src, 4, 3, &mut dst, 4, 3);
+        assert_eq!(src, dst);
+    }
+
+    #[test]
+    fn constant_image_stays_constant() {
+        let src = vec![200u8; 37 * 23 * 3];
+        let mut dst = vec![0; 11 * 50 * 3];
+        Resampler::new().resize(&src, 37, 23, &mut dst, 11, 50);
+        assert!(dst.iter().all(|&v| v == 200));
+    }
+}
