@@ -196,12 +196,14 @@ impl Gmm {
     }
 }
 
-/// In place: row -> softmax(row); returns log-sum-exp of the original row.
+/// In place: row -> softmax(row); returns log-sum-exp of the original row. Entries more than 30
+/// below the maximum (relative weight < 1e-13) are set to zero without calling `exp`.
 fn softmax(row: &mut [f32]) -> f32 {
     let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut s = 0.0f32;
     for v in row.iter_mut() {
-        *v = (*v - m).exp();
+        let d = *v - m;
+        *v = if d < -30.0 { 0.0 } else { d.exp() };
         s += *v;
     }
     row.iter_mut().for_each(|v| *v /= s);
