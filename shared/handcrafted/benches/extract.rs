@@ -8,7 +8,8 @@
 //! trained first on 8 other images with a small descriptor budget: their quality does not affect
 //! the time, their sizes do. Each method is run 3 times to warm up, then RUNS times (default 20);
 //! the median, minimum and 90th percentile wall times of `HandcraftedExtractor::describe` are
-//! printed, with the dense-SIFT share and descriptor count for the encoded methods. Rayon uses
+//! printed, with the CPU time per image summed over all threads (from `/proc/self/stat`, which
+//! hardly grows when other processes compete for the cores), the dense-SIFT share and descriptor count for the encoded methods. Rayon uses
 //! all cores (`RAYON_NUM_THREADS` to change). No other process is stopped: on a shared machine
 //! the figures are noisy.
 
@@ -32,6 +33,17 @@ fn synthetic(seed: u32) -> image::RgbImage {
         let g = (100.0 + 40.0 * v).clamp(0.0, 255.0) as u8;
         image::Rgb([g, g, g])
     })
+}
+
+/// CPU time (user + system, all threads) of this process so far, in ms, from `/proc/self/stat`
+/// (Linux; `None` elsewhere). Unlike wall time it hardly grows when other processes compete for
+/// the cores.
+fn cpu_ms() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks * 10.0) // USER_HZ = 100 on Linux
 }
 
 fn stats(mut t: Vec<f64>) -> (f64, f64, f64) {
@@ -58,8 +70,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let hid = indicatif::ProgressBar::hidden();
     let sift = DenseSift::new(params.sift.clone());
     let mut stages = Vec::new();
-    println!("| method | dim | median ms | min ms | p90 ms | dense SIFT median ms | descriptors |");
-    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    println!("| method | dim | median ms | min ms | p90 ms | CPU ms/image (all threads) | dense SIFT median ms | descriptors |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for m in Method::ALL {
         let vocab = if m.needs_vocabulary() { Some(Vocabulary::train_with(m, &training, &params, 1, &hid)?) } else { None };
         if let Some(v) = &vocab {
@@ -92,7 +104,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let ex = HandcraftedExtractor::new(m, vocab)?;
         let mut t = Vec::with_capacity(runs);
+        let mut cpu0 = None;
         for i in 0..runs + 3 {
+            if i == 3 {
+                cpu0 = cpu_ms();
+            }
             let s = Instant::now();
             let v = ex.describe(&img)?;
             let dt = s.elapsed().as_secs_f64() * 1e3;
@@ -101,6 +117,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 t.push(dt);
             }
         }
+        let cpu = match (cpu0, cpu_ms()) {
+            (Some(a), Some(b)) => format!("{:.1}", (b - a) / runs.max(1) as f64),
+            _ => "-".into(),
+        };
         let (med, min, p90) = stats(t);
         let (sift_ms, n) = if m.needs_vocabulary() {
             let mut ts = Vec::new();
@@ -114,7 +134,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         } else {
             ("-".into(), "-".into())
         };
-        println!("| {m} | {} | {med:.1} | {min:.1} | {p90:.1} | {sift_ms} | {n} |", m.dim());
+        println!("| {m} | {} | {med:.1} | {min:.1} | {p90:.1} | {cpu} | {sift_ms} | {n} |", m.dim());
     }
     println!();
     println!("encoding stages (mean of 5): {}", stages.join("; "));
