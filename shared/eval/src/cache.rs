@@ -5,8 +5,11 @@
 //! transform (if any) and the SHA-256 of every image file's bytes, in order. Any change to an
 //! image, the model or the preprocessing gives a new key, so a stale entry is never read.
 //!
-//! File layout (little-endian): magic `DJVDESC1`, `u64 rows`, `u64 dim`, `f64 ms_per_image`,
-//! then `rows * dim` f32 values, row-major. Files are written under a temporary name and renamed
+//! File layout (little-endian): magic `DJVDESC2`, `u64 rows`, `u64 dim`, `f64 ms_per_image`,
+//! then `rows * dim` IEEE half-precision (f16) values, row-major. Half precision halves the disk
+//! and I/O of the large early layers (a GoogLeNet conv1 descriptor is 802 816 values); for
+//! L2-normalised rows it changes each value by at most 2^-11 relative, far below what moves a
+//! nearest neighbour or an AP at the reported precision. Files are written under a temporary name and renamed
 //! when complete; a file of the wrong size is treated as absent and rewritten.
 
 use std::fs::File;
@@ -18,7 +21,7 @@ use sha2::{Digest, Sha256};
 use crate::error::{EvalError, Result};
 use crate::protocol::DescriptorMatrix;
 
-const MAGIC: &[u8; 8] = b"DJVDESC1";
+const MAGIC: &[u8; 8] = b"DJVDESC2";
 const HEADER: u64 = 8 + 8 + 8 + 8;
 
 /// SHA-256 of each file's bytes, in order.
@@ -84,9 +87,9 @@ impl Cache {
         let mut r = BufReader::new(file);
         r.seek(SeekFrom::Start(HEADER)).map_err(|e| EvalError::io(&path, e))?;
         let n = rows * dim;
-        let mut bytes = vec![0u8; n * 4];
+        let mut bytes = vec![0u8; n * 2];
         r.read_exact(&mut bytes).map_err(|e| EvalError::io(&path, e))?;
-        let data = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let data = bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect();
         Ok(Some(Cached { matrix: DescriptorMatrix { dim, data }, ms_per_image: ms }))
     }
 
@@ -114,7 +117,7 @@ fn read_header(path: &Path) -> Result<Option<(usize, usize, f64)>> {
     let u = |i: usize| u64::from_le_bytes(h[i..i + 8].try_into().unwrap_or([0; 8]));
     let (rows, dim) = (u(8), u(16));
     let ms = f64::from_le_bytes(h[24..32].try_into().unwrap_or([0; 8]));
-    if dim == 0 || rows.checked_mul(dim).and_then(|n| n.checked_mul(4)).and_then(|n| n.checked_add(HEADER)) != Some(len) {
+    if dim == 0 || rows.checked_mul(dim).and_then(|n| n.checked_mul(2)).and_then(|n| n.checked_add(HEADER)) != Some(len) {
         return Ok(None);
     }
     Ok(Some((rows as usize, dim as usize, ms)))
@@ -153,9 +156,9 @@ impl CacheWriter {
                 message: format!("{} values is not a whole number of {}-d rows", rows.len(), self.dim),
             });
         }
-        let mut bytes = Vec::with_capacity(rows.len() * 4);
-        for v in rows {
-            bytes.extend_from_slice(&v.to_le_bytes());
+        let mut bytes = Vec::with_capacity(rows.len() * 2);
+        for &v in rows {
+            bytes.extend_from_slice(&half::f16::from_f32(v).to_le_bytes());
         }
         let Some(w) = self.tmp.as_mut() else { return Ok(()) };
         let r = w.write_all(&bytes);
@@ -187,7 +190,7 @@ mod tests {
         assert_ne!(k, key("squeezenet|w|pre", "pool3", "", &[[1; 32], [2; 32]]));
         assert!(cache.load(&k).expect("load").is_none());
         let mut w = cache.writer(&k, 3).expect("writer");
-        w.append(&[1.0, 2.0, 3.0]).expect("row");
+        w.append(&[1.0, 2.0, 0.333_333]).expect("row");
         w.append(&[4.0, 5.0, 6.0, 7.0, 8.0, 9.0]).expect("rows");
         assert!(w.append(&[1.0]).is_err());
         assert!(!cache.contains(&k), "not visible before finish");
@@ -196,11 +199,12 @@ mod tests {
         assert_eq!(got.matrix.dim, 3);
         assert_eq!(got.matrix.rows(), 3);
         assert_eq!(got.matrix.data[8], 9.0);
+        assert!((got.matrix.data[2] - 0.333_333).abs() < 0.333_333 / 2048.0, "f16 rounding");
         assert_eq!(got.ms_per_image, 12.5);
         // A truncated file is a miss, not an error.
         let p = cache.path(&k);
         let bytes = std::fs::read(&p).expect("read");
-        std::fs::write(&p, &bytes[..bytes.len() - 4]).expect("truncate");
+        std::fs::write(&p, &bytes[..bytes.len() - 2]).expect("truncate");
         assert!(cache.load(&k).expect("load").is_none());
         // An abandoned writer leaves no entry.
         drop(cache.writer(&k, 3).expect("writer"));

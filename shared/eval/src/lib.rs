@@ -10,6 +10,7 @@
 
 pub mod cache;
 pub mod dataset;
+pub mod describers;
 pub mod error;
 pub mod groundtruth;
 pub mod manifest;

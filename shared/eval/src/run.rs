@@ -40,15 +40,9 @@ pub trait Describer {
     fn describe(&mut self, images: &[RgbImage], layers: &[String]) -> Result<Vec<DescriptorMatrix>>;
 }
 
-/// Decodes an image file to 8-bit RGB (grey becomes three channels).
+/// Decodes an image file to 8-bit RGB (grey becomes three channels), via `dejavu-image`.
 pub fn decode(path: &std::path::Path) -> Result<RgbImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| EvalError::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| EvalError::io(path, e))?
-        .decode()
-        .map_err(|e| EvalError::Images { path: path.to_path_buf(), message: format!("cannot decode: {e}") })?;
-    Ok(img.to_rgb8())
+    dejavu_image::load_rgb(path).map_err(|e| EvalError::Images { path: path.to_path_buf(), message: e.to_string() })
 }
 
 #[derive(Clone, Debug)]
