@@ -22,7 +22,7 @@ if [[ ! -d "$SHARED/models" ]]; then
   echo "error: $SHARED/models not found (../shared beside the repository, or set DEJAVU_SHARED)" >&2
   exit 1
 fi
-export DEJAVU_SHARED="$SHARED" DEJAVU_SHARED_MODELS="$SHARED/models"
+export DEJAVU_SHARED="$SHARED" DEJAVU_MODELS="$SHARED/models"
 
 adapter=hardware
 bench_args=(--cpu --batches 1,8,64 --warmup 3 --runs 20 --budget-s 5)

@@ -1,6 +1,7 @@
-//! Forward-pass timing of the wgpu backend (and optionally the CPU backend beside it) on
-//! SqueezeNet v1.1 and GoogLeNet (real weights from `../shared/models`) and AlexNet up to pool5
-//! (the BVLC prototxt with seeded random weights: the timing does not depend on the values).
+//! Forward-pass timing of the wgpu backend (and optionally the CPU backend beside it) on the
+//! registry's SqueezeNet v1.1 and GoogLeNet (to prob) and AlexNet up to pool5; models whose
+//! weights are not on the search path run with seeded random weights (said so on stderr; the
+//! timing does not depend on the values).
 //!
 //! Method: per (model, batch) a few untimed passes, then timed passes until `--runs` or the
 //! time budget is reached; reported: median wall time per image (host clock around the whole
@@ -10,13 +11,13 @@
 //!
 //! `cargo bench -p dejavu-engine-wgpu --bench gpu_forward -- [--software] [--cpu] [--batches 1,8,64]`
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
 use dejavu_engine::{Backend, CpuBackend};
 use dejavu_engine_wgpu::{AdapterChoice, WgpuBackend};
-use dejavu_net::{Model, Preprocess, ResizeMode, Weights, WeightsOrigin};
+use dejavu_net::WeightsOrigin;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 
@@ -42,51 +43,16 @@ struct Args {
     /// Stop timing a configuration after this many seconds (at least one timed run).
     #[arg(long, default_value_t = 8.0)]
     budget_s: f64,
-    /// The `models` folder of ../shared.
-    #[arg(long, env = "DEJAVU_SHARED_MODELS")]
+    /// A folder to look for model weights in first (then `DEJAVU_MODELS`, then ../shared/models).
+    #[arg(long)]
     models_dir: Option<PathBuf>,
     /// Ignored (cargo bench passes it).
     #[arg(long, hide = true)]
     bench: bool,
 }
 
-struct Spec {
-    name: &'static str,
-    prototxt: &'static str,
-    weights: Option<&'static str>,
-    tap: &'static str,
-    size: usize,
-}
-
-const SPECS: [Spec; 3] = [
-    Spec { name: "squeezenet", prototxt: "squeezenet_v1.1_imagenet/deploy.prototxt", weights: Some("squeezenet_v1.1_imagenet/model.safetensors"), tap: "prob", size: 227 },
-    Spec { name: "googlenet", prototxt: "bvlc_googlenet_imagenet/deploy.prototxt", weights: Some("bvlc_googlenet_imagenet/model.safetensors"), tap: "prob", size: 224 },
-    Spec { name: "alexnet", prototxt: "prototxt/bvlc_alexnet.prototxt", weights: None, tap: "pool5", size: 227 },
-];
-
-fn load(dir: &Path, s: &Spec) -> Result<Model, String> {
-    let proto = dir.join(s.prototxt);
-    let net = dejavu_net::prototxt::load_prototxt(&proto).map_err(|e| e.to_string())?;
-    let (weights, origin) = match s.weights {
-        Some(w) => {
-            let p = dir.join(w);
-            (Weights::load_safetensors(&p, &net).map_err(|e| e.to_string())?, WeightsOrigin::Pretrained(p))
-        }
-        None => {
-            let shapes = net.blob_shapes().map_err(|e| e.to_string())?;
-            (Weights::seeded_random(&net, &shapes, 1), WeightsOrigin::SeededRandom(1))
-        }
-    };
-    Ok(Model {
-        name: s.name.into(),
-        net,
-        weights,
-        weights_origin: origin,
-        preprocess: Preprocess { input_w: s.size, input_h: s.size, mean_bgr: [104.0, 117.0, 123.0], scale: 1.0, resize: ResizeMode::Whole },
-        labels: None,
-        source: proto.display().to_string(),
-    })
-}
+/// (registry name, tap timed up to).
+const SPECS: [(&str, &str); 3] = [("squeezenet", "prob"), ("googlenet", "prob"), ("alexnet", "pool5")];
 
 struct Row {
     backend: String,
@@ -125,22 +91,24 @@ fn time(backend: &mut dyn Backend, input: &[f32], batch: usize, tap: &str, a: &A
 
 fn main() {
     let a = Args::parse();
-    let dir = a
-        .models_dir
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models"));
+    let search = dejavu_net::SearchPath::standard(a.models_dir.as_slice(), "--models-dir");
     let choice = if a.software { AdapterChoice::Software } else { AdapterChoice::Hardware };
-    let specs: Vec<&Spec> = SPECS.iter().filter(|s| a.models.iter().any(|m| m == s.name)).collect();
+    let specs: Vec<(&str, &str)> = SPECS.iter().copied().filter(|(n, _)| a.models.iter().any(|m| m == n)).collect();
     let per_backend = if a.cpu { 2 } else { 1 };
     let bar = ProgressBar::new((specs.len() * a.batches.len() * per_backend) as u64);
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
     let mut rows: Vec<Row> = Vec::new();
     let mut device_name = String::new();
-    for s in specs {
-        let model = match load(&dir, s) {
-            Ok(m) => m,
+    for (name, tap) in specs {
+        let model = match dejavu_net::load_model(name, &search) {
+            Ok(m) => {
+                if let WeightsOrigin::SeededRandom(_) = m.weights_origin {
+                    note(&bar, format!("{name}: no weights found, timing with seeded random weights ({})", m.source));
+                }
+                m
+            }
             Err(e) => {
-                note(&bar, format!("{}: skipped: {e}", s.name));
+                note(&bar, format!("{}: skipped: {e}", name));
                 bar.inc((a.batches.len() * per_backend) as u64);
                 continue;
             }
@@ -154,17 +122,17 @@ fn main() {
         };
         device_name = gpu.name();
         let mut cpu = if a.cpu { CpuBackend::new(&model, a.threads).ok() } else { None };
-        let len = 3 * s.size * s.size;
+        let len = 3 * model.preprocess.input_w * model.preprocess.input_h;
         for &batch in &a.batches {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(batch as u64);
             let input: Vec<f32> = (0..batch * len).map(|_| rng.random_range(-100.0f32..100.0)).collect();
-            bar.set_message(format!("{} batch {batch} gpu", s.name));
+            bar.set_message(format!("{} batch {batch} gpu", name));
             // Warm-up and timed runs through the trait, device time from the backend's timings.
             let mut wall = Vec::new();
             let mut dev = Vec::new();
             let mut err = None;
             for _ in 0..a.warmup {
-                if let Err(e) = gpu.forward(&input, batch, &[s.tap]) {
+                if let Err(e) = gpu.forward(&input, batch, &[tap]) {
                     err = Some(e.to_string());
                     break;
                 }
@@ -172,7 +140,7 @@ fn main() {
             let start = Instant::now();
             while err.is_none() && wall.len() < a.runs.max(1) && (wall.is_empty() || start.elapsed() < Duration::from_secs_f64(a.budget_s)) {
                 let t = Instant::now();
-                if let Err(e) = gpu.forward(&input, batch, &[s.tap]) {
+                if let Err(e) = gpu.forward(&input, batch, &[tap]) {
                     err = Some(e.to_string());
                     break;
                 }
@@ -183,12 +151,12 @@ fn main() {
             }
             bar.inc(1);
             if let Some(e) = err {
-                note(&bar, format!("{} batch {batch}: gpu failed: {e}", s.name));
+                note(&bar, format!("{} batch {batch}: gpu failed: {e}", name));
             } else {
                 rows.push(Row {
                     backend: "gpu".into(),
-                    model: s.name.into(),
-                    tap: s.tap.into(),
+                    model: name.into(),
+                    tap: tap.into(),
                     batch,
                     runs: wall.len(),
                     wall_ms_img: median(&mut wall),
@@ -201,15 +169,15 @@ fn main() {
                     layers.sort_by_key(|y| std::cmp::Reverse(y.1));
                     let top: Vec<String> = layers.iter().take(5).map(|(l, d)| format!("{l} {:.3} ms", d.as_secs_f64() * 1e3)).collect();
                     if !top.is_empty() {
-                        note(&bar, format!("{} batch {batch}: slowest layers (device): {}", s.name, top.join(", ")));
+                        note(&bar, format!("{} batch {batch}: slowest layers (device): {}", name, top.join(", ")));
                     }
                 }
             }
             if let Some(c) = cpu.as_mut() {
-                bar.set_message(format!("{} batch {batch} cpu", s.name));
-                match time(c, &input, batch, s.tap, &a) {
-                    Ok((runs, w)) => rows.push(Row { backend: c.name(), model: s.name.into(), tap: s.tap.into(), batch, runs, wall_ms_img: w, device_ms_img: None }),
-                    Err(e) => note(&bar, format!("{} batch {batch}: cpu failed: {e}", s.name)),
+                bar.set_message(format!("{} batch {batch} cpu", name));
+                match time(c, &input, batch, tap, &a) {
+                    Ok((runs, w)) => rows.push(Row { backend: c.name(), model: name.into(), tap: tap.into(), batch, runs, wall_ms_img: w, device_ms_img: None }),
+                    Err(e) => note(&bar, format!("{} batch {batch}: cpu failed: {e}", name)),
                 }
                 bar.inc(1);
             }

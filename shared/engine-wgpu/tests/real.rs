@@ -2,14 +2,14 @@
 //! SqueezeNet v1.1 on the golden input of `../shared/models` (pool10 and prob against the
 //! independent numpy reference, and against the CPU backend), and descriptors of 20 real
 //! corridor frames whose nearest neighbours must be the same from both backends.
-//! Skips with a printed reason when `../shared` or the bundled frames are absent, or when no
-//! software adapter exists at all.
+//! Skips with a printed reason when `../shared` (golden files, Places weights) or the bundled
+//! frames are absent, or when no software adapter exists at all.
 
 use std::path::{Path, PathBuf};
 
 use dejavu_engine::{Backend, CpuBackend, l2_normalize};
 use dejavu_engine_wgpu::{AdapterChoice, WgpuBackend, probe};
-use dejavu_net::{Model, Preprocess, ResizeMode, Tensor, Weights, WeightsOrigin};
+use dejavu_net::{Model, WeightsOrigin};
 
 fn workspace() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -46,33 +46,9 @@ fn have_adapter() -> bool {
     }
 }
 
-/// SqueezeNet v1.1 from its prototxt and safetensors (`<layer>.weight`, `<layer>.bias`).
-fn squeezenet(dir: &Path) -> Model {
-    let net = dejavu_net::prototxt::load_prototxt(&dir.join("deploy.prototxt")).expect("prototxt");
-    let bytes = std::fs::read(dir.join("model.safetensors")).expect("weights file");
-    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
-    let mut weights = Weights::default();
-    for l in &net.layers {
-        let mut blobs = Vec::new();
-        for suffix in ["weight", "bias"] {
-            if let Ok(t) = st.tensor(&format!("{}.{suffix}", l.name)) {
-                let data = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-                blobs.push(Tensor { shape: t.shape().to_vec(), data });
-            }
-        }
-        if !blobs.is_empty() {
-            weights.layers.insert(l.name.clone(), blobs);
-        }
-    }
-    Model {
-        name: "squeezenet".into(),
-        net,
-        weights,
-        weights_origin: WeightsOrigin::Pretrained(dir.join("model.safetensors")),
-        preprocess: Preprocess { input_w: 227, input_h: 227, mean_bgr: [104.0, 117.0, 123.0], scale: 1.0, resize: ResizeMode::Whole },
-        labels: None,
-        source: dir.display().to_string(),
-    }
+/// A model from the registry (bundled SqueezeNet; other weights through the search path).
+fn registry(name: &str) -> Model {
+    dejavu_net::load_model(name, &dejavu_net::SearchPath::standard(&[], "test")).expect("registry model")
 }
 
 /// A little-endian f32 `.npy` file's values.
@@ -99,7 +75,7 @@ fn squeezenet_golden_input_matches_reference_and_cpu() {
         return;
     }
     let dir = models.join("squeezenet_v1.1_imagenet");
-    let m = squeezenet(&dir);
+    let m = registry("squeezenet");
     let x = npy(&dir.join("golden/cat_input_bgr_meansub.npy"));
     let mut gpu = WgpuBackend::new(&m, choice()).expect("wgpu backend");
     let got = gpu.forward(&x, 1, &["pool10", "prob"]).expect("gpu forward");
@@ -143,7 +119,6 @@ fn nearest(q: &[f32], refs: &[Vec<f32>]) -> usize {
 
 #[test]
 fn corridor_descriptors_give_the_same_nearest_neighbours() {
-    let Some(models) = shared_models() else { return };
     let frames = workspace().join("data/corridor");
     if !frames.join("ref").is_dir() || !frames.join("query").is_dir() {
         eprintln!("SKIPPED: {} (bundled corridor frames) not found", frames.display());
@@ -152,7 +127,8 @@ fn corridor_descriptors_give_the_same_nearest_neighbours() {
     if !have_adapter() {
         return;
     }
-    let m = squeezenet(&models.join("squeezenet_v1.1_imagenet"));
+    // The bundled SqueezeNet and the bundled frames: needs nothing beside the repository.
+    let m = registry("squeezenet");
     // 10 reference and 10 query frames spread over the sequence.
     let pick = |sub: &str| -> Vec<PathBuf> { (0..10).map(|i| frames.join(sub).join(format!("{:07}.jpg", i * 11))).collect() };
     let (refs, queries) = (pick("ref"), pick("query"));
@@ -185,5 +161,41 @@ fn corridor_descriptors_give_the_same_nearest_neighbours() {
         eprintln!("corridor {name} ({dim}-d): rel L2 {e:.2e}; nearest refs gpu {nn_g:?} cpu {nn_c:?}");
         assert!(e <= 1e-4, "{name}: relative L2 error {e:.3e} > 1e-4");
         assert_eq!(nn_g, nn_c, "{name}: nearest neighbours differ between backends");
+    }
+}
+
+#[test]
+fn places365_squeezenet_batchnorm_leaky_relu_matches_cpu() {
+    // Conv + BatchNorm + Scale + leaky ReLU 0.55 after every convolution: the fused epilogue on
+    // real weights. Research-use weights live only in ../shared.
+    let m = registry("squeezenet-places365");
+    if !matches!(m.weights_origin, WeightsOrigin::Pretrained(_)) {
+        eprintln!("SKIPPED: squeezenet-places365 weights not found ({})", m.source);
+        return;
+    }
+    let frames = workspace().join("data/corridor/ref");
+    if !frames.is_dir() || !have_adapter() {
+        eprintln!("SKIPPED: {} not found or no adapter", frames.display());
+        return;
+    }
+    let (w, h) = (m.preprocess.input_w, m.preprocess.input_h);
+    let img = image::open(frames.join("0000000.jpg")).expect("frame decodes").to_rgb8();
+    let img = image::imageops::resize(&img, w as u32, h as u32, image::imageops::FilterType::Triangle);
+    let mut x = vec![0.0f32; 3 * w * h];
+    for (px, py, p) in img.enumerate_pixels() {
+        for c in 0..3 {
+            x[(c * h + py as usize) * w + px as usize] = (f32::from(p[2 - c]) - m.preprocess.mean_bgr[c]) * m.preprocess.scale;
+        }
+    }
+    let taps: Vec<String> = m.net.layers.iter().rev().filter(|l| l.tops.first().is_some_and(|t| t.contains("concat") || t.contains("pool"))).take(2).filter_map(|l| l.tops.first().cloned()).collect();
+    let taps: Vec<&str> = taps.iter().map(String::as_str).collect();
+    let mut gpu = WgpuBackend::new(&m, choice()).expect("wgpu backend");
+    let mut cpu = CpuBackend::new(&m, 2).expect("cpu backend");
+    let g = gpu.forward(&x, 1, &taps).expect("gpu forward");
+    let c = cpu.forward(&x, 1, &taps).expect("cpu forward");
+    for ((t, a), b) in taps.iter().zip(&g).zip(&c) {
+        let e = rel_err(a, b);
+        eprintln!("squeezenet-places365 {t}: {} values, rel L2 vs cpu {e:.2e}", a.len());
+        assert!(e <= 1e-4, "{t}: relative L2 error {e:.3e} > 1e-4");
     }
 }
