@@ -349,9 +349,16 @@ fn load_from(file: &mut File, path: &Path, want: Option<&MapSpec>) -> Result<(Ma
     }
     let mut map = Map::new(header.spec.clone()).map_err(|e| MapFileError::BadHeader { path: path.to_path_buf(), reason: e.to_string() })?;
     let rlen = record_len(header.spec.dim);
-    let expected_records = file_len.saturating_sub(header.len as u64) / rlen as u64;
-    map.reserve(usize::try_from(expected_records).unwrap_or(0));
-    let mut reader = io::BufReader::with_capacity((rlen * 4).max(1 << 16), &mut *file);
+    let body = file_len.saturating_sub(header.len as u64);
+    if body < rlen as u64 {
+        // Not even one whole record: never allocate a record buffer larger than the file
+        // (a header's dim is only trusted as far as the file's own size backs it).
+        let torn = (body > 0).then(|| TornTail { offset: header.len as u64, bytes: body, saved_to: None });
+        let end = header.len as u64;
+        return Ok((map, header, end, torn));
+    }
+    map.reserve(usize::try_from(body / rlen as u64).unwrap_or(0));
+    let mut reader = io::BufReader::with_capacity(rlen.clamp(1 << 16, 1 << 22), &mut *file);
     let mut buf = vec![0u8; rlen];
     let mut values = Vec::with_capacity(header.spec.dim);
     let mut offset = header.len as u64;

@@ -307,3 +307,67 @@ fn kill_safety_acknowledged_records_survive_sigkill() {
         }
     }
 }
+
+/// Writes a header by hand, exactly as docs/MAPFILE.md lays it out.
+fn handmade_header(model: &str, layer: &str, dim: u32) -> Vec<u8> {
+    let len = 40 + model.len() + layer.len();
+    let mut h = Vec::new();
+    h.extend_from_slice(b"DJVUMAP\0");
+    h.extend_from_slice(&1u32.to_le_bytes());
+    h.extend_from_slice(&(len as u32).to_le_bytes());
+    h.extend_from_slice(&dim.to_le_bytes());
+    h.extend_from_slice(&(20 + 4 * dim).to_le_bytes());
+    h.extend_from_slice(&42u64.to_le_bytes());
+    h.extend_from_slice(&(model.len() as u16).to_le_bytes());
+    h.extend_from_slice(model.as_bytes());
+    h.extend_from_slice(&(layer.len() as u16).to_le_bytes());
+    h.extend_from_slice(layer.as_bytes());
+    let crc = crc32c::crc32c(&h);
+    h.extend_from_slice(&crc.to_le_bytes());
+    h
+}
+
+#[test]
+fn documented_layout_is_what_is_read() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("hand.djv");
+    let mut bytes = handmade_header("squeezenet1_1", "pool5", 2);
+    let mut rec = Vec::new();
+    rec.extend_from_slice(&7u64.to_le_bytes());
+    rec.extend_from_slice(&99u64.to_le_bytes());
+    rec.extend_from_slice(&0.5f32.to_le_bytes());
+    rec.extend_from_slice(&(-0.25f32).to_le_bytes());
+    let crc = crc32c::crc32c(&rec);
+    rec.extend_from_slice(&crc.to_le_bytes());
+    bytes.extend_from_slice(&rec);
+    std::fs::write(&path, &bytes).expect("write");
+    let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!(report.created_unix_ns, 42);
+    assert_eq!(map.spec(), &spec(2));
+    let r = map.get(7).expect("record 7");
+    assert_eq!((r.timestamp_ns, r.descriptor), (99, &[0.5f32, -0.25][..]));
+    // And what dejavu writes has that layout: same header fields, same record bytes.
+    let path2 = dir.path().join("written.djv");
+    let (mut m, _) = DurableMap::open(&path2, &spec(2), FlushPolicy::EveryRecord).expect("open");
+    m.insert(7, 99, &[0.5, -0.25]).expect("insert");
+    drop(m);
+    let written = std::fs::read(&path2).expect("read");
+    let h = written.len() - rec.len();
+    assert_eq!(&written[h..], &rec[..]);
+    assert_eq!(&written[..24], &bytes[..24]);
+}
+
+#[test]
+fn a_huge_dim_in_a_short_file_does_not_allocate_a_record() {
+    // dim 2^28 means 1 GiB records; the file holds 10 bytes after the header: a torn tail,
+    // found without allocating a record buffer.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("huge.djv");
+    let mut bytes = handmade_header("m", "l", 1 << 28);
+    let h = bytes.len() as u64;
+    bytes.extend_from_slice(&[1u8; 10]);
+    std::fs::write(&path, &bytes).expect("write");
+    let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!(map.len(), 0);
+    assert_eq!(report.torn_tail.map(|t| (t.offset, t.bytes)), Some((h, 10)));
+}

@@ -34,12 +34,7 @@ pub enum TelemetryError {
 /// with `service_name`, filtered by `DEJAVU_LOG`, else `RUST_LOG`, else `info`.
 /// Calling it twice in one process is an error ([`TelemetryError::AlreadyInstalled`]).
 pub fn init_tracing(service_name: &str) -> Result<(), TelemetryError> {
-    use tracing_subscriber::EnvFilter;
-    let (var, value) = ["DEJAVU_LOG", "RUST_LOG"]
-        .into_iter()
-        .find_map(|v| std::env::var(v).ok().filter(|s| !s.trim().is_empty()).map(|s| (v, s)))
-        .unwrap_or(("default", "info".to_owned()));
-    let filter = EnvFilter::try_new(&value).map_err(|e| TelemetryError::BadFilter { var, value: value.clone(), reason: e.to_string() })?;
+    let filter = log_filter(std::env::var("DEJAVU_LOG").ok().as_deref(), std::env::var("RUST_LOG").ok().as_deref())?;
     let service = service_name.to_owned();
     tracing_subscriber::fmt()
         .with_env_filter(filter)
@@ -49,6 +44,18 @@ pub fn init_tracing(service_name: &str) -> Result<(), TelemetryError> {
         .event_format(ServiceFormat { service, inner: tracing_subscriber::fmt::format().with_target(false) })
         .try_init()
         .map_err(|e| TelemetryError::AlreadyInstalled(e.to_string()))
+}
+
+/// The log filter from the values of `DEJAVU_LOG` and `RUST_LOG` (first non-empty wins, else
+/// `info`); an invalid filter is an error naming the variable and its value.
+pub fn log_filter(dejavu_log: Option<&str>, rust_log: Option<&str>) -> Result<tracing_subscriber::EnvFilter, TelemetryError> {
+    let (var, value) = [("DEJAVU_LOG", dejavu_log), ("RUST_LOG", rust_log)]
+        .into_iter()
+        .find_map(|(v, s)| s.filter(|s| !s.trim().is_empty()).map(|s| (v, s)))
+        .unwrap_or(("default", "info"));
+    tracing_subscriber::EnvFilter::builder()
+        .parse(value)
+        .map_err(|e| TelemetryError::BadFilter { var, value: value.to_owned(), reason: e.to_string() })
 }
 
 /// Event format that prefixes each line with the service name.
@@ -548,6 +555,17 @@ mod tests {
         let text = render_summary(&snap);
         assert!(text.contains("| transport |") && text.ends_with("11 frames, 5.00 frames/s\n"), "{text}");
         assert_eq!(format_ns(2_410_000_000), "2.41 s");
+    }
+
+    #[test]
+    fn log_filter_precedence_and_errors() {
+        assert_eq!(log_filter(None, None).map(|f| f.to_string()).ok().as_deref(), Some("info"));
+        assert_eq!(log_filter(Some("debug"), Some("warn")).map(|f| f.to_string()).ok().as_deref(), Some("debug"));
+        assert_eq!(log_filter(Some(" "), Some("warn")).map(|f| f.to_string()).ok().as_deref(), Some("warn"));
+        match log_filter(Some("dejavu=notalevel"), None) {
+            Err(e @ TelemetryError::BadFilter { var: "DEJAVU_LOG", .. }) => assert!(e.to_string().contains("notalevel")),
+            other => panic!("expected BadFilter, got {other:?}"),
+        }
     }
 
     #[test]
