@@ -32,7 +32,7 @@ impl Gmm {
     /// From stored parts (`k` weights, `k x dim` means and variances).
     pub fn from_parts(weights: Vec<f32>, means: Vec<f32>, vars: Vec<f32>) -> Result<Self, HandcraftedError> {
         let k = weights.len();
-        if k == 0 || means.is_empty() || means.len() % k != 0 || vars.len() != means.len() {
+        if k == 0 || means.is_empty() || !means.len().is_multiple_of(k) || vars.len() != means.len() {
             return Err(fit_err(format!("{k} weights, {} means, {} variances", means.len(), vars.len())));
         }
         if weights.iter().chain(&means).chain(&vars).any(|v| !v.is_finite()) {

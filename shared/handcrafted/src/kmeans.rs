@@ -46,7 +46,7 @@ fn fit_err(reason: String) -> HandcraftedError {
 impl KMeans {
     /// Centres from raw values (`k * dim`), e.g. read from a file.
     pub fn from_centres(centres: Vec<f32>, dim: usize) -> Result<Self, HandcraftedError> {
-        if dim == 0 || centres.is_empty() || centres.len() % dim != 0 {
+        if dim == 0 || centres.is_empty() || !centres.len().is_multiple_of(dim) {
             return Err(fit_err(format!("{} values do not make {dim}-d centres", centres.len())));
         }
         if centres.iter().any(|v| !v.is_finite()) {
@@ -59,7 +59,7 @@ impl KMeans {
     /// Clusters the `dim`-long rows of `data`.
     pub fn train(data: &[f32], dim: usize, params: &KMeansParams, progress: &indicatif::ProgressBar) -> Result<Self, HandcraftedError> {
         let k = params.k;
-        if dim == 0 || data.len() % dim != 0 {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(fit_err(format!("{} values are not {dim}-d points", data.len())));
         }
         let n = data.len() / dim;

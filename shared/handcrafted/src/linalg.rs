@@ -61,24 +61,39 @@ pub(crate) fn row_sq_norms(m: &[f32], d: usize) -> Vec<f32> {
 const BLOCK: usize = 4096;
 
 /// For each `d`-long row of `points`: the index of the nearest row of `centres` and the squared
-/// distance to it, computed as `|x|^2 - 2 x.c + |c|^2` from one matrix product per block.
+/// distance to it. Per block of points one matrix product computes `|c|^2 - 2 x.c` directly
+/// (the destination starts as the broadcast `|c|^2`); `|x|^2` is added to the minimum only.
 /// Ties go to the lowest index.
 pub(crate) fn nearest(points: &[f32], centres: &[f32], centre_norms: &[f32], d: usize) -> Vec<(u32, f32)> {
     let k = centre_norms.len();
-    let mut out = Vec::with_capacity(points.len() / d.max(1));
+    assert!(d > 0 && centres.len() == k * d, "nearest: {} centre values for {k} x {d}", centres.len());
+    let mut out = Vec::with_capacity(points.len() / d);
+    let mut dist = Vec::new();
     for block in points.chunks(BLOCK * d) {
         let n = block.len() / d;
-        let dots = matmul_nt(block, n, centres, k, d);
-        let pn = row_sq_norms(block, d);
-        for (row, xn) in dots.chunks_exact(k.max(1)).zip(pn) {
-            let mut best = (0u32, f32::INFINITY);
-            for (j, (dot, cn)) in row.iter().zip(centre_norms).enumerate() {
-                let dist = cn - 2.0 * dot;
-                if dist < best.1 {
-                    best = (j as u32, dist);
-                }
+        dist.clear();
+        for _ in 0..n {
+            dist.extend_from_slice(centre_norms);
+        }
+        if k > 0 {
+            // SAFETY: as in `matmul_nt` (dst n x k row-major, lhs block n x d, rhs centres^T);
+            // `dist` holds n * k values, `block` n * d, `centres` k * d (asserted above).
+            unsafe {
+                gemm::gemm(
+                    n, k, d,
+                    dist.as_mut_ptr(), 1, k as isize, true,
+                    block.as_ptr(), 1, d as isize,
+                    centres.as_ptr(), d as isize, 1,
+                    1.0, -2.0, false, false, false,
+                    parallelism(n * k * d),
+                );
             }
-            out.push((best.0, (best.1 + xn).max(0.0)));
+        }
+        for (row, x) in dist.chunks_exact(k.max(1)).zip(block.chunks_exact(d)) {
+            let min = row.iter().copied().fold(f32::INFINITY, f32::min);
+            let j = row.iter().position(|v| *v == min).unwrap_or(0);
+            let xn: f32 = x.iter().map(|v| v * v).sum();
+            out.push((j as u32, (min + xn).max(0.0)));
         }
     }
     out

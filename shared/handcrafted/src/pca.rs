@@ -32,7 +32,7 @@ impl Pca {
 
     /// Fits on the `in_dim`-long rows of `data`, keeping `out_dim` components.
     pub fn train(data: &[f32], in_dim: usize, out_dim: usize) -> Result<Self, HandcraftedError> {
-        if in_dim == 0 || data.len() % in_dim != 0 || out_dim == 0 || out_dim > in_dim {
+        if in_dim == 0 || !data.len().is_multiple_of(in_dim) || out_dim == 0 || out_dim > in_dim {
             return Err(fit_err(format!("{} values, {in_dim} -> {out_dim} dims", data.len())));
         }
         let n = data.len() / in_dim;

@@ -149,7 +149,7 @@ impl DenseSift {
 /// the raw norm is below `threshold`.
 pub fn normalise_sift(d: &mut [f32], threshold: f32) -> bool {
     let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-    if !(n >= threshold) || n == 0.0 {
+    if n.is_nan() || n < threshold || n == 0.0 {
         return false;
     }
     d.iter_mut().for_each(|v| *v = (*v / n).min(0.2));
@@ -207,7 +207,7 @@ fn angle_in_bins(gx: f32, gy: f32) -> f32 {
 /// arctan on `[0, 1]`: odd minimax polynomial of degree 11 (Abramowitz & Stegun 4.4.49 family).
 fn atan01(r: f32) -> f32 {
     let r2 = r * r;
-    r * (0.999_977_26 + r2 * (-0.332_623_47 + r2 * (0.193_543_46 + r2 * (-0.116_432_87 + r2 * (0.052_653_32 + r2 * -0.011_721_20)))))
+    r * (0.999_977_26 + r2 * (-0.332_623_47 + r2 * (0.193_543_46 + r2 * (-0.116_432_87 + r2 * (0.052_653_32 + r2 * -0.011_721_2)))))
 }
 
 /// Separable Gaussian blur, edges clamped. `sigma <= 0.05` returns a copy.
@@ -316,7 +316,7 @@ mod tests {
         let g = GreyImage::from_fn(120, 100, |x, _| x as f32 / 120.0);
         let s = DenseSift::new(SiftParams { step: 8, ..SiftParams::default() });
         let d = s.describe(&g).expect("big enough");
-        assert!(!d.is_empty() && d.len() % SIFT_DIM == 0);
+        assert!(!d.is_empty() && d.len().is_multiple_of(SIFT_DIM));
         let e = orientation_energy(&d);
         assert!(e[0] > 0.0);
         assert!(e[1..].iter().all(|v| *v == 0.0), "{e:?}");

@@ -132,7 +132,7 @@ impl Vocabulary {
     /// Encodes `n x 128` SIFT descriptors into the method's final vector.
     pub fn encode(&self, sift: &[f32]) -> Result<Vec<f32>, HandcraftedError> {
         let missing = || HandcraftedError::MissingVocabulary { method: self.method };
-        if sift.len() % SIFT_DIM != 0 {
+        if !sift.len().is_multiple_of(SIFT_DIM) {
             return Err(HandcraftedError::Fit { model: "encoding", reason: format!("{} values are not 128-d SIFT", sift.len()) });
         }
         let v = match self.method {
