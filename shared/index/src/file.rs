@@ -353,7 +353,7 @@ fn load_from(file: &mut File, path: &Path, want: Option<&MapSpec>) -> Result<(Ma
     if body < rlen as u64 {
         // Not even one whole record: never allocate a record buffer larger than the file
         // (a header's dim is only trusted as far as the file's own size backs it).
-        let torn = (body > 0).then(|| TornTail { offset: header.len as u64, bytes: body, saved_to: None });
+        let torn = (body > 0).then_some(TornTail { offset: header.len as u64, bytes: body, saved_to: None });
         let end = header.len as u64;
         return Ok((map, header, end, torn));
     }
