@@ -1,3 +1,161 @@
 //! # dejavu-client
 //!
-//! The client library a SLAM backend links: connect, subscribe to loop closures, query the map.
+//! The library a SLAM backend links to talk to a running dejavu pipeline over iceoryx2:
+//! connect with the pipeline's config ([`Client::connect`]), receive loop closures and map
+//! acknowledgements as they are published ([`Client::wait`], [`Client::closures`],
+//! [`Client::acks`]), and query the map: best k matches of a stored frame
+//! ([`Client::query_seq`]), of a descriptor ("where am I?", [`Client::query_descriptor`]), and
+//! statistics with per-stage latency summaries ([`Client::stats`]). Waits sleep on the mapper's
+//! `map/updates` event; nothing polls.
+//!
+//! ```no_run
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let cfg = dejavu_protocol::Config::load(std::path::Path::new("configs/default.toml"))?;
+//! let client = dejavu_client::Client::connect(&cfg, "my-slam-backend")?;
+//! while client.wait(std::time::Duration::from_secs(1))? {
+//!     for c in client.closures()? {
+//!         println!("frame {} revisits frame {} (distance {})", c.query_seq, c.match_seq, c.distance);
+//!     }
+//! }
+//! # Ok(()) }
+//! ```
+
+use std::time::Duration;
+
+pub use dejavu_protocol::{Config, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat};
+use dejavu_protocol::ports::{AckSubscriber, ClosureSubscriber, IpcListener, IpcNotifier, QueryClient};
+use dejavu_protocol::{Ports, PortsError, ProtocolError, QueryHeader, QueryKind, now_ns, status};
+
+
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error(transparent)]
+    Ports(#[from] PortsError),
+    #[error(transparent)]
+    Protocol(#[from] ProtocolError),
+    #[error("iceoryx2 {what}: {message}")]
+    Ipc { what: &'static str, message: String },
+    #[error("no answer from the mapper on '{service}' within {timeout:?} (is `dejavu up` running with system.prefix = '{prefix}'?)")]
+    Timeout { service: String, prefix: String, timeout: Duration },
+    #[error("mapper refused the query ({}): {message}", status::name(*status))]
+    Refused { status: u32, message: String },
+}
+
+fn ipc(what: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> ClientError {
+    move |e| ClientError::Ipc { what, message: format!("{e:?}") }
+}
+
+/// A mapper's answer: the matches (nearest first) and the map statistics sent with every reply.
+#[derive(Clone, Debug)]
+pub struct Reply {
+    pub matches: Vec<Match>,
+    pub stats: MapStats,
+    pub stages: Vec<dejavu_telemetry::StageSummary>,
+}
+
+/// A connection to one pipeline (one `system.prefix`).
+pub struct Client {
+    ports: Ports,
+    closures: ClosureSubscriber,
+    acks: AckSubscriber,
+    updates: IpcListener,
+    query: QueryClient,
+    query_ready: IpcNotifier,
+}
+
+impl Client {
+    /// Connects as node `name`. Works before the services are up: closures published after this
+    /// call are received.
+    pub fn connect(config: &Config, name: &str) -> Result<Self, ClientError> {
+        Self::connect_with_signals(config, name, true)
+    }
+
+    /// As [`Client::connect`]; with `handle_signals = false` iceoryx2 leaves SIGINT/SIGTERM to
+    /// the application (then [`Client::wait`] never reports them).
+    pub fn connect_with_signals(config: &Config, name: &str, handle_signals: bool) -> Result<Self, ClientError> {
+        let ports = Ports::with_signals(config, name, handle_signals)?;
+        Ok(Self {
+            closures: ports.closure_subscriber()?,
+            acks: ports.ack_subscriber()?,
+            updates: ports.listener(&ports.names.map_updates())?,
+            query: ports.query_client()?,
+            query_ready: ports.notifier(&ports.names.query_ready())?,
+            ports,
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.ports.config
+    }
+
+    /// Sleeps until the mapper publishes something (closure, ack, response) or `timeout`
+    /// passes. False when SIGINT/SIGTERM was received.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, ClientError> {
+        self.updates.timed_wait(|_| {}, timeout).map_err(|e| ipc("map/updates wait")(&e))?;
+        Ok(self.ports.node.wait(Duration::ZERO).is_ok())
+    }
+
+    /// Loop closures received since the last call, in publication order.
+    pub fn closures(&self) -> Result<Vec<LoopClosure>, ClientError> {
+        let mut v = Vec::new();
+        while let Some(s) = self.closures.receive().map_err(|e| ipc("closures receive")(&e))? {
+            s.check_version()?;
+            v.push(*s);
+        }
+        Ok(v)
+    }
+
+    /// Map acknowledgements received since the last call.
+    pub fn acks(&self) -> Result<Vec<MapAck>, ClientError> {
+        let mut v = Vec::new();
+        while let Some(s) = self.acks.receive().map_err(|e| ipc("acks receive")(&e))? {
+            s.check_version()?;
+            v.push(*s);
+        }
+        Ok(v)
+    }
+
+    fn request(&self, header: QueryHeader, descriptor: &[f32], timeout: Duration) -> Result<Reply, ClientError> {
+        let mut req = self.query.loan_slice_uninit(descriptor.len()).map_err(|e| ipc("query loan")(&e))?;
+        *req.user_header_mut() = header;
+        let req = req.write_from_fn(|i| descriptor.get(i).copied().unwrap_or(0.0));
+        let pending = req.send().map_err(|e| ipc("query send")(&e))?;
+        self.query_ready.notify().map_err(|e| ipc("query notify")(&e))?;
+        let deadline = now_ns() + timeout.as_nanos() as u64;
+        loop {
+            if let Some(r) = pending.receive().map_err(|e| ipc("response receive")(&e))? {
+                let h: ResponseHeader = *r.user_header();
+                h.check_version()?;
+                if h.status != status::OK {
+                    return Err(ClientError::Refused { status: h.status, message: h.message.as_str().to_owned() });
+                }
+                return Ok(Reply {
+                    matches: r.payload().to_vec(),
+                    stats: h.stats,
+                    stages: h.stages().iter().map(|s| (*s).into()).collect(),
+                });
+            }
+            let now = now_ns();
+            if now >= deadline {
+                return Err(ClientError::Timeout { service: self.ports.names.query(), prefix: self.ports.names.prefix.clone(), timeout });
+            }
+            // the mapper notifies map/updates after each response
+            self.updates.timed_wait(|_| {}, Duration::from_nanos((deadline - now).min(50_000_000))).map_err(|e| ipc("map/updates wait")(&e))?;
+        }
+    }
+
+    /// Best `k` matches of stored frame `seq` (frames within the exclusion window excluded).
+    pub fn query_seq(&self, seq: u64, k: u32, timeout: Duration) -> Result<Reply, ClientError> {
+        self.request(QueryHeader::new(QueryKind::BySeq, seq, k, 0), &[], timeout)
+    }
+
+    /// Best `k` matches of `descriptor` over the whole map ("where am I?").
+    pub fn query_descriptor(&self, descriptor: &[f32], k: u32, timeout: Duration) -> Result<Reply, ClientError> {
+        self.request(QueryHeader::new(QueryKind::ByDescriptor, 0, k, descriptor.len() as u32), descriptor, timeout)
+    }
+
+    /// Map statistics and per-stage latency summaries.
+    pub fn stats(&self, timeout: Duration) -> Result<Reply, ClientError> {
+        self.request(QueryHeader::new(QueryKind::Stats, 0, 0, 0), &[], timeout)
+    }
+}

@@ -1,5 +1,217 @@
 //! # dejavu-extractor
 //!
-//! Feature-extractor process: subscribes to frames, runs the CNN engine, publishes descriptors per configured layer.
+//! Feature-extractor process: subscribes to frames, preprocesses each one straight from the
+//! shared-memory pixel slice (dejavu-image `Preprocessor::run_raw`; gray8 frames are expanded to
+//! RGB first), runs the CNN (backend from `model.backend`: cpu, gpu or auto, through
+//! dejavu-engine-wgpu `open_backend`), and publishes one L2-normalised descriptor message per
+//! configured layer, each carrying the frame's stage stamps plus preprocess / forward times.
+//!
+//! After each frame it hands a credit back to ingest on `frames/done` (back-pressure). Frames
+//! with an unknown pixel format, an impossible size or another protocol version are logged and
+//! skipped; the extractor keeps running. End of stream is forwarded to the mapper, then the
+//! extractor exits 0.
 
-fn main() {}
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use clap::Parser;
+use dejavu_engine::{BackendKind, Extractor};
+use dejavu_protocol::ports::DescriptorPublisher;
+use dejavu_protocol::{Config, DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns};
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use tracing::{info, info_span, warn};
+
+/// Event ids on `frames/done` (see dejavu-ingest).
+const DONE_FRAME: usize = 1;
+const DONE_RESET: usize = 2;
+
+#[derive(Parser)]
+#[command(name = "dejavu-extractor", version, about = "Turn frames into CNN descriptors")]
+struct Args {
+    /// Pipeline configuration (TOML).
+    #[arg(long)]
+    config: PathBuf,
+    /// Extra model search directories (before DEJAVU_MODELS and ../shared/models).
+    #[arg(long)]
+    models_dir: Vec<PathBuf>,
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    if let Err(e) = dejavu_telemetry::init_tracing("extractor") {
+        eprintln!("[extractor] warning: {e}");
+    }
+    match run(&args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn backend_kind(s: &str) -> BackendKind {
+    match s {
+        "gpu" => BackendKind::Gpu,
+        "auto" => BackendKind::Auto,
+        _ => BackendKind::Cpu,
+    }
+}
+
+/// The repository's `models/` folder, found from the config file's folder (`configs/../models`).
+fn repo_models(config: &Path) -> Vec<PathBuf> {
+    let dir = config.parent().unwrap_or(Path::new("."));
+    [dir.join("../models"), dir.join("models")].into_iter().filter(|p| p.is_dir()).collect()
+}
+
+fn run(args: &Args) -> Result<()> {
+    let cfg = Config::load(&args.config)?;
+    let mut dirs = args.models_dir.clone();
+    dirs.extend(repo_models(&args.config));
+    let search = dejavu_net::SearchPath::standard(&dirs, "--models-dir / repository models/");
+    let model = dejavu_net::load_model(&cfg.model.name, &search).with_context(|| format!("model.name '{}'", cfg.model.name))?;
+    let threads = if cfg.model.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.model.threads };
+    let backend = dejavu_engine_wgpu::open_backend(backend_kind(&cfg.model.backend), &model, threads)
+        .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
+    let mut pre = dejavu_image::Preprocessor::new(model.preprocess.clone()).context("model preprocessing")?;
+    let mut extractor = Extractor::new(model, backend);
+    info!(model = %extractor.model.name, backend = %extractor.backend.name(), layers = ?cfg.model.layers, "extractor ready");
+    let model_name = Name::new(&extractor.model.name).unwrap_or_else(|_| Name::truncated(&extractor.model.name));
+    let layer_names: Vec<Name> = cfg.model.layers.iter().map(|l| Name::new(l)).collect::<Result<_, _>>().context("model.layers")?;
+
+    let ports = Ports::new(&cfg, "dejavu-extractor")?;
+    let sub = ports.frame_subscriber()?;
+    let frames_ready = ports.listener(&ports.names.frames_ready())?;
+    let done = ports.notifier(&ports.names.frames_done())?;
+    let publisher = ports.descriptor_publisher()?;
+    let desc_ready = ports.notifier(&ports.names.descriptors_ready())?;
+    let ws = ports.waitset()?;
+    let _g = ws.attach_notification(&frames_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
+    // a (re)started extractor has an empty queue: ingest may forget outstanding credits
+    let _ = done.notify_with_custom_event_id(EventId::new(DONE_RESET));
+
+    let mut input = vec![0.0f32; extractor.input_len()];
+    let mut rgb_scratch: Vec<u8> = Vec::new();
+    let max_bytes = cfg.transport.max_frame_bytes();
+    let mut prev_publish_ns = 0u64;
+    let mut frames = 0u64;
+    let mut bad = 0u64;
+    'run: loop {
+        while let Some(sample) = sub.receive().map_err(|e| anyhow!("frames receive: {e:?}"))? {
+            let recv = now_ns();
+            let h: FrameHeader = *sample.user_header();
+            let credit = || {
+                if let Err(e) = done.notify_with_custom_event_id(EventId::new(DONE_FRAME)) {
+                    warn!("frames/done notify: {e:?}");
+                }
+            };
+            if h.check_version().is_ok() && h.is_end_of_stream() {
+                drop(sample);
+                let mut eos = publisher.loan_slice_uninit(0).map_err(|e| anyhow!("loan: {e:?}"))?;
+                *eos.user_header_mut() = DescriptorHeader { flags: FLAG_END_OF_STREAM, ..DescriptorHeader::new(h.seq) };
+                eos.write_from_fn(|_| 0.0).send().map_err(|e| anyhow!("send end of stream: {e:?}"))?;
+                let _ = desc_ready.notify();
+                credit();
+                info!(frames, bad, "end of stream forwarded");
+                break 'run;
+            }
+            let _span = info_span!("frame", seq = h.seq).entered();
+            let format = match h.validate(sample.payload().len(), max_bytes) {
+                Ok(f) => f,
+                Err(e) => {
+                    bad += 1;
+                    warn!("frame refused: {e}");
+                    drop(sample);
+                    credit();
+                    continue;
+                }
+            };
+            let t0 = now_ns();
+            let (w, hh) = (h.width as usize, h.height as usize);
+            let rgb: &[u8] = match format {
+                PixelFormat::Rgb8 => sample.payload(),
+                PixelFormat::Gray8 => {
+                    rgb_scratch.clear();
+                    rgb_scratch.extend(sample.payload().iter().flat_map(|&g| [g, g, g]));
+                    &rgb_scratch
+                }
+            };
+            let pre_result = pre.run_raw(rgb, w, hh, &format!("frame {}", h.seq), &mut input);
+            drop(sample);
+            // the pixels are consumed: give ingest its credit before the (long) forward pass
+            credit();
+            if let Err(e) = pre_result {
+                bad += 1;
+                warn!("frame {} preprocess: {e}", h.seq);
+                continue;
+            }
+            let t1 = now_ns();
+            let descs = match extractor.describe_inputs(&input, 1, &cfg.model.layers) {
+                Ok(d) => d,
+                Err(e) => {
+                    bad += 1;
+                    warn!("frame {} forward: {e}", h.seq);
+                    continue;
+                }
+            };
+            let t2 = now_ns();
+            for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
+                prev_publish_ns = publish(&publisher, d, &h, i, layer_names.len(), model_name, *lname, recv, t1 - t0, t2 - t1, prev_publish_ns)?;
+            }
+            if let Err(e) = desc_ready.notify() {
+                warn!("descriptors/ready notify: {e:?}");
+            }
+            frames += 1;
+        }
+        let r = ws
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
+            .map_err(|e| anyhow!("waitset: {e:?}"))?;
+        let _ = frames_ready.try_wait(|_| {});
+        if matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
+            break;
+        }
+    }
+    info!(frames, bad, "extractor stopped");
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn publish(
+    publisher: &DescriptorPublisher,
+    d: &dejavu_engine::Descriptors,
+    h: &FrameHeader,
+    index: usize,
+    count: usize,
+    model: Name,
+    layer: Name,
+    recv: u64,
+    preprocess_ns: u64,
+    forward_ns: u64,
+    prev_publish_ns: u64,
+) -> Result<u64> {
+    let Some(row) = d.row(0) else { return Err(anyhow!("layer {}: empty descriptor", d.layer)) };
+    let mut s = publisher.loan_slice_uninit(row.len()).map_err(|e| anyhow!("loan {} f32 for layer {}: {e:?}", row.len(), d.layer))?;
+    *s.user_header_mut() = DescriptorHeader {
+        stamp_ns: h.stamp_ns,
+        model,
+        layer,
+        dim: row.len() as u32,
+        layer_index: index as u16,
+        layer_count: count as u16,
+        decode_ns: h.decode_ns,
+        frame_publish_ns: h.prev_publish_ns,
+        frame_sent_ns: h.sent_ns,
+        frame_received_ns: recv,
+        preprocess_ns,
+        forward_ns,
+        prev_publish_ns,
+        ..DescriptorHeader::new(h.seq)
+    };
+    let mut s = s.write_from_fn(|i| row.get(i).copied().unwrap_or(0.0));
+    let t = now_ns();
+    s.user_header_mut().sent_ns = t;
+    s.send().map_err(|e| anyhow!("send descriptor {}: {e:?}", h.seq))?;
+    Ok(now_ns() - t)
+}

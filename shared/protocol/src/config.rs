@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -17,7 +17,7 @@ pub enum ConfigError {
     Invalid { path: PathBuf, key: &'static str, message: String },
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
     #[serde(default)]
@@ -33,7 +33,7 @@ pub struct Config {
     pub path: PathBuf,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SystemConfig {
     /// Prefix of every service name: pipelines with different prefixes never see each other.
@@ -62,7 +62,7 @@ impl Default for SystemConfig {
     }
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SourceConfig {
     /// Image folders, read one after the other, each in file-name order (e.g. a reference run
@@ -91,7 +91,7 @@ fn default_in_flight() -> u32 {
     2
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// A model name from the registry (`dejavu models`), or a path.
@@ -110,7 +110,7 @@ impl Default for ModelConfig {
     }
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct MapperConfig {
     /// The layer stored in the map and used for loop closure (one of `model.layers`).
@@ -137,7 +137,7 @@ fn default_k_max() -> u32 {
     64
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TransportConfig {
     /// Largest frame a publisher can loan: max_frame_width * max_frame_height * 3 bytes.
@@ -185,7 +185,8 @@ impl Config {
     /// Reads, parses and validates `path`; relative paths inside become relative to its folder.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
-        Self::parse(&text, path)
+        let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_owned());
+        Self::parse(&text, &abs)
     }
 
     /// Parses `text` as if read from `path`.
@@ -206,6 +207,11 @@ impl Config {
         fix(&mut c.mapper.map_file);
         c.validate()?;
         Ok(c)
+    }
+
+    /// The config as TOML (paths as resolved): what `dejavu up` hands to its services.
+    pub fn to_toml(&self) -> Result<String, ConfigError> {
+        toml::to_string(self).map_err(|e| ConfigError::Parse { path: self.path.clone(), message: format!("cannot serialise: {e}") })
     }
 
     fn invalid(&self, key: &'static str, message: impl Into<String>) -> ConfigError {
@@ -292,6 +298,8 @@ threshold = 1.0
     #[test]
     fn minimal_config_resolves_paths() {
         let c = Config::parse(MIN, Path::new("/x/configs/a.toml")).expect("valid");
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("/elsewhere/b.toml")).expect("round trip");
+        assert_eq!(again.mapper.map_file, c.mapper.map_file);
         assert_eq!(c.source.folders, vec![PathBuf::from("/x/configs/imgs")]);
         assert_eq!(c.mapper.map_file, PathBuf::from("/x/configs/run/map.djm"));
         assert_eq!(c.system.iceoryx2_config, PathBuf::from("/x/configs/iceoryx2.toml"));

@@ -92,13 +92,19 @@ impl Ports {
     /// Creates the node `node_name` with the iceoryx2 config named in `config`. SIGINT/SIGTERM
     /// are caught by iceoryx2 and reported by waits as termination requests.
     pub fn new(config: &Config, node_name: &str) -> Result<Self, PortsError> {
+        Self::with_signals(config, node_name, true)
+    }
+
+    /// As [`Ports::new`]; with `handle_signals = false` iceoryx2 leaves SIGINT/SIGTERM alone
+    /// (for a process with its own signal handling, like the `dejavu up` supervisor).
+    pub fn with_signals(config: &Config, node_name: &str, handle_signals: bool) -> Result<Self, PortsError> {
         let ice = iceoryx2_config(&config.system.iceoryx2_config)?;
         let nerr = |message: String| PortsError::Node { node: node_name.to_owned(), message };
         let name = NodeName::new(node_name).map_err(|e| nerr(format!("bad name: {e:?}")))?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&ice)
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .signal_handling_mode(if handle_signals { SignalHandlingMode::HandleTerminationRequests } else { SignalHandlingMode::Disabled })
             .create::<Ipc>()
             .map_err(|e| nerr(format!("{e:?}")))?;
         Ok(Self { node, names: Names::new(config.system.prefix.clone()), config: config.clone() })
