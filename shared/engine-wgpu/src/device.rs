@@ -68,8 +68,8 @@ fn pick(choice: AdapterChoice) -> Result<wgpu::Adapter, GpuError> {
         Some((_, a)) => Ok(a),
         None => Err(GpuError::NoAdapter {
             wanted: match choice {
-                AdapterChoice::Hardware => "a hardware GPU (discrete, integrated or virtual)",
-                AdapterChoice::Software => "a software adapter (Mesa lavapipe or llvmpipe: apt-get install mesa-vulkan-drivers libvulkan1)",
+                AdapterChoice::Hardware => "hardware GPU (discrete, integrated or virtual)",
+                AdapterChoice::Software => "software adapter (Mesa lavapipe or llvmpipe: apt-get install mesa-vulkan-drivers libvulkan1)",
             },
             found: if found.is_empty() { "no adapter at all".into() } else { found.trim_end_matches("; ").to_owned() },
         }),

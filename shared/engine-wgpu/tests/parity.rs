@@ -347,3 +347,22 @@ fn alexnet_fc6_weights_split_across_storage_bindings() {
     }
     check(&m, &["pool5", "fc6", "fc7"], 1, &mut gpu);
 }
+
+#[test]
+fn gpu_without_hardware_fails_clearly_and_auto_falls_back_to_cpu() {
+    use dejavu_engine::BackendKind;
+    use dejavu_engine_wgpu::{hardware_available, list_adapters, open_backend};
+    let m = model("tiny", vec![input(1, 4, 4), layer("c", conv(2, 3, 1, 1, 1, true), &["data"], "c")], 10);
+    eprintln!("adapters: {:?}", list_adapters());
+    if hardware_available() {
+        let b = open_backend(BackendKind::Auto, &m, 1).expect("auto opens the GPU");
+        assert!(b.name().starts_with("wgpu"), "auto picks the hardware GPU: {}", b.name());
+        return;
+    }
+    let err = open_backend(BackendKind::Gpu, &m, 1).err().expect("no hardware GPU: --backend gpu must fail");
+    let msg = err.to_string();
+    eprintln!("gpu: {msg}");
+    assert!(msg.contains("no hardware GPU") && msg.contains("adapters seen"), "{msg}");
+    let b = open_backend(BackendKind::Auto, &m, 1).expect("auto falls back");
+    assert!(b.name().starts_with("cpu"), "auto without a hardware GPU is the CPU backend, not {}", b.name());
+}
