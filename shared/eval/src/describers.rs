@@ -123,18 +123,18 @@ impl CnnDescriber {
             return Err(err("no layers to evaluate".into()));
         }
         let preprocessor = dejavu_image::Preprocessor::new(model.preprocess.clone()).map_err(|e| err(e.to_string()))?;
-        // Identity for the cache: name, definition, weights file (path, size, mtime), preprocessing.
-        let weights = match &model.weights_origin {
-            dejavu_net::WeightsOrigin::Pretrained(p) => {
-                let meta = std::fs::metadata(p).map_err(|e| EvalError::io(p, e))?;
-                let mtime = meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map(|d| d.as_secs());
-                format!("{}:{}:{:?}", p.display(), meta.len(), mtime)
+        // Identity for the cache: name, definition, the weights' values, preprocessing.
+        let mut h = <sha2::Sha256 as sha2::Digest>::new();
+        sha2::Digest::update(&mut h, format!("{:?}", model.net).as_bytes());
+        for (layer, blobs) in &model.weights.layers {
+            sha2::Digest::update(&mut h, layer.as_bytes());
+            for t in blobs {
+                let bytes: Vec<u8> = t.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+                sha2::Digest::update(&mut h, &bytes);
             }
-            other => format!("{other:?}"),
-        };
-        let net_hash: String =
-            <sha2::Sha256 as sha2::Digest>::digest(format!("{:?}", model.net).as_bytes()).iter().take(8).map(|b| format!("{b:02x}")).collect();
-        let id = format!("cnn:{}:{net_hash}:{weights}:{:?}", model.name, model.preprocess);
+        }
+        let hash: String = sha2::Digest::finalize(h).iter().take(12).map(|b| format!("{b:02x}")).collect();
+        let id = format!("cnn:{}:{hash}:{:?}", model.name, model.preprocess);
         Ok(CnnDescriber { extractor, preprocessor, layers, batch: batch.max(1), id })
     }
 
