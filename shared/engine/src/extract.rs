@@ -1,5 +1,6 @@
 //! Whole-image descriptors: preprocess, forward, flatten C,H,W, L2-normalise (the paper's eq. 1).
 
+use dejavu_image::{Preprocessor, RgbImage};
 use dejavu_net::Model;
 
 use crate::{Backend, Descriptors, EngineError};
@@ -8,6 +9,10 @@ use crate::{Backend, Descriptors, EngineError};
 pub struct Extractor {
     pub model: Model,
     pub backend: Box<dyn Backend>,
+    /// Made on first use of [`Extractor::describe`]; keeps its resize buffers between calls.
+    pre: Option<Preprocessor>,
+    /// The batch's network input, reused between calls.
+    input: Vec<f32>,
 }
 
 /// Scales `v` to unit L2 norm in place. Returns `false` (and leaves `v` all zeros) when its norm
@@ -28,7 +33,27 @@ pub fn l2_normalize(v: &mut [f32]) -> bool {
 
 impl Extractor {
     pub fn new(model: Model, backend: Box<dyn Backend>) -> Self {
-        Self { model, backend }
+        Self { model, backend, pre: None, input: Vec::new() }
+    }
+
+    /// Descriptors of `layers` for `images`: each image is preprocessed as the model says
+    /// (resize, BGR, mean, scale), the batch runs in one forward, and every layer's blob is
+    /// flattened in C,H,W order and L2-normalised. One [`Descriptors`] per layer.
+    pub fn describe(&mut self, images: &[RgbImage], layers: &[String]) -> Result<Vec<Descriptors>, EngineError> {
+        let pre_err = |e: dejavu_image::ImageError| EngineError::Invalid { model: self.model.name.clone(), message: format!("preprocessing: {e}") };
+        if self.pre.is_none() {
+            self.pre = Some(Preprocessor::new(self.model.preprocess.clone()).map_err(pre_err)?);
+        }
+        let mut input = std::mem::take(&mut self.input);
+        input.resize(images.len() * self.input_len(), 0.0);
+        let refs: Vec<&RgbImage> = images.iter().collect();
+        let res = match self.pre.as_mut() {
+            Some(pre) => pre.run_batch(&refs, &mut input).map_err(pre_err),
+            None => Ok(()),
+        };
+        let out = res.and_then(|()| self.describe_inputs(&input, images.len(), layers));
+        self.input = input;
+        out
     }
 
     /// Values per image of the network input.
@@ -66,5 +91,26 @@ impl Extractor {
             out.push(Descriptors { layer: layer.clone(), dim, data });
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::l2_normalize;
+
+    #[test]
+    fn l2_normalize_unit_zero_and_nan() {
+        let mut v = vec![3.0, 4.0];
+        assert!(l2_normalize(&mut v));
+        assert_eq!(v, vec![0.6, 0.8]);
+        let mut z = vec![0.0; 4];
+        assert!(!l2_normalize(&mut z));
+        assert!(z.iter().all(|x| *x == 0.0));
+        let mut n = vec![1.0, f32::NAN];
+        assert!(!l2_normalize(&mut n));
+        // Tiny values do not underflow to NaN.
+        let mut t = vec![1e-30f32; 8];
+        assert!(l2_normalize(&mut t));
+        assert!(t.iter().all(|x| (x - 8f32.sqrt().recip()).abs() < 1e-6));
     }
 }

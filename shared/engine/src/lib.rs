@@ -97,3 +97,12 @@ pub fn flops(model: &Model, taps: &[&str]) -> Result<u64, EngineError> {
     }
     Ok(total)
 }
+
+/// The `k` largest values of `scores` as `(index, value)`, largest first (NaN sorts last).
+pub fn top_k(scores: &[f32], k: usize) -> Vec<(usize, f32)> {
+    let mut idx: Vec<(usize, f32)> = scores.iter().copied().enumerate().collect();
+    idx.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    idx.retain(|(_, v)| !v.is_nan());
+    idx.truncate(k);
+    idx
+}
