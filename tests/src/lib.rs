@@ -1,3 +1,116 @@
 //! # dejavu-tests
 //!
-//! Integration tests across the real dejavu processes.
+//! Integration tests across the real dejavu processes (`tests/*.rs`): `dejavu up` starts
+//! dejavu-ingest, dejavu-extractor and dejavu-mapper as separate OS processes over iceoryx2, and
+//! the tests talk to them with dejavu-client. The binaries must be built first:
+//! `cargo build --bins && cargo test -p dejavu-tests`. This library holds the shared helpers:
+//! locating the binaries, writing a per-test config with a unique service prefix, running and
+//! stopping `dejavu up`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+/// The repository root (this crate lives in `tests/`).
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").canonicalize().unwrap_or_else(|_| PathBuf::from(".."))
+}
+
+/// target/<profile>/ holding the binaries, found from the test executable
+/// (target/<profile>/deps/<test>-<hash>). Panics with the build command when a binary is missing.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().unwrap_or_default();
+    let dir = exe.parent().and_then(Path::parent).map(Path::to_path_buf).unwrap_or_default();
+    for b in ["dejavu", "dejavu-ingest", "dejavu-extractor", "dejavu-mapper"] {
+        assert!(dir.join(b).is_file(), "{} missing: build the binaries first (cargo build --bins, same profile as the tests)", dir.join(b).display());
+    }
+    dir
+}
+
+/// A per-test pipeline: temp folder, config file with a unique prefix, map file.
+pub struct TestPipeline {
+    pub dir: tempfile::TempDir,
+    pub config: PathBuf,
+    pub map_file: PathBuf,
+    pub prefix: String,
+}
+
+impl TestPipeline {
+    /// Writes a config over the bundled Corridor sequence; `extra_source` / `mapper_extra` are
+    /// appended to the [source] and [mapper] sections.
+    pub fn new(name: &str, extra_source: &str, threshold: f32, exclude_window: u64) -> Self {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("tempdir: {e}"));
+        let root = repo_root();
+        let prefix = format!("djtest-{name}-{}", std::process::id());
+        let map_file = dir.path().join("map.djm");
+        let text = format!(
+            r#"[system]
+prefix = "{prefix}"
+iceoryx2_config = "{ice}"
+restart_backoff_ms = 100
+[source]
+folders = ["{r}/data/corridor/ref", "{r}/data/corridor/query"]
+{extra_source}
+[model]
+name = "squeezenet"
+layers = ["pool5"]
+backend = "cpu"
+[mapper]
+layer = "pool5"
+map_file = "{map}"
+exclude_window = {exclude_window}
+threshold = {threshold}
+"#,
+            ice = root.join("configs/iceoryx2.toml").display(),
+            r = root.display(),
+            map = map_file.display(),
+        );
+        let config = dir.path().join("pipeline.toml");
+        std::fs::write(&config, text).unwrap_or_else(|e| panic!("write config: {e}"));
+        Self { dir, config, map_file, prefix }
+    }
+
+    pub fn load_config(&self) -> dejavu_protocol::Config {
+        dejavu_protocol::Config::load(&self.config).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// Starts `dejavu up` (stdout piped).
+    pub fn up(&self) -> Child {
+        Command::new(bin_dir().join("dejavu"))
+            .arg("up")
+            .arg("--config")
+            .arg(&self.config)
+            .env("DEJAVU_MODELS", repo_root().join("models"))
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("start dejavu up: {e}"))
+    }
+
+    /// Removes what dead nodes of this test left in shared memory.
+    pub fn cleanup(&self) {
+        if let Ok(ice) = dejavu_protocol::ports::iceoryx2_config(&repo_root().join("configs/iceoryx2.toml")) {
+            dejavu_protocol::ports::cleanup_dead_nodes(&ice);
+        }
+    }
+}
+
+/// Pids of processes whose command line contains every one of `needles`.
+pub fn find_processes(needles: &[&str]) -> Vec<i32> {
+    let mut v = Vec::new();
+    let Ok(rd) = std::fs::read_dir("/proc") else { return v };
+    for e in rd.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if needles.iter().all(|n| cmd.contains(n)) {
+            v.push(pid);
+        }
+    }
+    v
+}
+
+/// Sends `sig` to `pid`.
+pub fn signal(pid: i32, sig: i32) {
+    // SAFETY: kill(2) with a pid we found among our own children.
+    unsafe { libc::kill(pid, sig) };
+}

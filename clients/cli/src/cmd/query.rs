@@ -1,0 +1,35 @@
+//! `dejavu query --config FILE --seq N --k 5`: best k matches of a stored frame.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Result;
+use dejavu_client::Client;
+use dejavu_protocol::Config;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Pipeline configuration (its system.prefix names the pipeline).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The stored frame whose neighbours are wanted.
+    #[arg(long)]
+    pub seq: u64,
+    #[arg(long, default_value_t = 5)]
+    pub k: u32,
+    /// Seconds to wait for the mapper.
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let cfg = Config::load(&a.config)?;
+    let client = Client::connect(&cfg, &format!("dejavu-query-{}", std::process::id()))?;
+    let r = client.query_seq(a.seq, a.k, Duration::from_secs_f64(a.timeout.max(0.0)))?;
+    println!("best {} match(es) of seq {} (map: {} frames, layer {}):", r.matches.len(), a.seq, r.stats.frames, r.stats.layer);
+    println!("| rank | seq | distance |\n| ---: | ---: | ---: |");
+    for (i, m) in r.matches.iter().enumerate() {
+        println!("| {} | {} | {:.5} |", i + 1, m.seq, m.distance);
+    }
+    Ok(())
+}

@@ -1,0 +1,31 @@
+//! `dejavu stats --config FILE`: map statistics and per-stage latency (p50/p90/p99/max).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Result;
+use dejavu_client::Client;
+use dejavu_protocol::Config;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Pipeline configuration (its system.prefix names the pipeline).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Seconds to wait for the mapper.
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let cfg = Config::load(&a.config)?;
+    let client = Client::connect(&cfg, &format!("dejavu-stats-{}", std::process::id()))?;
+    let r = client.stats(Duration::from_secs_f64(a.timeout.max(0.0)))?;
+    let s = &r.stats;
+    println!(
+        "map: {} frames (seqs {}..={}), model {} layer {} dim {}; this mapper process: {} received, {} rejected, {} closures, {:.2} frames/s",
+        s.frames, s.first_seq, s.last_seq, s.model, s.layer, s.dim, s.received, s.rejected, s.closures, s.frames_per_s
+    );
+    println!("\n{}", dejavu_telemetry::render_table(&r.stages));
+    Ok(())
+}

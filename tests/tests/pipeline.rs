@@ -1,0 +1,127 @@
+//! The real processes end to end: closures received by a client equal the offline matcher's;
+//! a mapper killed with SIGKILL is restarted and keeps every acknowledged frame exactly once.
+
+use std::collections::BTreeSet;
+use std::io::Read;
+use std::time::{Duration, Instant};
+
+use dejavu_client::{Client, LoopClosure};
+use dejavu_tests::{TestPipeline, find_processes, repo_root, signal};
+
+/// Collects closures and acked seqs until `up` exits (or `deadline`); `on_ack` may act mid-run.
+fn follow(client: &Client, up: &mut std::process::Child, deadline: Duration, mut on_ack: impl FnMut(&BTreeSet<u64>)) -> (Vec<LoopClosure>, BTreeSet<u64>, String) {
+    let t = Instant::now();
+    let mut closures = Vec::new();
+    let mut acked = BTreeSet::new();
+    loop {
+        let _ = client.wait(Duration::from_millis(200));
+        closures.extend(client.closures().unwrap_or_default());
+        for a in client.acks().unwrap_or_default() {
+            if !a.is_end_of_stream() && a.flags & dejavu_protocol::ACK_DUPLICATE == 0 {
+                acked.insert(a.seq);
+            }
+        }
+        on_ack(&acked);
+        if let Ok(Some(st)) = up.try_wait() {
+            closures.extend(client.closures().unwrap_or_default());
+            let mut out = String::new();
+            if let Some(mut o) = up.stdout.take() {
+                let _ = o.read_to_string(&mut out);
+            }
+            let mut err = String::new();
+            if let Some(mut e) = up.stderr.take() {
+                let _ = e.read_to_string(&mut err);
+            }
+            assert!(st.success(), "dejavu up failed: {st}\nstdout:\n{out}\nstderr:\n{err}");
+            return (closures, acked, out);
+        }
+        if t.elapsed() > deadline {
+            let _ = up.kill();
+            panic!("dejavu up did not finish within {deadline:?}");
+        }
+    }
+}
+
+/// Offline: descriptors from dejavu-engine for every image, then the loop rule with dejavu-index.
+fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
+    let cfg = p.load_config();
+    let mut images = Vec::new();
+    for f in &cfg.source.folders {
+        images.extend(dejavu_eval::dataset::list_images(f).unwrap_or_else(|e| panic!("{e}")));
+    }
+    let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
+    let model = dejavu_net::load_model(&cfg.model.name, &search).unwrap_or_else(|e| panic!("{e}"));
+    let backend = dejavu_engine::CpuBackend::new(&model, 2).unwrap_or_else(|e| panic!("{e}"));
+    let mut pre = dejavu_image::Preprocessor::new(model.preprocess.clone()).unwrap_or_else(|e| panic!("{e}"));
+    let mut ex = dejavu_engine::Extractor::new(model, Box::new(backend));
+    let mut input = vec![0.0; ex.input_len()];
+    let mut all = Vec::new();
+    let mut dim = 0;
+    for img in &images {
+        let rgb = dejavu_image::load_rgb(img).unwrap_or_else(|e| panic!("{e}"));
+        pre.run(&rgb, &mut input).unwrap_or_else(|e| panic!("{e}"));
+        let d = ex.describe_inputs(&input, 1, &cfg.model.layers).unwrap_or_else(|e| panic!("{e}"));
+        let Some(first) = d.into_iter().next() else { panic!("no descriptor") };
+        dim = first.dim;
+        all.extend(first.data);
+    }
+    let m = dejavu_index::MatRef::new(&all, images.len(), dim).unwrap_or_else(|e| panic!("{e}"));
+    let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize).unwrap_or_else(|e| panic!("{e}"));
+    nn.iter()
+        .enumerate()
+        .filter_map(|(q, l)| l.first().filter(|n| n.distance <= cfg.mapper.threshold).map(|n| (q as u64, n.index as u64, n.distance)))
+        .collect()
+}
+
+#[test]
+fn closures_received_equal_the_offline_matcher() {
+    let p = TestPipeline::new("closures", "", 0.68, 30);
+    let cfg = p.load_config();
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let mut up = p.up();
+    let (closures, acked, summary) = follow(&client, &mut up, Duration::from_secs(600), |_| {});
+    assert_eq!(acked.len(), 222, "every frame acknowledged once\n{summary}");
+    let offline = offline_closures(&p);
+    assert!(!offline.is_empty(), "the offline matcher finds closures at this threshold");
+    let got: Vec<(u64, u64)> = closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
+    let want: Vec<(u64, u64)> = offline.iter().map(|&(q, r, _)| (q, r)).collect();
+    assert_eq!(got, want, "same closures (query, match) as offline");
+    for (c, &(_, _, d)) in closures.iter().zip(&offline) {
+        assert!((c.distance - d).abs() <= 1e-5, "seq {}: distance {} online vs {} offline", c.query_seq, c.distance, d);
+    }
+    assert!(summary.contains("end-to-end"), "summary has the stage table:\n{summary}");
+    drop(client);
+    p.cleanup();
+}
+
+#[test]
+fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
+    let p = TestPipeline::new("fault", "", 0.68, 30);
+    let cfg = p.load_config();
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let mut up = p.up();
+    let up_pid = up.id();
+    let mut killed = false;
+    let mut acked_before = BTreeSet::new();
+    let (_, _, summary) = follow(&client, &mut up, Duration::from_secs(600), |acked| {
+        if !killed && acked.len() >= 60 {
+            let run_dir = format!("dejavu-up-{up_pid}/");
+            let pids = find_processes(&["dejavu-mapper", &run_dir]);
+            assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
+            acked_before = acked.clone();
+            signal(pids[0], libc::SIGKILL);
+            killed = true;
+        }
+    });
+    assert!(killed, "the run ended before 60 frames were acknowledged");
+    assert!(summary.contains("mapper: restarted 1 time(s)"), "supervisor restarted the mapper:\n{summary}");
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    let unique: BTreeSet<u64> = seqs.iter().copied().collect();
+    assert_eq!(unique.len(), seqs.len(), "no duplicate records ({report})");
+    for s in &acked_before {
+        assert!(unique.contains(s), "seq {s} was acknowledged before the kill but is not in the map");
+    }
+    drop(client);
+    p.cleanup();
+}
