@@ -28,6 +28,16 @@ enum Command {
     Describe(cmd::describe::Args),
     /// Time the forward pass: median and p90 ms/image, GFLOP/s.
     Bench(cmd::bench::Args),
+    /// Start ingest, extractor and mapper as supervised processes; print a summary at the end.
+    Up(cmd::up::Args),
+    /// Print loop closures as the running mapper publishes them.
+    Watch(cmd::watch::Args),
+    /// Best k matches of a stored frame, from the running mapper.
+    Query(cmd::query::Args),
+    /// Map statistics and per-stage latency of the running pipeline.
+    Stats(cmd::stats::Args),
+    /// Run a sequence per backend and write the per-stage latency table (Table III).
+    Profile(cmd::profile::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -38,6 +48,11 @@ fn main() -> std::process::ExitCode {
         Command::Classify(a) => cmd::classify::run(a),
         Command::Describe(a) => cmd::describe::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Up(a) => cmd::up::run(a),
+        Command::Watch(a) => cmd::watch::run(a),
+        Command::Query(a) => cmd::query::run(a),
+        Command::Stats(a) => cmd::stats::run(a),
+        Command::Profile(a) => cmd::profile::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -5,3 +5,8 @@ pub mod classify;
 pub mod describe;
 pub mod inspect;
 pub mod models;
+pub mod profile;
+pub mod query;
+pub mod stats;
+pub mod up;
+pub mod watch;
