@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# Side-by-side CPU timing on this machine: dejavu vs onnxruntime (the same graphs, built from our
+# prototxt with Caffe ceil pooling) and, when installed, PyTorch torchvision models.
+# Batch 1, 2 threads, median ms/image. Random weights everywhere: timing only.
+#
+#   scripts/bench-vs-peer.sh            # onnxruntime (pip-installed into .venv-peer) + dejavu
+#   PEER_TORCH=1 scripts/bench-vs-peer.sh   # also pip install torch torchvision (large download)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+THREADS=${THREADS:-2}
+RUNS=${RUNS:-30}
+VENV=${VENV:-.venv-peer}
+if [ ! -x "$VENV/bin/python" ]; then
+  python3 -m venv "$VENV"
+fi
+PY="$VENV/bin/python"
+"$PY" -c "import onnxruntime, onnx, numpy" 2>/dev/null || "$VENV/bin/pip" install -q onnxruntime onnx numpy
+if [ "${PEER_TORCH:-0}" = 1 ]; then
+  "$PY" -c "import torch, torchvision" 2>/dev/null || "$VENV/bin/pip" install -q torch torchvision
+fi
+cargo build --release -q -p dejavu
+DEJAVU=target/release/dejavu
+
+# model  prototxt  full-tap  early-tap  torchvision-name
+MODELS=(
+  "squeezenet models/squeezenet_v1.1/deploy.prototxt prob pool5 squeezenet1_1"
+  "googlenet models/googlenet/deploy.prototxt prob - googlenet"
+  "caffenet models/caffenet/deploy.prototxt prob pool5 alexnet"
+)
+
+dejavu_ms() { # model tap
+  "$DEJAVU" bench --model "$1" --layer "$2" --batch 1 --threads "$THREADS" --runs "$RUNS" --json \
+    | "$PY" -c "import json,sys; print('%.3f' % json.load(sys.stdin)['median_ms_per_image'])"
+}
+
+printf "%-12s %-6s %10s %10s %8s %10s %8s\n" model tap dejavu onnxrt ratio torch ratio
+for line in "${MODELS[@]}"; do
+  read -r name proto full early tv <<<"$line"
+  [ -f "$proto" ] || { echo "$name: $proto missing, skipped"; continue; }
+  for tap in "$full" "$early"; do
+    [ "$tap" = "-" ] && continue
+    d=$(dejavu_ms "$name" "$tap")
+    o=$("$PY" scripts/peer_onnx.py "$proto" "$tap" "$THREADS" "$RUNS")
+    t="-"
+    if [ "${PEER_TORCH:-0}" = 1 ] && [ "$tap" = "$full" ]; then
+      t=$("$PY" - "$tv" "$THREADS" "$RUNS" <<'PYEOF'
+import sys, time, statistics, torch, torchvision
+name, threads, runs = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+torch.set_num_threads(threads)
+m = getattr(torchvision.models, name)(weights=None, **({"aux_logits": False, "init_weights": False} if name == "googlenet" else {})).eval()
+size = 224
+x = torch.randn(1, 3, size, size)
+with torch.no_grad():
+    for _ in range(5): m(x)
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter(); m(x); ts.append((time.perf_counter() - t0) * 1e3)
+print("%.3f" % statistics.median(ts))
+PYEOF
+)
+    fi
+    ro=$("$PY" -c "print('%.2f' % ($d / $o))")
+    rt="-"; [ "$t" != "-" ] && rt=$("$PY" -c "print('%.2f' % ($d / $t))")
+    printf "%-12s %-6s %10s %10s %8s %10s %8s\n" "$name" "$tap" "$d" "$o" "$ro" "$t" "$rt"
+  done
+done
+echo "ratio = dejavu / peer (below 1: dejavu faster). ms/image, batch 1, $THREADS threads, median of $RUNS."
