@@ -48,11 +48,10 @@ fn layer_blobs(net: &pb::NetParameter) -> BTreeMap<&str, &[pb::BlobProto]> {
     for l in &net.layers {
         if !l.blobs.is_empty() {
             out.insert(l.name(), l.blobs.as_slice());
-        } else if let Some(v0) = &l.layer {
-            if !v0.blobs.is_empty() {
+        } else if let Some(v0) = &l.layer
+            && !v0.blobs.is_empty() {
                 out.insert(v0.name(), v0.blobs.as_slice());
             }
-        }
     }
     out
 }

@@ -449,11 +449,10 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
     let m = Msg { fields: body, file, layer: &name };
 
     // phase filter: keep layers included in TEST or unrestricted
-    if let Some(inc) = m.sub("include")? {
-        if inc.enum_ident("phase")?.as_deref() == Some("TRAIN") {
+    if let Some(inc) = m.sub("include")?
+        && inc.enum_ident("phase")?.as_deref() == Some("TRAIN") {
             return Ok(None);
         }
-    }
     let raw_type = m.string("type")?.ok_or_else(|| m.err("has no 'type'"))?;
     let ty: String = if v1 {
         match v1_type(&raw_type) {
@@ -489,13 +488,11 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
                     None => d,
                 })
             };
-            if let Some(p) = &p {
-                if let Some(r) = p.enum_ident("norm_region")? {
-                    if r != "ACROSS_CHANNELS" && r != "0" {
+            if let Some(p) = &p
+                && let Some(r) = p.enum_ident("norm_region")?
+                    && r != "ACROSS_CHANNELS" && r != "0" {
                         return Err(m.err(format!("LRN norm_region {r} is not supported (only ACROSS_CHANNELS)")));
                     }
-                }
-            }
             let local_size = match &p {
                 Some(p) => p.uint("local_size")?.unwrap_or(5),
                 None => 5,
@@ -505,11 +502,10 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
         "Pooling" => LayerKind::Pooling(pool_params(&m)?),
         "InnerProduct" => {
             let p = m.sub("inner_product_param")?.ok_or_else(|| m.err("InnerProduct needs inner_product_param { num_output }"))?;
-            if let Some(a) = p.uint("axis")? {
-                if a != 1 {
+            if let Some(a) = p.uint("axis")?
+                && a != 1 {
                     return Err(m.err(format!("InnerProduct axis {a} is not supported (only 1)")));
                 }
-            }
             if p.boolean("transpose")? == Some(true) {
                 return Err(m.err("InnerProduct transpose: true is not supported"));
             }
@@ -524,23 +520,20 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
                     Some(a) => Some(a),
                     None => p.string("concat_dim")?,
                 };
-                if let Some(a) = axis {
-                    if a != "1" && a != "-3" {
+                if let Some(a) = axis
+                    && a != "1" && a != "-3" {
                         return Err(m.err(format!("Concat axis {a} is not supported (only channels, axis 1)")));
                     }
-                }
             }
             LayerKind::Concat
         }
         "Dropout" => LayerKind::Dropout,
         "Softmax" => {
-            if let Some(p) = m.sub("softmax_param")? {
-                if let Some(a) = p.string("axis")? {
-                    if a != "1" && a != "-3" {
+            if let Some(p) = m.sub("softmax_param")?
+                && let Some(a) = p.string("axis")?
+                    && a != "1" && a != "-3" {
                         return Err(m.err(format!("Softmax axis {a} is not supported (only channels, axis 1)")));
                     }
-                }
-            }
             LayerKind::Softmax
         }
         "BatchNorm" => {
@@ -552,11 +545,10 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
         }
         "Scale" => {
             let p = m.sub("scale_param")?;
-            if let Some(p) = &p {
-                if p.uint("axis")?.is_some_and(|a| a != 1) || p.uint("num_axes")?.is_some_and(|n| n != 1) {
+            if let Some(p) = &p
+                && (p.uint("axis")?.is_some_and(|a| a != 1) || p.uint("num_axes")?.is_some_and(|n| n != 1)) {
                     return Err(m.err("Scale is supported per channel only (axis 1, num_axes 1)"));
                 }
-            }
             if bottoms.len() > 1 {
                 return Err(m.err("Scale with a second bottom (scale taken from a blob) is not supported"));
             }
@@ -609,11 +601,10 @@ fn conv_params(m: &Msg) -> Result<ConvParams, NetError> {
     if let Some(d) = p.uints("dilation")?.into_iter().find(|&d| d != 1) {
         return Err(m.err(format!("dilation {d} is not supported (only 1)")));
     }
-    if let Some(a) = p.uint("axis")? {
-        if a != 1 {
+    if let Some(a) = p.uint("axis")?
+        && a != 1 {
             return Err(m.err(format!("Convolution axis {a} is not supported")));
         }
-    }
     Ok(ConvParams {
         num_output,
         kernel_h,

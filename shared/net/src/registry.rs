@@ -249,23 +249,19 @@ pub fn parse_labels(text: &str) -> Vec<String> {
         .filter(|l| !l.is_empty())
         .map(|l| {
             let mut s = l;
-            if let Some((head, rest)) = s.split_once(' ') {
-                if head.len() == 9 && head.starts_with('n') && head[1..].bytes().all(|b| b.is_ascii_digit()) {
+            if let Some((head, rest)) = s.split_once(' ')
+                && head.len() == 9 && head.starts_with('n') && head[1..].bytes().all(|b| b.is_ascii_digit()) {
                     return rest.trim().to_owned();
                 }
-            }
-            if let Some((head, idx)) = s.rsplit_once(' ') {
-                if idx.bytes().all(|b| b.is_ascii_digit()) {
+            if let Some((head, idx)) = s.rsplit_once(' ')
+                && idx.bytes().all(|b| b.is_ascii_digit()) {
                     s = head;
                 }
-            }
-            if let Some(rest) = s.strip_prefix('/') {
-                if let Some((letter, name)) = rest.split_once('/') {
-                    if letter.len() == 1 {
+            if let Some(rest) = s.strip_prefix('/')
+                && let Some((letter, name)) = rest.split_once('/')
+                    && letter.len() == 1 {
                         s = name;
                     }
-                }
-            }
             s.to_owned()
         })
         .collect()

@@ -2,6 +2,11 @@
 //! (see [`crate::graph::LayerKind`] for the order of each layer type).
 
 use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::error::NetError;
+use crate::graph::{LayerKind, NetDef};
+use crate::shapes::BlobShapes;
 
 /// A dense f32 tensor in row-major order (Caffe / PyTorch layout, e.g. OIHW for kernels).
 #[derive(Clone, Debug, PartialEq)]
@@ -31,11 +36,6 @@ impl Weights {
 // ---------------------------------------------------------------------------------------------
 // What a network expects, and loading / checking it
 
-use std::path::Path;
-
-use crate::error::NetError;
-use crate::graph::{LayerKind, NetDef};
-use crate::shapes::BlobShapes;
 
 /// The learned blobs one layer expects, in Caffe order.
 #[derive(Clone, Debug, PartialEq)]
