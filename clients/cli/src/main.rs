@@ -28,6 +28,8 @@ enum Command {
     Describe(cmd::describe::Args),
     /// Time the forward pass: median and p90 ms/image, GFLOP/s.
     Bench(cmd::bench::Args),
+    /// Evaluate loop closure on dataset manifests: AP per layer, PR plots, report.
+    Eval(cmd::eval::Args),
     /// Start ingest, extractor and mapper as supervised processes; print a summary at the end.
     Up(cmd::up::Args),
     /// Print loop closures as the running mapper publishes them.
@@ -48,6 +50,7 @@ fn main() -> std::process::ExitCode {
         Command::Classify(a) => cmd::classify::run(a),
         Command::Describe(a) => cmd::describe::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
         Command::Up(a) => cmd::up::run(a),
         Command::Watch(a) => cmd::watch::run(a),
         Command::Query(a) => cmd::query::run(a),

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod classify;
 pub mod describe;
+pub mod eval;
 pub mod inspect;
 pub mod models;
 pub mod profile;

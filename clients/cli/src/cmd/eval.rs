@@ -1,0 +1,163 @@
+//! `dejavu eval`: offline loop-closure / place-recognition evaluation of CNN layers and
+//! hand-crafted descriptors on datasets described by manifests (docs/MANIFEST.md). Writes
+//! `results.csv`, `report.md` and PR plots to `--out` atomically; descriptors are cached on disk
+//! so a re-run only matches.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use dejavu_eval::cache::Cache;
+use dejavu_eval::describers::{CnnDescriber, HandcraftedDescriber, descriptor_layers};
+use dejavu_eval::report::RunInfo;
+use dejavu_eval::run::{self, Describer};
+use dejavu_eval::{Dataset, Manifest};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset manifest(s) (TOML, see docs/MANIFEST.md); repeat or separate with commas.
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub dataset: Vec<PathBuf>,
+    /// CNN model(s): registry names or model folders; repeat or separate with commas
+    /// (default squeezenet when the descriptors include cnn).
+    #[arg(long, value_delimiter = ',')]
+    pub model: Vec<String>,
+    /// CNN layers (blob or layer names, comma-separated), or `all`: every pooling, concat,
+    /// convolution and inner-product output that is not an inner branch of a fire / inception
+    /// module (see docs/algorithms/evaluation.md).
+    #[arg(long, default_value = "all")]
+    pub layers: String,
+    /// Descriptor families: cnn, gist, bovw, vlad, fv (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "cnn")]
+    pub descriptor: Vec<String>,
+    /// Output folder (replaced atomically).
+    #[arg(long, default_value = "reports/eval")]
+    pub out: PathBuf,
+    /// Match tolerance in frames, replacing the manifests' `tolerance`.
+    #[arg(long)]
+    pub tolerance: Option<usize>,
+    /// Also run the SYNTHETIC lighting suite (seeded photometric transforms of the queries).
+    #[arg(long)]
+    pub lighting: bool,
+    /// Root for manifests' `data_dir` (default: $DEJAVU_DATA_ROOT, else ../shared/datasets when it exists).
+    #[arg(long)]
+    pub data_root: Option<PathBuf>,
+    /// Descriptor cache folder (default: $DEJAVU_CACHE, else ~/.cache/dejavu/descriptors).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// Folder of training images for the BoVW / VLAD / FV vocabularies; they must never be
+    /// evaluated queries.
+    #[arg(long)]
+    pub vocab_train: Option<PathBuf>,
+    /// Extra folders searched for models.
+    #[arg(long)]
+    pub models_dir: Vec<PathBuf>,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// No progress bars.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn default_cache() -> PathBuf {
+    if let Some(p) = std::env::var_os("DEJAVU_CACHE") {
+        return PathBuf::from(p);
+    }
+    if let Some(p) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(p).join("dejavu/descriptors");
+    }
+    match std::env::var_os("HOME") {
+        Some(h) => PathBuf::from(h).join(".cache/dejavu/descriptors"),
+        None => PathBuf::from(".dejavu-cache"),
+    }
+}
+
+/// Loads a model through the registry / search path and wraps it for evaluation on the CPU backend.
+fn cnn_describer(name: &str, models_dir: &[PathBuf], layers: &str, batch: usize) -> anyhow::Result<CnnDescriber> {
+    let search = dejavu_net::SearchPath::standard(models_dir, "--models-dir");
+    let model = dejavu_net::load_model(name, &search)?;
+    let layers: Vec<String> = if layers.trim() == "all" {
+        descriptor_layers(&model.net)
+    } else {
+        layers.split(',').map(|l| l.trim().to_string()).filter(|l| !l.is_empty()).collect()
+    };
+    let backend = dejavu_engine::CpuBackend::new(&model, 0)?;
+    let extractor = dejavu_engine::Extractor::new(model, Box::new(backend));
+    Ok(CnnDescriber::new(extractor, layers, batch)?)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let data_root = dejavu_eval::resolve_data_root(args.data_root.as_deref());
+    // Read and check every dataset before any work, so a bad manifest costs nothing.
+    let mut datasets = Vec::new();
+    for path in &args.dataset {
+        let m = Manifest::load(path, data_root.as_deref())?;
+        let d = Dataset::open(&m)?;
+        eprintln!(
+            "dataset {} ({}): {} queries, {} references, {} with a true loop",
+            m.name,
+            m.pairing,
+            d.queries.len(),
+            d.reference_images().len(),
+            d.truth.queries_with_loop()
+        );
+        datasets.push(d);
+    }
+    let mut families: Vec<String> = Vec::new();
+    for f in &args.descriptor {
+        let f = f.trim().to_ascii_lowercase();
+        if !["cnn", "gist", "bovw", "vlad", "fv"].contains(&f.as_str()) {
+            bail!("--descriptor {f:?}: expected cnn, gist, bovw, vlad or fv");
+        }
+        if !families.contains(&f) {
+            families.push(f);
+        }
+    }
+    if !args.model.is_empty() && !families.iter().any(|f| f == "cnn") {
+        families.insert(0, "cnn".into());
+    }
+    let cache = Cache::new(args.cache.clone().unwrap_or_else(default_cache));
+    let progress = !args.quiet;
+    let mut describers: Vec<Box<dyn Describer>> = Vec::new();
+    let mut backend_names: Vec<String> = Vec::new();
+    for f in &families {
+        if f == "cnn" {
+            let models = if args.model.is_empty() { vec!["squeezenet".to_string()] } else { args.model.clone() };
+            for name in &models {
+                let d = cnn_describer(name, &args.models_dir, &args.layers, args.batch)?;
+                backend_names.push(format!("{name}: {}", d.backend_name()));
+                describers.push(Box::new(d));
+            }
+        } else {
+            let method: dejavu_handcrafted::Method = f.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let training = match (&args.vocab_train, method.needs_vocabulary()) {
+                (Some(dir), true) => dejavu_eval::dataset::list_images(dir)?,
+                _ => Vec::new(),
+            };
+            let vocab_dir = cache.dir().join("vocabularies");
+            let d = HandcraftedDescriber::new(method, &vocab_dir, &training, progress)
+                .with_context(|| format!("preparing {method}"))?;
+            describers.push(Box::new(d));
+        }
+    }
+    let opts = run::Options { cache, tolerance: args.tolerance, lighting: args.lighting, progress };
+    let eval = run::evaluate(&datasets, &mut describers, &opts)?;
+    let info = RunInfo {
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        backend: backend_names.join("; "),
+        wall_seconds: started.elapsed().as_secs_f64(),
+        notes: Vec::new(),
+    };
+    let files = dejavu_eval::output::write_outputs(&args.out, &eval, &info)?;
+    println!("{}", dejavu_eval::report::to_csv(&eval.rows).trim_end());
+    eprintln!(
+        "wrote {} files to {} in {:.1} s (cache {})",
+        files.len(),
+        args.out.display(),
+        started.elapsed().as_secs_f64(),
+        opts.cache.dir().display()
+    );
+    Ok(())
+}
