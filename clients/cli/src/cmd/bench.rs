@@ -60,12 +60,9 @@ impl From<BackendArg> for dejavu_engine::BackendKind {
     }
 }
 
-/// Opens the backend a `--backend` flag names.
+/// Opens the backend a `--backend` flag names (`auto`: a hardware GPU when present, else the CPU).
 pub fn open_backend(kind: BackendArg, model: &dejavu_net::Model, threads: usize) -> anyhow::Result<Box<dyn Backend>> {
-    match kind {
-        BackendArg::Cpu => Ok(Box::new(dejavu_engine::CpuBackend::new(model, threads)?)),
-        other => anyhow::bail!("backend {other:?} is not available in this build (GPU backend not wired yet); use --backend cpu"),
-    }
+    Ok(dejavu_engine_wgpu::open_backend(kind.into(), model, threads)?)
 }
 
 /// Median and p90 of a sorted sample.
