@@ -5,7 +5,9 @@
 //! only when no software adapter exists at all.
 
 use dejavu_engine::{Backend, CpuBackend};
-use dejavu_engine_wgpu::{AdapterChoice, WgpuBackend, probe};
+mod common;
+use common::{choice, have_adapter, rel_err};
+use dejavu_engine_wgpu::WgpuBackend;
 use dejavu_net::{
     ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, Model, NetDef, PoolMethod, PoolParams, Preprocess,
     ResizeMode, RoundMode, Shape, Tensor, Weights, WeightsOrigin,
@@ -13,33 +15,8 @@ use dejavu_net::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// The software adapter, or a hardware GPU when `DEJAVU_TEST_ADAPTER=hardware` (gpu-bench.sh).
-fn choice() -> AdapterChoice {
-    match std::env::var("DEJAVU_TEST_ADAPTER").as_deref() {
-        Ok("hardware") => AdapterChoice::Hardware,
-        _ => AdapterChoice::Software,
-    }
-}
 
-fn have_adapter() -> bool {
-    match probe(choice()) {
-        Ok(a) => {
-            eprintln!("adapter: {a}");
-            true
-        }
-        Err(e) => {
-            eprintln!("SKIPPED: no {:?} wgpu adapter can be created here: {e}", choice());
-            false
-        }
-    }
-}
 
-fn rel_err(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len(), "length mismatch");
-    let num: f64 = a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum();
-    let den: f64 = b.iter().map(|y| f64::from(*y).powi(2)).sum();
-    (num / den.max(1e-30)).sqrt()
-}
 
 fn layer(name: &str, kind: LayerKind, bottoms: &[&str], top: &str) -> Layer {
     Layer { name: name.into(), kind, bottoms: bottoms.iter().map(|s| s.to_string()).collect(), tops: vec![top.into()] }

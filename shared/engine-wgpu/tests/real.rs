@@ -8,7 +8,9 @@
 use std::path::{Path, PathBuf};
 
 use dejavu_engine::{Backend, CpuBackend, l2_normalize};
-use dejavu_engine_wgpu::{AdapterChoice, WgpuBackend, probe};
+mod common;
+use common::{choice, have_adapter, rel_err};
+use dejavu_engine_wgpu::WgpuBackend;
 use dejavu_net::{Model, WeightsOrigin};
 
 fn workspace() -> PathBuf {
@@ -25,26 +27,7 @@ fn shared_models() -> Option<PathBuf> {
     }
 }
 
-/// The software adapter, or a hardware GPU when `DEJAVU_TEST_ADAPTER=hardware` (gpu-bench.sh).
-fn choice() -> AdapterChoice {
-    match std::env::var("DEJAVU_TEST_ADAPTER").as_deref() {
-        Ok("hardware") => AdapterChoice::Hardware,
-        _ => AdapterChoice::Software,
-    }
-}
 
-fn have_adapter() -> bool {
-    match probe(choice()) {
-        Ok(a) => {
-            eprintln!("adapter: {a}");
-            true
-        }
-        Err(e) => {
-            eprintln!("SKIPPED: no {:?} wgpu adapter can be created here: {e}", choice());
-            false
-        }
-    }
-}
 
 /// A model from the registry (bundled SqueezeNet; other weights through the search path).
 fn registry(name: &str) -> Model {
@@ -61,12 +44,6 @@ fn npy(path: &Path) -> Vec<f32> {
     b[start + hlen..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
-fn rel_err(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len(), "length mismatch");
-    let num: f64 = a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum();
-    let den: f64 = b.iter().map(|y| f64::from(*y).powi(2)).sum();
-    (num / den.max(1e-30)).sqrt()
-}
 
 #[test]
 fn squeezenet_golden_input_matches_reference_and_cpu() {
