@@ -71,10 +71,11 @@ fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>>
     if !path.exists() {
         return Ok(None);
     }
-    // Read-only first: a file we cannot read is never opened for writing.
-    let (map, _) = MapFile::load(path).with_context(|| format!("map file {}: refusing to start (the file is left untouched)", path.display()))?;
-    let spec = map.spec().clone();
-    let (dm, report) = DurableMap::open(path, &spec, policy).with_context(|| format!("map file {}", path.display()))?;
+    // The spec comes from the file's own header; DurableMap::open then refuses a bad header or a
+    // corrupt record without modifying the file (docs/MAPFILE.md), so the map is read once.
+    let refuse = || format!("map file {}: refusing to start (the file is left untouched)", path.display());
+    let spec = MapFile::read_spec(path).with_context(refuse)?;
+    let (dm, report) = DurableMap::open(path, &spec, policy).with_context(refuse)?;
     info!("{report}");
     Ok(Some(dm))
 }

@@ -484,6 +484,14 @@ impl MapFile {
         Ok((map, LoadReport { path: path.to_path_buf(), created: false, created_unix_ns: header.created_unix_ns, records, torn_tail }))
     }
 
+    /// Reads only the header of the map file at `path` (model, layer, dim), without modifying
+    /// it: what a writer that learns its spec from the file passes to [`DurableMap::open`].
+    pub fn read_spec(path: impl AsRef<Path>) -> Result<MapSpec, MapFileError> {
+        let path = path.as_ref();
+        let mut file = File::open(path).map_err(io_err(path, "open"))?;
+        Ok(read_header(&mut file, path)?.spec)
+    }
+
     /// Opens the map file at `path` for appending, creating it (with its header) when absent.
     ///
     /// An existing file must have this format's magic and version and a header whose model,
