@@ -11,6 +11,7 @@
 //! skipped; the extractor keeps running. End of stream is forwarded to the mapper, then the
 //! extractor exits 0.
 
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -94,6 +95,7 @@ fn run(args: &Args) -> Result<()> {
 
     let mut input = vec![0.0f32; extractor.input_len()];
     let mut rgb_scratch: Vec<u8> = Vec::new();
+    let mut frame_name = String::with_capacity(32);
     let max_bytes = cfg.transport.max_frame_bytes();
     let mut prev_publish_ns = 0u64;
     let mut frames = 0u64;
@@ -138,7 +140,9 @@ fn run(args: &Args) -> Result<()> {
                     &rgb_scratch
                 }
             };
-            let pre_result = pre.run_raw(rgb, w, hh, &format!("frame {}", h.seq), &mut input);
+            frame_name.clear();
+            let _ = write!(frame_name, "frame {}", h.seq); // reused buffer: no allocation per frame
+            let pre_result = pre.run_raw(rgb, w, hh, &frame_name, &mut input);
             drop(sample);
             // the pixels are consumed: give ingest its credit before the (long) forward pass
             credit();
