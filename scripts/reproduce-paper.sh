@@ -7,14 +7,14 @@
 # Point day_left->day_right and Corridor).
 #
 # Env: DEJAVU_DATA_ROOT (default ../shared/datasets), DEJAVU_CACHE (default target/dejavu-cache;
-# delete it for a cold run), HANDCRAFTED (e.g. "gist,bovw,vlad,fv"; default "gist"),
+# delete it for a cold run), HANDCRAFTED (default "gist,bovw,vlad,fv"; "" for CNN only),
 # VOCAB_TRAIN (training images for BoVW/VLAD/FV; default Gardens Point day_left, which is never
 # a query in any shipped pairing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA_ROOT=${DEJAVU_DATA_ROOT:-../shared/datasets}
 CACHE=${DEJAVU_CACHE:-target/dejavu-cache}
-HANDCRAFTED=${HANDCRAFTED:-gist}
+HANDCRAFTED=${HANDCRAFTED-gist,bovw,vlad,fv}
 VOCAB_TRAIN=${VOCAB_TRAIN:-$DATA_ROOT/gardens_point_walking/day_left}
 MODELS=squeezenet,googlenet
 if [ -f "${DEJAVU_MODELS:-../shared/models}/squeezenet_bn_places365/model.safetensors" ]; then
@@ -24,7 +24,7 @@ cargo build --release -p dejavu
 DATASETS=configs/datasets/lip6_outdoor.toml,configs/datasets/gardens_point_day_left-day_right.toml,configs/datasets/gardens_point_day_right-night_right.toml,configs/datasets/gardens_point_day_left-night_right.toml,configs/datasets/corridor.toml
 start=$(date +%s)
 target/release/dejavu eval --dataset "$DATASETS" --model "$MODELS" --layers all \
-  --descriptor "cnn,$HANDCRAFTED" --vocab-train "$VOCAB_TRAIN" \
+  --descriptor "cnn${HANDCRAFTED:+,$HANDCRAFTED}" --vocab-train "$VOCAB_TRAIN" \
   --data-root "$DATA_ROOT" --cache "$CACHE" --out reports/paper > /dev/null
 mid=$(date +%s)
 target/release/dejavu eval --dataset configs/datasets/gardens_point_day_left-day_right.toml,configs/datasets/corridor.toml \
