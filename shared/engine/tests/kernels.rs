@@ -189,6 +189,12 @@ fn ceil_pooling_matches_naive() {
             (Shape::new(2, 7, 7), 5, 3, 0, RoundMode::Ceil),
             (Shape::new(2, 5, 5), 2, 3, 1, RoundMode::Ceil),    // last window dropped by the pad rule
             (Shape::new(2, 112, 112), 3, 2, 0, RoundMode::Floor),
+            (Shape::new(3, 113, 113), 3, 2, 0, RoundMode::Ceil), // SqueezeNet pool1: 113 -> 56
+            (Shape::new(2, 9, 11), 2, 2, 0, RoundMode::Ceil),    // 2x2/2 with a clipped last window
+            (Shape::new(2, 8, 8), 2, 2, 0, RoundMode::Floor),
+            (Shape::new(2, 15, 17), 3, 1, 1, RoundMode::Ceil),   // inception pool, odd sizes
+            (Shape::new(2, 11, 6), 3, 2, 2, RoundMode::Ceil),    // pad 2: clipped left windows
+            (Shape::new(2, 13, 13), 4, 3, 1, RoundMode::Ceil),   // generic window
         ] {
             let x = random(&mut rng, shape.len());
             let pp = pool_params(method, k, s, p, round);
@@ -202,7 +208,35 @@ fn ceil_pooling_matches_naive() {
             }
             let e = rel_err(&y, &want);
             assert!(e < 1e-6, "{method:?} {shape} k{k} s{s} p{p}: rel err {e}");
+            // All channels in one call gives the same.
+            let mut y2 = vec![f32::NAN; oshape.len()];
+            kern.run_channels(&x, &mut y2);
+            assert_eq!(y, y2, "{method:?} {shape} k{k} s{s} p{p}: run_channels");
         }
+    }
+    // A rectangular window with different strides.
+    for method in [PoolMethod::Max, PoolMethod::Ave] {
+        let shape = Shape::new(3, 12, 17);
+        let pp = PoolParams { kernel_h: 2, kernel_w: 3, stride_h: 1, stride_w: 2, pad_h: 1, pad_w: 1, ..pool_params(method, 3, 1, 0, RoundMode::Ceil) };
+        let x = random(&mut rng, shape.len());
+        let (want, oshape) = naive_pool(&x, shape, &pp);
+        let kern = PoolKernel::new(&pp, shape).expect("fits");
+        assert_eq!(kern.output, oshape);
+        let mut y = vec![f32::NAN; oshape.len()];
+        kern.run_channels(&x, &mut y);
+        let e = rel_err(&y, &want);
+        assert!(e < 1e-6, "{method:?} rectangular: rel err {e}");
+    }
+    // Global max pooling.
+    let shape = Shape::new(5, 7, 9);
+    let x = random(&mut rng, shape.len());
+    let pp = PoolParams { global: true, ..pool_params(PoolMethod::Max, 1, 1, 0, RoundMode::Ceil) };
+    let kern = PoolKernel::new(&pp, shape).expect("fits");
+    let mut y = vec![0.0; 5];
+    kern.run_channels(&x, &mut y);
+    for (c, v) in y.iter().enumerate() {
+        let m = x[c * 63..(c + 1) * 63].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        assert_eq!(*v, m);
     }
     // Global average pooling is the plain mean.
     let shape = Shape::new(4, 13, 13);

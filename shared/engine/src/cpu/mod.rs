@@ -17,6 +17,7 @@ pub mod conv;
 pub mod lrn;
 pub mod ops;
 pub mod pool;
+pub mod simd;
 
 use std::collections::HashMap;
 
@@ -29,6 +30,9 @@ use conv::ConvKernel;
 use lrn::LrnKernel;
 use ops::FcKernel;
 use pool::PoolKernel;
+
+/// Pooling inputs smaller than this (floats per image) run on one thread at batch 1.
+const PAR_MIN_POOL: usize = 1 << 15;
 
 /// Where a blob lives: `shape.len()` values per image starting at `off` within each image's
 /// `img_len` slice of buffer `buf`.
@@ -228,7 +232,7 @@ impl CpuBackend {
         self.batch = batch;
     }
 
-    fn run_step(&self, i: usize, dst_data: &mut [f32], scratch: &mut [Vec<f32>], batch: usize) {
+    fn run_step(&self, i: usize, buffers: &[Vec<f32>], dst_data: &mut [f32], scratch: &mut [Vec<f32>], batch: usize) {
         let Some(step) = self.steps.get(i) else { return };
         let dv = self.blobs[step.dst];
         let dst_len = self.buf_len[dv.buf];
@@ -238,14 +242,14 @@ impl CpuBackend {
             && let Some(sv) = src_view
             && (sv.buf != dv.buf || sv.off != dv.off)
         {
-            let src = &self.buffers[sv.buf];
+            let src = &buffers[sv.buf];
             let sl = self.buf_len[sv.buf];
             for n in 0..batch {
                 dst_data[n * dst_len + dv.off..n * dst_len + dv.off + dv.shape.len()]
                     .copy_from_slice(&src[n * sl + sv.off..n * sl + sv.off + sv.shape.len()]);
             }
         }
-        let src: &[f32] = src_view.map(|sv| self.buffers[sv.buf].as_slice()).unwrap_or(&[]);
+        let src: &[f32] = src_view.map(|sv| buffers[sv.buf].as_slice()).unwrap_or(&[]);
         let (src_len, src_off, src_n) = src_view.map(|sv| (self.buf_len[sv.buf], sv.off, sv.shape.len())).unwrap_or((0, 0, 0));
         let x_of = |n: usize| &src[n * src_len + src_off..n * src_len + src_off + src_n];
         let threads = self.threads;
@@ -259,7 +263,7 @@ impl CpuBackend {
                     let sv = self.blobs[s];
                     let plane = sv.shape.len();
                     if sv.buf != dv.buf {
-                        let sb = &self.buffers[sv.buf];
+                        let sb = &buffers[sv.buf];
                         let sl = self.buf_len[sv.buf];
                         for n in 0..batch {
                             dst_data[n * dst_len + off..n * dst_len + off + plane]
@@ -274,15 +278,14 @@ impl CpuBackend {
                     Op::Conv(k) => k.run(x_of(n), y, scr, if matches!(par, Parallelism::None) { 1 } else { threads }),
                     Op::Pool(k) => {
                         let (ip, op_) = (k.input.h * k.input.w, k.output.h * k.output.w);
-                        if matches!(par, Parallelism::None) {
-                            for (yc, xc) in y.chunks_exact_mut(op_).zip(x_of(n).chunks_exact(ip)) {
-                                k.run_plane(xc, yc);
-                            }
+                        // Split channels across the threads only when there is enough work
+                        // to pay for the fork-join.
+                        let parts = if matches!(par, Parallelism::None) || k.input.len() < PAR_MIN_POOL { 1 } else { threads.min(k.input.c) };
+                        if parts <= 1 {
+                            k.run_channels(x_of(n), y);
                         } else {
-                            y.par_chunks_exact_mut(op_)
-                                .zip(x_of(n).par_chunks_exact(ip))
-                                .with_min_len(8)
-                                .for_each(|(yc, xc)| k.run_plane(xc, yc));
+                            let per = k.input.c.div_ceil(parts);
+                            y.par_chunks_mut(per * op_).zip(x_of(n).par_chunks(per * ip)).for_each(|(yc, xc)| k.run_channels(xc, yc));
                         }
                     }
                     Op::Lrn(k) => k.run(x_of(n), y, scr),
@@ -368,18 +371,27 @@ impl CpuBackend {
         if scratch.iter().any(|s| s.len() < self.scratch_len) {
             scratch = (0..self.threads).map(|_| vec![0.0; self.scratch_len]).collect();
         }
-        for i in 0..nsteps {
-            let Some(step) = self.steps.get(i) else { break };
-            let buf = self.blobs[step.dst].buf;
-            let mut dst = std::mem::take(&mut self.buffers[buf]);
-            let t0 = times.is_some().then(std::time::Instant::now);
+        // One `install` for the whole forward: the steps run on a pool thread, so a step's
+        // fork-join meets workers that are still spinning from the previous step instead of
+        // waking the caller's thread and a sleeping worker for every layer.
+        let mut buffers = std::mem::take(&mut self.buffers);
+        {
             let this = &*self;
-            this.pool.install(|| this.run_step(i, &mut dst, &mut scratch, batch));
-            self.buffers[buf] = dst;
-            if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
-                t.push((i, t0.elapsed().as_secs_f64() * 1e3));
-            }
+            this.pool.install(|| {
+                for i in 0..nsteps {
+                    let Some(step) = this.steps.get(i) else { break };
+                    let buf = this.blobs[step.dst].buf;
+                    let mut dst = std::mem::take(&mut buffers[buf]);
+                    let t0 = times.is_some().then(std::time::Instant::now);
+                    this.run_step(i, &buffers, &mut dst, &mut scratch, batch);
+                    buffers[buf] = dst;
+                    if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
+                        t.push((i, t0.elapsed().as_secs_f64() * 1e3));
+                    }
+                }
+            });
         }
+        self.buffers = buffers;
         self.scratch = scratch;
         let mut out = Vec::with_capacity(ids.len());
         for id in ids {

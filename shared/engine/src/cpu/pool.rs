@@ -42,66 +42,149 @@ impl PoolKernel {
         })
     }
 
-    /// Pools one channel plane `x` (`H x W`) into `y` (`OH x OW`): for each output row, the
-    /// window's input rows are first reduced element-wise into one row (vectorisable), then each
-    /// output takes its window's span of that row.
+    /// Whether the window is the whole (unpadded) plane: a plain reduction per channel.
+    pub fn is_global(&self) -> bool {
+        self.kh == self.input.h && self.kw == self.input.w && self.ph == 0 && self.pw == 0 && self.output.h == 1 && self.output.w == 1
+    }
+
+    /// Width of the padded row buffer: the input row with `pw` fill values on the left and
+    /// enough on the right for the last (ceil-mode) window.
+    fn row_len(&self) -> usize {
+        (self.input.w + 2 * self.pw).max((self.output.w.max(1) - 1) * self.sw + self.kw)
+    }
+
+    /// Pools one channel plane `x` (`H x W`) into `y` (`OH x OW`).
     pub fn run_plane(&self, x: &[f32], y: &mut [f32]) {
+        self.run_channels(x, y);
+    }
+
+    /// Pools consecutive channel planes: `x` holds whole `H x W` planes, `y` the matching
+    /// `OH x OW` planes (as many channels as both hold).
+    ///
+    /// Per output row, the window's input rows are reduced element-wise into one padded row
+    /// (fill: `f32::MIN` for max, 0 for average), then each output reduces its `kw` values of
+    /// that row; windows never need clipping there. Average divides by Caffe's window size
+    /// (clipped to the padded input, padding included).
+    pub fn run_channels(&self, x: &[f32], y: &mut [f32]) {
+        let (ip, op) = (self.input.h * self.input.w, self.output.h * self.output.w);
+        if ip == 0 || op == 0 {
+            return;
+        }
+        if self.is_global() {
+            super::simd::simd(|| {
+                for (o, xc) in y.iter_mut().zip(x.chunks_exact(ip)) {
+                    *o = match self.method {
+                        PoolMethod::Max => xc.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m }),
+                        PoolMethod::Ave => sum(xc) / ip as f32,
+                    };
+                }
+            });
+            return;
+        }
         ROW.with(|row| {
             let mut row = row.borrow_mut();
-            if row.len() < self.input.w {
-                row.resize(self.input.w, 0.0);
+            let len = self.row_len();
+            if row.len() < len {
+                row.resize(len, 0.0);
             }
-            self.run_plane_with(x, y, &mut row[..self.input.w]);
+            let row = &mut row[..len];
+            super::simd::simd(|| {
+                for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
+                    self.plane(xc, yc, row);
+                }
+            });
         });
     }
 
-    fn run_plane_with(&self, x: &[f32], y: &mut [f32], row: &mut [f32]) {
+    #[inline(always)]
+    fn plane(&self, x: &[f32], y: &mut [f32], row: &mut [f32]) {
         let (h, w) = (self.input.h, self.input.w);
-        let ow_n = self.output.w;
-        for oh in 0..self.output.h {
+        let (oh_n, ow_n) = (self.output.h, self.output.w);
+        let max = matches!(self.method, PoolMethod::Max);
+        let fill = if max { f32::MIN } else { 0.0 };
+        let pw = self.pw;
+        row[..pw].fill(fill);
+        row[pw + w..].fill(fill);
+        for (oh, yr) in y.chunks_exact_mut(ow_n).enumerate().take(oh_n) {
             let hs = (oh * self.sh) as isize - self.ph as isize;
             let he = (hs + self.kh as isize).min((h + self.ph) as isize);
             let hs0 = hs.max(0) as usize;
             let he0 = (he.min(h as isize) as usize).max(hs0);
-            let yr = &mut y[oh * ow_n..(oh + 1) * ow_n];
-            match self.method {
-                PoolMethod::Max => {
-                    if he0 > hs0 {
-                        row.copy_from_slice(&x[hs0 * w..hs0 * w + w]);
-                        for r in hs0 + 1..he0 {
-                            for (a, &b) in row.iter_mut().zip(&x[r * w..r * w + w]) {
-                                *a = if b > *a { b } else { *a };
-                            }
-                        }
-                    } else {
-                        row.fill(f32::MIN);
-                    }
-                }
-                PoolMethod::Ave => {
-                    row.fill(0.0);
-                    for r in hs0..he0 {
-                        for (a, &b) in row.iter_mut().zip(&x[r * w..r * w + w]) {
-                            *a += b;
+            let mid = &mut row[pw..pw + w];
+            let rows = &x[hs0 * w..he0 * w];
+            let mut it = rows.chunks_exact(w);
+            match it.next() {
+                None => mid.fill(fill),
+                Some(first) => {
+                    mid.copy_from_slice(first);
+                    for r in it {
+                        if max {
+                            mid.iter_mut().zip(r).for_each(|(a, &b)| *a = if b > *a { b } else { *a });
+                        } else {
+                            mid.iter_mut().zip(r).for_each(|(a, &b)| *a += b);
                         }
                     }
                 }
             }
-            for (ow, out) in yr.iter_mut().enumerate() {
-                let ws = (ow * self.sw) as isize - self.pw as isize;
-                let we = (ws + self.kw as isize).min((w + self.pw) as isize);
-                let ws0 = ws.max(0) as usize;
-                let we0 = (we.min(w as isize) as usize).max(ws0);
-                let span = &row[ws0..we0];
-                *out = match self.method {
-                    PoolMethod::Max => span.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m }),
-                    PoolMethod::Ave => {
-                        let size = ((he - hs) * (we - ws)) as f32;
-                        span.iter().sum::<f32>() / size
+            match (max, self.kw, self.sw) {
+                (true, 3, 2) => hreduce::<3, 2, true>(row, yr),
+                (true, 3, 1) => hreduce::<3, 1, true>(row, yr),
+                (true, 2, 2) => hreduce::<2, 2, true>(row, yr),
+                (false, 3, 2) => hreduce::<3, 2, false>(row, yr),
+                (false, 3, 1) => hreduce::<3, 1, false>(row, yr),
+                _ => {
+                    for (j, o) in yr.iter_mut().enumerate() {
+                        let win = &row[j * self.sw..j * self.sw + self.kw];
+                        *o = if max { win.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m }) } else { sum(win) };
                     }
-                };
+                }
+            }
+            if !max {
+                let rsize = (he - hs) as f32;
+                for (j, o) in yr.iter_mut().enumerate() {
+                    let ws = j * self.sw; // padded coordinates
+                    let we = (ws + self.kw).min(w + 2 * pw);
+                    *o /= rsize * (we - ws) as f32;
+                }
             }
         }
     }
+}
+
+/// `y[j] = reduce(row[j*S .. j*S + K])` (max or sum) for every output of one row.
+#[inline(always)]
+fn hreduce<const K: usize, const S: usize, const MAX: bool>(row: &[f32], y: &mut [f32]) {
+    let n = y.len();
+    if n == 0 {
+        return;
+    }
+    let row = &row[..(n - 1) * S + K];
+    for (j, o) in y.iter_mut().enumerate() {
+        let b = j * S;
+        let mut m = row[b];
+        for t in 1..K {
+            let v = row[b + t];
+            m = if MAX { if v > m { v } else { m } } else { m + v };
+        }
+        *o = m;
+    }
+}
+
+/// Sum in eight independent lanes (vectorisable), then the lanes left to right.
+#[inline(always)]
+fn sum(v: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut it = v.chunks_exact(8);
+    for c in &mut it {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += x;
+        }
+    }
+    let mut s = acc.iter().sum::<f32>();
+    for &x in it.remainder() {
+        s += x;
+    }
+    s
 }
 
 thread_local! {
