@@ -6,6 +6,9 @@
 //! dejavu-engine-wgpu `open_backend`), and publishes one L2-normalised descriptor message per
 //! configured layer, each carrying the frame's stage stamps plus preprocess / forward times.
 //!
+//! Each descriptor also carries when the extractor became idle for the frame (done with the
+//! previous one), so that the mapper can split publish -> receive into queue wait and transport.
+//!
 //! After each frame it hands a credit back to ingest on `frames/done` (back-pressure). Frames
 //! with an unknown pixel format, an impossible size or another protocol version are logged and
 //! skipped; the extractor keeps running. End of stream is forwarded to the mapper, then the
@@ -57,6 +60,7 @@ fn backend_kind(s: &str) -> BackendKind {
     match s {
         "gpu" => BackendKind::Gpu,
         "auto" => BackendKind::Auto,
+        "software" => BackendKind::Software,
         _ => BackendKind::Cpu,
     }
 }
@@ -100,9 +104,14 @@ fn run(args: &Args) -> Result<()> {
     let mut prev_publish_ns = 0u64;
     let mut frames = 0u64;
     let mut bad = 0u64;
+    // When this process last became idle (started, or done with a frame): a frame sent before
+    // it waited in the queue; transport is measured from the later of the two (see
+    // DescriptorHeader::extractor_idle_ns). Not re-stamped after an empty receive or a wake-up.
+    let mut idle_since = now_ns();
     'run: loop {
         while let Some(sample) = sub.receive().map_err(|e| anyhow!("frames receive: {e:?}"))? {
             let recv = now_ns();
+            let idle = idle_since;
             let h: FrameHeader = *sample.user_header();
             let credit = || {
                 if let Err(e) = done.notify_with_custom_event_id(EventId::new(DONE_FRAME)) {
@@ -119,55 +128,59 @@ fn run(args: &Args) -> Result<()> {
                 info!(frames, bad, "end of stream forwarded");
                 break 'run;
             }
-            let _span = info_span!("frame", seq = h.seq).entered();
-            let format = match h.validate(sample.payload().len(), max_bytes) {
-                Ok(f) => f,
-                Err(e) => {
+            'frame: {
+                let _span = info_span!("frame", seq = h.seq).entered();
+                let format = match h.validate(sample.payload().len(), max_bytes) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        bad += 1;
+                        warn!("frame refused: {e}");
+                        drop(sample);
+                        credit();
+                        break 'frame;
+                    }
+                };
+                let t0 = now_ns();
+                let (w, hh) = (h.width as usize, h.height as usize);
+                let rgb: &[u8] = match format {
+                    PixelFormat::Rgb8 => sample.payload(),
+                    PixelFormat::Gray8 => {
+                        rgb_scratch.clear();
+                        rgb_scratch.extend(sample.payload().iter().flat_map(|&g| [g, g, g]));
+                        &rgb_scratch
+                    }
+                };
+                frame_name.clear();
+                let _ = write!(frame_name, "frame {}", h.seq); // reused buffer: no allocation per frame
+                let pre_result = pre.run_raw(rgb, w, hh, &frame_name, &mut input);
+                drop(sample);
+                // the pixels are consumed: give ingest its credit before the (long) forward pass
+                credit();
+                if let Err(e) = pre_result {
                     bad += 1;
-                    warn!("frame refused: {e}");
-                    drop(sample);
-                    credit();
-                    continue;
+                    warn!("frame {} preprocess: {e}", h.seq);
+                    break 'frame;
                 }
-            };
-            let t0 = now_ns();
-            let (w, hh) = (h.width as usize, h.height as usize);
-            let rgb: &[u8] = match format {
-                PixelFormat::Rgb8 => sample.payload(),
-                PixelFormat::Gray8 => {
-                    rgb_scratch.clear();
-                    rgb_scratch.extend(sample.payload().iter().flat_map(|&g| [g, g, g]));
-                    &rgb_scratch
+                let t1 = now_ns();
+                let descs = match extractor.describe_inputs(&input, 1, &cfg.model.layers) {
+                    Ok(d) => d,
+                    Err(e) => {
+                        bad += 1;
+                        warn!("frame {} forward: {e}", h.seq);
+                        break 'frame;
+                    }
+                };
+                let t2 = now_ns();
+                for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
+                    let stamps = Stamps { idle, recv, preprocess_ns: t1 - t0, forward_ns: t2 - t1, prev_publish_ns };
+                    prev_publish_ns = publish(&publisher, d, &h, i, layer_names.len(), model_name, *lname, &stamps)?;
                 }
-            };
-            frame_name.clear();
-            let _ = write!(frame_name, "frame {}", h.seq); // reused buffer: no allocation per frame
-            let pre_result = pre.run_raw(rgb, w, hh, &frame_name, &mut input);
-            drop(sample);
-            // the pixels are consumed: give ingest its credit before the (long) forward pass
-            credit();
-            if let Err(e) = pre_result {
-                bad += 1;
-                warn!("frame {} preprocess: {e}", h.seq);
-                continue;
-            }
-            let t1 = now_ns();
-            let descs = match extractor.describe_inputs(&input, 1, &cfg.model.layers) {
-                Ok(d) => d,
-                Err(e) => {
-                    bad += 1;
-                    warn!("frame {} forward: {e}", h.seq);
-                    continue;
+                if let Err(e) = desc_ready.notify() {
+                    warn!("descriptors/ready notify: {e:?}");
                 }
-            };
-            let t2 = now_ns();
-            for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
-                prev_publish_ns = publish(&publisher, d, &h, i, layer_names.len(), model_name, *lname, recv, t1 - t0, t2 - t1, prev_publish_ns)?;
+                frames += 1;
             }
-            if let Err(e) = desc_ready.notify() {
-                warn!("descriptors/ready notify: {e:?}");
-            }
-            frames += 1;
+            idle_since = now_ns();
         }
         let r = ws
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
@@ -181,6 +194,15 @@ fn run(args: &Args) -> Result<()> {
     Ok(())
 }
 
+/// What the extractor measured for one frame.
+struct Stamps {
+    idle: u64,
+    recv: u64,
+    preprocess_ns: u64,
+    forward_ns: u64,
+    prev_publish_ns: u64,
+}
+
 #[allow(clippy::too_many_arguments)]
 fn publish(
     publisher: &DescriptorPublisher,
@@ -190,10 +212,7 @@ fn publish(
     count: usize,
     model: Name,
     layer: Name,
-    recv: u64,
-    preprocess_ns: u64,
-    forward_ns: u64,
-    prev_publish_ns: u64,
+    st: &Stamps,
 ) -> Result<u64> {
     let Some(row) = d.row(0) else { return Err(anyhow!("layer {}: empty descriptor", d.layer)) };
     let mut s = publisher.loan_slice_uninit(row.len()).map_err(|e| anyhow!("loan {} f32 for layer {}: {e:?}", row.len(), d.layer))?;
@@ -207,10 +226,11 @@ fn publish(
         decode_ns: h.decode_ns,
         frame_publish_ns: h.prev_publish_ns,
         frame_sent_ns: h.sent_ns,
-        frame_received_ns: recv,
-        preprocess_ns,
-        forward_ns,
-        prev_publish_ns,
+        extractor_idle_ns: st.idle,
+        frame_received_ns: st.recv,
+        preprocess_ns: st.preprocess_ns,
+        forward_ns: st.forward_ns,
+        prev_publish_ns: st.prev_publish_ns,
         ..DescriptorHeader::new(h.seq)
     };
     let mut s = s.write_from_fn(|i| row.get(i).copied().unwrap_or(0.0));

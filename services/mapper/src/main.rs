@@ -249,7 +249,9 @@ impl Mapper {
         if h.frame_publish_ns > 0 {
             self.hist.record_ns(Stage::FramePublish, h.frame_publish_ns);
         }
-        self.hist.record_ns(Stage::Transport, h.frame_received_ns.saturating_sub(h.frame_sent_ns));
+        let (queue_wait, transport) = dejavu_telemetry::split_transport(h.frame_sent_ns, h.extractor_idle_ns, h.frame_received_ns);
+        self.hist.record_ns(Stage::QueueWait, queue_wait);
+        self.hist.record_ns(Stage::Transport, transport);
         self.hist.record_ns(Stage::Preprocess, h.preprocess_ns);
         self.hist.record_ns(Stage::Forward, h.forward_ns);
         if h.prev_publish_ns > 0 {

@@ -26,7 +26,8 @@ pub use messages::*;
 pub use ports::{Ipc, Ports, PortsError};
 
 /// Version of the message layouts in [`messages`]. Bump on any layout change.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// 2: `DescriptorHeader::extractor_idle_ns` (transport split from queue wait).
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// A message that cannot be accepted.
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -220,6 +220,11 @@ pub struct DescriptorHeader {
     pub frame_publish_ns: u64,
     /// [`FrameHeader::sent_ns`].
     pub frame_sent_ns: u64,
+    /// When the extractor became idle for this frame: done with its previous frame (or
+    /// started) and about to take the next one from its queue. A frame sent before this stamp
+    /// waited in the queue from `frame_sent_ns` to here (queue wait); transport runs from the
+    /// later of the two to `frame_received_ns` (see `dejavu_telemetry::split_transport`).
+    pub extractor_idle_ns: u64,
     /// When the extractor received the frame.
     pub frame_received_ns: u64,
     pub preprocess_ns: u64,
@@ -526,5 +531,10 @@ mod tests {
         assert!(matches!(h.validate(&[0.0, 1.0], Some(3)), Err(ProtocolError::DescriptorDim { .. })));
         assert!(matches!(h.validate(&[0.0, 1.0, 0.0], Some(4)), Err(ProtocolError::DescriptorDim { expected: 4, .. })));
         assert!(matches!(h.validate(&[0.0, f32::NAN, 0.0], None), Err(ProtocolError::NotFinite { index: 1, .. })));
+        // a version-1 sender (before extractor_idle_ns) is refused with both versions named
+        let old = DescriptorHeader { version: 1, ..h };
+        let e = old.validate(&[0.0, 1.0, 0.0], Some(3)).expect_err("old version");
+        assert_eq!(e, ProtocolError::VersionMismatch { what: "descriptor", seq: 1, got: 1, expected: PROTOCOL_VERSION });
+        assert_eq!(e.to_string(), format!("descriptor seq 1: protocol version 1, this build speaks version {PROTOCOL_VERSION}"));
     }
 }

@@ -95,6 +95,17 @@ pub fn elapsed_ns(from: u64, to: u64) -> u64 {
     to.saturating_sub(from)
 }
 
+/// Splits a frame's publish → receive interval at the moment the receiver became idle (done
+/// with its previous frame): `(queue wait, transport)` with queue wait = `max(0, idle − sent)`
+/// and transport = `received − max(sent, idle)`. A frame sent while the receiver was idle has
+/// no queue wait and its transport includes the event wake-up; a frame that had to wait has its
+/// waiting time counted as queue wait only. The two add up to `received − sent` (when the
+/// stamps are ordered), so nothing is hidden or counted twice.
+pub fn split_transport(sent_ns: u64, idle_ns: u64, received_ns: u64) -> (u64, u64) {
+    let start = sent_ns.max(idle_ns);
+    (elapsed_ns(sent_ns, start), elapsed_ns(start, received_ns))
+}
+
 /// A timed stage of the pipeline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -104,29 +115,36 @@ pub enum Stage {
     Decode = 0,
     /// Frame sample published (ingest).
     FramePublish = 1,
-    /// Frame publish → receipt in another process (extractor), across shared memory.
-    Transport = 2,
+    /// A published frame waiting in the extractor's queue while the extractor was still busy
+    /// with an earlier frame: `max(0, extractor idle − frame sent)` (extractor).
+    QueueWait = 2,
+    /// Frame publish → receipt in another process (extractor), across shared memory, from the
+    /// later of "frame sent" and "extractor idle" to "received": the shared-memory hop and, for
+    /// a frame that found the extractor idle, its event wake-up. Never includes queueing.
+    Transport = 3,
     /// Resize, crop, mean subtraction (extractor).
-    Preprocess = 3,
+    Preprocess = 4,
     /// CNN forward pass (extractor).
-    Forward = 4,
+    Forward = 5,
     /// Descriptor sample published (extractor).
-    DescriptorPublish = 5,
+    DescriptorPublish = 6,
     /// Descriptor appended to the map and its file (mapper).
-    IndexInsert = 6,
+    IndexInsert = 7,
     /// Loop-closure / query search (mapper).
-    Search = 7,
-    /// Frame published → loop-closure decision published (mapper).
-    EndToEnd = 8,
+    Search = 8,
+    /// Frame published → loop-closure decision published (mapper): the frame's whole latency,
+    /// queue wait included.
+    EndToEnd = 9,
 }
 
 impl Stage {
     /// Number of stages.
-    pub const COUNT: usize = 9;
+    pub const COUNT: usize = 10;
     /// Every stage, in pipeline order.
     pub const ALL: [Stage; Stage::COUNT] = [
         Stage::Decode,
         Stage::FramePublish,
+        Stage::QueueWait,
         Stage::Transport,
         Stage::Preprocess,
         Stage::Forward,
@@ -141,6 +159,7 @@ impl Stage {
         match self {
             Stage::Decode => "decode",
             Stage::FramePublish => "frame_publish",
+            Stage::QueueWait => "queue_wait",
             Stage::Transport => "transport",
             Stage::Preprocess => "preprocess",
             Stage::Forward => "forward",
@@ -156,6 +175,7 @@ impl Stage {
         match self {
             Stage::Decode => "decode",
             Stage::FramePublish => "frame publish",
+            Stage::QueueWait => "queue wait",
             Stage::Transport => "transport",
             Stage::Preprocess => "preprocess",
             Stage::Forward => "CNN forward",
@@ -185,7 +205,7 @@ impl fmt::Display for Stage {
 
 /// A stage name that is not one of [`Stage::ALL`].
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("unknown stage {0:?}; stages are decode, frame_publish, transport, preprocess, forward, descriptor_publish, index_insert, search, end_to_end")]
+#[error("unknown stage {0:?}; stages are decode, frame_publish, queue_wait, transport, preprocess, forward, descriptor_publish, index_insert, search, end_to_end")]
 pub struct UnknownStage(pub String);
 
 impl FromStr for Stage {
@@ -228,7 +248,7 @@ impl StageSummary {
 }
 
 /// Every stage's summary plus the frame rate window: what a service sends to `dejavu stats`.
-/// `#[repr(C)]`, fixed size (608 bytes), plain old data.
+/// `#[repr(C)]`, fixed size (672 bytes), plain old data.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct StatsSnapshot {
@@ -533,7 +553,7 @@ mod tests {
             assert_eq!(Stage::from_u32(st as u32), Some(st));
         }
         assert!("warp".parse::<Stage>().is_err());
-        assert_eq!(Stage::from_u32(9), None);
+        assert_eq!(Stage::from_u32(10), None);
     }
 
     #[test]
@@ -579,6 +599,18 @@ mod tests {
         let s = h.summary(Stage::Search);
         assert_eq!(s.count, 1);
         assert!(s.max_ns >= 3_000_000, "{s:?}");
+    }
+
+    #[test]
+    fn transport_is_split_at_the_idle_stamp() {
+        // extractor idle before the frame was sent: all transport (wake-up), no wait
+        assert_eq!(split_transport(1_000, 400, 1_050), (0, 50));
+        // frame sent while the extractor was busy until 9_000: the wait is queue wait
+        assert_eq!(split_transport(1_000, 9_000, 9_004), (8_000, 4));
+        let (w, t) = split_transport(1_000, 9_000, 9_004);
+        assert_eq!(w + t, 8_004);
+        // unordered stamps never underflow
+        assert_eq!(split_transport(1_000, 0, 900), (0, 0));
     }
 
     #[test]
