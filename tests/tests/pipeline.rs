@@ -1,5 +1,6 @@
 //! The real processes end to end: closures received by a client equal the offline matcher's;
-//! a mapper killed with SIGKILL is restarted and keeps every acknowledged frame exactly once.
+//! a mapper killed with SIGKILL is restarted and keeps every acknowledged frame exactly once; an
+//! ingest killed with SIGKILL is restarted and resumes after the last acknowledged frame.
 
 use std::collections::BTreeSet;
 use std::io::Read;
@@ -8,17 +9,35 @@ use std::time::{Duration, Instant};
 use dejavu_client::{Client, LoopClosure};
 use dejavu_tests::{TestPipeline, find_processes, repo_root, signal};
 
+/// What a client saw of one run.
+struct Followed {
+    closures: Vec<LoopClosure>,
+    /// Seqs acknowledged as newly stored.
+    acked: BTreeSet<u64>,
+    /// Acks of seqs the map already held (a frame sent twice).
+    duplicates: u64,
+    /// `dejavu up`'s stdout (the summary) and stderr.
+    summary: String,
+    stderr: String,
+}
+
 /// Collects closures and acked seqs until `up` exits (or `deadline`); `on_ack` may act mid-run.
-fn follow(client: &Client, up: &mut std::process::Child, deadline: Duration, mut on_ack: impl FnMut(&BTreeSet<u64>)) -> (Vec<LoopClosure>, BTreeSet<u64>, String) {
+fn follow(client: &Client, up: &mut std::process::Child, deadline: Duration, mut on_ack: impl FnMut(&BTreeSet<u64>)) -> Followed {
     let t = Instant::now();
     let mut closures = Vec::new();
     let mut acked = BTreeSet::new();
+    let mut duplicates = 0;
     loop {
         let _ = client.wait(Duration::from_millis(200));
         closures.extend(client.closures().unwrap_or_default());
         for a in client.acks().unwrap_or_default() {
-            if !a.is_end_of_stream() && a.flags & dejavu_protocol::ACK_DUPLICATE == 0 {
+            if a.is_end_of_stream() {
+                continue;
+            }
+            if a.flags & dejavu_protocol::ACK_DUPLICATE == 0 {
                 acked.insert(a.seq);
+            } else {
+                duplicates += 1;
             }
         }
         on_ack(&acked);
@@ -33,7 +52,7 @@ fn follow(client: &Client, up: &mut std::process::Child, deadline: Duration, mut
                 let _ = e.read_to_string(&mut err);
             }
             assert!(st.success(), "dejavu up failed: {st}\nstdout:\n{out}\nstderr:\n{err}");
-            return (closures, acked, out);
+            return Followed { closures, acked, duplicates, summary: out, stderr: err };
         }
         if t.elapsed() > deadline {
             let _ = up.kill();
@@ -79,7 +98,7 @@ fn closures_received_equal_the_offline_matcher() {
     let cfg = p.load_config();
     let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
-    let (closures, acked, summary) = follow(&client, &mut up, Duration::from_secs(600), |_| {});
+    let Followed { closures, acked, summary, .. } = follow(&client, &mut up, Duration::from_secs(600), |_| {});
     assert_eq!(acked.len(), 222, "every frame acknowledged once\n{summary}");
     let offline = offline_closures(&p);
     assert!(!offline.is_empty(), "the offline matcher finds closures at this threshold");
@@ -103,7 +122,7 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     let up_pid = up.id();
     let mut killed = false;
     let mut acked_before = BTreeSet::new();
-    let (_, _, summary) = follow(&client, &mut up, Duration::from_secs(600), |acked| {
+    let Followed { summary, .. } = follow(&client, &mut up, Duration::from_secs(600), |acked| {
         if !killed && acked.len() >= 60 {
             let run_dir = format!("dejavu-up-{up_pid}/");
             let pids = find_processes(&["dejavu-mapper", &run_dir]);
@@ -122,6 +141,39 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     for s in &acked_before {
         assert!(unique.contains(s), "seq {s} was acknowledged before the kill but is not in the map");
     }
+    drop(client);
+    p.cleanup();
+}
+
+#[test]
+fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
+    let p = TestPipeline::new("ingest-kill", "", 0.68, 30);
+    let cfg = p.load_config();
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let mut up = p.up();
+    let up_pid = up.id();
+    let mut killed_at = None;
+    let f = follow(&client, &mut up, Duration::from_secs(600), |acked| {
+        if killed_at.is_none() && acked.len() >= 60 {
+            let run_dir = format!("dejavu-up-{up_pid}/");
+            let pids = find_processes(&["dejavu-ingest", &run_dir]);
+            assert_eq!(pids.len(), 1, "one ingest of this run: {pids:?}");
+            signal(pids[0], libc::SIGKILL);
+            killed_at = Some(acked.len());
+        }
+    });
+    let Some(killed_at) = killed_at else { panic!("the run ended before 60 frames were acknowledged") };
+    assert!(f.summary.contains("ingest: restarted 1 time(s)"), "supervisor restarted ingest:\n{}", f.summary);
+    assert!(f.stderr.contains("resuming after seq"), "the restarted ingest resumed:\n{}", f.stderr);
+    // every frame of the sequence stored exactly once
+    assert_eq!(f.acked, (0..222).collect::<BTreeSet<u64>>(), "every seq acknowledged as stored once");
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(seqs, (0..222).collect::<Vec<u64>>(), "the map holds each seq once, in order ({report})");
+    // a restart from frame 0 would send the >= 60 acknowledged frames again; resuming re-sends at
+    // most what was in flight (ingest credit, frame queue, extractor, mapper) when ingest died
+    let in_flight = (cfg.source.in_flight as usize + cfg.transport.frame_buffer + 2) as u64;
+    assert!(f.duplicates <= in_flight, "{} frames sent twice after the restart (killed after {killed_at} acks); at most {in_flight} were in flight", f.duplicates);
     drop(client);
     p.cleanup();
 }

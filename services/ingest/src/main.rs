@@ -9,6 +9,12 @@
 //! most `source.in_flight` frames are outstanding, and ingest sleeps on the `frames/done` event
 //! until the extractor hands a credit back. No wait is a busy loop. A finite source ends with an
 //! end-of-stream frame; ingest then waits (bounded) for the extractor to drain and exits 0.
+//!
+//! A frame's seq is its traversal position (`pass * images + index`; an image that cannot be
+//! read leaves a gap), so `--resume-after SEQ` restarts the traversal right after a given frame:
+//! `dejavu up` uses it when it restarts a crashed ingest, with the last seq the mapper
+//! acknowledged (frames published after it are sent again; the mapper drops seqs it already
+//! holds, so the map gets no duplicates).
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -33,6 +39,11 @@ struct Args {
     /// Pipeline configuration (TOML).
     #[arg(long)]
     config: PathBuf,
+    /// Resume after this seq instead of starting at 0 (`dejavu up` passes the last seq the mapper
+    /// acknowledged when it restarts a crashed ingest). Seqs are traversal positions, so the
+    /// frame after it is the same image as in the first run.
+    #[arg(long)]
+    resume_after: Option<u64>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -40,7 +51,7 @@ fn main() -> std::process::ExitCode {
     if let Err(e) = dejavu_telemetry::init_tracing("ingest") {
         eprintln!("[ingest] warning: {e}");
     }
-    match run(&args.config) {
+    match run(&args.config, args.resume_after) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
@@ -107,7 +118,7 @@ impl Pacer<'_> {
 /// How long back-pressure waits for a credit before assuming the extractor lost its queue.
 const CREDIT_TIMEOUT: Duration = Duration::from_secs(10);
 
-fn run(config: &Path) -> Result<()> {
+fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let cfg = Config::load(config)?;
     let images = source_images(&cfg)?;
     if images.is_empty() {
@@ -122,63 +133,72 @@ fn run(config: &Path) -> Result<()> {
     let mut pacer = Pacer { ws: &ws, done: &done, in_flight: 0 };
     let mut hist = StageHistograms::new();
     let max_bytes = cfg.transport.max_frame_bytes();
-    info!(images = images.len(), fps = cfg.source.fps, repeat = cfg.source.repeat, prefix = %cfg.system.prefix, "ingest started");
+    // seq = pass * images + index: a frame's seq is its traversal position (a skipped image
+    // leaves a gap), so a restarted ingest can resume at any seq.
+    let len = images.len() as u64;
+    let first = resume_after.map_or(0, |s| s.saturating_add(1));
+    info!(images = images.len(), fps = cfg.source.fps, repeat = cfg.source.repeat, first_seq = first, prefix = %cfg.system.prefix, "ingest started");
+    if let Some(s) = resume_after {
+        info!("resuming after seq {s} (acknowledged before the restart)");
+    }
 
     let period_ns = if cfg.source.fps > 0.0 { (1e9 / cfg.source.fps) as u64 } else { 0 };
     let t_start = now_ns();
-    let mut seq: u64 = 0;
+    let mut seq: u64 = first;
+    let mut published = 0u64;
     let mut prev_publish_ns = 0u64;
     let mut errors = 0u64;
     'outer: loop {
-        for (index, path) in images.iter().enumerate() {
-            if cfg.source.max_frames > 0 && seq >= cfg.source.max_frames {
-                break 'outer;
-            }
-            // pacing: fixed rate, or back-pressure on the extractor's credits
-            if period_ns > 0 {
-                let due = t_start + seq * period_ns;
-                loop {
-                    let now = now_ns();
-                    if now >= due {
-                        break;
-                    }
-                    if pacer.wait(Duration::from_nanos(due - now))?.stop {
-                        break 'outer;
-                    }
-                }
-            } else {
-                pacer.drain_events()?;
-                let mut waited = Duration::ZERO;
-                while pacer.in_flight >= u64::from(cfg.source.in_flight) {
-                    if waited >= CREDIT_TIMEOUT {
-                        warn!(in_flight = pacer.in_flight, "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost");
-                        pacer.in_flight = 0;
-                        break;
-                    }
-                    if pacer.wait(Duration::from_millis(500))?.stop {
-                        break 'outer;
-                    }
-                    waited += Duration::from_millis(500);
-                }
-            }
-            let span = info_span!("frame", seq).entered();
-            match publish_one(&publisher, path, index, seq, prev_publish_ns, max_bytes, &mut hist) {
-                Ok(p) => {
-                    prev_publish_ns = p;
-                    ready.notify().map_err(|e| anyhow::anyhow!("frames/ready notify: {e:?}"))?;
-                    pacer.in_flight += 1;
-                    seq += 1;
-                }
-                Err(e) => {
-                    errors += 1;
-                    warn!("skipping {}: {e:#}", path.display());
-                }
-            }
-            drop(span);
+        if cfg.source.max_frames > 0 && seq >= cfg.source.max_frames {
+            break 'outer;
         }
-        if !cfg.source.repeat {
-            break;
+        if seq / len > 0 && !cfg.source.repeat {
+            break 'outer;
         }
+        let index = (seq % len) as usize;
+        let Some(path) = images.get(index) else { break 'outer };
+        // pacing: fixed rate, or back-pressure on the extractor's credits
+        if period_ns > 0 {
+            let due = t_start + (seq - first) * period_ns;
+            loop {
+                let now = now_ns();
+                if now >= due {
+                    break;
+                }
+                if pacer.wait(Duration::from_nanos(due - now))?.stop {
+                    break 'outer;
+                }
+            }
+        } else {
+            pacer.drain_events()?;
+            let mut waited = Duration::ZERO;
+            while pacer.in_flight >= u64::from(cfg.source.in_flight) {
+                if waited >= CREDIT_TIMEOUT {
+                    warn!(in_flight = pacer.in_flight, "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost");
+                    pacer.in_flight = 0;
+                    break;
+                }
+                if pacer.wait(Duration::from_millis(500))?.stop {
+                    break 'outer;
+                }
+                waited += Duration::from_millis(500);
+            }
+        }
+        let span = info_span!("frame", seq).entered();
+        match publish_one(&publisher, path, index, seq, prev_publish_ns, max_bytes, &mut hist) {
+            Ok(p) => {
+                prev_publish_ns = p;
+                ready.notify().map_err(|e| anyhow::anyhow!("frames/ready notify: {e:?}"))?;
+                pacer.in_flight += 1;
+                published += 1;
+            }
+            Err(e) => {
+                errors += 1;
+                warn!("skipping seq {seq} ({}): {e:#}", path.display());
+            }
+        }
+        seq += 1;
+        drop(span);
     }
     // end of stream: tell the extractor, then give it a bounded time to drain
     let mut eos = publisher.loan_slice_uninit(0).map_err(|e| anyhow::anyhow!("loan end-of-stream frame: {e:?}"))?;
@@ -194,7 +214,7 @@ fn run(config: &Path) -> Result<()> {
         }
     }
     let secs = (now_ns() - t_start) as f64 * 1e-9;
-    info!(frames = seq, errors, seconds = format!("{secs:.2}"), "ingest done");
+    info!(frames = published, next_seq = seq, errors, seconds = format!("{secs:.2}"), "ingest done");
     for s in hist.summaries() {
         info!(stage = s.stage().map_or("?", |s| s.name()), count = s.count, p50_us = s.p50_ns as f64 / 1e3, p99_us = s.p99_ns as f64 / 1e3, "latency");
     }

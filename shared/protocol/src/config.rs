@@ -79,7 +79,9 @@ pub struct SourceConfig {
     /// Start again from the first image when the last was sent (never ends).
     #[serde(default, rename = "loop")]
     pub repeat: bool,
-    /// Stop after this many frames (0 = no limit).
+    /// Stop before seq `max_frames` (0 = no limit). A frame's seq is its traversal position,
+    /// `pass * images + index`, so this is "the first max_frames positions" (an unreadable image
+    /// uses its seq without a frame).
     #[serde(default)]
     pub max_frames: u64,
     /// Frames published but not yet consumed by the extractor before ingest waits.
@@ -98,7 +100,8 @@ pub struct ModelConfig {
     pub name: String,
     /// Layers whose descriptors the extractor publishes.
     pub layers: Vec<String>,
-    /// "cpu", "gpu" or "auto".
+    /// "cpu", "gpu" (a hardware GPU through wgpu), "auto" (gpu if present, else cpu) or
+    /// "software" (wgpu on Mesa lavapipe / llvmpipe: slow, for tests and machines without a GPU).
     pub backend: String,
     /// CPU threads (0 = all cores).
     pub threads: usize,
@@ -246,8 +249,8 @@ impl Config {
         if m.layers.is_empty() || m.layers.len() > u16::MAX as usize {
             return Err(self.invalid("model.layers", "give at least one layer"));
         }
-        if !["cpu", "gpu", "auto"].contains(&m.backend.as_str()) {
-            return Err(self.invalid("model.backend", format!("'{}' is not one of cpu, gpu, auto", m.backend)));
+        if !["cpu", "gpu", "auto", "software"].contains(&m.backend.as_str()) {
+            return Err(self.invalid("model.backend", format!("'{}' is not one of cpu, gpu, auto, software", m.backend)));
         }
         let mp = &self.mapper;
         if !m.layers.contains(&mp.layer) {

@@ -5,7 +5,8 @@
 //! query when ready), then the extractor (ready when it announces itself on `frames/done`), then
 //! ingest. A service that crashes is restarted after a backoff that doubles per consecutive
 //! crash (`system.restart_backoff_ms` .. `restart_backoff_max_ms`, at most
-//! `system.max_restarts` times). Ctrl-C / SIGTERM stops every service (SIGTERM, then SIGKILL
+//! `system.max_restarts` times); a restarted ingest resumes after the last frame the mapper
+//! acknowledged (`dejavu-ingest --resume-after SEQ`), not at frame 0. Ctrl-C / SIGTERM stops every service (SIGTERM, then SIGKILL
 //! after 5 s). A finite source ends the run: ingest exits, the extractor drains and exits, the
 //! mapper acknowledges end of stream, the summary is printed and the mapper is stopped.
 
@@ -87,6 +88,8 @@ impl Summary {
 struct Watched {
     closures: Vec<LoopClosure>,
     end_of_stream: bool,
+    /// Highest seq the mapper acknowledged in this run (stored, or already in the map).
+    last_acked: Option<u64>,
 }
 
 struct Service {
@@ -99,10 +102,11 @@ struct Service {
 }
 
 impl Service {
-    fn spawn(&mut self, config: &Path) -> Result<()> {
+    fn spawn(&mut self, config: &Path, extra: &[String]) -> Result<()> {
         let child = Command::new(&self.exe)
             .arg("--config")
             .arg(config)
+            .args(extra)
             .spawn()
             .with_context(|| format!("start {}", self.exe.display()))?;
         self.child = Some(child);
@@ -205,8 +209,12 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
                 }
                 g.closures.push(c);
             }
-            if acks.iter().any(|a| a.is_end_of_stream()) {
-                g.end_of_stream = true;
+            for a in &acks {
+                if a.is_end_of_stream() {
+                    g.end_of_stream = true;
+                } else {
+                    g.last_acked = Some(g.last_acked.map_or(a.seq, |s| s.max(a.seq)));
+                }
             }
             cv.notify_all();
             if stopping {
@@ -223,7 +231,7 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
 
     let result = (|| -> Result<bool> {
         // mapper first: ready when it answers
-        mapper.spawn(&eff)?;
+        mapper.spawn(&eff, &[])?;
         let probe = Client::connect_with_signals(&cfg, &format!("dejavu-up-probe-{}", std::process::id()), false)?;
         let t = Instant::now();
         loop {
@@ -241,7 +249,7 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
         // extractor: ready when it announces itself (DONE_RESET) on frames/done
         let ports = dejavu_protocol::Ports::with_signals(&cfg, &format!("dejavu-up-ready-{}", std::process::id()), false)?;
         let ready = ports.listener(&ports.names.frames_done())?;
-        extractor.spawn(&eff)?;
+        extractor.spawn(&eff, &[])?;
         let t = Instant::now();
         loop {
             let mut up = false;
@@ -261,7 +269,7 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
         }
         drop(ready);
         drop(ports);
-        ingest.spawn(&eff)?;
+        ingest.spawn(&eff, &[])?;
 
         // supervise: sleep until a child changes state or a signal arrives
         loop {
@@ -288,7 +296,17 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
                 eprintln!("[up] {} exited abnormally; restarting in {backoff} ms", s.name);
                 std::thread::sleep(Duration::from_millis(backoff));
                 let _ = dejavu_protocol::ports::cleanup_dead_nodes(&ice);
-                s.spawn(&eff)?;
+                // a restarted ingest resumes after the last acknowledged frame instead of frame 0
+                // (what was published after it is sent again; the mapper drops seqs it holds)
+                let mut extra = Vec::new();
+                if s.name == "dejavu-ingest" {
+                    let last = watched.0.lock().map_err(|_| anyhow!("watcher lock poisoned"))?.last_acked;
+                    if let Some(n) = last {
+                        eprintln!("[up] dejavu-ingest resumes after seq {n} (last acknowledged by the mapper)");
+                        extra = vec!["--resume-after".to_owned(), n.to_string()];
+                    }
+                }
+                s.spawn(&eff, &extra)?;
                 s.restarts += 1;
                 s.consecutive += 1;
             }
