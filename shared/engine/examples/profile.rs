@@ -72,24 +72,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     times.sort_by(f64::total_cmp);
     let med = times[times.len() / 2];
+    let best = times[0];
     let fl = be.flops_per_image(&[&tap])? as f64;
-    println!("{path} tap {tap} batch {batch} threads {threads}: median {med:.3} ms/image, p90 {:.3}, {:.2} GFLOP/image, {:.1} GFLOP/s", times[times.len() * 9 / 10], fl / 1e9, fl / med / 1e6);
+    println!("{path} tap {tap} batch {batch} threads {threads}: median {med:.3} ms/image, p90 {:.3}, min {best:.3}, {:.2} GFLOP/image, {:.1} GFLOP/s", times[times.len() * 9 / 10], fl / 1e9, fl / med / 1e6);
     if std::env::var_os("PROFILE_STEPS").is_some() {
         // Per-step median over `iters` profiled forwards (one forward is too noisy to read).
         let mut runs = Vec::with_capacity(iters);
         for _ in 0..iters {
             runs.push(be.profile_steps(&x, batch, &[&tap])?);
         }
-        let mut total = 0.0;
+        let (mut total, mut total_min) = (0.0, 0.0);
         for (s, (name, t0, gf0)) in runs.first().cloned().unwrap_or_default().into_iter().enumerate() {
             let mut ms: Vec<f64> = runs.iter().filter_map(|r| r.get(s).map(|t| t.1)).collect();
             ms.sort_by(f64::total_cmp);
             let m = ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN);
+            let lo = ms.first().copied().unwrap_or(f64::NAN);
             total += m;
-            let gf = if gf0 > 0.0 { gf0 * t0 / m } else { 0.0 };
-            println!("{name:48} {m:8.3} ms  {gf:7.1} GFLOP/s");
+            total_min += lo;
+            let gf = if gf0 > 0.0 { gf0 * t0 / lo } else { 0.0 };
+            println!("{name:48} {m:8.3} ms (min {lo:7.3})  {gf:7.1} GFLOP/s at min");
         }
-        println!("{:48} {total:8.3} ms (sum of step medians)", "total");
+        println!("{:48} {total:8.3} ms (min {total_min:7.3}; sums of step medians / minima)", "total");
     }
     Ok(())
 }

@@ -73,6 +73,13 @@ fn grouped_strided_padded_conv_matches_naive() {
         (Shape::new(7, 9, 9), conv_params(4, 1, 1, 0, 1)),
         (Shape::new(6, 10, 7), conv_params(6, 3, 2, 1, 3)),
         (Shape::new(4, 8, 8), conv_params(8, 3, 1, 1, 1)),
+        // Large enough for several L2 tiles of output rows per band (K = 144, 70 columns a row).
+        (Shape::new(16, 70, 70), conv_params(8, 3, 1, 1, 1)),
+        // Strided 11x11 with padding on a wide input (phase-split im2col), and stride 2 with an
+        // odd width.
+        (Shape::new(3, 45, 47), conv_params(4, 11, 4, 2, 1)),
+        (Shape::new(3, 23, 31), conv_params(5, 3, 2, 0, 1)),
+        (Shape::new(2, 17, 19), conv_params(3, 5, 3, 4, 1)),
     ];
     for (input, p) in cases {
         let k = input.c / p.group * p.kernel_h * p.kernel_w;

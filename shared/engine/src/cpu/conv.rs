@@ -118,6 +118,25 @@ impl ConvKernel {
     /// `y` points to `C_out * OH * OW` writable floats and no other thread writes these rows;
     /// `scratch` holds at least `K * (r1 - r0) * OW` floats (unless pointwise).
     unsafe fn band(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize) {
+        let k = self.k();
+        let ow = self.output.w;
+        // Tiles of output rows whose column matrix (K x cols) stays in L2 next to its output
+        // tile: unrolled, multiplied and biased while still in cache.
+        let rows = (TILE_FLOATS / (k * ow).max(1)).max(TILE_MIN_COLS.div_ceil(ow.max(1))).clamp(1, (r1 - r0).max(1));
+        let mut t0 = r0;
+        while t0 < r1 {
+            let t1 = (t0 + rows).min(r1);
+            // SAFETY: the caller's contract, restricted to rows [t0, t1).
+            unsafe { self.tile(x, y, scratch, t0, t1) };
+            t0 = t1;
+        }
+    }
+
+    /// One tile of output rows `[r0, r1)` (see [`Self::band`]).
+    ///
+    /// # Safety
+    /// As for [`Self::band`].
+    unsafe fn tile(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize) {
         let groups = self.p.group;
         let cin_g = self.input.c / groups;
         let cout_g = self.output.c / groups;
@@ -148,6 +167,11 @@ impl ConvKernel {
     }
 }
 
+/// Floats of column matrix per tile (512 KiB): small enough to stay in L2 with its output.
+const TILE_FLOATS: usize = 128 * 1024;
+/// Fewest output columns per tile (narrower GEMMs lose more to their edges than cache gains).
+const TILE_MIN_COLS: usize = 512;
+
 struct SendPtr(*mut f32);
 // SAFETY: only used to hand disjoint parts of one output to scoped worker threads.
 unsafe impl Sync for SendPtr {}
@@ -169,17 +193,19 @@ pub unsafe fn matmul_raw(m: usize, n: usize, k: usize, a: *const f32, lda: usize
 /// Adds a per-channel bias to `y` (channels of `plane` values) and applies an optional
 /// (leaky) ReLU, in one pass.
 pub fn bias_act(y: &mut [f32], plane: usize, bias: &[f32], relu: Option<f32>) {
-    for (ch, b) in y.chunks_exact_mut(plane).zip(bias) {
-        let b = *b;
-        match relu {
-            None => ch.iter_mut().for_each(|v| *v += b),
-            Some(s) if s == 0.0 => ch.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
-            Some(s) => ch.iter_mut().for_each(|v| {
-                let t = *v + b;
-                *v = if t > 0.0 { t } else { t * s };
-            }),
+    super::simd::simd(#[inline(always)] || {
+        for (ch, b) in y.chunks_exact_mut(plane).zip(bias) {
+            let b = *b;
+            match relu {
+                None => ch.iter_mut().for_each(|v| *v += b),
+                Some(s) if s == 0.0 => ch.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
+                Some(s) => ch.iter_mut().for_each(|v| {
+                    let t = *v + b;
+                    *v = if t > 0.0 { t } else { t * s };
+                }),
+            }
         }
-    }
+    })
 }
 
 /// Unrolls `channels` input planes into the `K x N` column matrix `col`.
@@ -188,6 +214,12 @@ pub fn bias_act(y: &mut [f32], plane: usize, bias: &[f32], relu: Option<f32>) {
 /// for a band, `N` for the whole image).
 #[allow(clippy::too_many_arguments)]
 pub fn im2col(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
+    super::simd::simd(#[inline(always)] || im2col_impl(x, channels, input, p, output, col, ldc, r0, r1))
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
     let (h, w) = (input.h as isize, input.w as isize);
     let ow = output.w;
     let (sh, sw) = (p.stride_h as isize, p.stride_w as isize);

@@ -48,9 +48,10 @@ impl PoolKernel {
     }
 
     /// Width of the padded row buffer: the input row with `pw` fill values on the left and
-    /// enough on the right for the last (ceil-mode) window.
+    /// enough on the right for the last (ceil-mode) window, plus one stride (stride-2 passes
+    /// read whole pairs).
     fn row_len(&self) -> usize {
-        (self.input.w + 2 * self.pw).max((self.output.w.max(1) - 1) * self.sw + self.kw)
+        (self.input.w + 2 * self.pw).max((self.output.w.max(1) - 1) * self.sw + self.kw) + self.sw
     }
 
     /// Pools one channel plane `x` (`H x W`) into `y` (`OH x OW`).
@@ -71,7 +72,7 @@ impl PoolKernel {
             return;
         }
         if self.is_global() {
-            super::simd::simd(|| {
+            super::simd::simd(#[inline(always)] || {
                 for (o, xc) in y.iter_mut().zip(x.chunks_exact(ip)) {
                     *o = match self.method {
                         PoolMethod::Max => xc.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m }),
@@ -84,20 +85,22 @@ impl PoolKernel {
         ROW.with(|row| {
             let mut row = row.borrow_mut();
             let len = self.row_len();
-            if row.len() < len {
-                row.resize(len, 0.0);
+            // The padded row, then the even and odd halves of stride-2 passes.
+            let need = len + 2 * (len / 2 + 2);
+            if row.len() < need {
+                row.resize(need, 0.0);
             }
-            let row = &mut row[..len];
-            super::simd::simd(|| {
+            let (row, tmp) = row[..need].split_at_mut(len);
+            super::simd::simd(#[inline(always)] || {
                 for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
-                    self.plane(xc, yc, row);
+                    self.plane(xc, yc, row, tmp);
                 }
             });
         });
     }
 
     #[inline(always)]
-    fn plane(&self, x: &[f32], y: &mut [f32], row: &mut [f32]) {
+    fn plane(&self, x: &[f32], y: &mut [f32], row: &mut [f32], tmp: &mut [f32]) {
         let (h, w) = (self.input.h, self.input.w);
         let (oh_n, ow_n) = (self.output.h, self.output.w);
         let max = matches!(self.method, PoolMethod::Max);
@@ -127,11 +130,11 @@ impl PoolKernel {
                 }
             }
             match (max, self.kw, self.sw) {
-                (true, 3, 2) => hreduce::<3, 2, true>(row, yr),
-                (true, 3, 1) => hreduce::<3, 1, true>(row, yr),
-                (true, 2, 2) => hreduce::<2, 2, true>(row, yr),
-                (false, 3, 2) => hreduce::<3, 2, false>(row, yr),
-                (false, 3, 1) => hreduce::<3, 1, false>(row, yr),
+                (true, 3, 2) => hreduce::<3, 2, true>(row, yr, tmp),
+                (true, 3, 1) => hreduce::<3, 1, true>(row, yr, tmp),
+                (true, 2, 2) => hreduce::<2, 2, true>(row, yr, tmp),
+                (false, 3, 2) => hreduce::<3, 2, false>(row, yr, tmp),
+                (false, 3, 1) => hreduce::<3, 1, false>(row, yr, tmp),
                 _ => {
                     for (j, o) in yr.iter_mut().enumerate() {
                         let win = &row[j * self.sw..j * self.sw + self.kw];
@@ -151,22 +154,43 @@ impl PoolKernel {
     }
 }
 
-/// `y[j] = reduce(row[j*S .. j*S + K])` (max or sum) for every output of one row.
+/// `y[j] = reduce(row[j*S .. j*S + K])` (max or sum) for every output of one row. Stride 1 runs
+/// as K shifted contiguous passes; stride 2 first splits the row into its even and odd values
+/// (in `tmp`) so that the window's values are again contiguous.
 #[inline(always)]
-fn hreduce<const K: usize, const S: usize, const MAX: bool>(row: &[f32], y: &mut [f32]) {
+fn hreduce<const K: usize, const S: usize, const MAX: bool>(row: &[f32], y: &mut [f32], tmp: &mut [f32]) {
     let n = y.len();
     if n == 0 {
         return;
     }
-    let row = &row[..(n - 1) * S + K];
-    for (j, o) in y.iter_mut().enumerate() {
-        let b = j * S;
-        let mut m = row[b];
+    let op = |a: f32, b: f32| if MAX { if b > a { b } else { a } } else { a + b };
+    if S == 1 {
+        y.copy_from_slice(&row[..n]);
         for t in 1..K {
-            let v = row[b + t];
-            m = if MAX { if v > m { v } else { m } } else { m + v };
+            y.iter_mut().zip(&row[t..t + n]).for_each(|(o, &v)| *o = op(*o, v));
         }
-        *o = m;
+    } else if S == 2 && K <= 4 {
+        // Windows of pairs: row[2j..2j+K] = e[j], o[j], e[j+1], o[j+1] (the first K of them).
+        let pairs = n + (K - 1) / 2;
+        let (e, rest) = tmp.split_at_mut(pairs);
+        let o = &mut rest[..pairs];
+        for ((c, e), o) in row[..2 * pairs].chunks_exact(2).zip(e.iter_mut()).zip(o.iter_mut()) {
+            *e = c[0];
+            *o = c[1];
+        }
+        let (e, o) = (&*e, &*o);
+        y.iter_mut().zip(&e[..n]).zip(&o[..n]).for_each(|((y, &a), &b)| *y = op(a, b));
+        if K >= 3 {
+            y.iter_mut().zip(&e[1..n + 1]).for_each(|(y, &v)| *y = op(*y, v));
+        }
+        if K >= 4 {
+            y.iter_mut().zip(&o[1..n + 1]).for_each(|(y, &v)| *y = op(*y, v));
+        }
+    } else {
+        for (j, o) in y.iter_mut().enumerate() {
+            let win = &row[j * S..j * S + K];
+            *o = win.iter().skip(1).fold(win[0], |m, &v| op(m, v));
+        }
     }
 }
 

@@ -1,0 +1,37 @@
+//! Single-threaded `gemm` throughput on conv-shaped problems (profiling aid):
+//! `cargo run --release -p dejavu-engine --example gemm_peak -- [M N K]...` (row-major C = A B,
+//! the layout the convolutions use; best of 20 runs).
+
+use std::time::Instant;
+
+fn main() {
+    let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    let shapes: Vec<[usize; 3]> = if args.len() >= 3 {
+        args.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+    } else {
+        vec![[1024, 1024, 1024], [64, 3136, 144], [256, 169, 576], [1000, 169, 512], [64, 12769, 27], [64, 3136, 16]]
+    };
+    for [m, n, k] in shapes {
+        let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+        let mut c = vec![0.0f32; m * n];
+        let mut best = f64::MAX;
+        for _ in 0..20 {
+            let t = Instant::now();
+            // SAFETY: the three buffers have exactly these row-major sizes.
+            unsafe { dejavu_engine::cpu::conv::matmul_raw(m, n, k, a.as_ptr(), k, b.as_ptr(), n, c.as_mut_ptr(), n) };
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        let mut best_cm = f64::MAX;
+        for _ in 0..20 {
+            let t = Instant::now();
+            // SAFETY: as above, all three read column-major (C m x n, A m x k, B k x n).
+            unsafe {
+                gemm::gemm(m, n, k, c.as_mut_ptr(), m as isize, 1, false, a.as_ptr(), m as isize, 1, b.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, gemm::Parallelism::None)
+            };
+            best_cm = best_cm.min(t.elapsed().as_secs_f64());
+        }
+        let gf = |t: f64| 2.0 * (m * n * k) as f64 / t / 1e9;
+        println!("M {m:5} N {n:6} K {k:5}: row-major {:8.3} ms {:6.1} GFLOP/s, column-major {:6.1} GFLOP/s", best * 1e3, gf(best), gf(best_cm));
+    }
+}
