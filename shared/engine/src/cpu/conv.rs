@@ -220,6 +220,17 @@ pub fn im2col(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
+    if p.stride_w > 1 {
+        PHASES.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            let need = input.w.div_ceil(p.stride_w) * p.stride_w;
+            if buf.len() < need {
+                buf.resize(need, 0.0);
+            }
+            im2col_strided(x, channels, input, p, output, col, ldc, r0, r1, &mut buf[..need]);
+        });
+        return;
+    }
     let (h, w) = (input.h as isize, input.w as isize);
     let ow = output.w;
     let (sh, sw) = (p.stride_h as isize, p.stride_w as isize);
@@ -232,11 +243,7 @@ fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output:
             for kj in 0..p.kernel_w as isize {
                 let dst = &mut col[row * n..(row + 1) * n];
                 row += 1;
-                // Valid output columns: 0 <= ow*sw - pw + kj < w.
-                let lo = if pw - kj > 0 { ((pw - kj + sw - 1) / sw) as usize } else { 0 };
-                let hi_raw = (w + pw - kj + sw - 1) / sw; // first invalid column
-                let hi = hi_raw.clamp(0, ow as isize) as usize;
-                let lo = lo.min(hi);
+                let (lo, hi) = valid_cols(kj - pw, sw, w, ow);
                 for o in r0..r1 {
                     let ih = o as isize * sh - ph + ki;
                     let d = &mut dst[(o - r0) * ow..(o - r0 + 1) * ow];
@@ -247,17 +254,70 @@ fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output:
                     let src = &plane[ih as usize * input.w..(ih as usize + 1) * input.w];
                     d[..lo].fill(0.0);
                     d[hi..].fill(0.0);
-                    let iw0 = lo as isize * sw - pw + kj;
-                    if sw == 1 {
-                        let s = iw0 as usize;
-                        d[lo..hi].copy_from_slice(&src[s..s + (hi - lo)]);
-                    } else {
-                        for (j, v) in d[lo..hi].iter_mut().enumerate() {
-                            *v = src[(iw0 + j as isize * sw) as usize];
-                        }
-                    }
+                    let s = (lo as isize - pw + kj) as usize;
+                    d[lo..hi].copy_from_slice(&src[s..s + (hi - lo)]);
                 }
             }
         }
     }
+}
+
+/// Output columns `[lo, hi)` whose input column `o * sw + q` lies inside `0..w`.
+#[inline(always)]
+fn valid_cols(q: isize, sw: isize, w: isize, ow: usize) -> (usize, usize) {
+    let lo = if q < 0 { ((-q + sw - 1) / sw) as usize } else { 0 };
+    let hi = ((w - q + sw - 1) / sw).clamp(0, ow as isize) as usize;
+    (lo.min(hi), hi)
+}
+
+/// im2col for a horizontal stride `s > 1`: each input row is split once into its `s` phases
+/// (`phase[p][t] = row[t*s + p]`), after which every kernel column `kj` is a contiguous copy
+/// from one phase (`iw = o*s + kj - pad`, phase `(kj - pad) mod s`, offset `(kj - pad) div s`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn im2col_strided(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize, phases: &mut [f32]) {
+    let (h, w) = (input.h as isize, input.w as isize);
+    let ow = output.w;
+    let (sh, sw) = (p.stride_h as isize, p.stride_w as isize);
+    let (ph, pw) = (p.pad_h as isize, p.pad_w as isize);
+    let s = p.stride_w;
+    let plen = input.w.div_ceil(s);
+    let (kh, kw) = (p.kernel_h, p.kernel_w);
+    for c in 0..channels {
+        let plane = &x[c * input.h * input.w..(c + 1) * input.h * input.w];
+        for ki in 0..kh {
+            let row0 = (c * kh + ki) * kw;
+            for o in r0..r1 {
+                let ih = o as isize * sh - ph + ki as isize;
+                let at = (o - r0) * ow;
+                if ih < 0 || ih >= h {
+                    for kj in 0..kw {
+                        col[(row0 + kj) * ldc + at..(row0 + kj) * ldc + at + ow].fill(0.0);
+                    }
+                    continue;
+                }
+                let src = &plane[ih as usize * input.w..(ih as usize + 1) * input.w];
+                for (t, chunk) in src.chunks(s).enumerate() {
+                    for (ph_i, &v) in chunk.iter().enumerate() {
+                        phases[ph_i * plen + t] = v;
+                    }
+                }
+                for kj in 0..kw {
+                    let q = kj as isize - pw;
+                    let (lo, hi) = valid_cols(q, sw, w, ow);
+                    let d = &mut col[(row0 + kj) * ldc + at..(row0 + kj) * ldc + at + ow];
+                    d[..lo].fill(0.0);
+                    d[hi..].fill(0.0);
+                    let (phase, shift) = (q.rem_euclid(sw) as usize, q.div_euclid(sw));
+                    let t0 = (lo as isize + shift) as usize;
+                    d[lo..hi].copy_from_slice(&phases[phase * plen + t0..phase * plen + t0 + (hi - lo)]);
+                }
+            }
+        }
+    }
+}
+
+thread_local! {
+    /// One input row split into its stride phases (strided im2col), per thread.
+    static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
