@@ -5,6 +5,9 @@
 use std::time::Instant;
 
 fn main() {
+    if std::env::var_os("GEMV").is_some() {
+        return gemv_ab();
+    }
     let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
     let shapes: Vec<[usize; 3]> = if args.len() >= 3 {
         args.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -33,5 +36,26 @@ fn main() {
         }
         let gf = |t: f64| 2.0 * (m * n * k) as f64 / t / 1e9;
         println!("M {m:5} N {n:6} K {k:5}: row-major {:8.3} ms {:6.1} GFLOP/s, column-major {:6.1} GFLOP/s", best * 1e3, gf(best), gf(best_cm));
+    }
+}
+
+/// Batch-1 inner product (fc6 shape, 4096 x 9216): our `gemv` against `gemm` with m = 1.
+fn gemv_ab() {
+    let (n, k) = (4096, 9216);
+    let w: Vec<f32> = (0..n * k).map(|i| (i % 13) as f32 * 0.01).collect();
+    let x: Vec<f32> = (0..k).map(|i| (i % 3) as f32).collect();
+    let mut y = vec![0.0f32; n];
+    for round in 0..3 {
+        let t = Instant::now();
+        dejavu_engine::cpu::ops::gemv(&w, k, &x, &mut y);
+        let a = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        // SAFETY: y is 1 x n, x is 1 x k, w read as k x n with column stride k.
+        unsafe {
+            gemm::gemm(1, n, k, y.as_mut_ptr(), 1, n as isize, false, x.as_ptr(), 1, k as isize, w.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, gemm::Parallelism::None)
+        };
+        let b = t.elapsed().as_secs_f64();
+        let gb = |t: f64| (n * k * 4) as f64 / t / 1e9;
+        println!("round {round}: gemv {:.2} ms ({:.1} GB/s), gemm m=1 {:.2} ms ({:.1} GB/s)", a * 1e3, gb(a), b * 1e3, gb(b));
     }
 }

@@ -433,7 +433,13 @@ fn batch_equals_singles_and_taps_stop_early() {
         let single = be.forward(&x[i * len..(i + 1) * len], 1, &taps).expect("single");
         for (k, (b, s)) in batch.iter().zip(&single).enumerate() {
             let d = b.len() / n;
-            assert_eq!(&b[i * d..(i + 1) * d], s.as_slice(), "image {i} tap {}", taps[k]);
+            // Convolutions give the same bits; inner products at batch 1 run as a matrix-vector
+            // product whose sums are ordered differently from the batched GEMM's.
+            let e = rel_err(&b[i * d..(i + 1) * d], s);
+            assert!(e < 1e-5, "image {i} tap {}: rel err {e}", taps[k]);
+            if taps[k] != "prob" {
+                assert_eq!(&b[i * d..(i + 1) * d], s.as_slice(), "image {i} tap {}", taps[k]);
+            }
         }
     }
     // pool1 needs the first steps only; prob needs all of them.
@@ -451,4 +457,18 @@ fn batch_equals_singles_and_taps_stop_early() {
     assert!(be.forward(&x[..len], 1, &["bn1"]).is_err());
     let e = be.forward(&x[..len - 1], 1, &["prob"]).expect_err("short input").to_string();
     assert!(e.contains("expected"), "{e}");
+}
+
+#[test]
+fn gemv_matches_naive_on_odd_sizes() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for (n, k) in [(1, 1), (3, 17), (4, 16), (7, 33), (13, 100), (64, 9216)] {
+        let w = random(&mut rng, n * k);
+        let x = random(&mut rng, k);
+        let want: Vec<f32> = (0..n).map(|j| (0..k).map(|i| f64::from(w[j * k + i]) * f64::from(x[i])).sum::<f64>() as f32).collect();
+        let mut y = vec![f32::NAN; n];
+        dejavu_engine::cpu::ops::gemv(&w, k, &x, &mut y);
+        let e = rel_err(&y, &want);
+        assert!(e < 1e-5, "gemv {n}x{k}: rel err {e}");
+    }
 }
