@@ -202,6 +202,10 @@ fn ceil_pooling_matches_naive() {
             (Shape::new(2, 15, 17), 3, 1, 1, RoundMode::Ceil),   // inception pool, odd sizes
             (Shape::new(2, 11, 6), 3, 2, 2, RoundMode::Ceil),    // pad 2: clipped left windows
             (Shape::new(2, 13, 13), 4, 3, 1, RoundMode::Ceil),   // generic window
+            (Shape::new(3, 14, 14), 3, 1, 1, RoundMode::Ceil),   // GoogLeNet 4a-4e pools
+            (Shape::new(2, 7, 5), 5, 1, 2, RoundMode::Ceil),     // same-size 5x5 on a narrow plane
+            (Shape::new(2, 1, 3), 3, 1, 1, RoundMode::Ceil),     // one row
+            (Shape::new(2, 4, 1), 3, 1, 1, RoundMode::Floor),    // one column
         ] {
             let x = random(&mut rng, shape.len());
             let pp = pool_params(method, k, s, p, round);

@@ -82,6 +82,21 @@ impl PoolKernel {
             });
             return;
         }
+        if self.is_same_max() {
+            ROW.with(|buf| {
+                let mut buf = buf.borrow_mut();
+                if buf.len() < ip {
+                    buf.resize(ip, 0.0);
+                }
+                let v = &mut buf[..ip];
+                super::simd::simd(#[inline(always)] || {
+                    for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
+                        self.same_max_plane(xc, yc, v);
+                    }
+                });
+            });
+            return;
+        }
         ROW.with(|row| {
             let mut row = row.borrow_mut();
             let len = self.row_len();
@@ -97,6 +112,52 @@ impl PoolKernel {
                 }
             });
         });
+    }
+
+    /// Max pooling with stride 1, an odd square window and "same" padding (GoogLeNet's
+    /// inception pools): the output has the input's size.
+    fn is_same_max(&self) -> bool {
+        matches!(self.method, PoolMethod::Max)
+            && self.sh == 1
+            && self.sw == 1
+            && self.kh == self.kw
+            && self.kh % 2 == 1
+            && self.ph == self.kh / 2
+            && self.pw == self.kw / 2
+            && self.output.h == self.input.h
+            && self.output.w == self.input.w
+    }
+
+    /// [`Self::is_same_max`] on a whole plane at once (small planes have rows too short for
+    /// the vector units): the vertical pass is a max of the plane with itself shifted by whole
+    /// rows, the horizontal pass a max with itself shifted by one value, then the `p` columns
+    /// at each row end (whose shifted neighbours belong to the next row) are redone directly.
+    #[inline(always)]
+    fn same_max_plane(&self, x: &[f32], y: &mut [f32], v: &mut [f32]) {
+        let (h, w) = (self.input.h, self.input.w);
+        let n = h * w;
+        let p = self.kh / 2;
+        let vmax = |a: &mut [f32], b: &[f32]| a.iter_mut().zip(b).for_each(|(a, &b)| *a = if b > *a { b } else { *a });
+        v.copy_from_slice(&x[..n]);
+        for d in 1..=p.min(h.saturating_sub(1)) {
+            // Row r takes rows r - d and r + d.
+            vmax(&mut v[d * w..n], &x[..n - d * w]);
+            vmax(&mut v[..n - d * w], &x[d * w..n]);
+        }
+        y[..n].copy_from_slice(v);
+        for d in 1..=p.min(w.saturating_sub(1)) {
+            vmax(&mut y[d..n], &v[..n - d]);
+            vmax(&mut y[..n - d], &v[d..n]);
+        }
+        // Row ends: values j < p and j >= w - p took neighbours from the adjacent rows.
+        for r in 0..h {
+            let vr = &v[r * w..(r + 1) * w];
+            let yr = &mut y[r * w..(r + 1) * w];
+            for j in (0..p.min(w)).chain(w.saturating_sub(p).max(p.min(w))..w) {
+                let (a, b) = (j.saturating_sub(p), (j + p + 1).min(w));
+                yr[j] = vr[a..b].iter().fold(f32::MIN, |m, &t| if t > m { t } else { m });
+            }
+        }
     }
 
     #[inline(always)]
