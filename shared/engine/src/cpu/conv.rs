@@ -50,7 +50,7 @@ impl ConvKernel {
     /// Runs one image: `x` is `C_in*H*W`, `y` is `C_out*OH*OW`, `scratch` at least
     /// `scratch_len()`. With `threads > 1` (on the current rayon pool) the output rows are split
     /// into `threads` bands, each unrolled and multiplied on its own thread (or, for outputs of
-    /// few rows, the output channels are split).
+    /// few rows or columns, the output channels are split).
     pub fn run(&self, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
         let (oh, ow) = (self.output.h, self.output.w);
         let n = self.n();
@@ -62,7 +62,7 @@ impl ConvKernel {
         if threads <= 1 {
             // SAFETY: one band covering the whole output; scratch holds K x N.
             unsafe { self.band(x, &yp, scratch, 0, oh) };
-        } else if oh >= 2 * threads {
+        } else if oh >= 2 * threads && !(n < BAND_MIN_COLS * threads && self.output.c / self.p.group >= 16 * threads) {
             let rows = oh.div_ceil(threads);
             let parts = oh.div_ceil(rows);
             let chunk = if self.is_pointwise() { 0 } else { self.k() * rows * ow };
@@ -166,6 +166,11 @@ impl ConvKernel {
         }
     }
 }
+
+/// With fewer output columns per thread than this (13x13 maps: 169 columns), a batch-1
+/// convolution splits its output channels across the threads instead of its output rows: each
+/// thread then reads half the weights instead of all of them, and keeps every column.
+const BAND_MIN_COLS: usize = 448;
 
 /// Floats of column matrix per tile (512 KiB): small enough to stay in L2 with its output.
 const TILE_FLOATS: usize = 128 * 1024;
