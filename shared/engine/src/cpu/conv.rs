@@ -236,6 +236,10 @@ fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output:
         });
         return;
     }
+    if p.stride_h == 1 && output.w == input.w {
+        im2col_same(x, channels, input, p, col, ldc, r0, r1);
+        return;
+    }
     let (h, w) = (input.h as isize, input.w as isize);
     let ow = output.w;
     let (sh, sw) = (p.stride_h as isize, p.stride_w as isize);
@@ -261,6 +265,54 @@ fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output:
                     d[hi..].fill(0.0);
                     let s = (lo as isize - pw + kj) as usize;
                     d[lo..hi].copy_from_slice(&src[s..s + (hi - lo)]);
+                }
+            }
+        }
+    }
+}
+
+/// im2col for stride 1 with output rows as wide as input rows ("same" convolutions): output
+/// row `o` reads input row `o - pad + ki`, so for one kernel tap `(ki, kj)` the rows of the
+/// tile are one contiguous copy of the input plane at a fixed offset. The copy puts the
+/// neighbouring row's values into the `pad` columns at each row end; those are zeroed after.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn im2col_same(x: &[f32], channels: usize, input: Shape, p: &ConvParams, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
+    let (h, w) = (input.h, input.w);
+    let plane = h * w;
+    let (ph, pw) = (p.pad_h as isize, p.pad_w as isize);
+    let mut row = 0;
+    for c in 0..channels {
+        let xs = &x[c * plane..(c + 1) * plane];
+        for ki in 0..p.kernel_h as isize {
+            // Output rows of the tile whose input row exists: [o0, o1).
+            let o0 = ((ph - ki).max(0) as usize).clamp(r0, r1);
+            let o1 = ((h as isize + ph - ki).max(0) as usize).clamp(o0, r1);
+            for kj in 0..p.kernel_w as isize {
+                let dst = &mut col[row * ldc..row * ldc + (r1 - r0) * w];
+                row += 1;
+                dst[..(o0 - r0) * w].fill(0.0);
+                dst[(o1 - r0) * w..].fill(0.0);
+                if o1 > o0 {
+                    // dst[(o - r0) * w + j] = xs[(o - ph + ki) * w + j - pw + kj]
+                    let shift = (o0 as isize - ph + ki) * w as isize - pw + kj; // source of dst index (o0 - r0) * w
+                    let (d0, d1) = ((o0 - r0) * w, (o1 - r0) * w);
+                    // Clip to the plane; the clipped values are row-end columns, zeroed below.
+                    let skip = (-shift).max(0) as usize;
+                    let end = (d1 - d0).min((plane as isize - shift).max(0) as usize);
+                    if end > skip {
+                        let s0 = (shift + skip as isize) as usize;
+                        dst[d0 + skip..d0 + end].copy_from_slice(&xs[s0..s0 + (end - skip)]);
+                    }
+                    dst[d0..d0 + skip.min(d1 - d0)].fill(0.0);
+                    dst[d0 + end.max(skip)..d1].fill(0.0);
+                    let (lo, hi) = valid_cols(kj - pw, 1, w as isize, w);
+                    if lo > 0 || hi < w {
+                        for r in dst[d0..d1].chunks_exact_mut(w) {
+                            r[..lo].fill(0.0);
+                            r[hi..].fill(0.0);
+                        }
+                    }
                 }
             }
         }
