@@ -38,16 +38,19 @@ def build(path, tap):
     net = parse(open(path).read())
     layers = net.get("layer") or net.get("layers")
     rng = np.random.default_rng(0)
-    nodes, inits, shapes = [], [], {}
+    nodes, inits, shapes, cur = [], [], {}, {}
     inp = None
     if "input_dim" in net:
         dims = [int(x) for x in net["input_dim"]]
         inp = net["input"][0]; shapes[inp] = dims[1:]
     for L in layers:
         t, name = one(L, "type"), one(L, "name")
-        bots, tops = L.get("bottom", []), L.get("top", [])
+        # Caffe blob -> the ONNX value holding its current state: an in-place layer (or a
+        # chain of them: relu6 then drop6 on fc6) defines a fresh value each time.
+        bots, tops = [cur.get(b, b) for b in L.get("bottom", [])], L.get("top", [])
         top = tops[0]
-        out = top if top not in bots else top + "#" + name
+        out = top if top not in cur else top + "#" + name
+        cur[top] = out
         if t == "Input":
             dims = [int(x) for x in L["input_param"][0]["shape"][0]["dim"]]
             inp = top; shapes[top] = dims[1:]
@@ -100,10 +103,6 @@ def build(path, tap):
             nodes.append(helper.make_node("Softmax", [src], [out], axis=1)); shapes[out] = shapes[src]
         else:
             raise SystemExit(f"{path}: layer type {t} not handled")
-        # in-place layers: later readers of `top` read the new value
-        if out != top:
-            for L2 in layers[layers.index(L) + 1:]:
-                L2["bottom"] = [out if x == top else x for x in L2.get("bottom", [])]
         if top == tap or name == tap:
             final = out
             break
