@@ -34,7 +34,19 @@ fn main() {
             };
             best_cm = best_cm.min(t.elapsed().as_secs_f64());
         }
+        // Our operands (W row-major m x k, col k x n with pixels contiguous) into a
+        // pixel-major output (n x m, channels contiguous).
+        let mut best_t = f64::MAX;
+        for _ in 0..20 {
+            let t = Instant::now();
+            // SAFETY: dst n x m row-major, lhs = col^T (n x k, rs 1, cs n), rhs = W^T (k x m, rs 1, cs k).
+            unsafe {
+                gemm::gemm(n, m, k, c.as_mut_ptr(), 1, m as isize, false, b.as_ptr(), n as isize, 1, a.as_ptr(), 1, k as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None)
+            };
+            best_t = best_t.min(t.elapsed().as_secs_f64());
+        }
         let gf = |t: f64| 2.0 * (m * n * k) as f64 / t / 1e9;
+        println!("    ours into pixel-major output: {:6.1} GFLOP/s", gf(best_t));
         println!("M {m:5} N {n:6} K {k:5}: row-major {:8.3} ms {:6.1} GFLOP/s, column-major {:6.1} GFLOP/s", best * 1e3, gf(best), gf(best_cm));
     }
 }
