@@ -9,11 +9,16 @@
 //! Each descriptor also carries when the extractor became idle for the frame (done with the
 //! previous one), so that the mapper can split publish -> receive into queue wait and transport.
 //!
+//! It takes a frame only while fewer than `transport.descriptor_in_flight` of its frames
+//! wait for the mapper's ack (`acks` service, woken by `map/updates`), so a mapper slower than
+//! the CNN slows the whole pipeline down instead of overflowing the descriptor queue.
+//!
 //! After each frame it hands a credit back to ingest on `frames/done` (back-pressure). Frames
 //! with an unknown pixel format, an impossible size or another protocol version are logged and
 //! skipped; the extractor keeps running. End of stream is forwarded to the mapper, then the
 //! extractor exits 0.
 
+use std::collections::VecDeque;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -26,6 +31,10 @@ use dejavu_protocol::{Config, DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader,
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use tracing::{info, info_span, warn};
+
+/// How long the extractor waits for the mapper's acks before going on without them (a mapper
+/// that is gone for good, or refuses descriptors without acking).
+const MAPPER_ACK_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Event ids on `frames/done` (see dejavu-ingest).
 const DONE_FRAME: usize = 1;
@@ -92,8 +101,15 @@ fn run(args: &Args) -> Result<()> {
     let done = ports.notifier(&ports.names.frames_done())?;
     let publisher = ports.descriptor_publisher()?;
     let desc_ready = ports.notifier(&ports.names.descriptors_ready())?;
+    // back-pressure from the mapper: acks of stored descriptors, woken by map/updates
+    let acks = ports.ack_subscriber()?;
+    let map_updates = ports.listener(&ports.names.map_updates())?;
+    let window = cfg.transport.descriptor_in_flight;
+    let mut unacked: VecDeque<u64> = VecDeque::with_capacity(window + 1);
+    let mut blocked_since: Option<u64> = None;
     let ws = ports.waitset()?;
     let _g = ws.attach_notification(&frames_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
+    let _g2 = ws.attach_notification(&map_updates).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
     // a (re)started extractor has an empty queue: ingest may forget outstanding credits
     let _ = done.notify_with_custom_event_id(EventId::new(DONE_RESET));
 
@@ -109,7 +125,30 @@ fn run(args: &Args) -> Result<()> {
     // DescriptorHeader::extractor_idle_ns). Not re-stamped after an empty receive or a wake-up.
     let mut idle_since = now_ns();
     'run: loop {
-        while let Some(sample) = sub.receive().map_err(|e| anyhow!("frames receive: {e:?}"))? {
+        loop {
+            // Take the next frame only while fewer than `window` descriptors wait for the
+            // mapper's ack: a slower mapper then slows ingest down (through the frame credits)
+            // instead of overflowing the descriptor queue, which would drop descriptors.
+            while let Some(a) = acks.receive().map_err(|e| anyhow!("acks receive: {e:?}"))? {
+                if a.check_version().is_ok() && !a.is_end_of_stream() {
+                    while unacked.front().is_some_and(|&s| s <= a.seq) {
+                        unacked.pop_front();
+                    }
+                }
+            }
+            if unacked.len() >= window {
+                let since = *blocked_since.get_or_insert_with(now_ns);
+                if now_ns() - since < MAPPER_ACK_TIMEOUT.as_nanos() as u64 {
+                    break;
+                }
+                warn!(unacked = unacked.len(), "no ack from the mapper for {MAPPER_ACK_TIMEOUT:?}; going on without");
+                unacked.clear();
+            }
+            if blocked_since.take().is_some() {
+                // ready again only now: a frame that came during the wait for acks queued
+                idle_since = now_ns();
+            }
+            let Some(sample) = sub.receive().map_err(|e| anyhow!("frames receive: {e:?}"))? else { break };
             let recv = now_ns();
             let idle = idle_since;
             let h: FrameHeader = *sample.user_header();
@@ -171,7 +210,8 @@ fn run(args: &Args) -> Result<()> {
                     }
                 };
                 let t2 = now_ns();
-                for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
+                unacked.push_back(h.seq);
+            for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
                     let stamps = Stamps { idle, recv, preprocess_ns: t1 - t0, forward_ns: t2 - t1, prev_publish_ns };
                     prev_publish_ns = publish(&publisher, d, &h, i, layer_names.len(), model_name, *lname, &stamps)?;
                 }
@@ -186,6 +226,7 @@ fn run(args: &Args) -> Result<()> {
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
         let _ = frames_ready.try_wait(|_| {});
+        let _ = map_updates.try_wait(|_| {});
         if matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
             break;
         }

@@ -152,6 +152,10 @@ pub struct TransportConfig {
     pub descriptor_buffer: usize,
     /// Descriptors kept for a late-joining or restarted mapper (it skips seqs it already has).
     pub descriptor_history: usize,
+    /// Frames the extractor may have published but the mapper not yet acknowledged before the
+    /// extractor waits (back-pressure from the mapper; at most `descriptor_buffer`, and at most
+    /// `descriptor_history` so that a restarted mapper is replayed every unacknowledged one).
+    pub descriptor_in_flight: usize,
     /// Largest descriptor (f32 values).
     pub max_descriptor_dim: usize,
     /// Closures and acks a client buffers.
@@ -170,6 +174,7 @@ impl Default for TransportConfig {
             frame_buffer: 4,
             descriptor_buffer: 64,
             descriptor_history: 64,
+            descriptor_in_flight: 4,
             max_descriptor_dim: 65536,
             client_buffer: 1024,
             client_history: 0,
@@ -276,6 +281,9 @@ impl Config {
             if v == 0 {
                 return Err(self.invalid(key, "must be >= 1"));
             }
+        }
+        if t.descriptor_in_flight == 0 || t.descriptor_in_flight > t.descriptor_buffer || (t.descriptor_history > 0 && t.descriptor_in_flight > t.descriptor_history) {
+            return Err(self.invalid("transport.descriptor_in_flight", format!("{} must be 1..=descriptor_buffer and <= descriptor_history", t.descriptor_in_flight)));
         }
         if t.descriptor_history > t.descriptor_buffer || t.client_history > t.client_buffer {
             return Err(self.invalid("transport.descriptor_history", "a history may not exceed its buffer (descriptor_buffer / client_buffer)"));
