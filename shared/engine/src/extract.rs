@@ -18,7 +18,17 @@ pub struct Extractor {
 /// Scales `v` to unit L2 norm in place. Returns `false` (and leaves `v` all zeros) when its norm
 /// is zero; a vector holding NaN or infinity is also left unnormalised and returns `false`.
 pub fn l2_normalize(v: &mut [f32]) -> bool {
-    let sq: f64 = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum();
+    // Eight f64 lanes summed at the end: a single running sum is one dependency chain, slow
+    // on the 800 000-value early layers; independent lanes vectorise.
+    let mut lanes = [0.0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|&x| f64::from(x) * f64::from(x)).sum();
+    for c in chunks {
+        for (s, &x) in lanes.iter_mut().zip(c) {
+            *s += f64::from(x) * f64::from(x);
+        }
+    }
+    let sq = lanes.iter().sum::<f64>() + tail;
     if !sq.is_finite() {
         return false;
     }

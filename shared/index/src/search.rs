@@ -127,14 +127,30 @@ fn sum_sq(r: &[f32]) -> f64 {
 }
 
 /// Exact squared Euclidean distance, accumulated in f64.
+///
+/// Eight independent accumulator lanes (summed at the end) let the compiler vectorise the loop;
+/// a single running sum is one long dependency chain, which made re-ranking candidates of
+/// 800 000-dimensional early-layer descriptors the slowest part of an evaluation.
 fn exact_sq_distance(q: &[f32], r: &[f32]) -> f64 {
-    q.iter()
-        .zip(r)
+    const LANES: usize = 8;
+    let mut acc = [0.0f64; LANES];
+    let (qc, rc) = (q.chunks_exact(LANES), r.chunks_exact(LANES));
+    let tail: f64 = qc
+        .remainder()
+        .iter()
+        .zip(rc.remainder())
         .map(|(&a, &b)| {
             let d = f64::from(a) - f64::from(b);
             d * d
         })
-        .sum()
+        .sum();
+    for (a, b) in qc.zip(rc) {
+        for ((s, &x), &y) in acc.iter_mut().zip(a).zip(b) {
+            let d = f64::from(x) - f64::from(y);
+            *s += d * d;
+        }
+    }
+    acc.iter().sum::<f64>() + tail
 }
 
 /// For each query, its `k` nearest references among those `allowed(q, r)` accepts, sorted by
