@@ -8,6 +8,9 @@ fn main() {
     if std::env::var_os("GEMV").is_some() {
         return gemv_ab();
     }
+    if std::env::var_os("POOL").is_some() {
+        return pool_timing();
+    }
     let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
     let shapes: Vec<[usize; 3]> = if args.len() >= 3 {
         args.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -69,5 +72,24 @@ fn gemv_ab() {
         let b = t.elapsed().as_secs_f64();
         let gb = |t: f64| (n * k * 4) as f64 / t / 1e9;
         println!("round {round}: gemv {:.2} ms ({:.1} GB/s), gemm m=1 {:.2} ms ({:.1} GB/s)", a * 1e3, gb(a), b * 1e3, gb(b));
+    }
+}
+
+/// Max pooling 3x3/2 (ceil) on SqueezeNet's and GoogLeNet's shapes, one thread, best of 50.
+fn pool_timing() {
+    use dejavu_net::{PoolMethod, PoolParams, RoundMode, Shape};
+    for (c, h, k, st, pad) in [(64, 113, 3, 2, 0), (128, 56, 3, 2, 0), (256, 27, 3, 2, 0), (192, 56, 3, 2, 0), (480, 14, 3, 1, 1), (832, 7, 3, 1, 1)] {
+        let shape = Shape::new(c, h, h);
+        let pp = PoolParams { method: PoolMethod::Max, kernel_h: k, kernel_w: k, stride_h: st, stride_w: st, pad_h: pad, pad_w: pad, global: false, round: RoundMode::Ceil };
+        let Ok(kern) = dejavu_engine::cpu::pool::PoolKernel::new(&pp, shape) else { continue };
+        let x: Vec<f32> = (0..shape.len()).map(|i| (i % 17) as f32).collect();
+        let mut y = vec![0.0f32; kern.output.len()];
+        let mut best = f64::MAX;
+        for _ in 0..50 {
+            let t = Instant::now();
+            kern.run_channels(&x, &mut y);
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        println!("pool {c}x{h}x{h} k{k} s{st} p{pad}: {:.3} ms ({:.2} ns per input value)", best * 1e3, best * 1e9 / shape.len() as f64);
     }
 }

@@ -137,17 +137,21 @@ impl PoolKernel {
         let (h, w) = (self.input.h, self.input.w);
         let n = h * w;
         let p = self.kh / 2;
-        let vmax = |a: &mut [f32], b: &[f32]| a.iter_mut().zip(b).for_each(|(a, &b)| *a = if b > *a { b } else { *a });
-        v.copy_from_slice(&x[..n]);
-        for d in 1..=p.min(h.saturating_sub(1)) {
-            // Row r takes rows r - d and r + d.
-            vmax(&mut v[d * w..n], &x[..n - d * w]);
-            vmax(&mut v[..n - d * w], &x[d * w..n]);
-        }
-        y[..n].copy_from_slice(v);
-        for d in 1..=p.min(w.saturating_sub(1)) {
-            vmax(&mut y[d..n], &v[..n - d]);
-            vmax(&mut y[..n - d], &v[d..n]);
+        if p == 1 {
+            max3(&mut v[..n], &x[..n], w);
+            max3(&mut y[..n], v, 1);
+        } else {
+            v.copy_from_slice(&x[..n]);
+            for d in 1..=p.min(h.saturating_sub(1)) {
+                // Row r takes rows r - d and r + d.
+                vmax(&mut v[d * w..n], &x[..n - d * w]);
+                vmax(&mut v[..n - d * w], &x[d * w..n]);
+            }
+            y[..n].copy_from_slice(v);
+            for d in 1..=p.min(w.saturating_sub(1)) {
+                vmax(&mut y[d..n], &v[..n - d]);
+                vmax(&mut y[..n - d], &v[d..n]);
+            }
         }
         // Row ends: values j < p and j >= w - p took neighbours from the adjacent rows.
         for r in 0..h {
@@ -177,16 +181,19 @@ impl PoolKernel {
             let mid = &mut row[pw..pw + w];
             let rows = &x[hs0 * w..he0 * w];
             let mut it = rows.chunks_exact(w);
-            match it.next() {
-                None => mid.fill(fill),
-                Some(first) => {
-                    mid.copy_from_slice(first);
+            let (r0, r1) = (it.next(), it.next());
+            match (r0, r1) {
+                (None, _) => mid.fill(fill),
+                (Some(a), None) => mid.copy_from_slice(a),
+                (Some(a), Some(b)) => {
+                    // First two (or three) rows in one out-of-place pass, the rest in place.
+                    let op = |u: f32, v: f32| if max { mx(u, v) } else { u + v };
+                    match it.next() {
+                        Some(c) => mid.iter_mut().zip(a).zip(b).zip(c).for_each(|(((m, &u), &v), &t)| *m = op(op(u, v), t)),
+                        None => mid.iter_mut().zip(a).zip(b).for_each(|((m, &u), &v)| *m = op(u, v)),
+                    }
                     for r in it {
-                        if max {
-                            mid.iter_mut().zip(r).for_each(|(a, &b)| *a = if b > *a { b } else { *a });
-                        } else {
-                            mid.iter_mut().zip(r).for_each(|(a, &b)| *a += b);
-                        }
+                        mid.iter_mut().zip(r).for_each(|(m, &v)| *m = op(*m, v));
                     }
                 }
             }
@@ -224,7 +231,7 @@ fn hreduce<const K: usize, const S: usize, const MAX: bool>(row: &[f32], y: &mut
     if n == 0 {
         return;
     }
-    let op = |a: f32, b: f32| if MAX { if b > a { b } else { a } } else { a + b };
+    let op = |a: f32, b: f32| if MAX { mx(a, b) } else { a + b };
     if S == 1 {
         y.copy_from_slice(&row[..n]);
         for t in 1..K {
@@ -253,6 +260,44 @@ fn hreduce<const K: usize, const S: usize, const MAX: bool>(row: &[f32], y: &mut
             *o = win.iter().skip(1).fold(win[0], |m, &v| op(m, v));
         }
     }
+}
+
+/// In place `a = max(a, b)` with f32::max (a select through memory became masked stores).
+#[inline(always)]
+fn vmax(a: &mut [f32], b: &[f32]) {
+    a.iter_mut().zip(b).for_each(|(a, &b)| *a = a.max(b));
+}
+
+/// `out[i] = max(src[i - d], src[i], src[i + d])` over the neighbours that exist (`out` and `src`
+/// of the same length).
+#[inline(always)]
+fn max3(out: &mut [f32], src: &[f32], d: usize) {
+    let n = out.len().min(src.len());
+    if n <= 2 * d {
+        out[..n].copy_from_slice(&src[..n]);
+        for i in 0..n {
+            if i >= d {
+                out[i] = out[i].max(src[i - d]);
+            }
+            if i + d < n {
+                out[i] = out[i].max(src[i + d]);
+            }
+        }
+        return;
+    }
+    out[d..n - d].iter_mut().zip(&src[..n - 2 * d]).zip(&src[d..n - d]).zip(&src[2 * d..n]).for_each(|(((o, &a), &b), &c)| *o = mx(mx(a, b), c));
+    for i in (0..d).chain(n - d..n) {
+        out[i] = if i >= d { src[i - d].max(src[i]) } else { src[i] };
+        if i + d < n {
+            out[i] = out[i].max(src[i + d]);
+        }
+    }
+}
+
+/// `max(a, b)` as one select on values (`vmaxps`; a select through memory became masked stores).
+#[inline(always)]
+fn mx(a: f32, b: f32) -> f32 {
+    if b > a { b } else { a }
 }
 
 /// Sum in eight independent lanes (vectorisable), then the lanes left to right.
