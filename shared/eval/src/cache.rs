@@ -16,6 +16,8 @@ use std::fs::File;
 use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
 use crate::error::{EvalError, Result};
@@ -23,6 +25,8 @@ use crate::protocol::DescriptorMatrix;
 
 const MAGIC: &[u8; 8] = b"DJVDESC2";
 const HEADER: u64 = 8 + 8 + 8 + 8;
+/// Values per parallel f16 <-> f32 conversion task (the conversions use the F16C unit).
+const CONVERT_CHUNK: usize = 1 << 16;
 
 /// SHA-256 of each file's bytes, in order.
 pub fn hash_files(paths: &[PathBuf]) -> Result<Vec<[u8; 32]>> {
@@ -89,7 +93,11 @@ impl Cache {
         let n = rows * dim;
         let mut bytes = vec![0u8; n * 2];
         r.read_exact(&mut bytes).map_err(|e| EvalError::io(&path, e))?;
-        let data = bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect();
+        let mut data = vec![0f32; n];
+        data.par_chunks_mut(CONVERT_CHUNK).zip(bytes.par_chunks(2 * CONVERT_CHUNK)).for_each(|(d, b)| {
+            let h: Vec<half::f16> = b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]])).collect();
+            h.convert_to_f32_slice(d);
+        });
         Ok(Some(Cached { matrix: DescriptorMatrix { dim, data }, ms_per_image: ms }))
     }
 
@@ -156,10 +164,14 @@ impl CacheWriter {
                 message: format!("{} values is not a whole number of {}-d rows", rows.len(), self.dim),
             });
         }
-        let mut bytes = Vec::with_capacity(rows.len() * 2);
-        for &v in rows {
-            bytes.extend_from_slice(&half::f16::from_f32(v).to_le_bytes());
-        }
+        let mut bytes = vec![0u8; rows.len() * 2];
+        bytes.par_chunks_mut(2 * CONVERT_CHUNK).zip(rows.par_chunks(CONVERT_CHUNK)).for_each(|(b, r)| {
+            let mut h = vec![half::f16::ZERO; r.len()];
+            h.convert_from_f32_slice(r);
+            for (d, v) in b.chunks_exact_mut(2).zip(&h) {
+                d.copy_from_slice(&v.to_le_bytes());
+            }
+        });
         let Some(w) = self.tmp.as_mut() else { return Ok(()) };
         let r = w.write_all(&bytes);
         r.map_err(|e| self.io(e))?;
