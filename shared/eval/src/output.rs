@@ -9,6 +9,17 @@ use crate::plot;
 use crate::report::{self, RunInfo};
 use crate::run::Evaluation;
 
+/// Draws one plot into the staging folder `tmp`; errors name the file's final place in `dir`.
+fn write_plot(tmp: &Path, dir: &Path, stem: &str, title: &str, curves: &[plot::Curve], files: &mut Vec<String>) -> Result<()> {
+    plot::write_pr_plot(&tmp.join(stem), title, curves).map_err(|e| match e {
+        EvalError::Output { message, .. } => EvalError::Output { path: dir.join(format!("{stem}.png")), message },
+        other => other,
+    })?;
+    files.push(format!("{stem}.png"));
+    files.push(format!("{stem}.svg"));
+    Ok(())
+}
+
 /// `pr_<dataset>_<pairing>` with every character outside `[A-Za-z0-9._-]` replaced by `_`
 /// (`->` becomes `-`).
 pub fn plot_stem(dataset: &str, pairing: &str) -> String {
@@ -40,12 +51,12 @@ pub fn write_outputs(dir: &Path, eval: &Evaluation, info: &RunInfo) -> Result<Ve
     for p in eval.plots.iter().filter(|p| !p.curves.is_empty()) {
         let stem = plot_stem(&p.dataset, &p.pairing);
         let title = format!("{} - {}", p.dataset, p.pairing);
-        plot::write_pr_plot(&tmp.path().join(&stem), &title, &p.curves).map_err(|e| match e {
-            EvalError::Output { message, .. } => EvalError::Output { path: dir.join(format!("{stem}.png")), message },
-            other => other,
-        })?;
-        files.push(format!("{stem}.png"));
-        files.push(format!("{stem}.svg"));
+        write_plot(tmp.path(), dir, &stem, &title, &p.curves, &mut files)?;
+        // With several layers per model, also the best layer of each model / method alone.
+        let best = plot::best_per_group(&p.curves);
+        if best.len() < p.curves.len() {
+            write_plot(tmp.path(), dir, &format!("{stem}_best"), &format!("{title} (best layer of each)"), &best, &mut files)?;
+        }
     }
     // Swap into place: old DIR aside, new one in, old one removed.
     let staged = tmp.keep();

@@ -19,8 +19,30 @@ const FAMILY: &str = "sans-serif";
 #[derive(Clone, Debug)]
 pub struct Curve {
     pub label: String,
+    /// What the curve is one variant of: the model for CNN layers, the method otherwise
+    /// ([`best_per_group`] keeps the best-AP curve of each group).
+    pub group: String,
     pub curve: PrCurve,
 }
+
+/// The highest-AP curve of each group, in order of first appearance: the readable summary of a
+/// plot with every layer of several networks on it.
+pub fn best_per_group(curves: &[Curve]) -> Vec<Curve> {
+    let mut best: Vec<(f64, &Curve)> = Vec::new();
+    for c in curves {
+        let ap = c.curve.average_precision();
+        match best.iter_mut().find(|(_, b)| b.group == c.group) {
+            Some(slot) if ap > slot.0 => *slot = (ap, c),
+            Some(_) => {}
+            None => best.push((ap, c)),
+        }
+    }
+    best.into_iter().map(|(_, c)| c.clone()).collect()
+}
+
+/// Legend geometry (pixels).
+const LEGEND_ROW: u32 = 22;
+const LEGEND_TOP: u32 = 50;
 
 fn register_font() {
     REGISTER.call_once(|| {
@@ -35,7 +57,8 @@ pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
     register_font();
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
-    let size = (1200, 720);
+    // Tall enough for a legend row per curve (every layer of three networks is ~50 curves).
+    let size = (1200, 720u32.max(LEGEND_TOP + LEGEND_ROW * curves.len() as u32 + 16));
     {
         let root = BitMapBackend::new(&png, size).into_drawing_area();
         draw(&root, title, curves).map_err(|message| EvalError::Output { path: png.clone(), message })?;
@@ -49,8 +72,12 @@ pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
     Ok(())
 }
 
-fn colour(i: usize, n: usize) -> RGBColor {
-    let hsl = HSLColor((i as f64 / n.max(1) as f64) * 0.9, 0.75, 0.42);
+/// Hues spaced by the golden ratio, so neighbouring legend entries (adjacent layers) differ
+/// clearly however many curves there are; lightness alternates for a second cue.
+fn colour(i: usize) -> RGBColor {
+    let hue = (i as f64 * 0.618_033_988_75).fract();
+    let light = if i % 2 == 0 { 0.40 } else { 0.55 };
+    let hsl = HSLColor(hue, 0.8, light);
     let (r, g, b) = hsl.rgb();
     RGBColor(r, g, b)
 }
@@ -77,9 +104,8 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, curves: 
         .y_labels(11)
         .draw()
         .map_err(e)?;
-    let n = curves.len();
     for (i, c) in curves.iter().enumerate() {
-        let col = colour(i, n);
+        let col = colour(i);
         // Step curve: precision holds until the next recall level.
         let mut pts: Vec<(f64, f64)> = Vec::with_capacity(c.curve.points.len() * 2 + 1);
         let mut prev_r = 0.0;
@@ -94,14 +120,13 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, curves: 
         chart.draw_series(LineSeries::new(pts, col.stroke_width(2))).map_err(e)?;
     }
     legend.fill(&WHITE).map_err(e)?;
-    let row = 22i32;
-    let top = 50i32;
+    let (row, top) = (LEGEND_ROW as i32, LEGEND_TOP as i32);
     legend
         .draw(&Text::new("descriptor / layer (AP)", (8, top - 28), (FAMILY, 16).into_font()))
         .map_err(e)?;
     for (i, c) in curves.iter().enumerate() {
         let y = top + row * i as i32;
-        let col = colour(i, n);
+        let col = colour(i);
         legend.draw(&PathElement::new(vec![(8, y + 8), (38, y + 8)], col.stroke_width(3))).map_err(e)?;
         let label = format!("{} ({:.3})", c.label, c.curve.average_precision());
         legend.draw(&Text::new(label, (46, y), (FAMILY, 14).into_font())).map_err(e)?;
@@ -118,8 +143,8 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let c = PrCurve::from_scores(&[(0.1, true), (0.2, false), (0.3, true)], 3);
         let curves = vec![
-            Curve { label: "cnn squeezenet pool5".into(), curve: c.clone() },
-            Curve { label: "gist".into(), curve: c },
+            Curve { label: "cnn squeezenet pool5".into(), group: "squeezenet".into(), curve: c.clone() },
+            Curve { label: "gist".into(), group: "gist".into(), curve: c },
         ];
         let stem = dir.path().join("pr_test_pairing");
         write_pr_plot(&stem, "test: pairing", &curves).expect("plot");
@@ -127,5 +152,15 @@ mod tests {
         assert_eq!(png.get(1..4), Some(&b"PNG"[..]));
         let svg = std::fs::read_to_string(stem.with_extension("svg")).expect("svg");
         assert!(svg.contains("recall") && svg.contains("precision") && svg.contains("gist"));
+    }
+
+    #[test]
+    fn best_per_group_keeps_the_highest_ap_of_each_group_in_first_seen_order() {
+        let good = PrCurve::from_scores(&[(0.1, true), (0.2, true)], 2);
+        let bad = PrCurve::from_scores(&[(0.1, false), (0.2, true)], 2);
+        let c = |label: &str, group: &str, curve: &PrCurve| Curve { label: label.into(), group: group.into(), curve: curve.clone() };
+        let curves = vec![c("s conv1", "s", &bad), c("gist", "gist", &bad), c("s pool5", "s", &good), c("s fc", "s", &bad)];
+        let best: Vec<String> = best_per_group(&curves).into_iter().map(|c| c.label).collect();
+        assert_eq!(best, ["s pool5", "gist"]);
     }
 }

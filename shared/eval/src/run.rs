@@ -225,7 +225,8 @@ pub fn evaluate(datasets: &[Dataset], describers: &mut [Box<dyn Describer>], opt
                     let s = protocol::score(d, &neighbours, *t);
                     let r = row(m.pairing_label(*t), &s, None);
                     if let Some(p) = eval.plots.get_mut(plot_start + i) {
-                        p.curves.push(Curve { label: r.label(), curve: s.curve.clone() });
+                        let group = if r.model.is_empty() { r.descriptor.clone() } else { r.model.clone() };
+                        p.curves.push(Curve { label: r.label(), group, curve: s.curve.clone() });
                     }
                     eval.rows.push(r);
                 }
