@@ -80,7 +80,8 @@ impl ConvKernel {
                 }
             });
         } else {
-            // Few output rows: unroll once, split the output channels of each group.
+            // Few output rows or columns: unroll once (input channels split across the
+            // threads), then split the output channels of each group.
             let groups = self.p.group;
             let cin_g = self.input.c / groups;
             let cout_g = self.output.c / groups;
@@ -91,7 +92,13 @@ impl ConvKernel {
                 let col: &[f32] = if self.is_pointwise() {
                     xg
                 } else {
-                    im2col(xg, cin_g, self.input, &self.p, self.output, &mut scratch[..k * n], n, 0, oh);
+                    let taps = self.p.kernel_h * self.p.kernel_w;
+                    let ch_per = cin_g.div_ceil(threads).max(1);
+                    scratch[..k * n].par_chunks_mut(ch_per * taps * n).enumerate().for_each(|(part, cs)| {
+                        let c0 = part * ch_per;
+                        let chans = cs.len() / (taps * n);
+                        im2col(&xg[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, self.output, cs, n, 0, oh);
+                    });
                     &scratch[..k * n]
                 };
                 let per = cout_g.div_ceil(threads).max(1);
