@@ -126,31 +126,46 @@ fn sum_sq(r: &[f32]) -> f64 {
     lanes.iter().sum::<f64>() + tail.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>()
 }
 
-/// Exact squared Euclidean distance, accumulated in f64.
+/// Exact squared Euclidean distance (the re-ranking score).
 ///
-/// Eight independent accumulator lanes (summed at the end) let the compiler vectorise the loop;
-/// a single running sum is one long dependency chain, which made re-ranking candidates of
-/// 800 000-dimensional early-layer descriptors the slowest part of an evaluation.
+/// Differences and squares in f32 on 16 independent lanes, each block of 1024 values summed
+/// into an f64 total: vectorised (AVX-512 when the CPU has it, chosen at run time) and accurate
+/// to about 1e-7 relative, where the screening GEMM's `|q|² + |r|² − 2 q·r` loses everything
+/// to cancellation for near-duplicates. A single running f64 sum (one long dependency chain)
+/// made re-ranking 800 000-dimensional early-layer descriptors the slowest part of an evaluation.
 fn exact_sq_distance(q: &[f32], r: &[f32]) -> f64 {
-    const LANES: usize = 8;
-    let mut acc = [0.0f64; LANES];
-    let (qc, rc) = (q.chunks_exact(LANES), r.chunks_exact(LANES));
-    let tail: f64 = qc
-        .remainder()
-        .iter()
-        .zip(rc.remainder())
-        .map(|(&a, &b)| {
-            let d = f64::from(a) - f64::from(b);
-            d * d
-        })
-        .sum();
-    for (a, b) in qc.zip(rc) {
-        for ((s, &x), &y) in acc.iter_mut().zip(a).zip(b) {
-            let d = f64::from(x) - f64::from(y);
-            *s += d * d;
-        }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        return unsafe { sq_distance_avx512(q, r) };
     }
-    acc.iter().sum::<f64>() + tail
+    sq_distance_lanes(q, r)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn sq_distance_avx512(q: &[f32], r: &[f32]) -> f64 {
+    sq_distance_lanes(q, r)
+}
+
+#[inline(always)]
+fn sq_distance_lanes(q: &[f32], r: &[f32]) -> f64 {
+    const LANES: usize = 16;
+    const BLOCK: usize = 64 * LANES;
+    let mut total = 0.0f64;
+    for (qb, rb) in q.chunks(BLOCK).zip(r.chunks(BLOCK)) {
+        let mut acc = [0.0f32; LANES];
+        let (qc, rc) = (qb.chunks_exact(LANES), rb.chunks_exact(LANES));
+        let tail: f32 = qc.remainder().iter().zip(rc.remainder()).map(|(&a, &b)| (a - b) * (a - b)).sum();
+        for (a, b) in qc.zip(rc) {
+            for ((s, &x), &y) in acc.iter_mut().zip(a).zip(b) {
+                let d = x - y;
+                *s += d * d;
+            }
+        }
+        total += acc.iter().map(|&x| f64::from(x)).sum::<f64>() + f64::from(tail);
+    }
+    total
 }
 
 /// For each query, its `k` nearest references among those `allowed(q, r)` accepts, sorted by
@@ -373,6 +388,18 @@ mod tests {
             }
         }
         v
+    }
+
+    #[test]
+    fn exact_distance_matches_a_plain_f64_sum() {
+        for (dim, seed) in [(1, 1), (15, 2), (17, 3), (1024, 4), (100_003, 5), (817_216, 6)] {
+            let v = random(2, dim, seed, true);
+            let (a, b) = v.split_at(dim);
+            let plain: f64 = a.iter().zip(b).map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2)).sum();
+            let got = exact_sq_distance(a, b);
+            assert!((got - plain).abs() <= 1e-6 * plain.max(1e-12), "dim {dim}: {got} vs {plain}");
+            assert_eq!(exact_sq_distance(a, a), 0.0);
+        }
     }
 
     /// The reference: every pair, exact distance, full sort.
