@@ -82,6 +82,13 @@ fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>>
 
 fn run(config: &Path) -> Result<()> {
     let cfg = Config::load(config)?;
+    if cfg.mapper.threads > 0 {
+        // the map search (dejavu-index) spreads over rayon's global pool
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.mapper.threads)
+            .build_global()
+            .map_err(|e| anyhow!("mapper.threads = {}: cannot build the search thread pool: {e}", cfg.mapper.threads))?;
+    }
     let map = open_existing(&cfg.mapper.map_file, cfg.mapper.flush)?;
     if let Some(m) = &map
         && m.map().spec().layer != cfg.mapper.layer

@@ -131,6 +131,10 @@ pub struct MapperConfig {
     /// Largest k a query may ask for.
     #[serde(default = "default_k_max")]
     pub k_max: u32,
+    /// Threads of the map search (0 = all cores). The search over the whole map runs for every
+    /// frame; on a small machine one thread leaves the other cores to the CNN.
+    #[serde(default)]
+    pub threads: usize,
 }
 
 fn default_flush() -> dejavu_index::FlushPolicy {
