@@ -35,7 +35,9 @@ impl<'a> MatRef<'a> {
     /// when any value is NaN or infinite (the error names the row and column).
     pub fn new(data: &'a [f32], rows: usize, dim: usize) -> Result<Self, IndexError> {
         let m = Self::shape_checked(data, rows, dim)?;
-        if let Some(pos) = data.iter().position(|v| !v.is_finite()) {
+        // Branch-free fold per block (vectorises); the position is looked for only on failure.
+        let all_finite = data.chunks(4096).all(|c| c.iter().fold(true, |ok, v| ok & v.is_finite()));
+        if !all_finite && let Some(pos) = data.iter().position(|v| !v.is_finite()) {
             return Err(IndexError::NonFinite {
                 row: pos / dim,
                 col: pos % dim,
