@@ -255,7 +255,7 @@ fn ceil_pooling_matches_naive() {
     let pp = PoolParams { global: true, ..pool_params(PoolMethod::Ave, 1, 1, 0, RoundMode::Ceil) };
     let kern = PoolKernel::new(&pp, shape).expect("fits");
     assert_eq!(kern.output, Shape::new(4, 1, 1));
-    let mut y = vec![0.0; 4];
+    let mut y = [0.0; 4];
     for (yc, xc) in y.chunks_exact_mut(1).zip(x.chunks_exact(169)) {
         kern.run_plane(xc, yc);
     }

@@ -210,7 +210,7 @@ pub fn bias_act(y: &mut [f32], plane: usize, bias: &[f32], relu: Option<f32>) {
             let b = *b;
             match relu {
                 None => ch.iter_mut().for_each(|v| *v += b),
-                Some(s) if s == 0.0 => ch.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
+                Some(0.0) => ch.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
                 Some(s) => ch.iter_mut().for_each(|v| {
                     let t = *v + b;
                     *v = if t > 0.0 { t } else { t * s };

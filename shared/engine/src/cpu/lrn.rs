@@ -45,7 +45,7 @@ impl LrnKernel {
         let beta = self.p.beta;
         for ch in 0..c as isize {
             sq_add(sum, ch + post, 1.0);
-            if ch - pre - 1 >= 0 {
+            if ch - pre > 0 {
                 sq_add(sum, ch - pre - 1, -1.0);
             }
             let xs = &x[ch as usize * plane..(ch as usize + 1) * plane];

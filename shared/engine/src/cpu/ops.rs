@@ -23,6 +23,7 @@ impl FcKernel {
     /// Runs a whole batch: `x` holds `batch` rows of `inputs` at stride `x_stride`, `y` rows of
     /// `outputs` at `y_stride`. The output neurons are split across `threads` workers, each a
     /// single-threaded GEMM, so every weight is read from memory once per batch.
+    #[allow(clippy::too_many_arguments)]
     pub fn run(&self, x: &[f32], x_stride: usize, y: &mut [f32], y_stride: usize, y_off: usize, batch: usize, threads: usize) {
         let (k, n) = (self.inputs, self.outputs);
         assert!(batch == 0 || (x.len() >= (batch - 1) * x_stride + k && y.len() >= (batch - 1) * y_stride + y_off + n), "fc: operand too short");
