@@ -7,7 +7,8 @@
 # Point day_left->day_right and Corridor).
 #
 # Env: DEJAVU_DATA_ROOT (default ../shared/datasets), DEJAVU_CACHE (default target/dejavu-cache;
-# delete it for a cold run), HANDCRAFTED (default "gist,bovw,vlad,fv"; "" for CNN only),
+# delete it for a cold run; every layer of three networks on 1885 images takes about 33 GB of
+# disk there, half-precision), HANDCRAFTED (default "gist,bovw,vlad,fv"; "" for CNN only),
 # VOCAB_TRAIN (training images for BoVW/VLAD/FV; default Gardens Point day_left, which is never
 # a query in any shipped pairing).
 set -euo pipefail
