@@ -108,7 +108,7 @@ fn closures_received_equal_the_offline_matcher() {
     for (c, &(_, _, d)) in closures.iter().zip(&offline) {
         assert!((c.distance - d).abs() <= 1e-5, "seq {}: distance {} online vs {} offline", c.query_seq, c.distance, d);
     }
-    assert!(summary.contains("end-to-end"), "summary has the stage table:\n{summary}");
+    assert!(summary.contains("end-to-end") && summary.contains("| queue wait |") && summary.contains("| transport |"), "summary has the stage table:\n{summary}");
     drop(client);
     p.cleanup();
 }

@@ -501,8 +501,7 @@ mod tests {
         assert_eq!(s.as_str(), "pool5");
         assert!(matches!(FixedStr::<4>::new("conv3"), Err(ProtocolError::TextTooLong { len: 5, max: 4, .. })));
         assert_eq!(FixedStr::<4>::truncated("héllo").as_str(), "hél");
-        let mut bad = Name::default();
-        bad.len = 1000;
+        let bad = Name { len: 1000, ..Name::default() };
         assert_eq!(bad.as_str(), "<invalid>");
     }
 

@@ -32,6 +32,7 @@ pub type QueryClient = Client<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
 pub type QueryServer = Server<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
 pub type IpcNotifier = Notifier<Ipc>;
 pub type IpcListener = Listener<Ipc>;
+type QueryFactory = request_response::PortFactory<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PortsError {
@@ -280,7 +281,7 @@ impl Ports {
         ))
     }
 
-    fn query(&self) -> Result<request_response::PortFactory<Ipc, [f32], QueryHeader, [Match], ResponseHeader>, PortsError> {
+    fn query(&self) -> Result<QueryFactory, PortsError> {
         let name = self.names.query();
         Ok(tryp!(
             self.node
