@@ -244,13 +244,37 @@ impl Map {
     /// `<= threshold`. `Ok(None)` when there is no candidate or the nearest is farther.
     /// With dense seqs `0, 1, 2, ...` this is exactly `knn_single_run(.., exclude_recent = exclude_window)`.
     pub fn detect_loop(&self, seq: u64, exclude_window: u64, threshold: f32) -> Result<Option<Match>, MapError> {
-        Ok(self.nearest_older(seq, exclude_window)?.filter(|m| m.distance <= threshold))
+        Ok(self.detect_loops(&[seq], exclude_window, threshold)?.pop().flatten())
+    }
+
+    /// [`Map::detect_loop`] for several stored records at once, one result per seq in order.
+    pub fn detect_loops(&self, seqs: &[u64], exclude_window: u64, threshold: f32) -> Result<Vec<Option<Match>>, MapError> {
+        Ok(self.nearest_older_many(seqs, exclude_window)?.into_iter().map(|m| m.filter(|m| m.distance <= threshold)).collect())
     }
 
     /// The nearest neighbour under the loop-closure rule, whatever its distance.
     pub fn nearest_older(&self, seq: u64, exclude_window: u64) -> Result<Option<Match>, MapError> {
-        let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
-        let end = self.loop_candidates(seq, exclude_window);
-        Ok(self.search(rec.descriptor, 1, end, |r| r < end)?.into_iter().next())
+        Ok(self.nearest_older_many(&[seq], exclude_window)?.pop().flatten())
+    }
+
+    /// [`Map::nearest_older`] for several stored records in one pass over the map. The search is
+    /// memory-bound (the map is read once per pass), so a batch of frames that arrived together
+    /// costs about as much as one: this is how the mapper keeps up when frames queue.
+    pub fn nearest_older_many(&self, seqs: &[u64], exclude_window: u64) -> Result<Vec<Option<Match>>, MapError> {
+        if seqs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let dim = self.spec.dim;
+        let mut queries = Vec::with_capacity(seqs.len() * dim);
+        let mut ends = Vec::with_capacity(seqs.len());
+        for &seq in seqs {
+            let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
+            queries.extend_from_slice(rec.descriptor);
+            ends.push(self.loop_candidates(seq, exclude_window));
+        }
+        let q = MatRef::trusted(&queries, seqs.len(), dim);
+        let end = |i: usize| ends.get(i).copied().unwrap_or(0);
+        let lists = knn_with_norms(q, self.descriptors(), &self.norms, 1, end, |i, r| r < end(i))?;
+        Ok(lists.into_iter().map(|l| self.to_matches(l).into_iter().next()).collect())
     }
 }

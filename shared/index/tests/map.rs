@@ -50,6 +50,34 @@ fn incremental_detect_loop_equals_batch_single_run() {
 }
 
 #[test]
+fn batched_loop_tests_equal_one_at_a_time() {
+    // The mapper tests the frames that arrived together in one pass: same answers as one by one.
+    let (n, dim, w) = (300, 40, 20);
+    let data = normalised(n, dim, 12);
+    let mut m = Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim }).expect("map");
+    for (batch_no, chunk) in data.chunks(5 * dim).enumerate() {
+        let seqs: Vec<u64> = (0..chunk.len() / dim).map(|i| (batch_no * 5 + i) as u64).collect();
+        for (&s, d) in seqs.iter().zip(chunk.chunks_exact(dim)) {
+            m.append(s, 0, d).expect("append");
+        }
+        let together = m.nearest_older_many(&seqs, w as u64).expect("batch");
+        assert_eq!(together.len(), seqs.len());
+        for (&s, got) in seqs.iter().zip(&together) {
+            let alone = m.nearest_older(s, w as u64).expect("single");
+            assert_eq!(got.map(|x| x.seq), alone.map(|x| x.seq), "seq {s}");
+            if let (Some(a), Some(b)) = (got, alone) {
+                assert!((a.distance - b.distance).abs() <= 1e-6, "seq {s}");
+            }
+        }
+        let threshold = together.iter().flatten().map(|x| x.distance).fold(f32::INFINITY, f32::min);
+        let accepted = m.detect_loops(&seqs, w as u64, threshold).expect("detect");
+        assert!(accepted.iter().zip(&together).all(|(a, t)| a.is_some() == t.is_some_and(|t| t.distance <= threshold)));
+    }
+    assert!(matches!(m.nearest_older_many(&[5, 10_000], w as u64), Err(MapError::UnknownSeq { seq: 10_000, .. })));
+    assert_eq!(m.nearest_older_many(&[], w as u64).expect("empty"), Vec::new());
+}
+
+#[test]
 fn exclusion_window_uses_seq_not_position() {
     // Sparse seqs: 0, 10, 20, ...: with window 15, seq 40 may match 0, 10, 20 (s + 15 < 40) but not 30.
     let dim = 4;
