@@ -3,7 +3,8 @@
 //! Map/index process: subscribes to descriptors, appends them to the durable map (dejavu-index
 //! `DurableMap`, the file format is in docs/MAPFILE.md), tests each new frame for a loop closure
 //! (nearest neighbour among frames older than the exclusion window, accepted under the distance
-//! threshold: `Map::detect_loop`, the same rule as `dejavu eval`), publishes `LoopClosure`s and
+//! threshold: `Map::detect_loops`, the same rule as `dejavu eval`; the frames that arrived
+//! together are tested in one pass over the map), publishes `LoopClosure`s and
 //! `MapAck`s, and answers request-response queries (best k for a stored seq, best k for a sent
 //! descriptor, statistics with per-stage latency summaries).
 //!
@@ -64,6 +65,13 @@ struct Mapper {
     rejected: u64,
     received: u64,
     model: String,
+}
+
+/// A frame stored in the map whose loop test has not run yet.
+struct Pending {
+    h: DescriptorHeader,
+    recv: u64,
+    durable: u32,
 }
 
 /// Opens an existing map file (refusing a corrupt one, untouched), or returns None when absent.
@@ -131,10 +139,14 @@ fn run(config: &Path) -> Result<()> {
     );
     loop {
         // history replayed at connect arrives without an event: always drain before waiting
+        // Store everything that has arrived, then test the new frames for loops in one pass
+        // over the map (the search is memory-bound: a batch costs about one frame).
+        let mut pending = Vec::new();
         while let Some(sample) = sub.receive().map_err(|e| anyhow!("descriptors receive: {e:?}"))? {
             let recv = now_ns();
-            m.on_descriptor(sample.user_header(), sample.payload(), recv)?;
+            m.on_descriptor(sample.user_header(), sample.payload(), recv, &mut pending)?;
         }
+        m.test_loops(std::mem::take(&mut pending))?;
         while let Some(req) = server.receive().map_err(|e| anyhow!("query receive: {e:?}"))? {
             m.on_query(&req)?;
         }
@@ -171,9 +183,12 @@ impl Mapper {
         }
     }
 
-    fn on_descriptor(&mut self, h: &DescriptorHeader, payload: &[f32], recv: u64) -> Result<()> {
+    /// Validates and stores one descriptor; a stored frame joins `pending` for the loop test.
+    fn on_descriptor(&mut self, h: &DescriptorHeader, payload: &[f32], recv: u64, pending: &mut Vec<Pending>) -> Result<()> {
         let _span = info_span!("descriptor", seq = h.seq).entered();
         if h.check_version().is_ok() && h.is_end_of_stream() {
+            // every frame before the end of the stream is answered before it
+            self.test_loops(std::mem::take(pending))?;
             if let Some(d) = self.map.as_mut() {
                 d.sync().context("map sync at end of stream")?;
             }
@@ -224,48 +239,65 @@ impl Mapper {
         let t1 = now_ns();
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
         let durable = if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
-        let found = dm.map().detect_loop(h.seq, self.cfg.mapper.exclude_window, self.cfg.mapper.threshold);
-        let t2 = now_ns();
-        self.hist.record_ns(Stage::Search, t2 - t1);
-        self.ack(h.seq, durable)?;
-        match found {
-            Ok(Some(best)) => {
-                let c = LoopClosure {
-                    version: PROTOCOL_VERSION,
-                    query_seq: h.seq,
-                    match_seq: best.seq,
-                    distance: best.distance,
-                    query_stamp_ns: h.stamp_ns,
-                    match_stamp_ns: best.timestamp_ns,
-                    frame_sent_ns: h.frame_sent_ns,
-                    sent_ns: now_ns(),
-                    layer: Name::truncated(h.layer.as_str()),
-                    ..Default::default()
-                };
-                self.closures_pub.send_copy(c).map_err(|e| anyhow!("closure publish: {e:?}"))?;
-                self.closures += 1;
-                info!(query = h.seq, matched = best.seq, distance = best.distance, "loop closure");
-                self.notify(update_event::CLOSURE);
+        pending.push(Pending { h: *h, recv, durable });
+        Ok(())
+    }
+
+    /// The loop test of the frames stored since the last one (`Map::detect_loops`, one pass over
+    /// the map), then per frame: its ack, its closure if any, and its stage latencies. Each
+    /// frame's search stage is the batch's search time: that is how long it waited for it.
+    fn test_loops(&mut self, pending: Vec<Pending>) -> Result<()> {
+        if pending.is_empty() {
+            return Ok(());
+        }
+        let Some(dm) = self.map.as_ref() else { return Ok(()) };
+        let seqs: Vec<u64> = pending.iter().map(|p| p.h.seq).collect();
+        let t1 = now_ns();
+        let found = dm.map().detect_loops(&seqs, self.cfg.mapper.exclude_window, self.cfg.mapper.threshold);
+        let search_ns = now_ns().saturating_sub(t1);
+        for (i, p) in pending.iter().enumerate() {
+            let h = &p.h;
+            self.hist.record_ns(Stage::Search, search_ns);
+            self.ack(h.seq, p.durable)?;
+            match found.as_ref().map(|f| f.get(i).copied().flatten()) {
+                Ok(Some(best)) => {
+                    let c = LoopClosure {
+                        version: PROTOCOL_VERSION,
+                        query_seq: h.seq,
+                        match_seq: best.seq,
+                        distance: best.distance,
+                        query_stamp_ns: h.stamp_ns,
+                        match_stamp_ns: best.timestamp_ns,
+                        frame_sent_ns: h.frame_sent_ns,
+                        sent_ns: now_ns(),
+                        layer: Name::truncated(h.layer.as_str()),
+                        ..Default::default()
+                    };
+                    self.closures_pub.send_copy(c).map_err(|e| anyhow!("closure publish: {e:?}"))?;
+                    self.closures += 1;
+                    info!(query = h.seq, matched = best.seq, distance = best.distance, "loop closure");
+                    self.notify(update_event::CLOSURE);
+                }
+                Ok(None) => self.notify(update_event::ACK),
+                Err(e) => warn!("loop test for seq {}: {e}", h.seq),
             }
-            Ok(None) => self.notify(update_event::ACK),
-            Err(e) => warn!("loop test for seq {}: {e}", h.seq),
+            let done = now_ns();
+            // stages stamped upstream, carried in the header
+            self.hist.record_ns(Stage::Decode, h.decode_ns);
+            if h.frame_publish_ns > 0 {
+                self.hist.record_ns(Stage::FramePublish, h.frame_publish_ns);
+            }
+            let (queue_wait, transport) = dejavu_telemetry::split_transport(h.frame_sent_ns, h.extractor_idle_ns, h.frame_received_ns);
+            self.hist.record_ns(Stage::QueueWait, queue_wait);
+            self.hist.record_ns(Stage::Transport, transport);
+            self.hist.record_ns(Stage::Preprocess, h.preprocess_ns);
+            self.hist.record_ns(Stage::Forward, h.forward_ns);
+            if h.prev_publish_ns > 0 {
+                self.hist.record_ns(Stage::DescriptorPublish, h.prev_publish_ns);
+            }
+            self.hist.record_ns(Stage::EndToEnd, done.saturating_sub(h.frame_sent_ns));
+            self.hist.record_frame(p.recv);
         }
-        let done = now_ns();
-        // stages stamped upstream, carried in the header
-        self.hist.record_ns(Stage::Decode, h.decode_ns);
-        if h.frame_publish_ns > 0 {
-            self.hist.record_ns(Stage::FramePublish, h.frame_publish_ns);
-        }
-        let (queue_wait, transport) = dejavu_telemetry::split_transport(h.frame_sent_ns, h.extractor_idle_ns, h.frame_received_ns);
-        self.hist.record_ns(Stage::QueueWait, queue_wait);
-        self.hist.record_ns(Stage::Transport, transport);
-        self.hist.record_ns(Stage::Preprocess, h.preprocess_ns);
-        self.hist.record_ns(Stage::Forward, h.forward_ns);
-        if h.prev_publish_ns > 0 {
-            self.hist.record_ns(Stage::DescriptorPublish, h.prev_publish_ns);
-        }
-        self.hist.record_ns(Stage::EndToEnd, done.saturating_sub(h.frame_sent_ns));
-        self.hist.record_frame(recv);
         Ok(())
     }
 
