@@ -15,6 +15,10 @@ use crate::IndexError;
 const QUERY_BLOCK: usize = 128;
 /// References handled by one GEMM call (columns of the product).
 const REF_BLOCK: usize = 1024;
+/// Query blocks up to this many rows are screened by streaming dot products instead of a GEMM,
+/// over reference blocks of `SMALL_REF_BLOCK` rows (so that both cores share the scan).
+const SMALL_QUERY_BLOCK: usize = 8;
+const SMALL_REF_BLOCK: usize = 64;
 /// Extra candidates kept per query during screening and re-scored exactly: the screening value
 /// carries f32 rounding of the GEMM, so near-ties at the k-th place are settled by exact scores.
 const RERANK_MARGIN: usize = 8;
@@ -131,38 +135,56 @@ fn sum_sq(r: &[f32]) -> f64 {
 /// Exact squared Euclidean distance (the re-ranking score).
 ///
 /// Differences and squares in f32 on 16 independent lanes, each block of 1024 values summed
-/// into an f64 total: vectorised (AVX-512 when the CPU has it, chosen at run time) and accurate
-/// to about 1e-7 relative, where the screening GEMM's `|q|² + |r|² − 2 q·r` loses everything
-/// to cancellation for near-duplicates. A single running f64 sum (one long dependency chain)
-/// made re-ranking 800 000-dimensional early-layer descriptors the slowest part of an evaluation.
+/// into an f64 total ([`lane_blocks`]): vectorised (AVX-512 when the CPU has it, chosen at run
+/// time) and accurate to about 1e-7 relative, where the screening GEMM's `|q|² + |r|² − 2 q·r`
+/// loses everything to cancellation for near-duplicates. A single running f64 sum (one long
+/// dependency chain) made re-ranking 800 000-dimensional descriptors the slowest part of an
+/// evaluation.
 fn exact_sq_distance(q: &[f32], r: &[f32]) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU supports AVX-512F, checked just above.
         return unsafe { sq_distance_avx512(q, r) };
     }
-    sq_distance_lanes(q, r)
+    lane_blocks(q, r, |x, y| (x - y) * (x - y))
+}
+
+/// Dot product, summed as [`exact_sq_distance`] is: the screening of a few queries
+/// ([`screen_block`] below `SMALL_QUERY_BLOCK` rows), which streams each reference row once.
+fn dot(q: &[f32], r: &[f32]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        return unsafe { dot_avx512(q, r) };
+    }
+    lane_blocks(q, r, |x, y| x * y)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn sq_distance_avx512(q: &[f32], r: &[f32]) -> f64 {
-    sq_distance_lanes(q, r)
+    lane_blocks(q, r, |x, y| (x - y) * (x - y))
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn dot_avx512(q: &[f32], r: &[f32]) -> f64 {
+    lane_blocks(q, r, |x, y| x * y)
+}
+
+/// `Σ term(q_i, r_i)`: 16 f32 lanes within blocks of 1024 values, f64 across blocks.
 #[inline(always)]
-fn sq_distance_lanes(q: &[f32], r: &[f32]) -> f64 {
+fn lane_blocks(q: &[f32], r: &[f32], term: impl Fn(f32, f32) -> f32) -> f64 {
     const LANES: usize = 16;
     const BLOCK: usize = 64 * LANES;
     let mut total = 0.0f64;
     for (qb, rb) in q.chunks(BLOCK).zip(r.chunks(BLOCK)) {
         let mut acc = [0.0f32; LANES];
         let (qc, rc) = (qb.chunks_exact(LANES), rb.chunks_exact(LANES));
-        let tail: f32 = qc.remainder().iter().zip(rc.remainder()).map(|(&a, &b)| (a - b) * (a - b)).sum();
+        let tail: f32 = qc.remainder().iter().zip(rc.remainder()).map(|(&a, &b)| term(a, b)).sum();
         for (a, b) in qc.zip(rc) {
             for ((s, &x), &y) in acc.iter_mut().zip(a).zip(b) {
-                let d = x - y;
-                *s += d * d;
+                *s += term(x, y);
             }
         }
         total += acc.iter().map(|&x| f64::from(x)).sum::<f64>() + f64::from(tail);
@@ -235,12 +257,13 @@ where
             let qblock = queries.slice_rows(q0, q1);
             let qn = q_norms.get(q0..q1).unwrap_or(&[]);
             let r_end = (q0..q1).map(&ref_end).max().unwrap_or(0).min(refs.rows);
-            let n_rblocks = r_end.div_ceil(REF_BLOCK);
+            let ref_block = if q1 - q0 <= SMALL_QUERY_BLOCK { SMALL_REF_BLOCK } else { REF_BLOCK };
+            let n_rblocks = r_end.div_ceil(ref_block);
             let screened = (0..n_rblocks)
                 .into_par_iter()
                 .map(|rb| {
-                    let r0 = rb * REF_BLOCK;
-                    let r1 = (r0 + REF_BLOCK).min(r_end);
+                    let r0 = rb * ref_block;
+                    let r1 = (r0 + ref_block).min(r_end);
                     screen_block(qblock, q0, qn, refs.slice_rows(r0, r1), r0, r_norms.get(r0..r1).unwrap_or(&[]), keep, &allowed)
                 })
                 .reduce(
@@ -285,6 +308,51 @@ where
         return out;
     }
     let mut dots = vec![0.0f32; m * n];
+    if m <= SMALL_QUERY_BLOCK {
+        // A few queries (the mapper's new frames) against many references is memory-bound:
+        // read each reference row once, its dot products with the queries come from cache.
+        // gemm would first pack the whole reference block, reading it twice.
+        for (j, r) in rblock.data.chunks_exact(d).enumerate() {
+            for (i, q) in qblock.data.chunks_exact(d).enumerate() {
+                if let Some(slot) = dots.get_mut(i * n + j) {
+                    *slot = dot(q, r) as f32;
+                }
+            }
+        }
+    } else {
+        gemm_dots(qblock, rblock, &mut dots);
+    }
+    for (i, (row, top)) in dots.chunks_exact(n).zip(out.iter_mut()).enumerate() {
+        let qi = q0 + i;
+        let qn = q_norms.get(i).copied().unwrap_or(0.0);
+        for (j, (&dot, &rn)) in row.iter().zip(r_norms).enumerate() {
+            let rj = r0 + j;
+            if !allowed(qi, rj) {
+                continue;
+            }
+            let mut d2 = qn + rn - 2.0 * dot;
+            if d2.is_nan() {
+                d2 = f32::INFINITY;
+            }
+            insert_top(top, Neighbour { index: rj, distance: d2.max(0.0) }, keep);
+        }
+    }
+    out
+}
+
+/// Total order on (distance, index).
+fn before(a: &Neighbour, b: &Neighbour) -> bool {
+    match a.distance.total_cmp(&b.distance) {
+        std::cmp::Ordering::Less => true,
+        std::cmp::Ordering::Greater => false,
+        std::cmp::Ordering::Equal => a.index < b.index,
+    }
+}
+
+/// `dots = qblock · rblockᵀ` (m×n, row-major) with one GEMM.
+fn gemm_dots(qblock: MatRef<'_>, rblock: MatRef<'_>, dots: &mut [f32]) {
+    let (m, n, d) = (qblock.rows, rblock.rows, qblock.dim);
+    assert!(dots.len() >= m * n, "gemm_dots: output too short");
     // SAFETY: dst is m×n row-major (row stride n, col stride 1) inside `dots` (len m*n);
     // lhs is the query block m×d row-major (stride d, 1) inside qblock.data (len m*d);
     // rhs is the reference block transposed, d×n: element (i, j) = rblock.data[j*d + i], so
@@ -312,31 +380,6 @@ where
             false,
             gemm::Parallelism::None,
         );
-    }
-    for (i, (row, top)) in dots.chunks_exact(n).zip(out.iter_mut()).enumerate() {
-        let qi = q0 + i;
-        let qn = q_norms.get(i).copied().unwrap_or(0.0);
-        for (j, (&dot, &rn)) in row.iter().zip(r_norms).enumerate() {
-            let rj = r0 + j;
-            if !allowed(qi, rj) {
-                continue;
-            }
-            let mut d2 = qn + rn - 2.0 * dot;
-            if d2.is_nan() {
-                d2 = f32::INFINITY;
-            }
-            insert_top(top, Neighbour { index: rj, distance: d2.max(0.0) }, keep);
-        }
-    }
-    out
-}
-
-/// Total order on (distance, index).
-fn before(a: &Neighbour, b: &Neighbour) -> bool {
-    match a.distance.total_cmp(&b.distance) {
-        std::cmp::Ordering::Less => true,
-        std::cmp::Ordering::Greater => false,
-        std::cmp::Ordering::Equal => a.index < b.index,
     }
 }
 
@@ -441,6 +484,19 @@ mod tests {
         let r = random(nr, dim, 2, false);
         let got = knn(MatRef::new(&q, nq, dim).expect("valid test input"), MatRef::new(&r, nr, dim).expect("valid test input"), 5, |_, _| true).expect("valid test input");
         assert_same(&got, &brute(&q, &r, dim, 5, |_, _| true));
+    }
+
+    #[test]
+    fn few_queries_stream_dot_products_and_match_brute_force() {
+        // 1..=SMALL_QUERY_BLOCK queries take the streaming path, across reference blocks.
+        for (nq, seed) in [(1, 21), (3, 22), (SMALL_QUERY_BLOCK, 23)] {
+            let (nr, dim) = (SMALL_REF_BLOCK * 5 + 3, 37);
+            let q = random(nq, dim, seed, true);
+            let r = random(nr, dim, seed + 100, true);
+            let allowed = |q: usize, r: usize| (q + r) % 4 != 1;
+            let got = knn(MatRef::new(&q, nq, dim).expect("valid"), MatRef::new(&r, nr, dim).expect("valid"), 4, allowed).expect("knn");
+            assert_same(&got, &brute(&q, &r, dim, 4, allowed));
+        }
     }
 
     #[test]
