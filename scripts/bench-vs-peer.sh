@@ -5,6 +5,8 @@
 #
 #   scripts/bench-vs-peer.sh            # onnxruntime (pip-installed into .venv-peer) + dejavu
 #   PEER_TORCH=1 scripts/bench-vs-peer.sh   # also pip install torch torchvision (large download)
+#   WAIT_IDLE=1 scripts/bench-vs-peer.sh    # on a shared machine: before each measurement wait (up
+#                                           # to 60 s) for >= 92 % idle CPU over 2 s
 set -euo pipefail
 cd "$(dirname "$0")/.."
 THREADS=${THREADS:-2}
@@ -28,7 +30,20 @@ MODELS=(
   "caffenet models/caffenet/deploy.prototxt prob pool5 alexnet"
 )
 
+wait_idle() {
+  [ "${WAIT_IDLE:-0}" = 1 ] || return 0
+  local end=$((SECONDS + 60)) t1 i1 t2 i2 a
+  while [ $SECONDS -lt $end ]; do
+    read -r -a a < /proc/stat; t1=$((a[1]+a[2]+a[3]+a[4]+a[5]+a[6]+a[7]+a[8])); i1=$((a[4]+a[5]))
+    sleep 2
+    read -r -a a < /proc/stat; t2=$((a[1]+a[2]+a[3]+a[4]+a[5]+a[6]+a[7]+a[8])); i2=$((a[4]+a[5]))
+    [ $((100 * (i2 - i1) / (t2 - t1 + 1))) -ge 92 ] && return 0
+  done
+  echo "(no idle window within 60 s: measuring anyway)" >&2
+}
+
 dejavu_ms() { # model tap
+  wait_idle
   "$DEJAVU" bench --model "$1" --layer "$2" --batch 1 --threads "$THREADS" --runs "$RUNS" --json \
     | "$PY" -c "import json,sys; print('%.3f' % json.load(sys.stdin)['median_ms_per_image'])"
 }
@@ -40,6 +55,7 @@ for line in "${MODELS[@]}"; do
   for tap in "$full" "$early"; do
     [ "$tap" = "-" ] && continue
     d=$(dejavu_ms "$name" "$tap")
+    wait_idle
     o=$("$PY" scripts/peer_onnx.py "$proto" "$tap" "$THREADS" "$RUNS")
     t="-"
     if [ "${PEER_TORCH:-0}" = 1 ] && [ "$tap" = "$full" ]; then
