@@ -3,22 +3,16 @@
 //! Places365 SqueezeNet ranks each scene photo's class in its top 5. Also the descriptors of the
 //! Extractor: unit length, finite. Skips, saying so, when `../shared` is absent.
 
+mod common;
+
 use std::path::PathBuf;
+
+use common::shared_models;
 
 use dejavu_engine::{Backend, CpuBackend, Extractor, top_k};
 use dejavu_image::Preprocessor;
 use dejavu_net::Model;
 use dejavu_net::registry::{SearchPath, load_model};
-
-fn shared_models() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models");
-    if p.join("README.md").is_file() {
-        Some(p)
-    } else {
-        println!("SKIP: {} not found (the ../shared data folder beside the repository)", p.display());
-        None
-    }
-}
 
 fn model(name: &str, models: &std::path::Path) -> Model {
     let m = load_model(name, &SearchPath::only(&[models.to_path_buf()])).unwrap_or_else(|e| panic!("{name}: {e}"));

@@ -2,20 +2,12 @@
 //! (an independent numpy implementation): the preprocessed cat image in, an intermediate blob
 //! and `prob` out, each to <= 1e-4 relative L2 error. Skips, saying so, when `../shared` is absent.
 
-use std::path::PathBuf;
+mod common;
+
+use common::shared_models;
 
 use dejavu_engine::{Backend, CpuBackend};
 use dejavu_net::registry::{SearchPath, load_model};
-
-fn shared_models() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models");
-    if p.join("README.md").is_file() {
-        Some(p)
-    } else {
-        println!("SKIP: {} not found (the ../shared data folder beside the repository)", p.display());
-        None
-    }
-}
 
 fn read_npy(path: &std::path::Path) -> (Vec<u64>, Vec<f32>) {
     let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
