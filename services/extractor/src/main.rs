@@ -211,7 +211,7 @@ fn run(args: &Args) -> Result<()> {
                 };
                 let t2 = now_ns();
                 unacked.push_back(h.seq);
-            for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
+                for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
                     let stamps = Stamps { idle, recv, preprocess_ns: t1 - t0, forward_ns: t2 - t1, prev_publish_ns };
                     prev_publish_ns = publish(&publisher, d, &h, i, layer_names.len(), model_name, *lname, &stamps)?;
                 }

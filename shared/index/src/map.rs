@@ -265,14 +265,24 @@ impl Map {
             return Ok(Vec::new());
         }
         let dim = self.spec.dim;
-        let mut queries = Vec::with_capacity(seqs.len() * dim);
-        let mut ends = Vec::with_capacity(seqs.len());
+        let mut positions = Vec::with_capacity(seqs.len());
         for &seq in seqs {
-            let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
-            queries.extend_from_slice(rec.descriptor);
-            ends.push(self.loop_candidates(seq, exclude_window));
+            positions.push(self.position(seq).ok_or_else(|| self.unknown(seq))?);
         }
-        let q = MatRef::trusted(&queries, seqs.len(), dim);
+        let ends: Vec<usize> = seqs.iter().map(|&seq| self.loop_candidates(seq, exclude_window)).collect();
+        // The mapper's batch is the records it just appended: consecutive rows of the map, used
+        // in place. Any other set of seqs is gathered into a copy.
+        let first = positions.first().copied().unwrap_or(0);
+        let consecutive = positions.iter().enumerate().all(|(i, &p)| p == first + i);
+        let gathered: Vec<f32>;
+        let queries: &[f32] = match self.data.get(first * dim..(first + positions.len()) * dim) {
+            Some(rows) if consecutive => rows,
+            _ => {
+                gathered = positions.iter().filter_map(|&p| self.data.get(p * dim..(p + 1) * dim)).flatten().copied().collect();
+                &gathered
+            }
+        };
+        let q = MatRef::trusted(queries, seqs.len(), dim);
         let end = |i: usize| ends.get(i).copied().unwrap_or(0);
         let lists = knn_with_norms(q, self.descriptors(), &self.norms, 1, end, |i, r| r < end(i))?;
         Ok(lists.into_iter().map(|l| self.to_matches(l).into_iter().next()).collect())

@@ -73,6 +73,12 @@ fn batched_loop_tests_equal_one_at_a_time() {
         let accepted = m.detect_loops(&seqs, w as u64, threshold).expect("detect");
         assert!(accepted.iter().zip(&together).all(|(a, t)| a.is_some() == t.is_some_and(|t| t.distance <= threshold)));
     }
+    // Seqs that are not consecutive rows (gathered, not used in place), out of order.
+    let scattered = [250u64, 40, 299, 120];
+    let got = m.nearest_older_many(&scattered, w as u64).expect("scattered");
+    for (&s, g) in scattered.iter().zip(&got) {
+        assert_eq!(g.map(|x| x.seq), m.nearest_older(s, w as u64).expect("single").map(|x| x.seq), "seq {s}");
+    }
     assert!(matches!(m.nearest_older_many(&[5, 10_000], w as u64), Err(MapError::UnknownSeq { seq: 10_000, .. })));
     assert_eq!(m.nearest_older_many(&[], w as u64).expect("empty"), Vec::new());
 }
