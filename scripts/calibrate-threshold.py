@@ -65,6 +65,8 @@ def main():
         sys.exit("give --two-run-list, --same-index or --pairs")
 
     closures.sort()
+    if with_loop == 0:
+        sys.exit("the ground truth gives no frame with a true loop: check --refs and the ground-truth file")
     labelled = [(d, q, m, correct(q, m)) for d, q, m in closures]
     first_false = next((i for i, c in enumerate(labelled) if not c[3]), len(labelled))
     kept = labelled[:first_false]
