@@ -7,12 +7,15 @@
 //!   ([`MatRef`]), batched as GEMM blocks (`gemm` crate) and spread over threads (rayon), with
 //!   bounded memory; algorithm in `docs/algorithms/search.md`.
 //! - [`Map`]: the in-memory map (records `seq, timestamp_ns, descriptor`, contiguous storage),
-//!   with [`Map::detect_loop`] implementing the loop-closure rule shared with `dejavu eval`.
+//!   with [`Map::detect_loop`] implementing the loop-closure rule shared with `dejavu eval`. Its
+//!   queries screen an 8-bit copy of the map with a proven bound and re-score exactly only what
+//!   the bound cannot rule out: exact answers for a quarter of the bytes read.
 //! - [`MapFile`] / [`DurableMap`]: the append-only, checksummed map file with configurable
 //!   [`FlushPolicy`]; format and guarantees in `docs/MAPFILE.md`.
 
 mod file;
 mod map;
+mod screen;
 mod search;
 
 pub use file::{record_len, DurableMap, FlushPolicy, FlushPolicyParseError, InsertError, LoadReport, MapFile, MapFileError, TornTail, FORMAT_VERSION, MAGIC};

@@ -1,7 +1,9 @@
-//! The in-memory map: descriptor records in insertion order, stored contiguously so that a
-//! search over the map is one GEMM (a GEMV for one query) over a single slice.
+//! The in-memory map: descriptor records in insertion order, stored contiguously, with an 8-bit
+//! copy of every descriptor that the map's queries screen before re-scoring exactly
+//! (`crate::screen`).
 
-use crate::search::{knn_with_norms, squared_norms, MatRef};
+use crate::screen::{knn_screened, Codes, Query};
+use crate::search::{squared_norms, MatRef};
 use crate::IndexError;
 
 /// What a map holds: descriptors of one layer of one model, each `dim` values long.
@@ -79,6 +81,7 @@ pub struct Map {
     stamps: Vec<u64>,
     data: Vec<f32>,
     norms: Vec<f32>,
+    codes: Codes,
 }
 
 impl Map {
@@ -87,7 +90,7 @@ impl Map {
         if spec.dim == 0 {
             return Err(MapError::ZeroDim { model: spec.model, layer: spec.layer });
         }
-        Ok(Self { spec, seqs: Vec::new(), stamps: Vec::new(), data: Vec::new(), norms: Vec::new() })
+        Ok(Self { spec, seqs: Vec::new(), stamps: Vec::new(), data: Vec::new(), norms: Vec::new(), codes: Codes::default() })
     }
 
     /// What the map holds.
@@ -110,9 +113,13 @@ impl Map {
     pub fn seq_range(&self) -> Option<(u64, u64)> {
         Some((*self.seqs.first()?, *self.seqs.last()?))
     }
-    /// Bytes of descriptor storage in use.
+    /// Bytes of descriptor storage in use (the f32 descriptors; see also [`Map::screen_bytes`]).
     pub fn descriptor_bytes(&self) -> usize {
         self.data.len() * std::mem::size_of::<f32>()
+    }
+    /// Bytes of the 8-bit search copy (a quarter of [`Map::descriptor_bytes`], plus 24 bytes a record).
+    pub fn screen_bytes(&self) -> usize {
+        self.codes.bytes()
     }
 
     /// Reserves room for `additional` more records (avoids re-allocating a large map while it grows).
@@ -121,6 +128,7 @@ impl Map {
         self.stamps.reserve(additional);
         self.norms.reserve(additional);
         self.data.reserve(additional.saturating_mul(self.spec.dim));
+        self.codes.reserve(additional, self.spec.dim);
     }
 
     /// Checks that `append(seq, _, descriptor)` would succeed, without changing the map.
@@ -158,6 +166,7 @@ impl Map {
         self.data.extend_from_slice(descriptor);
         let one = MatRef::shape_checked(descriptor, 1, self.spec.dim)?;
         self.norms.extend(squared_norms(one));
+        self.codes.push(descriptor);
         Ok(())
     }
 
@@ -210,9 +219,14 @@ impl Map {
 
     /// Searches the records of insertion index `< end` accepted by `allowed(index)`.
     fn search(&self, query: &[f32], k: usize, end: usize, allowed: impl Fn(usize) -> bool + Sync) -> Result<Vec<Match>, MapError> {
-        let q = MatRef::new(query, 1, query.len())?;
-        let mut lists = knn_with_norms(q, self.descriptors(), &self.norms, k, |_| end, |_, r| allowed(r))?;
+        MatRef::new(query, 1, query.len())?;
+        let mut lists = self.screened(&[Query { values: query, end }], k, f64::INFINITY, |_, r| allowed(r));
         Ok(self.to_matches(lists.pop().unwrap_or_default()))
+    }
+
+    /// The exact k-NN of each query over the map (the 8-bit screen, then exact re-scoring).
+    fn screened(&self, queries: &[Query<'_>], k: usize, max_d2: f64, allowed: impl Fn(usize, usize) -> bool + Sync) -> Vec<Vec<crate::Neighbour>> {
+        knn_screened(queries, &self.data, self.spec.dim, &self.norms, &self.codes, k, max_d2, allowed)
     }
 
     /// The `k` records nearest to stored record `seq`, other than those whose seq is within
@@ -249,7 +263,9 @@ impl Map {
 
     /// [`Map::detect_loop`] for several stored records at once, one result per seq in order.
     pub fn detect_loops(&self, seqs: &[u64], exclude_window: u64, threshold: f32) -> Result<Vec<Option<Match>>, MapError> {
-        Ok(self.nearest_older_many(seqs, exclude_window)?.into_iter().map(|m| m.filter(|m| m.distance <= threshold)).collect())
+        // Rows provably farther than the threshold are not re-scored (the screen's `max_d2`).
+        let max_d2 = f64::from(threshold).max(0.0).powi(2);
+        Ok(self.nearest_older_within(seqs, exclude_window, max_d2)?.into_iter().map(|m| m.filter(|m| m.distance <= threshold)).collect())
     }
 
     /// The nearest neighbour under the loop-closure rule, whatever its distance.
@@ -261,30 +277,19 @@ impl Map {
     /// memory-bound (the map is read once per pass), so a batch of frames that arrived together
     /// costs about as much as one: this is how the mapper keeps up when frames queue.
     pub fn nearest_older_many(&self, seqs: &[u64], exclude_window: u64) -> Result<Vec<Option<Match>>, MapError> {
-        if seqs.is_empty() {
-            return Ok(Vec::new());
-        }
-        let dim = self.spec.dim;
-        let mut positions = Vec::with_capacity(seqs.len());
+        self.nearest_older_within(seqs, exclude_window, f64::INFINITY)
+    }
+
+    /// [`Map::nearest_older_many`], where a nearest neighbour farther than `sqrt(max_d2)` may be
+    /// reported as `None` (or as itself).
+    fn nearest_older_within(&self, seqs: &[u64], exclude_window: u64, max_d2: f64) -> Result<Vec<Option<Match>>, MapError> {
+        let mut queries = Vec::with_capacity(seqs.len());
         for &seq in seqs {
-            positions.push(self.position(seq).ok_or_else(|| self.unknown(seq))?);
+            let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
+            // The stored rows themselves, in place: nothing is copied.
+            queries.push(Query { values: rec.descriptor, end: self.loop_candidates(seq, exclude_window) });
         }
-        let ends: Vec<usize> = seqs.iter().map(|&seq| self.loop_candidates(seq, exclude_window)).collect();
-        // The mapper's batch is the records it just appended: consecutive rows of the map, used
-        // in place. Any other set of seqs is gathered into a copy.
-        let first = positions.first().copied().unwrap_or(0);
-        let consecutive = positions.iter().enumerate().all(|(i, &p)| p == first + i);
-        let gathered: Vec<f32>;
-        let queries: &[f32] = match self.data.get(first * dim..(first + positions.len()) * dim) {
-            Some(rows) if consecutive => rows,
-            _ => {
-                gathered = positions.iter().filter_map(|&p| self.data.get(p * dim..(p + 1) * dim)).flatten().copied().collect();
-                &gathered
-            }
-        };
-        let q = MatRef::trusted(queries, seqs.len(), dim);
-        let end = |i: usize| ends.get(i).copied().unwrap_or(0);
-        let lists = knn_with_norms(q, self.descriptors(), &self.norms, 1, end, |i, r| r < end(i))?;
+        let lists = self.screened(&queries, 1, max_d2, |i, r| queries.get(i).is_some_and(|q| r < q.end));
         Ok(lists.into_iter().map(|l| self.to_matches(l).into_iter().next()).collect())
     }
 }

@@ -140,7 +140,7 @@ fn sum_sq(r: &[f32]) -> f64 {
 /// loses everything to cancellation for near-duplicates. A single running f64 sum (one long
 /// dependency chain) made re-ranking 800 000-dimensional descriptors the slowest part of an
 /// evaluation.
-fn exact_sq_distance(q: &[f32], r: &[f32]) -> f64 {
+pub(crate) fn exact_sq_distance(q: &[f32], r: &[f32]) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU supports AVX-512F, checked just above.
