@@ -1,6 +1,7 @@
 //! Single-threaded `gemm` throughput on conv-shaped problems (profiling aid):
 //! `cargo run --release -p dejavu-engine --example gemm_peak -- [M N K]...` (row-major C = A B,
-//! the layout the convolutions use; best of 20 runs).
+//! the layout the convolutions use; best of 20 runs). `CONV=1`: SqueezeNet's convolutions, one
+//! thread, our AVX-512 kernel against the `gemm` crate.
 
 use std::time::Instant;
 
@@ -10,6 +11,9 @@ fn main() {
     }
     if std::env::var_os("POOL").is_some() {
         return pool_timing();
+    }
+    if std::env::var_os("CONV").is_some() {
+        return conv_timing();
     }
     let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
     let shapes: Vec<[usize; 3]> = if args.len() >= 3 {
@@ -49,6 +53,19 @@ fn main() {
             best_t = best_t.min(t.elapsed().as_secs_f64());
         }
         let gf = |t: f64| 2.0 * (m * n * k) as f64 / t / 1e9;
+        if dejavu_engine::cpu::matmul::available() {
+            use dejavu_engine::cpu::matmul;
+            let ap = matmul::pack(&a, m, k, k);
+            let bias = vec![0.0f32; m];
+            let mut best_o = f64::MAX;
+            for _ in 0..20 {
+                let t = Instant::now();
+                // SAFETY: packed A, B k x n, C m x n, as the sizes above.
+                unsafe { matmul::matmul_bias_act(m, n, k, ap.as_ptr(), b.as_ptr(), n, c.as_mut_ptr(), n, &bias, Some(0.0)) };
+                best_o = best_o.min(t.elapsed().as_secs_f64());
+            }
+            println!("    our packed-weights kernel:   {:6.1} GFLOP/s", gf(best_o));
+        }
         println!("    ours into pixel-major output: {:6.1} GFLOP/s", gf(best_t));
         println!("M {m:5} N {n:6} K {k:5}: row-major {:8.3} ms {:6.1} GFLOP/s, column-major {:6.1} GFLOP/s", best * 1e3, gf(best), gf(best_cm));
     }
@@ -91,5 +108,59 @@ fn pool_timing() {
             best = best.min(t.elapsed().as_secs_f64());
         }
         println!("pool {c}x{h}x{h} k{k} s{st} p{pad}: {:.3} ms ({:.2} ns per input value)", best * 1e3, best * 1e9 / shape.len() as f64);
+    }
+}
+
+/// SqueezeNet v1.1's convolution shapes through `ConvKernel::run` on one thread, best of 50:
+/// our kernel, then the `gemm` crate (`FORCE_FALLBACK`).
+fn conv_timing() {
+    use dejavu_engine::cpu::conv::ConvKernel;
+    use dejavu_engine::cpu::matmul::FORCE_FALLBACK;
+    use dejavu_net::{ConvParams, Shape};
+    use std::sync::atomic::Ordering;
+    let cp = |n, k, s, p| ConvParams { num_output: n, kernel_h: k, kernel_w: k, stride_h: s, stride_w: s, pad_h: p, pad_w: p, group: 1, bias_term: true };
+    for (name, c, h, p) in [
+        ("conv1", 3, 227, cp(64, 3, 2, 0)),
+        ("fire2/squeeze", 64, 56, cp(16, 1, 1, 0)),
+        ("fire2/expand1x1", 16, 56, cp(64, 1, 1, 0)),
+        ("fire2/expand3x3", 16, 56, cp(64, 3, 1, 1)),
+        ("fire3/squeeze", 128, 56, cp(16, 1, 1, 0)),
+        ("fire4/squeeze", 128, 28, cp(32, 1, 1, 0)),
+        ("fire4/expand1x1", 32, 28, cp(128, 1, 1, 0)),
+        ("fire4/expand3x3", 32, 28, cp(128, 3, 1, 1)),
+        ("fire5/squeeze", 256, 28, cp(32, 1, 1, 0)),
+    ] {
+        let input = Shape::new(c, h, h);
+        let oh = (h + 2 * p.pad_h - p.kernel_h) / p.stride_h + 1;
+        let output = Shape::new(p.num_output, oh, oh);
+        let k = c * p.kernel_h * p.kernel_w;
+        let w: Vec<f32> = (0..p.num_output * k).map(|i| (i % 7) as f32 * 0.1 - 0.3).collect();
+        let mut kern = ConvKernel::new(p.clone(), input, output, w, vec![0.1; p.num_output]);
+        kern.relu = Some(0.0);
+        let x: Vec<f32> = (0..input.len()).map(|i| (i % 5) as f32 * 0.1).collect();
+        let mut y = vec![0.0f32; output.len()];
+        let mut scratch = vec![0.0f32; kern.scratch_len(1)];
+        let mut line = format!("{name:16} {:5.1} MFLOP:", kern.flops() as f64 / 1e6);
+        for fallback in [false, true] {
+            FORCE_FALLBACK.store(fallback, Ordering::Relaxed);
+            let mut best = f64::MAX;
+            for _ in 0..50 {
+                let t = Instant::now();
+                kern.run(&x, &mut y, &mut scratch, 1);
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            line += &format!("  {} {:.3} ms {:6.1} GFLOP/s", if fallback { "gemm crate" } else { "ours" }, best * 1e3, kern.flops() as f64 / best / 1e9);
+        }
+        FORCE_FALLBACK.store(false, Ordering::Relaxed);
+        if !kern.is_pointwise() {
+            let mut best = f64::MAX;
+            for _ in 0..50 {
+                let t = Instant::now();
+                dejavu_engine::cpu::conv::im2col(&x, c, input, &p, output, &mut scratch, kern.n(), 0, oh);
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            line += &format!("  (its im2col alone {:.3} ms)", best * 1e3);
+        }
+        println!("{line}");
     }
 }

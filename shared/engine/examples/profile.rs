@@ -1,5 +1,7 @@
 //! Per-step timing of the CPU backend on a prototxt with seeded random weights (profiling aid):
-//! `cargo run --release -p dejavu-engine --example profile -- PROTOTXT [TAP] [BATCH] [THREADS] [ITERS]`.
+//! `cargo run --release -p dejavu-engine --example profile -- PROTOTXT [TAP] [BATCH] [THREADS] [ITERS]`
+//! (`PROFILE_STEPS=1`: per-step medians and minima; `GEMM_CRATE=1`: convolutions on the `gemm`
+//! crate instead of our AVX-512 kernel).
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -59,6 +61,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let batch: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let threads: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(2);
     let iters: usize = args.get(5).map(|s| s.parse()).transpose()?.unwrap_or(30);
+    if std::env::var_os("GEMM_CRATE").is_some() {
+        // A/B aid: the convolutions on the `gemm` crate instead of our AVX-512 kernel.
+        dejavu_engine::cpu::matmul::FORCE_FALLBACK.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
     let mut be = CpuBackend::new(&model, threads)?;
     let x = rnd(batch * ishape.len()).iter().map(|v| v * 1000.0).collect::<Vec<_>>();
     for _ in 0..3 {

@@ -87,9 +87,9 @@ fn grouped_strided_padded_conv_matches_naive() {
         let b = random(&mut rng, p.num_output);
         let x = random(&mut rng, input.len());
         let (want, oshape) = naive_conv(&x, input, &p, &w, &b);
-        let kern = ConvKernel { p: p.clone(), input, output: oshape, weights: w, bias: b, relu: None };
+        let kern = ConvKernel::new(p.clone(), input, oshape, w, b);
         let mut y = vec![f32::NAN; oshape.len()];
-        let mut scratch = vec![0.0; kern.scratch_len()];
+        let mut scratch = vec![0.0; kern.scratch_len(8)];
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().expect("pool");
         // Serial, row bands across threads, and (few rows) output channels across threads.
         for threads in [1, 2, 3, 8] {

@@ -4,11 +4,17 @@
 //! `K x N` column matrix (`K = C_in/groups * kh * kw`, `N = OH * OW`; row `(c, ki, kj)`, column
 //! `(oh, ow)`), and the group's output is `W_g (C_out/groups x K) * col`. A 1x1 convolution with
 //! stride 1 and no padding needs no unrolling: the input already is the column matrix.
-//! Bias and the activation are applied in one pass over the output afterwards.
+//! With AVX-512 the product is our own kernel ([`super::matmul`]: weights packed once, im2col
+//! written straight into its column blocks, bias and activation applied before the one store);
+//! otherwise the `gemm` crate, with bias and activation in one pass over the output afterwards.
+
+use std::sync::OnceLock;
 
 use dejavu_net::{ConvParams, Shape};
 use gemm::Parallelism;
 use rayon::prelude::*;
+
+use super::matmul::{self, NR};
 
 /// A convolution ready to run: weights as `[C_out, K]` rows (BatchNorm/Scale possibly folded in).
 #[derive(Clone, Debug)]
@@ -22,9 +28,31 @@ pub struct ConvKernel {
     pub bias: Vec<f32>,
     /// Fused activation: `None`, or a ReLU with this negative slope (0 for plain ReLU).
     pub relu: Option<f32>,
+    /// `weights` packed for [`matmul`], group after group; made on the first run (after the
+    /// planner has folded BatchNorm/Scale into `weights`).
+    pub packed: OnceLock<Vec<f32>>,
 }
 
 impl ConvKernel {
+    /// A convolution with these weights (`[num_output, c_in / group * kh * kw]`) and bias.
+    pub fn new(p: ConvParams, input: Shape, output: Shape, weights: Vec<f32>, bias: Vec<f32>) -> Self {
+        Self { p, input, output, weights, bias, relu: None, packed: OnceLock::new() }
+    }
+
+    /// The packed weights of group `g` (see [`Self::packed`]).
+    fn packed_group(&self, g: usize) -> &[f32] {
+        let (cout_g, k) = (self.output.c / self.p.group, self.k());
+        let all = self.packed.get_or_init(|| {
+            let mut v = Vec::with_capacity(self.p.group * matmul::packed_len(cout_g, k));
+            for g in 0..self.p.group {
+                v.extend(matmul::pack(&self.weights[g * cout_g * k..], cout_g, k, k));
+            }
+            v
+        });
+        let len = matmul::packed_len(cout_g, k);
+        &all[g * len..(g + 1) * len]
+    }
+
     /// Rows of the column matrix of one group.
     pub fn k(&self) -> usize {
         self.input.c / self.p.group * self.p.kernel_h * self.p.kernel_w
@@ -38,34 +66,69 @@ impl ConvKernel {
         let p = &self.p;
         p.kernel_h == 1 && p.kernel_w == 1 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 0 && p.pad_w == 0
     }
-    /// Scratch floats one image needs (0 for pointwise convolutions).
-    pub fn scratch_len(&self) -> usize {
-        if self.is_pointwise() { 0 } else { self.k() * self.n() }
-    }
     /// Multiply-adds times two, per image.
     pub fn flops(&self) -> u64 {
         2 * (self.output.c * self.k() * self.n()) as u64
     }
 
+    /// The implicit path's grid (see [`Grid`]), where it applies: our kernel is available,
+    /// the convolution is not pointwise and the grid rows are wide enough.
+    fn grid(&self, own: bool) -> Option<Grid> {
+        let p = &self.p;
+        if !own || self.is_pointwise() {
+            return None;
+        }
+        let (sh, sw) = (p.stride_h.max(1), p.stride_w.max(1));
+        let wg = (self.input.w + 2 * p.pad_w).div_ceil(sw).max(self.output.w + (p.kernel_w - 1) / sw);
+        (wg >= matmul::GRID_MIN_WIDTH).then_some(Grid { sh, sw, wg, halo: (p.kernel_h - 1) / sh })
+    }
+
+    /// Scratch floats one image needs when run on up to `threads` threads (0 for pointwise
+    /// convolutions): the column matrix (the `gemm` crate path) or the prepared input of every
+    /// band (our kernel).
+    pub fn scratch_len(&self, threads: usize) -> usize {
+        if self.is_pointwise() {
+            return 0;
+        }
+        let cols = self.k() * self.n();
+        match self.grid(true) {
+            Some(g) => {
+                let t = threads.max(1);
+                cols.max(g.len(self.input.c, self.output.h)).max(t * g.len(self.input.c, self.output.h.div_ceil(t)))
+            }
+            None => cols,
+        }
+    }
+
     /// Runs one image: `x` is `C_in*H*W`, `y` is `C_out*OH*OW`, `scratch` at least
-    /// `scratch_len()`. With `threads > 1` (on the current rayon pool) the output rows are split
-    /// into `threads` bands, each unrolled and multiplied on its own thread (or, for outputs of
-    /// few rows or columns, the output channels are split).
+    /// `scratch_len(threads)`. With `threads > 1` (on the current rayon pool) the output rows are
+    /// split into `threads` bands, each prepared and multiplied on its own thread (or, for outputs
+    /// of few rows or columns, the output channels are split).
     pub fn run(&self, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
         let (oh, ow) = (self.output.h, self.output.w);
         let n = self.n();
         assert!(
-            x.len() >= self.input.len() && y.len() >= self.output.len() && scratch.len() >= self.scratch_len(),
+            x.len() >= self.input.len() && y.len() >= self.output.len() && scratch.len() >= self.scratch_len(threads),
             "conv: buffer too short"
         );
+        let own = matmul::available();
+        if own {
+            self.packed_group(0);
+        }
+        let grid = self.grid(own);
         let yp = SendPtr(y.as_mut_ptr());
         if threads <= 1 {
-            // SAFETY: one band covering the whole output; scratch holds K x N.
-            unsafe { self.band(x, &yp, scratch, 0, oh) };
+            // SAFETY: one band covering the whole output; scratch holds scratch_len(1).
+            unsafe { self.band(x, &yp, scratch, 0, oh, own, grid.as_ref()) };
         } else if oh >= 2 * threads && !(n < BAND_MIN_COLS * threads && self.output.c / self.p.group >= 16 * threads) {
             let rows = oh.div_ceil(threads);
             let parts = oh.div_ceil(rows);
-            let chunk = if self.is_pointwise() { 0 } else { self.k() * rows * ow };
+            let chunk = match &grid {
+                _ if self.is_pointwise() => 0,
+                Some(g) => g.len(self.input.c, rows),
+                None => self.k() * rows * ow,
+            };
+            let grid = grid.as_ref();
             rayon::scope(|sc| {
                 let mut rest: &mut [f32] = scratch;
                 for part in 0..parts {
@@ -75,44 +138,71 @@ impl ConvKernel {
                     let r0 = part * rows;
                     let r1 = (r0 + rows).min(oh);
                     // SAFETY: bands write disjoint output columns [r0*OW, r1*OW) of every
-                    // channel and use disjoint scratch.
-                    sc.spawn(move |_| unsafe { self.band(x, yp, mine, r0, r1) });
+                    // channel and use disjoint scratch, large enough for their rows.
+                    sc.spawn(move |_| unsafe { self.band(x, yp, mine, r0, r1, own, grid) });
                 }
             });
         } else {
-            // Few output rows or columns: unroll once (input channels split across the
-            // threads), then split the output channels of each group.
+            // Few output rows or columns: unroll (or prepare) once, input channels split across
+            // the threads, then split the output channels of each group.
             let groups = self.p.group;
             let cin_g = self.input.c / groups;
             let cout_g = self.output.c / groups;
             let k = self.k();
             let in_plane = self.input.h * self.input.w;
+            let offs = grid.as_ref().map(|g| g.offsets(&self.p, cin_g, oh));
+            if let Some(g) = &grid {
+                let per_c = g.len(self.input.c, oh) / self.input.c.max(1);
+                let ch_per = self.input.c.div_ceil(threads).max(1);
+                scratch[..g.len(self.input.c, oh)].par_chunks_mut(ch_per * per_c).enumerate().for_each(|(part, cs)| {
+                    let c0 = part * ch_per;
+                    let chans = (cs.len() / per_c).min(self.input.c - c0);
+                    g.prepare(&x[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, 0, oh, cs);
+                });
+            }
             for g in 0..groups {
                 let xg = &x[g * cin_g * in_plane..(g + 1) * cin_g * in_plane];
-                let col: &[f32] = if self.is_pointwise() {
-                    xg
-                } else {
-                    let taps = self.p.kernel_h * self.p.kernel_w;
-                    let ch_per = cin_g.div_ceil(threads).max(1);
-                    scratch[..k * n].par_chunks_mut(ch_per * taps * n).enumerate().for_each(|(part, cs)| {
-                        let c0 = part * ch_per;
-                        let chans = cs.len() / (taps * n);
-                        im2col(&xg[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, self.output, cs, n, 0, oh);
-                    });
-                    &scratch[..k * n]
+                let col: &[f32] = match &grid {
+                    _ if self.is_pointwise() => xg,
+                    Some(gr) => {
+                        let per_c = gr.len(self.input.c, oh) / self.input.c.max(1);
+                        &scratch[g * cin_g * per_c..]
+                    }
+                    None => {
+                        let taps = self.p.kernel_h * self.p.kernel_w;
+                        let ch_per = cin_g.div_ceil(threads).max(1);
+                        scratch[..k * n].par_chunks_mut(ch_per * taps * n).enumerate().for_each(|(part, cs)| {
+                            let c0 = part * ch_per;
+                            let chans = cs.len() / (taps * n);
+                            im2col(&xg[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, self.output, cs, n, 0, oh);
+                        });
+                        &scratch[..k * n]
+                    }
                 };
-                let per = cout_g.div_ceil(threads).max(1);
-                let yp = &yp;
+                // Whole weight panels per part for our kernel.
+                let per = if own { cout_g.div_ceil(threads).next_multiple_of(matmul::MR) } else { cout_g.div_ceil(threads).max(1) };
+                let (yp, offs, grid) = (&yp, offs.as_deref(), grid.as_ref());
                 (0..cout_g.div_ceil(per)).into_par_iter().for_each(|part| {
                     let o0 = part * per;
                     let o1 = (o0 + per).min(cout_g);
                     let co = g * cout_g + o0;
-                    // SAFETY: parts write disjoint output channels of y (asserted length).
+                    // SAFETY: parts write disjoint output channels of y (asserted length); the
+                    // packed panels of rows o0.. start at o0 * k (o0 a multiple of MR); the
+                    // prepared input holds every tap of every grid position (Grid::len).
                     unsafe {
                         let dst = yp.0.add(co * n);
-                        matmul_raw(o1 - o0, n, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), n, dst, n);
-                        let ys = std::slice::from_raw_parts_mut(dst, (o1 - o0) * n);
-                        bias_act(ys, n, &self.bias[co..g * cout_g + o1], self.relu);
+                        let bias = &self.bias[co..g * cout_g + o1];
+                        if own {
+                            let ap = self.packed_group(g).as_ptr().add(o0 * k);
+                            match (grid, offs) {
+                                (Some(gr), Some(offs)) => matmul::conv_grid(o1 - o0, k, ap, col.as_ptr(), offs, gr.npos(oh, ow), gr.wg, ow, dst, n, bias, self.relu),
+                                _ => matmul::matmul_bias_act(o1 - o0, n, k, ap, col.as_ptr(), n, dst, n, bias, self.relu),
+                            }
+                        } else {
+                            matmul_raw(o1 - o0, n, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), n, dst, n);
+                            let ys = std::slice::from_raw_parts_mut(dst, (o1 - o0) * n);
+                            bias_act(ys, n, bias, self.relu);
+                        }
                     }
                 });
             }
@@ -123,10 +213,32 @@ impl ConvKernel {
     ///
     /// # Safety
     /// `y` points to `C_out * OH * OW` writable floats and no other thread writes these rows;
-    /// `scratch` holds at least `K * (r1 - r0) * OW` floats (unless pointwise).
-    unsafe fn band(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize) {
-        let k = self.k();
+    /// `scratch` holds at least `grid.len(C_in, r1 - r0)` floats with a grid, else
+    /// `K * (r1 - r0) * OW` (unless pointwise); `own` only where [`matmul::available`].
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn band(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize, own: bool, grid: Option<&Grid>) {
+        let n = self.n();
         let ow = self.output.w;
+        if let Some(g) = grid {
+            let rows = r1 - r0;
+            let groups = self.p.group;
+            let (cin_g, cout_g) = (self.input.c / groups, self.output.c / groups);
+            let len = g.len(self.input.c, rows);
+            g.prepare(x, self.input.c, self.input, &self.p, r0, r1, &mut scratch[..len]);
+            let offs = g.offsets(&self.p, cin_g, rows);
+            let per_c = len / self.input.c.max(1);
+            for gi in 0..groups {
+                let co = gi * cout_g;
+                // SAFETY: rows [r0, r1) of channels co..co+cout_g (the caller's contract); the
+                // prepared input holds every tap of every grid position (Grid::len).
+                unsafe {
+                    let b = scratch.as_ptr().add(gi * cin_g * per_c);
+                    matmul::conv_grid(cout_g, self.k(), self.packed_group(gi).as_ptr(), b, &offs, g.npos(rows, ow), g.wg, ow, y.0.add(co * n + r0 * ow), n, &self.bias[co..co + cout_g], self.relu);
+                }
+            }
+            return;
+        }
+        let k = self.k();
         // Tiles of output rows whose column matrix (K x cols) stays in L2 next to its output
         // tile: unrolled, multiplied and biased while still in cache.
         let rows = (TILE_FLOATS / (k * ow).max(1)).max(TILE_MIN_COLS.div_ceil(ow.max(1))).clamp(1, (r1 - r0).max(1));
@@ -134,16 +246,16 @@ impl ConvKernel {
         while t0 < r1 {
             let t1 = (t0 + rows).min(r1);
             // SAFETY: the caller's contract, restricted to rows [t0, t1).
-            unsafe { self.tile(x, y, scratch, t0, t1) };
+            unsafe { self.tile(x, y, scratch, t0, t1, own) };
             t0 = t1;
         }
     }
 
-    /// One tile of output rows `[r0, r1)` (see [`Self::band`]).
+    /// One tile of output rows `[r0, r1)` (see [`Self::band`]; no grid).
     ///
     /// # Safety
     /// As for [`Self::band`].
-    unsafe fn tile(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize) {
+    unsafe fn tile(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize, own: bool) {
         let groups = self.p.group;
         let cin_g = self.input.c / groups;
         let cout_g = self.output.c / groups;
@@ -161,16 +273,118 @@ impl ConvKernel {
                 (&scratch[..k * cols], cols)
             };
             let co = g * cout_g;
+            let bias = &self.bias[co..co + cout_g];
             // SAFETY: rows co..co+cout_g, columns c0..c0+cols of y (the caller's contract).
             unsafe {
                 let dst = y.0.add(co * n + c0);
-                matmul_raw(cout_g, cols, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), ldb, dst, n);
-                for o in 0..cout_g {
-                    let row = std::slice::from_raw_parts_mut(dst.add(o * n), cols);
-                    bias_act(row, cols, &self.bias[co + o..co + o + 1], self.relu);
+                if own {
+                    matmul::matmul_bias_act(cout_g, cols, k, self.packed_group(g).as_ptr(), col.as_ptr(), ldb, dst, n, bias, self.relu);
+                } else {
+                    matmul_raw(cout_g, cols, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), ldb, dst, n);
+                    for o in 0..cout_g {
+                        let row = std::slice::from_raw_parts_mut(dst.add(o * n), cols);
+                        bias_act(row, cols, &bias[o..o + 1], self.relu);
+                    }
                 }
             }
         }
+    }
+}
+
+/// The input of a convolution prepared for [`matmul::conv_grid`]: zero-padded and split into
+/// its stride phases, so that every kernel tap reads the same positions of a grid at a fixed
+/// offset. Input channel `c`, row phase `pr`, column phase `pc` is a plane of `rows + halo`
+/// rows of `wg` values, `plane[t][u] = padded[(r0 + t) * sh + pr][u * sw + pc]`; grid position
+/// `p` is output pixel `(r0 + p / wg, p % wg)`, and tap `(c, ki, kj)` reads it at
+/// `plane(c, ki % sh, kj % sw)[ki / sh][kj / sw + p]` (the rows run on into the next: the
+/// positions `p % wg >= OW` are garbage, dropped at the store). Stride 1 is plain zero padding.
+#[derive(Clone, Copy, Debug)]
+struct Grid {
+    sh: usize,
+    sw: usize,
+    /// Grid row width (>= OW + (kw - 1) / sw).
+    wg: usize,
+    /// Extra phase rows a band reads below its own: (kh - 1) / sh.
+    halo: usize,
+}
+
+impl Grid {
+    /// Floats of one prepared plane for `rows` output rows.
+    fn plane(&self, rows: usize) -> usize {
+        (rows + self.halo) * self.wg
+    }
+
+    /// Floats the prepared input of `channels` channels for `rows` output rows takes, with
+    /// room after each channel's last plane for the garbage reads of the last grid block.
+    fn len(&self, channels: usize, rows: usize) -> usize {
+        channels * self.per_channel(rows)
+    }
+
+    fn per_channel(&self, rows: usize) -> usize {
+        self.sh * self.sw * self.plane(rows) + NR + self.wg
+    }
+
+    /// Grid positions of `rows` output rows (the last row's garbage excluded).
+    fn npos(&self, rows: usize, ow: usize) -> usize {
+        rows.saturating_sub(1) * self.wg + ow
+    }
+
+    /// Tap offsets `(c, ki, kj)` in weight order for `channels` channels of a prepared band of
+    /// `rows` output rows.
+    fn offsets(&self, p: &ConvParams, channels: usize, rows: usize) -> Vec<usize> {
+        let (pl, pc) = (self.plane(rows), self.per_channel(rows));
+        let mut v = Vec::with_capacity(channels * p.kernel_h * p.kernel_w);
+        for c in 0..channels {
+            for ki in 0..p.kernel_h {
+                for kj in 0..p.kernel_w {
+                    v.push(c * pc + ((ki % self.sh) * self.sw + kj % self.sw) * pl + (ki / self.sh) * self.wg + kj / self.sw);
+                }
+            }
+        }
+        v
+    }
+
+    /// Prepares `channels` channels of `x` for output rows `[r0, r1)` into `out`
+    /// (`len(channels, r1 - r0)` floats).
+    #[allow(clippy::too_many_arguments)]
+    fn prepare(&self, x: &[f32], channels: usize, input: Shape, p: &ConvParams, r0: usize, r1: usize, out: &mut [f32]) {
+        super::simd::simd(#[inline(always)] || {
+            let (h, w) = (input.h, input.w);
+            let (sh, sw, wg) = (self.sh, self.sw, self.wg);
+            let rows = r1 - r0 + self.halo;
+            let (pl, pcl) = (self.plane(r1 - r0), self.per_channel(r1 - r0));
+            for c in 0..channels {
+                let xs = &x[c * h * w..(c + 1) * h * w];
+                let oc = &mut out[c * pcl..(c + 1) * pcl];
+                for pr in 0..sh {
+                    for pc in 0..sw {
+                        let plane = &mut oc[(pr * sw + pc) * pl..(pr * sw + pc + 1) * pl];
+                        // Grid columns u whose input column u*sw + pc - pad_w lies in 0..w.
+                        let ulo = p.pad_w.saturating_sub(pc).div_ceil(sw).min(wg);
+                        let uhi = (w + p.pad_w).saturating_sub(pc).div_ceil(sw).clamp(ulo, wg);
+                        for (t, dst) in plane.chunks_exact_mut(wg).enumerate().take(rows) {
+                            let yy = ((r0 + t) * sh + pr) as isize - p.pad_h as isize;
+                            if yy < 0 || yy >= h as isize {
+                                dst.fill(0.0);
+                                continue;
+                            }
+                            let src = &xs[yy as usize * w..(yy as usize + 1) * w];
+                            dst[..ulo].fill(0.0);
+                            dst[uhi..].fill(0.0);
+                            let x0 = ulo * sw + pc - p.pad_w;
+                            if sw == 1 {
+                                dst[ulo..uhi].copy_from_slice(&src[x0..x0 + (uhi - ulo)]);
+                            } else {
+                                for (d, s) in dst[ulo..uhi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
+                                    *d = *s;
+                                }
+                            }
+                        }
+                    }
+                }
+                oc[sh * sw * pl..].fill(0.0);
+            }
+        })
     }
 }
 

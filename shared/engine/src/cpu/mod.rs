@@ -15,13 +15,14 @@
 
 pub mod conv;
 pub mod lrn;
+pub mod matmul;
 pub mod ops;
 pub mod pool;
 pub mod simd;
 
 use std::collections::HashMap;
 
-use dejavu_net::{BlobShapes, ConvParams, Layer, LayerKind, Model, NetDef, Shape, Tensor};
+use dejavu_net::{BlobShapes, Layer, LayerKind, Model, NetDef, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -147,7 +148,7 @@ impl CpuBackend {
         let scratch_len = steps
             .iter()
             .map(|s| match &s.op {
-                Op::Conv(k) => k.scratch_len(),
+                Op::Conv(k) => k.scratch_len(threads),
                 Op::Lrn(k) => k.scratch_len(),
                 _ => 0,
             })
@@ -526,7 +527,7 @@ impl Planner<'_> {
                 let w = self.weights(layer)?;
                 let weights = self.tensor(layer, w, 0, p.num_output * k, "kernel")?.to_vec();
                 let bias = if p.bias_term { self.tensor(layer, w, 1, p.num_output, "bias")?.to_vec() } else { vec![0.0; p.num_output] };
-                let kernel = ConvKernel { p: ConvParams { ..p.clone() }, input, output: out_shape, weights, bias, relu: None };
+                let kernel = ConvKernel::new(p.clone(), input, out_shape, weights, bias);
                 let d = self.new_blob(top, out_shape);
                 self.push(i, Op::Conv(kernel), vec![s], d);
             }
