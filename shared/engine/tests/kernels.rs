@@ -63,8 +63,13 @@ fn naive_conv(x: &[f32], i: Shape, p: &ConvParams, w: &[f32], b: &[f32]) -> (Vec
     (y, Shape::new(p.num_output, oh, ow))
 }
 
+/// Held by the convolution tests so that `conv_fallback_matches_naive`'s switch to the `gemm`
+/// crate never overlaps the test of our own kernel.
+static CONV_PATH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn grouped_strided_padded_conv_matches_naive() {
+    let _path = CONV_PATH.lock().unwrap_or_else(|e| e.into_inner());
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     // (input, params): AlexNet-like conv2 (group 2, pad 2), strided conv1-like, pointwise, 3x3 pad 1.
     let cases = [
@@ -80,7 +85,60 @@ fn grouped_strided_padded_conv_matches_naive() {
         (Shape::new(3, 45, 47), conv_params(4, 11, 4, 2, 1)),
         (Shape::new(3, 23, 31), conv_params(5, 3, 2, 0, 1)),
         (Shape::new(2, 17, 19), conv_params(3, 5, 3, 4, 1)),
+        // Few columns, many output channels: the channel split (several weight panels per
+        // part) on a padded grid and on a pointwise input; a grid exactly 16 wide.
+        (Shape::new(12, 14, 14), conv_params(40, 3, 1, 1, 1)),
+        (Shape::new(12, 14, 14), conv_params(40, 1, 1, 0, 1)),
+        (Shape::new(5, 9, 14), conv_params(70, 3, 1, 1, 1)),
+        // SqueezeNet conv1-like (stride 2 phases, 1 garbage column per grid row) and a grid
+        // narrower than 16 (13 + 2: several output rows per vector).
+        (Shape::new(3, 35, 35), conv_params(10, 3, 2, 0, 1)),
+        (Shape::new(6, 13, 13), conv_params(9, 3, 1, 1, 1)),
     ];
+    for (input, p) in cases {
+        let k = input.c / p.group * p.kernel_h * p.kernel_w;
+        let w = random(&mut rng, p.num_output * k);
+        let b = random(&mut rng, p.num_output);
+        let x = random(&mut rng, input.len());
+        let (want, oshape) = naive_conv(&x, input, &p, &w, &b);
+        let mut kern = ConvKernel::new(p.clone(), input, oshape, w, b);
+        let mut y = vec![f32::NAN; oshape.len()];
+        let mut scratch = vec![0.0; kern.scratch_len(8)];
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().expect("pool");
+        // The fused activation: none, ReLU, leaky ReLU (applied to the reference here).
+        for relu in [None, Some(0.0f32), Some(0.55)] {
+            kern.relu = relu;
+            let want: Vec<f32> = match relu {
+                None => want.clone(),
+                Some(s) => want.iter().map(|&v| if v > 0.0 { v } else { v * s }).collect(),
+            };
+            // Serial, row bands across threads, and (few rows) output channels across threads.
+            for threads in [1, 2, 3, 8] {
+                y.fill(f32::NAN);
+                pool.install(|| kern.run(&x, &mut y, &mut scratch, threads));
+                let e = rel_err(&y, &want);
+                assert!(e < 1e-5, "conv {input} {p:?} relu {relu:?} threads {threads}: rel err {e}");
+            }
+        }
+    }
+}
+
+/// The `gemm` crate path (taken where AVX-512 is missing) against the same reference, forced
+/// with `FORCE_FALLBACK` (process-wide: other tests running meanwhile may take it too, and are
+/// right either way; the test of our own kernel waits on `CONV_PATH`).
+#[test]
+fn conv_fallback_matches_naive() {
+    use dejavu_engine::cpu::matmul::FORCE_FALLBACK;
+    use std::sync::atomic::Ordering;
+    let _path = CONV_PATH.lock().unwrap_or_else(|e| e.into_inner());
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let cases = [
+        (Shape::new(8, 13, 11), conv_params(6, 5, 1, 2, 2)),
+        (Shape::new(3, 45, 47), conv_params(4, 11, 4, 2, 1)),
+        (Shape::new(7, 9, 9), conv_params(4, 1, 1, 0, 1)),
+        (Shape::new(12, 14, 14), conv_params(40, 3, 1, 1, 1)),
+    ];
+    FORCE_FALLBACK.store(true, Ordering::Relaxed);
     for (input, p) in cases {
         let k = input.c / p.group * p.kernel_h * p.kernel_w;
         let w = random(&mut rng, p.num_output * k);
@@ -89,16 +147,16 @@ fn grouped_strided_padded_conv_matches_naive() {
         let (want, oshape) = naive_conv(&x, input, &p, &w, &b);
         let kern = ConvKernel::new(p.clone(), input, oshape, w, b);
         let mut y = vec![f32::NAN; oshape.len()];
-        let mut scratch = vec![0.0; kern.scratch_len(8)];
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().expect("pool");
-        // Serial, row bands across threads, and (few rows) output channels across threads.
-        for threads in [1, 2, 3, 8] {
+        let mut scratch = vec![0.0; kern.scratch_len(2)];
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("pool");
+        for threads in [1, 2] {
             y.fill(f32::NAN);
             pool.install(|| kern.run(&x, &mut y, &mut scratch, threads));
             let e = rel_err(&y, &want);
-            assert!(e < 1e-5, "conv {input} {p:?} threads {threads}: rel err {e}");
+            assert!(e < 1e-5, "fallback conv {input} {p:?} threads {threads}: rel err {e}");
         }
     }
+    FORCE_FALLBACK.store(false, Ordering::Relaxed);
 }
 
 fn naive_lrn(x: &[f32], s: Shape, p: &LrnParams) -> Vec<f32> {
