@@ -123,35 +123,105 @@ impl Resampler {
     }
 }
 
+/// Rows resampled together by [`horizontal`]: one 16-lane vector of i32 accumulators.
+const ROWS: usize = 16;
+
+/// The horizontal pass. Each output pixel is a short dot product over neighbouring input
+/// pixels, which does not vectorise along a row; so blocks of [`ROWS`] rows are transposed to
+/// column-major (`cols[x * 3 + channel][row]`) and the same weights are applied to all rows of
+/// the block at once, one vector lane per row. Integer sums: the result is the scalar one exactly.
 fn horizontal(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, c: &AxisCoeffs) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { horizontal_avx2(src, sw, sh, dst, dw, c) };
+    }
+    horizontal_generic(src, sw, sh, dst, dw, c);
+}
+
+/// [`horizontal_generic`] compiled for AVX2 (8-bit widening and 32-bit multiplies in vectors;
+/// the x86-64 baseline has neither, and the loops then stay scalar).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn horizontal_avx2(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, c: &AxisCoeffs) {
+    horizontal_generic(src, sw, sh, dst, dw, c);
+}
+
+#[inline(always)]
+fn horizontal_generic(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, c: &AxisCoeffs) {
     let half = 1i32 << (PRECISION_BITS - 1);
-    for (srow, drow) in src.chunks_exact(sw * 3).zip(dst.chunks_exact_mut(dw * 3)).take(sh) {
-        for (xx, (&(xmin, n), k)) in c.bounds.iter().zip(c.weights.chunks_exact(c.ksize)).enumerate() {
-            let (mut r, mut g, mut b) = (half, half, half);
-            let taps = srow.get(xmin * 3..(xmin + n) * 3).unwrap_or(&[]);
-            for (p, &w) in taps.chunks_exact(3).zip(k) {
-                r += i32::from(p[0]) * w;
-                g += i32::from(p[1]) * w;
-                b += i32::from(p[2]) * w;
+    let (sstride, dstride) = (sw * 3, dw * 3);
+    let mut cols = vec![[0u8; ROWS]; sstride];
+    let src = src.get(..sh * sstride).unwrap_or(src);
+    for (sblock, dblock) in src.chunks(ROWS * sstride).zip(dst.chunks_mut(ROWS * dstride)) {
+        // Transposed in tiles of 256 columns (4 KiB of `cols`), so that the 16 strided passes
+        // stay in L1 whatever the frame width.
+        for t0 in (0..sstride).step_by(256) {
+            let t1 = (t0 + 256).min(sstride);
+            let Some(tile) = cols.get_mut(t0..t1) else { continue };
+            for (r, srow) in sblock.chunks_exact(sstride).enumerate() {
+                for (col, &v) in tile.iter_mut().zip(srow.get(t0..t1).unwrap_or(&[])) {
+                    if let Some(slot) = col.get_mut(r) {
+                        *slot = v;
+                    }
+                }
             }
-            if let Some(o) = drow.get_mut(xx * 3..xx * 3 + 3) {
-                o.copy_from_slice(&[clip8(r), clip8(g), clip8(b)]);
+        }
+        for (xx, (&(xmin, n), k)) in c.bounds.iter().zip(c.weights.chunks_exact(c.ksize)).enumerate() {
+            let mut acc = [[half; ROWS]; 3];
+            let taps = cols.get(xmin * 3..(xmin + n) * 3).unwrap_or(&[]);
+            for (px, &w) in taps.chunks_exact(3).zip(k) {
+                for (a, col) in acc.iter_mut().zip(px) {
+                    for (x, &v) in a.iter_mut().zip(col) {
+                        *x += i32::from(v) * w;
+                    }
+                }
+            }
+            // Shift and clamp in vectors, then one 3-byte store per row.
+            let px: [[u8; ROWS]; 3] = acc.map(|a| a.map(clip8));
+            for (r, drow) in dblock.chunks_exact_mut(dstride).enumerate() {
+                if let (Some(o), Some(&rv), Some(&gv), Some(&bv)) = (drow.get_mut(xx * 3..xx * 3 + 3), px[0].get(r), px[1].get(r), px[2].get(r)) {
+                    o.copy_from_slice(&[rv, gv, bv]);
+                }
             }
         }
     }
 }
 
+/// The vertical pass: each output row is a weighted sum of whole input rows, accumulated row by
+/// row over the full width (vectorises).
 fn vertical(src: &[u8], w: usize, dst: &mut [u8], dh: usize, c: &AxisCoeffs) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { vertical_avx2(src, w, dst, dh, c) };
+    }
+    vertical_generic(src, w, dst, dh, c);
+}
+
+/// [`vertical_generic`] compiled for AVX2, as [`horizontal_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn vertical_avx2(src: &[u8], w: usize, dst: &mut [u8], dh: usize, c: &AxisCoeffs) {
+    vertical_generic(src, w, dst, dh, c);
+}
+
+#[inline(always)]
+fn vertical_generic(src: &[u8], w: usize, dst: &mut [u8], dh: usize, c: &AxisCoeffs) {
     let half = 1i32 << (PRECISION_BITS - 1);
     let stride = w * 3;
+    let mut acc = vec![0i32; stride];
     for (yy, drow) in dst.chunks_exact_mut(stride).enumerate().take(dh) {
         let (Some(&(ymin, n)), Some(k)) = (c.bounds.get(yy), c.weights.chunks_exact(c.ksize).nth(yy)) else { continue };
-        for (x, o) in drow.iter_mut().enumerate() {
-            let mut acc = half;
-            for (j, &wt) in k.iter().enumerate().take(n) {
-                acc += i32::from(src.get((ymin + j) * stride + x).copied().unwrap_or(0)) * wt;
+        acc.fill(half);
+        for (j, &wt) in k.iter().enumerate().take(n) {
+            let Some(srow) = src.get((ymin + j) * stride..(ymin + j + 1) * stride) else { continue };
+            for (a, &v) in acc.iter_mut().zip(srow) {
+                *a += i32::from(v) * wt;
             }
-            *o = clip8(acc);
+        }
+        for (o, &a) in drow.iter_mut().zip(&acc) {
+            *o = clip8(a);
         }
     }
 }
