@@ -245,6 +245,32 @@ mod tests {
         assert_eq!(src, dst);
     }
 
+    /// The passes written plainly, one output value at a time (the form Pillow's C code has).
+    fn reference(src: &[u8], sw: usize, sh: usize, dw: usize, dh: usize) -> Vec<u8> {
+        let (hc, vc) = (AxisCoeffs::bilinear(sw, dw), AxisCoeffs::bilinear(sh, dh));
+        let half = 1i32 << (PRECISION_BITS - 1);
+        let tap = |c: &AxisCoeffs, o: usize, get: &dyn Fn(usize) -> u8| {
+            let (min, n) = c.bounds[o];
+            let k = &c.weights[o * c.ksize..];
+            clip8((0..n).fold(half, |acc, j| acc + i32::from(get(min + j)) * k[j]))
+        };
+        let horiz = |img: &[u8], w: usize, h: usize| -> Vec<u8> {
+            (0..h * dw * 3).map(|i| tap(&hc, i / 3 % dw, &|x| img[(i / 3 / dw * w + x) * 3 + i % 3])).collect()
+        };
+        let vert = |img: &[u8], w: usize| -> Vec<u8> { (0..dh * w * 3).map(|i| tap(&vc, i / (w * 3), &|y| img[y * w * 3 + i % (w * 3)])).collect() };
+        if vertical_first(sw, sh, dw, dh) { horiz(&vert(src, sw), sw, dh) } else { vert(&horiz(src, sw, sh), dw) }
+    }
+
+    #[test]
+    fn vectorised_passes_equal_the_plain_ones_on_camera_sizes() {
+        for (sw, sh, dw, dh) in [(640, 480, 227, 227), (1280, 720, 224, 224), (300, 17, 20, 40), (33, 500, 227, 227)] {
+            let src: Vec<u8> = (0..sw * sh * 3).map(|i: usize| (i.wrapping_mul(2_654_435_761) >> 11) as u8).collect();
+            let mut dst = vec![0; dw * dh * 3];
+            Resampler::new().resize(&src, sw, sh, &mut dst, dw, dh);
+            assert!(dst == reference(&src, sw, sh, dw, dh), "{sw}x{sh} -> {dw}x{dh}");
+        }
+    }
+
     #[test]
     fn constant_image_stays_constant() {
         let src = vec![200u8; 37 * 23 * 3];
