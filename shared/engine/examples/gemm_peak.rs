@@ -1,7 +1,7 @@
 //! Single-threaded `gemm` throughput on conv-shaped problems (profiling aid):
 //! `cargo run --release -p dejavu-engine --example gemm_peak -- [M N K]...` (row-major C = A B,
 //! the layout the convolutions use; best of 20 runs). `CONV=1`: SqueezeNet's convolutions, one
-//! thread, our AVX-512 kernel against the `gemm` crate.
+//! thread, our AVX-512 kernel against the `gemm` crate (`CONV=conv1`: that layer only).
 
 use std::time::Instant;
 
@@ -130,6 +130,12 @@ fn conv_timing() {
         ("fire4/expand3x3", 32, 28, cp(128, 3, 1, 1)),
         ("fire5/squeeze", 256, 28, cp(32, 1, 1, 0)),
     ] {
+        // CONV=NAME: that layer only (for a profiler).
+        if let Some(only) = std::env::var("CONV").ok().filter(|v| v != "1")
+            && only != name
+        {
+            continue;
+        }
         let input = Shape::new(c, h, h);
         let oh = (h + 2 * p.pad_h - p.kernel_h) / p.stride_h + 1;
         let output = Shape::new(p.num_output, oh, oh);

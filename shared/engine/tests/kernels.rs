@@ -281,6 +281,18 @@ fn ceil_pooling_matches_naive() {
             let mut y2 = vec![f32::NAN; oshape.len()];
             kern.run_channels(&x, &mut y2);
             assert_eq!(y, y2, "{method:?} {shape} k{k} s{s} p{p}: run_channels");
+            // Bands of output rows (how threads split a plane) give the same.
+            if kern.splits_rows() {
+                for bands in [2, 3] {
+                    let rows = oshape.h.div_ceil(bands);
+                    let mut y3 = vec![f32::NAN; oshape.len()];
+                    for r0 in (0..oshape.h).step_by(rows.max(1)) {
+                        // SAFETY: y3 holds the whole output; bands run one after another.
+                        unsafe { kern.run_rows(&x, y3.as_mut_ptr(), r0, (r0 + rows).min(oshape.h)) };
+                    }
+                    assert_eq!(y, y3, "{method:?} {shape} k{k} s{s} p{p}: run_rows in {bands} bands");
+                }
+            }
         }
     }
     // A rectangular window with different strides.

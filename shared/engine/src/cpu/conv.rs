@@ -120,7 +120,7 @@ impl ConvKernel {
         if threads <= 1 {
             // SAFETY: one band covering the whole output; scratch holds scratch_len(1).
             unsafe { self.band(x, &yp, scratch, 0, oh, own, grid.as_ref()) };
-        } else if oh >= 2 * threads && !(n < BAND_MIN_COLS * threads && self.output.c / self.p.group >= 16 * threads) {
+        } else if oh >= 2 * threads && !(n < if own { BAND_MIN_COLS_OWN } else { BAND_MIN_COLS } * threads && self.output.c / self.p.group >= 16 * threads) {
             let rows = oh.div_ceil(threads);
             let parts = oh.div_ceil(rows);
             let chunk = match &grid {
@@ -129,17 +129,19 @@ impl ConvKernel {
                 None => self.k() * rows * ow,
             };
             let grid = grid.as_ref();
-            rayon::scope(|sc| {
-                let mut rest: &mut [f32] = scratch;
-                for part in 0..parts {
-                    let (mine, tail) = rest.split_at_mut(chunk.min(rest.len()));
-                    rest = tail;
-                    let yp = &yp;
-                    let r0 = part * rows;
-                    let r1 = (r0 + rows).min(oh);
-                    // SAFETY: bands write disjoint output columns [r0*OW, r1*OW) of every
-                    // channel and use disjoint scratch, large enough for their rows.
-                    sc.spawn(move |_| unsafe { self.band(x, yp, mine, r0, r1, own, grid) });
+            let total = scratch.len();
+            let (sp, yp) = (SendPtr(scratch.as_mut_ptr()), &yp);
+            let sp = &sp;
+            super::for_parts(parts, |part| {
+                let r0 = part * rows;
+                let r1 = (r0 + rows).min(oh);
+                // SAFETY: bands write disjoint output columns [r0*OW, r1*OW) of every channel
+                // and use disjoint chunks of scratch, large enough for their rows (the last
+                // band, maybe shorter, gets what is left: scratch_len covers its rows).
+                unsafe {
+                    let off = (part * chunk).min(total);
+                    let mine = std::slice::from_raw_parts_mut(sp.0.add(off), chunk.min(total - off));
+                    self.band(x, yp, mine, r0, r1, own, grid);
                 }
             });
         } else {
@@ -182,7 +184,7 @@ impl ConvKernel {
                 // Whole weight panels per part for our kernel.
                 let per = if own { cout_g.div_ceil(threads).next_multiple_of(matmul::MR) } else { cout_g.div_ceil(threads).max(1) };
                 let (yp, offs, grid) = (&yp, offs.as_deref(), grid.as_ref());
-                (0..cout_g.div_ceil(per)).into_par_iter().for_each(|part| {
+                super::for_parts(cout_g.div_ceil(per), |part| {
                     let o0 = part * per;
                     let o1 = (o0 + per).min(cout_g);
                     let co = g * cout_g + o0;
@@ -372,8 +374,16 @@ impl Grid {
                             dst[..ulo].fill(0.0);
                             dst[uhi..].fill(0.0);
                             let x0 = ulo * sw + pc - p.pad_w;
+                            let cnt = uhi - ulo;
                             if sw == 1 {
-                                dst[ulo..uhi].copy_from_slice(&src[x0..x0 + (uhi - ulo)]);
+                                dst[ulo..uhi].copy_from_slice(&src[x0..x0 + cnt]);
+                            } else if sw == 2 && cnt > 0 {
+                                // Pairs: vectorised as shuffles (a step_by iterator is not).
+                                let (d, sr) = (&mut dst[ulo..uhi], &src[x0..x0 + 2 * cnt - 1]);
+                                for (d, pair) in d.iter_mut().zip(sr.chunks_exact(2)) {
+                                    *d = pair[0];
+                                }
+                                d[cnt - 1] = sr[2 * cnt - 2];
                             } else {
                                 for (d, s) in dst[ulo..uhi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
                                     *d = *s;
@@ -392,6 +402,9 @@ impl Grid {
 /// convolution splits its output channels across the threads instead of its output rows: each
 /// thread then reads half the weights instead of all of them, and keeps every column.
 const BAND_MIN_COLS: usize = 448;
+/// [`BAND_MIN_COLS`] for our kernel, which loses little on narrow bands (28x28 maps split in
+/// two: 392 columns each; 14x14 maps split their channels).
+const BAND_MIN_COLS_OWN: usize = 256;
 
 /// Floats of column matrix per tile (512 KiB): small enough to stay in L2 with its output.
 const TILE_FLOATS: usize = 128 * 1024;

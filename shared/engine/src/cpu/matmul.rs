@@ -195,10 +195,14 @@ mod avx512 {
                 // and bias (the caller's contract).
                 unsafe {
                     let (a, bb, cc, bi) = (ap.add(p * MR * k), b.add(p0), c.add(p * MR * ldc), bias.add(p * MR));
-                    match nv {
-                        3 => grid_tile::<3>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
-                        2 => grid_tile::<2>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
-                        _ => grid_tile::<1>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
+                    // Rows of 16 or more: a vector touches at most two output rows.
+                    match (nv, wg >= 16) {
+                        (3, true) => grid_tile::<3, 2>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
+                        (2, true) => grid_tile::<2, 2>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
+                        (_, true) => grid_tile::<1, 2>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
+                        (3, false) => grid_tile::<3, SEGS>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
+                        (2, false) => grid_tile::<2, SEGS>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
+                        _ => grid_tile::<1, SEGS>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
                     }
                 }
             }
@@ -207,11 +211,12 @@ mod avx512 {
     }
 
     /// One micro tile of [`grid`]: `rows` (<= MR) output channels x `16 * V` grid positions,
-    /// stored through their segments.
+    /// stored through their first `S` segments (a masked store of mask 0 stores nothing: no
+    /// branches on the segments).
     #[target_feature(enable = "avx512f")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn grid_tile<const V: usize>(k: usize, a: *const f32, b: *const f32, offs: *const usize, segs: &[[(u16, isize); SEGS]; NV], c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>) {
+    unsafe fn grid_tile<const V: usize, const S: usize>(k: usize, a: *const f32, b: *const f32, offs: *const usize, segs: &[[(u16, isize); SEGS]; NV], c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>) {
         let mut acc = [[_mm512_setzero_ps(); V]; MR];
         let mut ap = a;
         for kk in 0..k {
@@ -234,28 +239,31 @@ mod avx512 {
         }
         let zero = _mm512_setzero_ps();
         for (i, row) in acc.iter().enumerate() {
-            if i >= rows {
-                break;
-            }
-            // SAFETY: rows < MR valid bias values.
-            let bi = _mm512_set1_ps(unsafe { *bias.add(i) });
-            for (j, &r) in row.iter().enumerate() {
-                let mut v = _mm512_add_ps(r, bi);
-                match relu {
-                    None => {}
-                    Some(0.0) => v = _mm512_max_ps(v, zero),
-                    Some(s) => {
-                        let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, zero);
-                        v = _mm512_mask_blend_ps(pos, _mm512_mul_ps(v, _mm512_set1_ps(s)), v);
-                    }
-                }
-                for &(mask, at) in &segs[j] {
-                    if mask != 0 {
+            if i < rows {
+                // SAFETY: rows < MR valid bias values.
+                let bi = _mm512_set1_ps(unsafe { *bias.add(i) });
+                for (j, &r) in row.iter().enumerate() {
+                    let v = act(_mm512_add_ps(r, bi), relu, zero);
+                    for &(mask, at) in &segs[j][..S] {
                         // SAFETY: the unmasked lanes are output pixels of row i (masked lanes
                         // are not accessed, so the base may lie outside the row).
                         unsafe { _mm512_mask_storeu_ps(c.wrapping_add(i * ldc).wrapping_offset(at), mask, v) };
                     }
                 }
+            }
+        }
+    }
+
+    /// The fused activation on one vector.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn act(v: __m512, relu: Option<f32>, zero: __m512) -> __m512 {
+        match relu {
+            None => v,
+            Some(0.0) => _mm512_max_ps(v, zero),
+            Some(s) => {
+                let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, zero);
+                _mm512_mask_blend_ps(pos, _mm512_mul_ps(v, _mm512_set1_ps(s)), v)
             }
         }
     }

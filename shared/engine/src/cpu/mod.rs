@@ -35,6 +35,26 @@ use pool::PoolKernel;
 /// Pooling inputs smaller than this (floats per image) run on one thread at batch 1.
 const PAR_MIN_POOL: usize = 1 << 15;
 
+/// Runs `f(part)` for every part in `0..parts` on the current rayon pool. With one part per
+/// worker, part `t` runs on worker `t`: the same worker computes the same band of rows in
+/// every layer, so it mostly reads what it wrote itself, from its own cache (work stealing
+/// would hand out the parts in any order).
+pub(crate) fn for_parts(parts: usize, f: impl Fn(usize) + Sync) {
+    match parts {
+        0 => {}
+        1 => f(0),
+        _ if parts == rayon::current_num_threads() && rayon::current_thread_index().is_some() => {
+            rayon::broadcast(|ctx| f(ctx.index()));
+        }
+        _ => (0..parts).into_par_iter().for_each(&f),
+    }
+}
+
+struct SendPtr(*mut f32);
+// SAFETY: only used to hand disjoint rows of one output to pool threads.
+unsafe impl Sync for SendPtr {}
+unsafe impl Send for SendPtr {}
+
 /// Where a blob lives: `shape.len()` values per image starting at `off` within each image's
 /// `img_len` slice of buffer `buf`.
 #[derive(Clone, Copy, Debug)]
@@ -284,6 +304,18 @@ impl CpuBackend {
                         let parts = if matches!(par, Parallelism::None) || k.input.len() < PAR_MIN_POOL { 1 } else { threads.min(k.input.c) };
                         if parts <= 1 {
                             k.run_channels(x_of(n), y);
+                        } else if k.splits_rows() && k.output.h >= parts {
+                            // Bands of output rows, as the convolutions split theirs: each
+                            // thread mostly reads what it wrote.
+                            let oh = k.output.h;
+                            let rows = oh.div_ceil(parts);
+                            let yp = SendPtr(y.as_mut_ptr());
+                            let (x, yp) = (x_of(n), &yp);
+                            for_parts(oh.div_ceil(rows), |part| {
+                                // SAFETY: parts write disjoint rows of y, which holds the
+                                // whole output (dv.shape.len() floats).
+                                unsafe { k.run_rows(x, yp.0, part * rows, ((part + 1) * rows).min(oh)) }
+                            });
                         } else {
                             let per = k.input.c.div_ceil(parts);
                             y.par_chunks_mut(per * op_).zip(x_of(n).par_chunks(per * ip)).for_each(|(yc, xc)| k.run_channels(xc, yc));

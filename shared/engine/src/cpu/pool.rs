@@ -82,6 +82,13 @@ impl PoolKernel {
             });
             return;
         }
+        if self.is_max3s2() {
+            for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
+                // SAFETY: yc holds the whole output plane.
+                unsafe { self.max3s2_rows(xc, yc.as_mut_ptr(), 0, self.output.h) };
+            }
+            return;
+        }
         if self.is_same_max() {
             ROW.with(|buf| {
                 let mut buf = buf.borrow_mut();
@@ -108,9 +115,93 @@ impl PoolKernel {
             let (row, tmp) = row[..need].split_at_mut(len);
             super::simd::simd(#[inline(always)] || {
                 for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
-                    self.plane(xc, yc, row, tmp);
+                    self.plane(xc, yc, 0, row, tmp);
                 }
             });
+        });
+    }
+
+    /// Whether [`Self::run_rows`] applies (windowed pooling; not global or same-size pooling).
+    pub fn splits_rows(&self) -> bool {
+        !self.is_global() && !self.is_same_max() && self.input.h * self.input.w > 0 && self.output.h * self.output.w > 0
+    }
+
+    /// Pools output rows `[r0, r1)` of every channel of `x` (the whole input) into `y`, so that
+    /// threads can split a plane by rows the way the convolutions split their outputs.
+    ///
+    /// # Safety
+    /// `y` points to `C * OH * OW` writable floats of which no other thread accesses these rows
+    /// meanwhile; `r0 <= r1 <= OH`; [`Self::splits_rows`] holds.
+    pub unsafe fn run_rows(&self, x: &[f32], y: *mut f32, r0: usize, r1: usize) {
+        let (ip, op, ow) = (self.input.h * self.input.w, self.output.h * self.output.w, self.output.w);
+        assert!(x.len() >= self.input.len() && r0 <= r1 && r1 <= self.output.h, "pool: rows out of range");
+        if self.is_max3s2() {
+            for (c, xc) in x.chunks_exact(ip).take(self.input.c).enumerate() {
+                // SAFETY: channel c's plane of y (the caller's contract for rows r0..r1).
+                unsafe { self.max3s2_rows(xc, y.add(c * op), r0, r1) };
+            }
+            return;
+        }
+        ROW.with(|row| {
+            let mut row = row.borrow_mut();
+            let len = self.row_len();
+            let need = len + 2 * (len / 2 + 2);
+            if row.len() < need {
+                row.resize(need, 0.0);
+            }
+            let (row, tmp) = row[..need].split_at_mut(len);
+            super::simd::simd(#[inline(always)] || {
+                for (c, xc) in x.chunks_exact(ip).take(self.input.c).enumerate() {
+                    // SAFETY: rows [r0, r1) of channel c (the caller's contract).
+                    let yc = unsafe { std::slice::from_raw_parts_mut(y.add(c * op + r0 * ow), (r1 - r0) * ow) };
+                    self.plane(xc, yc, r0, row, tmp);
+                }
+            });
+        });
+    }
+
+    /// Max pooling 3x3 with stride 2 and no padding (SqueezeNet's, CaffeNet's and GoogLeNet's
+    /// reducing pools) on a CPU with AVX-512: [`Self::max3s2_rows`].
+    fn is_max3s2(&self) -> bool {
+        matches!(self.method, PoolMethod::Max)
+            && (self.kh, self.kw, self.sh, self.sw, self.ph, self.pw) == (3, 3, 2, 2, 0, 0)
+            && super::matmul::available()
+    }
+
+    /// Output rows `[r0, r1)` of one plane for [`Self::is_max3s2`]: per output row, the
+    /// (up to) three input rows reduced into one (16 values a step, the last step masked), then
+    /// each output takes its even, odd and next even value of that row, gathered 16 at a time
+    /// with two-register permutes. Windows past the right or bottom edge (Caffe's ceil mode)
+    /// are clipped: the reduced row is followed by `f32::MIN`.
+    ///
+    /// # Safety
+    /// `x` is one `H x W` plane, `y` points to its `OH x OW` output plane, whose rows
+    /// `[r0, r1)` no other thread accesses meanwhile; [`Self::is_max3s2`] holds.
+    unsafe fn max3s2_rows(&self, x: &[f32], y: *mut f32, r0: usize, r1: usize) {
+        let (h, w, ow) = (self.input.h, self.input.w, self.output.w);
+        assert!(x.len() >= h * w && r1 <= self.output.h);
+        ROW.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            // The reduced row, then room for the reads of the last step of 16 outputs.
+            let need = (2 * ow.next_multiple_of(16) + 32).max(w.next_multiple_of(16));
+            if buf.len() < need {
+                buf.resize(need, 0.0);
+            }
+            let v = &mut buf[..need];
+            v[w..].fill(f32::MIN);
+            for i in r0..r1 {
+                let rows = (2 * i..(2 * i + 3).min(h)).map(|r| &x[r * w..(r + 1) * w]);
+                // SAFETY: v holds need >= the padded row; y's row i (the caller's contract).
+                #[cfg(target_arch = "x86_64")]
+                unsafe {
+                    max3s2_avx512::row(rows, w, v, y.add(i * ow), ow)
+                };
+                #[cfg(not(target_arch = "x86_64"))]
+                {
+                    let _ = rows;
+                    unreachable!("max3s2 without AVX-512");
+                }
+            }
         });
     }
 
@@ -164,8 +255,9 @@ impl PoolKernel {
         }
     }
 
+    /// Output rows `r0..` of one plane (as many as `y` holds).
     #[inline(always)]
-    fn plane(&self, x: &[f32], y: &mut [f32], row: &mut [f32], tmp: &mut [f32]) {
+    fn plane(&self, x: &[f32], y: &mut [f32], r0: usize, row: &mut [f32], tmp: &mut [f32]) {
         let (h, w) = (self.input.h, self.input.w);
         let (oh_n, ow_n) = (self.output.h, self.output.w);
         let max = matches!(self.method, PoolMethod::Max);
@@ -173,7 +265,8 @@ impl PoolKernel {
         let pw = self.pw;
         row[..pw].fill(fill);
         row[pw + w..].fill(fill);
-        for (oh, yr) in y.chunks_exact_mut(ow_n).enumerate().take(oh_n) {
+        for (i, yr) in y.chunks_exact_mut(ow_n).enumerate().take(oh_n.saturating_sub(r0)) {
+            let oh = r0 + i;
             let hs = (oh * self.sh) as isize - self.ph as isize;
             let he = (hs + self.kh as isize).min((h + self.ph) as isize);
             let hs0 = hs.max(0) as usize;
@@ -320,4 +413,56 @@ fn sum(v: &[f32]) -> f32 {
 thread_local! {
     /// One input row of reductions per thread, grown once to the widest input seen.
     static ROW: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+#[cfg(target_arch = "x86_64")]
+mod max3s2_avx512 {
+    use std::arch::x86_64::*;
+
+    /// One output row of 3x3/2 max pooling: `rows` (1 to 3 input rows of `w`) reduced into
+    /// `v[..w]` (`v[w..]` holds `f32::MIN`), then `y[j] = max(v[2j], v[2j+1], v[2j+2])`.
+    ///
+    /// # Safety
+    /// AVX-512F is present; `v` holds at least `max(w.next_multiple_of(16), 2 *
+    /// ow.next_multiple_of(16) + 32)` floats; `y` points to `ow` writable floats.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn row<'a>(mut rows: impl Iterator<Item = &'a [f32]>, w: usize, v: &mut [f32], y: *mut f32, ow: usize) {
+        let (Some(a), b, c) = (rows.next(), rows.next(), rows.next()) else { return };
+        let vp = v.as_mut_ptr();
+        let mut x0 = 0;
+        while x0 < w {
+            let n = (w - x0).min(16);
+            let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+            // SAFETY: lanes x0..x0+n of rows of w values; v holds w.next_multiple_of(16).
+            unsafe {
+                let mut r = _mm512_maskz_loadu_ps(m, a.as_ptr().add(x0));
+                if let Some(b) = b {
+                    r = _mm512_max_ps(r, _mm512_maskz_loadu_ps(m, b.as_ptr().add(x0)));
+                }
+                if let Some(c) = c {
+                    r = _mm512_max_ps(r, _mm512_maskz_loadu_ps(m, c.as_ptr().add(x0)));
+                }
+                _mm512_mask_storeu_ps(vp.add(x0), m, r);
+            }
+            x0 += 16;
+        }
+        let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        let odd = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
+        let mut j0 = 0;
+        while j0 < ow {
+            let n = (ow - j0).min(16);
+            let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+            // SAFETY: v[2*j0 .. 2*j0 + 34) lies inside v (its length bound); y[j0..j0+n).
+            unsafe {
+                let p = vp.add(2 * j0);
+                let (lo, hi) = (_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(16)));
+                let (lo2, hi2) = (_mm512_loadu_ps(p.add(2)), _mm512_loadu_ps(p.add(18)));
+                let e = _mm512_permutex2var_ps(lo, even, hi);
+                let o = _mm512_permutex2var_ps(lo, odd, hi);
+                let e1 = _mm512_permutex2var_ps(lo2, even, hi2);
+                _mm512_mask_storeu_ps(y.add(j0), m, _mm512_max_ps(_mm512_max_ps(e, o), e1));
+            }
+            j0 += 16;
+        }
+    }
 }
