@@ -226,7 +226,7 @@ impl Map {
 
     /// The exact k-NN of each query over the map (the 8-bit screen, then exact re-scoring).
     fn screened(&self, queries: &[Query<'_>], k: usize, max_d2: f64, allowed: impl Fn(usize, usize) -> bool + Sync) -> Vec<Vec<crate::Neighbour>> {
-        knn_screened(queries, &self.data, self.spec.dim, &self.norms, &self.codes, k, max_d2, allowed)
+        knn_screened(queries, self.descriptors(), &self.norms, &self.codes, k, max_d2, allowed)
     }
 
     /// The `k` records nearest to stored record `seq`, other than those whose seq is within

@@ -11,7 +11,7 @@
 
 use rayon::prelude::*;
 
-use crate::search::{exact_sq_distance, Neighbour};
+use crate::search::{rescore, MatRef, Neighbour};
 
 /// Queries screened together: each 8-bit row is read once per group and its codes widened once.
 const GROUP: usize = 8;
@@ -88,11 +88,9 @@ pub(crate) struct Query<'a> {
 /// Euclidean distance, sorted by (distance, row); only rows at squared distance `<= max_d2`
 /// need be returned (pass `f64::INFINITY` for all). Same contract as [`crate::knn`] over the
 /// rows of `data` (`norms` = their squared norms, `codes` = their 8-bit copies).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn knn_screened<F>(
     queries: &[Query<'_>],
-    data: &[f32],
-    dim: usize,
+    data: MatRef<'_>,
     norms: &[f32],
     codes: &Codes,
     k: usize,
@@ -105,9 +103,9 @@ where
     let mut out = Vec::with_capacity(queries.len());
     for (g, group) in queries.chunks(GROUP).enumerate() {
         let q0 = g * GROUP;
-        let bounds = screen_group(group, q0, dim, norms, codes, &allowed);
+        let bounds = screen_group(group, q0, data.dim(), norms, codes, &allowed);
         for (i, (q, b)) in group.iter().zip(bounds).enumerate() {
-            out.push(select_and_rescore(q.values, data, dim, b, k, max_d2, |r| allowed(q0 + i, r)));
+            out.push(select_and_rescore(q.values, data, b, k, max_d2, |r| allowed(q0 + i, r)));
         }
     }
     out
@@ -254,8 +252,7 @@ unsafe fn code_dot_avx512(q: &[f32], u: &[u8]) -> f64 {
 /// end is `<= min(u_k, max_d2)` is re-scored exactly; the best `k` are returned.
 fn select_and_rescore(
     q: &[f32],
-    data: &[f32],
-    dim: usize,
+    data: MatRef<'_>,
     mut bounds: Vec<Bound>,
     k: usize,
     max_d2: f64,
@@ -273,17 +270,7 @@ fn select_and_rescore(
     // The reported distance is an f32 sqrt of an f64 sum: rows within its rounding of the cut
     // must be re-scored too, or a tie at the k-th place could go the other way than in `knn`.
     let cut = cut.min(max_d2) * (1.0 + SLACK) + f64::MIN_POSITIVE;
-    let mut exact: Vec<Neighbour> = bounds
-        .iter()
-        .filter(|b| b.lo <= cut && allowed(b.row))
-        .filter_map(|b| {
-            let r = data.get(b.row * dim..(b.row + 1) * dim)?;
-            Some(Neighbour { index: b.row, distance: exact_sq_distance(q, r).sqrt() as f32 })
-        })
-        .collect();
-    exact.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.index.cmp(&b.index)));
-    exact.truncate(k);
-    exact
+    rescore(q, data, bounds.iter().filter(|b| b.lo <= cut && allowed(b.row)).map(|b| b.row), k)
 }
 
 #[cfg(test)]
@@ -320,7 +307,7 @@ mod tests {
             codes.push(r);
         }
         let qs: Vec<Query<'_>> = queries.iter().zip(ends).map(|(q, &end)| Query { values: q, end }).collect();
-        knn_screened(&qs, data, dim, &norms, &codes, k, f64::INFINITY, allowed)
+        knn_screened(&qs, m, &norms, &codes, k, f64::INFINITY, allowed)
     }
 
     #[test]
@@ -353,7 +340,7 @@ mod tests {
         let group = [Query { values: &q, end: 64 }];
         let bounds = screen_group(&group, 0, dim, &norms, &codes, &|_, _| true);
         for b in &bounds[0] {
-            let d2 = exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
+            let d2 = crate::search::exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
             assert!(b.lo <= d2 && d2 <= b.hi, "row {}: {} not in [{}, {}]", b.row, d2, b.lo, b.hi);
             assert!(b.hi - b.lo < 0.2, "bound too loose to be useful: {}", b.hi - b.lo);
         }
@@ -384,13 +371,13 @@ mod tests {
         let mut codes = Codes::default();
         data.chunks_exact(dim).for_each(|r| codes.push(r));
         let qs = [Query { values: &q[0], end: 100 }];
-        let all = knn_screened(&qs, &data, dim, &norms, &codes, 1, f64::INFINITY, |_, _| true);
-        let near = knn_screened(&qs, &data, dim, &norms, &codes, 1, 0.01, |_, _| true);
+        let all = knn_screened(&qs, m, &norms, &codes, 1, f64::INFINITY, |_, _| true);
+        let near = knn_screened(&qs, m, &norms, &codes, 1, 0.01, |_, _| true);
         assert_eq!(all, near);
         assert_eq!(all[0][0].index, 5);
         // Below the nearest distance: nothing needs to be returned, and whatever is returned is
         // still the nearest, never another row.
-        let none = knn_screened(&qs, &data, dim, &norms, &codes, 1, 1e-9, |_, _| true);
+        let none = knn_screened(&qs, m, &norms, &codes, 1, 1e-9, |_, _| true);
         assert!(none[0].is_empty() || none[0] == all[0], "{none:?}");
     }
 }

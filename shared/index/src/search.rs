@@ -405,13 +405,14 @@ fn merge_top(a: &mut Vec<Neighbour>, b: Vec<Neighbour>, keep: usize) {
 
 /// Re-scores the screened candidates exactly and keeps the best `k`.
 fn rerank(q: &[f32], refs: MatRef<'_>, cands: Vec<Neighbour>, k: usize) -> Vec<Neighbour> {
-    let mut exact: Vec<Neighbour> = cands
-        .into_iter()
-        .filter_map(|c| {
-            let r = refs.row(c.index)?;
-            Some(Neighbour { index: c.index, distance: exact_sq_distance(q, r).sqrt() as f32 })
-        })
-        .collect();
+    rescore(q, refs, cands.into_iter().map(|c| c.index), k)
+}
+
+/// The best `k` of the given reference rows by exact distance to `q`, sorted by (distance, row):
+/// the last step of every search here, so that all of them report the same distance for a pair.
+pub(crate) fn rescore(q: &[f32], refs: MatRef<'_>, rows: impl Iterator<Item = usize>, k: usize) -> Vec<Neighbour> {
+    let mut exact: Vec<Neighbour> =
+        rows.filter_map(|i| Some(Neighbour { index: i, distance: exact_sq_distance(q, refs.row(i)?).sqrt() as f32 })).collect();
     exact.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.index.cmp(&b.index)));
     exact.truncate(k);
     exact
