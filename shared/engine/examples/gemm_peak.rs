@@ -1,7 +1,8 @@
 //! Single-threaded `gemm` throughput on conv-shaped problems (profiling aid):
 //! `cargo run --release -p dejavu-engine --example gemm_peak -- [M N K]...` (row-major C = A B,
 //! the layout the convolutions use; best of 20 runs). `CONV=1`: SqueezeNet's convolutions, one
-//! thread, our AVX-512 kernel against the `gemm` crate (`CONV=conv1`: that layer only).
+//! thread (`THREADS=2`: two), our AVX-512 kernel against the `gemm` crate (`CONV=conv1`: that layer
+//! only).
 
 use std::time::Instant;
 
@@ -145,16 +146,20 @@ fn conv_timing() {
         kern.relu = Some(0.0);
         let x: Vec<f32> = (0..input.len()).map(|i| (i % 5) as f32 * 0.1).collect();
         let mut y = vec![0.0f32; output.len()];
-        let mut scratch = vec![0.0f32; kern.scratch_len(1)];
+        let threads: usize = std::env::var("THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
+        let mut scratch = vec![0.0f32; kern.scratch_len(threads)];
         let mut line = format!("{name:16} {:5.1} MFLOP:", kern.flops() as f64 / 1e6);
         for fallback in [false, true] {
             FORCE_FALLBACK.store(fallback, Ordering::Relaxed);
             let mut best = f64::MAX;
-            for _ in 0..50 {
-                let t = Instant::now();
-                kern.run(&x, &mut y, &mut scratch, 1);
-                best = best.min(t.elapsed().as_secs_f64());
-            }
+            pool.install(|| {
+                for _ in 0..200 {
+                    let t = Instant::now();
+                    kern.run(&x, &mut y, &mut scratch, threads);
+                    best = best.min(t.elapsed().as_secs_f64());
+                }
+            });
             line += &format!("  {} {:.3} ms {:6.1} GFLOP/s", if fallback { "gemm crate" } else { "ours" }, best * 1e3, kern.flops() as f64 / best / 1e9);
         }
         FORCE_FALLBACK.store(false, Ordering::Relaxed);

@@ -483,6 +483,9 @@ fn planned_backend_matches_naive_forward() {
         let mut be = CpuBackend::new(&m, threads).expect("plan");
         // BN + Scale + leaky ReLU fold into conv1, ReLUs into a, b and fc1, dropout vanishes.
         assert_eq!(be.step_count(), 10, "fused plan");
+        // Blobs whose lifetimes do not overlap share buffers; every tap still comes out right
+        // (each is copied out when complete, before its buffer is reused).
+        assert!(be.buffer_count() < 8, "{} buffers for 10 steps", be.buffer_count());
         let taps = ["conv1", "norm1", "pool1", "a", "b", "cat", "pool2", "fc1", "drop", "fc2", "prob"];
         let got = be.forward(&x, 1, &taps).expect("forward");
         for (name, g) in taps.iter().zip(&got) {

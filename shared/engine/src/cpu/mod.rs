@@ -6,7 +6,8 @@
 //!   for it gets them written straight into its own buffer (no copy);
 //! - BatchNorm and Scale that follow a convolution or inner product in place are folded into its
 //!   weights and bias, and a following in-place (leaky) ReLU is fused into its output pass;
-//! - in-place Dropout is dropped; buffers are allocated once per batch size and reused.
+//! - in-place Dropout is dropped; buffers are allocated once per batch size and reused, and
+//!   blobs whose lifetimes do not overlap share one (taps are copied out when complete).
 //!
 //! Running: a batch of two or more images is split across the pool's threads image by image
 //! (each GEMM single-threaded, one im2col scratch per thread); a single image runs layer by
@@ -143,6 +144,7 @@ impl CpuBackend {
         let Planner { mut blobs, ids, mut steps, layer_step, .. } = p;
         alias_concats(&mut blobs, &mut steps, input);
         validate_aliasing(model, &blobs, &steps)?;
+        assign_slots(&mut blobs, &steps, input);
 
         let mut run_until = Vec::with_capacity(layer_step.len());
         let mut observable = Vec::with_capacity(layer_step.len());
@@ -204,6 +206,12 @@ impl CpuBackend {
         self.steps.len()
     }
 
+    /// Number of activation buffers the plan allocates (blobs with disjoint lifetimes share
+    /// one), for diagnostics.
+    pub fn buffer_count(&self) -> usize {
+        self.buf_len.len()
+    }
+
     /// How many planned steps a forward for these taps runs.
     pub fn steps_for(&self, taps: &[&str]) -> Result<usize, EngineError> {
         Ok(self.resolve(taps)?.1)
@@ -215,8 +223,8 @@ impl CpuBackend {
         Ok(self.steps.iter().take(n).map(Step::flops).sum())
     }
 
-    /// Resolves taps to blob ids and the number of steps to run.
-    fn resolve(&self, taps: &[&str]) -> Result<(Vec<usize>, usize), EngineError> {
+    /// Resolves taps to (blob id, steps that complete it) and the number of steps to run.
+    fn resolve(&self, taps: &[&str]) -> Result<(Vec<(usize, usize)>, usize), EngineError> {
         let mut ids = Vec::with_capacity(taps.len());
         let mut steps = 0;
         for &name in taps {
@@ -237,8 +245,9 @@ impl CpuBackend {
             let Some(&id) = self.blob_ids.get(&tap.blob) else {
                 return Err(invalid_name(&self.model, format!("tap '{name}': blob '{}' has no buffer", tap.blob)));
             };
-            ids.push(id);
-            steps = steps.max(self.run_until.get(tap.after_layer).copied().unwrap_or(self.steps.len()));
+            let done = self.run_until.get(tap.after_layer).copied().unwrap_or(self.steps.len());
+            ids.push((id, done));
+            steps = steps.max(done);
         }
         Ok((ids, steps))
     }
@@ -408,8 +417,19 @@ impl CpuBackend {
         // fork-join meets workers that are still spinning from the previous step instead of
         // waking the caller's thread and a sleeping worker for every layer.
         let mut buffers = std::mem::take(&mut self.buffers);
+        let mut out = vec![Vec::new(); ids.len()];
         {
             let this = &*self;
+            // Buffers are shared by blobs whose lifetimes do not overlap (see `assign_slots`):
+            // a tap is copied out as soon as the steps that complete it have run.
+            let copy_taps = |done: usize, buffers: &[Vec<f32>], out: &mut [Vec<f32>]| {
+                for (o, &(id, d)) in out.iter_mut().zip(&ids) {
+                    if d == done {
+                        *o = this.blob_data(id, buffers, batch);
+                    }
+                }
+            };
+            copy_taps(0, &buffers, &mut out);
             this.pool.install(|| {
                 for i in 0..nsteps {
                     let Some(step) = this.steps.get(i) else { break };
@@ -421,23 +441,25 @@ impl CpuBackend {
                     if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
                         t.push((i, t0.elapsed().as_secs_f64() * 1e3));
                     }
+                    copy_taps(i + 1, &buffers, &mut out);
                 }
             });
         }
         self.buffers = buffers;
         self.scratch = scratch;
-        let mut out = Vec::with_capacity(ids.len());
-        for id in ids {
-            let v = self.blobs[id];
-            let l = self.buf_len[v.buf];
-            let buf = &self.buffers[v.buf];
-            let mut o = Vec::with_capacity(batch * v.shape.len());
-            for n in 0..batch {
-                o.extend_from_slice(&buf[n * l + v.off..n * l + v.off + v.shape.len()]);
-            }
-            out.push(o);
-        }
         Ok(out)
+    }
+
+    /// A copy of blob `id` for the whole batch.
+    fn blob_data(&self, id: usize, buffers: &[Vec<f32>], batch: usize) -> Vec<f32> {
+        let v = self.blobs[id];
+        let l = self.buf_len[v.buf];
+        let buf = &buffers[v.buf];
+        let mut o = Vec::with_capacity(batch * v.shape.len());
+        for n in 0..batch {
+            o.extend_from_slice(&buf[n * l + v.off..n * l + v.off + v.shape.len()]);
+        }
+        o
     }
 }
 
@@ -672,6 +694,61 @@ fn alias_concats(blobs: &mut [BlobView], steps: &mut [Step], input: usize) {
             }
             off += len;
         }
+    }
+}
+
+/// Lets blobs whose lifetimes do not overlap share one buffer, so that a step mostly writes
+/// memory a recent step used (still in cache) instead of a buffer of its own last touched a
+/// forward ago. A buffer lives from the first step that writes it (step 0 for the input) to the
+/// last that reads or writes it; two share only when one's last step comes before the other's
+/// first (a step never reads and writes the same buffer unless the plan already had it so).
+/// Taps are copied out as soon as they are complete, so later reuse cannot spoil them.
+fn assign_slots(blobs: &mut [BlobView], steps: &[Step], input: usize) {
+    let nbuf = blobs.iter().map(|b| b.buf + 1).max().unwrap_or(0);
+    let mut len = vec![0usize; nbuf];
+    for b in blobs.iter() {
+        len[b.buf] = len[b.buf].max(b.off + b.shape.len());
+    }
+    let mut span: Vec<Option<(usize, usize)>> = vec![None; nbuf];
+    let mut touch = |buf: usize, i: usize| {
+        let s = &mut span[buf];
+        *s = Some(s.map_or((i, i), |(lo, hi)| (lo.min(i), hi.max(i))));
+    };
+    touch(blobs[input].buf, 0);
+    for (i, st) in steps.iter().enumerate() {
+        touch(blobs[st.dst].buf, i);
+        for &s in &st.srcs {
+            touch(blobs[s].buf, i);
+        }
+    }
+    let mut order: Vec<usize> = (0..nbuf).filter(|&b| span[b].is_some()).collect();
+    order.sort_by_key(|&b| span[b].map(|s| s.0));
+    // Physical slots: (last step of the current occupant, size).
+    let mut slots: Vec<(usize, usize)> = Vec::new();
+    let mut slot_of = vec![usize::MAX; nbuf];
+    for b in order {
+        let Some((lo, hi)) = span[b] else { continue };
+        // The free slot closest in size (a larger one first), else a new one.
+        let pick = slots
+            .iter()
+            .enumerate()
+            .filter(|(_, (end, _))| *end < lo)
+            .min_by_key(|(_, (_, size))| if *size >= len[b] { size - len[b] } else { usize::MAX / 2 + (len[b] - size) })
+            .map(|(j, _)| j);
+        let j = pick.unwrap_or_else(|| {
+            slots.push((0, 0));
+            slots.len() - 1
+        });
+        slots[j] = (hi, slots[j].1.max(len[b]));
+        slot_of[b] = j;
+    }
+    for b in blobs.iter_mut() {
+        // Blobs of buffers no step touches keep a slot of their own past the shared ones.
+        if slot_of[b.buf] == usize::MAX {
+            slot_of[b.buf] = slots.len();
+            slots.push((usize::MAX, 0));
+        }
+        b.buf = slot_of[b.buf];
     }
 }
 
