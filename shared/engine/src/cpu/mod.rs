@@ -36,17 +36,14 @@ use pool::PoolKernel;
 /// Pooling inputs smaller than this (floats per image) run on one thread at batch 1.
 const PAR_MIN_POOL: usize = 1 << 15;
 
-/// Runs `f(part)` for every part in `0..parts` on the current rayon pool. With one part per
-/// worker, part `t` runs on worker `t`: the same worker computes the same band of rows in
-/// every layer, so it mostly reads what it wrote itself, from its own cache (work stealing
-/// would hand out the parts in any order).
+/// Runs `f(part)` for every part in `0..parts` on the current rayon pool, work-stealing: a
+/// part a slow worker has not picked up yet is run by one that is done. (Pinning part `t` to
+/// worker `t` with `rayon::broadcast`, for cache locality, gave the same minima but worse
+/// medians on this VM, where a vCPU is often descheduled or slow to wake.)
 pub(crate) fn for_parts(parts: usize, f: impl Fn(usize) + Sync) {
     match parts {
         0 => {}
         1 => f(0),
-        _ if parts == rayon::current_num_threads() && rayon::current_thread_index().is_some() => {
-            rayon::broadcast(|ctx| f(ctx.index()));
-        }
         _ => (0..parts).into_par_iter().for_each(&f),
     }
 }
