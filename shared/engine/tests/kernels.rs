@@ -549,3 +549,30 @@ fn gemv_matches_naive_on_odd_sizes() {
         assert!(e < 1e-5, "gemv {n}x{k}: rel err {e}");
     }
 }
+
+/// The spinning helper pool runs every part of every region exactly once, from the activating
+/// thread, and passes a part's panic on to the caller.
+#[test]
+fn spin_pool_runs_every_part_once() {
+    use dejavu_engine::cpu::spin::{SpinPool, for_chunks, for_parts};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    for threads in [1, 2, 3] {
+        let pool = SpinPool::new(threads).expect("helpers");
+        let active = pool.activate();
+        for parts in [0, 1, 2, 3, 7, 64] {
+            for _ in 0..200 {
+                let hits: Vec<AtomicUsize> = (0..parts).map(|_| AtomicUsize::new(0)).collect();
+                for_parts(parts, |p| {
+                    hits[p].fetch_add(1, Ordering::Relaxed);
+                });
+                assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1), "threads {threads} parts {parts}");
+            }
+        }
+        let mut v = vec![0.0f32; 1000];
+        for_chunks(&mut v, 64, |i, c| c.iter_mut().enumerate().for_each(|(j, x)| *x = (i * 64 + j) as f32));
+        assert!(v.iter().enumerate().all(|(i, &x)| x == i as f32), "threads {threads}: chunks");
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| for_parts(4, |p| assert!(p != 2, "part 2 fails"))));
+        assert!(r.is_err(), "threads {threads}: a failing part must fail the region");
+        drop(active);
+    }
+}

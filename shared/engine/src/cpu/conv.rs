@@ -12,7 +12,6 @@ use std::sync::OnceLock;
 
 use dejavu_net::{ConvParams, Shape};
 use gemm::Parallelism;
-use rayon::prelude::*;
 
 use super::matmul::{self, NR};
 
@@ -132,7 +131,7 @@ impl ConvKernel {
             let total = scratch.len();
             let (sp, yp) = (SendPtr(scratch.as_mut_ptr()), &yp);
             let sp = &sp;
-            super::for_parts(parts, |part| {
+            super::spin::for_parts(parts, |part| {
                 let r0 = part * rows;
                 let r1 = (r0 + rows).min(oh);
                 // SAFETY: bands write disjoint output columns [r0*OW, r1*OW) of every channel
@@ -156,7 +155,7 @@ impl ConvKernel {
             if let Some(g) = &grid {
                 let per_c = g.len(self.input.c, oh) / self.input.c.max(1);
                 let ch_per = self.input.c.div_ceil(threads).max(1);
-                scratch[..g.len(self.input.c, oh)].par_chunks_mut(ch_per * per_c).enumerate().for_each(|(part, cs)| {
+                super::spin::for_chunks(&mut scratch[..g.len(self.input.c, oh)], ch_per * per_c, |part, cs| {
                     let c0 = part * ch_per;
                     let chans = (cs.len() / per_c).min(self.input.c - c0);
                     g.prepare(&x[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, 0, oh, cs);
@@ -173,7 +172,7 @@ impl ConvKernel {
                     None => {
                         let taps = self.p.kernel_h * self.p.kernel_w;
                         let ch_per = cin_g.div_ceil(threads).max(1);
-                        scratch[..k * n].par_chunks_mut(ch_per * taps * n).enumerate().for_each(|(part, cs)| {
+                        super::spin::for_chunks(&mut scratch[..k * n], ch_per * taps * n, |part, cs| {
                             let c0 = part * ch_per;
                             let chans = cs.len() / (taps * n);
                             im2col(&xg[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, self.output, cs, n, 0, oh);
@@ -184,7 +183,7 @@ impl ConvKernel {
                 // Whole weight panels per part for our kernel.
                 let per = if own { cout_g.div_ceil(threads).next_multiple_of(matmul::MR) } else { cout_g.div_ceil(threads).max(1) };
                 let (yp, offs, grid) = (&yp, offs.as_deref(), grid.as_ref());
-                super::for_parts(cout_g.div_ceil(per), |part| {
+                super::spin::for_parts(cout_g.div_ceil(per), |part| {
                     let o0 = part * per;
                     let o1 = (o0 + per).min(cout_g);
                     let co = g * cout_g + o0;

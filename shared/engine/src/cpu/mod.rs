@@ -9,9 +9,10 @@
 //! - in-place Dropout is dropped; buffers are allocated once per batch size and reused, and
 //!   blobs whose lifetimes do not overlap share one (taps are copied out when complete).
 //!
-//! Running: a batch of two or more images is split across the pool's threads image by image
-//! (each GEMM single-threaded, one im2col scratch per thread); a single image runs layer by
-//! layer with the GEMM itself (and pooling, channel by channel) spread over the threads.
+//! Running: a batch of two or more images is split across the rayon pool's threads image by
+//! image (each convolution single-threaded, one scratch per thread); a single image runs layer
+//! by layer, each step split into bands of rows (or channels) across the caller and helper
+//! threads that spin between steps ([`spin`]).
 //! A forward runs no step past the one that completes the deepest requested tap.
 
 pub mod conv;
@@ -20,6 +21,7 @@ pub mod matmul;
 pub mod ops;
 pub mod pool;
 pub mod simd;
+pub mod spin;
 
 use std::collections::HashMap;
 
@@ -32,21 +34,10 @@ use conv::ConvKernel;
 use lrn::LrnKernel;
 use ops::FcKernel;
 use pool::PoolKernel;
+use spin::{SpinPool, for_chunks, for_parts};
 
 /// Pooling inputs smaller than this (floats per image) run on one thread at batch 1.
 const PAR_MIN_POOL: usize = 1 << 15;
-
-/// Runs `f(part)` for every part in `0..parts` on the current rayon pool, work-stealing: a
-/// part a slow worker has not picked up yet is run by one that is done. (Pinning part `t` to
-/// worker `t` with `rayon::broadcast`, for cache locality, gave the same minima but worse
-/// medians on this VM, where a vCPU is often descheduled or slow to wake.)
-pub(crate) fn for_parts(parts: usize, f: impl Fn(usize) + Sync) {
-    match parts {
-        0 => {}
-        1 => f(0),
-        _ => (0..parts).into_par_iter().for_each(&f),
-    }
-}
 
 struct SendPtr(*mut f32);
 // SAFETY: only used to hand disjoint rows of one output to pool threads.
@@ -100,6 +91,8 @@ pub struct CpuBackend {
     shapes: BlobShapes,
     threads: usize,
     pool: rayon::ThreadPool,
+    /// Runs the parallel parts of batch-1 steps (helpers that spin between steps).
+    spin: SpinPool,
     blobs: Vec<BlobView>,
     /// Blob name -> blob id, as of the end of the network.
     blob_ids: HashMap<String, usize>,
@@ -130,6 +123,7 @@ impl CpuBackend {
             .thread_name(|i| format!("dejavu-cpu-{i}"))
             .build()
             .map_err(|e| EngineError::Backend { backend: "cpu".into(), message: format!("cannot start {threads} threads: {e}") })?;
+        let spin = SpinPool::new(threads).map_err(|e| EngineError::Backend { backend: "cpu".into(), message: format!("cannot start {threads} threads: {e}") })?;
         let shapes = model.net.blob_shapes().map_err(|e| invalid(model, e.to_string()))?;
         let mut p = Planner { model, shapes: &shapes, blobs: Vec::new(), ids: HashMap::new(), steps: Vec::new(), layer_step: Vec::new(), input: None };
         for (i, layer) in model.net.layers.iter().enumerate() {
@@ -179,6 +173,7 @@ impl CpuBackend {
             shapes,
             threads,
             pool,
+            spin,
             blobs,
             blob_ids: ids,
             steps,
@@ -324,7 +319,8 @@ impl CpuBackend {
                             });
                         } else {
                             let per = k.input.c.div_ceil(parts);
-                            y.par_chunks_mut(per * op_).zip(x_of(n).par_chunks(per * ip)).for_each(|(yc, xc)| k.run_channels(xc, yc));
+                            let x = x_of(n);
+                            for_chunks(y, per * op_, |i, yc| k.run_channels(&x[i * per * ip..], yc));
                         }
                     }
                     Op::Lrn(k) => k.run(x_of(n), y, scr),
@@ -410,9 +406,6 @@ impl CpuBackend {
         if scratch.iter().any(|s| s.len() < self.scratch_len) {
             scratch = (0..self.threads).map(|_| vec![0.0; self.scratch_len]).collect();
         }
-        // One `install` for the whole forward: the steps run on a pool thread, so a step's
-        // fork-join meets workers that are still spinning from the previous step instead of
-        // waking the caller's thread and a sleeping worker for every layer.
         let mut buffers = std::mem::take(&mut self.buffers);
         let mut out = vec![Vec::new(); ids.len()];
         {
@@ -427,7 +420,7 @@ impl CpuBackend {
                 }
             };
             copy_taps(0, &buffers, &mut out);
-            this.pool.install(|| {
+            let mut run = || {
                 for i in 0..nsteps {
                     let Some(step) = this.steps.get(i) else { break };
                     let buf = this.blobs[step.dst].buf;
@@ -440,7 +433,15 @@ impl CpuBackend {
                     }
                     copy_taps(i + 1, &buffers, &mut out);
                 }
-            });
+            };
+            if batch == 1 {
+                // One image: each step split across the spinning helpers and this thread.
+                let _active = this.spin.activate();
+                run();
+            } else {
+                // Images split across the rayon pool; one `install` for the whole forward.
+                this.pool.install(run);
+            }
         }
         self.buffers = buffers;
         self.scratch = scratch;

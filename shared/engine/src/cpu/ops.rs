@@ -36,7 +36,7 @@ impl FcKernel {
             if threads <= 1 || n <= per {
                 gemv(&self.weights, k, x, yr);
             } else {
-                yr.par_chunks_mut(per).zip(self.weights.par_chunks(per * k)).for_each(|(yc, wc)| gemv(wc, k, x, yc));
+                super::spin::for_chunks(yr, per, |i, yc| gemv(&self.weights[i * per * k..], k, x, yc));
             }
             super::conv::bias_act(yr, 1, &self.bias, self.relu);
             return;
