@@ -94,6 +94,9 @@ fn grouped_strided_padded_conv_matches_naive() {
         // narrower than 16 (13 + 2: several output rows per vector).
         (Shape::new(3, 35, 35), conv_params(10, 3, 2, 0, 1)),
         (Shape::new(6, 13, 13), conv_params(9, 3, 1, 1, 1)),
+        // K = 300 and 360: several passes over K, partial sums kept in the output.
+        (Shape::new(300, 9, 11), conv_params(20, 1, 1, 0, 1)),
+        (Shape::new(40, 12, 17), conv_params(12, 3, 1, 1, 1)),
     ];
     for (input, p) in cases {
         let k = input.c / p.group * p.kernel_h * p.kernel_w;

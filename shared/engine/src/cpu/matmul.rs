@@ -136,37 +136,60 @@ fn segments(p0: usize, npos: usize, wg: usize, ow: usize) -> [(u16, isize); SEGS
     out
 }
 
+/// Taps (rows of `B`) per pass over a block of [`NR`] columns: `KC x NR` floats (24 KiB) stay
+/// in L1 while every weight panel reads them.
+const KC: usize = 128;
+
+/// Splits `k` into passes of at most about [`KC`] (no split up to `KC * 3 / 2`): `(passes, per)`.
+fn k_passes(k: usize) -> (usize, usize) {
+    let passes = if k <= KC * 3 / 2 { 1 } else { k.div_ceil(KC) };
+    (passes, k.div_ceil(passes))
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{MR, NR, NV, SEGS, segments};
+    use super::{MR, NR, NV, SEGS, k_passes, segments};
 
     /// Rows of `B` ahead to prefetch.
     const PF: usize = 6;
 
-    /// See [`super::matmul_bias_act`]. Pixel blocks of [`NR`] outermost: one block of `B`
-    /// (`k x NR`, at most ~110 KiB) is read by every weight panel in turn while it sits in L1/L2.
+    /// Which pass over `K` a tile computes: the first starts from zero, later ones from the
+    /// partial sums stored in `C`; only the last adds the bias and applies the activation.
+    #[derive(Clone, Copy)]
+    struct Pass {
+        first: bool,
+        last: bool,
+    }
+
+    /// See [`super::matmul_bias_act`]. Pixel blocks of [`NR`] outermost, then passes of up to
+    /// `KC` rows of `B` (one `KC x NR` piece, read by every weight panel in turn from L1).
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn matmul(m: usize, n: usize, k: usize, ap: *const f32, b: *const f32, ldb: usize, c: *mut f32, ldc: usize, bias: *const f32, relu: Option<f32>) {
         let panels = m.div_ceil(MR);
+        let (passes, per) = k_passes(k);
         let mut j0 = 0;
         while j0 < n {
             let nb = (n - j0).min(NR);
             let nv = nb.div_ceil(16);
             let last = nb - 16 * (nv - 1);
             let mask: __mmask16 = if last == 16 { 0xffff } else { (1u16 << last) - 1 };
-            for p in 0..panels {
-                let rows = (m - p * MR).min(MR);
-                // SAFETY: panel p of ap, columns j0.. of b and c, rows p*MR.. of c and bias
-                // (the caller's contract).
-                unsafe {
-                    let (a, bb, cc, bi) = (ap.add(p * MR * k), b.add(j0), c.add(p * MR * ldc + j0), bias.add(p * MR));
-                    match nv {
-                        3 => tile::<3>(k, a, bb, ldb, mask, cc, ldc, rows, bi, relu),
-                        2 => tile::<2>(k, a, bb, ldb, mask, cc, ldc, rows, bi, relu),
-                        _ => tile::<1>(k, a, bb, ldb, mask, cc, ldc, rows, bi, relu),
+            for q in 0..passes {
+                let (k0, k1) = (q * per, ((q + 1) * per).min(k));
+                let pass = Pass { first: q == 0, last: q + 1 == passes };
+                for p in 0..panels {
+                    let rows = (m - p * MR).min(MR);
+                    // SAFETY: taps k0..k1 of panel p of ap, rows k0..k1 and columns j0.. of b,
+                    // rows p*MR.. of c and bias (the caller's contract).
+                    unsafe {
+                        let (a, bb, cc, bi) = (ap.add(p * MR * k + k0 * MR), b.add(k0 * ldb + j0), c.add(p * MR * ldc + j0), bias.add(p * MR));
+                        match nv {
+                            3 => tile::<3>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass),
+                            2 => tile::<2>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass),
+                            _ => tile::<1>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass),
+                        }
                     }
                 }
             }
@@ -175,12 +198,13 @@ mod avx512 {
         const { assert!(NV == 3) };
     }
 
-    /// See [`super::conv_grid`]: blocks of [`NR`] grid positions outermost, every weight panel
-    /// in turn on each.
+    /// See [`super::conv_grid`]: blocks of [`NR`] grid positions outermost, then passes over
+    /// the taps as in [`matmul`].
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn grid(m: usize, k: usize, ap: *const f32, b: *const f32, offs: *const usize, npos: usize, wg: usize, ow: usize, c: *mut f32, ldc: usize, bias: *const f32, relu: Option<f32>) {
         let panels = m.div_ceil(MR);
+        let (passes, per) = k_passes(k);
         let mut p0 = 0;
         while p0 < npos {
             let nb = (npos - p0).min(NR);
@@ -189,20 +213,25 @@ mod avx512 {
             for (j, sg) in segs.iter_mut().enumerate().take(nv) {
                 *sg = segments(p0 + 16 * j, npos, wg, ow);
             }
-            for p in 0..panels {
-                let rows = (m - p * MR).min(MR);
-                // SAFETY: panel p of ap; grid positions p0.. of b; output rows p*MR.. of c
-                // and bias (the caller's contract).
-                unsafe {
-                    let (a, bb, cc, bi) = (ap.add(p * MR * k), b.add(p0), c.add(p * MR * ldc), bias.add(p * MR));
-                    // Rows of 16 or more: a vector touches at most two output rows.
-                    match (nv, wg >= 16) {
-                        (3, true) => grid_tile::<3, 2>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
-                        (2, true) => grid_tile::<2, 2>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
-                        (_, true) => grid_tile::<1, 2>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
-                        (3, false) => grid_tile::<3, SEGS>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
-                        (2, false) => grid_tile::<2, SEGS>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
-                        _ => grid_tile::<1, SEGS>(k, a, bb, offs, &segs, cc, ldc, rows, bi, relu),
+            for q in 0..passes {
+                let (k0, k1) = (q * per, ((q + 1) * per).min(k));
+                let pass = Pass { first: q == 0, last: q + 1 == passes };
+                for p in 0..panels {
+                    let rows = (m - p * MR).min(MR);
+                    // SAFETY: taps k0..k1 of panel p of ap and of offs; grid positions p0.. of
+                    // b; output rows p*MR.. of c and bias (the caller's contract).
+                    unsafe {
+                        let (a, bb, o, cc, bi) = (ap.add(p * MR * k + k0 * MR), b.add(p0), offs.add(k0), c.add(p * MR * ldc), bias.add(p * MR));
+                        let kc = k1 - k0;
+                        // Rows of 16 or more: a vector touches at most two output rows.
+                        match (nv, wg >= 16) {
+                            (3, true) => grid_tile::<3, 2>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                            (2, true) => grid_tile::<2, 2>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                            (_, true) => grid_tile::<1, 2>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                            (3, false) => grid_tile::<3, SEGS>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                            (2, false) => grid_tile::<2, SEGS>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                            _ => grid_tile::<1, SEGS>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                        }
                     }
                 }
             }
@@ -211,13 +240,26 @@ mod avx512 {
     }
 
     /// One micro tile of [`grid`]: `rows` (<= MR) output channels x `16 * V` grid positions,
-    /// stored through their first `S` segments (a masked store of mask 0 stores nothing: no
-    /// branches on the segments).
+    /// loaded (after the first pass) and stored through their first `S` segments (a masked
+    /// store of mask 0 stores nothing: no branches on the segments).
     #[target_feature(enable = "avx512f")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn grid_tile<const V: usize, const S: usize>(k: usize, a: *const f32, b: *const f32, offs: *const usize, segs: &[[(u16, isize); SEGS]; NV], c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>) {
+    unsafe fn grid_tile<const V: usize, const S: usize>(k: usize, a: *const f32, b: *const f32, offs: *const usize, segs: &[[(u16, isize); SEGS]; NV], c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>, pass: Pass) {
         let mut acc = [[_mm512_setzero_ps(); V]; MR];
+        if !pass.first {
+            for (i, row) in acc.iter_mut().enumerate() {
+                if i < rows {
+                    for (j, r) in row.iter_mut().enumerate() {
+                        for &(mask, at) in &segs[j][..S] {
+                            // SAFETY: the partial sums this tile stored in the previous pass
+                            // (masked lanes are not accessed).
+                            *r = unsafe { _mm512_mask_loadu_ps(*r, mask, c.wrapping_add(i * ldc).wrapping_offset(at)) };
+                        }
+                    }
+                }
+            }
+        }
         let mut ap = a;
         for kk in 0..k {
             // SAFETY: tap kk's row of B at these positions (the caller's contract).
@@ -243,7 +285,7 @@ mod avx512 {
                 // SAFETY: rows < MR valid bias values.
                 let bi = _mm512_set1_ps(unsafe { *bias.add(i) });
                 for (j, &r) in row.iter().enumerate() {
-                    let v = act(_mm512_add_ps(r, bi), relu, zero);
+                    let v = if pass.last { act(_mm512_add_ps(r, bi), relu, zero) } else { r };
                     for &(mask, at) in &segs[j][..S] {
                         // SAFETY: the unmasked lanes are output pixels of row i (masked lanes
                         // are not accessed, so the base may lie outside the row).
@@ -269,12 +311,22 @@ mod avx512 {
     }
 
     /// One micro tile: `rows` (<= MR) output channels x `16 * V` pixels, the last vector of
-    /// pixels masked by `mask`.
+    /// pixels masked by `mask`; partial sums in `C` between passes.
     #[target_feature(enable = "avx512f")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const V: usize>(k: usize, a: *const f32, b: *const f32, ldb: usize, mask: __mmask16, c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>) {
+    unsafe fn tile<const V: usize>(k: usize, a: *const f32, b: *const f32, ldb: usize, mask: __mmask16, c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>, pass: Pass) {
         let mut acc = [[_mm512_setzero_ps(); V]; MR];
+        if !pass.first {
+            for (i, row) in acc.iter_mut().enumerate() {
+                if i < rows {
+                    for (j, r) in row.iter_mut().enumerate() {
+                        // SAFETY: this tile's output pixels, stored by the previous pass.
+                        *r = unsafe { _mm512_maskz_loadu_ps(if j + 1 == V { mask } else { 0xffff }, c.add(i * ldc + 16 * j)) };
+                    }
+                }
+            }
+        }
         let (mut ap, mut bp) = (a, b);
         for _ in 0..k {
             if PF > 0 {
@@ -304,28 +356,19 @@ mod avx512 {
         }
         let zero = _mm512_setzero_ps();
         for (i, row) in acc.iter().enumerate() {
-            if i >= rows {
-                break;
-            }
-            // SAFETY: rows < MR valid bias values and output rows.
-            let bi = _mm512_set1_ps(unsafe { *bias.add(i) });
-            for (j, &r) in row.iter().enumerate() {
-                let mut v = _mm512_add_ps(r, bi);
-                match relu {
-                    None => {}
-                    Some(0.0) => v = _mm512_max_ps(v, zero),
-                    Some(s) => {
-                        let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, zero);
-                        v = _mm512_mask_blend_ps(pos, _mm512_mul_ps(v, _mm512_set1_ps(s)), v);
-                    }
-                }
-                // SAFETY: output row i, pixels of this tile (the last vector masked).
-                unsafe {
-                    let dst = c.add(i * ldc + 16 * j);
-                    if j + 1 == V {
-                        _mm512_mask_storeu_ps(dst, mask, v);
-                    } else {
-                        _mm512_storeu_ps(dst, v);
+            if i < rows {
+                // SAFETY: rows < MR valid bias values and output rows.
+                let bi = _mm512_set1_ps(unsafe { *bias.add(i) });
+                for (j, &r) in row.iter().enumerate() {
+                    let v = if pass.last { act(_mm512_add_ps(r, bi), relu, zero) } else { r };
+                    // SAFETY: output row i, pixels of this tile (the last vector masked).
+                    unsafe {
+                        let dst = c.add(i * ldc + 16 * j);
+                        if j + 1 == V {
+                            _mm512_mask_storeu_ps(dst, mask, v);
+                        } else {
+                            _mm512_storeu_ps(dst, v);
+                        }
                     }
                 }
             }
