@@ -1,7 +1,8 @@
 //! Per-step timing of the CPU backend on a prototxt with seeded random weights (profiling aid):
 //! `cargo run --release -p dejavu-engine --example profile -- PROTOTXT [TAP] [BATCH] [THREADS] [ITERS]`
 //! (`PROFILE_STEPS=1`: per-step medians and minima; `GEMM_CRATE=1`: convolutions on the `gemm`
-//! crate instead of our AVX-512 kernel).
+//! crate instead of our AVX-512 kernel; `WEIGHTS=FILE.safetensors`: real weights; `INPUT_SCALE`: input
+//! range, default 1000 x +-0.05).
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -48,10 +49,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     let (_, ishape) = shapes.input().ok_or("no input")?;
+    // WEIGHTS=FILE.safetensors: the real weights instead of seeded random ones.
+    let weights = match std::env::var_os("WEIGHTS") {
+        Some(f) => Weights::load_safetensors(std::path::Path::new(&f), &net)?,
+        None => Weights { layers },
+    };
     let model = Model {
         name: path.clone(),
         net: net.clone(),
-        weights: Weights { layers },
+        weights,
         weights_origin: WeightsOrigin::SeededRandom(1),
         preprocess: Preprocess { input_w: ishape.w, input_h: ishape.h, mean_bgr: [0.0; 3], scale: 1.0, resize: ResizeMode::Whole },
         labels: None,
@@ -66,7 +72,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         dejavu_engine::cpu::matmul::FORCE_FALLBACK.store(true, std::sync::atomic::Ordering::Relaxed);
     }
     let mut be = CpuBackend::new(&model, threads)?;
-    let x = rnd(batch * ishape.len()).iter().map(|v| v * 1000.0).collect::<Vec<_>>();
+    let scale: f32 = std::env::var("INPUT_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(1000.0);
+    let x = rnd(batch * ishape.len()).iter().map(|v| v * scale).collect::<Vec<_>>();
     for _ in 0..3 {
         be.forward(&x, batch, &[&tap])?;
     }
