@@ -169,40 +169,30 @@ impl PoolKernel {
     }
 
     /// Output rows `[r0, r1)` of one plane for [`Self::is_max3s2`]: per output row, the
-    /// (up to) three input rows reduced into one (16 values a step, the last step masked), then
-    /// each output takes its even, odd and next even value of that row, gathered 16 at a time
-    /// with two-register permutes. Windows past the right or bottom edge (Caffe's ceil mode)
-    /// are clipped: the reduced row is followed by `f32::MIN`.
+    /// (up to) three input rows reduced into one, 16 values a step, and each output takes its
+    /// even, odd and next even value of that row, gathered 16 at a time with two-register
+    /// permutes. Windows past the right or bottom edge (Caffe's ceil mode) are clipped: the
+    /// reduced row reads `f32::MIN` past its end.
     ///
     /// # Safety
     /// `x` is one `H x W` plane, `y` points to its `OH x OW` output plane, whose rows
     /// `[r0, r1)` no other thread accesses meanwhile; [`Self::is_max3s2`] holds.
     unsafe fn max3s2_rows(&self, x: &[f32], y: *mut f32, r0: usize, r1: usize) {
         let (h, w, ow) = (self.input.h, self.input.w, self.output.w);
-        assert!(x.len() >= h * w && r1 <= self.output.h);
-        ROW.with(|buf| {
-            let mut buf = buf.borrow_mut();
-            // The reduced row, then room for the reads of the last step of 16 outputs.
-            let need = (2 * ow.next_multiple_of(16) + 32).max(w.next_multiple_of(16));
-            if buf.len() < need {
-                buf.resize(need, 0.0);
+        assert!(x.len() >= h * w && r1 <= self.output.h && (ow == 0 || 2 * (ow - 1) < w));
+        for i in r0..r1 {
+            let rows = (2 * i..(2 * i + 3).min(h)).map(|r| &x[r * w..(r + 1) * w]);
+            // SAFETY: y's row i (the caller's contract); windows start inside the row (asserted).
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                max3s2_avx512::row(rows, w, y.add(i * ow), ow)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                let _ = rows;
+                unreachable!("max3s2 without AVX-512");
             }
-            let v = &mut buf[..need];
-            v[w..].fill(f32::MIN);
-            for i in r0..r1 {
-                let rows = (2 * i..(2 * i + 3).min(h)).map(|r| &x[r * w..(r + 1) * w]);
-                // SAFETY: v holds need >= the padded row; y's row i (the caller's contract).
-                #[cfg(target_arch = "x86_64")]
-                unsafe {
-                    max3s2_avx512::row(rows, w, v, y.add(i * ow), ow)
-                };
-                #[cfg(not(target_arch = "x86_64"))]
-                {
-                    let _ = rows;
-                    unreachable!("max3s2 without AVX-512");
-                }
-            }
-        });
+        }
     }
 
     /// Max pooling with stride 1, an odd square window and "same" padding (GoogLeNet's
@@ -419,50 +409,56 @@ thread_local! {
 mod max3s2_avx512 {
     use std::arch::x86_64::*;
 
-    /// One output row of 3x3/2 max pooling: `rows` (1 to 3 input rows of `w`) reduced into
-    /// `v[..w]` (`v[w..]` holds `f32::MIN`), then `y[j] = max(v[2j], v[2j+1], v[2j+2])`.
+    /// One output row of 3x3/2 max pooling: `rows` (1 to 3 input rows of `w`) reduced 16
+    /// columns at a time (`f32::MIN` past the row end), and `y[j] = max(v[2j], v[2j+1],
+    /// v[2j+2])` gathered from those registers with two-register permutes (the reduced row never
+    /// goes through memory: reloading it at odd offsets right after storing it stalled).
     ///
     /// # Safety
-    /// AVX-512F is present; `v` holds at least `max(w.next_multiple_of(16), 2 *
-    /// ow.next_multiple_of(16) + 32)` floats; `y` points to `ow` writable floats.
+    /// AVX-512F is present; `y` points to `ow` writable floats and `2 * (ow - 1) + 1 < w`
+    /// (every window starts inside the row).
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn row<'a>(mut rows: impl Iterator<Item = &'a [f32]>, w: usize, v: &mut [f32], y: *mut f32, ow: usize) {
+    pub unsafe fn row<'a>(mut rows: impl Iterator<Item = &'a [f32]>, w: usize, y: *mut f32, ow: usize) {
         let (Some(a), b, c) = (rows.next(), rows.next(), rows.next()) else { return };
-        let vp = v.as_mut_ptr();
-        let mut x0 = 0;
-        while x0 < w {
+        let min = _mm512_set1_ps(f32::MIN);
+        // Columns 16i .. 16i + 16 of the reduced row.
+        let vert = |i: usize| {
+            let x0 = 16 * i;
+            if x0 >= w {
+                return min;
+            }
             let n = (w - x0).min(16);
             let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
-            // SAFETY: lanes x0..x0+n of rows of w values; v holds w.next_multiple_of(16).
+            // SAFETY: lanes x0..x0+n of rows of w values.
             unsafe {
-                let mut r = _mm512_maskz_loadu_ps(m, a.as_ptr().add(x0));
+                let mut r = _mm512_mask_loadu_ps(min, m, a.as_ptr().add(x0));
                 if let Some(b) = b {
-                    r = _mm512_max_ps(r, _mm512_maskz_loadu_ps(m, b.as_ptr().add(x0)));
+                    r = _mm512_max_ps(r, _mm512_mask_loadu_ps(min, m, b.as_ptr().add(x0)));
                 }
                 if let Some(c) = c {
-                    r = _mm512_max_ps(r, _mm512_maskz_loadu_ps(m, c.as_ptr().add(x0)));
+                    r = _mm512_max_ps(r, _mm512_mask_loadu_ps(min, m, c.as_ptr().add(x0)));
                 }
-                _mm512_mask_storeu_ps(vp.add(x0), m, r);
+                r
             }
-            x0 += 16;
-        }
+        };
         let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
         let odd = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
-        let mut j0 = 0;
-        while j0 < ow {
-            let n = (ow - j0).min(16);
+        let mut lo = vert(0);
+        let mut t = 0;
+        while 16 * t < ow {
+            let (mid, hi) = (vert(2 * t + 1), vert(2 * t + 2));
+            // Columns 32t + 2 .. 32t + 34, for the third value of each window.
+            let s0 = _mm512_castsi512_ps(_mm512_alignr_epi32::<2>(_mm512_castps_si512(mid), _mm512_castps_si512(lo)));
+            let s1 = _mm512_castsi512_ps(_mm512_alignr_epi32::<2>(_mm512_castps_si512(hi), _mm512_castps_si512(mid)));
+            let e = _mm512_permutex2var_ps(lo, even, mid);
+            let o = _mm512_permutex2var_ps(lo, odd, mid);
+            let e1 = _mm512_permutex2var_ps(s0, even, s1);
+            let n = (ow - 16 * t).min(16);
             let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
-            // SAFETY: v[2*j0 .. 2*j0 + 34) lies inside v (its length bound); y[j0..j0+n).
-            unsafe {
-                let p = vp.add(2 * j0);
-                let (lo, hi) = (_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(16)));
-                let (lo2, hi2) = (_mm512_loadu_ps(p.add(2)), _mm512_loadu_ps(p.add(18)));
-                let e = _mm512_permutex2var_ps(lo, even, hi);
-                let o = _mm512_permutex2var_ps(lo, odd, hi);
-                let e1 = _mm512_permutex2var_ps(lo2, even, hi2);
-                _mm512_mask_storeu_ps(y.add(j0), m, _mm512_max_ps(_mm512_max_ps(e, o), e1));
-            }
-            j0 += 16;
+            // SAFETY: outputs 16t .. 16t + n of the row.
+            unsafe { _mm512_mask_storeu_ps(y.add(16 * t), m, _mm512_max_ps(_mm512_max_ps(e, o), e1)) };
+            lo = hi;
+            t += 1;
         }
     }
 }
