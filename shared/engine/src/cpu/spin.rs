@@ -4,7 +4,7 @@
 //! workers go to sleep within microseconds, and waking a sleeping thread on a VM costs a
 //! vCPU wake-up (often 100-300 us): paid at almost every step, that doubled our median
 //! forward time against the minimum. Here the helpers spin between the steps of a forward
-//! ([`SpinPool::activate`]) and park only between forwards. Parts are claimed from a shared
+//! ([`SpinPool::activate`]) and park only when no forward has come for 2 ms. Parts are claimed from a shared
 //! counter, so a helper that is late (descheduled) leaves its parts to the threads that are
 //! running.
 
@@ -151,6 +151,16 @@ fn helper(sh: &Shared) {
             return;
         }
         if !sh.active.load(SeqCst) {
+            // Forwards often come back to back (a benchmark, a stream of frames): keep
+            // spinning a little before parking, so that the next one finds the helper awake
+            // for its first step instead of waking it (a vCPU wake-up, 100 us or more).
+            let t0 = std::time::Instant::now();
+            while !sh.active.load(SeqCst) && !sh.stop.load(SeqCst) && t0.elapsed() < LINGER {
+                std::hint::spin_loop();
+            }
+            if sh.active.load(SeqCst) {
+                continue;
+            }
             let g = sh.park.lock().unwrap_or_else(|e| e.into_inner());
             let _g = sh.wake.wait_while(g, |_| !sh.active.load(SeqCst) && !sh.stop.load(SeqCst)).unwrap_or_else(|e| e.into_inner());
             continue;
@@ -173,6 +183,9 @@ fn helper(sh: &Shared) {
         sh.inside.fetch_sub(1, SeqCst);
     }
 }
+
+/// How long a helper spins after a forward before it parks.
+const LINGER: std::time::Duration = std::time::Duration::from_millis(2);
 
 thread_local! {
     /// The pool activated on this thread, if any.
