@@ -4,9 +4,9 @@
 //! workers go to sleep within microseconds, and waking a sleeping thread on a VM costs a
 //! vCPU wake-up (often 100-300 us): paid at almost every step, that doubled our median
 //! forward time against the minimum. Here the helpers spin between the steps of a forward
-//! ([`SpinPool::activate`]) and park only when no forward has come for 2 ms. Parts are claimed from a shared
-//! counter, so a helper that is late (descheduled) leaves its parts to the threads that are
-//! running.
+//! ([`SpinPool::activate`]) and park only when no forward has come for 2 ms. Parts are
+//! claimed from a shared counter, so a helper that is late (descheduled) leaves its parts to
+//! the threads that are running.
 
 use std::cell::Cell;
 use std::panic::AssertUnwindSafe;
