@@ -90,8 +90,8 @@ fn grouped_strided_padded_conv_matches_naive() {
         (Shape::new(12, 14, 14), conv_params(40, 3, 1, 1, 1)),
         (Shape::new(12, 14, 14), conv_params(40, 1, 1, 0, 1)),
         (Shape::new(5, 9, 14), conv_params(70, 3, 1, 1, 1)),
-        // SqueezeNet conv1-like (stride 2 phases, 1 garbage column per grid row) and a grid
-        // narrower than 16 (13 + 2: several output rows per vector).
+        // SqueezeNet conv1-like (stride 2 phases, 1 garbage column per grid row) and a 13x13
+        // map whose grid (15) is too narrow for it (im2col + our kernel).
         (Shape::new(3, 35, 35), conv_params(10, 3, 2, 0, 1)),
         (Shape::new(6, 13, 13), conv_params(9, 3, 1, 1, 1)),
         // K = 300 and 360: several passes over K, partial sums kept in the output.

@@ -84,9 +84,10 @@ pub unsafe fn matmul_bias_act(m: usize, n: usize, k: usize, ap: *const f32, b: *
 
 /// Rows of output a vector of 16 grid positions can touch (grids at least [`GRID_MIN_WIDTH`]
 /// wide).
-const SEGS: usize = 3;
-/// Narrowest grid row [`conv_grid`] takes.
-pub const GRID_MIN_WIDTH: usize = 8;
+const SEGS: usize = 2;
+/// Narrowest grid row [`conv_grid`] takes. (Narrower grids, 13x13 maps with padding, would
+/// need a third store per vector and ran slower than im2col + [`matmul_bias_act`] there.)
+pub const GRID_MIN_WIDTH: usize = 16;
 
 /// A convolution read straight from its prepared input (no column matrix): `C (m x OH*OW,
 /// channel stride ldc) = act(A B + bias)` where column `p` of `B` is grid position `p` and row
@@ -223,14 +224,10 @@ mod avx512 {
                     unsafe {
                         let (a, bb, o, cc, bi) = (ap.add(p * MR * k + k0 * MR), b.add(p0), offs.add(k0), c.add(p * MR * ldc), bias.add(p * MR));
                         let kc = k1 - k0;
-                        // Rows of 16 or more: a vector touches at most two output rows.
-                        match (nv, wg >= 16) {
-                            (3, true) => grid_tile::<3, 2>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
-                            (2, true) => grid_tile::<2, 2>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
-                            (_, true) => grid_tile::<1, 2>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
-                            (3, false) => grid_tile::<3, SEGS>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
-                            (2, false) => grid_tile::<2, SEGS>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
-                            _ => grid_tile::<1, SEGS>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                        match nv {
+                            3 => grid_tile::<3>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                            2 => grid_tile::<2>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
+                            _ => grid_tile::<1>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
                         }
                     }
                 }
@@ -240,18 +237,18 @@ mod avx512 {
     }
 
     /// One micro tile of [`grid`]: `rows` (<= MR) output channels x `16 * V` grid positions,
-    /// loaded (after the first pass) and stored through their first `S` segments (a masked
-    /// store of mask 0 stores nothing: no branches on the segments).
+    /// loaded (after the first pass) and stored through their segments (a masked store of
+    /// mask 0 stores nothing: no branches on the segments).
     #[target_feature(enable = "avx512f")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn grid_tile<const V: usize, const S: usize>(k: usize, a: *const f32, b: *const f32, offs: *const usize, segs: &[[(u16, isize); SEGS]; NV], c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>, pass: Pass) {
+    unsafe fn grid_tile<const V: usize>(k: usize, a: *const f32, b: *const f32, offs: *const usize, segs: &[[(u16, isize); SEGS]; NV], c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>, pass: Pass) {
         let mut acc = [[_mm512_setzero_ps(); V]; MR];
         if !pass.first {
             for (i, row) in acc.iter_mut().enumerate() {
                 if i < rows {
                     for (j, r) in row.iter_mut().enumerate() {
-                        for &(mask, at) in &segs[j][..S] {
+                        for &(mask, at) in &segs[j] {
                             // SAFETY: the partial sums this tile stored in the previous pass
                             // (masked lanes are not accessed).
                             *r = unsafe { _mm512_mask_loadu_ps(*r, mask, c.wrapping_add(i * ldc).wrapping_offset(at)) };
@@ -286,7 +283,7 @@ mod avx512 {
                 let bi = _mm512_set1_ps(unsafe { *bias.add(i) });
                 for (j, &r) in row.iter().enumerate() {
                     let v = if pass.last { act(_mm512_add_ps(r, bi), relu, zero) } else { r };
-                    for &(mask, at) in &segs[j][..S] {
+                    for &(mask, at) in &segs[j] {
                         // SAFETY: the unmasked lanes are output pixels of row i (masked lanes
                         // are not accessed, so the base may lie outside the row).
                         unsafe { _mm512_mask_storeu_ps(c.wrapping_add(i * ldc).wrapping_offset(at), mask, v) };
