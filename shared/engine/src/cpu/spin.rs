@@ -151,12 +151,14 @@ fn helper(sh: &Shared) {
             return;
         }
         if !sh.active.load(SeqCst) {
-            // Forwards often come back to back (a benchmark, a stream of frames): keep
-            // spinning a little before parking, so that the next one finds the helper awake
-            // for its first step instead of waking it (a vCPU wake-up, 100 us or more).
+            // Forwards often come back to back (a benchmark, a stream of frames): stay awake a
+            // little before parking, so that the next one finds the helper running for its
+            // first step instead of waking it (a vCPU wake-up, 100 us or more). Yielding, not
+            // spinning: another process's runnable thread (the mapper beside the extractor)
+            // gets the core meanwhile.
             let t0 = std::time::Instant::now();
             while !sh.active.load(SeqCst) && !sh.stop.load(SeqCst) && t0.elapsed() < LINGER {
-                std::hint::spin_loop();
+                std::thread::yield_now();
             }
             if sh.active.load(SeqCst) {
                 continue;
