@@ -239,9 +239,16 @@ unsafe fn code_dot_avx512(q: &[f32], u: &[u8]) -> f64 {
             }
             l += 64;
         }
+        // Then 16 at a time (dims that are not a multiple of 64).
+        while l + 16 <= end {
+            // SAFETY: l + 16 <= end <= n, as above.
+            let (c, x) = unsafe { (_mm_loadu_si128(up.add(l).cast()), _mm512_loadu_ps(qp.add(l))) };
+            acc[0] = _mm512_fmadd_ps(x, _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(c)), acc[0]);
+            l += 16;
+        }
         let sum = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
         total += f64::from(_mm512_reduce_add_ps(sum));
-        // The tail of the last block (fewer than 64 values).
+        // The tail of the last block (fewer than 16 values).
         total += q.get(l..end).unwrap_or(&[]).iter().zip(u.get(l..end).unwrap_or(&[])).map(|(&x, &c)| f64::from(x) * f64::from(c)).sum::<f64>();
         start = end;
     }
