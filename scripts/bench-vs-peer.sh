@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Side-by-side CPU timing on this machine: dejavu vs onnxruntime (the same graphs, built from our
-# prototxt with Caffe ceil pooling) and, when installed, PyTorch torchvision models.
+# prototxt with Caffe ceil pooling) and, when installed, PyTorch (torchvision's squeezenet1_1 and
+# googlenet; CaffeNet built layer by layer as in its prototxt, since torchvision has none).
 # Batch 1, 2 threads, median ms/image. Random weights everywhere: timing only.
 #
 #   scripts/bench-vs-peer.sh            # onnxruntime (pip-installed into .venv-peer) + dejavu
@@ -27,7 +28,7 @@ DEJAVU=target/release/dejavu
 MODELS=(
   "squeezenet models/squeezenet_v1.1/deploy.prototxt prob pool5 squeezenet1_1"
   "googlenet models/googlenet/deploy.prototxt prob - googlenet"
-  "caffenet models/caffenet/deploy.prototxt prob pool5 alexnet"
+  "caffenet models/caffenet/deploy.prototxt prob pool5 caffenet"
 )
 
 wait_idle() {
@@ -44,8 +45,11 @@ wait_idle() {
 
 dejavu_ms() { # model tap
   wait_idle
-  "$DEJAVU" bench --model "$1" --layer "$2" --batch 1 --threads "$THREADS" --runs "$RUNS" --json \
-    | "$PY" -c "import json,sys; print('%.3f' % json.load(sys.stdin)['median_ms_per_image'])"
+  # The JSON is read after the bench exits: piping it straight into python would start the
+  # interpreter beside the timed forwards (+0.5-1 ms on the median on 2 cores).
+  local json
+  json=$("$DEJAVU" bench --model "$1" --layer "$2" --batch 1 --threads "$THREADS" --runs "$RUNS" --json)
+  "$PY" -c "import json,sys; print('%.3f' % json.loads(sys.argv[1])['median_ms_per_image'])" "$json"
 }
 
 printf "%-12s %-6s %10s %10s %8s %10s %8s\n" model tap dejavu onnxrt ratio torch ratio
@@ -63,8 +67,25 @@ for line in "${MODELS[@]}"; do
 import sys, time, statistics, torch, torchvision
 name, threads, runs = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
-m = getattr(torchvision.models, name)(weights=None, **({"aux_logits": False, "init_weights": False} if name == "googlenet" else {})).eval()
+nn = torch.nn
 size = 224
+if name == "caffenet":
+    # torchvision has no CaffeNet (its alexnet is the later one-GPU variant: other widths, no
+    # groups, no LRN), so the same graph as models/caffenet/deploy.prototxt is built here:
+    # grouped conv2/4/5, Caffe LRN (alpha divided by the window, as Caffe), ceil pooling, 227 input.
+    pool = lambda: nn.MaxPool2d(3, 2, ceil_mode=True)
+    lrn = lambda: nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=1.0)
+    m = nn.Sequential(
+        nn.Conv2d(3, 96, 11, 4), nn.ReLU(), pool(), lrn(),
+        nn.Conv2d(96, 256, 5, padding=2, groups=2), nn.ReLU(), pool(), lrn(),
+        nn.Conv2d(256, 384, 3, padding=1), nn.ReLU(),
+        nn.Conv2d(384, 384, 3, padding=1, groups=2), nn.ReLU(),
+        nn.Conv2d(384, 256, 3, padding=1, groups=2), nn.ReLU(), pool(), nn.Flatten(),
+        nn.Linear(9216, 4096), nn.ReLU(), nn.Linear(4096, 4096), nn.ReLU(), nn.Linear(4096, 1000), nn.Softmax(1),
+    ).eval()
+    size = 227
+else:
+    m = getattr(torchvision.models, name)(weights=None, **({"aux_logits": False, "init_weights": False} if name == "googlenet" else {})).eval()
 x = torch.randn(1, 3, size, size)
 with torch.no_grad():
     for _ in range(5): m(x)
