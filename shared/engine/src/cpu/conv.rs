@@ -1,4 +1,5 @@
-//! Convolution as im2col + GEMM (the `gemm` crate), one image at a time, with groups.
+//! Convolution, one image at a time, with groups: pointwise, implicit on a phase-split grid
+//! ([`Grid`]), or im2col, into our kernel or the `gemm` crate (`docs/algorithms/cpu-engine.md`).
 //!
 //! For image `x` (`C_in x H x W`) and group `g`, the group's input channels are unrolled into a
 //! `K x N` column matrix (`K = C_in/groups * kh * kw`, `N = OH * OW`; row `(c, ki, kj)`, column
