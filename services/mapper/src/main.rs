@@ -243,13 +243,21 @@ impl Mapper {
         Ok(())
     }
 
-    /// The loop test of the frames stored since the last one (`Map::detect_loops`, one pass over
-    /// the map), then per frame: its ack, its closure if any, and its stage latencies. Each
+    /// The acks of the frames stored since the last loop test, then their loop test
+    /// (`Map::detect_loops`, one pass over the map), then per frame its closure if any and its
+    /// stage latencies. Each
     /// frame's search stage is the batch's search time: that is how long it waited for it.
     fn test_loops(&mut self, pending: Vec<Pending>) -> Result<()> {
         if pending.is_empty() {
             return Ok(());
         }
+        // Acks first: every frame here is stored (and fsynced under `every_record`), which is all
+        // an ack promises; sent before the search, they let the extractor go on with its next
+        // frames while the mapper searches (its back-pressure window no longer waits for it).
+        for p in &pending {
+            self.ack(p.h.seq, p.durable)?;
+        }
+        self.notify(update_event::ACK);
         let Some(dm) = self.map.as_ref() else { return Ok(()) };
         let seqs: Vec<u64> = pending.iter().map(|p| p.h.seq).collect();
         let t1 = now_ns();
@@ -258,7 +266,6 @@ impl Mapper {
         for (i, p) in pending.iter().enumerate() {
             let h = &p.h;
             self.hist.record_ns(Stage::Search, search_ns);
-            self.ack(h.seq, p.durable)?;
             match found.as_ref().map(|f| f.get(i).copied().flatten()) {
                 Ok(Some(best)) => {
                     let c = LoopClosure {
@@ -278,7 +285,7 @@ impl Mapper {
                     info!(query = h.seq, matched = best.seq, distance = best.distance, "loop closure");
                     self.notify(update_event::CLOSURE);
                 }
-                Ok(None) => self.notify(update_event::ACK),
+                Ok(None) => {}
                 Err(e) => warn!("loop test for seq {}: {e}", h.seq),
             }
             let done = now_ns();
