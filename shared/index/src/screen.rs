@@ -13,7 +13,8 @@ use rayon::prelude::*;
 
 use crate::search::{rescore, MatRef, Neighbour};
 
-/// Queries screened together: each 8-bit row is read once per group and its codes widened once.
+/// Queries screened together: each 8-bit row comes from memory once per group (the other
+/// queries of the group read it again from cache).
 const GROUP: usize = 8;
 /// Rows per parallel task.
 const ROWS_PER_TASK: usize = 32;
