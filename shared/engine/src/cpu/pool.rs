@@ -104,20 +104,27 @@ impl PoolKernel {
             });
             return;
         }
-        ROW.with(|row| {
-            let mut row = row.borrow_mut();
-            let len = self.row_len();
-            // The padded row, then the even and odd halves of stride-2 passes.
-            let need = len + 2 * (len / 2 + 2);
-            if row.len() < need {
-                row.resize(need, 0.0);
-            }
-            let (row, tmp) = row[..need].split_at_mut(len);
+        self.with_row_buffers(|row, tmp| {
             super::simd::simd(#[inline(always)] || {
                 for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
                     self.plane(xc, yc, 0, row, tmp);
                 }
             });
+        });
+    }
+
+    /// Runs `f` with this thread's row buffers: the padded row, then room for the even and odd
+    /// halves of stride-2 passes.
+    fn with_row_buffers(&self, f: impl FnOnce(&mut [f32], &mut [f32])) {
+        ROW.with(|row| {
+            let mut row = row.borrow_mut();
+            let len = self.row_len();
+            let need = len + 2 * (len / 2 + 2);
+            if row.len() < need {
+                row.resize(need, 0.0);
+            }
+            let (row, tmp) = row[..need].split_at_mut(len);
+            f(row, tmp);
         });
     }
 
@@ -142,14 +149,7 @@ impl PoolKernel {
             }
             return;
         }
-        ROW.with(|row| {
-            let mut row = row.borrow_mut();
-            let len = self.row_len();
-            let need = len + 2 * (len / 2 + 2);
-            if row.len() < need {
-                row.resize(need, 0.0);
-            }
-            let (row, tmp) = row[..need].split_at_mut(len);
+        self.with_row_buffers(|row, tmp| {
             super::simd::simd(#[inline(always)] || {
                 for (c, xc) in x.chunks_exact(ip).take(self.input.c).enumerate() {
                     // SAFETY: rows [r0, r1) of channel c (the caller's contract).
