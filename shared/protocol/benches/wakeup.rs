@@ -102,15 +102,26 @@ fn receive(cfg: &Config, mode: &str, frames: u64) -> Result<()> {
     if mode == "waitset" {
         let ws = ports.waitset().map_err(|e| anyhow!("{e}"))?;
         let _guard = ws.attach_notification(&listener).map_err(|e| anyhow!("attach: {e:?}"))?;
-        while hist.len() < frames {
+        let mut last = std::time::Instant::now();
+        // Until every frame came, or none for `timeout` (a frame the queue dropped never comes).
+        while hist.len() < frames && last.elapsed() < timeout {
             ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout).map_err(|e| anyhow!("waitset: {e:?}"))?;
             let _ = listener.try_wait(|_| {});
+            let before = hist.len();
             drain(&mut hist)?;
+            if hist.len() > before {
+                last = std::time::Instant::now();
+            }
         }
     } else {
-        while hist.len() < frames {
+        let mut last = std::time::Instant::now();
+        while hist.len() < frames && last.elapsed() < timeout {
             listener.timed_wait(|_| {}, timeout).map_err(|e| anyhow!("wait: {e:?}"))?;
+            let before = hist.len();
             drain(&mut hist)?;
+            if hist.len() > before {
+                last = std::time::Instant::now();
+            }
         }
     }
     let us = |q: f64| hist.value_at_quantile(q) as f64 / 1e3;
