@@ -245,8 +245,8 @@ impl Mapper {
 
     /// The acks of the frames stored since the last loop test, then their loop test
     /// (`Map::detect_loops`, one pass over the map), then per frame its closure if any and its
-    /// stage latencies. Each
-    /// frame's search stage is the batch's search time: that is how long it waited for it.
+    /// stage latencies. Each frame's search stage is the batch's search time: that is how long
+    /// it waited for it.
     fn test_loops(&mut self, pending: Vec<Pending>) -> Result<()> {
         if pending.is_empty() {
             return Ok(());

@@ -289,7 +289,8 @@ impl Map {
             // The stored rows themselves, in place: nothing is copied.
             queries.push(Query { values: rec.descriptor, end: self.loop_candidates(seq, exclude_window) });
         }
-        let lists = self.screened(&queries, 1, max_d2, |i, r| queries.get(i).is_some_and(|q| r < q.end));
+        // Each query's `end` is the loop-closure rule's prefix: no other filter.
+        let lists = self.screened(&queries, 1, max_d2, |_, _| true);
         Ok(lists.into_iter().map(|l| self.to_matches(l).into_iter().next()).collect())
     }
 }
