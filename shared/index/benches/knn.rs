@@ -1,5 +1,7 @@
 //! Exact k-NN over maps of 10 000 descriptors of 9216-d (squeezenet/AlexNet pool5 size) and
 //! 1000-d: one query (the mapper's per-frame loop test) and a batch of 100 (offline evaluation).
+//! Then the mapper's loop test as `scripts/bench-pipeline.sh` runs it: 1000 stored frames of
+//! 50176-d (squeezenet pool5 at 227x227), ReLU-like, the last 1, 4 or 8 tested in one pass.
 //!
 //! `cargo bench -p dejavu-index --bench knn`
 
@@ -47,6 +49,29 @@ fn bench(c: &mut Criterion) {
         });
         g.finish();
     }
+    pipeline_loop_test(c);
+}
+
+fn pipeline_loop_test(c: &mut Criterion) {
+    let (rows, dim) = (1000usize, 50176usize);
+    let mut data = normalised(rows, dim, 3);
+    for r in data.chunks_exact_mut(dim) {
+        r.iter_mut().for_each(|x| *x = x.max(0.0));
+        let n = r.iter().map(|x| x * x).sum::<f32>().sqrt();
+        r.iter_mut().for_each(|x| *x /= n);
+    }
+    let mut map = Map::new(MapSpec { model: "bench".into(), layer: "pool5".into(), dim }).expect("map");
+    for (s, d) in data.chunks_exact(dim).enumerate() {
+        map.append(s as u64, 0, d).expect("append");
+    }
+    let mut g = c.benchmark_group(format!("detect_loops_{rows}x{dim}"));
+    g.sample_size(10).measurement_time(Duration::from_secs(6)).warm_up_time(Duration::from_secs(1));
+    for batch in [1usize, 4, 8] {
+        let seqs: Vec<u64> = (rows - batch..rows).map(|s| s as u64).collect();
+        g.throughput(Throughput::Elements(batch as u64));
+        g.bench_with_input(BenchmarkId::new("batch", batch), &seqs, |b, seqs| b.iter(|| black_box(map.detect_loops(seqs, 108, 0.7).expect("detect"))));
+    }
+    g.finish();
 }
 
 criterion_group!(benches, bench);

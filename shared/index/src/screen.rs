@@ -32,6 +32,8 @@ pub(crate) struct RowCode {
     err: f64,
     /// `||u||` (bounds the rounding of `Σ q_i u_i`).
     code_norm: f64,
+    /// `Σ u_i` (exact: an integer below 2^53).
+    code_sum: f64,
 }
 
 /// The 8-bit copies of a map's rows, in row order.
@@ -67,13 +69,14 @@ impl Codes {
         }
         let (scale, offset) = if scale.is_finite() { (scale, lo) } else { (0.0, lo) };
         // x̃ in f64 is exact (an f32 times an 8-bit integer plus an f32), so ε is accurate to f64 rounding.
-        let (mut err2, mut code2) = (0.0f64, 0.0f64);
+        let (mut err2, mut code2, mut sum) = (0.0f64, 0.0f64, 0.0f64);
         for (&v, &u) in x.iter().zip(self.codes.get(start..).unwrap_or(&[])) {
             let r = f64::from(v) - (f64::from(offset) + f64::from(scale) * f64::from(u));
             err2 += r * r;
             code2 += f64::from(u) * f64::from(u);
+            sum += f64::from(u);
         }
-        self.rows.push(RowCode { scale, offset, err: err2.sqrt() * (1.0 + 1e-9), code_norm: code2.sqrt() });
+        self.rows.push(RowCode { scale, offset, err: err2.sqrt() * (1.0 + 1e-9), code_norm: code2.sqrt(), code_sum: sum });
     }
 }
 
@@ -101,10 +104,19 @@ pub(crate) fn knn_screened<F>(
 where
     F: Fn(usize, usize) -> bool + Sync,
 {
+    knn_screened_as(integer_screen_available(), queries, data, norms, codes, k, max_d2, allowed)
+}
+
+/// [`knn_screened`] with the screen chosen: `integer` or f32 queries (the tests run both).
+#[allow(clippy::too_many_arguments)]
+fn knn_screened_as<F>(integer: bool, queries: &[Query<'_>], data: MatRef<'_>, norms: &[f32], codes: &Codes, k: usize, max_d2: f64, allowed: F) -> Vec<Vec<Neighbour>>
+where
+    F: Fn(usize, usize) -> bool + Sync,
+{
     let mut out = Vec::with_capacity(queries.len());
     for (g, group) in queries.chunks(GROUP).enumerate() {
         let q0 = g * GROUP;
-        let bounds = screen_group(group, q0, data.dim(), norms, codes, &allowed);
+        let bounds = screen_group(group, q0, data.dim(), norms, codes, integer, &allowed);
         for (i, (q, b)) in group.iter().zip(bounds).enumerate() {
             out.push(select_and_rescore(q.values, data, b, k, max_d2, |r| allowed(q0 + i, r)));
         }
@@ -120,8 +132,70 @@ struct Bound {
     hi: f64,
 }
 
+/// Whether this CPU runs the integer screen (AVX-512 VNNI: 64 byte products per instruction).
+fn integer_screen_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw") && std::arch::is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A query quantised for the integer screen: `q̂_i = lo + step·v_i`, `v_i ∈ 0..=255`, stored as
+/// `w_i = v_i − 128` (the signed operand of the byte dot product).
+struct QuantQuery {
+    w: Vec<i8>,
+    lo: f64,
+    step: f64,
+    /// `Σ v_i` (exact).
+    v_sum: f64,
+    /// `||q − q̂||`, rounded up.
+    delta: f64,
+}
+
+impl QuantQuery {
+    fn new(q: &[f32]) -> Self {
+        let (lo, hi) = q.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        let (lo, hi) = if lo <= hi { (f64::from(lo), f64::from(hi)) } else { (0.0, 0.0) };
+        let step = (hi - lo) / 255.0;
+        let step = if step > 0.0 && step.is_finite() { step } else { 0.0 };
+        // The codes may round any way (f32 here, vectorised): `delta` below measures, in f64,
+        // what q̂ = lo + step·v misses of q, and only `delta` enters the bound.
+        let (lo32, inv32) = (lo as f32, if step > 0.0 { (1.0 / step) as f32 } else { 0.0 });
+        // Round half up by truncation of a value >= 0 (`f32::round` is a libm call).
+        let v: Vec<u8> = q.iter().map(|&x| ((x - lo32) * inv32 + 0.5).clamp(0.0, 255.0) as u8).collect();
+        let (mut d2, mut v_sum) = ([0.0f64; 8], [0u64; 8]);
+        for (qc, vc) in q.chunks(8).zip(v.chunks(8)) {
+            for (l, (&x, &c)) in qc.iter().zip(vc).enumerate() {
+                let r = f64::from(x) - (lo + step * f64::from(c));
+                if let (Some(d), Some(s)) = (d2.get_mut(l), v_sum.get_mut(l)) {
+                    *d += r * r;
+                    *s += u64::from(c);
+                }
+            }
+        }
+        let w = v.iter().map(|&c| (i16::from(c) - 128) as i8).collect();
+        Self { w, lo, step, v_sum: v_sum.iter().sum::<u64>() as f64, delta: d2.iter().sum::<f64>().sqrt() * (1.0 + 1e-9) }
+    }
+
+    /// `q̂·x̃` for a row with codes `u` (its `Σ u` in `code`), and a bound on its f64 rounding.
+    fn dot(&self, code: &RowCode, u: &[u8], dim: usize) -> (f64, f64) {
+        // Σ v_i u_i = Σ w_i u_i + 128 Σ u_i, exact in integers.
+        let vu = code_idot(&self.w, u) as f64 + 128.0 * code.code_sum;
+        let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
+        let terms = [dim as f64 * self.lo * offset, self.lo * scale * code.code_sum, self.step * offset * self.v_sum, self.step * scale * vu];
+        let rounding = 1e-12 * terms.iter().map(|t| t.abs()).sum::<f64>();
+        (terms.iter().sum(), rounding)
+    }
+}
+
 /// Screens a group of queries against every row below their `end`s: one pass over the codes.
-fn screen_group<F>(group: &[Query<'_>], q0: usize, dim: usize, norms: &[f32], codes: &Codes, allowed: &F) -> Vec<Vec<Bound>>
+/// `integer`: quantise the queries too and use the integer dot product (only where
+/// [`integer_screen_available`]; else the scalar fallback is slow); otherwise the queries stay f32.
+fn screen_group<F>(group: &[Query<'_>], q0: usize, dim: usize, norms: &[f32], codes: &Codes, integer: bool, allowed: &F) -> Vec<Vec<Bound>>
 where
     F: Fn(usize, usize) -> bool + Sync,
 {
@@ -132,6 +206,7 @@ where
             (sum, sq.sqrt(), sq)
         })
         .collect();
+    let quant: Vec<QuantQuery> = if integer { group.iter().map(|q| QuantQuery::new(q.values)).collect() } else { Vec::new() };
     let end = group.iter().map(|q| q.end).max().unwrap_or(0).min(codes.rows.len()).min(norms.len());
     let sqrt_dim = (dim as f64).sqrt();
     let tasks = end.div_ceil(ROWS_PER_TASK);
@@ -140,25 +215,29 @@ where
         .map(|t| {
             let (r0, r1) = (t * ROWS_PER_TASK, ((t + 1) * ROWS_PER_TASK).min(end));
             let mut found = vec![Vec::new(); group.len()];
-            let mut dots = [0.0f64; GROUP];
             for r in r0..r1 {
-                let wanted: [bool; GROUP] = std::array::from_fn(|i| group.get(i).is_some_and(|q| r < q.end && allowed(q0 + i, r)));
-                if !wanted.iter().any(|&w| w) {
-                    continue;
-                }
                 let (Some(code), Some(row_codes), Some(&xn2)) = (codes.rows.get(r), codes.codes.get(r * dim..(r + 1) * dim), norms.get(r)) else {
                     continue;
                 };
-                code_dots(group, row_codes, &wanted, &mut dots);
-                for (i, list) in found.iter_mut().enumerate() {
-                    let (Some(&(qsum, qnorm, qn2)), Some(&w), Some(&s)) = (stats.get(i), wanted.get(i), dots.get(i)) else { continue };
-                    if !w {
+                let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
+                let xn2 = f64::from(xn2);
+                for (i, (list, q)) in found.iter_mut().zip(group).enumerate() {
+                    let Some(&(qsum, qnorm, qn2)) = stats.get(i) else { continue };
+                    if r >= q.end || !allowed(q0 + i, r) {
                         continue;
                     }
-                    let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
-                    let approx = scale * s + offset * qsum;
-                    let xn2 = f64::from(xn2);
-                    let err = qnorm * code.err + SLACK * qnorm * (scale * code.code_norm + offset.abs() * sqrt_dim);
+                    // `approx` ≈ q·x with |q·x − approx| <= err (docs/algorithms/search.md).
+                    let (approx, err) = match quant.get(i) {
+                        Some(qq) => {
+                            // q·x = q̂·x̃ + (q − q̂)·x̃ + q·(x − x̃), and ||x̃|| <= ||x|| + ε.
+                            let (d, rounding) = qq.dot(code, row_codes, dim);
+                            (d, qnorm * code.err + qq.delta * (xn2.sqrt() * (1.0 + SLACK) + code.err) + rounding)
+                        }
+                        None => {
+                            let s = code_dot(q.values, row_codes);
+                            (scale * s + offset * qsum, qnorm * code.err + SLACK * qnorm * (scale * code.code_norm + offset.abs() * sqrt_dim))
+                        }
+                    };
                     let centre = qn2 + xn2 - 2.0 * approx;
                     let pad = 2.0 * err + SLACK * (qn2 + xn2);
                     list.push(Bound { row: r, lo: centre - pad, hi: centre + pad });
@@ -176,14 +255,59 @@ where
     bounds
 }
 
-/// `dots[i] = Σ_l q_i[l] · u[l]` for the wanted queries of the group (0 for the others).
-fn code_dots(group: &[Query<'_>], codes: &[u8], wanted: &[bool; GROUP], dots: &mut [f64; GROUP]) {
-    *dots = [0.0; GROUP];
-    for ((q, &want), dot) in group.iter().zip(wanted).zip(dots.iter_mut()) {
-        if want {
-            *dot = code_dot(q.values, codes);
-        }
+/// `Σ w[l] · u[l]` over the common length, exact.
+fn code_idot(w: &[i8], u: &[u8]) -> i64 {
+    #[cfg(target_arch = "x86_64")]
+    if integer_screen_available() {
+        // SAFETY: the CPU supports AVX-512F, BW and VNNI, checked just above.
+        return unsafe { code_idot_vnni(w, u) };
     }
+    w.iter().zip(u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum()
+}
+
+/// Bytes per block of [`code_idot_vnni`] before its i32 lanes are summed into i64: a lane gains
+/// at most 4·255·128 per instruction and sees block/64 of them across the four accumulators.
+const IDOT_BLOCK: usize = 65536;
+
+/// [`code_idot`] with AVX-512 VNNI: `vpdpbusd` multiplies 64 code bytes by 64 signed query
+/// bytes and adds each group of four products into an i32 lane; four independent accumulators.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn code_idot_vnni(w: &[i8], u: &[u8]) -> i64 {
+    use std::arch::x86_64::*;
+    let n = w.len().min(u.len());
+    let (wp, up) = (w.as_ptr(), u.as_ptr());
+    let mut total = 0i64;
+    let mut start = 0;
+    while start < n {
+        let end = (start + IDOT_BLOCK).min(n);
+        let mut acc = [_mm512_setzero_si512(); 4];
+        let mut l = start;
+        while l + 256 <= end {
+            for (j, a) in acc.iter_mut().enumerate() {
+                let off = l + 64 * j;
+                // The codes stream from memory: ask for them well ahead (a hint: no fault past the end).
+                _mm_prefetch::<_MM_HINT_T0>(up.wrapping_add(off + PREFETCH).cast());
+                // SAFETY: off + 64 <= l + 256 <= end <= n, the length of both slices (unaligned loads).
+                let (c, x) = unsafe { (_mm512_loadu_si512(up.add(off).cast()), _mm512_loadu_si512(wp.add(off).cast())) };
+                *a = _mm512_dpbusd_epi32(*a, c, x);
+            }
+            l += 256;
+        }
+        while l + 64 <= end {
+            // SAFETY: l + 64 <= end <= n, as above.
+            let (c, x) = unsafe { (_mm512_loadu_si512(up.add(l).cast()), _mm512_loadu_si512(wp.add(l).cast())) };
+            acc[0] = _mm512_dpbusd_epi32(acc[0], c, x);
+            l += 64;
+        }
+        let sum = _mm512_add_epi32(_mm512_add_epi32(acc[0], acc[1]), _mm512_add_epi32(acc[2], acc[3]));
+        let wide = _mm512_add_epi64(_mm512_cvtepi32_epi64(_mm512_castsi512_si256(sum)), _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(sum)));
+        total += _mm512_reduce_add_epi64(wide);
+        // The tail of the last block (fewer than 64 values).
+        total += w.get(l..end).unwrap_or(&[]).iter().zip(u.get(l..end).unwrap_or(&[])).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum::<i64>();
+        start = end;
+    }
+    total
 }
 
 /// `Σ q[l] · u[l]` over the common length, summed in f32 within blocks of [`DOT_BLOCK`] values
@@ -307,7 +431,12 @@ mod tests {
         v
     }
 
-    fn screened(data: &[f32], dim: usize, queries: &[Vec<f32>], ends: &[usize], k: usize, allowed: impl Fn(usize, usize) -> bool + Sync) -> Vec<Vec<Neighbour>> {
+    /// The screens this CPU can run: f32 queries always, integer where AVX-512 VNNI is present.
+    fn modes() -> Vec<bool> {
+        if integer_screen_available() { vec![false, true] } else { vec![false] }
+    }
+
+    fn screened(integer: bool, data: &[f32], dim: usize, queries: &[Vec<f32>], ends: &[usize], k: usize, allowed: impl Fn(usize, usize) -> bool + Sync) -> Vec<Vec<Neighbour>> {
         let m = MatRef::from_rows(data, dim).expect("valid");
         let norms = crate::search::squared_norms(m);
         let mut codes = Codes::default();
@@ -315,7 +444,7 @@ mod tests {
             codes.push(r);
         }
         let qs: Vec<Query<'_>> = queries.iter().zip(ends).map(|(q, &end)| Query { values: q, end }).collect();
-        knn_screened(&qs, m, &norms, &codes, k, f64::INFINITY, allowed)
+        knn_screened_as(integer, &qs, m, &norms, &codes, k, f64::INFINITY, allowed)
     }
 
     #[test]
@@ -327,12 +456,28 @@ mod tests {
             let ends: Vec<usize> = (0..queries.len()).map(|i| n - 20 * i).collect();
             let allowed = |q: usize, r: usize| r < n - 20 * q && (q + r) % 5 != 2;
             for k in [1, 3, 10] {
-                let got = screened(&data, dim, &queries, &ends, k, allowed);
                 let flat: Vec<f32> = queries.concat();
                 let want = knn(MatRef::from_rows(&flat, dim).expect("q"), MatRef::from_rows(&data, dim).expect("r"), k, allowed).expect("knn");
-                // Same rows, same distances, bit for bit (the same exact re-scoring).
-                assert_eq!(got, want, "relu {relu}, dim {dim}, k {k}");
+                for integer in modes() {
+                    let got = screened(integer, &data, dim, &queries, &ends, k, allowed);
+                    // Same rows, same distances, bit for bit (the same exact re-scoring).
+                    assert_eq!(got, want, "relu {relu}, dim {dim}, k {k}, integer screen {integer}");
+                }
             }
+        }
+    }
+
+    #[test]
+    fn the_integer_dot_is_exact_at_every_length_and_extreme() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for n in [0usize, 1, 63, 64, 65, 255, 256, 257, 1000, 65536, 65600, 131_078] {
+            let w: Vec<i8> = (0..n).map(|_| rng.random_range(i8::MIN..=i8::MAX)).collect();
+            let u: Vec<u8> = (0..n).map(|_| rng.random_range(0..=u8::MAX)).collect();
+            let want: i64 = w.iter().zip(&u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum();
+            assert_eq!(code_idot(&w, &u), want, "n {n}");
+            // The largest products everywhere: no i32 lane overflows.
+            let (w, u) = (vec![i8::MIN; n], vec![u8::MAX; n]);
+            assert_eq!(code_idot(&w, &u), -128 * 255 * n as i64, "n {n}, extreme");
         }
     }
 
@@ -346,11 +491,14 @@ mod tests {
         let mut codes = Codes::default();
         data.chunks_exact(dim).for_each(|r| codes.push(r));
         let group = [Query { values: &q, end: 64 }];
-        let bounds = screen_group(&group, 0, dim, &norms, &codes, &|_, _| true);
-        for b in &bounds[0] {
-            let d2 = crate::search::exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
-            assert!(b.lo <= d2 && d2 <= b.hi, "row {}: {} not in [{}, {}]", b.row, d2, b.lo, b.hi);
-            assert!(b.hi - b.lo < 0.2, "bound too loose to be useful: {}", b.hi - b.lo);
+        for integer in modes() {
+            let bounds = screen_group(&group, 0, dim, &norms, &codes, integer, &|_, _| true);
+            assert_eq!(bounds[0].len(), 64);
+            for b in &bounds[0] {
+                let d2 = crate::search::exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
+                assert!(b.lo <= d2 && d2 <= b.hi, "integer {integer}, row {}: {} not in [{}, {}]", b.row, d2, b.lo, b.hi);
+                assert!(b.hi - b.lo < 0.2, "integer {integer}: bound too loose to be useful: {}", b.hi - b.lo);
+            }
         }
     }
 
@@ -364,9 +512,11 @@ mod tests {
         assert_eq!(codes.rows[1].err, 0.0);
         assert!(codes.rows[2].err < 0.02 * (dim as f64).sqrt());
         let q = vec![vec![0.3f32; dim]];
-        let got = screened(&data, dim, &q, &[3], 2, |_, _| true);
-        assert_eq!(got[0][0], Neighbour { index: 1, distance: 0.0 });
-        assert_eq!(got[0][1].index, 0);
+        for integer in modes() {
+            let got = screened(integer, &data, dim, &q, &[3], 2, |_, _| true);
+            assert_eq!(got[0][0], Neighbour { index: 1, distance: 0.0 });
+            assert_eq!(got[0][1].index, 0);
+        }
     }
 
     #[test]
@@ -379,13 +529,15 @@ mod tests {
         let mut codes = Codes::default();
         data.chunks_exact(dim).for_each(|r| codes.push(r));
         let qs = [Query { values: &q[0], end: 100 }];
-        let all = knn_screened(&qs, m, &norms, &codes, 1, f64::INFINITY, |_, _| true);
-        let near = knn_screened(&qs, m, &norms, &codes, 1, 0.01, |_, _| true);
-        assert_eq!(all, near);
-        assert_eq!(all[0][0].index, 5);
-        // Below the nearest distance: nothing needs to be returned, and whatever is returned is
-        // still the nearest, never another row.
-        let none = knn_screened(&qs, m, &norms, &codes, 1, 1e-9, |_, _| true);
-        assert!(none[0].is_empty() || none[0] == all[0], "{none:?}");
+        for integer in modes() {
+            let all = knn_screened_as(integer, &qs, m, &norms, &codes, 1, f64::INFINITY, |_, _| true);
+            let near = knn_screened_as(integer, &qs, m, &norms, &codes, 1, 0.01, |_, _| true);
+            assert_eq!(all, near);
+            assert_eq!(all[0][0].index, 5);
+            // Below the nearest distance: nothing needs to be returned, and whatever is returned
+            // is still the nearest, never another row.
+            let none = knn_screened_as(integer, &qs, m, &norms, &codes, 1, 1e-9, |_, _| true);
+            assert!(none[0].is_empty() || none[0] == all[0], "{none:?}");
+        }
     }
 }
