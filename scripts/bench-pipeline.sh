@@ -25,7 +25,8 @@
 #                       per image after decoding; decode runs in ingest, overlapped)
 #   overhead        (T - C) / T: everything the pipeline adds per frame beyond CNN compute
 #                   (receive, descriptor publish, waits, scheduling); also printed with
-#                   C = mean(forward) alone.
+#                   C = mean(forward) alone. The extractor's own split of its time (compute,
+#                   publish, waiting for frames, waiting for acks, other) is printed after it.
 #
 # Usage: scripts/bench-pipeline.sh [FRAMES] [CONFIG]   (CONFIG default configs/default.toml)
 set -euo pipefail
@@ -67,7 +68,10 @@ run_pass() { # NAME FPS
       -e "s#^folders = .*#folders = [\"$TMP/frames/ref\", \"$TMP/frames/query\"]#" \
       -e "s#^map_file = .*#map_file = \"$TMP/$1.djm\"#" "$BASE" > "$CFG"
   echo "== pass $1: $FRAMES frames, fps = $2 =="
+  local before; before=$(head -1 /proc/stat)
   target/release/dejavu up --config "$CFG" 2>"$TMP/$1.log" | tee "$TMP/$1.txt"
+  # CPU time the hypervisor gave to others while this VM wanted it (/proc/stat "steal")
+  { echo "$before"; head -1 /proc/stat; } | awk 'NR == 1 { for (i = 2; i <= NF; i++) a[i] = $i } NR == 2 { for (i = 2; i <= NF; i++) { d = $i - a[i]; t += d; if (i == 9) s = d } printf "%.1f\n", t ? 100 * s / t : 0 }' > "$TMP/$1.steal"
 }
 
 run_pass max 0
@@ -79,10 +83,11 @@ run_pass wake "$WAKE_FPS"
 
 us() { awk -v n="$1" 'BEGIN { printf "%.1f us", n / 1e3 }'; }
 echo
-echo "== result ($(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg)) =="
+echo "== result ($(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); CPU steal: pass 1 $(cat "$TMP/max.steal") %, pass 2 $(cat "$TMP/wake.steal") %) =="
 echo "sustained: $FPS frames/s (per-frame time T = $(us "$T"))"
 awk -v t="$T" -v p="$PRE" -v f="$FWD" 'BEGIN {
   printf "CNN compute C = preprocess mean %.2f ms + forward mean %.2f ms = %.2f ms\n", p/1e6, f/1e6, (p+f)/1e6;
   printf "overhead beyond CNN compute (T - C) / T = %.1f %%  (beyond the forward alone: %.1f %%)\n", 100*(t-p-f)/t, 100*(t-f)/t }'
+echo "extractor, max rate: $(sed 's/\x1b\[[0-9;]*m//g' "$TMP/max.log" | grep -o 'time per frame over.*' | tail -1)"
 echo "transport, max rate (frames mostly queued): p50 $(us "$(stage "$TMP/max.txt" transport 4)"), p99 $(us "$(stage "$TMP/max.txt" transport 6)"); queue wait p50 $(us "$(stage "$TMP/max.txt" "queue wait" 4)")"
 echo "transport with event wake-up ($WAKE_FPS frames/s): p50 $(us "$(stage "$TMP/wake.txt" transport 4)"), p99 $(us "$(stage "$TMP/wake.txt" transport 6)"), max $(us "$(stage "$TMP/wake.txt" transport 7)"); queue wait p99 $(us "$(stage "$TMP/wake.txt" "queue wait" 6)")"

@@ -124,6 +124,7 @@ fn run(args: &Args) -> Result<()> {
     // it waited in the queue; transport is measured from the later of the two (see
     // DescriptorHeader::extractor_idle_ns). Not re-stamped after an empty receive or a wake-up.
     let mut idle_since = now_ns();
+    let mut duty = Duty::default();
     'run: loop {
         loop {
             // Take the next frame only while fewer than `window` descriptors wait for the
@@ -144,12 +145,14 @@ fn run(args: &Args) -> Result<()> {
                 warn!(unacked = unacked.len(), "no ack from the mapper for {MAPPER_ACK_TIMEOUT:?}; going on without");
                 unacked.clear();
             }
-            if blocked_since.take().is_some() {
+            if let Some(since) = blocked_since.take() {
+                duty.ack_wait += now_ns().saturating_sub(since);
                 // ready again only now: a frame that came during the wait for acks queued
                 idle_since = now_ns();
             }
             let Some(sample) = sub.receive().map_err(|e| anyhow!("frames receive: {e:?}"))? else { break };
             let recv = now_ns();
+            duty.start.get_or_insert(recv);
             let idle = idle_since;
             let h: FrameHeader = *sample.user_header();
             let credit = || {
@@ -210,6 +213,7 @@ fn run(args: &Args) -> Result<()> {
                     }
                 };
                 let t2 = now_ns();
+                duty.compute += t2 - t0;
                 unacked.push_back(h.seq);
                 for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
                     let stamps = Stamps { idle, recv, preprocess_ns: t1 - t0, forward_ns: t2 - t1, prev_publish_ns };
@@ -219,20 +223,60 @@ fn run(args: &Args) -> Result<()> {
                     warn!("descriptors/ready notify: {e:?}");
                 }
                 frames += 1;
+                duty.publish += now_ns() - t2;
             }
             idle_since = now_ns();
         }
+        let sleep = now_ns();
         let r = ws
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
+        if blocked_since.is_none() && duty.start.is_some() {
+            duty.frame_wait += now_ns() - sleep;
+        }
         let _ = frames_ready.try_wait(|_| {});
         let _ = map_updates.try_wait(|_| {});
         if matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
             break;
         }
     }
+    duty.log(frames);
     info!(frames, bad, "extractor stopped");
     Ok(())
+}
+
+/// Where the extractor's wall time went, from its first frame to its stop: the pipeline's
+/// overhead beyond CNN compute, split (logged at the stop; `scripts/bench-pipeline.sh` prints it).
+#[derive(Default)]
+struct Duty {
+    /// When the first frame was received.
+    start: Option<u64>,
+    /// Preprocessing and forward passes (with the credit handed back in between).
+    compute: u64,
+    /// Descriptor publishing and the mapper's wake-up.
+    publish: u64,
+    /// Asleep with no frame to take.
+    frame_wait: u64,
+    /// Held back by the ack window (`transport.descriptor_in_flight`).
+    ack_wait: u64,
+}
+
+impl Duty {
+    fn log(&self, frames: u64) {
+        let Some(start) = self.start.filter(|_| frames > 0) else { return };
+        let total = now_ns().saturating_sub(start);
+        let other = total.saturating_sub(self.compute + self.publish + self.frame_wait + self.ack_wait);
+        let per = |ns: u64| ns as f64 / 1e3 / frames as f64;
+        info!(
+            "time per frame over {frames} frames: {:.1} us = compute {:.1} + publish {:.1} + waiting for frames {:.1} + waiting for acks {:.1} + other {:.1}",
+            per(total),
+            per(self.compute),
+            per(self.publish),
+            per(self.frame_wait),
+            per(self.ack_wait),
+            per(other)
+        );
+    }
 }
 
 /// What the extractor measured for one frame.
@@ -274,7 +318,7 @@ fn publish(
         prev_publish_ns: st.prev_publish_ns,
         ..DescriptorHeader::new(h.seq)
     };
-    let mut s = s.write_from_fn(|i| row.get(i).copied().unwrap_or(0.0));
+    let mut s = s.write_from_slice(row); // loaned with row.len() values: the lengths match
     let t = now_ns();
     s.user_header_mut().sent_ns = t;
     s.send().map_err(|e| anyhow!("send descriptor {}: {e:?}", h.seq))?;

@@ -3,10 +3,16 @@
 //! Map/index process: subscribes to descriptors, appends them to the durable map (dejavu-index
 //! `DurableMap`, the file format is in docs/MAPFILE.md), tests each new frame for a loop closure
 //! (nearest neighbour among frames older than the exclusion window, accepted under the distance
-//! threshold: `Map::detect_loops`, the same rule as `dejavu eval`; the frames that arrived
-//! together are tested in one pass over the map), publishes `LoopClosure`s and
+//! threshold: `Map::detect_loops`, the same rule as `dejavu eval`; up to `mapper.search_batch`
+//! stored frames are tested in one pass over the map), publishes `LoopClosure`s and
 //! `MapAck`s, and answers request-response queries (best k for a stored seq, best k for a sent
 //! descriptor, statistics with per-stage latency summaries).
+//!
+//! Each descriptor is acked as soon as it is stored: between two passes of the loop test the
+//! mapper stores and acks what arrived meanwhile and answers queries, so a backlog of loop
+//! tests delays neither. The backlog is bounded: with `mapper.max_backlog` frames awaiting
+//! their test, it takes no more descriptors until it has caught up (back-pressure then reaches
+//! the extractor through its ack window).
 //!
 //! A restarted mapper reloads the map file; descriptors replayed from the service history whose
 //! seq is already stored are acknowledged as duplicates and not appended again. A map file that
@@ -65,13 +71,14 @@ struct Mapper {
     rejected: u64,
     received: u64,
     model: String,
+    /// Frames stored (and acked) whose loop test has not run yet, oldest first.
+    pending: Vec<Pending>,
 }
 
 /// A frame stored in the map whose loop test has not run yet.
 struct Pending {
     h: DescriptorHeader,
     recv: u64,
-    durable: u32,
 }
 
 /// Opens an existing map file (refusing a corrupt one, untouched), or returns None when absent.
@@ -123,6 +130,7 @@ fn run(config: &Path) -> Result<()> {
         closures: 0,
         rejected: 0,
         received: 0,
+        pending: Vec::new(),
         cfg: cfg.clone(),
     };
     let ws = ports.waitset()?;
@@ -138,18 +146,19 @@ fn run(config: &Path) -> Result<()> {
         "mapper started"
     );
     loop {
-        // history replayed at connect arrives without an event: always drain before waiting
-        // Store everything that has arrived, then test the new frames for loops in one pass
-        // over the map (the search is memory-bound: a batch costs about one frame).
-        let mut pending = Vec::new();
-        while let Some(sample) = sub.receive().map_err(|e| anyhow!("descriptors receive: {e:?}"))? {
-            let recv = now_ns();
-            m.on_descriptor(sample.user_header(), sample.payload(), recv, &mut pending)?;
+        // History replayed at connect arrives without an event: always drain before waiting.
+        // Store (and ack) everything that has arrived, then test the stored frames for loops,
+        // at most `mapper.search_batch` per pass over the map; between passes store and ack what
+        // came meanwhile and answer queries, so neither acks nor queries wait for a backlog.
+        m.store_arrived(&sub)?;
+        while !m.pending.is_empty() {
+            let n = m.pending.len().min(cfg.mapper.search_batch);
+            let batch: Vec<Pending> = m.pending.drain(..n).collect();
+            m.test_loops(batch)?;
+            m.store_arrived(&sub)?;
+            m.serve_queries(&server)?;
         }
-        m.test_loops(std::mem::take(&mut pending))?;
-        while let Some(req) = server.receive().map_err(|e| anyhow!("query receive: {e:?}"))? {
-            m.on_query(&req)?;
-        }
+        m.serve_queries(&server)?;
         let r = ws
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
@@ -177,36 +186,61 @@ impl Mapper {
         Ok(())
     }
 
+    /// Receives the descriptors that have arrived, stores each and acks it (one wake-up for
+    /// all), while fewer than `mapper.max_backlog` stored frames wait for their loop test.
+    fn store_arrived(&mut self, sub: &dejavu_protocol::ports::DescriptorSubscriber) -> Result<()> {
+        let mut any = false;
+        while self.pending.len() < self.cfg.mapper.max_backlog
+            && let Some(sample) = sub.receive().map_err(|e| anyhow!("descriptors receive: {e:?}"))? {
+            let recv = now_ns();
+            any |= self.on_descriptor(sample.user_header(), sample.payload(), recv)?;
+        }
+        if any {
+            self.notify(update_event::ACK);
+        }
+        Ok(())
+    }
+
+    fn serve_queries(&mut self, server: &dejavu_protocol::ports::QueryServer) -> Result<()> {
+        while let Some(req) = server.receive().map_err(|e| anyhow!("query receive: {e:?}"))? {
+            self.on_query(&req)?;
+        }
+        Ok(())
+    }
+
     fn notify(&self, id: usize) {
         if let Err(e) = self.updates.notify_with_custom_event_id(EventId::new(id)) {
             warn!("map/updates notify: {e:?}");
         }
     }
 
-    /// Validates and stores one descriptor; a stored frame joins `pending` for the loop test.
-    fn on_descriptor(&mut self, h: &DescriptorHeader, payload: &[f32], recv: u64, pending: &mut Vec<Pending>) -> Result<()> {
+    /// Validates and stores one descriptor and acks it; a stored frame joins `pending` for the
+    /// loop test. Returns whether an ack was sent (the caller then wakes the extractor).
+    /// An ack promises storage (and the fsync under `every_record`), not the loop test: sent
+    /// before the search, acks let the extractor go on while the mapper searches.
+    fn on_descriptor(&mut self, h: &DescriptorHeader, payload: &[f32], recv: u64) -> Result<bool> {
         let _span = info_span!("descriptor", seq = h.seq).entered();
         if h.check_version().is_ok() && h.is_end_of_stream() {
             // every frame before the end of the stream is answered before it
-            self.test_loops(std::mem::take(pending))?;
+            let all = std::mem::take(&mut self.pending);
+            self.test_loops(all)?;
             if let Some(d) = self.map.as_mut() {
                 d.sync().context("map sync at end of stream")?;
             }
             info!(seq = h.seq, records = self.map.as_ref().map_or(0, |d| d.map().len()), "end of stream");
             self.ack(h.seq, FLAG_END_OF_STREAM | ACK_DURABLE)?;
-            self.notify(update_event::ACK);
-            return Ok(());
+            return Ok(true);
         }
         if h.layer.as_str() != self.cfg.mapper.layer {
             debug!(layer = %h.layer, "not the mapped layer; ignored");
-            return Ok(());
+            return Ok(false);
         }
         self.received += 1;
         let expected = self.map.as_ref().map(|d| d.map().dim());
         if let Err(e) = h.validate(payload, expected.or(Some(h.dim as usize).filter(|&d| d <= self.cfg.transport.max_descriptor_dim))) {
             self.rejected += 1;
             warn!("descriptor rejected: {e}");
-            return Ok(());
+            return Ok(false);
         }
         if self.map.is_none() {
             let spec = MapSpec { model: h.model.as_str().to_owned(), layer: h.layer.as_str().to_owned(), dim: payload.len() };
@@ -216,16 +250,16 @@ impl Mapper {
             self.model = spec.model;
             self.map = Some(dm);
         }
-        let Some(dm) = self.map.as_mut() else { return Ok(()) };
+        let Some(dm) = self.map.as_mut() else { return Ok(false) };
         if h.model.as_str() != self.model {
             self.rejected += 1;
             warn!(seq = h.seq, "descriptor rejected: model '{}' but the map holds '{}'", h.model, self.model);
-            return Ok(());
+            return Ok(false);
         }
         if dm.map().get(h.seq).is_some() {
             debug!(seq = h.seq, "already in the map (replayed); not appended again");
             self.ack(h.seq, ACK_DUPLICATE | ACK_DURABLE)?;
-            return Ok(());
+            return Ok(true);
         }
         let t0 = now_ns();
         if let Err(e) = dm.insert(h.seq, h.stamp_ns, payload) {
@@ -234,30 +268,23 @@ impl Mapper {
             if matches!(e, dejavu_index::InsertError::File(_)) {
                 return Err(anyhow!("map file {}: {e}", self.cfg.mapper.map_file.display()));
             }
-            return Ok(());
+            return Ok(false);
         }
         let t1 = now_ns();
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
         let durable = if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
-        pending.push(Pending { h: *h, recv, durable });
-        Ok(())
+        self.ack(h.seq, durable)?;
+        self.pending.push(Pending { h: *h, recv });
+        Ok(true)
     }
 
-    /// The acks of the frames stored since the last loop test, then their loop test
-    /// (`Map::detect_loops`, one pass over the map), then per frame its closure if any and its
-    /// stage latencies. Each frame's search stage is the batch's search time: that is how long
-    /// it waited for it.
+    /// The loop test of stored frames (`Map::detect_loops`, one pass over the map), then per
+    /// frame its closure if any and its stage latencies. Each frame's search stage is the
+    /// batch's search time: that is how long it waited for it.
     fn test_loops(&mut self, pending: Vec<Pending>) -> Result<()> {
         if pending.is_empty() {
             return Ok(());
         }
-        // Acks first: every frame here is stored (and fsynced under `every_record`), which is all
-        // an ack promises; sent before the search, they let the extractor go on with its next
-        // frames while the mapper searches (its back-pressure window no longer waits for it).
-        for p in &pending {
-            self.ack(p.h.seq, p.durable)?;
-        }
-        self.notify(update_event::ACK);
         let Some(dm) = self.map.as_ref() else { return Ok(()) };
         let seqs: Vec<u64> = pending.iter().map(|p| p.h.seq).collect();
         let t1 = now_ns();

@@ -135,8 +135,25 @@ pub struct MapperConfig {
     /// frame; on a small machine one thread leaves the other cores to the CNN.
     #[serde(default)]
     pub threads: usize,
+    /// Stored frames tested for loops in one pass over the map (at most). A pass over a batch
+    /// costs little more than a pass for one frame, so a mapper that fell behind catches up;
+    /// between passes it stores and acks newly arrived descriptors and answers queries, so a
+    /// backlog delays neither (docs/algorithms/pipeline.md).
+    #[serde(default = "default_search_batch")]
+    pub search_batch: usize,
+    /// Stored frames whose loop test has not run yet before the mapper stops taking
+    /// descriptors (they then wait in its queue, unacknowledged, and the extractor's
+    /// `transport.descriptor_in_flight` window stops it): bounds how late a closure can be.
+    #[serde(default = "default_max_backlog")]
+    pub max_backlog: usize,
 }
 
+fn default_search_batch() -> usize {
+    4
+}
+fn default_max_backlog() -> usize {
+    16
+}
 fn default_flush() -> dejavu_index::FlushPolicy {
     dejavu_index::FlushPolicy::EveryRecord
 }
@@ -178,7 +195,7 @@ impl Default for TransportConfig {
             frame_buffer: 4,
             descriptor_buffer: 64,
             descriptor_history: 64,
-            descriptor_in_flight: 4,
+            descriptor_in_flight: 16,
             max_descriptor_dim: 65536,
             client_buffer: 1024,
             client_history: 0,
@@ -271,6 +288,12 @@ impl Config {
         if mp.k_max == 0 {
             return Err(self.invalid("mapper.k_max", "must be >= 1"));
         }
+        if mp.search_batch == 0 {
+            return Err(self.invalid("mapper.search_batch", "must be >= 1"));
+        }
+        if mp.max_backlog < mp.search_batch {
+            return Err(self.invalid("mapper.max_backlog", format!("{} must be >= mapper.search_batch ({})", mp.max_backlog, mp.search_batch)));
+        }
         let t = &self.transport;
         if t.max_frame_width == 0 || t.max_frame_height == 0 || t.max_frame_bytes() > 1 << 30 {
             return Err(self.invalid("transport.max_frame_width", "frame limits must be > 0 and at most 1 GiB per frame"));
@@ -337,6 +360,8 @@ threshold = 1.0
             ("[mapper]", "[model]\nbackend = \"tpu\"\n[mapper]", "model.backend"),
             ("[source]", "[transport]\nframe_buffer = 0\n[source]", "transport.frame_buffer"),
             ("threshold = 1.0", "threshold = 1.0\nflush = \"sometimes\"", "flush"),
+            ("threshold = 1.0", "threshold = 1.0\nsearch_batch = 0", "mapper.search_batch"),
+            ("threshold = 1.0", "threshold = 1.0\nsearch_batch = 8\nmax_backlog = 4", "mapper.max_backlog"),
         ] {
             let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml")).expect_err(key).to_string();
             assert!(e.contains(key), "{key}: {e}");
