@@ -1,5 +1,6 @@
 //! The real processes end to end: closures received by a client equal the offline matcher's;
-//! a mapper killed with SIGKILL is restarted and keeps every acknowledged frame exactly once; an
+//! a mapper killed with SIGKILL is restarted, keeps every acknowledged frame exactly once and
+//! publishes every closure at least once; an
 //! ingest killed with SIGKILL is restarted and resumes after the last acknowledged frame.
 
 use std::collections::BTreeSet;
@@ -122,7 +123,7 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     let up_pid = up.id();
     let mut killed = false;
     let mut acked_before = BTreeSet::new();
-    let Followed { summary, .. } = follow(&client, &mut up, Duration::from_secs(600), |acked| {
+    let Followed { summary, closures, .. } = follow(&client, &mut up, Duration::from_secs(600), |acked| {
         if !killed && acked.len() >= 60 {
             let run_dir = format!("dejavu-up-{up_pid}/");
             let pids = find_processes(&["dejavu-mapper", &run_dir]);
@@ -141,6 +142,12 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     for s in &acked_before {
         assert!(unique.contains(s), "seq {s} was acknowledged before the kill but is not in the map");
     }
+    // Closures at least once: frames stored but not yet loop-tested when the mapper died are
+    // tested by the restarted one (replayed from the history), so none is lost; a closure may
+    // come twice, never a wrong one.
+    let got: BTreeSet<(u64, u64)> = closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
+    let want: BTreeSet<(u64, u64)> = offline_closures(&p).iter().map(|&(q, r, _)| (q, r)).collect();
+    assert_eq!(got, want, "every offline closure received (at least once) across the restart, and no other");
     drop(client);
     p.cleanup();
 }

@@ -15,7 +15,9 @@
 //! the extractor through its ack window).
 //!
 //! A restarted mapper reloads the map file; descriptors replayed from the service history whose
-//! seq is already stored are acknowledged as duplicates and not appended again. A map file that
+//! seq is already stored are acknowledged as duplicates and not appended again, but tested for
+//! loops again: a crash may have come between a frame's storing and its loop test, so closures
+//! are published at least once (a client that must not see one twice keys them by query seq). A map file that
 //! cannot be read (bad magic, header, or a corrupt record followed by valid ones) stops the
 //! mapper with an error naming the file; the file is left as it is. Bad descriptors (wrong dim,
 //! NaN, other protocol version) and bad queries are logged / answered with an error status; the
@@ -79,6 +81,9 @@ struct Mapper {
 struct Pending {
     h: DescriptorHeader,
     recv: u64,
+    /// Already stored when it arrived (replayed after a restart): tested again, since its test
+    /// may not have run before the crash, but its stages are not recorded twice.
+    replayed: bool,
 }
 
 /// Opens an existing map file (refusing a corrupt one, untouched), or returns None when absent.
@@ -257,8 +262,9 @@ impl Mapper {
             return Ok(false);
         }
         if dm.map().get(h.seq).is_some() {
-            debug!(seq = h.seq, "already in the map (replayed); not appended again");
+            debug!(seq = h.seq, "already in the map (replayed); not appended again, tested again");
             self.ack(h.seq, ACK_DUPLICATE | ACK_DURABLE)?;
+            self.pending.push(Pending { h: *h, recv, replayed: true });
             return Ok(true);
         }
         let t0 = now_ns();
@@ -274,7 +280,7 @@ impl Mapper {
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
         let durable = if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
         self.ack(h.seq, durable)?;
-        self.pending.push(Pending { h: *h, recv });
+        self.pending.push(Pending { h: *h, recv, replayed: false });
         Ok(true)
     }
 
@@ -292,7 +298,6 @@ impl Mapper {
         let search_ns = now_ns().saturating_sub(t1);
         for (i, p) in pending.iter().enumerate() {
             let h = &p.h;
-            self.hist.record_ns(Stage::Search, search_ns);
             match found.as_ref().map(|f| f.get(i).copied().flatten()) {
                 Ok(Some(best)) => {
                     let c = LoopClosure {
@@ -315,7 +320,11 @@ impl Mapper {
                 Ok(None) => {}
                 Err(e) => warn!("loop test for seq {}: {e}", h.seq),
             }
+            if p.replayed {
+                continue;
+            }
             let done = now_ns();
+            self.hist.record_ns(Stage::Search, search_ns);
             // stages stamped upstream, carried in the header
             self.hist.record_ns(Stage::Decode, h.decode_ns);
             if h.frame_publish_ns > 0 {
