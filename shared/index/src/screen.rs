@@ -181,10 +181,11 @@ impl QuantQuery {
         Self { w, lo, step, v_sum: v_sum.iter().sum::<u64>() as f64, delta: d2.iter().sum::<f64>().sqrt() * (1.0 + 1e-9) }
     }
 
-    /// `q̂·x̃` for a row with codes `u` (its `Σ u` in `code`), and a bound on its f64 rounding.
-    fn dot(&self, code: &RowCode, u: &[u8], dim: usize) -> (f64, f64) {
+    /// `q̂·x̃` for a row (its `Σ u` in `code`) from `wu = Σ w_i u_i`, and a bound on its f64
+    /// rounding.
+    fn dot(&self, code: &RowCode, wu: i64, dim: usize) -> (f64, f64) {
         // Σ v_i u_i = Σ w_i u_i + 128 Σ u_i, exact in integers.
-        let vu = code_idot(&self.w, u) as f64 + 128.0 * code.code_sum;
+        let vu = wu as f64 + 128.0 * code.code_sum;
         let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
         let terms = [dim as f64 * self.lo * offset, self.lo * scale * code.code_sum, self.step * offset * self.v_sum, self.step * scale * vu];
         let rounding = 1e-12 * terms.iter().map(|t| t.abs()).sum::<f64>();
@@ -215,22 +216,25 @@ where
         .map(|t| {
             let (r0, r1) = (t * ROWS_PER_TASK, ((t + 1) * ROWS_PER_TASK).min(end));
             let mut found = vec![Vec::new(); group.len()];
-            for r in r0..r1 {
-                let (Some(code), Some(row_codes), Some(&xn2)) = (codes.rows.get(r), codes.codes.get(r * dim..(r + 1) * dim), norms.get(r)) else {
+            let wanted: Vec<[bool; GROUP]> =
+                (r0..r1).map(|r| std::array::from_fn(|i| group.get(i).is_some_and(|q| r < q.end && allowed(q0 + i, r)))).collect();
+            let sums = if quant.is_empty() { Vec::new() } else { tiled_idots(&quant, codes, dim, r0, &wanted) };
+            for (t_row, r) in (r0..r1).enumerate() {
+                let (Some(code), Some(row_codes), Some(&xn2), Some(want)) =
+                    (codes.rows.get(r), codes.codes.get(r * dim..(r + 1) * dim), norms.get(r), wanted.get(t_row))
+                else {
                     continue;
                 };
                 let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
                 let xn2 = f64::from(xn2);
                 for (i, (list, q)) in found.iter_mut().zip(group).enumerate() {
-                    let Some(&(qsum, qnorm, qn2)) = stats.get(i) else { continue };
-                    if r >= q.end || !allowed(q0 + i, r) {
-                        continue;
-                    }
+                    let (Some(&(qsum, qnorm, qn2)), Some(&true)) = (stats.get(i), want.get(i)) else { continue };
                     // `approx` ≈ q·x with |q·x − approx| <= err (docs/algorithms/search.md).
                     let (approx, err) = match quant.get(i) {
                         Some(qq) => {
                             // q·x = q̂·x̃ + (q − q̂)·x̃ + q·(x − x̃), and ||x̃|| <= ||x|| + ε.
-                            let (d, rounding) = qq.dot(code, row_codes, dim);
+                            let wu = sums.get(t_row).and_then(|s: &[i64; GROUP]| s.get(i)).copied().unwrap_or(0);
+                            let (d, rounding) = qq.dot(code, wu, dim);
                             (d, qnorm * code.err + qq.delta * (xn2.sqrt() * (1.0 + SLACK) + code.err) + rounding)
                         }
                         None => {
@@ -253,6 +257,29 @@ where
         }
     }
     bounds
+}
+
+/// Bytes of each row (and of each query) per tile of [`tiled_idots`]: the group's query tiles
+/// (8 × 4 KiB) stay in L1 while the rows' tiles stream past them.
+const TILE: usize = 4096;
+
+/// `Σ w_i u_i` for every wanted (row, query) pair of rows `r0..r0 + wanted.len()`, tile by tile
+/// over the dims: each query tile is read from L1 for every row instead of from L2 (a whole
+/// 50176-d query is 49 KiB), so a group costs about one pass over the rows' codes.
+fn tiled_idots(quant: &[QuantQuery], codes: &Codes, dim: usize, r0: usize, wanted: &[[bool; GROUP]]) -> Vec<[i64; GROUP]> {
+    let mut sums = vec![[0i64; GROUP]; wanted.len()];
+    for c0 in (0..dim).step_by(TILE) {
+        let c1 = (c0 + TILE).min(dim);
+        for ((r, want), sum) in (r0..).zip(wanted).zip(sums.iter_mut()) {
+            let Some(u) = codes.codes.get(r * dim + c0..r * dim + c1) else { continue };
+            for ((qq, &w), s) in quant.iter().zip(want).zip(sum.iter_mut()) {
+                if w && let Some(wt) = qq.w.get(c0..c1) {
+                    *s += code_idot(wt, u);
+                }
+            }
+        }
+    }
+    sums
 }
 
 /// `Σ w[l] · u[l]` over the common length, exact.
@@ -449,7 +476,8 @@ mod tests {
 
     #[test]
     fn equals_the_gemm_search_exactly() {
-        for (relu, dim, seed) in [(true, 1000, 1), (false, 333, 2), (true, 2049, 3)] {
+        // 9000: several tiles of the integer screen, the last one partial.
+        for (relu, dim, seed) in [(true, 1000, 1), (false, 333, 2), (true, 2049, 3), (true, 9000, 4)] {
             let n = 300;
             let data = rows(n, dim, seed, relu);
             let queries: Vec<Vec<f32>> = rows(GROUP + 3, dim, seed + 50, relu).chunks_exact(dim).map(<[f32]>::to_vec).collect();
@@ -483,21 +511,23 @@ mod tests {
 
     #[test]
     fn the_bound_holds_for_every_row() {
-        let dim = 777;
-        let data = rows(64, dim, 7, false);
-        let q: Vec<f32> = rows(1, dim, 8, false);
-        let m = MatRef::from_rows(&data, dim).expect("valid");
-        let norms = crate::search::squared_norms(m);
-        let mut codes = Codes::default();
-        data.chunks_exact(dim).for_each(|r| codes.push(r));
-        let group = [Query { values: &q, end: 64 }];
-        for integer in modes() {
-            let bounds = screen_group(&group, 0, dim, &norms, &codes, integer, &|_, _| true);
-            assert_eq!(bounds[0].len(), 64);
-            for b in &bounds[0] {
-                let d2 = crate::search::exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
-                assert!(b.lo <= d2 && d2 <= b.hi, "integer {integer}, row {}: {} not in [{}, {}]", b.row, d2, b.lo, b.hi);
-                assert!(b.hi - b.lo < 0.2, "integer {integer}: bound too loose to be useful: {}", b.hi - b.lo);
+        // 9000: several tiles of the integer screen, the last one partial.
+        for dim in [777, 9000] {
+            let data = rows(64, dim, 7, false);
+            let q: Vec<f32> = rows(1, dim, 8, false);
+            let m = MatRef::from_rows(&data, dim).expect("valid");
+            let norms = crate::search::squared_norms(m);
+            let mut codes = Codes::default();
+            data.chunks_exact(dim).for_each(|r| codes.push(r));
+            let group = [Query { values: &q, end: 64 }];
+            for integer in modes() {
+                let bounds = screen_group(&group, 0, dim, &norms, &codes, integer, &|_, _| true);
+                assert_eq!(bounds[0].len(), 64);
+                for b in &bounds[0] {
+                    let d2 = crate::search::exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
+                    assert!(b.lo <= d2 && d2 <= b.hi, "dim {dim}, integer {integer}, row {}: {} not in [{}, {}]", b.row, d2, b.lo, b.hi);
+                    assert!(b.hi - b.lo < 0.2, "dim {dim}, integer {integer}: bound too loose to be useful: {}", b.hi - b.lo);
+                }
             }
         }
     }
