@@ -17,11 +17,11 @@
 //! A restarted mapper reloads the map file; descriptors replayed from the service history whose
 //! seq is already stored are acknowledged as duplicates and not appended again, but tested for
 //! loops again: a crash may have come between a frame's storing and its loop test, so closures
-//! are published at least once (a client that must not see one twice keys them by query seq). A map file that
-//! cannot be read (bad magic, header, or a corrupt record followed by valid ones) stops the
-//! mapper with an error naming the file; the file is left as it is. Bad descriptors (wrong dim,
-//! NaN, other protocol version) and bad queries are logged / answered with an error status; the
-//! mapper keeps running.
+//! are published at least once (a client that must not see one twice keys them by query seq).
+//! A map file that cannot be read (bad magic, header, or a corrupt record followed by valid
+//! ones) stops the mapper with an error naming the file; the file is left as it is. Bad
+//! descriptors (wrong dim, NaN, other protocol version) and bad queries are logged / answered
+//! with an error status; the mapper keeps running.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
