@@ -81,9 +81,6 @@ struct Mapper {
 struct Pending {
     h: DescriptorHeader,
     recv: u64,
-    /// Already stored when it arrived (replayed after a restart): tested again, since its test
-    /// may not have run before the crash, but its stages are not recorded twice.
-    replayed: bool,
 }
 
 /// Opens an existing map file (refusing a corrupt one, untouched), or returns None when absent.
@@ -264,7 +261,7 @@ impl Mapper {
         if dm.map().get(h.seq).is_some() {
             debug!(seq = h.seq, "already in the map (replayed); not appended again, tested again");
             self.ack(h.seq, ACK_DUPLICATE | ACK_DURABLE)?;
-            self.pending.push(Pending { h: *h, recv, replayed: true });
+            self.pending.push(Pending { h: *h, recv });
             return Ok(true);
         }
         let t0 = now_ns();
@@ -280,7 +277,7 @@ impl Mapper {
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
         let durable = if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
         self.ack(h.seq, durable)?;
-        self.pending.push(Pending { h: *h, recv, replayed: false });
+        self.pending.push(Pending { h: *h, recv });
         Ok(true)
     }
 
@@ -319,9 +316,6 @@ impl Mapper {
                 }
                 Ok(None) => {}
                 Err(e) => warn!("loop test for seq {}: {e}", h.seq),
-            }
-            if p.replayed {
-                continue;
             }
             let done = now_ns();
             self.hist.record_ns(Stage::Search, search_ns);
