@@ -273,9 +273,9 @@ impl Map {
         Ok(self.nearest_older_many(&[seq], exclude_window)?.pop().flatten())
     }
 
-    /// [`Map::nearest_older`] for several stored records in one pass over the map. The search is
-    /// memory-bound (the map is read once per pass), so a batch of frames that arrived together
-    /// costs about as much as one: this is how the mapper keeps up when frames queue.
+    /// [`Map::nearest_older`] for several stored records in one pass over the map: the codes are
+    /// read from memory once per group of queries. The dot products still grow with the batch
+    /// (4 frames cost ~3.5 single ones at 1000 × 50176: docs/PERFORMANCE.md, Index).
     pub fn nearest_older_many(&self, seqs: &[u64], exclude_window: u64) -> Result<Vec<Option<Match>>, MapError> {
         self.nearest_older_within(seqs, exclude_window, f64::INFINITY)
     }

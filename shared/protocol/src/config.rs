@@ -135,10 +135,11 @@ pub struct MapperConfig {
     /// frame; on a small machine one thread leaves the other cores to the CNN.
     #[serde(default)]
     pub threads: usize,
-    /// Stored frames tested for loops in one pass over the map (at most). A pass over a batch
-    /// costs little more than a pass for one frame, so a mapper that fell behind catches up;
-    /// between passes it stores and acks newly arrived descriptors and answers queries, so a
-    /// backlog delays neither (docs/algorithms/pipeline.md).
+    /// Stored frames tested for loops in one pass over the map (at most). A pass reads the map
+    /// once for the whole batch (4 frames cost ~3.5 single ones at 1000 × 50176); between passes
+    /// the mapper stores and acks newly arrived descriptors and answers queries, so a backlog
+    /// delays neither (docs/algorithms/pipeline.md). Larger: fewer, longer passes, which acks and
+    /// queries wait for.
     #[serde(default = "default_search_batch")]
     pub search_batch: usize,
     /// Stored frames whose loop test has not run yet before the mapper stops taking
