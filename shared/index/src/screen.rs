@@ -165,20 +165,9 @@ impl QuantQuery {
         // The codes may round any way (f32 here, vectorised): `delta` below measures, in f64,
         // what q̂ = lo + step·v misses of q, and only `delta` enters the bound.
         let (lo32, inv32) = (lo as f32, if step > 0.0 { (1.0 / step) as f32 } else { 0.0 });
-        // Round half up by truncation of a value >= 0 (`f32::round` is a libm call).
-        let v: Vec<u8> = q.iter().map(|&x| ((x - lo32) * inv32 + 0.5).clamp(0.0, 255.0) as u8).collect();
-        let (mut d2, mut v_sum) = ([0.0f64; 8], [0u64; 8]);
-        for (qc, vc) in q.chunks(8).zip(v.chunks(8)) {
-            for (l, (&x, &c)) in qc.iter().zip(vc).enumerate() {
-                let r = f64::from(x) - (lo + step * f64::from(c));
-                if let (Some(d), Some(s)) = (d2.get_mut(l), v_sum.get_mut(l)) {
-                    *d += r * r;
-                    *s += u64::from(c);
-                }
-            }
-        }
-        let w = v.iter().map(|&c| (i16::from(c) - 128) as i8).collect();
-        Self { w, lo, step, v_sum: v_sum.iter().sum::<u64>() as f64, delta: d2.iter().sum::<f64>().sqrt() * (1.0 + 1e-9) }
+        let mut w = vec![0i8; q.len()];
+        let (d2, v_sum) = quantise(q, (lo32, inv32), (lo, step), &mut w);
+        Self { w, lo, step, v_sum: v_sum as f64, delta: d2.sqrt() * (1.0 + 1e-9) }
     }
 
     /// `q̂·x̃` for a row (its `Σ u` in `code`) from `wu = Σ w_i u_i`, and a bound on its f64
@@ -191,6 +180,55 @@ impl QuantQuery {
         let rounding = 1e-12 * terms.iter().map(|t| t.abs()).sum::<f64>();
         (terms.iter().sum(), rounding)
     }
+}
+
+/// Codes `q` for [`QuantQuery`]: `v_i` from `(lo, 1/step)` in f32 (round half up), stored in `w`
+/// as `v_i − 128`; returns `Σ (q_i − (lo + step·v_i))²` measured in f64 from `(lo, step)`, and
+/// `Σ v_i`.
+fn quantise(q: &[f32], code: (f32, f32), exact: (f64, f64), w: &mut [i8]) -> (f64, u64) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        return unsafe { quantise_avx512(q, code, exact, w) };
+    }
+    quantise_lanes(q, code, exact, w)
+}
+
+/// [`quantise`] compiled for AVX-512 (the same code, vectorised 16 wide).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn quantise_avx512(q: &[f32], code: (f32, f32), exact: (f64, f64), w: &mut [i8]) -> (f64, u64) {
+    quantise_lanes(q, code, exact, w)
+}
+
+/// [`quantise`] in 16 independent lanes (registers, not a serial sum), then the tail.
+#[inline(always)]
+fn quantise_lanes(q: &[f32], (lo32, inv32): (f32, f32), (lo, step): (f64, f64), w: &mut [i8]) -> (f64, u64) {
+    const L: usize = 16;
+    // Round half up by truncation of a value >= 0 (`f32::round` is a libm call).
+    let code = |x: f32| ((x - lo32) * inv32 + 0.5).clamp(0.0, 255.0) as u8;
+    let (mut d2, mut v_sum) = ([0.0f64; L], [0u64; L]);
+    let split = (q.len() / L * L).min(w.len());
+    let ((q_body, q_tail), (w_body, w_tail)) = (q.split_at(split), w.split_at_mut(split));
+    for (qc, wc) in q_body.chunks_exact(L).zip(w_body.chunks_exact_mut(L)) {
+        let (Ok(qc), Ok(wc)) = (<&[f32; L]>::try_from(qc), <&mut [i8; L]>::try_from(wc)) else { continue };
+        for l in 0..L {
+            let c = code(qc[l]);
+            wc[l] = (c ^ 0x80) as i8;
+            let r = f64::from(qc[l]) - (lo + step * f64::from(c));
+            d2[l] += r * r;
+            v_sum[l] += u64::from(c);
+        }
+    }
+    let (mut d2, mut v_sum) = (d2.iter().sum::<f64>(), v_sum.iter().sum::<u64>());
+    for (&x, wt) in q_tail.iter().zip(w_tail) {
+        let c = code(x);
+        *wt = (c ^ 0x80) as i8;
+        let r = f64::from(x) - (lo + step * f64::from(c));
+        d2 += r * r;
+        v_sum += u64::from(c);
+    }
+    (d2, v_sum)
 }
 
 /// Screens a group of queries against every row below their `end`s: one pass over the codes.
@@ -260,81 +298,144 @@ where
 }
 
 /// Bytes of each row (and of each query) per tile of [`tiled_idots`]: the group's query tiles
-/// (8 × 4 KiB) stay in L1 while the rows' tiles stream past them.
-const TILE: usize = 4096;
+/// (8 × 2 KiB) stay in L1 beside the row tiles streaming past them and the lanes (2 KiB tiles
+/// measured faster than 4 KiB and 1 KiB at 8 queries, `cargo bench -p dejavu-index --bench knn
+/// -- detect_loops`).
+const TILE: usize = 2048;
 
-/// `Σ w_i u_i` for every wanted (row, query) pair of rows `r0..r0 + wanted.len()`, tile by tile
-/// over the dims: each query tile is read from L1 for every row instead of from L2 (a whole
-/// 50176-d query is 49 KiB), so a group costs about one pass over the rows' codes.
+/// Tiles summed in the i32 lanes of [`tiled_idots`] before the lanes are added into i64: a lane
+/// gains at most 4·128·255 = 130 560 per `vpdpbusd`, one per 64 bytes of a tile, so it holds
+/// ⌊(2^31 − 1) / 130 560⌋ = 16 448 of them. (2 in the tests, so that they reach the flush.)
+const FLUSH_TILES: usize = if cfg!(test) { 2 } else { 16_448 * 64 / TILE };
+
+/// The i32 lanes of one (row, query) pair (16, one AVX-512 register).
+type Lanes = [i32; 16];
+
+/// `Σ w_i u_i` for every (row, query) pair of rows `r0..r0 + wanted.len()` that a query of the
+/// group wants (the others are left at 0 or computed anyway), tile by tile over the dims: each
+/// row tile is loaded once for the whole group and each query tile comes from L1, so a group
+/// costs about one pass over the rows' codes. The sums are exact.
 fn tiled_idots(quant: &[QuantQuery], codes: &Codes, dim: usize, r0: usize, wanted: &[[bool; GROUP]]) -> Vec<[i64; GROUP]> {
+    let nq = quant.len().min(GROUP);
     let mut sums = vec![[0i64; GROUP]; wanted.len()];
-    for c0 in (0..dim).step_by(TILE) {
-        let c1 = (c0 + TILE).min(dim);
-        for ((r, want), sum) in (r0..).zip(wanted).zip(sums.iter_mut()) {
-            let Some(u) = codes.codes.get(r * dim + c0..r * dim + c1) else { continue };
-            for ((qq, &w), s) in quant.iter().zip(want).zip(sum.iter_mut()) {
-                if w && let Some(wt) = qq.w.get(c0..c1) {
-                    *s += code_idot(wt, u);
-                }
+    let mut lanes = vec![[[0i32; 16]; GROUP]; wanted.len()];
+    let flush = |sums: &mut [[i64; GROUP]], lanes: &mut [[Lanes; GROUP]]| {
+        for (sum, lane) in sums.iter_mut().zip(lanes.iter_mut()) {
+            for (s, l) in sum.iter_mut().zip(lane.iter_mut()) {
+                *s += l.iter().map(|&v| i64::from(v)).sum::<i64>();
+                *l = [0; 16];
             }
         }
+    };
+    // Tile `t` of the task's row `i`, the order in which they are read (tile by tile).
+    let rows = wanted.len();
+    let tile = |t: usize, i: usize| codes.codes.get((r0 + i) * dim + t * TILE..(r0 + i) * dim + ((t + 1) * TILE).min(dim)).unwrap_or(&[]);
+    // How many row tiles ahead of its turn each is requested from memory (2-8 measured alike,
+    // within the bench's noise).
+    let lead = 4;
+    for (t, c0) in (0..dim).step_by(TILE).enumerate() {
+        let c1 = (c0 + TILE).min(dim);
+        let ws: Vec<&[i8]> = quant.iter().take(nq).map(|q| q.w.get(c0..c1).unwrap_or(&[])).collect();
+        for (i, (want, (sum, lane))) in wanted.iter().zip(sums.iter_mut().zip(lanes.iter_mut())).enumerate() {
+            if !want.iter().any(|&w| w) {
+                continue;
+            }
+            let next = t * rows + i + lead;
+            idot_tile(&ws, tile(t, i), tile(next / rows, next % rows), lane, sum);
+        }
+        if (t + 1) % FLUSH_TILES == 0 {
+            flush(&mut sums, &mut lanes);
+        }
     }
+    flush(&mut sums, &mut lanes);
     sums
 }
 
-/// `Σ w[l] · u[l]` over the common length, exact.
-fn code_idot(w: &[i8], u: &[u8]) -> i64 {
+/// Adds `Σ ws[j][l] · u[l]` (over the common length) for each query `j` of a tile: into
+/// `lanes[j]` (the integer screen's i32 lanes; at most 64 steps of `vpdpbusd` per lane per tile)
+/// and the rest into `tails[j]`. `ahead`: a tile a later call reads, requested from memory
+/// meanwhile.
+fn idot_tile(ws: &[&[i8]], u: &[u8], ahead: &[u8], lanes: &mut [Lanes; GROUP], tails: &mut [i64; GROUP]) {
     #[cfg(target_arch = "x86_64")]
     if integer_screen_available() {
-        // SAFETY: the CPU supports AVX-512F, BW and VNNI, checked just above.
-        return unsafe { code_idot_vnni(w, u) };
+        // SAFETY: the CPU supports AVX-512F, BW and VNNI, checked just above; each kernel reads
+        // `N <= ws.len()` query tiles.
+        unsafe {
+            match ws.len() {
+                0 => {}
+                1 => idot_tile_vnni::<1, 4>(ws, u, ahead, lanes, tails),
+                2 => idot_tile_vnni::<2, 2>(ws, u, ahead, lanes, tails),
+                3 => idot_tile_vnni::<3, 2>(ws, u, ahead, lanes, tails),
+                4 => idot_tile_vnni::<4, 2>(ws, u, ahead, lanes, tails),
+                5 => idot_tile_vnni::<5, 1>(ws, u, ahead, lanes, tails),
+                6 => idot_tile_vnni::<6, 1>(ws, u, ahead, lanes, tails),
+                7 => idot_tile_vnni::<7, 1>(ws, u, ahead, lanes, tails),
+                _ => idot_tile_vnni::<8, 1>(ws, u, ahead, lanes, tails),
+            }
+        }
+        return;
     }
-    w.iter().zip(u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum()
+    let _ = (ahead, lanes);
+    for (w, t) in ws.iter().zip(tails.iter_mut()) {
+        *t += w.iter().zip(u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum::<i64>();
+    }
 }
 
-/// Bytes per block of [`code_idot_vnni`] before its i32 lanes are summed into i64: a lane gains
-/// at most 4·255·128 per instruction and sees block/64 of them across the four accumulators.
-const IDOT_BLOCK: usize = 65536;
-
-/// [`code_idot`] with AVX-512 VNNI: `vpdpbusd` multiplies 64 code bytes by 64 signed query
-/// bytes and adds each group of four products into an i32 lane; four independent accumulators.
+/// [`idot_tile`] for `N` queries with AVX-512 VNNI: `vpdpbusd` multiplies 64 code bytes by 64
+/// signed query bytes and adds each group of four products into an i32 lane. Each 64 code bytes
+/// are loaded once for the `N` queries; `K` independent accumulators per query (`N·K` chains
+/// hide the instruction's latency).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-unsafe fn code_idot_vnni(w: &[i8], u: &[u8]) -> i64 {
+unsafe fn idot_tile_vnni<const N: usize, const K: usize>(ws: &[&[i8]], u: &[u8], ahead: &[u8], lanes: &mut [Lanes; GROUP], tails: &mut [i64; GROUP]) {
     use std::arch::x86_64::*;
-    let n = w.len().min(u.len());
-    let (wp, up) = (w.as_ptr(), u.as_ptr());
-    let mut total = 0i64;
-    let mut start = 0;
-    while start < n {
-        let end = (start + IDOT_BLOCK).min(n);
-        let mut acc = [_mm512_setzero_si512(); 4];
-        let mut l = start;
-        while l + 256 <= end {
-            for (j, a) in acc.iter_mut().enumerate() {
-                let off = l + 64 * j;
-                // The codes stream from memory: ask for them well ahead (a hint: no fault past the end).
-                _mm_prefetch::<_MM_HINT_T0>(up.wrapping_add(off + PREFETCH).cast());
-                // SAFETY: off + 64 <= l + 256 <= end <= n, the length of both slices (unaligned loads).
-                let (c, x) = unsafe { (_mm512_loadu_si512(up.add(off).cast()), _mm512_loadu_si512(wp.add(off).cast())) };
+    let Some(ws) = ws.get(..N) else { return };
+    let n = ws.iter().fold(u.len(), |n, w| n.min(w.len()));
+    let wp: [*const i8; N] = std::array::from_fn(|j| ws.get(j).map_or(std::ptr::null(), |w| w.as_ptr()));
+    let (up, ap) = (u.as_ptr(), ahead.as_ptr());
+    let mut acc = [[_mm512_setzero_si512(); K]; N];
+    let mut l = 0;
+    while l + 64 * K <= n {
+        for k in 0..K {
+            let off = l + 64 * k;
+            if off < ahead.len() {
+                // A later tile streams from memory meanwhile (a hint: never faults).
+                _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(off).cast());
+            }
+            // SAFETY: off + 64 <= l + 64·K <= n, the length of `u` and of every query tile.
+            let c = unsafe { _mm512_loadu_si512(up.add(off).cast()) };
+            for (a, &w) in acc.iter_mut().zip(&wp) {
+                // SAFETY: as above.
+                let x = unsafe { _mm512_loadu_si512(w.add(off).cast()) };
+                if let Some(a) = a.get_mut(k) {
+                    *a = _mm512_dpbusd_epi32(*a, c, x);
+                }
+            }
+        }
+        l += 64 * K;
+    }
+    while l + 64 <= n {
+        // SAFETY: l + 64 <= n, as above.
+        let c = unsafe { _mm512_loadu_si512(up.add(l).cast()) };
+        for (a, &w) in acc.iter_mut().zip(&wp) {
+            // SAFETY: as above.
+            let x = unsafe { _mm512_loadu_si512(w.add(l).cast()) };
+            if let Some(a) = a.first_mut() {
                 *a = _mm512_dpbusd_epi32(*a, c, x);
             }
-            l += 256;
         }
-        while l + 64 <= end {
-            // SAFETY: l + 64 <= end <= n, as above.
-            let (c, x) = unsafe { (_mm512_loadu_si512(up.add(l).cast()), _mm512_loadu_si512(wp.add(l).cast())) };
-            acc[0] = _mm512_dpbusd_epi32(acc[0], c, x);
-            l += 64;
-        }
-        let sum = _mm512_add_epi32(_mm512_add_epi32(acc[0], acc[1]), _mm512_add_epi32(acc[2], acc[3]));
-        let wide = _mm512_add_epi64(_mm512_cvtepi32_epi64(_mm512_castsi512_si256(sum)), _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(sum)));
-        total += _mm512_reduce_add_epi64(wide);
-        // The tail of the last block (fewer than 64 values).
-        total += w.get(l..end).unwrap_or(&[]).iter().zip(u.get(l..end).unwrap_or(&[])).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum::<i64>();
-        start = end;
+        l += 64;
     }
-    total
+    for (((a, w), lane), tail) in acc.iter().zip(ws).zip(lanes.iter_mut()).zip(tails.iter_mut()) {
+        let mut sum = a.iter().fold(_mm512_setzero_si512(), |s, &v| _mm512_add_epi32(s, v));
+        // SAFETY: `lane` is 16 i32 = 64 bytes (unaligned load and store).
+        unsafe {
+            sum = _mm512_add_epi32(sum, _mm512_loadu_si512(lane.as_ptr().cast()));
+            _mm512_storeu_si512(lane.as_mut_ptr().cast(), sum);
+        }
+        // The tile's last values (fewer than 64).
+        *tail += w.get(l..n).unwrap_or(&[]).iter().zip(u.get(l..n).unwrap_or(&[])).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum::<i64>();
+    }
 }
 
 /// `Σ q[l] · u[l]` over the common length, summed in f32 within blocks of [`DOT_BLOCK`] values
@@ -496,16 +597,32 @@ mod tests {
     }
 
     #[test]
-    fn the_integer_dot_is_exact_at_every_length_and_extreme() {
+    fn the_integer_dots_are_exact_for_every_group_size_length_and_extreme() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
-        for n in [0usize, 1, 63, 64, 65, 255, 256, 257, 1000, 65536, 65600, 131_078] {
-            let w: Vec<i8> = (0..n).map(|_| rng.random_range(i8::MIN..=i8::MAX)).collect();
-            let u: Vec<u8> = (0..n).map(|_| rng.random_range(0..=u8::MAX)).collect();
-            let want: i64 = w.iter().zip(&u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum();
-            assert_eq!(code_idot(&w, &u), want, "n {n}");
-            // The largest products everywhere: no i32 lane overflows.
-            let (w, u) = (vec![i8::MIN; n], vec![u8::MAX; n]);
-            assert_eq!(code_idot(&w, &u), -128 * 255 * n as i64, "n {n}, extreme");
+        // Lengths around the 64-byte step, the tile, and past the flush (every 2 tiles in tests).
+        for dim in [1usize, 63, 64, 65, 257, 4095, 4096, 4097, 3 * TILE + 17, 5 * TILE] {
+            for nq in 1..=GROUP {
+                let rows = 3;
+                for extreme in [false, true] {
+                    let quant: Vec<QuantQuery> = (0..nq)
+                        .map(|_| {
+                            let w = (0..dim).map(|_| if extreme { i8::MIN } else { rng.random_range(i8::MIN..=i8::MAX) }).collect();
+                            QuantQuery { w, lo: 0.0, step: 0.0, v_sum: 0.0, delta: 0.0 }
+                        })
+                        .collect();
+                    let codes = Codes { codes: (0..rows * dim).map(|_| if extreme { u8::MAX } else { rng.random_range(0..=u8::MAX) }).collect(), rows: Vec::new() };
+                    // The middle row is wanted by nobody: skipped, left at 0.
+                    let wanted = [[true; GROUP], [false; GROUP], [true; GROUP]];
+                    let got = tiled_idots(&quant, &codes, dim, 0, &wanted);
+                    for (r, sums) in got.iter().enumerate() {
+                        for (j, q) in quant.iter().enumerate() {
+                            let u = &codes.codes[r * dim..(r + 1) * dim];
+                            let want = if r == 1 { 0 } else { q.w.iter().zip(u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum() };
+                            assert_eq!(sums[j], want, "dim {dim}, {nq} queries, extreme {extreme}, row {r}, query {j}");
+                        }
+                    }
+                }
+            }
         }
     }
 
