@@ -1,7 +1,8 @@
-//! The real processes end to end: closures received by a client equal the offline matcher's;
-//! a mapper killed with SIGKILL is restarted, keeps every acknowledged frame exactly once and
-//! publishes every closure at least once; an
-//! ingest killed with SIGKILL is restarted and resumes after the last acknowledged frame.
+//! The real processes end to end: closures received by a client equal the offline matcher's,
+//! and again when the run is repeated over its map (every frame a stored duplicate, tested
+//! again); a mapper killed with SIGKILL is restarted, keeps every acknowledged frame exactly
+//! once and publishes every closure at least once; an ingest killed with SIGKILL is restarted
+//! and resumes after the last acknowledged frame.
 
 use std::collections::BTreeSet;
 use std::io::Read;
@@ -110,6 +111,22 @@ fn closures_received_equal_the_offline_matcher() {
         assert!((c.distance - d).abs() <= 1e-5, "seq {}: distance {} online vs {} offline", c.query_seq, c.distance, d);
     }
     assert!(summary.contains("end-to-end") && summary.contains("| queue wait |") && summary.contains("| transport |"), "summary has the stage table:\n{summary}");
+
+    // Again over the same map: every frame comes as one the map already holds, the state a
+    // restarted mapper is in for frames replayed after a crash between storing and loop-testing
+    // them. Each is acknowledged as a duplicate, not stored twice, and tested again: the same
+    // closures, at the same distances.
+    let mut up = p.up();
+    let again = follow(&client, &mut up, Duration::from_secs(600), |_| {});
+    assert!(again.acked.is_empty(), "nothing stored anew: {:?}\n{}", again.acked, again.summary);
+    assert_eq!(again.duplicates, 222, "every frame acknowledged as already stored\n{}", again.summary);
+    let got_again: Vec<(u64, u64)> = again.closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
+    assert_eq!(got_again, want, "the second run over the map closes the same loops\n{}", again.summary);
+    for (c, &(_, _, d)) in again.closures.iter().zip(&offline) {
+        assert!((c.distance - d).abs() <= 1e-5, "second run, seq {}: distance {} vs {} offline", c.query_seq, c.distance, d);
+    }
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(map.records().count(), 222, "the map still holds each frame once ({report})");
     drop(client);
     p.cleanup();
 }
