@@ -275,7 +275,7 @@ impl Map {
 
     /// [`Map::nearest_older`] for several stored records in one pass over the map: the codes are
     /// read from memory once per group of queries. The dot products still grow with the batch
-    /// (4 frames cost ~3.5 single ones at 1000 × 50176: docs/PERFORMANCE.md, Index).
+    /// (4 frames cost ~2.2 single ones at 1000 × 50176: docs/PERFORMANCE.md, Index).
     pub fn nearest_older_many(&self, seqs: &[u64], exclude_window: u64) -> Result<Vec<Option<Match>>, MapError> {
         self.nearest_older_within(seqs, exclude_window, f64::INFINITY)
     }

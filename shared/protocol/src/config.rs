@@ -136,7 +136,7 @@ pub struct MapperConfig {
     #[serde(default)]
     pub threads: usize,
     /// Stored frames tested for loops in one pass over the map (at most). A pass reads the map
-    /// once for the whole batch (4 frames cost ~3.5 single ones at 1000 × 50176); between passes
+    /// once for the whole batch (4 frames cost ~2.2 single ones at 1000 × 50176); between passes
     /// the mapper stores and acks newly arrived descriptors and answers queries, so a backlog
     /// delays neither (docs/algorithms/pipeline.md). Larger: fewer, longer passes, which acks and
     /// queries wait for.
