@@ -158,7 +158,7 @@ impl CacheWriter {
 
     /// Appends rows (a multiple of `dim` values).
     pub fn append(&mut self, rows: &[f32]) -> Result<()> {
-        if rows.len() % self.dim != 0 {
+        if !rows.len().is_multiple_of(self.dim) {
             return Err(EvalError::Cache {
                 path: self.dest.clone(),
                 message: format!("{} values is not a whole number of {}-d rows", rows.len(), self.dim),

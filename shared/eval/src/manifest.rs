@@ -91,7 +91,7 @@ impl Stride {
 
     /// The selected position of original index `i`, if `i` is selected.
     pub fn map(&self, i: usize) -> Option<usize> {
-        if i < self.offset || (i - self.offset) % self.stride != 0 {
+        if i < self.offset || !(i - self.offset).is_multiple_of(self.stride) {
             return None;
         }
         Some((i - self.offset) / self.stride)

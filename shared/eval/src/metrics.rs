@@ -11,7 +11,7 @@
 //! `AP = Σ_k (R_k − R_{k−1}) · P_k`, with `R_0 = 0`
 //!
 //! - the area under the step-wise (non-interpolated) PR curve. With no ties this is
-//! `(1/P) Σ_{correct i} precision@i`. `AP = 0` when `P = 0`.
+//!   `(1/P) Σ_{correct i} precision@i`. `AP = 0` when `P = 0`.
 
 /// One point of the PR curve: accepting every query whose distance is at most `threshold`.
 #[derive(Clone, Copy, Debug, PartialEq)]

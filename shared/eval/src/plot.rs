@@ -76,7 +76,7 @@ pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
 /// clearly however many curves there are; lightness alternates for a second cue.
 fn colour(i: usize) -> RGBColor {
     let hue = (i as f64 * 0.618_033_988_75).fract();
-    let light = if i % 2 == 0 { 0.40 } else { 0.55 };
+    let light = if i.is_multiple_of(2) { 0.40 } else { 0.55 };
     let hsl = HSLColor(hue, 0.8, light);
     let (r, g, b) = hsl.rgb();
     RGBColor(r, g, b)

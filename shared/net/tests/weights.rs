@@ -231,7 +231,7 @@ fn model_folder_with_caffemodel_labels_and_metadata() {
 #[test]
 fn shared_weights_load_through_the_search_path() {
     let Some(dir) = shared_models() else { return };
-    let sp = SearchPath::only(&[dir.clone()]);
+    let sp = SearchPath::only(std::slice::from_ref(&dir));
     let g = load_model("googlenet", &sp).unwrap_or_else(|e| panic!("{e}"));
     assert!(g.is_pretrained(), "{}", g.source);
     assert_eq!(g.weights.num_params(), 6_998_552);

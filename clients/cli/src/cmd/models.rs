@@ -46,7 +46,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!();
     let entries = list_models(&search);
     let width = entries.iter().map(|e| e.name.len()).max().unwrap_or(4).max(4);
-    println!("{:width$}  {:20}  {}", "name", "weights", "about / where");
+    println!("{:width$}  {:20}  about / where", "name", "weights");
     for e in entries {
         let (status, place) = match &e.weights {
             WeightsStatus::Bundled => ("bundled".to_string(), format!("definition {}", e.definition)),
