@@ -8,8 +8,8 @@
 # into 921,600-byte loaned samples, as from a camera. The traversal loops (ref then query, 222
 # images) until FRAMES frames were sent. Nothing from ../shared is needed.
 #
-# Two passes over the same frames, each with a fresh map and its own service prefix:
-#   1. max rate: fps = 0 (back-pressure, in_flight = 1): sustained frames/s and the overhead.
+# Three passes over the same frames, each with a fresh map and its own service prefix:
+#   1. max rate: fps = 0 (back-pressure, the config's in_flight): sustained frames/s and the overhead.
 #      Ingest decodes the next frame while the extractor runs the forward pass, so frames
 #      normally wait in the queue (queue wait) and find the data already there (transport =
 #      the receive call only).
@@ -18,6 +18,9 @@
 #      rate is a camera: when the extractor falls behind (a busy machine), the frame queue
 #      (transport.frame_buffer) drops the oldest frames, and the frames that did wait show as
 #      queue wait, not as transport.
+#   3. wake-up again, with a CPU layout ([cpu] in the config; 2+ CPUs): ingest and the
+#      extractor's receiving thread on one CPU, the rest on another, so that the receiver wakes
+#      on the sender's CPU (docs/algorithms/pipeline.md, "CPU layout").
 #
 # Definitions (all from the mapper's per-stage histograms of one pass):
 #   per-frame time  T = 1 / sustained frames/s (mapper, first to last frame)
@@ -62,8 +65,14 @@ echo "640x480 frames: $(ls "$TMP/frames/ref" "$TMP/frames/query" | grep -c jpg) 
 stage() { awk -F'|' -v s=" $2 " -v c="$3" '$2 == s { split($c, a, " "); m = (a[2]=="ns")?1:(a[2]=="µs")?1e3:(a[2]=="ms")?1e6:1e9; printf "%.0f", a[1]*m; exit }' "$1"; }
 fps_of() { sed -n 's/^throughput: \([0-9.]*\) frames\/s.*/\1/p' "$1"; }
 
-run_pass() { # NAME FPS
-  sed -e "s#^loop = .*#loop = true#" -e "s#^max_frames = .*#max_frames = $FRAMES#" -e "s#^fps = .*#fps = $2#" \
+run_pass() { # NAME FPS [LAYOUT]   LAYOUT: "A B" = ingest and the extractor's receiving thread on CPU B, the rest on A
+  local layout=()
+  if [ -n "${3:-}" ]; then
+    read -r a b <<< "$3"
+    layout=(-e "s#^ingest = .*#ingest = [$b]#" -e "s#^extractor = .*#extractor = [$b]#" -e "s#^extractor_workers = .*#extractor_workers = [$a]#" \
+            -e "s#^mapper = .*#mapper = [$a]#" -e "s#^extractor_slice_us = .*#extractor_slice_us = 100#")
+  fi
+  sed "${layout[@]}" -e "s#^loop = .*#loop = true#" -e "s#^max_frames = .*#max_frames = $FRAMES#" -e "s#^fps = .*#fps = $2#" \
       -e "s#^prefix = \"\\([^\"]*\\)\"#prefix = \"\\1-bench-$1-$$\"#" \
       -e "s#^folders = .*#folders = [\"$TMP/frames/ref\", \"$TMP/frames/query\"]#" \
       -e "s#^map_file = .*#map_file = \"$TMP/$1.djm\"#" "$BASE" > "$CFG"
@@ -80,6 +89,11 @@ T=$(awk -v f="$FPS" 'BEGIN { printf "%.0f", 1e9 / f }')
 PRE=$(stage "$TMP/max.txt" preprocess 8); FWD=$(stage "$TMP/max.txt" "CNN forward" 8)
 WAKE_FPS=$(awk -v f="$FPS" 'BEGIN { printf "%.1f", 0.5 * f }')
 run_pass wake "$WAKE_FPS"
+# 3. the same wake-up pass with a CPU layout (machines with 2+ CPUs): ingest and the extractor's
+#    frame-receiving thread on the last CPU (with a 100 us scheduler slice), everything else on
+#    the first, so that a frame wakes its receiver on the sender's CPU, not an idle one.
+CPUS=$(taskset -pc $$ 2>/dev/null | sed 's/.*: //' | tr ',' '\n' | sed 's/-/\n/' | sort -n | sed -n '1p;$p' | xargs)
+if [ "$(nproc)" -ge 2 ] && [ "$(echo "$CPUS" | wc -w)" -eq 2 ]; then run_pass layout "$WAKE_FPS" "$CPUS"; fi
 
 us() { awk -v n="$1" 'BEGIN { printf "%.1f us", n / 1e3 }'; }
 echo
@@ -91,3 +105,6 @@ awk -v t="$T" -v p="$PRE" -v f="$FWD" 'BEGIN {
 echo "extractor, max rate: $(sed 's/\x1b\[[0-9;]*m//g' "$TMP/max.log" | grep -o 'time per frame over.*' | tail -1)"
 echo "transport, max rate (frames mostly queued): p50 $(us "$(stage "$TMP/max.txt" transport 4)"), p99 $(us "$(stage "$TMP/max.txt" transport 6)"); queue wait p50 $(us "$(stage "$TMP/max.txt" "queue wait" 4)")"
 echo "transport with event wake-up ($WAKE_FPS frames/s): p50 $(us "$(stage "$TMP/wake.txt" transport 4)"), p99 $(us "$(stage "$TMP/wake.txt" transport 6)"), max $(us "$(stage "$TMP/wake.txt" transport 7)"); queue wait p99 $(us "$(stage "$TMP/wake.txt" "queue wait" 6)")"
+if [ -f "$TMP/layout.txt" ]; then
+  echo "transport with event wake-up, CPU layout \"$CPUS\" (pass 3, CPU steal $(cat "$TMP/layout.steal") %): p50 $(us "$(stage "$TMP/layout.txt" transport 4)"), p99 $(us "$(stage "$TMP/layout.txt" transport 6)"), max $(us "$(stage "$TMP/layout.txt" transport 7)"); queue wait p99 $(us "$(stage "$TMP/layout.txt" "queue wait" 6)")"
+fi

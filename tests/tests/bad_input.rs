@@ -94,3 +94,21 @@ fn corrupt_map_file_stops_the_mapper_and_is_left_untouched() {
     assert_eq!(std::fs::read(&p.map_file).unwrap_or_default(), garbage, "map file left untouched");
     p.cleanup();
 }
+
+#[test]
+fn a_cpu_layout_this_machine_cannot_give_is_refused_before_any_service_starts() {
+    let allowed = dejavu_sched::current_affinity().unwrap_or_else(|e| panic!("{e}"));
+    let Some(absent) = (0..1024).find(|c| !allowed.contains(c)) else { panic!("every CPU allowed") };
+    let p = TestPipeline::new("bad-cpu", &format!("[cpu]\nmapper = [{absent}]"), 0.68, 30);
+    let mut up = p.up();
+    let st = up.wait().unwrap_or_else(|e| panic!("{e}"));
+    let mut err = String::new();
+    if let Some(mut e) = up.stderr.take() {
+        let _ = e.read_to_string(&mut err);
+    }
+    assert!(!st.success(), "dejavu up must refuse the layout");
+    assert!(err.contains("cpu.mapper") && err.contains(&format!("[{absent}]")) && err.contains(&p.config.display().to_string()), "the error names the config, the key and the CPU:\n{err}");
+    assert!(!err.contains("dejavu-mapper"), "no service was started:\n{err}");
+    assert!(!p.map_file.exists(), "no map file was created");
+    p.cleanup();
+}

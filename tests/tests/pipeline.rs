@@ -201,3 +201,49 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
     drop(client);
     p.cleanup();
 }
+
+#[test]
+fn the_cpu_layout_places_each_services_threads() {
+    let allowed = dejavu_sched::current_affinity().unwrap_or_else(|e| panic!("{e}"));
+    let (Some(&a), Some(&b)) = (allowed.first(), allowed.last()) else { panic!("no CPU") };
+    // Ingest and the extractor's receiving thread on one CPU, the rest on another (the same one
+    // on a single-CPU machine).
+    let layout = format!("[cpu]\ningest = [{b}]\nextractor = [{b}]\nextractor_workers = [{a}]\nmapper = [{a}]\nextractor_slice_us = 100");
+    let p = TestPipeline::new("cpu", &layout, 0.68, 30);
+    let cfg = p.load_config();
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let mut up = p.up();
+    let run_dir = format!("dejavu-up-{}/", up.id());
+    let mut checked = Vec::new();
+    let f = follow(&client, &mut up, Duration::from_secs(600), |acked| {
+        if !checked.is_empty() || acked.len() < 20 {
+            return;
+        }
+        for service in ["dejavu-ingest", "dejavu-extractor", "dejavu-mapper"] {
+            let pids = find_processes(&[service, &run_dir]);
+            assert_eq!(pids.len(), 1, "one {service} of this run: {pids:?}");
+            let pid = pids[0];
+            let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { panic!("{service}: no /proc/{pid}/task") };
+            for t in tasks.flatten() {
+                let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+                let want = match service {
+                    "dejavu-ingest" => b,
+                    "dejavu-extractor" if tid == pid => b,
+                    _ => a,
+                };
+                let got = dejavu_sched::thread_affinity(tid).unwrap_or_else(|e| panic!("{service} thread {tid}: {e}"));
+                assert_eq!(got, vec![want], "{service} thread {tid} (main: {})", tid == pid);
+                checked.push((service, tid));
+            }
+        }
+    });
+    assert!(checked.len() >= 4, "threads checked mid-run: {checked:?}\n{}", f.summary);
+    assert_eq!(f.acked.len(), 222, "every frame stored\n{}", f.summary);
+    assert!(
+        f.stderr.contains("scheduler slice of the frame-receiving thread") || f.stderr.contains("this kernel keeps its own slice"),
+        "the extractor says what became of its slice:\n{}",
+        f.stderr
+    );
+    drop(client);
+    p.cleanup();
+}

@@ -80,8 +80,29 @@ fn repo_models(config: &Path) -> Vec<PathBuf> {
     [dir.join("../models"), dir.join("models")].into_iter().filter(|p| p.is_dir()).collect()
 }
 
+/// Puts this thread, which waits for frames and runs its share of each forward pass, where
+/// `cpu.extractor` says (else back on the CPUs the process started with, when the workers were
+/// pinned), with the slice `cpu.extractor_slice_us` asks for.
+fn place_main_thread(cpu: &dejavu_protocol::CpuConfig, start_cpus: &[usize]) -> Result<()> {
+    if !cpu.extractor.is_empty() {
+        dejavu_sched::pin_current_thread("cpu.extractor", &cpu.extractor)?;
+    } else if !cpu.extractor_workers.is_empty() {
+        dejavu_sched::pin_current_thread("cpu.extractor", start_cpus)?;
+    }
+    if cpu.extractor_slice_us > 0 {
+        match dejavu_sched::set_current_slice("cpu.extractor_slice_us", cpu.extractor_slice_us)? {
+            dejavu_sched::Slice::Set(us) => info!(slice_us = us, "scheduler slice of the frame-receiving thread"),
+            dejavu_sched::Slice::Ignored => warn!("cpu.extractor_slice_us = {}: this kernel keeps its own slice (Linux >= 6.12 takes it)", cpu.extractor_slice_us),
+        }
+    }
+    Ok(())
+}
+
 fn run(args: &Args) -> Result<()> {
     let cfg = Config::load(&args.config)?;
+    let start_cpus = dejavu_sched::current_affinity()?;
+    // The engine's workers, started below, inherit this.
+    dejavu_sched::pin_process("cpu.extractor_workers", &cfg.cpu.extractor_workers)?;
     let mut dirs = args.models_dir.clone();
     dirs.extend(repo_models(&args.config));
     let search = dejavu_net::SearchPath::standard(&dirs, "--models-dir / repository models/");
@@ -91,6 +112,7 @@ fn run(args: &Args) -> Result<()> {
         .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
     let mut pre = dejavu_image::Preprocessor::new(model.preprocess.clone()).context("model preprocessing")?;
     let mut extractor = Extractor::new(model, backend);
+    place_main_thread(&cfg.cpu, &start_cpus)?;
     info!(model = %extractor.model.name, backend = %extractor.backend.name(), layers = ?cfg.model.layers, "extractor ready");
     let model_name = Name::new(&extractor.model.name).unwrap_or_else(|_| Name::truncated(&extractor.model.name));
     let layer_names: Vec<Name> = cfg.model.layers.iter().map(|l| Name::new(l)).collect::<Result<_, _>>().context("model.layers")?;

@@ -120,6 +120,7 @@ const CREDIT_TIMEOUT: Duration = Duration::from_secs(10);
 
 fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let cfg = Config::load(config)?;
+    dejavu_sched::pin_process("cpu.ingest", &cfg.cpu.ingest)?;
     let images = source_images(&cfg)?;
     if images.is_empty() {
         bail!("source: no images");

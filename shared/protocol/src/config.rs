@@ -28,6 +28,8 @@ pub struct Config {
     pub mapper: MapperConfig,
     #[serde(default)]
     pub transport: TransportConfig,
+    #[serde(default)]
+    pub cpu: CpuConfig,
     /// The file this was read from (empty for [`Config::parse`] without a file).
     #[serde(skip)]
     pub path: PathBuf,
@@ -205,6 +207,29 @@ impl Default for TransportConfig {
     }
 }
 
+/// Where each service's threads run (CPU numbers; an empty list leaves them to the kernel).
+/// Applied by each service at start (dejavu-sched); `dejavu up` refuses CPUs it may not use.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CpuConfig {
+    /// Every thread of the ingest process.
+    pub ingest: Vec<usize>,
+    /// The extractor's main thread: it waits for frames and runs its share of each forward pass.
+    /// On the CPU of `ingest`, a frame's wake-up is a switch on the sender's CPU instead of
+    /// waking an idle one (docs/algorithms/pipeline.md, "CPU layout").
+    pub extractor: Vec<usize>,
+    /// The extractor's other threads (the engine's workers).
+    pub extractor_workers: Vec<usize>,
+    /// Every thread of the mapper process (its search pool included).
+    pub mapper: Vec<usize>,
+    /// Scheduler slice requested for the extractor's main thread, in µs (Linux >= 6.12; 0 = the
+    /// kernel's default): shorter than the running task's, a woken extractor preempts it at once.
+    pub extractor_slice_us: u64,
+}
+
+/// Largest CPU number a `[cpu]` list may name (the kernel's CPU set size).
+pub const MAX_CPU: usize = 1024;
+
 impl TransportConfig {
     pub fn max_frame_bytes(&self) -> usize {
         self.max_frame_width as usize * self.max_frame_height as usize * 3
@@ -316,6 +341,15 @@ impl Config {
         if t.descriptor_history > t.descriptor_buffer || t.client_history > t.client_buffer {
             return Err(self.invalid("transport.descriptor_history", "a history may not exceed its buffer (descriptor_buffer / client_buffer)"));
         }
+        let c = &self.cpu;
+        for (key, cpus) in [("cpu.ingest", &c.ingest), ("cpu.extractor", &c.extractor), ("cpu.extractor_workers", &c.extractor_workers), ("cpu.mapper", &c.mapper)] {
+            if let Some(bad) = cpus.iter().find(|&&n| n >= MAX_CPU) {
+                return Err(self.invalid(key, format!("CPU {bad} is beyond the {MAX_CPU} a set can name")));
+            }
+        }
+        if c.extractor_slice_us != 0 && !(100..=100_000).contains(&c.extractor_slice_us) {
+            return Err(self.invalid("cpu.extractor_slice_us", format!("{} must be 0 (the kernel's default) or 100-100000 µs", c.extractor_slice_us)));
+        }
         Ok(())
     }
 }
@@ -346,6 +380,26 @@ threshold = 1.0
     }
 
     #[test]
+    fn the_cpu_layout_is_optional_and_round_trips() {
+        let c = Config::parse(MIN, Path::new("a.toml")).expect("valid");
+        assert!(c.cpu.ingest.is_empty() && c.cpu.extractor_slice_us == 0, "no layout unless asked");
+        let text = format!("[cpu]\ningest = [1]\nextractor = [1]\nextractor_workers = [0]\nmapper = [0]\nextractor_slice_us = 100\n{MIN}");
+        let c = Config::parse(&text, Path::new("a.toml")).expect("valid");
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml")).expect("round trip");
+        assert_eq!((again.cpu.ingest, again.cpu.extractor, again.cpu.extractor_workers, again.cpu.mapper), (vec![1], vec![1], vec![0], vec![0]));
+        assert_eq!(again.cpu.extractor_slice_us, 100);
+    }
+
+    #[test]
+    fn the_shipped_configs_are_valid() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        for name in ["default.toml", "lip6.toml", "gardens-point.toml"] {
+            let c = Config::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"));
+            assert!(c.cpu.ingest.is_empty() && c.cpu.mapper.is_empty(), "{name}: no CPU layout by default (it would not run everywhere)");
+        }
+    }
+
+    #[test]
     fn unknown_key_is_named() {
         let text = MIN.replace("threshold = 1.0", "threshold = 1.0\nthreshhold = 2");
         let e = Config::parse(&text, Path::new("a.toml")).expect_err("unknown key").to_string();
@@ -363,6 +417,9 @@ threshold = 1.0
             ("threshold = 1.0", "threshold = 1.0\nflush = \"sometimes\"", "flush"),
             ("threshold = 1.0", "threshold = 1.0\nsearch_batch = 0", "mapper.search_batch"),
             ("threshold = 1.0", "threshold = 1.0\nsearch_batch = 8\nmax_backlog = 4", "mapper.max_backlog"),
+            ("[source]", "[cpu]\ningest = [1, 4096]\n[source]", "cpu.ingest"),
+            ("[source]", "[cpu]\nextractor_slice_us = 50\n[source]", "cpu.extractor_slice_us"),
+            ("[source]", "[cpu]\nextractor = [-1]\n[source]", "extractor"),
         ] {
             let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml")).expect_err(key).to_string();
             assert!(e.contains(key), "{key}: {e}");
