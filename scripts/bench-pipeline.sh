@@ -18,9 +18,10 @@
 #      rate is a camera: when the extractor falls behind (a busy machine), the frame queue
 #      (transport.frame_buffer) drops the oldest frames, and the frames that did wait show as
 #      queue wait, not as transport.
-#   3. wake-up again, with a CPU layout ([cpu] in the config; 2+ CPUs): ingest and the
-#      extractor's receiving thread on one CPU, the rest on another, so that the receiver wakes
-#      on the sender's CPU (docs/algorithms/pipeline.md, "CPU layout").
+#   3. wake-up again without the config's CPU layout ([cpu]; the shipped configs split the CPUs:
+#      ingest and the extractor's receiving thread on one, the rest on the others, so that the
+#      receiver wakes on the sender's CPU; docs/algorithms/pipeline.md, "CPU layout"), for
+#      comparison. Only where the config sets a layout.
 #
 # Definitions (all from the mapper's per-stage histograms of one pass):
 #   per-frame time  T = 1 / sustained frames/s (mapper, first to last frame)
@@ -65,12 +66,11 @@ echo "640x480 frames: $(ls "$TMP/frames/ref" "$TMP/frames/query" | grep -c jpg) 
 stage() { awk -F'|' -v s=" $2 " -v c="$3" '$2 == s { split($c, a, " "); m = (a[2]=="ns")?1:(a[2]=="µs")?1e3:(a[2]=="ms")?1e6:1e9; printf "%.0f", a[1]*m; exit }' "$1"; }
 fps_of() { sed -n 's/^throughput: \([0-9.]*\) frames\/s.*/\1/p' "$1"; }
 
-run_pass() { # NAME FPS [LAYOUT]   LAYOUT: "A B" = ingest and the extractor's receiving thread on CPU B, the rest on A
+run_pass() { # NAME FPS [none]   none: without the config's CPU layout
   local layout=()
-  if [ -n "${3:-}" ]; then
-    read -r a b <<< "$3"
-    layout=(-e "s#^ingest = .*#ingest = [$b]#" -e "s#^extractor = .*#extractor = [$b]#" -e "s#^extractor_workers = .*#extractor_workers = [$a]#" \
-            -e "s#^mapper = .*#mapper = [$a]#" -e "s#^extractor_slice_us = .*#extractor_slice_us = 100#")
+  if [ "${3:-}" = none ]; then
+    layout=(-e "s#^split = .*#split = false#" -e "s#^ingest = .*#ingest = []#" -e "s#^extractor = .*#extractor = []#" \
+            -e "s#^extractor_workers = .*#extractor_workers = []#" -e "s#^mapper = .*#mapper = []#" -e "s#^extractor_slice_us = .*#extractor_slice_us = 0#")
   fi
   sed "${layout[@]}" -e "s#^loop = .*#loop = true#" -e "s#^max_frames = .*#max_frames = $FRAMES#" -e "s#^fps = .*#fps = $2#" \
       -e "s#^prefix = \"\\([^\"]*\\)\"#prefix = \"\\1-bench-$1-$$\"#" \
@@ -89,15 +89,12 @@ T=$(awk -v f="$FPS" 'BEGIN { printf "%.0f", 1e9 / f }')
 PRE=$(stage "$TMP/max.txt" preprocess 8); FWD=$(stage "$TMP/max.txt" "CNN forward" 8)
 WAKE_FPS=$(awk -v f="$FPS" 'BEGIN { printf "%.1f", 0.5 * f }')
 run_pass wake "$WAKE_FPS"
-# 3. the same wake-up pass with a CPU layout (machines with 2+ CPUs): ingest and the extractor's
-#    frame-receiving thread on the last CPU (with a 100 us scheduler slice), everything else on
-#    the first, so that a frame wakes its receiver on the sender's CPU, not an idle one.
-CPUS=$(taskset -pc $$ 2>/dev/null | sed 's/.*: //' | tr ',' '\n' | sed 's/-/\n/' | sort -n | sed -n '1p;$p' | xargs)
-if [ "$(nproc)" -ge 2 ] && [ "$(echo "$CPUS" | wc -w)" -eq 2 ]; then run_pass layout "$WAKE_FPS" "$CPUS"; fi
+# 3. the same wake-up pass without the config's CPU layout ([cpu]), where it sets one.
+if grep -qE '^(split = true|(ingest|extractor|extractor_workers|mapper) = \[ *[0-9])' "$BASE"; then run_pass nolayout "$WAKE_FPS" none; fi
 
 us() { awk -v n="$1" 'BEGIN { printf "%.1f us", n / 1e3 }'; }
 echo
-echo "== result ($(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); CPU steal: pass 1 $(cat "$TMP/max.steal") %, pass 2 $(cat "$TMP/wake.steal") %) =="
+echo "== result ($(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); CPU steal: pass 1 $(cat "$TMP/max.steal") %, pass 2 $(cat "$TMP/wake.steal") %; CPU layout: $(grep -E '^(split|ingest|extractor|extractor_workers|mapper) = ' "$BASE" | tr '\n' ' ')) =="
 echo "sustained: $FPS frames/s (per-frame time T = $(us "$T"))"
 awk -v t="$T" -v p="$PRE" -v f="$FWD" 'BEGIN {
   printf "CNN compute C = preprocess mean %.2f ms + forward mean %.2f ms = %.2f ms\n", p/1e6, f/1e6, (p+f)/1e6;
@@ -105,6 +102,6 @@ awk -v t="$T" -v p="$PRE" -v f="$FWD" 'BEGIN {
 echo "extractor, max rate: $(sed 's/\x1b\[[0-9;]*m//g' "$TMP/max.log" | grep -o 'time per frame over.*' | tail -1)"
 echo "transport, max rate (frames mostly queued): p50 $(us "$(stage "$TMP/max.txt" transport 4)"), p99 $(us "$(stage "$TMP/max.txt" transport 6)"); queue wait p50 $(us "$(stage "$TMP/max.txt" "queue wait" 4)")"
 echo "transport with event wake-up ($WAKE_FPS frames/s): p50 $(us "$(stage "$TMP/wake.txt" transport 4)"), p99 $(us "$(stage "$TMP/wake.txt" transport 6)"), max $(us "$(stage "$TMP/wake.txt" transport 7)"); queue wait p99 $(us "$(stage "$TMP/wake.txt" "queue wait" 6)")"
-if [ -f "$TMP/layout.txt" ]; then
-  echo "transport with event wake-up, CPU layout \"$CPUS\" (pass 3, CPU steal $(cat "$TMP/layout.steal") %): p50 $(us "$(stage "$TMP/layout.txt" transport 4)"), p99 $(us "$(stage "$TMP/layout.txt" transport 6)"), max $(us "$(stage "$TMP/layout.txt" transport 7)"); queue wait p99 $(us "$(stage "$TMP/layout.txt" "queue wait" 6)")"
+if [ -f "$TMP/nolayout.txt" ]; then
+  echo "transport with event wake-up, without the CPU layout (pass 3, CPU steal $(cat "$TMP/nolayout.steal") %): p50 $(us "$(stage "$TMP/nolayout.txt" transport 4)"), p99 $(us "$(stage "$TMP/nolayout.txt" transport 6)"), max $(us "$(stage "$TMP/nolayout.txt" transport 7)"); queue wait p99 $(us "$(stage "$TMP/nolayout.txt" "queue wait" 6)")"
 fi

@@ -204,13 +204,17 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
 
 #[test]
 fn the_cpu_layout_places_each_services_threads() {
-    let allowed = dejavu_sched::current_affinity().unwrap_or_else(|e| panic!("{e}"));
-    let (Some(&a), Some(&b)) = (allowed.first(), allowed.last()) else { panic!("no CPU") };
-    // Ingest and the extractor's receiving thread on one CPU, the rest on another (the same one
-    // on a single-CPU machine).
-    let layout = format!("[cpu]\ningest = [{b}]\nextractor = [{b}]\nextractor_workers = [{a}]\nmapper = [{a}]\nextractor_slice_us = 100");
-    let p = TestPipeline::new("cpu", &layout, 0.68, 30);
+    // The shipped configs' layout: with 2+ CPUs, ingest and the extractor's receiving thread on
+    // the last CPU, the rest on the others; with one, everything where it was.
+    let p = TestPipeline::new("cpu", "[cpu]\nsplit = true\nextractor_slice_us = 100", 0.68, 30);
     let cfg = p.load_config();
+    let allowed = dejavu_sched::current_affinity().unwrap_or_else(|e| panic!("{e}"));
+    let layout = cfg.cpu.resolved(&allowed);
+    let or_all = |l: &Vec<usize>| if l.is_empty() { allowed.clone() } else { l.clone() };
+    let (receiver, others) = (or_all(&layout.extractor), or_all(&layout.mapper));
+    if allowed.len() >= 2 {
+        assert_ne!(receiver, others, "split gives the receiver a CPU of its own: {layout:?}");
+    }
     let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let run_dir = format!("dejavu-up-{}/", up.id());
@@ -227,12 +231,12 @@ fn the_cpu_layout_places_each_services_threads() {
             for t in tasks.flatten() {
                 let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
                 let want = match service {
-                    "dejavu-ingest" => b,
-                    "dejavu-extractor" if tid == pid => b,
-                    _ => a,
+                    "dejavu-ingest" => &receiver,
+                    "dejavu-extractor" if tid == pid => &receiver,
+                    _ => &others,
                 };
                 let got = dejavu_sched::thread_affinity(tid).unwrap_or_else(|e| panic!("{service} thread {tid}: {e}"));
-                assert_eq!(got, vec![want], "{service} thread {tid} (main: {})", tid == pid);
+                assert_eq!(&got, want, "{service} thread {tid} (main: {})", tid == pid);
                 checked.push((service, tid));
             }
         }

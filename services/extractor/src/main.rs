@@ -80,19 +80,22 @@ fn repo_models(config: &Path) -> Vec<PathBuf> {
     [dir.join("../models"), dir.join("models")].into_iter().filter(|p| p.is_dir()).collect()
 }
 
-/// Puts this thread, which waits for frames and runs its share of each forward pass, where
-/// `cpu.extractor` says (else back on the CPUs the process started with, when the workers were
-/// pinned), with the slice `cpu.extractor_slice_us` asks for.
-fn place_main_thread(cpu: &dejavu_protocol::CpuConfig, start_cpus: &[usize]) -> Result<()> {
-    if !cpu.extractor.is_empty() {
-        dejavu_sched::pin_current_thread("cpu.extractor", &cpu.extractor)?;
-    } else if !cpu.extractor_workers.is_empty() {
+/// Puts this thread, which waits for frames and runs its share of each forward pass, where the
+/// layout says (else back on the CPUs the process started with, when the workers were pinned),
+/// with the scheduler slice `cpu.extractor_slice_us` asks for.
+fn place_main_thread(layout: &dejavu_protocol::CpuLayout, slice_us: u64, start_cpus: &[usize]) -> Result<()> {
+    if !layout.extractor.is_empty() {
+        dejavu_sched::pin_current_thread("cpu.extractor", &layout.extractor)?;
+    } else if !layout.extractor_workers.is_empty() {
         dejavu_sched::pin_current_thread("cpu.extractor", start_cpus)?;
     }
-    if cpu.extractor_slice_us > 0 {
-        match dejavu_sched::set_current_slice("cpu.extractor_slice_us", cpu.extractor_slice_us)? {
+    if !layout.extractor.is_empty() {
+        info!(cpus = ?layout.extractor, workers = ?layout.extractor_workers, "CPU layout of the extractor");
+    }
+    if slice_us > 0 {
+        match dejavu_sched::set_current_slice("cpu.extractor_slice_us", slice_us)? {
             dejavu_sched::Slice::Set(us) => info!(slice_us = us, "scheduler slice of the frame-receiving thread"),
-            dejavu_sched::Slice::Ignored => warn!("cpu.extractor_slice_us = {}: this kernel keeps its own slice (Linux >= 6.12 takes it)", cpu.extractor_slice_us),
+            dejavu_sched::Slice::Ignored => warn!("cpu.extractor_slice_us = {slice_us}: this kernel keeps its own slice (Linux >= 6.12 takes it)"),
         }
     }
     Ok(())
@@ -100,19 +103,22 @@ fn place_main_thread(cpu: &dejavu_protocol::CpuConfig, start_cpus: &[usize]) -> 
 
 fn run(args: &Args) -> Result<()> {
     let cfg = Config::load(&args.config)?;
+    // One engine thread per CPU the process may use, counted before the layout below narrows
+    // this thread's CPUs: the main thread and the workers share the work.
+    let threads = if cfg.model.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.model.threads };
     let start_cpus = dejavu_sched::current_affinity()?;
+    let layout = cfg.cpu.resolved(&start_cpus);
     // The engine's workers, started below, inherit this.
-    dejavu_sched::pin_process("cpu.extractor_workers", &cfg.cpu.extractor_workers)?;
+    dejavu_sched::pin_process("cpu.extractor_workers", &layout.extractor_workers)?;
     let mut dirs = args.models_dir.clone();
     dirs.extend(repo_models(&args.config));
     let search = dejavu_net::SearchPath::standard(&dirs, "--models-dir / repository models/");
     let model = dejavu_net::load_model(&cfg.model.name, &search).with_context(|| format!("model.name '{}'", cfg.model.name))?;
-    let threads = if cfg.model.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.model.threads };
     let backend = dejavu_engine_wgpu::open_backend(backend_kind(&cfg.model.backend), &model, threads)
         .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
     let mut pre = dejavu_image::Preprocessor::new(model.preprocess.clone()).context("model preprocessing")?;
     let mut extractor = Extractor::new(model, backend);
-    place_main_thread(&cfg.cpu, &start_cpus)?;
+    place_main_thread(&layout, cfg.cpu.extractor_slice_us, &start_cpus)?;
     info!(model = %extractor.model.name, backend = %extractor.backend.name(), layers = ?cfg.model.layers, "extractor ready");
     let model_name = Name::new(&extractor.model.name).unwrap_or_else(|_| Name::truncated(&extractor.model.name));
     let layer_names: Vec<Name> = cfg.model.layers.iter().map(|l| Name::new(l)).collect::<Result<_, _>>().context("model.layers")?;

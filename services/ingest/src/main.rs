@@ -120,7 +120,8 @@ const CREDIT_TIMEOUT: Duration = Duration::from_secs(10);
 
 fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let cfg = Config::load(config)?;
-    dejavu_sched::pin_process("cpu.ingest", &cfg.cpu.ingest)?;
+    let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
+    dejavu_sched::pin_process("cpu.ingest", &layout.ingest)?;
     let images = source_images(&cfg)?;
     if images.is_empty() {
         bail!("source: no images");

@@ -100,7 +100,8 @@ fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>>
 fn run(config: &Path) -> Result<()> {
     let cfg = Config::load(config)?;
     // Before the search pool starts, so that its threads inherit it.
-    dejavu_sched::pin_process("cpu.mapper", &cfg.cpu.mapper)?;
+    let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
+    dejavu_sched::pin_process("cpu.mapper", &layout.mapper)?;
     if cfg.mapper.threads > 0 {
         // the map search (dejavu-index) spreads over rayon's global pool
         rayon::ThreadPoolBuilder::new()

@@ -207,11 +207,15 @@ impl Default for TransportConfig {
     }
 }
 
-/// Where each service's threads run (CPU numbers; an empty list leaves them to the kernel).
+/// Where each service's threads run (CPU numbers; an empty list leaves them to the kernel), or
+/// `split`: the layout derived from the CPUs the process may use ([`CpuConfig::resolved`]).
 /// Applied by each service at start (dejavu-sched); `dejavu up` refuses CPUs it may not use.
 #[derive(Clone, Debug, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CpuConfig {
+    /// With 2 or more CPUs: ingest and the extractor's main thread on the last one, the
+    /// extractor's workers and the mapper on the others (with the lists below empty).
+    pub split: bool,
     /// Every thread of the ingest process.
     pub ingest: Vec<usize>,
     /// The extractor's main thread: it waits for frames and runs its share of each forward pass.
@@ -225,6 +229,37 @@ pub struct CpuConfig {
     /// Scheduler slice requested for the extractor's main thread, in µs (Linux >= 6.12; 0 = the
     /// kernel's default): shorter than the running task's, a woken extractor preempts it at once.
     pub extractor_slice_us: u64,
+}
+
+/// The CPUs each service's threads are given (empty: left to the kernel).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct CpuLayout {
+    pub ingest: Vec<usize>,
+    pub extractor: Vec<usize>,
+    pub extractor_workers: Vec<usize>,
+    pub mapper: Vec<usize>,
+}
+
+impl CpuLayout {
+    /// Each list with its config key.
+    pub fn keyed(&self) -> [(&'static str, &[usize]); 4] {
+        [("cpu.ingest", &self.ingest), ("cpu.extractor", &self.extractor), ("cpu.extractor_workers", &self.extractor_workers), ("cpu.mapper", &self.mapper)]
+    }
+}
+
+impl CpuConfig {
+    /// The layout for a process that may use `allowed` (sorted CPU numbers): the lists as
+    /// given, or with `split` and 2+ CPUs, ingest and the extractor's main thread on the last
+    /// CPU and the rest on the others; with one CPU, `split` leaves everything to the kernel.
+    pub fn resolved(&self, allowed: &[usize]) -> CpuLayout {
+        match (self.split, allowed.split_last()) {
+            (true, Some((&last, rest))) if !rest.is_empty() => {
+                CpuLayout { ingest: vec![last], extractor: vec![last], extractor_workers: rest.to_vec(), mapper: rest.to_vec() }
+            }
+            (true, _) => CpuLayout::default(),
+            (false, _) => CpuLayout { ingest: self.ingest.clone(), extractor: self.extractor.clone(), extractor_workers: self.extractor_workers.clone(), mapper: self.mapper.clone() },
+        }
+    }
 }
 
 /// Largest CPU number a `[cpu]` list may name (the kernel's CPU set size).
@@ -347,6 +382,9 @@ impl Config {
                 return Err(self.invalid(key, format!("CPU {bad} is beyond the {MAX_CPU} a set can name")));
             }
         }
+        if c.split && [&c.ingest, &c.extractor, &c.extractor_workers, &c.mapper].iter().any(|l| !l.is_empty()) {
+            return Err(self.invalid("cpu.split", "give either `split = true` or the CPU lists, not both"));
+        }
         if c.extractor_slice_us != 0 && !(100..=100_000).contains(&c.extractor_slice_us) {
             return Err(self.invalid("cpu.extractor_slice_us", format!("{} must be 0 (the kernel's default) or 100-100000 µs", c.extractor_slice_us)));
         }
@@ -391,11 +429,25 @@ threshold = 1.0
     }
 
     #[test]
+    fn split_puts_ingest_and_the_receiver_on_the_last_cpu() {
+        let split = CpuConfig { split: true, ..CpuConfig::default() };
+        let l = split.resolved(&[0, 1]);
+        assert_eq!((l.ingest, l.extractor, l.extractor_workers, l.mapper), (vec![1], vec![1], vec![0], vec![0]));
+        let l = split.resolved(&[2, 3, 5, 7]);
+        assert_eq!((l.ingest, l.extractor, l.extractor_workers.clone(), l.mapper), (vec![7], vec![7], vec![2, 3, 5], vec![2, 3, 5]));
+        assert_eq!(split.resolved(&[0]), CpuLayout::default(), "one CPU: nothing to split");
+        let lists = CpuConfig { mapper: vec![3], ..CpuConfig::default() };
+        assert_eq!(lists.resolved(&[0, 1]).mapper, vec![3], "the lists as given");
+        assert_eq!(CpuConfig::default().resolved(&[0, 1]), CpuLayout::default(), "no layout unless asked");
+    }
+
+    #[test]
     fn the_shipped_configs_are_valid() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
         for name in ["default.toml", "lip6.toml", "gardens-point.toml"] {
             let c = Config::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"));
-            assert!(c.cpu.ingest.is_empty() && c.cpu.mapper.is_empty(), "{name}: no CPU layout by default (it would not run everywhere)");
+            // A layout that runs on any machine: derived from its CPUs, not numbers of one machine.
+            assert!(c.cpu.split && c.cpu.ingest.is_empty() && c.cpu.mapper.is_empty(), "{name}: the split layout");
         }
     }
 
@@ -420,6 +472,7 @@ threshold = 1.0
             ("[source]", "[cpu]\ningest = [1, 4096]\n[source]", "cpu.ingest"),
             ("[source]", "[cpu]\nextractor_slice_us = 50\n[source]", "cpu.extractor_slice_us"),
             ("[source]", "[cpu]\nextractor = [-1]\n[source]", "extractor"),
+            ("[source]", "[cpu]\nsplit = true\nmapper = [0]\n[source]", "cpu.split"),
         ] {
             let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml")).expect_err(key).to_string();
             assert!(e.contains(key), "{key}: {e}");

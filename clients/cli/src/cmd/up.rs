@@ -158,8 +158,8 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
         cfg.validate()?;
     }
     // A CPU layout this machine cannot give is refused here, before any service starts.
-    let c = &cfg.cpu;
-    for (key, cpus) in [("cpu.ingest", &c.ingest), ("cpu.extractor", &c.extractor), ("cpu.extractor_workers", &c.extractor_workers), ("cpu.mapper", &c.mapper)] {
+    let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
+    for (key, cpus) in layout.keyed() {
         dejavu_sched::check(key, cpus).with_context(|| format!("config {}", cfg.path.display()))?;
     }
     let ice = dejavu_protocol::ports::iceoryx2_config(&cfg.system.iceoryx2_config)?;
