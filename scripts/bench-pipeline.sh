@@ -94,7 +94,7 @@ if grep -qE '^(split = true|(ingest|extractor|extractor_workers|mapper) = \[ *[0
 
 us() { awk -v n="$1" 'BEGIN { printf "%.1f us", n / 1e3 }'; }
 echo
-echo "== result ($(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); CPU steal: pass 1 $(cat "$TMP/max.steal") %, pass 2 $(cat "$TMP/wake.steal") %; CPU layout: $(grep -E '^(split|ingest|extractor|extractor_workers|mapper) = ' "$BASE" | tr '\n' ' ')) =="
+echo "== result ($(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); CPU steal: pass 1 $(cat "$TMP/max.steal") %, pass 2 $(cat "$TMP/wake.steal") %; CPU layout: $(grep -E '^(split|ingest|extractor|extractor_workers|mapper) = ' "$BASE" | sed 's/ *#.*//' | paste -sd, - | sed 's/,/, /g')) =="
 echo "sustained: $FPS frames/s (per-frame time T = $(us "$T"))"
 awk -v t="$T" -v p="$PRE" -v f="$FWD" 'BEGIN {
   printf "CNN compute C = preprocess mean %.2f ms + forward mean %.2f ms = %.2f ms\n", p/1e6, f/1e6, (p+f)/1e6;
