@@ -244,7 +244,7 @@ fn the_cpu_layout_places_each_services_threads() {
     assert!(checked.len() >= 4, "threads checked mid-run: {checked:?}\n{}", f.summary);
     assert_eq!(f.acked.len(), 222, "every frame stored\n{}", f.summary);
     assert!(
-        f.stderr.contains("scheduler slice of the frame-receiving thread") || f.stderr.contains("this kernel keeps its own slice"),
+        ["scheduler slice of the frame-receiving thread", "this kernel keeps its own slice", "going on with the kernel's slice"].iter().any(|m| f.stderr.contains(m)),
         "the extractor says what became of its slice:\n{}",
         f.stderr
     );

@@ -93,9 +93,11 @@ fn place_main_thread(layout: &dejavu_protocol::CpuLayout, slice_us: u64, start_c
         info!(cpus = ?layout.extractor, workers = ?layout.extractor_workers, "CPU layout of the extractor");
     }
     if slice_us > 0 {
-        match dejavu_sched::set_current_slice("cpu.extractor_slice_us", slice_us)? {
-            dejavu_sched::Slice::Set(us) => info!(slice_us = us, "scheduler slice of the frame-receiving thread"),
-            dejavu_sched::Slice::Ignored => warn!("cpu.extractor_slice_us = {slice_us}: this kernel keeps its own slice (Linux >= 6.12 takes it)"),
+        // A hint: the extractor runs without it (a kernel or sandbox that refuses it is logged).
+        match dejavu_sched::set_current_slice("cpu.extractor_slice_us", slice_us) {
+            Ok(dejavu_sched::Slice::Set(us)) => info!(slice_us = us, "scheduler slice of the frame-receiving thread"),
+            Ok(dejavu_sched::Slice::Ignored) => warn!("cpu.extractor_slice_us = {slice_us}: this kernel keeps its own slice (Linux >= 6.12 takes it)"),
+            Err(e) => warn!("{e}; going on with the kernel's slice"),
         }
     }
     Ok(())
