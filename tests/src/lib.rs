@@ -8,7 +8,8 @@
 //! stopping `dejavu up`.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::io::Read;
+use std::process::{Child, Command, ExitStatus, Stdio};
 
 /// The repository root (this crate lives in `tests/`).
 pub fn repo_root() -> PathBuf {
@@ -84,6 +85,17 @@ threshold = {threshold}
             .stderr(Stdio::piped())
             .spawn()
             .unwrap_or_else(|e| panic!("start dejavu up: {e}"))
+    }
+
+    /// Runs `dejavu up` to its end (a run expected to stop by itself, such as a refused start):
+    /// its exit status and stderr.
+    pub fn up_to_end(&self) -> (ExitStatus, String) {
+        let mut up = self.up();
+        let mut err = String::new();
+        if let Some(mut e) = up.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        (up.wait().unwrap_or_else(|e| panic!("wait for dejavu up: {e}")), err)
     }
 
     /// Removes what dead nodes of this test left in shared memory.

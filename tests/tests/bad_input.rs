@@ -1,7 +1,7 @@
 //! Bad input to the running services: refused with a log line / error reply, services keep
-//! running; a corrupt map file stops the mapper at start and is left untouched.
+//! running; a corrupt map file stops the mapper at start and is left untouched; a CPU layout the
+//! machine cannot give is refused before any service starts.
 
-use std::io::Read;
 use std::time::Duration;
 
 use dejavu_client::{Client, ClientError};
@@ -83,12 +83,7 @@ fn corrupt_map_file_stops_the_mapper_and_is_left_untouched() {
     let p = TestPipeline::new("corrupt", "", 0.68, 30);
     let garbage: Vec<u8> = (0..5000u32).map(|i| (i * 7 % 251) as u8).collect();
     std::fs::write(&p.map_file, &garbage).unwrap_or_else(|e| panic!("{e}"));
-    let mut up = p.up();
-    let st = up.wait().unwrap_or_else(|e| panic!("{e}"));
-    let mut err = String::new();
-    if let Some(mut e) = up.stderr.take() {
-        let _ = e.read_to_string(&mut err);
-    }
+    let (st, err) = p.up_to_end();
     assert!(!st.success(), "dejavu up must fail on a corrupt map file");
     assert!(err.contains(&p.map_file.display().to_string()), "error names the map file:\n{err}");
     assert_eq!(std::fs::read(&p.map_file).unwrap_or_default(), garbage, "map file left untouched");
@@ -100,12 +95,7 @@ fn a_cpu_layout_this_machine_cannot_give_is_refused_before_any_service_starts() 
     let allowed = dejavu_sched::current_affinity().unwrap_or_else(|e| panic!("{e}"));
     let Some(absent) = (0..1024).find(|c| !allowed.contains(c)) else { panic!("every CPU allowed") };
     let p = TestPipeline::new("bad-cpu", &format!("[cpu]\nmapper = [{absent}]"), 0.68, 30);
-    let mut up = p.up();
-    let st = up.wait().unwrap_or_else(|e| panic!("{e}"));
-    let mut err = String::new();
-    if let Some(mut e) = up.stderr.take() {
-        let _ = e.read_to_string(&mut err);
-    }
+    let (st, err) = p.up_to_end();
     assert!(!st.success(), "dejavu up must refuse the layout");
     assert!(err.contains("cpu.mapper") && err.contains(&format!("[{absent}]")) && err.contains(&p.config.display().to_string()), "the error names the config, the key and the CPU:\n{err}");
     assert!(!err.contains("dejavu-mapper"), "no service was started:\n{err}");
