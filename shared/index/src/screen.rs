@@ -335,13 +335,14 @@ fn tiled_idots(quant: &[QuantQuery], codes: &Codes, dim: usize, r0: usize, wante
     let lead = 4;
     for (t, c0) in (0..dim).step_by(TILE).enumerate() {
         let c1 = (c0 + TILE).min(dim);
-        let ws: Vec<&[i8]> = quant.iter().take(nq).map(|q| q.w.get(c0..c1).unwrap_or(&[])).collect();
+        let ws: [&[i8]; GROUP] = std::array::from_fn(|j| quant.get(j).and_then(|q| q.w.get(c0..c1)).unwrap_or(&[]));
+        let ws = ws.get(..nq).unwrap_or(&[]);
         for (i, (want, (sum, lane))) in wanted.iter().zip(sums.iter_mut().zip(lanes.iter_mut())).enumerate() {
             if !want.iter().any(|&w| w) {
                 continue;
             }
             let next = t * rows + i + lead;
-            idot_tile(&ws, tile(t, i), tile(next / rows, next % rows), lane, sum);
+            idot_tile(ws, tile(t, i), tile(next / rows, next % rows), lane, sum);
         }
         if (t + 1) % FLUSH_TILES == 0 {
             flush(&mut sums, &mut lanes);
