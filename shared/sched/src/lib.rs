@@ -23,6 +23,8 @@ pub enum SchedError {
     Slice { key: String, us: u64, source: std::io::Error },
     #[error("cannot read the CPUs this process may use: {0}")]
     Read(std::io::Error),
+    #[error("cannot list this process's threads (/proc/self/task): {0}")]
+    Threads(std::io::Error),
 }
 
 fn cpu_set(key: &str, cpus: &[usize]) -> Result<CpuSet, SchedError> {
@@ -45,7 +47,7 @@ pub fn current_affinity() -> Result<Vec<usize>, SchedError> {
     sched_getaffinity(None).map(|s| list(&s)).map_err(|e| SchedError::Read(e.into()))
 }
 
-/// The CPUs thread `tid` of this process may run on.
+/// The CPUs thread `tid` (of any process this user may inspect) may run on.
 pub fn thread_affinity(tid: i32) -> Result<Vec<usize>, SchedError> {
     sched_getaffinity(Pid::from_raw(tid)).map(|s| list(&s)).map_err(|e| SchedError::Read(e.into()))
 }
@@ -76,7 +78,7 @@ pub fn pin_other_threads(key: &str, cpus: &[usize]) -> Result<usize, SchedError>
         return Ok(0);
     }
     let me = rustix::thread::gettid().as_raw_nonzero().get();
-    let tasks = std::fs::read_dir("/proc/self/task").map_err(SchedError::Read)?;
+    let tasks = std::fs::read_dir("/proc/self/task").map_err(SchedError::Threads)?;
     let mut moved = 0;
     for t in tasks.flatten() {
         let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
