@@ -248,6 +248,11 @@ impl CpuLayout {
 }
 
 impl CpuConfig {
+    /// The CPU lists as written.
+    pub fn lists(&self) -> CpuLayout {
+        CpuLayout { ingest: self.ingest.clone(), extractor: self.extractor.clone(), extractor_workers: self.extractor_workers.clone(), mapper: self.mapper.clone() }
+    }
+
     /// The layout for a process that may use `allowed` (sorted CPU numbers): the lists as
     /// given, or with `split` and 2+ CPUs, ingest and the extractor's main thread on the last
     /// CPU and the rest on the others; with one CPU, `split` leaves everything to the kernel.
@@ -257,7 +262,7 @@ impl CpuConfig {
                 CpuLayout { ingest: vec![last], extractor: vec![last], extractor_workers: rest.to_vec(), mapper: rest.to_vec() }
             }
             (true, _) => CpuLayout::default(),
-            (false, _) => CpuLayout { ingest: self.ingest.clone(), extractor: self.extractor.clone(), extractor_workers: self.extractor_workers.clone(), mapper: self.mapper.clone() },
+            (false, _) => self.lists(),
         }
     }
 }
@@ -377,12 +382,13 @@ impl Config {
             return Err(self.invalid("transport.descriptor_history", "a history may not exceed its buffer (descriptor_buffer / client_buffer)"));
         }
         let c = &self.cpu;
-        for (key, cpus) in [("cpu.ingest", &c.ingest), ("cpu.extractor", &c.extractor), ("cpu.extractor_workers", &c.extractor_workers), ("cpu.mapper", &c.mapper)] {
+        let lists = c.lists();
+        for (key, cpus) in lists.keyed() {
             if let Some(bad) = cpus.iter().find(|&&n| n >= MAX_CPU) {
                 return Err(self.invalid(key, format!("CPU {bad} is beyond the {MAX_CPU} a set can name")));
             }
         }
-        if c.split && [&c.ingest, &c.extractor, &c.extractor_workers, &c.mapper].iter().any(|l| !l.is_empty()) {
+        if c.split && lists.keyed().iter().any(|(_, l)| !l.is_empty()) {
             return Err(self.invalid("cpu.split", "give either `split = true` or the CPU lists, not both"));
         }
         if c.extractor_slice_us != 0 && !(100..=100_000).contains(&c.extractor_slice_us) {
