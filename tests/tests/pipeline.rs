@@ -2,7 +2,8 @@
 //! and again when the run is repeated over its map (every frame a stored duplicate, tested
 //! again); a mapper killed with SIGKILL is restarted, keeps every acknowledged frame exactly
 //! once and publishes every closure at least once; an ingest killed with SIGKILL is restarted
-//! and resumes after the last acknowledged frame.
+//! and resumes after the last acknowledged frame; the `[cpu]` layout places each thread;
+//! `dejavu profile` writes the stage table per backend.
 
 use std::collections::BTreeSet;
 use std::io::Read;
@@ -249,5 +250,35 @@ fn the_cpu_layout_places_each_services_threads() {
         f.stderr
     );
     drop(client);
+    p.cleanup();
+}
+
+#[test]
+fn profile_writes_the_stage_table_per_backend() {
+    let p = TestPipeline::new("profile", "[cpu]\nsplit = true", 0.68, 30);
+    let out = p.dir.path().join("reports/latency.md");
+    let run = std::process::Command::new(dejavu_tests::bin_dir().join("dejavu"))
+        .args(["profile", "--config"])
+        .arg(&p.config)
+        .arg("--out")
+        .arg(&out)
+        .args(["--backends", "cpu,nonesuch", "--max-frames", "40"])
+        .env("DEJAVU_MODELS", repo_root().join("models"))
+        .output()
+        .unwrap_or_else(|e| panic!("start dejavu profile: {e}"));
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "dejavu profile failed: {}\n{stderr}", run.status);
+    let md = std::fs::read_to_string(&out).unwrap_or_else(|e| panic!("{}: {e}", out.display()));
+    assert!(md.contains("| stage | cpu p50 | cpu p99 | nonesuch p50 | nonesuch p99 |"), "one column pair per backend:\n{md}");
+    for stage in ["decode", "transport", "CNN forward", "search", "end-to-end"] {
+        let Some(row) = md.lines().find(|l| l.starts_with(&format!("| {stage} |"))) else { panic!("no {stage} row:\n{md}") };
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        // | stage | cpu p50 | cpu p99 | nonesuch p50 | nonesuch p99 |
+        assert!(cells.get(2).is_some_and(|c| c.ends_with('s') && c.chars().next().is_some_and(|d| d.is_ascii_digit())), "{stage}: a measured cpu p50: {row}");
+        assert_eq!(cells.get(4).copied(), Some("missing"), "{stage}: the unknown backend is missing: {row}");
+    }
+    assert!(md.contains("- nonesuch: **missing**: unknown backend"), "says why a backend is missing:\n{md}");
+    assert!(md.contains("CPU layout: ingest "), "the report says where the threads ran:\n{md}");
+    assert!(md.contains("frames in map: 40"), "the cpu run's summary, 40 frames:\n{md}");
     p.cleanup();
 }

@@ -115,7 +115,23 @@ fn render(a: &Args, base: &Config, cols: &[Column]) -> String {
         None => format!("folders {:?}", base.source.folders),
     };
     let limit = if base.source.max_frames > 0 { format!(", first {} frames", base.source.max_frames) } else { String::new() };
-    let _ = writeln!(md, "Model {} layers {:?}, source {source}{limit}.\n", base.model.name, base.model.layers);
+    let _ = writeln!(md, "Model {} layers {:?}, source {source}{limit}.  ", base.model.name, base.model.layers);
+    let layout = match dejavu_sched::current_affinity() {
+        Ok(allowed) => {
+            let l = base.cpu.resolved(&allowed);
+            let show = |v: &[usize]| if v.is_empty() { "any".to_string() } else { format!("{v:?}") };
+            format!(
+                "ingest {}, extractor {} (workers {}), mapper {}; extractor slice {} (CPUs {allowed:?})",
+                show(&l.ingest),
+                show(&l.extractor),
+                show(&l.extractor_workers),
+                show(&l.mapper),
+                if base.cpu.extractor_slice_us > 0 { format!("{} µs", base.cpu.extractor_slice_us) } else { "default".into() }
+            )
+        }
+        Err(e) => format!("unknown ({e})"),
+    };
+    let _ = writeln!(md, "CPU layout: {layout}.\n");
     let _ = writeln!(md, "## Table III (running system): p50 / p99 per stage\n");
     let mut head = String::from("| stage |");
     let mut rule = String::from("| --- |");
