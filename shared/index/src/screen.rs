@@ -353,7 +353,7 @@ fn tiled_idots(quant: &[QuantQuery], codes: &Codes, dim: usize, r0: usize, wante
 }
 
 /// Adds `Σ ws[j][l] · u[l]` (over the common length) for each query `j` of a tile: into
-/// `lanes[j]` (the integer screen's i32 lanes; at most 64 steps of `vpdpbusd` per lane per tile)
+/// `lanes[j]` (the integer screen's i32 lanes; `TILE / 64` steps of `vpdpbusd` per lane per tile)
 /// and the rest into `tails[j]`. `ahead`: a tile a later call reads, requested from memory
 /// meanwhile.
 fn idot_tile(ws: &[&[i8]], u: &[u8], ahead: &[u8], lanes: &mut [Lanes; GROUP], tails: &mut [i64; GROUP]) {
