@@ -7,13 +7,16 @@
 //! locating the binaries, writing a per-test config with a unique service prefix, running and
 //! stopping `dejavu up`.
 
-use std::path::{Path, PathBuf};
 use std::io::Read;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 
 /// The repository root (this crate lives in `tests/`).
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").canonicalize().unwrap_or_else(|_| PathBuf::from(".."))
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .canonicalize()
+        .unwrap_or_else(|_| PathBuf::from(".."))
 }
 
 /// target/<profile>/ holding the binaries, found from the test executable
@@ -22,7 +25,11 @@ pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_default();
     let dir = exe.parent().and_then(Path::parent).map(Path::to_path_buf).unwrap_or_default();
     for b in ["dejavu", "dejavu-ingest", "dejavu-extractor", "dejavu-mapper"] {
-        assert!(dir.join(b).is_file(), "{} missing: build the binaries first (cargo build --bins, same profile as the tests)", dir.join(b).display());
+        assert!(
+            dir.join(b).is_file(),
+            "{} missing: build the binaries first (cargo build --bins, same profile as the tests)",
+            dir.join(b).display()
+        );
     }
     dir
 }
@@ -100,7 +107,9 @@ threshold = {threshold}
 
     /// Removes what dead nodes of this test left in shared memory.
     pub fn cleanup(&self) {
-        if let Ok(ice) = dejavu_protocol::ports::iceoryx2_config(&repo_root().join("configs/iceoryx2.toml")) {
+        if let Ok(ice) =
+            dejavu_protocol::ports::iceoryx2_config(&repo_root().join("configs/iceoryx2.toml"))
+        {
             dejavu_protocol::ports::cleanup_dead_nodes(&ice);
         }
     }
@@ -111,7 +120,9 @@ pub fn find_processes(needles: &[&str]) -> Vec<i32> {
     let mut v = Vec::new();
     let Ok(rd) = std::fs::read_dir("/proc") else { return v };
     for e in rd.flatten() {
-        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else {
+            continue;
+        };
         let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
         let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
         if needles.iter().all(|n| cmd.contains(n)) {

@@ -13,7 +13,8 @@ fn bad_frames_descriptors_and_queries_are_refused_and_services_keep_running() {
     // a never-ending slow source keeps the pipeline up while we inject
     let p = TestPipeline::new("bad", "fps = 5.0\nloop = true", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let client =
+        Client::connect(&cfg, &format!("{}-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     // wait until the mapper has stored a few frames
     let mut stored = 0;
@@ -27,25 +28,36 @@ fn bad_frames_descriptors_and_queries_are_refused_and_services_keep_running() {
         std::thread::sleep(Duration::from_millis(100));
     }
     assert!(stored >= 3, "pipeline stored frames");
-    let ports = Ports::new(&cfg, &format!("{}-injector", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let ports =
+        Ports::new(&cfg, &format!("{}-injector", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
     // frames: unknown pixel format, impossible size
     let fpub = ports.frame_publisher().unwrap_or_else(|e| panic!("{e}"));
     let fready = ports.notifier(&ports.names.frames_ready()).unwrap_or_else(|e| panic!("{e}"));
     for (fmt, w, h) in [(7u32, 4u32, 4u32), (1, 1_000_000, 1_000_000)] {
         let mut s = fpub.loan_slice_uninit(48).unwrap_or_else(|e| panic!("{e:?}"));
-        *s.user_header_mut() = FrameHeader { width: w, height: h, pixel_format: fmt, ..FrameHeader::new(9_000_000) };
+        *s.user_header_mut() =
+            FrameHeader { width: w, height: h, pixel_format: fmt, ..FrameHeader::new(9_000_000) };
         s.write_from_fn(|_| 0u8).send().unwrap_or_else(|e| panic!("{e:?}"));
         fready.notify().unwrap_or_else(|e| panic!("{e:?}"));
     }
     // descriptors: wrong dim, NaN
     let dpub = ports.descriptor_publisher().unwrap_or_else(|e| panic!("{e}"));
     let dready = ports.notifier(&ports.names.descriptors_ready()).unwrap_or_else(|e| panic!("{e}"));
-    let dim = client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats.dim as usize;
-    let before = client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats.rejected;
+    let dim =
+        client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats.dim as usize;
+    let before =
+        client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats.rejected;
     for (n, nan) in [(dim + 1, false), (dim, true)] {
         let mut s = dpub.loan_slice_uninit(n).unwrap_or_else(|e| panic!("{e:?}"));
-        *s.user_header_mut() = DescriptorHeader { dim: n as u32, layer: Name::new("pool5").unwrap_or_default(), model: Name::new("squeezenet").unwrap_or_default(), ..DescriptorHeader::new(9_000_000) };
-        s.write_from_fn(|i| if nan && i == 3 { f32::NAN } else { 0.01 }).send().unwrap_or_else(|e| panic!("{e:?}"));
+        *s.user_header_mut() = DescriptorHeader {
+            dim: n as u32,
+            layer: Name::new("pool5").unwrap_or_default(),
+            model: Name::new("squeezenet").unwrap_or_default(),
+            ..DescriptorHeader::new(9_000_000)
+        };
+        s.write_from_fn(|i| if nan && i == 3 { f32::NAN } else { 0.01 })
+            .send()
+            .unwrap_or_else(|e| panic!("{e:?}"));
         dready.notify().unwrap_or_else(|e| panic!("{e:?}"));
     }
     // queries: unknown seq, wrong dim, NaN
@@ -62,15 +74,21 @@ fn bad_frames_descriptors_and_queries_are_refused_and_services_keep_running() {
     }
     // still running: a good query works and the bad descriptors were counted
     std::thread::sleep(Duration::from_millis(500));
-    let r = client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("mapper still answers: {e}"));
+    let r = client
+        .stats(Duration::from_secs(5))
+        .unwrap_or_else(|e| panic!("mapper still answers: {e}"));
     assert_eq!(r.stats.rejected, before + 2, "wrong dim and NaN descriptors rejected");
     let first = r.stats.first_seq;
     let q = client.query_seq(first, 2, Duration::from_secs(5));
     assert!(q.is_ok() || matches!(q, Err(ClientError::Refused { .. })), "{q:?}");
     let later = client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats.frames;
     std::thread::sleep(Duration::from_secs(2));
-    let later2 = client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats.frames;
-    assert!(later2 > later, "extractor and ingest keep feeding the map after bad frames ({later} -> {later2})");
+    let later2 =
+        client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats.frames;
+    assert!(
+        later2 > later,
+        "extractor and ingest keep feeding the map after bad frames ({later} -> {later2})"
+    );
     signal(up.id() as i32, libc::SIGTERM);
     let st = up.wait().unwrap_or_else(|e| panic!("{e}"));
     assert!(st.success(), "clean shutdown on SIGTERM: {st}");
@@ -93,11 +111,18 @@ fn corrupt_map_file_stops_the_mapper_and_is_left_untouched() {
 #[test]
 fn a_cpu_layout_this_machine_cannot_give_is_refused_before_any_service_starts() {
     let allowed = dejavu_sched::current_affinity().unwrap_or_else(|e| panic!("{e}"));
-    let Some(absent) = (0..1024).find(|c| !allowed.contains(c)) else { panic!("every CPU allowed") };
+    let Some(absent) = (0..1024).find(|c| !allowed.contains(c)) else {
+        panic!("every CPU allowed")
+    };
     let p = TestPipeline::new("bad-cpu", &format!("[cpu]\nmapper = [{absent}]"), 0.68, 30);
     let (st, err) = p.up_to_end();
     assert!(!st.success(), "dejavu up must refuse the layout");
-    assert!(err.contains("cpu.mapper") && err.contains(&format!("[{absent}]")) && err.contains(&p.config.display().to_string()), "the error names the config, the key and the CPU:\n{err}");
+    assert!(
+        err.contains("cpu.mapper")
+            && err.contains(&format!("[{absent}]"))
+            && err.contains(&p.config.display().to_string()),
+        "the error names the config, the key and the CPU:\n{err}"
+    );
     assert!(!err.contains("dejavu-mapper"), "no service was started:\n{err}");
     assert!(!p.map_file.exists(), "no map file was created");
     p.cleanup();

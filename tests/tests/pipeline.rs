@@ -25,7 +25,12 @@ struct Followed {
 }
 
 /// Collects closures and acked seqs until `up` exits (or `deadline`); `on_ack` may act mid-run.
-fn follow(client: &Client, up: &mut std::process::Child, deadline: Duration, mut on_ack: impl FnMut(&BTreeSet<u64>)) -> Followed {
+fn follow(
+    client: &Client,
+    up: &mut std::process::Child,
+    deadline: Duration,
+    mut on_ack: impl FnMut(&BTreeSet<u64>),
+) -> Followed {
     let t = Instant::now();
     let mut closures = Vec::new();
     let mut acked = BTreeSet::new();
@@ -74,7 +79,8 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
     let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
     let model = dejavu_net::load_model(&cfg.model.name, &search).unwrap_or_else(|e| panic!("{e}"));
     let backend = dejavu_engine::CpuBackend::new(&model, 2).unwrap_or_else(|e| panic!("{e}"));
-    let mut pre = dejavu_image::Preprocessor::new(model.preprocess.clone()).unwrap_or_else(|e| panic!("{e}"));
+    let mut pre =
+        dejavu_image::Preprocessor::new(model.preprocess.clone()).unwrap_or_else(|e| panic!("{e}"));
     let mut ex = dejavu_engine::Extractor::new(model, Box::new(backend));
     let mut input = vec![0.0; ex.input_len()];
     let mut all = Vec::new();
@@ -88,10 +94,15 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
         all.extend(first.data);
     }
     let m = dejavu_index::MatRef::new(&all, images.len(), dim).unwrap_or_else(|e| panic!("{e}"));
-    let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize).unwrap_or_else(|e| panic!("{e}"));
+    let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize)
+        .unwrap_or_else(|e| panic!("{e}"));
     nn.iter()
         .enumerate()
-        .filter_map(|(q, l)| l.first().filter(|n| n.distance <= cfg.mapper.threshold).map(|n| (q as u64, n.index as u64, n.distance)))
+        .filter_map(|(q, l)| {
+            l.first()
+                .filter(|n| n.distance <= cfg.mapper.threshold)
+                .map(|n| (q as u64, n.index as u64, n.distance))
+        })
         .collect()
 }
 
@@ -99,9 +110,11 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
 fn closures_received_equal_the_offline_matcher() {
     let p = TestPipeline::new("closures", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
-    let Followed { closures, acked, summary, .. } = follow(&client, &mut up, Duration::from_secs(600), |_| {});
+    let Followed { closures, acked, summary, .. } =
+        follow(&client, &mut up, Duration::from_secs(600), |_| {});
     assert_eq!(acked.len(), 222, "every frame acknowledged once\n{summary}");
     let offline = offline_closures(&p);
     assert!(!offline.is_empty(), "the offline matcher finds closures at this threshold");
@@ -109,9 +122,20 @@ fn closures_received_equal_the_offline_matcher() {
     let want: Vec<(u64, u64)> = offline.iter().map(|&(q, r, _)| (q, r)).collect();
     assert_eq!(got, want, "same closures (query, match) as offline");
     for (c, &(_, _, d)) in closures.iter().zip(&offline) {
-        assert!((c.distance - d).abs() <= 1e-5, "seq {}: distance {} online vs {} offline", c.query_seq, c.distance, d);
+        assert!(
+            (c.distance - d).abs() <= 1e-5,
+            "seq {}: distance {} online vs {} offline",
+            c.query_seq,
+            c.distance,
+            d
+        );
     }
-    assert!(summary.contains("end-to-end") && summary.contains("| queue wait |") && summary.contains("| transport |"), "summary has the stage table:\n{summary}");
+    assert!(
+        summary.contains("end-to-end")
+            && summary.contains("| queue wait |")
+            && summary.contains("| transport |"),
+        "summary has the stage table:\n{summary}"
+    );
 
     // Again over the same map: every frame comes as one the map already holds, the state a
     // restarted mapper is in for frames replayed after a crash between storing and loop-testing
@@ -120,11 +144,26 @@ fn closures_received_equal_the_offline_matcher() {
     let mut up = p.up();
     let again = follow(&client, &mut up, Duration::from_secs(600), |_| {});
     assert!(again.acked.is_empty(), "nothing stored anew: {:?}\n{}", again.acked, again.summary);
-    assert_eq!(again.duplicates, 222, "every frame acknowledged as already stored\n{}", again.summary);
-    let got_again: Vec<(u64, u64)> = again.closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
-    assert_eq!(got_again, want, "the second run over the map closes the same loops\n{}", again.summary);
+    assert_eq!(
+        again.duplicates, 222,
+        "every frame acknowledged as already stored\n{}",
+        again.summary
+    );
+    let got_again: Vec<(u64, u64)> =
+        again.closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
+    assert_eq!(
+        got_again, want,
+        "the second run over the map closes the same loops\n{}",
+        again.summary
+    );
     for (c, &(_, _, d)) in again.closures.iter().zip(&offline) {
-        assert!((c.distance - d).abs() <= 1e-5, "second run, seq {}: distance {} vs {} offline", c.query_seq, c.distance, d);
+        assert!(
+            (c.distance - d).abs() <= 1e-5,
+            "second run, seq {}: distance {} vs {} offline",
+            c.query_seq,
+            c.distance,
+            d
+        );
     }
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(map.records().count(), 222, "the map still holds each frame once ({report})");
@@ -136,36 +175,47 @@ fn closures_received_equal_the_offline_matcher() {
 fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     let p = TestPipeline::new("fault", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let up_pid = up.id();
     let mut killed = false;
     let mut acked_before = BTreeSet::new();
-    let Followed { summary, closures, .. } = follow(&client, &mut up, Duration::from_secs(600), |acked| {
-        if !killed && acked.len() >= 60 {
-            let run_dir = format!("dejavu-up-{up_pid}/");
-            let pids = find_processes(&["dejavu-mapper", &run_dir]);
-            assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
-            acked_before = acked.clone();
-            signal(pids[0], libc::SIGKILL);
-            killed = true;
-        }
-    });
+    let Followed { summary, closures, .. } =
+        follow(&client, &mut up, Duration::from_secs(600), |acked| {
+            if !killed && acked.len() >= 60 {
+                let run_dir = format!("dejavu-up-{up_pid}/");
+                let pids = find_processes(&["dejavu-mapper", &run_dir]);
+                assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
+                acked_before = acked.clone();
+                signal(pids[0], libc::SIGKILL);
+                killed = true;
+            }
+        });
     assert!(killed, "the run ended before 60 frames were acknowledged");
-    assert!(summary.contains("mapper: restarted 1 time(s)"), "supervisor restarted the mapper:\n{summary}");
+    assert!(
+        summary.contains("mapper: restarted 1 time(s)"),
+        "supervisor restarted the mapper:\n{summary}"
+    );
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     let unique: BTreeSet<u64> = seqs.iter().copied().collect();
     assert_eq!(unique.len(), seqs.len(), "no duplicate records ({report})");
     for s in &acked_before {
-        assert!(unique.contains(s), "seq {s} was acknowledged before the kill but is not in the map");
+        assert!(
+            unique.contains(s),
+            "seq {s} was acknowledged before the kill but is not in the map"
+        );
     }
     // Closures at least once: frames stored but not yet loop-tested when the mapper died are
     // tested by the restarted one (replayed from the history), so none is lost; a closure may
     // come twice, never a wrong one.
     let got: BTreeSet<(u64, u64)> = closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
     let want: BTreeSet<(u64, u64)> = offline_closures(&p).iter().map(|&(q, r, _)| (q, r)).collect();
-    assert_eq!(got, want, "every offline closure received (at least once) across the restart, and no other");
+    assert_eq!(
+        got, want,
+        "every offline closure received (at least once) across the restart, and no other"
+    );
     drop(client);
     p.cleanup();
 }
@@ -174,7 +224,8 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
 fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
     let p = TestPipeline::new("ingest-kill", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let up_pid = up.id();
     let mut killed_at = None;
@@ -187,18 +238,36 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
             killed_at = Some(acked.len());
         }
     });
-    let Some(killed_at) = killed_at else { panic!("the run ended before 60 frames were acknowledged") };
-    assert!(f.summary.contains("ingest: restarted 1 time(s)"), "supervisor restarted ingest:\n{}", f.summary);
+    let Some(killed_at) = killed_at else {
+        panic!("the run ended before 60 frames were acknowledged")
+    };
+    assert!(
+        f.summary.contains("ingest: restarted 1 time(s)"),
+        "supervisor restarted ingest:\n{}",
+        f.summary
+    );
     assert!(f.stderr.contains("resuming after seq"), "the restarted ingest resumed:\n{}", f.stderr);
     // every frame of the sequence stored exactly once
-    assert_eq!(f.acked, (0..222).collect::<BTreeSet<u64>>(), "every seq acknowledged as stored once");
+    assert_eq!(
+        f.acked,
+        (0..222).collect::<BTreeSet<u64>>(),
+        "every seq acknowledged as stored once"
+    );
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
-    assert_eq!(seqs, (0..222).collect::<Vec<u64>>(), "the map holds each seq once, in order ({report})");
+    assert_eq!(
+        seqs,
+        (0..222).collect::<Vec<u64>>(),
+        "the map holds each seq once, in order ({report})"
+    );
     // a restart from frame 0 would send the >= 60 acknowledged frames again; resuming re-sends at
     // most what was in flight (ingest credit, frame queue, extractor, mapper) when ingest died
     let in_flight = (cfg.source.in_flight as usize + cfg.transport.frame_buffer + 2) as u64;
-    assert!(f.duplicates <= in_flight, "{} frames sent twice after the restart (killed after {killed_at} acks); at most {in_flight} were in flight", f.duplicates);
+    assert!(
+        f.duplicates <= in_flight,
+        "{} frames sent twice after the restart (killed after {killed_at} acks); at most {in_flight} were in flight",
+        f.duplicates
+    );
     drop(client);
     p.cleanup();
 }
@@ -216,7 +285,8 @@ fn the_cpu_layout_places_each_services_threads() {
     if allowed.len() >= 2 {
         assert_ne!(receiver, others, "split gives the receiver a CPU of its own: {layout:?}");
     }
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let run_dir = format!("dejavu-up-{}/", up.id());
     let mut checked = Vec::new();
@@ -228,15 +298,20 @@ fn the_cpu_layout_places_each_services_threads() {
             let pids = find_processes(&[service, &run_dir]);
             assert_eq!(pids.len(), 1, "one {service} of this run: {pids:?}");
             let pid = pids[0];
-            let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { panic!("{service}: no /proc/{pid}/task") };
+            let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+                panic!("{service}: no /proc/{pid}/task")
+            };
             for t in tasks.flatten() {
-                let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+                let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else {
+                    continue;
+                };
                 let want = match service {
                     "dejavu-ingest" => &receiver,
                     "dejavu-extractor" if tid == pid => &receiver,
                     _ => &others,
                 };
-                let got = dejavu_sched::thread_affinity(tid).unwrap_or_else(|e| panic!("{service} thread {tid}: {e}"));
+                let got = dejavu_sched::thread_affinity(tid)
+                    .unwrap_or_else(|e| panic!("{service} thread {tid}: {e}"));
                 assert_eq!(&got, want, "{service} thread {tid} (main: {})", tid == pid);
                 checked.push((service, tid));
             }
@@ -245,7 +320,13 @@ fn the_cpu_layout_places_each_services_threads() {
     assert!(checked.len() >= 4, "threads checked mid-run: {checked:?}\n{}", f.summary);
     assert_eq!(f.acked.len(), 222, "every frame stored\n{}", f.summary);
     assert!(
-        ["scheduler slice of the frame-receiving thread", "this kernel keeps its own slice", "going on with the kernel's slice"].iter().any(|m| f.stderr.contains(m)),
+        [
+            "scheduler slice of the frame-receiving thread",
+            "this kernel keeps its own slice",
+            "going on with the kernel's slice"
+        ]
+        .iter()
+        .any(|m| f.stderr.contains(m)),
         "the extractor says what became of its slice:\n{}",
         f.stderr
     );
@@ -269,15 +350,32 @@ fn profile_writes_the_stage_table_per_backend() {
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "dejavu profile failed: {}\n{stderr}", run.status);
     let md = std::fs::read_to_string(&out).unwrap_or_else(|e| panic!("{}: {e}", out.display()));
-    assert!(md.contains("| stage | cpu p50 | cpu p99 | nonesuch p50 | nonesuch p99 |"), "one column pair per backend:\n{md}");
+    assert!(
+        md.contains("| stage | cpu p50 | cpu p99 | nonesuch p50 | nonesuch p99 |"),
+        "one column pair per backend:\n{md}"
+    );
     for stage in ["decode", "transport", "CNN forward", "search", "end-to-end"] {
-        let Some(row) = md.lines().find(|l| l.starts_with(&format!("| {stage} |"))) else { panic!("no {stage} row:\n{md}") };
+        let Some(row) = md.lines().find(|l| l.starts_with(&format!("| {stage} |"))) else {
+            panic!("no {stage} row:\n{md}")
+        };
         let cells: Vec<&str> = row.split('|').map(str::trim).collect();
         // | stage | cpu p50 | cpu p99 | nonesuch p50 | nonesuch p99 |
-        assert!(cells.get(2).is_some_and(|c| c.ends_with('s') && c.chars().next().is_some_and(|d| d.is_ascii_digit())), "{stage}: a measured cpu p50: {row}");
-        assert_eq!(cells.get(4).copied(), Some("missing"), "{stage}: the unknown backend is missing: {row}");
+        assert!(
+            cells.get(2).is_some_and(
+                |c| c.ends_with('s') && c.chars().next().is_some_and(|d| d.is_ascii_digit())
+            ),
+            "{stage}: a measured cpu p50: {row}"
+        );
+        assert_eq!(
+            cells.get(4).copied(),
+            Some("missing"),
+            "{stage}: the unknown backend is missing: {row}"
+        );
     }
-    assert!(md.contains("- nonesuch: **missing**: unknown backend"), "says why a backend is missing:\n{md}");
+    assert!(
+        md.contains("- nonesuch: **missing**: unknown backend"),
+        "says why a backend is missing:\n{md}"
+    );
     assert!(md.contains("CPU layout: ingest "), "the report says where the threads ran:\n{md}");
     assert!(md.contains("frames in map: 40"), "the cpu run's summary, 40 frames:\n{md}");
     p.cleanup();

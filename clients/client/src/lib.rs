@@ -22,10 +22,13 @@
 
 use std::time::Duration;
 
-pub use dejavu_protocol::{Config, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat};
-use dejavu_protocol::ports::{AckSubscriber, ClosureSubscriber, IpcListener, IpcNotifier, QueryClient};
+use dejavu_protocol::ports::{
+    AckSubscriber, ClosureSubscriber, IpcListener, IpcNotifier, QueryClient,
+};
+pub use dejavu_protocol::{
+    Config, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat,
+};
 use dejavu_protocol::{Ports, PortsError, ProtocolError, QueryHeader, QueryKind, now_ns, status};
-
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -35,7 +38,9 @@ pub enum ClientError {
     Protocol(#[from] ProtocolError),
     #[error("iceoryx2 {what}: {message}")]
     Ipc { what: &'static str, message: String },
-    #[error("no answer from the mapper on '{service}' within {timeout:?} (is `dejavu up` running with system.prefix = '{prefix}'?)")]
+    #[error(
+        "no answer from the mapper on '{service}' within {timeout:?} (is `dejavu up` running with system.prefix = '{prefix}'?)"
+    )]
     Timeout { service: String, prefix: String, timeout: Duration },
     #[error("mapper refused the query ({}): {message}", status::name(*status))]
     Refused { status: u32, message: String },
@@ -72,7 +77,11 @@ impl Client {
 
     /// As [`Client::connect`]; with `handle_signals = false` iceoryx2 leaves SIGINT/SIGTERM to
     /// the application (then [`Client::wait`] never reports them).
-    pub fn connect_with_signals(config: &Config, name: &str, handle_signals: bool) -> Result<Self, ClientError> {
+    pub fn connect_with_signals(
+        config: &Config,
+        name: &str,
+        handle_signals: bool,
+    ) -> Result<Self, ClientError> {
         let ports = Ports::with_signals(config, name, handle_signals)?;
         Ok(Self {
             closures: ports.closure_subscriber()?,
@@ -115,8 +124,14 @@ impl Client {
         Ok(v)
     }
 
-    fn request(&self, header: QueryHeader, descriptor: &[f32], timeout: Duration) -> Result<Reply, ClientError> {
-        let mut req = self.query.loan_slice_uninit(descriptor.len()).map_err(|e| ipc("query loan")(&e))?;
+    fn request(
+        &self,
+        header: QueryHeader,
+        descriptor: &[f32],
+        timeout: Duration,
+    ) -> Result<Reply, ClientError> {
+        let mut req =
+            self.query.loan_slice_uninit(descriptor.len()).map_err(|e| ipc("query loan")(&e))?;
         *req.user_header_mut() = header;
         let req = req.write_from_fn(|i| descriptor.get(i).copied().unwrap_or(0.0));
         let pending = req.send().map_err(|e| ipc("query send")(&e))?;
@@ -127,7 +142,10 @@ impl Client {
                 let h: ResponseHeader = *r.user_header();
                 h.check_version()?;
                 if h.status != status::OK {
-                    return Err(ClientError::Refused { status: h.status, message: h.message.as_str().to_owned() });
+                    return Err(ClientError::Refused {
+                        status: h.status,
+                        message: h.message.as_str().to_owned(),
+                    });
                 }
                 return Ok(Reply {
                     matches: r.payload().to_vec(),
@@ -137,10 +155,16 @@ impl Client {
             }
             let now = now_ns();
             if now >= deadline {
-                return Err(ClientError::Timeout { service: self.ports.names.query(), prefix: self.ports.names.prefix.clone(), timeout });
+                return Err(ClientError::Timeout {
+                    service: self.ports.names.query(),
+                    prefix: self.ports.names.prefix.clone(),
+                    timeout,
+                });
             }
             // the mapper notifies map/updates after each response
-            self.updates.timed_wait(|_| {}, Duration::from_nanos((deadline - now).min(50_000_000))).map_err(|e| ipc("map/updates wait")(&e))?;
+            self.updates
+                .timed_wait(|_| {}, Duration::from_nanos((deadline - now).min(50_000_000)))
+                .map_err(|e| ipc("map/updates wait")(&e))?;
         }
     }
 
@@ -150,8 +174,17 @@ impl Client {
     }
 
     /// Best `k` matches of `descriptor` over the whole map ("where am I?").
-    pub fn query_descriptor(&self, descriptor: &[f32], k: u32, timeout: Duration) -> Result<Reply, ClientError> {
-        self.request(QueryHeader::new(QueryKind::ByDescriptor, 0, k, descriptor.len() as u32), descriptor, timeout)
+    pub fn query_descriptor(
+        &self,
+        descriptor: &[f32],
+        k: u32,
+        timeout: Duration,
+    ) -> Result<Reply, ClientError> {
+        self.request(
+            QueryHeader::new(QueryKind::ByDescriptor, 0, k, descriptor.len() as u32),
+            descriptor,
+            timeout,
+        )
     }
 
     /// Map statistics and per-stage latency summaries.

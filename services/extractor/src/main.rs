@@ -27,7 +27,9 @@ use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use dejavu_engine::{BackendKind, Extractor};
 use dejavu_protocol::ports::DescriptorPublisher;
-use dejavu_protocol::{Config, DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns};
+use dejavu_protocol::{
+    Config, DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns,
+};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use tracing::{info, info_span, warn};
@@ -83,7 +85,11 @@ fn repo_models(config: &Path) -> Vec<PathBuf> {
 /// Puts this thread, which waits for frames and runs its share of each forward pass, where the
 /// layout says (else back on the CPUs the process started with, when the workers were pinned),
 /// with the scheduler slice `cpu.extractor_slice_us` asks for.
-fn place_main_thread(layout: &dejavu_protocol::CpuLayout, slice_us: u64, start_cpus: &[usize]) -> Result<()> {
+fn place_main_thread(
+    layout: &dejavu_protocol::CpuLayout,
+    slice_us: u64,
+    start_cpus: &[usize],
+) -> Result<()> {
     if !layout.extractor.is_empty() {
         dejavu_sched::pin_current_thread("cpu.extractor", &layout.extractor)?;
     } else if !layout.extractor_workers.is_empty() {
@@ -95,8 +101,12 @@ fn place_main_thread(layout: &dejavu_protocol::CpuLayout, slice_us: u64, start_c
     if slice_us > 0 {
         // A hint: the extractor runs without it (a kernel or sandbox that refuses it is logged).
         match dejavu_sched::set_current_slice("cpu.extractor_slice_us", slice_us) {
-            Ok(dejavu_sched::Slice::Set(us)) => info!(slice_us = us, "scheduler slice of the frame-receiving thread"),
-            Ok(dejavu_sched::Slice::Ignored) => warn!("cpu.extractor_slice_us = {slice_us}: this kernel keeps its own slice (Linux >= 6.12 takes it)"),
+            Ok(dejavu_sched::Slice::Set(us)) => {
+                info!(slice_us = us, "scheduler slice of the frame-receiving thread")
+            }
+            Ok(dejavu_sched::Slice::Ignored) => warn!(
+                "cpu.extractor_slice_us = {slice_us}: this kernel keeps its own slice (Linux >= 6.12 takes it)"
+            ),
             Err(e) => warn!("{e}; going on with the kernel's slice"),
         }
     }
@@ -107,7 +117,11 @@ fn run(args: &Args) -> Result<()> {
     let cfg = Config::load(&args.config)?;
     // One engine thread per CPU the process may use, counted before the layout below narrows
     // this thread's CPUs: the main thread and the workers share the work.
-    let threads = if cfg.model.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.model.threads };
+    let threads = if cfg.model.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        cfg.model.threads
+    };
     let start_cpus = dejavu_sched::current_affinity()?;
     let layout = cfg.cpu.resolved(&start_cpus);
     // The engine's workers, started below, inherit this.
@@ -115,15 +129,25 @@ fn run(args: &Args) -> Result<()> {
     let mut dirs = args.models_dir.clone();
     dirs.extend(repo_models(&args.config));
     let search = dejavu_net::SearchPath::standard(&dirs, "--models-dir / repository models/");
-    let model = dejavu_net::load_model(&cfg.model.name, &search).with_context(|| format!("model.name '{}'", cfg.model.name))?;
-    let backend = dejavu_engine_wgpu::open_backend(backend_kind(&cfg.model.backend), &model, threads)
-        .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
-    let mut pre = dejavu_image::Preprocessor::new(model.preprocess.clone()).context("model preprocessing")?;
+    let model = dejavu_net::load_model(&cfg.model.name, &search)
+        .with_context(|| format!("model.name '{}'", cfg.model.name))?;
+    let backend =
+        dejavu_engine_wgpu::open_backend(backend_kind(&cfg.model.backend), &model, threads)
+            .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
+    let mut pre =
+        dejavu_image::Preprocessor::new(model.preprocess.clone()).context("model preprocessing")?;
     let mut extractor = Extractor::new(model, backend);
     place_main_thread(&layout, cfg.cpu.extractor_slice_us, &start_cpus)?;
     info!(model = %extractor.model.name, backend = %extractor.backend.name(), layers = ?cfg.model.layers, "extractor ready");
-    let model_name = Name::new(&extractor.model.name).unwrap_or_else(|_| Name::truncated(&extractor.model.name));
-    let layer_names: Vec<Name> = cfg.model.layers.iter().map(|l| Name::new(l)).collect::<Result<_, _>>().context("model.layers")?;
+    let model_name =
+        Name::new(&extractor.model.name).unwrap_or_else(|_| Name::truncated(&extractor.model.name));
+    let layer_names: Vec<Name> = cfg
+        .model
+        .layers
+        .iter()
+        .map(|l| Name::new(l))
+        .collect::<Result<_, _>>()
+        .context("model.layers")?;
 
     let ports = Ports::new(&cfg, "dejavu-extractor")?;
     let sub = ports.frame_subscriber()?;
@@ -172,7 +196,10 @@ fn run(args: &Args) -> Result<()> {
                 if now_ns() - since < MAPPER_ACK_TIMEOUT.as_nanos() as u64 {
                     break;
                 }
-                warn!(unacked = unacked.len(), "no ack from the mapper for {MAPPER_ACK_TIMEOUT:?}; going on without");
+                warn!(
+                    unacked = unacked.len(),
+                    "no ack from the mapper for {MAPPER_ACK_TIMEOUT:?}; going on without"
+                );
                 unacked.clear();
             }
             if let Some(since) = blocked_since.take() {
@@ -180,7 +207,9 @@ fn run(args: &Args) -> Result<()> {
                 // ready again only now: a frame that came during the wait for acks queued
                 idle_since = now_ns();
             }
-            let Some(sample) = sub.receive().map_err(|e| anyhow!("frames receive: {e:?}"))? else { break };
+            let Some(sample) = sub.receive().map_err(|e| anyhow!("frames receive: {e:?}"))? else {
+                break;
+            };
             let recv = now_ns();
             duty.start.get_or_insert(recv);
             let idle = idle_since;
@@ -193,8 +222,11 @@ fn run(args: &Args) -> Result<()> {
             if h.check_version().is_ok() && h.is_end_of_stream() {
                 drop(sample);
                 let mut eos = publisher.loan_slice_uninit(0).map_err(|e| anyhow!("loan: {e:?}"))?;
-                *eos.user_header_mut() = DescriptorHeader { flags: FLAG_END_OF_STREAM, ..DescriptorHeader::new(h.seq) };
-                eos.write_from_fn(|_| 0.0).send().map_err(|e| anyhow!("send end of stream: {e:?}"))?;
+                *eos.user_header_mut() =
+                    DescriptorHeader { flags: FLAG_END_OF_STREAM, ..DescriptorHeader::new(h.seq) };
+                eos.write_from_fn(|_| 0.0)
+                    .send()
+                    .map_err(|e| anyhow!("send end of stream: {e:?}"))?;
                 let _ = desc_ready.notify();
                 credit();
                 info!(frames, bad, "end of stream forwarded");
@@ -246,8 +278,23 @@ fn run(args: &Args) -> Result<()> {
                 duty.compute += t2 - t0;
                 unacked.push_back(h.seq);
                 for (i, (d, lname)) in descs.iter().zip(&layer_names).enumerate() {
-                    let stamps = Stamps { idle, recv, preprocess_ns: t1 - t0, forward_ns: t2 - t1, prev_publish_ns };
-                    prev_publish_ns = publish(&publisher, d, &h, i, layer_names.len(), model_name, *lname, &stamps)?;
+                    let stamps = Stamps {
+                        idle,
+                        recv,
+                        preprocess_ns: t1 - t0,
+                        forward_ns: t2 - t1,
+                        prev_publish_ns,
+                    };
+                    prev_publish_ns = publish(
+                        &publisher,
+                        d,
+                        &h,
+                        i,
+                        layer_names.len(),
+                        model_name,
+                        *lname,
+                        &stamps,
+                    )?;
                 }
                 if let Err(e) = desc_ready.notify() {
                     warn!("descriptors/ready notify: {e:?}");
@@ -259,7 +306,10 @@ fn run(args: &Args) -> Result<()> {
         }
         let sleep = now_ns();
         let r = ws
-            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
+            .wait_and_process_once_with_timeout(
+                |_| CallbackProgression::Continue,
+                Duration::from_secs(1),
+            )
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
         if blocked_since.is_none() && duty.start.is_some() {
             duty.frame_wait += now_ns() - sleep;
@@ -295,7 +345,8 @@ impl Duty {
     fn log(&self, frames: u64) {
         let Some(start) = self.start.filter(|_| frames > 0) else { return };
         let total = now_ns().saturating_sub(start);
-        let other = total.saturating_sub(self.compute + self.publish + self.frame_wait + self.ack_wait);
+        let other =
+            total.saturating_sub(self.compute + self.publish + self.frame_wait + self.ack_wait);
         let per = |ns: u64| ns as f64 / 1e3 / frames as f64;
         info!(
             "time per frame over {frames} frames: {:.1} us = compute {:.1} + publish {:.1} + waiting for frames {:.1} + waiting for acks {:.1} + other {:.1}",
@@ -330,7 +381,9 @@ fn publish(
     st: &Stamps,
 ) -> Result<u64> {
     let Some(row) = d.row(0) else { return Err(anyhow!("layer {}: empty descriptor", d.layer)) };
-    let mut s = publisher.loan_slice_uninit(row.len()).map_err(|e| anyhow!("loan {} f32 for layer {}: {e:?}", row.len(), d.layer))?;
+    let mut s = publisher
+        .loan_slice_uninit(row.len())
+        .map_err(|e| anyhow!("loan {} f32 for layer {}: {e:?}", row.len(), d.layer))?;
     *s.user_header_mut() = DescriptorHeader {
         stamp_ns: h.stamp_ns,
         model,

@@ -34,7 +34,11 @@ pub const DONE_FRAME: usize = 1;
 pub const DONE_RESET: usize = 2;
 
 #[derive(Parser)]
-#[command(name = "dejavu-ingest", version, about = "Publish frames from an image folder or dataset into iceoryx2 shared memory")]
+#[command(
+    name = "dejavu-ingest",
+    version,
+    about = "Publish frames from an image folder or dataset into iceoryx2 shared memory"
+)]
 struct Args {
     /// Pipeline configuration (TOML).
     #[arg(long)]
@@ -63,9 +67,13 @@ fn main() -> std::process::ExitCode {
 /// The images of the configured source, in traversal order.
 fn source_images(cfg: &Config) -> Result<Vec<PathBuf>> {
     if let Some(m) = &cfg.source.manifest {
-        let manifest = dejavu_eval::manifest::Manifest::load(m, dejavu_eval::manifest::resolve_data_root(None).as_deref())
+        let manifest = dejavu_eval::manifest::Manifest::load(
+            m,
+            dejavu_eval::manifest::resolve_data_root(None).as_deref(),
+        )
+        .with_context(|| format!("source.manifest {}", m.display()))?;
+        let ds = dejavu_eval::dataset::Dataset::open(&manifest)
             .with_context(|| format!("source.manifest {}", m.display()))?;
-        let ds = dejavu_eval::dataset::Dataset::open(&manifest).with_context(|| format!("source.manifest {}", m.display()))?;
         // two-run: reference traversal first, then the query traversal
         let mut v = ds.references.clone();
         v.extend(ds.queries.iter().cloned());
@@ -73,7 +81,10 @@ fn source_images(cfg: &Config) -> Result<Vec<PathBuf>> {
     }
     let mut v = Vec::new();
     for f in &cfg.source.folders {
-        v.extend(dejavu_eval::dataset::list_images(f).with_context(|| format!("source.folders entry {}", f.display()))?);
+        v.extend(
+            dejavu_eval::dataset::list_images(f)
+                .with_context(|| format!("source.folders entry {}", f.display()))?,
+        );
     }
     Ok(v)
 }
@@ -111,7 +122,9 @@ impl Pacer<'_> {
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
             .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
         self.drain_events()?;
-        Ok(Outcome { stop: matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) })
+        Ok(Outcome {
+            stop: matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt),
+        })
     }
 }
 
@@ -131,7 +144,8 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let ready = ports.notifier(&ports.names.frames_ready())?;
     let done = ports.listener(&ports.names.frames_done())?;
     let ws = ports.waitset()?;
-    let _guard = ws.attach_notification(&done).map_err(|e| anyhow::anyhow!("waitset attach: {e:?}"))?;
+    let _guard =
+        ws.attach_notification(&done).map_err(|e| anyhow::anyhow!("waitset attach: {e:?}"))?;
     let mut pacer = Pacer { ws: &ws, done: &done, in_flight: 0 };
     let mut hist = StageHistograms::new();
     let max_bytes = cfg.transport.max_frame_bytes();
@@ -176,7 +190,10 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
             let mut waited = Duration::ZERO;
             while pacer.in_flight >= u64::from(cfg.source.in_flight) {
                 if waited >= CREDIT_TIMEOUT {
-                    warn!(in_flight = pacer.in_flight, "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost");
+                    warn!(
+                        in_flight = pacer.in_flight,
+                        "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost"
+                    );
                     pacer.in_flight = 0;
                     break;
                 }
@@ -203,7 +220,9 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
         drop(span);
     }
     // end of stream: tell the extractor, then give it a bounded time to drain
-    let mut eos = publisher.loan_slice_uninit(0).map_err(|e| anyhow::anyhow!("loan end-of-stream frame: {e:?}"))?;
+    let mut eos = publisher
+        .loan_slice_uninit(0)
+        .map_err(|e| anyhow::anyhow!("loan end-of-stream frame: {e:?}"))?;
     *eos.user_header_mut() = FrameHeader::end_of_stream(seq);
     let eos = eos.write_from_fn(|_| 0u8);
     eos.send().map_err(|e| anyhow::anyhow!("send end-of-stream: {e:?}"))?;
@@ -216,9 +235,21 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
         }
     }
     let secs = (now_ns() - t_start) as f64 * 1e-9;
-    info!(frames = published, next_seq = seq, errors, seconds = format!("{secs:.2}"), "ingest done");
+    info!(
+        frames = published,
+        next_seq = seq,
+        errors,
+        seconds = format!("{secs:.2}"),
+        "ingest done"
+    );
     for s in hist.summaries() {
-        info!(stage = s.stage().map_or("?", |s| s.name()), count = s.count, p50_us = s.p50_ns as f64 / 1e3, p99_us = s.p99_ns as f64 / 1e3, "latency");
+        info!(
+            stage = s.stage().map_or("?", |s| s.name()),
+            count = s.count,
+            p50_us = s.p50_ns as f64 / 1e3,
+            p99_us = s.p99_ns as f64 / 1e3,
+            "latency"
+        );
     }
     Ok(())
 }
@@ -237,7 +268,9 @@ fn publish_one(
     let reader = image::ImageReader::open(path)
         .and_then(|r| r.with_guessed_format())
         .with_context(|| format!("{}: cannot open", path.display()))?;
-    let decoder = reader.into_decoder().with_context(|| format!("{}: not a readable image", path.display()))?;
+    let decoder = reader
+        .into_decoder()
+        .with_context(|| format!("{}: not a readable image", path.display()))?;
     let (w, h) = decoder.dimensions();
     let color = decoder.color_type();
     let format = match color {
@@ -246,11 +279,18 @@ fn publish_one(
         _ => None,
     };
     let channels = format.map_or(3, PixelFormat::channels);
-    let n = (w as usize).checked_mul(h as usize).and_then(|p| p.checked_mul(channels)).unwrap_or(usize::MAX);
+    let n = (w as usize)
+        .checked_mul(h as usize)
+        .and_then(|p| p.checked_mul(channels))
+        .unwrap_or(usize::MAX);
     if n == 0 || n > max_bytes {
-        bail!("{}: {w}x{h} ({color:?}) needs {n} bytes, more than the {max_bytes}-byte frame limit (transport.max_frame_width/height)", path.display());
+        bail!(
+            "{}: {w}x{h} ({color:?}) needs {n} bytes, more than the {max_bytes}-byte frame limit (transport.max_frame_width/height)",
+            path.display()
+        );
     }
-    let mut sample = publisher.loan_slice_uninit(n).map_err(|e| anyhow::anyhow!("loan {n} bytes: {e:?}"))?;
+    let mut sample =
+        publisher.loan_slice_uninit(n).map_err(|e| anyhow::anyhow!("loan {n} bytes: {e:?}"))?;
     let mut hdr = FrameHeader::new(seq);
     hdr.width = w;
     hdr.height = h;
@@ -263,16 +303,25 @@ fn publish_one(
     match format {
         Some(f) => {
             sample.user_header_mut().pixel_format = f.code();
-            decoder.read_image(sample.payload_mut()).with_context(|| format!("{}: decode", path.display()))?;
+            decoder
+                .read_image(sample.payload_mut())
+                .with_context(|| format!("{}: decode", path.display()))?;
         }
         None => {
             // Uncommon colour types (16-bit, alpha, palette): convert, which needs one copy.
-            let img = image::DynamicImage::from_decoder(decoder).with_context(|| format!("{}: decode", path.display()))?.to_rgb8();
+            let img = image::DynamicImage::from_decoder(decoder)
+                .with_context(|| format!("{}: decode", path.display()))?
+                .to_rgb8();
             sample.user_header_mut().pixel_format = PixelFormat::Rgb8.code();
             let dst = sample.payload_mut();
             let src = img.as_raw();
             if dst.len() != src.len() {
-                bail!("{}: converted image has {} bytes, expected {}", path.display(), src.len(), dst.len());
+                bail!(
+                    "{}: converted image has {} bytes, expected {}",
+                    path.display(),
+                    src.len(),
+                    dst.len()
+                );
             }
             dst.copy_from_slice(src);
         }
@@ -287,4 +336,3 @@ fn publish_one(
     hist.record_ns(Stage::FramePublish, publish);
     Ok(publish)
 }
-

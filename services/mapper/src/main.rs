@@ -32,8 +32,8 @@ use dejavu_index::{DurableMap, FlushPolicy, MapFile, MapSpec};
 use dejavu_protocol::names::update_event;
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
-    ACK_DUPLICATE, ACK_DURABLE, Config, DescriptorHeader, FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, Name, PROTOCOL_VERSION, Ports,
-    QueryKind, ResponseHeader, now_ns, status,
+    ACK_DUPLICATE, ACK_DURABLE, Config, DescriptorHeader, FLAG_END_OF_STREAM, LoopClosure, MapAck,
+    MapStats, Match, Name, PROTOCOL_VERSION, Ports, QueryKind, ResponseHeader, now_ns, status,
 };
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
@@ -41,7 +41,11 @@ use iceoryx2::waitset::WaitSetRunResult;
 use tracing::{debug, info, info_span, warn};
 
 #[derive(Parser)]
-#[command(name = "dejavu-mapper", version, about = "Store descriptors, detect loop closures, answer queries")]
+#[command(
+    name = "dejavu-mapper",
+    version,
+    about = "Store descriptors, detect loop closures, answer queries"
+)]
 struct Args {
     /// Pipeline configuration (TOML).
     #[arg(long)]
@@ -90,7 +94,8 @@ fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>>
     }
     // The spec comes from the file's own header; DurableMap::open then refuses a bad header or a
     // corrupt record without modifying the file (docs/MAPFILE.md), so the map is read once.
-    let refuse = || format!("map file {}: refusing to start (the file is left untouched)", path.display());
+    let refuse =
+        || format!("map file {}: refusing to start (the file is left untouched)", path.display());
     let spec = MapFile::read_spec(path).with_context(refuse)?;
     let (dm, report) = DurableMap::open(path, &spec, policy).with_context(refuse)?;
     info!("{report}");
@@ -104,10 +109,14 @@ fn run(config: &Path) -> Result<()> {
     dejavu_sched::pin_process("cpu.mapper", &layout.mapper)?;
     if cfg.mapper.threads > 0 {
         // the map search (dejavu-index) spreads over rayon's global pool
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(cfg.mapper.threads)
-            .build_global()
-            .map_err(|e| anyhow!("mapper.threads = {}: cannot build the search thread pool: {e}", cfg.mapper.threads))?;
+        rayon::ThreadPoolBuilder::new().num_threads(cfg.mapper.threads).build_global().map_err(
+            |e| {
+                anyhow!(
+                    "mapper.threads = {}: cannot build the search thread pool: {e}",
+                    cfg.mapper.threads
+                )
+            },
+        )?;
     }
     let map = open_existing(&cfg.mapper.map_file, cfg.mapper.flush)?;
     if let Some(m) = &map
@@ -165,7 +174,10 @@ fn run(config: &Path) -> Result<()> {
         }
         m.serve_queries(&server)?;
         let r = ws
-            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
+            .wait_and_process_once_with_timeout(
+                |_| CallbackProgression::Continue,
+                Duration::from_secs(1),
+            )
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
         let _ = desc_ready.try_wait(|_| {});
         let _ = query_ready.try_wait(|_| {});
@@ -176,11 +188,22 @@ fn run(config: &Path) -> Result<()> {
     if let Some(d) = m.map.as_mut() {
         d.sync().context("final map sync")?;
     }
-    info!(records = m.map.as_ref().map_or(0, |d| d.map().len()), closures = m.closures, rejected = m.rejected, "mapper stopped");
+    info!(
+        records = m.map.as_ref().map_or(0, |d| d.map().len()),
+        closures = m.closures,
+        rejected = m.rejected,
+        "mapper stopped"
+    );
     Ok(())
 }
 
-type ActiveRequest<'a> = iceoryx2::active_request::ActiveRequest<dejavu_protocol::Ipc, [f32], dejavu_protocol::QueryHeader, [Match], ResponseHeader>;
+type ActiveRequest<'a> = iceoryx2::active_request::ActiveRequest<
+    dejavu_protocol::Ipc,
+    [f32],
+    dejavu_protocol::QueryHeader,
+    [Match],
+    ResponseHeader,
+>;
 
 impl Mapper {
     fn ack(&self, seq: u64, flags: u32) -> Result<()> {
@@ -196,7 +219,9 @@ impl Mapper {
     fn store_arrived(&mut self, sub: &dejavu_protocol::ports::DescriptorSubscriber) -> Result<()> {
         let mut any = false;
         while self.pending.len() < self.cfg.mapper.max_backlog
-            && let Some(sample) = sub.receive().map_err(|e| anyhow!("descriptors receive: {e:?}"))? {
+            && let Some(sample) =
+                sub.receive().map_err(|e| anyhow!("descriptors receive: {e:?}"))?
+        {
             let recv = now_ns();
             any |= self.on_descriptor(sample.user_header(), sample.payload(), recv)?;
         }
@@ -232,7 +257,11 @@ impl Mapper {
             if let Some(d) = self.map.as_mut() {
                 d.sync().context("map sync at end of stream")?;
             }
-            info!(seq = h.seq, records = self.map.as_ref().map_or(0, |d| d.map().len()), "end of stream");
+            info!(
+                seq = h.seq,
+                records = self.map.as_ref().map_or(0, |d| d.map().len()),
+                "end of stream"
+            );
             self.ack(h.seq, FLAG_END_OF_STREAM | ACK_DURABLE)?;
             return Ok(true);
         }
@@ -242,15 +271,24 @@ impl Mapper {
         }
         self.received += 1;
         let expected = self.map.as_ref().map(|d| d.map().dim());
-        if let Err(e) = h.validate(payload, expected.or(Some(h.dim as usize).filter(|&d| d <= self.cfg.transport.max_descriptor_dim))) {
+        if let Err(e) = h.validate(
+            payload,
+            expected
+                .or(Some(h.dim as usize).filter(|&d| d <= self.cfg.transport.max_descriptor_dim)),
+        ) {
             self.rejected += 1;
             warn!("descriptor rejected: {e}");
             return Ok(false);
         }
         if self.map.is_none() {
-            let spec = MapSpec { model: h.model.as_str().to_owned(), layer: h.layer.as_str().to_owned(), dim: payload.len() };
-            let (dm, report) = DurableMap::open(&self.cfg.mapper.map_file, &spec, self.cfg.mapper.flush)
-                .with_context(|| format!("map file {}", self.cfg.mapper.map_file.display()))?;
+            let spec = MapSpec {
+                model: h.model.as_str().to_owned(),
+                layer: h.layer.as_str().to_owned(),
+                dim: payload.len(),
+            };
+            let (dm, report) =
+                DurableMap::open(&self.cfg.mapper.map_file, &spec, self.cfg.mapper.flush)
+                    .with_context(|| format!("map file {}", self.cfg.mapper.map_file.display()))?;
             info!("{report}");
             self.model = spec.model;
             self.map = Some(dm);
@@ -258,7 +296,10 @@ impl Mapper {
         let Some(dm) = self.map.as_mut() else { return Ok(false) };
         if h.model.as_str() != self.model {
             self.rejected += 1;
-            warn!(seq = h.seq, "descriptor rejected: model '{}' but the map holds '{}'", h.model, self.model);
+            warn!(
+                seq = h.seq,
+                "descriptor rejected: model '{}' but the map holds '{}'", h.model, self.model
+            );
             return Ok(false);
         }
         if dm.map().get(h.seq).is_some() {
@@ -278,7 +319,8 @@ impl Mapper {
         }
         let t1 = now_ns();
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
-        let durable = if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
+        let durable =
+            if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
         self.ack(h.seq, durable)?;
         self.pending.push(Pending { h: *h, recv });
         Ok(true)
@@ -294,7 +336,8 @@ impl Mapper {
         let Some(dm) = self.map.as_ref() else { return Ok(()) };
         let seqs: Vec<u64> = pending.iter().map(|p| p.h.seq).collect();
         let t1 = now_ns();
-        let found = dm.map().detect_loops(&seqs, self.cfg.mapper.exclude_window, self.cfg.mapper.threshold);
+        let found =
+            dm.map().detect_loops(&seqs, self.cfg.mapper.exclude_window, self.cfg.mapper.threshold);
         let search_ns = now_ns().saturating_sub(t1);
         for (i, p) in pending.iter().enumerate() {
             let h = &p.h;
@@ -312,9 +355,16 @@ impl Mapper {
                         layer: Name::truncated(h.layer.as_str()),
                         ..Default::default()
                     };
-                    self.closures_pub.send_copy(c).map_err(|e| anyhow!("closure publish: {e:?}"))?;
+                    self.closures_pub
+                        .send_copy(c)
+                        .map_err(|e| anyhow!("closure publish: {e:?}"))?;
                     self.closures += 1;
-                    info!(query = h.seq, matched = best.seq, distance = best.distance, "loop closure");
+                    info!(
+                        query = h.seq,
+                        matched = best.seq,
+                        distance = best.distance,
+                        "loop closure"
+                    );
                     self.notify(update_event::CLOSURE);
                 }
                 Ok(None) => {}
@@ -327,7 +377,11 @@ impl Mapper {
             if h.frame_publish_ns > 0 {
                 self.hist.record_ns(Stage::FramePublish, h.frame_publish_ns);
             }
-            let (queue_wait, transport) = dejavu_telemetry::split_transport(h.frame_sent_ns, h.extractor_idle_ns, h.frame_received_ns);
+            let (queue_wait, transport) = dejavu_telemetry::split_transport(
+                h.frame_sent_ns,
+                h.extractor_idle_ns,
+                h.frame_received_ns,
+            );
             self.hist.record_ns(Stage::QueueWait, queue_wait);
             self.hist.record_ns(Stage::Transport, transport);
             self.hist.record_ns(Stage::Preprocess, h.preprocess_ns);
@@ -370,30 +424,57 @@ impl Mapper {
         let t0 = now_ns();
         let result: Result<Vec<Match>, (u32, String)> = (|| {
             q.check_version().map_err(|e| (status::VERSION, e.to_string()))?;
-            let kind = QueryKind::from_code(q.kind).ok_or((status::BAD_REQUEST, format!("unknown query kind {}", q.kind)))?;
+            let kind = QueryKind::from_code(q.kind)
+                .ok_or((status::BAD_REQUEST, format!("unknown query kind {}", q.kind)))?;
             if kind == QueryKind::Stats {
                 return Ok(Vec::new());
             }
             if q.k == 0 || q.k > self.cfg.mapper.k_max {
-                return Err((status::BAD_REQUEST, format!("k = {} must be 1..={} (mapper.k_max)", q.k, self.cfg.mapper.k_max)));
+                return Err((
+                    status::BAD_REQUEST,
+                    format!("k = {} must be 1..={} (mapper.k_max)", q.k, self.cfg.mapper.k_max),
+                ));
             }
             let Some(dm) = self.map.as_ref() else {
                 return Err((status::UNKNOWN_SEQ, format!("the map is empty; no seq {}", q.seq)));
             };
             let found = match kind {
-                QueryKind::BySeq => dm.map().knn_by_seq(q.seq, q.k as usize, self.cfg.mapper.exclude_window).map_err(|e| (status::UNKNOWN_SEQ, e.to_string()))?,
+                QueryKind::BySeq => dm
+                    .map()
+                    .knn_by_seq(q.seq, q.k as usize, self.cfg.mapper.exclude_window)
+                    .map_err(|e| (status::UNKNOWN_SEQ, e.to_string()))?,
                 _ => {
                     let d = req.payload();
                     if d.len() != dm.map().dim() {
-                        return Err((status::WRONG_DIM, format!("descriptor has {} values, the map holds {}-d descriptors", d.len(), dm.map().dim())));
+                        return Err((
+                            status::WRONG_DIM,
+                            format!(
+                                "descriptor has {} values, the map holds {}-d descriptors",
+                                d.len(),
+                                dm.map().dim()
+                            ),
+                        ));
                     }
                     if let Some(i) = d.iter().position(|v| !v.is_finite()) {
-                        return Err((status::NOT_FINITE, format!("descriptor value {i} is not finite")));
+                        return Err((
+                            status::NOT_FINITE,
+                            format!("descriptor value {i} is not finite"),
+                        ));
                     }
-                    dm.map().knn_by_descriptor(d, q.k as usize).map_err(|e| (status::BAD_REQUEST, e.to_string()))?
+                    dm.map()
+                        .knn_by_descriptor(d, q.k as usize)
+                        .map_err(|e| (status::BAD_REQUEST, e.to_string()))?
                 }
             };
-            Ok(found.into_iter().map(|m| Match { seq: m.seq, stamp_ns: m.timestamp_ns, distance: m.distance, _pad: 0 }).collect())
+            Ok(found
+                .into_iter()
+                .map(|m| Match {
+                    seq: m.seq,
+                    stamp_ns: m.timestamp_ns,
+                    distance: m.distance,
+                    _pad: 0,
+                })
+                .collect())
         })();
         if q.kind != QueryKind::Stats.code() {
             self.hist.record_ns(Stage::Search, now_ns() - t0);
@@ -411,7 +492,8 @@ impl Mapper {
         for (slot, s) in header.stages.iter_mut().zip(stages) {
             *slot = s;
         }
-        let mut resp = req.loan_slice_uninit(matches.len()).map_err(|e| anyhow!("loan response: {e:?}"))?;
+        let mut resp =
+            req.loan_slice_uninit(matches.len()).map_err(|e| anyhow!("loan response: {e:?}"))?;
         *resp.user_header_mut() = header;
         let resp = resp.write_from_fn(|i| matches.get(i).copied().unwrap_or_default());
         if let Err(e) = resp.send() {

@@ -52,7 +52,8 @@ struct Args {
 }
 
 /// (registry name, tap timed up to).
-const SPECS: [(&str, &str); 3] = [("squeezenet", "prob"), ("googlenet", "prob"), ("alexnet", "pool5")];
+const SPECS: [(&str, &str); 3] =
+    [("squeezenet", "prob"), ("googlenet", "prob"), ("alexnet", "pool5")];
 
 struct Row {
     backend: String,
@@ -75,13 +76,21 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 /// Runs and median wall ms/image of a backend without device timings.
-fn time(backend: &mut dyn Backend, input: &[f32], batch: usize, tap: &str, a: &Args) -> Result<(usize, f64), String> {
+fn time(
+    backend: &mut dyn Backend,
+    input: &[f32],
+    batch: usize,
+    tap: &str,
+    a: &Args,
+) -> Result<(usize, f64), String> {
     for _ in 0..a.warmup {
         backend.forward(input, batch, &[tap]).map_err(|e| e.to_string())?;
     }
     let mut wall = Vec::new();
     let start = Instant::now();
-    while wall.len() < a.runs.max(1) && (wall.is_empty() || start.elapsed() < Duration::from_secs_f64(a.budget_s)) {
+    while wall.len() < a.runs.max(1)
+        && (wall.is_empty() || start.elapsed() < Duration::from_secs_f64(a.budget_s))
+    {
         let t = Instant::now();
         backend.forward(input, batch, &[tap]).map_err(|e| e.to_string())?;
         wall.push(t.elapsed().as_secs_f64() * 1e3 / batch as f64);
@@ -93,17 +102,27 @@ fn main() {
     let a = Args::parse();
     let search = dejavu_net::SearchPath::standard(a.models_dir.as_slice(), "--models-dir");
     let choice = if a.software { AdapterChoice::Software } else { AdapterChoice::Hardware };
-    let specs: Vec<(&str, &str)> = SPECS.iter().copied().filter(|(n, _)| a.models.iter().any(|m| m == n)).collect();
+    let specs: Vec<(&str, &str)> =
+        SPECS.iter().copied().filter(|(n, _)| a.models.iter().any(|m| m == n)).collect();
     let per_backend = if a.cpu { 2 } else { 1 };
     let bar = ProgressBar::new((specs.len() * a.batches.len() * per_backend) as u64);
-    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
     let mut rows: Vec<Row> = Vec::new();
     let mut device_name = String::new();
     for (name, tap) in specs {
         let model = match dejavu_net::load_model(name, &search) {
             Ok(m) => {
                 if let WeightsOrigin::SeededRandom(_) = m.weights_origin {
-                    note(&bar, format!("{name}: no weights found, timing with seeded random weights ({})", m.source));
+                    note(
+                        &bar,
+                        format!(
+                            "{name}: no weights found, timing with seeded random weights ({})",
+                            m.source
+                        ),
+                    );
                 }
                 m
             }
@@ -125,7 +144,8 @@ fn main() {
         let len = 3 * model.preprocess.input_w * model.preprocess.input_h;
         for &batch in &a.batches {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(batch as u64);
-            let input: Vec<f32> = (0..batch * len).map(|_| rng.random_range(-100.0f32..100.0)).collect();
+            let input: Vec<f32> =
+                (0..batch * len).map(|_| rng.random_range(-100.0f32..100.0)).collect();
             bar.set_message(format!("{} batch {batch} gpu", name));
             // Warm-up and timed runs through the trait, device time from the backend's timings.
             let mut wall = Vec::new();
@@ -138,7 +158,10 @@ fn main() {
                 }
             }
             let start = Instant::now();
-            while err.is_none() && wall.len() < a.runs.max(1) && (wall.is_empty() || start.elapsed() < Duration::from_secs_f64(a.budget_s)) {
+            while err.is_none()
+                && wall.len() < a.runs.max(1)
+                && (wall.is_empty() || start.elapsed() < Duration::from_secs_f64(a.budget_s))
+            {
                 let t = Instant::now();
                 if let Err(e) = gpu.forward(&input, batch, &[tap]) {
                     err = Some(e.to_string());
@@ -167,16 +190,35 @@ fn main() {
                 {
                     let mut layers = t.layers.clone();
                     layers.sort_by_key(|y| std::cmp::Reverse(y.1));
-                    let top: Vec<String> = layers.iter().take(5).map(|(l, d)| format!("{l} {:.3} ms", d.as_secs_f64() * 1e3)).collect();
+                    let top: Vec<String> = layers
+                        .iter()
+                        .take(5)
+                        .map(|(l, d)| format!("{l} {:.3} ms", d.as_secs_f64() * 1e3))
+                        .collect();
                     if !top.is_empty() {
-                        note(&bar, format!("{} batch {batch}: slowest layers (device): {}", name, top.join(", ")));
+                        note(
+                            &bar,
+                            format!(
+                                "{} batch {batch}: slowest layers (device): {}",
+                                name,
+                                top.join(", ")
+                            ),
+                        );
                     }
                 }
             }
             if let Some(c) = cpu.as_mut() {
                 bar.set_message(format!("{} batch {batch} cpu", name));
                 match time(c, &input, batch, tap, &a) {
-                    Ok((runs, w)) => rows.push(Row { backend: c.name(), model: name.into(), tap: tap.into(), batch, runs, wall_ms_img: w, device_ms_img: None }),
+                    Ok((runs, w)) => rows.push(Row {
+                        backend: c.name(),
+                        model: name.into(),
+                        tap: tap.into(),
+                        batch,
+                        runs,
+                        wall_ms_img: w,
+                        device_ms_img: None,
+                    }),
                     Err(e) => note(&bar, format!("{} batch {batch}: cpu failed: {e}", name)),
                 }
                 bar.inc(1);
@@ -186,7 +228,9 @@ fn main() {
     bar.finish_and_clear();
     println!();
     println!("device: {device_name}");
-    println!("| backend | model | up to | batch | runs | wall ms/img | img/s (wall) | device ms/img | img/s (device) |");
+    println!(
+        "| backend | model | up to | batch | runs | wall ms/img | img/s (wall) | device ms/img | img/s (device) |"
+    );
     println!("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |");
     for r in &rows {
         let (d, ds) = match r.device_ms_img {
@@ -195,7 +239,15 @@ fn main() {
         };
         println!(
             "| {} | {} | {} | {} | {} | {:.3} | {:.0} | {} | {} |",
-            r.backend, r.model, r.tap, r.batch, r.runs, r.wall_ms_img, 1e3 / r.wall_ms_img, d, ds
+            r.backend,
+            r.model,
+            r.tap,
+            r.batch,
+            r.runs,
+            r.wall_ms_img,
+            1e3 / r.wall_ms_img,
+            d,
+            ds
         );
     }
 }

@@ -10,9 +10,9 @@ use std::time::{Duration, Instant};
 use dejavu_engine::{Backend, EngineError};
 use dejavu_net::{BlobShapes, LayerKind, Model, Tensor};
 
+use crate::GpuError;
 use crate::device::{AdapterChoice, Gpu};
 use crate::plan::{self, ConvGeom, Op, Plan, View};
-use crate::GpuError;
 
 const WG: u32 = 256;
 /// Largest workgroup count along one dispatch dimension that every adapter supports.
@@ -115,17 +115,22 @@ impl WgpuBackend {
     /// Like [`WgpuBackend::new`], but treats storage bindings as at most `bytes` long (when
     /// below the device's limit), so that the weight-splitting and sub-batch paths can be
     /// exercised on small networks.
-    pub fn with_binding_limit(model: &Model, choice: AdapterChoice, bytes: u64) -> Result<Self, EngineError> {
+    pub fn with_binding_limit(
+        model: &Model,
+        choice: AdapterChoice,
+        bytes: u64,
+    ) -> Result<Self, EngineError> {
         let mut gpu = crate::device::open(choice).map_err(EngineError::from)?;
-        gpu.limits.max_storage_buffer_binding_size = gpu.limits.max_storage_buffer_binding_size.min(bytes);
+        gpu.limits.max_storage_buffer_binding_size =
+            gpu.limits.max_storage_buffer_binding_size.min(bytes);
         Self::with_gpu(gpu, model)
     }
 
     fn with_gpu(gpu: Gpu, model: &Model) -> Result<Self, EngineError> {
-        let shapes = model
-            .net
-            .blob_shapes()
-            .map_err(|e| EngineError::Invalid { model: model.name.clone(), message: e.to_string() })?;
+        let shapes = model.net.blob_shapes().map_err(|e| EngineError::Invalid {
+            model: model.name.clone(),
+            message: e.to_string(),
+        })?;
         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let kernels = Kernels::new(&gpu.device);
         let mut weights = BTreeMap::new();
@@ -134,16 +139,17 @@ impl WgpuBackend {
             if !matches!(l.kind, LayerKind::Convolution(_) | LayerKind::InnerProduct(_)) {
                 continue;
             }
-            let (input, output) = match (shapes.layer_inputs.get(i).and_then(|v| v.first()), shapes.layer_outputs.get(i).and_then(|v| v.first())) {
+            let (input, output) = match (
+                shapes.layer_inputs.get(i).and_then(|v| v.first()),
+                shapes.layer_outputs.get(i).and_then(|v| v.first()),
+            ) {
                 (Some(&a), Some(&b)) => (a, b),
                 _ => return Err(plan::invalid(model, format!("no shapes for layer '{}'", l.name))),
             };
             let (geom, _) = plan::conv_geom(model, i, input, output)?;
-            let w = model
-                .weights
-                .layer(&l.name)
-                .and_then(|w| w.first())
-                .ok_or_else(|| plan::invalid(model, format!("layer '{}' has no weights", l.name)))?;
+            let w = model.weights.layer(&l.name).and_then(|w| w.first()).ok_or_else(|| {
+                plan::invalid(model, format!("layer '{}' has no weights", l.name))
+            })?;
             let chunks = upload_conv(&gpu, model, &l.name, &geom, w)?;
             weights.insert(l.name.clone(), chunks);
             if let Some(blobs) = light.weights.layers.get_mut(&l.name)
@@ -153,9 +159,23 @@ impl WgpuBackend {
             }
         }
         if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(GpuError::Wgpu { adapter: gpu.describe(), what: "uploading weights and building kernels".into(), message: e.to_string() }.into());
+            return Err(GpuError::Wgpu {
+                adapter: gpu.describe(),
+                what: "uploading weights and building kernels".into(),
+                message: e.to_string(),
+            }
+            .into());
         }
-        Ok(Self { gpu, model: light, shapes, kernels, weights, plans: HashMap::new(), instances: HashMap::new(), last: None })
+        Ok(Self {
+            gpu,
+            model: light,
+            shapes,
+            kernels,
+            weights,
+            plans: HashMap::new(),
+            instances: HashMap::new(),
+            last: None,
+        })
     }
 
     /// Timings of the last successful forward pass.
@@ -189,15 +209,26 @@ impl WgpuBackend {
             if self.instances.len() >= MAX_INSTANCES {
                 self.instances.clear();
             }
-            let plan = self.plans.get(key).ok_or_else(|| plan::invalid(&self.model, "plan missing".into()))?;
+            let plan = self
+                .plans
+                .get(key)
+                .ok_or_else(|| plan::invalid(&self.model, "plan missing".into()))?;
             let scope = self.gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
-            let inst = instantiate(&self.gpu, &mut self.kernels, &self.weights, plan, batch, &self.model)?;
+            let inst =
+                instantiate(&self.gpu, &mut self.kernels, &self.weights, plan, batch, &self.model)?;
             if let Some(e) = pollster::block_on(scope.pop()) {
-                return Err(GpuError::Wgpu { adapter: self.gpu.describe(), what: format!("building buffers for batch {batch}"), message: e.to_string() }.into());
+                return Err(GpuError::Wgpu {
+                    adapter: self.gpu.describe(),
+                    what: format!("building buffers for batch {batch}"),
+                    message: e.to_string(),
+                }
+                .into());
             }
             self.instances.insert(ikey.clone(), inst);
         }
-        self.instances.get(&ikey).ok_or_else(|| plan::invalid(&self.model, "instance missing".into()))
+        self.instances
+            .get(&ikey)
+            .ok_or_else(|| plan::invalid(&self.model, "instance missing".into()))
     }
 }
 
@@ -205,14 +236,25 @@ fn max_binding(l: &wgpu::Limits) -> u64 {
     l.max_storage_buffer_binding_size.min(l.max_buffer_size)
 }
 
-fn upload_conv(gpu: &Gpu, model: &Model, layer: &str, g: &ConvGeom, w: &Tensor) -> Result<Vec<Chunk>, EngineError> {
+fn upload_conv(
+    gpu: &Gpu,
+    model: &Model,
+    layer: &str,
+    g: &ConvGeom,
+    w: &Tensor,
+) -> Result<Vec<Chunk>, EngineError> {
     use wgpu::util::DeviceExt;
     let k = g.k();
     let cout_g = g.output.c / g.group;
     if w.data.len() != g.output.c * k {
         return Err(plan::invalid(
             model,
-            format!("layer '{layer}': weights have {} values (shape {:?}), expected {} x {k}", w.data.len(), w.shape, g.output.c),
+            format!(
+                "layer '{layer}': weights have {} values (shape {:?}), expected {} x {k}",
+                w.data.len(),
+                w.shape,
+                g.output.c
+            ),
         ));
     }
     let max_rows = (max_binding(&gpu.limits) / (k as u64 * 4)) as usize;
@@ -230,7 +272,9 @@ fn upload_conv(gpu: &Gpu, model: &Model, layer: &str, g: &ConvGeom, w: &Tensor) 
         while r0 < cout_g {
             let rows = rows_per.min(cout_g - r0);
             let first = (group * cout_g + r0) * k;
-            let data = w.data.get(first..first + rows * k).ok_or_else(|| plan::invalid(model, format!("layer '{layer}': weights too short")))?;
+            let data = w.data.get(first..first + rows * k).ok_or_else(|| {
+                plan::invalid(model, format!("layer '{layer}': weights too short"))
+            })?;
             let buffer = gpu.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some(layer),
                 contents: bytemuck::cast_slice(data),
@@ -246,7 +290,10 @@ fn upload_conv(gpu: &Gpu, model: &Model, layer: &str, g: &ConvGeom, w: &Tensor) 
 impl Kernels {
     fn new(device: &wgpu::Device) -> Self {
         let module = |label: &str, src: &str| {
-            device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(label), source: wgpu::ShaderSource::Wgsl(src.into()) })
+            device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(label),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            })
         };
         let pipe = |m: &wgpu::ShaderModule, label: &str| pipeline(device, m, label, &[]);
         let conv_module = module("conv", include_str!("wgsl/conv.wgsl"));
@@ -265,18 +312,28 @@ impl Kernels {
     fn conv(&mut self, device: &wgpu::Device, kh: usize, kw: usize) -> wgpu::ComputePipeline {
         self.conv
             .entry((kh, kw))
-            .or_insert_with(|| pipeline(device, &self.conv_module, "conv", &[("KH", kh as f64), ("KW", kw as f64)]))
+            .or_insert_with(|| {
+                pipeline(device, &self.conv_module, "conv", &[("KH", kh as f64), ("KW", kw as f64)])
+            })
             .clone()
     }
 }
 
-fn pipeline(device: &wgpu::Device, module: &wgpu::ShaderModule, label: &str, constants: &[(&str, f64)]) -> wgpu::ComputePipeline {
+fn pipeline(
+    device: &wgpu::Device,
+    module: &wgpu::ShaderModule,
+    label: &str,
+    constants: &[(&str, f64)],
+) -> wgpu::ComputePipeline {
     device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
         label: Some(label),
         layout: None,
         module,
         entry_point: Some("main"),
-        compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: false },
+        compilation_options: wgpu::PipelineCompilationOptions {
+            constants,
+            zero_initialize_workgroup_memory: false,
+        },
         cache: None,
     })
 }
@@ -292,7 +349,14 @@ fn groups_1d(total: usize) -> [u32; 3] {
     [x, wgs.div_ceil(x), 1]
 }
 
-fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<Chunk>>, plan: &Plan, batch: usize, model: &Model) -> Result<Instance, EngineError> {
+fn instantiate(
+    gpu: &Gpu,
+    kernels: &mut Kernels,
+    weights: &BTreeMap<String, Vec<Chunk>>,
+    plan: &Plan,
+    batch: usize,
+    model: &Model,
+) -> Result<Instance, EngineError> {
     use wgpu::util::DeviceExt;
     let device = &gpu.device;
     let buffers: Vec<wgpu::Buffer> = plan
@@ -303,16 +367,26 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
             device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(&format!("activations {i}")),
                 size: (len.max(1) * batch * 4) as u64,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_DST
+                    | wgpu::BufferUsages::COPY_SRC,
                 mapped_at_creation: false,
             })
         })
         .collect();
-    let phys = |v: &View| plan.phys_of_root.get(v.root).copied().ok_or_else(|| plan::invalid(model, format!("root {} has no buffer", v.root)));
+    let phys = |v: &View| {
+        plan.phys_of_root
+            .get(v.root)
+            .copied()
+            .ok_or_else(|| plan::invalid(model, format!("root {} has no buffer", v.root)))
+    };
     let stride = |v: &View| plan.phys.get(phys(v).unwrap_or(0)).copied().unwrap_or(0);
     let view_stride = |v: &View| -> Result<usize, EngineError> {
         // A view strides by its root's per-image length, not by the (possibly larger) buffer's.
-        plan.roots.get(v.root).copied().ok_or_else(|| plan::invalid(model, format!("root {} missing", v.root)))
+        plan.roots
+            .get(v.root)
+            .copied()
+            .ok_or_else(|| plan::invalid(model, format!("root {} missing", v.root)))
     };
     let _ = stride;
 
@@ -335,7 +409,10 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
     let mut conv_chunks: Vec<&[Chunk]> = Vec::new();
     let f = f32::to_bits;
     for step in &plan.steps {
-        let mut push = |pipeline: wgpu::ComputePipeline, words: &[u32], binds: Vec<Bind>, groups: [u32; 3]| {
+        let mut push = |pipeline: wgpu::ComputePipeline,
+                        words: &[u32],
+                        binds: Vec<Bind>,
+                        groups: [u32; 3]| {
             let mut params = [0u32; PARAM_WORDS];
             for (p, w) in params.iter_mut().zip(words) {
                 *p = *w;
@@ -344,7 +421,9 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
         };
         match &step.op {
             Op::Conv { layer, geom, src, dst, post, relu } => {
-                let chunks = weights.get(layer).ok_or_else(|| plan::invalid(model, format!("layer '{layer}': weights not uploaded")))?;
+                let chunks = weights.get(layer).ok_or_else(|| {
+                    plan::invalid(model, format!("layer '{layer}': weights not uploaded"))
+                })?;
                 let pipe = kernels.conv(device, geom.kh, geom.kw);
                 posts.push(post.clone());
                 let post_idx = posts.len() - 1;
@@ -355,7 +434,14 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
                 let cout_g = o.c / geom.group;
                 let n = batch * o.h * o.w;
                 // A whole-input kernel with a 1x1 output is a matrix-vector product per image.
-                let gemv = batch <= FC_MAX_BATCH && o.h == 1 && o.w == 1 && geom.kh == i.h && geom.kw == i.w && geom.ph == 0 && geom.pw == 0 && geom.group == 1;
+                let gemv = batch <= FC_MAX_BATCH
+                    && o.h == 1
+                    && o.w == 1
+                    && geom.kh == i.h
+                    && geom.kw == i.w
+                    && geom.ph == 0
+                    && geom.pw == 0
+                    && geom.group == 1;
                 for (ci, c) in chunks.iter().enumerate() {
                     let m_first = c.group * cout_g + c.r0;
                     if gemv {
@@ -373,9 +459,24 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
                         ];
                         let groups = [u(c.rows.div_ceil(FC_ROWS)), 1, 1];
                         if groups[0] > MAX_GROUPS {
-                            return Err(GpuError::Limit { adapter: gpu.describe(), message: format!("layer '{layer}' needs {groups:?} workgroups") }.into());
+                            return Err(GpuError::Limit {
+                                adapter: gpu.describe(),
+                                message: format!("layer '{layer}' needs {groups:?} workgroups"),
+                            }
+                            .into());
                         }
-                        push(kernels.fc.clone(), &words, vec![Bind::Buf(phys(src)?), Bind::Weights(wi, ci), Bind::Post(post_idx), Bind::Buf(phys(dst)?), Bind::Params], groups);
+                        push(
+                            kernels.fc.clone(),
+                            &words,
+                            vec![
+                                Bind::Buf(phys(src)?),
+                                Bind::Weights(wi, ci),
+                                Bind::Post(post_idx),
+                                Bind::Buf(phys(dst)?),
+                                Bind::Params,
+                            ],
+                            groups,
+                        );
                         continue;
                     }
                     let words = [
@@ -401,9 +502,26 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
                     ];
                     let groups = [u(n.div_ceil(64)), u(c.rows.div_ceil(64)), 1];
                     if groups[0] > MAX_GROUPS || groups[1] > MAX_GROUPS {
-                        return Err(GpuError::Limit { adapter: gpu.describe(), message: format!("layer '{layer}' needs {groups:?} workgroups at batch {batch}") }.into());
+                        return Err(GpuError::Limit {
+                            adapter: gpu.describe(),
+                            message: format!(
+                                "layer '{layer}' needs {groups:?} workgroups at batch {batch}"
+                            ),
+                        }
+                        .into());
                     }
-                    push(pipe.clone(), &words, vec![Bind::Buf(phys(src)?), Bind::Weights(wi, ci), Bind::Post(post_idx), Bind::Buf(phys(dst)?), Bind::Params], groups);
+                    push(
+                        pipe.clone(),
+                        &words,
+                        vec![
+                            Bind::Buf(phys(src)?),
+                            Bind::Weights(wi, ci),
+                            Bind::Post(post_idx),
+                            Bind::Buf(phys(dst)?),
+                            Bind::Params,
+                        ],
+                        groups,
+                    );
                 }
             }
             Op::Pool { src, dst, max, kh, kw, sh, sw, ph, pw } => {
@@ -428,7 +546,12 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
                     u(dst.off),
                     u(view_stride(dst)?),
                 ];
-                push(kernels.pool.clone(), &words, vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params], groups_1d(total));
+                push(
+                    kernels.pool.clone(),
+                    &words,
+                    vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params],
+                    groups_1d(total),
+                );
             }
             Op::Lrn { src, dst, p } => {
                 let s = src.shape;
@@ -446,29 +569,67 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
                     f(p.beta),
                     f(p.k),
                 ];
-                push(kernels.lrn.clone(), &words, vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params], groups_1d(total));
+                push(
+                    kernels.lrn.clone(),
+                    &words,
+                    vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params],
+                    groups_1d(total),
+                );
             }
             Op::Eltwise { view, post, relu } => {
                 let s = view.shape;
                 let total = batch * s.len();
                 posts.push(post.clone());
-                let words = [u(total), u(s.c), u(s.h * s.w), u(view.off), u(view_stride(view)?), u32::from(relu.is_some()), f(relu.unwrap_or(0.0))];
-                push(kernels.eltwise.clone(), &words, vec![Bind::Buf(phys(view)?), Bind::Post(posts.len() - 1), Bind::Params], groups_1d(total));
+                let words = [
+                    u(total),
+                    u(s.c),
+                    u(s.h * s.w),
+                    u(view.off),
+                    u(view_stride(view)?),
+                    u32::from(relu.is_some()),
+                    f(relu.unwrap_or(0.0)),
+                ];
+                push(
+                    kernels.eltwise.clone(),
+                    &words,
+                    vec![Bind::Buf(phys(view)?), Bind::Post(posts.len() - 1), Bind::Params],
+                    groups_1d(total),
+                );
             }
             Op::Softmax { view } => {
                 let s = view.shape;
                 let total = batch * s.h * s.w;
                 let words = [u(total), u(s.c), u(s.h * s.w), u(view.off), u(view_stride(view)?)];
-                push(kernels.softmax.clone(), &words, vec![Bind::Buf(phys(view)?), Bind::Params], groups_1d(total));
+                push(
+                    kernels.softmax.clone(),
+                    &words,
+                    vec![Bind::Buf(phys(view)?), Bind::Params],
+                    groups_1d(total),
+                );
             }
             Op::Copy { src, dst } => {
                 if phys(src)? == phys(dst)? {
-                    return Err(plan::invalid(model, format!("layer '{}': copy within one buffer is not supported", step.layer)));
+                    return Err(plan::invalid(
+                        model,
+                        format!("layer '{}': copy within one buffer is not supported", step.layer),
+                    ));
                 }
                 let len = src.shape.len();
                 let total = batch * len;
-                let words = [u(total), u(len), u(src.off), u(view_stride(src)?), u(dst.off), u(view_stride(dst)?)];
-                push(kernels.copy.clone(), &words, vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params], groups_1d(total));
+                let words = [
+                    u(total),
+                    u(len),
+                    u(src.off),
+                    u(view_stride(src)?),
+                    u(dst.off),
+                    u(view_stride(dst)?),
+                ];
+                push(
+                    kernels.copy.clone(),
+                    &words,
+                    vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params],
+                    groups_1d(total),
+                );
             }
         }
     }
@@ -481,14 +642,22 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
             dst.copy_from_slice(bytemuck::cast_slice(&p.params));
         }
     }
-    let uniforms = device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("params"), contents: &bytes, usage: wgpu::BufferUsages::UNIFORM });
+    let uniforms = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some("params"),
+        contents: &bytes,
+        usage: wgpu::BufferUsages::UNIFORM,
+    });
     let post_bufs: Vec<wgpu::Buffer> = posts
         .iter()
         .map(|p| {
             let data: &[f32] = bytemuck::cast_slice(p.as_slice());
             device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some("scale-shift"),
-                contents: bytemuck::cast_slice(if data.is_empty() { &[0.0f32, 0.0][..] } else { data }),
+                contents: bytemuck::cast_slice(if data.is_empty() {
+                    &[0.0f32, 0.0][..]
+                } else {
+                    data
+                }),
                 usage: wgpu::BufferUsages::STORAGE,
             })
         })
@@ -499,8 +668,14 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
         let mut entries = Vec::with_capacity(p.binds.len());
         for (b, bind) in p.binds.iter().enumerate() {
             let resource = match bind {
-                Bind::Buf(idx) => buffers.get(*idx).ok_or_else(|| plan::invalid(model, "buffer index".into()))?.as_entire_binding(),
-                Bind::Post(idx) => post_bufs.get(*idx).ok_or_else(|| plan::invalid(model, "post index".into()))?.as_entire_binding(),
+                Bind::Buf(idx) => buffers
+                    .get(*idx)
+                    .ok_or_else(|| plan::invalid(model, "buffer index".into()))?
+                    .as_entire_binding(),
+                Bind::Post(idx) => post_bufs
+                    .get(*idx)
+                    .ok_or_else(|| plan::invalid(model, "post index".into()))?
+                    .as_entire_binding(),
                 Bind::Weights(wi, ci) => conv_chunks
                     .get(*wi)
                     .and_then(|c| c.get(*ci))
@@ -515,7 +690,11 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
             };
             entries.push(wgpu::BindGroupEntry { binding: b as u32, resource });
         }
-        let bind = device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&p.layer), layout: &p.pipeline.get_bind_group_layout(0), entries: &entries });
+        let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&p.layer),
+            layout: &p.pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        });
         let d = Dispatch { pipeline: p.pipeline, bind, groups: p.groups };
         match passes.last_mut() {
             Some(last) if last.label == p.layer => last.dispatches.push(d),
@@ -536,7 +715,11 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
     }
     let queries = if gpu.timestamps && !passes.is_empty() {
         let count = u((passes.len() * 2).min(wgpu::QUERY_SET_MAX_QUERIES as usize));
-        let set = device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("timestamps"), ty: wgpu::QueryType::Timestamp, count });
+        let set = device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count,
+        });
         let size = u64::from(count) * 8;
         let resolve = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("timestamps resolve"),
@@ -555,7 +738,15 @@ fn instantiate(gpu: &Gpu, kernels: &mut Kernels, weights: &BTreeMap<String, Vec<
         None
     };
     let input_phys = phys(&plan.input)?;
-    Ok(Instance { buffers, input_phys, passes, readbacks, queries, _uniforms: uniforms, _posts: post_bufs })
+    Ok(Instance {
+        buffers,
+        input_phys,
+        passes,
+        readbacks,
+        queries,
+        _uniforms: uniforms,
+        _posts: post_bufs,
+    })
 }
 
 /// Maps `buf` for reading and blocks until done.
@@ -563,13 +754,21 @@ fn map_read(gpu: &Gpu, buf: &wgpu::Buffer) -> Result<(), GpuError> {
     let ok = Arc::new(AtomicBool::new(false));
     let flag = ok.clone();
     buf.map_async(wgpu::MapMode::Read, .., move |r| flag.store(r.is_ok(), Ordering::SeqCst));
-    gpu.device
-        .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
-        .map_err(|e| GpuError::Wgpu { adapter: gpu.describe(), what: "waiting for the device".into(), message: e.to_string() })?;
+    gpu.device.poll(wgpu::PollType::Wait { submission_index: None, timeout: None }).map_err(
+        |e| GpuError::Wgpu {
+            adapter: gpu.describe(),
+            what: "waiting for the device".into(),
+            message: e.to_string(),
+        },
+    )?;
     if ok.load(Ordering::SeqCst) {
         Ok(())
     } else {
-        Err(GpuError::Wgpu { adapter: gpu.describe(), what: "mapping a read-back buffer".into(), message: "map failed".into() })
+        Err(GpuError::Wgpu {
+            adapter: gpu.describe(),
+            what: "mapping a read-back buffer".into(),
+            message: "map failed".into(),
+        })
     }
 }
 
@@ -578,17 +777,31 @@ impl Backend for WgpuBackend {
         format!("wgpu: {}", self.gpu.describe())
     }
 
-    fn forward(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<Vec<f32>>, EngineError> {
+    fn forward(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        taps: &[&str],
+    ) -> Result<Vec<Vec<f32>>, EngineError> {
         let start = Instant::now();
         let Some((_, in_shape)) = self.shapes.input() else {
             return Err(plan::invalid(&self.model, "the network declares no input".into()));
         };
         let per = in_shape.len();
         if input.len() != batch * per {
-            return Err(EngineError::InputSize { model: self.model.name.clone(), got: input.len(), expected: batch * per, batch, shape: in_shape.to_string() });
+            return Err(EngineError::InputSize {
+                model: self.model.name.clone(),
+                got: input.len(),
+                expected: batch * per,
+                batch,
+                shape: in_shape.to_string(),
+            });
         }
         if let Some(i) = input.iter().position(|v| !v.is_finite()) {
-            return Err(plan::invalid(&self.model, format!("input value {i} is {} (not finite)", input[i])));
+            return Err(plan::invalid(
+                &self.model,
+                format!("input value {i} is {} (not finite)", input[i]),
+            ));
         }
         if taps.is_empty() || batch == 0 {
             return Ok(vec![Vec::new(); taps.len()]);
@@ -600,8 +813,14 @@ impl Backend for WgpuBackend {
             self.plans.insert(key.clone(), p);
         }
         let (max_phys, tap_lens) = {
-            let p = self.plans.get(&key).ok_or_else(|| plan::invalid(&self.model, "plan missing".into()))?;
-            (p.phys.iter().copied().max().unwrap_or(1).max(1), p.taps.iter().map(|t| t.shape.len()).collect::<Vec<_>>())
+            let p = self
+                .plans
+                .get(&key)
+                .ok_or_else(|| plan::invalid(&self.model, "plan missing".into()))?;
+            (
+                p.phys.iter().copied().max().unwrap_or(1).max(1),
+                p.taps.iter().map(|t| t.shape.len()).collect::<Vec<_>>(),
+            )
         };
         let sub = ((self.max_binding_bytes() / (max_phys as u64 * 4)) as usize).min(batch);
         if sub == 0 {
@@ -611,7 +830,8 @@ impl Backend for WgpuBackend {
             }
             .into());
         }
-        let mut outs: Vec<Vec<f32>> = tap_lens.iter().map(|l| Vec::with_capacity(l * batch)).collect();
+        let mut outs: Vec<Vec<f32>> =
+            tap_lens.iter().map(|l| Vec::with_capacity(l * batch)).collect();
         let mut timings = GpuTimings { batch, ..Default::default() };
         let mut device_ns = 0f64;
         let mut layer_ns: Vec<(String, f64)> = Vec::new();
@@ -623,19 +843,35 @@ impl Backend for WgpuBackend {
             let describe = self.gpu.describe();
             let scope = self.gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
             self.instance(&key, nb)?;
-            let inst = self.instances.get(&(key.clone(), nb)).ok_or_else(|| plan::invalid(&self.model, "instance missing".into()))?;
+            let inst = self
+                .instances
+                .get(&(key.clone(), nb))
+                .ok_or_else(|| plan::invalid(&self.model, "instance missing".into()))?;
             let gpu = &self.gpu;
-            let chunk = input.get(b0 * per..(b0 + nb) * per).ok_or_else(|| plan::invalid(&self.model, "input slice".into()))?;
-            let in_buf = inst.buffers.get(inst.input_phys).ok_or_else(|| plan::invalid(&self.model, "input buffer".into()))?;
+            let chunk = input
+                .get(b0 * per..(b0 + nb) * per)
+                .ok_or_else(|| plan::invalid(&self.model, "input slice".into()))?;
+            let in_buf = inst
+                .buffers
+                .get(inst.input_phys)
+                .ok_or_else(|| plan::invalid(&self.model, "input buffer".into()))?;
             gpu.queue.write_buffer(in_buf, 0, bytemuck::cast_slice(chunk));
-            let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
+            let mut enc = gpu
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
             for (pi, pass) in inst.passes.iter().enumerate() {
-                let tw = inst.queries.as_ref().filter(|q| (2 * pi + 1) < q.count as usize).map(|q| wgpu::ComputePassTimestampWrites {
-                    query_set: &q.set,
-                    beginning_of_pass_write_index: Some(u(2 * pi)),
-                    end_of_pass_write_index: Some(u(2 * pi + 1)),
+                let tw =
+                    inst.queries.as_ref().filter(|q| (2 * pi + 1) < q.count as usize).map(|q| {
+                        wgpu::ComputePassTimestampWrites {
+                            query_set: &q.set,
+                            beginning_of_pass_write_index: Some(u(2 * pi)),
+                            end_of_pass_write_index: Some(u(2 * pi + 1)),
+                        }
+                    });
+                let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(&pass.label),
+                    timestamp_writes: tw,
                 });
-                let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&pass.label), timestamp_writes: tw });
                 for d in &pass.dispatches {
                     cp.set_pipeline(&d.pipeline);
                     cp.set_bind_group(0, &d.bind, &[]);
@@ -643,7 +879,10 @@ impl Backend for WgpuBackend {
                 }
             }
             for (p, bytes, rb) in &inst.readbacks {
-                let src = inst.buffers.get(*p).ok_or_else(|| plan::invalid(&self.model, "tap buffer".into()))?;
+                let src = inst
+                    .buffers
+                    .get(*p)
+                    .ok_or_else(|| plan::invalid(&self.model, "tap buffer".into()))?;
                 enc.copy_buffer_to_buffer(src, 0, rb, 0, *bytes);
             }
             if let Some(q) = &inst.queries {
@@ -652,12 +891,21 @@ impl Backend for WgpuBackend {
             }
             gpu.queue.submit([enc.finish()]);
             if let Some(e) = pollster::block_on(scope.pop()) {
-                return Err(GpuError::Wgpu { adapter: describe, what: "running the forward pass".into(), message: e.to_string() }.into());
+                return Err(GpuError::Wgpu {
+                    adapter: describe,
+                    what: "running the forward pass".into(),
+                    message: e.to_string(),
+                }
+                .into());
             }
             for ((_, _, rb), out) in inst.readbacks.iter().zip(outs.iter_mut()) {
                 map_read(gpu, rb)?;
                 {
-                    let view = rb.get_mapped_range(..).map_err(|e| GpuError::Wgpu { adapter: gpu.describe(), what: "reading a tap".into(), message: e.to_string() })?;
+                    let view = rb.get_mapped_range(..).map_err(|e| GpuError::Wgpu {
+                        adapter: gpu.describe(),
+                        what: "reading a tap".into(),
+                        message: e.to_string(),
+                    })?;
                     out.extend_from_slice(bytemuck::cast_slice::<u8, f32>(&view));
                 }
                 rb.unmap();
@@ -665,9 +913,15 @@ impl Backend for WgpuBackend {
             if let Some(q) = &inst.queries {
                 map_read(gpu, &q.read)?;
                 {
-                    let view = q.read.get_mapped_range(..).map_err(|e| GpuError::Wgpu { adapter: gpu.describe(), what: "reading timestamps".into(), message: e.to_string() })?;
+                    let view = q.read.get_mapped_range(..).map_err(|e| GpuError::Wgpu {
+                        adapter: gpu.describe(),
+                        what: "reading timestamps".into(),
+                        message: e.to_string(),
+                    })?;
                     let ts: &[u64] = bytemuck::cast_slice(&view);
-                    if let (Some(&first), Some(&last)) = (ts.first(), ts.get(ts.len().saturating_sub(1))) {
+                    if let (Some(&first), Some(&last)) =
+                        (ts.first(), ts.get(ts.len().saturating_sub(1)))
+                    {
                         device_ns += last.saturating_sub(first) as f64 * period;
                     }
                     for (pi, pass) in inst.passes.iter().enumerate() {
@@ -686,7 +940,10 @@ impl Backend for WgpuBackend {
         }
         if self.gpu.timestamps {
             timings.device = Some(Duration::from_secs_f64(device_ns * 1e-9));
-            timings.layers = layer_ns.into_iter().map(|(l, ns)| (l, Duration::from_secs_f64(ns * 1e-9))).collect();
+            timings.layers = layer_ns
+                .into_iter()
+                .map(|(l, ns)| (l, Duration::from_secs_f64(ns * 1e-9)))
+                .collect();
         }
         timings.wall = start.elapsed();
         self.last = Some(timings);

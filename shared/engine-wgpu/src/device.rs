@@ -29,7 +29,10 @@ fn instance() -> wgpu::Instance {
 }
 
 fn describe(info: &wgpu::AdapterInfo) -> String {
-    format!("{} ({:?}, {:?}, driver {} {})", info.name, info.backend, info.device_type, info.driver, info.driver_info)
+    format!(
+        "{} ({:?}, {:?}, driver {} {})",
+        info.name, info.backend, info.device_type, info.driver, info.driver_info
+    )
 }
 
 /// One line per adapter wgpu can see: name, backend, device type, driver.
@@ -63,15 +66,24 @@ fn pick(choice: AdapterChoice) -> Result<wgpu::Adapter, GpuError> {
     for a in &adapters {
         let _ = write!(found, "{}; ", describe(&a.get_info()));
     }
-    let best = adapters.into_iter().filter_map(|a| rank(choice, &a.get_info()).map(|r| (r, a))).min_by_key(|(r, _)| *r);
+    let best = adapters
+        .into_iter()
+        .filter_map(|a| rank(choice, &a.get_info()).map(|r| (r, a)))
+        .min_by_key(|(r, _)| *r);
     match best {
         Some((_, a)) => Ok(a),
         None => Err(GpuError::NoAdapter {
             wanted: match choice {
                 AdapterChoice::Hardware => "hardware GPU (discrete, integrated or virtual)",
-                AdapterChoice::Software => "software adapter (Mesa lavapipe or llvmpipe: apt-get install mesa-vulkan-drivers libvulkan1)",
+                AdapterChoice::Software => {
+                    "software adapter (Mesa lavapipe or llvmpipe: apt-get install mesa-vulkan-drivers libvulkan1)"
+                }
             },
-            found: if found.is_empty() { "no adapter at all".into() } else { found.trim_end_matches("; ").to_owned() },
+            found: if found.is_empty() {
+                "no adapter at all".into()
+            } else {
+                found.trim_end_matches("; ").to_owned()
+            },
         }),
     }
 }
@@ -91,7 +103,8 @@ pub(crate) fn open(choice: AdapterChoice) -> Result<Gpu, GpuError> {
     let info = adapter.get_info();
     let limits = adapter.limits();
     let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
-    let features = if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() };
+    let features =
+        if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() };
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("dejavu"),
         required_features: features,

@@ -51,7 +51,11 @@ impl From<GpuError> for EngineError {
 /// `Gpu` -> [`WgpuBackend`] on a hardware adapter (an error naming the adapters seen when there
 /// is none), `Auto` -> a hardware GPU if present else the CPU backend, `Software` ->
 /// [`WgpuBackend`] on a software adapter (lavapipe / llvmpipe; for tests, it is slow).
-pub fn open_backend(kind: BackendKind, model: &Model, threads: usize) -> Result<Box<dyn Backend>, EngineError> {
+pub fn open_backend(
+    kind: BackendKind,
+    model: &Model,
+    threads: usize,
+) -> Result<Box<dyn Backend>, EngineError> {
     match kind {
         BackendKind::Cpu => Ok(Box::new(CpuBackend::new(model, threads)?)),
         BackendKind::Gpu => Ok(Box::new(WgpuBackend::new(model, AdapterChoice::Hardware)?)),

@@ -47,26 +47,62 @@ impl ConvGeom {
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) enum Op {
     /// `layer` names the weights; `post` is (scale, shift) per output channel.
-    Conv { layer: String, geom: ConvGeom, src: View, dst: View, post: Vec<[f32; 2]>, relu: Option<f32> },
-    Pool { src: View, dst: View, max: bool, kh: usize, kw: usize, sh: usize, sw: usize, ph: usize, pw: usize },
-    Lrn { src: View, dst: View, p: LrnParams },
+    Conv {
+        layer: String,
+        geom: ConvGeom,
+        src: View,
+        dst: View,
+        post: Vec<[f32; 2]>,
+        relu: Option<f32>,
+    },
+    Pool {
+        src: View,
+        dst: View,
+        max: bool,
+        kh: usize,
+        kw: usize,
+        sh: usize,
+        sw: usize,
+        ph: usize,
+        pw: usize,
+    },
+    Lrn {
+        src: View,
+        dst: View,
+        p: LrnParams,
+    },
     /// In place: `x * scale[c] + shift[c]`, then leaky ReLU.
-    Eltwise { view: View, post: Vec<[f32; 2]>, relu: Option<f32> },
+    Eltwise {
+        view: View,
+        post: Vec<[f32; 2]>,
+        relu: Option<f32>,
+    },
     /// In place, across channels.
-    Softmax { view: View },
-    Copy { src: View, dst: View },
+    Softmax {
+        view: View,
+    },
+    Copy {
+        src: View,
+        dst: View,
+    },
 }
 
 impl Op {
     fn reads(&self) -> Vec<usize> {
         match self {
-            Op::Conv { src, .. } | Op::Pool { src, .. } | Op::Lrn { src, .. } | Op::Copy { src, .. } => vec![src.root],
+            Op::Conv { src, .. }
+            | Op::Pool { src, .. }
+            | Op::Lrn { src, .. }
+            | Op::Copy { src, .. } => vec![src.root],
             Op::Eltwise { view, .. } | Op::Softmax { view } => vec![view.root],
         }
     }
     fn writes(&self) -> Vec<usize> {
         match self {
-            Op::Conv { dst, .. } | Op::Pool { dst, .. } | Op::Lrn { dst, .. } | Op::Copy { dst, .. } => vec![dst.root],
+            Op::Conv { dst, .. }
+            | Op::Pool { dst, .. }
+            | Op::Lrn { dst, .. }
+            | Op::Copy { dst, .. } => vec![dst.root],
             Op::Eltwise { view, .. } | Op::Softmax { view } => vec![view.root],
         }
     }
@@ -94,10 +130,16 @@ pub(crate) struct Plan {
 
 /// Per-channel (scale, shift) of an in-place BatchNorm or Scale layer.
 pub(crate) fn affine_of(model: &Model, layer: usize) -> Result<Vec<[f32; 2]>, EngineError> {
-    let l = model.net.layers.get(layer).ok_or_else(|| invalid(model, format!("no layer {layer}")))?;
+    let l =
+        model.net.layers.get(layer).ok_or_else(|| invalid(model, format!("no layer {layer}")))?;
     let blobs = model.weights.layer(&l.name).unwrap_or(&[]);
     let get = |i: usize| -> Result<&Tensor, EngineError> {
-        blobs.get(i).ok_or_else(|| invalid(model, format!("layer '{}' ({}) lacks weight blob {i}", l.name, l.kind.type_name())))
+        blobs.get(i).ok_or_else(|| {
+            invalid(
+                model,
+                format!("layer '{}' ({}) lacks weight blob {i}", l.name, l.kind.type_name()),
+            )
+        })
     };
     match &l.kind {
         LayerKind::BatchNorm { eps } => {
@@ -108,7 +150,15 @@ pub(crate) fn affine_of(model: &Model, layer: usize) -> Result<Vec<[f32; 2]>, En
                 None => 1.0,
             };
             if mean.data.len() != var.data.len() {
-                return Err(invalid(model, format!("layer '{}': mean has {} values, variance {}", l.name, mean.data.len(), var.data.len())));
+                return Err(invalid(
+                    model,
+                    format!(
+                        "layer '{}': mean has {} values, variance {}",
+                        l.name,
+                        mean.data.len(),
+                        var.data.len()
+                    ),
+                ));
             }
             Ok(mean
                 .data
@@ -130,7 +180,10 @@ pub(crate) fn affine_of(model: &Model, layer: usize) -> Result<Vec<[f32; 2]>, En
                 .map(|(i, &g)| [g, beta.and_then(|b| b.data.get(i).copied()).unwrap_or(0.0)])
                 .collect())
         }
-        other => Err(invalid(model, format!("layer '{}' ({}) is not an affine layer", l.name, other.type_name()))),
+        other => Err(invalid(
+            model,
+            format!("layer '{}' ({}) is not an affine layer", l.name, other.type_name()),
+        )),
     }
 }
 
@@ -139,7 +192,11 @@ pub(crate) fn invalid(model: &Model, message: String) -> EngineError {
 }
 
 /// Resolves `taps` against the model, returning (blob, after_layer, shape) per tap.
-pub(crate) fn resolve_taps(model: &Model, shapes: &BlobShapes, taps: &[&str]) -> Result<Vec<dejavu_net::Tap>, EngineError> {
+pub(crate) fn resolve_taps(
+    model: &Model,
+    shapes: &BlobShapes,
+    taps: &[&str],
+) -> Result<Vec<dejavu_net::Tap>, EngineError> {
     taps.iter()
         .map(|t| {
             shapes.resolve_tap(&model.net, t).map_err(|_| EngineError::UnknownTap {
@@ -152,7 +209,11 @@ pub(crate) fn resolve_taps(model: &Model, shapes: &BlobShapes, taps: &[&str]) ->
 }
 
 /// Builds the plan computing `taps`.
-pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]) -> Result<Plan, EngineError> {
+pub(crate) fn build(
+    model: &Model,
+    shapes: &BlobShapes,
+    taps: &[dejavu_net::Tap],
+) -> Result<Plan, EngineError> {
     let net = &model.net;
     let Some(stop) = taps.iter().map(|t| t.after_layer).max() else {
         return Err(invalid(model, "no tap requested".into()));
@@ -166,7 +227,8 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
     // Concat outputs first: which bottoms can be written straight into their slice.
     let mut placement: BTreeMap<String, View> = BTreeMap::new();
     let mut claimed: BTreeSet<String> = BTreeSet::new();
-    let producer = |blob: &str| net.layers.iter().take(stop + 1).find(|l| l.tops.iter().any(|t| t == blob));
+    let producer =
+        |blob: &str| net.layers.iter().take(stop + 1).find(|l| l.tops.iter().any(|t| t == blob));
     for (i, l) in net.layers.iter().enumerate().take(stop + 1) {
         if !matches!(l.kind, LayerKind::Concat) {
             continue;
@@ -177,10 +239,18 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
         placement.insert(top.clone(), View { root, off: 0, shape: out });
         let mut off = 0;
         for (k, b) in l.bottoms.iter().enumerate() {
-            let s = shapes.layer_inputs.get(i).and_then(|v| v.get(k)).copied().ok_or_else(|| invalid(model, format!("layer '{}': no shape for bottom '{b}'", l.name)))?;
+            let s =
+                shapes.layer_inputs.get(i).and_then(|v| v.get(k)).copied().ok_or_else(|| {
+                    invalid(model, format!("layer '{}': no shape for bottom '{b}'", l.name))
+                })?;
             let writer_ok = producer(b).is_some_and(|p| {
-                matches!(p.kind, LayerKind::Convolution(_) | LayerKind::InnerProduct(_) | LayerKind::Pooling(_) | LayerKind::Lrn(_))
-                    && p.bottoms.first() != Some(b)
+                matches!(
+                    p.kind,
+                    LayerKind::Convolution(_)
+                        | LayerKind::InnerProduct(_)
+                        | LayerKind::Pooling(_)
+                        | LayerKind::Lrn(_)
+                ) && p.bottoms.first() != Some(b)
             });
             if writer_ok && claimed.insert(b.clone()) && !placement.contains_key(b) {
                 placement.insert(b.clone(), View { root, off, shape: s });
@@ -203,21 +273,38 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
     for (i, l) in net.layers.iter().enumerate().take(stop + 1) {
         let skip = fused_until.is_some_and(|f| i <= f);
         if !skip {
-            let top = l.tops.first().ok_or_else(|| invalid(model, format!("layer '{}' has no top", l.name)))?;
+            let top = l
+                .tops
+                .first()
+                .ok_or_else(|| invalid(model, format!("layer '{}' has no top", l.name)))?;
             let out = shape_at(model, shapes, i, false)?;
             let bottom = |k: usize| -> Result<View, EngineError> {
-                let b = l.bottoms.get(k).ok_or_else(|| invalid(model, format!("layer '{}' lacks bottom {k}", l.name)))?;
-                blob_view.get(b).copied().ok_or_else(|| invalid(model, format!("layer '{}': bottom '{b}' not computed", l.name)))
+                let b = l.bottoms.get(k).ok_or_else(|| {
+                    invalid(model, format!("layer '{}' lacks bottom {k}", l.name))
+                })?;
+                blob_view.get(b).copied().ok_or_else(|| {
+                    invalid(model, format!("layer '{}': bottom '{b}' not computed", l.name))
+                })
             };
             let in_place = l.bottoms.first() == Some(top);
             let dest = |roots: &mut Vec<usize>| -> View {
-                placement.get(top).copied().unwrap_or_else(|| View { root: new_root(roots, out.len()), off: 0, shape: out })
+                placement.get(top).copied().unwrap_or_else(|| View {
+                    root: new_root(roots, out.len()),
+                    off: 0,
+                    shape: out,
+                })
             };
             let step = |op: Op| Step { layer: l.name.clone(), op };
             match &l.kind {
                 LayerKind::Input(_) => {
                     if input.is_some() {
-                        return Err(invalid(model, format!("layer '{}': networks with several inputs are not supported by the wgpu backend", l.name)));
+                        return Err(invalid(
+                            model,
+                            format!(
+                                "layer '{}': networks with several inputs are not supported by the wgpu backend",
+                                l.name
+                            ),
+                        ));
                     }
                     let v = View { root: new_root(&mut roots, out.len()), off: 0, shape: out };
                     input = Some(v);
@@ -232,18 +319,34 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
                     let mut j = i + 1;
                     while j <= stop {
                         let Some(n) = net.layers.get(j) else { break };
-                        let inplace_on_top = n.bottoms.len() == 1 && n.bottoms.first() == Some(top) && n.tops.first() == Some(top);
-                        let tapped_between = taps.iter().any(|t| t.blob == *top && t.after_layer >= i && t.after_layer < j);
+                        let inplace_on_top = n.bottoms.len() == 1
+                            && n.bottoms.first() == Some(top)
+                            && n.tops.first() == Some(top);
+                        let tapped_between = taps
+                            .iter()
+                            .any(|t| t.blob == *top && t.after_layer >= i && t.after_layer < j);
                         if !inplace_on_top || tapped_between {
                             break;
                         }
                         match &n.kind {
                             LayerKind::Dropout => {}
-                            LayerKind::ReLU { negative_slope } if relu.is_none() => relu = Some(*negative_slope),
-                            LayerKind::BatchNorm { .. } | LayerKind::Scale { .. } if relu.is_none() => {
+                            LayerKind::ReLU { negative_slope } if relu.is_none() => {
+                                relu = Some(*negative_slope)
+                            }
+                            LayerKind::BatchNorm { .. } | LayerKind::Scale { .. }
+                                if relu.is_none() =>
+                            {
                                 let a = affine_of(model, j)?;
                                 if a.len() != post.len() {
-                                    return Err(invalid(model, format!("layer '{}' has {} channels, its input {}", n.name, a.len(), post.len())));
+                                    return Err(invalid(
+                                        model,
+                                        format!(
+                                            "layer '{}' has {} channels, its input {}",
+                                            n.name,
+                                            a.len(),
+                                            post.len()
+                                        ),
+                                    ));
                                 }
                                 for (p, [s, t]) in post.iter_mut().zip(a) {
                                     *p = [p[0] * s, p[1] * s + t];
@@ -255,7 +358,14 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
                         j += 1;
                     }
                     let dst = dest(&mut roots);
-                    steps.push(step(Op::Conv { layer: l.name.clone(), geom, src, dst, post, relu }));
+                    steps.push(step(Op::Conv {
+                        layer: l.name.clone(),
+                        geom,
+                        src,
+                        dst,
+                        post,
+                        relu,
+                    }));
                     blob_view.insert(top.clone(), dst);
                 }
                 LayerKind::Pooling(p) => {
@@ -277,12 +387,19 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
                 }
                 LayerKind::Lrn(p) => {
                     let src = bottom(0)?;
-                    let dst = if in_place { View { root: new_root(&mut roots, out.len()), off: 0, shape: out } } else { dest(&mut roots) };
+                    let dst = if in_place {
+                        View { root: new_root(&mut roots, out.len()), off: 0, shape: out }
+                    } else {
+                        dest(&mut roots)
+                    };
                     steps.push(step(Op::Lrn { src, dst, p: p.clone() }));
                     blob_view.insert(top.clone(), dst);
                 }
                 LayerKind::Concat => {
-                    let dst = placement.get(top).copied().ok_or_else(|| invalid(model, format!("concat '{}' not placed", l.name)))?;
+                    let dst = placement
+                        .get(top)
+                        .copied()
+                        .ok_or_else(|| invalid(model, format!("concat '{}' not placed", l.name)))?;
                     let mut off = 0;
                     for k in 0..l.bottoms.len() {
                         let src = bottom(k)?;
@@ -294,7 +411,11 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
                     }
                     blob_view.insert(top.clone(), dst);
                 }
-                LayerKind::ReLU { .. } | LayerKind::BatchNorm { .. } | LayerKind::Scale { .. } | LayerKind::Dropout | LayerKind::Softmax => {
+                LayerKind::ReLU { .. }
+                | LayerKind::BatchNorm { .. }
+                | LayerKind::Scale { .. }
+                | LayerKind::Dropout
+                | LayerKind::Softmax => {
                     let src = bottom(0)?;
                     let view = if in_place {
                         src
@@ -312,7 +433,15 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
                         LayerKind::BatchNorm { .. } | LayerKind::Scale { .. } => {
                             let post = affine_of(model, i)?;
                             if post.len() != out.c {
-                                return Err(invalid(model, format!("layer '{}' has {} channels, its input {}", l.name, post.len(), out.c)));
+                                return Err(invalid(
+                                    model,
+                                    format!(
+                                        "layer '{}' has {} channels, its input {}",
+                                        l.name,
+                                        post.len(),
+                                        out.c
+                                    ),
+                                ));
                             }
                             steps.push(step(Op::Eltwise { view, post, relu: None }));
                         }
@@ -328,20 +457,28 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
             if tap.after_layer != i {
                 continue;
             }
-            let v = blob_view.get(&tap.blob).copied().ok_or_else(|| invalid(model, format!("tap '{}': blob '{}' not computed", tap.name, tap.blob)))?;
+            let v = blob_view.get(&tap.blob).copied().ok_or_else(|| {
+                invalid(model, format!("tap '{}': blob '{}' not computed", tap.name, tap.blob))
+            })?;
             let compact = v.off == 0 && roots.get(v.root) == Some(&v.shape.len());
             if compact && last_writer_in_plan(&tap.blob) == Some(i) {
                 pinned.insert(v.root);
                 tap_views[t] = Some(v);
             } else {
-                let dst = View { root: new_root(&mut roots, v.shape.len()), off: 0, shape: v.shape };
-                steps.push(Step { layer: format!("tap {}", tap.name), op: Op::Copy { src: v, dst } });
+                let dst =
+                    View { root: new_root(&mut roots, v.shape.len()), off: 0, shape: v.shape };
+                steps.push(Step {
+                    layer: format!("tap {}", tap.name),
+                    op: Op::Copy { src: v, dst },
+                });
                 pinned.insert(dst.root);
                 tap_views[t] = Some(dst);
             }
         }
     }
-    let input = input.ok_or_else(|| invalid(model, "the network declares no Input layer before the taps".into()))?;
+    let input = input.ok_or_else(|| {
+        invalid(model, "the network declares no Input layer before the taps".into())
+    })?;
     let taps: Vec<View> = tap_views
         .into_iter()
         .zip(taps)
@@ -352,7 +489,12 @@ pub(crate) fn build(model: &Model, shapes: &BlobShapes, taps: &[dejavu_net::Tap]
 }
 
 /// Shape of layer `i`'s top (`concat` picks the layer's output even for Concat).
-fn shape_at(model: &Model, shapes: &BlobShapes, i: usize, _concat: bool) -> Result<Shape, EngineError> {
+fn shape_at(
+    model: &Model,
+    shapes: &BlobShapes,
+    i: usize,
+    _concat: bool,
+) -> Result<Shape, EngineError> {
     shapes
         .layer_outputs
         .get(i)
@@ -362,7 +504,12 @@ fn shape_at(model: &Model, shapes: &BlobShapes, i: usize, _concat: bool) -> Resu
 }
 
 /// Geometry and bias of convolution / inner-product layer `i`.
-pub(crate) fn conv_geom(model: &Model, i: usize, input: Shape, output: Shape) -> Result<(ConvGeom, Vec<f32>), EngineError> {
+pub(crate) fn conv_geom(
+    model: &Model,
+    i: usize,
+    input: Shape,
+    output: Shape,
+) -> Result<(ConvGeom, Vec<f32>), EngineError> {
     let l = model.net.layers.get(i).ok_or_else(|| invalid(model, format!("no layer {i}")))?;
     let (geom, bias_term) = match &l.kind {
         LayerKind::Convolution(p) => (
@@ -380,19 +527,40 @@ pub(crate) fn conv_geom(model: &Model, i: usize, input: Shape, output: Shape) ->
             p.bias_term,
         ),
         LayerKind::InnerProduct(p) => (
-            ConvGeom { input, output, group: 1, kh: input.h, kw: input.w, sh: 1, sw: 1, ph: 0, pw: 0 },
+            ConvGeom {
+                input,
+                output,
+                group: 1,
+                kh: input.h,
+                kw: input.w,
+                sh: 1,
+                sw: 1,
+                ph: 0,
+                pw: 0,
+            },
             p.bias_term,
         ),
-        other => return Err(invalid(model, format!("layer '{}' ({}) is not a convolution", l.name, other.type_name()))),
+        other => {
+            return Err(invalid(
+                model,
+                format!("layer '{}' ({}) is not a convolution", l.name, other.type_name()),
+            ));
+        }
     };
     let bias = if bias_term {
-        let b = model
-            .weights
-            .layer(&l.name)
-            .and_then(|w| w.get(1))
-            .ok_or_else(|| invalid(model, format!("layer '{}' has bias_term but no bias blob", l.name)))?;
+        let b = model.weights.layer(&l.name).and_then(|w| w.get(1)).ok_or_else(|| {
+            invalid(model, format!("layer '{}' has bias_term but no bias blob", l.name))
+        })?;
         if b.data.len() != output.c {
-            return Err(invalid(model, format!("layer '{}': bias has {} values, expected {}", l.name, b.data.len(), output.c)));
+            return Err(invalid(
+                model,
+                format!(
+                    "layer '{}': bias has {} values, expected {}",
+                    l.name,
+                    b.data.len(),
+                    output.c
+                ),
+            ));
         }
         b.data.clone()
     } else {
@@ -403,7 +571,12 @@ pub(crate) fn conv_geom(model: &Model, i: usize, input: Shape, output: Shape) ->
 
 /// Greedy lifetime-based sharing of physical buffers: a root whose first use comes after
 /// another's last use may take its buffer. The input and pinned (tap) roots are never shared.
-fn assign_buffers(roots: &[usize], steps: &[Step], input: usize, pinned: &BTreeSet<usize>) -> (Vec<usize>, Vec<usize>) {
+fn assign_buffers(
+    roots: &[usize],
+    steps: &[Step],
+    input: usize,
+    pinned: &BTreeSet<usize>,
+) -> (Vec<usize>, Vec<usize>) {
     let n = roots.len();
     let mut first = vec![usize::MAX; n];
     let mut last = vec![0usize; n];
@@ -461,7 +634,12 @@ mod tests {
     use dejavu_net::{ConvParams, Layer, NetDef, Preprocess, ResizeMode, Weights, WeightsOrigin};
 
     fn layer(name: &str, kind: LayerKind, bottoms: &[&str], top: &str) -> Layer {
-        Layer { name: name.into(), kind, bottoms: bottoms.iter().map(|s| s.to_string()).collect(), tops: vec![top.into()] }
+        Layer {
+            name: name.into(),
+            kind,
+            bottoms: bottoms.iter().map(|s| s.to_string()).collect(),
+            tops: vec![top.into()],
+        }
     }
 
     fn conv(n: usize, k: usize) -> LayerKind {
@@ -488,7 +666,13 @@ mod tests {
             net,
             weights,
             weights_origin: WeightsOrigin::SeededRandom(1),
-            preprocess: Preprocess { input_w: 8, input_h: 8, mean_bgr: [0.0; 3], scale: 1.0, resize: ResizeMode::Whole },
+            preprocess: Preprocess {
+                input_w: 8,
+                input_h: 8,
+                mean_bgr: [0.0; 3],
+                scale: 1.0,
+                resize: ResizeMode::Whole,
+            },
             labels: None,
             source: "test".into(),
         };
@@ -539,10 +723,13 @@ mod tests {
             };
             assert_eq!(dst.root, cat.root, "{} writes into the concat root", st.layer);
         }
-        let offs: Vec<usize> = p.steps[1..].iter().map(|st| match &st.op {
-            Op::Conv { dst, .. } | Op::Copy { dst, .. } => dst.off,
-            _ => 0,
-        }).collect();
+        let offs: Vec<usize> = p.steps[1..]
+            .iter()
+            .map(|st| match &st.op {
+                Op::Conv { dst, .. } | Op::Copy { dst, .. } => dst.off,
+                _ => 0,
+            })
+            .collect();
         assert_eq!(offs, [0, 5 * 64, 11 * 64]);
     }
 
@@ -550,17 +737,28 @@ mod tests {
     fn plan_stops_at_the_deepest_tap_and_shares_dead_buffers() {
         let (m, s) = model(fire());
         let short = plan_for(&m, &s, &["e1"]);
-        assert!(short.steps.iter().all(|st| st.layer != "e3" && st.layer != "next"), "nothing past the tap runs");
+        assert!(
+            short.steps.iter().all(|st| st.layer != "e3" && st.layer != "next"),
+            "nothing past the tap runs"
+        );
         let long = plan_for(&m, &s, &["next3"]);
         // next and next3 are alive at disjoint times: they may share one buffer.
-        assert!(long.phys.len() < long.roots.len(), "some roots share buffers: {:?}", long.phys_of_root);
+        assert!(
+            long.phys.len() < long.roots.len(),
+            "some roots share buffers: {:?}",
+            long.phys_of_root
+        );
         // A root is never shared with one alive at the same step.
         for st in &long.steps {
             let (r, w) = (st.op.reads(), st.op.writes());
             for a in &r {
                 for b in &w {
                     if a != b {
-                        assert_ne!(long.phys_of_root[*a], long.phys_of_root[*b], "step {} reads and writes one buffer", st.layer);
+                        assert_ne!(
+                            long.phys_of_root[*a], long.phys_of_root[*b],
+                            "step {} reads and writes one buffer",
+                            st.layer
+                        );
                     }
                 }
             }
@@ -576,7 +774,10 @@ mod tests {
         layers[1].name = "sq_conv".into();
         let (m2, s2) = model(layers);
         let p = plan_for(&m2, &s2, &["sq_conv", "sq"]);
-        assert!(matches!(p.steps.first().map(|s| &s.op), Some(Op::Conv { relu: None, .. })), "no fusion across a tap");
+        assert!(
+            matches!(p.steps.first().map(|s| &s.op), Some(Op::Conv { relu: None, .. })),
+            "no fusion across a tap"
+        );
         assert!(p.steps.iter().any(|s| matches!(s.op, Op::Eltwise { .. })), "ReLU runs on its own");
         let fused = plan_for(&m, &s, &["sq"]);
         assert!(matches!(fused.steps.first().map(|s| &s.op), Some(Op::Conv { relu: Some(_), .. })));

@@ -9,17 +9,19 @@ mod common;
 use common::{choice, have_adapter, rel_err};
 use dejavu_engine_wgpu::WgpuBackend;
 use dejavu_net::{
-    ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, Model, NetDef, PoolMethod, PoolParams, Preprocess,
-    ResizeMode, RoundMode, Shape, Tensor, Weights, WeightsOrigin,
+    ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, Model, NetDef, PoolMethod,
+    PoolParams, Preprocess, ResizeMode, RoundMode, Shape, Tensor, Weights, WeightsOrigin,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-
-
-
 fn layer(name: &str, kind: LayerKind, bottoms: &[&str], top: &str) -> Layer {
-    Layer { name: name.into(), kind, bottoms: bottoms.iter().map(|s| s.to_string()).collect(), tops: vec![top.into()] }
+    Layer {
+        name: name.into(),
+        kind,
+        bottoms: bottoms.iter().map(|s| s.to_string()).collect(),
+        tops: vec![top.into()],
+    }
 }
 
 fn conv(n: usize, k: usize, s: usize, p: usize, g: usize, bias: bool) -> LayerKind {
@@ -36,8 +38,25 @@ fn conv(n: usize, k: usize, s: usize, p: usize, g: usize, bias: bool) -> LayerKi
     })
 }
 
-fn pool(method: PoolMethod, k: usize, s: usize, p: usize, round: RoundMode, global: bool) -> LayerKind {
-    LayerKind::Pooling(PoolParams { method, kernel_h: k, kernel_w: k, stride_h: s, stride_w: s, pad_h: p, pad_w: p, global, round })
+fn pool(
+    method: PoolMethod,
+    k: usize,
+    s: usize,
+    p: usize,
+    round: RoundMode,
+    global: bool,
+) -> LayerKind {
+    LayerKind::Pooling(PoolParams {
+        method,
+        kernel_h: k,
+        kernel_w: k,
+        stride_h: s,
+        stride_w: s,
+        pad_h: p,
+        pad_w: p,
+        global,
+        round,
+    })
 }
 
 fn relu(slope: f32) -> LayerKind {
@@ -49,7 +68,9 @@ fn model(name: &str, layers: Vec<Layer>, seed: u64) -> Model {
     let net = NetDef { name: name.into(), layers };
     let shapes = net.blob_shapes().expect("test net is valid");
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut rand = |n: usize, lo: f32, hi: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..hi)).collect() };
+    let mut rand = |n: usize, lo: f32, hi: f32| -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(lo..hi)).collect()
+    };
     let mut weights = Weights::default();
     for (i, l) in net.layers.iter().enumerate() {
         let input = shapes.layer_inputs[i].first().copied();
@@ -59,7 +80,10 @@ fn model(name: &str, layers: Vec<Layer>, seed: u64) -> Model {
                 let i = input.expect("conv input");
                 let k = i.c / p.group * p.kernel_h * p.kernel_w;
                 let scale = (1.0 / k as f32).sqrt();
-                let mut v = vec![t(vec![p.num_output, i.c / p.group, p.kernel_h, p.kernel_w], rand(p.num_output * k, -scale, scale))];
+                let mut v = vec![t(
+                    vec![p.num_output, i.c / p.group, p.kernel_h, p.kernel_w],
+                    rand(p.num_output * k, -scale, scale),
+                )];
                 if p.bias_term {
                     v.push(t(vec![p.num_output], rand(p.num_output, -0.5, 0.5)));
                 }
@@ -76,7 +100,11 @@ fn model(name: &str, layers: Vec<Layer>, seed: u64) -> Model {
             }
             LayerKind::BatchNorm { .. } => {
                 let c = input.expect("bn input").c;
-                vec![t(vec![c], rand(c, -0.5, 0.5)), t(vec![c], rand(c, 0.5, 2.0)), t(vec![1], vec![0.8])]
+                vec![
+                    t(vec![c], rand(c, -0.5, 0.5)),
+                    t(vec![c], rand(c, 0.5, 2.0)),
+                    t(vec![1], vec![0.8]),
+                ]
             }
             LayerKind::Scale { bias_term } => {
                 let c = input.expect("scale input").c;
@@ -96,7 +124,13 @@ fn model(name: &str, layers: Vec<Layer>, seed: u64) -> Model {
         net,
         weights,
         weights_origin: WeightsOrigin::SeededRandom(seed),
-        preprocess: Preprocess { input_w: w, input_h: h, mean_bgr: [0.0; 3], scale: 1.0, resize: ResizeMode::Whole },
+        preprocess: Preprocess {
+            input_w: w,
+            input_h: h,
+            mean_bgr: [0.0; 3],
+            scale: 1.0,
+            resize: ResizeMode::Whole,
+        },
         labels: None,
         source: "test".into(),
     }
@@ -162,13 +196,48 @@ fn lrn_and_pooling_ceil_floor_padded_global() {
         "pool",
         vec![
             input(6, 14, 13),
-            layer("norm1", LayerKind::Lrn(LrnParams { local_size: 5, alpha: 1e-1, beta: 0.75, k: 1.0 }), &["data"], "norm1"),
-            layer("norm2", LayerKind::Lrn(LrnParams { local_size: 3, alpha: 0.3, beta: 0.6, k: 2.0 }), &["data"], "norm2"),
-            layer("pmax", pool(PoolMethod::Max, 3, 2, 0, RoundMode::Ceil, false), &["norm1"], "pmax"),
-            layer("pave", pool(PoolMethod::Ave, 3, 2, 1, RoundMode::Ceil, false), &["data"], "pave"),
-            layer("pmaxpad", pool(PoolMethod::Max, 2, 3, 1, RoundMode::Ceil, false), &["data"], "pmaxpad"),
-            layer("pfloor", pool(PoolMethod::Max, 3, 2, 0, RoundMode::Floor, false), &["data"], "pfloor"),
-            layer("pglob", pool(PoolMethod::Ave, 1, 1, 0, RoundMode::Ceil, true), &["norm2"], "pglob"),
+            layer(
+                "norm1",
+                LayerKind::Lrn(LrnParams { local_size: 5, alpha: 1e-1, beta: 0.75, k: 1.0 }),
+                &["data"],
+                "norm1",
+            ),
+            layer(
+                "norm2",
+                LayerKind::Lrn(LrnParams { local_size: 3, alpha: 0.3, beta: 0.6, k: 2.0 }),
+                &["data"],
+                "norm2",
+            ),
+            layer(
+                "pmax",
+                pool(PoolMethod::Max, 3, 2, 0, RoundMode::Ceil, false),
+                &["norm1"],
+                "pmax",
+            ),
+            layer(
+                "pave",
+                pool(PoolMethod::Ave, 3, 2, 1, RoundMode::Ceil, false),
+                &["data"],
+                "pave",
+            ),
+            layer(
+                "pmaxpad",
+                pool(PoolMethod::Max, 2, 3, 1, RoundMode::Ceil, false),
+                &["data"],
+                "pmaxpad",
+            ),
+            layer(
+                "pfloor",
+                pool(PoolMethod::Max, 3, 2, 0, RoundMode::Floor, false),
+                &["data"],
+                "pfloor",
+            ),
+            layer(
+                "pglob",
+                pool(PoolMethod::Ave, 1, 1, 0, RoundMode::Ceil, true),
+                &["norm2"],
+                "pglob",
+            ),
         ],
         2,
     );
@@ -211,10 +280,20 @@ fn inner_product_softmax_dropout() {
         "fc",
         vec![
             input(8, 5, 4),
-            layer("fc1", LayerKind::InnerProduct(InnerProductParams { num_output: 150, bias_term: true }), &["data"], "fc1"),
+            layer(
+                "fc1",
+                LayerKind::InnerProduct(InnerProductParams { num_output: 150, bias_term: true }),
+                &["data"],
+                "fc1",
+            ),
             layer("relu1", relu(0.0), &["fc1"], "fc1"),
             layer("drop1", LayerKind::Dropout, &["fc1"], "fc1"),
-            layer("fc2", LayerKind::InnerProduct(InnerProductParams { num_output: 37, bias_term: false }), &["fc1"], "fc2"),
+            layer(
+                "fc2",
+                LayerKind::InnerProduct(InnerProductParams { num_output: 37, bias_term: false }),
+                &["fc1"],
+                "fc2",
+            ),
             layer("prob", LayerKind::Softmax, &["fc2"], "prob"),
         ],
         4,
@@ -236,7 +315,12 @@ fn batchnorm_scale_leaky_relu_fused_and_standalone() {
             layer("bn1", LayerKind::BatchNorm { eps: 1e-5 }, &["conv1"], "conv1"),
             layer("sc1", LayerKind::Scale { bias_term: true }, &["conv1"], "conv1"),
             layer("relu1", relu(0.55), &["conv1"], "conv1"),
-            layer("pool1", pool(PoolMethod::Max, 2, 2, 0, RoundMode::Floor, false), &["conv1"], "pool1"),
+            layer(
+                "pool1",
+                pool(PoolMethod::Max, 2, 2, 0, RoundMode::Floor, false),
+                &["conv1"],
+                "pool1",
+            ),
             layer("bn2", LayerKind::BatchNorm { eps: 1e-3 }, &["pool1"], "pool1"),
             layer("sc2", LayerKind::Scale { bias_term: false }, &["pool1"], "pool1"),
             layer("relu2", relu(0.0), &["pool1"], "relu2out"),
@@ -258,9 +342,19 @@ fn split_weights_and_sub_batches_under_a_small_binding_limit() {
         vec![
             input(3, 30, 30),
             layer("conv1", conv(16, 3, 1, 1, 1, true), &["data"], "conv1"),
-            layer("pool1", pool(PoolMethod::Max, 2, 2, 0, RoundMode::Ceil, false), &["conv1"], "pool1"),
+            layer(
+                "pool1",
+                pool(PoolMethod::Max, 2, 2, 0, RoundMode::Ceil, false),
+                &["conv1"],
+                "pool1",
+            ),
             layer("conv2", conv(15, 3, 2, 0, 1, true), &["pool1"], "conv2"),
-            layer("fc1", LayerKind::InnerProduct(InnerProductParams { num_output: 300, bias_term: true }), &["conv2"], "fc1"),
+            layer(
+                "fc1",
+                LayerKind::InnerProduct(InnerProductParams { num_output: 300, bias_term: true }),
+                &["conv2"],
+                "fc1",
+            ),
         ],
         6,
     );
@@ -304,8 +398,11 @@ fn forward_stops_at_the_deepest_tap_and_rejects_bad_input() {
 #[test]
 fn alexnet_fc6_weights_split_across_storage_bindings() {
     // AlexNet's fc6 weights (4096 x 9216 floats, 151 MB) exceed lavapipe's 128 MiB binding.
-    let proto = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models/prototxt/bvlc_alexnet.prototxt");
-    let proto = std::env::var_os("DEJAVU_SHARED").map(|s| std::path::PathBuf::from(s).join("models/prototxt/bvlc_alexnet.prototxt")).unwrap_or(proto);
+    let proto = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/models/prototxt/bvlc_alexnet.prototxt");
+    let proto = std::env::var_os("DEJAVU_SHARED")
+        .map(|s| std::path::PathBuf::from(s).join("models/prototxt/bvlc_alexnet.prototxt"))
+        .unwrap_or(proto);
     if !proto.is_file() {
         eprintln!("SKIPPED: {} not found (../shared beside the repository)", proto.display());
         return;
@@ -329,17 +426,27 @@ fn alexnet_fc6_weights_split_across_storage_bindings() {
 fn gpu_without_hardware_fails_clearly_and_auto_falls_back_to_cpu() {
     use dejavu_engine::BackendKind;
     use dejavu_engine_wgpu::{hardware_available, list_adapters, open_backend};
-    let m = model("tiny", vec![input(1, 4, 4), layer("c", conv(2, 3, 1, 1, 1, true), &["data"], "c")], 10);
+    let m = model(
+        "tiny",
+        vec![input(1, 4, 4), layer("c", conv(2, 3, 1, 1, 1, true), &["data"], "c")],
+        10,
+    );
     eprintln!("adapters: {:?}", list_adapters());
     if hardware_available() {
         let b = open_backend(BackendKind::Auto, &m, 1).expect("auto opens the GPU");
         assert!(b.name().starts_with("wgpu"), "auto picks the hardware GPU: {}", b.name());
         return;
     }
-    let err = open_backend(BackendKind::Gpu, &m, 1).err().expect("no hardware GPU: --backend gpu must fail");
+    let err = open_backend(BackendKind::Gpu, &m, 1)
+        .err()
+        .expect("no hardware GPU: --backend gpu must fail");
     let msg = err.to_string();
     eprintln!("gpu: {msg}");
     assert!(msg.contains("no hardware GPU") && msg.contains("adapters seen"), "{msg}");
     let b = open_backend(BackendKind::Auto, &m, 1).expect("auto falls back");
-    assert!(b.name().starts_with("cpu"), "auto without a hardware GPU is the CPU backend, not {}", b.name());
+    assert!(
+        b.name().starts_with("cpu"),
+        "auto without a hardware GPU is the CPU backend, not {}",
+        b.name()
+    );
 }

@@ -18,32 +18,47 @@ fn workspace() -> PathBuf {
 }
 
 fn shared_models() -> Option<PathBuf> {
-    let p = std::env::var_os("DEJAVU_SHARED").map(PathBuf::from).unwrap_or_else(|| workspace().join("../shared")).join("models");
+    let p = std::env::var_os("DEJAVU_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace().join("../shared"))
+        .join("models");
     if p.is_dir() {
         Some(p)
     } else {
-        eprintln!("SKIPPED: {} not found (../shared beside the repository, or set DEJAVU_SHARED)", p.display());
+        eprintln!(
+            "SKIPPED: {} not found (../shared beside the repository, or set DEJAVU_SHARED)",
+            p.display()
+        );
         None
     }
 }
 
-
-
 /// A model from the registry (bundled SqueezeNet; other weights through the search path).
 fn registry(name: &str) -> Model {
-    dejavu_net::load_model(name, &dejavu_net::SearchPath::standard(&[], "test")).expect("registry model")
+    dejavu_net::load_model(name, &dejavu_net::SearchPath::standard(&[], "test"))
+        .expect("registry model")
 }
 
 /// A little-endian f32 `.npy` file's values.
 fn npy(path: &Path) -> Vec<f32> {
     let b = std::fs::read(path).expect("npy file");
     assert_eq!(b.get(..6), Some(&b"\x93NUMPY"[..]), "{}: not an npy file", path.display());
-    let (hlen, start) = if b[6] == 1 { (u16::from_le_bytes([b[8], b[9]]) as usize, 10) } else { (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12) };
+    let (hlen, start) = if b[6] == 1 {
+        (u16::from_le_bytes([b[8], b[9]]) as usize, 10)
+    } else {
+        (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
+    };
     let header = String::from_utf8_lossy(&b[start..start + hlen]);
-    assert!(header.contains("'<f4'") && header.contains("'fortran_order': False"), "{}: expected C-order <f4, header {header}", path.display());
-    b[start + hlen..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    assert!(
+        header.contains("'<f4'") && header.contains("'fortran_order': False"),
+        "{}: expected C-order <f4, header {header}",
+        path.display()
+    );
+    b[start + hlen..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
-
 
 #[test]
 fn squeezenet_golden_input_matches_reference_and_cpu() {
@@ -107,7 +122,9 @@ fn corridor_descriptors_give_the_same_nearest_neighbours() {
     // The bundled SqueezeNet and the bundled frames: needs nothing beside the repository.
     let m = registry("squeezenet");
     // 10 reference and 10 query frames spread over the sequence.
-    let pick = |sub: &str| -> Vec<PathBuf> { (0..10).map(|i| frames.join(sub).join(format!("{:07}.jpg", i * 11))).collect() };
+    let pick = |sub: &str| -> Vec<PathBuf> {
+        (0..10).map(|i| frames.join(sub).join(format!("{:07}.jpg", i * 11))).collect()
+    };
     let (refs, queries) = (pick("ref"), pick("query"));
     let input: Vec<f32> = refs.iter().chain(&queries).flat_map(|p| preprocess(p)).collect();
     let taps = ["fire9/concat", "pool10"];
@@ -135,7 +152,9 @@ fn corridor_descriptors_give_the_same_nearest_neighbours() {
         let e = rel_err(&gl, &c[t]);
         let nn_g: Vec<usize> = gr[10..].iter().map(|q| nearest(q, &gr[..10])).collect();
         let nn_c: Vec<usize> = cr[10..].iter().map(|q| nearest(q, &cr[..10])).collect();
-        eprintln!("corridor {name} ({dim}-d): rel L2 {e:.2e}; nearest refs gpu {nn_g:?} cpu {nn_c:?}");
+        eprintln!(
+            "corridor {name} ({dim}-d): rel L2 {e:.2e}; nearest refs gpu {nn_g:?} cpu {nn_c:?}"
+        );
         assert!(e <= 1e-4, "{name}: relative L2 error {e:.3e} > 1e-4");
         assert_eq!(nn_g, nn_c, "{name}: nearest neighbours differ between backends");
     }
@@ -157,14 +176,24 @@ fn places365_squeezenet_batchnorm_leaky_relu_matches_cpu() {
     }
     let (w, h) = (m.preprocess.input_w, m.preprocess.input_h);
     let img = image::open(frames.join("0000000.jpg")).expect("frame decodes").to_rgb8();
-    let img = image::imageops::resize(&img, w as u32, h as u32, image::imageops::FilterType::Triangle);
+    let img =
+        image::imageops::resize(&img, w as u32, h as u32, image::imageops::FilterType::Triangle);
     let mut x = vec![0.0f32; 3 * w * h];
     for (px, py, p) in img.enumerate_pixels() {
         for c in 0..3 {
-            x[(c * h + py as usize) * w + px as usize] = (f32::from(p[2 - c]) - m.preprocess.mean_bgr[c]) * m.preprocess.scale;
+            x[(c * h + py as usize) * w + px as usize] =
+                (f32::from(p[2 - c]) - m.preprocess.mean_bgr[c]) * m.preprocess.scale;
         }
     }
-    let taps: Vec<String> = m.net.layers.iter().rev().filter(|l| l.tops.first().is_some_and(|t| t.contains("concat") || t.contains("pool"))).take(2).filter_map(|l| l.tops.first().cloned()).collect();
+    let taps: Vec<String> = m
+        .net
+        .layers
+        .iter()
+        .rev()
+        .filter(|l| l.tops.first().is_some_and(|t| t.contains("concat") || t.contains("pool")))
+        .take(2)
+        .filter_map(|l| l.tops.first().cloned())
+        .collect();
     let taps: Vec<&str> = taps.iter().map(String::as_str).collect();
     let mut gpu = WgpuBackend::new(&m, choice()).expect("wgpu backend");
     let mut cpu = CpuBackend::new(&m, 2).expect("cpu backend");

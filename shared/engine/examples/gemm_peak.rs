@@ -20,7 +20,14 @@ fn main() {
     let shapes: Vec<[usize; 3]> = if args.len() >= 3 {
         args.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
     } else {
-        vec![[1024, 1024, 1024], [64, 3136, 144], [256, 169, 576], [1000, 169, 512], [64, 12769, 27], [64, 3136, 16]]
+        vec![
+            [1024, 1024, 1024],
+            [64, 3136, 144],
+            [256, 169, 576],
+            [1000, 169, 512],
+            [64, 12769, 27],
+            [64, 3136, 16],
+        ]
     };
     for [m, n, k] in shapes {
         let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
@@ -30,7 +37,19 @@ fn main() {
         for _ in 0..20 {
             let t = Instant::now();
             // SAFETY: the three buffers have exactly these row-major sizes.
-            unsafe { dejavu_engine::cpu::conv::matmul_raw(m, n, k, a.as_ptr(), k, b.as_ptr(), n, c.as_mut_ptr(), n) };
+            unsafe {
+                dejavu_engine::cpu::conv::matmul_raw(
+                    m,
+                    n,
+                    k,
+                    a.as_ptr(),
+                    k,
+                    b.as_ptr(),
+                    n,
+                    c.as_mut_ptr(),
+                    n,
+                )
+            };
             best = best.min(t.elapsed().as_secs_f64());
         }
         let mut best_cm = f64::MAX;
@@ -38,7 +57,27 @@ fn main() {
             let t = Instant::now();
             // SAFETY: as above, all three read column-major (C m x n, A m x k, B k x n).
             unsafe {
-                gemm::gemm(m, n, k, c.as_mut_ptr(), m as isize, 1, false, a.as_ptr(), m as isize, 1, b.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, gemm::Parallelism::None)
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    c.as_mut_ptr(),
+                    m as isize,
+                    1,
+                    false,
+                    a.as_ptr(),
+                    m as isize,
+                    1,
+                    b.as_ptr(),
+                    k as isize,
+                    1,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                )
             };
             best_cm = best_cm.min(t.elapsed().as_secs_f64());
         }
@@ -49,7 +88,27 @@ fn main() {
             let t = Instant::now();
             // SAFETY: dst n x m row-major, lhs = col^T (n x k, rs 1, cs n), rhs = W^T (k x m, rs 1, cs k).
             unsafe {
-                gemm::gemm(n, m, k, c.as_mut_ptr(), 1, m as isize, false, b.as_ptr(), n as isize, 1, a.as_ptr(), 1, k as isize, 0.0, 1.0, false, false, false, gemm::Parallelism::None)
+                gemm::gemm(
+                    n,
+                    m,
+                    k,
+                    c.as_mut_ptr(),
+                    1,
+                    m as isize,
+                    false,
+                    b.as_ptr(),
+                    n as isize,
+                    1,
+                    a.as_ptr(),
+                    1,
+                    k as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                )
             };
             best_t = best_t.min(t.elapsed().as_secs_f64());
         }
@@ -62,13 +121,31 @@ fn main() {
             for _ in 0..20 {
                 let t = Instant::now();
                 // SAFETY: packed A, B k x n, C m x n, as the sizes above.
-                unsafe { matmul::matmul_bias_act(m, n, k, ap.as_ptr(), b.as_ptr(), n, c.as_mut_ptr(), n, &bias, Some(0.0)) };
+                unsafe {
+                    matmul::matmul_bias_act(
+                        m,
+                        n,
+                        k,
+                        ap.as_ptr(),
+                        b.as_ptr(),
+                        n,
+                        c.as_mut_ptr(),
+                        n,
+                        &bias,
+                        Some(0.0),
+                    )
+                };
                 best_o = best_o.min(t.elapsed().as_secs_f64());
             }
             println!("    our packed-weights kernel:   {:6.1} GFLOP/s", gf(best_o));
         }
         println!("    ours into pixel-major output: {:6.1} GFLOP/s", gf(best_t));
-        println!("M {m:5} N {n:6} K {k:5}: row-major {:8.3} ms {:6.1} GFLOP/s, column-major {:6.1} GFLOP/s", best * 1e3, gf(best), gf(best_cm));
+        println!(
+            "M {m:5} N {n:6} K {k:5}: row-major {:8.3} ms {:6.1} GFLOP/s, column-major {:6.1} GFLOP/s",
+            best * 1e3,
+            gf(best),
+            gf(best_cm)
+        );
     }
 }
 
@@ -85,20 +162,63 @@ fn gemv_ab() {
         let t = Instant::now();
         // SAFETY: y is 1 x n, x is 1 x k, w read as k x n with column stride k.
         unsafe {
-            gemm::gemm(1, n, k, y.as_mut_ptr(), 1, n as isize, false, x.as_ptr(), 1, k as isize, w.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, gemm::Parallelism::None)
+            gemm::gemm(
+                1,
+                n,
+                k,
+                y.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                x.as_ptr(),
+                1,
+                k as isize,
+                w.as_ptr(),
+                k as isize,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            )
         };
         let b = t.elapsed().as_secs_f64();
         let gb = |t: f64| (n * k * 4) as f64 / t / 1e9;
-        println!("round {round}: gemv {:.2} ms ({:.1} GB/s), gemm m=1 {:.2} ms ({:.1} GB/s)", a * 1e3, gb(a), b * 1e3, gb(b));
+        println!(
+            "round {round}: gemv {:.2} ms ({:.1} GB/s), gemm m=1 {:.2} ms ({:.1} GB/s)",
+            a * 1e3,
+            gb(a),
+            b * 1e3,
+            gb(b)
+        );
     }
 }
 
 /// Max pooling 3x3/2 (ceil) on SqueezeNet's and GoogLeNet's shapes, one thread, best of 50.
 fn pool_timing() {
     use dejavu_net::{PoolMethod, PoolParams, RoundMode, Shape};
-    for (c, h, k, st, pad) in [(64, 113, 3, 2, 0), (128, 56, 3, 2, 0), (256, 27, 3, 2, 0), (192, 56, 3, 2, 0), (480, 14, 3, 1, 1), (832, 7, 3, 1, 1)] {
+    for (c, h, k, st, pad) in [
+        (64, 113, 3, 2, 0),
+        (128, 56, 3, 2, 0),
+        (256, 27, 3, 2, 0),
+        (192, 56, 3, 2, 0),
+        (480, 14, 3, 1, 1),
+        (832, 7, 3, 1, 1),
+    ] {
         let shape = Shape::new(c, h, h);
-        let pp = PoolParams { method: PoolMethod::Max, kernel_h: k, kernel_w: k, stride_h: st, stride_w: st, pad_h: pad, pad_w: pad, global: false, round: RoundMode::Ceil };
+        let pp = PoolParams {
+            method: PoolMethod::Max,
+            kernel_h: k,
+            kernel_w: k,
+            stride_h: st,
+            stride_w: st,
+            pad_h: pad,
+            pad_w: pad,
+            global: false,
+            round: RoundMode::Ceil,
+        };
         let Ok(kern) = dejavu_engine::cpu::pool::PoolKernel::new(&pp, shape) else { continue };
         let x: Vec<f32> = (0..shape.len()).map(|i| (i % 17) as f32).collect();
         let mut y = vec![0.0f32; kern.output.len()];
@@ -108,7 +228,11 @@ fn pool_timing() {
             kern.run_channels(&x, &mut y);
             best = best.min(t.elapsed().as_secs_f64());
         }
-        println!("pool {c}x{h}x{h} k{k} s{st} p{pad}: {:.3} ms ({:.2} ns per input value)", best * 1e3, best * 1e9 / shape.len() as f64);
+        println!(
+            "pool {c}x{h}x{h} k{k} s{st} p{pad}: {:.3} ms ({:.2} ns per input value)",
+            best * 1e3,
+            best * 1e9 / shape.len() as f64
+        );
     }
 }
 
@@ -119,7 +243,17 @@ fn conv_timing() {
     use dejavu_engine::cpu::matmul::FORCE_FALLBACK;
     use dejavu_net::{ConvParams, Shape};
     use std::sync::atomic::Ordering;
-    let cp = |n, k, s, p| ConvParams { num_output: n, kernel_h: k, kernel_w: k, stride_h: s, stride_w: s, pad_h: p, pad_w: p, group: 1, bias_term: true };
+    let cp = |n, k, s, p| ConvParams {
+        num_output: n,
+        kernel_h: k,
+        kernel_w: k,
+        stride_h: s,
+        stride_w: s,
+        pad_h: p,
+        pad_w: p,
+        group: 1,
+        bias_term: true,
+    };
     for (name, c, h, p) in [
         ("conv1", 3, 227, cp(64, 3, 2, 0)),
         ("fire2/squeeze", 64, 56, cp(16, 1, 1, 0)),
@@ -146,8 +280,10 @@ fn conv_timing() {
         kern.relu = Some(0.0);
         let x: Vec<f32> = (0..input.len()).map(|i| (i % 5) as f32 * 0.1).collect();
         let mut y = vec![0.0f32; output.len()];
-        let threads: usize = std::env::var("THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
+        let threads: usize =
+            std::env::var("THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+        let pool =
+            rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
         let mut scratch = vec![0.0f32; kern.scratch_len(threads)];
         let mut line = format!("{name:16} {:5.1} MFLOP:", kern.flops() as f64 / 1e6);
         for fallback in [false, true] {
@@ -160,14 +296,29 @@ fn conv_timing() {
                     best = best.min(t.elapsed().as_secs_f64());
                 }
             });
-            line += &format!("  {} {:.3} ms {:6.1} GFLOP/s", if fallback { "gemm crate" } else { "ours" }, best * 1e3, kern.flops() as f64 / best / 1e9);
+            line += &format!(
+                "  {} {:.3} ms {:6.1} GFLOP/s",
+                if fallback { "gemm crate" } else { "ours" },
+                best * 1e3,
+                kern.flops() as f64 / best / 1e9
+            );
         }
         FORCE_FALLBACK.store(false, Ordering::Relaxed);
         if !kern.is_pointwise() {
             let mut best = f64::MAX;
             for _ in 0..50 {
                 let t = Instant::now();
-                dejavu_engine::cpu::conv::im2col(&x, c, input, &p, output, &mut scratch, kern.n(), 0, oh);
+                dejavu_engine::cpu::conv::im2col(
+                    &x,
+                    c,
+                    input,
+                    &p,
+                    output,
+                    &mut scratch,
+                    kern.n(),
+                    0,
+                    oh,
+                );
                 best = best.min(t.elapsed().as_secs_f64());
             }
             line += &format!("  (its im2col alone {:.3} ms)", best * 1e3);

@@ -33,17 +33,39 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             LayerKind::Convolution(p) => {
                 let cin = inp.ok_or("conv input")?.c / p.group;
                 let k = cin * p.kernel_h * p.kernel_w;
-                layers.insert(l.name.clone(), vec![t(vec![p.num_output, cin, p.kernel_h, p.kernel_w], rnd(p.num_output * k)), t(vec![p.num_output], rnd(p.num_output))]);
+                layers.insert(
+                    l.name.clone(),
+                    vec![
+                        t(vec![p.num_output, cin, p.kernel_h, p.kernel_w], rnd(p.num_output * k)),
+                        t(vec![p.num_output], rnd(p.num_output)),
+                    ],
+                );
             }
             LayerKind::InnerProduct(p) => {
                 let k = inp.ok_or("fc input")?.len();
-                layers.insert(l.name.clone(), vec![t(vec![p.num_output, k], rnd(p.num_output * k)), t(vec![p.num_output], rnd(p.num_output))]);
+                layers.insert(
+                    l.name.clone(),
+                    vec![
+                        t(vec![p.num_output, k], rnd(p.num_output * k)),
+                        t(vec![p.num_output], rnd(p.num_output)),
+                    ],
+                );
             }
             LayerKind::BatchNorm { .. } => {
-                layers.insert(l.name.clone(), vec![t(vec![out.c], rnd(out.c)), t(vec![out.c], vec![1.0; out.c]), t(vec![1], vec![1.0])]);
+                layers.insert(
+                    l.name.clone(),
+                    vec![
+                        t(vec![out.c], rnd(out.c)),
+                        t(vec![out.c], vec![1.0; out.c]),
+                        t(vec![1], vec![1.0]),
+                    ],
+                );
             }
             LayerKind::Scale { .. } => {
-                layers.insert(l.name.clone(), vec![t(vec![out.c], vec![1.0; out.c]), t(vec![out.c], rnd(out.c))]);
+                layers.insert(
+                    l.name.clone(),
+                    vec![t(vec![out.c], vec![1.0; out.c]), t(vec![out.c], rnd(out.c))],
+                );
             }
             _ => {}
         }
@@ -59,20 +81,31 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         net: net.clone(),
         weights,
         weights_origin: WeightsOrigin::SeededRandom(1),
-        preprocess: Preprocess { input_w: ishape.w, input_h: ishape.h, mean_bgr: [0.0; 3], scale: 1.0, resize: ResizeMode::Whole },
+        preprocess: Preprocess {
+            input_w: ishape.w,
+            input_h: ishape.h,
+            mean_bgr: [0.0; 3],
+            scale: 1.0,
+            resize: ResizeMode::Whole,
+        },
         labels: None,
         source: "profile".into(),
     };
-    let tap = args.get(2).cloned().unwrap_or_else(|| net.layers.last().map(|l| l.tops[0].clone()).unwrap_or_default());
+    let tap = args
+        .get(2)
+        .cloned()
+        .unwrap_or_else(|| net.layers.last().map(|l| l.tops[0].clone()).unwrap_or_default());
     let batch: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let threads: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(2);
     let iters: usize = args.get(5).map(|s| s.parse()).transpose()?.unwrap_or(30);
     if std::env::var_os("GEMM_CRATE").is_some() {
         // A/B aid: the convolutions on the `gemm` crate instead of our AVX-512 kernel.
-        dejavu_engine::cpu::matmul::FORCE_FALLBACK.store(true, std::sync::atomic::Ordering::Relaxed);
+        dejavu_engine::cpu::matmul::FORCE_FALLBACK
+            .store(true, std::sync::atomic::Ordering::Relaxed);
     }
     let mut be = CpuBackend::new(&model, threads)?;
-    let scale: f32 = std::env::var("INPUT_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(1000.0);
+    let scale: f32 =
+        std::env::var("INPUT_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(1000.0);
     let x = rnd(batch * ishape.len()).iter().map(|v| v * scale).collect::<Vec<_>>();
     for _ in 0..3 {
         be.forward(&x, batch, &[&tap])?;
@@ -87,7 +120,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let med = times[times.len() / 2];
     let best = times[0];
     let fl = be.flops_per_image(&[&tap])? as f64;
-    println!("{path} tap {tap} batch {batch} threads {threads}: median {med:.3} ms/image, p90 {:.3}, min {best:.3}, {:.2} GFLOP/image, {:.1} GFLOP/s", times[times.len() * 9 / 10], fl / 1e9, fl / med / 1e6);
+    println!(
+        "{path} tap {tap} batch {batch} threads {threads}: median {med:.3} ms/image, p90 {:.3}, min {best:.3}, {:.2} GFLOP/image, {:.1} GFLOP/s",
+        times[times.len() * 9 / 10],
+        fl / 1e9,
+        fl / med / 1e6
+    );
     if std::env::var_os("PROFILE_STEPS").is_some() {
         // Per-step median over `iters` profiled forwards (one forward is too noisy to read).
         let mut runs = Vec::with_capacity(iters);
@@ -95,7 +133,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             runs.push(be.profile_steps(&x, batch, &[&tap])?);
         }
         let (mut total, mut total_min) = (0.0, 0.0);
-        for (s, (name, t0, gf0)) in runs.first().cloned().unwrap_or_default().into_iter().enumerate() {
+        for (s, (name, t0, gf0)) in
+            runs.first().cloned().unwrap_or_default().into_iter().enumerate()
+        {
             let mut ms: Vec<f64> = runs.iter().filter_map(|r| r.get(s).map(|t| t.1)).collect();
             ms.sort_by(f64::total_cmp);
             let m = ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN);
@@ -105,7 +145,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let gf = if gf0 > 0.0 { gf0 * t0 / lo } else { 0.0 };
             println!("{name:48} {m:8.3} ms (min {lo:7.3})  {gf:7.1} GFLOP/s at min");
         }
-        println!("{:48} {total:8.3} ms (min {total_min:7.3}; sums of step medians / minima)", "total");
+        println!(
+            "{:48} {total:8.3} ms (min {total_min:7.3}; sums of step medians / minima)",
+            "total"
+        );
     }
     Ok(())
 }

@@ -49,8 +49,15 @@ impl Extractor {
     /// Descriptors of `layers` for `images`: each image is preprocessed as the model says
     /// (resize, BGR, mean, scale), the batch runs in one forward, and every layer's blob is
     /// flattened in C,H,W order and L2-normalised. One [`Descriptors`] per layer.
-    pub fn describe(&mut self, images: &[RgbImage], layers: &[String]) -> Result<Vec<Descriptors>, EngineError> {
-        let pre_err = |e: dejavu_image::ImageError| EngineError::Invalid { model: self.model.name.clone(), message: format!("preprocessing: {e}") };
+    pub fn describe(
+        &mut self,
+        images: &[RgbImage],
+        layers: &[String],
+    ) -> Result<Vec<Descriptors>, EngineError> {
+        let pre_err = |e: dejavu_image::ImageError| EngineError::Invalid {
+            model: self.model.name.clone(),
+            message: format!("preprocessing: {e}"),
+        };
         if self.pre.is_none() {
             self.pre = Some(Preprocessor::new(self.model.preprocess.clone()).map_err(pre_err)?);
         }
@@ -74,7 +81,12 @@ impl Extractor {
 
     /// Descriptors of `layers` for `batch` preprocessed inputs (`batch * input_len()` values,
     /// N x C x H x W). One [`Descriptors`] per layer, rows in input order.
-    pub fn describe_inputs(&mut self, input: &[f32], batch: usize, layers: &[String]) -> Result<Vec<Descriptors>, EngineError> {
+    pub fn describe_inputs(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        layers: &[String],
+    ) -> Result<Vec<Descriptors>, EngineError> {
         let taps: Vec<&str> = layers.iter().map(String::as_str).collect();
         let blobs = self.backend.forward(input, batch, &taps)?;
         let mut out = Vec::with_capacity(layers.len());

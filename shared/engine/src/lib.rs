@@ -32,14 +32,21 @@ pub enum BackendKind {
 pub trait Backend: Send {
     /// Human-readable backend description ("cpu (2 threads)", "wgpu: NVIDIA H100 (Vulkan)").
     fn name(&self) -> String;
-    fn forward(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<Vec<f32>>, EngineError>;
+    fn forward(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        taps: &[&str],
+    ) -> Result<Vec<Vec<f32>>, EngineError>;
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
     #[error("model {model}: unknown layer or blob '{name}'; valid taps: {valid}")]
     UnknownTap { model: String, name: String, valid: String },
-    #[error("model {model}: input has {got} values, expected {expected} ({batch} image(s) of {shape})")]
+    #[error(
+        "model {model}: input has {got} values, expected {expected} ({batch} image(s) of {shape})"
+    )]
     InputSize { model: String, got: usize, expected: usize, batch: usize, shape: String },
     #[error("model {model}: {message}")]
     Invalid { model: String, message: String },
@@ -69,7 +76,9 @@ impl Descriptors {
 /// Element-wise layers, pooling and LRN are not counted.
 pub fn flops(model: &Model, taps: &[&str]) -> Result<u64, EngineError> {
     let net = &model.net;
-    let shapes = net.blob_shapes().map_err(|e| EngineError::Invalid { model: model.name.clone(), message: e.to_string() })?;
+    let shapes = net
+        .blob_shapes()
+        .map_err(|e| EngineError::Invalid { model: model.name.clone(), message: e.to_string() })?;
     let mut last = if taps.is_empty() { net.layers.len().saturating_sub(1) } else { 0 };
     for &t in taps {
         let tap = shapes.resolve_tap(net, t).map_err(|_| EngineError::UnknownTap {

@@ -15,7 +15,8 @@ use dejavu_net::Model;
 use dejavu_net::registry::{SearchPath, load_model};
 
 fn model(name: &str, models: &std::path::Path) -> Model {
-    let m = load_model(name, &SearchPath::only(&[models.to_path_buf()])).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let m = load_model(name, &SearchPath::only(&[models.to_path_buf()]))
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
     assert!(m.is_pretrained(), "{name}: pretrained weights not found ({})", m.source);
     m
 }
@@ -36,7 +37,12 @@ fn classify(m: &Model, images: &[PathBuf]) -> Vec<Vec<(String, f32)>> {
     let classes = out[0].len() / images.len();
     out[0]
         .chunks_exact(classes)
-        .map(|p| top_k(p, 5).into_iter().map(|(i, v)| (labels.get(i).cloned().unwrap_or_default(), v)).collect())
+        .map(|p| {
+            top_k(p, 5)
+                .into_iter()
+                .map(|(i, v)| (labels.get(i).cloned().unwrap_or_default(), v))
+                .collect()
+        })
         .collect()
 }
 
@@ -51,7 +57,10 @@ fn cat_is_a_tabby_or_tiger_cat() {
         let top = &classify(&m, std::slice::from_ref(&cat))[0];
         println!("{name}: {top:?}");
         let (label, p) = &top[0];
-        assert!(label.contains("tabby") || label.contains("tiger cat"), "{name}: top-1 is {label} ({p})");
+        assert!(
+            label.contains("tabby") || label.contains("tiger cat"),
+            "{name}: top-1 is {label} ({p})"
+        );
     }
 }
 
@@ -67,7 +76,8 @@ fn places365_scenes_in_top5() {
         ("ruins", &["ruin", "village"]),
         ("mountains", &["mountain path", "mountain_path"]),
     ];
-    let paths: Vec<PathBuf> = cases.iter().map(|(f, _)| models.join(format!("images/{f}.jpg"))).collect();
+    let paths: Vec<PathBuf> =
+        cases.iter().map(|(f, _)| models.join(format!("images/{f}.jpg"))).collect();
     let tops = classify(&m, &paths);
     for ((file, want), top) in cases.iter().zip(&tops) {
         println!("{file}: {top:?}");
@@ -101,9 +111,9 @@ fn extractor_descriptors_are_unit_length() {
         }
     }
     // Different images, different descriptors.
-    let dot: f32 = d[0].row(0).expect("r").iter().zip(d[0].row(1).expect("r")).map(|(a, b)| a * b).sum();
+    let dot: f32 =
+        d[0].row(0).expect("r").iter().zip(d[0].row(1).expect("r")).map(|(a, b)| a * b).sum();
     assert!(dot < 0.99, "cat and fish-bike pool5 cosine {dot}");
     let e = ex.describe(&imgs, &["nope".to_string()]).expect_err("unknown layer").to_string();
     assert!(e.contains("nope") && e.contains("fire9/concat"), "{e}");
 }
-

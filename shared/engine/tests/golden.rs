@@ -11,7 +11,8 @@ use dejavu_net::registry::{SearchPath, load_model};
 
 fn read_npy(path: &std::path::Path) -> (Vec<u64>, Vec<f32>) {
     let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let npy = npyz::NpyFile::new(std::io::BufReader::new(f)).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let npy = npyz::NpyFile::new(std::io::BufReader::new(f))
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let shape = npy.shape().to_vec();
     let data = npy.into_vec::<f32>().unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     (shape, data)
@@ -26,11 +27,16 @@ fn rel_err(a: &[f32], b: &[f32]) -> f64 {
 
 fn check_golden(model_name: &str, folder: &str, tap: &str, tap_file: &str) {
     let Some(models) = shared_models() else { return };
-    let model = load_model(model_name, &SearchPath::only(std::slice::from_ref(&models))).expect("load model");
+    let model = load_model(model_name, &SearchPath::only(std::slice::from_ref(&models)))
+        .expect("load model");
     assert!(model.is_pretrained(), "{model_name}: weights not found, got {}", model.source);
     let golden = models.join(folder).join("golden");
     let (ishape, input) = read_npy(&golden.join("cat_input_bgr_meansub.npy"));
-    assert_eq!(ishape.iter().product::<u64>() as usize, 3 * model.preprocess.input_w * model.preprocess.input_h, "input shape {ishape:?}");
+    assert_eq!(
+        ishape.iter().product::<u64>() as usize,
+        3 * model.preprocess.input_w * model.preprocess.input_h,
+        "input shape {ishape:?}"
+    );
     let (_, want_mid) = read_npy(&golden.join(tap_file));
     let (_, want_prob) = read_npy(&golden.join("cat_prob.npy"));
     for threads in [1, 2] {
@@ -38,7 +44,9 @@ fn check_golden(model_name: &str, folder: &str, tap: &str, tap_file: &str) {
         let out = be.forward(&input, 1, &[tap, "prob"]).expect("forward");
         let e_mid = rel_err(&out[0], &want_mid);
         let e_prob = rel_err(&out[1], &want_prob);
-        println!("{model_name} ({threads} threads): {tap} rel err {e_mid:.2e}, prob rel err {e_prob:.2e}");
+        println!(
+            "{model_name} ({threads} threads): {tap} rel err {e_mid:.2e}, prob rel err {e_prob:.2e}"
+        );
         assert!(e_mid <= 1e-4, "{model_name} {tap}: relative L2 error {e_mid}");
         assert!(e_prob <= 1e-4, "{model_name} prob: relative L2 error {e_prob}");
     }

@@ -9,8 +9,8 @@ use dejavu_engine::cpu::lrn::LrnKernel;
 use dejavu_engine::cpu::pool::PoolKernel;
 use dejavu_engine::{Backend, CpuBackend};
 use dejavu_net::{
-    ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, Model, NetDef, PoolMethod, PoolParams, Preprocess,
-    ResizeMode, RoundMode, Shape, Tensor, Weights, WeightsOrigin,
+    ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, Model, NetDef, PoolMethod,
+    PoolParams, Preprocess, ResizeMode, RoundMode, Shape, Tensor, Weights, WeightsOrigin,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -27,7 +27,17 @@ fn rel_err(a: &[f32], b: &[f32]) -> f64 {
 }
 
 fn conv_params(n: usize, k: usize, s: usize, p: usize, g: usize) -> ConvParams {
-    ConvParams { num_output: n, kernel_h: k, kernel_w: k, stride_h: s, stride_w: s, pad_h: p, pad_w: p, group: g, bias_term: true }
+    ConvParams {
+        num_output: n,
+        kernel_h: k,
+        kernel_w: k,
+        stride_h: s,
+        stride_w: s,
+        pad_h: p,
+        pad_w: p,
+        group: g,
+        bias_term: true,
+    }
 }
 
 /// Direct 7-loop convolution with groups.
@@ -120,7 +130,10 @@ fn grouped_strided_padded_conv_matches_naive() {
                 y.fill(f32::NAN);
                 pool.install(|| kern.run(&x, &mut y, &mut scratch, threads));
                 let e = rel_err(&y, &want);
-                assert!(e < 1e-5, "conv {input} {p:?} relu {relu:?} threads {threads}: rel err {e}");
+                assert!(
+                    e < 1e-5,
+                    "conv {input} {p:?} relu {relu:?} threads {threads}: rel err {e}"
+                );
             }
         }
     }
@@ -210,7 +223,8 @@ fn naive_pool(x: &[f32], s: Shape, p: &PoolParams) -> (Vec<f32>, Shape) {
         }
         o
     };
-    let (oh, ow) = (dim(s.h, p.kernel_h, p.stride_h, p.pad_h), dim(s.w, p.kernel_w, p.stride_w, p.pad_w));
+    let (oh, ow) =
+        (dim(s.h, p.kernel_h, p.stride_h, p.pad_h), dim(s.w, p.kernel_w, p.stride_w, p.pad_w));
     let mut y = vec![0.0; s.c * oh * ow];
     for c in 0..s.c {
         for r in 0..oh {
@@ -242,7 +256,17 @@ fn naive_pool(x: &[f32], s: Shape, p: &PoolParams) -> (Vec<f32>, Shape) {
 }
 
 fn pool_params(method: PoolMethod, k: usize, s: usize, p: usize, round: RoundMode) -> PoolParams {
-    PoolParams { method, kernel_h: k, kernel_w: k, stride_h: s, stride_w: s, pad_h: p, pad_w: p, global: false, round }
+    PoolParams {
+        method,
+        kernel_h: k,
+        kernel_w: k,
+        stride_h: s,
+        stride_w: s,
+        pad_h: p,
+        pad_w: p,
+        global: false,
+        round,
+    }
 }
 
 #[test]
@@ -250,23 +274,23 @@ fn ceil_pooling_matches_naive() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     for method in [PoolMethod::Max, PoolMethod::Ave] {
         for (shape, k, s, p, round) in [
-            (Shape::new(3, 13, 13), 3, 2, 0, RoundMode::Ceil),  // SqueezeNet-style: 13 -> 6
-            (Shape::new(2, 14, 14), 3, 2, 0, RoundMode::Ceil),  // partial last window: 14 -> 7
-            (Shape::new(2, 14, 14), 3, 2, 1, RoundMode::Ceil),  // GoogLeNet-style padded
-            (Shape::new(2, 10, 9), 3, 1, 1, RoundMode::Ceil),   // inception pool: same size
+            (Shape::new(3, 13, 13), 3, 2, 0, RoundMode::Ceil), // SqueezeNet-style: 13 -> 6
+            (Shape::new(2, 14, 14), 3, 2, 0, RoundMode::Ceil), // partial last window: 14 -> 7
+            (Shape::new(2, 14, 14), 3, 2, 1, RoundMode::Ceil), // GoogLeNet-style padded
+            (Shape::new(2, 10, 9), 3, 1, 1, RoundMode::Ceil),  // inception pool: same size
             (Shape::new(2, 7, 7), 5, 3, 0, RoundMode::Ceil),
-            (Shape::new(2, 5, 5), 2, 3, 1, RoundMode::Ceil),    // last window dropped by the pad rule
+            (Shape::new(2, 5, 5), 2, 3, 1, RoundMode::Ceil), // last window dropped by the pad rule
             (Shape::new(2, 112, 112), 3, 2, 0, RoundMode::Floor),
             (Shape::new(3, 113, 113), 3, 2, 0, RoundMode::Ceil), // SqueezeNet pool1: 113 -> 56
             (Shape::new(2, 9, 11), 2, 2, 0, RoundMode::Ceil),    // 2x2/2 with a clipped last window
             (Shape::new(2, 8, 8), 2, 2, 0, RoundMode::Floor),
-            (Shape::new(2, 15, 17), 3, 1, 1, RoundMode::Ceil),   // inception pool, odd sizes
-            (Shape::new(2, 11, 6), 3, 2, 2, RoundMode::Ceil),    // pad 2: clipped left windows
-            (Shape::new(2, 13, 13), 4, 3, 1, RoundMode::Ceil),   // generic window
-            (Shape::new(3, 14, 14), 3, 1, 1, RoundMode::Ceil),   // GoogLeNet 4a-4e pools
-            (Shape::new(2, 7, 5), 5, 1, 2, RoundMode::Ceil),     // same-size 5x5 on a narrow plane
-            (Shape::new(2, 1, 3), 3, 1, 1, RoundMode::Ceil),     // one row
-            (Shape::new(2, 4, 1), 3, 1, 1, RoundMode::Floor),    // one column
+            (Shape::new(2, 15, 17), 3, 1, 1, RoundMode::Ceil), // inception pool, odd sizes
+            (Shape::new(2, 11, 6), 3, 2, 2, RoundMode::Ceil),  // pad 2: clipped left windows
+            (Shape::new(2, 13, 13), 4, 3, 1, RoundMode::Ceil), // generic window
+            (Shape::new(3, 14, 14), 3, 1, 1, RoundMode::Ceil), // GoogLeNet 4a-4e pools
+            (Shape::new(2, 7, 5), 5, 1, 2, RoundMode::Ceil),   // same-size 5x5 on a narrow plane
+            (Shape::new(2, 1, 3), 3, 1, 1, RoundMode::Ceil),   // one row
+            (Shape::new(2, 4, 1), 3, 1, 1, RoundMode::Floor),  // one column
         ] {
             let x = random(&mut rng, shape.len());
             let pp = pool_params(method, k, s, p, round);
@@ -291,9 +315,14 @@ fn ceil_pooling_matches_naive() {
                     let mut y3 = vec![f32::NAN; oshape.len()];
                     for r0 in (0..oshape.h).step_by(rows.max(1)) {
                         // SAFETY: y3 holds the whole output; bands run one after another.
-                        unsafe { kern.run_rows(&x, y3.as_mut_ptr(), r0, (r0 + rows).min(oshape.h)) };
+                        unsafe {
+                            kern.run_rows(&x, y3.as_mut_ptr(), r0, (r0 + rows).min(oshape.h))
+                        };
                     }
-                    assert_eq!(y, y3, "{method:?} {shape} k{k} s{s} p{p}: run_rows in {bands} bands");
+                    assert_eq!(
+                        y, y3,
+                        "{method:?} {shape} k{k} s{s} p{p}: run_rows in {bands} bands"
+                    );
                 }
             }
         }
@@ -301,7 +330,15 @@ fn ceil_pooling_matches_naive() {
     // A rectangular window with different strides.
     for method in [PoolMethod::Max, PoolMethod::Ave] {
         let shape = Shape::new(3, 12, 17);
-        let pp = PoolParams { kernel_h: 2, kernel_w: 3, stride_h: 1, stride_w: 2, pad_h: 1, pad_w: 1, ..pool_params(method, 3, 1, 0, RoundMode::Ceil) };
+        let pp = PoolParams {
+            kernel_h: 2,
+            kernel_w: 3,
+            stride_h: 1,
+            stride_w: 2,
+            pad_h: 1,
+            pad_w: 1,
+            ..pool_params(method, 3, 1, 0, RoundMode::Ceil)
+        };
         let x = random(&mut rng, shape.len());
         let (want, oshape) = naive_pool(&x, shape, &pp);
         let kern = PoolKernel::new(&pp, shape).expect("fits");
@@ -342,7 +379,12 @@ fn ceil_pooling_matches_naive() {
 // A small network through the planned backend vs. a layer-by-layer naive forward.
 
 fn layer(name: &str, kind: LayerKind, bottoms: &[&str], top: &str) -> Layer {
-    Layer { name: name.into(), kind, bottoms: bottoms.iter().map(|s| s.to_string()).collect(), tops: vec![top.into()] }
+    Layer {
+        name: name.into(),
+        kind,
+        bottoms: bottoms.iter().map(|s| s.to_string()).collect(),
+        tops: vec![top.into()],
+    }
 }
 
 fn t(shape: Vec<usize>, data: Vec<f32>) -> Tensor {
@@ -360,18 +402,43 @@ fn small_model(seed: u64) -> Model {
         layer("bn1", LayerKind::BatchNorm { eps: 1e-5 }, &["conv1"], "conv1"),
         layer("sc1", LayerKind::Scale { bias_term: true }, &["conv1"], "conv1"),
         layer("relu1", relu(0.55), &["conv1"], "conv1"),
-        layer("norm1", LayerKind::Lrn(LrnParams { local_size: 5, alpha: 1e-2, beta: 0.75, k: 1.0 }), &["conv1"], "norm1"),
-        layer("pool1", LayerKind::Pooling(pool_params(PoolMethod::Max, 3, 2, 0, RoundMode::Ceil)), &["norm1"], "pool1"),
+        layer(
+            "norm1",
+            LayerKind::Lrn(LrnParams { local_size: 5, alpha: 1e-2, beta: 0.75, k: 1.0 }),
+            &["conv1"],
+            "norm1",
+        ),
+        layer(
+            "pool1",
+            LayerKind::Pooling(pool_params(PoolMethod::Max, 3, 2, 0, RoundMode::Ceil)),
+            &["norm1"],
+            "pool1",
+        ),
         layer("a", LayerKind::Convolution(conv_params(6, 1, 1, 0, 1)), &["pool1"], "a"),
         layer("relu_a", relu(0.0), &["a"], "a"),
         layer("b", LayerKind::Convolution(conv_params(4, 3, 1, 1, 2)), &["pool1"], "b"),
         layer("relu_b", relu(0.0), &["b"], "b"),
         layer("cat", LayerKind::Concat, &["a", "b"], "cat"),
-        layer("pool2", LayerKind::Pooling(pool_params(PoolMethod::Ave, 3, 2, 1, RoundMode::Ceil)), &["cat"], "pool2"),
-        layer("fc1", LayerKind::InnerProduct(InnerProductParams { num_output: 20, bias_term: true }), &["pool2"], "fc1"),
+        layer(
+            "pool2",
+            LayerKind::Pooling(pool_params(PoolMethod::Ave, 3, 2, 1, RoundMode::Ceil)),
+            &["cat"],
+            "pool2",
+        ),
+        layer(
+            "fc1",
+            LayerKind::InnerProduct(InnerProductParams { num_output: 20, bias_term: true }),
+            &["pool2"],
+            "fc1",
+        ),
         layer("relu_fc", relu(0.0), &["fc1"], "fc1"),
         layer("drop", LayerKind::Dropout, &["fc1"], "fc1"),
-        layer("fc2", LayerKind::InnerProduct(InnerProductParams { num_output: 7, bias_term: true }), &["fc1"], "fc2"),
+        layer(
+            "fc2",
+            LayerKind::InnerProduct(InnerProductParams { num_output: 7, bias_term: true }),
+            &["fc1"],
+            "fc2",
+        ),
         layer("prob", LayerKind::Softmax, &["fc2"], "prob"),
     ];
     let net = NetDef { name: "small".into(), layers };
@@ -382,7 +449,10 @@ fn small_model(seed: u64) -> Model {
         w.insert(
             name.to_string(),
             vec![
-                t(vec![p.num_output, cin / p.group, p.kernel_h, p.kernel_w], random(rng, p.num_output * k)),
+                t(
+                    vec![p.num_output, cin / p.group, p.kernel_h, p.kernel_w],
+                    random(rng, p.num_output * k),
+                ),
                 t(vec![p.num_output], random(rng, p.num_output)),
             ],
         );
@@ -390,7 +460,8 @@ fn small_model(seed: u64) -> Model {
     add_conv(&mut rng, "conv1", 3, conv_params(8, 3, 2, 1, 1));
     add_conv(&mut rng, "a", 8, conv_params(6, 1, 1, 0, 1));
     add_conv(&mut rng, "b", 8, conv_params(4, 3, 1, 1, 2));
-    let pos = |rng: &mut ChaCha8Rng, n| (0..n).map(|_| rng.random_range(0.5f32..2.0)).collect::<Vec<_>>();
+    let pos =
+        |rng: &mut ChaCha8Rng, n| (0..n).map(|_| rng.random_range(0.5f32..2.0)).collect::<Vec<_>>();
     let mean = random(&mut rng, 8);
     let var = pos(&mut rng, 8);
     w.insert("bn1".into(), vec![t(vec![8], mean), t(vec![8], var), t(vec![1], vec![2.0])]);
@@ -398,14 +469,26 @@ fn small_model(seed: u64) -> Model {
     let beta = random(&mut rng, 8);
     w.insert("sc1".into(), vec![t(vec![8], gamma), t(vec![8], beta)]);
     let fc_in = shapes.blob("pool2").expect("pool2").len();
-    w.insert("fc1".into(), vec![t(vec![20, fc_in], random(&mut rng, 20 * fc_in)), t(vec![20], random(&mut rng, 20))]);
-    w.insert("fc2".into(), vec![t(vec![7, 20], random(&mut rng, 140)), t(vec![7], random(&mut rng, 7))]);
+    w.insert(
+        "fc1".into(),
+        vec![t(vec![20, fc_in], random(&mut rng, 20 * fc_in)), t(vec![20], random(&mut rng, 20))],
+    );
+    w.insert(
+        "fc2".into(),
+        vec![t(vec![7, 20], random(&mut rng, 140)), t(vec![7], random(&mut rng, 7))],
+    );
     Model {
         name: "small".into(),
         net,
         weights: Weights { layers: w },
         weights_origin: WeightsOrigin::SeededRandom(seed),
-        preprocess: Preprocess { input_w: 21, input_h: 23, mean_bgr: [0.0; 3], scale: 1.0, resize: ResizeMode::Whole },
+        preprocess: Preprocess {
+            input_w: 21,
+            input_h: 23,
+            mean_bgr: [0.0; 3],
+            scale: 1.0,
+            resize: ResizeMode::Whole,
+        },
         labels: None,
         source: "test".into(),
     }
@@ -446,9 +529,11 @@ fn naive_forward(m: &Model, x: &[f32]) -> BTreeMap<String, Vec<f32>> {
                 }
                 v
             }
-            LayerKind::ReLU { negative_slope } => {
-                bottom.expect("b").iter().map(|&v| if v > 0.0 { v } else { v * negative_slope }).collect()
-            }
+            LayerKind::ReLU { negative_slope } => bottom
+                .expect("b")
+                .iter()
+                .map(|&v| if v > 0.0 { v } else { v * negative_slope })
+                .collect(),
             LayerKind::Lrn(p) => naive_lrn(&bottom.expect("b"), ins[0], p),
             LayerKind::Pooling(p) => naive_pool(&bottom.expect("b"), ins[0], p).0,
             LayerKind::Concat => l.bottoms.iter().flat_map(|b| blobs[b].clone()).collect(),
@@ -458,7 +543,8 @@ fn naive_forward(m: &Model, x: &[f32]) -> BTreeMap<String, Vec<f32>> {
                 (0..p.num_output)
                     .map(|o| {
                         let row = &w[0].data[o * xin.len()..(o + 1) * xin.len()];
-                        row.iter().zip(&xin).map(|(a, b)| f64::from(a * b)).sum::<f64>() as f32 + w[1].data[o]
+                        row.iter().zip(&xin).map(|(a, b)| f64::from(a * b)).sum::<f64>() as f32
+                            + w[1].data[o]
                     })
                     .collect()
             }
@@ -489,7 +575,8 @@ fn planned_backend_matches_naive_forward() {
         // Blobs whose lifetimes do not overlap share buffers; every tap still comes out right
         // (each is copied out when complete, before its buffer is reused).
         assert!(be.buffer_count() < 8, "{} buffers for 10 steps", be.buffer_count());
-        let taps = ["conv1", "norm1", "pool1", "a", "b", "cat", "pool2", "fc1", "drop", "fc2", "prob"];
+        let taps =
+            ["conv1", "norm1", "pool1", "a", "b", "cat", "pool2", "fc1", "drop", "fc2", "prob"];
         let got = be.forward(&x, 1, &taps).expect("forward");
         for (name, g) in taps.iter().zip(&got) {
             let blob = if *name == "drop" { "fc1" } else { name };
@@ -528,7 +615,10 @@ fn batch_equals_singles_and_taps_stop_early() {
     assert_eq!(all, be.step_count());
     assert!(early < all && early > 0, "pool1 runs {early} of {all} steps");
     assert!(be.flops_per_image(&["pool1"]).expect("f") < be.flops_per_image(&["prob"]).expect("f"));
-    assert_eq!(be.flops_per_image(&["prob"]).expect("f"), dejavu_engine::flops(&m, &["prob"]).expect("f"));
+    assert_eq!(
+        be.flops_per_image(&["prob"]).expect("f"),
+        dejavu_engine::flops(&m, &["prob"]).expect("f")
+    );
     let p1 = be.forward(&x[len..2 * len], 1, &["pool1"]).expect("pool1");
     assert_eq!(p1[0].len(), m.net.blob_shapes().expect("s").blob("pool1").expect("p").len());
     // The unknown-tap error lists the valid names; a tap inside a fused step is refused.
@@ -545,7 +635,9 @@ fn gemv_matches_naive_on_odd_sizes() {
     for (n, k) in [(1, 1), (3, 17), (4, 16), (7, 33), (13, 100), (64, 9216)] {
         let w = random(&mut rng, n * k);
         let x = random(&mut rng, k);
-        let want: Vec<f32> = (0..n).map(|j| (0..k).map(|i| f64::from(w[j * k + i]) * f64::from(x[i])).sum::<f64>() as f32).collect();
+        let want: Vec<f32> = (0..n)
+            .map(|j| (0..k).map(|i| f64::from(w[j * k + i]) * f64::from(x[i])).sum::<f64>() as f32)
+            .collect();
         let mut y = vec![f32::NAN; n];
         dejavu_engine::cpu::ops::gemv(&w, k, &x, &mut y);
         let e = rel_err(&y, &want);
@@ -568,13 +660,20 @@ fn spin_pool_runs_every_part_once() {
                 for_parts(parts, |p| {
                     hits[p].fetch_add(1, Ordering::Relaxed);
                 });
-                assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1), "threads {threads} parts {parts}");
+                assert!(
+                    hits.iter().all(|h| h.load(Ordering::Relaxed) == 1),
+                    "threads {threads} parts {parts}"
+                );
             }
         }
         let mut v = vec![0.0f32; 1000];
-        for_chunks(&mut v, 64, |i, c| c.iter_mut().enumerate().for_each(|(j, x)| *x = (i * 64 + j) as f32));
+        for_chunks(&mut v, 64, |i, c| {
+            c.iter_mut().enumerate().for_each(|(j, x)| *x = (i * 64 + j) as f32)
+        });
         assert!(v.iter().enumerate().all(|(i, &x)| x == i as f32), "threads {threads}: chunks");
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| for_parts(4, |p| assert!(p != 2, "part 2 fails"))));
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            for_parts(4, |p| assert!(p != 2, "part 2 fails"))
+        }));
         assert!(r.is_err(), "threads {threads}: a failing part must fail the region");
         drop(active);
     }

@@ -94,10 +94,13 @@ impl Cache {
         let mut bytes = vec![0u8; n * 2];
         r.read_exact(&mut bytes).map_err(|e| EvalError::io(&path, e))?;
         let mut data = vec![0f32; n];
-        data.par_chunks_mut(CONVERT_CHUNK).zip(bytes.par_chunks(2 * CONVERT_CHUNK)).for_each(|(d, b)| {
-            let h: Vec<half::f16> = b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]])).collect();
-            h.convert_to_f32_slice(d);
-        });
+        data.par_chunks_mut(CONVERT_CHUNK).zip(bytes.par_chunks(2 * CONVERT_CHUNK)).for_each(
+            |(d, b)| {
+                let h: Vec<half::f16> =
+                    b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]])).collect();
+                h.convert_to_f32_slice(d);
+            },
+        );
         Ok(Some(Cached { matrix: DescriptorMatrix { dim, data }, ms_per_image: ms }))
     }
 
@@ -108,7 +111,8 @@ impl Cache {
             .prefix(".partial-")
             .tempfile_in(&self.dir)
             .map_err(|e| EvalError::io(&self.dir, e))?;
-        let mut w = CacheWriter { tmp: Some(BufWriter::new(tmp)), dest: self.path(key), dim, rows: 0 };
+        let mut w =
+            CacheWriter { tmp: Some(BufWriter::new(tmp)), dest: self.path(key), dim, rows: 0 };
         w.write_header(0, 0.0)?;
         Ok(w)
     }
@@ -125,7 +129,10 @@ fn read_header(path: &Path) -> Result<Option<(usize, usize, f64)>> {
     let u = |i: usize| u64::from_le_bytes(h[i..i + 8].try_into().unwrap_or([0; 8]));
     let (rows, dim) = (u(8), u(16));
     let ms = f64::from_le_bytes(h[24..32].try_into().unwrap_or([0; 8]));
-    if dim == 0 || rows.checked_mul(dim).and_then(|n| n.checked_mul(2)).and_then(|n| n.checked_add(HEADER)) != Some(len) {
+    if dim == 0
+        || rows.checked_mul(dim).and_then(|n| n.checked_mul(2)).and_then(|n| n.checked_add(HEADER))
+            != Some(len)
+    {
         return Ok(None);
     }
     Ok(Some((rows as usize, dim as usize, ms)))
@@ -152,7 +159,10 @@ impl CacheWriter {
         h.extend_from_slice(&(rows as u64).to_le_bytes());
         h.extend_from_slice(&dim.to_le_bytes());
         h.extend_from_slice(&ms.to_le_bytes());
-        let r = w.seek(SeekFrom::Start(0)).and_then(|_| w.write_all(&h)).and_then(|_| w.seek(SeekFrom::End(0)).map(|_| ()));
+        let r = w
+            .seek(SeekFrom::Start(0))
+            .and_then(|_| w.write_all(&h))
+            .and_then(|_| w.seek(SeekFrom::End(0)).map(|_| ()));
         r.map_err(|e| self.io(e))
     }
 
@@ -161,17 +171,23 @@ impl CacheWriter {
         if !rows.len().is_multiple_of(self.dim) {
             return Err(EvalError::Cache {
                 path: self.dest.clone(),
-                message: format!("{} values is not a whole number of {}-d rows", rows.len(), self.dim),
+                message: format!(
+                    "{} values is not a whole number of {}-d rows",
+                    rows.len(),
+                    self.dim
+                ),
             });
         }
         let mut bytes = vec![0u8; rows.len() * 2];
-        bytes.par_chunks_mut(2 * CONVERT_CHUNK).zip(rows.par_chunks(CONVERT_CHUNK)).for_each(|(b, r)| {
-            let mut h = vec![half::f16::ZERO; r.len()];
-            h.convert_from_f32_slice(r);
-            for (d, v) in b.chunks_exact_mut(2).zip(&h) {
-                d.copy_from_slice(&v.to_le_bytes());
-            }
-        });
+        bytes.par_chunks_mut(2 * CONVERT_CHUNK).zip(rows.par_chunks(CONVERT_CHUNK)).for_each(
+            |(b, r)| {
+                let mut h = vec![half::f16::ZERO; r.len()];
+                h.convert_from_f32_slice(r);
+                for (d, v) in b.chunks_exact_mut(2).zip(&h) {
+                    d.copy_from_slice(&v.to_le_bytes());
+                }
+            },
+        );
         let Some(w) = self.tmp.as_mut() else { return Ok(()) };
         let r = w.write_all(&bytes);
         r.map_err(|e| self.io(e))?;
@@ -183,8 +199,11 @@ impl CacheWriter {
     pub fn finish(mut self, ms_per_image: f64) -> Result<()> {
         self.write_header(self.rows, ms_per_image)?;
         let Some(w) = self.tmp.take() else { return Ok(()) };
-        let tmp = w.into_inner().map_err(|e| EvalError::Cache { path: self.dest.clone(), message: e.to_string() })?;
-        tmp.persist(&self.dest).map_err(|e| EvalError::Cache { path: self.dest.clone(), message: e.to_string() })?;
+        let tmp = w
+            .into_inner()
+            .map_err(|e| EvalError::Cache { path: self.dest.clone(), message: e.to_string() })?;
+        tmp.persist(&self.dest)
+            .map_err(|e| EvalError::Cache { path: self.dest.clone(), message: e.to_string() })?;
         Ok(())
     }
 }

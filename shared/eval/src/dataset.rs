@@ -26,14 +26,23 @@ impl Dataset {
     pub fn open(manifest: &Manifest) -> Result<Dataset> {
         let (kind, queries, references) = match &manifest.layout {
             Layout::SingleRun { images, .. } => (Kind::SingleRun, list_images(images)?, Vec::new()),
-            Layout::TwoRun { reference, query } => (Kind::TwoRun, list_images(query)?, list_images(reference)?),
+            Layout::TwoRun { reference, query } => {
+                (Kind::TwoRun, list_images(query)?, list_images(reference)?)
+            }
         };
         let n_refs_full = if kind == Kind::SingleRun { queries.len() } else { references.len() };
         let truth = match &manifest.ground_truth {
-            GroundTruthSource::SameIndex => GroundTruth::same_index(queries.len(), references.len()),
-            GroundTruthSource::File { path, format, mat_variable } => {
-                GroundTruth::load_file(path, *format, mat_variable.as_deref(), kind, queries.len(), n_refs_full)?
+            GroundTruthSource::SameIndex => {
+                GroundTruth::same_index(queries.len(), references.len())
             }
+            GroundTruthSource::File { path, format, mat_variable } => GroundTruth::load_file(
+                path,
+                *format,
+                mat_variable.as_deref(),
+                kind,
+                queries.len(),
+                n_refs_full,
+            )?,
         };
         let truth = truth.select(manifest.gt_select);
         let queries = select(queries, manifest.images_select);
@@ -80,7 +89,8 @@ fn select(v: Vec<PathBuf>, s: Stride) -> Vec<PathBuf> {
 /// index of the ground truth).
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
     let bad = |message: String| EvalError::Images { path: dir.to_path_buf(), message };
-    let entries = std::fs::read_dir(dir).map_err(|e| bad(format!("cannot read the image folder: {e}")))?;
+    let entries =
+        std::fs::read_dir(dir).map_err(|e| bad(format!("cannot read the image folder: {e}")))?;
     let mut files = Vec::new();
     for entry in entries {
         let entry = entry.map_err(|e| bad(format!("cannot list the folder: {e}")))?;
@@ -116,7 +126,9 @@ fn check_numbering(files: &[PathBuf]) -> std::result::Result<(), String> {
     for (w, pair) in numbers.windows(2).zip(files.windows(2)) {
         let ([a, b], [fa, fb]) = (w, pair) else { continue };
         if *b != a + 1 {
-            let name = |p: &PathBuf| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = |p: &PathBuf| {
+                p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+            };
             return Err(if b > a {
                 format!(
                     "frame {} is missing (files go from {} to {}): every later ground-truth index would shift; \
@@ -151,7 +163,10 @@ mod tests {
         assert!(check_numbering(&f(&["a0.png", "a1.png", "a2.png"])).is_ok());
         assert!(check_numbering(&f(&["x.png", "a1.png", "a3.png"])).is_ok());
         let e = check_numbering(&f(&["a0.png", "a1.png", "a3.png"])).expect_err("gap");
-        assert!(e.contains("frame 2 is missing") && e.contains("a1.png") && e.contains("a3.png"), "{e}");
+        assert!(
+            e.contains("frame 2 is missing") && e.contains("a1.png") && e.contains("a3.png"),
+            "{e}"
+        );
         assert!(check_numbering(&f(&["a01.png", "a1.png"])).is_err());
     }
 }

@@ -25,18 +25,29 @@ pub struct HandcraftedDescriber {
 impl HandcraftedDescriber {
     /// GIST needs nothing; BoVW, VLAD and FV load `vocab_dir/<method>.vocab` when it exists, else
     /// train on `training` (images that are never evaluated queries) and save it there.
-    pub fn new(method: Method, vocab_dir: &Path, training: &[PathBuf], progress: bool) -> Result<Self> {
+    pub fn new(
+        method: Method,
+        vocab_dir: &Path,
+        training: &[PathBuf],
+        progress: bool,
+    ) -> Result<Self> {
         let herr = |path: &Path, e: dejavu_handcrafted::HandcraftedError| EvalError::Descriptors {
             what: format!("{method} vocabulary {}", path.display()),
             message: e.to_string(),
         };
         if !method.needs_vocabulary() {
-            let extractor = HandcraftedExtractor::new(method, None).map_err(|e| herr(vocab_dir, e))?;
+            let extractor =
+                HandcraftedExtractor::new(method, None).map_err(|e| herr(vocab_dir, e))?;
             return Ok(HandcraftedDescriber { extractor, vocab_id: String::new() });
         }
         let hashes = crate::cache::hash_files(training)?;
-        let train_key = crate::cache::key(method.name(), "vocabulary", &VOCAB_SEED.to_string(), &hashes);
-        let path = vocab_dir.join(format!("{}-{}.vocab", method.name(), train_key.get(..16).unwrap_or(&train_key)));
+        let train_key =
+            crate::cache::key(method.name(), "vocabulary", &VOCAB_SEED.to_string(), &hashes);
+        let path = vocab_dir.join(format!(
+            "{}-{}.vocab",
+            method.name(),
+            train_key.get(..16).unwrap_or(&train_key)
+        ));
         let vocab = if path.is_file() {
             Vocabulary::load(&path).map_err(|e| herr(&path, e))?
         } else {
@@ -47,18 +58,26 @@ impl HandcraftedDescriber {
                 });
             }
             let pb = if progress {
-                indicatif::ProgressBar::new(training.len() as u64).with_message(format!("training {method} vocabulary"))
+                indicatif::ProgressBar::new(training.len() as u64)
+                    .with_message(format!("training {method} vocabulary"))
             } else {
                 indicatif::ProgressBar::hidden()
             };
-            let v = Vocabulary::train_from_paths(method, training, &TrainingParams::default(), VOCAB_SEED, &pb)
-                .map_err(|e| herr(&path, e))?;
+            let v = Vocabulary::train_from_paths(
+                method,
+                training,
+                &TrainingParams::default(),
+                VOCAB_SEED,
+                &pb,
+            )
+            .map_err(|e| herr(&path, e))?;
             pb.finish_and_clear();
             std::fs::create_dir_all(vocab_dir).map_err(|e| EvalError::io(vocab_dir, e))?;
             v.save(&path).map_err(|e| herr(&path, e))?;
             v
         };
-        let extractor = HandcraftedExtractor::new(method, Some(vocab)).map_err(|e| herr(&path, e))?;
+        let extractor =
+            HandcraftedExtractor::new(method, Some(vocab)).map_err(|e| herr(&path, e))?;
         Ok(HandcraftedDescriber { extractor, vocab_id: train_key })
     }
 }
@@ -79,14 +98,19 @@ impl Describer for HandcraftedDescriber {
     fn batch_size(&self) -> usize {
         16
     }
-    fn describe(&mut self, images: &[RgbImage], layers: &[String]) -> Result<Vec<DescriptorMatrix>> {
+    fn describe(
+        &mut self,
+        images: &[RgbImage],
+        layers: &[String],
+    ) -> Result<Vec<DescriptorMatrix>> {
         let method = self.extractor.method();
         let rows: Vec<Vec<f32>> = images
             .par_iter()
             .map(|img| {
-                self.extractor
-                    .describe(img)
-                    .map_err(|e| EvalError::Descriptors { what: method.name().to_string(), message: e.to_string() })
+                self.extractor.describe(img).map_err(|e| EvalError::Descriptors {
+                    what: method.name().to_string(),
+                    message: e.to_string(),
+                })
             })
             .collect::<Result<_>>()?;
         let dim = self.extractor.dim();
@@ -109,9 +133,16 @@ impl CnnDescriber {
     /// `layers` are tap names (`all` is resolved by the caller with [`descriptor_layers`]).
     /// Fails on an unknown layer, naming the valid ones, and on architecture-only models
     /// (seeded random weights make no descriptors worth evaluating).
-    pub fn new(extractor: dejavu_engine::Extractor, layers: Vec<String>, batch: usize) -> Result<Self> {
+    pub fn new(
+        extractor: dejavu_engine::Extractor,
+        layers: Vec<String>,
+        batch: usize,
+    ) -> Result<Self> {
         let model = &extractor.model;
-        let err = |message: String| EvalError::Descriptors { what: format!("model {}", model.name), message };
+        let err = |message: String| EvalError::Descriptors {
+            what: format!("model {}", model.name),
+            message,
+        };
         if let dejavu_net::WeightsOrigin::SeededRandom(_) = model.weights_origin {
             return Err(err("has no pretrained weights here (architecture only): its descriptors would be noise".into()));
         }
@@ -122,7 +153,8 @@ impl CnnDescriber {
         if layers.is_empty() {
             return Err(err("no layers to evaluate".into()));
         }
-        let preprocessor = dejavu_image::Preprocessor::new(model.preprocess.clone()).map_err(|e| err(e.to_string()))?;
+        let preprocessor = dejavu_image::Preprocessor::new(model.preprocess.clone())
+            .map_err(|e| err(e.to_string()))?;
         // Identity for the cache: name, definition, the weights' values, preprocessing.
         let mut h = <sha2::Sha256 as sha2::Digest>::new();
         sha2::Digest::update(&mut h, format!("{:?}", model.net).as_bytes());
@@ -133,7 +165,8 @@ impl CnnDescriber {
                 sha2::Digest::update(&mut h, &bytes);
             }
         }
-        let hash: String = sha2::Digest::finalize(h).iter().take(12).map(|b| format!("{b:02x}")).collect();
+        let hash: String =
+            sha2::Digest::finalize(h).iter().take(12).map(|b| format!("{b:02x}")).collect();
         let id = format!("cnn:{}:{hash}:{:?}", model.name, model.preprocess);
         Ok(CnnDescriber { extractor, preprocessor, layers, batch: batch.max(1), id })
     }
@@ -159,13 +192,21 @@ impl Describer for CnnDescriber {
     fn batch_size(&self) -> usize {
         self.batch
     }
-    fn describe(&mut self, images: &[RgbImage], layers: &[String]) -> Result<Vec<DescriptorMatrix>> {
+    fn describe(
+        &mut self,
+        images: &[RgbImage],
+        layers: &[String],
+    ) -> Result<Vec<DescriptorMatrix>> {
         let name = self.extractor.model.name.clone();
-        let err = |message: String| EvalError::Descriptors { what: format!("model {name}"), message };
+        let err =
+            |message: String| EvalError::Descriptors { what: format!("model {name}"), message };
         let refs: Vec<&RgbImage> = images.iter().collect();
         let mut input = vec![0f32; images.len() * self.preprocessor.input_len()];
         self.preprocessor.run_batch(&refs, &mut input).map_err(|e| err(e.to_string()))?;
-        let out = self.extractor.describe_inputs(&input, images.len(), layers).map_err(|e| err(e.to_string()))?;
+        let out = self
+            .extractor
+            .describe_inputs(&input, images.len(), layers)
+            .map_err(|e| err(e.to_string()))?;
         Ok(out.into_iter().map(|d| DescriptorMatrix { dim: d.dim, data: d.data }).collect())
     }
 }
@@ -197,7 +238,9 @@ pub fn descriptor_layers(net: &dejavu_net::NetDef) -> Vec<String> {
         .filter(|t| only_read_by(t, &is_concat))
         .map(String::as_str)
         .collect();
-    let makes_branch = |i: usize| net.layers.get(i).is_some_and(|l| l.tops.iter().any(|t| branch.contains(t.as_str())));
+    let makes_branch = |i: usize| {
+        net.layers.get(i).is_some_and(|l| l.tops.iter().any(|t| branch.contains(t.as_str())))
+    };
     let mut out: Vec<String> = Vec::new();
     for l in &net.layers {
         if !matches!(l.kind, K::Convolution(_) | K::Pooling(_) | K::Concat | K::InnerProduct(_)) {
@@ -218,7 +261,9 @@ mod tests {
     use super::*;
 
     fn net(rel: &str) -> Option<dejavu_net::NetDef> {
-        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models").join(rel);
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/models")
+            .join(rel);
         if !p.is_file() {
             eprintln!("skipped: {} not found", p.display());
             return None;
@@ -233,17 +278,41 @@ mod tests {
             assert_eq!(
                 l,
                 [
-                    "conv1", "pool1", "fire2/concat", "fire3/concat", "pool3", "fire4/concat", "fire5/concat", "pool5",
-                    "fire6/concat", "fire7/concat", "fire8/concat", "fire9/concat", "conv10", "pool10"
+                    "conv1",
+                    "pool1",
+                    "fire2/concat",
+                    "fire3/concat",
+                    "pool3",
+                    "fire4/concat",
+                    "fire5/concat",
+                    "pool5",
+                    "fire6/concat",
+                    "fire7/concat",
+                    "fire8/concat",
+                    "fire9/concat",
+                    "conv10",
+                    "pool10"
                 ]
             );
         }
         if let Some(n) = net("bvlc_googlenet_imagenet/deploy.prototxt") {
             let l = descriptor_layers(&n);
-            for want in ["conv1/7x7_s2", "pool2/3x3_s2", "inception_3a/output", "pool3/3x3_s2", "inception_4c/output", "pool5/7x7_s1"] {
+            for want in [
+                "conv1/7x7_s2",
+                "pool2/3x3_s2",
+                "inception_3a/output",
+                "pool3/3x3_s2",
+                "inception_4c/output",
+                "pool5/7x7_s1",
+            ] {
                 assert!(l.iter().any(|x| x == want), "{want} missing from {l:?}");
             }
-            for not in ["inception_3a/1x1", "inception_3a/3x3_reduce", "inception_3a/pool", "inception_3a/pool_proj"] {
+            for not in [
+                "inception_3a/1x1",
+                "inception_3a/3x3_reduce",
+                "inception_3a/pool",
+                "inception_3a/pool_proj",
+            ] {
                 assert!(!l.iter().any(|x| x == not), "{not} in {l:?}");
             }
         }

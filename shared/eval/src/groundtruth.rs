@@ -50,13 +50,19 @@ impl GroundTruth {
 
     /// The frame-aligned truth of two traversals: query q matches reference q.
     pub fn same_index(n_queries: usize, n_refs: usize) -> GroundTruth {
-        let matches = (0..n_queries).map(|q| if q < n_refs { vec![q as u32] } else { vec![] }).collect();
+        let matches =
+            (0..n_queries).map(|q| if q < n_refs { vec![q as u32] } else { vec![] }).collect();
         GroundTruth { matches, n_refs }
     }
 
     /// Builds the truth from (query, reference) entries that are already range-checked.
     /// Single-run pairs are stored under the later frame.
-    fn from_entries(kind: Kind, n_queries: usize, n_refs: usize, entries: impl IntoIterator<Item = (usize, usize)>) -> Self {
+    fn from_entries(
+        kind: Kind,
+        n_queries: usize,
+        n_refs: usize,
+        entries: impl IntoIterator<Item = (usize, usize)>,
+    ) -> Self {
         let mut matches = vec![Vec::new(); n_queries];
         for (q, r) in entries {
             let (q, r) = if kind == Kind::SingleRun && r > q { (r, q) } else { (q, r) };
@@ -122,7 +128,8 @@ impl GroundTruth {
         n_refs: usize,
     ) -> Result<GroundTruth> {
         let is_mat = format == Some(GtFormat::Mat)
-            || (format.is_none() && path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mat")));
+            || (format.is_none()
+                && path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mat")));
         if is_mat {
             let m = read_mat(path, mat_variable)?;
             if m.rows != n_queries || m.cols != n_refs {
@@ -160,18 +167,35 @@ fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
 }
 
 /// Parses a pairs (`i j`) or lists (`q: r1 r2`) text.
-pub fn parse_text(text: &str, path: &Path, lists: bool, kind: Kind, n_queries: usize, n_refs: usize) -> Result<GroundTruth> {
-    let err = |line: usize, message: String| EvalError::GroundTruth { path: path.to_path_buf(), line: Some(line), message };
+pub fn parse_text(
+    text: &str,
+    path: &Path,
+    lists: bool,
+    kind: Kind,
+    n_queries: usize,
+    n_refs: usize,
+) -> Result<GroundTruth> {
+    let err = |line: usize, message: String| EvalError::GroundTruth {
+        path: path.to_path_buf(),
+        line: Some(line),
+        message,
+    };
     let (qname, rname) = match kind {
         Kind::SingleRun => ("frame", "frame"),
         Kind::TwoRun => ("query", "reference"),
     };
     let index = |line: usize, tok: &str, what: &str, n: usize| -> Result<usize> {
-        let v: usize = tok.parse().map_err(|_| err(line, format!("{what} index {tok:?} is not a non-negative integer")))?;
+        let v: usize = tok.parse().map_err(|_| {
+            err(line, format!("{what} index {tok:?} is not a non-negative integer"))
+        })?;
         if v >= n {
             return Err(err(
                 line,
-                format!("{what} index {v} out of range: the {what} set has {n} image{} (0..{})", if n == 1 { "" } else { "s" }, n.saturating_sub(1)),
+                format!(
+                    "{what} index {v} out of range: the {what} set has {n} image{} (0..{})",
+                    if n == 1 { "" } else { "s" },
+                    n.saturating_sub(1)
+                ),
             ));
         }
         Ok(v)
@@ -183,18 +207,25 @@ pub fn parse_text(text: &str, path: &Path, lists: bool, kind: Kind, n_queries: u
                 return Err(err(line, format!("expected \"q: r1 r2 ...\", got {l:?}")));
             };
             let q = index(line, q.trim(), qname, n_queries)?;
-            for tok in rest.split(|c: char| c.is_whitespace() || c == ',').filter(|t| !t.is_empty()) {
+            for tok in rest.split(|c: char| c.is_whitespace() || c == ',').filter(|t| !t.is_empty())
+            {
                 entries.push((q, index(line, tok, rname, n_refs)?));
             }
         } else {
-            let toks: Vec<&str> = l.split(|c: char| c.is_whitespace() || c == ',').filter(|t| !t.is_empty()).collect();
+            let toks: Vec<&str> = l
+                .split(|c: char| c.is_whitespace() || c == ',')
+                .filter(|t| !t.is_empty())
+                .collect();
             let [a, b] = toks.as_slice() else {
                 return Err(err(line, format!("expected two indices \"i j\", got {l:?}")));
             };
             let a = index(line, a, qname, n_queries)?;
             let b = index(line, b, rname, n_refs)?;
             if kind == Kind::SingleRun && a == b {
-                return Err(err(line, format!("pair {a} {b}: a frame cannot close a loop with itself")));
+                return Err(err(
+                    line,
+                    format!("pair {a} {b}: a frame cannot close a loop with itself"),
+                ));
             }
             entries.push((a, b));
         }
@@ -205,13 +236,16 @@ pub fn parse_text(text: &str, path: &Path, lists: bool, kind: Kind, n_queries: u
 /// Reads the 0/1 matrix `variable` (or the file's only / first 2-D numeric matrix) of a MAT v5
 /// file.
 pub fn read_mat(path: &Path, variable: Option<&str>) -> Result<MatMatrix> {
-    let bad = |message: String| EvalError::GroundTruth { path: path.to_path_buf(), line: None, message };
+    let bad =
+        |message: String| EvalError::GroundTruth { path: path.to_path_buf(), line: None, message };
     let file = std::fs::File::open(path).map_err(|e| EvalError::io(path, e))?;
     let mat = matfile::MatFile::parse(std::io::BufReader::new(file))
         .map_err(|e| bad(format!("not a readable MATLAB v5 numeric MAT-file: {e}")))?;
     let names = || mat.arrays().iter().map(|a| a.name().to_string()).collect::<Vec<_>>().join(", ");
     let array = match variable {
-        Some(v) => mat.find_by_name(v).ok_or_else(|| bad(format!("no variable `{v}`; the file has: {}", names())))?,
+        Some(v) => mat
+            .find_by_name(v)
+            .ok_or_else(|| bad(format!("no variable `{v}`; the file has: {}", names())))?,
         None => mat
             .arrays()
             .iter()
@@ -219,7 +253,11 @@ pub fn read_mat(path: &Path, variable: Option<&str>) -> Result<MatMatrix> {
             .ok_or_else(|| bad("no 2-D numeric matrix in the file".into()))?,
     };
     let [rows, cols] = array.size().as_slice() else {
-        return Err(bad(format!("variable `{}` has shape {:?}, expected a 2-D matrix", array.name(), array.size())));
+        return Err(bad(format!(
+            "variable `{}` has shape {:?}, expected a 2-D matrix",
+            array.name(),
+            array.size()
+        )));
     };
     let (rows, cols) = (*rows, *cols);
     use matfile::NumericData as N;
@@ -236,7 +274,11 @@ pub fn read_mat(path: &Path, variable: Option<&str>) -> Result<MatMatrix> {
         N::Int64 { real, .. } => real.iter().map(|&v| v as f64).collect(),
     };
     if values.len() != rows * cols {
-        return Err(bad(format!("variable `{}`: {} values for a {rows}x{cols} matrix", array.name(), values.len())));
+        return Err(bad(format!(
+            "variable `{}`: {} values for a {rows}x{cols} matrix",
+            array.name(),
+            values.len()
+        )));
     }
     // Column-major: entry (r, c) is values[c * rows + r].
     let mut ones = Vec::new();
@@ -264,7 +306,9 @@ mod tests {
 
     #[test]
     fn pairs_single_run_are_stored_under_the_later_frame() {
-        let gt = parse_text("# header\n5 1\n1 4 # swapped\n5 2\n\n", p(), false, Kind::SingleRun, 6, 6).expect("ok");
+        let gt =
+            parse_text("# header\n5 1\n1 4 # swapped\n5 2\n\n", p(), false, Kind::SingleRun, 6, 6)
+                .expect("ok");
         assert_eq!(gt.matches[5], vec![1, 2]);
         assert_eq!(gt.matches[4], vec![1]);
         assert_eq!(gt.ones(), 3);
@@ -274,11 +318,15 @@ mod tests {
 
     #[test]
     fn out_of_range_names_file_and_line() {
-        let e = parse_text("# c\n1 0\n9 3\n", p(), false, Kind::SingleRun, 5, 5).expect_err("range");
+        let e =
+            parse_text("# c\n1 0\n9 3\n", p(), false, Kind::SingleRun, 5, 5).expect_err("range");
         let msg = e.to_string();
         assert!(msg.contains("gt.txt line 3") && msg.contains("index 9 out of range"), "{msg}");
         let e = parse_text("0: 0 1\n1: 7\n", p(), true, Kind::TwoRun, 2, 3).expect_err("range");
-        assert!(e.to_string().contains("line 2") && e.to_string().contains("reference index 7"), "{e}");
+        assert!(
+            e.to_string().contains("line 2") && e.to_string().contains("reference index 7"),
+            "{e}"
+        );
         let e = parse_text("1 x\n", p(), false, Kind::TwoRun, 2, 3).expect_err("junk");
         assert!(e.to_string().contains("line 1"), "{e}");
         let e = parse_text("1 2 3\n", p(), false, Kind::TwoRun, 5, 5).expect_err("three");
@@ -289,7 +337,8 @@ mod tests {
 
     #[test]
     fn lists_two_run() {
-        let gt = parse_text("# h\n0: 0 1\n1: 0 1 2\n2:\n", p(), true, Kind::TwoRun, 3, 3).expect("ok");
+        let gt =
+            parse_text("# h\n0: 0 1\n1: 0 1 2\n2:\n", p(), true, Kind::TwoRun, 3, 3).expect("ok");
         assert_eq!(gt.matches, vec![vec![0, 1], vec![0, 1, 2], vec![]]);
         assert_eq!(gt.queries_with_loop(), 2);
     }
@@ -297,7 +346,10 @@ mod tests {
     #[test]
     fn tolerance_and_select() {
         let gt = GroundTruth::same_index(5, 5).with_tolerance(1);
-        assert_eq!(gt.matches, vec![vec![0, 1], vec![0, 1, 2], vec![1, 2, 3], vec![2, 3, 4], vec![3, 4]]);
+        assert_eq!(
+            gt.matches,
+            vec![vec![0, 1], vec![0, 1, 2], vec![1, 2, 3], vec![2, 3, 4], vec![3, 4]]
+        );
         let gt = GroundTruth::from_entries(Kind::SingleRun, 6, 6, [(4, 0), (5, 1), (5, 3), (4, 2)]);
         let even = gt.select(Stride { stride: 2, offset: 0 });
         assert_eq!(even.matches, vec![vec![], vec![], vec![0, 1]]);

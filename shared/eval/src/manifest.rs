@@ -141,7 +141,8 @@ impl Manifest {
     /// relative paths.
     pub fn parse(text: &str, path: &Path, data_root: Option<&Path>) -> Result<Manifest> {
         let bad = |message: String| EvalError::Manifest { path: path.to_path_buf(), message };
-        let raw: RawManifest = toml::from_str(text).map_err(|e| bad(e.to_string().trim_end().to_string()))?;
+        let raw: RawManifest =
+            toml::from_str(text).map_err(|e| bad(e.to_string().trim_end().to_string()))?;
         if raw.name.trim().is_empty() {
             return Err(bad("key `name` is empty".into()));
         }
@@ -162,7 +163,11 @@ impl Manifest {
             if p.is_absolute() { p.to_path_buf() } else { base.join(p) }
         };
         let forbid = |key: &str, present: bool, kind: &str| -> Result<()> {
-            if present { Err(bad(format!("key `{key}` is not used by kind = \"{kind}\""))) } else { Ok(()) }
+            if present {
+                Err(bad(format!("key `{key}` is not used by kind = \"{kind}\"")))
+            } else {
+                Ok(())
+            }
         };
         let (layout, default_pairing) = match raw.kind {
             Kind::SingleRun => {
@@ -172,9 +177,14 @@ impl Manifest {
                     return Err(bad("key `images` is required for kind = \"single-run\"".into()));
                 };
                 let Some(exclude_recent) = raw.exclude_recent else {
-                    return Err(bad("key `exclude_recent` is required for kind = \"single-run\"".into()));
+                    return Err(bad(
+                        "key `exclude_recent` is required for kind = \"single-run\"".into()
+                    ));
                 };
-                (Layout::SingleRun { images: resolve(images), exclude_recent }, "single-run".to_string())
+                (
+                    Layout::SingleRun { images: resolve(images), exclude_recent },
+                    "single-run".to_string(),
+                )
             }
             Kind::TwoRun => {
                 forbid("images", raw.images.is_some(), "two-run")?;
@@ -186,13 +196,18 @@ impl Manifest {
                     return Err(bad("key `query` is required for kind = \"two-run\"".into()));
                 };
                 let label = |p: &str| {
-                    Path::new(p).file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| p.to_string())
+                    Path::new(p)
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_else(|| p.to_string())
                 };
                 let pairing = format!("{}->{}", label(reference), label(query));
                 (Layout::TwoRun { reference: resolve(reference), query: resolve(query) }, pairing)
             }
         };
-        let ground_truth = if raw.ground_truth == "same-index" || raw.ground_truth_format == Some(GtFormat::SameIndex) {
+        let ground_truth = if raw.ground_truth == "same-index"
+            || raw.ground_truth_format == Some(GtFormat::SameIndex)
+        {
             if raw.kind != Kind::TwoRun {
                 return Err(bad("ground_truth = \"same-index\" needs kind = \"two-run\"".into()));
             }
@@ -219,10 +234,15 @@ impl Manifest {
         };
         let pairing = raw.pairing.clone().unwrap_or(default_pairing);
         if pairing.contains([',', '\n', '"']) {
-            return Err(bad(format!("key `pairing` = {pairing:?} may not contain commas, quotes or newlines")));
+            return Err(bad(format!(
+                "key `pairing` = {pairing:?} may not contain commas, quotes or newlines"
+            )));
         }
         if raw.name.contains([',', '\n', '"']) {
-            return Err(bad(format!("key `name` = {:?} may not contain commas, quotes or newlines", raw.name)));
+            return Err(bad(format!(
+                "key `name` = {:?} may not contain commas, quotes or newlines",
+                raw.name
+            )));
         }
         Ok(Manifest {
             path: path.to_path_buf(),
@@ -278,7 +298,11 @@ mod tests {
         assert_eq!(m.layout, Layout::SingleRun { images: "/m/frames".into(), exclude_recent: 100 });
         assert_eq!(
             m.ground_truth,
-            GroundTruthSource::File { path: "/m/pairs.txt".into(), format: None, mat_variable: None }
+            GroundTruthSource::File {
+                path: "/m/pairs.txt".into(),
+                format: None,
+                mat_variable: None
+            }
         );
         assert_eq!(m.pairing, "single-run");
         assert_eq!(m.pairing_label(0), "single-run");
@@ -291,7 +315,10 @@ mod tests {
              ground_truth = \"same-index\"\ntolerance = 2\nextra_tolerances = [3]\n",
         )
         .expect("valid");
-        assert_eq!(m.layout, Layout::TwoRun { reference: "/data/gp/day".into(), query: "/data/gp/night".into() });
+        assert_eq!(
+            m.layout,
+            Layout::TwoRun { reference: "/data/gp/day".into(), query: "/data/gp/night".into() }
+        );
         assert_eq!(m.ground_truth, GroundTruthSource::SameIndex);
         assert_eq!(m.pairing_label(2), "day->night tol2");
         assert_eq!(m.pairing_label(3), "day->night tol3");
@@ -307,14 +334,18 @@ mod tests {
 
     #[test]
     fn missing_and_misplaced_keys_are_named() {
-        let e = parse("name = \"x\"\nkind = \"single-run\"\nimages = \"f\"\nground_truth = \"g\"\n").expect_err("missing");
+        let e =
+            parse("name = \"x\"\nkind = \"single-run\"\nimages = \"f\"\nground_truth = \"g\"\n")
+                .expect_err("missing");
         assert!(e.to_string().contains("exclude_recent"), "{e}");
-        let e = parse("name = \"x\"\nkind = \"two-run\"\nquery = \"q\"\nground_truth = \"g\"\n").expect_err("missing");
+        let e = parse("name = \"x\"\nkind = \"two-run\"\nquery = \"q\"\nground_truth = \"g\"\n")
+            .expect_err("missing");
         assert!(e.to_string().contains("reference"), "{e}");
         let e = parse("name = \"x\"\nkind = \"single-run\"\nimages = \"f\"\nquery = \"q\"\nground_truth = \"g\"\nexclude_recent = 1\n")
             .expect_err("misplaced");
         assert!(e.to_string().contains("`query`"), "{e}");
-        let e = parse("name = \"x\"\nkind = \"loop\"\nimages = \"f\"\nground_truth = \"g\"\n").expect_err("bad kind");
+        let e = parse("name = \"x\"\nkind = \"loop\"\nimages = \"f\"\nground_truth = \"g\"\n")
+            .expect_err("bad kind");
         assert!(e.to_string().contains("kind") || e.to_string().contains("loop"), "{e}");
         let e = parse("name = \"x\"\nkind = \"single-run\"\nimages = \"f\"\nground_truth = \"same-index\"\nexclude_recent = 1\n")
             .expect_err("same-index single run");

@@ -49,7 +49,11 @@ impl PrCurve {
                 i += 1;
             }
             let recall = if positives == 0 { 0.0 } else { correct as f64 / positives as f64 };
-            points.push(PrPoint { threshold: t, precision: correct as f64 / accepted as f64, recall });
+            points.push(PrPoint {
+                threshold: t,
+                precision: correct as f64 / accepted as f64,
+                recall,
+            });
         }
         PrCurve { points, positives }
     }

@@ -10,9 +10,18 @@ use crate::report::{self, RunInfo};
 use crate::run::Evaluation;
 
 /// Draws one plot into the staging folder `tmp`; errors name the file's final place in `dir`.
-fn write_plot(tmp: &Path, dir: &Path, stem: &str, title: &str, curves: &[plot::Curve], files: &mut Vec<String>) -> Result<()> {
+fn write_plot(
+    tmp: &Path,
+    dir: &Path,
+    stem: &str,
+    title: &str,
+    curves: &[plot::Curve],
+    files: &mut Vec<String>,
+) -> Result<()> {
     plot::write_pr_plot(&tmp.join(stem), title, curves).map_err(|e| match e {
-        EvalError::Output { message, .. } => EvalError::Output { path: dir.join(format!("{stem}.png")), message },
+        EvalError::Output { message, .. } => {
+            EvalError::Output { path: dir.join(format!("{stem}.png")), message }
+        }
         other => other,
     })?;
     files.push(format!("{stem}.png"));
@@ -34,20 +43,26 @@ pub fn plot_stem(dataset: &str, pairing: &str) -> String {
 
 /// Writes every output of `eval` to `dir`, replacing what was there. Returns the files written.
 pub fn write_outputs(dir: &Path, eval: &Evaluation, info: &RunInfo) -> Result<Vec<PathBuf>> {
-    let out_err = |path: &Path, e: std::io::Error| EvalError::Output { path: path.to_path_buf(), message: e.to_string() };
+    let out_err = |path: &Path, e: std::io::Error| EvalError::Output {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
     let parent = match dir.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
     std::fs::create_dir_all(&parent).map_err(|e| out_err(&parent, e))?;
-    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    let name =
+        dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
     let tmp = tempfile::Builder::new()
         .prefix(&format!(".{name}.partial-"))
         .tempdir_in(&parent)
         .map_err(|e| out_err(&parent, e))?;
     let mut files = vec!["results.csv".to_string(), "report.md".to_string()];
-    std::fs::write(tmp.path().join("results.csv"), report::to_csv(&eval.rows)).map_err(|e| out_err(dir, e))?;
-    std::fs::write(tmp.path().join("report.md"), report::to_markdown(&eval.rows, info)).map_err(|e| out_err(dir, e))?;
+    std::fs::write(tmp.path().join("results.csv"), report::to_csv(&eval.rows))
+        .map_err(|e| out_err(dir, e))?;
+    std::fs::write(tmp.path().join("report.md"), report::to_markdown(&eval.rows, info))
+        .map_err(|e| out_err(dir, e))?;
     for p in eval.plots.iter().filter(|p| !p.curves.is_empty()) {
         let stem = plot_stem(&p.dataset, &p.pairing);
         let title = format!("{} - {}", p.dataset, p.pairing);
@@ -55,7 +70,14 @@ pub fn write_outputs(dir: &Path, eval: &Evaluation, info: &RunInfo) -> Result<Ve
         // With several layers per model, also the best layer of each model / method alone.
         let best = plot::best_per_group(&p.curves);
         if best.len() < p.curves.len() {
-            write_plot(tmp.path(), dir, &format!("{stem}_best"), &format!("{title} (best layer of each)"), &best, &mut files)?;
+            write_plot(
+                tmp.path(),
+                dir,
+                &format!("{stem}_best"),
+                &format!("{title} (best layer of each)"),
+                &best,
+                &mut files,
+            )?;
         }
     }
     // Swap into place: old DIR aside, new one in, old one removed.
@@ -84,7 +106,10 @@ mod tests {
 
     #[test]
     fn stems_are_file_safe() {
-        assert_eq!(plot_stem("gardens_point", "day_left->day_right tol2"), "pr_gardens_point_day_left-day_right_tol2");
+        assert_eq!(
+            plot_stem("gardens_point", "day_left->day_right tol2"),
+            "pr_gardens_point_day_left-day_right_tol2"
+        );
         assert_eq!(plot_stem("x/y", "a [synthetic: b]"), "pr_x_y_a__synthetic__b_");
     }
 
@@ -94,7 +119,8 @@ mod tests {
         let out = dir.path().join("report");
         std::fs::create_dir_all(&out).expect("mkdir");
         std::fs::write(out.join("stale.txt"), "old").expect("write");
-        let files = write_outputs(&out, &Evaluation::default(), &RunInfo::default()).expect("write");
+        let files =
+            write_outputs(&out, &Evaluation::default(), &RunInfo::default()).expect("write");
         assert_eq!(files.len(), 2);
         assert!(out.join("results.csv").is_file() && !out.join("stale.txt").exists());
         let left: Vec<_> = std::fs::read_dir(dir.path()).expect("ls").collect();

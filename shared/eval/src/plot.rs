@@ -61,13 +61,17 @@ pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
     let size = (1200, 720u32.max(LEGEND_TOP + LEGEND_ROW * curves.len() as u32 + 16));
     {
         let root = BitMapBackend::new(&png, size).into_drawing_area();
-        draw(&root, title, curves).map_err(|message| EvalError::Output { path: png.clone(), message })?;
-        root.present().map_err(|e| EvalError::Output { path: png.clone(), message: e.to_string() })?;
+        draw(&root, title, curves)
+            .map_err(|message| EvalError::Output { path: png.clone(), message })?;
+        root.present()
+            .map_err(|e| EvalError::Output { path: png.clone(), message: e.to_string() })?;
     }
     {
         let root = SVGBackend::new(&svg, size).into_drawing_area();
-        draw(&root, title, curves).map_err(|message| EvalError::Output { path: svg.clone(), message })?;
-        root.present().map_err(|e| EvalError::Output { path: svg.clone(), message: e.to_string() })?;
+        draw(&root, title, curves)
+            .map_err(|message| EvalError::Output { path: svg.clone(), message })?;
+        root.present()
+            .map_err(|e| EvalError::Output { path: svg.clone(), message: e.to_string() })?;
     }
     Ok(())
 }
@@ -82,7 +86,11 @@ fn colour(i: usize) -> RGBColor {
     RGBColor(r, g, b)
 }
 
-fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, curves: &[Curve]) -> std::result::Result<(), String> {
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    curves: &[Curve],
+) -> std::result::Result<(), String> {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
     root.fill(&WHITE).map_err(e)?;
     let (w, _) = root.dim_in_pixel();
@@ -127,7 +135,9 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, curves: 
     for (i, c) in curves.iter().enumerate() {
         let y = top + row * i as i32;
         let col = colour(i);
-        legend.draw(&PathElement::new(vec![(8, y + 8), (38, y + 8)], col.stroke_width(3))).map_err(e)?;
+        legend
+            .draw(&PathElement::new(vec![(8, y + 8), (38, y + 8)], col.stroke_width(3)))
+            .map_err(e)?;
         let label = format!("{} ({:.3})", c.label, c.curve.average_precision());
         legend.draw(&Text::new(label, (46, y), (FAMILY, 14).into_font())).map_err(e)?;
     }
@@ -143,7 +153,11 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let c = PrCurve::from_scores(&[(0.1, true), (0.2, false), (0.3, true)], 3);
         let curves = vec![
-            Curve { label: "cnn squeezenet pool5".into(), group: "squeezenet".into(), curve: c.clone() },
+            Curve {
+                label: "cnn squeezenet pool5".into(),
+                group: "squeezenet".into(),
+                curve: c.clone(),
+            },
             Curve { label: "gist".into(), group: "gist".into(), curve: c },
         ];
         let stem = dir.path().join("pr_test_pairing");
@@ -158,8 +172,17 @@ mod tests {
     fn best_per_group_keeps_the_highest_ap_of_each_group_in_first_seen_order() {
         let good = PrCurve::from_scores(&[(0.1, true), (0.2, true)], 2);
         let bad = PrCurve::from_scores(&[(0.1, false), (0.2, true)], 2);
-        let c = |label: &str, group: &str, curve: &PrCurve| Curve { label: label.into(), group: group.into(), curve: curve.clone() };
-        let curves = vec![c("s conv1", "s", &bad), c("gist", "gist", &bad), c("s pool5", "s", &good), c("s fc", "s", &bad)];
+        let c = |label: &str, group: &str, curve: &PrCurve| Curve {
+            label: label.into(),
+            group: group.into(),
+            curve: curve.clone(),
+        };
+        let curves = vec![
+            c("s conv1", "s", &bad),
+            c("gist", "gist", &bad),
+            c("s pool5", "s", &good),
+            c("s fc", "s", &bad),
+        ];
         let best: Vec<String> = best_per_group(&curves).into_iter().map(|c| c.label).collect();
         assert_eq!(best, ["s pool5", "gist"]);
     }

@@ -49,12 +49,17 @@ impl DescriptorMatrix {
 
 /// The `TOP_K` nearest allowed references of every query (`refs` is `None` for a single run,
 /// whose frames are their own references).
-pub fn search(dataset: &Dataset, queries: &DescriptorMatrix, refs: Option<&DescriptorMatrix>) -> Result<Vec<Vec<Neighbour>>> {
+pub fn search(
+    dataset: &Dataset,
+    queries: &DescriptorMatrix,
+    refs: Option<&DescriptorMatrix>,
+) -> Result<Vec<Vec<Neighbour>>> {
     match (&dataset.manifest.layout, refs) {
         (Layout::SingleRun { exclude_recent, .. }, None) => {
             let what = what(dataset);
             check_rows(&what, "query", queries, dataset.queries.len())?;
-            dejavu_index::knn_single_run(queries.as_ref(&what)?, TOP_K, *exclude_recent).map_err(|e| index_err(&what, e))
+            dejavu_index::knn_single_run(queries.as_ref(&what)?, TOP_K, *exclude_recent)
+                .map_err(|e| index_err(&what, e))
         }
         (_, Some(refs)) => search_against(dataset, queries, refs),
         (Layout::TwoRun { .. }, None) => Err(EvalError::Descriptors {
@@ -67,13 +72,19 @@ pub fn search(dataset: &Dataset, queries: &DescriptorMatrix, refs: Option<&Descr
 /// As [`search`] with separate query and reference matrices also for a single run (queries
 /// transformed by the synthetic lighting suite, references untouched): query `i` may match
 /// reference `j` only if `j < i - exclude_recent`.
-pub fn search_against(dataset: &Dataset, queries: &DescriptorMatrix, refs: &DescriptorMatrix) -> Result<Vec<Vec<Neighbour>>> {
+pub fn search_against(
+    dataset: &Dataset,
+    queries: &DescriptorMatrix,
+    refs: &DescriptorMatrix,
+) -> Result<Vec<Vec<Neighbour>>> {
     let what = what(dataset);
     check_rows(&what, "query", queries, dataset.queries.len())?;
     check_rows(&what, "reference", refs, dataset.reference_images().len())?;
     let (q, r) = (queries.as_ref(&what)?, refs.as_ref(&what)?);
     let found = match dataset.manifest.layout {
-        Layout::SingleRun { exclude_recent, .. } => dejavu_index::knn(q, r, TOP_K, |qi, rj| rj + exclude_recent < qi),
+        Layout::SingleRun { exclude_recent, .. } => {
+            dejavu_index::knn(q, r, TOP_K, |qi, rj| rj + exclude_recent < qi)
+        }
         Layout::TwoRun { .. } => dejavu_index::knn(q, r, TOP_K, |_, _| true),
     };
     found.map_err(|e| index_err(&what, e))
@@ -109,15 +120,18 @@ pub fn score(dataset: &Dataset, neighbours: &[Vec<Neighbour>], tolerance: usize)
 
 /// As [`score`] with the truth already widened; `exclude_recent` is `Some` for a single run (a
 /// true pair inside the excluded window cannot be found, so it does not count as a loop).
-pub fn score_with(truth: &GroundTruth, exclude_recent: Option<usize>, neighbours: &[Vec<Neighbour>]) -> Scores {
+pub fn score_with(
+    truth: &GroundTruth,
+    exclude_recent: Option<usize>,
+    neighbours: &[Vec<Neighbour>],
+) -> Scores {
     let mut scored = Vec::new();
     let mut ranks = Vec::new();
     let mut positives = 0;
     for (q, nn) in neighbours.iter().enumerate() {
-        let has_loop = truth
-            .matches
-            .get(q)
-            .is_some_and(|m| m.iter().any(|&r| exclude_recent.is_none_or(|ex| (r as usize) + ex < q)));
+        let has_loop = truth.matches.get(q).is_some_and(|m| {
+            m.iter().any(|&r| exclude_recent.is_none_or(|ex| (r as usize) + ex < q))
+        });
         positives += usize::from(has_loop);
         let Some(best) = nn.first() else { continue };
         scored.push((best.distance, truth.is_match(q, best.index)));
@@ -151,9 +165,23 @@ mod tests {
     // Sorted: .1 T, .3 F, .5 F: AP = .5*1 = .5; R@100P .5; R@1 .5; R@5 1 (q5's 2nd is right).
     #[test]
     fn single_run_scoring_by_hand() {
-        let truth = crate::groundtruth::parse_text("3 0\n5 1\n5 4\n", std::path::Path::new("t"), false, Kind::SingleRun, 6, 6)
-            .expect("gt");
-        let nn = vec![vec![], vec![], vec![n(0, 0.5)], vec![n(0, 0.1)], vec![], vec![n(2, 0.3), n(1, 0.4)]];
+        let truth = crate::groundtruth::parse_text(
+            "3 0\n5 1\n5 4\n",
+            std::path::Path::new("t"),
+            false,
+            Kind::SingleRun,
+            6,
+            6,
+        )
+        .expect("gt");
+        let nn = vec![
+            vec![],
+            vec![],
+            vec![n(0, 0.5)],
+            vec![n(0, 0.1)],
+            vec![],
+            vec![n(2, 0.3), n(1, 0.4)],
+        ];
         let s = score_with(&truth, Some(1), &nn);
         assert_eq!(s.positives, 2);
         assert_eq!(s.matched_queries, 3);

@@ -5,7 +5,8 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 /// Exactly the columns of `results.csv`.
-pub const CSV_HEADER: &str = "dataset,pairing,descriptor,model,layer,dim,ap,recall_at_100p,recall_at_1,ms_per_image";
+pub const CSV_HEADER: &str =
+    "dataset,pairing,descriptor,model,layer,dim,ap,recall_at_100p,recall_at_1,ms_per_image";
 
 /// One evaluated (dataset, pairing, descriptor) combination.
 #[derive(Clone, Debug, PartialEq)]
@@ -32,12 +33,20 @@ pub struct ResultRow {
 impl ResultRow {
     /// The curve/column label: `model layer` for CNN rows, the method for hand-crafted ones.
     pub fn label(&self) -> String {
-        if self.descriptor == "cnn" { format!("{} {}", self.model, self.layer) } else { self.descriptor.clone() }
+        if self.descriptor == "cnn" {
+            format!("{} {}", self.model, self.layer)
+        } else {
+            self.descriptor.clone()
+        }
     }
 }
 
 fn csv_field(s: &str) -> String {
-    if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
 }
 
 /// `results.csv`: the header and one line per row.
@@ -103,7 +112,8 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
         }
     }
     for m in &models {
-        let these: Vec<&ResultRow> = real.iter().copied().filter(|r| r.descriptor == "cnn" && r.model == *m).collect();
+        let these: Vec<&ResultRow> =
+            real.iter().copied().filter(|r| r.descriptor == "cnn" && r.model == *m).collect();
         let _ = writeln!(md, "## Table I - AP per layer: {m}\n");
         table(&mut md, &these, |r| r.layer.clone(), |r| r.ap, true);
         let _ = writeln!(md, "Descriptor dimension per layer: {}\n", dims(&these));
@@ -140,7 +150,11 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
             "Queries transformed by seeded photometric transforms (dejavu_image::photometric); the \
              references are untouched. Rows: dataset / pairing / transform; columns: descriptor.\n"
         );
-        let _ = writeln!(md, "| dataset | pairing | transform (synthetic) | {} |", column_names(&synthetic).join(" | "));
+        let _ = writeln!(
+            md,
+            "| dataset | pairing | transform (synthetic) | {} |",
+            column_names(&synthetic).join(" | ")
+        );
         let cols = column_names(&synthetic);
         let _ = writeln!(md, "| --- | --- | --- |{}", " ---: |".repeat(cols.len()));
         let mut groups: BTreeMap<(String, String, String), Vec<&ResultRow>> = BTreeMap::new();
@@ -151,7 +165,11 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
         for ((d, p, t), g) in groups {
             let cells: Vec<String> = cols
                 .iter()
-                .map(|c| g.iter().find(|r| &r.label() == c).map_or("-".to_string(), |r| format!("{:.3}", r.ap)))
+                .map(|c| {
+                    g.iter()
+                        .find(|r| &r.label() == c)
+                        .map_or("-".to_string(), |r| format!("{:.3}", r.ap))
+                })
                 .collect();
             let _ = writeln!(md, "| {d} | {p} | {t} | {} |", cells.join(" | "));
         }
@@ -218,7 +236,13 @@ fn dims(rows: &[&ResultRow]) -> String {
     seen.join(", ")
 }
 
-fn table(md: &mut String, rows: &[&ResultRow], col: impl Fn(&ResultRow) -> String, val: impl Fn(&ResultRow) -> f64, bold_best: bool) {
+fn table(
+    md: &mut String,
+    rows: &[&ResultRow],
+    col: impl Fn(&ResultRow) -> String,
+    val: impl Fn(&ResultRow) -> f64,
+    bold_best: bool,
+) {
     let mut cols: Vec<String> = Vec::new();
     for r in rows {
         let c = col(r);
@@ -270,13 +294,20 @@ mod tests {
         let csv = to_csv(&[row("gp", "a->b tol2", "fire6/concat", 0.81149)]);
         let mut lines = csv.lines();
         assert_eq!(lines.next(), Some(CSV_HEADER));
-        assert_eq!(lines.next(), Some("gp,a->b tol2,cnn,squeezenet,fire6/concat,10,0.8115,0.1000,0.5000,12.35"));
+        assert_eq!(
+            lines.next(),
+            Some("gp,a->b tol2,cnn,squeezenet,fire6/concat,10,0.8115,0.1000,0.5000,12.35")
+        );
         assert_eq!(csv_field("a,b"), "\"a,b\"");
     }
 
     #[test]
     fn markdown_table_bolds_best_layer() {
-        let rows = vec![row("gp", "x", "pool3", 0.3), row("gp", "x", "pool5", 0.7), row("lip6", "single-run", "pool5", 0.2)];
+        let rows = vec![
+            row("gp", "x", "pool3", 0.3),
+            row("gp", "x", "pool5", 0.7),
+            row("lip6", "single-run", "pool5", 0.2),
+        ];
         let md = to_markdown(&rows, &RunInfo::default());
         assert!(md.contains("| dataset | pairing | pool3 | pool5 |"), "{md}");
         assert!(md.contains("| gp | x | 0.300 | **0.700** |"), "{md}");

@@ -37,12 +37,14 @@ pub trait Describer {
     /// Images per [`Describer::describe`] call.
     fn batch_size(&self) -> usize;
     /// Descriptors of `layers` for `images`, one matrix per layer, rows in image order.
-    fn describe(&mut self, images: &[RgbImage], layers: &[String]) -> Result<Vec<DescriptorMatrix>>;
+    fn describe(&mut self, images: &[RgbImage], layers: &[String])
+    -> Result<Vec<DescriptorMatrix>>;
 }
 
 /// Decodes an image file to 8-bit RGB (grey becomes three channels), via `dejavu-image`.
 pub fn decode(path: &std::path::Path) -> Result<RgbImage> {
-    dejavu_image::load_rgb(path).map_err(|e| EvalError::Images { path: path.to_path_buf(), message: e.to_string() })
+    dejavu_image::load_rgb(path)
+        .map_err(|e| EvalError::Images { path: path.to_path_buf(), message: e.to_string() })
 }
 
 #[derive(Clone, Debug)]
@@ -80,7 +82,9 @@ fn progress_bar(show: bool, len: usize, msg: String) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let pb = ProgressBar::new(len as u64);
-    if let Ok(style) = ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} {per_sec} eta {eta}") {
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+    {
         pb.set_style(style.progress_chars("=> "));
     }
     pb.set_message(msg);
@@ -139,7 +143,9 @@ fn ensure_cached(
             }
             let writer = match w {
                 Some(w) => w,
-                None => w.insert(opts.cache.writer(&cache::key(&id, layer, tname, &hashes), m.dim)?),
+                None => {
+                    w.insert(opts.cache.writer(&cache::key(&id, layer, tname, &hashes), m.dim)?)
+                }
             };
             writer.append(&m.data)?;
         }
@@ -153,7 +159,13 @@ fn ensure_cached(
     Ok(SetKeys { hashes })
 }
 
-fn load(opts: &Options, id: &str, layer: &str, transform: &str, keys: &SetKeys) -> Result<cache::Cached> {
+fn load(
+    opts: &Options,
+    id: &str,
+    layer: &str,
+    transform: &str,
+    keys: &SetKeys,
+) -> Result<cache::Cached> {
     let key = cache::key(id, layer, transform, &keys.hashes);
     opts.cache.load(&key)?.ok_or_else(|| EvalError::Cache {
         path: opts.cache.dir().join(&key),
@@ -162,7 +174,11 @@ fn load(opts: &Options, id: &str, layer: &str, transform: &str, keys: &SetKeys) 
 }
 
 /// Evaluates every describer on every dataset.
-pub fn evaluate(datasets: &[Dataset], describers: &mut [Box<dyn Describer>], opts: &Options) -> Result<Evaluation> {
+pub fn evaluate(
+    datasets: &[Dataset],
+    describers: &mut [Box<dyn Describer>],
+    opts: &Options,
+) -> Result<Evaluation> {
     let mut eval = Evaluation::default();
     let suite = if opts.lighting { photometric::suite() } else { Vec::new() };
     for d in datasets {
@@ -172,7 +188,11 @@ pub fn evaluate(datasets: &[Dataset], describers: &mut [Box<dyn Describer>], opt
         tolerances.extend(m.extra_tolerances.iter().copied().filter(|t| *t != main_tol));
         let plot_start = eval.plots.len();
         for t in &tolerances {
-            eval.plots.push(PlotSpec { dataset: m.name.clone(), pairing: m.pairing_label(*t), curves: Vec::new() });
+            eval.plots.push(PlotSpec {
+                dataset: m.name.clone(),
+                pairing: m.pairing_label(*t),
+                curves: Vec::new(),
+            });
         }
         for describer in describers.iter_mut() {
             let id = describer.cache_id();
@@ -182,15 +202,28 @@ pub fn evaluate(datasets: &[Dataset], describers: &mut [Box<dyn Describer>], opt
             };
             let set_label = |role: &str| format!("{who} {}/{role}", m.name);
             // Extract (or find cached) every image set.
-            let q_keys = ensure_cached(describer.as_mut(), &d.queries, None, &set_label("queries"), opts)?;
+            let q_keys =
+                ensure_cached(describer.as_mut(), &d.queries, None, &set_label("queries"), opts)?;
             let r_keys = match d.kind() {
                 Kind::SingleRun => None,
-                Kind::TwoRun => Some(ensure_cached(describer.as_mut(), &d.references, None, &set_label("references"), opts)?),
+                Kind::TwoRun => Some(ensure_cached(
+                    describer.as_mut(),
+                    &d.references,
+                    None,
+                    &set_label("references"),
+                    opts,
+                )?),
             };
             let mut lit_keys = Vec::new();
             for t in &suite {
                 let label = set_label(&format!("queries [synthetic {}]", t.name));
-                lit_keys.push(ensure_cached(describer.as_mut(), &d.queries, Some(t), &label, opts)?);
+                lit_keys.push(ensure_cached(
+                    describer.as_mut(),
+                    &d.queries,
+                    Some(t),
+                    &label,
+                    opts,
+                )?);
             }
             for layer in describer.layers() {
                 let q = load(opts, &id, &layer, "", &q_keys)?;
@@ -206,26 +239,28 @@ pub fn evaluate(datasets: &[Dataset], describers: &mut [Box<dyn Describer>], opt
                     None => q.ms_per_image,
                 };
                 let neighbours = protocol::search(d, &q.matrix, r.as_ref().map(|r| &r.matrix))?;
-                let row = |pairing: String, s: &protocol::Scores, synthetic: Option<String>| ResultRow {
-                    dataset: m.name.clone(),
-                    pairing,
-                    descriptor: describer.descriptor(),
-                    model: describer.model(),
-                    layer: layer.clone(),
-                    dim: q.matrix.dim,
-                    ap: s.ap,
-                    recall_at_100p: s.recall_at_100p,
-                    recall_at_1: s.recall_at_1,
-                    recall_at_5: s.recall_at_5,
-                    recall_at_10: s.recall_at_10,
-                    ms_per_image: ms,
-                    synthetic,
-                };
+                let row =
+                    |pairing: String, s: &protocol::Scores, synthetic: Option<String>| ResultRow {
+                        dataset: m.name.clone(),
+                        pairing,
+                        descriptor: describer.descriptor(),
+                        model: describer.model(),
+                        layer: layer.clone(),
+                        dim: q.matrix.dim,
+                        ap: s.ap,
+                        recall_at_100p: s.recall_at_100p,
+                        recall_at_1: s.recall_at_1,
+                        recall_at_5: s.recall_at_5,
+                        recall_at_10: s.recall_at_10,
+                        ms_per_image: ms,
+                        synthetic,
+                    };
                 for (i, t) in tolerances.iter().enumerate() {
                     let s = protocol::score(d, &neighbours, *t);
                     let r = row(m.pairing_label(*t), &s, None);
                     if let Some(p) = eval.plots.get_mut(plot_start + i) {
-                        let group = if r.model.is_empty() { r.descriptor.clone() } else { r.model.clone() };
+                        let group =
+                            if r.model.is_empty() { r.descriptor.clone() } else { r.model.clone() };
                         p.curves.push(Curve { label: r.label(), group, curve: s.curve.clone() });
                     }
                     eval.rows.push(r);

@@ -20,7 +20,10 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         .map(PathBuf::from)
         .unwrap_or_else(|| workspace().join("../shared/datasets"));
     if !root.join("gardens_point_walking/night_right").is_dir() {
-        eprintln!("skipped: Gardens Point not found under {} (set DEJAVU_DATA_ROOT)", root.display());
+        eprintln!(
+            "skipped: Gardens Point not found under {} (set DEJAVU_DATA_ROOT)",
+            root.display()
+        );
         return;
     }
     let search = dejavu_net::SearchPath::standard(&[], "test");
@@ -31,18 +34,27 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
             return;
         }
     };
-    let manifest = Manifest::load(&workspace().join("configs/datasets/gardens_point_day_right-night_right.toml"), Some(&root))
-        .unwrap_or_else(|e| panic!("{e}"));
+    let manifest = Manifest::load(
+        &workspace().join("configs/datasets/gardens_point_day_right-night_right.toml"),
+        Some(&root),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
     let dataset = Dataset::open(&manifest).unwrap_or_else(|e| panic!("{e}"));
     // (layer, numpy AP at ±2)
-    let expected = [("pool5", 0.783), ("fire6/concat", 0.811), ("fire9/concat", 0.779), ("pool10", 0.317)];
+    let expected =
+        [("pool5", 0.783), ("fire6/concat", 0.811), ("fire9/concat", 0.779), ("pool10", 0.317)];
     let layers: Vec<String> = expected.iter().map(|(l, _)| l.to_string()).collect();
     let backend = dejavu_engine::CpuBackend::new(&model, 0).unwrap_or_else(|e| panic!("{e}"));
     let extractor = dejavu_engine::Extractor::new(model, Box::new(backend));
     let d = CnnDescriber::new(extractor, layers, 8).unwrap_or_else(|e| panic!("{e}"));
     let mut describers: Vec<Box<dyn Describer>> = vec![Box::new(d)];
     let cache_dir = tempfile::tempdir().expect("tempdir");
-    let opts = run::Options { cache: Cache::new(cache_dir.path()), tolerance: None, lighting: false, progress: false };
+    let opts = run::Options {
+        cache: Cache::new(cache_dir.path()),
+        tolerance: None,
+        lighting: false,
+        progress: false,
+    };
     let eval = run::evaluate(&[dataset], &mut describers, &opts).unwrap_or_else(|e| panic!("{e}"));
     for (layer, want) in expected {
         let row = eval

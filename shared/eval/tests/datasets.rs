@@ -31,7 +31,8 @@ fn manifest(name: &str, root: &Path) -> Manifest {
 #[test]
 fn shipped_manifests_parse() {
     let root = Path::new("/nonexistent-root");
-    for entry in std::fs::read_dir(workspace().join("configs/datasets")).expect("configs/datasets") {
+    for entry in std::fs::read_dir(workspace().join("configs/datasets")).expect("configs/datasets")
+    {
         let path = entry.expect("entry").path();
         if path.extension().is_some_and(|e| e == "toml") {
             Manifest::load(&path, Some(root)).unwrap_or_else(|e| panic!("{e}"));
@@ -78,7 +79,8 @@ fn gardens_point_pairings_open() {
         assert_eq!(t2.matches[100], vec![98, 99, 100, 101, 102]);
         assert_eq!(t2.matches[199], vec![197, 198, 199]);
         // Agrees with the shipped ±2 list (third column of ground_truth.txt).
-        let text = std::fs::read_to_string(root.join("gardens_point_walking/ground_truth.txt")).expect("gt");
+        let text = std::fs::read_to_string(root.join("gardens_point_walking/ground_truth.txt"))
+            .expect("gt");
         for line in text.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()) {
             let cols: Vec<&str> = line.split_whitespace().collect();
             let q: usize = cols[0].parse().expect("q");
@@ -106,27 +108,32 @@ fn new_college_matrix_shape_and_interleave() {
     let m = read_mat(&path, Some("truth")).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!((m.rows, m.cols, m.ones.len()), (2146, 2146, 14832));
     assert!(m.ones.iter().all(|&(i, j)| i > j), "strictly lower-triangular");
-    let full = GroundTruth::load_file(&path, None, Some("truth"), Kind::SingleRun, 2146, 2146).expect("gt");
+    let full = GroundTruth::load_file(&path, None, Some("truth"), Kind::SingleRun, 2146, 2146)
+        .expect("gt");
     let even = full.select(Stride { stride: 2, offset: 0 });
     assert_eq!((even.n_queries(), even.ones(), even.queries_with_loop()), (1073, 3541, 413));
     let odd = full.select(Stride { stride: 2, offset: 1 });
     assert_eq!((odd.n_queries(), odd.ones()), (1073, 3543));
     // The wrong image count is reported with the matrix shape.
-    let e = GroundTruth::load_file(&path, None, None, Kind::SingleRun, 1073, 1073).expect_err("size");
+    let e =
+        GroundTruth::load_file(&path, None, None, Kind::SingleRun, 1073, 1073).expect_err("size");
     assert!(e.to_string().contains("2146x2146") && e.to_string().contains("1073"), "{e}");
 }
 
 #[test]
 fn city_centre_and_lip6_indoor_matrices() {
     let Some(root) = data_root() else { return };
-    let m = read_mat(&root.join("lcd_groundtruth_only/city_GT_final.mat"), Some("GT")).unwrap_or_else(|e| panic!("{e}"));
+    let m = read_mat(&root.join("lcd_groundtruth_only/city_GT_final.mat"), Some("GT"))
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!((m.rows, m.cols, m.ones.len()), (1237, 1237, 8321));
     let rows: std::collections::BTreeSet<usize> = m.ones.iter().map(|p| p.0).collect();
     assert_eq!(rows.len(), 551);
     assert_eq!(m.ones.iter().map(|&(i, j)| i - j).min(), Some(509));
-    let m = read_mat(&root.join("lcd_groundtruth_only/Lip6IndoorGroundTruth.mat"), None).unwrap_or_else(|e| panic!("{e}"));
+    let m = read_mat(&root.join("lcd_groundtruth_only/Lip6IndoorGroundTruth.mat"), None)
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!((m.variable.as_str(), m.rows, m.cols, m.ones.len()), ("truth", 388, 388, 884));
-    let e = read_mat(&root.join("lcd_groundtruth_only/city_GT_final.mat"), Some("truth")).expect_err("no such variable");
+    let e = read_mat(&root.join("lcd_groundtruth_only/city_GT_final.mat"), Some("truth"))
+        .expect_err("no such variable");
     assert!(e.to_string().contains("GT"), "{e}");
 }
 
@@ -160,7 +167,12 @@ fn bad_input_errors_name_the_problem() {
     std::fs::write(dir.path().join("pairs.txt"), "3 0\n\n9 1\n").expect("pairs");
     let e = Dataset::open(&Manifest::load(&m, None).expect("manifest")).expect_err("range");
     let msg = e.to_string();
-    assert!(msg.contains("pairs.txt line 3") && msg.contains("index 9 out of range") && msg.contains("5 images"), "{msg}");
+    assert!(
+        msg.contains("pairs.txt line 3")
+            && msg.contains("index 9 out of range")
+            && msg.contains("5 images"),
+        "{msg}"
+    );
 
     // An image the ground truth names is missing: the numbering gap is reported.
     std::fs::write(dir.path().join("pairs.txt"), "3 0\n").expect("pairs");

@@ -16,7 +16,10 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use dejavu_handcrafted::{DenseSift, HandcraftedExtractor, Method, TrainingParams, Vocabulary, bovw_encode, fisher_encode, vlad_encode};
+use dejavu_handcrafted::{
+    DenseSift, HandcraftedExtractor, Method, TrainingParams, Vocabulary, bovw_encode,
+    fisher_encode, vlad_encode,
+};
 
 fn shared_dir() -> PathBuf {
     if let Some(p) = std::env::var_os("DEJAVU_SHARED") {
@@ -29,7 +32,9 @@ fn synthetic(seed: u32) -> image::RgbImage {
     image::RgbImage::from_fn(640, 480, |x, y| {
         let (xf, yf) = (x as f32, y as f32);
         let s = seed as f32;
-        let v = (xf * (0.05 + 0.01 * s)).sin() + (yf * 0.13 + xf * 0.02 * s).cos() + (((x / 13 + y / 7 + seed) % 5) as f32) * 0.3;
+        let v = (xf * (0.05 + 0.01 * s)).sin()
+            + (yf * 0.13 + xf * 0.02 * s).cos()
+            + (((x / 13 + y / 7 + seed) % 5) as f32) * 0.3;
         let g = (100.0 + 40.0 * v).clamp(0.0, 255.0) as u8;
         image::Rgb([g, g, g])
     })
@@ -63,17 +68,35 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let training = (1..9).map(|i| load(i * 20)).collect::<Result<Vec<_>, _>>()?;
         (load(0)?, training, format!("{}", gp.join("Image000.jpg").display()))
     } else {
-        ((synthetic(0)), (1..9).map(synthetic).collect(), "synthetic 640x480 (../shared absent)".to_string())
+        (
+            (synthetic(0)),
+            (1..9).map(synthetic).collect(),
+            "synthetic 640x480 (../shared absent)".to_string(),
+        )
     };
-    println!("image: {source}, 640x480; {} rayon threads; {runs} runs after 3 warm-up", rayon::current_num_threads());
-    let params = TrainingParams { max_descriptors: 20_000, kmeans_iters: 3, gmm_iters: 3, ..TrainingParams::default() };
+    println!(
+        "image: {source}, 640x480; {} rayon threads; {runs} runs after 3 warm-up",
+        rayon::current_num_threads()
+    );
+    let params = TrainingParams {
+        max_descriptors: 20_000,
+        kmeans_iters: 3,
+        gmm_iters: 3,
+        ..TrainingParams::default()
+    };
     let hid = indicatif::ProgressBar::hidden();
     let sift = DenseSift::new(params.sift.clone());
     let mut stages = Vec::new();
-    println!("| method | dim | median ms | min ms | p90 ms | CPU ms/image (all threads) | dense SIFT median ms | descriptors |");
+    println!(
+        "| method | dim | median ms | min ms | p90 ms | CPU ms/image (all threads) | dense SIFT median ms | descriptors |"
+    );
     println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for m in Method::ALL {
-        let vocab = if m.needs_vocabulary() { Some(Vocabulary::train_with(m, &training, &params, 1, &hid)?) } else { None };
+        let vocab = if m.needs_vocabulary() {
+            Some(Vocabulary::train_with(m, &training, &params, 1, &hid)?)
+        } else {
+            None
+        };
         if let Some(v) = &vocab {
             let descs = sift.describe_rgb(&img)?;
             let time = |f: &dyn Fn()| {
@@ -84,10 +107,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 s.elapsed().as_secs_f64() * 1e3 / 5.0
             };
             let line = match (v.pca(), v.kmeans(), v.gmm()) {
-                (None, Some(k), _) => format!("{m}: assign+histogram {:.1} ms", time(&|| drop(bovw_encode(&descs, k)))),
+                (None, Some(k), _) => format!(
+                    "{m}: assign+histogram {:.1} ms",
+                    time(&|| drop(bovw_encode(&descs, k)))
+                ),
                 (Some(p), Some(k), _) => {
                     let r = p.project(&descs);
-                    format!("{m}: PCA {:.1} ms, VLAD {:.1} ms", time(&|| drop(p.project(&descs))), time(&|| drop(vlad_encode(&r, k))))
+                    format!(
+                        "{m}: PCA {:.1} ms, VLAD {:.1} ms",
+                        time(&|| drop(p.project(&descs))),
+                        time(&|| drop(vlad_encode(&r, k)))
+                    )
                 }
                 (Some(p), None, Some(g)) => {
                     let r = p.project(&descs);
@@ -134,7 +164,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         } else {
             ("-".into(), "-".into())
         };
-        println!("| {m} | {} | {med:.1} | {min:.1} | {p90:.1} | {cpu} | {sift_ms} | {n} |", m.dim());
+        println!(
+            "| {m} | {} | {med:.1} | {min:.1} | {p90:.1} | {cpu} | {sift_ms} | {n} |",
+            m.dim()
+        );
     }
     println!();
     println!("encoding stages (mean of 5): {}", stages.join("; "));

@@ -120,7 +120,9 @@ mod tests {
         let words = KMeans::from_centres(vec![0.0, 0.0, 1.0, 1.0], 2).expect("ok");
         let h = bovw_encode(&[0.1, 0.0, 0.9, 1.0, 1.0, 0.8, 0.0, 0.2, 0.1, 0.1], &words);
         // 3 votes for word 0, 2 for word 1.
-        assert!((h[0] - 3.0 / 13f32.sqrt()).abs() < 1e-6 && (h[1] - 2.0 / 13f32.sqrt()).abs() < 1e-6);
+        assert!(
+            (h[0] - 3.0 / 13f32.sqrt()).abs() < 1e-6 && (h[1] - 2.0 / 13f32.sqrt()).abs() < 1e-6
+        );
         assert_eq!(bovw_encode(&[], &words), vec![0.0, 0.0]);
     }
 
@@ -142,7 +144,8 @@ mod tests {
 
     #[test]
     fn fisher_is_unit_with_right_dim_and_zero_at_the_mean() {
-        let g = Gmm::from_parts(vec![0.5, 0.5], vec![0.0, 0.0, 5.0, 5.0], vec![1.0, 1.0, 2.0, 2.0]).expect("ok");
+        let g = Gmm::from_parts(vec![0.5, 0.5], vec![0.0, 0.0, 5.0, 5.0], vec![1.0, 1.0, 2.0, 2.0])
+            .expect("ok");
         let fv = fisher_encode(&[0.5, -0.2, 4.0, 6.0, 5.5, 5.1], &g);
         assert_eq!(fv.len(), 2 * 2 * 2);
         assert!((norm(&fv) - 1.0).abs() < 1e-5);
@@ -154,7 +157,8 @@ mod tests {
         let x = [1.0f32, -2.0];
         let fv = fisher_encode(&x, &g);
         let c = 1.0 / 0.5f32.sqrt();
-        let raw = [c * 1.0, c * -2.0, 0.0, 0.0, c / 2f32.sqrt() * 0.0, c / 2f32.sqrt() * 3.0, 0.0, 0.0];
+        let raw =
+            [c * 1.0, c * -2.0, 0.0, 0.0, c / 2f32.sqrt() * 0.0, c / 2f32.sqrt() * 3.0, 0.0, 0.0];
         let mut want: Vec<f32> = raw.iter().map(|v: &f32| v.signum() * v.abs().sqrt()).collect();
         let nn = norm(&want);
         want.iter_mut().for_each(|v| *v /= nn);

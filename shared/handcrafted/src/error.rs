@@ -11,7 +11,9 @@ pub enum HandcraftedError {
     #[error("unknown hand-crafted descriptor {0:?}: expected one of gist, bovw, vlad, fv")]
     UnknownMethod(String),
     /// BoVW, VLAD and FV need a trained vocabulary.
-    #[error("{method} needs a vocabulary: train one (Vocabulary::train) or load one (Vocabulary::load)")]
+    #[error(
+        "{method} needs a vocabulary: train one (Vocabulary::train) or load one (Vocabulary::load)"
+    )]
     MissingVocabulary { method: Method },
     /// A vocabulary trained for another method was handed to an extractor.
     #[error("vocabulary was trained for {found}, but the extractor is {expected}")]

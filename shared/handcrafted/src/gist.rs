@@ -49,7 +49,13 @@ pub struct GistParams {
 
 impl Default for GistParams {
     fn default() -> Self {
-        GistParams { image_size: 256, orientations_per_scale: vec![8; 4], number_blocks: 4, fc_prefilt: 4.0, boundary_extension: 32 }
+        GistParams {
+            image_size: 256,
+            orientations_per_scale: vec![8; 4],
+            number_blocks: 4,
+            fc_prefilt: 4.0,
+            boundary_extension: 32,
+        }
     }
 }
 
@@ -82,7 +88,12 @@ impl Fft2 {
     }
 
     /// `buf` `[y][x]` -> spectrum `[kx][ky]` (in `buf`).
-    fn forward(&self, buf: &mut Vec<Complex32>, tmp: &mut Vec<Complex32>, scratch: &mut [Complex32]) {
+    fn forward(
+        &self,
+        buf: &mut Vec<Complex32>,
+        tmp: &mut Vec<Complex32>,
+        scratch: &mut [Complex32],
+    ) {
         self.fwd.process_with_scratch(buf, scratch);
         transpose(buf, tmp, self.n);
         self.fwd.process_with_scratch(tmp, scratch);
@@ -227,7 +238,9 @@ impl Gist {
                         } else if tr > std::f32::consts::PI {
                             tr -= std::f32::consts::TAU;
                         }
-                        let v = (-10.0 * 0.35 * (fr / n as f32 / f0 - 1.0).powi(2) - 2.0 * ang * std::f32::consts::PI * tr * tr).exp();
+                        let v = (-10.0 * 0.35 * (fr / n as f32 / f0 - 1.0).powi(2)
+                            - 2.0 * ang * std::f32::consts::PI * tr * tr)
+                            .exp();
                         if v >= ZERO {
                             g[kx * n + ky] = v;
                             active[kx] = true;
@@ -237,7 +250,13 @@ impl Gist {
                 filters.push(Filter { g, active });
             }
         }
-        Gist { pre: Fft2::new(&mut planner, np), pre_gauss, gabor: Fft2::new(&mut planner, n), filters, params }
+        Gist {
+            pre: Fft2::new(&mut planner, np),
+            pre_gauss,
+            gabor: Fft2::new(&mut planner, n),
+            filters,
+            params,
+        }
     }
 
     /// The settings.
@@ -266,9 +285,16 @@ impl Gist {
             });
         }
         let img = grey.resize_crop_square(s);
-        let (lo, hi) = img.data().iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
+        let (lo, hi) = img
+            .data()
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
         if !lo.is_finite() || !hi.is_finite() {
-            return Err(HandcraftedError::BadImage { width: grey.width() as u32, height: grey.height() as u32, reason: "non-finite pixel".into() });
+            return Err(HandcraftedError::BadImage {
+                width: grey.width() as u32,
+                height: grey.height() as u32,
+                reason: "non-finite pixel".into(),
+            });
         }
         let span = if hi > lo { 255.0 / (hi - lo) } else { 0.0 };
         let stretched: Vec<f32> = img.data().iter().map(|v| (v - lo) * span).collect();
@@ -294,7 +320,9 @@ impl Gist {
                     for (kx, on) in f.active.iter().enumerate() {
                         if *on {
                             let r = kx * n..(kx + 1) * n;
-                            for ((o, c), g) in buf[r.clone()].iter_mut().zip(&spec[r.clone()]).zip(&f.g[r]) {
+                            for ((o, c), g) in
+                                buf[r.clone()].iter_mut().zip(&spec[r.clone()]).zip(&f.g[r])
+                            {
                                 *o = c * *g;
                             }
                         }
@@ -307,9 +335,13 @@ impl Gist {
                             let mut acc = 0.0f32;
                             for y in edges[by]..edges[by + 1] {
                                 let row = &buf[(y + be) * n + be..(y + be) * n + be + s];
-                                acc += row[edges[bx]..edges[bx + 1]].iter().map(|c| c.norm_sqr().sqrt()).sum::<f32>();
+                                acc += row[edges[bx]..edges[bx + 1]]
+                                    .iter()
+                                    .map(|c| c.norm_sqr().sqrt())
+                                    .sum::<f32>();
                             }
-                            let cnt = ((edges[by + 1] - edges[by]) * (edges[bx + 1] - edges[bx])) as f32;
+                            let cnt =
+                                ((edges[by + 1] - edges[by]) * (edges[bx + 1] - edges[bx])) as f32;
                             v[bx * nb + by] = acc / cnt / (n * n) as f32;
                         }
                     }
@@ -332,13 +364,15 @@ impl Gist {
         let scale = 1.0 / (np * np) as f32;
         let mut scratch = self.pre.scratch();
         let mut tmp = Vec::new();
-        let lowpass = |data: &[f32], tmp: &mut Vec<Complex32>, scratch: &mut [Complex32]| -> Vec<Complex32> {
-            let mut buf: Vec<Complex32> = data.iter().map(|v| Complex32::new(*v, 0.0)).collect();
-            self.pre.forward(&mut buf, tmp, scratch);
-            buf.iter_mut().zip(&self.pre_gauss).for_each(|(c, g)| *c *= *g * scale);
-            self.pre.inverse(&mut buf, tmp, scratch, None, 0..np);
-            buf
-        };
+        let lowpass =
+            |data: &[f32], tmp: &mut Vec<Complex32>, scratch: &mut [Complex32]| -> Vec<Complex32> {
+                let mut buf: Vec<Complex32> =
+                    data.iter().map(|v| Complex32::new(*v, 0.0)).collect();
+                self.pre.forward(&mut buf, tmp, scratch);
+                buf.iter_mut().zip(&self.pre_gauss).for_each(|(c, g)| *c *= *g * scale);
+                self.pre.inverse(&mut buf, tmp, scratch, None, 0..np);
+                buf
+            };
         let low = lowpass(&p, &mut tmp, &mut scratch);
         let white: Vec<f32> = p.iter().zip(&low).map(|(v, l)| v - l.re).collect();
         let sq: Vec<f32> = white.iter().map(|v| v * v).collect();
@@ -367,7 +401,10 @@ mod tests {
     }
 
     fn argmax(e: &[f32]) -> usize {
-        e.iter().enumerate().fold((0, f32::NEG_INFINITY), |b, (i, v)| if *v > b.1 { (i, *v) } else { b }).0
+        e.iter()
+            .enumerate()
+            .fold((0, f32::NEG_INFINITY), |b, (i, v)| if *v > b.1 { (i, *v) } else { b })
+            .0
     }
 
     #[test]
@@ -390,11 +427,19 @@ mod tests {
     #[test]
     fn invariant_to_affine_intensity_and_distinguishes_scenes() {
         let gist = Gist::new(GistParams::default());
-        let scene = |x: usize, y: usize| ((x as f32 * 0.05).sin() * (y as f32 * 0.13).cos() + ((x + y) % 37) as f32 / 37.0) * 0.5;
+        let scene = |x: usize, y: usize| {
+            ((x as f32 * 0.05).sin() * (y as f32 * 0.13).cos() + ((x + y) % 37) as f32 / 37.0) * 0.5
+        };
         let a = gist.describe_grey(&GreyImage::from_fn(320, 240, scene)).expect("gist");
-        let b = gist.describe_grey(&GreyImage::from_fn(320, 240, |x, y| 0.3 * scene(x, y) + 0.2)).expect("gist");
-        let other = gist.describe_grey(&GreyImage::from_fn(320, 240, |x, y| ((x / 9 + y / 17) % 3) as f32)).expect("gist");
-        let dist = |p: &[f32], q: &[f32]| p.iter().zip(q).map(|(x, y)| (x - y).powi(2)).sum::<f32>().sqrt();
+        let b = gist
+            .describe_grey(&GreyImage::from_fn(320, 240, |x, y| 0.3 * scene(x, y) + 0.2))
+            .expect("gist");
+        let other = gist
+            .describe_grey(&GreyImage::from_fn(320, 240, |x, y| ((x / 9 + y / 17) % 3) as f32))
+            .expect("gist");
+        let dist = |p: &[f32], q: &[f32]| {
+            p.iter().zip(q).map(|(x, y)| (x - y).powi(2)).sum::<f32>().sqrt()
+        };
         assert!(dist(&a, &b) < 1e-3, "{}", dist(&a, &b));
         assert!(dist(&a, &other) > 0.1, "{}", dist(&a, &other));
         // A flat image is finite (all zero before normalisation is allowed).

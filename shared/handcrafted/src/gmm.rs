@@ -30,10 +30,19 @@ fn fit_err(reason: String) -> HandcraftedError {
 
 impl Gmm {
     /// From stored parts (`k` weights, `k x dim` means and variances).
-    pub fn from_parts(weights: Vec<f32>, means: Vec<f32>, vars: Vec<f32>) -> Result<Self, HandcraftedError> {
+    pub fn from_parts(
+        weights: Vec<f32>,
+        means: Vec<f32>,
+        vars: Vec<f32>,
+    ) -> Result<Self, HandcraftedError> {
         let k = weights.len();
-        if k == 0 || means.is_empty() || !means.len().is_multiple_of(k) || vars.len() != means.len() {
-            return Err(fit_err(format!("{k} weights, {} means, {} variances", means.len(), vars.len())));
+        if k == 0 || means.is_empty() || !means.len().is_multiple_of(k) || vars.len() != means.len()
+        {
+            return Err(fit_err(format!(
+                "{k} weights, {} means, {} variances",
+                means.len(),
+                vars.len()
+            )));
         }
         if weights.iter().chain(&means).chain(&vars).any(|v| !v.is_finite()) {
             return Err(fit_err("non-finite parameter".into()));
@@ -69,7 +78,12 @@ impl Gmm {
         seed: u64,
         progress: &indicatif::ProgressBar,
     ) -> Result<Self, HandcraftedError> {
-        let km = KMeans::train(data, dim, &KMeansParams { max_iter: 10, ..KMeansParams::new(k, seed) }, progress)?;
+        let km = KMeans::train(
+            data,
+            dim,
+            &KMeansParams { max_iter: 10, ..KMeansParams::new(k, seed) },
+            progress,
+        )?;
         let n = data.len() / dim;
         // Per-dimension data variance -> floor.
         let mut mu = vec![0.0f64; dim];
@@ -83,7 +97,9 @@ impl Gmm {
         let floor: Vec<f32> = mu
             .iter()
             .zip(&sq)
-            .map(|(m, s)| ((s / n as f64 - (m / n as f64).powi(2)).max(1e-12) * f64::from(VAR_FLOOR)) as f32)
+            .map(|(m, s)| {
+                ((s / n as f64 - (m / n as f64).powi(2)).max(1e-12) * f64::from(VAR_FLOOR)) as f32
+            })
             .collect();
         // Start: hard responsibilities from k-means.
         let assign = km.assign(data);
@@ -221,7 +237,15 @@ fn lift(block: &[f32], d: usize) -> Vec<f32> {
 
 /// Parameters from statistics. A component with (almost) no mass keeps its previous parameters
 /// (or, at the start, the data's mean and floor-scaled spread) with a tiny weight.
-fn m_step(s0: &[f64], s1: &[f64], s2: &[f64], n: usize, d: usize, floor: &[f32], prev: Option<&Gmm>) -> Result<Gmm, HandcraftedError> {
+fn m_step(
+    s0: &[f64],
+    s1: &[f64],
+    s2: &[f64],
+    n: usize,
+    d: usize,
+    floor: &[f32],
+    prev: Option<&Gmm>,
+) -> Result<Gmm, HandcraftedError> {
     let k = s0.len();
     let mut weights = Vec::with_capacity(k);
     let mut means = Vec::with_capacity(k * d);
@@ -274,11 +298,21 @@ mod tests {
     #[test]
     fn recovers_known_means_variances_and_weights() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let truth = [([0.0f32, 0.0], [1.0f32, 0.25], 0.5f32), ([8.0, 3.0], [0.5, 2.0], 0.3), ([-6.0, 9.0], [2.0, 1.0], 0.2)];
+        let truth = [
+            ([0.0f32, 0.0], [1.0f32, 0.25], 0.5f32),
+            ([8.0, 3.0], [0.5, 2.0], 0.3),
+            ([-6.0, 9.0], [2.0, 1.0], 0.2),
+        ];
         let mut data = Vec::new();
         for i in 0..6000 {
             let f = (i % 10) as f32 / 10.0;
-            let (m, v, _) = if f < 0.5 { truth[0] } else if f < 0.8 { truth[1] } else { truth[2] };
+            let (m, v, _) = if f < 0.5 {
+                truth[0]
+            } else if f < 0.8 {
+                truth[1]
+            } else {
+                truth[2]
+            };
             data.push(m[0] + v[0].sqrt() * gauss(&mut rng));
             data.push(m[1] + v[1].sqrt() * gauss(&mut rng));
         }
@@ -286,13 +320,24 @@ mod tests {
         for (m, v, w) in truth {
             let j = (0..3)
                 .min_by(|&a, &b| {
-                    let da = (g.means()[a * 2] - m[0]).powi(2) + (g.means()[a * 2 + 1] - m[1]).powi(2);
-                    let db = (g.means()[b * 2] - m[0]).powi(2) + (g.means()[b * 2 + 1] - m[1]).powi(2);
+                    let da =
+                        (g.means()[a * 2] - m[0]).powi(2) + (g.means()[a * 2 + 1] - m[1]).powi(2);
+                    let db =
+                        (g.means()[b * 2] - m[0]).powi(2) + (g.means()[b * 2 + 1] - m[1]).powi(2);
                     da.total_cmp(&db)
                 })
                 .expect("3 components");
-            assert!((g.means()[j * 2] - m[0]).abs() < 0.1 && (g.means()[j * 2 + 1] - m[1]).abs() < 0.1, "{:?}", g.means());
-            assert!((g.vars()[j * 2] / v[0] - 1.0).abs() < 0.1 && (g.vars()[j * 2 + 1] / v[1] - 1.0).abs() < 0.1, "{:?}", g.vars());
+            assert!(
+                (g.means()[j * 2] - m[0]).abs() < 0.1 && (g.means()[j * 2 + 1] - m[1]).abs() < 0.1,
+                "{:?}",
+                g.means()
+            );
+            assert!(
+                (g.vars()[j * 2] / v[0] - 1.0).abs() < 0.1
+                    && (g.vars()[j * 2 + 1] / v[1] - 1.0).abs() < 0.1,
+                "{:?}",
+                g.vars()
+            );
             assert!((g.weights()[j] - w).abs() < 0.02, "{:?}", g.weights());
         }
         let p = g.posteriors(&data[..20]);

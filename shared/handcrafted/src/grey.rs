@@ -38,11 +38,20 @@ impl GreyImage {
     pub fn from_rgb(img: &image::RgbImage) -> Result<Self, HandcraftedError> {
         let (w, h) = img.dimensions();
         if w == 0 || h == 0 {
-            return Err(HandcraftedError::BadImage { width: w, height: h, reason: "empty image".into() });
+            return Err(HandcraftedError::BadImage {
+                width: w,
+                height: h,
+                reason: "empty image".into(),
+            });
         }
         let data = img
             .pixels()
-            .map(|p| (0.2989 * f32::from(p.0[0]) + 0.5870 * f32::from(p.0[1]) + 0.1140 * f32::from(p.0[2])) / 255.0)
+            .map(|p| {
+                (0.2989 * f32::from(p.0[0])
+                    + 0.5870 * f32::from(p.0[1])
+                    + 0.1140 * f32::from(p.0[2]))
+                    / 255.0
+            })
             .collect();
         Ok(GreyImage { width: w as usize, height: h as usize, data })
     }

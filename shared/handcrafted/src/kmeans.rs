@@ -57,7 +57,12 @@ impl KMeans {
     }
 
     /// Clusters the `dim`-long rows of `data`.
-    pub fn train(data: &[f32], dim: usize, params: &KMeansParams, progress: &indicatif::ProgressBar) -> Result<Self, HandcraftedError> {
+    pub fn train(
+        data: &[f32],
+        dim: usize,
+        params: &KMeansParams,
+        progress: &indicatif::ProgressBar,
+    ) -> Result<Self, HandcraftedError> {
         let k = params.k;
         if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(fit_err(format!("{} values are not {dim}-d points", data.len())));
@@ -70,13 +75,20 @@ impl KMeans {
             return Err(fit_err("non-finite input value".into()));
         }
         let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
-        let mut km = KMeans::from_centres(plus_plus(data, dim, k, params.init_sample_per_centre, &mut rng), dim)?;
+        let mut km = KMeans::from_centres(
+            plus_plus(data, dim, k, params.init_sample_per_centre, &mut rng),
+            dim,
+        )?;
         progress.set_length(params.max_iter as u64);
         progress.set_position(0);
         let mut prev: Vec<u32> = Vec::new();
         for _ in 0..params.max_iter {
             let assign = nearest(data, &km.centres, &km.norms, dim);
-            let changed = if prev.is_empty() { n } else { assign.iter().zip(&prev).filter(|(a, p)| a.0 != **p).count() };
+            let changed = if prev.is_empty() {
+                n
+            } else {
+                assign.iter().zip(&prev).filter(|(a, p)| a.0 != **p).count()
+            };
             prev = assign.iter().map(|a| a.0).collect();
             km = KMeans::from_centres(update(data, dim, k, &assign, &km.centres), dim)?;
             progress.inc(1);
@@ -109,10 +121,17 @@ impl KMeans {
 }
 
 /// k-means++ (Arthur & Vassilvitskii 2007) on a seeded subsample.
-fn plus_plus(data: &[f32], dim: usize, k: usize, per_centre: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+fn plus_plus(
+    data: &[f32],
+    dim: usize,
+    k: usize,
+    per_centre: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<f32> {
     let n = data.len() / dim;
     let m = n.min(per_centre.max(1) * k);
-    let sample: Vec<usize> = if m == n { (0..n).collect() } else { rand::seq::index::sample(rng, n, m).into_vec() };
+    let sample: Vec<usize> =
+        if m == n { (0..n).collect() } else { rand::seq::index::sample(rng, n, m).into_vec() };
     let pts: Vec<&[f32]> = sample.iter().map(|&i| &data[i * dim..(i + 1) * dim]).collect();
     let sq = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
     let mut centres = Vec::with_capacity(k * dim);
@@ -158,21 +177,21 @@ fn update(data: &[f32], dim: usize, k: usize, assign: &[(u32, f32)], old: &[f32]
     let mut taken = vec![false; assign.len()];
     for c in 0..k {
         if counts[c] == 0 {
-            let far = assign
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| !taken[*i])
-                .fold(None::<(usize, f32)>, |best, (i, a)| match best {
+            let far = assign.iter().enumerate().filter(|(i, _)| !taken[*i]).fold(
+                None::<(usize, f32)>,
+                |best, (i, a)| match best {
                     Some((_, d)) if d >= a.1 => best,
                     _ => Some((i, a.1)),
-                });
+                },
+            );
             if let Some((i, _)) = far {
                 taken[i] = true;
                 out[c * dim..(c + 1) * dim].copy_from_slice(&data[i * dim..(i + 1) * dim]);
             }
         } else {
             let inv = 1.0 / counts[c] as f64;
-            for (o, s) in out[c * dim..(c + 1) * dim].iter_mut().zip(&sums[c * dim..(c + 1) * dim]) {
+            for (o, s) in out[c * dim..(c + 1) * dim].iter_mut().zip(&sums[c * dim..(c + 1) * dim])
+            {
                 *o = (s * inv) as f32;
             }
         }
@@ -201,7 +220,9 @@ mod tests {
     #[test]
     fn separable_clusters_are_found() {
         let (data, means) = blobs(200, 1);
-        let km = KMeans::train(&data, 4, &KMeansParams::new(3, 7), &indicatif::ProgressBar::hidden()).expect("fit");
+        let km =
+            KMeans::train(&data, 4, &KMeansParams::new(3, 7), &indicatif::ProgressBar::hidden())
+                .expect("fit");
         for m in &means {
             let best = km
                 .centres()

@@ -163,7 +163,10 @@ impl HandcraftedExtractor {
             (m, None) => return Err(HandcraftedError::MissingVocabulary { method: m }),
             (m, Some(v)) => {
                 if v.method() != m {
-                    return Err(HandcraftedError::VocabularyMismatch { expected: m, found: v.method() });
+                    return Err(HandcraftedError::VocabularyMismatch {
+                        expected: m,
+                        found: v.method(),
+                    });
                 }
                 Inner::Encoded { sift: DenseSift::new(v.sift_params().clone()), vocab: v }
             }

@@ -4,12 +4,21 @@
 use gemm::Parallelism;
 
 fn parallelism(flops: usize) -> Parallelism {
-    if flops < 1 << 20 { Parallelism::None } else { Parallelism::Rayon(rayon::current_num_threads()) }
+    if flops < 1 << 20 {
+        Parallelism::None
+    } else {
+        Parallelism::Rayon(rayon::current_num_threads())
+    }
 }
 
 /// `A (n x d) * B (k x d)^T`, an `n x k` matrix.
 pub(crate) fn matmul_nt(a: &[f32], n: usize, b: &[f32], k: usize, d: usize) -> Vec<f32> {
-    assert!(a.len() == n * d && b.len() == k * d, "matmul_nt: shapes {n}x{d}, {k}x{d} vs {} / {}", a.len(), b.len());
+    assert!(
+        a.len() == n * d && b.len() == k * d,
+        "matmul_nt: shapes {n}x{d}, {k}x{d} vs {} / {}",
+        a.len(),
+        b.len()
+    );
     let mut out = vec![0.0f32; n * k];
     if n == 0 || k == 0 || d == 0 {
         return out;
@@ -19,11 +28,24 @@ pub(crate) fn matmul_nt(a: &[f32], n: usize, b: &[f32], k: usize, d: usize) -> V
     // lengths were checked above, so every access is in bounds; dst does not alias lhs or rhs.
     unsafe {
         gemm::gemm(
-            n, k, d,
-            out.as_mut_ptr(), 1, k as isize, false,
-            a.as_ptr(), 1, d as isize,
-            b.as_ptr(), d as isize, 1,
-            0.0, 1.0, false, false, false,
+            n,
+            k,
+            d,
+            out.as_mut_ptr(),
+            1,
+            k as isize,
+            false,
+            a.as_ptr(),
+            1,
+            d as isize,
+            b.as_ptr(),
+            d as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
             parallelism(n * k * d),
         );
     }
@@ -32,7 +54,12 @@ pub(crate) fn matmul_nt(a: &[f32], n: usize, b: &[f32], k: usize, d: usize) -> V
 
 /// `A (n x p)^T * B (n x q)`, a `p x q` matrix.
 pub(crate) fn matmul_tn(a: &[f32], n: usize, p: usize, b: &[f32], q: usize) -> Vec<f32> {
-    assert!(a.len() == n * p && b.len() == n * q, "matmul_tn: shapes {n}x{p}, {n}x{q} vs {} / {}", a.len(), b.len());
+    assert!(
+        a.len() == n * p && b.len() == n * q,
+        "matmul_tn: shapes {n}x{p}, {n}x{q} vs {} / {}",
+        a.len(),
+        b.len()
+    );
     let mut out = vec![0.0f32; p * q];
     if n == 0 || p == 0 || q == 0 {
         return out;
@@ -41,11 +68,24 @@ pub(crate) fn matmul_tn(a: &[f32], n: usize, p: usize, b: &[f32], q: usize) -> V
     // 1, column stride p; rhs is B n x q row-major. Lengths checked above; no aliasing.
     unsafe {
         gemm::gemm(
-            p, q, n,
-            out.as_mut_ptr(), 1, q as isize, false,
-            a.as_ptr(), p as isize, 1,
-            b.as_ptr(), 1, q as isize,
-            0.0, 1.0, false, false, false,
+            p,
+            q,
+            n,
+            out.as_mut_ptr(),
+            1,
+            q as isize,
+            false,
+            a.as_ptr(),
+            p as isize,
+            1,
+            b.as_ptr(),
+            1,
+            q as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
             parallelism(n * p * q),
         );
     }
@@ -64,9 +104,18 @@ const BLOCK: usize = 4096;
 /// distance to it. Per block of points one matrix product computes `|c|^2 - 2 x.c` directly
 /// (the destination starts as the broadcast `|c|^2`); `|x|^2` is added to the minimum only.
 /// Ties go to the lowest index.
-pub(crate) fn nearest(points: &[f32], centres: &[f32], centre_norms: &[f32], d: usize) -> Vec<(u32, f32)> {
+pub(crate) fn nearest(
+    points: &[f32],
+    centres: &[f32],
+    centre_norms: &[f32],
+    d: usize,
+) -> Vec<(u32, f32)> {
     let k = centre_norms.len();
-    assert!(d > 0 && centres.len() == k * d, "nearest: {} centre values for {k} x {d}", centres.len());
+    assert!(
+        d > 0 && centres.len() == k * d,
+        "nearest: {} centre values for {k} x {d}",
+        centres.len()
+    );
     let mut out = Vec::with_capacity(points.len() / d);
     let mut dist = Vec::new();
     for block in points.chunks(BLOCK * d) {
@@ -80,11 +129,24 @@ pub(crate) fn nearest(points: &[f32], centres: &[f32], centre_norms: &[f32], d: 
             // `dist` holds n * k values, `block` n * d, `centres` k * d (asserted above).
             unsafe {
                 gemm::gemm(
-                    n, k, d,
-                    dist.as_mut_ptr(), 1, k as isize, true,
-                    block.as_ptr(), 1, d as isize,
-                    centres.as_ptr(), d as isize, 1,
-                    1.0, -2.0, false, false, false,
+                    n,
+                    k,
+                    d,
+                    dist.as_mut_ptr(),
+                    1,
+                    k as isize,
+                    true,
+                    block.as_ptr(),
+                    1,
+                    d as isize,
+                    centres.as_ptr(),
+                    d as isize,
+                    1,
+                    1.0,
+                    -2.0,
+                    false,
+                    false,
+                    false,
                     parallelism(n * k * d),
                 );
             }

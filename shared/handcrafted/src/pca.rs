@@ -19,10 +19,17 @@ fn fit_err(reason: String) -> HandcraftedError {
 
 impl Pca {
     /// From stored parts: `mean` (`in_dim`), `components` (`out_dim x in_dim`, row-major).
-    pub fn from_parts(mean: Vec<f32>, components: Vec<f32>, out_dim: usize) -> Result<Self, HandcraftedError> {
+    pub fn from_parts(
+        mean: Vec<f32>,
+        components: Vec<f32>,
+        out_dim: usize,
+    ) -> Result<Self, HandcraftedError> {
         let in_dim = mean.len();
         if in_dim == 0 || out_dim == 0 || out_dim > in_dim || components.len() != in_dim * out_dim {
-            return Err(fit_err(format!("{} component values for {out_dim} x {in_dim}", components.len())));
+            return Err(fit_err(format!(
+                "{} component values for {out_dim} x {in_dim}",
+                components.len()
+            )));
         }
         if mean.iter().chain(&components).any(|v| !v.is_finite()) {
             return Err(fit_err("non-finite value".into()));
@@ -50,7 +57,10 @@ impl Pca {
         }
         mean.iter_mut().for_each(|m| *m /= n as f64);
         let mean: Vec<f32> = mean.into_iter().map(|m| m as f32).collect();
-        let centred: Vec<f32> = data.chunks_exact(in_dim).flat_map(|r| r.iter().zip(&mean).map(|(v, m)| v - m)).collect();
+        let centred: Vec<f32> = data
+            .chunks_exact(in_dim)
+            .flat_map(|r| r.iter().zip(&mean).map(|(v, m)| v - m))
+            .collect();
         let cov = matmul_tn(&centred, n, in_dim, &centred, in_dim);
         let mut a: Vec<f64> = cov.iter().map(|v| f64::from(*v) / (n - 1) as f64).collect();
         let (vals, vecs) = jacobi_eigen(&mut a, in_dim);
@@ -60,7 +70,8 @@ impl Pca {
         for &c in order.iter().take(out_dim) {
             // Column c of vecs; sign fixed so that its largest-magnitude entry is positive.
             let col: Vec<f64> = (0..in_dim).map(|r| vecs[r * in_dim + c]).collect();
-            let big = col.iter().copied().fold(0.0f64, |b, v| if v.abs() > b.abs() { v } else { b });
+            let big =
+                col.iter().copied().fold(0.0f64, |b, v| if v.abs() > b.abs() { v } else { b });
             let s = if big < 0.0 { -1.0 } else { 1.0 };
             components.extend(col.iter().map(|v| (v * s) as f32));
         }
@@ -90,8 +101,10 @@ impl Pca {
     /// Projects the `in_dim`-long rows of `data` (`n x out_dim` result).
     pub fn project(&self, data: &[f32]) -> Vec<f32> {
         let n = data.len() / self.in_dim;
-        let centred: Vec<f32> =
-            data.chunks_exact(self.in_dim).flat_map(|r| r.iter().zip(&self.mean).map(|(v, m)| v - m)).collect();
+        let centred: Vec<f32> = data
+            .chunks_exact(self.in_dim)
+            .flat_map(|r| r.iter().zip(&self.mean).map(|(v, m)| v - m))
+            .collect();
         matmul_nt(&centred, n, &self.components, self.out_dim, self.in_dim)
     }
 }
@@ -105,7 +118,10 @@ fn jacobi_eigen(a: &mut [f64], n: usize) -> (Vec<f64>, Vec<f64>) {
     }
     let total: f64 = a.iter().map(|x| x * x).sum::<f64>().max(f64::MIN_POSITIVE);
     for _sweep in 0..60 {
-        let off: f64 = (0..n).flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| a[i * n + j].powi(2)).sum();
+        let off: f64 = (0..n)
+            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[i * n + j].powi(2))
+            .sum();
         if off <= 1e-22 * total {
             break;
         }

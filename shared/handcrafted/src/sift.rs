@@ -84,7 +84,11 @@ impl DenseSift {
     pub fn describe(&self, grey: &GreyImage) -> Result<Vec<f32>, HandcraftedError> {
         let (w, h) = (grey.width(), grey.height());
         let bmax = self.params.bin_sizes.iter().copied().max().unwrap_or(0);
-        let bad = |reason: String| HandcraftedError::BadImage { width: w as u32, height: h as u32, reason };
+        let bad = |reason: String| HandcraftedError::BadImage {
+            width: w as u32,
+            height: h as u32,
+            reason,
+        };
         if bmax == 0 || self.params.bin_sizes.contains(&0) || self.params.step == 0 {
             return Err(bad(format!("invalid dense-SIFT settings {:?}", self.params)));
         }
@@ -92,7 +96,10 @@ impl DenseSift {
         // centre is at c - 1.5 b and its support reaches c +- 2.5 b - 1.
         let lo = (5 * bmax).div_ceil(2) - 1;
         if w < 2 * lo + 2 || h < 2 * lo + 2 {
-            return Err(bad(format!("too small for dense SIFT with {bmax}-pixel bins (needs at least {0}x{0})", 2 * lo + 2)));
+            return Err(bad(format!(
+                "too small for dense SIFT with {bmax}-pixel bins (needs at least {0}x{0})",
+                2 * lo + 2
+            )));
         }
         let xs: Vec<usize> = (lo..w - lo - 1).step_by(self.params.step).collect();
         let ys: Vec<usize> = (lo..h - lo - 1).step_by(self.params.step).collect();
@@ -131,7 +138,9 @@ impl DenseSift {
                         let p = (row + x0 + i * b) * ORIENTATIONS;
                         let cell = (j * CELLS + i) * ORIENTATIONS;
                         let ww = wx * wy;
-                        for (dv, m) in d[cell..cell + ORIENTATIONS].iter_mut().zip(&maps[p..p + ORIENTATIONS]) {
+                        for (dv, m) in
+                            d[cell..cell + ORIENTATIONS].iter_mut().zip(&maps[p..p + ORIENTATIONS])
+                        {
                             *dv = m * ww;
                         }
                     }
@@ -207,7 +216,9 @@ fn angle_in_bins(gx: f32, gy: f32) -> f32 {
 /// arctan on `[0, 1]`: odd minimax polynomial of degree 11 (Abramowitz & Stegun 4.4.49 family).
 fn atan01(r: f32) -> f32 {
     let r2 = r * r;
-    r * (0.999_977_26 + r2 * (-0.332_623_47 + r2 * (0.193_543_46 + r2 * (-0.116_432_87 + r2 * (0.052_653_32 + r2 * -0.011_721_2)))))
+    r * (0.999_977_26
+        + r2 * (-0.332_623_47
+            + r2 * (0.193_543_46 + r2 * (-0.116_432_87 + r2 * (0.052_653_32 + r2 * -0.011_721_2)))))
 }
 
 /// Separable Gaussian blur, edges clamped. `sigma <= 0.05` returns a copy.
@@ -216,7 +227,8 @@ fn gaussian_blur(img: &[f32], w: usize, h: usize, sigma: f32) -> Vec<f32> {
         return img.to_vec();
     }
     let r = (3.0 * sigma).ceil() as usize;
-    let mut k: Vec<f32> = (0..=2 * r).map(|i| (-0.5 * ((i as f32 - r as f32) / sigma).powi(2)).exp()).collect();
+    let mut k: Vec<f32> =
+        (0..=2 * r).map(|i| (-0.5 * ((i as f32 - r as f32) / sigma).powi(2)).exp()).collect();
     let s: f32 = k.iter().sum();
     k.iter_mut().for_each(|v| *v /= s);
     // Horizontal: each row copied into an edge-clamped padded line, then a plain dot per pixel.
@@ -331,8 +343,10 @@ mod tests {
         assert!(e[2] > 0.0 && e.iter().enumerate().all(|(i, v)| i == 2 || *v == 0.0), "{e:?}");
         // A ramp whose gradient points at 22.5 degrees splits evenly between bins 0 and 1.
         let a = 22.5f32.to_radians();
-        let g = GreyImage::from_fn(100, 100, |x, y| (x as f32 * a.cos() + y as f32 * a.sin()) / 200.0);
-        let e = orientation_energy(&DenseSift::new(SiftParams::default()).describe(&g).expect("ok"));
+        let g =
+            GreyImage::from_fn(100, 100, |x, y| (x as f32 * a.cos() + y as f32 * a.sin()) / 200.0);
+        let e =
+            orientation_energy(&DenseSift::new(SiftParams::default()).describe(&g).expect("ok"));
         assert!((e[0] - e[1]).abs() < 1e-3 * e[0], "{e:?}");
         assert!(e[2..].iter().all(|v| *v < 1e-3 * e[0]), "{e:?}");
     }

@@ -28,8 +28,8 @@ use rayon::prelude::*;
 
 use crate::sift::SIFT_DIM;
 use crate::{
-    BOVW_WORDS, DenseSift, FV_COMPONENTS, Gmm, HandcraftedError, KMeans, KMeansParams, Method, PCA_DIM, Pca, SiftParams,
-    VLAD_CENTRES, bovw_encode, fisher_encode, vlad_encode,
+    BOVW_WORDS, DenseSift, FV_COMPONENTS, Gmm, HandcraftedError, KMeans, KMeansParams, Method,
+    PCA_DIM, Pca, SiftParams, VLAD_CENTRES, bovw_encode, fisher_encode, vlad_encode,
 };
 
 const MAGIC: &[u8; 8] = b"DJVVOCAB";
@@ -50,7 +50,12 @@ pub struct TrainingParams {
 
 impl Default for TrainingParams {
     fn default() -> Self {
-        TrainingParams { sift: SiftParams::default(), max_descriptors: 100_000, kmeans_iters: 30, gmm_iters: 30 }
+        TrainingParams {
+            sift: SiftParams::default(),
+            max_descriptors: 100_000,
+            kmeans_iters: 30,
+            gmm_iters: 30,
+        }
     }
 }
 
@@ -68,7 +73,12 @@ pub struct Vocabulary {
 impl Vocabulary {
     /// Trains the vocabulary of `method` (not GIST) on `images` with default settings.
     /// Reproducible: the same images and seed give the same vocabulary.
-    pub fn train(method: Method, images: &[image::RgbImage], seed: u64, progress: &indicatif::ProgressBar) -> Result<Self, HandcraftedError> {
+    pub fn train(
+        method: Method,
+        images: &[image::RgbImage],
+        seed: u64,
+        progress: &indicatif::ProgressBar,
+    ) -> Result<Self, HandcraftedError> {
         Self::train_with(method, images, &TrainingParams::default(), seed, progress)
     }
 
@@ -80,7 +90,14 @@ impl Vocabulary {
         seed: u64,
         progress: &indicatif::ProgressBar,
     ) -> Result<Self, HandcraftedError> {
-        train_inner(method, images.len(), &|i| images.get(i).cloned().ok_or_else(|| out_of_range(i)), params, seed, progress)
+        train_inner(
+            method,
+            images.len(),
+            &|i| images.get(i).cloned().ok_or_else(|| out_of_range(i)),
+            params,
+            seed,
+            progress,
+        )
     }
 
     /// Trains from image files, decoded one at a time (errors name the file).
@@ -94,7 +111,9 @@ impl Vocabulary {
         let load = |i: usize| -> Result<image::RgbImage, HandcraftedError> {
             let Some(p) = paths.get(i) else { return Err(out_of_range(i)) };
             let p = p.as_ref();
-            image::open(p).map(|im| im.to_rgb8()).map_err(|source| HandcraftedError::Decode { path: p.to_path_buf(), source })
+            image::open(p)
+                .map(|im| im.to_rgb8())
+                .map_err(|source| HandcraftedError::Decode { path: p.to_path_buf(), source })
         };
         train_inner(method, paths.len(), &load, params, seed, progress)
     }
@@ -133,7 +152,10 @@ impl Vocabulary {
     pub fn encode(&self, sift: &[f32]) -> Result<Vec<f32>, HandcraftedError> {
         let missing = || HandcraftedError::MissingVocabulary { method: self.method };
         if !sift.len().is_multiple_of(SIFT_DIM) {
-            return Err(HandcraftedError::Fit { model: "encoding", reason: format!("{} values are not 128-d SIFT", sift.len()) });
+            return Err(HandcraftedError::Fit {
+                model: "encoding",
+                reason: format!("{} values are not 128-d SIFT", sift.len()),
+            });
         }
         let v = match self.method {
             Method::Gist => return Err(HandcraftedError::UnexpectedVocabulary),
@@ -198,19 +220,25 @@ impl Vocabulary {
         }
         let crc = crc32c::crc32c(&b);
         put_u32(&mut b, crc);
-        std::fs::write(path, &b).map_err(|source| HandcraftedError::Io { path: path.to_path_buf(), source })
+        std::fs::write(path, &b)
+            .map_err(|source| HandcraftedError::Io { path: path.to_path_buf(), source })
     }
 
     /// Reads a vocabulary written by [`save`](Self::save), checking everything listed above.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, HandcraftedError> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| HandcraftedError::Io { path: path.to_path_buf(), source })?;
-        parse(&bytes).map_err(|reason| HandcraftedError::Format { path: path.to_path_buf(), reason })
+        let bytes = std::fs::read(path)
+            .map_err(|source| HandcraftedError::Io { path: path.to_path_buf(), source })?;
+        parse(&bytes)
+            .map_err(|reason| HandcraftedError::Format { path: path.to_path_buf(), reason })
     }
 }
 
 fn out_of_range(i: usize) -> HandcraftedError {
-    HandcraftedError::Io { path: PathBuf::from(format!("<image {i}>")), source: std::io::Error::other("image index out of range") }
+    HandcraftedError::Io {
+        path: PathBuf::from(format!("<image {i}>")),
+        source: std::io::Error::other("image index out of range"),
+    }
 }
 
 type Source<'a> = dyn Fn(usize) -> Result<image::RgbImage, HandcraftedError> + Sync + 'a;
@@ -246,10 +274,14 @@ fn train_inner(
             if n <= quota {
                 return Ok(d);
             }
-            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
             let mut idx = sample(&mut rng, n, quota).into_vec();
             idx.sort_unstable();
-            Ok(idx.iter().flat_map(|&j| d[j * SIFT_DIM..(j + 1) * SIFT_DIM].iter().copied()).collect())
+            Ok(idx
+                .iter()
+                .flat_map(|&j| d[j * SIFT_DIM..(j + 1) * SIFT_DIM].iter().copied())
+                .collect())
         })
         .collect::<Result<_, HandcraftedError>>()?;
     let descs = per_image.concat();
@@ -260,18 +292,25 @@ fn train_inner(
         _ => FV_COMPONENTS,
     };
     if n < 2 * need {
-        return Err(fail(format!("only {n} SIFT descriptors from {n_images} images, need at least {}", 2 * need)));
+        return Err(fail(format!(
+            "only {n} SIFT descriptors from {n_images} images, need at least {}",
+            2 * need
+        )));
     }
     let wrap = |e: HandcraftedError| match e {
         HandcraftedError::Fit { .. } => fail(e.to_string()),
         other => other,
     };
-    let mut vocab = Vocabulary { method, seed, sift: params.sift.clone(), pca: None, kmeans: None, gmm: None };
+    let mut vocab =
+        Vocabulary { method, seed, sift: params.sift.clone(), pca: None, kmeans: None, gmm: None };
     match method {
         Method::Gist => {}
         Method::Bovw => {
             progress.set_message(format!("bovw: k-means {BOVW_WORDS} words on {n} descriptors"));
-            let p = KMeansParams { max_iter: params.kmeans_iters, ..KMeansParams::new(BOVW_WORDS, seed) };
+            let p = KMeansParams {
+                max_iter: params.kmeans_iters,
+                ..KMeansParams::new(BOVW_WORDS, seed)
+            };
             vocab.kmeans = Some(KMeans::train(&descs, SIFT_DIM, &p, progress).map_err(wrap)?);
         }
         Method::Vlad | Method::Fv => {
@@ -280,12 +319,22 @@ fn train_inner(
             let reduced = pca.project(&descs);
             vocab.pca = Some(pca);
             if method == Method::Vlad {
-                progress.set_message(format!("vlad: k-means {VLAD_CENTRES} centres on {n} descriptors"));
-                let p = KMeansParams { max_iter: params.kmeans_iters, ..KMeansParams::new(VLAD_CENTRES, seed) };
+                progress.set_message(format!(
+                    "vlad: k-means {VLAD_CENTRES} centres on {n} descriptors"
+                ));
+                let p = KMeansParams {
+                    max_iter: params.kmeans_iters,
+                    ..KMeansParams::new(VLAD_CENTRES, seed)
+                };
                 vocab.kmeans = Some(KMeans::train(&reduced, PCA_DIM, &p, progress).map_err(wrap)?);
             } else {
-                progress.set_message(format!("fv: GMM {FV_COMPONENTS} diagonal components on {n} descriptors"));
-                vocab.gmm = Some(Gmm::train(&reduced, PCA_DIM, FV_COMPONENTS, params.gmm_iters, seed, progress).map_err(wrap)?);
+                progress.set_message(format!(
+                    "fv: GMM {FV_COMPONENTS} diagonal components on {n} descriptors"
+                ));
+                vocab.gmm = Some(
+                    Gmm::train(&reduced, PCA_DIM, FV_COMPONENTS, params.gmm_iters, seed, progress)
+                        .map_err(wrap)?,
+                );
             }
         }
     }
@@ -311,7 +360,11 @@ impl Reader<'_> {
     fn take(&mut self, n: usize, what: &str) -> Result<&[u8], String> {
         let end = self.pos.checked_add(n).filter(|e| *e <= self.bytes.len());
         let Some(end) = end else {
-            return Err(format!("truncated: {what} needs {n} bytes at offset {}, file has {}", self.pos, self.bytes.len()));
+            return Err(format!(
+                "truncated: {what} needs {n} bytes at offset {}, file has {}",
+                self.pos,
+                self.bytes.len()
+            ));
         };
         let s = &self.bytes[self.pos..end];
         self.pos = end;
@@ -326,7 +379,8 @@ impl Reader<'_> {
     fn f32s(&mut self, n: usize, what: &str) -> Result<Vec<f32>, String> {
         let bytes = n.checked_mul(4).ok_or_else(|| format!("{what}: size overflow"))?;
         let s = self.take(bytes, what)?;
-        let v: Vec<f32> = s.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let v: Vec<f32> =
+            s.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
             return Err(format!("{what}: value {i} is {}", v[i]));
         }
@@ -356,10 +410,14 @@ fn parse(bytes: &[u8]) -> Result<Vocabulary, String> {
     }
     let computed = crc32c::crc32c(body);
     if computed != stored {
-        return Err(format!("checksum mismatch (stored {stored:08x}, computed {computed:08x}): corrupt or truncated"));
+        return Err(format!(
+            "checksum mismatch (stored {stored:08x}, computed {computed:08x}): corrupt or truncated"
+        ));
     }
     let code = r.u32("method")?;
-    let method = Method::from_code(code).filter(|m| *m != Method::Gist).ok_or_else(|| format!("unknown method code {code}"))?;
+    let method = Method::from_code(code)
+        .filter(|m| *m != Method::Gist)
+        .ok_or_else(|| format!("unknown method code {code}"))?;
     let s = r.take(8, "seed")?;
     let seed = u64::from_le_bytes([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]]);
     let max_side = r.u32("sift max_side")? as usize;
@@ -368,9 +426,18 @@ fn parse(bytes: &[u8]) -> Result<Vocabulary, String> {
     if nb == 0 || nb > 64 {
         return Err(format!("sift: {nb} bin sizes"));
     }
-    let bin_sizes = (0..nb).map(|_| r.u32("sift bin size").map(|v| v as usize)).collect::<Result<Vec<_>, _>>()?;
+    let bin_sizes = (0..nb)
+        .map(|_| r.u32("sift bin size").map(|v| v as usize))
+        .collect::<Result<Vec<_>, _>>()?;
     let f = r.f32s(3, "sift floats")?;
-    let sift = SiftParams { max_side, step, bin_sizes, magnif: f[0], contrast_threshold: f[1], window_sigma: f[2] };
+    let sift = SiftParams {
+        max_side,
+        step,
+        bin_sizes,
+        magnif: f[0],
+        contrast_threshold: f[1],
+        window_sigma: f[2],
+    };
     if max_side == 0 || step == 0 || sift.bin_sizes.contains(&0) {
         return Err(format!("sift: invalid settings {sift:?}"));
     }
@@ -403,7 +470,11 @@ fn parse(bytes: &[u8]) -> Result<Vocabulary, String> {
     let shape = |p: Option<&Pca>| p.map(|p| (p.in_dim(), p.out_dim()));
     let ok = match method {
         Method::Gist => false,
-        Method::Bovw => pca.is_none() && gmm.is_none() && kmeans.as_ref().is_some_and(|k| k.k() == BOVW_WORDS && k.dim() == SIFT_DIM),
+        Method::Bovw => {
+            pca.is_none()
+                && gmm.is_none()
+                && kmeans.as_ref().is_some_and(|k| k.k() == BOVW_WORDS && k.dim() == SIFT_DIM)
+        }
         Method::Vlad => {
             gmm.is_none()
                 && shape(pca.as_ref()) == Some((SIFT_DIM, PCA_DIM))
@@ -416,7 +487,9 @@ fn parse(bytes: &[u8]) -> Result<Vocabulary, String> {
         }
     };
     if !ok {
-        return Err(format!("parts do not match a {method} vocabulary (expected the shapes in the format documentation)"));
+        return Err(format!(
+            "parts do not match a {method} vocabulary (expected the shapes in the format documentation)"
+        ));
     }
     Ok(Vocabulary { method, seed, sift, pca, kmeans, gmm })
 }
@@ -432,7 +505,8 @@ mod tests {
         (0..n)
             .map(|_| {
                 let f: [f32; 4] = std::array::from_fn(|_| rng.random_range(0.02f32..0.3));
-                let a: [f32; 4] = std::array::from_fn(|_| rng.random_range(0.0f32..std::f32::consts::PI));
+                let a: [f32; 4] =
+                    std::array::from_fn(|_| rng.random_range(0.0f32..std::f32::consts::PI));
                 image::RgbImage::from_fn(160, 120, |x, y| {
                     let (x, y) = (x as f32, y as f32);
                     let mut v = 0.0;
@@ -447,7 +521,12 @@ mod tests {
     }
 
     fn small() -> TrainingParams {
-        TrainingParams { max_descriptors: 3000, kmeans_iters: 5, gmm_iters: 5, ..TrainingParams::default() }
+        TrainingParams {
+            max_descriptors: 3000,
+            kmeans_iters: 5,
+            gmm_iters: 5,
+            ..TrainingParams::default()
+        }
     }
 
     #[test]
@@ -471,7 +550,12 @@ mod tests {
         assert!(e.contains("v.vocab") && e.contains("checksum"), "{e}");
         std::fs::write(&p, &bytes[..50]).expect("write");
         assert!(Vocabulary::load(&p).is_err());
-        assert!(Vocabulary::load(dir.path().join("missing")).expect_err("missing").to_string().contains("missing"));
+        assert!(
+            Vocabulary::load(dir.path().join("missing"))
+                .expect_err("missing")
+                .to_string()
+                .contains("missing")
+        );
         // The extractor produces unit vectors of the right size.
         let ex = crate::HandcraftedExtractor::new(Method::Vlad, Some(a)).expect("extractor");
         let v = ex.describe(&imgs[0]).expect("describe");

@@ -27,7 +27,9 @@ fn load(p: &Path) -> image::RgbImage {
 fn recall_at_1(ex: &HandcraftedExtractor, root: &Path) -> f32 {
     let gp = root.join("datasets/gardens_point_walking");
     let frames: Vec<usize> = (0..200).step_by(10).collect();
-    let describe = |side: &str, i: usize| ex.describe(&load(&gp.join(format!("{side}/Image{i:03}.jpg")))).expect("describe");
+    let describe = |side: &str, i: usize| {
+        ex.describe(&load(&gp.join(format!("{side}/Image{i:03}.jpg")))).expect("describe")
+    };
     let refs: Vec<Vec<f32>> = frames.iter().map(|&i| describe("day_left", i)).collect();
     let mut hits = 0;
     for (qi, &i) in frames.iter().enumerate() {
@@ -50,7 +52,10 @@ fn gardens_point_day_right_finds_day_left() {
     let r = recall_at_1(&gist, &root);
     eprintln!("gist recall@1 = {r}");
     assert!(r >= 0.25, "gist recall@1 {r} (chance is 0.05)");
-    let training: Vec<PathBuf> = (0..111).step_by(4).map(|i| root.join(format!("datasets/vprbench_corridor/ref/{i:07}.jpg"))).collect();
+    let training: Vec<PathBuf> = (0..111)
+        .step_by(4)
+        .map(|i| root.join(format!("datasets/vprbench_corridor/ref/{i:07}.jpg")))
+        .collect();
     let params = TrainingParams { max_descriptors: 30_000, ..TrainingParams::default() };
     let hid = indicatif::ProgressBar::hidden();
     for m in [Method::Vlad, Method::Fv] {

@@ -10,7 +10,8 @@ use crate::error::ImageError;
 
 /// Read and decode an image file.
 pub fn load_rgb(path: &Path) -> Result<RgbImage, ImageError> {
-    let bytes = std::fs::read(path).map_err(|source| ImageError::Io { file: path.to_owned(), source })?;
+    let bytes =
+        std::fs::read(path).map_err(|source| ImageError::Io { file: path.to_owned(), source })?;
     decode_rgb(&bytes, path)
 }
 
@@ -28,10 +29,18 @@ pub fn decode_rgb(bytes: &[u8], name: &Path) -> Result<RgbImage, ImageError> {
     let reader = ImageReader::with_format(Cursor::new(bytes), format);
     let img = reader.decode().map_err(|e| match e {
         image::ImageError::Unsupported(_) => ImageError::Unsupported { file: name.to_owned() },
-        other => ImageError::Corrupt { file: name.to_owned(), format: format!("{format:?}").to_uppercase(), message: other.to_string() },
+        other => ImageError::Corrupt {
+            file: name.to_owned(),
+            format: format!("{format:?}").to_uppercase(),
+            message: other.to_string(),
+        },
     })?;
     if img.width() == 0 || img.height() == 0 {
-        return Err(ImageError::Empty { file: name.to_owned(), width: img.width(), height: img.height() });
+        return Err(ImageError::Empty {
+            file: name.to_owned(),
+            width: img.width(),
+            height: img.height(),
+        });
     }
     Ok(img.into_rgb8())
 }

@@ -35,7 +35,10 @@ pub fn resize_plan(pre: &Preprocess, w: usize, h: usize) -> (usize, usize, usize
 impl Preprocessor {
     pub fn new(preprocess: Preprocess) -> Result<Self, ImageError> {
         if preprocess.input_w == 0 || preprocess.input_h == 0 {
-            return Err(ImageError::Preprocess(format!("input size {}x{} is empty", preprocess.input_w, preprocess.input_h)));
+            return Err(ImageError::Preprocess(format!(
+                "input size {}x{} is empty",
+                preprocess.input_w, preprocess.input_h
+            )));
         }
         if !preprocess.scale.is_finite() || preprocess.mean_bgr.iter().any(|m| !m.is_finite()) {
             return Err(ImageError::Preprocess("mean and scale must be finite".into()));
@@ -54,15 +57,34 @@ impl Preprocessor {
     }
 
     /// Preprocess packed RGB bytes (`w * h * 3`, row-major) into `out`; `name` labels errors.
-    pub fn run_raw(&mut self, rgb: &[u8], w: usize, h: usize, name: &str, out: &mut [f32]) -> Result<(), ImageError> {
+    pub fn run_raw(
+        &mut self,
+        rgb: &[u8],
+        w: usize,
+        h: usize,
+        name: &str,
+        out: &mut [f32],
+    ) -> Result<(), ImageError> {
         let expected = w * h * 3;
         if rgb.len() != expected || w == 0 || h == 0 {
-            return Err(ImageError::RawSize { name: name.to_owned(), got: rgb.len(), expected, width: w, height: h });
+            return Err(ImageError::RawSize {
+                name: name.to_owned(),
+                got: rgb.len(),
+                expected,
+                width: w,
+                height: h,
+            });
         }
         let (tw, th) = (self.preprocess.input_w, self.preprocess.input_h);
         let plane = tw * th;
         if out.len() != 3 * plane {
-            return Err(ImageError::OutputSize { got: out.len(), expected: 3 * plane, batch: 1, h: th, w: tw });
+            return Err(ImageError::OutputSize {
+                got: out.len(),
+                expected: 3 * plane,
+                batch: 1,
+                h: th,
+                w: tw,
+            });
         }
         let (rw, rh, x0, y0) = resize_plan(&self.preprocess, w, h);
         self.resized.resize(rw * rh * 3, 0);
@@ -72,9 +94,16 @@ impl Preprocessor {
         let (bp, rest) = out.split_at_mut(plane);
         let (gp, rp) = rest.split_at_mut(plane);
         for y in 0..th {
-            let row = self.resized.get((y + y0) * rw * 3 + x0 * 3..(y + y0) * rw * 3 + (x0 + tw) * 3).unwrap_or(&[]);
+            let row = self
+                .resized
+                .get((y + y0) * rw * 3 + x0 * 3..(y + y0) * rw * 3 + (x0 + tw) * 3)
+                .unwrap_or(&[]);
             let o = y * tw..(y + 1) * tw;
-            let (Some(b), Some(g), Some(r)) = (bp.get_mut(o.clone()), gp.get_mut(o.clone()), rp.get_mut(o)) else { continue };
+            let (Some(b), Some(g), Some(r)) =
+                (bp.get_mut(o.clone()), gp.get_mut(o.clone()), rp.get_mut(o))
+            else {
+                continue;
+            };
             for (((px, b), g), r) in row.chunks_exact(3).zip(b).zip(g).zip(r) {
                 *r = (f32::from(px[0]) - mr) * scale;
                 *g = (f32::from(px[1]) - mg) * scale;
@@ -115,7 +144,14 @@ pub fn to_input(img: &RgbImage, pre: &Preprocess) -> Result<Vec<f32>, ImageError
 pub fn resize_rgb(img: &RgbImage, w: u32, h: u32) -> RgbImage {
     let mut out = vec![0u8; w as usize * h as usize * 3];
     if w > 0 && h > 0 && img.width() > 0 && img.height() > 0 {
-        Resampler::new().resize(img.as_raw(), img.width() as usize, img.height() as usize, &mut out, w as usize, h as usize);
+        Resampler::new().resize(
+            img.as_raw(),
+            img.width() as usize,
+            img.height() as usize,
+            &mut out,
+            w as usize,
+            h as usize,
+        );
     }
     RgbImage::from_raw(w, h, out).unwrap_or_else(|| RgbImage::new(w, h))
 }

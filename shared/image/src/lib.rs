@@ -14,5 +14,5 @@ pub mod resize;
 pub use decode::{decode_rgb, load_rgb};
 pub use error::ImageError;
 pub use image::RgbImage;
-pub use input::{resize_plan, resize_rgb, to_input, Preprocessor};
+pub use input::{Preprocessor, resize_plan, resize_rgb, to_input};
 pub use resize::Resampler;

@@ -106,7 +106,9 @@ impl Photometric {
                 let mean = (img.as_raw().iter().map(|&v| f64::from(v)).sum::<f64>() / n) as f32;
                 map_pixels(img, |c| c.map(|v| mean + k * (v - mean)))
             }
-            Photometric::ColourCast(gain) => map_pixels(img, |c| [c[0] * gain[0], c[1] * gain[1], c[2] * gain[2]]),
+            Photometric::ColourCast(gain) => {
+                map_pixels(img, |c| [c[0] * gain[0], c[1] * gain[1], c[2] * gain[2]])
+            }
             Photometric::Noise(sigma) => {
                 let mut g = Gaussian::new(seed);
                 map_pixels(img, |c| c.map(|v| v + sigma * g.sample()))
@@ -135,7 +137,10 @@ mod tests {
         assert_eq!(Photometric::Gamma(0.4).apply(&grey(64), 0).get_pixel(0, 0).0, [147; 3]); // 255*(64/255)^0.4 = 146.8
         assert_eq!(Photometric::Gamma(2.5).apply(&grey(128), 0).get_pixel(0, 0).0, [46; 3]); // 255*(128/255)^2.5 = 45.5
         assert_eq!(Photometric::Brightness(0.3).apply(&grey(200), 0).get_pixel(1, 1).0, [60; 3]);
-        assert_eq!(Photometric::ColourCast([1.25, 1.0, 0.7]).apply(&grey(100), 0).get_pixel(0, 0).0, [125, 100, 70]);
+        assert_eq!(
+            Photometric::ColourCast([1.25, 1.0, 0.7]).apply(&grey(100), 0).get_pixel(0, 0).0,
+            [125, 100, 70]
+        );
         let mut img = grey(100);
         img.put_pixel(0, 0, image::Rgb([200, 200, 200]));
         // mean = (11*100 + 200) / 12 = 108.33; 200 -> 108.33 + 0.3 * 91.67 = 135.8

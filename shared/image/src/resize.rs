@@ -98,7 +98,15 @@ impl Resampler {
 
     /// Resize packed RGB `src` (`sw x sh`) into `dst` (`dw x dh`, `dw * dh * 3` bytes).
     /// Sizes must be positive and the slices of the stated lengths (checked by the caller).
-    pub fn resize(&mut self, src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, dh: usize) {
+    pub fn resize(
+        &mut self,
+        src: &[u8],
+        sw: usize,
+        sh: usize,
+        dst: &mut [u8],
+        dw: usize,
+        dh: usize,
+    ) {
         if self.horiz.in_size != sw || self.horiz.out_size != dw {
             self.horiz = AxisCoeffs::bilinear(sw, dw);
         }
@@ -143,7 +151,14 @@ fn horizontal(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, c: &A
 /// the x86-64 baseline has neither, and the loops then stay scalar).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn horizontal_avx2(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, c: &AxisCoeffs) {
+unsafe fn horizontal_avx2(
+    src: &[u8],
+    sw: usize,
+    sh: usize,
+    dst: &mut [u8],
+    dw: usize,
+    c: &AxisCoeffs,
+) {
     horizontal_generic(src, sw, sh, dst, dw, c);
 }
 
@@ -167,7 +182,9 @@ fn horizontal_generic(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usiz
                 }
             }
         }
-        for (xx, (&(xmin, n), k)) in c.bounds.iter().zip(c.weights.chunks_exact(c.ksize)).enumerate() {
+        for (xx, (&(xmin, n), k)) in
+            c.bounds.iter().zip(c.weights.chunks_exact(c.ksize)).enumerate()
+        {
             let mut acc = [[half; ROWS]; 3];
             let taps = cols.get(xmin * 3..(xmin + n) * 3).unwrap_or(&[]);
             for (px, &w) in taps.chunks_exact(3).zip(k) {
@@ -180,7 +197,9 @@ fn horizontal_generic(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usiz
             // Shift and clamp in vectors, then one 3-byte store per row.
             let px: [[u8; ROWS]; 3] = acc.map(|a| a.map(clip8));
             for (r, drow) in dblock.chunks_exact_mut(dstride).enumerate() {
-                if let (Some(o), Some(&rv), Some(&gv), Some(&bv)) = (drow.get_mut(xx * 3..xx * 3 + 3), px[0].get(r), px[1].get(r), px[2].get(r)) {
+                if let (Some(o), Some(&rv), Some(&gv), Some(&bv)) =
+                    (drow.get_mut(xx * 3..xx * 3 + 3), px[0].get(r), px[1].get(r), px[2].get(r))
+                {
                     o.copy_from_slice(&[rv, gv, bv]);
                 }
             }
@@ -212,10 +231,16 @@ fn vertical_generic(src: &[u8], w: usize, dst: &mut [u8], dh: usize, c: &AxisCoe
     let stride = w * 3;
     let mut acc = vec![0i32; stride];
     for (yy, drow) in dst.chunks_exact_mut(stride).enumerate().take(dh) {
-        let (Some(&(ymin, n)), Some(k)) = (c.bounds.get(yy), c.weights.chunks_exact(c.ksize).nth(yy)) else { continue };
+        let (Some(&(ymin, n)), Some(k)) =
+            (c.bounds.get(yy), c.weights.chunks_exact(c.ksize).nth(yy))
+        else {
+            continue;
+        };
         acc.fill(half);
         for (j, &wt) in k.iter().enumerate().take(n) {
-            let Some(srow) = src.get((ymin + j) * stride..(ymin + j + 1) * stride) else { continue };
+            let Some(srow) = src.get((ymin + j) * stride..(ymin + j + 1) * stride) else {
+                continue;
+            };
             for (a, &v) in acc.iter_mut().zip(srow) {
                 *a += i32::from(v) * wt;
             }
@@ -255,16 +280,30 @@ mod tests {
             clip8((0..n).fold(half, |acc, j| acc + i32::from(get(min + j)) * k[j]))
         };
         let horiz = |img: &[u8], w: usize, h: usize| -> Vec<u8> {
-            (0..h * dw * 3).map(|i| tap(&hc, i / 3 % dw, &|x| img[(i / 3 / dw * w + x) * 3 + i % 3])).collect()
+            (0..h * dw * 3)
+                .map(|i| tap(&hc, i / 3 % dw, &|x| img[(i / 3 / dw * w + x) * 3 + i % 3]))
+                .collect()
         };
-        let vert = |img: &[u8], w: usize| -> Vec<u8> { (0..dh * w * 3).map(|i| tap(&vc, i / (w * 3), &|y| img[y * w * 3 + i % (w * 3)])).collect() };
-        if vertical_first(sw, sh, dw, dh) { horiz(&vert(src, sw), sw, dh) } else { vert(&horiz(src, sw, sh), dw) }
+        let vert = |img: &[u8], w: usize| -> Vec<u8> {
+            (0..dh * w * 3)
+                .map(|i| tap(&vc, i / (w * 3), &|y| img[y * w * 3 + i % (w * 3)]))
+                .collect()
+        };
+        if vertical_first(sw, sh, dw, dh) {
+            horiz(&vert(src, sw), sw, dh)
+        } else {
+            vert(&horiz(src, sw, sh), dw)
+        }
     }
 
     #[test]
     fn vectorised_passes_equal_the_plain_ones_on_camera_sizes() {
-        for (sw, sh, dw, dh) in [(640, 480, 227, 227), (1280, 720, 224, 224), (300, 17, 20, 40), (33, 500, 227, 227)] {
-            let src: Vec<u8> = (0..sw * sh * 3).map(|i: usize| (i.wrapping_mul(2_654_435_761) >> 11) as u8).collect();
+        for (sw, sh, dw, dh) in
+            [(640, 480, 227, 227), (1280, 720, 224, 224), (300, 17, 20, 40), (33, 500, 227, 227)]
+        {
+            let src: Vec<u8> = (0..sw * sh * 3)
+                .map(|i: usize| (i.wrapping_mul(2_654_435_761) >> 11) as u8)
+                .collect();
             let mut dst = vec![0; dw * dh * 3];
             Resampler::new().resize(&src, sw, sh, &mut dst, dw, dh);
             assert!(dst == reference(&src, sw, sh, dw, dh), "{sw}x{sh} -> {dw}x{dh}");

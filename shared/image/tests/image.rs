@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use dejavu_image::{decode_rgb, load_rgb, resize_rgb, to_input, ImageError, Preprocessor};
+use dejavu_image::{ImageError, Preprocessor, decode_rgb, load_rgb, resize_rgb, to_input};
 use dejavu_net::{Preprocess, ResizeMode};
 
 fn data(name: &str) -> PathBuf {
@@ -39,7 +39,8 @@ fn formats_and_grey() {
 #[test]
 fn bad_images_are_clear_errors() {
     let bytes = std::fs::read(data("pattern_41x29.png")).expect("fixture");
-    let e = decode_rgb(&bytes[..bytes.len() / 2], Path::new("half.png")).expect_err("truncated png");
+    let e =
+        decode_rgb(&bytes[..bytes.len() / 2], Path::new("half.png")).expect_err("truncated png");
     assert!(matches!(e, ImageError::Corrupt { .. }) && e.to_string().contains("half.png"), "{e}");
 
     // a real JPEG, cut short
@@ -52,11 +53,16 @@ fn bad_images_are_clear_errors() {
     let e = decode_rgb(&jpeg[..jpeg.len() / 3], Path::new("cut.jpg")).expect_err("truncated jpeg");
     assert!(e.to_string().contains("cut.jpg"), "{e}");
 
-    let e = decode_rgb(b"definitely not an image, just text", Path::new("junk.jpg")).expect_err("garbage");
-    assert!(matches!(e, ImageError::Unsupported { .. }) && e.to_string().contains("junk.jpg"), "{e}");
+    let e = decode_rgb(b"definitely not an image, just text", Path::new("junk.jpg"))
+        .expect_err("garbage");
+    assert!(
+        matches!(e, ImageError::Unsupported { .. }) && e.to_string().contains("junk.jpg"),
+        "{e}"
+    );
 
     // GIF is recognised by the image crate but not supported by us
-    let e = decode_rgb(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", Path::new("a.gif")).expect_err("gif");
+    let e =
+        decode_rgb(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", Path::new("a.gif")).expect_err("gif");
     assert!(matches!(e, ImageError::Unsupported { .. }), "{e}");
 
     let mut corrupt = jpeg.clone();
@@ -66,13 +72,22 @@ fn bad_images_are_clear_errors() {
     assert!(decode_rgb(&corrupt, Path::new("corrupt.jpg")).is_err());
 
     let e = load_rgb(Path::new("/nonexistent/x.png")).expect_err("missing");
-    assert!(matches!(e, ImageError::Io { .. }) && e.to_string().contains("/nonexistent/x.png"), "{e}");
+    assert!(
+        matches!(e, ImageError::Io { .. }) && e.to_string().contains("/nonexistent/x.png"),
+        "{e}"
+    );
 }
 
 #[test]
 fn input_layout_is_bgr_chw_mean_scaled() {
     let img = image::RgbImage::from_fn(3, 2, |x, y| image::Rgb([(10 * x + y) as u8, 100, 200]));
-    let pre = Preprocess { input_w: 3, input_h: 2, mean_bgr: [1.0, 2.0, 3.0], scale: 0.5, resize: ResizeMode::Whole };
+    let pre = Preprocess {
+        input_w: 3,
+        input_h: 2,
+        mean_bgr: [1.0, 2.0, 3.0],
+        scale: 0.5,
+        resize: ResizeMode::Whole,
+    };
     let v = to_input(&img, &pre).expect("input");
     assert_eq!(v.len(), 18);
     assert_eq!(&v[0..6], &[99.5; 6]); // B plane: (200 - 1) / 2
@@ -83,19 +98,29 @@ fn input_layout_is_bgr_chw_mean_scaled() {
     p.run_batch(&[&img, &img], &mut batch).expect("batch");
     assert_eq!(&batch[18..], v.as_slice());
     assert!(matches!(p.run_batch(&[&img], &mut batch), Err(ImageError::OutputSize { .. })));
-    assert!(matches!(p.run_raw(&[0; 5], 3, 2, "frame 7", &mut batch[..18]), Err(ImageError::RawSize { .. })));
+    assert!(matches!(
+        p.run_raw(&[0; 5], 3, 2, "frame 7", &mut batch[..18]),
+        Err(ImageError::RawSize { .. })
+    ));
 }
 
 /// A little-endian f32 `.npy` file: (shape, data).
 fn read_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
     let b = std::fs::read(path).expect("npy");
     assert_eq!(&b[..6], b"\x93NUMPY");
-    let (hlen, start) = if b[6] == 1 { (u16::from_le_bytes([b[8], b[9]]) as usize, 10) } else { (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12) };
+    let (hlen, start) = if b[6] == 1 {
+        (u16::from_le_bytes([b[8], b[9]]) as usize, 10)
+    } else {
+        (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
+    };
     let header = std::str::from_utf8(&b[start..start + hlen]).expect("header");
     assert!(header.contains("'<f4'") && header.contains("'fortran_order': False"), "{header}");
     let dims = header.split("'shape': (").nth(1).and_then(|s| s.split(')').next()).expect("shape");
     let shape: Vec<usize> = dims.split(',').filter_map(|d| d.trim().parse().ok()).collect();
-    let data = b[start + hlen..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let data = b[start + hlen..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
     (shape, data)
 }
 
@@ -111,19 +136,31 @@ fn cat_golden_input_closeness() {
         let (shape, golden) = read_npy(&models.join(dir).join("golden/cat_input_bgr_meansub.npy"));
         assert_eq!(shape.iter().product::<usize>(), 3 * size * size, "{shape:?}");
         for mode in [ResizeMode::CenterCrop, ResizeMode::Whole] {
-            let pre = Preprocess { input_w: size, input_h: size, mean_bgr: [104.0, 117.0, 123.0], scale: 1.0, resize: mode };
+            let pre = Preprocess {
+                input_w: size,
+                input_h: size,
+                mean_bgr: [104.0, 117.0, 123.0],
+                scale: 1.0,
+                resize: mode,
+            };
             let ours = to_input(&cat, &pre).expect("input");
             let n = ours.len() as f32;
             let mean_abs = ours.iter().zip(&golden).map(|(a, b)| (a - b).abs()).sum::<f32>() / n;
             let max_abs = ours.iter().zip(&golden).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             let exact = ours.iter().zip(&golden).filter(|(a, b)| a == b).count() as f32 / n;
-            eprintln!("{dir} {mode:?}: mean |diff| {mean_abs:.3}, max {max_abs}, exact {:.1}%", exact * 100.0);
+            eprintln!(
+                "{dir} {mode:?}: mean |diff| {mean_abs:.3}, max {max_abs}, exact {:.1}%",
+                exact * 100.0
+            );
             if mode == ResizeMode::CenterCrop {
                 // the goldens were made by resizing the shorter side (bilinear, antialiased) and
                 // cropping the centre; SqueezeNet's is within JPEG-decoder rounding of ours
                 // (image crate vs libjpeg), GoogLeNet's used a 298-wide resize where we round to 299
                 let bound = if size == 227 { 1.0 } else { 5.0 };
-                assert!(mean_abs < bound, "{dir}: centre-crop preprocessing drifted from the golden: {mean_abs}");
+                assert!(
+                    mean_abs < bound,
+                    "{dir}: centre-crop preprocessing drifted from the golden: {mean_abs}"
+                );
             }
         }
     }

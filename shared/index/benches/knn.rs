@@ -5,8 +5,8 @@
 //!
 //! `cargo bench -p dejavu-index --bench knn`
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use dejavu_index::{knn, Map, MapSpec, MatRef};
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use dejavu_index::{Map, MapSpec, MatRef, knn};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
@@ -29,21 +29,28 @@ fn bench(c: &mut Criterion) {
         let refs = normalised(MAP_ROWS, dim, 1);
         let queries = normalised(100, dim, 2);
         let r = MatRef::new(&refs, MAP_ROWS, dim).expect("refs");
-        let mut map = Map::new(MapSpec { model: "bench".into(), layer: "bench".into(), dim }).expect("map");
+        let mut map =
+            Map::new(MapSpec { model: "bench".into(), layer: "bench".into(), dim }).expect("map");
         for (s, d) in refs.chunks_exact(dim).enumerate() {
             map.append(s as u64, 0, d).expect("append");
         }
         let mut g = c.benchmark_group(format!("knn_{MAP_ROWS}x{dim}"));
-        g.sample_size(10).measurement_time(Duration::from_secs(if dim > 5000 { 8 } else { 4 })).warm_up_time(Duration::from_secs(1));
+        g.sample_size(10)
+            .measurement_time(Duration::from_secs(if dim > 5000 { 8 } else { 4 }))
+            .warm_up_time(Duration::from_secs(1));
         for nq in [1usize, 100] {
             let q = MatRef::new(&queries[..nq * dim], nq, dim).expect("queries");
             g.throughput(Throughput::Elements(nq as u64));
-            g.bench_with_input(BenchmarkId::new("knn_k1", nq), &q, |b, q| b.iter(|| black_box(knn(*q, r, 1, |_, _| true).expect("knn"))));
+            g.bench_with_input(BenchmarkId::new("knn_k1", nq), &q, |b, q| {
+                b.iter(|| black_box(knn(*q, r, 1, |_, _| true).expect("knn")))
+            });
         }
         // The mapper's path: one query against the map's contiguous storage with cached norms.
         g.throughput(Throughput::Elements(1));
         let one = &queries[..dim];
-        g.bench_function("map_knn_by_descriptor_k1", |b| b.iter(|| black_box(map.knn_by_descriptor(one, 1).expect("knn"))));
+        g.bench_function("map_knn_by_descriptor_k1", |b| {
+            b.iter(|| black_box(map.knn_by_descriptor(one, 1).expect("knn")))
+        });
         g.bench_function("map_detect_loop_last_frame", |b| {
             b.iter(|| black_box(map.detect_loop((MAP_ROWS - 1) as u64, 100, 1.0).expect("detect")))
         });
@@ -60,7 +67,8 @@ fn pipeline_loop_test(c: &mut Criterion) {
         let n = r.iter().map(|x| x * x).sum::<f32>().sqrt();
         r.iter_mut().for_each(|x| *x /= n);
     }
-    let mut map = Map::new(MapSpec { model: "bench".into(), layer: "pool5".into(), dim }).expect("map");
+    let mut map =
+        Map::new(MapSpec { model: "bench".into(), layer: "pool5".into(), dim }).expect("map");
     for (s, d) in data.chunks_exact(dim).enumerate() {
         map.append(s as u64, 0, d).expect("append");
     }
@@ -69,7 +77,9 @@ fn pipeline_loop_test(c: &mut Criterion) {
     for batch in [1usize, 4, 8] {
         let seqs: Vec<u64> = (rows - batch..rows).map(|s| s as u64).collect();
         g.throughput(Throughput::Elements(batch as u64));
-        g.bench_with_input(BenchmarkId::new("batch", batch), &seqs, |b, seqs| b.iter(|| black_box(map.detect_loops(seqs, 108, 0.7).expect("detect"))));
+        g.bench_with_input(BenchmarkId::new("batch", batch), &seqs, |b, seqs| {
+            b.iter(|| black_box(map.detect_loops(seqs, 108, 0.7).expect("detect")))
+        });
     }
     g.finish();
 }

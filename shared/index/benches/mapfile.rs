@@ -5,7 +5,7 @@
 //!
 //! `cargo bench -p dejavu-index --bench mapfile`
 
-use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
 use dejavu_index::{DurableMap, FlushPolicy, MapSpec};
 use std::time::Duration;
 
@@ -16,7 +16,9 @@ fn bench(c: &mut Criterion) {
     let spec = MapSpec { model: "bench".into(), layer: "pool5".into(), dim: DIM };
     let desc: Vec<f32> = (0..DIM).map(|i| (i as f32 * 0.37).sin() / 48.0).collect();
     let mut g = c.benchmark_group(format!("insert_{DIM}d"));
-    g.sample_size(10).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_millis(500));
     g.throughput(Throughput::Elements(PER_ITER));
     for policy in ["every_record", "every_n:32", "interval:100ms", "never"] {
         let p: FlushPolicy = policy.parse().expect("policy");
@@ -24,7 +26,8 @@ fn bench(c: &mut Criterion) {
             b.iter_batched(
                 || {
                     let dir = tempfile::tempdir().expect("tempdir");
-                    let (m, _) = DurableMap::open(dir.path().join("bench.djv"), &spec, p).expect("open");
+                    let (m, _) =
+                        DurableMap::open(dir.path().join("bench.djv"), &spec, p).expect("open");
                     (dir, m)
                 },
                 |(dir, mut m)| {

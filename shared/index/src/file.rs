@@ -58,7 +58,9 @@ impl fmt::Display for FlushPolicy {
 
 /// A flush policy text that could not be parsed.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("invalid flush policy {text:?}: expected every_record, every_n:N (N >= 1), interval:MSms (MS >= 1) or never")]
+#[error(
+    "invalid flush policy {text:?}: expected every_record, every_n:N (N >= 1), interval:MSms (MS >= 1) or never"
+)]
 pub struct FlushPolicyParseError {
     /// The rejected text.
     pub text: String,
@@ -82,7 +84,11 @@ impl FromStr for FlushPolicy {
             let ms = ms.trim();
             let ms = ms.strip_suffix("ms").unwrap_or(ms).trim();
             let ms: u64 = ms.parse().map_err(|_| err())?;
-            return if ms == 0 { Err(err()) } else { Ok(Self::Interval(Duration::from_millis(ms))) };
+            return if ms == 0 {
+                Err(err())
+            } else {
+                Ok(Self::Interval(Duration::from_millis(ms)))
+            };
         }
         Err(err())
     }
@@ -108,7 +114,9 @@ pub enum MapFileError {
     #[error("map file {path}: {op}: {source}")]
     Io { path: PathBuf, op: &'static str, source: io::Error },
     /// The file does not start with the map file magic.
-    #[error("map file {path}: not a dejavu map file (first bytes {found:02x?}, expected {MAGIC:02x?}); refusing to use or overwrite it")]
+    #[error(
+        "map file {path}: not a dejavu map file (first bytes {found:02x?}, expected {MAGIC:02x?}); refusing to use or overwrite it"
+    )]
     NotAMapFile { path: PathBuf, found: Vec<u8> },
     /// The file's format version is not one this build reads.
     #[error("map file {path}: format version {found}, this build reads version {FORMAT_VERSION}")]
@@ -117,17 +125,23 @@ pub enum MapFileError {
     #[error("map file {path}: bad header: {reason}; refusing to use or overwrite it")]
     BadHeader { path: PathBuf, reason: String },
     /// The header describes other descriptors than the configuration asks for.
-    #[error("map file {path}: {field} is {in_file} in the file but {in_config} in the configuration; use another map file or fix the configuration (the file was not modified)")]
+    #[error(
+        "map file {path}: {field} is {in_file} in the file but {in_config} in the configuration; use another map file or fix the configuration (the file was not modified)"
+    )]
     Mismatch { path: PathBuf, field: &'static str, in_file: String, in_config: String },
     /// A record before the end of the file is corrupt (a valid record follows it), or a record
     /// with a valid checksum holds an invalid value.
-    #[error("map file {path}: record {index} at byte {offset} is corrupt ({reason}); {valid_before} valid records before it; refusing to start (the file was not modified)")]
+    #[error(
+        "map file {path}: record {index} at byte {offset} is corrupt ({reason}); {valid_before} valid records before it; refusing to start (the file was not modified)"
+    )]
     Corrupt { path: PathBuf, index: u64, offset: u64, reason: String, valid_before: usize },
     /// Another process holds the file's lock.
     #[error("map file {path}: locked by another process (another mapper is using it)")]
     Locked { path: PathBuf },
     /// A previous write failed and the file could not be restored to its last record boundary.
-    #[error("map file {path}: unusable after a failed write that could not be undone ({reason}); reopen it to recover")]
+    #[error(
+        "map file {path}: unusable after a failed write that could not be undone ({reason}); reopen it to recover"
+    )]
     Poisoned { path: PathBuf, reason: String },
 }
 
@@ -185,14 +199,24 @@ struct Header {
     len: usize,
 }
 
-fn encode_header(spec: &MapSpec, created_unix_ns: u64, path: &Path) -> Result<Vec<u8>, MapFileError> {
+fn encode_header(
+    spec: &MapSpec,
+    created_unix_ns: u64,
+    path: &Path,
+) -> Result<Vec<u8>, MapFileError> {
     let bad = |reason: String| MapFileError::BadHeader { path: path.to_path_buf(), reason };
     let model = spec.model.as_bytes();
     let layer = spec.layer.as_bytes();
-    let model_len = u16::try_from(model.len()).map_err(|_| bad(format!("model name is {} bytes, at most {} allowed", model.len(), u16::MAX)))?;
-    let layer_len = u16::try_from(layer.len()).map_err(|_| bad(format!("layer name is {} bytes, at most {} allowed", layer.len(), u16::MAX)))?;
-    let dim = u32::try_from(spec.dim).map_err(|_| bad(format!("dim {} does not fit in 32 bits", spec.dim)))?;
-    let rec = u32::try_from(record_len(spec.dim)).map_err(|_| bad(format!("dim {} gives records over 4 GiB", spec.dim)))?;
+    let model_len = u16::try_from(model.len()).map_err(|_| {
+        bad(format!("model name is {} bytes, at most {} allowed", model.len(), u16::MAX))
+    })?;
+    let layer_len = u16::try_from(layer.len()).map_err(|_| {
+        bad(format!("layer name is {} bytes, at most {} allowed", layer.len(), u16::MAX))
+    })?;
+    let dim = u32::try_from(spec.dim)
+        .map_err(|_| bad(format!("dim {} does not fit in 32 bits", spec.dim)))?;
+    let rec = u32::try_from(record_len(spec.dim))
+        .map_err(|_| bad(format!("dim {} gives records over 4 GiB", spec.dim)))?;
     let len = FIXED_HEADER + 2 + model.len() + 2 + layer.len() + 4;
     let mut h = Vec::with_capacity(len);
     h.extend_from_slice(&MAGIC);
@@ -277,7 +301,9 @@ fn read_header(file: &mut File, path: &Path) -> Result<Header, MapFileError> {
     let stored = u32::from_le_bytes(crc.try_into().unwrap_or_default());
     let computed = crc32c::crc32c(body);
     if stored != computed {
-        return Err(bad(format!("header checksum {stored:08x} does not match its content ({computed:08x})")));
+        return Err(bad(format!(
+            "header checksum {stored:08x} does not match its content ({computed:08x})"
+        )));
     }
     let mut c = Cursor(body.get(16..).unwrap_or_default());
     let dim = c.u32().unwrap_or(0) as usize;
@@ -300,7 +326,12 @@ fn read_header(file: &mut File, path: &Path) -> Result<Header, MapFileError> {
 }
 
 fn check_spec(found: &MapSpec, want: &MapSpec, path: &Path) -> Result<(), MapFileError> {
-    let mismatch = |field, a: String, b: String| MapFileError::Mismatch { path: path.to_path_buf(), field, in_file: a, in_config: b };
+    let mismatch = |field, a: String, b: String| MapFileError::Mismatch {
+        path: path.to_path_buf(),
+        field,
+        in_file: a,
+        in_config: b,
+    };
     if found.model != want.model {
         return Err(mismatch("model", found.model.clone(), want.model.clone()));
     }
@@ -340,20 +371,29 @@ fn encode_record(buf: &mut Vec<u8>, seq: u64, timestamp_ns: u64, descriptor: &[f
 
 /// Reads header and records; never writes. Returns the map, the header, the end offset of the
 /// last good record and the torn tail (not yet saved or truncated).
-fn load_from(file: &mut File, path: &Path, want: Option<&MapSpec>) -> Result<(Map, Header, u64, Option<TornTail>), MapFileError> {
+fn load_from(
+    file: &mut File,
+    path: &Path,
+    want: Option<&MapSpec>,
+) -> Result<(Map, Header, u64, Option<TornTail>), MapFileError> {
     let file_len = file.metadata().map_err(io_err(path, "stat"))?.len();
     file.seek(SeekFrom::Start(0)).map_err(io_err(path, "seek"))?;
     let header = read_header(file, path)?;
     if let Some(want) = want {
         check_spec(&header.spec, want, path)?;
     }
-    let mut map = Map::new(header.spec.clone()).map_err(|e| MapFileError::BadHeader { path: path.to_path_buf(), reason: e.to_string() })?;
+    let mut map = Map::new(header.spec.clone())
+        .map_err(|e| MapFileError::BadHeader { path: path.to_path_buf(), reason: e.to_string() })?;
     let rlen = record_len(header.spec.dim);
     let body = file_len.saturating_sub(header.len as u64);
     if body < rlen as u64 {
         // Not even one whole record: never allocate a record buffer larger than the file
         // (a header's dim is only trusted as far as the file's own size backs it).
-        let torn = (body > 0).then_some(TornTail { offset: header.len as u64, bytes: body, saved_to: None });
+        let torn = (body > 0).then_some(TornTail {
+            offset: header.len as u64,
+            bytes: body,
+            saved_to: None,
+        });
         let end = header.len as u64;
         return Ok((map, header, end, torn));
     }
@@ -371,7 +411,11 @@ fn load_from(file: &mut File, path: &Path, want: Option<&MapSpec>) -> Result<(Ma
             break;
         }
         if got < rlen {
-            first_bad.get_or_insert((offset, index, format!("incomplete record: {got} of {rlen} bytes")));
+            first_bad.get_or_insert((
+                offset,
+                index,
+                format!("incomplete record: {got} of {rlen} bytes"),
+            ));
             break;
         }
         match decode_record(&buf, &mut values) {
@@ -381,7 +425,13 @@ fn load_from(file: &mut File, path: &Path, want: Option<&MapSpec>) -> Result<(Ma
             Some((seq, ts)) => {
                 if let Some((bad_offset, bad_index, reason)) = first_bad {
                     // A valid record after a bad one: corruption in the middle, not a torn tail.
-                    return Err(MapFileError::Corrupt { path: path.to_path_buf(), index: bad_index, offset: bad_offset, reason, valid_before: map.len() });
+                    return Err(MapFileError::Corrupt {
+                        path: path.to_path_buf(),
+                        index: bad_index,
+                        offset: bad_offset,
+                        reason,
+                        valid_before: map.len(),
+                    });
                 }
                 map.append(seq, ts, &values).map_err(|e| MapFileError::Corrupt {
                     path: path.to_path_buf(),
@@ -396,12 +446,18 @@ fn load_from(file: &mut File, path: &Path, want: Option<&MapSpec>) -> Result<(Ma
         index += 1;
     }
     let good_end = first_bad.as_ref().map_or(offset, |b| b.0);
-    let torn = (good_end < file_len).then(|| TornTail { offset: good_end, bytes: file_len - good_end, saved_to: None });
+    let torn = (good_end < file_len).then(|| TornTail {
+        offset: good_end,
+        bytes: file_len - good_end,
+        saved_to: None,
+    });
     Ok((map, header, good_end, torn))
 }
 
 fn unix_ns_now() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
 }
 
 fn sync_dir(path: &Path) -> Result<(), MapFileError> {
@@ -469,7 +525,12 @@ pub struct MapFile {
 
 impl fmt::Debug for MapFile {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("MapFile").field("path", &self.path).field("policy", &self.policy).field("spec", &self.spec).field("end", &self.end).finish()
+        f.debug_struct("MapFile")
+            .field("path", &self.path)
+            .field("policy", &self.policy)
+            .field("spec", &self.spec)
+            .field("end", &self.end)
+            .finish()
     }
 }
 
@@ -481,7 +542,16 @@ impl MapFile {
         let mut file = File::open(path).map_err(io_err(path, "open"))?;
         let (map, header, _, torn_tail) = load_from(&mut file, path, None)?;
         let records = map.len();
-        Ok((map, LoadReport { path: path.to_path_buf(), created: false, created_unix_ns: header.created_unix_ns, records, torn_tail }))
+        Ok((
+            map,
+            LoadReport {
+                path: path.to_path_buf(),
+                created: false,
+                created_unix_ns: header.created_unix_ns,
+                records,
+                torn_tail,
+            },
+        ))
     }
 
     /// Reads only the header of the map file at `path` (model, layer, dim), without modifying
@@ -500,10 +570,17 @@ impl MapFile {
     /// (bytes after the last good record with no valid record after them) is copied to
     /// `<path>.torn-<unix-ns>` and then cut off, and reported in the [`LoadReport`]; a corrupt
     /// record followed by a valid one is an error and the file is left as it is.
-    pub(crate) fn open(path: impl AsRef<Path>, spec: &MapSpec, policy: FlushPolicy) -> Result<(MapFile, Map, LoadReport), MapFileError> {
+    pub(crate) fn open(
+        path: impl AsRef<Path>,
+        spec: &MapSpec,
+        policy: FlushPolicy,
+    ) -> Result<(MapFile, Map, LoadReport), MapFileError> {
         let path = path.as_ref();
         if let FlushPolicy::EveryN(0) | FlushPolicy::Interval(Duration::ZERO) = policy {
-            return Err(MapFileError::BadHeader { path: path.to_path_buf(), reason: format!("flush policy {policy} is not allowed") });
+            return Err(MapFileError::BadHeader {
+                path: path.to_path_buf(),
+                reason: format!("flush policy {policy} is not allowed"),
+            });
         }
         let created = match path.try_exists() {
             Ok(true) => false,
@@ -511,13 +588,23 @@ impl MapFile {
                 create_file(path, spec)?;
                 true
             }
-            Err(e) => return Err(MapFileError::Io { path: path.to_path_buf(), op: "stat", source: e }),
+            Err(e) => {
+                return Err(MapFileError::Io { path: path.to_path_buf(), op: "stat", source: e });
+            }
         };
-        let mut file = OpenOptions::new().read(true).write(true).open(path).map_err(io_err(path, "open for writing"))?;
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(path)
+            .map_err(io_err(path, "open for writing"))?;
         match file.try_lock() {
             Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => return Err(MapFileError::Locked { path: path.to_path_buf() }),
-            Err(std::fs::TryLockError::Error(e)) => return Err(MapFileError::Io { path: path.to_path_buf(), op: "lock", source: e }),
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(MapFileError::Locked { path: path.to_path_buf() });
+            }
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(MapFileError::Io { path: path.to_path_buf(), op: "lock", source: e });
+            }
         }
         let (map, header, good_end, mut torn_tail) = load_from(&mut file, path, Some(spec))?;
         if let Some(t) = torn_tail.as_mut() {
@@ -527,13 +614,20 @@ impl MapFile {
         }
         file.seek(SeekFrom::Start(good_end)).map_err(io_err(path, "seek to end"))?;
         let flusher = match policy {
-            FlushPolicy::Interval(every) => {
-                Some(Flusher::start(file.try_clone().map_err(io_err(path, "clone handle for the flusher"))?, every))
-            }
+            FlushPolicy::Interval(every) => Some(Flusher::start(
+                file.try_clone().map_err(io_err(path, "clone handle for the flusher"))?,
+                every,
+            )),
             _ => None,
         };
         let records = map.len();
-        let report = LoadReport { path: path.to_path_buf(), created, created_unix_ns: header.created_unix_ns, records, torn_tail };
+        let report = LoadReport {
+            path: path.to_path_buf(),
+            created,
+            created_unix_ns: header.created_unix_ns,
+            records,
+            torn_tail,
+        };
         let mf = MapFile {
             path: path.to_path_buf(),
             file,
@@ -565,7 +659,12 @@ impl MapFile {
     /// acknowledged (see `docs/MAPFILE.md` for what that guarantees under each policy). The
     /// caller validates the record first ([`Map::check_append`]), as [`DurableMap::insert`] does.
     /// A failed write is undone (the file is cut back to its last record boundary).
-    pub(crate) fn append(&mut self, seq: u64, timestamp_ns: u64, descriptor: &[f32]) -> Result<(), MapFileError> {
+    pub(crate) fn append(
+        &mut self,
+        seq: u64,
+        timestamp_ns: u64,
+        descriptor: &[f32],
+    ) -> Result<(), MapFileError> {
         if let Some(reason) = &self.poisoned {
             return Err(MapFileError::Poisoned { path: self.path.clone(), reason: reason.clone() });
         }
@@ -581,11 +680,21 @@ impl MapFile {
         encode_record(&mut self.buf, seq, timestamp_ns, descriptor);
         if let Err(e) = self.file.write_all(&self.buf) {
             // Undo a partial write so that the file still ends on a record boundary.
-            let undo = self.file.set_len(self.end).and_then(|()| self.file.seek(SeekFrom::Start(self.end)).map(|_| ()));
+            let undo = self
+                .file
+                .set_len(self.end)
+                .and_then(|()| self.file.seek(SeekFrom::Start(self.end)).map(|_| ()));
             if let Err(u) = undo {
-                self.poisoned = Some(format!("write failed ({e}) and truncating back to {} failed ({u})", self.end));
+                self.poisoned = Some(format!(
+                    "write failed ({e}) and truncating back to {} failed ({u})",
+                    self.end
+                ));
             }
-            return Err(MapFileError::Io { path: self.path.clone(), op: "append record", source: e });
+            return Err(MapFileError::Io {
+                path: self.path.clone(),
+                op: "append record",
+                source: e,
+            });
         }
         self.end += self.buf.len() as u64;
         match self.policy {
@@ -618,7 +727,11 @@ impl MapFile {
             && let Ok(mut slot) = f.error.lock()
             && let Some(msg) = slot.take()
         {
-            return Err(MapFileError::Io { path: self.path.clone(), op: "background fsync", source: io::Error::other(msg) });
+            return Err(MapFileError::Io {
+                path: self.path.clone(),
+                op: "background fsync",
+                source: io::Error::other(msg),
+            });
         }
         Ok(())
     }
@@ -641,7 +754,11 @@ fn create_file(path: &Path, spec: &MapSpec) -> Result<(), MapFileError> {
     tmp_name.push(format!(".creating-{}", std::process::id()));
     let tmp = PathBuf::from(tmp_name);
     let result = (|| {
-        let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp).map_err(io_err(&tmp, "create"))?;
+        let mut f = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(io_err(&tmp, "create"))?;
         f.write_all(&header).map_err(io_err(&tmp, "write header"))?;
         f.sync_all().map_err(io_err(&tmp, "fsync"))?;
         match std::fs::hard_link(&tmp, path) {
@@ -661,11 +778,20 @@ fn save_tail(file: &mut File, path: &Path, t: &TornTail) -> Result<PathBuf, MapF
     let mut name = path.as_os_str().to_owned();
     name.push(format!(".torn-{}", unix_ns_now()));
     let side = PathBuf::from(name);
-    let mut out = OpenOptions::new().write(true).create_new(true).open(&side).map_err(io_err(&side, "create"))?;
+    let mut out = OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&side)
+        .map_err(io_err(&side, "create"))?;
     file.seek(SeekFrom::Start(t.offset)).map_err(io_err(path, "seek"))?;
-    let copied = io::copy(&mut file.take(t.bytes), &mut out).map_err(io_err(&side, "copy torn tail"))?;
+    let copied =
+        io::copy(&mut file.take(t.bytes), &mut out).map_err(io_err(&side, "copy torn tail"))?;
     if copied != t.bytes {
-        return Err(MapFileError::Io { path: side, op: "copy torn tail", source: io::Error::other(format!("copied {copied} of {} bytes", t.bytes)) });
+        return Err(MapFileError::Io {
+            path: side,
+            op: "copy torn tail",
+            source: io::Error::other(format!("copied {copied} of {} bytes", t.bytes)),
+        });
     }
     out.sync_all().map_err(io_err(&side, "fsync"))?;
     sync_dir(&side)?;
@@ -702,12 +828,21 @@ impl DurableMap {
     /// [`LoadReport`]; a corrupt record followed by a valid one is an error and the file is left
     /// as it is. The file stays locked (exclusive `flock`) until the `DurableMap` is dropped.
     /// Rules and guarantees: `docs/MAPFILE.md`.
-    pub fn open(path: impl AsRef<Path>, spec: &MapSpec, policy: FlushPolicy) -> Result<(Self, LoadReport), MapFileError> {
+    pub fn open(
+        path: impl AsRef<Path>,
+        spec: &MapSpec,
+        policy: FlushPolicy,
+    ) -> Result<(Self, LoadReport), MapFileError> {
         let (file, map, report) = MapFile::open(path, spec, policy)?;
         Ok((Self { map, file }, report))
     }
     /// Validates, persists and adds one record. `Ok` = acknowledged.
-    pub fn insert(&mut self, seq: u64, timestamp_ns: u64, descriptor: &[f32]) -> Result<(), InsertError> {
+    pub fn insert(
+        &mut self,
+        seq: u64,
+        timestamp_ns: u64,
+        descriptor: &[f32],
+    ) -> Result<(), InsertError> {
         self.map.check_append(seq, descriptor)?;
         self.file.append(seq, timestamp_ns, descriptor)?;
         self.map.append(seq, timestamp_ns, descriptor)?;

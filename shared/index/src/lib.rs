@@ -18,9 +18,12 @@ mod map;
 mod screen;
 mod search;
 
-pub use file::{record_len, DurableMap, FlushPolicy, FlushPolicyParseError, InsertError, LoadReport, MapFile, MapFileError, TornTail, FORMAT_VERSION, MAGIC};
+pub use file::{
+    DurableMap, FORMAT_VERSION, FlushPolicy, FlushPolicyParseError, InsertError, LoadReport, MAGIC,
+    MapFile, MapFileError, TornTail, record_len,
+};
 pub use map::{Map, MapError, MapSpec, Match, RecordRef};
-pub use search::{knn, knn_single_run, MatRef, Neighbour};
+pub use search::{MatRef, Neighbour, knn, knn_single_run};
 
 /// Errors of the search functions: malformed matrices.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -32,7 +35,9 @@ pub enum IndexError {
     #[error("matrix data holds {len} values, not rows {rows} × dim {dim}")]
     Shape { len: usize, rows: usize, dim: usize },
     /// A value is NaN or infinite.
-    #[error("matrix value at row {row}, column {col} is {value} (NaN and infinities are not allowed)")]
+    #[error(
+        "matrix value at row {row}, column {col} is {value} (NaN and infinities are not allowed)"
+    )]
     NonFinite { row: usize, col: usize, value: f32 },
     /// Queries and references have different dims.
     #[error("queries are {queries}-d but references are {refs}-d")]

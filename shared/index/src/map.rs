@@ -2,9 +2,9 @@
 //! copy of every descriptor that the map's queries screen before re-scoring exactly
 //! (`crate::screen`).
 
-use crate::screen::{knn_screened, Codes, Query};
-use crate::search::{squared_norms, MatRef};
 use crate::IndexError;
+use crate::screen::{Codes, Query, knn_screened};
+use crate::search::{MatRef, squared_norms};
 
 /// What a map holds: descriptors of one layer of one model, each `dim` values long.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -43,7 +43,9 @@ pub struct Match {
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MapError {
     /// The descriptor's length is not the map's dim.
-    #[error("descriptor for seq {seq} has {got} values but map {model}/{layer} holds {expected}-d descriptors")]
+    #[error(
+        "descriptor for seq {seq} has {got} values but map {model}/{layer} holds {expected}-d descriptors"
+    )]
     WrongDim { seq: u64, got: usize, expected: usize, model: String, layer: String },
     /// The descriptor holds NaN or an infinity.
     #[error("descriptor for seq {seq} has non-finite value {value} at position {position}")]
@@ -90,7 +92,14 @@ impl Map {
         if spec.dim == 0 {
             return Err(MapError::ZeroDim { model: spec.model, layer: spec.layer });
         }
-        Ok(Self { spec, seqs: Vec::new(), stamps: Vec::new(), data: Vec::new(), norms: Vec::new(), codes: Codes::default() })
+        Ok(Self {
+            spec,
+            seqs: Vec::new(),
+            stamps: Vec::new(),
+            data: Vec::new(),
+            norms: Vec::new(),
+            codes: Codes::default(),
+        })
     }
 
     /// What the map holds.
@@ -159,7 +168,12 @@ impl Map {
 
     /// Appends a record; fails (leaving the map unchanged) on a wrong dim, a NaN or infinite
     /// value, a seq already present, or a seq not greater than the last one.
-    pub fn append(&mut self, seq: u64, timestamp_ns: u64, descriptor: &[f32]) -> Result<(), MapError> {
+    pub fn append(
+        &mut self,
+        seq: u64,
+        timestamp_ns: u64,
+        descriptor: &[f32],
+    ) -> Result<(), MapError> {
         self.check_append(seq, descriptor)?;
         self.seqs.push(seq);
         self.stamps.push(timestamp_ns);
@@ -212,36 +226,63 @@ impl Map {
     fn to_matches(&self, list: Vec<crate::Neighbour>) -> Vec<Match> {
         list.into_iter()
             .filter_map(|n| {
-                Some(Match { seq: *self.seqs.get(n.index)?, timestamp_ns: *self.stamps.get(n.index)?, distance: n.distance })
+                Some(Match {
+                    seq: *self.seqs.get(n.index)?,
+                    timestamp_ns: *self.stamps.get(n.index)?,
+                    distance: n.distance,
+                })
             })
             .collect()
     }
 
     /// Searches the records of insertion index `< end` accepted by `allowed(index)`.
-    fn search(&self, query: &[f32], k: usize, end: usize, allowed: impl Fn(usize) -> bool + Sync) -> Result<Vec<Match>, MapError> {
+    fn search(
+        &self,
+        query: &[f32],
+        k: usize,
+        end: usize,
+        allowed: impl Fn(usize) -> bool + Sync,
+    ) -> Result<Vec<Match>, MapError> {
         MatRef::new(query, 1, query.len())?;
-        let mut lists = self.screened(&[Query { values: query, end }], k, f64::INFINITY, |_, r| allowed(r));
+        let mut lists =
+            self.screened(&[Query { values: query, end }], k, f64::INFINITY, |_, r| allowed(r));
         Ok(self.to_matches(lists.pop().unwrap_or_default()))
     }
 
     /// The exact k-NN of each query over the map (the 8-bit screen, then exact re-scoring).
-    fn screened(&self, queries: &[Query<'_>], k: usize, max_d2: f64, allowed: impl Fn(usize, usize) -> bool + Sync) -> Vec<Vec<crate::Neighbour>> {
+    fn screened(
+        &self,
+        queries: &[Query<'_>],
+        k: usize,
+        max_d2: f64,
+        allowed: impl Fn(usize, usize) -> bool + Sync,
+    ) -> Vec<Vec<crate::Neighbour>> {
         knn_screened(queries, self.descriptors(), &self.norms, &self.codes, k, max_d2, allowed)
     }
 
     /// The `k` records nearest to stored record `seq`, other than those whose seq is within
     /// `exclude_window` of it in either direction (`|s − seq| <= exclude_window`; the record
     /// itself is always excluded). Sorted by distance, ties by lower seq.
-    pub fn knn_by_seq(&self, seq: u64, k: usize, exclude_window: u64) -> Result<Vec<Match>, MapError> {
+    pub fn knn_by_seq(
+        &self,
+        seq: u64,
+        k: usize,
+        exclude_window: u64,
+    ) -> Result<Vec<Match>, MapError> {
         let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
         let seqs = &self.seqs;
-        self.search(rec.descriptor, k, self.len(), |r| seqs.get(r).is_some_and(|&s| s.abs_diff(seq) > exclude_window))
+        self.search(rec.descriptor, k, self.len(), |r| {
+            seqs.get(r).is_some_and(|&s| s.abs_diff(seq) > exclude_window)
+        })
     }
 
     /// The `k` records nearest to `descriptor` ("where am I?"), over the whole map.
     pub fn knn_by_descriptor(&self, descriptor: &[f32], k: usize) -> Result<Vec<Match>, MapError> {
         if descriptor.len() != self.spec.dim {
-            return Err(MapError::Query(IndexError::DimMismatch { queries: descriptor.len(), refs: self.spec.dim }));
+            return Err(MapError::Query(IndexError::DimMismatch {
+                queries: descriptor.len(),
+                refs: self.spec.dim,
+            }));
         }
         self.search(descriptor, k, self.len(), |_| true)
     }
@@ -257,15 +298,29 @@ impl Map {
     /// older, and not among the `exclude_window` seqs just before), accepted when its distance is
     /// `<= threshold`. `Ok(None)` when there is no candidate or the nearest is farther.
     /// With dense seqs `0, 1, 2, ...` this is exactly `knn_single_run(.., exclude_recent = exclude_window)`.
-    pub fn detect_loop(&self, seq: u64, exclude_window: u64, threshold: f32) -> Result<Option<Match>, MapError> {
+    pub fn detect_loop(
+        &self,
+        seq: u64,
+        exclude_window: u64,
+        threshold: f32,
+    ) -> Result<Option<Match>, MapError> {
         Ok(self.detect_loops(&[seq], exclude_window, threshold)?.pop().flatten())
     }
 
     /// [`Map::detect_loop`] for several stored records at once, one result per seq in order.
-    pub fn detect_loops(&self, seqs: &[u64], exclude_window: u64, threshold: f32) -> Result<Vec<Option<Match>>, MapError> {
+    pub fn detect_loops(
+        &self,
+        seqs: &[u64],
+        exclude_window: u64,
+        threshold: f32,
+    ) -> Result<Vec<Option<Match>>, MapError> {
         // Rows provably farther than the threshold are not re-scored (the screen's `max_d2`).
         let max_d2 = f64::from(threshold).max(0.0).powi(2);
-        Ok(self.nearest_older_within(seqs, exclude_window, max_d2)?.into_iter().map(|m| m.filter(|m| m.distance <= threshold)).collect())
+        Ok(self
+            .nearest_older_within(seqs, exclude_window, max_d2)?
+            .into_iter()
+            .map(|m| m.filter(|m| m.distance <= threshold))
+            .collect())
     }
 
     /// The nearest neighbour under the loop-closure rule, whatever its distance.
@@ -276,18 +331,30 @@ impl Map {
     /// [`Map::nearest_older`] for several stored records in one pass over the map: the codes are
     /// read from memory once per group of queries. The dot products still grow with the batch
     /// (4 frames cost ~2.2 single ones at 1000 × 50176: docs/PERFORMANCE.md, Index).
-    pub fn nearest_older_many(&self, seqs: &[u64], exclude_window: u64) -> Result<Vec<Option<Match>>, MapError> {
+    pub fn nearest_older_many(
+        &self,
+        seqs: &[u64],
+        exclude_window: u64,
+    ) -> Result<Vec<Option<Match>>, MapError> {
         self.nearest_older_within(seqs, exclude_window, f64::INFINITY)
     }
 
     /// [`Map::nearest_older_many`], where a nearest neighbour farther than `sqrt(max_d2)` may be
     /// reported as `None` (or as itself).
-    fn nearest_older_within(&self, seqs: &[u64], exclude_window: u64, max_d2: f64) -> Result<Vec<Option<Match>>, MapError> {
+    fn nearest_older_within(
+        &self,
+        seqs: &[u64],
+        exclude_window: u64,
+        max_d2: f64,
+    ) -> Result<Vec<Option<Match>>, MapError> {
         let mut queries = Vec::with_capacity(seqs.len());
         for &seq in seqs {
             let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
             // The stored rows themselves, in place: nothing is copied.
-            queries.push(Query { values: rec.descriptor, end: self.loop_candidates(seq, exclude_window) });
+            queries.push(Query {
+                values: rec.descriptor,
+                end: self.loop_candidates(seq, exclude_window),
+            });
         }
         // Each query's `end` is the loop-closure rule's prefix: no other filter.
         let lists = self.screened(&queries, 1, max_d2, |_, _| true);

@@ -11,7 +11,7 @@
 
 use rayon::prelude::*;
 
-use crate::search::{rescore, MatRef, Neighbour};
+use crate::search::{MatRef, Neighbour, rescore};
 
 /// Queries screened together: each 8-bit row comes from memory once per group (the other
 /// queries of the group read it again from cache).
@@ -56,7 +56,8 @@ impl Codes {
 
     /// Appends the code of row `x` (finite values).
     pub(crate) fn push(&mut self, x: &[f32]) {
-        let (lo, hi) = x.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        let (lo, hi) =
+            x.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
         let (lo, hi) = if lo <= hi { (lo, hi) } else { (0.0, 0.0) };
         let scale = (hi - lo) / 255.0;
         let start = self.codes.len();
@@ -76,7 +77,13 @@ impl Codes {
             code2 += f64::from(u) * f64::from(u);
             sum += f64::from(u);
         }
-        self.rows.push(RowCode { scale, offset, err: err2.sqrt() * (1.0 + 1e-9), code_norm: code2.sqrt(), code_sum: sum });
+        self.rows.push(RowCode {
+            scale,
+            offset,
+            err: err2.sqrt() * (1.0 + 1e-9),
+            code_norm: code2.sqrt(),
+            code_sum: sum,
+        });
     }
 }
 
@@ -109,7 +116,16 @@ where
 
 /// [`knn_screened`] with the screen chosen: `integer` or f32 queries (the tests run both).
 #[allow(clippy::too_many_arguments)]
-fn knn_screened_as<F>(integer: bool, queries: &[Query<'_>], data: MatRef<'_>, norms: &[f32], codes: &Codes, k: usize, max_d2: f64, allowed: F) -> Vec<Vec<Neighbour>>
+fn knn_screened_as<F>(
+    integer: bool,
+    queries: &[Query<'_>],
+    data: MatRef<'_>,
+    norms: &[f32],
+    codes: &Codes,
+    k: usize,
+    max_d2: f64,
+    allowed: F,
+) -> Vec<Vec<Neighbour>>
 where
     F: Fn(usize, usize) -> bool + Sync,
 {
@@ -136,7 +152,9 @@ struct Bound {
 fn integer_screen_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw") && std::arch::is_x86_feature_detected!("avx512vnni")
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vnni")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -158,7 +176,8 @@ struct QuantQuery {
 
 impl QuantQuery {
     fn new(q: &[f32]) -> Self {
-        let (lo, hi) = q.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        let (lo, hi) =
+            q.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
         let (lo, hi) = if lo <= hi { (f64::from(lo), f64::from(hi)) } else { (0.0, 0.0) };
         let step = (hi - lo) / 255.0;
         let step = if step > 0.0 && step.is_finite() { step } else { 0.0 };
@@ -176,7 +195,12 @@ impl QuantQuery {
         // Σ v_i u_i = Σ w_i u_i + 128 Σ u_i, exact in integers.
         let vu = wu as f64 + 128.0 * code.code_sum;
         let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
-        let terms = [dim as f64 * self.lo * offset, self.lo * scale * code.code_sum, self.step * offset * self.v_sum, self.step * scale * vu];
+        let terms = [
+            dim as f64 * self.lo * offset,
+            self.lo * scale * code.code_sum,
+            self.step * offset * self.v_sum,
+            self.step * scale * vu,
+        ];
         let rounding = 1e-12 * terms.iter().map(|t| t.abs()).sum::<f64>();
         (terms.iter().sum(), rounding)
     }
@@ -197,13 +221,23 @@ fn quantise(q: &[f32], code: (f32, f32), exact: (f64, f64), w: &mut [i8]) -> (f6
 /// [`quantise`] compiled for AVX-512 (the same code, vectorised 16 wide).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn quantise_avx512(q: &[f32], code: (f32, f32), exact: (f64, f64), w: &mut [i8]) -> (f64, u64) {
+unsafe fn quantise_avx512(
+    q: &[f32],
+    code: (f32, f32),
+    exact: (f64, f64),
+    w: &mut [i8],
+) -> (f64, u64) {
     quantise_lanes(q, code, exact, w)
 }
 
 /// [`quantise`] in 16 independent lanes (registers, not a serial sum), then the tail.
 #[inline(always)]
-fn quantise_lanes(q: &[f32], (lo32, inv32): (f32, f32), (lo, step): (f64, f64), w: &mut [i8]) -> (f64, u64) {
+fn quantise_lanes(
+    q: &[f32],
+    (lo32, inv32): (f32, f32),
+    (lo, step): (f64, f64),
+    w: &mut [i8],
+) -> (f64, u64) {
     const L: usize = 16;
     // Round half up by truncation of a value >= 0 (`f32::round` is a libm call).
     let code = |x: f32| ((x - lo32) * inv32 + 0.5).clamp(0.0, 255.0) as u8;
@@ -211,7 +245,9 @@ fn quantise_lanes(q: &[f32], (lo32, inv32): (f32, f32), (lo, step): (f64, f64), 
     let split = (q.len() / L * L).min(w.len());
     let ((q_body, q_tail), (w_body, w_tail)) = (q.split_at(split), w.split_at_mut(split));
     for (qc, wc) in q_body.chunks_exact(L).zip(w_body.chunks_exact_mut(L)) {
-        let (Ok(qc), Ok(wc)) = (<&[f32; L]>::try_from(qc), <&mut [i8; L]>::try_from(wc)) else { continue };
+        let (Ok(qc), Ok(wc)) = (<&[f32; L]>::try_from(qc), <&mut [i8; L]>::try_from(wc)) else {
+            continue;
+        };
         for l in 0..L {
             let c = code(qc[l]);
             wc[l] = (c ^ 0x80) as i8;
@@ -234,18 +270,32 @@ fn quantise_lanes(q: &[f32], (lo32, inv32): (f32, f32), (lo, step): (f64, f64), 
 /// Screens a group of queries against every row below their `end`s: one pass over the codes.
 /// `integer`: quantise the queries too and use the integer dot product (only where
 /// [`integer_screen_available`]; else the scalar fallback is slow); otherwise the queries stay f32.
-fn screen_group<F>(group: &[Query<'_>], q0: usize, dim: usize, norms: &[f32], codes: &Codes, integer: bool, allowed: &F) -> Vec<Vec<Bound>>
+fn screen_group<F>(
+    group: &[Query<'_>],
+    q0: usize,
+    dim: usize,
+    norms: &[f32],
+    codes: &Codes,
+    integer: bool,
+    allowed: &F,
+) -> Vec<Vec<Bound>>
 where
     F: Fn(usize, usize) -> bool + Sync,
 {
     let stats: Vec<(f64, f64, f64)> = group
         .iter()
         .map(|q| {
-            let (sum, sq) = q.values.iter().fold((0.0f64, 0.0f64), |(s, n), &v| (s + f64::from(v), n + f64::from(v) * f64::from(v)));
+            let (sum, sq) = q.values.iter().fold((0.0f64, 0.0f64), |(s, n), &v| {
+                (s + f64::from(v), n + f64::from(v) * f64::from(v))
+            });
             (sum, sq.sqrt(), sq)
         })
         .collect();
-    let quant: Vec<QuantQuery> = if integer { group.iter().map(|q| QuantQuery::new(q.values)).collect() } else { Vec::new() };
+    let quant: Vec<QuantQuery> = if integer {
+        group.iter().map(|q| QuantQuery::new(q.values)).collect()
+    } else {
+        Vec::new()
+    };
     let end = group.iter().map(|q| q.end).max().unwrap_or(0).min(codes.rows.len()).min(norms.len());
     let sqrt_dim = (dim as f64).sqrt();
     let tasks = end.div_ceil(ROWS_PER_TASK);
@@ -254,30 +304,60 @@ where
         .map(|t| {
             let (r0, r1) = (t * ROWS_PER_TASK, ((t + 1) * ROWS_PER_TASK).min(end));
             let mut found = vec![Vec::new(); group.len()];
-            let wanted: Vec<[bool; GROUP]> =
-                (r0..r1).map(|r| std::array::from_fn(|i| group.get(i).is_some_and(|q| r < q.end && allowed(q0 + i, r)))).collect();
-            let sums = if quant.is_empty() { Vec::new() } else { tiled_idots(&quant, codes, dim, r0, &wanted) };
+            let wanted: Vec<[bool; GROUP]> = (r0..r1)
+                .map(|r| {
+                    std::array::from_fn(|i| {
+                        group.get(i).is_some_and(|q| r < q.end && allowed(q0 + i, r))
+                    })
+                })
+                .collect();
+            let sums = if quant.is_empty() {
+                Vec::new()
+            } else {
+                tiled_idots(&quant, codes, dim, r0, &wanted)
+            };
             for (t_row, r) in (r0..r1).enumerate() {
-                let (Some(code), Some(row_codes), Some(&xn2), Some(want)) =
-                    (codes.rows.get(r), codes.codes.get(r * dim..(r + 1) * dim), norms.get(r), wanted.get(t_row))
-                else {
+                let (Some(code), Some(row_codes), Some(&xn2), Some(want)) = (
+                    codes.rows.get(r),
+                    codes.codes.get(r * dim..(r + 1) * dim),
+                    norms.get(r),
+                    wanted.get(t_row),
+                ) else {
                     continue;
                 };
                 let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
                 let xn2 = f64::from(xn2);
                 for (i, (list, q)) in found.iter_mut().zip(group).enumerate() {
-                    let (Some(&(qsum, qnorm, qn2)), Some(&true)) = (stats.get(i), want.get(i)) else { continue };
+                    let (Some(&(qsum, qnorm, qn2)), Some(&true)) = (stats.get(i), want.get(i))
+                    else {
+                        continue;
+                    };
                     // `approx` ≈ q·x with |q·x − approx| <= err (docs/algorithms/search.md).
                     let (approx, err) = match quant.get(i) {
                         Some(qq) => {
                             // q·x = q̂·x̃ + (q − q̂)·x̃ + q·(x − x̃), and ||x̃|| <= ||x|| + ε.
-                            let wu = sums.get(t_row).and_then(|s: &[i64; GROUP]| s.get(i)).copied().unwrap_or(0);
+                            let wu = sums
+                                .get(t_row)
+                                .and_then(|s: &[i64; GROUP]| s.get(i))
+                                .copied()
+                                .unwrap_or(0);
                             let (d, rounding) = qq.dot(code, wu, dim);
-                            (d, qnorm * code.err + qq.delta * (xn2.sqrt() * (1.0 + SLACK) + code.err) + rounding)
+                            (
+                                d,
+                                qnorm * code.err
+                                    + qq.delta * (xn2.sqrt() * (1.0 + SLACK) + code.err)
+                                    + rounding,
+                            )
                         }
                         None => {
                             let s = code_dot(q.values, row_codes);
-                            (scale * s + offset * qsum, qnorm * code.err + SLACK * qnorm * (scale * code.code_norm + offset.abs() * sqrt_dim))
+                            (
+                                scale * s + offset * qsum,
+                                qnorm * code.err
+                                    + SLACK
+                                        * qnorm
+                                        * (scale * code.code_norm + offset.abs() * sqrt_dim),
+                            )
                         }
                     };
                     let centre = qn2 + xn2 - 2.0 * approx;
@@ -315,7 +395,13 @@ type Lanes = [i32; 16];
 /// group wants (the others are left at 0 or computed anyway), tile by tile over the dims: each
 /// row tile is loaded once for the whole group and each query tile comes from L1, so a group
 /// costs about one pass over the rows' codes. The sums are exact.
-fn tiled_idots(quant: &[QuantQuery], codes: &Codes, dim: usize, r0: usize, wanted: &[[bool; GROUP]]) -> Vec<[i64; GROUP]> {
+fn tiled_idots(
+    quant: &[QuantQuery],
+    codes: &Codes,
+    dim: usize,
+    r0: usize,
+    wanted: &[[bool; GROUP]],
+) -> Vec<[i64; GROUP]> {
     let nq = quant.len().min(GROUP);
     let mut sums = vec![[0i64; GROUP]; wanted.len()];
     let mut lanes = vec![[[0i32; 16]; GROUP]; wanted.len()];
@@ -329,15 +415,23 @@ fn tiled_idots(quant: &[QuantQuery], codes: &Codes, dim: usize, r0: usize, wante
     };
     // Tile `t` of the task's row `i`, the order in which they are read (tile by tile).
     let rows = wanted.len();
-    let tile = |t: usize, i: usize| codes.codes.get((r0 + i) * dim + t * TILE..(r0 + i) * dim + ((t + 1) * TILE).min(dim)).unwrap_or(&[]);
+    let tile = |t: usize, i: usize| {
+        codes
+            .codes
+            .get((r0 + i) * dim + t * TILE..(r0 + i) * dim + ((t + 1) * TILE).min(dim))
+            .unwrap_or(&[])
+    };
     // How many row tiles ahead of its turn each is requested from memory (2-8 measured alike,
     // within the bench's noise).
     let lead = 4;
     for (t, c0) in (0..dim).step_by(TILE).enumerate() {
         let c1 = (c0 + TILE).min(dim);
-        let ws: [&[i8]; GROUP] = std::array::from_fn(|j| quant.get(j).and_then(|q| q.w.get(c0..c1)).unwrap_or(&[]));
+        let ws: [&[i8]; GROUP] =
+            std::array::from_fn(|j| quant.get(j).and_then(|q| q.w.get(c0..c1)).unwrap_or(&[]));
         let ws = ws.get(..nq).unwrap_or(&[]);
-        for (i, (want, (sum, lane))) in wanted.iter().zip(sums.iter_mut().zip(lanes.iter_mut())).enumerate() {
+        for (i, (want, (sum, lane))) in
+            wanted.iter().zip(sums.iter_mut().zip(lanes.iter_mut())).enumerate()
+        {
             if !want.iter().any(|&w| w) {
                 continue;
             }
@@ -356,7 +450,13 @@ fn tiled_idots(quant: &[QuantQuery], codes: &Codes, dim: usize, r0: usize, wante
 /// `lanes[j]` (the integer screen's i32 lanes; `TILE / 64` steps of `vpdpbusd` per lane per tile)
 /// and the rest into `tails[j]`. `ahead`: a tile a later call reads, requested from memory
 /// meanwhile.
-fn idot_tile(ws: &[&[i8]], u: &[u8], ahead: &[u8], lanes: &mut [Lanes; GROUP], tails: &mut [i64; GROUP]) {
+fn idot_tile(
+    ws: &[&[i8]],
+    u: &[u8],
+    ahead: &[u8],
+    lanes: &mut [Lanes; GROUP],
+    tails: &mut [i64; GROUP],
+) {
     #[cfg(target_arch = "x86_64")]
     if integer_screen_available() {
         // SAFETY: the CPU supports AVX-512F, BW and VNNI, checked just above; each kernel reads
@@ -388,11 +488,18 @@ fn idot_tile(ws: &[&[i8]], u: &[u8], ahead: &[u8], lanes: &mut [Lanes; GROUP], t
 /// hide the instruction's latency).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-unsafe fn idot_tile_vnni<const N: usize, const K: usize>(ws: &[&[i8]], u: &[u8], ahead: &[u8], lanes: &mut [Lanes; GROUP], tails: &mut [i64; GROUP]) {
+unsafe fn idot_tile_vnni<const N: usize, const K: usize>(
+    ws: &[&[i8]],
+    u: &[u8],
+    ahead: &[u8],
+    lanes: &mut [Lanes; GROUP],
+    tails: &mut [i64; GROUP],
+) {
     use std::arch::x86_64::*;
     let Some(ws) = ws.get(..N) else { return };
     let n = ws.iter().fold(u.len(), |n, w| n.min(w.len()));
-    let wp: [*const i8; N] = std::array::from_fn(|j| ws.get(j).map_or(std::ptr::null(), |w| w.as_ptr()));
+    let wp: [*const i8; N] =
+        std::array::from_fn(|j| ws.get(j).map_or(std::ptr::null(), |w| w.as_ptr()));
     let (up, ap) = (u.as_ptr(), ahead.as_ptr());
     let mut acc = [[_mm512_setzero_si512(); K]; N];
     let mut l = 0;
@@ -435,7 +542,13 @@ unsafe fn idot_tile_vnni<const N: usize, const K: usize>(ws: &[&[i8]], u: &[u8],
             _mm512_storeu_si512(lane.as_mut_ptr().cast(), sum);
         }
         // The tile's last values (fewer than 64).
-        *tail += w.get(l..n).unwrap_or(&[]).iter().zip(u.get(l..n).unwrap_or(&[])).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum::<i64>();
+        *tail += w
+            .get(l..n)
+            .unwrap_or(&[])
+            .iter()
+            .zip(u.get(l..n).unwrap_or(&[]))
+            .map(|(&a, &b)| i64::from(a) * i64::from(b))
+            .sum::<i64>();
     }
 }
 
@@ -488,7 +601,8 @@ unsafe fn code_dot_avx512(q: &[f32], u: &[u8]) -> f64 {
                 let off = l + 16 * j;
                 // SAFETY: off + 16 <= l + 64 <= end <= n, the length of both slices: the 16
                 // codes and 16 query values read are in bounds (unaligned loads).
-                let (c, x) = unsafe { (_mm_loadu_si128(up.add(off).cast()), _mm512_loadu_ps(qp.add(off))) };
+                let (c, x) =
+                    unsafe { (_mm_loadu_si128(up.add(off).cast()), _mm512_loadu_ps(qp.add(off))) };
                 *a = _mm512_fmadd_ps(x, _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(c)), *a);
             }
             l += 64;
@@ -503,7 +617,13 @@ unsafe fn code_dot_avx512(q: &[f32], u: &[u8]) -> f64 {
         let sum = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
         total += f64::from(_mm512_reduce_add_ps(sum));
         // The tail of the last block (fewer than 16 values).
-        total += q.get(l..end).unwrap_or(&[]).iter().zip(u.get(l..end).unwrap_or(&[])).map(|(&x, &c)| f64::from(x) * f64::from(c)).sum::<f64>();
+        total += q
+            .get(l..end)
+            .unwrap_or(&[])
+            .iter()
+            .zip(u.get(l..end).unwrap_or(&[]))
+            .map(|(&x, &c)| f64::from(x) * f64::from(c))
+            .sum::<f64>();
         start = end;
     }
     total
@@ -537,7 +657,7 @@ fn select_and_rescore(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{knn, MatRef};
+    use crate::{MatRef, knn};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -545,7 +665,8 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         // Near-duplicates of a few prototypes, like frames of one place, so that many rows fall
         // within the bound of each other and the selection is exercised.
-        let protos: Vec<Vec<f32>> = (0..4).map(|_| (0..dim).map(|_| rng.random_range(-1.0f32..1.0)).collect()).collect();
+        let protos: Vec<Vec<f32>> =
+            (0..4).map(|_| (0..dim).map(|_| rng.random_range(-1.0f32..1.0)).collect()).collect();
         let mut v = Vec::with_capacity(n * dim);
         for i in 0..n {
             let p = &protos[i % protos.len()];
@@ -565,33 +686,56 @@ mod tests {
         if integer_screen_available() { vec![false, true] } else { vec![false] }
     }
 
-    fn screened(integer: bool, data: &[f32], dim: usize, queries: &[Vec<f32>], ends: &[usize], k: usize, allowed: impl Fn(usize, usize) -> bool + Sync) -> Vec<Vec<Neighbour>> {
+    fn screened(
+        integer: bool,
+        data: &[f32],
+        dim: usize,
+        queries: &[Vec<f32>],
+        ends: &[usize],
+        k: usize,
+        allowed: impl Fn(usize, usize) -> bool + Sync,
+    ) -> Vec<Vec<Neighbour>> {
         let m = MatRef::from_rows(data, dim).expect("valid");
         let norms = crate::search::squared_norms(m);
         let mut codes = Codes::default();
         for r in data.chunks_exact(dim) {
             codes.push(r);
         }
-        let qs: Vec<Query<'_>> = queries.iter().zip(ends).map(|(q, &end)| Query { values: q, end }).collect();
+        let qs: Vec<Query<'_>> =
+            queries.iter().zip(ends).map(|(q, &end)| Query { values: q, end }).collect();
         knn_screened_as(integer, &qs, m, &norms, &codes, k, f64::INFINITY, allowed)
     }
 
     #[test]
     fn equals_the_gemm_search_exactly() {
         // 9000: several tiles of the integer screen, the last one partial.
-        for (relu, dim, seed) in [(true, 1000, 1), (false, 333, 2), (true, 2049, 3), (true, 9000, 4)] {
+        for (relu, dim, seed) in
+            [(true, 1000, 1), (false, 333, 2), (true, 2049, 3), (true, 9000, 4)]
+        {
             let n = 300;
             let data = rows(n, dim, seed, relu);
-            let queries: Vec<Vec<f32>> = rows(GROUP + 3, dim, seed + 50, relu).chunks_exact(dim).map(<[f32]>::to_vec).collect();
+            let queries: Vec<Vec<f32>> = rows(GROUP + 3, dim, seed + 50, relu)
+                .chunks_exact(dim)
+                .map(<[f32]>::to_vec)
+                .collect();
             let ends: Vec<usize> = (0..queries.len()).map(|i| n - 20 * i).collect();
             let allowed = |q: usize, r: usize| r < n - 20 * q && (q + r) % 5 != 2;
             for k in [1, 3, 10] {
                 let flat: Vec<f32> = queries.concat();
-                let want = knn(MatRef::from_rows(&flat, dim).expect("q"), MatRef::from_rows(&data, dim).expect("r"), k, allowed).expect("knn");
+                let want = knn(
+                    MatRef::from_rows(&flat, dim).expect("q"),
+                    MatRef::from_rows(&data, dim).expect("r"),
+                    k,
+                    allowed,
+                )
+                .expect("knn");
                 for integer in modes() {
                     let got = screened(integer, &data, dim, &queries, &ends, k, allowed);
                     // Same rows, same distances, bit for bit (the same exact re-scoring).
-                    assert_eq!(got, want, "relu {relu}, dim {dim}, k {k}, integer screen {integer}");
+                    assert_eq!(
+                        got, want,
+                        "relu {relu}, dim {dim}, k {k}, integer screen {integer}"
+                    );
                 }
             }
         }
@@ -607,19 +751,39 @@ mod tests {
                 for extreme in [false, true] {
                     let quant: Vec<QuantQuery> = (0..nq)
                         .map(|_| {
-                            let w = (0..dim).map(|_| if extreme { i8::MIN } else { rng.random_range(i8::MIN..=i8::MAX) }).collect();
+                            let w = (0..dim)
+                                .map(|_| {
+                                    if extreme {
+                                        i8::MIN
+                                    } else {
+                                        rng.random_range(i8::MIN..=i8::MAX)
+                                    }
+                                })
+                                .collect();
                             QuantQuery { w, lo: 0.0, step: 0.0, v_sum: 0.0, delta: 0.0 }
                         })
                         .collect();
-                    let codes = Codes { codes: (0..rows * dim).map(|_| if extreme { u8::MAX } else { rng.random_range(0..=u8::MAX) }).collect(), rows: Vec::new() };
+                    let codes = Codes {
+                        codes: (0..rows * dim)
+                            .map(|_| if extreme { u8::MAX } else { rng.random_range(0..=u8::MAX) })
+                            .collect(),
+                        rows: Vec::new(),
+                    };
                     // The middle row is wanted by nobody: skipped, left at 0.
                     let wanted = [[true; GROUP], [false; GROUP], [true; GROUP]];
                     let got = tiled_idots(&quant, &codes, dim, 0, &wanted);
                     for (r, sums) in got.iter().enumerate() {
                         for (j, q) in quant.iter().enumerate() {
                             let u = &codes.codes[r * dim..(r + 1) * dim];
-                            let want = if r == 1 { 0 } else { q.w.iter().zip(u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum() };
-                            assert_eq!(sums[j], want, "dim {dim}, {nq} queries, extreme {extreme}, row {r}, query {j}");
+                            let want = if r == 1 {
+                                0
+                            } else {
+                                q.w.iter().zip(u).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum()
+                            };
+                            assert_eq!(
+                                sums[j], want,
+                                "dim {dim}, {nq} queries, extreme {extreme}, row {r}, query {j}"
+                            );
                         }
                     }
                 }
@@ -642,9 +806,21 @@ mod tests {
                 let bounds = screen_group(&group, 0, dim, &norms, &codes, integer, &|_, _| true);
                 assert_eq!(bounds[0].len(), 64);
                 for b in &bounds[0] {
-                    let d2 = crate::search::exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
-                    assert!(b.lo <= d2 && d2 <= b.hi, "dim {dim}, integer {integer}, row {}: {} not in [{}, {}]", b.row, d2, b.lo, b.hi);
-                    assert!(b.hi - b.lo < 0.2, "dim {dim}, integer {integer}: bound too loose to be useful: {}", b.hi - b.lo);
+                    let d2 =
+                        crate::search::exact_sq_distance(&q, &data[b.row * dim..(b.row + 1) * dim]);
+                    assert!(
+                        b.lo <= d2 && d2 <= b.hi,
+                        "dim {dim}, integer {integer}, row {}: {} not in [{}, {}]",
+                        b.row,
+                        d2,
+                        b.lo,
+                        b.hi
+                    );
+                    assert!(
+                        b.hi - b.lo < 0.2,
+                        "dim {dim}, integer {integer}: bound too loose to be useful: {}",
+                        b.hi - b.lo
+                    );
                 }
             }
         }
@@ -653,7 +829,8 @@ mod tests {
     #[test]
     fn constant_and_zero_rows_are_coded_exactly() {
         let dim = 10;
-        let data: Vec<f32> = [vec![0.0f32; dim], vec![0.3f32; dim], (0..dim).map(|i| i as f32).collect()].concat();
+        let data: Vec<f32> =
+            [vec![0.0f32; dim], vec![0.3f32; dim], (0..dim).map(|i| i as f32).collect()].concat();
         let mut codes = Codes::default();
         data.chunks_exact(dim).for_each(|r| codes.push(r));
         assert_eq!(codes.rows[0].err, 0.0);
@@ -678,7 +855,8 @@ mod tests {
         data.chunks_exact(dim).for_each(|r| codes.push(r));
         let qs = [Query { values: &q[0], end: 100 }];
         for integer in modes() {
-            let all = knn_screened_as(integer, &qs, m, &norms, &codes, 1, f64::INFINITY, |_, _| true);
+            let all =
+                knn_screened_as(integer, &qs, m, &norms, &codes, 1, f64::INFINITY, |_, _| true);
             let near = knn_screened_as(integer, &qs, m, &norms, &codes, 1, 0.01, |_, _| true);
             assert_eq!(all, near);
             assert_eq!(all[0][0].index, 5);

@@ -61,7 +61,11 @@ impl<'a> MatRef<'a> {
 
     /// Shape check only: for data whose values were already checked finite (the [`crate::Map`]
     /// checks each descriptor once, on append).
-    pub(crate) fn shape_checked(data: &'a [f32], rows: usize, dim: usize) -> Result<Self, IndexError> {
+    pub(crate) fn shape_checked(
+        data: &'a [f32],
+        rows: usize,
+        dim: usize,
+    ) -> Result<Self, IndexError> {
         if dim == 0 {
             return Err(IndexError::ZeroDim);
         }
@@ -197,7 +201,12 @@ fn lane_blocks(q: &[f32], r: &[f32], term: impl Fn(f32, f32) -> f32) -> f64 {
 /// allowed references gets all of them. `k == 0` gives empty lists.
 ///
 /// Fails when the dimensions of `queries` and `refs` differ.
-pub fn knn<F>(queries: MatRef<'_>, refs: MatRef<'_>, k: usize, allowed: F) -> Result<Vec<Vec<Neighbour>>, IndexError>
+pub fn knn<F>(
+    queries: MatRef<'_>,
+    refs: MatRef<'_>,
+    k: usize,
+    allowed: F,
+) -> Result<Vec<Vec<Neighbour>>, IndexError>
 where
     F: Fn(usize, usize) -> bool + Sync,
 {
@@ -209,7 +218,11 @@ where
 /// match only references `r < q − exclude_recent` (strictly earlier, and not among the
 /// `exclude_recent` frames just before `q`). Returns the `k` nearest such references per frame
 /// (empty for the first `exclude_recent + 1` frames). This is the rule `dejavu eval` and the mapper use.
-pub fn knn_single_run(descriptors: MatRef<'_>, k: usize, exclude_recent: usize) -> Result<Vec<Vec<Neighbour>>, IndexError> {
+pub fn knn_single_run(
+    descriptors: MatRef<'_>,
+    k: usize,
+    exclude_recent: usize,
+) -> Result<Vec<Vec<Neighbour>>, IndexError> {
     let norms = squared_norms(descriptors);
     knn_with_norms(
         descriptors,
@@ -264,7 +277,16 @@ where
                 .map(|rb| {
                     let r0 = rb * ref_block;
                     let r1 = (r0 + ref_block).min(r_end);
-                    screen_block(qblock, q0, qn, refs.slice_rows(r0, r1), r0, r_norms.get(r0..r1).unwrap_or(&[]), keep, &allowed)
+                    screen_block(
+                        qblock,
+                        q0,
+                        qn,
+                        refs.slice_rows(r0, r1),
+                        r0,
+                        r_norms.get(r0..r1).unwrap_or(&[]),
+                        keep,
+                        &allowed,
+                    )
                 })
                 .reduce(
                     || vec![Vec::new(); q1 - q0],
@@ -410,9 +432,17 @@ fn rerank(q: &[f32], refs: MatRef<'_>, cands: Vec<Neighbour>, k: usize) -> Vec<N
 
 /// The best `k` of the given reference rows by exact distance to `q`, sorted by (distance, row):
 /// the last step of every search here, so that all of them report the same distance for a pair.
-pub(crate) fn rescore(q: &[f32], refs: MatRef<'_>, rows: impl Iterator<Item = usize>, k: usize) -> Vec<Neighbour> {
-    let mut exact: Vec<Neighbour> =
-        rows.filter_map(|i| Some(Neighbour { index: i, distance: exact_sq_distance(q, refs.row(i)?).sqrt() as f32 })).collect();
+pub(crate) fn rescore(
+    q: &[f32],
+    refs: MatRef<'_>,
+    rows: impl Iterator<Item = usize>,
+    k: usize,
+) -> Vec<Neighbour> {
+    let mut exact: Vec<Neighbour> = rows
+        .filter_map(|i| {
+            Some(Neighbour { index: i, distance: exact_sq_distance(q, refs.row(i)?).sqrt() as f32 })
+        })
+        .collect();
     exact.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.index.cmp(&b.index)));
     exact.truncate(k);
     exact
@@ -441,7 +471,8 @@ mod tests {
         for (dim, seed) in [(1, 1), (15, 2), (17, 3), (1024, 4), (100_003, 5), (817_216, 6)] {
             let v = random(2, dim, seed, true);
             let (a, b) = v.split_at(dim);
-            let plain: f64 = a.iter().zip(b).map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2)).sum();
+            let plain: f64 =
+                a.iter().zip(b).map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2)).sum();
             let got = exact_sq_distance(a, b);
             assert!((got - plain).abs() <= 1e-6 * plain.max(1e-12), "dim {dim}: {got} vs {plain}");
             assert_eq!(exact_sq_distance(a, a), 0.0);
@@ -449,7 +480,13 @@ mod tests {
     }
 
     /// The reference: every pair, exact distance, full sort.
-    fn brute(q: &[f32], r: &[f32], dim: usize, k: usize, allowed: impl Fn(usize, usize) -> bool) -> Vec<Vec<Neighbour>> {
+    fn brute(
+        q: &[f32],
+        r: &[f32],
+        dim: usize,
+        k: usize,
+        allowed: impl Fn(usize, usize) -> bool,
+    ) -> Vec<Vec<Neighbour>> {
         q.chunks_exact(dim)
             .enumerate()
             .map(|(qi, qv)| {
@@ -457,7 +494,10 @@ mod tests {
                     .chunks_exact(dim)
                     .enumerate()
                     .filter(|(ri, _)| allowed(qi, *ri))
-                    .map(|(ri, rv)| Neighbour { index: ri, distance: exact_sq_distance(qv, rv).sqrt() as f32 })
+                    .map(|(ri, rv)| Neighbour {
+                        index: ri,
+                        distance: exact_sq_distance(qv, rv).sqrt() as f32,
+                    })
                     .collect();
                 all.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.index.cmp(&b.index)));
                 all.truncate(k);
@@ -483,7 +523,13 @@ mod tests {
         let (nq, nr, dim) = (QUERY_BLOCK + 37, REF_BLOCK * 2 + 5, 19);
         let q = random(nq, dim, 1, false);
         let r = random(nr, dim, 2, false);
-        let got = knn(MatRef::new(&q, nq, dim).expect("valid test input"), MatRef::new(&r, nr, dim).expect("valid test input"), 5, |_, _| true).expect("valid test input");
+        let got = knn(
+            MatRef::new(&q, nq, dim).expect("valid test input"),
+            MatRef::new(&r, nr, dim).expect("valid test input"),
+            5,
+            |_, _| true,
+        )
+        .expect("valid test input");
         assert_same(&got, &brute(&q, &r, dim, 5, |_, _| true));
     }
 
@@ -495,7 +541,13 @@ mod tests {
             let q = random(nq, dim, seed, true);
             let r = random(nr, dim, seed + 100, true);
             let allowed = |q: usize, r: usize| (q + r) % 4 != 1;
-            let got = knn(MatRef::new(&q, nq, dim).expect("valid"), MatRef::new(&r, nr, dim).expect("valid"), 4, allowed).expect("knn");
+            let got = knn(
+                MatRef::new(&q, nq, dim).expect("valid"),
+                MatRef::new(&r, nr, dim).expect("valid"),
+                4,
+                allowed,
+            )
+            .expect("knn");
             assert_same(&got, &brute(&q, &r, dim, 4, allowed));
         }
     }
@@ -506,7 +558,13 @@ mod tests {
         let q = random(nq, dim, 3, true);
         let r = random(nr, dim, 4, true);
         let allowed = |q: usize, r: usize| !(q + r).is_multiple_of(3);
-        let got = knn(MatRef::new(&q, nq, dim).expect("valid test input"), MatRef::new(&r, nr, dim).expect("valid test input"), 3, allowed).expect("valid test input");
+        let got = knn(
+            MatRef::new(&q, nq, dim).expect("valid test input"),
+            MatRef::new(&r, nr, dim).expect("valid test input"),
+            3,
+            allowed,
+        )
+        .expect("valid test input");
         assert_same(&got, &brute(&q, &r, dim, 3, allowed));
     }
 
@@ -514,7 +572,8 @@ mod tests {
     fn single_run_rule() {
         let (n, dim, w) = (300, 16, 10);
         let d = random(n, dim, 5, true);
-        let got = knn_single_run(MatRef::new(&d, n, dim).expect("valid test input"), 2, w).expect("valid test input");
+        let got = knn_single_run(MatRef::new(&d, n, dim).expect("valid test input"), 2, w)
+            .expect("valid test input");
         let want = brute(&d, &d, dim, 2, |q, r| r + w < q);
         assert_same(&got, &want);
         assert!(got[..=w].iter().all(Vec::is_empty));
@@ -531,7 +590,13 @@ mod tests {
         // rows 1 and 3 identical: equal distances to any query.
         let r = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0];
         let q = [0.0, 1.0, 0.0, 0.0];
-        let got = knn(MatRef::new(&q, 1, dim).expect("valid test input"), MatRef::new(&r, 4, dim).expect("valid test input"), 4, |_, _| true).expect("valid test input");
+        let got = knn(
+            MatRef::new(&q, 1, dim).expect("valid test input"),
+            MatRef::new(&r, 4, dim).expect("valid test input"),
+            4,
+            |_, _| true,
+        )
+        .expect("valid test input");
         let idx: Vec<usize> = got[0].iter().map(|n| n.index).collect();
         assert_eq!(idx, vec![1, 3, 0, 2]);
         assert_eq!(got[0][0].distance, 0.0);
@@ -543,12 +608,17 @@ mod tests {
         let dim = 3;
         let r = random(4, dim, 6, false);
         let q = random(2, dim, 7, false);
-        let (qm, rm) = (MatRef::new(&q, 2, dim).expect("valid test input"), MatRef::new(&r, 4, dim).expect("valid test input"));
+        let (qm, rm) = (
+            MatRef::new(&q, 2, dim).expect("valid test input"),
+            MatRef::new(&r, 4, dim).expect("valid test input"),
+        );
         let got = knn(qm, rm, 10, |_, _| true).expect("valid test input");
         assert!(got.iter().all(|l| l.len() == 4));
         assert!(knn(qm, rm, 0, |_, _| true).expect("valid test input").iter().all(Vec::is_empty));
         let empty = MatRef::new(&[], 0, dim).expect("valid test input");
-        assert!(knn(qm, empty, 3, |_, _| true).expect("valid test input").iter().all(Vec::is_empty));
+        assert!(
+            knn(qm, empty, 3, |_, _| true).expect("valid test input").iter().all(Vec::is_empty)
+        );
     }
 
     #[test]
@@ -564,7 +634,13 @@ mod tests {
         assert!(matches!(MatRef::new(&[0.0; 5], 2, 3), Err(IndexError::Shape { .. })));
         assert!(matches!(MatRef::new(&[], 0, 0), Err(IndexError::ZeroDim)));
         let a = [0.0f32; 6];
-        let (q, r) = (MatRef::new(&a, 2, 3).expect("valid test input"), MatRef::new(&a, 3, 2).expect("valid test input"));
-        assert!(matches!(knn(q, r, 1, |_, _| true), Err(IndexError::DimMismatch { queries: 3, refs: 2 })));
+        let (q, r) = (
+            MatRef::new(&a, 2, 3).expect("valid test input"),
+            MatRef::new(&a, 3, 2).expect("valid test input"),
+        );
+        assert!(matches!(
+            knn(q, r, 1, |_, _| true),
+            Err(IndexError::DimMismatch { queries: 3, refs: 2 })
+        ));
     }
 }

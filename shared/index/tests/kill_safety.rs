@@ -15,7 +15,8 @@ use dejavu_index::{DurableMap, FlushPolicy, MapFile};
 fn kill_safety_acknowledged_records_survive_sigkill() {
     if let Ok(path) = std::env::var("DEJAVU_INDEX_KILL_CHILD") {
         // Child: append forever, acknowledging each insert.
-        let (mut m, _) = DurableMap::open(&path, &spec(64), FlushPolicy::Never).expect("child open");
+        let (mut m, _) =
+            DurableMap::open(&path, &spec(64), FlushPolicy::Never).expect("child open");
         let mut out = std::io::stdout();
         let start = m.map().seq_range().map_or(0, |(_, last)| last + 1);
         for s in start.. {
@@ -30,7 +31,12 @@ fn kill_safety_acknowledged_records_survive_sigkill() {
     let exe = std::env::current_exe().expect("exe");
     for round in 0..3 {
         let mut child = std::process::Command::new(&exe)
-            .args(["--exact", "kill_safety_acknowledged_records_survive_sigkill", "--nocapture", "--test-threads=1"])
+            .args([
+                "--exact",
+                "kill_safety_acknowledged_records_survive_sigkill",
+                "--nocapture",
+                "--test-threads=1",
+            ])
             .env("DEJAVU_INDEX_KILL_CHILD", &path)
             .stdout(std::process::Stdio::piped())
             .spawn()
@@ -52,7 +58,11 @@ fn kill_safety_acknowledged_records_survive_sigkill() {
         let last_ack = last_ack.expect("child acknowledged something");
         let (map, _report) = MapFile::load(&path).expect("reload after kill");
         let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
-        assert!(seqs.len() as u64 > last_ack, "round {round}: ack {last_ack} but {} records", seqs.len());
+        assert!(
+            seqs.len() as u64 > last_ack,
+            "round {round}: ack {last_ack} but {} records",
+            seqs.len()
+        );
         assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "round {round}: seqs not dense/unique");
         for r in map.records() {
             assert_eq!(r.descriptor, desc(r.seq, 64).as_slice());

@@ -1,6 +1,6 @@
 //! In-memory map: the loop-closure rule against the batch search, queries, validation.
 
-use dejavu_index::{knn, knn_single_run, Map, MapError, MapSpec, MatRef};
+use dejavu_index::{Map, MapError, MapSpec, MatRef, knn, knn_single_run};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -36,13 +36,21 @@ fn incremental_detect_loop_equals_batch_single_run() {
             (None, None) => {}
             (Some(a), Some(b)) => {
                 assert_eq!(a.seq, b.index as u64, "frame {s}");
-                assert!((a.distance - b.distance).abs() <= 1e-6, "frame {s}: {} vs {}", a.distance, b.distance);
+                assert!(
+                    (a.distance - b.distance).abs() <= 1e-6,
+                    "frame {s}: {} vs {}",
+                    a.distance,
+                    b.distance
+                );
             }
             (a, b) => panic!("frame {s}: online {a:?} vs batch {b:?}"),
         }
         // Threshold acceptance: accepted exactly when distance <= threshold.
         if let Some(b) = batch[s].first() {
-            assert_eq!(m.detect_loop(s as u64, w as u64, b.distance).expect("detect").map(|x| x.seq), Some(b.index as u64));
+            assert_eq!(
+                m.detect_loop(s as u64, w as u64, b.distance).expect("detect").map(|x| x.seq),
+                Some(b.index as u64)
+            );
             assert_eq!(m.detect_loop(s as u64, w as u64, b.distance - 1e-4).expect("detect"), None);
         }
     }
@@ -71,15 +79,27 @@ fn batched_loop_tests_equal_one_at_a_time() {
         }
         let threshold = together.iter().flatten().map(|x| x.distance).fold(f32::INFINITY, f32::min);
         let accepted = m.detect_loops(&seqs, w as u64, threshold).expect("detect");
-        assert!(accepted.iter().zip(&together).all(|(a, t)| a.is_some() == t.is_some_and(|t| t.distance <= threshold)));
+        assert!(
+            accepted
+                .iter()
+                .zip(&together)
+                .all(|(a, t)| a.is_some() == t.is_some_and(|t| t.distance <= threshold))
+        );
     }
     // Seqs that are not consecutive rows (gathered, not used in place), out of order.
     let scattered = [250u64, 40, 299, 120];
     let got = m.nearest_older_many(&scattered, w as u64).expect("scattered");
     for (&s, g) in scattered.iter().zip(&got) {
-        assert_eq!(g.map(|x| x.seq), m.nearest_older(s, w as u64).expect("single").map(|x| x.seq), "seq {s}");
+        assert_eq!(
+            g.map(|x| x.seq),
+            m.nearest_older(s, w as u64).expect("single").map(|x| x.seq),
+            "seq {s}"
+        );
     }
-    assert!(matches!(m.nearest_older_many(&[5, 10_000], w as u64), Err(MapError::UnknownSeq { seq: 10_000, .. })));
+    assert!(matches!(
+        m.nearest_older_many(&[5, 10_000], w as u64),
+        Err(MapError::UnknownSeq { seq: 10_000, .. })
+    ));
     assert_eq!(m.nearest_older_many(&[], w as u64).expect("empty"), Vec::new());
 }
 
@@ -111,7 +131,10 @@ fn knn_by_seq_and_by_descriptor() {
     let got = m.knn_by_seq(60, 4, 5).expect("knn");
     let q = MatRef::new(&data[60 * dim..61 * dim], 1, dim).expect("q");
     let want = knn(q, all, 4, |_, r| r.abs_diff(60) > 5).expect("knn");
-    assert_eq!(got.iter().map(|x| x.seq).collect::<Vec<_>>(), want[0].iter().map(|x| x.index as u64).collect::<Vec<_>>());
+    assert_eq!(
+        got.iter().map(|x| x.seq).collect::<Vec<_>>(),
+        want[0].iter().map(|x| x.index as u64).collect::<Vec<_>>()
+    );
     assert!(got.iter().all(|x| x.timestamp_ns == 7 * x.seq));
     // By descriptor: its own record comes first, at distance 0.
     let got = m.knn_by_descriptor(&data[33 * dim..34 * dim], 3).expect("knn");
@@ -130,7 +153,13 @@ fn bad_queries_and_appends() {
     assert!(matches!(m.knn_by_descriptor(&[1.0, f32::NAN, 0.0], 1), Err(MapError::Query(_))));
     let mut m = m;
     assert!(matches!(m.append(2, 0, &[0.0; 3]), Err(MapError::DuplicateSeq { seq: 2, .. })));
-    assert!(matches!(m.append(9, 0, &[0.0; 4]), Err(MapError::WrongDim { got: 4, expected: 3, .. })));
+    assert!(matches!(
+        m.append(9, 0, &[0.0; 4]),
+        Err(MapError::WrongDim { got: 4, expected: 3, .. })
+    ));
     assert_eq!(m.len(), 5);
-    assert!(matches!(Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim: 0 }), Err(MapError::ZeroDim { .. })));
+    assert!(matches!(
+        Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim: 0 }),
+        Err(MapError::ZeroDim { .. })
+    ));
 }

@@ -7,8 +7,9 @@ use std::path::Path;
 mod common;
 
 use common::{desc, spec};
-use dejavu_index::{record_len, DurableMap, FlushPolicy, InsertError, MapError, MapFile, MapFileError};
-
+use dejavu_index::{
+    DurableMap, FlushPolicy, InsertError, MapError, MapFile, MapFileError, record_len,
+};
 
 /// Creates a map file with `n` records (seqs 0..n) and closes it.
 fn write_map(path: &Path, dim: usize, n: u64, policy: FlushPolicy) {
@@ -55,7 +56,10 @@ fn appending_after_reopen_continues_the_file() {
     let path = dir.path().join("map.djv");
     write_map(&path, 4, 3, FlushPolicy::EveryRecord);
     let (mut m, _) = DurableMap::open(&path, &spec(4), FlushPolicy::EveryRecord).expect("reopen");
-    assert!(matches!(m.insert(2, 0, &desc(2, 4)), Err(InsertError::Rejected(MapError::DuplicateSeq { seq: 2, .. }))));
+    assert!(matches!(
+        m.insert(2, 0, &desc(2, 4)),
+        Err(InsertError::Rejected(MapError::DuplicateSeq { seq: 2, .. }))
+    ));
     m.insert(3, 1003, &desc(3, 4)).expect("insert");
     drop(m);
     let (map, _) = MapFile::load(&path).expect("load");
@@ -82,7 +86,8 @@ fn torn_tail_is_reported_saved_and_cut() {
     assert_eq!(std::fs::read(&path).expect("read"), before);
 
     // Opening for writing saves the tail beside the file, then truncates to the last good record.
-    let (mut m, report) = DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect("open");
+    let (mut m, report) =
+        DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect("open");
     let tail = report.torn_tail.expect("torn tail");
     assert_eq!(tail.bytes, 13);
     let saved = tail.saved_to.expect("saved");
@@ -123,7 +128,10 @@ fn flipped_byte_in_the_middle_refuses_and_leaves_file_untouched() {
     let mut bytes = std::fs::read(&path).expect("read");
     bytes[at as usize] ^= 0x10;
     std::fs::write(&path, &bytes).expect("write");
-    for result in [DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).map(|_| ()), MapFile::load(&path).map(|_| ())] {
+    for result in [
+        DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).map(|_| ()),
+        MapFile::load(&path).map(|_| ()),
+    ] {
         match result {
             Err(e @ MapFileError::Corrupt { index: 2, valid_before: 2, .. }) => {
                 let msg = e.to_string();
@@ -178,11 +186,21 @@ fn config_mismatch_names_file_and_both_values() {
     other_layer.layer = "fire9".into();
     let mut other_model = spec(4);
     other_model.model = "googlenet".into();
-    for (want, field, a, b) in [(spec(8), "dim", "4", "8"), (other_layer, "layer", "pool5", "fire9"), (other_model, "model", "squeezenet1_1", "googlenet")] {
+    for (want, field, a, b) in [
+        (spec(8), "dim", "4", "8"),
+        (other_layer, "layer", "pool5", "fire9"),
+        (other_model, "model", "squeezenet1_1", "googlenet"),
+    ] {
         match DurableMap::open(&path, &want, FlushPolicy::EveryRecord) {
             Err(e @ MapFileError::Mismatch { .. }) => {
                 let msg = e.to_string();
-                assert!(msg.contains("map.djv") && msg.contains(field) && msg.contains(a) && msg.contains(b), "{msg}");
+                assert!(
+                    msg.contains("map.djv")
+                        && msg.contains(field)
+                        && msg.contains(a)
+                        && msg.contains(b),
+                    "{msg}"
+                );
             }
             other => panic!("expected Mismatch on {field}, got {other:?}"),
         }
@@ -196,11 +214,23 @@ fn wrong_dim_and_nan_inserts_are_rejected_and_not_written() {
     let path = dir.path().join("map.djv");
     let (mut m, _) = DurableMap::open(&path, &spec(3), FlushPolicy::EveryRecord).expect("open");
     let len0 = m.file().len_bytes();
-    assert!(matches!(m.insert(0, 0, &[1.0, 2.0]), Err(InsertError::Rejected(MapError::WrongDim { got: 2, expected: 3, .. }))));
-    assert!(matches!(m.insert(0, 0, &[1.0, f32::NAN, 2.0]), Err(InsertError::Rejected(MapError::NonFinite { position: 1, .. }))));
-    assert!(matches!(m.insert(0, 0, &[f32::INFINITY, 0.0, 2.0]), Err(InsertError::Rejected(MapError::NonFinite { position: 0, .. }))));
+    assert!(matches!(
+        m.insert(0, 0, &[1.0, 2.0]),
+        Err(InsertError::Rejected(MapError::WrongDim { got: 2, expected: 3, .. }))
+    ));
+    assert!(matches!(
+        m.insert(0, 0, &[1.0, f32::NAN, 2.0]),
+        Err(InsertError::Rejected(MapError::NonFinite { position: 1, .. }))
+    ));
+    assert!(matches!(
+        m.insert(0, 0, &[f32::INFINITY, 0.0, 2.0]),
+        Err(InsertError::Rejected(MapError::NonFinite { position: 0, .. }))
+    ));
     m.insert(5, 0, &[1.0, 0.0, 0.0]).expect("insert");
-    assert!(matches!(m.insert(4, 0, &[1.0, 0.0, 0.0]), Err(InsertError::Rejected(MapError::OutOfOrder { seq: 4, last: 5 }))));
+    assert!(matches!(
+        m.insert(4, 0, &[1.0, 0.0, 0.0]),
+        Err(InsertError::Rejected(MapError::OutOfOrder { seq: 4, last: 5 }))
+    ));
     assert_eq!(m.file().len_bytes(), len0 + record_len(3) as u64);
     assert_eq!(std::fs::metadata(&path).expect("stat").len(), len0 + record_len(3) as u64);
 }
@@ -219,7 +249,9 @@ fn duplicate_seqs_in_a_file_refuse_to_load() {
     bytes.extend_from_slice(&rec1);
     std::fs::write(&path, &bytes).expect("write");
     match DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord) {
-        Err(e @ MapFileError::Corrupt { index: 3, valid_before: 3, .. }) => assert!(e.to_string().contains("seq 1"), "{e}"),
+        Err(e @ MapFileError::Corrupt { index: 3, valid_before: 3, .. }) => {
+            assert!(e.to_string().contains("seq 1"), "{e}")
+        }
         other => panic!("expected Corrupt at record 3, got {other:?}"),
     }
     assert_eq!(std::fs::read(&path).expect("read"), bytes);
@@ -230,7 +262,10 @@ fn a_second_writer_is_locked_out() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("map.djv");
     let (_m, _) = DurableMap::open(&path, &spec(2), FlushPolicy::EveryRecord).expect("open");
-    assert!(matches!(DurableMap::open(&path, &spec(2), FlushPolicy::EveryRecord), Err(MapFileError::Locked { .. })));
+    assert!(matches!(
+        DurableMap::open(&path, &spec(2), FlushPolicy::EveryRecord),
+        Err(MapFileError::Locked { .. })
+    ));
     // Read-only inspection is still possible.
     assert!(MapFile::load(&path).is_ok());
 }
@@ -246,13 +281,15 @@ fn flush_policy_text() {
         assert_eq!(text.parse::<FlushPolicy>(), Ok(p));
         assert_eq!(p.to_string(), text);
     }
-    assert_eq!("interval:250".parse::<FlushPolicy>(), Ok(FlushPolicy::Interval(std::time::Duration::from_millis(250))));
+    assert_eq!(
+        "interval:250".parse::<FlushPolicy>(),
+        Ok(FlushPolicy::Interval(std::time::Duration::from_millis(250)))
+    );
     for bad in ["every_n:0", "interval:0ms", "sometimes", "every_n:x"] {
         let e = bad.parse::<FlushPolicy>().expect_err(bad);
         assert!(e.to_string().contains(bad));
     }
 }
-
 
 /// Writes a header by hand, exactly as docs/MAPFILE.md lays it out.
 fn handmade_header(model: &str, layer: &str, dim: u32) -> Vec<u8> {

@@ -11,7 +11,7 @@ use prost::Message;
 use crate::error::NetError;
 use crate::graph::NetDef;
 use crate::shapes::BlobShapes;
-use crate::weights::{param_specs, same_shape, Tensor, Weights};
+use crate::weights::{Tensor, Weights, param_specs, same_shape};
 
 /// Generated protobuf types (see `proto/caffe.proto`).
 #[allow(clippy::all, missing_docs)]
@@ -49,16 +49,18 @@ fn layer_blobs(net: &pb::NetParameter) -> BTreeMap<&str, &[pb::BlobProto]> {
         if !l.blobs.is_empty() {
             out.insert(l.name(), l.blobs.as_slice());
         } else if let Some(v0) = &l.layer
-            && !v0.blobs.is_empty() {
-                out.insert(v0.name(), v0.blobs.as_slice());
-            }
+            && !v0.blobs.is_empty()
+        {
+            out.insert(v0.name(), v0.blobs.as_slice());
+        }
     }
     out
 }
 
 /// Read a `.caffemodel` and take from it every blob `net` needs.
 pub fn load_caffemodel(path: &Path, net: &NetDef) -> Result<Weights, NetError> {
-    let bytes = std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
+    let bytes =
+        std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
     let shapes = net.blob_shapes().map_err(|e| e.in_file(path))?;
     weights_from_caffemodel(&bytes, path, net, &shapes)
 }
@@ -66,7 +68,12 @@ pub fn load_caffemodel(path: &Path, net: &NetDef) -> Result<Weights, NetError> {
 /// Decode `.caffemodel` bytes against `net`; `file` names the source in errors. A layer of the
 /// definition with learned parameters but no record in the file, a wrong number of blobs or a
 /// blob of the wrong shape is an error.
-pub fn weights_from_caffemodel(bytes: &[u8], file: &Path, net: &NetDef, shapes: &BlobShapes) -> Result<Weights, NetError> {
+pub fn weights_from_caffemodel(
+    bytes: &[u8],
+    file: &Path,
+    net: &NetDef,
+    shapes: &BlobShapes,
+) -> Result<Weights, NetError> {
     let decoded = pb::NetParameter::decode(bytes).map_err(|e| NetError::WeightsFormat {
         file: file.to_owned(),
         format: "caffemodel (Caffe NetParameter protobuf)",
@@ -83,7 +90,11 @@ pub fn weights_from_caffemodel(bytes: &[u8], file: &Path, net: &NetDef, shapes: 
     let mut weights = Weights::default();
     for spec in param_specs(net, shapes) {
         let Some(blobs) = by_name.get(spec.layer.as_str()) else {
-            return Err(NetError::MissingLayer { file: file.to_owned(), layer: spec.layer, kind: spec.kind });
+            return Err(NetError::MissingLayer {
+                file: file.to_owned(),
+                layer: spec.layer,
+                kind: spec.kind,
+            });
         };
         if blobs.len() != spec.blobs.len() {
             return Err(NetError::BlobCount {
@@ -98,7 +109,12 @@ pub fn weights_from_caffemodel(bytes: &[u8], file: &Path, net: &NetDef, shapes: 
             let tensor = format!("{} blob {i} ({})", spec.layer, s.role);
             let found = blob_shape(b);
             if !same_shape(&found, &s.shape) {
-                return Err(NetError::TensorShape { file: file.to_owned(), tensor, expected: s.shape.clone(), found });
+                return Err(NetError::TensorShape {
+                    file: file.to_owned(),
+                    tensor,
+                    expected: s.shape.clone(),
+                    found,
+                });
             }
             let data = blob_data(b);
             let numel: usize = s.shape.iter().product();
@@ -106,11 +122,19 @@ pub fn weights_from_caffemodel(bytes: &[u8], file: &Path, net: &NetDef, shapes: 
                 return Err(NetError::Tensor {
                     file: file.to_owned(),
                     tensor,
-                    problem: format!("holds {} values, its shape {:?} needs {numel}", data.len(), s.shape),
+                    problem: format!(
+                        "holds {} values, its shape {:?} needs {numel}",
+                        data.len(),
+                        s.shape
+                    ),
                 });
             }
             if let Some(k) = data.iter().position(|v| !v.is_finite()) {
-                return Err(NetError::Tensor { file: file.to_owned(), tensor, problem: format!("value at index {k} is not finite") });
+                return Err(NetError::Tensor {
+                    file: file.to_owned(),
+                    tensor,
+                    problem: format!("value at index {k} is not finite"),
+                });
             }
             out.push(Tensor { shape: s.shape.clone(), data });
         }
@@ -133,7 +157,9 @@ pub fn encode_caffemodel(net: &NetDef, weights: &Weights) -> Vec<u8> {
                 blobs: blobs
                     .iter()
                     .map(|t| pb::BlobProto {
-                        shape: Some(pb::BlobShape { dim: t.shape.iter().map(|&d| d as i64).collect() }),
+                        shape: Some(pb::BlobShape {
+                            dim: t.shape.iter().map(|&d| d as i64).collect(),
+                        }),
                         data: t.data.clone(),
                         ..Default::default()
                     })
@@ -147,7 +173,8 @@ pub fn encode_caffemodel(net: &NetDef, weights: &Weights) -> Vec<u8> {
 /// Per-channel mean of a Caffe mean image (`*.binaryproto`, a BlobProto `1 x C x H x W`), in
 /// the file's channel order (B, G, R for Caffe models).
 pub fn read_mean_binaryproto(path: &Path) -> Result<Vec<f32>, NetError> {
-    let bytes = std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
+    let bytes =
+        std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
     let blob = pb::BlobProto::decode(bytes.as_slice()).map_err(|e| NetError::WeightsFormat {
         file: path.to_owned(),
         format: "binaryproto (Caffe BlobProto)",
@@ -165,5 +192,9 @@ pub fn read_mean_binaryproto(path: &Path) -> Result<Vec<f32>, NetError> {
             });
         }
     };
-    Ok(data.chunks(plane).take(c).map(|p| (p.iter().map(|&v| f64::from(v)).sum::<f64>() / plane as f64) as f32).collect())
+    Ok(data
+        .chunks(plane)
+        .take(c)
+        .map(|p| (p.iter().map(|&v| f64::from(v)).sum::<f64>() / plane as f64) as f32)
+        .collect())
 }

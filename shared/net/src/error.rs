@@ -37,7 +37,9 @@ pub enum NetError {
     #[error("{file}: not a valid {format} file: {problem}")]
     WeightsFormat { file: PathBuf, format: &'static str, problem: String },
 
-    #[error("{file}: tensor '{tensor}' for layer '{layer}' is missing (expected shape {expected:?})")]
+    #[error(
+        "{file}: tensor '{tensor}' for layer '{layer}' is missing (expected shape {expected:?})"
+    )]
     MissingTensor { file: PathBuf, layer: String, tensor: String, expected: Vec<usize> },
 
     #[error("{file}: tensor '{tensor}' has shape {found:?}, expected {expected:?}")]
@@ -57,7 +59,9 @@ pub enum NetError {
     #[error("{file}: bad model metadata: {problem}")]
     Metadata { file: PathBuf, problem: String },
 
-    #[error("unknown model '{name}': not a bundled model, not found in the search path ({searched}), and not a folder holding a deploy.prototxt")]
+    #[error(
+        "unknown model '{name}': not a bundled model, not found in the search path ({searched}), and not a folder holding a deploy.prototxt"
+    )]
     UnknownModel { name: String, searched: String },
 
     #[error("{dir}: {problem}")]

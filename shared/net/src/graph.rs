@@ -93,7 +93,9 @@ pub enum LayerKind {
     Input(Shape),
     /// Weights: `[num_output, c_in / group, kernel_h, kernel_w]`, then bias `[num_output]`.
     Convolution(ConvParams),
-    ReLU { negative_slope: f32 },
+    ReLU {
+        negative_slope: f32,
+    },
     Lrn(LrnParams),
     Pooling(PoolParams),
     /// Weights: `[num_output, c_in * h_in * w_in]` (input flattened in C,H,W order), then bias.
@@ -106,9 +108,13 @@ pub enum LayerKind {
     Softmax,
     /// Caffe BatchNorm with global statistics. Blobs: mean `[c]`, variance `[c]`,
     /// scale factor `[1]` (mean and variance are divided by it); `y = (x - mean) / sqrt(var + eps)`.
-    BatchNorm { eps: f32 },
+    BatchNorm {
+        eps: f32,
+    },
     /// Per-channel `y = gamma * x (+ beta)`. Blobs: gamma `[c]`, then beta `[c]` if `bias_term`.
-    Scale { bias_term: bool },
+    Scale {
+        bias_term: bool,
+    },
 }
 
 impl LayerKind {

@@ -19,8 +19,10 @@ pub use graph::{
     RoundMode, Shape,
 };
 pub use model::{Model, Preprocess, ResizeMode, WeightsOrigin};
-pub use weights::{Tensor, Weights};
 pub use prototxt::{load_prototxt, parse_prototxt};
-pub use registry::{list_models, load_model, load_model_dir, ModelEntry, SearchDir, SearchPath, WeightsStatus};
+pub use registry::{
+    ModelEntry, SearchDir, SearchPath, WeightsStatus, list_models, load_model, load_model_dir,
+};
 pub use shapes::{BlobShapes, Tap};
-pub use weights::{param_specs, BlobSpec, ParamSpec};
+pub use weights::{BlobSpec, ParamSpec, param_specs};
+pub use weights::{Tensor, Weights};

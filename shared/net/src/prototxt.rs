@@ -19,7 +19,8 @@ use crate::graph::{
 
 /// Read and parse a prototxt file, then check that its graph fits together (shape inference).
 pub fn load_prototxt(path: &Path) -> Result<NetDef, NetError> {
-    let text = std::fs::read_to_string(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|source| NetError::Io { file: path.to_owned(), source })?;
     let net = parse_prototxt(&text, path)?;
     net.blob_shapes().map_err(|e| e.in_file(path))?;
     Ok(net)
@@ -123,16 +124,17 @@ impl<'a> Parser<'a> {
         let Some(c) = self.cur() else { return Ok(None) };
         let tok = if c.is_ascii_alphabetic() || c == '_' {
             let mut s = String::new();
-            while let Some(c) = self.cur().filter(|c| c.is_ascii_alphanumeric() || *c == '_' || *c == '.') {
+            while let Some(c) =
+                self.cur().filter(|c| c.is_ascii_alphanumeric() || *c == '_' || *c == '.')
+            {
                 s.push(c);
                 self.bump();
             }
             Tok::Ident(s)
         } else if c.is_ascii_digit() || c == '-' || c == '+' || c == '.' {
             let mut s = String::new();
-            while let Some(c) = self
-                .cur()
-                .filter(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '+'))
+            while let Some(c) =
+                self.cur().filter(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '+'))
             {
                 // a sign is only part of the number at its start or right after an exponent
                 if matches!(c, '-' | '+') && !(s.is_empty() || s.ends_with(['e', 'E'])) {
@@ -142,7 +144,8 @@ impl<'a> Parser<'a> {
                 self.bump();
             }
             let body = s.trim_start_matches(['-', '+']);
-            let body = body.strip_suffix(['f', 'F']).filter(|b| !b.contains(['x', 'X'])).unwrap_or(body);
+            let body =
+                body.strip_suffix(['f', 'F']).filter(|b| !b.contains(['x', 'X'])).unwrap_or(body);
             let ok = body.parse::<f64>().is_ok()
                 || body.eq_ignore_ascii_case("inf")
                 || body.eq_ignore_ascii_case("nan")
@@ -196,12 +199,19 @@ impl<'a> Parser<'a> {
     }
 
     /// Fields until `close` (or end of input for the top level).
-    fn parse_message(&mut self, close: Option<(char, usize, usize)>) -> Result<Vec<Field>, NetError> {
+    fn parse_message(
+        &mut self,
+        close: Option<(char, usize, usize)>,
+    ) -> Result<Vec<Field>, NetError> {
         let mut fields = Vec::new();
         loop {
             let Some((tok, line, col)) = self.next()? else {
                 if let Some((c, l, k)) = close {
-                    return Err(self.err(self.line, self.col, format!("end of file: missing '{c}' closing the block opened at {l}:{k}")));
+                    return Err(self.err(
+                        self.line,
+                        self.col,
+                        format!("end of file: missing '{c}' closing the block opened at {l}:{k}"),
+                    ));
                 }
                 return Ok(fields);
             };
@@ -210,7 +220,11 @@ impl<'a> Parser<'a> {
                 Tok::Punct(',' | ';') => continue,
                 Tok::Ident(s) => s,
                 other => {
-                    return Err(self.err(line, col, format!("expected a field name, found {}", describe(&other))));
+                    return Err(self.err(
+                        line,
+                        col,
+                        format!("expected a field name, found {}", describe(&other)),
+                    ));
                 }
             };
             let mut colon = false;
@@ -219,7 +233,11 @@ impl<'a> Parser<'a> {
                 colon = true;
             }
             let Some((tok, vl, vc)) = self.next()? else {
-                return Err(self.err(self.line, self.col, format!("end of file: field '{name}' has no value")));
+                return Err(self.err(
+                    self.line,
+                    self.col,
+                    format!("end of file: field '{name}' has no value"),
+                ));
             };
             match tok {
                 Tok::Punct(open @ ('{' | '<')) => {
@@ -239,18 +257,34 @@ impl<'a> Parser<'a> {
                             Tok::Punct(o @ ('{' | '<')) => {
                                 let cc = if o == '{' { '}' } else { '>' };
                                 let body = self.parse_message(Some((cc, l, c)))?;
-                                fields.push(Field { name: name.clone(), line: l, col: c, value: Value::Msg(body) });
+                                fields.push(Field {
+                                    name: name.clone(),
+                                    line: l,
+                                    col: c,
+                                    value: Value::Msg(body),
+                                });
                             }
                             t => {
-                                let s = scalar(t).ok_or_else(|| self.err(l, c, "expected a value in the list"))?;
-                                fields.push(Field { name: name.clone(), line: l, col: c, value: Value::Scalar(s) });
+                                let s = scalar(t).ok_or_else(|| {
+                                    self.err(l, c, "expected a value in the list")
+                                })?;
+                                fields.push(Field {
+                                    name: name.clone(),
+                                    line: l,
+                                    col: c,
+                                    value: Value::Scalar(s),
+                                });
                             }
                         }
                     }
                 }
                 t if colon => {
                     let Some(mut s) = scalar(t.clone()) else {
-                        return Err(self.err(vl, vc, format!("expected a value for '{name}', found {}", describe(&t))));
+                        return Err(self.err(
+                            vl,
+                            vc,
+                            format!("expected a value for '{name}', found {}", describe(&t)),
+                        ));
                     };
                     // adjacent string literals concatenate
                     if let Scalar::Str(acc) = &mut s {
@@ -263,7 +297,14 @@ impl<'a> Parser<'a> {
                     fields.push(Field { name, line, col, value: Value::Scalar(s) });
                 }
                 t => {
-                    return Err(self.err(vl, vc, format!("expected ':' or '{{' after field name '{name}', found {}", describe(&t))));
+                    return Err(self.err(
+                        vl,
+                        vc,
+                        format!(
+                            "expected ':' or '{{' after field name '{name}', found {}",
+                            describe(&t)
+                        ),
+                    ));
                 }
             }
         }
@@ -300,7 +341,11 @@ struct Msg<'a> {
 
 impl<'a> Msg<'a> {
     fn err(&self, problem: impl Into<String>) -> NetError {
-        NetError::Definition { file: self.file.to_owned(), layer: self.layer.to_owned(), problem: problem.into() }
+        NetError::Definition {
+            file: self.file.to_owned(),
+            layer: self.layer.to_owned(),
+            problem: problem.into(),
+        }
     }
     fn all(&self, name: &'a str) -> impl Iterator<Item = &'a Field> + 'a {
         self.fields.iter().filter(move |f| f.name == name)
@@ -311,14 +356,19 @@ impl<'a> Msg<'a> {
     fn sub(&self, name: &str) -> Result<Option<Msg<'a>>, NetError> {
         match self.last(name) {
             None => Ok(None),
-            Some(Field { value: Value::Msg(m), .. }) => Ok(Some(Msg { fields: m, file: self.file, layer: self.layer })),
-            Some(f) => Err(self.err(format!("{}:{}: '{name}' must be a {{ }} block", f.line, f.col))),
+            Some(Field { value: Value::Msg(m), .. }) => {
+                Ok(Some(Msg { fields: m, file: self.file, layer: self.layer }))
+            }
+            Some(f) => {
+                Err(self.err(format!("{}:{}: '{name}' must be a {{ }} block", f.line, f.col)))
+            }
         }
     }
     fn scalar_text(&self, f: &'a Field) -> Result<&'a str, NetError> {
         match &f.value {
             Value::Scalar(Scalar::Ident(s) | Scalar::Num(s) | Scalar::Str(s)) => Ok(s),
-            Value::Msg(_) => Err(self.err(format!("{}:{}: '{}' must be a value, not a block", f.line, f.col, f.name))),
+            Value::Msg(_) => Err(self
+                .err(format!("{}:{}: '{}' must be a value, not a block", f.line, f.col, f.name))),
         }
     }
     fn string(&self, name: &str) -> Result<Option<String>, NetError> {
@@ -329,8 +379,12 @@ impl<'a> Msg<'a> {
     }
     fn parse_uint(&self, f: &'a Field) -> Result<usize, NetError> {
         let s = self.scalar_text(f)?;
-        s.parse::<usize>()
-            .map_err(|_| self.err(format!("{}:{}: '{}' must be a non-negative integer, found '{s}'", f.line, f.col, f.name)))
+        s.parse::<usize>().map_err(|_| {
+            self.err(format!(
+                "{}:{}: '{}' must be a non-negative integer, found '{s}'",
+                f.line, f.col, f.name
+            ))
+        })
     }
     fn uint(&self, name: &str) -> Result<Option<usize>, NetError> {
         self.last(name).map(|f| self.parse_uint(f)).transpose()
@@ -342,11 +396,13 @@ impl<'a> Msg<'a> {
         let Some(f) = self.last(name) else { return Ok(None) };
         let s = self.scalar_text(f)?;
         let body = s.strip_suffix(['f', 'F']).unwrap_or(s);
-        let v = body
-            .parse::<f32>()
-            .map_err(|_| self.err(format!("{}:{}: '{name}' must be a number, found '{s}'", f.line, f.col)))?;
+        let v = body.parse::<f32>().map_err(|_| {
+            self.err(format!("{}:{}: '{name}' must be a number, found '{s}'", f.line, f.col))
+        })?;
         if !v.is_finite() {
-            return Err(self.err(format!("{}:{}: '{name}' must be finite, found '{s}'", f.line, f.col)));
+            return Err(
+                self.err(format!("{}:{}: '{name}' must be finite, found '{s}'", f.line, f.col))
+            );
         }
         Ok(Some(v))
     }
@@ -355,7 +411,8 @@ impl<'a> Msg<'a> {
         match self.scalar_text(f)? {
             "true" | "True" | "t" | "1" => Ok(Some(true)),
             "false" | "False" | "f" | "0" => Ok(Some(false)),
-            s => Err(self.err(format!("{}:{}: '{name}' must be true or false, found '{s}'", f.line, f.col))),
+            s => Err(self
+                .err(format!("{}:{}: '{name}' must be true or false, found '{s}'", f.line, f.col))),
         }
     }
     /// An enum field (identifier, or its number).
@@ -394,7 +451,12 @@ fn interpret(top: &[Field], file: &Path) -> Result<NetDef, NetError> {
             layer: input.clone(),
             problem,
         })?;
-        layers.push(Layer { name: input.clone(), kind: LayerKind::Input(shape), bottoms: vec![], tops: vec![input.clone()] });
+        layers.push(Layer {
+            name: input.clone(),
+            kind: LayerKind::Input(shape),
+            bottoms: vec![],
+            tops: vec![input.clone()],
+        });
     }
 
     for f in top {
@@ -443,16 +505,22 @@ fn v1_type(t: &str) -> Option<&'static str> {
     })
 }
 
-fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result<Option<Layer>, NetError> {
+fn interpret_layer(
+    body: &[Field],
+    file: &Path,
+    v1: bool,
+    line: usize,
+) -> Result<Option<Layer>, NetError> {
     let probe = Msg { fields: body, file, layer: "" };
     let name = probe.string("name")?.unwrap_or_else(|| format!("<unnamed layer at line {line}>"));
     let m = Msg { fields: body, file, layer: &name };
 
     // phase filter: keep layers included in TEST or unrestricted
     if let Some(inc) = m.sub("include")?
-        && inc.enum_ident("phase")?.as_deref() == Some("TRAIN") {
-            return Ok(None);
-        }
+        && inc.enum_ident("phase")?.as_deref() == Some("TRAIN")
+    {
+        return Ok(None);
+    }
     let raw_type = m.string("type")?.ok_or_else(|| m.err("has no 'type'"))?;
     let ty: String = if v1 {
         match v1_type(&raw_type) {
@@ -468,8 +536,11 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
 
     let kind = match ty.as_str() {
         "Input" => {
-            let p = m.sub("input_param")?.ok_or_else(|| m.err("Input layer needs input_param { shape { dim ... } }"))?;
-            let s = p.sub("shape")?.ok_or_else(|| m.err("input_param needs a shape { dim ... }"))?;
+            let p = m
+                .sub("input_param")?
+                .ok_or_else(|| m.err("Input layer needs input_param { shape { dim ... } }"))?;
+            let s =
+                p.sub("shape")?.ok_or_else(|| m.err("input_param needs a shape { dim ... }"))?;
             LayerKind::Input(dims_to_shape(&s.uints("dim")?).map_err(|e| m.err(e))?)
         }
         "Convolution" => LayerKind::Convolution(conv_params(&m)?),
@@ -490,27 +561,41 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
             };
             if let Some(p) = &p
                 && let Some(r) = p.enum_ident("norm_region")?
-                    && r != "ACROSS_CHANNELS" && r != "0" {
-                        return Err(m.err(format!("LRN norm_region {r} is not supported (only ACROSS_CHANNELS)")));
-                    }
+                && r != "ACROSS_CHANNELS"
+                && r != "0"
+            {
+                return Err(
+                    m.err(format!("LRN norm_region {r} is not supported (only ACROSS_CHANNELS)"))
+                );
+            }
             let local_size = match &p {
                 Some(p) => p.uint("local_size")?.unwrap_or(5),
                 None => 5,
             };
-            LayerKind::Lrn(LrnParams { local_size, alpha: get("alpha", 1.0)?, beta: get("beta", 0.75)?, k: get("k", 1.0)? })
+            LayerKind::Lrn(LrnParams {
+                local_size,
+                alpha: get("alpha", 1.0)?,
+                beta: get("beta", 0.75)?,
+                k: get("k", 1.0)?,
+            })
         }
         "Pooling" => LayerKind::Pooling(pool_params(&m)?),
         "InnerProduct" => {
-            let p = m.sub("inner_product_param")?.ok_or_else(|| m.err("InnerProduct needs inner_product_param { num_output }"))?;
+            let p = m
+                .sub("inner_product_param")?
+                .ok_or_else(|| m.err("InnerProduct needs inner_product_param { num_output }"))?;
             if let Some(a) = p.uint("axis")?
-                && a != 1 {
-                    return Err(m.err(format!("InnerProduct axis {a} is not supported (only 1)")));
-                }
+                && a != 1
+            {
+                return Err(m.err(format!("InnerProduct axis {a} is not supported (only 1)")));
+            }
             if p.boolean("transpose")? == Some(true) {
                 return Err(m.err("InnerProduct transpose: true is not supported"));
             }
             LayerKind::InnerProduct(InnerProductParams {
-                num_output: p.uint("num_output")?.ok_or_else(|| m.err("inner_product_param has no num_output"))?,
+                num_output: p
+                    .uint("num_output")?
+                    .ok_or_else(|| m.err("inner_product_param has no num_output"))?,
                 bias_term: p.boolean("bias_term")?.unwrap_or(true),
             })
         }
@@ -521,9 +606,13 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
                     None => p.string("concat_dim")?,
                 };
                 if let Some(a) = axis
-                    && a != "1" && a != "-3" {
-                        return Err(m.err(format!("Concat axis {a} is not supported (only channels, axis 1)")));
-                    }
+                    && a != "1"
+                    && a != "-3"
+                {
+                    return Err(
+                        m.err(format!("Concat axis {a} is not supported (only channels, axis 1)"))
+                    );
+                }
             }
             LayerKind::Concat
         }
@@ -531,9 +620,13 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
         "Softmax" => {
             if let Some(p) = m.sub("softmax_param")?
                 && let Some(a) = p.string("axis")?
-                    && a != "1" && a != "-3" {
-                        return Err(m.err(format!("Softmax axis {a} is not supported (only channels, axis 1)")));
-                    }
+                && a != "1"
+                && a != "-3"
+            {
+                return Err(
+                    m.err(format!("Softmax axis {a} is not supported (only channels, axis 1)"))
+                );
+            }
             LayerKind::Softmax
         }
         "BatchNorm" => {
@@ -546,11 +639,15 @@ fn interpret_layer(body: &[Field], file: &Path, v1: bool, line: usize) -> Result
         "Scale" => {
             let p = m.sub("scale_param")?;
             if let Some(p) = &p
-                && (p.uint("axis")?.is_some_and(|a| a != 1) || p.uint("num_axes")?.is_some_and(|n| n != 1)) {
-                    return Err(m.err("Scale is supported per channel only (axis 1, num_axes 1)"));
-                }
+                && (p.uint("axis")?.is_some_and(|a| a != 1)
+                    || p.uint("num_axes")?.is_some_and(|n| n != 1))
+            {
+                return Err(m.err("Scale is supported per channel only (axis 1, num_axes 1)"));
+            }
             if bottoms.len() > 1 {
-                return Err(m.err("Scale with a second bottom (scale taken from a blob) is not supported"));
+                return Err(
+                    m.err("Scale with a second bottom (scale taken from a blob) is not supported")
+                );
             }
             let bias_term = match &p {
                 Some(p) => p.boolean("bias_term")?.unwrap_or(false),
@@ -590,8 +687,10 @@ fn hw(p: &Msg, base: &str, default: usize) -> Result<(usize, usize), NetError> {
 }
 
 fn conv_params(m: &Msg) -> Result<ConvParams, NetError> {
-    let p = m.sub("convolution_param")?.ok_or_else(|| m.err("Convolution needs convolution_param"))?;
-    let num_output = p.uint("num_output")?.ok_or_else(|| m.err("convolution_param has no num_output"))?;
+    let p =
+        m.sub("convolution_param")?.ok_or_else(|| m.err("Convolution needs convolution_param"))?;
+    let num_output =
+        p.uint("num_output")?.ok_or_else(|| m.err("convolution_param has no num_output"))?;
     let (kernel_h, kernel_w) = hw(&p, "kernel", 0)?;
     if kernel_h == 0 || kernel_w == 0 {
         return Err(m.err("convolution_param needs kernel_size (or kernel_h and kernel_w)"));
@@ -602,9 +701,10 @@ fn conv_params(m: &Msg) -> Result<ConvParams, NetError> {
         return Err(m.err(format!("dilation {d} is not supported (only 1)")));
     }
     if let Some(a) = p.uint("axis")?
-        && a != 1 {
-            return Err(m.err(format!("Convolution axis {a} is not supported")));
-        }
+        && a != 1
+    {
+        return Err(m.err(format!("Convolution axis {a} is not supported")));
+    }
     Ok(ConvParams {
         num_output,
         kernel_h,
@@ -623,19 +723,25 @@ fn pool_params(m: &Msg) -> Result<PoolParams, NetError> {
     let method = match p.enum_ident("pool")?.as_deref() {
         None | Some("MAX") | Some("0") => PoolMethod::Max,
         Some("AVE") | Some("1") => PoolMethod::Ave,
-        Some(other) => return Err(m.err(format!("pooling method {other} is not supported (MAX or AVE)"))),
+        Some(other) => {
+            return Err(m.err(format!("pooling method {other} is not supported (MAX or AVE)")));
+        }
     };
     let global = p.boolean("global_pooling")?.unwrap_or(false);
     let (kernel_h, kernel_w) = hw(&p, "kernel", 0)?;
     if !global && (kernel_h == 0 || kernel_w == 0) {
-        return Err(m.err("pooling_param needs kernel_size (or kernel_h and kernel_w) unless global_pooling"));
+        return Err(m.err(
+            "pooling_param needs kernel_size (or kernel_h and kernel_w) unless global_pooling",
+        ));
     }
     let (stride_h, stride_w) = hw(&p, "stride", 1)?;
     let (pad_h, pad_w) = hw(&p, "pad", 0)?;
     let round = match p.enum_ident("round_mode")?.as_deref() {
         None | Some("CEIL") | Some("0") => RoundMode::Ceil,
         Some("FLOOR") | Some("1") => RoundMode::Floor,
-        Some(other) => return Err(m.err(format!("round_mode {other} is not supported (CEIL or FLOOR)"))),
+        Some(other) => {
+            return Err(m.err(format!("round_mode {other} is not supported (CEIL or FLOOR)")));
+        }
     };
     Ok(PoolParams { method, kernel_h, kernel_w, stride_h, stride_w, pad_h, pad_w, global, round })
 }
@@ -670,7 +776,10 @@ layer { name: "prob" type: "Softmax" bottom: "fc" top: "prob" }
         let net = parse(SMALL).expect("parse");
         assert_eq!(net.name, "tiny");
         let names: Vec<&str> = net.layers.iter().map(|l| l.name.as_str()).collect();
-        assert_eq!(names, ["data", "conv1", "relu1", "bn", "sc", "lrelu", "pool", "gp", "fc", "prob"]);
+        assert_eq!(
+            names,
+            ["data", "conv1", "relu1", "bn", "sc", "lrelu", "pool", "gp", "fc", "prob"]
+        );
         assert_eq!(net.layers[0].kind, LayerKind::Input(Shape::new(3, 10, 10)));
         let LayerKind::Convolution(c) = &net.layers[1].kind else { panic!("conv") };
         assert_eq!((c.num_output, c.kernel_h, c.pad_w, c.bias_term), (4, 3, 1, true));
@@ -678,7 +787,10 @@ layer { name: "prob" type: "Softmax" bottom: "fc" top: "prob" }
         assert_eq!(net.layers[4].kind, LayerKind::Scale { bias_term: true });
         assert_eq!(net.layers[5].kind, LayerKind::ReLU { negative_slope: 0.55 });
         let LayerKind::Pooling(p) = &net.layers[6].kind else { panic!("pool") };
-        assert_eq!((p.method, p.kernel_h, p.kernel_w, p.stride_w, p.round), (PoolMethod::Ave, 3, 2, 2, RoundMode::Floor));
+        assert_eq!(
+            (p.method, p.kernel_h, p.kernel_w, p.stride_w, p.round),
+            (PoolMethod::Ave, 3, 2, 2, RoundMode::Floor)
+        );
         let LayerKind::Pooling(p) = &net.layers[7].kind else { panic!("pool") };
         assert!(p.global);
         let s = net.blob_shapes().expect("shapes");
@@ -719,7 +831,9 @@ layer { name: "prob" type: "Softmax" bottom: "fc" top: "prob" }
         let e = parse(r#"layer { name: "c" type: "Convolution" convolution_param { num_output: 2 kernel_size: 3 dilation: 2 } }"#)
             .expect_err("dilation");
         assert!(e.to_string().contains("dilation"), "{e}");
-        let e = parse(r#"layer { name: "n" type: "LRN" lrn_param { norm_region: WITHIN_CHANNEL } }"#).expect_err("lrn");
+        let e =
+            parse(r#"layer { name: "n" type: "LRN" lrn_param { norm_region: WITHIN_CHANNEL } }"#)
+                .expect_err("lrn");
         assert!(e.to_string().contains("WITHIN_CHANNEL"), "{e}");
         let e = parse(r#"layer { name: "c" type: "Convolution" convolution_param { num_output: x kernel_size: 3 } }"#)
             .expect_err("bad int");

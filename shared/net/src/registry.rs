@@ -82,7 +82,8 @@ impl SearchPath {
 
     fn push(&mut self, path: PathBuf, origin: &str) {
         let key = path.canonicalize().unwrap_or_else(|_| path.clone());
-        if self.dirs.iter().any(|d| d.path.canonicalize().unwrap_or_else(|_| d.path.clone()) == key) {
+        if self.dirs.iter().any(|d| d.path.canonicalize().unwrap_or_else(|_| d.path.clone()) == key)
+        {
             return;
         }
         self.dirs.push(SearchDir { path, origin: origin.to_owned() });
@@ -93,7 +94,11 @@ impl SearchPath {
         if self.dirs.is_empty() {
             return "no directories".into();
         }
-        self.dirs.iter().map(|d| format!("{} ({})", d.path.display(), d.origin)).collect::<Vec<_>>().join(", ")
+        self.dirs
+            .iter()
+            .map(|d| format!("{} ({})", d.path.display(), d.origin))
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 }
 
@@ -216,7 +221,11 @@ const KNOWN: &[Known] = &[
         repo_path: "models/places205-alexnet",
         prototxt: include_str!("../../../models/places205-alexnet/deploy.prototxt"),
         folders: &["places205_alexnet", "places205-alexnet", "placesCNN_upgraded"],
-        files: &["places205CNN_iter_300000_upgraded.caffemodel", "places205CNN_iter_300000.caffemodel", "model.safetensors"],
+        files: &[
+            "places205CNN_iter_300000_upgraded.caffemodel",
+            "places205CNN_iter_300000.caffemodel",
+            "model.safetensors",
+        ],
         bundled_weights: None,
         labels: None,
         mean_bgr: PLACES_MEAN_BGR,
@@ -250,18 +259,23 @@ pub fn parse_labels(text: &str) -> Vec<String> {
         .map(|l| {
             let mut s = l;
             if let Some((head, rest)) = s.split_once(' ')
-                && head.len() == 9 && head.starts_with('n') && head[1..].bytes().all(|b| b.is_ascii_digit()) {
-                    return rest.trim().to_owned();
-                }
+                && head.len() == 9
+                && head.starts_with('n')
+                && head[1..].bytes().all(|b| b.is_ascii_digit())
+            {
+                return rest.trim().to_owned();
+            }
             if let Some((head, idx)) = s.rsplit_once(' ')
-                && idx.bytes().all(|b| b.is_ascii_digit()) {
-                    s = head;
-                }
+                && idx.bytes().all(|b| b.is_ascii_digit())
+            {
+                s = head;
+            }
             if let Some(rest) = s.strip_prefix('/')
                 && let Some((letter, name)) = rest.split_once('/')
-                    && letter.len() == 1 {
-                        s = name;
-                    }
+                && letter.len() == 1
+            {
+                s = name;
+            }
             s.to_owned()
         })
         .collect()
@@ -269,8 +283,11 @@ pub fn parse_labels(text: &str) -> Vec<String> {
 
 fn dir_files(dir: &Path, ext: &str) -> Vec<PathBuf> {
     let Ok(rd) = std::fs::read_dir(dir) else { return Vec::new() };
-    let mut v: Vec<PathBuf> =
-        rd.flatten().map(|e| e.path()).filter(|p| p.is_file() && p.extension().is_some_and(|x| x == ext)).collect();
+    let mut v: Vec<PathBuf> = rd
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == ext))
+        .collect();
     v.sort();
     v
 }
@@ -289,7 +306,9 @@ fn find_weights(k: &Known, search: &SearchPath) -> Option<PathBuf> {
                     return Some(p);
                 }
             }
-            if let Some(p) = dir_files(&f, "safetensors").into_iter().chain(dir_files(&f, "caffemodel")).next() {
+            if let Some(p) =
+                dir_files(&f, "safetensors").into_iter().chain(dir_files(&f, "caffemodel")).next()
+            {
                 return Some(p);
             }
         }
@@ -309,10 +328,20 @@ fn load_weights_file(path: &Path, net: &NetDef) -> Result<Weights, NetError> {
     }
 }
 
-fn preprocess_for(net: &NetDef, file: &Path, mean_bgr: [f32; 3], scale: f32) -> Result<Preprocess, NetError> {
+fn preprocess_for(
+    net: &NetDef,
+    file: &Path,
+    mean_bgr: [f32; 3],
+    scale: f32,
+) -> Result<Preprocess, NetError> {
     let shapes = net.blob_shapes().map_err(|e| e.in_file(file))?;
     let Some((_, s)) = shapes.input() else {
-        return Err(NetError::Graph { net: net.name.clone(), layer: String::new(), problem: "no input".into() }.in_file(file));
+        return Err(NetError::Graph {
+            net: net.name.clone(),
+            layer: String::new(),
+            problem: "no input".into(),
+        }
+        .in_file(file));
     };
     if s.c != 3 {
         return Err(NetError::Graph {
@@ -334,7 +363,10 @@ fn mean_file_in(dir: &Path) -> Option<PathBuf> {
 fn mean_from_file(path: &Path) -> Result<[f32; 3], NetError> {
     match read_mean_binaryproto(path)?.as_slice() {
         [b, g, r] => Ok([*b, *g, *r]),
-        other => Err(NetError::Metadata { file: path.to_owned(), problem: format!("mean image has {} channels, expected 3", other.len()) }),
+        other => Err(NetError::Metadata {
+            file: path.to_owned(),
+            problem: format!("mean image has {} channels, expected 3", other.len()),
+        }),
     }
 }
 
@@ -395,7 +427,10 @@ fn folder_prototxt(dir: &Path) -> Result<PathBuf, NetError> {
     let all = dir_files(dir, "prototxt");
     match all.as_slice() {
         [one] => Ok(one.clone()),
-        [] => Err(NetError::ModelDir { dir: dir.to_owned(), problem: "holds no *.prototxt network definition".into() }),
+        [] => Err(NetError::ModelDir {
+            dir: dir.to_owned(),
+            problem: "holds no *.prototxt network definition".into(),
+        }),
         many => Err(NetError::ModelDir {
             dir: dir.to_owned(),
             problem: format!(
@@ -412,7 +447,8 @@ fn folder_weights(dir: &Path) -> Result<Option<PathBuf>, NetError> {
     if main.is_file() {
         return Ok(Some(main));
     }
-    let all: Vec<PathBuf> = dir_files(dir, "safetensors").into_iter().chain(dir_files(dir, "caffemodel")).collect();
+    let all: Vec<PathBuf> =
+        dir_files(dir, "safetensors").into_iter().chain(dir_files(dir, "caffemodel")).collect();
     match all.as_slice() {
         [] => Ok(None),
         [one] => Ok(Some(one.clone())),
@@ -433,15 +469,17 @@ pub fn load_model_dir(dir: &Path) -> Result<Model, NetError> {
     let net = load_prototxt(&proto)?;
     let shapes = net.blob_shapes().map_err(|e| e.in_file(&proto))?;
     let meta_file = dir.join("model.json");
-    let meta = if meta_file.is_file() {
-        let text = std::fs::read_to_string(&meta_file).map_err(|source| NetError::Io { file: meta_file.clone(), source })?;
-        Some(
-            serde_json::from_str::<FolderMeta>(&text)
-                .map_err(|e| NetError::Metadata { file: meta_file.clone(), problem: e.to_string() })?,
-        )
-    } else {
-        None
-    };
+    let meta =
+        if meta_file.is_file() {
+            let text = std::fs::read_to_string(&meta_file)
+                .map_err(|source| NetError::Io { file: meta_file.clone(), source })?;
+            Some(serde_json::from_str::<FolderMeta>(&text).map_err(|e| NetError::Metadata {
+                file: meta_file.clone(),
+                problem: e.to_string(),
+            })?)
+        } else {
+            None
+        };
     let mut mean = IMAGENET_MEAN_BGR;
     if let Some(m) = mean_file_in(dir) {
         mean = mean_from_file(&m)?;
@@ -455,7 +493,10 @@ pub fn load_model_dir(dir: &Path) -> Result<Model, NetError> {
         }
         if let Some(s) = m.scale {
             if !(s.is_finite() && s > 0.0) {
-                return Err(NetError::Metadata { file: meta_file, problem: format!("scale {s} must be a positive number") });
+                return Err(NetError::Metadata {
+                    file: meta_file,
+                    problem: format!("scale {s} must be a positive number"),
+                });
             }
             scale = s;
         }
@@ -474,7 +515,8 @@ pub fn load_model_dir(dir: &Path) -> Result<Model, NetError> {
         }
     }
     let labels = if labels_file.is_file() {
-        let text = std::fs::read_to_string(&labels_file).map_err(|source| NetError::Io { file: labels_file.clone(), source })?;
+        let text = std::fs::read_to_string(&labels_file)
+            .map_err(|source| NetError::Io { file: labels_file.clone(), source })?;
         Some(parse_labels(&text))
     } else {
         None
@@ -483,25 +525,44 @@ pub fn load_model_dir(dir: &Path) -> Result<Model, NetError> {
         Some(path) => {
             let w = match path.extension().and_then(|e| e.to_str()) {
                 Some("caffemodel") => {
-                    let bytes = std::fs::read(&path).map_err(|source| NetError::Io { file: path.clone(), source })?;
+                    let bytes = std::fs::read(&path)
+                        .map_err(|source| NetError::Io { file: path.clone(), source })?;
                     weights_from_caffemodel(&bytes, &path, &net, &shapes)?
                 }
                 _ => {
-                    let bytes = std::fs::read(&path).map_err(|source| NetError::Io { file: path.clone(), source })?;
+                    let bytes = std::fs::read(&path)
+                        .map_err(|source| NetError::Io { file: path.clone(), source })?;
                     Weights::from_safetensors(&bytes, &path, &net, &shapes)?
                 }
             };
             (w, WeightsOrigin::Pretrained(path))
         }
-        None => (Weights::seeded_random(&net, &shapes, RANDOM_WEIGHTS_SEED), WeightsOrigin::SeededRandom(RANDOM_WEIGHTS_SEED)),
+        None => (
+            Weights::seeded_random(&net, &shapes, RANDOM_WEIGHTS_SEED),
+            WeightsOrigin::SeededRandom(RANDOM_WEIGHTS_SEED),
+        ),
     };
     let mut preprocess = preprocess_for(&net, &proto, mean, scale)?;
     preprocess.resize = resize;
     let source = match &origin {
-        WeightsOrigin::Pretrained(p) => format!("folder {}: {} + {}", dir.display(), proto.display(), p.display()),
-        WeightsOrigin::SeededRandom(_) => format!("folder {}: {}, no weights: SEEDED RANDOM WEIGHTS", dir.display(), proto.display()),
+        WeightsOrigin::Pretrained(p) => {
+            format!("folder {}: {} + {}", dir.display(), proto.display(), p.display())
+        }
+        WeightsOrigin::SeededRandom(_) => format!(
+            "folder {}: {}, no weights: SEEDED RANDOM WEIGHTS",
+            dir.display(),
+            proto.display()
+        ),
     };
-    Ok(Model { name: dir.display().to_string(), net, weights, weights_origin: origin, preprocess, labels, source })
+    Ok(Model {
+        name: dir.display().to_string(),
+        net,
+        weights,
+        weights_origin: origin,
+        preprocess,
+        labels,
+        source,
+    })
 }
 
 /// Load a model by registry name, or from a folder (a path, or a folder name inside a search
@@ -524,7 +585,11 @@ pub fn load_model(name_or_dir: &str, search: &SearchPath) -> Result<Model, NetEr
     }
     Err(NetError::UnknownModel {
         name: name_or_dir.to_owned(),
-        searched: format!("known models: {}; search path: {}", model_names().join(", "), search.describe()),
+        searched: format!(
+            "known models: {}; search path: {}",
+            model_names().join(", "),
+            search.describe()
+        ),
     })
 }
 
@@ -540,13 +605,15 @@ pub fn list_models(search: &SearchPath) -> Vec<ModelEntry> {
             weights: if k.bundled_weights.is_some() {
                 WeightsStatus::Bundled
             } else {
-                find_weights(k, search).map_or(WeightsStatus::ArchitectureOnly, WeightsStatus::Found)
+                find_weights(k, search)
+                    .map_or(WeightsStatus::ArchitectureOnly, WeightsStatus::Found)
             },
         })
         .collect();
     for d in &search.dirs {
         let Ok(rd) = std::fs::read_dir(&d.path) else { continue };
-        let mut subs: Vec<PathBuf> = rd.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
+        let mut subs: Vec<PathBuf> =
+            rd.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
         subs.sort();
         for sub in subs {
             let Some(fname) = sub.file_name().and_then(|n| n.to_str()) else { continue };

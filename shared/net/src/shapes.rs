@@ -86,7 +86,9 @@ impl BlobShapes {
 
     /// Resolve a tap name (blob name first, then layer name).
     pub fn resolve_tap(&self, net: &NetDef, name: &str) -> Result<Tap, NetError> {
-        if let (Some(&after_layer), Some(&shape)) = (self.last_writer.get(name), self.blobs.get(name)) {
+        if let (Some(&after_layer), Some(&shape)) =
+            (self.last_writer.get(name), self.blobs.get(name))
+        {
             return Ok(Tap { name: name.to_owned(), blob: name.to_owned(), after_layer, shape });
         }
         if let Some(&i) = self.layer_index.get(name) {
@@ -128,7 +130,9 @@ impl NetDef {
             let mut ins = Vec::with_capacity(layer.bottoms.len());
             for b in &layer.bottoms {
                 let Some(&s) = out.blobs.get(b) else {
-                    return Err(err(format!("bottom blob '{b}' is not produced by any earlier layer")));
+                    return Err(err(format!(
+                        "bottom blob '{b}' is not produced by any earlier layer"
+                    )));
                 };
                 ins.push(s);
             }
@@ -147,7 +151,9 @@ impl NetDef {
                     )));
                 }
                 if prev != shape {
-                    return Err(err(format!("in-place top '{top}' changes shape {prev} -> {shape}")));
+                    return Err(err(format!(
+                        "in-place top '{top}' changes shape {prev} -> {shape}"
+                    )));
                 }
             }
             if let LayerKind::Input(_) = layer.kind {
@@ -207,7 +213,13 @@ pub fn conv_out(input: usize, kernel: usize, stride: usize, pad: usize) -> Resul
 
 /// Caffe's pooling output size along one axis (ceil rounding plus the padded-window clip, or
 /// floor rounding).
-pub fn pool_out(input: usize, kernel: usize, stride: usize, pad: usize, round: RoundMode) -> Result<usize, String> {
+pub fn pool_out(
+    input: usize,
+    kernel: usize,
+    stride: usize,
+    pad: usize,
+    round: RoundMode,
+) -> Result<usize, String> {
     if stride == 0 || kernel == 0 {
         return Err(format!("kernel {kernel} and stride {stride} must be positive"));
     }
@@ -385,13 +397,23 @@ mod tests {
                 layer("data", LayerKind::Input(Shape::new(3, 227, 227)), &[], "data"),
                 layer("conv1", conv(96, 11, 4, 0, 1), &["data"], "conv1"),
                 layer("relu1", LayerKind::ReLU { negative_slope: 0.0 }, &["conv1"], "conv1"),
-                layer("norm1", LayerKind::Lrn(LrnParams { local_size: 5, alpha: 1e-4, beta: 0.75, k: 1.0 }), &["conv1"], "norm1"),
+                layer(
+                    "norm1",
+                    LayerKind::Lrn(LrnParams { local_size: 5, alpha: 1e-4, beta: 0.75, k: 1.0 }),
+                    &["conv1"],
+                    "norm1",
+                ),
                 layer("pool1", pool(3, 2, 0, RoundMode::Ceil), &["norm1"], "pool1"),
                 layer("conv2", conv(256, 5, 1, 2, 2), &["pool1"], "conv2"),
                 layer("a", conv(10, 1, 1, 0, 1), &["conv2"], "a"),
                 layer("b", conv(20, 3, 1, 1, 1), &["conv2"], "b"),
                 layer("cat", LayerKind::Concat, &["a", "b"], "cat/out"),
-                layer("fc", LayerKind::InnerProduct(InnerProductParams { num_output: 7, bias_term: true }), &["cat/out"], "fc"),
+                layer(
+                    "fc",
+                    LayerKind::InnerProduct(InnerProductParams { num_output: 7, bias_term: true }),
+                    &["cat/out"],
+                    "fc",
+                ),
             ],
         };
         let s = net.blob_shapes().expect("shapes");

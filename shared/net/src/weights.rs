@@ -36,7 +36,6 @@ impl Weights {
 // ---------------------------------------------------------------------------------------------
 // What a network expects, and loading / checking it
 
-
 /// The learned blobs one layer expects, in Caffe order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ParamSpec {
@@ -77,7 +76,10 @@ pub fn param_specs(net: &NetDef, shapes: &BlobShapes) -> Vec<ParamSpec> {
                 b
             }
             LayerKind::InnerProduct(p) => {
-                let mut b = vec![BlobSpec { role: "weight", shape: vec![p.num_output, input.map_or(0, |s| s.len())] }];
+                let mut b = vec![BlobSpec {
+                    role: "weight",
+                    shape: vec![p.num_output, input.map_or(0, |s| s.len())],
+                }];
                 if p.bias_term {
                     b.push(BlobSpec { role: "bias", shape: vec![p.num_output] });
                 }
@@ -108,7 +110,12 @@ pub fn param_specs(net: &NetDef, shapes: &BlobShapes) -> Vec<ParamSpec> {
             last_writer.insert(t, i);
         }
         if !blobs.is_empty() {
-            out.push(ParamSpec { layer: layer.name.clone(), kind: layer.kind.type_name(), blobs, after_batchnorm });
+            out.push(ParamSpec {
+                layer: layer.name.clone(),
+                kind: layer.kind.type_name(),
+                blobs,
+                after_batchnorm,
+            });
         }
     }
     out
@@ -129,7 +136,10 @@ fn check_finite(file: &Path, tensor: &str, data: &[f32]) -> Result<(), NetError>
         return Err(NetError::Tensor {
             file: file.to_owned(),
             tensor: tensor.to_owned(),
-            problem: format!("value {} at index {i} is not finite", data.get(i).copied().unwrap_or(f32::NAN)),
+            problem: format!(
+                "value {} at index {i} is not finite",
+                data.get(i).copied().unwrap_or(f32::NAN)
+            ),
         });
     }
     Ok(())
@@ -138,7 +148,8 @@ fn check_finite(file: &Path, tensor: &str, data: &[f32]) -> Result<(), NetError>
 impl Weights {
     /// Read a `.safetensors` file and take from it every blob `net` needs.
     pub fn load_safetensors(path: &Path, net: &NetDef) -> Result<Weights, NetError> {
-        let bytes = std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
+        let bytes =
+            std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
         let shapes = net.blob_shapes().map_err(|e| e.in_file(path))?;
         Self::from_safetensors(&bytes, path, net, &shapes)
     }
@@ -153,12 +164,18 @@ impl Weights {
     /// single PyTorch/Lasagne batch-norm maps onto Caffe's BatchNorm + Scale pair). Each name is
     /// also tried with the layer name's `/` written as `.` (`fire2/squeeze1x1` ->
     /// `fire2.squeeze1x1.weight`).
-    pub fn from_safetensors(bytes: &[u8], file: &Path, net: &NetDef, shapes: &BlobShapes) -> Result<Weights, NetError> {
-        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| NetError::WeightsFormat {
-            file: file.to_owned(),
-            format: "safetensors",
-            problem: e.to_string(),
-        })?;
+    pub fn from_safetensors(
+        bytes: &[u8],
+        file: &Path,
+        net: &NetDef,
+        shapes: &BlobShapes,
+    ) -> Result<Weights, NetError> {
+        let st =
+            safetensors::SafeTensors::deserialize(bytes).map_err(|e| NetError::WeightsFormat {
+                file: file.to_owned(),
+                format: "safetensors",
+                problem: e.to_string(),
+            })?;
         let get = |name: &str, expected: &[usize]| -> Result<Option<Tensor>, NetError> {
             let Ok(view) = st.tensor(name) else { return Ok(None) };
             if view.dtype() != safetensors::Dtype::F32 {
@@ -201,7 +218,11 @@ impl Weights {
             for b in &spec.blobs {
                 let mut names: Vec<String> = match b.role {
                     "mean" => vec![format!("{l}.mean"), format!("{l}.running_mean")],
-                    "variance" => vec![format!("{l}.variance"), format!("{l}.var"), format!("{l}.running_var")],
+                    "variance" => vec![
+                        format!("{l}.variance"),
+                        format!("{l}.var"),
+                        format!("{l}.running_var"),
+                    ],
                     "scale_factor" => vec![format!("{l}.scale_factor")],
                     "gamma" => vec![format!("{l}.gamma"), format!("{l}.weight")],
                     "beta" => vec![format!("{l}.beta"), format!("{l}.bias")],
@@ -215,7 +236,8 @@ impl Weights {
                     }
                 }
                 // '/' in Caffe layer names is '.' in PyTorch-style tensor names
-                let dotted: Vec<String> = names.iter().filter(|n| n.contains('/')).map(|n| n.replace('/', ".")).collect();
+                let dotted: Vec<String> =
+                    names.iter().filter(|n| n.contains('/')).map(|n| n.replace('/', ".")).collect();
                 names.extend(dotted);
                 let mut found = None;
                 for n in &names {
@@ -263,7 +285,11 @@ impl Weights {
     pub fn validate(&self, net: &NetDef, shapes: &BlobShapes, file: &Path) -> Result<(), NetError> {
         for spec in param_specs(net, shapes) {
             let Some(blobs) = self.layer(&spec.layer) else {
-                return Err(NetError::MissingLayer { file: file.to_owned(), layer: spec.layer, kind: spec.kind });
+                return Err(NetError::MissingLayer {
+                    file: file.to_owned(),
+                    layer: spec.layer,
+                    kind: spec.kind,
+                });
             };
             if blobs.len() != spec.blobs.len() {
                 return Err(NetError::BlobCount {

@@ -68,13 +68,17 @@ fn alexnet_table_ii() {
 #[test]
 fn golden_taps_resolve() {
     let Some(dir) = shared_models() else { return };
-    let g = load_prototxt(&dir.join("bvlc_googlenet_imagenet/deploy.prototxt")).unwrap_or_else(|e| panic!("{e}"));
+    let g = load_prototxt(&dir.join("bvlc_googlenet_imagenet/deploy.prototxt"))
+        .unwrap_or_else(|e| panic!("{e}"));
     let gs = g.blob_shapes().unwrap_or_else(|e| panic!("{e}"));
-    for (tap, c, h) in [("pool5/7x7_s1", 1024, 1), ("inception_4c/output", 512, 14), ("prob", 1000, 1)] {
+    for (tap, c, h) in
+        [("pool5/7x7_s1", 1024, 1), ("inception_4c/output", 512, 14), ("prob", 1000, 1)]
+    {
         let t = gs.resolve_tap(&g, tap).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!((t.shape.c, t.shape.h), (c, h), "{tap}");
     }
-    let s = load_prototxt(&dir.join("squeezenet_v1.1_imagenet/deploy.prototxt")).unwrap_or_else(|e| panic!("{e}"));
+    let s = load_prototxt(&dir.join("squeezenet_v1.1_imagenet/deploy.prototxt"))
+        .unwrap_or_else(|e| panic!("{e}"));
     let ss = s.blob_shapes().unwrap_or_else(|e| panic!("{e}"));
     for (tap, c, h) in [("fire6/concat", 384, 14), ("pool10", 1000, 1), ("conv10", 1000, 14)] {
         let t = ss.resolve_tap(&s, tap).unwrap_or_else(|e| panic!("{e}"));

@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 
 use dejavu_net::caffemodel::{encode_caffemodel, pb, weights_from_caffemodel};
-use dejavu_net::{load_model, parse_prototxt, NetDef, NetError, SearchPath, Weights, WeightsOrigin};
+use dejavu_net::{
+    NetDef, NetError, SearchPath, Weights, WeightsOrigin, load_model, parse_prototxt,
+};
 use prost::Message;
 
 const NET: &str = r#"
@@ -50,7 +52,8 @@ fn caffemodel_round_trip_v2_and_v1() {
     let shapes = net.blob_shapes().expect("shapes");
     let w = random(&net, 7);
     let bytes = encode_caffemodel(&net, &w);
-    let back = weights_from_caffemodel(&bytes, Path::new("small.caffemodel"), &net, &shapes).expect("decode");
+    let back = weights_from_caffemodel(&bytes, Path::new("small.caffemodel"), &net, &shapes)
+        .expect("decode");
     assert_eq!(back, w);
 
     // the same weights as legacy V1 `layers` records with 4-D num/channels/height/width blobs
@@ -86,7 +89,8 @@ fn caffemodel_round_trip_v2_and_v1() {
             .collect(),
     }
     .encode_to_vec();
-    let back = weights_from_caffemodel(&v1, Path::new("v1.caffemodel"), &net, &shapes).expect("decode v1");
+    let back =
+        weights_from_caffemodel(&v1, Path::new("v1.caffemodel"), &net, &shapes).expect("decode v1");
     assert_eq!(back, w);
 }
 
@@ -97,7 +101,8 @@ fn caffemodel_mismatch_is_a_clear_error() {
     let mut w = random(&net, 1);
     w.layers.remove("fc");
     let bytes = encode_caffemodel(&net, &w);
-    let e = weights_from_caffemodel(&bytes, Path::new("m.caffemodel"), &net, &shapes).expect_err("missing");
+    let e = weights_from_caffemodel(&bytes, Path::new("m.caffemodel"), &net, &shapes)
+        .expect_err("missing");
     assert!(matches!(e, NetError::MissingLayer { ref layer, .. } if layer == "fc"), "{e}");
     assert!(e.to_string().contains("m.caffemodel") && e.to_string().contains("'fc'"), "{e}");
 
@@ -107,30 +112,47 @@ fn caffemodel_mismatch_is_a_clear_error() {
         t.data.truncate(48);
     }
     let bytes = encode_caffemodel(&net, &w);
-    let e = weights_from_caffemodel(&bytes, Path::new("m.caffemodel"), &net, &shapes).expect_err("shape");
+    let e = weights_from_caffemodel(&bytes, Path::new("m.caffemodel"), &net, &shapes)
+        .expect_err("shape");
     let msg = e.to_string();
-    assert!(msg.contains("conv1 blob 0") && msg.contains("[4, 3, 3, 3]") && msg.contains("[4, 3, 2, 2]"), "{msg}");
+    assert!(
+        msg.contains("conv1 blob 0")
+            && msg.contains("[4, 3, 3, 3]")
+            && msg.contains("[4, 3, 2, 2]"),
+        "{msg}"
+    );
 
     let mut w = random(&net, 1);
     if let Some(b) = w.layers.get_mut("fc") {
         b.pop();
     }
     let bytes = encode_caffemodel(&net, &w);
-    let e = weights_from_caffemodel(&bytes, Path::new("m.caffemodel"), &net, &shapes).expect_err("count");
+    let e = weights_from_caffemodel(&bytes, Path::new("m.caffemodel"), &net, &shapes)
+        .expect_err("count");
     assert!(matches!(e, NetError::BlobCount { expected: 2, found: 1, .. }), "{e}");
 
-    let e = weights_from_caffemodel(b"\xff\xff\xff garbage", Path::new("g.caffemodel"), &net, &shapes).expect_err("garbage");
+    let e =
+        weights_from_caffemodel(b"\xff\xff\xff garbage", Path::new("g.caffemodel"), &net, &shapes)
+            .expect_err("garbage");
     assert!(matches!(e, NetError::WeightsFormat { .. }), "{e}");
 }
 
 fn to_safetensors(entries: &[(&str, Vec<usize>, Vec<f32>)]) -> Vec<u8> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = entries
         .iter()
-        .map(|(n, s, d)| (n.to_string(), s.clone(), d.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        .map(|(n, s, d)| {
+            (n.to_string(), s.clone(), d.iter().flat_map(|v| v.to_le_bytes()).collect())
+        })
         .collect();
     let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
         .iter()
-        .map(|(n, s, d)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d).expect("view")))
+        .map(|(n, s, d)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d)
+                    .expect("view"),
+            )
+        })
         .collect();
     safetensors::serialize(views, None).expect("serialize")
 }
@@ -153,7 +175,8 @@ fn safetensors_names_batchnorm_mapping_and_errors() {
     let net = small();
     let shapes = net.blob_shapes().expect("shapes");
     let file = Path::new("w.safetensors");
-    let w = Weights::from_safetensors(&to_safetensors(&full_entries()), file, &net, &shapes).expect("load");
+    let w = Weights::from_safetensors(&to_safetensors(&full_entries()), file, &net, &shapes)
+        .expect("load");
     let bn = w.layer("conv1/bn").expect("bn");
     // variance = 1/inv_std^2 - eps, so (x - mean) / sqrt(var + eps) = (x - mean) * inv_std
     let var = bn[1].data[0];
@@ -165,22 +188,33 @@ fn safetensors_names_batchnorm_mapping_and_errors() {
 
     let mut e = full_entries();
     e.retain(|(n, _, _)| *n != "fc.bias");
-    let err = Weights::from_safetensors(&to_safetensors(&e), file, &net, &shapes).expect_err("missing");
+    let err =
+        Weights::from_safetensors(&to_safetensors(&e), file, &net, &shapes).expect_err("missing");
     let msg = err.to_string();
-    assert!(matches!(err, NetError::MissingTensor { .. }) && msg.contains("w.safetensors") && msg.contains("fc.bias"), "{msg}");
+    assert!(
+        matches!(err, NetError::MissingTensor { .. })
+            && msg.contains("w.safetensors")
+            && msg.contains("fc.bias"),
+        "{msg}"
+    );
 
     let mut e = full_entries();
     e[6] = ("fc.weight", vec![5, 100], vec![0.0; 500]);
-    let err = Weights::from_safetensors(&to_safetensors(&e), file, &net, &shapes).expect_err("shape");
+    let err =
+        Weights::from_safetensors(&to_safetensors(&e), file, &net, &shapes).expect_err("shape");
     let msg = err.to_string();
-    assert!(msg.contains("fc.weight") && msg.contains("[5, 144]") && msg.contains("[5, 100]"), "{msg}");
+    assert!(
+        msg.contains("fc.weight") && msg.contains("[5, 144]") && msg.contains("[5, 100]"),
+        "{msg}"
+    );
 
     let mut e = full_entries();
     e[1] = ("conv1.bias", vec![4], vec![0.1, f32::NAN, 0.0, 0.0]);
     let err = Weights::from_safetensors(&to_safetensors(&e), file, &net, &shapes).expect_err("nan");
     assert!(err.to_string().contains("not finite"), "{err}");
 
-    let err = Weights::from_safetensors(b"not a safetensors file", file, &net, &shapes).expect_err("garbage");
+    let err = Weights::from_safetensors(b"not a safetensors file", file, &net, &shapes)
+        .expect_err("garbage");
     assert!(matches!(err, NetError::WeightsFormat { .. }), "{err}");
 }
 
@@ -204,7 +238,10 @@ fn architecture_only_models_get_labelled_random_weights() {
     m.weights.validate(&m.net, &shapes, Path::new("random")).expect("random weights fit");
     assert_eq!(m.weights.num_params(), 60_965_224);
     let e = load_model("no-such-model", &SearchPath::default()).expect_err("unknown");
-    assert!(e.to_string().contains("no-such-model") && e.to_string().contains("squeezenet-places365"), "{e}");
+    assert!(
+        e.to_string().contains("no-such-model") && e.to_string().contains("squeezenet-places365"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -213,9 +250,15 @@ fn model_folder_with_caffemodel_labels_and_metadata() {
     let net = small();
     let w = random(&net, 3);
     std::fs::write(dir.path().join("deploy.prototxt"), NET).expect("write");
-    std::fs::write(dir.path().join("small.caffemodel"), encode_caffemodel(&net, &w)).expect("write");
-    std::fs::write(dir.path().join("labels.txt"), "/a/airfield 0\n/b/bakery/shop 1\n").expect("write");
-    std::fs::write(dir.path().join("model.json"), r#"{"mean_bgr": [1, 2, 3], "scale": 0.5, "resize": "center-crop"}"#).expect("write");
+    std::fs::write(dir.path().join("small.caffemodel"), encode_caffemodel(&net, &w))
+        .expect("write");
+    std::fs::write(dir.path().join("labels.txt"), "/a/airfield 0\n/b/bakery/shop 1\n")
+        .expect("write");
+    std::fs::write(
+        dir.path().join("model.json"),
+        r#"{"mean_bgr": [1, 2, 3], "scale": 0.5, "resize": "center-crop"}"#,
+    )
+    .expect("write");
     let m = load_model(dir.path().to_str().expect("utf8"), &SearchPath::default()).expect("folder");
     assert_eq!(m.weights, w);
     assert_eq!(m.labels, Some(vec!["airfield".to_string(), "bakery/shop".to_string()]));
@@ -224,7 +267,8 @@ fn model_folder_with_caffemodel_labels_and_metadata() {
     assert_eq!((m.preprocess.input_w, m.preprocess.input_h), (8, 8));
 
     std::fs::write(dir.path().join("model.json"), r#"{"scale": "big"}"#).expect("write");
-    let e = load_model(dir.path().to_str().expect("utf8"), &SearchPath::default()).expect_err("meta");
+    let e =
+        load_model(dir.path().to_str().expect("utf8"), &SearchPath::default()).expect_err("meta");
     assert!(e.to_string().contains("model.json"), "{e}");
 }
 

@@ -14,8 +14,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use anyhow::{anyhow, Context, Result};
-use dejavu_protocol::{now_ns, Config, FrameHeader, PixelFormat, Ports};
+use anyhow::{Context, Result, anyhow};
+use dejavu_protocol::{Config, FrameHeader, PixelFormat, Ports, now_ns};
 use iceoryx2::prelude::*;
 
 const ROLE: &str = "DEJAVU_WAKEUP_ROLE";
@@ -38,7 +38,10 @@ fn main() -> Result<()> {
         let prefix = std::env::var(PREFIX).context("prefix")?;
         return receive(&config(&prefix)?, &role, frames);
     }
-    println!("frame hop with event wake-up: {frames} frames of {W}x{H} RGB at {fps} frames/s, {} cores", std::thread::available_parallelism().map_or(0, |n| n.get()));
+    println!(
+        "frame hop with event wake-up: {frames} frames of {W}x{H} RGB at {fps} frames/s, {} cores",
+        std::thread::available_parallelism().map_or(0, |n| n.get())
+    );
     for mode in ["listener", "waitset"] {
         let prefix = format!("dejavu-wakeup-{}-{mode}", std::process::id());
         send(&config(&prefix)?, &prefix, mode, frames, fps)?;
@@ -61,7 +64,9 @@ fn send(cfg: &Config, prefix: &str, mode: &str, frames: u64, fps: f64) -> Result
         .spawn()
         .context("start the receiving process")?;
     // The receiver says it is subscribed on `frames/done`.
-    subscribed.timed_wait(|_| {}, Duration::from_secs(10)).map_err(|e| anyhow!("wait for the receiver: {e:?}"))?;
+    subscribed
+        .timed_wait(|_| {}, Duration::from_secs(10))
+        .map_err(|e| anyhow!("wait for the receiver: {e:?}"))?;
     std::thread::sleep(Duration::from_millis(100));
     let period = Duration::from_secs_f64(1.0 / fps);
     let len = (W * H * 3) as usize;
@@ -89,7 +94,11 @@ fn receive(cfg: &Config, mode: &str, frames: u64) -> Result<()> {
     let ports = Ports::new(cfg, "wakeup-sub").map_err(|e| anyhow!("{e}"))?;
     let sub = ports.frame_subscriber().map_err(|e| anyhow!("{e}"))?;
     let listener = ports.listener(&ports.names.frames_ready()).map_err(|e| anyhow!("{e}"))?;
-    ports.notifier(&ports.names.frames_done()).map_err(|e| anyhow!("{e}"))?.notify().map_err(|e| anyhow!("notify: {e:?}"))?;
+    ports
+        .notifier(&ports.names.frames_done())
+        .map_err(|e| anyhow!("{e}"))?
+        .notify()
+        .map_err(|e| anyhow!("notify: {e:?}"))?;
     let mut hist = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let drain = |hist: &mut hdrhistogram::Histogram<u64>| -> Result<()> {
         while let Some(s) = sub.receive().map_err(|e| anyhow!("receive: {e:?}"))? {
@@ -105,7 +114,8 @@ fn receive(cfg: &Config, mode: &str, frames: u64) -> Result<()> {
         let mut last = std::time::Instant::now();
         // Until every frame came, or none for `timeout` (a frame the queue dropped never comes).
         while hist.len() < frames && last.elapsed() < timeout {
-            ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout).map_err(|e| anyhow!("waitset: {e:?}"))?;
+            ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+                .map_err(|e| anyhow!("waitset: {e:?}"))?;
             let _ = listener.try_wait(|_| {});
             let before = hist.len();
             drain(&mut hist)?;

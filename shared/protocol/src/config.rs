@@ -111,7 +111,12 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        Self { name: "squeezenet".into(), layers: vec!["pool5".into()], backend: "cpu".into(), threads: 0 }
+        Self {
+            name: "squeezenet".into(),
+            layers: vec!["pool5".into()],
+            backend: "cpu".into(),
+            threads: 0,
+        }
     }
 }
 
@@ -243,14 +248,24 @@ pub struct CpuLayout {
 impl CpuLayout {
     /// Each list with its config key.
     pub fn keyed(&self) -> [(&'static str, &[usize]); 4] {
-        [("cpu.ingest", &self.ingest), ("cpu.extractor", &self.extractor), ("cpu.extractor_workers", &self.extractor_workers), ("cpu.mapper", &self.mapper)]
+        [
+            ("cpu.ingest", &self.ingest),
+            ("cpu.extractor", &self.extractor),
+            ("cpu.extractor_workers", &self.extractor_workers),
+            ("cpu.mapper", &self.mapper),
+        ]
     }
 }
 
 impl CpuConfig {
     /// The CPU lists as written.
     pub fn lists(&self) -> CpuLayout {
-        CpuLayout { ingest: self.ingest.clone(), extractor: self.extractor.clone(), extractor_workers: self.extractor_workers.clone(), mapper: self.mapper.clone() }
+        CpuLayout {
+            ingest: self.ingest.clone(),
+            extractor: self.extractor.clone(),
+            extractor_workers: self.extractor_workers.clone(),
+            mapper: self.mapper.clone(),
+        }
     }
 
     /// The layout for a process that may use `allowed` (sorted CPU numbers): the lists as
@@ -258,9 +273,12 @@ impl CpuConfig {
     /// CPU and the rest on the others; with one CPU, `split` leaves everything to the kernel.
     pub fn resolved(&self, allowed: &[usize]) -> CpuLayout {
         match (self.split, allowed.split_last()) {
-            (true, Some((&last, rest))) if !rest.is_empty() => {
-                CpuLayout { ingest: vec![last], extractor: vec![last], extractor_workers: rest.to_vec(), mapper: rest.to_vec() }
-            }
+            (true, Some((&last, rest))) if !rest.is_empty() => CpuLayout {
+                ingest: vec![last],
+                extractor: vec![last],
+                extractor_workers: rest.to_vec(),
+                mapper: rest.to_vec(),
+            },
             (true, _) => CpuLayout::default(),
             (false, _) => self.lists(),
         }
@@ -279,14 +297,16 @@ impl TransportConfig {
 impl Config {
     /// Reads, parses and validates `path`; relative paths inside become relative to its folder.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
         let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_owned());
         Self::parse(&text, &abs)
     }
 
     /// Parses `text` as if read from `path`.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let mut c: Config = toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.to_owned(), message: e.to_string() })?;
+        let mut c: Config = toml::from_str(text)
+            .map_err(|e| ConfigError::Parse { path: path.to_owned(), message: e.to_string() })?;
         c.path = path.to_owned();
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         let fix = |p: &mut PathBuf| {
@@ -306,7 +326,10 @@ impl Config {
 
     /// The config as TOML (paths as resolved): what `dejavu up` hands to its services.
     pub fn to_toml(&self) -> Result<String, ConfigError> {
-        toml::to_string(self).map_err(|e| ConfigError::Parse { path: self.path.clone(), message: format!("cannot serialise: {e}") })
+        toml::to_string(self).map_err(|e| ConfigError::Parse {
+            path: self.path.clone(),
+            message: format!("cannot serialise: {e}"),
+        })
     }
 
     fn invalid(&self, key: &'static str, message: impl Into<String>) -> ConfigError {
@@ -316,20 +339,43 @@ impl Config {
     /// Checks every value; the error names the key.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let p = &self.system.prefix;
-        if p.is_empty() || p.len() > 100 || !p.chars().all(|c| c.is_ascii_alphanumeric() || "_-/.".contains(c)) {
-            return Err(self.invalid("system.prefix", format!("'{p}' must be 1-100 characters of [A-Za-z0-9_-/.]")));
+        if p.is_empty()
+            || p.len() > 100
+            || !p.chars().all(|c| c.is_ascii_alphanumeric() || "_-/.".contains(c))
+        {
+            return Err(self.invalid(
+                "system.prefix",
+                format!("'{p}' must be 1-100 characters of [A-Za-z0-9_-/.]"),
+            ));
         }
-        if self.system.restart_backoff_ms == 0 || self.system.restart_backoff_max_ms < self.system.restart_backoff_ms {
-            return Err(self.invalid("system.restart_backoff_ms", "must be > 0 and <= system.restart_backoff_max_ms"));
+        if self.system.restart_backoff_ms == 0
+            || self.system.restart_backoff_max_ms < self.system.restart_backoff_ms
+        {
+            return Err(self.invalid(
+                "system.restart_backoff_ms",
+                "must be > 0 and <= system.restart_backoff_max_ms",
+            ));
         }
         let s = &self.source;
         match (s.folders.is_empty(), &s.manifest) {
-            (true, None) => return Err(self.invalid("source.folders", "give `source.folders` or `source.manifest`")),
-            (false, Some(_)) => return Err(self.invalid("source.manifest", "give either `source.folders` or `source.manifest`, not both")),
+            (true, None) => {
+                return Err(
+                    self.invalid("source.folders", "give `source.folders` or `source.manifest`")
+                );
+            }
+            (false, Some(_)) => {
+                return Err(self.invalid(
+                    "source.manifest",
+                    "give either `source.folders` or `source.manifest`, not both",
+                ));
+            }
             _ => {}
         }
         if !s.fps.is_finite() || s.fps < 0.0 {
-            return Err(self.invalid("source.fps", format!("{} must be a number >= 0 (0 = as fast as the pipeline takes)", s.fps)));
+            return Err(self.invalid(
+                "source.fps",
+                format!("{} must be a number >= 0 (0 = as fast as the pipeline takes)", s.fps),
+            ));
         }
         if s.in_flight == 0 {
             return Err(self.invalid("source.in_flight", "must be >= 1"));
@@ -342,14 +388,23 @@ impl Config {
             return Err(self.invalid("model.layers", "give at least one layer"));
         }
         if !["cpu", "gpu", "auto", "software"].contains(&m.backend.as_str()) {
-            return Err(self.invalid("model.backend", format!("'{}' is not one of cpu, gpu, auto, software", m.backend)));
+            return Err(self.invalid(
+                "model.backend",
+                format!("'{}' is not one of cpu, gpu, auto, software", m.backend),
+            ));
         }
         let mp = &self.mapper;
         if !m.layers.contains(&mp.layer) {
-            return Err(self.invalid("mapper.layer", format!("'{}' is not in model.layers {:?}", mp.layer, m.layers)));
+            return Err(self.invalid(
+                "mapper.layer",
+                format!("'{}' is not in model.layers {:?}", mp.layer, m.layers),
+            ));
         }
         if !mp.threshold.is_finite() || mp.threshold <= 0.0 {
-            return Err(self.invalid("mapper.threshold", format!("{} must be a finite distance > 0", mp.threshold)));
+            return Err(self.invalid(
+                "mapper.threshold",
+                format!("{} must be a finite distance > 0", mp.threshold),
+            ));
         }
         if mp.k_max == 0 {
             return Err(self.invalid("mapper.k_max", "must be >= 1"));
@@ -358,11 +413,17 @@ impl Config {
             return Err(self.invalid("mapper.search_batch", "must be >= 1"));
         }
         if mp.max_backlog < mp.search_batch {
-            return Err(self.invalid("mapper.max_backlog", format!("{} must be >= mapper.search_batch ({})", mp.max_backlog, mp.search_batch)));
+            return Err(self.invalid(
+                "mapper.max_backlog",
+                format!("{} must be >= mapper.search_batch ({})", mp.max_backlog, mp.search_batch),
+            ));
         }
         let t = &self.transport;
         if t.max_frame_width == 0 || t.max_frame_height == 0 || t.max_frame_bytes() > 1 << 30 {
-            return Err(self.invalid("transport.max_frame_width", "frame limits must be > 0 and at most 1 GiB per frame"));
+            return Err(self.invalid(
+                "transport.max_frame_width",
+                "frame limits must be > 0 and at most 1 GiB per frame",
+            ));
         }
         for (key, v) in [
             ("transport.frame_buffer", t.frame_buffer),
@@ -375,24 +436,46 @@ impl Config {
                 return Err(self.invalid(key, "must be >= 1"));
             }
         }
-        if t.descriptor_in_flight == 0 || t.descriptor_in_flight > t.descriptor_buffer || (t.descriptor_history > 0 && t.descriptor_in_flight > t.descriptor_history) {
-            return Err(self.invalid("transport.descriptor_in_flight", format!("{} must be 1..=descriptor_buffer and <= descriptor_history", t.descriptor_in_flight)));
+        if t.descriptor_in_flight == 0
+            || t.descriptor_in_flight > t.descriptor_buffer
+            || (t.descriptor_history > 0 && t.descriptor_in_flight > t.descriptor_history)
+        {
+            return Err(self.invalid(
+                "transport.descriptor_in_flight",
+                format!(
+                    "{} must be 1..=descriptor_buffer and <= descriptor_history",
+                    t.descriptor_in_flight
+                ),
+            ));
         }
         if t.descriptor_history > t.descriptor_buffer || t.client_history > t.client_buffer {
-            return Err(self.invalid("transport.descriptor_history", "a history may not exceed its buffer (descriptor_buffer / client_buffer)"));
+            return Err(self.invalid(
+                "transport.descriptor_history",
+                "a history may not exceed its buffer (descriptor_buffer / client_buffer)",
+            ));
         }
         let c = &self.cpu;
         let lists = c.lists();
         for (key, cpus) in lists.keyed() {
             if let Some(bad) = cpus.iter().find(|&&n| n >= MAX_CPU) {
-                return Err(self.invalid(key, format!("CPU {bad} is beyond the {MAX_CPU} a set can name")));
+                return Err(
+                    self.invalid(key, format!("CPU {bad} is beyond the {MAX_CPU} a set can name"))
+                );
             }
         }
         if c.split && lists.keyed().iter().any(|(_, l)| !l.is_empty()) {
-            return Err(self.invalid("cpu.split", "give either `split = true` or the CPU lists, not both"));
+            return Err(
+                self.invalid("cpu.split", "give either `split = true` or the CPU lists, not both")
+            );
         }
         if c.extractor_slice_us != 0 && !(100..=100_000).contains(&c.extractor_slice_us) {
-            return Err(self.invalid("cpu.extractor_slice_us", format!("{} must be 0 (the kernel's default) or 100-100000 µs", c.extractor_slice_us)));
+            return Err(self.invalid(
+                "cpu.extractor_slice_us",
+                format!(
+                    "{} must be 0 (the kernel's default) or 100-100000 µs",
+                    c.extractor_slice_us
+                ),
+            ));
         }
         Ok(())
     }
@@ -415,7 +498,9 @@ threshold = 1.0
     #[test]
     fn minimal_config_resolves_paths() {
         let c = Config::parse(MIN, Path::new("/x/configs/a.toml")).expect("valid");
-        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("/elsewhere/b.toml")).expect("round trip");
+        let again =
+            Config::parse(&c.to_toml().expect("serialises"), Path::new("/elsewhere/b.toml"))
+                .expect("round trip");
         assert_eq!(again.mapper.map_file, c.mapper.map_file);
         assert_eq!(c.source.folders, vec![PathBuf::from("/x/configs/imgs")]);
         assert_eq!(c.mapper.map_file, PathBuf::from("/x/configs/run/map.djm"));
@@ -427,10 +512,16 @@ threshold = 1.0
     fn the_cpu_layout_is_optional_and_round_trips() {
         let c = Config::parse(MIN, Path::new("a.toml")).expect("valid");
         assert!(c.cpu.ingest.is_empty() && c.cpu.extractor_slice_us == 0, "no layout unless asked");
-        let text = format!("[cpu]\ningest = [1]\nextractor = [1]\nextractor_workers = [0]\nmapper = [0]\nextractor_slice_us = 100\n{MIN}");
+        let text = format!(
+            "[cpu]\ningest = [1]\nextractor = [1]\nextractor_workers = [0]\nmapper = [0]\nextractor_slice_us = 100\n{MIN}"
+        );
         let c = Config::parse(&text, Path::new("a.toml")).expect("valid");
-        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml")).expect("round trip");
-        assert_eq!((again.cpu.ingest, again.cpu.extractor, again.cpu.extractor_workers, again.cpu.mapper), (vec![1], vec![1], vec![0], vec![0]));
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml"))
+            .expect("round trip");
+        assert_eq!(
+            (again.cpu.ingest, again.cpu.extractor, again.cpu.extractor_workers, again.cpu.mapper),
+            (vec![1], vec![1], vec![0], vec![0])
+        );
         assert_eq!(again.cpu.extractor_slice_us, 100);
     }
 
@@ -438,13 +529,23 @@ threshold = 1.0
     fn split_puts_ingest_and_the_receiver_on_the_last_cpu() {
         let split = CpuConfig { split: true, ..CpuConfig::default() };
         let l = split.resolved(&[0, 1]);
-        assert_eq!((l.ingest, l.extractor, l.extractor_workers, l.mapper), (vec![1], vec![1], vec![0], vec![0]));
+        assert_eq!(
+            (l.ingest, l.extractor, l.extractor_workers, l.mapper),
+            (vec![1], vec![1], vec![0], vec![0])
+        );
         let l = split.resolved(&[2, 3, 5, 7]);
-        assert_eq!((l.ingest, l.extractor, l.extractor_workers.clone(), l.mapper), (vec![7], vec![7], vec![2, 3, 5], vec![2, 3, 5]));
+        assert_eq!(
+            (l.ingest, l.extractor, l.extractor_workers.clone(), l.mapper),
+            (vec![7], vec![7], vec![2, 3, 5], vec![2, 3, 5])
+        );
         assert_eq!(split.resolved(&[0]), CpuLayout::default(), "one CPU: nothing to split");
         let lists = CpuConfig { mapper: vec![3], ..CpuConfig::default() };
         assert_eq!(lists.resolved(&[0, 1]).mapper, vec![3], "the lists as given");
-        assert_eq!(CpuConfig::default().resolved(&[0, 1]), CpuLayout::default(), "no layout unless asked");
+        assert_eq!(
+            CpuConfig::default().resolved(&[0, 1]),
+            CpuLayout::default(),
+            "no layout unless asked"
+        );
     }
 
     #[test]
@@ -453,7 +554,10 @@ threshold = 1.0
         for name in ["default.toml", "lip6.toml", "gardens-point.toml"] {
             let c = Config::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"));
             // A layout that runs on any machine: derived from its CPUs, not numbers of one machine.
-            assert!(c.cpu.split && c.cpu.ingest.is_empty() && c.cpu.mapper.is_empty(), "{name}: the split layout");
+            assert!(
+                c.cpu.split && c.cpu.ingest.is_empty() && c.cpu.mapper.is_empty(),
+                "{name}: the split layout"
+            );
         }
     }
 
@@ -474,13 +578,19 @@ threshold = 1.0
             ("[source]", "[transport]\nframe_buffer = 0\n[source]", "transport.frame_buffer"),
             ("threshold = 1.0", "threshold = 1.0\nflush = \"sometimes\"", "flush"),
             ("threshold = 1.0", "threshold = 1.0\nsearch_batch = 0", "mapper.search_batch"),
-            ("threshold = 1.0", "threshold = 1.0\nsearch_batch = 8\nmax_backlog = 4", "mapper.max_backlog"),
+            (
+                "threshold = 1.0",
+                "threshold = 1.0\nsearch_batch = 8\nmax_backlog = 4",
+                "mapper.max_backlog",
+            ),
             ("[source]", "[cpu]\ningest = [1, 4096]\n[source]", "cpu.ingest"),
             ("[source]", "[cpu]\nextractor_slice_us = 50\n[source]", "cpu.extractor_slice_us"),
             ("[source]", "[cpu]\nextractor = [-1]\n[source]", "extractor"),
             ("[source]", "[cpu]\nsplit = true\nmapper = [0]\n[source]", "cpu.split"),
         ] {
-            let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml")).expect_err(key).to_string();
+            let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml"))
+                .expect_err(key)
+                .to_string();
             assert!(e.contains(key), "{key}: {e}");
         }
     }

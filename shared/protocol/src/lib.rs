@@ -36,8 +36,17 @@ pub enum ProtocolError {
     VersionMismatch { what: &'static str, seq: u64, got: u32, expected: u32 },
     #[error("frame seq {seq}: unknown pixel format code {code} (known: 1 = rgb8, 2 = gray8)")]
     UnknownPixelFormat { seq: u64, code: u32 },
-    #[error("frame seq {seq}: impossible size {width}x{height} ({format}) for a payload of {payload} bytes (limit {max} bytes)")]
-    FrameSize { seq: u64, width: u32, height: u32, format: &'static str, payload: usize, max: usize },
+    #[error(
+        "frame seq {seq}: impossible size {width}x{height} ({format}) for a payload of {payload} bytes (limit {max} bytes)"
+    )]
+    FrameSize {
+        seq: u64,
+        width: u32,
+        height: u32,
+        format: &'static str,
+        payload: usize,
+        max: usize,
+    },
     #[error("descriptor seq {seq} layer {layer}: dim {got}, expected {expected}")]
     DescriptorDim { seq: u64, layer: String, got: usize, expected: usize },
     #[error("descriptor seq {seq} layer {layer}: value {index} is not finite ({value})")]

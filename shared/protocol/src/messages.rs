@@ -175,10 +175,17 @@ impl FrameHeader {
     }
     /// Checks version, pixel format and that the payload holds exactly `width * height *
     /// channels` bytes, within `max_bytes`. Returns the pixel format.
-    pub fn validate(&self, payload_len: usize, max_bytes: usize) -> Result<PixelFormat, ProtocolError> {
+    pub fn validate(
+        &self,
+        payload_len: usize,
+        max_bytes: usize,
+    ) -> Result<PixelFormat, ProtocolError> {
         self.check_version()?;
         let Some(format) = PixelFormat::from_code(self.pixel_format) else {
-            return Err(ProtocolError::UnknownPixelFormat { seq: self.seq, code: self.pixel_format });
+            return Err(ProtocolError::UnknownPixelFormat {
+                seq: self.seq,
+                code: self.pixel_format,
+            });
         };
         let need = (self.width as usize)
             .checked_mul(self.height as usize)
@@ -246,16 +253,30 @@ impl DescriptorHeader {
         self.flags & FLAG_END_OF_STREAM != 0
     }
     /// Checks version, `dim` against the payload and `expected_dim`, and that every value is finite.
-    pub fn validate(&self, payload: &[f32], expected_dim: Option<usize>) -> Result<(), ProtocolError> {
+    pub fn validate(
+        &self,
+        payload: &[f32],
+        expected_dim: Option<usize>,
+    ) -> Result<(), ProtocolError> {
         self.check_version()?;
         let layer = || self.layer.as_str().to_owned();
         if payload.len() != self.dim as usize {
-            return Err(ProtocolError::DescriptorDim { seq: self.seq, layer: layer(), got: payload.len(), expected: self.dim as usize });
+            return Err(ProtocolError::DescriptorDim {
+                seq: self.seq,
+                layer: layer(),
+                got: payload.len(),
+                expected: self.dim as usize,
+            });
         }
         if let Some(e) = expected_dim
             && e != payload.len()
         {
-            return Err(ProtocolError::DescriptorDim { seq: self.seq, layer: layer(), got: payload.len(), expected: e });
+            return Err(ProtocolError::DescriptorDim {
+                seq: self.seq,
+                layer: layer(),
+                got: payload.len(),
+                expected: e,
+            });
         }
         if let Some((index, &value)) = payload.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(ProtocolError::NotFinite { seq: self.seq, layer: layer(), index, value });
@@ -429,13 +450,33 @@ pub struct StageStat {
 
 impl From<dejavu_telemetry::StageSummary> for StageStat {
     fn from(s: dejavu_telemetry::StageSummary) -> Self {
-        Self { stage: s.stage, reserved: 0, count: s.count, min_ns: s.min_ns, p50_ns: s.p50_ns, p90_ns: s.p90_ns, p99_ns: s.p99_ns, max_ns: s.max_ns, mean_ns: s.mean_ns }
+        Self {
+            stage: s.stage,
+            reserved: 0,
+            count: s.count,
+            min_ns: s.min_ns,
+            p50_ns: s.p50_ns,
+            p90_ns: s.p90_ns,
+            p99_ns: s.p99_ns,
+            max_ns: s.max_ns,
+            mean_ns: s.mean_ns,
+        }
     }
 }
 
 impl From<StageStat> for dejavu_telemetry::StageSummary {
     fn from(s: StageStat) -> Self {
-        Self { stage: s.stage, reserved: 0, count: s.count, min_ns: s.min_ns, p50_ns: s.p50_ns, p90_ns: s.p90_ns, p99_ns: s.p99_ns, max_ns: s.max_ns, mean_ns: s.mean_ns }
+        Self {
+            stage: s.stage,
+            reserved: 0,
+            count: s.count,
+            min_ns: s.min_ns,
+            p50_ns: s.p50_ns,
+            p90_ns: s.p90_ns,
+            p99_ns: s.p99_ns,
+            max_ns: s.max_ns,
+            mean_ns: s.mean_ns,
+        }
     }
 }
 
@@ -481,7 +522,12 @@ impl ResponseHeader {
         Self { version: PROTOCOL_VERSION, ..Default::default() }
     }
     pub fn error(status: u32, message: &str) -> Self {
-        Self { version: PROTOCOL_VERSION, status, message: Text::truncated(message), ..Default::default() }
+        Self {
+            version: PROTOCOL_VERSION,
+            status,
+            message: Text::truncated(message),
+            ..Default::default()
+        }
     }
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("response", 0, self.version)
@@ -499,7 +545,10 @@ mod tests {
     fn fixed_str_round_trip_and_limits() {
         let s = Name::new("pool5").expect("fits");
         assert_eq!(s.as_str(), "pool5");
-        assert!(matches!(FixedStr::<4>::new("conv3"), Err(ProtocolError::TextTooLong { len: 5, max: 4, .. })));
+        assert!(matches!(
+            FixedStr::<4>::new("conv3"),
+            Err(ProtocolError::TextTooLong { len: 5, max: 4, .. })
+        ));
         assert_eq!(FixedStr::<4>::truncated("héllo").as_str(), "hél");
         let bad = Name { len: 1000, ..Name::default() };
         assert_eq!(bad.as_str(), "<invalid>");
@@ -525,15 +574,41 @@ mod tests {
 
     #[test]
     fn descriptor_validation() {
-        let h = DescriptorHeader { dim: 3, layer: Name::new("pool5").expect("fits"), ..DescriptorHeader::new(1) };
+        let h = DescriptorHeader {
+            dim: 3,
+            layer: Name::new("pool5").expect("fits"),
+            ..DescriptorHeader::new(1)
+        };
         assert_eq!(h.validate(&[0.0, 1.0, 0.0], Some(3)), Ok(()));
-        assert!(matches!(h.validate(&[0.0, 1.0], Some(3)), Err(ProtocolError::DescriptorDim { .. })));
-        assert!(matches!(h.validate(&[0.0, 1.0, 0.0], Some(4)), Err(ProtocolError::DescriptorDim { expected: 4, .. })));
-        assert!(matches!(h.validate(&[0.0, f32::NAN, 0.0], None), Err(ProtocolError::NotFinite { index: 1, .. })));
+        assert!(matches!(
+            h.validate(&[0.0, 1.0], Some(3)),
+            Err(ProtocolError::DescriptorDim { .. })
+        ));
+        assert!(matches!(
+            h.validate(&[0.0, 1.0, 0.0], Some(4)),
+            Err(ProtocolError::DescriptorDim { expected: 4, .. })
+        ));
+        assert!(matches!(
+            h.validate(&[0.0, f32::NAN, 0.0], None),
+            Err(ProtocolError::NotFinite { index: 1, .. })
+        ));
         // a version-1 sender (before extractor_idle_ns) is refused with both versions named
         let old = DescriptorHeader { version: 1, ..h };
         let e = old.validate(&[0.0, 1.0, 0.0], Some(3)).expect_err("old version");
-        assert_eq!(e, ProtocolError::VersionMismatch { what: "descriptor", seq: 1, got: 1, expected: PROTOCOL_VERSION });
-        assert_eq!(e.to_string(), format!("descriptor seq 1: protocol version 1, this build speaks version {PROTOCOL_VERSION}"));
+        assert_eq!(
+            e,
+            ProtocolError::VersionMismatch {
+                what: "descriptor",
+                seq: 1,
+                got: 1,
+                expected: PROTOCOL_VERSION
+            }
+        );
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "descriptor seq 1: protocol version 1, this build speaks version {PROTOCOL_VERSION}"
+            )
+        );
     }
 }

@@ -58,12 +58,15 @@ macro_rules! tryp {
 /// Loads the iceoryx2 configuration file given in the dejavu config (never a lookup from cwd).
 pub fn iceoryx2_config(path: &Path) -> Result<iceoryx2::config::Config, PortsError> {
     let shown = path.display().to_string();
-    let fp = FilePath::new(shown.as_bytes())
-        .map_err(|e| PortsError::Iceoryx2Config { path: shown.clone(), message: format!("not a valid path: {e:?}") })?;
+    let fp = FilePath::new(shown.as_bytes()).map_err(|e| PortsError::Iceoryx2Config {
+        path: shown.clone(),
+        message: format!("not a valid path: {e:?}"),
+    })?;
     if !path.is_file() {
         return Err(PortsError::Iceoryx2Config { path: shown, message: "file not found".into() });
     }
-    iceoryx2::config::Config::from_file(&fp).map_err(|e| PortsError::Iceoryx2Config { path: shown, message: format!("{e:?}") })
+    iceoryx2::config::Config::from_file(&fp)
+        .map_err(|e| PortsError::Iceoryx2Config { path: shown, message: format!("{e:?}") })
 }
 
 /// Removes the resources of nodes (processes) that died without cleaning up, e.g. after
@@ -98,14 +101,22 @@ impl Ports {
 
     /// As [`Ports::new`]; with `handle_signals = false` iceoryx2 leaves SIGINT/SIGTERM alone
     /// (for a process with its own signal handling, like the `dejavu up` supervisor).
-    pub fn with_signals(config: &Config, node_name: &str, handle_signals: bool) -> Result<Self, PortsError> {
+    pub fn with_signals(
+        config: &Config,
+        node_name: &str,
+        handle_signals: bool,
+    ) -> Result<Self, PortsError> {
         let ice = iceoryx2_config(&config.system.iceoryx2_config)?;
         let nerr = |message: String| PortsError::Node { node: node_name.to_owned(), message };
         let name = NodeName::new(node_name).map_err(|e| nerr(format!("bad name: {e:?}")))?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&ice)
-            .signal_handling_mode(if handle_signals { SignalHandlingMode::HandleTerminationRequests } else { SignalHandlingMode::Disabled })
+            .signal_handling_mode(if handle_signals {
+                SignalHandlingMode::HandleTerminationRequests
+            } else {
+                SignalHandlingMode::Disabled
+            })
             .create::<Ipc>()
             .map_err(|e| nerr(format!("{e:?}")))?;
         Ok(Self { node, names: Names::new(config.system.prefix.clone()), config: config.clone() })
@@ -187,10 +198,19 @@ impl Ports {
 
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, PortsError> {
         let name = self.names.frames();
-        Ok(tryp!(self.frames()?.subscriber_builder().buffer_size(self.config.transport.frame_buffer).create(), &name, "create subscriber"))
+        Ok(tryp!(
+            self.frames()?
+                .subscriber_builder()
+                .buffer_size(self.config.transport.frame_buffer)
+                .create(),
+            &name,
+            "create subscriber"
+        ))
     }
 
-    fn descriptors(&self) -> Result<publish_subscribe::PortFactory<Ipc, [f32], DescriptorHeader>, PortsError> {
+    fn descriptors(
+        &self,
+    ) -> Result<publish_subscribe::PortFactory<Ipc, [f32], DescriptorHeader>, PortsError> {
         let t = &self.config.transport;
         let name = self.names.descriptors();
         Ok(tryp!(
@@ -228,13 +248,19 @@ impl Ports {
     pub fn descriptor_subscriber(&self) -> Result<DescriptorSubscriber, PortsError> {
         let name = self.names.descriptors();
         Ok(tryp!(
-            self.descriptors()?.subscriber_builder().buffer_size(self.config.transport.descriptor_buffer).create(),
+            self.descriptors()?
+                .subscriber_builder()
+                .buffer_size(self.config.transport.descriptor_buffer)
+                .create(),
             &name,
             "create subscriber"
         ))
     }
 
-    fn small<T: core::fmt::Debug + ZeroCopySend>(&self, name: &str) -> Result<publish_subscribe::PortFactory<Ipc, T, ()>, PortsError> {
+    fn small<T: core::fmt::Debug + ZeroCopySend>(
+        &self,
+        name: &str,
+    ) -> Result<publish_subscribe::PortFactory<Ipc, T, ()>, PortsError> {
         let t = &self.config.transport;
         Ok(tryp!(
             self.node
@@ -255,13 +281,20 @@ impl Ports {
 
     pub fn closure_publisher(&self) -> Result<ClosurePublisher, PortsError> {
         let name = self.names.closures();
-        Ok(tryp!(self.small::<LoopClosure>(&name)?.publisher_builder().create(), &name, "create publisher"))
+        Ok(tryp!(
+            self.small::<LoopClosure>(&name)?.publisher_builder().create(),
+            &name,
+            "create publisher"
+        ))
     }
 
     pub fn closure_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
         let name = self.names.closures();
         Ok(tryp!(
-            self.small::<LoopClosure>(&name)?.subscriber_builder().buffer_size(self.config.transport.client_buffer).create(),
+            self.small::<LoopClosure>(&name)?
+                .subscriber_builder()
+                .buffer_size(self.config.transport.client_buffer)
+                .create(),
             &name,
             "create subscriber"
         ))
@@ -269,13 +302,20 @@ impl Ports {
 
     pub fn ack_publisher(&self) -> Result<AckPublisher, PortsError> {
         let name = self.names.acks();
-        Ok(tryp!(self.small::<MapAck>(&name)?.publisher_builder().create(), &name, "create publisher"))
+        Ok(tryp!(
+            self.small::<MapAck>(&name)?.publisher_builder().create(),
+            &name,
+            "create publisher"
+        ))
     }
 
     pub fn ack_subscriber(&self) -> Result<AckSubscriber, PortsError> {
         let name = self.names.acks();
         Ok(tryp!(
-            self.small::<MapAck>(&name)?.subscriber_builder().buffer_size(self.config.transport.client_buffer).create(),
+            self.small::<MapAck>(&name)?
+                .subscriber_builder()
+                .buffer_size(self.config.transport.client_buffer)
+                .create(),
             &name,
             "create subscriber"
         ))
@@ -328,7 +368,6 @@ impl Ports {
         ))
     }
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -31,7 +31,12 @@ fn cpu_set(key: &str, cpus: &[usize]) -> Result<CpuSet, SchedError> {
     let mut set = CpuSet::new();
     for &cpu in cpus {
         if cpu >= CpuSet::MAX_CPU {
-            return Err(SchedError::TooLarge { key: key.to_owned(), cpus: cpus.to_vec(), cpu, max: CpuSet::MAX_CPU });
+            return Err(SchedError::TooLarge {
+                key: key.to_owned(),
+                cpus: cpus.to_vec(),
+                cpu,
+                max: CpuSet::MAX_CPU,
+            });
         }
         set.set(cpu);
     }
@@ -81,14 +86,17 @@ pub fn pin_other_threads(key: &str, cpus: &[usize]) -> Result<usize, SchedError>
     let tasks = std::fs::read_dir("/proc/self/task").map_err(SchedError::Threads)?;
     let mut moved = 0;
     for t in tasks.flatten() {
-        let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+        let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else {
+            continue;
+        };
         if tid == me {
             continue;
         }
         match pin(key, cpus, Pid::from_raw(tid)) {
             Ok(()) => moved += 1,
             // The thread ended meanwhile.
-            Err(SchedError::Affinity { source, .. }) if source.raw_os_error() == Some(libc::ESRCH) => {}
+            Err(SchedError::Affinity { source, .. })
+                if source.raw_os_error() == Some(libc::ESRCH) => {}
             Err(e) => return Err(e),
         }
     }
@@ -110,7 +118,10 @@ fn pin(key: &str, cpus: &[usize], tid: Option<Pid>) -> Result<(), SchedError> {
     sched_setaffinity(tid, &set).map_err(|e| SchedError::Affinity {
         key: key.to_owned(),
         cpus: cpus.to_vec(),
-        tid: tid.map_or_else(|| rustix::thread::gettid().as_raw_nonzero().get(), |p| p.as_raw_nonzero().get()),
+        tid: tid.map_or_else(
+            || rustix::thread::gettid().as_raw_nonzero().get(),
+            |p| p.as_raw_nonzero().get(),
+        ),
         source: e.into(),
     })
 }
@@ -157,14 +168,19 @@ pub fn set_current_slice(key: &str, us: u64) -> Result<Slice, SchedError> {
 
 /// The calling thread's current slice in µs (0 where the kernel has none to report).
 pub fn current_slice() -> Result<u64, SchedError> {
-    get_attr().map(|a| a.runtime / 1000).map_err(|e| SchedError::Slice { key: "(read)".into(), us: 0, source: e })
+    get_attr().map(|a| a.runtime / 1000).map_err(|e| SchedError::Slice {
+        key: "(read)".into(),
+        us: 0,
+        source: e,
+    })
 }
 
 fn get_attr() -> std::io::Result<SchedAttr> {
     let mut attr = SchedAttr::default();
     let size = std::mem::size_of::<SchedAttr>() as u32;
     // SAFETY: `attr` has room for `size` bytes; pid 0 = this thread; flags must be 0.
-    let rc = unsafe { libc::syscall(libc::SYS_sched_getattr, 0, &mut attr as *mut SchedAttr, size, 0) };
+    let rc =
+        unsafe { libc::syscall(libc::SYS_sched_getattr, 0, &mut attr as *mut SchedAttr, size, 0) };
     if rc != 0 {
         return Err(std::io::Error::last_os_error());
     }
@@ -224,7 +240,8 @@ mod tests {
         let e = check("cpu.mapper", &[100_000]).expect_err("too large");
         assert!(e.to_string().contains("cpu.mapper") && e.to_string().contains("100000"), "{e}");
         let allowed = current_affinity().expect("affinity");
-        let absent = (0..CpuSet::MAX_CPU).find(|c| !allowed.contains(c)).expect("a CPU not allowed");
+        let absent =
+            (0..CpuSet::MAX_CPU).find(|c| !allowed.contains(c)).expect("a CPU not allowed");
         let e = check("cpu.ingest", &[absent]).expect_err("not allowed");
         assert!(e.to_string().contains("cpu.ingest") && e.to_string().contains("not among"), "{e}");
         std::thread::spawn(move || {

@@ -34,28 +34,39 @@ pub enum TelemetryError {
 /// with `service_name`, filtered by `DEJAVU_LOG`, else `RUST_LOG`, else `info`.
 /// Calling it twice in one process is an error ([`TelemetryError::AlreadyInstalled`]).
 pub fn init_tracing(service_name: &str) -> Result<(), TelemetryError> {
-    let filter = log_filter(std::env::var("DEJAVU_LOG").ok().as_deref(), std::env::var("RUST_LOG").ok().as_deref())?;
+    let filter = log_filter(
+        std::env::var("DEJAVU_LOG").ok().as_deref(),
+        std::env::var("RUST_LOG").ok().as_deref(),
+    )?;
     let service = service_name.to_owned();
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .with_target(false)
         .fmt_fields(tracing_subscriber::fmt::format::DefaultFields::new())
-        .event_format(ServiceFormat { service, inner: tracing_subscriber::fmt::format().with_target(false) })
+        .event_format(ServiceFormat {
+            service,
+            inner: tracing_subscriber::fmt::format().with_target(false),
+        })
         .try_init()
         .map_err(|e| TelemetryError::AlreadyInstalled(e.to_string()))
 }
 
 /// The log filter from the values of `DEJAVU_LOG` and `RUST_LOG` (first non-empty wins, else
 /// `info`); an invalid filter is an error naming the variable and its value.
-pub fn log_filter(dejavu_log: Option<&str>, rust_log: Option<&str>) -> Result<tracing_subscriber::EnvFilter, TelemetryError> {
+pub fn log_filter(
+    dejavu_log: Option<&str>,
+    rust_log: Option<&str>,
+) -> Result<tracing_subscriber::EnvFilter, TelemetryError> {
     let (var, value) = [("DEJAVU_LOG", dejavu_log), ("RUST_LOG", rust_log)]
         .into_iter()
         .find_map(|(v, s)| s.filter(|s| !s.trim().is_empty()).map(|s| (v, s)))
         .unwrap_or(("default", "info"));
-    tracing_subscriber::EnvFilter::builder()
-        .parse(value)
-        .map_err(|e| TelemetryError::BadFilter { var, value: value.to_owned(), reason: e.to_string() })
+    tracing_subscriber::EnvFilter::builder().parse(value).map_err(|e| TelemetryError::BadFilter {
+        var,
+        value: value.to_owned(),
+        reason: e.to_string(),
+    })
 }
 
 /// Event format that prefixes each line with the service name.
@@ -107,7 +118,9 @@ pub fn split_transport(sent_ns: u64, idle_ns: u64, received_ns: u64) -> (u64, u6
 }
 
 /// A timed stage of the pipeline.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "snake_case")]
 #[repr(u32)]
 pub enum Stage {
@@ -205,19 +218,34 @@ impl fmt::Display for Stage {
 
 /// A stage name that is not one of [`Stage::ALL`].
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("unknown stage {0:?}; stages are decode, frame_publish, queue_wait, transport, preprocess, forward, descriptor_publish, index_insert, search, end_to_end")]
+#[error(
+    "unknown stage {0:?}; stages are decode, frame_publish, queue_wait, transport, preprocess, forward, descriptor_publish, index_insert, search, end_to_end"
+)]
 pub struct UnknownStage(pub String);
 
 impl FromStr for Stage {
     type Err = UnknownStage;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Stage::ALL.into_iter().find(|st| st.name() == s || st.display_name() == s).ok_or_else(|| UnknownStage(s.to_owned()))
+        Stage::ALL
+            .into_iter()
+            .find(|st| st.name() == s || st.display_name() == s)
+            .ok_or_else(|| UnknownStage(s.to_owned()))
     }
 }
 
 /// Latency summary of one stage, in nanoseconds. `#[repr(C)]`, 64 bytes, no padding, plain
 /// old data: safe to place in a shared-memory message as is.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    bytemuck::Pod,
+    bytemuck::Zeroable,
+)]
 #[repr(C)]
 pub struct StageSummary {
     /// The stage's `repr(u32)` value ([`Stage::from_u32`]).
@@ -249,7 +277,16 @@ impl StageSummary {
 
 /// Every stage's summary plus the frame rate window: what a service sends to `dejavu stats`.
 /// `#[repr(C)]`, fixed size (672 bytes), plain old data.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    serde::Serialize,
+    serde::Deserialize,
+    bytemuck::Pod,
+    bytemuck::Zeroable,
+)]
 #[repr(C)]
 pub struct StatsSnapshot {
     /// One summary per stage, indexed by [`Stage::index`] (count 0 = stage not timed here).
@@ -308,7 +345,10 @@ impl StageHistograms {
     pub fn new() -> Self {
         let hists = Stage::ALL
             .iter()
-            .map(|_| Histogram::new_with_bounds(1, MAX_TRACKED_NS, SIGFIG).expect("constant histogram bounds are valid"))
+            .map(|_| {
+                Histogram::new_with_bounds(1, MAX_TRACKED_NS, SIGFIG)
+                    .expect("constant histogram bounds are valid")
+            })
             .collect();
         Self { hists, frames: 0, first_frame_ns: 0, last_frame_ns: 0 }
     }
@@ -413,7 +453,13 @@ impl StageHistograms {
         for (slot, st) in stages.iter_mut().zip(Stage::ALL) {
             *slot = self.summary(st);
         }
-        StatsSnapshot { stages, frames: self.frames, first_frame_ns: self.first_frame_ns, last_frame_ns: self.last_frame_ns, taken_ns: now_ns() }
+        StatsSnapshot {
+            stages,
+            frames: self.frames,
+            first_frame_ns: self.first_frame_ns,
+            last_frame_ns: self.last_frame_ns,
+            taken_ns: now_ns(),
+        }
     }
 }
 
@@ -442,10 +488,15 @@ fn three(x: f64) -> String {
 /// The markdown latency table: `| stage | count | p50 | p90 | p99 | max | mean |`, one row per
 /// summary in the order given, durations with their unit (ns, µs, ms, s).
 pub fn render_table(summaries: &[StageSummary]) -> String {
-    let mut out = String::from("| stage | count | p50 | p90 | p99 | max | mean |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    let mut out = String::from(
+        "| stage | count | p50 | p90 | p99 | max | mean |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+    );
     for s in summaries {
-        let name = s.stage().map_or_else(|| format!("stage #{}", s.stage), |st| st.display_name().to_owned());
-        let mean = if s.mean_ns.is_finite() && s.mean_ns >= 0.0 { s.mean_ns.round() as u64 } else { 0 };
+        let name = s
+            .stage()
+            .map_or_else(|| format!("stage #{}", s.stage), |st| st.display_name().to_owned());
+        let mean =
+            if s.mean_ns.is_finite() && s.mean_ns >= 0.0 { s.mean_ns.round() as u64 } else { 0 };
         let _ = writeln!(
             out,
             "| {name} | {} | {} | {} | {} | {} | {} |",
@@ -493,7 +544,8 @@ mod tests {
         }
         let s = h.summary(Stage::Forward);
         assert_eq!(s.count, 1000);
-        let close = |got: u64, want: u64| (got as f64 - want as f64).abs() <= want as f64 * 0.001 + 1.0;
+        let close =
+            |got: u64, want: u64| (got as f64 - want as f64).abs() <= want as f64 * 0.001 + 1.0;
         assert!(close(s.p50_ns, 500_000), "{s:?}");
         assert!(close(s.p90_ns, 900_000), "{s:?}");
         assert!(close(s.p99_ns, 990_000), "{s:?}");
@@ -541,7 +593,8 @@ mod tests {
         let back: StatsSnapshot = bytemuck::pod_read_unaligned(bytes);
         assert_eq!(back, snap);
         let json = serde_json::to_string(&snap).unwrap_or_default();
-        let again: StatsSnapshot = serde_json::from_str(&json).unwrap_or(StatsSnapshot::zeroed_value());
+        let again: StatsSnapshot =
+            serde_json::from_str(&json).unwrap_or(StatsSnapshot::zeroed_value());
         assert_eq!(again, snap);
     }
 
@@ -573,17 +626,28 @@ mod tests {
         snap.first_frame_ns = 1_000_000_000;
         snap.last_frame_ns = 3_000_000_000;
         let text = render_summary(&snap);
-        assert!(text.contains("| transport |") && text.ends_with("11 frames, 5.00 frames/s\n"), "{text}");
+        assert!(
+            text.contains("| transport |") && text.ends_with("11 frames, 5.00 frames/s\n"),
+            "{text}"
+        );
         assert_eq!(format_ns(2_410_000_000), "2.41 s");
     }
 
     #[test]
     fn log_filter_precedence_and_errors() {
         assert_eq!(log_filter(None, None).map(|f| f.to_string()).ok().as_deref(), Some("info"));
-        assert_eq!(log_filter(Some("debug"), Some("warn")).map(|f| f.to_string()).ok().as_deref(), Some("debug"));
-        assert_eq!(log_filter(Some(" "), Some("warn")).map(|f| f.to_string()).ok().as_deref(), Some("warn"));
+        assert_eq!(
+            log_filter(Some("debug"), Some("warn")).map(|f| f.to_string()).ok().as_deref(),
+            Some("debug")
+        );
+        assert_eq!(
+            log_filter(Some(" "), Some("warn")).map(|f| f.to_string()).ok().as_deref(),
+            Some("warn")
+        );
         match log_filter(Some("dejavu=notalevel"), None) {
-            Err(e @ TelemetryError::BadFilter { var: "DEJAVU_LOG", .. }) => assert!(e.to_string().contains("notalevel")),
+            Err(e @ TelemetryError::BadFilter { var: "DEJAVU_LOG", .. }) => {
+                assert!(e.to_string().contains("notalevel"))
+            }
             other => panic!("expected BadFilter, got {other:?}"),
         }
     }

@@ -61,7 +61,11 @@ impl From<BackendArg> for dejavu_engine::BackendKind {
 }
 
 /// Opens the backend a `--backend` flag names (`auto`: a hardware GPU when present, else the CPU).
-pub fn open_backend(kind: BackendArg, model: &dejavu_net::Model, threads: usize) -> anyhow::Result<Box<dyn Backend>> {
+pub fn open_backend(
+    kind: BackendArg,
+    model: &dejavu_net::Model,
+    threads: usize,
+) -> anyhow::Result<Box<dyn Backend>> {
     Ok(dejavu_engine_wgpu::open_backend(kind.into(), model, threads)?)
 }
 
@@ -98,11 +102,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let p = &model.preprocess;
     let per_image = 3 * p.input_w * p.input_h;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
-    let input: Vec<f32> = (0..args.batch * per_image).map(|_| rng.random_range(-120.0f32..120.0)).collect();
+    let input: Vec<f32> =
+        (0..args.batch * per_image).map(|_| rng.random_range(-120.0f32..120.0)).collect();
     let taps = [layer.as_str()];
 
-    let bar = if args.json { ProgressBar::hidden() } else { ProgressBar::new((args.warmup + args.runs) as u64) };
-    bar.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    let bar = if args.json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new((args.warmup + args.runs) as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
     bar.set_message("bench");
     for _ in 0..args.warmup {
         backend.forward(&input, args.batch, &taps)?;
@@ -122,7 +134,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let gflops = flops as f64 / (median * 1e6);
     let weights = match &model.weights_origin {
         dejavu_net::WeightsOrigin::Pretrained(p) => format!("pretrained ({})", p.display()),
-        dejavu_net::WeightsOrigin::SeededRandom(s) => format!("SEEDED RANDOM (seed {s}): timing only"),
+        dejavu_net::WeightsOrigin::SeededRandom(s) => {
+            format!("SEEDED RANDOM (seed {s}): timing only")
+        }
     };
     if args.json {
         let v = serde_json::json!({
@@ -142,7 +156,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         println!("model    {} (weights: {weights})", model.name);
         println!("backend  {}", backend.name());
-        println!("layer    {layer}   batch {}   threads {threads}   runs {}", args.batch, args.runs);
+        println!(
+            "layer    {layer}   batch {}   threads {threads}   runs {}",
+            args.batch, args.runs
+        );
         println!("median   {median:.3} ms/image   p90 {p90:.3} ms/image");
         println!("compute  {:.3} GFLOP/image   {gflops:.1} GFLOP/s", flops as f64 / 1e9);
     }

@@ -35,7 +35,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         model.preprocess.resize = dejavu_net::ResizeMode::CenterCrop;
     }
     if !model.is_pretrained() {
-        eprintln!("warning: model {} has SEEDED RANDOM weights: these classes mean nothing", model.name);
+        eprintln!(
+            "warning: model {} has SEEDED RANDOM weights: these classes mean nothing",
+            model.name
+        );
     }
     let last = model
         .net
@@ -44,7 +47,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .and_then(|l| l.tops.first())
         .cloned()
         .with_context(|| format!("model {} has no layers", model.name))?;
-    let softmax_last = matches!(model.net.layers.last().map(|l| &l.kind), Some(dejavu_net::LayerKind::Softmax));
+    let softmax_last =
+        matches!(model.net.layers.last().map(|l| &l.kind), Some(dejavu_net::LayerKind::Softmax));
     let mut backend = open_backend(args.backend, &model, args.threads)?;
     let mut pre = Preprocessor::new(model.preprocess.clone())?;
     let mut input = vec![0.0; pre.input_len()];
@@ -58,7 +62,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         println!("{}:", path.display());
         for (i, p) in dejavu_engine::top_k(&scores, args.top) {
-            let label = model.labels.as_ref().and_then(|l| l.get(i)).map(String::as_str).unwrap_or("?");
+            let label =
+                model.labels.as_ref().and_then(|l| l.get(i)).map(String::as_str).unwrap_or("?");
             println!("  {p:7.4}  {i:4}  {label}");
         }
     }

@@ -50,7 +50,9 @@ fn expand(inputs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|f| {
                     f.is_file()
-                        && f.extension().and_then(|e| e.to_str()).is_some_and(|e| IMAGE_EXT.contains(&e.to_ascii_lowercase().as_str()))
+                        && f.extension()
+                            .and_then(|e| e.to_str())
+                            .is_some_and(|e| IMAGE_EXT.contains(&e.to_ascii_lowercase().as_str()))
                 })
                 .collect();
             files.sort();
@@ -138,7 +140,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         model.preprocess.resize = dejavu_net::ResizeMode::CenterCrop;
     }
     if !model.is_pretrained() {
-        eprintln!("warning: model {} has SEEDED RANDOM weights: descriptors mean nothing", model.name);
+        eprintln!(
+            "warning: model {} has SEEDED RANDOM weights: descriptors mean nothing",
+            model.name
+        );
     }
     let images = expand(&args.inputs)?;
     let backend = open_backend(args.backend, &model, args.threads)?;
@@ -152,7 +157,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     bar.set_message("describe");
     for chunk in images.chunks(args.batch) {
-        let decoded = chunk.iter().map(|p| dejavu_image::load_rgb(p)).collect::<Result<Vec<_>, _>>()?;
+        let decoded =
+            chunk.iter().map(|p| dejavu_image::load_rgb(p)).collect::<Result<Vec<_>, _>>()?;
         let descs = ex.describe(&decoded, &args.layer)?;
         for ((d, acc), dim) in descs.into_iter().zip(&mut rows).zip(&mut dims) {
             *dim = d.dim;
@@ -182,12 +188,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 let stem = args.out.with_extension("");
                 PathBuf::from(format!("{}.{}.npy", stem.display(), l.replace('/', "_")))
             };
-            std::fs::write(&path, npy_bytes(n, d, r)?).with_context(|| format!("{}: cannot write", path.display()))?;
+            std::fs::write(&path, npy_bytes(n, d, r)?)
+                .with_context(|| format!("{}: cannot write", path.display()))?;
             written.push(path);
         }
     }
     let list = args.out.with_extension("images.txt");
-    let mut f = std::fs::File::create(&list).with_context(|| format!("{}: cannot write", list.display()))?;
+    let mut f = std::fs::File::create(&list)
+        .with_context(|| format!("{}: cannot write", list.display()))?;
     for p in &images {
         writeln!(f, "{}", p.display())?;
     }
@@ -198,7 +206,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}: {n} x {d} ({l})", p.display());
     }
     if is_npz {
-        println!("{}: {} layers x {n} rows ({})", args.out.display(), args.layer.len(), args.layer.join(", "));
+        println!(
+            "{}: {} layers x {n} rows ({})",
+            args.out.display(),
+            args.layer.len(),
+            args.layer.join(", ")
+        );
     }
     println!("{}: image list in row order", list.display());
     Ok(())

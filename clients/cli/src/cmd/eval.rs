@@ -74,7 +74,12 @@ fn default_cache() -> PathBuf {
 }
 
 /// Loads a model through the registry / search path and wraps it for evaluation on the CPU backend.
-fn cnn_describer(name: &str, models_dir: &[PathBuf], layers: &str, batch: usize) -> anyhow::Result<CnnDescriber> {
+fn cnn_describer(
+    name: &str,
+    models_dir: &[PathBuf],
+    layers: &str,
+    batch: usize,
+) -> anyhow::Result<CnnDescriber> {
     let search = dejavu_net::SearchPath::standard(models_dir, "--models-dir");
     let model = dejavu_net::load_model(name, &search)?;
     let layers: Vec<String> = if layers.trim() == "all" {
@@ -124,14 +129,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut backend_names: Vec<String> = Vec::new();
     for f in &families {
         if f == "cnn" {
-            let models = if args.model.is_empty() { vec!["squeezenet".to_string()] } else { args.model.clone() };
+            let models = if args.model.is_empty() {
+                vec!["squeezenet".to_string()]
+            } else {
+                args.model.clone()
+            };
             for name in &models {
                 let d = cnn_describer(name, &args.models_dir, &args.layers, args.batch)?;
                 backend_names.push(format!("{name}: {}", d.backend_name()));
                 describers.push(Box::new(d));
             }
         } else {
-            let method: dejavu_handcrafted::Method = f.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let method: dejavu_handcrafted::Method =
+                f.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
             let training = match (&args.vocab_train, method.needs_vocabulary()) {
                 (Some(dir), true) => dejavu_eval::dataset::list_images(dir)?,
                 _ => Vec::new(),

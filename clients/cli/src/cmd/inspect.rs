@@ -23,7 +23,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!();
     let nw = model.net.layers.iter().map(|l| l.name.len()).max().unwrap_or(5).max(5);
     let tw = model.net.layers.iter().map(|l| l.tops.join(",").len()).max().unwrap_or(3).max(3);
-    println!("{:nw$}  {:12}  {:tw$}  {:>14}  {:>10}", "layer", "type", "top", "output CxHxW", "dim");
+    println!(
+        "{:nw$}  {:12}  {:tw$}  {:>14}  {:>10}",
+        "layer", "type", "top", "output CxHxW", "dim"
+    );
     for (i, layer) in model.net.layers.iter().enumerate() {
         let Some(shape) = shapes.layer_outputs.get(i).and_then(|s| s.first()) else { continue };
         let top = layer.tops.join(",");

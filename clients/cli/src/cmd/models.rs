@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use dejavu_net::{list_models, load_model, Model, SearchPath, WeightsStatus};
+use dejavu_net::{Model, SearchPath, WeightsStatus, list_models, load_model};
 
 /// Which model to use and where to look for weights (flatten into a subcommand's Args).
 #[derive(clap::Args, Clone, Debug)]
@@ -29,7 +29,8 @@ impl ModelArgs {
 
     /// Load the selected model.
     pub fn load(&self) -> anyhow::Result<Model> {
-        load_model(&self.model, &self.search_path()).with_context(|| format!("loading model '{}'", self.model))
+        load_model(&self.model, &self.search_path())
+            .with_context(|| format!("loading model '{}'", self.model))
     }
 }
 
@@ -49,11 +50,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("{:width$}  {:20}  about / where", "name", "weights");
     for e in entries {
         let (status, place) = match &e.weights {
-            WeightsStatus::Bundled => ("bundled".to_string(), format!("definition {}", e.definition)),
-            WeightsStatus::Found(p) => ("found".to_string(), format!("definition {}, weights {}", e.definition, p.display())),
+            WeightsStatus::Bundled => {
+                ("bundled".to_string(), format!("definition {}", e.definition))
+            }
+            WeightsStatus::Found(p) => (
+                "found".to_string(),
+                format!("definition {}, weights {}", e.definition, p.display()),
+            ),
             WeightsStatus::ArchitectureOnly => (
                 "architecture only".to_string(),
-                format!("definition {}; weights not found: runs with SEEDED RANDOM weights (inspect/bench only)", e.definition),
+                format!(
+                    "definition {}; weights not found: runs with SEEDED RANDOM weights (inspect/bench only)",
+                    e.definition
+                ),
             ),
         };
         println!("{:width$}  {:20}  {}", e.name, status, e.about);

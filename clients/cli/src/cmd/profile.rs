@@ -51,7 +51,9 @@ fn device_of(b: &str, threads: usize) -> Result<String, String> {
         "cpu" => Ok(cpu()),
         "gpu" => probe(AdapterChoice::Hardware).map_err(|e| e.to_string()),
         "software" => probe(AdapterChoice::Software).map_err(|e| e.to_string()),
-        "auto" => Ok(probe(AdapterChoice::Hardware).unwrap_or_else(|e| format!("{} (auto: {e})", cpu()))),
+        "auto" => {
+            Ok(probe(AdapterChoice::Hardware).unwrap_or_else(|e| format!("{} (auto: {e})", cpu())))
+        }
         other => Err(format!("unknown backend '{other}' (cpu, gpu, auto, software)")),
     }
 }
@@ -62,9 +64,16 @@ pub fn run(a: Args) -> Result<()> {
         base.source.max_frames = a.max_frames;
     }
     if base.source.repeat && base.source.max_frames == 0 {
-        bail!("{}: source.loop = true never ends; profile needs a finite source (or --max-frames)", a.config.display());
+        bail!(
+            "{}: source.loop = true never ends; profile needs a finite source (or --max-frames)",
+            a.config.display()
+        );
     }
-    let threads = if base.model.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { base.model.threads };
+    let threads = if base.model.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        base.model.threads
+    };
     let mut cols = Vec::new();
     for b in &a.backends {
         let device = device_of(b, threads);
@@ -76,18 +85,25 @@ pub fn run(a: Args) -> Result<()> {
             Ok(dev) => {
                 let mut cfg = base.clone();
                 // each run: its own services and a fresh map, so every frame is inserted and timed
-                cfg.system.prefix = format!("{}-profile-{}-{b}", base.system.prefix, std::process::id());
-                let map = std::env::temp_dir().join(format!("dejavu-profile-{}-{b}.djm", std::process::id()));
+                cfg.system.prefix =
+                    format!("{}-profile-{}-{b}", base.system.prefix, std::process::id());
+                let map = std::env::temp_dir()
+                    .join(format!("dejavu-profile-{}-{b}.djm", std::process::id()));
                 let _ = std::fs::remove_file(&map);
                 cfg.mapper.map_file = map.clone();
                 eprintln!("profiling backend {b} on {dev} ...");
-                let r = supervise(cfg, &Options { print_closures: false, backend: Some(b.clone()) });
+                let r =
+                    supervise(cfg, &Options { print_closures: false, backend: Some(b.clone()) });
                 let _ = std::fs::remove_file(&map);
                 match r {
                     Ok(s) => Some(s),
                     Err(e) => {
                         eprintln!("backend {b}: run failed: {e:#}");
-                        cols.push(Column { backend: b.clone(), device: Err(format!("run failed: {e:#}")), summary: None });
+                        cols.push(Column {
+                            backend: b.clone(),
+                            device: Err(format!("run failed: {e:#}")),
+                            summary: None,
+                        });
                         continue;
                     }
                 }
@@ -108,25 +124,45 @@ pub fn run(a: Args) -> Result<()> {
 fn render(a: &Args, base: &Config, cols: &[Column]) -> String {
     let mut md = String::new();
     let _ = writeln!(md, "# Per-stage latency of the running system\n");
-    let frames = if a.max_frames > 0 { format!(" --max-frames {}", a.max_frames) } else { String::new() };
-    let _ = writeln!(md, "Command: `dejavu profile --config {} --out {} --backends {}{frames}`  ", a.config.display(), a.out.display(), a.backends.join(","));
+    let frames =
+        if a.max_frames > 0 { format!(" --max-frames {}", a.max_frames) } else { String::new() };
+    let _ = writeln!(
+        md,
+        "Command: `dejavu profile --config {} --out {} --backends {}{frames}`  ",
+        a.config.display(),
+        a.out.display(),
+        a.backends.join(",")
+    );
     let source = match &base.source.manifest {
         Some(m) => format!("manifest {}", m.display()),
         None => format!("folders {:?}", base.source.folders),
     };
-    let limit = if base.source.max_frames > 0 { format!(", first {} frames", base.source.max_frames) } else { String::new() };
-    let _ = writeln!(md, "Model {} layers {:?}, source {source}{limit}.  ", base.model.name, base.model.layers);
+    let limit = if base.source.max_frames > 0 {
+        format!(", first {} frames", base.source.max_frames)
+    } else {
+        String::new()
+    };
+    let _ = writeln!(
+        md,
+        "Model {} layers {:?}, source {source}{limit}.  ",
+        base.model.name, base.model.layers
+    );
     let layout = match dejavu_sched::current_affinity() {
         Ok(allowed) => {
             let l = base.cpu.resolved(&allowed);
-            let show = |v: &[usize]| if v.is_empty() { "any".to_string() } else { format!("{v:?}") };
+            let show =
+                |v: &[usize]| if v.is_empty() { "any".to_string() } else { format!("{v:?}") };
             format!(
                 "ingest {}, extractor {} (workers {}), mapper {}; extractor slice {} (CPUs {allowed:?})",
                 show(&l.ingest),
                 show(&l.extractor),
                 show(&l.extractor_workers),
                 show(&l.mapper),
-                if base.cpu.extractor_slice_us > 0 { format!("{} µs", base.cpu.extractor_slice_us) } else { "default".into() }
+                if base.cpu.extractor_slice_us > 0 {
+                    format!("{} µs", base.cpu.extractor_slice_us)
+                } else {
+                    "default".into()
+                }
             )
         }
         Err(e) => format!("unknown ({e})"),
@@ -146,10 +182,18 @@ fn render(a: &Args, base: &Config, cols: &[Column]) -> String {
     for st in Stage::ALL {
         let mut row = format!("| {} |", st.display_name());
         for c in cols {
-            match (&c.device, stats(c).and_then(|r| r.stages.iter().find(|x| x.stage == st as u32).copied())) {
+            match (
+                &c.device,
+                stats(c).and_then(|r| r.stages.iter().find(|x| x.stage == st as u32).copied()),
+            ) {
                 (Err(_), _) => row.push_str(" missing | missing |"),
                 (Ok(_), Some(x)) => {
-                    let _ = write!(row, " {} | {} |", dejavu_telemetry::format_ns(x.p50_ns), dejavu_telemetry::format_ns(x.p99_ns));
+                    let _ = write!(
+                        row,
+                        " {} | {} |",
+                        dejavu_telemetry::format_ns(x.p50_ns),
+                        dejavu_telemetry::format_ns(x.p99_ns)
+                    );
                 }
                 (Ok(_), None) => row.push_str(" - | - |"),
             }

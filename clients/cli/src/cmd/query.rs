@@ -26,7 +26,13 @@ pub fn run(a: Args) -> Result<()> {
     let cfg = Config::load(&a.config)?;
     let client = Client::connect(&cfg, &format!("dejavu-query-{}", std::process::id()))?;
     let r = client.query_seq(a.seq, a.k, Duration::from_secs_f64(a.timeout.max(0.0)))?;
-    println!("best {} match(es) of seq {} (map: {} frames, layer {}):", r.matches.len(), a.seq, r.stats.frames, r.stats.layer);
+    println!(
+        "best {} match(es) of seq {} (map: {} frames, layer {}):",
+        r.matches.len(),
+        a.seq,
+        r.stats.frames,
+        r.stats.layer
+    );
     println!("| rank | seq | distance |\n| ---: | ---: | ---: |");
     for (i, m) in r.matches.iter().enumerate() {
         println!("| {} | {} | {:.5} |", i + 1, m.seq, m.distance);

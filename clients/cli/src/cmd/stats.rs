@@ -24,7 +24,16 @@ pub fn run(a: Args) -> Result<()> {
     let s = &r.stats;
     println!(
         "map: {} frames (seqs {}..={}), model {} layer {} dim {}; this mapper process: {} received, {} rejected, {} closures, {:.2} frames/s",
-        s.frames, s.first_seq, s.last_seq, s.model, s.layer, s.dim, s.received, s.rejected, s.closures, s.frames_per_s
+        s.frames,
+        s.first_seq,
+        s.last_seq,
+        s.model,
+        s.layer,
+        s.dim,
+        s.received,
+        s.rejected,
+        s.closures,
+        s.frames_per_s
     );
     println!("\n{}", dejavu_telemetry::render_table(&r.stages));
     Ok(())

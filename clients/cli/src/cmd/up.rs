@@ -68,12 +68,27 @@ impl Summary {
             let _ = writeln!(
                 o,
                 "frames in map: {} (received this run: {}, rejected: {}), closures: {}, model {} layer {} dim {}",
-                st.frames, st.received, st.rejected, self.closures.len(), st.model, st.layer, st.dim
+                st.frames,
+                st.received,
+                st.rejected,
+                self.closures.len(),
+                st.model,
+                st.layer,
+                st.dim
             );
-            let _ = writeln!(o, "throughput: {:.2} frames/s (mapper, first to last frame); wall time {:.1} s", st.frames_per_s, self.wall.as_secs_f64());
+            let _ = writeln!(
+                o,
+                "throughput: {:.2} frames/s (mapper, first to last frame); wall time {:.1} s",
+                st.frames_per_s,
+                self.wall.as_secs_f64()
+            );
             let _ = writeln!(o, "\n{}", dejavu_telemetry::render_table(&r.stages));
         } else {
-            let _ = writeln!(o, "closures: {} (no statistics: the mapper did not answer)", self.closures.len());
+            let _ = writeln!(
+                o,
+                "closures: {} (no statistics: the mapper did not answer)",
+                self.closures.len()
+            );
         }
         for (name, n) in &self.restarts {
             if *n > 0 {
@@ -145,7 +160,11 @@ fn binary(name: &str) -> Result<PathBuf> {
     let dir = exe.parent().ok_or_else(|| anyhow!("{} has no folder", exe.display()))?;
     let p = dir.join(name);
     if !p.is_file() {
-        bail!("{} not found beside {} (build the services: cargo build --bins)", p.display(), exe.display());
+        bail!(
+            "{} not found beside {} (build the services: cargo build --bins)",
+            p.display(),
+            exe.display()
+        );
     }
     Ok(p)
 }
@@ -165,7 +184,9 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
     let ice = dejavu_protocol::ports::iceoryx2_config(&cfg.system.iceoryx2_config)?;
     let (cleaned, failed) = dejavu_protocol::ports::cleanup_dead_nodes(&ice);
     if cleaned + failed > 0 {
-        eprintln!("[up] removed resources of {cleaned} dead iceoryx2 node(s) ({failed} could not be removed)");
+        eprintln!(
+            "[up] removed resources of {cleaned} dead iceoryx2 node(s) ({failed} could not be removed)"
+        );
     }
     // every service reads the same effective config (paths resolved)
     let run_dir = std::env::temp_dir().join(format!("dejavu-up-{}", std::process::id()));
@@ -177,7 +198,8 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
     }
 
     let stop = Arc::new(AtomicBool::new(false));
-    let mut signals = signal_hook::iterator::Signals::new([SIGCHLD, SIGINT, SIGTERM]).context("install signal handlers")?;
+    let mut signals = signal_hook::iterator::Signals::new([SIGCHLD, SIGINT, SIGTERM])
+        .context("install signal handlers")?;
     let handle = signals.handle();
 
     // watcher thread: closures and acks from the mapper
@@ -189,7 +211,11 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
     let (tx, rx) = std::sync::mpsc::channel::<Result<(), String>>();
     // iceoryx2 ports are not Send: the watcher connects inside its own thread
     let watcher = std::thread::spawn(move || -> Result<()> {
-        let client = match Client::connect_with_signals(&cfg2, &format!("dejavu-up-{}", std::process::id()), false) {
+        let client = match Client::connect_with_signals(
+            &cfg2,
+            &format!("dejavu-up-{}", std::process::id()),
+            false,
+        ) {
             Ok(c) => {
                 let _ = tx.send(Ok(()));
                 c
@@ -210,7 +236,10 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
             let mut g = m.lock().map_err(|_| anyhow!("watcher lock poisoned"))?;
             for c in cs {
                 if print {
-                    println!("closure: frame {} -> frame {} (distance {:.4})", c.query_seq, c.match_seq, c.distance);
+                    println!(
+                        "closure: frame {} -> frame {} (distance {:.4})",
+                        c.query_seq, c.match_seq, c.distance
+                    );
                 }
                 g.closures.push(c);
             }
@@ -227,9 +256,20 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
             }
         }
     });
-    rx.recv().map_err(|_| anyhow!("watcher thread ended"))?.map_err(|e| anyhow!("connect the closure watcher: {e}"))?;
+    rx.recv()
+        .map_err(|_| anyhow!("watcher thread ended"))?
+        .map_err(|e| anyhow!("connect the closure watcher: {e}"))?;
 
-    let mk = |name: &'static str| -> Result<Service> { Ok(Service { name, exe: binary(name)?, child: None, restarts: 0, consecutive: 0, finished: false }) };
+    let mk = |name: &'static str| -> Result<Service> {
+        Ok(Service {
+            name,
+            exe: binary(name)?,
+            child: None,
+            restarts: 0,
+            consecutive: 0,
+            finished: false,
+        })
+    };
     let mut mapper = mk("dejavu-mapper")?;
     let mut extractor = mk("dejavu-extractor")?;
     let mut ingest = mk("dejavu-ingest")?;
@@ -237,11 +277,18 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
     let result = (|| -> Result<bool> {
         // mapper first: ready when it answers
         mapper.spawn(&eff, &[])?;
-        let probe = Client::connect_with_signals(&cfg, &format!("dejavu-up-probe-{}", std::process::id()), false)?;
+        let probe = Client::connect_with_signals(
+            &cfg,
+            &format!("dejavu-up-probe-{}", std::process::id()),
+            false,
+        )?;
         let t = Instant::now();
         loop {
             if let Some(ok) = mapper.poll() {
-                bail!("dejavu-mapper exited ({}) during start-up; see its error above", if ok { "status 0" } else { "failure" });
+                bail!(
+                    "dejavu-mapper exited ({}) during start-up; see its error above",
+                    if ok { "status 0" } else { "failure" }
+                );
             }
             if probe.stats(Duration::from_millis(500)).is_ok() {
                 break;
@@ -252,18 +299,27 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
         }
         drop(probe);
         // extractor: ready when it announces itself (DONE_RESET) on frames/done
-        let ports = dejavu_protocol::Ports::with_signals(&cfg, &format!("dejavu-up-ready-{}", std::process::id()), false)?;
+        let ports = dejavu_protocol::Ports::with_signals(
+            &cfg,
+            &format!("dejavu-up-ready-{}", std::process::id()),
+            false,
+        )?;
         let ready = ports.listener(&ports.names.frames_done())?;
         extractor.spawn(&eff, &[])?;
         let t = Instant::now();
         loop {
             let mut up = false;
-            ready.timed_wait(|_| up = true, Duration::from_millis(500)).map_err(|e| anyhow!("frames/done wait: {e:?}"))?;
+            ready
+                .timed_wait(|_| up = true, Duration::from_millis(500))
+                .map_err(|e| anyhow!("frames/done wait: {e:?}"))?;
             if up {
                 break;
             }
             if let Some(ok) = extractor.poll() {
-                bail!("dejavu-extractor exited ({}) during start-up; see its error above", if ok { "status 0" } else { "failure" });
+                bail!(
+                    "dejavu-extractor exited ({}) during start-up; see its error above",
+                    if ok { "status 0" } else { "failure" }
+                );
             }
             if t.elapsed() > Duration::from_secs(300) {
                 bail!("dejavu-extractor not ready within 300 s");
@@ -305,9 +361,12 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
                 // (what was published after it is sent again; the mapper drops seqs it holds)
                 let mut extra = Vec::new();
                 if s.name == "dejavu-ingest" {
-                    let last = watched.0.lock().map_err(|_| anyhow!("watcher lock poisoned"))?.last_acked;
+                    let last =
+                        watched.0.lock().map_err(|_| anyhow!("watcher lock poisoned"))?.last_acked;
                     if let Some(n) = last {
-                        eprintln!("[up] dejavu-ingest resumes after seq {n} (last acknowledged by the mapper)");
+                        eprintln!(
+                            "[up] dejavu-ingest resumes after seq {n} (last acknowledged by the mapper)"
+                        );
                         extra = vec!["--resume-after".to_owned(), n.to_string()];
                     }
                 }
@@ -335,22 +394,37 @@ pub fn supervise(mut cfg: Config, opts: &Options) -> Result<Summary> {
         Err(_) => false,
     };
     // statistics before the mapper stops
-    let stats_client = Client::connect_with_signals(&cfg, &format!("dejavu-up-stats-{}", std::process::id()), false).ok();
-    let stats = if mapper.child.is_some() { stats_client.as_ref().and_then(|c| c.stats(Duration::from_secs(5)).ok()) } else { None };
+    let stats_client = Client::connect_with_signals(
+        &cfg,
+        &format!("dejavu-up-stats-{}", std::process::id()),
+        false,
+    )
+    .ok();
+    let stats = if mapper.child.is_some() {
+        stats_client.as_ref().and_then(|c| c.stats(Duration::from_secs(5)).ok())
+    } else {
+        None
+    };
     ingest.stop();
     extractor.stop();
     mapper.stop();
     stop.store(true, Ordering::Relaxed);
     handle.close();
     let watcher_result = watcher.join().map_err(|_| anyhow!("watcher thread panicked"))?;
-    let closures = std::mem::take(&mut watched.0.lock().map_err(|_| anyhow!("watcher lock poisoned"))?.closures);
+    let closures = std::mem::take(
+        &mut watched.0.lock().map_err(|_| anyhow!("watcher lock poisoned"))?.closures,
+    );
     let _ = std::fs::remove_dir_all(&run_dir);
     result?;
     watcher_result?;
     Ok(Summary {
         closures,
         stats,
-        restarts: vec![("ingest".into(), ingest.restarts), ("extractor".into(), extractor.restarts), ("mapper".into(), mapper.restarts)],
+        restarts: vec![
+            ("ingest".into(), ingest.restarts),
+            ("extractor".into(), extractor.restarts),
+            ("mapper".into(), mapper.restarts),
+        ],
         interrupted,
         wall: started.elapsed(),
         backend: cfg.model.backend.clone(),

@@ -23,7 +23,13 @@ pub fn run(a: Args) -> Result<()> {
     eprintln!("watching loop closures on '{}/closures' (Ctrl-C to stop)", cfg.system.prefix);
     while client.wait(Duration::from_secs(1))? {
         for c in client.closures()? {
-            println!("closure: frame {} -> frame {} distance {:.5} (latency {:.2} ms from frame publish)", c.query_seq, c.match_seq, c.distance, c.sent_ns.saturating_sub(c.frame_sent_ns) as f64 / 1e6);
+            println!(
+                "closure: frame {} -> frame {} distance {:.5} (latency {:.2} ms from frame publish)",
+                c.query_seq,
+                c.match_seq,
+                c.distance,
+                c.sent_ns.saturating_sub(c.frame_sent_ns) as f64 / 1e6
+            );
         }
         if a.acks {
             for k in client.acks()? {

@@ -35,7 +35,13 @@ pub struct ConvKernel {
 
 impl ConvKernel {
     /// A convolution with these weights (`[num_output, c_in / group * kh * kw]`) and bias.
-    pub fn new(p: ConvParams, input: Shape, output: Shape, weights: Vec<f32>, bias: Vec<f32>) -> Self {
+    pub fn new(
+        p: ConvParams,
+        input: Shape,
+        output: Shape,
+        weights: Vec<f32>,
+        bias: Vec<f32>,
+    ) -> Self {
         Self { p, input, output, weights, bias, relu: None, packed: OnceLock::new() }
     }
 
@@ -64,7 +70,12 @@ impl ConvKernel {
     /// Whether the input can be used as the column matrix directly.
     pub fn is_pointwise(&self) -> bool {
         let p = &self.p;
-        p.kernel_h == 1 && p.kernel_w == 1 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 0 && p.pad_w == 0
+        p.kernel_h == 1
+            && p.kernel_w == 1
+            && p.stride_h == 1
+            && p.stride_w == 1
+            && p.pad_h == 0
+            && p.pad_w == 0
     }
     /// Multiply-adds times two, per image.
     pub fn flops(&self) -> u64 {
@@ -79,7 +90,8 @@ impl ConvKernel {
             return None;
         }
         let (sh, sw) = (p.stride_h.max(1), p.stride_w.max(1));
-        let wg = (self.input.w + 2 * p.pad_w).div_ceil(sw).max(self.output.w + (p.kernel_w - 1) / sw);
+        let wg =
+            (self.input.w + 2 * p.pad_w).div_ceil(sw).max(self.output.w + (p.kernel_w - 1) / sw);
         (wg >= matmul::GRID_MIN_WIDTH).then_some(Grid { sh, sw, wg, halo: (p.kernel_h - 1) / sh })
     }
 
@@ -94,7 +106,8 @@ impl ConvKernel {
         match self.grid(true) {
             Some(g) => {
                 let t = threads.max(1);
-                cols.max(g.len(self.input.c, self.output.h)).max(t * g.len(self.input.c, self.output.h.div_ceil(t)))
+                cols.max(g.len(self.input.c, self.output.h))
+                    .max(t * g.len(self.input.c, self.output.h.div_ceil(t)))
             }
             None => cols,
         }
@@ -108,7 +121,9 @@ impl ConvKernel {
         let (oh, ow) = (self.output.h, self.output.w);
         let n = self.n();
         assert!(
-            x.len() >= self.input.len() && y.len() >= self.output.len() && scratch.len() >= self.scratch_len(threads),
+            x.len() >= self.input.len()
+                && y.len() >= self.output.len()
+                && scratch.len() >= self.scratch_len(threads),
             "conv: buffer too short"
         );
         let own = matmul::available();
@@ -120,7 +135,10 @@ impl ConvKernel {
         if threads <= 1 {
             // SAFETY: one band covering the whole output; scratch holds scratch_len(1).
             unsafe { self.band(x, &yp, scratch, 0, oh, own, grid.as_ref()) };
-        } else if oh >= 2 * threads && !(n < if own { BAND_MIN_COLS_OWN } else { BAND_MIN_COLS } * threads && self.output.c / self.p.group >= 16 * threads) {
+        } else if oh >= 2 * threads
+            && !(n < if own { BAND_MIN_COLS_OWN } else { BAND_MIN_COLS } * threads
+                && self.output.c / self.p.group >= 16 * threads)
+        {
             let rows = oh.div_ceil(threads);
             let parts = oh.div_ceil(rows);
             let chunk = match &grid {
@@ -140,7 +158,8 @@ impl ConvKernel {
                 // band, maybe shorter, gets what is left: scratch_len covers its rows).
                 unsafe {
                     let off = (part * chunk).min(total);
-                    let mine = std::slice::from_raw_parts_mut(sp.0.add(off), chunk.min(total - off));
+                    let mine =
+                        std::slice::from_raw_parts_mut(sp.0.add(off), chunk.min(total - off));
                     self.band(x, yp, mine, r0, r1, own, grid);
                 }
             });
@@ -156,11 +175,23 @@ impl ConvKernel {
             if let Some(g) = &grid {
                 let per_c = g.len(self.input.c, oh) / self.input.c.max(1);
                 let ch_per = self.input.c.div_ceil(threads).max(1);
-                super::spin::for_chunks(&mut scratch[..g.len(self.input.c, oh)], ch_per * per_c, |part, cs| {
-                    let c0 = part * ch_per;
-                    let chans = (cs.len() / per_c).min(self.input.c - c0);
-                    g.prepare(&x[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, 0, oh, cs);
-                });
+                super::spin::for_chunks(
+                    &mut scratch[..g.len(self.input.c, oh)],
+                    ch_per * per_c,
+                    |part, cs| {
+                        let c0 = part * ch_per;
+                        let chans = (cs.len() / per_c).min(self.input.c - c0);
+                        g.prepare(
+                            &x[c0 * in_plane..(c0 + chans) * in_plane],
+                            chans,
+                            self.input,
+                            &self.p,
+                            0,
+                            oh,
+                            cs,
+                        );
+                    },
+                );
             }
             for g in 0..groups {
                 let xg = &x[g * cin_g * in_plane..(g + 1) * cin_g * in_plane];
@@ -173,16 +204,34 @@ impl ConvKernel {
                     None => {
                         let taps = self.p.kernel_h * self.p.kernel_w;
                         let ch_per = cin_g.div_ceil(threads).max(1);
-                        super::spin::for_chunks(&mut scratch[..k * n], ch_per * taps * n, |part, cs| {
-                            let c0 = part * ch_per;
-                            let chans = cs.len() / (taps * n);
-                            im2col(&xg[c0 * in_plane..(c0 + chans) * in_plane], chans, self.input, &self.p, self.output, cs, n, 0, oh);
-                        });
+                        super::spin::for_chunks(
+                            &mut scratch[..k * n],
+                            ch_per * taps * n,
+                            |part, cs| {
+                                let c0 = part * ch_per;
+                                let chans = cs.len() / (taps * n);
+                                im2col(
+                                    &xg[c0 * in_plane..(c0 + chans) * in_plane],
+                                    chans,
+                                    self.input,
+                                    &self.p,
+                                    self.output,
+                                    cs,
+                                    n,
+                                    0,
+                                    oh,
+                                );
+                            },
+                        );
                         &scratch[..k * n]
                     }
                 };
                 // Whole weight panels per part for our kernel.
-                let per = if own { cout_g.div_ceil(threads).next_multiple_of(matmul::MR) } else { cout_g.div_ceil(threads).max(1) };
+                let per = if own {
+                    cout_g.div_ceil(threads).next_multiple_of(matmul::MR)
+                } else {
+                    cout_g.div_ceil(threads).max(1)
+                };
                 let (yp, offs, grid) = (&yp, offs.as_deref(), grid.as_ref());
                 super::spin::for_parts(cout_g.div_ceil(per), |part| {
                     let o0 = part * per;
@@ -197,11 +246,45 @@ impl ConvKernel {
                         if own {
                             let ap = self.packed_group(g).as_ptr().add(o0 * k);
                             match (grid, offs) {
-                                (Some(gr), Some(offs)) => matmul::conv_grid(o1 - o0, k, ap, col.as_ptr(), offs, gr.npos(oh, ow), gr.wg, ow, dst, n, bias, self.relu),
-                                _ => matmul::matmul_bias_act(o1 - o0, n, k, ap, col.as_ptr(), n, dst, n, bias, self.relu),
+                                (Some(gr), Some(offs)) => matmul::conv_grid(
+                                    o1 - o0,
+                                    k,
+                                    ap,
+                                    col.as_ptr(),
+                                    offs,
+                                    gr.npos(oh, ow),
+                                    gr.wg,
+                                    ow,
+                                    dst,
+                                    n,
+                                    bias,
+                                    self.relu,
+                                ),
+                                _ => matmul::matmul_bias_act(
+                                    o1 - o0,
+                                    n,
+                                    k,
+                                    ap,
+                                    col.as_ptr(),
+                                    n,
+                                    dst,
+                                    n,
+                                    bias,
+                                    self.relu,
+                                ),
                             }
                         } else {
-                            matmul_raw(o1 - o0, n, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), n, dst, n);
+                            matmul_raw(
+                                o1 - o0,
+                                n,
+                                k,
+                                self.weights.as_ptr().add(co * k),
+                                k,
+                                col.as_ptr(),
+                                n,
+                                dst,
+                                n,
+                            );
                             let ys = std::slice::from_raw_parts_mut(dst, (o1 - o0) * n);
                             bias_act(ys, n, bias, self.relu);
                         }
@@ -218,7 +301,16 @@ impl ConvKernel {
     /// `scratch` holds at least `grid.len(C_in, r1 - r0)` floats with a grid, else
     /// `K * (r1 - r0) * OW` (unless pointwise); `own` only where [`matmul::available`].
     #[allow(clippy::too_many_arguments)]
-    unsafe fn band(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize, own: bool, grid: Option<&Grid>) {
+    unsafe fn band(
+        &self,
+        x: &[f32],
+        y: &SendPtr,
+        scratch: &mut [f32],
+        r0: usize,
+        r1: usize,
+        own: bool,
+        grid: Option<&Grid>,
+    ) {
         let n = self.n();
         let ow = self.output.w;
         if let Some(g) = grid {
@@ -235,7 +327,20 @@ impl ConvKernel {
                 // prepared input holds every tap of every grid position (Grid::len).
                 unsafe {
                     let b = scratch.as_ptr().add(gi * cin_g * per_c);
-                    matmul::conv_grid(cout_g, self.k(), self.packed_group(gi).as_ptr(), b, &offs, g.npos(rows, ow), g.wg, ow, y.0.add(co * n + r0 * ow), n, &self.bias[co..co + cout_g], self.relu);
+                    matmul::conv_grid(
+                        cout_g,
+                        self.k(),
+                        self.packed_group(gi).as_ptr(),
+                        b,
+                        &offs,
+                        g.npos(rows, ow),
+                        g.wg,
+                        ow,
+                        y.0.add(co * n + r0 * ow),
+                        n,
+                        &self.bias[co..co + cout_g],
+                        self.relu,
+                    );
                 }
             }
             return;
@@ -243,7 +348,9 @@ impl ConvKernel {
         let k = self.k();
         // Tiles of output rows whose column matrix (K x cols) stays in L2 next to its output
         // tile: unrolled, multiplied and biased while still in cache.
-        let rows = (TILE_FLOATS / (k * ow).max(1)).max(TILE_MIN_COLS.div_ceil(ow.max(1))).clamp(1, (r1 - r0).max(1));
+        let rows = (TILE_FLOATS / (k * ow).max(1))
+            .max(TILE_MIN_COLS.div_ceil(ow.max(1)))
+            .clamp(1, (r1 - r0).max(1));
         let mut t0 = r0;
         while t0 < r1 {
             let t1 = (t0 + rows).min(r1);
@@ -257,7 +364,15 @@ impl ConvKernel {
     ///
     /// # Safety
     /// As for [`Self::band`].
-    unsafe fn tile(&self, x: &[f32], y: &SendPtr, scratch: &mut [f32], r0: usize, r1: usize, own: bool) {
+    unsafe fn tile(
+        &self,
+        x: &[f32],
+        y: &SendPtr,
+        scratch: &mut [f32],
+        r0: usize,
+        r1: usize,
+        own: bool,
+    ) {
         let groups = self.p.group;
         let cin_g = self.input.c / groups;
         let cout_g = self.output.c / groups;
@@ -271,7 +386,17 @@ impl ConvKernel {
             let (col, ldb) = if self.is_pointwise() {
                 (&xg[c0..], n)
             } else {
-                im2col(xg, cin_g, self.input, &self.p, self.output, &mut scratch[..k * cols], cols, r0, r1);
+                im2col(
+                    xg,
+                    cin_g,
+                    self.input,
+                    &self.p,
+                    self.output,
+                    &mut scratch[..k * cols],
+                    cols,
+                    r0,
+                    r1,
+                );
                 (&scratch[..k * cols], cols)
             };
             let co = g * cout_g;
@@ -280,9 +405,30 @@ impl ConvKernel {
             unsafe {
                 let dst = y.0.add(co * n + c0);
                 if own {
-                    matmul::matmul_bias_act(cout_g, cols, k, self.packed_group(g).as_ptr(), col.as_ptr(), ldb, dst, n, bias, self.relu);
+                    matmul::matmul_bias_act(
+                        cout_g,
+                        cols,
+                        k,
+                        self.packed_group(g).as_ptr(),
+                        col.as_ptr(),
+                        ldb,
+                        dst,
+                        n,
+                        bias,
+                        self.relu,
+                    );
                 } else {
-                    matmul_raw(cout_g, cols, k, self.weights.as_ptr().add(co * k), k, col.as_ptr(), ldb, dst, n);
+                    matmul_raw(
+                        cout_g,
+                        cols,
+                        k,
+                        self.weights.as_ptr().add(co * k),
+                        k,
+                        col.as_ptr(),
+                        ldb,
+                        dst,
+                        n,
+                    );
                     for o in 0..cout_g {
                         let row = std::slice::from_raw_parts_mut(dst.add(o * n), cols);
                         bias_act(row, cols, &bias[o..o + 1], self.relu);
@@ -339,7 +485,12 @@ impl Grid {
         for c in 0..channels {
             for ki in 0..p.kernel_h {
                 for kj in 0..p.kernel_w {
-                    v.push(c * pc + ((ki % self.sh) * self.sw + kj % self.sw) * pl + (ki / self.sh) * self.wg + kj / self.sw);
+                    v.push(
+                        c * pc
+                            + ((ki % self.sh) * self.sw + kj % self.sw) * pl
+                            + (ki / self.sh) * self.wg
+                            + kj / self.sw,
+                    );
                 }
             }
         }
@@ -349,52 +500,66 @@ impl Grid {
     /// Prepares `channels` channels of `x` for output rows `[r0, r1)` into `out`
     /// (`len(channels, r1 - r0)` floats).
     #[allow(clippy::too_many_arguments)]
-    fn prepare(&self, x: &[f32], channels: usize, input: Shape, p: &ConvParams, r0: usize, r1: usize, out: &mut [f32]) {
-        super::simd::simd(#[inline(always)] || {
-            let (h, w) = (input.h, input.w);
-            let (sh, sw, wg) = (self.sh, self.sw, self.wg);
-            let rows = r1 - r0 + self.halo;
-            let (pl, pcl) = (self.plane(r1 - r0), self.per_channel(r1 - r0));
-            for c in 0..channels {
-                let xs = &x[c * h * w..(c + 1) * h * w];
-                let oc = &mut out[c * pcl..(c + 1) * pcl];
-                for pr in 0..sh {
-                    for pc in 0..sw {
-                        let plane = &mut oc[(pr * sw + pc) * pl..(pr * sw + pc + 1) * pl];
-                        // Grid columns u whose input column u*sw + pc - pad_w lies in 0..w.
-                        let ulo = p.pad_w.saturating_sub(pc).div_ceil(sw).min(wg);
-                        let uhi = (w + p.pad_w).saturating_sub(pc).div_ceil(sw).clamp(ulo, wg);
-                        for (t, dst) in plane.chunks_exact_mut(wg).enumerate().take(rows) {
-                            let yy = ((r0 + t) * sh + pr) as isize - p.pad_h as isize;
-                            if yy < 0 || yy >= h as isize {
-                                dst.fill(0.0);
-                                continue;
-                            }
-                            let src = &xs[yy as usize * w..(yy as usize + 1) * w];
-                            dst[..ulo].fill(0.0);
-                            dst[uhi..].fill(0.0);
-                            let x0 = ulo * sw + pc - p.pad_w;
-                            let cnt = uhi - ulo;
-                            if sw == 1 {
-                                dst[ulo..uhi].copy_from_slice(&src[x0..x0 + cnt]);
-                            } else if sw == 2 && cnt > 0 {
-                                // Pairs: vectorised as shuffles (a step_by iterator is not).
-                                let (d, sr) = (&mut dst[ulo..uhi], &src[x0..x0 + 2 * cnt - 1]);
-                                for (d, pair) in d.iter_mut().zip(sr.chunks_exact(2)) {
-                                    *d = pair[0];
+    fn prepare(
+        &self,
+        x: &[f32],
+        channels: usize,
+        input: Shape,
+        p: &ConvParams,
+        r0: usize,
+        r1: usize,
+        out: &mut [f32],
+    ) {
+        super::simd::simd(
+            #[inline(always)]
+            || {
+                let (h, w) = (input.h, input.w);
+                let (sh, sw, wg) = (self.sh, self.sw, self.wg);
+                let rows = r1 - r0 + self.halo;
+                let (pl, pcl) = (self.plane(r1 - r0), self.per_channel(r1 - r0));
+                for c in 0..channels {
+                    let xs = &x[c * h * w..(c + 1) * h * w];
+                    let oc = &mut out[c * pcl..(c + 1) * pcl];
+                    for pr in 0..sh {
+                        for pc in 0..sw {
+                            let plane = &mut oc[(pr * sw + pc) * pl..(pr * sw + pc + 1) * pl];
+                            // Grid columns u whose input column u*sw + pc - pad_w lies in 0..w.
+                            let ulo = p.pad_w.saturating_sub(pc).div_ceil(sw).min(wg);
+                            let uhi = (w + p.pad_w).saturating_sub(pc).div_ceil(sw).clamp(ulo, wg);
+                            for (t, dst) in plane.chunks_exact_mut(wg).enumerate().take(rows) {
+                                let yy = ((r0 + t) * sh + pr) as isize - p.pad_h as isize;
+                                if yy < 0 || yy >= h as isize {
+                                    dst.fill(0.0);
+                                    continue;
                                 }
-                                d[cnt - 1] = sr[2 * cnt - 2];
-                            } else {
-                                for (d, s) in dst[ulo..uhi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
-                                    *d = *s;
+                                let src = &xs[yy as usize * w..(yy as usize + 1) * w];
+                                dst[..ulo].fill(0.0);
+                                dst[uhi..].fill(0.0);
+                                let x0 = ulo * sw + pc - p.pad_w;
+                                let cnt = uhi - ulo;
+                                if sw == 1 {
+                                    dst[ulo..uhi].copy_from_slice(&src[x0..x0 + cnt]);
+                                } else if sw == 2 && cnt > 0 {
+                                    // Pairs: vectorised as shuffles (a step_by iterator is not).
+                                    let (d, sr) = (&mut dst[ulo..uhi], &src[x0..x0 + 2 * cnt - 1]);
+                                    for (d, pair) in d.iter_mut().zip(sr.chunks_exact(2)) {
+                                        *d = pair[0];
+                                    }
+                                    d[cnt - 1] = sr[2 * cnt - 2];
+                                } else {
+                                    for (d, s) in
+                                        dst[ulo..uhi].iter_mut().zip(src[x0..].iter().step_by(sw))
+                                    {
+                                        *d = *s;
+                                    }
                                 }
                             }
                         }
                     }
+                    oc[sh * sw * pl..].fill(0.0);
                 }
-                oc[sh * sw * pl..].fill(0.0);
-            }
-        })
+            },
+        )
     }
 }
 
@@ -422,29 +587,62 @@ unsafe impl Send for SendPtr {}
 /// The three matrices must lie in valid memory for these sizes and strides; `c` must not alias
 /// `a` or `b`, and no other thread may access `c`'s elements meanwhile.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn matmul_raw(m: usize, n: usize, k: usize, a: *const f32, lda: usize, b: *const f32, ldb: usize, c: *mut f32, ldc: usize) {
+pub unsafe fn matmul_raw(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    ldb: usize,
+    c: *mut f32,
+    ldc: usize,
+) {
     // SAFETY: forwarded from the caller.
     unsafe {
-        gemm::gemm(m, n, k, c, 1, ldc as isize, false, a, 1, lda as isize, b, 1, ldb as isize, 0.0, 1.0, false, false, false, Parallelism::None);
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c,
+            1,
+            ldc as isize,
+            false,
+            a,
+            1,
+            lda as isize,
+            b,
+            1,
+            ldb as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
     }
 }
 
 /// Adds a per-channel bias to `y` (channels of `plane` values) and applies an optional
 /// (leaky) ReLU, in one pass.
 pub fn bias_act(y: &mut [f32], plane: usize, bias: &[f32], relu: Option<f32>) {
-    super::simd::simd(#[inline(always)] || {
-        for (ch, b) in y.chunks_exact_mut(plane).zip(bias) {
-            let b = *b;
-            match relu {
-                None => ch.iter_mut().for_each(|v| *v += b),
-                Some(0.0) => ch.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
-                Some(s) => ch.iter_mut().for_each(|v| {
-                    let t = *v + b;
-                    *v = if t > 0.0 { t } else { t * s };
-                }),
+    super::simd::simd(
+        #[inline(always)]
+        || {
+            for (ch, b) in y.chunks_exact_mut(plane).zip(bias) {
+                let b = *b;
+                match relu {
+                    None => ch.iter_mut().for_each(|v| *v += b),
+                    Some(0.0) => ch.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
+                    Some(s) => ch.iter_mut().for_each(|v| {
+                        let t = *v + b;
+                        *v = if t > 0.0 { t } else { t * s };
+                    }),
+                }
             }
-        }
-    })
+        },
+    )
 }
 
 /// Unrolls `channels` input planes into the `K x N` column matrix `col`.
@@ -452,13 +650,36 @@ pub fn bias_act(y: &mut [f32], plane: usize, bias: &[f32], relu: Option<f32>) {
 /// Only output rows `[r0, r1)` are unrolled, into a matrix of `ldc` columns (`(r1 - r0) * OW`
 /// for a band, `N` for the whole image).
 #[allow(clippy::too_many_arguments)]
-pub fn im2col(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
-    super::simd::simd(#[inline(always)] || im2col_impl(x, channels, input, p, output, col, ldc, r0, r1))
+pub fn im2col(
+    x: &[f32],
+    channels: usize,
+    input: Shape,
+    p: &ConvParams,
+    output: Shape,
+    col: &mut [f32],
+    ldc: usize,
+    r0: usize,
+    r1: usize,
+) {
+    super::simd::simd(
+        #[inline(always)]
+        || im2col_impl(x, channels, input, p, output, col, ldc, r0, r1),
+    )
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
+fn im2col_impl(
+    x: &[f32],
+    channels: usize,
+    input: Shape,
+    p: &ConvParams,
+    output: Shape,
+    col: &mut [f32],
+    ldc: usize,
+    r0: usize,
+    r1: usize,
+) {
     if p.stride_w > 1 {
         PHASES.with(|buf| {
             let mut buf = buf.borrow_mut();
@@ -511,7 +732,16 @@ fn im2col_impl(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output:
 /// neighbouring row's values into the `pad` columns at each row end; those are zeroed after.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn im2col_same(x: &[f32], channels: usize, input: Shape, p: &ConvParams, col: &mut [f32], ldc: usize, r0: usize, r1: usize) {
+fn im2col_same(
+    x: &[f32],
+    channels: usize,
+    input: Shape,
+    p: &ConvParams,
+    col: &mut [f32],
+    ldc: usize,
+    r0: usize,
+    r1: usize,
+) {
     let (h, w) = (input.h, input.w);
     let plane = h * w;
     let (ph, pw) = (p.pad_h as isize, p.pad_w as isize);
@@ -566,7 +796,18 @@ fn valid_cols(q: isize, sw: isize, w: isize, ow: usize) -> (usize, usize) {
 /// from one phase (`iw = o*s + kj - pad`, phase `(kj - pad) mod s`, offset `(kj - pad) div s`).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn im2col_strided(x: &[f32], channels: usize, input: Shape, p: &ConvParams, output: Shape, col: &mut [f32], ldc: usize, r0: usize, r1: usize, phases: &mut [f32]) {
+fn im2col_strided(
+    x: &[f32],
+    channels: usize,
+    input: Shape,
+    p: &ConvParams,
+    output: Shape,
+    col: &mut [f32],
+    ldc: usize,
+    r0: usize,
+    r1: usize,
+    phases: &mut [f32],
+) {
     let (h, w) = (input.h as isize, input.w as isize);
     let ow = output.w;
     let (sh, sw) = (p.stride_h as isize, p.stride_w as isize);
@@ -601,7 +842,8 @@ fn im2col_strided(x: &[f32], channels: usize, input: Shape, p: &ConvParams, outp
                     d[hi..].fill(0.0);
                     let (phase, shift) = (q.rem_euclid(sw) as usize, q.div_euclid(sw));
                     let t0 = (lo as isize + shift) as usize;
-                    d[lo..hi].copy_from_slice(&phases[phase * plen + t0..phase * plen + t0 + (hi - lo)]);
+                    d[lo..hi]
+                        .copy_from_slice(&phases[phase * plen + t0..phase * plen + t0 + (hi - lo)]);
                 }
             }
         }

@@ -18,7 +18,10 @@ impl LrnKernel {
 
     /// Normalises one image `x` (`C x H x W`) into `y`; `scratch` holds `scratch_len()` floats.
     pub fn run(&self, x: &[f32], y: &mut [f32], scratch: &mut [f32]) {
-        super::simd::simd(#[inline(always)] || self.run_impl(x, y, scratch))
+        super::simd::simd(
+            #[inline(always)]
+            || self.run_impl(x, y, scratch),
+        )
     }
 
     #[inline(always)]

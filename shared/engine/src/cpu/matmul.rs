@@ -21,14 +21,16 @@ const NV: usize = 3;
 pub const NR: usize = 16 * NV;
 
 /// Set (tests only) to make the convolutions use the `gemm` crate even where AVX-512 is present.
-pub static FORCE_FALLBACK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+pub static FORCE_FALLBACK: std::sync::atomic::AtomicBool =
+    std::sync::atomic::AtomicBool::new(false);
 
 /// Whether this CPU runs [`matmul_bias_act`] (AVX-512F; detection cached by `std`) and
 /// [`FORCE_FALLBACK`] is not set.
 pub fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f") && !FORCE_FALLBACK.load(std::sync::atomic::Ordering::Relaxed)
+        std::arch::is_x86_feature_detected!("avx512f")
+            && !FORCE_FALLBACK.load(std::sync::atomic::Ordering::Relaxed)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -68,7 +70,18 @@ pub fn pack(a: &[f32], m: usize, k: usize, lda: usize) -> Vec<f32> {
 /// readable floats at stride `ldb`, `c` `m` rows of `n` writable floats at stride `ldc` that
 /// no other thread accesses meanwhile and that do not overlap `ap`, `b` or `bias`.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn matmul_bias_act(m: usize, n: usize, k: usize, ap: *const f32, b: *const f32, ldb: usize, c: *mut f32, ldc: usize, bias: &[f32], relu: Option<f32>) {
+pub unsafe fn matmul_bias_act(
+    m: usize,
+    n: usize,
+    k: usize,
+    ap: *const f32,
+    b: *const f32,
+    ldb: usize,
+    c: *mut f32,
+    ldc: usize,
+    bias: &[f32],
+    relu: Option<f32>,
+) {
     debug_assert!(bias.len() >= m);
     #[cfg(target_arch = "x86_64")]
     // SAFETY: forwarded from the caller.
@@ -100,7 +113,20 @@ pub const GRID_MIN_WIDTH: usize = 16;
 /// `packed_len(m, k)` floats; `b + offs[kk] + p` is readable for every tap and every
 /// `p < npos.next_multiple_of(NR)`; `c` as in [`matmul_bias_act`] for the stored pixels.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn conv_grid(m: usize, k: usize, ap: *const f32, b: *const f32, offs: &[usize], npos: usize, wg: usize, ow: usize, c: *mut f32, ldc: usize, bias: &[f32], relu: Option<f32>) {
+pub unsafe fn conv_grid(
+    m: usize,
+    k: usize,
+    ap: *const f32,
+    b: *const f32,
+    offs: &[usize],
+    npos: usize,
+    wg: usize,
+    ow: usize,
+    c: *mut f32,
+    ldc: usize,
+    bias: &[f32],
+    relu: Option<f32>,
+) {
     debug_assert!(bias.len() >= m && offs.len() >= k && wg >= GRID_MIN_WIDTH && ow <= wg);
     #[cfg(target_arch = "x86_64")]
     // SAFETY: forwarded from the caller.
@@ -168,7 +194,18 @@ mod avx512 {
     /// `KC` rows of `B` (one `KC x NR` piece, read by every weight panel in turn from L1).
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn matmul(m: usize, n: usize, k: usize, ap: *const f32, b: *const f32, ldb: usize, c: *mut f32, ldc: usize, bias: *const f32, relu: Option<f32>) {
+    pub unsafe fn matmul(
+        m: usize,
+        n: usize,
+        k: usize,
+        ap: *const f32,
+        b: *const f32,
+        ldb: usize,
+        c: *mut f32,
+        ldc: usize,
+        bias: *const f32,
+        relu: Option<f32>,
+    ) {
         let panels = m.div_ceil(MR);
         let (passes, per) = k_passes(k);
         let mut j0 = 0;
@@ -185,11 +222,22 @@ mod avx512 {
                     // SAFETY: taps k0..k1 of panel p of ap, rows k0..k1 and columns j0.. of b,
                     // rows p*MR.. of c and bias (the caller's contract).
                     unsafe {
-                        let (a, bb, cc, bi) = (ap.add(p * MR * k + k0 * MR), b.add(k0 * ldb + j0), c.add(p * MR * ldc + j0), bias.add(p * MR));
+                        let (a, bb, cc, bi) = (
+                            ap.add(p * MR * k + k0 * MR),
+                            b.add(k0 * ldb + j0),
+                            c.add(p * MR * ldc + j0),
+                            bias.add(p * MR),
+                        );
                         match nv {
-                            3 => tile::<3>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass),
-                            2 => tile::<2>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass),
-                            _ => tile::<1>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass),
+                            3 => {
+                                tile::<3>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass)
+                            }
+                            2 => {
+                                tile::<2>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass)
+                            }
+                            _ => {
+                                tile::<1>(k1 - k0, a, bb, ldb, mask, cc, ldc, rows, bi, relu, pass)
+                            }
                         }
                     }
                 }
@@ -203,7 +251,20 @@ mod avx512 {
     /// the taps as in [`matmul`].
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn grid(m: usize, k: usize, ap: *const f32, b: *const f32, offs: *const usize, npos: usize, wg: usize, ow: usize, c: *mut f32, ldc: usize, bias: *const f32, relu: Option<f32>) {
+    pub unsafe fn grid(
+        m: usize,
+        k: usize,
+        ap: *const f32,
+        b: *const f32,
+        offs: *const usize,
+        npos: usize,
+        wg: usize,
+        ow: usize,
+        c: *mut f32,
+        ldc: usize,
+        bias: *const f32,
+        relu: Option<f32>,
+    ) {
         let panels = m.div_ceil(MR);
         let (passes, per) = k_passes(k);
         let mut p0 = 0;
@@ -222,7 +283,13 @@ mod avx512 {
                     // SAFETY: taps k0..k1 of panel p of ap and of offs; grid positions p0.. of
                     // b; output rows p*MR.. of c and bias (the caller's contract).
                     unsafe {
-                        let (a, bb, o, cc, bi) = (ap.add(p * MR * k + k0 * MR), b.add(p0), offs.add(k0), c.add(p * MR * ldc), bias.add(p * MR));
+                        let (a, bb, o, cc, bi) = (
+                            ap.add(p * MR * k + k0 * MR),
+                            b.add(p0),
+                            offs.add(k0),
+                            c.add(p * MR * ldc),
+                            bias.add(p * MR),
+                        );
                         let kc = k1 - k0;
                         match nv {
                             3 => grid_tile::<3>(kc, a, bb, o, &segs, cc, ldc, rows, bi, relu, pass),
@@ -242,7 +309,19 @@ mod avx512 {
     #[target_feature(enable = "avx512f")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn grid_tile<const V: usize>(k: usize, a: *const f32, b: *const f32, offs: *const usize, segs: &[[(u16, isize); SEGS]; NV], c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>, pass: Pass) {
+    unsafe fn grid_tile<const V: usize>(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        offs: *const usize,
+        segs: &[[(u16, isize); SEGS]; NV],
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        bias: *const f32,
+        relu: Option<f32>,
+        pass: Pass,
+    ) {
         let mut acc = [[_mm512_setzero_ps(); V]; MR];
         if !pass.first {
             for (i, row) in acc.iter_mut().enumerate() {
@@ -251,7 +330,13 @@ mod avx512 {
                         for &(mask, at) in &segs[j] {
                             // SAFETY: the partial sums this tile stored in the previous pass
                             // (masked lanes are not accessed).
-                            *r = unsafe { _mm512_mask_loadu_ps(*r, mask, c.wrapping_add(i * ldc).wrapping_offset(at)) };
+                            *r = unsafe {
+                                _mm512_mask_loadu_ps(
+                                    *r,
+                                    mask,
+                                    c.wrapping_add(i * ldc).wrapping_offset(at),
+                                )
+                            };
                         }
                     }
                 }
@@ -286,7 +371,13 @@ mod avx512 {
                     for &(mask, at) in &segs[j] {
                         // SAFETY: the unmasked lanes are output pixels of row i (masked lanes
                         // are not accessed, so the base may lie outside the row).
-                        unsafe { _mm512_mask_storeu_ps(c.wrapping_add(i * ldc).wrapping_offset(at), mask, v) };
+                        unsafe {
+                            _mm512_mask_storeu_ps(
+                                c.wrapping_add(i * ldc).wrapping_offset(at),
+                                mask,
+                                v,
+                            )
+                        };
                     }
                 }
             }
@@ -312,14 +403,31 @@ mod avx512 {
     #[target_feature(enable = "avx512f")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const V: usize>(k: usize, a: *const f32, b: *const f32, ldb: usize, mask: __mmask16, c: *mut f32, ldc: usize, rows: usize, bias: *const f32, relu: Option<f32>, pass: Pass) {
+    unsafe fn tile<const V: usize>(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        ldb: usize,
+        mask: __mmask16,
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        bias: *const f32,
+        relu: Option<f32>,
+        pass: Pass,
+    ) {
         let mut acc = [[_mm512_setzero_ps(); V]; MR];
         if !pass.first {
             for (i, row) in acc.iter_mut().enumerate() {
                 if i < rows {
                     for (j, r) in row.iter_mut().enumerate() {
                         // SAFETY: this tile's output pixels, stored by the previous pass.
-                        *r = unsafe { _mm512_maskz_loadu_ps(if j + 1 == V { mask } else { 0xffff }, c.add(i * ldc + 16 * j)) };
+                        *r = unsafe {
+                            _mm512_maskz_loadu_ps(
+                                if j + 1 == V { mask } else { 0xffff },
+                                c.add(i * ldc + 16 * j),
+                            )
+                        };
                     }
                 }
             }
@@ -335,7 +443,13 @@ mod avx512 {
             let mut bv = [_mm512_setzero_ps(); V];
             for (j, v) in bv.iter_mut().enumerate() {
                 // SAFETY: row of b with at least the masked pixels readable.
-                *v = unsafe { if j + 1 == V { _mm512_maskz_loadu_ps(mask, bp.add(16 * j)) } else { _mm512_loadu_ps(bp.add(16 * j)) } };
+                *v = unsafe {
+                    if j + 1 == V {
+                        _mm512_maskz_loadu_ps(mask, bp.add(16 * j))
+                    } else {
+                        _mm512_loadu_ps(bp.add(16 * j))
+                    }
+                };
             }
             for (i, row) in acc.iter_mut().enumerate() {
                 // SAFETY: MR packed weights per k.

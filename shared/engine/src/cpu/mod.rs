@@ -122,10 +122,24 @@ impl CpuBackend {
             .num_threads(threads)
             .thread_name(|i| format!("dejavu-cpu-{i}"))
             .build()
-            .map_err(|e| EngineError::Backend { backend: "cpu".into(), message: format!("cannot start {threads} threads: {e}") })?;
-        let spin = SpinPool::new(threads).map_err(|e| EngineError::Backend { backend: "cpu".into(), message: format!("cannot start {threads} threads: {e}") })?;
+            .map_err(|e| EngineError::Backend {
+                backend: "cpu".into(),
+                message: format!("cannot start {threads} threads: {e}"),
+            })?;
+        let spin = SpinPool::new(threads).map_err(|e| EngineError::Backend {
+            backend: "cpu".into(),
+            message: format!("cannot start {threads} threads: {e}"),
+        })?;
         let shapes = model.net.blob_shapes().map_err(|e| invalid(model, e.to_string()))?;
-        let mut p = Planner { model, shapes: &shapes, blobs: Vec::new(), ids: HashMap::new(), steps: Vec::new(), layer_step: Vec::new(), input: None };
+        let mut p = Planner {
+            model,
+            shapes: &shapes,
+            blobs: Vec::new(),
+            ids: HashMap::new(),
+            steps: Vec::new(),
+            layer_step: Vec::new(),
+            input: None,
+        };
         for (i, layer) in model.net.layers.iter().enumerate() {
             p.layer(i, layer)?;
         }
@@ -220,11 +234,12 @@ impl CpuBackend {
         let mut ids = Vec::with_capacity(taps.len());
         let mut steps = 0;
         for &name in taps {
-            let tap = self.shapes.resolve_tap(&self.net, name).map_err(|_| EngineError::UnknownTap {
-                model: self.model.clone(),
-                name: name.to_owned(),
-                valid: self.shapes.tap_names().join(", "),
-            })?;
+            let tap =
+                self.shapes.resolve_tap(&self.net, name).map_err(|_| EngineError::UnknownTap {
+                    model: self.model.clone(),
+                    name: name.to_owned(),
+                    valid: self.shapes.tap_names().join(", "),
+                })?;
             if !self.observable.get(tap.after_layer).copied().unwrap_or(false) {
                 return Err(EngineError::Invalid {
                     model: self.model.clone(),
@@ -235,7 +250,10 @@ impl CpuBackend {
                 });
             }
             let Some(&id) = self.blob_ids.get(&tap.blob) else {
-                return Err(invalid_name(&self.model, format!("tap '{name}': blob '{}' has no buffer", tap.blob)));
+                return Err(invalid_name(
+                    &self.model,
+                    format!("tap '{name}': blob '{}' has no buffer", tap.blob),
+                ));
             };
             let done = self.run_until.get(tap.after_layer).copied().unwrap_or(self.steps.len());
             ids.push((id, done));
@@ -254,7 +272,14 @@ impl CpuBackend {
         self.batch = batch;
     }
 
-    fn run_step(&self, i: usize, buffers: &[Vec<f32>], dst_data: &mut [f32], scratch: &mut [Vec<f32>], batch: usize) {
+    fn run_step(
+        &self,
+        i: usize,
+        buffers: &[Vec<f32>],
+        dst_data: &mut [f32],
+        scratch: &mut [Vec<f32>],
+        batch: usize,
+    ) {
         let Some(step) = self.steps.get(i) else { return };
         let dv = self.blobs[step.dst];
         let dst_len = self.buf_len[dv.buf];
@@ -272,7 +297,8 @@ impl CpuBackend {
             }
         }
         let src: &[f32] = src_view.map(|sv| buffers[sv.buf].as_slice()).unwrap_or(&[]);
-        let (src_len, src_off, src_n) = src_view.map(|sv| (self.buf_len[sv.buf], sv.off, sv.shape.len())).unwrap_or((0, 0, 0));
+        let (src_len, src_off, src_n) =
+            src_view.map(|sv| (self.buf_len[sv.buf], sv.off, sv.shape.len())).unwrap_or((0, 0, 0));
         let x_of = |n: usize| &src[n * src_len + src_off..n * src_len + src_off + src_n];
         let threads = self.threads;
         match &step.op {
@@ -297,12 +323,22 @@ impl CpuBackend {
             }
             op => {
                 let f = |n: usize, y: &mut [f32], scr: &mut [f32], par: Parallelism| match op {
-                    Op::Conv(k) => k.run(x_of(n), y, scr, if matches!(par, Parallelism::None) { 1 } else { threads }),
+                    Op::Conv(k) => k.run(
+                        x_of(n),
+                        y,
+                        scr,
+                        if matches!(par, Parallelism::None) { 1 } else { threads },
+                    ),
                     Op::Pool(k) => {
                         let (ip, op_) = (k.input.h * k.input.w, k.output.h * k.output.w);
                         // Split channels across the threads only when there is enough work
                         // to pay for the fork-join.
-                        let parts = if matches!(par, Parallelism::None) || k.input.len() < PAR_MIN_POOL { 1 } else { threads.min(k.input.c) };
+                        let parts =
+                            if matches!(par, Parallelism::None) || k.input.len() < PAR_MIN_POOL {
+                                1
+                            } else {
+                                threads.min(k.input.c)
+                            };
                         if parts <= 1 {
                             k.run_channels(x_of(n), y);
                         } else if k.splits_rows() && k.output.h >= parts {
@@ -315,17 +351,23 @@ impl CpuBackend {
                             for_parts(oh.div_ceil(rows), |part| {
                                 // SAFETY: parts write disjoint rows of y, which holds the
                                 // whole output (dv.shape.len() floats).
-                                unsafe { k.run_rows(x, yp.0, part * rows, ((part + 1) * rows).min(oh)) }
+                                unsafe {
+                                    k.run_rows(x, yp.0, part * rows, ((part + 1) * rows).min(oh))
+                                }
                             });
                         } else {
                             let per = k.input.c.div_ceil(parts);
                             let x = x_of(n);
-                            for_chunks(y, per * op_, |i, yc| k.run_channels(&x[i * per * ip..], yc));
+                            for_chunks(y, per * op_, |i, yc| {
+                                k.run_channels(&x[i * per * ip..], yc)
+                            });
                         }
                     }
                     Op::Lrn(k) => k.run(x_of(n), y, scr),
                     Op::Relu(s) => ops::relu(y, *s),
-                    Op::Affine { scale, shift } => ops::channel_affine(y, dv.shape.h * dv.shape.w, scale, shift),
+                    Op::Affine { scale, shift } => {
+                        ops::channel_affine(y, dv.shape.h * dv.shape.w, scale, shift)
+                    }
                     Op::Softmax => ops::softmax(y, dv.shape.c, dv.shape.h * dv.shape.w),
                     Op::Fc(_) | Op::Concat => {}
                 };
@@ -338,12 +380,22 @@ impl CpuBackend {
                         .enumerate()
                         .for_each(|(g, (chunk, scr))| {
                             for (j, img) in chunk.chunks_mut(dst_len).enumerate() {
-                                f(g * per + j, &mut img[dv.off..dv.off + len], scr, Parallelism::None);
+                                f(
+                                    g * per + j,
+                                    &mut img[dv.off..dv.off + len],
+                                    scr,
+                                    Parallelism::None,
+                                );
                             }
                         });
                 } else if let Some(scr) = scratch.first_mut() {
                     for n in 0..batch {
-                        f(n, &mut dst_data[n * dst_len + dv.off..n * dst_len + dv.off + len], scr, Parallelism::Rayon(threads));
+                        f(
+                            n,
+                            &mut dst_data[n * dst_len + dv.off..n * dst_len + dv.off + len],
+                            scr,
+                            Parallelism::Rayon(threads),
+                        );
                     }
                 }
             }
@@ -356,7 +408,12 @@ impl Backend for CpuBackend {
         format!("cpu ({} thread{})", self.threads, if self.threads == 1 { "" } else { "s" })
     }
 
-    fn forward(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<Vec<f32>>, EngineError> {
+    fn forward(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        taps: &[&str],
+    ) -> Result<Vec<Vec<f32>>, EngineError> {
         self.forward_timed(input, batch, taps, None)
     }
 }
@@ -364,21 +421,37 @@ impl Backend for CpuBackend {
 impl CpuBackend {
     /// Runs one forward and returns, per planned step, its layer names, milliseconds for the
     /// whole batch and achieved GFLOP/s (profiling: `dejavu bench --profile`).
-    pub fn profile_steps(&mut self, input: &[f32], batch: usize, taps: &[&str]) -> Result<Vec<(String, f64, f64)>, EngineError> {
+    pub fn profile_steps(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        taps: &[&str],
+    ) -> Result<Vec<(String, f64, f64)>, EngineError> {
         let mut times = Vec::new();
         self.forward_timed(input, batch, taps, Some(&mut times))?;
         Ok(times
             .into_iter()
             .filter_map(|(i, ms)| {
                 let st = self.steps.get(i)?;
-                let names: Vec<&str> = st.layers.iter().filter_map(|&l| self.net.layers.get(l)).map(|l| l.name.as_str()).collect();
+                let names: Vec<&str> = st
+                    .layers
+                    .iter()
+                    .filter_map(|&l| self.net.layers.get(l))
+                    .map(|l| l.name.as_str())
+                    .collect();
                 let gf = st.flops() as f64 * batch as f64 / (ms * 1e6);
                 Some((names.join("+"), ms, gf))
             })
             .collect())
     }
 
-    fn forward_timed(&mut self, input: &[f32], batch: usize, taps: &[&str], mut times: Option<&mut Vec<(usize, f64)>>) -> Result<Vec<Vec<f32>>, EngineError> {
+    fn forward_timed(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        taps: &[&str],
+        mut times: Option<&mut Vec<(usize, f64)>>,
+    ) -> Result<Vec<Vec<f32>>, EngineError> {
         let (ids, nsteps) = self.resolve(taps)?;
         let iv = self.blobs[self.input];
         let expected = batch * iv.shape.len();
@@ -488,19 +561,39 @@ impl Planner<'_> {
     }
 
     fn err(&self, layer: &Layer, problem: String) -> EngineError {
-        invalid(self.model, format!("layer '{}' ({}): {problem}", layer.name, layer.kind.type_name()))
+        invalid(
+            self.model,
+            format!("layer '{}' ({}): {problem}", layer.name, layer.kind.type_name()),
+        )
     }
 
     fn weights(&self, layer: &Layer) -> Result<&[Tensor], EngineError> {
-        self.model.weights.layer(&layer.name).ok_or_else(|| self.err(layer, "has no weights".into()))
+        self.model
+            .weights
+            .layer(&layer.name)
+            .ok_or_else(|| self.err(layer, "has no weights".into()))
     }
 
-    fn tensor<'t>(&self, layer: &Layer, blobs: &'t [Tensor], i: usize, len: usize, what: &str) -> Result<&'t [f32], EngineError> {
+    fn tensor<'t>(
+        &self,
+        layer: &Layer,
+        blobs: &'t [Tensor],
+        i: usize,
+        len: usize,
+        what: &str,
+    ) -> Result<&'t [f32], EngineError> {
         let Some(t) = blobs.get(i) else {
             return Err(self.err(layer, format!("weight blob {i} ({what}) is missing")));
         };
         if t.data.len() != len {
-            return Err(self.err(layer, format!("weight blob {i} ({what}) has {} values (shape {:?}), expected {len}", t.data.len(), t.shape)));
+            return Err(self.err(
+                layer,
+                format!(
+                    "weight blob {i} ({what}) has {} values (shape {:?}), expected {len}",
+                    t.data.len(),
+                    t.shape
+                ),
+            ));
         }
         Ok(&t.data)
     }
@@ -511,14 +604,25 @@ impl Planner<'_> {
     }
 
     /// Fuses layer `i` into the last step when that step wrote `blob` and can absorb it.
-    fn try_fuse(&mut self, i: usize, blob: usize, kind: &LayerKind, affine: Option<(&[f32], &[f32])>) -> bool {
+    fn try_fuse(
+        &mut self,
+        i: usize,
+        blob: usize,
+        kind: &LayerKind,
+        affine: Option<(&[f32], &[f32])>,
+    ) -> bool {
         let n = self.steps.len();
         let Some(last) = self.steps.last_mut() else { return false };
         if last.dst != blob {
             return false;
         }
         let fused = match (&mut last.op, kind, affine) {
-            (Op::Conv(ConvKernel { weights, bias, relu: None, .. }) | Op::Fc(FcKernel { weights, bias, relu: None, .. }), _, Some((a, b))) => {
+            (
+                Op::Conv(ConvKernel { weights, bias, relu: None, .. })
+                | Op::Fc(FcKernel { weights, bias, relu: None, .. }),
+                _,
+                Some((a, b)),
+            ) => {
                 let k = weights.len() / bias.len().max(1);
                 for (o, (row, bo)) in weights.chunks_exact_mut(k).zip(bias.iter_mut()).enumerate() {
                     let (ao, sh) = (a[o], b[o]);
@@ -528,13 +632,20 @@ impl Planner<'_> {
                 true
             }
             (Op::Affine { scale, shift }, _, Some((a, b))) => {
-                for ((s, t), (&ai, &bi)) in scale.iter_mut().zip(shift.iter_mut()).zip(a.iter().zip(b)) {
+                for ((s, t), (&ai, &bi)) in
+                    scale.iter_mut().zip(shift.iter_mut()).zip(a.iter().zip(b))
+                {
                     *s *= ai;
                     *t = *t * ai + bi;
                 }
                 true
             }
-            (Op::Conv(ConvKernel { relu: r @ None, .. }) | Op::Fc(FcKernel { relu: r @ None, .. }), LayerKind::ReLU { negative_slope }, None) => {
+            (
+                Op::Conv(ConvKernel { relu: r @ None, .. })
+                | Op::Fc(FcKernel { relu: r @ None, .. }),
+                LayerKind::ReLU { negative_slope },
+                None,
+            ) => {
                 *r = Some(*negative_slope);
                 true
             }
@@ -559,7 +670,9 @@ impl Planner<'_> {
             return Err(self.err(layer, "has no top".into()));
         };
         let src = match layer.bottoms.first() {
-            Some(b) => Some(*self.ids.get(b).ok_or_else(|| self.err(layer, format!("unknown bottom '{b}'")))?),
+            Some(b) => Some(
+                *self.ids.get(b).ok_or_else(|| self.err(layer, format!("unknown bottom '{b}'")))?,
+            ),
             None => None,
         };
         let in_place = layer.bottoms.first() == Some(top);
@@ -578,7 +691,11 @@ impl Planner<'_> {
                 let k = input.c / p.group.max(1) * p.kernel_h * p.kernel_w;
                 let w = self.weights(layer)?;
                 let weights = self.tensor(layer, w, 0, p.num_output * k, "kernel")?.to_vec();
-                let bias = if p.bias_term { self.tensor(layer, w, 1, p.num_output, "bias")?.to_vec() } else { vec![0.0; p.num_output] };
+                let bias = if p.bias_term {
+                    self.tensor(layer, w, 1, p.num_output, "bias")?.to_vec()
+                } else {
+                    vec![0.0; p.num_output]
+                };
                 let kernel = ConvKernel::new(p.clone(), input, out_shape, weights, bias);
                 let d = self.new_blob(top, out_shape);
                 self.push(i, Op::Conv(kernel), vec![s], d);
@@ -588,9 +705,18 @@ impl Planner<'_> {
                 let inputs = self.blobs[s].shape.len();
                 let w = self.weights(layer)?;
                 let weights = self.tensor(layer, w, 0, p.num_output * inputs, "weights")?.to_vec();
-                let bias = if p.bias_term { self.tensor(layer, w, 1, p.num_output, "bias")?.to_vec() } else { vec![0.0; p.num_output] };
+                let bias = if p.bias_term {
+                    self.tensor(layer, w, 1, p.num_output, "bias")?.to_vec()
+                } else {
+                    vec![0.0; p.num_output]
+                };
                 let d = self.new_blob(top, out_shape);
-                self.push(i, Op::Fc(FcKernel { inputs, outputs: p.num_output, weights, bias, relu: None }), vec![s], d);
+                self.push(
+                    i,
+                    Op::Fc(FcKernel { inputs, outputs: p.num_output, weights, bias, relu: None }),
+                    vec![s],
+                    d,
+                );
             }
             LayerKind::Pooling(pp) => {
                 let s = need_src()?;
@@ -608,7 +734,12 @@ impl Planner<'_> {
             LayerKind::Concat => {
                 let mut srcs = Vec::with_capacity(layer.bottoms.len());
                 for b in &layer.bottoms {
-                    srcs.push(*self.ids.get(b).ok_or_else(|| self.err(layer, format!("unknown bottom '{b}'")))?);
+                    srcs.push(
+                        *self
+                            .ids
+                            .get(b)
+                            .ok_or_else(|| self.err(layer, format!("unknown bottom '{b}'")))?,
+                    );
                 }
                 let d = self.new_blob(top, out_shape);
                 self.push(i, Op::Concat, srcs, d);
@@ -620,7 +751,10 @@ impl Planner<'_> {
                 }
                 self.layer_step.push(None);
             }
-            LayerKind::ReLU { .. } | LayerKind::BatchNorm { .. } | LayerKind::Scale { .. } | LayerKind::Softmax => {
+            LayerKind::ReLU { .. }
+            | LayerKind::BatchNorm { .. }
+            | LayerKind::Scale { .. }
+            | LayerKind::Softmax => {
                 let s = need_src()?;
                 let c = out_shape.c;
                 let affine: Option<(Vec<f32>, Vec<f32>)> = match &layer.kind {
@@ -633,19 +767,31 @@ impl Planner<'_> {
                             Some(_) => 0.0,
                             None => 1.0,
                         };
-                        let scale: Vec<f32> = var.iter().map(|v| 1.0 / (v * sf + eps).sqrt()).collect();
+                        let scale: Vec<f32> =
+                            var.iter().map(|v| 1.0 / (v * sf + eps).sqrt()).collect();
                         let shift = mean.iter().zip(&scale).map(|(m, a)| -m * sf * a).collect();
                         Some((scale, shift))
                     }
                     LayerKind::Scale { bias_term } => {
                         let w = self.weights(layer)?;
                         let gamma = self.tensor(layer, w, 0, c, "scale")?.to_vec();
-                        let beta = if *bias_term { self.tensor(layer, w, 1, c, "bias")?.to_vec() } else { vec![0.0; c] };
+                        let beta = if *bias_term {
+                            self.tensor(layer, w, 1, c, "bias")?.to_vec()
+                        } else {
+                            vec![0.0; c]
+                        };
                         Some((gamma, beta))
                     }
                     _ => None,
                 };
-                if in_place && self.try_fuse(i, s, &layer.kind, affine.as_ref().map(|(a, b)| (a.as_slice(), b.as_slice()))) {
+                if in_place
+                    && self.try_fuse(
+                        i,
+                        s,
+                        &layer.kind,
+                        affine.as_ref().map(|(a, b)| (a.as_slice(), b.as_slice())),
+                    )
+                {
                     return Ok(());
                 }
                 let d = if in_place { s } else { self.new_blob(top, out_shape) };
@@ -682,7 +828,12 @@ fn alias_concats(blobs: &mut [BlobView], steps: &mut [Step], input: usize) {
                 if st.dst == d {
                     return j == ci; // nothing modifies the concat output afterwards
                 }
-                j < ci && !matches!(st.op, Op::Concat) && st.srcs.iter().all(|x| !srcs.contains(x) || *x == s && st.srcs.len() == 1 && st.dst == s)
+                j < ci
+                    && !matches!(st.op, Op::Concat)
+                    && st
+                        .srcs
+                        .iter()
+                        .all(|x| !srcs.contains(x) || *x == s && st.srcs.len() == 1 && st.dst == s)
             });
             if s != input && own_buffer && once && writers_ok {
                 let old = blobs[s].buf;
@@ -731,7 +882,9 @@ fn assign_slots(blobs: &mut [BlobView], steps: &[Step], input: usize) {
             .iter()
             .enumerate()
             .filter(|(_, (end, _))| *end < lo)
-            .min_by_key(|(_, (_, size))| if *size >= len[b] { size - len[b] } else { usize::MAX / 2 + (len[b] - size) })
+            .min_by_key(|(_, (_, size))| {
+                if *size >= len[b] { size - len[b] } else { usize::MAX / 2 + (len[b] - size) }
+            })
             .map(|(j, _)| j);
         let j = pick.unwrap_or_else(|| {
             slots.push((0, 0));
@@ -766,8 +919,16 @@ fn validate_aliasing(model: &Model, blobs: &[BlobView], steps: &[Step]) -> Resul
                 _ => false,
             };
             if !ok {
-                let names: Vec<&str> = st.layers.iter().filter_map(|&i| model.net.layers.get(i)).map(|l| l.name.as_str()).collect();
-                return Err(invalid(model, format!("planner error: step {names:?} reads and writes the same buffer")));
+                let names: Vec<&str> = st
+                    .layers
+                    .iter()
+                    .filter_map(|&i| model.net.layers.get(i))
+                    .map(|l| l.name.as_str())
+                    .collect();
+                return Err(invalid(
+                    model,
+                    format!("planner error: step {names:?} reads and writes the same buffer"),
+                ));
             }
         }
     }

@@ -24,9 +24,23 @@ impl FcKernel {
     /// `outputs` at `y_stride`. The output neurons are split across `threads` workers, each a
     /// single-threaded GEMM, so every weight is read from memory once per batch.
     #[allow(clippy::too_many_arguments)]
-    pub fn run(&self, x: &[f32], x_stride: usize, y: &mut [f32], y_stride: usize, y_off: usize, batch: usize, threads: usize) {
+    pub fn run(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        y: &mut [f32],
+        y_stride: usize,
+        y_off: usize,
+        batch: usize,
+        threads: usize,
+    ) {
         let (k, n) = (self.inputs, self.outputs);
-        assert!(batch == 0 || (x.len() >= (batch - 1) * x_stride + k && y.len() >= (batch - 1) * y_stride + y_off + n), "fc: operand too short");
+        assert!(
+            batch == 0
+                || (x.len() >= (batch - 1) * x_stride + k
+                    && y.len() >= (batch - 1) * y_stride + y_off + n),
+            "fc: operand too short"
+        );
         if batch == 1 {
             // One image: a matrix-vector product, memory-bound on the weights. Each thread
             // streams its own contiguous block of weight rows once.
@@ -36,7 +50,9 @@ impl FcKernel {
             if threads <= 1 || n <= per {
                 gemv(&self.weights, k, x, yr);
             } else {
-                super::spin::for_chunks(yr, per, |i, yc| gemv(&self.weights[i * per * k..], k, x, yc));
+                super::spin::for_chunks(yr, per, |i, yc| {
+                    gemv(&self.weights[i * per * k..], k, x, yc)
+                });
             }
             super::conv::bias_act(yr, 1, &self.bias, self.relu);
             return;
@@ -85,38 +101,46 @@ impl FcKernel {
 /// four rows at a time with 16-wide partial sums, compiled for AVX-512 when present.
 pub fn gemv(w: &[f32], k: usize, x: &[f32], y: &mut [f32]) {
     assert!(w.len() >= y.len() * k && x.len() >= k, "gemv: operand too short");
-    super::simd::simd(#[inline(always)] || {
-        let x = &x[..k];
-        let mut ys = y.chunks_exact_mut(4);
-        let mut rows = w.chunks_exact(4 * k);
-        for (y4, r4) in (&mut ys).zip(&mut rows) {
-            let (a, r) = r4.split_at(k);
-            let (b, r) = r.split_at(k);
-            let (c, d) = r.split_at(k);
-            let mut acc = [[0.0f32; 16]; 4];
-            let xs = x.chunks_exact(16);
-            let tail = xs.remainder();
-            for ((((xv, av), bv), cv), dv) in xs.zip(a.chunks_exact(16)).zip(b.chunks_exact(16)).zip(c.chunks_exact(16)).zip(d.chunks_exact(16)) {
-                for l in 0..16 {
-                    acc[0][l] += av[l] * xv[l];
-                    acc[1][l] += bv[l] * xv[l];
-                    acc[2][l] += cv[l] * xv[l];
-                    acc[3][l] += dv[l] * xv[l];
+    super::simd::simd(
+        #[inline(always)]
+        || {
+            let x = &x[..k];
+            let mut ys = y.chunks_exact_mut(4);
+            let mut rows = w.chunks_exact(4 * k);
+            for (y4, r4) in (&mut ys).zip(&mut rows) {
+                let (a, r) = r4.split_at(k);
+                let (b, r) = r.split_at(k);
+                let (c, d) = r.split_at(k);
+                let mut acc = [[0.0f32; 16]; 4];
+                let xs = x.chunks_exact(16);
+                let tail = xs.remainder();
+                for ((((xv, av), bv), cv), dv) in xs
+                    .zip(a.chunks_exact(16))
+                    .zip(b.chunks_exact(16))
+                    .zip(c.chunks_exact(16))
+                    .zip(d.chunks_exact(16))
+                {
+                    for l in 0..16 {
+                        acc[0][l] += av[l] * xv[l];
+                        acc[1][l] += bv[l] * xv[l];
+                        acc[2][l] += cv[l] * xv[l];
+                        acc[3][l] += dv[l] * xv[l];
+                    }
+                }
+                let t0 = k - tail.len();
+                for (i, (o, row)) in y4.iter_mut().zip([a, b, c, d]).enumerate() {
+                    let mut s = acc[i].iter().sum::<f32>();
+                    for (wv, xv) in row[t0..].iter().zip(tail) {
+                        s += wv * xv;
+                    }
+                    *o = s;
                 }
             }
-            let t0 = k - tail.len();
-            for (i, (o, row)) in y4.iter_mut().zip([a, b, c, d]).enumerate() {
-                let mut s = acc[i].iter().sum::<f32>();
-                for (wv, xv) in row[t0..].iter().zip(tail) {
-                    s += wv * xv;
-                }
-                *o = s;
+            for (o, row) in ys.into_remainder().iter_mut().zip(rows.remainder().chunks_exact(k)) {
+                *o = row.iter().zip(x).map(|(a, b)| a * b).sum();
             }
-        }
-        for (o, row) in ys.into_remainder().iter_mut().zip(rows.remainder().chunks_exact(k)) {
-            *o = row.iter().zip(x).map(|(a, b)| a * b).sum();
-        }
-    })
+        },
+    )
 }
 
 struct SendPtr(*mut f32);

@@ -44,7 +44,12 @@ impl PoolKernel {
 
     /// Whether the window is the whole (unpadded) plane: a plain reduction per channel.
     pub fn is_global(&self) -> bool {
-        self.kh == self.input.h && self.kw == self.input.w && self.ph == 0 && self.pw == 0 && self.output.h == 1 && self.output.w == 1
+        self.kh == self.input.h
+            && self.kw == self.input.w
+            && self.ph == 0
+            && self.pw == 0
+            && self.output.h == 1
+            && self.output.w == 1
     }
 
     /// Width of the padded row buffer: the input row with `pw` fill values on the left and
@@ -72,14 +77,19 @@ impl PoolKernel {
             return;
         }
         if self.is_global() {
-            super::simd::simd(#[inline(always)] || {
-                for (o, xc) in y.iter_mut().zip(x.chunks_exact(ip)) {
-                    *o = match self.method {
-                        PoolMethod::Max => xc.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m }),
-                        PoolMethod::Ave => sum(xc) / ip as f32,
-                    };
-                }
-            });
+            super::simd::simd(
+                #[inline(always)]
+                || {
+                    for (o, xc) in y.iter_mut().zip(x.chunks_exact(ip)) {
+                        *o = match self.method {
+                            PoolMethod::Max => {
+                                xc.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m })
+                            }
+                            PoolMethod::Ave => sum(xc) / ip as f32,
+                        };
+                    }
+                },
+            );
             return;
         }
         if self.is_max3s2() {
@@ -96,20 +106,26 @@ impl PoolKernel {
                     buf.resize(ip, 0.0);
                 }
                 let v = &mut buf[..ip];
-                super::simd::simd(#[inline(always)] || {
-                    for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
-                        self.same_max_plane(xc, yc, v);
-                    }
-                });
+                super::simd::simd(
+                    #[inline(always)]
+                    || {
+                        for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
+                            self.same_max_plane(xc, yc, v);
+                        }
+                    },
+                );
             });
             return;
         }
         self.with_row_buffers(|row, tmp| {
-            super::simd::simd(#[inline(always)] || {
-                for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
-                    self.plane(xc, yc, 0, row, tmp);
-                }
-            });
+            super::simd::simd(
+                #[inline(always)]
+                || {
+                    for (yc, xc) in y.chunks_exact_mut(op).zip(x.chunks_exact(ip)) {
+                        self.plane(xc, yc, 0, row, tmp);
+                    }
+                },
+            );
         });
     }
 
@@ -130,7 +146,10 @@ impl PoolKernel {
 
     /// Whether [`Self::run_rows`] applies (windowed pooling; not global or same-size pooling).
     pub fn splits_rows(&self) -> bool {
-        !self.is_global() && !self.is_same_max() && self.input.h * self.input.w > 0 && self.output.h * self.output.w > 0
+        !self.is_global()
+            && !self.is_same_max()
+            && self.input.h * self.input.w > 0
+            && self.output.h * self.output.w > 0
     }
 
     /// Pools output rows `[r0, r1)` of every channel of `x` (the whole input) into `y`, so that
@@ -140,8 +159,12 @@ impl PoolKernel {
     /// `y` points to `C * OH * OW` writable floats of which no other thread accesses these rows
     /// meanwhile; `r0 <= r1 <= OH`; [`Self::splits_rows`] holds.
     pub unsafe fn run_rows(&self, x: &[f32], y: *mut f32, r0: usize, r1: usize) {
-        let (ip, op, ow) = (self.input.h * self.input.w, self.output.h * self.output.w, self.output.w);
-        assert!(x.len() >= self.input.len() && r0 <= r1 && r1 <= self.output.h, "pool: rows out of range");
+        let (ip, op, ow) =
+            (self.input.h * self.input.w, self.output.h * self.output.w, self.output.w);
+        assert!(
+            x.len() >= self.input.len() && r0 <= r1 && r1 <= self.output.h,
+            "pool: rows out of range"
+        );
         if self.is_max3s2() {
             for (c, xc) in x.chunks_exact(ip).take(self.input.c).enumerate() {
                 // SAFETY: channel c's plane of y (the caller's contract for rows r0..r1).
@@ -150,13 +173,18 @@ impl PoolKernel {
             return;
         }
         self.with_row_buffers(|row, tmp| {
-            super::simd::simd(#[inline(always)] || {
-                for (c, xc) in x.chunks_exact(ip).take(self.input.c).enumerate() {
-                    // SAFETY: rows [r0, r1) of channel c (the caller's contract).
-                    let yc = unsafe { std::slice::from_raw_parts_mut(y.add(c * op + r0 * ow), (r1 - r0) * ow) };
-                    self.plane(xc, yc, r0, row, tmp);
-                }
-            });
+            super::simd::simd(
+                #[inline(always)]
+                || {
+                    for (c, xc) in x.chunks_exact(ip).take(self.input.c).enumerate() {
+                        // SAFETY: rows [r0, r1) of channel c (the caller's contract).
+                        let yc = unsafe {
+                            std::slice::from_raw_parts_mut(y.add(c * op + r0 * ow), (r1 - r0) * ow)
+                        };
+                        self.plane(xc, yc, r0, row, tmp);
+                    }
+                },
+            );
         });
     }
 
@@ -272,8 +300,15 @@ impl PoolKernel {
                     // First two (or three) rows in one out-of-place pass, the rest in place.
                     let op = |u: f32, v: f32| if max { mx(u, v) } else { u + v };
                     match it.next() {
-                        Some(c) => mid.iter_mut().zip(a).zip(b).zip(c).for_each(|(((m, &u), &v), &t)| *m = op(op(u, v), t)),
-                        None => mid.iter_mut().zip(a).zip(b).for_each(|((m, &u), &v)| *m = op(u, v)),
+                        Some(c) => mid
+                            .iter_mut()
+                            .zip(a)
+                            .zip(b)
+                            .zip(c)
+                            .for_each(|(((m, &u), &v), &t)| *m = op(op(u, v), t)),
+                        None => {
+                            mid.iter_mut().zip(a).zip(b).for_each(|((m, &u), &v)| *m = op(u, v))
+                        }
                     }
                     for r in it {
                         mid.iter_mut().zip(r).for_each(|(m, &v)| *m = op(*m, v));
@@ -289,7 +324,11 @@ impl PoolKernel {
                 _ => {
                     for (j, o) in yr.iter_mut().enumerate() {
                         let win = &row[j * self.sw..j * self.sw + self.kw];
-                        *o = if max { win.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m }) } else { sum(win) };
+                        *o = if max {
+                            win.iter().fold(f32::MIN, |m, &v| if v > m { v } else { m })
+                        } else {
+                            sum(win)
+                        };
                     }
                 }
             }
@@ -309,7 +348,11 @@ impl PoolKernel {
 /// as K shifted contiguous passes; stride 2 first splits the row into its even and odd values
 /// (in `tmp`) so that the window's values are again contiguous.
 #[inline(always)]
-fn hreduce<const K: usize, const S: usize, const MAX: bool>(row: &[f32], y: &mut [f32], tmp: &mut [f32]) {
+fn hreduce<const K: usize, const S: usize, const MAX: bool>(
+    row: &[f32],
+    y: &mut [f32],
+    tmp: &mut [f32],
+) {
     let n = y.len();
     if n == 0 {
         return;
@@ -368,7 +411,12 @@ fn max3(out: &mut [f32], src: &[f32], d: usize) {
         }
         return;
     }
-    out[d..n - d].iter_mut().zip(&src[..n - 2 * d]).zip(&src[d..n - d]).zip(&src[2 * d..n]).for_each(|(((o, &a), &b), &c)| *o = mx(mx(a, b), c));
+    out[d..n - d]
+        .iter_mut()
+        .zip(&src[..n - 2 * d])
+        .zip(&src[d..n - d])
+        .zip(&src[2 * d..n])
+        .for_each(|(((o, &a), &b), &c)| *o = mx(mx(a, b), c));
     for i in (0..d).chain(n - d..n) {
         out[i] = if i >= d { src[i - d].max(src[i]) } else { src[i] };
         if i + d < n {
@@ -418,7 +466,12 @@ mod max3s2_avx512 {
     /// AVX-512F is present; `y` points to `ow` writable floats and `2 * (ow - 1) + 1 < w`
     /// (every window starts inside the row).
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn row<'a>(mut rows: impl Iterator<Item = &'a [f32]>, w: usize, y: *mut f32, ow: usize) {
+    pub unsafe fn row<'a>(
+        mut rows: impl Iterator<Item = &'a [f32]>,
+        w: usize,
+        y: *mut f32,
+        ow: usize,
+    ) {
         let (Some(a), b, c) = (rows.next(), rows.next(), rows.next()) else { return };
         let min = _mm512_set1_ps(f32::MIN);
         // Columns 16i .. 16i + 16 of the reduced row.
@@ -448,15 +501,23 @@ mod max3s2_avx512 {
         while 16 * t < ow {
             let (mid, hi) = (vert(2 * t + 1), vert(2 * t + 2));
             // Columns 32t + 2 .. 32t + 34, for the third value of each window.
-            let s0 = _mm512_castsi512_ps(_mm512_alignr_epi32::<2>(_mm512_castps_si512(mid), _mm512_castps_si512(lo)));
-            let s1 = _mm512_castsi512_ps(_mm512_alignr_epi32::<2>(_mm512_castps_si512(hi), _mm512_castps_si512(mid)));
+            let s0 = _mm512_castsi512_ps(_mm512_alignr_epi32::<2>(
+                _mm512_castps_si512(mid),
+                _mm512_castps_si512(lo),
+            ));
+            let s1 = _mm512_castsi512_ps(_mm512_alignr_epi32::<2>(
+                _mm512_castps_si512(hi),
+                _mm512_castps_si512(mid),
+            ));
             let e = _mm512_permutex2var_ps(lo, even, mid);
             let o = _mm512_permutex2var_ps(lo, odd, mid);
             let e1 = _mm512_permutex2var_ps(s0, even, s1);
             let n = (ow - 16 * t).min(16);
             let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
             // SAFETY: outputs 16t .. 16t + n of the row.
-            unsafe { _mm512_mask_storeu_ps(y.add(16 * t), m, _mm512_max_ps(_mm512_max_ps(e, o), e1)) };
+            unsafe {
+                _mm512_mask_storeu_ps(y.add(16 * t), m, _mm512_max_ps(_mm512_max_ps(e, o), e1))
+            };
             lo = hi;
             t += 1;
         }

@@ -73,7 +73,11 @@ impl SpinPool {
         let mut helpers = Vec::new();
         for i in 1..threads.max(1) {
             let s = Arc::clone(&shared);
-            helpers.push(std::thread::Builder::new().name(format!("dejavu-spin-{i}")).spawn(move || helper(&s))?);
+            helpers.push(
+                std::thread::Builder::new()
+                    .name(format!("dejavu-spin-{i}"))
+                    .spawn(move || helper(&s))?,
+            );
         }
         Ok(Self { shared, helpers })
     }
@@ -101,7 +105,13 @@ impl SpinPool {
             (0..parts).for_each(f);
             return;
         }
-        let job = Job { f, parts, next: AtomicUsize::new(0), done: AtomicUsize::new(0), panicked: AtomicBool::new(false) };
+        let job = Job {
+            f,
+            parts,
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+        };
         let sh = &*self.shared;
         sh.job.store(&job as *const Job<'_> as *mut (), SeqCst);
         sh.epoch.fetch_add(1, SeqCst); // odd: published
@@ -164,7 +174,10 @@ fn helper(sh: &Shared) {
                 continue;
             }
             let g = sh.park.lock().unwrap_or_else(|e| e.into_inner());
-            let _g = sh.wake.wait_while(g, |_| !sh.active.load(SeqCst) && !sh.stop.load(SeqCst)).unwrap_or_else(|e| e.into_inner());
+            let _g = sh
+                .wake
+                .wait_while(g, |_| !sh.active.load(SeqCst) && !sh.stop.load(SeqCst))
+                .unwrap_or_else(|e| e.into_inner());
             continue;
         }
         let e = sh.epoch.load(SeqCst);

@@ -8,7 +8,10 @@ pub fn shared_models() -> Option<PathBuf> {
     if p.join("README.md").is_file() {
         Some(p)
     } else {
-        println!("SKIP: {} not found (the ../shared data folder beside the repository)", p.display());
+        println!(
+            "SKIP: {} not found (the ../shared data folder beside the repository)",
+            p.display()
+        );
         None
     }
 }
