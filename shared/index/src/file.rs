@@ -5,6 +5,7 @@
 use std::fmt;
 use std::fs::{File, OpenOptions};
 use std::io::{self, Read, Seek, SeekFrom, Write};
+use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::mpsc::{self, RecvTimeoutError};
@@ -754,9 +755,11 @@ fn create_file(path: &Path, spec: &MapSpec) -> Result<(), MapFileError> {
     tmp_name.push(format!(".creating-{}", std::process::id()));
     let tmp = PathBuf::from(tmp_name);
     let result = (|| {
+        // private: a map holds every frame's descriptor (docs/SECURITY.md)
         let mut f = OpenOptions::new()
             .write(true)
             .create_new(true)
+            .mode(0o600)
             .open(&tmp)
             .map_err(io_err(&tmp, "create"))?;
         f.write_all(&header).map_err(io_err(&tmp, "write header"))?;
@@ -781,6 +784,7 @@ fn save_tail(file: &mut File, path: &Path, t: &TornTail) -> Result<PathBuf, MapF
     let mut out = OpenOptions::new()
         .write(true)
         .create_new(true)
+        .mode(0o600)
         .open(&side)
         .map_err(io_err(&side, "create"))?;
     file.seek(SeekFrom::Start(t.offset)).map_err(io_err(path, "seek"))?;
