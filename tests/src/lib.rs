@@ -115,6 +115,38 @@ threshold = {threshold}
     }
 }
 
+/// A failing test never leaks its pipeline: `dejavu up` processes started with this test's config
+/// and the services they supervise are killed, their run folders removed, and what the dead
+/// nodes left in shared memory cleaned.
+impl Drop for TestPipeline {
+    fn drop(&mut self) {
+        let config = self.config.to_string_lossy().into_owned();
+        let ups = find_processes(&["dejavu", " up ", config.as_str()]);
+        for &up in &ups {
+            let run_dir = format!("dejavu-up-{up}/");
+            for service in find_processes(&[run_dir.as_str()]) {
+                signal(service, libc::SIGKILL);
+            }
+            signal(up, libc::SIGKILL);
+            let _ = std::fs::remove_dir_all(std::env::temp_dir().join(format!("dejavu-up-{up}")));
+        }
+        if !ups.is_empty() {
+            // Give the kernel a moment to retire the processes so their nodes read as dead.
+            for _ in 0..50 {
+                let left = ups.iter().any(|up| {
+                    let run_dir = format!("dejavu-up-{up}/");
+                    !find_processes(&[run_dir.as_str()]).is_empty()
+                });
+                if !left {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+        }
+        self.cleanup();
+    }
+}
+
 /// Pids of processes whose command line contains every one of `needles`.
 pub fn find_processes(needles: &[&str]) -> Vec<i32> {
     let mut v = Vec::new();
