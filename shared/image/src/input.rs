@@ -12,6 +12,7 @@ use crate::resize::Resampler;
 /// of same-size frames is preprocessed without allocating.
 #[derive(Clone, Debug)]
 pub struct Preprocessor {
+    /// The model's preprocessing (input size, resize mode, mean, scale).
     pub preprocess: Preprocess,
     resampler: Resampler,
     resized: Vec<u8>,
@@ -33,6 +34,7 @@ pub fn resize_plan(pre: &Preprocess, w: usize, h: usize) -> (usize, usize, usize
 }
 
 impl Preprocessor {
+    /// A preprocessor for `preprocess`; an empty input size is an error.
     pub fn new(preprocess: Preprocess) -> Result<Self, ImageError> {
         if preprocess.input_w == 0 || preprocess.input_h == 0 {
             return Err(ImageError::Preprocess(format!(
@@ -94,16 +96,11 @@ impl Preprocessor {
         let (bp, rest) = out.split_at_mut(plane);
         let (gp, rp) = rest.split_at_mut(plane);
         for y in 0..th {
-            let row = self
-                .resized
-                .get((y + y0) * rw * 3 + x0 * 3..(y + y0) * rw * 3 + (x0 + tw) * 3)
-                .unwrap_or(&[]);
+            // The crop (x0, y0, tw, th) lies inside the rw x rh resized frame (`resize_plan`),
+            // and each plane holds th rows of tw values (checked above).
+            let row = &self.resized[(y + y0) * rw * 3 + x0 * 3..(y + y0) * rw * 3 + (x0 + tw) * 3];
             let o = y * tw..(y + 1) * tw;
-            let (Some(b), Some(g), Some(r)) =
-                (bp.get_mut(o.clone()), gp.get_mut(o.clone()), rp.get_mut(o))
-            else {
-                continue;
-            };
+            let (b, g, r) = (&mut bp[o.clone()], &mut gp[o.clone()], &mut rp[o]);
             for (((px, b), g), r) in row.chunks_exact(3).zip(b).zip(g).zip(r) {
                 *r = (f32::from(px[0]) - mr) * scale;
                 *g = (f32::from(px[1]) - mg) * scale;
@@ -153,5 +150,5 @@ pub fn resize_rgb(img: &RgbImage, w: u32, h: u32) -> RgbImage {
             h as usize,
         );
     }
-    RgbImage::from_raw(w, h, out).unwrap_or_else(|| RgbImage::new(w, h))
+    RgbImage::from_raw(w, h, out).expect("the buffer holds exactly w x h RGB pixels")
 }

@@ -21,10 +21,15 @@ const PRECISION_BITS: u32 = 22;
 /// `ksize` fixed-point weights (the unused tail is zero).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct AxisCoeffs {
+    /// Input pixels along the axis.
     pub in_size: usize,
+    /// Output pixels along the axis.
     pub out_size: usize,
+    /// Weights stored per output pixel.
     pub ksize: usize,
+    /// Per output pixel: (first input pixel, taps).
     pub bounds: Vec<(usize, usize)>,
+    /// `out_size x ksize` fixed-point weights, row-major.
     pub weights: Vec<i32>,
 }
 
@@ -92,6 +97,7 @@ pub struct Resampler {
 }
 
 impl Resampler {
+    /// A resampler with no coefficients yet (made on the first resize).
     pub fn new() -> Self {
         Self::default()
     }
@@ -140,7 +146,7 @@ const ROWS: usize = 16;
 /// the block at once, one vector lane per row. Integer sums: the result is the scalar one exactly.
 fn horizontal(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usize, c: &AxisCoeffs) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if dejavu_simd::features().avx2 {
         // SAFETY: the CPU supports AVX2, checked just above.
         return unsafe { horizontal_avx2(src, sw, sh, dst, dw, c) };
     }
@@ -167,18 +173,18 @@ fn horizontal_generic(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usiz
     let half = 1i32 << (PRECISION_BITS - 1);
     let (sstride, dstride) = (sw * 3, dw * 3);
     let mut cols = vec![[0u8; ROWS]; sstride];
-    let src = src.get(..sh * sstride).unwrap_or(src);
+    // `src` holds sh rows of sw pixels, `dst` the same rows of dw pixels (the callers' sizes).
+    let src = &src[..sh * sstride];
     for (sblock, dblock) in src.chunks(ROWS * sstride).zip(dst.chunks_mut(ROWS * dstride)) {
         // Transposed in tiles of 256 columns (4 KiB of `cols`), so that the 16 strided passes
         // stay in L1 whatever the frame width.
         for t0 in (0..sstride).step_by(256) {
             let t1 = (t0 + 256).min(sstride);
-            let Some(tile) = cols.get_mut(t0..t1) else { continue };
+            let tile = &mut cols[t0..t1];
+            // A block has at most ROWS rows, so `r` indexes a column of `cols`.
             for (r, srow) in sblock.chunks_exact(sstride).enumerate() {
-                for (col, &v) in tile.iter_mut().zip(srow.get(t0..t1).unwrap_or(&[])) {
-                    if let Some(slot) = col.get_mut(r) {
-                        *slot = v;
-                    }
+                for (col, &v) in tile.iter_mut().zip(&srow[t0..t1]) {
+                    col[r] = v;
                 }
             }
         }
@@ -186,7 +192,8 @@ fn horizontal_generic(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usiz
             c.bounds.iter().zip(c.weights.chunks_exact(c.ksize)).enumerate()
         {
             let mut acc = [[half; ROWS]; 3];
-            let taps = cols.get(xmin * 3..(xmin + n) * 3).unwrap_or(&[]);
+            // The taps of an output pixel lie inside the input row (`AxisCoeffs::bilinear`).
+            let taps = &cols[xmin * 3..(xmin + n) * 3];
             for (px, &w) in taps.chunks_exact(3).zip(k) {
                 for (a, col) in acc.iter_mut().zip(px) {
                     for (x, &v) in a.iter_mut().zip(col) {
@@ -197,11 +204,7 @@ fn horizontal_generic(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usiz
             // Shift and clamp in vectors, then one 3-byte store per row.
             let px: [[u8; ROWS]; 3] = acc.map(|a| a.map(clip8));
             for (r, drow) in dblock.chunks_exact_mut(dstride).enumerate() {
-                if let (Some(o), Some(&rv), Some(&gv), Some(&bv)) =
-                    (drow.get_mut(xx * 3..xx * 3 + 3), px[0].get(r), px[1].get(r), px[2].get(r))
-                {
-                    o.copy_from_slice(&[rv, gv, bv]);
-                }
+                drow[xx * 3..xx * 3 + 3].copy_from_slice(&[px[0][r], px[1][r], px[2][r]]);
             }
         }
     }
@@ -211,7 +214,7 @@ fn horizontal_generic(src: &[u8], sw: usize, sh: usize, dst: &mut [u8], dw: usiz
 /// row over the full width (vectorises).
 fn vertical(src: &[u8], w: usize, dst: &mut [u8], dh: usize, c: &AxisCoeffs) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if dejavu_simd::features().avx2 {
         // SAFETY: the CPU supports AVX2, checked just above.
         return unsafe { vertical_avx2(src, w, dst, dh, c) };
     }
@@ -231,16 +234,13 @@ fn vertical_generic(src: &[u8], w: usize, dst: &mut [u8], dh: usize, c: &AxisCoe
     let stride = w * 3;
     let mut acc = vec![0i32; stride];
     for (yy, drow) in dst.chunks_exact_mut(stride).enumerate().take(dh) {
-        let (Some(&(ymin, n)), Some(k)) =
-            (c.bounds.get(yy), c.weights.chunks_exact(c.ksize).nth(yy))
-        else {
-            continue;
-        };
+        // One bound and `ksize` weights per output row, whose taps lie inside the input
+        // (`AxisCoeffs::bilinear`).
+        let (ymin, n) = c.bounds[yy];
+        let k = &c.weights[yy * c.ksize..(yy + 1) * c.ksize];
         acc.fill(half);
         for (j, &wt) in k.iter().enumerate().take(n) {
-            let Some(srow) = src.get((ymin + j) * stride..(ymin + j + 1) * stride) else {
-                continue;
-            };
+            let srow = &src[(ymin + j) * stride..(ymin + j + 1) * stride];
             for (a, &v) in acc.iter_mut().zip(srow) {
                 *a += i32::from(v) * wt;
             }

@@ -152,9 +152,8 @@ struct Bound {
 fn integer_screen_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vnni")
+        let cpu = dejavu_simd::features();
+        cpu.avx512f && cpu.avx512bw && cpu.avx512vnni
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -211,7 +210,7 @@ impl QuantQuery {
 /// `Σ v_i`.
 fn quantise(q: &[f32], code: (f32, f32), exact: (f64, f64), w: &mut [i8]) -> (f64, u64) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if dejavu_simd::features().avx512f {
         // SAFETY: the CPU supports AVX-512F, checked just above.
         return unsafe { quantise_avx512(q, code, exact, w) };
     }
@@ -317,14 +316,12 @@ where
                 tiled_idots(&quant, codes, dim, r0, &wanted)
             };
             for (t_row, r) in (r0..r1).enumerate() {
-                let (Some(code), Some(row_codes), Some(&xn2), Some(want)) = (
-                    codes.rows.get(r),
-                    codes.codes.get(r * dim..(r + 1) * dim),
-                    norms.get(r),
-                    wanted.get(t_row),
-                ) else {
-                    continue;
-                };
+                // Every row below `end` has its code, codes and norm, and `wanted` one entry
+                // per row of the task: a row skipped here would be a candidate never screened.
+                let code = &codes.rows[r];
+                let row_codes = &codes.codes[r * dim..(r + 1) * dim];
+                let xn2 = norms[r];
+                let want = &wanted[t_row];
                 let (scale, offset) = (f64::from(code.scale), f64::from(code.offset));
                 let xn2 = f64::from(xn2);
                 for (i, (list, q)) in found.iter_mut().zip(group).enumerate() {
@@ -336,11 +333,9 @@ where
                     let (approx, err) = match quant.get(i) {
                         Some(qq) => {
                             // q·x = q̂·x̃ + (q − q̂)·x̃ + q·(x − x̃), and ||x̃|| <= ||x|| + ε.
-                            let wu = sums
-                                .get(t_row)
-                                .and_then(|s: &[i64; GROUP]| s.get(i))
-                                .copied()
-                                .unwrap_or(0);
+                            // One sum per row of the task and query of the group: a
+                            // missing one read as 0 would break the bound.
+                            let wu = sums[t_row][i];
                             let (d, rounding) = qq.dot(code, wu, dim);
                             (
                                 d,
@@ -556,7 +551,7 @@ unsafe fn idot_tile_vnni<const N: usize, const K: usize>(
 /// and in f64 across blocks.
 fn code_dot(q: &[f32], u: &[u8]) -> f64 {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if dejavu_simd::features().avx512f {
         // SAFETY: the CPU supports AVX-512F, checked just above.
         return unsafe { code_dot_avx512(q, u) };
     }

@@ -24,12 +24,12 @@ pub const NR: usize = 16 * NV;
 pub static FORCE_FALLBACK: std::sync::atomic::AtomicBool =
     std::sync::atomic::AtomicBool::new(false);
 
-/// Whether this CPU runs [`matmul_bias_act`] (AVX-512F; detection cached by `std`) and
+/// Whether this CPU runs [`matmul_bias_act`] (AVX-512F, [`dejavu_simd::features`]) and
 /// [`FORCE_FALLBACK`] is not set.
 pub fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f")
+        dejavu_simd::features().avx512f
             && !FORCE_FALLBACK.load(std::sync::atomic::Ordering::Relaxed)
     }
     #[cfg(not(target_arch = "x86_64"))]
