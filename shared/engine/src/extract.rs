@@ -7,7 +7,9 @@ use crate::{Backend, Descriptors, EngineError};
 
 /// Keeps the model's metadata beside a backend and turns images into descriptors.
 pub struct Extractor {
+    /// The network's metadata (name, preprocessing, layers).
     pub model: Model,
+    /// The backend that runs it.
     pub backend: Box<dyn Backend>,
     /// Made on first use of [`Extractor::describe`]; keeps its resize buffers between calls.
     pre: Option<Preprocessor>,
@@ -42,6 +44,7 @@ pub fn l2_normalize(v: &mut [f32]) -> bool {
 }
 
 impl Extractor {
+    /// An extractor of `model` on `backend`.
     pub fn new(model: Model, backend: Box<dyn Backend>) -> Self {
         Self { model, backend, pre: None, input: Vec::new() }
     }

@@ -4,6 +4,8 @@
 //! `dejavu-engine-wgpu`) answers to, the CPU backend, and the [`Extractor`] that turns images
 //! into L2-normalised whole-image descriptors taken from any set of named layers ("taps").
 
+#![warn(missing_docs)]
+
 pub mod cpu;
 mod extract;
 
@@ -15,6 +17,7 @@ use dejavu_net::Model;
 /// Which backend runs the network.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum BackendKind {
+    /// The CPU backend ([`CpuBackend`]).
     #[default]
     Cpu,
     /// A hardware GPU through wgpu; an error when there is none.
@@ -32,6 +35,8 @@ pub enum BackendKind {
 pub trait Backend: Send {
     /// Human-readable backend description ("cpu (2 threads)", "wgpu: NVIDIA H100 (Vulkan)").
     fn name(&self) -> String;
+    /// Runs `batch` images through the network up to the deepest of `taps` and returns each
+    /// tap's blob for the whole batch (see the trait's docs).
     fn forward(
         &mut self,
         input: &[f32],
@@ -40,32 +45,70 @@ pub trait Backend: Send {
     ) -> Result<Vec<Vec<f32>>, EngineError>;
 }
 
+/// Errors of planning and running a network.
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
+    /// A requested tap names no layer or blob of the network.
     #[error("model {model}: unknown layer or blob '{name}'; valid taps: {valid}")]
-    UnknownTap { model: String, name: String, valid: String },
+    UnknownTap {
+        /// The model.
+        model: String,
+        /// The tap asked for.
+        name: String,
+        /// The valid tap names, comma-separated.
+        valid: String,
+    },
+    /// The input slice does not hold `batch` images of the network's input shape.
     #[error(
         "model {model}: input has {got} values, expected {expected} ({batch} image(s) of {shape})"
     )]
-    InputSize { model: String, got: usize, expected: usize, batch: usize, shape: String },
+    InputSize {
+        /// The model.
+        model: String,
+        /// Values given.
+        got: usize,
+        /// Values expected.
+        expected: usize,
+        /// Images in the batch.
+        batch: usize,
+        /// One image's input shape.
+        shape: String,
+    },
+    /// The network cannot be planned or run as given (unsupported layer, bad weights, ...).
     #[error("model {model}: {message}")]
-    Invalid { model: String, message: String },
+    Invalid {
+        /// The model.
+        model: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// The backend failed (threads, device).
     #[error("backend {backend}: {message}")]
-    Backend { backend: String, message: String },
+    Backend {
+        /// The backend.
+        backend: String,
+        /// What failed.
+        message: String,
+    },
 }
 
 /// Descriptors of one layer for a set of images: `rows x dim`, each row L2-normalised.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Descriptors {
+    /// The tapped layer or blob.
     pub layer: String,
+    /// Values per descriptor.
     pub dim: usize,
+    /// The rows, image-major.
     pub data: Vec<f32>,
 }
 
 impl Descriptors {
+    /// Number of descriptors (images).
     pub fn rows(&self) -> usize {
         self.data.len().checked_div(self.dim).unwrap_or(0)
     }
+    /// Descriptor `i`, if there is one.
     pub fn row(&self, i: usize) -> Option<&[f32]> {
         self.data.get(i * self.dim..(i + 1) * self.dim)
     }

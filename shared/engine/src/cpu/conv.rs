@@ -1,5 +1,5 @@
 //! Convolution, one image at a time, with groups: pointwise, implicit on a phase-split grid
-//! ([`Grid`]), or im2col, into our kernel or the `gemm` crate (`docs/algorithms/cpu-engine.md`).
+//! (`Grid`), or im2col, into our kernel or the `gemm` crate (`docs/algorithms/cpu-engine.md`).
 //!
 //! For image `x` (`C_in x H x W`) and group `g`, the group's input channels are unrolled into a
 //! `K x N` column matrix (`K = C_in/groups * kh * kw`, `N = OH * OW`; row `(c, ki, kj)`, column
@@ -19,8 +19,11 @@ use super::matmul::{self, NR};
 /// A convolution ready to run: weights as `[C_out, K]` rows (BatchNorm/Scale possibly folded in).
 #[derive(Clone, Debug)]
 pub struct ConvKernel {
+    /// The layer's parameters (kernel, stride, padding, groups).
     pub p: ConvParams,
+    /// Input shape of one image.
     pub input: Shape,
+    /// Output shape of one image.
     pub output: Shape,
     /// `[num_output, c_in / group * kh * kw]`, row-major.
     pub weights: Vec<f32>,
@@ -579,6 +582,7 @@ const TILE_MIN_COLS: usize = 512;
 struct SendPtr(*mut f32);
 // SAFETY: only used to hand disjoint parts of one output to scoped worker threads.
 unsafe impl Sync for SendPtr {}
+// SAFETY: the same: disjoint parts only, each written by one thread.
 unsafe impl Send for SendPtr {}
 
 /// `c (m x n, row stride ldc) = a (m x k, stride lda) * b (k x n, stride ldb)`, single-threaded.

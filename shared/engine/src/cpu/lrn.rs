@@ -4,9 +4,12 @@
 
 use dejavu_net::{LrnParams, Shape};
 
+/// A local response normalisation layer (across channels).
 #[derive(Clone, Debug)]
 pub struct LrnKernel {
+    /// Window size, alpha, beta, k.
     pub p: LrnParams,
+    /// Input (= output) shape of one image.
     pub shape: Shape,
 }
 

@@ -7,15 +7,20 @@ use rayon::prelude::*;
 /// A fully connected layer: `y = W x + b` on the input flattened in C,H,W order.
 #[derive(Clone, Debug)]
 pub struct FcKernel {
+    /// Input values per image.
     pub inputs: usize,
+    /// Output neurons.
     pub outputs: usize,
     /// `[outputs, inputs]`, row-major.
     pub weights: Vec<f32>,
+    /// Per output neuron; zeros when the layer has no bias.
     pub bias: Vec<f32>,
+    /// Fused activation: `None`, or a ReLU with this negative slope (0 for plain ReLU).
     pub relu: Option<f32>,
 }
 
 impl FcKernel {
+    /// FLOPs per image (2 per multiply-add).
     pub fn flops(&self) -> u64 {
         2 * (self.inputs * self.outputs) as u64
     }
@@ -146,6 +151,7 @@ pub fn gemv(w: &[f32], k: usize, x: &[f32], y: &mut [f32]) {
 struct SendPtr(*mut f32);
 // SAFETY: used only to hand disjoint output columns to parallel GEMM calls.
 unsafe impl Sync for SendPtr {}
+// SAFETY: the same: disjoint output columns only, each written by one thread.
 unsafe impl Send for SendPtr {}
 
 /// `y = x * scale[c] + shift[c]` per channel, in place.

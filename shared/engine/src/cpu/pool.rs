@@ -1,9 +1,10 @@
 //! Max and average pooling with Caffe's semantics.
 //!
-//! Output size: `ceil((in + 2*pad - k) / stride) + 1` (or floor for [`RoundMode::Floor`]); with
-//! padding, a last window that would start inside the right/bottom padding is dropped. Each
-//! window is clipped to the padded input; average pooling divides by the size of that clipped
-//! window (padding included), then the window is clipped to the real input for reading.
+//! Output size: `ceil((in + 2*pad - k) / stride) + 1` (or floor for
+//! [`RoundMode::Floor`](dejavu_net::RoundMode::Floor)); with padding, a last window that would
+//! start inside the right/bottom padding is dropped. Each window is clipped to the padded input;
+//! average pooling divides by the size of that clipped window (padding included), then the
+//! window is clipped to the real input for reading.
 
 use dejavu_net::shapes::{pool_geometry, pool_out};
 use dejavu_net::{PoolMethod, PoolParams, Shape};
@@ -11,14 +12,23 @@ use dejavu_net::{PoolMethod, PoolParams, Shape};
 /// A pooling layer with its window resolved (global pooling becomes a full-input window).
 #[derive(Clone, Debug)]
 pub struct PoolKernel {
+    /// Max or average.
     pub method: PoolMethod,
+    /// Window height.
     pub kh: usize,
+    /// Window width.
     pub kw: usize,
+    /// Vertical stride.
     pub sh: usize,
+    /// Horizontal stride.
     pub sw: usize,
+    /// Vertical padding.
     pub ph: usize,
+    /// Horizontal padding.
     pub pw: usize,
+    /// Input shape of one image.
     pub input: Shape,
+    /// Output shape of one image.
     pub output: Shape,
 }
 

@@ -2,16 +2,27 @@
 
 use std::path::PathBuf;
 
-/// `../shared/models` beside the repository, or `None` (printing why the test skips).
+/// A requirement of the calling test that is missing here (data under `../shared`, a GPU
+/// adapter): under `DEJAVU_REQUIRE_DATA=1` (CI, which has both) the test fails naming it;
+/// otherwise this prints a `SKIP:` line and the caller returns.
+pub fn missing(what: &str) {
+    if std::env::var("DEJAVU_REQUIRE_DATA").as_deref() == Ok("1") {
+        panic!("DEJAVU_REQUIRE_DATA=1 and this test's requirement is missing: {what}");
+    }
+    println!("SKIP: {what} (DEJAVU_REQUIRE_DATA=1 makes this a failure)");
+}
+
+/// `../shared/models` beside the repository, or `None` ([`missing`]: the test skips, or fails
+/// under `DEJAVU_REQUIRE_DATA=1`).
 pub fn shared_models() -> Option<PathBuf> {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models");
     if p.join("README.md").is_file() {
         Some(p)
     } else {
-        println!(
-            "SKIP: {} not found (the ../shared data folder beside the repository)",
+        missing(&format!(
+            "{} not found (the ../shared data folder beside the repository)",
             p.display()
-        );
+        ));
         None
     }
 }
