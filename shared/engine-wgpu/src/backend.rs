@@ -12,7 +12,10 @@ use dejavu_net::{BlobShapes, LayerKind, Model, Tensor};
 
 use crate::GpuError;
 use crate::device::{AdapterChoice, Gpu};
-use crate::plan::{self, ConvGeom, Op, Plan, View};
+use crate::plan::{self, ConvGeom, Plan};
+
+mod encode;
+use encode::{Bind, Encoder};
 
 const WG: u32 = 256;
 /// Largest workgroup count along one dispatch dimension that every adapter supports.
@@ -29,6 +32,7 @@ const MAX_INSTANCES: usize = 8;
 /// Timings of the last [`Backend::forward`] call.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct GpuTimings {
+    /// Images in the call.
     pub batch: usize,
     /// Host wall time of the whole call: input upload, all kernels, read-back, copy-out.
     pub wall: Duration,
@@ -349,6 +353,7 @@ fn groups_1d(total: usize) -> [u32; 3] {
     [x, wgs.div_ceil(x), 1]
 }
 
+/// Buffers, dispatches and bind groups of `plan` at `batch` images.
 fn instantiate(
     gpu: &Gpu,
     kernels: &mut Kernels,
@@ -357,7 +362,6 @@ fn instantiate(
     batch: usize,
     model: &Model,
 ) -> Result<Instance, EngineError> {
-    use wgpu::util::DeviceExt;
     let device = &gpu.device;
     let buffers: Vec<wgpu::Buffer> = plan
         .phys
@@ -374,267 +378,48 @@ fn instantiate(
             })
         })
         .collect();
-    let phys = |v: &View| {
-        plan.phys_of_root
-            .get(v.root)
-            .copied()
-            .ok_or_else(|| plan::invalid(model, format!("root {} has no buffer", v.root)))
-    };
-    let stride = |v: &View| plan.phys.get(phys(v).unwrap_or(0)).copied().unwrap_or(0);
-    let view_stride = |v: &View| -> Result<usize, EngineError> {
-        // A view strides by its root's per-image length, not by the (possibly larger) buffer's.
-        plan.roots
-            .get(v.root)
-            .copied()
-            .ok_or_else(|| plan::invalid(model, format!("root {} missing", v.root)))
-    };
-    let _ = stride;
-
     // Collect dispatches with their parameter blocks and bindings first.
-    enum Bind {
-        Buf(usize),
-        Post(usize),
-        Weights(usize, usize),
-        Params,
-    }
-    struct Pending {
-        layer: String,
-        pipeline: wgpu::ComputePipeline,
-        params: [u32; PARAM_WORDS],
-        binds: Vec<Bind>,
-        groups: [u32; 3],
-    }
-    let mut pending: Vec<Pending> = Vec::new();
-    let mut posts: Vec<Vec<[f32; 2]>> = Vec::new();
-    let mut conv_chunks: Vec<&[Chunk]> = Vec::new();
-    let f = f32::to_bits;
+    let mut enc = Encoder::new(gpu, kernels, weights, plan, model, batch);
     for step in &plan.steps {
-        let mut push = |pipeline: wgpu::ComputePipeline,
-                        words: &[u32],
-                        binds: Vec<Bind>,
-                        groups: [u32; 3]| {
-            let mut params = [0u32; PARAM_WORDS];
-            for (p, w) in params.iter_mut().zip(words) {
-                *p = *w;
-            }
-            pending.push(Pending { layer: step.layer.clone(), pipeline, params, binds, groups });
-        };
-        match &step.op {
-            Op::Conv { layer, geom, src, dst, post, relu } => {
-                let chunks = weights.get(layer).ok_or_else(|| {
-                    plan::invalid(model, format!("layer '{layer}': weights not uploaded"))
-                })?;
-                let pipe = kernels.conv(device, geom.kh, geom.kw);
-                posts.push(post.clone());
-                let post_idx = posts.len() - 1;
-                conv_chunks.push(chunks);
-                let wi = conv_chunks.len() - 1;
-                let (i, o) = (geom.input, geom.output);
-                let cin_g = i.c / geom.group;
-                let cout_g = o.c / geom.group;
-                let n = batch * o.h * o.w;
-                // A whole-input kernel with a 1x1 output is a matrix-vector product per image.
-                let gemv = batch <= FC_MAX_BATCH
-                    && o.h == 1
-                    && o.w == 1
-                    && geom.kh == i.h
-                    && geom.kw == i.w
-                    && geom.ph == 0
-                    && geom.pw == 0
-                    && geom.group == 1;
-                for (ci, c) in chunks.iter().enumerate() {
-                    let m_first = c.group * cout_g + c.r0;
-                    if gemv {
-                        let words = [
-                            u(geom.k()),
-                            u(c.rows),
-                            u(batch),
-                            u(src.off),
-                            u(view_stride(src)?),
-                            u(dst.off + m_first),
-                            u(view_stride(dst)?),
-                            u(m_first),
-                            u32::from(relu.is_some()),
-                            f(relu.unwrap_or(0.0)),
-                        ];
-                        let groups = [u(c.rows.div_ceil(FC_ROWS)), 1, 1];
-                        if groups[0] > MAX_GROUPS {
-                            return Err(GpuError::Limit {
-                                adapter: gpu.describe(),
-                                message: format!("layer '{layer}' needs {groups:?} workgroups"),
-                            }
-                            .into());
-                        }
-                        push(
-                            kernels.fc.clone(),
-                            &words,
-                            vec![
-                                Bind::Buf(phys(src)?),
-                                Bind::Weights(wi, ci),
-                                Bind::Post(post_idx),
-                                Bind::Buf(phys(dst)?),
-                                Bind::Params,
-                            ],
-                            groups,
-                        );
-                        continue;
-                    }
-                    let words = [
-                        u(cin_g),
-                        u(i.h),
-                        u(i.w),
-                        u(o.h),
-                        u(o.w),
-                        u(geom.sh),
-                        u(geom.sw),
-                        u(geom.ph),
-                        u(geom.pw),
-                        u(c.rows),
-                        u(geom.k()),
-                        u(n),
-                        u(src.off + c.group * cin_g * i.h * i.w),
-                        u(view_stride(src)?),
-                        u(dst.off + m_first * o.h * o.w),
-                        u(view_stride(dst)?),
-                        u(m_first),
-                        u32::from(relu.is_some()),
-                        f(relu.unwrap_or(0.0)),
-                    ];
-                    let groups = [u(n.div_ceil(64)), u(c.rows.div_ceil(64)), 1];
-                    if groups[0] > MAX_GROUPS || groups[1] > MAX_GROUPS {
-                        return Err(GpuError::Limit {
-                            adapter: gpu.describe(),
-                            message: format!(
-                                "layer '{layer}' needs {groups:?} workgroups at batch {batch}"
-                            ),
-                        }
-                        .into());
-                    }
-                    push(
-                        pipe.clone(),
-                        &words,
-                        vec![
-                            Bind::Buf(phys(src)?),
-                            Bind::Weights(wi, ci),
-                            Bind::Post(post_idx),
-                            Bind::Buf(phys(dst)?),
-                            Bind::Params,
-                        ],
-                        groups,
-                    );
-                }
-            }
-            Op::Pool { src, dst, max, kh, kw, sh, sw, ph, pw } => {
-                let (i, o) = (src.shape, dst.shape);
-                let total = batch * o.len();
-                let words = [
-                    u(total),
-                    u(i.c),
-                    u(i.h),
-                    u(i.w),
-                    u(o.h),
-                    u(o.w),
-                    u(*kh),
-                    u(*kw),
-                    u(*sh),
-                    u(*sw),
-                    u(*ph),
-                    u(*pw),
-                    u32::from(!*max),
-                    u(src.off),
-                    u(view_stride(src)?),
-                    u(dst.off),
-                    u(view_stride(dst)?),
-                ];
-                push(
-                    kernels.pool.clone(),
-                    &words,
-                    vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params],
-                    groups_1d(total),
-                );
-            }
-            Op::Lrn { src, dst, p } => {
-                let s = src.shape;
-                let total = batch * s.len();
-                let words = [
-                    u(total),
-                    u(s.c),
-                    u(s.h * s.w),
-                    u(p.local_size),
-                    u(src.off),
-                    u(view_stride(src)?),
-                    u(dst.off),
-                    u(view_stride(dst)?),
-                    f(p.alpha / p.local_size as f32),
-                    f(p.beta),
-                    f(p.k),
-                ];
-                push(
-                    kernels.lrn.clone(),
-                    &words,
-                    vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params],
-                    groups_1d(total),
-                );
-            }
-            Op::Eltwise { view, post, relu } => {
-                let s = view.shape;
-                let total = batch * s.len();
-                posts.push(post.clone());
-                let words = [
-                    u(total),
-                    u(s.c),
-                    u(s.h * s.w),
-                    u(view.off),
-                    u(view_stride(view)?),
-                    u32::from(relu.is_some()),
-                    f(relu.unwrap_or(0.0)),
-                ];
-                push(
-                    kernels.eltwise.clone(),
-                    &words,
-                    vec![Bind::Buf(phys(view)?), Bind::Post(posts.len() - 1), Bind::Params],
-                    groups_1d(total),
-                );
-            }
-            Op::Softmax { view } => {
-                let s = view.shape;
-                let total = batch * s.h * s.w;
-                let words = [u(total), u(s.c), u(s.h * s.w), u(view.off), u(view_stride(view)?)];
-                push(
-                    kernels.softmax.clone(),
-                    &words,
-                    vec![Bind::Buf(phys(view)?), Bind::Params],
-                    groups_1d(total),
-                );
-            }
-            Op::Copy { src, dst } => {
-                if phys(src)? == phys(dst)? {
-                    return Err(plan::invalid(
-                        model,
-                        format!("layer '{}': copy within one buffer is not supported", step.layer),
-                    ));
-                }
-                let len = src.shape.len();
-                let total = batch * len;
-                let words = [
-                    u(total),
-                    u(len),
-                    u(src.off),
-                    u(view_stride(src)?),
-                    u(dst.off),
-                    u(view_stride(dst)?),
-                ];
-                push(
-                    kernels.copy.clone(),
-                    &words,
-                    vec![Bind::Buf(phys(src)?), Bind::Buf(phys(dst)?), Bind::Params],
-                    groups_1d(total),
-                );
-            }
-        }
+        enc.step(step)?;
     }
+    let mut readbacks = Vec::new();
+    for t in &plan.taps {
+        let bytes = (t.shape.len() * batch * 4) as u64;
+        let rb = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("tap read-back"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        readbacks.push((enc.phys(t)?, bytes, rb));
+    }
+    let input_phys = enc.phys(&plan.input)?;
+    let (passes, uniforms, post_bufs) = bind(gpu, model, &buffers, enc)?;
+    let queries = timestamp_queries(gpu, passes.len());
+    Ok(Instance {
+        buffers,
+        input_phys,
+        passes,
+        readbacks,
+        queries,
+        _uniforms: uniforms,
+        _posts: post_bufs,
+    })
+}
 
-    // One uniform buffer holding every parameter block at an aligned offset.
+/// Uploads the encoded dispatches' parameter blocks (one uniform buffer, each block at an
+/// aligned offset) and (scale, shift) buffers, and makes their bind groups: one pass per layer,
+/// the uniform and (scale, shift) buffers to keep alive.
+fn bind(
+    gpu: &Gpu,
+    model: &Model,
+    buffers: &[wgpu::Buffer],
+    enc: Encoder<'_>,
+) -> Result<(Vec<Pass>, wgpu::Buffer, Vec<wgpu::Buffer>), EngineError> {
+    use wgpu::util::DeviceExt;
+    let device = &gpu.device;
+    let Encoder { pending, posts, conv_chunks, .. } = enc;
     let align = (gpu.limits.min_uniform_buffer_offset_alignment as usize).max(PARAM_WORDS * 4);
     let mut bytes = vec![0u8; align * pending.len().max(1)];
     for (i, p) in pending.iter().enumerate() {
@@ -701,52 +486,35 @@ fn instantiate(
             _ => passes.push(Pass { label: p.layer, dispatches: vec![d] }),
         }
     }
+    Ok((passes, uniforms, post_bufs))
+}
 
-    let mut readbacks = Vec::new();
-    for t in &plan.taps {
-        let bytes = (t.shape.len() * batch * 4) as u64;
-        let rb = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("tap read-back"),
-            size: bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        readbacks.push((phys(t)?, bytes, rb));
+/// Timestamp queries around each of `passes` passes, where the adapter has them.
+fn timestamp_queries(gpu: &Gpu, passes: usize) -> Option<Queries> {
+    if !gpu.timestamps || passes == 0 {
+        return None;
     }
-    let queries = if gpu.timestamps && !passes.is_empty() {
-        let count = u((passes.len() * 2).min(wgpu::QUERY_SET_MAX_QUERIES as usize));
-        let set = device.create_query_set(&wgpu::QuerySetDescriptor {
-            label: Some("timestamps"),
-            ty: wgpu::QueryType::Timestamp,
-            count,
-        });
-        let size = u64::from(count) * 8;
-        let resolve = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("timestamps resolve"),
-            size,
-            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let read = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("timestamps read"),
-            size,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        Some(Queries { set, resolve, read, count })
-    } else {
-        None
-    };
-    let input_phys = phys(&plan.input)?;
-    Ok(Instance {
-        buffers,
-        input_phys,
-        passes,
-        readbacks,
-        queries,
-        _uniforms: uniforms,
-        _posts: post_bufs,
-    })
+    let device = &gpu.device;
+    let count = u((passes * 2).min(wgpu::QUERY_SET_MAX_QUERIES as usize));
+    let set = device.create_query_set(&wgpu::QuerySetDescriptor {
+        label: Some("timestamps"),
+        ty: wgpu::QueryType::Timestamp,
+        count,
+    });
+    let size = u64::from(count) * 8;
+    let resolve = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("timestamps resolve"),
+        size,
+        usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+        mapped_at_creation: false,
+    });
+    let read = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("timestamps read"),
+        size,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    Some(Queries { set, resolve, read, count })
 }
 
 /// Maps `buf` for reading and blocks until done.

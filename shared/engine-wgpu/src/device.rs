@@ -10,7 +10,9 @@ use crate::GpuError;
 /// Which kind of adapter to open.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum AdapterChoice {
+    /// A hardware GPU (discrete, integrated or virtual).
     Hardware,
+    /// A software adapter (lavapipe / llvmpipe).
     Software,
 }
 
@@ -93,7 +95,7 @@ pub fn hardware_available() -> bool {
     pick(AdapterChoice::Hardware).is_ok()
 }
 
-/// The adapter [`open`] would take for `choice`, described, or why there is none.
+/// The adapter `open` would take for `choice`, described, or why there is none.
 pub fn probe(choice: AdapterChoice) -> Result<String, GpuError> {
     pick(choice).map(|a| describe(&a.get_info()))
 }

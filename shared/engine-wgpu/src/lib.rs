@@ -18,6 +18,8 @@
 //!
 //! See `docs/algorithms/gpu.md` for the design.
 
+#![warn(missing_docs)]
+
 mod backend;
 mod device;
 mod plan;
@@ -31,14 +33,40 @@ use dejavu_net::Model;
 /// Errors of the wgpu backend (converted into [`EngineError::Backend`] at the trait boundary).
 #[derive(Debug, thiserror::Error)]
 pub enum GpuError {
+    /// No adapter of the kind asked for.
     #[error("no {wanted} found; adapters seen: {found}")]
-    NoAdapter { wanted: &'static str, found: String },
+    NoAdapter {
+        /// The kind asked for.
+        wanted: &'static str,
+        /// Every adapter seen.
+        found: String,
+    },
+    /// The adapter exists but gives no device.
     #[error("adapter {adapter}: cannot open a device: {message}")]
-    Device { adapter: String, message: String },
+    Device {
+        /// The adapter.
+        adapter: String,
+        /// wgpu's message.
+        message: String,
+    },
+    /// A wgpu operation failed (validation, mapping, polling).
     #[error("adapter {adapter}: {what}: {message}")]
-    Wgpu { adapter: String, what: String, message: String },
+    Wgpu {
+        /// The adapter.
+        adapter: String,
+        /// What was being done.
+        what: String,
+        /// wgpu's message.
+        message: String,
+    },
+    /// The network needs more than the device allows.
     #[error("adapter {adapter}: device limit: {message}")]
-    Limit { adapter: String, message: String },
+    Limit {
+        /// The adapter.
+        adapter: String,
+        /// Which limit, and what was needed.
+        message: String,
+    },
 }
 
 impl From<GpuError> for EngineError {

@@ -6,7 +6,7 @@
 
 use dejavu_engine::{Backend, CpuBackend};
 mod common;
-use common::{choice, have_adapter, rel_err};
+use common::{choice, have_adapter, missing, rel_err};
 use dejavu_engine_wgpu::WgpuBackend;
 use dejavu_net::{
     ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, Model, NetDef, PoolMethod,
@@ -404,7 +404,7 @@ fn alexnet_fc6_weights_split_across_storage_bindings() {
         .map(|s| std::path::PathBuf::from(s).join("models/prototxt/bvlc_alexnet.prototxt"))
         .unwrap_or(proto);
     if !proto.is_file() {
-        eprintln!("SKIPPED: {} not found (../shared beside the repository)", proto.display());
+        missing(&format!("{} not found (../shared beside the repository)", proto.display()));
         return;
     }
     if !have_adapter() {

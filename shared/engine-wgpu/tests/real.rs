@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use dejavu_engine::{Backend, CpuBackend, l2_normalize};
 mod common;
-use common::{choice, have_adapter, rel_err};
+use common::{choice, have_adapter, missing, rel_err};
 use dejavu_engine_wgpu::WgpuBackend;
 use dejavu_net::{Model, WeightsOrigin};
 
@@ -25,10 +25,10 @@ fn shared_models() -> Option<PathBuf> {
     if p.is_dir() {
         Some(p)
     } else {
-        eprintln!(
-            "SKIPPED: {} not found (../shared beside the repository, or set DEJAVU_SHARED)",
+        missing(&format!(
+            "{} not found (../shared beside the repository, or set DEJAVU_SHARED)",
             p.display()
-        );
+        ));
         None
     }
 }
@@ -113,7 +113,7 @@ fn nearest(q: &[f32], refs: &[Vec<f32>]) -> usize {
 fn corridor_descriptors_give_the_same_nearest_neighbours() {
     let frames = workspace().join("data/corridor");
     if !frames.join("ref").is_dir() || !frames.join("query").is_dir() {
-        eprintln!("SKIPPED: {} (bundled corridor frames) not found", frames.display());
+        missing(&format!("{} (bundled corridor frames) not found", frames.display()));
         return;
     }
     if !have_adapter() {
@@ -166,12 +166,15 @@ fn places365_squeezenet_batchnorm_leaky_relu_matches_cpu() {
     // real weights. Research-use weights live only in ../shared.
     let m = registry("squeezenet-places365");
     if !matches!(m.weights_origin, WeightsOrigin::Pretrained(_)) {
-        eprintln!("SKIPPED: squeezenet-places365 weights not found ({})", m.source);
+        missing(&format!("squeezenet-places365 weights not found ({})", m.source));
         return;
     }
     let frames = workspace().join("data/corridor/ref");
-    if !frames.is_dir() || !have_adapter() {
-        eprintln!("SKIPPED: {} not found or no adapter", frames.display());
+    if !frames.is_dir() {
+        missing(&format!("{} (bundled corridor frames) not found", frames.display()));
+        return;
+    }
+    if !have_adapter() {
         return;
     }
     let (w, h) = (m.preprocess.input_w, m.preprocess.input_h);

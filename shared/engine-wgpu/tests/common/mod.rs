@@ -1,5 +1,5 @@
-//! Helpers shared by the wgpu integration tests: which adapter to run on, the skip rule, and the
-//! relative L2 error every parity check uses.
+//! Helpers shared by the wgpu integration tests: which adapter to run on, the skip rule
+//! ([`missing`]), and the relative L2 error every parity check uses.
 
 use dejavu_engine_wgpu::{AdapterChoice, probe};
 
@@ -11,6 +11,17 @@ pub fn choice() -> AdapterChoice {
     }
 }
 
+/// A requirement of the calling test that is missing here (data under `../shared`, a GPU
+/// adapter): under `DEJAVU_REQUIRE_DATA=1` (CI, which has both) the test fails naming it;
+/// otherwise this prints a `SKIP:` line and the caller returns.
+pub fn missing(what: &str) {
+    if std::env::var("DEJAVU_REQUIRE_DATA").as_deref() == Ok("1") {
+        panic!("DEJAVU_REQUIRE_DATA=1 and this test's requirement is missing: {what}");
+    }
+    println!("SKIP: {what} (DEJAVU_REQUIRE_DATA=1 makes this a failure)");
+}
+
+/// Whether the adapter of [`choice`] can be created here ([`missing`] when not).
 pub fn have_adapter() -> bool {
     match probe(choice()) {
         Ok(a) => {
@@ -18,12 +29,13 @@ pub fn have_adapter() -> bool {
             true
         }
         Err(e) => {
-            eprintln!("SKIPPED: no {:?} wgpu adapter can be created here: {e}", choice());
+            missing(&format!("no {:?} wgpu adapter can be created here: {e}", choice()));
             false
         }
     }
 }
 
+/// Relative L2 error `||a − b|| / ||b||`.
 pub fn rel_err(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len(), "length mismatch");
     let num: f64 = a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum();
