@@ -50,7 +50,7 @@ pub const FV_MIN_POSTERIOR: f32 = 1e-4;
 /// `u_k = 1/(n sqrt w_k) sum_i g_ik (x_i - m_k) / sigma_k`,
 /// `v_k = 1/(n sqrt(2 w_k)) sum_i g_ik ((x_i - m_k)^2 / sigma_k^2 - 1)`,
 ///
-/// then signed square root and L2. Posteriors below [`FV_MIN_POSTERIOR`] are skipped.
+/// then signed square root and L2. Posteriors below `FV_MIN_POSTERIOR` are skipped.
 pub fn fisher_encode(descs: &[f32], gmm: &Gmm) -> Vec<f32> {
     let (k, d) = (gmm.k(), gmm.dim());
     let n = descs.len() / d;

@@ -14,29 +14,69 @@ pub enum HandcraftedError {
     #[error(
         "{method} needs a vocabulary: train one (Vocabulary::train) or load one (Vocabulary::load)"
     )]
-    MissingVocabulary { method: Method },
+    MissingVocabulary {
+        /// The method.
+        method: Method,
+    },
     /// A vocabulary trained for another method was handed to an extractor.
     #[error("vocabulary was trained for {found}, but the extractor is {expected}")]
-    VocabularyMismatch { expected: Method, found: Method },
+    VocabularyMismatch {
+        /// The extractor's method.
+        expected: Method,
+        /// The vocabulary's.
+        found: Method,
+    },
     /// GIST takes no vocabulary.
     #[error("gist takes no vocabulary (it has no learned part)")]
     UnexpectedVocabulary,
     /// The image cannot be described (too small, empty).
     #[error("image of {width}x{height} pixels cannot be described: {reason}")]
-    BadImage { width: u32, height: u32, reason: String },
+    BadImage {
+        /// Its width.
+        width: u32,
+        /// Its height.
+        height: u32,
+        /// Why it cannot be described.
+        reason: String,
+    },
     /// Training could not proceed (too few images or descriptors, degenerate data).
     #[error("vocabulary training for {method} failed: {reason}")]
-    Training { method: Method, reason: String },
+    Training {
+        /// The method trained for.
+        method: Method,
+        /// What went wrong.
+        reason: String,
+    },
     /// Fitting a model (k-means, PCA, GMM) failed on the data given.
     #[error("fitting {model} failed: {reason}")]
-    Fit { model: &'static str, reason: String },
+    Fit {
+        /// The model fitted.
+        model: &'static str,
+        /// What went wrong.
+        reason: String,
+    },
     /// Reading or writing a file failed.
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
     /// A training image could not be decoded.
     #[error("{}: cannot decode image: {source}", path.display())]
-    Decode { path: PathBuf, source: image::ImageError },
+    Decode {
+        /// The file.
+        path: PathBuf,
+        /// The decoder's error.
+        source: image::ImageError,
+    },
     /// A vocabulary file is not in the documented format (wrong magic, truncated, bad checksum, NaN).
     #[error("{}: not a valid dejavu vocabulary file: {reason}", path.display())]
-    Format { path: PathBuf, reason: String },
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
 }

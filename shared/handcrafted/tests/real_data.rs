@@ -1,9 +1,13 @@
-//! End-to-end sanity on real images from `../shared` (skipped, with a message, when absent):
+//! End-to-end sanity on real images from `../shared` (skipped, with a message, when absent;
+//! failed under `DEJAVU_REQUIRE_DATA=1`):
 //! Gardens Point day_right queries against day_left references (same light, lateral shift).
 //! Vocabularies are trained on Corridor, a different dataset, so no query is ever a training image.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
+use common::missing;
 use dejavu_handcrafted::{HandcraftedExtractor, Method, TrainingParams, Vocabulary};
 
 fn shared() -> Option<PathBuf> {
@@ -13,7 +17,7 @@ fn shared() -> Option<PathBuf> {
     let ok = p.join("datasets/gardens_point_walking/day_left/Image000.jpg").exists()
         && p.join("datasets/vprbench_corridor/ref/0000000.jpg").exists();
     if !ok {
-        eprintln!("skipping: ../shared datasets not found at {} (set DEJAVU_SHARED)", p.display());
+        missing(&format!("../shared datasets not found at {} (set DEJAVU_SHARED)", p.display()));
     }
     ok.then_some(p)
 }

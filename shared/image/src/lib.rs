@@ -5,6 +5,8 @@
 //! conversion to the network's BGR, mean-subtracted, scaled C,H,W input, and seeded photometric
 //! transforms for the synthetic lighting suite.
 
+#![warn(missing_docs)]
+
 pub mod decode;
 pub mod error;
 pub mod input;

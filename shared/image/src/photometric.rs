@@ -41,7 +41,9 @@ pub enum Photometric {
 /// A named transform of the suite.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Transform {
+    /// Its name in reports.
     pub name: &'static str,
+    /// What it does to the image.
     pub op: Photometric,
 }
 

@@ -1,9 +1,13 @@
 //! Decoding (formats, grey, errors), the Pillow-exact resize against fixtures made with
 //! Pillow (tests/data/README.md), preprocessing layout, and — when `../shared` is present —
-//! how close our preprocessing of cat.jpg is to the golden inputs.
+//! how close our preprocessing of cat.jpg is to the golden inputs (without it the test skips,
+//! or fails under `DEJAVU_REQUIRE_DATA=1`).
+
+mod common;
 
 use std::path::{Path, PathBuf};
 
+use common::missing;
 use dejavu_image::{ImageError, Preprocessor, decode_rgb, load_rgb, resize_rgb, to_input};
 use dejavu_net::{Preprocess, ResizeMode};
 
@@ -128,7 +132,7 @@ fn read_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
 fn cat_golden_input_closeness() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/models");
     if !models.is_dir() {
-        eprintln!("skipping: {} not found (../shared beside the repository)", models.display());
+        missing(&format!("{} not found (../shared beside the repository)", models.display()));
         return;
     }
     let cat = load_rgb(&models.join("images/cat.jpg")).expect("cat");

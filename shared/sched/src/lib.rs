@@ -8,21 +8,61 @@
 //! shorter slice than the running one preempts it at once instead of waiting for the tick.
 //! Older kernels ignore it, which [`set_current_slice`] reports.
 
+#![warn(missing_docs)]
+
 use rustix::thread::{CpuSet, Pid, sched_getaffinity, sched_setaffinity};
 
 /// Why a thread could not be placed as asked.
 #[derive(Debug, thiserror::Error)]
 pub enum SchedError {
+    /// A CPU number beyond what a CPU set can hold.
     #[error("{key} = {cpus:?}: CPU {cpu} is beyond the {max} CPUs a set can name")]
-    TooLarge { key: String, cpus: Vec<usize>, cpu: usize, max: usize },
+    TooLarge {
+        /// The config key.
+        key: String,
+        /// The CPUs it lists.
+        cpus: Vec<usize>,
+        /// The CPU out of range.
+        cpu: usize,
+        /// CPUs a set can name.
+        max: usize,
+    },
+    /// CPUs the process may not use.
     #[error("{key} = {cpus:?}: not among the CPUs this process may use ({allowed:?})")]
-    NotAllowed { key: String, cpus: Vec<usize>, allowed: Vec<usize> },
+    NotAllowed {
+        /// The config key.
+        key: String,
+        /// The CPUs it lists.
+        cpus: Vec<usize>,
+        /// The CPUs the process may use.
+        allowed: Vec<usize>,
+    },
+    /// The kernel refused the affinity.
     #[error("{key} = {cpus:?}: cannot set the affinity of thread {tid}: {source}")]
-    Affinity { key: String, cpus: Vec<usize>, tid: i32, source: std::io::Error },
+    Affinity {
+        /// The config key.
+        key: String,
+        /// The CPUs it lists.
+        cpus: Vec<usize>,
+        /// The thread.
+        tid: i32,
+        /// The kernel's error.
+        source: std::io::Error,
+    },
+    /// The kernel refused the slice request.
     #[error("{key} = {us} µs: cannot request the slice: {source}")]
-    Slice { key: String, us: u64, source: std::io::Error },
+    Slice {
+        /// The config key.
+        key: String,
+        /// The slice asked for, µs.
+        us: u64,
+        /// The kernel's error.
+        source: std::io::Error,
+    },
+    /// The process's CPU set cannot be read.
     #[error("cannot read the CPUs this process may use: {0}")]
     Read(std::io::Error),
+    /// The process's threads cannot be listed.
     #[error("cannot list this process's threads (/proc/self/task): {0}")]
     Threads(std::io::Error),
 }
