@@ -1,10 +1,14 @@
 //! Agreement with the independent numpy implementation of the same networks and protocol
 //! (issue 3, item 9): SqueezeNet v1.1 on Gardens Point day_right -> night_right at ±2 frames.
 //! Runs the whole pipeline - manifest, real weights, CPU engine, cache, dejavu-index search,
-//! scoring - on ../shared data; skips with a printed reason when the data or weights are absent.
+//! scoring - on ../shared data; skips with a printed reason when the data or weights are absent
+//! (fails under `DEJAVU_REQUIRE_DATA=1`).
+
+mod common;
 
 use std::path::{Path, PathBuf};
 
+use common::missing;
 use dejavu_eval::cache::Cache;
 use dejavu_eval::describers::CnnDescriber;
 use dejavu_eval::run::{self, Describer};
@@ -20,17 +24,17 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         .map(PathBuf::from)
         .unwrap_or_else(|| workspace().join("../shared/datasets"));
     if !root.join("gardens_point_walking/night_right").is_dir() {
-        eprintln!(
-            "skipped: Gardens Point not found under {} (set DEJAVU_DATA_ROOT)",
+        missing(&format!(
+            "Gardens Point not found under {} (set DEJAVU_DATA_ROOT)",
             root.display()
-        );
+        ));
         return;
     }
     let search = dejavu_net::SearchPath::standard(&[], "test");
     let model = match dejavu_net::load_model("squeezenet", &search) {
         Ok(m) if matches!(m.weights_origin, dejavu_net::WeightsOrigin::Pretrained(_)) => m,
         Ok(_) | Err(_) => {
-            eprintln!("skipped: pretrained squeezenet weights not found ({})", search.describe());
+            missing(&format!("pretrained squeezenet weights not found ({})", search.describe()));
             return;
         }
     };
@@ -54,6 +58,9 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         tolerance: None,
         lighting: false,
         progress: false,
+        matchers: vec![dejavu_eval::sequence::Matcher::Single],
+        sequence: Default::default(),
+        speed: false,
     };
     let eval = run::evaluate(&[dataset], &mut describers, &opts).unwrap_or_else(|e| panic!("{e}"));
     for (layer, want) in expected {

@@ -1,8 +1,12 @@
 //! The shipped manifests and ground-truth loaders on the real data in `../shared/datasets`
-//! (skipped with a printed reason when it is absent), and the bad-input errors.
+//! (skipped with a printed reason when it is absent, failed under `DEJAVU_REQUIRE_DATA=1`), and
+//! the bad-input errors.
+
+mod common;
 
 use std::path::{Path, PathBuf};
 
+use common::missing;
 use dejavu_eval::groundtruth::{GroundTruth, read_mat};
 use dejavu_eval::manifest::Stride;
 use dejavu_eval::{Dataset, Kind, Manifest};
@@ -18,7 +22,7 @@ fn data_root() -> Option<PathBuf> {
     if p.is_dir() {
         Some(p)
     } else {
-        eprintln!("skipped: no dataset folder at {} (set DEJAVU_DATA_ROOT)", p.display());
+        missing(&format!("no dataset folder at {} (set DEJAVU_DATA_ROOT)", p.display()));
         None
     }
 }
