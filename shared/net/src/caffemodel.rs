@@ -2,6 +2,10 @@
 //! own subset of caffe.proto (`proto/caffe.proto`, compiled by protox in build.rs). Both V2
 //! `layer` records and legacy V1 `layers` (and V0 inside them) are read; blobs are matched to
 //! the network definition by layer name and checked blob by blob.
+//!
+//! Hostile input is bounded (`docs/LIMITS.md`): files of at most [`MAX_WEIGHTS_BYTES`] (mean
+//! images [`MAX_MEAN_BYTES`]), message nesting at most prost's recursion limit (100), and every
+//! tensor's size comes from the network definition, never from the file.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -10,6 +14,7 @@ use prost::Message;
 
 use crate::error::NetError;
 use crate::graph::NetDef;
+use crate::limits::{MAX_MEAN_BYTES, MAX_WEIGHTS_BYTES, read_capped};
 use crate::shapes::BlobShapes;
 use crate::weights::{Tensor, Weights, param_specs, same_shape};
 
@@ -59,8 +64,7 @@ fn layer_blobs(net: &pb::NetParameter) -> BTreeMap<&str, &[pb::BlobProto]> {
 
 /// Read a `.caffemodel` and take from it every blob `net` needs.
 pub fn load_caffemodel(path: &Path, net: &NetDef) -> Result<Weights, NetError> {
-    let bytes =
-        std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
+    let bytes = read_capped(path, MAX_WEIGHTS_BYTES, "caffemodel")?;
     let shapes = net.blob_shapes().map_err(|e| e.in_file(path))?;
     weights_from_caffemodel(&bytes, path, net, &shapes)
 }
@@ -74,6 +78,14 @@ pub fn weights_from_caffemodel(
     net: &NetDef,
     shapes: &BlobShapes,
 ) -> Result<Weights, NetError> {
+    if bytes.len() as u64 > MAX_WEIGHTS_BYTES {
+        return Err(NetError::TooLarge {
+            file: file.to_owned(),
+            what: "caffemodel".into(),
+            size: bytes.len() as u64,
+            limit: MAX_WEIGHTS_BYTES,
+        });
+    }
     let decoded = pb::NetParameter::decode(bytes).map_err(|e| NetError::WeightsFormat {
         file: file.to_owned(),
         format: "caffemodel (Caffe NetParameter protobuf)",
@@ -173,24 +185,42 @@ pub fn encode_caffemodel(net: &NetDef, weights: &Weights) -> Vec<u8> {
 /// Per-channel mean of a Caffe mean image (`*.binaryproto`, a BlobProto `1 x C x H x W`), in
 /// the file's channel order (B, G, R for Caffe models).
 pub fn read_mean_binaryproto(path: &Path) -> Result<Vec<f32>, NetError> {
-    let bytes =
-        std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
-    let blob = pb::BlobProto::decode(bytes.as_slice()).map_err(|e| NetError::WeightsFormat {
-        file: path.to_owned(),
+    let bytes = read_capped(path, MAX_MEAN_BYTES, "mean image (binaryproto)")?;
+    mean_from_binaryproto(&bytes, path)
+}
+
+/// Per-channel mean of mean-image bytes (see [`read_mean_binaryproto`]); `file` names the
+/// source in errors.
+pub fn mean_from_binaryproto(bytes: &[u8], file: &Path) -> Result<Vec<f32>, NetError> {
+    if bytes.len() as u64 > MAX_MEAN_BYTES {
+        return Err(NetError::TooLarge {
+            file: file.to_owned(),
+            what: "mean image (binaryproto)".into(),
+            size: bytes.len() as u64,
+            limit: MAX_MEAN_BYTES,
+        });
+    }
+    let blob = pb::BlobProto::decode(bytes).map_err(|e| NetError::WeightsFormat {
+        file: file.to_owned(),
         format: "binaryproto (Caffe BlobProto)",
         problem: e.to_string(),
     })?;
     let shape = blob_shape(&blob);
     let data = blob_data(&blob);
-    let (c, plane) = match shape.as_slice() {
-        [_, c, h, w] | [c, h, w] if c * h * w == data.len() && *c > 0 => (*c, h * w),
-        _ => {
-            return Err(NetError::WeightsFormat {
-                file: path.to_owned(),
-                format: "binaryproto (Caffe BlobProto)",
-                problem: format!("shape {shape:?} does not fit {} values as C x H x W", data.len()),
-            });
-        }
+    let fits = |c: usize, h: usize, w: usize| {
+        let plane = h.checked_mul(w).filter(|&p| p > 0)?;
+        (c > 0 && plane.checked_mul(c) == Some(data.len())).then_some((c, plane))
+    };
+    let found = match shape.as_slice() {
+        [_, c, h, w] | [c, h, w] => fits(*c, *h, *w),
+        _ => None,
+    };
+    let Some((c, plane)) = found else {
+        return Err(NetError::WeightsFormat {
+            file: file.to_owned(),
+            format: "binaryproto (Caffe BlobProto)",
+            problem: format!("shape {shape:?} does not fit {} values as C x H x W", data.len()),
+        });
     };
     Ok(data
         .chunks(plane)

@@ -12,6 +12,12 @@ pub enum NetError {
         source: std::io::Error,
     },
 
+    /// A file larger than the limit for its kind (see `docs/LIMITS.md`).
+    #[error(
+        "{file}: {what} is {size} bytes, larger than the limit of {limit} bytes (docs/LIMITS.md)"
+    )]
+    TooLarge { file: PathBuf, what: String, size: u64, limit: u64 },
+
     /// A prototxt that is not valid protobuf text format.
     #[error("{file}:{line}:{col}: syntax error: {message}")]
     Syntax { file: PathBuf, line: usize, col: usize, message: String },

@@ -14,9 +14,17 @@ impl Shape {
     pub const fn new(c: usize, h: usize, w: usize) -> Self {
         Self { c, h, w }
     }
-    /// Number of values per image (the descriptor dimension of this blob).
+    /// Number of values per image (the descriptor dimension of this blob). Saturates instead of
+    /// wrapping; shape inference refuses any blob over [`crate::limits::MAX_BLOB_VALUES`].
     pub const fn len(&self) -> usize {
-        self.c * self.h * self.w
+        self.c.saturating_mul(self.h).saturating_mul(self.w)
+    }
+    /// Number of values per image, `None` when it overflows `usize`.
+    pub const fn checked_len(&self) -> Option<usize> {
+        match self.c.checked_mul(self.h) {
+            Some(ch) => ch.checked_mul(self.w),
+            None => None,
+        }
     }
     pub const fn is_empty(&self) -> bool {
         self.len() == 0

@@ -7,6 +7,7 @@
 pub mod caffemodel;
 pub mod error;
 pub mod graph;
+pub mod limits;
 pub mod model;
 pub mod prototxt;
 pub mod registry;

@@ -8,6 +8,9 @@
 //! an unknown layer type, or a parameter value we cannot honour (dilation, `WITHIN_CHANNEL` LRN,
 //! stochastic pooling, concat on another axis), is an error naming the file and layer. Layers
 //! restricted to the TRAIN phase by `include { phase: TRAIN }` are left out.
+//!
+//! Hostile input is bounded (`docs/LIMITS.md`): at most [`MAX_PROTOTXT_BYTES`] of text, blocks
+//! nested at most [`MAX_PROTOTXT_DEPTH`] deep, and no size parameter above [`MAX_PARAM_VALUE`].
 
 use std::path::Path;
 
@@ -16,11 +19,18 @@ use crate::graph::{
     ConvParams, InnerProductParams, Layer, LayerKind, LrnParams, NetDef, PoolMethod, PoolParams,
     RoundMode, Shape,
 };
+use crate::limits::{MAX_PARAM_VALUE, MAX_PROTOTXT_BYTES, MAX_PROTOTXT_DEPTH, read_capped};
 
 /// Read and parse a prototxt file, then check that its graph fits together (shape inference).
 pub fn load_prototxt(path: &Path) -> Result<NetDef, NetError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| NetError::Io { file: path.to_owned(), source })?;
+    let bytes = read_capped(path, MAX_PROTOTXT_BYTES as u64, "prototxt")?;
+    let text = String::from_utf8(bytes).map_err(|_| NetError::Io {
+        file: path.to_owned(),
+        source: std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            "stream did not contain valid UTF-8",
+        ),
+    })?;
     let net = parse_prototxt(&text, path)?;
     net.blob_shapes().map_err(|e| e.in_file(path))?;
     Ok(net)
@@ -28,7 +38,15 @@ pub fn load_prototxt(path: &Path) -> Result<NetDef, NetError> {
 
 /// Parse prototxt text; `file` is only used in error messages. Does not run shape inference.
 pub fn parse_prototxt(text: &str, file: &Path) -> Result<NetDef, NetError> {
-    let fields = Parser::new(text, file).parse_message(None)?;
+    if text.len() > MAX_PROTOTXT_BYTES {
+        return Err(NetError::TooLarge {
+            file: file.to_owned(),
+            what: "prototxt".into(),
+            size: text.len() as u64,
+            limit: MAX_PROTOTXT_BYTES as u64,
+        });
+    }
+    let fields = Parser::new(text, file).parse_message(None, 0)?;
     interpret(&fields, file)
 }
 
@@ -198,11 +216,21 @@ impl<'a> Parser<'a> {
         Ok(self.peeked.as_ref())
     }
 
-    /// Fields until `close` (or end of input for the top level).
+    /// Fields until `close` (or end of input for the top level); `depth` is the number of
+    /// enclosing blocks, at most [`MAX_PROTOTXT_DEPTH`].
     fn parse_message(
         &mut self,
         close: Option<(char, usize, usize)>,
+        depth: usize,
     ) -> Result<Vec<Field>, NetError> {
+        if depth > MAX_PROTOTXT_DEPTH {
+            let (l, c) = close.map_or((self.line, self.col), |(_, l, c)| (l, c));
+            return Err(self.err(
+                l,
+                c,
+                format!("blocks nested more than {MAX_PROTOTXT_DEPTH} deep (docs/LIMITS.md)"),
+            ));
+        }
         let mut fields = Vec::new();
         loop {
             let Some((tok, line, col)) = self.next()? else {
@@ -242,7 +270,7 @@ impl<'a> Parser<'a> {
             match tok {
                 Tok::Punct(open @ ('{' | '<')) => {
                     let close_c = if open == '{' { '}' } else { '>' };
-                    let body = self.parse_message(Some((close_c, vl, vc)))?;
+                    let body = self.parse_message(Some((close_c, vl, vc)), depth + 1)?;
                     fields.push(Field { name, line, col, value: Value::Msg(body) });
                 }
                 Tok::Punct('[') if colon => {
@@ -256,7 +284,7 @@ impl<'a> Parser<'a> {
                             Tok::Punct(',') => continue,
                             Tok::Punct(o @ ('{' | '<')) => {
                                 let cc = if o == '{' { '}' } else { '>' };
-                                let body = self.parse_message(Some((cc, l, c)))?;
+                                let body = self.parse_message(Some((cc, l, c)), depth + 1)?;
                                 fields.push(Field {
                                     name: name.clone(),
                                     line: l,
@@ -379,12 +407,19 @@ impl<'a> Msg<'a> {
     }
     fn parse_uint(&self, f: &'a Field) -> Result<usize, NetError> {
         let s = self.scalar_text(f)?;
-        s.parse::<usize>().map_err(|_| {
+        let v = s.parse::<usize>().map_err(|_| {
             self.err(format!(
                 "{}:{}: '{}' must be a non-negative integer, found '{s}'",
                 f.line, f.col, f.name
             ))
-        })
+        })?;
+        if v > MAX_PARAM_VALUE {
+            return Err(self.err(format!(
+                "{}:{}: '{}' is {v}, larger than the limit of {MAX_PARAM_VALUE} (docs/LIMITS.md)",
+                f.line, f.col, f.name
+            )));
+        }
+        Ok(v)
     }
     fn uint(&self, name: &str) -> Result<Option<usize>, NetError> {
         self.last(name).map(|f| self.parse_uint(f)).transpose()

@@ -22,6 +22,7 @@ use std::path::{Path, PathBuf};
 use crate::caffemodel::{load_caffemodel, read_mean_binaryproto, weights_from_caffemodel};
 use crate::error::NetError;
 use crate::graph::NetDef;
+use crate::limits::{MAX_WEIGHTS_BYTES, read_capped};
 use crate::model::{Model, Preprocess, ResizeMode, WeightsOrigin};
 use crate::prototxt::{load_prototxt, parse_prototxt};
 use crate::weights::Weights;
@@ -525,13 +526,11 @@ pub fn load_model_dir(dir: &Path) -> Result<Model, NetError> {
         Some(path) => {
             let w = match path.extension().and_then(|e| e.to_str()) {
                 Some("caffemodel") => {
-                    let bytes = std::fs::read(&path)
-                        .map_err(|source| NetError::Io { file: path.clone(), source })?;
+                    let bytes = read_capped(&path, MAX_WEIGHTS_BYTES, "caffemodel")?;
                     weights_from_caffemodel(&bytes, &path, &net, &shapes)?
                 }
                 _ => {
-                    let bytes = std::fs::read(&path)
-                        .map_err(|source| NetError::Io { file: path.clone(), source })?;
+                    let bytes = read_capped(&path, MAX_WEIGHTS_BYTES, "safetensors file")?;
                     Weights::from_safetensors(&bytes, &path, &net, &shapes)?
                 }
             };

@@ -8,6 +8,10 @@
 //! - element-wise layers (ReLU, LRN, Dropout, Softmax, BatchNorm, Scale) keep the shape and may
 //!   work in place (top == bottom).
 //!
+//! All arithmetic is checked, and no blob may exceed [`MAX_BLOB_VALUES`] per image, no learned
+//! tensor [`MAX_TENSOR_VALUES`], and a network's learned values [`MAX_NET_PARAMS`] in all
+//! (`docs/LIMITS.md`), so a definition that passes shape inference is safe to allocate for.
+//!
 //! It also resolves *taps*: the names a user may ask a descriptor of. A tap is a blob name
 //! ("conv1", "fire6/concat", "pool5/7x7_s1"), whose value is taken after the last layer that
 //! writes the blob (so in-place ReLUs are included, as `net.blobs[...]` in Caffe), or a layer
@@ -17,6 +21,7 @@ use std::collections::BTreeMap;
 
 use crate::error::NetError;
 use crate::graph::{Layer, LayerKind, NetDef, PoolParams, RoundMode, Shape};
+use crate::limits::{MAX_BLOB_VALUES, MAX_NET_PARAMS, MAX_TENSOR_VALUES, product_within};
 
 /// Shapes of every blob of a network, per image.
 #[derive(Clone, Debug, PartialEq)]
@@ -118,6 +123,7 @@ impl NetDef {
             layer_index: BTreeMap::new(),
             net: self.name.clone(),
         };
+        let mut params = 0usize;
         for (i, layer) in self.layers.iter().enumerate() {
             let err = |problem: String| NetError::Graph {
                 net: self.name.clone(),
@@ -137,6 +143,22 @@ impl NetDef {
                 ins.push(s);
             }
             let shape = layer_output(layer, &ins).map_err(err)?;
+            match shape.checked_len() {
+                Some(n) if n <= MAX_BLOB_VALUES => {}
+                _ => {
+                    return Err(err(format!(
+                        "output {shape} holds more than {MAX_BLOB_VALUES} values per image (docs/LIMITS.md)"
+                    )));
+                }
+            }
+            params = layer_params(layer, &ins)
+                .and_then(|n| params.checked_add(n))
+                .filter(|&n| n <= MAX_NET_PARAMS)
+                .ok_or_else(|| {
+                    err(format!(
+                        "learned parameters exceed the limits of {MAX_TENSOR_VALUES} values per tensor and {MAX_NET_PARAMS} per network (docs/LIMITS.md)"
+                    ))
+                })?;
             if layer.tops.len() != 1 {
                 return Err(err(format!("has {} tops, expected exactly 1", layer.tops.len())));
             }
@@ -192,6 +214,26 @@ fn is_elementwise(kind: &LayerKind) -> bool {
     )
 }
 
+/// Learned values of a layer on inputs `ins` (its largest tensor within [`MAX_TENSOR_VALUES`]),
+/// `None` past a limit. The tensors are those of [`crate::weights::param_specs`].
+fn layer_params(layer: &Layer, ins: &[Shape]) -> Option<usize> {
+    let c_in = ins.first().map_or(0, |s| s.c);
+    let tensor = |dims: &[usize]| product_within(dims, MAX_TENSOR_VALUES);
+    match &layer.kind {
+        LayerKind::Convolution(p) => {
+            let w = tensor(&[p.num_output, c_in / p.group.max(1), p.kernel_h, p.kernel_w])?;
+            w.checked_add(if p.bias_term { p.num_output } else { 0 })
+        }
+        LayerKind::InnerProduct(p) => {
+            let w = tensor(&[p.num_output, ins.first()?.checked_len()?])?;
+            w.checked_add(if p.bias_term { p.num_output } else { 0 })
+        }
+        LayerKind::BatchNorm { .. } => c_in.checked_mul(2)?.checked_add(1),
+        LayerKind::Scale { bias_term } => c_in.checked_mul(if *bias_term { 2 } else { 1 }),
+        _ => Some(0),
+    }
+}
+
 fn one_input(ins: &[Shape]) -> Result<Shape, String> {
     match ins {
         [s] => Ok(*s),
@@ -199,16 +241,23 @@ fn one_input(ins: &[Shape]) -> Result<Shape, String> {
     }
 }
 
+/// `input + 2 pad`, checked.
+fn padded(input: usize, pad: usize) -> Result<usize, String> {
+    pad.checked_mul(2)
+        .and_then(|p| p.checked_add(input))
+        .ok_or_else(|| format!("input {input} plus padding {pad} on both sides overflows"))
+}
+
 /// Caffe's convolution output size along one axis.
 pub fn conv_out(input: usize, kernel: usize, stride: usize, pad: usize) -> Result<usize, String> {
     if stride == 0 || kernel == 0 {
         return Err(format!("kernel {kernel} and stride {stride} must be positive"));
     }
-    let padded = input + 2 * pad;
+    let padded = padded(input, pad)?;
     if padded < kernel {
         return Err(format!("kernel {kernel} larger than padded input {padded}"));
     }
-    Ok((padded - kernel) / stride + 1)
+    ((padded - kernel) / stride).checked_add(1).ok_or_else(|| "output size overflows".into())
 }
 
 /// Caffe's pooling output size along one axis (ceil rounding plus the padded-window clip, or
@@ -226,16 +275,21 @@ pub fn pool_out(
     if pad >= kernel {
         return Err(format!("pad {pad} must be smaller than kernel {kernel}"));
     }
-    let padded = input + 2 * pad;
+    let padded = padded(input, pad)?;
     if padded < kernel {
         return Err(format!("kernel {kernel} larger than padded input {padded}"));
     }
     let span = padded - kernel;
     let mut out = match round {
-        RoundMode::Ceil => span.div_ceil(stride) + 1,
-        RoundMode::Floor => span / stride + 1,
-    };
-    if pad > 0 && (out - 1) * stride >= input + pad {
+        RoundMode::Ceil => span.div_ceil(stride),
+        RoundMode::Floor => span / stride,
+    }
+    .checked_add(1)
+    .ok_or("output size overflows")?;
+    // out >= 1 and (out - 1) * stride <= span + stride - 1 < padded + stride: no overflow
+    // for values that passed `padded`, but checked all the same.
+    let last = (out - 1).checked_mul(stride).ok_or("pooling window offset overflows")?;
+    if pad > 0 && last >= input + pad {
         out -= 1;
     }
     Ok(out)
@@ -305,14 +359,14 @@ fn layer_output(layer: &Layer, ins: &[Shape]) -> Result<Shape, String> {
             let Some(first) = ins.first() else {
                 return Err("Concat needs at least one bottom".into());
             };
-            let mut c = 0;
+            let mut c = 0usize;
             for (k, s) in ins.iter().enumerate() {
                 if s.h != first.h || s.w != first.w {
                     return Err(format!(
                         "bottom {k} is {s}, but bottom 0 is {first}: spatial sizes must agree"
                     ));
                 }
-                c += s.c;
+                c = c.checked_add(s.c).ok_or("concatenated channels overflow")?;
             }
             Ok(Shape::new(c, first.h, first.w))
         }

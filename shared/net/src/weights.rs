@@ -6,6 +6,7 @@ use std::path::Path;
 
 use crate::error::NetError;
 use crate::graph::{LayerKind, NetDef};
+use crate::limits::{MAX_SAFETENSORS_HEADER, MAX_WEIGHTS_BYTES, read_capped};
 use crate::shapes::BlobShapes;
 
 /// A dense f32 tensor in row-major order (Caffe / PyTorch layout, e.g. OIHW for kernels).
@@ -16,8 +17,9 @@ pub struct Tensor {
 }
 
 impl Tensor {
+    /// Number of values the shape calls for (saturating: a shape this large is never valid).
     pub fn numel(&self) -> usize {
-        self.shape.iter().product()
+        self.shape.iter().fold(1usize, |n, &d| n.saturating_mul(d))
     }
 }
 
@@ -145,11 +147,36 @@ fn check_finite(file: &Path, tensor: &str, data: &[f32]) -> Result<(), NetError>
     Ok(())
 }
 
+/// The file and header size limits of a safetensors image (the header length is the first 8
+/// bytes, little-endian).
+fn check_safetensors_size(bytes: &[u8], file: &Path) -> Result<(), NetError> {
+    let too_large = |what: &str, size: u64, limit: u64| NetError::TooLarge {
+        file: file.to_owned(),
+        what: what.to_owned(),
+        size,
+        limit,
+    };
+    if bytes.len() as u64 > MAX_WEIGHTS_BYTES {
+        return Err(too_large("safetensors file", bytes.len() as u64, MAX_WEIGHTS_BYTES));
+    }
+    if let Some(n) = bytes.first_chunk::<8>().map(|b| u64::from_le_bytes(*b))
+        && n > MAX_SAFETENSORS_HEADER
+    {
+        return Err(NetError::WeightsFormat {
+            file: file.to_owned(),
+            format: "safetensors",
+            problem: format!(
+                "header length {n} is larger than the limit of {MAX_SAFETENSORS_HEADER} bytes (docs/LIMITS.md)"
+            ),
+        });
+    }
+    Ok(())
+}
+
 impl Weights {
     /// Read a `.safetensors` file and take from it every blob `net` needs.
     pub fn load_safetensors(path: &Path, net: &NetDef) -> Result<Weights, NetError> {
-        let bytes =
-            std::fs::read(path).map_err(|source| NetError::Io { file: path.to_owned(), source })?;
+        let bytes = read_capped(path, MAX_WEIGHTS_BYTES, "safetensors file")?;
         let shapes = net.blob_shapes().map_err(|e| e.in_file(path))?;
         Self::from_safetensors(&bytes, path, net, &shapes)
     }
@@ -170,6 +197,7 @@ impl Weights {
         net: &NetDef,
         shapes: &BlobShapes,
     ) -> Result<Weights, NetError> {
+        check_safetensors_size(bytes, file)?;
         let st =
             safetensors::SafeTensors::deserialize(bytes).map_err(|e| NetError::WeightsFormat {
                 file: file.to_owned(),
