@@ -268,7 +268,7 @@ fn read_full(r: &mut impl Read, buf: &mut [u8]) -> io::Result<usize> {
     Ok(got)
 }
 
-fn read_header(file: &mut File, path: &Path) -> Result<Header, MapFileError> {
+fn read_header(file: &mut impl Read, path: &Path) -> Result<Header, MapFileError> {
     let bad = |reason: String| MapFileError::BadHeader { path: path.to_path_buf(), reason };
     let mut fixed = [0u8; FIXED_HEADER];
     let n = read_full(file, &mut fixed).map_err(io_err(path, "read header"))?;
@@ -370,14 +370,16 @@ fn encode_record(buf: &mut Vec<u8>, seq: u64, timestamp_ns: u64, descriptor: &[f
     buf.extend_from_slice(&crc.to_le_bytes());
 }
 
-/// Reads header and records; never writes. Returns the map, the header, the end offset of the
-/// last good record and the torn tail (not yet saved or truncated).
-fn load_from(
-    file: &mut File,
+/// Reads header and records from `file`, `file_len` bytes long; never writes. Returns the map,
+/// the header, the end offset of the last good record and the torn tail (not yet saved or
+/// truncated). Memory is bounded by `file_len`: records are only reserved for as far as the
+/// file's length backs them (see `docs/LIMITS.md`).
+fn load_from<R: Read + Seek>(
+    file: &mut R,
+    file_len: u64,
     path: &Path,
     want: Option<&MapSpec>,
 ) -> Result<(Map, Header, u64, Option<TornTail>), MapFileError> {
-    let file_len = file.metadata().map_err(io_err(path, "stat"))?.len();
     file.seek(SeekFrom::Start(0)).map_err(io_err(path, "seek"))?;
     let header = read_header(file, path)?;
     if let Some(want) = want {
@@ -453,6 +455,24 @@ fn load_from(
         saved_to: None,
     });
     Ok((map, header, good_end, torn))
+}
+
+/// [`load_from`] without a wanted spec, with its report: what the read-only loaders return.
+fn load_read_only<R: Read + Seek>(
+    file: &mut R,
+    file_len: u64,
+    path: &Path,
+) -> Result<(Map, LoadReport), MapFileError> {
+    let (map, header, _, torn_tail) = load_from(file, file_len, path, None)?;
+    let records = map.len();
+    let report = LoadReport {
+        path: path.to_path_buf(),
+        created: false,
+        created_unix_ns: header.created_unix_ns,
+        records,
+        torn_tail,
+    };
+    Ok((map, report))
 }
 
 fn unix_ns_now() -> u64 {
@@ -541,18 +561,17 @@ impl MapFile {
     pub fn load(path: impl AsRef<Path>) -> Result<(Map, LoadReport), MapFileError> {
         let path = path.as_ref();
         let mut file = File::open(path).map_err(io_err(path, "open"))?;
-        let (map, header, _, torn_tail) = load_from(&mut file, path, None)?;
-        let records = map.len();
-        Ok((
-            map,
-            LoadReport {
-                path: path.to_path_buf(),
-                created: false,
-                created_unix_ns: header.created_unix_ns,
-                records,
-                torn_tail,
-            },
-        ))
+        let file_len = file.metadata().map_err(io_err(path, "stat"))?.len();
+        load_read_only(&mut file, file_len, path)
+    }
+
+    /// Reads a map file image held in memory, as [`MapFile::load`] reads a file (a torn tail is
+    /// reported, a bad header or a corrupt record is an error); `path` names it in errors.
+    pub fn load_bytes(
+        bytes: &[u8],
+        path: impl AsRef<Path>,
+    ) -> Result<(Map, LoadReport), MapFileError> {
+        load_read_only(&mut io::Cursor::new(bytes), bytes.len() as u64, path.as_ref())
     }
 
     /// Reads only the header of the map file at `path` (model, layer, dim), without modifying
@@ -607,7 +626,9 @@ impl MapFile {
                 return Err(MapFileError::Io { path: path.to_path_buf(), op: "lock", source: e });
             }
         }
-        let (map, header, good_end, mut torn_tail) = load_from(&mut file, path, Some(spec))?;
+        let file_len = file.metadata().map_err(io_err(path, "stat"))?.len();
+        let (map, header, good_end, mut torn_tail) =
+            load_from(&mut file, file_len, path, Some(spec))?;
         if let Some(t) = torn_tail.as_mut() {
             t.saved_to = Some(save_tail(&mut file, path, t)?);
             file.set_len(good_end).map_err(io_err(path, "truncate torn tail"))?;

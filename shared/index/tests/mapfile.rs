@@ -354,3 +354,68 @@ fn a_huge_dim_in_a_short_file_does_not_allocate_a_record() {
     assert_eq!(map.len(), 0);
     assert_eq!(report.torn_tail.map(|t| (t.offset, t.bytes)), Some((h, 10)));
 }
+
+#[test]
+fn loading_bytes_reads_what_loading_the_file_reads() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("m.djv");
+    write_map(&path, 5, 4, FlushPolicy::Never);
+    let mut bytes = std::fs::read(&path).expect("read");
+    bytes.extend_from_slice(&[7u8; 9]); // a torn tail
+    std::fs::write(&path, &bytes).expect("write");
+    let (from_file, file_report) = MapFile::load(&path).expect("load");
+    let (from_bytes, bytes_report) = MapFile::load_bytes(&bytes, &path).expect("load bytes");
+    assert_eq!(file_report, bytes_report);
+    assert_eq!(from_file.len(), 4);
+    let rows = |m: &dejavu_index::Map| -> Vec<(u64, u64, Vec<f32>)> {
+        m.records().map(|r| (r.seq, r.timestamp_ns, r.descriptor.to_vec())).collect()
+    };
+    assert_eq!(rows(&from_file), rows(&from_bytes));
+}
+
+/// A header with every field as given (the CRC made to match), for hostile values.
+fn raw_header(len: u32, dim: u32, rec: u32, model_len: u16, names: &[u8]) -> Vec<u8> {
+    let mut h = Vec::new();
+    h.extend_from_slice(b"DJVUMAP\0");
+    h.extend_from_slice(&1u32.to_le_bytes());
+    h.extend_from_slice(&len.to_le_bytes());
+    h.extend_from_slice(&dim.to_le_bytes());
+    h.extend_from_slice(&rec.to_le_bytes());
+    h.extend_from_slice(&42u64.to_le_bytes());
+    h.extend_from_slice(&model_len.to_le_bytes());
+    h.extend_from_slice(names);
+    let crc = crc32c::crc32c(&h);
+    h.extend_from_slice(&crc.to_le_bytes());
+    h
+}
+
+#[test]
+fn hostile_header_sizes_are_refused_naming_the_file() {
+    let f = Path::new("hostile.djv");
+    let bad = |bytes: &[u8]| {
+        let e = MapFile::load_bytes(bytes, f).expect_err("hostile header accepted");
+        assert!(e.to_string().contains("hostile.djv"), "{e}");
+        e.to_string()
+    };
+    // header length past the largest possible header, or past the end of the file
+    let mut h = handmade_header("m", "l", 2);
+    h[12..16].copy_from_slice(&u32::MAX.to_le_bytes());
+    assert!(bad(&h).contains("out of range"));
+    h[12..16].copy_from_slice(&60_000u32.to_le_bytes());
+    assert!(bad(&h).contains("ends inside"));
+    // a name length past the end of the header (the CRC matches, the length lies)
+    let e = bad(&raw_header(42, 2, 28, u16::MAX, b"m\x01\x00l"));
+    assert!(e.contains("ends inside the model name"), "{e}");
+    // dim and record length that only agree modulo 2^32
+    let e = bad(&raw_header(42, 1 << 30, 20, 1, b"m\x01\x00l"));
+    assert!(e.contains("disagree"), "{e}");
+    let e = bad(&raw_header(42, 0, 20, 1, b"m\x01\x00l"));
+    assert!(e.contains("disagree"), "{e}");
+    // the largest dim whose record length fits in 32 bits, in a file of one header: no
+    // allocation of its 4 GiB record
+    let dim = (u32::MAX - 20) / 4;
+    let (map, report) =
+        MapFile::load_bytes(&raw_header(42, dim, 20 + 4 * dim, 1, b"m\x01\x00l"), f)
+            .expect("empty map");
+    assert_eq!((map.len(), report.torn_tail), (0, None));
+}
