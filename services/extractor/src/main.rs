@@ -15,8 +15,12 @@
 //!
 //! After each frame it hands a credit back to ingest on `frames/done` (back-pressure). Frames
 //! with an unknown pixel format, an impossible size or another protocol version are logged and
-//! skipped; the extractor keeps running. End of stream is forwarded to the mapper, then the
-//! extractor exits 0.
+//! skipped; the extractor keeps running. End of stream is forwarded to the mapper; the extractor
+//! exits 0 once the mapper acknowledges it (until then a rewound ingest may send frames again).
+//!
+//! What can never work is refused before any frame, naming the key, with exit status
+//! `EXIT_PERMANENT` (the supervisor does not retry): a layer the model lacks, more threads than
+//! CPUs, a layer larger than `transport.max_descriptor_dim`, a model that cannot be loaded.
 
 use std::collections::VecDeque;
 use std::fmt::Write as _;
@@ -30,13 +34,14 @@ use dejavu_protocol::ports::DescriptorPublisher;
 use dejavu_protocol::{
     Config, DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns,
 };
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use tracing::{info, info_span, warn};
 
-/// How long the extractor waits for the mapper's acks before going on without them (a mapper
-/// that is gone for good, or refuses descriptors without acking).
-const MAPPER_ACK_TIMEOUT: Duration = Duration::from_secs(10);
+/// While the ack window is full, a warning this often (the extractor keeps waiting: going on
+/// would overflow the descriptor queue; a restarted mapper's reset ack releases the window).
+const ACK_WAIT_WARNING: Duration = Duration::from_secs(10);
 
 /// Event ids on `frames/done` (see dejavu-ingest).
 const DONE_FRAME: usize = 1;
@@ -62,9 +67,57 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
-            std::process::ExitCode::FAILURE
+            if e.downcast_ref::<Permanent>().is_some() {
+                std::process::ExitCode::from(dejavu_protocol::EXIT_PERMANENT)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
         }
     }
+}
+
+/// An error no restart can fix: exit status `EXIT_PERMANENT`, not retried by the supervisor.
+#[derive(Debug)]
+struct Permanent(String);
+
+impl std::fmt::Display for Permanent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Permanent {}
+
+fn permanent(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::Error::new(Permanent(e.to_string()))
+}
+
+/// The descriptor size of each configured layer, refusing a layer the model lacks or one larger
+/// than a descriptor sample can hold.
+fn check_layers(cfg: &Config, model: &dejavu_net::Model) -> Result<Vec<usize>> {
+    let shapes = model
+        .net
+        .blob_shapes()
+        .map_err(|e| permanent(format!("model.name '{}': {e}", cfg.model.name)))?;
+    let mut dims = Vec::new();
+    for layer in &cfg.model.layers {
+        let tap = shapes.resolve_tap(&model.net, layer).map_err(|e| {
+            permanent(format!(
+                "model.layers: '{layer}' is not a layer of model '{}': {e}",
+                model.name
+            ))
+        })?;
+        let dim = tap.shape.len();
+        if dim > cfg.transport.max_descriptor_dim {
+            return Err(permanent(format!(
+                "transport.max_descriptor_dim = {} is below the {dim} values of layer '{layer}' \
+                 (model.layers): raise it to at least {dim}",
+                cfg.transport.max_descriptor_dim
+            )));
+        }
+        dims.push(dim);
+    }
+    Ok(dims)
 }
 
 fn backend_kind(s: &str) -> BackendKind {
@@ -114,14 +167,17 @@ fn place_main_thread(
 }
 
 fn run(args: &Args) -> Result<()> {
-    let cfg = Config::load(&args.config)?;
+    let cfg = Config::load(&args.config).map_err(permanent)?;
     // One engine thread per CPU the process may use, counted before the layout below narrows
     // this thread's CPUs: the main thread and the workers share the work.
-    let threads = if cfg.model.threads == 0 {
-        std::thread::available_parallelism().map_or(1, |n| n.get())
-    } else {
-        cfg.model.threads
-    };
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if cfg.model.threads > cpus {
+        return Err(permanent(format!(
+            "model.threads = {}: this machine gives the process {cpus} CPU(s); use at most {cpus} (0 = all)",
+            cfg.model.threads
+        )));
+    }
+    let threads = if cfg.model.threads == 0 { cpus } else { cfg.model.threads };
     let start_cpus = dejavu_sched::current_affinity()?;
     let layout = cfg.cpu.resolved(&start_cpus);
     // The engine's workers, started below, inherit this.
@@ -130,7 +186,8 @@ fn run(args: &Args) -> Result<()> {
     dirs.extend(repo_models(&args.config));
     let search = dejavu_net::SearchPath::standard(&dirs, "--models-dir / repository models/");
     let model = dejavu_net::load_model(&cfg.model.name, &search)
-        .with_context(|| format!("model.name '{}'", cfg.model.name))?;
+        .map_err(|e| permanent(format!("model.name '{}': {e}", cfg.model.name)))?;
+    check_layers(&cfg, &model)?;
     let backend =
         dejavu_engine_wgpu::open_backend(backend_kind(&cfg.model.backend), &model, threads)
             .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
@@ -161,6 +218,9 @@ fn run(args: &Args) -> Result<()> {
     let window = cfg.transport.descriptor_in_flight;
     let mut unacked: VecDeque<u64> = VecDeque::with_capacity(window + 1);
     let mut blocked_since: Option<u64> = None;
+    let mut warned_at = 0u64;
+    // end of stream forwarded: exit once the mapper acknowledges it
+    let mut eos_forwarded = false;
     let ws = ports.waitset()?;
     let _g = ws.attach_notification(&frames_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
     let _g2 = ws.attach_notification(&map_updates).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
@@ -184,23 +244,50 @@ fn run(args: &Args) -> Result<()> {
             // Take the next frame only while fewer than `window` descriptors wait for the
             // mapper's ack: a slower mapper then slows ingest down (through the frame credits)
             // instead of overflowing the descriptor queue, which would drop descriptors.
+            // A stored, duplicate or refused (gap) descriptor is answered: it leaves the window.
+            // A reset (a restarted mapper) answers them all: what the old one held is lost and
+            // ingest sends it again.
             while let Some(a) = acks.receive().map_err(|e| anyhow!("acks receive: {e:?}"))? {
-                if a.check_version().is_ok() && !a.is_end_of_stream() {
+                if a.check_version().is_err() {
+                    continue;
+                }
+                if a.is_end_of_stream() {
+                    if eos_forwarded {
+                        info!(frames, bad, "the mapper acknowledged end of stream");
+                        break 'run;
+                    }
+                } else if a.flags & dejavu_protocol::ACK_RESET != 0 {
+                    if !unacked.is_empty() {
+                        info!(
+                            waiting = unacked.len(),
+                            "the mapper (re)started: not waiting for the previous one's acks"
+                        );
+                    }
+                    unacked.clear();
+                } else {
                     while unacked.front().is_some_and(|&s| s <= a.seq) {
                         unacked.pop_front();
                     }
                 }
             }
             if unacked.len() >= window {
-                let since = *blocked_since.get_or_insert_with(now_ns);
-                if now_ns() - since < MAPPER_ACK_TIMEOUT.as_nanos() as u64 {
-                    break;
+                let now = now_ns();
+                let since = *blocked_since.get_or_insert(now);
+                if now - since.max(warned_at) >= ACK_WAIT_WARNING.as_nanos() as u64 {
+                    warned_at = now;
+                    warn!(
+                        unacked = unacked.len(),
+                        "no ack from the mapper for {:.0} s; waiting (frames stay with ingest)",
+                        (now - since) as f64 * 1e-9
+                    );
                 }
-                warn!(
-                    unacked = unacked.len(),
-                    "no ack from the mapper for {MAPPER_ACK_TIMEOUT:?}; going on without"
-                );
-                unacked.clear();
+                // A publisher hands its history to a new subscriber (a restarted mapper) only
+                // when it updates its connections, which sending does: blocked here, it must do
+                // so itself, or the new mapper never sees the frames it is to acknowledge.
+                if let Err(e) = publisher.update_connections() {
+                    warn!("descriptors: connecting to a new mapper: {e:?}");
+                }
+                break;
             }
             if let Some(since) = blocked_since.take() {
                 duty.ack_wait += now_ns().saturating_sub(since);
@@ -222,15 +309,20 @@ fn run(args: &Args) -> Result<()> {
             if h.check_version().is_ok() && h.is_end_of_stream() {
                 drop(sample);
                 let mut eos = publisher.loan_slice_uninit(0).map_err(|e| anyhow!("loan: {e:?}"))?;
-                *eos.user_header_mut() =
-                    DescriptorHeader { flags: FLAG_END_OF_STREAM, ..DescriptorHeader::new(h.seq) };
+                *eos.user_header_mut() = DescriptorHeader {
+                    flags: FLAG_END_OF_STREAM,
+                    prev_seq: h.prev_seq,
+                    generation: h.generation,
+                    ..DescriptorHeader::new(h.seq)
+                };
                 eos.write_from_fn(|_| 0.0)
                     .send()
                     .map_err(|e| anyhow!("send end of stream: {e:?}"))?;
                 let _ = desc_ready.notify();
                 credit();
-                info!(frames, bad, "end of stream forwarded");
-                break 'run;
+                eos_forwarded = true;
+                info!(frames, bad, "end of stream forwarded; waiting for the mapper's ack");
+                continue;
             }
             'frame: {
                 let _span = info_span!("frame", seq = h.seq).entered();
@@ -399,6 +491,8 @@ fn publish(
         preprocess_ns: st.preprocess_ns,
         forward_ns: st.forward_ns,
         prev_publish_ns: st.prev_publish_ns,
+        prev_seq: h.prev_seq,
+        generation: h.generation,
         ..DescriptorHeader::new(h.seq)
     };
     let mut s = s.write_from_slice(row); // loaned with row.len() values: the lengths match

@@ -15,19 +15,34 @@
 //! `dejavu up` uses it when it restarts a crashed ingest, with the last seq the mapper
 //! acknowledged (frames published after it are sent again; the mapper drops seqs it already
 //! holds, so the map gets no duplicates).
+//!
+//! Nothing is lost downstream either: each frame names its predecessor (`prev_seq`) and
+//! generation, ingest follows the mapper's acks, and a restarted extractor or mapper, or a frame
+//! the mapper refused because one before it is missing, rewinds the traversal to the frame
+//! after the map's end (`resume.rs`). With `source.fps > 0` ingest still never has more frames
+//! outstanding than the extractor's queue holds, so a slow or restarting extractor delays
+//! frames instead of overwriting them. A finite source ends when the mapper acknowledges end of
+//! stream. Images decode as strictly as `dejavu describe` (a truncated JPEG is skipped with a
+//! warning and counted); what can never work (a missing source) exits with `EXIT_PERMANENT`.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use dejavu_protocol::ports::{FramePublisher, IpcListener};
-use dejavu_protocol::{Config, FrameHeader, PixelFormat, Ports, now_ns};
+use dejavu_protocol::ports::{AckSubscriber, FramePublisher, IpcListener};
+use dejavu_protocol::{Config, EXIT_PERMANENT, FrameHeader, NO_SEQ, PixelFormat, Ports, now_ns};
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use image::ImageDecoder;
 use tracing::{info, info_span, warn};
+
+mod folders;
+mod resume;
+mod strict;
+
+use resume::{Resume, Step};
 
 /// Event ids on `frames/done`: a consumed frame, and "the extractor (re)started with an empty queue".
 pub const DONE_FRAME: usize = 1;
@@ -59,9 +74,22 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
-            std::process::ExitCode::FAILURE
+            if e.downcast_ref::<Permanent>().is_some() {
+                std::process::ExitCode::from(EXIT_PERMANENT)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
         }
     }
+}
+
+/// An error no restart can fix (a missing source): exit status `EXIT_PERMANENT`.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Permanent(String);
+
+fn permanent(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::Error::new(Permanent(e.to_string()))
 }
 
 /// The images of the configured source, in traversal order.
@@ -71,9 +99,10 @@ fn source_images(cfg: &Config) -> Result<Vec<PathBuf>> {
             m,
             dejavu_eval::manifest::resolve_data_root(None).as_deref(),
         )
-        .with_context(|| format!("source.manifest {}", m.display()))?;
+        .map_err(|e| permanent(format!("source.manifest {}: {e}", m.display())))?;
+        // a manifest's ground truth indexes frames by number: its numbering check stays an error
         let ds = dejavu_eval::dataset::Dataset::open(&manifest)
-            .with_context(|| format!("source.manifest {}", m.display()))?;
+            .map_err(|e| permanent(format!("source.manifest {}: {e}", m.display())))?;
         // two-run: reference traversal first, then the query traversal
         let mut v = ds.references.clone();
         v.extend(ds.queries.iter().cloned());
@@ -81,10 +110,12 @@ fn source_images(cfg: &Config) -> Result<Vec<PathBuf>> {
     }
     let mut v = Vec::new();
     for f in &cfg.source.folders {
-        v.extend(
-            dejavu_eval::dataset::list_images(f)
-                .with_context(|| format!("source.folders entry {}", f.display()))?,
-        );
+        let (files, warnings) = folders::list(f)
+            .map_err(|e| permanent(format!("source.folders entry {}: {e}", f.display())))?;
+        for w in warnings {
+            warn!("source.folders entry {}: {w}", f.display());
+        }
+        v.extend(files);
     }
     Ok(v)
 }
@@ -93,25 +124,34 @@ struct Outcome {
     stop: bool,
 }
 
-/// Waits on the `frames/done` listener until `pred` holds, a termination signal arrives or
-/// `timeout` passes. Returns false on a termination request.
+/// Waits on the `frames/done` listener (credits, the extractor's reset) and on `map/updates`
+/// (acks) until one wakes it, a termination signal arrives or `timeout` passes.
 struct Pacer<'a> {
     ws: &'a WaitSet<dejavu_protocol::Ipc>,
     done: &'a IpcListener,
+    updates: &'a IpcListener,
     in_flight: u64,
+    /// A (re)started extractor announced itself: what it held is lost, send it again.
+    reset: bool,
 }
 
 impl Pacer<'_> {
     fn drain_events(&mut self) -> Result<()> {
         let mut in_flight = self.in_flight;
+        let mut reset = false;
         self.done
             .try_wait(|ev| match ev.id.as_value() {
                 DONE_FRAME => in_flight = in_flight.saturating_sub(ev.count.max(1)),
-                DONE_RESET => in_flight = 0,
+                DONE_RESET => {
+                    in_flight = 0;
+                    reset = true;
+                }
                 _ => {}
             })
             .map_err(|e| anyhow::anyhow!("frames/done listener: {e:?}"))?;
         self.in_flight = in_flight;
+        self.reset |= reset;
+        let _ = self.updates.try_wait(|_| {});
         Ok(())
     }
 
@@ -132,113 +172,175 @@ impl Pacer<'_> {
 const CREDIT_TIMEOUT: Duration = Duration::from_secs(10);
 
 fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
-    let cfg = Config::load(config)?;
+    let cfg = Config::load(config).map_err(permanent)?;
     let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
     dejavu_sched::pin_process("cpu.ingest", &layout.ingest)?;
+    if dejavu_ingest::stream::is_stream(&cfg) {
+        return dejavu_ingest::stream::run(&cfg, resume_after);
+    }
     let images = source_images(&cfg)?;
     if images.is_empty() {
-        bail!("source: no images");
+        return Err(permanent("source: no images"));
     }
     let ports = Ports::new(&cfg, "dejavu-ingest")?;
     let publisher = ports.frame_publisher()?;
     let ready = ports.notifier(&ports.names.frames_ready())?;
     let done = ports.listener(&ports.names.frames_done())?;
+    // the mapper's acks: how far the map goes, and when to send again (woken by map/updates)
+    let acks = ports.ack_subscriber()?;
+    let updates = ports.listener(&ports.names.map_updates())?;
     let ws = ports.waitset()?;
     let _guard =
         ws.attach_notification(&done).map_err(|e| anyhow::anyhow!("waitset attach: {e:?}"))?;
-    let mut pacer = Pacer { ws: &ws, done: &done, in_flight: 0 };
+    let _guard2 =
+        ws.attach_notification(&updates).map_err(|e| anyhow::anyhow!("waitset attach: {e:?}"))?;
+    let mut pacer = Pacer { ws: &ws, done: &done, updates: &updates, in_flight: 0, reset: false };
     let mut hist = StageHistograms::new();
     let max_bytes = cfg.transport.max_frame_bytes();
     // seq = pass * images + index: a frame's seq is its traversal position (a skipped image
     // leaves a gap), so a restarted ingest can resume at any seq.
     let len = images.len() as u64;
     let first = resume_after.map_or(0, |s| s.saturating_add(1));
+    // a new generation per ingest process: acks about an earlier one's frames are not ours
+    let mut resume = Resume::new(resume_after, (now_ns() as u32) | 1);
     info!(images = images.len(), fps = cfg.source.fps, repeat = cfg.source.repeat, first_seq = first, prefix = %cfg.system.prefix, "ingest started");
     if let Some(s) = resume_after {
         info!("resuming after seq {s} (acknowledged before the restart)");
     }
+    // Outstanding frames (published, not yet consumed by the extractor) before ingest waits:
+    // `source.in_flight` when paced by credits; at a fixed rate at most what the extractor's
+    // queue holds, so a slow or restarting extractor delays frames instead of overwriting them.
+    let window = if cfg.source.fps > 0.0 {
+        cfg.transport.frame_buffer.max(1) as u64
+    } else {
+        u64::from(cfg.source.in_flight)
+    };
+    let at_end = |seq: u64| {
+        (cfg.source.max_frames > 0 && seq >= cfg.source.max_frames)
+            || (seq / len > 0 && !cfg.source.repeat)
+    };
 
     let period_ns = if cfg.source.fps > 0.0 { (1e9 / cfg.source.fps) as u64 } else { 0 };
     let t_start = now_ns();
     let mut seq: u64 = first;
-    let mut published = 0u64;
+    let mut prev_seq = resume_after.unwrap_or(NO_SEQ);
+    let mut c = Counters::default();
     let mut prev_publish_ns = 0u64;
-    let mut errors = 0u64;
-    'outer: loop {
-        if cfg.source.max_frames > 0 && seq >= cfg.source.max_frames {
-            break 'outer;
+    let mut eos_sent: Option<u64> = None;
+    let mut last_ack_ns = now_ns();
+    let mut credit_wait = Duration::ZERO;
+    loop {
+        // acks and credits first: they may rewind the traversal
+        let (step, acked) = take_acks(&acks, &mut resume)?;
+        if acked {
+            last_ack_ns = now_ns();
         }
-        if seq / len > 0 && !cfg.source.repeat {
-            break 'outer;
+        if step == Step::Done && eos_sent.is_some() {
+            break;
         }
-        let index = (seq % len) as usize;
-        let Some(path) = images.get(index) else { break 'outer };
-        // pacing: fixed rate, or back-pressure on the extractor's credits
+        if step == Step::Rewind || std::mem::take(&mut pacer.reset) {
+            let (to, prev) = resume.restart_point();
+            resume.rewind();
+            c.resent += seq.saturating_sub(to);
+            info!(
+                from_seq = to,
+                was_at = seq,
+                generation = resume.generation,
+                "sending again from the frame after the map's end (a service restarted or a frame was lost on the way)"
+            );
+            (seq, prev_seq) = (to, prev);
+            eos_sent = None;
+            credit_wait = Duration::ZERO;
+            continue;
+        }
+        if at_end(seq) {
+            if eos_sent.is_none() {
+                // end of stream: the mapper acknowledges it once every frame before it is stored
+                let mut eos = publisher
+                    .loan_slice_uninit(0)
+                    .map_err(|e| anyhow::anyhow!("loan end-of-stream frame: {e:?}"))?;
+                let mut h = FrameHeader::end_of_stream(seq);
+                h.prev_seq = prev_seq;
+                h.generation = resume.generation;
+                *eos.user_header_mut() = h;
+                let eos = eos.write_from_fn(|_| 0u8);
+                eos.send().map_err(|e| anyhow::anyhow!("send end-of-stream: {e:?}"))?;
+                ready.notify().map_err(|e| anyhow::anyhow!("frames/ready notify: {e:?}"))?;
+                pacer.in_flight += 1;
+                eos_sent = Some(seq);
+            }
+            if now_ns().saturating_sub(last_ack_ns) > EOS_ACK_TIMEOUT.as_nanos() as u64 {
+                bail!(
+                    "end of stream (seq {seq}) not acknowledged: no ack from the mapper for {EOS_ACK_TIMEOUT:?}; frames after seq {:?} may not be stored",
+                    resume.floor
+                );
+            }
+            if pacer.wait(Duration::from_millis(200))?.stop {
+                break;
+            }
+            continue;
+        }
+        // pacing: fixed rate (due times), and at most `window` frames outstanding
         if period_ns > 0 {
-            let due = t_start + (seq - first) * period_ns;
-            loop {
-                let now = now_ns();
-                if now >= due {
-                    break;
-                }
+            let due = t_start + seq.saturating_sub(first) * period_ns;
+            let now = now_ns();
+            if now < due {
                 if pacer.wait(Duration::from_nanos(due - now))?.stop {
-                    break 'outer;
-                }
-            }
-        } else {
-            pacer.drain_events()?;
-            let mut waited = Duration::ZERO;
-            while pacer.in_flight >= u64::from(cfg.source.in_flight) {
-                if waited >= CREDIT_TIMEOUT {
-                    warn!(
-                        in_flight = pacer.in_flight,
-                        "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost"
-                    );
-                    pacer.in_flight = 0;
                     break;
                 }
-                if pacer.wait(Duration::from_millis(500))?.stop {
-                    break 'outer;
-                }
-                waited += Duration::from_millis(500);
+                continue;
             }
         }
+        pacer.drain_events()?;
+        if pacer.in_flight >= window {
+            if credit_wait >= CREDIT_TIMEOUT {
+                warn!(
+                    in_flight = pacer.in_flight,
+                    "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost"
+                );
+                pacer.in_flight = 0;
+                pacer.reset = true;
+                credit_wait = Duration::ZERO;
+                continue;
+            }
+            let t = now_ns();
+            if pacer.wait(Duration::from_millis(100))?.stop {
+                break;
+            }
+            credit_wait += Duration::from_nanos(now_ns() - t);
+            continue;
+        }
+        credit_wait = Duration::ZERO;
+        let index = (seq % len) as usize;
+        let Some(path) = images.get(index) else { break };
         let span = info_span!("frame", seq).entered();
-        match publish_one(&publisher, path, index, seq, prev_publish_ns, max_bytes, &mut hist) {
+        let mut hdr = FrameHeader::new(seq);
+        hdr.prev_seq = prev_seq;
+        hdr.generation = resume.generation;
+        match publish_one(&publisher, path, index, hdr, prev_publish_ns, max_bytes, &mut hist) {
             Ok(p) => {
                 prev_publish_ns = p;
                 ready.notify().map_err(|e| anyhow::anyhow!("frames/ready notify: {e:?}"))?;
                 pacer.in_flight += 1;
-                published += 1;
+                c.published += 1;
+                prev_seq = seq;
             }
             Err(e) => {
-                errors += 1;
+                c.skipped += 1;
                 warn!("skipping seq {seq} ({}): {e:#}", path.display());
             }
         }
         seq += 1;
         drop(span);
     }
-    // end of stream: tell the extractor, then give it a bounded time to drain
-    let mut eos = publisher
-        .loan_slice_uninit(0)
-        .map_err(|e| anyhow::anyhow!("loan end-of-stream frame: {e:?}"))?;
-    *eos.user_header_mut() = FrameHeader::end_of_stream(seq);
-    let eos = eos.write_from_fn(|_| 0u8);
-    eos.send().map_err(|e| anyhow::anyhow!("send end-of-stream: {e:?}"))?;
-    ready.notify().map_err(|e| anyhow::anyhow!("frames/ready notify: {e:?}"))?;
-    pacer.in_flight += 1;
-    let deadline = now_ns() + 60_000_000_000;
-    while pacer.in_flight > 0 && now_ns() < deadline {
-        if pacer.wait(Duration::from_millis(200))?.stop {
-            break;
-        }
-    }
     let secs = (now_ns() - t_start) as f64 * 1e-9;
     info!(
-        frames = published,
+        frames = c.published,
         next_seq = seq,
-        errors,
+        skipped = c.skipped,
+        resent = c.resent,
+        rewinds = resume.rewinds,
+        end_acknowledged = eos_sent.is_some(),
         seconds = format!("{secs:.2}"),
         "ingest done"
     );
@@ -254,19 +356,56 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     Ok(())
 }
 
+/// What ingest counts (logged at the end): frames published, images skipped (unreadable:
+/// their seqs are gaps the mapper counts as `skipped`), frames sent again after a rewind.
+#[derive(Default)]
+struct Counters {
+    published: u64,
+    skipped: u64,
+    resent: u64,
+}
+
+/// How long ingest waits for the mapper's end-of-stream ack with no ack at all before it fails
+/// (the supervisor then restarts it after the last acknowledged frame).
+const EOS_ACK_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// Takes in the acks that arrived: the strongest step they ask for, and whether any came.
+fn take_acks(acks: &AckSubscriber, resume: &mut Resume) -> Result<(Step, bool)> {
+    let mut step = Step::Go;
+    let mut any = false;
+    while let Some(a) = acks.receive().map_err(|e| anyhow::anyhow!("acks receive: {e:?}"))? {
+        any = true;
+        match resume.on_ack(&a) {
+            Step::Go => {}
+            Step::Rewind => step = Step::Rewind,
+            Step::Done => {
+                if step == Step::Go {
+                    step = Step::Done;
+                }
+            }
+        }
+    }
+    Ok((step, any))
+}
+
 /// Decodes `path` straight into a loaned sample and sends it. Returns the send() duration.
 fn publish_one(
     publisher: &FramePublisher,
     path: &Path,
     index: usize,
-    seq: u64,
+    mut hdr: FrameHeader,
     prev_publish_ns: u64,
     max_bytes: usize,
     hist: &mut StageHistograms,
 ) -> Result<u64> {
+    let seq = hdr.seq;
     let stamp = now_ns();
-    let reader = image::ImageReader::open(path)
-        .and_then(|r| r.with_guessed_format())
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    if let Some(why) = strict::incomplete_jpeg(&bytes) {
+        bail!("{}: {why}", path.display());
+    }
+    let reader = image::ImageReader::new(std::io::Cursor::new(&bytes[..]))
+        .with_guessed_format()
         .with_context(|| format!("{}: cannot open", path.display()))?;
     let decoder = reader
         .into_decoder()
@@ -291,7 +430,6 @@ fn publish_one(
     }
     let mut sample =
         publisher.loan_slice_uninit(n).map_err(|e| anyhow::anyhow!("loan {n} bytes: {e:?}"))?;
-    let mut hdr = FrameHeader::new(seq);
     hdr.width = w;
     hdr.height = h;
     hdr.source_index = index as u32;

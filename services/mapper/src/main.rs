@@ -32,8 +32,9 @@ use dejavu_index::{DurableMap, FlushPolicy, MapFile, MapSpec};
 use dejavu_protocol::names::update_event;
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
-    ACK_DUPLICATE, ACK_DURABLE, Config, DescriptorHeader, FLAG_END_OF_STREAM, LoopClosure, MapAck,
-    MapStats, Match, Name, PROTOCOL_VERSION, Ports, QueryKind, ResponseHeader, now_ns, status,
+    ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, Config, DescriptorHeader, EXIT_PERMANENT,
+    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, NO_SEQ, Name, PROTOCOL_VERSION,
+    Ports, QueryKind, ResponseHeader, now_ns, status,
 };
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
@@ -61,9 +62,77 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
-            std::process::ExitCode::FAILURE
+            if e.downcast_ref::<Permanent>().is_some() {
+                std::process::ExitCode::from(EXIT_PERMANENT)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
         }
     }
+}
+
+/// An error no restart can fix (a bad key, an unwritable map folder, a map of another
+/// traversal): the process exits with [`EXIT_PERMANENT`] and the supervisor does not retry.
+#[derive(Debug)]
+struct Permanent(String);
+
+impl std::fmt::Display for Permanent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Permanent {}
+
+fn permanent(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::Error::new(Permanent(e.to_string()))
+}
+
+/// Refuses, before any descriptor, what can never work: more search threads than CPUs, a map
+/// folder that is missing, not a folder or not writable, a map file that cannot be written.
+fn check_start(cfg: &Config) -> Result<()> {
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if cfg.mapper.threads > cpus {
+        return Err(permanent(format!(
+            "mapper.threads = {}: this machine gives the process {cpus} CPU(s); use at most {cpus} (0 = all)",
+            cfg.mapper.threads
+        )));
+    }
+    let file = &cfg.mapper.map_file;
+    let dir = file.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let bad = |why: String| {
+        permanent(format!(
+            "mapper.map_file {}: {why}; set mapper.map_file to a writable place",
+            file.display()
+        ))
+    };
+    if !dir.is_dir() {
+        return Err(bad(format!("its folder {} does not exist or is not a folder", dir.display())));
+    }
+    if file.exists() {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(file)
+            .map_err(|e| bad(format!("cannot be opened for writing: {e}")))?;
+    } else {
+        let probe = dir.join(format!(".dejavu-write-probe-{}", std::process::id()));
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&probe)
+            .map_err(|e| bad(format!("its folder {} is not writable: {e}", dir.display())))?;
+        let _ = std::fs::remove_file(&probe);
+    }
+    Ok(())
+}
+
+/// Two descriptors of one image computed again (another run, another thread count) differ by
+/// rounding; descriptors of two images by far more (L2-normalised: 0.3 to 1.4 on the bundled
+/// sequences). A stored seq whose new descriptor is farther than this is another traversal's.
+const SAME_FRAME_DISTANCE: f32 = 0.05;
+
+fn distance(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
 }
 
 struct Mapper {
@@ -76,6 +145,11 @@ struct Mapper {
     closures: u64,
     rejected: u64,
     received: u64,
+    duplicates: u64,
+    gaps: u64,
+    skipped: u64,
+    /// The generation of the last gap logged (one warning per rewind, not per descriptor).
+    gap_logged: Option<u32>,
     model: String,
     /// Frames stored (and acked) whose loop test has not run yet, oldest first.
     pending: Vec<Pending>,
@@ -96,14 +170,16 @@ fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>>
     // corrupt record without modifying the file (docs/MAPFILE.md), so the map is read once.
     let refuse =
         || format!("map file {}: refusing to start (the file is left untouched)", path.display());
-    let spec = MapFile::read_spec(path).with_context(refuse)?;
-    let (dm, report) = DurableMap::open(path, &spec, policy).with_context(refuse)?;
+    let spec = MapFile::read_spec(path).map_err(|e| permanent(format!("{}: {e}", refuse())))?;
+    let (dm, report) = DurableMap::open(path, &spec, policy)
+        .map_err(|e| permanent(format!("{}: {e}", refuse())))?;
     info!("{report}");
     Ok(Some(dm))
 }
 
 fn run(config: &Path) -> Result<()> {
-    let cfg = Config::load(config)?;
+    let cfg = Config::load(config).map_err(permanent)?;
+    check_start(&cfg)?;
     // Before the search pool starts, so that its threads inherit it.
     let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
     dejavu_sched::pin_process("cpu.mapper", &layout.mapper)?;
@@ -122,12 +198,12 @@ fn run(config: &Path) -> Result<()> {
     if let Some(m) = &map
         && m.map().spec().layer != cfg.mapper.layer
     {
-        return Err(anyhow!(
+        return Err(permanent(format!(
             "map file {} holds layer '{}' but mapper.layer is '{}': use another map_file",
             cfg.mapper.map_file.display(),
             m.map().spec().layer,
             cfg.mapper.layer
-        ));
+        )));
     }
     let ports = Ports::new(&cfg, "dejavu-mapper")?;
     let sub = ports.descriptor_subscriber()?;
@@ -144,6 +220,10 @@ fn run(config: &Path) -> Result<()> {
         closures: 0,
         rejected: 0,
         received: 0,
+        duplicates: 0,
+        gaps: 0,
+        skipped: 0,
+        gap_logged: None,
         pending: Vec::new(),
         cfg: cfg.clone(),
     };
@@ -159,6 +239,10 @@ fn run(config: &Path) -> Result<()> {
         flush = %cfg.mapper.flush,
         "mapper started"
     );
+    // A (re)started mapper: the extractor forgets the acks it waited for, ingest sends again
+    // everything after the map's end (what the previous mapper had received but not stored).
+    m.send_ack(m.last_seq().map_or(0, |s| s), ACK_RESET, 0)?;
+    m.notify(update_event::ACK);
     loop {
         // History replayed at connect arrives without an event: always drain before waiting.
         // Store (and ack) everything that has arrived, then test the stored frames for loops,
@@ -192,6 +276,9 @@ fn run(config: &Path) -> Result<()> {
         records = m.map.as_ref().map_or(0, |d| d.map().len()),
         closures = m.closures,
         rejected = m.rejected,
+        duplicates = m.duplicates,
+        gaps = m.gaps,
+        skipped = m.skipped,
         "mapper stopped"
     );
     Ok(())
@@ -206,12 +293,54 @@ type ActiveRequest<'a> = iceoryx2::active_request::ActiveRequest<
 >;
 
 impl Mapper {
-    fn ack(&self, seq: u64, flags: u32) -> Result<()> {
+    /// The highest seq in the map.
+    fn last_seq(&self) -> Option<u64> {
+        self.map.as_ref().and_then(|d| d.map().seq_range()).map(|(_, l)| l)
+    }
+
+    fn send_ack(&self, seq: u64, flags: u32, generation: u32) -> Result<()> {
         let len = self.map.as_ref().map_or(0, |d| d.map().len() as u64);
-        self.acks_pub
-            .send_copy(MapAck { version: PROTOCOL_VERSION, flags, seq, map_len: len })
-            .map_err(|e| anyhow!("ack publish: {e:?}"))?;
+        let ack = MapAck {
+            version: PROTOCOL_VERSION,
+            flags,
+            seq,
+            map_len: len,
+            last_seq: self.last_seq().unwrap_or(NO_SEQ),
+            generation,
+            ..Default::default()
+        };
+        self.acks_pub.send_copy(ack).map_err(|e| anyhow!("ack publish: {e:?}"))?;
         Ok(())
+    }
+
+    fn ack(&self, h: &DescriptorHeader, flags: u32) -> Result<()> {
+        self.send_ack(h.seq, flags, h.generation)
+    }
+
+    /// Whether every frame the producer sent before `h` is in the map: its predecessor
+    /// (`prev_seq`) is at most the map's last seq, or it is the first of a traversal. Seqs
+    /// between the two are ones the source skipped. Records are in seq order, so a frame stored
+    /// past a missing one would shut that one out for good.
+    fn follows_the_map(&self, h: &DescriptorHeader) -> bool {
+        h.prev_seq == NO_SEQ || self.last_seq().is_some_and(|l| h.prev_seq <= l)
+    }
+
+    /// Refuses `h` (not stored): a frame before it is missing; ingest rewinds on this ack.
+    fn refuse_gap(&mut self, h: &DescriptorHeader) -> Result<bool> {
+        self.gaps += 1;
+        if self.gap_logged != Some(h.generation) {
+            self.gap_logged = Some(h.generation);
+            warn!(
+                seq = h.seq,
+                prev_seq = h.prev_seq,
+                map_last = ?self.last_seq(),
+                "a frame before seq {} is missing (lost in a restart or an overflow): not stored; \
+                 asking ingest to send again from the map's end",
+                h.seq
+            );
+        }
+        self.ack(h, ACK_GAP)?;
+        Ok(true)
     }
 
     /// Receives the descriptors that have arrived, stores each and acks it (one wake-up for
@@ -251,6 +380,9 @@ impl Mapper {
     fn on_descriptor(&mut self, h: &DescriptorHeader, payload: &[f32], recv: u64) -> Result<bool> {
         let _span = info_span!("descriptor", seq = h.seq).entered();
         if h.check_version().is_ok() && h.is_end_of_stream() {
+            if !self.follows_the_map(h) {
+                return self.refuse_gap(h);
+            }
             // every frame before the end of the stream is answered before it
             let all = std::mem::take(&mut self.pending);
             self.test_loops(all)?;
@@ -262,7 +394,7 @@ impl Mapper {
                 records = self.map.as_ref().map_or(0, |d| d.map().len()),
                 "end of stream"
             );
-            self.ack(h.seq, FLAG_END_OF_STREAM | ACK_DURABLE)?;
+            self.ack(h, FLAG_END_OF_STREAM | ACK_DURABLE)?;
             return Ok(true);
         }
         if h.layer.as_str() != self.cfg.mapper.layer {
@@ -302,12 +434,39 @@ impl Mapper {
             );
             return Ok(false);
         }
-        if dm.map().get(h.seq).is_some() {
+        if let Some(stored) = dm.map().get(h.seq) {
+            let d = distance(stored.descriptor, payload);
+            if d > SAME_FRAME_DISTANCE {
+                return Err(permanent(format!(
+                    "map file {} already holds seq {} with another image's descriptor (distance {d:.3}): \
+                     this source is not the traversal stored in the map, and its frames would all be \
+                     dropped as duplicates; give this run a new mapper.map_file (or run the same \
+                     source again to continue the stored traversal)",
+                    self.cfg.mapper.map_file.display(),
+                    h.seq
+                )));
+            }
             debug!(seq = h.seq, "already in the map (replayed); not appended again, tested again");
-            self.ack(h.seq, ACK_DUPLICATE | ACK_DURABLE)?;
+            self.duplicates += 1;
+            self.ack(h, ACK_DUPLICATE | ACK_DURABLE)?;
             self.pending.push(Pending { h: *h, recv });
             return Ok(true);
         }
+        let last = dm.map().seq_range().map(|(_, l)| l);
+        if last.is_some_and(|l| h.seq < l) {
+            // below the map's end but never stored: the source skipped it when the map was
+            // written; records are in seq order, so it cannot be appended now
+            self.rejected += 1;
+            warn!(
+                seq = h.seq,
+                "not stored: the map holds later seqs and this one was skipped by its source before"
+            );
+            return Ok(false);
+        }
+        if !self.follows_the_map(h) {
+            return self.refuse_gap(h);
+        }
+        let Some(dm) = self.map.as_mut() else { return Ok(false) };
         let t0 = now_ns();
         if let Err(e) = dm.insert(h.seq, h.stamp_ns, payload) {
             self.rejected += 1;
@@ -319,9 +478,12 @@ impl Mapper {
         }
         let t1 = now_ns();
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
+        // seqs between this frame and the one before it (or the map's end) the source skipped
+        let after = [h.prev_seq, last.unwrap_or(NO_SEQ)].into_iter().filter(|&s| s != NO_SEQ).max();
+        self.skipped += after.map_or(h.seq, |a| h.seq.saturating_sub(a + 1));
         let durable =
             if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
-        self.ack(h.seq, durable)?;
+        self.ack(h, durable)?;
         self.pending.push(Pending { h: *h, recv });
         Ok(true)
     }
@@ -414,6 +576,9 @@ impl Mapper {
             frames_per_s: self.hist.frames_per_second().unwrap_or(0.0),
             model: Name::truncated(&self.model),
             layer: Name::truncated(&layer),
+            duplicates: self.duplicates,
+            gaps: self.gaps,
+            skipped: self.skipped,
             ..Default::default()
         };
         (s, self.hist.summaries().into_iter().map(Into::into).collect())

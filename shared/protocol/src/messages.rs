@@ -133,6 +133,9 @@ impl PixelFormat {
 /// Flag bit: the last message of a finite stream (no payload); receivers drain and forward it.
 pub const FLAG_END_OF_STREAM: u32 = 1;
 
+/// "No seq": the predecessor of a traversal's first frame, the last seq of an empty map.
+pub const NO_SEQ: u64 = u64::MAX;
+
 /// In front of every frame's pixel slice.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
@@ -158,11 +161,20 @@ pub struct FrameHeader {
     pub pixel_format: u32,
     /// Index of the source image (traversal order) for traceability.
     pub source_index: u32,
+    /// The seq of the frame ingest published before this one in the traversal ([`NO_SEQ`] for
+    /// the first): seqs between the two are none of the source's frames (an unreadable image),
+    /// so the mapper can tell a frame lost on the way (a gap it refuses: [`ACK_GAP`]) from one
+    /// the source skipped.
+    pub prev_seq: u64,
+    /// Ingest's traversal generation: a new value each time ingest rewinds (after a restart
+    /// downstream or a gap) or starts; echoed in descriptors and acks.
+    pub generation: u32,
+    pub _reserved: u32,
 }
 
 impl FrameHeader {
     pub fn new(seq: u64) -> Self {
-        Self { version: PROTOCOL_VERSION, seq, ..Default::default() }
+        Self { version: PROTOCOL_VERSION, seq, prev_seq: NO_SEQ, ..Default::default() }
     }
     pub fn end_of_stream(seq: u64) -> Self {
         Self { flags: FLAG_END_OF_STREAM, ..Self::new(seq) }
@@ -240,11 +252,16 @@ pub struct DescriptorHeader {
     pub prev_publish_ns: u64,
     /// Stamped right before `send()`.
     pub sent_ns: u64,
+    /// [`FrameHeader::prev_seq`].
+    pub prev_seq: u64,
+    /// [`FrameHeader::generation`].
+    pub generation: u32,
+    pub _reserved: u32,
 }
 
 impl DescriptorHeader {
     pub fn new(seq: u64) -> Self {
-        Self { version: PROTOCOL_VERSION, seq, ..Default::default() }
+        Self { version: PROTOCOL_VERSION, seq, prev_seq: NO_SEQ, ..Default::default() }
     }
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("descriptor", self.seq, self.version)
@@ -316,6 +333,14 @@ impl LoopClosure {
 pub const ACK_DURABLE: u32 = 2;
 /// Flag bit of [`MapAck`]: the seq was already in the map (a replayed descriptor), nothing appended.
 pub const ACK_DUPLICATE: u32 = 4;
+/// Flag bit of [`MapAck`]: descriptor `seq` was refused, not stored: a frame between the map's
+/// end (`last_seq`) and its predecessor (`prev_seq`) is missing. Ingest rewinds to
+/// `last_seq + 1` (once per `generation`) and sends what followed again.
+pub const ACK_GAP: u32 = 8;
+/// Flag bit of [`MapAck`]: a mapper (re)started; its map ends at `last_seq`. `seq` is that seq
+/// (0 for an empty map) and nothing was stored: the extractor forgets the acks it waited for
+/// and ingest sends everything after `last_seq` again.
+pub const ACK_RESET: u32 = 16;
 
 /// Sent by the mapper after each descriptor is appended to the map (and after end of stream).
 /// What an ack guarantees depends on the flush policy: see `docs/algorithms/pipeline.md`.
@@ -329,9 +354,19 @@ pub struct MapAck {
     pub seq: u64,
     /// Records in the map after this insert.
     pub map_len: u64,
+    /// The highest seq in the map ([`NO_SEQ`] when empty): everything the producer sent up to
+    /// it is stored (or was skipped by the source).
+    pub last_seq: u64,
+    /// The generation of the descriptor answered ([`FrameHeader::generation`]; 0 for a reset).
+    pub generation: u32,
+    pub _reserved: u32,
 }
 
 impl MapAck {
+    /// A gap refusal or a reset: no seq was stored by this message (never count it as stored).
+    pub fn is_control(&self) -> bool {
+        self.flags & (ACK_GAP | ACK_RESET) != 0
+    }
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("ack", self.seq, self.version)
     }
@@ -501,6 +536,14 @@ pub struct MapStats {
     pub frames_per_s: f64,
     pub model: Name,
     pub layer: Name,
+    /// Descriptors of seqs the map already held, acknowledged as duplicates (replays, re-sends).
+    pub duplicates: u64,
+    /// Descriptors refused because a frame before them was missing ([`ACK_GAP`]); the producer
+    /// sends them again, so these are not losses.
+    pub gaps: u64,
+    /// Seqs the source skipped (unreadable images, a live source's dropped frames), counted
+    /// from the stored frames' `prev_seq`: the frames this map will never hold.
+    pub skipped: u64,
 }
 
 #[repr(C)]

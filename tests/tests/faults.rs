@@ -1,0 +1,331 @@
+//! Faults, with the real processes: each service killed with SIGKILL mid-run, with ingest paced
+//! by credits (`fps = 0`) and at a camera's rate (`fps = 30`): every seq of the sequence is
+//! stored exactly once, none missing (the restarted service, the rewinding ingest and the
+//! mapper's gap refusals between them); what can never work is refused by the service at
+//! start-up with `EXIT_PERMANENT`, naming the key (a layer the model lacks, more threads than
+//! CPUs, `max_descriptor_dim` below the layer's size, a map folder that cannot be written, a
+//! missing source); a truncated JPEG is a skipped frame; a second run over a map with another
+//! folder is refused instead of storing nothing.
+
+use std::collections::BTreeSet;
+use std::io::{BufRead, BufReader, Read};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use dejavu_client::Client;
+use dejavu_protocol::{ACK_DUPLICATE, EXIT_PERMANENT};
+use dejavu_tests::{TestPipeline, bin_dir, repo_root, signal};
+
+const FRAMES: u64 = 222;
+
+fn drain(r: impl Read + Send + 'static) -> Arc<Mutex<String>> {
+    let out = Arc::new(Mutex::new(String::new()));
+    let o = out.clone();
+    std::thread::spawn(move || {
+        let mut r = BufReader::new(r);
+        let mut line = String::new();
+        while r.read_line(&mut line).is_ok_and(|n| n > 0) {
+            o.lock().expect("output lock").push_str(&line);
+            line.clear();
+        }
+    });
+    out
+}
+
+/// The pid of the child of `parent` running `exe` (a service `dejavu up` started).
+fn child_of(parent: u32, exe: &str) -> Option<i32> {
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else { continue };
+        // pid (comm) state ppid ...: comm may hold spaces, so split after the last ')'
+        let Some((comm, rest)) = stat.rsplit_once(')') else { continue };
+        let ppid = rest.split_whitespace().nth(1).and_then(|p| p.parse::<u32>().ok());
+        let comm = comm.split_once('(').map_or("", |(_, c)| c);
+        // comm is cut to 15 bytes: "dejavu-extracto"
+        if ppid == Some(parent) && exe.starts_with(comm) && !comm.is_empty() {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// Runs the Corridor at `fps`, SIGKILLs `service` once 60 frames are acknowledged, and checks
+/// that the map holds every seq exactly once when the run ends.
+fn kill_mid_run(service: &str, fps: u32) {
+    let p = TestPipeline::new(
+        &format!("kill-{}-{fps}", &service[7..]),
+        &format!("fps = {fps}"),
+        0.68,
+        30,
+    );
+    let cfg = p.load_config();
+    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let mut up = p.up();
+    let stdout = drain(up.stdout.take().expect("stdout piped"));
+    let stderr = drain(up.stderr.take().expect("stderr piped"));
+    let mut stored = Vec::new();
+    let mut duplicates = 0u64;
+    let mut killed = None;
+    let t = Instant::now();
+    let status = loop {
+        let _ = client.wait(Duration::from_millis(100));
+        for a in client.acks().unwrap_or_default() {
+            if a.is_end_of_stream() || a.is_control() {
+                continue;
+            }
+            if a.flags & ACK_DUPLICATE == 0 {
+                stored.push(a.seq);
+            } else {
+                duplicates += 1;
+            }
+        }
+        if killed.is_none() && stored.len() >= 60 {
+            let pid = child_of(up.id(), service)
+                .unwrap_or_else(|| panic!("no {service} child of dejavu up {}", up.id()));
+            signal(pid, libc::SIGKILL);
+            killed = Some((pid, stored.len()));
+        }
+        if let Some(st) = up.try_wait().expect("try_wait") {
+            break st;
+        }
+        if t.elapsed() > Duration::from_secs(400) {
+            let _ = up.kill();
+            panic!(
+                "{service} fps {fps}: dejavu up did not finish\n{}",
+                stderr.lock().expect("lock")
+            );
+        }
+    };
+    std::thread::sleep(Duration::from_millis(200));
+    let (out, err) = (stdout.lock().expect("lock").clone(), stderr.lock().expect("lock").clone());
+    assert!(status.success(), "{service} fps {fps}: dejavu up failed: {status}\n{out}\n{err}");
+    let Some((pid, at)) = killed else {
+        panic!("{service} fps {fps}: ended before 60 acks\n{err}")
+    };
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(
+        seqs,
+        (0..FRAMES).collect::<Vec<u64>>(),
+        "{service} (pid {pid}) killed after {at} acks at fps {fps}: the map holds every seq once, \
+         in order ({report})\n{err}"
+    );
+    let unique: BTreeSet<u64> = stored.iter().copied().collect();
+    assert_eq!(
+        unique.len(),
+        stored.len(),
+        "{service} fps {fps}: a seq acknowledged as stored twice"
+    );
+    eprintln!(
+        "{service} fps {fps}: killed after {at} acks; {} stored acks seen, {duplicates} duplicates",
+        stored.len()
+    );
+    drop(client);
+}
+
+#[test]
+fn killed_ingest_loses_nothing_at_fps_0() {
+    kill_mid_run("dejavu-ingest", 0);
+}
+
+#[test]
+fn killed_ingest_loses_nothing_at_fps_30() {
+    kill_mid_run("dejavu-ingest", 30);
+}
+
+#[test]
+fn killed_extractor_loses_nothing_at_fps_0() {
+    kill_mid_run("dejavu-extractor", 0);
+}
+
+#[test]
+fn killed_extractor_loses_nothing_at_fps_30() {
+    kill_mid_run("dejavu-extractor", 30);
+}
+
+#[test]
+fn killed_mapper_loses_nothing_at_fps_0() {
+    kill_mid_run("dejavu-mapper", 0);
+}
+
+#[test]
+fn killed_mapper_loses_nothing_at_fps_30() {
+    kill_mid_run("dejavu-mapper", 30);
+}
+
+/// Runs one service binary on `config` alone, expecting it to refuse at start-up: its exit code
+/// and stderr (killed and failed after 120 s: a refusal that never comes).
+fn refused(service: &str, config: &Path) -> (Option<i32>, String) {
+    let mut child: Child = Command::new(bin_dir().join(service))
+        .arg("--config")
+        .arg(config)
+        .env("DEJAVU_MODELS", repo_root().join("models"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("start {service}: {e}"));
+    let err = drain(child.stderr.take().expect("stderr piped"));
+    let t = Instant::now();
+    let st = loop {
+        if let Some(st) = child.try_wait().expect("try_wait") {
+            break st;
+        }
+        if t.elapsed() > Duration::from_secs(120) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{service} did not refuse within 120 s:\n{}", err.lock().expect("lock"));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    std::thread::sleep(Duration::from_millis(100));
+    let e = err.lock().expect("lock").clone();
+    (st.code(), e)
+}
+
+/// The test pipeline's config with `from` replaced by `to` (each must occur).
+fn edit_config(p: &TestPipeline, edits: &[(&str, &str)]) {
+    let mut text = std::fs::read_to_string(&p.config).expect("config");
+    for (from, to) in edits {
+        assert!(text.contains(from), "config has no '{from}'");
+        text = text.replacen(from, to, 1);
+    }
+    std::fs::write(&p.config, text).expect("write config");
+}
+
+fn assert_permanent(service: &str, p: &TestPipeline, key: &str) {
+    let (code, err) = refused(service, &p.config);
+    assert_eq!(code, Some(i32::from(EXIT_PERMANENT)), "{service}: permanent exit code\n{err}");
+    assert!(err.contains(key), "{service}: the refusal names {key}:\n{err}");
+}
+
+#[test]
+fn the_extractor_refuses_a_layer_the_model_lacks() {
+    let p = TestPipeline::new("pool99", "", 0.68, 30);
+    edit_config(
+        &p,
+        &[
+            ("layers = [\"pool5\"]", "layers = [\"pool99\"]"),
+            ("layer = \"pool5\"", "layer = \"pool99\""),
+        ],
+    );
+    assert_permanent("dejavu-extractor", &p, "model.layers");
+}
+
+#[test]
+fn the_extractor_refuses_more_threads_than_cpus() {
+    let p = TestPipeline::new("threads", "", 0.68, 30);
+    edit_config(&p, &[("backend = \"cpu\"", "backend = \"cpu\"\nthreads = 100000")]);
+    assert_permanent("dejavu-extractor", &p, "model.threads");
+}
+
+#[test]
+fn the_mapper_refuses_more_search_threads_than_cpus() {
+    let p = TestPipeline::new("mthreads", "", 0.68, 30);
+    edit_config(&p, &[("threshold = 0.68", "threshold = 0.68\nthreads = 100000")]);
+    assert_permanent("dejavu-mapper", &p, "mapper.threads");
+}
+
+#[test]
+fn the_extractor_refuses_a_descriptor_limit_below_the_layer() {
+    let p = TestPipeline::new("maxdim", "\n[transport]\nmax_descriptor_dim = 100", 0.68, 30);
+    assert_permanent("dejavu-extractor", &p, "transport.max_descriptor_dim");
+}
+
+#[test]
+fn the_mapper_refuses_a_map_folder_it_cannot_write() {
+    let p = TestPipeline::new("unwritable", "", 0.68, 30);
+    // a regular file where the folder should be: not writable by anyone, root included
+    let file = p.dir.path().join("plain-file");
+    std::fs::write(&file, b"x").expect("write");
+    let map = p.map_file.display().to_string();
+    edit_config(&p, &[(&map, &format!("{}/map.djm", file.display()))]);
+    assert_permanent("dejavu-mapper", &p, "mapper.map_file");
+    // a read-only folder (meaningful only for a user the permissions bind: not root)
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        use std::os::unix::fs::PermissionsExt;
+        let ro = p.dir.path().join("read-only");
+        std::fs::create_dir(&ro).expect("mkdir");
+        std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o555)).expect("chmod");
+        edit_config(
+            &p,
+            &[(&format!("{}/map.djm", file.display()), &format!("{}/map.djm", ro.display()))],
+        );
+        assert_permanent("dejavu-mapper", &p, "mapper.map_file");
+    }
+}
+
+#[test]
+fn ingest_refuses_a_missing_source() {
+    let p = TestPipeline::new("nosource", "", 0.68, 30);
+    let r = repo_root().display().to_string();
+    edit_config(
+        &p,
+        &[(&format!("\"{r}/data/corridor/query\""), &format!("\"{r}/data/corridor/nonesuch\""))],
+    );
+    assert_permanent("dejavu-ingest", &p, "source.folders");
+}
+
+/// A folder of the first `n` Corridor images, `cut` (by index) truncated to 2 KB.
+fn small_folder(dir: &Path, n: usize, cut: Option<usize>) -> std::path::PathBuf {
+    let src = repo_root().join("data/corridor/ref");
+    let mut files: Vec<_> = std::fs::read_dir(&src)
+        .unwrap_or_else(|e| panic!("{}: {e}", src.display()))
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= n, "the bundled Corridor has {} images", files.len());
+    let out = dir.join("frames");
+    std::fs::create_dir_all(&out).expect("mkdir");
+    for (i, f) in files.iter().take(n).enumerate() {
+        let bytes = std::fs::read(f).expect("read image");
+        let keep = if cut == Some(i) { 2048.min(bytes.len()) } else { bytes.len() };
+        std::fs::write(out.join(f.file_name().expect("name")), &bytes[..keep]).expect("copy");
+    }
+    out
+}
+
+#[test]
+fn a_truncated_jpeg_is_a_skipped_frame() {
+    let p = TestPipeline::new("truncated", "", 0.68, 30);
+    let folder = small_folder(p.dir.path(), 12, Some(5));
+    let r = repo_root().display().to_string();
+    edit_config(
+        &p,
+        &[(
+            &format!("folders = [\"{r}/data/corridor/ref\", \"{r}/data/corridor/query\"]"),
+            &format!("folders = [\"{}\"]", folder.display()),
+        )],
+    );
+    let (st, err) = p.up_to_end();
+    assert!(st.success(), "dejavu up: {st}\n{err}");
+    assert!(err.contains("truncated JPEG"), "a warning names the cut file:\n{err}");
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(seqs, vec![0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11], "seq 5 skipped, no other ({report})");
+}
+
+#[test]
+fn a_second_run_with_another_folder_is_refused_not_dropped() {
+    let p = TestPipeline::new("otherfolder", "max_frames = 20", 0.68, 30);
+    let (st, err) = p.up_to_end();
+    assert!(st.success(), "first run: {st}\n{err}");
+    // the same map, the query traversal instead of the reference one
+    let r = repo_root().display().to_string();
+    edit_config(&p, &[(&format!("\"{r}/data/corridor/ref\", "), "")]);
+    let (st, err) = p.up_to_end();
+    assert!(!st.success(), "a second run with another folder must not pass silently:\n{err}");
+    assert!(
+        err.contains("not the traversal stored in the map") && err.contains("mapper.map_file"),
+        "the refusal says why and names the option:\n{err}"
+    );
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(map.records().count(), 20, "the first run's map is untouched ({report})");
+}
