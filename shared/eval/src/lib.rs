@@ -20,6 +20,7 @@ pub mod plot;
 pub mod protocol;
 pub mod report;
 pub mod run;
+pub mod sequence;
 
 pub use dataset::Dataset;
 pub use error::{EvalError, Result};

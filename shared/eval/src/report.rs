@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 /// Exactly the columns of `results.csv`.
-pub const CSV_HEADER: &str =
-    "dataset,pairing,descriptor,model,layer,dim,ap,recall_at_100p,recall_at_1,ms_per_image";
+pub const CSV_HEADER: &str = "dataset,pairing,descriptor,model,layer,dim,ap,recall_at_100p,\
+recall_at_1,ms_per_image,matcher,precision_default,recall_default";
 
 /// One evaluated (dataset, pairing, descriptor) combination.
 #[derive(Clone, Debug, PartialEq)]
@@ -28,16 +28,24 @@ pub struct ResultRow {
     pub ms_per_image: f64,
     /// Name of the synthetic photometric transform applied to the queries, if any.
     pub synthetic: Option<String>,
+    /// `single` (the paper's nearest neighbour) or `sequence` (dejavu-sequence).
+    pub matcher: String,
+    /// Name of the speed-suite re-timing of the queries, if any.
+    pub speed: Option<String>,
+    /// Precision and recall of the matcher's own accept rule (the sequence matcher's
+    /// self-calibrated decision; none for the single-frame rule, which needs a threshold).
+    pub operating_point: Option<(f64, f64)>,
 }
 
 impl ResultRow {
     /// The curve/column label: `model layer` for CNN rows, the method for hand-crafted ones.
     pub fn label(&self) -> String {
-        if self.descriptor == "cnn" {
+        let base = if self.descriptor == "cnn" {
             format!("{} {}", self.model, self.layer)
         } else {
             self.descriptor.clone()
-        }
+        };
+        if self.matcher == "sequence" { format!("{base} + sequence") } else { base }
     }
 }
 
@@ -56,7 +64,7 @@ pub fn to_csv(rows: &[ResultRow]) -> String {
     for r in rows {
         let _ = writeln!(
             out,
-            "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2}",
+            "{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.2},{},{},{}",
             csv_field(&r.dataset),
             csv_field(&r.pairing),
             csv_field(&r.descriptor),
@@ -66,7 +74,10 @@ pub fn to_csv(rows: &[ResultRow]) -> String {
             r.ap,
             r.recall_at_100p,
             r.recall_at_1,
-            r.ms_per_image
+            r.ms_per_image,
+            csv_field(&r.matcher),
+            r.operating_point.map_or(String::new(), |(p, _)| format!("{p:.4}")),
+            r.operating_point.map_or(String::new(), |(_, r)| format!("{r:.4}")),
         );
     }
     out
@@ -101,7 +112,9 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
          threshold swept over its distance; recall over queries that have a true loop). \
          See docs/MANIFEST.md and docs/algorithms/evaluation.md.\n"
     );
-    let real: Vec<&ResultRow> = rows.iter().filter(|r| r.synthetic.is_none()).collect();
+    let real: Vec<&ResultRow> =
+        rows.iter().filter(|r| r.synthetic.is_none() && r.speed.is_none()).collect();
+    let speed: Vec<&ResultRow> = rows.iter().filter(|r| r.speed.is_some()).collect();
     let synthetic: Vec<&ResultRow> = rows.iter().filter(|r| r.synthetic.is_some()).collect();
 
     // Table I, one per model.
@@ -143,6 +156,8 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
         }
         let _ = writeln!(md);
     }
+    matchers_table(&mut md, &real);
+    speed_table(&mut md, &speed, &real);
     if !synthetic.is_empty() {
         let _ = writeln!(md, "## SYNTHETIC lighting suite - AP per transform (not real data)\n");
         let _ = writeln!(
@@ -194,6 +209,109 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
         let _ = writeln!(md, "| {d} | {} | {ms:.1} |", if m.is_empty() { "-" } else { &m });
     }
     md
+}
+
+/// Single frame against sequence, side by side: AP, recall at 100 % precision and, for the
+/// sequence matcher, the precision and recall of its own decisions (no threshold set by hand).
+fn matchers_table(md: &mut String, real: &[&ResultRow]) {
+    if !real.iter().any(|r| r.matcher == "sequence") {
+        return;
+    }
+    let _ = writeln!(md, "## Single frame and sequence matching\n");
+    let _ = writeln!(
+        md,
+        "AP and R@100P sweep each matcher's ranking key (distance; expected chance matches). \
+         `decisions` is the sequence matcher's own accept rule with its default settings: \
+         precision / recall of what it accepts, with no threshold set per dataset.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| dataset | pairing | descriptor | single AP | single R@100P | sequence AP | sequence R@100P | decisions P / R |"
+    );
+    let _ = writeln!(md, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |");
+    for ((d, p), group) in group_rows(real) {
+        for single in group.iter().filter(|r| r.matcher == "single") {
+            let seq = group.iter().find(|r| {
+                r.matcher == "sequence"
+                    && r.descriptor == single.descriptor
+                    && r.model == single.model
+                    && r.layer == single.layer
+            });
+            let cell =
+                |f: fn(&ResultRow) -> f64| seq.map_or("-".into(), |r| format!("{:.3}", f(r)));
+            let op = seq
+                .and_then(|r| r.operating_point)
+                .map_or("-".into(), |(pr, rc)| format!("{pr:.3} / {rc:.3}"));
+            let _ = writeln!(
+                md,
+                "| {d} | {p} | {} | {:.3} | {:.3} | {} | {} | {op} |",
+                single.label(),
+                single.ap,
+                single.recall_at_100p,
+                cell(|r| r.ap),
+                cell(|r| r.recall_at_100p),
+            );
+        }
+    }
+    let _ = writeln!(md);
+}
+
+/// The speed suite: AP per re-timing of the queries, beside AP at constant speed.
+fn speed_table(md: &mut String, speed: &[&ResultRow], real: &[&ResultRow]) {
+    if speed.is_empty() {
+        return;
+    }
+    let _ = writeln!(md, "## Speed suite - AP per re-timing of the queries\n");
+    let _ = writeln!(
+        md,
+        "Queries re-timed (seeded): every 2nd frame, every frame twice, random stops of 5-20 \
+         frames, 10 % random drops; a single run is re-timed as a whole. `constant` is the \
+         original timing.\n"
+    );
+    let mut variants: Vec<String> = Vec::new();
+    for r in speed {
+        let v = r.speed.clone().unwrap_or_default();
+        if !variants.contains(&v) {
+            variants.push(v);
+        }
+    }
+    let _ =
+        writeln!(md, "| dataset | pairing | descriptor | constant | {} |", variants.join(" | "));
+    let _ = writeln!(md, "| --- | --- | --- | ---: |{}", " ---: |".repeat(variants.len()));
+    for ((d, p), group) in group_rows(real) {
+        for base in group {
+            let cells: Vec<String> = variants
+                .iter()
+                .map(|v| {
+                    speed
+                        .iter()
+                        .find(|r| {
+                            r.speed.as_deref() == Some(v.as_str())
+                                && r.dataset == base.dataset
+                                && base_speed_pairing(&r.pairing) == base.pairing
+                                && r.label() == base.label()
+                        })
+                        .map_or("-".into(), |r| format!("{:.3}", r.ap))
+                })
+                .collect();
+            if cells.iter().all(|c| c == "-") {
+                continue;
+            }
+            let _ = writeln!(
+                md,
+                "| {d} | {p} | {} | {:.3} | {} |",
+                base.label(),
+                base.ap,
+                cells.join(" | ")
+            );
+        }
+    }
+    let _ = writeln!(md);
+}
+
+/// A speed-suite pairing label is `<pairing> [speed: <variant>]`.
+fn base_speed_pairing(p: &str) -> String {
+    p.split(" [speed").next().unwrap_or(p).to_string()
 }
 
 /// A synthetic pairing label is `<pairing> [synthetic: <transform>]`.
@@ -286,6 +404,9 @@ mod tests {
             recall_at_10: 0.7,
             ms_per_image: 12.345,
             synthetic: None,
+            matcher: "single".into(),
+            speed: None,
+            operating_point: None,
         }
     }
 
@@ -296,8 +417,15 @@ mod tests {
         assert_eq!(lines.next(), Some(CSV_HEADER));
         assert_eq!(
             lines.next(),
-            Some("gp,a->b tol2,cnn,squeezenet,fire6/concat,10,0.8115,0.1000,0.5000,12.35")
+            Some("gp,a->b tol2,cnn,squeezenet,fire6/concat,10,0.8115,0.1000,0.5000,12.35,single,,")
         );
+        let seq = ResultRow {
+            matcher: "sequence".into(),
+            operating_point: Some((1.0, 0.825)),
+            ..row("gp", "a->b tol2", "pool5", 0.99)
+        };
+        let csv = to_csv(&[seq]);
+        assert!(csv.ends_with(",sequence,1.0000,0.8250\n"), "{csv}");
         assert_eq!(csv_field("a,b"), "\"a,b\"");
     }
 

@@ -18,6 +18,7 @@ use crate::manifest::Kind;
 use crate::plot::Curve;
 use crate::protocol::{self, DescriptorMatrix};
 use crate::report::ResultRow;
+use crate::sequence::{self, Matcher, Speed};
 
 /// Seed of the synthetic lighting suite (image `i` uses `LIGHTING_SEED + i`).
 pub const LIGHTING_SEED: u64 = 20150801;
@@ -56,6 +57,12 @@ pub struct Options {
     pub lighting: bool,
     /// Show progress bars.
     pub progress: bool,
+    /// The matchers evaluated for every descriptor (`single`, `sequence`).
+    pub matchers: Vec<Matcher>,
+    /// Settings of the sequence matcher.
+    pub sequence: dejavu_sequence::Params,
+    /// Also run the speed suite (re-timed queries, `sequence::Speed`).
+    pub speed: bool,
 }
 
 /// A plot to draw: one per (dataset, pairing).
@@ -238,42 +245,159 @@ pub fn evaluate(
                     }
                     None => q.ms_per_image,
                 };
-                let neighbours = protocol::search(d, &q.matrix, r.as_ref().map(|r| &r.matrix))?;
-                let row =
-                    |pairing: String, s: &protocol::Scores, synthetic: Option<String>| ResultRow {
-                        dataset: m.name.clone(),
-                        pairing,
-                        descriptor: describer.descriptor(),
-                        model: describer.model(),
-                        layer: layer.clone(),
-                        dim: q.matrix.dim,
-                        ap: s.ap,
-                        recall_at_100p: s.recall_at_100p,
-                        recall_at_1: s.recall_at_1,
-                        recall_at_5: s.recall_at_5,
-                        recall_at_10: s.recall_at_10,
-                        ms_per_image: ms,
-                        synthetic,
-                    };
-                for (i, t) in tolerances.iter().enumerate() {
-                    let s = protocol::score(d, &neighbours, *t);
-                    let r = row(m.pairing_label(*t), &s, None);
-                    if let Some(p) = eval.plots.get_mut(plot_start + i) {
-                        let group =
-                            if r.model.is_empty() { r.descriptor.clone() } else { r.model.clone() };
-                        p.curves.push(Curve { label: r.label(), group, curve: s.curve.clone() });
+                let label = format!("{} {} {layer}", m.name, m.pairing);
+                let exclude = match m.layout {
+                    crate::manifest::Layout::SingleRun { exclude_recent, .. } => {
+                        Some(exclude_recent)
                     }
-                    eval.rows.push(r);
+                    crate::manifest::Layout::TwoRun { .. } => None,
+                };
+                let refs = r.as_ref().map_or(&q.matrix, |r| &r.matrix);
+                let row = |pairing: String,
+                           s: &protocol::Scores,
+                           matcher: Matcher,
+                           op: Option<(f64, f64)>,
+                           synthetic: Option<String>,
+                           speed: Option<String>| ResultRow {
+                    dataset: m.name.clone(),
+                    pairing,
+                    descriptor: describer.descriptor(),
+                    model: describer.model(),
+                    layer: layer.clone(),
+                    dim: q.matrix.dim,
+                    ap: s.ap,
+                    recall_at_100p: s.recall_at_100p,
+                    recall_at_1: s.recall_at_1,
+                    recall_at_5: s.recall_at_5,
+                    recall_at_10: s.recall_at_10,
+                    ms_per_image: ms,
+                    synthetic,
+                    matcher: matcher.name().to_string(),
+                    speed,
+                    operating_point: op,
+                };
+                let single = opts.matchers.contains(&Matcher::Single);
+                let seq = opts.matchers.contains(&Matcher::Sequence);
+                let neighbours = if single {
+                    Some(protocol::search(d, &q.matrix, r.as_ref().map(|r| &r.matrix))?)
+                } else {
+                    None
+                };
+                let full = if seq || opts.speed {
+                    Some(sequence::full_matrix(&label, &q.matrix, refs)?)
+                } else {
+                    None
+                };
+                let decisions = match &full {
+                    Some(full) if seq => {
+                        let rows = sequence::rows_of(full, refs.rows(), q.matrix.rows(), exclude);
+                        Some(sequence::decisions(&label, &opts.sequence, &rows)?)
+                    }
+                    _ => None,
+                };
+                for (i, t) in tolerances.iter().enumerate() {
+                    let truth = d.truth.with_tolerance(*t);
+                    let mut results = Vec::new();
+                    if let Some(nn) = &neighbours {
+                        let s = protocol::score_with(&truth, exclude, nn);
+                        results.push((
+                            row(m.pairing_label(*t), &s, Matcher::Single, None, None, None),
+                            s.curve.clone(),
+                        ));
+                    }
+                    if let Some(dec) = &decisions {
+                        let o = sequence::score_decisions(&truth, exclude, dec);
+                        let pairing = m.pairing_label(*t);
+                        let op = o.operating_point;
+                        results.push((
+                            row(pairing, &o.scores, Matcher::Sequence, op, None, None),
+                            o.scores.curve.clone(),
+                        ));
+                    }
+                    for (r, curve) in results {
+                        if let Some(p) = eval.plots.get_mut(plot_start + i) {
+                            let group = if r.model.is_empty() {
+                                r.descriptor.clone()
+                            } else {
+                                r.model.clone()
+                            };
+                            p.curves.push(Curve { label: r.label(), group, curve });
+                        }
+                        eval.rows.push(r);
+                    }
                 }
                 // Synthetic lighting: transformed queries against untouched references (for a
                 // single run, the untouched frames themselves).
                 for (t, keys) in suite.iter().zip(&lit_keys) {
                     let lq = load(opts, &id, &layer, t.name, keys)?;
-                    let refs = r.as_ref().map_or(&q.matrix, |r| &r.matrix);
-                    let nn = protocol::search_against(d, &lq.matrix, refs)?;
-                    let s = protocol::score(d, &nn, main_tol);
                     let pairing = format!("{} [synthetic: {}]", m.pairing_label(main_tol), t.name);
-                    eval.rows.push(row(pairing, &s, Some(t.name.to_string())));
+                    let truth = d.truth.with_tolerance(main_tol);
+                    if single {
+                        let nn = protocol::search_against(d, &lq.matrix, refs)?;
+                        let s = protocol::score_with(&truth, exclude, &nn);
+                        let synthetic = Some(t.name.to_string());
+                        eval.rows.push(row(
+                            pairing.clone(),
+                            &s,
+                            Matcher::Single,
+                            None,
+                            synthetic,
+                            None,
+                        ));
+                    }
+                    if seq {
+                        let lit_full = sequence::full_matrix(&label, &lq.matrix, refs)?;
+                        let rows =
+                            sequence::rows_of(&lit_full, refs.rows(), lq.matrix.rows(), exclude);
+                        let dec = sequence::decisions(&label, &opts.sequence, &rows)?;
+                        let o = sequence::score_decisions(&truth, exclude, &dec);
+                        let (op, synthetic) = (o.operating_point, Some(t.name.to_string()));
+                        eval.rows.push(row(
+                            pairing,
+                            &o.scores,
+                            Matcher::Sequence,
+                            op,
+                            synthetic,
+                            None,
+                        ));
+                    }
+                }
+                // Speed suite: re-timed queries (for a single run, the re-timed traversal).
+                if let (true, Some(full)) = (opts.speed, &full) {
+                    let truth = d.truth.with_tolerance(main_tol);
+                    for v in Speed::ALL {
+                        let order = v.order(q.matrix.rows());
+                        let (rows, vtruth) =
+                            sequence::retimed(full, refs.rows(), &truth, exclude, &order);
+                        let pairing =
+                            format!("{} [speed: {}]", m.pairing_label(main_tol), v.name());
+                        let speed = Some(v.name().to_string());
+                        if single {
+                            let nn = sequence::single_from_rows(&rows);
+                            let s = protocol::score_with(&vtruth, exclude, &nn);
+                            eval.rows.push(row(
+                                pairing.clone(),
+                                &s,
+                                Matcher::Single,
+                                None,
+                                None,
+                                speed.clone(),
+                            ));
+                        }
+                        if seq {
+                            let dec = sequence::decisions(&label, &opts.sequence, &rows)?;
+                            let o = sequence::score_decisions(&vtruth, exclude, &dec);
+                            let op = o.operating_point;
+                            eval.rows.push(row(
+                                pairing,
+                                &o.scores,
+                                Matcher::Sequence,
+                                op,
+                                None,
+                                speed,
+                            ));
+                        }
+                    }
                 }
             }
         }

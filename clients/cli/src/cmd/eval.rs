@@ -11,6 +11,7 @@ use dejavu_eval::cache::Cache;
 use dejavu_eval::describers::{CnnDescriber, HandcraftedDescriber, descriptor_layers};
 use dejavu_eval::report::RunInfo;
 use dejavu_eval::run::{self, Describer};
+use dejavu_eval::sequence::Matcher;
 use dejavu_eval::{Dataset, Manifest};
 
 #[derive(clap::Args)]
@@ -58,6 +59,37 @@ pub struct Args {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    /// Matchers evaluated for every descriptor: `single` (the paper's nearest neighbour under a
+    /// swept distance threshold) and `sequence` (dejavu-sequence, docs/algorithms/sequence.md).
+    #[arg(long, value_delimiter = ',', default_value = "single,sequence")]
+    pub matcher: Vec<Matcher>,
+    /// Settings of the sequence matcher: a TOML file with the keys of `[mapper.sequence]`
+    /// (default: the built-in defaults, the same as the mapper's).
+    #[arg(long)]
+    pub sequence_config: Option<PathBuf>,
+    /// Also run the speed suite: the queries re-timed (every 2nd frame, every frame twice,
+    /// random stops, random drops; seeded), AP per variant.
+    #[arg(long)]
+    pub speed: bool,
+}
+
+impl Args {
+    fn sequence_params(&self) -> anyhow::Result<dejavu_sequence::Params> {
+        let Some(path) = &self.sequence_config else { return Ok(Default::default()) };
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("--sequence-config {}", path.display()))?;
+        let p: dejavu_sequence::Params = toml::from_str(&text)
+            .with_context(|| format!("--sequence-config {}", path.display()))?;
+        p.validate().with_context(|| format!("--sequence-config {}", path.display()))?;
+        Ok(p)
+    }
+}
+
+fn dedup(matchers: &[Matcher]) -> Vec<Matcher> {
+    let mut out: Vec<Matcher> = matchers.to_vec();
+    out.sort();
+    out.dedup();
+    out
 }
 
 fn default_cache() -> PathBuf {
@@ -152,7 +184,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             describers.push(Box::new(d));
         }
     }
-    let opts = run::Options { cache, tolerance: args.tolerance, lighting: args.lighting, progress };
+    let opts = run::Options {
+        cache,
+        tolerance: args.tolerance,
+        lighting: args.lighting,
+        progress,
+        matchers: dedup(&args.matcher),
+        sequence: args.sequence_params()?,
+        speed: args.speed,
+    };
     let eval = run::evaluate(&datasets, &mut describers, &opts)?;
     let info = RunInfo {
         command: std::env::args().collect::<Vec<_>>().join(" "),

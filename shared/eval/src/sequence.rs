@@ -1,0 +1,274 @@
+//! Sequence matching in the evaluation: a dataset's distance rows, the online matcher
+//! (`dejavu-sequence`) over them in frame order, its scoring, and the re-timed query variants
+//! of the speed suite (every 2nd frame, every frame twice, random stops, random drops).
+
+use dejavu_index::{MatRef, Neighbour};
+use dejavu_sequence::{Decision, Params, SequenceMatcher, Status};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::{EvalError, Result};
+use crate::groundtruth::GroundTruth;
+use crate::protocol::{DescriptorMatrix, Scores, TOP_K, score_with};
+
+/// Seed of the speed suite's random variants.
+pub const SPEED_SEED: u64 = 20121014;
+
+/// Which rule decides a query: the paper's single-frame nearest neighbour under a distance
+/// threshold, or the online sequence matcher with its self-calibrated decision.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Matcher {
+    /// Nearest neighbour of the frame alone, ranked by distance.
+    Single,
+    /// `dejavu-sequence`, ranked by the expected number of chance matches.
+    Sequence,
+}
+
+impl Matcher {
+    /// Both, in report order.
+    pub const ALL: [Matcher; 2] = [Matcher::Single, Matcher::Sequence];
+
+    /// `single` or `sequence` (the `matcher` column of `results.csv`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Matcher::Single => "single",
+            Matcher::Sequence => "sequence",
+        }
+    }
+}
+
+impl std::str::FromStr for Matcher {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s.trim() {
+            "single" => Ok(Matcher::Single),
+            "sequence" => Ok(Matcher::Sequence),
+            other => Err(format!("unknown matcher {other:?}: expected single or sequence")),
+        }
+    }
+}
+
+/// A re-timing of the query traversal: new frame `i` shows original frame `order[i]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Speed {
+    /// Every 2nd frame (twice the speed).
+    Every2nd,
+    /// Every frame twice (half the speed).
+    Twice,
+    /// Random stops: at each frame, with probability 1/50, the frame repeats 5-20 more times.
+    Stops,
+    /// 10 % of the frames dropped at random.
+    Drops,
+}
+
+impl Speed {
+    /// The suite, in report order.
+    pub const ALL: [Speed; 4] = [Speed::Every2nd, Speed::Twice, Speed::Stops, Speed::Drops];
+
+    /// Its name in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Speed::Every2nd => "every 2nd frame",
+            Speed::Twice => "every frame twice",
+            Speed::Stops => "stops of 5-20 frames",
+            Speed::Drops => "10 % dropped",
+        }
+    }
+
+    /// The original frame of each new frame, for a traversal of `n` frames (seeded).
+    pub fn order(self, n: usize) -> Vec<usize> {
+        let mut rng = ChaCha8Rng::seed_from_u64(SPEED_SEED);
+        match self {
+            Speed::Every2nd => (0..n).step_by(2).collect(),
+            Speed::Twice => (0..n).flat_map(|i| [i, i]).collect(),
+            Speed::Stops => {
+                let mut out = Vec::with_capacity(n + n / 2);
+                for i in 0..n {
+                    out.push(i);
+                    if rng.random_range(0..50) == 0 {
+                        let extra = rng.random_range(5..=20);
+                        out.extend(std::iter::repeat_n(i, extra));
+                    }
+                }
+                out
+            }
+            Speed::Drops => (0..n).filter(|_| rng.random_range(0..10) != 0).collect(),
+        }
+    }
+}
+
+/// The distance rows of `n_queries` queries from their full matrix against `n_refs` references:
+/// whole rows for two runs; for a single run (`exclude_recent` given) frame `i`'s prefix of the
+/// frames `j < i - exclude_recent`.
+pub fn rows_of(
+    full: &[f32],
+    n_refs: usize,
+    n_queries: usize,
+    exclude_recent: Option<usize>,
+) -> Vec<Vec<f32>> {
+    (0..n_queries)
+        .map(|i| {
+            let end = exclude_recent.map_or(n_refs, |ex| i.saturating_sub(ex).min(n_refs));
+            full[i * n_refs..i * n_refs + end].to_vec()
+        })
+        .collect()
+}
+
+/// The full query × reference distance matrix.
+pub fn full_matrix(
+    what: &str,
+    queries: &DescriptorMatrix,
+    refs: &DescriptorMatrix,
+) -> Result<Vec<f32>> {
+    let err = |e: dejavu_index::IndexError| EvalError::Descriptors {
+        what: what.to_string(),
+        message: e.to_string(),
+    };
+    let q = MatRef::new(&queries.data, queries.rows(), queries.dim).map_err(err)?;
+    let r = MatRef::new(&refs.data, refs.rows(), refs.dim).map_err(err)?;
+    dejavu_index::distance_matrix(q, r).map_err(err)
+}
+
+/// Runs the matcher over the rows in order.
+pub fn decisions(what: &str, params: &Params, rows: &[Vec<f32>]) -> Result<Vec<Decision>> {
+    let err = |e: dejavu_sequence::SeqError| EvalError::Descriptors {
+        what: what.to_string(),
+        message: e.to_string(),
+    };
+    let mut m = SequenceMatcher::new(*params).map_err(err)?;
+    rows.iter().map(|r| m.push(r).map_err(err)).collect()
+}
+
+/// A matcher's result on one dataset: its scores (the PR curve swept over its ranking key) and,
+/// for the sequence matcher, the precision and recall of its own accept rule.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Outcome {
+    /// PR curve, AP, recall at 100 % precision, recall@K.
+    pub scores: Scores,
+    /// Precision and recall of the decisions as made (`Status::Accepted`), without any sweep.
+    pub operating_point: Option<(f64, f64)>,
+}
+
+/// Scores sequence decisions against `truth` (already widened to the tolerance). The PR curve
+/// sweeps the confidence threshold: every query whose best candidate passed the frame-support
+/// gate is ranked by its expected number of chance matches (lowest first); a query the matcher
+/// could not decide, or whose current frame does not support its best place, is never accepted.
+pub fn score_decisions(
+    truth: &GroundTruth,
+    exclude_recent: Option<usize>,
+    decisions: &[Decision],
+) -> Outcome {
+    let lists: Vec<Vec<Neighbour>> = decisions
+        .iter()
+        .map(|d| match (d.status, d.best) {
+            (Status::Accepted | Status::LowConfidence, Some(c)) => {
+                vec![Neighbour { index: c.index, distance: c.log_expected_false as f32 }]
+            }
+            _ => Vec::new(),
+        })
+        .collect();
+    let scores = score_with(truth, exclude_recent, &lists);
+    let (mut accepted, mut correct) = (0usize, 0usize);
+    for (q, d) in decisions.iter().enumerate() {
+        if let Some(c) = d.accepted() {
+            accepted += 1;
+            correct += usize::from(truth.is_match(q, c.index));
+        }
+    }
+    let precision = if accepted == 0 { 1.0 } else { correct as f64 / accepted as f64 };
+    let recall = if scores.positives == 0 { 0.0 } else { correct as f64 / scores.positives as f64 };
+    Outcome { scores, operating_point: Some((precision, recall)) }
+}
+
+/// Single-frame neighbour lists from distance rows (the `TOP_K` smallest of each row, ties by
+/// lower index): the paper's rule on re-timed traversals.
+pub fn single_from_rows(rows: &[Vec<f32>]) -> Vec<Vec<Neighbour>> {
+    rows.iter()
+        .map(|row| {
+            let mut all: Vec<Neighbour> = row
+                .iter()
+                .enumerate()
+                .map(|(index, &distance)| Neighbour { index, distance })
+                .collect();
+            all.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.index.cmp(&b.index)));
+            all.truncate(TOP_K);
+            all
+        })
+        .collect()
+}
+
+/// The data of one speed variant: re-timed rows and truth. Two-run (`exclude_recent` None):
+/// the queries are re-timed against the same references. Single run: the whole traversal is
+/// re-timed, so the places it may match are re-timed too. `full` is the original query ×
+/// reference distance matrix, `truth` the original truth already widened to the tolerance.
+pub fn retimed(
+    full: &[f32],
+    n_refs: usize,
+    truth: &GroundTruth,
+    exclude_recent: Option<usize>,
+    order: &[usize],
+) -> (Vec<Vec<f32>>, GroundTruth) {
+    match exclude_recent {
+        None => {
+            let rows = order.iter().map(|&o| full[o * n_refs..(o + 1) * n_refs].to_vec()).collect();
+            let matches = order.iter().map(|&o| truth.matches[o].clone()).collect();
+            (rows, GroundTruth { matches, n_refs })
+        }
+        Some(ex) => {
+            let rows = (0..order.len())
+                .map(|i| {
+                    let o = order[i];
+                    order[..i.saturating_sub(ex)].iter().map(|&p| full[o * n_refs + p]).collect()
+                })
+                .collect();
+            let matches = order
+                .iter()
+                .map(|&o| {
+                    (0..order.len() as u32)
+                        .filter(|&j| {
+                            truth.matches[o].binary_search(&(order[j as usize] as u32)).is_ok()
+                        })
+                        .collect()
+                })
+                .collect();
+            (rows, GroundTruth { matches, n_refs: order.len() })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn speed_orders_have_the_promised_shapes() {
+        assert_eq!(Speed::Every2nd.order(5), vec![0, 2, 4]);
+        assert_eq!(Speed::Twice.order(3), vec![0, 0, 1, 1, 2, 2]);
+        let stops = Speed::Stops.order(1000);
+        assert!(stops.len() > 1000 && stops.windows(2).all(|w| w[0] <= w[1]));
+        let drops = Speed::Drops.order(1000);
+        assert!((850..950).contains(&drops.len()), "{}", drops.len());
+        assert_eq!(Speed::Drops.order(1000), drops, "seeded");
+    }
+
+    #[test]
+    fn a_retimed_single_run_keeps_truth_and_the_exclusion_window() {
+        // 4 frames; frame 3 matches frame 0. Re-timed twice: 0 0 1 1 2 2 3 3, exclusion 1.
+        let truth = GroundTruth { matches: vec![vec![], vec![], vec![], vec![0]], n_refs: 4 };
+        let full: Vec<f32> = (0..16).map(|i| i as f32).collect();
+        let order = Speed::Twice.order(4);
+        let (rows, t) = retimed(&full, 4, &truth, Some(1), &order);
+        assert_eq!(rows[6].len(), 5); // frames 0..5 of the re-timed stream
+        assert_eq!(rows[6][2], full[3 * 4 + 1]);
+        assert_eq!(t.matches[6], vec![0, 1]);
+        assert!(t.matches[5].is_empty());
+    }
+
+    #[test]
+    fn matcher_names_parse() {
+        for m in Matcher::ALL {
+            assert_eq!(m.name().parse::<Matcher>(), Ok(m));
+        }
+        assert!("both".parse::<Matcher>().is_err());
+    }
+}

@@ -1,0 +1,246 @@
+//! The online sequence matcher: one distance row per query frame in, one decision out, in
+//! O(places × velocities) time and memory per frame.
+
+use crate::calibrate::{Decision, PathRow, decide};
+use crate::params::{ParamError, Params};
+use crate::pool::Pool;
+
+/// Errors of [`SequenceMatcher::push`]. Each names the frame and the offending value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SeqError {
+    /// A distance is NaN, infinite or negative.
+    #[error("frame {frame}: distance to place {place} is {value} (must be finite and >= 0)")]
+    BadDistance {
+        /// The frame's number.
+        frame: u64,
+        /// Position in the row.
+        place: usize,
+        /// The value.
+        value: f32,
+    },
+    /// Settings refused.
+    #[error("sequence matcher: {0}")]
+    Params(#[from] ParamError),
+}
+
+/// The running scores of the lines of one velocity, one entry per place.
+#[derive(Debug, Clone)]
+struct Line {
+    velocity: f64,
+    /// Whole and fractional part of the velocity: the line through (t, j) came from
+    /// position `j - whole - frac` at t − 1, interpolated between its two neighbours.
+    whole: usize,
+    frac: f32,
+    score: Vec<f32>,
+    recent: Vec<f32>,
+    length: Vec<u32>,
+}
+
+/// The running state of the sequence matcher over a growing (or fixed) list of places.
+///
+/// Each call to [`SequenceMatcher::push`] takes the current query frame's Euclidean distances
+/// to the places `0..n` (a two-run reference traversal, or for a single run the map's places
+/// older than the exclusion window: `n` may grow between frames) and returns the frame's
+/// [`Decision`]. For every velocity `v` of [`Params::velocities`] and place `j`:
+///
+/// ```text
+/// z[j]        = (d[j] - mean) / sd                           the row, normalised
+/// S_v,t[j]    = λ · min(0, S_v,t-1[j - v]) + (1 - λ) · z[j],   λ = 1 - 1/L
+/// ```
+///
+/// the exponentially weighted mean normalised distance along the straight line of slope `v`
+/// that ends at place `j` (SeqSLAM's trajectory, summed incrementally; `S[j - v]` is linearly
+/// interpolated for a fractional `v`; the `min(0, ·)` lets a line begin at any frame with a
+/// neutral history: the start of a loop). A place's score is its best line's.
+#[derive(Debug, Clone)]
+pub struct SequenceMatcher {
+    params: Params,
+    frames: u64,
+    lines: Vec<Line>,
+    z: Vec<f32>,
+    /// The best line of each place: score, velocity, length, bias-corrected recent support.
+    best_score: Vec<f32>,
+    best_velocity: Vec<f32>,
+    best_length: Vec<u32>,
+    best_recent: Vec<f32>,
+    /// Distance statistics of recent rows (the normalisation of small rows).
+    distances: Pool,
+    /// Null score statistics of recent rows (the decision of small rows).
+    null: Pool,
+    /// Null recent-support statistics of recent rows.
+    support_null: Pool,
+}
+
+impl SequenceMatcher {
+    /// A matcher that has seen no frame; refuses invalid settings naming the key.
+    pub fn new(params: Params) -> Result<Self, SeqError> {
+        params.validate()?;
+        let lines = params
+            .velocities()
+            .into_iter()
+            .map(|velocity| Line {
+                velocity,
+                whole: velocity.floor() as usize,
+                frac: (velocity - velocity.floor()) as f32,
+                score: Vec::new(),
+                recent: Vec::new(),
+                length: Vec::new(),
+            })
+            .collect();
+        Ok(Self {
+            params,
+            frames: 0,
+            lines,
+            z: Vec::new(),
+            best_score: Vec::new(),
+            best_velocity: Vec::new(),
+            best_length: Vec::new(),
+            best_recent: Vec::new(),
+            distances: Pool::default(),
+            null: Pool::default(),
+            support_null: Pool::default(),
+        })
+    }
+
+    /// The settings.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// Frames seen so far.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    /// Places in the state (the length of the last row).
+    pub fn places(&self) -> usize {
+        self.best_score.len()
+    }
+
+    /// Bytes of state held for `places` places with these settings (what the matcher's memory
+    /// is bounded by): 12 bytes per place and velocity, 20 per place.
+    pub fn state_bytes(params: &Params, places: usize) -> usize {
+        places * (12 * params.velocities().len() + 20)
+    }
+
+    /// The sequence scores after the last frame, one per place (lower is better).
+    pub fn scores(&self) -> &[f32] {
+        &self.best_score
+    }
+
+    /// Forgets every frame (a new traversal against the same places).
+    pub fn reset(&mut self) {
+        self.frames = 0;
+        for l in &mut self.lines {
+            l.score.clear();
+            l.recent.clear();
+            l.length.clear();
+        }
+        self.distances = Pool::default();
+        self.null = Pool::default();
+        self.support_null = Pool::default();
+    }
+
+    /// Takes the next query frame's distance row and returns its decision. A row shorter than
+    /// the previous one (places removed) forgets the lines of the places beyond it.
+    pub fn push(&mut self, distances: &[f32]) -> Result<Decision, SeqError> {
+        let frame = self.frames;
+        if let Some(place) = distances.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
+            return Err(SeqError::BadDistance { frame, place, value: distances[place] });
+        }
+        normalise(&self.params, &mut self.distances, distances, &mut self.z);
+        let n = distances.len();
+        let decay = self.params.decay() as f32;
+        let short = self.params.support_decay() as f32;
+        self.best_score.clear();
+        self.best_score.resize(n, f32::INFINITY);
+        self.best_velocity.clear();
+        self.best_velocity.resize(n, 0.0);
+        self.best_length.clear();
+        self.best_length.resize(n, 0);
+        self.best_recent.clear();
+        self.best_recent.resize(n, 0.0);
+        for line in &mut self.lines {
+            let prev = line.score.len().min(n);
+            line.score.resize(n, 0.0);
+            line.recent.resize(n, 0.0);
+            line.length.resize(n, 0);
+            // Descending, so that each source position (at or below j) still holds frame t − 1.
+            for j in (0..n).rev() {
+                let (s_prev, r_prev, len_prev) = line.source(j, prev);
+                let zj = self.z[j];
+                let s = decay * s_prev.min(0.0) + (1.0 - decay) * zj;
+                // A line that restarts (no better history than neutral) begins again.
+                let (r, len) = if s_prev < 0.0 {
+                    (short * r_prev + (1.0 - short) * zj, len_prev.saturating_add(1))
+                } else {
+                    ((1.0 - short) * zj, 1)
+                };
+                line.score[j] = s;
+                line.recent[j] = r;
+                line.length[j] = len;
+                if s < self.best_score[j] {
+                    self.best_score[j] = s;
+                    self.best_velocity[j] = line.velocity as f32;
+                    self.best_length[j] = len;
+                    // Bias-corrected: the mean of the frames the line has, while it is young.
+                    self.best_recent[j] = r / (1.0 - short.powi(len.min(1 << 20) as i32));
+                }
+            }
+        }
+        self.frames += 1;
+        let path = PathRow {
+            score: &self.best_score,
+            velocity: &self.best_velocity,
+            length: &self.best_length,
+            recent: &self.best_recent,
+        };
+        Ok(decide(&self.params, frame, &path, distances, &mut self.null, &mut self.support_null))
+    }
+}
+
+impl Line {
+    /// The line's score, recent support and length at t − 1 at position `j - velocity`
+    /// (linearly interpolated; the nearer neighbour's length), or neutral where that position
+    /// is outside the previous row (`prev` places).
+    fn source(&self, j: usize, prev: usize) -> (f32, f32, u32) {
+        let Some(hi) = j.checked_sub(self.whole) else { return (0.0, 0.0, 0) };
+        if self.frac == 0.0 {
+            return if hi < prev {
+                (self.score[hi], self.recent[hi], self.length[hi])
+            } else {
+                (0.0, 0.0, 0)
+            };
+        }
+        // Between lo = hi − 1 (weight frac) and hi (weight 1 − frac).
+        let Some(lo) = hi.checked_sub(1) else { return (0.0, 0.0, 0) };
+        if hi >= prev {
+            return (0.0, 0.0, 0);
+        }
+        let f = self.frac;
+        let s = f * self.score[lo] + (1.0 - f) * self.score[hi];
+        let r = f * self.recent[lo] + (1.0 - f) * self.recent[hi];
+        let len = if f >= 0.5 { self.length[lo] } else { self.length[hi] };
+        (s, r, len)
+    }
+}
+
+/// z-scores of a row against its mean and standard deviation, shrunk towards the recent rows'
+/// (`pool`, then updated with this row) by `min_null` values' weight: a large row is
+/// normalised by its own statistics, a row of a few places mostly by the recent ones. All 0
+/// where the spread is 0.
+pub(crate) fn normalise(params: &Params, pool: &mut Pool, row: &[f32], out: &mut Vec<f32>) {
+    out.clear();
+    let (sum, sq) = row.iter().fold((0f64, 0f64), |(s, q), &d| {
+        let d = f64::from(d);
+        (s + d, q + d * d)
+    });
+    let e = pool.estimate(row.len(), sum, sq, params.min_null as f64);
+    pool.add(row.len(), sum, sq, params.decay());
+    let sd = e.var.sqrt();
+    if sd > 0.0 {
+        out.extend(row.iter().map(|&d| ((f64::from(d) - e.mean) / sd) as f32));
+    } else {
+        out.resize(row.len(), 0.0);
+    }
+}

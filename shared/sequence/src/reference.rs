@@ -1,0 +1,79 @@
+//! A brute-force reference of [`crate::SequenceMatcher`], for tests: every line's score is
+//! summed explicitly, for every frame it may have begun at, instead of the matcher's running
+//! recursion. Integer velocities only (a fractional one is interpolated by the recursion
+//! itself); quadratic in the frames: use it on a few frames.
+
+use crate::calibrate::{Decision, PathRow, decide};
+use crate::matcher::normalise;
+use crate::params::Params;
+use crate::pool::Pool;
+
+/// The decisions of `rows` (one distance row per frame), each frame's line scores computed
+/// from scratch (the normalisation and the decision, which are not sums along lines, are the
+/// matcher's own). Panics on a fractional velocity.
+pub fn decisions(params: &Params, rows: &[Vec<f32>]) -> Vec<Decision> {
+    let velocities: Vec<usize> = params
+        .velocities()
+        .into_iter()
+        .map(|v| {
+            assert!(v.fract() == 0.0, "the reference sums integer velocities only, not {v}");
+            v as usize
+        })
+        .collect();
+    let mut pool = Pool::default();
+    let z: Vec<Vec<f32>> = rows
+        .iter()
+        .map(|r| {
+            let mut out = Vec::new();
+            normalise(params, &mut pool, r, &mut out);
+            out
+        })
+        .collect();
+    let (mut null, mut support_null) = (Pool::default(), Pool::default());
+    let (lambda, short) = (params.decay(), params.support_decay());
+    (0..rows.len())
+        .map(|t| {
+            let n = rows[t].len();
+            let mut score = vec![f32::INFINITY; n];
+            let mut velocity = vec![0f32; n];
+            let mut length = vec![0u32; n];
+            let mut recent = vec![0f32; n];
+            for &v in &velocities {
+                for j in 0..n {
+                    // The line's places back from (t, j), while they exist.
+                    let mut places = Vec::new();
+                    for k in 0..=t {
+                        match j.checked_sub(v * k).filter(|&p| p < z[t - k].len()) {
+                            Some(p) => places.push(p),
+                            None => break,
+                        }
+                    }
+                    // The best start: the smallest partial sum (the earliest of equal ones
+                    // is not needed: ties do not occur on random rows).
+                    let (mut best, mut begin, mut sum) = (f64::INFINITY, 0, 0.0);
+                    for (k, &p) in places.iter().enumerate() {
+                        sum += lambda.powi(k as i32) * (1.0 - lambda) * f64::from(z[t - k][p]);
+                        if sum < best {
+                            best = sum;
+                            begin = k;
+                        }
+                    }
+                    let s = best as f32;
+                    if s < score[j] {
+                        score[j] = s;
+                        velocity[j] = v as f32;
+                        length[j] = begin as u32 + 1;
+                        let mut r = 0f64;
+                        for k in (0..=begin).rev() {
+                            r = short * r + (1.0 - short) * f64::from(z[t - k][places[k]]);
+                        }
+                        recent[j] = (r / (1.0 - short.powi(begin as i32 + 1))) as f32;
+                    }
+                }
+            }
+            let path =
+                PathRow { score: &score, velocity: &velocity, length: &length, recent: &recent };
+            decide(params, t as u64, &path, &rows[t], &mut null, &mut support_null)
+        })
+        .collect()
+}

@@ -1,0 +1,207 @@
+//! The matcher against its brute-force reference, and its behaviour on synthetic traversals
+//! whose true matches are known.
+
+use dejavu_sequence::{Params, SeqError, SequenceMatcher, Status, reference};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn random_rows(
+    rng: &mut ChaCha8Rng,
+    frames: usize,
+    places: impl Fn(usize) -> usize,
+) -> Vec<Vec<f32>> {
+    (0..frames).map(|t| (0..places(t)).map(|_| rng.random_range(0.2f32..1.4)).collect()).collect()
+}
+
+/// Integer velocities 0..=3, which the brute-force reference sums exactly.
+fn small_params() -> Params {
+    Params {
+        min_null: 2,
+        neighbourhood: 2,
+        min_velocity: 1.0,
+        max_velocity: 3.0,
+        velocity_step: 1.0,
+        ..Params::default()
+    }
+}
+
+fn run(params: Params, rows: &[Vec<f32>]) -> Vec<dejavu_sequence::Decision> {
+    let mut m = SequenceMatcher::new(params).expect("params");
+    rows.iter().map(|r| m.push(r).expect("row")).collect()
+}
+
+fn assert_same(fast: &[dejavu_sequence::Decision], slow: &[dejavu_sequence::Decision]) {
+    assert_eq!(fast.len(), slow.len());
+    for (f, s) in fast.iter().zip(slow) {
+        assert_eq!(f.status, s.status, "frame {}", f.frame);
+        let (fb, sb) = (f.best.expect("best"), s.best.expect("best"));
+        assert_eq!(fb.index, sb.index, "frame {}", f.frame);
+        assert_eq!(fb.length, sb.length, "frame {}", f.frame);
+        assert!(
+            (fb.score - sb.score).abs() < 1e-5,
+            "frame {}: {} vs {}",
+            f.frame,
+            fb.score,
+            sb.score
+        );
+        assert!((fb.velocity - sb.velocity).abs() < 1e-4, "frame {}", f.frame);
+        assert!((fb.support_z - sb.support_z).abs() < 1e-4, "frame {}", f.frame);
+        assert!((fb.z - sb.z).abs() < 1e-3 * sb.z.abs().max(1.0), "frame {}", f.frame);
+    }
+}
+
+#[test]
+fn equals_the_brute_force_reference_on_random_rows() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for trial in 0..6 {
+        let rows = random_rows(&mut rng, 9, |_| 24);
+        let params = Params { length: 2 + trial, ..small_params() };
+        assert_same(&run(params, &rows), &reference::decisions(&params, &rows));
+    }
+}
+
+#[test]
+fn equals_the_brute_force_reference_on_a_growing_single_run() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for max_velocity in [1.0, 2.0, 3.0] {
+        let rows = random_rows(&mut rng, 7, |t| 10 + 3 * t);
+        let params = Params { max_velocity, length: 4, ..small_params() };
+        assert_same(&run(params, &rows), &reference::decisions(&params, &rows));
+    }
+}
+
+/// Distance rows of a query traversal against `places` references where query frame `t` is at
+/// reference position `truth(t)` (None: a place the reference never saw).
+fn traversal(
+    rng: &mut ChaCha8Rng,
+    places: usize,
+    frames: usize,
+    truth: impl Fn(usize) -> Option<usize>,
+) -> Vec<Vec<f32>> {
+    (0..frames)
+        .map(|t| {
+            (0..places)
+                .map(|j| {
+                    let noise: f32 = rng.random_range(0.0..0.3);
+                    match truth(t) {
+                        // A true match is only somewhat closer than chance: single frames are
+                        // often wrong, sequences are not.
+                        Some(r) if r.abs_diff(j) <= 1 => 0.75 + noise,
+                        _ => 0.9 + noise,
+                    }
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn correct_accepted(
+    decisions: &[dejavu_sequence::Decision],
+    truth: impl Fn(usize) -> Option<usize>,
+) -> (usize, usize) {
+    let (mut right, mut wrong) = (0, 0);
+    for d in decisions {
+        if let Some(c) = d.accepted() {
+            match truth(d.frame as usize) {
+                Some(r) if r.abs_diff(c.index) <= 2 => right += 1,
+                _ => wrong += 1,
+            }
+        }
+    }
+    (right, wrong)
+}
+
+#[test]
+fn finds_revisits_at_constant_half_and_double_speed_and_reports_the_velocity() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for (speed, num, den) in [("same", 1, 1), ("half", 1, 2), ("double", 2, 1)] {
+        let truth = |t: usize| Some(100 + t * num / den);
+        let rows = traversal(&mut rng, 500, 120, truth);
+        let d = run(Params::default(), &rows);
+        let (right, wrong) = correct_accepted(&d, truth);
+        assert_eq!(wrong, 0, "{speed} speed: false closures");
+        assert!(right >= 100, "{speed} speed: only {right} of 120 frames closed");
+        let v = d.last().and_then(|d| d.accepted()).expect("last frame accepted").velocity;
+        let want = num as f32 / den as f32;
+        assert!((v - want).abs() < 0.25, "{speed} speed: velocity {v}, expected {want}");
+    }
+}
+
+#[test]
+fn stops_and_dropped_frames_keep_the_sequence() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    // The query stands still for 15 frames at reference 160, then goes on; then drops frames.
+    let truth = |t: usize| {
+        Some(match t {
+            0..60 => 100 + t,
+            60..75 => 160,
+            75..100 => 160 + (t - 75),
+            _ => 185 + 2 * (t - 100),
+        })
+    };
+    let rows = traversal(&mut rng, 500, 130, truth);
+    let (right, wrong) = correct_accepted(&run(Params::default(), &rows), truth);
+    assert_eq!(wrong, 0);
+    // The stop is followed at velocity 0.5 (no stop line by default): a few frames there and
+    // at the change to double speed go undecided, none goes wrong.
+    assert!(right >= 100, "only {right} of 130 frames closed");
+}
+
+#[test]
+fn a_traversal_of_new_places_gives_no_closure_and_a_loop_end_stops_them() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    // 60 frames of revisit, then 200 frames of places the reference never saw.
+    let truth = |t: usize| (t < 60).then_some(200 + t);
+    let rows = traversal(&mut rng, 600, 260, truth);
+    let d = run(Params::default(), &rows);
+    let (right, wrong) = correct_accepted(&d, truth);
+    assert!(right >= 50, "only {right} of 60 revisit frames closed");
+    // The recent-support horizon (3 frames) may carry a closure or two past the loop's end,
+    // never more, and none later than 5 frames after it.
+    assert!(wrong <= 3, "{wrong} closures after the loop ended");
+    let statuses: Vec<Status> = d[65..].iter().map(|d| d.status).collect();
+    assert!(statuses.iter().all(|s| *s != Status::Accepted));
+    assert!(
+        statuses.contains(&Status::NoSequenceSupport) || statuses.contains(&Status::LowConfidence)
+    );
+}
+
+#[test]
+fn confidence_is_calibrated_on_rows_without_any_match() {
+    // Rows of pure chance: the confidence exp(-E) of the best should rarely pass 0.99.
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let rows = traversal(&mut rng, 1000, 600, |_| None);
+    let d = run(Params::default(), &rows);
+    let alarms = d.iter().filter(|d| d.best.is_some_and(|c| c.confidence >= 0.99)).count();
+    assert!(alarms <= 6, "{alarms} of 600 chance frames at confidence >= 0.99");
+}
+
+#[test]
+fn bad_rows_and_settings_are_refused_naming_what_is_wrong() {
+    let mut m = SequenceMatcher::new(Params::default()).expect("params");
+    let err = m.push(&[0.5, f32::NAN, 0.7]).expect_err("NaN");
+    assert!(matches!(err, SeqError::BadDistance { frame: 0, place: 1, .. }), "{err}");
+    assert!(err.to_string().contains("place 1"), "{err}");
+    assert!(m.push(&[0.5, -1.0]).is_err());
+    for (p, key) in [
+        (Params { length: 0, ..Params::default() }, "length"),
+        (Params { min_velocity: 0.0, ..Params::default() }, "min_velocity"),
+        (Params { max_velocity: 0.2, ..Params::default() }, "max_velocity"),
+        (Params { velocity_step: 0.0, ..Params::default() }, "velocity_step"),
+        (Params { min_confidence: 1.5, ..Params::default() }, "min_confidence"),
+        (Params { min_support_z: f64::NAN, ..Params::default() }, "min_support_z"),
+        (Params { support_length: 0, ..Params::default() }, "support_length"),
+        (Params { min_null: 1, ..Params::default() }, "min_null"),
+    ] {
+        let e = SequenceMatcher::new(p).expect_err(key);
+        assert!(e.to_string().contains(key), "{e}");
+    }
+}
+
+#[test]
+fn an_empty_row_has_no_candidate() {
+    let mut m = SequenceMatcher::new(Params::default()).expect("params");
+    let d = m.push(&[]).expect("empty row");
+    assert_eq!(d.status, Status::TooFewCandidates);
+    assert!(d.best.is_none());
+}
