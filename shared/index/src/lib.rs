@@ -10,14 +10,19 @@
 //!   with [`Map::detect_loop`] implementing the loop-closure rule shared with `dejavu eval`. Its
 //!   queries screen an 8-bit copy of the map with a proven bound and re-score exactly only what
 //!   the bound cannot rule out: exact answers for a quarter of the bytes read.
+//!   [`Map::distance_rows`] gives a sequence matcher its input: the exact distances from stored
+//!   frames to every older place, batched (`rows.rs`).
 //! - [`MapFile`] / [`DurableMap`]: the append-only, checksummed map file with configurable
 //!   [`FlushPolicy`]; format and guarantees in `docs/MAPFILE.md`.
 
+mod distances;
 mod file;
 mod map;
+mod rows;
 mod screen;
 mod search;
 
+pub use distances::distance_matrix;
 pub use file::{
     DurableMap, FORMAT_VERSION, FlushPolicy, FlushPolicyParseError, InsertError, LoadReport, MAGIC,
     MapFile, MapFileError, TornTail, record_len,
