@@ -23,6 +23,9 @@ pub enum SeqError {
     Params(#[from] ParamError),
 }
 
+/// Line lengths below this get the recent support's bias correction (beyond it, it is < 1e-5).
+const CORRECTED: usize = 40;
+
 /// The running scores of the lines of one velocity, one entry per place.
 #[derive(Debug, Clone)]
 struct Line {
@@ -160,17 +163,33 @@ impl SequenceMatcher {
         self.best_length.resize(n, 0);
         self.best_recent.clear();
         self.best_recent.resize(n, 0.0);
+        // 1 / (1 - short^len): the recent support's bias correction, 1 for old lines.
+        let correction: Vec<f32> =
+            (0..CORRECTED).map(|len| 1.0 / (1.0 - short.powi(len as i32).min(0.999_999))).collect();
         for line in &mut self.lines {
             let prev = line.score.len().min(n);
             line.score.resize(n, 0.0);
             line.recent.resize(n, 0.0);
             line.length.resize(n, 0);
+            let (whole, frac) = (line.whole, line.frac);
             // Descending, so that each source position (at or below j) still holds frame t − 1.
             for j in (0..n).rev() {
-                let (s_prev, r_prev, len_prev) = line.source(j, prev);
+                // The line's state at t − 1 at position j − v (interpolated), or a neutral start.
+                let (s_prev, r_prev, len_prev) = match j.checked_sub(whole) {
+                    Some(hi) if hi < prev && frac == 0.0 => {
+                        (line.score[hi], line.recent[hi], line.length[hi])
+                    }
+                    Some(hi) if hi < prev && hi >= 1 => {
+                        let lo = hi - 1;
+                        let s = frac * line.score[lo] + (1.0 - frac) * line.score[hi];
+                        let r = frac * line.recent[lo] + (1.0 - frac) * line.recent[hi];
+                        (s, r, if frac >= 0.5 { line.length[lo] } else { line.length[hi] })
+                    }
+                    _ => (0.0, 0.0, 0),
+                };
                 let zj = self.z[j];
                 let s = decay * s_prev.min(0.0) + (1.0 - decay) * zj;
-                // A line that restarts (no better history than neutral) begins again.
+                // A line whose history is no better than neutral begins again.
                 let (r, len) = if s_prev < 0.0 {
                     (short * r_prev + (1.0 - short) * zj, len_prev.saturating_add(1))
                 } else {
@@ -184,7 +203,8 @@ impl SequenceMatcher {
                     self.best_velocity[j] = line.velocity as f32;
                     self.best_length[j] = len;
                     // Bias-corrected: the mean of the frames the line has, while it is young.
-                    self.best_recent[j] = r / (1.0 - short.powi(len.min(1 << 20) as i32));
+                    self.best_recent[j] =
+                        r * correction.get(len as usize).copied().unwrap_or(1.0);
                 }
             }
         }
@@ -196,32 +216,6 @@ impl SequenceMatcher {
             recent: &self.best_recent,
         };
         Ok(decide(&self.params, frame, &path, distances, &mut self.null, &mut self.support_null))
-    }
-}
-
-impl Line {
-    /// The line's score, recent support and length at t − 1 at position `j - velocity`
-    /// (linearly interpolated; the nearer neighbour's length), or neutral where that position
-    /// is outside the previous row (`prev` places).
-    fn source(&self, j: usize, prev: usize) -> (f32, f32, u32) {
-        let Some(hi) = j.checked_sub(self.whole) else { return (0.0, 0.0, 0) };
-        if self.frac == 0.0 {
-            return if hi < prev {
-                (self.score[hi], self.recent[hi], self.length[hi])
-            } else {
-                (0.0, 0.0, 0)
-            };
-        }
-        // Between lo = hi − 1 (weight frac) and hi (weight 1 − frac).
-        let Some(lo) = hi.checked_sub(1) else { return (0.0, 0.0, 0) };
-        if hi >= prev {
-            return (0.0, 0.0, 0);
-        }
-        let f = self.frac;
-        let s = f * self.score[lo] + (1.0 - f) * self.score[hi];
-        let r = f * self.recent[lo] + (1.0 - f) * self.recent[hi];
-        let len = if f >= 0.5 { self.length[lo] } else { self.length[hi] };
-        (s, r, len)
     }
 }
 
