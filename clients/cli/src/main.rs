@@ -41,6 +41,8 @@ enum Command {
     /// Run a sequence per backend and write the per-stage latency table (Table III).
     Profile(cmd::profile::Args),
 }
+    /// ROS 2 bags: `bag info FILE` lists the image topics with message counts.
+    Bag(cmd::bag::Args),
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
@@ -57,6 +59,7 @@ fn main() -> std::process::ExitCode {
         Command::Stats(a) => cmd::stats::run(a),
         Command::Profile(a) => cmd::profile::run(a),
     };
+        Command::Bag(a) => cmd::bag::run(a),
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

@@ -89,6 +89,31 @@ pub struct SourceConfig {
     /// Frames published but not yet consumed by the extractor before ingest waits.
     #[serde(default = "default_in_flight")]
     pub in_flight: u32,
+    /// A ROS 2 bag (MCAP file): the `sensor_msgs/msg/Image` or `CompressedImage` messages of
+    /// `topic`, in file order; each message's header stamp is its frame's stamp.
+    #[serde(default)]
+    pub mcap: Option<PathBuf>,
+    /// The bag's image topic (with `mcap`; absent: the bag's only image topic).
+    #[serde(default)]
+    pub topic: Option<String>,
+    /// A GStreamer pipeline description; dejavu appends an appsink taking RGB or GRAY8
+    /// (end it with `videoconvert`). Needs dejavu-ingest built with `--features gstreamer`.
+    #[serde(default)]
+    pub gstreamer: Option<String>,
+    /// With `gstreamer`, what a live source does when the extractor lags: "latest" (default:
+    /// keep only the newest frame, the replaced ones counted as dropped) or "block" (wait for
+    /// the extractor). A non-live pipeline (a file) always waits.
+    #[serde(default)]
+    pub live_policy: Option<LivePolicy>,
+}
+
+/// `source.live_policy`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LivePolicy {
+    #[default]
+    Latest,
+    Block,
 }
 
 fn default_in_flight() -> u32 {
@@ -319,6 +344,9 @@ impl Config {
         if let Some(m) = c.source.manifest.as_mut() {
             fix(m);
         }
+        if let Some(m) = c.source.mcap.as_mut() {
+            fix(m);
+        }
         fix(&mut c.mapper.map_file);
         c.validate()?;
         Ok(c)
@@ -357,19 +385,56 @@ impl Config {
             ));
         }
         let s = &self.source;
-        match (s.folders.is_empty(), &s.manifest) {
-            (true, None) => {
-                return Err(
-                    self.invalid("source.folders", "give `source.folders` or `source.manifest`")
-                );
-            }
-            (false, Some(_)) => {
+        let given: Vec<&'static str> = [
+            ("source.folders", !s.folders.is_empty()),
+            ("source.manifest", s.manifest.is_some()),
+            ("source.mcap", s.mcap.is_some()),
+            ("source.gstreamer", s.gstreamer.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(k, on)| on.then_some(k))
+        .collect();
+        match given.as_slice() {
+            [] => {
                 return Err(self.invalid(
-                    "source.manifest",
-                    "give either `source.folders` or `source.manifest`, not both",
+                    "source.folders",
+                    "give one of `source.folders`, `source.manifest`, `source.mcap`, `source.gstreamer`",
                 ));
             }
-            _ => {}
+            [_] => {}
+            [_, second, ..] => {
+                return Err(self.invalid(
+                    second,
+                    format!("give one source, not several ({})", given.join(", ")),
+                ));
+            }
+        }
+        if s.topic.is_some() && s.mcap.is_none() {
+            return Err(
+                self.invalid("source.topic", "is a topic of a bag: only with `source.mcap`")
+            );
+        }
+        if let Some(t) = &s.topic
+            && !t.starts_with('/')
+        {
+            return Err(self.invalid("source.topic", format!("'{t}' must start with '/'")));
+        }
+        if s.gstreamer.as_deref().is_some_and(|p| p.trim().is_empty()) {
+            return Err(self.invalid("source.gstreamer", "the pipeline description is empty"));
+        }
+        if s.live_policy.is_some() && s.gstreamer.is_none() {
+            return Err(
+                self.invalid("source.live_policy", "applies to `source.gstreamer` pipelines only")
+            );
+        }
+        if (s.mcap.is_some() || s.gstreamer.is_some()) && s.repeat {
+            return Err(self.invalid("source.loop", "a bag or a GStreamer stream plays once"));
+        }
+        if s.gstreamer.is_some() && s.fps != 0.0 {
+            return Err(self.invalid(
+                "source.fps",
+                "a GStreamer pipeline sets its own rate (add `videorate ! video/x-raw,framerate=N/1`)",
+            ));
         }
         if !s.fps.is_finite() || s.fps < 0.0 {
             return Err(self.invalid(
@@ -562,6 +627,46 @@ threshold = 1.0
     }
 
     #[test]
+    fn bag_and_gstreamer_sources_parse() {
+        let bag = MIN.replace("folders = [\"imgs\"]", "mcap = \"run.mcap\"\ntopic = \"/cam\"");
+        let c = Config::parse(&bag, Path::new("/x/a.toml")).expect("valid");
+        assert_eq!(c.source.mcap, Some(PathBuf::from("/x/run.mcap")));
+        assert_eq!(c.source.topic.as_deref(), Some("/cam"));
+        let gst = MIN.replace(
+            "folders = [\"imgs\"]",
+            "gstreamer = \"videotestsrc ! videoconvert\"\nlive_policy = \"block\"",
+        );
+        let c = Config::parse(&gst, Path::new("a.toml")).expect("valid");
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml"))
+            .expect("round trip");
+        assert_eq!(again.source.live_policy, Some(LivePolicy::Block));
+        assert_eq!(again.source.gstreamer.as_deref(), Some("videotestsrc ! videoconvert"));
+    }
+
+    #[test]
+    fn the_sequence_matcher_is_the_default_and_round_trips() {
+        let text = MIN.replace("threshold = 1.0", "[mapper.sequence]\nlength = 7");
+        let c = Config::parse(&text, Path::new("a.toml")).expect("valid");
+        assert_eq!((c.mapper.matcher, c.mapper.threshold), (MatcherKind::Sequence, None));
+        assert_eq!(c.mapper.sequence.length, 7);
+        assert_eq!(c.mapper.sequence.min_null, dejavu_sequence::Params::default().min_null);
+        assert_eq!(c.mapper.replay_frames(), 175);
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml"))
+            .expect("round trip");
+        assert_eq!(again.mapper.sequence, c.mapper.sequence);
+        assert_eq!(again.mapper.threshold, None);
+        let single = MIN.replace("threshold = 1.0", "matcher = \"single\"\nthreshold = 0.7");
+        let c = Config::parse(&single, Path::new("a.toml")).expect("valid");
+        assert_eq!((c.mapper.matcher, c.mapper.threshold), (MatcherKind::Single, Some(0.7)));
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml"))
+            .expect("round trip");
+        assert_eq!(
+            (again.mapper.matcher, again.mapper.threshold),
+            (MatcherKind::Single, Some(0.7))
+        );
+    }
+
+    #[test]
     fn unknown_key_is_named() {
         let text = MIN.replace("threshold = 1.0", "threshold = 1.0\nthreshhold = 2");
         let e = Config::parse(&text, Path::new("a.toml")).expect_err("unknown key").to_string();
@@ -587,6 +692,27 @@ threshold = 1.0
             ("[source]", "[cpu]\nextractor_slice_us = 50\n[source]", "cpu.extractor_slice_us"),
             ("[source]", "[cpu]\nextractor = [-1]\n[source]", "extractor"),
             ("[source]", "[cpu]\nsplit = true\nmapper = [0]\n[source]", "cpu.split"),
+            ("folders = [\"imgs\"]", "folders = [\"imgs\"]\nmcap = \"a.mcap\"", "source.mcap"),
+            (
+                "folders = [\"imgs\"]",
+                "gstreamer = \"videotestsrc\"\nmcap = \"a.mcap\"",
+                "source.gstreamer",
+            ),
+            ("folders = [\"imgs\"]", "mcap = \"a.mcap\"\ntopic = \"camera\"", "source.topic"),
+            ("folders = [\"imgs\"]", "folders = [\"imgs\"]\ntopic = \"/camera\"", "source.topic"),
+            ("folders = [\"imgs\"]", "gstreamer = \" \"", "source.gstreamer"),
+            (
+                "folders = [\"imgs\"]",
+                "gstreamer = \"videotestsrc\"\nlive_policy = \"newest\"",
+                "live_policy",
+            ),
+            (
+                "folders = [\"imgs\"]",
+                "folders = [\"imgs\"]\nlive_policy = \"block\"",
+                "source.live_policy",
+            ),
+            ("folders = [\"imgs\"]", "mcap = \"a.mcap\"\nloop = true", "source.loop"),
+            ("folders = [\"imgs\"]", "gstreamer = \"videotestsrc\"\nfps = 5.0", "source.fps"),
         ] {
             let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml"))
                 .expect_err(key)

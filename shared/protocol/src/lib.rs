@@ -21,7 +21,7 @@ pub mod messages;
 pub mod names;
 pub mod ports;
 
-pub use config::{Config, ConfigError, CpuConfig, CpuLayout};
+pub use config::{Config, ConfigError, CpuConfig, CpuLayout, LivePolicy};
 pub use messages::*;
 pub use ports::{Ipc, Ports, PortsError};
 

@@ -1,5 +1,6 @@
 //! One module per subcommand: each has an `Args` (clap) and a `run`.
 
+pub mod bag;
 pub mod bench;
 pub mod classify;
 pub mod describe;

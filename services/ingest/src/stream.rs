@@ -1,0 +1,90 @@
+//! The stream sources' run: `[source] mcap` (a ROS 2 bag) or `[source] gstreamer` (a pipeline),
+//! opened before any port so that a bad file, topic or pipeline fails at once, then published
+//! through a [`Link`] and ended with an end-of-stream frame.
+
+use anyhow::{Result, anyhow};
+use dejavu_protocol::{Config, Ports};
+use tracing::info;
+
+use crate::link::Link;
+
+/// True when the config names a stream source (bag or GStreamer) rather than images.
+pub fn is_stream(cfg: &Config) -> bool {
+    cfg.source.mcap.is_some() || cfg.source.gstreamer.is_some()
+}
+
+/// The sources this build reads (`dejavu-ingest --sources`).
+pub const SOURCES: &str = if cfg!(feature = "gstreamer") {
+    "folders manifest mcap gstreamer"
+} else {
+    "folders manifest mcap"
+};
+
+/// How a build without the feature answers a `gstreamer` source.
+pub const NO_GSTREAMER: &str = "source.gstreamer: this dejavu-ingest was built without GStreamer; \
+install the GStreamer development packages (scripts/setup.sh) and build it with \
+`cargo build --release -p dejavu-ingest --features gstreamer`";
+
+enum Opened {
+    Bag(crate::bag::Bag, usize),
+    #[cfg(feature = "gstreamer")]
+    Gst(crate::gst::GstSource),
+}
+
+fn open(cfg: &Config) -> Result<Opened> {
+    if let Some(file) = &cfg.source.mcap {
+        let (bag, topic) = crate::bag_source::open(cfg, file)?;
+        return Ok(Opened::Bag(bag, topic));
+    }
+    #[cfg(feature = "gstreamer")]
+    if let Some(p) = &cfg.source.gstreamer {
+        return Ok(Opened::Gst(crate::gst::GstSource::open(p, cfg)?));
+    }
+    if cfg.source.gstreamer.is_some() {
+        return Err(anyhow!(NO_GSTREAMER));
+    }
+    Err(anyhow!("source: neither `mcap` nor `gstreamer`"))
+}
+
+/// Runs a stream source from seq `first` (`--resume-after` + 1) to its end.
+pub fn run(cfg: &Config, resume_after: Option<u64>) -> Result<()> {
+    let opened = open(cfg)?;
+    let ports = Ports::new(cfg, "dejavu-ingest")?;
+    let publisher = ports.frame_publisher()?;
+    let ready = ports.notifier(&ports.names.frames_ready())?;
+    let done = ports.listener(&ports.names.frames_done())?;
+    let ws = ports.waitset()?;
+    let _guard = ws.attach_notification(&done).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
+    let mut link = Link::new(&publisher, &ready, &done, &ws, cfg.transport.max_frame_bytes());
+    let first = resume_after.map_or(0, |s| s.saturating_add(1));
+    if let Some(s) = resume_after {
+        info!("resuming after seq {s} (acknowledged before the restart)");
+    }
+    let next = match opened {
+        Opened::Bag(bag, topic) => crate::bag_source::run(cfg, &bag, topic, &mut link, first)?,
+        #[cfg(feature = "gstreamer")]
+        Opened::Gst(src) => src.run(cfg, &mut link, first)?,
+    };
+    link.finish(next)
+}
+
+#[cfg(test)]
+mod tests {
+    #[cfg(not(feature = "gstreamer"))]
+    #[test]
+    fn a_build_without_gstreamer_refuses_it_saying_how_to_get_it() {
+        let text = r#"
+[source]
+gstreamer = "videotestsrc ! videoconvert"
+[mapper]
+layer = "pool5"
+map_file = "m.djm"
+exclude_window = 1
+threshold = 1.0
+"#;
+        let cfg = dejavu_protocol::Config::parse(text, std::path::Path::new("a.toml"))
+            .expect("valid config");
+        let e = super::run(&cfg, None).expect_err("refused").to_string();
+        assert!(e.contains("source.gstreamer") && e.contains("--features gstreamer"), "{e}");
+    }
+}

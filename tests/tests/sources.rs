@@ -1,0 +1,424 @@
+//! Real sensor sources through `dejavu up`: a ROS 2 bag written by an independent writer
+//! (PyPI `mcap` + `mcap-ros2-support`, scripts/write-ros2-bag.py) holding Corridor as an Image
+//! (rgb8 and bgr8) and a CompressedImage (jpeg) topic gives the folder source's closures, with
+//! the messages' header stamps on them; `dejavu bag info` lists the topics; a missing topic, an
+//! unsupported encoding and a truncated bag fail naming file, topic and problem. GStreamer
+//! (dejavu-ingest built with `--features gstreamer`, which these tests build into the binaries'
+//! folder when the GStreamer development packages are there): a videotestsrc pipeline, a live one
+//! with `live_policy = "latest"`, Corridor remuxed into Matroska by gst-launch-1.0 giving the
+//! folder source's closures, and a broken pipeline refused with the element's error.
+//!
+//! Python with mcap, or the GStreamer packages, missing: the test fails under
+//! DEJAVU_REQUIRE_DATA=1 (CI installs them) and says what it skipped otherwise.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use dejavu_client::{Client, LoopClosure};
+use dejavu_tests::{TestPipeline, bin_dir, repo_root};
+
+const THRESHOLD: f32 = 0.68;
+const EXCLUDE: u64 = 30;
+/// The bag's first header stamp and the period between frames (the writer's defaults).
+const STAMP0_NS: u64 = 1_700_000_000_000_000_000;
+const PERIOD_NS: u64 = 100_000_000;
+
+/// True (the test returns) when `what` is missing and DEJAVU_REQUIRE_DATA is not 1.
+fn missing(what: &str) -> bool {
+    if std::env::var("DEJAVU_REQUIRE_DATA").is_ok_and(|v| v == "1") {
+        panic!("{what} (DEJAVU_REQUIRE_DATA=1: required)");
+    }
+    eprintln!("SKIPPED: {what}");
+    true
+}
+
+/// The Corridor frames in folder-source order (reference, then query).
+fn corridor() -> Vec<PathBuf> {
+    let mut v = Vec::new();
+    for d in ["ref", "query"] {
+        let dir = repo_root().join("data/corridor").join(d);
+        v.extend(dejavu_eval::dataset::list_images(&dir).unwrap_or_else(|e| panic!("{e}")));
+    }
+    assert_eq!(v.len(), 222, "Corridor has 111 + 111 frames");
+    v
+}
+
+/// What a run delivered.
+struct Run {
+    closures: Vec<LoopClosure>,
+    acked: usize,
+    stderr: String,
+}
+
+/// Runs `dejavu up` to its end, collecting closures and acks; panics when it fails.
+fn run(p: &TestPipeline) -> Run {
+    let cfg = p.load_config();
+    let client =
+        Client::connect(&cfg, &format!("{}-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let mut up = p.up();
+    let err = up.stderr.take().map(|mut e| {
+        std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = e.read_to_string(&mut s);
+            s
+        })
+    });
+    let (mut closures, mut acked, t) = (Vec::new(), 0, Instant::now());
+    let status = loop {
+        let _ = client.wait(Duration::from_millis(200));
+        closures.extend(client.closures().unwrap_or_default());
+        acked += client.acks().unwrap_or_default().iter().filter(|a| !a.is_end_of_stream()).count();
+        if let Ok(Some(st)) = up.try_wait() {
+            closures.extend(client.closures().unwrap_or_default());
+            acked +=
+                client.acks().unwrap_or_default().iter().filter(|a| !a.is_end_of_stream()).count();
+            break st;
+        }
+        assert!(t.elapsed() < Duration::from_secs(900), "dejavu up did not finish in 900 s");
+    };
+    let stderr = err.and_then(|h| h.join().ok()).unwrap_or_default();
+    assert!(status.success(), "dejavu up failed: {status}\n{stderr}");
+    Run { closures, acked, stderr }
+}
+
+/// A pipeline over Corridor whose `[source]` images are replaced by `source` lines.
+fn pipeline(name: &str, source: &str) -> TestPipeline {
+    let p = TestPipeline::new(name, "", THRESHOLD, EXCLUDE);
+    let text = std::fs::read_to_string(&p.config).unwrap_or_else(|e| panic!("{e}"));
+    let text: Vec<String> = text
+        .lines()
+        .map(|l| if l.starts_with("folders = ") { source.to_owned() } else { l.to_owned() })
+        .collect();
+    std::fs::write(&p.config, text.join("\n")).unwrap_or_else(|e| panic!("{e}"));
+    p
+}
+
+fn pairs(c: &[LoopClosure]) -> Vec<(u64, u64)> {
+    c.iter().map(|c| (c.query_seq, c.match_seq)).collect()
+}
+
+/// The folder source's closures (one run, shared by the tests).
+fn folder_closures() -> &'static [LoopClosure] {
+    static ONCE: OnceLock<Vec<LoopClosure>> = OnceLock::new();
+    ONCE.get_or_init(|| {
+        ingest_binary();
+        let p = TestPipeline::new("src-folder", "", THRESHOLD, EXCLUDE);
+        let r = run(&p);
+        assert_eq!(r.acked, 222, "every folder frame stored");
+        assert!(!r.closures.is_empty(), "Corridor closes loops at this threshold");
+        r.closures
+    })
+}
+
+fn tool_ok(cmd: &mut Command) -> bool {
+    cmd.output().is_ok_and(|o| o.status.success())
+}
+
+/// The bag: Corridor as `/camera/image_raw` (rgb8), `/camera/bgr` (bgr8) and
+/// `/camera/image_raw/compressed` (the JPEG files), written by the Python writer. `None`: the
+/// writer is missing (and not required).
+fn corridor_bag() -> Option<&'static Path> {
+    static ONCE: OnceLock<Option<(tempfile::TempDir, PathBuf)>> = OnceLock::new();
+    ONCE.get_or_init(|| {
+        let py = tool_ok(Command::new("python3").args(["-c", "import mcap_ros2.writer"]));
+        if !py && missing("python3 with the mcap and mcap-ros2-support packages (pip install mcap mcap-ros2-support)") {
+            return None;
+        }
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        // raw frames: the JPEGs decoded by the decoder the folder source uses, as PPM
+        let (raw, jpeg) = (dir.path().join("raw"), dir.path().join("jpeg"));
+        for d in [&raw, &jpeg] {
+            std::fs::create_dir(d).unwrap_or_else(|e| panic!("{e}"));
+        }
+        for (i, f) in corridor().iter().enumerate() {
+            let img = dejavu_image::load_rgb(f).unwrap_or_else(|e| panic!("{e}"));
+            let mut ppm = format!("P6\n{} {}\n255\n", img.width(), img.height()).into_bytes();
+            ppm.extend_from_slice(img.as_raw());
+            std::fs::write(raw.join(format!("{i:05}.ppm")), ppm).unwrap_or_else(|e| panic!("{e}"));
+            std::fs::copy(f, jpeg.join(format!("{i:05}.jpg"))).unwrap_or_else(|e| panic!("{e}"));
+        }
+        let bag = dir.path().join("corridor.mcap");
+        let out = Command::new("python3")
+            .arg(repo_root().join("scripts/write-ros2-bag.py"))
+            .arg(&bag)
+            .args(["--raw", "/camera/image_raw", "rgb8"])
+            .arg(&raw)
+            .args(["--raw", "/camera/bgr", "bgr8"])
+            .arg(&raw)
+            .args(["--compressed", "/camera/image_raw/compressed"])
+            .arg(&jpeg)
+            .output()
+            .unwrap_or_else(|e| panic!("python3: {e}"));
+        assert!(out.status.success(), "write-ros2-bag.py: {}", String::from_utf8_lossy(&out.stderr));
+        Some((dir, bag))
+    })
+    .as_ref()
+    .map(|(_, b)| b.as_path())
+}
+
+/// A bag topic through `dejavu up` gives the folder source's closures, stamped with the
+/// messages' header stamps.
+fn bag_topic_matches_the_folder_source(name: &str, topic: &str) {
+    let Some(bag) = corridor_bag() else { return };
+    ingest_binary();
+    let p = pipeline(name, &format!("mcap = \"{}\"\ntopic = \"{topic}\"", bag.display()));
+    let r = run(&p);
+    assert_eq!(r.acked, 222, "{topic}: every message stored");
+    let want = folder_closures();
+    assert_eq!(pairs(&r.closures), pairs(want), "{topic}: the folder source's closures");
+    for (c, w) in r.closures.iter().zip(want) {
+        assert!((c.distance - w.distance).abs() <= 1e-5, "{topic} seq {}: distance", c.query_seq);
+        assert_eq!(c.query_stamp_ns, STAMP0_NS + c.query_seq * PERIOD_NS, "header stamp");
+        assert_eq!(c.match_stamp_ns, STAMP0_NS + c.match_seq * PERIOD_NS, "header stamp");
+    }
+}
+
+#[test]
+fn bag_image_topic_gives_the_folder_closures() {
+    bag_topic_matches_the_folder_source("src-bag-rgb", "/camera/image_raw");
+}
+
+#[test]
+fn bag_bgr8_image_topic_gives_the_folder_closures() {
+    bag_topic_matches_the_folder_source("src-bag-bgr", "/camera/bgr");
+}
+
+#[test]
+fn bag_compressed_topic_gives_the_folder_closures() {
+    bag_topic_matches_the_folder_source("src-bag-jpeg", "/camera/image_raw/compressed");
+}
+
+fn dejavu(args: &[&str]) -> (bool, String, String) {
+    let o = Command::new(bin_dir().join("dejavu"))
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("dejavu: {e}"));
+    let s = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+    (o.status.success(), s(&o.stdout), s(&o.stderr))
+}
+
+#[test]
+fn bag_info_lists_the_image_topics_with_counts() {
+    let Some(bag) = corridor_bag() else { return };
+    let (ok, out, err) = dejavu(&["bag", "info", &bag.to_string_lossy()]);
+    assert!(ok, "{err}");
+    for (topic, ty) in [
+        ("/camera/image_raw", "sensor_msgs/msg/Image"),
+        ("/camera/bgr", "sensor_msgs/msg/Image"),
+        ("/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage"),
+    ] {
+        let line = out.lines().find(|l| l.split_whitespace().next() == Some(topic));
+        let fields: Vec<&str> = line.map(|l| l.split_whitespace().collect()).unwrap_or_default();
+        assert_eq!(fields, [topic, ty, "222"], "{topic} in:\n{out}");
+    }
+    assert!(out.contains("3 image topics"), "{out}");
+}
+
+/// `dejavu up` over `source` fails; its stderr.
+fn refused(name: &str, source: &str) -> String {
+    let p = pipeline(name, source);
+    let (st, err) = p.up_to_end();
+    assert!(!st.success(), "dejavu up over {source} should fail:\n{err}");
+    err
+}
+
+#[test]
+fn bag_errors_name_the_file_topic_and_problem() {
+    let Some(bag) = corridor_bag() else { return };
+    ingest_binary();
+    let b = bag.display().to_string();
+    let err = refused("src-bag-notopic", &format!("mcap = \"{b}\"\ntopic = \"/nope\""));
+    assert!(
+        err.contains(&b) && err.contains("no topic /nope") && err.contains("/camera/bgr"),
+        "missing topic names the file, the topic and the image topics:\n{err}"
+    );
+    // a recording cut short: the first half of the file
+    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let cut = dir.path().join("cut.mcap");
+    let bytes = std::fs::read(bag).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap_or_else(|e| panic!("{e}"));
+    let c = cut.display().to_string();
+    let err = refused("src-bag-cut", &format!("mcap = \"{c}\"\ntopic = \"/camera/image_raw\""));
+    assert!(err.contains(&c) && err.contains("truncated"), "truncated bag:\n{err}");
+    let (ok, _, err) = dejavu(&["bag", "info", &c]);
+    assert!(!ok && err.contains(&c) && err.contains("truncated"), "bag info, truncated:\n{err}");
+    // an encoding dejavu does not read (written by the same writer)
+    let ppm = dir.path().join("ppm");
+    std::fs::create_dir(&ppm).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(ppm.join("0.ppm"), b"P6\n2 1\n255\n\x01\x02\x03\x04\x05\x06")
+        .unwrap_or_else(|e| panic!("{e}"));
+    let odd = dir.path().join("odd.mcap");
+    let out = Command::new("python3")
+        .arg(repo_root().join("scripts/write-ros2-bag.py"))
+        .arg(&odd)
+        .args(["--raw", "/depth", "16UC1"])
+        .arg(&ppm)
+        .output()
+        .unwrap_or_else(|e| panic!("python3: {e}"));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let o = odd.display().to_string();
+    let err = refused("src-bag-enc", &format!("mcap = \"{o}\"\ntopic = \"/depth\""));
+    assert!(
+        err.contains(&o) && err.contains("/depth") && err.contains("encoding '16UC1'"),
+        "unsupported encoding names file, topic and encoding:\n{err}"
+    );
+}
+
+/// The binaries' folder holds a dejavu-ingest with the `gstreamer` feature: built here (cargo,
+/// the same profile as the tests) when the GStreamer development packages are installed.
+/// Every test of this file that runs a pipeline calls this first, so that the binary is not
+/// replaced under a running one. False: GStreamer missing (and not required).
+fn ingest_binary() -> bool {
+    static ONCE: OnceLock<bool> = OnceLock::new();
+    *ONCE.get_or_init(|| {
+        if !tool_ok(Command::new("pkg-config").args([
+            "--exists",
+            "gstreamer-app-1.0",
+            "gstreamer-video-1.0",
+        ])) {
+            return !missing("the GStreamer development packages (scripts/setup.sh installs them)");
+        }
+        if !tool_ok(Command::new("gst-inspect-1.0").args(["jpegdec"])) {
+            return !missing("GStreamer's tools and plugins (gstreamer1.0-tools, -plugins-good)");
+        }
+        let dir = bin_dir();
+        let target = dir.parent().map(Path::to_path_buf).unwrap_or_default();
+        let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+        cmd.args(["build", "-p", "dejavu-ingest", "--features", "gstreamer"])
+            .env("CARGO_TARGET_DIR", &target)
+            .current_dir(repo_root());
+        if dir.file_name().is_some_and(|n| n == "release") {
+            cmd.arg("--release");
+        }
+        let out = cmd.output().unwrap_or_else(|e| panic!("cargo: {e}"));
+        assert!(
+            out.status.success(),
+            "cargo build -p dejavu-ingest --features gstreamer:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        true
+    })
+}
+
+#[test]
+fn gstreamer_videotestsrc_frames_reach_the_map() {
+    if !ingest_binary() {
+        return;
+    }
+    let p = pipeline(
+        "src-gst-test",
+        "gstreamer = \"videotestsrc num-buffers=40 pattern=ball ! video/x-raw,width=320,height=240 ! videoconvert\"",
+    );
+    let r = run(&p);
+    assert_eq!(r.acked, 40, "every buffer stored\n{}", r.stderr);
+    assert!(r.stderr.contains("end of stream"), "{}", r.stderr);
+}
+
+/// `frames=N dropped=M` of ingest's "gstreamer done" line.
+fn done_counts(stderr: &str) -> (u64, u64) {
+    let line = stderr.lines().find(|l| l.contains("gstreamer done")).unwrap_or_default();
+    let num = |key: &str| {
+        line.split_whitespace()
+            .find_map(|w| w.strip_prefix(key))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no {key} in {line:?}"))
+    };
+    (num("frames="), num("dropped="))
+}
+
+#[test]
+fn gstreamer_live_latest_drops_what_the_extractor_cannot_take_and_counts_it() {
+    if !ingest_binary() {
+        return;
+    }
+    // 640x480 at 30 fps, faster than the CNN on this machine: frames are replaced, not queued
+    let p = pipeline(
+        "src-gst-live",
+        "gstreamer = \"videotestsrc is-live=true num-buffers=90 ! video/x-raw,width=640,height=480,framerate=30/1 ! videoconvert\"\nlive_policy = \"latest\"",
+    );
+    let r = run(&p);
+    let (frames, dropped) = done_counts(&r.stderr);
+    assert_eq!(r.acked as u64, frames, "every published frame stored\n{}", r.stderr);
+    // the last buffer may be in the slot at end of stream, unpublished
+    assert!((89..=90).contains(&(frames + dropped)), "{frames} + {dropped} of 90\n{}", r.stderr);
+}
+
+#[test]
+fn gstreamer_errors_name_the_pipeline_and_element() {
+    if !ingest_binary() {
+        return;
+    }
+    let err = refused("src-gst-bad", "gstreamer = \"nosuchelement ! videoconvert\"");
+    assert!(
+        err.contains("source.gstreamer") && err.contains("nosuchelement"),
+        "an unknown element:\n{err}"
+    );
+    let err = refused(
+        "src-gst-nofile",
+        "gstreamer = \"filesrc location=/nonexistent/run.mkv ! decodebin ! videoconvert\"",
+    );
+    assert!(err.contains("source.gstreamer") && err.contains("filesrc"), "a missing file:\n{err}");
+}
+
+#[test]
+fn gstreamer_video_file_gives_the_folder_closures() {
+    if !ingest_binary() {
+        return;
+    }
+    // Corridor's JPEGs as one numbered sequence, remuxed into Matroska (no re-encoding)
+    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    for (i, f) in corridor().iter().enumerate() {
+        std::fs::copy(f, dir.path().join(format!("{i:05}.jpg"))).unwrap_or_else(|e| panic!("{e}"));
+    }
+    let mkv = dir.path().join("corridor.mkv");
+    let out = Command::new("gst-launch-1.0")
+        .arg("-q")
+        .arg("multifilesrc")
+        .arg(format!("location={}/%05d.jpg", dir.path().display()))
+        .args(["index=0", "stop-index=221", "caps=image/jpeg,framerate=10/1", "!", "jpegparse"])
+        .args(["!", "matroskamux", "!", "filesink"])
+        .arg(format!("location={}", mkv.display()))
+        .output()
+        .unwrap_or_else(|e| panic!("gst-launch-1.0: {e}"));
+    assert!(out.status.success(), "gst-launch-1.0: {}", String::from_utf8_lossy(&out.stderr));
+    let p = pipeline(
+        "src-gst-mkv",
+        &format!(
+            "gstreamer = \"filesrc location={} ! matroskademux ! jpegdec ! videoconvert\"",
+            mkv.display()
+        ),
+    );
+    let r = run(&p);
+    assert_eq!(r.acked, 222, "every frame of the file stored\n{}", r.stderr);
+    let want = folder_closures();
+    // libjpeg's decoder (jpegdec) and the image crate's differ by a few grey levels per pixel;
+    // the descriptors then differ by ~1e-3, so a closure whose distance is that close to the
+    // threshold may go either way: same closures except those, and close distances.
+    let (got, w) = (pairs(&r.closures), pairs(want));
+    let common = got.iter().filter(|g| w.contains(g)).count();
+    let diff = got.len() + w.len() - 2 * common;
+    assert!(diff * 50 <= w.len(), "{diff} closures differ of {}: {got:?} vs {w:?}", w.len());
+    for c in &r.closures {
+        if let Some(f) =
+            want.iter().find(|f| (f.query_seq, f.match_seq) == (c.query_seq, c.match_seq))
+        {
+            assert!(
+                (c.distance - f.distance).abs() <= 0.02,
+                "seq {}: {} vs {}",
+                c.query_seq,
+                c.distance,
+                f.distance
+            );
+        } else {
+            assert!(
+                (c.distance - THRESHOLD).abs() <= 0.02,
+                "seq {}: a new closure far from the threshold ({})",
+                c.query_seq,
+                c.distance
+            );
+        }
+    }
+}
