@@ -43,9 +43,18 @@ pub struct TestPipeline {
 }
 
 impl TestPipeline {
-    /// Writes a config over the bundled Corridor sequence; `extra_source` / `mapper_extra` are
-    /// appended to the [source] and [mapper] sections.
+    /// Writes a config over the bundled Corridor sequence with the single-frame rule
+    /// (`matcher = "single"` at `threshold`); `extra_source` is appended to the [source] section.
     pub fn new(name: &str, extra_source: &str, threshold: f32, exclude_window: u64) -> Self {
+        let mapper = format!(
+            "exclude_window = {exclude_window}\nmatcher = \"single\"\nthreshold = {threshold}\n"
+        );
+        Self::with_mapper(name, extra_source, &mapper)
+    }
+
+    /// As [`TestPipeline::new`], with `mapper` (the loop rule's keys: `exclude_window`,
+    /// `matcher`, `[mapper.sequence]`, ...) appended to the [mapper] section, which comes last.
+    pub fn with_mapper(name: &str, extra_source: &str, mapper: &str) -> Self {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("tempdir: {e}"));
         let root = repo_root();
         let prefix = format!("djtest-{name}-{}", std::process::id());
@@ -65,8 +74,7 @@ backend = "cpu"
 [mapper]
 layer = "pool5"
 map_file = "{map}"
-exclude_window = {exclude_window}
-threshold = {threshold}
+{mapper}
 "#,
             ice = root.join("configs/iceoryx2.toml").display(),
             r = root.display(),

@@ -96,11 +96,12 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
     let m = dejavu_index::MatRef::new(&all, images.len(), dim).unwrap_or_else(|e| panic!("{e}"));
     let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize)
         .unwrap_or_else(|e| panic!("{e}"));
+    let Some(threshold) = cfg.mapper.threshold else { panic!("the single-frame rule's threshold") };
     nn.iter()
         .enumerate()
         .filter_map(|(q, l)| {
             l.first()
-                .filter(|n| n.distance <= cfg.mapper.threshold)
+                .filter(|n| n.distance <= threshold)
                 .map(|n| (q as u64, n.index as u64, n.distance))
         })
         .collect()

@@ -1,12 +1,14 @@
 //! # dejavu-mapper
 //!
 //! Map/index process: subscribes to descriptors, appends them to the durable map (dejavu-index
-//! `DurableMap`, the file format is in docs/MAPFILE.md), tests each new frame for a loop closure
-//! (nearest neighbour among frames older than the exclusion window, accepted under the distance
-//! threshold: `Map::detect_loops`, the same rule as `dejavu eval`; up to `mapper.search_batch`
-//! stored frames are tested in one pass over the map), publishes `LoopClosure`s and
-//! `MapAck`s, and answers request-response queries (best k for a stored seq, best k for a sent
-//! descriptor, statistics with per-stage latency summaries).
+//! `DurableMap`, the file format is in docs/MAPFILE.md), decides for each stored frame whether it
+//! closes a loop ([`loops`]: by default the online sequence matcher over the frame's exact
+//! distances to the places older than the exclusion window, self-calibrated; or, with
+//! `mapper.matcher = "single"`, the nearest such place under `mapper.threshold`, the rule of
+//! `dejavu eval`; up to `mapper.search_batch` stored frames are tested in one pass over the map),
+//! publishes each decision as a `LoopClosure` (accepted on `{prefix}/closures`, rejected with its
+//! status on `{prefix}/candidates`) and `MapAck`s, and answers request-response queries (best k
+//! for a stored seq, best k for a sent descriptor, statistics with per-stage latency summaries).
 //!
 //! Each descriptor is acked as soon as it is stored: between two passes of the loop test the
 //! mapper stores and acks what arrived meanwhile and answers queries, so a backlog of loop
@@ -14,14 +16,20 @@
 //! their test, it takes no more descriptors until it has caught up (back-pressure then reaches
 //! the extractor through its ack window).
 //!
-//! A restarted mapper reloads the map file; descriptors replayed from the service history whose
-//! seq is already stored are acknowledged as duplicates and not appended again, but tested for
-//! loops again: a crash may have come between a frame's storing and its loop test, so closures
-//! are published at least once (a client that must not see one twice keys them by query seq).
+//! A restarted mapper reloads the map file and, with the sequence matcher, replays the map's last
+//! `mapper.replay_frames` frames through the matcher before it serves, rebuilding its state
+//! (exactly when the whole map is replayed). Descriptors replayed from the service history whose
+//! seq is already stored are acknowledged as duplicates and not appended again, but their
+//! decision is published again (the sequence matcher's remembered one: a frame feeds the matcher
+//! once; the single-frame rule tests it again): a crash may have come between a frame's storing
+//! and its loop test, so decisions are published at least once (a client that must not see one
+//! twice keys them by query seq).
 //! A map file that cannot be read (bad magic, header, or a corrupt record followed by valid
 //! ones) stops the mapper with an error naming the file; the file is left as it is. Bad
 //! descriptors (wrong dim, NaN, other protocol version) and bad queries are logged / answered
 //! with an error status; the mapper keeps running.
+
+mod loops;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -33,8 +41,8 @@ use dejavu_protocol::names::update_event;
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
     ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, Config, DescriptorHeader, EXIT_PERMANENT,
-    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, NO_SEQ, Name, PROTOCOL_VERSION,
-    Ports, QueryKind, ResponseHeader, now_ns, status,
+    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, MatcherKind, Match, NO_SEQ, Name,
+    PROTOCOL_VERSION, Ports, QueryKind, ResponseHeader, now_ns, status,
 };
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
@@ -140,9 +148,12 @@ struct Mapper {
     map: Option<DurableMap>,
     hist: StageHistograms,
     closures_pub: ClosurePublisher,
+    candidates_pub: ClosurePublisher,
     acks_pub: AckPublisher,
     updates: IpcNotifier,
     closures: u64,
+    /// Rejected candidates published.
+    candidates: u64,
     rejected: u64,
     received: u64,
     duplicates: u64,
@@ -153,6 +164,8 @@ struct Mapper {
     model: String,
     /// Frames stored (and acked) whose loop test has not run yet, oldest first.
     pending: Vec<Pending>,
+    /// The loop-closure rule and its state.
+    rule: loops::Rule,
 }
 
 /// A frame stored in the map whose loop test has not run yet.
@@ -175,6 +188,40 @@ fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>>
         .map_err(|e| permanent(format!("{}: {e}", refuse())))?;
     info!("{report}");
     Ok(Some(dm))
+}
+
+/// The configured loop-closure rule, its state rebuilt from the stored map (the sequence
+/// matcher replays the map's last `mapper.replay_frames` frames) before the mapper serves.
+fn start_rule(cfg: &Config, map: Option<&DurableMap>) -> Result<loops::Rule> {
+    let mp = &cfg.mapper;
+    if mp.matcher == MatcherKind::Sequence && mp.threshold.is_some() {
+        warn!(
+            "mapper.threshold is set but mapper.matcher = \"sequence\", which calibrates its own \
+             decisions: the threshold is not used (set mapper.matcher = \"single\" to use it)"
+        );
+    }
+    // Remember the decisions a restarted mapper may be sent again as duplicates: the frames
+    // replayed, and at least what the descriptor history, the extractor's window and the
+    // backlog can hold.
+    let t = &cfg.transport;
+    let resend = t.descriptor_history + t.descriptor_in_flight + mp.max_backlog + mp.search_batch;
+    let keep = usize::try_from(mp.replay_frames()).unwrap_or(usize::MAX).min(1 << 20).max(resend);
+    let mut rule = loops::Rule::new(mp, keep).map_err(permanent)?;
+    if let Some(dm) = map {
+        let t0 = std::time::Instant::now();
+        let replayed = rule
+            .restore(dm.map(), mp.exclude_window, mp.replay_frames())
+            .map_err(|e| anyhow!("map file {}: rebuilding the sequence matcher: {e}", mp.map_file.display()))?;
+        if replayed > 0 {
+            info!(
+                frames = replayed,
+                of = dm.map().len(),
+                ms = t0.elapsed().as_secs_f64() * 1e3,
+                "sequence matcher state rebuilt from the map's last frames"
+            );
+        }
+    }
+    Ok(rule)
 }
 
 fn run(config: &Path) -> Result<()> {
@@ -205,6 +252,7 @@ fn run(config: &Path) -> Result<()> {
             cfg.mapper.layer
         )));
     }
+    let rule = start_rule(&cfg, map.as_ref())?;
     let ports = Ports::new(&cfg, "dejavu-mapper")?;
     let sub = ports.descriptor_subscriber()?;
     let desc_ready = ports.listener(&ports.names.descriptors_ready())?;
@@ -215,9 +263,11 @@ fn run(config: &Path) -> Result<()> {
         map,
         hist: StageHistograms::new(),
         closures_pub: ports.closure_publisher()?,
+        candidates_pub: ports.candidate_publisher()?,
         acks_pub: ports.ack_publisher()?,
         updates: ports.notifier(&ports.names.map_updates())?,
         closures: 0,
+        candidates: 0,
         rejected: 0,
         received: 0,
         duplicates: 0,
@@ -225,6 +275,7 @@ fn run(config: &Path) -> Result<()> {
         skipped: 0,
         gap_logged: None,
         pending: Vec::new(),
+        rule,
         cfg: cfg.clone(),
     };
     let ws = ports.waitset()?;
@@ -234,7 +285,8 @@ fn run(config: &Path) -> Result<()> {
         records = m.map.as_ref().map_or(0, |d| d.map().len()),
         map_file = %cfg.mapper.map_file.display(),
         layer = %cfg.mapper.layer,
-        threshold = cfg.mapper.threshold,
+        matcher = ?cfg.mapper.matcher,
+        threshold = ?cfg.mapper.threshold,
         exclude_window = cfg.mapper.exclude_window,
         flush = %cfg.mapper.flush,
         "mapper started"
@@ -275,6 +327,7 @@ fn run(config: &Path) -> Result<()> {
     info!(
         records = m.map.as_ref().map_or(0, |d| d.map().len()),
         closures = m.closures,
+        candidates = m.candidates,
         rejected = m.rejected,
         duplicates = m.duplicates,
         gaps = m.gaps,
@@ -488,9 +541,9 @@ impl Mapper {
         Ok(true)
     }
 
-    /// The loop test of stored frames (`Map::detect_loops`, one pass over the map), then per
-    /// frame its closure if any and its stage latencies. Each frame's search stage is the
-    /// batch's search time: that is how long it waited for it.
+    /// The loop test of stored frames ([`loops::Rule::decide`], one pass over the map), then per
+    /// frame its decision (a closure, or a rejected candidate) and its stage latencies. Each
+    /// frame's search stage is the batch's search time: that is how long it waited for it.
     fn test_loops(&mut self, pending: Vec<Pending>) -> Result<()> {
         if pending.is_empty() {
             return Ok(());
@@ -498,38 +551,46 @@ impl Mapper {
         let Some(dm) = self.map.as_ref() else { return Ok(()) };
         let seqs: Vec<u64> = pending.iter().map(|p| p.h.seq).collect();
         let t1 = now_ns();
-        let found =
-            dm.map().detect_loops(&seqs, self.cfg.mapper.exclude_window, self.cfg.mapper.threshold);
+        let found = self.rule.decide(dm.map(), &seqs, self.cfg.mapper.exclude_window);
         let search_ns = now_ns().saturating_sub(t1);
+        let mut any_candidate = false;
         for (i, p) in pending.iter().enumerate() {
             let h = &p.h;
             match found.as_ref().map(|f| f.get(i).copied().flatten()) {
-                Ok(Some(best)) => {
+                Ok(Some(d)) => {
                     let c = LoopClosure {
-                        version: PROTOCOL_VERSION,
-                        query_seq: h.seq,
-                        match_seq: best.seq,
-                        distance: best.distance,
                         query_stamp_ns: h.stamp_ns,
-                        match_stamp_ns: best.timestamp_ns,
                         frame_sent_ns: h.frame_sent_ns,
                         sent_ns: now_ns(),
                         layer: Name::truncated(h.layer.as_str()),
-                        ..Default::default()
+                        ..d
                     };
-                    self.closures_pub
-                        .send_copy(c)
-                        .map_err(|e| anyhow!("closure publish: {e:?}"))?;
-                    self.closures += 1;
-                    info!(
-                        query = h.seq,
-                        matched = best.seq,
-                        distance = best.distance,
-                        "loop closure"
-                    );
-                    self.notify(update_event::CLOSURE);
+                    if c.is_accepted() {
+                        self.closures_pub
+                            .send_copy(c)
+                            .map_err(|e| anyhow!("closure publish: {e:?}"))?;
+                        self.closures += 1;
+                        info!(
+                            query = h.seq,
+                            matched = c.match_seq,
+                            distance = c.distance,
+                            confidence = c.confidence,
+                            "loop closure"
+                        );
+                        self.notify(update_event::CLOSURE);
+                    } else {
+                        self.candidates_pub
+                            .send_copy(c)
+                            .map_err(|e| anyhow!("candidate publish: {e:?}"))?;
+                        self.candidates += 1;
+                        any_candidate = true;
+                        debug!(query = h.seq, matched = ?c.matched(), status = c.status_name(), "no loop closure");
+                    }
                 }
-                Ok(None) => {}
+                Ok(None) => debug!(
+                    seq = h.seq,
+                    "replayed frame decided before the remembered window: not fed to the matcher again"
+                ),
                 Err(e) => warn!("loop test for seq {}: {e}", h.seq),
             }
             let done = now_ns();
@@ -553,6 +614,9 @@ impl Mapper {
             }
             self.hist.record_ns(Stage::EndToEnd, done.saturating_sub(h.frame_sent_ns));
             self.hist.record_frame(p.recv);
+        }
+        if any_candidate {
+            self.notify(update_event::CANDIDATE);
         }
         Ok(())
     }

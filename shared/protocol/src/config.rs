@@ -158,8 +158,21 @@ pub struct MapperConfig {
     pub flush: dejavu_index::FlushPolicy,
     /// Frames just before the query that may not be matched (the same rule as `dejavu eval`).
     pub exclude_window: u64,
-    /// A nearest neighbour closer than this Euclidean distance is a loop closure.
-    pub threshold: f32,
+    /// Which rule decides loop closures: "sequence" (the online sequence matcher, decisions
+    /// calibrated on the map itself; `[mapper.sequence]`) or "single" (a frame's nearest
+    /// neighbour under `threshold`).
+    #[serde(default)]
+    pub matcher: MatcherKind,
+    /// `matcher = "single"` only: a nearest neighbour at this Euclidean distance or closer is
+    /// a loop closure. The sequence matcher needs no threshold (and ignores this one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub threshold: Option<f32>,
+    /// `matcher = "sequence"`: frames at the end of the map a restarted mapper replays through
+    /// the matcher before it serves, to rebuild the matcher's state (absent: 25 ×
+    /// `sequence.length`, after which the state before the replay weighs e^-25; the whole map
+    /// when it is shorter, which rebuilds the state exactly).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay_frames: Option<u64>,
     /// Largest k a query may ask for.
     #[serde(default = "default_k_max")]
     pub k_max: u32,
@@ -179,6 +192,35 @@ pub struct MapperConfig {
     /// `transport.descriptor_in_flight` window stops it): bounds how late a closure can be.
     #[serde(default = "default_max_backlog")]
     pub max_backlog: usize,
+    /// The sequence matcher's settings (`[mapper.sequence]`; dejavu-sequence `Params`, every key
+    /// optional, unknown keys refused).
+    #[serde(default)]
+    pub sequence: dejavu_sequence::Params,
+}
+
+/// `mapper.matcher`: the loop-closure rule.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MatcherKind {
+    /// The online sequence matcher (dejavu-sequence).
+    #[default]
+    Sequence,
+    /// The nearest earlier frame under `mapper.threshold`.
+    Single,
+}
+
+impl MapperConfig {
+    /// Frames a restarted mapper replays through the sequence matcher (`replay_frames`, or 25 ×
+    /// `sequence.length`).
+    pub fn replay_frames(&self) -> u64 {
+        self.replay_frames.unwrap_or_else(|| 25 * self.sequence.length as u64)
+    }
+}
+
+/// The config key of a `[mapper.sequence]` setting named by `dejavu_sequence::ParamError`
+/// (`mapper.sequence.KEY`). Leaked: made once, for the error that stops the process.
+fn sequence_key(key: &str) -> &'static str {
+    Box::leak(format!("mapper.sequence.{key}").into_boxed_str())
 }
 
 fn default_search_batch() -> usize {
@@ -465,10 +507,27 @@ impl Config {
                 format!("'{}' is not in model.layers {:?}", mp.layer, m.layers),
             ));
         }
-        if !mp.threshold.is_finite() || mp.threshold <= 0.0 {
+        match (mp.matcher, mp.threshold) {
+            (_, Some(t)) if !t.is_finite() || t <= 0.0 => {
+                return Err(
+                    self.invalid("mapper.threshold", format!("{t} must be a finite distance > 0"))
+                );
+            }
+            (MatcherKind::Single, None) => {
+                return Err(self.invalid(
+                    "mapper.threshold",
+                    "matcher = \"single\" needs a distance threshold (or use matcher = \"sequence\", which needs none)",
+                ));
+            }
+            _ => {}
+        }
+        if let Err(e) = mp.sequence.validate() {
+            return Err(self.invalid(sequence_key(e.key), e.to_string()));
+        }
+        if mp.replay_frames == Some(0) {
             return Err(self.invalid(
-                "mapper.threshold",
-                format!("{} must be a finite distance > 0", mp.threshold),
+                "mapper.replay_frames",
+                "must be >= 1 (leave it out for 25 × mapper.sequence.length)",
             ));
         }
         if mp.k_max == 0 {
@@ -627,6 +686,29 @@ threshold = 1.0
     }
 
     #[test]
+    fn the_documented_sequence_defaults_are_the_matchers() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/default.toml");
+        let text = std::fs::read_to_string(&path).expect("configs/default.toml");
+        let Some((_, section)) = text.split_once("[mapper.sequence]\n") else {
+            panic!("configs/default.toml documents [mapper.sequence]")
+        };
+        let end = section.find("\n[").unwrap_or(section.len());
+        // "# key = value   # what it is": the commented defaults, as TOML
+        let doc: String = section[..end]
+            .lines()
+            .filter_map(|l| l.strip_prefix("# "))
+            .filter_map(|l| l.split_once(" #").map(|(kv, _)| format!("{}\n", kv.trim())))
+            .collect();
+        let documented: dejavu_sequence::Params = toml::from_str(&doc).expect("documented keys");
+        assert_eq!(documented, dejavu_sequence::Params::default(), "documented:\n{doc}");
+        let keys = toml::to_string(&dejavu_sequence::Params::default()).expect("serialises");
+        assert_eq!(doc.lines().count(), keys.lines().count(), "every key documented:\n{doc}");
+        let c = Config::load(&path).expect("valid");
+        assert!(text.contains(&format!("# replay_frames = {}", c.mapper.replay_frames())));
+        assert_eq!((c.mapper.matcher, c.mapper.threshold), (MatcherKind::Sequence, None));
+    }
+
+    #[test]
     fn bag_and_gstreamer_sources_parse() {
         let bag = MIN.replace("folders = [\"imgs\"]", "mcap = \"run.mcap\"\ntopic = \"/cam\"");
         let c = Config::parse(&bag, Path::new("/x/a.toml")).expect("valid");
@@ -677,6 +759,23 @@ threshold = 1.0
     fn bad_values_are_named() {
         for (from, to, key) in [
             ("threshold = 1.0", "threshold = -1.0", "mapper.threshold"),
+            ("threshold = 1.0", "matcher = \"single\"", "mapper.threshold"),
+            ("threshold = 1.0", "matcher = \"seqslam\"", "matcher"),
+            ("threshold = 1.0", "replay_frames = 0", "mapper.replay_frames"),
+            ("threshold = 1.0", "[mapper.sequence]\nlength = 0", "mapper.sequence.length"),
+            (
+                "threshold = 1.0",
+                "[mapper.sequence]\nmax_velocity = 99",
+                "mapper.sequence.max_velocity",
+            ),
+            (
+                "threshold = 1.0",
+                "[mapper.sequence]\nmin_confidence = 1.5",
+                "mapper.sequence.min_confidence",
+            ),
+            ("threshold = 1.0", "[mapper.sequence]\nmin_null = 1", "mapper.sequence.min_null"),
+            ("threshold = 1.0", "[mapper.sequence]\nlenght = 5", "lenght"),
+            ("threshold = 1.0", "[mapper.sequence]\nlength = \"ten\"", "length"),
             ("layer = \"pool5\"", "layer = \"fc7\"", "mapper.layer"),
             ("folders = [\"imgs\"]", "folders = []", "source.folders"),
             ("[mapper]", "[model]\nbackend = \"tpu\"\n[mapper]", "model.backend"),

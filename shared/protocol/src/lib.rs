@@ -21,13 +21,17 @@ pub mod messages;
 pub mod names;
 pub mod ports;
 
-pub use config::{Config, ConfigError, CpuConfig, CpuLayout, LivePolicy};
+pub use config::{Config, ConfigError, CpuConfig, CpuLayout, LivePolicy, MatcherKind};
 pub use messages::*;
 pub use ports::{Ipc, Ports, PortsError};
 
 /// Version of the message layouts in [`messages`]. Bump on any layout change.
 /// 2: `DescriptorHeader::extractor_idle_ns` (transport split from queue wait).
-pub const PROTOCOL_VERSION: u32 = 2;
+/// 3: `prev_seq` and `generation` in frames, descriptors and acks; `MapAck::last_seq`; gap and
+/// reset acks; `MapStats::duplicates`, `gaps`, `skipped`.
+/// 4: `LoopClosure` carries the decision (status, sequence score, confidence, velocity, length,
+/// matcher); rejected candidates on `{prefix}/candidates`.
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// A message that cannot be accepted.
 #[derive(Debug, thiserror::Error, PartialEq)]

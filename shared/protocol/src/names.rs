@@ -7,7 +7,8 @@
 //! | `{p}/frames/done` | event | extractor -> ingest ("a frame was consumed": back-pressure credit) |
 //! | `{p}/descriptors` | publish-subscribe `[f32]` + [`DescriptorHeader`](crate::DescriptorHeader) | extractor -> mapper |
 //! | `{p}/descriptors/ready` | event | extractor -> mapper |
-//! | `{p}/closures` | publish-subscribe [`LoopClosure`](crate::LoopClosure) | mapper -> clients |
+//! | `{p}/closures` | publish-subscribe [`LoopClosure`](crate::LoopClosure), accepted loop closures | mapper -> clients |
+//! | `{p}/candidates` | publish-subscribe [`LoopClosure`](crate::LoopClosure), rejected candidates with their status | mapper -> clients (`dejavu watch --all`) |
 //! | `{p}/acks` | publish-subscribe [`MapAck`](crate::MapAck) | mapper -> clients, supervisor |
 //! | `{p}/map/updates` | event | mapper -> clients ("closure / ack published", "response sent") |
 //! | `{p}/map/query` | request-response `[f32]` -> `[Match]` | clients -> mapper |
@@ -44,6 +45,10 @@ impl Names {
     pub fn closures(&self) -> String {
         self.n("closures")
     }
+    /// Rejected loop-closure candidates (every tested frame that closed no loop).
+    pub fn candidates(&self) -> String {
+        self.n("candidates")
+    }
     pub fn acks(&self) -> String {
         self.n("acks")
     }
@@ -63,4 +68,6 @@ pub mod update_event {
     pub const CLOSURE: usize = 1;
     pub const ACK: usize = 2;
     pub const RESPONSE: usize = 3;
+    /// Rejected candidates published (one event per loop-test pass).
+    pub const CANDIDATE: usize = 4;
 }

@@ -300,6 +300,28 @@ impl Ports {
         ))
     }
 
+    /// Publisher of rejected candidates (`{prefix}/candidates`, the closures' message type).
+    pub fn candidate_publisher(&self) -> Result<ClosurePublisher, PortsError> {
+        let name = self.names.candidates();
+        Ok(tryp!(
+            self.small::<LoopClosure>(&name)?.publisher_builder().create(),
+            &name,
+            "create publisher"
+        ))
+    }
+
+    pub fn candidate_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
+        let name = self.names.candidates();
+        Ok(tryp!(
+            self.small::<LoopClosure>(&name)?
+                .subscriber_builder()
+                .buffer_size(self.config.transport.client_buffer)
+                .create(),
+            &name,
+            "create subscriber"
+        ))
+    }
+
     pub fn ack_publisher(&self) -> Result<AckPublisher, PortsError> {
         let name = self.names.acks();
         Ok(tryp!(

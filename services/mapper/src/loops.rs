@@ -1,0 +1,324 @@
+//! The mapper's loop-closure rule (`mapper.matcher`): one decision per stored frame, ready to
+//! publish as a [`LoopClosure`] (accepted on `{prefix}/closures`, rejected with its status on
+//! `{prefix}/candidates`).
+//!
+//! - `"sequence"`: the online sequence matcher (dejavu-sequence) fed, in seq order, each
+//!   stored frame's exact distance row to the map's places older than the exclusion window
+//!   (`Map::distance_rows`, one pass over the map per batch). Each frame feeds the matcher
+//!   once: a replayed duplicate gets the decision recorded when it was first fed. A restarted
+//!   mapper rebuilds the matcher's state by replaying the last `mapper.replay_frames` frames of
+//!   the map before it serves ([`Rule::restore`]).
+//! - `"single"`: the nearest older frame, accepted under `mapper.threshold` (the rule of
+//!   `dejavu eval`'s single-frame matching); a duplicate is tested again.
+
+use std::collections::VecDeque;
+
+use dejavu_index::{Map, MapError};
+use dejavu_protocol::config::{MapperConfig, MatcherKind};
+use dejavu_protocol::{LoopClosure, NO_SEQ, PROTOCOL_VERSION, decision, matcher};
+use dejavu_sequence::{Decision, SeqError, SequenceMatcher, Status};
+
+/// Frames replayed per pass over the map when the state is rebuilt.
+const REPLAY_BATCH: usize = 16;
+
+/// Errors of a loop test.
+#[derive(Debug, thiserror::Error)]
+pub enum LoopError {
+    #[error(transparent)]
+    Map(#[from] MapError),
+    #[error(transparent)]
+    Sequence(#[from] SeqError),
+}
+
+/// The rule and, for the sequence matcher, its running state.
+pub enum Rule {
+    /// Nearest older frame under a distance threshold.
+    Single { threshold: f32 },
+    /// The online sequence matcher.
+    Sequence(Box<SequenceState>),
+}
+
+/// The sequence matcher's state in the mapper.
+pub struct SequenceState {
+    matcher: SequenceMatcher,
+    /// The seq of the last frame fed to the matcher.
+    last_fed: Option<u64>,
+    /// Decisions of the latest frames fed (seq increasing), for the duplicates replayed to a
+    /// restarted mapper: at most `keep`.
+    recent: VecDeque<LoopClosure>,
+    keep: usize,
+}
+
+impl Rule {
+    /// The configured rule; `keep` bounds the decisions remembered for duplicates (at least the
+    /// frames a restarted mapper may be sent again: the descriptor history and the backlog).
+    pub fn new(cfg: &MapperConfig, keep: usize) -> Result<Self, SeqError> {
+        Ok(match cfg.matcher {
+            MatcherKind::Single => Rule::Single { threshold: cfg.threshold.unwrap_or(0.0) },
+            MatcherKind::Sequence => Rule::Sequence(Box::new(SequenceState {
+                matcher: SequenceMatcher::new(cfg.sequence)?,
+                last_fed: None,
+                recent: VecDeque::new(),
+                keep: keep.max(1),
+            })),
+        })
+    }
+
+    /// Rebuilds the sequence matcher's state from the stored map: feeds it the last `replay`
+    /// frames of the map (all of them when the map is shorter), `REPLAY_BATCH` rows per pass.
+    /// Nothing is published; the decisions are remembered for the duplicates that follow.
+    /// Returns how many frames were replayed (0 for the single-frame rule).
+    pub fn restore(
+        &mut self,
+        map: &Map,
+        exclude_window: u64,
+        replay: u64,
+    ) -> Result<usize, LoopError> {
+        let Rule::Sequence(st) = self else { return Ok(0) };
+        let n = map.len();
+        let from = n.saturating_sub(usize::try_from(replay).unwrap_or(usize::MAX));
+        let seqs: Vec<u64> = (from..n).filter_map(|i| map.record_at(i).map(|r| r.seq)).collect();
+        for chunk in seqs.chunks(REPLAY_BATCH) {
+            st.feed(map, chunk, exclude_window)?;
+        }
+        Ok(seqs.len())
+    }
+
+    /// The decision of each stored frame in `seqs` (arrival order), without the stamps of its
+    /// header (`query_stamp_ns`, `frame_sent_ns`, `sent_ns`, `layer`: the caller's). `None` for
+    /// a duplicate the sequence matcher decided before its remembered window (not fed again).
+    pub fn decide(
+        &mut self,
+        map: &Map,
+        seqs: &[u64],
+        exclude_window: u64,
+    ) -> Result<Vec<Option<LoopClosure>>, LoopError> {
+        match self {
+            Rule::Single { threshold } => {
+                let nearest = map.nearest_older_many(seqs, exclude_window)?;
+                Ok(seqs
+                    .iter()
+                    .zip(nearest)
+                    .map(|(&seq, m)| Some(single(seq, m, *threshold)))
+                    .collect())
+            }
+            Rule::Sequence(st) => {
+                let fresh: Vec<u64> =
+                    seqs.iter().copied().filter(|&s| st.last_fed.is_none_or(|l| s > l)).collect();
+                let mut decided = st.feed(map, &fresh, exclude_window)?.into_iter().peekable();
+                Ok(seqs
+                    .iter()
+                    .map(|&s| match decided.peek() {
+                        Some(c) if c.query_seq == s => decided.next(),
+                        _ => st.remembered(s),
+                    })
+                    .collect())
+            }
+        }
+    }
+}
+
+impl SequenceState {
+    /// Feeds the frames `seqs` (increasing, all after `last_fed`) to the matcher, one pass over
+    /// the map for their rows; returns their decisions and remembers them.
+    fn feed(
+        &mut self,
+        map: &Map,
+        seqs: &[u64],
+        exclude_window: u64,
+    ) -> Result<Vec<LoopClosure>, LoopError> {
+        if seqs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let rows = map.distance_rows(seqs, exclude_window)?;
+        let mut out = Vec::with_capacity(seqs.len());
+        for (&seq, row) in seqs.iter().zip(&rows) {
+            let d = self.matcher.push(row)?;
+            self.last_fed = Some(seq);
+            let c = sequence(map, seq, &d);
+            if self.recent.len() == self.keep {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(c);
+            out.push(c);
+        }
+        Ok(out)
+    }
+
+    /// The decision remembered for `seq`.
+    fn remembered(&self, seq: u64) -> Option<LoopClosure> {
+        let i = self.recent.binary_search_by_key(&seq, |c| c.query_seq).ok()?;
+        self.recent.get(i).copied()
+    }
+}
+
+/// The wire code of a sequence matcher status.
+pub fn status_code(s: Status) -> u32 {
+    match s {
+        Status::Accepted => decision::ACCEPTED,
+        Status::LowConfidence => decision::LOW_CONFIDENCE,
+        Status::NoSequenceSupport => decision::NO_SEQUENCE_SUPPORT,
+        Status::TooFewCandidates => decision::TOO_FEW_CANDIDATES,
+    }
+}
+
+/// A frame with no place to compare with (every earlier frame inside the exclusion window).
+fn nothing_to_match(seq: u64, matcher: u32) -> LoopClosure {
+    LoopClosure {
+        version: PROTOCOL_VERSION,
+        status: decision::INSIDE_EXCLUSION_WINDOW,
+        query_seq: seq,
+        match_seq: NO_SEQ,
+        log_expected_false: f64::INFINITY,
+        matcher,
+        ..Default::default()
+    }
+}
+
+/// The message of a sequence matcher decision for stored frame `seq`: its row's positions are
+/// the map's insertion indices.
+pub fn sequence(map: &Map, seq: u64, d: &Decision) -> LoopClosure {
+    let Some(c) = d.best else { return nothing_to_match(seq, matcher::SEQUENCE) };
+    let place = map.record_at(c.index);
+    LoopClosure {
+        version: PROTOCOL_VERSION,
+        status: status_code(d.status),
+        query_seq: seq,
+        match_seq: place.map_or(NO_SEQ, |r| r.seq),
+        distance: c.distance,
+        score: c.score,
+        confidence: c.confidence,
+        log_expected_false: c.log_expected_false,
+        velocity: c.velocity,
+        length: c.length,
+        z: c.z as f32,
+        support_z: c.support_z as f32,
+        matcher: matcher::SEQUENCE,
+        match_stamp_ns: place.map_or(0, |r| r.timestamp_ns),
+        ..Default::default()
+    }
+}
+
+/// The message of the single-frame rule for stored frame `seq` and its nearest older frame.
+fn single(seq: u64, nearest: Option<dejavu_index::Match>, threshold: f32) -> LoopClosure {
+    let Some(m) = nearest else { return nothing_to_match(seq, matcher::SINGLE) };
+    let accepted = m.distance <= threshold;
+    LoopClosure {
+        version: PROTOCOL_VERSION,
+        status: if accepted { decision::ACCEPTED } else { decision::ABOVE_THRESHOLD },
+        query_seq: seq,
+        match_seq: m.seq,
+        distance: m.distance,
+        confidence: if accepted { 1.0 } else { 0.0 },
+        velocity: 0.0,
+        length: 1,
+        matcher: matcher::SINGLE,
+        match_stamp_ns: m.timestamp_ns,
+        ..Default::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dejavu_index::MapSpec;
+
+    fn cfg(matcher: &str) -> MapperConfig {
+        let text = format!(
+            "[source]\nfolders = [\"f\"]\n[model]\nlayers = [\"l\"]\n[mapper]\nlayer = \"l\"\n\
+             map_file = \"m\"\nexclude_window = 5\nmatcher = \"{matcher}\"\nthreshold = 0.5\n"
+        );
+        dejavu_protocol::Config::parse(&text, std::path::Path::new("a.toml"))
+            .expect("config")
+            .mapper
+    }
+
+    /// A route of 60 places driven twice: frame i and i + 60 see the same place, with noise.
+    fn route() -> Map {
+        let mut m =
+            Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim: 32 }).expect("map");
+        let mut x = 1u64;
+        let mut noise = || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((x >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        };
+        let places: Vec<Vec<f32>> = (0..60).map(|_| (0..32).map(|_| noise()).collect()).collect();
+        for i in 0..120u64 {
+            let mut d: Vec<f32> =
+                places[(i % 60) as usize].iter().map(|v| v + 0.2 * noise()).collect();
+            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            d.iter_mut().for_each(|v| *v /= n);
+            m.append(i, 1000 + i, &d).expect("append");
+        }
+        m
+    }
+
+    fn all(rule: &mut Rule, map: &Map, seqs: &[u64]) -> Vec<LoopClosure> {
+        rule.decide(map, seqs, 5).expect("decide").into_iter().map(|c| c.expect("known")).collect()
+    }
+
+    #[test]
+    fn batches_duplicates_and_a_restart_give_the_same_decisions() {
+        let map = route();
+        let seqs: Vec<u64> = (0..120).collect();
+        let mut one = Rule::new(&cfg("sequence"), 256).expect("rule");
+        let want: Vec<LoopClosure> = seqs.iter().flat_map(|&s| all(&mut one, &map, &[s])).collect();
+        assert!(want.iter().any(|c| c.is_accepted()), "the second pass closes loops");
+        let wrong: Vec<(u64, u64)> = want
+            .iter()
+            .filter(|c| c.is_accepted() && c.query_seq != c.match_seq + 60)
+            .map(|c| (c.query_seq, c.match_seq))
+            .collect();
+        assert!(wrong.is_empty(), "every accepted closure is the true place: {wrong:?}");
+        assert_eq!(want[0].status, decision::INSIDE_EXCLUSION_WINDOW);
+        // batches of 4, a duplicate in the middle of a batch: fed once, same decisions
+        let mut batched = Rule::new(&cfg("sequence"), 256).expect("rule");
+        let mut got = Vec::new();
+        for c in seqs.chunks(4) {
+            got.extend(all(&mut batched, &map, c));
+        }
+        assert_eq!(got, want);
+        let again = all(&mut batched, &map, &[117, 118, 119]);
+        assert_eq!(again, want[117..].to_vec(), "duplicates get their first decision");
+        // a restart replaying the whole map decides the next frames as the first run did
+        let mut restarted = Rule::new(&cfg("sequence"), 256).expect("rule");
+        let short = {
+            let mut m = Map::new(map.spec().clone()).expect("map");
+            for r in map.records().take(100) {
+                m.append(r.seq, r.timestamp_ns, r.descriptor).expect("append");
+            }
+            m
+        };
+        assert_eq!(restarted.restore(&short, 5, 1000).expect("restore"), 100);
+        assert_eq!(all(&mut restarted, &short, &[97, 98, 99]), want[97..100].to_vec());
+        assert_eq!(
+            all(&mut restarted, &map, &(100..120).collect::<Vec<_>>()),
+            want[100..].to_vec()
+        );
+    }
+
+    #[test]
+    fn forgotten_duplicates_are_not_fed_again() {
+        let map = route();
+        let mut rule = Rule::new(&cfg("sequence"), 8).expect("rule");
+        let seqs: Vec<u64> = (0..40).collect();
+        all(&mut rule, &map, &seqs);
+        let got = rule.decide(&map, &[3, 39], 5).expect("decide");
+        assert!(got[0].is_none(), "decided before the remembered window");
+        assert_eq!(got[1].map(|c| c.query_seq), Some(39));
+    }
+
+    #[test]
+    fn the_single_rule_reports_the_nearest_and_why() {
+        let map = route();
+        let mut rule = Rule::new(&cfg("single"), 8).expect("rule");
+        let got = all(&mut rule, &map, &[2, 70]);
+        assert_eq!((got[0].status, got[0].match_seq), (decision::INSIDE_EXCLUSION_WINDOW, NO_SEQ));
+        let nearest = map.nearest_older(70, 5).expect("nn").expect("some");
+        assert_eq!((got[1].match_seq, got[1].distance), (nearest.seq, nearest.distance));
+        let want =
+            if nearest.distance <= 0.5 { decision::ACCEPTED } else { decision::ABOVE_THRESHOLD };
+        assert_eq!(got[1].status, want);
+        assert_eq!(got[1].matcher, matcher::SINGLE);
+    }
+}

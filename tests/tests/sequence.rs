@@ -1,0 +1,228 @@
+//! The sequence matcher in the live system, real processes end to end: every stored frame gets
+//! one decision (accepted on `{prefix}/closures`, rejected with its status on
+//! `{prefix}/candidates`) equal to what dejavu-sequence decides offline on the same frames
+//! (descriptors read back from the map file, rows computed by `Map::distance_rows` in one
+//! batch); a mapper killed with SIGKILL and restarted rebuilds the matcher from the map and
+//! changes no decision; bad `[mapper.sequence]` values are refused naming the key.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::time::{Duration, Instant};
+
+use dejavu_client::{Client, LoopClosure, Options};
+use dejavu_protocol::{NO_SEQ, decision};
+use dejavu_sequence::SequenceMatcher;
+use dejavu_tests::{TestPipeline, find_processes, signal};
+
+/// The exclusion window of these runs, the shipped config's: query frame 111+q may match the
+/// reference frames up to q+2.
+const WINDOW: u64 = 108;
+const FRAMES: u64 = 222;
+
+/// Every decision a client received, in arrival order, and `dejavu up`'s output.
+struct Run {
+    decisions: Vec<LoopClosure>,
+    stderr: String,
+}
+
+fn follow(
+    client: &Client,
+    up: &mut std::process::Child,
+    mut on_decisions: impl FnMut(usize),
+) -> Run {
+    let t = Instant::now();
+    let mut decisions = Vec::new();
+    loop {
+        let _ = client.wait(Duration::from_millis(200));
+        decisions.extend(client.closures().unwrap_or_else(|e| panic!("closures: {e}")));
+        decisions.extend(client.candidates().unwrap_or_else(|e| panic!("candidates: {e}")));
+        let _ = client.acks();
+        on_decisions(decisions.len());
+        if let Ok(Some(st)) = up.try_wait() {
+            decisions.extend(client.closures().unwrap_or_default());
+            decisions.extend(client.candidates().unwrap_or_default());
+            let (mut out, mut err) = (String::new(), String::new());
+            if let Some(mut o) = up.stdout.take() {
+                let _ = o.read_to_string(&mut out);
+            }
+            if let Some(mut e) = up.stderr.take() {
+                let _ = e.read_to_string(&mut err);
+            }
+            assert!(st.success(), "dejavu up failed: {st}\nstdout:\n{out}\nstderr:\n{err}");
+            return Run { decisions, stderr: err };
+        }
+        assert!(t.elapsed() < Duration::from_secs(600), "dejavu up did not finish in 600 s");
+    }
+}
+
+fn connect(p: &TestPipeline) -> Client {
+    let cfg = p.load_config();
+    let opts = Options { candidates: true, ..Options::ALL };
+    Client::connect_with(&cfg, &format!("{}-test-client", p.prefix), opts)
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// What the decision of a frame is made of (everything but the stamps).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Verdict {
+    status: u32,
+    match_seq: u64,
+    distance: f32,
+    score: f32,
+    confidence: f64,
+    velocity: f32,
+    length: u32,
+}
+
+impl From<&LoopClosure> for Verdict {
+    fn from(c: &LoopClosure) -> Self {
+        Self {
+            status: c.status,
+            match_seq: c.match_seq,
+            distance: c.distance,
+            score: c.score,
+            confidence: c.confidence,
+            velocity: c.velocity,
+            length: c.length,
+        }
+    }
+}
+
+/// Offline: the map file read back, each frame's row to the places older than the window (all
+/// rows in one batch), the sequence matcher run over them in seq order.
+fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
+    let cfg = p.load_config();
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(seqs, (0..FRAMES).collect::<Vec<_>>(), "the map holds every frame ({report})");
+    let rows =
+        map.distance_rows(&seqs, cfg.mapper.exclude_window).unwrap_or_else(|e| panic!("{e}"));
+    let mut m = SequenceMatcher::new(cfg.mapper.sequence).unwrap_or_else(|e| panic!("{e}"));
+    let mut out = BTreeMap::new();
+    for (&seq, row) in seqs.iter().zip(&rows) {
+        let d = m.push(row).unwrap_or_else(|e| panic!("{e}"));
+        let v = match d.best {
+            None => Verdict {
+                status: decision::INSIDE_EXCLUSION_WINDOW,
+                match_seq: NO_SEQ,
+                distance: 0.0,
+                score: 0.0,
+                confidence: 0.0,
+                velocity: 0.0,
+                length: 0,
+            },
+            Some(c) => {
+                let code = decision::ALL
+                    .into_iter()
+                    .find(|&k| decision::name(k) == d.status.name())
+                    .unwrap_or_else(|| panic!("no wire code for {}", d.status));
+                Verdict {
+                    status: code,
+                    match_seq: map.record_at(c.index).map_or(NO_SEQ, |r| r.seq),
+                    distance: c.distance,
+                    score: c.score,
+                    confidence: c.confidence,
+                    velocity: c.velocity,
+                    length: c.length,
+                }
+            }
+        };
+        out.insert(seq, v);
+    }
+    out
+}
+
+/// Each seq's decisions, checked to agree with each other (a republished one is the same).
+fn by_seq(decisions: &[LoopClosure]) -> BTreeMap<u64, Verdict> {
+    let mut out: BTreeMap<u64, Verdict> = BTreeMap::new();
+    for c in decisions {
+        c.check_version().unwrap_or_else(|e| panic!("{e}"));
+        let v = Verdict::from(c);
+        if let Some(before) = out.insert(c.query_seq, v) {
+            assert_eq!(before, v, "seq {}: two different decisions", c.query_seq);
+        }
+    }
+    out
+}
+
+fn assert_same(live: &BTreeMap<u64, Verdict>, want: &BTreeMap<u64, Verdict>, what: &str) {
+    assert_eq!(live.len(), want.len(), "{what}: one decision per frame");
+    for (seq, w) in want {
+        assert_eq!(live.get(seq), Some(w), "{what}: seq {seq}");
+    }
+}
+
+#[test]
+fn live_decisions_equal_the_offline_sequence_matcher() {
+    let p = TestPipeline::with_mapper("seq-live", "", &format!("exclude_window = {WINDOW}\n"));
+    let client = connect(&p);
+    let mut up = p.up();
+    let run = follow(&client, &mut up, |_| {});
+    let want = offline(&p);
+    let accepted = want.values().filter(|v| v.status == decision::ACCEPTED).count();
+    assert!(accepted >= 40, "the query run closes loops: {accepted} accepted offline");
+    let rejected_with_a_place =
+        want.values().filter(|v| v.status != decision::ACCEPTED && v.match_seq != NO_SEQ).count();
+    assert!(
+        rejected_with_a_place > 0
+            && want.values().any(|v| v.status == decision::INSIDE_EXCLUSION_WINDOW),
+        "rejections of several kinds offline"
+    );
+    assert_eq!(run.decisions.len() as u64, FRAMES, "one message per frame, none twice");
+    for c in &run.decisions {
+        assert_eq!(
+            c.is_accepted(),
+            c.status == decision::ACCEPTED,
+            "seq {}: accepted on closures, rejected on candidates",
+            c.query_seq
+        );
+    }
+    assert_same(&by_seq(&run.decisions), &want, "live");
+    drop(client);
+}
+
+#[test]
+fn a_restarted_mapper_changes_no_decision() {
+    let p = TestPipeline::with_mapper("seq-restart", "", &format!("exclude_window = {WINDOW}\n"));
+    let client = connect(&p);
+    let mut up = p.up();
+    let up_pid = up.id();
+    let mut killed = false;
+    // Killed in the query run, while loops are being closed: the restarted mapper must rebuild
+    // the paths that lead into them from the map.
+    let run = follow(&client, &mut up, |n| {
+        if !killed && n >= 150 {
+            let run_dir = format!("dejavu-up-{up_pid}/");
+            let pids = find_processes(&["dejavu-mapper", &run_dir]);
+            assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
+            signal(pids[0], libc::SIGKILL);
+            killed = true;
+        }
+    });
+    assert!(killed, "the run ended before 150 decisions");
+    assert!(
+        run.stderr.contains("sequence matcher state rebuilt"),
+        "the restarted mapper replayed the map:\n{}",
+        run.stderr
+    );
+    assert_same(&by_seq(&run.decisions), &offline(&p), "across the restart");
+    drop(client);
+}
+
+#[test]
+fn bad_sequence_settings_are_refused_naming_the_key() {
+    for (mapper, key) in [
+        ("[mapper.sequence]\nlength = 0\n", "mapper.sequence.length"),
+        ("[mapper.sequence]\nmin_confidence = 2.0\n", "mapper.sequence.min_confidence"),
+        ("[mapper.sequence]\nmax_velocity = 99\n", "mapper.sequence.max_velocity"),
+        ("[mapper.sequence]\nlenght = 10\n", "lenght"),
+        ("matcher = \"single\"\n", "mapper.threshold"),
+        ("matcher = \"seqslam\"\n", "seqslam"),
+        ("replay_frames = 0\n", "mapper.replay_frames"),
+    ] {
+        let p = TestPipeline::with_mapper("seq-bad", "", &format!("exclude_window = 30\n{mapper}"));
+        let (status, stderr) = p.up_to_end();
+        assert!(!status.success(), "{key}: dejavu up refused the config");
+        assert!(stderr.contains(key), "{key}: named in the error:\n{stderr}");
+    }
+}
