@@ -372,7 +372,7 @@ fn before(a: &Neighbour, b: &Neighbour) -> bool {
 }
 
 /// `dots = qblock · rblockᵀ` (m×n, row-major) with one GEMM.
-fn gemm_dots(qblock: MatRef<'_>, rblock: MatRef<'_>, dots: &mut [f32]) {
+pub(crate) fn gemm_dots(qblock: MatRef<'_>, rblock: MatRef<'_>, dots: &mut [f32]) {
     let (m, n, d) = (qblock.rows, rblock.rows, qblock.dim);
     assert!(dots.len() >= m * n, "gemm_dots: output too short");
     // SAFETY: dst is m×n row-major (row stride n, col stride 1) inside `dots` (len m*n);
