@@ -5,6 +5,7 @@
 //! `stats`, `profile`). Each subcommand lives in its own module under `cmd/`.
 
 mod cmd;
+mod duration;
 
 use clap::{Parser, Subcommand};
 
@@ -40,9 +41,9 @@ enum Command {
     Stats(cmd::stats::Args),
     /// Run a sequence per backend and write the per-stage latency table (Table III).
     Profile(cmd::profile::Args),
-}
     /// ROS 2 bags: `bag info FILE` lists the image topics with message counts.
     Bag(cmd::bag::Args),
+}
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
@@ -58,13 +59,18 @@ fn main() -> std::process::ExitCode {
         Command::Query(a) => cmd::query::run(a),
         Command::Stats(a) => cmd::stats::run(a),
         Command::Profile(a) => cmd::profile::run(a),
-    };
         Command::Bag(a) => cmd::bag::run(a),
+    };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            // a service's permanent error: a supervisor of `dejavu up` must not restart it either
+            if e.downcast_ref::<cmd::up::Permanent>().is_some() {
+                std::process::ExitCode::from(dejavu_protocol::EXIT_PERMANENT)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
         }
     }
 }

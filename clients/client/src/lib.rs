@@ -8,25 +8,33 @@
 //! statistics with per-stage latency summaries ([`Client::stats`]). Waits sleep on the mapper's
 //! `map/updates` event; nothing polls.
 //!
+//! A connection takes only the ports it uses: the closure and ack subscribers when it asks for
+//! them ([`Client::connect`] does, [`Client::connect_queries`] does not), the query port at its
+//! first query. Each client-facing service admits `transport.max_clients` connections at once.
+//!
 //! ```no_run
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! let cfg = dejavu_protocol::Config::load(std::path::Path::new("configs/default.toml"))?;
 //! let client = dejavu_client::Client::connect(&cfg, "my-slam-backend")?;
 //! while client.wait(std::time::Duration::from_secs(1))? {
 //!     for c in client.closures()? {
-//!         println!("frame {} revisits frame {} (distance {})", c.query_seq, c.match_seq, c.distance);
+//!         println!(
+//!             "frame {} revisits frame {} (confidence {:.3}, distance {})",
+//!             c.query_seq, c.match_seq, c.confidence, c.distance
+//!         );
 //!     }
 //! }
 //! # Ok(()) }
 //! ```
 
+use std::cell::OnceCell;
 use std::time::Duration;
 
 use dejavu_protocol::ports::{
     AckSubscriber, ClosureSubscriber, IpcListener, IpcNotifier, QueryClient,
 };
 pub use dejavu_protocol::{
-    Config, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat,
+    Config, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat, decision,
 };
 use dejavu_protocol::{Ports, PortsError, ProtocolError, QueryHeader, QueryKind, now_ns, status};
 
@@ -44,6 +52,8 @@ pub enum ClientError {
     Timeout { service: String, prefix: String, timeout: Duration },
     #[error("mapper refused the query ({}): {message}", status::name(*status))]
     Refused { status: u32, message: String },
+    #[error("this connection did not subscribe to {stream} (see dejavu_client::Options)")]
+    NotSubscribed { stream: &'static str },
 }
 
 fn ipc(what: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> ClientError {
@@ -58,21 +68,50 @@ pub struct Reply {
     pub stages: Vec<dejavu_telemetry::StageSummary>,
 }
 
+/// What a connection subscribes to (the query port is opened at the first query in any case).
+#[derive(Clone, Copy, Debug)]
+pub struct Options {
+    /// Receive loop closures ([`Client::closures`]).
+    pub closures: bool,
+    /// Receive map acknowledgements ([`Client::acks`]).
+    pub acks: bool,
+    /// Receive rejected loop-closure candidates with their status ([`Client::candidates`]).
+    pub candidates: bool,
+    /// Let iceoryx2 catch SIGINT/SIGTERM and report them from [`Client::wait`]; false leaves
+    /// them to the application.
+    pub handle_signals: bool,
+}
+
+impl Options {
+    /// Closures and acks, signals handled: what [`Client::connect`] opens.
+    pub const ALL: Self =
+        Self { closures: true, acks: true, candidates: false, handle_signals: true };
+    /// Queries only: what [`Client::connect_queries`] opens.
+    pub const QUERIES: Self =
+        Self { closures: false, acks: false, candidates: false, handle_signals: true };
+}
+
 /// A connection to one pipeline (one `system.prefix`).
 pub struct Client {
     ports: Ports,
-    closures: ClosureSubscriber,
-    acks: AckSubscriber,
+    closures: Option<ClosureSubscriber>,
+    acks: Option<AckSubscriber>,
+    candidates: Option<ClosureSubscriber>,
     updates: IpcListener,
-    query: QueryClient,
-    query_ready: IpcNotifier,
+    /// Opened at the first query, so that a subscriber-only client takes no query slot.
+    query: OnceCell<(QueryClient, IpcNotifier)>,
 }
 
 impl Client {
-    /// Connects as node `name`. Works before the services are up: closures published after this
-    /// call are received.
+    /// Connects as node `name`, subscribed to closures and acks. Works before the services are
+    /// up: closures published after this call are received.
     pub fn connect(config: &Config, name: &str) -> Result<Self, ClientError> {
-        Self::connect_with_signals(config, name, true)
+        Self::connect_with(config, name, Options::ALL)
+    }
+
+    /// Connects for queries and statistics only: no closure or ack subscriber.
+    pub fn connect_queries(config: &Config, name: &str) -> Result<Self, ClientError> {
+        Self::connect_with(config, name, Options::QUERIES)
     }
 
     /// As [`Client::connect`]; with `handle_signals = false` iceoryx2 leaves SIGINT/SIGTERM to
@@ -82,15 +121,29 @@ impl Client {
         name: &str,
         handle_signals: bool,
     ) -> Result<Self, ClientError> {
-        let ports = Ports::with_signals(config, name, handle_signals)?;
+        Self::connect_with(config, name, Options { handle_signals, ..Options::ALL })
+    }
+
+    /// Connects as node `name` with the subscriptions of `opts`.
+    pub fn connect_with(config: &Config, name: &str, opts: Options) -> Result<Self, ClientError> {
+        let ports = Ports::with_signals(config, name, opts.handle_signals)?;
         Ok(Self {
-            closures: ports.closure_subscriber()?,
-            acks: ports.ack_subscriber()?,
+            closures: opts.closures.then(|| ports.closure_subscriber()).transpose()?,
+            acks: opts.acks.then(|| ports.ack_subscriber()).transpose()?,
+            candidates: opts.candidates.then(|| ports.candidate_subscriber()).transpose()?,
             updates: ports.listener(&ports.names.map_updates())?,
-            query: ports.query_client()?,
-            query_ready: ports.notifier(&ports.names.query_ready())?,
+            query: OnceCell::new(),
             ports,
         })
+    }
+
+    /// The query port and its "request sent" notifier, opened on first use.
+    fn query_port(&self) -> Result<&(QueryClient, IpcNotifier), ClientError> {
+        if let Some(q) = self.query.get() {
+            return Ok(q);
+        }
+        let q = (self.ports.query_client()?, self.ports.notifier(&self.ports.names.query_ready())?);
+        Ok(self.query.get_or_init(|| q))
     }
 
     pub fn config(&self) -> &Config {
@@ -106,8 +159,24 @@ impl Client {
 
     /// Loop closures received since the last call, in publication order.
     pub fn closures(&self) -> Result<Vec<LoopClosure>, ClientError> {
+        let sub =
+            self.closures.as_ref().ok_or(ClientError::NotSubscribed { stream: "closures" })?;
         let mut v = Vec::new();
-        while let Some(s) = self.closures.receive().map_err(|e| ipc("closures receive")(&e))? {
+        while let Some(s) = sub.receive().map_err(|e| ipc("closures receive")(&e))? {
+            s.check_version()?;
+            v.push(*s);
+        }
+        Ok(v)
+    }
+
+    /// Rejected loop-closure candidates received since the last call, in publication order:
+    /// every tested frame that closed no loop, with its best place and why
+    /// ([`LoopClosure::status`]). Needs [`Options::candidates`].
+    pub fn candidates(&self) -> Result<Vec<LoopClosure>, ClientError> {
+        let sub =
+            self.candidates.as_ref().ok_or(ClientError::NotSubscribed { stream: "candidates" })?;
+        let mut v = Vec::new();
+        while let Some(s) = sub.receive().map_err(|e| ipc("candidates receive")(&e))? {
             s.check_version()?;
             v.push(*s);
         }
@@ -116,8 +185,9 @@ impl Client {
 
     /// Map acknowledgements received since the last call.
     pub fn acks(&self) -> Result<Vec<MapAck>, ClientError> {
+        let sub = self.acks.as_ref().ok_or(ClientError::NotSubscribed { stream: "acks" })?;
         let mut v = Vec::new();
-        while let Some(s) = self.acks.receive().map_err(|e| ipc("acks receive")(&e))? {
+        while let Some(s) = sub.receive().map_err(|e| ipc("acks receive")(&e))? {
             s.check_version()?;
             v.push(*s);
         }
@@ -130,13 +200,15 @@ impl Client {
         descriptor: &[f32],
         timeout: Duration,
     ) -> Result<Reply, ClientError> {
+        let (query, query_ready) = self.query_port()?;
         let mut req =
-            self.query.loan_slice_uninit(descriptor.len()).map_err(|e| ipc("query loan")(&e))?;
+            query.loan_slice_uninit(descriptor.len()).map_err(|e| ipc("query loan")(&e))?;
         *req.user_header_mut() = header;
         let req = req.write_from_fn(|i| descriptor.get(i).copied().unwrap_or(0.0));
         let pending = req.send().map_err(|e| ipc("query send")(&e))?;
-        self.query_ready.notify().map_err(|e| ipc("query notify")(&e))?;
-        let deadline = now_ns() + timeout.as_nanos() as u64;
+        query_ready.notify().map_err(|e| ipc("query notify")(&e))?;
+        let deadline =
+            now_ns().saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
         loop {
             if let Some(r) = pending.receive().map_err(|e| ipc("response receive")(&e))? {
                 let h: ResponseHeader = *r.user_header();

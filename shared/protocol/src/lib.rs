@@ -20,6 +20,7 @@ pub mod config;
 pub mod messages;
 pub mod names;
 pub mod ports;
+pub mod runtime;
 
 pub use config::{Config, ConfigError, CpuConfig, CpuLayout, LivePolicy, MatcherKind};
 pub use messages::*;
@@ -32,6 +33,11 @@ pub use ports::{Ipc, Ports, PortsError};
 /// 4: `LoopClosure` carries the decision (status, sequence score, confidence, velocity, length,
 /// matcher); rejected candidates on `{prefix}/candidates`.
 pub const PROTOCOL_VERSION: u32 = 4;
+
+/// The exit status of a service that stopped on an error no restart can fix (a missing source,
+/// a layer the model lacks, an unwritable map folder): `dejavu up` does not restart it, stops the
+/// pipeline at once and reports the service's last error line. 78 is sysexits' `EX_CONFIG`.
+pub const EXIT_PERMANENT: u8 = 78;
 
 /// A message that cannot be accepted.
 #[derive(Debug, thiserror::Error, PartialEq)]

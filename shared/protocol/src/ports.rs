@@ -46,7 +46,44 @@ pub enum PortsError {
 
 fn serr(service: &str, what: &'static str) -> impl FnOnce(&dyn core::fmt::Debug) -> PortsError {
     let service = service.to_owned();
-    move |e| PortsError::Service { service, what, message: format!("{e:?}") }
+    move |e| {
+        let message = format!("{e:?}");
+        match limit_hint(&message) {
+            Some(hint) => {
+                PortsError::Service { service, what, message: format!("{message}: {hint}") }
+            }
+            None => PortsError::Service { service, what, message },
+        }
+    }
+}
+
+/// Ports of each client-facing service kept beyond `transport.max_clients` for `dejavu up`
+/// itself (its closure watcher, its start-up probe and its final statistics).
+pub const SUPERVISOR_PORTS: usize = 2;
+
+/// Which configured limit an iceoryx2 refusal hit, in the config's words.
+fn limit_hint(message: &str) -> Option<&'static str> {
+    const FULL: [&str; 5] = [
+        "ExceedsMaxSupportedSubscribers",
+        "ExceedsMaxSupportedClients",
+        "ExceedsMaxSupportedListeners",
+        "ExceedsMaxSupportedNotifiers",
+        "ExceedsMaxNumberOfNodes",
+    ];
+    if FULL.iter().any(|k| message.contains(k)) {
+        Some(
+            "every slot is taken: the pipeline admits transport.max_clients clients at once \
+             (watch, query, stats; plus what dejavu up keeps for itself); raise \
+             transport.max_clients in the pipeline's config and restart it",
+        )
+    } else if message.contains("DoesNotSupportRequestedAmountOf") {
+        Some(
+            "the running pipeline was started with other limits: connect with the pipeline's \
+             own config (transport.max_clients must be the same)",
+        )
+    } else {
+        None
+    }
 }
 
 macro_rules! tryp {
@@ -55,18 +92,34 @@ macro_rules! tryp {
     };
 }
 
-/// Loads the iceoryx2 configuration file given in the dejavu config (never a lookup from cwd).
+/// Loads the iceoryx2 configuration file given in the dejavu config (never a lookup from cwd),
+/// with its root in this user's private runtime folder ([`crate::runtime::dir`]`/iceoryx2/`,
+/// mode 0700) and its shared-memory names prefixed with the user's uid and a tag of that root,
+/// whatever the file says: another user can neither read the node and service files nor collide
+/// with the segments (docs/SECURITY.md).
 pub fn iceoryx2_config(path: &Path) -> Result<iceoryx2::config::Config, PortsError> {
     let shown = path.display().to_string();
-    let fp = FilePath::new(shown.as_bytes()).map_err(|e| PortsError::Iceoryx2Config {
-        path: shown.clone(),
-        message: format!("not a valid path: {e:?}"),
-    })?;
+    let fail = |message: String| PortsError::Iceoryx2Config { path: shown.clone(), message };
+    let fp =
+        FilePath::new(shown.as_bytes()).map_err(|e| fail(format!("not a valid path: {e:?}")))?;
     if !path.is_file() {
-        return Err(PortsError::Iceoryx2Config { path: shown, message: "file not found".into() });
+        return Err(fail("file not found".into()));
     }
-    iceoryx2::config::Config::from_file(&fp)
-        .map_err(|e| PortsError::Iceoryx2Config { path: shown, message: format!("{e:?}") })
+    let mut c = iceoryx2::config::Config::from_file(&fp).map_err(|e| fail(format!("{e:?}")))?;
+    let runtime = crate::runtime::dir().map_err(|e| fail(e.to_string()))?;
+    let root = runtime.join("iceoryx2");
+    let uid = crate::runtime::euid();
+    crate::runtime::private_dir(&root).map_err(|e| fail(e.to_string()))?;
+    let root = format!("{}/", root.display());
+    let ice_root = iceoryx2::prelude::Path::new(root.as_bytes())
+        .map_err(|e| fail(format!("iceoryx2 root {root}: {e:?}")))?;
+    c.global.set_root_path(&ice_root);
+    // shared-memory names live in one flat namespace (/dev/shm): keyed by user and root, so
+    // that neither another user's pipelines nor a pipeline under another runtime folder collide
+    let prefix = format!("{}u{uid}_{:08x}_", c.global.prefix, fnv1a(root.as_bytes()));
+    c.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| fail(format!("global.prefix {prefix}: {e:?}")))?;
+    Ok(c)
 }
 
 /// Removes the resources of nodes (processes) that died without cleaning up, e.g. after
@@ -83,6 +136,11 @@ pub fn cleanup_dead_nodes(config: &iceoryx2::config::Config) -> (usize, usize) {
         CallbackProgression::Continue
     });
     (cleaned, failed)
+}
+
+/// 32-bit FNV-1a: a short, stable tag of a path.
+fn fnv1a(bytes: &[u8]) -> u32 {
+    bytes.iter().fold(0x811c_9dc5, |h, &b| (h ^ u32::from(b)).wrapping_mul(0x0100_0193))
 }
 
 /// One process's connection to a pipeline: its node, the service names and the settings.
@@ -128,6 +186,11 @@ impl Ports {
 
     fn max_nodes(&self) -> usize {
         self.config.transport.max_clients + 8
+    }
+
+    /// Client ports of a client-facing service: the configured clients and `dejavu up`'s own.
+    fn client_ports(&self) -> usize {
+        self.config.transport.max_clients + SUPERVISOR_PORTS
     }
 
     /// A WaitSet that returns on SIGINT / SIGTERM.
@@ -267,7 +330,7 @@ impl Ports {
                 .service_builder(&Self::sname(name)?)
                 .publish_subscribe::<T>()
                 .max_publishers(2)
-                .max_subscribers(t.max_clients)
+                .max_subscribers(self.client_ports())
                 .max_nodes(self.max_nodes())
                 .history_size(t.client_history)
                 .subscriber_max_buffer_size(t.client_buffer)
@@ -352,7 +415,7 @@ impl Ports {
                 .request_user_header::<QueryHeader>()
                 .response_user_header::<ResponseHeader>()
                 .max_servers(2)
-                .max_clients(self.config.transport.max_clients)
+                .max_clients(self.client_ports())
                 .max_nodes(self.max_nodes())
                 .max_active_requests_per_client(2)
                 .max_response_buffer_size(2)
@@ -400,7 +463,23 @@ mod tests {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/iceoryx2.toml");
         let c = iceoryx2_config(&p).expect("configs/iceoryx2.toml loads");
         assert!(c.global.node.cleanup_dead_nodes_on_creation);
+        let root = c.global.root_path().to_string();
+        let runtime = crate::runtime::dir().expect("runtime folder");
+        assert_eq!(root, format!("{}/", runtime.join("iceoryx2").display()));
+        let uid = crate::runtime::euid();
+        let tag = format!("u{uid}_{:08x}_", fnv1a(root.as_bytes()));
+        assert!(c.global.prefix.to_string().ends_with(&tag), "{}", c.global.prefix);
         let e = iceoryx2_config(Path::new("/nonexistent/iceoryx2.toml")).expect_err("missing file");
         assert!(e.to_string().contains("/nonexistent/iceoryx2.toml"), "{e}");
+    }
+
+    #[test]
+    fn a_full_service_names_the_limit() {
+        let e = serr("p/closures", "create subscriber")(&"ExceedsMaxSupportedSubscribers");
+        assert!(e.to_string().contains("transport.max_clients"), "{e}");
+        let e = serr("p/map/query", "open or create")(&"DoesNotSupportRequestedAmountOfClients");
+        assert!(e.to_string().contains("transport.max_clients"), "{e}");
+        let e = serr("p/closures", "open or create")(&"IncompatibleTypes");
+        assert!(!e.to_string().contains("max_clients"), "{e}");
     }
 }

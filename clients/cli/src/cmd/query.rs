@@ -17,15 +17,15 @@ pub struct Args {
     pub seq: u64,
     #[arg(long, default_value_t = 5)]
     pub k: u32,
-    /// Seconds to wait for the mapper.
-    #[arg(long, default_value_t = 5.0)]
-    pub timeout: f64,
+    /// Seconds to wait for the mapper (finite, 0 to 86400).
+    #[arg(long, value_name = "SECONDS", default_value = "5", value_parser = crate::duration::seconds)]
+    pub timeout: Duration,
 }
 
 pub fn run(a: Args) -> Result<()> {
     let cfg = Config::load(&a.config)?;
-    let client = Client::connect(&cfg, &format!("dejavu-query-{}", std::process::id()))?;
-    let r = client.query_seq(a.seq, a.k, Duration::from_secs_f64(a.timeout.max(0.0)))?;
+    let client = Client::connect_queries(&cfg, &format!("dejavu-query-{}", std::process::id()))?;
+    let r = client.query_seq(a.seq, a.k, a.timeout)?;
     println!(
         "best {} match(es) of seq {} (map: {} frames, layer {}):",
         r.matches.len(),

@@ -12,15 +12,15 @@ pub struct Args {
     /// Pipeline configuration (its system.prefix names the pipeline).
     #[arg(long)]
     pub config: PathBuf,
-    /// Seconds to wait for the mapper.
-    #[arg(long, default_value_t = 5.0)]
-    pub timeout: f64,
+    /// Seconds to wait for the mapper (finite, 0 to 86400).
+    #[arg(long, value_name = "SECONDS", default_value = "5", value_parser = crate::duration::seconds)]
+    pub timeout: Duration,
 }
 
 pub fn run(a: Args) -> Result<()> {
     let cfg = Config::load(&a.config)?;
-    let client = Client::connect(&cfg, &format!("dejavu-stats-{}", std::process::id()))?;
-    let r = client.stats(Duration::from_secs_f64(a.timeout.max(0.0)))?;
+    let client = Client::connect_queries(&cfg, &format!("dejavu-stats-{}", std::process::id()))?;
+    let r = client.stats(a.timeout)?;
     let s = &r.stats;
     println!(
         "map: {} frames (seqs {}..={}), model {} layer {} dim {}; this mapper process: {} received, {} rejected, {} closures, {:.2} frames/s",
