@@ -55,6 +55,12 @@ fn follow(
     }
 }
 
+/// The parent pid of `pid` (from /proc/PID/stat: "pid (comm) state ppid ...").
+fn parent(pid: i32) -> Option<u32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    stat.rsplit_once(')')?.1.split_whitespace().nth(1)?.parse().ok()
+}
+
 fn connect(p: &TestPipeline) -> Client {
     let cfg = p.load_config();
     let opts = Options { candidates: true, ..Options::ALL };
@@ -192,8 +198,10 @@ fn a_restarted_mapper_changes_no_decision() {
     // the paths that lead into them from the map.
     let run = follow(&client, &mut up, |n| {
         if !killed && n >= 150 {
-            let run_dir = format!("dejavu-up-{up_pid}/");
-            let pids = find_processes(&["dejavu-mapper", &run_dir]);
+            let pids: Vec<i32> = find_processes(&["dejavu-mapper", "--config"])
+                .into_iter()
+                .filter(|&pid| parent(pid) == Some(up_pid))
+                .collect();
             assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
             signal(pids[0], libc::SIGKILL);
             killed = true;
