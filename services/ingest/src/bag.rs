@@ -16,7 +16,7 @@ pub enum BagError {
     #[error("bag {path}: cannot open: {source}")]
     Open { path: PathBuf, source: std::io::Error },
     #[error(
-        "bag {path}: cannot read its summary ({source}): not an MCAP file, or truncated (a recording cut short ends without its footer)"
+        "bag {path}: cannot read its summary: not an MCAP file, or truncated (a recording cut short ends without its footer)"
     )]
     Summary { path: PathBuf, source: Box<mcap::McapError> },
     #[error("bag {path}: topic {topic}: truncated or corrupt after {after} messages: {source}")]

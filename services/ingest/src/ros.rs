@@ -257,10 +257,7 @@ mod tests {
         m.extend((enc.len() as u32 + 1).to_le_bytes());
         m.extend(enc.as_bytes());
         m.push(0);
-        while (m.len() - 4) % 4 != 0 {
-            m.push(0);
-        }
-        m.push(0); // is_bigendian
+        m.push(0); // is_bigendian (u8: no alignment)
         while (m.len() - 4) % 4 != 0 {
             m.push(0);
         }
