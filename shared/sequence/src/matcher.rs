@@ -203,8 +203,7 @@ impl SequenceMatcher {
                     self.best_velocity[j] = line.velocity as f32;
                     self.best_length[j] = len;
                     // Bias-corrected: the mean of the frames the line has, while it is young.
-                    self.best_recent[j] =
-                        r * correction.get(len as usize).copied().unwrap_or(1.0);
+                    self.best_recent[j] = r * correction.get(len as usize).copied().unwrap_or(1.0);
                 }
             }
         }
