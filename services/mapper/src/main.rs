@@ -41,7 +41,7 @@ use dejavu_protocol::names::update_event;
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
     ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, Config, DescriptorHeader, EXIT_PERMANENT,
-    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, MatcherKind, Match, NO_SEQ, Name,
+    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, MatcherKind, NO_SEQ, Name,
     PROTOCOL_VERSION, Ports, QueryKind, ResponseHeader, now_ns, status,
 };
 use dejavu_telemetry::{Stage, StageHistograms};
@@ -209,9 +209,10 @@ fn start_rule(cfg: &Config, map: Option<&DurableMap>) -> Result<loops::Rule> {
     let mut rule = loops::Rule::new(mp, keep).map_err(permanent)?;
     if let Some(dm) = map {
         let t0 = std::time::Instant::now();
-        let replayed = rule
-            .restore(dm.map(), mp.exclude_window, mp.replay_frames())
-            .map_err(|e| anyhow!("map file {}: rebuilding the sequence matcher: {e}", mp.map_file.display()))?;
+        let replayed =
+            rule.restore(dm.map(), mp.exclude_window, mp.replay_frames()).map_err(|e| {
+                anyhow!("map file {}: rebuilding the sequence matcher: {e}", mp.map_file.display())
+            })?;
         if replayed > 0 {
             info!(
                 frames = replayed,
