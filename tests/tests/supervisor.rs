@@ -81,7 +81,7 @@ impl Running {
 
 /// A pipeline whose source loops (it runs until stopped), at `fps`.
 fn looping(name: &str, fps: u32) -> TestPipeline {
-    TestPipeline::new(name, &format!("loop = true\nfps = {fps}"), 0.0, 10)
+    TestPipeline::new(name, &format!("loop = true\nfps = {fps}"), 0.5, 10)
 }
 
 /// Waits until the mapper of `p` has stored a frame (statistics over a query-only client).
@@ -210,7 +210,7 @@ fn a_permanent_error_is_not_retried_and_is_the_last_line() {
 
 #[test]
 fn run_folders_and_maps_are_private_and_planted_links_are_not_followed() {
-    let p = TestPipeline::new("links", "max_frames = 3", 0.0, 10);
+    let p = TestPipeline::new("links", "max_frames = 3", 0.5, 10);
     let tmp = tempfile::tempdir().expect("tempdir");
     let victim = tmp.path().join("victim");
     std::fs::create_dir(&victim).expect("mkdir");
@@ -285,7 +285,7 @@ fn run_folders_and_maps_are_private_and_planted_links_are_not_followed() {
 
 #[test]
 fn meaningless_timeouts_are_refused_by_the_command_line() {
-    let p = TestPipeline::new("timeouts", "", 0.0, 10);
+    let p = TestPipeline::new("timeouts", "", 0.5, 10);
     for (cmd, value, says) in [
         ("query", "inf", "finite"),
         ("query", "nan", "finite"),
