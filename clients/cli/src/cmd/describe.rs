@@ -23,7 +23,7 @@ pub struct Args {
     /// Images, or folders whose images (jpg, jpeg, png, ppm, pgm, pnm) are taken in name order.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
-    /// Output: FILE.npy (one layer; with several, FILE.<layer>.npy each) or FILE.npz (all layers).
+    /// Output: FILE.npy (one layer; with several, FILE.LAYER.npy each) or FILE.npz (all layers).
     #[arg(long)]
     pub out: PathBuf,
     /// Images per forward pass.
