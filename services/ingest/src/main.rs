@@ -176,7 +176,8 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
     dejavu_sched::pin_process("cpu.ingest", &layout.ingest)?;
     if dejavu_ingest::stream::is_stream(&cfg) {
-        return dejavu_ingest::stream::run(&cfg, resume_after);
+        let src = dejavu_ingest::stream::open(&cfg).map_err(|e| permanent(format!("{e:#}")))?;
+        return dejavu_ingest::stream::run(&cfg, src, resume_after);
     }
     let images = source_images(&cfg)?;
     if images.is_empty() {

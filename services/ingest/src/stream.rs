@@ -25,13 +25,16 @@ pub const NO_GSTREAMER: &str = "source.gstreamer: this dejavu-ingest was built w
 install the GStreamer development packages (scripts/setup.sh) and build it with \
 `cargo build --release -p dejavu-ingest --features gstreamer`";
 
-enum Opened {
+/// A stream source opened and checked, before any port exists.
+pub enum Opened {
     Bag(crate::bag::Bag, usize),
     #[cfg(feature = "gstreamer")]
     Gst(crate::gst::GstSource),
 }
 
-fn open(cfg: &Config) -> Result<Opened> {
+/// Opens the configured bag or pipeline; an error here is the config's or the file's (a restart
+/// cannot fix it).
+pub fn open(cfg: &Config) -> Result<Opened> {
     if let Some(file) = &cfg.source.mcap {
         let (bag, topic) = crate::bag_source::open(cfg, file)?;
         return Ok(Opened::Bag(bag, topic));
@@ -46,9 +49,8 @@ fn open(cfg: &Config) -> Result<Opened> {
     Err(anyhow!("source: neither `mcap` nor `gstreamer`"))
 }
 
-/// Runs a stream source from seq `first` (`--resume-after` + 1) to its end.
-pub fn run(cfg: &Config, resume_after: Option<u64>) -> Result<()> {
-    let opened = open(cfg)?;
+/// Runs an opened stream source from seq `first` (`--resume-after` + 1) to its end.
+pub fn run(cfg: &Config, opened: Opened, resume_after: Option<u64>) -> Result<()> {
     let ports = Ports::new(cfg, "dejavu-ingest")?;
     let publisher = ports.frame_publisher()?;
     let ready = ports.notifier(&ports.names.frames_ready())?;
@@ -84,7 +86,7 @@ threshold = 1.0
 "#;
         let cfg = dejavu_protocol::Config::parse(text, std::path::Path::new("a.toml"))
             .expect("valid config");
-        let e = super::run(&cfg, None).expect_err("refused").to_string();
+        let e = super::open(&cfg).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("source.gstreamer") && e.contains("--features gstreamer"), "{e}");
     }
 }
