@@ -5,8 +5,8 @@
 //! unsupported encoding and a truncated bag fail naming file, topic and problem. GStreamer
 //! (dejavu-ingest built with `--features gstreamer`, which these tests build into the binaries'
 //! folder when the GStreamer development packages are there): a videotestsrc pipeline, a live one
-//! with `live_policy = "latest"`, Corridor remuxed into Matroska by gst-launch-1.0 giving the
-//! folder source's closures, and a broken pipeline refused with the element's error.
+//! with `live_policy = "latest"`, Corridor encoded into Matroska by gst-launch-1.0 (jpegenc
+//! quality=100) giving the folder source's closures within a stated tolerance, and a broken pipeline refused with the element's error.
 //!
 //! Python with mcap, or the GStreamer packages, missing: the test fails under
 //! DEJAVU_REQUIRE_DATA=1 (CI installs them) and says what it skipped otherwise.
@@ -66,19 +66,28 @@ fn run(p: &TestPipeline) -> Run {
             s
         })
     });
-    let (mut closures, mut acked, t) = (Vec::new(), 0, Instant::now());
+    // seqs acknowledged as stored (not end of stream, duplicate, gap or reset acks)
+    let skip =
+        dejavu_protocol::ACK_DUPLICATE | dejavu_protocol::ACK_GAP | dejavu_protocol::ACK_RESET;
+    let mut stored = std::collections::BTreeSet::new();
+    let mut take = |acks: Vec<dejavu_protocol::MapAck>| {
+        stored.extend(
+            acks.iter().filter(|a| !a.is_end_of_stream() && a.flags & skip == 0).map(|a| a.seq),
+        );
+    };
+    let (mut closures, t) = (Vec::new(), Instant::now());
     let status = loop {
         let _ = client.wait(Duration::from_millis(200));
         closures.extend(client.closures().unwrap_or_default());
-        acked += client.acks().unwrap_or_default().iter().filter(|a| !a.is_end_of_stream()).count();
+        take(client.acks().unwrap_or_default());
         if let Ok(Some(st)) = up.try_wait() {
             closures.extend(client.closures().unwrap_or_default());
-            acked +=
-                client.acks().unwrap_or_default().iter().filter(|a| !a.is_end_of_stream()).count();
+            take(client.acks().unwrap_or_default());
             break st;
         }
         assert!(t.elapsed() < Duration::from_secs(900), "dejavu up did not finish in 900 s");
     };
+    let acked = stored.len();
     let stderr = err.and_then(|h| h.join().ok()).unwrap_or_default();
     assert!(status.success(), "dejavu up failed: {status}\n{stderr}");
     Run { closures, acked, stderr }
@@ -319,7 +328,21 @@ fn gstreamer_videotestsrc_frames_reach_the_map() {
 
 /// `frames=N dropped=M` of ingest's "gstreamer done" line.
 fn done_counts(stderr: &str) -> (u64, u64) {
-    let line = stderr.lines().find(|l| l.contains("gstreamer done")).unwrap_or_default();
+    let plain: String = {
+        // drop the log's colour codes (ESC [ ... m)
+        let mut out = String::new();
+        let mut esc = false;
+        for c in stderr.chars() {
+            match (esc, c) {
+                (false, '\u{1b}') => esc = true,
+                (true, 'm') => esc = false,
+                (true, _) => {}
+                (false, c) => out.push(c),
+            }
+        }
+        out
+    };
+    let line = plain.lines().find(|l| l.contains("gstreamer done")).unwrap_or_default();
     let num = |key: &str| {
         line.split_whitespace()
             .find_map(|w| w.strip_prefix(key))
@@ -368,7 +391,7 @@ fn gstreamer_video_file_gives_the_folder_closures() {
     if !ingest_binary() {
         return;
     }
-    // Corridor's JPEGs as one numbered sequence, remuxed into Matroska (no re-encoding)
+    // Corridor's JPEGs as one numbered sequence, re-encoded at quality 100 into Matroska
     let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     for (i, f) in corridor().iter().enumerate() {
         std::fs::copy(f, dir.path().join(format!("{i:05}.jpg"))).unwrap_or_else(|e| panic!("{e}"));
@@ -378,8 +401,8 @@ fn gstreamer_video_file_gives_the_folder_closures() {
         .arg("-q")
         .arg("multifilesrc")
         .arg(format!("location={}/%05d.jpg", dir.path().display()))
-        .args(["index=0", "stop-index=221", "caps=image/jpeg,framerate=10/1", "!", "jpegparse"])
-        .args(["!", "matroskamux", "!", "filesink"])
+        .args(["index=0", "stop-index=221", "caps=image/jpeg,framerate=10/1", "!", "jpegdec"])
+        .args(["!", "jpegenc", "quality=100", "!", "matroskamux", "!", "filesink"])
         .arg(format!("location={}", mkv.display()))
         .output()
         .unwrap_or_else(|e| panic!("gst-launch-1.0: {e}"));
