@@ -130,25 +130,30 @@ impl Drop for TestPipeline {
     fn drop(&mut self) {
         let config = self.config.to_string_lossy().into_owned();
         let ups = find_processes(&["dejavu", " up ", config.as_str()]);
+        // The services run with a config in `<runtime>/pipelines/pipeline-<prefix>/run-*/`.
+        let run_dirs = format!("pipeline-{}/run-", self.prefix);
         for &up in &ups {
-            let run_dir = format!("dejavu-up-{up}/");
-            for service in find_processes(&[run_dir.as_str()]) {
-                signal(service, libc::SIGKILL);
-            }
             signal(up, libc::SIGKILL);
-            let _ = std::fs::remove_dir_all(std::env::temp_dir().join(format!("dejavu-up-{up}")));
+        }
+        for service in find_processes(&[run_dirs.as_str()]) {
+            signal(service, libc::SIGKILL);
         }
         if !ups.is_empty() {
             // Give the kernel a moment to retire the processes so their nodes read as dead.
             for _ in 0..50 {
-                let left = ups.iter().any(|up| {
-                    let run_dir = format!("dejavu-up-{up}/");
-                    !find_processes(&[run_dir.as_str()]).is_empty()
-                });
-                if !left {
+                if find_processes(&[run_dirs.as_str()]).is_empty() {
                     break;
                 }
                 std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            // A killed supervisor leaves its run folder behind.
+            if let Ok(runtime) = dejavu_protocol::runtime::dir() {
+                let pipeline = runtime.join("pipelines").join(format!("pipeline-{}", self.prefix));
+                for e in std::fs::read_dir(&pipeline).into_iter().flatten().flatten() {
+                    if e.file_name().to_string_lossy().starts_with("run-") {
+                        let _ = std::fs::remove_dir_all(e.path());
+                    }
+                }
             }
         }
         self.cleanup();
