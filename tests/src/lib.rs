@@ -19,8 +19,8 @@ pub fn repo_root() -> PathBuf {
         .unwrap_or_else(|_| PathBuf::from(".."))
 }
 
-/// target/<profile>/ holding the binaries, found from the test executable
-/// (target/<profile>/deps/<test>-<hash>). Panics with the build command when a binary is missing.
+/// `target/<profile>/` holding the binaries, found from the test executable
+/// (`target/<profile>/deps/<test>-<hash>`). Panics with the build command when a binary is missing.
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_default();
     let dir = exe.parent().and_then(Path::parent).map(Path::to_path_buf).unwrap_or_default();
@@ -44,7 +44,7 @@ pub struct TestPipeline {
 
 impl TestPipeline {
     /// Writes a config over the bundled Corridor sequence with the single-frame rule
-    /// (`matcher = "single"` at `threshold`); `extra_source` is appended to the [source] section.
+    /// (`matcher = "single"` at `threshold`); `extra_source` is appended to the `[source]` section.
     pub fn new(name: &str, extra_source: &str, threshold: f32, exclude_window: u64) -> Self {
         let mapper = format!(
             "exclude_window = {exclude_window}\nmatcher = \"single\"\nthreshold = {threshold}\n"
@@ -53,7 +53,7 @@ impl TestPipeline {
     }
 
     /// As [`TestPipeline::new`], with `mapper` (the loop rule's keys: `exclude_window`,
-    /// `matcher`, `[mapper.sequence]`, ...) appended to the [mapper] section, which comes last.
+    /// `matcher`, `[mapper.sequence]`, ...) appended to the `[mapper]` section, which comes last.
     pub fn with_mapper(name: &str, extra_source: &str, mapper: &str) -> Self {
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("tempdir: {e}"));
         let root = repo_root();

@@ -44,7 +44,7 @@ pub struct Service {
 }
 
 impl Service {
-    /// The binary `name` beside the running `dejavu` executable (target/<profile>/).
+    /// The binary `name` beside the running `dejavu` executable (`target/<profile>/`).
     pub fn new(name: &'static str) -> Result<Self> {
         let exe = std::env::current_exe().context("locate the dejavu executable")?;
         let dir = exe.parent().ok_or_else(|| anyhow!("{} has no folder", exe.display()))?;
