@@ -49,7 +49,7 @@ run() {
   DEJAVU_MODELS="$root/models" "$BIN/dejavu" up --config "$work/$1.toml" >"$work/$1.out" 2>"$work/$1.log" &
   local up=$! pid="" ticks=0 rss=0
   while kill -0 "$up" 2>/dev/null; do
-    [[ -z $pid ]] && pid=$(pgrep -f "dejavu-ingest .*dejavu-up-$up/" | head -1 || true)
+    [[ -z $pid ]] && pid=$(pgrep -P "$up" -f dejavu-ingest | head -1 || true)
     if [[ -n $pid && -r /proc/$pid/stat ]]; then
       ticks=$(awk '{print $14 + $15}' "/proc/$pid/stat" 2>/dev/null || echo "$ticks")
       rss=$(awk '/VmHWM/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo "$rss")
@@ -60,11 +60,12 @@ run() {
   echo "$ticks $rss" >"$work/$1.cpu"
 }
 
+plain() { sed 's/\x1b\[[0-9;]*m//g' "$1"; }
 field() { # log, message, key
-  grep "$2" "$1" | grep -o "$3=[^ ]*" | head -1 | cut -d= -f2 | tr -d '"'
+  plain "$1" | grep "$2" | grep -o "$3=[^ ]*" | head -1 | cut -d= -f2 | tr -d '"'
 }
 stage() { # log, stage -> p50_us
-  grep 'latency' "$1" | grep 'ingest' | grep "stage=\"\?$2" | grep -o 'p50_us=[^ ]*' | head -1 | cut -d= -f2
+  plain "$1" | grep 'latency' | grep 'ingest' | grep "stage=\"\?$2" | grep -o 'p50_us=[^ ]*' | head -1 | cut -d= -f2
 }
 
 hz=$(getconf CLK_TCK)
