@@ -39,7 +39,8 @@ fn follow(
         let _ = client.wait(Duration::from_millis(200));
         closures.extend(client.closures().unwrap_or_default());
         for a in client.acks().unwrap_or_default() {
-            if a.is_end_of_stream() {
+            // End of stream and the mapper's reset / gap acks store nothing.
+            if a.is_end_of_stream() || a.is_control() {
                 continue;
             }
             if a.flags & dejavu_protocol::ACK_DUPLICATE == 0 {
@@ -179,13 +180,12 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
-    let up_pid = up.id();
     let mut killed = false;
     let mut acked_before = BTreeSet::new();
     let Followed { summary, closures, .. } =
         follow(&client, &mut up, Duration::from_secs(600), |acked| {
             if !killed && acked.len() >= 60 {
-                let run_dir = format!("dejavu-up-{up_pid}/");
+                let run_dir = format!("pipeline-{}/run-", p.prefix);
                 let pids = find_processes(&["dejavu-mapper", &run_dir]);
                 assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
                 acked_before = acked.clone();
@@ -228,11 +228,10 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
     let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
-    let up_pid = up.id();
     let mut killed_at = None;
     let f = follow(&client, &mut up, Duration::from_secs(600), |acked| {
         if killed_at.is_none() && acked.len() >= 60 {
-            let run_dir = format!("dejavu-up-{up_pid}/");
+            let run_dir = format!("pipeline-{}/run-", p.prefix);
             let pids = find_processes(&["dejavu-ingest", &run_dir]);
             assert_eq!(pids.len(), 1, "one ingest of this run: {pids:?}");
             signal(pids[0], libc::SIGKILL);
@@ -289,7 +288,7 @@ fn the_cpu_layout_places_each_services_threads() {
     let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
-    let run_dir = format!("dejavu-up-{}/", up.id());
+    let run_dir = format!("pipeline-{}/run-", p.prefix);
     let mut checked = Vec::new();
     let f = follow(&client, &mut up, Duration::from_secs(600), |acked| {
         if !checked.is_empty() || acked.len() < 20 {
