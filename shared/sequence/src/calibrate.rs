@@ -117,6 +117,15 @@ pub struct PathRow<'a> {
     pub recent: &'a [f32],
 }
 
+/// What a decision carries from frame to frame: the null's score and recent-support statistics
+/// of recent frames (see [`Pool`]) and a scratch buffer for the tail fit.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct NullState {
+    pub null: Pool,
+    pub support: Pool,
+    tail: Vec<f64>,
+}
+
 /// `ln Q(z)`, Q the standard normal upper tail, finite for every finite z.
 pub fn log_normal_tail(z: f64) -> f64 {
     if z < 8.0 {
@@ -131,14 +140,14 @@ pub fn log_normal_tail(z: f64) -> f64 {
 
 /// Decides one frame from its path row (`distances` are the frame's raw distances). The null's
 /// statistics are shrunk towards those of recent frames (`null`, then updated with this
-/// frame's), so that a frame with few places is judged against more than a handful of scores.
+/// frame's, in `state`), so that a frame with few places is judged against more than a handful
+/// of scores.
 pub(crate) fn decide(
     params: &Params,
     frame: u64,
     path: &PathRow<'_>,
     distances: &[f32],
-    null: &mut Pool,
-    support_null: &mut Pool,
+    state: &mut NullState,
 ) -> Decision {
     let Some(best) = argmin(path.score) else {
         return Decision { frame, status: Status::TooFewCandidates, best: None };
@@ -158,16 +167,16 @@ pub(crate) fn decide(
         }
     }
     let c_best = f64::from(path.score[best]);
-    let e = null.estimate(n, sum, sq, params.min_null as f64);
-    null.add(n, sum, sq, params.decay());
+    let e = state.null.estimate(n, sum, sq, params.min_null as f64);
+    state.null.add(n, sum, sq, params.decay());
     let z = standardised(e.mean, e.var, c_best);
     // E: chance matches can only come from the places of this row.
-    let log_e = log_expected_false(path.score, lo, hi, n, &e, z);
+    let log_e = log_expected_false(path.score, lo, hi, n, &e, z, &mut state.tail);
     let confidence = (-log_e.exp()).exp();
     // The recent support, judged like the score: against the null paths' recent support
     // (which the path search itself biases below 0).
-    let es = support_null.estimate(n, rsum, rsq, params.min_null as f64);
-    support_null.add(n, rsum, rsq, params.decay());
+    let es = state.support.estimate(n, rsum, rsq, params.min_null as f64);
+    state.support.add(n, rsum, rsq, params.decay());
     let support_z = standardised(es.mean, es.var, f64::from(path.recent[best]));
     let status = if e.support < params.min_null as f64 {
         Status::TooFewCandidates
@@ -213,6 +222,7 @@ fn log_expected_false(
     n: usize,
     e: &crate::pool::Estimate,
     z: f64,
+    tail: &mut Vec<f64>,
 ) -> f64 {
     if !z.is_finite() {
         return -1e300;
@@ -221,12 +231,14 @@ fn log_expected_false(
     let k = (n as f64 * TAIL).floor() as usize;
     let sd = e.var.sqrt();
     let (u, beta) = if k >= MIN_TAIL && sd > 0.0 {
-        let mut tail: Vec<f64> = score
-            .iter()
-            .enumerate()
-            .filter(|&(j, _)| j < lo || j > hi)
-            .map(|(_, &c)| (e.mean - f64::from(c)) / sd)
-            .collect();
+        tail.clear();
+        tail.extend(
+            score
+                .iter()
+                .enumerate()
+                .filter(|&(j, _)| j < lo || j > hi)
+                .map(|(_, &c)| (e.mean - f64::from(c)) / sd),
+        );
         // The k most distinctive null places (largest deviation below the mean).
         let cut = tail.len() - k;
         tail.select_nth_unstable_by(cut, |a, b| a.total_cmp(b));

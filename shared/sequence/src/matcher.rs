@@ -1,7 +1,7 @@
 //! The online sequence matcher: one distance row per query frame in, one decision out, in
 //! O(places × velocities) time and memory per frame.
 
-use crate::calibrate::{Decision, PathRow, decide};
+use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::params::{ParamError, Params};
 use crate::pool::Pool;
 
@@ -68,10 +68,10 @@ pub struct SequenceMatcher {
     best_recent: Vec<f32>,
     /// Distance statistics of recent rows (the normalisation of small rows).
     distances: Pool,
-    /// Null score statistics of recent rows (the decision of small rows).
-    null: Pool,
-    /// Null recent-support statistics of recent rows.
-    support_null: Pool,
+    /// The null's statistics of recent rows (the decision of small rows).
+    null: NullState,
+    /// `1 / (1 - short^len)` by line length: the recent support's bias correction.
+    correction: Vec<f32>,
 }
 
 impl SequenceMatcher {
@@ -90,6 +90,9 @@ impl SequenceMatcher {
                 length: Vec::new(),
             })
             .collect();
+        let short = params.support_decay() as f32;
+        let correction =
+            (0..CORRECTED).map(|len| 1.0 / (1.0 - short.powi(len as i32).min(0.999_999))).collect();
         Ok(Self {
             params,
             frames: 0,
@@ -100,8 +103,8 @@ impl SequenceMatcher {
             best_length: Vec::new(),
             best_recent: Vec::new(),
             distances: Pool::default(),
-            null: Pool::default(),
-            support_null: Pool::default(),
+            null: NullState::default(),
+            correction,
         })
     }
 
@@ -140,8 +143,7 @@ impl SequenceMatcher {
             l.length.clear();
         }
         self.distances = Pool::default();
-        self.null = Pool::default();
-        self.support_null = Pool::default();
+        self.null = NullState::default();
     }
 
     /// Takes the next query frame's distance row and returns its decision. A row shorter than
@@ -163,9 +165,6 @@ impl SequenceMatcher {
         self.best_length.resize(n, 0);
         self.best_recent.clear();
         self.best_recent.resize(n, 0.0);
-        // 1 / (1 - short^len): the recent support's bias correction, 1 for old lines.
-        let correction: Vec<f32> =
-            (0..CORRECTED).map(|len| 1.0 / (1.0 - short.powi(len as i32).min(0.999_999))).collect();
         for line in &mut self.lines {
             let prev = line.score.len().min(n);
             line.score.resize(n, 0.0);
@@ -203,7 +202,8 @@ impl SequenceMatcher {
                     self.best_velocity[j] = line.velocity as f32;
                     self.best_length[j] = len;
                     // Bias-corrected: the mean of the frames the line has, while it is young.
-                    self.best_recent[j] = r * correction.get(len as usize).copied().unwrap_or(1.0);
+                    self.best_recent[j] =
+                        r * self.correction.get(len as usize).copied().unwrap_or(1.0);
                 }
             }
         }
@@ -214,7 +214,7 @@ impl SequenceMatcher {
             length: &self.best_length,
             recent: &self.best_recent,
         };
-        Ok(decide(&self.params, frame, &path, distances, &mut self.null, &mut self.support_null))
+        Ok(decide(&self.params, frame, &path, distances, &mut self.null))
     }
 }
 

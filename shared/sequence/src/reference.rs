@@ -3,7 +3,7 @@
 //! recursion. Integer velocities only (a fractional one is interpolated by the recursion
 //! itself); quadratic in the frames: use it on a few frames.
 
-use crate::calibrate::{Decision, PathRow, decide};
+use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::matcher::normalise;
 use crate::params::Params;
 use crate::pool::Pool;
@@ -29,7 +29,7 @@ pub fn decisions(params: &Params, rows: &[Vec<f32>]) -> Vec<Decision> {
             out
         })
         .collect();
-    let (mut null, mut support_null) = (Pool::default(), Pool::default());
+    let mut state = NullState::default();
     let (lambda, short) = (params.decay(), params.support_decay());
     (0..rows.len())
         .map(|t| {
@@ -73,7 +73,7 @@ pub fn decisions(params: &Params, rows: &[Vec<f32>]) -> Vec<Decision> {
             }
             let path =
                 PathRow { score: &score, velocity: &velocity, length: &length, recent: &recent };
-            decide(params, t as u64, &path, &rows[t], &mut null, &mut support_null)
+            decide(params, t as u64, &path, &rows[t], &mut state)
         })
         .collect()
 }
