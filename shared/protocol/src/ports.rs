@@ -343,44 +343,39 @@ impl Ports {
     }
 
     pub fn closure_publisher(&self) -> Result<ClosurePublisher, PortsError> {
-        let name = self.names.closures();
-        Ok(tryp!(
-            self.small::<LoopClosure>(&name)?.publisher_builder().create(),
-            &name,
-            "create publisher"
-        ))
+        self.decision_publisher(&self.names.closures())
     }
 
     pub fn closure_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
-        let name = self.names.closures();
-        Ok(tryp!(
-            self.small::<LoopClosure>(&name)?
-                .subscriber_builder()
-                .buffer_size(self.config.transport.client_buffer)
-                .create(),
-            &name,
-            "create subscriber"
-        ))
+        self.decision_subscriber(&self.names.closures())
     }
 
     /// Publisher of rejected candidates (`{prefix}/candidates`, the closures' message type).
     pub fn candidate_publisher(&self) -> Result<ClosurePublisher, PortsError> {
-        let name = self.names.candidates();
+        self.decision_publisher(&self.names.candidates())
+    }
+
+    pub fn candidate_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
+        self.decision_subscriber(&self.names.candidates())
+    }
+
+    /// A publisher of `LoopClosure` decisions on `name` (closures or rejected candidates).
+    fn decision_publisher(&self, name: &str) -> Result<ClosurePublisher, PortsError> {
         Ok(tryp!(
-            self.small::<LoopClosure>(&name)?.publisher_builder().create(),
-            &name,
+            self.small::<LoopClosure>(name)?.publisher_builder().create(),
+            name,
             "create publisher"
         ))
     }
 
-    pub fn candidate_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
-        let name = self.names.candidates();
+    /// A subscriber of `LoopClosure` decisions on `name`, with the clients' buffer.
+    fn decision_subscriber(&self, name: &str) -> Result<ClosureSubscriber, PortsError> {
         Ok(tryp!(
-            self.small::<LoopClosure>(&name)?
+            self.small::<LoopClosure>(name)?
                 .subscriber_builder()
                 .buffer_size(self.config.transport.client_buffer)
                 .create(),
-            &name,
+            name,
             "create subscriber"
         ))
     }
