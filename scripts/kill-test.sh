@@ -1,26 +1,49 @@
 #!/usr/bin/env bash
-# scripts/kill-test.sh SERVICE RUNS [FPS] [FRAMES]: RUNS consecutive runs of the bundled Corridor
-# (FRAMES frames, default 222; more loop over it), each with SERVICE (ingest, extractor or mapper)
-# killed with SIGKILL at a random moment (1-6 s after ingest started), then checks the map file:
-# every seq 0..FRAMES-1 exactly once, in order. Prints one line per run and the totals (lost,
-# duplicated, runs failed). Release build: cargo build --release --bins.
+# scripts/kill-test.sh SERVICES RUNS [FPS] [FRAMES]: the kill -9 matrix. For each SERVICE (a
+# comma-separated list of ingest, extractor, mapper, supervisor, or `all`) and each FPS (a
+# comma-separated list, default 0), RUNS consecutive runs of the bundled Corridor, looping
+# (FRAMES frames; default 666 at fps 0, 222 at fps <= 30, 7 s of frames above), each with
+# SERVICE killed with SIGKILL at a random moment 1-6 s after ingest started (KILL_DELAY="LO HI"
+# changes it). Then the map file is checked: every seq 0..FRAMES-1 exactly once, in order.
+#
+#   ingest, extractor, mapper: `dejavu up` restarts the killed service and must exit 0.
+#   supervisor: `dejavu up` itself is killed; its services must die with it (the time until the
+#     last is gone is printed), and a new `dejavu up` over the same config and map file must
+#     finish the traversal (exit 0).
+#
+# A run where the service was no longer running at the chosen moment (the run was over) does
+# not count: the run is made again, up to 2 * RUNS tries per cell. A `dejavu up` that has not
+# exited after KILL_RUN_LIMIT seconds (default 300) is interrupted and counted as failed.
+# Prints one line per run, then a table per (service, fps): runs killed mid-run, frames lost and
+# duplicated, runs failed. Logs of failed runs are kept in KILL_OUT (default a temp folder).
+# Release build first: cargo build --release --bins. Run it niced on a shared machine:
+#   nice -n 10 scripts/kill-test.sh all 20 0,30,100
 set -euo pipefail
-SERVICE=${1:?usage: kill-test.sh ingest|extractor|mapper RUNS [FPS] [FRAMES]}
-RUNS=${2:?usage: kill-test.sh SERVICE RUNS [FPS] [FRAMES]}
-FPS=${3:-0}
-FRAMES=${4:-222}
+USAGE="usage: kill-test.sh ingest|extractor|mapper|supervisor|all[,...] RUNS [FPS[,FPS...]] [FRAMES]"
+SERVICES=${1:?$USAGE}
+RUNS=${2:?$USAGE}
+FPSES=${3:-0}
+FRAMES_ARG=${4:-}
+[ "$SERVICES" = all ] && SERVICES=ingest,extractor,mapper,supervisor
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 BIN=${DEJAVU_BIN:-$ROOT/target/release}
 [ -x "$BIN/dejavu" ] || { echo "no $BIN/dejavu: cargo build --release --bins" >&2; exit 2; }
+read -r DLO DHI <<<"${KILL_DELAY:-1 6}"
+LIMIT=${KILL_RUN_LIMIT:-300}
+OUT=${KILL_OUT:-$(mktemp -d)}
+mkdir -p "$OUT"
 WORK=$(mktemp -d)
 trap 'rm -rf "$WORK"' EXIT
 
-# seqs of a map file (docs/MAPFILE.md: header of H bytes, records of R bytes, seq first)
+# map file helpers (docs/MAPFILE.md: header of H bytes, records of R bytes, seq first)
 map_check() {
-  python3 - "$1" "$FRAMES" <<'PY'
-import struct, sys
-data = open(sys.argv[1], 'rb').read()
-n = int(sys.argv[2])
+  python3 - "$1" "$2" <<'PY'
+import os, struct, sys
+path, n = sys.argv[1], int(sys.argv[2])
+if not os.path.exists(path):
+    print(f"records 0 lost {n} duplicated 0 unexpected 0 ordered True (no map file)")
+    sys.exit()
+data = open(path, 'rb').read()
 h, dim, r = struct.unpack_from('<III', data, 12)
 seqs = [struct.unpack_from('<Q', data, h + i * r)[0] for i in range((len(data) - h) // r)]
 want = set(range(n))
@@ -30,46 +53,155 @@ extra = len(set(seqs) - want)
 print(f"records {len(seqs)} lost {lost} duplicated {dup} unexpected {extra} ordered {seqs == sorted(seqs)}")
 PY
 }
+map_records() {
+  python3 - "$1" <<'PY'
+import os, struct, sys
+try:
+    data = open(sys.argv[1], 'rb').read(24)
+    h, dim, r = struct.unpack_from('<III', data, 12)
+    print((os.path.getsize(sys.argv[1]) - h) // r)
+except Exception:
+    print(0)
+PY
+}
+rand_delay() { python3 -c "import random; print(round(random.uniform($DLO, $DHI), 2))"; }
 
-fail=0; lost_total=0; dup_total=0
-for i in $(seq 1 "$RUNS"); do
-  cat > "$WORK/run.toml" <<TOML
+# waits (bounded by LIMIT) for the `dejavu up` of pid $1 (a child of this shell); sets ST to its
+# status ("ok", "exit N", "hang")
+wait_up() {
+  local up=$1 t=0
+  while kill -0 "$up" 2>/dev/null; do
+    if [ "$t" -ge $((LIMIT * 10)) ]; then
+      kill -INT "$up" 2>/dev/null || true; sleep 5; kill -9 "$up" 2>/dev/null || true
+      wait "$up" 2>/dev/null || true; ST=hang; return
+    fi
+    sleep 0.1; t=$((t + 1))
+  done
+  if wait "$up"; then ST=ok; else ST="exit $?"; fi
+}
+
+start_up() { # config stdout stderr
+  DEJAVU_MODELS="$ROOT/models" "$BIN/dejavu" up --config "$1" >>"$2" 2>>"$3" &
+  UP=$!
+}
+
+write_config() { # path prefix fps frames map
+  cat >"$1" <<TOML
 [system]
-prefix = "killtest-$$-$i"
+prefix = "$2"
 iceoryx2_config = "$ROOT/configs/iceoryx2.toml"
 restart_backoff_ms = 100
 [source]
 folders = ["$ROOT/data/corridor/ref", "$ROOT/data/corridor/query"]
-fps = $FPS
+fps = $3
 loop = true
-max_frames = $FRAMES
+max_frames = $4
 [model]
 name = "squeezenet"
 layers = ["pool5"]
 [mapper]
 layer = "pool5"
-map_file = "$WORK/map-$i.djm"
+map_file = "$5"
 exclude_window = 30
 threshold = 0.68
 threads = 1
 [cpu]
 split = true
 TOML
-  DEJAVU_MODELS="$ROOT/models" "$BIN/dejavu" up --config "$WORK/run.toml" >"$WORK/out-$i.txt" 2>"$WORK/err-$i.txt" &
-  up=$!
-  # wait for ingest, then kill the service at a random moment
+}
+
+# one run; sets RUN_KILLED (1 when the service was killed while running), RUN_LOST, RUN_DUP,
+# RUN_FAILED and prints its line
+one_run() { # service fps frames tag
+  local service=$1 fps=$2 frames=$3 tag=$4
+  local cfg="$WORK/$tag.toml" map="$WORK/$tag.djm" out="$WORK/$tag.out" err="$WORK/$tag.err"
+  rm -f "$map" "$out" "$err"
+  write_config "$cfg" "kt-$$-$tag" "$fps" "$frames" "$map"
+  start_up "$cfg" "$out" "$err"
+  local up=$UP
   for _ in $(seq 1 600); do pgrep -P "$up" -f dejavu-ingest >/dev/null && break; sleep 0.1; done
-  delay=$(python3 -c "import random; print(round(random.uniform(1, 6), 2))")
+  local delay; delay=$(rand_delay)
   sleep "$delay"
-  pid=$(pgrep -P "$up" -f "dejavu-$SERVICE" || true)
-  if [ -n "$pid" ]; then kill -9 "$pid"; killed="killed $pid after ${delay}s"; else killed="not running after ${delay}s"; fi
-  if wait "$up"; then st=ok; else st="exit $?"; fail=$((fail + 1)); fi
-  res=$(map_check "$WORK/map-$i.djm")
-  lost=$(echo "$res" | awk '{print $4}'); dup=$(echo "$res" | awk '{print $6}')
-  lost_total=$((lost_total + lost)); dup_total=$((dup_total + dup))
-  [ "$lost" = 0 ] && [ "$dup" = 0 ] || fail=$((fail + 1))
-  echo "run $i: $SERVICE $killed; dejavu up $st; $res"
-  [ "$st" = ok ] || tail -5 "$WORK/err-$i.txt"
+  local at; at=$(map_records "$map")
+  local what st extra=""
+  RUN_KILLED=0
+  if [ "$service" = supervisor ]; then
+    local kids; kids=$(pgrep -P "$up" | tr '\n' ' ' || true)
+    if kill -0 "$up" 2>/dev/null && [ -n "$kids" ]; then
+      kill -9 "$up"; wait "$up" 2>/dev/null || true
+      RUN_KILLED=1
+      local t0 gone=timeout; t0=$(date +%s%N)
+      for _ in $(seq 1 300); do
+        local alive=0
+        for k in $kids; do kill -0 "$k" 2>/dev/null && alive=1; done
+        [ "$alive" = 0 ] && { gone="$(( ($(date +%s%N) - t0) / 1000000 )) ms"; break; }
+        sleep 0.1
+      done
+      what="killed dejavu up $up after ${delay}s ($at stored), services gone in $gone"
+      if [ "$gone" = timeout ]; then
+        extra="services still alive 30 s after the supervisor: $kids"
+        for k in $kids; do kill -9 "$k" 2>/dev/null || true; done
+      fi
+      echo "-- second dejavu up" >>"$err"
+      start_up "$cfg" "$out" "$err"
+      wait_up "$UP"; st=$ST
+    else
+      what="not running after ${delay}s"
+      wait_up "$up"; st=$ST
+    fi
+  else
+    local pid; pid=$(pgrep -P "$up" -f "dejavu-$service" | head -1 || true)
+    if [ -n "$pid" ]; then
+      kill -9 "$pid"; RUN_KILLED=1; what="killed $pid after ${delay}s ($at stored)"
+    else
+      what="not running after ${delay}s"
+    fi
+    wait_up "$up"; st=$ST
+  fi
+  local res; res=$(map_check "$map" "$frames")
+  RUN_LOST=$(echo "$res" | awk '{print $4}'); RUN_DUP=$(echo "$res" | awk '{print $6}')
+  local unexpected ordered
+  unexpected=$(echo "$res" | awk '{print $8}'); ordered=$(echo "$res" | awk '{print $10}')
+  RUN_FAILED=0
+  if [ "$st" != ok ] || [ "$RUN_LOST" != 0 ] || [ "$RUN_DUP" != 0 ] || [ "$unexpected" != 0 ] \
+    || [ "$ordered" != True ] || [ -n "$extra" ]; then
+    RUN_FAILED=1
+    cp "$cfg" "$out" "$err" "$OUT/" 2>/dev/null || true
+  fi
+  echo "$tag: $service $what; dejavu up $st; $res${extra:+; $extra}"
+  if [ "$RUN_FAILED" = 1 ]; then tail -5 "$err" | sed 's/^/    /'; fi
+  rm -f "$map"
+}
+
+SUMMARY="$WORK/summary"
+: >"$SUMMARY"
+all_failed=0
+IFS=, read -ra SVC <<<"$SERVICES"
+IFS=, read -ra FPS <<<"$FPSES"
+t_all=$(date +%s)
+for fps in "${FPS[@]}"; do
+  for service in "${SVC[@]}"; do
+    case $service in ingest | extractor | mapper | supervisor) ;; *) echo "$USAGE" >&2; exit 2 ;; esac
+    if [ -n "$FRAMES_ARG" ]; then frames=$FRAMES_ARG
+    else frames=$(python3 -c "f=float('$fps'); print(666 if f == 0 else max(222, int(7 * f)))"); fi
+    killed=0; tries=0; lost=0; dup=0; failed=0; t0=$(date +%s)
+    while [ "$killed" -lt "$RUNS" ] && [ "$tries" -lt $((2 * RUNS)) ]; do
+      tries=$((tries + 1))
+      one_run "$service" "$fps" "$frames" "$service-$fps-$tries" >"$WORK/line"
+      tee -a "$OUT/runs.txt" <"$WORK/line"
+      [ "$RUN_KILLED" = 1 ] || continue
+      killed=$((killed + 1)); lost=$((lost + RUN_LOST)); dup=$((dup + RUN_DUP))
+      failed=$((failed + RUN_FAILED))
+    done
+    all_failed=$((all_failed + failed))
+    echo "| $service | $fps | $frames | $killed | $((tries - killed)) | $lost | $dup | $failed | $(($(date +%s) - t0)) |" >>"$SUMMARY"
+  done
 done
-echo "== $SERVICE at fps $FPS, $RUNS runs of $FRAMES frames: lost $lost_total, duplicated $dup_total, runs failed $fail"
-[ "$fail" = 0 ]
+{
+  echo "== kill -9 matrix, $(date -u +%FT%TZ), $(($(date +%s) - t_all)) s, runs of the bundled Corridor (looping)"
+  echo "| killed | fps | frames | runs killed mid-run | runs over before the kill (redone) | lost | duplicated | runs failed | seconds |"
+  echo "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+  cat "$SUMMARY"
+} | tee -a "$OUT/summary.md"
+echo "logs: $OUT"
+[ "$all_failed" = 0 ]
