@@ -63,6 +63,10 @@ pub enum ProtocolError {
     NotFinite { seq: u64, layer: String, index: usize, value: f32 },
     #[error("text '{text}' is {len} bytes, longer than the {max}-byte field")]
     TextTooLong { text: String, len: usize, max: usize },
+    /// A field read from shared memory that cannot be right (an index past its count, unknown
+    /// flag bits, a text that is not UTF-8, a count past its array): `what` names the message.
+    #[error("{what} seq {seq}: {field}: {problem}")]
+    BadField { what: &'static str, seq: u64, field: &'static str, problem: String },
 }
 
 /// CLOCK_MONOTONIC nanoseconds, comparable between processes (the stamps in every header).

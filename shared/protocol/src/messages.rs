@@ -11,6 +11,14 @@
 //! | acks | [`MapAck`] | none |
 //! | query (request) | `[f32]` descriptor (only for [`QueryKind::ByDescriptor`]) | [`QueryHeader`] |
 //! | query (response) | `[Match]` best matches, nearest first | [`ResponseHeader`] |
+//!
+//! Everything here is read from shared memory that another process wrote, so every field that
+//! indexes or sizes something is checked before use: each header has a `validate` that refuses,
+//! with a [`ProtocolError`] naming the message, its seq and the field, another version, unknown
+//! flag bits, a size the payload does not match, an index past its count, a text that is not
+//! UTF-8 or longer than its field, a count past its array, an unknown code. No accessor panics
+//! or reads out of bounds on any bit pattern ([`FixedStr::as_str`], [`ResponseHeader::stages`]
+//! fall back to a safe value; their `try_` twins say what is wrong).
 
 use core::fmt;
 
@@ -62,11 +70,25 @@ impl<const N: usize> FixedStr<N> {
 
     /// The text; invalid contents (a corrupt or hostile writer) read as `"<invalid>"`.
     pub fn as_str(&self) -> &str {
-        self.bytes
-            .get(..self.len as usize)
-            .and_then(|b| core::str::from_utf8(b).ok())
-            .unwrap_or("<invalid>")
+        self.try_as_str().unwrap_or("<invalid>")
     }
+
+    /// The text, or why the field holds none: a length past the field, bytes that are not UTF-8.
+    pub fn try_as_str(&self) -> Result<&str, TextError> {
+        let Some(b) = self.bytes.get(..self.len as usize) else {
+            return Err(TextError::TooLong { len: self.len, max: N });
+        };
+        core::str::from_utf8(b).map_err(|e| TextError::NotUtf8 { valid_up_to: e.valid_up_to() })
+    }
+}
+
+/// Why a [`FixedStr`] read from shared memory holds no text.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum TextError {
+    #[error("length {len} is beyond the {max}-byte field")]
+    TooLong { len: u32, max: usize },
+    #[error("not UTF-8 (valid up to byte {valid_up_to})")]
+    NotUtf8 { valid_up_to: usize },
 }
 
 impl<const N: usize> fmt::Debug for FixedStr<N> {
@@ -92,6 +114,57 @@ fn check(what: &'static str, seq: u64, got: u32) -> Result<(), ProtocolError> {
     } else {
         Err(ProtocolError::VersionMismatch { what, seq, got, expected: PROTOCOL_VERSION })
     }
+}
+
+fn bad_field(
+    what: &'static str,
+    seq: u64,
+    field: &'static str,
+    problem: impl fmt::Display,
+) -> ProtocolError {
+    ProtocolError::BadField { what, seq, field, problem: problem.to_string() }
+}
+
+/// Refuses flag bits outside `known`.
+fn check_flags(what: &'static str, seq: u64, flags: u32, known: u32) -> Result<(), ProtocolError> {
+    let unknown = flags & !known;
+    if unknown == 0 {
+        Ok(())
+    } else {
+        Err(bad_field(
+            what,
+            seq,
+            "flags",
+            format_args!("unknown bits {unknown:#x} (known {known:#x})"),
+        ))
+    }
+}
+
+/// The text of a name field, or an error naming the field.
+fn check_text<'a, const N: usize>(
+    what: &'static str,
+    seq: u64,
+    field: &'static str,
+    text: &'a FixedStr<N>,
+) -> Result<&'a str, ProtocolError> {
+    text.try_as_str().map_err(|e| bad_field(what, seq, field, e))
+}
+
+/// A frame's seq and predecessor: `seq` is not [`NO_SEQ`], and `prev_seq` is [`NO_SEQ`] or
+/// lower than `seq` (the traversal goes forward).
+fn check_seqs(what: &'static str, seq: u64, prev_seq: u64) -> Result<(), ProtocolError> {
+    if seq == NO_SEQ {
+        return Err(bad_field(what, seq, "seq", "is the reserved NO_SEQ value"));
+    }
+    if prev_seq != NO_SEQ && prev_seq >= seq {
+        return Err(bad_field(
+            what,
+            seq,
+            "prev_seq",
+            format_args!("{prev_seq} is not before the frame's seq"),
+        ));
+    }
+    Ok(())
 }
 
 /// Pixel layouts a frame may carry.
@@ -186,14 +259,37 @@ impl FrameHeader {
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("frame", self.seq, self.version)
     }
-    /// Checks version, pixel format and that the payload holds exactly `width * height *
-    /// channels` bytes, within `max_bytes`. Returns the pixel format.
+    /// Checks an end-of-stream frame: version, flags, seqs, and no pixels.
+    pub fn validate_end_of_stream(&self, payload_len: usize) -> Result<(), ProtocolError> {
+        self.check_version()?;
+        check_flags("frame", self.seq, self.flags, FLAG_END_OF_STREAM)?;
+        if !self.is_end_of_stream() {
+            return Err(bad_field("frame", self.seq, "flags", "not an end of stream"));
+        }
+        check_seqs("frame", self.seq, self.prev_seq)?;
+        if payload_len != 0 {
+            return Err(bad_field(
+                "frame",
+                self.seq,
+                "payload",
+                format_args!("{payload_len} bytes in an end-of-stream frame"),
+            ));
+        }
+        Ok(())
+    }
+    /// Checks version, flags, seqs, pixel format and that the payload holds exactly `width *
+    /// height * channels` bytes, within `max_bytes`. Returns the pixel format.
     pub fn validate(
         &self,
         payload_len: usize,
         max_bytes: usize,
     ) -> Result<PixelFormat, ProtocolError> {
         self.check_version()?;
+        check_flags("frame", self.seq, self.flags, FLAG_END_OF_STREAM)?;
+        if self.is_end_of_stream() {
+            return Err(bad_field("frame", self.seq, "flags", "end of stream, not a frame"));
+        }
+        check_seqs("frame", self.seq, self.prev_seq)?;
         let Some(format) = PixelFormat::from_code(self.pixel_format) else {
             return Err(ProtocolError::UnknownPixelFormat {
                 seq: self.seq,
@@ -270,13 +366,21 @@ impl DescriptorHeader {
     pub fn is_end_of_stream(&self) -> bool {
         self.flags & FLAG_END_OF_STREAM != 0
     }
-    /// Checks version, `dim` against the payload and `expected_dim`, and that every value is finite.
+    /// Checks version, flags, seqs, the model and layer names, `layer_index` against
+    /// `layer_count`, `dim` against the payload and `expected_dim`, and that every value is
+    /// finite.
     pub fn validate(
         &self,
         payload: &[f32],
         expected_dim: Option<usize>,
     ) -> Result<(), ProtocolError> {
         self.check_version()?;
+        let (what, seq) = ("descriptor", self.seq);
+        check_flags(what, seq, self.flags, FLAG_END_OF_STREAM)?;
+        if self.is_end_of_stream() {
+            return Err(bad_field(what, seq, "flags", "end of stream, not a descriptor"));
+        }
+        check_seqs(what, seq, self.prev_seq)?;
         let layer = || self.layer.as_str().to_owned();
         if payload.len() != self.dim as usize {
             return Err(ProtocolError::DescriptorDim {
@@ -298,6 +402,16 @@ impl DescriptorHeader {
         }
         if let Some((index, &value)) = payload.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(ProtocolError::NotFinite { seq: self.seq, layer: layer(), index, value });
+        }
+        check_text(what, seq, "model", &self.model)?;
+        check_text(what, seq, "layer", &self.layer)?;
+        if self.layer_count == 0 || self.layer_index >= self.layer_count {
+            return Err(bad_field(
+                what,
+                seq,
+                "layer_index",
+                format_args!("{} of {} layers", self.layer_index, self.layer_count),
+            ));
         }
         Ok(())
     }
@@ -436,6 +550,29 @@ impl LoopClosure {
     pub fn matched(&self) -> Option<u64> {
         (self.match_seq != NO_SEQ).then_some(self.match_seq)
     }
+    /// Checks version, the status and matcher codes and the layer name.
+    pub fn validate(&self) -> Result<(), ProtocolError> {
+        self.check_version()?;
+        let (what, seq) = ("closure", self.query_seq);
+        if !decision::ALL.contains(&self.status) {
+            return Err(bad_field(
+                what,
+                seq,
+                "status",
+                format_args!("unknown code {}", self.status),
+            ));
+        }
+        if ![matcher::SEQUENCE, matcher::SINGLE].contains(&self.matcher) {
+            return Err(bad_field(
+                what,
+                seq,
+                "matcher",
+                format_args!("unknown code {}", self.matcher),
+            ));
+        }
+        check_text(what, seq, "layer", &self.layer)?;
+        Ok(())
+    }
 }
 
 /// Flag bit of [`MapAck`]: the record is on disk (fsynced) under the configured flush policy.
@@ -481,6 +618,16 @@ impl MapAck {
     }
     pub fn is_end_of_stream(&self) -> bool {
         self.flags & FLAG_END_OF_STREAM != 0
+    }
+    /// Checks version and flags: known bits only, a gap refusal and a reset not both.
+    pub fn validate(&self) -> Result<(), ProtocolError> {
+        self.check_version()?;
+        let known = FLAG_END_OF_STREAM | ACK_DURABLE | ACK_DUPLICATE | ACK_GAP | ACK_RESET;
+        check_flags("ack", self.seq, self.flags, known)?;
+        if self.flags & ACK_GAP != 0 && self.flags & ACK_RESET != 0 {
+            return Err(bad_field("ack", self.seq, "flags", "both a gap refusal and a reset"));
+        }
+        Ok(())
     }
 }
 
@@ -533,6 +680,35 @@ impl QueryHeader {
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("query", self.seq, self.version)
     }
+    /// Checks version, kind, `k` (1..=`k_max`, except for stats) and, for a query by
+    /// descriptor, `dim` against the payload's `payload_len` values. Returns the kind.
+    pub fn validate(&self, payload_len: usize, k_max: u32) -> Result<QueryKind, ProtocolError> {
+        self.check_version()?;
+        let (what, seq) = ("query", self.seq);
+        let Some(kind) = QueryKind::from_code(self.kind) else {
+            return Err(bad_field(what, seq, "kind", format_args!("unknown code {}", self.kind)));
+        };
+        if kind == QueryKind::Stats {
+            return Ok(kind);
+        }
+        if self.k == 0 || self.k > k_max {
+            return Err(bad_field(
+                what,
+                seq,
+                "k",
+                format_args!("{} is not in 1..={k_max}", self.k),
+            ));
+        }
+        if kind == QueryKind::ByDescriptor && (self.dim == 0 || self.dim as usize != payload_len) {
+            return Err(bad_field(
+                what,
+                seq,
+                "dim",
+                format_args!("{} for a payload of {payload_len} values", self.dim),
+            ));
+        }
+        Ok(kind)
+    }
 }
 
 /// One match in a response.
@@ -555,6 +731,11 @@ pub mod status {
     pub const NOT_FINITE: u32 = 4;
     pub const VERSION: u32 = 5;
     pub const INTERNAL: u32 = 6;
+
+    /// Whether `code` is one of the codes above.
+    pub fn is_known(code: u32) -> bool {
+        code <= INTERNAL
+    }
 
     pub fn name(code: u32) -> &'static str {
         match code {
@@ -684,8 +865,44 @@ impl ResponseHeader {
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("response", 0, self.version)
     }
+    /// The filled stage summaries; a `stage_count` past the array reads as all of it (see
+    /// [`ResponseHeader::try_stages`]).
     pub fn stages(&self) -> &[StageStat] {
-        self.stages.get(..self.stage_count as usize).unwrap_or(&self.stages)
+        self.try_stages().unwrap_or(&self.stages)
+    }
+    /// The first `stage_count` stage summaries, or an error when the count is past the array.
+    pub fn try_stages(&self) -> Result<&[StageStat], ProtocolError> {
+        self.stages.get(..self.stage_count as usize).ok_or_else(|| {
+            bad_field(
+                "response",
+                0,
+                "stage_count",
+                format_args!("{} is more than the {MAX_STAGES} slots", self.stage_count),
+            )
+        })
+    }
+    /// Checks version, status, message text, the map's names, `stage_count` and every filled
+    /// stage's code.
+    pub fn validate(&self) -> Result<(), ProtocolError> {
+        self.check_version()?;
+        let what = "response";
+        if !status::is_known(self.status) {
+            return Err(bad_field(what, 0, "status", format_args!("unknown code {}", self.status)));
+        }
+        check_text(what, 0, "message", &self.message)?;
+        check_text(what, 0, "stats.model", &self.stats.model)?;
+        check_text(what, 0, "stats.layer", &self.stats.layer)?;
+        for (i, s) in self.try_stages()?.iter().enumerate() {
+            if dejavu_telemetry::Stage::from_u32(s.stage).is_none() {
+                return Err(bad_field(
+                    what,
+                    0,
+                    "stages",
+                    format_args!("entry {i}: unknown stage code {}", s.stage),
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -729,6 +946,7 @@ mod tests {
         let h = DescriptorHeader {
             dim: 3,
             layer: Name::new("pool5").expect("fits"),
+            layer_count: 1,
             ..DescriptorHeader::new(1)
         };
         assert_eq!(h.validate(&[0.0, 1.0, 0.0], Some(3)), Ok(()));
@@ -820,5 +1038,163 @@ mod tests {
             (matcher::name(matcher::SEQUENCE), matcher::name(matcher::SINGLE)),
             ("sequence", "single")
         );
+    }
+
+    #[test]
+    fn fixed_str_says_why_it_holds_no_text() {
+        let long = Name { len: 49, ..Name::default() };
+        assert_eq!(long.try_as_str(), Err(TextError::TooLong { len: 49, max: 48 }));
+        let mut bytes = [0u8; 48];
+        bytes[..3].copy_from_slice(&[b'a', 0xff, b'b']);
+        let not_utf8 = Name { len: 3, bytes };
+        assert_eq!(not_utf8.try_as_str(), Err(TextError::NotUtf8 { valid_up_to: 1 }));
+        assert_eq!(not_utf8.as_str(), "<invalid>");
+        assert_eq!(Name { len: 48, bytes: [b'x'; 48] }.try_as_str().map(str::len), Ok(48));
+        assert_eq!(Name { len: u32::MAX, ..Name::default() }.as_str(), "<invalid>");
+    }
+
+    fn field_of(e: Result<impl fmt::Debug, ProtocolError>) -> &'static str {
+        match e {
+            Err(ProtocolError::BadField { field, .. }) => field,
+            other => panic!("not a bad field: {other:?}"),
+        }
+    }
+
+    fn good_frame() -> FrameHeader {
+        FrameHeader {
+            width: 2,
+            height: 2,
+            pixel_format: PixelFormat::Gray8.code(),
+            ..FrameHeader::new(5)
+        }
+    }
+
+    #[test]
+    fn frame_flags_and_seqs_are_checked() {
+        assert_eq!(good_frame().validate(4, 100), Ok(PixelFormat::Gray8));
+        assert_eq!(field_of(FrameHeader { flags: 0x40, ..good_frame() }.validate(4, 100)), "flags");
+        assert_eq!(field_of(FrameHeader::end_of_stream(5).validate(0, 100)), "flags");
+        assert_eq!(
+            field_of(FrameHeader { prev_seq: 5, ..good_frame() }.validate(4, 100)),
+            "prev_seq"
+        );
+        assert_eq!(
+            FrameHeader { prev_seq: 4, ..good_frame() }.validate(4, 100),
+            Ok(PixelFormat::Gray8)
+        );
+        assert_eq!(field_of(FrameHeader { seq: NO_SEQ, ..good_frame() }.validate(4, 100)), "seq");
+        let e = FrameHeader { flags: 0x42, ..good_frame() }.validate(4, 100).expect_err("flags");
+        assert_eq!(e.to_string(), "frame seq 5: flags: unknown bits 0x42 (known 0x1)");
+        // the end of stream
+        let eos = FrameHeader { prev_seq: 3, ..FrameHeader::end_of_stream(4) };
+        assert_eq!(eos.validate_end_of_stream(0), Ok(()));
+        assert_eq!(field_of(eos.validate_end_of_stream(1)), "payload");
+        assert_eq!(field_of(good_frame().validate_end_of_stream(0)), "flags");
+        assert_eq!(
+            field_of(FrameHeader { prev_seq: 9, ..eos }.validate_end_of_stream(0)),
+            "prev_seq"
+        );
+    }
+
+    fn good_descriptor() -> DescriptorHeader {
+        DescriptorHeader {
+            dim: 2,
+            model: Name::new("squeezenet").expect("fits"),
+            layer: Name::new("pool5").expect("fits"),
+            layer_index: 1,
+            layer_count: 2,
+            prev_seq: 0,
+            ..DescriptorHeader::new(1)
+        }
+    }
+
+    #[test]
+    fn descriptor_indices_names_and_flags_are_checked() {
+        let d = [0.5f32, 0.5];
+        assert_eq!(good_descriptor().validate(&d, Some(2)), Ok(()));
+        let bad = |h: DescriptorHeader| field_of(h.validate(&d, Some(2)));
+        assert_eq!(bad(DescriptorHeader { layer_index: 2, ..good_descriptor() }), "layer_index");
+        assert_eq!(
+            bad(DescriptorHeader { layer_count: 0, layer_index: 0, ..good_descriptor() }),
+            "layer_index"
+        );
+        assert_eq!(bad(DescriptorHeader { flags: 2, ..good_descriptor() }), "flags");
+        assert_eq!(
+            bad(DescriptorHeader { flags: FLAG_END_OF_STREAM, ..good_descriptor() }),
+            "flags"
+        );
+        assert_eq!(bad(DescriptorHeader { prev_seq: 1, ..good_descriptor() }), "prev_seq");
+        let mut model = good_descriptor();
+        model.model = Name { len: 100, ..Name::default() };
+        assert_eq!(bad(model), "model");
+        let mut layer = good_descriptor();
+        layer.layer = Name { len: 1, bytes: [0x80; 48] };
+        let e = layer.validate(&d, Some(2)).expect_err("not UTF-8");
+        assert_eq!(e.to_string(), "descriptor seq 1: layer: not UTF-8 (valid up to byte 0)");
+        // a wrong size is refused as such before the names and indices
+        let both = DescriptorHeader { layer_index: 9, ..good_descriptor() };
+        assert!(matches!(both.validate(&[0.5], Some(2)), Err(ProtocolError::DescriptorDim { .. })));
+    }
+
+    #[test]
+    fn acks_closures_queries_and_responses_are_checked() {
+        let ack = MapAck {
+            version: PROTOCOL_VERSION,
+            flags: ACK_DURABLE | ACK_DUPLICATE,
+            ..Default::default()
+        };
+        assert_eq!(ack.validate(), Ok(()));
+        assert_eq!(field_of(MapAck { flags: 32, ..ack }.validate()), "flags");
+        assert_eq!(field_of(MapAck { flags: ACK_GAP | ACK_RESET, ..ack }.validate()), "flags");
+        assert!(matches!(
+            MapAck { version: 3, ..ack }.validate(),
+            Err(ProtocolError::VersionMismatch { .. })
+        ));
+
+        let c = LoopClosure {
+            version: PROTOCOL_VERSION,
+            matcher: matcher::SINGLE,
+            ..Default::default()
+        };
+        assert_eq!(c.validate(), Ok(()));
+        assert_eq!(field_of(LoopClosure { status: 6, ..c }.validate()), "status");
+        assert_eq!(field_of(LoopClosure { matcher: 0, ..c }.validate()), "matcher");
+        assert_eq!(
+            field_of(LoopClosure { layer: Name { len: 60, ..Name::default() }, ..c }.validate()),
+            "layer"
+        );
+
+        let q = QueryHeader::new(QueryKind::ByDescriptor, 0, 5, 3);
+        assert_eq!(q.validate(3, 64), Ok(QueryKind::ByDescriptor));
+        assert_eq!(field_of(q.validate(4, 64)), "dim");
+        assert_eq!(field_of(QueryHeader { k: 0, ..q }.validate(3, 64)), "k");
+        assert_eq!(field_of(QueryHeader { k: u32::MAX, ..q }.validate(3, 64)), "k");
+        assert_eq!(field_of(QueryHeader { kind: 0, ..q }.validate(3, 64)), "kind");
+        let stats = QueryHeader::new(QueryKind::Stats, 0, 0, 0);
+        assert_eq!(stats.validate(0, 64), Ok(QueryKind::Stats));
+        assert_eq!(
+            QueryHeader::new(QueryKind::BySeq, 7, 64, 0).validate(0, 64),
+            Ok(QueryKind::BySeq)
+        );
+
+        let mut r = ResponseHeader::ok();
+        r.stage_count = 1;
+        r.stages[0].stage = dejavu_telemetry::Stage::Decode as u32;
+        assert_eq!(r.validate(), Ok(()));
+        assert_eq!(r.try_stages().map(<[StageStat]>::len), Ok(1));
+        let over = ResponseHeader { stage_count: MAX_STAGES as u32 + 1, ..r };
+        assert_eq!(field_of(over.try_stages()), "stage_count");
+        assert_eq!(over.stages().len(), MAX_STAGES, "the safe accessor reads the whole array");
+        assert_eq!(field_of(over.validate()), "stage_count");
+        let mut unknown = r;
+        unknown.stages[0].stage = 999;
+        assert_eq!(field_of(unknown.validate()), "stages");
+        assert_eq!(field_of(ResponseHeader { status: 77, ..r }.validate()), "status");
+        let mut msg = r;
+        msg.message = Text { len: 201, ..Text::default() };
+        assert_eq!(field_of(msg.validate()), "message");
+        let mut model = r;
+        model.stats.model = Name { len: 1, bytes: [0xc3; 48] };
+        assert_eq!(field_of(model.validate()), "stats.model");
     }
 }
