@@ -86,6 +86,7 @@ class Client:
         handle_signals: bool = False,
     ) -> None:
         self.config = _config.load(config_path)
+        self._handle_signals = handle_signals
         ice = runtime.iceoryx2_config(self.config.iceoryx2_config)
         node_name = name or f"dejavu-py-{os.getpid()}"
         try:
@@ -231,6 +232,11 @@ class Client:
             if "Interrupt" in f"{type(e).__name__} {e}":
                 return False
             raise _ipc_error(self.service("map_updates"), "wait", e) from e
+        if self._handle_signals:
+            try:
+                self._node.wait(iox2.Duration.from_secs(0))
+            except Exception:  # NodeWaitFailure: a termination request was caught
+                return False
         return bool(events)
 
     @staticmethod

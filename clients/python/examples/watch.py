@@ -7,10 +7,8 @@ print(f"watching {client.service('closures')} (Ctrl-C to stop)", flush=True)
 while True:
     client.wait(timeout=1.0)  # sleeps until the mapper publishes (or 1 s passes)
     for c in client.closures():
-        best = client.query_seq(c.query_seq, k=3).matches  # the frame's nearest places
         print(
             f"frame {c.query_seq} revisits frame {c.match_seq} "
-            f"(distance {c.distance:.4f}, confidence {c.confidence:.3f}; "
-            f"nearest {[m.seq for m in best]})",
+            f"(distance {c.distance:.4f}, confidence {c.confidence:.3f})",
             flush=True,
         )
