@@ -94,6 +94,10 @@ pub struct Decision {
     pub status: Status,
     /// The best candidate; `None` only when the frame's row was empty.
     pub best: Option<Candidate>,
+    /// The frame repeated the last moving frame (the robot stands still,
+    /// [`Params::stationary_ratio`](crate::Params::stationary_ratio)): its status and candidate
+    /// are that frame's, and no line moved.
+    pub stationary: bool,
 }
 
 impl Decision {
@@ -150,7 +154,7 @@ pub(crate) fn decide(
     state: &mut NullState,
 ) -> Decision {
     let Some(best) = argmin(path.score) else {
-        return Decision { frame, status: Status::TooFewCandidates, best: None };
+        return Decision { frame, status: Status::TooFewCandidates, best: None, stationary: false };
     };
     let lo = best.saturating_sub(params.neighbourhood);
     let hi = best.saturating_add(params.neighbourhood).min(path.score.len() - 1);
@@ -198,7 +202,7 @@ pub(crate) fn decide(
         velocity: path.velocity[best],
         length: path.length[best],
     };
-    Decision { frame, status, best: Some(candidate) }
+    Decision { frame, status, best: Some(candidate), stationary: false }
 }
 
 /// Fraction of the null whose lower tail is fitted.

@@ -15,7 +15,9 @@
 //! - the decision calibrates itself ([`calibrate`]): the best score is compared with the scores
 //!   of every place outside its neighbourhood, giving the expected number of places that
 //!   would score as well by chance and a confidence in [0, 1], and the current frame must
-//!   itself look like the place.
+//!   itself look like the place;
+//! - a frame that repeats the last moving one (the robot stands still) takes its decision and
+//!   moves no line, so stops cost nothing.
 //!
 //! The algorithm, the ideas taken from SeqSLAM and its successors, and the reasons for the
 //! defaults are in `docs/algorithms/sequence.md`.
@@ -25,6 +27,7 @@ mod matcher;
 mod params;
 mod pool;
 pub mod reference;
+mod stationary;
 
 pub use calibrate::{Candidate, Decision, Status};
 pub use matcher::{SeqError, SequenceMatcher};

@@ -4,6 +4,7 @@
 use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::params::{ParamError, Params};
 use crate::pool::Pool;
+use crate::stationary::Stationary;
 
 /// Errors of [`SequenceMatcher::push`]. Each names the frame and the offending value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -72,6 +73,9 @@ pub struct SequenceMatcher {
     null: NullState,
     /// `1 / (1 - short^len)` by line length: the recent support's bias correction.
     correction: Vec<f32>,
+    /// The stationary-frame test and the last moving frame's decision.
+    stationary: Stationary,
+    last: Option<Decision>,
 }
 
 impl SequenceMatcher {
@@ -105,6 +109,8 @@ impl SequenceMatcher {
             distances: Pool::default(),
             null: NullState::default(),
             correction,
+            stationary: Stationary::default(),
+            last: None,
         })
     }
 
@@ -124,9 +130,10 @@ impl SequenceMatcher {
     }
 
     /// Bytes of state held for `places` places with these settings (what the matcher's memory
-    /// is bounded by): 12 bytes per place and velocity, 20 per place.
+    /// is bounded by): 12 bytes per place and velocity, 24 per place (its z-score, the best
+    /// line's four values and the last moving row the stationary test compares with).
     pub fn state_bytes(params: &Params, places: usize) -> usize {
-        places * (12 * params.velocities().len() + 20)
+        places * (12 * params.velocities().len() + 24)
     }
 
     /// The sequence scores after the last frame, one per place (lower is better).
@@ -144,6 +151,8 @@ impl SequenceMatcher {
         }
         self.distances = Pool::default();
         self.null = NullState::default();
+        self.stationary = Stationary::default();
+        self.last = None;
     }
 
     /// Takes the next query frame's distance row and returns its decision. A row shorter than
@@ -152,6 +161,15 @@ impl SequenceMatcher {
         let frame = self.frames;
         if let Some(place) = distances.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
             return Err(SeqError::BadDistance { frame, place, value: distances[place] });
+        }
+        let ratio = self.params.stationary_ratio;
+        if ratio > 0.0
+            && self.stationary.is_stationary(ratio, distances)
+            && let Some(last) =
+                self.last.filter(|l| l.best.is_none_or(|c| c.index < distances.len()))
+        {
+            self.frames += 1;
+            return Ok(Decision { frame, stationary: true, ..last });
         }
         normalise(&self.params, &mut self.distances, distances, &mut self.z);
         let n = distances.len();
@@ -214,7 +232,9 @@ impl SequenceMatcher {
             length: &self.best_length,
             recent: &self.best_recent,
         };
-        Ok(decide(&self.params, frame, &path, distances, &mut self.null))
+        let decision = decide(&self.params, frame, &path, distances, &mut self.null);
+        self.last = Some(decision);
+        Ok(decision)
     }
 }
 

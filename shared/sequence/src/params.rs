@@ -49,6 +49,11 @@ pub struct Params {
     pub neighbourhood: usize,
     /// Fewest places outside the neighbourhood for any decision (below it: too few candidates).
     pub min_null: usize,
+    /// A frame whose row differs from the last moving frame's by less than this fraction of
+    /// the recent moving frames' median row change (mean squared) is stationary: the robot
+    /// stands still or the camera repeated a frame. It takes that frame's decision and moves
+    /// no line. 0 turns the test off.
+    pub stationary_ratio: f64,
 }
 
 impl Default for Params {
@@ -64,6 +69,7 @@ impl Default for Params {
             min_support_z: 2.0,
             neighbourhood: 20,
             min_null: 20,
+            stationary_ratio: 0.1,
         }
     }
 }
@@ -121,6 +127,13 @@ impl Params {
         }
         if self.min_null < 2 {
             return err("min_null", self.min_null.to_string(), "must be at least 2");
+        }
+        if !(self.stationary_ratio.is_finite() && (0.0..1.0).contains(&self.stationary_ratio)) {
+            return err(
+                "stationary_ratio",
+                self.stationary_ratio.to_string(),
+                "must be a number in [0, 1)",
+            );
         }
         Ok(())
     }

@@ -148,6 +148,39 @@ fn stops_and_dropped_frames_keep_the_sequence() {
 }
 
 #[test]
+fn repeated_frames_take_the_moving_frames_decision_and_move_no_line() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let truth = |t: usize| Some(100 + t);
+    let rows = traversal(&mut rng, 500, 80, truth);
+    let plain = run(Params::default(), &rows);
+    // After 10 moving frames, every frame twice, then a stop of 15 repeats of frame 50: the
+    // camera repeated its rows.
+    let mut order: Vec<usize> = (0..10).collect();
+    order.extend((10..40).flat_map(|t| [t, t]));
+    order.extend(40..=50);
+    order.extend(std::iter::repeat_n(50, 15));
+    order.extend(51..80);
+    let repeated: Vec<Vec<f32>> = order.iter().map(|&t| rows[t].clone()).collect();
+    let held = run(Params::default(), &repeated);
+    let mut seen = std::collections::HashSet::new();
+    for (d, &t) in held.iter().zip(&order) {
+        let first = seen.insert(t);
+        assert_eq!(d.stationary, !first, "frame {} (original {t})", d.frame);
+        let p = &plain[t];
+        assert_eq!(d.status, p.status, "frame {} (original {t})", d.frame);
+        assert_eq!(d.best.map(|c| c.index), p.best.map(|c| c.index), "original {t}");
+    }
+    // Off, the repeats drag the lines: decisions differ from the plain run's.
+    let off = run(Params { stationary_ratio: 0.0, ..Params::default() }, &repeated);
+    assert!(off.iter().all(|d| !d.stationary));
+    let moved = off
+        .iter()
+        .zip(&order)
+        .filter(|(d, t)| d.best.map(|c| c.index) != plain[**t].best.map(|c| c.index));
+    assert!(moved.count() > 5, "repeats without the test should move the lines");
+}
+
+#[test]
 fn a_traversal_of_new_places_gives_no_closure_and_a_loop_end_stops_them() {
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     // 60 frames of revisit, then 200 frames of places the reference never saw.
@@ -192,6 +225,8 @@ fn bad_rows_and_settings_are_refused_naming_what_is_wrong() {
         (Params { min_support_z: f64::NAN, ..Params::default() }, "min_support_z"),
         (Params { support_length: 0, ..Params::default() }, "support_length"),
         (Params { min_null: 1, ..Params::default() }, "min_null"),
+        (Params { stationary_ratio: 1.0, ..Params::default() }, "stationary_ratio"),
+        (Params { stationary_ratio: f64::NAN, ..Params::default() }, "stationary_ratio"),
     ] {
         let e = SequenceMatcher::new(p).expect_err(key);
         assert!(e.to_string().contains(key), "{e}");

@@ -1,0 +1,92 @@
+//! Stationary frames: while the robot stands still (or the camera repeats a frame) its rows
+//! repeat, and a line of any velocity would be dragged along places the robot is not passing.
+//! Such a frame is recognised by how little its row differs from the last moving frame's,
+//! measured against how much the rows of recent moving frames differed, and it takes that
+//! frame's decision without advancing any line: the matcher then sees the traversal as if the
+//! stop had not happened (docs/algorithms/sequence.md, "The algorithm", step 0).
+
+use std::collections::VecDeque;
+
+/// Moving frames whose row changes form the reference (the median of these).
+const HISTORY: usize = 50;
+/// Fewest moving frames seen before any frame may be judged stationary.
+const MIN_HISTORY: usize = 5;
+/// Fewest places both rows must have: the change of a few places' distances says little (of
+/// 20 independent changes, a tenth of their typical size happens by chance about once in
+/// 10^10 frames).
+const MIN_PLACES: usize = 20;
+
+/// The last moving frame's row and the row changes of recent moving frames.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Stationary {
+    last: Vec<f32>,
+    changes: VecDeque<f64>,
+    sorted: Vec<f64>,
+}
+
+impl Stationary {
+    /// Whether `row` repeats the last moving frame's: its mean squared change over the places
+    /// both rows have is below `ratio` times the median change of recent moving frames. A
+    /// moving frame becomes the new reference; a stationary one changes nothing, so a slow
+    /// drift during a long stop is still caught once it adds up.
+    pub(crate) fn is_stationary(&mut self, ratio: f64, row: &[f32]) -> bool {
+        let common = self.last.len().min(row.len());
+        if common >= MIN_PLACES {
+            let change = self.last[..common]
+                .iter()
+                .zip(&row[..common])
+                .map(|(&a, &b)| f64::from(a - b).powi(2))
+                .sum::<f64>()
+                / common as f64;
+            if self.changes.len() >= MIN_HISTORY && change < ratio * self.median() {
+                return true;
+            }
+            if self.changes.len() == HISTORY {
+                self.changes.pop_front();
+            }
+            self.changes.push_back(change);
+        }
+        self.last.clear();
+        self.last.extend_from_slice(row);
+        false
+    }
+
+    fn median(&mut self) -> f64 {
+        self.sorted.clear();
+        self.sorted.extend(self.changes.iter().copied());
+        let mid = self.sorted.len() / 2;
+        let (_, m, _) = self.sorted.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+        *m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_repeated_row_is_stationary_once_moving_frames_are_known() {
+        let mut s = Stationary::default();
+        let row = |t: usize| (0..30).map(|j| ((t * 7 + j * 3) % 11) as f32).collect::<Vec<_>>();
+        // Too early to judge: the first repeats count as moving.
+        assert!(!s.is_stationary(0.1, &row(0)));
+        assert!(!s.is_stationary(0.1, &row(0)));
+        for t in 1..8 {
+            assert!(!s.is_stationary(0.1, &row(t)), "frame {t} moves");
+        }
+        assert!(s.is_stationary(0.1, &row(7)));
+        let mut nearly = row(7);
+        nearly[3] += 0.01;
+        assert!(s.is_stationary(0.1, &nearly));
+        assert!(!s.is_stationary(0.1, &row(8)));
+        // A grown row (a single run's new place) is compared over the places both have.
+        let mut grown = row(8);
+        grown.push(100.0);
+        assert!(s.is_stationary(0.1, &grown));
+        // Rows of a few places are never judged.
+        let mut t = Stationary::default();
+        for _ in 0..10 {
+            assert!(!t.is_stationary(0.1, &[1.0, 2.0]));
+        }
+    }
+}
