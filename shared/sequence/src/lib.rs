@@ -23,6 +23,7 @@
 //! defaults are in `docs/algorithms/sequence.md`.
 
 pub mod calibrate;
+mod lines;
 mod matcher;
 mod params;
 mod pool;

@@ -2,6 +2,7 @@
 //! O(places × velocities) time and memory per frame.
 
 use crate::calibrate::{Decision, NullState, PathRow, decide};
+use crate::lines::{Best, Line};
 use crate::params::{ParamError, Params};
 use crate::pool::Pool;
 use crate::stationary::Stationary;
@@ -26,19 +27,6 @@ pub enum SeqError {
 
 /// Line lengths below this get the recent support's bias correction (beyond it, it is < 1e-5).
 const CORRECTED: usize = 40;
-
-/// The running scores of the lines of one velocity, one entry per place.
-#[derive(Debug, Clone)]
-struct Line {
-    velocity: f64,
-    /// Whole and fractional part of the velocity: the line through (t, j) came from
-    /// position `j - whole - frac` at t − 1, interpolated between its two neighbours.
-    whole: usize,
-    frac: f32,
-    score: Vec<f32>,
-    recent: Vec<f32>,
-    length: Vec<u32>,
-}
 
 /// The running state of the sequence matcher over a growing (or fixed) list of places.
 ///
@@ -82,18 +70,7 @@ impl SequenceMatcher {
     /// A matcher that has seen no frame; refuses invalid settings naming the key.
     pub fn new(params: Params) -> Result<Self, SeqError> {
         params.validate()?;
-        let lines = params
-            .velocities()
-            .into_iter()
-            .map(|velocity| Line {
-                velocity,
-                whole: velocity.floor() as usize,
-                frac: (velocity - velocity.floor()) as f32,
-                score: Vec::new(),
-                recent: Vec::new(),
-                length: Vec::new(),
-            })
-            .collect();
+        let lines = params.velocities().into_iter().map(Line::new).collect();
         let short = params.support_decay() as f32;
         let correction =
             (0..CORRECTED).map(|len| 1.0 / (1.0 - short.powi(len as i32).min(0.999_999))).collect();
@@ -130,10 +107,10 @@ impl SequenceMatcher {
     }
 
     /// Bytes of state held for `places` places with these settings (what the matcher's memory
-    /// is bounded by): 12 bytes per place and velocity, 24 per place (its z-score, the best
+    /// is bounded by): 24 bytes per place and velocity (double-buffered lines), 24 per place (its z-score, the best
     /// line's four values and the last moving row the stationary test compares with).
     pub fn state_bytes(params: &Params, places: usize) -> usize {
-        places * (12 * params.velocities().len() + 24)
+        places * (24 * params.velocities().len() + 24)
     }
 
     /// The sequence scores after the last frame, one per place (lower is better).
@@ -145,9 +122,7 @@ impl SequenceMatcher {
     pub fn reset(&mut self) {
         self.frames = 0;
         for l in &mut self.lines {
-            l.score.clear();
-            l.recent.clear();
-            l.length.clear();
+            l.clear();
         }
         self.distances = Pool::default();
         self.null = NullState::default();
@@ -183,46 +158,19 @@ impl SequenceMatcher {
         self.best_length.resize(n, 0);
         self.best_recent.clear();
         self.best_recent.resize(n, 0.0);
+        let mut best = Best {
+            score: &mut self.best_score,
+            velocity: &mut self.best_velocity,
+            length: &mut self.best_length,
+            recent: &mut self.best_recent,
+        };
         for line in &mut self.lines {
-            let prev = line.score.len().min(n);
-            line.score.resize(n, 0.0);
-            line.recent.resize(n, 0.0);
-            line.length.resize(n, 0);
-            let (whole, frac) = (line.whole, line.frac);
-            // Descending, so that each source position (at or below j) still holds frame t − 1.
-            for j in (0..n).rev() {
-                // The line's state at t − 1 at position j − v (interpolated), or a neutral start.
-                let (s_prev, r_prev, len_prev) = match j.checked_sub(whole) {
-                    Some(hi) if hi < prev && frac == 0.0 => {
-                        (line.score[hi], line.recent[hi], line.length[hi])
-                    }
-                    Some(hi) if hi < prev && hi >= 1 => {
-                        let lo = hi - 1;
-                        let s = frac * line.score[lo] + (1.0 - frac) * line.score[hi];
-                        let r = frac * line.recent[lo] + (1.0 - frac) * line.recent[hi];
-                        (s, r, if frac >= 0.5 { line.length[lo] } else { line.length[hi] })
-                    }
-                    _ => (0.0, 0.0, 0),
-                };
-                let zj = self.z[j];
-                let s = decay * s_prev.min(0.0) + (1.0 - decay) * zj;
-                // A line whose history is no better than neutral begins again.
-                let (r, len) = if s_prev < 0.0 {
-                    (short * r_prev + (1.0 - short) * zj, len_prev.saturating_add(1))
-                } else {
-                    ((1.0 - short) * zj, 1)
-                };
-                line.score[j] = s;
-                line.recent[j] = r;
-                line.length[j] = len;
-                if s < self.best_score[j] {
-                    self.best_score[j] = s;
-                    self.best_velocity[j] = line.velocity as f32;
-                    self.best_length[j] = len;
-                    // Bias-corrected: the mean of the frames the line has, while it is young.
-                    self.best_recent[j] =
-                        r * self.correction.get(len as usize).copied().unwrap_or(1.0);
-                }
+            line.advance(&self.z, decay, short, &mut best);
+        }
+        // Bias-corrected: the mean of the frames the best line has, while it is young.
+        for (r, &l) in self.best_recent.iter_mut().zip(&self.best_length) {
+            if let Some(c) = self.correction.get(l as usize) {
+                *r *= c;
             }
         }
         self.frames += 1;

@@ -62,7 +62,7 @@ impl Default for Params {
             length: 20,
             min_velocity: 0.5,
             max_velocity: 2.5,
-            velocity_step: 0.25,
+            velocity_step: 0.125,
             stop_line: false,
             min_confidence: 0.99,
             support_length: 3,
