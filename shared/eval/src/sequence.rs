@@ -3,7 +3,7 @@
 //! of the speed suite (every 2nd frame, every frame twice, random stops, random drops).
 
 use dejavu_index::{MatRef, Neighbour};
-use dejavu_sequence::{Decision, Params, SequenceMatcher, Status};
+use dejavu_sequence::{Decision, Params, SequenceMatcher};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -150,9 +150,10 @@ pub struct Outcome {
 }
 
 /// Scores sequence decisions against `truth` (already widened to the tolerance). The PR curve
-/// sweeps the confidence threshold: every query whose best candidate passed the frame-support
-/// gate is ranked by its expected number of chance matches (lowest first); a query the matcher
-/// could not decide, or whose current frame does not support its best place, is never accepted.
+/// sweeps the matcher's ranking key, as the single-frame curve sweeps the distance: every query
+/// with a best candidate is ranked by its expected number of chance matches (lowest first),
+/// whatever its status; the accept rule as configured (confidence and recent support) is the
+/// operating point, reported beside it.
 pub fn score_decisions(
     truth: &GroundTruth,
     exclude_recent: Option<usize>,
@@ -160,11 +161,11 @@ pub fn score_decisions(
 ) -> Outcome {
     let lists: Vec<Vec<Neighbour>> = decisions
         .iter()
-        .map(|d| match (d.status, d.best) {
-            (Status::Accepted | Status::LowConfidence, Some(c)) => {
-                vec![Neighbour { index: c.index, distance: c.log_expected_false as f32 }]
-            }
-            _ => Vec::new(),
+        .map(|d| {
+            d.best
+                .map(|c| Neighbour { index: c.index, distance: c.log_expected_false as f32 })
+                .into_iter()
+                .collect()
         })
         .collect();
     let scores = score_with(truth, exclude_recent, &lists);
