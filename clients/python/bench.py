@@ -81,13 +81,16 @@ def queries(a: argparse.Namespace) -> int:
     for _ in range(100):  # warm-up: ports, caches
         client.query_seq(a.seq, a.k)
     rtt = np.empty(a.count)
+    cpu0 = time.process_time()
     for i in range(a.count):
         t = time.perf_counter_ns()
         r = client.query_seq(a.seq, a.k)
         rtt[i] = time.perf_counter_ns() - t
+    cpu_us = (time.process_time() - cpu0) / a.count * 1e6
     assert len(r.matches) == a.k, r
     print(f"query_seq({a.seq}, k={a.k}) round trip over {a.count} queries "
-          f"(map of {r.stats.frames} frames, dim {r.stats.dim}): {percentiles(rtt / 1e3)}")
+          f"(map of {r.stats.frames} frames, dim {r.stats.dim}): {percentiles(rtt / 1e3)}; "
+          f"the Python process's CPU time {cpu_us:.0f} us per query")
     return 0
 
 
