@@ -281,6 +281,7 @@ pub unsafe extern "C" fn dejavu_query_seq(
 /// `client` is a live handle; `descriptor` points to `len` floats; `matches` has room for `k`
 /// entries; `count` is writable; `stats` is NULL or writable.
 #[unsafe(no_mangle)]
+#[allow(clippy::too_many_arguments)] // a C signature: the outputs are pointer arguments
 pub unsafe extern "C" fn dejavu_query_descriptor(
     client: *mut DejavuClient,
     descriptor: *const f32,
