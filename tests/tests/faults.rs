@@ -56,8 +56,14 @@ fn child_of(parent: u32, exe: &str) -> Option<i32> {
 /// Runs the Corridor at `fps`, SIGKILLs `service` once 60 frames are acknowledged, and checks
 /// that the map holds every seq exactly once when the run ends.
 fn kill_mid_run(service: &str, fps: u32) {
+    kill_after(service, fps, 60, "");
+}
+
+/// Runs the Corridor at `fps`, SIGKILLs `service` once `at` frames are acknowledged as stored,
+/// and checks that `dejavu up` ends well with every seq in the map exactly once.
+fn kill_after(service: &str, fps: u32, at: usize, tag: &str) {
     let p = TestPipeline::new(
-        &format!("kill-{}-{fps}", &service[7..]),
+        &format!("kill-{}-{fps}{tag}", &service[7..]),
         &format!("fps = {fps}"),
         0.68,
         30,
@@ -84,7 +90,7 @@ fn kill_mid_run(service: &str, fps: u32) {
                 duplicates += 1;
             }
         }
-        if killed.is_none() && stored.len() >= 60 {
+        if killed.is_none() && stored.len() >= at {
             let pid = child_of(up.id(), service)
                 .unwrap_or_else(|| panic!("no {service} child of dejavu up {}", up.id()));
             signal(pid, libc::SIGKILL);
@@ -105,7 +111,7 @@ fn kill_mid_run(service: &str, fps: u32) {
     let (out, err) = (stdout.lock().expect("lock").clone(), stderr.lock().expect("lock").clone());
     assert!(status.success(), "{service} fps {fps}: dejavu up failed: {status}\n{out}\n{err}");
     let Some((pid, at)) = killed else {
-        panic!("{service} fps {fps}: ended before 60 acks\n{err}")
+        panic!("{service} fps {fps}: ended before {at} acks\n{err}")
     };
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
@@ -146,6 +152,17 @@ fn killed_extractor_loses_nothing_at_fps_0() {
 #[test]
 fn killed_extractor_loses_nothing_at_fps_30() {
     kill_mid_run("dejavu-extractor", 30);
+}
+
+/// The mapper killed in the stream's last frames, after ingest sent its end of stream: the
+/// restarted mapper is replayed the extractor's unacknowledged descriptors, that end of stream
+/// among them, and acknowledges it, while ingest, rewound by the restart, sends the frames after
+/// the map's end again and a new end of stream. The extractor must stay for those (it exits when
+/// ingest is finished, not on the first acknowledged end): it once exited, and ingest waited
+/// for credits and acks that never came until `dejavu up` was interrupted.
+#[test]
+fn a_mapper_killed_after_the_end_of_stream_was_sent_ends_the_run_with_every_frame() {
+    kill_after("dejavu-mapper", 30, FRAMES as usize - 12, "-end");
 }
 
 #[test]

@@ -153,8 +153,17 @@ impl Client {
     /// Sleeps until the mapper publishes something (closure, ack, response) or `timeout`
     /// passes. False when SIGINT/SIGTERM was received.
     pub fn wait(&self, timeout: Duration) -> Result<bool, ClientError> {
-        self.updates.timed_wait(|_| {}, timeout).map_err(|e| ipc("map/updates wait")(&e))?;
+        self.wait_updates(timeout)?;
         Ok(self.ports.node.wait(Duration::ZERO).is_ok())
+    }
+
+    /// One wait on `map/updates`; a signal that interrupts it (a child's exit in `dejavu up`)
+    /// ends the wait early, it is no error.
+    fn wait_updates(&self, timeout: Duration) -> Result<(), ClientError> {
+        match self.updates.timed_wait(|_| {}, timeout) {
+            Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(ipc("map/updates wait")(&e)),
+        }
     }
 
     /// Loop closures received since the last call, in publication order.
@@ -234,9 +243,7 @@ impl Client {
                 });
             }
             // the mapper notifies map/updates after each response
-            self.updates
-                .timed_wait(|_| {}, Duration::from_nanos((deadline - now).min(50_000_000)))
-                .map_err(|e| ipc("map/updates wait")(&e))?;
+            self.wait_updates(Duration::from_nanos((deadline - now).min(50_000_000)))?;
         }
     }
 

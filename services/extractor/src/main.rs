@@ -13,10 +13,13 @@
 //! wait for the mapper's ack (`acks` service, woken by `map/updates`), so a mapper slower than
 //! the CNN slows the whole pipeline down instead of overflowing the descriptor queue.
 //!
-//! After each frame it hands a credit back to ingest on `frames/done` (back-pressure). Frames
-//! with an unknown pixel format, an impossible size or another protocol version are logged and
-//! skipped; the extractor keeps running. End of stream is forwarded to the mapper; the extractor
-//! exits 0 once the mapper acknowledges it (until then a rewound ingest may send frames again).
+//! After each frame it hands a credit back to ingest on `frames/done` (back-pressure), tagged
+//! with the frame's generation (`dejavu_protocol::frame_events`). Frames with an unknown pixel
+//! format, an impossible size or another protocol version are logged and skipped; the extractor
+//! keeps running. End of stream is forwarded to the mapper; the extractor exits 0 once ingest
+//! says it is finished and the mapper has acknowledged the last end of stream forwarded (an
+//! acknowledged end of stream alone is not enough: ingest may have rewound past it, after a
+//! restarted mapper, and will send its frames and a new end again).
 //!
 //! What can never work is refused before any frame, naming the key, with exit status
 //! `EXIT_PERMANENT` (the supervisor does not retry): a layer the model lacks, more threads than
@@ -43,9 +46,7 @@ use tracing::{info, info_span, warn};
 /// would overflow the descriptor queue; a restarted mapper's reset ack releases the window).
 const ACK_WAIT_WARNING: Duration = Duration::from_secs(10);
 
-/// Event ids on `frames/done` (see dejavu-ingest).
-const DONE_FRAME: usize = 1;
-const DONE_RESET: usize = 2;
+use dejavu_protocol::frame_events::{DONE_RESET, READY_FINISHED, credit as credit_id};
 
 #[derive(Parser)]
 #[command(name = "dejavu-extractor", version, about = "Turn frames into CNN descriptors")]
@@ -219,8 +220,11 @@ fn run(args: &Args) -> Result<()> {
     let mut unacked: VecDeque<u64> = VecDeque::with_capacity(window + 1);
     let mut blocked_since: Option<u64> = None;
     let mut warned_at = 0u64;
-    // end of stream forwarded: exit once the mapper acknowledges it
-    let mut eos_forwarded = false;
+    // the last end of stream forwarded and the last one the mapper acknowledged (seq,
+    // generation), and whether ingest said it is finished (`frames/ready`): exit when they agree
+    let mut eos_forwarded: Option<(u64, u32)> = None;
+    let mut eos_acked: Option<(u64, u32)> = None;
+    let mut ingest_finished = false;
     let ws = ports.waitset()?;
     let _g = ws.attach_notification(&frames_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
     let _g2 = ws.attach_notification(&map_updates).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
@@ -248,14 +252,11 @@ fn run(args: &Args) -> Result<()> {
             // A reset (a restarted mapper) answers them all: what the old one held is lost and
             // ingest sends it again.
             while let Some(a) = acks.receive().map_err(|e| anyhow!("acks receive: {e:?}"))? {
-                if a.check_version().is_err() {
+                if a.validate().is_err() {
                     continue;
                 }
                 if a.is_end_of_stream() {
-                    if eos_forwarded {
-                        info!(frames, bad, "the mapper acknowledged end of stream");
-                        break 'run;
-                    }
+                    eos_acked = Some((a.seq, a.generation));
                 } else if a.flags & dejavu_protocol::ACK_RESET != 0 {
                     if !unacked.is_empty() {
                         info!(
@@ -269,6 +270,12 @@ fn run(args: &Args) -> Result<()> {
                         unacked.pop_front();
                     }
                 }
+            }
+            // ingest is finished when the mapper acknowledged the end of its traversal; an end
+            // this process forwarded must be acknowledged too (none: a predecessor forwarded it)
+            if ingest_finished && (eos_forwarded.is_none() || eos_acked == eos_forwarded) {
+                info!(frames, bad, "the mapper acknowledged end of stream and ingest is finished");
+                break 'run;
             }
             if unacked.len() >= window {
                 let now = now_ns();
@@ -302,7 +309,9 @@ fn run(args: &Args) -> Result<()> {
             let idle = idle_since;
             let h: FrameHeader = *sample.user_header();
             let credit = || {
-                if let Err(e) = done.notify_with_custom_event_id(EventId::new(DONE_FRAME)) {
+                if let Err(e) =
+                    done.notify_with_custom_event_id(EventId::new(credit_id(h.generation)))
+                {
                     warn!("frames/done notify: {e:?}");
                 }
             };
@@ -320,7 +329,7 @@ fn run(args: &Args) -> Result<()> {
                     .map_err(|e| anyhow!("send end of stream: {e:?}"))?;
                 let _ = desc_ready.notify();
                 credit();
-                eos_forwarded = true;
+                eos_forwarded = Some((h.seq, h.generation));
                 info!(frames, bad, "end of stream forwarded; waiting for the mapper's ack");
                 continue;
             }
@@ -406,7 +415,11 @@ fn run(args: &Args) -> Result<()> {
         if blocked_since.is_none() && duty.start.is_some() {
             duty.frame_wait += now_ns() - sleep;
         }
-        let _ = frames_ready.try_wait(|_| {});
+        let _ = frames_ready.try_wait(|ev| {
+            if ev.id.as_value() == READY_FINISHED {
+                ingest_finished = true;
+            }
+        });
         let _ = map_updates.try_wait(|_| {});
         if matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
             break;

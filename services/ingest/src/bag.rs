@@ -1,13 +1,21 @@
 //! ROS 2 bags (MCAP files, the `mcap` crate): the image topics with their message counts, and
 //! the messages of one topic in file order. The summary section gives the topics without a scan;
 //! a bag without one (a writer that did not write it) is scanned. A file that is not an MCAP
-//! file or ends in the middle (a recording cut short) is an error naming the file.
+//! file or ends in the middle (a recording cut short) is an error naming the file. No record
+//! (a message, a chunk compressed or decompressed, a summary record) longer than
+//! [`MAX_RECORD_BYTES`] is read: the `mcap` crate refuses it before allocating for it, so a
+//! length field of the file never sizes an allocation past that (docs/LIMITS.md).
 
 use std::fs::File;
 use std::io::{BufReader, Read, Seek};
 use std::path::{Path, PathBuf};
 
-use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
+use mcap::sans_io::linear_reader::LinearReaderOptions;
+use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+
+/// Longest record read from a bag: a message (a 4K RGB image is 25 MB), a chunk (compressed
+/// and decompressed) or a summary record.
+pub const MAX_RECORD_BYTES: usize = 256 << 20;
 
 use crate::ros;
 
@@ -79,7 +87,12 @@ fn summary(path: &Path) -> Result<Option<mcap::Summary>, BagError> {
     let open = |source| BagError::Open { path: path.to_owned(), source };
     let bad = |e: mcap::McapError| BagError::Summary { path: path.to_owned(), source: Box::new(e) };
     let mut file = File::open(path).map_err(open)?;
-    let mut reader = SummaryReader::new();
+    let size = file.metadata().map_err(open)?.len();
+    let mut reader = SummaryReader::new_with_options(
+        SummaryReaderOptions::default()
+            .with_file_size(size)
+            .with_record_length_limit(MAX_RECORD_BYTES),
+    );
     while let Some(event) = reader.next_event() {
         match event.map_err(bad)? {
             SummaryReadEvent::ReadRequest(need) => {
@@ -195,7 +208,10 @@ impl Bag {
 
 fn messages(path: &Path) -> Result<mcap::io::MessageReader<BufReader<File>>, BagError> {
     let f = File::open(path).map_err(|source| BagError::Open { path: path.to_owned(), source })?;
-    Ok(mcap::io::MessageReader::new(BufReader::with_capacity(1 << 20, f)))
+    Ok(mcap::io::MessageReader::new_with_options(
+        BufReader::with_capacity(1 << 20, f),
+        LinearReaderOptions::default().with_record_length_limit(MAX_RECORD_BYTES),
+    ))
 }
 
 /// The messages of one topic.

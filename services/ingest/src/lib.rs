@@ -8,6 +8,7 @@
 pub mod bag;
 pub mod bag_source;
 pub mod cdr;
+pub mod credits;
 #[cfg(feature = "gstreamer")]
 pub mod gst;
 pub mod link;

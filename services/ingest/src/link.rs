@@ -1,11 +1,13 @@
 //! The ingest end of the frame link, for the stream sources (bag, GStreamer): pacing on the
 //! extractor's credits (`frames/done`) or a fixed rate, one frame written straight into a
 //! loaned shared-memory sample and sent, and the end-of-stream frame with a bounded drain.
-//! The folder source in `main.rs` paces the same way.
+//! The folder source in `main.rs` paces the same way. Frames carry generation 0 (a stream
+//! source does not rewind), and credits are counted as [`Credits`] does.
 
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail};
+use dejavu_protocol::frame_events::READY_FINISHED;
 use dejavu_protocol::ports::{FramePublisher, IpcListener, IpcNotifier};
 use dejavu_protocol::{FrameHeader, Ipc, PixelFormat, now_ns};
 use dejavu_telemetry::{Stage, StageHistograms};
@@ -13,12 +15,11 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use tracing::{info, warn};
 
-/// Event ids on `frames/done`: a consumed frame, and "the extractor (re)started with an empty queue".
-pub const DONE_FRAME: usize = 1;
-pub const DONE_RESET: usize = 2;
+use crate::credits::Credits;
 
-/// How long back-pressure waits for a credit before assuming the extractor lost its queue.
-const CREDIT_TIMEOUT: Duration = Duration::from_secs(10);
+/// While back-pressure has waited this long for a credit, a warning this often (a restarted
+/// extractor resets the window).
+const CREDIT_WARNING: Duration = Duration::from_secs(10);
 
 /// Writes a frame's pixels into the loaned sample's payload.
 pub type PixelWriter<'a> = Box<dyn FnOnce(&mut [u8]) -> Result<()> + 'a>;
@@ -43,7 +44,8 @@ pub struct Link<'a> {
     pub done: &'a IpcListener,
     pub ws: &'a WaitSet<Ipc>,
     pub max_bytes: usize,
-    pub in_flight: u64,
+    /// Frames outstanding (published, not yet taken by the extractor).
+    pub credits: Credits,
     pub published: u64,
     prev_publish_ns: u64,
     pub hist: StageHistograms,
@@ -63,7 +65,7 @@ impl<'a> Link<'a> {
             done,
             ws,
             max_bytes,
-            in_flight: 0,
+            credits: Credits::default(),
             published: 0,
             prev_publish_ns: 0,
             hist: StageHistograms::new(),
@@ -72,15 +74,7 @@ impl<'a> Link<'a> {
 
     /// Takes the credits handed back so far.
     pub fn drain(&mut self) -> Result<()> {
-        let mut in_flight = self.in_flight;
-        self.done
-            .try_wait(|ev| match ev.id.as_value() {
-                DONE_FRAME => in_flight = in_flight.saturating_sub(ev.count.max(1)),
-                DONE_RESET => in_flight = 0,
-                _ => {}
-            })
-            .map_err(|e| anyhow!("frames/done listener: {e:?}"))?;
-        self.in_flight = in_flight;
+        self.credits.drain(self.done).map_err(anyhow::Error::msg)?;
         Ok(())
     }
 
@@ -98,14 +92,13 @@ impl<'a> Link<'a> {
     pub fn wait_credit(&mut self, limit: u64) -> Result<bool> {
         self.drain()?;
         let mut waited = Duration::ZERO;
-        while self.in_flight >= limit {
-            if waited >= CREDIT_TIMEOUT {
+        while self.credits.in_flight() >= limit {
+            if waited >= CREDIT_WARNING {
                 warn!(
-                    in_flight = self.in_flight,
-                    "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost"
+                    in_flight = self.credits.in_flight(),
+                    "no credit from the extractor for {CREDIT_WARNING:?}; waiting (a restarted extractor resets the window)"
                 );
-                self.in_flight = 0;
-                break;
+                waited = Duration::ZERO;
             }
             if self.wait(Duration::from_millis(500))? {
                 return Ok(true);
@@ -166,7 +159,7 @@ impl<'a> Link<'a> {
         self.prev_publish_ns = now_ns() - t0;
         self.hist.record_ns(Stage::FramePublish, self.prev_publish_ns);
         self.ready.notify().map_err(|e| anyhow!("frames/ready notify: {e:?}"))?;
-        self.in_flight += 1;
+        self.credits.sent(0);
         self.published += 1;
         Ok(())
     }
@@ -181,12 +174,16 @@ impl<'a> Link<'a> {
         let eos = eos.write_from_fn(|_| 0u8);
         eos.send().map_err(|e| anyhow!("send end-of-stream: {e:?}"))?;
         self.ready.notify().map_err(|e| anyhow!("frames/ready notify: {e:?}"))?;
-        self.in_flight += 1;
+        self.credits.sent(0);
         let deadline = now_ns() + 60_000_000_000;
-        while self.in_flight > 0 && now_ns() < deadline {
+        while self.credits.in_flight() > 0 && now_ns() < deadline {
             if self.wait(Duration::from_millis(200))? {
                 break;
             }
+        }
+        // the extractor exits once it has the mapper's ack of the end of stream and this
+        if let Err(e) = self.ready.notify_with_custom_event_id(EventId::new(READY_FINISHED)) {
+            warn!("frames/ready notify (finished): {e:?}");
         }
         for s in self.hist.summaries() {
             info!(

@@ -30,6 +30,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use dejavu_ingest::credits::Credits;
+use dejavu_protocol::frame_events::READY_FINISHED;
 use dejavu_protocol::ports::{AckSubscriber, FramePublisher, IpcListener};
 use dejavu_protocol::{Config, EXIT_PERMANENT, FrameHeader, NO_SEQ, PixelFormat, Ports, now_ns};
 use dejavu_telemetry::{Stage, StageHistograms};
@@ -43,10 +45,6 @@ mod resume;
 mod strict;
 
 use resume::{Resume, Step};
-
-/// Event ids on `frames/done`: a consumed frame, and "the extractor (re)started with an empty queue".
-pub const DONE_FRAME: usize = 1;
-pub const DONE_RESET: usize = 2;
 
 #[derive(Parser)]
 #[command(
@@ -130,27 +128,15 @@ struct Pacer<'a> {
     ws: &'a WaitSet<dejavu_protocol::Ipc>,
     done: &'a IpcListener,
     updates: &'a IpcListener,
-    in_flight: u64,
+    /// Frames outstanding, per generation (credits of another generation release nothing).
+    credits: Credits,
     /// A (re)started extractor announced itself: what it held is lost, send it again.
     reset: bool,
 }
 
 impl Pacer<'_> {
     fn drain_events(&mut self) -> Result<()> {
-        let mut in_flight = self.in_flight;
-        let mut reset = false;
-        self.done
-            .try_wait(|ev| match ev.id.as_value() {
-                DONE_FRAME => in_flight = in_flight.saturating_sub(ev.count.max(1)),
-                DONE_RESET => {
-                    in_flight = 0;
-                    reset = true;
-                }
-                _ => {}
-            })
-            .map_err(|e| anyhow::anyhow!("frames/done listener: {e:?}"))?;
-        self.in_flight = in_flight;
-        self.reset |= reset;
+        self.reset |= self.credits.drain(self.done).map_err(anyhow::Error::msg)?;
         let _ = self.updates.try_wait(|_| {});
         Ok(())
     }
@@ -168,8 +154,9 @@ impl Pacer<'_> {
     }
 }
 
-/// How long back-pressure waits for a credit before assuming the extractor lost its queue.
-const CREDIT_TIMEOUT: Duration = Duration::from_secs(10);
+/// While back-pressure has waited this long for a credit, a warning this often (ingest keeps
+/// waiting: a restarted extractor announces itself with a reset, which releases the window).
+const CREDIT_WARNING: Duration = Duration::from_secs(10);
 
 fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let cfg = Config::load(config).map_err(permanent)?;
@@ -195,7 +182,13 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
         ws.attach_notification(&done).map_err(|e| anyhow::anyhow!("waitset attach: {e:?}"))?;
     let _guard2 =
         ws.attach_notification(&updates).map_err(|e| anyhow::anyhow!("waitset attach: {e:?}"))?;
-    let mut pacer = Pacer { ws: &ws, done: &done, updates: &updates, in_flight: 0, reset: false };
+    let mut pacer = Pacer {
+        ws: &ws,
+        done: &done,
+        updates: &updates,
+        credits: Credits::default(),
+        reset: false,
+    };
     let mut hist = StageHistograms::new();
     let max_bytes = cfg.transport.max_frame_bytes();
     // seq = pass * images + index: a frame's seq is its traversal position (a skipped image
@@ -230,6 +223,7 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let mut eos_sent: Option<u64> = None;
     let mut last_ack_ns = now_ns();
     let mut credit_wait = Duration::ZERO;
+    let mut finished = false;
     loop {
         // acks and credits first: they may rewind the traversal
         let (step, acked) = take_acks(&acks, &mut resume)?;
@@ -237,6 +231,7 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
             last_ack_ns = now_ns();
         }
         if step == Step::Done && eos_sent.is_some() {
+            finished = true;
             break;
         }
         if step == Step::Rewind || std::mem::take(&mut pacer.reset) {
@@ -267,7 +262,7 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
                 let eos = eos.write_from_fn(|_| 0u8);
                 eos.send().map_err(|e| anyhow::anyhow!("send end-of-stream: {e:?}"))?;
                 ready.notify().map_err(|e| anyhow::anyhow!("frames/ready notify: {e:?}"))?;
-                pacer.in_flight += 1;
+                pacer.credits.sent(resume.generation);
                 eos_sent = Some(seq);
             }
             if now_ns().saturating_sub(last_ack_ns) > EOS_ACK_TIMEOUT.as_nanos() as u64 {
@@ -293,16 +288,15 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
             }
         }
         pacer.drain_events()?;
-        if pacer.in_flight >= window {
-            if credit_wait >= CREDIT_TIMEOUT {
+        if pacer.credits.in_flight() >= window {
+            if credit_wait >= CREDIT_WARNING {
+                // Not a reason to send again: the frames are still in the extractor's queue
+                // (it may wait for the mapper), and one sent on top would overwrite the oldest.
                 warn!(
-                    in_flight = pacer.in_flight,
-                    "no credit from the extractor for {CREDIT_TIMEOUT:?}; assuming its queue was lost"
+                    in_flight = pacer.credits.in_flight(),
+                    "no credit from the extractor for {CREDIT_WARNING:?}; waiting (a restarted extractor resets the window)"
                 );
-                pacer.in_flight = 0;
-                pacer.reset = true;
                 credit_wait = Duration::ZERO;
-                continue;
             }
             let t = now_ns();
             if pacer.wait(Duration::from_millis(100))?.stop {
@@ -322,7 +316,7 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
             Ok(p) => {
                 prev_publish_ns = p;
                 ready.notify().map_err(|e| anyhow::anyhow!("frames/ready notify: {e:?}"))?;
-                pacer.in_flight += 1;
+                pacer.credits.sent(resume.generation);
                 c.published += 1;
                 prev_seq = seq;
             }
@@ -334,6 +328,13 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
         seq += 1;
         drop(span);
     }
+    if finished {
+        // every frame is stored: the extractor may go (it waits for this, not only for the end
+        // of stream's ack, which may be of a generation this traversal has left)
+        if let Err(e) = ready.notify_with_custom_event_id(EventId::new(READY_FINISHED)) {
+            warn!("frames/ready notify (finished): {e:?}");
+        }
+    }
     let secs = (now_ns() - t_start) as f64 * 1e-9;
     info!(
         frames = c.published,
@@ -341,7 +342,7 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
         skipped = c.skipped,
         resent = c.resent,
         rewinds = resume.rewinds,
-        end_acknowledged = eos_sent.is_some(),
+        end_acknowledged = finished,
         seconds = format!("{secs:.2}"),
         "ingest done"
     );

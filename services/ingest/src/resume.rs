@@ -53,7 +53,7 @@ impl Resume {
 
     /// Takes in one ack of the mapper.
     pub fn on_ack(&mut self, a: &MapAck) -> Step {
-        if a.check_version().is_err() {
+        if a.validate().is_err() {
             return Step::Go;
         }
         let last = (a.last_seq != NO_SEQ).then_some(a.last_seq);

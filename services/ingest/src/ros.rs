@@ -115,9 +115,15 @@ impl<'a> RawImage<'a> {
         r.u8("is_bigendian")?; // 8-bit channels: byte order does not apply
         let step = r.u32("step")?;
         let data = r.bytes("data")?;
-        let row = width as usize * encoding.bytes_per_pixel();
-        let need = (height as usize).checked_sub(1).map(|h| h * step as usize + row);
-        if width == 0 || (step as usize) < row || need.is_none_or(|n| n > data.len()) {
+        // checked: a height and step near u32::MAX would wrap `(height - 1) * step + row`
+        let row = (width as usize).checked_mul(encoding.bytes_per_pixel());
+        let need = (height as usize)
+            .checked_sub(1)
+            .and_then(|h| h.checked_mul(step as usize))
+            .zip(row)
+            .and_then(|(rows, row)| rows.checked_add(row));
+        let short_step = row.is_none_or(|row| (step as usize) < row);
+        if width == 0 || short_step || need.is_none_or(|n| n > data.len()) {
             return Err(RosError::Size {
                 width,
                 height,
@@ -129,9 +135,13 @@ impl<'a> RawImage<'a> {
         Ok(Self { stamp_ns, width, height, encoding, step: step as usize, data })
     }
 
-    /// Bytes of the frame: `width * height * channels`.
+    /// Bytes of the frame: `width * height * channels` (`usize::MAX` past it: no frame holds it;
+    /// the data the message holds bound it far lower once parsed).
     pub fn frame_len(&self) -> usize {
-        self.width as usize * self.height as usize * self.encoding.format().channels()
+        (self.width as usize)
+            .checked_mul(self.height as usize)
+            .and_then(|p| p.checked_mul(self.encoding.format().channels()))
+            .unwrap_or(usize::MAX)
     }
 
     /// Writes the pixels into `dst` (`frame_len` bytes): rows packed, BGR and alpha converted.
@@ -288,6 +298,11 @@ mod tests {
         assert!(e.as_deref().is_some_and(|e| e.contains("16UC1")), "{e:?}");
         let e =
             RawImage::parse(&image_msg("rgb8", 4, 4, 12, &[0; 40])).err().map(|e| e.to_string());
+        assert!(e.as_deref().is_some_and(|e| e.contains("do not hold")), "{e:?}");
+        // (height - 1) * step + row past u64: refused as a size, not wrapped into a small one
+        let e = RawImage::parse(&image_msg("bgra8", u32::MAX, u32::MAX, u32::MAX, &[0; 8]))
+            .err()
+            .map(|e| e.to_string());
         assert!(e.as_deref().is_some_and(|e| e.contains("do not hold")), "{e:?}");
         let mut m = image_msg("rgb8", 1, 1, 3, &[1, 2, 3]);
         m.truncate(m.len() - 2);
