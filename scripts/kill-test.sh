@@ -15,7 +15,8 @@
 # not count: the run is made again, up to 2 * RUNS tries per cell. A `dejavu up` that has not
 # exited after KILL_RUN_LIMIT seconds (default 300) is interrupted and counted as failed.
 # Prints one line per run, then a table per (service, fps): runs killed mid-run, frames lost and
-# duplicated, runs failed. Logs of failed runs are kept in KILL_OUT (default a temp folder).
+# duplicated, runs failed, and the mapper's gap refusals (frames lost on the way and sent again:
+# no loss in the map, but each is a frame the transport dropped). Logs of failed runs are kept in KILL_OUT (default a temp folder).
 # Release build first: cargo build --release --bins. Run it niced on a shared machine:
 #   nice -n 10 scripts/kill-test.sh all 20 0,30,100
 set -euo pipefail
@@ -159,6 +160,9 @@ one_run() { # service fps frames tag
     wait_up "$up"; st=$ST
   fi
   local res; res=$(map_check "$map" "$frames")
+  # the mapper's gap refusals, summed over its processes (a killed one prints none)
+  RUN_GAPS=$(sed 's/\x1b\[[0-9;]*m//g' "$err" | { grep -o 'mapper stopped.* gaps=[0-9]*' || true; } \
+    | sed 's/.*gaps=//' | awk '{s += $1} END {print s + 0}')
   RUN_LOST=$(echo "$res" | awk '{print $4}'); RUN_DUP=$(echo "$res" | awk '{print $6}')
   local unexpected ordered
   unexpected=$(echo "$res" | awk '{print $8}'); ordered=$(echo "$res" | awk '{print $10}')
@@ -168,7 +172,7 @@ one_run() { # service fps frames tag
     RUN_FAILED=1
     cp "$cfg" "$out" "$err" "$OUT/" 2>/dev/null || true
   fi
-  echo "$tag: $service $what; dejavu up $st; $res${extra:+; $extra}"
+  echo "$tag: $service $what; dejavu up $st; $res; gap refusals $RUN_GAPS${extra:+; $extra}"
   if [ "$RUN_FAILED" = 1 ]; then tail -5 "$err" | sed 's/^/    /'; fi
   rm -f "$map"
 }
@@ -184,23 +188,23 @@ for fps in "${FPS[@]}"; do
     case $service in ingest | extractor | mapper | supervisor) ;; *) echo "$USAGE" >&2; exit 2 ;; esac
     if [ -n "$FRAMES_ARG" ]; then frames=$FRAMES_ARG
     else frames=$(python3 -c "f=float('$fps'); print(666 if f == 0 else max(222, int(7 * f)))"); fi
-    killed=0; tries=0; lost=0; dup=0; failed=0; t0=$(date +%s)
+    killed=0; tries=0; lost=0; dup=0; failed=0; gaps=0; t0=$(date +%s)
     while [ "$killed" -lt "$RUNS" ] && [ "$tries" -lt $((2 * RUNS)) ]; do
       tries=$((tries + 1))
       one_run "$service" "$fps" "$frames" "$service-$fps-$tries" >"$WORK/line"
       tee -a "$OUT/runs.txt" <"$WORK/line"
       [ "$RUN_KILLED" = 1 ] || continue
       killed=$((killed + 1)); lost=$((lost + RUN_LOST)); dup=$((dup + RUN_DUP))
-      failed=$((failed + RUN_FAILED))
+      failed=$((failed + RUN_FAILED)); gaps=$((gaps + RUN_GAPS))
     done
     all_failed=$((all_failed + failed))
-    echo "| $service | $fps | $frames | $killed | $((tries - killed)) | $lost | $dup | $failed | $(($(date +%s) - t0)) |" >>"$SUMMARY"
+    echo "| $service | $fps | $frames | $killed | $((tries - killed)) | $lost | $dup | $failed | $gaps | $(($(date +%s) - t0)) |" >>"$SUMMARY"
   done
 done
 {
-  echo "== kill -9 matrix, $(date -u +%FT%TZ), $(($(date +%s) - t_all)) s, runs of the bundled Corridor (looping)"
-  echo "| killed | fps | frames | runs killed mid-run | runs over before the kill (redone) | lost | duplicated | runs failed | seconds |"
-  echo "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+  echo "== kill -9 matrix, $(date -u +%FT%TZ), $(($(date +%s) - t_all)) s, runs of the bundled Corridor (looping), $(git -C "$ROOT" rev-parse --short HEAD 2>/dev/null), load $(cut -d' ' -f1-3 /proc/loadavg)"
+  echo "| killed | fps | frames | runs killed mid-run | runs over before the kill (redone) | lost | duplicated | runs failed | gap refusals | seconds |"
+  echo "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
   cat "$SUMMARY"
 } | tee -a "$OUT/summary.md"
 echo "logs: $OUT"

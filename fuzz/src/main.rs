@@ -1,6 +1,7 @@
 //! `dejavu-fuzz`: a fuzz harness on stable Rust for the parsers that read files a user (or an
 //! attacker) hands the service: Caffe prototxt, binary caffemodel (and mean binaryproto),
-//! safetensors weights and the map file. See `docs/LIMITS.md` (Fuzzing) and `scripts/fuzz.sh`.
+//! safetensors weights, the map file, the message headers read from shared memory, ROS 2 bags
+//! (MCAP) and their CDR image messages. See `docs/LIMITS.md` (Fuzzing) and `scripts/fuzz.sh`.
 //!
 //! `dejavu-fuzz run PARSER|all --seconds S` supervises worker processes that run mutated seed
 //! inputs (deterministic from `--seed`) through the parser. A panic is caught in the worker; an
@@ -10,8 +11,10 @@
 
 mod alloc;
 mod mutate;
+mod ros;
 mod supervise;
 mod targets;
+mod wire;
 mod worker;
 
 use std::path::PathBuf;
@@ -28,7 +31,7 @@ static ALLOC: alloc::CappedAlloc = alloc::CappedAlloc::new();
 const USAGE: &str = "usage:
   dejavu-fuzz run PARSER|all [--seconds S] [--inputs N] [--seed N] [--jobs J] [--out DIR] [--mem-mb M] [--hang-s S]
   dejavu-fuzz replay PARSER FILE...
-parsers: prototxt, caffemodel, safetensors, mapfile";
+parsers: prototxt, caffemodel, safetensors, mapfile, headers, bag, cdr";
 
 fn main() -> ExitCode {
     match real_main() {

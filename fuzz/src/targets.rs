@@ -20,11 +20,24 @@ pub enum Parser {
     Caffemodel,
     Safetensors,
     Mapfile,
+    /// The message headers read from shared memory (`dejavu_protocol::messages`).
+    Headers,
+    /// A ROS 2 bag (MCAP) read as the bag source reads it.
+    Bag,
+    /// One ROS 2 image message through the CDR reader.
+    Cdr,
 }
 
 impl Parser {
-    pub const ALL: [Parser; 4] =
-        [Parser::Prototxt, Parser::Caffemodel, Parser::Safetensors, Parser::Mapfile];
+    pub const ALL: [Parser; 7] = [
+        Parser::Prototxt,
+        Parser::Caffemodel,
+        Parser::Safetensors,
+        Parser::Mapfile,
+        Parser::Headers,
+        Parser::Bag,
+        Parser::Cdr,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -32,6 +45,9 @@ impl Parser {
             Parser::Caffemodel => "caffemodel",
             Parser::Safetensors => "safetensors",
             Parser::Mapfile => "mapfile",
+            Parser::Headers => "headers",
+            Parser::Bag => "bag",
+            Parser::Cdr => "cdr",
         }
     }
 
@@ -120,6 +136,8 @@ pub struct Target {
     pub max_len: usize,
     net: NetDef,
     shapes: BlobShapes,
+    /// The file a `bag` input is written to.
+    scratch: Option<crate::ros::Scratch>,
 }
 
 impl Target {
@@ -135,8 +153,13 @@ impl Target {
             Parser::Caffemodel => (caffemodel_seeds(&net, &weights), &[], 1 << 16),
             Parser::Safetensors => (safetensors_seeds(&net, &weights)?, &[], 1 << 16),
             Parser::Mapfile => (mapfile_seeds()?, &[], 1 << 16),
+            Parser::Headers => (crate::wire::seeds(), crate::wire::TOKENS, 1 << 12),
+            Parser::Bag => (crate::ros::bag_seeds()?, &[], 1 << 16),
+            Parser::Cdr => (crate::ros::cdr_seeds(), &[], 1 << 16),
         };
-        Ok(Target { parser, seeds, tokens, max_len, net, shapes })
+        let scratch =
+            if parser == Parser::Bag { Some(crate::ros::Scratch::new()?) } else { None };
+        Ok(Target { parser, seeds, tokens, max_len, net, shapes, scratch })
     }
 
     /// Runs the parser on `input`. `Err` is a finding: an error that does not name the file.
@@ -153,6 +176,12 @@ impl Target {
                 .err()
                 .map(|e| e.to_string()),
             Parser::Mapfile => MapFile::load_bytes(input, file).err().map(|e| e.to_string()),
+            Parser::Headers => return crate::wire::run(input),
+            Parser::Bag => match &self.scratch {
+                Some(s) => crate::ros::bag(input, &s.path),
+                None => Some("no scratch file".into()),
+            },
+            Parser::Cdr => crate::ros::cdr(input),
         };
         match err {
             Some(e) if !e.contains(FILE) => Err(format!("error does not name the file: {e}")),
