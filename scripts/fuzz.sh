@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fuzz one parser (or all) for SECONDS each with the in-tree, stable-Rust harness (fuzz/).
 #   scripts/fuzz.sh PARSER SECONDS [extra dejavu-fuzz options]
-#   PARSER: prototxt | caffemodel | safetensors | mapfile | all
+#   PARSER: prototxt | caffemodel | safetensors | mapfile | headers | bag | cdr | all
 # Prints, per parser, the inputs executed, exec/s and findings; the inputs of findings are
 # saved under target/fuzz/crashes/ (replay them with
 #   target/release/dejavu-fuzz replay PARSER FILE...).
@@ -18,8 +18,8 @@ parser=$1
 seconds=$2
 shift 2
 case "$parser" in
-    prototxt | caffemodel | safetensors | mapfile | all) ;;
-    *) echo "fuzz.sh: unknown parser '$parser' (prototxt, caffemodel, safetensors, mapfile, all)" >&2; exit 2 ;;
+    prototxt | caffemodel | safetensors | mapfile | headers | bag | cdr | all) ;;
+    *) echo "fuzz.sh: unknown parser '$parser' (prototxt, caffemodel, safetensors, mapfile, headers, bag, cdr, all)" >&2; exit 2 ;;
 esac
 [[ "$seconds" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "fuzz.sh: SECONDS must be a number, got '$seconds'" >&2; exit 2; }
 
