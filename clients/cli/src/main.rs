@@ -1,7 +1,7 @@
 //! # dejavu
 //!
 //! The user's front door to dejavu: model tools (`models`, `inspect`, `classify`, `describe`,
-//! `bench`), offline evaluation (`eval`), and the running system (`up`, `watch`, `query`,
+//! `bench`), offline evaluation (`eval`, `train-projection`), and the running system (`up`, `watch`, `query`,
 //! `stats`, `profile`). Each subcommand lives in its own module under `cmd/`.
 
 mod cmd;
@@ -31,6 +31,8 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Evaluate loop closure on dataset manifests: AP per layer, PR plots, report.
     Eval(cmd::eval::Args),
+    /// Train a compact-descriptor projection (PCA + whitening, or random) to a safetensors file.
+    TrainProjection(cmd::train_projection::Args),
     /// Start ingest, extractor and mapper as supervised processes; print a summary at the end.
     Up(cmd::up::Args),
     /// Print loop closures as the running mapper publishes them.
@@ -54,6 +56,7 @@ fn main() -> std::process::ExitCode {
         Command::Describe(a) => cmd::describe::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::TrainProjection(a) => cmd::train_projection::run(a),
         Command::Up(a) => cmd::up::run(a),
         Command::Watch(a) => cmd::watch::run(a),
         Command::Query(a) => cmd::query::run(a),

@@ -5,7 +5,8 @@
 //! [`dataset`] listing and [`groundtruth`] (pairs / lists files, MATLAB v5 matrices, same-index
 //! with a frame tolerance), the matching [`protocol`] (exact nearest neighbour on L2-normalised
 //! descriptors through `dejavu-index`), the [`metrics`] (PR curve, non-interpolated AP, recall
-//! at 100 % precision, recall@K), the on-disk descriptor [`cache`], [`plot`]s and [`report`]s.
+//! at 100 % precision, recall@K), the on-disk descriptor [`cache`], compact descriptors through a
+//! trained [`projection`], [`plot`]s and [`report`]s.
 //! The algorithm and its definitions are in `docs/algorithms/evaluation.md`.
 
 pub mod cache;
@@ -17,6 +18,7 @@ pub mod manifest;
 pub mod metrics;
 pub mod output;
 pub mod plot;
+pub mod projection;
 pub mod protocol;
 pub mod report;
 pub mod run;

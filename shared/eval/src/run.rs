@@ -80,7 +80,7 @@ pub struct Evaluation {
 }
 
 /// The cache keys of one image set for one describer, and whether each layer is present.
-struct SetKeys {
+pub(crate) struct SetKeys {
     hashes: Vec<[u8; 32]>,
 }
 
@@ -100,7 +100,7 @@ fn progress_bar(show: bool, len: usize, msg: String) -> ProgressBar {
 
 /// Makes sure every layer of `describer` is cached for `images` (under `transform`), extracting
 /// the missing layers in one pass. Returns the hashes that key the set.
-fn ensure_cached(
+pub(crate) fn ensure_cached(
     describer: &mut dyn Describer,
     images: &[std::path::PathBuf],
     transform: Option<&Transform>,
@@ -166,7 +166,7 @@ fn ensure_cached(
     Ok(SetKeys { hashes })
 }
 
-fn load(
+pub(crate) fn load(
     opts: &Options,
     id: &str,
     layer: &str,
@@ -185,6 +185,18 @@ pub fn evaluate(
     datasets: &[Dataset],
     describers: &mut [Box<dyn Describer>],
     opts: &Options,
+) -> Result<Evaluation> {
+    evaluate_projected(datasets, describers, opts, None)
+}
+
+/// As [`evaluate`], with `projection` applied to the cached descriptors of its model's layer
+/// before matching (`crate::projection`; the describers were checked with
+/// `projection::check_describers`).
+pub fn evaluate_projected(
+    datasets: &[Dataset],
+    describers: &mut [Box<dyn Describer>],
+    opts: &Options,
+    projection: Option<&dejavu_projection::Projection>,
 ) -> Result<Evaluation> {
     let mut eval = Evaluation::default();
     let suite = if opts.lighting { photometric::suite() } else { Vec::new() };
@@ -233,9 +245,14 @@ pub fn evaluate(
                 )?);
             }
             for layer in describer.layers() {
-                let q = load(opts, &id, &layer, "", &q_keys)?;
+                let model = describer.model();
+                let project = |mut c: cache::Cached| -> Result<cache::Cached> {
+                    c.matrix = crate::projection::project(projection, &model, &layer, c.matrix)?;
+                    Ok(c)
+                };
+                let q = project(load(opts, &id, &layer, "", &q_keys)?)?;
                 let r = match &r_keys {
-                    Some(k) => Some(load(opts, &id, &layer, "", k)?),
+                    Some(k) => Some(project(load(opts, &id, &layer, "", k)?)?),
                     None => None,
                 };
                 let ms = match &r {
@@ -329,7 +346,7 @@ pub fn evaluate(
                 // Synthetic lighting: transformed queries against untouched references (for a
                 // single run, the untouched frames themselves).
                 for (t, keys) in suite.iter().zip(&lit_keys) {
-                    let lq = load(opts, &id, &layer, t.name, keys)?;
+                    let lq = project(load(opts, &id, &layer, t.name, keys)?)?;
                     let pairing = format!("{} [synthetic: {}]", m.pairing_label(main_tol), t.name);
                     let truth = d.truth.with_tolerance(main_tol);
                     if single {

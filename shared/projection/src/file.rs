@@ -19,6 +19,7 @@ pub const VERSION: &str = "1";
 
 const NONE: &str = "none";
 const SSR: &str = "signed-sqrt";
+const L2: &str = "l2";
 
 struct Stored {
     name: &'static str,
@@ -45,6 +46,7 @@ fn metadata(p: &Projection) -> BTreeMap<String, String> {
         ("input_transform", if m.input_sqrt { SSR } else { NONE }.to_string()),
         ("output_transform", if m.output_sqrt { SSR } else { NONE }.to_string()),
         ("whitening", m.whitening.clone()),
+        ("output_norm", if m.output_l2 { L2 } else { NONE }.to_string()),
     ];
     pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect()
 }
@@ -186,6 +188,11 @@ impl Projection {
             input_sqrt: transform("input_transform")?,
             output_sqrt: transform("output_transform")?,
             whitening: get("whitening")?.clone(),
+            output_l2: match get("output_norm")?.as_str() {
+                L2 => true,
+                NONE => false,
+                v => return Err(bad("output_norm", format!("'{v}': expected {L2} or {NONE}"))),
+            },
         };
         let stored_id = get("id")?.clone();
         let tensor =

@@ -48,14 +48,17 @@ pub struct Meta {
     pub input_sqrt: bool,
     /// Signed square root of the output before its L2 normalisation.
     pub output_sqrt: bool,
+    /// L2 normalisation of the output (without it, distances between outputs are the
+    /// distances between the inputs' projections onto the kept directions).
+    pub output_l2: bool,
     /// The whitening rule, in words (`shrinkage 0.1`, `none`).
     pub whitening: String,
 }
 
 /// A linear projection from `input_dim` to `output_dim` values:
 /// `y = l2(post(scale ⊙ (directions · pre(x) − directions · mean)))`, where `pre` is the
-/// optional signed square root (then L2 normalisation) of the input and `post` the optional
-/// signed square root of the output. Outputs are L2-normalised, as every descriptor in dejavu.
+/// optional signed square root (then L2 normalisation) of the input, `post` the optional
+/// signed square root of the output and `l2` the (optional, default) L2 normalisation.
 #[derive(Clone, Debug)]
 pub struct Projection {
     pub(crate) meta: Meta,
@@ -222,7 +225,9 @@ impl Projection {
         if self.meta.output_sqrt {
             linalg::signed_sqrt(row);
         }
-        linalg::l2_normalise(row);
+        if self.meta.output_l2 {
+            linalg::l2_normalise(row);
+        }
     }
 
     /// Builds a projection from its parts, checking shapes and values, rounding `directions` to

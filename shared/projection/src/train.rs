@@ -32,6 +32,8 @@ pub struct PcaParams {
     pub input_sqrt: bool,
     /// Signed square root of the output before its L2 normalisation.
     pub output_sqrt: bool,
+    /// L2 normalisation of the output.
+    pub output_l2: bool,
 }
 
 /// What the projection is for: the model and layer, and its training data in words.
@@ -108,7 +110,7 @@ pub fn train_pca(
     let top: Vec<usize> = order[..k].to_vec();
     let big = eig.eigenvalues[order[0]];
     let last = eig.eigenvalues[top[k - 1]];
-    if !(big > 0.0) || last <= big * 1e-9 {
+    if big.is_nan() || big <= 0.0 || last <= big * 1e-9 {
         return Err(train_err(format!(
             "--dim {k}: the training descriptors span fewer than {k} directions (eigenvalue {k} is {last:.3e} of the largest's {big:.3e}): use fewer dimensions or more varied images"
         )));
@@ -146,6 +148,7 @@ pub fn train_pca(
         training: purpose.training,
         input_sqrt: params.input_sqrt,
         output_sqrt: params.output_sqrt,
+        output_l2: params.output_l2,
         whitening,
     };
     Projection::from_parts(
@@ -210,6 +213,7 @@ pub fn random_orthogonal(
         training: format!("{} (data-independent: seed {seed})", purpose.training),
         input_sqrt,
         output_sqrt,
+        output_l2: true,
         whitening: "none".into(),
     };
     Projection::from_parts(
@@ -224,3 +228,12 @@ pub fn random_orthogonal(
         std::path::Path::new(TRAINED),
     )
 }
+
+/// Default whitening shrinkage ρ of `dejavu train-projection` (docs/algorithms/projection.md).
+pub const DEFAULT_SHRINKAGE: f64 = 0.1;
+/// Default: signed square root of the input.
+pub const DEFAULT_INPUT_SQRT: bool = false;
+/// Default: signed square root of the output.
+pub const DEFAULT_OUTPUT_SQRT: bool = false;
+/// Default: L2 normalisation of the output.
+pub const DEFAULT_OUTPUT_L2: bool = true;

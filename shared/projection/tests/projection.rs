@@ -31,7 +31,7 @@ fn data(n: usize, d: usize) -> Vec<f32> {
 }
 
 fn params(dim: usize) -> PcaParams {
-    PcaParams { dim, shrinkage: Some(0.1), input_sqrt: true, output_sqrt: false }
+    PcaParams { dim, shrinkage: Some(0.1), input_sqrt: true, output_sqrt: false, output_l2: true }
 }
 
 #[test]

@@ -71,6 +71,11 @@ pub struct Args {
     /// random stops, random drops; seeded), AP per variant.
     #[arg(long)]
     pub speed: bool,
+    /// A projection (`dejavu train-projection`, docs/algorithms/projection.md) applied to the
+    /// cached descriptors of its model's layer before matching: the rows of that layer then
+    /// have its D dimensions.
+    #[arg(long)]
+    pub projection: Option<PathBuf>,
 }
 
 impl Args {
@@ -92,7 +97,7 @@ fn dedup(matchers: &[Matcher]) -> Vec<Matcher> {
     out
 }
 
-fn default_cache() -> PathBuf {
+pub(crate) fn default_cache() -> PathBuf {
     if let Some(p) = std::env::var_os("DEJAVU_CACHE") {
         return PathBuf::from(p);
     }
@@ -106,7 +111,7 @@ fn default_cache() -> PathBuf {
 }
 
 /// Loads a model through the registry / search path and wraps it for evaluation on the CPU backend.
-fn cnn_describer(
+pub(crate) fn cnn_describer(
     name: &str,
     models_dir: &[PathBuf],
     layers: &str,
@@ -193,12 +198,36 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         sequence: args.sequence_params()?,
         speed: args.speed,
     };
-    let eval = run::evaluate(&datasets, &mut describers, &opts)?;
+    let mut notes = Vec::new();
+    let projection = match &args.projection {
+        Some(path) => {
+            let p = dejavu_projection::Projection::load(path)?;
+            let source = path.display().to_string();
+            dejavu_eval::projection::check_describers(&p, &source, &describers)?;
+            let m = p.meta();
+            let note = format!(
+                "projection {source} (id {}): {} {} {} -> {} ({}, whitening {}, training: {})",
+                p.id(),
+                m.model,
+                m.layer,
+                p.input_dim(),
+                p.out_dim(),
+                m.kind.name(),
+                m.whitening,
+                m.training
+            );
+            eprintln!("{note}");
+            notes.push(note);
+            Some(p)
+        }
+        None => None,
+    };
+    let eval = run::evaluate_projected(&datasets, &mut describers, &opts, projection.as_ref())?;
     let info = RunInfo {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         backend: backend_names.join("; "),
         wall_seconds: started.elapsed().as_secs_f64(),
-        notes: Vec::new(),
+        notes,
     };
     let files = dejavu_eval::output::write_outputs(&args.out, &eval, &info)?;
     println!("{}", dejavu_eval::report::to_csv(&eval.rows).trim_end());

@@ -10,5 +10,6 @@ pub mod models;
 pub mod profile;
 pub mod query;
 pub mod stats;
+pub mod train_projection;
 pub mod up;
 pub mod watch;
