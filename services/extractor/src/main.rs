@@ -23,7 +23,12 @@
 //!
 //! What can never work is refused before any frame, naming the key, with exit status
 //! `EXIT_PERMANENT` (the supervisor does not retry): a layer the model lacks, more threads than
-//! CPUs, a layer larger than `transport.max_descriptor_dim`, a model that cannot be loaded.
+//! CPUs, a layer larger than `transport.max_descriptor_dim`, a model that cannot be loaded, a
+//! `model.projection` file that is unreadable, damaged or made for another model or layer.
+//!
+//! With `model.projection` (dejavu-projection, docs/algorithms/projection.md) the layer the
+//! projection names is published as its D projected, L2-normalised values instead of the full
+//! layer; the projection runs on this thread right after the forward pass and counts in its time.
 
 use std::collections::VecDeque;
 use std::fmt::Write as _;
@@ -121,6 +126,37 @@ fn check_layers(cfg: &Config, model: &dejavu_net::Model) -> Result<Vec<usize>> {
     Ok(dims)
 }
 
+/// The `model.projection` file, loaded and checked against the model and the configured
+/// layers: which of `model.layers` it projects, and the projection.
+fn load_projection(
+    cfg: &Config,
+    model: &dejavu_net::Model,
+    dims: &[usize],
+) -> Result<Option<(usize, dejavu_projection::Projection)>> {
+    let Some(path) = &cfg.model.projection else { return Ok(None) };
+    let key = format!("model.projection = {}", path.display());
+    let p =
+        dejavu_projection::Projection::load(path).map_err(|e| permanent(format!("{key}: {e}")))?;
+    let layer = &p.meta().layer;
+    let Some(index) = cfg.model.layers.iter().position(|l| l == layer) else {
+        return Err(permanent(format!(
+            "{key}: projects layer '{layer}', which model.layers ({}) does not include",
+            cfg.model.layers.join(", ")
+        )));
+    };
+    p.check(&model.name, layer, dims[index], "model.name / model.layers")
+        .map_err(|e| permanent(format!("{key}: {e}")))?;
+    info!(
+        id = p.id(),
+        layer = %layer,
+        from = p.input_dim(),
+        to = p.out_dim(),
+        kind = p.meta().kind.name(),
+        "descriptors of this layer are projected"
+    );
+    Ok(Some((index, p)))
+}
+
 fn backend_kind(s: &str) -> BackendKind {
     match s {
         "gpu" => BackendKind::Gpu,
@@ -188,7 +224,9 @@ fn run(args: &Args) -> Result<()> {
     let search = dejavu_net::SearchPath::standard(&dirs, "--models-dir / repository models/");
     let model = dejavu_net::load_model(&cfg.model.name, &search)
         .map_err(|e| permanent(format!("model.name '{}': {e}", cfg.model.name)))?;
-    check_layers(&cfg, &model)?;
+    let dims = check_layers(&cfg, &model)?;
+    let projection = load_projection(&cfg, &model, &dims)?;
+    let mut projected = vec![0.0f32; projection.as_ref().map_or(0, |(_, p)| p.out_dim())];
     let backend =
         dejavu_engine_wgpu::open_backend(backend_kind(&cfg.model.backend), &model, threads)
             .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
@@ -375,6 +413,14 @@ fn run(args: &Args) -> Result<()> {
                         break 'frame;
                     }
                 };
+                if let Some((pi, p)) = &projection {
+                    let full = descs.get(*pi).and_then(|d| d.row(0)).unwrap_or(&[]);
+                    if let Err(e) = p.apply_into(full, &mut projected) {
+                        bad += 1;
+                        warn!("frame {} projection: {e}", h.seq);
+                        break 'frame;
+                    }
+                }
                 let t2 = now_ns();
                 duty.compute += t2 - t0;
                 unacked.push_back(h.seq);
@@ -386,9 +432,14 @@ fn run(args: &Args) -> Result<()> {
                         forward_ns: t2 - t1,
                         prev_publish_ns,
                     };
+                    let row = match &projection {
+                        Some((pi, _)) if *pi == i => Some(&projected[..]),
+                        _ => d.row(0),
+                    };
                     prev_publish_ns = publish(
                         &publisher,
                         d,
+                        row,
                         &h,
                         i,
                         layer_names.len(),
@@ -478,6 +529,7 @@ struct Stamps {
 fn publish(
     publisher: &DescriptorPublisher,
     d: &dejavu_engine::Descriptors,
+    row: Option<&[f32]>,
     h: &FrameHeader,
     index: usize,
     count: usize,
@@ -485,7 +537,7 @@ fn publish(
     layer: Name,
     st: &Stamps,
 ) -> Result<u64> {
-    let Some(row) = d.row(0) else { return Err(anyhow!("layer {}: empty descriptor", d.layer)) };
+    let Some(row) = row else { return Err(anyhow!("layer {}: empty descriptor", d.layer)) };
     let mut s = publisher
         .loan_slice_uninit(row.len())
         .map_err(|e| anyhow!("loan {} f32 for layer {}: {e:?}", row.len(), d.layer))?;

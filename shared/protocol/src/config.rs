@@ -132,6 +132,11 @@ pub struct ModelConfig {
     pub backend: String,
     /// CPU threads (0 = all cores).
     pub threads: usize,
+    /// A compact-descriptor projection (`dejavu train-projection`, docs/algorithms/projection.md)
+    /// applied by the extractor to the layer it names, which must be one of `layers`: that
+    /// layer's descriptors then carry its D values. Checked against the model and layer at
+    /// the extractor's start.
+    pub projection: Option<PathBuf>,
 }
 
 impl Default for ModelConfig {
@@ -141,6 +146,7 @@ impl Default for ModelConfig {
             layers: vec!["pool5".into()],
             backend: "cpu".into(),
             threads: 0,
+            projection: None,
         }
     }
 }
@@ -390,6 +396,9 @@ impl Config {
             fix(m);
         }
         fix(&mut c.mapper.map_file);
+        if let Some(p) = c.model.projection.as_mut() {
+            fix(p);
+        }
         c.validate()?;
         Ok(c)
     }
