@@ -13,20 +13,32 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+use crate::ann::IndexOptions;
+use crate::format::{MapFormat, Precision};
+use crate::indexfile::{self, IndexReport, index_path};
 use crate::map::{Map, MapError, MapSpec};
 
 /// First 8 bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"DJVUMAP\0";
-/// The format version this code writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The format version this code writes (and the only one it opens for writing).
+pub const FORMAT_VERSION: u32 = 2;
+/// The previous version (f32 records, no precision or projection in the header): read by
+/// [`MapFile::load`] and [`MapFile::migrate`], refused by [`DurableMap::open`].
+pub const FORMAT_VERSION_1: u32 = 1;
 /// Fixed part of the header: magic, version, header length, dim, record length, created.
 const FIXED_HEADER: usize = 8 + 4 + 4 + 4 + 4 + 8;
-/// Longest header accepted (model and layer names are at most u16::MAX bytes each).
-const MAX_HEADER: usize = FIXED_HEADER + 2 + u16::MAX as usize + 2 + u16::MAX as usize + 4;
+/// Longest header accepted (precision, then model, layer and projection names of at most
+/// u16::MAX bytes each).
+const MAX_HEADER: usize = FIXED_HEADER + 4 + 3 * (2 + u16::MAX as usize) + 4;
 
-/// Bytes of one record of `dim` values: seq, timestamp, values, CRC-32C.
+/// Bytes of one record of `dim` f32 values: seq, timestamp, values, CRC-32C.
 pub fn record_len(dim: usize) -> usize {
-    8 + 8 + 4 * dim + 4
+    record_len_as(dim, Precision::F32)
+}
+
+/// Bytes of one record of `dim` values stored at `precision`.
+pub fn record_len_as(dim: usize, precision: Precision) -> usize {
+    8 + 8 + precision.bytes() * dim + 4
 }
 
 /// When appended records are forced to stable storage (fsync). Every policy writes each record
@@ -122,6 +134,11 @@ pub enum MapFileError {
     /// The file's format version is not one this build reads.
     #[error("map file {path}: format version {found}, this build reads version {FORMAT_VERSION}")]
     UnsupportedVersion { path: PathBuf, found: u32 },
+    /// The file has an older format version, which this build reads but no longer appends to.
+    #[error(
+        "map file {path}: format version {found}, this build appends to version {FORMAT_VERSION} only; migrate it to a new file with `cargo run --release -p dejavu-index --example migrate-map -- {path} NEW_FILE` and point mapper.map_file at NEW_FILE (the file was not modified)"
+    )]
+    OldVersion { path: PathBuf, found: u32 },
     /// The header is malformed or fails its checksum.
     #[error("map file {path}: bad header: {reason}; refusing to use or overwrite it")]
     BadHeader { path: PathBuf, reason: String },
@@ -173,6 +190,10 @@ pub struct LoadReport {
     pub created_unix_ns: u64,
     /// Valid records loaded.
     pub records: usize,
+    /// The file's format version.
+    pub version: u32,
+    /// How the file stores its values (precision, projection).
+    pub format: MapFormat,
     /// Bytes dropped from the end, if any.
     pub torn_tail: Option<TornTail>,
 }
@@ -196,12 +217,15 @@ impl fmt::Display for LoadReport {
 
 struct Header {
     spec: MapSpec,
+    format: MapFormat,
+    version: u32,
     created_unix_ns: u64,
     len: usize,
 }
 
 fn encode_header(
     spec: &MapSpec,
+    format: &MapFormat,
     created_unix_ns: u64,
     path: &Path,
 ) -> Result<Vec<u8>, MapFileError> {
@@ -216,9 +240,13 @@ fn encode_header(
     })?;
     let dim = u32::try_from(spec.dim)
         .map_err(|_| bad(format!("dim {} does not fit in 32 bits", spec.dim)))?;
-    let rec = u32::try_from(record_len(spec.dim))
+    let projection = format.projection.as_bytes();
+    let projection_len = u16::try_from(projection.len()).map_err(|_| {
+        bad(format!("projection id is {} bytes, at most {} allowed", projection.len(), u16::MAX))
+    })?;
+    let rec = u32::try_from(record_len_as(spec.dim, format.precision))
         .map_err(|_| bad(format!("dim {} gives records over 4 GiB", spec.dim)))?;
-    let len = FIXED_HEADER + 2 + model.len() + 2 + layer.len() + 4;
+    let len = FIXED_HEADER + 4 + 2 + model.len() + 2 + layer.len() + 2 + projection.len() + 4;
     let mut h = Vec::with_capacity(len);
     h.extend_from_slice(&MAGIC);
     h.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
@@ -226,10 +254,13 @@ fn encode_header(
     h.extend_from_slice(&dim.to_le_bytes());
     h.extend_from_slice(&rec.to_le_bytes());
     h.extend_from_slice(&created_unix_ns.to_le_bytes());
+    h.extend_from_slice(&format.precision.code().to_le_bytes());
     h.extend_from_slice(&model_len.to_le_bytes());
     h.extend_from_slice(model);
     h.extend_from_slice(&layer_len.to_le_bytes());
     h.extend_from_slice(layer);
+    h.extend_from_slice(&projection_len.to_le_bytes());
+    h.extend_from_slice(projection);
     let crc = crc32c::crc32c(&h);
     h.extend_from_slice(&crc.to_le_bytes());
     Ok(h)
@@ -281,7 +312,7 @@ fn read_header(file: &mut impl Read, path: &Path) -> Result<Header, MapFileError
     }
     let mut c = Cursor(fixed.get(8..).unwrap_or_default());
     let version = c.u32().unwrap_or(0);
-    if version != FORMAT_VERSION {
+    if version != FORMAT_VERSION && version != FORMAT_VERSION_1 {
         return Err(MapFileError::UnsupportedVersion { path: path.to_path_buf(), found: version });
     }
     if n < FIXED_HEADER {
@@ -310,6 +341,13 @@ fn read_header(file: &mut impl Read, path: &Path) -> Result<Header, MapFileError
     let dim = c.u32().unwrap_or(0) as usize;
     let rec = c.u32().unwrap_or(0) as usize;
     let created_unix_ns = c.u64().unwrap_or(0);
+    let precision = if version == FORMAT_VERSION_1 {
+        Precision::F32
+    } else {
+        let code = c.u32().ok_or_else(|| bad("header ends before the precision".to_owned()))?;
+        Precision::from_code(code)
+            .ok_or_else(|| bad(format!("precision code {code} is not 1 (f32) or 2 (f16)")))?
+    };
     let mut text = |what: &str| -> Result<String, MapFileError> {
         let l = c.u16().ok_or_else(|| bad(format!("header ends before the {what} name")))? as usize;
         let b = c.take(l).ok_or_else(|| bad(format!("header ends inside the {what} name")))?;
@@ -317,16 +355,34 @@ fn read_header(file: &mut impl Read, path: &Path) -> Result<Header, MapFileError
     };
     let model = text("model")?;
     let layer = text("layer")?;
+    let projection = if version == FORMAT_VERSION_1 { String::new() } else { text("projection")? };
     if !c.0.is_empty() {
         return Err(bad(format!("{} unexpected bytes at the end of the header", c.0.len())));
     }
-    if dim == 0 || rec != record_len(dim) {
-        return Err(bad(format!("dim {dim} and record length {rec} disagree")));
+    if dim == 0 || rec != record_len_as(dim, precision) {
+        return Err(bad(format!(
+            "dim {dim}, precision {precision} and record length {rec} disagree"
+        )));
     }
-    Ok(Header { spec: MapSpec { model, layer, dim }, created_unix_ns, len })
+    Ok(Header {
+        spec: MapSpec { model, layer, dim },
+        format: MapFormat { precision, projection },
+        version,
+        created_unix_ns,
+        len,
+    })
 }
 
-fn check_spec(found: &MapSpec, want: &MapSpec, path: &Path) -> Result<(), MapFileError> {
+fn check_spec(
+    found: &Header,
+    want: &MapSpec,
+    want_format: &MapFormat,
+    path: &Path,
+) -> Result<(), MapFileError> {
+    if found.version != FORMAT_VERSION {
+        return Err(MapFileError::OldVersion { path: path.to_path_buf(), found: found.version });
+    }
+    let (found, format) = (&found.spec, &found.format);
     let mismatch = |field, a: String, b: String| MapFileError::Mismatch {
         path: path.to_path_buf(),
         field,
@@ -342,11 +398,25 @@ fn check_spec(found: &MapSpec, want: &MapSpec, path: &Path) -> Result<(), MapFil
     if found.dim != want.dim {
         return Err(mismatch("dim", found.dim.to_string(), want.dim.to_string()));
     }
+    if format.projection != want_format.projection {
+        return Err(mismatch(
+            "projection",
+            format.projection_text().to_owned(),
+            want_format.projection_text().to_owned(),
+        ));
+    }
+    if format.precision != want_format.precision {
+        return Err(mismatch(
+            "precision",
+            format.precision.to_string(),
+            want_format.precision.to_string(),
+        ));
+    }
     Ok(())
 }
 
 /// Parses one record buffer; `None` when its checksum fails.
-fn decode_record(buf: &[u8], values: &mut Vec<f32>) -> Option<(u64, u64)> {
+fn decode_record(buf: &[u8], precision: Precision, values: &mut Vec<f32>) -> Option<(u64, u64)> {
     let (body, crc) = buf.split_at_checked(buf.len().checked_sub(4)?)?;
     if crc32c::crc32c(body) != u32::from_le_bytes(crc.try_into().ok()?) {
         return None;
@@ -355,16 +425,38 @@ fn decode_record(buf: &[u8], values: &mut Vec<f32>) -> Option<(u64, u64)> {
     let seq = c.u64()?;
     let ts = c.u64()?;
     values.clear();
-    values.extend(c.0.chunks_exact(4).filter_map(|b| Some(f32::from_le_bytes(b.try_into().ok()?))));
+    match precision {
+        Precision::F32 => values.extend(
+            c.0.chunks_exact(4).filter_map(|b| Some(f32::from_le_bytes(b.try_into().ok()?))),
+        ),
+        Precision::F16 => values.extend(c.0.chunks_exact(2).filter_map(|b| {
+            Some(half::f16::from_bits(u16::from_le_bytes(b.try_into().ok()?)).to_f32())
+        })),
+    }
     Some((seq, ts))
 }
 
-fn encode_record(buf: &mut Vec<u8>, seq: u64, timestamp_ns: u64, descriptor: &[f32]) {
+fn encode_record(
+    buf: &mut Vec<u8>,
+    precision: Precision,
+    seq: u64,
+    timestamp_ns: u64,
+    descriptor: &[f32],
+) {
     buf.clear();
     buf.extend_from_slice(&seq.to_le_bytes());
     buf.extend_from_slice(&timestamp_ns.to_le_bytes());
-    for v in descriptor {
-        buf.extend_from_slice(&v.to_le_bytes());
+    match precision {
+        Precision::F32 => {
+            for v in descriptor {
+                buf.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        Precision::F16 => {
+            for v in descriptor {
+                buf.extend_from_slice(&half::f16::from_f32(*v).to_bits().to_le_bytes());
+            }
+        }
     }
     let crc = crc32c::crc32c(buf);
     buf.extend_from_slice(&crc.to_le_bytes());
@@ -378,16 +470,19 @@ fn load_from<R: Read + Seek>(
     file: &mut R,
     file_len: u64,
     path: &Path,
-    want: Option<&MapSpec>,
+    want: Option<(&MapSpec, &MapFormat)>,
 ) -> Result<(Map, Header, u64, Option<TornTail>), MapFileError> {
     file.seek(SeekFrom::Start(0)).map_err(io_err(path, "seek"))?;
     let header = read_header(file, path)?;
-    if let Some(want) = want {
-        check_spec(&header.spec, want, path)?;
+    if let Some((want, want_format)) = want {
+        check_spec(&header, want, want_format, path)?;
     }
-    let mut map = Map::new(header.spec.clone())
+    let precision = header.format.precision;
+    let mut map = Map::with_precision(header.spec.clone(), precision)
         .map_err(|e| MapFileError::BadHeader { path: path.to_path_buf(), reason: e.to_string() })?;
-    let rlen = record_len(header.spec.dim);
+    // the search structure is built once, by the caller, when every record is in
+    map.deferred = true;
+    let rlen = record_len_as(header.spec.dim, precision);
     let body = file_len.saturating_sub(header.len as u64);
     if body < rlen as u64 {
         // Not even one whole record: never allocate a record buffer larger than the file
@@ -421,7 +516,7 @@ fn load_from<R: Read + Seek>(
             ));
             break;
         }
-        match decode_record(&buf, &mut values) {
+        match decode_record(&buf, precision, &mut values) {
             None => {
                 first_bad.get_or_insert((offset, index, "checksum mismatch".to_owned()));
             }
@@ -463,13 +558,17 @@ fn load_read_only<R: Read + Seek>(
     file_len: u64,
     path: &Path,
 ) -> Result<(Map, LoadReport), MapFileError> {
-    let (map, header, _, torn_tail) = load_from(file, file_len, path, None)?;
+    let (mut map, header, _, torn_tail) = load_from(file, file_len, path, None)?;
+    map.deferred = false;
+    map.rebuild_screen();
     let records = map.len();
     let report = LoadReport {
         path: path.to_path_buf(),
         created: false,
         created_unix_ns: header.created_unix_ns,
         records,
+        version: header.version,
+        format: header.format,
         torn_tail,
     };
     Ok((map, report))
@@ -537,6 +636,8 @@ pub struct MapFile {
     file: File,
     policy: FlushPolicy,
     spec: MapSpec,
+    precision: Precision,
+    created_unix_ns: u64,
     end: u64,
     unsynced: u32,
     buf: Vec<u8>,
@@ -577,9 +678,54 @@ impl MapFile {
     /// Reads only the header of the map file at `path` (model, layer, dim), without modifying
     /// it: what a writer that learns its spec from the file passes to [`DurableMap::open`].
     pub fn read_spec(path: impl AsRef<Path>) -> Result<MapSpec, MapFileError> {
+        Ok(Self::read_header_info(path)?.0)
+    }
+
+    /// Reads only the header of the map file at `path`: its spec, its format (precision,
+    /// projection) and its version, without modifying it.
+    pub fn read_header_info(
+        path: impl AsRef<Path>,
+    ) -> Result<(MapSpec, MapFormat, u32), MapFileError> {
         let path = path.as_ref();
         let mut file = File::open(path).map_err(io_err(path, "open"))?;
-        Ok(read_header(&mut file, path)?.spec)
+        let h = read_header(&mut file, path)?;
+        Ok((h.spec, h.format, h.version))
+    }
+
+    /// Writes the records of the map file `from` (any version this build reads, e.g. version
+    /// 1) into a new file `to` in the current version, with `format` (a precision other than the
+    /// old file's rounds the values; the projection id is recorded as given). `from` is never
+    /// modified; `to` must not exist. A torn tail of `from` is not copied. Returns the records
+    /// written.
+    pub fn migrate(
+        from: impl AsRef<Path>,
+        to: impl AsRef<Path>,
+        format: &MapFormat,
+    ) -> Result<usize, MapFileError> {
+        let (from, to) = (from.as_ref(), to.as_ref());
+        let (old, _) = Self::load(from)?;
+        if to.exists() {
+            return Err(MapFileError::Io {
+                path: to.to_path_buf(),
+                op: "create",
+                source: io::Error::new(io::ErrorKind::AlreadyExists, "the new map file exists"),
+            });
+        }
+        let (mut new, _) = DurableMap::open_with(to, old.spec(), format, FlushPolicy::Never)?;
+        for r in old.records() {
+            new.insert(r.seq, r.timestamp_ns, r.descriptor).map_err(|e| match e {
+                InsertError::File(f) => f,
+                InsertError::Rejected(e) => MapFileError::Corrupt {
+                    path: from.to_path_buf(),
+                    index: new.map().len() as u64,
+                    offset: 0,
+                    reason: e.to_string(),
+                    valid_before: new.map().len(),
+                },
+            })?;
+        }
+        new.sync()?;
+        Ok(new.map().len())
     }
 
     /// Opens the map file at `path` for appending, creating it (with its header) when absent.
@@ -593,6 +739,7 @@ impl MapFile {
     pub(crate) fn open(
         path: impl AsRef<Path>,
         spec: &MapSpec,
+        format: &MapFormat,
         policy: FlushPolicy,
     ) -> Result<(MapFile, Map, LoadReport), MapFileError> {
         let path = path.as_ref();
@@ -605,7 +752,7 @@ impl MapFile {
         let created = match path.try_exists() {
             Ok(true) => false,
             Ok(false) => {
-                create_file(path, spec)?;
+                create_file(path, spec, format)?;
                 true
             }
             Err(e) => {
@@ -628,7 +775,7 @@ impl MapFile {
         }
         let file_len = file.metadata().map_err(io_err(path, "stat"))?.len();
         let (map, header, good_end, mut torn_tail) =
-            load_from(&mut file, file_len, path, Some(spec))?;
+            load_from(&mut file, file_len, path, Some((spec, format)))?;
         if let Some(t) = torn_tail.as_mut() {
             t.saved_to = Some(save_tail(&mut file, path, t)?);
             file.set_len(good_end).map_err(io_err(path, "truncate torn tail"))?;
@@ -648,6 +795,8 @@ impl MapFile {
             created,
             created_unix_ns: header.created_unix_ns,
             records,
+            version: header.version,
+            format: header.format.clone(),
             torn_tail,
         };
         let mf = MapFile {
@@ -655,9 +804,11 @@ impl MapFile {
             file,
             policy,
             spec: spec.clone(),
+            precision: format.precision,
+            created_unix_ns: header.created_unix_ns,
             end: good_end,
             unsynced: 0,
-            buf: Vec::with_capacity(record_len(spec.dim)),
+            buf: Vec::with_capacity(record_len_as(spec.dim, format.precision)),
             poisoned: None,
             flusher,
         };
@@ -675,6 +826,11 @@ impl MapFile {
     /// Current file length in bytes (header plus whole records).
     pub fn len_bytes(&self) -> u64 {
         self.end
+    }
+    /// Creation time stored in the header (ns since the Unix epoch): with the path, what
+    /// identifies this file to the index saved beside it.
+    pub fn created_unix_ns(&self) -> u64 {
+        self.created_unix_ns
     }
 
     /// Appends one record and applies the flush policy; when this returns `Ok` the record is
@@ -699,7 +855,7 @@ impl MapFile {
                 in_config: descriptor.len().to_string(),
             });
         }
-        encode_record(&mut self.buf, seq, timestamp_ns, descriptor);
+        encode_record(&mut self.buf, self.precision, seq, timestamp_ns, descriptor);
         if let Err(e) = self.file.write_all(&self.buf) {
             // Undo a partial write so that the file still ends on a record boundary.
             let undo = self
@@ -770,8 +926,8 @@ impl Drop for MapFile {
 /// Creates a new map file holding only its header, atomically: the header is written and synced
 /// to a temporary file that is then hard-linked to `path` (which fails if `path` appeared in the
 /// meantime, so an existing file is never replaced).
-fn create_file(path: &Path, spec: &MapSpec) -> Result<(), MapFileError> {
-    let header = encode_header(spec, unix_ns_now(), path)?;
+fn create_file(path: &Path, spec: &MapSpec, format: &MapFormat) -> Result<(), MapFileError> {
+    let header = encode_header(spec, format, unix_ns_now(), path)?;
     let mut tmp_name = path.as_os_str().to_owned();
     tmp_name.push(format!(".creating-{}", std::process::id()));
     let tmp = PathBuf::from(tmp_name);
@@ -840,7 +996,15 @@ pub enum InsertError {
 pub struct DurableMap {
     map: Map,
     file: MapFile,
+    /// Where the approximate index is saved, and how many rows its saved copy covers.
+    index_file: PathBuf,
+    index_saved: usize,
+    index_report: Option<IndexReport>,
 }
+
+/// Rows inserted since the index file was saved after which it is saved again (at least; and
+/// at least an eighth of the map): what a restart after `kill -9` rebuilds at most.
+pub const INDEX_SAVE_EVERY: usize = 20_000;
 
 impl DurableMap {
     /// Opens the map file at `path` for appending, creating it (with its header) when absent,
@@ -858,10 +1022,107 @@ impl DurableMap {
         spec: &MapSpec,
         policy: FlushPolicy,
     ) -> Result<(Self, LoadReport), MapFileError> {
-        let (file, map, report) = MapFile::open(path, spec, policy)?;
-        Ok((Self { map, file }, report))
+        Self::open_with(path, spec, &MapFormat::default(), policy)
     }
-    /// Validates, persists and adds one record. `Ok` = acknowledged.
+
+    /// [`DurableMap::open`] for a map whose values are stored as `format` says (precision,
+    /// projection id); an existing file must have the same format (else `Mismatch`, naming the
+    /// field, both values and the file, which is not modified). Searched exactly.
+    pub fn open_with(
+        path: impl AsRef<Path>,
+        spec: &MapSpec,
+        format: &MapFormat,
+        policy: FlushPolicy,
+    ) -> Result<(Self, LoadReport), MapFileError> {
+        Self::open_indexed(path, spec, format, policy, IndexOptions::exact())
+    }
+
+    /// [`DurableMap::open_with`], the map searched as `index` says. With an approximate index
+    /// (now, or once `auto` reaches its size) the graph is reloaded from `<path>.index` when that
+    /// file matches the map file (`docs/MAPFILE.md`, The index file) and the records after it
+    /// are added; otherwise it is rebuilt from the map file. Either way no place is lost: the
+    /// map file is the record, the index file a cache. [`DurableMap::index_report`] says what was
+    /// done (and why an index file was refused).
+    pub fn open_indexed(
+        path: impl AsRef<Path>,
+        spec: &MapSpec,
+        format: &MapFormat,
+        policy: FlushPolicy,
+        index: IndexOptions,
+    ) -> Result<(Self, LoadReport), MapFileError> {
+        let path = path.as_ref();
+        let (file, mut map, report) = MapFile::open(path, spec, format, policy)?;
+        let index_file = index_path(path);
+        map.deferred = false;
+        map.index = index;
+        let mut dm = Self { map, file, index_file, index_saved: 0, index_report: None };
+        if index.kind.approximate_at(dm.map.len(), spec.dim) {
+            dm.start_index()?;
+        } else {
+            dm.map.rebuild_screen();
+        }
+        Ok((dm, report))
+    }
+
+    /// Loads the graph from the index file (or rebuilds it), recording what happened.
+    fn start_index(&mut self) -> Result<(), MapFileError> {
+        let t0 = std::time::Instant::now();
+        let params = self.map.index.params;
+        let created = self.file.created_unix_ns();
+        let (loaded, refused) = match indexfile::load(&self.map, created, params, &self.index_file)
+        {
+            Ok(a) => (a, None),
+            Err(why) => (None, Some(why)),
+        };
+        let from = loaded.as_ref().map_or(0, |a| a.len());
+        let ann_err = |e: MapError| MapFileError::Io {
+            path: self.index_file.clone(),
+            op: "build the approximate index",
+            source: io::Error::other(e.to_string()),
+        };
+        self.map.start_ann(loaded).map_err(ann_err)?;
+        self.index_saved = from;
+        self.index_report = Some(IndexReport {
+            path: self.index_file.clone(),
+            loaded: from,
+            added: self.map.len() - from,
+            seconds: t0.elapsed().as_secs_f64(),
+            refused,
+        });
+        Ok(())
+    }
+
+    /// [`Map::set_search_params`] on the map (the search effort of the approximate index).
+    pub fn set_search_params(&mut self, expansion_search: usize, candidates: usize) {
+        self.map.set_search_params(expansion_search, candidates);
+    }
+
+    /// What opening found of the approximate index (`None` while the map is searched
+    /// exactly).
+    pub fn index_report(&self) -> Option<&IndexReport> {
+        self.index_report.as_ref()
+    }
+
+    /// Writes the approximate index to `<map file>.index` now (nothing when exact). Also done
+    /// every [`INDEX_SAVE_EVERY`] inserts (at least an eighth of the map) and on drop.
+    pub fn save_index(&mut self) -> Result<(), MapFileError> {
+        if !self.map.is_approximate() || self.index_saved == self.map.len() {
+            return Ok(());
+        }
+        indexfile::save(&self.map, self.file.created_unix_ns(), &self.index_file).map_err(
+            |reason| MapFileError::Io {
+                path: self.index_file.clone(),
+                op: "save the approximate index",
+                source: io::Error::other(reason),
+            },
+        )?;
+        self.index_saved = self.map.len();
+        Ok(())
+    }
+
+    /// Validates, persists and adds one record. `Ok` = acknowledged. An approximate index that
+    /// fails to take it (the map is then searched exactly) or to be saved is not a failed
+    /// insert: the record is in the file.
     pub fn insert(
         &mut self,
         seq: u64,
@@ -870,7 +1131,21 @@ impl DurableMap {
     ) -> Result<(), InsertError> {
         self.map.check_append(seq, descriptor)?;
         self.file.append(seq, timestamp_ns, descriptor)?;
-        self.map.append(seq, timestamp_ns, descriptor)?;
+        let was_approximate = self.map.is_approximate();
+        match self.map.append(seq, timestamp_ns, descriptor) {
+            Ok(()) | Err(MapError::Ann(_)) => {}
+            Err(e) => return Err(e.into()),
+        }
+        if self.map.is_approximate() {
+            if !was_approximate {
+                // `auto` just built the graph over the whole map
+                self.index_saved = 0;
+            }
+            let every = INDEX_SAVE_EVERY.max(self.map.len() / 8);
+            if self.map.len() - self.index_saved >= every {
+                let _ = self.save_index();
+            }
+        }
         Ok(())
     }
     /// The in-memory map (for searches).
@@ -881,8 +1156,17 @@ impl DurableMap {
     pub fn file(&self) -> &MapFile {
         &self.file
     }
-    /// Forces every inserted record to stable storage.
+    /// Forces every inserted record to stable storage (and saves the approximate index).
     pub fn sync(&mut self) -> Result<(), MapFileError> {
-        self.file.sync()
+        self.file.sync()?;
+        self.save_index()
+    }
+}
+
+impl Drop for DurableMap {
+    fn drop(&mut self) {
+        // Clean close: the index file covers the whole map, so the next open only loads it.
+        // (A failure leaves an older index file, which the next open extends or rebuilds.)
+        let _ = self.save_index();
     }
 }

@@ -13,20 +13,36 @@
 //!   [`Map::distance_rows`] gives a sequence matcher its input: the exact distances from stored
 //!   frames to every older place, batched (`rows.rs`).
 //! - [`MapFile`] / [`DurableMap`]: the append-only, checksummed map file with configurable
-//!   [`FlushPolicy`]; format and guarantees in `docs/MAPFILE.md`.
+//!   [`FlushPolicy`], values stored at a [`Precision`] (f32 or f16) and the projection id in its
+//!   versioned header ([`MapFormat`]); format and guarantees in `docs/MAPFILE.md`.
+//! - [`IndexKind`] / [`IndexOptions`]: exact search, or an approximate index (HNSW, the `usearch`
+//!   crate) whose candidates are re-ranked exactly, saved beside the map file and checked
+//!   against it on reload ([`IndexReport`]); [`Map::candidate_rows`] gives a sequence matcher
+//!   each frame's candidate places with exact distances. `docs/algorithms/search.md`.
 
+mod ann;
+mod approx;
 mod distances;
 mod file;
+mod format;
+mod indexfile;
 mod map;
 mod rows;
 mod screen;
 mod search;
 
+pub use ann::{
+    AUTO_MAX_DIM, AUTO_MIN_PLACES, AnnError, AnnParams, IndexKind, IndexKindParseError,
+    IndexOptions,
+};
 pub use distances::distance_matrix;
 pub use file::{
-    DurableMap, FORMAT_VERSION, FlushPolicy, FlushPolicyParseError, InsertError, LoadReport, MAGIC,
-    MapFile, MapFileError, TornTail, record_len,
+    DurableMap, FORMAT_VERSION, FORMAT_VERSION_1, FlushPolicy, FlushPolicyParseError,
+    INDEX_SAVE_EVERY, InsertError, LoadReport, MAGIC, MapFile, MapFileError, TornTail, record_len,
+    record_len_as,
 };
+pub use format::{F16_MAX, MapFormat, Precision, PrecisionParseError};
+pub use indexfile::{IndexReport, index_path};
 pub use map::{Map, MapError, MapSpec, Match, RecordRef};
 pub use search::{MatRef, Neighbour, knn, knn_single_run};
 

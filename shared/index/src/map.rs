@@ -1,8 +1,11 @@
 //! The in-memory map: descriptor records in insertion order, stored contiguously, with an 8-bit
-//! copy of every descriptor that the map's queries screen before re-scoring exactly
-//! (`crate::screen`).
+//! copy of every descriptor that the map's exact queries screen before re-scoring exactly
+//! (`crate::screen`), or an approximate index whose candidates are re-ranked exactly
+//! (`crate::ann`, `crate::approx`).
 
 use crate::IndexError;
+use crate::ann::{Ann, AnnError, IndexOptions};
+use crate::format::{F16_MAX, Precision};
 use crate::screen::{Codes, Query, knn_screened};
 use crate::search::{MatRef, squared_norms};
 
@@ -65,6 +68,14 @@ pub enum MapError {
     /// A query descriptor is malformed (wrong dim, NaN).
     #[error("query descriptor: {0}")]
     Query(#[from] IndexError),
+    /// A value does not fit the map's f16 codes.
+    #[error(
+        "descriptor for seq {seq} has value {value} at position {position}, beyond the f16 codes' range (±{F16_MAX})"
+    )]
+    OutOfRange { seq: u64, position: usize, value: f32 },
+    /// The approximate index failed.
+    #[error(transparent)]
+    Ann(#[from] AnnError),
 }
 
 fn range_text(first_last: Option<(u64, u64)>) -> String {
@@ -76,30 +87,76 @@ fn range_text(first_last: Option<(u64, u64)>) -> String {
 
 /// The map: records `(seq, timestamp_ns, descriptor)` in insertion order, seqs strictly
 /// increasing, descriptors finite and `spec.dim` long (checked once, on append).
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Map {
     spec: MapSpec,
+    precision: Precision,
     seqs: Vec<u64>,
     stamps: Vec<u64>,
     data: Vec<f32>,
     norms: Vec<f32>,
+    /// The 8-bit screen of the exact search; empty (and not kept) while `ann` answers.
     codes: Codes,
+    pub(crate) index: IndexOptions,
+    pub(crate) ann: Option<Ann>,
+    /// While a file is loaded: appends keep no search structure (built once at the end).
+    pub(crate) deferred: bool,
+}
+
+impl Clone for Map {
+    fn clone(&self) -> Self {
+        let mut m = Self {
+            spec: self.spec.clone(),
+            precision: self.precision,
+            seqs: self.seqs.clone(),
+            stamps: self.stamps.clone(),
+            data: self.data.clone(),
+            norms: self.norms.clone(),
+            codes: self.codes.clone(),
+            index: self.index,
+            ann: self.ann.as_ref().and_then(|a| a.duplicate(self.spec.dim).ok()),
+            deferred: self.deferred,
+        };
+        if self.ann.is_some() && m.ann.is_none() {
+            // the copy could not be made natively: rebuild it (or search exactly)
+            m.ann = Ann::build(m.descriptors(), self.index.params).ok();
+            if m.ann.is_none() {
+                m.rebuild_screen();
+            }
+        }
+        m
+    }
 }
 
 impl Map {
-    /// An empty map.
+    /// An empty map of f32 values, searched exactly.
     pub fn new(spec: MapSpec) -> Result<Self, MapError> {
+        Self::with_precision(spec, Precision::F32)
+    }
+
+    /// An empty map whose values are stored at `precision` (rounded on append), searched
+    /// exactly.
+    pub fn with_precision(spec: MapSpec, precision: Precision) -> Result<Self, MapError> {
         if spec.dim == 0 {
             return Err(MapError::ZeroDim { model: spec.model, layer: spec.layer });
         }
         Ok(Self {
             spec,
+            precision,
             seqs: Vec::new(),
             stamps: Vec::new(),
             data: Vec::new(),
             norms: Vec::new(),
             codes: Codes::default(),
+            index: IndexOptions { kind: crate::IndexKind::Exact, ..IndexOptions::default() },
+            ann: None,
+            deferred: false,
         })
+    }
+
+    /// The precision of the stored values.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// What the map holds.
@@ -126,9 +183,25 @@ impl Map {
     pub fn descriptor_bytes(&self) -> usize {
         self.data.len() * std::mem::size_of::<f32>()
     }
-    /// Bytes of the 8-bit search copy (a quarter of [`Map::descriptor_bytes`], plus 24 bytes a record).
+    /// Bytes of the 8-bit search copy (a quarter of [`Map::descriptor_bytes`], plus 24 bytes a
+    /// record); 0 while the approximate index answers.
     pub fn screen_bytes(&self) -> usize {
         self.codes.bytes()
+    }
+
+    /// Rebuilds the 8-bit screen from the stored descriptors (when the exact search takes over).
+    pub(crate) fn rebuild_screen(&mut self) {
+        let mut codes = Codes::default();
+        codes.reserve(self.len(), self.spec.dim);
+        for row in self.data.chunks_exact(self.spec.dim) {
+            codes.push(row);
+        }
+        self.codes = codes;
+    }
+
+    /// Drops the 8-bit screen (the approximate index answers instead).
+    pub(crate) fn drop_screen(&mut self) {
+        self.codes = Codes::default();
     }
 
     /// Reserves room for `additional` more records (avoids re-allocating a large map while it grows).
@@ -137,7 +210,12 @@ impl Map {
         self.stamps.reserve(additional);
         self.norms.reserve(additional);
         self.data.reserve(additional.saturating_mul(self.spec.dim));
-        self.codes.reserve(additional, self.spec.dim);
+        if !self.deferred
+            && self.ann.is_none()
+            && !self.index.kind.approximate_at(usize::MAX, self.spec.dim)
+        {
+            self.codes.reserve(additional, self.spec.dim);
+        }
     }
 
     /// Checks that `append(seq, _, descriptor)` would succeed, without changing the map.
@@ -155,6 +233,12 @@ impl Map {
             let value = descriptor.get(position).copied().unwrap_or(f32::NAN);
             return Err(MapError::NonFinite { seq, position, value });
         }
+        if self.precision == Precision::F16
+            && let Some(position) = descriptor.iter().position(|v| v.abs() > F16_MAX)
+        {
+            let value = descriptor.get(position).copied().unwrap_or(f32::NAN);
+            return Err(MapError::OutOfRange { seq, position, value });
+        }
         if let Some((first, last)) = self.seq_range()
             && seq <= last
         {
@@ -167,7 +251,11 @@ impl Map {
     }
 
     /// Appends a record; fails (leaving the map unchanged) on a wrong dim, a NaN or infinite
-    /// value, a seq already present, or a seq not greater than the last one.
+    /// value (or, at f16, one beyond its range), a seq already present, or a seq not greater than
+    /// the last one. At f16 the values are rounded to f16 before they are stored. With an
+    /// approximate index the record is added to it (and the index is built when `auto` reaches
+    /// its size); an index failure is returned after the record is stored (the map then answers
+    /// exactly).
     pub fn append(
         &mut self,
         seq: u64,
@@ -175,12 +263,38 @@ impl Map {
         descriptor: &[f32],
     ) -> Result<(), MapError> {
         self.check_append(seq, descriptor)?;
+        let start = self.data.len();
+        match self.precision {
+            Precision::F32 => self.data.extend_from_slice(descriptor),
+            p => self.data.extend(descriptor.iter().map(|&v| p.round(v))),
+        }
+        let stored = self.data.get(start..).unwrap_or_default();
+        let one = MatRef::shape_checked(stored, 1, self.spec.dim)?;
+        self.norms.extend(squared_norms(one));
         self.seqs.push(seq);
         self.stamps.push(timestamp_ns);
-        self.data.extend_from_slice(descriptor);
-        let one = MatRef::shape_checked(descriptor, 1, self.spec.dim)?;
-        self.norms.extend(squared_norms(one));
-        self.codes.push(descriptor);
+        self.after_append()
+    }
+
+    /// Keeps the search structure of the newly appended last row.
+    fn after_append(&mut self) -> Result<(), MapError> {
+        let i = self.len() - 1;
+        let d = self.spec.dim;
+        let row = self.data.get(i * d..(i + 1) * d).unwrap_or_default();
+        if self.deferred {
+            return Ok(());
+        }
+        if let Some(ann) = self.ann.as_mut() {
+            if let Err(e) = ann.push(i, row) {
+                self.ann = None;
+                self.rebuild_screen();
+                return Err(e.into());
+            }
+        } else if self.index.kind.approximate_at(self.len(), d) {
+            self.start_ann(None)?;
+        } else {
+            self.codes.push(row);
+        }
         Ok(())
     }
 
@@ -219,11 +333,11 @@ impl Map {
         MatRef::trusted(&self.data, self.len(), self.spec.dim)
     }
 
-    fn unknown(&self, seq: u64) -> MapError {
+    pub(crate) fn unknown(&self, seq: u64) -> MapError {
         MapError::UnknownSeq { seq, len: self.len(), first_last: self.seq_range() }
     }
 
-    fn to_matches(&self, list: Vec<crate::Neighbour>) -> Vec<Match> {
+    pub(crate) fn to_matches(&self, list: Vec<crate::Neighbour>) -> Vec<Match> {
         list.into_iter()
             .filter_map(|n| {
                 Some(Match {
@@ -244,13 +358,16 @@ impl Map {
         allowed: impl Fn(usize) -> bool + Sync,
     ) -> Result<Vec<Match>, MapError> {
         MatRef::new(query, 1, query.len())?;
+        if let Some(ann) = &self.ann {
+            return Ok(self.to_matches(self.approx_knn(ann, query, k, end, &allowed)?));
+        }
         let mut lists =
             self.screened(&[Query { values: query, end }], k, f64::INFINITY, |_, r| allowed(r));
         Ok(self.to_matches(lists.pop().unwrap_or_default()))
     }
 
     /// The exact k-NN of each query over the map (the 8-bit screen, then exact re-scoring).
-    fn screened(
+    pub(crate) fn screened(
         &self,
         queries: &[Query<'_>],
         k: usize,
@@ -355,6 +472,15 @@ impl Map {
                 values: rec.descriptor,
                 end: self.loop_candidates(seq, exclude_window),
             });
+        }
+        if let Some(ann) = &self.ann {
+            return queries
+                .iter()
+                .map(|q| {
+                    let l = self.approx_knn(ann, q.values, 1, q.end, &|_| true)?;
+                    Ok(self.to_matches(l).into_iter().next())
+                })
+                .collect();
         }
         // Each query's `end` is the loop-closure rule's prefix: no other filter.
         let lists = self.screened(&queries, 1, max_d2, |_, _| true);

@@ -292,19 +292,22 @@ fn flush_policy_text() {
 }
 
 /// Writes a header by hand, exactly as docs/MAPFILE.md lays it out.
+/// A version 2 header as docs/MAPFILE.md lays it out: f32 values, no projection.
 fn handmade_header(model: &str, layer: &str, dim: u32) -> Vec<u8> {
-    let len = 40 + model.len() + layer.len();
+    let len = 46 + model.len() + layer.len();
     let mut h = Vec::new();
     h.extend_from_slice(b"DJVUMAP\0");
-    h.extend_from_slice(&1u32.to_le_bytes());
+    h.extend_from_slice(&2u32.to_le_bytes());
     h.extend_from_slice(&(len as u32).to_le_bytes());
     h.extend_from_slice(&dim.to_le_bytes());
     h.extend_from_slice(&(20 + 4 * dim).to_le_bytes());
     h.extend_from_slice(&42u64.to_le_bytes());
+    h.extend_from_slice(&1u32.to_le_bytes());
     h.extend_from_slice(&(model.len() as u16).to_le_bytes());
     h.extend_from_slice(model.as_bytes());
     h.extend_from_slice(&(layer.len() as u16).to_le_bytes());
     h.extend_from_slice(layer.as_bytes());
+    h.extend_from_slice(&0u16.to_le_bytes());
     let crc = crc32c::crc32c(&h);
     h.extend_from_slice(&crc.to_le_bytes());
     h
@@ -338,6 +341,7 @@ fn documented_layout_is_what_is_read() {
     let h = written.len() - rec.len();
     assert_eq!(&written[h..], &rec[..]);
     assert_eq!(&written[..24], &bytes[..24]);
+    assert_eq!(&written[32..h - 4], &bytes[32..h - 4], "precision, names, projection");
 }
 
 #[test]

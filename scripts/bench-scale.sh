@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The map at scale: for each size, build a map of real projected descriptors plus Gaussian
+# distractors through DurableMap (f16 codes, approximate index), reload it in a fresh process
+# and query it (approximate at several efforts, then exact), then faiss HNSWFlat and IVF-PQ on
+# the same vectors. Results: one JSON line per phase in $OUT/results.jsonl.
+#
+#   scripts/bench-scale.sh [SIZES...]          (default: 10000 100000)
+#   env: DIM=256 CACHE=/work/lead-cache OUT=target/bench-scale THREADS=2 QUERIES=500 REBUILD=1
+#
+# docs/PERFORMANCE.md (Map at scale) records the figures and the machine.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DIM=${DIM:-256}
+CACHE=${CACHE:-/work/lead-cache}
+OUT=${OUT:-target/bench-scale}
+THREADS=${THREADS:-2}
+QUERIES=${QUERIES:-500}
+REBUILD=${REBUILD:-1}
+SIZES=("$@")
+[ ${#SIZES[@]} -gt 0 ] || SIZES=(10000 100000)
+python3 -c "import faiss" 2>/dev/null || { echo "faiss missing: pip install faiss-cpu" >&2; exit 1; }
+cargo build --release -p dejavu-index --example scale
+BIN=$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release/examples/scale
+mkdir -p "$OUT"
+echo "# $(date -u +%FT%TZ) $(hostname) $(nproc) CPUs, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" >> "$OUT/results.jsonl"
+for n in "${SIZES[@]}"; do
+  dir="$OUT/n$n"
+  rb=()
+  [ "$REBUILD" = 1 ] && rb=(--rebuild)
+  "$BIN" build --places "$n" --dim "$DIM" --cache "$CACHE" --out "$dir" --queries "$QUERIES" --threads "$THREADS" "${rb[@]}" | tee -a "$OUT/results.jsonl"
+  "$BIN" query --out "$dir" --threads "$THREADS" | tee -a "$OUT/results.jsonl"
+  python3 scripts/bench-scale-faiss.py "$dir" "$DIM" "$THREADS" | tee -a "$OUT/results.jsonl"
+  rm -f "$dir/base.f32"
+done

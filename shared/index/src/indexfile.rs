@@ -1,0 +1,289 @@
+//! The approximate index saved beside the map file, so that a restart reloads it instead of
+//! rebuilding it: `<map>.index` (the graph, usearch's own format) and `<map>.index.meta` (what
+//! it covers and its checksum). The map file stays the only record of what was acknowledged:
+//! the index file is a cache of it, checked against it on load and rebuilt from it when it does
+//! not match (`docs/MAPFILE.md`, The index file).
+//!
+//! Meta layout (little-endian): magic `DJVUIDX\0`, u32 version = 1, u64 the map file's
+//! creation stamp, u32 dim, u32 quantisation (1 = f32, 2 = f16), u32 connectivity, u32
+//! expansion_add, u64 rows covered `n`, u64 seq of row `n − 1`, u64 index file length, u32
+//! CRC-32C of the index file, u32 CRC-32C of everything before it.
+
+use std::fs::{File, OpenOptions};
+use std::io::{self, Read, Write};
+use std::os::unix::fs::OpenOptionsExt;
+use std::path::{Path, PathBuf};
+
+use crate::ann::{Ann, AnnParams};
+use crate::format::Precision;
+use crate::map::Map;
+
+const MAGIC: [u8; 8] = *b"DJVUIDX\0";
+const VERSION: u32 = 1;
+const META_LEN: usize = 8 + 4 + 8 + 4 + 4 + 4 + 4 + 8 + 8 + 8 + 4 + 4;
+
+/// What loading (or rebuilding) the approximate index found and cost.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IndexReport {
+    /// The index file.
+    pub path: PathBuf,
+    /// Rows taken from the index file (0 when it was absent or refused).
+    pub loaded: usize,
+    /// Rows added from the map file (the whole map when rebuilt).
+    pub added: usize,
+    /// Wall time of loading and adding, seconds.
+    pub seconds: f64,
+    /// Why the index file was not used, when it existed: it is rebuilt from the map file and
+    /// no place is lost.
+    pub refused: Option<String>,
+}
+
+impl std::fmt::Display for IndexReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if let Some(why) = &self.refused {
+            write!(f, "index file {}: {why}; rebuilt from the map file: ", self.path.display())?;
+        } else {
+            write!(f, "index file {}: ", self.path.display())?;
+        }
+        write!(f, "{} places loaded, {} added, in {:.2} s", self.loaded, self.added, self.seconds)
+    }
+}
+
+/// The index file of the map file `map_path`.
+pub fn index_path(map_path: &Path) -> PathBuf {
+    let mut s = map_path.as_os_str().to_owned();
+    s.push(".index");
+    PathBuf::from(s)
+}
+
+fn meta_path(index: &Path) -> PathBuf {
+    let mut s = index.as_os_str().to_owned();
+    s.push(".meta");
+    PathBuf::from(s)
+}
+
+fn tmp_path(p: &Path) -> PathBuf {
+    let mut s = p.as_os_str().to_owned();
+    s.push(format!(".tmp-{}", std::process::id()));
+    PathBuf::from(s)
+}
+
+struct Meta {
+    created: u64,
+    dim: u32,
+    quantization: u32,
+    connectivity: u32,
+    expansion_add: u32,
+    rows: u64,
+    last_seq: u64,
+    file_len: u64,
+    file_crc: u32,
+}
+
+impl Meta {
+    fn encode(&self) -> Vec<u8> {
+        let mut b = Vec::with_capacity(META_LEN);
+        b.extend_from_slice(&MAGIC);
+        b.extend_from_slice(&VERSION.to_le_bytes());
+        b.extend_from_slice(&self.created.to_le_bytes());
+        b.extend_from_slice(&self.dim.to_le_bytes());
+        b.extend_from_slice(&self.quantization.to_le_bytes());
+        b.extend_from_slice(&self.connectivity.to_le_bytes());
+        b.extend_from_slice(&self.expansion_add.to_le_bytes());
+        b.extend_from_slice(&self.rows.to_le_bytes());
+        b.extend_from_slice(&self.last_seq.to_le_bytes());
+        b.extend_from_slice(&self.file_len.to_le_bytes());
+        b.extend_from_slice(&self.file_crc.to_le_bytes());
+        let crc = crc32c::crc32c(&b);
+        b.extend_from_slice(&crc.to_le_bytes());
+        b
+    }
+
+    fn decode(b: &[u8]) -> Result<Self, String> {
+        if b.len() != META_LEN {
+            return Err(format!("meta file is {} bytes, not {META_LEN}", b.len()));
+        }
+        let (body, crc) = b.split_at(META_LEN - 4);
+        let stored = u32::from_le_bytes(crc.try_into().unwrap_or_default());
+        if stored != crc32c::crc32c(body) {
+            return Err("meta file checksum does not match its content".into());
+        }
+        if body.get(..8) != Some(&MAGIC[..]) {
+            return Err("meta file does not start with DJVUIDX".into());
+        }
+        let mut at = 8;
+        let mut u = |n: usize| -> u64 {
+            let v = body.get(at..at + n).unwrap_or_default();
+            at += n;
+            let mut buf = [0u8; 8];
+            buf.get_mut(..v.len()).unwrap_or_default().copy_from_slice(v);
+            u64::from_le_bytes(buf)
+        };
+        let version = u(4) as u32;
+        if version != VERSION {
+            return Err(format!("meta version {version}, this build reads {VERSION}"));
+        }
+        Ok(Self {
+            created: u(8),
+            dim: u(4) as u32,
+            quantization: u(4) as u32,
+            connectivity: u(4) as u32,
+            expansion_add: u(4) as u32,
+            rows: u(8),
+            last_seq: u(8),
+            file_len: u(8),
+            file_crc: u(4) as u32,
+        })
+    }
+}
+
+fn file_crc(path: &Path) -> io::Result<(u64, u32)> {
+    let mut f = File::open(path)?;
+    let mut buf = vec![0u8; 1 << 20];
+    let (mut len, mut crc) = (0u64, 0u32);
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        crc = crc32c::crc32c_append(crc, buf.get(..n).unwrap_or_default());
+        len += n as u64;
+    }
+    Ok((len, crc))
+}
+
+fn path_str(p: &Path) -> Result<&str, String> {
+    p.to_str().ok_or_else(|| format!("path {} is not UTF-8", p.display()))
+}
+
+/// Writes the map's graph to `index` and its meta beside it, each to a temporary file synced
+/// and renamed over the old one (a crash leaves the old pair, the new pair, or a pair whose
+/// checksum fails and is rebuilt). `created` is the map file's creation stamp.
+pub(crate) fn save(map: &Map, created: u64, index: &Path) -> Result<(), String> {
+    let Some(ann) = map.ann() else { return Ok(()) };
+    let rows = ann.len();
+    let last_seq = match rows.checked_sub(1).and_then(|i| map.record_at(i)) {
+        Some(r) => r.seq,
+        None => return Ok(()),
+    };
+    let tmp = tmp_path(index);
+    let meta = meta_path(index);
+    let meta_tmp = tmp_path(&meta);
+    let result = (|| -> Result<(), String> {
+        ann.save(path_str(&tmp)?).map_err(|e| e.to_string())?;
+        let (file_len, crc) = file_crc(&tmp).map_err(|e| format!("read back: {e}"))?;
+        File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| format!("fsync: {e}"))?;
+        let m = Meta {
+            created,
+            dim: map.dim() as u32,
+            quantization: ann.params().quantization.code(),
+            connectivity: ann.params().connectivity as u32,
+            expansion_add: ann.params().expansion_add as u32,
+            rows: rows as u64,
+            last_seq,
+            file_len,
+            file_crc: crc,
+        };
+        let mut f = OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(&meta_tmp)
+            .map_err(|e| format!("create {}: {e}", meta_tmp.display()))?;
+        f.write_all(&m.encode())
+            .and_then(|()| f.sync_all())
+            .map_err(|e| format!("write meta: {e}"))?;
+        // meta first: an index newer than its meta fails the checksum and is rebuilt
+        let _ = std::fs::remove_file(&meta);
+        std::fs::rename(&tmp, index).map_err(|e| format!("rename: {e}"))?;
+        std::fs::rename(&meta_tmp, &meta).map_err(|e| format!("rename meta: {e}"))?;
+        if let Some(dir) = index.parent().filter(|d| !d.as_os_str().is_empty()) {
+            let _ = File::open(dir).and_then(|d| d.sync_all());
+        }
+        Ok(())
+    })();
+    let _ = std::fs::remove_file(&tmp);
+    let _ = std::fs::remove_file(&meta_tmp);
+    result.map_err(|e| format!("index file {}: saving: {e}", index.display()))
+}
+
+/// Reads the graph saved for this map: `Ok(None)` when there is no index file, `Err(why)`
+/// when there is one that does not match the map (another map file, other parameters, more rows
+/// than the map holds, a checksum or content mismatch). The graph covers rows `0..n` of the map,
+/// `n <= map.len()`.
+pub(crate) fn load(
+    map: &Map,
+    created: u64,
+    params: AnnParams,
+    index: &Path,
+) -> Result<Option<Ann>, String> {
+    let meta = meta_path(index);
+    let bytes = match std::fs::read(&meta) {
+        Ok(b) => b,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => {
+            return if index.exists() {
+                Err(format!("{} is missing", meta.display()))
+            } else {
+                Ok(None)
+            };
+        }
+        Err(e) => return Err(format!("reading {}: {e}", meta.display())),
+    };
+    let m = Meta::decode(&bytes)?;
+    if m.created != created {
+        return Err("it was saved for another map file (creation stamps differ)".into());
+    }
+    let q = Precision::from_code(m.quantization).unwrap_or(Precision::F32);
+    if m.dim as usize != map.dim()
+        || q != params.quantization
+        || m.connectivity as usize != params.connectivity
+        || m.expansion_add as usize != params.expansion_add
+    {
+        return Err(format!(
+            "it holds {}-d vectors (connectivity {}, expansion_add {}, quantisation code {}), the configuration asks for {}-d ({}, {}, {})",
+            m.dim,
+            m.connectivity,
+            m.expansion_add,
+            m.quantization,
+            map.dim(),
+            params.connectivity,
+            params.expansion_add,
+            params.quantization.code()
+        ));
+    }
+    let rows = usize::try_from(m.rows).unwrap_or(usize::MAX);
+    if rows > map.len() {
+        return Err(format!("it covers {rows} places, the map file holds {}", map.len()));
+    }
+    let last = rows.checked_sub(1).and_then(|i| map.record_at(i));
+    if last.map(|r| r.seq) != Some(m.last_seq) {
+        return Err(format!(
+            "its place {} is seq {}, not the map's",
+            rows.saturating_sub(1),
+            m.last_seq
+        ));
+    }
+    let (len, crc) = file_crc(index).map_err(|e| format!("reading: {e}"))?;
+    if len != m.file_len || crc != m.file_crc {
+        return Err(format!(
+            "checksum mismatch ({len} bytes, CRC {crc:08x}; the meta says {} bytes, {:08x})",
+            m.file_len, m.file_crc
+        ));
+    }
+    let ann = Ann::load(path_str(index)?, map.dim(), params).map_err(|e| e.to_string())?;
+    if ann.len() != rows {
+        return Err(format!("it holds {} vectors, its meta says {rows}", ann.len()));
+    }
+    // the last covered vector is the map's (at the graph's precision)
+    if let (Some(v), Some(r)) = (ann.vector(rows - 1, map.dim()), last) {
+        let far = v
+            .iter()
+            .zip(r.descriptor)
+            .any(|(a, b)| (a - b).abs() > 1e-3 * b.abs().max(1e-3) + 1e-6);
+        if far {
+            return Err(format!("its vector of place {} is not the map's", rows - 1));
+        }
+    }
+    Ok(Some(ann))
+}
