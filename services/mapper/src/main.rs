@@ -24,6 +24,12 @@
 //! once; the single-frame rule tests it again): a crash may have come between a frame's storing
 //! and its loop test, so decisions are published at least once (a client that must not see one
 //! twice keys them by query seq).
+//! The map is searched as `mapper.index` says (exact, or an HNSW graph re-ranked exactly,
+//! automatically past dejavu-index `AUTO_MIN_PLACES`); the graph is reloaded from
+//! `<map_file>.index` when that file matches the map file, else rebuilt from the map file with a
+//! warning naming it (docs/MAPFILE.md, The index file). A new map file stores `mapper.codes`
+//! (f32 or f16) and records `mapper.projection`; an existing one of another projection, or of
+//! format version 1, is refused naming the file.
 //! A map file that cannot be read (bad magic, header, or a corrupt record followed by valid
 //! ones) stops the mapper with an error naming the file; the file is left as it is. Bad
 //! descriptors (wrong dim, NaN, other protocol version) and bad queries are logged / answered
@@ -36,7 +42,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
-use dejavu_index::{DurableMap, FlushPolicy, MapFile, MapSpec};
+use dejavu_index::{DurableMap, FlushPolicy, IndexOptions, MapFile, MapFormat, MapSpec};
 use dejavu_protocol::names::update_event;
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
@@ -174,19 +180,48 @@ struct Pending {
     recv: u64,
 }
 
+/// The map's search (`mapper.index`, the graph's default parameters).
+fn index_options(cfg: &Config) -> IndexOptions {
+    IndexOptions { kind: cfg.mapper.index, ..IndexOptions::default() }
+}
+
+/// The format of a new map file: `mapper.codes` and `mapper.projection`.
+fn new_format(cfg: &Config) -> MapFormat {
+    MapFormat {
+        precision: cfg.mapper.codes,
+        projection: cfg.mapper.projection.clone().unwrap_or_default(),
+    }
+}
+
+/// Logs what opening found of the approximate index (a refused index file is a warning: it
+/// was rebuilt from the map file, no place lost).
+fn log_index(dm: &DurableMap) {
+    match dm.index_report() {
+        Some(r) if r.refused.is_some() => warn!("{r}"),
+        Some(r) => info!("{r}"),
+        None => {}
+    }
+}
+
 /// Opens an existing map file (refusing a corrupt one, untouched), or returns None when absent.
-fn open_existing(path: &Path, policy: FlushPolicy) -> Result<Option<DurableMap>> {
+fn open_existing(cfg: &Config) -> Result<Option<DurableMap>> {
+    let path = cfg.mapper.map_file.as_path();
     if !path.exists() {
         return Ok(None);
     }
     // The spec comes from the file's own header; DurableMap::open then refuses a bad header or a
     // corrupt record without modifying the file (docs/MAPFILE.md), so the map is read once.
+    // The file keeps its precision; its projection must be the configuration's.
     let refuse =
         || format!("map file {}: refusing to start (the file is left untouched)", path.display());
-    let spec = MapFile::read_spec(path).map_err(|e| permanent(format!("{}: {e}", refuse())))?;
-    let (dm, report) = DurableMap::open(path, &spec, policy)
-        .map_err(|e| permanent(format!("{}: {e}", refuse())))?;
+    let (spec, format, _) =
+        MapFile::read_header_info(path).map_err(|e| permanent(format!("{}: {e}", refuse())))?;
+    let want = MapFormat { precision: format.precision, ..new_format(cfg) };
+    let (dm, report) =
+        DurableMap::open_indexed(path, &spec, &want, cfg.mapper.flush, index_options(cfg))
+            .map_err(|e| permanent(format!("{}: {e}", refuse())))?;
     info!("{report}");
+    log_index(&dm);
     Ok(Some(dm))
 }
 
@@ -242,7 +277,7 @@ fn run(config: &Path) -> Result<()> {
             },
         )?;
     }
-    let map = open_existing(&cfg.mapper.map_file, cfg.mapper.flush)?;
+    let map = open_existing(&cfg)?;
     if let Some(m) = &map
         && m.map().spec().layer != cfg.mapper.layer
     {
@@ -290,6 +325,8 @@ fn run(config: &Path) -> Result<()> {
         threshold = ?cfg.mapper.threshold,
         exclude_window = cfg.mapper.exclude_window,
         flush = %cfg.mapper.flush,
+        index = %cfg.mapper.index,
+        approximate = m.map.as_ref().is_some_and(|d| d.map().is_approximate()),
         "mapper started"
     );
     // A (re)started mapper: the extractor forgets the acks it waited for, ingest sends again
@@ -472,10 +509,16 @@ impl Mapper {
                 layer: h.layer.as_str().to_owned(),
                 dim: payload.len(),
             };
-            let (dm, report) =
-                DurableMap::open(&self.cfg.mapper.map_file, &spec, self.cfg.mapper.flush)
-                    .with_context(|| format!("map file {}", self.cfg.mapper.map_file.display()))?;
+            let (dm, report) = DurableMap::open_indexed(
+                &self.cfg.mapper.map_file,
+                &spec,
+                &new_format(&self.cfg),
+                self.cfg.mapper.flush,
+                index_options(&self.cfg),
+            )
+            .with_context(|| format!("map file {}", self.cfg.mapper.map_file.display()))?;
             info!("{report}");
+            log_index(&dm);
             self.model = spec.model;
             self.map = Some(dm);
         }

@@ -162,6 +162,22 @@ pub struct MapperConfig {
     /// "never" (dejavu-index `FlushPolicy`; guarantees in docs/MAPFILE.md).
     #[serde(default = "default_flush")]
     pub flush: dejavu_index::FlushPolicy,
+    /// Which search answers the map's queries: "exact" (every answer the true nearest),
+    /// "approximate" (an HNSW graph, candidates re-ranked exactly, saved beside the map file as
+    /// `<map_file>.index`) or "auto" (exact below dejavu-index `AUTO_MIN_PLACES` places or
+    /// above `AUTO_MAX_DIM` values, approximate beyond). docs/algorithms/search.md.
+    #[serde(default)]
+    pub index: dejavu_index::IndexKind,
+    /// Precision of the stored descriptor values: "f32" or "f16" (half the memory and disk;
+    /// distances computed exactly on the stored codes). Only for a new map file: an existing
+    /// one keeps its own, and one of another precision is refused naming the file.
+    #[serde(default)]
+    pub codes: dejavu_index::Precision,
+    /// Identity of the projection the descriptors are made with (e.g. the projection file's
+    /// content id), recorded in a new map file's header; a map file recording another is
+    /// refused naming the file. Absent: the layer's raw output.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub projection: Option<String>,
     /// Frames just before the query that may not be matched (the same rule as `dejavu eval`).
     pub exclude_window: u64,
     /// Which rule decides loop closures: "sequence" (the online sequence matcher, decisions
@@ -790,6 +806,8 @@ threshold = 1.0
             ("[mapper]", "[model]\nbackend = \"tpu\"\n[mapper]", "model.backend"),
             ("[source]", "[transport]\nframe_buffer = 0\n[source]", "transport.frame_buffer"),
             ("threshold = 1.0", "threshold = 1.0\nflush = \"sometimes\"", "flush"),
+            ("threshold = 1.0", "threshold = 1.0\nindex = \"hnsw\"", "index"),
+            ("threshold = 1.0", "threshold = 1.0\ncodes = \"int4\"", "codes"),
             ("threshold = 1.0", "threshold = 1.0\nsearch_batch = 0", "mapper.search_batch"),
             (
                 "threshold = 1.0",
