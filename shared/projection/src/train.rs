@@ -229,10 +229,8 @@ pub fn random_orthogonal(
     )
 }
 
-/// Default whitening shrinkage ρ of `dejavu train-projection` (docs/algorithms/projection.md).
-pub const DEFAULT_SHRINKAGE: f64 = 0.1;
-/// Default: signed square root of the input.
-pub const DEFAULT_INPUT_SQRT: bool = false;
+/// Default: signed square root of the input (docs/algorithms/projection.md).
+pub const DEFAULT_INPUT_SQRT: bool = true;
 /// Default: signed square root of the output.
 pub const DEFAULT_OUTPUT_SQRT: bool = false;
 /// Default: L2 normalisation of the output.

@@ -39,12 +39,11 @@ pub struct Args {
     /// PCA with whitening, or a data-independent orthogonal random projection.
     #[arg(long, value_enum, default_value_t = KindArg::Pca)]
     pub kind: KindArg,
-    /// Whitening shrinkage ρ: output i is weighted 1/sqrt(λᵢ + ρ·mean λ); 0 = full whitening.
-    #[arg(long, default_value_t = dejavu_projection::train::DEFAULT_SHRINKAGE)]
-    pub shrinkage: f64,
-    /// No whitening (plain PCA).
+    /// Whiten, with shrinkage ρ: output i is weighted 1/sqrt(λᵢ + ρ·mean λ) (0 = full
+    /// whitening). Absent: no whitening, the default (it lost AP on every held-out pairing
+    /// measured, docs/algorithms/projection.md).
     #[arg(long)]
-    pub no_whiten: bool,
+    pub shrinkage: Option<f64>,
     /// Signed square root (then L2) of the layer's descriptor before projecting.
     #[arg(long, default_value_t = dejavu_projection::train::DEFAULT_INPUT_SQRT, action = clap::ArgAction::Set)]
     pub input_sqrt: bool,
@@ -126,7 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         KindArg::Pca => {
             let params = PcaParams {
                 dim: args.dim,
-                shrinkage: (!args.no_whiten).then_some(args.shrinkage),
+                shrinkage: args.shrinkage,
                 input_sqrt: args.input_sqrt,
                 output_sqrt: args.output_sqrt,
                 output_l2: args.output_l2,
