@@ -44,7 +44,7 @@ CASES=(
   "missing source folder|source.folders|t.replace('corridor/query', 'corridor/nonesuch')"
 )
 
-ms() { date +%s%N | awk '{print int($1 / 1000000)}'; }
+ms() { echo $(( $(date +%s%N) / 1000000 )); }
 printf '| refusal | key | runs | min s | max s | exit status | names the key | map absent |\n'
 printf '| --- | --- | ---: | ---: | ---: | --- | --- | --- |\n'
 all_ok=0

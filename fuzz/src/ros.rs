@@ -1,6 +1,6 @@
 //! The ROS 2 bag targets, over `dejavu_ingest`: `bag` (an MCAP file read as the bag source
 //! reads it: summary or scan, the image topics, each topic's messages, each message decoded
-//! into a frame) and `cdr` (one message, `sensor_msgs/msg/Image` and `CompressedImage`, through
+//! into a frame, a compressed one as far as its size) and `cdr` (one message, `sensor_msgs/msg/Image` and `CompressedImage`, through
 //! the CDR reader and the pixel writers). A finding is a panic, an abort (an allocation past the
 //! memory cap), a hang, or an error that does not name the file.
 
@@ -35,8 +35,10 @@ impl Scratch {
     }
 }
 
-/// Decodes one message of `kind` into a frame, as `bag_source` does; the error, if any.
-fn decode(kind: ImageKind, data: &[u8]) -> Result<(), RosError> {
+/// Decodes one message of `kind` into a frame, as `bag_source` does; the error, if any. With
+/// `pixels` false a compressed image stops at its decoder's size (the `bag` target, whose inputs
+/// are about the container: the `cdr` target decodes the pixels).
+fn decode(kind: ImageKind, data: &[u8], pixels: bool) -> Result<(), RosError> {
     match kind {
         ImageKind::Raw => {
             let img = RawImage::parse(data)?;
@@ -53,7 +55,7 @@ fn decode(kind: ImageKind, data: &[u8]) -> Result<(), RosError> {
                 .checked_mul(h as usize)
                 .and_then(|p| p.checked_mul(dec.pixel_format().channels()))
                 .unwrap_or(usize::MAX);
-            if n > 0 && n <= MAX_FRAME_BYTES {
+            if pixels && n > 0 && n <= MAX_FRAME_BYTES {
                 dec.write_into(&mut vec![0u8; n])?;
             }
         }
@@ -86,7 +88,7 @@ pub fn bag(input: &[u8], path: &Path) -> Option<String> {
                 Ok(m) => m,
                 Err(e) => return Some(e.to_string()),
             };
-            if let Err(source) = decode(kind, &m.data) {
+            if let Err(source) = decode(kind, &m.data, false) {
                 let e = BagError::Message {
                     path: bag.path.clone(),
                     topic: t.topic.clone(),
@@ -103,8 +105,8 @@ pub fn bag(input: &[u8], path: &Path) -> Option<String> {
 /// The `cdr` entry point: the message as either image type (errors are about the message; the
 /// bag source names the file around them).
 pub fn cdr(input: &[u8]) -> Option<String> {
-    let raw = decode(ImageKind::Raw, input).err();
-    let compressed = decode(ImageKind::Compressed, input).err();
+    let raw = decode(ImageKind::Raw, input, true).err();
+    let compressed = decode(ImageKind::Compressed, input, true).err();
     raw.or(compressed).map(|e| format!("{}: {e}", crate::targets::FILE))
 }
 
@@ -218,7 +220,7 @@ mod tests {
     fn the_seeds_are_read_whole() {
         for (i, s) in cdr_seeds().iter().enumerate() {
             let kind = if i < 4 { ImageKind::Raw } else { ImageKind::Compressed };
-            assert!(decode(kind, s).is_ok(), "cdr seed {i}");
+            assert!(decode(kind, s, true).is_ok(), "cdr seed {i}");
             assert!(cdr(s).is_some_and(|e| e.contains(crate::targets::FILE)), "cdr seed {i}");
         }
         let scratch = Scratch::new().expect("scratch");

@@ -165,6 +165,25 @@ fn a_mapper_killed_after_the_end_of_stream_was_sent_ends_the_run_with_every_fram
     kill_after("dejavu-mapper", 30, FRAMES as usize - 12, "-end");
 }
 
+/// At a rate the extractor cannot keep (its queue full when ingest reaches the end), the end of
+/// stream waits for a place in the queue like a frame: it once went on top and overwrote the
+/// oldest frame, which the mapper then refused a gap for and ingest sent again.
+#[test]
+fn the_end_of_stream_never_overwrites_a_frame() {
+    let p = TestPipeline::new("eos-full", "fps = 100", 0.68, 30);
+    let out = p.up().wait_with_output().unwrap_or_else(|e| panic!("dejavu up: {e}"));
+    let (stdout, stderr) =
+        (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "dejavu up failed: {}\n{stdout}\n{stderr}", out.status);
+    assert!(
+        stdout.contains("gap refusals: 0 "),
+        "no frame lost on the way, not even one sent again:\n{stdout}\n{stderr}"
+    );
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(seqs, (0..FRAMES).collect::<Vec<u64>>());
+}
+
 #[test]
 fn killed_mapper_loses_nothing_at_fps_0() {
     kill_mid_run("dejavu-mapper", 0);

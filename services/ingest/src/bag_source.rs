@@ -41,11 +41,9 @@ pub fn run(cfg: &Config, bag: &Bag, topic: usize, link: &mut Link<'_>, first: u6
             break;
         }
         seq = m.index;
-        let stop = if period_ns > 0 {
-            link.wait_until(t_start + (seq - first) * period_ns)?
-        } else {
-            link.wait_credit(u64::from(cfg.source.in_flight))?
-        };
+        // at a fixed rate too, never more frames outstanding than the extractor's queue holds
+        let stop = (period_ns > 0 && link.wait_until(t_start + (seq - first) * period_ns)?)
+            || link.wait_credit(Link::window(cfg))?;
         if stop {
             break;
         }

@@ -196,7 +196,7 @@ impl GstSource {
             if cfg.source.max_frames > 0 && seq >= cfg.source.max_frames {
                 break;
             }
-            if link.wait_credit(u64::from(cfg.source.in_flight))? {
+            if link.wait_credit(crate::link::Link::window(cfg))? {
                 break;
             }
             let sample = loop {

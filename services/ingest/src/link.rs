@@ -164,8 +164,24 @@ impl<'a> Link<'a> {
         Ok(())
     }
 
-    /// Sends the end-of-stream frame (`seq`: the next seq) and waits (bounded) for the drain.
-    pub fn finish(&mut self, seq: u64) -> Result<()> {
+    /// At most this many frames outstanding: `source.in_flight` when paced by credits; at a
+    /// fixed rate what the extractor's queue holds (a frame sent on top would overwrite the
+    /// oldest).
+    pub fn window(cfg: &dejavu_protocol::Config) -> u64 {
+        if cfg.source.fps > 0.0 {
+            cfg.transport.frame_buffer.max(1) as u64
+        } else {
+            u64::from(cfg.source.in_flight)
+        }
+    }
+
+    /// Sends the end-of-stream frame (`seq`: the next seq) once fewer than `window` frames are
+    /// outstanding (it takes a place in the extractor's queue like a frame), and waits (bounded)
+    /// for the drain.
+    pub fn finish(&mut self, seq: u64, window: u64) -> Result<()> {
+        if self.wait_credit(window)? {
+            return Ok(());
+        }
         let mut eos = self
             .publisher
             .loan_slice_uninit(0)

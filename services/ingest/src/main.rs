@@ -251,6 +251,16 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
         }
         if at_end(seq) {
             if eos_sent.is_none() {
+                // The end of stream takes a place in the extractor's queue like a frame: sent on
+                // top of a full queue it would overwrite the oldest frame (lost, then sent again
+                // after the mapper's gap refusal), so it waits for a credit as a frame does.
+                pacer.drain_events()?;
+                if pacer.credits.in_flight() >= window {
+                    if pacer.wait(Duration::from_millis(100))?.stop {
+                        break;
+                    }
+                    continue;
+                }
                 // end of stream: the mapper acknowledges it once every frame before it is stored
                 let mut eos = publisher
                     .loan_slice_uninit(0)

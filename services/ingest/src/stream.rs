@@ -67,7 +67,7 @@ pub fn run(cfg: &Config, opened: Opened, resume_after: Option<u64>) -> Result<()
         #[cfg(feature = "gstreamer")]
         Opened::Gst(src) => src.run(cfg, &mut link, first)?,
     };
-    link.finish(next)
+    link.finish(next, Link::window(cfg))
 }
 
 #[cfg(test)]

@@ -108,11 +108,16 @@ impl Supervisor {
         let run = RunFolder::create(&lock.folder, &cfg.to_toml()?)?;
         if let Some(d) = cfg.mapper.map_file.parent() {
             use std::os::unix::fs::DirBuilderExt;
-            std::fs::DirBuilder::new()
-                .recursive(true)
-                .mode(0o700)
-                .create(d)
-                .with_context(|| format!("create map folder {}", d.display()))?;
+            std::fs::DirBuilder::new().recursive(true).mode(0o700).create(d).map_err(|e| {
+                Permanent {
+                    service: "dejavu up",
+                    message: format!(
+                        "mapper.map_file = {}: cannot create its folder {}: {e}",
+                        cfg.mapper.map_file.display(),
+                        d.display()
+                    ),
+                }
+            })?;
         }
         let signals =
             Signals::new([SIGCHLD, SIGINT, SIGTERM]).context("install signal handlers")?;
@@ -185,9 +190,13 @@ impl Supervisor {
         let t = Instant::now();
         loop {
             let mut up = false;
-            ready
-                .timed_wait(|_| up = true, Duration::from_millis(200))
-                .map_err(|e| anyhow!("frames/done wait: {e:?}"))?;
+            // a child's exit (SIGCHLD) interrupts the wait: no error, its status is read below
+            // (iceoryx2's ListenerWaitError::InterruptSignal; this crate does not name iceoryx2)
+            if let Err(e) = ready.timed_wait(|_| up = true, Duration::from_millis(200))
+                && format!("{e:?}") != "InterruptSignal"
+            {
+                bail!("frames/done wait: {e:?}");
+            }
             if up {
                 break;
             }
