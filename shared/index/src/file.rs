@@ -692,11 +692,11 @@ impl MapFile {
         Ok((h.spec, h.format, h.version))
     }
 
-    /// Writes the records of the map file `from` (any version this build reads, e.g. version
-    /// 1) into a new file `to` in the current version, with `format` (a precision other than the
-    /// old file's rounds the values; the projection id is recorded as given). `from` is never
-    /// modified; `to` must not exist. A torn tail of `from` is not copied. Returns the records
-    /// written.
+    /// Writes the records of the map file `from` (any version this build reads, such as the
+    /// first) into a new file `to` in the current version, with `format` (a precision other than
+    /// the old file's rounds the values; the projection id is recorded as given). `from` is
+    /// never modified; `to` must not exist. A torn tail of `from` is not copied. Returns the
+    /// records written.
     pub fn migrate(
         from: impl AsRef<Path>,
         to: impl AsRef<Path>,
