@@ -11,6 +11,7 @@ use dejavu_telemetry::StageSummary;
 pub const DEJAVU_TEXT_CAPACITY: usize = 64;
 /// Most stage summaries a `dejavu_map_stats` carries.
 pub const DEJAVU_MAX_STAGES: usize = 16;
+const _: () = assert!(DEJAVU_MAX_STAGES >= dejavu_protocol::MAX_STAGES);
 /// `match_seq` of a decision that found no place (`UINT64_MAX`).
 pub const DEJAVU_NO_SEQ: u64 = u64::MAX;
 
@@ -271,7 +272,6 @@ mod tests {
         assert_eq!(DEJAVU_NO_SEQ, dejavu_protocol::NO_SEQ);
         assert_eq!(DEJAVU_MATCHER_SEQUENCE, matcher::SEQUENCE);
         assert_eq!(DEJAVU_MATCHER_SINGLE, matcher::SINGLE);
-        assert!(DEJAVU_MAX_STAGES >= dejavu_protocol::MAX_STAGES);
         for code in decision::ALL {
             // SAFETY: static NUL-terminated strings.
             let ours = unsafe { CStr::from_ptr(dejavu_decision_name(code)) };
