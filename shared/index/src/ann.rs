@@ -30,8 +30,9 @@ pub enum IndexKind {
 }
 
 /// Places from which `auto` builds and uses the approximate index. Below it the exact search
-/// of a 256-d map answers within ~1 ms on one core (docs/PERFORMANCE.md, Map at scale: 0.4 ms
-/// at 10^4 places, 5 ms at 10^5), is exact, and costs no index building nor index file.
+/// of a 256-d map answers in about a millisecond (docs/PERFORMANCE.md, Map at scale: 0.75 ms
+/// p50 at 10^4 places, 31 ms at 10^5, on a loaded machine), is exact, and needs no index
+/// building nor index file.
 pub const AUTO_MIN_PLACES: usize = 20_000;
 
 /// Longest descriptors `auto` indexes approximately. Beyond it (e.g. the raw 50 176-d pool5
