@@ -15,8 +15,9 @@
 # not count: the run is made again, up to 2 * RUNS tries per cell. A `dejavu up` that has not
 # exited after KILL_RUN_LIMIT seconds (default 300) is interrupted and counted as failed.
 # Prints one line per run, then a table per (service, fps): runs killed mid-run, frames lost and
-# duplicated, runs failed, and the mapper's gap refusals (frames lost on the way and sent again:
-# no loss in the map, but each is a frame the transport dropped). Logs of failed runs are kept in KILL_OUT (default a temp folder).
+# duplicated, runs failed, and the mapper's gap refusals (descriptors refused because a frame
+# before them had not arrived, sent again after: no loss in the map, but a frame the transport
+# dropped or a stale one of a killed process). Logs of failed runs are kept in KILL_OUT (default a temp folder).
 # Release build first: cargo build --release --bins. Run it niced on a shared machine:
 #   nice -n 10 scripts/kill-test.sh all 20 0,30,100
 set -euo pipefail
