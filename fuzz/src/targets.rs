@@ -157,8 +157,7 @@ impl Target {
             Parser::Bag => (crate::ros::bag_seeds()?, &[], 1 << 16),
             Parser::Cdr => (crate::ros::cdr_seeds(), &[], 1 << 16),
         };
-        let scratch =
-            if parser == Parser::Bag { Some(crate::ros::Scratch::new()?) } else { None };
+        let scratch = if parser == Parser::Bag { Some(crate::ros::Scratch::new()?) } else { None };
         Ok(Target { parser, seeds, tokens, max_len, net, shapes, scratch })
     }
 

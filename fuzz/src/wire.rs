@@ -103,7 +103,9 @@ pub fn run(input: &[u8]) -> Result<(), String> {
             let (c, _) = split::<LoopClosure>(rest);
             let _ = (c.status_name(), c.matched(), c.is_accepted(), format!("{c:?}"));
             match c.validate() {
-                Ok(()) if c.layer.try_as_str().is_err() => Err("closure with a bad layer name validated".into()),
+                Ok(()) if c.layer.try_as_str().is_err() => {
+                    Err("closure with a bad layer name validated".into())
+                }
                 Ok(()) => Ok(()),
                 Err(e) => named(e),
             }
@@ -126,7 +128,8 @@ pub fn run(input: &[u8]) -> Result<(), String> {
         }
         Kind::Response => {
             let (r, _) = split::<ResponseHeader>(rest);
-            let _ = (r.stages().len(), r.message.as_str(), status::name(r.status), format!("{r:?}"));
+            let _ =
+                (r.stages().len(), r.message.as_str(), status::name(r.status), format!("{r:?}"));
             match r.validate() {
                 Ok(()) => match r.try_stages() {
                     Ok(s) if s.len() == r.stage_count as usize => Ok(()),

@@ -1082,7 +1082,12 @@ mod tests {
         assert!(
             credit_slot(DONE_RESET).is_none() && credit_slot(CREDIT_BASE + CREDIT_SLOTS).is_none()
         );
-        assert!(CREDIT_BASE + CREDIT_SLOTS - 1 <= 255, "configs/iceoryx2.toml event-id-max-value");
+        const {
+            assert!(
+                CREDIT_BASE + CREDIT_SLOTS - 1 <= 255,
+                "configs/iceoryx2.toml event-id-max-value"
+            )
+        };
     }
 
     #[test]
