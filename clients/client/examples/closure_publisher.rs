@@ -11,7 +11,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use dejavu_protocol::names::update_event;
+use dejavu_protocol::update_event;
 use dejavu_protocol::{
     Config, LoopClosure, Name, PROTOCOL_VERSION, Ports, decision, matcher, now_ns,
 };

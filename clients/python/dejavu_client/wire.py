@@ -73,7 +73,7 @@ STAGE_NAMES = {
     9: "end_to_end",
 }
 
-#: Event ids on ``{prefix}/map/updates`` (``dejavu_protocol::names::update_event``).
+#: Event ids on ``{prefix}/map/updates`` (``dejavu_protocol::update_event``).
 UPDATE_CLOSURE = 1
 UPDATE_ACK = 2
 UPDATE_RESPONSE = 3

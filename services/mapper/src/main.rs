@@ -43,8 +43,8 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use dejavu_index::{DurableMap, FlushPolicy, IndexOptions, MapFile, MapFormat, MapSpec};
-use dejavu_protocol::names::update_event;
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
+use dejavu_protocol::update_event;
 use dejavu_protocol::{
     ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, Config, DescriptorHeader, EXIT_PERMANENT,
     FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, MatcherKind, NO_SEQ, Name,

@@ -6,6 +6,7 @@
 //!   several pipelines on one machine are isolated from each other;
 //! * [`messages`]: the `#[repr(C)]` message headers (each with [`PROTOCOL_VERSION`]) that travel
 //!   as iceoryx2 user headers in front of `[u8]` pixel or `[f32]` descriptor slices;
+//! * [`events`]: every event id of the event services (credits, resets, map updates);
 //! * [`config`]: the TOML configuration of a whole pipeline (sources, model, mapper, transport),
 //!   with unknown keys and bad values rejected by name;
 //! * [`ports`]: open/create helpers used by every process, so that service settings (buffer
@@ -17,12 +18,14 @@
 //! [`ProtocolError::VersionMismatch`].
 
 pub mod config;
+pub mod events;
 pub mod messages;
 pub mod names;
 pub mod ports;
 pub mod runtime;
 
 pub use config::{Config, ConfigError, CpuConfig, CpuLayout, LivePolicy, MatcherKind};
+pub use events::{frame_events, update_event};
 pub use messages::*;
 pub use ports::{Ipc, Ports, PortsError};
 

@@ -204,39 +204,6 @@ impl PixelFormat {
     }
 }
 
-/// Event ids between ingest and the extractor: credits and resets on `{prefix}/frames/done`, the
-/// end of ingest's work on `{prefix}/frames/ready` (whose plain notifications say "a frame").
-pub mod frame_events {
-    /// `frames/done`: the extractor (re)started with an empty queue; what ingest sent before is
-    /// lost (ingest forgets its outstanding frames and sends again after the map's end).
-    pub const DONE_RESET: usize = 2;
-    /// `frames/done`: the first credit id. The extractor hands a credit back for each frame it
-    /// took, as `CREDIT_BASE + generation % CREDIT_SLOTS` of the frame: ingest counts its
-    /// outstanding frames per generation, so that credits for frames sent before a reset (or by
-    /// an earlier ingest process) never release frames sent after it.
-    pub const CREDIT_BASE: usize = 16;
-    /// How many credit ids there are (they must stay below iceoryx2's `event-id-max-value`,
-    /// 255 in `configs/iceoryx2.toml`).
-    pub const CREDIT_SLOTS: usize = 128;
-    /// `frames/ready`: ingest is finished: the mapper acknowledged the end of its current
-    /// traversal, so the extractor may exit once it has that acknowledgement too.
-    pub const READY_FINISHED: usize = 3;
-
-    /// The credit id for a frame of `generation`.
-    pub const fn credit(generation: u32) -> usize {
-        CREDIT_BASE + generation as usize % CREDIT_SLOTS
-    }
-
-    /// The generation slot a credit id stands for (`None`: not a credit).
-    pub const fn credit_slot(id: usize) -> Option<usize> {
-        if id >= CREDIT_BASE && id < CREDIT_BASE + CREDIT_SLOTS {
-            Some(id - CREDIT_BASE)
-        } else {
-            None
-        }
-    }
-}
-
 /// Flag bit: the last message of a finite stream (no payload); receivers drain and forward it.
 pub const FLAG_END_OF_STREAM: u32 = 1;
 
@@ -1071,23 +1038,6 @@ mod tests {
             (matcher::name(matcher::SEQUENCE), matcher::name(matcher::SINGLE)),
             ("sequence", "single")
         );
-    }
-
-    #[test]
-    fn credit_ids_cover_every_generation_and_stay_below_the_event_id_limit() {
-        use frame_events::*;
-        assert_eq!(credit_slot(credit(0)), Some(0));
-        assert_eq!(credit_slot(credit(u32::MAX)), Some(u32::MAX as usize % CREDIT_SLOTS));
-        assert_eq!(credit(5), credit(5 + CREDIT_SLOTS as u32));
-        assert!(
-            credit_slot(DONE_RESET).is_none() && credit_slot(CREDIT_BASE + CREDIT_SLOTS).is_none()
-        );
-        const {
-            assert!(
-                CREDIT_BASE + CREDIT_SLOTS - 1 <= 255,
-                "configs/iceoryx2.toml event-id-max-value"
-            )
-        };
     }
 
     #[test]

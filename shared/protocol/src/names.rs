@@ -62,12 +62,3 @@ impl Names {
         self.n("map/query/ready")
     }
 }
-
-/// Event ids on `{p}/map/updates`.
-pub mod update_event {
-    pub const CLOSURE: usize = 1;
-    pub const ACK: usize = 2;
-    pub const RESPONSE: usize = 3;
-    /// Rejected candidates published (one event per loop-test pass).
-    pub const CANDIDATE: usize = 4;
-}

@@ -13,7 +13,7 @@ use std::fmt::Write as _;
 use std::mem::{align_of, offset_of, size_of, size_of_val};
 use std::path::{Path, PathBuf};
 
-use dejavu_protocol::names::{Names, update_event};
+use dejavu_protocol::names::Names;
 use dejavu_protocol::*;
 use iceoryx2::prelude::ZeroCopySend;
 
