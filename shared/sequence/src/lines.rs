@@ -2,7 +2,9 @@
 //! slope `v` that ends at (t, j), advanced by one frame of normalised distances at a time.
 //!
 //! The state is double-buffered (frame t − 1 read, frame t written) so that the update is one
-//! branch-free pass over the places in ascending order, which the compiler vectorises.
+//! branch-free pass over the places in ascending order, in chunks of 16 places that the
+//! compiler turns into vector instructions (AVX-512 or AVX2 where the CPU has them, through
+//! `dejavu-simd`).
 
 /// Each place's best line so far this frame: score, velocity, length, recent support.
 pub(crate) struct Best<'a> {
@@ -23,6 +25,108 @@ impl Best<'_> {
         self.length[j] = if better { l } else { self.length[j] };
         self.recent[j] = if better { r } else { self.recent[j] };
     }
+}
+
+/// Places per chunk of the vectorised update (one AVX-512 register of f32).
+const W: usize = 16;
+
+/// One line's update of one place, the same in the vectorised chunks and the remainder.
+#[derive(Clone, Copy)]
+struct Kernel {
+    frac: f32,
+    w_hi: f32,
+    decay: f32,
+    keep: f32,
+    short: f32,
+    fresh: f32,
+}
+
+impl Kernel {
+    /// The new (score, recent support, length) of a line from its interpolated source at
+    /// t − 1 and the place's z-score `z`.
+    #[inline(always)]
+    fn step(
+        &self,
+        s_lo: f32,
+        s_hi: f32,
+        r_lo: f32,
+        r_hi: f32,
+        l_src: u32,
+        z: f32,
+    ) -> (f32, f32, u32) {
+        let s_prev = self.frac * s_lo + self.w_hi * s_hi;
+        let r_prev = self.frac * r_lo + self.w_hi * r_hi;
+        // All ones where the line goes on (its history is better than neutral), else 0.
+        let go_on = mask(s_prev < 0.0);
+        let s = self.decay * s_prev.min(0.0) + self.keep * z;
+        let r = self.fresh * z + select(go_on, self.short * r_prev, 0.0);
+        // min + 1 rather than saturating_add: the same for every length below u32::MAX.
+        let l = (l_src.min(u32::MAX - 1) & go_on) + 1;
+        (s, r, l)
+    }
+}
+
+/// All ones for true, 0 for false: the lane mask of a vector compare.
+#[inline(always)]
+fn mask(c: bool) -> u32 {
+    0u32.wrapping_sub(u32::from(c))
+}
+
+/// `a` where `m` is all ones, else `b`, by bits (so that LLVM keeps it a vector blend rather
+/// than turning it into a branch).
+#[inline(always)]
+fn select(m: u32, a: f32, b: f32) -> f32 {
+    f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+}
+
+/// One chunk of `W` places: `src` = (s_lo, s_hi, r_lo, r_hi, z), `out` = (score, recent),
+/// `best` = (score, velocity, recent). Arrays of a fixed length, so the loop is unrolled into
+/// vector instructions.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn chunk(
+    k: &Kernel,
+    v: f32,
+    src: [&[f32]; 5],
+    l_src: &[u32],
+    out: [&mut [f32]; 2],
+    l_out: &mut [u32],
+    best: [&mut [f32]; 3],
+    b_len: &mut [u32],
+) {
+    // Copied into local arrays and back: locals alias nothing, so LLVM vectorises the loop
+    // without the run-time overlap checks it would need for 13 slices (more than it allows).
+    let [s_lo, s_hi, r_lo, r_hi, zs] = src.map(load::<f32>);
+    let l_src = load::<u32>(l_src);
+    let [mut bs, mut bv, mut br] = [&*best[0], &*best[1], &*best[2]].map(load::<f32>);
+    let mut bl = load::<u32>(b_len);
+    let (mut o_s, mut o_r, mut o_l) = ([0f32; W], [0f32; W], [0u32; W]);
+    for i in 0..W {
+        let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
+        o_s[i] = s;
+        o_r[i] = r;
+        o_l[i] = l;
+        let better = mask(s < bs[i]);
+        bs[i] = select(better, s, bs[i]);
+        bv[i] = select(better, v, bv[i]);
+        bl[i] = (l & better) | (bl[i] & !better);
+        br[i] = select(better, r, br[i]);
+    }
+    let [out_s, out_r] = out;
+    out_s.copy_from_slice(&o_s);
+    out_r.copy_from_slice(&o_r);
+    l_out.copy_from_slice(&o_l);
+    let [b_s, b_v, b_r] = best;
+    b_s.copy_from_slice(&bs);
+    b_v.copy_from_slice(&bv);
+    b_r.copy_from_slice(&br);
+    b_len.copy_from_slice(&bl);
+}
+
+/// A chunk's values as a local array.
+#[inline(always)]
+fn load<T: Copy>(x: &[T]) -> [T; W] {
+    *<&[T; W]>::try_from(x).expect("a chunk is W long")
 }
 
 /// The running scores, recent supports and lengths of the lines of one velocity.
@@ -71,6 +175,7 @@ impl Line {
     /// better than neutral begins again (length 1). A place with no source at t − 1 (a new
     /// place, or one less than v from the start) begins neutral. Each place's new line is
     /// offered to `best` in the same pass.
+    #[inline(always)]
     pub(crate) fn advance(&mut self, z: &[f32], decay: f32, short: f32, best: &mut Best<'_>) {
         let n = z.len();
         let prev = self.score.len().min(n);
@@ -101,35 +206,39 @@ impl Line {
             let out_s = &mut self.next_score[a..b];
             let out_r = &mut self.next_recent[a..b];
             let out_l = &mut self.next_length[a..b];
-            let best = Best {
-                score: &mut best.score[a..b],
-                velocity: &mut best.velocity[a..b],
-                length: &mut best.length[a..b],
-                recent: &mut best.recent[a..b],
-            };
-            let w_hi = 1.0 - frac;
-            // Equal lengths, stated, so that the loop has no bounds checks and vectorises.
-            let (s_lo, r_lo, r_hi, l_src, zs) =
-                (&s_lo[..len], &r_lo[..len], &r_hi[..len], &l_src[..len], &zs[..len]);
-            let (out_s, out_r, out_l) = (&mut out_s[..len], &mut out_r[..len], &mut out_l[..len]);
-            let (bs, bv) = (&mut best.score[..len], &mut best.velocity[..len]);
-            let (bl, br) = (&mut best.length[..len], &mut best.recent[..len]);
-            for i in 0..len {
-                let s_prev = frac * s_lo[i] + w_hi * s_hi[i];
-                let r_prev = frac * r_lo[i] + w_hi * r_hi[i];
-                let zj = zs[i];
-                let go_on = s_prev < 0.0;
-                let s = decay * s_prev.min(0.0) + keep * zj;
-                let r = fresh * zj + if go_on { short * r_prev } else { 0.0 };
-                let l = if go_on { l_src[i].saturating_add(1) } else { 1 };
+            let bs = &mut best.score[a..b];
+            let bv = &mut best.velocity[a..b];
+            let bl = &mut best.length[a..b];
+            let br = &mut best.recent[a..b];
+            let k = Kernel { frac, w_hi: 1.0 - frac, decay, keep, short, fresh };
+            // Fixed-width chunks of plain arrays, which LLVM vectorises (the same loop over 13
+            // slices of one unknown length it leaves scalar), then the remainder one by one.
+            let chunked = len / W * W;
+            for c in (0..chunked).step_by(W) {
+                let ch = c..c + W;
+                chunk(
+                    &k,
+                    v,
+                    [
+                        &s_lo[ch.clone()],
+                        &s_hi[ch.clone()],
+                        &r_lo[ch.clone()],
+                        &r_hi[ch.clone()],
+                        &zs[ch.clone()],
+                    ],
+                    &l_src[ch.clone()],
+                    [&mut out_s[ch.clone()], &mut out_r[ch.clone()]],
+                    &mut out_l[ch.clone()],
+                    [&mut bs[ch.clone()], &mut bv[ch.clone()], &mut br[ch.clone()]],
+                    &mut bl[ch],
+                );
+            }
+            for i in chunked..len {
+                let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
                 out_s[i] = s;
                 out_r[i] = r;
                 out_l[i] = l;
-                let better = s < bs[i];
-                bs[i] = if better { s } else { bs[i] };
-                bv[i] = if better { v } else { bv[i] };
-                bl[i] = if better { l } else { bl[i] };
-                br[i] = if better { r } else { br[i] };
+                best.keep(a + i, v, s, r, l);
             }
         }
         std::mem::swap(&mut self.score, &mut self.next_score);

@@ -164,9 +164,16 @@ impl SequenceMatcher {
             length: &mut self.best_length,
             recent: &mut self.best_recent,
         };
-        for line in &mut self.lines {
-            line.advance(&self.z, decay, short, &mut best);
-        }
+        // The line updates are plain loops: compiled for the widest vectors this CPU has.
+        let (lines, z) = (&mut self.lines, &self.z);
+        dejavu_simd::simd(
+            #[inline(always)]
+            || {
+                for line in lines.iter_mut() {
+                    line.advance(z, decay, short, &mut best);
+                }
+            },
+        );
         // Bias-corrected: the mean of the frames the best line has, while it is young.
         for (r, &l) in self.best_recent.iter_mut().zip(&self.best_length) {
             if let Some(c) = self.correction.get(l as usize) {
