@@ -81,7 +81,7 @@ pub struct Candidate {
     pub support_z: f64,
     /// Estimated velocity: reference positions advanced per query frame along the path.
     pub velocity: f32,
-    /// Frames on the path behind this decision (since it began).
+    /// Frames on the path behind this decision (since it began; at most 65 535).
     pub length: u32,
 }
 

@@ -27,6 +27,9 @@ impl Best<'_> {
     }
 }
 
+/// Longest line length kept (frames); longer lines report this.
+const MAX_LENGTH: u32 = u16::MAX as u32;
+
 /// Places per chunk of the vectorised update (one AVX-512 register of f32).
 const W: usize = 16;
 
@@ -51,7 +54,7 @@ impl Kernel {
         s_hi: f32,
         r_lo: f32,
         r_hi: f32,
-        l_src: u32,
+        l_src: u16,
         z: f32,
     ) -> (f32, f32, u32) {
         let s_prev = self.frac * s_lo + self.w_hi * s_hi;
@@ -60,8 +63,8 @@ impl Kernel {
         let go_on = mask(s_prev < 0.0);
         let s = self.decay * s_prev.min(0.0) + self.keep * z;
         let r = self.fresh * z + select(go_on, self.short * r_prev, 0.0);
-        // min + 1 rather than saturating_add: the same for every length below u32::MAX.
-        let l = (l_src.min(u32::MAX - 1) & go_on) + 1;
+        // Lengths saturate at u16::MAX (u16 state: a sixth less memory traffic than u32).
+        let l = (u32::from(l_src).min(MAX_LENGTH - 1) & go_on) + 1;
         (s, r, l)
     }
 }
@@ -88,24 +91,24 @@ fn chunk(
     k: &Kernel,
     v: f32,
     src: [&[f32]; 5],
-    l_src: &[u32],
+    l_src: &[u16],
     out: [&mut [f32]; 2],
-    l_out: &mut [u32],
+    l_out: &mut [u16],
     best: [&mut [f32]; 3],
     b_len: &mut [u32],
 ) {
     // Copied into local arrays and back: locals alias nothing, so LLVM vectorises the loop
     // without the run-time overlap checks it would need for 13 slices (more than it allows).
     let [s_lo, s_hi, r_lo, r_hi, zs] = src.map(load::<f32>);
-    let l_src = load::<u32>(l_src);
+    let l_src = load::<u16>(l_src);
     let [mut bs, mut bv, mut br] = [&*best[0], &*best[1], &*best[2]].map(load::<f32>);
     let mut bl = load::<u32>(b_len);
-    let (mut o_s, mut o_r, mut o_l) = ([0f32; W], [0f32; W], [0u32; W]);
+    let (mut o_s, mut o_r, mut o_l) = ([0f32; W], [0f32; W], [0u16; W]);
     for i in 0..W {
         let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
         o_s[i] = s;
         o_r[i] = r;
-        o_l[i] = l;
+        o_l[i] = l as u16;
         let better = mask(s < bs[i]);
         bs[i] = select(better, s, bs[i]);
         bv[i] = select(better, v, bv[i]);
@@ -140,10 +143,10 @@ pub(crate) struct Line {
     frac: f32,
     pub(crate) score: Vec<f32>,
     pub(crate) recent: Vec<f32>,
-    pub(crate) length: Vec<u32>,
+    pub(crate) length: Vec<u16>,
     next_score: Vec<f32>,
     next_recent: Vec<f32>,
-    next_length: Vec<u32>,
+    next_length: Vec<u16>,
 }
 
 impl Line {
@@ -237,7 +240,7 @@ impl Line {
                 let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
                 out_s[i] = s;
                 out_r[i] = r;
-                out_l[i] = l;
+                out_l[i] = l as u16;
                 best.keep(a + i, v, s, r, l);
             }
         }

@@ -107,10 +107,11 @@ impl SequenceMatcher {
     }
 
     /// Bytes of state held for `places` places with these settings (what the matcher's memory
-    /// is bounded by): 24 bytes per place and velocity (double-buffered lines), 24 per place (its z-score, the best
-    /// line's four values and the last moving row the stationary test compares with).
+    /// is bounded by): 20 bytes per place and velocity (double-buffered lines: score, recent
+    /// support, length in u16), 24 per place (its z-score, the best line's four values and the
+    /// last moving row the stationary test compares with).
     pub fn state_bytes(params: &Params, places: usize) -> usize {
-        places * (24 * params.velocities().len() + 24)
+        places * (20 * params.velocities().len() + 24)
     }
 
     /// The sequence scores after the last frame, one per place (lower is better).
