@@ -1,0 +1,57 @@
+//! The map file's error type.
+
+use std::io;
+use std::path::{Path, PathBuf};
+
+use super::codec::{FORMAT_VERSION, MAGIC};
+
+/// Errors of the map file. Every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum MapFileError {
+    /// An I/O operation failed.
+    #[error("map file {path}: {op}: {source}")]
+    Io { path: PathBuf, op: &'static str, source: io::Error },
+    /// The file does not start with the map file magic.
+    #[error(
+        "map file {path}: not a dejavu map file (first bytes {found:02x?}, expected {MAGIC:02x?}); refusing to use or overwrite it"
+    )]
+    NotAMapFile { path: PathBuf, found: Vec<u8> },
+    /// The file's format version is not one this build reads.
+    #[error("map file {path}: format version {found}, this build reads version {FORMAT_VERSION}")]
+    UnsupportedVersion { path: PathBuf, found: u32 },
+    /// The file has an older format version, which this build reads but no longer appends to.
+    #[error(
+        "map file {path}: format version {found}, this build appends to version {FORMAT_VERSION} only; migrate it to a new file with `cargo run --release -p dejavu-index --example migrate-map -- {path} NEW_FILE` and point mapper.map_file at NEW_FILE (the file was not modified)"
+    )]
+    OldVersion { path: PathBuf, found: u32 },
+    /// The header is malformed or fails its checksum.
+    #[error("map file {path}: bad header: {reason}; refusing to use or overwrite it")]
+    BadHeader { path: PathBuf, reason: String },
+    /// The header describes other descriptors than the configuration asks for.
+    #[error(
+        "map file {path}: {field} is {in_file} in the file but {in_config} in the configuration; use another map file or fix the configuration (the file was not modified)"
+    )]
+    Mismatch { path: PathBuf, field: &'static str, in_file: String, in_config: String },
+    /// A record before the end of the file is corrupt (a valid record follows it), or a record
+    /// with a valid checksum holds an invalid value.
+    #[error(
+        "map file {path}: record {index} at byte {offset} is corrupt ({reason}); {valid_before} valid records before it; refusing to start (the file was not modified)"
+    )]
+    Corrupt { path: PathBuf, index: u64, offset: u64, reason: String, valid_before: usize },
+    /// Another process holds the file's lock.
+    #[error("map file {path}: locked by another process (another mapper is using it)")]
+    Locked { path: PathBuf },
+    /// A previous write failed and the file could not be restored to its last record boundary.
+    #[error(
+        "map file {path}: unusable after a failed write that could not be undone ({reason}); reopen it to recover"
+    )]
+    Poisoned { path: PathBuf, reason: String },
+}
+
+/// An I/O error of operation `op` on `path`, for `map_err`.
+pub(super) fn io_err<'a>(
+    path: &'a Path,
+    op: &'static str,
+) -> impl FnOnce(io::Error) -> MapFileError + 'a {
+    move |source| MapFileError::Io { path: path.to_path_buf(), op, source }
+}

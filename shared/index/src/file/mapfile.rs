@@ -1,0 +1,544 @@
+//! The map file on disk: loading it (read-only, or for appending with the torn tail saved and
+//! cut off), creating it atomically, and appending records under the flush policy. Recovery
+//! rules: `docs/MAPFILE.md`.
+
+use std::fmt;
+use std::fs::{File, OpenOptions};
+use std::io::{self, Read, Seek, SeekFrom, Write};
+use std::os::unix::fs::OpenOptionsExt;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use super::codec::{
+    Header, check_spec, decode_record, encode_header, encode_record, read_full, read_header,
+    record_len_as,
+};
+use super::durable::{DurableMap, InsertError};
+use super::error::{MapFileError, io_err};
+use super::flush::{FlushPolicy, Flusher};
+use crate::format::{MapFormat, Precision};
+use crate::map::{Map, MapSpec};
+
+/// The bytes dropped from the end of a file because they did not form valid records (a record
+/// torn by a crash, or unsynced records lost in a power cut).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TornTail {
+    /// File offset of the first dropped byte (= the end of the last good record).
+    pub offset: u64,
+    /// Number of bytes dropped.
+    pub bytes: u64,
+    /// Where the dropped bytes were saved before the file was truncated (only when opened for writing).
+    pub saved_to: Option<PathBuf>,
+}
+
+/// What opening or loading a map file found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LoadReport {
+    /// The file.
+    pub path: PathBuf,
+    /// True when the file did not exist and was created.
+    pub created: bool,
+    /// Creation time stored in the header (ns since the Unix epoch).
+    pub created_unix_ns: u64,
+    /// Valid records loaded.
+    pub records: usize,
+    /// The file's format version.
+    pub version: u32,
+    /// How the file stores its values (precision, projection).
+    pub format: MapFormat,
+    /// Bytes dropped from the end, if any.
+    pub torn_tail: Option<TornTail>,
+}
+
+impl fmt::Display for LoadReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.created {
+            write!(f, "created map file {}", self.path.display())?;
+        } else {
+            write!(f, "loaded {} records from map file {}", self.records, self.path.display())?;
+        }
+        if let Some(t) = &self.torn_tail {
+            write!(f, "; dropped a torn tail of {} bytes at offset {}", t.bytes, t.offset)?;
+            if let Some(p) = &t.saved_to {
+                write!(f, " (saved to {})", p.display())?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Reads header and records from `file`, `file_len` bytes long; never writes. Returns the map,
+/// the header, the end offset of the last good record and the torn tail (not yet saved or
+/// truncated). Memory is bounded by `file_len`: records are only reserved for as far as the
+/// file's length backs them (see `docs/LIMITS.md`).
+fn load_from<R: Read + Seek>(
+    file: &mut R,
+    file_len: u64,
+    path: &Path,
+    want: Option<(&MapSpec, &MapFormat)>,
+) -> Result<(Map, Header, u64, Option<TornTail>), MapFileError> {
+    file.seek(SeekFrom::Start(0)).map_err(io_err(path, "seek"))?;
+    let header = read_header(file, path)?;
+    if let Some((want, want_format)) = want {
+        check_spec(&header, want, want_format, path)?;
+    }
+    let precision = header.format.precision;
+    let mut map = Map::with_precision(header.spec.clone(), precision)
+        .map_err(|e| MapFileError::BadHeader { path: path.to_path_buf(), reason: e.to_string() })?;
+    // the search structure is built once, by the caller, when every record is in
+    map.deferred = true;
+    let rlen = record_len_as(header.spec.dim, precision);
+    let body = file_len.saturating_sub(header.len as u64);
+    if body < rlen as u64 {
+        // Not even one whole record: never allocate a record buffer larger than the file
+        // (a header's dim is only trusted as far as the file's own size backs it).
+        let torn = (body > 0).then_some(TornTail {
+            offset: header.len as u64,
+            bytes: body,
+            saved_to: None,
+        });
+        let end = header.len as u64;
+        return Ok((map, header, end, torn));
+    }
+    map.reserve(usize::try_from(body / rlen as u64).unwrap_or(0));
+    let mut reader = io::BufReader::with_capacity(rlen.clamp(1 << 16, 1 << 22), &mut *file);
+    let mut buf = vec![0u8; rlen];
+    let mut values = Vec::with_capacity(header.spec.dim);
+    let mut offset = header.len as u64;
+    let mut index = 0u64;
+    // First bad record (offset, index, reason) and whether anything valid follows it.
+    let mut first_bad: Option<(u64, u64, String)> = None;
+    loop {
+        let got = read_full(&mut reader, &mut buf).map_err(io_err(path, "read record"))?;
+        if got == 0 {
+            break;
+        }
+        if got < rlen {
+            first_bad.get_or_insert((
+                offset,
+                index,
+                format!("incomplete record: {got} of {rlen} bytes"),
+            ));
+            break;
+        }
+        match decode_record(&buf, precision, &mut values) {
+            None => {
+                first_bad.get_or_insert((offset, index, "checksum mismatch".to_owned()));
+            }
+            Some((seq, ts)) => {
+                if let Some((bad_offset, bad_index, reason)) = first_bad {
+                    // A valid record after a bad one: corruption in the middle, not a torn tail.
+                    return Err(MapFileError::Corrupt {
+                        path: path.to_path_buf(),
+                        index: bad_index,
+                        offset: bad_offset,
+                        reason,
+                        valid_before: map.len(),
+                    });
+                }
+                map.append(seq, ts, &values).map_err(|e| MapFileError::Corrupt {
+                    path: path.to_path_buf(),
+                    index,
+                    offset,
+                    reason: e.to_string(),
+                    valid_before: map.len(),
+                })?;
+            }
+        }
+        offset += rlen as u64;
+        index += 1;
+    }
+    let good_end = first_bad.as_ref().map_or(offset, |b| b.0);
+    let torn = (good_end < file_len).then(|| TornTail {
+        offset: good_end,
+        bytes: file_len - good_end,
+        saved_to: None,
+    });
+    Ok((map, header, good_end, torn))
+}
+
+/// [`load_from`] without a wanted spec, with its report: what the read-only loaders return.
+fn load_read_only<R: Read + Seek>(
+    file: &mut R,
+    file_len: u64,
+    path: &Path,
+) -> Result<(Map, LoadReport), MapFileError> {
+    let (mut map, header, _, torn_tail) = load_from(file, file_len, path, None)?;
+    map.deferred = false;
+    map.rebuild_screen();
+    let records = map.len();
+    let report = LoadReport {
+        path: path.to_path_buf(),
+        created: false,
+        created_unix_ns: header.created_unix_ns,
+        records,
+        version: header.version,
+        format: header.format,
+        torn_tail,
+    };
+    Ok((map, report))
+}
+
+/// Now, in ns since the Unix epoch (0 before it).
+fn unix_ns_now() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+/// Syncs the folder holding `path`, so that a file created or renamed in it survives a power
+/// loss.
+fn sync_dir(path: &Path) -> Result<(), MapFileError> {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io_err(dir, "fsync directory"))
+}
+
+/// An open map file, for appending (owned by a [`DurableMap`], which is the way to open one and
+/// write to it). Holds an exclusive advisory lock on the file while open.
+pub struct MapFile {
+    path: PathBuf,
+    file: File,
+    policy: FlushPolicy,
+    spec: MapSpec,
+    precision: Precision,
+    created_unix_ns: u64,
+    end: u64,
+    unsynced: u32,
+    buf: Vec<u8>,
+    poisoned: Option<String>,
+    flusher: Option<Flusher>,
+}
+
+impl fmt::Debug for MapFile {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("MapFile")
+            .field("path", &self.path)
+            .field("policy", &self.policy)
+            .field("spec", &self.spec)
+            .field("end", &self.end)
+            .finish()
+    }
+}
+
+impl MapFile {
+    /// Reads a map file without modifying it (no lock, no truncation): for inspection tools.
+    /// A torn tail is reported, not removed; a bad header or a corrupt record is an error.
+    pub fn load(path: impl AsRef<Path>) -> Result<(Map, LoadReport), MapFileError> {
+        let path = path.as_ref();
+        let mut file = File::open(path).map_err(io_err(path, "open"))?;
+        let file_len = file.metadata().map_err(io_err(path, "stat"))?.len();
+        load_read_only(&mut file, file_len, path)
+    }
+
+    /// Reads a map file image held in memory, as [`MapFile::load`] reads a file (a torn tail is
+    /// reported, a bad header or a corrupt record is an error); `path` names it in errors.
+    pub fn load_bytes(
+        bytes: &[u8],
+        path: impl AsRef<Path>,
+    ) -> Result<(Map, LoadReport), MapFileError> {
+        load_read_only(&mut io::Cursor::new(bytes), bytes.len() as u64, path.as_ref())
+    }
+
+    /// Reads only the header of the map file at `path` (model, layer, dim), without modifying
+    /// it: what a writer that learns its spec from the file passes to [`DurableMap::open`].
+    pub fn read_spec(path: impl AsRef<Path>) -> Result<MapSpec, MapFileError> {
+        Ok(Self::read_header_info(path)?.0)
+    }
+
+    /// Reads only the header of the map file at `path`: its spec, its format (precision,
+    /// projection) and its version, without modifying it.
+    pub fn read_header_info(
+        path: impl AsRef<Path>,
+    ) -> Result<(MapSpec, MapFormat, u32), MapFileError> {
+        let path = path.as_ref();
+        let mut file = File::open(path).map_err(io_err(path, "open"))?;
+        let h = read_header(&mut file, path)?;
+        Ok((h.spec, h.format, h.version))
+    }
+
+    /// Writes the records of the map file `from` (any version this build reads, such as the
+    /// first) into a new file `to` in the current version, with `format` (a precision other than
+    /// the old file's rounds the values; the projection id is recorded as given). `from` is
+    /// never modified; `to` must not exist. A torn tail of `from` is not copied. Returns the
+    /// records written.
+    pub fn migrate(
+        from: impl AsRef<Path>,
+        to: impl AsRef<Path>,
+        format: &MapFormat,
+    ) -> Result<usize, MapFileError> {
+        let (from, to) = (from.as_ref(), to.as_ref());
+        let (old, _) = Self::load(from)?;
+        if to.exists() {
+            return Err(MapFileError::Io {
+                path: to.to_path_buf(),
+                op: "create",
+                source: io::Error::new(io::ErrorKind::AlreadyExists, "the new map file exists"),
+            });
+        }
+        let (mut new, _) = DurableMap::open_with(to, old.spec(), format, FlushPolicy::Never)?;
+        for r in old.records() {
+            new.insert(r.seq, r.timestamp_ns, r.descriptor).map_err(|e| match e {
+                InsertError::File(f) => f,
+                InsertError::Rejected(e) => MapFileError::Corrupt {
+                    path: from.to_path_buf(),
+                    index: new.map().len() as u64,
+                    offset: 0,
+                    reason: e.to_string(),
+                    valid_before: new.map().len(),
+                },
+            })?;
+        }
+        new.sync()?;
+        Ok(new.map().len())
+    }
+
+    /// Opens the map file at `path` for appending, creating it (with its header) when absent.
+    ///
+    /// An existing file must have this format's magic and version and a header whose model,
+    /// layer and dim equal `spec`; otherwise the error names the file and both values, and the
+    /// file is not modified. Its records are loaded into the returned [`Map`]. A torn tail
+    /// (bytes after the last good record with no valid record after them) is copied to
+    /// `<path>.torn-<unix-ns>` and then cut off, and reported in the [`LoadReport`]; a corrupt
+    /// record followed by a valid one is an error and the file is left as it is.
+    pub(crate) fn open(
+        path: impl AsRef<Path>,
+        spec: &MapSpec,
+        format: &MapFormat,
+        policy: FlushPolicy,
+    ) -> Result<(MapFile, Map, LoadReport), MapFileError> {
+        let path = path.as_ref();
+        if let FlushPolicy::EveryN(0) | FlushPolicy::Interval(Duration::ZERO) = policy {
+            return Err(MapFileError::BadHeader {
+                path: path.to_path_buf(),
+                reason: format!("flush policy {policy} is not allowed"),
+            });
+        }
+        let created = match path.try_exists() {
+            Ok(true) => false,
+            Ok(false) => {
+                create_file(path, spec, format)?;
+                true
+            }
+            Err(e) => {
+                return Err(MapFileError::Io { path: path.to_path_buf(), op: "stat", source: e });
+            }
+        };
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(path)
+            .map_err(io_err(path, "open for writing"))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(MapFileError::Locked { path: path.to_path_buf() });
+            }
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(MapFileError::Io { path: path.to_path_buf(), op: "lock", source: e });
+            }
+        }
+        let file_len = file.metadata().map_err(io_err(path, "stat"))?.len();
+        let (map, header, good_end, mut torn_tail) =
+            load_from(&mut file, file_len, path, Some((spec, format)))?;
+        if let Some(t) = torn_tail.as_mut() {
+            t.saved_to = Some(save_tail(&mut file, path, t)?);
+            file.set_len(good_end).map_err(io_err(path, "truncate torn tail"))?;
+            file.sync_all().map_err(io_err(path, "fsync after truncation"))?;
+        }
+        file.seek(SeekFrom::Start(good_end)).map_err(io_err(path, "seek to end"))?;
+        let flusher = match policy {
+            FlushPolicy::Interval(every) => Some(Flusher::start(
+                file.try_clone().map_err(io_err(path, "clone handle for the flusher"))?,
+                every,
+            )),
+            _ => None,
+        };
+        let records = map.len();
+        let report = LoadReport {
+            path: path.to_path_buf(),
+            created,
+            created_unix_ns: header.created_unix_ns,
+            records,
+            version: header.version,
+            format: header.format.clone(),
+            torn_tail,
+        };
+        let mf = MapFile {
+            path: path.to_path_buf(),
+            file,
+            policy,
+            spec: spec.clone(),
+            precision: format.precision,
+            created_unix_ns: header.created_unix_ns,
+            end: good_end,
+            unsynced: 0,
+            buf: Vec::with_capacity(record_len_as(spec.dim, format.precision)),
+            poisoned: None,
+            flusher,
+        };
+        Ok((mf, map, report))
+    }
+
+    /// The file's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+    /// The flush policy in force.
+    pub fn policy(&self) -> FlushPolicy {
+        self.policy
+    }
+    /// Current file length in bytes (header plus whole records).
+    pub fn len_bytes(&self) -> u64 {
+        self.end
+    }
+    /// Creation time stored in the header (ns since the Unix epoch): with the path, what
+    /// identifies this file to the index saved beside it.
+    pub fn created_unix_ns(&self) -> u64 {
+        self.created_unix_ns
+    }
+
+    /// Appends one record and applies the flush policy; when this returns `Ok` the record is
+    /// acknowledged (see `docs/MAPFILE.md` for what that guarantees under each policy). The
+    /// caller validates the record first ([`Map::check_append`]), as [`DurableMap::insert`] does.
+    /// A failed write is undone (the file is cut back to its last record boundary).
+    pub(crate) fn append(
+        &mut self,
+        seq: u64,
+        timestamp_ns: u64,
+        descriptor: &[f32],
+    ) -> Result<(), MapFileError> {
+        if let Some(reason) = &self.poisoned {
+            return Err(MapFileError::Poisoned { path: self.path.clone(), reason: reason.clone() });
+        }
+        self.take_flusher_error()?;
+        if descriptor.len() != self.spec.dim {
+            return Err(MapFileError::Mismatch {
+                path: self.path.clone(),
+                field: "dim",
+                in_file: self.spec.dim.to_string(),
+                in_config: descriptor.len().to_string(),
+            });
+        }
+        encode_record(&mut self.buf, self.precision, seq, timestamp_ns, descriptor);
+        if let Err(e) = self.file.write_all(&self.buf) {
+            // Undo a partial write so that the file still ends on a record boundary.
+            let undo = self
+                .file
+                .set_len(self.end)
+                .and_then(|()| self.file.seek(SeekFrom::Start(self.end)).map(|_| ()));
+            if let Err(u) = undo {
+                self.poisoned = Some(format!(
+                    "write failed ({e}) and truncating back to {} failed ({u})",
+                    self.end
+                ));
+            }
+            return Err(MapFileError::Io {
+                path: self.path.clone(),
+                op: "append record",
+                source: e,
+            });
+        }
+        self.end += self.buf.len() as u64;
+        match self.policy {
+            FlushPolicy::EveryRecord => self.sync()?,
+            FlushPolicy::EveryN(n) => {
+                self.unsynced += 1;
+                if self.unsynced >= n {
+                    self.sync()?;
+                }
+            }
+            FlushPolicy::Interval(_) => {
+                if let Some(f) = &self.flusher {
+                    f.mark_dirty();
+                }
+            }
+            FlushPolicy::Never => {}
+        }
+        Ok(())
+    }
+
+    /// Forces every appended record to stable storage now (`fdatasync`).
+    pub fn sync(&mut self) -> Result<(), MapFileError> {
+        self.file.sync_data().map_err(io_err(&self.path, "fsync"))?;
+        self.unsynced = 0;
+        self.take_flusher_error()
+    }
+
+    fn take_flusher_error(&self) -> Result<(), MapFileError> {
+        if let Some(msg) = self.flusher.as_ref().and_then(Flusher::take_error) {
+            return Err(MapFileError::Io {
+                path: self.path.clone(),
+                op: "background fsync",
+                source: io::Error::other(msg),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Drop for MapFile {
+    fn drop(&mut self) {
+        self.flusher.take();
+        // Clean close: whatever the policy, put the records on stable storage.
+        let _ = self.file.sync_data();
+    }
+}
+
+/// Creates a new map file holding only its header, atomically: the header is written and synced
+/// to a temporary file that is then hard-linked to `path` (which fails if `path` appeared in the
+/// meantime, so an existing file is never replaced).
+fn create_file(path: &Path, spec: &MapSpec, format: &MapFormat) -> Result<(), MapFileError> {
+    let header = encode_header(spec, format, unix_ns_now(), path)?;
+    let mut tmp_name = path.as_os_str().to_owned();
+    tmp_name.push(format!(".creating-{}", std::process::id()));
+    let tmp = PathBuf::from(tmp_name);
+    let result = (|| {
+        // private: a map holds every frame's descriptor (docs/SECURITY.md)
+        let mut f = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&tmp)
+            .map_err(io_err(&tmp, "create"))?;
+        f.write_all(&header).map_err(io_err(&tmp, "write header"))?;
+        f.sync_all().map_err(io_err(&tmp, "fsync"))?;
+        match std::fs::hard_link(&tmp, path) {
+            Ok(()) => Ok(()),
+            // Someone created it first: fine, it is opened and validated like any existing file.
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => Ok(()),
+            Err(e) => Err(MapFileError::Io { path: path.to_path_buf(), op: "create", source: e }),
+        }
+    })();
+    let _ = std::fs::remove_file(&tmp);
+    result?;
+    sync_dir(path)
+}
+
+/// Copies the torn tail to a side file next to the map, synced, before it is cut off.
+fn save_tail(file: &mut File, path: &Path, t: &TornTail) -> Result<PathBuf, MapFileError> {
+    let mut name = path.as_os_str().to_owned();
+    name.push(format!(".torn-{}", unix_ns_now()));
+    let side = PathBuf::from(name);
+    let mut out = OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&side)
+        .map_err(io_err(&side, "create"))?;
+    file.seek(SeekFrom::Start(t.offset)).map_err(io_err(path, "seek"))?;
+    let copied =
+        io::copy(&mut file.take(t.bytes), &mut out).map_err(io_err(&side, "copy torn tail"))?;
+    if copied != t.bytes {
+        return Err(MapFileError::Io {
+            path: side,
+            op: "copy torn tail",
+            source: io::Error::other(format!("copied {copied} of {} bytes", t.bytes)),
+        });
+    }
+    out.sync_all().map_err(io_err(&side, "fsync"))?;
+    sync_dir(&side)?;
+    Ok(side)
+}

@@ -1,0 +1,15 @@
+//! The durable map file: an append-only file of checksummed records behind a checksummed
+//! header. The format, the recovery rules and what each flush policy guarantees are specified in
+//! `docs/MAPFILE.md`; this module is the one implementation of that document.
+
+mod codec;
+mod durable;
+mod error;
+mod flush;
+mod mapfile;
+
+pub use codec::{FORMAT_VERSION, FORMAT_VERSION_1, MAGIC, record_len, record_len_as};
+pub use durable::{DurableMap, INDEX_SAVE_EVERY, InsertError};
+pub use error::MapFileError;
+pub use flush::{FlushPolicy, FlushPolicyParseError};
+pub use mapfile::{LoadReport, MapFile, TornTail};
