@@ -85,8 +85,8 @@ map_file = "{map}"
         Self { dir, config, map_file, prefix }
     }
 
-    pub fn load_config(&self) -> dejavu_protocol::Config {
-        dejavu_protocol::Config::load(&self.config).unwrap_or_else(|e| panic!("{e}"))
+    pub fn load_config(&self) -> dejavu_config::Config {
+        dejavu_config::Config::load(&self.config).unwrap_or_else(|e| panic!("{e}"))
     }
 
     /// Starts `dejavu up` (stdout piped).

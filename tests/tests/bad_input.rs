@@ -13,8 +13,8 @@ fn bad_frames_descriptors_and_queries_are_refused_and_services_keep_running() {
     // a never-ending slow source keeps the pipeline up while we inject
     let p = TestPipeline::new("bad", "fps = 5.0\nloop = true", 0.68, 30);
     let cfg = p.load_config();
-    let client =
-        Client::connect(&cfg, &format!("{}-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     // wait until the mapper has stored a few frames
     let mut stored = 0;
@@ -28,8 +28,8 @@ fn bad_frames_descriptors_and_queries_are_refused_and_services_keep_running() {
         std::thread::sleep(Duration::from_millis(100));
     }
     assert!(stored >= 3, "pipeline stored frames");
-    let ports =
-        Ports::new(&cfg, &format!("{}-injector", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let ports = Ports::new(&cfg.endpoint(), &format!("{}-injector", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
     // frames: unknown pixel format, impossible size
     let fpub = ports.frame_publisher().unwrap_or_else(|e| panic!("{e}"));
     let fready = ports.notifier(&ports.names.frames_ready()).unwrap_or_else(|e| panic!("{e}"));

@@ -222,7 +222,7 @@ fn c_and_cpp_examples_see_what_the_rust_client_sees() {
     let (watch_c, watch_cpp) = build_examples(p.dir.path());
     let cfg = p.load_config();
     let opts = Options { acks: false, ..Options::ALL };
-    let client = Client::connect_with(&cfg, &format!("{}-rust", p.prefix), opts)
+    let client = Client::connect_with(&cfg.endpoint(), &format!("{}-rust", p.prefix), opts)
         .unwrap_or_else(|e| panic!("{e}"));
     let mut c = Watcher::start("watch.c", &watch_c, &p.config);
     let mut cpp = Watcher::start("watch.cpp", &watch_cpp, &p.config);

@@ -69,7 +69,7 @@ fn kill_after(service: &str, fps: u32, at: usize, tag: &str) {
         30,
     );
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let stdout = drain(up.stdout.take().expect("stdout piped"));

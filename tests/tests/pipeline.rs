@@ -75,7 +75,7 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
     let cfg = p.load_config();
     let mut images = Vec::new();
     for f in &cfg.source.folders {
-        images.extend(dejavu_eval::dataset::list_images(f).unwrap_or_else(|e| panic!("{e}")));
+        images.extend(dejavu_dataset::list_images(f).unwrap_or_else(|e| panic!("{e}")));
     }
     let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
     let model = dejavu_net::load_model(&cfg.model.name, &search).unwrap_or_else(|e| panic!("{e}"));
@@ -112,7 +112,7 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
 fn closures_received_equal_the_offline_matcher() {
     let p = TestPipeline::new("closures", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let Followed { closures, acked, summary, .. } =
@@ -177,7 +177,7 @@ fn closures_received_equal_the_offline_matcher() {
 fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     let p = TestPipeline::new("fault", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let mut killed = false;
@@ -225,7 +225,7 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
 fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
     let p = TestPipeline::new("ingest-kill", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let mut killed_at = None;
@@ -285,7 +285,7 @@ fn the_cpu_layout_places_each_services_threads() {
     if allowed.len() >= 2 {
         assert_ne!(receiver, others, "split gives the receiver a CPU of its own: {layout:?}");
     }
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let run_dir = format!("pipeline-{}/run-", p.prefix);

@@ -101,7 +101,7 @@ fn offline(p: &TestPipeline, proj: &Projection) -> (f32, Vec<(u64, u64)>) {
     let cfg = p.load_config();
     let mut images = Vec::new();
     for f in &cfg.source.folders {
-        images.extend(dejavu_eval::dataset::list_images(f).unwrap_or_else(|e| panic!("{e}")));
+        images.extend(dejavu_dataset::list_images(f).unwrap_or_else(|e| panic!("{e}")));
     }
     let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
     let model = dejavu_net::load_model(&cfg.model.name, &search).unwrap_or_else(|e| panic!("{e}"));
@@ -150,7 +150,7 @@ fn a_projected_pipeline_publishes_the_offline_closures() {
     )
     .expect("write config");
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-test-client", p.prefix))
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let t = Instant::now();

@@ -156,7 +156,7 @@ fn python_client_sees_what_the_rust_client_sees() {
 
     let p = TestPipeline::new("python", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg, &format!("{}-rust-client", p.prefix))
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-rust-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
     let out = p.dir.path().join("closures.txt");
     let mut check = python()

@@ -64,7 +64,7 @@ fn parent(pid: i32) -> Option<u32> {
 fn connect(p: &TestPipeline) -> Client {
     let cfg = p.load_config();
     let opts = Options { candidates: true, ..Options::ALL };
-    Client::connect_with(&cfg, &format!("{}-test-client", p.prefix), opts)
+    Client::connect_with(&cfg.endpoint(), &format!("{}-test-client", p.prefix), opts)
         .unwrap_or_else(|e| panic!("{e}"))
 }
 

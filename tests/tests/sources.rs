@@ -40,7 +40,7 @@ fn corridor() -> Vec<PathBuf> {
     let mut v = Vec::new();
     for d in ["ref", "query"] {
         let dir = repo_root().join("data/corridor").join(d);
-        v.extend(dejavu_eval::dataset::list_images(&dir).unwrap_or_else(|e| panic!("{e}")));
+        v.extend(dejavu_dataset::list_images(&dir).unwrap_or_else(|e| panic!("{e}")));
     }
     assert_eq!(v.len(), 222, "Corridor has 111 + 111 frames");
     v
@@ -56,8 +56,8 @@ struct Run {
 /// Runs `dejavu up` to its end, collecting closures and acks; panics when it fails.
 fn run(p: &TestPipeline) -> Run {
     let cfg = p.load_config();
-    let client =
-        Client::connect(&cfg, &format!("{}-client", p.prefix)).unwrap_or_else(|e| panic!("{e}"));
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut up = p.up();
     let err = up.stderr.take().map(|mut e| {
         std::thread::spawn(move || {

@@ -86,8 +86,9 @@ fn looping(name: &str, fps: u32) -> TestPipeline {
 
 /// Waits until the mapper of `p` has stored a frame (statistics over a query-only client).
 fn wait_for_frames(p: &TestPipeline, up: &mut Running) {
-    let client = Client::connect_queries(&p.load_config(), &format!("test-probe-{}", up.pid()))
-        .unwrap_or_else(|e| panic!("connect: {e}"));
+    let client =
+        Client::connect_queries(&p.load_config().endpoint(), &format!("test-probe-{}", up.pid()))
+            .unwrap_or_else(|e| panic!("connect: {e}"));
     let t = Instant::now();
     loop {
         if client.stats(Duration::from_millis(500)).is_ok_and(|r| r.stats.frames > 0) {

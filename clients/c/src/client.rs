@@ -7,7 +7,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use dejavu_client::{Client, LoopClosure, Options, Reply};
-use dejavu_protocol::Config;
+use dejavu_config::Config;
 
 use crate::status::{DEJAVU_EMPTY, DEJAVU_OK, DEJAVU_TERMINATED, Error, guard, null};
 use crate::types::{DejavuClosure, DejavuMapStats, DejavuMatch};
@@ -112,7 +112,7 @@ pub unsafe extern "C" fn dejavu_connect(
             candidates: false,
             handle_signals: flags & DEJAVU_CONNECT_HANDLE_SIGNALS != 0,
         };
-        let client = Client::connect_with(&cfg, &name, opts)?;
+        let client = Client::connect_with(&cfg.endpoint(), &name, opts)?;
         let h = Box::new(DejavuClient { client, pending: VecDeque::new(), subscribed });
         // SAFETY: as above.
         unsafe { *out = Box::into_raw(h) };

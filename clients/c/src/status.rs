@@ -47,7 +47,7 @@ pub enum Error {
     #[error("{0}")]
     Argument(String),
     #[error(transparent)]
-    Config(#[from] dejavu_protocol::ConfigError),
+    Config(#[from] dejavu_config::ConfigError),
     #[error(transparent)]
     Client(#[from] ClientError),
     #[error("internal error (a bug in libdejavu, please report it): {0}")]

@@ -11,10 +11,9 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use dejavu_config::Config;
 use dejavu_protocol::update_event;
-use dejavu_protocol::{
-    Config, LoopClosure, Name, PROTOCOL_VERSION, Ports, decision, matcher, now_ns,
-};
+use dejavu_protocol::{LoopClosure, Name, PROTOCOL_VERSION, Ports, decision, matcher, now_ns};
 use iceoryx2::prelude::EventId;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -28,7 +27,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if !(rate.is_finite() && rate > 0.0) {
         return Err(format!("RATE {rate} must be a positive number of closures per second").into());
     }
-    let ports = Ports::new(&cfg, &format!("dejavu-closure-publisher-{}", std::process::id()))?;
+    let ports =
+        Ports::new(&cfg.endpoint(), &format!("dejavu-closure-publisher-{}", std::process::id()))?;
     let publisher = ports.closure_publisher()?;
     let updates = ports.notifier(&ports.names.map_updates())?;
     let layer = Name::new("bench")?;

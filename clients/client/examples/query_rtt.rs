@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use dejavu_client::Client;
-use dejavu_protocol::Config;
+use dejavu_config::Config;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -22,8 +22,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if count == 0 {
         return Err("COUNT must be at least 1".into());
     }
-    let client =
-        Client::connect_queries(&cfg, &format!("dejavu-query-rtt-{}", std::process::id()))?;
+    let client = Client::connect_queries(
+        &cfg.endpoint(),
+        &format!("dejavu-query-rtt-{}", std::process::id()),
+    )?;
     let timeout = Duration::from_secs(5);
     for _ in 0..100 {
         client.query_seq(seq, 5, timeout)?;

@@ -1,7 +1,8 @@
 //! # dejavu-client
 //!
 //! The library a SLAM backend links to talk to a running dejavu pipeline over iceoryx2:
-//! connect with the pipeline's config ([`Client::connect`]), receive loop closures and map
+//! connect to the pipeline's [`Endpoint`] ([`Client::connect`]; dejavu-config's
+//! `Config::endpoint` reads it from the pipeline's config file), receive loop closures and map
 //! acknowledgements as they are published ([`Client::wait`], [`Client::closures`],
 //! [`Client::acks`]), and query the map: best k matches of a stored frame
 //! ([`Client::query_seq`]), of a descriptor ("where am I?", [`Client::query_descriptor`]), and
@@ -14,8 +15,8 @@
 //!
 //! ```no_run
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
-//! let cfg = dejavu_protocol::Config::load(std::path::Path::new("configs/default.toml"))?;
-//! let client = dejavu_client::Client::connect(&cfg, "my-slam-backend")?;
+//! let cfg = dejavu_config::Config::load(std::path::Path::new("configs/default.toml"))?;
+//! let client = dejavu_client::Client::connect(&cfg.endpoint(), "my-slam-backend")?;
 //! while client.wait(std::time::Duration::from_secs(1))? {
 //!     for c in client.closures()? {
 //!         println!(
@@ -34,7 +35,7 @@ use dejavu_protocol::ports::{
     AckSubscriber, ClosureSubscriber, IpcListener, IpcNotifier, QueryClient,
 };
 pub use dejavu_protocol::{
-    Config, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat, decision,
+    Endpoint, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat, decision,
 };
 use dejavu_protocol::{Ports, PortsError, ProtocolError, QueryHeader, QueryKind, now_ns, status};
 
@@ -105,28 +106,32 @@ pub struct Client {
 impl Client {
     /// Connects as node `name`, subscribed to closures and acks. Works before the services are
     /// up: closures published after this call are received.
-    pub fn connect(config: &Config, name: &str) -> Result<Self, ClientError> {
-        Self::connect_with(config, name, Options::ALL)
+    pub fn connect(endpoint: &Endpoint, name: &str) -> Result<Self, ClientError> {
+        Self::connect_with(endpoint, name, Options::ALL)
     }
 
     /// Connects for queries and statistics only: no closure or ack subscriber.
-    pub fn connect_queries(config: &Config, name: &str) -> Result<Self, ClientError> {
-        Self::connect_with(config, name, Options::QUERIES)
+    pub fn connect_queries(endpoint: &Endpoint, name: &str) -> Result<Self, ClientError> {
+        Self::connect_with(endpoint, name, Options::QUERIES)
     }
 
     /// As [`Client::connect`]; with `handle_signals = false` iceoryx2 leaves SIGINT/SIGTERM to
     /// the application (then [`Client::wait`] never reports them).
     pub fn connect_with_signals(
-        config: &Config,
+        endpoint: &Endpoint,
         name: &str,
         handle_signals: bool,
     ) -> Result<Self, ClientError> {
-        Self::connect_with(config, name, Options { handle_signals, ..Options::ALL })
+        Self::connect_with(endpoint, name, Options { handle_signals, ..Options::ALL })
     }
 
     /// Connects as node `name` with the subscriptions of `opts`.
-    pub fn connect_with(config: &Config, name: &str, opts: Options) -> Result<Self, ClientError> {
-        let ports = Ports::with_signals(config, name, opts.handle_signals)?;
+    pub fn connect_with(
+        endpoint: &Endpoint,
+        name: &str,
+        opts: Options,
+    ) -> Result<Self, ClientError> {
+        let ports = Ports::with_signals(endpoint, name, opts.handle_signals)?;
         Ok(Self {
             closures: opts.closures.then(|| ports.closure_subscriber()).transpose()?,
             acks: opts.acks.then(|| ports.ack_subscriber()).transpose()?,
@@ -146,8 +151,9 @@ impl Client {
         Ok(self.query.get_or_init(|| q))
     }
 
-    pub fn config(&self) -> &Config {
-        &self.ports.config
+    /// The pipeline this client is connected to.
+    pub fn endpoint(&self) -> &Endpoint {
+        &self.ports.endpoint
     }
 
     /// Sleeps until the mapper publishes something (closure, ack, response) or `timeout`

@@ -1,4 +1,5 @@
-"""The part of a pipeline's TOML config a client needs (``shared/protocol/src/config.rs``).
+"""The part of a pipeline's TOML config a client needs (``dejavu_protocol::Endpoint``; the
+whole file is ``dejavu-config``'s).
 
 Only ``[system]`` (the service prefix and the iceoryx2 config file) and ``[transport]`` (the
 client-facing service limits, which must equal the running pipeline's) are read; the rest of

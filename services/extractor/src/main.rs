@@ -37,10 +37,11 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
+use dejavu_config::Config;
 use dejavu_engine::{BackendKind, Extractor};
 use dejavu_protocol::ports::DescriptorPublisher;
 use dejavu_protocol::{
-    Config, DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns,
+    DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns,
 };
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
@@ -176,7 +177,7 @@ fn repo_models(config: &Path) -> Vec<PathBuf> {
 /// layout says (else back on the CPUs the process started with, when the workers were pinned),
 /// with the scheduler slice `cpu.extractor_slice_us` asks for.
 fn place_main_thread(
-    layout: &dejavu_protocol::CpuLayout,
+    layout: &dejavu_config::CpuLayout,
     slice_us: u64,
     start_cpus: &[usize],
 ) -> Result<()> {
@@ -245,7 +246,7 @@ fn run(args: &Args) -> Result<()> {
         .collect::<Result<_, _>>()
         .context("model.layers")?;
 
-    let ports = Ports::new(&cfg, "dejavu-extractor")?;
+    let ports = Ports::new(&cfg.endpoint(), "dejavu-extractor")?;
     let sub = ports.frame_subscriber()?;
     let frames_ready = ports.listener(&ports.names.frames_ready())?;
     let done = ports.notifier(&ports.names.frames_done())?;

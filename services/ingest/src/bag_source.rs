@@ -8,7 +8,8 @@
 use std::path::Path;
 
 use anyhow::Result;
-use dejavu_protocol::{Config, now_ns};
+use dejavu_config::Config;
+use dejavu_protocol::now_ns;
 use tracing::{info, warn};
 
 use crate::bag::{Bag, BagError, ImageKind};

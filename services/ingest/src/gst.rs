@@ -22,7 +22,8 @@ use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail};
-use dejavu_protocol::{Config, LivePolicy, PixelFormat, now_ns};
+use dejavu_config::{Config, LivePolicy};
+use dejavu_protocol::{PixelFormat, now_ns};
 use gstreamer as gst;
 use gstreamer::prelude::*;
 use gstreamer_app as gst_app;

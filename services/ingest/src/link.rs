@@ -167,7 +167,7 @@ impl<'a> Link<'a> {
     /// At most this many frames outstanding: `source.in_flight` when paced by credits; at a
     /// fixed rate what the extractor's queue holds (a frame sent on top would overwrite the
     /// oldest).
-    pub fn window(cfg: &dejavu_protocol::Config) -> u64 {
+    pub fn window(cfg: &dejavu_config::Config) -> u64 {
         if cfg.source.fps > 0.0 {
             cfg.transport.frame_buffer.max(1) as u64
         } else {

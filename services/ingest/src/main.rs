@@ -30,10 +30,11 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use dejavu_config::Config;
 use dejavu_ingest::credits::Credits;
 use dejavu_protocol::frame_events::READY_FINISHED;
 use dejavu_protocol::ports::{AckSubscriber, FramePublisher, IpcListener};
-use dejavu_protocol::{Config, EXIT_PERMANENT, FrameHeader, NO_SEQ, PixelFormat, Ports, now_ns};
+use dejavu_protocol::{EXIT_PERMANENT, FrameHeader, NO_SEQ, PixelFormat, Ports, now_ns};
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -170,7 +171,7 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     if images.is_empty() {
         return Err(permanent("source: no images"));
     }
-    let ports = Ports::new(&cfg, "dejavu-ingest")?;
+    let ports = Ports::new(&cfg.endpoint(), "dejavu-ingest")?;
     let publisher = ports.frame_publisher()?;
     let ready = ports.notifier(&ports.names.frames_ready())?;
     let done = ports.listener(&ports.names.frames_done())?;

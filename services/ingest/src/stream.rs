@@ -3,7 +3,8 @@
 //! through a [`Link`] and ended with an end-of-stream frame.
 
 use anyhow::{Result, anyhow};
-use dejavu_protocol::{Config, Ports};
+use dejavu_config::Config;
+use dejavu_protocol::Ports;
 use tracing::info;
 
 use crate::link::Link;
@@ -51,7 +52,7 @@ pub fn open(cfg: &Config) -> Result<Opened> {
 
 /// Runs an opened stream source from seq `first` (`--resume-after` + 1) to its end.
 pub fn run(cfg: &Config, opened: Opened, resume_after: Option<u64>) -> Result<()> {
-    let ports = Ports::new(cfg, "dejavu-ingest")?;
+    let ports = Ports::new(&cfg.endpoint(), "dejavu-ingest")?;
     let publisher = ports.frame_publisher()?;
     let ready = ports.notifier(&ports.names.frames_ready())?;
     let done = ports.listener(&ports.names.frames_done())?;
@@ -84,7 +85,7 @@ map_file = "m.djm"
 exclude_window = 1
 threshold = 1.0
 "#;
-        let cfg = dejavu_protocol::Config::parse(text, std::path::Path::new("a.toml"))
+        let cfg = dejavu_config::Config::parse(text, std::path::Path::new("a.toml"))
             .expect("valid config");
         let e = super::open(&cfg).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("source.gstreamer") && e.contains("--features gstreamer"), "{e}");

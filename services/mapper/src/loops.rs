@@ -13,8 +13,8 @@
 
 use std::collections::VecDeque;
 
+use dejavu_config::{MapperConfig, MatcherKind};
 use dejavu_index::{Map, MapError};
-use dejavu_protocol::config::{MapperConfig, MatcherKind};
 use dejavu_protocol::{LoopClosure, NO_SEQ, PROTOCOL_VERSION, decision, matcher};
 use dejavu_sequence::{Decision, SeqError, SequenceMatcher, Status};
 
@@ -228,9 +228,7 @@ mod tests {
             "[source]\nfolders = [\"f\"]\n[model]\nlayers = [\"l\"]\n[mapper]\nlayer = \"l\"\n\
              map_file = \"m\"\nexclude_window = 5\nmatcher = \"{matcher}\"\nthreshold = 0.5\n"
         );
-        dejavu_protocol::Config::parse(&text, std::path::Path::new("a.toml"))
-            .expect("config")
-            .mapper
+        dejavu_config::Config::parse(&text, std::path::Path::new("a.toml")).expect("config").mapper
     }
 
     /// A route of 60 places driven twice: frame i and i + 60 see the same place, with noise.

@@ -42,13 +42,13 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
+use dejavu_config::{Config, MatcherKind};
 use dejavu_index::{DurableMap, FlushPolicy, IndexOptions, MapFile, MapFormat, MapSpec};
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
-use dejavu_protocol::update_event;
 use dejavu_protocol::{
-    ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, Config, DescriptorHeader, EXIT_PERMANENT,
-    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, MatcherKind, NO_SEQ, Name,
-    PROTOCOL_VERSION, Ports, QueryKind, ResponseHeader, now_ns, status,
+    ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, DescriptorHeader, EXIT_PERMANENT,
+    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, NO_SEQ, Name, PROTOCOL_VERSION,
+    Ports, QueryKind, ResponseHeader, now_ns, status, update_event,
 };
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
@@ -289,10 +289,10 @@ fn run(config: &Path) -> Result<()> {
         )));
     }
     let rule = start_rule(&cfg, map.as_ref())?;
-    let ports = Ports::new(&cfg, "dejavu-mapper")?;
+    let ports = Ports::new(&cfg.endpoint(), "dejavu-mapper")?;
     let sub = ports.descriptor_subscriber()?;
     let desc_ready = ports.listener(&ports.names.descriptors_ready())?;
-    let server = ports.query_server()?;
+    let server = ports.query_server(cfg.mapper.k_max as usize)?;
     let query_ready = ports.listener(&ports.names.query_ready())?;
     let mut m = Mapper {
         model: map.as_ref().map(|m| m.map().spec().model.clone()).unwrap_or_default(),

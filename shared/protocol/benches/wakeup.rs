@@ -1,6 +1,6 @@
 //! The frame hop with an event wake-up, alone: one process publishes 640x480 RGB frames
-//! (921,600 bytes written in place into a loaned sample, the frame service's settings from
-//! `configs/default.toml`) at a fixed rate and notifies `frames/ready`; a second process (this
+//! (921,600 bytes written in place into a loaned sample, the frame service's default settings,
+//! which `configs/default.toml` states) at a fixed rate and notifies `frames/ready`; a second process (this
 //! binary again) sleeps on the event and stamps each frame as it receives it. What the pipeline's
 //! "transport with wake-up" measures, without decoding, CNN, mapper or other processes.
 //!
@@ -15,7 +15,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
-use dejavu_protocol::{Config, FrameHeader, PixelFormat, Ports, now_ns};
+use dejavu_protocol::{Endpoint, FrameHeader, PixelFormat, Ports, TransportConfig, now_ns};
 use iceoryx2::prelude::*;
 
 const ROLE: &str = "DEJAVU_WAKEUP_ROLE";
@@ -23,11 +23,13 @@ const PREFIX: &str = "DEJAVU_WAKEUP_PREFIX";
 const W: u32 = 640;
 const H: u32 = 480;
 
-fn config(prefix: &str) -> Result<Config> {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/default.toml");
-    let mut cfg = Config::load(&path).with_context(|| format!("{}", path.display()))?;
-    cfg.system.prefix = prefix.to_owned();
-    Ok(cfg)
+fn config(prefix: &str) -> Result<Endpoint> {
+    let ice = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/iceoryx2.toml");
+    Ok(Endpoint {
+        prefix: prefix.to_owned(),
+        iceoryx2_config: ice,
+        transport: TransportConfig::default(),
+    })
 }
 
 fn main() -> Result<()> {
@@ -50,7 +52,7 @@ fn main() -> Result<()> {
 }
 
 /// The publishing side: starts the receiver, waits until it is subscribed, sends the frames.
-fn send(cfg: &Config, prefix: &str, mode: &str, frames: u64, fps: f64) -> Result<()> {
+fn send(cfg: &Endpoint, prefix: &str, mode: &str, frames: u64, fps: f64) -> Result<()> {
     let ports = Ports::new(cfg, "wakeup-pub").map_err(|e| anyhow!("{e}"))?;
     let publisher = ports.frame_publisher().map_err(|e| anyhow!("{e}"))?;
     let ready = ports.notifier(&ports.names.frames_ready()).map_err(|e| anyhow!("{e}"))?;
@@ -90,7 +92,7 @@ fn send(cfg: &Config, prefix: &str, mode: &str, frames: u64, fps: f64) -> Result
 }
 
 /// The receiving side: sleeps on `frames/ready`, receives, records `receive − sent`.
-fn receive(cfg: &Config, mode: &str, frames: u64) -> Result<()> {
+fn receive(cfg: &Endpoint, mode: &str, frames: u64) -> Result<()> {
     let ports = Ports::new(cfg, "wakeup-sub").map_err(|e| anyhow!("{e}"))?;
     let sub = ports.frame_subscriber().map_err(|e| anyhow!("{e}"))?;
     let listener = ports.listener(&ports.names.frames_ready()).map_err(|e| anyhow!("{e}"))?;

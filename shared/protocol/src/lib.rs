@@ -7,24 +7,27 @@
 //! * [`messages`]: the `#[repr(C)]` message headers (each with [`PROTOCOL_VERSION`]) that travel
 //!   as iceoryx2 user headers in front of `[u8]` pixel or `[f32]` descriptor slices;
 //! * [`events`]: every event id of the event services (credits, resets, map updates);
-//! * [`config`]: the TOML configuration of a whole pipeline (sources, model, mapper, transport),
-//!   with unknown keys and bad values rejected by name;
+//! * [`endpoint`]: what a process needs to connect to a pipeline (its prefix, its iceoryx2
+//!   configuration file and its service settings, [`TransportConfig`]);
 //! * [`ports`]: open/create helpers used by every process, so that service settings (buffer
 //!   sizes, history, maximum slice lengths, port counts) cannot diverge between processes.
+//!
+//! The pipeline's configuration file (sources, model, mapper) is dejavu-config's; its
+//! `Config::endpoint` gives the [`Endpoint`] these ports are opened with.
 //!
 //! A process that opens a service with other settings or payload types than the ones here fails
 //! at open time (iceoryx2 reports `IncompatibleTypes` / `DoesNotSupportRequestedAmountOf...`); a
 //! message whose header carries another protocol version is refused with
 //! [`ProtocolError::VersionMismatch`].
 
-pub mod config;
+pub mod endpoint;
 pub mod events;
 pub mod messages;
 pub mod names;
 pub mod ports;
 pub mod runtime;
 
-pub use config::{Config, ConfigError, CpuConfig, CpuLayout, LivePolicy, MatcherKind};
+pub use endpoint::{Endpoint, TransportConfig};
 pub use events::{frame_events, update_event};
 pub use messages::*;
 pub use ports::{Ipc, Ports, PortsError};

@@ -1,5 +1,5 @@
 //! Open-or-create helpers for every service, with the settings taken from one
-//! [`TransportConfig`](crate::config::TransportConfig). Every process goes through these, so the
+//! [`TransportConfig`](crate::TransportConfig). Every process goes through these, so the
 //! settings of a service are the same in each of them.
 
 use std::path::Path;
@@ -13,7 +13,7 @@ use iceoryx2::port::{client::Client, server::Server};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 
-use crate::config::Config;
+use crate::endpoint::Endpoint;
 use crate::messages::*;
 use crate::names::Names;
 
@@ -145,26 +145,29 @@ fn fnv1a(bytes: &[u8]) -> u32 {
 
 /// One process's connection to a pipeline: its node, the service names and the settings.
 pub struct Ports {
+    /// This process's iceoryx2 node.
     pub node: Node<Ipc>,
+    /// The pipeline's service names.
     pub names: Names,
-    pub config: Config,
+    /// The pipeline connected to.
+    pub endpoint: Endpoint,
 }
 
 impl Ports {
-    /// Creates the node `node_name` with the iceoryx2 config named in `config`. SIGINT/SIGTERM
-    /// are caught by iceoryx2 and reported by waits as termination requests.
-    pub fn new(config: &Config, node_name: &str) -> Result<Self, PortsError> {
-        Self::with_signals(config, node_name, true)
+    /// Creates the node `node_name` with the iceoryx2 config named in `endpoint`.
+    /// SIGINT/SIGTERM are caught by iceoryx2 and reported by waits as termination requests.
+    pub fn new(endpoint: &Endpoint, node_name: &str) -> Result<Self, PortsError> {
+        Self::with_signals(endpoint, node_name, true)
     }
 
     /// As [`Ports::new`]; with `handle_signals = false` iceoryx2 leaves SIGINT/SIGTERM alone
     /// (for a process with its own signal handling, like the `dejavu up` supervisor).
     pub fn with_signals(
-        config: &Config,
+        endpoint: &Endpoint,
         node_name: &str,
         handle_signals: bool,
     ) -> Result<Self, PortsError> {
-        let ice = iceoryx2_config(&config.system.iceoryx2_config)?;
+        let ice = iceoryx2_config(&endpoint.iceoryx2_config)?;
         let nerr = |message: String| PortsError::Node { node: node_name.to_owned(), message };
         let name = NodeName::new(node_name).map_err(|e| nerr(format!("bad name: {e:?}")))?;
         let node = NodeBuilder::new()
@@ -177,7 +180,7 @@ impl Ports {
             })
             .create::<Ipc>()
             .map_err(|e| nerr(format!("{e:?}")))?;
-        Ok(Self { node, names: Names::new(config.system.prefix.clone()), config: config.clone() })
+        Ok(Self { node, names: Names::new(endpoint.prefix.clone()), endpoint: endpoint.clone() })
     }
 
     fn sname(name: &str) -> Result<ServiceName, PortsError> {
@@ -185,12 +188,12 @@ impl Ports {
     }
 
     fn max_nodes(&self) -> usize {
-        self.config.transport.max_clients + 8
+        self.endpoint.transport.max_clients + 8
     }
 
     /// Client ports of a client-facing service: the configured clients and `dejavu up`'s own.
     fn client_ports(&self) -> usize {
-        self.config.transport.max_clients + SUPERVISOR_PORTS
+        self.endpoint.transport.max_clients + SUPERVISOR_PORTS
     }
 
     /// A WaitSet that returns on SIGINT / SIGTERM.
@@ -202,7 +205,7 @@ impl Ports {
     }
 
     pub fn event(&self, name: &str) -> Result<event::PortFactory<Ipc>, PortsError> {
-        let n = self.config.transport.max_clients + 8;
+        let n = self.endpoint.transport.max_clients + 8;
         Ok(tryp!(
             self.node
                 .service_builder(&Self::sname(name)?)
@@ -225,7 +228,7 @@ impl Ports {
     }
 
     fn frames(&self) -> Result<publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>, PortsError> {
-        let t = &self.config.transport;
+        let t = &self.endpoint.transport;
         let name = self.names.frames();
         Ok(tryp!(
             self.node
@@ -250,7 +253,7 @@ impl Ports {
         Ok(tryp!(
             self.frames()?
                 .publisher_builder()
-                .initial_max_slice_len(self.config.transport.max_frame_bytes())
+                .initial_max_slice_len(self.endpoint.transport.max_frame_bytes())
                 .allocation_strategy(AllocationStrategy::Static)
                 .max_loaned_samples(2)
                 .create(),
@@ -264,7 +267,7 @@ impl Ports {
         Ok(tryp!(
             self.frames()?
                 .subscriber_builder()
-                .buffer_size(self.config.transport.frame_buffer)
+                .buffer_size(self.endpoint.transport.frame_buffer)
                 .create(),
             &name,
             "create subscriber"
@@ -274,7 +277,7 @@ impl Ports {
     fn descriptors(
         &self,
     ) -> Result<publish_subscribe::PortFactory<Ipc, [f32], DescriptorHeader>, PortsError> {
-        let t = &self.config.transport;
+        let t = &self.endpoint.transport;
         let name = self.names.descriptors();
         Ok(tryp!(
             self.node
@@ -299,7 +302,7 @@ impl Ports {
         Ok(tryp!(
             self.descriptors()?
                 .publisher_builder()
-                .initial_max_slice_len(self.config.transport.max_descriptor_dim)
+                .initial_max_slice_len(self.endpoint.transport.max_descriptor_dim)
                 .allocation_strategy(AllocationStrategy::Static)
                 .max_loaned_samples(2)
                 .create(),
@@ -313,7 +316,7 @@ impl Ports {
         Ok(tryp!(
             self.descriptors()?
                 .subscriber_builder()
-                .buffer_size(self.config.transport.descriptor_buffer)
+                .buffer_size(self.endpoint.transport.descriptor_buffer)
                 .create(),
             &name,
             "create subscriber"
@@ -324,7 +327,7 @@ impl Ports {
         &self,
         name: &str,
     ) -> Result<publish_subscribe::PortFactory<Ipc, T, ()>, PortsError> {
-        let t = &self.config.transport;
+        let t = &self.endpoint.transport;
         Ok(tryp!(
             self.node
                 .service_builder(&Self::sname(name)?)
@@ -373,7 +376,7 @@ impl Ports {
         Ok(tryp!(
             self.small::<LoopClosure>(name)?
                 .subscriber_builder()
-                .buffer_size(self.config.transport.client_buffer)
+                .buffer_size(self.endpoint.transport.client_buffer)
                 .create(),
             name,
             "create subscriber"
@@ -394,7 +397,7 @@ impl Ports {
         Ok(tryp!(
             self.small::<MapAck>(&name)?
                 .subscriber_builder()
-                .buffer_size(self.config.transport.client_buffer)
+                .buffer_size(self.endpoint.transport.client_buffer)
                 .create(),
             &name,
             "create subscriber"
@@ -427,7 +430,7 @@ impl Ports {
         Ok(tryp!(
             self.query()?
                 .client_builder()
-                .initial_max_slice_len(self.config.transport.max_descriptor_dim)
+                .initial_max_slice_len(self.endpoint.transport.max_descriptor_dim)
                 .allocation_strategy(AllocationStrategy::Static)
                 .create(),
             &name,
@@ -435,12 +438,14 @@ impl Ports {
         ))
     }
 
-    pub fn query_server(&self) -> Result<QueryServer, PortsError> {
+    /// The map's query server, answering at most `max_matches` matches per query
+    /// (`mapper.k_max`).
+    pub fn query_server(&self, max_matches: usize) -> Result<QueryServer, PortsError> {
         let name = self.names.query();
         Ok(tryp!(
             self.query()?
                 .server_builder()
-                .initial_max_slice_len(self.config.mapper.k_max as usize)
+                .initial_max_slice_len(max_matches)
                 .allocation_strategy(AllocationStrategy::Static)
                 .create(),
             &name,

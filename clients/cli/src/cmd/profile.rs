@@ -11,8 +11,8 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
+use dejavu_config::Config;
 use dejavu_engine_wgpu::{AdapterChoice, probe};
-use dejavu_protocol::Config;
 use dejavu_telemetry::Stage;
 
 use super::up::{Options, Summary, supervise};

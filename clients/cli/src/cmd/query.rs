@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::Result;
 use dejavu_client::Client;
-use dejavu_protocol::Config;
+use dejavu_config::Config;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -24,7 +24,8 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let cfg = Config::load(&a.config)?;
-    let client = Client::connect_queries(&cfg, &format!("dejavu-query-{}", std::process::id()))?;
+    let client =
+        Client::connect_queries(&cfg.endpoint(), &format!("dejavu-query-{}", std::process::id()))?;
     let r = client.query_seq(a.seq, a.k, a.timeout)?;
     println!(
         "best {} match(es) of seq {} (map: {} frames, layer {}):",

@@ -8,7 +8,8 @@ use std::time::Duration;
 
 use anyhow::Result;
 use dejavu_client::{Client, LoopClosure, MapAck, Options};
-use dejavu_protocol::{Config, NO_SEQ, matcher};
+use dejavu_config::Config;
+use dejavu_protocol::{NO_SEQ, matcher};
 use serde_json::{Value, json};
 
 #[derive(clap::Args)]
@@ -31,7 +32,11 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let cfg = Config::load(&a.config)?;
     let opts = Options { candidates: a.all, ..Options::ALL };
-    let client = Client::connect_with(&cfg, &format!("dejavu-watch-{}", std::process::id()), opts)?;
+    let client = Client::connect_with(
+        &cfg.endpoint(),
+        &format!("dejavu-watch-{}", std::process::id()),
+        opts,
+    )?;
     eprintln!(
         "watching loop closures on '{p}/closures'{} (Ctrl-C to stop)",
         if a.all {

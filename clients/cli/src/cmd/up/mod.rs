@@ -27,7 +27,7 @@ mod watcher;
 use std::path::PathBuf;
 
 use anyhow::Result;
-use dejavu_protocol::Config;
+use dejavu_config::Config;
 
 pub use summary::Summary;
 pub use supervisor::{Options, Permanent, supervise};

@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use dejavu_client::{Client, Options as ClientOptions};
-use dejavu_protocol::Config;
+use dejavu_config::Config;
 use signal_hook::consts::{SIGCHLD, SIGINT, SIGTERM};
 use signal_hook::iterator::Signals;
 
@@ -163,7 +163,11 @@ impl Supervisor {
         let pid = std::process::id();
         self.spawn(MAPPER, &[])?;
         let probe_opts = ClientOptions { handle_signals: false, ..ClientOptions::QUERIES };
-        let probe = Client::connect_with(&self.cfg, &format!("dejavu-up-probe-{pid}"), probe_opts)?;
+        let probe = Client::connect_with(
+            &self.cfg.endpoint(),
+            &format!("dejavu-up-probe-{pid}"),
+            probe_opts,
+        )?;
         let t = Instant::now();
         loop {
             if let Some(exit) = self.services[MAPPER].poll() {
@@ -181,7 +185,7 @@ impl Supervisor {
         }
         drop(probe);
         let ports = dejavu_protocol::Ports::with_signals(
-            &self.cfg,
+            &self.cfg.endpoint(),
             &format!("dejavu-up-ready-{pid}"),
             false,
         )?;
@@ -290,7 +294,7 @@ impl Supervisor {
             Ok(_) if self.services[MAPPER].running() => {
                 let opts = ClientOptions { handle_signals: false, ..ClientOptions::QUERIES };
                 let name = format!("dejavu-up-stats-{}", std::process::id());
-                Client::connect_with(&self.cfg, &name, opts)
+                Client::connect_with(&self.cfg.endpoint(), &name, opts)
                     .ok()
                     .and_then(|c| c.stats(Duration::from_secs(5)).ok())
             }

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use anyhow::{Result, anyhow};
 use dejavu_client::{Client, LoopClosure, Options};
-use dejavu_protocol::Config;
+use dejavu_config::Config;
 
 /// Closures kept for the summary.
 pub const RECENT_CLOSURES: usize = 32;
@@ -59,7 +59,7 @@ impl Watcher {
         let thread = std::thread::spawn(move || -> Result<()> {
             let name = format!("dejavu-up-{}", std::process::id());
             let opts = Options { handle_signals: false, ..Options::ALL };
-            let client = match Client::connect_with(&cfg, &name, opts) {
+            let client = match Client::connect_with(&cfg.endpoint(), &name, opts) {
                 Ok(c) => {
                     let _ = tx.send(Ok(()));
                     c

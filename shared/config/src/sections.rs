@@ -1,0 +1,257 @@
+//! The sections of a pipeline config, one struct per TOML table, with their defaults.
+
+use std::path::PathBuf;
+
+use dejavu_protocol::TransportConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::cpu::CpuConfig;
+
+/// A whole pipeline's configuration: one TOML file, one field per table.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// `[system]`: names, logging, the supervisor's restarts.
+    #[serde(default)]
+    pub system: SystemConfig,
+    /// `[source]`: where the frames come from.
+    pub source: SourceConfig,
+    /// `[model]`: the network, its layers and its backend.
+    #[serde(default)]
+    pub model: ModelConfig,
+    /// `[mapper]`: the map and the loop-closure decision.
+    pub mapper: MapperConfig,
+    /// `[transport]`: the iceoryx2 service settings.
+    #[serde(default)]
+    pub transport: TransportConfig,
+    /// `[cpu]`: where each service's threads run.
+    #[serde(default)]
+    pub cpu: CpuConfig,
+    /// The file this was read from (empty for [`Config::parse`] without a file).
+    #[serde(skip)]
+    pub path: PathBuf,
+}
+
+/// `[system]`.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SystemConfig {
+    /// Prefix of every service name: pipelines with different prefixes never see each other.
+    pub prefix: String,
+    /// The iceoryx2 configuration file (loaded explicitly by path).
+    pub iceoryx2_config: PathBuf,
+    /// `tracing` filter for the services (RUST_LOG syntax), overridden by `RUST_LOG`.
+    pub log: String,
+    /// Supervisor: restarts of one service before `dejavu up` gives up.
+    pub max_restarts: u32,
+    /// Supervisor: first restart delay; doubles on each consecutive crash.
+    pub restart_backoff_ms: u64,
+    /// Supervisor: the longest restart delay.
+    pub restart_backoff_max_ms: u64,
+}
+
+impl Default for SystemConfig {
+    fn default() -> Self {
+        Self {
+            prefix: "dejavu".into(),
+            iceoryx2_config: "iceoryx2.toml".into(),
+            log: "info".into(),
+            max_restarts: 5,
+            restart_backoff_ms: 200,
+            restart_backoff_max_ms: 5000,
+        }
+    }
+}
+
+/// `[source]`: exactly one of `folders`, `manifest`, `mcap`, `gstreamer`.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceConfig {
+    /// Image folders, read one after the other, each in file-name order (e.g. a reference run
+    /// then a query run).
+    #[serde(default)]
+    pub folders: Vec<PathBuf>,
+    /// A dataset manifest (`configs/datasets/*.toml`): its traversal (single-run `images`, or
+    /// `reference` then `query`). Exclusive with `folders`.
+    #[serde(default)]
+    pub manifest: Option<PathBuf>,
+    /// Frames per second; 0 = as fast as the pipeline takes them (back-pressure).
+    #[serde(default)]
+    pub fps: f64,
+    /// Start again from the first image when the last was sent (never ends).
+    #[serde(default, rename = "loop")]
+    pub repeat: bool,
+    /// Stop before seq `max_frames` (0 = no limit). A frame's seq is its traversal position,
+    /// `pass * images + index`, so this is "the first max_frames positions" (an unreadable image
+    /// uses its seq without a frame).
+    #[serde(default)]
+    pub max_frames: u64,
+    /// Frames published but not yet consumed by the extractor before ingest waits.
+    #[serde(default = "default_in_flight")]
+    pub in_flight: u32,
+    /// A ROS 2 bag (MCAP file): the `sensor_msgs/msg/Image` or `CompressedImage` messages of
+    /// `topic`, in file order; each message's header stamp is its frame's stamp.
+    #[serde(default)]
+    pub mcap: Option<PathBuf>,
+    /// The bag's image topic (with `mcap`; absent: the bag's only image topic).
+    #[serde(default)]
+    pub topic: Option<String>,
+    /// A GStreamer pipeline description; dejavu appends an appsink taking RGB or GRAY8
+    /// (end it with `videoconvert`). Needs dejavu-ingest built with `--features gstreamer`.
+    #[serde(default)]
+    pub gstreamer: Option<String>,
+    /// With `gstreamer`, what a live source does when the extractor lags: "latest" (default:
+    /// keep only the newest frame, the replaced ones counted as dropped) or "block" (wait for
+    /// the extractor). A non-live pipeline (a file) always waits.
+    #[serde(default)]
+    pub live_policy: Option<LivePolicy>,
+}
+
+/// `source.live_policy`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LivePolicy {
+    /// Keep only the newest frame; the replaced ones are counted as dropped.
+    #[default]
+    Latest,
+    /// Wait for the extractor.
+    Block,
+}
+
+fn default_in_flight() -> u32 {
+    2
+}
+
+/// `[model]`.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// A model name from the registry (`dejavu models`), or a path.
+    pub name: String,
+    /// Layers whose descriptors the extractor publishes.
+    pub layers: Vec<String>,
+    /// "cpu", "gpu" (a hardware GPU through wgpu), "auto" (gpu if present, else cpu) or
+    /// "software" (wgpu on Mesa lavapipe / llvmpipe: slow, for tests and machines without a GPU).
+    pub backend: String,
+    /// CPU threads (0 = all cores).
+    pub threads: usize,
+    /// A compact-descriptor projection (`dejavu train-projection`, docs/algorithms/projection.md)
+    /// applied by the extractor to the layer it names, which must be one of `layers`: that
+    /// layer's descriptors then carry its D values. Checked against the model and layer at
+    /// the extractor's start.
+    pub projection: Option<PathBuf>,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            name: "squeezenet".into(),
+            layers: vec!["pool5".into()],
+            backend: "cpu".into(),
+            threads: 0,
+            projection: None,
+        }
+    }
+}
+
+/// `[mapper]` (and `[mapper.sequence]`).
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapperConfig {
+    /// The layer stored in the map and used for loop closure (one of `model.layers`).
+    pub layer: String,
+    /// The durable map file (created when absent, reloaded on restart).
+    pub map_file: PathBuf,
+    /// Flush (fsync) policy of the map file: "every_record", "every_n:N", "interval:MSms" or
+    /// "never" (dejavu-index `FlushPolicy`; guarantees in docs/MAPFILE.md).
+    #[serde(default = "default_flush")]
+    pub flush: dejavu_index::FlushPolicy,
+    /// Which search answers the map's queries: "exact" (every answer the true nearest),
+    /// "approximate" (an HNSW graph, candidates re-ranked exactly, saved beside the map file as
+    /// `<map_file>.index`) or "auto" (exact below dejavu-index `AUTO_MIN_PLACES` places or
+    /// above `AUTO_MAX_DIM` values, approximate beyond). docs/algorithms/search.md.
+    #[serde(default)]
+    pub index: dejavu_index::IndexKind,
+    /// Precision of the stored descriptor values: "f32" or "f16" (half the memory and disk;
+    /// distances computed exactly on the stored codes). Only for a new map file: an existing
+    /// one keeps its own, and one of another precision is refused naming the file.
+    #[serde(default)]
+    pub codes: dejavu_index::Precision,
+    /// Identity of the projection the descriptors are made with (e.g. the projection file's
+    /// content id), recorded in a new map file's header; a map file recording another is
+    /// refused naming the file. Absent: the layer's raw output.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub projection: Option<String>,
+    /// Frames just before the query that may not be matched (the same rule as `dejavu eval`).
+    pub exclude_window: u64,
+    /// Which rule decides loop closures: "sequence" (the online sequence matcher, decisions
+    /// calibrated on the map itself; `[mapper.sequence]`) or "single" (a frame's nearest
+    /// neighbour under `threshold`).
+    #[serde(default)]
+    pub matcher: MatcherKind,
+    /// `matcher = "single"` only: a nearest neighbour at this Euclidean distance or closer is
+    /// a loop closure. The sequence matcher needs no threshold (and ignores this one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub threshold: Option<f32>,
+    /// `matcher = "sequence"`: frames at the end of the map a restarted mapper replays through
+    /// the matcher before it serves, to rebuild the matcher's state (absent: 25 ×
+    /// `sequence.length`, after which the state before the replay weighs e^-25; the whole map
+    /// when it is shorter, which rebuilds the state exactly).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay_frames: Option<u64>,
+    /// Largest k a query may ask for.
+    #[serde(default = "default_k_max")]
+    pub k_max: u32,
+    /// Threads of the map search (0 = all cores). The search over the whole map runs for every
+    /// frame; on a small machine one thread leaves the other cores to the CNN.
+    #[serde(default)]
+    pub threads: usize,
+    /// Stored frames tested for loops in one pass over the map (at most). A pass reads the map
+    /// once for the whole batch (4 frames cost ~2.2 single ones at 1000 × 50176); between passes
+    /// the mapper stores and acks newly arrived descriptors and answers queries, so a backlog
+    /// delays neither (docs/algorithms/pipeline.md). Larger: fewer, longer passes, which acks and
+    /// queries wait for.
+    #[serde(default = "default_search_batch")]
+    pub search_batch: usize,
+    /// Stored frames whose loop test has not run yet before the mapper stops taking
+    /// descriptors (they then wait in its queue, unacknowledged, and the extractor's
+    /// `transport.descriptor_in_flight` window stops it): bounds how late a closure can be.
+    #[serde(default = "default_max_backlog")]
+    pub max_backlog: usize,
+    /// The sequence matcher's settings (`[mapper.sequence]`; dejavu-sequence `Params`, every key
+    /// optional, unknown keys refused).
+    #[serde(default)]
+    pub sequence: dejavu_sequence::Params,
+}
+
+/// `mapper.matcher`: the loop-closure rule.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MatcherKind {
+    /// The online sequence matcher (dejavu-sequence).
+    #[default]
+    Sequence,
+    /// The nearest earlier frame under `mapper.threshold`.
+    Single,
+}
+
+impl MapperConfig {
+    /// Frames a restarted mapper replays through the sequence matcher (`replay_frames`, or 25 ×
+    /// `sequence.length`).
+    pub fn replay_frames(&self) -> u64 {
+        self.replay_frames.unwrap_or_else(|| 25 * self.sequence.length as u64)
+    }
+}
+
+fn default_search_batch() -> usize {
+    4
+}
+fn default_max_backlog() -> usize {
+    16
+}
+fn default_flush() -> dejavu_index::FlushPolicy {
+    dejavu_index::FlushPolicy::EveryRecord
+}
+fn default_k_max() -> u32 {
+    64
+}
