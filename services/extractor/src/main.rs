@@ -38,7 +38,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use dejavu_config::Config;
-use dejavu_engine::{BackendKind, Extractor};
+use dejavu_engine::Extractor;
 use dejavu_protocol::ports::DescriptorPublisher;
 use dejavu_protocol::{
     DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns,
@@ -158,15 +158,6 @@ fn load_projection(
     Ok(Some((index, p)))
 }
 
-fn backend_kind(s: &str) -> BackendKind {
-    match s {
-        "gpu" => BackendKind::Gpu,
-        "auto" => BackendKind::Auto,
-        "software" => BackendKind::Software,
-        _ => BackendKind::Cpu,
-    }
-}
-
 /// The repository's `models/` folder, found from the config file's folder (`configs/../models`).
 fn repo_models(config: &Path) -> Vec<PathBuf> {
     let dir = config.parent().unwrap_or(Path::new("."));
@@ -228,9 +219,8 @@ fn run(args: &Args) -> Result<()> {
     let dims = check_layers(&cfg, &model)?;
     let projection = load_projection(&cfg, &model, &dims)?;
     let mut projected = vec![0.0f32; projection.as_ref().map_or(0, |(_, p)| p.out_dim())];
-    let backend =
-        dejavu_engine_wgpu::open_backend(backend_kind(&cfg.model.backend), &model, threads)
-            .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
+    let backend = dejavu_engine_wgpu::open_backend(cfg.model.backend.into(), &model, threads)
+        .with_context(|| format!("model.backend '{}'", cfg.model.backend))?;
     let mut pre =
         dejavu_image::Preprocessor::new(model.preprocess.clone()).context("model preprocessing")?;
     let mut extractor = Extractor::new(model, backend);

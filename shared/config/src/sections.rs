@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use dejavu_protocol::TransportConfig;
 use serde::{Deserialize, Serialize};
 
+use crate::Backend;
 use crate::cpu::CpuConfig;
 
 /// A whole pipeline's configuration: one TOML file, one field per table.
@@ -130,9 +131,10 @@ pub struct ModelConfig {
     pub name: String,
     /// Layers whose descriptors the extractor publishes.
     pub layers: Vec<String>,
-    /// "cpu", "gpu" (a hardware GPU through wgpu), "auto" (gpu if present, else cpu) or
-    /// "software" (wgpu on Mesa lavapipe / llvmpipe: slow, for tests and machines without a GPU).
-    pub backend: String,
+    /// Which backend runs the network: "cpu", "gpu" (a hardware GPU through wgpu), "auto" (gpu
+    /// if present, else cpu) or "software" (wgpu on Mesa lavapipe / llvmpipe: slow, for tests and
+    /// machines without a GPU); any other value is refused.
+    pub backend: Backend,
     /// CPU threads (0 = all cores).
     pub threads: usize,
     /// A compact-descriptor projection (`dejavu train-projection`, docs/algorithms/projection.md)
@@ -147,7 +149,7 @@ impl Default for ModelConfig {
         Self {
             name: "squeezenet".into(),
             layers: vec!["pool5".into()],
-            backend: "cpu".into(),
+            backend: Backend::Cpu,
             threads: 0,
             projection: None,
         }

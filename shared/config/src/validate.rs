@@ -102,12 +102,6 @@ impl Config {
         if m.layers.is_empty() || m.layers.len() > u16::MAX as usize {
             return Err(self.invalid("model.layers", "give at least one layer"));
         }
-        if !["cpu", "gpu", "auto", "software"].contains(&m.backend.as_str()) {
-            return Err(self.invalid(
-                "model.backend",
-                format!("'{}' is not one of cpu, gpu, auto, software", m.backend),
-            ));
-        }
         let mp = &self.mapper;
         if !m.layers.contains(&mp.layer) {
             return Err(self.invalid(
@@ -250,7 +244,7 @@ mod tests {
             ("threshold = 1.0", "[mapper.sequence]\nlength = \"ten\"", "length"),
             ("layer = \"pool5\"", "layer = \"fc7\"", "mapper.layer"),
             ("folders = [\"imgs\"]", "folders = []", "source.folders"),
-            ("[mapper]", "[model]\nbackend = \"tpu\"\n[mapper]", "model.backend"),
+            ("[mapper]", "[model]\nbackend = \"tpu\"\n[mapper]", "backend"),
             ("[source]", "[transport]\nframe_buffer = 0\n[source]", "transport.frame_buffer"),
             ("threshold = 1.0", "threshold = 1.0\nflush = \"sometimes\"", "flush"),
             ("threshold = 1.0", "threshold = 1.0\nindex = \"hnsw\"", "index"),

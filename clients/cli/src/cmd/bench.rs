@@ -5,7 +5,8 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use dejavu_engine::Backend;
+use dejavu_config::Backend;
+use dejavu_engine::Backend as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 
@@ -25,8 +26,8 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// Which backend runs the network.
-    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
-    pub backend: BackendArg,
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    pub backend: Backend,
     /// Untimed forward passes first.
     #[arg(long, default_value_t = 5)]
     pub warmup: usize,
@@ -41,31 +42,12 @@ pub struct Args {
     pub json: bool,
 }
 
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
-pub enum BackendArg {
-    Cpu,
-    Gpu,
-    Auto,
-    Software,
-}
-
-impl From<BackendArg> for dejavu_engine::BackendKind {
-    fn from(b: BackendArg) -> Self {
-        match b {
-            BackendArg::Cpu => Self::Cpu,
-            BackendArg::Gpu => Self::Gpu,
-            BackendArg::Auto => Self::Auto,
-            BackendArg::Software => Self::Software,
-        }
-    }
-}
-
 /// Opens the backend a `--backend` flag names (`auto`: a hardware GPU when present, else the CPU).
 pub fn open_backend(
-    kind: BackendArg,
+    kind: Backend,
     model: &dejavu_net::Model,
     threads: usize,
-) -> anyhow::Result<Box<dyn Backend>> {
+) -> anyhow::Result<Box<dyn dejavu_engine::Backend>> {
     Ok(dejavu_engine_wgpu::open_backend(kind.into(), model, threads)?)
 }
 

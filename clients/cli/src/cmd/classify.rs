@@ -3,9 +3,10 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use dejavu_config::Backend;
 use dejavu_image::Preprocessor;
 
-use super::bench::{BackendArg, open_backend};
+use super::bench::open_backend;
 use super::models::ModelArgs;
 
 #[derive(clap::Args)]
@@ -25,8 +26,8 @@ pub struct Args {
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
-    pub backend: BackendArg,
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    pub backend: Backend,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

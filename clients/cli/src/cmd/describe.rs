@@ -6,11 +6,12 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use dejavu_config::Backend;
 use dejavu_engine::Extractor;
 use indicatif::{ProgressBar, ProgressStyle};
 use npyz::WriterBuilder;
 
-use super::bench::{BackendArg, open_backend};
+use super::bench::open_backend;
 use super::models::ModelArgs;
 
 #[derive(clap::Args)]
@@ -35,8 +36,8 @@ pub struct Args {
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
-    pub backend: BackendArg,
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    pub backend: Backend,
 }
 
 const IMAGE_EXT: [&str; 6] = ["jpg", "jpeg", "png", "ppm", "pgm", "pnm"];

@@ -11,7 +11,7 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
-use dejavu_config::Config;
+use dejavu_config::{Backend, Config};
 use dejavu_engine_wgpu::{AdapterChoice, probe};
 use dejavu_telemetry::Stage;
 
@@ -28,8 +28,8 @@ pub struct Args {
     /// Backends to profile, comma separated: cpu, gpu (hardware GPU through wgpu), auto,
     /// software (wgpu on Mesa lavapipe / llvmpipe). A backend whose device is missing gets a
     /// column saying why.
-    #[arg(long, default_value = "cpu,gpu", value_delimiter = ',')]
-    pub backends: Vec<String>,
+    #[arg(long, value_enum, default_value = "cpu,gpu", value_delimiter = ',')]
+    pub backends: Vec<Backend>,
     /// Profile only the first N frames of the sequence (0 = the config's source.max_frames).
     /// The same N for every backend, so the columns compare the same frames.
     #[arg(long, default_value_t = 0)]
@@ -38,23 +38,22 @@ pub struct Args {
 
 /// One column of the report.
 struct Column {
-    backend: String,
+    backend: Backend,
     /// The device the extractor runs on (adapter description), or why it is missing.
     device: Result<String, String>,
     summary: Option<Summary>,
 }
 
 /// The device backend `b` would run on, or why there is none (probed in this process).
-fn device_of(b: &str, threads: usize) -> Result<String, String> {
+fn device_of(b: Backend, threads: usize) -> Result<String, String> {
     let cpu = || format!("CPU backend, {threads} thread(s)");
     match b {
-        "cpu" => Ok(cpu()),
-        "gpu" => probe(AdapterChoice::Hardware).map_err(|e| e.to_string()),
-        "software" => probe(AdapterChoice::Software).map_err(|e| e.to_string()),
-        "auto" => {
+        Backend::Cpu => Ok(cpu()),
+        Backend::Gpu => probe(AdapterChoice::Hardware).map_err(|e| e.to_string()),
+        Backend::Software => probe(AdapterChoice::Software).map_err(|e| e.to_string()),
+        Backend::Auto => {
             Ok(probe(AdapterChoice::Hardware).unwrap_or_else(|e| format!("{} (auto: {e})", cpu())))
         }
-        other => Err(format!("unknown backend '{other}' (cpu, gpu, auto, software)")),
     }
 }
 
@@ -75,7 +74,7 @@ pub fn run(a: Args) -> Result<()> {
         base.model.threads
     };
     let mut cols = Vec::new();
-    for b in &a.backends {
+    for &b in &a.backends {
         let device = device_of(b, threads);
         let summary = match &device {
             Err(why) => {
@@ -92,15 +91,14 @@ pub fn run(a: Args) -> Result<()> {
                 let _ = std::fs::remove_file(&map);
                 cfg.mapper.map_file = map.clone();
                 eprintln!("profiling backend {b} on {dev} ...");
-                let r =
-                    supervise(cfg, &Options { print_closures: false, backend: Some(b.clone()) });
+                let r = supervise(cfg, &Options { print_closures: false, backend: Some(b) });
                 let _ = std::fs::remove_file(&map);
                 match r {
                     Ok(s) => Some(s),
                     Err(e) => {
                         eprintln!("backend {b}: run failed: {e:#}");
                         cols.push(Column {
-                            backend: b.clone(),
+                            backend: b,
                             device: Err(format!("run failed: {e:#}")),
                             summary: None,
                         });
@@ -109,7 +107,7 @@ pub fn run(a: Args) -> Result<()> {
                 }
             }
         };
-        cols.push(Column { backend: b.clone(), device, summary });
+        cols.push(Column { backend: b, device, summary });
     }
     let md = render(&a, &base, &cols);
     if let Some(d) = a.out.parent() {
@@ -131,7 +129,7 @@ fn render(a: &Args, base: &Config, cols: &[Column]) -> String {
         "Command: `dejavu profile --config {} --out {} --backends {}{frames}`  ",
         a.config.display(),
         a.out.display(),
-        a.backends.join(",")
+        a.backends.iter().map(|b| b.name()).collect::<Vec<_>>().join(",")
     );
     let source = match &base.source.manifest {
         Some(m) => format!("manifest {}", m.display()),

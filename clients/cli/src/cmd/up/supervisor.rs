@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use dejavu_client::{Client, Options as ClientOptions};
-use dejavu_config::Config;
+use dejavu_config::{Backend, Config};
 use signal_hook::consts::{SIGCHLD, SIGINT, SIGTERM};
 use signal_hook::iterator::Signals;
 
@@ -18,7 +18,7 @@ use super::watcher::Watcher;
 pub struct Options {
     pub print_closures: bool,
     /// Overrides `model.backend`.
-    pub backend: Option<String>,
+    pub backend: Option<Backend>,
 }
 
 /// A service stopped with [`dejavu_protocol::EXIT_PERMANENT`]: the pipeline was stopped, the
@@ -80,9 +80,8 @@ impl Supervisor {
     /// what dead processes left and writes the run folder.
     pub fn new(mut cfg: Config, opts: &Options) -> Result<Self> {
         let started = Instant::now();
-        if let Some(b) = &opts.backend {
-            cfg.model.backend = b.clone();
-            cfg.validate()?;
+        if let Some(b) = opts.backend {
+            cfg.model.backend = b;
         }
         // A CPU layout this machine cannot give is refused here, before any service starts.
         let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
@@ -318,7 +317,7 @@ impl Supervisor {
             ],
             interrupted: ended == Ended::Interrupted,
             wall: self.started.elapsed(),
-            backend: self.cfg.model.backend.clone(),
+            backend: self.cfg.model.backend.to_string(),
         })
     }
 }
