@@ -1,11 +1,11 @@
 //! The images of a `source.folders` entry, in file-name order (the traversal). A gap in the
 //! files' numbering (frames exported every 4th, a deleted frame) is a warning, not an error:
 //! the traversal is the file-name order and seqs count its positions. Only a manifest's ground
-//! truth indexes frames by their number, and `source.manifest` keeps that check (dejavu-eval).
+//! truth indexes frames by their number, and `source.manifest` keeps that check (dejavu-dataset).
 
 use std::path::{Path, PathBuf};
 
-use dejavu_eval::dataset::IMAGE_EXTENSIONS;
+use dejavu_dataset::IMAGE_EXTENSIONS;
 
 /// The image files of `dir`, sorted by file name, and a warning per numbering gap.
 pub fn list(dir: &Path) -> Result<(Vec<PathBuf>, Vec<String>), String> {

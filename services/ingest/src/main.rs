@@ -94,13 +94,11 @@ fn permanent(e: impl std::fmt::Display) -> anyhow::Error {
 /// The images of the configured source, in traversal order.
 fn source_images(cfg: &Config) -> Result<Vec<PathBuf>> {
     if let Some(m) = &cfg.source.manifest {
-        let manifest = dejavu_eval::manifest::Manifest::load(
-            m,
-            dejavu_eval::manifest::resolve_data_root(None).as_deref(),
-        )
-        .map_err(|e| permanent(format!("source.manifest {}: {e}", m.display())))?;
+        let manifest =
+            dejavu_dataset::Manifest::load(m, dejavu_dataset::resolve_data_root(None).as_deref())
+                .map_err(|e| permanent(format!("source.manifest {}: {e}", m.display())))?;
         // a manifest's ground truth indexes frames by number: its numbering check stays an error
-        let ds = dejavu_eval::dataset::Dataset::open(&manifest)
+        let ds = dejavu_dataset::Dataset::open(&manifest)
             .map_err(|e| permanent(format!("source.manifest {}: {e}", m.display())))?;
         // two-run: reference traversal first, then the query traversal
         let mut v = ds.references.clone();

@@ -56,20 +56,25 @@ pub fn key(describer: &str, layer: &str, transform: &str, images: &[[u8; 32]]) -
 /// A cached descriptor set and the extraction time it cost.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Cached {
+    /// One descriptor per image, in image order.
     pub matrix: DescriptorMatrix,
+    /// Extraction time per image, in milliseconds, measured when the set was computed.
     pub ms_per_image: f64,
 }
 
+/// The on-disk descriptor cache: one file per (describer, layer, transform, image set) key.
 #[derive(Clone, Debug)]
 pub struct Cache {
     dir: PathBuf,
 }
 
 impl Cache {
+    /// A cache in folder `dir` (created on the first store).
     pub fn new(dir: impl Into<PathBuf>) -> Cache {
         Cache { dir: dir.into() }
     }
 
+    /// The cache's folder.
     pub fn dir(&self) -> &Path {
         &self.dir
     }

@@ -171,6 +171,7 @@ impl CnnDescriber {
         Ok(CnnDescriber { extractor, preprocessor, layers, batch: batch.max(1), id })
     }
 
+    /// The engine backend the network runs on (for the report).
     pub fn backend_name(&self) -> String {
         self.extractor.backend.name()
     }

@@ -3,22 +3,54 @@
 
 use std::path::PathBuf;
 
+use dejavu_dataset::DatasetError;
+
+/// Why an evaluation could not be run or written.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    /// A file could not be read or created.
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
-    #[error("manifest {}: {message}", path.display())]
-    Manifest { path: PathBuf, message: String },
-    #[error("ground truth {}{}: {message}", path.display(), line.map(|l| format!(" line {l}")).unwrap_or_default())]
-    GroundTruth { path: PathBuf, line: Option<usize>, message: String },
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// What the OS reported.
+        source: std::io::Error,
+    },
+    /// A manifest, an image folder or a ground-truth file is unusable.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// An image could not be decoded.
     #[error("images {}: {message}", path.display())]
-    Images { path: PathBuf, message: String },
+    Images {
+        /// The image file.
+        path: PathBuf,
+        /// The decoder's complaint.
+        message: String,
+    },
+    /// The descriptor cache holds an unreadable or mismatched entry.
     #[error("descriptor cache {}: {message}", path.display())]
-    Cache { path: PathBuf, message: String },
+    Cache {
+        /// The cache file.
+        path: PathBuf,
+        /// The problem.
+        message: String,
+    },
+    /// Descriptors could not be computed, or do not fit together.
     #[error("{what}: {message}")]
-    Descriptors { what: String, message: String },
+    Descriptors {
+        /// What was being described or matched (model, layer, image set).
+        what: String,
+        /// The problem.
+        message: String,
+    },
+    /// A report, a curve file or a plot could not be written.
     #[error("writing {}: {message}", path.display())]
-    Output { path: PathBuf, message: String },
+    Output {
+        /// The output file.
+        path: PathBuf,
+        /// The problem.
+        message: String,
+    },
 }
 
 impl EvalError {
@@ -27,4 +59,5 @@ impl EvalError {
     }
 }
 
+/// `Result` with [`EvalError`].
 pub type Result<T, E = EvalError> = std::result::Result<T, E>;

@@ -16,14 +16,18 @@
 /// One point of the PR curve: accepting every query whose distance is at most `threshold`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PrPoint {
+    /// The largest accepted distance.
     pub threshold: f32,
+    /// Correct accepted queries over all accepted queries.
     pub precision: f64,
+    /// Correct accepted queries over the queries with a true loop.
     pub recall: f64,
 }
 
 /// The PR curve of one evaluation plus its summary numbers.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PrCurve {
+    /// One point per distinct threshold, by increasing threshold.
     pub points: Vec<PrPoint>,
     /// Queries with a true loop (the recall denominator).
     pub positives: usize,

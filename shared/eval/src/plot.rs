@@ -18,10 +18,12 @@ const FAMILY: &str = "sans-serif";
 /// One curve of a plot.
 #[derive(Clone, Debug)]
 pub struct Curve {
+    /// The legend entry.
     pub label: String,
     /// What the curve is one variant of: the model for CNN layers, the method otherwise
     /// ([`best_per_group`] keeps the best-AP curve of each group).
     pub group: String,
+    /// The points drawn.
     pub curve: PrCurve,
 }
 

@@ -3,12 +3,11 @@
 //! `dejavu-index`) - single-run among frames earlier than `i - exclude_recent`, two-run among
 //! all references - then PR curve, AP, recall at 100 % precision and recall@1/5/10.
 
+use dejavu_dataset::manifest::Layout;
+use dejavu_dataset::{Dataset, GroundTruth};
 use dejavu_index::{MatRef, Neighbour};
 
-use crate::dataset::Dataset;
 use crate::error::{EvalError, Result};
-use crate::groundtruth::GroundTruth;
-use crate::manifest::Layout;
 use crate::metrics::{PrCurve, recall_at_k};
 
 /// Neighbours kept per query (enough for recall@10).
@@ -17,11 +16,17 @@ pub const TOP_K: usize = 10;
 /// Summary of one (dataset, pairing, descriptor) evaluation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scores {
+    /// The precision-recall curve over the distance threshold.
     pub curve: PrCurve,
+    /// Non-interpolated average precision.
     pub ap: f64,
+    /// The highest recall at which precision is still 100 %.
     pub recall_at_100p: f64,
+    /// Fraction of positive queries whose nearest neighbour is a true reference.
     pub recall_at_1: f64,
+    /// Fraction of positive queries with a true reference among the 5 nearest.
     pub recall_at_5: f64,
+    /// Fraction of positive queries with a true reference among the 10 nearest.
     pub recall_at_10: f64,
     /// Queries that had at least one allowed reference.
     pub matched_queries: usize,
@@ -32,11 +37,14 @@ pub struct Scores {
 /// A descriptor matrix: `rows x dim`, row-major, rows L2-normalised.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DescriptorMatrix {
+    /// Values per descriptor.
     pub dim: usize,
+    /// The descriptors, one after the other.
     pub data: Vec<f32>,
 }
 
 impl DescriptorMatrix {
+    /// Number of descriptors.
     pub fn rows(&self) -> usize {
         self.data.len().checked_div(self.dim).unwrap_or(0)
     }
@@ -153,7 +161,7 @@ pub fn score_with(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::manifest::Kind;
+    use dejavu_dataset::Kind;
 
     fn n(index: usize, distance: f32) -> Neighbour {
         Neighbour { index, distance }
@@ -165,7 +173,7 @@ mod tests {
     // Sorted: .1 T, .3 F, .5 F: AP = .5*1 = .5; R@100P .5; R@1 .5; R@5 1 (q5's 2nd is right).
     #[test]
     fn single_run_scoring_by_hand() {
-        let truth = crate::groundtruth::parse_text(
+        let truth = dejavu_dataset::groundtruth::parse_text(
             "3 0\n5 1\n5 4\n",
             std::path::Path::new("t"),
             false,

@@ -11,7 +11,9 @@ recall_at_1,ms_per_image,matcher,precision_default,recall_default";
 /// One evaluated (dataset, pairing, descriptor) combination.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ResultRow {
+    /// The manifest's `name`.
     pub dataset: String,
+    /// The pairing label (`day_left->day_right`, `single-run`, with ` tolN` for a tolerance).
     pub pairing: String,
     /// `cnn`, or a hand-crafted method (`gist`, `bovw`, `vlad`, `fv`).
     pub descriptor: String,
@@ -19,12 +21,19 @@ pub struct ResultRow {
     pub model: String,
     /// Layer (blob) name for `cnn` rows, empty for hand-crafted ones.
     pub layer: String,
+    /// Values per descriptor.
     pub dim: usize,
+    /// Non-interpolated average precision.
     pub ap: f64,
+    /// The highest recall at 100 % precision.
     pub recall_at_100p: f64,
+    /// Recall@1.
     pub recall_at_1: f64,
+    /// Recall@5.
     pub recall_at_5: f64,
+    /// Recall@10.
     pub recall_at_10: f64,
+    /// Descriptor extraction time per image, in milliseconds.
     pub ms_per_image: f64,
     /// Name of the synthetic photometric transform applied to the queries, if any.
     pub synthetic: Option<String>,
@@ -86,9 +95,13 @@ pub fn to_csv(rows: &[ResultRow]) -> String {
 /// Facts about the run printed at the top of the report.
 #[derive(Clone, Debug, Default)]
 pub struct RunInfo {
+    /// The command line that produced the report.
     pub command: String,
+    /// The engine backend the CNN ran on.
     pub backend: String,
+    /// Wall-clock time of the whole run.
     pub wall_seconds: f64,
+    /// Further lines printed under the header (such as the projection applied).
     pub notes: Vec<String>,
 }
 

@@ -9,12 +9,11 @@ use image::RgbImage;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
+use dejavu_dataset::{Dataset, Kind};
 use dejavu_image::photometric::{self, Transform};
 
 use crate::cache::{self, Cache};
-use crate::dataset::Dataset;
 use crate::error::{EvalError, Result};
-use crate::manifest::Kind;
 use crate::plot::Curve;
 use crate::protocol::{self, DescriptorMatrix};
 use crate::report::ResultRow;
@@ -48,8 +47,10 @@ pub fn decode(path: &std::path::Path) -> Result<RgbImage> {
         .map_err(|e| EvalError::Images { path: path.to_path_buf(), message: e.to_string() })
 }
 
+/// How an evaluation runs.
 #[derive(Clone, Debug)]
 pub struct Options {
+    /// Where descriptors are cached between runs.
     pub cache: Cache,
     /// Replaces the manifest's main tolerance.
     pub tolerance: Option<usize>,
@@ -68,14 +69,20 @@ pub struct Options {
 /// A plot to draw: one per (dataset, pairing).
 #[derive(Clone, Debug)]
 pub struct PlotSpec {
+    /// The manifest's `name`.
     pub dataset: String,
+    /// The pairing label.
     pub pairing: String,
+    /// One curve per (describer, layer, matcher) evaluated on it.
     pub curves: Vec<Curve>,
 }
 
+/// What an evaluation produced: the result rows and the plots to draw.
 #[derive(Clone, Debug, Default)]
 pub struct Evaluation {
+    /// One row per (dataset, pairing, descriptor, matcher, variant).
     pub rows: Vec<ResultRow>,
+    /// One plot per (dataset, pairing).
     pub plots: Vec<PlotSpec>,
 }
 
@@ -264,10 +271,10 @@ pub fn evaluate_projected(
                 };
                 let label = format!("{} {} {layer}", m.name, m.pairing);
                 let exclude = match m.layout {
-                    crate::manifest::Layout::SingleRun { exclude_recent, .. } => {
+                    dejavu_dataset::manifest::Layout::SingleRun { exclude_recent, .. } => {
                         Some(exclude_recent)
                     }
-                    crate::manifest::Layout::TwoRun { .. } => None,
+                    dejavu_dataset::manifest::Layout::TwoRun { .. } => None,
                 };
                 let refs = r.as_ref().map_or(&q.matrix, |r| &r.matrix);
                 let row = |pairing: String,

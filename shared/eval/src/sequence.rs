@@ -2,13 +2,13 @@
 //! (`dejavu-sequence`) over them in frame order, its scoring, and the re-timed query variants
 //! of the speed suite (every 2nd frame, every frame twice, random stops, random drops).
 
+use dejavu_dataset::GroundTruth;
 use dejavu_index::{MatRef, Neighbour};
 use dejavu_sequence::{Decision, Params, SequenceMatcher};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{EvalError, Result};
-use crate::groundtruth::GroundTruth;
 use crate::protocol::{DescriptorMatrix, Scores, TOP_K, score_with};
 
 /// Seed of the speed suite's random variants.

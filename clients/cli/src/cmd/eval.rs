@@ -131,7 +131,7 @@ pub(crate) fn cnn_describer(
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let started = Instant::now();
-    let data_root = dejavu_eval::resolve_data_root(args.data_root.as_deref());
+    let data_root = dejavu_dataset::resolve_data_root(args.data_root.as_deref());
     // Read and check every dataset before any work, so a bad manifest costs nothing.
     let mut datasets = Vec::new();
     for path in &args.dataset {
@@ -180,7 +180,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let method: dejavu_handcrafted::Method =
                 f.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
             let training = match (&args.vocab_train, method.needs_vocabulary()) {
-                (Some(dir), true) => dejavu_eval::dataset::list_images(dir)?,
+                (Some(dir), true) => dejavu_dataset::list_images(dir)?,
                 _ => Vec::new(),
             };
             let vocab_dir = cache.dir().join("vocabularies");

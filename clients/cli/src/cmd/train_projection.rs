@@ -86,7 +86,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut dim = 0;
     let mut parts = Vec::new();
     for dir in &args.images {
-        let images = dejavu_eval::dataset::list_images(dir)?;
+        let images = dejavu_dataset::list_images(dir)?;
         let label = format!("{model} {} {}", args.layer, dir.display());
         eprintln!("{}: {} images", dir.display(), images.len());
         let m = dejavu_eval::projection::cached_descriptors(

@@ -1,94 +1,19 @@
-//! An opened dataset: the manifest's image folders listed (file-name order, numbering checked),
-//! and its ground truth read and checked against the image counts.
+//! A traversal's images: the image files of one folder in file-name order, with their frame
+//! numbering checked (a ground truth indexes frames by position, so a missing frame would shift
+//! every later index).
 
 use std::path::{Path, PathBuf};
 
-use crate::error::{EvalError, Result};
-use crate::groundtruth::GroundTruth;
-use crate::manifest::{GroundTruthSource, Kind, Layout, Manifest, Stride};
+use crate::error::{DatasetError, Result};
 
 /// File extensions read as images (case-insensitive).
 pub const IMAGE_EXTENSIONS: [&str; 6] = ["jpg", "jpeg", "png", "ppm", "pgm", "pnm"];
-
-#[derive(Clone, Debug)]
-pub struct Dataset {
-    pub manifest: Manifest,
-    /// Single-run: every frame; two-run: the query traversal.
-    pub queries: Vec<PathBuf>,
-    /// Two-run only: the reference traversal (empty for single-run: queries are their own references).
-    pub references: Vec<PathBuf>,
-    /// Ground truth at tolerance 0 (see [`GroundTruth::with_tolerance`]).
-    pub truth: GroundTruth,
-}
-
-impl Dataset {
-    /// Lists the images and reads the ground truth.
-    pub fn open(manifest: &Manifest) -> Result<Dataset> {
-        let (kind, queries, references) = match &manifest.layout {
-            Layout::SingleRun { images, .. } => (Kind::SingleRun, list_images(images)?, Vec::new()),
-            Layout::TwoRun { reference, query } => {
-                (Kind::TwoRun, list_images(query)?, list_images(reference)?)
-            }
-        };
-        let n_refs_full = if kind == Kind::SingleRun { queries.len() } else { references.len() };
-        let truth = match &manifest.ground_truth {
-            GroundTruthSource::SameIndex => {
-                GroundTruth::same_index(queries.len(), references.len())
-            }
-            GroundTruthSource::File { path, format, mat_variable } => GroundTruth::load_file(
-                path,
-                *format,
-                mat_variable.as_deref(),
-                kind,
-                queries.len(),
-                n_refs_full,
-            )?,
-        };
-        let truth = truth.select(manifest.gt_select);
-        let queries = select(queries, manifest.images_select);
-        let references = select(references, manifest.images_select);
-        let n_refs = if kind == Kind::SingleRun { queries.len() } else { references.len() };
-        if truth.n_queries() != queries.len() || truth.n_refs != n_refs {
-            return Err(EvalError::Manifest {
-                path: manifest.path.clone(),
-                message: format!(
-                    "after image_stride/gt_stride selection the ground truth is {}x{} but there are {} quer{} and {n_refs} reference{}",
-                    truth.n_queries(),
-                    truth.n_refs,
-                    queries.len(),
-                    if queries.len() == 1 { "y" } else { "ies" },
-                    if n_refs == 1 { "" } else { "s" },
-                ),
-            });
-        }
-        Ok(Dataset { manifest: manifest.clone(), queries, references, truth })
-    }
-
-    pub fn kind(&self) -> Kind {
-        match self.manifest.layout {
-            Layout::SingleRun { .. } => Kind::SingleRun,
-            Layout::TwoRun { .. } => Kind::TwoRun,
-        }
-    }
-
-    /// The references: the queries themselves for a single run.
-    pub fn reference_images(&self) -> &[PathBuf] {
-        if self.kind() == Kind::SingleRun { &self.queries } else { &self.references }
-    }
-}
-
-fn select(v: Vec<PathBuf>, s: Stride) -> Vec<PathBuf> {
-    if s == Stride::ALL {
-        return v;
-    }
-    v.into_iter().enumerate().filter(|(i, _)| s.map(*i).is_some()).map(|(_, p)| p).collect()
-}
 
 /// The image files of `dir` in file-name order. Fails on a missing or empty folder, and when the
 /// file names carry frame numbers with a gap (a missing frame would silently shift every later
 /// index of the ground truth).
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
-    let bad = |message: String| EvalError::Images { path: dir.to_path_buf(), message };
+    let bad = |message: String| DatasetError::Images { path: dir.to_path_buf(), message };
     let entries =
         std::fs::read_dir(dir).map_err(|e| bad(format!("cannot read the image folder: {e}")))?;
     let mut files = Vec::new();

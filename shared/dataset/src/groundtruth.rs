@@ -8,27 +8,33 @@
 
 use std::path::Path;
 
-use crate::error::{EvalError, Result};
+use crate::error::{DatasetError, Result};
 use crate::manifest::{GtFormat, Kind, Stride};
 
 /// For each query, the sorted true references.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct GroundTruth {
+    /// Row q: the indices of the references that show query q's place, ascending.
     pub matches: Vec<Vec<u32>>,
+    /// How many references there are (the queries themselves for a single run).
     pub n_refs: usize,
 }
 
 /// A 0/1 matrix read from a MAT-file, as its non-zero entries.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct MatMatrix {
+    /// The MAT-file variable it was read from.
     pub variable: String,
+    /// Rows: one per query.
     pub rows: usize,
+    /// Columns: one per reference.
     pub cols: usize,
     /// (row, column) of every non-zero entry, 0-based, row-major order.
     pub ones: Vec<(usize, usize)>,
 }
 
 impl GroundTruth {
+    /// Number of queries (rows of the truth).
     pub fn n_queries(&self) -> usize {
         self.matches.len()
     }
@@ -43,6 +49,7 @@ impl GroundTruth {
         self.matches.iter().filter(|m| !m.is_empty()).count()
     }
 
+    /// Whether reference `r` shows query `q`'s place (false for indices out of range).
     pub fn is_match(&self, q: usize, r: usize) -> bool {
         let Ok(r) = u32::try_from(r) else { return false };
         self.matches.get(q).is_some_and(|m| m.binary_search(&r).is_ok())
@@ -133,7 +140,7 @@ impl GroundTruth {
         if is_mat {
             let m = read_mat(path, mat_variable)?;
             if m.rows != n_queries || m.cols != n_refs {
-                return Err(EvalError::GroundTruth {
+                return Err(DatasetError::GroundTruth {
                     path: path.to_path_buf(),
                     line: None,
                     message: format!(
@@ -148,7 +155,7 @@ impl GroundTruth {
             }
             return Ok(Self::from_entries(kind, n_queries, n_refs, m.ones));
         }
-        let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
         let lists = match format {
             Some(GtFormat::Lists) => true,
             Some(_) => false,
@@ -175,7 +182,7 @@ pub fn parse_text(
     n_queries: usize,
     n_refs: usize,
 ) -> Result<GroundTruth> {
-    let err = |line: usize, message: String| EvalError::GroundTruth {
+    let err = |line: usize, message: String| DatasetError::GroundTruth {
         path: path.to_path_buf(),
         line: Some(line),
         message,
@@ -236,9 +243,12 @@ pub fn parse_text(
 /// Reads the 0/1 matrix `variable` (or the file's only / first 2-D numeric matrix) of a MAT v5
 /// file.
 pub fn read_mat(path: &Path, variable: Option<&str>) -> Result<MatMatrix> {
-    let bad =
-        |message: String| EvalError::GroundTruth { path: path.to_path_buf(), line: None, message };
-    let file = std::fs::File::open(path).map_err(|e| EvalError::io(path, e))?;
+    let bad = |message: String| DatasetError::GroundTruth {
+        path: path.to_path_buf(),
+        line: None,
+        message,
+    };
+    let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
     let mat = matfile::MatFile::parse(std::io::BufReader::new(file))
         .map_err(|e| bad(format!("not a readable MATLAB v5 numeric MAT-file: {e}")))?;
     let names = || mat.arrays().iter().map(|a| a.name().to_string()).collect::<Vec<_>>().join(", ");

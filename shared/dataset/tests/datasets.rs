@@ -7,9 +7,9 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::missing;
-use dejavu_eval::groundtruth::{GroundTruth, read_mat};
-use dejavu_eval::manifest::Stride;
-use dejavu_eval::{Dataset, Kind, Manifest};
+use dejavu_dataset::groundtruth::{GroundTruth, read_mat};
+use dejavu_dataset::manifest::Stride;
+use dejavu_dataset::{Dataset, Kind, Manifest};
 
 fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -188,11 +188,11 @@ fn bad_input_errors_name_the_problem() {
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).expect("mkdir");
     std::fs::write(empty.join("notes.txt"), "not an image").expect("txt");
-    let e = dejavu_eval::dataset::list_images(&empty).expect_err("empty");
+    let e = dejavu_dataset::list_images(&empty).expect_err("empty");
     assert!(e.to_string().contains("no images") && e.to_string().contains("empty"), "{e}");
 
     // Missing folder and missing ground-truth file.
-    let e = dejavu_eval::dataset::list_images(&dir.path().join("nope")).expect_err("missing");
+    let e = dejavu_dataset::list_images(&dir.path().join("nope")).expect_err("missing");
     assert!(e.to_string().contains("nope"), "{e}");
 
     // Malformed manifest: the file and the key.

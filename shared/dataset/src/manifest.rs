@@ -18,11 +18,12 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use crate::error::{EvalError, Result};
+use crate::error::{DatasetError, Result};
 
 /// Environment variable naming the data root when `--data-root` is not given.
 pub const DATA_ROOT_ENV: &str = "DEJAVU_DATA_ROOT";
 
+/// Which frames a query is matched against (`kind` in the manifest).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Kind {
@@ -74,19 +75,34 @@ struct RawManifest {
 /// Where the images of a dataset are and how they are compared.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Layout {
-    SingleRun { images: PathBuf, exclude_recent: usize },
-    TwoRun { reference: PathBuf, query: PathBuf },
+    /// One traversal whose frames are both queries and references.
+    SingleRun {
+        /// The image folder.
+        images: PathBuf,
+        /// Frames just before a query that may not be matched to it.
+        exclude_recent: usize,
+    },
+    /// A reference traversal and a query traversal of the same route.
+    TwoRun {
+        /// The reference traversal's image folder.
+        reference: PathBuf,
+        /// The query traversal's image folder.
+        query: PathBuf,
+    },
 }
 
 /// Keep every `stride`-th item starting at `offset` (New College / City Centre interleave the
 /// two cameras: stride 2, offset 0 or 1).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Stride {
+    /// Keep one item in this many (at least 1).
     pub stride: usize,
+    /// Index of the first item kept.
     pub offset: usize,
 }
 
 impl Stride {
+    /// Every item.
     pub const ALL: Stride = Stride { stride: 1, offset: 0 };
 
     /// The selected position of original index `i`, if `i` is selected.
@@ -106,26 +122,40 @@ impl Stride {
 /// Where the ground truth comes from.
 #[derive(Clone, Debug, PartialEq)]
 pub enum GroundTruthSource {
-    File { path: PathBuf, format: Option<GtFormat>, mat_variable: Option<String> },
+    /// A ground-truth file.
+    File {
+        /// The file, resolved.
+        path: PathBuf,
+        /// Its format, `None` to detect it from the file.
+        format: Option<GtFormat>,
+        /// The MAT-file variable to read (`None`: the only or first 2-D matrix).
+        mat_variable: Option<String>,
+    },
+    /// No file: query q matches reference q.
     SameIndex,
 }
 
 /// A parsed and path-resolved manifest. Nothing is read from the dataset yet: see
-/// [`crate::dataset::Dataset::open`].
+/// [`crate::Dataset::open`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct Manifest {
     /// The manifest file itself.
     pub path: PathBuf,
+    /// The dataset's name in reports.
     pub name: String,
     /// Label of this pairing in reports (`day_left->day_right`, `single-run`).
     pub pairing: String,
+    /// The image folders and how they are compared.
     pub layout: Layout,
+    /// Where the ground truth comes from.
     pub ground_truth: GroundTruthSource,
     /// A match within `tolerance` frames of a true reference counts as correct.
     pub tolerance: usize,
     /// Further tolerances reported beside the main one (each its own pairing row).
     pub extra_tolerances: Vec<usize>,
+    /// Which images of each folder are used (`image_stride`, `image_offset`).
     pub images_select: Stride,
+    /// Which rows and columns of the ground truth are used (`gt_stride`, `gt_offset`).
     pub gt_select: Stride,
 }
 
@@ -133,14 +163,14 @@ impl Manifest {
     /// Reads and checks a manifest. Relative paths resolve against `data_root/data_dir` when the
     /// manifest has `data_dir`, else against the manifest's own folder.
     pub fn load(path: &Path, data_root: Option<&Path>) -> Result<Manifest> {
-        let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
         Self::parse(&text, path, data_root)
     }
 
     /// As [`Manifest::load`] from text already read; `path` names the file in errors and anchors
     /// relative paths.
     pub fn parse(text: &str, path: &Path, data_root: Option<&Path>) -> Result<Manifest> {
-        let bad = |message: String| EvalError::Manifest { path: path.to_path_buf(), message };
+        let bad = |message: String| DatasetError::Manifest { path: path.to_path_buf(), message };
         let raw: RawManifest =
             toml::from_str(text).map_err(|e| bad(e.to_string().trim_end().to_string()))?;
         if raw.name.trim().is_empty() {
