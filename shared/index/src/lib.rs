@@ -19,6 +19,7 @@
 //!   crate) whose candidates are re-ranked exactly, saved beside the map file and checked
 //!   against it on reload ([`IndexReport`]); [`Map::candidate_rows`] gives a sequence matcher
 //!   each frame's candidate places with exact distances. `docs/algorithms/search.md`.
+#![warn(missing_docs)]
 
 mod ann;
 mod approx;
@@ -54,13 +55,32 @@ pub enum IndexError {
     ZeroDim,
     /// The data length is not rows × dim.
     #[error("matrix data holds {len} values, not rows {rows} × dim {dim}")]
-    Shape { len: usize, rows: usize, dim: usize },
+    Shape {
+        /// Values given.
+        len: usize,
+        /// Rows declared.
+        rows: usize,
+        /// Values per row declared.
+        dim: usize,
+    },
     /// A value is NaN or infinite.
     #[error(
         "matrix value at row {row}, column {col} is {value} (NaN and infinities are not allowed)"
     )]
-    NonFinite { row: usize, col: usize, value: f32 },
+    NonFinite {
+        /// Row of the value.
+        row: usize,
+        /// Column of the value.
+        col: usize,
+        /// The value.
+        value: f32,
+    },
     /// Queries and references have different dims.
     #[error("queries are {queries}-d but references are {refs}-d")]
-    DimMismatch { queries: usize, refs: usize },
+    DimMismatch {
+        /// Values per query row.
+        queries: usize,
+        /// Values per reference row.
+        refs: usize,
+    },
 }

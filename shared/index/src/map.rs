@@ -49,22 +49,66 @@ pub enum MapError {
     #[error(
         "descriptor for seq {seq} has {got} values but map {model}/{layer} holds {expected}-d descriptors"
     )]
-    WrongDim { seq: u64, got: usize, expected: usize, model: String, layer: String },
+    WrongDim {
+        /// The record's seq.
+        seq: u64,
+        /// Values given.
+        got: usize,
+        /// The map's dim.
+        expected: usize,
+        /// The map's model.
+        model: String,
+        /// The map's layer.
+        layer: String,
+    },
     /// The descriptor holds NaN or an infinity.
     #[error("descriptor for seq {seq} has non-finite value {value} at position {position}")]
-    NonFinite { seq: u64, position: usize, value: f32 },
+    NonFinite {
+        /// The record's seq.
+        seq: u64,
+        /// Index of the value in the descriptor.
+        position: usize,
+        /// The value.
+        value: f32,
+    },
     /// A record with this seq is already in the map.
     #[error("seq {seq} is already in the map (map holds {len} records, seqs {first}..={last})")]
-    DuplicateSeq { seq: u64, len: usize, first: u64, last: u64 },
+    DuplicateSeq {
+        /// The seq inserted again.
+        seq: u64,
+        /// Records in the map.
+        len: usize,
+        /// The map's first seq.
+        first: u64,
+        /// The map's last seq.
+        last: u64,
+    },
     /// Seqs must increase along the map.
     #[error("seq {seq} arrives after seq {last}: seqs must increase along the map")]
-    OutOfOrder { seq: u64, last: u64 },
+    OutOfOrder {
+        /// The seq inserted.
+        seq: u64,
+        /// The map's last seq, which it does not exceed.
+        last: u64,
+    },
     /// No record with this seq.
     #[error("seq {seq} is not in the map ({len} records{range})", range = range_text(*first_last))]
-    UnknownSeq { seq: u64, len: usize, first_last: Option<(u64, u64)> },
+    UnknownSeq {
+        /// The seq asked for.
+        seq: u64,
+        /// Records in the map.
+        len: usize,
+        /// The map's first and last seq, when it has any.
+        first_last: Option<(u64, u64)>,
+    },
     /// The map's dim is 0.
     #[error("map {model}/{layer}: dim must be at least 1")]
-    ZeroDim { model: String, layer: String },
+    ZeroDim {
+        /// The map's model.
+        model: String,
+        /// The map's layer.
+        layer: String,
+    },
     /// A query descriptor is malformed (wrong dim, NaN).
     #[error("query descriptor: {0}")]
     Query(#[from] IndexError),
@@ -72,7 +116,14 @@ pub enum MapError {
     #[error(
         "descriptor for seq {seq} has value {value} at position {position}, beyond the f16 codes' range (±{F16_MAX})"
     )]
-    OutOfRange { seq: u64, position: usize, value: f32 },
+    OutOfRange {
+        /// The record's seq.
+        seq: u64,
+        /// Index of the value in the descriptor.
+        position: usize,
+        /// The value.
+        value: f32,
+    },
     /// The approximate index failed.
     #[error(transparent)]
     Ann(#[from] AnnError),

@@ -10,6 +10,7 @@
 //! [`Projection::check`] one made for another model or layer. [`Projection::apply`] (one
 //! descriptor, calling thread) and [`Projection::apply_batch`] (rows, rayon) use GEMM.
 //! The method and its defaults: docs/algorithms/projection.md.
+#![warn(missing_docs)]
 
 pub mod error;
 pub mod file;

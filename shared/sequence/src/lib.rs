@@ -21,6 +21,7 @@
 //!
 //! The algorithm, the ideas taken from SeqSLAM and its successors, and the reasons for the
 //! defaults are in `docs/algorithms/sequence.md`.
+#![warn(missing_docs)]
 
 pub mod calibrate;
 mod lines;

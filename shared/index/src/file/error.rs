@@ -10,42 +10,97 @@ use super::codec::{FORMAT_VERSION, MAGIC};
 pub enum MapFileError {
     /// An I/O operation failed.
     #[error("map file {path}: {op}: {source}")]
-    Io { path: PathBuf, op: &'static str, source: io::Error },
+    Io {
+        /// The file (or folder) the operation was on.
+        path: PathBuf,
+        /// What was being done.
+        op: &'static str,
+        /// What the OS reported.
+        source: io::Error,
+    },
     /// The file does not start with the map file magic.
     #[error(
         "map file {path}: not a dejavu map file (first bytes {found:02x?}, expected {MAGIC:02x?}); refusing to use or overwrite it"
     )]
-    NotAMapFile { path: PathBuf, found: Vec<u8> },
+    NotAMapFile {
+        /// The map file.
+        path: PathBuf,
+        /// Its first bytes (at most 8).
+        found: Vec<u8>,
+    },
     /// The file's format version is not one this build reads.
     #[error("map file {path}: format version {found}, this build reads version {FORMAT_VERSION}")]
-    UnsupportedVersion { path: PathBuf, found: u32 },
+    UnsupportedVersion {
+        /// The map file.
+        path: PathBuf,
+        /// The version in its header.
+        found: u32,
+    },
     /// The file has an older format version, which this build reads but no longer appends to.
     #[error(
         "map file {path}: format version {found}, this build appends to version {FORMAT_VERSION} only; migrate it to a new file with `cargo run --release -p dejavu-index --example migrate-map -- {path} NEW_FILE` and point mapper.map_file at NEW_FILE (the file was not modified)"
     )]
-    OldVersion { path: PathBuf, found: u32 },
+    OldVersion {
+        /// The map file.
+        path: PathBuf,
+        /// The version in its header.
+        found: u32,
+    },
     /// The header is malformed or fails its checksum.
     #[error("map file {path}: bad header: {reason}; refusing to use or overwrite it")]
-    BadHeader { path: PathBuf, reason: String },
+    BadHeader {
+        /// The map file.
+        path: PathBuf,
+        /// What is wrong with the header.
+        reason: String,
+    },
     /// The header describes other descriptors than the configuration asks for.
     #[error(
         "map file {path}: {field} is {in_file} in the file but {in_config} in the configuration; use another map file or fix the configuration (the file was not modified)"
     )]
-    Mismatch { path: PathBuf, field: &'static str, in_file: String, in_config: String },
+    Mismatch {
+        /// The map file.
+        path: PathBuf,
+        /// The header field that differs (model, layer, dim, projection, precision).
+        field: &'static str,
+        /// Its value in the file.
+        in_file: String,
+        /// The value asked for.
+        in_config: String,
+    },
     /// A record before the end of the file is corrupt (a valid record follows it), or a record
     /// with a valid checksum holds an invalid value.
     #[error(
         "map file {path}: record {index} at byte {offset} is corrupt ({reason}); {valid_before} valid records before it; refusing to start (the file was not modified)"
     )]
-    Corrupt { path: PathBuf, index: u64, offset: u64, reason: String, valid_before: usize },
+    Corrupt {
+        /// The map file.
+        path: PathBuf,
+        /// 0-based number of the bad record.
+        index: u64,
+        /// Byte offset of the bad record.
+        offset: u64,
+        /// What is wrong with it.
+        reason: String,
+        /// Valid records before it.
+        valid_before: usize,
+    },
     /// Another process holds the file's lock.
     #[error("map file {path}: locked by another process (another mapper is using it)")]
-    Locked { path: PathBuf },
+    Locked {
+        /// The map file.
+        path: PathBuf,
+    },
     /// A previous write failed and the file could not be restored to its last record boundary.
     #[error(
         "map file {path}: unusable after a failed write that could not be undone ({reason}); reopen it to recover"
     )]
-    Poisoned { path: PathBuf, reason: String },
+    Poisoned {
+        /// The map file.
+        path: PathBuf,
+        /// The failed write and the failed undo.
+        reason: String,
+    },
 }
 
 /// An I/O error of operation `op` on `path`, for `map_err`.
