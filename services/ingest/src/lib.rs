@@ -12,5 +12,6 @@ pub mod credits;
 #[cfg(feature = "gstreamer")]
 pub mod gst;
 pub mod link;
+pub mod mcap_check;
 pub mod ros;
 pub mod stream;
