@@ -71,7 +71,7 @@ impl Codes {
         let (scale, offset) = if scale.is_finite() { (scale, lo) } else { (0.0, lo) };
         // x̃ in f64 is exact (an f32 times an 8-bit integer plus an f32), so ε is accurate to f64 rounding.
         let (mut err2, mut code2, mut sum) = (0.0f64, 0.0f64, 0.0f64);
-        for (&v, &u) in x.iter().zip(self.codes.get(start..).unwrap_or(&[])) {
+        for (&v, &u) in x.iter().zip(&self.codes[start..]) {
             let r = f64::from(v) - (f64::from(offset) + f64::from(scale) * f64::from(u));
             err2 += r * r;
             code2 += f64::from(u) * f64::from(u);
@@ -410,20 +410,22 @@ fn tiled_idots(
     };
     // Tile `t` of the task's row `i`, the order in which they are read (tile by tile).
     let rows = wanted.len();
-    let tile = |t: usize, i: usize| {
-        codes
-            .codes
-            .get((r0 + i) * dim + t * TILE..(r0 + i) * dim + ((t + 1) * TILE).min(dim))
-            .unwrap_or(&[])
-    };
+    let span =
+        |t: usize, i: usize| (r0 + i) * dim + t * TILE..(r0 + i) * dim + ((t + 1) * TILE).min(dim);
+    // Every row of the task is stored (`r0 + rows <= codes.rows.len()`): a missing tile is a
+    // broken invariant, never a tile of zeros inside an exact bound.
+    let tile = |t: usize, i: usize| &codes.codes[span(t, i)];
+    // The tile read `lead` turns later, only a prefetch hint: past the last one, none.
+    let ahead = |t: usize, i: usize| codes.codes.get(span(t, i)).unwrap_or(&[]);
     // How many row tiles ahead of its turn each is requested from memory (2-8 measured alike,
     // within the bench's noise).
     let lead = 4;
     for (t, c0) in (0..dim).step_by(TILE).enumerate() {
         let c1 = (c0 + TILE).min(dim);
+        // A group has at most GROUP queries (nq of them), each quantised to `dim` values.
         let ws: [&[i8]; GROUP] =
-            std::array::from_fn(|j| quant.get(j).and_then(|q| q.w.get(c0..c1)).unwrap_or(&[]));
-        let ws = ws.get(..nq).unwrap_or(&[]);
+            std::array::from_fn(|j| quant.get(j).map_or(&[][..], |q| &q.w[c0..c1]));
+        let ws = &ws[..nq];
         for (i, (want, (sum, lane))) in
             wanted.iter().zip(sums.iter_mut().zip(lanes.iter_mut())).enumerate()
         {
@@ -431,7 +433,7 @@ fn tiled_idots(
                 continue;
             }
             let next = t * rows + i + lead;
-            idot_tile(ws, tile(t, i), tile(next / rows, next % rows), lane, sum);
+            idot_tile(ws, tile(t, i), ahead(next / rows, next % rows), lane, sum);
         }
         if (t + 1) % FLUSH_TILES == 0 {
             flush(&mut sums, &mut lanes);
@@ -537,13 +539,9 @@ unsafe fn idot_tile_vnni<const N: usize, const K: usize>(
             _mm512_storeu_si512(lane.as_mut_ptr().cast(), sum);
         }
         // The tile's last values (fewer than 64).
-        *tail += w
-            .get(l..n)
-            .unwrap_or(&[])
-            .iter()
-            .zip(u.get(l..n).unwrap_or(&[]))
-            .map(|(&a, &b)| i64::from(a) * i64::from(b))
-            .sum::<i64>();
+        // n <= the length of `u` and of every query tile (above).
+        *tail +=
+            w[l..n].iter().zip(&u[l..n]).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum::<i64>();
     }
 }
 
@@ -612,11 +610,10 @@ unsafe fn code_dot_avx512(q: &[f32], u: &[u8]) -> f64 {
         let sum = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
         total += f64::from(_mm512_reduce_add_ps(sum));
         // The tail of the last block (fewer than 16 values).
-        total += q
-            .get(l..end)
-            .unwrap_or(&[])
+        // end <= n = the shorter length.
+        total += q[l..end]
             .iter()
-            .zip(u.get(l..end).unwrap_or(&[]))
+            .zip(&u[l..end])
             .map(|(&x, &c)| f64::from(x) * f64::from(c))
             .sum::<f64>();
         start = end;
