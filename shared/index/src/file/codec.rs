@@ -13,7 +13,9 @@ pub const MAGIC: [u8; 8] = *b"DJVUMAP\0";
 /// The format version this code writes (and the only one it opens for writing).
 pub const FORMAT_VERSION: u32 = 2;
 /// The previous version (f32 records, no precision or projection in the header): read by
-/// [`MapFile::load`] and [`MapFile::migrate`], refused by [`DurableMap::open`].
+/// [`MapFile::load`](crate::MapFile::load) and
+/// [`MapFile::migrate`](crate::MapFile::migrate), refused by
+/// [`DurableMap::open`](crate::DurableMap::open).
 pub const FORMAT_VERSION_1: u32 = 1;
 /// Fixed part of the header: magic, version, header length, dim, record length, created.
 const FIXED_HEADER: usize = 8 + 4 + 4 + 4 + 4 + 8;
