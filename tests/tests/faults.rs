@@ -68,6 +68,13 @@ fn kill_after(service: &str, fps: u32, at: usize, tag: &str) {
         0.68,
         30,
     );
+    kill_in(&p, service, fps, at);
+}
+
+/// Runs pipeline `p` (Corridor's 222 frames at `fps`, from any source), SIGKILLs `service` once
+/// `at` frames are acknowledged as stored, and checks that `dejavu up` ends well with every seq
+/// in the map exactly once.
+fn kill_in(p: &TestPipeline, service: &str, fps: u32, at: usize) {
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
         .unwrap_or_else(|e| panic!("{e}"));
@@ -364,4 +371,175 @@ fn a_second_run_with_another_folder_is_refused_not_dropped() {
     );
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(map.records().count(), 20, "the first run's map is untouched ({report})");
+}
+
+/// Corridor's 222 JPEG files as the CompressedImage topic `/camera/image_raw/compressed` of a ROS
+/// 2 bag written by the independent Python writer (scripts/write-ros2-bag.py), in `dir`. `None`:
+/// Python with the mcap packages is missing (and DEJAVU_REQUIRE_DATA is not 1).
+fn corridor_jpeg_bag(dir: &Path) -> Option<std::path::PathBuf> {
+    let py = Command::new("python3")
+        .args(["-c", "import mcap_ros2.writer"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !py {
+        let what = "python3 with the mcap and mcap-ros2-support packages";
+        if std::env::var("DEJAVU_REQUIRE_DATA").is_ok_and(|v| v == "1") {
+            panic!("{what} (DEJAVU_REQUIRE_DATA=1: required)");
+        }
+        eprintln!("SKIPPED: {what}");
+        return None;
+    }
+    let jpeg = dir.join("jpeg");
+    std::fs::create_dir_all(&jpeg).expect("mkdir");
+    let mut i = 0;
+    for d in ["ref", "query"] {
+        let src = repo_root().join("data/corridor").join(d);
+        let mut files: Vec<_> = std::fs::read_dir(&src)
+            .unwrap_or_else(|e| panic!("{}: {e}", src.display()))
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
+            .collect();
+        files.sort();
+        for f in files {
+            std::fs::copy(&f, jpeg.join(format!("{i:05}.jpg"))).expect("copy");
+            i += 1;
+        }
+    }
+    assert_eq!(i, FRAMES, "Corridor has 222 frames");
+    let bag = dir.join("corridor.mcap");
+    let out = Command::new("python3")
+        .arg(repo_root().join("scripts/write-ros2-bag.py"))
+        .arg(&bag)
+        .args(["--compressed", "/camera/image_raw/compressed"])
+        .arg(&jpeg)
+        .output()
+        .unwrap_or_else(|e| panic!("python3: {e}"));
+    assert!(out.status.success(), "write-ros2-bag.py: {}", String::from_utf8_lossy(&out.stderr));
+    Some(bag)
+}
+
+/// The test pipeline reading Corridor from a bag instead of its folders.
+fn bag_pipeline(name: &str, fps: u32) -> Option<TestPipeline> {
+    let p = TestPipeline::new(name, &format!("fps = {fps}"), 0.68, 30);
+    let bag = corridor_jpeg_bag(p.dir.path())?;
+    let r = repo_root().display().to_string();
+    edit_config(
+        &p,
+        &[(
+            &format!("folders = [\"{r}/data/corridor/ref\", \"{r}/data/corridor/query\"]"),
+            &format!("mcap = \"{}\"\ntopic = \"/camera/image_raw/compressed\"", bag.display()),
+        )],
+    );
+    Some(p)
+}
+
+/// A bag source rewinds like a folder: ingest killed mid-run is restarted after the last
+/// acknowledged message, and what was in flight is sent again, each seq stored once.
+#[test]
+fn killed_ingest_reading_a_bag_loses_nothing_at_fps_30() {
+    let Some(p) = bag_pipeline("kill-bag-ingest-30", 30) else { return };
+    kill_in(&p, "dejavu-ingest", 30, 60);
+}
+
+/// The same for a killed extractor (its reset rewinds the bag to the frame after the map's end).
+#[test]
+fn killed_extractor_reading_a_bag_loses_nothing_at_fps_0() {
+    let Some(p) = bag_pipeline("kill-bag-extractor-0", 0) else { return };
+    kill_in(&p, "dejavu-extractor", 0, 60);
+}
+
+/// Kills `dejavu up` and fails the test with `what` and its stderr.
+fn give_up(up: &mut Child, stderr: &Mutex<String>, what: &str) -> ! {
+    let _ = up.kill();
+    panic!("{what}\n{}", stderr.lock().expect("lock"));
+}
+
+/// The extractor killed once the mapper acknowledged the end of stream and before it heard that
+/// ingest is finished: ingest then finishes with no extractor to tell, and the supervisor starts
+/// a new one, which never gets a frame nor an end of stream. Ingest stays until an extractor
+/// says it is leaving and tells the new one that it is finished (it used to exit, and the new
+/// extractor waited forever). Made exact with SIGSTOP: the mapper is held near the end until the
+/// extractor has forwarded the end of stream, then ingest is held while the mapper acknowledges
+/// it, the extractor is killed and ingest goes on.
+#[test]
+fn an_extractor_killed_after_the_end_was_acknowledged_lets_the_run_finish() {
+    let p = TestPipeline::new("kill-extractor-end", "fps = 0", 0.68, 30);
+    let cfg = p.load_config();
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let mut up = p.up();
+    let _stdout = drain(up.stdout.take().expect("stdout piped"));
+    let stderr = drain(up.stderr.take().expect("stderr piped"));
+    let child = |up: &mut Child, exe: &str| {
+        child_of(up.id(), exe)
+            .unwrap_or_else(|| give_up(up, &stderr, &format!("no {exe} child of dejavu up")))
+    };
+    let forwarded = "end of stream forwarded";
+    let mut stored = 0u64;
+    let mut end_acked = false;
+    let mut held: Option<(i32, i32)> = None; // (mapper, ingest)
+    let t = Instant::now();
+    while !end_acked {
+        let _ = client.wait(Duration::from_millis(50));
+        for a in client.acks().unwrap_or_default() {
+            if a.is_end_of_stream() {
+                end_acked = true;
+            } else if !a.is_control() && a.flags & ACK_DUPLICATE == 0 {
+                stored += 1;
+            }
+        }
+        if held.is_none() && stored >= FRAMES - 8 {
+            // hold the mapper until the extractor has forwarded the end (ingest sent it)
+            let mapper = child(&mut up, "dejavu-mapper");
+            signal(mapper, libc::SIGSTOP);
+            let t = Instant::now();
+            while !stderr.lock().expect("lock").contains(forwarded) {
+                if t.elapsed() > Duration::from_secs(120) {
+                    signal(mapper, libc::SIGCONT);
+                    give_up(&mut up, &stderr, "the extractor did not forward the end of stream");
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            // then hold ingest, so that it hears of the acknowledged end only after the kill
+            let ingest = child(&mut up, "dejavu-ingest");
+            signal(ingest, libc::SIGSTOP);
+            signal(mapper, libc::SIGCONT);
+            held = Some((mapper, ingest));
+        }
+        if up.try_wait().expect("try_wait").is_some() || t.elapsed() > Duration::from_secs(400) {
+            give_up(
+                &mut up,
+                &stderr,
+                "the run ended (or hung) before the end of stream was acknowledged",
+            );
+        }
+    }
+    let Some((_, ingest)) = held else {
+        give_up(&mut up, &stderr, "the end was acknowledged before the mapper could be held")
+    };
+    let extractor = child(&mut up, "dejavu-extractor");
+    signal(extractor, libc::SIGKILL);
+    signal(ingest, libc::SIGCONT);
+    let t = Instant::now();
+    let status = loop {
+        if let Some(st) = up.try_wait().expect("try_wait") {
+            break st;
+        }
+        if t.elapsed() > Duration::from_secs(180) {
+            give_up(
+                &mut up,
+                &stderr,
+                "dejavu up did not finish after the extractor was killed at the end",
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    std::thread::sleep(Duration::from_millis(200));
+    let err = stderr.lock().expect("lock").clone();
+    assert!(status.success(), "dejavu up failed: {status}\n{err}");
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(seqs, (0..FRAMES).collect::<Vec<u64>>(), "every seq once, in order ({report})");
+    drop(client);
 }

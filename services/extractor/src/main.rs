@@ -19,7 +19,9 @@
 //! keeps running. End of stream is forwarded to the mapper; the extractor exits 0 once ingest
 //! says it is finished and the mapper has acknowledged the last end of stream forwarded (an
 //! acknowledged end of stream alone is not enough: ingest may have rewound past it, after a
-//! restarted mapper, and will send its frames and a new end again).
+//! restarted mapper, and will send its frames and a new end again), telling ingest it leaves
+//! (`DONE_LEAVING`). Ingest stays until then and answers a (re)started extractor's reset with
+//! its "finished" again, so an extractor restarted after ingest's last frame leaves too.
 //!
 //! What can never work is refused before any frame, naming the key, with exit status
 //! `EXIT_PERMANENT` (the supervisor does not retry): a layer the model lacks, more threads than
@@ -52,7 +54,9 @@ use tracing::{info, info_span, warn};
 /// would overflow the descriptor queue; a restarted mapper's reset ack releases the window).
 const ACK_WAIT_WARNING: Duration = Duration::from_secs(10);
 
-use dejavu_protocol::frame_events::{DONE_RESET, READY_FINISHED, credit as credit_id};
+use dejavu_protocol::frame_events::{
+    DONE_LEAVING, DONE_RESET, READY_FINISHED, credit as credit_id,
+};
 
 #[derive(Parser)]
 #[command(name = "dejavu-extractor", version, about = "Turn frames into CNN descriptors")]
@@ -304,6 +308,10 @@ fn run(args: &Args) -> Result<()> {
             // this process forwarded must be acknowledged too (none: a predecessor forwarded it)
             if ingest_finished && (eos_forwarded.is_none() || eos_acked == eos_forwarded) {
                 info!(frames, bad, "the mapper acknowledged end of stream and ingest is finished");
+                // ingest stays until it hears this (it tells a restarted extractor again)
+                if let Err(e) = done.notify_with_custom_event_id(EventId::new(DONE_LEAVING)) {
+                    warn!("frames/done notify (leaving): {e:?}");
+                }
                 break 'run;
             }
             if unacked.len() >= window {
@@ -463,7 +471,9 @@ fn run(args: &Args) -> Result<()> {
             }
         });
         let _ = map_updates.try_wait(|_| {});
-        if matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
+        // SIGINT and SIGTERM come as a termination request; an interrupted wait (any other
+        // signal, a stopped and continued process) is no reason to stop
+        if r == WaitSetRunResult::TerminationRequest {
             break;
         }
     }

@@ -6,8 +6,17 @@
 //! own generation: it can never let ingest send more frames than the extractor's queue holds,
 //! which would overwrite the oldest (a frame lost on the way, sent again after a gap refusal).
 
-use dejavu_protocol::frame_events::{CREDIT_SLOTS, DONE_RESET, credit_slot};
+use dejavu_protocol::frame_events::{CREDIT_SLOTS, DONE_LEAVING, DONE_RESET, credit_slot};
 use dejavu_protocol::ports::IpcListener;
+
+/// What the extractor said besides credits since the last drain.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Events {
+    /// It (re)started with an empty queue (everything outstanding was forgotten).
+    pub reset: bool,
+    /// It is leaving: it has ingest's end of work and the mapper's last ack.
+    pub leaving: bool,
+}
 
 /// Outstanding frames per generation slot.
 #[derive(Debug)]
@@ -51,12 +60,16 @@ impl Credits {
         false
     }
 
-    /// Takes the credits and resets that arrived on `done`; true when a reset was among them.
-    pub fn drain(&mut self, done: &IpcListener) -> Result<bool, String> {
-        let mut reset = false;
-        done.try_wait(|ev| reset |= self.take(ev.id.as_value(), ev.count.max(1)))
-            .map_err(|e| format!("frames/done listener: {e:?}"))?;
-        Ok(reset)
+    /// Takes the credits, resets and leavings that arrived on `done`.
+    pub fn drain(&mut self, done: &IpcListener) -> Result<Events, String> {
+        let mut ev = Events::default();
+        done.try_wait(|e| {
+            let id = e.id.as_value();
+            ev.leaving |= id == DONE_LEAVING;
+            ev.reset |= self.take(id, e.count.max(1));
+        })
+        .map_err(|e| format!("frames/done listener: {e:?}"))?;
+        Ok(ev)
     }
 }
 

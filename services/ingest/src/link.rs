@@ -1,15 +1,21 @@
-//! The ingest end of the frame link, for the stream sources (bag, GStreamer): pacing on the
-//! extractor's credits (`frames/done`) or a fixed rate, one frame written straight into a
-//! loaned shared-memory sample and sent, and the end-of-stream frame with a bounded drain.
-//! The folder source in `main.rs` paces the same way. Frames carry generation 0 (a stream
-//! source does not rewind), and credits are counted as [`Credits`] does.
+//! The ingest end of the frame link: pacing on the extractor's credits (`frames/done`) or a
+//! fixed rate, one frame written straight into a loaned shared-memory sample and sent, the
+//! end-of-stream frame, and the end of ingest's work. The rewinding traversal
+//! ([`crate::traversal`]: folders, manifests, bags) and the live GStreamer source publish
+//! through it. Frames carry the link's `generation` (0 for a live source, which does not
+//! rewind), and credits are counted per generation as [`Credits`] does.
+//!
+//! When ingest is finished it tells the extractor (`READY_FINISHED` on `frames/ready`) and stays
+//! until the extractor answers that it is leaving (`DONE_LEAVING` on `frames/done`): an
+//! extractor killed and restarted after ingest's last frame announces itself with a reset and
+//! is told again, so it never waits for frames that were all sent and stored.
 
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail};
 use dejavu_protocol::frame_events::READY_FINISHED;
 use dejavu_protocol::ports::{FramePublisher, IpcListener, IpcNotifier};
-use dejavu_protocol::{FrameHeader, Ipc, PixelFormat, now_ns};
+use dejavu_protocol::{FrameHeader, Ipc, NO_SEQ, PixelFormat, now_ns};
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -43,9 +49,17 @@ pub struct Link<'a> {
     pub ready: &'a IpcNotifier,
     pub done: &'a IpcListener,
     pub ws: &'a WaitSet<Ipc>,
+    /// `map/updates` when the waitset also waits for the mapper's acks (drained on each wake).
+    pub updates: Option<&'a IpcListener>,
     pub max_bytes: usize,
     /// Frames outstanding (published, not yet taken by the extractor).
     pub credits: Credits,
+    /// The generation frames are sent with.
+    pub generation: u32,
+    /// A (re)started extractor announced itself since the caller last took this.
+    pub reset: bool,
+    /// The extractor said it is leaving (it has ingest's end and the mapper's last ack).
+    pub leaving: bool,
     pub published: u64,
     prev_publish_ns: u64,
     pub hist: StageHistograms,
@@ -64,17 +78,27 @@ impl<'a> Link<'a> {
             ready,
             done,
             ws,
+            updates: None,
             max_bytes,
             credits: Credits::default(),
+            generation: 0,
+            reset: false,
+            leaving: false,
             published: 0,
             prev_publish_ns: 0,
             hist: StageHistograms::new(),
         }
     }
 
-    /// Takes the credits handed back so far.
+    /// Takes the credits, resets and the extractor's leaving handed back so far (and the
+    /// `map/updates` wake-ups).
     pub fn drain(&mut self) -> Result<()> {
-        self.credits.drain(self.done).map_err(anyhow::Error::msg)?;
+        let ev = self.credits.drain(self.done).map_err(anyhow::Error::msg)?;
+        self.reset |= ev.reset;
+        self.leaving |= ev.leaving;
+        if let Some(u) = self.updates {
+            u.try_wait(|_| {}).map_err(|e| anyhow!("map/updates listener: {e:?}"))?;
+        }
         Ok(())
     }
 
@@ -85,7 +109,9 @@ impl<'a> Link<'a> {
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
         self.drain()?;
-        Ok(matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt))
+        // SIGINT and SIGTERM come as a termination request (the waitset handles them); an
+        // interrupted wait (any other signal: a stopped and continued process) is no stop
+        Ok(r == WaitSetRunResult::TerminationRequest)
     }
 
     /// Waits until fewer than `limit` frames are outstanding; true on a termination request.
@@ -121,9 +147,22 @@ impl<'a> Link<'a> {
         }
     }
 
-    /// Loans a sample for `frame`, has its pixels written into it and sends it as `seq`.
+    /// Loans a sample for `frame`, has its pixels written into it and sends it as `seq`, the
+    /// first of a traversal (a live source's frames name no predecessor).
     /// `read_ns`: when reading the frame began (decode time runs from there).
     pub fn publish(&mut self, seq: u64, read_ns: u64, frame: Frame<'_>) -> Result<()> {
+        self.publish_after(seq, NO_SEQ, read_ns, frame)
+    }
+
+    /// [`Link::publish`] for a frame that names its predecessor `prev_seq` (the seq published
+    /// before it in the traversal), with the link's generation.
+    pub fn publish_after(
+        &mut self,
+        seq: u64,
+        prev_seq: u64,
+        read_ns: u64,
+        frame: Frame<'_>,
+    ) -> Result<()> {
         let (w, h) = (frame.width, frame.height);
         let n = (w as usize)
             .checked_mul(h as usize)
@@ -139,6 +178,8 @@ impl<'a> Link<'a> {
         let mut sample =
             self.publisher.loan_slice_uninit(n).map_err(|e| anyhow!("loan {n} bytes: {e:?}"))?;
         let mut hdr = FrameHeader::new(seq);
+        hdr.prev_seq = prev_seq;
+        hdr.generation = self.generation;
         hdr.width = w;
         hdr.height = h;
         hdr.pixel_format = frame.format.code();
@@ -159,8 +200,61 @@ impl<'a> Link<'a> {
         self.prev_publish_ns = now_ns() - t0;
         self.hist.record_ns(Stage::FramePublish, self.prev_publish_ns);
         self.ready.notify().map_err(|e| anyhow!("frames/ready notify: {e:?}"))?;
-        self.credits.sent(0);
+        self.credits.sent(self.generation);
         self.published += 1;
+        Ok(())
+    }
+
+    /// Sends the end-of-stream frame `seq` (the next seq) after `prev_seq`, with the link's
+    /// generation. It takes a place in the extractor's queue like a frame: the caller waits for
+    /// a credit first.
+    pub fn send_end_of_stream(&mut self, seq: u64, prev_seq: u64) -> Result<()> {
+        let mut eos = self
+            .publisher
+            .loan_slice_uninit(0)
+            .map_err(|e| anyhow!("loan end-of-stream frame: {e:?}"))?;
+        let mut h = FrameHeader::end_of_stream(seq);
+        h.prev_seq = prev_seq;
+        h.generation = self.generation;
+        *eos.user_header_mut() = h;
+        let eos = eos.write_from_fn(|_| 0u8);
+        eos.send().map_err(|e| anyhow!("send end-of-stream: {e:?}"))?;
+        self.ready.notify().map_err(|e| anyhow!("frames/ready notify: {e:?}"))?;
+        self.credits.sent(self.generation);
+        Ok(())
+    }
+
+    /// Ingest's work is done: tells the extractor (`READY_FINISHED`) and waits until it says it
+    /// is leaving. An extractor (re)started meanwhile announces itself with a reset and is told
+    /// again (it forwarded nothing, so it leaves at once). Returns on a termination request too.
+    pub fn finished(&mut self) -> Result<()> {
+        let tell = |link: &Self| {
+            if let Err(e) = link.ready.notify_with_custom_event_id(EventId::new(READY_FINISHED)) {
+                warn!("frames/ready notify (finished): {e:?}");
+            }
+        };
+        self.drain()?;
+        self.reset = false;
+        tell(self);
+        let mut waited = Duration::ZERO;
+        while !self.leaving {
+            if std::mem::take(&mut self.reset) {
+                info!(
+                    "a (re)started extractor announced itself: telling it that ingest is finished"
+                );
+                tell(self);
+            }
+            if waited >= CREDIT_WARNING {
+                warn!(
+                    "finished; the extractor has not said it is leaving for {CREDIT_WARNING:?}; waiting (a restarted one is told again)"
+                );
+                waited = Duration::ZERO;
+            }
+            if self.wait(Duration::from_millis(500))? {
+                return Ok(());
+            }
+            waited += Duration::from_millis(500);
+        }
         Ok(())
     }
 
@@ -175,32 +269,28 @@ impl<'a> Link<'a> {
         }
     }
 
-    /// Sends the end-of-stream frame (`seq`: the next seq) once fewer than `window` frames are
-    /// outstanding (it takes a place in the extractor's queue like a frame), and waits (bounded)
-    /// for the drain.
+    /// A live source's end: sends the end-of-stream frame (`seq`: the next seq) once fewer than
+    /// `window` frames are outstanding (it takes a place in the extractor's queue like a frame),
+    /// waits (bounded) for the drain, then [`Link::finished`].
     pub fn finish(&mut self, seq: u64, window: u64) -> Result<()> {
         if self.wait_credit(window)? {
             return Ok(());
         }
-        let mut eos = self
-            .publisher
-            .loan_slice_uninit(0)
-            .map_err(|e| anyhow!("loan end-of-stream frame: {e:?}"))?;
-        *eos.user_header_mut() = FrameHeader::end_of_stream(seq);
-        let eos = eos.write_from_fn(|_| 0u8);
-        eos.send().map_err(|e| anyhow!("send end-of-stream: {e:?}"))?;
-        self.ready.notify().map_err(|e| anyhow!("frames/ready notify: {e:?}"))?;
-        self.credits.sent(0);
+        self.send_end_of_stream(seq, NO_SEQ)?;
         let deadline = now_ns() + 60_000_000_000;
         while self.credits.in_flight() > 0 && now_ns() < deadline {
             if self.wait(Duration::from_millis(200))? {
-                break;
+                return Ok(());
             }
         }
-        // the extractor exits once it has the mapper's ack of the end of stream and this
-        if let Err(e) = self.ready.notify_with_custom_event_id(EventId::new(READY_FINISHED)) {
-            warn!("frames/ready notify (finished): {e:?}");
-        }
+        // the extractor leaves once it has the mapper's ack of the end of stream and this
+        self.finished()?;
+        self.log_latency();
+        Ok(())
+    }
+
+    /// The decode and publish latency summaries, one log line per stage.
+    pub fn log_latency(&self) {
         for s in self.hist.summaries() {
             info!(
                 stage = s.stage().map_or("?", |s| s.name()),
@@ -210,6 +300,5 @@ impl<'a> Link<'a> {
                 "latency"
             );
         }
-        Ok(())
     }
 }

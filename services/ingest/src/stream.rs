@@ -1,6 +1,8 @@
-//! The stream sources' run: `[source] mcap` (a ROS 2 bag) or `[source] gstreamer` (a pipeline),
-//! opened before any port so that a bad file, topic or pipeline fails at once, then published
-//! through a [`Link`] and ended with an end-of-stream frame.
+//! The live source's run: `[source] gstreamer` (a pipeline), opened before any port so that a
+//! bad pipeline fails at once, then published through a [`Link`] and ended with an
+//! end-of-stream frame. A live source cannot rewind: what it drops it skips. The sources that
+//! can be read again (folders, a manifest, a ROS 2 bag) run the rewinding traversal
+//! ([`crate::traversal`]).
 
 use anyhow::{Result, anyhow};
 use dejavu_config::Config;
@@ -9,9 +11,9 @@ use tracing::info;
 
 use crate::link::Link;
 
-/// True when the config names a stream source (bag or GStreamer) rather than images.
+/// True when the config names a live stream source (GStreamer) rather than a file source.
 pub fn is_stream(cfg: &Config) -> bool {
-    cfg.source.mcap.is_some() || cfg.source.gstreamer.is_some()
+    cfg.source.mcap.is_none() && cfg.source.gstreamer.is_some()
 }
 
 /// The sources this build reads (`dejavu-ingest --sources`).
@@ -26,31 +28,26 @@ pub const NO_GSTREAMER: &str = "source.gstreamer: this dejavu-ingest was built w
 install the GStreamer development packages (scripts/setup.sh) and build it with \
 `cargo build --release -p dejavu-ingest --features gstreamer`";
 
-/// A stream source opened and checked, before any port exists.
-pub enum Opened {
-    Bag(crate::bag::Bag, usize),
+/// The pipeline opened and checked, before any port exists (a build without the feature never
+/// makes one).
+pub struct Opened {
     #[cfg(feature = "gstreamer")]
-    Gst(crate::gst::GstSource),
+    gst: crate::gst::GstSource,
 }
 
-/// Opens the configured bag or pipeline; an error here is the config's or the file's (a restart
-/// cannot fix it).
+/// Opens the configured pipeline; an error here is the config's (a restart cannot fix it).
 pub fn open(cfg: &Config) -> Result<Opened> {
-    if let Some(file) = &cfg.source.mcap {
-        let (bag, topic) = crate::bag_source::open(cfg, file)?;
-        return Ok(Opened::Bag(bag, topic));
-    }
     #[cfg(feature = "gstreamer")]
     if let Some(p) = &cfg.source.gstreamer {
-        return Ok(Opened::Gst(crate::gst::GstSource::open(p, cfg)?));
+        return Ok(Opened { gst: crate::gst::GstSource::open(p, cfg)? });
     }
     if cfg.source.gstreamer.is_some() {
         return Err(anyhow!(NO_GSTREAMER));
     }
-    Err(anyhow!("source: neither `mcap` nor `gstreamer`"))
+    Err(anyhow!("source: no `gstreamer` pipeline"))
 }
 
-/// Runs an opened stream source from seq `first` (`--resume-after` + 1) to its end.
+/// Runs the opened pipeline from seq `first` (`--resume-after` + 1) to its end.
 pub fn run(cfg: &Config, opened: Opened, resume_after: Option<u64>) -> Result<()> {
     let ports = Ports::new(&cfg.endpoint(), "dejavu-ingest")?;
     let publisher = ports.frame_publisher()?;
@@ -63,10 +60,12 @@ pub fn run(cfg: &Config, opened: Opened, resume_after: Option<u64>) -> Result<()
     if let Some(s) = resume_after {
         info!("resuming after seq {s} (acknowledged before the restart)");
     }
-    let next = match opened {
-        Opened::Bag(bag, topic) => crate::bag_source::run(cfg, &bag, topic, &mut link, first)?,
-        #[cfg(feature = "gstreamer")]
-        Opened::Gst(src) => src.run(cfg, &mut link, first)?,
+    #[cfg(feature = "gstreamer")]
+    let next = opened.gst.run(cfg, &mut link, first)?;
+    #[cfg(not(feature = "gstreamer"))]
+    let next = {
+        let Opened {} = opened;
+        first
     };
     link.finish(next, Link::window(cfg))
 }

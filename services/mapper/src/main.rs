@@ -355,7 +355,9 @@ fn run(config: &Path) -> Result<()> {
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
         let _ = desc_ready.try_wait(|_| {});
         let _ = query_ready.try_wait(|_| {});
-        if matches!(r, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
+        // SIGINT and SIGTERM come as a termination request; an interrupted wait (any other
+        // signal, a stopped and continued process) is no reason to stop
+        if r == WaitSetRunResult::TerminationRequest {
             break;
         }
     }

@@ -8,6 +8,11 @@ pub mod frame_events {
     /// `frames/done`: the extractor (re)started with an empty queue; what ingest sent before is
     /// lost (ingest forgets its outstanding frames and sends again after the map's end).
     pub const DONE_RESET: usize = 2;
+    /// `frames/done`: the extractor is leaving: it has ingest's [`READY_FINISHED`] and the
+    /// mapper's ack of the last end of stream it forwarded. Ingest stays until it hears this (a
+    /// restarted extractor's [`DONE_RESET`] is answered with [`READY_FINISHED`] again), so an
+    /// extractor restarted after ingest's last frame is told too.
+    pub const DONE_LEAVING: usize = 3;
     /// `frames/done`: the first credit id. The extractor hands a credit back for each frame it
     /// took, as `CREDIT_BASE + generation % CREDIT_SLOTS` of the frame: ingest counts its
     /// outstanding frames per generation, so that credits for frames sent before a reset (or by

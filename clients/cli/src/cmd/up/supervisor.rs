@@ -237,6 +237,17 @@ impl Supervisor {
                         return Err(Permanent { service: self.services[i].name, message }.into());
                     }
                     Exit::Success => ("exit status 0".to_owned(), String::new()),
+                    Exit::Crash { status, .. }
+                        if i == EXTRACTOR && self.services[INGEST].finished =>
+                    {
+                        // ingest exits 0 only once the extractor said it leaves (every frame
+                        // stored): the extractor has nothing left to do
+                        eprintln!(
+                            "[up] dejavu-extractor exited ({status}) after its work was done; not restarted"
+                        );
+                        self.services[i].finished = true;
+                        continue;
+                    }
                     Exit::Crash { status, last_line } => (status, last_line),
                 };
                 self.restart(i, &status, &last_line)?;
