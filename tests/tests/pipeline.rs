@@ -338,44 +338,52 @@ fn the_cpu_layout_places_each_services_threads() {
 fn profile_writes_the_stage_table_per_backend() {
     let p = TestPipeline::new("profile", "[cpu]\nsplit = true", 0.68, 30);
     let out = p.dir.path().join("reports/latency.md");
-    let run = std::process::Command::new(dejavu_tests::bin_dir().join("dejavu"))
-        .args(["profile", "--config"])
-        .arg(&p.config)
-        .arg("--out")
-        .arg(&out)
-        .args(["--backends", "cpu,nonesuch", "--max-frames", "40"])
-        .env("DEJAVU_MODELS", repo_root().join("models"))
-        .output()
-        .unwrap_or_else(|e| panic!("start dejavu profile: {e}"));
+    let profile = |backends: &str| {
+        std::process::Command::new(dejavu_tests::bin_dir().join("dejavu"))
+            .args(["profile", "--config"])
+            .arg(&p.config)
+            .arg("--out")
+            .arg(&out)
+            .args(["--backends", backends, "--max-frames", "40"])
+            .env("DEJAVU_MODELS", repo_root().join("models"))
+            .output()
+            .unwrap_or_else(|e| panic!("start dejavu profile: {e}"))
+    };
+    // an unknown backend is refused before anything runs, naming the allowed ones
+    let refused = profile("cpu,nonesuch");
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "--backends nonesuch is accepted:\n{stderr}");
+    assert!(
+        stderr.contains("nonesuch") && stderr.contains("cpu, gpu, auto, software"),
+        "the refusal names the value and the allowed ones:\n{stderr}"
+    );
+    assert!(!out.exists(), "a refused profile writes no report");
+    // a backend whose device is missing (a hardware GPU, on most test machines) gets a column
+    // saying why; one whose device is present is measured
+    let run = profile("cpu,gpu");
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "dejavu profile failed: {}\n{stderr}", run.status);
     let md = std::fs::read_to_string(&out).unwrap_or_else(|e| panic!("{}: {e}", out.display()));
     assert!(
-        md.contains("| stage | cpu p50 | cpu p99 | nonesuch p50 | nonesuch p99 |"),
+        md.contains("| stage | cpu p50 | cpu p99 | gpu p50 | gpu p99 |"),
         "one column pair per backend:\n{md}"
     );
+    let gpu_missing = md.contains("- gpu: **missing**: ");
     for stage in ["decode", "transport", "CNN forward", "search", "end-to-end"] {
         let Some(row) = md.lines().find(|l| l.starts_with(&format!("| {stage} |"))) else {
             panic!("no {stage} row:\n{md}")
         };
         let cells: Vec<&str> = row.split('|').map(str::trim).collect();
-        // | stage | cpu p50 | cpu p99 | nonesuch p50 | nonesuch p99 |
-        assert!(
-            cells.get(2).is_some_and(
-                |c| c.ends_with('s') && c.chars().next().is_some_and(|d| d.is_ascii_digit())
-            ),
-            "{stage}: a measured cpu p50: {row}"
-        );
-        assert_eq!(
-            cells.get(4).copied(),
-            Some("missing"),
-            "{stage}: the unknown backend is missing: {row}"
-        );
+        // | stage | cpu p50 | cpu p99 | gpu p50 | gpu p99 |
+        let measured =
+            |c: &&str| c.ends_with('s') && c.chars().next().is_some_and(|d| d.is_ascii_digit());
+        assert!(cells.get(2).is_some_and(measured), "{stage}: a measured cpu p50: {row}");
+        if gpu_missing {
+            assert_eq!(cells.get(4).copied(), Some("missing"), "{stage}: gpu is missing: {row}");
+        } else {
+            assert!(cells.get(4).is_some_and(measured), "{stage}: a measured gpu p50: {row}");
+        }
     }
-    assert!(
-        md.contains("- nonesuch: **missing**: unknown backend"),
-        "says why a backend is missing:\n{md}"
-    );
     assert!(md.contains("CPU layout: ingest "), "the report says where the threads ran:\n{md}");
     assert!(md.contains("frames in map: 40"), "the cpu run's summary, 40 frames:\n{md}");
     p.cleanup();
