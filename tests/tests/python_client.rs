@@ -42,10 +42,22 @@ fn python_dir() -> PathBuf {
     repo_root().join("clients/python")
 }
 
-/// `python3` with the source tree's package first on the path.
+/// `python3` with the source tree's package first on the path, and SIGINT at its default: a
+/// test run may inherit it ignored (a background job of a non-interactive shell ignores SIGINT),
+/// and Python then installs no KeyboardInterrupt handler, so the Ctrl-C this test sends to the
+/// README's snippet would be lost and the test would wait for it forever.
 fn python() -> Command {
+    use std::os::unix::process::CommandExt;
     let mut c = Command::new("python3");
     c.env("PYTHONPATH", python_dir()).env("PYTHONUNBUFFERED", "1");
+    // SAFETY: the closure runs between fork and exec and calls only signal(2), which is
+    // async-signal-safe; it allocates nothing and takes no lock.
+    unsafe {
+        c.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
     c
 }
 
