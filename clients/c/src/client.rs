@@ -6,8 +6,7 @@ use std::os::unix::ffi::OsStrExt;
 use std::path::Path;
 use std::time::Duration;
 
-use dejavu_client::{Client, LoopClosure, Options, Reply};
-use dejavu_config::Config;
+use dejavu_client::{Client, Endpoint, LoopClosure, Options, Reply};
 
 use crate::status::{DEJAVU_EMPTY, DEJAVU_OK, DEJAVU_TERMINATED, Error, guard, null};
 use crate::types::{DejavuClosure, DejavuMapStats, DejavuMatch};
@@ -104,7 +103,7 @@ pub unsafe extern "C" fn dejavu_connect(
                 flags & !known
             )));
         }
-        let cfg = Config::load(path)?;
+        let endpoint = Endpoint::load(path)?;
         let subscribed = flags & DEJAVU_CONNECT_QUERIES_ONLY == 0;
         let opts = Options {
             closures: subscribed,
@@ -112,7 +111,7 @@ pub unsafe extern "C" fn dejavu_connect(
             candidates: false,
             handle_signals: flags & DEJAVU_CONNECT_HANDLE_SIGNALS != 0,
         };
-        let client = Client::connect_with(&cfg.endpoint(), &name, opts)?;
+        let client = Client::connect_with(&endpoint, &name, opts)?;
         let h = Box::new(DejavuClient { client, pending: VecDeque::new(), subscribed });
         // SAFETY: as above.
         unsafe { *out = Box::into_raw(h) };

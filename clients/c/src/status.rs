@@ -47,7 +47,7 @@ pub enum Error {
     #[error("{0}")]
     Argument(String),
     #[error(transparent)]
-    Config(#[from] dejavu_config::ConfigError),
+    Config(#[from] dejavu_protocol::ConfigFileError),
     #[error(transparent)]
     Client(#[from] ClientError),
     #[error("internal error (a bug in libdejavu, please report it): {0}")]

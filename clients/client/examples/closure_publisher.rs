@@ -11,8 +11,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use dejavu_config::Config;
-use dejavu_protocol::update_event;
+use dejavu_protocol::{Endpoint, update_event};
 use dejavu_protocol::{LoopClosure, Name, PROTOCOL_VERSION, Ports, decision, matcher, now_ns};
 use iceoryx2::prelude::EventId;
 
@@ -21,14 +20,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let [config, rate, count] = args.as_slice() else {
         return Err("usage: closure_publisher CONFIG RATE_PER_S COUNT".into());
     };
-    let cfg = Config::load(&PathBuf::from(config))?;
+    let endpoint = Endpoint::load(&PathBuf::from(config))?;
     let rate: f64 = rate.parse().map_err(|e| format!("RATE '{rate}': {e}"))?;
     let count: u64 = count.parse().map_err(|e| format!("COUNT '{count}': {e}"))?;
     if !(rate.is_finite() && rate > 0.0) {
         return Err(format!("RATE {rate} must be a positive number of closures per second").into());
     }
-    let ports =
-        Ports::new(&cfg.endpoint(), &format!("dejavu-closure-publisher-{}", std::process::id()))?;
+    let ports = Ports::new(&endpoint, &format!("dejavu-closure-publisher-{}", std::process::id()))?;
     let publisher = ports.closure_publisher()?;
     let updates = ports.notifier(&ports.names.map_updates())?;
     let layer = Name::new("bench")?;

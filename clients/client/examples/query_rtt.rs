@@ -8,24 +8,21 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use dejavu_client::Client;
-use dejavu_config::Config;
+use dejavu_client::{Client, Endpoint};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [config, seq, count] = args.as_slice() else {
         return Err("usage: query_rtt CONFIG SEQ COUNT".into());
     };
-    let cfg = Config::load(&PathBuf::from(config))?;
+    let endpoint = Endpoint::load(&PathBuf::from(config))?;
     let seq: u64 = seq.parse().map_err(|e| format!("SEQ '{seq}': {e}"))?;
     let count: usize = count.parse().map_err(|e| format!("COUNT '{count}': {e}"))?;
     if count == 0 {
         return Err("COUNT must be at least 1".into());
     }
-    let client = Client::connect_queries(
-        &cfg.endpoint(),
-        &format!("dejavu-query-rtt-{}", std::process::id()),
-    )?;
+    let client =
+        Client::connect_queries(&endpoint, &format!("dejavu-query-rtt-{}", std::process::id()))?;
     let timeout = Duration::from_secs(5);
     for _ in 0..100 {
         client.query_seq(seq, 5, timeout)?;

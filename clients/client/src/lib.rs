@@ -1,8 +1,8 @@
 //! # dejavu-client
 //!
 //! The library a SLAM backend links to talk to a running dejavu pipeline over iceoryx2:
-//! connect to the pipeline's [`Endpoint`] ([`Client::connect`]; dejavu-config's
-//! `Config::endpoint` reads it from the pipeline's config file), receive loop closures and map
+//! connect to the pipeline's [`Endpoint`] ([`Client::connect`]; [`Endpoint::load`] reads it
+//! from the pipeline's config file), receive loop closures and map
 //! acknowledgements as they are published ([`Client::wait`], [`Client::closures`],
 //! [`Client::acks`]), and query the map: best k matches of a stored frame
 //! ([`Client::query_seq`]), of a descriptor ("where am I?", [`Client::query_descriptor`]), and
@@ -15,8 +15,8 @@
 //!
 //! ```no_run
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
-//! let cfg = dejavu_config::Config::load(std::path::Path::new("configs/default.toml"))?;
-//! let client = dejavu_client::Client::connect(&cfg.endpoint(), "my-slam-backend")?;
+//! let endpoint = dejavu_client::Endpoint::load(std::path::Path::new("configs/default.toml"))?;
+//! let client = dejavu_client::Client::connect(&endpoint, "my-slam-backend")?;
 //! while client.wait(std::time::Duration::from_secs(1))? {
 //!     for c in client.closures()? {
 //!         println!(
@@ -35,7 +35,8 @@ use dejavu_protocol::ports::{
     AckSubscriber, ClosureSubscriber, IpcListener, IpcNotifier, QueryClient,
 };
 pub use dejavu_protocol::{
-    Endpoint, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat, decision,
+    ConfigFileError, Endpoint, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat,
+    decision,
 };
 use dejavu_protocol::{Ports, PortsError, ProtocolError, QueryHeader, QueryKind, now_ns, status};
 

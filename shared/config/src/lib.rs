@@ -5,8 +5,9 @@
 //! (`deny_unknown_fields`), bad values by [`Config::validate`], both naming the key.
 //! Relative paths are resolved against the directory of the config file.
 //!
-//! * [`sections`]: [`Config`] and one struct per table (`[system]`, `[source]`, `[model]`,
-//!   `[mapper]`; `[transport]` is dejavu-protocol's [`TransportConfig`]);
+//! * [`sections`]: [`Config`] and one struct per table (`[source]`, `[model]`, `[mapper]`;
+//!   `[system]` and `[transport]` are dejavu-protocol's [`SystemConfig`] and
+//!   [`TransportConfig`], which a client reads alone with `Endpoint::load`);
 //! * [`Backend`]: `model.backend`, one enum for the file, the command line (`clap` feature)
 //!   and the services;
 //! * [`cpu`]: the `[cpu]` table and the layout policy ([`CpuConfig::resolved`]);
@@ -18,15 +19,14 @@
 
 mod backend;
 pub mod cpu;
-mod error;
 mod load;
 pub mod sections;
 mod validate;
 
 pub use backend::{Backend, UnknownBackend};
 pub use cpu::{CpuConfig, CpuLayout, MAX_CPU};
-pub use dejavu_protocol::TransportConfig;
-pub use error::ConfigError;
-pub use sections::{
-    Config, LivePolicy, MapperConfig, MatcherKind, ModelConfig, SourceConfig, SystemConfig,
-};
+/// Why a config file was refused: every variant names the file, and a bad value its key (the
+/// protocol's, which a client reading only `[system]` and `[transport]` gets too).
+pub use dejavu_protocol::ConfigFileError as ConfigError;
+pub use dejavu_protocol::{SystemConfig, TransportConfig};
+pub use sections::{Config, LivePolicy, MapperConfig, MatcherKind, ModelConfig, SourceConfig};

@@ -10,9 +10,7 @@ use crate::{Config, ConfigError};
 impl Config {
     /// Reads, parses and validates `path`; relative paths inside become relative to its folder.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
-        let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_owned());
+        let (text, abs) = dejavu_protocol::read_config_file(path)?;
         Self::parse(&text, &abs)
     }
 
@@ -27,7 +25,7 @@ impl Config {
                 *p = base.join(&*p);
             }
         };
-        fix(&mut c.system.iceoryx2_config);
+        c.system.resolve_paths(&base);
         c.source.folders.iter_mut().for_each(fix);
         if let Some(m) = c.source.manifest.as_mut() {
             fix(m);
@@ -52,13 +50,9 @@ impl Config {
     }
 
     /// The pipeline this config's processes connect to: `system.prefix`,
-    /// `system.iceoryx2_config` and `[transport]`.
+    /// `system.iceoryx2_config` and `[transport]`, what `Endpoint::load` of the file gives.
     pub fn endpoint(&self) -> Endpoint {
-        Endpoint {
-            prefix: self.system.prefix.clone(),
-            iceoryx2_config: self.system.iceoryx2_config.clone(),
-            transport: self.transport.clone(),
-        }
+        Endpoint::new(&self.system, &self.transport)
     }
 }
 
@@ -113,7 +107,7 @@ threshold = 1.0
     fn the_shipped_configs_are_valid() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
         for name in ["default.toml", "lip6.toml", "gardens-point.toml"] {
-            let c = Config::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"));
+            let c = Config::load(&dir.join(name)).expect("a shipped config is valid");
             // A layout that runs on any machine: derived from its CPUs, not numbers of one machine.
             assert!(
                 c.cpu.split && c.cpu.ingest.is_empty() && c.cpu.mapper.is_empty(),
@@ -133,6 +127,33 @@ threshold = 1.0
         assert!(
             e.iceoryx2_config.ends_with("configs/iceoryx2.toml") && e.iceoryx2_config.is_absolute()
         );
+    }
+
+    #[test]
+    fn a_client_reads_the_same_endpoint_from_every_shipped_config() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).expect("configs/ lists") {
+            let path = entry.expect("configs/ lists").path();
+            if path.extension().is_none_or(|x| x != "toml") || path.ends_with("iceoryx2.toml") {
+                continue;
+            }
+            let c = Config::load(&path).expect("a shipped config is valid");
+            let e = dejavu_protocol::Endpoint::load(&path).expect("its endpoint loads");
+            assert_eq!(e, c.endpoint(), "{}", path.display());
+            seen += 1;
+        }
+        assert!(seen >= 3, "default.toml, lip6.toml and gardens-point.toml at least: {seen}");
+    }
+
+    #[test]
+    fn a_config_and_an_endpoint_refuse_the_same_transport_value_naming_it() {
+        let text = MIN.replace("[source]", "[transport]\nclient_history = 2000\n[source]");
+        let c = Config::parse(&text, Path::new("a.toml")).expect_err("history past its buffer");
+        let e = dejavu_protocol::Endpoint::parse(&text, Path::new("a.toml"))
+            .expect_err("history past its buffer");
+        assert!(c.to_string().contains("transport.descriptor_history"), "{c}");
+        assert_eq!(c.to_string(), e.to_string());
     }
 
     #[test]

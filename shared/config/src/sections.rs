@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use dejavu_protocol::TransportConfig;
+use dejavu_protocol::{SystemConfig, TransportConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::Backend;
@@ -31,37 +31,6 @@ pub struct Config {
     /// The file this was read from (empty for [`Config::parse`] without a file).
     #[serde(skip)]
     pub path: PathBuf,
-}
-
-/// `[system]`.
-#[derive(Clone, Debug, Deserialize, Serialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SystemConfig {
-    /// Prefix of every service name: pipelines with different prefixes never see each other.
-    pub prefix: String,
-    /// The iceoryx2 configuration file (loaded explicitly by path).
-    pub iceoryx2_config: PathBuf,
-    /// `tracing` filter for the services (RUST_LOG syntax), overridden by `RUST_LOG`.
-    pub log: String,
-    /// Supervisor: restarts of one service before `dejavu up` gives up.
-    pub max_restarts: u32,
-    /// Supervisor: first restart delay; doubles on each consecutive crash.
-    pub restart_backoff_ms: u64,
-    /// Supervisor: the longest restart delay.
-    pub restart_backoff_max_ms: u64,
-}
-
-impl Default for SystemConfig {
-    fn default() -> Self {
-        Self {
-            prefix: "dejavu".into(),
-            iceoryx2_config: "iceoryx2.toml".into(),
-            log: "info".into(),
-            max_restarts: 5,
-            restart_backoff_ms: 200,
-            restart_backoff_max_ms: 5000,
-        }
-    }
 }
 
 /// `[source]`: exactly one of `folders`, `manifest`, `mcap`, `gstreamer`.

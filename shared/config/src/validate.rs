@@ -16,23 +16,8 @@ impl Config {
 
     /// Checks every value; the error names the key.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let p = &self.system.prefix;
-        if p.is_empty()
-            || p.len() > 100
-            || !p.chars().all(|c| c.is_ascii_alphanumeric() || "_-/.".contains(c))
-        {
-            return Err(self.invalid(
-                "system.prefix",
-                format!("'{p}' must be 1-100 characters of [A-Za-z0-9_-/.]"),
-            ));
-        }
-        if self.system.restart_backoff_ms == 0
-            || self.system.restart_backoff_max_ms < self.system.restart_backoff_ms
-        {
-            return Err(self.invalid(
-                "system.restart_backoff_ms",
-                "must be > 0 and <= system.restart_backoff_max_ms",
-            ));
+        for checked in [self.system.validate(), self.transport.validate()] {
+            checked.map_err(|e| self.invalid(e.key, e.message))?;
         }
         let s = &self.source;
         let given: Vec<&'static str> = [
@@ -142,42 +127,6 @@ impl Config {
             return Err(self.invalid(
                 "mapper.max_backlog",
                 format!("{} must be >= mapper.search_batch ({})", mp.max_backlog, mp.search_batch),
-            ));
-        }
-        let t = &self.transport;
-        if t.max_frame_width == 0 || t.max_frame_height == 0 || t.max_frame_bytes() > 1 << 30 {
-            return Err(self.invalid(
-                "transport.max_frame_width",
-                "frame limits must be > 0 and at most 1 GiB per frame",
-            ));
-        }
-        for (key, v) in [
-            ("transport.frame_buffer", t.frame_buffer),
-            ("transport.descriptor_buffer", t.descriptor_buffer),
-            ("transport.max_descriptor_dim", t.max_descriptor_dim),
-            ("transport.client_buffer", t.client_buffer),
-            ("transport.max_clients", t.max_clients),
-        ] {
-            if v == 0 {
-                return Err(self.invalid(key, "must be >= 1"));
-            }
-        }
-        if t.descriptor_in_flight == 0
-            || t.descriptor_in_flight > t.descriptor_buffer
-            || (t.descriptor_history > 0 && t.descriptor_in_flight > t.descriptor_history)
-        {
-            return Err(self.invalid(
-                "transport.descriptor_in_flight",
-                format!(
-                    "{} must be 1..=descriptor_buffer and <= descriptor_history",
-                    t.descriptor_in_flight
-                ),
-            ));
-        }
-        if t.descriptor_history > t.descriptor_buffer || t.client_history > t.client_buffer {
-            return Err(self.invalid(
-                "transport.descriptor_history",
-                "a history may not exceed its buffer (descriptor_buffer / client_buffer)",
             ));
         }
         let c = &self.cpu;

@@ -8,12 +8,13 @@
 //!   as iceoryx2 user headers in front of `[u8]` pixel or `[f32]` descriptor slices;
 //! * [`events`]: every event id of the event services (credits, resets, map updates);
 //! * [`endpoint`]: what a process needs to connect to a pipeline (its prefix, its iceoryx2
-//!   configuration file and its service settings, [`TransportConfig`]);
+//!   configuration file and its service settings, [`TransportConfig`]), and the `[system]` and
+//!   `[transport]` tables of a pipeline's config file it comes from ([`Endpoint::load`]);
 //! * [`ports`]: open/create helpers used by every process, so that service settings (buffer
 //!   sizes, history, maximum slice lengths, port counts) cannot diverge between processes.
 //!
-//! The pipeline's configuration file (sources, model, mapper) is dejavu-config's; its
-//! `Config::endpoint` gives the [`Endpoint`] these ports are opened with.
+//! The rest of the pipeline's configuration file (sources, model, mapper) is dejavu-config's;
+//! its `Config::endpoint` gives the same [`Endpoint`] as [`Endpoint::load`] of the file.
 //!
 //! A process that opens a service with other settings or payload types than the ones here fails
 //! at open time (iceoryx2 reports `IncompatibleTypes` / `DoesNotSupportRequestedAmountOf...`); a
@@ -27,7 +28,9 @@ pub mod names;
 pub mod ports;
 pub mod runtime;
 
-pub use endpoint::{Endpoint, TransportConfig};
+pub use endpoint::{
+    ConfigFileError, Endpoint, InvalidValue, SystemConfig, TransportConfig, read_config_file,
+};
 pub use events::{frame_events, update_event};
 pub use messages::*;
 pub use ports::{Ipc, Ports, PortsError};
