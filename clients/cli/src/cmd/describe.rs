@@ -9,7 +9,8 @@ use anyhow::Context;
 use dejavu_config::Backend;
 use dejavu_engine::Extractor;
 use indicatif::{ProgressBar, ProgressStyle};
-use npyz::WriterBuilder;
+use ndarray::Array2;
+use ndarray_npy::{NpzWriter, write_npy};
 
 use super::bench::open_backend;
 use super::models::ModelArgs;
@@ -68,70 +69,29 @@ fn expand(inputs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// The bytes of an N x D little-endian f32 `.npy` file.
-fn npy_bytes(rows: usize, dim: usize, data: &[f32]) -> anyhow::Result<Vec<u8>> {
-    let mut buf = Vec::with_capacity(data.len() * 4 + 128);
-    {
-        let mut w = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&[rows as u64, dim as u64])
-            .writer(&mut buf)
-            .begin_nd()?;
-        w.extend(data.iter().copied())?;
-        w.finish()?;
-    }
-    Ok(buf)
+/// Each layer's descriptors as an `images x dim` matrix, moved out of the row buffers (no copy).
+fn matrices(n: usize, rows: Vec<Vec<f32>>, dims: &[usize]) -> anyhow::Result<Vec<Array2<f32>>> {
+    rows.into_iter()
+        .zip(dims)
+        .map(|(r, &d)| {
+            Array2::from_shape_vec((n, d), r).context("descriptor rows do not form a matrix")
+        })
+        .collect()
 }
 
-/// Writes a stored (uncompressed) zip archive, which is what `numpy.load` reads as `.npz`.
-fn write_npz(path: &Path, entries: &[(String, Vec<u8>)]) -> anyhow::Result<()> {
-    let mut out = Vec::new();
-    let mut central = Vec::new();
-    for (name, data) in entries {
-        let fname = format!("{name}.npy");
-        let crc = crc32fast::hash(data);
-        let size = u32::try_from(data.len()).context("npz entry over 4 GiB")?;
-        let offset = u32::try_from(out.len()).context("npz over 4 GiB")?;
-        let nlen = u16::try_from(fname.len()).context("layer name too long")?;
-        let header = |sig: u32, central_dir: bool| {
-            let mut h = Vec::new();
-            h.extend_from_slice(&sig.to_le_bytes());
-            if central_dir {
-                h.extend_from_slice(&20u16.to_le_bytes()); // made by
-            }
-            h.extend_from_slice(&20u16.to_le_bytes()); // version needed
-            h.extend_from_slice(&0u16.to_le_bytes()); // flags
-            h.extend_from_slice(&0u16.to_le_bytes()); // stored
-            h.extend_from_slice(&0u32.to_le_bytes()); // time, date
-            h.extend_from_slice(&crc.to_le_bytes());
-            h.extend_from_slice(&size.to_le_bytes());
-            h.extend_from_slice(&size.to_le_bytes());
-            h.extend_from_slice(&nlen.to_le_bytes());
-            h.extend_from_slice(&0u16.to_le_bytes()); // extra
-            if central_dir {
-                h.extend_from_slice(&[0u8; 6]); // comment len, disk, internal attrs
-                h.extend_from_slice(&0u32.to_le_bytes()); // external attrs
-                h.extend_from_slice(&offset.to_le_bytes());
-            }
-            h.extend_from_slice(fname.as_bytes());
-            h
-        };
-        out.extend(header(0x0403_4b50, false));
-        out.extend_from_slice(data);
-        central.extend(header(0x0201_4b50, true));
+/// Writes every layer into one `.npz` (a stored zip of `.npy` entries, as `numpy.savez`
+/// writes): entry `LAYER.npy` per layer, so `numpy.load(path)[LAYER]` is its `images x dim`
+/// little-endian f32 matrix.
+fn write_npz(path: &Path, layers: &[String], mats: &[Array2<f32>]) -> anyhow::Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("{}: cannot write", path.display()))?;
+    let mut npz = NpzWriter::new(std::io::BufWriter::new(file));
+    for (layer, m) in layers.iter().zip(mats) {
+        npz.add_array(layer.as_str(), m)
+            .with_context(|| format!("{}: cannot write layer {layer}", path.display()))?;
     }
-    let cd_off = u32::try_from(out.len()).context("npz over 4 GiB")?;
-    let cd_len = u32::try_from(central.len()).context("npz directory over 4 GiB")?;
-    let n = u16::try_from(entries.len()).context("too many layers")?;
-    out.extend(central);
-    out.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
-    out.extend_from_slice(&[0u8; 4]);
-    out.extend_from_slice(&n.to_le_bytes());
-    out.extend_from_slice(&n.to_le_bytes());
-    out.extend_from_slice(&cd_len.to_le_bytes());
-    out.extend_from_slice(&cd_off.to_le_bytes());
-    out.extend_from_slice(&0u16.to_le_bytes());
-    std::fs::write(path, out).with_context(|| format!("{}: cannot write", path.display()))
+    let mut out = npz.finish().with_context(|| format!("{}: cannot write", path.display()))?;
+    out.flush().with_context(|| format!("{}: cannot write", path.display()))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -169,28 +129,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let n = images.len();
+    let mats = matrices(n, rows, &dims)?;
     let is_npz = args.out.extension().is_some_and(|e| e == "npz");
     let mut written = Vec::new();
     if is_npz {
-        let entries = args
-            .layer
-            .iter()
-            .zip(&rows)
-            .zip(&dims)
-            .map(|((l, r), &d)| Ok((l.clone(), npy_bytes(n, d, r)?)))
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        write_npz(&args.out, &entries)?;
+        write_npz(&args.out, &args.layer, &mats)?;
         written.push(args.out.clone());
     } else {
-        for ((l, r), &d) in args.layer.iter().zip(&rows).zip(&dims) {
+        for (l, m) in args.layer.iter().zip(&mats) {
             let path = if args.layer.len() == 1 {
                 args.out.clone()
             } else {
                 let stem = args.out.with_extension("");
                 PathBuf::from(format!("{}.{}.npy", stem.display(), l.replace('/', "_")))
             };
-            std::fs::write(&path, npy_bytes(n, d, r)?)
-                .with_context(|| format!("{}: cannot write", path.display()))?;
+            write_npy(&path, m).with_context(|| format!("{}: cannot write", path.display()))?;
             written.push(path);
         }
     }
