@@ -5,7 +5,10 @@
 //! the tests talk to them with dejavu-client. The binaries must be built first:
 //! `cargo build --bins && cargo test -p dejavu-tests`. This library holds the shared helpers:
 //! locating the binaries, writing a per-test config with a unique service prefix, running and
-//! stopping `dejavu up`.
+//! stopping `dejavu up`, and the processes of a running pipeline ([`process`]: output drained,
+//! services found, held with SIGSTOP).
+
+pub mod process;
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -55,7 +58,7 @@ impl TestPipeline {
     /// As [`TestPipeline::new`], with `mapper` (the loop rule's keys: `exclude_window`,
     /// `matcher`, `[mapper.sequence]`, ...) appended to the `[mapper]` section, which comes last.
     pub fn with_mapper(name: &str, extra_source: &str, mapper: &str) -> Self {
-        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("tempdir: {e}"));
+        let dir = tempfile::tempdir().expect("a temporary folder for the test pipeline");
         let root = repo_root();
         let prefix = format!("djtest-{name}-{}", std::process::id());
         let map_file = dir.path().join("map.djm");
@@ -81,25 +84,30 @@ map_file = "{map}"
             map = map_file.display(),
         );
         let config = dir.path().join("pipeline.toml");
-        std::fs::write(&config, text).unwrap_or_else(|e| panic!("write config: {e}"));
+        std::fs::write(&config, text).expect("write the test pipeline's config");
         Self { dir, config, map_file, prefix }
     }
 
     pub fn load_config(&self) -> dejavu_config::Config {
-        dejavu_config::Config::load(&self.config).unwrap_or_else(|e| panic!("{e}"))
+        dejavu_config::Config::load(&self.config).expect("the test pipeline's config loads")
     }
 
-    /// Starts `dejavu up` (stdout piped).
-    pub fn up(&self) -> Child {
-        Command::new(bin_dir().join("dejavu"))
-            .arg("up")
+    /// The command `dejavu up` on this config (stdout and stderr piped), to start as it is
+    /// ([`TestPipeline::up`]) or with more environment.
+    pub fn up_command(&self) -> Command {
+        let mut cmd = Command::new(bin_dir().join("dejavu"));
+        cmd.arg("up")
             .arg("--config")
             .arg(&self.config)
             .env("DEJAVU_MODELS", repo_root().join("models"))
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap_or_else(|e| panic!("start dejavu up: {e}"))
+            .stderr(Stdio::piped());
+        cmd
+    }
+
+    /// Starts `dejavu up` (stdout and stderr piped).
+    pub fn up(&self) -> Child {
+        self.up_command().spawn().expect("start dejavu up")
     }
 
     /// Runs `dejavu up` to its end (a run expected to stop by itself, such as a refused start):
@@ -110,7 +118,7 @@ map_file = "{map}"
         if let Some(mut e) = up.stderr.take() {
             let _ = e.read_to_string(&mut err);
         }
-        (up.wait().unwrap_or_else(|e| panic!("wait for dejavu up: {e}")), err)
+        (up.wait().expect("wait for dejavu up"), err)
     }
 
     /// Removes what dead nodes of this test left in shared memory.

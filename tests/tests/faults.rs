@@ -8,50 +8,16 @@
 //! folder is refused instead of storing nothing.
 
 use std::collections::BTreeSet;
-use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use dejavu_client::Client;
 use dejavu_protocol::{ACK_DUPLICATE, EXIT_PERMANENT};
+use dejavu_tests::process::{Held, Running, drain};
 use dejavu_tests::{TestPipeline, bin_dir, repo_root, signal};
 
 const FRAMES: u64 = 222;
-
-fn drain(r: impl Read + Send + 'static) -> Arc<Mutex<String>> {
-    let out = Arc::new(Mutex::new(String::new()));
-    let o = out.clone();
-    std::thread::spawn(move || {
-        let mut r = BufReader::new(r);
-        let mut line = String::new();
-        while r.read_line(&mut line).is_ok_and(|n| n > 0) {
-            o.lock().expect("output lock").push_str(&line);
-            line.clear();
-        }
-    });
-    out
-}
-
-/// The pid of the child of `parent` running `exe` (a service `dejavu up` started).
-fn child_of(parent: u32, exe: &str) -> Option<i32> {
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else {
-            continue;
-        };
-        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else { continue };
-        // pid (comm) state ppid ...: comm may hold spaces, so split after the last ')'
-        let Some((comm, rest)) = stat.rsplit_once(')') else { continue };
-        let ppid = rest.split_whitespace().nth(1).and_then(|p| p.parse::<u32>().ok());
-        let comm = comm.split_once('(').map_or("", |(_, c)| c);
-        // comm is cut to 15 bytes: "dejavu-extracto"
-        if ppid == Some(parent) && exe.starts_with(comm) && !comm.is_empty() {
-            return Some(pid);
-        }
-    }
-    None
-}
 
 /// Runs the Corridor at `fps`, SIGKILLs `service` once 60 frames are acknowledged, and checks
 /// that the map holds every seq exactly once when the run ends.
@@ -77,10 +43,8 @@ fn kill_after(service: &str, fps: u32, at: usize, tag: &str) {
 fn kill_in(p: &TestPipeline, service: &str, fps: u32, at: usize) {
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let mut up = p.up();
-    let stdout = drain(up.stdout.take().expect("stdout piped"));
-    let stderr = drain(up.stderr.take().expect("stderr piped"));
+        .expect("connect a test client to the pipeline");
+    let mut up = Running::start(p);
     let mut stored = Vec::new();
     let mut duplicates = 0u64;
     let mut killed = None;
@@ -98,29 +62,24 @@ fn kill_in(p: &TestPipeline, service: &str, fps: u32, at: usize) {
             }
         }
         if killed.is_none() && stored.len() >= at {
-            let pid = child_of(up.id(), service)
-                .unwrap_or_else(|| panic!("no {service} child of dejavu up {}", up.id()));
+            let pid = up.service(service);
             signal(pid, libc::SIGKILL);
             killed = Some((pid, stored.len()));
         }
-        if let Some(st) = up.try_wait().expect("try_wait") {
+        if let Some(st) = up.exited() {
             break st;
         }
         if t.elapsed() > Duration::from_secs(400) {
-            let _ = up.kill();
-            panic!(
-                "{service} fps {fps}: dejavu up did not finish\n{}",
-                stderr.lock().expect("lock")
-            );
+            up.give_up(&format!("{service} fps {fps}: dejavu up did not finish"));
         }
     };
     std::thread::sleep(Duration::from_millis(200));
-    let (out, err) = (stdout.lock().expect("lock").clone(), stderr.lock().expect("lock").clone());
+    let (out, err) = (up.stdout(), up.stderr());
     assert!(status.success(), "{service} fps {fps}: dejavu up failed: {status}\n{out}\n{err}");
     let Some((pid, at)) = killed else {
         panic!("{service} fps {fps}: ended before {at} acks\n{err}")
     };
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     assert_eq!(
         seqs,
@@ -178,7 +137,7 @@ fn a_mapper_killed_after_the_end_of_stream_was_sent_ends_the_run_with_every_fram
 #[test]
 fn the_end_of_stream_never_overwrites_a_frame() {
     let p = TestPipeline::new("eos-full", "fps = 100", 0.68, 30);
-    let out = p.up().wait_with_output().unwrap_or_else(|e| panic!("dejavu up: {e}"));
+    let out = p.up().wait_with_output().expect("run dejavu up to its end");
     let (stdout, stderr) =
         (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "dejavu up failed: {}\n{stdout}\n{stderr}", out.status);
@@ -186,7 +145,7 @@ fn the_end_of_stream_never_overwrites_a_frame() {
         stdout.contains("gap refusals: 0 "),
         "no frame lost on the way, not even one sent again:\n{stdout}\n{stderr}"
     );
-    let (map, _) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     assert_eq!(seqs, (0..FRAMES).collect::<Vec<u64>>());
 }
@@ -211,7 +170,8 @@ fn refused(service: &str, config: &Path) -> (Option<i32>, String) {
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap_or_else(|e| panic!("start {service}: {e}"));
+        .map_err(|e| format!("{service}: {e}"))
+        .expect("start the service binary");
     let err = drain(child.stderr.take().expect("stderr piped"));
     let t = Instant::now();
     let st = loop {
@@ -350,7 +310,7 @@ fn a_truncated_jpeg_is_a_skipped_frame() {
     let (st, err) = p.up_to_end();
     assert!(st.success(), "dejavu up: {st}\n{err}");
     assert!(err.contains("truncated JPEG"), "a warning names the cut file:\n{err}");
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     assert_eq!(seqs, vec![0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11], "seq 5 skipped, no other ({report})");
 }
@@ -369,7 +329,7 @@ fn a_second_run_with_another_folder_is_refused_not_dropped() {
         err.contains("not the traversal stored in the map") && err.contains("mapper.map_file"),
         "the refusal says why and names the option:\n{err}"
     );
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     assert_eq!(map.records().count(), 20, "the first run's map is untouched ({report})");
 }
 
@@ -414,7 +374,7 @@ fn corridor_jpeg_bag(dir: &Path) -> Option<std::path::PathBuf> {
         .args(["--compressed", "/camera/image_raw/compressed"])
         .arg(&jpeg)
         .output()
-        .unwrap_or_else(|e| panic!("python3: {e}"));
+        .expect("run python3 scripts/write-ros2-bag.py");
     assert!(out.status.success(), "write-ros2-bag.py: {}", String::from_utf8_lossy(&out.stderr));
     Some(bag)
 }
@@ -449,12 +409,6 @@ fn killed_extractor_reading_a_bag_loses_nothing_at_fps_0() {
     kill_in(&p, "dejavu-extractor", 0, 60);
 }
 
-/// Kills `dejavu up` and fails the test with `what` and its stderr.
-fn give_up(up: &mut Child, stderr: &Mutex<String>, what: &str) -> ! {
-    let _ = up.kill();
-    panic!("{what}\n{}", stderr.lock().expect("lock"));
-}
-
 /// The extractor killed once the mapper acknowledged the end of stream and before it heard that
 /// ingest is finished: ingest then finishes with no extractor to tell, and the supervisor starts
 /// a new one, which never gets a frame nor an end of stream. Ingest stays until an extractor
@@ -467,18 +421,12 @@ fn an_extractor_killed_after_the_end_was_acknowledged_lets_the_run_finish() {
     let p = TestPipeline::new("kill-extractor-end", "fps = 0", 0.68, 30);
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let mut up = p.up();
-    let _stdout = drain(up.stdout.take().expect("stdout piped"));
-    let stderr = drain(up.stderr.take().expect("stderr piped"));
-    let child = |up: &mut Child, exe: &str| {
-        child_of(up.id(), exe)
-            .unwrap_or_else(|| give_up(up, &stderr, &format!("no {exe} child of dejavu up")))
-    };
+        .expect("connect a test client to the pipeline");
+    let mut up = Running::start(&p);
     let forwarded = "end of stream forwarded";
     let mut stored = 0u64;
     let mut end_acked = false;
-    let mut held: Option<(i32, i32)> = None; // (mapper, ingest)
+    let mut ingest: Option<Held> = None;
     let t = Instant::now();
     while !end_acked {
         let _ = client.wait(Duration::from_millis(50));
@@ -489,56 +437,29 @@ fn an_extractor_killed_after_the_end_was_acknowledged_lets_the_run_finish() {
                 stored += 1;
             }
         }
-        if held.is_none() && stored >= FRAMES - 8 {
+        if ingest.is_none() && stored >= FRAMES - 8 {
             // hold the mapper until the extractor has forwarded the end (ingest sent it)
-            let mapper = child(&mut up, "dejavu-mapper");
-            signal(mapper, libc::SIGSTOP);
-            let t = Instant::now();
-            while !stderr.lock().expect("lock").contains(forwarded) {
-                if t.elapsed() > Duration::from_secs(120) {
-                    signal(mapper, libc::SIGCONT);
-                    give_up(&mut up, &stderr, "the extractor did not forward the end of stream");
-                }
-                std::thread::sleep(Duration::from_millis(50));
-            }
+            let mapper = Held::new(up.service("dejavu-mapper"));
+            up.wait_until("the extractor forwards the end", Duration::from_secs(120), |up| {
+                up.stderr().contains(forwarded)
+            });
             // then hold ingest, so that it hears of the acknowledged end only after the kill
-            let ingest = child(&mut up, "dejavu-ingest");
-            signal(ingest, libc::SIGSTOP);
-            signal(mapper, libc::SIGCONT);
-            held = Some((mapper, ingest));
+            ingest = Some(Held::new(up.service("dejavu-ingest")));
+            mapper.release();
         }
-        if up.try_wait().expect("try_wait").is_some() || t.elapsed() > Duration::from_secs(400) {
-            give_up(
-                &mut up,
-                &stderr,
-                "the run ended (or hung) before the end of stream was acknowledged",
-            );
+        if up.exited().is_some() || t.elapsed() > Duration::from_secs(400) {
+            up.give_up("the run ended (or hung) before the end of stream was acknowledged");
         }
     }
-    let Some((_, ingest)) = held else {
-        give_up(&mut up, &stderr, "the end was acknowledged before the mapper could be held")
+    let Some(ingest) = ingest else {
+        up.give_up("the end was acknowledged before the mapper could be held")
     };
-    let extractor = child(&mut up, "dejavu-extractor");
-    signal(extractor, libc::SIGKILL);
-    signal(ingest, libc::SIGCONT);
-    let t = Instant::now();
-    let status = loop {
-        if let Some(st) = up.try_wait().expect("try_wait") {
-            break st;
-        }
-        if t.elapsed() > Duration::from_secs(180) {
-            give_up(
-                &mut up,
-                &stderr,
-                "dejavu up did not finish after the extractor was killed at the end",
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    std::thread::sleep(Duration::from_millis(200));
-    let err = stderr.lock().expect("lock").clone();
+    signal(up.service("dejavu-extractor"), libc::SIGKILL);
+    ingest.release();
+    let status = up.wait(Duration::from_secs(180));
+    let err = up.stderr();
     assert!(status.success(), "dejavu up failed: {status}\n{err}");
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     assert_eq!(seqs, (0..FRAMES).collect::<Vec<u64>>(), "every seq once, in order ({report})");
     drop(client);

@@ -4,80 +4,15 @@
 //! folders and map files are private and no planted link is followed; command-line durations
 //! that mean nothing are refused; watch clients cannot lock out `query` and `stats`.
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::{BufRead, BufReader};
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use dejavu_client::Client;
+use dejavu_tests::process::{Running, StopAtExit, alive, children_of, state};
 use dejavu_tests::{TestPipeline, bin_dir, repo_root, signal};
-
-/// A `dejavu up` whose output is drained by threads (a long run never blocks on a full pipe).
-struct Running {
-    child: Child,
-    stdout: Arc<Mutex<String>>,
-    stderr: Arc<Mutex<String>>,
-}
-
-fn drain(r: impl Read + Send + 'static) -> Arc<Mutex<String>> {
-    let out = Arc::new(Mutex::new(String::new()));
-    let o = out.clone();
-    std::thread::spawn(move || {
-        let mut r = BufReader::new(r);
-        let mut line = String::new();
-        while r.read_line(&mut line).is_ok_and(|n| n > 0) {
-            o.lock().expect("output lock").push_str(&line);
-            line.clear();
-        }
-    });
-    out
-}
-
-impl Running {
-    fn start(p: &TestPipeline) -> Self {
-        let mut child = p.up();
-        let stdout = drain(child.stdout.take().expect("stdout piped"));
-        let stderr = drain(child.stderr.take().expect("stderr piped"));
-        Self { child, stdout, stderr }
-    }
-
-    fn pid(&self) -> i32 {
-        self.child.id() as i32
-    }
-
-    fn stderr(&self) -> String {
-        self.stderr.lock().expect("stderr lock").clone()
-    }
-
-    /// Waits for the exit (at most `limit`, then kills it and fails).
-    fn wait(&mut self, limit: Duration) -> std::process::ExitStatus {
-        let t = Instant::now();
-        loop {
-            if let Some(st) = self.child.try_wait().expect("try_wait") {
-                // the drain threads end at end of file
-                std::thread::sleep(Duration::from_millis(100));
-                return st;
-            }
-            if t.elapsed() > limit {
-                let _ = self.child.kill();
-                panic!("dejavu up did not exit within {limit:?}; stderr:\n{}", self.stderr());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    /// SIGINT, then its exit status; the run must end cleanly with a summary.
-    fn interrupt(mut self) -> (String, String) {
-        signal(self.pid(), libc::SIGINT);
-        let st = self.wait(Duration::from_secs(60));
-        let (out, err) = (self.stdout.lock().expect("lock").clone(), self.stderr());
-        assert!(st.success(), "dejavu up after SIGINT: {st}\nstdout:\n{out}\nstderr:\n{err}");
-        assert!(out.contains("dejavu run summary"), "no summary:\n{out}\nstderr:\n{err}");
-        (out, err)
-    }
-}
 
 /// A pipeline whose source loops (it runs until stopped), at `fps`.
 fn looping(name: &str, fps: u32) -> TestPipeline {
@@ -88,41 +23,17 @@ fn looping(name: &str, fps: u32) -> TestPipeline {
 fn wait_for_frames(p: &TestPipeline, up: &mut Running) {
     let client =
         Client::connect_queries(&p.load_config().endpoint(), &format!("test-probe-{}", up.pid()))
-            .unwrap_or_else(|e| panic!("connect: {e}"));
+            .expect("connect a query client to the pipeline");
     let t = Instant::now();
     loop {
         if client.stats(Duration::from_millis(500)).is_ok_and(|r| r.stats.frames > 0) {
             return;
         }
-        if let Some(st) = up.child.try_wait().expect("try_wait") {
+        if let Some(st) = up.exited() {
             panic!("dejavu up exited ({st}) before storing a frame:\n{}", up.stderr());
         }
         assert!(t.elapsed() < Duration::from_secs(180), "no frame stored:\n{}", up.stderr());
     }
-}
-
-/// Pids whose parent is `pid` (from /proc/*/stat).
-fn children_of(pid: i32) -> Vec<i32> {
-    let mut v = Vec::new();
-    for e in std::fs::read_dir("/proc").expect("/proc").flatten() {
-        let Some(p) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else {
-            continue;
-        };
-        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else { continue };
-        // "pid (comm) state ppid ...": comm may hold spaces, so split after the last ')'
-        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1));
-        if ppid.and_then(|s| s.parse::<i32>().ok()) == Some(pid) {
-            v.push(p);
-        }
-    }
-    v
-}
-
-fn alive(pid: i32) -> bool {
-    // a zombie has been killed: only its parent's wait is missing
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
-        s.rsplit_once(')').is_some_and(|(_, rest)| !rest.trim_start().starts_with('Z'))
-    })
 }
 
 /// The private folder of `prefix` under the runtime folder `runtime`.
@@ -171,6 +82,59 @@ fn a_killed_supervisor_takes_its_services_and_a_new_one_starts_cleanly() {
     let (_, err) = again.interrupt();
     assert!(!err.contains("in use"), "{err}");
     assert!(run_folders(&folder).is_empty(), "the run folder is removed on exit");
+}
+
+/// The supervisor's rule that an extractor which crashes after ingest exited 0 is not
+/// restarted: ingest exits 0 only once the extractor said it leaves (every frame stored, the
+/// last end of stream acknowledged), so a new one would have nothing to do. The window between
+/// the extractor's word and its exit is microseconds; it is held open by the extractor itself,
+/// which stops (SIGSTOP) at its exit ([`StopAtExit`]), after its `main` returned. Once ingest
+/// has exited, the stopped extractor is killed with SIGKILL: `dejavu up` must say so, not start
+/// another, and end the run as a finished source does (status 0, the summary, no restart), the
+/// map holding every seq once.
+#[test]
+fn an_extractor_crashing_after_ingest_exited_0_is_not_restarted() {
+    const FRAMES: u64 = 222;
+    let p = TestPipeline::new("crash-after-ingest", "fps = 0", 0.68, 30);
+    let stop = StopAtExit::build(p.dir.path());
+    let mut up = Running::spawn(stop.apply(&mut p.up_command(), "dejavu-extractor"));
+    let minute = Duration::from_secs(60);
+    up.wait_until("dejavu up starts ingest", 5 * minute, |up| {
+        dejavu_tests::process::child_of(up.pid(), "dejavu-ingest").is_some()
+    });
+    let ingest = up.service("dejavu-ingest");
+    let extractor = up.service("dejavu-extractor");
+    up.wait_until("the extractor stops itself at its exit", 5 * minute, |_| {
+        state(extractor) == Some('T')
+    });
+    assert!(
+        up.stderr().contains("the mapper acknowledged end of stream and ingest is finished"),
+        "the extractor stopped at its exit after it said it leaves:\n{}",
+        up.stderr()
+    );
+    // ingest heard that the extractor leaves and exits 0 (the supervisor reaps it, or it is a
+    // zombie that the supervisor's next look reads before the extractor's end)
+    up.wait_until("ingest exits once the extractor said it leaves", minute, |_| !alive(ingest));
+    signal(extractor, libc::SIGKILL);
+    let status = up.wait(2 * minute);
+    let (out, err) = (up.stdout(), up.stderr());
+    assert!(status.success(), "dejavu up: {status}\nstdout:\n{out}\nstderr:\n{err}");
+    assert!(
+        err.contains(
+            "[up] dejavu-extractor exited (killed by signal 9) after its work was done; not restarted"
+        ),
+        "the supervisor names the crash and does not restart it:\n{err}"
+    );
+    let unwanted = ["exited abnormally", "restarting", "giving up", "did not acknowledge end of"];
+    for not in unwanted {
+        assert!(!err.contains(not), "'{not}' in the supervisor's output:\n{err}");
+    }
+    assert!(out.contains("dejavu run summary"), "the summary of a finished run:\n{out}");
+    assert!(!out.contains("restarted"), "no service restarted:\n{out}");
+    assert!(!err.contains("stopped by signal"), "the run finished, not interrupted:\n{err}");
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(seqs, (0..FRAMES).collect::<Vec<u64>>(), "every seq once, in order ({report})");
 }
 
 #[test]
