@@ -5,8 +5,8 @@
 //! the tests talk to them with dejavu-client. The binaries must be built first:
 //! `cargo build --bins && cargo test -p dejavu-tests`. This library holds the shared helpers:
 //! locating the binaries, writing a per-test config with a unique service prefix, running and
-//! stopping `dejavu up`, and the processes of a running pipeline ([`process`]: output drained,
-//! services found, held with SIGSTOP).
+//! stopping `dejavu up`, copying the bundled Corridor's images, and the processes of a running
+//! pipeline ([`process`]: output drained, services found, held with SIGSTOP).
 
 pub mod process;
 
@@ -92,6 +92,17 @@ map_file = "{map}"
         dejavu_config::Config::load(&self.config).expect("the test pipeline's config loads")
     }
 
+    /// Puts `source` (`[source]` keys: other `folders`, an `mcap` and its `topic`, ...) in place
+    /// of the config's Corridor folders.
+    pub fn replace_corridor_folders(&self, source: &str) {
+        let r = repo_root().display().to_string();
+        let folders = format!("folders = [\"{r}/data/corridor/ref\", \"{r}/data/corridor/query\"]");
+        let text = std::fs::read_to_string(&self.config).expect("read the test pipeline's config");
+        assert!(text.contains(&folders), "the config has no '{folders}'");
+        std::fs::write(&self.config, text.replacen(&folders, source, 1))
+            .expect("write the test pipeline's config");
+    }
+
     /// The command `dejavu up` on this config (stdout and stderr piped), to start as it is
     /// ([`TestPipeline::up`]) or with more environment.
     pub fn up_command(&self) -> Command {
@@ -166,6 +177,50 @@ impl Drop for TestPipeline {
         }
         self.cleanup();
     }
+}
+
+/// The bundled Corridor's images (`data/corridor/ref`, then `query`, each folder's JPEG files
+/// in name order: the traversal of the test pipeline's `source.folders`).
+pub fn corridor_images() -> Vec<PathBuf> {
+    let mut all = Vec::new();
+    for d in ["ref", "query"] {
+        let src = repo_root().join("data/corridor").join(d);
+        let rd = std::fs::read_dir(&src)
+            .map_err(|e| format!("{}: {e}", src.display()))
+            .expect("the bundled Corridor folder is readable");
+        let mut files: Vec<_> = rd
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
+            .collect();
+        files.sort();
+        all.extend(files);
+    }
+    all
+}
+
+/// Copies the first `n` Corridor images ([`corridor_images`]) into the new folder `dst` as
+/// `00000.jpg`, `00001.jpg`, ..., each file's bytes through `edit(index, bytes)`; returns `dst`.
+pub fn copy_corridor(
+    dst: &Path,
+    n: usize,
+    mut edit: impl FnMut(usize, Vec<u8>) -> Vec<u8>,
+) -> PathBuf {
+    let files = corridor_images();
+    assert!(files.len() >= n, "the bundled Corridor has {} images, not {n}", files.len());
+    std::fs::create_dir_all(dst)
+        .map_err(|e| format!("{}: {e}", dst.display()))
+        .expect("create the folder for the copied images");
+    for (i, f) in files.iter().take(n).enumerate() {
+        let bytes = std::fs::read(f)
+            .map_err(|e| format!("{}: {e}", f.display()))
+            .expect("read a Corridor image");
+        let to = dst.join(format!("{i:05}.jpg"));
+        std::fs::write(&to, edit(i, bytes))
+            .map_err(|e| format!("{}: {e}", to.display()))
+            .expect("write the copied image");
+    }
+    dst.to_path_buf()
 }
 
 /// Pids of processes whose command line contains every one of `needles`.

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use dejavu_client::Client;
 use dejavu_protocol::{ACK_DUPLICATE, EXIT_PERMANENT};
 use dejavu_tests::process::{Held, Running, drain};
-use dejavu_tests::{TestPipeline, bin_dir, repo_root, signal};
+use dejavu_tests::{TestPipeline, bin_dir, copy_corridor, repo_root, signal};
 
 const FRAMES: u64 = 222;
 
@@ -274,39 +274,17 @@ fn ingest_refuses_a_missing_source() {
     assert_permanent("dejavu-ingest", &p, "source.folders");
 }
 
-/// A folder of the first `n` Corridor images, `cut` (by index) truncated to 2 KB.
-fn small_folder(dir: &Path, n: usize, cut: Option<usize>) -> std::path::PathBuf {
-    let src = repo_root().join("data/corridor/ref");
-    let mut files: Vec<_> = std::fs::read_dir(&src)
-        .unwrap_or_else(|e| panic!("{}: {e}", src.display()))
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
-        .collect();
-    files.sort();
-    assert!(files.len() >= n, "the bundled Corridor has {} images", files.len());
-    let out = dir.join("frames");
-    std::fs::create_dir_all(&out).expect("mkdir");
-    for (i, f) in files.iter().take(n).enumerate() {
-        let bytes = std::fs::read(f).expect("read image");
-        let keep = if cut == Some(i) { 2048.min(bytes.len()) } else { bytes.len() };
-        std::fs::write(out.join(f.file_name().expect("name")), &bytes[..keep]).expect("copy");
-    }
-    out
-}
-
 #[test]
 fn a_truncated_jpeg_is_a_skipped_frame() {
     let p = TestPipeline::new("truncated", "", 0.68, 30);
-    let folder = small_folder(p.dir.path(), 12, Some(5));
-    let r = repo_root().display().to_string();
-    edit_config(
-        &p,
-        &[(
-            &format!("folders = [\"{r}/data/corridor/ref\", \"{r}/data/corridor/query\"]"),
-            &format!("folders = [\"{}\"]", folder.display()),
-        )],
-    );
+    // the first 12 Corridor images, the sixth truncated to 2 KB
+    let folder = copy_corridor(&p.dir.path().join("frames"), 12, |i, mut bytes| {
+        if i == 5 {
+            bytes.truncate(2048);
+        }
+        bytes
+    });
+    p.replace_corridor_folders(&format!("folders = [\"{}\"]", folder.display()));
     let (st, err) = p.up_to_end();
     assert!(st.success(), "dejavu up: {st}\n{err}");
     assert!(err.contains("truncated JPEG"), "a warning names the cut file:\n{err}");
@@ -349,24 +327,7 @@ fn corridor_jpeg_bag(dir: &Path) -> Option<std::path::PathBuf> {
         eprintln!("SKIPPED: {what}");
         return None;
     }
-    let jpeg = dir.join("jpeg");
-    std::fs::create_dir_all(&jpeg).expect("mkdir");
-    let mut i = 0;
-    for d in ["ref", "query"] {
-        let src = repo_root().join("data/corridor").join(d);
-        let mut files: Vec<_> = std::fs::read_dir(&src)
-            .unwrap_or_else(|e| panic!("{}: {e}", src.display()))
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
-            .collect();
-        files.sort();
-        for f in files {
-            std::fs::copy(&f, jpeg.join(format!("{i:05}.jpg"))).expect("copy");
-            i += 1;
-        }
-    }
-    assert_eq!(i, FRAMES, "Corridor has 222 frames");
+    let jpeg = copy_corridor(&dir.join("jpeg"), FRAMES as usize, |_, bytes| bytes);
     let bag = dir.join("corridor.mcap");
     let out = Command::new("python3")
         .arg(repo_root().join("scripts/write-ros2-bag.py"))
@@ -383,14 +344,10 @@ fn corridor_jpeg_bag(dir: &Path) -> Option<std::path::PathBuf> {
 fn bag_pipeline(name: &str, fps: u32) -> Option<TestPipeline> {
     let p = TestPipeline::new(name, &format!("fps = {fps}"), 0.68, 30);
     let bag = corridor_jpeg_bag(p.dir.path())?;
-    let r = repo_root().display().to_string();
-    edit_config(
-        &p,
-        &[(
-            &format!("folders = [\"{r}/data/corridor/ref\", \"{r}/data/corridor/query\"]"),
-            &format!("mcap = \"{}\"\ntopic = \"/camera/image_raw/compressed\"", bag.display()),
-        )],
-    );
+    p.replace_corridor_folders(&format!(
+        "mcap = \"{}\"\ntopic = \"/camera/image_raw/compressed\"",
+        bag.display()
+    ));
     Some(p)
 }
 
