@@ -191,8 +191,8 @@ impl Drop for Held {
     }
 }
 
-/// The variable naming the program the [`StopAtExit`] library stops.
-const STOP_AT_EXIT_VAR: &str = "DEJAVU_TEST_STOP_AT_EXIT";
+/// The environment variable naming the program the [`StopAtExit`] library stops.
+pub const STOP_AT_EXIT_VAR: &str = "DEJAVU_TEST_STOP_AT_EXIT";
 
 /// A hold no signal from outside can give: the process stops *itself* (SIGSTOP) at its exit,
 /// after `main` returned, so everything it did is done (every message sent) and it is still
