@@ -28,6 +28,8 @@
 //! # Ok(()) }
 //! ```
 
+#![warn(missing_docs)]
+
 use std::cell::OnceCell;
 use std::time::Duration;
 
@@ -40,22 +42,49 @@ pub use dejavu_protocol::{
 };
 use dejavu_protocol::{Ports, PortsError, ProtocolError, QueryHeader, QueryKind, now_ns, status};
 
+/// Why a connection, a wait or a query failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
+    /// A port or its service cannot be opened (the iceoryx2 config, a limit of the pipeline).
     #[error(transparent)]
     Ports(#[from] PortsError),
+    /// A message from the mapper cannot be accepted (another protocol version, a bad field).
     #[error(transparent)]
     Protocol(#[from] ProtocolError),
+    /// An iceoryx2 call failed.
     #[error("iceoryx2 {what}: {message}")]
-    Ipc { what: &'static str, message: String },
+    Ipc {
+        /// What was being done.
+        what: &'static str,
+        /// What iceoryx2 said.
+        message: String,
+    },
+    /// The mapper did not answer in time.
     #[error(
         "no answer from the mapper on '{service}' within {timeout:?} (is `dejavu up` running with system.prefix = '{prefix}'?)"
     )]
-    Timeout { service: String, prefix: String, timeout: Duration },
+    Timeout {
+        /// The query service.
+        service: String,
+        /// The pipeline's prefix.
+        prefix: String,
+        /// How long the client waited.
+        timeout: Duration,
+    },
+    /// The mapper answered with an error status.
     #[error("mapper refused the query ({}): {message}", status::name(*status))]
-    Refused { status: u32, message: String },
+    Refused {
+        /// One of [`dejavu_protocol::status`].
+        status: u32,
+        /// The mapper's message.
+        message: String,
+    },
+    /// The stream asked for is not one this connection subscribed to ([`Options`]).
     #[error("this connection did not subscribe to {stream} (see dejavu_client::Options)")]
-    NotSubscribed { stream: &'static str },
+    NotSubscribed {
+        /// The stream (`closures`, `acks`, `candidates`).
+        stream: &'static str,
+    },
 }
 
 fn ipc(what: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> ClientError {
@@ -65,8 +94,11 @@ fn ipc(what: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> ClientError {
 /// A mapper's answer: the matches (nearest first) and the map statistics sent with every reply.
 #[derive(Clone, Debug)]
 pub struct Reply {
+    /// The best matches, nearest first (none for statistics).
     pub matches: Vec<Match>,
+    /// The map's statistics at the time of the answer.
     pub stats: MapStats,
+    /// The per-stage latency summaries the mapper keeps.
     pub stages: Vec<dejavu_telemetry::StageSummary>,
 }
 

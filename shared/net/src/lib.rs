@@ -4,6 +4,8 @@
 //! layer graph and shape inference, weight files (safetensors and binary `.caffemodel`), and the
 //! model registry with its search path. Nothing here runs a network; `dejavu-engine` does.
 
+#![warn(missing_docs)]
+
 pub mod caffemodel;
 pub mod error;
 pub mod graph;

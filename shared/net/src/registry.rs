@@ -38,6 +38,7 @@ pub const PLACES_MEAN_BGR: [f32; 3] = [104.051, 112.514, 116.676];
 /// One directory of the search path and why it is there.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SearchDir {
+    /// The directory.
     pub path: PathBuf,
     /// "--models-dir", "config", "DEJAVU_MODELS", "../shared/models" ...
     pub origin: String,
@@ -46,6 +47,7 @@ pub struct SearchDir {
 /// Where weights and model folders are looked for, in order.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct SearchPath {
+    /// The directories, searched first to last.
     pub dirs: Vec<SearchDir>,
 }
 
@@ -119,9 +121,11 @@ pub enum WeightsStatus {
 pub struct ModelEntry {
     /// Registry name, or the folder path for a folder model.
     pub name: String,
+    /// What the model is (architecture, training data).
     pub about: String,
     /// Where the definition comes from.
     pub definition: String,
+    /// Whether its weights were found, and where.
     pub weights: WeightsStatus,
 }
 

@@ -51,6 +51,7 @@ pub struct Tap {
     /// Index in `NetDef::layers` of the layer after which the blob holds the tapped value; a
     /// forward pass for this tap need not run any later layer.
     pub after_layer: usize,
+    /// The tapped blob's shape.
     pub shape: Shape,
 }
 

@@ -12,7 +12,9 @@ use crate::shapes::BlobShapes;
 /// A dense f32 tensor in row-major order (Caffe / PyTorch layout, e.g. OIHW for kernels).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tensor {
+    /// Its dimensions, outermost first.
     pub shape: Vec<usize>,
+    /// Its values, row-major.
     pub data: Vec<f32>,
 }
 
@@ -26,10 +28,12 @@ impl Tensor {
 /// All learned blobs of a network: `layer name -> blobs in Caffe order`.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Weights {
+    /// Each layer's blobs, by layer name.
     pub layers: BTreeMap<String, Vec<Tensor>>,
 }
 
 impl Weights {
+    /// The blobs of layer `name`, if it has any.
     pub fn layer(&self, name: &str) -> Option<&[Tensor]> {
         self.layers.get(name).map(Vec::as_slice)
     }
@@ -41,9 +45,11 @@ impl Weights {
 /// The learned blobs one layer expects, in Caffe order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ParamSpec {
+    /// The layer's name.
     pub layer: String,
     /// Caffe layer type ("Convolution", "BatchNorm", ...).
     pub kind: &'static str,
+    /// Its blobs, in Caffe order.
     pub blobs: Vec<BlobSpec>,
     /// For a Scale layer right after a BatchNorm (its bottom was last written by one): that
     /// BatchNorm layer's name. A PyTorch/Lasagne batch-norm's `gamma`/`beta` are stored under it.
@@ -54,7 +60,9 @@ pub struct ParamSpec {
 /// and the shape a network definition implies.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BlobSpec {
+    /// Its role (see above).
     pub role: &'static str,
+    /// Its shape.
     pub shape: Vec<usize>,
 }
 

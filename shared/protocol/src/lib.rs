@@ -21,6 +21,8 @@
 //! message whose header carries another protocol version is refused with
 //! [`ProtocolError::VersionMismatch`].
 
+#![warn(missing_docs)]
+
 pub mod endpoint;
 pub mod events;
 pub mod messages;
@@ -51,31 +53,91 @@ pub const EXIT_PERMANENT: u8 = 78;
 /// A message that cannot be accepted.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ProtocolError {
+    /// The message's header carries another [`PROTOCOL_VERSION`] than this build's.
     #[error("{what} seq {seq}: protocol version {got}, this build speaks version {expected}")]
-    VersionMismatch { what: &'static str, seq: u64, got: u32, expected: u32 },
+    VersionMismatch {
+        /// The kind of message (`frame`, `descriptor`, ...).
+        what: &'static str,
+        /// Its seq.
+        seq: u64,
+        /// The version it carries.
+        got: u32,
+        /// This build's version.
+        expected: u32,
+    },
+    /// A frame's pixel format code is none of [`PixelFormat`]'s.
     #[error("frame seq {seq}: unknown pixel format code {code} (known: 1 = rgb8, 2 = gray8)")]
-    UnknownPixelFormat { seq: u64, code: u32 },
+    UnknownPixelFormat {
+        /// The frame's seq.
+        seq: u64,
+        /// The code it carries.
+        code: u32,
+    },
+    /// A frame's width and height do not fit its payload or the configured limit.
     #[error(
         "frame seq {seq}: impossible size {width}x{height} ({format}) for a payload of {payload} bytes (limit {max} bytes)"
     )]
     FrameSize {
+        /// The frame's seq.
         seq: u64,
+        /// Its width in pixels.
         width: u32,
+        /// Its height in pixels.
         height: u32,
+        /// Its pixel format's name.
         format: &'static str,
+        /// Its payload in bytes.
         payload: usize,
+        /// The largest payload allowed (`transport.max_frame_*`).
         max: usize,
     },
+    /// A descriptor's length is not the one expected for its layer.
     #[error("descriptor seq {seq} layer {layer}: dim {got}, expected {expected}")]
-    DescriptorDim { seq: u64, layer: String, got: usize, expected: usize },
+    DescriptorDim {
+        /// The descriptor's seq.
+        seq: u64,
+        /// Its layer.
+        layer: String,
+        /// Its length.
+        got: usize,
+        /// The expected length.
+        expected: usize,
+    },
+    /// A descriptor holds a NaN or an infinity.
     #[error("descriptor seq {seq} layer {layer}: value {index} is not finite ({value})")]
-    NotFinite { seq: u64, layer: String, index: usize, value: f32 },
+    NotFinite {
+        /// The descriptor's seq.
+        seq: u64,
+        /// Its layer.
+        layer: String,
+        /// The position of the first value that is not finite.
+        index: usize,
+        /// That value.
+        value: f32,
+    },
+    /// A text does not fit its fixed-size field.
     #[error("text '{text}' is {len} bytes, longer than the {max}-byte field")]
-    TextTooLong { text: String, len: usize, max: usize },
+    TextTooLong {
+        /// The text.
+        text: String,
+        /// Its length in bytes.
+        len: usize,
+        /// The field's capacity in bytes.
+        max: usize,
+    },
     /// A field read from shared memory that cannot be right (an index past its count, unknown
     /// flag bits, a text that is not UTF-8, a count past its array): `what` names the message.
     #[error("{what} seq {seq}: {field}: {problem}")]
-    BadField { what: &'static str, seq: u64, field: &'static str, problem: String },
+    BadField {
+        /// The kind of message.
+        what: &'static str,
+        /// Its seq.
+        seq: u64,
+        /// The field.
+        field: &'static str,
+        /// What is wrong with it.
+        problem: String,
+    },
 }
 
 /// CLOCK_MONOTONIC nanoseconds, comparable between processes (the stamps in every header).

@@ -85,10 +85,20 @@ impl<const N: usize> FixedStr<N> {
 /// Why a [`FixedStr`] read from shared memory holds no text.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum TextError {
+    /// The stored length is past the field's capacity.
     #[error("length {len} is beyond the {max}-byte field")]
-    TooLong { len: u32, max: usize },
+    TooLong {
+        /// The stored length.
+        len: u32,
+        /// The field's capacity in bytes.
+        max: usize,
+    },
+    /// The bytes are not UTF-8.
     #[error("not UTF-8 (valid up to byte {valid_up_to})")]
-    NotUtf8 { valid_up_to: usize },
+    NotUtf8 {
+        /// The length of the longest valid UTF-8 prefix.
+        valid_up_to: usize,
+    },
 }
 
 impl<const N: usize> fmt::Debug for FixedStr<N> {
@@ -177,12 +187,14 @@ pub enum PixelFormat {
 }
 
 impl PixelFormat {
+    /// The code of this format in [`FrameHeader::pixel_format`].
     pub const fn code(self) -> u32 {
         match self {
             PixelFormat::Rgb8 => 1,
             PixelFormat::Gray8 => 2,
         }
     }
+    /// The format of a code; `None` for an unknown one.
     pub const fn from_code(code: u32) -> Option<Self> {
         match code {
             1 => Some(PixelFormat::Rgb8),
@@ -190,12 +202,14 @@ impl PixelFormat {
             _ => None,
         }
     }
+    /// Bytes per pixel.
     pub const fn channels(self) -> usize {
         match self {
             PixelFormat::Rgb8 => 3,
             PixelFormat::Gray8 => 1,
         }
     }
+    /// The format's name in messages (`rgb8`, `gray8`).
     pub const fn name(self) -> &'static str {
         match self {
             PixelFormat::Rgb8 => "rgb8",
@@ -215,6 +229,7 @@ pub const NO_SEQ: u64 = u64::MAX;
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("dejavu::FrameHeader")]
 pub struct FrameHeader {
+    /// [`PROTOCOL_VERSION`] of the writer.
     pub version: u32,
     /// [`FLAG_END_OF_STREAM`] or 0.
     pub flags: u32,
@@ -229,7 +244,9 @@ pub struct FrameHeader {
     pub sent_ns: u64,
     /// Duration of the previous frame's `send()` call (a sender cannot carry its own).
     pub prev_publish_ns: u64,
+    /// Width in pixels.
     pub width: u32,
+    /// Height in pixels.
     pub height: u32,
     /// [`PixelFormat::code`].
     pub pixel_format: u32,
@@ -243,19 +260,24 @@ pub struct FrameHeader {
     /// Ingest's traversal generation: a new value each time ingest rewinds (after a restart
     /// downstream or a gap) or starts; echoed in descriptors and acks.
     pub generation: u32,
+    /// Zero; keeps the layout a multiple of 8 bytes.
     pub _reserved: u32,
 }
 
 impl FrameHeader {
+    /// A frame `seq` of this protocol version, without predecessor ([`NO_SEQ`]); the rest zero.
     pub fn new(seq: u64) -> Self {
         Self { version: PROTOCOL_VERSION, seq, prev_seq: NO_SEQ, ..Default::default() }
     }
+    /// The end-of-stream frame `seq` (no pixels).
     pub fn end_of_stream(seq: u64) -> Self {
         Self { flags: FLAG_END_OF_STREAM, ..Self::new(seq) }
     }
+    /// Whether [`FLAG_END_OF_STREAM`] is set.
     pub fn is_end_of_stream(&self) -> bool {
         self.flags & FLAG_END_OF_STREAM != 0
     }
+    /// Refuses another [`PROTOCOL_VERSION`].
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("frame", self.seq, self.version)
     }
@@ -318,19 +340,26 @@ impl FrameHeader {
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("dejavu::DescriptorHeader")]
 pub struct DescriptorHeader {
+    /// [`PROTOCOL_VERSION`] of the writer.
     pub version: u32,
+    /// [`FLAG_END_OF_STREAM`] or 0.
     pub flags: u32,
+    /// The frame's seq ([`FrameHeader::seq`]).
     pub seq: u64,
     /// The frame's timestamp ([`FrameHeader::stamp_ns`]).
     pub stamp_ns: u64,
+    /// The model that made the descriptor.
     pub model: Name,
+    /// The layer it was taken from.
     pub layer: Name,
     /// Number of `f32` in the payload.
     pub dim: u32,
     /// Index of this layer among the extractor's configured layers, and their count.
     pub layer_index: u16,
+    /// See `layer_index`.
     pub layer_count: u16,
     // stage timings (ns), carried from the frame and added by the extractor
+    /// [`FrameHeader::decode_ns`].
     pub decode_ns: u64,
     /// Duration of a frame `send()` in ingest (the previous frame's: see [`FrameHeader::prev_publish_ns`]).
     pub frame_publish_ns: u64,
@@ -343,7 +372,9 @@ pub struct DescriptorHeader {
     pub extractor_idle_ns: u64,
     /// When the extractor received the frame.
     pub frame_received_ns: u64,
+    /// Time spent preprocessing the frame into the network's input.
     pub preprocess_ns: u64,
+    /// Time spent in the network's forward pass.
     pub forward_ns: u64,
     /// Duration of the extractor's previous descriptor `send()` call.
     pub prev_publish_ns: u64,
@@ -353,16 +384,20 @@ pub struct DescriptorHeader {
     pub prev_seq: u64,
     /// [`FrameHeader::generation`].
     pub generation: u32,
+    /// Zero; keeps the layout a multiple of 8 bytes.
     pub _reserved: u32,
 }
 
 impl DescriptorHeader {
+    /// A descriptor header for `seq` of this protocol version, without predecessor ([`NO_SEQ`]).
     pub fn new(seq: u64) -> Self {
         Self { version: PROTOCOL_VERSION, seq, prev_seq: NO_SEQ, ..Default::default() }
     }
+    /// Refuses another [`PROTOCOL_VERSION`].
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("descriptor", self.seq, self.version)
     }
+    /// Whether [`FLAG_END_OF_STREAM`] is set.
     pub fn is_end_of_stream(&self) -> bool {
         self.flags & FLAG_END_OF_STREAM != 0
     }
@@ -491,9 +526,11 @@ pub mod matcher {
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("dejavu::LoopClosure")]
 pub struct LoopClosure {
+    /// [`PROTOCOL_VERSION`] of the writer.
     pub version: u32,
     /// One of [`decision`].
     pub status: u32,
+    /// The stored frame the decision is about.
     pub query_seq: u64,
     /// The matched (or best rejected) place's seq; [`NO_SEQ`] when there was none.
     pub match_seq: u64,
@@ -523,18 +560,24 @@ pub struct LoopClosure {
     pub support_z: f32,
     /// One of [`matcher`].
     pub matcher: u32,
+    /// Zero (alignment).
     pub _pad: u32,
+    /// The query frame's timestamp ([`FrameHeader::stamp_ns`]).
     pub query_stamp_ns: u64,
+    /// The matched frame's timestamp.
     pub match_stamp_ns: u64,
     /// When the query frame was published by ingest.
     pub frame_sent_ns: u64,
     /// Stamped right before this message was sent.
     pub sent_ns: u64,
+    /// The layer the map holds.
     pub layer: Name,
+    /// Zero (alignment).
     pub _pad2: u32,
 }
 
 impl LoopClosure {
+    /// Refuses another [`PROTOCOL_VERSION`].
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("closure", self.query_seq, self.version)
     }
@@ -594,9 +637,11 @@ pub const ACK_RESET: u32 = 16;
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("dejavu::MapAck")]
 pub struct MapAck {
+    /// [`PROTOCOL_VERSION`] of the writer.
     pub version: u32,
     /// [`FLAG_END_OF_STREAM`], [`ACK_DURABLE`], [`ACK_DUPLICATE`].
     pub flags: u32,
+    /// The seq answered.
     pub seq: u64,
     /// Records in the map after this insert.
     pub map_len: u64,
@@ -605,6 +650,7 @@ pub struct MapAck {
     pub last_seq: u64,
     /// The generation of the descriptor answered ([`FrameHeader::generation`]; 0 for a reset).
     pub generation: u32,
+    /// Zero; keeps the layout a multiple of 8 bytes.
     pub _reserved: u32,
 }
 
@@ -613,9 +659,11 @@ impl MapAck {
     pub fn is_control(&self) -> bool {
         self.flags & (ACK_GAP | ACK_RESET) != 0
     }
+    /// Refuses another [`PROTOCOL_VERSION`].
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("ack", self.seq, self.version)
     }
+    /// Whether [`FLAG_END_OF_STREAM`] is set.
     pub fn is_end_of_stream(&self) -> bool {
         self.flags & FLAG_END_OF_STREAM != 0
     }
@@ -643,6 +691,7 @@ pub enum QueryKind {
 }
 
 impl QueryKind {
+    /// The code of this kind in [`QueryHeader::kind`].
     pub const fn code(self) -> u32 {
         match self {
             QueryKind::BySeq => 1,
@@ -650,6 +699,7 @@ impl QueryKind {
             QueryKind::Stats => 3,
         }
     }
+    /// The kind of a code; `None` for an unknown one.
     pub const fn from_code(code: u32) -> Option<Self> {
         match code {
             1 => Some(QueryKind::BySeq),
@@ -663,20 +713,26 @@ impl QueryKind {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("dejavu::QueryHeader")]
+/// The request header of a query (a request-response service): what is asked, of which frame.
 pub struct QueryHeader {
+    /// [`PROTOCOL_VERSION`] of the writer.
     pub version: u32,
     /// [`QueryKind::code`].
     pub kind: u32,
+    /// The stored frame asked about ([`QueryKind::BySeq`]).
     pub seq: u64,
+    /// How many matches to answer (1..=`mapper.k_max`; not for stats).
     pub k: u32,
     /// Length of the descriptor payload (ByDescriptor).
     pub dim: u32,
 }
 
 impl QueryHeader {
+    /// A query of this protocol version.
     pub fn new(kind: QueryKind, seq: u64, k: u32, dim: u32) -> Self {
         Self { version: PROTOCOL_VERSION, kind: kind.code(), seq, k, dim }
     }
+    /// Refuses another [`PROTOCOL_VERSION`].
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("query", self.seq, self.version)
     }
@@ -716,20 +772,31 @@ impl QueryHeader {
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("dejavu::Match")]
 pub struct Match {
+    /// The matched frame's seq.
     pub seq: u64,
+    /// Its timestamp ([`FrameHeader::stamp_ns`]).
     pub stamp_ns: u64,
+    /// Euclidean distance between the two descriptors.
     pub distance: f32,
+    /// Zero (alignment).
     pub _pad: u32,
 }
 
 /// Status codes of a [`ResponseHeader`].
 pub mod status {
+    /// The query was answered.
     pub const OK: u32 = 0;
+    /// The request is malformed (unknown kind, `k` out of range, bad `dim`).
     pub const BAD_REQUEST: u32 = 1;
+    /// The map holds no frame with the seq asked for.
     pub const UNKNOWN_SEQ: u32 = 2;
+    /// The descriptor's length is not the map's dimension.
     pub const WRONG_DIM: u32 = 3;
+    /// The descriptor holds a NaN or an infinity.
     pub const NOT_FINITE: u32 = 4;
+    /// The request speaks another protocol version.
     pub const VERSION: u32 = 5;
+    /// The mapper failed to answer (its message says why).
     pub const INTERNAL: u32 = 6;
 
     /// Whether `code` is one of the codes above.
@@ -737,6 +804,7 @@ pub mod status {
         code <= INTERNAL
     }
 
+    /// The name of a status code in messages (`"unknown status"` for an unknown one).
     pub fn name(code: u32) -> &'static str {
         match code {
             OK => "ok",
@@ -763,13 +831,21 @@ const _: () = assert!(dejavu_telemetry::Stage::COUNT <= MAX_STAGES);
 pub struct StageStat {
     /// [`dejavu_telemetry::Stage`] as `u32`.
     pub stage: u32,
+    /// Zero (alignment).
     pub reserved: u32,
+    /// Samples recorded.
     pub count: u64,
+    /// Smallest sample.
     pub min_ns: u64,
+    /// Median.
     pub p50_ns: u64,
+    /// 90th percentile.
     pub p90_ns: u64,
+    /// 99th percentile.
     pub p99_ns: u64,
+    /// Largest sample.
     pub max_ns: u64,
+    /// Mean.
     pub mean_ns: f64,
 }
 
@@ -818,13 +894,19 @@ pub struct MapStats {
     pub rejected: u64,
     /// Descriptors received by this mapper process.
     pub received: u64,
+    /// Descriptor length of the map's records.
     pub dim: u32,
+    /// Zero (alignment).
     pub _pad: u32,
+    /// The smallest seq in the map (0 when it is empty).
     pub first_seq: u64,
+    /// The highest seq in the map (0 when it is empty).
     pub last_seq: u64,
     /// Frames per second through the mapper (first to last received).
     pub frames_per_s: f64,
+    /// The model the map's descriptors come from.
     pub model: Name,
+    /// The layer the map holds.
     pub layer: Name,
     /// Descriptors of seqs the map already held, acknowledged as duplicates (replays, re-sends).
     pub duplicates: u64,
@@ -839,21 +921,30 @@ pub struct MapStats {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("dejavu::ResponseHeader")]
+/// The response header of a query: its status, a message on error, the map's statistics and the stage summaries.
 pub struct ResponseHeader {
+    /// [`PROTOCOL_VERSION`] of the writer.
     pub version: u32,
     /// One of [`status`].
     pub status: u32,
+    /// Why the query failed (empty when `status` is [`status::OK`]).
     pub message: Text,
+    /// The map's statistics at the time of the answer.
     pub stats: MapStats,
+    /// Filled entries of `stages`.
     pub stage_count: u32,
+    /// Zero (alignment).
     pub _pad: u32,
+    /// Per-stage latency summaries (the first `stage_count`).
     pub stages: [StageStat; MAX_STAGES],
 }
 
 impl ResponseHeader {
+    /// A successful response of this protocol version.
     pub fn ok() -> Self {
         Self { version: PROTOCOL_VERSION, ..Default::default() }
     }
+    /// A failed response with `status` and `message` (cut to fit [`Text`]).
     pub fn error(status: u32, message: &str) -> Self {
         Self {
             version: PROTOCOL_VERSION,
@@ -862,6 +953,7 @@ impl ResponseHeader {
             ..Default::default()
         }
     }
+    /// Refuses another [`PROTOCOL_VERSION`].
     pub fn check_version(&self) -> Result<(), ProtocolError> {
         check("response", 0, self.version)
     }

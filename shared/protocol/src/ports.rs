@@ -20,28 +20,61 @@ use crate::names::Names;
 /// The iceoryx2 service type every dejavu process uses: inter-process, single-threaded ports.
 pub type Ipc = ipc::Service;
 
+/// Ingest's publisher of frames.
 pub type FramePublisher = Publisher<Ipc, [u8], FrameHeader>;
+/// The extractor's subscriber of frames.
 pub type FrameSubscriber = Subscriber<Ipc, [u8], FrameHeader>;
+/// The extractor's publisher of descriptors.
 pub type DescriptorPublisher = Publisher<Ipc, [f32], DescriptorHeader>;
+/// The mapper's subscriber of descriptors.
 pub type DescriptorSubscriber = Subscriber<Ipc, [f32], DescriptorHeader>;
+/// The mapper's publisher of loop-closure decisions (closures and candidates).
 pub type ClosurePublisher = Publisher<Ipc, LoopClosure, ()>;
+/// A client's subscriber of loop-closure decisions.
 pub type ClosureSubscriber = Subscriber<Ipc, LoopClosure, ()>;
+/// The mapper's publisher of acks.
 pub type AckPublisher = Publisher<Ipc, MapAck, ()>;
+/// A subscriber of acks (clients, the supervisor, the extractor).
 pub type AckSubscriber = Subscriber<Ipc, MapAck, ()>;
+/// A client's port of the map's queries.
 pub type QueryClient = Client<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
+/// The mapper's port that answers the queries.
 pub type QueryServer = Server<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
+/// A port that sends events.
 pub type IpcNotifier = Notifier<Ipc>;
+/// A port that waits for events.
 pub type IpcListener = Listener<Ipc>;
 type QueryFactory = request_response::PortFactory<Ipc, [f32], QueryHeader, [Match], ResponseHeader>;
 
+/// Why a port or its service cannot be opened.
 #[derive(Debug, thiserror::Error)]
 pub enum PortsError {
+    /// The iceoryx2 configuration file cannot be used.
     #[error("iceoryx2 config {path}: {message}")]
-    Iceoryx2Config { path: String, message: String },
+    Iceoryx2Config {
+        /// The file.
+        path: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// The process's iceoryx2 node cannot be created.
     #[error("iceoryx2 node '{node}': {message}")]
-    Node { node: String, message: String },
+    Node {
+        /// The node's name.
+        node: String,
+        /// What iceoryx2 said.
+        message: String,
+    },
+    /// A service or one of its ports cannot be opened or created.
     #[error("service '{service}': cannot {what}: {message}")]
-    Service { service: String, what: &'static str, message: String },
+    Service {
+        /// The service's name.
+        service: String,
+        /// What was being done (`create publisher`, ...).
+        what: &'static str,
+        /// What iceoryx2 said, with the config key to change where a limit was hit.
+        message: String,
+    },
 }
 
 fn serr(service: &str, what: &'static str) -> impl FnOnce(&dyn core::fmt::Debug) -> PortsError {
@@ -204,6 +237,7 @@ impl Ports {
             .map_err(|e| serr("waitset", "create")(&e))
     }
 
+    /// The event service `name` (open or create), sized for the pipeline's clients.
     pub fn event(&self, name: &str) -> Result<event::PortFactory<Ipc>, PortsError> {
         let n = self.endpoint.transport.max_clients + 8;
         Ok(tryp!(
@@ -219,10 +253,12 @@ impl Ports {
         ))
     }
 
+    /// A notifier on the event service `name`.
     pub fn notifier(&self, name: &str) -> Result<IpcNotifier, PortsError> {
         Ok(tryp!(self.event(name)?.notifier_builder().create(), name, "create notifier"))
     }
 
+    /// A listener on the event service `name`.
     pub fn listener(&self, name: &str) -> Result<IpcListener, PortsError> {
         Ok(tryp!(self.event(name)?.listener_builder().create(), name, "create listener"))
     }
@@ -248,6 +284,7 @@ impl Ports {
         ))
     }
 
+    /// Ingest's frame publisher (`{prefix}/frames`): slices up to `transport.max_frame_*`.
     pub fn frame_publisher(&self) -> Result<FramePublisher, PortsError> {
         let name = self.names.frames();
         Ok(tryp!(
@@ -262,6 +299,7 @@ impl Ports {
         ))
     }
 
+    /// The extractor's frame subscriber, buffering `transport.frame_buffer` frames.
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, PortsError> {
         let name = self.names.frames();
         Ok(tryp!(
@@ -297,6 +335,7 @@ impl Ports {
         ))
     }
 
+    /// The extractor's descriptor publisher (`{prefix}/descriptors`).
     pub fn descriptor_publisher(&self) -> Result<DescriptorPublisher, PortsError> {
         let name = self.names.descriptors();
         Ok(tryp!(
@@ -311,6 +350,7 @@ impl Ports {
         ))
     }
 
+    /// The mapper's descriptor subscriber, buffering `transport.descriptor_buffer` descriptors.
     pub fn descriptor_subscriber(&self) -> Result<DescriptorSubscriber, PortsError> {
         let name = self.names.descriptors();
         Ok(tryp!(
@@ -345,10 +385,12 @@ impl Ports {
         ))
     }
 
+    /// The mapper's publisher of accepted closures (`{prefix}/closures`).
     pub fn closure_publisher(&self) -> Result<ClosurePublisher, PortsError> {
         self.decision_publisher(&self.names.closures())
     }
 
+    /// A subscriber of accepted closures, with the clients' buffer.
     pub fn closure_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
         self.decision_subscriber(&self.names.closures())
     }
@@ -358,6 +400,7 @@ impl Ports {
         self.decision_publisher(&self.names.candidates())
     }
 
+    /// A subscriber of rejected candidates (`{prefix}/candidates`), with the clients' buffer.
     pub fn candidate_subscriber(&self) -> Result<ClosureSubscriber, PortsError> {
         self.decision_subscriber(&self.names.candidates())
     }
@@ -383,6 +426,7 @@ impl Ports {
         ))
     }
 
+    /// The mapper's ack publisher (`{prefix}/acks`).
     pub fn ack_publisher(&self) -> Result<AckPublisher, PortsError> {
         let name = self.names.acks();
         Ok(tryp!(
@@ -392,6 +436,7 @@ impl Ports {
         ))
     }
 
+    /// A subscriber of acks, with the clients' buffer.
     pub fn ack_subscriber(&self) -> Result<AckSubscriber, PortsError> {
         let name = self.names.acks();
         Ok(tryp!(
@@ -425,6 +470,7 @@ impl Ports {
         ))
     }
 
+    /// A client of the map's queries (`{prefix}/map/query`).
     pub fn query_client(&self) -> Result<QueryClient, PortsError> {
         let name = self.names.query();
         Ok(tryp!(

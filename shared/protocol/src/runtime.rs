@@ -11,12 +11,24 @@ use std::path::{Path, PathBuf};
 /// The private runtime folder is missing, foreign or open to others.
 #[derive(Debug, thiserror::Error)]
 pub enum RuntimeError {
+    /// The folder cannot be created.
     #[error("runtime folder {path}: cannot create: {source}")]
-    Create { path: PathBuf, source: std::io::Error },
+    Create {
+        /// The folder.
+        path: PathBuf,
+        /// What creating it said.
+        source: std::io::Error,
+    },
+    /// The folder exists but is not safe to use (a link, another owner, open to others).
     #[error(
         "runtime folder {path}: {problem}; dejavu keeps its shared-memory files and locks only in a folder of its own (remove it, or set XDG_RUNTIME_DIR to a private folder)"
     )]
-    Unsafe { path: PathBuf, problem: String },
+    Unsafe {
+        /// The folder.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
 }
 
 /// The private runtime folder, created (0700) when missing and checked when present.
