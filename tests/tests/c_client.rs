@@ -146,7 +146,7 @@ impl Watcher {
     fn finish(&mut self, deadline: Duration) -> Vec<String> {
         let t = Instant::now();
         loop {
-            if let Some(st) = self.child.try_wait().unwrap_or_else(|e| panic!("{e}")) {
+            if let Some(st) = self.child.try_wait().expect("the child's status reads") {
                 assert!(st.success(), "{} exited with {st}: {:?}", self.name, self.seen);
                 break;
             }
@@ -223,7 +223,7 @@ fn c_and_cpp_examples_see_what_the_rust_client_sees() {
     let cfg = p.load_config();
     let opts = Options { acks: false, ..Options::ALL };
     let client = Client::connect_with(&cfg.endpoint(), &format!("{}-rust", p.prefix), opts)
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let mut c = Watcher::start("watch.c", &watch_c, &p.config);
     let mut cpp = Watcher::start("watch.cpp", &watch_cpp, &p.config);
     for w in [&mut c, &mut cpp] {
@@ -236,7 +236,7 @@ fn c_and_cpp_examples_see_what_the_rust_client_sees() {
     let t = Instant::now();
     while closures.len() < CLOSURES {
         let _ = client.wait(Duration::from_millis(200));
-        closures.extend(client.closures().unwrap_or_else(|e| panic!("{e}")));
+        closures.extend(client.closures().expect("the closures are received"));
         if let Ok(Some(st)) = up.try_wait() {
             panic!("dejavu up stopped early: {st}");
         }
@@ -245,13 +245,13 @@ fn c_and_cpp_examples_see_what_the_rust_client_sees() {
     let want: Vec<String> = closures.iter().take(CLOSURES).map(closure_line).collect();
     let c_lines = c.finish(Duration::from_secs(120));
     let cpp_lines = cpp.finish(Duration::from_secs(120));
-    let stats = client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}"));
+    let stats = client.stats(Duration::from_secs(5)).expect("the mapper answers stats");
     in_process_calls(&p, &client);
     signal(up.id() as i32, libc::SIGTERM);
-    let st = up.wait().unwrap_or_else(|e| panic!("{e}"));
+    let st = up.wait().expect("the child is waited for");
     assert!(st.success(), "clean shutdown on SIGTERM: {st}");
 
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     for (name, lines) in [("watch.c", &c_lines), ("watch.cpp", &cpp_lines)] {
         let got: Vec<&String> = lines.iter().filter(|l| l.starts_with("closure ")).collect();
         assert_eq!(got, want.iter().collect::<Vec<_>>(), "{name}: the Rust client's closures");
@@ -262,12 +262,12 @@ fn c_and_cpp_examples_see_what_the_rust_client_sees() {
         assert_eq!(seq, last.query_seq, "{name} queries its last closure's frame");
         let spec = map.spec().clone();
         let mut then = dejavu_index::Map::with_precision(spec, map.precision())
-            .unwrap_or_else(|e| panic!("{e}"));
+            .expect("an empty map of the same spec");
         for r in map.records().filter(|r| r.seq <= last_seq) {
-            then.append(r.seq, r.timestamp_ns, r.descriptor).unwrap_or_else(|e| panic!("{e}"));
+            then.append(r.seq, r.timestamp_ns, r.descriptor).expect("the record appends");
         }
         assert_eq!(then.len() as u64, frames, "{name}: frames in the answer's stats ({report})");
-        let expect = then.knn_by_seq(seq, 3, EXCLUDE).unwrap_or_else(|e| panic!("{e}"));
+        let expect = then.knn_by_seq(seq, 3, EXCLUDE).expect("the exact k-NN answers");
         assert_eq!(matches.len(), expect.len(), "{name}: {matches:?} vs {expect:?}");
         for (&(s, d), e) in matches.iter().zip(&expect) {
             assert_eq!(s, e.seq, "{name}: {matches:?} vs {expect:?}");
@@ -330,14 +330,14 @@ fn in_process_calls(p: &TestPipeline, client: &Client) {
     assert_eq!(rc, dejavu::DEJAVU_OK, "{}", last_error());
     // SAFETY: dejavu_stats returned OK, so it wrote the struct.
     let s = unsafe { s.assume_init() };
-    let rust = client.stats(Duration::from_secs(5)).unwrap_or_else(|e| panic!("{e}")).stats;
+    let rust = client.stats(Duration::from_secs(5)).expect("the mapper answers stats").stats;
     assert_eq!(s.dim, rust.dim);
     // SAFETY: the library's text fields are NUL-terminated.
     let layer = unsafe { CStr::from_ptr(s.layer.as_ptr()) };
     assert_eq!(layer.to_str().ok(), Some(rust.layer.as_str()));
 
     // a stored frame's descriptor finds that frame (or its copy of a later pass) at distance 0
-    let (map, _) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let Some(rec) = map.records().nth(map.len() / 2) else { panic!("an empty map") };
     let mut m = [dejavu::DejavuMatch::default(); 3];
     let mut n = 0usize;
@@ -398,7 +398,7 @@ fn readme_cpp_snippet_is_taken_from_watch_cpp() {
         .split("```cpp\n")
         .nth(1)
         .and_then(|b| b.split("```").next())
-        .unwrap_or_else(|| panic!("README.md has no ```cpp block"));
+        .expect("README.md has a ```cpp block");
     let mut code = 0;
     for line in block.lines() {
         let line = line.split("//").next().unwrap_or("").trim();

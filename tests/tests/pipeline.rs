@@ -75,28 +75,31 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
     let cfg = p.load_config();
     let mut images = Vec::new();
     for f in &cfg.source.folders {
-        images.extend(dejavu_dataset::list_images(f).unwrap_or_else(|e| panic!("{e}")));
+        images.extend(dejavu_dataset::list_images(f).expect("the image folder lists"));
     }
     let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
-    let model = dejavu_net::load_model(&cfg.model.name, &search).unwrap_or_else(|e| panic!("{e}"));
-    let backend = dejavu_engine::CpuBackend::new(&model, 2).unwrap_or_else(|e| panic!("{e}"));
+    let model = dejavu_net::load_model(&cfg.model.name, &search).expect("the model loads");
+    let backend = dejavu_engine::CpuBackend::new(&model, 2).expect("the CPU backend builds");
     let mut pre =
-        dejavu_image::Preprocessor::new(model.preprocess.clone()).unwrap_or_else(|e| panic!("{e}"));
+        dejavu_image::Preprocessor::new(model.preprocess.clone()).expect("the preprocessor builds");
     let mut ex = dejavu_engine::Extractor::new(model, Box::new(backend));
     let mut input = vec![0.0; ex.input_len()];
     let mut all = Vec::new();
     let mut dim = 0;
     for img in &images {
-        let rgb = dejavu_image::load_rgb(img).unwrap_or_else(|e| panic!("{e}"));
-        pre.run(&rgb, &mut input).unwrap_or_else(|e| panic!("{e}"));
-        let d = ex.describe_inputs(&input, 1, &cfg.model.layers).unwrap_or_else(|e| panic!("{e}"));
+        let rgb = dejavu_image::load_rgb(img).expect("the image decodes");
+        pre.run(&rgb, &mut input).expect("the image preprocesses");
+        let d = ex
+            .describe_inputs(&input, 1, &cfg.model.layers)
+            .expect("the network describes the input");
         let Some(first) = d.into_iter().next() else { panic!("no descriptor") };
         dim = first.dim;
         all.extend(first.data);
     }
-    let m = dejavu_index::MatRef::new(&all, images.len(), dim).unwrap_or_else(|e| panic!("{e}"));
+    let m =
+        dejavu_index::MatRef::new(&all, images.len(), dim).expect("the descriptors form a matrix");
     let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize)
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the exact nearest neighbours");
     let Some(threshold) = cfg.mapper.threshold else { panic!("the single-frame rule's threshold") };
     nn.iter()
         .enumerate()
@@ -113,7 +116,7 @@ fn closures_received_equal_the_offline_matcher() {
     let p = TestPipeline::new("closures", "", 0.68, 30);
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let mut up = p.up();
     let Followed { closures, acked, summary, .. } =
         follow(&client, &mut up, Duration::from_secs(600), |_| {});
@@ -167,7 +170,7 @@ fn closures_received_equal_the_offline_matcher() {
             d
         );
     }
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     assert_eq!(map.records().count(), 222, "the map still holds each frame once ({report})");
     drop(client);
     p.cleanup();
@@ -178,7 +181,7 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     let p = TestPipeline::new("fault", "", 0.68, 30);
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let mut up = p.up();
     let mut killed = false;
     let mut acked_before = BTreeSet::new();
@@ -198,7 +201,7 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
         summary.contains("mapper: restarted 1 time(s)"),
         "supervisor restarted the mapper:\n{summary}"
     );
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     let unique: BTreeSet<u64> = seqs.iter().copied().collect();
     assert_eq!(unique.len(), seqs.len(), "no duplicate records ({report})");
@@ -226,7 +229,7 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
     let p = TestPipeline::new("ingest-kill", "", 0.68, 30);
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let mut up = p.up();
     let mut killed_at = None;
     let f = follow(&client, &mut up, Duration::from_secs(600), |acked| {
@@ -253,7 +256,7 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
         (0..222).collect::<BTreeSet<u64>>(),
         "every seq acknowledged as stored once"
     );
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     assert_eq!(
         seqs,
@@ -278,7 +281,7 @@ fn the_cpu_layout_places_each_services_threads() {
     // the last CPU, the rest on the others; with one, everything where it was.
     let p = TestPipeline::new("cpu", "[cpu]\nsplit = true\nextractor_slice_us = 100", 0.68, 30);
     let cfg = p.load_config();
-    let allowed = dejavu_sched::current_affinity().unwrap_or_else(|e| panic!("{e}"));
+    let allowed = dejavu_sched::current_affinity().expect("this thread's CPU affinity reads");
     let layout = cfg.cpu.resolved(&allowed);
     let or_all = |l: &Vec<usize>| if l.is_empty() { allowed.clone() } else { l.clone() };
     let (receiver, others) = (or_all(&layout.extractor), or_all(&layout.mapper));
@@ -286,7 +289,7 @@ fn the_cpu_layout_places_each_services_threads() {
         assert_ne!(receiver, others, "split gives the receiver a CPU of its own: {layout:?}");
     }
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let mut up = p.up();
     let run_dir = format!("pipeline-{}/run-", p.prefix);
     let mut checked = Vec::new();
@@ -347,7 +350,7 @@ fn profile_writes_the_stage_table_per_backend() {
             .args(["--backends", backends, "--max-frames", "40"])
             .env("DEJAVU_MODELS", repo_root().join("models"))
             .output()
-            .unwrap_or_else(|e| panic!("start dejavu profile: {e}"))
+            .expect("dejavu profile starts")
     };
     // an unknown backend is refused before anything runs, naming the allowed ones
     let refused = profile("cpu,nonesuch");

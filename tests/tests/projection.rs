@@ -21,7 +21,8 @@ const D: usize = 128;
 
 fn projection(model: &str, layer: &str, input: usize, seed: u64) -> Projection {
     let purpose = Purpose { model: model.into(), layer: layer.into(), training: "test".into() };
-    random_orthogonal(input, D, seed, false, false, purpose).unwrap_or_else(|e| panic!("{e}"))
+    random_orthogonal(input, D, seed, false, false, purpose)
+        .expect("a random orthogonal projection")
 }
 
 fn with_projection(p: &TestPipeline, file: &Path) {
@@ -43,7 +44,7 @@ fn extractor_refusal(config: &Path) -> (Option<i32>, String) {
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap_or_else(|e| panic!("start the extractor: {e}"));
+        .expect("the extractor starts");
     let t = Instant::now();
     let status = loop {
         if let Some(st) = child.try_wait().expect("try_wait") {
@@ -101,26 +102,29 @@ fn offline(p: &TestPipeline, proj: &Projection) -> (f32, Vec<(u64, u64)>) {
     let cfg = p.load_config();
     let mut images = Vec::new();
     for f in &cfg.source.folders {
-        images.extend(dejavu_dataset::list_images(f).unwrap_or_else(|e| panic!("{e}")));
+        images.extend(dejavu_dataset::list_images(f).expect("the image folder lists"));
     }
     let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
-    let model = dejavu_net::load_model(&cfg.model.name, &search).unwrap_or_else(|e| panic!("{e}"));
-    let backend = dejavu_engine::CpuBackend::new(&model, 2).unwrap_or_else(|e| panic!("{e}"));
+    let model = dejavu_net::load_model(&cfg.model.name, &search).expect("the model loads");
+    let backend = dejavu_engine::CpuBackend::new(&model, 2).expect("the CPU backend builds");
     let mut pre =
-        dejavu_image::Preprocessor::new(model.preprocess.clone()).unwrap_or_else(|e| panic!("{e}"));
+        dejavu_image::Preprocessor::new(model.preprocess.clone()).expect("the preprocessor builds");
     let mut ex = dejavu_engine::Extractor::new(model, Box::new(backend));
     let mut input = vec![0.0; ex.input_len()];
     let mut all = Vec::new();
     for img in &images {
-        let rgb = dejavu_image::load_rgb(img).unwrap_or_else(|e| panic!("{e}"));
-        pre.run(&rgb, &mut input).unwrap_or_else(|e| panic!("{e}"));
-        let d = ex.describe_inputs(&input, 1, &cfg.model.layers).unwrap_or_else(|e| panic!("{e}"));
+        let rgb = dejavu_image::load_rgb(img).expect("the image decodes");
+        pre.run(&rgb, &mut input).expect("the image preprocesses");
+        let d = ex
+            .describe_inputs(&input, 1, &cfg.model.layers)
+            .expect("the network describes the input");
         let Some(row) = d.first().and_then(|d| d.row(0)) else { panic!("no descriptor") };
-        all.extend(proj.apply(row).unwrap_or_else(|e| panic!("{e}")));
+        all.extend(proj.apply(row).expect("the projection applies"));
     }
-    let m = dejavu_index::MatRef::new(&all, images.len(), D).unwrap_or_else(|e| panic!("{e}"));
+    let m =
+        dejavu_index::MatRef::new(&all, images.len(), D).expect("the descriptors form a matrix");
     let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize)
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the exact nearest neighbours");
     let mut best: Vec<f32> = nn.iter().filter_map(|l| l.first().map(|n| n.distance)).collect();
     best.sort_by(f32::total_cmp);
     let threshold = best[best.len() / 10];
@@ -151,7 +155,7 @@ fn a_projected_pipeline_publishes_the_offline_closures() {
     .expect("write config");
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let mut up = p.up();
     let t = Instant::now();
     let mut closures = Vec::new();

@@ -78,10 +78,8 @@ fn ctypes_mirrors_equal_the_measured_wire_layout() {
     if !python_ready() {
         return;
     }
-    let out = python()
-        .arg(python_dir().join("tests/test_layout.py"))
-        .output()
-        .unwrap_or_else(|e| panic!("python3: {e}"));
+    let out =
+        python().arg(python_dir().join("tests/test_layout.py")).output().expect("python3 starts");
     let text =
         format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "clients/python/tests/test_layout.py failed:\n{text}");
@@ -157,10 +155,9 @@ fn python_client_sees_what_the_rust_client_sees() {
     if !python_ready() {
         return;
     }
-    let readme = std::fs::read_to_string(repo_root().join("README.md"))
-        .unwrap_or_else(|e| panic!("README.md: {e}"));
+    let readme = std::fs::read_to_string(repo_root().join("README.md")).expect("README.md reads");
     let snippet = std::fs::read_to_string(python_dir().join("examples/watch.py"))
-        .unwrap_or_else(|e| panic!("clients/python/examples/watch.py: {e}"));
+        .expect("clients/python/examples/watch.py reads");
     assert!(
         readme.contains(&format!("```python\n{snippet}```")),
         "README.md quotes clients/python/examples/watch.py verbatim in a ```python block"
@@ -169,7 +166,7 @@ fn python_client_sees_what_the_rust_client_sees() {
     let p = TestPipeline::new("python", "", 0.68, 30);
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-rust-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let out = p.dir.path().join("closures.txt");
     let mut check = python()
         .arg(python_dir().join("tests/pipeline_check.py"))
@@ -180,16 +177,16 @@ fn python_client_sees_what_the_rust_client_sees() {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap_or_else(|e| panic!("python3: {e}"));
-    let check_out = lines(check.stdout.take().unwrap_or_else(|| panic!("piped stdout")));
+        .expect("python3 starts");
+    let check_out = lines(check.stdout.take().expect("piped stdout"));
     let mut watch = python()
         .arg(python_dir().join("examples/watch.py"))
         .arg(&p.config)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap_or_else(|e| panic!("python3: {e}"));
-    let watch_out = lines(watch.stdout.take().unwrap_or_else(|| panic!("piped stdout")));
+        .expect("python3 starts");
+    let watch_out = lines(watch.stdout.take().expect("piped stdout"));
     expect_line(&check_out, "ready", "pipeline_check.py");
     let watching = expect_line(&watch_out, "watching", "examples/watch.py");
     assert!(watching.contains(&format!("{}/closures", p.prefix)), "{watching}");
@@ -200,10 +197,10 @@ fn python_client_sees_what_the_rust_client_sees() {
     let t = Instant::now();
     let status = loop {
         let _ = client.wait(Duration::from_millis(200));
-        closures.extend(client.closures().unwrap_or_else(|e| panic!("{e}")));
+        closures.extend(client.closures().expect("the closures are received"));
         let _ = client.acks();
-        if let Some(st) = up.try_wait().unwrap_or_else(|e| panic!("{e}")) {
-            closures.extend(client.closures().unwrap_or_else(|e| panic!("{e}")));
+        if let Some(st) = up.try_wait().expect("the child's status reads") {
+            closures.extend(client.closures().expect("the closures are received"));
             break st;
         }
         if t.elapsed() > Duration::from_secs(600) {
@@ -216,7 +213,7 @@ fn python_client_sees_what_the_rust_client_sees() {
 
     // the check script: stdin closed, it drains and writes what it received
     drop(check.stdin.take());
-    let st = check.wait().unwrap_or_else(|e| panic!("{e}"));
+    let st = check.wait().expect("the child is waited for");
     assert!(st.success(), "pipeline_check.py closures: {st}\n{}", stderr_of(&mut check));
     let py = std::fs::read_to_string(&out).unwrap_or_else(|e| panic!("{}: {e}", out.display()));
     let want: Vec<String> = closures.iter().map(closure_line).collect();
@@ -245,7 +242,7 @@ fn python_client_sees_what_the_rust_client_sees() {
     assert_eq!(heads, want_heads, "examples/watch.py printed every closure\nstderr:\n{watch_err}");
 
     // the stored descriptor of one frame, from the map file, to query back
-    let (map, _) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     assert_eq!(map.records().count(), 222, "the run stored every frame");
     let Some(rec) = map.records().find(|r| r.seq == DESCRIPTOR_SEQ) else {
         panic!("seq {DESCRIPTOR_SEQ} is not in the map")
@@ -253,13 +250,13 @@ fn python_client_sees_what_the_rust_client_sees() {
     let descriptor = rec.descriptor.to_vec();
     let dfile = p.dir.path().join("descriptor.f32");
     let bytes: Vec<u8> = descriptor.iter().flat_map(|v| v.to_le_bytes()).collect();
-    std::fs::write(&dfile, bytes).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(&dfile, bytes).expect("the descriptor file is written");
 
     // again over the same map, slowly and without end, so that the map holds still while both
     // clients query it (every frame of the replay is one the map already holds)
-    let text = std::fs::read_to_string(&p.config).unwrap_or_else(|e| panic!("{e}"));
+    let text = std::fs::read_to_string(&p.config).expect("the test config reads");
     let text = text.replacen("[model]", "fps = 0.5\nloop = true\n[model]", 1);
-    std::fs::write(&p.config, text).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(&p.config, text).expect("the test config is written");
     let mut up = p.up();
     let mut stats = None;
     for _ in 0..600 {
@@ -282,7 +279,7 @@ fn python_client_sees_what_the_rust_client_sees() {
         .arg(seqs.join(","))
         .arg(&qout)
         .output()
-        .unwrap_or_else(|e| panic!("python3: {e}"));
+        .expect("python3 starts");
     assert!(
         q.status.success(),
         "pipeline_check.py queries: {}\n{}",
@@ -306,7 +303,7 @@ fn python_client_sees_what_the_rust_client_sees() {
     let get = |k: &str| py.get(k).cloned().unwrap_or_else(|| panic!("no '{k}' line: {py:?}"));
 
     let wait = Duration::from_secs(5);
-    let rust = client.stats(wait).unwrap_or_else(|e| panic!("{e}"));
+    let rust = client.stats(wait).expect("the mapper answers stats");
     let s = rust.stats;
     assert_eq!(
         get("stats"),
@@ -322,11 +319,13 @@ fn python_client_sees_what_the_rust_client_sees() {
     assert!(names.len() <= rust.stages.len(), "{stages} vs {} stages", rust.stages.len());
     assert!(names.iter().all(|n| !n.starts_with("stage ")), "every stage named: {stages}");
     for seq in SEQS {
-        let r = client.query_seq(seq, K, wait).unwrap_or_else(|e| panic!("{e}"));
+        let r = client.query_seq(seq, K, wait).expect("the mapper answers the query by seq");
         assert_eq!(r.matches.len(), K as usize);
         assert_eq!(get(&format!("query_seq {seq}")), matches_line(&r), "query_seq({seq})");
     }
-    let r = client.query_descriptor(&descriptor, K, wait).unwrap_or_else(|e| panic!("{e}"));
+    let r = client
+        .query_descriptor(&descriptor, K, wait)
+        .expect("the mapper answers the query by descriptor");
     let best = r.matches.first().map(|m| (m.seq, m.distance));
     assert!(
         best.is_some_and(|(seq, d)| seq == DESCRIPTOR_SEQ && d.abs() < 1e-3),
@@ -343,11 +342,11 @@ fn python_client_sees_what_the_rust_client_sees() {
         timeout.contains(&format!("'{}-nobody'", p.prefix)) && timeout.contains("within 0.3 s"),
         "{timeout}"
     );
-    let after = client.stats(wait).unwrap_or_else(|e| panic!("{e}")).stats.frames;
+    let after = client.stats(wait).expect("the mapper answers stats").stats.frames;
     assert_eq!(after, 222, "the map held still while both clients queried it");
 
     signal(up.id() as i32, libc::SIGTERM);
-    let st = up.wait().unwrap_or_else(|e| panic!("{e}"));
+    let st = up.wait().expect("the child is waited for");
     assert!(st.success(), "clean shutdown on SIGTERM: {st}");
     drop(client);
     p.cleanup();

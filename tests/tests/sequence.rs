@@ -34,8 +34,8 @@ fn follow(
     let mut decisions = Vec::new();
     loop {
         let _ = client.wait(Duration::from_millis(200));
-        decisions.extend(client.closures().unwrap_or_else(|e| panic!("closures: {e}")));
-        decisions.extend(client.candidates().unwrap_or_else(|e| panic!("candidates: {e}")));
+        decisions.extend(client.closures().expect("the closures are received"));
+        decisions.extend(client.candidates().expect("the candidates are received"));
         let _ = client.acks();
         on_decisions(decisions.len());
         if let Ok(Some(st)) = up.try_wait() {
@@ -65,7 +65,7 @@ fn connect(p: &TestPipeline) -> Client {
     let cfg = p.load_config();
     let opts = Options { candidates: true, ..Options::ALL };
     Client::connect_with(&cfg.endpoint(), &format!("{}-test-client", p.prefix), opts)
-        .unwrap_or_else(|e| panic!("{e}"))
+        .expect("the client connects")
 }
 
 /// What the decision of a frame is made of (everything but the stamps).
@@ -98,15 +98,15 @@ impl From<&LoopClosure> for Verdict {
 /// rows in one batch), the sequence matcher run over them in seq order.
 fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
     let cfg = p.load_config();
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).unwrap_or_else(|e| panic!("{e}"));
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     assert_eq!(seqs, (0..FRAMES).collect::<Vec<_>>(), "the map holds every frame ({report})");
     let rows =
-        map.distance_rows(&seqs, cfg.mapper.exclude_window).unwrap_or_else(|e| panic!("{e}"));
-    let mut m = SequenceMatcher::new(cfg.mapper.sequence).unwrap_or_else(|e| panic!("{e}"));
+        map.distance_rows(&seqs, cfg.mapper.exclude_window).expect("the distance rows compute");
+    let mut m = SequenceMatcher::new(cfg.mapper.sequence).expect("the matcher builds");
     let mut out = BTreeMap::new();
     for (&seq, row) in seqs.iter().zip(&rows) {
-        let d = m.push(row).unwrap_or_else(|e| panic!("{e}"));
+        let d = m.push(row).expect("the matcher takes the row");
         let v = match d.best {
             None => Verdict {
                 status: decision::INSIDE_EXCLUSION_WINDOW,
@@ -142,7 +142,7 @@ fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
 fn by_seq(decisions: &[LoopClosure]) -> BTreeMap<u64, Verdict> {
     let mut out: BTreeMap<u64, Verdict> = BTreeMap::new();
     for c in decisions {
-        c.check_version().unwrap_or_else(|e| panic!("{e}"));
+        c.check_version().expect("the decision speaks this protocol version");
         let v = Verdict::from(c);
         if let Some(before) = out.insert(c.query_seq, v) {
             assert_eq!(before, v, "seq {}: two different decisions", c.query_seq);

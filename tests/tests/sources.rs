@@ -40,7 +40,7 @@ fn corridor() -> Vec<PathBuf> {
     let mut v = Vec::new();
     for d in ["ref", "query"] {
         let dir = repo_root().join("data/corridor").join(d);
-        v.extend(dejavu_dataset::list_images(&dir).unwrap_or_else(|e| panic!("{e}")));
+        v.extend(dejavu_dataset::list_images(&dir).expect("the image folder lists"));
     }
     assert_eq!(v.len(), 222, "Corridor has 111 + 111 frames");
     v
@@ -57,7 +57,7 @@ struct Run {
 fn run(p: &TestPipeline) -> Run {
     let cfg = p.load_config();
     let client = Client::connect(&cfg.endpoint(), &format!("{}-client", p.prefix))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the client connects");
     let mut up = p.up();
     let err = up.stderr.take().map(|mut e| {
         std::thread::spawn(move || {
@@ -96,12 +96,12 @@ fn run(p: &TestPipeline) -> Run {
 /// A pipeline over Corridor whose `[source]` images are replaced by `source` lines.
 fn pipeline(name: &str, source: &str) -> TestPipeline {
     let p = TestPipeline::new(name, "", THRESHOLD, EXCLUDE);
-    let text = std::fs::read_to_string(&p.config).unwrap_or_else(|e| panic!("{e}"));
+    let text = std::fs::read_to_string(&p.config).expect("the test config reads");
     let text: Vec<String> = text
         .lines()
         .map(|l| if l.starts_with("folders = ") { source.to_owned() } else { l.to_owned() })
         .collect();
-    std::fs::write(&p.config, text.join("\n")).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(&p.config, text.join("\n")).expect("the test config is written");
     p
 }
 
@@ -136,18 +136,18 @@ fn corridor_bag() -> Option<&'static Path> {
         if !py && missing("python3 with the mcap and mcap-ros2-support packages (pip install mcap mcap-ros2-support)") {
             return None;
         }
-        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let dir = tempfile::tempdir().expect("a temporary folder");
         // raw frames: the JPEGs decoded by the decoder the folder source uses, as PPM
         let (raw, jpeg) = (dir.path().join("raw"), dir.path().join("jpeg"));
         for d in [&raw, &jpeg] {
-            std::fs::create_dir(d).unwrap_or_else(|e| panic!("{e}"));
+            std::fs::create_dir(d).expect("the folder is created");
         }
         for (i, f) in corridor().iter().enumerate() {
-            let img = dejavu_image::load_rgb(f).unwrap_or_else(|e| panic!("{e}"));
+            let img = dejavu_image::load_rgb(f).expect("the image decodes");
             let mut ppm = format!("P6\n{} {}\n255\n", img.width(), img.height()).into_bytes();
             ppm.extend_from_slice(img.as_raw());
-            std::fs::write(raw.join(format!("{i:05}.ppm")), ppm).unwrap_or_else(|e| panic!("{e}"));
-            std::fs::copy(f, jpeg.join(format!("{i:05}.jpg"))).unwrap_or_else(|e| panic!("{e}"));
+            std::fs::write(raw.join(format!("{i:05}.ppm")), ppm).expect("the PPM is written");
+            std::fs::copy(f, jpeg.join(format!("{i:05}.jpg"))).expect("the image is copied");
         }
         let bag = dir.path().join("corridor.mcap");
         let out = Command::new("python3")
@@ -160,7 +160,7 @@ fn corridor_bag() -> Option<&'static Path> {
             .args(["--compressed", "/camera/image_raw/compressed"])
             .arg(&jpeg)
             .output()
-            .unwrap_or_else(|e| panic!("python3: {e}"));
+            .expect("python3 starts");
         assert!(out.status.success(), "write-ros2-bag.py: {}", String::from_utf8_lossy(&out.stderr));
         Some((dir, bag))
     })
@@ -201,10 +201,7 @@ fn bag_compressed_topic_gives_the_folder_closures() {
 }
 
 fn dejavu(args: &[&str]) -> (bool, String, String) {
-    let o = Command::new(bin_dir().join("dejavu"))
-        .args(args)
-        .output()
-        .unwrap_or_else(|e| panic!("dejavu: {e}"));
+    let o = Command::new(bin_dir().join("dejavu")).args(args).output().expect("dejavu runs");
     let s = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
     (o.status.success(), s(&o.stdout), s(&o.stderr))
 }
@@ -245,10 +242,10 @@ fn bag_errors_name_the_file_topic_and_problem() {
         "missing topic names the file, the topic and the image topics:\n{err}"
     );
     // a recording cut short: the first half of the file
-    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let dir = tempfile::tempdir().expect("a temporary folder");
     let cut = dir.path().join("cut.mcap");
-    let bytes = std::fs::read(bag).unwrap_or_else(|e| panic!("{e}"));
-    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap_or_else(|e| panic!("{e}"));
+    let bytes = std::fs::read(bag).expect("the bag reads");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).expect("the cut bag is written");
     let c = cut.display().to_string();
     let err = refused("src-bag-cut", &format!("mcap = \"{c}\"\ntopic = \"/camera/image_raw\""));
     assert!(err.contains(&c) && err.contains("truncated"), "truncated bag:\n{err}");
@@ -256,9 +253,9 @@ fn bag_errors_name_the_file_topic_and_problem() {
     assert!(!ok && err.contains(&c) && err.contains("truncated"), "bag info, truncated:\n{err}");
     // an encoding dejavu does not read (written by the same writer)
     let ppm = dir.path().join("ppm");
-    std::fs::create_dir(&ppm).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::create_dir(&ppm).expect("the folder is created");
     std::fs::write(ppm.join("0.ppm"), b"P6\n2 1\n255\n\x01\x02\x03\x04\x05\x06")
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the PPM is written");
     let odd = dir.path().join("odd.mcap");
     let out = Command::new("python3")
         .arg(repo_root().join("scripts/write-ros2-bag.py"))
@@ -266,7 +263,7 @@ fn bag_errors_name_the_file_topic_and_problem() {
         .args(["--raw", "/depth", "16UC1"])
         .arg(&ppm)
         .output()
-        .unwrap_or_else(|e| panic!("python3: {e}"));
+        .expect("python3 starts");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let o = odd.display().to_string();
     let err = refused("src-bag-enc", &format!("mcap = \"{o}\"\ntopic = \"/depth\""));
@@ -302,7 +299,7 @@ fn ingest_binary() -> bool {
         if dir.file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }
-        let out = cmd.output().unwrap_or_else(|e| panic!("cargo: {e}"));
+        let out = cmd.output().expect("cargo runs");
         assert!(
             out.status.success(),
             "cargo build -p dejavu-ingest --features gstreamer:\n{}",
@@ -392,9 +389,9 @@ fn gstreamer_video_file_gives_the_folder_closures() {
         return;
     }
     // Corridor's JPEGs as one numbered sequence, re-encoded at quality 100 into Matroska
-    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let dir = tempfile::tempdir().expect("a temporary folder");
     for (i, f) in corridor().iter().enumerate() {
-        std::fs::copy(f, dir.path().join(format!("{i:05}.jpg"))).unwrap_or_else(|e| panic!("{e}"));
+        std::fs::copy(f, dir.path().join(format!("{i:05}.jpg"))).expect("the image is copied");
     }
     let mkv = dir.path().join("corridor.mkv");
     let out = Command::new("gst-launch-1.0")
@@ -405,7 +402,7 @@ fn gstreamer_video_file_gives_the_folder_closures() {
         .args(["!", "jpegenc", "quality=100", "!", "matroskamux", "!", "filesink"])
         .arg(format!("location={}", mkv.display()))
         .output()
-        .unwrap_or_else(|e| panic!("gst-launch-1.0: {e}"));
+        .expect("gst-launch-1.0 runs");
     assert!(out.status.success(), "gst-launch-1.0: {}", String::from_utf8_lossy(&out.stderr));
     let p = pipeline(
         "src-gst-mkv",

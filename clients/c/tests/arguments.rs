@@ -25,9 +25,9 @@ fn a_missing_or_invalid_config_is_a_config_error_naming_the_file() {
     assert!(h.is_null(), "out cleared on failure");
     assert!(last_error().contains("/nonexistent/dejavu.toml"), "{}", last_error());
 
-    let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+    let dir = tempfile::tempdir().expect("a temporary folder");
     let bad = dir.path().join("bad.toml");
-    std::fs::write(&bad, "[system]\nprefixx = \"p\"\n").unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(&bad, "[system]\nprefixx = \"p\"\n").expect("the bad config is written");
     let path = std::ffi::CString::new(bad.as_os_str().as_encoded_bytes()).unwrap_or_default();
     let (rc, h) = connect(&path, 0);
     assert_eq!(rc, DEJAVU_ERR_CONFIG, "{}", last_error());

@@ -150,13 +150,13 @@ fn a_well_formed_bag_reads_in_full_with_and_without_a_summary() {
     for summary in [true, false] {
         let path = dir.path().join(format!("good-{summary}.mcap"));
         good_bag(&path, 5, summary);
-        let bag = Bag::open(&path).unwrap_or_else(|e| panic!("{e}"));
-        let t = bag.image_topic(None).unwrap_or_else(|e| panic!("{e}"));
+        let bag = Bag::open(&path).expect("the bag opens");
+        let t = bag.image_topic(None).expect("the bag has one image topic");
         assert_eq!((t.topic.as_str(), t.image, t.count), ("/camera", Some(ImageKind::Raw), 5));
         let frames: Vec<_> = bag
             .frames(t)
-            .unwrap_or_else(|e| panic!("{e}"))
-            .map(|m| m.unwrap_or_else(|e| panic!("{e}")))
+            .expect("the bag's frames iterate")
+            .map(|m| m.expect("the frame reads"))
             .collect();
         let got: Vec<(u64, u8)> = frames.iter().map(|m| (m.index, m.data[0])).collect();
         assert_eq!(got, (0..5).map(|i| (i, i as u8)).collect::<Vec<_>>(), "summary {summary}");

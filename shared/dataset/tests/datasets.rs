@@ -29,7 +29,7 @@ fn data_root() -> Option<PathBuf> {
 
 fn manifest(name: &str, root: &Path) -> Manifest {
     let path = workspace().join("configs/datasets").join(name);
-    Manifest::load(&path, Some(root)).unwrap_or_else(|e| panic!("{e}"))
+    Manifest::load(&path, Some(root)).expect("the manifest loads")
 }
 
 #[test]
@@ -39,7 +39,7 @@ fn shipped_manifests_parse() {
     {
         let path = entry.expect("entry").path();
         if path.extension().is_some_and(|e| e == "toml") {
-            Manifest::load(&path, Some(root)).unwrap_or_else(|e| panic!("{e}"));
+            Manifest::load(&path, Some(root)).expect("the manifest loads");
         }
     }
 }
@@ -47,7 +47,7 @@ fn shipped_manifests_parse() {
 #[test]
 fn lip6_outdoor_opens_and_mat_agrees_with_pairs() {
     let Some(root) = data_root() else { return };
-    let d = Dataset::open(&manifest("lip6_outdoor.toml", &root)).unwrap_or_else(|e| panic!("{e}"));
+    let d = Dataset::open(&manifest("lip6_outdoor.toml", &root)).expect("the dataset opens");
     assert_eq!(d.kind(), Kind::SingleRun);
     assert_eq!(d.queries.len(), 1063);
     assert_eq!(d.truth.ones(), 3704);
@@ -61,7 +61,7 @@ fn lip6_outdoor_opens_and_mat_agrees_with_pairs() {
         1063,
         1063,
     )
-    .unwrap_or_else(|e| panic!("{e}"));
+    .expect("the .mat ground truth loads");
     assert_eq!(mat, d.truth);
 }
 
@@ -76,7 +76,7 @@ fn gardens_point_pairings_open() {
         let m = manifest(file, &root);
         assert_eq!(m.pairing, pairing);
         assert_eq!((m.tolerance, m.extra_tolerances.as_slice()), (2, &[3][..]));
-        let d = Dataset::open(&m).unwrap_or_else(|e| panic!("{e}"));
+        let d = Dataset::open(&m).expect("the dataset opens");
         assert_eq!((d.queries.len(), d.references.len()), (200, 200));
         let t2 = d.truth.with_tolerance(2);
         assert_eq!(t2.matches[0], vec![0, 1, 2]);
@@ -97,7 +97,7 @@ fn gardens_point_pairings_open() {
 #[test]
 fn corridor_opens() {
     let Some(root) = data_root() else { return };
-    let d = Dataset::open(&manifest("corridor.toml", &root)).unwrap_or_else(|e| panic!("{e}"));
+    let d = Dataset::open(&manifest("corridor.toml", &root)).expect("the dataset opens");
     assert_eq!((d.queries.len(), d.references.len()), (111, 111));
     assert_eq!(d.truth.matches[0], vec![0, 1, 2]);
     assert_eq!(d.truth.matches[1], vec![0, 1, 2, 3]);
@@ -109,7 +109,7 @@ fn corridor_opens() {
 fn new_college_matrix_shape_and_interleave() {
     let Some(root) = data_root() else { return };
     let path = root.join("lcd_groundtruth_only/NewCollegeGroundTruth.mat");
-    let m = read_mat(&path, Some("truth")).unwrap_or_else(|e| panic!("{e}"));
+    let m = read_mat(&path, Some("truth")).expect("the .mat file reads");
     assert_eq!((m.rows, m.cols, m.ones.len()), (2146, 2146, 14832));
     assert!(m.ones.iter().all(|&(i, j)| i > j), "strictly lower-triangular");
     let full = GroundTruth::load_file(&path, None, Some("truth"), Kind::SingleRun, 2146, 2146)
@@ -128,13 +128,13 @@ fn new_college_matrix_shape_and_interleave() {
 fn city_centre_and_lip6_indoor_matrices() {
     let Some(root) = data_root() else { return };
     let m = read_mat(&root.join("lcd_groundtruth_only/city_GT_final.mat"), Some("GT"))
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the .mat file reads");
     assert_eq!((m.rows, m.cols, m.ones.len()), (1237, 1237, 8321));
     let rows: std::collections::BTreeSet<usize> = m.ones.iter().map(|p| p.0).collect();
     assert_eq!(rows.len(), 551);
     assert_eq!(m.ones.iter().map(|&(i, j)| i - j).min(), Some(509));
     let m = read_mat(&root.join("lcd_groundtruth_only/Lip6IndoorGroundTruth.mat"), None)
-        .unwrap_or_else(|e| panic!("{e}"));
+        .expect("the .mat file reads");
     assert_eq!((m.variable.as_str(), m.rows, m.cols, m.ones.len()), ("truth", 388, 388, 884));
     let e = read_mat(&root.join("lcd_groundtruth_only/city_GT_final.mat"), Some("truth"))
         .expect_err("no such variable");

@@ -27,7 +27,7 @@ fn classify(m: &Model, images: &[PathBuf]) -> Vec<Vec<(String, f32)>> {
     let n = pre.input_len();
     let mut input = vec![0.0; n * images.len()];
     for (p, out) in images.iter().zip(input.chunks_exact_mut(n)) {
-        let img = dejavu_image::load_rgb(p).unwrap_or_else(|e| panic!("{e}"));
+        let img = dejavu_image::load_rgb(p).expect("the image decodes");
         pre.run(&img, out).expect("preprocess");
     }
     let last = m.net.layers.last().and_then(|l| l.tops.first()).expect("last blob").clone();

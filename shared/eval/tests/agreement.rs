@@ -42,15 +42,15 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         &workspace().join("configs/datasets/gardens_point_day_right-night_right.toml"),
         Some(&root),
     )
-    .unwrap_or_else(|e| panic!("{e}"));
-    let dataset = Dataset::open(&manifest).unwrap_or_else(|e| panic!("{e}"));
+    .expect("the manifest loads");
+    let dataset = Dataset::open(&manifest).expect("the dataset opens");
     // (layer, numpy AP at ±2)
     let expected =
         [("pool5", 0.783), ("fire6/concat", 0.811), ("fire9/concat", 0.779), ("pool10", 0.317)];
     let layers: Vec<String> = expected.iter().map(|(l, _)| l.to_string()).collect();
-    let backend = dejavu_engine::CpuBackend::new(&model, 0).unwrap_or_else(|e| panic!("{e}"));
+    let backend = dejavu_engine::CpuBackend::new(&model, 0).expect("the CPU backend builds");
     let extractor = dejavu_engine::Extractor::new(model, Box::new(backend));
-    let d = CnnDescriber::new(extractor, layers, 8).unwrap_or_else(|e| panic!("{e}"));
+    let d = CnnDescriber::new(extractor, layers, 8).expect("the describer builds");
     let mut describers: Vec<Box<dyn Describer>> = vec![Box::new(d)];
     let cache_dir = tempfile::tempdir().expect("tempdir");
     let opts = run::Options {
@@ -62,7 +62,7 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         sequence: Default::default(),
         speed: false,
     };
-    let eval = run::evaluate(&[dataset], &mut describers, &opts).unwrap_or_else(|e| panic!("{e}"));
+    let eval = run::evaluate(&[dataset], &mut describers, &opts).expect("the evaluation runs");
     for (layer, want) in expected {
         let row = eval
             .rows

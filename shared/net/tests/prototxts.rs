@@ -29,8 +29,8 @@ fn all_shared_prototxts_parse() {
     }
     assert!(files.len() >= 7, "found only {files:?}");
     for f in &files {
-        let net = load_prototxt(f).unwrap_or_else(|e| panic!("{e}"));
-        let shapes = net.blob_shapes().unwrap_or_else(|e| panic!("{e}"));
+        let net = load_prototxt(f).expect("the prototxt parses");
+        let shapes = net.blob_shapes().expect("the net's blob shapes resolve");
         assert!(!shapes.tap_names().is_empty());
         eprintln!("{}: {} layers, ok", f.display(), net.layers.len());
     }
@@ -56,8 +56,8 @@ fn alexnet_table_ii() {
         ("bvlc_reference_caffenet.prototxt", 1000),
         ("places365_alexnet.prototxt", 365),
     ] {
-        let net = load_prototxt(&dir.join("prototxt").join(file)).unwrap_or_else(|e| panic!("{e}"));
-        let s = net.blob_shapes().unwrap_or_else(|e| panic!("{e}"));
+        let net = load_prototxt(&dir.join("prototxt").join(file)).expect("the prototxt parses");
+        let s = net.blob_shapes().expect("the net's blob shapes resolve");
         for (layer, dim) in expected.iter().chain(std::iter::once(&("fc8", fc8))) {
             let shape = s.layer_output(layer).unwrap_or_else(|| panic!("{file}: no layer {layer}"));
             assert_eq!(shape.len(), *dim, "{file}: {layer} is {shape}");
@@ -69,19 +69,19 @@ fn alexnet_table_ii() {
 fn golden_taps_resolve() {
     let Some(dir) = shared_models() else { return };
     let g = load_prototxt(&dir.join("bvlc_googlenet_imagenet/deploy.prototxt"))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let gs = g.blob_shapes().unwrap_or_else(|e| panic!("{e}"));
+        .expect("the prototxt parses");
+    let gs = g.blob_shapes().expect("the net's blob shapes resolve");
     for (tap, c, h) in
         [("pool5/7x7_s1", 1024, 1), ("inception_4c/output", 512, 14), ("prob", 1000, 1)]
     {
-        let t = gs.resolve_tap(&g, tap).unwrap_or_else(|e| panic!("{e}"));
+        let t = gs.resolve_tap(&g, tap).expect("the tap resolves");
         assert_eq!((t.shape.c, t.shape.h), (c, h), "{tap}");
     }
     let s = load_prototxt(&dir.join("squeezenet_v1.1_imagenet/deploy.prototxt"))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let ss = s.blob_shapes().unwrap_or_else(|e| panic!("{e}"));
+        .expect("the prototxt parses");
+    let ss = s.blob_shapes().expect("the net's blob shapes resolve");
     for (tap, c, h) in [("fire6/concat", 384, 14), ("pool10", 1000, 1), ("conv10", 1000, 14)] {
-        let t = ss.resolve_tap(&s, tap).unwrap_or_else(|e| panic!("{e}"));
+        let t = ss.resolve_tap(&s, tap).expect("the tap resolves");
         assert_eq!((t.shape.c, t.shape.h), (c, h), "{tap}");
     }
 }

@@ -276,11 +276,11 @@ fn model_folder_with_caffemodel_labels_and_metadata() {
 fn shared_weights_load_through_the_search_path() {
     let Some(dir) = shared_models() else { return };
     let sp = SearchPath::only(std::slice::from_ref(&dir));
-    let g = load_model("googlenet", &sp).unwrap_or_else(|e| panic!("{e}"));
+    let g = load_model("googlenet", &sp).expect("the model loads");
     assert!(g.is_pretrained(), "{}", g.source);
     assert_eq!(g.weights.num_params(), 6_998_552);
     assert_eq!((g.preprocess.input_w, g.labels.as_ref().map(Vec::len)), (224, Some(1000)));
-    let p = load_model("squeezenet-places365", &sp).unwrap_or_else(|e| panic!("{e}"));
+    let p = load_model("squeezenet-places365", &sp).expect("the model loads");
     assert!(p.is_pretrained(), "{}", p.source);
     assert_eq!(p.preprocess.scale, 1.0 / 255.0);
     assert_eq!(p.labels.as_ref().map(Vec::len), Some(365));

@@ -51,7 +51,7 @@ macro_rules! layout {
 /// `FixedStr<N>` keeps its fields private: its layout (`len: u32` at 0, then `[u8; N]`) is read
 /// back from the bytes of a value.
 fn fixed_str<const N: usize>(name: &'static str) -> TypeLayout {
-    let s = FixedStr::<N>::new("abc").unwrap_or_else(|e| panic!("{e}"));
+    let s = FixedStr::<N>::new("abc").expect("'abc' fits");
     let size = size_of::<FixedStr<N>>();
     // SAFETY: `FixedStr<N>` is repr(C) `{ u32, [u8; N] }`, plain old data; `size` bytes of a
     // live value are read (the assertions below fail if padding ever appeared).
