@@ -24,4 +24,20 @@ pub use dataset::Dataset;
 pub use error::{DatasetError, Result};
 pub use groundtruth::GroundTruth;
 pub use manifest::{DATA_ROOT_ENV, Kind, Manifest, resolve_data_root};
-pub use traversal::{IMAGE_EXTENSIONS, list_images};
+pub use traversal::{
+    IMAGE_EXTENSIONS, NumberingBreak, frame_number, list_images, numbering_breaks, sorted_images,
+};
+
+/// What the test binaries of this crate and of dejavu-eval share; not part of the API.
+#[doc(hidden)]
+pub mod test_support {
+    /// A requirement of the calling test that is missing here (data under `../shared`, a GPU
+    /// adapter): under `DEJAVU_REQUIRE_DATA=1` (CI, which has both) the test fails naming it;
+    /// otherwise this prints a `SKIP:` line and the caller returns.
+    pub fn missing(what: &str) {
+        if std::env::var("DEJAVU_REQUIRE_DATA").as_deref() == Ok("1") {
+            panic!("DEJAVU_REQUIRE_DATA=1 and this test's requirement is missing: {what}");
+        }
+        println!("SKIP: {what} (DEJAVU_REQUIRE_DATA=1 makes this a failure)");
+    }
+}

@@ -13,6 +13,18 @@ pub const IMAGE_EXTENSIONS: [&str; 6] = ["jpg", "jpeg", "png", "ppm", "pgm", "pn
 /// file names carry frame numbers with a gap (a missing frame would silently shift every later
 /// index of the ground truth).
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+    let files = sorted_images(dir)?;
+    check_numbering(&files)
+        .map_err(|message| DatasetError::Images { path: dir.to_path_buf(), message })?;
+    Ok(files)
+}
+
+/// The image files of `dir` (their extension one of [`IMAGE_EXTENSIONS`]) sorted by file name,
+/// whatever their numbering. Fails on a folder that is missing, cannot be listed or holds no
+/// image. [`list_images`] refuses a gap in the numbering (a manifest's ground truth indexes
+/// frames by position); a caller for which a gap is only worth a warning (ingest's
+/// `source.folders`) looks at [`numbering_breaks`] itself.
+pub fn sorted_images(dir: &Path) -> Result<Vec<PathBuf>> {
     let bad = |message: String| DatasetError::Images { path: dir.to_path_buf(), message };
     let entries =
         std::fs::read_dir(dir).map_err(|e| bad(format!("cannot read the image folder: {e}")))?;
@@ -32,42 +44,64 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
         return Err(bad(format!("no images ({}) in the folder", IMAGE_EXTENSIONS.join(", "))));
     }
     files.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
-    check_numbering(&files).map_err(bad)?;
     Ok(files)
 }
 
-/// The last run of digits in a file stem.
-fn frame_number(p: &Path) -> Option<u64> {
+/// The frame number a file name carries: the last run of digits in its stem.
+pub fn frame_number(p: &Path) -> Option<u64> {
     let stem = p.file_stem()?.to_str()?;
     let end = stem.rfind(|c: char| c.is_ascii_digit())? + 1;
     let start = stem[..end].rfind(|c: char| !c.is_ascii_digit()).map_or(0, |i| i + 1);
     stem.get(start..end)?.parse().ok()
 }
 
+/// Two neighbours of a sorted listing whose frame numbers do not follow each other.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NumberingBreak {
+    /// The position of the second file in the listing (the first is at `position - 1`).
+    pub position: usize,
+    /// The first file's frame number.
+    pub before: u64,
+    /// The second file's frame number (not `before + 1`).
+    pub after: u64,
+}
+
+/// Where the frame numbers of a sorted listing ([`frame_number`]) do not go up by one, in
+/// order; none when some file name carries no number (the listing is then ordered by name
+/// alone).
+pub fn numbering_breaks(files: &[PathBuf]) -> Vec<NumberingBreak> {
+    let numbers: Option<Vec<u64>> = files.iter().map(|p| frame_number(p)).collect();
+    let Some(numbers) = numbers else { return Vec::new() };
+    numbers
+        .windows(2)
+        .enumerate()
+        .filter_map(|(i, w)| match *w {
+            [before, after] if after != before.wrapping_add(1) => {
+                Some(NumberingBreak { position: i + 1, before, after })
+            }
+            _ => None,
+        })
+        .collect()
+}
+
 /// When every file name has a frame number, the numbers must be consecutive.
 fn check_numbering(files: &[PathBuf]) -> std::result::Result<(), String> {
-    let numbers: Option<Vec<u64>> = files.iter().map(|p| frame_number(p)).collect();
-    let Some(numbers) = numbers else { return Ok(()) };
-    for (w, pair) in numbers.windows(2).zip(files.windows(2)) {
-        let ([a, b], [fa, fb]) = (w, pair) else { continue };
-        if *b != a + 1 {
-            let name = |p: &PathBuf| {
-                p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
-            };
-            return Err(if b > a {
-                format!(
-                    "frame {} is missing (files go from {} to {}): every later ground-truth index would shift; \
-                     restore the file or renumber the sequence",
-                    a + 1,
-                    name(fa),
-                    name(fb)
-                )
-            } else {
-                format!("frame number {b} of {} repeats or goes back after {}", name(fb), name(fa))
-            });
-        }
-    }
-    Ok(())
+    let Some(&NumberingBreak { position, before, after }) = numbering_breaks(files).first() else {
+        return Ok(());
+    };
+    let name = |i: usize| {
+        files[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    };
+    let (fa, fb) = (name(position - 1), name(position));
+    Err(if after > before {
+        format!(
+            "frame {} is missing (files go from {fa} to {fb}): every later ground-truth index would shift; \
+             restore the file or renumber the sequence",
+            before + 1,
+        )
+    } else {
+        format!("frame number {after} of {fb} repeats or goes back after {fa}")
+    })
 }
 
 #[cfg(test)]
@@ -93,5 +127,13 @@ mod tests {
             "{e}"
         );
         assert!(check_numbering(&f(&["a01.png", "a1.png"])).is_err());
+        let breaks = numbering_breaks(&f(&["a0.png", "a1.png", "a4.png", "a5.png", "a3.png"]));
+        assert_eq!(
+            breaks,
+            [
+                NumberingBreak { position: 2, before: 1, after: 4 },
+                NumberingBreak { position: 4, before: 5, after: 3 }
+            ]
+        );
     }
 }

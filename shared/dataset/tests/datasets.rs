@@ -2,13 +2,11 @@
 //! (skipped with a printed reason when it is absent, failed under `DEJAVU_REQUIRE_DATA=1`), and
 //! the bad-input errors.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::missing;
 use dejavu_dataset::groundtruth::{GroundTruth, read_mat};
 use dejavu_dataset::manifest::Stride;
+use dejavu_dataset::test_support::missing;
 use dejavu_dataset::{Dataset, Kind, Manifest};
 
 fn workspace() -> PathBuf {

@@ -4,11 +4,9 @@
 //! scoring - on ../shared data; skips with a printed reason when the data or weights are absent
 //! (fails under `DEJAVU_REQUIRE_DATA=1`).
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::missing;
+use dejavu_dataset::test_support::missing;
 use dejavu_eval::cache::Cache;
 use dejavu_eval::describers::CnnDescriber;
 use dejavu_eval::run::{self, Describer};
