@@ -106,7 +106,9 @@ impl Cache {
                 h.convert_to_f32_slice(d);
             },
         );
-        Ok(Some(Cached { matrix: DescriptorMatrix { dim, data }, ms_per_image: ms }))
+        let matrix = DescriptorMatrix::from_shape_vec((rows, dim), data)
+            .expect("rows × dim values were read");
+        Ok(Some(Cached { matrix, ms_per_image: ms }))
     }
 
     /// Starts writing an entry of `dim`-dimensional rows.
@@ -232,10 +234,9 @@ mod tests {
         assert!(!cache.contains(&k), "not visible before finish");
         w.finish(12.5).expect("finish");
         let got = cache.load(&k).expect("load").expect("present");
-        assert_eq!(got.matrix.dim, 3);
-        assert_eq!(got.matrix.rows(), 3);
-        assert_eq!(got.matrix.data[8], 9.0);
-        assert!((got.matrix.data[2] - 0.333_333).abs() < 0.333_333 / 2048.0, "f16 rounding");
+        assert_eq!(got.matrix.dim(), (3, 3));
+        assert_eq!(got.matrix[[2, 2]], 9.0);
+        assert!((got.matrix[[0, 2]] - 0.333_333).abs() < 0.333_333 / 2048.0, "f16 rounding");
         assert_eq!(got.ms_per_image, 12.5);
         // A truncated file is a miss, not an error.
         let p = cache.path(&k);

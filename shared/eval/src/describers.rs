@@ -115,7 +115,10 @@ impl Describer for HandcraftedDescriber {
             .collect::<Result<_>>()?;
         let dim = self.extractor.dim();
         let data: Vec<f32> = rows.into_iter().flatten().collect();
-        Ok(layers.iter().map(|_| DescriptorMatrix { dim, data: data.clone() }).collect())
+        let m = DescriptorMatrix::from_shape_vec((images.len(), dim), data).map_err(|e| {
+            EvalError::Descriptors { what: method.name().to_string(), message: e.to_string() }
+        })?;
+        Ok(vec![m; layers.len()])
     }
 }
 
@@ -208,7 +211,12 @@ impl Describer for CnnDescriber {
             .extractor
             .describe_inputs(&input, images.len(), layers)
             .map_err(|e| err(e.to_string()))?;
-        Ok(out.into_iter().map(|d| DescriptorMatrix { dim: d.dim, data: d.data }).collect())
+        out.into_iter()
+            .map(|d| {
+                DescriptorMatrix::from_shape_vec((images.len(), d.dim), d.data)
+                    .map_err(|e| err(format!("layer {}: {e}", d.layer)))
+            })
+            .collect()
     }
 }
 

@@ -64,9 +64,14 @@ pub fn project(
         what: format!("projection {} on {model} {layer}", p.id()),
         message: e.to_string(),
     };
-    p.check(model, layer, m.dim, "the cached descriptors").map_err(err)?;
-    let data = p.apply_batch(&m.data).map_err(err)?;
-    Ok(DescriptorMatrix { dim: p.out_dim(), data })
+    p.check(model, layer, m.ncols(), "the cached descriptors").map_err(err)?;
+    let data = p.apply_batch(&crate::protocol::values(&m)).map_err(err)?;
+    DescriptorMatrix::from_shape_vec((m.nrows(), p.out_dim()), data).map_err(|e| {
+        EvalError::Descriptors {
+            what: format!("projection {} on {model} {layer}", p.id()),
+            message: e.to_string(),
+        }
+    })
 }
 
 /// The descriptors of `layer` for `images` (in order), from the descriptor cache, extracting

@@ -6,6 +6,7 @@
 use dejavu_dataset::manifest::Layout;
 use dejavu_dataset::{Dataset, GroundTruth};
 use dejavu_index::{MatRef, Neighbour};
+use ndarray::Array2;
 
 use crate::error::{EvalError, Result};
 use crate::metrics::{PrCurve, recall_at_k};
@@ -34,24 +35,21 @@ pub struct Scores {
     pub positives: usize,
 }
 
-/// A descriptor matrix: `rows x dim`, row-major, rows L2-normalised.
-#[derive(Clone, Debug, PartialEq)]
-pub struct DescriptorMatrix {
-    /// Values per descriptor.
-    pub dim: usize,
-    /// The descriptors, one after the other.
-    pub data: Vec<f32>,
+/// A descriptor matrix: one row per image (`images x dim`), rows L2-normalised. The search
+/// takes it as it is when in standard layout (as every matrix this crate builds is).
+pub type DescriptorMatrix = Array2<f32>;
+
+/// `m` as the index's validated matrix (no copy).
+pub(crate) fn mat_ref<'a>(what: &str, m: &'a DescriptorMatrix) -> Result<MatRef<'a>> {
+    MatRef::try_from(m.view())
+        .map_err(|e| EvalError::Descriptors { what: what.to_string(), message: e.to_string() })
 }
 
-impl DescriptorMatrix {
-    /// Number of descriptors.
-    pub fn rows(&self) -> usize {
-        self.data.len().checked_div(self.dim).unwrap_or(0)
-    }
-
-    fn as_ref(&self, what: &str) -> Result<MatRef<'_>> {
-        MatRef::new(&self.data, self.rows(), self.dim)
-            .map_err(|e| EvalError::Descriptors { what: what.to_string(), message: e.to_string() })
+/// `m`'s values, row-major: borrowed, copied only for a matrix not in standard layout.
+pub(crate) fn values(m: &DescriptorMatrix) -> std::borrow::Cow<'_, [f32]> {
+    match m.as_slice() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(m.iter().copied().collect()),
     }
 }
 
@@ -66,7 +64,7 @@ pub fn search(
         (Layout::SingleRun { exclude_recent, .. }, None) => {
             let what = what(dataset);
             check_rows(&what, "query", queries, dataset.queries.len())?;
-            dejavu_index::knn_single_run(queries.as_ref(&what)?, TOP_K, *exclude_recent)
+            dejavu_index::knn_single_run(mat_ref(&what, queries)?, TOP_K, *exclude_recent)
                 .map_err(|e| index_err(&what, e))
         }
         (_, Some(refs)) => search_against(dataset, queries, refs),
@@ -88,7 +86,7 @@ pub fn search_against(
     let what = what(dataset);
     check_rows(&what, "query", queries, dataset.queries.len())?;
     check_rows(&what, "reference", refs, dataset.reference_images().len())?;
-    let (q, r) = (queries.as_ref(&what)?, refs.as_ref(&what)?);
+    let (q, r) = (mat_ref(&what, queries)?, mat_ref(&what, refs)?);
     let found = match dataset.manifest.layout {
         Layout::SingleRun { exclude_recent, .. } => {
             dejavu_index::knn(q, r, TOP_K, |qi, rj| rj + exclude_recent < qi)
@@ -107,10 +105,10 @@ fn index_err(what: &str, e: dejavu_index::IndexError) -> EvalError {
 }
 
 fn check_rows(what: &str, role: &str, m: &DescriptorMatrix, images: usize) -> Result<()> {
-    if m.rows() != images {
+    if m.nrows() != images {
         return Err(EvalError::Descriptors {
             what: what.to_string(),
-            message: format!("{} {role} descriptors for {images} {role} images", m.rows()),
+            message: format!("{} {role} descriptors for {images} {role} images", m.nrows()),
         });
     }
     Ok(())

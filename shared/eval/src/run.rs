@@ -149,19 +149,19 @@ pub(crate) fn ensure_cached(
             });
         }
         for ((m, w), layer) in out.iter().zip(writers.iter_mut()).zip(&missing) {
-            if m.rows() != chunk.len() {
+            if m.nrows() != chunk.len() {
                 return Err(EvalError::Descriptors {
                     what: format!("{label} layer {layer}"),
-                    message: format!("{} rows for {} images", m.rows(), chunk.len()),
+                    message: format!("{} rows for {} images", m.nrows(), chunk.len()),
                 });
             }
             let writer = match w {
                 Some(w) => w,
                 None => {
-                    w.insert(opts.cache.writer(&cache::key(&id, layer, tname, &hashes), m.dim)?)
+                    w.insert(opts.cache.writer(&cache::key(&id, layer, tname, &hashes), m.ncols())?)
                 }
             };
-            writer.append(&m.data)?;
+            writer.append(&protocol::values(m))?;
         }
         pb.inc(chunk.len() as u64);
     }
@@ -288,7 +288,7 @@ pub fn evaluate_projected(
                     descriptor: describer.descriptor(),
                     model: describer.model(),
                     layer: layer.clone(),
-                    dim: q.matrix.dim,
+                    dim: q.matrix.ncols(),
                     ap: s.ap,
                     recall_at_100p: s.recall_at_100p,
                     recall_at_1: s.recall_at_1,
@@ -314,7 +314,7 @@ pub fn evaluate_projected(
                 };
                 let decisions = match &full {
                     Some(full) if seq => {
-                        let rows = sequence::rows_of(full, refs.rows(), q.matrix.rows(), exclude);
+                        let rows = sequence::rows_of(full.view(), exclude);
                         Some(sequence::decisions(&label, &opts.sequence, &rows)?)
                     }
                     _ => None,
@@ -371,8 +371,7 @@ pub fn evaluate_projected(
                     }
                     if seq {
                         let lit_full = sequence::full_matrix(&label, &lq.matrix, refs)?;
-                        let rows =
-                            sequence::rows_of(&lit_full, refs.rows(), lq.matrix.rows(), exclude);
+                        let rows = sequence::rows_of(lit_full.view(), exclude);
                         let dec = sequence::decisions(&label, &opts.sequence, &rows)?;
                         let o = sequence::score_decisions(&truth, exclude, &dec);
                         let (op, synthetic) = (o.operating_point, Some(t.name.to_string()));
@@ -390,9 +389,9 @@ pub fn evaluate_projected(
                 if let (true, Some(full)) = (opts.speed, &full) {
                     let truth = d.truth.with_tolerance(main_tol);
                     for v in Speed::ALL {
-                        let order = v.order(q.matrix.rows());
+                        let order = v.order(q.matrix.nrows());
                         let (rows, vtruth) =
-                            sequence::retimed(full, refs.rows(), &truth, exclude, &order);
+                            sequence::retimed(full.view(), &truth, exclude, &order);
                         let pairing =
                             format!("{} [speed: {}]", m.pairing_label(main_tol), v.name());
                         let speed = Some(v.name().to_string());

@@ -3,13 +3,14 @@
 //! of the speed suite (every 2nd frame, every frame twice, random stops, random drops).
 
 use dejavu_dataset::GroundTruth;
-use dejavu_index::{MatRef, Neighbour};
+use dejavu_index::Neighbour;
 use dejavu_sequence::{Decision, Params, SequenceMatcher};
+use ndarray::{Array2, ArrayView2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{EvalError, Result};
-use crate::protocol::{DescriptorMatrix, Scores, TOP_K, score_with};
+use crate::protocol::{DescriptorMatrix, Scores, TOP_K, mat_ref, score_with};
 
 /// Seed of the speed suite's random variants.
 pub const SPEED_SEED: u64 = 20121014;
@@ -97,19 +98,16 @@ impl Speed {
     }
 }
 
-/// The distance rows of `n_queries` queries from their full matrix against `n_refs` references:
-/// whole rows for two runs; for a single run (`exclude_recent` given) frame `i`'s prefix of the
-/// frames `j < i - exclude_recent`.
-pub fn rows_of(
-    full: &[f32],
-    n_refs: usize,
-    n_queries: usize,
-    exclude_recent: Option<usize>,
-) -> Vec<Vec<f32>> {
-    (0..n_queries)
-        .map(|i| {
+/// The distance rows of the queries from their full query × reference matrix: whole rows for two
+/// runs; for a single run (`exclude_recent` given) frame `i`'s prefix of the frames
+/// `j < i - exclude_recent`.
+pub fn rows_of(full: ArrayView2<'_, f32>, exclude_recent: Option<usize>) -> Vec<Vec<f32>> {
+    let n_refs = full.ncols();
+    full.outer_iter()
+        .enumerate()
+        .map(|(i, row)| {
             let end = exclude_recent.map_or(n_refs, |ex| i.saturating_sub(ex).min(n_refs));
-            full[i * n_refs..i * n_refs + end].to_vec()
+            row.iter().take(end).copied().collect()
         })
         .collect()
 }
@@ -119,14 +117,10 @@ pub fn full_matrix(
     what: &str,
     queries: &DescriptorMatrix,
     refs: &DescriptorMatrix,
-) -> Result<Vec<f32>> {
-    let err = |e: dejavu_index::IndexError| EvalError::Descriptors {
-        what: what.to_string(),
-        message: e.to_string(),
-    };
-    let q = MatRef::new(&queries.data, queries.rows(), queries.dim).map_err(err)?;
-    let r = MatRef::new(&refs.data, refs.rows(), refs.dim).map_err(err)?;
-    dejavu_index::distance_matrix(q, r).map_err(err)
+) -> Result<Array2<f32>> {
+    let (q, r) = (mat_ref(what, queries)?, mat_ref(what, refs)?);
+    dejavu_index::distance_matrix(q, r)
+        .map_err(|e| EvalError::Descriptors { what: what.to_string(), message: e.to_string() })
 }
 
 /// Runs the matcher over the rows in order.
@@ -203,23 +197,22 @@ pub fn single_from_rows(rows: &[Vec<f32>]) -> Vec<Vec<Neighbour>> {
 /// re-timed, so the places it may match are re-timed too. `full` is the original query ×
 /// reference distance matrix, `truth` the original truth already widened to the tolerance.
 pub fn retimed(
-    full: &[f32],
-    n_refs: usize,
+    full: ArrayView2<'_, f32>,
     truth: &GroundTruth,
     exclude_recent: Option<usize>,
     order: &[usize],
 ) -> (Vec<Vec<f32>>, GroundTruth) {
     match exclude_recent {
         None => {
-            let rows = order.iter().map(|&o| full[o * n_refs..(o + 1) * n_refs].to_vec()).collect();
+            let rows = order.iter().map(|&o| full.row(o).to_vec()).collect();
             let matches = order.iter().map(|&o| truth.matches[o].clone()).collect();
-            (rows, GroundTruth { matches, n_refs })
+            (rows, GroundTruth { matches, n_refs: full.ncols() })
         }
         Some(ex) => {
             let rows = (0..order.len())
                 .map(|i| {
                     let o = order[i];
-                    order[..i.saturating_sub(ex)].iter().map(|&p| full[o * n_refs + p]).collect()
+                    order[..i.saturating_sub(ex)].iter().map(|&p| full[[o, p]]).collect()
                 })
                 .collect();
             let matches = order
@@ -256,11 +249,11 @@ mod tests {
     fn a_retimed_single_run_keeps_truth_and_the_exclusion_window() {
         // 4 frames; frame 3 matches frame 0. Re-timed twice: 0 0 1 1 2 2 3 3, exclusion 1.
         let truth = GroundTruth { matches: vec![vec![], vec![], vec![], vec![0]], n_refs: 4 };
-        let full: Vec<f32> = (0..16).map(|i| i as f32).collect();
+        let full = Array2::from_shape_fn((4, 4), |(i, j)| (i * 4 + j) as f32);
         let order = Speed::Twice.order(4);
-        let (rows, t) = retimed(&full, 4, &truth, Some(1), &order);
+        let (rows, t) = retimed(full.view(), &truth, Some(1), &order);
         assert_eq!(rows[6].len(), 5); // frames 0..5 of the re-timed stream
-        assert_eq!(rows[6][2], full[3 * 4 + 1]);
+        assert_eq!(rows[6][2], full[[3, 1]]);
         assert_eq!(t.matches[6], vec![0, 1]);
         assert!(t.matches[5].is_empty());
     }

@@ -4,14 +4,15 @@
 //! as a matrix product.
 //!
 //! - [`knn`] / [`knn_single_run`]: exact k-NN by Euclidean distance over row-major f32 matrices
-//!   ([`MatRef`]), batched as GEMM blocks (`gemm` crate) and spread over threads (rayon), with
+//!   ([`MatRef`], also made from an `ndarray` [`ndarray::ArrayView2`]), batched as GEMM blocks (`gemm` crate) and spread over threads (rayon), with
 //!   bounded memory; algorithm in `docs/algorithms/search.md`.
 //! - [`Map`]: the in-memory map (records `seq, timestamp_ns, descriptor`, contiguous storage),
 //!   with [`Map::detect_loop`] implementing the loop-closure rule shared with `dejavu eval`. Its
 //!   queries screen an 8-bit copy of the map with a proven bound and re-score exactly only what
 //!   the bound cannot rule out: exact answers for a quarter of the bytes read.
 //!   [`Map::distance_rows`] gives a sequence matcher its input: the exact distances from stored
-//!   frames to every older place, batched (`rows.rs`).
+//!   frames to every older place, batched (`rows.rs`); [`distance_matrix`] every distance between
+//!   two matrices, as an [`ndarray::Array2`].
 //! - [`MapFile`] / [`DurableMap`]: the append-only, checksummed map file with configurable
 //!   [`FlushPolicy`], values stored at a [`Precision`] (f32 or f16) and the projection id in its
 //!   versioned header ([`MapFormat`]); format and guarantees in `docs/MAPFILE.md`.
@@ -74,6 +75,14 @@ pub enum IndexError {
         col: usize,
         /// The value.
         value: f32,
+    },
+    /// An `ndarray` view is not in standard (row-major, contiguous) layout.
+    #[error("matrix view of {rows} × {dim} is not row-major and contiguous")]
+    NotRowMajor {
+        /// Rows of the view.
+        rows: usize,
+        /// Columns of the view.
+        dim: usize,
     },
     /// Queries and references have different dims.
     #[error("queries are {queries}-d but references are {refs}-d")]

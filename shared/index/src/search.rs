@@ -7,6 +7,7 @@
 //! accumulated in f64) and the best `k` are returned, sorted by distance, ties broken by the lower
 //! reference index. Memory stays bounded by the block sizes, whatever the map's size.
 
+use ndarray::ArrayView2;
 use rayon::prelude::*;
 
 use crate::IndexError;
@@ -25,8 +26,9 @@ const RERANK_MARGIN: usize = 8;
 
 /// A borrowed row-major matrix of `rows` vectors of `dim` f32 values each.
 ///
-/// Built only through [`MatRef::new`], which checks the shape and that every value is finite,
-/// so a `MatRef` handed to [`knn`] is always well formed.
+/// Built only through [`MatRef::new`] (or from an [`ArrayView2`] in standard layout, with the
+/// same checks), which checks the shape and that every value is finite, so a `MatRef` handed to
+/// [`knn`] is always well formed. [`MatRef::view`] gives it back as an `ndarray` view.
 #[derive(Debug, Clone, Copy)]
 pub struct MatRef<'a> {
     data: &'a [f32],
@@ -81,6 +83,12 @@ impl<'a> MatRef<'a> {
         Self { data, rows, dim }
     }
 
+    /// The matrix as an `ndarray` view (no copy).
+    pub fn view(&self) -> ArrayView2<'a, f32> {
+        ArrayView2::from_shape((self.rows, self.dim), self.data)
+            .expect("a MatRef holds rows × dim values (checked when it was built)")
+    }
+
     /// The values, row-major.
     pub fn data(&self) -> &'a [f32] {
         self.data
@@ -106,6 +114,19 @@ impl<'a> MatRef<'a> {
             rows: end - start,
             dim: self.dim,
         }
+    }
+}
+
+impl<'a> TryFrom<ArrayView2<'a, f32>> for MatRef<'a> {
+    type Error = IndexError;
+
+    /// The view's rows as a `MatRef` (no copy), with the checks of [`MatRef::new`]; fails with
+    /// [`IndexError::NotRowMajor`] when the view is not in standard (row-major, contiguous)
+    /// layout, e.g. a transposed or strided view.
+    fn try_from(m: ArrayView2<'a, f32>) -> Result<Self, IndexError> {
+        let (rows, dim) = m.dim();
+        let data = m.to_slice().ok_or(IndexError::NotRowMajor { rows, dim })?;
+        MatRef::new(data, rows, dim)
     }
 }
 

@@ -97,16 +97,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &cache,
             !args.quiet,
         )?;
-        if dim != 0 && m.dim != dim {
+        if dim != 0 && m.ncols() != dim {
             bail!(
                 "{}: {} values per descriptor, the other folders gave {dim}",
                 dir.display(),
-                m.dim
+                m.ncols()
             );
         }
-        dim = m.dim;
+        dim = m.ncols();
         parts.push(format!("{} ({} images)", dir.display(), images.len()));
-        data.extend_from_slice(&m.data);
+        data.extend(m.iter().copied());
         if args.kind == KindArg::Random {
             break; // the layer's size is all a random projection needs
         }
