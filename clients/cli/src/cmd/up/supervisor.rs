@@ -286,7 +286,7 @@ impl Supervisor {
         // (what was published after it is sent again; the mapper drops seqs it holds)
         let mut extra = Vec::new();
         if i == INGEST
-            && let Some(n) = self.watcher.last_acked()?
+            && let Some(n) = self.watcher.last_acked()
         {
             eprintln!("[up] dejavu-ingest resumes after seq {n} (last acknowledged by the mapper)");
             extra = vec!["--resume-after".to_owned(), n.to_string()];

@@ -4,12 +4,13 @@
 //! end of stream was acknowledged.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
 use anyhow::{Result, anyhow};
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError};
+use crossbeam_utils::atomic::AtomicCell;
 use dejavu_client::{Client, LoopClosure, Options};
 use dejavu_config::Config;
 
@@ -40,100 +41,112 @@ impl Progress {
     }
 }
 
-type Shared = Arc<(Mutex<Progress>, Condvar)>;
-
-/// The watcher thread and what it shares.
+/// The watcher thread, which owns its [`Progress`] and hands it back when it ends. The
+/// supervisor reads the highest acknowledged seq from an atomic cell and waits for end of stream
+/// on a channel; a second channel tells the thread to stop.
 pub struct Watcher {
-    shared: Shared,
-    stop: Arc<AtomicBool>,
-    thread: JoinHandle<Result<()>>,
+    last_acked: Arc<AtomicCell<Option<u64>>>,
+    /// Receives `()` once, when end of stream is acknowledged; disconnected if the thread ended.
+    end_of_stream: Receiver<()>,
+    seen_end: bool,
+    /// Sending (or dropping) stops the thread after one last receive.
+    stop: Sender<()>,
+    thread: JoinHandle<Result<Progress>>,
+}
+
+/// The watcher thread's ends of the channels and the cell.
+struct Outlets {
+    last_acked: Arc<AtomicCell<Option<u64>>>,
+    end_of_stream: Sender<()>,
+    stop: Receiver<()>,
 }
 
 impl Watcher {
     /// Connects (inside the thread: iceoryx2 ports are not `Send`) and returns once connected.
     pub fn start(cfg: &Config, print_closures: bool) -> Result<Self> {
-        let shared: Shared = Arc::default();
-        let stop = Arc::new(AtomicBool::new(false));
-        let (tx, rx) = std::sync::mpsc::channel::<Result<(), String>>();
-        let (cfg, s2, stop2) = (cfg.clone(), shared.clone(), stop.clone());
-        let thread = std::thread::spawn(move || -> Result<()> {
+        let last_acked = Arc::new(AtomicCell::new(None));
+        let (eos_tx, end_of_stream) = crossbeam_channel::bounded(1);
+        let (stop, stop_rx) = crossbeam_channel::bounded(1);
+        let (connected_tx, connected) = crossbeam_channel::bounded::<Result<(), String>>(1);
+        let out = Outlets { last_acked: last_acked.clone(), end_of_stream: eos_tx, stop: stop_rx };
+        let cfg = cfg.clone();
+        let thread = std::thread::spawn(move || -> Result<Progress> {
             let name = format!("dejavu-up-{}", std::process::id());
             let opts = Options { handle_signals: false, ..Options::ALL };
             let client = match Client::connect_with(&cfg.endpoint(), &name, opts) {
                 Ok(c) => {
-                    let _ = tx.send(Ok(()));
+                    let _ = connected_tx.send(Ok(()));
                     c
                 }
                 Err(e) => {
-                    let _ = tx.send(Err(e.to_string()));
-                    return Ok(());
+                    let _ = connected_tx.send(Err(e.to_string()));
+                    return Ok(Progress::default());
                 }
             };
-            watch(&client, &s2, &stop2, print_closures)
+            watch(&client, &out, print_closures)
         });
-        rx.recv()
+        connected
+            .recv()
             .map_err(|_| anyhow!("watcher thread ended"))?
             .map_err(|e| anyhow!("connect the closure watcher: {e}"))?;
-        Ok(Self { shared, stop, thread })
+        Ok(Self { last_acked, end_of_stream, seen_end: false, stop, thread })
     }
 
-    fn lock(&self) -> Result<MutexGuard<'_, Progress>> {
-        self.shared.0.lock().map_err(|_| anyhow!("watcher lock poisoned"))
+    /// The highest seq the mapper acknowledged so far in this run.
+    pub fn last_acked(&self) -> Option<u64> {
+        self.last_acked.load()
     }
 
-    pub fn last_acked(&self) -> Result<Option<u64>> {
-        Ok(self.lock()?.last_acked)
-    }
-
-    /// Waits up to `timeout` for the end-of-stream ack; whether it came.
-    pub fn wait_end_of_stream(&self, timeout: Duration) -> Result<bool> {
-        let (m, cv) = &*self.shared;
-        let g = m.lock().map_err(|_| anyhow!("watcher lock poisoned"))?;
-        let (g, _) = cv
-            .wait_timeout_while(g, timeout, |p| !p.end_of_stream)
-            .map_err(|_| anyhow!("watcher lock poisoned"))?;
-        Ok(g.end_of_stream)
+    /// Waits up to `timeout` for the end-of-stream ack; whether it came (`false` at once if the
+    /// watcher thread has ended without it).
+    pub fn wait_end_of_stream(&mut self, timeout: Duration) -> Result<bool> {
+        if !self.seen_end {
+            self.seen_end = match self.end_of_stream.recv_timeout(timeout) {
+                Ok(()) => true,
+                Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => false,
+            };
+        }
+        Ok(self.seen_end)
     }
 
     /// Stops the thread (after one last receive) and returns what it saw.
     pub fn finish(self) -> Result<Progress> {
-        self.stop.store(true, Ordering::Relaxed);
-        self.thread.join().map_err(|_| anyhow!("watcher thread panicked"))??;
-        let mut g = self.shared.0.lock().map_err(|_| anyhow!("watcher lock poisoned"))?;
-        Ok(std::mem::take(&mut *g))
+        let _ = self.stop.try_send(());
+        self.thread.join().map_err(|_| anyhow!("watcher thread panicked"))?
     }
 }
 
-fn watch(client: &Client, shared: &Shared, stop: &AtomicBool, print: bool) -> Result<()> {
+fn watch(client: &Client, out: &Outlets, print: bool) -> Result<Progress> {
+    let mut p = Progress::default();
     loop {
-        let stopping = stop.load(Ordering::Relaxed);
+        let stopping = !matches!(out.stop.try_recv(), Err(TryRecvError::Empty));
         if !stopping {
             client.wait(Duration::from_millis(250))?;
         }
-        let cs = client.closures()?;
-        let acks = client.acks()?;
-        let (m, cv) = &**shared;
-        let mut g = m.lock().map_err(|_| anyhow!("watcher lock poisoned"))?;
-        for c in cs {
+        for c in client.closures()? {
             if print {
                 println!(
                     "closure: frame {} -> frame {} (distance {:.4}) confidence {:.4} velocity {:.2} length {}",
                     c.query_seq, c.match_seq, c.distance, c.confidence, c.velocity, c.length
                 );
             }
-            g.closure(c);
+            p.closure(c);
         }
-        for a in &acks {
+        for a in &client.acks()? {
             if a.is_end_of_stream() {
-                g.end_of_stream = true;
+                if !p.end_of_stream {
+                    // bounded(1), sent once: never blocks
+                    let _ = out.end_of_stream.try_send(());
+                }
+                p.end_of_stream = true;
             } else if !a.is_control() {
-                g.acks += 1;
-                g.last_acked = Some(g.last_acked.map_or(a.seq, |s| s.max(a.seq)));
+                p.acks += 1;
+                p.last_acked = Some(p.last_acked.map_or(a.seq, |s| s.max(a.seq)));
             }
         }
-        cv.notify_all();
+        out.last_acked.store(p.last_acked);
         if stopping {
-            return Ok(());
+            return Ok(p);
         }
     }
 }
