@@ -32,6 +32,7 @@ mod map;
 mod rows;
 mod screen;
 mod search;
+mod session;
 
 pub use ann::{
     AUTO_MAX_DIM, AUTO_MIN_PLACES, AnnError, AnnParams, IndexKind, IndexKindParseError,
@@ -39,14 +40,17 @@ pub use ann::{
 };
 pub use distances::distance_matrix;
 pub use file::{
-    DurableMap, FORMAT_VERSION, FORMAT_VERSION_1, FlushPolicy, FlushPolicyParseError,
-    INDEX_SAVE_EVERY, InsertError, LoadReport, MAGIC, MapFile, MapFileError, TornTail, record_len,
-    record_len_as,
+    DurableMap, FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, FlushPolicy,
+    FlushPolicyParseError, INDEX_SAVE_EVERY, InsertError, LoadReport, MAGIC, MapFile, MapFileError,
+    Merged, TornTail, record_len, record_len_as,
 };
 pub use format::{F16_MAX, MapFormat, Precision, PrecisionParseError};
 pub use indexfile::{IndexReport, index_path};
 pub use map::{Map, MapError, MapSpec, Match, RecordRef};
 pub use search::{MatRef, Neighbour, knn, knn_single_run};
+pub use session::{
+    MAX_SESSION_NAME, Session, SessionNameError, UNNAMED_SESSION, validate_session_name,
+};
 
 /// Errors of the search functions: malformed matrices.
 #[derive(Debug, thiserror::Error, PartialEq)]

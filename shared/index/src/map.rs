@@ -8,6 +8,7 @@ use crate::ann::{Ann, AnnError, IndexOptions};
 use crate::format::{F16_MAX, Precision};
 use crate::screen::{Codes, Query, knn_screened};
 use crate::search::{MatRef, squared_norms};
+use crate::session::{Session, SessionNameError, validate_session_name};
 
 /// What a map holds: descriptors of one layer of one model, each `dim` values long.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -29,6 +30,8 @@ pub struct RecordRef<'a> {
     pub timestamp_ns: u64,
     /// The descriptor.
     pub descriptor: &'a [f32],
+    /// The id of its session ([`Map::sessions`]; 0 in a map that has none).
+    pub session: u32,
 }
 
 /// One match found in the map.
@@ -127,6 +130,40 @@ pub enum MapError {
     /// The approximate index failed.
     #[error(transparent)]
     Ann(#[from] AnnError),
+    /// A session name that cannot be used.
+    #[error(transparent)]
+    SessionName(#[from] SessionNameError),
+    /// A session of this name is already in the map.
+    #[error("session '{name}' is already in the map (session {id}); session names are unique")]
+    DuplicateSession {
+        /// The name.
+        name: String,
+        /// The id of the session that has it.
+        id: u32,
+    },
+    /// A session that cannot follow the map's last one (its id or its first seq).
+    #[error("session {id} '{name}': {reason}")]
+    BadSession {
+        /// Its id.
+        id: u32,
+        /// Its name.
+        name: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A record of another session than the map's last one (a session's records are
+    /// contiguous).
+    #[error(
+        "seq {seq} belongs to session {session}, but the map's last session is {current}: records are appended to the last session only"
+    )]
+    WrongSession {
+        /// The record's seq.
+        seq: u64,
+        /// Its session id.
+        session: u32,
+        /// The map's last session's id (`u32::MAX`: the map has none).
+        current: u32,
+    },
 }
 
 fn range_text(first_last: Option<(u64, u64)>) -> String {
@@ -146,6 +183,12 @@ pub struct Map {
     stamps: Vec<u64>,
     data: Vec<f32>,
     norms: Vec<f32>,
+    /// The session id of each record.
+    rec_sessions: Vec<u32>,
+    /// The session table, by id.
+    sessions: Vec<Session>,
+    /// The insertion index of each session's first record (= the map's length when it began).
+    session_starts: Vec<usize>,
     /// The 8-bit screen of the exact search; empty (and not kept) while `ann` answers.
     codes: Codes,
     pub(crate) index: IndexOptions,
@@ -163,6 +206,9 @@ impl Clone for Map {
             stamps: self.stamps.clone(),
             data: self.data.clone(),
             norms: self.norms.clone(),
+            rec_sessions: self.rec_sessions.clone(),
+            sessions: self.sessions.clone(),
+            session_starts: self.session_starts.clone(),
             codes: self.codes.clone(),
             index: self.index,
             ann: self.ann.as_ref().and_then(|a| a.duplicate(self.spec.dim).ok()),
@@ -198,6 +244,9 @@ impl Map {
             stamps: Vec::new(),
             data: Vec::new(),
             norms: Vec::new(),
+            rec_sessions: Vec::new(),
+            sessions: Vec::new(),
+            session_starts: Vec::new(),
             codes: Codes::default(),
             index: IndexOptions { kind: crate::IndexKind::Exact, ..IndexOptions::default() },
             ann: None,
@@ -260,6 +309,7 @@ impl Map {
         self.seqs.reserve(additional);
         self.stamps.reserve(additional);
         self.norms.reserve(additional);
+        self.rec_sessions.reserve(additional);
         self.data.reserve(additional.saturating_mul(self.spec.dim));
         if !self.deferred
             && self.ann.is_none()
@@ -298,7 +348,92 @@ impl Map {
             }
             return Err(MapError::OutOfOrder { seq, last });
         }
+        if let Some(s) = self.sessions.last()
+            && seq < s.seq_base
+        {
+            return Err(MapError::BadSession {
+                id: s.id,
+                name: s.name.clone(),
+                reason: format!("seq {seq} is below the session's first seq {}", s.seq_base),
+            });
+        }
         Ok(())
+    }
+
+    /// The map's sessions, by id (empty for a map that was never given one: all its records
+    /// are then one session, id 0).
+    pub fn sessions(&self) -> &[Session] {
+        &self.sessions
+    }
+
+    /// The session appends go to (the last one).
+    pub fn current_session(&self) -> Option<&Session> {
+        self.sessions.last()
+    }
+
+    /// Starts a new session named `name` at `start_unix_ns`: the records appended from now on
+    /// belong to it, and its frame 0 is stored as the seq after the map's last (0 in an empty
+    /// map). Refuses an invalid name or one already in the map.
+    pub fn start_session(&mut self, name: &str, start_unix_ns: u64) -> Result<&Session, MapError> {
+        let seq_base = self.seq_range().map_or(0, |(_, l)| l.saturating_add(1));
+        let id = u32::try_from(self.sessions.len()).unwrap_or(u32::MAX);
+        self.push_session(Session { id, name: name.to_owned(), start_unix_ns, seq_base })?;
+        Ok(self.sessions.last().unwrap_or_else(|| unreachable!("just pushed")))
+    }
+
+    /// Checks that `s` may follow the map's last session: the next id, a valid name not in the
+    /// map, a first seq above the map's last.
+    pub fn check_session(&self, s: &Session) -> Result<(), MapError> {
+        validate_session_name(&s.name)?;
+        let bad = |reason: String| MapError::BadSession { id: s.id, name: s.name.clone(), reason };
+        if self.sessions.is_empty() && !self.is_empty() {
+            return Err(bad(format!("the map holds {} records of no session", self.len())));
+        }
+        if s.id as usize != self.sessions.len() {
+            return Err(bad(format!("the next session's id is {}", self.sessions.len())));
+        }
+        if let Some(o) = self.sessions.iter().find(|o| o.name == s.name) {
+            return Err(MapError::DuplicateSession { name: s.name.clone(), id: o.id });
+        }
+        if let Some((_, last)) = self.seq_range()
+            && s.seq_base <= last
+        {
+            return Err(bad(format!(
+                "its first seq {} is not above the map's last seq {last}",
+                s.seq_base
+            )));
+        }
+        Ok(())
+    }
+
+    /// Appends a session checked by [`Map::check_session`].
+    pub(crate) fn push_session(&mut self, s: Session) -> Result<(), MapError> {
+        self.check_session(&s)?;
+        self.sessions.push(s);
+        self.session_starts.push(self.len());
+        Ok(())
+    }
+
+    /// The session a seq belongs to (or would: the last whose first seq is not above it).
+    pub fn session_of(&self, seq: u64) -> Option<&Session> {
+        let k = self.sessions.partition_point(|s| s.seq_base <= seq);
+        self.sessions.get(k.checked_sub(1)?)
+    }
+
+    /// The insertion indices of the records of the session `seq` belongs to (the whole map
+    /// when it has no session).
+    fn session_rows(&self, seq: u64) -> std::ops::Range<usize> {
+        let k = self.sessions.partition_point(|s| s.seq_base <= seq);
+        let start = k.checked_sub(1).and_then(|i| self.session_starts.get(i)).copied();
+        let end = self.session_starts.get(k).copied().unwrap_or(self.len());
+        start.unwrap_or(0)..end
+    }
+
+    /// The insertion indices of session `id`'s records.
+    pub fn session_range(&self, id: u32) -> Option<std::ops::Range<usize>> {
+        let i = id as usize;
+        let start = *self.session_starts.get(i)?;
+        Some(start..self.session_starts.get(i + 1).copied().unwrap_or(self.len()))
     }
 
     /// Appends a record; fails (leaving the map unchanged) on a wrong dim, a NaN or infinite
@@ -313,6 +448,23 @@ impl Map {
         timestamp_ns: u64,
         descriptor: &[f32],
     ) -> Result<(), MapError> {
+        let session = self.sessions.len().saturating_sub(1) as u32;
+        self.append_in(session, seq, timestamp_ns, descriptor)
+    }
+
+    /// [`Map::append`] of a record that names its session, which must be the map's last (a
+    /// map without sessions takes session 0 only).
+    pub(crate) fn append_in(
+        &mut self,
+        session: u32,
+        seq: u64,
+        timestamp_ns: u64,
+        descriptor: &[f32],
+    ) -> Result<(), MapError> {
+        let current = self.sessions.len().checked_sub(1).map_or(u32::MAX, |i| i as u32);
+        if session != current && !(self.sessions.is_empty() && session == 0) {
+            return Err(MapError::WrongSession { seq, session, current });
+        }
         self.check_append(seq, descriptor)?;
         let start = self.data.len();
         match self.precision {
@@ -324,6 +476,7 @@ impl Map {
         self.norms.extend(squared_norms(one));
         self.seqs.push(seq);
         self.stamps.push(timestamp_ns);
+        self.rec_sessions.push(session);
         self.after_append()
     }
 
@@ -361,6 +514,7 @@ impl Map {
             seq: *self.seqs.get(i)?,
             timestamp_ns: *self.stamps.get(i)?,
             descriptor: self.data.get(i * d..(i + 1) * d)?,
+            session: *self.rec_sessions.get(i)?,
         })
     }
 
@@ -375,7 +529,13 @@ impl Map {
             .iter()
             .zip(&self.stamps)
             .zip(self.data.chunks_exact(self.spec.dim))
-            .map(|((&seq, &timestamp_ns), descriptor)| RecordRef { seq, timestamp_ns, descriptor })
+            .zip(&self.rec_sessions)
+            .map(|(((&seq, &timestamp_ns), descriptor), &session)| RecordRef {
+                seq,
+                timestamp_ns,
+                descriptor,
+                session,
+            })
     }
 
     /// All descriptors as one `len × dim` matrix (row `i` = record at insertion index `i`).
@@ -428,9 +588,10 @@ impl Map {
         knn_screened(queries, self.descriptors(), &self.norms, &self.codes, k, max_d2, allowed)
     }
 
-    /// The `k` records nearest to stored record `seq`, other than those whose seq is within
-    /// `exclude_window` of it in either direction (`|s − seq| <= exclude_window`; the record
-    /// itself is always excluded). Sorted by distance, ties by lower seq.
+    /// The `k` records nearest to stored record `seq`, other than those of its own session whose
+    /// seq is within `exclude_window` of it in either direction (`|s − seq| <= exclude_window`;
+    /// the record itself is always excluded; a record of another session never is). Sorted by
+    /// distance, ties by lower seq.
     pub fn knn_by_seq(
         &self,
         seq: u64,
@@ -439,8 +600,9 @@ impl Map {
     ) -> Result<Vec<Match>, MapError> {
         let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
         let seqs = &self.seqs;
+        let own = self.session_rows(seq);
         self.search(rec.descriptor, k, self.len(), |r| {
-            seqs.get(r).is_some_and(|&s| s.abs_diff(seq) > exclude_window)
+            !own.contains(&r) || seqs.get(r).is_some_and(|&s| s.abs_diff(seq) > exclude_window)
         })
     }
 
@@ -455,15 +617,18 @@ impl Map {
         self.search(descriptor, k, self.len(), |_| true)
     }
 
-    /// Number of records that `seq` may match under the loop-closure rule: those with
-    /// `s + exclude_window < seq` (a prefix of the map, since seqs increase).
+    /// Number of records that `seq` may match under the loop-closure rule: every record of an
+    /// earlier session, and those of its own session with `s + exclude_window < seq` (a prefix
+    /// of the map, since sessions follow each other and seqs increase).
     pub fn loop_candidates(&self, seq: u64, exclude_window: u64) -> usize {
-        self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq)
+        let older = self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq);
+        older.max(self.session_rows(seq).start)
     }
 
     /// The loop-closure rule, the same as `dejavu eval`'s single-run matching: the nearest
-    /// neighbour of stored record `seq` among records with `s + exclude_window < seq` (strictly
-    /// older, and not among the `exclude_window` seqs just before), accepted when its distance is
+    /// neighbour of stored record `seq` among the [`Map::loop_candidates`] (records of earlier
+    /// sessions, and of its own those with `s + exclude_window < seq`: strictly older, and not
+    /// among the `exclude_window` seqs just before), accepted when its distance is
     /// `<= threshold`. `Ok(None)` when there is no candidate or the nearest is farther.
     /// With dense seqs `0, 1, 2, ...` this is exactly `knn_single_run(.., exclude_recent = exclude_window)`.
     pub fn detect_loop(

@@ -76,10 +76,10 @@ fn f16_codes_round_once_and_reload_bit_for_bit() {
     }
     let len = std::fs::metadata(&path).expect("stat").len();
     let header = len - 30 * record_len_as(dim, Precision::F16) as u64;
-    assert!(header < 100, "header {header} bytes");
+    assert!(header < 150, "header and session entry: {header} bytes");
     assert!(record_len_as(dim, Precision::F16) < record_len(dim));
     let (live, report) = MapFile::load(&path).expect("load");
-    assert_eq!((report.version, report.format), (2, fmt.clone()));
+    assert_eq!((report.version, report.format), (dejavu_index::FORMAT_VERSION, fmt.clone()));
     let (again, _) =
         DurableMap::open_with(&path, &spec(dim), &fmt, FlushPolicy::Never).expect("reopen");
     for (a, b) in live.records().zip(again.map().records()) {
@@ -127,7 +127,7 @@ fn write_v1(path: &Path, dim: usize, rows: &[Vec<f32>]) {
     h.extend_from_slice(&1u32.to_le_bytes());
     h.extend_from_slice(&(len as u32).to_le_bytes());
     h.extend_from_slice(&(dim as u32).to_le_bytes());
-    h.extend_from_slice(&(record_len(dim) as u32).to_le_bytes());
+    h.extend_from_slice(&((20 + 4 * dim) as u32).to_le_bytes());
     h.extend_from_slice(&42u64.to_le_bytes());
     h.extend_from_slice(&(model.len() as u16).to_le_bytes());
     h.extend_from_slice(model);

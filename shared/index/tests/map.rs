@@ -163,3 +163,49 @@ fn bad_queries_and_appends() {
         Err(MapError::ZeroDim { .. })
     ));
 }
+
+#[test]
+fn the_exclusion_window_applies_within_a_session_only() {
+    // session "a": places 0..60; session "b" drives the same route again (its frame i is stored
+    // as seq 60 + i and is place i with a little noise)
+    let (n, dim, w) = (60usize, 32, 108u64);
+    let places = normalised(n, dim, 5);
+    let noise = normalised(n, dim, 6);
+    let mut m = Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim }).expect("map");
+    m.start_session("a", 1).expect("a");
+    for (s, d) in places.chunks_exact(dim).enumerate() {
+        m.append(s as u64, 0, d).expect("append");
+    }
+    assert_eq!(m.start_session("b", 2).expect("b").seq_base, 60);
+    for (i, (p, e)) in places.chunks_exact(dim).zip(noise.chunks_exact(dim)).enumerate() {
+        let d: Vec<f32> = p.iter().zip(e).map(|(a, b)| a + 0.1 * b).collect();
+        m.append(60 + i as u64, 0, &d).expect("append");
+    }
+    // inside session a the window shuts everything out; b's first frame sees all of a
+    assert_eq!(m.loop_candidates(59, w), 0);
+    assert_eq!(m.loop_candidates(60, w), 60);
+    assert_eq!(m.loop_candidates(119, w), 60, "b's own frames stay inside its window");
+    assert_eq!(m.loop_candidates(119, 10), 60 + 49);
+    assert_eq!(m.nearest_older(59, w).expect("search"), None);
+    let seqs: Vec<u64> = (60..120).collect();
+    let found = m.nearest_older_many(&seqs, w).expect("search");
+    for (i, f) in found.iter().enumerate() {
+        assert_eq!(f.map(|f| f.seq), Some(i as u64), "b's frame {i} finds place {i} of a");
+    }
+    let rows = m.distance_rows(&[60, 61, 119], w).expect("rows");
+    assert!(rows.iter().all(|r| r.len() == 60));
+    // by seq: the own session's window excludes, another session never does (either way)
+    let near = m.knn_by_seq(3, 5, w).expect("knn");
+    assert_eq!(near.first().map(|x| x.seq), Some(63), "a's place 3 finds b's frame 3");
+    assert!(near.iter().all(|x| x.seq >= 60), "a's own places are all inside its window");
+    let near = m.knn_by_seq(63, 5, w).expect("knn");
+    assert!(near.iter().all(|x| x.seq < 60) && near[0].seq == 3);
+    // a map without sessions is one
+    let plain = map_of(&places, dim);
+    assert_eq!(plain.loop_candidates(59, w), 0);
+    assert!(plain.sessions().is_empty());
+    // sessions follow each other: records of no session cannot be adopted
+    let mut late = map_of(&places, dim);
+    assert!(matches!(late.start_session("x", 0), Err(MapError::BadSession { .. })));
+    assert!(matches!(m.start_session("bad name", 0), Err(MapError::SessionName(_))));
+}

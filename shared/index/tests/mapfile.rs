@@ -8,7 +8,8 @@ mod common;
 
 use common::{desc, spec};
 use dejavu_index::{
-    DurableMap, FlushPolicy, InsertError, MapError, MapFile, MapFileError, record_len,
+    DurableMap, FlushPolicy, InsertError, MapError, MapFile, MapFileError, UNNAMED_SESSION,
+    record_len,
 };
 
 /// Creates a map file with `n` records (seqs 0..n) and closes it.
@@ -213,6 +214,7 @@ fn wrong_dim_and_nan_inserts_are_rejected_and_not_written() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("map.djv");
     let (mut m, _) = DurableMap::open(&path, &spec(3), FlushPolicy::EveryRecord).expect("open");
+    m.start_session("s", 0).expect("session");
     let len0 = m.file().len_bytes();
     assert!(matches!(
         m.insert(0, 0, &[1.0, 2.0]),
@@ -291,16 +293,17 @@ fn flush_policy_text() {
     }
 }
 
-/// Writes a header by hand, exactly as docs/MAPFILE.md lays it out.
-/// A version 2 header as docs/MAPFILE.md lays it out: f32 values, no projection.
-fn handmade_header(model: &str, layer: &str, dim: u32) -> Vec<u8> {
+/// A header of format `version` (2 or 3) written by hand, exactly as docs/MAPFILE.md lays it
+/// out: f32 values, no projection.
+fn handmade_header(version: u32, model: &str, layer: &str, dim: u32) -> Vec<u8> {
     let len = 46 + model.len() + layer.len();
+    let rec = if version >= 3 { 28 + 4 * dim } else { 20 + 4 * dim };
     let mut h = Vec::new();
     h.extend_from_slice(b"DJVUMAP\0");
-    h.extend_from_slice(&2u32.to_le_bytes());
+    h.extend_from_slice(&version.to_le_bytes());
     h.extend_from_slice(&(len as u32).to_le_bytes());
     h.extend_from_slice(&dim.to_le_bytes());
-    h.extend_from_slice(&(20 + 4 * dim).to_le_bytes());
+    h.extend_from_slice(&rec.to_le_bytes());
     h.extend_from_slice(&42u64.to_le_bytes());
     h.extend_from_slice(&1u32.to_le_bytes());
     h.extend_from_slice(&(model.len() as u16).to_le_bytes());
@@ -317,8 +320,22 @@ fn handmade_header(model: &str, layer: &str, dim: u32) -> Vec<u8> {
 fn documented_layout_is_what_is_read() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("hand.djv");
-    let mut bytes = handmade_header("squeezenet1_1", "pool5", 2);
+    let mut bytes = handmade_header(3, "squeezenet1_1", "pool5", 2);
+    // the session entry: tag, id, start, first seq, name length, name, CRC
+    let mut entry = Vec::new();
+    entry.extend_from_slice(b"DJSS");
+    entry.extend_from_slice(&0u32.to_le_bytes());
+    entry.extend_from_slice(&55u64.to_le_bytes());
+    entry.extend_from_slice(&7u64.to_le_bytes());
+    entry.extend_from_slice(&(UNNAMED_SESSION.len() as u16).to_le_bytes());
+    entry.extend_from_slice(UNNAMED_SESSION.as_bytes());
+    let crc = crc32c::crc32c(&entry);
+    entry.extend_from_slice(&crc.to_le_bytes());
+    bytes.extend_from_slice(&entry);
+    // the record: tag, session, seq, time stamp, values, CRC
     let mut rec = Vec::new();
+    rec.extend_from_slice(b"DJPL");
+    rec.extend_from_slice(&0u32.to_le_bytes());
     rec.extend_from_slice(&7u64.to_le_bytes());
     rec.extend_from_slice(&99u64.to_le_bytes());
     rec.extend_from_slice(&0.5f32.to_le_bytes());
@@ -331,17 +348,70 @@ fn documented_layout_is_what_is_read() {
     assert_eq!(report.created_unix_ns, 42);
     assert_eq!(map.spec(), &spec(2));
     let r = map.get(7).expect("record 7");
-    assert_eq!((r.timestamp_ns, r.descriptor), (99, &[0.5f32, -0.25][..]));
-    // And what dejavu writes has that layout: same header fields, same record bytes.
+    assert_eq!((r.timestamp_ns, r.descriptor, r.session), (99, &[0.5f32, -0.25][..], 0));
+    let s = &map.sessions()[0];
+    assert_eq!((s.id, s.name.as_str(), s.start_unix_ns, s.seq_base), (0, UNNAMED_SESSION, 55, 7));
+    // And what dejavu writes has that layout: same header fields, same entry and record bytes.
     let path2 = dir.path().join("written.djv");
     let (mut m, _) = DurableMap::open(&path2, &spec(2), FlushPolicy::EveryRecord).expect("open");
+    m.start_session(UNNAMED_SESSION, 55).expect("session");
     m.insert(7, 99, &[0.5, -0.25]).expect("insert");
     drop(m);
     let written = std::fs::read(&path2).expect("read");
-    let h = written.len() - rec.len();
-    assert_eq!(&written[h..], &rec[..]);
+    let h = written.len() - rec.len() - entry.len();
+    assert_eq!(&written[h + entry.len()..], &rec[..]);
+    // the first seq is the seq after the map's last: 0 in an empty map
+    let mut entry0 = entry.clone();
+    entry0[16..24].copy_from_slice(&0u64.to_le_bytes());
+    let crc = crc32c::crc32c(&entry0[..entry0.len() - 4]);
+    let n = entry0.len();
+    entry0[n - 4..].copy_from_slice(&crc.to_le_bytes());
+    assert_eq!(&written[h..h + entry.len()], &entry0[..]);
     assert_eq!(&written[..24], &bytes[..24]);
     assert_eq!(&written[32..h - 4], &bytes[32..h - 4], "precision, names, projection");
+}
+
+#[test]
+fn a_version_2_map_is_read_as_one_session_refused_for_appending_and_compacted() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("v2.djv");
+    let mut bytes = handmade_header(2, "squeezenet1_1", "pool5", 2);
+    for seq in [3u64, 4, 9] {
+        let mut rec = Vec::new();
+        rec.extend_from_slice(&seq.to_le_bytes());
+        rec.extend_from_slice(&(seq * 10).to_le_bytes());
+        rec.extend_from_slice(&0.5f32.to_le_bytes());
+        rec.extend_from_slice(&(seq as f32).to_le_bytes());
+        let crc = crc32c::crc32c(&rec);
+        rec.extend_from_slice(&crc.to_le_bytes());
+        bytes.extend_from_slice(&rec);
+    }
+    std::fs::write(&path, &bytes).expect("write");
+    let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!((report.version, map.len()), (2, 3));
+    assert_eq!(map.sessions().len(), 1);
+    assert_eq!(
+        (map.sessions()[0].name.as_str(), map.sessions()[0].start_unix_ns),
+        (UNNAMED_SESSION, 42)
+    );
+    assert!(map.records().all(|r| r.session == 0));
+    let e = DurableMap::open(&path, &spec(2), FlushPolicy::Never).expect_err("v2");
+    let msg = e.to_string();
+    assert!(matches!(e, MapFileError::OldVersion { found: 2, .. }), "{msg}");
+    assert!(msg.contains("v2.djv") && msg.contains("dejavu map compact"), "{msg}");
+    assert_eq!(std::fs::read(&path).expect("read"), bytes, "the file is not modified");
+    let new = dir.path().join("v3.djv");
+    let (n, _) = MapFile::compact(&path, &new, &[]).expect("compact");
+    assert_eq!(n, 3);
+    let (m3, r3) = MapFile::load(&new).expect("load v3");
+    assert_eq!(r3.version, dejavu_index::FORMAT_VERSION);
+    assert_eq!(m3.sessions(), map.sessions());
+    let rows = |m: &dejavu_index::Map| -> Vec<(u64, u64, Vec<f32>, u32)> {
+        m.records().map(|r| (r.seq, r.timestamp_ns, r.descriptor.to_vec(), r.session)).collect()
+    };
+    assert_eq!(rows(&m3), rows(&map));
+    let (mut dm, _) = DurableMap::open(&new, &spec(2), FlushPolicy::Never).expect("v3 appends");
+    dm.insert(10, 0, &[0.0, 1.0]).expect("insert");
 }
 
 #[test]
@@ -350,7 +420,7 @@ fn a_huge_dim_in_a_short_file_does_not_allocate_a_record() {
     // found without allocating a record buffer.
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("huge.djv");
-    let mut bytes = handmade_header("m", "l", 1 << 28);
+    let mut bytes = handmade_header(3, "m", "l", 1 << 28);
     let h = bytes.len() as u64;
     bytes.extend_from_slice(&[1u8; 10]);
     std::fs::write(&path, &bytes).expect("write");
@@ -402,7 +472,7 @@ fn hostile_header_sizes_are_refused_naming_the_file() {
         e.to_string()
     };
     // header length past the largest possible header, or past the end of the file
-    let mut h = handmade_header("m", "l", 2);
+    let mut h = handmade_header(3, "m", "l", 2);
     h[12..16].copy_from_slice(&u32::MAX.to_le_bytes());
     assert!(bad(&h).contains("out of range"));
     h[12..16].copy_from_slice(&60_000u32.to_le_bytes());
@@ -422,4 +492,129 @@ fn hostile_header_sizes_are_refused_naming_the_file() {
         MapFile::load_bytes(&raw_header(42, dim, 20 + 4 * dim, 1, b"m\x01\x00l"), f)
             .expect("empty map");
     assert_eq!((map.len(), report.torn_tail), (0, None));
+}
+
+/// A map of three sessions: "a" (seqs 0..5), "b" (frames 0..4 stored as 5..9), "c" (2 frames).
+fn three_sessions(path: &Path, dim: usize) {
+    let (mut m, _) = DurableMap::open(path, &spec(dim), FlushPolicy::Never).expect("open");
+    for (name, n) in [("a", 5u64), ("b", 4), ("c", 2)] {
+        let s = m.start_session(name, 1000 + n).expect("session");
+        for i in 0..n {
+            m.insert(s.seq_base + i, i, &desc(s.seq_base + i, dim)).expect("insert");
+        }
+    }
+}
+
+#[test]
+fn sessions_are_stored_reloaded_and_survive_a_torn_tail() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("s.djv");
+    three_sessions(&path, 4);
+    let (map, _) = MapFile::load(&path).expect("load");
+    let names: Vec<(&str, u64)> =
+        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, [("a", 0), ("b", 5), ("c", 9)]);
+    let of: Vec<u32> = map.records().map(|r| r.session).collect();
+    assert_eq!(of, [0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2]);
+    assert_eq!(map.session_range(1), Some(5..9));
+    assert_eq!(map.session_of(7).map(|s| s.name.as_str()), Some("b"));
+    // a session entry torn by a crash is a torn tail like a record
+    let full = std::fs::metadata(&path).expect("stat").len();
+    {
+        let (mut m, _) = DurableMap::open(&path, &spec(4), FlushPolicy::Never).expect("open");
+        m.start_session("d", 5).expect("session");
+    }
+    let with_d = std::fs::metadata(&path).expect("stat").len();
+    OpenOptions::new().write(true).open(&path).expect("open").set_len(with_d - 3).expect("cut");
+    let (m, report) = DurableMap::open(&path, &spec(4), FlushPolicy::Never).expect("reopen");
+    assert_eq!(report.torn_tail.map(|t| t.offset), Some(full));
+    assert_eq!(m.map().sessions().len(), 3);
+    assert_eq!(m.map().len(), 11);
+}
+
+#[test]
+fn a_corrupt_session_entry_before_records_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("s.djv");
+    three_sessions(&path, 4);
+    let mut bytes = std::fs::read(&path).expect("read");
+    // the entry of session "b" starts right after session a's five records
+    let (map, _) = MapFile::load(&path).expect("load");
+    let h = header_len(&path, 4, map.len() as u64) as usize - 3 * (30 + 1);
+    let at = h + (30 + 1) + 5 * record_len(4) + 8;
+    bytes[at] ^= 0x40;
+    std::fs::write(&path, &bytes).expect("write");
+    let e = MapFile::load(&path).expect_err("corrupt");
+    assert!(matches!(e, MapFileError::Corrupt { index: 5, valid_before: 5, .. }), "{e}");
+    let e = DurableMap::open(&path, &spec(4), FlushPolicy::Never).expect_err("corrupt");
+    assert!(e.to_string().contains("s.djv"), "{e}");
+    assert_eq!(std::fs::read(&path).expect("read"), bytes, "the file is not modified");
+}
+
+#[test]
+fn session_names_are_validated_and_unique() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("s.djv");
+    let (mut m, _) = DurableMap::open(&path, &spec(4), FlushPolicy::Never).expect("open");
+    let e = m.start_session("no spaces", 0).expect_err("bad name");
+    assert!(e.to_string().contains("no spaces"), "{e}");
+    let e = m.start_session(&"x".repeat(65), 0).expect_err("long name");
+    assert!(e.to_string().contains("at most 64"), "{e}");
+    m.start_session("a", 0).expect("a");
+    m.insert(0, 0, &desc(0, 4)).expect("insert");
+    let e = m.start_session("a", 0).expect_err("twice");
+    assert!(matches!(e, InsertError::Rejected(MapError::DuplicateSession { id: 0, .. })), "{e}");
+    let b = m.start_session("b", 0).expect("b");
+    assert_eq!((b.id, b.seq_base), (1, 1));
+    // nothing of the refused sessions reached the file
+    drop(m);
+    let (map, _) = MapFile::load(&path).expect("load");
+    assert_eq!(map.sessions().len(), 2);
+}
+
+#[test]
+fn compact_drops_only_what_it_is_asked_and_merge_keeps_sessions_unique() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let a = dir.path().join("a.djv");
+    three_sessions(&a, 4);
+    let mut bytes = std::fs::read(&a).expect("read");
+    bytes.extend_from_slice(&[9u8; 11]); // a torn tail
+    std::fs::write(&a, &bytes).expect("write");
+    let (orig, _) = MapFile::load(&a).expect("load");
+    let c = dir.path().join("c.djv");
+    let (n, report) = MapFile::compact(&a, &c, &[]).expect("compact");
+    assert_eq!((n, report.torn_tail.map(|t| t.bytes)), (11, Some(11)));
+    let (cm, _) = MapFile::load(&c).expect("load");
+    let rows = |m: &dejavu_index::Map| -> Vec<(u64, u64, Vec<f32>, u32)> {
+        m.records().map(|r| (r.seq, r.timestamp_ns, r.descriptor.to_vec(), r.session)).collect()
+    };
+    assert_eq!(rows(&cm), rows(&orig));
+    assert_eq!(cm.sessions(), orig.sessions());
+    assert_eq!(std::fs::read(&a).expect("read"), bytes, "the input is not modified");
+    let d = dir.path().join("d.djv");
+    let (n, _) = MapFile::compact(&a, &d, &["b".to_owned()]).expect("drop b");
+    assert_eq!(n, 7);
+    let (dm, _) = MapFile::load(&d).expect("load");
+    let names: Vec<&str> = dm.sessions().iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["a", "c"]);
+    assert_eq!(dm.records().map(|r| r.seq).collect::<Vec<_>>(), [0, 1, 2, 3, 4, 9, 10]);
+    let e = MapFile::compact(&a, dir.path().join("e.djv"), &["zz".to_owned()]).expect_err("zz");
+    assert!(e.to_string().contains("zz") && e.to_string().contains("a.djv"), "{e}");
+    // merge: a then d; d's names collide and are renamed, its seqs shifted after a's
+    let m = dir.path().join("m.djv");
+    let merged = MapFile::merge(&a, &d, &m).expect("merge");
+    assert_eq!((merged.records, merged.seq_shift), (18, 11));
+    assert_eq!(merged.renamed, [("a".to_owned(), "a-2".to_owned()), ("c".into(), "c-2".into())]);
+    let (mm, _) = MapFile::load(&m).expect("load");
+    let names: Vec<(&str, u64)> =
+        mm.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, [("a", 0), ("b", 5), ("c", 9), ("a-2", 11), ("c-2", 20)]);
+    assert_eq!(mm.get(20).map(|r| r.descriptor.to_vec()), dm.get(9).map(|r| r.descriptor.to_vec()));
+    // another dim: refused naming both files
+    let other = dir.path().join("o.djv");
+    write_map(&other, 5, 2, FlushPolicy::Never);
+    let e = MapFile::merge(&a, &other, dir.path().join("x.djv")).expect_err("dims");
+    let msg = e.to_string();
+    assert!(msg.contains("a.djv") && msg.contains("o.djv") && msg.contains("dim"), "{msg}");
+    assert!(MapFile::merge(&a, &d, &m).is_err(), "never overwrites");
 }

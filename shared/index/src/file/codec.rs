@@ -7,12 +7,18 @@ use std::path::Path;
 use super::error::{MapFileError, io_err};
 use crate::format::{MapFormat, Precision};
 use crate::map::MapSpec;
+use crate::session::{MAX_SESSION_NAME, Session};
 
 /// First 8 bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"DJVUMAP\0";
-/// The format version this code writes (and the only one it opens for writing).
-pub const FORMAT_VERSION: u32 = 2;
-/// The previous version (f32 records, no precision or projection in the header): read by
+/// The format version this code writes (and the only one it opens for writing): sessions.
+pub const FORMAT_VERSION: u32 = 3;
+/// The previous version (no sessions): read by [`MapFile::load`](crate::MapFile::load) (its
+/// records as one session, [`UNNAMED_SESSION`](crate::UNNAMED_SESSION)) and
+/// [`MapFile::migrate`](crate::MapFile::migrate), refused by
+/// [`DurableMap::open`](crate::DurableMap::open).
+pub const FORMAT_VERSION_2: u32 = 2;
+/// The first version (f32 records, no precision or projection in the header, no sessions): read by
 /// [`MapFile::load`](crate::MapFile::load) and
 /// [`MapFile::migrate`](crate::MapFile::migrate), refused by
 /// [`DurableMap::open`](crate::DurableMap::open).
@@ -23,14 +29,33 @@ const FIXED_HEADER: usize = 8 + 4 + 4 + 4 + 4 + 8;
 /// u16::MAX bytes each).
 const MAX_HEADER: usize = FIXED_HEADER + 4 + 3 * (2 + u16::MAX as usize) + 4;
 
-/// Bytes of one record of `dim` f32 values: seq, timestamp, values, CRC-32C.
+/// First 4 bytes of a place record (version 3): `DJPL`.
+pub(super) const PLACE_TAG: [u8; 4] = *b"DJPL";
+/// First 4 bytes of a session entry (version 3): `DJSS`.
+pub(super) const SESSION_TAG: [u8; 4] = *b"DJSS";
+/// Bytes of a session entry before its name: tag, id, start, first seq, name length.
+const SESSION_FIXED: usize = 4 + 4 + 8 + 8 + 2;
+/// Longest session entry.
+pub(super) const MAX_SESSION_ENTRY: usize = SESSION_FIXED + MAX_SESSION_NAME + 4;
+
+/// Bytes of one record of `dim` f32 values in the current version: tag, session, seq,
+/// timestamp, values, CRC-32C.
 pub fn record_len(dim: usize) -> usize {
     record_len_as(dim, Precision::F32)
 }
 
-/// Bytes of one record of `dim` values stored at `precision`.
+/// Bytes of one record of `dim` values stored at `precision`, in the current version.
 pub fn record_len_as(dim: usize, precision: Precision) -> usize {
-    8 + 8 + precision.bytes() * dim + 4
+    4 + 4 + 8 + 8 + precision.bytes() * dim + 4
+}
+
+/// Bytes of one record of a file of format `version` (1 and 2 have no tag and no session).
+pub(super) fn record_len_in(version: u32, dim: usize, precision: Precision) -> usize {
+    if version >= FORMAT_VERSION {
+        record_len_as(dim, precision)
+    } else {
+        8 + 8 + precision.bytes() * dim + 4
+    }
 }
 
 /// A decoded header.
@@ -139,7 +164,7 @@ pub(super) fn read_header(file: &mut impl Read, path: &Path) -> Result<Header, M
     }
     let mut c = Cursor(fixed.get(8..).unwrap_or_default());
     let version = c.u32().unwrap_or(0);
-    if version != FORMAT_VERSION && version != FORMAT_VERSION_1 {
+    if !(FORMAT_VERSION_1..=FORMAT_VERSION).contains(&version) {
         return Err(MapFileError::UnsupportedVersion { path: path.to_path_buf(), found: version });
     }
     if n < FIXED_HEADER {
@@ -186,7 +211,7 @@ pub(super) fn read_header(file: &mut impl Read, path: &Path) -> Result<Header, M
     if !c.0.is_empty() {
         return Err(bad(format!("{} unexpected bytes at the end of the header", c.0.len())));
     }
-    if dim == 0 || rec != record_len_as(dim, precision) {
+    if dim == 0 || rec != record_len_in(version, dim, precision) {
         return Err(bad(format!(
             "dim {dim}, precision {precision} and record length {rec} disagree"
         )));
@@ -244,17 +269,26 @@ pub(super) fn check_spec(
     Ok(())
 }
 
-/// Parses one record buffer; `None` when its checksum fails.
+/// Parses one record buffer of a file of format `version`; `None` when its tag or checksum is
+/// wrong. Returns its session (0 before version 3), seq and time stamp.
 pub(super) fn decode_record(
     buf: &[u8],
+    version: u32,
     precision: Precision,
     values: &mut Vec<f32>,
-) -> Option<(u64, u64)> {
+) -> Option<(u32, u64, u64)> {
     let (body, crc) = buf.split_at_checked(buf.len().checked_sub(4)?)?;
     if crc32c::crc32c(body) != u32::from_le_bytes(crc.try_into().ok()?) {
         return None;
     }
     let mut c = Cursor(body);
+    let mut session = 0;
+    if version >= FORMAT_VERSION {
+        if c.take(4)? != PLACE_TAG {
+            return None;
+        }
+        session = c.u32()?;
+    }
     let seq = c.u64()?;
     let ts = c.u64()?;
     values.clear();
@@ -266,18 +300,85 @@ pub(super) fn decode_record(
             Some(half::f16::from_bits(u16::from_le_bytes(b.try_into().ok()?)).to_f32())
         })),
     }
-    Some((seq, ts))
+    Some((session, seq, ts))
 }
 
-/// Encodes one record into `buf` (cleared first).
+/// The length of the session entry at the start of `buf` (which holds at least its fixed
+/// part), from its name length; `None` when the name is longer than allowed.
+pub(super) fn session_entry_len(buf: &[u8]) -> Option<usize> {
+    let l = u16::from_le_bytes(buf.get(SESSION_FIXED - 2..SESSION_FIXED)?.try_into().ok()?);
+    let l = l as usize;
+    (l <= MAX_SESSION_NAME).then_some(SESSION_FIXED + l + 4)
+}
+
+/// Bytes of a session entry's fixed part (what [`session_entry_len`] needs).
+pub(super) const SESSION_HEAD: usize = SESSION_FIXED;
+
+/// Parses one whole session entry; `None` when its tag, length, checksum or name is wrong.
+/// The name's rules are checked by the map it joins.
+pub(super) fn decode_session(buf: &[u8]) -> Option<Session> {
+    if buf.len() != session_entry_len(buf)? {
+        return None;
+    }
+    let (body, crc) = buf.split_at_checked(buf.len() - 4)?;
+    if crc32c::crc32c(body) != u32::from_le_bytes(crc.try_into().ok()?) {
+        return None;
+    }
+    let mut c = Cursor(body);
+    if c.take(4)? != SESSION_TAG {
+        return None;
+    }
+    let id = c.u32()?;
+    let start_unix_ns = c.u64()?;
+    let seq_base = c.u64()?;
+    let l = c.u16()? as usize;
+    let name = String::from_utf8(c.take(l)?.to_vec()).ok()?;
+    Some(Session { id, name, start_unix_ns, seq_base })
+}
+
+/// Encodes one session entry (a name of at most [`MAX_SESSION_NAME`] bytes, checked before).
+pub(super) fn encode_session(s: &Session) -> Vec<u8> {
+    let name = s.name.as_bytes().get(..s.name.len().min(MAX_SESSION_NAME)).unwrap_or_default();
+    let mut b = Vec::with_capacity(SESSION_FIXED + name.len() + 4);
+    b.extend_from_slice(&SESSION_TAG);
+    b.extend_from_slice(&s.id.to_le_bytes());
+    b.extend_from_slice(&s.start_unix_ns.to_le_bytes());
+    b.extend_from_slice(&s.seq_base.to_le_bytes());
+    b.extend_from_slice(&(name.len() as u16).to_le_bytes());
+    b.extend_from_slice(name);
+    let crc = crc32c::crc32c(&b);
+    b.extend_from_slice(&crc.to_le_bytes());
+    b
+}
+
+/// Whether a valid entry (a place record of `rlen` bytes or a session entry, tag and checksum
+/// right) starts at `buf[at..]`.
+pub(super) fn valid_entry_at(buf: &[u8], at: usize, rlen: usize) -> bool {
+    let Some(rest) = buf.get(at..) else { return false };
+    match rest.get(..4) {
+        Some(t) if t == PLACE_TAG => rest.get(..rlen).is_some_and(|r| {
+            let (body, crc) = r.split_at(rlen - 4);
+            crc.try_into().is_ok_and(|c| crc32c::crc32c(body) == u32::from_le_bytes(c))
+        }),
+        Some(t) if t == SESSION_TAG => session_entry_len(rest)
+            .and_then(|l| rest.get(..l))
+            .is_some_and(|e| decode_session(e).is_some()),
+        _ => false,
+    }
+}
+
+/// Encodes one record of the current version into `buf` (cleared first).
 pub(super) fn encode_record(
     buf: &mut Vec<u8>,
     precision: Precision,
+    session: u32,
     seq: u64,
     timestamp_ns: u64,
     descriptor: &[f32],
 ) {
     buf.clear();
+    buf.extend_from_slice(&PLACE_TAG);
+    buf.extend_from_slice(&session.to_le_bytes());
     buf.extend_from_slice(&seq.to_le_bytes());
     buf.extend_from_slice(&timestamp_ns.to_le_bytes());
     match precision {

@@ -6,11 +6,12 @@ use std::path::{Path, PathBuf};
 
 use super::error::MapFileError;
 use super::flush::FlushPolicy;
-use super::mapfile::{LoadReport, MapFile};
+use super::mapfile::{LoadReport, MapFile, unix_ns_now};
 use crate::ann::IndexOptions;
 use crate::format::MapFormat;
 use crate::indexfile::{self, IndexReport, index_path};
 use crate::map::{Map, MapError, MapSpec};
+use crate::session::{Session, UNNAMED_SESSION};
 
 /// Why an insert into a [`DurableMap`] failed. Either way nothing was stored.
 #[derive(Debug, thiserror::Error)]
@@ -153,8 +154,87 @@ impl DurableMap {
         Ok(())
     }
 
-    /// Validates, persists and adds one record. `Ok` = acknowledged. An approximate index that
-    /// fails to take it (the map is then searched exactly) or to be saved is not a failed
+    /// Starts a new session named `name` (validated; unique in the map) at `start_unix_ns`:
+    /// its entry is written and synced, and the records inserted from now on belong to it, its
+    /// frame 0 stored as the seq after the map's last ([`Map::start_session`]).
+    pub fn start_session(
+        &mut self,
+        name: &str,
+        start_unix_ns: u64,
+    ) -> Result<Session, InsertError> {
+        let seq_base = self.map.seq_range().map_or(0, |(_, l)| l.saturating_add(1));
+        self.push_session(Session {
+            id: self.map.sessions().len() as u32,
+            name: name.to_owned(),
+            start_unix_ns,
+            seq_base,
+        })
+    }
+
+    /// Writes and adds a session checked by [`Map::check_session`].
+    fn push_session(&mut self, s: Session) -> Result<Session, InsertError> {
+        self.map.check_session(&s)?;
+        self.file.append_session(&s)?;
+        self.map.push_session(s.clone())?;
+        Ok(s)
+    }
+
+    /// Copies the sessions of `old` (read from `from`, named in errors) that `keep` accepts,
+    /// with their records, seqs shifted up by `shift`, after this map's: what compacting,
+    /// merging and migrating write. A name this map has already gets the suffix `-2`, `-3`, ...
+    /// Returns the renamed sessions (old, new).
+    pub(crate) fn copy_from(
+        &mut self,
+        old: &Map,
+        from: &Path,
+        keep: impl Fn(&Session) -> bool,
+        shift: u64,
+    ) -> Result<Vec<(String, String)>, MapFileError> {
+        let rejected = |e: InsertError, index: usize| match e {
+            InsertError::File(f) => f,
+            InsertError::Rejected(e) => MapFileError::Corrupt {
+                path: from.to_path_buf(),
+                index: index as u64,
+                offset: 0,
+                reason: e.to_string(),
+                valid_before: index,
+            },
+        };
+        let mut renamed = Vec::new();
+        for s in old.sessions().iter().filter(|s| keep(s)) {
+            let mut name = s.name.clone();
+            let mut n = 2;
+            while self.map.sessions().iter().any(|o| o.name == name) {
+                let suffix = format!("-{n}");
+                let cut = s.name.len().min(crate::MAX_SESSION_NAME - suffix.len());
+                name = format!("{}{suffix}", s.name.get(..cut).unwrap_or(&s.name));
+                n += 1;
+            }
+            if name != s.name {
+                renamed.push((s.name.clone(), name.clone()));
+            }
+            let range = old.session_range(s.id).unwrap_or(0..0);
+            let seq_base = s.seq_base.saturating_add(shift);
+            let first = range.start;
+            self.push_session(Session {
+                id: self.map.sessions().len() as u32,
+                name,
+                start_unix_ns: s.start_unix_ns,
+                seq_base,
+            })
+            .map_err(|e| rejected(e, first))?;
+            for i in range {
+                let Some(r) = old.record_at(i) else { break };
+                self.insert(r.seq.saturating_add(shift), r.timestamp_ns, r.descriptor)
+                    .map_err(|e| rejected(e, i))?;
+            }
+        }
+        Ok(renamed)
+    }
+
+    /// Validates, persists and adds one record, to the map's last session (a map that has
+    /// none first starts one, [`UNNAMED_SESSION`]). `Ok` = acknowledged. An approximate index
+    /// that fails to take it (the map is then searched exactly) or to be saved is not a failed
     /// insert: the record is in the file.
     pub fn insert(
         &mut self,
@@ -163,7 +243,11 @@ impl DurableMap {
         descriptor: &[f32],
     ) -> Result<(), InsertError> {
         self.map.check_append(seq, descriptor)?;
-        self.file.append(seq, timestamp_ns, descriptor)?;
+        if self.map.sessions().is_empty() {
+            self.start_session(UNNAMED_SESSION, unix_ns_now())?;
+        }
+        let session = self.map.sessions().len().saturating_sub(1) as u32;
+        self.file.append(session, seq, timestamp_ns, descriptor)?;
         let was_approximate = self.map.is_approximate();
         match self.map.append(seq, timestamp_ns, descriptor) {
             Ok(()) | Err(MapError::Ann(_)) => {}

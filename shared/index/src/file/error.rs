@@ -29,7 +29,9 @@ pub enum MapFileError {
         found: Vec<u8>,
     },
     /// The file's format version is not one this build reads.
-    #[error("map file {path}: format version {found}, this build reads version {FORMAT_VERSION}")]
+    #[error(
+        "map file {path}: format version {found}, this build reads versions 1 to {FORMAT_VERSION}"
+    )]
     UnsupportedVersion {
         /// The map file.
         path: PathBuf,
@@ -38,7 +40,7 @@ pub enum MapFileError {
     },
     /// The file has an older format version, which this build reads but no longer appends to.
     #[error(
-        "map file {path}: format version {found}, this build appends to version {FORMAT_VERSION} only; migrate it to a new file with `cargo run --release -p dejavu-index --example migrate-map -- {path} NEW_FILE` and point mapper.map_file at NEW_FILE (the file was not modified)"
+        "map file {path}: format version {found}, this build appends to version {FORMAT_VERSION} only (records carry their session); migrate it to a new file with `dejavu map compact {path} --out NEW_FILE` (its records become one session, 'unnamed') and point mapper.map_file at NEW_FILE (the file was not modified)"
     )]
     OldVersion {
         /// The map file.
@@ -84,6 +86,32 @@ pub enum MapFileError {
         reason: String,
         /// Valid records before it.
         valid_before: usize,
+    },
+    /// A session named (to drop) is not in the file.
+    #[error("map file {path}: no session '{name}' (its sessions: {known:?})")]
+    NoSuchSession {
+        /// The map file.
+        path: PathBuf,
+        /// The name asked for.
+        name: String,
+        /// The sessions it has.
+        known: Vec<String>,
+    },
+    /// Two map files to merge hold descriptors that cannot be compared.
+    #[error(
+        "map files {a} and {b} cannot be merged: {field} is {in_a} in the first and {in_b} in the second (neither file was modified)"
+    )]
+    MergeMismatch {
+        /// The first file.
+        a: PathBuf,
+        /// The second file.
+        b: PathBuf,
+        /// The header field that differs (model, layer, dim, projection, precision).
+        field: &'static str,
+        /// Its value in the first.
+        in_a: String,
+        /// Its value in the second.
+        in_b: String,
     },
     /// Another process holds the file's lock.
     #[error("map file {path}: locked by another process (another mapper is using it)")]

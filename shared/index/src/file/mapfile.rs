@@ -10,14 +10,16 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use super::codec::{
-    Header, check_spec, decode_record, encode_header, encode_record, read_full, read_header,
-    record_len_as,
+    FORMAT_VERSION, Header, MAX_SESSION_ENTRY, PLACE_TAG, SESSION_HEAD, SESSION_TAG, check_spec,
+    decode_record, decode_session, encode_header, encode_record, encode_session, read_full,
+    read_header, record_len_as, record_len_in, session_entry_len, valid_entry_at,
 };
-use super::durable::{DurableMap, InsertError};
+use super::durable::DurableMap;
 use super::error::{MapFileError, io_err};
 use super::flush::{FlushPolicy, Flusher};
 use crate::format::{MapFormat, Precision};
 use crate::map::{Map, MapSpec};
+use crate::session::{Session, UNNAMED_SESSION};
 
 /// The bytes dropped from the end of a file because they did not form valid records (a record
 /// torn by a crash, or unsynced records lost in a power cut).
@@ -87,66 +89,96 @@ fn load_from<R: Read + Seek>(
         .map_err(|e| MapFileError::BadHeader { path: path.to_path_buf(), reason: e.to_string() })?;
     // the search structure is built once, by the caller, when every record is in
     map.deferred = true;
-    let rlen = record_len_as(header.spec.dim, precision);
+    let version = header.version;
+    let rlen = record_len_in(version, header.spec.dim, precision);
     let body = file_len.saturating_sub(header.len as u64);
-    if body < rlen as u64 {
-        // Not even one whole record: never allocate a record buffer larger than the file
-        // (a header's dim is only trusted as far as the file's own size backs it).
-        let torn = (body > 0).then_some(TornTail {
-            offset: header.len as u64,
-            bytes: body,
-            saved_to: None,
-        });
+    if version < FORMAT_VERSION {
+        // before sessions: every record is one session's
+        map.push_session(Session {
+            id: 0,
+            name: UNNAMED_SESSION.to_owned(),
+            start_unix_ns: header.created_unix_ns,
+            seq_base: 0,
+        })
+        .map_err(|e| MapFileError::BadHeader { path: path.to_path_buf(), reason: e.to_string() })?;
+    }
+    if body == 0 {
         let end = header.len as u64;
-        return Ok((map, header, end, torn));
+        return Ok((map, header, end, None));
     }
     map.reserve(usize::try_from(body / rlen as u64).unwrap_or(0));
+    // Never a record buffer larger than the file (a header's dim is only trusted as far as the
+    // file's own size backs it): a record longer than the rest of the file is a torn tail.
+    let buf_len = rlen.min(usize::try_from(body).unwrap_or(usize::MAX)).max(MAX_SESSION_ENTRY);
     let mut reader = io::BufReader::with_capacity(rlen.clamp(1 << 16, 1 << 22), &mut *file);
-    let mut buf = vec![0u8; rlen];
+    let mut buf = vec![0u8; buf_len];
     let mut values = Vec::with_capacity(header.spec.dim);
     let mut offset = header.len as u64;
     let mut index = 0u64;
-    // First bad record (offset, index, reason) and whether anything valid follows it.
+    // The first bad entry (offset, record index, reason).
     let mut first_bad: Option<(u64, u64, String)> = None;
     loop {
-        let got = read_full(&mut reader, &mut buf).map_err(io_err(path, "read record"))?;
-        if got == 0 {
-            break;
+        let entry = if version < FORMAT_VERSION {
+            read_old_record(&mut reader, &mut buf, rlen)
+        } else {
+            read_entry(&mut reader, &mut buf, rlen)
         }
-        if got < rlen {
-            first_bad.get_or_insert((
-                offset,
-                index,
-                format!("incomplete record: {got} of {rlen} bytes"),
-            ));
-            break;
-        }
-        match decode_record(&buf, precision, &mut values) {
-            None => {
-                first_bad.get_or_insert((offset, index, "checksum mismatch".to_owned()));
+        .map_err(io_err(path, "read record"))?;
+        let corrupt = |reason: String, valid_before: usize| MapFileError::Corrupt {
+            path: path.to_path_buf(),
+            index,
+            offset,
+            reason,
+            valid_before,
+        };
+        let len = match entry {
+            Next::End => break,
+            Next::Bad(reason) => {
+                first_bad = Some((offset, index, reason));
+                break;
             }
-            Some((seq, ts)) => {
-                if let Some((bad_offset, bad_index, reason)) = first_bad {
-                    // A valid record after a bad one: corruption in the middle, not a torn tail.
-                    return Err(MapFileError::Corrupt {
-                        path: path.to_path_buf(),
-                        index: bad_index,
-                        offset: bad_offset,
-                        reason,
-                        valid_before: map.len(),
-                    });
+            Next::Record(len) => {
+                let Some(rec) = buf.get(..len) else { break };
+                match decode_record(rec, version, precision, &mut values) {
+                    None => {
+                        first_bad = Some((offset, index, "checksum mismatch".to_owned()));
+                        break;
+                    }
+                    Some((session, seq, ts)) => {
+                        map.append_in(session, seq, ts, &values)
+                            .map_err(|e| corrupt(e.to_string(), map.len()))?;
+                        index += 1;
+                    }
                 }
-                map.append(seq, ts, &values).map_err(|e| MapFileError::Corrupt {
-                    path: path.to_path_buf(),
-                    index,
-                    offset,
-                    reason: e.to_string(),
-                    valid_before: map.len(),
-                })?;
+                len
             }
-        }
-        offset += rlen as u64;
-        index += 1;
+            Next::Session(len) => {
+                match buf.get(..len).and_then(decode_session) {
+                    None => {
+                        first_bad = Some((offset, index, "session entry checksum mismatch".into()));
+                        break;
+                    }
+                    Some(sess) => map
+                        .push_session(sess)
+                        .map_err(|e| corrupt(format!("session entry: {e}"), map.len()))?,
+                }
+                len
+            }
+        };
+        offset += len as u64;
+    }
+    if let Some((bad_offset, bad_index, reason)) = &first_bad
+        && valid_entry_after(file, *bad_offset, file_len, version, rlen)
+            .map_err(io_err(path, "read record"))?
+    {
+        // A valid record after a bad one: corruption in the middle, not a torn tail.
+        return Err(MapFileError::Corrupt {
+            path: path.to_path_buf(),
+            index: *bad_index,
+            offset: *bad_offset,
+            reason: reason.clone(),
+            valid_before: map.len(),
+        });
     }
     let good_end = first_bad.as_ref().map_or(offset, |b| b.0);
     let torn = (good_end < file_len).then(|| TornTail {
@@ -155,6 +187,120 @@ fn load_from<R: Read + Seek>(
         saved_to: None,
     });
     Ok((map, header, good_end, torn))
+}
+
+/// What the next bytes of the record stream hold.
+enum Next {
+    /// The file ends here.
+    End,
+    /// A place record of this many bytes, in the buffer (its checksum not yet checked).
+    Record(usize),
+    /// A session entry of this many bytes, in the buffer (its checksum not yet checked).
+    Session(usize),
+    /// Something that is no entry (incomplete, unknown tag).
+    Bad(String),
+}
+
+/// Reads one fixed-length record of a version 1 or 2 file.
+fn read_old_record(r: &mut impl io::Read, buf: &mut [u8], rlen: usize) -> io::Result<Next> {
+    let Some(rec) = buf.get_mut(..rlen) else {
+        return Ok(Next::Bad("incomplete record: the file ends inside it".into()));
+    };
+    Ok(match read_full(r, rec)? {
+        0 => Next::End,
+        got if got < rlen => Next::Bad(format!("incomplete record: {got} of {rlen} bytes")),
+        _ => Next::Record(rlen),
+    })
+}
+
+/// Reads one entry (place record or session entry) of a version 3 file.
+fn read_entry(r: &mut impl io::Read, buf: &mut [u8], rlen: usize) -> io::Result<Next> {
+    let Some(tag) = buf.get_mut(..4) else { return Ok(Next::Bad("buffer".into())) };
+    match read_full(r, tag)? {
+        0 => return Ok(Next::End),
+        got if got < 4 => return Ok(Next::Bad(format!("incomplete entry: {got} bytes"))),
+        _ => {}
+    }
+    let (want, session) = if buf.get(..4) == Some(&PLACE_TAG[..]) {
+        (rlen, false)
+    } else if buf.get(..4) == Some(&SESSION_TAG[..]) {
+        let head = buf.get_mut(4..SESSION_HEAD).unwrap_or_default();
+        let got = read_full(r, head)?;
+        if got < head.len() {
+            return Ok(Next::Bad(format!("incomplete session entry: {} bytes", 4 + got)));
+        }
+        match session_entry_len(buf) {
+            Some(l) => (l, true),
+            None => return Ok(Next::Bad("session entry with a name over the limit".into())),
+        }
+    } else {
+        return Ok(Next::Bad(format!(
+            "unknown entry tag {:02x?}",
+            buf.get(..4).unwrap_or_default()
+        )));
+    };
+    let from = if session { SESSION_HEAD } else { 4 };
+    let Some(rest) = buf.get_mut(from..want) else {
+        return Ok(Next::Bad("entry longer than the file".into()));
+    };
+    let got = read_full(r, rest)?;
+    if got < rest.len() {
+        return Ok(Next::Bad(format!("incomplete entry: {} of {want} bytes", from + got)));
+    }
+    Ok(if session { Next::Session(want) } else { Next::Record(want) })
+}
+
+/// Whether any valid record (or, in version 3, session entry) starts after the bad entry at
+/// `bad`: then the bad bytes are corruption in the middle, not a torn tail. Version 1 and 2
+/// records sit at fixed offsets; version 3 entries are looked for at every byte (only on this
+/// error path), in windows, so memory stays bounded.
+fn valid_entry_after<R: Read + Seek>(
+    file: &mut R,
+    bad: u64,
+    file_len: u64,
+    version: u32,
+    rlen: usize,
+) -> io::Result<bool> {
+    let mut values = Vec::new();
+    if version < FORMAT_VERSION {
+        if bad.saturating_add(2 * rlen as u64) > file_len {
+            return Ok(false);
+        }
+        let mut buf = vec![0u8; rlen];
+        let mut at = bad + rlen as u64;
+        while at + rlen as u64 <= file_len {
+            file.seek(SeekFrom::Start(at))?;
+            if read_full(file, &mut buf)? == rlen
+                && decode_record(&buf, version, Precision::F32, &mut values).is_some()
+            {
+                return Ok(true);
+            }
+            at += rlen as u64;
+        }
+        return Ok(false);
+    }
+    if bad.saturating_add(1 + SESSION_HEAD as u64 + 4) > file_len {
+        return Ok(false);
+    }
+    const WINDOW: usize = 1 << 20;
+    let longest = rlen.max(MAX_SESSION_ENTRY);
+    let backed = usize::try_from(file_len - bad).unwrap_or(usize::MAX);
+    let mut buf = vec![0u8; (WINDOW + longest).min(backed)];
+    let mut at = bad + 1;
+    while at < file_len {
+        file.seek(SeekFrom::Start(at))?;
+        let got = read_full(file, &mut buf)?;
+        let window = buf.get(..got).unwrap_or_default();
+        let starts = got.min(WINDOW);
+        if (0..starts).any(|i| valid_entry_at(window, i, rlen)) {
+            return Ok(true);
+        }
+        at += starts as u64;
+        if got < buf.len() {
+            break;
+        }
+    }
+    Ok(false)
 }
 
 /// [`load_from`] without a wanted spec, with its report: what the read-only loaders return.
@@ -179,8 +325,31 @@ fn load_read_only<R: Read + Seek>(
     Ok((map, report))
 }
 
+/// What [`MapFile::merge`] wrote.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Merged {
+    /// Records in the new file.
+    pub records: usize,
+    /// What the second file's seqs were shifted up by (0: they all came after the first's).
+    pub seq_shift: u64,
+    /// The second file's sessions renamed because the first has their name: (old, new).
+    pub renamed: Vec<(String, String)>,
+}
+
+/// Refuses to write a new map file over an existing one.
+fn refuse_existing(to: &Path) -> Result<(), MapFileError> {
+    if to.exists() {
+        return Err(MapFileError::Io {
+            path: to.to_path_buf(),
+            op: "create",
+            source: io::Error::new(io::ErrorKind::AlreadyExists, "the new map file exists"),
+        });
+    }
+    Ok(())
+}
+
 /// Now, in ns since the Unix epoch (0 before it).
-fn unix_ns_now() -> u64 {
+pub(crate) fn unix_ns_now() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
@@ -271,28 +440,101 @@ impl MapFile {
     ) -> Result<usize, MapFileError> {
         let (from, to) = (from.as_ref(), to.as_ref());
         let (old, _) = Self::load(from)?;
-        if to.exists() {
-            return Err(MapFileError::Io {
-                path: to.to_path_buf(),
-                op: "create",
-                source: io::Error::new(io::ErrorKind::AlreadyExists, "the new map file exists"),
-            });
-        }
+        refuse_existing(to)?;
         let (mut new, _) = DurableMap::open_with(to, old.spec(), format, FlushPolicy::Never)?;
-        for r in old.records() {
-            new.insert(r.seq, r.timestamp_ns, r.descriptor).map_err(|e| match e {
-                InsertError::File(f) => f,
-                InsertError::Rejected(e) => MapFileError::Corrupt {
-                    path: from.to_path_buf(),
-                    index: new.map().len() as u64,
-                    offset: 0,
-                    reason: e.to_string(),
-                    valid_before: new.map().len(),
-                },
-            })?;
-        }
+        new.copy_from(&old, from, |_| true, 0)?;
         new.sync()?;
         Ok(new.map().len())
+    }
+
+    /// Writes the records of the map file `from` (any version this build reads) into a new
+    /// file `to` of the current version, with the same format, leaving out the sessions whose
+    /// names are in `drop_sessions` (each must be in the file) and the torn tail, if any.
+    /// `from` is never modified; `to` must not exist. Sessions keep their names, times and
+    /// seqs (a version 1 or 2 file's records become one session,
+    /// [`UNNAMED_SESSION`](crate::UNNAMED_SESSION)). Returns the records written and what
+    /// loading `from` found.
+    pub fn compact(
+        from: impl AsRef<Path>,
+        to: impl AsRef<Path>,
+        drop_sessions: &[String],
+    ) -> Result<(usize, LoadReport), MapFileError> {
+        let (from, to) = (from.as_ref(), to.as_ref());
+        let (old, report) = Self::load(from)?;
+        for name in drop_sessions {
+            if !old.sessions().iter().any(|s| &s.name == name) {
+                return Err(MapFileError::NoSuchSession {
+                    path: from.to_path_buf(),
+                    name: name.clone(),
+                    known: old.sessions().iter().map(|s| s.name.clone()).collect(),
+                });
+            }
+        }
+        refuse_existing(to)?;
+        let (mut new, _) =
+            DurableMap::open_with(to, old.spec(), &report.format, FlushPolicy::Never)?;
+        new.copy_from(&old, from, |s| !drop_sessions.contains(&s.name), 0)?;
+        new.sync()?;
+        Ok((new.map().len(), report))
+    }
+
+    /// Writes the map files `a` then `b` into a new file `to` (current version): `a`'s
+    /// sessions, then `b`'s, each with its records, names (a name `a` has too gets the suffix
+    /// `-2`, `-3`, ...), times and seqs, `b`'s seqs shifted up by the same amount when they do
+    /// not all come after `a`'s last (so that the map's seqs increase). Refuses two files of
+    /// another model, layer, dim, projection or precision, naming both. Neither input is
+    /// modified; `to` must not exist.
+    pub fn merge(
+        a: impl AsRef<Path>,
+        b: impl AsRef<Path>,
+        to: impl AsRef<Path>,
+    ) -> Result<Merged, MapFileError> {
+        let (a, b, to) = (a.as_ref(), b.as_ref(), to.as_ref());
+        let (ma, ra) = Self::load(a)?;
+        let (mb, rb) = Self::load(b)?;
+        let differ = |field: &'static str, x: String, y: String| MapFileError::MergeMismatch {
+            a: a.to_path_buf(),
+            b: b.to_path_buf(),
+            field,
+            in_a: x,
+            in_b: y,
+        };
+        let (sa, sb) = (ma.spec(), mb.spec());
+        if sa.model != sb.model {
+            return Err(differ("model", sa.model.clone(), sb.model.clone()));
+        }
+        if sa.layer != sb.layer {
+            return Err(differ("layer", sa.layer.clone(), sb.layer.clone()));
+        }
+        if sa.dim != sb.dim {
+            return Err(differ("dim", sa.dim.to_string(), sb.dim.to_string()));
+        }
+        if ra.format.projection != rb.format.projection {
+            return Err(differ(
+                "projection",
+                ra.format.projection_text().to_owned(),
+                rb.format.projection_text().to_owned(),
+            ));
+        }
+        if ra.format.precision != rb.format.precision {
+            return Err(differ(
+                "precision",
+                ra.format.precision.to_string(),
+                rb.format.precision.to_string(),
+            ));
+        }
+        refuse_existing(to)?;
+        let (mut new, _) = DurableMap::open_with(to, sa, &ra.format, FlushPolicy::Never)?;
+        new.copy_from(&ma, a, |_| true, 0)?;
+        // b's first seq (its first session's) must come after a's last
+        let b_first = mb.sessions().first().map(|s| s.seq_base).unwrap_or(0);
+        let shift = match ma.seq_range() {
+            Some((_, last)) if b_first <= last => last + 1 - b_first,
+            _ => 0,
+        };
+        let renamed = new.copy_from(&mb, b, |_| true, shift)?;
+        new.sync()?;
+        Ok(Merged { records: new.map().len(), seq_shift: shift, renamed })
     }
 
     /// Opens the map file at `path` for appending, creating it (with its header) when absent.
@@ -406,14 +648,11 @@ impl MapFile {
     /// A failed write is undone (the file is cut back to its last record boundary).
     pub(crate) fn append(
         &mut self,
+        session: u32,
         seq: u64,
         timestamp_ns: u64,
         descriptor: &[f32],
     ) -> Result<(), MapFileError> {
-        if let Some(reason) = &self.poisoned {
-            return Err(MapFileError::Poisoned { path: self.path.clone(), reason: reason.clone() });
-        }
-        self.take_flusher_error()?;
         if descriptor.len() != self.spec.dim {
             return Err(MapFileError::Mismatch {
                 path: self.path.clone(),
@@ -422,26 +661,11 @@ impl MapFile {
                 in_config: descriptor.len().to_string(),
             });
         }
-        encode_record(&mut self.buf, self.precision, seq, timestamp_ns, descriptor);
-        if let Err(e) = self.file.write_all(&self.buf) {
-            // Undo a partial write so that the file still ends on a record boundary.
-            let undo = self
-                .file
-                .set_len(self.end)
-                .and_then(|()| self.file.seek(SeekFrom::Start(self.end)).map(|_| ()));
-            if let Err(u) = undo {
-                self.poisoned = Some(format!(
-                    "write failed ({e}) and truncating back to {} failed ({u})",
-                    self.end
-                ));
-            }
-            return Err(MapFileError::Io {
-                path: self.path.clone(),
-                op: "append record",
-                source: e,
-            });
-        }
-        self.end += self.buf.len() as u64;
+        let mut buf = std::mem::take(&mut self.buf);
+        encode_record(&mut buf, self.precision, session, seq, timestamp_ns, descriptor);
+        let written = self.write_entry(&buf, "append record");
+        self.buf = buf;
+        written?;
         match self.policy {
             FlushPolicy::EveryRecord => self.sync()?,
             FlushPolicy::EveryN(n) => {
@@ -457,6 +681,38 @@ impl MapFile {
             }
             FlushPolicy::Never => {}
         }
+        Ok(())
+    }
+
+    /// Appends a session entry (checked by the caller, [`Map::check_session`]) and syncs it,
+    /// whatever the policy: a restarted writer must find the session its records name.
+    pub(crate) fn append_session(&mut self, session: &Session) -> Result<(), MapFileError> {
+        self.write_entry(&encode_session(session), "append session entry")?;
+        self.sync()
+    }
+
+    /// Writes one whole entry at the end; a failed write is undone (the file is cut back to
+    /// its last entry boundary).
+    fn write_entry(&mut self, bytes: &[u8], op: &'static str) -> Result<(), MapFileError> {
+        if let Some(reason) = &self.poisoned {
+            return Err(MapFileError::Poisoned { path: self.path.clone(), reason: reason.clone() });
+        }
+        self.take_flusher_error()?;
+        if let Err(e) = self.file.write_all(bytes) {
+            // Undo a partial write so that the file still ends on a record boundary.
+            let undo = self
+                .file
+                .set_len(self.end)
+                .and_then(|()| self.file.seek(SeekFrom::Start(self.end)).map(|_| ()));
+            if let Err(u) = undo {
+                self.poisoned = Some(format!(
+                    "write failed ({e}) and truncating back to {} failed ({u})",
+                    self.end
+                ));
+            }
+            return Err(MapFileError::Io { path: self.path.clone(), op, source: e });
+        }
+        self.end += bytes.len() as u64;
         Ok(())
     }
 

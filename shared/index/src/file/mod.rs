@@ -8,8 +8,10 @@ mod error;
 mod flush;
 mod mapfile;
 
-pub use codec::{FORMAT_VERSION, FORMAT_VERSION_1, MAGIC, record_len, record_len_as};
+pub use codec::{
+    FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, MAGIC, record_len, record_len_as,
+};
 pub use durable::{DurableMap, INDEX_SAVE_EVERY, InsertError};
 pub use error::MapFileError;
 pub use flush::{FlushPolicy, FlushPolicyParseError};
-pub use mapfile::{LoadReport, MapFile, TornTail};
+pub use mapfile::{LoadReport, MapFile, Merged, TornTail};
