@@ -8,6 +8,7 @@
 //! stopping `dejavu up`, copying the bundled Corridor's images, and the processes of a running
 //! pipeline ([`process`]: output drained, services found, held with SIGSTOP).
 
+pub mod faults;
 pub mod process;
 
 use std::io::Read;

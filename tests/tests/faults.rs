@@ -1,23 +1,22 @@
 //! Faults, with the real processes: each service killed with SIGKILL mid-run, with ingest paced
-//! by credits (`fps = 0`) and at a camera's rate (`fps = 30`): every seq of the sequence is
-//! stored exactly once, none missing (the restarted service, the rewinding ingest and the
-//! mapper's gap refusals between them); what can never work is refused by the service at
-//! start-up with `EXIT_PERMANENT`, naming the key (a layer the model lacks, more threads than
+//! by credits (`fps = 0`) and at a camera's rate (`fps = 30`), and ingest and the extractor
+//! stopped alone with SIGTERM (which they take for "restart me", not "done"): every seq of the
+//! sequence is stored exactly once, none missing (the restarted service, the rewinding ingest
+//! and the mapper's gap refusals between them); what can never work is refused by the service
+//! at start-up with `EXIT_PERMANENT`, naming the key (a layer the model lacks, more threads than
 //! CPUs, `max_descriptor_dim` below the layer's size, a map folder that cannot be written, a
 //! missing source); a truncated JPEG is a skipped frame; a second run over a map with another
 //! folder is refused instead of storing nothing.
 
-use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use dejavu_client::Client;
 use dejavu_protocol::{ACK_DUPLICATE, EXIT_PERMANENT};
+use dejavu_tests::faults::{FRAMES, signal_in};
 use dejavu_tests::process::{Held, Running, drain};
 use dejavu_tests::{TestPipeline, bin_dir, copy_corridor, repo_root, signal};
-
-const FRAMES: u64 = 222;
 
 /// Runs the Corridor at `fps`, SIGKILLs `service` once 60 frames are acknowledged, and checks
 /// that the map holds every seq exactly once when the run ends.
@@ -41,63 +40,7 @@ fn kill_after(service: &str, fps: u32, at: usize, tag: &str) {
 /// `at` frames are acknowledged as stored, and checks that `dejavu up` ends well with every seq
 /// in the map exactly once.
 fn kill_in(p: &TestPipeline, service: &str, fps: u32, at: usize) {
-    let cfg = p.load_config();
-    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .expect("connect a test client to the pipeline");
-    let mut up = Running::start(p);
-    let mut stored = Vec::new();
-    let mut duplicates = 0u64;
-    let mut killed = None;
-    let t = Instant::now();
-    let status = loop {
-        let _ = client.wait(Duration::from_millis(100));
-        for a in client.acks().unwrap_or_default() {
-            if a.is_end_of_stream() || a.is_control() {
-                continue;
-            }
-            if a.flags & ACK_DUPLICATE == 0 {
-                stored.push(a.seq);
-            } else {
-                duplicates += 1;
-            }
-        }
-        if killed.is_none() && stored.len() >= at {
-            let pid = up.service(service);
-            signal(pid, libc::SIGKILL);
-            killed = Some((pid, stored.len()));
-        }
-        if let Some(st) = up.exited() {
-            break st;
-        }
-        if t.elapsed() > Duration::from_secs(400) {
-            up.give_up(&format!("{service} fps {fps}: dejavu up did not finish"));
-        }
-    };
-    std::thread::sleep(Duration::from_millis(200));
-    let (out, err) = (up.stdout(), up.stderr());
-    assert!(status.success(), "{service} fps {fps}: dejavu up failed: {status}\n{out}\n{err}");
-    let Some((pid, at)) = killed else {
-        panic!("{service} fps {fps}: ended before {at} acks\n{err}")
-    };
-    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
-    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
-    assert_eq!(
-        seqs,
-        (0..FRAMES).collect::<Vec<u64>>(),
-        "{service} (pid {pid}) killed after {at} acks at fps {fps}: the map holds every seq once, \
-         in order ({report})\n{err}"
-    );
-    let unique: BTreeSet<u64> = stored.iter().copied().collect();
-    assert_eq!(
-        unique.len(),
-        stored.len(),
-        "{service} fps {fps}: a seq acknowledged as stored twice"
-    );
-    eprintln!(
-        "{service} fps {fps}: killed after {at} acks; {} stored acks seen, {duplicates} duplicates",
-        stored.len()
-    );
-    drop(client);
+    signal_in(p, service, fps, at, libc::SIGKILL);
 }
 
 #[test]
@@ -108,6 +51,29 @@ fn killed_ingest_loses_nothing_at_fps_0() {
 #[test]
 fn killed_ingest_loses_nothing_at_fps_30() {
     kill_mid_run("dejavu-ingest", 30);
+}
+
+/// SIGTERM to ingest or the extractor alone: the service stops cleanly but its work is not
+/// done, so it exits `EXIT_STOPPED` (not 0, which would tell the supervisor it is finished and
+/// leave the pipeline waiting) and is restarted like a crashed one.
+fn terminate_mid_run(service: &str, fps: u32) {
+    let p = TestPipeline::new(
+        &format!("term-{}-{fps}", &service[7..]),
+        &format!("fps = {fps}"),
+        0.68,
+        30,
+    );
+    signal_in(&p, service, fps, 60, libc::SIGTERM);
+}
+
+#[test]
+fn a_terminated_ingest_is_restarted_and_loses_nothing() {
+    terminate_mid_run("dejavu-ingest", 30);
+}
+
+#[test]
+fn a_terminated_extractor_is_restarted_and_loses_nothing() {
+    terminate_mid_run("dejavu-extractor", 0);
 }
 
 #[test]

@@ -6,7 +6,9 @@
 //! (dejavu-ingest built with `--features gstreamer`, which these tests build into the binaries'
 //! folder when the GStreamer development packages are there): a videotestsrc pipeline, a live one
 //! with `live_policy = "latest"`, Corridor encoded into Matroska by gst-launch-1.0 (jpegenc
-//! quality=100) giving the folder source's closures within a stated tolerance, and a broken pipeline refused with the element's error.
+//! quality=100) giving the folder source's closures within a stated tolerance, the same file's
+//! ingest stopped alone with SIGTERM mid-file and restarted without a frame lost or stored
+//! twice, and a broken pipeline refused with the element's error.
 //!
 //! Python with mcap, or the GStreamer packages, missing: the test fails under
 //! DEJAVU_REQUIRE_DATA=1 (CI installs them) and says what it skipped otherwise.
@@ -383,34 +385,49 @@ fn gstreamer_errors_name_the_pipeline_and_element() {
     assert!(err.contains("source.gstreamer") && err.contains("filesrc"), "a missing file:\n{err}");
 }
 
-#[test]
-fn gstreamer_video_file_gives_the_folder_closures() {
-    if !ingest_binary() {
-        return;
-    }
-    // Corridor's JPEGs as one numbered sequence, re-encoded at quality 100 into Matroska
-    let dir = tempfile::tempdir().expect("a temporary folder");
+/// Corridor's JPEGs as one numbered sequence, re-encoded at quality 100 into a Matroska file
+/// in `dir`; returns the `[source]` line that plays it.
+fn mkv_source(dir: &Path) -> String {
     for (i, f) in corridor().iter().enumerate() {
-        std::fs::copy(f, dir.path().join(format!("{i:05}.jpg"))).expect("the image is copied");
+        std::fs::copy(f, dir.join(format!("{i:05}.jpg"))).expect("the image is copied");
     }
-    let mkv = dir.path().join("corridor.mkv");
+    let mkv = dir.join("corridor.mkv");
     let out = Command::new("gst-launch-1.0")
         .arg("-q")
         .arg("multifilesrc")
-        .arg(format!("location={}/%05d.jpg", dir.path().display()))
+        .arg(format!("location={}/%05d.jpg", dir.display()))
         .args(["index=0", "stop-index=221", "caps=image/jpeg,framerate=10/1", "!", "jpegdec"])
         .args(["!", "jpegenc", "quality=100", "!", "matroskamux", "!", "filesink"])
         .arg(format!("location={}", mkv.display()))
         .output()
         .expect("gst-launch-1.0 runs");
     assert!(out.status.success(), "gst-launch-1.0: {}", String::from_utf8_lossy(&out.stderr));
-    let p = pipeline(
-        "src-gst-mkv",
-        &format!(
-            "gstreamer = \"filesrc location={} ! matroskademux ! jpegdec ! videoconvert\"",
-            mkv.display()
-        ),
-    );
+    format!(
+        "gstreamer = \"filesrc location={} ! matroskademux ! jpegdec ! videoconvert\"",
+        mkv.display()
+    )
+}
+
+/// A GStreamer ingest stopped alone with SIGTERM mid-file exits `EXIT_STOPPED` (its work is
+/// not done), is restarted, skips the frames the map holds and stores the rest: every frame of
+/// the file once.
+#[test]
+fn a_terminated_gstreamer_ingest_is_restarted_and_loses_nothing() {
+    if !ingest_binary() {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    let p = pipeline("src-gst-term", &mkv_source(dir.path()));
+    dejavu_tests::faults::signal_in(&p, "dejavu-ingest", 0, 60, libc::SIGTERM);
+}
+
+#[test]
+fn gstreamer_video_file_gives_the_folder_closures() {
+    if !ingest_binary() {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    let p = pipeline("src-gst-mkv", &mkv_source(dir.path()));
     let r = run(&p);
     assert_eq!(r.acked, 222, "every frame of the file stored\n{}", r.stderr);
     let want = folder_closures();

@@ -22,6 +22,7 @@
 //! restarted mapper, and will send its frames and a new end again), telling ingest it leaves
 //! (`DONE_LEAVING`). Ingest stays until then and answers a (re)started extractor's reset with
 //! its "finished" again, so an extractor restarted after ingest's last frame leaves too.
+//! Stopped by SIGINT/SIGTERM before that, it exits `EXIT_STOPPED`, so the supervisor restarts it.
 //!
 //! What can never work is refused before any frame, naming the key, with exit status
 //! `EXIT_PERMANENT` (the supervisor does not retry): a layer the model lacks, more threads than
@@ -76,6 +77,10 @@ fn main() -> std::process::ExitCode {
     }
     match run(&args) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<Stopped>().is_some() => {
+            tracing::info!("{e}");
+            std::process::ExitCode::from(dejavu_protocol::EXIT_STOPPED)
+        }
         Err(e) => {
             tracing::error!("{e:#}");
             if e.downcast_ref::<Permanent>().is_some() {
@@ -258,6 +263,8 @@ fn run(args: &Args) -> Result<()> {
     let mut eos_forwarded: Option<(u64, u32)> = None;
     let mut eos_acked: Option<(u64, u32)> = None;
     let mut ingest_finished = false;
+    // the mapper acknowledged the end and ingest is finished: the work is done
+    let mut finished = false;
     let ws = ports.waitset()?;
     let _g = ws.attach_notification(&frames_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
     let _g2 = ws.attach_notification(&map_updates).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
@@ -312,6 +319,7 @@ fn run(args: &Args) -> Result<()> {
                 if let Err(e) = done.notify_with_custom_event_id(EventId::new(DONE_LEAVING)) {
                     warn!("frames/done notify (leaving): {e:?}");
                 }
+                finished = true;
                 break 'run;
             }
             if unacked.len() >= window {
@@ -479,8 +487,21 @@ fn run(args: &Args) -> Result<()> {
     }
     duty.log(frames);
     info!(frames, bad, "extractor stopped");
-    Ok(())
+    if finished { Ok(()) } else { Err(Stopped.into()) }
 }
+
+/// Stopped by a termination request before ingest was finished: the extractor exits
+/// `EXIT_STOPPED`, not 0, so that the supervisor restarts it (0 would say its work is done).
+#[derive(Debug)]
+struct Stopped;
+
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("stopped by a termination request before ingest was finished")
+    }
+}
+
+impl std::error::Error for Stopped {}
 
 /// Where the extractor's wall time went, from its first frame to its stop: the pipeline's
 /// overhead beyond CNN compute, split (logged at the stop; `scripts/bench-pipeline.sh` prints it).

@@ -165,15 +165,16 @@ impl GstSource {
         Ok(Self { pipeline, slot, live, policy, description: description.to_owned() })
     }
 
-    /// Plays the pipeline and publishes its frames from seq `first`; returns the next seq.
-    pub fn run(self, cfg: &Config, link: &mut Link<'_>, first: u64) -> Result<u64> {
+    /// Plays the pipeline and publishes its frames from seq `first`; returns the next seq and
+    /// whether a termination request stopped it before the pipeline's end.
+    pub fn run(self, cfg: &Config, link: &mut Link<'_>, first: u64) -> Result<(u64, bool)> {
         let r = self.stream(cfg, link, first);
         self.slot.close();
         let _ = self.pipeline.set_state(gst::State::Null);
         r
     }
 
-    fn stream(&self, cfg: &Config, link: &mut Link<'_>, first: u64) -> Result<u64> {
+    fn stream(&self, cfg: &Config, link: &mut Link<'_>, first: u64) -> Result<(u64, bool)> {
         let policy = if !self.live {
             "back-pressure (not live)"
         } else if self.policy == LivePolicy::Latest {
@@ -193,11 +194,13 @@ impl GstSource {
         let mut position = 0u64; // frames seen, for skipping a replayed file's first ones
         let mut info: Option<gst_video::VideoInfo> = None;
         let (mut errors, mut skipped) = (0u64, 0u64);
+        let mut stopped = false;
         'stream: loop {
             if cfg.source.max_frames > 0 && seq >= cfg.source.max_frames {
                 break;
             }
             if link.wait_credit(crate::link::Link::window(cfg))? {
+                stopped = true;
                 break;
             }
             let sample = loop {
@@ -208,6 +211,7 @@ impl GstSource {
                     Ok(Some(s)) => break s,
                     Ok(None) => {
                         if link.wait(Duration::ZERO)? {
+                            stopped = true;
                             break 'stream;
                         }
                     }
@@ -249,6 +253,7 @@ impl GstSource {
             errors,
             skipped_for_resume = skipped,
             next_seq = seq,
+            stopped,
             "gstreamer done"
         );
         if dropped > 0 {
@@ -256,7 +261,7 @@ impl GstSource {
                 "live_policy = \"latest\": {dropped} frames replaced by newer ones before the extractor took them"
             );
         }
-        Ok(seq)
+        Ok((seq, stopped))
     }
 
     /// The sample as a frame: its size and format from its caps, stamp from its PTS.

@@ -271,22 +271,23 @@ impl<'a> Link<'a> {
 
     /// A live source's end: sends the end-of-stream frame (`seq`: the next seq) once fewer than
     /// `window` frames are outstanding (it takes a place in the extractor's queue like a frame),
-    /// waits (bounded) for the drain, then [`Link::finished`].
-    pub fn finish(&mut self, seq: u64, window: u64) -> Result<()> {
+    /// waits (bounded) for the drain, then [`Link::finished`]. False: a termination request
+    /// came before the extractor was told that ingest is finished.
+    pub fn finish(&mut self, seq: u64, window: u64) -> Result<bool> {
         if self.wait_credit(window)? {
-            return Ok(());
+            return Ok(false);
         }
         self.send_end_of_stream(seq, NO_SEQ)?;
         let deadline = now_ns() + 60_000_000_000;
         while self.credits.in_flight() > 0 && now_ns() < deadline {
             if self.wait(Duration::from_millis(200))? {
-                return Ok(());
+                return Ok(false);
             }
         }
         // the extractor leaves once it has the mapper's ack of the end of stream and this
         self.finished()?;
         self.log_latency();
-        Ok(())
+        Ok(true)
     }
 
     /// The decode and publish latency summaries, one log line per stage.
@@ -301,4 +302,15 @@ impl<'a> Link<'a> {
             );
         }
     }
+}
+
+/// Stopped by a termination request before its work was done (a traversal: before the mapper
+/// acknowledged its end; a live pipeline: before the extractor was told that ingest is
+/// finished): ingest exits `EXIT_STOPPED`, not 0, so that the supervisor restarts it (0 would
+/// say that every frame is stored and the extractor may go).
+#[derive(Debug, thiserror::Error)]
+#[error("stopped by a termination request before the end of the source (next seq {next_seq})")]
+pub struct Stopped {
+    /// The seq it would have sent next.
+    pub next_seq: u64,
 }

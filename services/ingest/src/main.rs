@@ -10,6 +10,8 @@
 //! until the extractor hands a credit back. No wait is a busy loop. A finite source ends with an
 //! end-of-stream frame; once the mapper acknowledges it, ingest tells the extractor it is
 //! finished, waits until the extractor leaves (a restarted one is told again) and exits 0.
+//! Stopped by SIGINT/SIGTERM before that, it exits `EXIT_STOPPED`: its work is not done, and
+//! the supervisor restarts it.
 //!
 //! A frame's seq is its traversal position (`pass * images + index`; an image that cannot be
 //! read leaves a gap), so `--resume-after SEQ` restarts the traversal right after a given frame:
@@ -35,7 +37,7 @@ use dejavu_config::Config;
 use dejavu_ingest::bag_source::BagSource;
 use dejavu_ingest::images::Images;
 use dejavu_ingest::traversal;
-use dejavu_protocol::EXIT_PERMANENT;
+use dejavu_protocol::{EXIT_PERMANENT, EXIT_STOPPED};
 use tracing::{info, warn};
 
 mod folders;
@@ -64,6 +66,10 @@ fn main() -> std::process::ExitCode {
     }
     match run(&args.config, args.resume_after) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<dejavu_ingest::link::Stopped>().is_some() => {
+            tracing::info!("{e}");
+            std::process::ExitCode::from(EXIT_STOPPED)
+        }
         Err(e) => {
             tracing::error!("{e:#}");
             if e.downcast_ref::<Permanent>().is_some() {

@@ -9,7 +9,7 @@ use dejavu_config::Config;
 use dejavu_protocol::Ports;
 use tracing::info;
 
-use crate::link::Link;
+use crate::link::{Link, Stopped};
 
 /// True when the config names a live stream source (GStreamer) rather than a file source.
 pub fn is_stream(cfg: &Config) -> bool {
@@ -61,13 +61,17 @@ pub fn run(cfg: &Config, opened: Opened, resume_after: Option<u64>) -> Result<()
         info!("resuming after seq {s} (acknowledged before the restart)");
     }
     #[cfg(feature = "gstreamer")]
-    let next = opened.gst.run(cfg, &mut link, first)?;
+    let (next, stopped) = opened.gst.run(cfg, &mut link, first)?;
     #[cfg(not(feature = "gstreamer"))]
-    let next = {
+    let (next, stopped) = {
         let Opened {} = opened;
-        first
+        (first, false)
     };
-    link.finish(next, Link::window(cfg))
+    // stopped before the extractor was told that ingest is finished: not done (EXIT_STOPPED)
+    if stopped || !link.finish(next, Link::window(cfg))? {
+        return Err(Stopped { next_seq: next }.into());
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -19,7 +19,7 @@ use dejavu_protocol::ports::AckSubscriber;
 use dejavu_protocol::{NO_SEQ, Ports, now_ns};
 use tracing::{info, info_span, warn};
 
-use crate::link::{Frame, Link};
+use crate::link::{Frame, Link, Stopped};
 use crate::resume::{Resume, Step};
 
 /// A source whose frames can be read again by seq.
@@ -205,7 +205,7 @@ pub fn run(cfg: &Config, source: &mut dyn Source, resume_after: Option<u64>) -> 
         "ingest done"
     );
     link.log_latency();
-    Ok(())
+    if finished { Ok(()) } else { Err(Stopped { next_seq: seq }.into()) }
 }
 
 /// Takes in the acks that arrived: the strongest step they ask for, and whether any came.

@@ -50,6 +50,13 @@ pub const PROTOCOL_VERSION: u32 = 4;
 /// pipeline at once and reports the service's last error line. 78 is sysexits' `EX_CONFIG`.
 pub const EXIT_PERMANENT: u8 = 78;
 
+/// The exit status of ingest or the extractor stopped by a termination request (SIGINT,
+/// SIGTERM) before its work was done (ingest: before the mapper acknowledged its traversal's
+/// end; the extractor: before ingest said it is finished). 0 means the work is done, so a
+/// service stopped alone must not exit 0: `dejavu up` restarts it like a crashed one (and it
+/// goes on from the map's end). When `dejavu up` stops the pipeline it ignores the status.
+pub const EXIT_STOPPED: u8 = 79;
+
 /// A message that cannot be accepted.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ProtocolError {
