@@ -3,11 +3,19 @@
 #  1. delivery: the Rust example `closure_publisher` publishes COUNT LoopClosure messages at RATE
 #     per second on a prefix of its own, the way the mapper does; clients/python/bench.py receives
 #     them with Client.closures() and reports the share received and the delivery latency;
-#  2. queries: a Corridor run fills a map, a second run over it (fps 0.5, so the map holds still)
+#  2. the floor under a query round trip, before and after the queries: one byte over two pipes
+#     between two processes (the machine's wake-up floor), then the example `rtt_floor`, a bare
+#     iceoryx2 server with the mapper's config, services and WaitSet and no map, queried by
+#     dejavu_client (each round trip split into its hops), the same server adding the mapper's
+#     stage summaries to every reply, and the bare server queried from Python;
+#  3. queries: a Corridor run fills a map, a second run over it (fps 0.5, so the map holds still)
 #     keeps the real mapper up, and QUERIES query_seq round trips are timed from Python, then from
-#     the Rust client (example `query_rtt`) as the baseline on the same machine; once over the
-#     whole Corridor (222 frames of pool5, 50176-d) and once over its first 40 frames (where the
-#     mapper's search costs little, so the round trip is mostly transport and client).
+#     the Rust client (example `query_rtt`), then the mapper's own parts of an answer are timed in
+#     one process on a copy of its map file (example `mapper_parts`: the search as the mapper
+#     calls it and on one thread, the screen's dot-product kernels, the stage summaries), and the
+#     mapper's own Search stage is read from `dejavu stats`; once over the whole Corridor (222
+#     frames of pool5, 50176-d) and once over its first 40 frames.
+# Every block prints the load average: other work on the machine shows in the tails.
 # Needs python3 with iceoryx2==0.10.0 and numpy (python3 -m pip install iceoryx2==0.10.0 numpy).
 # Usage: scripts/bench-python-client.sh [RATE] [COUNT] [QUERIES]
 set -euo pipefail
@@ -18,12 +26,16 @@ QUERIES=${3:-5000}
 # DEJAVU_BENCH_NO_BUILD=1: use the release binaries as they are
 if [ -z "${DEJAVU_BENCH_NO_BUILD:-}" ]; then
   cargo build --release --bins -q
-  cargo build --release -q -p dejavu-client --example closure_publisher --example query_rtt
+  cargo build --release -q -p dejavu-client --example closure_publisher --example query_rtt \
+    --example rtt_floor --example mapper_parts
 fi
+bin="${CARGO_TARGET_DIR:-target}/release"
+load() { echo "(load average $(cut -d' ' -f1-3 /proc/loadavg))"; }
 tmp=$(mktemp -d)
 up=""
+floor=""
 cleanup() {
-  if [ -n "$up" ]; then kill -TERM "$up" 2>/dev/null || true; wait "$up" 2>/dev/null || true; fi
+  for p in $up $floor; do kill -TERM "$p" 2>/dev/null || true; wait "$p" 2>/dev/null || true; done
   rm -rf "$tmp"
 }
 trap cleanup EXIT
@@ -50,7 +62,7 @@ echo "== $(date -u +%F) $(nproc) CPUs, $(grep -m1 'model name' /proc/cpuinfo | c
 echo "== delivery: $COUNT closures at $RATE per s"
 write_config closures "bench-py-closures-$$" ""
 python3 clients/python/bench.py closures "$tmp/closures.toml" \
-  target/release/examples/closure_publisher --rate "$RATE" --count "$COUNT"
+  "$bin/examples/closure_publisher" --rate "$RATE" --count "$COUNT"
 
 # queries NAME SEQ EXTRA_SOURCE_LINES EXCLUDE_WINDOW
 queries() {
@@ -58,23 +70,48 @@ queries() {
 loop = true"
   echo "== query_seq($2) round trips against the real mapper: $1"
   write_config "$1-fill" "$prefix" "$3" "$4"
-  ./target/release/dejavu up --config "$tmp/$1-fill.toml" >/dev/null 2>"$tmp/$1-fill.err"
+  "$bin/dejavu" up --config "$tmp/$1-fill.toml" >/dev/null 2>"$tmp/$1-fill.err"
   # the same pipeline again over its map, slowly: the map holds still while it is queried
   write_config "$1-serve" "$prefix" "$3
 $serve_source" "$4"
-  ./target/release/dejavu up --config "$tmp/$1-serve.toml" >/dev/null 2>"$tmp/$1-serve.err" &
+  "$bin/dejavu" up --config "$tmp/$1-serve.toml" >/dev/null 2>"$tmp/$1-serve.err" &
   up=$!
   for _ in $(seq 100); do
-    ./target/release/dejavu stats --config "$tmp/$1-serve.toml" --timeout 0.5 >/dev/null 2>&1 && break
+    "$bin/dejavu" stats --config "$tmp/$1-serve.toml" --timeout 0.5 >/dev/null 2>&1 && break
     sleep 0.2
   done
+  echo "-- the real mapper $(load)"
   python3 clients/python/bench.py queries "$tmp/$1-serve.toml" --seq "$2" --k 5 --count "$QUERIES"
-  ./target/release/examples/query_rtt "$tmp/$1-serve.toml" "$2" "$QUERIES"
+  "$bin/examples/query_rtt" "$tmp/$1-serve.toml" "$2" "$QUERIES"
+  echo "-- the mapper's Search stage (its histogram, in the Stats reply) $(load)"
+  "$bin/dejavu" stats --config "$tmp/$1-serve.toml" | grep -E '^\| (stage|search) '
+  echo "-- the mapper's parts, in one process $(load)"
+  "$bin/examples/mapper_parts" "$tmp/$prefix.djm" "$2" 1000 "$4"
   kill -TERM "$up"
   wait "$up" || true
   up=""
 }
-echo "== load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
+# floor WHEN: the round trip with no map behind it
+floor_block() {
+  echo "== the floor, $1 $(load)"
+  "$bin/examples/rtt_floor" --pipe "$QUERIES"
+  "$bin/examples/rtt_floor" "$tmp/closures.toml" "$QUERIES"
+  "$bin/examples/rtt_floor" "$tmp/closures.toml" "$QUERIES" --stats
+  # the bare server on a prefix of its own, queried from Python
+  write_config floor "bench-py-floor-$$" ""
+  "$bin/examples/rtt_floor" --serve "$tmp/floor.toml" &
+  floor=$!
+  for _ in $(seq 100); do
+    "$bin/dejavu" stats --config "$tmp/floor.toml" --timeout 0.5 >/dev/null 2>&1 && break
+    sleep 0.2
+  done
+  echo "Python, the bare server:"
+  python3 clients/python/bench.py queries "$tmp/floor.toml" --seq 1 --k 5 --count "$QUERIES"
+  kill -TERM "$floor"
+  wait "$floor" || true
+  floor=""
+}
+floor_block before
 queries corridor 150 "" 108
 queries first40 39 "max_frames = 40" 10
-echo "== load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
+floor_block after
