@@ -17,20 +17,13 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use dejavu_client::{Client, LoopClosure, Options};
+use dejavu_dataset::test_support::missing;
 use dejavu_tests::{TestPipeline, bin_dir, repo_root, signal};
 
 /// Closures each watcher prints before it queries and exits.
 const CLOSURES: usize = 6;
 /// The pipeline's exclusion window (the seq query leaves these frames out).
 const EXCLUDE: u64 = 30;
-
-/// Skips (printing why) or, under `DEJAVU_REQUIRE_DATA=1`, fails.
-fn missing(what: &str) {
-    if std::env::var("DEJAVU_REQUIRE_DATA").as_deref() == Ok("1") {
-        panic!("DEJAVU_REQUIRE_DATA=1 and this test's requirement is missing: {what}");
-    }
-    println!("SKIP: {what} (DEJAVU_REQUIRE_DATA=1 makes this a failure)");
-}
 
 fn has_compiler(cmd: &str) -> bool {
     Command::new(cmd).arg("--version").output().is_ok_and(|o| o.status.success())

@@ -29,12 +29,10 @@ const SEQS: [u64; 4] = [0, 60, 150, 221];
 const DESCRIPTOR_SEQ: u64 = 150;
 const K: u32 = 5;
 
-/// True (the test returns) when `what` is missing and DEJAVU_REQUIRE_DATA is not 1.
+/// True (the test returns) when `what` is missing and DEJAVU_REQUIRE_DATA is not 1 (then it
+/// fails naming `what`).
 fn missing(what: &str) -> bool {
-    if std::env::var("DEJAVU_REQUIRE_DATA").is_ok_and(|v| v == "1") {
-        panic!("{what} (DEJAVU_REQUIRE_DATA=1: required)");
-    }
-    eprintln!("SKIPPED: {what}");
+    dejavu_dataset::test_support::missing(what);
     true
 }
 

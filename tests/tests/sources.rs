@@ -28,12 +28,10 @@ const EXCLUDE: u64 = 30;
 const STAMP0_NS: u64 = 1_700_000_000_000_000_000;
 const PERIOD_NS: u64 = 100_000_000;
 
-/// True (the test returns) when `what` is missing and DEJAVU_REQUIRE_DATA is not 1.
+/// True (the test returns) when `what` is missing and DEJAVU_REQUIRE_DATA is not 1 (then it
+/// fails naming `what`).
 fn missing(what: &str) -> bool {
-    if std::env::var("DEJAVU_REQUIRE_DATA").is_ok_and(|v| v == "1") {
-        panic!("{what} (DEJAVU_REQUIRE_DATA=1: required)");
-    }
-    eprintln!("SKIPPED: {what}");
+    dejavu_dataset::test_support::missing(what);
     true
 }
 

@@ -28,7 +28,8 @@ pub use traversal::{
     IMAGE_EXTENSIONS, NumberingBreak, frame_number, list_images, numbering_breaks, sorted_images,
 };
 
-/// What the test binaries of this crate and of dejavu-eval share; not part of the API.
+/// What the workspace's test binaries share (those of the dataset, eval, engine, engine-wgpu,
+/// image and handcrafted crates and the integration tests); not part of the API.
 #[doc(hidden)]
 pub mod test_support {
     /// A requirement of the calling test that is missing here (data under `../shared`, a GPU
