@@ -4,9 +4,9 @@
 //!
 //! ```sh
 //! # client and bare server, each round trip split into its hops
-//! rtt_floor CONFIG COUNT [--client lib|spin] [--server waitset|spin] [--stats]
+//! rtt_floor CONFIG COUNT [--client lib|spin] [--server waitset|spin] [--stats] [--work-us N]
 //! # the bare server alone on CONFIG's own prefix, until SIGINT/SIGTERM (for the Python client)
-//! rtt_floor --serve CONFIG [--server waitset|spin] [--stats]
+//! rtt_floor --serve CONFIG [--server waitset|spin] [--stats] [--work-us N]
 //! # one byte there and back over two pipes between two processes: the machine's wake-up floor
 //! rtt_floor --pipe COUNT
 //! ```
@@ -17,7 +17,8 @@
 //! loops as the mapper does: it answers every waiting request with five matches and notifies
 //! `map/updates` after each, then sleeps in an iceoryx2 WaitSet on `map/query_ready`
 //! (`--server spin` polls instead, one CPU kept busy). `--stats` adds what the mapper adds to
-//! every reply: `StageHistograms::summaries()` over histograms holding a Corridor run's stages.
+//! every reply: `StageHistograms::summaries()` over histograms holding a Corridor run's stages;
+//! `--work-us N` keeps the server's CPU busy for N µs per request, a stand-in for the search.
 //! `--client lib` (the default) queries through `dejavu_client::Client::query_seq`, which sleeps
 //! on `map/updates`; `--client spin` polls the pending response instead. The request's `seq`
 //! carries the client's send stamp and the first two matches the server's receipt and answer
@@ -57,7 +58,8 @@ fn main() -> Result<(), Error> {
 
 fn usage() -> &'static str {
     "usage: rtt_floor CONFIG COUNT [--client lib|spin] [--server waitset|spin] [--stats] \
-     | --serve CONFIG [--server waitset|spin] [--stats] | --pipe COUNT"
+     [--work-us N] | --serve CONFIG [--server waitset|spin] [--stats] [--work-us N] \
+     | --pipe COUNT"
 }
 
 fn count(arg: Option<&String>) -> Result<usize, Error> {
@@ -87,6 +89,7 @@ fn endpoint(config: &str, prefix: &str) -> Result<Endpoint, Error> {
 fn client(config: &str, opts: &[String]) -> Result<(), Error> {
     let n = count(opts.first())?;
     let (mut spin_client, mut spin_server, mut stats) = (false, false, false);
+    let mut work_us = String::from("0");
     let mut it = opts[1..].iter();
     while let Some(o) = it.next() {
         match (o.as_str(), it.clone().next().map(String::as_str)) {
@@ -99,6 +102,10 @@ fn client(config: &str, opts: &[String]) -> Result<(), Error> {
                 it.next();
             }
             ("--stats", _) => stats = true,
+            ("--work-us", Some(v)) => {
+                work_us = v.to_owned();
+                it.next();
+            }
             _ => return Err(format!("unknown option '{o}': {}", usage()).into()),
         }
     }
@@ -108,6 +115,7 @@ fn client(config: &str, opts: &[String]) -> Result<(), Error> {
         .args(["--serve", config, "--prefix", &prefix, "--server"])
         .arg(if spin_server { "spin" } else { "waitset" })
         .args(stats.then_some("--stats"))
+        .args(["--work-us", &work_us])
         .stdout(Stdio::piped())
         .spawn()?;
     let out = measure(&ep, n, spin_client);
@@ -125,9 +133,10 @@ fn client(config: &str, opts: &[String]) -> Result<(), Error> {
         return Err(format!("the server exited with {status}").into());
     }
     println!(
-        "floor: bare server ({}{}), client {}: round trip over {n} queries: {}; client CPU {:.0} us per query",
+        "floor: bare server ({}{}{}), client {}: round trip over {n} queries: {}; client CPU {:.0} us per query",
         if spin_server { "polling" } else { "WaitSet, as the mapper" },
         if stats { ", with the mapper's stage summaries" } else { "" },
+        if work_us == "0" { String::new() } else { format!(", {work_us} us of work per query") },
         if spin_client { "polling" } else { "dejavu_client (sleeps on map/updates)" },
         percentiles(&mut rtt),
         cpu as f64 / n as f64 / 1e3
@@ -204,7 +213,7 @@ fn measure(ep: &Endpoint, n: usize, spin: bool) -> Result<Samples, Error> {
 /// request for seq [`STOP`] or at SIGINT/SIGTERM, then prints its own figures.
 fn serve(args: &[String]) -> Result<(), Error> {
     let config = args.first().ok_or(usage())?;
-    let (mut prefix, mut spin, mut stats) = (None, false, false);
+    let (mut prefix, mut spin, mut stats, mut work_us) = (None, false, false, 0u64);
     let mut it = args[1..].iter();
     while let Some(o) = it.next() {
         match (o.as_str(), it.clone().next()) {
@@ -217,6 +226,10 @@ fn serve(args: &[String]) -> Result<(), Error> {
                 it.next();
             }
             ("--stats", _) => stats = true,
+            ("--work-us", Some(v)) => {
+                work_us = v.parse().map_err(|e| format!("--work-us '{v}': {e}"))?;
+                it.next();
+            }
             _ => return Err(format!("unknown option '{o}': {}", usage()).into()),
         }
     }
@@ -237,6 +250,10 @@ fn serve(args: &[String]) -> Result<(), Error> {
     'outer: loop {
         while let Some(req) = server.receive().map_err(|e| format!("receive: {e:?}"))? {
             let received = now_ns();
+            // the search's stand-in: the CPU busy for --work-us
+            while now_ns() < received + work_us * 1000 {
+                std::hint::spin_loop();
+            }
             let q: QueryHeader = *req.user_header();
             let mut header = ResponseHeader::ok();
             if let Some(h) = &hist {
