@@ -315,7 +315,7 @@ pub fn evaluate_projected(
                 let decisions = match &full {
                     Some(full) if seq => {
                         let rows = sequence::rows_of(full.view(), exclude);
-                        Some(sequence::decisions(&label, &opts.sequence, &rows)?)
+                        Some(sequence::decisions(&label, &opts.sequence, &rows, exclude.is_some())?)
                     }
                     _ => None,
                 };
@@ -372,7 +372,8 @@ pub fn evaluate_projected(
                     if seq {
                         let lit_full = sequence::full_matrix(&label, &lq.matrix, refs)?;
                         let rows = sequence::rows_of(lit_full.view(), exclude);
-                        let dec = sequence::decisions(&label, &opts.sequence, &rows)?;
+                        let dec =
+                            sequence::decisions(&label, &opts.sequence, &rows, exclude.is_some())?;
                         let o = sequence::score_decisions(&truth, exclude, &dec);
                         let (op, synthetic) = (o.operating_point, Some(t.name.to_string()));
                         eval.rows.push(row(
@@ -408,7 +409,12 @@ pub fn evaluate_projected(
                             ));
                         }
                         if seq {
-                            let dec = sequence::decisions(&label, &opts.sequence, &rows)?;
+                            let dec = sequence::decisions(
+                                &label,
+                                &opts.sequence,
+                                &rows,
+                                exclude.is_some(),
+                            )?;
                             let o = sequence::score_decisions(&vtruth, exclude, &dec);
                             let op = o.operating_point;
                             eval.rows.push(row(

@@ -123,14 +123,30 @@ pub fn full_matrix(
         .map_err(|e| EvalError::Descriptors { what: what.to_string(), message: e.to_string() })
 }
 
-/// Runs the matcher over the rows in order.
-pub fn decisions(what: &str, params: &Params, rows: &[Vec<f32>]) -> Result<Vec<Decision>> {
+/// Runs the matcher over the rows in order. A single run (`single_run`: frame `i` is place `i`
+/// of the later rows, as in [`rows_of`]) links each accepted closure's frame to its match, as
+/// the mapper links a stored frame's ([`SequenceMatcher::link`]).
+pub fn decisions(
+    what: &str,
+    params: &Params,
+    rows: &[Vec<f32>],
+    single_run: bool,
+) -> Result<Vec<Decision>> {
     let err = |e: dejavu_sequence::SeqError| EvalError::Descriptors {
         what: what.to_string(),
         message: e.to_string(),
     };
     let mut m = SequenceMatcher::new(*params).map_err(err)?;
-    rows.iter().map(|r| m.push(r).map_err(err)).collect()
+    rows.iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let d = m.push(r).map_err(err)?;
+            if let Some(c) = d.accepted().filter(|_| single_run) {
+                m.link(i, c.index);
+            }
+            Ok(d)
+        })
+        .collect()
 }
 
 /// A matcher's result on one dataset: its scores (the PR curve swept over its ranking key) and,

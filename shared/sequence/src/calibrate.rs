@@ -3,6 +3,7 @@
 //! the expected number of chance places scoring as well (an E-value) and a confidence
 //! `exp(-E)` in [0, 1]. Nothing here depends on the data set: the null is the map itself.
 
+use crate::aliases::{Aliases, ranges_outside};
 use crate::params::Params;
 use crate::pool::Pool;
 
@@ -122,12 +123,14 @@ pub struct PathRow<'a> {
 }
 
 /// What a decision carries from frame to frame: the null's score and recent-support statistics
-/// of recent frames (see [`Pool`]) and a scratch buffer for the tail fit.
+/// of recent frames (see [`Pool`]) and scratch buffers for the tail fit and the null's
+/// excluded ranges.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct NullState {
     pub null: Pool,
     pub support: Pool,
     tail: Vec<f64>,
+    excluded: Vec<(usize, usize)>,
 }
 
 /// `ln Q(z)`, Q the standard normal upper tail, finite for every finite z.
@@ -145,37 +148,43 @@ pub fn log_normal_tail(z: f64) -> f64 {
 /// Decides one frame from its path row (`distances` are the frame's raw distances). The null's
 /// statistics are shrunk towards those of recent frames (`null`, then updated with this
 /// frame's, in `state`), so that a frame with few places is judged against more than a handful
-/// of scores.
+/// of scores. The null leaves out the best's neighbourhood and those of the places `aliases`
+/// links to a place in it.
 pub(crate) fn decide(
     params: &Params,
     frame: u64,
     path: &PathRow<'_>,
     distances: &[f32],
+    aliases: &Aliases,
     state: &mut NullState,
 ) -> Decision {
     let Some(best) = argmin(path.score) else {
         return Decision { frame, status: Status::TooFewCandidates, best: None, stationary: false };
     };
+    let places = path.score.len();
     let lo = best.saturating_sub(params.neighbourhood);
-    let hi = best.saturating_add(params.neighbourhood).min(path.score.len() - 1);
-    // The null: every place outside the best's neighbourhood.
+    let hi = best.saturating_add(params.neighbourhood).min(places - 1);
+    let mut excluded = std::mem::take(&mut state.excluded);
+    aliases.excluded(lo, hi, params.neighbourhood, places, &mut excluded);
+    // The null: every place outside the excluded ranges.
     let (mut n, mut sum, mut sq, mut rsum, mut rsq) = (0usize, 0f64, 0f64, 0f64, 0f64);
-    for (j, (&c, &r)) in path.score.iter().zip(path.recent).enumerate() {
-        if j < lo || j > hi {
+    for (s, e) in ranges_outside(&excluded, places) {
+        for (&c, &r) in path.score[s..e].iter().zip(&path.recent[s..e]) {
             let (c, r) = (f64::from(c), f64::from(r));
-            n += 1;
             sum += c;
             sq += c * c;
             rsum += r;
             rsq += r * r;
         }
+        n += e - s;
     }
     let c_best = f64::from(path.score[best]);
     let e = state.null.estimate(n, sum, sq, params.min_null as f64);
     state.null.add(n, sum, sq, params.decay());
     let z = standardised(e.mean, e.var, c_best);
     // E: chance matches can only come from the places of this row.
-    let log_e = log_expected_false(path.score, lo, hi, n, &e, z, &mut state.tail);
+    let log_e = log_expected_false(path.score, &excluded, n, &e, z, &mut state.tail);
+    state.excluded = excluded;
     let confidence = (-log_e.exp()).exp();
     // The recent support, judged like the score: against the null paths' recent support
     // (which the path search itself biases below 0).
@@ -213,7 +222,7 @@ const MIN_TAIL: usize = 5;
 /// mean excess (what a row too small to fit its own tail is given).
 const GAUSS_TAIL: (f64, f64) = (1.281_551_6, 0.473_3);
 
-/// `ln E`: the expected number of the `n` null places (outside `lo..=hi`) scoring at least as
+/// `ln E`: the expected number of the `n` null places (outside `excluded`) scoring at least as
 /// well as a best lying `z` null deviations below the null's mean. The null's lower tail (its
 /// best 10 %, in deviations) is fitted with an exponential (peaks over threshold: quantile u,
 /// mean excess β), so that `E = 0.1 · n · exp(−(z − u)/β)` beyond it: scores that are minima
@@ -221,8 +230,7 @@ const GAUSS_TAIL: (f64, f64) = (1.281_551_6, 0.473_3);
 /// scores do. A null of fewer than 50 places gets the normal tail's u and β.
 fn log_expected_false(
     score: &[f32],
-    lo: usize,
-    hi: usize,
+    excluded: &[(usize, usize)],
     n: usize,
     e: &crate::pool::Estimate,
     z: f64,
@@ -236,13 +244,9 @@ fn log_expected_false(
     let sd = e.var.sqrt();
     let (u, beta) = if k >= MIN_TAIL && sd > 0.0 {
         tail.clear();
-        tail.extend(
-            score
-                .iter()
-                .enumerate()
-                .filter(|&(j, _)| j < lo || j > hi)
-                .map(|(_, &c)| (e.mean - f64::from(c)) / sd),
-        );
+        for (s, end) in ranges_outside(excluded, score.len()) {
+            tail.extend(score[s..end].iter().map(|&c| (e.mean - f64::from(c)) / sd));
+        }
         // The k most distinctive null places (largest deviation below the mean).
         let cut = tail.len() - k;
         tail.select_nth_unstable_by(cut, |a, b| a.total_cmp(b));

@@ -16,6 +16,9 @@
 //!   of every place outside its neighbourhood, giving the expected number of places that
 //!   would score as well by chance and a confidence in [0, 1], and the current frame must
 //!   itself look like the place;
+//! - places the map already knows to be one (an accepted closure between two of its places,
+//!   [`SequenceMatcher::link`]) are not chance for each other: on a route driven many times the
+//!   earlier laps at the same spot stay out of the null;
 //! - a frame that repeats the last moving one (the robot stands still) takes its decision and
 //!   moves no line, so stops cost nothing.
 //!
@@ -23,6 +26,7 @@
 //! defaults are in `docs/algorithms/sequence.md`.
 #![warn(missing_docs)]
 
+mod aliases;
 pub mod calibrate;
 mod lines;
 mod matcher;

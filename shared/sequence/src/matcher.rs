@@ -1,6 +1,7 @@
 //! The online sequence matcher: one distance row per query frame in, one decision out, in
 //! O(places × velocities) time and memory per frame.
 
+use crate::aliases::Aliases;
 use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::lines::{Best, Line};
 use crate::params::{ParamError, Params};
@@ -64,6 +65,8 @@ pub struct SequenceMatcher {
     /// The stationary-frame test and the last moving frame's decision.
     stationary: Stationary,
     last: Option<Decision>,
+    /// The places known to be one (accepted closures between places): kept across `reset`.
+    aliases: Aliases,
 }
 
 impl SequenceMatcher {
@@ -88,6 +91,7 @@ impl SequenceMatcher {
             correction,
             stationary: Stationary::default(),
             last: None,
+            aliases: Aliases::default(),
         })
     }
 
@@ -109,9 +113,22 @@ impl SequenceMatcher {
     /// Bytes of state held for `places` places with these settings (what the matcher's memory
     /// is bounded by): 20 bytes per place and velocity (double-buffered lines: score, recent
     /// support, length in u16), 24 per place (its z-score, the best line's four values and the
-    /// last moving row the stationary test compares with).
+    /// last moving row the stationary test compares with), and for the places' links
+    /// ([`SequenceMatcher::link`]) at most 8 more per place (group pointer and member entry,
+    /// plus the hash map's overhead per group).
     pub fn state_bytes(params: &Params, places: usize) -> usize {
         places * (20 * params.velocities().len() + 24)
+    }
+
+    /// Tells the matcher that places `a` and `b` of its rows are one physical place: an
+    /// accepted closure between two of the map's places (a single run: the closing frame, once
+    /// stored as place `a`, and its match `b`). Linked places are one group for good (until
+    /// the rows shrink below them); a decision's null then leaves out the neighbourhoods of
+    /// every place linked to one in the best's neighbourhood, so that on a route driven many
+    /// times the earlier laps at the same spot do not count as chance places that score as
+    /// well as the best. A two-run matcher (a fixed reference) has nothing to link.
+    pub fn link(&mut self, a: usize, b: usize) {
+        self.aliases.link(a, b);
     }
 
     /// The sequence scores after the last frame, one per place (lower is better).
@@ -119,7 +136,7 @@ impl SequenceMatcher {
         &self.best_score
     }
 
-    /// Forgets every frame (a new traversal against the same places).
+    /// Forgets every frame (a new traversal against the same places); the places' links stay.
     pub fn reset(&mut self) {
         self.frames = 0;
         for l in &mut self.lines {
@@ -132,11 +149,14 @@ impl SequenceMatcher {
     }
 
     /// Takes the next query frame's distance row and returns its decision. A row shorter than
-    /// the previous one (places removed) forgets the lines of the places beyond it.
+    /// the previous one (places removed) forgets the lines and links of the places beyond it.
     pub fn push(&mut self, distances: &[f32]) -> Result<Decision, SeqError> {
         let frame = self.frames;
         if let Some(place) = distances.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
             return Err(SeqError::BadDistance { frame, place, value: distances[place] });
+        }
+        if distances.len() < self.best_score.len() {
+            self.aliases.truncate(distances.len());
         }
         let ratio = self.params.stationary_ratio;
         if ratio > 0.0
@@ -188,7 +208,7 @@ impl SequenceMatcher {
             length: &self.best_length,
             recent: &self.best_recent,
         };
-        let decision = decide(&self.params, frame, &path, distances, &mut self.null);
+        let decision = decide(&self.params, frame, &path, distances, &self.aliases, &mut self.null);
         self.last = Some(decision);
         Ok(decision)
     }

@@ -3,6 +3,7 @@
 //! recursion. Integer velocities only (a fractional one is interpolated by the recursion
 //! itself); quadratic in the frames: use it on a few frames.
 
+use crate::aliases::Aliases;
 use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::matcher::normalise;
 use crate::params::Params;
@@ -73,7 +74,7 @@ pub fn decisions(params: &Params, rows: &[Vec<f32>]) -> Vec<Decision> {
             }
             let path =
                 PathRow { score: &score, velocity: &velocity, length: &length, recent: &recent };
-            decide(params, t as u64, &path, &rows[t], &mut state)
+            decide(params, t as u64, &path, &rows[t], &Aliases::default(), &mut state)
         })
         .collect()
 }

@@ -240,3 +240,54 @@ fn an_empty_row_has_no_candidate() {
     assert_eq!(d.status, Status::TooFewCandidates);
     assert!(d.best.is_none());
 }
+
+/// A single run that drives the same route of `route` places `laps` times: frame `t` is at
+/// route position `t % route`, the map holds every frame up to `t - exclude`, and each of them
+/// at the same position (earlier laps) is a true match. Returns accepted frames per lap and the
+/// wrong ones, the matcher told of each accepted closure as it is made (`link`).
+fn laps(route: usize, laps: usize, exclude: usize, link: bool) -> (Vec<usize>, usize) {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut m = SequenceMatcher::new(Params::default()).expect("params");
+    let (mut per_lap, mut wrong) = (vec![0; laps], 0);
+    for t in 0..route * laps {
+        let places = t.saturating_sub(exclude);
+        let row: Vec<f32> = (0..places)
+            .map(|j| {
+                let noise: f32 = rng.random_range(0.0..0.3);
+                let off = (j % route).abs_diff(t % route);
+                let same = off.min(route - off) <= 1;
+                if same { 0.75 + noise } else { 0.9 + noise }
+            })
+            .collect();
+        let d = m.push(&row).expect("row");
+        if let Some(c) = d.accepted() {
+            // the route is a loop: its last position is next to its first
+            let off = (c.index % route).abs_diff(t % route);
+            if off.min(route - off) <= 2 {
+                per_lap[t / route] += 1;
+                if link {
+                    m.link(t, c.index);
+                }
+            } else {
+                wrong += 1;
+            }
+        }
+    }
+    (per_lap, wrong)
+}
+
+#[test]
+fn every_lap_of_a_repeated_route_closes_once_the_matcher_knows_its_closures() {
+    let (linked, wrong_linked) = laps(150, 6, 30, true);
+    let (unlinked, wrong_unlinked) = laps(150, 6, 30, false);
+    for (lap, &n) in linked.iter().enumerate().skip(1) {
+        assert!(n >= 120, "lap {lap}: only {n} of 150 frames closed: {linked:?}");
+    }
+    assert!(
+        wrong_linked <= wrong_unlinked,
+        "links add false closures: {wrong_linked} against {wrong_unlinked}"
+    );
+    // Without the links the earlier laps are chance places as good as the best: the closures
+    // fade lap by lap (what this test guards against).
+    assert!(unlinked[4] + unlinked[5] < 60, "unlinked laps 4 and 5: {unlinked:?}");
+}
