@@ -549,9 +549,16 @@ unsafe fn idot_tile_vnni<const N: usize, const K: usize>(
 /// and in f64 across blocks.
 fn code_dot(q: &[f32], u: &[u8]) -> f64 {
     #[cfg(target_arch = "x86_64")]
-    if dejavu_simd::features().avx512f {
-        // SAFETY: the CPU supports AVX-512F, checked just above.
-        return unsafe { code_dot_avx512(q, u) };
+    {
+        let cpu = dejavu_simd::features();
+        if cpu.avx512f {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            return unsafe { code_dot_avx512(q, u) };
+        }
+        if cpu.avx2 && cpu.fma {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { code_dot_avx2(q, u) };
+        }
     }
     q.chunks(DOT_BLOCK)
         .zip(u.chunks(DOT_BLOCK))
@@ -610,6 +617,57 @@ unsafe fn code_dot_avx512(q: &[f32], u: &[u8]) -> f64 {
         let sum = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
         total += f64::from(_mm512_reduce_add_ps(sum));
         // The tail of the last block (fewer than 16 values).
+        // end <= n = the shorter length.
+        total += q[l..end]
+            .iter()
+            .zip(&u[l..end])
+            .map(|(&x, &c)| f64::from(x) * f64::from(c))
+            .sum::<f64>();
+        start = end;
+    }
+    total
+}
+
+/// [`code_dot`] with AVX2 and FMA: 8 codes widened to f32 per step, four independent FMA
+/// accumulators (32 lanes: at most 32 terms per f32 lane within a block, inside [`SLACK`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn code_dot_avx2(q: &[f32], u: &[u8]) -> f64 {
+    use std::arch::x86_64::*;
+    let n = q.len().min(u.len());
+    let (qp, up) = (q.as_ptr(), u.as_ptr());
+    let mut total = 0.0f64;
+    let mut start = 0;
+    while start < n {
+        let end = (start + DOT_BLOCK).min(n);
+        let mut acc = [_mm256_setzero_ps(); 4];
+        let mut l = start;
+        while l + 32 <= end {
+            // The codes stream from memory: ask for them well ahead (a hint: no fault past the end).
+            _mm_prefetch::<_MM_HINT_T0>(up.wrapping_add(l + PREFETCH).cast());
+            for (j, a) in acc.iter_mut().enumerate() {
+                let off = l + 8 * j;
+                // SAFETY: off + 8 <= l + 32 <= end <= n, the length of both slices: the 8 codes
+                // and 8 query values read are in bounds (unaligned loads).
+                let (c, x) =
+                    unsafe { (_mm_loadl_epi64(up.add(off).cast()), _mm256_loadu_ps(qp.add(off))) };
+                *a = _mm256_fmadd_ps(x, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(c)), *a);
+            }
+            l += 32;
+        }
+        // Then 8 at a time (dims that are not a multiple of 32).
+        while l + 8 <= end {
+            // SAFETY: l + 8 <= end <= n, as above.
+            let (c, x) = unsafe { (_mm_loadl_epi64(up.add(l).cast()), _mm256_loadu_ps(qp.add(l))) };
+            acc[0] = _mm256_fmadd_ps(x, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(c)), acc[0]);
+            l += 8;
+        }
+        let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+        let mut lanes = [0.0f32; 8];
+        // SAFETY: `lanes` is 8 f32 = 32 bytes (unaligned store).
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), sum) };
+        total += lanes.iter().map(|&v| f64::from(v)).sum::<f64>();
+        // The tail of the last block (fewer than 8 values).
         // end <= n = the shorter length.
         total += q[l..end]
             .iter()
@@ -696,6 +754,39 @@ mod tests {
         let qs: Vec<Query<'_>> =
             queries.iter().zip(ends).map(|(q, &end)| Query { values: q, end }).collect();
         knn_screened_as(integer, &qs, m, &norms, &codes, k, f64::INFINITY, allowed)
+    }
+
+    /// Every code-dot kernel this CPU has agrees with the exact sum within the screen's slack,
+    /// for lengths around the kernels' steps and blocks.
+    #[test]
+    fn the_code_dot_kernels_agree_with_the_exact_sum() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for n in [0, 1, 7, 8, 9, 31, 32, 33, 63, 64, 65, 1023, 1024, 1025, 3000, 50_176] {
+            let q: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let u: Vec<u8> = (0..n).map(|_| rng.random_range(0..=255u8)).collect();
+            let exact: f64 = q.iter().zip(&u).map(|(&x, &c)| f64::from(x) * f64::from(c)).sum();
+            let scale: f64 =
+                q.iter().zip(&u).map(|(&x, &c)| f64::from(x.abs()) * f64::from(c)).sum();
+            let mut kernels: Vec<(&str, f64)> = vec![("dispatched", code_dot(&q, &u))];
+            #[cfg(target_arch = "x86_64")]
+            {
+                let cpu = dejavu_simd::features();
+                if cpu.avx2 && cpu.fma {
+                    // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                    kernels.push(("avx2", unsafe { code_dot_avx2(&q, &u) }));
+                }
+                if cpu.avx512f {
+                    // SAFETY: the CPU supports AVX-512F, checked just above.
+                    kernels.push(("avx512", unsafe { code_dot_avx512(&q, &u) }));
+                }
+            }
+            for (name, got) in kernels {
+                assert!(
+                    (got - exact).abs() <= SLACK * scale + 1e-9,
+                    "{name}, length {n}: {got} against {exact}"
+                );
+            }
+        }
     }
 
     #[test]
