@@ -12,7 +12,7 @@
 #     keeps the real mapper up, and QUERIES query_seq round trips are timed from Python, then from
 #     the Rust client (example `query_rtt`), then the mapper's own parts of an answer are timed in
 #     one process on a copy of its map file (example `mapper_parts`: the search as the mapper
-#     calls it and on one thread, the screen's dot-product kernels, the stage summaries), and the
+#     calls it and on one thread, the stage summaries the mapper builds for every reply), and the
 #     mapper's own Search stage is read from `dejavu stats`; once over the whole Corridor (222
 #     frames of pool5, 50176-d) and once over its first 40 frames.
 # Every block prints the load average: other work on the machine shows in the tails.
