@@ -117,6 +117,9 @@
 // `dejavu_closure.matcher`: the single-frame distance threshold (`mapper.matcher = "single"`).
 #define DEJAVU_MATCHER_SINGLE 2
 
+// `dejavu_closure.match_session` when no place was matched.
+#define DEJAVU_NO_SESSION UINT32_MAX
+
 // A connection to one running pipeline (one `system.prefix`). Opaque: created by
 // `dejavu_connect`, released by `dejavu_close`.
 typedef struct dejavu_client dejavu_client;
@@ -162,6 +165,13 @@ typedef struct dejavu_closure {
     uint64_t sent_ns;
     // The descriptor layer the map is built on (e.g. `"pool5"`).
     char layer[DEJAVU_TEXT_CAPACITY];
+    // The map session of the query frame (its id in the map's session table).
+    uint32_t query_session;
+    // The map session of the matched place; `DEJAVU_NO_SESSION` when there was none.
+    uint32_t match_session;
+    // 1 when the matched place is of another session than the query frame (a place seen in
+    // an earlier run), else 0.
+    uint32_t cross_session;
 } dejavu_closure;
 
 // One answer of a query: a stored frame and its distance to the query.

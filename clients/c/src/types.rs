@@ -76,7 +76,17 @@ pub struct DejavuClosure {
     pub sent_ns: u64,
     /// The descriptor layer the map is built on (e.g. `"pool5"`).
     pub layer: [c_char; DEJAVU_TEXT_CAPACITY],
+    /// The map session of the query frame (its id in the map's session table).
+    pub query_session: u32,
+    /// The map session of the matched place; `DEJAVU_NO_SESSION` when there was none.
+    pub match_session: u32,
+    /// 1 when the matched place is of another session than the query frame (a place seen in
+    /// an earlier run), else 0.
+    pub cross_session: u32,
 }
+
+/// `dejavu_closure.match_session` when no place was matched.
+pub const DEJAVU_NO_SESSION: u32 = u32::MAX;
 
 /// One answer of a query: a stored frame and its distance to the query.
 #[repr(C)]
@@ -174,6 +184,9 @@ impl From<&LoopClosure> for DejavuClosure {
             frame_sent_ns: c.frame_sent_ns,
             sent_ns: c.sent_ns,
             layer: text(c.layer.as_str()),
+            query_session: c.query_session,
+            match_session: c.match_session,
+            cross_session: u32::from(c.cross_session()),
         }
     }
 }
@@ -270,6 +283,7 @@ mod tests {
     #[test]
     fn constants_equal_the_protocol_s() {
         assert_eq!(DEJAVU_NO_SEQ, dejavu_protocol::NO_SEQ);
+        assert_eq!(DEJAVU_NO_SESSION, dejavu_protocol::NO_SESSION);
         assert_eq!(DEJAVU_MATCHER_SEQUENCE, matcher::SEQUENCE);
         assert_eq!(DEJAVU_MATCHER_SINGLE, matcher::SINGLE);
         for code in decision::ALL {

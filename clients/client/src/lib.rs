@@ -37,8 +37,8 @@ use dejavu_protocol::ports::{
     AckSubscriber, ClosureSubscriber, IpcListener, IpcNotifier, QueryClient,
 };
 pub use dejavu_protocol::{
-    ConfigFileError, Endpoint, LoopClosure, MapAck, MapStats, Match, ResponseHeader, StageStat,
-    decision,
+    ConfigFileError, Endpoint, LoopClosure, MapAck, MapStats, Match, NO_SEQ, NO_SESSION,
+    ResponseHeader, StageStat, decision,
 };
 use dejavu_protocol::{Ports, PortsError, ProtocolError, QueryHeader, QueryKind, now_ns, status};
 

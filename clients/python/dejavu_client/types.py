@@ -39,6 +39,20 @@ class Closure:
     frame_sent_ns: int
     sent_ns: int
     layer: str
+    #: The map session of the query frame (its id in the map's session table).
+    query_session: int = 0
+    #: The map session of the matched place; ``None`` when there was none.
+    match_session: int | None = None
+
+    @property
+    def cross_session(self) -> bool:
+        """Whether the matched place is of another map session than the query frame (a place
+        seen in an earlier run)."""
+        return (
+            self.match_seq is not None
+            and self.match_session is not None
+            and self.match_session != self.query_session
+        )
 
     @property
     def accepted(self) -> bool:
@@ -71,6 +85,8 @@ class Closure:
             frame_sent_ns=c.frame_sent_ns,
             sent_ns=c.sent_ns,
             layer=c.layer.text(),
+            query_session=c.query_session,
+            match_session=None if c.match_session == wire.NO_SESSION else c.match_session,
         )
 
 

@@ -18,6 +18,8 @@ from pathlib import Path
 PROTOCOL_VERSION = 4
 #: "No seq" (``dejavu_protocol::NO_SEQ``).
 NO_SEQ = 2**64 - 1
+#: "No session" (``dejavu_protocol::NO_SESSION``): a closure's ``match_session`` with no place.
+NO_SESSION = 2**32 - 1
 #: Flag bit: the last message of a finite stream.
 FLAG_END_OF_STREAM = 1
 #: Ack flag bits (``dejavu_protocol::ACK_*``).
@@ -189,13 +191,13 @@ class LoopClosure(_Wire):
         ("z", f32),
         ("support_z", f32),
         ("matcher", u32),
-        ("_pad", u32),
+        ("query_session", u32),
         ("query_stamp_ns", u64),
         ("match_stamp_ns", u64),
         ("frame_sent_ns", u64),
         ("sent_ns", u64),
         ("layer", Name),
-        ("_pad2", u32),
+        ("match_session", u32),
     ]
 
 
@@ -307,6 +309,7 @@ def _constants() -> dict:
     return {
         "PROTOCOL_VERSION": PROTOCOL_VERSION,
         "NO_SEQ": NO_SEQ,
+        "NO_SESSION": NO_SESSION,
         "FLAG_END_OF_STREAM": FLAG_END_OF_STREAM,
         "ACK_DURABLE": ACK_DURABLE,
         "ACK_DUPLICATE": ACK_DUPLICATE,

@@ -4,7 +4,10 @@
 //!
 //! - `"sequence"`: the online sequence matcher (dejavu-sequence) fed, in seq order, each
 //!   stored frame's exact distance row to the map's places older than the exclusion window
-//!   (`Map::distance_rows`, one pass over the map per batch). Each frame feeds the matcher
+//!   within its session, and every place of the earlier sessions (`Map::distance_rows`, one
+//!   pass over the map per batch). The first frame of a session starts the matcher's history
+//!   afresh (`SequenceMatcher::reset`): a session is a new traversal, so its decisions do not
+//!   depend on the frames of the session before it. Each frame feeds the matcher
 //!   once: a replayed duplicate gets the decision recorded when it was first fed. A restarted
 //!   mapper rebuilds the matcher's state by replaying the last `mapper.replay_frames` frames of
 //!   the map before it serves ([`Rule::restore`]).
@@ -15,7 +18,7 @@ use std::collections::VecDeque;
 
 use dejavu_config::{MapperConfig, MatcherKind};
 use dejavu_index::{Map, MapError};
-use dejavu_protocol::{LoopClosure, NO_SEQ, PROTOCOL_VERSION, decision, matcher};
+use dejavu_protocol::{LoopClosure, NO_SEQ, NO_SESSION, PROTOCOL_VERSION, decision, matcher};
 use dejavu_sequence::{Decision, SeqError, SequenceMatcher, Status};
 
 /// Frames replayed per pass over the map when the state is rebuilt.
@@ -43,6 +46,9 @@ pub struct SequenceState {
     matcher: SequenceMatcher,
     /// The seq of the last frame fed to the matcher.
     last_fed: Option<u64>,
+    /// The session of the last frame fed: a frame of another session starts the matcher's
+    /// history afresh (a new traversal: no line continues across sessions).
+    last_session: Option<u32>,
     /// Decisions of the latest frames fed (seq increasing), for the duplicates replayed to a
     /// restarted mapper: at most `keep`.
     recent: VecDeque<LoopClosure>,
@@ -58,6 +64,7 @@ impl Rule {
             MatcherKind::Sequence => Rule::Sequence(Box::new(SequenceState {
                 matcher: SequenceMatcher::new(cfg.sequence)?,
                 last_fed: None,
+                last_session: None,
                 recent: VecDeque::new(),
                 keep: keep.max(1),
             })),
@@ -99,7 +106,7 @@ impl Rule {
                 Ok(seqs
                     .iter()
                     .zip(nearest)
-                    .map(|(&seq, m)| Some(single(seq, m, *threshold)))
+                    .map(|(&seq, m)| Some(single(map, seq, m, *threshold)))
                     .collect())
             }
             Rule::Sequence(st) => {
@@ -133,6 +140,11 @@ impl SequenceState {
         let rows = map.distance_rows(seqs, exclude_window)?;
         let mut out = Vec::with_capacity(seqs.len());
         for (&seq, row) in seqs.iter().zip(&rows) {
+            let session = map.session_of(seq).map(|s| s.id);
+            if self.last_session.is_some() && session != self.last_session {
+                self.matcher.reset();
+            }
+            self.last_session = session;
             let d = self.matcher.push(row)?;
             self.last_fed = Some(seq);
             let c = sequence(map, seq, &d);
@@ -162,8 +174,13 @@ pub fn status_code(s: Status) -> u32 {
     }
 }
 
+/// The id of the session `seq` belongs to (0 in a map without sessions).
+fn session_id(map: &Map, seq: u64) -> u32 {
+    map.session_of(seq).map_or(0, |s| s.id)
+}
+
 /// A frame with no place to compare with (every earlier frame inside the exclusion window).
-fn nothing_to_match(seq: u64, matcher: u32) -> LoopClosure {
+fn nothing_to_match(map: &Map, seq: u64, matcher: u32) -> LoopClosure {
     LoopClosure {
         version: PROTOCOL_VERSION,
         status: decision::INSIDE_EXCLUSION_WINDOW,
@@ -171,6 +188,8 @@ fn nothing_to_match(seq: u64, matcher: u32) -> LoopClosure {
         match_seq: NO_SEQ,
         log_expected_false: f64::INFINITY,
         matcher,
+        query_session: session_id(map, seq),
+        match_session: NO_SESSION,
         ..Default::default()
     }
 }
@@ -178,7 +197,7 @@ fn nothing_to_match(seq: u64, matcher: u32) -> LoopClosure {
 /// The message of a sequence matcher decision for stored frame `seq`: its row's positions are
 /// the map's insertion indices.
 pub fn sequence(map: &Map, seq: u64, d: &Decision) -> LoopClosure {
-    let Some(c) = d.best else { return nothing_to_match(seq, matcher::SEQUENCE) };
+    let Some(c) = d.best else { return nothing_to_match(map, seq, matcher::SEQUENCE) };
     let place = map.record_at(c.index);
     LoopClosure {
         version: PROTOCOL_VERSION,
@@ -195,13 +214,20 @@ pub fn sequence(map: &Map, seq: u64, d: &Decision) -> LoopClosure {
         support_z: c.support_z as f32,
         matcher: matcher::SEQUENCE,
         match_stamp_ns: place.map_or(0, |r| r.timestamp_ns),
+        query_session: session_id(map, seq),
+        match_session: place.map_or(NO_SESSION, |r| r.session),
         ..Default::default()
     }
 }
 
 /// The message of the single-frame rule for stored frame `seq` and its nearest older frame.
-fn single(seq: u64, nearest: Option<dejavu_index::Match>, threshold: f32) -> LoopClosure {
-    let Some(m) = nearest else { return nothing_to_match(seq, matcher::SINGLE) };
+fn single(
+    map: &Map,
+    seq: u64,
+    nearest: Option<dejavu_index::Match>,
+    threshold: f32,
+) -> LoopClosure {
+    let Some(m) = nearest else { return nothing_to_match(map, seq, matcher::SINGLE) };
     let accepted = m.distance <= threshold;
     LoopClosure {
         version: PROTOCOL_VERSION,
@@ -214,6 +240,8 @@ fn single(seq: u64, nearest: Option<dejavu_index::Match>, threshold: f32) -> Loo
         length: 1,
         matcher: matcher::SINGLE,
         match_stamp_ns: m.timestamp_ns,
+        query_session: session_id(map, seq),
+        match_session: session_id(map, m.seq),
         ..Default::default()
     }
 }
@@ -293,6 +321,58 @@ mod tests {
             all(&mut restarted, &map, &(100..120).collect::<Vec<_>>()),
             want[100..].to_vec()
         );
+    }
+
+    /// The route of [`route`] stored as two sessions: "a" drives it once (seqs 0..60), "b"
+    /// drives it again (its frame i stored as seq 60 + i).
+    fn two_sessions() -> Map {
+        let one = route();
+        let mut m = Map::new(one.spec().clone()).expect("map");
+        m.start_session("a", 0).expect("a");
+        for r in one.records().take(60) {
+            m.append(r.seq, r.timestamp_ns, r.descriptor).expect("append");
+        }
+        m.start_session("b", 1).expect("b");
+        for r in one.records().skip(60) {
+            m.append(r.seq, r.timestamp_ns, r.descriptor).expect("append");
+        }
+        m
+    }
+
+    #[test]
+    fn a_session_starts_the_matcher_afresh_and_sees_the_whole_earlier_session() {
+        let map = two_sessions();
+        let w = 108; // more than a session: inside one, nothing may be matched
+        let seqs: Vec<u64> = (0..120).collect();
+        let mut rule = Rule::new(&cfg("sequence"), 256).expect("rule");
+        let got: Vec<LoopClosure> = rule
+            .decide(&map, &seqs, w)
+            .expect("decide")
+            .into_iter()
+            .map(|c| c.expect("known"))
+            .collect();
+        assert!(got[..60].iter().all(|c| c.status == decision::INSIDE_EXCLUSION_WINDOW));
+        let closed: Vec<&LoopClosure> = got[60..].iter().filter(|c| c.is_accepted()).collect();
+        assert!(closed.len() >= 30, "b closes on a: {} of 60", closed.len());
+        assert!(closed.iter().all(|c| c.match_seq + 60 == c.query_seq), "{closed:?}");
+        // b's decisions do not depend on a's frames: a fresh matcher fed b's rows alone
+        // decides the same
+        let mut fresh = SequenceMatcher::new(cfg("sequence").sequence).expect("matcher");
+        let rows = map.distance_rows(&seqs[60..], w).expect("rows");
+        for (c, row) in got[60..].iter().zip(&rows) {
+            let d = fresh.push(row).expect("push");
+            assert_eq!(*c, sequence(&map, c.query_seq, &d));
+        }
+        // the single-frame rule sees the whole earlier session too
+        let mut single = Rule::new(&cfg("single"), 8).expect("rule");
+        let s = single.decide(&map, &[59, 60], w).expect("decide");
+        assert_eq!(s[0].map(|c| c.status), Some(decision::INSIDE_EXCLUSION_WINDOW));
+        assert_eq!(s[1].map(|c| c.match_seq), Some(0));
+        assert!(
+            s[1].is_some_and(|c| c.cross_session() && (c.query_session, c.match_session) == (1, 0))
+        );
+        assert!(s[0].is_some_and(|c| !c.cross_session() && c.match_session == NO_SESSION));
+        assert!(closed.iter().all(|c| c.cross_session()));
     }
 
     #[test]

@@ -43,7 +43,9 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use dejavu_config::{Config, MatcherKind};
-use dejavu_index::{DurableMap, FlushPolicy, IndexOptions, MapFile, MapFormat, MapSpec};
+use dejavu_index::{
+    DurableMap, FlushPolicy, IndexOptions, MapFile, MapFormat, MapSpec, Session, UNNAMED_SESSION,
+};
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
     ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, DescriptorHeader, EXIT_PERMANENT,
@@ -172,12 +174,51 @@ struct Mapper {
     pending: Vec<Pending>,
     /// The loop-closure rule and its state.
     rule: loops::Rule,
+    /// The session this run's frames are stored in: frame `n` of the source is stored as seq
+    /// `session.seq_base + n` (acks speak the source's numbering). `None` until the map exists.
+    session: Option<Session>,
 }
 
 /// A frame stored in the map whose loop test has not run yet.
 struct Pending {
     h: DescriptorHeader,
     recv: u64,
+    /// Its seq in the map (the session's first seq plus the frame's).
+    seq: u64,
+}
+
+/// Now, in ns since the Unix epoch.
+fn unix_ns_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+/// The session this run stores its frames in (`mapper.session`, docs/MAPFILE.md, Sessions):
+/// the map's last session when it has that name (a restarted mapper continues it) or when no
+/// name is configured; a new session otherwise (named `unnamed` when no name is configured).
+/// A name of an earlier session is refused: a session's frames are contiguous in the map.
+fn enter_session(dm: &mut DurableMap, cfg: &Config) -> Result<Session> {
+    let file = cfg.mapper.map_file.display();
+    let want = cfg.mapper.session.as_deref();
+    let last = dm.map().current_session().cloned();
+    if let Some(s) = last.filter(|s| want.is_none_or(|w| w == s.name)) {
+        info!(session = %s.name, id = s.id, first_seq = s.seq_base, "continuing the map's last session");
+        return Ok(s);
+    }
+    let name = want.unwrap_or(UNNAMED_SESSION);
+    if let Some(o) = dm.map().sessions().iter().find(|o| o.name == name) {
+        return Err(permanent(format!(
+            "map file {file}: session '{name}' is its session {} of {}, not the last one, and a session's frames are contiguous: give this run another name (dejavu up --session NAME, or mapper.session)",
+            o.id,
+            dm.map().sessions().len()
+        )));
+    }
+    let s = dm
+        .start_session(name, unix_ns_now())
+        .map_err(|e| anyhow!("map file {file}: starting session '{name}': {e}"))?;
+    info!(session = %s.name, id = s.id, first_seq = s.seq_base, "new session");
+    Ok(s)
 }
 
 /// The map's search (`mapper.index`, the graph's default parameters).
@@ -223,6 +264,12 @@ fn open_existing(cfg: &Config) -> Result<Option<DurableMap>> {
     info!("{report}");
     log_index(&dm);
     Ok(Some(dm))
+}
+
+/// The highest seq of `session` in the map, in the session's own numbering (its frame number).
+fn session_last(dm: &DurableMap, session: &Session) -> Option<u64> {
+    let (_, last) = dm.map().seq_range()?;
+    last.checked_sub(session.seq_base)
 }
 
 /// The configured loop-closure rule, its state rebuilt from the stored map (the sequence
@@ -288,6 +335,11 @@ fn run(config: &Path) -> Result<()> {
             cfg.mapper.layer
         )));
     }
+    let mut map = map;
+    let session = match map.as_mut() {
+        Some(dm) => Some(enter_session(dm, &cfg)?),
+        None => None,
+    };
     let rule = start_rule(&cfg, map.as_ref())?;
     let ports = Ports::new(&cfg.endpoint(), "dejavu-mapper")?;
     let sub = ports.descriptor_subscriber()?;
@@ -312,6 +364,7 @@ fn run(config: &Path) -> Result<()> {
         gap_logged: None,
         pending: Vec::new(),
         rule,
+        session,
         cfg: cfg.clone(),
     };
     let ws = ports.waitset()?;
@@ -324,6 +377,7 @@ fn run(config: &Path) -> Result<()> {
         matcher = ?cfg.mapper.matcher,
         threshold = ?cfg.mapper.threshold,
         exclude_window = cfg.mapper.exclude_window,
+        session = m.session.as_ref().map_or(cfg.mapper.session.as_deref().unwrap_or("(at the first frame)"), |s| s.name.as_str()),
         flush = %cfg.mapper.flush,
         index = %cfg.mapper.index,
         approximate = m.map.as_ref().is_some_and(|d| d.map().is_approximate()),
@@ -386,9 +440,9 @@ type ActiveRequest<'a> = iceoryx2::active_request::ActiveRequest<
 >;
 
 impl Mapper {
-    /// The highest seq in the map.
+    /// The highest seq of this run's session, in the source's numbering (what acks carry).
     fn last_seq(&self) -> Option<u64> {
-        self.map.as_ref().and_then(|d| d.map().seq_range()).map(|(_, l)| l)
+        session_last(self.map.as_ref()?, self.session.as_ref()?)
     }
 
     fn send_ack(&self, seq: u64, flags: u32, generation: u32) -> Result<()> {
@@ -521,9 +575,17 @@ impl Mapper {
             .with_context(|| format!("map file {}", self.cfg.mapper.map_file.display()))?;
             info!("{report}");
             log_index(&dm);
+            let mut dm = dm;
+            self.session = Some(enter_session(&mut dm, &self.cfg)?);
             self.model = spec.model;
             self.map = Some(dm);
         }
+        let base = self.session.as_ref().map_or(0, |s| s.seq_base);
+        let Some(seq) = base.checked_add(h.seq) else {
+            self.rejected += 1;
+            warn!(seq = h.seq, base, "descriptor rejected: its seq overflows the session's");
+            return Ok(false);
+        };
         let Some(dm) = self.map.as_mut() else { return Ok(false) };
         if h.model.as_str() != self.model {
             self.rejected += 1;
@@ -533,26 +595,27 @@ impl Mapper {
             );
             return Ok(false);
         }
-        if let Some(stored) = dm.map().get(h.seq) {
+        if let Some(stored) = dm.map().get(seq) {
             let d = distance(stored.descriptor, payload);
             if d > SAME_FRAME_DISTANCE {
                 return Err(permanent(format!(
-                    "map file {} already holds seq {} with another image's descriptor (distance {d:.3}): \
-                     this source is not the traversal stored in the map, and its frames would all be \
-                     dropped as duplicates; give this run a new mapper.map_file (or run the same \
-                     source again to continue the stored traversal)",
+                    "map file {} already holds frame {} of session '{}' (seq {seq}) with another image's descriptor (distance {d:.3}): \
+                     this source is not the traversal stored in the map under that session, and its frames would all be \
+                     dropped as duplicates; give this run a new session (dejavu up --session NAME) or \
+                     a new mapper.map_file (or run the same source again to continue the session)",
                     self.cfg.mapper.map_file.display(),
-                    h.seq
+                    h.seq,
+                    self.session.as_ref().map_or(UNNAMED_SESSION, |s| s.name.as_str()),
                 )));
             }
             debug!(seq = h.seq, "already in the map (replayed); not appended again, tested again");
             self.duplicates += 1;
             self.ack(h, ACK_DUPLICATE | ACK_DURABLE)?;
-            self.pending.push(Pending { h: *h, recv });
+            self.pending.push(Pending { h: *h, recv, seq });
             return Ok(true);
         }
         let last = dm.map().seq_range().map(|(_, l)| l);
-        if last.is_some_and(|l| h.seq < l) {
+        if last.is_some_and(|l| seq < l) {
             // below the map's end but never stored: the source skipped it when the map was
             // written; records are in seq order, so it cannot be appended now
             self.rejected += 1;
@@ -567,7 +630,7 @@ impl Mapper {
         }
         let Some(dm) = self.map.as_mut() else { return Ok(false) };
         let t0 = now_ns();
-        if let Err(e) = dm.insert(h.seq, h.stamp_ns, payload) {
+        if let Err(e) = dm.insert(seq, h.stamp_ns, payload) {
             self.rejected += 1;
             warn!("descriptor seq {} not stored: {e}", h.seq);
             if matches!(e, dejavu_index::InsertError::File(_)) {
@@ -577,13 +640,14 @@ impl Mapper {
         }
         let t1 = now_ns();
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
-        // seqs between this frame and the one before it (or the map's end) the source skipped
+        // seqs between this frame and the one before it (or the session's end) the source skipped
+        let last = last.and_then(|l| l.checked_sub(base));
         let after = [h.prev_seq, last.unwrap_or(NO_SEQ)].into_iter().filter(|&s| s != NO_SEQ).max();
         self.skipped += after.map_or(h.seq, |a| h.seq.saturating_sub(a + 1));
         let durable =
             if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
         self.ack(h, durable)?;
-        self.pending.push(Pending { h: *h, recv });
+        self.pending.push(Pending { h: *h, recv, seq });
         Ok(true)
     }
 
@@ -595,7 +659,7 @@ impl Mapper {
             return Ok(());
         }
         let Some(dm) = self.map.as_ref() else { return Ok(()) };
-        let seqs: Vec<u64> = pending.iter().map(|p| p.h.seq).collect();
+        let seqs: Vec<u64> = pending.iter().map(|p| p.seq).collect();
         let t1 = now_ns();
         let found = self.rule.decide(dm.map(), &seqs, self.cfg.mapper.exclude_window);
         let search_ns = now_ns().saturating_sub(t1);
@@ -617,8 +681,9 @@ impl Mapper {
                             .map_err(|e| anyhow!("closure publish: {e:?}"))?;
                         self.closures += 1;
                         info!(
-                            query = h.seq,
+                            query = p.seq,
                             matched = c.match_seq,
+                            cross_session = c.cross_session(),
                             distance = c.distance,
                             confidence = c.confidence,
                             "loop closure"
@@ -630,14 +695,14 @@ impl Mapper {
                             .map_err(|e| anyhow!("candidate publish: {e:?}"))?;
                         self.candidates += 1;
                         any_candidate = true;
-                        debug!(query = h.seq, matched = ?c.matched(), status = c.status_name(), "no loop closure");
+                        debug!(query = p.seq, matched = ?c.matched(), status = c.status_name(), "no loop closure");
                     }
                 }
                 Ok(None) => debug!(
-                    seq = h.seq,
+                    seq = p.seq,
                     "replayed frame decided before the remembered window: not fed to the matcher again"
                 ),
-                Err(e) => warn!("loop test for seq {}: {e}", h.seq),
+                Err(e) => warn!("loop test for seq {}: {e}", p.seq),
             }
             let done = now_ns();
             self.hist.record_ns(Stage::Search, search_ns);

@@ -153,8 +153,16 @@ pub struct MapperConfig {
     /// refused naming the file. Absent: the layer's raw output.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub projection: Option<String>,
-    /// Frames just before the query that may not be matched (the same rule as `dejavu eval`).
+    /// Frames just before the query that may not be matched (the same rule as `dejavu eval`),
+    /// within the query's own session: a place of another session is always a candidate.
     pub exclude_window: u64,
+    /// The session the mapper stores this run's frames in (docs/MAPFILE.md, Sessions): the map's
+    /// last session when it has this name (a restart continues it), else a new one; a name of
+    /// an earlier session is refused. Absent: the map's last session, or a new one named
+    /// `unnamed` in a map that has none. `dejavu up` sets it (`--session`, default the start
+    /// time in UTC). 1-64 bytes of ASCII letters, digits and `-_.:+@`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session: Option<String>,
     /// Which rule decides loop closures: "sequence" (the online sequence matcher, decisions
     /// calibrated on the map itself; `[mapper.sequence]`) or "single" (a frame's nearest
     /// neighbour under `threshold`).

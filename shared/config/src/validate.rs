@@ -111,6 +111,9 @@ impl Config {
         if let Err(e) = mp.sequence.validate() {
             return Err(self.invalid(sequence_key(e.key), e.to_string()));
         }
+        if let Some(Err(e)) = mp.session.as_deref().map(dejavu_index::validate_session_name) {
+            return Err(self.invalid("mapper.session", e.to_string()));
+        }
         if mp.replay_frames == Some(0) {
             return Err(self.invalid(
                 "mapper.replay_frames",
@@ -177,6 +180,8 @@ mod tests {
             ("threshold = 1.0", "matcher = \"single\"", "mapper.threshold"),
             ("threshold = 1.0", "matcher = \"seqslam\"", "matcher"),
             ("threshold = 1.0", "replay_frames = 0", "mapper.replay_frames"),
+            ("threshold = 1.0", "threshold = 1.0\nsession = \"a b\"", "mapper.session"),
+            ("threshold = 1.0", "threshold = 1.0\nsession = \"\"", "mapper.session"),
             ("threshold = 1.0", "[mapper.sequence]\nlength = 0", "mapper.sequence.length"),
             (
                 "threshold = 1.0",

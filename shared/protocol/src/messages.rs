@@ -530,7 +530,8 @@ pub struct LoopClosure {
     pub version: u32,
     /// One of [`decision`].
     pub status: u32,
-    /// The stored frame the decision is about.
+    /// The stored frame the decision is about (its seq in the map: its session's first seq
+    /// plus its frame number in the session's traversal).
     pub query_seq: u64,
     /// The matched (or best rejected) place's seq; [`NO_SEQ`] when there was none.
     pub match_seq: u64,
@@ -560,8 +561,9 @@ pub struct LoopClosure {
     pub support_z: f32,
     /// One of [`matcher`].
     pub matcher: u32,
-    /// Zero (alignment).
-    pub _pad: u32,
+    /// The map session the query frame belongs to (its id in the map's session table:
+    /// `dejavu map info`).
+    pub query_session: u32,
     /// The query frame's timestamp ([`FrameHeader::stamp_ns`]).
     pub query_stamp_ns: u64,
     /// The matched frame's timestamp.
@@ -572,9 +574,13 @@ pub struct LoopClosure {
     pub sent_ns: u64,
     /// The layer the map holds.
     pub layer: Name,
-    /// Zero (alignment).
-    pub _pad2: u32,
+    /// The map session of the matched (or best rejected) place; [`NO_SESSION`] when there was
+    /// none. Another than `query_session`: a closure across sessions ([`LoopClosure::cross_session`]).
+    pub match_session: u32,
 }
+
+/// [`LoopClosure::match_session`] when no place was matched.
+pub const NO_SESSION: u32 = u32::MAX;
 
 impl LoopClosure {
     /// Refuses another [`PROTOCOL_VERSION`].
@@ -592,6 +598,13 @@ impl LoopClosure {
     /// The place matched (or best rejected), `None` when there was none.
     pub fn matched(&self) -> Option<u64> {
         (self.match_seq != NO_SEQ).then_some(self.match_seq)
+    }
+    /// Whether the matched place is of another map session than the query frame (a revisit
+    /// of a place seen in an earlier run).
+    pub fn cross_session(&self) -> bool {
+        self.match_seq != NO_SEQ
+            && self.match_session != NO_SESSION
+            && self.match_session != self.query_session
     }
     /// Checks version, the status and matcher codes and the layer name.
     pub fn validate(&self) -> Result<(), ProtocolError> {
@@ -626,9 +639,11 @@ pub const ACK_DUPLICATE: u32 = 4;
 /// end (`last_seq`) and its predecessor (`prev_seq`) is missing. Ingest rewinds to
 /// `last_seq + 1` (once per `generation`) and sends what followed again.
 pub const ACK_GAP: u32 = 8;
-/// Flag bit of [`MapAck`]: a mapper (re)started; its map ends at `last_seq`. `seq` is that seq
-/// (0 for an empty map) and nothing was stored: the extractor forgets the acks it waited for
-/// and ingest sends everything after `last_seq` again.
+/// Flag bit of [`MapAck`]: a mapper (re)started; its session ends at frame `last_seq`. `seq`
+/// is that frame (0 for an empty session) and nothing was stored: the extractor forgets the
+/// acks it waited for and ingest sends everything after `last_seq` again. (Acks count frames
+/// in the source's traversal, from 0 in each map session; the map stores frame n of a session
+/// as seq `first seq + n`.)
 pub const ACK_RESET: u32 = 16;
 
 /// Sent by the mapper after each descriptor is appended to the map (and after end of stream).

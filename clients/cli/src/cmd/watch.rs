@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::Result;
 use dejavu_client::{Client, LoopClosure, MapAck, Options};
 use dejavu_config::Config;
-use dejavu_protocol::{NO_SEQ, matcher};
+use dejavu_protocol::{NO_SEQ, NO_SESSION, matcher};
 use serde_json::{Value, json};
 
 #[derive(clap::Args)]
@@ -97,6 +97,9 @@ pub fn text_line(c: &LoopClosure) -> String {
     if !c.is_accepted() {
         s.push_str(&format!(" status {}", c.status_name()));
     }
+    if c.cross_session() {
+        s.push_str(&format!(" across sessions {} -> {}", c.query_session, c.match_session));
+    }
     s.push_str(&format!(" (latency {:.2} ms from frame publish)", latency_ms(c)));
     s
 }
@@ -129,6 +132,9 @@ pub fn json_line(c: &LoopClosure) -> Value {
         "sent_ns": c.sent_ns,
         "latency_ms": num(latency_ms(c)),
         "layer": c.layer.as_str(),
+        "query_session": c.query_session,
+        "match_session": if c.match_session == NO_SESSION { Value::Null } else { json!(c.match_session) },
+        "cross_session": c.cross_session(),
     })
 }
 
@@ -169,6 +175,18 @@ mod tests {
             (Some("accepted"), Some("sequence"))
         );
         assert_eq!(j["length"].as_u64(), Some(12));
+        assert_eq!(j["cross_session"].as_bool(), Some(false));
+        let x = LoopClosure { query_session: 1, match_session: 0, ..c };
+        assert!(text_line(&x).contains("across sessions 1 -> 0"), "{}", text_line(&x));
+        let j = json_line(&x);
+        assert_eq!(
+            (
+                j["query_session"].as_u64(),
+                j["match_session"].as_u64(),
+                j["cross_session"].as_bool()
+            ),
+            (Some(1), Some(0), Some(true))
+        );
         let r = LoopClosure {
             status: decision::INSIDE_EXCLUSION_WINDOW,
             query_seq: 3,
@@ -179,6 +197,8 @@ mod tests {
         assert_eq!(text_line(&r), "candidate: frame 3 -> none (inside_exclusion_window)");
         let j = json_line(&r);
         assert!(j["match_seq"].is_null() && j["log_expected_false"].is_null(), "{j}");
+        let r = LoopClosure { match_session: NO_SESSION, ..r };
+        assert!(json_line(&r)["match_session"].is_null());
         assert_eq!(j["kind"].as_str(), Some("candidate"));
         let line = j.to_string();
         assert!(!line.contains('\n'), "one line: {line}");
