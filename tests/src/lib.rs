@@ -58,6 +58,9 @@ impl TestPipeline {
 
     /// As [`TestPipeline::new`], with `mapper` (the loop rule's keys: `exclude_window`,
     /// `matcher`, `[mapper.sequence]`, ...) appended to the `[mapper]` section, which comes last.
+    /// The config names the map session `test` (`mapper.session`), so that every run of a test
+    /// pipeline continues the one session of its map, as a restarted mapper does, unless
+    /// `dejavu up --session NAME` gives another.
     pub fn with_mapper(name: &str, extra_source: &str, mapper: &str) -> Self {
         let dir = tempfile::tempdir().expect("a temporary folder for the test pipeline");
         let root = repo_root();
@@ -78,6 +81,7 @@ backend = "cpu"
 [mapper]
 layer = "pool5"
 map_file = "{map}"
+session = "test"
 {mapper}
 "#,
             ice = root.join("configs/iceoryx2.toml").display(),

@@ -1,8 +1,8 @@
 //! # dejavu
 //!
 //! The user's front door to dejavu: model tools (`models`, `inspect`, `classify`, `describe`,
-//! `bench`), offline evaluation (`eval`, `train-projection`), and the running system (`up`, `watch`, `query`,
-//! `stats`, `profile`). Each subcommand lives in its own module under `cmd/`.
+//! `bench`), offline evaluation (`eval`, `train-projection`), the running system (`up`, `watch`, `query`,
+//! `stats`, `profile`) and its map file (`map info | merge | compact`). Each subcommand lives in its own module under `cmd/`.
 
 mod cmd;
 mod duration;
@@ -45,6 +45,8 @@ enum Command {
     Profile(cmd::profile::Args),
     /// ROS 2 bags: `bag info FILE` lists the image topics with message counts.
     Bag(cmd::bag::Args),
+    /// Map files offline: `map info FILE`, `map merge A B --out C`, `map compact FILE`.
+    Map(cmd::map::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -63,6 +65,7 @@ fn main() -> std::process::ExitCode {
         Command::Stats(a) => cmd::stats::run(a),
         Command::Profile(a) => cmd::profile::run(a),
         Command::Bag(a) => cmd::bag::run(a),
+        Command::Map(a) => cmd::map::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

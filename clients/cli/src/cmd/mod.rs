@@ -6,6 +6,7 @@ pub mod classify;
 pub mod describe;
 pub mod eval;
 pub mod inspect;
+pub mod map;
 pub mod models;
 pub mod profile;
 pub mod query;

@@ -1,5 +1,8 @@
-//! `dejavu up --config FILE`: starts ingest, extractor and mapper as separate OS processes
-//! (binaries beside the `dejavu` executable), supervises them and prints a summary.
+//! `dejavu up --config FILE [--session NAME]`: starts ingest, extractor and mapper as separate
+//! OS processes (binaries beside the `dejavu` executable), supervises them and prints a summary.
+//! The run's frames go into the map session `--session` names (default: the start time in
+//! UTC), passed to the mapper as `mapper.session` in the effective config, so that a restarted
+//! mapper continues the same session.
 //!
 //! Start: one pipeline per `system.prefix` (a lock in the private runtime folder, [`lock`]);
 //! resources of dead iceoryx2 nodes and run folders of a killed supervisor are removed; the
@@ -40,14 +43,65 @@ pub struct Args {
     /// Print each loop closure as it arrives.
     #[arg(long)]
     pub print_closures: bool,
+    /// The map session this run stores its frames in (docs/MAPFILE.md, Sessions): the map's
+    /// last session when it has this name (the run continues it), else a new session. Default:
+    /// `mapper.session` when the config sets it, else the start time in UTC
+    /// (e.g. 2026-12-24T01:23:45Z), so that every run is a session of its own. 1-64 bytes of
+    /// ASCII letters, digits and `-_.:+@`.
+    #[arg(long, value_name = "NAME")]
+    pub session: Option<String>,
+}
+
+/// `t` (seconds since the Unix epoch) as a UTC time stamp `YYYY-MM-DDTHH:MM:SSZ`.
+pub fn utc_stamp(t: u64) -> String {
+    let (days, secs) = (t / 86_400, t % 86_400);
+    // days since 1970-01-01 to a civil date (Howard Hinnant's algorithm)
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        secs / 3600,
+        secs % 3600 / 60,
+        secs % 60
+    )
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let cfg = Config::load(&a.config)?;
+    let mut cfg = Config::load(&a.config)?;
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let session = a.session.or(cfg.mapper.session.take()).unwrap_or_else(|| utc_stamp(now));
+    cfg.mapper.session = Some(session.clone());
+    cfg.validate().map_err(|e| anyhow::anyhow!("--session {session:?}: {e}"))?;
     let s = supervise(cfg, &Options { print_closures: a.print_closures, backend: None })?;
     print!("{}", s.render());
     if s.interrupted {
         eprintln!("stopped by signal");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::utc_stamp;
+
+    #[test]
+    fn utc_stamps_are_civil_dates() {
+        assert_eq!(utc_stamp(0), "1970-01-01T00:00:00Z");
+        assert_eq!(utc_stamp(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(utc_stamp(1_798_075_425), "2026-12-24T01:23:45Z");
+        assert!(dejavu_config::Config::parse(
+            &format!("[source]\nfolders = [\"f\"]\n[model]\nlayers = [\"l\"]\n[mapper]\nlayer = \"l\"\nmap_file = \"m\"\nexclude_window = 1\nsession = \"{}\"\n", utc_stamp(1_798_075_425)),
+            std::path::Path::new("a.toml")
+        )
+        .is_ok());
+    }
 }
