@@ -1,0 +1,277 @@
+//! Multi-session maps with the real processes (docs/MAPFILE.md, Sessions): two `dejavu up` runs
+//! on one map file, `--session a` over Corridor's reference folder then `--session b` over its
+//! query folder. The records carry their sessions, session b's frames are stored after session
+//! a's (the seqs of one stream of both), its closures are flagged as across sessions, and its
+//! first frames are judged against the whole of session a (the exclusion window applies within
+//! a session only), so an early query frame closes on the start of the reference run. Then
+//! `dejavu map info`, `compact` and `merge` on that map, a session name reused out of turn, a
+//! bad session name, and a map file of the previous format version.
+
+use std::io::Read;
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use dejavu_client::{Client, LoopClosure, NO_SESSION, Options, decision};
+use dejavu_tests::{TestPipeline, bin_dir, repo_root};
+
+/// The shipped config's window: inside one stream, query frame q may match reference frames
+/// up to q + 2 only.
+const WINDOW: u64 = 108;
+/// Frames of each Corridor run.
+const RUN: u64 = 111;
+
+/// Points the config's source at one of Corridor's folders.
+fn use_folder(p: &TestPipeline, folder: &str) {
+    let r = repo_root().display().to_string();
+    let text = std::fs::read_to_string(&p.config).expect("read the config");
+    let mut out = String::new();
+    for line in text.lines() {
+        if line.starts_with("folders = ") {
+            out.push_str(&format!("folders = [\"{r}/data/corridor/{folder}\"]\n"));
+        } else {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+    std::fs::write(&p.config, out).expect("write the config");
+}
+
+/// `dejavu up --session NAME` to its end, collecting every decision published meanwhile.
+fn up_session(p: &TestPipeline, session: &str) -> Vec<LoopClosure> {
+    let cfg = p.load_config();
+    let opts = Options { candidates: true, ..Options::ALL };
+    let client = Client::connect_with(&cfg.endpoint(), &format!("{}-{session}", p.prefix), opts)
+        .expect("the client connects");
+    let mut up = p.up_command().arg("--session").arg(session).spawn().expect("start dejavu up");
+    let t = Instant::now();
+    let mut decisions = Vec::new();
+    loop {
+        let _ = client.wait(Duration::from_millis(200));
+        decisions.extend(client.closures().expect("closures"));
+        decisions.extend(client.candidates().expect("candidates"));
+        let _ = client.acks();
+        if let Ok(Some(st)) = up.try_wait() {
+            decisions.extend(client.closures().unwrap_or_default());
+            decisions.extend(client.candidates().unwrap_or_default());
+            let mut err = String::new();
+            if let Some(mut e) = up.stderr.take() {
+                let _ = e.read_to_string(&mut err);
+            }
+            assert!(st.success(), "dejavu up --session {session} failed: {st}\n{err}");
+            return decisions;
+        }
+        assert!(t.elapsed() < Duration::from_secs(600), "dejavu up did not finish in 600 s");
+    }
+}
+
+/// `dejavu map ARGS...`.
+fn dejavu_map(args: &[&dyn AsRef<std::ffi::OsStr>]) -> Output {
+    let mut cmd = Command::new(bin_dir().join("dejavu"));
+    cmd.arg("map").stdout(Stdio::piped()).stderr(Stdio::piped());
+    for a in args {
+        cmd.arg(a);
+    }
+    cmd.output().expect("run dejavu map")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// The last decision of each query seq (a frame may be published again after a restart).
+fn by_seq(all: &[LoopClosure]) -> std::collections::BTreeMap<u64, LoopClosure> {
+    all.iter().map(|c| (c.query_seq, *c)).collect()
+}
+
+#[test]
+fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
+    let p = TestPipeline::with_mapper("sessions", "", &format!("exclude_window = {WINDOW}\n"));
+    use_folder(&p, "ref");
+    let a = by_seq(&up_session(&p, "a"));
+    use_folder(&p, "query");
+    let b = by_seq(&up_session(&p, "b"));
+
+    // the records carry their sessions; b's frame n is stored as seq 111 + n
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let names: Vec<(&str, u64)> =
+        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, [("a", 0), ("b", RUN)]);
+    assert_eq!(map.len() as u64, 2 * RUN);
+    for r in map.records() {
+        assert_eq!(r.session, u32::from(r.seq >= RUN), "seq {}", r.seq);
+    }
+    assert_eq!(a.keys().copied().collect::<Vec<_>>(), (0..RUN).collect::<Vec<_>>());
+    assert_eq!(b.keys().copied().collect::<Vec<_>>(), (RUN..2 * RUN).collect::<Vec<_>>());
+
+    // session a: the window shuts (nearly) everything out, nothing crosses sessions
+    assert!(a.values().all(|c| c.query_session == 0 && !c.cross_session()));
+    // session b: every frame is judged against all of session a from its first frame on
+    for c in b.values() {
+        assert_eq!(c.query_session, 1, "{c:?}");
+        assert!(
+            c.status != decision::INSIDE_EXCLUSION_WINDOW
+                && c.status != decision::TOO_FEW_CANDIDATES,
+            "frame {} of b: {}",
+            c.query_seq - RUN,
+            c.status_name()
+        );
+        assert!(c.match_session == 0 && c.cross_session(), "{c:?}");
+        assert!(c.match_seq < RUN, "b's own places stay inside its window: {c:?}");
+    }
+    let closed: Vec<&LoopClosure> = b.values().filter(|c| c.is_accepted()).collect();
+    assert!(closed.len() as u64 >= RUN / 2, "b closes {} of {RUN} frames", closed.len());
+    // Corridor's query frame q is at reference place q (±2; frames 0-7 are nearest to 7-8,
+    // docs/algorithms/sequence.md): an early frame of b closes on the start of a
+    let early = closed.iter().find(|c| c.query_seq - RUN < 30 && c.match_seq < 30);
+    assert!(
+        early.is_some(),
+        "no closure of b's first 30 frames on a's first 30 places: {:?}",
+        b.values()
+            .take(30)
+            .map(|c| (c.query_seq - RUN, c.match_seq, c.status_name()))
+            .collect::<Vec<_>>()
+    );
+
+    // map info: both sessions, their counts and seq ranges
+    let info = dejavu_map(&[&"info", &p.map_file]);
+    let out = text(&info);
+    assert!(info.status.success(), "{out}");
+    assert!(out.contains("format version 3") && out.contains("sessions       2"), "{out}");
+    let row = |id: u32, name: &str, seqs: &str| {
+        out.lines().any(|l| {
+            let w: Vec<&str> = l.split_whitespace().collect();
+            w.first() == Some(&id.to_string().as_str())
+                && w.get(1) == Some(&name)
+                && w.get(3) == Some(&"111")
+                && w.get(4) == Some(&seqs)
+        })
+    };
+    assert!(row(0, "a", "0..=110") && row(1, "b", "111..=221"), "{out}");
+
+    // compact drops only what it is asked; merge keeps both maps' sessions, seqs unique
+    let only_a = p.dir.path().join("only-a.djm");
+    let c = dejavu_map(&[&"compact", &p.map_file, &"--out", &only_a, &"--drop-session", &"b"]);
+    assert!(c.status.success(), "{}", text(&c));
+    let (ma, _) = dejavu_index::MapFile::load(&only_a).expect("loads");
+    assert_eq!((ma.len() as u64, ma.sessions().len()), (RUN, 1));
+    let merged = p.dir.path().join("merged.djm");
+    let m = dejavu_map(&[&"merge", &only_a, &p.map_file, &"--out", &merged]);
+    assert!(m.status.success(), "{}", text(&m));
+    assert!(text(&m).contains("shifted up by 111"), "{}", text(&m));
+    let (mm, _) = dejavu_index::MapFile::load(&merged).expect("loads");
+    let names: Vec<(&str, u64)> =
+        mm.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, [("a", 0), ("a-2", RUN), ("b", 2 * RUN)]);
+    assert_eq!(mm.len() as u64, 3 * RUN);
+    for (i, r) in map.records().enumerate() {
+        assert_eq!(mm.record_at(RUN as usize + i).map(|x| x.descriptor), Some(r.descriptor));
+    }
+    let again = dejavu_map(&[&"merge", &only_a, &p.map_file, &"--out", &merged]);
+    assert!(!again.status.success(), "merge never overwrites");
+
+    // a session name of an earlier session is refused naming it and the file (untouched)
+    let before = std::fs::read(&p.map_file).expect("read");
+    let (st, err) = {
+        let mut up = p.up_command().arg("--session").arg("a").spawn().expect("start");
+        let mut err = String::new();
+        if let Some(mut e) = up.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        (up.wait().expect("wait"), err)
+    };
+    assert!(!st.success(), "session a again after b: {err}");
+    assert!(err.contains("session 'a'") && err.contains("map.djm"), "{err}");
+    assert_eq!(std::fs::read(&p.map_file).expect("read"), before, "the map is not modified");
+    // no match at all has no session
+    assert!(a.values().filter(|c| c.matched().is_none()).all(|c| c.match_session == NO_SESSION));
+}
+
+#[test]
+fn a_bad_session_name_is_refused_before_anything_starts() {
+    let p = TestPipeline::with_mapper("badsession", "", &format!("exclude_window = {WINDOW}\n"));
+    for bad in ["two words", "", "_a", &"x".repeat(65)] {
+        let mut up = p.up_command().arg("--session").arg(bad).spawn().expect("start");
+        let mut err = String::new();
+        if let Some(mut e) = up.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        let st = up.wait().expect("wait");
+        assert!(!st.success(), "--session {bad:?} accepted");
+        assert!(err.contains("--session") && err.contains("mapper.session"), "{err}");
+        assert!(!p.map_file.exists(), "no map file for a refused run");
+    }
+}
+
+/// A map file of format version 2 (before sessions), records `seqs` of `dim` values.
+fn write_v2(path: &Path, dim: u32, seqs: &[u64]) {
+    let (model, layer) = ("squeezenet", "pool5");
+    let len = 46 + model.len() + layer.len();
+    let mut h = Vec::new();
+    h.extend_from_slice(b"DJVUMAP\0");
+    h.extend_from_slice(&2u32.to_le_bytes());
+    h.extend_from_slice(&(len as u32).to_le_bytes());
+    h.extend_from_slice(&dim.to_le_bytes());
+    h.extend_from_slice(&(20 + 4 * dim).to_le_bytes());
+    h.extend_from_slice(&42u64.to_le_bytes());
+    h.extend_from_slice(&1u32.to_le_bytes());
+    for name in [model, layer, ""] {
+        h.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        h.extend_from_slice(name.as_bytes());
+    }
+    let sum = crc(&h);
+    h.extend_from_slice(&sum.to_le_bytes());
+    for &s in seqs {
+        let mut r = Vec::new();
+        r.extend_from_slice(&s.to_le_bytes());
+        r.extend_from_slice(&(s * 10).to_le_bytes());
+        for i in 0..dim {
+            r.extend_from_slice(&(((s + u64::from(i)) % 7) as f32 / 7.0).to_le_bytes());
+        }
+        let c = crc(&r);
+        r.extend_from_slice(&c.to_le_bytes());
+        h.extend_from_slice(&r);
+    }
+    std::fs::write(path, h).expect("write the v2 map");
+}
+
+/// CRC-32C (Castagnoli), bit by bit: the map file's checksum.
+fn crc(bytes: &[u8]) -> u32 {
+    let mut c = !0u32;
+    for &b in bytes {
+        c ^= u32::from(b);
+        for _ in 0..8 {
+            c = if c & 1 != 0 { (c >> 1) ^ 0x82F6_3B78 } else { c >> 1 };
+        }
+    }
+    !c
+}
+
+#[test]
+fn a_map_of_the_previous_format_is_refused_with_the_command_that_migrates_it() {
+    let p = TestPipeline::with_mapper("oldmap", "", &format!("exclude_window = {WINDOW}\n"));
+    write_v2(&p.map_file, 512, &[0, 1, 2]);
+    let before = std::fs::read(&p.map_file).expect("read");
+    let mut up = p.up_command().arg("--session").arg("new").spawn().expect("start");
+    let mut err = String::new();
+    if let Some(mut e) = up.stderr.take() {
+        let _ = e.read_to_string(&mut err);
+    }
+    let st = up.wait().expect("wait");
+    assert!(!st.success(), "a version 2 map accepted: {err}");
+    assert!(
+        err.contains("map.djm") && err.contains("version 2") && err.contains("dejavu map compact"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&p.map_file).expect("read"), before, "the file is not modified");
+    let info = dejavu_map(&[&"info", &p.map_file]);
+    let out = text(&info);
+    assert!(info.status.success() && out.contains("format version 2"), "{out}");
+    assert!(out.lines().any(|l| l.split_whitespace().nth(1) == Some("unnamed")), "{out}");
+    let new = p.dir.path().join("migrated.djm");
+    let c = dejavu_map(&[&"compact", &p.map_file, &"--out", &new]);
+    assert!(c.status.success(), "{}", text(&c));
+    let (m, report) = dejavu_index::MapFile::load(&new).expect("loads");
+    assert_eq!((report.version, m.len(), m.sessions()[0].name.as_str()), (3, 3, "unnamed"));
+    assert_eq!(std::fs::read(&p.map_file).expect("read"), before, "the old file stays");
+}
