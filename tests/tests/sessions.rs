@@ -274,4 +274,25 @@ fn a_map_of_the_previous_format_is_refused_with_the_command_that_migrates_it() {
     let (m, report) = dejavu_index::MapFile::load(&new).expect("loads");
     assert_eq!((report.version, m.len(), m.sessions()[0].name.as_str()), (3, 3, "unnamed"));
     assert_eq!(std::fs::read(&p.map_file).expect("read"), before, "the old file stays");
+
+    // compact in place: a torn tail (no acknowledged record) is dropped, every record kept,
+    // the index file beside it (it described the old file) removed
+    let mut bytes = std::fs::read(&new).expect("read");
+    let records = bytes.len();
+    bytes.extend_from_slice(&[0x5a; 17]);
+    std::fs::write(&new, &bytes).expect("write");
+    let index = dejavu_index::index_path(&new);
+    std::fs::write(&index, b"stale").expect("write");
+    let info = dejavu_map(&[&"info", &new]);
+    assert!(text(&info).contains("torn tail      17 bytes"), "{}", text(&info));
+    let c = dejavu_map(&[&"compact", &new]);
+    assert!(c.status.success(), "{}", text(&c));
+    let (again, report) = dejavu_index::MapFile::load(&new).expect("loads");
+    assert_eq!((again.len(), report.torn_tail), (3, None));
+    assert_eq!(std::fs::metadata(&new).expect("stat").len() as usize, records);
+    assert!(!index.exists(), "the stale index file is removed");
+    let rows = |m: &dejavu_index::Map| -> Vec<(u64, Vec<f32>)> {
+        m.records().map(|r| (r.seq, r.descriptor.to_vec())).collect()
+    };
+    assert_eq!(rows(&again), rows(&m));
 }

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 #: Version of the message layouts (``dejavu_protocol::PROTOCOL_VERSION``).
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 #: "No seq" (``dejavu_protocol::NO_SEQ``).
 NO_SEQ = 2**64 - 1
 #: "No session" (``dejavu_protocol::NO_SESSION``): a closure's ``match_session`` with no place.

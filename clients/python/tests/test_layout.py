@@ -52,7 +52,7 @@ class Layout(unittest.TestCase):
 
     def test_a_changed_mirror_is_caught(self) -> None:
         class LoopClosure(wire._Wire):
-            _fields_ = [(n, t) for n, t in wire.LoopClosure._fields_ if n != "_pad"]
+            _fields_ = [(n, t) for n, t in wire.LoopClosure._fields_ if n != "query_session"]
 
         saved = wire.TYPES["LoopClosure"]
         wire.TYPES["LoopClosure"] = LoopClosure

@@ -43,7 +43,8 @@ pub use ports::{Ipc, Ports, PortsError};
 /// reset acks; `MapStats::duplicates`, `gaps`, `skipped`.
 /// 4: `LoopClosure` carries the decision (status, sequence score, confidence, velocity, length,
 /// matcher); rejected candidates on `{prefix}/candidates`.
-pub const PROTOCOL_VERSION: u32 = 4;
+/// 5: `LoopClosure::query_session` and `match_session` (map sessions) in place of its pads.
+pub const PROTOCOL_VERSION: u32 = 5;
 
 /// The exit status of a service that stopped on an error no restart can fix (a missing source,
 /// a layer the model lacks, an unwritable map folder): `dejavu up` does not restart it, stops the
