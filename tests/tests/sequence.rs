@@ -95,7 +95,8 @@ impl From<&LoopClosure> for Verdict {
 }
 
 /// Offline: the map file read back, each frame's row to the places older than the window (all
-/// rows in one batch), the sequence matcher run over them in seq order.
+/// rows in one batch), the sequence matcher run over them in seq order, each accepted closure
+/// linking its frame's place to its match.
 fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
     let cfg = p.load_config();
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
@@ -105,8 +106,12 @@ fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
         map.distance_rows(&seqs, cfg.mapper.exclude_window).expect("the distance rows compute");
     let mut m = SequenceMatcher::new(cfg.mapper.sequence).expect("the matcher builds");
     let mut out = BTreeMap::new();
-    for (&seq, row) in seqs.iter().zip(&rows) {
+    for (i, (&seq, row)) in seqs.iter().zip(&rows).enumerate() {
         let d = m.push(row).expect("the matcher takes the row");
+        // as the mapper does: an accepted closure links the frame's place to its match
+        if let Some(c) = d.accepted() {
+            m.link(i, c.index);
+        }
         let v = match d.best {
             None => Verdict {
                 status: decision::INSIDE_EXCLUSION_WINDOW,

@@ -7,8 +7,10 @@
 //!   within its session, and every place of the earlier sessions (`Map::distance_rows`, one
 //!   pass over the map per batch). The first frame of a session starts the matcher's history
 //!   afresh (`SequenceMatcher::reset`): a session is a new traversal, so its decisions do not
-//!   depend on the frames of the session before it. Each frame feeds the matcher
-//!   once: a replayed duplicate gets the decision recorded when it was first fed. A restarted
+//!   depend on the frames of the session before it. An accepted closure links the stored
+//!   frame's place to its match (`SequenceMatcher::link`: on a route driven many times the
+//!   earlier laps at that spot are then not chance places for the null). Each frame feeds the
+//!   matcher once: a replayed duplicate gets the decision recorded when it was first fed. A restarted
 //!   mapper rebuilds the matcher's state by replaying the last `mapper.replay_frames` frames of
 //!   the map before it serves ([`Rule::restore`]).
 //! - `"single"`: the nearest older frame, accepted under `mapper.threshold` (the rule of
@@ -146,6 +148,11 @@ impl SequenceState {
             }
             self.last_session = session;
             let d = self.matcher.push(row)?;
+            // an accepted closure between two of the map's places: the matcher's rows are the
+            // map's insertion indices, and the stored frame is one of them
+            if let (Some(c), Some(at)) = (d.accepted(), map.position(seq)) {
+                self.matcher.link(at, c.index);
+            }
             self.last_fed = Some(seq);
             let c = sequence(map, seq, &d);
             if self.recent.len() == self.keep {
