@@ -98,7 +98,8 @@ pub struct Reply {
     pub matches: Vec<Match>,
     /// The map's statistics at the time of the answer.
     pub stats: MapStats,
-    /// The per-stage latency summaries the mapper keeps.
+    /// The per-stage latency summaries the mapper keeps: in the answer to [`Client::stats`]
+    /// only (a k-NN query's answer carries none, which keeps its round trip short).
     pub stages: Vec<dejavu_telemetry::StageSummary>,
 }
 

@@ -210,7 +210,7 @@ class StageStat:
 @dataclass(frozen=True)
 class Reply:
     """A mapper's answer: the matches (nearest first; none for ``stats()``), the map
-    statistics and the per-stage latency summaries."""
+    statistics and, in the answer to ``stats()`` only, the per-stage latency summaries."""
 
     matches: list[Match] = field(default_factory=list)
     stats: MapStats | None = None

@@ -732,7 +732,10 @@ impl Mapper {
         Ok(())
     }
 
-    fn stats(&self) -> (MapStats, Vec<dejavu_protocol::StageStat>) {
+    /// The map's statistics, and with `stages` (a Stats query) the per-stage latency
+    /// summaries: each walks its histogram's buckets (about a quarter of a millisecond for all
+    /// of them on a 2-core VM, as long as a query's search), so a k-NN answer carries none.
+    fn stats(&self, stages: bool) -> (MapStats, Vec<dejavu_protocol::StageStat>) {
         let (frames, dim, first, last, layer) = match &self.map {
             Some(d) => {
                 let (f, l) = d.map().seq_range().unwrap_or((0, 0));
@@ -756,6 +759,9 @@ impl Mapper {
             skipped: self.skipped,
             ..Default::default()
         };
+        if !stages {
+            return (s, Vec::new());
+        }
         (s, self.hist.summaries().into_iter().map(Into::into).collect())
     }
 
@@ -819,7 +825,7 @@ impl Mapper {
         if q.kind != QueryKind::Stats.code() {
             self.hist.record_ns(Stage::Search, now_ns() - t0);
         }
-        let (stats, stages) = self.stats();
+        let (stats, stages) = self.stats(q.kind == QueryKind::Stats.code());
         let (mut header, matches) = match result {
             Ok(v) => (ResponseHeader::ok(), v),
             Err((code, msg)) => {
