@@ -125,8 +125,13 @@ fn watch(client: &Client, out: &Outlets, print: bool) -> Result<Progress> {
         }
         for c in client.closures()? {
             if print {
+                let across = if c.cross_session() {
+                    format!(" across sessions {} -> {}", c.query_session, c.match_session)
+                } else {
+                    String::new()
+                };
                 println!(
-                    "closure: frame {} -> frame {} (distance {:.4}) confidence {:.4} velocity {:.2} length {}",
+                    "closure: frame {} -> frame {} (distance {:.4}) confidence {:.4} velocity {:.2} length {}{across}",
                     c.query_seq, c.match_seq, c.distance, c.confidence, c.velocity, c.length
                 );
             }
