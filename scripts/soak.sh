@@ -8,6 +8,8 @@
 #     file, the mapper's duplicates / gap refusals / source-skipped seqs, ingest's skipped,
 #     re-sent and rewinds.
 # Release build: cargo build --release --bins. Output folder: $SOAK_OUT (default a temp folder).
+# SOAK_PROJECTION=FILE: descriptors projected with FILE (`dejavu train-projection`), so that the
+# mapper's per-frame search costs the projected dimension instead of pool5's 50 176 values.
 set -euo pipefail
 MIN=${1:?usage: soak.sh MINUTES [FPS]}
 FPS=${2:-30}
@@ -29,6 +31,7 @@ max_frames = $FRAMES
 [model]
 name = "squeezenet"
 layers = ["pool5"]
+${SOAK_PROJECTION:+projection = \"$SOAK_PROJECTION\"}
 [mapper]
 layer = "pool5"
 map_file = "$OUT/soak.djm"
