@@ -5,7 +5,8 @@
 //! first frames are judged against the whole of session a (the exclusion window applies within
 //! a session only), so an early query frame closes on the start of the reference run. Then
 //! `dejavu map info`, `compact` and `merge` on that map, a session name reused out of turn, a
-//! bad session name, and a map file of the previous format version.
+//! bad session name, a map file of the previous format version, and a mapper killed in the
+//! second session (restarted into the same session, nothing lost).
 
 use std::io::Read;
 use std::path::Path;
@@ -295,4 +296,36 @@ fn a_map_of_the_previous_format_is_refused_with_the_command_that_migrates_it() {
         m.records().map(|r| (r.seq, r.descriptor.to_vec())).collect()
     };
     assert_eq!(rows(&again), rows(&m));
+}
+
+/// Names the session in the config (`mapper.session`), as `dejavu up --session` does for a run.
+fn config_session(p: &TestPipeline, name: &str) {
+    let text = std::fs::read_to_string(&p.config).expect("read the config");
+    let out: Vec<String> =
+        text.lines()
+            .map(|l| {
+                if l.starts_with("session = ") { format!("session = \"{name}\"") } else { l.into() }
+            })
+            .collect();
+    std::fs::write(&p.config, out.join("\n") + "\n").expect("write the config");
+}
+
+#[test]
+fn a_mapper_killed_in_the_second_session_is_restarted_into_it_and_loses_nothing() {
+    let p = TestPipeline::with_mapper("sesskill", "", &format!("exclude_window = {WINDOW}\n"));
+    use_folder(&p, "ref");
+    config_session(&p, "a");
+    let (st, err) = p.up_to_end();
+    assert!(st.success(), "session a: {st}\n{err}");
+    use_folder(&p, "query");
+    config_session(&p, "b");
+    // every seq of both sessions once (0..222), no frame of b acknowledged as stored twice
+    dejavu_tests::faults::signal_in(&p, "dejavu-mapper", 0, 40, libc::SIGKILL);
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let names: Vec<(&str, u64)> =
+        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, [("a", 0), ("b", RUN)], "the restarted mapper continued session b");
+    for r in map.records() {
+        assert_eq!(r.session, u32::from(r.seq >= RUN), "seq {}", r.seq);
+    }
 }
