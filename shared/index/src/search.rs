@@ -160,16 +160,24 @@ fn sum_sq(r: &[f32]) -> f64 {
 /// Exact squared Euclidean distance (the re-ranking score).
 ///
 /// Differences and squares in f32 on 16 independent lanes, each block of 1024 values summed
-/// into an f64 total ([`lane_blocks`]): vectorised (AVX-512 when the CPU has it, chosen at run
-/// time) and accurate to about 1e-7 relative, where the screening GEMM's `|q|² + |r|² − 2 q·r`
-/// loses everything to cancellation for near-duplicates. A single running f64 sum (one long
-/// dependency chain) made re-ranking 800 000-dimensional descriptors the slowest part of an
-/// evaluation.
+/// into an f64 total ([`lane_blocks`]): vectorised (AVX-512, else AVX2, when the CPU has it,
+/// chosen at run time; every kernel gives the portable loop's result bit for bit, since each
+/// adds the same terms in the same order) and accurate to about 1e-7 relative, where the
+/// screening GEMM's `|q|² + |r|² − 2 q·r` loses everything to cancellation for
+/// near-duplicates. A single running f64 sum (one long dependency chain) made re-ranking
+/// 800 000-dimensional descriptors the slowest part of an evaluation.
 pub(crate) fn exact_sq_distance(q: &[f32], r: &[f32]) -> f64 {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F, checked just above.
-        return unsafe { sq_distance_avx512(q, r) };
+    {
+        let cpu = dejavu_simd::features();
+        if cpu.avx512f {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            return unsafe { sq_distance_avx512(q, r) };
+        }
+        if cpu.avx2 && cpu.fma {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { sq_distance_avx2(q, r) };
+        }
     }
     lane_blocks(q, r, |x, y| (x - y) * (x - y))
 }
@@ -178,9 +186,16 @@ pub(crate) fn exact_sq_distance(q: &[f32], r: &[f32]) -> f64 {
 /// ([`screen_block`] below `SMALL_QUERY_BLOCK` rows), which streams each reference row once.
 fn dot(q: &[f32], r: &[f32]) -> f64 {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F, checked just above.
-        return unsafe { dot_avx512(q, r) };
+    {
+        let cpu = dejavu_simd::features();
+        if cpu.avx512f {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            return unsafe { dot_avx512(q, r) };
+        }
+        if cpu.avx2 && cpu.fma {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { dot_avx2(q, r) };
+        }
     }
     lane_blocks(q, r, |x, y| x * y)
 }
@@ -194,6 +209,21 @@ unsafe fn sq_distance_avx512(q: &[f32], r: &[f32]) -> f64 {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn dot_avx512(q: &[f32], r: &[f32]) -> f64 {
+    lane_blocks(q, r, |x, y| x * y)
+}
+
+/// [`exact_sq_distance`] with AVX2 (two 8-lane registers for the 16 lanes; FMA enabled with it,
+/// though the separate multiply and add are kept, so the sum is the portable one).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sq_distance_avx2(q: &[f32], r: &[f32]) -> f64 {
+    lane_blocks(q, r, |x, y| (x - y) * (x - y))
+}
+
+/// [`dot`] with AVX2, as [`sq_distance_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_avx2(q: &[f32], r: &[f32]) -> f64 {
     lane_blocks(q, r, |x, y| x * y)
 }
 
@@ -497,6 +527,42 @@ mod tests {
             let got = exact_sq_distance(a, b);
             assert!((got - plain).abs() <= 1e-6 * plain.max(1e-12), "dim {dim}: {got} vs {plain}");
             assert_eq!(exact_sq_distance(a, a), 0.0);
+        }
+    }
+
+    /// Every distance and dot kernel this CPU has gives the portable loop's sum bit for bit, for
+    /// lengths around the 16 lanes and the 1024-value blocks.
+    #[test]
+    fn the_distance_kernels_agree_with_the_portable_sum() {
+        for (i, dim) in
+            [0, 1, 7, 8, 15, 16, 17, 1023, 1024, 1025, 3000, 50_176].into_iter().enumerate()
+        {
+            let v = random(2, dim, 40 + i as u64, false);
+            let (a, b) = v.split_at(dim);
+            let sq = lane_blocks(a, b, |x, y| (x - y) * (x - y));
+            let dp = lane_blocks(a, b, |x, y| x * y);
+            let mut kernels: Vec<(&str, f64, f64)> =
+                vec![("dispatched", exact_sq_distance(a, b), dot(a, b))];
+            #[cfg(target_arch = "x86_64")]
+            {
+                let cpu = dejavu_simd::features();
+                if cpu.avx2 && cpu.fma {
+                    // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                    kernels.push(("avx2", unsafe { sq_distance_avx2(a, b) }, unsafe {
+                        dot_avx2(a, b)
+                    }));
+                }
+                if cpu.avx512f {
+                    // SAFETY: the CPU supports AVX-512F, checked just above.
+                    kernels.push(("avx512", unsafe { sq_distance_avx512(a, b) }, unsafe {
+                        dot_avx512(a, b)
+                    }));
+                }
+            }
+            for (name, got_sq, got_dot) in kernels {
+                assert_eq!(got_sq.to_bits(), sq.to_bits(), "{name} distance, dim {dim}");
+                assert_eq!(got_dot.to_bits(), dp.to_bits(), "{name} dot, dim {dim}");
+            }
         }
     }
 
