@@ -362,12 +362,15 @@ mod tests {
         let closed: Vec<&LoopClosure> = got[60..].iter().filter(|c| c.is_accepted()).collect();
         assert!(closed.len() >= 30, "b closes on a: {} of 60", closed.len());
         assert!(closed.iter().all(|c| c.match_seq + 60 == c.query_seq), "{closed:?}");
-        // b's decisions do not depend on a's frames: a fresh matcher fed b's rows alone
-        // decides the same
+        // b's decisions do not depend on a's frames: a fresh matcher fed b's rows alone (and
+        // linking its accepted closures' places, as the mapper does) decides the same
         let mut fresh = SequenceMatcher::new(cfg("sequence").sequence).expect("matcher");
         let rows = map.distance_rows(&seqs[60..], w).expect("rows");
         for (c, row) in got[60..].iter().zip(&rows) {
             let d = fresh.push(row).expect("push");
+            if let (Some(a), Some(at)) = (d.accepted(), map.position(c.query_seq)) {
+                fresh.link(at, a.index);
+            }
             assert_eq!(*c, sequence(&map, c.query_seq, &d));
         }
         // the single-frame rule sees the whole earlier session too
