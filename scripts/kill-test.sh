@@ -37,35 +37,9 @@ mkdir -p "$OUT"
 WORK=$(mktemp -d)
 trap 'rm -rf "$WORK"' EXIT
 
-# map file helpers (docs/MAPFILE.md: header of H bytes, records of R bytes, seq first)
-map_check() {
-  python3 - "$1" "$2" <<'PY'
-import os, struct, sys
-path, n = sys.argv[1], int(sys.argv[2])
-if not os.path.exists(path):
-    print(f"records 0 lost {n} duplicated 0 unexpected 0 ordered True (no map file)")
-    sys.exit()
-data = open(path, 'rb').read()
-h, dim, r = struct.unpack_from('<III', data, 12)
-seqs = [struct.unpack_from('<Q', data, h + i * r)[0] for i in range((len(data) - h) // r)]
-want = set(range(n))
-dup = len(seqs) - len(set(seqs))
-lost = len(want - set(seqs))
-extra = len(set(seqs) - want)
-print(f"records {len(seqs)} lost {lost} duplicated {dup} unexpected {extra} ordered {seqs == sorted(seqs)}")
-PY
-}
-map_records() {
-  python3 - "$1" <<'PY'
-import os, struct, sys
-try:
-    data = open(sys.argv[1], 'rb').read(24)
-    h, dim, r = struct.unpack_from('<III', data, 12)
-    print((os.path.getsize(sys.argv[1]) - h) // r)
-except Exception:
-    print(0)
-PY
-}
+# map file helpers: scripts/map_seqs.py reads the place records (docs/MAPFILE.md)
+map_check() { python3 "$(dirname "$0")/map_seqs.py" "$1" --check "$2"; }
+map_records() { python3 "$(dirname "$0")/map_seqs.py" "$1" --count 2>/dev/null || echo 0; }
 rand_delay() { python3 -c "import random; print(round(random.uniform($DLO, $DHI), 2))"; }
 
 # waits (bounded by LIMIT) for the `dejavu up` of pid $1 (a child of this shell); sets ST to its

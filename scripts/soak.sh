@@ -74,15 +74,7 @@ for i, n in enumerate(names, start=1):
           f"max {max(x for _, x in v)} kB, growth after 1 min {(warm[-1] - warm[0]) / 1024:.1f} MB")
 PY
 echo "-- map file:"
-python3 - "$OUT/soak.djm" "$FRAMES" <<'PY'
-import struct, sys
-data = open(sys.argv[1], 'rb').read()
-n = int(sys.argv[2])
-h, dim, r = struct.unpack_from('<III', data, 12)
-seqs = [struct.unpack_from('<Q', data, h + i * r)[0] for i in range((len(data) - h) // r)]
-print(f"frames expected {n}, records {len(seqs)}, missing {len(set(range(n)) - set(seqs))}, "
-      f"duplicated {len(seqs) - len(set(seqs))}")
-PY
+python3 "$ROOT/scripts/map_seqs.py" "$OUT/soak.djm" --check "$FRAMES"
 echo "-- summary:"; grep -E "frames in map|end-to-end|search|queue wait|transport|restarted|skipped|lost" "$OUT/summary.txt" || true
 echo "-- loss counters (services' last lines):"
 grep -E "mapper stopped|ingest done|extractor stopped|end of stream" "$OUT/stderr.txt" | sed 's/^.*\(INFO\|WARN\)/\1/' || true
