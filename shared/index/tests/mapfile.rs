@@ -372,6 +372,27 @@ fn documented_layout_is_what_is_read() {
 }
 
 #[test]
+fn a_record_before_any_session_entry_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("nosession.djv");
+    let mut bytes = handmade_header(3, "squeezenet1_1", "pool5", 2);
+    let mut rec = Vec::new();
+    rec.extend_from_slice(b"DJPL");
+    rec.extend_from_slice(&0u32.to_le_bytes());
+    rec.extend_from_slice(&7u64.to_le_bytes());
+    rec.extend_from_slice(&99u64.to_le_bytes());
+    rec.extend_from_slice(&0.5f32.to_le_bytes());
+    rec.extend_from_slice(&(-0.25f32).to_le_bytes());
+    let crc = crc32c::crc32c(&rec);
+    rec.extend_from_slice(&crc.to_le_bytes());
+    bytes.extend_from_slice(&rec);
+    std::fs::write(&path, &bytes).expect("write");
+    let e = MapFile::load(&path).expect_err("no session");
+    assert!(matches!(e, MapFileError::Corrupt { index: 0, .. }), "{e}");
+    assert!(e.to_string().contains("before any session entry"), "{e}");
+}
+
+#[test]
 fn a_version_2_map_is_read_as_one_session_refused_for_appending_and_compacted() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("v2.djv");

@@ -144,6 +144,9 @@ fn load_from<R: Read + Seek>(
                         first_bad = Some((offset, index, "checksum mismatch".to_owned()));
                         break;
                     }
+                    Some(_) if version >= FORMAT_VERSION && map.sessions().is_empty() => {
+                        return Err(corrupt("a record before any session entry".into(), 0));
+                    }
                     Some((session, seq, ts)) => {
                         map.append_in(session, seq, ts, &values)
                             .map_err(|e| corrupt(e.to_string(), map.len()))?;
