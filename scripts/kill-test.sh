@@ -57,7 +57,9 @@ wait_up() {
 }
 
 start_up() { # config stdout stderr
-  DEJAVU_MODELS="$ROOT/models" "$BIN/dejavu" up --config "$1" >>"$2" 2>>"$3" &
+  # one session for every `dejavu up` of a run: the one after a killed supervisor continues its
+  # traversal (a new session would store the sequence again from its start)
+  DEJAVU_MODELS="$ROOT/models" "$BIN/dejavu" up --config "$1" --session kill-test >>"$2" 2>>"$3" &
   UP=$!
 }
 
