@@ -6,16 +6,20 @@
 #  2. the floor under a query round trip, before and after the queries: one byte over two pipes
 #     between two processes (the machine's wake-up floor), then the example `rtt_floor`, a bare
 #     iceoryx2 server with the mapper's config, services and WaitSet and no map, queried by
-#     dejavu_client (each round trip split into its hops), the same server adding the mapper's
-#     stage summaries to every reply, and the bare server queried from Python;
+#     dejavu_client (each round trip split into its hops), the same server adding the stage
+#     summaries the mapper puts in a Stats query's answer to every reply (what they cost), and
+#     the bare server queried from Python;
 #  3. queries: a Corridor run fills a map, a second run over it (fps 0.5, so the map holds still)
 #     keeps the real mapper up, and QUERIES query_seq round trips are timed from Python, then from
 #     the Rust client (example `query_rtt`), then the mapper's own parts of an answer are timed in
 #     one process on a copy of its map file (example `mapper_parts`: the search as the mapper
-#     calls it and on one thread, the stage summaries the mapper builds for every reply), and the
-#     mapper's own Search stage is read from `dejavu stats`; once over the whole Corridor (222
+#     calls it and on one thread, the stage summaries the mapper builds for a Stats query), and
+#     the mapper's own Search stage is read from `dejavu stats`; once over the whole Corridor (222
 #     frames of pool5, 50176-d) and once over its first 40 frames.
 # Every block prints the load average: other work on the machine shows in the tails.
+# DEJAVU_BENCH_FIFO=1 (as root): the query path under SCHED_FIFO, a measure of the round trip
+# when it has the CPU on a loaded machine: every timed client (and the floor servers it starts)
+# under `chrt -f 10`, the serving pipeline's mapper threads under `chrt -a -f -p 10`.
 # Needs python3 with iceoryx2==0.10.0 and numpy (python3 -m pip install iceoryx2==0.10.0 numpy).
 # Usage: scripts/bench-python-client.sh [RATE] [COUNT] [QUERIES]
 set -euo pipefail
@@ -30,6 +34,10 @@ if [ -z "${DEJAVU_BENCH_NO_BUILD:-}" ]; then
     --example rtt_floor --example mapper_parts
 fi
 bin="${CARGO_TARGET_DIR:-target}/release"
+fifo=()
+[ -n "${DEJAVU_BENCH_FIFO:-}" ] && fifo=(chrt -f 10)
+# run CMD...: a timed command, under SCHED_FIFO with DEJAVU_BENCH_FIFO
+run() { ${fifo[@]+"${fifo[@]}"} "$@"; }
 load() { echo "(load average $(cut -d' ' -f1-3 /proc/loadavg))"; }
 tmp=$(mktemp -d)
 up=""
@@ -58,7 +66,7 @@ exclude_window = ${4:-108}
 EOF
 }
 export PYTHONPATH="$PWD/clients/python"
-echo "== $(date -u +%F) $(nproc) CPUs, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
+echo "== $(date -u +'%F %H:%M UTC') $(nproc) CPUs, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)${fifo[*]:+, the query path under SCHED_FIFO}"
 echo "== delivery: $COUNT closures at $RATE per s"
 write_config closures "bench-py-closures-$$" ""
 python3 clients/python/bench.py closures "$tmp/closures.toml" \
@@ -80,13 +88,17 @@ $serve_source" "$4"
     "$bin/dejavu" stats --config "$tmp/$1-serve.toml" --timeout 0.5 >/dev/null 2>&1 && break
     sleep 0.2
   done
+  if [ -n "${DEJAVU_BENCH_FIFO:-}" ]; then
+    for p in $(pgrep -P "$up" -f dejavu-mapper); do chrt -a -f -p 10 "$p"; done
+  fi
   echo "-- the real mapper $(load)"
-  python3 clients/python/bench.py queries "$tmp/$1-serve.toml" --seq "$2" --k 5 --count "$QUERIES"
-  "$bin/examples/query_rtt" "$tmp/$1-serve.toml" "$2" "$QUERIES"
+  run python3 clients/python/bench.py queries "$tmp/$1-serve.toml" --seq "$2" --k 5 \
+    --count "$QUERIES"
+  run "$bin/examples/query_rtt" "$tmp/$1-serve.toml" "$2" "$QUERIES"
   echo "-- the mapper's Search stage (its histogram, in the Stats reply) $(load)"
   "$bin/dejavu" stats --config "$tmp/$1-serve.toml" | grep -E '^\| (stage|search) '
   echo "-- the mapper's parts, in one process $(load)"
-  "$bin/examples/mapper_parts" "$tmp/$prefix.djm" "$2" 1000 "$4"
+  run "$bin/examples/mapper_parts" "$tmp/$prefix.djm" "$2" 1000 "$4"
   kill -TERM "$up"
   wait "$up" || true
   up=""
@@ -94,19 +106,19 @@ $serve_source" "$4"
 # floor WHEN: the round trip with no map behind it
 floor_block() {
   echo "== the floor, $1 $(load)"
-  "$bin/examples/rtt_floor" --pipe "$QUERIES"
-  "$bin/examples/rtt_floor" "$tmp/closures.toml" "$QUERIES"
-  "$bin/examples/rtt_floor" "$tmp/closures.toml" "$QUERIES" --stats
+  run "$bin/examples/rtt_floor" --pipe "$QUERIES"
+  run "$bin/examples/rtt_floor" "$tmp/closures.toml" "$QUERIES"
+  run "$bin/examples/rtt_floor" "$tmp/closures.toml" "$QUERIES" --stats
   # the bare server on a prefix of its own, queried from Python
   write_config floor "bench-py-floor-$$" ""
-  "$bin/examples/rtt_floor" --serve "$tmp/floor.toml" &
+  ${fifo[@]+"${fifo[@]}"} "$bin/examples/rtt_floor" --serve "$tmp/floor.toml" &
   floor=$!
   for _ in $(seq 100); do
     "$bin/dejavu" stats --config "$tmp/floor.toml" --timeout 0.5 >/dev/null 2>&1 && break
     sleep 0.2
   done
   echo "Python, the bare server:"
-  python3 clients/python/bench.py queries "$tmp/floor.toml" --seq 1 --k 5 --count "$QUERIES"
+  run python3 clients/python/bench.py queries "$tmp/floor.toml" --seq 1 --k 5 --count "$QUERIES"
   kill -TERM "$floor"
   wait "$floor" || true
   floor=""

@@ -15,7 +15,7 @@
 //! - the same search called from inside the pool (the caller is one of the pool's threads and
 //!   runs tasks itself), and on one thread with no pool at all;
 //! - `StageHistograms::summaries()` over histograms that hold a Corridor run's stages: what the
-//!   mapper builds for every reply's statistics.
+//!   mapper builds for the answer to a Stats query (not for a search's).
 
 mod support;
 

@@ -16,8 +16,9 @@
 //! services' settings of dejavu-protocol `Ports`), so no pipeline need be running. The server
 //! loops as the mapper does: it answers every waiting request with five matches and notifies
 //! `map/updates` after each, then sleeps in an iceoryx2 WaitSet on `map/query_ready`
-//! (`--server spin` polls instead, one CPU kept busy). `--stats` adds what the mapper adds to
-//! every reply: `StageHistograms::summaries()` over histograms holding a Corridor run's stages;
+//! (`--server spin` polls instead, one CPU kept busy). `--stats` adds to every reply what the
+//! mapper adds to a Stats query's answer only: `StageHistograms::summaries()` over histograms
+//! holding a Corridor run's stages (their cost, and the Python client's to decode them);
 //! `--work-us N` keeps the server's CPU busy for N µs per request, a stand-in for the search.
 //! `--client lib` (the default) queries through `dejavu_client::Client::query_seq`, which sleeps
 //! on `map/updates`; `--client spin` polls the pending response instead. The request's `seq`
