@@ -4,7 +4,7 @@
 //!
 //! - `"sequence"`: the online sequence matcher (dejavu-sequence) fed, in seq order, each
 //!   stored frame's exact distance row to the map's places older than the exclusion window
-//!   within its session, and every place of the earlier sessions (`Map::distance_rows`, one
+//!   within its session, and every place of the older map sessions (`Map::distance_rows`, one
 //!   pass over the map per batch). The first frame of a session starts the matcher's history
 //!   afresh (`SequenceMatcher::reset`): a session is a new traversal, so its decisions do not
 //!   depend on the frames of the session before it. An accepted closure links the stored
@@ -373,7 +373,7 @@ mod tests {
             }
             assert_eq!(*c, sequence(&map, c.query_seq, &d));
         }
-        // the single-frame rule sees the whole earlier session too
+        // the single-frame rule sees the whole older session too
         let mut single = Rule::new(&cfg("single"), 8).expect("rule");
         let s = single.decide(&map, &[59, 60], w).expect("decide");
         assert_eq!(s[0].map(|c| c.status), Some(decision::INSIDE_EXCLUSION_WINDOW));

@@ -195,15 +195,15 @@ fn unix_ns_now() -> u64 {
 }
 
 /// The session this run stores its frames in (`mapper.session`, docs/MAPFILE.md, Sessions):
-/// the map's last session when it has that name (a restarted mapper continues it) or when no
+/// the map's newest session when it has that name (a restarted mapper continues it) or when no
 /// name is configured; a new session otherwise (named `unnamed` when no name is configured).
-/// A name of an earlier session is refused: a session's frames are contiguous in the map.
+/// A name of an older map session is refused: a session's frames are contiguous in the map.
 fn enter_session(dm: &mut DurableMap, cfg: &Config) -> Result<Session> {
     let file = cfg.mapper.map_file.display();
     let want = cfg.mapper.session.as_deref();
     let last = dm.map().current_session().cloned();
     if let Some(s) = last.filter(|s| want.is_none_or(|w| w == s.name)) {
-        info!(session = %s.name, id = s.id, first_seq = s.seq_base, "continuing the map's last session");
+        info!(session = %s.name, id = s.id, first_seq = s.seq_base, "continuing the map's newest session");
         return Ok(s);
     }
     let name = want.unwrap_or(UNNAMED_SESSION);

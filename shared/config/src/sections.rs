@@ -156,10 +156,10 @@ pub struct MapperConfig {
     /// Frames just before the query that may not be matched (the same rule as `dejavu eval`),
     /// within the query's own session: a place of another session is always a candidate.
     pub exclude_window: u64,
-    /// The session the mapper stores this run's frames in (docs/MAPFILE.md, Sessions): the map's
-    /// last session when it has this name (a restart continues it), else a new one; a name of
-    /// an earlier session is refused. Absent: the map's last session, or a new one named
-    /// `unnamed` in a map that has none. `dejavu up` sets it (`--session`, default the start
+    /// The map session the mapper stores this run's frames in (docs/MAPFILE.md, Sessions): the
+    /// map's newest session when it has this name (a restart continues it), else a new one; the
+    /// name of an older map session is refused. Absent: the map's newest session, or a new one
+    /// named `unnamed` in a map that has none. `dejavu up` sets it (`--session`, default the start
     /// time in UTC). 1-64 bytes of ASCII letters, digits and `-_.:+@`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub session: Option<String>,

@@ -154,14 +154,14 @@ pub enum MapError {
     /// A record of another session than the map's last one (a session's records are
     /// contiguous).
     #[error(
-        "seq {seq} belongs to session {session}, but the map's last session is {current}: records are appended to the last session only"
+        "seq {seq} belongs to session {session}, but the map's newest session is {current}: records are appended to the newest session only"
     )]
     WrongSession {
         /// The record's seq.
         seq: u64,
         /// Its session id.
         session: u32,
-        /// The map's last session's id (`u32::MAX`: the map has none).
+        /// The map's newest session's id (`u32::MAX`: the map has none).
         current: u32,
     },
 }
@@ -381,8 +381,8 @@ impl Map {
         Ok(self.sessions.last().unwrap_or_else(|| unreachable!("just pushed")))
     }
 
-    /// Checks that `s` may follow the map's last session: the next id, a valid name not in the
-    /// map, a first seq above the map's last.
+    /// Checks that `s` may follow the map's newest session: the following id, a valid name not
+    /// in the map, a first seq above the map's last.
     pub fn check_session(&self, s: &Session) -> Result<(), MapError> {
         validate_session_name(&s.name)?;
         let bad = |reason: String| MapError::BadSession { id: s.id, name: s.name.clone(), reason };
@@ -390,7 +390,7 @@ impl Map {
             return Err(bad(format!("the map holds {} records of no session", self.len())));
         }
         if s.id as usize != self.sessions.len() {
-            return Err(bad(format!("the next session's id is {}", self.sessions.len())));
+            return Err(bad(format!("a new session's id must be {}", self.sessions.len())));
         }
         if let Some(o) = self.sessions.iter().find(|o| o.name == s.name) {
             return Err(MapError::DuplicateSession { name: s.name.clone(), id: o.id });
@@ -618,7 +618,7 @@ impl Map {
     }
 
     /// Number of records that `seq` may match under the loop-closure rule: every record of an
-    /// earlier session, and those of its own session with `s + exclude_window < seq` (a prefix
+    /// older map session, and those of its own session with `s + exclude_window < seq` (a prefix
     /// of the map, since sessions follow each other and seqs increase).
     pub fn loop_candidates(&self, seq: u64, exclude_window: u64) -> usize {
         let older = self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq);

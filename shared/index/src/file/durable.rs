@@ -232,7 +232,7 @@ impl DurableMap {
         Ok(renamed)
     }
 
-    /// Validates, persists and adds one record, to the map's last session (a map that has
+    /// Validates, persists and adds one record, to the map's newest session (a map that has
     /// none first starts one, [`UNNAMED_SESSION`]). `Ok` = acknowledged. An approximate index
     /// that fails to take it (the map is then searched exactly) or to be saved is not a failed
     /// insert: the record is in the file.

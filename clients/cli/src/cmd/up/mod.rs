@@ -44,7 +44,8 @@ pub struct Args {
     #[arg(long)]
     pub print_closures: bool,
     /// The map session this run stores its frames in (docs/MAPFILE.md, Sessions): the map's
-    /// last session when it has this name (the run continues it), else a new session. Default:
+    /// newest session when it has this name (the run continues it), else a new session.
+    /// Default:
     /// `mapper.session` when the config sets it, else the start time in UTC
     /// (e.g. 2026-12-24T01:23:45Z), so that every run is a session of its own. 1-64 bytes of
     /// ASCII letters, digits and `-_.:+@`.
