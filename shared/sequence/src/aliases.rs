@@ -74,28 +74,31 @@ impl Aliases {
 
     /// The places `0..n` a decision whose best lies in `lo..=hi` must leave out of its null:
     /// that range, and `w` places either side of every place linked to one in it, as sorted,
-    /// disjoint, inclusive ranges.
+    /// disjoint, inclusive ranges. `roots` is scratch space (kept by the caller from frame to
+    /// frame, so that a decision allocates nothing).
     pub(crate) fn excluded(
         &self,
-        lo: usize,
-        hi: usize,
+        (lo, hi): (usize, usize),
         w: usize,
         n: usize,
         out: &mut Vec<(usize, usize)>,
+        roots: &mut Vec<u32>,
     ) {
         out.clear();
         out.push((lo, hi));
         if self.is_empty() {
             return;
         }
-        let mut roots: Vec<u32> = (lo..=hi.min(self.parent.len().saturating_sub(1)))
-            .map(|j| self.root(j) as u32)
-            .filter(|r| self.members.contains_key(r))
-            .collect();
+        roots.clear();
+        roots.extend(
+            (lo..=hi.min(self.parent.len().saturating_sub(1)))
+                .map(|j| self.root(j) as u32)
+                .filter(|r| self.members.contains_key(r)),
+        );
         roots.sort_unstable();
         roots.dedup();
-        for r in roots {
-            for &j in &self.members[&r] {
+        for r in roots.iter() {
+            for &j in &self.members[r] {
                 let j = j as usize;
                 if j < n {
                     out.push((j.saturating_sub(w), (j + w).min(n - 1)));
@@ -133,19 +136,19 @@ mod tests {
     #[test]
     fn linked_places_leave_their_neighbourhoods_out_of_the_null() {
         let mut a = Aliases::default();
-        let mut out = Vec::new();
-        a.excluded(10, 14, 2, 100, &mut out);
+        let (mut out, mut roots) = (Vec::new(), Vec::new());
+        a.excluded((10, 14), 2, 100, &mut out, &mut roots);
         assert_eq!(out, [(10, 14)], "nothing linked: the best's neighbourhood only");
         a.link(50, 12);
         a.link(80, 50);
         a.link(3, 99);
-        a.excluded(10, 14, 2, 100, &mut out);
+        a.excluded((10, 14), 2, 100, &mut out, &mut roots);
         assert_eq!(out, [(10, 14), (48, 52), (78, 82)]);
         let kept: Vec<usize> = ranges_outside(&out, 100).flat_map(|(s, e)| s..e).collect();
         assert_eq!(kept.len(), 100 - 5 - 5 - 5);
         assert!(!kept.contains(&12) && !kept.contains(&50) && kept.contains(&47));
         a.truncate(60);
-        a.excluded(10, 14, 2, 60, &mut out);
+        a.excluded((10, 14), 2, 60, &mut out, &mut roots);
         assert_eq!(out, [(10, 14), (48, 52)], "place 80 is gone with its link");
     }
 }

@@ -124,13 +124,14 @@ pub struct PathRow<'a> {
 
 /// What a decision carries from frame to frame: the null's score and recent-support statistics
 /// of recent frames (see [`Pool`]) and scratch buffers for the tail fit and the null's
-/// excluded ranges.
+/// excluded ranges (and the linked groups' roots behind them).
 #[derive(Debug, Clone, Default)]
 pub(crate) struct NullState {
     pub null: Pool,
     pub support: Pool,
     tail: Vec<f64>,
     excluded: Vec<(usize, usize)>,
+    roots: Vec<u32>,
 }
 
 /// `ln Q(z)`, Q the standard normal upper tail, finite for every finite z.
@@ -165,7 +166,7 @@ pub(crate) fn decide(
     let lo = best.saturating_sub(params.neighbourhood);
     let hi = best.saturating_add(params.neighbourhood).min(places - 1);
     let mut excluded = std::mem::take(&mut state.excluded);
-    aliases.excluded(lo, hi, params.neighbourhood, places, &mut excluded);
+    aliases.excluded((lo, hi), params.neighbourhood, places, &mut excluded, &mut state.roots);
     // The null: every place outside the excluded ranges.
     let (mut n, mut sum, mut sq, mut rsum, mut rsq) = (0usize, 0f64, 0f64, 0f64, 0f64);
     for (s, e) in ranges_outside(&excluded, places) {
