@@ -15,7 +15,8 @@
 //!   two matrices, as an [`ndarray::Array2`].
 //! - [`MapFile`] / [`DurableMap`]: the append-only, checksummed map file with configurable
 //!   [`FlushPolicy`], values stored at a [`Precision`] (f32 or f16) and the projection id in its
-//!   versioned header ([`MapFormat`]); format and guarantees in `docs/MAPFILE.md`.
+//!   versioned header ([`MapFormat`]), its places grouped in [`Session`]s and joined by the
+//!   sequence matcher's [`Link`]s; format and guarantees in `docs/MAPFILE.md`.
 //! - [`IndexKind`] / [`IndexOptions`]: exact search, or an approximate index (HNSW, the `usearch`
 //!   crate) whose candidates are re-ranked exactly, saved beside the map file and checked
 //!   against it on reload ([`IndexReport`]); [`Map::candidate_rows`] gives a sequence matcher
@@ -28,6 +29,7 @@ mod distances;
 mod file;
 mod format;
 mod indexfile;
+mod link;
 mod map;
 mod rows;
 mod screen;
@@ -40,12 +42,13 @@ pub use ann::{
 };
 pub use distances::distance_matrix;
 pub use file::{
-    DurableMap, FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, FlushPolicy,
+    DurableMap, FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, FORMAT_VERSION_3, FlushPolicy,
     FlushPolicyParseError, INDEX_SAVE_EVERY, InsertError, LoadReport, MAGIC, MapFile, MapFileError,
     Merged, TornTail, record_len, record_len_as,
 };
 pub use format::{F16_MAX, MapFormat, Precision, PrecisionParseError};
 pub use indexfile::{IndexReport, index_path};
+pub use link::Link;
 pub use map::{Map, MapError, MapSpec, Match, RecordRef};
 pub use search::{MatRef, Neighbour, knn, knn_single_run};
 pub use session::{

@@ -6,6 +6,7 @@
 use crate::IndexError;
 use crate::ann::{Ann, AnnError, IndexOptions};
 use crate::format::{F16_MAX, Precision};
+use crate::link::Link;
 use crate::screen::{Codes, Query, knn_screened};
 use crate::search::{MatRef, squared_norms};
 use crate::session::{Session, SessionNameError, validate_session_name};
@@ -151,6 +152,14 @@ pub enum MapError {
         /// What is wrong.
         reason: String,
     },
+    /// A link that cannot join the map (a place not stored, not older, out of order, twice).
+    #[error("{link}: {reason}")]
+    BadLink {
+        /// The link.
+        link: Link,
+        /// What is wrong.
+        reason: String,
+    },
     /// A record of another session than the map's last one (a session's records are
     /// contiguous).
     #[error(
@@ -187,6 +196,8 @@ pub struct Map {
     rec_sessions: Vec<u32>,
     /// The session table, by id.
     sessions: Vec<Session>,
+    /// The links between places, in order of their later place's seq.
+    links: Vec<Link>,
     /// The insertion index of each session's first record (= the map's length when it began).
     session_starts: Vec<usize>,
     /// The 8-bit screen of the exact search; empty (and not kept) while `ann` answers.
@@ -208,6 +219,7 @@ impl Clone for Map {
             norms: self.norms.clone(),
             rec_sessions: self.rec_sessions.clone(),
             sessions: self.sessions.clone(),
+            links: self.links.clone(),
             session_starts: self.session_starts.clone(),
             codes: self.codes.clone(),
             index: self.index,
@@ -246,6 +258,7 @@ impl Map {
             norms: Vec::new(),
             rec_sessions: Vec::new(),
             sessions: Vec::new(),
+            links: Vec::new(),
             session_starts: Vec::new(),
             codes: Codes::default(),
             index: IndexOptions { kind: crate::IndexKind::Exact, ..IndexOptions::default() },
@@ -411,6 +424,54 @@ impl Map {
         self.check_session(&s)?;
         self.sessions.push(s);
         self.session_starts.push(self.len());
+        Ok(())
+    }
+
+    /// The links between the map's places ([`Link`]: the sequence matcher's accepted closures
+    /// between two of them), in order of their later place's seq. Memory: 16 bytes a link.
+    pub fn links(&self) -> &[Link] {
+        &self.links
+    }
+
+    /// Checks that `links`, in this order, may follow the map's links: each joins a stored
+    /// place `seq` to an older stored place `to`, the links' `seq`s do not decrease (a frame's
+    /// closures are decided in seq order), and none is already in the map or earlier in
+    /// `links`.
+    pub fn check_links(&self, links: &[Link]) -> Result<(), MapError> {
+        for (i, l) in links.iter().enumerate() {
+            let bad = |reason: String| MapError::BadLink { link: *l, reason };
+            if l.to >= l.seq {
+                return Err(bad("a link goes from a place to an older one".into()));
+            }
+            for s in [l.seq, l.to] {
+                if self.position(s).is_none() {
+                    return Err(bad(format!("seq {s} is not a place of the map")));
+                }
+            }
+            // the links before it: the batch's, then the map's
+            let before =
+                links.get(..i).unwrap_or_default().iter().rev().chain(self.links.iter().rev());
+            for p in before {
+                if p.seq < l.seq {
+                    break;
+                }
+                if p.seq > l.seq {
+                    return Err(bad(format!(
+                        "it comes after {p}: links are in order of their later place's seq"
+                    )));
+                }
+                if p == l {
+                    return Err(bad("it is in the map already".into()));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Adds links checked by [`Map::check_links`].
+    pub(crate) fn push_links(&mut self, links: &[Link]) -> Result<(), MapError> {
+        self.check_links(links)?;
+        self.links.extend_from_slice(links);
         Ok(())
     }
 

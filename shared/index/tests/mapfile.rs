@@ -8,7 +8,7 @@ mod common;
 
 use common::{desc, spec};
 use dejavu_index::{
-    DurableMap, FlushPolicy, InsertError, MapError, MapFile, MapFileError, UNNAMED_SESSION,
+    DurableMap, FlushPolicy, InsertError, Link, MapError, MapFile, MapFileError, UNNAMED_SESSION,
     record_len,
 };
 
@@ -293,7 +293,7 @@ fn flush_policy_text() {
     }
 }
 
-/// A header of format `version` (2 or 3) written by hand, exactly as docs/MAPFILE.md lays it
+/// A header of format `version` (2, 3 or 4) written by hand, exactly as docs/MAPFILE.md lays it
 /// out: f32 values, no projection.
 fn handmade_header(version: u32, model: &str, layer: &str, dim: u32) -> Vec<u8> {
     let len = 46 + model.len() + layer.len();
@@ -320,7 +320,7 @@ fn handmade_header(version: u32, model: &str, layer: &str, dim: u32) -> Vec<u8> 
 fn documented_layout_is_what_is_read() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("hand.djv");
-    let mut bytes = handmade_header(3, "squeezenet1_1", "pool5", 2);
+    let mut bytes = handmade_header(4, "squeezenet1_1", "pool5", 2);
     // the session entry: tag, id, start, first seq, name length, name, CRC
     let mut entry = Vec::new();
     entry.extend_from_slice(b"DJSS");
@@ -342,9 +342,26 @@ fn documented_layout_is_what_is_read() {
     rec.extend_from_slice(&(-0.25f32).to_le_bytes());
     let crc = crc32c::crc32c(&rec);
     rec.extend_from_slice(&crc.to_le_bytes());
+    // a second record, seq 8, and the link entry joining it to 7: tag, seq, to, CRC
+    let mut rec8 = rec.clone();
+    rec8[8..16].copy_from_slice(&8u64.to_le_bytes());
+    let n = rec8.len();
+    let crc = crc32c::crc32c(&rec8[..n - 4]);
+    rec8[n - 4..].copy_from_slice(&crc.to_le_bytes());
+    rec.extend_from_slice(&rec8);
+    let mut link = Vec::new();
+    link.extend_from_slice(b"DJLK");
+    link.extend_from_slice(&8u64.to_le_bytes());
+    link.extend_from_slice(&7u64.to_le_bytes());
+    let crc = crc32c::crc32c(&link);
+    link.extend_from_slice(&crc.to_le_bytes());
+    assert_eq!(link.len(), 24);
+    rec.extend_from_slice(&link);
     bytes.extend_from_slice(&rec);
     std::fs::write(&path, &bytes).expect("write");
     let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!(map.links(), [Link { seq: 8, to: 7 }]);
+    assert_eq!((report.records, report.links, report.version), (2, 1, 4));
     assert_eq!(report.created_unix_ns, 42);
     assert_eq!(map.spec(), &spec(2));
     let r = map.get(7).expect("record 7");
@@ -356,6 +373,8 @@ fn documented_layout_is_what_is_read() {
     let (mut m, _) = DurableMap::open(&path2, &spec(2), FlushPolicy::EveryRecord).expect("open");
     m.start_session(UNNAMED_SESSION, 55).expect("session");
     m.insert(7, 99, &[0.5, -0.25]).expect("insert");
+    m.insert(8, 99, &[0.5, -0.25]).expect("insert");
+    m.add_links(&[Link { seq: 8, to: 7 }]).expect("link");
     drop(m);
     let written = std::fs::read(&path2).expect("read");
     let h = written.len() - rec.len() - entry.len();
@@ -421,17 +440,17 @@ fn a_version_2_map_is_read_as_one_session_refused_for_appending_and_compacted() 
     assert!(matches!(e, MapFileError::OldVersion { found: 2, .. }), "{msg}");
     assert!(msg.contains("v2.djv") && msg.contains("dejavu map compact"), "{msg}");
     assert_eq!(std::fs::read(&path).expect("read"), bytes, "the file is not modified");
-    let new = dir.path().join("v3.djv");
+    let new = dir.path().join("v4.djv");
     let (n, _) = MapFile::compact(&path, &new, &[]).expect("compact");
     assert_eq!(n, 3);
-    let (m3, r3) = MapFile::load(&new).expect("load v3");
+    let (m3, r3) = MapFile::load(&new).expect("load v4");
     assert_eq!(r3.version, dejavu_index::FORMAT_VERSION);
     assert_eq!(m3.sessions(), map.sessions());
     let rows = |m: &dejavu_index::Map| -> Vec<(u64, u64, Vec<f32>, u32)> {
         m.records().map(|r| (r.seq, r.timestamp_ns, r.descriptor.to_vec(), r.session)).collect()
     };
     assert_eq!(rows(&m3), rows(&map));
-    let (mut dm, _) = DurableMap::open(&new, &spec(2), FlushPolicy::Never).expect("v3 appends");
+    let (mut dm, _) = DurableMap::open(&new, &spec(2), FlushPolicy::Never).expect("v4 appends");
     dm.insert(10, 0, &[0.0, 1.0]).expect("insert");
 }
 
@@ -598,6 +617,13 @@ fn compact_drops_only_what_it_is_asked_and_merge_keeps_sessions_unique() {
     let dir = tempfile::tempdir().expect("tempdir");
     let a = dir.path().join("a.djv");
     three_sessions(&a, 4);
+    // links: b's places to a's, c's to b's and a's
+    let links = [(5, 0), (6, 1), (8, 3), (9, 5), (10, 4)].map(|(seq, to)| Link { seq, to });
+    DurableMap::open(&a, &spec(4), FlushPolicy::Never)
+        .expect("open")
+        .0
+        .add_links(&links)
+        .expect("links");
     let mut bytes = std::fs::read(&a).expect("read");
     bytes.extend_from_slice(&[9u8; 11]); // a torn tail
     std::fs::write(&a, &bytes).expect("write");
@@ -611,6 +637,7 @@ fn compact_drops_only_what_it_is_asked_and_merge_keeps_sessions_unique() {
     };
     assert_eq!(rows(&cm), rows(&orig));
     assert_eq!(cm.sessions(), orig.sessions());
+    assert_eq!((cm.links(), orig.links()), (&links[..], &links[..]), "every link kept");
     assert_eq!(std::fs::read(&a).expect("read"), bytes, "the input is not modified");
     let d = dir.path().join("d.djv");
     let (n, _) = MapFile::compact(&a, &d, &["b".to_owned()]).expect("drop b");
@@ -619,6 +646,7 @@ fn compact_drops_only_what_it_is_asked_and_merge_keeps_sessions_unique() {
     let names: Vec<&str> = dm.sessions().iter().map(|s| s.name.as_str()).collect();
     assert_eq!(names, ["a", "c"]);
     assert_eq!(dm.records().map(|r| r.seq).collect::<Vec<_>>(), [0, 1, 2, 3, 4, 9, 10]);
+    assert_eq!(dm.links(), [Link { seq: 10, to: 4 }], "the links touching b's places dropped");
     let e = MapFile::compact(&a, dir.path().join("e.djv"), &["zz".to_owned()]).expect_err("zz");
     assert!(e.to_string().contains("zz") && e.to_string().contains("a.djv"), "{e}");
     // merge: a then d; d's names collide and are renamed, its seqs shifted after a's
@@ -631,6 +659,9 @@ fn compact_drops_only_what_it_is_asked_and_merge_keeps_sessions_unique() {
         mm.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
     assert_eq!(names, [("a", 0), ("b", 5), ("c", 9), ("a-2", 11), ("c-2", 20)]);
     assert_eq!(mm.get(20).map(|r| r.descriptor.to_vec()), dm.get(9).map(|r| r.descriptor.to_vec()));
+    let mut both = links.to_vec();
+    both.push(Link { seq: 21, to: 15 });
+    assert_eq!(mm.links(), both, "both maps' links, the second's shifted with its seqs");
     // another dim: refused naming both files
     let other = dir.path().join("o.djv");
     write_map(&other, 5, 2, FlushPolicy::Never);
@@ -638,4 +669,214 @@ fn compact_drops_only_what_it_is_asked_and_merge_keeps_sessions_unique() {
     let msg = e.to_string();
     assert!(msg.contains("a.djv") && msg.contains("o.djv") && msg.contains("dim"), "{msg}");
     assert!(MapFile::merge(&a, &d, &m).is_err(), "never overwrites");
+}
+
+/// A session entry as docs/MAPFILE.md lays it out.
+fn session_entry(id: u32, start: u64, first: u64, name: &str) -> Vec<u8> {
+    let mut e = Vec::new();
+    e.extend_from_slice(b"DJSS");
+    e.extend_from_slice(&id.to_le_bytes());
+    e.extend_from_slice(&start.to_le_bytes());
+    e.extend_from_slice(&first.to_le_bytes());
+    e.extend_from_slice(&(name.len() as u16).to_le_bytes());
+    e.extend_from_slice(name.as_bytes());
+    let crc = crc32c::crc32c(&e);
+    e.extend_from_slice(&crc.to_le_bytes());
+    e
+}
+
+/// A place record (version 3 and 4) of f32 values as docs/MAPFILE.md lays it out.
+fn place_record(session: u32, seq: u64, ts: u64, values: &[f32]) -> Vec<u8> {
+    let mut r = Vec::new();
+    r.extend_from_slice(b"DJPL");
+    r.extend_from_slice(&session.to_le_bytes());
+    r.extend_from_slice(&seq.to_le_bytes());
+    r.extend_from_slice(&ts.to_le_bytes());
+    for v in values {
+        r.extend_from_slice(&v.to_le_bytes());
+    }
+    let crc = crc32c::crc32c(&r);
+    r.extend_from_slice(&crc.to_le_bytes());
+    r
+}
+
+/// A link entry as docs/MAPFILE.md lays it out.
+fn link_entry(seq: u64, to: u64) -> Vec<u8> {
+    let mut e = Vec::new();
+    e.extend_from_slice(b"DJLK");
+    e.extend_from_slice(&seq.to_le_bytes());
+    e.extend_from_slice(&to.to_le_bytes());
+    let crc = crc32c::crc32c(&e);
+    e.extend_from_slice(&crc.to_le_bytes());
+    e
+}
+
+fn links(pairs: &[(u64, u64)]) -> Vec<Link> {
+    pairs.iter().map(|&(seq, to)| Link { seq, to }).collect()
+}
+
+#[test]
+fn links_are_stored_with_every_policy_reloaded_and_a_torn_link_is_cut() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dim = 3;
+    let want = links(&[(3, 0), (6, 1), (7, 2)]);
+    for (i, policy) in ["every_record", "every_n:3", "interval:5ms", "never"].iter().enumerate() {
+        let policy: FlushPolicy = policy.parse().expect("policy");
+        let path = dir.path().join(format!("l{i}.djv"));
+        {
+            // as the mapper writes them: a batch's records, then its closures' links
+            let (mut m, _) = DurableMap::open(&path, &spec(dim), policy).expect("open");
+            for s in 0..6 {
+                m.insert(s, s, &desc(s, dim)).expect("insert");
+            }
+            m.add_links(&want[..1]).expect("link");
+            for s in 6..8 {
+                m.insert(s, s, &desc(s, dim)).expect("insert");
+            }
+            m.add_links(&want[1..]).expect("links");
+            assert_eq!(m.map().links(), want);
+        }
+        let (map, report) = MapFile::load(&path).expect("load");
+        assert_eq!((map.links(), report.links, report.records), (&want[..], 3, 8), "{policy}");
+        let (m, report) = DurableMap::open(&path, &spec(dim), policy).expect("reopen");
+        assert_eq!((m.map().links(), &report.torn_tail), (&want[..], &None), "{policy}");
+        assert!(report.to_string().contains("8 records and 3 links"), "{report}");
+    }
+    // a crash in the middle of writing the last link entry: a torn tail, cut and kept aside
+    let path = dir.path().join("l0.djv");
+    let full = std::fs::metadata(&path).expect("stat").len();
+    OpenOptions::new().write(true).open(&path).expect("open").set_len(full - 5).expect("cut");
+    let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!(map.links(), &want[..2]);
+    assert_eq!(report.torn_tail.map(|t| (t.offset, t.bytes)), Some((full - 24, 19)));
+    let (mut m, report) =
+        DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect("open");
+    let tail = report.torn_tail.expect("torn tail");
+    let saved = std::fs::read(tail.saved_to.expect("saved")).expect("read the saved tail");
+    assert_eq!(saved, link_entry(7, 2)[..19]);
+    assert_eq!(std::fs::metadata(&path).expect("stat").len(), full - 24);
+    assert_eq!(m.map().links(), &want[..2]);
+    m.add_links(&want[2..]).expect("the link again");
+    drop(m);
+    assert_eq!(std::fs::metadata(&path).expect("stat").len(), full);
+    assert_eq!(MapFile::load(&path).expect("load").0.links(), want);
+}
+
+#[test]
+fn a_corrupt_link_entry_is_refused_naming_its_offset() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("m.djv");
+    let dim = 4;
+    {
+        let (mut m, _) = DurableMap::open(&path, &spec(dim), FlushPolicy::Never).expect("open");
+        for s in 0..4 {
+            m.insert(s, s, &desc(s, dim)).expect("insert");
+        }
+        m.add_links(&links(&[(2, 0)])).expect("link");
+        m.insert(4, 4, &desc(4, dim)).expect("insert");
+    }
+    let good = std::fs::read(&path).expect("read");
+    let at = good.len() - record_len(dim) - 24;
+    assert_eq!(&good[at..at + 24], &link_entry(2, 0)[..], "the link entry, before record 4");
+    // a flipped bit inside it, a valid record after it: corruption, not a torn tail
+    let mut bytes = good.clone();
+    bytes[at + 10] ^= 0x04;
+    std::fs::write(&path, &bytes).expect("write");
+    let e = MapFile::load(&path).expect_err("corrupt");
+    let msg = e.to_string();
+    assert!(
+        matches!(e, MapFileError::Corrupt { index: 4, valid_before: 4, offset, .. } if offset == at as u64),
+        "{msg}"
+    );
+    assert!(msg.contains("m.djv") && msg.contains(&format!("byte {at}")), "{msg}");
+    assert!(msg.contains("link entry checksum mismatch"), "{msg}");
+    let e = DurableMap::open(&path, &spec(dim), FlushPolicy::Never).expect_err("corrupt");
+    assert!(matches!(e, MapFileError::Corrupt { .. }), "{e}");
+    assert_eq!(std::fs::read(&path).expect("read"), bytes, "the file is not modified");
+    // a right checksum around a link to a place the map does not hold: not written by dejavu
+    for (seq, to, says) in [(9, 1, "seq 9 is not a place"), (1, 2, "to an older one")] {
+        let mut bytes = good.clone();
+        bytes[at..at + 24].copy_from_slice(&link_entry(seq, to));
+        std::fs::write(&path, &bytes).expect("write");
+        let e = MapFile::load(&path).expect_err("invalid link");
+        let msg = e.to_string();
+        assert!(matches!(e, MapFileError::Corrupt { offset, .. } if offset == at as u64), "{msg}");
+        assert!(msg.contains("link entry") && msg.contains(says), "{msg}");
+    }
+    // a bad record followed only by a valid link entry: corruption too (the link is an entry)
+    let mut bytes = good[..at].to_vec();
+    let rec = bytes.len() - record_len(dim);
+    bytes.extend_from_slice(&link_entry(3, 1));
+    bytes[rec + 20] ^= 0x01;
+    std::fs::write(&path, &bytes).expect("write");
+    let e = MapFile::load(&path).expect_err("corrupt");
+    assert!(
+        matches!(e, MapFileError::Corrupt { index: 3, offset, .. } if offset == rec as u64),
+        "{e}"
+    );
+}
+
+#[test]
+fn invalid_links_are_refused_and_nothing_is_written() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("m.djv");
+    let dim = 2;
+    let (mut m, _) = DurableMap::open(&path, &spec(dim), FlushPolicy::EveryRecord).expect("open");
+    for s in 0..5 {
+        m.insert(s, s, &desc(s, dim)).expect("insert");
+    }
+    m.add_links(&links(&[(3, 1)])).expect("link");
+    let len = std::fs::metadata(&path).expect("stat").len();
+    for (bad, says) in [
+        (vec![(9, 1)], "seq 9 is not a place"),
+        (vec![(1, 3)], "older"),
+        (vec![(2, 2)], "older"),
+        (vec![(2, 0)], "order"),
+        (vec![(3, 1)], "in the map already"),
+        (vec![(4, 0), (4, 2), (4, 0)], "in the map already"),
+        (vec![(4, 0), (3, 0)], "order"),
+    ] {
+        let e = m.add_links(&links(&bad)).expect_err("refused");
+        assert!(matches!(e, InsertError::Rejected(MapError::BadLink { .. })), "{bad:?}: {e}");
+        assert!(e.to_string().contains(says), "{bad:?}: {e}");
+        assert_eq!(std::fs::metadata(&path).expect("stat").len(), len, "{bad:?}: not written");
+    }
+    m.add_links(&links(&[(3, 0), (4, 0), (4, 2)])).expect("another link of 3, two of 4");
+    drop(m);
+    assert_eq!(
+        MapFile::load(&path).expect("load").0.links(),
+        links(&[(3, 1), (3, 0), (4, 0), (4, 2)])
+    );
+}
+
+#[test]
+fn a_version_3_map_is_read_refused_for_appending_and_compacted_into_version_4() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("v3.djv");
+    let mut bytes = handmade_header(3, "squeezenet1_1", "pool5", 2);
+    bytes.extend_from_slice(&session_entry(0, 5, 0, "a"));
+    for seq in 0..3 {
+        bytes.extend_from_slice(&place_record(0, seq, seq, &[0.5, seq as f32]));
+    }
+    std::fs::write(&path, &bytes).expect("write");
+    let (map, report) = MapFile::load(&path).expect("load");
+    assert_eq!((report.version, report.records, report.links, report.torn_tail), (3, 3, 0, None));
+    let e = DurableMap::open(&path, &spec(2), FlushPolicy::Never).expect_err("v3");
+    let msg = e.to_string();
+    assert!(matches!(e, MapFileError::OldVersion { found: 3, .. }), "{msg}");
+    assert!(msg.contains("v3.djv") && msg.contains("dejavu map compact"), "{msg}");
+    assert_eq!(std::fs::read(&path).expect("read"), bytes, "the file is not modified");
+    // version 3 has no link entries: one is not an entry of that version (here: a torn tail)
+    let mut with_link = bytes.clone();
+    with_link.extend_from_slice(&link_entry(2, 0));
+    std::fs::write(&path, &with_link).expect("write");
+    let (_, report) = MapFile::load(&path).expect("load");
+    assert_eq!(report.torn_tail.map(|t| t.bytes), Some(24));
+    std::fs::write(&path, &bytes).expect("write");
+    let new = dir.path().join("v4.djv");
+    MapFile::compact(&path, &new, &[]).expect("compact");
+    let (m4, r4) = MapFile::load(&new).expect("load v4");
+    assert_eq!((r4.version, m4.sessions()), (dejavu_index::FORMAT_VERSION, map.sessions()));
+    let (mut dm, _) = DurableMap::open(&new, &spec(2), FlushPolicy::Never).expect("v4 appends");
+    dm.add_links(&links(&[(2, 0)])).expect("and links");
 }

@@ -1,19 +1,26 @@
-//! The byte layout of a map file (`docs/MAPFILE.md`, Format): the checksummed header and the
-//! checksummed records, encoded and decoded. Nothing here opens, locks or syncs a file.
+//! The byte layout of a map file (`docs/MAPFILE.md`, Layout): the checksummed header and the
+//! checksummed entries (place records, session entries, link entries), encoded and decoded. Nothing here opens, locks or syncs a file.
 
 use std::io::{self, Read};
 use std::path::Path;
 
 use super::error::{MapFileError, io_err};
 use crate::format::{MapFormat, Precision};
+use crate::link::Link;
 use crate::map::MapSpec;
 use crate::session::{MAX_SESSION_NAME, Session};
 
 /// First 8 bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"DJVUMAP\0";
-/// The format version this code writes (and the only one it opens for writing): sessions.
-pub const FORMAT_VERSION: u32 = 3;
-/// The previous version (no sessions): read by [`MapFile::load`](crate::MapFile::load) (its
+/// The format version this code writes (and the only one it opens for writing): sessions and
+/// the sequence matcher's place links (`DJLK` entries).
+pub const FORMAT_VERSION: u32 = 4;
+/// The version before links: tagged place records and session entries, no link entries. Read
+/// by [`MapFile::load`](crate::MapFile::load) (a map without links) and migrated by
+/// `dejavu map compact`, refused by [`DurableMap::open`](crate::DurableMap::open) (a build
+/// that reads version 3 only would take a link entry for a torn tail and cut it).
+pub const FORMAT_VERSION_3: u32 = 3;
+/// The version before sessions: read by [`MapFile::load`](crate::MapFile::load) (its
 /// records as one session, [`UNNAMED_SESSION`](crate::UNNAMED_SESSION)) and
 /// [`MapFile::migrate`](crate::MapFile::migrate), refused by
 /// [`DurableMap::open`](crate::DurableMap::open).
@@ -33,6 +40,12 @@ const MAX_HEADER: usize = FIXED_HEADER + 4 + 3 * (2 + u16::MAX as usize) + 4;
 pub(super) const PLACE_TAG: [u8; 4] = *b"DJPL";
 /// First 4 bytes of a session entry (version 3): `DJSS`.
 pub(super) const SESSION_TAG: [u8; 4] = *b"DJSS";
+/// First 4 bytes of a link entry (version 4): `DJLK`.
+pub(super) const LINK_TAG: [u8; 4] = *b"DJLK";
+/// Bytes of a link entry: tag, seq, the seq it links to, CRC-32C.
+pub(super) const LINK_LEN: usize = 4 + 8 + 8 + 4;
+/// The shortest entry of any kind (a link entry).
+pub(super) const MIN_ENTRY: usize = LINK_LEN;
 /// Bytes of a session entry before its name: tag, id, start, first seq, name length.
 const SESSION_FIXED: usize = 4 + 4 + 8 + 8 + 2;
 /// Longest session entry.
@@ -51,7 +64,7 @@ pub fn record_len_as(dim: usize, precision: Precision) -> usize {
 
 /// Bytes of one record of a file of format `version` (1 and 2 have no tag and no session).
 pub(super) fn record_len_in(version: u32, dim: usize, precision: Precision) -> usize {
-    if version >= FORMAT_VERSION {
+    if version >= FORMAT_VERSION_3 {
         record_len_as(dim, precision)
     } else {
         8 + 8 + precision.bytes() * dim + 4
@@ -283,7 +296,7 @@ pub(super) fn decode_record(
     }
     let mut c = Cursor(body);
     let mut session = 0;
-    if version >= FORMAT_VERSION {
+    if version >= FORMAT_VERSION_3 {
         if c.take(4)? != PLACE_TAG {
             return None;
         }
@@ -351,11 +364,40 @@ pub(super) fn encode_session(s: &Session) -> Vec<u8> {
     b
 }
 
-/// Whether a valid entry (a place record of `rlen` bytes or a session entry, tag and checksum
-/// right) starts at `buf[at..]`.
-pub(super) fn valid_entry_at(buf: &[u8], at: usize, rlen: usize) -> bool {
+/// Parses one link entry ([`LINK_LEN`] bytes); `None` when its tag or checksum is wrong. Its
+/// rules (both places stored, order) are checked by the map it joins.
+pub(super) fn decode_link(buf: &[u8]) -> Option<Link> {
+    let (body, crc) = buf.get(..LINK_LEN)?.split_at_checked(LINK_LEN - 4)?;
+    if crc32c::crc32c(body) != u32::from_le_bytes(crc.try_into().ok()?) {
+        return None;
+    }
+    let mut c = Cursor(body);
+    if c.take(4)? != LINK_TAG {
+        return None;
+    }
+    Some(Link { seq: c.u64()?, to: c.u64()? })
+}
+
+/// Appends the link entries of `links` to `buf`.
+pub(super) fn encode_links(buf: &mut Vec<u8>, links: &[Link]) {
+    buf.reserve(links.len() * LINK_LEN);
+    for l in links {
+        let at = buf.len();
+        buf.extend_from_slice(&LINK_TAG);
+        buf.extend_from_slice(&l.seq.to_le_bytes());
+        buf.extend_from_slice(&l.to.to_le_bytes());
+        let crc = crc32c::crc32c(buf.get(at..).unwrap_or_default());
+        buf.extend_from_slice(&crc.to_le_bytes());
+    }
+}
+
+/// Whether a valid entry (a place record of `rlen` bytes, a session entry or, from version 4
+/// on, a link entry; tag and checksum right) of a file of format `version` starts at
+/// `buf[at..]`.
+pub(super) fn valid_entry_at(buf: &[u8], at: usize, rlen: usize, version: u32) -> bool {
     let Some(rest) = buf.get(at..) else { return false };
     match rest.get(..4) {
+        Some(t) if t == LINK_TAG && version >= FORMAT_VERSION => decode_link(rest).is_some(),
         Some(t) if t == PLACE_TAG => rest.get(..rlen).is_some_and(|r| {
             let (body, crc) = r.split_at(rlen - 4);
             crc.try_into().is_ok_and(|c| crc32c::crc32c(body) == u32::from_le_bytes(c))

@@ -10,13 +10,15 @@ use super::mapfile::{LoadReport, MapFile, unix_ns_now};
 use crate::ann::IndexOptions;
 use crate::format::MapFormat;
 use crate::indexfile::{self, IndexReport, index_path};
+use crate::link::Link;
 use crate::map::{Map, MapError, MapSpec};
 use crate::session::{Session, UNNAMED_SESSION};
 
 /// Why an insert into a [`DurableMap`] failed. Either way nothing was stored.
 #[derive(Debug, thiserror::Error)]
 pub enum InsertError {
-    /// The record itself is invalid (wrong dim, NaN, duplicate or out-of-order seq).
+    /// The record (or session, or link) itself is invalid (wrong dim, NaN, duplicate or
+    /// out-of-order seq, a link to a place not stored).
     #[error(transparent)]
     Rejected(#[from] MapError),
     /// Writing it failed.
@@ -179,10 +181,22 @@ impl DurableMap {
         Ok(s)
     }
 
+    /// Validates, persists and adds links between stored places ([`Map::check_links`]): all
+    /// of them with one `write(2)`, then the flush policy (`every_record`: synced before this
+    /// returns). `Ok` = the links are in the file, as durable as a record acknowledged at the
+    /// same moment. An invalid link refuses the whole batch, and nothing is written.
+    pub fn add_links(&mut self, links: &[Link]) -> Result<(), InsertError> {
+        self.map.check_links(links)?;
+        self.file.append_links(links)?;
+        self.map.push_links(links)?;
+        Ok(())
+    }
+
     /// Copies the sessions of `old` (read from `from`, named in errors) that `keep` accepts,
-    /// with their records, seqs shifted up by `shift`, after this map's: what compacting,
-    /// merging and migrating write. A name this map has already gets the suffix `-2`, `-3`, ...
-    /// Returns the renamed sessions (old, new).
+    /// with their records, seqs shifted up by `shift`, after this map's, and then the links of
+    /// `old` between two places it copied: what compacting, merging and migrating write. A
+    /// name this map has already gets the suffix `-2`, `-3`, ... Returns the renamed sessions
+    /// (old, new).
     pub(crate) fn copy_from(
         &mut self,
         old: &Map,
@@ -228,6 +242,16 @@ impl DurableMap {
                 self.insert(r.seq.saturating_add(shift), r.timestamp_ns, r.descriptor)
                     .map_err(|e| rejected(e, i))?;
             }
+        }
+        let kept = |seq: u64| old.session_of(seq).is_some_and(&keep);
+        let links: Vec<Link> = old
+            .links()
+            .iter()
+            .filter(|l| kept(l.seq) && kept(l.to))
+            .map(|l| Link { seq: l.seq.saturating_add(shift), to: l.to.saturating_add(shift) })
+            .collect();
+        for chunk in links.chunks(4096) {
+            self.add_links(chunk).map_err(|e| rejected(e, old.len()))?;
         }
         Ok(renamed)
     }

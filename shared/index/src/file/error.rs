@@ -40,7 +40,7 @@ pub enum MapFileError {
     },
     /// The file has an older format version, which this build reads but no longer appends to.
     #[error(
-        "map file {path}: format version {found}, this build appends to version {FORMAT_VERSION} only (records carry their session); migrate it to a new file with `dejavu map compact {path} --out NEW_FILE` (its records become one session, 'unnamed') and point mapper.map_file at NEW_FILE (the file was not modified)"
+        "map file {path}: format version {found}, this build appends to version {FORMAT_VERSION} only (records carry their session, link entries join places); migrate it to a new file with `dejavu map compact {path} --out NEW_FILE` (every record is kept; a version 1 or 2 file's records become one session, 'unnamed') and point mapper.map_file at NEW_FILE (the file was not modified)"
     )]
     OldVersion {
         /// The map file.
@@ -70,8 +70,8 @@ pub enum MapFileError {
         /// The value asked for.
         in_config: String,
     },
-    /// A record before the end of the file is corrupt (a valid record follows it), or a record
-    /// with a valid checksum holds an invalid value.
+    /// An entry before the end of the file is corrupt (a valid entry follows it), or an entry
+    /// with a valid checksum holds an invalid value (a record, a session, a link).
     #[error(
         "map file {path}: record {index} at byte {offset} is corrupt ({reason}); {valid_before} valid records before it; refusing to start (the file was not modified)"
     )]

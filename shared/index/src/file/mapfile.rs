@@ -10,14 +10,16 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use super::codec::{
-    FORMAT_VERSION, Header, MAX_SESSION_ENTRY, PLACE_TAG, SESSION_HEAD, SESSION_TAG, check_spec,
-    decode_record, decode_session, encode_header, encode_record, encode_session, read_full,
-    read_header, record_len_as, record_len_in, session_entry_len, valid_entry_at,
+    FORMAT_VERSION, FORMAT_VERSION_3, Header, LINK_LEN, LINK_TAG, MAX_SESSION_ENTRY, MIN_ENTRY,
+    PLACE_TAG, SESSION_HEAD, SESSION_TAG, check_spec, decode_link, decode_record, decode_session,
+    encode_header, encode_links, encode_record, encode_session, read_full, read_header,
+    record_len_as, record_len_in, session_entry_len, valid_entry_at,
 };
 use super::durable::DurableMap;
 use super::error::{MapFileError, io_err};
 use super::flush::{FlushPolicy, Flusher};
 use crate::format::{MapFormat, Precision};
+use crate::link::Link;
 use crate::map::{Map, MapSpec};
 use crate::session::{Session, UNNAMED_SESSION};
 
@@ -44,6 +46,8 @@ pub struct LoadReport {
     pub created_unix_ns: u64,
     /// Valid records loaded.
     pub records: usize,
+    /// Links between places loaded (link entries).
+    pub links: usize,
     /// The file's format version.
     pub version: u32,
     /// How the file stores its values (precision, projection).
@@ -57,7 +61,13 @@ impl fmt::Display for LoadReport {
         if self.created {
             write!(f, "created map file {}", self.path.display())?;
         } else {
-            write!(f, "loaded {} records from map file {}", self.records, self.path.display())?;
+            write!(
+                f,
+                "loaded {} records and {} links from map file {}",
+                self.records,
+                self.links,
+                self.path.display()
+            )?;
         }
         if let Some(t) = &self.torn_tail {
             write!(f, "; dropped a torn tail of {} bytes at offset {}", t.bytes, t.offset)?;
@@ -92,7 +102,7 @@ fn load_from<R: Read + Seek>(
     let version = header.version;
     let rlen = record_len_in(version, header.spec.dim, precision);
     let body = file_len.saturating_sub(header.len as u64);
-    if version < FORMAT_VERSION {
+    if version < FORMAT_VERSION_3 {
         // before sessions: every record is one session's
         map.push_session(Session {
             id: 0,
@@ -118,10 +128,10 @@ fn load_from<R: Read + Seek>(
     // The first bad entry (offset, record index, reason).
     let mut first_bad: Option<(u64, u64, String)> = None;
     loop {
-        let entry = if version < FORMAT_VERSION {
+        let entry = if version < FORMAT_VERSION_3 {
             read_old_record(&mut reader, &mut buf, rlen)
         } else {
-            read_entry(&mut reader, &mut buf, rlen)
+            read_entry(&mut reader, &mut buf, rlen, version)
         }
         .map_err(io_err(path, "read record"))?;
         let corrupt = |reason: String, valid_before: usize| MapFileError::Corrupt {
@@ -144,7 +154,7 @@ fn load_from<R: Read + Seek>(
                         first_bad = Some((offset, index, "checksum mismatch".to_owned()));
                         break;
                     }
-                    Some(_) if version >= FORMAT_VERSION && map.sessions().is_empty() => {
+                    Some(_) if version >= FORMAT_VERSION_3 && map.sessions().is_empty() => {
                         return Err(corrupt("a record before any session entry".into(), 0));
                     }
                     Some((session, seq, ts)) => {
@@ -166,6 +176,18 @@ fn load_from<R: Read + Seek>(
                         .map_err(|e| corrupt(format!("session entry: {e}"), map.len()))?,
                 }
                 len
+            }
+            Next::Link => {
+                match buf.get(..LINK_LEN).and_then(decode_link) {
+                    None => {
+                        first_bad = Some((offset, index, "link entry checksum mismatch".into()));
+                        break;
+                    }
+                    Some(link) => map
+                        .push_links(&[link])
+                        .map_err(|e| corrupt(format!("link entry: {e}"), map.len()))?,
+                }
+                LINK_LEN
             }
         };
         offset += len as u64;
@@ -200,6 +222,8 @@ enum Next {
     Record(usize),
     /// A session entry of this many bytes, in the buffer (its checksum not yet checked).
     Session(usize),
+    /// A link entry ([`LINK_LEN`] bytes), in the buffer (its checksum not yet checked).
+    Link,
     /// Something that is no entry (incomplete, unknown tag).
     Bad(String),
 }
@@ -216,8 +240,14 @@ fn read_old_record(r: &mut impl io::Read, buf: &mut [u8], rlen: usize) -> io::Re
     })
 }
 
-/// Reads one entry (place record or session entry) of a version 3 file.
-fn read_entry(r: &mut impl io::Read, buf: &mut [u8], rlen: usize) -> io::Result<Next> {
+/// Reads one entry (place record, session entry or, from version 4 on, link entry) of a
+/// version 3 or 4 file.
+fn read_entry(
+    r: &mut impl io::Read,
+    buf: &mut [u8],
+    rlen: usize,
+    version: u32,
+) -> io::Result<Next> {
     let Some(tag) = buf.get_mut(..4) else { return Ok(Next::Bad("buffer".into())) };
     match read_full(r, tag)? {
         0 => return Ok(Next::End),
@@ -226,6 +256,16 @@ fn read_entry(r: &mut impl io::Read, buf: &mut [u8], rlen: usize) -> io::Result<
     }
     let (want, session) = if buf.get(..4) == Some(&PLACE_TAG[..]) {
         (rlen, false)
+    } else if buf.get(..4) == Some(&LINK_TAG[..]) && version >= FORMAT_VERSION {
+        let rest = buf.get_mut(4..LINK_LEN).unwrap_or_default();
+        let got = read_full(r, rest)?;
+        if got < LINK_LEN - 4 {
+            return Ok(Next::Bad(format!(
+                "incomplete link entry: {} of {LINK_LEN} bytes",
+                4 + got
+            )));
+        }
+        return Ok(Next::Link);
     } else if buf.get(..4) == Some(&SESSION_TAG[..]) {
         let head = buf.get_mut(4..SESSION_HEAD).unwrap_or_default();
         let got = read_full(r, head)?;
@@ -253,10 +293,10 @@ fn read_entry(r: &mut impl io::Read, buf: &mut [u8], rlen: usize) -> io::Result<
     Ok(if session { Next::Session(want) } else { Next::Record(want) })
 }
 
-/// Whether any valid record (or, in version 3, session entry) starts after the bad entry at
-/// `bad`: then the bad bytes are corruption in the middle, not a torn tail. Version 1 and 2
-/// records sit at fixed offsets; version 3 entries are looked for at every byte (only on this
-/// error path), in windows, so memory stays bounded.
+/// Whether any valid record (or, from version 3 on, session or link entry) starts after the bad
+/// entry at `bad`: then the bad bytes are corruption in the middle, not a torn tail. Version 1
+/// and 2 records sit at fixed offsets; later versions' entries are looked for at every byte
+/// (only on this error path), in windows, so memory stays bounded.
 fn valid_entry_after<R: Read + Seek>(
     file: &mut R,
     bad: u64,
@@ -265,7 +305,7 @@ fn valid_entry_after<R: Read + Seek>(
     rlen: usize,
 ) -> io::Result<bool> {
     let mut values = Vec::new();
-    if version < FORMAT_VERSION {
+    if version < FORMAT_VERSION_3 {
         if bad.saturating_add(2 * rlen as u64) > file_len {
             return Ok(false);
         }
@@ -282,7 +322,7 @@ fn valid_entry_after<R: Read + Seek>(
         }
         return Ok(false);
     }
-    if bad.saturating_add(1 + SESSION_HEAD as u64 + 4) > file_len {
+    if bad.saturating_add(1 + MIN_ENTRY as u64) > file_len {
         return Ok(false);
     }
     const WINDOW: usize = 1 << 20;
@@ -295,7 +335,7 @@ fn valid_entry_after<R: Read + Seek>(
         let got = read_full(file, &mut buf)?;
         let window = buf.get(..got).unwrap_or_default();
         let starts = got.min(WINDOW);
-        if (0..starts).any(|i| valid_entry_at(window, i, rlen)) {
+        if (0..starts).any(|i| valid_entry_at(window, i, rlen, version)) {
             return Ok(true);
         }
         at += starts as u64;
@@ -321,6 +361,7 @@ fn load_read_only<R: Read + Seek>(
         created: false,
         created_unix_ns: header.created_unix_ns,
         records,
+        links: map.links().len(),
         version: header.version,
         format: header.format,
         torn_tail,
@@ -607,6 +648,7 @@ impl MapFile {
             created,
             created_unix_ns: header.created_unix_ns,
             records,
+            links: map.links().len(),
             version: header.version,
             format: header.format.clone(),
             torn_tail,
@@ -683,6 +725,32 @@ impl MapFile {
                 }
             }
             FlushPolicy::Never => {}
+        }
+        Ok(())
+    }
+
+    /// Appends link entries (checked by the caller, [`Map::check_links`]) with one `write(2)`,
+    /// and applies the flush policy to them: `every_record` syncs them before this returns;
+    /// `every_n` leaves them to the sync after the next N-th record; `interval` to the
+    /// flusher's next sync; `never` to the clean close.
+    pub(crate) fn append_links(&mut self, links: &[Link]) -> Result<(), MapFileError> {
+        if links.is_empty() {
+            return Ok(());
+        }
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        encode_links(&mut buf, links);
+        let written = self.write_entry(&buf, "append link entries");
+        self.buf = buf;
+        written?;
+        match self.policy {
+            FlushPolicy::EveryRecord => self.sync()?,
+            FlushPolicy::Interval(_) => {
+                if let Some(f) = &self.flusher {
+                    f.mark_dirty();
+                }
+            }
+            FlushPolicy::EveryN(_) | FlushPolicy::Never => {}
         }
         Ok(())
     }

@@ -9,7 +9,8 @@ mod flush;
 mod mapfile;
 
 pub use codec::{
-    FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, MAGIC, record_len, record_len_as,
+    FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, FORMAT_VERSION_3, MAGIC, record_len,
+    record_len_as,
 };
 pub use durable::{DurableMap, INDEX_SAVE_EVERY, InsertError};
 pub use error::MapFileError;
