@@ -9,17 +9,19 @@
 //!   afresh (`SequenceMatcher::reset`): a session is a new traversal, so its decisions do not
 //!   depend on the frames of the session before it. An accepted closure links the stored
 //!   frame's place to its match (`SequenceMatcher::link`: on a route driven many times the
-//!   earlier laps at that spot are then not chance places for the null). Each frame feeds the
-//!   matcher once: a replayed duplicate gets the decision recorded when it was first fed. A restarted
-//!   mapper rebuilds the matcher's state by replaying the last `mapper.replay_frames` frames of
-//!   the map before it serves ([`Rule::restore`]).
+//!   earlier laps at that spot are then not chance places for the null), and the link is kept
+//!   in the map file ([`Rule::take_links`], written by the mapper before the closure is
+//!   published). Each frame feeds the matcher once: a replayed duplicate gets the decision
+//!   recorded when it was first fed. A restarted mapper rebuilds the matcher's state before it
+//!   serves ([`Rule::restore`]): every link the map file holds, and the last
+//!   `mapper.replay_frames` frames of the map replayed through the matcher.
 //! - `"single"`: the nearest older frame, accepted under `mapper.threshold` (the rule of
 //!   `dejavu eval`'s single-frame matching); a duplicate is tested again.
 
 use std::collections::VecDeque;
 
 use dejavu_config::{MapperConfig, MatcherKind};
-use dejavu_index::{Map, MapError};
+use dejavu_index::{Link, Map, MapError};
 use dejavu_protocol::{LoopClosure, NO_SEQ, NO_SESSION, PROTOCOL_VERSION, decision, matcher};
 use dejavu_sequence::{Decision, SeqError, SequenceMatcher, Status};
 
@@ -55,6 +57,15 @@ pub struct SequenceState {
     /// restarted mapper: at most `keep`.
     recent: VecDeque<LoopClosure>,
     keep: usize,
+    /// Links made since the last [`Rule::take_links`], for the map file.
+    unsaved: Vec<Link>,
+    /// While [`Rule::restore`] replays: the map file's links of the frames replayed (in seq
+    /// order, `stored_next` the first not yet applied), and the last frame known to have been
+    /// decided before the restart (the map file's last link's): a replayed frame up to it
+    /// links what the file says it linked, not what the replay decides.
+    stored: Vec<Link>,
+    stored_next: usize,
+    decided_to: Option<u64>,
 }
 
 impl Rule {
@@ -69,28 +80,64 @@ impl Rule {
                 last_session: None,
                 recent: VecDeque::new(),
                 keep: keep.max(1),
+                unsaved: Vec::new(),
+                stored: Vec::new(),
+                stored_next: 0,
+                decided_to: None,
             })),
         })
     }
 
-    /// Rebuilds the sequence matcher's state from the stored map: feeds it the last `replay`
-    /// frames of the map (all of them when the map is shorter), `REPLAY_BATCH` rows per pass.
+    /// Rebuilds the sequence matcher's state from the stored map: links the places of every
+    /// link of the map made by a frame before the replayed ones ([`Map::links`]), then feeds
+    /// the matcher the last `replay` frames of the map (all of them when the map is shorter),
+    /// `REPLAY_BATCH` rows per pass, each replayed frame linking, once fed, what it linked
+    /// before the restart (its links in the map) when it was decided then (it is not after the
+    /// map's last link), else what its replayed decision accepts (those links are returned by
+    /// the next [`Rule::take_links`], to be written: the frame was stored but its loop test
+    /// never ran). The links are then those of an unbroken run, each in the map file once.
     /// Nothing is published; the decisions are remembered for the duplicates that follow.
-    /// Returns how many frames were replayed (0 for the single-frame rule).
+    /// Returns how many frames were replayed and how many links were loaded (0 for the
+    /// single-frame rule).
     pub fn restore(
         &mut self,
         map: &Map,
         exclude_window: u64,
         replay: u64,
-    ) -> Result<usize, LoopError> {
-        let Rule::Sequence(st) = self else { return Ok(0) };
+    ) -> Result<(usize, usize), LoopError> {
+        let Rule::Sequence(st) = self else { return Ok((0, 0)) };
         let n = map.len();
         let from = n.saturating_sub(usize::try_from(replay).unwrap_or(usize::MAX));
         let seqs: Vec<u64> = (from..n).filter_map(|i| map.record_at(i).map(|r| r.seq)).collect();
-        for chunk in seqs.chunks(REPLAY_BATCH) {
-            st.feed(map, chunk, exclude_window)?;
+        let links = map.links();
+        let before = seqs.first().map_or(links.len(), |&f| links.partition_point(|l| l.seq < f));
+        for l in links.get(..before).unwrap_or_default() {
+            st.link(map, *l);
         }
-        Ok(seqs.len())
+        st.stored = links.get(before..).unwrap_or_default().to_vec();
+        st.stored_next = 0;
+        st.decided_to = links.last().map(|l| l.seq);
+        let replayed = (|| {
+            for chunk in seqs.chunks(REPLAY_BATCH) {
+                st.feed(map, chunk, exclude_window)?;
+            }
+            Ok::<_, LoopError>(())
+        })();
+        st.stored = Vec::new();
+        st.decided_to = None;
+        replayed?;
+        Ok((seqs.len(), links.len()))
+    }
+
+    /// The links made since the last call (accepted closures of stored frames, with
+    /// [`Rule::restore`]'s of frames never decided before), in seq order: what the mapper
+    /// writes to the map file ([`dejavu_index::DurableMap::add_links`]) before it publishes
+    /// the closures. Always empty for the single-frame rule.
+    pub fn take_links(&mut self) -> Vec<Link> {
+        match self {
+            Rule::Single { .. } => Vec::new(),
+            Rule::Sequence(st) => std::mem::take(&mut st.unsaved),
+        }
     }
 
     /// The decision of each stored frame in `seqs` (arrival order), without the stamps of its
@@ -148,10 +195,23 @@ impl SequenceState {
             }
             self.last_session = session;
             let d = self.matcher.push(row)?;
-            // an accepted closure between two of the map's places: the matcher's rows are the
-            // map's insertion indices, and the stored frame is one of them
-            if let (Some(c), Some(at)) = (d.accepted(), map.position(seq)) {
-                self.matcher.link(at, c.index);
+            if self.decided_to.is_some_and(|last| seq <= last) {
+                // replayed, and decided before the restart: its links are in the map file
+                while let Some(l) = self.stored.get(self.stored_next).copied() {
+                    if l.seq > seq {
+                        break;
+                    }
+                    self.link(map, l);
+                    self.stored_next += 1;
+                }
+            } else if let Some(c) = d.accepted()
+                && let Some(to) = map.record_at(c.index)
+            {
+                // an accepted closure between two of the map's places: the matcher's rows are
+                // the map's insertion indices, and the stored frame is one of them
+                let link = Link { seq, to: to.seq };
+                self.link(map, link);
+                self.unsaved.push(link);
             }
             self.last_fed = Some(seq);
             let c = sequence(map, seq, &d);
@@ -162,6 +222,14 @@ impl SequenceState {
             out.push(c);
         }
         Ok(out)
+    }
+
+    /// Links the places of `l` in the matcher (a link to a place the map lacks is skipped: the
+    /// map checks its links when it loads them).
+    fn link(&mut self, map: &Map, l: Link) {
+        if let (Some(a), Some(b)) = (map.position(l.seq), map.position(l.to)) {
+            self.matcher.link(a, b);
+        }
     }
 
     /// The decision remembered for `seq`.
@@ -268,6 +336,11 @@ mod tests {
 
     /// A route of 60 places driven twice: frame i and i + 60 see the same place, with noise.
     fn route() -> Map {
+        laps(2)
+    }
+
+    /// The route of [`route`] driven `laps` times: frame i sees place i % 60, with noise.
+    fn laps(laps: u64) -> Map {
         let mut m =
             Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim: 32 }).expect("map");
         let mut x = 1u64;
@@ -276,7 +349,7 @@ mod tests {
             ((x >> 40) as f32 / (1u64 << 24) as f32) - 0.5
         };
         let places: Vec<Vec<f32>> = (0..60).map(|_| (0..32).map(|_| noise()).collect()).collect();
-        for i in 0..120u64 {
+        for i in 0..60 * laps {
             let mut d: Vec<f32> =
                 places[(i % 60) as usize].iter().map(|v| v + 0.2 * noise()).collect();
             let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
@@ -322,7 +395,7 @@ mod tests {
             }
             m
         };
-        assert_eq!(restarted.restore(&short, 5, 1000).expect("restore"), 100);
+        assert_eq!(restarted.restore(&short, 5, 1000).expect("restore"), (100, 0));
         assert_eq!(all(&mut restarted, &short, &[97, 98, 99]), want[97..100].to_vec());
         assert_eq!(
             all(&mut restarted, &map, &(100..120).collect::<Vec<_>>()),
@@ -408,5 +481,86 @@ mod tests {
             if nearest.distance <= 0.5 { decision::ACCEPTED } else { decision::ABOVE_THRESHOLD };
         assert_eq!(got[1].status, want);
         assert_eq!(got[1].matcher, matcher::SINGLE);
+    }
+
+    /// The first `n` frames of `map`, with `links`.
+    fn prefix(map: &Map, n: usize, links: &[Link]) -> Map {
+        let mut m = Map::new(map.spec().clone()).expect("map");
+        for r in map.records().take(n) {
+            m.append(r.seq, r.timestamp_ns, r.descriptor).expect("append");
+        }
+        m.add_links(links).expect("links");
+        m
+    }
+
+    /// Each decision: accepted or not, and the route's place it matched. (Which lap's copy of
+    /// that place is the best is a near tie, which the residue of a short replay can turn.)
+    fn verdicts(c: &[LoopClosure]) -> Vec<(u64, bool, u64)> {
+        c.iter().map(|c| (c.query_seq, c.is_accepted(), c.match_seq % 60)).collect()
+    }
+
+    /// Each link's frame and the route's place it links to.
+    fn places(links: &[Link]) -> Vec<(u64, u64)> {
+        links.iter().map(|l| (l.seq, l.to % 60)).collect()
+    }
+
+    #[test]
+    fn a_restart_keeps_every_link_of_the_map_and_writes_each_once() {
+        // six laps, decided in batches of 4 as the mapper does: every accepted closure a link
+        let map = laps(6);
+        let n = map.len();
+        let mut one = Rule::new(&cfg("sequence"), 512).expect("rule");
+        let (mut want, mut want_links) = (Vec::new(), Vec::new());
+        for c in (0..n as u64).collect::<Vec<_>>().chunks(4) {
+            want.extend(all(&mut one, &map, c));
+            want_links.extend(one.take_links());
+        }
+        let accepted: Vec<Link> = want
+            .iter()
+            .filter(|c| c.is_accepted())
+            .map(|c| Link { seq: c.query_seq, to: c.match_seq })
+            .collect();
+        assert_eq!(want_links, accepted, "one link per accepted closure, in seq order");
+        let per_lap = |c: &[LoopClosure], lap: u64| {
+            c.iter().filter(|c| c.query_seq / 60 == lap && c.is_accepted()).count()
+        };
+        let closed: Vec<usize> = (0..6).map(|lap| per_lap(&want, lap)).collect();
+        assert!(closed[1..].iter().all(|&c| c >= 30), "closed per lap: {closed:?}");
+        // restarted after 4 laps and 7 frames, replaying 20 frames (far fewer than the map's):
+        // the links of the frames not replayed come from the map
+        let k = 247;
+        let before: Vec<Link> = want_links.iter().copied().filter(|l| l.seq < k as u64).collect();
+        let stored = prefix(&map, k, &before);
+        let mut restarted = Rule::new(&cfg("sequence"), 512).expect("rule");
+        assert_eq!(restarted.restore(&stored, 5, 20).expect("restore"), (20, before.len()));
+        assert_eq!(restarted.take_links(), [], "the replayed frames' links are stored already");
+        let (mut got, mut got_links) = (Vec::new(), Vec::new());
+        for c in (k as u64..n as u64).collect::<Vec<_>>().chunks(4) {
+            got.extend(all(&mut restarted, &map, c));
+            got_links.extend(restarted.take_links());
+        }
+        assert_eq!(verdicts(&got), verdicts(&want[k..]), "the decisions of an unbroken run");
+        let after: Vec<Link> = want_links.iter().copied().filter(|l| l.seq >= k as u64).collect();
+        assert_eq!(places(&got_links), places(&after));
+        // without the map's links the restarted matcher knows only the replayed frames' and
+        // the closures of the later laps fade
+        let mut forgot = Rule::new(&cfg("sequence"), 512).expect("rule");
+        forgot.restore(&prefix(&map, k, &[]), 5, 20).expect("restore");
+        let mut bare = Vec::new();
+        for c in (k as u64..n as u64).collect::<Vec<_>>().chunks(4) {
+            bare.extend(all(&mut forgot, &map, c));
+        }
+        assert!(
+            per_lap(&bare, 5) + 10 < per_lap(&want, 5),
+            "lap 6 closes {} of 60 without the links, {} with them",
+            per_lap(&bare, 5),
+            per_lap(&want, 5)
+        );
+        // a crash after the last 6 frames were stored, before their loop test: the replay
+        // decides them and returns their links, to be written
+        let untested: Vec<Link> = before.iter().copied().filter(|l| l.seq < k as u64 - 6).collect();
+        let mut crashed = Rule::new(&cfg("sequence"), 512).expect("rule");
+        crashed.restore(&prefix(&map, k, &untested), 5, 20).expect("restore");
+        assert_eq!(places(&crashed.take_links()), places(&before[untested.len()..]));
     }
 }

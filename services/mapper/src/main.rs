@@ -273,8 +273,9 @@ fn session_last(dm: &DurableMap, session: &Session) -> Option<u64> {
 }
 
 /// The configured loop-closure rule, its state rebuilt from the stored map (the sequence
-/// matcher replays the map's last `mapper.replay_frames` frames) before the mapper serves.
-fn start_rule(cfg: &Config, map: Option<&DurableMap>) -> Result<loops::Rule> {
+/// matcher takes the map's links and replays its last `mapper.replay_frames` frames) before the
+/// mapper serves; the links of replayed frames whose loop test never ran are written then.
+fn start_rule(cfg: &Config, map: Option<&mut DurableMap>) -> Result<loops::Rule> {
     let mp = &cfg.mapper;
     if mp.matcher == MatcherKind::Sequence && mp.threshold.is_some() {
         warn!(
@@ -291,16 +292,21 @@ fn start_rule(cfg: &Config, map: Option<&DurableMap>) -> Result<loops::Rule> {
     let mut rule = loops::Rule::new(mp, keep).map_err(permanent)?;
     if let Some(dm) = map {
         let t0 = std::time::Instant::now();
-        let replayed =
-            rule.restore(dm.map(), mp.exclude_window, mp.replay_frames()).map_err(|e| {
-                anyhow!("map file {}: rebuilding the sequence matcher: {e}", mp.map_file.display())
-            })?;
+        let file = mp.map_file.display();
+        let (replayed, links) = rule
+            .restore(dm.map(), mp.exclude_window, mp.replay_frames())
+            .map_err(|e| anyhow!("map file {file}: rebuilding the sequence matcher: {e}"))?;
+        let new = rule.take_links();
+        dm.add_links(&new)
+            .map_err(|e| anyhow!("map file {file}: writing the replayed frames' links: {e}"))?;
         if replayed > 0 {
             info!(
                 frames = replayed,
                 of = dm.map().len(),
+                links,
+                new_links = new.len(),
                 ms = t0.elapsed().as_secs_f64() * 1e3,
-                "sequence matcher state rebuilt from the map's last frames"
+                "sequence matcher state rebuilt from the map's links and last frames"
             );
         }
     }
@@ -340,7 +346,7 @@ fn run(config: &Path) -> Result<()> {
         Some(dm) => Some(enter_session(dm, &cfg)?),
         None => None,
     };
-    let rule = start_rule(&cfg, map.as_ref())?;
+    let rule = start_rule(&cfg, map.as_mut())?;
     let ports = Ports::new(&cfg.endpoint(), "dejavu-mapper")?;
     let sub = ports.descriptor_subscriber()?;
     let desc_ready = ports.listener(&ports.names.descriptors_ready())?;
@@ -658,11 +664,20 @@ impl Mapper {
         if pending.is_empty() {
             return Ok(());
         }
-        let Some(dm) = self.map.as_ref() else { return Ok(()) };
+        let Some(dm) = self.map.as_mut() else { return Ok(()) };
         let seqs: Vec<u64> = pending.iter().map(|p| p.seq).collect();
         let t1 = now_ns();
         let found = self.rule.decide(dm.map(), &seqs, self.cfg.mapper.exclude_window);
         let search_ns = now_ns().saturating_sub(t1);
+        // the accepted closures' links go to the map file before the closures are published
+        let links = self.rule.take_links();
+        if let Err(e) = dm.add_links(&links) {
+            let file = self.cfg.mapper.map_file.display();
+            if matches!(e, dejavu_index::InsertError::File(_)) {
+                return Err(anyhow!("map file {file}: writing {} links: {e}", links.len()));
+            }
+            warn!("map file {file}: links not stored: {e}");
+        }
         let mut any_candidate = false;
         for (i, p) in pending.iter().enumerate() {
             let h = &p.h;

@@ -468,8 +468,8 @@ impl Map {
         Ok(())
     }
 
-    /// Adds links checked by [`Map::check_links`].
-    pub(crate) fn push_links(&mut self, links: &[Link]) -> Result<(), MapError> {
+    /// Adds links, refused (the map unchanged) unless [`Map::check_links`] accepts them.
+    pub fn add_links(&mut self, links: &[Link]) -> Result<(), MapError> {
         self.check_links(links)?;
         self.links.extend_from_slice(links);
         Ok(())

@@ -188,7 +188,7 @@ impl DurableMap {
     pub fn add_links(&mut self, links: &[Link]) -> Result<(), InsertError> {
         self.map.check_links(links)?;
         self.file.append_links(links)?;
-        self.map.push_links(links)?;
+        self.map.add_links(links)?;
         Ok(())
     }
 

@@ -184,7 +184,7 @@ fn load_from<R: Read + Seek>(
                         break;
                     }
                     Some(link) => map
-                        .push_links(&[link])
+                        .add_links(&[link])
                         .map_err(|e| corrupt(format!("link entry: {e}"), map.len()))?,
                 }
                 LINK_LEN
