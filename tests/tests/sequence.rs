@@ -3,13 +3,17 @@
 //! `{prefix}/candidates`) equal to what dejavu-sequence decides offline on the same frames
 //! (descriptors read back from the map file, rows computed by `Map::distance_rows` in one
 //! batch); a mapper killed with SIGKILL and restarted rebuilds the matcher from the map and
-//! changes no decision; bad `[mapper.sequence]` values are refused naming the key.
+//! changes no decision, and the map file holds each accepted closure's link once; a mapper
+//! restarted over a map far longer than its replay keeps the links of the frames it does not
+//! replay, so that a route driven again keeps closing as in an unbroken run; bad
+//! `[mapper.sequence]` values are refused naming the key.
 
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::time::{Duration, Instant};
 
 use dejavu_client::{Client, LoopClosure, Options};
+use dejavu_index::{Link, Map};
 use dejavu_protocol::{NO_SEQ, decision};
 use dejavu_sequence::SequenceMatcher;
 use dejavu_tests::{TestPipeline, find_processes, signal};
@@ -98,19 +102,37 @@ impl From<&LoopClosure> for Verdict {
 /// rows in one batch), the sequence matcher run over them in seq order, each accepted closure
 /// linking its frame's place to its match.
 fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
-    let cfg = p.load_config();
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     assert_eq!(seqs, (0..FRAMES).collect::<Vec<_>>(), "the map holds every frame ({report})");
+    unbroken(p, &map).0
+}
+
+/// An unbroken run of the sequence matcher over every frame of `map`, as one mapper process
+/// that never stopped decides them (rows of the places older than the window, the history
+/// started afresh at a session's first frame, each accepted closure linking its frame's place
+/// to its match): each frame's decision, and the links in the order they were made.
+fn unbroken(p: &TestPipeline, map: &Map) -> (BTreeMap<u64, Verdict>, Vec<Link>) {
+    let cfg = p.load_config();
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     let rows =
         map.distance_rows(&seqs, cfg.mapper.exclude_window).expect("the distance rows compute");
     let mut m = SequenceMatcher::new(cfg.mapper.sequence).expect("the matcher builds");
     let mut out = BTreeMap::new();
+    let mut links = Vec::new();
+    let mut session = None;
     for (i, (&seq, row)) in seqs.iter().zip(&rows).enumerate() {
+        let now = map.session_of(seq).map(|s| s.id);
+        if session.is_some() && now != session {
+            m.reset();
+        }
+        session = now;
         let d = m.push(row).expect("the matcher takes the row");
         // as the mapper does: an accepted closure links the frame's place to its match
         if let Some(c) = d.accepted() {
             m.link(i, c.index);
+            let to = map.record_at(c.index).map_or(NO_SEQ, |r| r.seq);
+            links.push(Link { seq, to });
         }
         let v = match d.best {
             None => Verdict {
@@ -140,7 +162,7 @@ fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
         };
         out.insert(seq, v);
     }
-    out
+    (out, links)
 }
 
 /// Each seq's decisions, checked to agree with each other (a republished one is the same).
@@ -219,7 +241,87 @@ fn a_restarted_mapper_changes_no_decision() {
         run.stderr
     );
     assert_same(&by_seq(&run.decisions), &offline(&p), "across the restart");
+    // the map file holds the link of every accepted closure once, whether decided before the
+    // kill or (stored, never tested) by the restarted mapper's replay
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    assert_eq!(map.links(), unbroken(&p, &map).1, "each closure's link once, in seq order");
     drop(client);
+}
+
+/// SqueezeNet pool5's size, and the random projection's (the map search of a long looping run
+/// costs a 50th of pool5's).
+const POOL5: usize = 50_176;
+const PROJECTED: usize = 128;
+
+/// Sets `key = value` in the config's `[source]` section (an existing key's line replaced).
+fn set_source(p: &TestPipeline, key: &str, value: &str) {
+    let text = std::fs::read_to_string(&p.config).expect("read the config");
+    let mut out: Vec<String> =
+        text.lines().filter(|l| !l.starts_with(&format!("{key} = "))).map(str::to_owned).collect();
+    let at = out.iter().position(|l| l == "[source]").expect("a [source] section") + 1;
+    out.insert(at, format!("{key} = {value}"));
+    std::fs::write(&p.config, out.join("\n") + "\n").expect("write the config");
+}
+
+/// `dejavu up --session NAME` to its end, with every decision published meanwhile.
+fn up_session(p: &TestPipeline, session: &str) -> Run {
+    let client = connect(p);
+    let mut up = p.up_command().arg("--session").arg(session).spawn().expect("start dejavu up");
+    follow(&client, &mut up, |_| {})
+}
+
+#[test]
+fn a_restarted_mapper_keeps_the_links_of_the_frames_it_does_not_replay() {
+    // Corridor looped (each pass the same 222 images), projected to 128 values: three passes
+    // in session a; then a second `dejavu up` over the same map, session b, one more pass. The
+    // restarted mapper replays 20 of the map's 666 frames: without the map's links it would
+    // know only those frames' and count the earlier passes' places as chance for the null.
+    let mapper = format!("exclude_window = {WINDOW}
+replay_frames = 20
+");
+    let p = TestPipeline::with_mapper("seq-links", "", &mapper);
+    let file = p.dir.path().join("p.safetensors");
+    let purpose = dejavu_projection::Purpose {
+        model: "squeezenet".into(),
+        layer: "pool5".into(),
+        training: "test".into(),
+    };
+    dejavu_projection::random_orthogonal(POOL5, PROJECTED, 7, false, false, purpose)
+        .expect("a random orthogonal projection")
+        .save(&file)
+        .expect("save the projection");
+    let text = std::fs::read_to_string(&p.config).expect("read the config");
+    let with = format!("backend = \"cpu\"\nprojection = \"{}\"", file.display());
+    std::fs::write(&p.config, text.replacen("backend = \"cpu\"", &with, 1)).expect("write");
+    set_source(&p, "loop", "true");
+    set_source(&p, "max_frames", &(3 * FRAMES).to_string());
+    let a = up_session(&p, "a");
+    set_source(&p, "max_frames", &FRAMES.to_string());
+    let b = up_session(&p, "b");
+    assert!(
+        b.stderr.contains("rebuilt from the map's links and last frames")
+            && b.stderr.contains("frames=20"),
+        "the second run's mapper replayed 20 frames:\n{}",
+        b.stderr
+    );
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let names: Vec<(&str, u64)> =
+        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, [("a", 0), ("b", 3 * FRAMES)], "{report}");
+    assert_eq!(map.len() as u64, 4 * FRAMES, "{report}");
+    let (want, links) = unbroken(&p, &map);
+    let (want_a, want_b): (BTreeMap<u64, Verdict>, BTreeMap<u64, Verdict>) =
+        want.into_iter().partition(|(s, _)| *s < 3 * FRAMES);
+    assert_same(&by_seq(&a.decisions), &want_a, "session a");
+    assert_same(&by_seq(&b.decisions), &want_b, "session b, after the restart");
+    assert_eq!(map.links(), links, "each closure's link once, in seq order");
+    let closed = |w: &BTreeMap<u64, Verdict>, pass: u64| {
+        w.iter().filter(|(s, v)| *s / FRAMES == pass && v.status == decision::ACCEPTED).count()
+    };
+    let per_pass: Vec<usize> =
+        (0..4).map(|k| closed(if k < 3 { &want_a } else { &want_b }, k)).collect();
+    eprintln!("closures per pass of {FRAMES} frames: {per_pass:?}, {} links", links.len());
+    assert!(per_pass[3] as u64 >= FRAMES * 9 / 10, "the fourth pass closes: {per_pass:?}");
 }
 
 #[test]

@@ -138,7 +138,12 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     let info = dejavu_map(&[&"info", &p.map_file]);
     let out = text(&info);
     assert!(info.status.success(), "{out}");
-    assert!(out.contains("format version 3") && out.contains("sessions       2"), "{out}");
+    assert!(out.contains("format version 4") && out.contains("sessions       2"), "{out}");
+    // one link per accepted closure, each from a place of b to one of a
+    let links = map.links().to_vec();
+    assert_eq!(links.len(), closed.len(), "{out}");
+    assert!(links.iter().all(|l| l.seq >= RUN && l.to < RUN), "{links:?}");
+    assert!(out.contains(&format!("links          {} ", links.len())), "{out}");
     let row = |id: u32, name: &str, seqs: &str| {
         out.lines().any(|l| {
             let w: Vec<&str> = l.split_whitespace().collect();
@@ -156,6 +161,11 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     assert!(c.status.success(), "{}", text(&c));
     let (ma, _) = dejavu_index::MapFile::load(&only_a).expect("loads");
     assert_eq!((ma.len() as u64, ma.sessions().len()), (RUN, 1));
+    assert_eq!(ma.links(), [], "every link touches one of b's places");
+    let copy = p.dir.path().join("copy.djm");
+    let c = dejavu_map(&[&"compact", &p.map_file, &"--out", &copy]);
+    assert!(c.status.success(), "{}", text(&c));
+    assert_eq!(dejavu_index::MapFile::load(&copy).expect("loads").0.links(), links);
     let merged = p.dir.path().join("merged.djm");
     let m = dejavu_map(&[&"merge", &only_a, &p.map_file, &"--out", &merged]);
     assert!(m.status.success(), "{}", text(&m));
@@ -165,6 +175,13 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
         mm.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
     assert_eq!(names, [("a", 0), ("a-2", RUN), ("b", 2 * RUN)]);
     assert_eq!(mm.len() as u64, 3 * RUN);
+    let shifted: Vec<dejavu_index::Link> = links
+        .iter()
+        .map(|l| dejavu_index::Link { seq: l.seq + RUN, to: l.to + RUN })
+        .collect();
+    assert_eq!(mm.links(), shifted, "the second map's links, shifted with its seqs");
+    let info = text(&dejavu_map(&[&"info", &merged]));
+    assert!(info.contains(&format!("links          {} ", links.len())), "{info}");
     for (i, r) in map.records().enumerate() {
         assert_eq!(mm.record_at(RUN as usize + i).map(|x| x.descriptor), Some(r.descriptor));
     }
@@ -273,7 +290,7 @@ fn a_map_of_the_previous_format_is_refused_with_the_command_that_migrates_it() {
     let c = dejavu_map(&[&"compact", &p.map_file, &"--out", &new]);
     assert!(c.status.success(), "{}", text(&c));
     let (m, report) = dejavu_index::MapFile::load(&new).expect("loads");
-    assert_eq!((report.version, m.len(), m.sessions()[0].name.as_str()), (3, 3, "unnamed"));
+    assert_eq!((report.version, m.len(), m.sessions()[0].name.as_str()), (4, 3, "unnamed"));
     assert_eq!(std::fs::read(&p.map_file).expect("read"), before, "the old file stays");
 
     // compact in place: a torn tail (no acknowledged record) is dropped, every record kept,

@@ -16,9 +16,12 @@
 //! their test, it takes no more descriptors until it has caught up (back-pressure then reaches
 //! the extractor through its ack window).
 //!
-//! A restarted mapper reloads the map file and, with the sequence matcher, replays the map's last
-//! `mapper.replay_frames` frames through the matcher before it serves, rebuilding its state
-//! (exactly when the whole map is replayed). Descriptors replayed from the service history whose
+//! With the sequence matcher each accepted closure's place link is written to the map file (a
+//! link entry, docs/MAPFILE.md) before the closure is published. A restarted mapper reloads the
+//! map file and, with the sequence matcher, links every stored link's places and replays the
+//! map's last `mapper.replay_frames` frames through the matcher before it serves, rebuilding its
+//! state (its links whatever the map's length; its path scores exactly when the whole map is
+//! replayed), and writes the links of replayed frames stored but never decided. Descriptors replayed from the service history whose
 //! seq is already stored are acknowledged as duplicates and not appended again, but their
 //! decision is published again (the sequence matcher's remembered one: a frame feeds the matcher
 //! once; the single-frame rule tests it again): a crash may have come between a frame's storing

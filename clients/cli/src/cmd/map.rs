@@ -21,15 +21,16 @@ pub struct Args {
 
 #[derive(clap::Subcommand)]
 pub enum MapCommand {
-    /// What a map file holds: format, model, layer, dim, size, and each session with its
-    /// record count, seq range and start time.
+    /// What a map file holds: format, model, layer, dim, size, its records and links, and each
+    /// session with its record count, seq range and start time.
     Info {
         /// The map file.
         file: PathBuf,
     },
-    /// Writes the sessions of A, then those of B, into a new file C. Refuses maps of another
-    /// model, layer, dim, projection or precision. B's seqs are shifted up when they do not all
-    /// come after A's (so that the map's seqs increase); a session name A has too gets `-2`.
+    /// Writes the sessions of A, then those of B, into a new file C, and both files' links.
+    /// Refuses maps of another model, layer, dim, projection or precision. B's seqs (its links'
+    /// with them) are shifted up when they do not all come after A's (so that the map's seqs
+    /// increase); a session name A has too gets `-2`.
     Merge {
         /// The first map file (its sessions come first).
         a: PathBuf,
@@ -40,8 +41,9 @@ pub enum MapCommand {
         out: PathBuf,
     },
     /// Rewrites a map file in the current format, leaving out only its torn tail (bytes no
-    /// record was acknowledged for) and the sessions `--drop-session` names. Migrates a map of
-    /// an older format version (its records become one session, `unnamed`).
+    /// record was acknowledged for) and the sessions `--drop-session` names (with the links
+    /// that touch their places). Migrates a map of an older format version (a version 1 or 2
+    /// map's records become one session, `unnamed`).
     Compact {
         /// The map file.
         file: PathBuf,
@@ -104,6 +106,11 @@ pub fn info(file: &Path) -> Result<String> {
     let _ = writeln!(s, "projection     {}", report.format.projection_text());
     let range = map.seq_range().map_or("none".to_owned(), |(a, b)| format!("{a}..={b}"));
     let _ = writeln!(s, "records        {} (seqs {range})", map.len());
+    let _ = writeln!(
+        s,
+        "links          {} (places joined by the sequence matcher's accepted closures)",
+        map.links().len()
+    );
     if let Some(t) = &report.torn_tail {
         let _ = writeln!(
             s,
