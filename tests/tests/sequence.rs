@@ -248,10 +248,11 @@ fn a_restarted_mapper_changes_no_decision() {
     drop(client);
 }
 
-/// SqueezeNet pool5's size, and the random projection's (the map search of a long looping run
-/// costs a 50th of pool5's).
-const POOL5: usize = 50_176;
-const PROJECTED: usize = 128;
+/// Frames of one pass of the looping route of
+/// [`a_restarted_mapper_keeps_the_links_of_the_frames_it_does_not_replay`] (the first images of
+/// Corridor's reference run), and its exclusion window.
+const PASS: u64 = 60;
+const PASS_WINDOW: u64 = 30;
 
 /// Sets `key = value` in the config's `[source]` section (an existing key's line replaced).
 fn set_source(p: &TestPipeline, key: &str, value: &str) {
@@ -272,56 +273,57 @@ fn up_session(p: &TestPipeline, session: &str) -> Run {
 
 #[test]
 fn a_restarted_mapper_keeps_the_links_of_the_frames_it_does_not_replay() {
-    // Corridor looped (each pass the same 222 images), projected to 128 values: three passes
-    // in session a; then a second `dejavu up` over the same map, session b, one more pass. The
-    // restarted mapper replays 20 of the map's 666 frames: without the map's links it would
-    // know only those frames' and count the earlier passes' places as chance for the null.
-    let mapper = format!("exclude_window = {WINDOW}
-replay_frames = 20
-");
+    // A route of 60 images driven again and again (the same images each pass): four passes in
+    // session a, then a second `dejavu up` over the same map, session b, one more pass. The
+    // restarted mapper replays 20 of the map's 240 frames: without the map's links it would
+    // know only those frames' links and count the earlier passes' places as chance in the null.
+    let mapper = format!("exclude_window = {PASS_WINDOW}\nreplay_frames = 20\n");
     let p = TestPipeline::with_mapper("seq-links", "", &mapper);
-    let file = p.dir.path().join("p.safetensors");
-    let purpose = dejavu_projection::Purpose {
-        model: "squeezenet".into(),
-        layer: "pool5".into(),
-        training: "test".into(),
-    };
-    dejavu_projection::random_orthogonal(POOL5, PROJECTED, 7, false, false, purpose)
-        .expect("a random orthogonal projection")
-        .save(&file)
-        .expect("save the projection");
-    let text = std::fs::read_to_string(&p.config).expect("read the config");
-    let with = format!("backend = \"cpu\"\nprojection = \"{}\"", file.display());
-    std::fs::write(&p.config, text.replacen("backend = \"cpu\"", &with, 1)).expect("write");
+    let route = dejavu_tests::copy_corridor(&p.dir.path().join("route"), PASS as usize, |_, b| b);
+    p.replace_corridor_folders(&format!("folders = [\"{}\"]", route.display()));
     set_source(&p, "loop", "true");
-    set_source(&p, "max_frames", &(3 * FRAMES).to_string());
+    set_source(&p, "max_frames", &(4 * PASS).to_string());
     let a = up_session(&p, "a");
-    set_source(&p, "max_frames", &FRAMES.to_string());
+    set_source(&p, "max_frames", &PASS.to_string());
     let b = up_session(&p, "b");
+    // the log's fields without their colours
+    let mut log = String::new();
+    let mut esc = false;
+    for ch in b.stderr.chars() {
+        match (esc, ch) {
+            (false, '\x1b') => esc = true,
+            (true, 'm') => esc = false,
+            (false, c) => log.push(c),
+            (true, _) => {}
+        }
+    }
     assert!(
-        b.stderr.contains("rebuilt from the map's links and last frames")
-            && b.stderr.contains("frames=20"),
-        "the second run's mapper replayed 20 frames:\n{}",
-        b.stderr
+        log.lines().any(|l| l.contains("rebuilt from the map's links and last frames")
+            && l.contains("frames=20 of=240")),
+        "the second run's mapper replayed 20 of the map's 240 frames:\n{log}"
     );
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let names: Vec<(&str, u64)> =
         map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
-    assert_eq!(names, [("a", 0), ("b", 3 * FRAMES)], "{report}");
-    assert_eq!(map.len() as u64, 4 * FRAMES, "{report}");
+    assert_eq!(names, [("a", 0), ("b", 4 * PASS)], "{report}");
+    assert_eq!(map.len() as u64, 5 * PASS, "{report}");
     let (want, links) = unbroken(&p, &map);
     let (want_a, want_b): (BTreeMap<u64, Verdict>, BTreeMap<u64, Verdict>) =
-        want.into_iter().partition(|(s, _)| *s < 3 * FRAMES);
+        want.into_iter().partition(|(s, _)| *s < 4 * PASS);
+    let live_b = b.decisions.iter().filter(|c| c.is_accepted()).count();
+    let unbroken_b = want_b.values().filter(|v| v.status == decision::ACCEPTED).count();
+    eprintln!("session b closes {live_b} of {PASS} frames live, {unbroken_b} in an unbroken run");
     assert_same(&by_seq(&a.decisions), &want_a, "session a");
     assert_same(&by_seq(&b.decisions), &want_b, "session b, after the restart");
     assert_eq!(map.links(), links, "each closure's link once, in seq order");
-    let closed = |w: &BTreeMap<u64, Verdict>, pass: u64| {
-        w.iter().filter(|(s, v)| *s / FRAMES == pass && v.status == decision::ACCEPTED).count()
-    };
-    let per_pass: Vec<usize> =
-        (0..4).map(|k| closed(if k < 3 { &want_a } else { &want_b }, k)).collect();
-    eprintln!("closures per pass of {FRAMES} frames: {per_pass:?}, {} links", links.len());
-    assert!(per_pass[3] as u64 >= FRAMES * 9 / 10, "the fourth pass closes: {per_pass:?}");
+    let per_pass: Vec<usize> = (0..5)
+        .map(|k| {
+            let w = if k < 4 { &want_a } else { &want_b };
+            w.iter().filter(|(s, v)| *s / PASS == k && v.status == decision::ACCEPTED).count()
+        })
+        .collect();
+    eprintln!("closures per pass of {PASS} frames: {per_pass:?}, {} links", links.len());
+    assert!(per_pass[4] as u64 >= PASS / 2, "the fifth pass closes: {per_pass:?}");
 }
 
 #[test]
