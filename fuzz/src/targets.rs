@@ -300,6 +300,10 @@ fn mapfile_seeds() -> anyhow::Result<Vec<Vec<u8>>> {
                 let d: Vec<f32> = (0..dim).map(|i| (seq as f32 + 1.0) / (i as f32 + 2.0)).collect();
                 map.insert(seq, 1000 + seq, &d)?;
             }
+            if n >= 3 {
+                // a link entry (version 4) between two of its places
+                map.add_links(&[dejavu_index::Link { seq: 2, to: 0 }])?;
+            }
         }
         seeds.push(std::fs::read(&path)?);
     }
@@ -322,6 +326,6 @@ mod tests {
         // the seeds load for real, not only without a crash
         let t = Target::new(Parser::Mapfile).expect("target");
         let (map, _) = MapFile::load_bytes(&t.seeds[0], FILE).expect("seed map");
-        assert_eq!(map.len(), 3);
+        assert_eq!((map.len(), map.links().len()), (3, 1));
     }
 }
