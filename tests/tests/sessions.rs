@@ -175,10 +175,8 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
         mm.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
     assert_eq!(names, [("a", 0), ("a-2", RUN), ("b", 2 * RUN)]);
     assert_eq!(mm.len() as u64, 3 * RUN);
-    let shifted: Vec<dejavu_index::Link> = links
-        .iter()
-        .map(|l| dejavu_index::Link { seq: l.seq + RUN, to: l.to + RUN })
-        .collect();
+    let shifted: Vec<dejavu_index::Link> =
+        links.iter().map(|l| dejavu_index::Link { seq: l.seq + RUN, to: l.to + RUN }).collect();
     assert_eq!(mm.links(), shifted, "the second map's links, shifted with its seqs");
     let info = text(&dejavu_map(&[&"info", &merged]));
     assert!(info.contains(&format!("links          {} ", links.len())), "{info}");
