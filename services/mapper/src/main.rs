@@ -21,12 +21,12 @@
 //! map file and, with the sequence matcher, links every stored link's places and replays the
 //! map's last `mapper.replay_frames` frames through the matcher before it serves, rebuilding its
 //! state (its links whatever the map's length; its path scores exactly when the whole map is
-//! replayed), and writes the links of replayed frames stored but never decided. Descriptors replayed from the service history whose
-//! seq is already stored are acknowledged as duplicates and not appended again, but their
-//! decision is published again (the sequence matcher's remembered one: a frame feeds the matcher
-//! once; the single-frame rule tests it again): a crash may have come between a frame's storing
-//! and its loop test, so decisions are published at least once (a client that must not see one
-//! twice keys them by query seq).
+//! replayed), and writes the links of replayed frames stored but never decided. Descriptors
+//! replayed from the service history whose seq is already stored are acknowledged as duplicates
+//! and not appended again, but their decision is published again (the sequence matcher's
+//! remembered one: a frame feeds the matcher once; the single-frame rule tests it again): a crash
+//! may have come between a frame's storing and its loop test, so decisions are published at least
+//! once (a client that must not see one twice keys them by query seq).
 //! The map is searched as `mapper.index` says (exact, or an HNSW graph re-ranked exactly,
 //! automatically past dejavu-index `AUTO_MIN_PLACES`); the graph is reloaded from
 //! `<map_file>.index` when that file matches the map file, else rebuilt from the map file with a

@@ -785,7 +785,8 @@ fn a_corrupt_link_entry_is_refused_naming_its_offset() {
     let e = MapFile::load(&path).expect_err("corrupt");
     let msg = e.to_string();
     assert!(
-        matches!(e, MapFileError::Corrupt { index: 4, valid_before: 4, offset, .. } if offset == at as u64),
+        matches!(e, MapFileError::Corrupt { index: 4, valid_before: 4, offset, .. }
+            if offset == at as u64),
         "{msg}"
     );
     assert!(msg.contains("m.djv") && msg.contains(&format!("byte {at}")), "{msg}");

@@ -1,5 +1,6 @@
 //! The byte layout of a map file (`docs/MAPFILE.md`, Layout): the checksummed header and the
-//! checksummed entries (place records, session entries, link entries), encoded and decoded. Nothing here opens, locks or syncs a file.
+//! checksummed entries (place records, session entries, link entries), encoded and decoded.
+//! Nothing here opens, locks or syncs a file.
 
 use std::io::{self, Read};
 use std::path::Path;
