@@ -196,7 +196,7 @@ pub struct Map {
     rec_sessions: Vec<u32>,
     /// The session table, by id.
     sessions: Vec<Session>,
-    /// The links between places, in order of their later place's seq.
+    /// The links between places, in increasing order of (seq, to).
     links: Vec<Link>,
     /// The insertion index of each session's first record (= the map's length when it began).
     session_starts: Vec<usize>,
@@ -428,17 +428,18 @@ impl Map {
     }
 
     /// The links between the map's places ([`Link`]: the sequence matcher's accepted closures
-    /// between two of them), in order of their later place's seq. Memory: 16 bytes a link.
+    /// between two of them), in increasing order of `(seq, to)`. Memory: 16 bytes a link.
     pub fn links(&self) -> &[Link] {
         &self.links
     }
 
     /// Checks that `links`, in this order, may follow the map's links: each joins a stored
-    /// place `seq` to an older stored place `to`, the links' `seq`s do not decrease (a frame's
-    /// closures are decided in seq order), and none is already in the map or earlier in
-    /// `links`.
+    /// place `seq` to an older stored place `to`, and the links are in increasing order of
+    /// `(seq, to)` (a frame's closures are decided in seq order), after the map's last, so none
+    /// is there twice. O(1) a link besides the two seq look-ups.
     pub fn check_links(&self, links: &[Link]) -> Result<(), MapError> {
-        for (i, l) in links.iter().enumerate() {
+        let mut last = self.links.last().copied();
+        for l in links {
             let bad = |reason: String| MapError::BadLink { link: *l, reason };
             if l.to >= l.seq {
                 return Err(bad("a link goes from a place to an older one".into()));
@@ -448,22 +449,16 @@ impl Map {
                     return Err(bad(format!("seq {s} is not a place of the map")));
                 }
             }
-            // the links before it: the batch's, then the map's
-            let before =
-                links.get(..i).unwrap_or_default().iter().rev().chain(self.links.iter().rev());
-            for p in before {
-                if p.seq < l.seq {
-                    break;
-                }
-                if p.seq > l.seq {
+            match last {
+                Some(p) if p == *l => return Err(bad("it is in the map already".into())),
+                Some(p) if (p.seq, p.to) > (l.seq, l.to) => {
                     return Err(bad(format!(
-                        "it comes after {p}: links are in order of their later place's seq"
+                        "it comes after {p}: links are in increasing order of (seq, to)"
                     )));
                 }
-                if p == l {
-                    return Err(bad("it is in the map already".into()));
-                }
+                _ => {}
             }
+            last = Some(*l);
         }
         Ok(())
     }

@@ -834,7 +834,9 @@ fn invalid_links_are_refused_and_nothing_is_written() {
         (vec![(2, 2)], "older"),
         (vec![(2, 0)], "order"),
         (vec![(3, 1)], "in the map already"),
-        (vec![(4, 0), (4, 2), (4, 0)], "in the map already"),
+        (vec![(3, 0)], "order"),
+        (vec![(4, 0), (4, 2), (4, 0)], "order"),
+        (vec![(4, 0), (4, 0)], "in the map already"),
         (vec![(4, 0), (3, 0)], "order"),
     ] {
         let e = m.add_links(&links(&bad)).expect_err("refused");
@@ -842,11 +844,11 @@ fn invalid_links_are_refused_and_nothing_is_written() {
         assert!(e.to_string().contains(says), "{bad:?}: {e}");
         assert_eq!(std::fs::metadata(&path).expect("stat").len(), len, "{bad:?}: not written");
     }
-    m.add_links(&links(&[(3, 0), (4, 0), (4, 2)])).expect("another link of 3, two of 4");
+    m.add_links(&links(&[(3, 2), (4, 0), (4, 2)])).expect("another link of 3, two of 4");
     drop(m);
     assert_eq!(
         MapFile::load(&path).expect("load").0.links(),
-        links(&[(3, 1), (3, 0), (4, 0), (4, 2)])
+        links(&[(3, 1), (3, 2), (4, 0), (4, 2)])
     );
 }
 
