@@ -20,7 +20,10 @@
 //!   [`SequenceMatcher::link`]) are not chance for each other: on a route driven many times the
 //!   earlier laps at the same spot stay out of the null;
 //! - a frame that repeats the last moving one (the robot stands still) takes its decision and
-//!   moves no line, so stops cost nothing.
+//!   moves no line, so stops cost nothing;
+//! - [`keyframes`] decides which frames become places of the map at all: a frame is stored only
+//!   when it differs enough from the last stored place, so a robot that stands still adds
+//!   nothing (docs/algorithms/keyframes.md).
 //!
 //! The algorithm, the ideas taken from SeqSLAM and its successors, and the reasons for the
 //! defaults are in `docs/algorithms/sequence.md`.
@@ -28,6 +31,7 @@
 
 mod aliases;
 pub mod calibrate;
+pub mod keyframes;
 mod lines;
 mod matcher;
 mod params;
@@ -36,5 +40,6 @@ pub mod reference;
 mod stationary;
 
 pub use calibrate::{Candidate, Decision, Status};
+pub use keyframes::{KeyframeRule, Keyframes};
 pub use matcher::{SeqError, SequenceMatcher};
 pub use params::{MAX_LENGTH, MAX_LINES, MAX_VELOCITY, ParamError, Params};

@@ -148,6 +148,14 @@ impl SequenceMatcher {
         self.last = None;
     }
 
+    /// The decision [`SequenceMatcher::push`] would return for `distances`, without taking the
+    /// frame in: the state stays as it is. A query frame that is not stored as a place (not a
+    /// keyframe, `crate::keyframes`) is decided this way, so the matcher's state is a function
+    /// of the stored frames alone. Costs a copy of the state and a push.
+    pub fn peek(&self, distances: &[f32]) -> Result<Decision, SeqError> {
+        self.clone().push(distances)
+    }
+
     /// Takes the next query frame's distance row and returns its decision. A row shorter than
     /// the previous one (places removed) forgets the lines and links of the places beyond it.
     pub fn push(&mut self, distances: &[f32]) -> Result<Decision, SeqError> {
