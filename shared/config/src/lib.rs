@@ -29,4 +29,6 @@ pub use cpu::{CpuConfig, CpuLayout, MAX_CPU};
 /// protocol's, which a client reading only `[system]` and `[transport]` gets too).
 pub use dejavu_protocol::ConfigFileError as ConfigError;
 pub use dejavu_protocol::{SystemConfig, TransportConfig};
-pub use sections::{Config, LivePolicy, MapperConfig, MatcherKind, ModelConfig, SourceConfig};
+pub use sections::{
+    Config, KeyframeMode, LivePolicy, MapperConfig, MatcherKind, ModelConfig, SourceConfig,
+};

@@ -197,6 +197,17 @@ pub struct MapperConfig {
     /// `transport.descriptor_in_flight` window stops it): bounds how late a closure can be.
     #[serde(default = "default_max_backlog")]
     pub max_backlog: usize,
+    /// Which frames become places (docs/algorithms/keyframes.md): "auto" (a frame is stored
+    /// when its distance to the last stored place reaches 0.25 × the median recent step between
+    /// stored places: a robot that stands still adds nothing, a moving camera stores every
+    /// frame) or "off" (every frame is stored). Every frame is loop-tested either way; one not
+    /// stored is acknowledged with `ACK_NOT_STORED`.
+    #[serde(default)]
+    pub keyframes: KeyframeMode,
+    /// `keyframes = "auto"` only: a fixed distance to the last stored place from which a frame
+    /// is stored, in place of the rule's own (a finite distance > 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keyframe_distance: Option<f64>,
     /// The sequence matcher's settings (`[mapper.sequence]`; dejavu-sequence `Params`, every key
     /// optional, unknown keys refused).
     #[serde(default)]
@@ -214,7 +225,28 @@ pub enum MatcherKind {
     Single,
 }
 
+/// `mapper.keyframes`: whether the mapper stores only keyframes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KeyframeMode {
+    /// A frame is stored when it differs enough from the last stored place.
+    #[default]
+    Auto,
+    /// Every frame is stored.
+    Off,
+}
+
 impl MapperConfig {
+    /// The keyframe rule of `keyframes` and `keyframe_distance`.
+    pub fn keyframe_rule(&self) -> dejavu_sequence::KeyframeRule {
+        use dejavu_sequence::KeyframeRule;
+        match (self.keyframes, self.keyframe_distance) {
+            (KeyframeMode::Off, _) => KeyframeRule::Off,
+            (KeyframeMode::Auto, Some(d)) => KeyframeRule::Distance(d),
+            (KeyframeMode::Auto, None) => KeyframeRule::Auto,
+        }
+    }
+
     /// Frames a restarted mapper replays through the sequence matcher (`replay_frames`, or 25 ×
     /// `sequence.length`).
     pub fn replay_frames(&self) -> u64 {

@@ -1,7 +1,7 @@
 //! [`Config::validate`]: every value checked, the error naming the key.
 
 use crate::cpu::MAX_CPU;
-use crate::{Config, ConfigError, MatcherKind};
+use crate::{Config, ConfigError, KeyframeMode, MatcherKind};
 
 /// The config key of a `[mapper.sequence]` setting named by `dejavu_sequence::ParamError`
 /// (`mapper.sequence.KEY`). Leaked: made once, for the error that stops the process.
@@ -114,6 +114,20 @@ impl Config {
         if let Some(Err(e)) = mp.session.as_deref().map(dejavu_index::validate_session_name) {
             return Err(self.invalid("mapper.session", e.to_string()));
         }
+        if let Some(d) = mp.keyframe_distance {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(self.invalid(
+                    "mapper.keyframe_distance",
+                    format!("{d} must be a finite distance > 0"),
+                ));
+            }
+            if mp.keyframes == KeyframeMode::Off {
+                return Err(self.invalid(
+                    "mapper.keyframe_distance",
+                    "is set but mapper.keyframes = \"off\" stores every frame: remove one of them",
+                ));
+            }
+        }
         if mp.replay_frames == Some(0) {
             return Err(self.invalid(
                 "mapper.replay_frames",
@@ -180,6 +194,15 @@ mod tests {
             ("threshold = 1.0", "matcher = \"single\"", "mapper.threshold"),
             ("threshold = 1.0", "matcher = \"seqslam\"", "matcher"),
             ("threshold = 1.0", "replay_frames = 0", "mapper.replay_frames"),
+            ("threshold = 1.0", "keyframe_distance = 0.0", "mapper.keyframe_distance"),
+            ("threshold = 1.0", "keyframe_distance = -0.5", "mapper.keyframe_distance"),
+            ("threshold = 1.0", "keyframe_distance = nan", "mapper.keyframe_distance"),
+            (
+                "threshold = 1.0",
+                "keyframes = \"off\"\nkeyframe_distance = 0.2",
+                "mapper.keyframe_distance",
+            ),
+            ("threshold = 1.0", "keyframes = \"sometimes\"", "keyframes"),
             ("threshold = 1.0", "threshold = 1.0\nsession = \"a b\"", "mapper.session"),
             ("threshold = 1.0", "threshold = 1.0\nsession = \"\"", "mapper.session"),
             ("threshold = 1.0", "[mapper.sequence]\nlength = 0", "mapper.sequence.length"),
