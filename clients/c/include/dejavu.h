@@ -214,6 +214,8 @@ typedef struct dejavu_map_stats {
     uint64_t gaps;
     // Seqs the source skipped (unreadable images, a live source's dropped frames).
     uint64_t skipped;
+    // Frames loop-tested but not stored (not keyframes) by this mapper process.
+    uint64_t not_stored;
     // Lowest and highest seq stored.
     uint64_t first_seq;
     uint64_t last_seq;

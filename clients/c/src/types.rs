@@ -134,6 +134,8 @@ pub struct DejavuMapStats {
     pub gaps: u64,
     /// Seqs the source skipped (unreadable images, a live source's dropped frames).
     pub skipped: u64,
+    /// Frames loop-tested but not stored (not keyframes) by this mapper process.
+    pub not_stored: u64,
     /// Lowest and highest seq stored.
     pub first_seq: u64,
     pub last_seq: u64,
@@ -234,6 +236,7 @@ impl DejavuMapStats {
             duplicates: s.duplicates,
             gaps: s.gaps,
             skipped: s.skipped,
+            not_stored: s.not_stored,
             first_seq: s.first_seq,
             last_seq: s.last_seq,
             frames_per_s: s.frames_per_s,

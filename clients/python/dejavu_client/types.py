@@ -110,6 +110,11 @@ class Ack:
         return bool(self.flags & wire.ACK_DUPLICATE)
 
     @property
+    def not_stored(self) -> bool:
+        """Loop-tested but not stored: too close to the last stored place (not a keyframe)."""
+        return bool(self.flags & wire.ACK_NOT_STORED)
+
+    @property
     def end_of_stream(self) -> bool:
         return bool(self.flags & wire.FLAG_END_OF_STREAM)
 
@@ -159,6 +164,8 @@ class MapStats:
     duplicates: int
     gaps: int
     skipped: int
+    #: Frames loop-tested but not stored (not keyframes) by this mapper process.
+    not_stored: int
 
     @staticmethod
     def from_wire(s: wire.MapStats) -> MapStats:
@@ -176,6 +183,7 @@ class MapStats:
             duplicates=s.duplicates,
             gaps=s.gaps,
             skipped=s.skipped,
+            not_stored=s.not_stored,
         )
 
 

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 #: Version of the message layouts (``dejavu_protocol::PROTOCOL_VERSION``).
-PROTOCOL_VERSION = 5
+PROTOCOL_VERSION = 6
 #: "No seq" (``dejavu_protocol::NO_SEQ``).
 NO_SEQ = 2**64 - 1
 #: "No session" (``dejavu_protocol::NO_SESSION``): a closure's ``match_session`` with no place.
@@ -27,6 +27,7 @@ ACK_DURABLE = 2
 ACK_DUPLICATE = 4
 ACK_GAP = 8
 ACK_RESET = 16
+ACK_NOT_STORED = 32
 #: Maximum number of stage summaries a stats response carries.
 MAX_STAGES = 16
 
@@ -262,6 +263,7 @@ class MapStats(_Wire):
         ("duplicates", u64),
         ("gaps", u64),
         ("skipped", u64),
+        ("not_stored", u64),
     ]
 
 
@@ -315,6 +317,7 @@ def _constants() -> dict:
         "ACK_DUPLICATE": ACK_DUPLICATE,
         "ACK_GAP": ACK_GAP,
         "ACK_RESET": ACK_RESET,
+        "ACK_NOT_STORED": ACK_NOT_STORED,
         "MAX_STAGES": MAX_STAGES,
         "QUERY_BY_SEQ": QUERY_BY_SEQ,
         "QUERY_BY_DESCRIPTOR": QUERY_BY_DESCRIPTOR,

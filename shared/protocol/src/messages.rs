@@ -645,6 +645,11 @@ pub const ACK_GAP: u32 = 8;
 /// in the source's traversal, from 0 in each map session; the map stores frame n of a session
 /// as seq `first seq + n`.)
 pub const ACK_RESET: u32 = 16;
+/// Flag bit of [`MapAck`]: descriptor `seq` was received and loop-tested but not stored as a
+/// place: it differs too little from the last stored place (not a keyframe,
+/// docs/algorithms/keyframes.md). It is decided: `last_seq` counts it, and it is never stored
+/// later in this map session (a restarted mapper, sent it again, decides it again the same way).
+pub const ACK_NOT_STORED: u32 = 32;
 
 /// Sent by the mapper after each descriptor is appended to the map (and after end of stream).
 /// What an ack guarantees depends on the flush policy: see `docs/algorithms/pipeline.md`.
@@ -654,14 +659,17 @@ pub const ACK_RESET: u32 = 16;
 pub struct MapAck {
     /// [`PROTOCOL_VERSION`] of the writer.
     pub version: u32,
-    /// [`FLAG_END_OF_STREAM`], [`ACK_DURABLE`], [`ACK_DUPLICATE`].
+    /// [`FLAG_END_OF_STREAM`], [`ACK_DURABLE`], [`ACK_DUPLICATE`], [`ACK_NOT_STORED`],
+    /// [`ACK_GAP`], [`ACK_RESET`].
     pub flags: u32,
     /// The seq answered.
     pub seq: u64,
     /// Records in the map after this insert.
     pub map_len: u64,
-    /// The highest seq in the map ([`NO_SEQ`] when empty): everything the producer sent up to
-    /// it is stored (or was skipped by the source).
+    /// The highest seq the mapper has decided in this map session ([`NO_SEQ`] when none): the
+    /// map's last record, or a later frame acknowledged [`ACK_NOT_STORED`]. Everything the
+    /// producer sent up to it is stored, was not a keyframe, or was skipped by the source. A
+    /// reset states the map's last record (frames not stored after it are decided again).
     pub last_seq: u64,
     /// The generation of the descriptor answered ([`FrameHeader::generation`]; 0 for a reset).
     pub generation: u32,
@@ -685,7 +693,8 @@ impl MapAck {
     /// Checks version and flags: known bits only, a gap refusal and a reset not both.
     pub fn validate(&self) -> Result<(), ProtocolError> {
         self.check_version()?;
-        let known = FLAG_END_OF_STREAM | ACK_DURABLE | ACK_DUPLICATE | ACK_GAP | ACK_RESET;
+        let known =
+            FLAG_END_OF_STREAM | ACK_DURABLE | ACK_DUPLICATE | ACK_GAP | ACK_RESET | ACK_NOT_STORED;
         check_flags("ack", self.seq, self.flags, known)?;
         if self.flags & ACK_GAP != 0 && self.flags & ACK_RESET != 0 {
             return Err(bad_field("ack", self.seq, "flags", "both a gap refusal and a reset"));
@@ -931,6 +940,9 @@ pub struct MapStats {
     /// Seqs the source skipped (unreadable images, a live source's dropped frames), counted
     /// from the stored frames' `prev_seq`: the frames this map will never hold.
     pub skipped: u64,
+    /// Frames received, loop-tested and not stored because they differed too little from the
+    /// last stored place (not keyframes, [`ACK_NOT_STORED`]), by this mapper process.
+    pub not_stored: u64,
 }
 
 #[repr(C)]
@@ -1251,7 +1263,7 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(ack.validate(), Ok(()));
-        assert_eq!(field_of(MapAck { flags: 32, ..ack }.validate()), "flags");
+        assert_eq!(field_of(MapAck { flags: 64, ..ack }.validate()), "flags");
         assert_eq!(field_of(MapAck { flags: ACK_GAP | ACK_RESET, ..ack }.validate()), "flags");
         assert!(matches!(
             MapAck { version: 3, ..ack }.validate(),

@@ -163,6 +163,7 @@ fn layouts() -> Vec<TypeLayout> {
             duplicates,
             gaps,
             skipped,
+            not_stored,
         }),
         layout!(ResponseHeader { version, status, message, stats, stage_count, _pad, stages }),
     ]
@@ -178,6 +179,7 @@ fn constants() -> Vec<(&'static str, u64)> {
         ("ACK_DUPLICATE", u64::from(ACK_DUPLICATE)),
         ("ACK_GAP", u64::from(ACK_GAP)),
         ("ACK_RESET", u64::from(ACK_RESET)),
+        ("ACK_NOT_STORED", u64::from(ACK_NOT_STORED)),
         ("MAX_STAGES", MAX_STAGES as u64),
         ("QUERY_BY_SEQ", u64::from(QueryKind::BySeq.code())),
         ("QUERY_BY_DESCRIPTOR", u64::from(QueryKind::ByDescriptor.code())),
