@@ -42,10 +42,36 @@ impl Map {
             };
             queries.push((rec.descriptor, self.loop_candidates(seq, exclude_window)));
         }
+        Ok(self.rows_of(&queries))
+    }
+
+    /// The distance row of each frame `(seq, descriptor)` that is not stored (a frame the
+    /// keyframe rule left out): row `b` has [`Map::loop_candidates`]`(seq, exclude_window)`
+    /// values, computed exactly as [`Map::distance_rows`]'s (the same sums: a stored frame with
+    /// the same descriptor and seq would get the same row, bit for bit). Fails on a descriptor
+    /// of another dimension than the map's.
+    pub fn distance_rows_of(
+        &self,
+        frames: &[(u64, &[f32])],
+        exclude_window: u64,
+    ) -> Result<Vec<Vec<f32>>, MapError> {
+        if let Some(&(_, d)) = frames.iter().find(|(_, d)| d.len() != self.dim()) {
+            return Err(MapError::Query(crate::IndexError::DimMismatch {
+                queries: d.len(),
+                refs: self.dim(),
+            }));
+        }
+        let queries: Vec<(&[f32], usize)> =
+            frames.iter().map(|&(seq, d)| (d, self.loop_candidates(seq, exclude_window))).collect();
+        Ok(self.rows_of(&queries))
+    }
+
+    /// Rows of `(descriptor, places)` queries: the distances to the records `0..places`.
+    fn rows_of(&self, queries: &[(&[f32], usize)]) -> Vec<Vec<f32>> {
         let end = queries.iter().map(|&(_, e)| e).max().unwrap_or(0);
         let b = queries.len();
         if b == 0 || end == 0 {
-            return Ok(vec![Vec::new(); b]);
+            return vec![Vec::new(); b];
         }
         let refs = self.descriptors();
         // Record-major scratch (`end × b`): each task writes the distances of its records.
@@ -55,18 +81,18 @@ impl Map {
             for (i, slot) in out.chunks_exact_mut(b).enumerate() {
                 let j = r0 + i;
                 let Some(r) = refs.row(j) else { continue };
-                for (d, &(q, e)) in slot.iter_mut().zip(&queries) {
+                for (d, &(q, e)) in slot.iter_mut().zip(queries) {
                     if j < e {
                         *d = exact_sq_distance(q, r).sqrt() as f32;
                     }
                 }
             }
         });
-        Ok(queries
+        queries
             .iter()
             .enumerate()
             .map(|(qi, &(_, e))| (0..e).map(|j| by_record[j * b + qi]).collect())
-            .collect())
+            .collect()
     }
 }
 
@@ -129,6 +155,23 @@ mod tests {
         let reversed: Vec<u64> = seqs.iter().rev().copied().collect();
         let back = m.distance_rows(&reversed, 20).expect("rows");
         assert_eq!(back.into_iter().rev().collect::<Vec<_>>(), together);
+    }
+
+    #[test]
+    fn a_frame_not_stored_gets_the_row_a_stored_one_would() {
+        let m = map(120, 700, 5, 1);
+        let mut fewer = Map::new(m.spec().clone()).expect("map");
+        for r in m.records().filter(|r| r.seq != 100) {
+            fewer.append(r.seq, r.timestamp_ns, r.descriptor).expect("append");
+        }
+        let q = m.get(100).expect("stored").descriptor;
+        let want = m.distance_rows(&[100], 20).expect("row");
+        let got = fewer.distance_rows_of(&[(100, q)], 20).expect("row");
+        assert_eq!(got, want, "bit for bit");
+        assert!(matches!(
+            fewer.distance_rows_of(&[(100, &q[..5])], 20),
+            Err(MapError::Query(crate::IndexError::DimMismatch { queries: 5, refs: 700 }))
+        ));
     }
 
     #[test]
