@@ -88,38 +88,56 @@ impl Rule {
         let from = n.saturating_sub(usize::try_from(replay).unwrap_or(usize::MAX));
         let seqs: Vec<u64> = (from..n).filter_map(|i| map.record_at(i).map(|r| r.seq)).collect();
         for chunk in seqs.chunks(REPLAY_BATCH) {
-            st.feed(map, chunk, exclude_window)?;
+            let frames: Vec<Frame<'_>> = chunk.iter().map(|&seq| Frame::stored(seq)).collect();
+            st.feed(map, &frames, exclude_window)?;
         }
         Ok(seqs.len())
     }
 
-    /// The decision of each stored frame in `seqs` (arrival order), without the stamps of its
+    /// The decision of each frame in `frames` (arrival order), without the stamps of its
     /// header (`query_stamp_ns`, `frame_sent_ns`, `sent_ns`, `layer`: the caller's). `None` for
     /// a duplicate the sequence matcher decided before its remembered window (not fed again).
+    /// A frame not stored (not a keyframe) is decided against the map as it stands: the
+    /// single-frame rule takes its nearest older place, the sequence matcher the decision it
+    /// would give the frame without taking it in (`SequenceMatcher::peek`), so the matcher's
+    /// state stays a function of the stored frames, which a restart replays.
     pub fn decide(
         &mut self,
         map: &Map,
-        seqs: &[u64],
+        frames: &[Frame<'_>],
         exclude_window: u64,
     ) -> Result<Vec<Option<LoopClosure>>, LoopError> {
         match self {
             Rule::Single { threshold } => {
-                let nearest = map.nearest_older_many(seqs, exclude_window)?;
-                Ok(seqs
+                let stored: Vec<u64> =
+                    frames.iter().filter(|f| f.unstored.is_none()).map(|f| f.seq).collect();
+                let mut nearest = map.nearest_older_many(&stored, exclude_window)?.into_iter();
+                let others: Vec<(u64, &[f32])> =
+                    frames.iter().filter_map(|f| Some((f.seq, f.unstored?))).collect();
+                let mut rows = map.distance_rows_of(&others, exclude_window)?.into_iter();
+                Ok(frames
                     .iter()
-                    .zip(nearest)
-                    .map(|(&seq, m)| Some(single(map, seq, m, *threshold)))
+                    .map(|f| {
+                        let m = match f.unstored {
+                            None => nearest.next().flatten(),
+                            Some(_) => rows.next().and_then(|r| nearest_in(map, &r)),
+                        };
+                        Some(single(map, f.seq, m, *threshold))
+                    })
                     .collect())
             }
             Rule::Sequence(st) => {
-                let fresh: Vec<u64> =
-                    seqs.iter().copied().filter(|&s| st.last_fed.is_none_or(|l| s > l)).collect();
-                let mut decided = st.feed(map, &fresh, exclude_window)?.into_iter().peekable();
-                Ok(seqs
+                let fresh: Vec<Frame<'_>> = frames
                     .iter()
-                    .map(|&s| match decided.peek() {
-                        Some(c) if c.query_seq == s => decided.next(),
-                        _ => st.remembered(s),
+                    .copied()
+                    .filter(|f| f.unstored.is_some() || st.last_fed.is_none_or(|l| f.seq > l))
+                    .collect();
+                let mut decided = st.feed(map, &fresh, exclude_window)?.into_iter().peekable();
+                Ok(frames
+                    .iter()
+                    .map(|f| match decided.peek() {
+                        Some(c) if c.query_seq == f.seq => decided.next(),
+                        _ => st.remembered(f.seq),
                     })
                     .collect())
             }
@@ -127,22 +145,71 @@ impl Rule {
     }
 }
 
+/// A frame to loop-test: stored in the map, or not stored (not a keyframe) with its descriptor.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    /// Its seq in the map's numbering.
+    pub seq: u64,
+    /// The descriptor of a frame that is not stored; `None` for a stored one.
+    pub unstored: Option<&'a [f32]>,
+}
+
+impl Frame<'_> {
+    /// A stored frame.
+    pub fn stored(seq: u64) -> Self {
+        Frame { seq, unstored: None }
+    }
+}
+
+/// The nearest place of a distance row (ties: the older), as the single-frame rule reports it.
+fn nearest_in(map: &Map, row: &[f32]) -> Option<dejavu_index::Match> {
+    let (j, &d) = row.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    let r = map.record_at(j)?;
+    Some(dejavu_index::Match { seq: r.seq, timestamp_ns: r.timestamp_ns, distance: d })
+}
+
 impl SequenceState {
-    /// Feeds the frames `seqs` (increasing, all after `last_fed`) to the matcher, one pass over
-    /// the map for their rows; returns their decisions and remembers them.
+    /// Feeds the stored frames of `frames` (increasing, all after `last_fed`) to the matcher
+    /// and decides those not stored without taking them in, one pass over the map for all of
+    /// their rows; returns their decisions and remembers the stored frames'.
     fn feed(
         &mut self,
         map: &Map,
-        seqs: &[u64],
+        frames: &[Frame<'_>],
         exclude_window: u64,
     ) -> Result<Vec<LoopClosure>, LoopError> {
-        if seqs.is_empty() {
+        if frames.is_empty() {
             return Ok(Vec::new());
         }
-        let rows = map.distance_rows(seqs, exclude_window)?;
-        let mut out = Vec::with_capacity(seqs.len());
-        for (&seq, row) in seqs.iter().zip(&rows) {
+        let mut asked = Vec::with_capacity(frames.len());
+        for f in frames {
+            let d = match f.unstored {
+                Some(d) => d,
+                None => map.get(f.seq).map(|r| r.descriptor).ok_or(MapError::UnknownSeq {
+                    seq: f.seq,
+                    len: map.len(),
+                    first_last: map.seq_range(),
+                })?,
+            };
+            asked.push((f.seq, d));
+        }
+        let rows = map.distance_rows_of(&asked, exclude_window)?;
+        let mut out = Vec::with_capacity(frames.len());
+        for (f, row) in frames.iter().zip(&rows) {
+            let seq = f.seq;
             let session = map.session_of(seq).map(|s| s.id);
+            if f.unstored.is_some() {
+                // decided as the next frame would be; the state does not move
+                let d = if self.last_session.is_some() && session != self.last_session {
+                    let mut fresh = self.matcher.clone();
+                    fresh.reset();
+                    fresh.push(row)?
+                } else {
+                    self.matcher.peek(row)?
+                };
+                out.push(sequence(map, seq, &d));
+                continue;
+            }
             if self.last_session.is_some() && session != self.last_session {
                 self.matcher.reset();
             }
@@ -286,8 +353,12 @@ mod tests {
         m
     }
 
+    fn stored(seqs: &[u64]) -> Vec<Frame<'static>> {
+        seqs.iter().map(|&s| Frame::stored(s)).collect()
+    }
+
     fn all(rule: &mut Rule, map: &Map, seqs: &[u64]) -> Vec<LoopClosure> {
-        rule.decide(map, seqs, 5).expect("decide").into_iter().map(|c| c.expect("known")).collect()
+        rule.decide(map, &stored(seqs), 5).expect("decide").into_iter().map(|c| c.expect("known")).collect()
     }
 
     #[test]
@@ -353,7 +424,7 @@ mod tests {
         let seqs: Vec<u64> = (0..120).collect();
         let mut rule = Rule::new(&cfg("sequence"), 256).expect("rule");
         let got: Vec<LoopClosure> = rule
-            .decide(&map, &seqs, w)
+            .decide(&map, &stored(&seqs), w)
             .expect("decide")
             .into_iter()
             .map(|c| c.expect("known"))
@@ -375,7 +446,7 @@ mod tests {
         }
         // the single-frame rule sees the whole older session too
         let mut single = Rule::new(&cfg("single"), 8).expect("rule");
-        let s = single.decide(&map, &[59, 60], w).expect("decide");
+        let s = single.decide(&map, &stored(&[59, 60]), w).expect("decide");
         assert_eq!(s[0].map(|c| c.status), Some(decision::INSIDE_EXCLUSION_WINDOW));
         assert_eq!(s[1].map(|c| c.match_seq), Some(0));
         assert!(
@@ -386,12 +457,65 @@ mod tests {
     }
 
     #[test]
+    fn frames_not_stored_are_decided_and_leave_the_state_as_it_was() {
+        // the route of `route`, the robot standing 10 frames at its frame 69 (place 9 of the
+        // second pass): those frames (seqs 70..80) are not stored, the rest is (frame i >= 70
+        // as seq i + 10)
+        let full = route();
+        let gone = 70..80u64;
+        let mut map = Map::new(full.spec().clone()).expect("map");
+        for r in full.records() {
+            let seq = if r.seq < 70 { r.seq } else { r.seq + 10 };
+            map.append(seq, r.timestamp_ns, r.descriptor).expect("append");
+        }
+        let still: Vec<Vec<f32>> = gone
+            .clone()
+            .map(|k| {
+                let d = full.get(69).expect("frame").descriptor;
+                d.iter().enumerate().map(|(i, v)| v + 1e-3 * ((i as u64 * 7 + k) % 5) as f32).collect()
+            })
+            .collect();
+        let kept: Vec<u64> = map.records().map(|r| r.seq).collect();
+        let want = all(&mut Rule::new(&cfg("sequence"), 256).expect("rule"), &map, &kept);
+        let frames: Vec<Frame<'_>> = (0..130u64)
+            .map(|seq| match gone.contains(&seq) {
+                true => Frame { seq, unstored: Some(&still[(seq - 70) as usize]) },
+                false => Frame::stored(seq),
+            })
+            .collect();
+        let mut mixed = Rule::new(&cfg("sequence"), 256).expect("rule");
+        let mut got = Vec::new();
+        for c in frames.chunks(4) {
+            let d = mixed.decide(&map, c, 5).expect("decide");
+            got.extend(d.into_iter().map(|c| c.expect("known")));
+        }
+        assert_eq!(got.len(), 130, "every frame is decided");
+        let (skipped, stored): (Vec<LoopClosure>, Vec<LoopClosure>) =
+            got.into_iter().partition(|c| gone.contains(&c.query_seq));
+        assert_eq!(stored, want, "the stored frames' decisions do not see the others");
+        let closed: Vec<u64> =
+            skipped.iter().filter(|c| c.is_accepted()).map(|c| c.match_seq).collect();
+        assert!(closed.len() >= 5 && closed.iter().all(|m| m.abs_diff(9) <= 1), "{closed:?}");
+        // the single-frame rule: the nearest older place of the map
+        let mut single = Rule::new(&cfg("single"), 8).expect("rule");
+        let s = single.decide(&map, &frames[75..76], 5).expect("decide")[0].expect("known");
+        let best = map
+            .records()
+            .filter(|r| r.seq + 5 < 75)
+            .map(|r| (dejavu_sequence::keyframes::distance(&still[5], r.descriptor), r.seq))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .expect("places");
+        assert_eq!(s.match_seq, best.1);
+        assert!((f64::from(s.distance) - best.0).abs() < 1e-5);
+    }
+
+    #[test]
     fn forgotten_duplicates_are_not_fed_again() {
         let map = route();
         let mut rule = Rule::new(&cfg("sequence"), 8).expect("rule");
         let seqs: Vec<u64> = (0..40).collect();
         all(&mut rule, &map, &seqs);
-        let got = rule.decide(&map, &[3, 39], 5).expect("decide");
+        let got = rule.decide(&map, &stored(&[3, 39]), 5).expect("decide");
         assert!(got[0].is_none(), "decided before the remembered window");
         assert_eq!(got[1].map(|c| c.query_seq), Some(39));
     }

@@ -48,10 +48,11 @@ use dejavu_index::{
 };
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
-    ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_RESET, DescriptorHeader, EXIT_PERMANENT,
+    ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_NOT_STORED, ACK_RESET, DescriptorHeader, EXIT_PERMANENT,
     FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, NO_SEQ, Name, PROTOCOL_VERSION,
     Ports, QueryKind, ResponseHeader, now_ns, status, update_event,
 };
+use dejavu_sequence::{KeyframeRule, Keyframes};
 use dejavu_telemetry::{Stage, StageHistograms};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -177,6 +178,14 @@ struct Mapper {
     /// The session this run's frames are stored in: frame `n` of the source is stored as seq
     /// `session.seq_base + n` (acks speak the source's numbering). `None` until the map exists.
     session: Option<Session>,
+    /// Which frames become places (`mapper.keyframes`), its state rebuilt from the session's
+    /// last places.
+    keyframes: Keyframes,
+    /// Frames loop-tested and not stored (not keyframes) by this process.
+    not_stored: u64,
+    /// The last frame (source numbering) decided not to be stored after the map's end: acks'
+    /// `last_seq` count it. A restarted mapper forgets it, and ingest sends such frames again.
+    decided: Option<u64>,
 }
 
 /// A frame stored in the map whose loop test has not run yet.
@@ -185,6 +194,8 @@ struct Pending {
     recv: u64,
     /// Its seq in the map (the session's first seq plus the frame's).
     seq: u64,
+    /// The descriptor of a frame that is not stored (not a keyframe); `None` for a stored one.
+    unstored: Option<Vec<f32>>,
 }
 
 /// Now, in ns since the Unix epoch.
@@ -219,6 +230,24 @@ fn enter_session(dm: &mut DurableMap, cfg: &Config) -> Result<Session> {
         .map_err(|e| anyhow!("map file {file}: starting session '{name}': {e}"))?;
     info!(session = %s.name, id = s.id, first_seq = s.seq_base, "new session");
     Ok(s)
+}
+
+/// The keyframe rule of `mapper.keyframes`, its state rebuilt from the last places of
+/// `session` (the last place and the steps before it: exactly the state it had when they were
+/// stored, docs/algorithms/keyframes.md).
+fn start_keyframes(cfg: &Config, map: Option<&DurableMap>, session: Option<&Session>) -> Keyframes {
+    let mut k = Keyframes::new(cfg.mapper.keyframe_rule());
+    if let (Some(dm), Some(s)) = (map, session)
+        && let Some(range) = dm.map().session_range(s.id)
+    {
+        let from = range.end.saturating_sub(Keyframes::REPLAY).max(range.start);
+        for i in from..range.end {
+            if let Some(r) = dm.map().record_at(i) {
+                k.stored(r.descriptor);
+            }
+        }
+    }
+    k
 }
 
 /// The map's search (`mapper.index`, the graph's default parameters).
@@ -341,6 +370,7 @@ fn run(config: &Path) -> Result<()> {
         None => None,
     };
     let rule = start_rule(&cfg, map.as_ref())?;
+    let keyframes = start_keyframes(&cfg, map.as_ref(), session.as_ref());
     let ports = Ports::new(&cfg.endpoint(), "dejavu-mapper")?;
     let sub = ports.descriptor_subscriber()?;
     let desc_ready = ports.listener(&ports.names.descriptors_ready())?;
@@ -365,6 +395,9 @@ fn run(config: &Path) -> Result<()> {
         pending: Vec::new(),
         rule,
         session,
+        keyframes,
+        not_stored: 0,
+        decided: None,
         cfg: cfg.clone(),
     };
     let ws = ports.waitset()?;
@@ -375,6 +408,7 @@ fn run(config: &Path) -> Result<()> {
         map_file = %cfg.mapper.map_file.display(),
         layer = %cfg.mapper.layer,
         matcher = ?cfg.mapper.matcher,
+        keyframes = ?cfg.mapper.keyframe_rule(),
         threshold = ?cfg.mapper.threshold,
         exclude_window = cfg.mapper.exclude_window,
         session = m.session.as_ref().map_or(cfg.mapper.session.as_deref().unwrap_or("(at the first frame)"), |s| s.name.as_str()),
@@ -426,6 +460,7 @@ fn run(config: &Path) -> Result<()> {
         duplicates = m.duplicates,
         gaps = m.gaps,
         skipped = m.skipped,
+        not_stored = m.not_stored,
         "mapper stopped"
     );
     Ok(())
@@ -440,9 +475,11 @@ type ActiveRequest<'a> = iceoryx2::active_request::ActiveRequest<
 >;
 
 impl Mapper {
-    /// The highest seq of this run's session, in the source's numbering (what acks carry).
+    /// The highest seq of this run's session the mapper has decided, in the source's
+    /// numbering (what acks carry): the map's last record, or a later frame not stored.
     fn last_seq(&self) -> Option<u64> {
-        session_last(self.map.as_ref()?, self.session.as_ref()?)
+        let stored = session_last(self.map.as_ref()?, self.session.as_ref()?);
+        stored.max(self.decided)
     }
 
     fn send_ack(&self, seq: u64, flags: u32, generation: u32) -> Result<()> {
@@ -577,6 +614,7 @@ impl Mapper {
             log_index(&dm);
             let mut dm = dm;
             self.session = Some(enter_session(&mut dm, &self.cfg)?);
+            self.keyframes = start_keyframes(&self.cfg, Some(&dm), self.session.as_ref());
             self.model = spec.model;
             self.map = Some(dm);
         }
@@ -611,10 +649,22 @@ impl Mapper {
             debug!(seq = h.seq, "already in the map (replayed); not appended again, tested again");
             self.duplicates += 1;
             self.ack(h, ACK_DUPLICATE | ACK_DURABLE)?;
-            self.pending.push(Pending { h: *h, recv, seq });
+            self.pending.push(Pending { h: *h, recv, seq, unstored: None });
             return Ok(true);
         }
         let last = dm.map().seq_range().map(|(_, l)| l);
+        let keyframes = self.keyframes.rule() != KeyframeRule::Off;
+        if keyframes && last.is_some_and(|l| seq < l) {
+            // below the map's end and not stored: decided not to be a keyframe before the
+            // places after it were stored (or skipped by its source); sent again after a
+            // restart. Acknowledged and tested against the map as it stands now.
+            debug!(seq = h.seq, "not stored before (not a keyframe); acknowledged again");
+            self.duplicates += 1;
+            self.ack(h, ACK_NOT_STORED | ACK_DUPLICATE | ACK_DURABLE)?;
+            let unstored = Some(payload.to_vec());
+            self.pending.push(Pending { h: *h, recv, seq, unstored });
+            return Ok(true);
+        }
         if last.is_some_and(|l| seq < l) {
             // below the map's end but never stored: the source skipped it when the map was
             // written; records are in seq order, so it cannot be appended now
@@ -629,6 +679,26 @@ impl Mapper {
             return self.refuse_gap(h);
         }
         let Some(dm) = self.map.as_mut() else { return Ok(false) };
+        // seqs between this frame and the one before it (or the session's end) the source skipped
+        let end = last.and_then(|l| l.checked_sub(base)).max(self.decided);
+        let after = [h.prev_seq, end.unwrap_or(NO_SEQ)].into_iter().filter(|&s| s != NO_SEQ).max();
+        let source_skipped = after.map_or(h.seq, |a| h.seq.saturating_sub(a + 1));
+        let durable =
+            if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
+        if !self.keyframes.decide(payload).store {
+            // too close to the last stored place: loop-tested, acknowledged, not stored (the
+            // last place is as durable as a stored frame's ack says)
+            if self.decided.is_some_and(|d| h.seq <= d) {
+                self.duplicates += 1; // sent again: decided the same way as before
+            } else {
+                self.skipped += source_skipped;
+                self.not_stored += 1;
+                self.decided = Some(h.seq);
+            }
+            self.ack(h, ACK_NOT_STORED | durable)?;
+            self.pending.push(Pending { h: *h, recv, seq, unstored: Some(payload.to_vec()) });
+            return Ok(true);
+        }
         let t0 = now_ns();
         if let Err(e) = dm.insert(seq, h.stamp_ns, payload) {
             self.rejected += 1;
@@ -640,14 +710,13 @@ impl Mapper {
         }
         let t1 = now_ns();
         self.hist.record_ns(Stage::IndexInsert, t1 - t0);
-        // seqs between this frame and the one before it (or the session's end) the source skipped
-        let last = last.and_then(|l| l.checked_sub(base));
-        let after = [h.prev_seq, last.unwrap_or(NO_SEQ)].into_iter().filter(|&s| s != NO_SEQ).max();
-        self.skipped += after.map_or(h.seq, |a| h.seq.saturating_sub(a + 1));
-        let durable =
-            if self.cfg.mapper.flush == FlushPolicy::EveryRecord { ACK_DURABLE } else { 0 };
+        // the place as the map holds it (its codes), as a restart reads it back
+        if let Some(r) = dm.map().get(seq) {
+            self.keyframes.stored(r.descriptor);
+        }
+        self.skipped += source_skipped;
         self.ack(h, durable)?;
-        self.pending.push(Pending { h: *h, recv, seq });
+        self.pending.push(Pending { h: *h, recv, seq, unstored: None });
         Ok(true)
     }
 
@@ -659,9 +728,12 @@ impl Mapper {
             return Ok(());
         }
         let Some(dm) = self.map.as_ref() else { return Ok(()) };
-        let seqs: Vec<u64> = pending.iter().map(|p| p.seq).collect();
+        let frames: Vec<loops::Frame<'_>> = pending
+            .iter()
+            .map(|p| loops::Frame { seq: p.seq, unstored: p.unstored.as_deref() })
+            .collect();
         let t1 = now_ns();
-        let found = self.rule.decide(dm.map(), &seqs, self.cfg.mapper.exclude_window);
+        let found = self.rule.decide(dm.map(), &frames, self.cfg.mapper.exclude_window);
         let search_ns = now_ns().saturating_sub(t1);
         let mut any_candidate = false;
         for (i, p) in pending.iter().enumerate() {
@@ -757,6 +829,7 @@ impl Mapper {
             duplicates: self.duplicates,
             gaps: self.gaps,
             skipped: self.skipped,
+            not_stored: self.not_stored,
             ..Default::default()
         };
         if !stages {
