@@ -24,7 +24,7 @@ pub fn run(a: Args) -> Result<()> {
     let r = client.stats(a.timeout)?;
     let s = &r.stats;
     println!(
-        "map: {} frames (seqs {}..={}), model {} layer {} dim {}; this mapper process: {} received, {} rejected, {} closures, {:.2} frames/s",
+        "map: {} frames (seqs {}..={}), model {} layer {} dim {}; this mapper process: {} received, {} rejected, {} not stored (not keyframes), {} closures, {:.2} frames/s",
         s.frames,
         s.first_seq,
         s.last_seq,
@@ -33,6 +33,7 @@ pub fn run(a: Args) -> Result<()> {
         s.dim,
         s.received,
         s.rejected,
+        s.not_stored,
         s.closures,
         s.frames_per_s
     );

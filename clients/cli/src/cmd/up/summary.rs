@@ -35,6 +35,11 @@ impl Summary {
             );
             let _ = writeln!(
                 o,
+                "not stored: {} (loop-tested, too close to the last stored place: not keyframes)",
+                st.not_stored
+            );
+            let _ = writeln!(
+                o,
                 "duplicates: {} (frames sent again, already stored), gap refusals: {} (sent again), skipped by the source: {} (never stored)",
                 st.duplicates, st.gaps, st.skipped
             );
