@@ -92,6 +92,7 @@ pub fn cached_descriptors(
         matchers: Vec::new(),
         sequence: Default::default(),
         speed: false,
+        keyframes: dejavu_sequence::KeyframeRule::Off,
     };
     let keys = run::ensure_cached(describer, images, None, label, &opts)?;
     Ok(run::load(&opts, &describer.cache_id(), layer, "", &keys)?.matrix)

@@ -18,6 +18,7 @@ use crate::plot::Curve;
 use crate::protocol::{self, DescriptorMatrix};
 use crate::report::ResultRow;
 use crate::sequence::{self, Matcher, Speed};
+use dejavu_sequence::KeyframeRule;
 
 /// Seed of the synthetic lighting suite (image `i` uses `LIGHTING_SEED + i`).
 pub const LIGHTING_SEED: u64 = 20150801;
@@ -64,6 +65,11 @@ pub struct Options {
     pub sequence: dejavu_sequence::Params,
     /// Also run the speed suite (re-timed queries, `sequence::Speed`).
     pub speed: bool,
+    /// Which reference frames are places (`dejavu_sequence::keyframes`, the mapper's
+    /// `mapper.keyframes`): with a rule, each matcher sees only the kept places (a single run:
+    /// the kept frames; two runs: the kept reference frames) and the pairing is tagged
+    /// ` [keyframes]`. Off: every frame is a place.
+    pub keyframes: KeyframeRule,
 }
 
 /// A plot to draw: one per (dataset, pairing).
@@ -84,6 +90,8 @@ pub struct Evaluation {
     pub rows: Vec<ResultRow>,
     /// One plot per (dataset, pairing).
     pub plots: Vec<PlotSpec>,
+    /// With keyframes: per evaluated traversal (label), the places kept and the frames.
+    pub keyframes: Vec<(String, usize, usize)>,
 }
 
 /// The cache keys of one image set for one describer, and whether each layer is present.
@@ -210,13 +218,15 @@ pub fn evaluate_projected(
     for d in datasets {
         let m = &d.manifest;
         let main_tol = opts.tolerance.unwrap_or(m.tolerance);
+        let tag = if opts.keyframes == KeyframeRule::Off { "" } else { " [keyframes]" };
+        let pairing_label = |t: usize| format!("{}{tag}", m.pairing_label(t));
         let mut tolerances = vec![main_tol];
         tolerances.extend(m.extra_tolerances.iter().copied().filter(|t| *t != main_tol));
         let plot_start = eval.plots.len();
         for t in &tolerances {
             eval.plots.push(PlotSpec {
                 dataset: m.name.clone(),
-                pairing: m.pairing_label(*t),
+                pairing: pairing_label(*t),
                 curves: Vec::new(),
             });
         }
@@ -302,18 +312,37 @@ pub fn evaluate_projected(
                 };
                 let single = opts.matchers.contains(&Matcher::Single);
                 let seq = opts.matchers.contains(&Matcher::Sequence);
-                let neighbours = if single {
-                    Some(protocol::search(d, &q.matrix, r.as_ref().map(|r| &r.matrix))?)
-                } else {
-                    None
-                };
-                let full = if seq || opts.speed {
+                let kept = (opts.keyframes != KeyframeRule::Off)
+                    .then(|| sequence::keyframes(opts.keyframes, refs.view()));
+                if let Some(k) = &kept {
+                    eval.keyframes.push((label.clone(), k.len(), refs.nrows()));
+                }
+                let full = if seq || opts.speed || kept.is_some() {
                     Some(sequence::full_matrix(&label, &q.matrix, refs)?)
                 } else {
                     None
                 };
-                let decisions = match &full {
-                    Some(full) if seq => {
+                let kept_rows = match (&full, &kept) {
+                    (Some(full), Some(k)) => {
+                        Some(sequence::kept_rows(&sequence::rows_of(full.view(), exclude), k))
+                    }
+                    _ => None,
+                };
+                let neighbours = match (&kept_rows, &kept) {
+                    _ if !single => None,
+                    (Some(rows), Some(k)) => Some(sequence::keyframe_single(rows, k)),
+                    _ => Some(protocol::search(d, &q.matrix, r.as_ref().map(|r| &r.matrix))?),
+                };
+                let decisions = match (&full, &kept_rows, &kept) {
+                    _ if !seq => None,
+                    (_, Some(rows), Some(k)) => Some(sequence::keyframe_decisions(
+                        &label,
+                        &opts.sequence,
+                        rows,
+                        k,
+                        exclude.is_some(),
+                    )?),
+                    (Some(full), _, _) => {
                         let rows = sequence::rows_of(full.view(), exclude);
                         Some(sequence::decisions(&label, &opts.sequence, &rows, exclude.is_some())?)
                     }
@@ -325,13 +354,13 @@ pub fn evaluate_projected(
                     if let Some(nn) = &neighbours {
                         let s = protocol::score_with(&truth, exclude, nn);
                         results.push((
-                            row(m.pairing_label(*t), &s, Matcher::Single, None, None, None),
+                            row(pairing_label(*t), &s, Matcher::Single, None, None, None),
                             s.curve.clone(),
                         ));
                     }
                     if let Some(dec) = &decisions {
                         let o = sequence::score_decisions(&truth, exclude, dec);
-                        let pairing = m.pairing_label(*t);
+                        let pairing = pairing_label(*t);
                         let op = o.operating_point;
                         results.push((
                             row(pairing, &o.scores, Matcher::Sequence, op, None, None),
@@ -354,6 +383,7 @@ pub fn evaluate_projected(
                 // single run, the untouched frames themselves).
                 for (t, keys) in suite.iter().zip(&lit_keys) {
                     let lq = project(load(opts, &id, &layer, t.name, keys)?)?;
+                    // (every reference frame a place: the suite is about lighting)
                     let pairing = format!("{} [synthetic: {}]", m.pairing_label(main_tol), t.name);
                     let truth = d.truth.with_tolerance(main_tol);
                     if single {
@@ -393,11 +423,29 @@ pub fn evaluate_projected(
                         let order = v.order(q.matrix.nrows());
                         let (rows, vtruth) =
                             sequence::retimed(full.view(), &truth, exclude, &order);
-                        let pairing =
-                            format!("{} [speed: {}]", m.pairing_label(main_tol), v.name());
+                        let pairing = format!("{} [speed: {}]", pairing_label(main_tol), v.name());
                         let speed = Some(v.name().to_string());
+                        // the re-timed traversal's own keyframes (a single run), or the
+                        // reference's (two runs)
+                        let vkept = match (&kept, exclude) {
+                            (Some(_), Some(_)) => {
+                                let retimed = q.matrix.select(ndarray::Axis(0), &order);
+                                let k = sequence::keyframes(opts.keyframes, retimed.view());
+                                let what = format!("{label} [speed: {}]", v.name());
+                                eval.keyframes.push((what, k.len(), order.len()));
+                                Some(k)
+                            }
+                            (k, _) => k.clone(),
+                        };
+                        let rows = match &vkept {
+                            Some(k) => sequence::kept_rows(&rows, k),
+                            None => rows,
+                        };
                         if single {
-                            let nn = sequence::single_from_rows(&rows);
+                            let nn = match &vkept {
+                                Some(k) => sequence::keyframe_single(&rows, k),
+                                None => sequence::single_from_rows(&rows),
+                            };
                             let s = protocol::score_with(&vtruth, exclude, &nn);
                             eval.rows.push(row(
                                 pairing.clone(),
@@ -409,12 +457,21 @@ pub fn evaluate_projected(
                             ));
                         }
                         if seq {
-                            let dec = sequence::decisions(
-                                &label,
-                                &opts.sequence,
-                                &rows,
-                                exclude.is_some(),
-                            )?;
+                            let dec = match &vkept {
+                                Some(k) => sequence::keyframe_decisions(
+                                    &label,
+                                    &opts.sequence,
+                                    &rows,
+                                    k,
+                                    exclude.is_some(),
+                                )?,
+                                None => sequence::decisions(
+                                    &label,
+                                    &opts.sequence,
+                                    &rows,
+                                    exclude.is_some(),
+                                )?,
+                            };
                             let o = sequence::score_decisions(&vtruth, exclude, &dec);
                             let op = o.operating_point;
                             eval.rows.push(row(

@@ -4,7 +4,7 @@
 
 use dejavu_dataset::GroundTruth;
 use dejavu_index::Neighbour;
-use dejavu_sequence::{Decision, Params, SequenceMatcher};
+use dejavu_sequence::{Decision, KeyframeRule, Params, SequenceMatcher};
 use ndarray::{Array2, ArrayView2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -149,6 +149,66 @@ pub fn decisions(
         .collect()
 }
 
+/// The places a traversal keeps under the keyframe rule (`dejavu_sequence::keyframes`, as the
+/// mapper applies it): indices of the rows of `descriptors`, in order.
+pub fn keyframes(rule: KeyframeRule, descriptors: ArrayView2<'_, f32>) -> Vec<usize> {
+    let rows: Vec<Vec<f32>> = descriptors.outer_iter().map(|r| r.to_vec()).collect();
+    dejavu_sequence::keyframes::select(rule, rows.iter().map(Vec::as_slice))
+}
+
+/// Rows restricted to the kept places (`kept`, increasing place indices): each row's values at
+/// the kept places it has.
+pub fn kept_rows(rows: &[Vec<f32>], kept: &[usize]) -> Vec<Vec<f32>> {
+    rows.iter()
+        .map(|r| kept.iter().take_while(|&&j| j < r.len()).map(|&j| r[j]).collect())
+        .collect()
+}
+
+/// [`decisions`] over rows restricted to the kept places ([`kept_rows`]), their indices mapped
+/// back to the original places. A single run (`single_run`: frame `i` is place `i`) feeds the
+/// matcher the kept frames and decides the others without taking them in
+/// (`SequenceMatcher::peek`), as the mapper does; two runs feed every query (only the
+/// reference traversal is thinned).
+pub fn keyframe_decisions(
+    what: &str,
+    params: &Params,
+    rows: &[Vec<f32>],
+    kept: &[usize],
+    single_run: bool,
+) -> Result<Vec<Decision>> {
+    let err = |e: dejavu_sequence::SeqError| EvalError::Descriptors {
+        what: what.to_string(),
+        message: e.to_string(),
+    };
+    let mut m = SequenceMatcher::new(*params).map_err(err)?;
+    let mut next = kept.iter().peekable();
+    rows.iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let stored = !single_run || next.next_if(|&&k| k == i).is_some();
+            let mut d = if stored { m.push(r) } else { m.peek(r) }.map_err(err)?;
+            if let Some(c) = d.accepted().filter(|_| single_run && stored) {
+                // the matcher's place of frame i is its position among the kept frames
+                let at = kept.partition_point(|&k| k < i);
+                m.link(at, c.index);
+            }
+            if let Some(c) = d.best.as_mut() {
+                c.index = kept.get(c.index).copied().unwrap_or(c.index);
+            }
+            Ok(d)
+        })
+        .collect()
+}
+
+/// [`single_from_rows`] over rows restricted to the kept places, indices mapped back.
+pub fn keyframe_single(rows: &[Vec<f32>], kept: &[usize]) -> Vec<Vec<Neighbour>> {
+    let mut lists = single_from_rows(rows);
+    for n in lists.iter_mut().flatten() {
+        n.index = kept.get(n.index).copied().unwrap_or(n.index);
+    }
+    lists
+}
+
 /// A matcher's result on one dataset: its scores (the PR curve swept over its ranking key) and,
 /// for the sequence matcher, the precision and recall of its own accept rule.
 #[derive(Clone, Debug, PartialEq)]
@@ -272,6 +332,24 @@ mod tests {
         assert_eq!(rows[6][2], full[[3, 1]]);
         assert_eq!(t.matches[6], vec![0, 1]);
         assert!(t.matches[5].is_empty());
+    }
+
+    #[test]
+    fn keyframes_drop_repeated_places_and_map_indices_back() {
+        // 6 places, place 2 repeated three more times: 0 1 2 2 2 2 3 4 5
+        let base = Array2::from_shape_fn((6, 8), |(i, j)| if i == j { 1.0 } else { 0.0 });
+        let order = [0usize, 1, 2, 2, 2, 2, 3, 4, 5];
+        let d = Array2::from_shape_fn((9, 8), |(i, j)| base[[order[i], j]]);
+        let kept = keyframes(KeyframeRule::Auto, d.view());
+        assert_eq!(kept, vec![0, 1, 2, 6, 7, 8]);
+        assert_eq!(keyframes(KeyframeRule::Off, d.view()).len(), 9);
+        let rows = vec![vec![0.5, 0.1, 0.9, 0.8, 0.7, 0.6, 0.4, 0.3, 0.2]];
+        let k = kept_rows(&rows, &kept);
+        assert_eq!(k, vec![vec![0.5, 0.1, 0.9, 0.4, 0.3, 0.2]]);
+        assert_eq!(keyframe_single(&k, &kept)[0][0].index, 1);
+        assert_eq!(keyframe_single(&k, &kept)[0][1].index, 8, "0.2 at kept place 5 = frame 8");
+        let short = kept_rows(&[vec![0.5, 0.1, 0.9, 0.8]], &kept);
+        assert_eq!(short, vec![vec![0.5, 0.1, 0.9]], "a single run's prefix");
     }
 
     #[test]

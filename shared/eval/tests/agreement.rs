@@ -59,6 +59,7 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         matchers: vec![dejavu_eval::sequence::Matcher::Single],
         sequence: Default::default(),
         speed: false,
+        keyframes: dejavu_sequence::KeyframeRule::Off,
     };
     let eval = run::evaluate(&[dataset], &mut describers, &opts).expect("the evaluation runs");
     for (layer, want) in expected {

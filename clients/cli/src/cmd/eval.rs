@@ -76,6 +76,42 @@ pub struct Args {
     /// have its D dimensions.
     #[arg(long)]
     pub projection: Option<PathBuf>,
+    /// Which reference frames are places, as the mapper's `mapper.keyframes`: `off` (every
+    /// frame) or `auto` (a frame is a place when it differs enough from the last kept one,
+    /// docs/algorithms/keyframes.md). With `auto`, pairings are tagged ` [keyframes]` and the
+    /// report notes the places kept per traversal.
+    #[arg(long, value_enum, default_value = "off")]
+    pub keyframes: KeyframesArg,
+    /// With `--keyframes auto`: a fixed distance to the last place from which a frame is kept
+    /// (the mapper's `mapper.keyframe_distance`).
+    #[arg(long, value_name = "DISTANCE")]
+    pub keyframe_distance: Option<f64>,
+}
+
+/// `--keyframes`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum KeyframesArg {
+    /// Every frame is a place.
+    Off,
+    /// The keyframe rule.
+    Auto,
+}
+
+impl Args {
+    /// The keyframe rule of `--keyframes` and `--keyframe-distance`.
+    fn keyframe_rule(&self) -> anyhow::Result<dejavu_sequence::KeyframeRule> {
+        use dejavu_sequence::KeyframeRule;
+        match (self.keyframes, self.keyframe_distance) {
+            (KeyframesArg::Off, None) => Ok(KeyframeRule::Off),
+            (KeyframesArg::Off, Some(_)) => {
+                bail!("--keyframe-distance needs --keyframes auto")
+            }
+            (KeyframesArg::Auto, None) => Ok(KeyframeRule::Auto),
+            (KeyframesArg::Auto, Some(d)) => KeyframeRule::Distance(d)
+                .validated()
+                .map_err(|e| anyhow::anyhow!("--keyframe-distance: {e}")),
+        }
+    }
 }
 
 impl Args {
@@ -197,6 +233,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         matchers: dedup(&args.matcher),
         sequence: args.sequence_params()?,
         speed: args.speed,
+        keyframes: args.keyframe_rule()?,
     };
     let mut notes = Vec::new();
     let projection = match &args.projection {
@@ -223,6 +260,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => None,
     };
     let eval = run::evaluate_projected(&datasets, &mut describers, &opts, projection.as_ref())?;
+    for (what, kept, of) in &eval.keyframes {
+        let note = format!(
+            "keyframes ({:?}): {what}: {kept} of {of} places kept ({:.1} %)",
+            opts.keyframes,
+            100.0 * *kept as f64 / (*of).max(1) as f64
+        );
+        eprintln!("{note}");
+        notes.push(note);
+    }
     let info = RunInfo {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         backend: backend_names.join("; "),
