@@ -5,7 +5,7 @@ use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
 use dejavu_client::Client;
-use dejavu_protocol::ACK_DUPLICATE;
+use dejavu_protocol::{ACK_DUPLICATE, ACK_NOT_STORED};
 
 use crate::process::Running;
 use crate::{TestPipeline, signal};
@@ -14,7 +14,8 @@ use crate::{TestPipeline, signal};
 pub const FRAMES: u64 = 222;
 
 /// Runs pipeline `p` (Corridor's [`FRAMES`] frames, from any source, ingest at `fps` for the
-/// messages), sends `sig` to `service` once `at` frames are acknowledged as stored, and checks
+/// messages), sends `sig` to `service` once `at` frames are acknowledged as stored (not as
+/// duplicates, nor as not stored: keyframes, docs/algorithms/keyframes.md), and checks
 /// that `dejavu up` ends well with every seq in the map exactly once and no seq acknowledged as
 /// stored twice.
 pub fn signal_in(p: &TestPipeline, service: &str, fps: u32, at: usize, sig: i32) {
@@ -32,7 +33,7 @@ pub fn signal_in(p: &TestPipeline, service: &str, fps: u32, at: usize, sig: i32)
             if a.is_end_of_stream() || a.is_control() {
                 continue;
             }
-            if a.flags & ACK_DUPLICATE == 0 {
+            if a.flags & (ACK_DUPLICATE | ACK_NOT_STORED) == 0 {
                 stored.push(a.seq);
             } else {
                 duplicates += 1;
