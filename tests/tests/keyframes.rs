@@ -46,6 +46,8 @@ struct Seen {
     decisions: Vec<LoopClosure>,
     stdout: String,
     stderr: String,
+    /// The highest seq acknowledged when the mapper was killed.
+    killed_after: Option<u64>,
 }
 
 /// Runs `p` to its end; once `kill_at` frames are acknowledged, kills the mapper with SIGKILL.
@@ -54,6 +56,7 @@ fn run(p: &TestPipeline, kill_at: Option<usize>) -> Seen {
     let mut up = Running::start(p);
     let (mut acks, mut decisions) = (Vec::new(), Vec::new());
     let mut killed = false;
+    let mut killed_after = None;
     let t = Instant::now();
     let status = loop {
         let _ = client.wait(Duration::from_millis(100));
@@ -64,6 +67,7 @@ fn run(p: &TestPipeline, kill_at: Option<usize>) -> Seen {
         if let Some(at) = kill_at.filter(|&at| !killed && acks.len() >= at) {
             signal(up.service("dejavu-mapper"), libc::SIGKILL);
             killed = true;
+            killed_after = acks.iter().map(|a| a.seq).max();
             eprintln!("mapper killed after {} acks (wanted {at})", acks.len());
         }
         if let Some(st) = up.exited() {
@@ -80,7 +84,7 @@ fn run(p: &TestPipeline, kill_at: Option<usize>) -> Seen {
     let (stdout, stderr) = (up.stdout(), up.stderr());
     assert!(status.success(), "dejavu up failed: {status}\n{stdout}\n{stderr}");
     assert!(kill_at.is_none() || killed, "ended before the kill\n{stderr}");
-    Seen { acks, decisions, stdout, stderr }
+    Seen { acks, decisions, stdout, stderr, killed_after }
 }
 
 fn map_seqs(path: &Path) -> Vec<u64> {
@@ -138,6 +142,8 @@ fn a_mapper_killed_while_the_robot_stands_still_stores_each_keyframe_once() {
     order.extend(20..40);
     let p = pipeline("kf-kill", &order, "");
     let seen = run(&p, Some(35));
+    let at = seen.killed_after;
+    assert!(at.is_some_and(|s| (20..70).contains(&s)), "killed during the stop: after seq {at:?}");
     let want: Vec<u64> = (0..20).chain(80..100).collect();
     assert_eq!(
         map_seqs(&p.map_file),
