@@ -358,7 +358,11 @@ mod tests {
     }
 
     fn all(rule: &mut Rule, map: &Map, seqs: &[u64]) -> Vec<LoopClosure> {
-        rule.decide(map, &stored(seqs), 5).expect("decide").into_iter().map(|c| c.expect("known")).collect()
+        rule.decide(map, &stored(seqs), 5)
+            .expect("decide")
+            .into_iter()
+            .map(|c| c.expect("known"))
+            .collect()
     }
 
     #[test]
@@ -472,7 +476,10 @@ mod tests {
             .clone()
             .map(|k| {
                 let d = full.get(69).expect("frame").descriptor;
-                d.iter().enumerate().map(|(i, v)| v + 1e-3 * ((i as u64 * 7 + k) % 5) as f32).collect()
+                d.iter()
+                    .enumerate()
+                    .map(|(i, v)| v + 1e-3 * ((i as u64 * 7 + k) % 5) as f32)
+                    .collect()
             })
             .collect();
         let kept: Vec<u64> = map.records().map(|r| r.seq).collect();

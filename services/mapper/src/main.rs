@@ -48,9 +48,9 @@ use dejavu_index::{
 };
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{
-    ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_NOT_STORED, ACK_RESET, DescriptorHeader, EXIT_PERMANENT,
-    FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, NO_SEQ, Name, PROTOCOL_VERSION,
-    Ports, QueryKind, ResponseHeader, now_ns, status, update_event,
+    ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_NOT_STORED, ACK_RESET, DescriptorHeader,
+    EXIT_PERMANENT, FLAG_END_OF_STREAM, LoopClosure, MapAck, MapStats, Match, NO_SEQ, Name,
+    PROTOCOL_VERSION, Ports, QueryKind, ResponseHeader, now_ns, status, update_event,
 };
 use dejavu_sequence::{KeyframeRule, Keyframes};
 use dejavu_telemetry::{Stage, StageHistograms};

@@ -143,7 +143,10 @@ impl Keyframes {
 }
 
 /// The frames of a traversal that `rule` stores, in order (indices into `descriptors`).
-pub fn select<'a>(rule: KeyframeRule, descriptors: impl IntoIterator<Item = &'a [f32]>) -> Vec<usize> {
+pub fn select<'a>(
+    rule: KeyframeRule,
+    descriptors: impl IntoIterator<Item = &'a [f32]>,
+) -> Vec<usize> {
     let mut k = Keyframes::new(rule);
     let mut kept = Vec::new();
     for (i, d) in descriptors.into_iter().enumerate() {
