@@ -13,6 +13,7 @@ $SUDO apt-get install -y -qq gcc g++ mesa-vulkan-drivers libvulkan1 \
   gstreamer1.0-plugins-good gstreamer1.0-tools
 python3 -m pip install --user -q mcap mcap-ros2-support || echo "setup: pip install mcap mcap-ros2-support failed (only the bag tests need it)"
 python3 -m pip install --user -q iceoryx2==0.10.0 numpy ./clients/python || echo "setup: pip install of the Python client failed (only its tests need it)"
-cargo build --release --workspace --bins
-cargo build --release -p dejavu-ingest --features gstreamer
+# One build with the feature: the dependencies' features are resolved once for the workspace
+# (a separate `-p dejavu-ingest` build would resolve them for ingest alone and rebuild most).
+cargo build --release --workspace --features dejavu-ingest/gstreamer
 echo "setup done: try ./target/release/dejavu models"

@@ -293,7 +293,12 @@ fn ingest_binary() -> bool {
         let dir = bin_dir();
         let target = dir.parent().map(Path::to_path_buf).unwrap_or_default();
         let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-        cmd.args(["build", "-p", "dejavu-ingest", "--features", "gstreamer"])
+        // `--workspace` with one binary selected: the features of the dependencies are resolved
+        // for the whole workspace, as for `cargo build --workspace --bins`, so only ingest and
+        // the GStreamer crates are compiled here (a `-p` build would resolve them for ingest
+        // alone and compile most of its dependencies a second time).
+        cmd.args(["build", "--workspace", "--bin", "dejavu-ingest"])
+            .args(["--features", "dejavu-ingest/gstreamer"])
             .env("CARGO_TARGET_DIR", &target)
             .current_dir(repo_root());
         if dir.file_name().is_some_and(|n| n == "release") {
@@ -302,7 +307,7 @@ fn ingest_binary() -> bool {
         let out = cmd.output().expect("cargo runs");
         assert!(
             out.status.success(),
-            "cargo build -p dejavu-ingest --features gstreamer:\n{}",
+            "cargo build --workspace --bin dejavu-ingest --features dejavu-ingest/gstreamer:\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
         true

@@ -26,7 +26,7 @@ pub const SOURCES: &str = if cfg!(feature = "gstreamer") {
 /// How a build without the feature answers a `gstreamer` source.
 pub const NO_GSTREAMER: &str = "source.gstreamer: this dejavu-ingest was built without GStreamer; \
 install the GStreamer development packages (scripts/setup.sh) and build it with \
-`cargo build --release -p dejavu-ingest --features gstreamer`";
+`cargo build --release --workspace --features dejavu-ingest/gstreamer`";
 
 /// The pipeline opened and checked, before any port exists (a build without the feature never
 /// makes one).
@@ -91,6 +91,9 @@ threshold = 1.0
         let cfg = dejavu_config::Config::parse(text, std::path::Path::new("a.toml"))
             .expect("valid config");
         let e = super::open(&cfg).err().map(|e| e.to_string()).unwrap_or_default();
-        assert!(e.contains("source.gstreamer") && e.contains("--features gstreamer"), "{e}");
+        assert!(
+            e.contains("source.gstreamer") && e.contains("--features dejavu-ingest/gstreamer"),
+            "{e}"
+        );
     }
 }
