@@ -130,11 +130,9 @@ session = "test"
     /// its exit status and stderr.
     pub fn up_to_end(&self) -> (ExitStatus, String) {
         let mut up = self.up();
-        let mut err = String::new();
-        if let Some(mut e) = up.stderr.take() {
-            let _ = e.read_to_string(&mut err);
-        }
-        (up.wait().expect("wait for dejavu up"), err)
+        let output = Drained::start(&mut up);
+        let status = up.wait().expect("wait for dejavu up");
+        (status, output.finish().1)
     }
 
     /// Removes what dead nodes of this test left in shared memory.
@@ -249,4 +247,38 @@ pub fn find_processes(needles: &[&str]) -> Vec<i32> {
 pub fn signal(pid: i32, sig: i32) {
     // SAFETY: kill(2) with a pid we found among our own children.
     unsafe { libc::kill(pid, sig) };
+}
+
+/// A child's piped stdout and stderr, read on threads from its start. A pipe nobody reads blocks
+/// its writer once the pipe's buffer (64 KiB on Linux) is full: a test that read `dejavu up`'s
+/// log only after its exit would stall a long run until the test's deadline.
+pub struct Drained {
+    out: Option<std::thread::JoinHandle<String>>,
+    err: Option<std::thread::JoinHandle<String>>,
+}
+
+impl Drained {
+    /// Takes `child`'s piped stdout and stderr (either may be absent) and starts reading them.
+    pub fn start(child: &mut Child) -> Self {
+        fn read(
+            pipe: Option<impl Read + Send + 'static>,
+        ) -> Option<std::thread::JoinHandle<String>> {
+            pipe.map(|mut r| {
+                std::thread::spawn(move || {
+                    let mut bytes = Vec::new();
+                    let _ = r.read_to_end(&mut bytes);
+                    String::from_utf8_lossy(&bytes).into_owned()
+                })
+            })
+        }
+        Drained { out: read(child.stdout.take()), err: read(child.stderr.take()) }
+    }
+
+    /// What the child wrote, once it has exited: (stdout, stderr).
+    pub fn finish(self) -> (String, String) {
+        let join = |h: Option<std::thread::JoinHandle<String>>| {
+            h.map(|h| h.join().expect("a pipe reader does not panic")).unwrap_or_default()
+        };
+        (join(self.out), join(self.err))
+    }
 }

@@ -6,11 +6,10 @@
 //! `dejavu profile` writes the stage table per backend.
 
 use std::collections::BTreeSet;
-use std::io::Read;
 use std::time::{Duration, Instant};
 
 use dejavu_client::{Client, LoopClosure};
-use dejavu_tests::{TestPipeline, find_processes, repo_root, signal};
+use dejavu_tests::{Drained, TestPipeline, find_processes, repo_root, signal};
 
 /// What a client saw of one run.
 struct Followed {
@@ -35,6 +34,7 @@ fn follow(
     let mut closures = Vec::new();
     let mut acked = BTreeSet::new();
     let mut duplicates = 0;
+    let output = Drained::start(up);
     loop {
         let _ = client.wait(Duration::from_millis(200));
         closures.extend(client.closures().unwrap_or_default());
@@ -52,14 +52,7 @@ fn follow(
         on_ack(&acked);
         if let Ok(Some(st)) = up.try_wait() {
             closures.extend(client.closures().unwrap_or_default());
-            let mut out = String::new();
-            if let Some(mut o) = up.stdout.take() {
-                let _ = o.read_to_string(&mut out);
-            }
-            let mut err = String::new();
-            if let Some(mut e) = up.stderr.take() {
-                let _ = e.read_to_string(&mut err);
-            }
+            let (out, err) = output.finish();
             assert!(st.success(), "dejavu up failed: {st}\nstdout:\n{out}\nstderr:\n{err}");
             return Followed { closures, acked, duplicates, summary: out, stderr: err };
         }

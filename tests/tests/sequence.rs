@@ -9,14 +9,13 @@
 //! `[mapper.sequence]` values are refused naming the key.
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::time::{Duration, Instant};
 
 use dejavu_client::{Client, LoopClosure, Options};
 use dejavu_index::{Link, Map};
 use dejavu_protocol::{NO_SEQ, decision};
 use dejavu_sequence::SequenceMatcher;
-use dejavu_tests::{TestPipeline, find_processes, signal};
+use dejavu_tests::{Drained, TestPipeline, find_processes, signal};
 
 /// The exclusion window of these runs, the shipped config's: query frame 111+q may match the
 /// reference frames up to q+2.
@@ -36,6 +35,7 @@ fn follow(
 ) -> Run {
     let t = Instant::now();
     let mut decisions = Vec::new();
+    let output = Drained::start(up);
     loop {
         let _ = client.wait(Duration::from_millis(200));
         decisions.extend(client.closures().expect("the closures are received"));
@@ -45,13 +45,7 @@ fn follow(
         if let Ok(Some(st)) = up.try_wait() {
             decisions.extend(client.closures().unwrap_or_default());
             decisions.extend(client.candidates().unwrap_or_default());
-            let (mut out, mut err) = (String::new(), String::new());
-            if let Some(mut o) = up.stdout.take() {
-                let _ = o.read_to_string(&mut out);
-            }
-            if let Some(mut e) = up.stderr.take() {
-                let _ = e.read_to_string(&mut err);
-            }
+            let (out, err) = output.finish();
             assert!(st.success(), "dejavu up failed: {st}\nstdout:\n{out}\nstderr:\n{err}");
             return Run { decisions, stderr: err };
         }

@@ -14,7 +14,7 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use dejavu_client::{Client, LoopClosure, NO_SESSION, Options, decision};
-use dejavu_tests::{TestPipeline, bin_dir, repo_root};
+use dejavu_tests::{Drained, TestPipeline, bin_dir, repo_root};
 
 /// The shipped config's window: inside one stream, query frame q may match reference frames
 /// up to q + 2 only.
@@ -45,6 +45,7 @@ fn up_session(p: &TestPipeline, session: &str) -> Vec<LoopClosure> {
     let client = Client::connect_with(&cfg.endpoint(), &format!("{}-{session}", p.prefix), opts)
         .expect("the client connects");
     let mut up = p.up_command().arg("--session").arg(session).spawn().expect("start dejavu up");
+    let output = Drained::start(&mut up);
     let t = Instant::now();
     let mut decisions = Vec::new();
     loop {
@@ -55,10 +56,7 @@ fn up_session(p: &TestPipeline, session: &str) -> Vec<LoopClosure> {
         if let Ok(Some(st)) = up.try_wait() {
             decisions.extend(client.closures().unwrap_or_default());
             decisions.extend(client.candidates().unwrap_or_default());
-            let mut err = String::new();
-            if let Some(mut e) = up.stderr.take() {
-                let _ = e.read_to_string(&mut err);
-            }
+            let err = output.finish().1;
             assert!(st.success(), "dejavu up --session {session} failed: {st}\n{err}");
             return decisions;
         }
