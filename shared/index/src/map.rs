@@ -384,8 +384,8 @@ impl Map {
         self.sessions.last()
     }
 
-    /// Starts a new session named `name` at `start_unix_ns`: the records appended from now on
-    /// belong to it, and its frame 0 is stored as the seq after the map's last (0 in an empty
+    /// Starts a new session named `name` at `start_unix_ns`: every record appended after it
+    /// belongs to it, and its frame 0 is stored as the seq after the map's last (0 in an empty
     /// map). Refuses an invalid name or one already in the map.
     pub fn start_session(&mut self, name: &str, start_unix_ns: u64) -> Result<&Session, MapError> {
         let seq_base = self.seq_range().map_or(0, |(_, l)| l.saturating_add(1));

@@ -51,7 +51,7 @@ pub enum MapCommand {
         /// FILE is replaced (under its lock: refused while a mapper uses it).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Leave out this session's records (repeat for several). Nothing acknowledged is
+        /// Leave out the records of the session of this name (repeat for several). Nothing acknowledged is
         /// dropped unless named here.
         #[arg(long = "drop-session", value_name = "NAME")]
         drop_session: Vec<String>,
