@@ -125,28 +125,17 @@ pub fn full_matrix(
 
 /// Runs the matcher over the rows in order. A single run (`single_run`: frame `i` is place `i`
 /// of the later rows, as in [`rows_of`]) links each accepted closure's frame to its match, as
-/// the mapper links a stored frame's ([`SequenceMatcher::link`]).
+/// the mapper links a stored frame's ([`SequenceMatcher::link`]). [`keyframe_decisions`] with
+/// every place kept.
 pub fn decisions(
     what: &str,
     params: &Params,
     rows: &[Vec<f32>],
     single_run: bool,
 ) -> Result<Vec<Decision>> {
-    let err = |e: dejavu_sequence::SeqError| EvalError::Descriptors {
-        what: what.to_string(),
-        message: e.to_string(),
-    };
-    let mut m = SequenceMatcher::new(*params).map_err(err)?;
-    rows.iter()
-        .enumerate()
-        .map(|(i, r)| {
-            let d = m.push(r).map_err(err)?;
-            if let Some(c) = d.accepted().filter(|_| single_run) {
-                m.link(i, c.index);
-            }
-            Ok(d)
-        })
-        .collect()
+    let places = rows.iter().map(Vec::len).max().unwrap_or(0).max(rows.len());
+    let all: Vec<usize> = (0..places).collect();
+    keyframe_decisions(what, params, rows, &all, single_run)
 }
 
 /// The places a traversal keeps under the keyframe rule (`dejavu_sequence::keyframes`, as the

@@ -1,8 +1,12 @@
 //! The matcher's cost per frame at map sizes of 10^3..10^5 places (the distance row given):
 //! `cargo bench -p dejavu-sequence --bench matcher`.
 //!
-//! Two groups of the same work: `sequence_push` in wall time (criterion's default), and
-//! `sequence_push_cpu` in the bench thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), which other
+//! `sequence_peek` decides a frame that is not taken in (a frame that is not a keyframe: the
+//! parked robot's case) with `SequenceMatcher::peek`, beside its peer, a push on a copy of the
+//! matcher's state (`copy_and_push`), after 16 frames taken in.
+//!
+//! Two groups of each work: in wall time (criterion's default), and with the suffix `_cpu`
+//! in the bench thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), which other
 //! processes on a loaded machine do not inflate by taking the core away (they still share its
 //! caches and memory bandwidth). On a quiet machine the two agree.
 
@@ -32,12 +36,35 @@ fn push<M: Measurement>(c: &mut Criterion<M>, name: &str) {
     group.finish();
 }
 
+fn peek<M: Measurement>(c: &mut Criterion<M>, name: &str) {
+    let mut group = c.benchmark_group(name);
+    for places in [10_000usize, 100_000] {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let rows: Vec<Vec<f32>> =
+            (0..17).map(|_| (0..places).map(|_| rng.random_range(0.3f32..1.3)).collect()).collect();
+        let mut m = SequenceMatcher::new(Params::default()).expect("params");
+        for r in &rows[..16] {
+            m.push(r).expect("row");
+        }
+        let looked = &rows[16];
+        group.bench_with_input(BenchmarkId::new("peek", places), &places, |b, _| {
+            b.iter(|| m.peek(looked).expect("row"))
+        });
+        group.bench_with_input(BenchmarkId::new("copy_and_push", places), &places, |b, _| {
+            b.iter(|| m.clone().push(looked).expect("row"))
+        });
+    }
+    group.finish();
+}
+
 fn wall(c: &mut Criterion) {
     push(c, "sequence_push");
+    peek(c, "sequence_peek");
 }
 
 fn cpu(c: &mut Criterion<ThreadCpu>) {
     push(c, "sequence_push_cpu");
+    peek(c, "sequence_peek_cpu");
 }
 
 /// The calling thread's CPU time, in nanoseconds.

@@ -1,7 +1,8 @@
 //! The lines of one velocity: for every place j, the running score of the straight line of
 //! slope `v` that ends at (t, j), advanced by one frame of normalised distances at a time.
 //!
-//! The state is double-buffered (frame t − 1 read, frame t written) so that the update is one
+//! The state is double-buffered (frame t − 1 read, frame t written, then swapped in by
+//! [`Line::commit`], or not for a frame that is only looked at) so that the update is one
 //! branch-free pass over the places in ascending order, in chunks of 16 places that the
 //! compiler turns into vector instructions (AVX-512 or AVX2 where the CPU has them, through
 //! `dejavu-simd`).
@@ -177,7 +178,8 @@ impl Line {
     /// interpolated), the recent support likewise with `short`, and a line whose history is no
     /// better than neutral begins again (length 1). A place with no source at t − 1 (a new
     /// place, or one less than v from the start) begins neutral. Each place's new line is
-    /// offered to `best` in the same pass.
+    /// offered to `best` in the same pass. The new lines are written beside the state, which
+    /// [`Line::commit`] then replaces.
     #[inline(always)]
     pub(crate) fn advance(&mut self, z: &[f32], decay: f32, short: f32, best: &mut Best<'_>) {
         let n = z.len();
@@ -244,6 +246,11 @@ impl Line {
                 best.keep(a + i, v, s, r, l);
             }
         }
+    }
+
+    /// Makes the frame [`Line::advance`] computed the lines' state (until then the state is
+    /// still frame t − 1's: an advance that is not committed is a look at a frame only).
+    pub(crate) fn commit(&mut self) {
         std::mem::swap(&mut self.score, &mut self.next_score);
         std::mem::swap(&mut self.recent, &mut self.next_recent);
         std::mem::swap(&mut self.length, &mut self.next_length);

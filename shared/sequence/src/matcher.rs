@@ -6,7 +6,7 @@ use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::lines::{Best, Line};
 use crate::params::{ParamError, Params};
 use crate::pool::Pool;
-use crate::stationary::Stationary;
+use crate::stationary::{Stationary, Verdict};
 
 /// Errors of [`SequenceMatcher::push`]. Each names the frame and the offending value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -51,11 +51,10 @@ pub struct SequenceMatcher {
     frames: u64,
     lines: Vec<Line>,
     z: Vec<f32>,
-    /// The best line of each place: score, velocity, length, bias-corrected recent support.
-    best_score: Vec<f32>,
-    best_velocity: Vec<f32>,
-    best_length: Vec<u32>,
-    best_recent: Vec<f32>,
+    /// The best line of each place after the last frame taken in.
+    best: BestRows,
+    /// The same for a frame only looked at ([`SequenceMatcher::peek`]); empty until then.
+    peeked: BestRows,
     /// Distance statistics of recent rows (the normalisation of small rows).
     distances: Pool,
     /// The null's statistics of recent rows (the decision of small rows).
@@ -82,10 +81,8 @@ impl SequenceMatcher {
             frames: 0,
             lines,
             z: Vec::new(),
-            best_score: Vec::new(),
-            best_velocity: Vec::new(),
-            best_length: Vec::new(),
-            best_recent: Vec::new(),
+            best: BestRows::default(),
+            peeked: BestRows::default(),
             distances: Pool::default(),
             null: NullState::default(),
             correction,
@@ -107,7 +104,7 @@ impl SequenceMatcher {
 
     /// Places in the state (the length of the last row).
     pub fn places(&self) -> usize {
-        self.best_score.len()
+        self.best.score.len()
     }
 
     /// Bytes of state held for `places` places with these settings (what the matcher's memory
@@ -115,7 +112,9 @@ impl SequenceMatcher {
     /// support, length in u16), 24 per place (its z-score, the best line's four values and the
     /// last moving row the stationary test compares with), and for the places' links
     /// ([`SequenceMatcher::link`]) at most 8 more per place (group pointer and member entry,
-    /// plus the hash map's overhead per group).
+    /// plus the hash map's overhead per group). A matcher that has been asked to
+    /// [`SequenceMatcher::peek`] holds 16 bytes per place more (the looked-at frame's best
+    /// lines).
     pub fn state_bytes(params: &Params, places: usize) -> usize {
         places * (20 * params.velocities().len() + 24)
     }
@@ -133,7 +132,7 @@ impl SequenceMatcher {
 
     /// The sequence scores after the last frame, one per place (lower is better).
     pub fn scores(&self) -> &[f32] {
-        &self.best_score
+        &self.best.score
     }
 
     /// Forgets every frame (a new traversal against the same places); the places' links stay.
@@ -149,50 +148,56 @@ impl SequenceMatcher {
     }
 
     /// The decision [`SequenceMatcher::push`] would return for `distances`, without taking the
-    /// frame in: the state stays as it is. A query frame that is not stored as a place (not a
-    /// keyframe, `crate::keyframes`) is decided this way, so the matcher's state is a function
-    /// of the stored frames alone. Costs a copy of the state and a push.
-    pub fn peek(&self, distances: &[f32]) -> Result<Decision, SeqError> {
-        self.clone().push(distances)
+    /// frame in: the matcher's state stays as it is (only scratch buffers are written, so the
+    /// next frames' decisions and [`SequenceMatcher::scores`] are those of a matcher that was
+    /// never asked). A query frame that is not stored as a place (not a keyframe,
+    /// `crate::keyframes`) is decided this way, so the matcher's state is a function of the
+    /// stored frames alone. Costs what a push costs and allocates nothing once warm; only a
+    /// row shorter than the last (places removed) is decided on a copy of the state.
+    pub fn peek(&mut self, distances: &[f32]) -> Result<Decision, SeqError> {
+        if distances.len() < self.best.score.len() {
+            return self.clone().push(distances);
+        }
+        self.step(distances, false)
     }
 
     /// Takes the next query frame's distance row and returns its decision. A row shorter than
     /// the previous one (places removed) forgets the lines and links of the places beyond it.
     pub fn push(&mut self, distances: &[f32]) -> Result<Decision, SeqError> {
+        self.step(distances, true)
+    }
+
+    /// A frame's decision; `commit`: the frame is taken in (its lines, statistics and decision
+    /// become the state), else only looked at.
+    fn step(&mut self, distances: &[f32], commit: bool) -> Result<Decision, SeqError> {
         let frame = self.frames;
         if let Some(place) = distances.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
             return Err(SeqError::BadDistance { frame, place, value: distances[place] });
         }
-        if distances.len() < self.best_score.len() {
+        if commit && distances.len() < self.best.score.len() {
             self.aliases.truncate(distances.len());
         }
         let ratio = self.params.stationary_ratio;
-        if ratio > 0.0
-            && self.stationary.is_stationary(ratio, distances)
+        let verdict = if ratio > 0.0 {
+            self.stationary.judge(ratio, distances)
+        } else {
+            Verdict::Moving(None)
+        };
+        if verdict == Verdict::Stationary
             && let Some(last) =
                 self.last.filter(|l| l.best.is_none_or(|c| c.index < distances.len()))
         {
-            self.frames += 1;
+            if commit {
+                self.frames += 1;
+            }
             return Ok(Decision { frame, stationary: true, ..last });
         }
-        normalise(&self.params, &mut self.distances, distances, &mut self.z);
-        let n = distances.len();
+        let sums = normalise(&self.params, &self.distances, distances, &mut self.z);
         let decay = self.params.decay() as f32;
         let short = self.params.support_decay() as f32;
-        self.best_score.clear();
-        self.best_score.resize(n, f32::INFINITY);
-        self.best_velocity.clear();
-        self.best_velocity.resize(n, 0.0);
-        self.best_length.clear();
-        self.best_length.resize(n, 0);
-        self.best_recent.clear();
-        self.best_recent.resize(n, 0.0);
-        let mut best = Best {
-            score: &mut self.best_score,
-            velocity: &mut self.best_velocity,
-            length: &mut self.best_length,
-            recent: &mut self.best_recent,
-        };
+        let rows = if commit { &mut self.best } else { &mut self.peeked };
+        rows.reset(distances.len());
+        let mut best = rows.best();
         // The line updates are plain loops: compiled for the widest vectors this CPU has.
         let (lines, z) = (&mut self.lines, &self.z);
         dejavu_simd::simd(
@@ -204,40 +209,104 @@ impl SequenceMatcher {
             },
         );
         // Bias-corrected: the mean of the frames the best line has, while it is young.
-        for (r, &l) in self.best_recent.iter_mut().zip(&self.best_length) {
+        for (r, &l) in rows.recent.iter_mut().zip(&rows.length) {
             if let Some(c) = self.correction.get(l as usize) {
                 *r *= c;
             }
         }
-        self.frames += 1;
-        let path = PathRow {
-            score: &self.best_score,
-            velocity: &self.best_velocity,
-            length: &self.best_length,
-            recent: &self.best_recent,
-        };
-        let decision = decide(&self.params, frame, &path, distances, &self.aliases, &mut self.null);
-        self.last = Some(decision);
+        let pools = (self.null.null, self.null.support);
+        let decision =
+            decide(&self.params, frame, &rows.path(), distances, &self.aliases, &mut self.null);
+        if commit {
+            if let Verdict::Moving(change) = verdict {
+                self.stationary.record(change, distances);
+            }
+            sums.add_to(&mut self.distances, self.params.decay());
+            for line in &mut self.lines {
+                line.commit();
+            }
+            self.frames += 1;
+            self.last = Some(decision);
+        } else {
+            (self.null.null, self.null.support) = pools;
+        }
         Ok(decision)
     }
 }
 
+/// Each place's best line of a frame: score, velocity, length, bias-corrected recent support.
+#[derive(Debug, Clone, Default)]
+struct BestRows {
+    score: Vec<f32>,
+    velocity: Vec<f32>,
+    length: Vec<u32>,
+    recent: Vec<f32>,
+}
+
+impl BestRows {
+    /// No line yet at any of `n` places.
+    fn reset(&mut self, n: usize) {
+        self.score.clear();
+        self.score.resize(n, f32::INFINITY);
+        self.velocity.clear();
+        self.velocity.resize(n, 0.0);
+        self.length.clear();
+        self.length.resize(n, 0);
+        self.recent.clear();
+        self.recent.resize(n, 0.0);
+    }
+
+    /// The rows the line updates offer their lines to.
+    fn best(&mut self) -> Best<'_> {
+        Best {
+            score: &mut self.score,
+            velocity: &mut self.velocity,
+            length: &mut self.length,
+            recent: &mut self.recent,
+        }
+    }
+
+    /// The rows as the decision reads them.
+    fn path(&self) -> PathRow<'_> {
+        PathRow {
+            score: &self.score,
+            velocity: &self.velocity,
+            length: &self.length,
+            recent: &self.recent,
+        }
+    }
+}
+
+/// A row's count, sum and sum of squares: what it adds to the pool of recent rows.
+pub(crate) struct RowSums {
+    n: usize,
+    sum: f64,
+    sq: f64,
+}
+
+impl RowSums {
+    /// Adds the row to `pool` after forgetting the old rows by `keep`.
+    pub(crate) fn add_to(&self, pool: &mut Pool, keep: f64) {
+        pool.add(self.n, self.sum, self.sq, keep);
+    }
+}
+
 /// z-scores of a row against its mean and standard deviation, shrunk towards the recent rows'
-/// (`pool`, then updated with this row) by `min_null` values' weight: a large row is
-/// normalised by its own statistics, a row of a few places mostly by the recent ones. All 0
-/// where the spread is 0.
-pub(crate) fn normalise(params: &Params, pool: &mut Pool, row: &[f32], out: &mut Vec<f32>) {
+/// (`pool`) by `min_null` values' weight: a large row is normalised by its own statistics, a
+/// row of a few places mostly by the recent ones. All 0 where the spread is 0. Returns what
+/// the row adds to the pool ([`RowSums::add_to`]) once the frame is taken in.
+pub(crate) fn normalise(params: &Params, pool: &Pool, row: &[f32], out: &mut Vec<f32>) -> RowSums {
     out.clear();
     let (sum, sq) = row.iter().fold((0f64, 0f64), |(s, q), &d| {
         let d = f64::from(d);
         (s + d, q + d * d)
     });
     let e = pool.estimate(row.len(), sum, sq, params.min_null as f64);
-    pool.add(row.len(), sum, sq, params.decay());
     let sd = e.var.sqrt();
     if sd > 0.0 {
         out.extend(row.iter().map(|&d| ((f64::from(d) - e.mean) / sd) as f32));
     } else {
         out.resize(row.len(), 0.0);
     }
+    RowSums { n: row.len(), sum, sq }
 }

@@ -26,7 +26,7 @@ pub fn decisions(params: &Params, rows: &[Vec<f32>]) -> Vec<Decision> {
         .iter()
         .map(|r| {
             let mut out = Vec::new();
-            normalise(params, &mut pool, r, &mut out);
+            normalise(params, &pool, r, &mut out).add_to(&mut pool, params.decay());
             out
         })
         .collect();

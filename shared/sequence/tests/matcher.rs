@@ -291,3 +291,38 @@ fn every_lap_of_a_repeated_route_closes_once_the_matcher_knows_its_closures() {
     // fade lap by lap (what this test guards against).
     assert!(unlinked[4] + unlinked[5] < 60, "unlinked laps 4 and 5: {unlinked:?}");
 }
+
+#[test]
+fn a_peek_decides_as_a_push_would_and_leaves_the_state_as_it_was() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    // A single run that grows by one place a frame and stands still for a while (so peeks meet
+    // stationary rows too), each stored frame preceded by a frame that is only looked at: a
+    // repeat of the last row, a near repeat, or an unrelated row.
+    let truth = |t: usize| Some(if (40..55).contains(&t) { 140 } else { 100 + t.min(40) });
+    let rows = traversal(&mut rng, 400, 90, truth);
+    let grown = |t: usize| rows[t][..300 + t].to_vec();
+    let mut looked = SequenceMatcher::new(Params::default()).expect("params");
+    let mut plain = SequenceMatcher::new(Params::default()).expect("params");
+    let mut stationary_peeks = 0;
+    for t in 0..rows.len() {
+        let other: Vec<f32> = match t % 3 {
+            0 if t > 0 => grown(t - 1),
+            1 => grown(t).iter().map(|d| d + 0.001).collect(),
+            _ => (0..300 + t).map(|_| rng.random_range(0.2f32..1.4)).collect(),
+        };
+        let expected = looked.clone().push(&other).expect("row");
+        let peeked = looked.peek(&other).expect("row");
+        assert_eq!(peeked, expected, "frame {t}: a peek differs from a push on a copy");
+        stationary_peeks += usize::from(peeked.stationary);
+        let (a, b) = (looked.push(&grown(t)).expect("row"), plain.push(&grown(t)).expect("row"));
+        assert_eq!(a, b, "frame {t}: a peek before it changed the decision");
+        assert_eq!(looked.scores(), plain.scores(), "frame {t}: a peek changed the scores");
+        assert_eq!(looked.frames(), plain.frames());
+    }
+    assert!(stationary_peeks > 0, "no peek met a stationary row");
+    // A shorter row (places removed) is looked at on a copy, and changes nothing either.
+    let short = grown(10);
+    assert_eq!(looked.peek(&short).expect("row"), looked.clone().push(&short).expect("row"));
+    let next = grown(rows.len() - 1);
+    assert_eq!(looked.push(&next).expect("row"), plain.push(&next).expect("row"));
+}
