@@ -274,7 +274,7 @@ mod tests {
             .join("../../../shared/models")
             .join(rel);
         if !p.is_file() {
-            eprintln!("skipped: {} not found", p.display());
+            dejavu_dataset::test_support::missing(&p.display().to_string());
             return None;
         }
         Some(dejavu_net::load_prototxt(&p).unwrap_or_else(|e| panic!("{e}")))

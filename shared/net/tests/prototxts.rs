@@ -1,8 +1,10 @@
 //! Every prototxt shipped in `../shared/models` parses and infers shapes; AlexNet gives the
-//! paper's Table II. Skips with a printed reason when `../shared` is absent.
+//! paper's Table II. Skips with a printed reason when `../shared` is absent (fails under
+//! `DEJAVU_REQUIRE_DATA=1`).
 
 use std::path::PathBuf;
 
+use dejavu_dataset::test_support::missing;
 use dejavu_net::prototxt::load_prototxt;
 
 fn shared_models() -> Option<PathBuf> {
@@ -10,7 +12,7 @@ fn shared_models() -> Option<PathBuf> {
     if p.is_dir() {
         Some(p)
     } else {
-        eprintln!("skipping: {} not found (../shared beside the repository)", p.display());
+        missing(&format!("{} (../shared beside the repository)", p.display()));
         None
     }
 }

@@ -3,6 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
+use dejavu_dataset::test_support::missing;
+
 use dejavu_net::caffemodel::{encode_caffemodel, pb, weights_from_caffemodel};
 use dejavu_net::{
     NetDef, NetError, SearchPath, Weights, WeightsOrigin, load_model, parse_prototxt,
@@ -41,7 +43,7 @@ fn shared_models() -> Option<PathBuf> {
     if p.is_dir() {
         Some(p)
     } else {
-        eprintln!("skipping: {} not found (../shared beside the repository)", p.display());
+        missing(&format!("{} (../shared beside the repository)", p.display()));
         None
     }
 }
