@@ -216,12 +216,12 @@ pub(crate) fn decide(
 }
 
 /// Fraction of the null whose lower tail is fitted.
-const TAIL: f64 = 0.1;
+pub(crate) const TAIL: f64 = 0.1;
 /// Fewest tail values for a fit of the row's own tail.
-const MIN_TAIL: usize = 5;
+pub(crate) const MIN_TAIL: usize = 5;
 /// The exponential tail of a standard normal beyond its 10 % quantile: the quantile and the
 /// mean excess (what a row too small to fit its own tail is given).
-const GAUSS_TAIL: (f64, f64) = (1.281_551_6, 0.473_3);
+pub(crate) const GAUSS_TAIL: (f64, f64) = (1.281_551_6, 0.473_3);
 
 /// `ln E`: the expected number of the `n` null places (outside `excluded`) scoring at least as
 /// well as a best lying `z` null deviations below the null's mean. The null's lower tail (its
@@ -263,7 +263,7 @@ fn log_expected_false(
 }
 
 /// How many standard deviations `x` lies below `mean` (∞ below a spread of 0, else 0).
-fn standardised(mean: f64, var: f64, x: f64) -> f64 {
+pub(crate) fn standardised(mean: f64, var: f64, x: f64) -> f64 {
     let sd = var.sqrt();
     if sd > 0.0 {
         (mean - x) / sd

@@ -31,15 +31,19 @@
 
 mod aliases;
 pub mod calibrate;
+mod hypotheses;
 pub mod keyframes;
 mod lines;
 mod matcher;
 mod params;
 mod pool;
 pub mod reference;
+mod sparse;
 mod stationary;
+mod windows;
 
 pub use calibrate::{Candidate, Decision, Status};
 pub use keyframes::{KeyframeRule, Keyframes};
 pub use matcher::{SeqError, SequenceMatcher};
 pub use params::{MAX_LENGTH, MAX_LINES, MAX_VELOCITY, ParamError, Params};
+pub use sparse::{SPARSE_CANDIDATES, SparseError, SparseMatcher};
