@@ -51,7 +51,8 @@ impl Hypotheses {
     pub(crate) fn advance(&mut self, velocities: &[f64], n: usize) {
         for h in &mut self.all {
             h.pos += velocities[usize::from(h.line)];
-            h.place = h.pos.round() as usize;
+            // pos >= 0: rounded half up, as `f64::round` (a libm call on baseline x86-64)
+            h.place = (h.pos + 0.5) as usize;
         }
         self.all.retain(|h| h.place < n);
         self.all.sort_unstable_by(|a, b| {

@@ -9,7 +9,7 @@ use crate::matcher::SeqError;
 use crate::params::Params;
 use crate::pool::Pool;
 use crate::stationary::Stationary;
-use crate::windows::{NORM_SAMPLE, Reservoir, WINDOW, WINDOWS, Windows};
+use crate::windows::{WINDOW, WINDOWS, Windows};
 
 /// Errors of [`SparseMatcher::push`]: a bad distance (given or returned by the re-scoring
 /// callback) or a candidate outside the row. Each names the frame and the offending value.
@@ -51,27 +51,25 @@ pub const SPARSE_CANDIDATES: usize = 32;
 ///   frame to the place its position rounds to, by the dense recursion along its own path; the
 ///   best 2048 with a history better than neutral are kept. The frame's best is the best of
 ///   them (and of the windows below).
-/// - **the null's sample**: 8 windows of 512 consecutive places, stratified over the map, that
+/// - **the map's sample**: 4 windows of 512 consecutive places, stratified over the map, that
 ///   carry a line for every place and velocity moving as the hypotheses move (every place of a
 ///   window scored every frame): the scores every place would have if every place were a
-///   candidate. Their places outside the best's neighbourhood and its linked places' are a
-///   uniform sample of the null: its mean and deviation, its recent support's, and its lower
-///   tail (the best 10 %, fitted as the dense decision fits it) come from them, and `E` counts
-///   the row's null places.
-/// - **the normalisation's sample**: a uniform sample of 1024 places (a reservoir over the
-///   growing map) whose distances give the row's mean and deviation, and the stationary test's
-///   row.
+///   candidate. Their distances give the row's mean and deviation (and the stationary test's
+///   row); their places outside the best's neighbourhood and its linked places' are a sample
+///   of the null: its mean and deviation, its recent support's, and its lower tail (the best
+///   10 %, fitted as the dense decision fits it) come from them, and `E` counts the row's null
+///   places.
 ///
 /// Per frame, besides the caller's index query: at most [`SparseMatcher::max_rescorings`]
-/// (7 168) calls of the distance callback, `WINDOWS · WINDOW · velocities` line updates
-/// (4 096 places × 17), and a sort of at most `2048 + candidates · velocities` hypotheses: no
-/// term grows with the map. State: [`SparseMatcher::state_bytes`] (3.5 MB by default, whatever
+/// (4 096) calls of the distance callback, `WINDOWS · WINDOW · velocities` line updates
+/// (2 048 places × 17), and a sort of at most `2048 + candidates · velocities` hypotheses: no
+/// term grows with the map. State: [`SparseMatcher::state_bytes`] (1.8 MB by default, whatever
 /// the map's size), plus the links as the dense matcher's.
 ///
 /// Where it differs from the dense matcher: a line's fractional position is rounded to a place
 /// (the dense matcher interpolates the state between places, which smooths its fractional
 /// lines), and the best and the null are lines of that kind alike; a chance line that no
-/// candidate began and no window holds cannot be the best.
+/// candidate began and no window holds cannot be the best; the null is a sample.
 #[derive(Debug, Clone)]
 pub struct SparseMatcher {
     params: Params,
@@ -82,7 +80,8 @@ pub struct SparseMatcher {
     places: usize,
     hypotheses: Hypotheses,
     windows: Windows,
-    reservoir: Reservoir,
+    /// The windows' distances of the frame, one after the other: the stationary test's row.
+    row: Vec<f32>,
     distances: Pool,
     null: Pool,
     support: Pool,
@@ -141,7 +140,7 @@ impl SparseMatcher {
             places: 0,
             hypotheses: Hypotheses::default(),
             windows: Windows::new(&params),
-            reservoir: Reservoir::new(),
+            row: Vec::new(),
             distances: Pool::default(),
             null: Pool::default(),
             support: Pool::default(),
@@ -183,21 +182,21 @@ impl SparseMatcher {
     }
 
     /// The most calls of the distance callback one frame makes, whatever the map's size: the
-    /// normalisation's sample (1 024), the windows' places (8 × 512) and one per place the held
-    /// hypotheses reach (at most 2 048; the candidates' distances are given).
+    /// windows' places (4 × 512) and one per place the held hypotheses reach (at most 2 048;
+    /// the candidates' distances are given).
     pub fn max_rescorings() -> usize {
-        NORM_SAMPLE + WINDOWS * WINDOW + HYPOTHESES
+        WINDOWS * WINDOW + HYPOTHESES
     }
 
     /// Bytes of state held between frames with these settings, whatever the map's size: the
-    /// windows' lines (24 bytes per place and velocity, twice, and 24 per place, for 4 096
-    /// places), the hypotheses (32 bytes each, at most 2 048 kept; a frame adds up to
-    /// `candidates × velocities` before it prunes) and the normalisation's sample (16 bytes a
-    /// place, with its row for the stationary test). The places' links add at most 8 bytes
-    /// per place up to the highest linked one, as the dense matcher's.
+    /// windows' lines (24 bytes per place and velocity, twice, and 32 per place: its
+    /// distance, z-score, best line and the stationary test's two rows, for 2 048 places) and
+    /// the hypotheses (32 bytes each, at most 2 048 kept; a frame adds up to
+    /// `candidates × velocities` before it prunes). The places' links add at most 8 bytes per
+    /// place up to the highest linked one, as the dense matcher's.
     pub fn state_bytes(params: &Params) -> usize {
         let v = params.velocities().len();
-        WINDOWS * WINDOW * (48 * v + 24) + HYPOTHESES * 32 + NORM_SAMPLE * 16
+        WINDOWS * WINDOW * (48 * v + 32) + HYPOTHESES * 32
     }
 
     /// Tells the matcher that places `a` and `b` are one physical place (an accepted closure
@@ -282,27 +281,26 @@ impl SparseMatcher {
             self.windows.grow(n, frame);
         }
         self.places = n;
-        self.reservoir.update(n);
-        self.reservoir.distance.clear();
-        for i in 0..self.reservoir.slots.len() {
-            let d = scorer.get(self.reservoir.slots[i])?;
-            self.reservoir.distance.push(d);
+        self.row.clear();
+        for w in &mut self.windows.all {
+            w.score(n, |j| scorer.get(j))?;
+            self.row.extend_from_slice(&w.distance);
         }
         let ratio = self.params.stationary_ratio;
         if ratio > 0.0
-            && self.stationary.is_stationary(ratio, &self.reservoir.distance)
+            && self.stationary.is_stationary(ratio, &self.row)
             && let Some(last) = self.last.filter(|l| l.best.is_none_or(|c| c.index < n))
         {
             self.frames += 1;
             return Ok(Decision { frame, stationary: true, ..last });
         }
-        // The row's mean and deviation from the sample, shrunk towards the recent rows' as
-        // the dense matcher's normalisation.
-        let (sum, sq) = self.reservoir.distance.iter().fold((0f64, 0f64), |(s, q), &d| {
+        // The row's mean and deviation from the windows' places, shrunk towards the recent
+        // rows' as the dense matcher's normalisation.
+        let (sum, sq) = self.row.iter().fold((0f64, 0f64), |(s, q), &d| {
             let d = f64::from(d);
             (s + d, q + d * d)
         });
-        let len = self.reservoir.distance.len();
+        let len = self.row.len();
         let e = self.distances.estimate(len, sum, sq, self.params.min_null as f64);
         self.distances.add(len, sum, sq, self.params.decay());
         let (mean, sd) = (e.mean, e.var.sqrt());
@@ -310,7 +308,7 @@ impl SparseMatcher {
         let decay = self.params.decay() as f32;
         let short = self.params.support_decay() as f32;
         for w in &mut self.windows.all {
-            w.advance(n, &self.velocities, z, decay, short, &self.correction, |j| scorer.get(j))?;
+            w.advance(&self.velocities, z, decay, short, &self.correction);
         }
         self.hypotheses.advance(&self.velocities, n);
         self.hypotheses.score(candidates, |j| scorer.get(j))?;

@@ -1,21 +1,19 @@
-//! The sparse matcher's samples of the map: a uniform sample of places whose distances
-//! normalise the frame ([`Reservoir`]), and a few windows of consecutive places that carry a
-//! line for every place and velocity ([`Windows`]): every place of a window is scored exactly
-//! every frame, and its lines move as the hypotheses do (`crate::hypotheses`: along their own
-//! path, a fractional position rounded to its place), so a window's places score as the
-//! hypotheses would if every place were a candidate (less the history of lines that entered
-//! the window from its left, which the first places of a window lack). The windows are the
-//! decision's sample of the null: a decision compares the best line with them as the dense
-//! matcher compares it with every place, and with lines of the same kind as the best.
+//! The sparse matcher's sample of the map: a few windows of consecutive places, stratified over
+//! the map, that carry a line for every place and velocity ([`Windows`]). Every place of a
+//! window is scored exactly every frame, and its lines move as the hypotheses do
+//! (`crate::hypotheses`: along their own path, a fractional position rounded to its place), so
+//! a window's places score as the hypotheses would if every place were a candidate (less the
+//! history of lines that entered the window from its left, which the first places of a window
+//! lack). The windows' distances normalise the frame, and their places are the decision's
+//! sample of the null: a decision compares the best line with them as the dense matcher
+//! compares it with every place, and with lines of the same kind as the best.
 
 use crate::params::Params;
 
-/// Windows of the null's sample.
-pub(crate) const WINDOWS: usize = 8;
+/// Windows of the sample.
+pub(crate) const WINDOWS: usize = 4;
 /// Places per window.
 pub(crate) const WINDOW: usize = 512;
-/// Places of the normalisation's sample.
-pub(crate) const NORM_SAMPLE: usize = 1024;
 /// A window placed anew carries no history: it joins the null's sample after this many
 /// lengths of frames (`λ^{3L} = e^{-3}`: 5 % of a line's weight lies further back).
 const WARM_LENGTHS: u64 = 3;
@@ -40,43 +38,6 @@ impl SplitMix {
     /// A number in `0..n` (`n > 0`; the modulo's bias is below 2^-40 for the sizes here).
     fn below(&mut self, n: usize) -> usize {
         (self.next() % n as u64) as usize
-    }
-}
-
-/// A uniform sample of up to [`NORM_SAMPLE`] of the places `0..n`, kept uniform as the map
-/// grows (reservoir sampling: place `j` enters with probability `NORM_SAMPLE / (j + 1)`), with
-/// the frame's distances to them. All places while there are no more than [`NORM_SAMPLE`], in
-/// order.
-#[derive(Debug, Clone)]
-pub(crate) struct Reservoir {
-    pub(crate) slots: Vec<usize>,
-    pub(crate) distance: Vec<f32>,
-    seen: usize,
-    rng: SplitMix,
-}
-
-impl Reservoir {
-    pub(crate) fn new() -> Self {
-        Self { slots: Vec::new(), distance: Vec::new(), seen: 0, rng: SplitMix::new(0x5eed_0001) }
-    }
-
-    /// Follows the map to `n` places (a map that shrank is sampled afresh).
-    pub(crate) fn update(&mut self, n: usize) {
-        if n < self.seen {
-            self.slots.clear();
-            self.seen = 0;
-        }
-        for j in self.seen..n {
-            if self.slots.len() < NORM_SAMPLE {
-                self.slots.push(j);
-            } else {
-                let r = self.rng.below(j + 1);
-                if r < NORM_SAMPLE {
-                    self.slots[r] = j;
-                }
-            }
-        }
-        self.seen = n;
     }
 }
 
@@ -143,28 +104,33 @@ impl Window {
         self.slots.fill(EMPTY);
     }
 
-    /// Scores the window's places of a map of `n` places (`distance` asked once each), and
-    /// advances its lines by their normalised distances (`z` of the raw distance) as the
-    /// hypotheses advance (each line moves by its velocity to the place its position rounds
+    /// Scores the window's places of a map of `n` places (`distance` asked once each).
+    pub(crate) fn score<E>(
+        &mut self,
+        n: usize,
+        mut distance: impl FnMut(usize) -> Result<f32, E>,
+    ) -> Result<(), E> {
+        self.distance.clear();
+        for j in self.start..self.start + self.len(n) {
+            self.distance.push(distance(j)?);
+        }
+        Ok(())
+    }
+
+    /// Advances the window's lines by its places' normalised distances (`z` of the distances
+    /// [`Window::score`] gave) as the hypotheses advance (each line moves by its velocity to the place its position rounds
     /// to, the best of those reaching a place and velocity goes on, and a place and velocity
     /// no line reaches begins a fresh one), keeping each place's best line, its recent support
     /// bias-corrected by `correction`.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn advance<E>(
+    pub(crate) fn advance(
         &mut self,
-        n: usize,
         velocities: &[f64],
         z: impl Fn(f32) -> f32,
         decay: f32,
         short: f32,
         correction: &[f32],
-        mut distance: impl FnMut(usize) -> Result<f32, E>,
-    ) -> Result<(), E> {
-        let len = self.len(n);
-        self.distance.clear();
-        for j in self.start..self.start + len {
-            self.distance.push(distance(j)?);
-        }
+    ) {
+        let len = self.distance.len();
         self.z.clear();
         self.z.extend(self.distance.iter().map(|&d| z(d)));
         self.score.clear();
@@ -183,7 +149,8 @@ impl Window {
             let new = &mut self.next[vi * WINDOW..(vi + 1) * WINDOW];
             for s in old.iter().filter(|s| s.length > 0) {
                 let pos = s.pos + v;
-                let Some(o) = (pos.round() as usize).checked_sub(start) else { continue };
+                // pos >= 0: rounded half up, as `f64::round` (a libm call on baseline x86-64)
+                let Some(o) = ((pos + 0.5) as usize).checked_sub(start) else { continue };
                 if let Some(t) = new.get_mut(o).filter(|_| o < len)
                     && (t.length == 0 || s.score < t.score)
                 {
@@ -222,7 +189,6 @@ impl Window {
                 *r *= c;
             }
         }
-        Ok(())
     }
 }
 

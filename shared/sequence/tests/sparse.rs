@@ -126,11 +126,7 @@ fn accepts_the_dense_matchers_true_closures_at_20000_places() {
     eprintln!("all: {both} of the dense's {dense_right} true closures, {extra_wrong} extra false");
     assert!(dense_right >= 400, "the dense matcher closes only {dense_right}");
     assert!(both as f64 >= 0.95 * dense_right as f64, "{both} of {dense_right}");
-    // One false closure the dense matcher does not make (seed 21): "stop and drops" frame 112,
-    // just after the speed doubles, a line of velocity 1.25 five places behind the truth where
-    // the dense matcher's interpolated line of 1.875 follows the change
-    // (docs/algorithms/sequence.md, "At a million places").
-    assert!(extra_wrong <= 1, "{extra_wrong} false closures the dense matcher does not make");
+    assert_eq!(extra_wrong, 0, "false closures the dense matcher does not make");
 }
 
 /// A deterministic pseudo-random number in [0, 1) of (frame, place): rows of any size without
