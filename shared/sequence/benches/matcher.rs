@@ -5,12 +5,19 @@
 //! `sequence_push_cpu` in the bench thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), which other
 //! processes on a loaded machine do not inflate by taking the core away (they still share its
 //! caches and memory bandwidth). On a quiet machine the two agree.
+//!
+//! `sparse_push` and `sparse_push_cpu`: the sparse matcher ([`SparseMatcher`]) at 10^4..10^6
+//! places, each a random unit vector of 256 f32 values; the query frames are noisy copies of
+//! consecutive places (a revisit), their candidates the exact 32 nearest places computed
+//! before the measurement (the index's query is not timed: the figure is the matcher's own
+//! cost), and the distance callback an exact Euclidean distance to the stored vector (timed:
+//! it is the matcher's re-scoring).
 
 use std::time::Duration;
 
 use criterion::measurement::{Measurement, ValueFormatter};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use dejavu_sequence::{Params, SequenceMatcher};
+use dejavu_sequence::{Params, SPARSE_CANDIDATES, SequenceMatcher, SparseMatcher};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -32,12 +39,88 @@ fn push<M: Measurement>(c: &mut Criterion<M>, name: &str) {
     group.finish();
 }
 
+/// Dimension of the bench's vectors.
+const DIM: usize = 256;
+
+/// `n` random unit vectors of `DIM` values, row after row.
+fn unit_vectors(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    let mut v: Vec<f32> = (0..n * DIM).map(|_| rng.random_range(-1f32..1.0)).collect();
+    for row in v.chunks_exact_mut(DIM) {
+        let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+        row.iter_mut().for_each(|x| *x /= norm);
+    }
+    v
+}
+
+/// Euclidean distance, in 16 lanes, compiled for the widest vectors this CPU has (as the
+/// map's exact distance is).
+fn l2(a: &[f32], b: &[f32]) -> f32 {
+    dejavu_simd::simd(
+        #[inline(always)]
+        || l2_lanes(a, b),
+    )
+}
+
+#[inline(always)]
+fn l2_lanes(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    for (x, y) in a.chunks_exact(16).zip(b.chunks_exact(16)) {
+        for ((s, &p), &q) in acc.iter_mut().zip(x).zip(y) {
+            let d = p - q;
+            *s += d * d;
+        }
+    }
+    acc.iter().sum::<f32>().sqrt()
+}
+
+fn sparse_push<M: Measurement>(c: &mut Criterion<M>, name: &str) {
+    let mut group = c.benchmark_group(name);
+    for places in [10_000usize, 100_000, 1_000_000] {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let map = unit_vectors(&mut rng, places);
+        // 16 frames revisiting places 1000.., each a noisy copy of its place
+        let noise = unit_vectors(&mut rng, 16);
+        let mut frames = vec![0f32; 16 * DIM];
+        for (i, q) in frames.chunks_exact_mut(DIM).enumerate() {
+            let p = &map[(1_000 + i) * DIM..(1_001 + i) * DIM];
+            for ((x, &a), &e) in q.iter_mut().zip(p).zip(&noise[i * DIM..(i + 1) * DIM]) {
+                *x = a + 0.8 * e;
+            }
+            let norm = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+            q.iter_mut().for_each(|x| *x /= norm);
+        }
+        let candidates: Vec<Vec<(usize, f32)>> = frames
+            .chunks_exact(DIM)
+            .map(|q| {
+                let mut all: Vec<(usize, f32)> =
+                    map.chunks_exact(DIM).map(|r| l2(q, r)).enumerate().collect();
+                all.select_nth_unstable_by(SPARSE_CANDIDATES, |a, b| a.1.total_cmp(&b.1));
+                all.truncate(SPARSE_CANDIDATES);
+                all
+            })
+            .collect();
+        let mut m = SparseMatcher::new(Params::default()).expect("params");
+        let mut i = 0;
+        group.bench_with_input(BenchmarkId::from_parameter(places), &places, |b, _| {
+            b.iter(|| {
+                i = (i + 1) % 16;
+                let q = &frames[i * DIM..(i + 1) * DIM];
+                m.push(places, &candidates[i], |j| l2(q, &map[j * DIM..(j + 1) * DIM]))
+                    .expect("frame")
+            })
+        });
+    }
+    group.finish();
+}
+
 fn wall(c: &mut Criterion) {
     push(c, "sequence_push");
+    sparse_push(c, "sparse_push");
 }
 
 fn cpu(c: &mut Criterion<ThreadCpu>) {
     push(c, "sequence_push_cpu");
+    sparse_push(c, "sparse_push_cpu");
 }
 
 /// The calling thread's CPU time, in nanoseconds.

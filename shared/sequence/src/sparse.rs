@@ -63,7 +63,7 @@ pub const SPARSE_CANDIDATES: usize = 32;
 /// Per frame, besides the caller's index query: at most [`SparseMatcher::max_rescorings`]
 /// (4 096) calls of the distance callback, `WINDOWS · WINDOW · velocities` line updates
 /// (2 048 places × 17), and a sort of at most `2048 + candidates · velocities` hypotheses: no
-/// term grows with the map. State: [`SparseMatcher::state_bytes`] (1.8 MB by default, whatever
+/// term grows with the map. State: [`SparseMatcher::state_bytes`] (1.2 MB by default, whatever
 /// the map's size), plus the links as the dense matcher's.
 ///
 /// Where it differs from the dense matcher: a line's fractional position is rounded to a place
@@ -189,14 +189,14 @@ impl SparseMatcher {
     }
 
     /// Bytes of state held between frames with these settings, whatever the map's size: the
-    /// windows' lines (24 bytes per place and velocity, twice, and 32 per place: its
+    /// windows' lines (16 bytes per place and velocity, twice, and 32 per place: its
     /// distance, z-score, best line and the stationary test's two rows, for 2 048 places) and
     /// the hypotheses (32 bytes each, at most 2 048 kept; a frame adds up to
     /// `candidates × velocities` before it prunes). The places' links add at most 8 bytes per
     /// place up to the highest linked one, as the dense matcher's.
     pub fn state_bytes(params: &Params) -> usize {
         let v = params.velocities().len();
-        WINDOWS * WINDOW * (48 * v + 32) + HYPOTHESES * 32
+        WINDOWS * WINDOW * (32 * v + 32) + HYPOTHESES * 32
     }
 
     /// Tells the matcher that places `a` and `b` are one physical place (an accepted closure

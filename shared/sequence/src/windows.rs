@@ -44,11 +44,12 @@ impl SplitMix {
 /// Longest line length kept (frames), as the dense matcher's u16 state.
 const MAX_LENGTH: u32 = u16::MAX as u32;
 
-/// One line of a window: as a hypothesis (`crate::hypotheses`), its position, score, recent
-/// support and length (0: no line).
+/// One line of a window: as a hypothesis (`crate::hypotheses`), its position (from the
+/// window's start: below 512 + 16, exact in f32 for velocities that are multiples of 2^-10),
+/// score, recent support and length (0: no line).
 #[derive(Debug, Clone, Copy)]
 struct Slot {
-    pos: f64,
+    pos: f32,
     score: f32,
     recent: f32,
     length: u32,
@@ -143,14 +144,14 @@ impl Window {
         self.recent.resize(len, 0.0);
         let (keep, fresh) = (1.0 - decay, 1.0 - short);
         self.next.fill(EMPTY);
-        let start = self.start;
         for (vi, &v) in velocities.iter().enumerate() {
+            let vf = v as f32;
             let old = &self.slots[vi * WINDOW..(vi + 1) * WINDOW];
             let new = &mut self.next[vi * WINDOW..(vi + 1) * WINDOW];
             for s in old.iter().filter(|s| s.length > 0) {
-                let pos = s.pos + v;
-                // pos >= 0: rounded half up, as `f64::round` (a libm call on baseline x86-64)
-                let Some(o) = ((pos + 0.5) as usize).checked_sub(start) else { continue };
+                let pos = s.pos + vf;
+                // pos >= 0: rounded half up, as `f32::round` (a libm call on baseline x86-64)
+                let o = (pos + 0.5) as usize;
                 if let Some(t) = new.get_mut(o).filter(|_| o < len)
                     && (t.length == 0 || s.score < t.score)
                 {
@@ -160,12 +161,7 @@ impl Window {
             for (o, t) in new[..len].iter_mut().enumerate() {
                 let zj = self.z[o];
                 *t = if t.length == 0 {
-                    Slot {
-                        pos: (start + o) as f64,
-                        score: keep * zj,
-                        recent: fresh * zj,
-                        length: 1,
-                    }
+                    Slot { pos: o as f32, score: keep * zj, recent: fresh * zj, length: 1 }
                 } else {
                     let go_on = t.score < 0.0;
                     Slot {
