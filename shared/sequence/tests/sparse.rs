@@ -200,6 +200,7 @@ fn per_frame_rescoring_is_bounded_by_a_constant_not_the_map() {
 #[test]
 fn confidence_is_calibrated_on_rows_without_any_match_at_20000_places() {
     let (_, _, alarms) = run_hashed(20_000, 400, |_| None);
+    eprintln!("{alarms} of 400 chance frames accepted");
     assert!(alarms <= 4, "{alarms} of 400 chance frames accepted");
 }
 
@@ -230,6 +231,7 @@ fn every_lap_of_a_repeated_route_closes_once_the_sparse_matcher_knows_its_closur
             }
         }
     }
+    eprintln!("closed per lap {per_lap:?}, {wrong} false closures");
     for (lap, &n) in per_lap.iter().enumerate().skip(1) {
         assert!(n >= 120, "lap {lap}: only {n} of 150 frames closed: {per_lap:?}");
     }
