@@ -15,15 +15,21 @@
 //!   recorded when it was first fed. A restarted mapper rebuilds the matcher's state before it
 //!   serves ([`Rule::restore`]): every link the map file holds, and the last
 //!   `mapper.replay_frames` frames of the map replayed through the matcher.
+//!   With `mapper.sequence_matcher = "sparse"` the matcher is `SparseMatcher`, fed each
+//!   frame's 32 nearest places of that row (`Map::candidate_rows_of`) and the frame's exact
+//!   distance to any place of it (`Map::distance_to`): the same decisions' kind at a per-frame
+//!   cost bounded whatever the map's size (docs/algorithms/sequence.md, "At a million places").
 //! - `"single"`: the nearest older frame, accepted under `mapper.threshold` (the rule of
 //!   `dejavu eval`'s single-frame matching); a duplicate is tested again.
 
 use std::collections::VecDeque;
 
-use dejavu_config::{MapperConfig, MatcherKind};
+use dejavu_config::{MapperConfig, MatcherKind, SequenceMatcherKind};
 use dejavu_index::{Link, Map, MapError};
 use dejavu_protocol::{LoopClosure, NO_SEQ, NO_SESSION, PROTOCOL_VERSION, decision, matcher};
-use dejavu_sequence::{Decision, SeqError, SequenceMatcher, Status};
+use dejavu_sequence::{
+    Decision, SPARSE_CANDIDATES, SeqError, SequenceMatcher, SparseError, SparseMatcher, Status,
+};
 
 /// Frames replayed per pass over the map when the state is rebuilt.
 const REPLAY_BATCH: usize = 16;
@@ -35,6 +41,55 @@ pub enum LoopError {
     Map(#[from] MapError),
     #[error(transparent)]
     Sequence(#[from] SeqError),
+    #[error(transparent)]
+    Sparse(#[from] SparseError),
+}
+
+/// The sequence matcher the mapper runs (`mapper.sequence_matcher`).
+#[derive(Clone)]
+enum Engine {
+    Dense(SequenceMatcher),
+    Sparse(Box<SparseMatcher>),
+}
+
+/// One frame's input to the matcher: its distance row (dense), or the row's size, its nearest
+/// places and the frame's descriptor for the exact distance to any other (sparse).
+enum Input<'a> {
+    Row(Vec<f32>),
+    Candidates { places: usize, candidates: Vec<(usize, f32)>, descriptor: &'a [f32] },
+}
+
+impl Engine {
+    fn reset(&mut self) {
+        match self {
+            Engine::Dense(m) => m.reset(),
+            Engine::Sparse(m) => m.reset(),
+        }
+    }
+
+    fn link(&mut self, a: usize, b: usize) {
+        match self {
+            Engine::Dense(m) => m.link(a, b),
+            Engine::Sparse(m) => m.link(a, b),
+        }
+    }
+
+    fn push(&mut self, map: &Map, input: &Input<'_>) -> Result<Decision, LoopError> {
+        Ok(match (self, input) {
+            (Engine::Dense(m), Input::Row(row)) => m.push(row)?,
+            (Engine::Sparse(m), Input::Candidates { places, candidates, descriptor }) => {
+                m.push(*places, candidates, |j| map.distance_to(descriptor, j).unwrap_or(f32::NAN))?
+            }
+            // `SequenceState::feed` builds each engine's own input
+            (Engine::Dense(_), Input::Candidates { .. }) | (Engine::Sparse(_), Input::Row(_)) => {
+                unreachable!("a sequence matcher fed another matcher's input")
+            }
+        })
+    }
+
+    fn peek(&self, map: &Map, input: &Input<'_>) -> Result<Decision, LoopError> {
+        self.clone().push(map, input)
+    }
 }
 
 /// The rule and, for the sequence matcher, its running state.
@@ -47,7 +102,7 @@ pub enum Rule {
 
 /// The sequence matcher's state in the mapper.
 pub struct SequenceState {
-    matcher: SequenceMatcher,
+    matcher: Engine,
     /// The seq of the last frame fed to the matcher.
     last_fed: Option<u64>,
     /// The session of the last frame fed: a frame of another session starts the matcher's
@@ -75,7 +130,14 @@ impl Rule {
         Ok(match cfg.matcher {
             MatcherKind::Single => Rule::Single { threshold: cfg.threshold.unwrap_or(0.0) },
             MatcherKind::Sequence => Rule::Sequence(Box::new(SequenceState {
-                matcher: SequenceMatcher::new(cfg.sequence)?,
+                matcher: match cfg.sequence_matcher {
+                    SequenceMatcherKind::Dense => {
+                        Engine::Dense(SequenceMatcher::new(cfg.sequence)?)
+                    }
+                    SequenceMatcherKind::Sparse => {
+                        Engine::Sparse(Box::new(SparseMatcher::new(cfg.sequence)?))
+                    }
+                },
                 last_fed: None,
                 last_session: None,
                 recent: VecDeque::new(),
@@ -240,9 +302,23 @@ impl SequenceState {
             };
             asked.push((f.seq, d));
         }
-        let rows = map.distance_rows_of(&asked, exclude_window)?;
+        let inputs: Vec<Input<'_>> = match &self.matcher {
+            Engine::Dense(_) => {
+                map.distance_rows_of(&asked, exclude_window)?.into_iter().map(Input::Row).collect()
+            }
+            Engine::Sparse(_) => map
+                .candidate_rows_of(&asked, exclude_window, SPARSE_CANDIDATES)?
+                .into_iter()
+                .zip(&asked)
+                .map(|(near, &(seq, descriptor))| Input::Candidates {
+                    places: map.loop_candidates(seq, exclude_window),
+                    candidates: near.into_iter().map(|n| (n.index, n.distance)).collect(),
+                    descriptor,
+                })
+                .collect(),
+        };
         let mut out = Vec::with_capacity(frames.len());
-        for (f, row) in frames.iter().zip(&rows) {
+        for (f, row) in frames.iter().zip(&inputs) {
             let seq = f.seq;
             let session = map.session_of(seq).map(|s| s.id);
             if f.unstored.is_some() {
@@ -250,9 +326,9 @@ impl SequenceState {
                 let d = if self.last_session.is_some() && session != self.last_session {
                     let mut fresh = self.matcher.clone();
                     fresh.reset();
-                    fresh.push(row)?
+                    fresh.push(map, row)?
                 } else {
-                    self.matcher.peek(row)?
+                    self.matcher.peek(map, row)?
                 };
                 out.push(sequence(map, seq, &d));
                 continue;
@@ -261,7 +337,7 @@ impl SequenceState {
                 self.matcher.reset();
             }
             self.last_session = session;
-            let d = self.matcher.push(row)?;
+            let d = self.matcher.push(map, row)?;
             if self.decided_to.is_some_and(|last| seq <= last) {
                 // replayed, and decided before the restart: its links are in the map file
                 while let Some(l) = self.stored.get(self.stored_next).copied() {
@@ -492,6 +568,37 @@ mod tests {
             m.append(r.seq, r.timestamp_ns, r.descriptor).expect("append");
         }
         m
+    }
+
+    #[test]
+    fn the_sparse_matcher_closes_the_laps_of_a_route_as_the_dense_one_does() {
+        let map = laps(4);
+        let seqs: Vec<u64> = (0..240).collect();
+        let mut dense = Rule::new(&cfg("sequence"), 256).expect("rule");
+        let mut sparse_cfg = cfg("sequence");
+        sparse_cfg.sequence_matcher = SequenceMatcherKind::Sparse;
+        let mut sparse = Rule::new(&sparse_cfg, 256).expect("rule");
+        let (mut d_closed, mut s_closed, mut both) = (0, 0, 0);
+        for c in seqs.chunks(4) {
+            let (d, s) = (all(&mut dense, &map, c), all(&mut sparse, &map, c));
+            for (d, s) in d.iter().zip(&s) {
+                assert_eq!(s.matcher, matcher::SEQUENCE);
+                if s.is_accepted() {
+                    assert_eq!(s.query_seq % 60, s.match_seq % 60, "a false closure: {s:?}");
+                    s_closed += 1;
+                }
+                d_closed += usize::from(d.is_accepted());
+                both += usize::from(d.is_accepted() && s.is_accepted());
+            }
+        }
+        // a frame that is not stored is decided without moving the state
+        let probe = map.get(239).expect("stored").descriptor.to_vec();
+        let f = Frame { seq: 239, unstored: Some(&probe) };
+        let a = sparse.decide(&map, &[f], 5).expect("decide");
+        let b = sparse.decide(&map, &[f], 5).expect("decide");
+        assert_eq!(a, b, "peeking twice decides the same");
+        assert!(d_closed >= 100, "the dense matcher closes {d_closed}");
+        assert!(both * 10 >= d_closed * 9, "sparse {s_closed}, both {both} of {d_closed}");
     }
 
     #[test]

@@ -197,6 +197,21 @@ threshold = 1.0
     }
 
     #[test]
+    fn the_sequence_matchers_implementation_is_dense_unless_sparse_is_named() {
+        let c = Config::parse(MIN, Path::new("a.toml")).expect("valid");
+        assert_eq!(c.mapper.sequence_matcher, crate::SequenceMatcherKind::Dense);
+        let text = MIN.replace("threshold = 1.0", "sequence_matcher = \"sparse\"");
+        let c = Config::parse(&text, Path::new("a.toml")).expect("valid");
+        assert_eq!(c.mapper.sequence_matcher, crate::SequenceMatcherKind::Sparse);
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml"))
+            .expect("round trip");
+        assert_eq!(again.mapper.sequence_matcher, crate::SequenceMatcherKind::Sparse);
+        let bad = MIN.replace("threshold = 1.0", "sequence_matcher = \"fast\"");
+        let e = Config::parse(&bad, Path::new("a.toml")).expect_err("refused").to_string();
+        assert!(e.contains("sequence_matcher") && e.contains("a.toml"), "{e}");
+    }
+
+    #[test]
     fn the_sequence_matcher_is_the_default_and_round_trips() {
         let text = MIN.replace("threshold = 1.0", "[mapper.sequence]\nlength = 7");
         let c = Config::parse(&text, Path::new("a.toml")).expect("valid");

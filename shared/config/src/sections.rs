@@ -178,6 +178,13 @@ pub struct MapperConfig {
     /// when it is shorter, which rebuilds the state exactly).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replay_frames: Option<u64>,
+    /// `matcher = "sequence"`: which implementation runs: "dense" (every place of the map
+    /// every frame, O(map) per frame) or "sparse" (each frame's 32 nearest places from the
+    /// map's index, line hypotheses re-scored exactly on the stored codes and a sample of the
+    /// map as the null: a per-frame cost and state bounded whatever the map's size;
+    /// docs/algorithms/sequence.md, "At a million places").
+    #[serde(default)]
+    pub sequence_matcher: SequenceMatcherKind,
     /// Largest k a query may ask for.
     #[serde(default = "default_k_max")]
     pub k_max: u32,
@@ -223,6 +230,17 @@ pub enum MatcherKind {
     Sequence,
     /// The nearest earlier frame under `mapper.threshold`.
     Single,
+}
+
+/// `mapper.sequence_matcher`: the sequence matcher's implementation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SequenceMatcherKind {
+    /// `SequenceMatcher`: the map's every place every frame.
+    #[default]
+    Dense,
+    /// `SparseMatcher`: the index's candidates and a sample of the map.
+    Sparse,
 }
 
 /// `mapper.keyframes`: whether the mapper stores only keyframes.

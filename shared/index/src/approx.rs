@@ -138,19 +138,64 @@ impl Map {
                 end: self.loop_candidates(seq, exclude_window),
             });
         }
+        self.candidates_of(&queries, k)
+    }
+
+    /// [`Map::candidate_rows`] for frames `(seq, descriptor)` that are not stored (a frame the
+    /// keyframe rule left out): the `k` nearest of the places
+    /// `0..loop_candidates(seq, exclude_window)`, with exact distances computed as
+    /// [`Map::distance_rows_of`]'s. Fails on a descriptor of another dimension than the map's.
+    pub fn candidate_rows_of(
+        &self,
+        frames: &[(u64, &[f32])],
+        exclude_window: u64,
+        k: usize,
+    ) -> Result<Vec<Vec<Neighbour>>, MapError> {
+        if let Some(&(_, d)) = frames.iter().find(|(_, d)| d.len() != self.dim()) {
+            return Err(MapError::Query(crate::IndexError::DimMismatch {
+                queries: d.len(),
+                refs: self.dim(),
+            }));
+        }
+        let queries: Vec<Query<'_>> = frames
+            .iter()
+            .map(|&(seq, d)| Query { values: d, end: self.loop_candidates(seq, exclude_window) })
+            .collect();
+        self.candidates_of(&queries, k)
+    }
+
+    /// The exact Euclidean distance of `descriptor` to the place at insertion index `index`,
+    /// computed as [`Map::distance_rows`] computes it (the same value, bit for bit): a sparse
+    /// sequence matcher's re-scoring of one (frame, place) pair. `None` past the map's end or
+    /// for a descriptor of another dimension.
+    pub fn distance_to(&self, descriptor: &[f32], index: usize) -> Option<f32> {
+        if descriptor.len() != self.dim() {
+            return None;
+        }
+        let r = self.descriptors().row(index)?;
+        Some(exact_sq_distance(descriptor, r).sqrt() as f32)
+    }
+
+    /// The `k` nearest places `< end` of each query, by exact distance: through the graph when
+    /// there is one, else the screened exact search.
+    fn candidates_of(
+        &self,
+        queries: &[Query<'_>],
+        k: usize,
+    ) -> Result<Vec<Vec<Neighbour>>, MapError> {
         if let Some(ann) = &self.ann {
             return queries
                 .iter()
                 .map(|q| self.approx_knn(ann, q.values, k, q.end, &|_| true))
                 .collect();
         }
-        let lists = self.screened(&queries, k, f64::INFINITY, |_, _| true);
+        let lists = self.screened(queries, k, f64::INFINITY, |_, _| true);
         // the screen's re-scoring and the rows' distances are the same sum: recompute to be
         // sure of the bits whatever path found the candidate
         let rows = self.descriptors();
         Ok(lists
             .into_iter()
-            .zip(&queries)
+            .zip(queries)
             .map(|(l, q)| {
                 let scored = l
                     .into_iter()
