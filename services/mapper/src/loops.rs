@@ -48,7 +48,7 @@ pub enum LoopError {
 /// The sequence matcher the mapper runs (`mapper.sequence_matcher`).
 #[derive(Clone)]
 enum Engine {
-    Dense(SequenceMatcher),
+    Dense(Box<SequenceMatcher>),
     Sparse(Box<SparseMatcher>),
 }
 
@@ -132,7 +132,7 @@ impl Rule {
             MatcherKind::Sequence => Rule::Sequence(Box::new(SequenceState {
                 matcher: match cfg.sequence_matcher {
                     SequenceMatcherKind::Dense => {
-                        Engine::Dense(SequenceMatcher::new(cfg.sequence)?)
+                        Engine::Dense(Box::new(SequenceMatcher::new(cfg.sequence)?))
                     }
                     SequenceMatcherKind::Sparse => {
                         Engine::Sparse(Box::new(SparseMatcher::new(cfg.sequence)?))

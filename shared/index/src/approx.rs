@@ -121,8 +121,9 @@ impl Map {
     /// candidate's distance equals that row's value bit for bit), sorted by distance, ties by
     /// lower index. With the approximate index the candidates are the graph's, re-ranked
     /// exactly: the cost is a graph query plus `k` distances, not the map's size; with exact
-    /// search they are the true `k` nearest. A sequence matcher at scale runs on these instead
-    /// of full rows (places not among a frame's candidates count as far). Fails on a seq not in
+    /// search they are the true `k` nearest. The sparse sequence matcher
+    /// (dejavu-sequence `SparseMatcher`) runs on these instead of full rows, and re-scores the
+    /// other places its lines reach with [`Map::distance_to`]. Fails on a seq not in
     /// the map, naming it.
     pub fn candidate_rows(
         &self,

@@ -248,7 +248,20 @@ fn candidate_rows_give_exact_distances_equal_to_the_rows() {
                 assert_eq!(c.last().map(|n| n.distance), sorted.get(c.len() - 1).copied());
             }
         }
+        // the same frames given by descriptor (as frames that are not stored are), and the
+        // distance to any place: the rows' values, bit for bit
+        let asked: Vec<(u64, &[f32])> =
+            seqs.iter().map(|&s| (s, m.get(s).expect("stored").descriptor)).collect();
+        assert_eq!(m.candidate_rows_of(&asked, 20, 8).expect("candidates of"), cands, "{kind}");
+        for (&(seq, d), row) in asked.iter().zip(&rows) {
+            for (j, &want) in row.iter().enumerate() {
+                assert_eq!(m.distance_to(d, j), Some(want), "seq {seq} place {j}");
+            }
+        }
     }
+    assert_eq!(m.distance_to(&data[0], m.len()), None, "past the map's end");
+    assert_eq!(m.distance_to(&data[0][..dim - 1], 0), None, "another dimension");
+    assert!(m.candidate_rows_of(&[(1, &data[0][..dim - 1])], 0, 3).is_err());
     assert!(matches!(m.candidate_rows(&[1], 0, 3), Err(MapError::UnknownSeq { seq: 1, .. })));
 }
 
