@@ -57,6 +57,17 @@ impl Stationary {
         }
     }
 
+    /// [`Stationary::judge`], then [`Stationary::record`] for a moving row: a frame taken in.
+    pub(crate) fn is_stationary(&mut self, ratio: f64, row: &[f32]) -> bool {
+        match self.judge(ratio, row) {
+            Verdict::Stationary => true,
+            Verdict::Moving(change) => {
+                self.record(change, row);
+                false
+            }
+        }
+    }
+
     /// Takes a moving row in: its change joins the recent ones and it becomes the reference.
     pub(crate) fn record(&mut self, change: Option<f64>, row: &[f32]) {
         if let Some(change) = change {
@@ -82,40 +93,29 @@ impl Stationary {
 mod tests {
     use super::*;
 
-    /// A frame as the matcher takes it: judged, and recorded if it moves.
-    fn is_stationary(s: &mut Stationary, ratio: f64, row: &[f32]) -> bool {
-        match s.judge(ratio, row) {
-            Verdict::Stationary => true,
-            Verdict::Moving(change) => {
-                s.record(change, row);
-                false
-            }
-        }
-    }
-
     #[test]
     fn a_repeated_row_is_stationary_once_moving_frames_are_known() {
         let mut s = Stationary::default();
         let row = |t: usize| (0..30).map(|j| ((t * 7 + j * 3) % 11) as f32).collect::<Vec<_>>();
         // Too early to judge: the first repeats count as moving.
-        assert!(!is_stationary(&mut s, 0.1, &row(0)));
-        assert!(!is_stationary(&mut s, 0.1, &row(0)));
+        assert!(!s.is_stationary(0.1, &row(0)));
+        assert!(!s.is_stationary(0.1, &row(0)));
         for t in 1..8 {
-            assert!(!is_stationary(&mut s, 0.1, &row(t)), "frame {t} moves");
+            assert!(!s.is_stationary(0.1, &row(t)), "frame {t} moves");
         }
-        assert!(is_stationary(&mut s, 0.1, &row(7)));
+        assert!(s.is_stationary(0.1, &row(7)));
         let mut nearly = row(7);
         nearly[3] += 0.01;
-        assert!(is_stationary(&mut s, 0.1, &nearly));
-        assert!(!is_stationary(&mut s, 0.1, &row(8)));
+        assert!(s.is_stationary(0.1, &nearly));
+        assert!(!s.is_stationary(0.1, &row(8)));
         // A grown row (a single run's new place) is compared over the places both have.
         let mut grown = row(8);
         grown.push(100.0);
-        assert!(is_stationary(&mut s, 0.1, &grown));
+        assert!(s.is_stationary(0.1, &grown));
         // Rows of a few places are never judged.
         let mut t = Stationary::default();
         for _ in 0..10 {
-            assert!(!is_stationary(&mut t, 0.1, &[1.0, 2.0]));
+            assert!(!t.is_stationary(0.1, &[1.0, 2.0]));
         }
     }
 }
