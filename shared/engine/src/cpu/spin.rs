@@ -14,12 +14,16 @@ use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering:
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
-/// One parallel region: `parts` calls of `f`, claimed through `next`.
+use crossbeam_utils::CachePadded;
+
+/// One parallel region: `parts` calls of `f`, claimed through `next`. The two counters every
+/// worker writes are on cache lines of their own: a claim (`next`) does not take away the line
+/// that the caller polls (`done`), nor a finished part the line the others claim from.
 struct Job<'a> {
     f: &'a (dyn Fn(usize) + Sync),
     parts: usize,
-    next: AtomicUsize,
-    done: AtomicUsize,
+    next: CachePadded<AtomicUsize>,
+    done: CachePadded<AtomicUsize>,
     panicked: AtomicBool,
 }
 
@@ -39,14 +43,18 @@ impl Job<'_> {
     }
 }
 
+/// What the caller and the helpers share. The two atomics polled in the hot waits are on cache
+/// lines of their own: `epoch` (written by the caller, polled by the helpers between steps) and
+/// `inside` (written by the helpers, polled by the caller at the end of a step); the rest is
+/// written once per forward or less.
 #[derive(Default)]
 struct Shared {
     /// Bumped when a job is published and again when it is retired.
-    epoch: AtomicU64,
+    epoch: CachePadded<AtomicU64>,
     /// The current job (`*const Job` with its lifetime erased), valid while the epoch is odd.
     job: AtomicPtr<()>,
     /// Helpers currently inside a job.
-    inside: AtomicUsize,
+    inside: CachePadded<AtomicUsize>,
     /// A forward is running: spin instead of parking.
     active: AtomicBool,
     stop: AtomicBool,
@@ -108,8 +116,8 @@ impl SpinPool {
         let job = Job {
             f,
             parts,
-            next: AtomicUsize::new(0),
-            done: AtomicUsize::new(0),
+            next: CachePadded::new(AtomicUsize::new(0)),
+            done: CachePadded::new(AtomicUsize::new(0)),
             panicked: AtomicBool::new(false),
         };
         let sh = &*self.shared;
