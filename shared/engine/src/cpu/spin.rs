@@ -3,10 +3,13 @@
 //! A forward of one image is a chain of short parallel steps (50-500 us each). Rayon's idle
 //! workers go to sleep within microseconds, and waking a sleeping thread on a VM costs a
 //! vCPU wake-up (often 100-300 us): paid at almost every step, that doubled our median
-//! forward time against the minimum. Here the helpers spin between the steps of a forward
-//! ([`SpinPool::activate`]) and park only when no forward has come for 2 ms. Parts are
-//! claimed from a shared counter, so a helper that is late (descheduled) leaves its parts to
-//! the threads that are running.
+//! forward time against the minimum. Here the helpers wait between the steps of a forward
+//! ([`SpinPool::activate`]) without sleeping, and park only when no forward has come for 2 ms.
+//! The waits (a helper's for the next step, the caller's for the step's last part) are
+//! `crossbeam_utils::Backoff::snooze`: a few microseconds of spinning, then `yield_now`, which
+//! gives the core to a runnable thread (the one a waiter waits for, on a busy machine) and
+//! returns at once when there is none. Parts are claimed from a shared counter, so a helper
+//! that is late (descheduled) leaves its parts to the threads that are running.
 
 use std::cell::Cell;
 use std::panic::AssertUnwindSafe;
@@ -14,7 +17,7 @@ use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering:
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
-use crossbeam_utils::CachePadded;
+use crossbeam_utils::{Backoff, CachePadded};
 
 /// One parallel region: `parts` calls of `f`, claimed through `next`. The two counters every
 /// worker writes are on cache lines of their own: a claim (`next`) does not take away the line
@@ -124,13 +127,15 @@ impl SpinPool {
         sh.job.store(&job as *const Job<'_> as *mut (), SeqCst);
         sh.epoch.fetch_add(1, SeqCst); // odd: published
         job.work();
+        let backoff = Backoff::new();
         while job.done.load(SeqCst) < parts {
-            std::hint::spin_loop();
+            backoff.snooze();
         }
         sh.epoch.fetch_add(1, SeqCst); // even: retired
         // A helper that entered before the retirement may still touch the job's counters.
+        backoff.reset();
         while sh.inside.load(SeqCst) != 0 {
-            std::hint::spin_loop();
+            backoff.snooze();
         }
         assert!(!job.panicked.load(SeqCst), "a part of a parallel step panicked");
     }
@@ -164,6 +169,8 @@ impl Drop for Active<'_> {
 
 fn helper(sh: &Shared) {
     let mut seen = sh.epoch.load(SeqCst);
+    // Between the steps of a forward: spin, then yield (the core to a runnable thread).
+    let backoff = Backoff::new();
     loop {
         if sh.stop.load(SeqCst) {
             return;
@@ -178,6 +185,7 @@ fn helper(sh: &Shared) {
             while !sh.active.load(SeqCst) && !sh.stop.load(SeqCst) && t0.elapsed() < LINGER {
                 std::thread::yield_now();
             }
+            backoff.reset();
             if sh.active.load(SeqCst) {
                 continue;
             }
@@ -190,9 +198,10 @@ fn helper(sh: &Shared) {
         }
         let e = sh.epoch.load(SeqCst);
         if e == seen || e.is_multiple_of(2) {
-            std::hint::spin_loop();
+            backoff.snooze();
             continue;
         }
+        backoff.reset();
         seen = e;
         sh.inside.fetch_add(1, SeqCst);
         // Still the job we saw published? (If it was retired meanwhile, its owner may be
