@@ -5,15 +5,21 @@
 //! the tests talk to them with dejavu-client. The binaries must be built first:
 //! `cargo build --bins && cargo test -p dejavu-tests`. This library holds the shared helpers:
 //! locating the binaries, writing a per-test config with a unique service prefix, running and
-//! stopping `dejavu up`, copying the bundled Corridor's images, and the processes of a running
-//! pipeline ([`process`]: output drained, services found, held with SIGSTOP).
+//! stopping `dejavu up`, following a run with a client to its end ([`follow`]), copying the
+//! bundled Corridor's images, and the processes of a running pipeline ([`process`]: output
+//! drained, services found, held with SIGSTOP).
 
 pub mod faults;
 pub mod process;
 
+use std::collections::BTreeSet;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use dejavu_client::{Client, ClientError, LoopClosure, MapAck, Options};
+use dejavu_protocol::ACK_DUPLICATE;
 
 /// The repository root (this crate lives in `tests/`).
 pub fn repo_root() -> PathBuf {
@@ -129,10 +135,30 @@ session = "test"
     /// Runs `dejavu up` to its end (a run expected to stop by itself, such as a refused start):
     /// its exit status and stderr.
     pub fn up_to_end(&self) -> (ExitStatus, String) {
-        let mut up = self.up();
+        self.up_to_end_with(&[])
+    }
+
+    /// As [`TestPipeline::up_to_end`], `dejavu up` given the further arguments `args`
+    /// (`--session NAME`).
+    pub fn up_to_end_with(&self, args: &[&str]) -> (ExitStatus, String) {
+        let mut up = self.up_command().args(args).spawn().expect("start dejavu up");
         let output = Drained::start(&mut up);
         let status = up.wait().expect("wait for dejavu up");
         (status, output.finish().1)
+    }
+
+    /// A client of this pipeline (node `<prefix>-test-client`) with the subscriptions of `opts`.
+    pub fn connect(&self, opts: Options) -> Client {
+        let name = format!("{}-test-client", self.prefix);
+        Client::connect_with(&self.load_config().endpoint(), &name, opts)
+            .expect("the client connects")
+    }
+
+    /// `dejavu up --session NAME` followed to its end ([`follow`]) by a new client subscribed
+    /// to the closures, the candidates and the acks.
+    pub fn up_session(&self, session: &str) -> Followed {
+        let client = self.connect(Options { candidates: true, ..Options::ALL });
+        follow(&client, self.up_command().arg("--session").arg(session), |_| {})
     }
 
     /// Removes what dead nodes of this test left in shared memory.
@@ -200,6 +226,35 @@ pub fn corridor_images() -> Vec<PathBuf> {
         all.extend(files);
     }
     all
+}
+
+/// Every image of `p`'s source folders, in the source's order, described offline as the
+/// extractor describes it: dejavu-image's preprocessing, then dejavu-engine's CPU backend to the
+/// config's first `model.layers` layer. One descriptor a row.
+pub fn offline_descriptors(p: &TestPipeline) -> Vec<Vec<f32>> {
+    let cfg = p.load_config();
+    let mut images = Vec::new();
+    for f in &cfg.source.folders {
+        images.extend(dejavu_dataset::list_images(f).expect("the image folder lists"));
+    }
+    let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
+    let model = dejavu_net::load_model(&cfg.model.name, &search).expect("the model loads");
+    let backend = dejavu_engine::CpuBackend::new(&model, 2).expect("the CPU backend builds");
+    let mut pre =
+        dejavu_image::Preprocessor::new(model.preprocess.clone()).expect("the preprocessor builds");
+    let mut ex = dejavu_engine::Extractor::new(model, Box::new(backend));
+    let mut input = vec![0.0; ex.input_len()];
+    let mut rows = Vec::new();
+    for img in &images {
+        let rgb = dejavu_image::load_rgb(img).expect("the image decodes");
+        pre.run(&rgb, &mut input).expect("the image preprocesses");
+        let d = ex
+            .describe_inputs(&input, 1, &cfg.model.layers)
+            .expect("the network describes the input");
+        let Some(row) = d.first().and_then(|d| d.row(0)) else { panic!("no descriptor") };
+        rows.push(row.to_vec());
+    }
+    rows
 }
 
 /// Copies the first `n` Corridor images ([`corridor_images`]) into the new folder `dst` as
@@ -280,5 +335,81 @@ impl Drained {
             h.map(|h| h.join().expect("a pipe reader does not panic")).unwrap_or_default()
         };
         (join(self.out), join(self.err))
+    }
+}
+
+/// What a client has received so far from a run that [`follow`] follows.
+pub struct Seen {
+    /// The pid of the run's `dejavu up`.
+    pub pid: i32,
+    /// The decisions in arrival order: at each poll the accepted closures, then the rejected
+    /// candidates where the client subscribed to them ([`Options::candidates`]).
+    pub decisions: Vec<LoopClosure>,
+    /// The acks of frames, in arrival order (the end of stream and the mapper's control acks,
+    /// reset and gap, left out: they store nothing).
+    pub acks: Vec<MapAck>,
+}
+
+impl Seen {
+    /// Seqs acknowledged as newly stored (not as a frame the map already held).
+    pub fn stored(&self) -> BTreeSet<u64> {
+        self.acks.iter().filter(|a| a.flags & ACK_DUPLICATE == 0).map(|a| a.seq).collect()
+    }
+
+    /// How many acks said the map already held the frame (a frame sent twice).
+    pub fn duplicates(&self) -> usize {
+        self.acks.iter().filter(|a| a.flags & ACK_DUPLICATE != 0).count()
+    }
+}
+
+/// A run [`follow`]ed to its end: what the client received, and `dejavu up`'s stdout (the run
+/// summary) and stderr (the services' logs included).
+pub struct Followed {
+    pub seen: Seen,
+    pub stdout: String,
+    pub stderr: String,
+}
+
+/// How long [`follow`] waits for a run to end.
+pub const RUN_LIMIT: Duration = Duration::from_secs(600);
+
+/// Starts `up` (a [`TestPipeline::up_command`]) and follows the run with `client` until it
+/// exits: every 200 ms (or sooner, when the mapper publishes) the closures, candidates and acks
+/// received are added to what was [`Seen`], then `on_poll` is given it, to act mid-run (kill a
+/// service once enough frames are stored). Fails the test when the run does not end well, or
+/// not within [`RUN_LIMIT`] (then killed).
+pub fn follow(client: &Client, up: &mut Command, mut on_poll: impl FnMut(&Seen)) -> Followed {
+    // a stream this client did not subscribe to has nothing to receive
+    fn subscribed<T>(r: Result<Vec<T>, ClientError>, what: &str) -> Vec<T> {
+        match r {
+            Err(ClientError::NotSubscribed { .. }) => Vec::new(),
+            r => r.unwrap_or_else(|e| panic!("the {what} are received: {e}")),
+        }
+    }
+    let mut child = up.spawn().expect("start dejavu up");
+    let output = Drained::start(&mut child);
+    let t = Instant::now();
+    let mut seen = Seen { pid: child.id() as i32, decisions: Vec::new(), acks: Vec::new() };
+    let receive = |seen: &mut Seen| {
+        seen.decisions.extend(subscribed(client.closures(), "closures"));
+        seen.decisions.extend(subscribed(client.candidates(), "candidates"));
+        let acks = subscribed(client.acks(), "acks");
+        seen.acks.extend(acks.into_iter().filter(|a| !(a.is_end_of_stream() || a.is_control())));
+    };
+    loop {
+        let _ = client.wait(Duration::from_millis(200));
+        receive(&mut seen);
+        on_poll(&seen);
+        if let Ok(Some(st)) = child.try_wait() {
+            // what the mapper published before the run ended
+            receive(&mut seen);
+            let (stdout, stderr) = output.finish();
+            assert!(st.success(), "{up:?} failed: {st}\nstdout:\n{stdout}\nstderr:\n{stderr}");
+            return Followed { seen, stdout, stderr };
+        }
+        if t.elapsed() > RUN_LIMIT {
+            let _ = child.kill();
+            panic!("{up:?} did not finish within {RUN_LIMIT:?}");
+        }
     }
 }

@@ -1,16 +1,17 @@
 //! The processes of a running pipeline as a test meets them: a `dejavu up` with its output
 //! drained ([`Running`]), its services found by name ([`child_of`]), held with SIGSTOP
 //! ([`Held`]) or made to stop themselves at their exit ([`StopAtExit`]), so that a test can put
-//! a kill at an exact point of the protocol instead of at a moment.
+//! a kill at an exact point of the protocol instead of at a moment; one service started alone
+//! to refuse its config ([`refusal`]).
 
 use std::ffi::OsStr;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::{TestPipeline, signal};
+use crate::{Drained, TestPipeline, bin_dir, repo_root, signal};
 
 /// Reads `r` to its end on a thread, line by line, into the returned text.
 pub fn drain(r: impl Read + Send + 'static) -> Arc<Mutex<String>> {
@@ -246,4 +247,33 @@ __attribute__((destructor)) static void stop_at_exit(void) {
     pub fn apply<'c>(&self, cmd: &'c mut Command, program: impl AsRef<OsStr>) -> &'c mut Command {
         cmd.env("LD_PRELOAD", &self.library).env(STOP_AT_EXIT_VAR, program)
     }
+}
+
+/// Runs the service binary `service` (`dejavu-extractor`) alone on `config`, expecting it to
+/// refuse at start-up: its exit code and stderr (killed and failed after 120 s: a refusal that
+/// never comes).
+pub fn refusal(service: &str, config: &Path) -> (Option<i32>, String) {
+    let mut child = Command::new(bin_dir().join(service))
+        .arg("--config")
+        .arg(config)
+        .env("DEJAVU_MODELS", repo_root().join("models"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| format!("{service}: {e}"))
+        .expect("start the service binary");
+    let output = Drained::start(&mut child);
+    let t = Instant::now();
+    let st = loop {
+        if let Some(st) = child.try_wait().expect("try_wait") {
+            break st;
+        }
+        if t.elapsed() > Duration::from_secs(120) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{service} did not refuse within 120 s:\n{}", output.finish().1);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    (st.code(), output.finish().1)
 }

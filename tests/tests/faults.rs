@@ -9,14 +9,14 @@
 //! folder is refused instead of storing nothing.
 
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use dejavu_client::Client;
 use dejavu_protocol::{ACK_DUPLICATE, EXIT_PERMANENT};
 use dejavu_tests::faults::{FRAMES, signal_in};
-use dejavu_tests::process::{Held, Running, drain};
-use dejavu_tests::{TestPipeline, bin_dir, copy_corridor, repo_root, signal};
+use dejavu_tests::process::{Held, Running, refusal};
+use dejavu_tests::{TestPipeline, copy_corridor, repo_root, signal};
 
 /// Runs the Corridor at `fps`, SIGKILLs `service` once 60 frames are acknowledged, and checks
 /// that the map holds every seq exactly once when the run ends.
@@ -126,36 +126,6 @@ fn killed_mapper_loses_nothing_at_fps_30() {
     kill_mid_run("dejavu-mapper", 30);
 }
 
-/// Runs one service binary on `config` alone, expecting it to refuse at start-up: its exit code
-/// and stderr (killed and failed after 120 s: a refusal that never comes).
-fn refused(service: &str, config: &Path) -> (Option<i32>, String) {
-    let mut child: Child = Command::new(bin_dir().join(service))
-        .arg("--config")
-        .arg(config)
-        .env("DEJAVU_MODELS", repo_root().join("models"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .map_err(|e| format!("{service}: {e}"))
-        .expect("start the service binary");
-    let err = drain(child.stderr.take().expect("stderr piped"));
-    let t = Instant::now();
-    let st = loop {
-        if let Some(st) = child.try_wait().expect("try_wait") {
-            break st;
-        }
-        if t.elapsed() > Duration::from_secs(120) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{service} did not refuse within 120 s:\n{}", err.lock().expect("lock"));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    std::thread::sleep(Duration::from_millis(100));
-    let e = err.lock().expect("lock").clone();
-    (st.code(), e)
-}
-
 /// The test pipeline's config with `from` replaced by `to` (each must occur).
 fn edit_config(p: &TestPipeline, edits: &[(&str, &str)]) {
     let mut text = std::fs::read_to_string(&p.config).expect("config");
@@ -167,7 +137,7 @@ fn edit_config(p: &TestPipeline, edits: &[(&str, &str)]) {
 }
 
 fn assert_permanent(service: &str, p: &TestPipeline, key: &str) {
-    let (code, err) = refused(service, &p.config);
+    let (code, err) = refusal(service, &p.config);
     assert_eq!(code, Some(i32::from(EXIT_PERMANENT)), "{service}: permanent exit code\n{err}");
     assert!(err.contains(key), "{service}: the refusal names {key}:\n{err}");
 }

@@ -6,91 +6,18 @@
 //! `dejavu profile` writes the stage table per backend.
 
 use std::collections::BTreeSet;
-use std::time::{Duration, Instant};
 
-use dejavu_client::{Client, LoopClosure};
-use dejavu_tests::{Drained, TestPipeline, find_processes, repo_root, signal};
-
-/// What a client saw of one run.
-struct Followed {
-    closures: Vec<LoopClosure>,
-    /// Seqs acknowledged as newly stored.
-    acked: BTreeSet<u64>,
-    /// Acks of seqs the map already held (a frame sent twice).
-    duplicates: u64,
-    /// `dejavu up`'s stdout (the summary) and stderr.
-    summary: String,
-    stderr: String,
-}
-
-/// Collects closures and acked seqs until `up` exits (or `deadline`); `on_ack` may act mid-run.
-fn follow(
-    client: &Client,
-    up: &mut std::process::Child,
-    deadline: Duration,
-    mut on_ack: impl FnMut(&BTreeSet<u64>),
-) -> Followed {
-    let t = Instant::now();
-    let mut closures = Vec::new();
-    let mut acked = BTreeSet::new();
-    let mut duplicates = 0;
-    let output = Drained::start(up);
-    loop {
-        let _ = client.wait(Duration::from_millis(200));
-        closures.extend(client.closures().unwrap_or_default());
-        for a in client.acks().unwrap_or_default() {
-            // End of stream and the mapper's reset / gap acks store nothing.
-            if a.is_end_of_stream() || a.is_control() {
-                continue;
-            }
-            if a.flags & dejavu_protocol::ACK_DUPLICATE == 0 {
-                acked.insert(a.seq);
-            } else {
-                duplicates += 1;
-            }
-        }
-        on_ack(&acked);
-        if let Ok(Some(st)) = up.try_wait() {
-            closures.extend(client.closures().unwrap_or_default());
-            let (out, err) = output.finish();
-            assert!(st.success(), "dejavu up failed: {st}\nstdout:\n{out}\nstderr:\n{err}");
-            return Followed { closures, acked, duplicates, summary: out, stderr: err };
-        }
-        if t.elapsed() > deadline {
-            let _ = up.kill();
-            panic!("dejavu up did not finish within {deadline:?}");
-        }
-    }
-}
+use dejavu_client::Options;
+use dejavu_tests::{Followed, TestPipeline, find_processes, follow, repo_root, signal};
 
 /// Offline: descriptors from dejavu-engine for every image, then the loop rule with dejavu-index.
 fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
     let cfg = p.load_config();
-    let mut images = Vec::new();
-    for f in &cfg.source.folders {
-        images.extend(dejavu_dataset::list_images(f).expect("the image folder lists"));
-    }
-    let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
-    let model = dejavu_net::load_model(&cfg.model.name, &search).expect("the model loads");
-    let backend = dejavu_engine::CpuBackend::new(&model, 2).expect("the CPU backend builds");
-    let mut pre =
-        dejavu_image::Preprocessor::new(model.preprocess.clone()).expect("the preprocessor builds");
-    let mut ex = dejavu_engine::Extractor::new(model, Box::new(backend));
-    let mut input = vec![0.0; ex.input_len()];
-    let mut all = Vec::new();
-    let mut dim = 0;
-    for img in &images {
-        let rgb = dejavu_image::load_rgb(img).expect("the image decodes");
-        pre.run(&rgb, &mut input).expect("the image preprocesses");
-        let d = ex
-            .describe_inputs(&input, 1, &cfg.model.layers)
-            .expect("the network describes the input");
-        let Some(first) = d.into_iter().next() else { panic!("no descriptor") };
-        dim = first.dim;
-        all.extend(first.data);
-    }
+    let rows = dejavu_tests::offline_descriptors(p);
+    let Some(dim) = rows.first().map(Vec::len) else { panic!("no descriptor") };
+    let all = rows.concat();
     let m =
-        dejavu_index::MatRef::new(&all, images.len(), dim).expect("the descriptors form a matrix");
+        dejavu_index::MatRef::new(&all, rows.len(), dim).expect("the descriptors form a matrix");
     let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize)
         .expect("the exact nearest neighbours");
     let Some(threshold) = cfg.mapper.threshold else { panic!("the single-frame rule's threshold") };
@@ -107,13 +34,10 @@ fn offline_closures(p: &TestPipeline) -> Vec<(u64, u64, f32)> {
 #[test]
 fn closures_received_equal_the_offline_matcher() {
     let p = TestPipeline::new("closures", "", 0.68, 30);
-    let cfg = p.load_config();
-    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .expect("the client connects");
-    let mut up = p.up();
-    let Followed { closures, acked, summary, .. } =
-        follow(&client, &mut up, Duration::from_secs(600), |_| {});
-    assert_eq!(acked.len(), 222, "every frame acknowledged once\n{summary}");
+    let client = p.connect(Options::ALL);
+    let Followed { seen, stdout: summary, .. } = follow(&client, &mut p.up_command(), |_| {});
+    let closures = &seen.decisions;
+    assert_eq!(seen.stored().len(), 222, "every frame acknowledged once\n{summary}");
     let offline = offline_closures(&p);
     assert!(!offline.is_empty(), "the offline matcher finds closures at this threshold");
     let got: Vec<(u64, u64)> = closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
@@ -139,22 +63,18 @@ fn closures_received_equal_the_offline_matcher() {
     // restarted mapper is in for frames replayed after a crash between storing and loop-testing
     // them. Each is acknowledged as a duplicate, not stored twice, and tested again: the same
     // closures, at the same distances.
-    let mut up = p.up();
-    let again = follow(&client, &mut up, Duration::from_secs(600), |_| {});
-    assert!(again.acked.is_empty(), "nothing stored anew: {:?}\n{}", again.acked, again.summary);
+    let again = follow(&client, &mut p.up_command(), |_| {});
+    let (stored, summary) = (again.seen.stored(), &again.stdout);
+    assert!(stored.is_empty(), "nothing stored anew: {stored:?}\n{summary}");
     assert_eq!(
-        again.duplicates, 222,
-        "every frame acknowledged as already stored\n{}",
-        again.summary
+        again.seen.duplicates(),
+        222,
+        "every frame acknowledged as already stored\n{summary}"
     );
     let got_again: Vec<(u64, u64)> =
-        again.closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
-    assert_eq!(
-        got_again, want,
-        "the second run over the map closes the same loops\n{}",
-        again.summary
-    );
-    for (c, &(_, _, d)) in again.closures.iter().zip(&offline) {
+        again.seen.decisions.iter().map(|c| (c.query_seq, c.match_seq)).collect();
+    assert_eq!(got_again, want, "the second run over the map closes the same loops\n{summary}");
+    for (c, &(_, _, d)) in again.seen.decisions.iter().zip(&offline) {
         assert!(
             (c.distance - d).abs() <= 1e-5,
             "second run, seq {}: distance {} vs {} offline",
@@ -172,23 +92,21 @@ fn closures_received_equal_the_offline_matcher() {
 #[test]
 fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
     let p = TestPipeline::new("fault", "", 0.68, 30);
-    let cfg = p.load_config();
-    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .expect("the client connects");
-    let mut up = p.up();
+    let client = p.connect(Options::ALL);
     let mut killed = false;
     let mut acked_before = BTreeSet::new();
-    let Followed { summary, closures, .. } =
-        follow(&client, &mut up, Duration::from_secs(600), |acked| {
-            if !killed && acked.len() >= 60 {
-                let run_dir = format!("pipeline-{}/run-", p.prefix);
-                let pids = find_processes(&["dejavu-mapper", &run_dir]);
-                assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
-                acked_before = acked.clone();
-                signal(pids[0], libc::SIGKILL);
-                killed = true;
-            }
-        });
+    let Followed { stdout: summary, seen, .. } = follow(&client, &mut p.up_command(), |seen| {
+        let acked = seen.stored();
+        if !killed && acked.len() >= 60 {
+            let run_dir = format!("pipeline-{}/run-", p.prefix);
+            let pids = find_processes(&["dejavu-mapper", &run_dir]);
+            assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
+            acked_before = acked;
+            signal(pids[0], libc::SIGKILL);
+            killed = true;
+        }
+    });
+    let closures = seen.decisions;
     assert!(killed, "the run ended before 60 frames were acknowledged");
     assert!(
         summary.contains("mapper: restarted 1 time(s)"),
@@ -221,11 +139,10 @@ fn killed_mapper_is_restarted_and_keeps_every_acknowledged_frame() {
 fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
     let p = TestPipeline::new("ingest-kill", "", 0.68, 30);
     let cfg = p.load_config();
-    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .expect("the client connects");
-    let mut up = p.up();
+    let client = p.connect(Options::ALL);
     let mut killed_at = None;
-    let f = follow(&client, &mut up, Duration::from_secs(600), |acked| {
+    let f = follow(&client, &mut p.up_command(), |seen| {
+        let acked = seen.stored();
         if killed_at.is_none() && acked.len() >= 60 {
             let run_dir = format!("pipeline-{}/run-", p.prefix);
             let pids = find_processes(&["dejavu-ingest", &run_dir]);
@@ -238,14 +155,14 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
         panic!("the run ended before 60 frames were acknowledged")
     };
     assert!(
-        f.summary.contains("ingest: restarted 1 time(s)"),
+        f.stdout.contains("ingest: restarted 1 time(s)"),
         "supervisor restarted ingest:\n{}",
-        f.summary
+        f.stdout
     );
     assert!(f.stderr.contains("resuming after seq"), "the restarted ingest resumed:\n{}", f.stderr);
     // every frame of the sequence stored exactly once
     assert_eq!(
-        f.acked,
+        f.seen.stored(),
         (0..222).collect::<BTreeSet<u64>>(),
         "every seq acknowledged as stored once"
     );
@@ -260,9 +177,9 @@ fn killed_ingest_resumes_after_the_last_acknowledged_frame() {
     // most what was in flight (ingest credit, frame queue, extractor, mapper) when ingest died
     let in_flight = (cfg.source.in_flight as usize + cfg.transport.frame_buffer + 2) as u64;
     assert!(
-        f.duplicates <= in_flight,
+        f.seen.duplicates() as u64 <= in_flight,
         "{} frames sent twice after the restart (killed after {killed_at} acks); at most {in_flight} were in flight",
-        f.duplicates
+        f.seen.duplicates()
     );
     drop(client);
     p.cleanup();
@@ -281,13 +198,11 @@ fn the_cpu_layout_places_each_services_threads() {
     if allowed.len() >= 2 {
         assert_ne!(receiver, others, "split gives the receiver a CPU of its own: {layout:?}");
     }
-    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .expect("the client connects");
-    let mut up = p.up();
+    let client = p.connect(Options::ALL);
     let run_dir = format!("pipeline-{}/run-", p.prefix);
     let mut checked = Vec::new();
-    let f = follow(&client, &mut up, Duration::from_secs(600), |acked| {
-        if !checked.is_empty() || acked.len() < 20 {
+    let f = follow(&client, &mut p.up_command(), |seen| {
+        if !checked.is_empty() || seen.stored().len() < 20 {
             return;
         }
         for service in ["dejavu-ingest", "dejavu-extractor", "dejavu-mapper"] {
@@ -313,8 +228,8 @@ fn the_cpu_layout_places_each_services_threads() {
             }
         }
     });
-    assert!(checked.len() >= 4, "threads checked mid-run: {checked:?}\n{}", f.summary);
-    assert_eq!(f.acked.len(), 222, "every frame stored\n{}", f.summary);
+    assert!(checked.len() >= 4, "threads checked mid-run: {checked:?}\n{}", f.stdout);
+    assert_eq!(f.seen.stored().len(), 222, "every frame stored\n{}", f.stdout);
     assert!(
         [
             "scheduler slice of the frame-receiving thread",

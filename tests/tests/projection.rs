@@ -5,15 +5,13 @@
 //! `model.projection` and the file.
 
 use std::collections::BTreeSet;
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
-use dejavu_client::Client;
+use dejavu_client::Options;
 use dejavu_projection::{Projection, Purpose, random_orthogonal};
 use dejavu_protocol::EXIT_PERMANENT;
-use dejavu_tests::{TestPipeline, repo_root};
+use dejavu_tests::process::refusal;
+use dejavu_tests::{Followed, TestPipeline, follow};
 
 /// SqueezeNet pool5's size.
 const POOL5: usize = 50_176;
@@ -33,35 +31,6 @@ fn with_projection(p: &TestPipeline, file: &Path) {
         1,
     );
     std::fs::write(&p.config, text).expect("write config");
-}
-
-/// The extractor's exit code and stderr, started alone on `config` (killed after 120 s).
-fn extractor_refusal(config: &Path) -> (Option<i32>, String) {
-    let mut child = Command::new(dejavu_tests::bin_dir().join("dejavu-extractor"))
-        .arg("--config")
-        .arg(config)
-        .env("DEJAVU_MODELS", repo_root().join("models"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("the extractor starts");
-    let t = Instant::now();
-    let status = loop {
-        if let Some(st) = child.try_wait().expect("try_wait") {
-            break st;
-        }
-        if t.elapsed() > Duration::from_secs(120) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("the extractor did not refuse within 120 s");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let mut err = String::new();
-    if let Some(mut e) = child.stderr.take() {
-        let _ = e.read_to_string(&mut err);
-    }
-    (status.code(), err)
 }
 
 #[test]
@@ -87,7 +56,7 @@ fn the_extractor_refuses_a_projection_for_another_model_layer_or_size_and_a_dama
     for (file, says) in &cases {
         std::fs::write(&p.config, &base).expect("reset config");
         with_projection(&p, file);
-        let (code, err) = extractor_refusal(&p.config);
+        let (code, err) = refusal("dejavu-extractor", &p.config);
         assert_eq!(code, Some(i32::from(EXIT_PERMANENT)), "{}: permanent\n{err}", file.display());
         for want in ["model.projection", &file.display().to_string(), says] {
             assert!(err.contains(want), "{}: the refusal says {want:?}:\n{err}", file.display());
@@ -100,29 +69,12 @@ fn the_extractor_refuses_a_projection_for_another_model_layer_or_size_and_a_dama
 /// threshold that accepts about a tenth of the frames. Returns (threshold, closures).
 fn offline(p: &TestPipeline, proj: &Projection) -> (f32, Vec<(u64, u64)>) {
     let cfg = p.load_config();
-    let mut images = Vec::new();
-    for f in &cfg.source.folders {
-        images.extend(dejavu_dataset::list_images(f).expect("the image folder lists"));
-    }
-    let search = dejavu_net::SearchPath::standard(&[repo_root().join("models")], "test");
-    let model = dejavu_net::load_model(&cfg.model.name, &search).expect("the model loads");
-    let backend = dejavu_engine::CpuBackend::new(&model, 2).expect("the CPU backend builds");
-    let mut pre =
-        dejavu_image::Preprocessor::new(model.preprocess.clone()).expect("the preprocessor builds");
-    let mut ex = dejavu_engine::Extractor::new(model, Box::new(backend));
-    let mut input = vec![0.0; ex.input_len()];
+    let rows = dejavu_tests::offline_descriptors(p);
     let mut all = Vec::new();
-    for img in &images {
-        let rgb = dejavu_image::load_rgb(img).expect("the image decodes");
-        pre.run(&rgb, &mut input).expect("the image preprocesses");
-        let d = ex
-            .describe_inputs(&input, 1, &cfg.model.layers)
-            .expect("the network describes the input");
-        let Some(row) = d.first().and_then(|d| d.row(0)) else { panic!("no descriptor") };
+    for row in &rows {
         all.extend(proj.apply(row).expect("the projection applies"));
     }
-    let m =
-        dejavu_index::MatRef::new(&all, images.len(), D).expect("the descriptors form a matrix");
+    let m = dejavu_index::MatRef::new(&all, rows.len(), D).expect("the descriptors form a matrix");
     let nn = dejavu_index::knn_single_run(m, 1, cfg.mapper.exclude_window as usize)
         .expect("the exact nearest neighbours");
     let mut best: Vec<f32> = nn.iter().filter_map(|l| l.first().map(|n| n.distance)).collect();
@@ -153,37 +105,11 @@ fn a_projected_pipeline_publishes_the_offline_closures() {
         text.replacen("threshold = 0.5", &format!("threshold = {threshold}"), 1),
     )
     .expect("write config");
-    let cfg = p.load_config();
-    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
-        .expect("the client connects");
-    let mut up = p.up();
-    let t = Instant::now();
-    let mut closures = Vec::new();
-    let mut acked = BTreeSet::new();
-    let status = loop {
-        let _ = client.wait(Duration::from_millis(200));
-        closures.extend(client.closures().unwrap_or_default());
-        for a in client.acks().unwrap_or_default() {
-            if !(a.is_end_of_stream() || a.is_control()) {
-                acked.insert(a.seq);
-            }
-        }
-        if let Ok(Some(st)) = up.try_wait() {
-            closures.extend(client.closures().unwrap_or_default());
-            break st;
-        }
-        if t.elapsed() > Duration::from_secs(600) {
-            let _ = up.kill();
-            panic!("dejavu up did not finish within 600 s");
-        }
-    };
-    let mut err = String::new();
-    if let Some(mut e) = up.stderr.take() {
-        let _ = e.read_to_string(&mut err);
-    }
-    assert!(status.success(), "dejavu up: {status}\n{err}");
+    let client = p.connect(Options::ALL);
+    let Followed { seen, stderr: err, .. } = follow(&client, &mut p.up_command(), |_| {});
+    let acked: BTreeSet<u64> = seen.acks.iter().map(|a| a.seq).collect();
     assert_eq!(acked.len(), 222, "every frame acknowledged\n{err}");
-    let got: Vec<(u64, u64)> = closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
+    let got: Vec<(u64, u64)> = seen.decisions.iter().map(|c| (c.query_seq, c.match_seq)).collect();
     assert_eq!(got, want, "the closures of the projected descriptors, as offline");
     p.cleanup();
 }

@@ -19,7 +19,7 @@ use std::sync::mpsc::{Receiver, channel};
 use std::time::{Duration, Instant};
 
 use dejavu_client::{Client, ClientError, LoopClosure, Reply};
-use dejavu_tests::{TestPipeline, repo_root, signal};
+use dejavu_tests::{TestPipeline, follow, repo_root, signal};
 
 /// The iceoryx2 release of the Rust workspace (Cargo.lock), which the Python package pins.
 const ICEORYX2: &str = "0.10.0";
@@ -190,23 +190,7 @@ fn python_client_sees_what_the_rust_client_sees() {
     assert!(watching.contains(&format!("{}/closures", p.prefix)), "{watching}");
 
     // the run: the Rust client follows it to its end
-    let mut up = p.up();
-    let mut closures = Vec::new();
-    let t = Instant::now();
-    let status = loop {
-        let _ = client.wait(Duration::from_millis(200));
-        closures.extend(client.closures().expect("the closures are received"));
-        let _ = client.acks();
-        if let Some(st) = up.try_wait().expect("the child's status reads") {
-            closures.extend(client.closures().expect("the closures are received"));
-            break st;
-        }
-        if t.elapsed() > Duration::from_secs(600) {
-            let _ = up.kill();
-            panic!("dejavu up did not finish within 600 s");
-        }
-    };
-    assert!(status.success(), "dejavu up failed: {status}\n{}", stderr_of(&mut up));
+    let closures = follow(&client, &mut p.up_command(), |_| {}).seen.decisions;
     assert!(!closures.is_empty(), "the run closes loops at this threshold");
 
     // the check script: stdin closed, it drains and writes what it received

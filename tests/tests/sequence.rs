@@ -9,61 +9,22 @@
 //! `[mapper.sequence]` values are refused naming the key.
 
 use std::collections::BTreeMap;
-use std::time::{Duration, Instant};
 
 use dejavu_client::{Client, LoopClosure, Options};
 use dejavu_index::{Link, Map};
 use dejavu_protocol::{NO_SEQ, decision};
 use dejavu_sequence::SequenceMatcher;
-use dejavu_tests::{Drained, TestPipeline, find_processes, signal};
+use dejavu_tests::process::children_of;
+use dejavu_tests::{TestPipeline, find_processes, follow, signal};
 
 /// The exclusion window of these runs, the shipped config's: query frame 111+q may match the
 /// reference frames up to q+2.
 const WINDOW: u64 = 108;
 const FRAMES: u64 = 222;
 
-/// Every decision a client received, in arrival order, and `dejavu up`'s output.
-struct Run {
-    decisions: Vec<LoopClosure>,
-    stderr: String,
-}
-
-fn follow(
-    client: &Client,
-    up: &mut std::process::Child,
-    mut on_decisions: impl FnMut(usize),
-) -> Run {
-    let t = Instant::now();
-    let mut decisions = Vec::new();
-    let output = Drained::start(up);
-    loop {
-        let _ = client.wait(Duration::from_millis(200));
-        decisions.extend(client.closures().expect("the closures are received"));
-        decisions.extend(client.candidates().expect("the candidates are received"));
-        let _ = client.acks();
-        on_decisions(decisions.len());
-        if let Ok(Some(st)) = up.try_wait() {
-            decisions.extend(client.closures().unwrap_or_default());
-            decisions.extend(client.candidates().unwrap_or_default());
-            let (out, err) = output.finish();
-            assert!(st.success(), "dejavu up failed: {st}\nstdout:\n{out}\nstderr:\n{err}");
-            return Run { decisions, stderr: err };
-        }
-        assert!(t.elapsed() < Duration::from_secs(600), "dejavu up did not finish in 600 s");
-    }
-}
-
-/// The parent pid of `pid` (from /proc/PID/stat: "pid (comm) state ppid ...").
-fn parent(pid: i32) -> Option<u32> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    stat.rsplit_once(')')?.1.split_whitespace().nth(1)?.parse().ok()
-}
-
+/// A client of `p`'s run subscribed to the closures, the candidates and the acks.
 fn connect(p: &TestPipeline) -> Client {
-    let cfg = p.load_config();
-    let opts = Options { candidates: true, ..Options::ALL };
-    Client::connect_with(&cfg.endpoint(), &format!("{}-test-client", p.prefix), opts)
-        .expect("the client connects")
+    p.connect(Options { candidates: true, ..Options::ALL })
 }
 
 /// What the decision of a frame is made of (everything but the stamps).
@@ -183,8 +144,7 @@ fn assert_same(live: &BTreeMap<u64, Verdict>, want: &BTreeMap<u64, Verdict>, wha
 fn live_decisions_equal_the_offline_sequence_matcher() {
     let p = TestPipeline::with_mapper("seq-live", "", &format!("exclude_window = {WINDOW}\n"));
     let client = connect(&p);
-    let mut up = p.up();
-    let run = follow(&client, &mut up, |_| {});
+    let run = follow(&client, &mut p.up_command(), |_| {}).seen;
     let want = offline(&p);
     let accepted = want.values().filter(|v| v.status == decision::ACCEPTED).count();
     assert!(accepted >= 40, "the query run closes loops: {accepted} accepted offline");
@@ -212,16 +172,15 @@ fn live_decisions_equal_the_offline_sequence_matcher() {
 fn a_restarted_mapper_changes_no_decision() {
     let p = TestPipeline::with_mapper("seq-restart", "", &format!("exclude_window = {WINDOW}\n"));
     let client = connect(&p);
-    let mut up = p.up();
-    let up_pid = up.id();
     let mut killed = false;
     // Killed in the query run, while loops are being closed: the restarted mapper must rebuild
     // the paths that lead into them from the map.
-    let run = follow(&client, &mut up, |n| {
-        if !killed && n >= 150 {
+    let run = follow(&client, &mut p.up_command(), |seen| {
+        if !killed && seen.decisions.len() >= 150 {
+            let children = children_of(seen.pid);
             let pids: Vec<i32> = find_processes(&["dejavu-mapper", "--config"])
                 .into_iter()
-                .filter(|&pid| parent(pid) == Some(up_pid))
+                .filter(|pid| children.contains(pid))
                 .collect();
             assert_eq!(pids.len(), 1, "one mapper of this run: {pids:?}");
             signal(pids[0], libc::SIGKILL);
@@ -234,7 +193,7 @@ fn a_restarted_mapper_changes_no_decision() {
         "the restarted mapper replayed the map:\n{}",
         run.stderr
     );
-    assert_same(&by_seq(&run.decisions), &offline(&p), "across the restart");
+    assert_same(&by_seq(&run.seen.decisions), &offline(&p), "across the restart");
     // the map file holds the link of every accepted closure once, whether decided before the
     // kill or (stored, never tested) by the restarted mapper's replay
     let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
@@ -258,13 +217,6 @@ fn set_source(p: &TestPipeline, key: &str, value: &str) {
     std::fs::write(&p.config, out.join("\n") + "\n").expect("write the config");
 }
 
-/// `dejavu up --session NAME` to its end, with every decision published meanwhile.
-fn up_session(p: &TestPipeline, session: &str) -> Run {
-    let client = connect(p);
-    let mut up = p.up_command().arg("--session").arg(session).spawn().expect("start dejavu up");
-    follow(&client, &mut up, |_| {})
-}
-
 #[test]
 fn a_restarted_mapper_keeps_the_links_of_the_frames_it_does_not_replay() {
     // A route of 60 images driven again and again (the same images each pass): four passes in
@@ -277,9 +229,9 @@ fn a_restarted_mapper_keeps_the_links_of_the_frames_it_does_not_replay() {
     p.replace_corridor_folders(&format!("folders = [\"{}\"]", route.display()));
     set_source(&p, "loop", "true");
     set_source(&p, "max_frames", &(4 * PASS).to_string());
-    let a = up_session(&p, "a");
+    let a = p.up_session("a").seen;
     set_source(&p, "max_frames", &PASS.to_string());
-    let b = up_session(&p, "b");
+    let b = p.up_session("b");
     // the log's fields without their colours
     let mut log = String::new();
     let mut esc = false;
@@ -304,6 +256,7 @@ fn a_restarted_mapper_keeps_the_links_of_the_frames_it_does_not_replay() {
     let (want, links) = unbroken(&p, &map);
     let (want_a, want_b): (BTreeMap<u64, Verdict>, BTreeMap<u64, Verdict>) =
         want.into_iter().partition(|(s, _)| *s < 4 * PASS);
+    let b = b.seen;
     let live_b = b.decisions.iter().filter(|c| c.is_accepted()).count();
     let unbroken_b = want_b.values().filter(|v| v.status == decision::ACCEPTED).count();
     eprintln!("session b closes {live_b} of {PASS} frames live, {unbroken_b} in an unbroken run");

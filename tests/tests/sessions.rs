@@ -8,13 +8,11 @@
 //! bad session name, a map file of the previous format version, and a mapper killed in the
 //! second session (restarted into the same session, nothing lost).
 
-use std::io::Read;
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
 
-use dejavu_client::{Client, LoopClosure, NO_SESSION, Options, decision};
-use dejavu_tests::{Drained, TestPipeline, bin_dir, repo_root};
+use dejavu_client::{LoopClosure, NO_SESSION, decision};
+use dejavu_tests::{TestPipeline, bin_dir, repo_root};
 
 /// The shipped config's window: inside one stream, query frame q may match reference frames
 /// up to q + 2 only.
@@ -36,32 +34,6 @@ fn use_folder(p: &TestPipeline, folder: &str) {
         }
     }
     std::fs::write(&p.config, out).expect("write the config");
-}
-
-/// `dejavu up --session NAME` to its end, collecting every decision published meanwhile.
-fn up_session(p: &TestPipeline, session: &str) -> Vec<LoopClosure> {
-    let cfg = p.load_config();
-    let opts = Options { candidates: true, ..Options::ALL };
-    let client = Client::connect_with(&cfg.endpoint(), &format!("{}-{session}", p.prefix), opts)
-        .expect("the client connects");
-    let mut up = p.up_command().arg("--session").arg(session).spawn().expect("start dejavu up");
-    let output = Drained::start(&mut up);
-    let t = Instant::now();
-    let mut decisions = Vec::new();
-    loop {
-        let _ = client.wait(Duration::from_millis(200));
-        decisions.extend(client.closures().expect("closures"));
-        decisions.extend(client.candidates().expect("candidates"));
-        let _ = client.acks();
-        if let Ok(Some(st)) = up.try_wait() {
-            decisions.extend(client.closures().unwrap_or_default());
-            decisions.extend(client.candidates().unwrap_or_default());
-            let err = output.finish().1;
-            assert!(st.success(), "dejavu up --session {session} failed: {st}\n{err}");
-            return decisions;
-        }
-        assert!(t.elapsed() < Duration::from_secs(600), "dejavu up did not finish in 600 s");
-    }
 }
 
 /// `dejavu map ARGS...`.
@@ -87,9 +59,9 @@ fn by_seq(all: &[LoopClosure]) -> std::collections::BTreeMap<u64, LoopClosure> {
 fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     let p = TestPipeline::with_mapper("sessions", "", &format!("exclude_window = {WINDOW}\n"));
     use_folder(&p, "ref");
-    let a = by_seq(&up_session(&p, "a"));
+    let a = by_seq(&p.up_session("a").seen.decisions);
     use_folder(&p, "query");
-    let b = by_seq(&up_session(&p, "b"));
+    let b = by_seq(&p.up_session("b").seen.decisions);
 
     // the records carry their sessions; b's frame n is stored as seq 111 + n
     let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
@@ -186,14 +158,7 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
 
     // a session name of an earlier session is refused naming it and the file (untouched)
     let before = std::fs::read(&p.map_file).expect("read");
-    let (st, err) = {
-        let mut up = p.up_command().arg("--session").arg("a").spawn().expect("start");
-        let mut err = String::new();
-        if let Some(mut e) = up.stderr.take() {
-            let _ = e.read_to_string(&mut err);
-        }
-        (up.wait().expect("wait"), err)
-    };
+    let (st, err) = p.up_to_end_with(&["--session", "a"]);
     assert!(!st.success(), "session a again after b: {err}");
     assert!(err.contains("session 'a'") && err.contains("map.djm"), "{err}");
     assert_eq!(std::fs::read(&p.map_file).expect("read"), before, "the map is not modified");
@@ -205,12 +170,7 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
 fn a_bad_session_name_is_refused_before_anything_starts() {
     let p = TestPipeline::with_mapper("badsession", "", &format!("exclude_window = {WINDOW}\n"));
     for bad in ["two words", "", "_a", &"x".repeat(65)] {
-        let mut up = p.up_command().arg("--session").arg(bad).spawn().expect("start");
-        let mut err = String::new();
-        if let Some(mut e) = up.stderr.take() {
-            let _ = e.read_to_string(&mut err);
-        }
-        let st = up.wait().expect("wait");
+        let (st, err) = p.up_to_end_with(&["--session", bad]);
         assert!(!st.success(), "--session {bad:?} accepted");
         assert!(err.contains("--session") && err.contains("mapper.session"), "{err}");
         assert!(!p.map_file.exists(), "no map file for a refused run");
@@ -266,12 +226,7 @@ fn a_map_of_the_previous_format_is_refused_with_the_command_that_migrates_it() {
     let p = TestPipeline::with_mapper("oldmap", "", &format!("exclude_window = {WINDOW}\n"));
     write_v2(&p.map_file, 512, &[0, 1, 2]);
     let before = std::fs::read(&p.map_file).expect("read");
-    let mut up = p.up_command().arg("--session").arg("new").spawn().expect("start");
-    let mut err = String::new();
-    if let Some(mut e) = up.stderr.take() {
-        let _ = e.read_to_string(&mut err);
-    }
-    let st = up.wait().expect("wait");
+    let (st, err) = p.up_to_end_with(&["--session", "new"]);
     assert!(!st.success(), "a version 2 map accepted: {err}");
     assert!(
         err.contains("map.djm") && err.contains("version 2") && err.contains("dejavu map compact"),
