@@ -192,15 +192,7 @@ pub(crate) fn decide(
     let es = state.support.estimate(n, rsum, rsq, params.min_null as f64);
     state.support.add(n, rsum, rsq, params.decay());
     let support_z = standardised(es.mean, es.var, f64::from(path.recent[best]));
-    let status = if e.support < params.min_null as f64 {
-        Status::TooFewCandidates
-    } else if confidence < params.min_confidence {
-        Status::LowConfidence
-    } else if support_z < params.min_support_z {
-        Status::NoSequenceSupport
-    } else {
-        Status::Accepted
-    };
+    let status = status(params, e.support, confidence, support_z);
     let candidate = Candidate {
         index: best,
         distance: distances[best],
@@ -213,6 +205,20 @@ pub(crate) fn decide(
         length: path.length[best],
     };
     Decision { frame, status, best: Some(candidate), stationary: false }
+}
+
+/// The accept rule on a decision's values: enough values behind the null (`support`: the null's
+/// places plus the prior's weight), then the confidence, then the recent support.
+pub(crate) fn status(params: &Params, support: f64, confidence: f64, support_z: f64) -> Status {
+    if support < params.min_null as f64 {
+        Status::TooFewCandidates
+    } else if confidence < params.min_confidence {
+        Status::LowConfidence
+    } else if support_z < params.min_support_z {
+        Status::NoSequenceSupport
+    } else {
+        Status::Accepted
+    }
 }
 
 /// Fraction of the null whose lower tail is fitted.

@@ -3,7 +3,9 @@
 //! not by the map.
 
 use crate::aliases::{Aliases, ranges_outside};
-use crate::calibrate::{Candidate, Decision, GAUSS_TAIL, MIN_TAIL, Status, TAIL, standardised};
+use crate::calibrate::{
+    Candidate, Decision, GAUSS_TAIL, MIN_TAIL, Status, TAIL, standardised, status,
+};
 use crate::hypotheses::{HYPOTHESES, Hypotheses};
 use crate::matcher::SeqError;
 use crate::params::Params;
@@ -414,15 +416,7 @@ impl SparseMatcher {
         // The values behind the decision: the row's null places (not the sample's) and the
         // prior's weight.
         let support = e.support - ns as f64 + null_places as f64;
-        let status = if support < prior {
-            Status::TooFewCandidates
-        } else if confidence < p.min_confidence {
-            Status::LowConfidence
-        } else if support_z < p.min_support_z {
-            Status::NoSequenceSupport
-        } else {
-            Status::Accepted
-        };
+        let status = status(p, support, confidence, support_z);
         let candidate = Candidate {
             index: best.place,
             distance: best.distance,

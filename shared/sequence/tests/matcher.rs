@@ -5,6 +5,9 @@ use dejavu_sequence::{Params, SeqError, SequenceMatcher, Status, reference};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+mod common;
+use common::traversal;
+
 fn random_rows(
     rng: &mut ChaCha8Rng,
     frames: usize,
@@ -68,31 +71,6 @@ fn equals_the_brute_force_reference_on_a_growing_single_run() {
         let params = Params { max_velocity, length: 4, ..small_params() };
         assert_same(&run(params, &rows), &reference::decisions(&params, &rows));
     }
-}
-
-/// Distance rows of a query traversal against `places` references where query frame `t` is at
-/// reference position `truth(t)` (None: a place the reference never saw).
-fn traversal(
-    rng: &mut ChaCha8Rng,
-    places: usize,
-    frames: usize,
-    truth: impl Fn(usize) -> Option<usize>,
-) -> Vec<Vec<f32>> {
-    (0..frames)
-        .map(|t| {
-            (0..places)
-                .map(|j| {
-                    let noise: f32 = rng.random_range(0.0..0.3);
-                    match truth(t) {
-                        // A true match is only somewhat closer than chance: single frames are
-                        // often wrong, sequences are not.
-                        Some(r) if r.abs_diff(j) <= 1 => 0.75 + noise,
-                        _ => 0.9 + noise,
-                    }
-                })
-                .collect()
-        })
-        .collect()
 }
 
 fn correct_accepted(

@@ -10,6 +10,9 @@ use dejavu_sequence::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+mod common;
+use common::traversal;
+
 /// The `k` nearest places of a row, as the index gives them (here: exactly).
 fn top_k(row: &[f32], k: usize) -> Vec<(usize, f32)> {
     let mut all: Vec<(usize, f32)> = row.iter().copied().enumerate().collect();
@@ -29,30 +32,6 @@ fn sparse(rows: &[Vec<f32>]) -> Vec<Decision> {
     let mut m = SparseMatcher::new(Params::default()).expect("params");
     rows.iter()
         .map(|r| m.push(r.len(), &top_k(r, SPARSE_CANDIDATES), |j| r[j]).expect("row"))
-        .collect()
-}
-
-/// Distance rows of a query traversal against `places` references where query frame `t` is at
-/// reference position `truth(t)` (None: a place the reference never saw), as tests/matcher.rs
-/// builds them: a true match only somewhat closer than chance.
-fn traversal(
-    rng: &mut ChaCha8Rng,
-    places: usize,
-    frames: usize,
-    truth: impl Fn(usize) -> Option<usize>,
-) -> Vec<Vec<f32>> {
-    (0..frames)
-        .map(|t| {
-            (0..places)
-                .map(|j| {
-                    let noise: f32 = rng.random_range(0.0..0.3);
-                    match truth(t) {
-                        Some(r) if r.abs_diff(j) <= 1 => 0.75 + noise,
-                        _ => 0.9 + noise,
-                    }
-                })
-                .collect()
-        })
         .collect()
 }
 
