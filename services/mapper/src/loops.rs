@@ -75,20 +75,38 @@ impl Engine {
     }
 
     fn push(&mut self, map: &Map, input: &Input<'_>) -> Result<Decision, LoopError> {
+        self.step(map, input, true)
+    }
+
+    /// The decision `push` would give, the state left as it is (the dense matcher's peek
+    /// commits nothing and copies nothing).
+    fn peek(&mut self, map: &Map, input: &Input<'_>) -> Result<Decision, LoopError> {
+        self.step(map, input, false)
+    }
+
+    /// A frame's decision, taken in (`commit`) or only looked at.
+    fn step(&mut self, map: &Map, input: &Input<'_>, commit: bool) -> Result<Decision, LoopError> {
         Ok(match (self, input) {
-            (Engine::Dense(m), Input::Row(row)) => m.push(row)?,
+            (Engine::Dense(m), Input::Row(row)) => {
+                if commit {
+                    m.push(row)?
+                } else {
+                    m.peek(row)?
+                }
+            }
             (Engine::Sparse(m), Input::Candidates { places, candidates, descriptor }) => {
-                m.push(*places, candidates, |j| map.distance_to(descriptor, j).unwrap_or(f32::NAN))?
+                let distance = |j| map.distance_to(descriptor, j).unwrap_or(f32::NAN);
+                if commit {
+                    m.push(*places, candidates, distance)?
+                } else {
+                    m.peek(*places, candidates, distance)?
+                }
             }
             // `SequenceState::feed` builds each engine's own input
             (Engine::Dense(_), Input::Candidates { .. }) | (Engine::Sparse(_), Input::Row(_)) => {
                 unreachable!("a sequence matcher fed another matcher's input")
             }
         })
-    }
-
-    fn peek(&self, map: &Map, input: &Input<'_>) -> Result<Decision, LoopError> {
-        self.clone().push(map, input)
     }
 }
 
