@@ -163,14 +163,14 @@ pub enum MapError {
     /// A record of another session than the map's last one (a session's records are
     /// contiguous).
     #[error(
-        "seq {seq} belongs to session {session}, but the map's newest session is {current}: records are appended to the newest session only"
+        "seq {seq} belongs to session {session}, but the map's open session is {current}: records are appended to the open session only"
     )]
     WrongSession {
         /// The record's seq.
         seq: u64,
         /// Its session id.
         session: u32,
-        /// The map's newest session's id (`u32::MAX`: the map has none).
+        /// The id of the map's open session, the one it ends with (`u32::MAX`: none).
         current: u32,
     },
 }
@@ -394,8 +394,8 @@ impl Map {
         Ok(self.sessions.last().unwrap_or_else(|| unreachable!("just pushed")))
     }
 
-    /// Checks that `s` may follow the map's newest session: the following id, a valid name not
-    /// in the map, a first seq above the map's last.
+    /// Checks that `s` may follow the map's open session (the one it ends with): the following
+    /// id, a valid name not in the map, a first seq above the map's last.
     pub fn check_session(&self, s: &Session) -> Result<(), MapError> {
         validate_session_name(&s.name)?;
         let bad = |reason: String| MapError::BadSession { id: s.id, name: s.name.clone(), reason };
