@@ -4,7 +4,7 @@
 
 use dejavu_dataset::GroundTruth;
 use dejavu_index::Neighbour;
-use dejavu_sequence::{Decision, KeyframeRule, Params, SequenceMatcher};
+use dejavu_sequence::{Decision, KeyframeRule, Lookahead, Params, SequenceMatcher};
 use ndarray::{Array2, ArrayView2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -157,7 +157,8 @@ pub fn kept_rows(rows: &[Vec<f32>], kept: &[usize]) -> Vec<Vec<f32>> {
 /// back to the original places. A single run (`single_run`: frame `i` is place `i`) feeds the
 /// matcher the kept frames and decides the others without taking them in
 /// (`SequenceMatcher::peek`), as the mapper does; two runs feed every query (only the
-/// reference traversal is thinned).
+/// reference traversal is thinned). With `params.lookahead` each frame is decided that many
+/// moving frames late ([`Lookahead`]), an accepted closure linking its places then.
 pub fn keyframe_decisions(
     what: &str,
     params: &Params,
@@ -170,12 +171,13 @@ pub fn keyframe_decisions(
         message: e.to_string(),
     };
     let mut m = SequenceMatcher::new(*params).map_err(err)?;
+    let mut lookahead = Lookahead::new(params.lookahead);
+    let mut distance = |&(i, _): &(usize, bool), place: usize| rows[i][place];
     let mut next = kept.iter().peekable();
-    rows.iter()
-        .enumerate()
-        .map(|(i, r)| {
-            let stored = !single_run || next.next_if(|&&k| k == i).is_some();
-            let mut d = if stored { m.push(r) } else { m.peek(r) }.map_err(err)?;
+    let mut out = Vec::with_capacity(rows.len());
+    let mut done = Vec::new();
+    let mut take = |m: &mut SequenceMatcher, done: &mut Vec<((usize, bool), Decision)>| {
+        for ((i, stored), mut d) in done.drain(..) {
             if let Some(c) = d.accepted().filter(|_| single_run && stored) {
                 // the matcher's place of frame i is its position among the kept frames
                 let at = kept.partition_point(|&k| k < i);
@@ -184,9 +186,18 @@ pub fn keyframe_decisions(
             if let Some(c) = d.best.as_mut() {
                 c.index = kept.get(c.index).copied().unwrap_or(c.index);
             }
-            Ok(d)
-        })
-        .collect()
+            out.push(d);
+        }
+    };
+    for (i, r) in rows.iter().enumerate() {
+        let stored = !single_run || next.next_if(|&&k| k == i).is_some();
+        let d = if stored { m.push(r) } else { m.peek(r) }.map_err(err)?;
+        lookahead.record((i, stored), d, r.len(), stored, &mut distance, &mut done);
+        take(&mut m, &mut done);
+    }
+    lookahead.flush(&mut distance, &mut done);
+    take(&mut m, &mut done);
+    Ok(out)
 }
 
 /// [`single_from_rows`] over rows restricted to the kept places, indices mapped back.

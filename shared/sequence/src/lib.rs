@@ -21,6 +21,8 @@
 //!   earlier laps at the same spot stay out of the null;
 //! - a frame that repeats the last moving one (the robot stands still) takes its decision and
 //!   moves no line, so stops cost nothing;
+//! - with a look-ahead ([`Lookahead`], `Params::lookahead`) a frame is decided a few frames
+//!   late, placed by the best line then, which covers it from both sides;
 //! - [`keyframes`] decides which frames become places of the map at all: a frame is stored only
 //!   when it differs enough from the last stored place, so a robot that stands still adds
 //!   nothing (docs/algorithms/keyframes.md).
@@ -34,6 +36,7 @@ pub mod calibrate;
 mod hypotheses;
 pub mod keyframes;
 mod lines;
+mod lookahead;
 mod matcher;
 mod params;
 mod pool;
@@ -44,6 +47,7 @@ mod windows;
 
 pub use calibrate::{Candidate, Decision, Status};
 pub use keyframes::{KeyframeRule, Keyframes};
+pub use lookahead::Lookahead;
 pub use matcher::{SeqError, SequenceMatcher};
 pub use params::{MAX_LENGTH, MAX_LINES, MAX_VELOCITY, ParamError, Params};
 pub use sparse::{SPARSE_CANDIDATES, SparseError, SparseMatcher};

@@ -54,6 +54,10 @@ pub struct Params {
     /// stands still or the camera repeated a frame. It takes that frame's decision and moves
     /// no line. 0 turns the test off.
     pub stationary_ratio: f64,
+    /// Decision latency, in frames that move the lines: a frame is decided once the lines have
+    /// moved this many frames past it, placed where the best line then passes it
+    /// ([`Lookahead`](crate::Lookahead)). 0 decides each frame at once (causal).
+    pub lookahead: usize,
 }
 
 impl Default for Params {
@@ -70,6 +74,7 @@ impl Default for Params {
             neighbourhood: 20,
             min_null: 20,
             stationary_ratio: 0.1,
+            lookahead: 0,
         }
     }
 }
@@ -134,6 +139,9 @@ impl Params {
                 self.stationary_ratio.to_string(),
                 "must be a number in [0, 1)",
             );
+        }
+        if self.lookahead > MAX_LENGTH {
+            return err("lookahead", self.lookahead.to_string(), "must be 0..=10000 frames");
         }
         Ok(())
     }

@@ -1,7 +1,7 @@
 //! The matcher against its brute-force reference, and its behaviour on synthetic traversals
 //! whose true matches are known.
 
-use dejavu_sequence::{Params, SeqError, SequenceMatcher, Status, reference};
+use dejavu_sequence::{Lookahead, Params, SeqError, SequenceMatcher, Status, reference};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -205,6 +205,7 @@ fn bad_rows_and_settings_are_refused_naming_what_is_wrong() {
         (Params { min_null: 1, ..Params::default() }, "min_null"),
         (Params { stationary_ratio: 1.0, ..Params::default() }, "stationary_ratio"),
         (Params { stationary_ratio: f64::NAN, ..Params::default() }, "stationary_ratio"),
+        (Params { lookahead: 10_001, ..Params::default() }, "lookahead"),
     ] {
         let e = SequenceMatcher::new(p).expect_err(key);
         assert!(e.to_string().contains(key), "{e}");
@@ -303,4 +304,40 @@ fn a_peek_decides_as_a_push_would_and_leaves_the_state_as_it_was() {
     assert_eq!(looked.peek(&short).expect("row"), looked.clone().push(&short).expect("row"));
     let next = grown(rows.len() - 1);
     assert_eq!(looked.push(&next).expect("row"), plain.push(&next).expect("row"));
+}
+
+/// [`run`] with `params.lookahead`: each frame's decision as [`Lookahead`] makes it.
+fn run_lookahead(params: Params, rows: &[Vec<f32>]) -> Vec<dejavu_sequence::Decision> {
+    let mut m = SequenceMatcher::new(params).expect("params");
+    let mut la = Lookahead::new(params.lookahead);
+    let (mut out, mut dist) = (Vec::new(), |&t: &usize, j: usize| rows[t][j]);
+    for (t, r) in rows.iter().enumerate() {
+        la.record(t, m.push(r).expect("row"), r.len(), true, &mut dist, &mut out);
+    }
+    la.flush(&mut dist, &mut out);
+    assert!(out.iter().enumerate().all(|(t, (tok, d))| *tok == t && d.frame == t as u64));
+    out.into_iter().map(|(_, d)| d).collect()
+}
+
+#[test]
+fn a_lookahead_places_the_frames_after_a_change_of_speed_where_the_causal_line_lags() {
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    // same speed for 60 frames, then double speed
+    let truth = |t: usize| Some(if t < 60 { 100 + t } else { 160 + 2 * (t - 60) });
+    let rows = traversal(&mut rng, 500, 120, truth);
+    let exact = |d: &[dejavu_sequence::Decision]| {
+        let on = |d: &&dejavu_sequence::Decision| {
+            d.accepted().is_some_and(|c| truth(d.frame as usize).unwrap().abs_diff(c.index) <= 1)
+        };
+        d[60..90].iter().filter(on).count()
+    };
+    let causal = run(Params::default(), &rows);
+    let ahead = run_lookahead(Params { lookahead: 10, ..Params::default() }, &rows);
+    let (right, wrong) = correct_accepted(&ahead, truth);
+    assert_eq!(wrong, 0, "false closures with the look-ahead");
+    assert!(right >= 100, "only {right} of 120 frames closed with the look-ahead");
+    let (c, a) = (exact(&causal), exact(&ahead));
+    eprintln!("frames 60-89 placed within one place: causal {c}, look-ahead {a}");
+    assert!(a > c, "look-ahead {a} frames within one place, causal {c}");
+    assert_eq!(run_lookahead(Params::default(), &rows), causal, "lookahead 0 is causal");
 }

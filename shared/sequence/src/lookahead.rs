@@ -1,0 +1,236 @@
+//! A bounded look-ahead ([`Params::lookahead`](crate::Params::lookahead)): a frame's decision
+//! is made once the lines have moved `lookahead` frames past it, from the best line then,
+//! traced back to the frame.
+//!
+//! A line's evidence lies behind its end, so the place a causal decision names (the line's
+//! end) trails the true one wherever the speed changed within the line, and a frame at a
+//! loop's start has almost no line behind it. `lookahead` frames later the best line covers the
+//! frame from both sides: its place for the frame is `index - velocity · k` (k the line moves
+//! since the frame), and its score and confidence are those of the longer line. A frame the
+//! best line does not reach (a line begun after it, or traced back out of the frame's row)
+//! keeps its own causal decision. Decisions come out in frame order, `lookahead` moving frames
+//! late: that is the decision latency (docs/algorithms/sequence.md, Look-ahead).
+
+use std::collections::VecDeque;
+
+use crate::calibrate::Decision;
+
+/// A frame waiting for its decision.
+#[derive(Debug, Clone)]
+struct Waiting<T> {
+    token: T,
+    /// Its causal decision: the final one when the later line does not reach it.
+    causal: Decision,
+    /// Line moves up to and including this frame's position.
+    at: u64,
+    /// Places of its row: a traced-back place must be one of them.
+    places: usize,
+}
+
+/// Frames whose decisions wait for `lookahead` line moves, each with the caller's token (a
+/// frame's header, its seq). With `lookahead` 0 every decision is final at once, unchanged.
+#[derive(Debug, Clone)]
+pub struct Lookahead<T> {
+    frames: u64,
+    /// Line moves so far: stored frames that moved the lines (not stationary).
+    moves: u64,
+    /// The decision of the last frame that moved the lines.
+    latest: Option<Decision>,
+    waiting: VecDeque<Waiting<T>>,
+}
+
+impl<T> Lookahead<T> {
+    /// A look-ahead of `frames` line moves.
+    pub fn new(frames: usize) -> Self {
+        Lookahead { frames: frames as u64, moves: 0, latest: None, waiting: VecDeque::new() }
+    }
+
+    /// Frames waiting for their decision (at most `lookahead` + the stationary and not stored
+    /// frames among them).
+    pub fn waiting(&self) -> usize {
+        self.waiting.len()
+    }
+
+    /// Takes a frame's causal decision (`SequenceMatcher::push`, or `peek` for a frame not
+    /// stored: `stored` false) and the length of its distance row, and appends to `out` every
+    /// frame whose decision is final now, oldest first. `distance(token, place)` gives a
+    /// frame's raw distance to a place, for a decision traced back to another place than its
+    /// own row's best. Only stored frames move the look-ahead (a restart replays those alone).
+    pub fn record(
+        &mut self,
+        token: T,
+        causal: Decision,
+        places: usize,
+        stored: bool,
+        distance: &mut impl FnMut(&T, usize) -> f32,
+        out: &mut Vec<(T, Decision)>,
+    ) {
+        let moved = !causal.stationary;
+        if self.frames == 0 {
+            out.push((token, causal));
+            return;
+        }
+        let at = self.moves + u64::from(moved);
+        if stored && moved {
+            self.moves += 1;
+            self.latest = Some(causal);
+        }
+        self.waiting.push_back(Waiting { token, causal, at, places });
+        while self.waiting.front().is_some_and(|w| self.moves >= w.at + self.frames) {
+            let w = self.waiting.pop_front().expect("front checked");
+            out.push(self.decide(w, distance));
+        }
+    }
+
+    /// Decides every waiting frame with the lines as they are (at the end of a traversal, before
+    /// [`SequenceMatcher::reset`](crate::SequenceMatcher::reset) or a stop), oldest first, and
+    /// forgets the lines' moves.
+    pub fn flush(
+        &mut self,
+        distance: &mut impl FnMut(&T, usize) -> f32,
+        out: &mut Vec<(T, Decision)>,
+    ) {
+        while let Some(w) = self.waiting.pop_front() {
+            out.push(self.decide(w, distance));
+        }
+        self.moves = 0;
+        self.latest = None;
+    }
+
+    /// A waiting frame's decision from the latest line, traced back `moves - at` moves.
+    fn decide(&self, w: Waiting<T>, distance: &mut impl FnMut(&T, usize) -> f32) -> (T, Decision) {
+        let k = self.moves.saturating_sub(w.at);
+        let traced = self.latest.filter(|_| k > 0).and_then(|now| {
+            let c = now.best?;
+            if u64::from(c.length) <= k {
+                return None; // the line began after the frame
+            }
+            let place = (c.index as f64 - f64::from(c.velocity) * k as f64).round();
+            if !(0.0..w.places as f64).contains(&place) {
+                return None;
+            }
+            let index = place as usize;
+            let best = crate::Candidate { index, distance: distance(&w.token, index), ..c };
+            Some(Decision { frame: w.causal.frame, best: Some(best), ..now })
+        });
+        let mut d = traced.unwrap_or(w.causal);
+        d.stationary = w.causal.stationary;
+        (w.token, d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Candidate, Status};
+
+    fn decision(frame: u64, index: usize, velocity: f32, length: u32) -> Decision {
+        Decision {
+            frame,
+            status: Status::Accepted,
+            best: Some(Candidate {
+                index,
+                distance: 0.0,
+                score: -1.0,
+                z: 5.0,
+                log_expected_false: -10.0 - frame as f64,
+                confidence: 1.0,
+                support_z: 3.0,
+                velocity,
+                length,
+            }),
+            stationary: false,
+        }
+    }
+
+    fn run(lookahead: usize, frames: &[(Decision, bool)]) -> Vec<(u64, Decision)> {
+        let mut la = Lookahead::new(lookahead);
+        let mut out = Vec::new();
+        let mut dist = |t: &u64, p: usize| (*t * 1000 + p as u64) as f32;
+        for (d, stored) in frames {
+            la.record(d.frame, *d, 50, *stored, &mut dist, &mut out);
+        }
+        la.flush(&mut dist, &mut out);
+        out
+    }
+
+    #[test]
+    fn no_lookahead_passes_every_decision_through_at_once() {
+        let mut la = Lookahead::new(0);
+        let mut out = Vec::new();
+        la.record(7u64, decision(7, 3, 1.0, 4), 10, true, &mut |_, _| f32::NAN, &mut out);
+        assert_eq!(out, vec![(7, decision(7, 3, 1.0, 4))]);
+        assert_eq!(la.waiting(), 0);
+    }
+
+    #[test]
+    fn a_frame_is_placed_on_the_line_found_lookahead_moves_later() {
+        // frames 0..6 on a line of velocity 2 from place 0; frames 0 and 1 each, alone, best
+        // at a wrong place (40, 41)
+        let frames: Vec<(Decision, bool)> = (0..6)
+            .map(|t| {
+                let own = if t < 2 { 40 + t as usize } else { 2 * t as usize };
+                (decision(t, own, 2.0, t as u32 + 1), true)
+            })
+            .collect();
+        let out = run(2, &frames);
+        let places: Vec<usize> = out.iter().map(|(_, d)| d.best.unwrap().index).collect();
+        assert_eq!(places, vec![0, 2, 4, 6, 8, 10], "traced back along the line");
+        assert!(out.iter().enumerate().all(|(t, (tok, d))| *tok == t as u64 && d.frame == *tok));
+        // frame 1, decided at frame 3: the latest line's score, its own distance to place 2
+        let (_, d1) = out[1];
+        assert_eq!(d1.best.unwrap().log_expected_false, -13.0);
+        assert_eq!(d1.best.unwrap().distance, 1002.0);
+    }
+
+    #[test]
+    fn a_frame_the_later_line_does_not_reach_keeps_its_own_decision() {
+        // frame 0's own decision; from frame 1 on a new line begins (length 1, 2, 3)
+        let mut frames = vec![(decision(0, 30, 1.0, 9), true)];
+        frames.extend((1..4).map(|t| (decision(t, t as usize, 1.0, t as u32), true)));
+        let out = run(2, &frames);
+        assert_eq!(out[0].1, decision(0, 30, 1.0, 9), "line of frame 2 began after frame 0");
+        assert_eq!(out[1].1.best.unwrap().index, 1, "frame 1 traced back from frame 3");
+    }
+
+    #[test]
+    fn stationary_and_unstored_frames_wait_without_moving_the_lines() {
+        let mut stop = decision(1, 1, 1.0, 2);
+        stop.stationary = true;
+        let frames = vec![
+            (decision(0, 0, 1.0, 1), true),
+            (stop, true),
+            (decision(2, 1, 1.0, 2), false), // a peek: at the next stored frame's position
+            (decision(3, 1, 1.0, 2), true),
+            (decision(4, 2, 1.0, 3), true),
+            (decision(5, 3, 1.0, 4), true),
+        ];
+        let mut la = Lookahead::new(2);
+        let mut out = Vec::new();
+        let mut dist = |_: &u64, _: usize| 0.5;
+        for (d, stored) in &frames[..4] {
+            la.record(d.frame, *d, 50, *stored, &mut dist, &mut out);
+        }
+        assert!(out.is_empty(), "two moves so far: nothing is two moves old");
+        la.record(4, frames[4].0, 50, true, &mut dist, &mut out);
+        let toks: Vec<u64> = out.iter().map(|(t, _)| *t).collect();
+        assert_eq!(toks, vec![0, 1], "the stop sits at frame 0's position");
+        assert!(out[1].1.stationary);
+        assert_eq!(out[1].1.best.unwrap().index, 0);
+        la.record(5, frames[5].0, 50, true, &mut dist, &mut out);
+        let toks: Vec<u64> = out.iter().map(|(t, _)| *t).collect();
+        assert_eq!(toks, vec![0, 1, 2, 3], "the peek sits at the next stored frame's position");
+        assert_eq!(la.waiting(), 2);
+    }
+
+    #[test]
+    fn a_place_traced_out_of_the_frames_row_keeps_its_own_decision() {
+        let mut la = Lookahead::new(1);
+        let mut out = Vec::new();
+        let mut dist = |_: &u64, _: usize| 0.5;
+        la.record(0u64, decision(0, 3, 1.0, 5), 5, true, &mut dist, &mut out);
+        // velocity 0.5 traces frame 0 to place 6 - 0.5 = 5.5 -> 6, not a place of its 5
+        la.record(1u64, decision(1, 6, 0.5, 6), 7, true, &mut dist, &mut out);
+        assert_eq!(out, vec![(0, decision(0, 3, 1.0, 5))]);
+    }
+}
