@@ -197,7 +197,7 @@ mod tests {
     fn stationary_and_unstored_frames_wait_without_moving_the_lines() {
         let mut stop = decision(1, 1, 1.0, 2);
         stop.stationary = true;
-        let frames = vec![
+        let frames = [
             (decision(0, 0, 1.0, 1), true),
             (stop, true),
             (decision(2, 1, 1.0, 2), false), // a peek: at the next stored frame's position
