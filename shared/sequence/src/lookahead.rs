@@ -25,6 +25,8 @@ struct Waiting<T> {
     at: u64,
     /// Places of its row: a traced-back place must be one of them.
     places: usize,
+    /// Frames recorded before it.
+    arrived: u64,
 }
 
 /// Frames whose decisions wait for `lookahead` line moves, each with the caller's token (a
@@ -34,6 +36,8 @@ pub struct Lookahead<T> {
     frames: u64,
     /// Line moves so far: stored frames that moved the lines (not stationary).
     moves: u64,
+    /// Frames recorded so far, of every kind.
+    arrivals: u64,
     /// The decision of the last frame that moved the lines.
     latest: Option<Decision>,
     waiting: VecDeque<Waiting<T>>,
@@ -42,18 +46,20 @@ pub struct Lookahead<T> {
 impl<T> Lookahead<T> {
     /// A look-ahead of `frames` line moves.
     pub fn new(frames: usize) -> Self {
-        Lookahead { frames: frames as u64, moves: 0, latest: None, waiting: VecDeque::new() }
+        let frames = frames as u64;
+        Lookahead { frames, moves: 0, arrivals: 0, latest: None, waiting: VecDeque::new() }
     }
 
-    /// Frames waiting for their decision (at most `lookahead` + the stationary and not stored
-    /// frames among them).
+    /// Frames waiting for their decision (fewer than `2 · lookahead`).
     pub fn waiting(&self) -> usize {
         self.waiting.len()
     }
 
     /// Takes a frame's causal decision (`SequenceMatcher::push`, or `peek` for a frame not
     /// stored: `stored` false) and the length of its distance row, and appends to `out` every
-    /// frame whose decision is final now, oldest first. `distance(token, place)` gives a
+    /// frame whose decision is final now, oldest first: the lines moved `lookahead` frames past
+    /// it, or `2 · lookahead` frames of any kind came after it (a robot that stops waits no
+    /// longer, and a frame traced back fewer moves is placed as far as the line reaches). `distance(token, place)` gives a
     /// frame's raw distance to a place, for a decision traced back to another place than its
     /// own row's best. Only stored frames move the look-ahead (a restart replays those alone).
     pub fn record(
@@ -75,8 +81,11 @@ impl<T> Lookahead<T> {
             self.moves += 1;
             self.latest = Some(causal);
         }
-        self.waiting.push_back(Waiting { token, causal, at, places });
-        while self.waiting.front().is_some_and(|w| self.moves >= w.at + self.frames) {
+        self.waiting.push_back(Waiting { token, causal, at, places, arrived: self.arrivals });
+        self.arrivals += 1;
+        while self.waiting.front().is_some_and(|w| {
+            self.moves >= w.at + self.frames || self.arrivals >= w.arrived + 2 * self.frames
+        }) {
             let w = self.waiting.pop_front().expect("front checked");
             out.push(self.decide(w, distance));
         }
@@ -94,6 +103,7 @@ impl<T> Lookahead<T> {
             out.push(self.decide(w, distance));
         }
         self.moves = 0;
+        self.arrivals = 0;
         self.latest = None;
     }
 
@@ -204,23 +214,40 @@ mod tests {
             (decision(3, 1, 1.0, 2), true),
             (decision(4, 2, 1.0, 3), true),
             (decision(5, 3, 1.0, 4), true),
+            (decision(6, 4, 1.0, 5), true),
         ];
-        let mut la = Lookahead::new(2);
+        let mut la = Lookahead::new(3);
         let mut out = Vec::new();
         let mut dist = |_: &u64, _: usize| 0.5;
-        for (d, stored) in &frames[..4] {
+        for (d, stored) in &frames[..5] {
             la.record(d.frame, *d, 50, *stored, &mut dist, &mut out);
         }
-        assert!(out.is_empty(), "two moves so far: nothing is two moves old");
-        la.record(4, frames[4].0, 50, true, &mut dist, &mut out);
+        assert!(out.is_empty(), "three moves so far: frame 0 is two moves old");
+        la.record(5, frames[5].0, 50, true, &mut dist, &mut out);
         let toks: Vec<u64> = out.iter().map(|(t, _)| *t).collect();
         assert_eq!(toks, vec![0, 1], "the stop sits at frame 0's position");
         assert!(out[1].1.stationary);
         assert_eq!(out[1].1.best.unwrap().index, 0);
-        la.record(5, frames[5].0, 50, true, &mut dist, &mut out);
+        la.record(6, frames[6].0, 50, true, &mut dist, &mut out);
         let toks: Vec<u64> = out.iter().map(|(t, _)| *t).collect();
         assert_eq!(toks, vec![0, 1, 2, 3], "the peek sits at the next stored frame's position");
-        assert_eq!(la.waiting(), 2);
+        assert_eq!(la.waiting(), 3);
+    }
+
+    #[test]
+    fn a_robot_that_stops_waits_twice_the_lookahead_in_frames_at_most() {
+        let mut la = Lookahead::new(2);
+        let mut out = Vec::new();
+        let mut dist = |_: &u64, _: usize| 0.5;
+        la.record(0u64, decision(0, 7, 1.0, 9), 50, true, &mut dist, &mut out);
+        let mut stop = decision(0, 7, 1.0, 9);
+        stop.stationary = true;
+        for t in 1..4 {
+            la.record(t, Decision { frame: t, ..stop }, 50, true, &mut dist, &mut out);
+        }
+        assert_eq!(out.len(), 1, "four frames came: frame 0 is decided, with no move");
+        assert_eq!(out[0], (0, decision(0, 7, 1.0, 9)));
+        assert_eq!(la.waiting(), 3);
     }
 
     #[test]
