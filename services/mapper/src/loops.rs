@@ -28,7 +28,8 @@ use dejavu_config::{MapperConfig, MatcherKind, SequenceMatcherKind};
 use dejavu_index::{Link, Map, MapError};
 use dejavu_protocol::{LoopClosure, NO_SEQ, NO_SESSION, PROTOCOL_VERSION, decision, matcher};
 use dejavu_sequence::{
-    Decision, SPARSE_CANDIDATES, SeqError, SequenceMatcher, SparseError, SparseMatcher, Status,
+    Decision, Lookahead, SPARSE_CANDIDATES, SeqError, SequenceMatcher, SparseError, SparseMatcher,
+    Status,
 };
 
 /// Frames replayed per pass over the map when the state is rebuilt.
@@ -118,9 +119,19 @@ pub enum Rule {
     Sequence(Box<SequenceState>),
 }
 
+/// A frame whose decision waits for the look-ahead (`mapper.sequence.lookahead`).
+#[derive(Debug, Clone)]
+struct Waiter {
+    seq: u64,
+    /// The descriptor of a frame that is not stored; `None` for a stored one.
+    unstored: Option<Vec<f32>>,
+}
+
 /// The sequence matcher's state in the mapper.
 pub struct SequenceState {
     matcher: Engine,
+    /// Frames decided, waiting for `lookahead` frames more (all decided at once with 0).
+    lookahead: Lookahead<Waiter>,
     /// The seq of the last frame fed to the matcher.
     last_fed: Option<u64>,
     /// The session of the last frame fed: a frame of another session starts the matcher's
@@ -156,6 +167,7 @@ impl Rule {
                         Engine::Sparse(Box::new(SparseMatcher::new(cfg.sequence)?))
                     }
                 },
+                lookahead: Lookahead::new(cfg.sequence.lookahead),
                 last_fed: None,
                 last_session: None,
                 recent: VecDeque::new(),
@@ -204,8 +216,8 @@ impl Rule {
             }
             Ok::<_, LoopError>(())
         })();
-        st.stored = Vec::new();
-        st.decided_to = None;
+        // the replay's last frames may still wait for their look-ahead: they keep the file's
+        // links too when they are decided (every later frame is after the file's last link)
         replayed?;
         Ok((seqs.len(), links.len()))
     }
@@ -221,9 +233,13 @@ impl Rule {
         }
     }
 
-    /// The decision of each frame in `frames` (arrival order), without the stamps of its
-    /// header (`query_stamp_ns`, `frame_sent_ns`, `sent_ns`, `layer`: the caller's). `None` for
-    /// a duplicate the sequence matcher decided before its remembered window (not fed again).
+    /// The decisions final now, without the stamps of their frames' headers (`query_stamp_ns`,
+    /// `frame_sent_ns`, `sent_ns`, `layer`: the caller's), in the order to publish them: one per
+    /// frame of `frames` (arrival order) with the single-frame rule and the sequence matcher's
+    /// default `lookahead` 0; with a look-ahead, those of the frames (of this call or earlier
+    /// ones) whose look-ahead came, seq increasing, the others waiting ([`Rule::waiting`]). A
+    /// duplicate the sequence matcher decided gets its remembered decision; one decided before
+    /// the remembered window, or still waiting, gets none here (it is not fed again).
     /// A frame not stored (not a keyframe) is decided against the map as it stands: the
     /// single-frame rule takes its nearest older place, the sequence matcher the decision it
     /// would give the frame without taking it in (`SequenceMatcher::peek`), so the matcher's
@@ -233,7 +249,7 @@ impl Rule {
         map: &Map,
         frames: &[Frame<'_>],
         exclude_window: u64,
-    ) -> Result<Vec<Option<LoopClosure>>, LoopError> {
+    ) -> Result<Vec<LoopClosure>, LoopError> {
         match self {
             Rule::Single { threshold } => {
                 let stored: Vec<u64> =
@@ -249,7 +265,7 @@ impl Rule {
                             None => nearest.next().flatten(),
                             Some(_) => rows.next().and_then(|r| nearest_in(map, &r)),
                         };
-                        Some(single(map, f.seq, m, *threshold))
+                        single(map, f.seq, m, *threshold)
                     })
                     .collect())
             }
@@ -259,14 +275,37 @@ impl Rule {
                     .copied()
                     .filter(|f| f.unstored.is_some() || st.last_fed.is_none_or(|l| f.seq > l))
                     .collect();
-                let mut decided = st.feed(map, &fresh, exclude_window)?.into_iter().peekable();
-                Ok(frames
-                    .iter()
-                    .map(|f| match decided.peek() {
-                        Some(c) if c.query_seq == f.seq => decided.next(),
-                        _ => st.remembered(f.seq),
-                    })
-                    .collect())
+                let mut out = Vec::with_capacity(frames.len());
+                for f in frames.iter().filter(|f| f.unstored.is_none()) {
+                    if st.last_fed.is_some_and(|l| f.seq <= l)
+                        && let Some(c) = st.remembered(f.seq)
+                    {
+                        out.push(c);
+                    }
+                }
+                out.extend(st.feed(map, &fresh, exclude_window)?);
+                Ok(out)
+            }
+        }
+    }
+
+    /// The seqs of the frames whose decision waits for the look-ahead, oldest first.
+    pub fn waiting(&self) -> Vec<u64> {
+        match self {
+            Rule::Single { .. } => Vec::new(),
+            Rule::Sequence(st) => st.lookahead.waiting_tokens().map(|w| w.seq).collect(),
+        }
+    }
+
+    /// Decides every frame still waiting for its look-ahead with the lines as they are (the
+    /// mapper stops): their decisions, seq increasing, their links for [`Rule::take_links`].
+    pub fn flush(&mut self, map: &Map) -> Vec<LoopClosure> {
+        match self {
+            Rule::Single { .. } => Vec::new(),
+            Rule::Sequence(st) => {
+                let mut out = Vec::new();
+                st.flush(map, &mut out);
+                out
             }
         }
     }
@@ -339,50 +378,97 @@ impl SequenceState {
         for (f, row) in frames.iter().zip(&inputs) {
             let seq = f.seq;
             let session = map.session_of(seq).map(|s| s.id);
+            let other_session = self.last_session.is_some() && session != self.last_session;
+            if other_session {
+                // the session before ends: its frames waiting are decided with its lines
+                self.flush(map, &mut out);
+            }
+            let places = match row {
+                Input::Row(r) => r.len(),
+                Input::Candidates { places, .. } => *places,
+            };
             if f.unstored.is_some() {
                 // decided as the next frame would be; the state does not move
-                let d = if self.last_session.is_some() && session != self.last_session {
+                let d = if other_session {
                     let mut fresh = self.matcher.clone();
                     fresh.reset();
                     fresh.push(map, row)?
                 } else {
                     self.matcher.peek(map, row)?
                 };
-                out.push(sequence(map, seq, &d));
+                let w = Waiter { seq, unstored: f.unstored.map(<[f32]>::to_vec) };
+                self.record(map, w, d, places, false, &mut out);
                 continue;
             }
-            if self.last_session.is_some() && session != self.last_session {
+            if other_session {
                 self.matcher.reset();
             }
             self.last_session = session;
             let d = self.matcher.push(map, row)?;
-            if self.decided_to.is_some_and(|last| seq <= last) {
-                // replayed, and decided before the restart: its links are in the map file
-                while let Some(l) = self.stored.get(self.stored_next).copied() {
-                    if l.seq > seq {
-                        break;
-                    }
-                    self.link(map, l);
-                    self.stored_next += 1;
-                }
-            } else if let Some(c) = d.accepted()
-                && let Some(to) = map.record_at(c.index)
-            {
-                // an accepted closure between two of the map's places: the matcher's rows are
-                // the map's insertion indices, and the stored frame is one of them
-                let link = Link { seq, to: to.seq };
-                self.link(map, link);
-                self.unsaved.push(link);
-            }
             self.last_fed = Some(seq);
-            let c = sequence(map, seq, &d);
-            if self.recent.len() == self.keep {
-                self.recent.pop_front();
-            }
-            self.recent.push_back(c);
-            out.push(c);
+            self.record(map, Waiter { seq, unstored: None }, d, places, true, &mut out);
         }
         Ok(out)
+    }
+
+    /// Hands a frame's causal decision to the look-ahead and finishes every decision final now.
+    fn record(
+        &mut self,
+        map: &Map,
+        w: Waiter,
+        d: Decision,
+        places: usize,
+        stored: bool,
+        out: &mut Vec<LoopClosure>,
+    ) {
+        let mut done = Vec::new();
+        self.lookahead.record(w, d, places, stored, &mut distance_of(map), &mut done);
+        for (w, d) in done {
+            out.push(self.finish(map, &w, &d));
+        }
+    }
+
+    /// Decides every frame waiting for its look-ahead with the lines as they are.
+    fn flush(&mut self, map: &Map, out: &mut Vec<LoopClosure>) {
+        let mut done = Vec::new();
+        self.lookahead.flush(&mut distance_of(map), &mut done);
+        for (w, d) in done {
+            out.push(self.finish(map, &w, &d));
+        }
+    }
+
+    /// A final decision: a stored frame's accepted closure links its places (the map file's
+    /// link, for a replayed frame decided before the restart), and is remembered for the
+    /// duplicates.
+    fn finish(&mut self, map: &Map, w: &Waiter, d: &Decision) -> LoopClosure {
+        let seq = w.seq;
+        let c = sequence(map, seq, d);
+        if w.unstored.is_some() {
+            return c;
+        }
+        if self.decided_to.is_some_and(|last| seq <= last) {
+            // replayed, and decided before the restart: its links are in the map file
+            while let Some(l) = self.stored.get(self.stored_next).copied() {
+                if l.seq > seq {
+                    break;
+                }
+                self.link(map, l);
+                self.stored_next += 1;
+            }
+        } else if let Some(a) = d.accepted()
+            && let Some(to) = map.record_at(a.index)
+        {
+            // an accepted closure between two of the map's places: the matcher's rows are
+            // the map's insertion indices, and the stored frame is one of them
+            let link = Link { seq, to: to.seq };
+            self.link(map, link);
+            self.unsaved.push(link);
+        }
+        if self.recent.len() == self.keep {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(c);
+        c
     }
 
     /// Links the places of `l` in the matcher (a link to a place the map lacks is skipped: the
@@ -397,6 +483,14 @@ impl SequenceState {
     fn remembered(&self, seq: u64) -> Option<LoopClosure> {
         let i = self.recent.binary_search_by_key(&seq, |c| c.query_seq).ok()?;
         self.recent.get(i).copied()
+    }
+}
+
+/// A waiting frame's exact distance to a place of the map (its descriptor, or the stored one).
+fn distance_of(map: &Map) -> impl FnMut(&Waiter, usize) -> f32 + '_ {
+    |w, place| {
+        let own = w.unstored.as_deref().or_else(|| map.get(w.seq).map(|r| r.descriptor));
+        own.and_then(|d| map.distance_to(d, place)).unwrap_or(f32::NAN)
     }
 }
 
@@ -525,11 +619,7 @@ mod tests {
     }
 
     fn all(rule: &mut Rule, map: &Map, seqs: &[u64]) -> Vec<LoopClosure> {
-        rule.decide(map, &stored(seqs), 5)
-            .expect("decide")
-            .into_iter()
-            .map(|c| c.expect("known"))
-            .collect()
+        rule.decide(map, &stored(seqs), 5).expect("decide")
     }
 
     #[test]
@@ -625,12 +715,7 @@ mod tests {
         let w = 108; // more than a session: inside one, nothing may be matched
         let seqs: Vec<u64> = (0..120).collect();
         let mut rule = Rule::new(&cfg("sequence"), 256).expect("rule");
-        let got: Vec<LoopClosure> = rule
-            .decide(&map, &stored(&seqs), w)
-            .expect("decide")
-            .into_iter()
-            .map(|c| c.expect("known"))
-            .collect();
+        let got: Vec<LoopClosure> = rule.decide(&map, &stored(&seqs), w).expect("decide");
         assert!(got[..60].iter().all(|c| c.status == decision::INSIDE_EXCLUSION_WINDOW));
         let closed: Vec<&LoopClosure> = got[60..].iter().filter(|c| c.is_accepted()).collect();
         assert!(closed.len() >= 30, "b closes on a: {} of 60", closed.len());
@@ -649,12 +734,10 @@ mod tests {
         // the single-frame rule sees the whole older session too
         let mut single = Rule::new(&cfg("single"), 8).expect("rule");
         let s = single.decide(&map, &stored(&[59, 60]), w).expect("decide");
-        assert_eq!(s[0].map(|c| c.status), Some(decision::INSIDE_EXCLUSION_WINDOW));
-        assert_eq!(s[1].map(|c| c.match_seq), Some(0));
-        assert!(
-            s[1].is_some_and(|c| c.cross_session() && (c.query_session, c.match_session) == (1, 0))
-        );
-        assert!(s[0].is_some_and(|c| !c.cross_session() && c.match_session == NO_SESSION));
+        assert_eq!(s[0].status, decision::INSIDE_EXCLUSION_WINDOW);
+        assert_eq!(s[1].match_seq, 0);
+        assert!(s[1].cross_session() && (s[1].query_session, s[1].match_session) == (1, 0));
+        assert!(!s[0].cross_session() && s[0].match_session == NO_SESSION);
         assert!(closed.iter().all(|c| c.cross_session()));
     }
 
@@ -692,7 +775,7 @@ mod tests {
         let mut got = Vec::new();
         for c in frames.chunks(4) {
             let d = mixed.decide(&map, c, 5).expect("decide");
-            got.extend(d.into_iter().map(|c| c.expect("known")));
+            got.extend(d);
         }
         assert_eq!(got.len(), 130, "every frame is decided");
         let (skipped, stored): (Vec<LoopClosure>, Vec<LoopClosure>) =
@@ -703,7 +786,7 @@ mod tests {
         assert!(closed.len() >= 5 && closed.iter().all(|m| m.abs_diff(9) <= 1), "{closed:?}");
         // the single-frame rule: the nearest older place of the map
         let mut single = Rule::new(&cfg("single"), 8).expect("rule");
-        let s = single.decide(&map, &frames[75..76], 5).expect("decide")[0].expect("known");
+        let s = single.decide(&map, &frames[75..76], 5).expect("decide")[0];
         let best = map
             .records()
             .filter(|r| r.seq + 5 < 75)
@@ -721,8 +804,8 @@ mod tests {
         let seqs: Vec<u64> = (0..40).collect();
         all(&mut rule, &map, &seqs);
         let got = rule.decide(&map, &stored(&[3, 39]), 5).expect("decide");
-        assert!(got[0].is_none(), "decided before the remembered window");
-        assert_eq!(got[1].map(|c| c.query_seq), Some(39));
+        let seqs: Vec<u64> = got.iter().map(|c| c.query_seq).collect();
+        assert_eq!(seqs, [39], "3 was decided before the remembered window");
     }
 
     #[test]
@@ -818,5 +901,77 @@ mod tests {
         let mut crashed = Rule::new(&cfg("sequence"), 512).expect("rule");
         crashed.restore(&prefix(&map, k, &untested), 5, 20).expect("restore");
         assert_eq!(places(&crashed.take_links()), places(&before[untested.len()..]));
+    }
+
+    /// The mapper's configuration with the sequence matcher's look-ahead.
+    fn ahead(lookahead: usize) -> MapperConfig {
+        let mut c = cfg("sequence");
+        c.sequence.lookahead = lookahead;
+        c
+    }
+
+    #[test]
+    fn a_lookahead_decides_each_frame_once_as_the_offline_matcher_does_whatever_the_batches() {
+        let map = laps(3);
+        let seqs: Vec<u64> = (0..map.len() as u64).collect();
+        // offline: the matcher over the map's rows, each decision through the look-ahead, an
+        // accepted closure linking its places when it is made (as `dejavu eval` does)
+        let params = ahead(10).sequence;
+        let rows = map.distance_rows(&seqs, 5).expect("rows");
+        let mut m = SequenceMatcher::new(params).expect("matcher");
+        let mut la = Lookahead::new(params.lookahead);
+        let mut dist = |&i: &usize, j: usize| rows[i][j];
+        let (mut done, mut want) = (Vec::new(), Vec::new());
+        for (i, row) in rows.iter().enumerate() {
+            la.record(i, m.push(row).expect("push"), row.len(), true, &mut dist, &mut done);
+            for (i, d) in done.drain(..) {
+                if let Some(c) = d.accepted() {
+                    m.link(i, c.index);
+                }
+                want.push(sequence(&map, i as u64, &d));
+            }
+        }
+        la.flush(&mut dist, &mut done);
+        want.extend(done.iter().map(|(i, d)| sequence(&map, *i as u64, d)));
+        assert_eq!(want.len(), seqs.len());
+        let closed = want.iter().filter(|c| c.is_accepted()).count();
+        assert!(closed >= 90, "laps 2 and 3 close {closed} of 120");
+        // the mapper, batches of 4, a duplicate of a frame still waiting, then its stop
+        let mut rule = Rule::new(&ahead(10), 512).expect("rule");
+        let mut got = Vec::new();
+        for c in seqs.chunks(4) {
+            got.extend(all(&mut rule, &map, c));
+            let waiting = rule.waiting();
+            assert!(waiting.len() <= 10 && waiting.windows(2).all(|w| w[0] < w[1]), "{waiting:?}");
+            if let Some(&w) = waiting.first() {
+                assert_eq!(all(&mut rule, &map, &[w]), [], "a waiting frame is not decided twice");
+            }
+        }
+        assert_eq!(rule.waiting().len(), 10, "the last 10 frames wait");
+        got.extend(rule.flush(&map));
+        assert_eq!(got, want, "each frame decided once, as offline");
+        let links = rule.take_links();
+        let accepted: Vec<Link> = want
+            .iter()
+            .filter(|c| c.is_accepted())
+            .map(|c| Link { seq: c.query_seq, to: c.match_seq })
+            .collect();
+        assert_eq!(links, accepted);
+        // a restart replaying the whole map of its first 150 frames, their links stored: the
+        // frames after it are decided as the unbroken run's, the links none twice
+        let k = 150;
+        let before: Vec<Link> = accepted.iter().copied().filter(|l| l.seq < k - 10).collect();
+        let mut restarted = Rule::new(&ahead(10), 512).expect("rule");
+        restarted.restore(&prefix(&map, k as usize, &before), 5, 1000).expect("restore");
+        assert_eq!(restarted.waiting(), (k - 10..k).collect::<Vec<_>>(), "the replay's last wait");
+        let mut after = Vec::new();
+        for c in (k..map.len() as u64).collect::<Vec<_>>().chunks(4) {
+            after.extend(all(&mut restarted, &map, c));
+        }
+        after.extend(restarted.flush(&map));
+        assert_eq!(after, want[(k - 10) as usize..].to_vec(), "the waiting frames decided later");
+        let relinked = restarted.take_links();
+        let later: Vec<Link> = accepted.iter().copied().filter(|l| l.seq >= k - 10).collect();
+        assert_eq!(relinked, later, "the links the file lacks, each once");
     }
 }

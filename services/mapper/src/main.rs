@@ -176,6 +176,9 @@ struct Mapper {
     model: String,
     /// Frames stored (and acked) whose loop test has not run yet, oldest first.
     pending: Vec<Pending>,
+    /// The headers of frames loop-tested whose decision waits for the sequence matcher's
+    /// look-ahead (`mapper.sequence.lookahead`), oldest first.
+    awaiting: Vec<DescriptorHeader>,
     /// The loop-closure rule and its state.
     rule: loops::Rule,
     /// The session this run's frames are stored in: frame `n` of the source is stored as seq
@@ -402,6 +405,7 @@ fn run(config: &Path) -> Result<()> {
         skipped: 0,
         gap_logged: None,
         pending: Vec::new(),
+        awaiting: Vec::new(),
         rule,
         session,
         keyframes,
@@ -457,6 +461,12 @@ fn run(config: &Path) -> Result<()> {
         if r == WaitSetRunResult::TerminationRequest {
             break;
         }
+    }
+    // the frames still waiting for the sequence matcher's look-ahead are decided now
+    if let Some(dm) = m.map.as_ref() {
+        let last = m.rule.flush(dm.map());
+        let headers = std::mem::take(&mut m.awaiting);
+        m.publish(&last, &headers)?;
     }
     if let Some(d) = m.map.as_mut() {
         d.sync().context("final map sync")?;
@@ -744,57 +754,32 @@ impl Mapper {
         let t1 = now_ns();
         let found = self.rule.decide(dm.map(), &frames, self.cfg.mapper.exclude_window);
         let search_ns = now_ns().saturating_sub(t1);
-        // the accepted closures' links go to the map file before the closures are published
-        let links = self.rule.take_links();
-        if let Err(e) = dm.add_links(&links) {
-            let file = self.cfg.mapper.map_file.display();
-            if matches!(e, dejavu_index::InsertError::File(_)) {
-                return Err(anyhow!("map file {file}: writing {} links: {e}", links.len()));
-            }
-            warn!("map file {file}: links not stored: {e}");
-        }
-        let mut any_candidate = false;
-        for (i, p) in pending.iter().enumerate() {
-            let h = &p.h;
-            match found.as_ref().map(|f| f.get(i).copied().flatten()) {
-                Ok(Some(d)) => {
-                    let c = LoopClosure {
-                        query_stamp_ns: h.stamp_ns,
-                        frame_sent_ns: h.frame_sent_ns,
-                        sent_ns: now_ns(),
-                        layer: Name::truncated(h.layer.as_str()),
-                        ..d
-                    };
-                    if c.is_accepted() {
-                        self.closures_pub
-                            .send_copy(c)
-                            .map_err(|e| anyhow!("closure publish: {e:?}"))?;
-                        self.closures += 1;
-                        info!(
-                            query = p.seq,
-                            matched = c.match_seq,
-                            cross_session = c.cross_session(),
-                            distance = c.distance,
-                            confidence = c.confidence,
-                            "loop closure"
-                        );
-                        self.notify(update_event::CLOSURE);
-                    } else {
-                        self.candidates_pub
-                            .send_copy(c)
-                            .map_err(|e| anyhow!("candidate publish: {e:?}"))?;
-                        self.candidates += 1;
-                        any_candidate = true;
-                        debug!(query = p.seq, matched = ?c.matched(), status = c.status_name(), "no loop closure");
+        match found {
+            Ok(found) => {
+                let mut headers = std::mem::take(&mut self.awaiting);
+                headers.extend(pending.iter().map(|p| p.h));
+                self.publish(&found, &headers)?;
+                // keep the headers of the frames still waiting for their decision (the first
+                // of each seq: a duplicate's comes later)
+                let waiting = self.rule.waiting();
+                let base = self.session.as_ref().map_or(0, |s| s.seq_base);
+                for h in headers {
+                    let seq = base + h.seq;
+                    if waiting.binary_search(&seq).is_ok()
+                        && !self.awaiting.iter().any(|a| base + a.seq == seq)
+                    {
+                        self.awaiting.push(h);
                     }
                 }
-                Ok(None) => debug!(
-                    seq = p.seq,
-                    "replayed frame decided before the remembered window: not fed to the matcher again"
-                ),
-                Err(e) => warn!("loop test for seq {}: {e}", p.seq),
             }
-            let done = now_ns();
+            Err(e) => warn!(
+                first = pending.first().map(|p| p.seq),
+                frames = pending.len(),
+                "loop test: {e}"
+            ),
+        }
+        for p in &pending {
+            let h = &p.h;
             self.hist.record_ns(Stage::Search, search_ns);
             // stages stamped upstream, carried in the header
             self.hist.record_ns(Stage::Decode, h.decode_ns);
@@ -813,8 +798,65 @@ impl Mapper {
             if h.prev_publish_ns > 0 {
                 self.hist.record_ns(Stage::DescriptorPublish, h.prev_publish_ns);
             }
-            self.hist.record_ns(Stage::EndToEnd, done.saturating_sub(h.frame_sent_ns));
             self.hist.record_frame(p.recv);
+        }
+        Ok(())
+    }
+
+    /// Writes the links of the decisions made (accepted closures) to the map file, then
+    /// publishes each decision (a closure, or a rejected candidate) with its frame's header
+    /// stamps (`headers`: those of the frames they may be for; a frame replayed at a restart
+    /// whose look-ahead came after it has none: the map's stamp then), recording each
+    /// frame's end-to-end latency, its look-ahead wait included.
+    fn publish(&mut self, found: &[LoopClosure], headers: &[DescriptorHeader]) -> Result<()> {
+        let links = self.rule.take_links();
+        let Some(dm) = self.map.as_mut() else { return Ok(()) };
+        // the accepted closures' links go to the map file before the closures are published
+        if let Err(e) = dm.add_links(&links) {
+            let file = self.cfg.mapper.map_file.display();
+            if matches!(e, dejavu_index::InsertError::File(_)) {
+                return Err(anyhow!("map file {file}: writing {} links: {e}", links.len()));
+            }
+            warn!("map file {file}: links not stored: {e}");
+        }
+        let base = self.session.as_ref().map_or(0, |s| s.seq_base);
+        let mut any_candidate = false;
+        for d in found {
+            let h = headers.iter().find(|h| base + h.seq == d.query_seq);
+            let map = self.map.as_ref().map(DurableMap::map);
+            let stamp = || map.and_then(|m| m.get(d.query_seq)).map_or(0, |r| r.timestamp_ns);
+            let c = LoopClosure {
+                query_stamp_ns: h.map_or_else(stamp, |h| h.stamp_ns),
+                frame_sent_ns: h.map_or(0, |h| h.frame_sent_ns),
+                sent_ns: now_ns(),
+                layer: Name::truncated(
+                    h.map_or(self.cfg.mapper.layer.as_str(), |h| h.layer.as_str()),
+                ),
+                ..*d
+            };
+            if c.is_accepted() {
+                self.closures_pub.send_copy(c).map_err(|e| anyhow!("closure publish: {e:?}"))?;
+                self.closures += 1;
+                info!(
+                    query = c.query_seq,
+                    matched = c.match_seq,
+                    cross_session = c.cross_session(),
+                    distance = c.distance,
+                    confidence = c.confidence,
+                    "loop closure"
+                );
+                self.notify(update_event::CLOSURE);
+            } else {
+                self.candidates_pub
+                    .send_copy(c)
+                    .map_err(|e| anyhow!("candidate publish: {e:?}"))?;
+                self.candidates += 1;
+                any_candidate = true;
+                debug!(query = c.query_seq, matched = ?c.matched(), status = c.status_name(), "no loop closure");
+            }
+            if let Some(h) = h {
+                self.hist.record_ns(Stage::EndToEnd, now_ns().saturating_sub(h.frame_sent_ns));
+            }
         }
         if any_candidate {
             self.notify(update_event::CANDIDATE);

@@ -55,6 +55,11 @@ impl<T> Lookahead<T> {
         self.waiting.len()
     }
 
+    /// The tokens of the frames waiting, oldest first.
+    pub fn waiting_tokens(&self) -> impl Iterator<Item = &T> + '_ {
+        self.waiting.iter().map(|w| &w.token)
+    }
+
     /// Takes a frame's causal decision (`SequenceMatcher::push`, or `peek` for a frame not
     /// stored: `stored` false) and the length of its distance row, and appends to `out` every
     /// frame whose decision is final now, oldest first: the lines moved `lookahead` frames past
