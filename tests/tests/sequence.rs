@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use dejavu_client::{Client, LoopClosure, Options};
 use dejavu_index::{Link, Map};
 use dejavu_protocol::{NO_SEQ, decision};
-use dejavu_sequence::SequenceMatcher;
+use dejavu_sequence::{Decision, Lookahead, SequenceMatcher};
 use dejavu_tests::process::children_of;
 use dejavu_tests::{TestPipeline, find_processes, follow, signal};
 
@@ -73,51 +73,68 @@ fn unbroken(p: &TestPipeline, map: &Map) -> (BTreeMap<u64, Verdict>, Vec<Link>) 
     let rows =
         map.distance_rows(&seqs, cfg.mapper.exclude_window).expect("the distance rows compute");
     let mut m = SequenceMatcher::new(cfg.mapper.sequence).expect("the matcher builds");
-    let mut out = BTreeMap::new();
-    let mut links = Vec::new();
+    let mut ahead = Lookahead::new(cfg.mapper.sequence.lookahead);
+    let mut dist = |&i: &usize, place: usize| rows[i][place];
+    let (mut done, mut out, mut links) = (Vec::new(), BTreeMap::new(), Vec::new());
+    // as the mapper does: a decision made final, its accepted closure linking the frame's
+    // place to its match
+    let mut finish = |m: &mut SequenceMatcher, done: &mut Vec<(usize, Decision)>| {
+        for (i, d) in done.drain(..) {
+            let seq = seqs[i];
+            if let Some(c) = d.accepted() {
+                m.link(i, c.index);
+                let to = map.record_at(c.index).map_or(NO_SEQ, |r| r.seq);
+                links.push(Link { seq, to });
+            }
+            out.insert(seq, verdict(map, &d));
+        }
+    };
     let mut session = None;
     for (i, (&seq, row)) in seqs.iter().zip(&rows).enumerate() {
         let now = map.session_of(seq).map(|s| s.id);
         if session.is_some() && now != session {
+            ahead.flush(&mut dist, &mut done);
+            finish(&mut m, &mut done);
             m.reset();
         }
         session = now;
         let d = m.push(row).expect("the matcher takes the row");
-        // as the mapper does: an accepted closure links the frame's place to its match
-        if let Some(c) = d.accepted() {
-            m.link(i, c.index);
-            let to = map.record_at(c.index).map_or(NO_SEQ, |r| r.seq);
-            links.push(Link { seq, to });
-        }
-        let v = match d.best {
-            None => Verdict {
-                status: decision::INSIDE_EXCLUSION_WINDOW,
-                match_seq: NO_SEQ,
-                distance: 0.0,
-                score: 0.0,
-                confidence: 0.0,
-                velocity: 0.0,
-                length: 0,
-            },
-            Some(c) => {
-                let code = decision::ALL
-                    .into_iter()
-                    .find(|&k| decision::name(k) == d.status.name())
-                    .unwrap_or_else(|| panic!("no wire code for {}", d.status));
-                Verdict {
-                    status: code,
-                    match_seq: map.record_at(c.index).map_or(NO_SEQ, |r| r.seq),
-                    distance: c.distance,
-                    score: c.score,
-                    confidence: c.confidence,
-                    velocity: c.velocity,
-                    length: c.length,
-                }
-            }
-        };
-        out.insert(seq, v);
+        ahead.record(i, d, row.len(), true, &mut dist, &mut done);
+        finish(&mut m, &mut done);
     }
+    ahead.flush(&mut dist, &mut done);
+    finish(&mut m, &mut done);
     (out, links)
+}
+
+/// A decision as the client sees it.
+fn verdict(map: &Map, d: &Decision) -> Verdict {
+    match d.best {
+        None => Verdict {
+            status: decision::INSIDE_EXCLUSION_WINDOW,
+            match_seq: NO_SEQ,
+            distance: 0.0,
+            score: 0.0,
+            confidence: 0.0,
+            velocity: 0.0,
+            length: 0,
+        },
+        Some(c) => {
+            let code = decision::ALL
+                .into_iter()
+                .find(|&k| decision::name(k) == d.status.name())
+                .unwrap_or_else(|| panic!("no wire code for {}", d.status));
+            Verdict {
+                status: code,
+                match_seq: map.record_at(c.index).map_or(NO_SEQ, |r| r.seq),
+                distance: c.distance,
+                score: c.score,
+                confidence: c.confidence,
+                velocity: c.velocity,
+                length: c.length,
+            }
+        }
+    }
 }
 
 /// Each seq's decisions, checked to agree with each other (a republished one is the same).

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 #: Version of the message layouts (``dejavu_protocol::PROTOCOL_VERSION``).
-PROTOCOL_VERSION = 6
+PROTOCOL_VERSION = 7
 #: "No seq" (``dejavu_protocol::NO_SEQ``).
 NO_SEQ = 2**64 - 1
 #: "No session" (``dejavu_protocol::NO_SESSION``): a closure's ``match_session`` with no place.
@@ -74,6 +74,7 @@ STAGE_NAMES = {
     7: "index_insert",
     8: "search",
     9: "end_to_end",
+    10: "lookahead",
 }
 
 #: Event ids on ``{prefix}/map/updates`` (``dejavu_protocol::update_event``).

@@ -586,7 +586,13 @@ mod tests {
             "[source]\nfolders = [\"f\"]\n[model]\nlayers = [\"l\"]\n[mapper]\nlayer = \"l\"\n\
              map_file = \"m\"\nexclude_window = 5\nmatcher = \"{matcher}\"\nthreshold = 0.5\n"
         );
-        dejavu_config::Config::parse(&text, std::path::Path::new("a.toml")).expect("config").mapper
+        let mut mapper = dejavu_config::Config::parse(&text, std::path::Path::new("a.toml"))
+            .expect("config")
+            .mapper;
+        // decided at once: batches, duplicates, restarts and sessions of the causal matcher
+        // (`ahead` gives the look-ahead's)
+        mapper.sequence.lookahead = 0;
+        mapper
     }
 
     /// A route of 60 places driven twice: frame i and i + 60 see the same place, with noise.

@@ -178,7 +178,8 @@ struct Mapper {
     pending: Vec<Pending>,
     /// The headers of frames loop-tested whose decision waits for the sequence matcher's
     /// look-ahead (`mapper.sequence.lookahead`), oldest first.
-    awaiting: Vec<DescriptorHeader>,
+    /// With each, when its loop test ran (ns).
+    awaiting: Vec<(DescriptorHeader, u64)>,
     /// The loop-closure rule and its state.
     rule: loops::Rule,
     /// The session this run's frames are stored in: frame `n` of the source is stored as seq
@@ -462,12 +463,7 @@ fn run(config: &Path) -> Result<()> {
             break;
         }
     }
-    // the frames still waiting for the sequence matcher's look-ahead are decided now
-    if let Some(dm) = m.map.as_ref() {
-        let last = m.rule.flush(dm.map());
-        let headers = std::mem::take(&mut m.awaiting);
-        m.publish(&last, &headers)?;
-    }
+    m.decide_waiting()?;
     if let Some(d) = m.map.as_mut() {
         d.sync().context("final map sync")?;
     }
@@ -589,6 +585,7 @@ impl Mapper {
             // every frame before the end of the stream is answered before it
             let all = std::mem::take(&mut self.pending);
             self.test_loops(all)?;
+            self.decide_waiting()?;
             if let Some(d) = self.map.as_mut() {
                 d.sync().context("map sync at end of stream")?;
             }
@@ -757,18 +754,18 @@ impl Mapper {
         match found {
             Ok(found) => {
                 let mut headers = std::mem::take(&mut self.awaiting);
-                headers.extend(pending.iter().map(|p| p.h));
+                headers.extend(pending.iter().map(|p| (p.h, t1)));
                 self.publish(&found, &headers)?;
                 // keep the headers of the frames still waiting for their decision (the first
                 // of each seq: a duplicate's comes later)
                 let waiting = self.rule.waiting();
                 let base = self.session.as_ref().map_or(0, |s| s.seq_base);
-                for h in headers {
+                for (h, tested) in headers {
                     let seq = base + h.seq;
                     if waiting.binary_search(&seq).is_ok()
-                        && !self.awaiting.iter().any(|a| base + a.seq == seq)
+                        && !self.awaiting.iter().any(|(a, _)| base + a.seq == seq)
                     {
-                        self.awaiting.push(h);
+                        self.awaiting.push((h, tested));
                     }
                 }
             }
@@ -803,12 +800,28 @@ impl Mapper {
         Ok(())
     }
 
+    /// Decides and publishes the frames still waiting for the sequence matcher's look-ahead,
+    /// with the lines as they are: at the end of the stream and when the mapper stops.
+    fn decide_waiting(&mut self) -> Result<()> {
+        let Some(dm) = self.map.as_ref() else { return Ok(()) };
+        let last = self.rule.flush(dm.map());
+        let headers = std::mem::take(&mut self.awaiting);
+        self.publish(&last, &headers)
+    }
+
     /// Writes the links of the decisions made (accepted closures) to the map file, then
     /// publishes each decision (a closure, or a rejected candidate) with its frame's header
-    /// stamps (`headers`: those of the frames they may be for; a frame replayed at a restart
-    /// whose look-ahead came after it has none: the map's stamp then), recording each
-    /// frame's end-to-end latency, its look-ahead wait included.
-    fn publish(&mut self, found: &[LoopClosure], headers: &[DescriptorHeader]) -> Result<()> {
+    /// stamps (`headers`: those of the frames they may be for, with their loop test's time),
+    /// recording each frame's end-to-end latency and its look-ahead wait. A decision with no
+    /// header is a replayed frame's (a restart's replay ended before its look-ahead came): it
+    /// is published only when the frame's descriptor came again, as a duplicate from the
+    /// extractor's history (a frame waiting when the mapper was killed), and not otherwise
+    /// (the mapper stopped or saw the end of the stream after it, and decided it then).
+    fn publish(
+        &mut self,
+        found: &[LoopClosure],
+        headers: &[(DescriptorHeader, u64)],
+    ) -> Result<()> {
         let links = self.rule.take_links();
         let Some(dm) = self.map.as_mut() else { return Ok(()) };
         // the accepted closures' links go to the map file before the closures are published
@@ -822,16 +835,18 @@ impl Mapper {
         let base = self.session.as_ref().map_or(0, |s| s.seq_base);
         let mut any_candidate = false;
         for d in found {
-            let h = headers.iter().find(|h| base + h.seq == d.query_seq);
-            let map = self.map.as_ref().map(DurableMap::map);
-            let stamp = || map.and_then(|m| m.get(d.query_seq)).map_or(0, |r| r.timestamp_ns);
+            let Some((h, tested)) = headers.iter().find(|(h, _)| base + h.seq == d.query_seq)
+            else {
+                // a frame of the replay whose look-ahead came after the restart: published when
+                // its descriptor comes again (the extractor's history), else it was before
+                debug!(seq = d.query_seq, "replayed frame decided: not sent again, not published");
+                continue;
+            };
             let c = LoopClosure {
-                query_stamp_ns: h.map_or_else(stamp, |h| h.stamp_ns),
-                frame_sent_ns: h.map_or(0, |h| h.frame_sent_ns),
+                query_stamp_ns: h.stamp_ns,
+                frame_sent_ns: h.frame_sent_ns,
                 sent_ns: now_ns(),
-                layer: Name::truncated(
-                    h.map_or(self.cfg.mapper.layer.as_str(), |h| h.layer.as_str()),
-                ),
+                layer: Name::truncated(h.layer.as_str()),
                 ..*d
             };
             if c.is_accepted() {
@@ -854,9 +869,9 @@ impl Mapper {
                 any_candidate = true;
                 debug!(query = c.query_seq, matched = ?c.matched(), status = c.status_name(), "no loop closure");
             }
-            if let Some(h) = h {
-                self.hist.record_ns(Stage::EndToEnd, now_ns().saturating_sub(h.frame_sent_ns));
-            }
+            let now = now_ns();
+            self.hist.record_ns(Stage::EndToEnd, now.saturating_sub(h.frame_sent_ns));
+            self.hist.record_ns(Stage::Lookahead, now.saturating_sub(*tested));
         }
         if any_candidate {
             self.notify(update_event::CANDIDATE);

@@ -91,6 +91,7 @@ pub fn cached_descriptors(
         progress,
         matchers: Vec::new(),
         sequence: Default::default(),
+        engine: Default::default(),
         speed: false,
         keyframes: dejavu_sequence::KeyframeRule::Off,
     };

@@ -63,6 +63,8 @@ pub struct Options {
     pub matchers: Vec<Matcher>,
     /// Settings of the sequence matcher.
     pub sequence: dejavu_sequence::Params,
+    /// Which sequence matcher decides (dense, or sparse over each row's nearest places).
+    pub engine: sequence::Engine,
     /// Also run the speed suite (re-timed queries, `sequence::Speed`).
     pub speed: bool,
     /// Which reference frames are places (`dejavu_sequence::keyframes`, the mapper's
@@ -337,6 +339,7 @@ pub fn evaluate_projected(
                     _ if !seq => None,
                     (_, Some(rows), Some(k)) => Some(sequence::keyframe_decisions(
                         &label,
+                        opts.engine,
                         &opts.sequence,
                         rows,
                         k,
@@ -344,7 +347,13 @@ pub fn evaluate_projected(
                     )?),
                     (Some(full), _, _) => {
                         let rows = sequence::rows_of(full.view(), exclude);
-                        Some(sequence::decisions(&label, &opts.sequence, &rows, exclude.is_some())?)
+                        Some(sequence::decisions(
+                            &label,
+                            opts.engine,
+                            &opts.sequence,
+                            &rows,
+                            exclude.is_some(),
+                        )?)
                     }
                     _ => None,
                 };
@@ -402,8 +411,13 @@ pub fn evaluate_projected(
                     if seq {
                         let lit_full = sequence::full_matrix(&label, &lq.matrix, refs)?;
                         let rows = sequence::rows_of(lit_full.view(), exclude);
-                        let dec =
-                            sequence::decisions(&label, &opts.sequence, &rows, exclude.is_some())?;
+                        let dec = sequence::decisions(
+                            &label,
+                            opts.engine,
+                            &opts.sequence,
+                            &rows,
+                            exclude.is_some(),
+                        )?;
                         let o = sequence::score_decisions(&truth, exclude, &dec);
                         let (op, synthetic) = (o.operating_point, Some(t.name.to_string()));
                         eval.rows.push(row(
@@ -460,6 +474,7 @@ pub fn evaluate_projected(
                             let dec = match &vkept {
                                 Some(k) => sequence::keyframe_decisions(
                                     &label,
+                                    opts.engine,
                                     &opts.sequence,
                                     &rows,
                                     k,
@@ -467,6 +482,7 @@ pub fn evaluate_projected(
                                 )?,
                                 None => sequence::decisions(
                                     &label,
+                                    opts.engine,
                                     &opts.sequence,
                                     &rows,
                                     exclude.is_some(),

@@ -4,7 +4,9 @@
 
 use dejavu_dataset::GroundTruth;
 use dejavu_index::Neighbour;
-use dejavu_sequence::{Decision, KeyframeRule, Lookahead, Params, SequenceMatcher};
+use dejavu_sequence::{
+    Decision, KeyframeRule, Lookahead, Params, SPARSE_CANDIDATES, SequenceMatcher, SparseMatcher,
+};
 use ndarray::{Array2, ArrayView2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -47,6 +49,78 @@ impl std::str::FromStr for Matcher {
             other => Err(format!("unknown matcher {other:?}: expected single or sequence")),
         }
     }
+}
+
+/// Which sequence matcher decides (`mapper.sequence_matcher`): the dense one over whole rows, or
+/// the sparse one over each row's nearest places (here the exact top `SPARSE_CANDIDATES` of the
+/// row, where the mapper at scale takes them from its approximate index).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Engine {
+    /// `SequenceMatcher`.
+    #[default]
+    Dense,
+    /// `SparseMatcher`.
+    Sparse,
+}
+
+impl std::str::FromStr for Engine {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s.trim() {
+            "dense" => Ok(Engine::Dense),
+            "sparse" => Ok(Engine::Sparse),
+            other => Err(format!("unknown sequence matcher {other:?}: expected dense or sparse")),
+        }
+    }
+}
+
+/// A running matcher of either kind.
+enum Running {
+    Dense(Box<SequenceMatcher>),
+    Sparse(Box<SparseMatcher>),
+}
+
+impl Running {
+    fn new(engine: Engine, params: &Params) -> std::result::Result<Self, String> {
+        Ok(match engine {
+            Engine::Dense => {
+                Running::Dense(Box::new(SequenceMatcher::new(*params).map_err(|e| e.to_string())?))
+            }
+            Engine::Sparse => {
+                Running::Sparse(Box::new(SparseMatcher::new(*params).map_err(|e| e.to_string())?))
+            }
+        })
+    }
+
+    /// The row's decision, taken in (`stored`) or only looked at.
+    fn step(&mut self, row: &[f32], stored: bool) -> std::result::Result<Decision, String> {
+        match self {
+            Running::Dense(m) => {
+                if stored { m.push(row) } else { m.peek(row) }.map_err(|e| e.to_string())
+            }
+            Running::Sparse(m) => {
+                let near = nearest(row, SPARSE_CANDIDATES);
+                let at = |j: usize| row[j];
+                if stored { m.push(row.len(), &near, at) } else { m.peek(row.len(), &near, at) }
+                    .map_err(|e| e.to_string())
+            }
+        }
+    }
+
+    fn link(&mut self, a: usize, b: usize) {
+        match self {
+            Running::Dense(m) => m.link(a, b),
+            Running::Sparse(m) => m.link(a, b),
+        }
+    }
+}
+
+/// The `k` nearest places of a row (ties by lower index), as an index returns them.
+fn nearest(row: &[f32], k: usize) -> Vec<(usize, f32)> {
+    let mut all: Vec<(usize, f32)> = row.iter().copied().enumerate().collect();
+    all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    all.truncate(k);
+    all
 }
 
 /// A re-timing of the query traversal: new frame `i` shows original frame `order[i]`.
@@ -129,13 +203,14 @@ pub fn full_matrix(
 /// every place kept.
 pub fn decisions(
     what: &str,
+    engine: Engine,
     params: &Params,
     rows: &[Vec<f32>],
     single_run: bool,
 ) -> Result<Vec<Decision>> {
     let places = rows.iter().map(Vec::len).max().unwrap_or(0).max(rows.len());
     let all: Vec<usize> = (0..places).collect();
-    keyframe_decisions(what, params, rows, &all, single_run)
+    keyframe_decisions(what, engine, params, rows, &all, single_run)
 }
 
 /// The places a traversal keeps under the keyframe rule (`dejavu_sequence::keyframes`, as the
@@ -161,22 +236,20 @@ pub fn kept_rows(rows: &[Vec<f32>], kept: &[usize]) -> Vec<Vec<f32>> {
 /// moving frames late ([`Lookahead`]), an accepted closure linking its places then.
 pub fn keyframe_decisions(
     what: &str,
+    engine: Engine,
     params: &Params,
     rows: &[Vec<f32>],
     kept: &[usize],
     single_run: bool,
 ) -> Result<Vec<Decision>> {
-    let err = |e: dejavu_sequence::SeqError| EvalError::Descriptors {
-        what: what.to_string(),
-        message: e.to_string(),
-    };
-    let mut m = SequenceMatcher::new(*params).map_err(err)?;
+    let err = |message: String| EvalError::Descriptors { what: what.to_string(), message };
+    let mut m = Running::new(engine, params).map_err(err)?;
     let mut lookahead = Lookahead::new(params.lookahead);
     let mut distance = |&(i, _): &(usize, bool), place: usize| rows[i][place];
     let mut next = kept.iter().peekable();
     let mut out = Vec::with_capacity(rows.len());
     let mut done = Vec::new();
-    let mut take = |m: &mut SequenceMatcher, done: &mut Vec<((usize, bool), Decision)>| {
+    let mut take = |m: &mut Running, done: &mut Vec<((usize, bool), Decision)>| {
         for ((i, stored), mut d) in done.drain(..) {
             if let Some(c) = d.accepted().filter(|_| single_run && stored) {
                 // the matcher's place of frame i is its position among the kept frames
@@ -191,7 +264,7 @@ pub fn keyframe_decisions(
     };
     for (i, r) in rows.iter().enumerate() {
         let stored = !single_run || next.next_if(|&&k| k == i).is_some();
-        let d = if stored { m.push(r) } else { m.peek(r) }.map_err(err)?;
+        let d = m.step(r, stored).map_err(err)?;
         lookahead.record((i, stored), d, r.len(), stored, &mut distance, &mut done);
         take(&mut m, &mut done);
     }
@@ -309,6 +382,42 @@ pub fn retimed(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_sparse_engine_closes_a_traversal_as_the_dense_one_does() {
+        // 120 query frames against 400 places, frame t at place 100 + t
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let rows: Vec<Vec<f32>> = (0..120)
+            .map(|t| {
+                (0..400)
+                    .map(|j: usize| {
+                        let noise: f32 = rng.random_range(0.0..0.3);
+                        if j.abs_diff(100 + t) <= 1 { 0.75 + noise } else { 0.9 + noise }
+                    })
+                    .collect()
+            })
+            .collect();
+        let params = Params::default();
+        let run = |engine| decisions("synthetic", engine, &params, &rows, false).expect("run");
+        let (dense, sparse) = (run(Engine::Dense), run(Engine::Sparse));
+        let right = |d: &[Decision]| {
+            let ok = |d: &&Decision| {
+                d.accepted().is_some_and(|c| c.index.abs_diff(100 + d.frame as usize) <= 2)
+            };
+            d.iter().filter(ok).count()
+        };
+        let wrong = |d: &[Decision]| d.iter().filter(|d| d.accepted().is_some()).count() - right(d);
+        assert_eq!((wrong(&dense), wrong(&sparse)), (0, 0), "false closures");
+        assert!(right(&dense) >= 100, "dense closes {}", right(&dense));
+        assert!(
+            right(&sparse) * 10 >= right(&dense) * 9,
+            "sparse {} of {}",
+            right(&sparse),
+            right(&dense)
+        );
+        assert_eq!("sparse".parse::<Engine>(), Ok(Engine::Sparse));
+        assert!("hnsw".parse::<Engine>().is_err());
+    }
 
     #[test]
     fn speed_orders_have_the_promised_shapes() {

@@ -58,6 +58,7 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         progress: false,
         matchers: vec![dejavu_eval::sequence::Matcher::Single],
         sequence: Default::default(),
+        engine: Default::default(),
         speed: false,
         keyframes: dejavu_sequence::KeyframeRule::Off,
     };

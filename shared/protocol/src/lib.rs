@@ -46,7 +46,7 @@ pub use ports::{Ipc, Ports, PortsError};
 /// 5: `LoopClosure::query_session` and `match_session` (map sessions) in place of its pads.
 /// 6: `ACK_NOT_STORED` (a frame loop-tested but not stored: not a keyframe), `MapAck::last_seq`
 /// counts such frames, `MapStats::not_stored`.
-pub const PROTOCOL_VERSION: u32 = 6;
+pub const PROTOCOL_VERSION: u32 = 7;
 
 /// The exit status of a service that stopped on an error no restart can fix (a missing source,
 /// a layer the model lacks, an unwritable map folder): `dejavu up` does not restart it, stops the

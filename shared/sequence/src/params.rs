@@ -56,7 +56,9 @@ pub struct Params {
     pub stationary_ratio: f64,
     /// Decision latency, in frames that move the lines: a frame is decided once the lines have
     /// moved this many frames past it, placed where the best line then passes it
-    /// ([`Lookahead`](crate::Lookahead)). 0 decides each frame at once (causal).
+    /// ([`Lookahead`](crate::Lookahead), which the mapper and `dejavu eval` run over the
+    /// matcher's decisions; `SequenceMatcher::push` itself is causal). 0 decides each frame at
+    /// once.
     pub lookahead: usize,
 }
 
@@ -74,7 +76,7 @@ impl Default for Params {
             neighbourhood: 20,
             min_null: 20,
             stationary_ratio: 0.1,
-            lookahead: 0,
+            lookahead: 10,
         }
     }
 }

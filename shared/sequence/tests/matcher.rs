@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 mod common;
-use common::traversal;
+use common::{lap_row, on_route, traversal};
 
 fn random_rows(
     rng: &mut ChaCha8Rng,
@@ -229,20 +229,10 @@ fn laps(route: usize, laps: usize, exclude: usize, link: bool) -> (Vec<usize>, u
     let mut m = SequenceMatcher::new(Params::default()).expect("params");
     let (mut per_lap, mut wrong) = (vec![0; laps], 0);
     for t in 0..route * laps {
-        let places = t.saturating_sub(exclude);
-        let row: Vec<f32> = (0..places)
-            .map(|j| {
-                let noise: f32 = rng.random_range(0.0..0.3);
-                let off = (j % route).abs_diff(t % route);
-                let same = off.min(route - off) <= 1;
-                if same { 0.75 + noise } else { 0.9 + noise }
-            })
-            .collect();
+        let row = lap_row(&mut rng, route, t, t.saturating_sub(exclude));
         let d = m.push(&row).expect("row");
         if let Some(c) = d.accepted() {
-            // the route is a loop: its last position is next to its first
-            let off = (c.index % route).abs_diff(t % route);
-            if off.min(route - off) <= 2 {
+            if on_route(route, c.index, t, 2) {
                 per_lap[t / route] += 1;
                 if link {
                     m.link(t, c.index);
@@ -332,12 +322,14 @@ fn a_lookahead_places_the_frames_after_a_change_of_speed_where_the_causal_line_l
         d[60..90].iter().filter(on).count()
     };
     let causal = run(Params::default(), &rows);
-    let ahead = run_lookahead(Params { lookahead: 10, ..Params::default() }, &rows);
+    let ahead = run_lookahead(Params::default(), &rows);
+    assert_eq!(Params::default().lookahead, 10);
     let (right, wrong) = correct_accepted(&ahead, truth);
     assert_eq!(wrong, 0, "false closures with the look-ahead");
     assert!(right >= 100, "only {right} of 120 frames closed with the look-ahead");
     let (c, a) = (exact(&causal), exact(&ahead));
     eprintln!("frames 60-89 placed within one place: causal {c}, look-ahead {a}");
     assert!(a > c, "look-ahead {a} frames within one place, causal {c}");
-    assert_eq!(run_lookahead(Params::default(), &rows), causal, "lookahead 0 is causal");
+    let none = Params { lookahead: 0, ..Params::default() };
+    assert_eq!(run_lookahead(none, &rows), causal, "lookahead 0 is causal");
 }

@@ -7,11 +7,11 @@ use std::collections::BTreeSet;
 use dejavu_sequence::{
     Decision, Params, SPARSE_CANDIDATES, SeqError, SequenceMatcher, SparseError, SparseMatcher,
 };
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 mod common;
-use common::traversal;
+use common::{lap_row, on_route, traversal};
 
 /// The `k` nearest places of a row, as the index gives them (here: exactly).
 fn top_k(row: &[f32], k: usize) -> Vec<(usize, f32)> {
@@ -192,17 +192,10 @@ fn every_lap_of_a_repeated_route_closes_once_the_sparse_matcher_knows_its_closur
     let (mut per_lap, mut wrong) = (vec![0; laps], 0);
     for t in 0..route * laps {
         let places = t.saturating_sub(exclude);
-        let row: Vec<f32> = (0..places)
-            .map(|j| {
-                let noise: f32 = rng.random_range(0.0..0.3);
-                let off = (j % route).abs_diff(t % route);
-                if off.min(route - off) <= 1 { 0.75 + noise } else { 0.9 + noise }
-            })
-            .collect();
+        let row = lap_row(&mut rng, route, t, places);
         let d = m.push(places, &top_k(&row, SPARSE_CANDIDATES), |j| row[j]).expect("row");
         if let Some(c) = d.accepted() {
-            let off = (c.index % route).abs_diff(t % route);
-            if off.min(route - off) <= 2 {
+            if on_route(route, c.index, t, 2) {
                 per_lap[t / route] += 1;
                 m.link(t, c.index);
             } else {

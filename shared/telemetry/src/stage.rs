@@ -34,11 +34,14 @@ pub enum Stage {
     /// Frame published → loop-closure decision published (mapper): the frame's whole latency,
     /// queue wait included.
     EndToEnd = 9,
+    /// Loop test → decision published (mapper): the wait for the sequence matcher's look-ahead
+    /// (`mapper.sequence.lookahead` frames), part of the end-to-end latency.
+    Lookahead = 10,
 }
 
 impl Stage {
     /// Number of stages.
-    pub const COUNT: usize = 10;
+    pub const COUNT: usize = 11;
     /// Every stage, in pipeline order.
     pub const ALL: [Stage; Stage::COUNT] = [
         Stage::Decode,
@@ -51,6 +54,7 @@ impl Stage {
         Stage::IndexInsert,
         Stage::Search,
         Stage::EndToEnd,
+        Stage::Lookahead,
     ];
 
     /// Machine name (`frame_publish`), as in configs and JSON.
@@ -66,6 +70,7 @@ impl Stage {
             Stage::IndexInsert => "index_insert",
             Stage::Search => "search",
             Stage::EndToEnd => "end_to_end",
+            Stage::Lookahead => "lookahead",
         }
     }
 
@@ -82,6 +87,7 @@ impl Stage {
             Stage::IndexInsert => "index insert",
             Stage::Search => "search",
             Stage::EndToEnd => "end-to-end",
+            Stage::Lookahead => "look-ahead wait",
         }
     }
 
@@ -131,6 +137,6 @@ mod tests {
             assert_eq!(Stage::from_u32(st as u32), Some(st));
         }
         assert!("warp".parse::<Stage>().is_err());
-        assert_eq!(Stage::from_u32(10), None);
+        assert_eq!(Stage::from_u32(Stage::COUNT as u32), None);
     }
 }

@@ -27,3 +27,21 @@ pub fn traversal(
         })
         .collect()
 }
+
+/// Frame `t`'s distance row on a route of `route` positions driven again and again, against
+/// the first `places` frames: frame `j` is at route position `j % route`, and frames at `t`'s
+/// position (±1, the route a loop) are true matches.
+pub fn lap_row(rng: &mut ChaCha8Rng, route: usize, t: usize, places: usize) -> Vec<f32> {
+    (0..places)
+        .map(|j| {
+            let noise: f32 = rng.random_range(0.0..0.3);
+            if on_route(route, j, t, 1) { 0.75 + noise } else { 0.9 + noise }
+        })
+        .collect()
+}
+
+/// Frames `a` and `b` are within `tolerance` positions of each other on the looping route.
+pub fn on_route(route: usize, a: usize, b: usize, tolerance: usize) -> bool {
+    let off = (a % route).abs_diff(b % route);
+    off.min(route - off) <= tolerance
+}
