@@ -7,8 +7,9 @@
 //! loop's start has almost no line behind it. `lookahead` frames later the best line covers the
 //! frame from both sides: its place for the frame is `index - velocity · k` (k the line moves
 //! since the frame), and its score and confidence are those of the longer line. A frame the
-//! best line does not reach (a line begun after it, or traced back out of the frame's row)
-//! keeps its own causal decision. Decisions come out in frame order, `lookahead` moving frames
+//! best line does not cover from both sides (fewer of the line's frames before it than after
+//! it: a line begun after it, or the frame near its start; or a place traced back out of the
+//! frame's row) keeps its own causal decision. Decisions come out in frame order, `lookahead` moving frames
 //! late: that is the decision latency (docs/algorithms/sequence.md, Look-ahead).
 
 use std::collections::VecDeque;
@@ -117,8 +118,8 @@ impl<T> Lookahead<T> {
         let k = self.moves.saturating_sub(w.at);
         let traced = self.latest.filter(|_| k > 0).and_then(|now| {
             let c = now.best?;
-            if u64::from(c.length) <= k {
-                return None; // the line began after the frame
+            if u64::from(c.length) <= 2 * k {
+                return None; // fewer of the line's frames before the frame than after it
             }
             let place = (c.index as f64 - f64::from(c.velocity) * k as f64).round();
             if !(0.0..w.places as f64).contains(&place) {
@@ -185,7 +186,7 @@ mod tests {
         let frames: Vec<(Decision, bool)> = (0..6)
             .map(|t| {
                 let own = if t < 2 { 40 + t as usize } else { 2 * t as usize };
-                (decision(t, own, 2.0, t as u32 + 1), true)
+                (decision(t, own, 2.0, t as u32 + 5), true)
             })
             .collect();
         let out = run(2, &frames);
@@ -199,27 +200,30 @@ mod tests {
     }
 
     #[test]
-    fn a_frame_the_later_line_does_not_reach_keeps_its_own_decision() {
-        // frame 0's own decision; from frame 1 on a new line begins (length 1, 2, 3)
+    fn a_frame_the_later_line_does_not_cover_from_both_sides_keeps_its_own_decision() {
+        // frame 0's own decision; from frame 1 on a new line begins (length 1, 2, ...)
         let mut frames = vec![(decision(0, 30, 1.0, 9), true)];
-        frames.extend((1..4).map(|t| (decision(t, t as usize, 1.0, t as u32), true)));
+        frames.extend((1..6).map(|t| (decision(t, t as usize, 1.0, t as u32), true)));
         let out = run(2, &frames);
         assert_eq!(out[0].1, decision(0, 30, 1.0, 9), "line of frame 2 began after frame 0");
-        assert_eq!(out[1].1.best.unwrap().index, 1, "frame 1 traced back from frame 3");
+        assert_eq!(out[1].1, decision(1, 1, 1.0, 1), "frame 1 is the start of frame 3's line");
+        assert_eq!(out[2].1, decision(2, 2, 1.0, 2), "frame 2: 2 of frame 4's line before it");
+        let traced = out[3].1.best.unwrap();
+        assert_eq!((traced.index, traced.length), (3, 5), "frame 3: 3 before it, 2 after");
     }
 
     #[test]
     fn stationary_and_unstored_frames_wait_without_moving_the_lines() {
-        let mut stop = decision(1, 1, 1.0, 2);
+        let mut stop = decision(1, 1, 1.0, 20);
         stop.stationary = true;
         let frames = [
-            (decision(0, 0, 1.0, 1), true),
+            (decision(0, 0, 1.0, 20), true),
             (stop, true),
-            (decision(2, 1, 1.0, 2), false), // a peek: at the next stored frame's position
-            (decision(3, 1, 1.0, 2), true),
-            (decision(4, 2, 1.0, 3), true),
-            (decision(5, 3, 1.0, 4), true),
-            (decision(6, 4, 1.0, 5), true),
+            (decision(2, 1, 1.0, 20), false), // a peek: at the next stored frame's position
+            (decision(3, 1, 1.0, 20), true),
+            (decision(4, 2, 1.0, 20), true),
+            (decision(5, 3, 1.0, 20), true),
+            (decision(6, 4, 1.0, 20), true),
         ];
         let mut la = Lookahead::new(3);
         let mut out = Vec::new();
