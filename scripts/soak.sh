@@ -76,7 +76,7 @@ PY
 echo "-- map file:"
 python3 "$ROOT/scripts/map_seqs.py" "$OUT/soak.djm" --check "$FRAMES"
 echo "links $(python3 "$ROOT/scripts/map_seqs.py" "$OUT/soak.djm" --links) (one per accepted closure)"
-echo "-- summary:"; grep -E "frames in map|end-to-end|search|queue wait|transport|restarted|skipped|lost" "$OUT/summary.txt" || true
+echo "-- summary:"; grep -E "frames in map|end-to-end|look-ahead|search|queue wait|transport|restarted|skipped|lost" "$OUT/summary.txt" || true
 echo "-- loss counters (services' last lines):"
 grep -E "mapper stopped|ingest done|extractor stopped|end of stream" "$OUT/stderr.txt" | sed 's/^.*\(INFO\|WARN\)/\1/' || true
 echo "-- warnings: $(grep -c WARN "$OUT/stderr.txt" || true)"; grep WARN "$OUT/stderr.txt" | head -5 || true

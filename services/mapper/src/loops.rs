@@ -14,7 +14,10 @@
 //!   published). Each frame feeds the matcher once: a replayed duplicate gets the decision
 //!   recorded when it was first fed. A restarted mapper rebuilds the matcher's state before it
 //!   serves ([`Rule::restore`]): every link the map file holds, and the last
-//!   `mapper.replay_frames` frames of the map replayed through the matcher.
+//!   `mapper.replay_frames` frames of the map replayed through the matcher. Each decision
+//!   passes through the look-ahead (`dejavu_sequence::Lookahead`, `mapper.sequence.lookahead`):
+//!   it is final, placed on the best line then, `lookahead` moving frames later, and a
+//!   session's end decides its frames still waiting.
 //!   With `mapper.sequence_matcher = "sparse"` the matcher is `SparseMatcher`, fed each
 //!   frame's 32 nearest places of that row (`Map::candidate_rows_of`) and the frame's exact
 //!   distance to any place of it (`Map::distance_to`): the same decisions' kind at a per-frame
@@ -235,9 +238,10 @@ impl Rule {
 
     /// The decisions final now, without the stamps of their frames' headers (`query_stamp_ns`,
     /// `frame_sent_ns`, `sent_ns`, `layer`: the caller's), in the order to publish them: one per
-    /// frame of `frames` (arrival order) with the single-frame rule and the sequence matcher's
-    /// default `lookahead` 0; with a look-ahead, those of the frames (of this call or earlier
-    /// ones) whose look-ahead came, seq increasing, the others waiting ([`Rule::waiting`]). A
+    /// frame of `frames` (arrival order) with the single-frame rule and with the sequence
+    /// matcher's `lookahead = 0`; with a look-ahead (default 10), those of the frames (of this
+    /// call or earlier ones) whose look-ahead came, seq increasing, the others waiting
+    /// ([`Rule::waiting`]). A
     /// duplicate the sequence matcher decided gets its remembered decision; one decided before
     /// the remembered window, or still waiting, gets none here (it is not fed again).
     /// A frame not stored (not a keyframe) is decided against the map as it stands: the

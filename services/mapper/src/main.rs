@@ -7,7 +7,9 @@
 //! `mapper.matcher = "single"`, the nearest such place under `mapper.threshold`, the rule of
 //! `dejavu eval`; up to `mapper.search_batch` stored frames are tested in one pass over the map),
 //! publishes each decision as a `LoopClosure` (accepted on `{prefix}/closures`, rejected with its
-//! status on `{prefix}/candidates`) and `MapAck`s, and answers request-response queries (best k
+//! status on `{prefix}/candidates`; the sequence matcher's once `mapper.sequence.lookahead` more
+//! frames have come, the frame's header kept meanwhile, and every decision still waiting at the
+//! end of the stream and at the mapper's stop) and `MapAck`s, and answers request-response queries (best k
 //! for a stored seq, best k for a sent descriptor, statistics with per-stage latency summaries).
 //!
 //! Each descriptor is acked as soon as it is stored: between two passes of the loop test the
@@ -177,8 +179,8 @@ struct Mapper {
     /// Frames stored (and acked) whose loop test has not run yet, oldest first.
     pending: Vec<Pending>,
     /// The headers of frames loop-tested whose decision waits for the sequence matcher's
-    /// look-ahead (`mapper.sequence.lookahead`), oldest first.
-    /// With each, when its loop test ran (ns).
+    /// look-ahead (`mapper.sequence.lookahead`), oldest first, each with when its loop test
+    /// ran (ns).
     awaiting: Vec<(DescriptorHeader, u64)>,
     /// The loop-closure rule and its state.
     rule: loops::Rule,
