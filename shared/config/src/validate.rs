@@ -111,6 +111,18 @@ impl Config {
         if let Err(e) = mp.sequence.validate() {
             return Err(self.invalid(sequence_key(e.key), e.to_string()));
         }
+        // a decision waits for up to 2 x lookahead frames; a mapper killed meanwhile publishes
+        // it after its restart only if the extractor's history sends the frame again
+        let waits = 2 * mp.sequence.lookahead;
+        if mp.matcher == MatcherKind::Sequence && waits > self.transport.descriptor_history {
+            return Err(self.invalid(
+                "mapper.sequence.lookahead",
+                format!(
+                    "{} lets a decision wait {waits} frames, more than transport.descriptor_history                      = {} (a mapper killed meanwhile could not publish it after its restart)",
+                    mp.sequence.lookahead, self.transport.descriptor_history
+                ),
+            ));
+        }
         if let Some(Err(e)) = mp.session.as_deref().map(dejavu_index::validate_session_name) {
             return Err(self.invalid("mapper.session", e.to_string()));
         }
@@ -218,6 +230,11 @@ mod tests {
             ),
             ("threshold = 1.0", "[mapper.sequence]\nmin_null = 1", "mapper.sequence.min_null"),
             ("threshold = 1.0", "[mapper.sequence]\nlenght = 5", "lenght"),
+            (
+                "threshold = 1.0",
+                "[mapper.sequence]\nlookahead = 40",
+                "mapper.sequence.lookahead",
+            ),
             ("threshold = 1.0", "[mapper.sequence]\nlength = \"ten\"", "length"),
             ("layer = \"pool5\"", "layer = \"fc7\"", "mapper.layer"),
             ("folders = [\"imgs\"]", "folders = []", "source.folders"),
