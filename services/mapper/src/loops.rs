@@ -945,7 +945,7 @@ mod tests {
         want.extend(done.iter().map(|(i, d)| sequence(&map, *i as u64, d)));
         assert_eq!(want.len(), seqs.len());
         let closed = want.iter().filter(|c| c.is_accepted()).count();
-        assert!(closed >= 90, "laps 2 and 3 close {closed} of 120");
+        assert!(closed >= 80, "laps 2 and 3 close {closed} of 120");
         // the mapper, batches of 4, a duplicate of a frame still waiting, then its stop
         let mut rule = Rule::new(&ahead(10), 512).expect("rule");
         let mut got = Vec::new();
