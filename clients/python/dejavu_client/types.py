@@ -191,7 +191,8 @@ class MapStats:
 class StageStat:
     """Latency summary of one pipeline stage, in nanoseconds."""
 
-    #: ``decode``, ``frame_publish``, ..., ``end_to_end``, ``lookahead`` (``dejavu_telemetry::Stage``).
+    #: ``decode``, ``frame_publish``, ..., ``end_to_end``, ``lookahead``
+    #: (``dejavu_telemetry::Stage``).
     stage: str
     count: int
     min_ns: int
