@@ -142,7 +142,7 @@ pub enum MapError {
         /// The id of the session that has it.
         id: u32,
     },
-    /// A session that cannot follow the map's last one (its id or its first seq).
+    /// A map session that cannot follow the map's open session (its id or its first seq).
     #[error("session {id} '{name}': {reason}")]
     BadSession {
         /// Its id.
@@ -160,7 +160,7 @@ pub enum MapError {
         /// What is wrong.
         reason: String,
     },
-    /// A record of another session than the map's last one (a session's records are
+    /// A record of another map session than the open one (a map session's records are
     /// contiguous).
     #[error(
         "seq {seq} belongs to session {session}, but the map's open session is {current}: records are appended to the open session only"
@@ -198,7 +198,8 @@ pub struct Map {
     sessions: Vec<Session>,
     /// The links between places, in increasing order of (seq, to).
     links: Vec<Link>,
-    /// The insertion index of each session's first record (= the map's length when it began).
+    /// The insertion index of each map session's first record (= the number of records before
+    /// it).
     session_starts: Vec<usize>,
     /// The 8-bit screen of the exact search; empty (and not kept) while `ann` answers.
     codes: Codes,
@@ -373,18 +374,18 @@ impl Map {
         Ok(())
     }
 
-    /// The map's sessions, by id (empty for a map that was never given one: all its records
-    /// are then one session, id 0).
+    /// The map's sessions, by id (empty for a map without sessions: all its records are then
+    /// one session, id 0).
     pub fn sessions(&self) -> &[Session] {
         &self.sessions
     }
 
-    /// The session appends go to (the last one).
+    /// The open session, which appends go to (the one the map ends with).
     pub fn current_session(&self) -> Option<&Session> {
         self.sessions.last()
     }
 
-    /// Starts a new session named `name` at `start_unix_ns`: every record appended after it
+    /// Opens a map session named `name` at `start_unix_ns`: every record appended after it
     /// belongs to it, and its frame 0 is stored as the seq after the map's last (0 in an empty
     /// map). Refuses an invalid name or one already in the map.
     pub fn start_session(&mut self, name: &str, start_unix_ns: u64) -> Result<&Session, MapError> {
@@ -403,7 +404,7 @@ impl Map {
             return Err(bad(format!("the map holds {} records of no session", self.len())));
         }
         if s.id as usize != self.sessions.len() {
-            return Err(bad(format!("a new session's id must be {}", self.sessions.len())));
+            return Err(bad(format!("a following session's id must be {}", self.sessions.len())));
         }
         if let Some(o) = self.sessions.iter().find(|o| o.name == s.name) {
             return Err(MapError::DuplicateSession { name: s.name.clone(), id: o.id });
@@ -470,7 +471,7 @@ impl Map {
         Ok(())
     }
 
-    /// The session a seq belongs to (or would: the last whose first seq is not above it).
+    /// The map session a seq belongs to (or would: the highest whose first seq is not above it).
     pub fn session_of(&self, seq: u64) -> Option<&Session> {
         let k = self.sessions.partition_point(|s| s.seq_base <= seq);
         self.sessions.get(k.checked_sub(1)?)
@@ -508,8 +509,8 @@ impl Map {
         self.append_in(session, seq, timestamp_ns, descriptor)
     }
 
-    /// [`Map::append`] of a record that names its session, which must be the map's last (a
-    /// map without sessions takes session 0 only).
+    /// [`Map::append`] of a record that names its session, which must be the map's open session
+    /// (a map without sessions takes session 0 only).
     pub(crate) fn append_in(
         &mut self,
         session: u32,
@@ -674,7 +675,7 @@ impl Map {
     }
 
     /// Number of records that `seq` may match under the loop-closure rule: every record of an
-    /// older map session, and those of its own session with `s + exclude_window < seq` (a prefix
+    /// preceding map session, and those of its own session with `s + exclude_window < seq` (a prefix
     /// of the map, since sessions follow each other and seqs increase).
     pub fn loop_candidates(&self, seq: u64, exclude_window: u64) -> usize {
         let older = self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq);
