@@ -293,7 +293,8 @@ impl Rule {
         }
     }
 
-    /// The seqs of the frames whose decision waits for the look-ahead, oldest first.
+    /// The seqs of the frames whose decision waits for the look-ahead, in the order they were
+    /// fed (seq increasing but for a frame not stored that was sent again after a restart).
     pub fn waiting(&self) -> Vec<u64> {
         match self {
             Rule::Single { .. } => Vec::new(),

@@ -759,12 +759,14 @@ impl Mapper {
                 headers.extend(pending.iter().map(|p| (p.h, t1)));
                 self.publish(&found, &headers)?;
                 // keep the headers of the frames still waiting for their decision (the first
-                // of each seq: a duplicate's comes later)
+                // of each seq: a duplicate's comes later); `waiting` is in the order the frames
+                // were decided, not always by seq (a frame not stored, sent again after a
+                // restart, follows the replay's last frames), and at most 2 x lookahead long
                 let waiting = self.rule.waiting();
                 let base = self.session.as_ref().map_or(0, |s| s.seq_base);
                 for (h, tested) in headers {
                     let seq = base + h.seq;
-                    if waiting.binary_search(&seq).is_ok()
+                    if waiting.contains(&seq)
                         && !self.awaiting.iter().any(|(a, _)| base + a.seq == seq)
                     {
                         self.awaiting.push((h, tested));
