@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # The GStreamer source against the folder source, through `dejavu up` (issue 15's targets):
-#  1. the same N 640x480 JPEG frames (videotestsrc, jpegenc), once as a folder and once as
-#     `multifilesrc ! jpegdec ! videoconvert`, both paced by the extractor's back-pressure: the
-#     ingest process's CPU time per frame (all its threads: for the folder the image crate's
-#     decode, for GStreamer libjpeg's decode, conversion and the copy into shared memory) and
-#     its decode stage (time to get a frame's pixels into the loaned sample);
+#  1. the same N 640x480 JPEG frames (videotestsrc, jpegenc; chroma sampling 4:2:0, as the
+#     shipped datasets' JPEGs and most cameras' files have it, or FORMAT=Y444 for 4:4:4), once
+#     as a folder and once as `multifilesrc ! jpegdec ! videoconvert`, both paced by the
+#     extractor's back-pressure: the ingest process's CPU time per frame (all its threads: for
+#     the folder the image crate's decode, for GStreamer libjpeg's decode, conversion and the
+#     copy into shared memory) and its decode stage (time to get a frame's pixels into the
+#     loaned sample);
 #  2. a live 640x480 30 fps videotestsrc with live_policy = "latest" for SECS seconds: frames in
 #     per second, published, dropped, and ingest's peak memory (no queue grows).
 # Needs the binaries (cargo build --release && cargo build --release -p dejavu-ingest --features
@@ -14,12 +16,13 @@ cd "$(dirname "$0")/.."
 BIN=${BIN:-target/release}
 N=${N:-300}
 SECS=${SECS:-20}
+FORMAT=${FORMAT:-I420}
 root=$(pwd)
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 mkdir -p "$work/frames"
-gst-launch-1.0 -q videotestsrc num-buffers="$N" pattern=smpte ! video/x-raw,width=640,height=480 \
-  ! videoconvert ! jpegenc quality=95 ! multifilesink location="$work/frames/%05d.jpg"
+gst-launch-1.0 -q videotestsrc num-buffers="$N" pattern=smpte \
+  ! video/x-raw,width=640,height=480,format=$FORMAT ! jpegenc quality=95 ! multifilesink location="$work/frames/%05d.jpg"
 
 config() { # name, [source] lines
   cat >"$work/$1.toml" <<TOML
@@ -72,7 +75,7 @@ hz=$(getconf CLK_TCK)
 config folder "folders = [\"$work/frames\"]"
 config gst "gstreamer = \"multifilesrc location=$work/frames/%05d.jpg caps=image/jpeg,framerate=30/1 ! jpegdec ! videoconvert\""
 for s in folder gst; do run $s; done
-echo "== 1. $N frames 640x480 JPEG, back-pressure ($BIN, $(nproc) CPUs)"
+echo "== 1. $N frames 640x480 JPEG from $FORMAT, back-pressure ($BIN, $(nproc) CPUs)"
 printf '%-10s %12s %16s %14s\n' source frames cpu_ms/frame decode_p50_us
 for s in folder gst; do
   read -r ticks _ <"$work/$s.cpu"
