@@ -22,6 +22,12 @@
 //!   frame's 32 nearest places of that row (`Map::candidate_rows_of`) and the frame's exact
 //!   distance to any place of it (`Map::distance_to`): the same decisions' kind at a per-frame
 //!   cost bounded whatever the map's size (docs/algorithms/sequence.md, "At a million places").
+//!   With `"auto"` (the default) the dense matcher runs until the map holds
+//!   `dejavu_sequence::AUTO_SPARSE_FROM` places, then the sparse one, once and for good: the
+//!   frames waiting for their look-ahead are decided with the dense lines, and the sparse
+//!   matcher takes the map's links and the last `mapper.replay_frames` frames fed (as a
+//!   restart's replay does) before it decides the next frame. A restarted mapper on a map of
+//!   that size starts with the sparse matcher.
 //! - `"single"`: the nearest older frame, accepted under `mapper.threshold` (the rule of
 //!   `dejavu eval`'s single-frame matching); a duplicate is tested again.
 
@@ -31,8 +37,8 @@ use dejavu_config::{MapperConfig, MatcherKind, SequenceMatcherKind};
 use dejavu_index::{Link, Map, MapError};
 use dejavu_protocol::{LoopClosure, NO_SEQ, NO_SESSION, PROTOCOL_VERSION, decision, matcher};
 use dejavu_sequence::{
-    Decision, Lookahead, SPARSE_CANDIDATES, SeqError, SequenceMatcher, SparseError, SparseMatcher,
-    Status,
+    AUTO_SPARSE_FROM, Decision, Lookahead, Params, SPARSE_CANDIDATES, SeqError, SequenceMatcher,
+    SparseError, SparseMatcher, Status,
 };
 
 /// Frames replayed per pass over the map when the state is rebuilt.
@@ -64,6 +70,40 @@ enum Input<'a> {
 }
 
 impl Engine {
+    fn new(kind: SequenceMatcherKind, params: Params) -> Result<Self, SeqError> {
+        Ok(match kind {
+            SequenceMatcherKind::Dense | SequenceMatcherKind::Auto => {
+                Engine::Dense(Box::new(SequenceMatcher::new(params)?))
+            }
+            SequenceMatcherKind::Sparse => Engine::Sparse(Box::new(SparseMatcher::new(params)?)),
+        })
+    }
+
+    /// Each frame's input for this matcher, one pass over the map for all of them: its
+    /// distance row (dense), or its nearest places and descriptor (sparse).
+    fn inputs<'a>(
+        &self,
+        map: &Map,
+        asked: &[(u64, &'a [f32])],
+        exclude_window: u64,
+    ) -> Result<Vec<Input<'a>>, MapError> {
+        Ok(match self {
+            Engine::Dense(_) => {
+                map.distance_rows_of(asked, exclude_window)?.into_iter().map(Input::Row).collect()
+            }
+            Engine::Sparse(_) => map
+                .candidate_rows_of(asked, exclude_window, SPARSE_CANDIDATES)?
+                .into_iter()
+                .zip(asked)
+                .map(|(near, &(seq, descriptor))| Input::Candidates {
+                    places: map.loop_candidates(seq, exclude_window),
+                    candidates: near.into_iter().map(|n| (n.index, n.distance)).collect(),
+                    descriptor,
+                })
+                .collect(),
+        })
+    }
+
     fn reset(&mut self) {
         match self {
             Engine::Dense(m) => m.reset(),
@@ -133,6 +173,13 @@ struct Waiter {
 /// The sequence matcher's state in the mapper.
 pub struct SequenceState {
     matcher: Engine,
+    /// `sequence_matcher = "auto"` while the dense matcher runs: the map size from which the
+    /// sparse one takes over.
+    sparse_from: Option<usize>,
+    /// The matcher's parameters, for the sparse matcher `auto` switches to.
+    params: Params,
+    /// Frames the switch replays (`mapper.replay_frames`).
+    replay: usize,
     /// Frames decided, waiting for `lookahead` frames more (all decided at once with 0).
     lookahead: Lookahead<Waiter>,
     /// The seq of the last frame fed to the matcher.
@@ -162,14 +209,11 @@ impl Rule {
         Ok(match cfg.matcher {
             MatcherKind::Single => Rule::Single { threshold: cfg.threshold.unwrap_or(0.0) },
             MatcherKind::Sequence => Rule::Sequence(Box::new(SequenceState {
-                matcher: match cfg.sequence_matcher {
-                    SequenceMatcherKind::Dense => {
-                        Engine::Dense(Box::new(SequenceMatcher::new(cfg.sequence)?))
-                    }
-                    SequenceMatcherKind::Sparse => {
-                        Engine::Sparse(Box::new(SparseMatcher::new(cfg.sequence)?))
-                    }
-                },
+                matcher: Engine::new(cfg.sequence_matcher, cfg.sequence)?,
+                sparse_from: (cfg.sequence_matcher == SequenceMatcherKind::Auto)
+                    .then_some(AUTO_SPARSE_FROM),
+                params: cfg.sequence,
+                replay: usize::try_from(cfg.replay_frames()).unwrap_or(usize::MAX),
                 lookahead: Lookahead::new(cfg.sequence.lookahead),
                 last_fed: None,
                 last_session: None,
@@ -202,6 +246,10 @@ impl Rule {
     ) -> Result<(usize, usize), LoopError> {
         let Rule::Sequence(st) = self else { return Ok((0, 0)) };
         let n = map.len();
+        if st.sparse_from.is_some_and(|from| n >= from) {
+            st.matcher = Engine::new(SequenceMatcherKind::Sparse, st.params)?;
+            st.sparse_from = None;
+        }
         let from = n.saturating_sub(usize::try_from(replay).unwrap_or(usize::MAX));
         let seqs: Vec<u64> = (from..n).filter_map(|i| map.record_at(i).map(|r| r.seq)).collect();
         let links = map.links();
@@ -352,6 +400,10 @@ impl SequenceState {
         if frames.is_empty() {
             return Ok(Vec::new());
         }
+        let mut out = Vec::with_capacity(frames.len());
+        if self.sparse_from.is_some_and(|from| map.len() >= from) {
+            self.go_sparse(map, exclude_window, &mut out)?;
+        }
         let mut asked = Vec::with_capacity(frames.len());
         for f in frames {
             let d = match f.unstored {
@@ -364,22 +416,7 @@ impl SequenceState {
             };
             asked.push((f.seq, d));
         }
-        let inputs: Vec<Input<'_>> = match &self.matcher {
-            Engine::Dense(_) => {
-                map.distance_rows_of(&asked, exclude_window)?.into_iter().map(Input::Row).collect()
-            }
-            Engine::Sparse(_) => map
-                .candidate_rows_of(&asked, exclude_window, SPARSE_CANDIDATES)?
-                .into_iter()
-                .zip(&asked)
-                .map(|(near, &(seq, descriptor))| Input::Candidates {
-                    places: map.loop_candidates(seq, exclude_window),
-                    candidates: near.into_iter().map(|n| (n.index, n.distance)).collect(),
-                    descriptor,
-                })
-                .collect(),
-        };
-        let mut out = Vec::with_capacity(frames.len());
+        let inputs = self.matcher.inputs(map, &asked, exclude_window)?;
         for (f, row) in frames.iter().zip(&inputs) {
             let seq = f.seq;
             let session = map.session_of(seq).map(|s| s.id);
@@ -414,6 +451,66 @@ impl SequenceState {
             self.record(map, Waiter { seq, unstored: None }, d, places, true, &mut out);
         }
         Ok(out)
+    }
+
+    /// `auto`'s switch to the sparse matcher: the frames waiting for their look-ahead are
+    /// decided with the dense matcher's lines (into `out`), then the sparse matcher takes the
+    /// links (the map's and those not yet written) and the last `replay` frames fed, within
+    /// their session, as [`Rule::restore`] rebuilds a restarted mapper's (a frame's links once
+    /// it is fed; a restart applies them when the frame's look-ahead decides it); their
+    /// decisions are not published again.
+    fn go_sparse(
+        &mut self,
+        map: &Map,
+        exclude_window: u64,
+        out: &mut Vec<LoopClosure>,
+    ) -> Result<(), LoopError> {
+        let t0 = std::time::Instant::now();
+        self.flush(map, out);
+        let mut sparse = Engine::new(SequenceMatcherKind::Sparse, self.params)?;
+        let mut links: Vec<Link> = map.links().iter().chain(&self.unsaved).copied().collect();
+        links.sort_by_key(|l| l.seq);
+        let mut next = 0;
+        let mut link_to = |sparse: &mut Engine, upto: u64| {
+            while let Some(l) = links.get(next).filter(|l| l.seq <= upto) {
+                if let (Some(a), Some(b)) = (map.position(l.seq), map.position(l.to)) {
+                    sparse.link(a, b);
+                }
+                next += 1;
+            }
+        };
+        // (a map without sessions is one)
+        let last = self.last_fed.and_then(|s| Some((map.position(s)?, session_id(map, s))));
+        let seqs: Vec<u64> = match last {
+            Some((at, session)) => {
+                let start = map.session_range(session).map_or(0, |r| r.start);
+                let from = (at + 1).saturating_sub(self.replay).max(start);
+                (from..=at).filter_map(|i| map.record_at(i).map(|r| r.seq)).collect()
+            }
+            None => Vec::new(),
+        };
+        // as a restart's replay: the links of the frames before the replayed ones first, then
+        // each replayed frame's once it is fed
+        link_to(&mut sparse, seqs.first().map_or(u64::MAX, |&f| f.saturating_sub(1)));
+        for chunk in seqs.chunks(REPLAY_BATCH) {
+            let asked: Vec<(u64, &[f32])> =
+                chunk.iter().filter_map(|&s| Some((s, map.get(s)?.descriptor))).collect();
+            for (input, &(seq, _)) in sparse.inputs(map, &asked, exclude_window)?.iter().zip(&asked)
+            {
+                sparse.push(map, input)?;
+                link_to(&mut sparse, seq);
+            }
+        }
+        link_to(&mut sparse, u64::MAX);
+        self.matcher = sparse;
+        self.sparse_from = None;
+        tracing::info!(
+            places = map.len(),
+            replayed = seqs.len(),
+            ms = t0.elapsed().as_millis() as u64,
+            "sequence_matcher = \"auto\": the map reached {AUTO_SPARSE_FROM} places, the sparse matcher decides from now on"
+        );
+        Ok(())
     }
 
     /// Hands a frame's causal decision to the look-ahead and finishes every decision final now.
@@ -718,6 +815,78 @@ mod tests {
         assert_eq!(a, b, "peeking twice decides the same");
         assert!(d_closed >= 100, "the dense matcher closes {d_closed}");
         assert!(both * 10 >= d_closed * 9, "sparse {s_closed}, both {both} of {d_closed}");
+    }
+
+    /// The rule of `kind`; for `auto`, switching at `sparse_from` places.
+    fn rule_of(kind: SequenceMatcherKind, sparse_from: usize) -> Rule {
+        let mut c = cfg("sequence");
+        c.sequence_matcher = kind;
+        let mut rule = Rule::new(&c, 256).expect("rule");
+        if let Rule::Sequence(st) = &mut rule
+            && st.sparse_from.is_some()
+        {
+            st.sparse_from = Some(sparse_from);
+        }
+        rule
+    }
+
+    fn runs_sparse(rule: &Rule) -> bool {
+        matches!(rule, Rule::Sequence(st) if matches!(st.matcher, Engine::Sparse(_)))
+    }
+
+    #[test]
+    fn auto_runs_the_dense_matcher_until_the_map_is_large_then_the_sparse_one() {
+        let full = laps(4);
+        let (mut auto, mut dense) =
+            (rule_of(SequenceMatcherKind::Auto, 120), rule_of(SequenceMatcherKind::Dense, 0));
+        assert!(!runs_sparse(&auto) && !runs_sparse(&dense));
+        let mut map = Map::new(full.spec().clone()).expect("map");
+        let seqs: Vec<u64> = (0..240).collect();
+        let (mut after, mut dense_after) = (0, 0);
+        let mut restarted: Option<Rule> = None;
+        for chunk in seqs.chunks(4) {
+            for r in chunk.iter().filter_map(|&s| full.get(s)) {
+                map.append(r.seq, r.timestamp_ns, r.descriptor).expect("append");
+            }
+            let was_sparse = runs_sparse(&auto);
+            let (a, d) = (all(&mut auto, &map, chunk), all(&mut dense, &map, chunk));
+            assert_eq!(a.len(), chunk.len());
+            // the links written to the map file, as the mapper does
+            map.add_links(&auto.take_links()).expect("links");
+            if map.len() < 120 {
+                assert!(!runs_sparse(&auto));
+                assert_eq!(a, d, "below the size auto is the dense matcher");
+                continue;
+            }
+            assert!(runs_sparse(&auto), "switched at {} places", map.len());
+            if was_sparse {
+                // decides as a mapper restarted on the map at the switch (its links written)
+                let r = restarted.as_mut().expect("restarted at the switch");
+                assert_eq!(all(r, &map, chunk), a, "as a restart's rebuilt state");
+            } else {
+                assert_eq!(map.len(), 120, "the switch comes with the frame that reaches the size");
+                let mut r = rule_of(SequenceMatcherKind::Auto, 120);
+                r.restore(&prefix(&map, 120, map.links()), 5, 1000).expect("restore");
+                assert!(runs_sparse(&r), "a mapper restarted on a map of that size");
+                restarted = Some(r);
+            }
+            for (a, d) in a.iter().zip(&d) {
+                assert_eq!(a.query_seq, d.query_seq);
+                if a.is_accepted() {
+                    assert_eq!(a.query_seq % 60, a.match_seq % 60, "a false closure: {a:?}");
+                }
+                after += usize::from(a.is_accepted());
+                dense_after += usize::from(d.is_accepted());
+            }
+        }
+        assert!(dense_after >= 80, "the dense matcher closes {dense_after} of the last 120");
+        assert!(
+            after * 10 >= dense_after * 9,
+            "auto closes {after}, the dense matcher {dense_after}"
+        );
+        let mut small = rule_of(SequenceMatcherKind::Auto, 1000);
+        small.restore(&full, 5, 100).expect("restore");
+        assert!(!runs_sparse(&small), "below the size a restart keeps the dense matcher");
     }
 
     #[test]

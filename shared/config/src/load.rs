@@ -197,8 +197,11 @@ threshold = 1.0
     }
 
     #[test]
-    fn the_sequence_matchers_implementation_is_dense_unless_sparse_is_named() {
+    fn the_sequence_matchers_implementation_is_auto_unless_one_is_named() {
         let c = Config::parse(MIN, Path::new("a.toml")).expect("valid");
+        assert_eq!(c.mapper.sequence_matcher, crate::SequenceMatcherKind::Auto);
+        let text = MIN.replace("threshold = 1.0", "sequence_matcher = \"dense\"");
+        let c = Config::parse(&text, Path::new("a.toml")).expect("valid");
         assert_eq!(c.mapper.sequence_matcher, crate::SequenceMatcherKind::Dense);
         let text = MIN.replace("threshold = 1.0", "sequence_matcher = \"sparse\"");
         let c = Config::parse(&text, Path::new("a.toml")).expect("valid");

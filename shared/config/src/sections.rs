@@ -179,10 +179,11 @@ pub struct MapperConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replay_frames: Option<u64>,
     /// `matcher = "sequence"`: which implementation runs: "dense" (every place of the map
-    /// every frame, O(map) per frame) or "sparse" (each frame's 32 nearest places from the
+    /// every frame, O(map) per frame), "sparse" (each frame's 32 nearest places from the
     /// map's index, line hypotheses re-scored exactly on the stored codes and a sample of the
     /// map as the null: a per-frame cost and state bounded whatever the map's size;
-    /// docs/algorithms/sequence.md, "At a million places").
+    /// docs/algorithms/sequence.md, "At a million places") or "auto" (dense below
+    /// dejavu-sequence `AUTO_SPARSE_FROM` = 100 000 places, sparse from there).
     #[serde(default)]
     pub sequence_matcher: SequenceMatcherKind,
     /// Largest k a query may ask for.
@@ -237,10 +238,13 @@ pub enum MatcherKind {
 #[serde(rename_all = "lowercase")]
 pub enum SequenceMatcherKind {
     /// `SequenceMatcher`: the map's every place every frame.
-    #[default]
     Dense,
     /// `SparseMatcher`: the index's candidates and a sample of the map.
     Sparse,
+    /// Dense while the map holds fewer than dejavu-sequence `AUTO_SPARSE_FROM` places, sparse
+    /// from then on (the switch is made once, between two frames).
+    #[default]
+    Auto,
 }
 
 /// `mapper.keyframes`: whether the mapper stores only keyframes.

@@ -50,4 +50,4 @@ pub use keyframes::{KeyframeRule, Keyframes};
 pub use lookahead::Lookahead;
 pub use matcher::{SeqError, SequenceMatcher};
 pub use params::{MAX_LENGTH, MAX_LINES, MAX_VELOCITY, ParamError, Params};
-pub use sparse::{SPARSE_CANDIDATES, SparseError, SparseMatcher};
+pub use sparse::{AUTO_SPARSE_FROM, SPARSE_CANDIDATES, SparseError, SparseMatcher};

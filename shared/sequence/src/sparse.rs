@@ -40,6 +40,14 @@ const CORRECTED: usize = 40;
 /// candidates is enough to start its line, which then goes on without the index.
 pub const SPARSE_CANDIDATES: usize = 32;
 
+/// Places from which `mapper.sequence_matcher = "auto"` runs the sparse matcher instead of the
+/// dense one. The dense matcher's cost grows with the map (about 3.4-4.9 ms a frame at 10^5
+/// places on the 2-core reference machine, the budget the sequence matcher is held to there:
+/// docs/PERFORMANCE.md, Sequence matcher) while the sparse one's stays near 1 ms; below it the
+/// dense matcher, which sees every place, is the more accurate (docs/algorithms/sequence.md,
+/// "At a million places").
+pub const AUTO_SPARSE_FROM: usize = 100_000;
+
 /// The online sequence matcher over the index's candidates: per frame, the places the index
 /// returns for the frame with their exact distances, and a callback that gives the exact
 /// distance of the frame to any place of the row (`0..places`); out, the same [`Decision`]
