@@ -12,7 +12,9 @@
 //!   With `--rebuild`, the index file is then deleted and the map reopened: the rebuild time.
 //! - `query`: reopens the map (reload time, resident memory), runs every query at several
 //!   search efforts (top-10, p50/p99), then the exact search on the same map (ground truth and its
-//!   own p50/p99), and prints recall@1/@10 of each effort.
+//!   own p50/p99), and prints recall@1/@10 of each effort. `--graph f32` holds the graph's
+//!   vectors at f32 instead of the default f16 (an index file of the other precision is
+//!   refused and the graph rebuilt from the map file, as the mapper does).
 //!
 //! Output: one JSON object per phase on stdout.
 
@@ -37,6 +39,7 @@ struct Args {
     queries: usize,
     rebuild: bool,
     threads: usize,
+    graph: Precision,
 }
 
 fn parse() -> Result<Args, String> {
@@ -50,6 +53,7 @@ fn parse() -> Result<Args, String> {
         queries: 500,
         rebuild: false,
         threads: 2,
+        graph: Precision::F16,
     };
     let mut it = std::env::args().skip(1);
     a.phase = it.next().ok_or("usage: scale build|query [--places N] [--dim D] ...")?;
@@ -65,6 +69,13 @@ fn parse() -> Result<Args, String> {
             "--cache" => a.cache = PathBuf::from(v()?),
             "--out" => a.out = PathBuf::from(v()?),
             "--rebuild" => a.rebuild = true,
+            "--graph" => {
+                a.graph = match v()?.as_str() {
+                    "f16" => Precision::F16,
+                    "f32" => Precision::F32,
+                    g => return Err(format!("--graph {g}: f16 or f32")),
+                }
+            }
             _ => return Err(format!("unknown argument {k}")),
         }
     }
@@ -79,8 +90,10 @@ fn format() -> MapFormat {
     MapFormat { precision: Precision::F16, projection: "bench-pca".into() }
 }
 
-fn approximate() -> IndexOptions {
-    IndexOptions { kind: IndexKind::Approximate, ..IndexOptions::default() }
+fn approximate(graph: Precision) -> IndexOptions {
+    let mut o = IndexOptions { kind: IndexKind::Approximate, ..IndexOptions::default() };
+    o.params.quantization = graph;
+    o
 }
 
 /// Every `DJVDESC2` cache file of `dim`-value rows in `dir`, rows as f32.
@@ -246,9 +259,14 @@ fn build(a: &Args) -> Result<(), String> {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     // real places spread evenly through the map, distractors around them
     let every = (a.places / real_places.len().max(1)).max(1);
-    let (mut dm, _) =
-        DurableMap::open_indexed(&map_path, &spec(d), &format(), FlushPolicy::Never, approximate())
-            .map_err(|e| e.to_string())?;
+    let (mut dm, _) = DurableMap::open_indexed(
+        &map_path,
+        &spec(d),
+        &format(),
+        FlushPolicy::Never,
+        approximate(a.graph),
+    )
+    .map_err(|e| e.to_string())?;
     let mut real = real_places.iter();
     let t1 = Instant::now();
     let mut gen_s = 0.0;
@@ -280,7 +298,7 @@ fn build(a: &Args) -> Result<(), String> {
             &spec(d),
             &format(),
             FlushPolicy::Never,
-            approximate(),
+            approximate(a.graph),
         )
         .map_err(|e| e.to_string())?;
         rebuild_s = tr.elapsed().as_secs_f64();
@@ -316,7 +334,7 @@ fn query(a: &Args) -> Result<(), String> {
         &spec_in_file,
         &format(),
         FlushPolicy::Never,
-        approximate(),
+        approximate(a.graph),
     )
     .map_err(|e| e.to_string())?;
     let reload_s = t0.elapsed().as_secs_f64();
