@@ -96,6 +96,13 @@ fn approximate(graph: Precision) -> IndexOptions {
     o
 }
 
+/// The bench's map file, opened with the approximate index (its graph at `graph`).
+fn open_map(path: &Path, spec: &MapSpec, graph: Precision) -> Result<DurableMap, String> {
+    DurableMap::open_indexed(path, spec, &format(), FlushPolicy::Never, approximate(graph))
+        .map(|(dm, _)| dm)
+        .map_err(|e| e.to_string())
+}
+
 /// Every `DJVDESC2` cache file of `dim`-value rows in `dir`, rows as f32.
 fn real_descriptors(dir: &Path, dim: usize) -> Result<Vec<f32>, String> {
     let mut out = Vec::new();
@@ -259,14 +266,7 @@ fn build(a: &Args) -> Result<(), String> {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     // real places spread evenly through the map, distractors around them
     let every = (a.places / real_places.len().max(1)).max(1);
-    let (mut dm, _) = DurableMap::open_indexed(
-        &map_path,
-        &spec(d),
-        &format(),
-        FlushPolicy::Never,
-        approximate(a.graph),
-    )
-    .map_err(|e| e.to_string())?;
+    let mut dm = open_map(&map_path, &spec(d), a.graph)?;
     let mut real = real_places.iter();
     let t1 = Instant::now();
     let mut gen_s = 0.0;
@@ -293,14 +293,7 @@ fn build(a: &Args) -> Result<(), String> {
         // without its index file: rebuilt from the map file (and saved again on drop)
         std::fs::remove_file(index_path(&map_path)).map_err(|e| e.to_string())?;
         let tr = Instant::now();
-        let (dm, _) = DurableMap::open_indexed(
-            &map_path,
-            &spec(d),
-            &format(),
-            FlushPolicy::Never,
-            approximate(a.graph),
-        )
-        .map_err(|e| e.to_string())?;
+        let dm = open_map(&map_path, &spec(d), a.graph)?;
         rebuild_s = tr.elapsed().as_secs_f64();
         drop(dm);
     }
@@ -329,14 +322,7 @@ fn query(a: &Args) -> Result<(), String> {
     let d = spec_in_file.dim;
     let rss0 = status_kb("VmRSS:");
     let t0 = Instant::now();
-    let (mut dm, _) = DurableMap::open_indexed(
-        &map_path,
-        &spec_in_file,
-        &format(),
-        FlushPolicy::Never,
-        approximate(a.graph),
-    )
-    .map_err(|e| e.to_string())?;
+    let mut dm = open_map(&map_path, &spec_in_file, a.graph)?;
     let reload_s = t0.elapsed().as_secs_f64();
     let idx = dm.index_report().map(|r| r.to_string()).unwrap_or_default();
     let rss = status_kb("VmRSS:");
