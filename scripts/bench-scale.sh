@@ -5,13 +5,14 @@
 # the same vectors. Results: one JSON line per phase in $OUT/results.jsonl.
 #
 #   scripts/bench-scale.sh [SIZES...]          (default: 10000 100000)
-#   env: DIM=256 CACHE=/work/lead-cache OUT=target/bench-scale THREADS=2 QUERIES=500 REBUILD=1
+#   env: DIM=256 CACHE=(dejavu eval's cache folder) OUT=target/bench-scale THREADS=2 QUERIES=500
+#        REBUILD=1
 #
 # docs/PERFORMANCE.md (Map at scale) records the figures and the machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DIM=${DIM:-256}
-CACHE=${CACHE:-/work/lead-cache}
+CACHE=${CACHE:-${DEJAVU_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/dejavu/descriptors}}
 OUT=${OUT:-target/bench-scale}
 THREADS=${THREADS:-2}
 QUERIES=${QUERIES:-500}

@@ -42,13 +42,25 @@ struct Args {
     graph: Precision,
 }
 
+/// `dejavu eval`'s descriptor cache folder: $DEJAVU_CACHE, else $XDG_CACHE_HOME or ~/.cache,
+/// then `dejavu/descriptors`.
+fn default_cache() -> PathBuf {
+    let env = |k| std::env::var_os(k).map(PathBuf::from);
+    env("DEJAVU_CACHE").unwrap_or_else(|| {
+        env("XDG_CACHE_HOME")
+            .or_else(|| env("HOME").map(|h| h.join(".cache")))
+            .unwrap_or_default()
+            .join("dejavu/descriptors")
+    })
+}
+
 fn parse() -> Result<Args, String> {
     let mut a = Args {
         phase: String::new(),
         places: 10_000,
         dim: 256,
         input_dim: 50_176,
-        cache: PathBuf::from("/work/lead-cache"),
+        cache: default_cache(),
         out: PathBuf::from("target/bench-scale"),
         queries: 500,
         rebuild: false,
