@@ -37,8 +37,8 @@ use dejavu_config::{MapperConfig, MatcherKind, SequenceMatcherKind};
 use dejavu_index::{Link, Map, MapError};
 use dejavu_protocol::{LoopClosure, NO_SEQ, NO_SESSION, PROTOCOL_VERSION, decision, matcher};
 use dejavu_sequence::{
-    AUTO_SPARSE_FROM, Decision, Lookahead, Params, SPARSE_CANDIDATES, SeqError, SequenceMatcher,
-    SparseError, SparseMatcher, Status,
+    AUTO_SPARSE_FROM, Decision, EitherMatcher, Lookahead, Params, SPARSE_CANDIDATES, SeqError,
+    SparseError, Status,
 };
 
 /// Frames replayed per pass over the map when the state is rebuilt.
@@ -55,11 +55,12 @@ pub enum LoopError {
     Sparse(#[from] SparseError),
 }
 
-/// The sequence matcher the mapper runs (`mapper.sequence_matcher`).
-#[derive(Clone)]
-enum Engine {
-    Dense(Box<SequenceMatcher>),
-    Sparse(Box<SparseMatcher>),
+/// The sequence matcher `mapper.sequence_matcher` names (`auto` starts dense).
+fn matcher_of(kind: SequenceMatcherKind, params: Params) -> Result<EitherMatcher, SeqError> {
+    match kind {
+        SequenceMatcherKind::Dense | SequenceMatcherKind::Auto => EitherMatcher::dense(params),
+        SequenceMatcherKind::Sparse => EitherMatcher::sparse(params),
+    }
 }
 
 /// One frame's input to the matcher: its distance row (dense), or the row's size, its nearest
@@ -69,89 +70,48 @@ enum Input<'a> {
     Candidates { places: usize, candidates: Vec<(usize, f32)>, descriptor: &'a [f32] },
 }
 
-impl Engine {
-    fn new(kind: SequenceMatcherKind, params: Params) -> Result<Self, SeqError> {
-        Ok(match kind {
-            SequenceMatcherKind::Dense | SequenceMatcherKind::Auto => {
-                Engine::Dense(Box::new(SequenceMatcher::new(params)?))
-            }
-            SequenceMatcherKind::Sparse => Engine::Sparse(Box::new(SparseMatcher::new(params)?)),
-        })
+/// Each frame's input for `matcher`, one pass over the map for all of them: its distance row
+/// (dense), or its nearest places and descriptor (sparse).
+fn inputs<'a>(
+    matcher: &EitherMatcher,
+    map: &Map,
+    asked: &[(u64, &'a [f32])],
+    exclude_window: u64,
+) -> Result<Vec<Input<'a>>, MapError> {
+    if !matcher.is_sparse() {
+        return Ok(map
+            .distance_rows_of(asked, exclude_window)?
+            .into_iter()
+            .map(Input::Row)
+            .collect());
     }
-
-    /// Each frame's input for this matcher, one pass over the map for all of them: its
-    /// distance row (dense), or its nearest places and descriptor (sparse).
-    fn inputs<'a>(
-        &self,
-        map: &Map,
-        asked: &[(u64, &'a [f32])],
-        exclude_window: u64,
-    ) -> Result<Vec<Input<'a>>, MapError> {
-        Ok(match self {
-            Engine::Dense(_) => {
-                map.distance_rows_of(asked, exclude_window)?.into_iter().map(Input::Row).collect()
-            }
-            Engine::Sparse(_) => map
-                .candidate_rows_of(asked, exclude_window, SPARSE_CANDIDATES)?
-                .into_iter()
-                .zip(asked)
-                .map(|(near, &(seq, descriptor))| Input::Candidates {
-                    places: map.loop_candidates(seq, exclude_window),
-                    candidates: near.into_iter().map(|n| (n.index, n.distance)).collect(),
-                    descriptor,
-                })
-                .collect(),
+    Ok(map
+        .candidate_rows_of(asked, exclude_window, SPARSE_CANDIDATES)?
+        .into_iter()
+        .zip(asked)
+        .map(|(near, &(seq, descriptor))| Input::Candidates {
+            places: map.loop_candidates(seq, exclude_window),
+            candidates: near.into_iter().map(|n| (n.index, n.distance)).collect(),
+            descriptor,
         })
-    }
+        .collect())
+}
 
-    fn reset(&mut self) {
-        match self {
-            Engine::Dense(m) => m.reset(),
-            Engine::Sparse(m) => m.reset(),
+/// A frame's decision, taken in (`commit`) or only looked at (the dense matcher's peek commits
+/// nothing and copies nothing).
+fn step(
+    matcher: &mut EitherMatcher,
+    map: &Map,
+    input: &Input<'_>,
+    commit: bool,
+) -> Result<Decision, LoopError> {
+    Ok(match input {
+        Input::Row(row) => matcher.step_row(row, commit)?,
+        Input::Candidates { places, candidates, descriptor } => {
+            let distance = |j| map.distance_to(descriptor, j).unwrap_or(f32::NAN);
+            matcher.step_candidates(*places, candidates, distance, commit)?
         }
-    }
-
-    fn link(&mut self, a: usize, b: usize) {
-        match self {
-            Engine::Dense(m) => m.link(a, b),
-            Engine::Sparse(m) => m.link(a, b),
-        }
-    }
-
-    fn push(&mut self, map: &Map, input: &Input<'_>) -> Result<Decision, LoopError> {
-        self.step(map, input, true)
-    }
-
-    /// The decision `push` would give, the state left as it is (the dense matcher's peek
-    /// commits nothing and copies nothing).
-    fn peek(&mut self, map: &Map, input: &Input<'_>) -> Result<Decision, LoopError> {
-        self.step(map, input, false)
-    }
-
-    /// A frame's decision, taken in (`commit`) or only looked at.
-    fn step(&mut self, map: &Map, input: &Input<'_>, commit: bool) -> Result<Decision, LoopError> {
-        Ok(match (self, input) {
-            (Engine::Dense(m), Input::Row(row)) => {
-                if commit {
-                    m.push(row)?
-                } else {
-                    m.peek(row)?
-                }
-            }
-            (Engine::Sparse(m), Input::Candidates { places, candidates, descriptor }) => {
-                let distance = |j| map.distance_to(descriptor, j).unwrap_or(f32::NAN);
-                if commit {
-                    m.push(*places, candidates, distance)?
-                } else {
-                    m.peek(*places, candidates, distance)?
-                }
-            }
-            // `SequenceState::feed` builds each engine's own input
-            (Engine::Dense(_), Input::Candidates { .. }) | (Engine::Sparse(_), Input::Row(_)) => {
-                unreachable!("a sequence matcher fed another matcher's input")
-            }
-        })
-    }
+    })
 }
 
 /// The rule and, for the sequence matcher, its running state.
@@ -172,7 +132,7 @@ struct Waiter {
 
 /// The sequence matcher's state in the mapper.
 pub struct SequenceState {
-    matcher: Engine,
+    matcher: EitherMatcher,
     /// `sequence_matcher = "auto"` while the dense matcher runs: the map size from which the
     /// sparse one takes over.
     sparse_from: Option<usize>,
@@ -209,7 +169,7 @@ impl Rule {
         Ok(match cfg.matcher {
             MatcherKind::Single => Rule::Single { threshold: cfg.threshold.unwrap_or(0.0) },
             MatcherKind::Sequence => Rule::Sequence(Box::new(SequenceState {
-                matcher: Engine::new(cfg.sequence_matcher, cfg.sequence)?,
+                matcher: matcher_of(cfg.sequence_matcher, cfg.sequence)?,
                 sparse_from: (cfg.sequence_matcher == SequenceMatcherKind::Auto)
                     .then_some(AUTO_SPARSE_FROM),
                 params: cfg.sequence,
@@ -247,7 +207,7 @@ impl Rule {
         let Rule::Sequence(st) = self else { return Ok((0, 0)) };
         let n = map.len();
         if st.sparse_from.is_some_and(|from| n >= from) {
-            st.matcher = Engine::new(SequenceMatcherKind::Sparse, st.params)?;
+            st.matcher = EitherMatcher::sparse(st.params)?;
             st.sparse_from = None;
         }
         let from = n.saturating_sub(usize::try_from(replay).unwrap_or(usize::MAX));
@@ -416,7 +376,7 @@ impl SequenceState {
             };
             asked.push((f.seq, d));
         }
-        let inputs = self.matcher.inputs(map, &asked, exclude_window)?;
+        let inputs = inputs(&self.matcher, map, &asked, exclude_window)?;
         for (f, row) in frames.iter().zip(&inputs) {
             let seq = f.seq;
             let session = map.session_of(seq).map(|s| s.id);
@@ -434,9 +394,9 @@ impl SequenceState {
                 let d = if other_session {
                     let mut fresh = self.matcher.clone();
                     fresh.reset();
-                    fresh.push(map, row)?
+                    step(&mut fresh, map, row, true)?
                 } else {
-                    self.matcher.peek(map, row)?
+                    step(&mut self.matcher, map, row, false)?
                 };
                 let w = Waiter { seq, unstored: f.unstored.map(<[f32]>::to_vec) };
                 self.record(map, w, d, places, false, &mut out);
@@ -446,7 +406,7 @@ impl SequenceState {
                 self.matcher.reset();
             }
             self.last_session = session;
-            let d = self.matcher.push(map, row)?;
+            let d = step(&mut self.matcher, map, row, true)?;
             self.last_fed = Some(seq);
             self.record(map, Waiter { seq, unstored: None }, d, places, true, &mut out);
         }
@@ -467,11 +427,11 @@ impl SequenceState {
     ) -> Result<(), LoopError> {
         let t0 = std::time::Instant::now();
         self.flush(map, out);
-        let mut sparse = Engine::new(SequenceMatcherKind::Sparse, self.params)?;
+        let mut sparse = EitherMatcher::sparse(self.params)?;
         let mut links: Vec<Link> = map.links().iter().chain(&self.unsaved).copied().collect();
         links.sort_by_key(|l| l.seq);
         let mut next = 0;
-        let mut link_to = |sparse: &mut Engine, upto: u64| {
+        let mut link_to = |sparse: &mut EitherMatcher, upto: u64| {
             while let Some(l) = links.get(next).filter(|l| l.seq <= upto) {
                 if let (Some(a), Some(b)) = (map.position(l.seq), map.position(l.to)) {
                     sparse.link(a, b);
@@ -495,9 +455,10 @@ impl SequenceState {
         for chunk in seqs.chunks(REPLAY_BATCH) {
             let asked: Vec<(u64, &[f32])> =
                 chunk.iter().filter_map(|&s| Some((s, map.get(s)?.descriptor))).collect();
-            for (input, &(seq, _)) in sparse.inputs(map, &asked, exclude_window)?.iter().zip(&asked)
+            for (input, &(seq, _)) in
+                inputs(&sparse, map, &asked, exclude_window)?.iter().zip(&asked)
             {
-                sparse.push(map, input)?;
+                step(&mut sparse, map, input, true)?;
                 link_to(&mut sparse, seq);
             }
         }
@@ -682,6 +643,7 @@ fn single(
 mod tests {
     use super::*;
     use dejavu_index::MapSpec;
+    use dejavu_sequence::SequenceMatcher;
 
     fn cfg(matcher: &str) -> MapperConfig {
         let text = format!(
@@ -831,7 +793,7 @@ mod tests {
     }
 
     fn runs_sparse(rule: &Rule) -> bool {
-        matches!(rule, Rule::Sequence(st) if matches!(st.matcher, Engine::Sparse(_)))
+        matches!(rule, Rule::Sequence(st) if st.matcher.is_sparse())
     }
 
     #[test]

@@ -4,9 +4,7 @@
 
 use dejavu_dataset::GroundTruth;
 use dejavu_index::Neighbour;
-use dejavu_sequence::{
-    Decision, KeyframeRule, Lookahead, Params, SPARSE_CANDIDATES, SequenceMatcher, SparseMatcher,
-};
+use dejavu_sequence::{Decision, EitherMatcher, KeyframeRule, Lookahead, Params};
 use ndarray::{Array2, ArrayView2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -74,53 +72,15 @@ impl std::str::FromStr for Engine {
     }
 }
 
-/// A running matcher of either kind.
-enum Running {
-    Dense(Box<SequenceMatcher>),
-    Sparse(Box<SparseMatcher>),
-}
-
-impl Running {
-    fn new(engine: Engine, params: &Params) -> std::result::Result<Self, String> {
-        Ok(match engine {
-            Engine::Dense => {
-                Running::Dense(Box::new(SequenceMatcher::new(*params).map_err(|e| e.to_string())?))
-            }
-            Engine::Sparse => {
-                Running::Sparse(Box::new(SparseMatcher::new(*params).map_err(|e| e.to_string())?))
-            }
-        })
-    }
-
-    /// The row's decision, taken in (`stored`) or only looked at.
-    fn step(&mut self, row: &[f32], stored: bool) -> std::result::Result<Decision, String> {
+impl Engine {
+    /// A fresh matcher of this kind.
+    fn start(self, params: &Params) -> std::result::Result<EitherMatcher, String> {
         match self {
-            Running::Dense(m) => {
-                if stored { m.push(row) } else { m.peek(row) }.map_err(|e| e.to_string())
-            }
-            Running::Sparse(m) => {
-                let near = nearest(row, SPARSE_CANDIDATES);
-                let at = |j: usize| row[j];
-                if stored { m.push(row.len(), &near, at) } else { m.peek(row.len(), &near, at) }
-                    .map_err(|e| e.to_string())
-            }
+            Engine::Dense => EitherMatcher::dense(*params),
+            Engine::Sparse => EitherMatcher::sparse(*params),
         }
+        .map_err(|e| e.to_string())
     }
-
-    fn link(&mut self, a: usize, b: usize) {
-        match self {
-            Running::Dense(m) => m.link(a, b),
-            Running::Sparse(m) => m.link(a, b),
-        }
-    }
-}
-
-/// The `k` nearest places of a row (ties by lower index), as an index returns them.
-fn nearest(row: &[f32], k: usize) -> Vec<(usize, f32)> {
-    let mut all: Vec<(usize, f32)> = row.iter().copied().enumerate().collect();
-    all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-    all.truncate(k);
-    all
 }
 
 /// A re-timing of the query traversal: new frame `i` shows original frame `order[i]`.
@@ -199,8 +159,8 @@ pub fn full_matrix(
 
 /// Runs the matcher over the rows in order. A single run (`single_run`: frame `i` is place `i`
 /// of the later rows, as in [`rows_of`]) links each accepted closure's frame to its match, as
-/// the mapper links a stored frame's ([`SequenceMatcher::link`]). [`keyframe_decisions`] with
-/// every place kept.
+/// the mapper links a stored frame's ([`dejavu_sequence::SequenceMatcher::link`]).
+/// [`keyframe_decisions`] with every place kept.
 pub fn decisions(
     what: &str,
     engine: Engine,
@@ -243,13 +203,13 @@ pub fn keyframe_decisions(
     single_run: bool,
 ) -> Result<Vec<Decision>> {
     let err = |message: String| EvalError::Descriptors { what: what.to_string(), message };
-    let mut m = Running::new(engine, params).map_err(err)?;
+    let mut m = engine.start(params).map_err(err)?;
     let mut lookahead = Lookahead::new(params.lookahead);
     let mut distance = |&(i, _): &(usize, bool), place: usize| rows[i][place];
     let mut next = kept.iter().peekable();
     let mut out = Vec::with_capacity(rows.len());
     let mut done = Vec::new();
-    let mut take = |m: &mut Running, done: &mut Vec<((usize, bool), Decision)>| {
+    let mut take = |m: &mut EitherMatcher, done: &mut Vec<((usize, bool), Decision)>| {
         for ((i, stored), mut d) in done.drain(..) {
             if let Some(c) = d.accepted().filter(|_| single_run && stored) {
                 // the matcher's place of frame i is its position among the kept frames
@@ -264,7 +224,7 @@ pub fn keyframe_decisions(
     };
     for (i, r) in rows.iter().enumerate() {
         let stored = !single_run || next.next_if(|&&k| k == i).is_some();
-        let d = m.step(r, stored).map_err(err)?;
+        let d = m.step_row(r, stored).map_err(|e| err(e.to_string()))?;
         lookahead.record((i, stored), d, r.len(), stored, &mut distance, &mut done);
         take(&mut m, &mut done);
     }

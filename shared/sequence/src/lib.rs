@@ -33,6 +33,7 @@
 
 mod aliases;
 pub mod calibrate;
+mod either;
 mod hypotheses;
 pub mod keyframes;
 mod lines;
@@ -46,6 +47,7 @@ mod stationary;
 mod windows;
 
 pub use calibrate::{Candidate, Decision, Status};
+pub use either::EitherMatcher;
 pub use keyframes::{KeyframeRule, Keyframes};
 pub use lookahead::Lookahead;
 pub use matcher::{SeqError, SequenceMatcher};
