@@ -231,6 +231,11 @@ mod tests {
             ("threshold = 1.0", "[mapper.sequence]\nmin_null = 1", "mapper.sequence.min_null"),
             ("threshold = 1.0", "[mapper.sequence]\nlenght = 5", "lenght"),
             ("threshold = 1.0", "[mapper.sequence]\nlookahead = 40", "mapper.sequence.lookahead"),
+            (
+                "threshold = 1.0",
+                "[mapper.sequence]\nmin_length = 20000",
+                "mapper.sequence.min_length",
+            ),
             ("threshold = 1.0", "[mapper.sequence]\nlength = \"ten\"", "length"),
             ("layer = \"pool5\"", "layer = \"fc7\"", "mapper.layer"),
             ("folders = [\"imgs\"]", "folders = []", "source.folders"),

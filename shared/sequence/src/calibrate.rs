@@ -185,6 +185,7 @@ pub(crate) fn decide(
     let z = standardised(e.mean, e.var, c_best);
     // E: chance matches can only come from the places of this row.
     let log_e = log_expected_false(path.score, &excluded, n, &e, z, &mut state.tail);
+    let log_e = short_line(params, path.length[best], log_e);
     state.excluded = excluded;
     let confidence = (-log_e.exp()).exp();
     // The recent support, judged like the score: against the null paths' recent support
@@ -205,6 +206,15 @@ pub(crate) fn decide(
         length: path.length[best],
     };
     Decision { frame, status, best: Some(candidate), stationary: false }
+}
+
+/// `ln E` of a decision whose best line is `length` frames long: as computed when the line is
+/// at least [`Params::min_length`] long; for a shorter one at least `min_length - length`
+/// (E >= e per missing frame), so that it is not accepted and ranks below every decision on a
+/// long enough line.
+pub(crate) fn short_line(params: &Params, length: u32, log_e: f64) -> f64 {
+    let short = u32::try_from(params.min_length).unwrap_or(u32::MAX).saturating_sub(length);
+    if short == 0 { log_e } else { log_e.max(0.0) + f64::from(short) }
 }
 
 /// The accept rule on a decision's values: enough values behind the null (`support`: the null's

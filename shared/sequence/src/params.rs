@@ -60,6 +60,12 @@ pub struct Params {
     /// matcher's decisions; `SequenceMatcher::push` itself is causal). 0 decides each frame at
     /// once.
     pub lookahead: usize,
+    /// Shortest line a decision may be accepted on, in frames: a best line shorter than this
+    /// is a decision on a few frames (near a single frame's), so it is not accepted and its E
+    /// is raised to at least `e^(min_length - line length)`, which ranks it below every
+    /// decision on a long enough line. 0 turns the rule off (the default; docs/algorithms/
+    /// sequence.md, "Minimum line length", has its measured effect).
+    pub min_length: usize,
 }
 
 impl Default for Params {
@@ -77,6 +83,7 @@ impl Default for Params {
             min_null: 20,
             stationary_ratio: 0.1,
             lookahead: 10,
+            min_length: 0,
         }
     }
 }
@@ -141,6 +148,9 @@ impl Params {
                 self.stationary_ratio.to_string(),
                 "must be a number in [0, 1)",
             );
+        }
+        if self.min_length > MAX_LENGTH {
+            return err("min_length", self.min_length.to_string(), "must be 0..=10000 frames");
         }
         if self.lookahead > MAX_LENGTH {
             return err("lookahead", self.lookahead.to_string(), "must be 0..=10000 frames");

@@ -4,7 +4,7 @@
 
 use crate::aliases::{Aliases, ranges_outside};
 use crate::calibrate::{
-    Candidate, Decision, GAUSS_TAIL, MIN_TAIL, Status, TAIL, standardised, status,
+    Candidate, Decision, GAUSS_TAIL, MIN_TAIL, Status, TAIL, short_line, standardised, status,
 };
 use crate::hypotheses::{HYPOTHESES, Hypotheses};
 use crate::matcher::SeqError;
@@ -417,6 +417,7 @@ impl SparseMatcher {
         self.null.add(ns, sum, sq, p.decay());
         let z = standardised(e.mean, e.var, c_best);
         let log_e = log_expected_false(&mut self.tail, null_places, e.mean, e.var.sqrt(), z);
+        let log_e = short_line(p, best.length, log_e);
         let confidence = (-log_e.exp()).exp();
         let es = self.support.estimate(ns, rsum, rsq, prior);
         self.support.add(ns, rsum, rsq, p.decay());

@@ -106,6 +106,47 @@ fn finds_revisits_at_constant_half_and_double_speed_and_reports_the_velocity() {
 }
 
 #[test]
+fn a_minimum_line_length_accepts_no_decision_on_a_shorter_line_and_ranks_those_last() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    // a revisit from frame 40 on, after 40 frames of places the reference never saw
+    let truth = |t: usize| (t >= 40).then(|| 100 + t - 40);
+    let rows = traversal(&mut rng, 500, 120, truth);
+    let off = run(Params::default(), &rows);
+    // (here the revisit's first closures come on lines of 13 frames)
+    let on = run(Params { min_length: 20, ..Params::default() }, &rows);
+    let short = |d: &dejavu_sequence::Decision| d.best.is_some_and(|b| b.length < 20);
+    assert!(off.iter().any(|d| d.accepted().is_some() && short(d)), "a short line accepted");
+    for (a, b) in off.iter().zip(&on) {
+        // the lines are the same; only the decision on a short one changes
+        let (ab, bb) = (a.best.expect("best"), b.best.expect("best"));
+        assert_eq!((ab.index, ab.length, ab.score), (bb.index, bb.length, bb.score));
+        if short(b) {
+            assert!(b.accepted().is_none(), "frame {} accepted on {} frames", b.frame, bb.length);
+            assert!(bb.log_expected_false >= f64::from(20 - bb.length), "frame {}", b.frame);
+        } else {
+            assert_eq!(a.status, b.status, "frame {}", a.frame);
+            assert_eq!(ab.log_expected_false, bb.log_expected_false);
+        }
+    }
+    let (right, wrong) = correct_accepted(&on, truth);
+    assert_eq!(wrong, 0);
+    assert!(right >= 55, "only {right} of the 80 revisit frames closed");
+    // the sparse matcher keeps the same rule
+    let mut sparse =
+        dejavu_sequence::EitherMatcher::sparse(Params { min_length: 20, ..Params::default() })
+            .expect("params");
+    let mut closed = 0;
+    for row in &rows {
+        let d = sparse.step_row(row, true).expect("row");
+        if let Some(c) = d.accepted() {
+            assert!(c.length >= 20, "frame {} accepted on {} frames", d.frame, c.length);
+            closed += 1;
+        }
+    }
+    assert!(closed >= 40, "the sparse matcher closes {closed}");
+}
+
+#[test]
 fn stops_and_dropped_frames_keep_the_sequence() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     // The query stands still for 15 frames at reference 160, then goes on; then drops frames.
@@ -206,6 +247,7 @@ fn bad_rows_and_settings_are_refused_naming_what_is_wrong() {
         (Params { stationary_ratio: 1.0, ..Params::default() }, "stationary_ratio"),
         (Params { stationary_ratio: f64::NAN, ..Params::default() }, "stationary_ratio"),
         (Params { lookahead: 10_001, ..Params::default() }, "lookahead"),
+        (Params { min_length: 10_001, ..Params::default() }, "min_length"),
     ] {
         let e = SequenceMatcher::new(p).expect_err(key);
         assert!(e.to_string().contains(key), "{e}");

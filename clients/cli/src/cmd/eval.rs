@@ -67,9 +67,10 @@ pub struct Args {
     /// (default: the built-in defaults, the same as the mapper's).
     #[arg(long)]
     pub sequence_config: Option<PathBuf>,
-    /// Which sequence matcher decides: `dense` (every place of each row, the mapper's default)
-    /// or `sparse` (each row's 32 nearest places, as the mapper's `mapper.sequence_matcher =
-    /// "sparse"` runs at a million places; docs/algorithms/sequence.md).
+    /// Which sequence matcher decides: `dense` (every place of each row, as the mapper's below
+    /// 100 000 places) or `sparse` (each row's 32 nearest places, as the mapper's
+    /// `mapper.sequence_matcher = "sparse"` runs at a million places;
+    /// docs/algorithms/sequence.md).
     #[arg(long, default_value = "dense")]
     pub sequence_matcher: dejavu_eval::sequence::Engine,
     /// Also run the speed suite: the queries re-timed (every 2nd frame, every frame twice,
