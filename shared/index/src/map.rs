@@ -142,7 +142,8 @@ pub enum MapError {
         /// The id of the session that has it.
         id: u32,
     },
-    /// A map session that cannot follow the map's open session (its id or its first seq).
+    /// A map session that cannot be appended to the map's session table (its id or its first
+    /// seq).
     #[error("session {id} '{name}': {reason}")]
     BadSession {
         /// Its id.
@@ -160,17 +161,17 @@ pub enum MapError {
         /// What is wrong.
         reason: String,
     },
-    /// A record of another map session than the open one (a map session's records are
-    /// contiguous).
+    /// A record of another map session than the one appends go to, the last of the map's
+    /// session table (a map session's records are contiguous).
     #[error(
-        "seq {seq} belongs to session {session}, but the map's open session is {current}: records are appended to the open session only"
+        "seq {seq} belongs to session {session}, but records are appended to session {current}, the last of the map's session table"
     )]
     WrongSession {
         /// The record's seq.
         seq: u64,
         /// Its session id.
         session: u32,
-        /// The id of the map's open session, the one it ends with (`u32::MAX`: none).
+        /// The id of the session appends go to, the last of the table (`u32::MAX`: none).
         current: u32,
     },
 }
@@ -380,7 +381,7 @@ impl Map {
         &self.sessions
     }
 
-    /// The open session, which appends go to (the one the map ends with).
+    /// The session appends go to: the last of the map's session table.
     pub fn current_session(&self) -> Option<&Session> {
         self.sessions.last()
     }
@@ -395,8 +396,8 @@ impl Map {
         Ok(self.sessions.last().unwrap_or_else(|| unreachable!("just pushed")))
     }
 
-    /// Checks that `s` may follow the map's open session (the one it ends with): the following
-    /// id, a valid name not in the map, a first seq above the map's last.
+    /// Checks that `s` may be appended to the map's session table: the table's next id, a valid
+    /// name not in the map, a first seq above the map's last.
     pub fn check_session(&self, s: &Session) -> Result<(), MapError> {
         validate_session_name(&s.name)?;
         let bad = |reason: String| MapError::BadSession { id: s.id, name: s.name.clone(), reason };
@@ -404,7 +405,10 @@ impl Map {
             return Err(bad(format!("the map holds {} records of no session", self.len())));
         }
         if s.id as usize != self.sessions.len() {
-            return Err(bad(format!("a following session's id must be {}", self.sessions.len())));
+            return Err(bad(format!(
+                "its id must be {}, the next of the map's session table",
+                self.sessions.len()
+            )));
         }
         if let Some(o) = self.sessions.iter().find(|o| o.name == s.name) {
             return Err(MapError::DuplicateSession { name: s.name.clone(), id: o.id });
@@ -509,8 +513,8 @@ impl Map {
         self.append_in(session, seq, timestamp_ns, descriptor)
     }
 
-    /// [`Map::append`] of a record that names its session, which must be the map's open session
-    /// (a map without sessions takes session 0 only).
+    /// [`Map::append`] of a record that names its session, which must be the one appends go to,
+    /// the last of the session table (a map without sessions takes session 0 only).
     pub(crate) fn append_in(
         &mut self,
         session: u32,

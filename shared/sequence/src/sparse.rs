@@ -41,11 +41,11 @@ const CORRECTED: usize = 40;
 pub const SPARSE_CANDIDATES: usize = 32;
 
 /// Places from which `mapper.sequence_matcher = "auto"` runs the sparse matcher instead of the
-/// dense one. The dense matcher's cost grows with the map (about 3.4-4.9 ms a frame at 10^5
-/// places on the 2-core reference machine, the budget the sequence matcher is held to there:
-/// docs/PERFORMANCE.md, Sequence matcher) while the sparse one's stays near 1 ms; below it the
-/// dense matcher, which sees every place, is the more accurate (docs/algorithms/sequence.md,
-/// "At a million places").
+/// dense one. The dense matcher's cost grows with the map (3.2-4.9 ms a frame at 10^5 places
+/// on the 2-core reference machine, within its 5 ms budget there: docs/PERFORMANCE.md,
+/// Sequence matcher) while the sparse one's stays near 0.9 ms; below it the dense matcher,
+/// which sees every place, is the more accurate (docs/algorithms/sequence.md, "At a million
+/// places").
 pub const AUTO_SPARSE_FROM: usize = 100_000;
 
 /// The online sequence matcher over the index's candidates: per frame, the places the index
