@@ -204,7 +204,7 @@ pub fn keyframe_decisions(
 ) -> Result<Vec<Decision>> {
     let err = |message: String| EvalError::Descriptors { what: what.to_string(), message };
     let mut m = engine.start(params).map_err(err)?;
-    let mut lookahead = Lookahead::new(params.lookahead);
+    let mut lookahead = Lookahead::new(params);
     let mut distance = |&(i, _): &(usize, bool), place: usize| rows[i][place];
     let mut next = kept.iter().peekable();
     let mut out = Vec::with_capacity(rows.len());

@@ -11,10 +11,17 @@
 //! it: a line begun after it, or the frame near its start; or a place traced back out of the
 //! frame's row) keeps its own causal decision. Decisions come out in frame order, `lookahead` moving frames
 //! late: that is the decision latency (docs/algorithms/sequence.md, Look-ahead).
+//!
+//! A traced decision's recent support is the frame's own: the later line's support is that of
+//! its end, `k` frames on, which says whether the loop still goes on there, not whether it did
+//! at the frame. So a traced frame the later line's support rejects is accepted when its own
+//! causal decision had the support, on the same stretch (within `neighbourhood` places of the
+//! place traced back).
 
 use std::collections::VecDeque;
 
-use crate::calibrate::Decision;
+use crate::Params;
+use crate::calibrate::{Decision, Status};
 
 /// A frame waiting for its decision.
 #[derive(Debug, Clone)]
@@ -35,6 +42,10 @@ struct Waiting<T> {
 #[derive(Debug, Clone)]
 pub struct Lookahead<T> {
     frames: u64,
+    /// The support a frame's own causal decision needs ([`Params::min_support_z`]).
+    min_support_z: f64,
+    /// How far from the traced place that decision may lie ([`Params::neighbourhood`]).
+    neighbourhood: usize,
     /// Line moves so far: stored frames that moved the lines (not stationary).
     moves: u64,
     /// Frames recorded so far, of every kind.
@@ -45,10 +56,17 @@ pub struct Lookahead<T> {
 }
 
 impl<T> Lookahead<T> {
-    /// A look-ahead of `frames` line moves.
-    pub fn new(frames: usize) -> Self {
-        let frames = frames as u64;
-        Lookahead { frames, moves: 0, arrivals: 0, latest: None, waiting: VecDeque::new() }
+    /// A look-ahead of `params.lookahead` line moves, its support test `params`'.
+    pub fn new(params: &Params) -> Self {
+        Lookahead {
+            frames: params.lookahead as u64,
+            min_support_z: params.min_support_z,
+            neighbourhood: params.neighbourhood,
+            moves: 0,
+            arrivals: 0,
+            latest: None,
+            waiting: VecDeque::new(),
+        }
     }
 
     /// Frames waiting for their decision (fewer than `2 · lookahead`).
@@ -126,8 +144,16 @@ impl<T> Lookahead<T> {
                 return None;
             }
             let index = place as usize;
-            let best = crate::Candidate { index, distance: distance(&w.token, index), ..c };
-            Some(Decision { frame: w.causal.frame, best: Some(best), ..now })
+            let mut best = crate::Candidate { index, distance: distance(&w.token, index), ..c };
+            let mut status = now.status;
+            let own = w.causal.best.filter(|o| {
+                o.support_z >= self.min_support_z && o.index.abs_diff(index) <= self.neighbourhood
+            });
+            if let (Status::NoSequenceSupport, Some(o)) = (status, own) {
+                status = Status::Accepted;
+                best.support_z = o.support_z;
+            }
+            Some(Decision { frame: w.causal.frame, best: Some(best), status, ..now })
         });
         let mut d = traced.unwrap_or(w.causal);
         d.stationary = w.causal.stationary;
@@ -159,8 +185,12 @@ mod tests {
         }
     }
 
+    fn ahead(lookahead: usize) -> Params {
+        Params { lookahead, ..Params::default() }
+    }
+
     fn run(lookahead: usize, frames: &[(Decision, bool)]) -> Vec<(u64, Decision)> {
-        let mut la = Lookahead::new(lookahead);
+        let mut la = Lookahead::new(&ahead(lookahead));
         let mut out = Vec::new();
         let mut dist = |t: &u64, p: usize| (*t * 1000 + p as u64) as f32;
         for (d, stored) in frames {
@@ -172,7 +202,7 @@ mod tests {
 
     #[test]
     fn no_lookahead_passes_every_decision_through_at_once() {
-        let mut la = Lookahead::new(0);
+        let mut la = Lookahead::new(&ahead(0));
         let mut out = Vec::new();
         la.record(7u64, decision(7, 3, 1.0, 4), 10, true, &mut |_, _| f32::NAN, &mut out);
         assert_eq!(out, vec![(7, decision(7, 3, 1.0, 4))]);
@@ -225,7 +255,7 @@ mod tests {
             (decision(5, 3, 1.0, 20), true),
             (decision(6, 4, 1.0, 20), true),
         ];
-        let mut la = Lookahead::new(3);
+        let mut la = Lookahead::new(&ahead(3));
         let mut out = Vec::new();
         let mut dist = |_: &u64, _: usize| 0.5;
         for (d, stored) in &frames[..5] {
@@ -245,7 +275,7 @@ mod tests {
 
     #[test]
     fn a_robot_that_stops_waits_twice_the_lookahead_in_frames_at_most() {
-        let mut la = Lookahead::new(2);
+        let mut la = Lookahead::new(&ahead(2));
         let mut out = Vec::new();
         let mut dist = |_: &u64, _: usize| 0.5;
         la.record(0u64, decision(0, 7, 1.0, 9), 50, true, &mut dist, &mut out);
@@ -260,8 +290,41 @@ mod tests {
     }
 
     #[test]
+    fn a_traced_frame_takes_its_own_support_on_the_same_stretch() {
+        // frames 0..8 on a line of velocity 1; the line's end loses its recent support from
+        // frame 4 on (a loop that ends, or a few poor frames), frame 1's own decision had
+        // none, frame 2's own decision lay on another stretch
+        let frames: Vec<(Decision, bool)> = (0..8u64)
+            .map(|t| {
+                let mut d = decision(t, t as usize + 10, 1.0, t as u32 + 20);
+                let b = d.best.as_mut().expect("best");
+                if t >= 4 {
+                    d.status = Status::NoSequenceSupport;
+                    b.support_z = 0.5;
+                }
+                if t == 1 {
+                    b.support_z = 1.0;
+                }
+                if t == 2 {
+                    b.index = 40;
+                }
+                (d, true)
+            })
+            .collect();
+        let out = run(3, &frames);
+        let status: Vec<Status> = out.iter().map(|(_, d)| d.status).collect();
+        use Status::{Accepted as A, NoSequenceSupport as N};
+        // frames 0, 3: traced from frames 3-7's unsupported ends, supported themselves;
+        // frames 4-7: unsupported at their own time too
+        assert_eq!(status, [A, N, N, A, N, N, N, N]);
+        let (_, d0) = out[0];
+        assert_eq!(d0.best.unwrap().support_z, 3.0, "frame 0's own support");
+        assert_eq!(d0.best.unwrap().index, 10);
+    }
+
+    #[test]
     fn a_place_traced_out_of_the_frames_row_keeps_its_own_decision() {
-        let mut la = Lookahead::new(1);
+        let mut la = Lookahead::new(&ahead(1));
         let mut out = Vec::new();
         let mut dist = |_: &u64, _: usize| 0.5;
         la.record(0u64, decision(0, 3, 1.0, 5), 5, true, &mut dist, &mut out);
