@@ -174,7 +174,7 @@ impl Rule {
                     .then_some(AUTO_SPARSE_FROM),
                 params: cfg.sequence,
                 replay: usize::try_from(cfg.replay_frames()).unwrap_or(usize::MAX),
-                lookahead: Lookahead::new(cfg.sequence.lookahead),
+                lookahead: Lookahead::new(&cfg.sequence),
                 last_fed: None,
                 last_session: None,
                 recent: VecDeque::new(),
@@ -666,6 +666,11 @@ mod tests {
 
     /// The route of [`route`] driven `laps` times: frame i sees place i % 60, with noise.
     fn laps(laps: u64) -> Map {
+        drive(laps, 60)
+    }
+
+    /// A route of `places` places driven `laps` times, each frame its place plus noise.
+    fn drive(laps: u64, places: u64) -> Map {
         let mut m =
             Map::new(MapSpec { model: "m".into(), layer: "l".into(), dim: 32 }).expect("map");
         let mut x = 1u64;
@@ -673,10 +678,11 @@ mod tests {
             x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((x >> 40) as f32 / (1u64 << 24) as f32) - 0.5
         };
-        let places: Vec<Vec<f32>> = (0..60).map(|_| (0..32).map(|_| noise()).collect()).collect();
-        for i in 0..60 * laps {
+        let route: Vec<Vec<f32>> =
+            (0..places).map(|_| (0..32).map(|_| noise()).collect()).collect();
+        for i in 0..places * laps {
             let mut d: Vec<f32> =
-                places[(i % 60) as usize].iter().map(|v| v + 0.2 * noise()).collect();
+                route[(i % places) as usize].iter().map(|v| v + 0.2 * noise()).collect();
             let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
             d.iter_mut().for_each(|v| *v /= n);
             m.append(i, 1000 + i, &d).expect("append");
@@ -974,21 +980,25 @@ mod tests {
         m
     }
 
+    /// The places of the restart test's route: more than four neighbourhoods (`neighbourhood`
+    /// 20), so that the null of a place linked to its copies in earlier laps is not empty.
+    const ROUTE: u64 = 150;
+
     /// Each decision: accepted or not, and the route's place it matched. (Which lap's copy of
     /// that place is the best is a near tie, which the residue of a short replay can turn.)
     fn verdicts(c: &[LoopClosure]) -> Vec<(u64, bool, u64)> {
-        c.iter().map(|c| (c.query_seq, c.is_accepted(), c.match_seq % 60)).collect()
+        c.iter().map(|c| (c.query_seq, c.is_accepted(), c.match_seq % ROUTE)).collect()
     }
 
     /// Each link's frame and the route's place it links to.
     fn places(links: &[Link]) -> Vec<(u64, u64)> {
-        links.iter().map(|l| (l.seq, l.to % 60)).collect()
+        links.iter().map(|l| (l.seq, l.to % ROUTE)).collect()
     }
 
     #[test]
     fn a_restart_keeps_every_link_of_the_map_and_writes_each_once() {
         // six laps, decided in batches of 4 as the mapper does: every accepted closure a link
-        let map = laps(6);
+        let map = drive(6, ROUTE);
         let n = map.len();
         let mut one = Rule::new(&cfg("sequence"), 512).expect("rule");
         let (mut want, mut want_links) = (Vec::new(), Vec::new());
@@ -1002,14 +1012,11 @@ mod tests {
             .map(|c| Link { seq: c.query_seq, to: c.match_seq })
             .collect();
         assert_eq!(want_links, accepted, "one link per accepted closure, in seq order");
-        let per_lap = |c: &[LoopClosure], lap: u64| {
-            c.iter().filter(|c| c.query_seq / 60 == lap && c.is_accepted()).count()
-        };
-        let closed: Vec<usize> = (0..6).map(|lap| per_lap(&want, lap)).collect();
+        let closed: Vec<usize> = (0..6).map(|lap| per_lap(&want, ROUTE, lap)).collect();
         assert!(closed[1..].iter().all(|&c| c >= 30), "closed per lap: {closed:?}");
         // restarted after 4 laps and 7 frames, replaying 20 frames (far fewer than the map's):
         // the links of the frames not replayed come from the map
-        let k = 247;
+        let k = 4 * ROUTE as usize + 7;
         let before: Vec<Link> = want_links.iter().copied().filter(|l| l.seq < k as u64).collect();
         let stored = prefix(&map, k, &before);
         let mut restarted = Rule::new(&cfg("sequence"), 512).expect("rule");
@@ -1023,26 +1030,40 @@ mod tests {
         assert_eq!(verdicts(&got), verdicts(&want[k..]), "the decisions of an unbroken run");
         let after: Vec<Link> = want_links.iter().copied().filter(|l| l.seq >= k as u64).collect();
         assert_eq!(places(&got_links), places(&after));
-        // without the map's links the restarted matcher knows only the replayed frames' and
-        // the closures of the later laps fade
-        let mut forgot = Rule::new(&cfg("sequence"), 512).expect("rule");
-        forgot.restore(&prefix(&map, k, &[]), 5, 20).expect("restore");
-        let mut bare = Vec::new();
-        for c in (k as u64..n as u64).collect::<Vec<_>>().chunks(4) {
-            bare.extend(all(&mut forgot, &map, c));
-        }
-        assert!(
-            per_lap(&bare, 5) + 10 < per_lap(&want, 5),
-            "lap 6 closes {} of 60 without the links, {} with them",
-            per_lap(&bare, 5),
-            per_lap(&want, 5)
-        );
         // a crash after the last 6 frames were stored, before their loop test: the replay
         // decides them and returns their links, to be written
         let untested: Vec<Link> = before.iter().copied().filter(|l| l.seq < k as u64 - 6).collect();
         let mut crashed = Rule::new(&cfg("sequence"), 512).expect("rule");
         crashed.restore(&prefix(&map, k, &untested), 5, 20).expect("restore");
         assert_eq!(places(&crashed.take_links()), places(&before[untested.len()..]));
+    }
+
+    /// Accepted closures in lap `lap` of a route of `places` places.
+    fn per_lap(c: &[LoopClosure], places: u64, lap: u64) -> usize {
+        c.iter().filter(|c| c.query_seq / places == lap && c.is_accepted()).count()
+    }
+
+    /// Every decision from frame `from` on, in batches of 4 as the mapper makes them.
+    fn decide_from(rule: &mut Rule, map: &Map, from: usize) -> Vec<LoopClosure> {
+        let seqs: Vec<u64> = (from as u64..map.len() as u64).collect();
+        seqs.chunks(4).flat_map(|c| all(rule, map, c)).collect()
+    }
+
+    #[test]
+    fn without_the_maps_links_a_restarted_mappers_later_laps_fade() {
+        // a short route (60 places) driven six times: a frame's copies in the earlier laps sit
+        // in the null's tail unless the links say they are one place
+        let map = laps(6);
+        let want = decide_from(&mut Rule::new(&cfg("sequence"), 512).expect("rule"), &map, 0);
+        let k = 247;
+        let mut forgot = Rule::new(&cfg("sequence"), 512).expect("rule");
+        forgot.restore(&prefix(&map, k, &[]), 5, 20).expect("restore");
+        let bare = decide_from(&mut forgot, &map, k);
+        let (without, with) = (per_lap(&bare, 60, 5), per_lap(&want, 60, 5));
+        assert!(
+            without + 10 < with,
+            "lap 6 closes {without} of 60 without the links, {with} with them"
+        );
     }
 
     /// The mapper's configuration with the sequence matcher's look-ahead.
@@ -1061,7 +1082,7 @@ mod tests {
         let params = ahead(10).sequence;
         let rows = map.distance_rows(&seqs, 5).expect("rows");
         let mut m = SequenceMatcher::new(params).expect("matcher");
-        let mut la = Lookahead::new(params.lookahead);
+        let mut la = Lookahead::new(&params);
         let mut dist = |&i: &usize, j: usize| rows[i][j];
         let (mut done, mut want) = (Vec::new(), Vec::new());
         for (i, row) in rows.iter().enumerate() {

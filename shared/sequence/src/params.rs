@@ -63,8 +63,8 @@ pub struct Params {
     /// Shortest line a decision may be accepted on, in frames: a best line shorter than this
     /// is a decision on a few frames (near a single frame's), so it is not accepted and its E
     /// is raised to at least `e^(min_length - line length)`, which ranks it below every
-    /// decision on a long enough line. 0 turns the rule off (the default; docs/algorithms/
-    /// sequence.md, "Minimum line length", has its measured effect).
+    /// decision on a long enough line. 0 turns the rule off. Default 10, half of `length`
+    /// (docs/algorithms/sequence.md, "Minimum line length", has its reason and measured effect).
     pub min_length: usize,
 }
 
@@ -83,7 +83,7 @@ impl Default for Params {
             min_null: 20,
             stationary_ratio: 0.1,
             lookahead: 10,
-            min_length: 0,
+            min_length: 10,
         }
     }
 }

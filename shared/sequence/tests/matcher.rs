@@ -162,8 +162,9 @@ fn stops_and_dropped_frames_keep_the_sequence() {
     let (right, wrong) = correct_accepted(&run(Params::default(), &rows), truth);
     assert_eq!(wrong, 0);
     // The stop is followed at velocity 0.5 (no stop line by default): a few frames there and
-    // at the change to double speed go undecided, none goes wrong.
-    assert!(right >= 100, "only {right} of 130 frames closed");
+    // at the change to double speed go undecided, none goes wrong; the revisit's first
+    // `min_length` (10) frames are not accepted.
+    assert!(right >= 90, "only {right} of 130 frames closed");
 }
 
 #[test]
@@ -207,7 +208,8 @@ fn a_traversal_of_new_places_gives_no_closure_and_a_loop_end_stops_them() {
     let rows = traversal(&mut rng, 600, 260, truth);
     let d = run(Params::default(), &rows);
     let (right, wrong) = correct_accepted(&d, truth);
-    assert!(right >= 50, "only {right} of 60 revisit frames closed");
+    // (the revisit's first `min_length`, 10, frames are not accepted)
+    assert!(right >= 45, "only {right} of 60 revisit frames closed");
     // The recent-support horizon (3 frames) may carry a closure or two past the loop's end,
     // never more, and none later than 5 frames after it.
     assert!(wrong <= 3, "{wrong} closures after the loop ended");
@@ -341,7 +343,7 @@ fn a_peek_decides_as_a_push_would_and_leaves_the_state_as_it_was() {
 /// [`run`] with `params.lookahead`: each frame's decision as [`Lookahead`] makes it.
 fn run_lookahead(params: Params, rows: &[Vec<f32>]) -> Vec<dejavu_sequence::Decision> {
     let mut m = SequenceMatcher::new(params).expect("params");
-    let mut la = Lookahead::new(params.lookahead);
+    let mut la = Lookahead::new(&params);
     let (mut out, mut dist) = (Vec::new(), |&t: &usize, j: usize| rows[t][j]);
     for (t, r) in rows.iter().enumerate() {
         la.record(t, m.push(r).expect("row"), r.len(), true, &mut dist, &mut out);
