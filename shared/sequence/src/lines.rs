@@ -47,10 +47,7 @@ struct Kernel {
 
 impl Kernel {
     /// The new (score, recent support, length) of a line from its interpolated source at
-    /// t − 1 and the place's z-score `z`. The length is interpolated like the score (rounded):
-    /// a line of a fractional velocity goes on from both neighbours of its source, so taking
-    /// one neighbour's length would count the frames of a line of the rounded velocity.
-    #[allow(clippy::too_many_arguments)]
+    /// t − 1 and the place's z-score `z`.
     #[inline(always)]
     fn step(
         &self,
@@ -58,19 +55,17 @@ impl Kernel {
         s_hi: f32,
         r_lo: f32,
         r_hi: f32,
-        l_lo: u16,
-        l_hi: u16,
+        l_src: u16,
         z: f32,
     ) -> (f32, f32, u32) {
         let s_prev = self.frac * s_lo + self.w_hi * s_hi;
         let r_prev = self.frac * r_lo + self.w_hi * r_hi;
-        let l_prev = (self.frac * f32::from(l_lo) + self.w_hi * f32::from(l_hi) + 0.5) as u32;
         // All ones where the line goes on (its history is better than neutral), else 0.
         let go_on = mask(s_prev < 0.0);
         let s = self.decay * s_prev.min(0.0) + self.keep * z;
         let r = self.fresh * z + select(go_on, self.short * r_prev, 0.0);
         // Lengths saturate at u16::MAX (u16 state: a sixth less memory traffic than u32).
-        let l = (l_prev.min(MAX_LENGTH - 1) & go_on) + 1;
+        let l = (u32::from(l_src).min(MAX_LENGTH - 1) & go_on) + 1;
         (s, r, l)
     }
 }
@@ -88,8 +83,7 @@ fn select(m: u32, a: f32, b: f32) -> f32 {
     f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
 }
 
-/// One chunk of `W` places: `src` = (s_lo, s_hi, r_lo, r_hi, z), `l_src` = (l_lo, l_hi),
-/// `out` = (score, recent),
+/// One chunk of `W` places: `src` = (s_lo, s_hi, r_lo, r_hi, z), `out` = (score, recent),
 /// `best` = (score, velocity, recent). Arrays of a fixed length, so the loop is unrolled into
 /// vector instructions.
 #[allow(clippy::too_many_arguments)]
@@ -98,7 +92,7 @@ fn chunk(
     k: &Kernel,
     v: f32,
     src: [&[f32]; 5],
-    l_src: [&[u16]; 2],
+    l_src: &[u16],
     out: [&mut [f32]; 2],
     l_out: &mut [u16],
     best: [&mut [f32]; 3],
@@ -107,12 +101,12 @@ fn chunk(
     // Copied into local arrays and back: locals alias nothing, so LLVM vectorises the loop
     // without the run-time overlap checks it would need for 13 slices (more than it allows).
     let [s_lo, s_hi, r_lo, r_hi, zs] = src.map(load::<f32>);
-    let [l_lo, l_hi] = l_src.map(load::<u16>);
+    let l_src = load::<u16>(l_src);
     let [mut bs, mut bv, mut br] = [&*best[0], &*best[1], &*best[2]].map(load::<f32>);
     let mut bl = load::<u32>(b_len);
     let (mut o_s, mut o_r, mut o_l) = ([0f32; W], [0f32; W], [0u16; W]);
     for i in 0..W {
-        let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_lo[i], l_hi[i], zs[i]);
+        let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
         o_s[i] = s;
         o_r[i] = r;
         o_l[i] = l as u16;
@@ -148,6 +142,8 @@ pub(crate) struct Line {
     /// position `j - whole - frac` at t − 1, interpolated between its two neighbours.
     whole: usize,
     frac: f32,
+    /// Frames committed: which neighbour a line's length comes from (see [`Line::advance`]).
+    frames: u64,
     pub(crate) score: Vec<f32>,
     pub(crate) recent: Vec<f32>,
     pub(crate) length: Vec<u16>,
@@ -162,6 +158,7 @@ impl Line {
             velocity,
             whole: velocity.floor() as usize,
             frac: (velocity - velocity.floor()) as f32,
+            frames: 0,
             score: Vec::new(),
             recent: Vec::new(),
             length: Vec::new(),
@@ -173,6 +170,7 @@ impl Line {
 
     /// Forgets every frame.
     pub(crate) fn clear(&mut self) {
+        self.frames = 0;
         self.score.clear();
         self.recent.clear();
         self.length.clear();
@@ -182,7 +180,12 @@ impl Line {
     ///
     /// `S[j] ← λ · min(0, S[j − v]) + (1 − λ) · z[j]` (λ = `decay`; `S[j − v]` linearly
     /// interpolated), the recent support likewise with `short`, and a line whose history is no
-    /// better than neutral begins again (length 1). A place with no source at t − 1 (a new
+    /// better than neutral begins again (length 1). Its length goes on from one neighbour of the
+    /// source: the lower one on the frames where the velocity's fractional parts, summed over
+    /// the frames, pass a whole number (the lower on every 2nd frame at 0.5, on 7 of 8 at
+    /// 0.875), so that the frames counted lie on a line of the velocity itself; always the same
+    /// neighbour would count a line of the rounded velocity (a revisit at half speed, on a line
+    /// of 0.5, restarting its count wherever a line of slope 1 restarts). A place with no source at t − 1 (a new
     /// place, or one less than v from the start) begins neutral. Each place's new line is
     /// offered to `best` in the same pass. The new lines are written beside the state, which
     /// [`Line::commit`] then replaces.
@@ -211,7 +214,11 @@ impl Line {
             let (hi, lo) = (a - whole, a - whole - usize::from(frac > 0.0));
             let (s_hi, s_lo) = (&self.score[hi..hi + len], &self.score[lo..lo + len]);
             let (r_hi, r_lo) = (&self.recent[hi..hi + len], &self.recent[lo..lo + len]);
-            let (l_hi, l_lo) = (&self.length[hi..hi + len], &self.length[lo..lo + len]);
+            let fr = self.velocity.fract();
+            let t = self.frames as f64;
+            let back = ((t + 1.0) * fr).floor() > (t * fr).floor();
+            let src = if back { lo } else { hi };
+            let l_src = &self.length[src..src + len];
             let zs = &z[a..b];
             let out_s = &mut self.next_score[a..b];
             let out_r = &mut self.next_recent[a..b];
@@ -236,7 +243,7 @@ impl Line {
                         &r_hi[ch.clone()],
                         &zs[ch.clone()],
                     ],
-                    [&l_lo[ch.clone()], &l_hi[ch.clone()]],
+                    &l_src[ch.clone()],
                     [&mut out_s[ch.clone()], &mut out_r[ch.clone()]],
                     &mut out_l[ch.clone()],
                     [&mut bs[ch.clone()], &mut bv[ch.clone()], &mut br[ch.clone()]],
@@ -244,7 +251,7 @@ impl Line {
                 );
             }
             for i in chunked..len {
-                let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_lo[i], l_hi[i], zs[i]);
+                let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
                 out_s[i] = s;
                 out_r[i] = r;
                 out_l[i] = l as u16;
@@ -256,6 +263,7 @@ impl Line {
     /// Makes the frame [`Line::advance`] computed the lines' state (until then the state is
     /// still frame t − 1's: an advance that is not committed is a look at a frame only).
     pub(crate) fn commit(&mut self) {
+        self.frames += 1;
         std::mem::swap(&mut self.score, &mut self.next_score);
         std::mem::swap(&mut self.recent, &mut self.next_recent);
         std::mem::swap(&mut self.length, &mut self.next_length);

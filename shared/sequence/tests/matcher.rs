@@ -99,9 +99,12 @@ fn finds_revisits_at_constant_half_and_double_speed_and_reports_the_velocity() {
         let (right, wrong) = correct_accepted(&d, truth);
         assert_eq!(wrong, 0, "{speed} speed: false closures");
         assert!(right >= 100, "{speed} speed: only {right} of 120 frames closed");
-        let v = d.last().and_then(|d| d.accepted()).expect("last frame accepted").velocity;
+        let last = d.last().and_then(|d| d.accepted()).expect("last frame accepted");
         let want = num as f32 / den as f32;
+        let v = last.velocity;
         assert!((v - want).abs() < 0.25, "{speed} speed: velocity {v}, expected {want}");
+        // the line's length counts the frames of its own velocity (most of the 120)
+        assert!(last.length >= 100, "{speed} speed: a line of {} frames", last.length);
     }
 }
 
