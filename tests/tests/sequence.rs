@@ -73,7 +73,7 @@ fn unbroken(p: &TestPipeline, map: &Map) -> (BTreeMap<u64, Verdict>, Vec<Link>) 
     let rows =
         map.distance_rows(&seqs, cfg.mapper.exclude_window).expect("the distance rows compute");
     let mut m = SequenceMatcher::new(cfg.mapper.sequence).expect("the matcher builds");
-    let mut ahead = Lookahead::new(cfg.mapper.sequence.lookahead);
+    let mut ahead = Lookahead::new(&cfg.mapper.sequence);
     let mut dist = |&i: &usize, place: usize| rows[i][place];
     let (mut done, mut out, mut links) = (Vec::new(), BTreeMap::new(), Vec::new());
     // as the mapper does: a decision made final, its accepted closure linking the frame's
