@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # The map at scale: for each size, build a map of real projected descriptors plus Gaussian
-# distractors through DurableMap (f16 codes, approximate index), reload it in a fresh process
-# and query it (approximate at several efforts, then exact), then faiss HNSWFlat and IVF-PQ on
+# distractors (fitted to them in the projected space) through DurableMap (f16 codes,
+# approximate index), reload it in a fresh process and query it (approximate at several efforts, then exact), then faiss HNSWFlat and IVF-PQ on
 # the same vectors. Results: one JSON line per phase in $OUT/results.jsonl.
 #
 #   scripts/bench-scale.sh [SIZES...]          (default: 10000 100000)
 #   env: DIM=256 CACHE=(dejavu eval's cache folder) OUT=target/bench-scale THREADS=2 QUERIES=500
-#        REBUILD=1
+#        REBUILD=1 WHITEN= (a shrinkage: whiten the projection, the nearly isotropic worst case;
+#        empty: train-projection's default PCA)
 #
 # docs/PERFORMANCE.md (Map at scale) records the figures and the machine.
 set -euo pipefail
@@ -17,6 +18,7 @@ OUT=${OUT:-target/bench-scale}
 THREADS=${THREADS:-2}
 QUERIES=${QUERIES:-500}
 REBUILD=${REBUILD:-1}
+WHITEN=${WHITEN:-}
 SIZES=("$@")
 [ ${#SIZES[@]} -gt 0 ] || SIZES=(10000 100000)
 python3 -c "import faiss" 2>/dev/null || { echo "faiss missing: pip install faiss-cpu" >&2; exit 1; }
@@ -28,6 +30,7 @@ for n in "${SIZES[@]}"; do
   dir="$OUT/n$n"
   rb=()
   [ "$REBUILD" = 1 ] && rb=(--rebuild)
+  [ -n "$WHITEN" ] && rb+=(--whiten "$WHITEN")
   "$BIN" build --places "$n" --dim "$DIM" --cache "$CACHE" --out "$dir" --queries "$QUERIES" --threads "$THREADS" "${rb[@]}" | tee -a "$OUT/results.jsonl"
   "$BIN" query --out "$dir" --threads "$THREADS" | tee -a "$OUT/results.jsonl"
   python3 scripts/bench-scale-faiss.py "$dir" "$DIM" "$THREADS" | tee -a "$OUT/results.jsonl"

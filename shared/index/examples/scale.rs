@@ -2,9 +2,11 @@
 //! scale). Two phases, each its own process so that the resident memory measured is the map's:
 //!
 //! - `build`: real descriptors from descriptor caches (`dejavu eval`'s, `DJVDESC2` files of the
-//!   `--input-dim` layer) are projected to `--dim` values by PCA with regularised whitening
-//!   (dejavu-projection, trained on those same descriptors), then L2-normalised; every third one
-//!   is held out as a query, the rest are places. Distractor places are drawn from the Gaussian
+//!   `--input-dim` layer) are projected to `--dim` values by `dejavu train-projection`'s
+//!   default PCA (signed square root of the input, no whitening; `--whiten RHO` whitens with
+//!   shrinkage ρ, without the square root, which makes the projected cloud nearly isotropic:
+//!   the worst case for a graph index), trained on those same descriptors, then L2-normalised;
+//!   every third one is held out as a query, the rest are places. Distractor places are drawn from the Gaussian
 //!   fitted to the projected real descriptors (mean and full covariance), L2-normalised like
 //!   them, until the map holds `--places`. Every place is inserted through `DurableMap` (f16
 //!   codes, approximate index, flush `never`), timed; the vectors are also written to
@@ -40,6 +42,7 @@ struct Args {
     rebuild: bool,
     threads: usize,
     graph: Precision,
+    whiten: Option<f64>,
 }
 
 /// `dejavu eval`'s descriptor cache folder: $DEJAVU_CACHE, else $XDG_CACHE_HOME or ~/.cache,
@@ -66,6 +69,7 @@ fn parse() -> Result<Args, String> {
         rebuild: false,
         threads: 2,
         graph: Precision::F16,
+        whiten: None,
     };
     let mut it = std::env::args().skip(1);
     a.phase = it.next().ok_or("usage: scale build|query [--places N] [--dim D] ...")?;
@@ -81,6 +85,10 @@ fn parse() -> Result<Args, String> {
             "--cache" => a.cache = PathBuf::from(v()?),
             "--out" => a.out = PathBuf::from(v()?),
             "--rebuild" => a.rebuild = true,
+            "--whiten" => {
+                let s = v()?;
+                a.whiten = Some(s.parse::<f64>().map_err(|e| format!("{k} {s}: {e}"))?);
+            }
             "--graph" => {
                 a.graph = match v()?.as_str() {
                     "f16" => Precision::F16,
@@ -250,8 +258,8 @@ fn build(a: &Args) -> Result<(), String> {
     };
     let params = dejavu_projection::PcaParams {
         dim: a.dim.min(n_real - 1),
-        shrinkage: Some(0.1),
-        input_sqrt: false,
+        shrinkage: a.whiten,
+        input_sqrt: a.whiten.is_none(),
         output_sqrt: false,
         output_l2: true,
     };
@@ -310,8 +318,9 @@ fn build(a: &Args) -> Result<(), String> {
         drop(dm);
     }
     println!(
-        "{{\"phase\":\"build\",\"places\":{},\"dim\":{d},\"real_places\":{},\"queries\":{},\"prepare_s\":{prep_s:.1},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"final_save_s\":{save_s:.2},\"rebuild_s\":{rebuild_s:.2},\"map_file_bytes\":{},\"index_file_bytes\":{}}}",
+        "{{\"phase\":\"build\",\"places\":{},\"dim\":{d},\"whiten\":{},\"real_places\":{},\"queries\":{},\"prepare_s\":{prep_s:.1},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"final_save_s\":{save_s:.2},\"rebuild_s\":{rebuild_s:.2},\"map_file_bytes\":{},\"index_file_bytes\":{}}}",
         a.places,
+        a.whiten.map_or("null".to_string(), |r| r.to_string()),
         real_places.len().min(a.places),
         queries.len(),
         a.places as f64 / insert_s,
