@@ -142,6 +142,8 @@ pub struct SequenceState {
     replay: usize,
     /// Frames decided, waiting for `lookahead` frames more (all decided at once with 0).
     lookahead: Lookahead<Waiter>,
+    /// The frames the look-ahead has just decided (scratch, kept to reuse its allocation).
+    done: Vec<(Waiter, Decision)>,
     /// The seq of the last frame fed to the matcher.
     last_fed: Option<u64>,
     /// The session of the last frame fed: a frame of another session starts the matcher's
@@ -175,6 +177,7 @@ impl Rule {
                 params: cfg.sequence,
                 replay: usize::try_from(cfg.replay_frames()).unwrap_or(usize::MAX),
                 lookahead: Lookahead::new(&cfg.sequence),
+                done: Vec::new(),
                 last_fed: None,
                 last_session: None,
                 recent: VecDeque::new(),
@@ -484,20 +487,22 @@ impl SequenceState {
         stored: bool,
         out: &mut Vec<LoopClosure>,
     ) {
-        let mut done = Vec::new();
+        let mut done = std::mem::take(&mut self.done);
         self.lookahead.record(w, d, places, stored, &mut distance_of(map), &mut done);
-        for (w, d) in done {
+        for (w, d) in done.drain(..) {
             out.push(self.finish(map, &w, &d));
         }
+        self.done = done;
     }
 
     /// Decides every frame waiting for its look-ahead with the lines as they are.
     fn flush(&mut self, map: &Map, out: &mut Vec<LoopClosure>) {
-        let mut done = Vec::new();
+        let mut done = std::mem::take(&mut self.done);
         self.lookahead.flush(&mut distance_of(map), &mut done);
-        for (w, d) in done {
+        for (w, d) in done.drain(..) {
             out.push(self.finish(map, &w, &d));
         }
+        self.done = done;
     }
 
     /// A final decision: a stored frame's accepted closure links its places (the map file's
