@@ -459,7 +459,8 @@ pub mod decision {
     /// `{prefix}/candidates`).
     pub const ACCEPTED: u32 = 0;
     /// Sequence matcher: the best sequence is not distinctive enough against the map's other
-    /// places (confidence below `mapper.sequence.min_confidence`).
+    /// places (confidence below `mapper.sequence.min_confidence`), or shorter than
+    /// `mapper.sequence.min_length` frames.
     pub const LOW_CONFIDENCE: u32 = 1;
     /// Sequence matcher: the sequence is distinctive but its recent frames do not support it
     /// (`mapper.sequence.min_support_z`; typically the frames just after a loop ends).

@@ -13,7 +13,8 @@ use crate::pool::Pool;
 pub enum Status {
     /// Accepted: a loop closure.
     Accepted = 0,
-    /// The best sequence is not distinctive enough (confidence below `min_confidence`).
+    /// The best sequence is not distinctive enough (confidence below `min_confidence`), or its
+    /// line is shorter than `min_length` frames.
     LowConfidence = 1,
     /// The sequence is distinctive but its recent frames do not support it (typically the
     /// frames just after a loop ends).
