@@ -31,7 +31,7 @@ pub struct RecordRef<'a> {
     pub timestamp_ns: u64,
     /// The descriptor.
     pub descriptor: &'a [f32],
-    /// The id of its session ([`Map::sessions`]; 0 in a map that has none).
+    /// The id of its map session ([`Map::sessions`]; 0 in a map that has none).
     pub session: u32,
 }
 
@@ -131,15 +131,15 @@ pub enum MapError {
     /// The approximate index failed.
     #[error(transparent)]
     Ann(#[from] AnnError),
-    /// A session name that cannot be used.
+    /// A map session name that cannot be used.
     #[error(transparent)]
     SessionName(#[from] SessionNameError),
-    /// A session of this name is already in the map.
+    /// A map session of this name is already in the map.
     #[error("session '{name}' is already in the map (session {id}); session names are unique")]
     DuplicateSession {
         /// The name.
         name: String,
-        /// The id of the session that has it.
+        /// The id of the map session that has it.
         id: u32,
     },
     /// A map session that cannot be appended to the map's session table (its id or its first
@@ -161,17 +161,18 @@ pub enum MapError {
         /// What is wrong.
         reason: String,
     },
-    /// A record of another map session than the one appends go to, the last of the map's
-    /// session table (a map session's records are contiguous).
+    /// A record of another map session than the one appends go to, the one of the highest id
+    /// in the map's session table (a map session's records are contiguous).
     #[error(
-        "seq {seq} belongs to session {session}, but records are appended to session {current}, the last of the map's session table"
+        "seq {seq} belongs to session {session}, but records are appended to session {current}, the highest id of the map's session table"
     )]
     WrongSession {
         /// The record's seq.
         seq: u64,
-        /// Its session id.
+        /// Its map session's id.
         session: u32,
-        /// The id of the session appends go to, the last of the table (`u32::MAX`: none).
+        /// The id of the map session appends go to, the highest of the table (`u32::MAX`:
+        /// none).
         current: u32,
     },
 }
@@ -193,9 +194,9 @@ pub struct Map {
     stamps: Vec<u64>,
     data: Vec<f32>,
     norms: Vec<f32>,
-    /// The session id of each record.
+    /// The map session id of each record.
     rec_sessions: Vec<u32>,
-    /// The session table, by id.
+    /// The map's session table, by id.
     sessions: Vec<Session>,
     /// The links between places, in increasing order of (seq, to).
     links: Vec<Link>,
@@ -376,19 +377,20 @@ impl Map {
     }
 
     /// The map's sessions, by id (empty for a map without sessions: all its records are then
-    /// one session, id 0).
+    /// one map session, id 0).
     pub fn sessions(&self) -> &[Session] {
         &self.sessions
     }
 
-    /// The session appends go to: the last of the map's session table.
+    /// The map session appends go to: the one of the highest id in the map's session table.
     pub fn current_session(&self) -> Option<&Session> {
         self.sessions.last()
     }
 
-    /// Opens a map session named `name` at `start_unix_ns`: every record appended after it
-    /// belongs to it, and its frame 0 is stored as the seq after the map's last (0 in an empty
-    /// map). Refuses an invalid name or one already in the map.
+    /// Adds a map session named `name`, started at `start_unix_ns`, to the session table with the
+    /// next id: every record appended from then on belongs to it, and its frame 0 is stored as the
+    /// seq after the map's last (0 in an empty map). Refuses an invalid name or one already in the
+    /// map.
     pub fn start_session(&mut self, name: &str, start_unix_ns: u64) -> Result<&Session, MapError> {
         let seq_base = self.seq_range().map_or(0, |(_, l)| l.saturating_add(1));
         let id = u32::try_from(self.sessions.len()).unwrap_or(u32::MAX);
@@ -424,7 +426,7 @@ impl Map {
         Ok(())
     }
 
-    /// Appends a session checked by [`Map::check_session`].
+    /// Appends a map session checked by [`Map::check_session`].
     pub(crate) fn push_session(&mut self, s: Session) -> Result<(), MapError> {
         self.check_session(&s)?;
         self.sessions.push(s);
@@ -475,14 +477,15 @@ impl Map {
         Ok(())
     }
 
-    /// The map session a seq belongs to (or would: the highest whose first seq is not above it).
+    /// The map session a seq belongs to (or would: the one of the highest id whose first seq is
+    /// not above it).
     pub fn session_of(&self, seq: u64) -> Option<&Session> {
         let k = self.sessions.partition_point(|s| s.seq_base <= seq);
         self.sessions.get(k.checked_sub(1)?)
     }
 
-    /// The insertion indices of the records of the session `seq` belongs to (the whole map
-    /// when it has no session).
+    /// The insertion indices of the records of the map session `seq` belongs to (the whole map
+    /// when it has no session table).
     fn session_rows(&self, seq: u64) -> std::ops::Range<usize> {
         let k = self.sessions.partition_point(|s| s.seq_base <= seq);
         let start = k.checked_sub(1).and_then(|i| self.session_starts.get(i)).copied();
@@ -490,7 +493,7 @@ impl Map {
         start.unwrap_or(0)..end
     }
 
-    /// The insertion indices of session `id`'s records.
+    /// The insertion indices of map session `id`'s records.
     pub fn session_range(&self, id: u32) -> Option<std::ops::Range<usize>> {
         let i = id as usize;
         let start = *self.session_starts.get(i)?;
@@ -513,8 +516,8 @@ impl Map {
         self.append_in(session, seq, timestamp_ns, descriptor)
     }
 
-    /// [`Map::append`] of a record that names its session, which must be the one appends go to,
-    /// the last of the session table (a map without sessions takes session 0 only).
+    /// [`Map::append`] of a record that names its map session, which must be the one appends go
+    /// to, the highest id of the session table (a map without sessions takes session 0 only).
     pub(crate) fn append_in(
         &mut self,
         session: u32,
@@ -649,9 +652,10 @@ impl Map {
         knn_screened(queries, self.descriptors(), &self.norms, &self.codes, k, max_d2, allowed)
     }
 
-    /// The `k` records nearest to stored record `seq`, other than those of its own session whose
-    /// seq is within `exclude_window` of it in either direction (`|s − seq| <= exclude_window`;
-    /// the record itself is always excluded; a record of another session never is). Sorted by
+    /// The `k` records nearest to stored record `seq`, other than those of its own map session
+    /// whose seq is within `exclude_window` of it in either direction (`|s − seq| <=
+    /// exclude_window`; the record itself is always excluded; a record of another map session
+    /// never is). Sorted by
     /// distance, ties by lower seq.
     pub fn knn_by_seq(
         &self,
@@ -678,20 +682,21 @@ impl Map {
         self.search(descriptor, k, self.len(), |_| true)
     }
 
-    /// Number of records that `seq` may match under the loop-closure rule: every record of an
-    /// preceding map session, and those of its own session with `s + exclude_window < seq` (a prefix
-    /// of the map, since sessions follow each other and seqs increase).
+    /// Number of records that `seq` may match under the loop-closure rule: every record of a map
+    /// session of a lower id than its own, and those of its own with `s + exclude_window < seq`
+    /// (a prefix of the map, since a map session's records are contiguous, in id order, and
+    /// seqs increase).
     pub fn loop_candidates(&self, seq: u64, exclude_window: u64) -> usize {
         let older = self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq);
         older.max(self.session_rows(seq).start)
     }
 
     /// The loop-closure rule, the same as `dejavu eval`'s single-run matching: the nearest
-    /// neighbour of stored record `seq` among the [`Map::loop_candidates`] (records of earlier
-    /// sessions, and of its own those with `s + exclude_window < seq`: strictly older, and not
-    /// among the `exclude_window` seqs just before), accepted when its distance is
-    /// `<= threshold`. `Ok(None)` when there is no candidate or the nearest is farther.
-    /// With dense seqs `0, 1, 2, ...` this is exactly `knn_single_run(.., exclude_recent = exclude_window)`.
+    /// neighbour of stored record `seq` among the [`Map::loop_candidates`] (records of map sessions
+    /// of lower ids, and of its own those with `s + exclude_window < seq`: strictly smaller seqs,
+    /// and not among the `exclude_window` seqs just below), accepted when its distance is `<=
+    /// threshold`. `Ok(None)` when there is no candidate or the nearest is farther. With dense seqs
+    /// `0, 1, 2, ...` this is exactly `knn_single_run(.., exclude_recent = exclude_window)`.
     pub fn detect_loop(
         &self,
         seq: u64,
