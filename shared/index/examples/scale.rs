@@ -2,16 +2,16 @@
 //! scale). Two phases, each its own process so that the resident memory measured is the map's:
 //!
 //! - `build`: real descriptors from descriptor caches (`dejavu eval`'s, `DJVDESC2` files of the
-//!   `--input-dim` layer) are projected to `--dim` values by `dejavu train-projection`'s
-//!   default PCA (signed square root of the input, no whitening; `--whiten RHO` whitens with
-//!   shrinkage ρ, without the square root, which makes the projected cloud nearly isotropic:
-//!   the worst case for a graph index), trained on those same descriptors, then L2-normalised;
-//!   every third one is held out as a query, the rest are places. Distractor places are drawn from the Gaussian
-//!   fitted to the projected real descriptors (mean and full covariance), L2-normalised like
-//!   them, until the map holds `--places`. Every place is inserted through `DurableMap` (f16
-//!   codes, approximate index, flush `never`), timed; the vectors are also written to
-//!   `OUT/base.f32` and `OUT/queries.f32` for faiss (`scripts/bench-scale-faiss.py`).
-//!   With `--rebuild`, the index file is then deleted and the map reopened: the rebuild time.
+//!   `--input-dim` layer) are projected to `--dim` values by `dejavu train-projection`'s default
+//!   PCA (signed square root of the input, no whitening; `--whiten RHO` whitens with shrinkage ρ,
+//!   without the square root, which makes the projected cloud nearly isotropic: the worst case for
+//!   a graph index), trained on those same descriptors, then L2-normalised; every third one is held
+//!   out as a query, the rest are places. Distractor places are drawn from the Gaussian fitted to
+//!   the projected real descriptors (mean and full covariance), L2-normalised like them, until the
+//!   map holds `--places`. Every place is inserted through `DurableMap` (f16 codes, approximate
+//!   index, flush `never`), timed; the vectors are also written to `OUT/base.f32` and
+//!   `OUT/queries.f32` for faiss (`scripts/bench-scale-faiss.py`). With `--rebuild`, the index file
+//!   is then deleted and the map reopened: the rebuild time.
 //! - `query`: reopens the map (reload time, resident memory), runs every query at several
 //!   search efforts (top-10, p50/p99), then the exact search on the same map (ground truth and its
 //!   own p50/p99), and prints recall@1/@10 of each effort. `--graph f32` holds the graph's

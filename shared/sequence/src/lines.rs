@@ -181,12 +181,12 @@ impl Line {
     /// `S[j] ← λ · min(0, S[j − v]) + (1 − λ) · z[j]` (λ = `decay`; `S[j − v]` linearly
     /// interpolated), the recent support likewise with `short`, and a line whose history is no
     /// better than neutral begins again (length 1). Its length goes on from one neighbour of the
-    /// source: the lower one on the frames where the velocity's fractional parts, summed over
-    /// the frames, pass a whole number (the lower on every 2nd frame at 0.5, on 7 of 8 at
-    /// 0.875), so that the frames counted lie on a line of the velocity itself; always the same
-    /// neighbour would count a line of the rounded velocity (a revisit at half speed, on a line
-    /// of 0.5, restarting its count wherever a line of slope 1 restarts). A place with no
-    /// source at t − 1 (a new place, or one less than v from the start) begins neutral. Each place's new line is
+    /// source: the lower one on the frames where the velocity's fractional parts, summed over the
+    /// frames, pass a whole number (the lower on every 2nd frame at 0.5, on 7 of 8 at 0.875), so
+    /// that the frames counted lie on a line of the velocity itself; always the same neighbour
+    /// would count a line of the rounded velocity (a revisit at half speed, on a line of 0.5,
+    /// restarting its count wherever a line of slope 1 restarts). A place with no source at t − 1
+    /// (a new place, or one less than v from the start) begins neutral. Each place's new line is
     /// offered to `best` in the same pass. The new lines are written beside the state, which
     /// [`Line::commit`] then replaces.
     #[inline(always)]
