@@ -178,6 +178,9 @@ struct Mapper {
     model: String,
     /// Frames stored (and acked) whose loop test has not run yet, oldest first.
     pending: Vec<Pending>,
+    /// The file-and-map insert times (ns) of the frames stored since the approximate index
+    /// last took the map's new places ([`Mapper::store_arrived`]).
+    inserted_ns: Vec<u64>,
     /// The headers of frames loop-tested whose decision waits for the sequence matcher's
     /// look-ahead (`mapper.sequence.lookahead`), oldest first, each with when its loop test
     /// ran (ns).
@@ -408,6 +411,7 @@ fn run(config: &Path) -> Result<()> {
         skipped: 0,
         gap_logged: None,
         pending: Vec::new(),
+        inserted_ns: Vec::new(),
         awaiting: Vec::new(),
         rule,
         session,
@@ -557,6 +561,18 @@ impl Mapper {
         }
         if any {
             self.notify(update_event::ACK);
+        }
+        // the approximate index takes the batch's places at once, on every core; each stored
+        // frame's index_insert stage is its own insert plus its share of that
+        if !self.inserted_ns.is_empty() {
+            let t0 = now_ns();
+            if let Some(Err(e)) = self.map.as_mut().map(DurableMap::index_appended) {
+                warn!("approximate index dropped, the map is searched exactly: {e}");
+            }
+            let share = now_ns().saturating_sub(t0) / self.inserted_ns.len() as u64;
+            for ns in self.inserted_ns.drain(..) {
+                self.hist.record_ns(Stage::IndexInsert, ns + share);
+            }
         }
         Ok(())
     }
@@ -726,8 +742,7 @@ impl Mapper {
             }
             return Ok(false);
         }
-        let t1 = now_ns();
-        self.hist.record_ns(Stage::IndexInsert, t1 - t0);
+        self.inserted_ns.push(now_ns().saturating_sub(t0));
         // the place as the map holds it (its codes), as a restart reads it back
         if let Some(r) = dm.map().get(seq) {
             self.keyframes.stored(r.descriptor);

@@ -35,6 +35,12 @@ pub enum IndexKind {
 /// nor index file.
 pub const AUTO_MIN_PLACES: usize = 20_000;
 
+/// Rows a map appends before its graph takes them ([`crate::Map::index_appended`]), all at once
+/// and on every core of rayon's pool: the graph's insert is one thread's search, so adding a
+/// batch concurrently is what lets the map insert on more than one core. Until then a query
+/// scans those rows exactly (64 distances: a few microseconds at 256 values).
+pub const ANN_BATCH: usize = 64;
+
 /// Longest descriptors `auto` indexes approximately. Beyond it (e.g. the raw 50 176-d pool5
 /// layer) one HNSW insert costs thousands of full-length distances (tens of ms), and such a map
 /// does not fit in memory long before the exact search gets slow: project the descriptors first.
@@ -139,6 +145,8 @@ fn native(e: impl fmt::Display) -> AnnError {
 pub(crate) struct Ann {
     index: Index,
     params: AnnParams,
+    /// Threads the graph holds insertion contexts for (0: none reserved by this process).
+    threads: usize,
 }
 
 impl fmt::Debug for Ann {
@@ -166,39 +174,36 @@ impl Ann {
     /// An empty graph for `dim`-value vectors.
     pub(crate) fn new(dim: usize, params: AnnParams) -> Result<Self, AnnError> {
         let index = Index::new(&Self::options(dim, &params)).map_err(native)?;
-        Ok(Self { index, params })
+        Ok(Self { index, params, threads: 0 })
     }
 
     /// A graph over every row of `rows`, built on rayon's pool (rows inserted concurrently).
     pub(crate) fn build(rows: MatRef<'_>, params: AnnParams) -> Result<Self, AnnError> {
-        let ann = Self::new(rows.dim(), params)?;
+        let mut ann = Self::new(rows.dim(), params)?;
         ann.extend(rows, 0)?;
         Ok(ann)
     }
 
-    /// Inserts rows `from..` of `rows` (keys = row indices), concurrently.
-    pub(crate) fn extend(&self, rows: MatRef<'_>, from: usize) -> Result<(), AnnError> {
+    /// Inserts rows `from..` of `rows` (keys = row indices) concurrently, on rayon's pool. The
+    /// capacity grows geometrically (at least doubling), so a map that adds its rows in small
+    /// batches does not re-allocate the graph at every batch.
+    pub(crate) fn extend(&mut self, rows: MatRef<'_>, from: usize) -> Result<(), AnnError> {
         let n = rows.rows();
         if from >= n {
             return Ok(());
         }
+        let cap = self.index.capacity();
         let threads = rayon::current_num_threads().max(1);
-        self.index.reserve_capacity_and_threads(n.max(1024), threads).map_err(native)?;
+        if n > cap || threads > self.threads {
+            // (a loaded graph holds the contexts of the process that saved it)
+            let want = if n > cap { n.max(cap.saturating_mul(2)).max(1024) } else { cap };
+            self.index.reserve_capacity_and_threads(want, threads).map_err(native)?;
+            self.threads = threads;
+        }
         (from..n).into_par_iter().try_for_each(|i| {
             let r = rows.row(i).ok_or_else(|| AnnError(format!("row {i} out of range")))?;
             self.index.add(i as u64, r).map_err(native)
         })
-    }
-
-    /// Inserts one vector with key `key` (the next row), growing the capacity geometrically.
-    pub(crate) fn push(&mut self, key: usize, v: &[f32]) -> Result<(), AnnError> {
-        let cap = self.index.capacity();
-        if self.index.size() >= cap {
-            let threads = rayon::current_num_threads().max(1);
-            let want = (cap * 2).max(1024);
-            self.index.reserve_capacity_and_threads(want, threads).map_err(native)?;
-        }
-        self.index.add(key as u64, v).map_err(native)
     }
 
     /// Changes the search effort (no rebuild).

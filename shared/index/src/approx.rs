@@ -51,6 +51,12 @@ impl Map {
         self.ann.is_some()
     }
 
+    /// Places appended since the approximate index last took any ([`Map::index_appended`]),
+    /// searched exactly until it does; 0 when exact.
+    pub fn unindexed(&self) -> usize {
+        self.ann.as_ref().map_or(0, |a| self.len().saturating_sub(a.len()))
+    }
+
     /// Bytes held by the approximate index (its vectors and links); 0 when exact.
     pub fn index_bytes(&self) -> usize {
         self.ann.as_ref().map_or(0, Ann::memory_bytes)
@@ -60,8 +66,9 @@ impl Map {
     /// graph over every row, then drops the screen. On failure the map stays exact.
     pub(crate) fn start_ann(&mut self, loaded: Option<Ann>) -> Result<(), MapError> {
         let ann = match loaded {
-            Some(a) => {
-                a.extend(self.descriptors(), a.len())?;
+            Some(mut a) => {
+                let from = a.len();
+                a.extend(self.descriptors(), from)?;
                 a
             }
             None => match Ann::build(self.descriptors(), self.index.params) {
@@ -85,7 +92,8 @@ impl Map {
     }
 
     /// The `k` nearest rows `< end` accepted by `allowed`, by exact distance, from the graph's
-    /// candidates (or from an exact scan of a short prefix). Sorted by distance, ties by index.
+    /// candidates and the rows it has not taken yet ([`Map::index_appended`]), or from an exact
+    /// scan of a short prefix. Sorted by distance, ties by index.
     pub(crate) fn approx_knn(
         &self,
         ann: &Ann,
@@ -106,9 +114,12 @@ impl Map {
                 .filter_map(|i| Some((exact_sq_distance(q, rows.row(i)?), i)))
                 .collect()
         } else {
+            // the graph's candidates, and the rows appended since it last took any, exactly
             let count = k.max(ann.params().candidates);
-            ann.candidates(q, count, |i| i < end && allowed(i))?
+            let graph = ann.candidates(q, count, |i| i < end && allowed(i))?;
+            graph
                 .into_iter()
+                .chain((ann.len()..end).filter(|&i| allowed(i)))
                 .filter_map(|i| Some((exact_sq_distance(q, rows.row(i)?), i)))
                 .collect()
         };

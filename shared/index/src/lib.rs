@@ -37,7 +37,7 @@ mod search;
 mod session;
 
 pub use ann::{
-    AUTO_MAX_DIM, AUTO_MIN_PLACES, AnnError, AnnParams, IndexKind, IndexKindParseError,
+    ANN_BATCH, AUTO_MAX_DIM, AUTO_MIN_PLACES, AnnError, AnnParams, IndexKind, IndexKindParseError,
     IndexOptions,
 };
 pub use distances::distance_matrix;

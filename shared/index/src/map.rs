@@ -4,7 +4,7 @@
 //! (`crate::ann`, `crate::approx`).
 
 use crate::IndexError;
-use crate::ann::{Ann, AnnError, IndexOptions};
+use crate::ann::{ANN_BATCH, Ann, AnnError, IndexOptions};
 use crate::format::{F16_MAX, Precision};
 use crate::link::Link;
 use crate::screen::{Codes, Query, knn_screened};
@@ -552,16 +552,33 @@ impl Map {
         if self.deferred {
             return Ok(());
         }
-        if let Some(ann) = self.ann.as_mut() {
-            if let Err(e) = ann.push(i, row) {
-                self.ann = None;
-                self.rebuild_screen();
-                return Err(e.into());
+        if let Some(ann) = self.ann.as_ref() {
+            if self.len() - ann.len() >= ANN_BATCH {
+                return self.index_appended();
             }
         } else if self.index.kind.approximate_at(self.len(), d) {
             self.start_ann(None)?;
         } else {
             self.codes.push(row);
+        }
+        Ok(())
+    }
+
+    /// Adds the rows appended since the approximate index last took any (at most
+    /// [`ANN_BATCH`] - 1 of them: an append that reaches the batch adds it) to the graph,
+    /// concurrently on rayon's pool. Queries are exact over such rows until then, so calling
+    /// this changes no answer's correctness, only the cost of later queries: a caller that
+    /// appends several rows before it queries (the mapper, one call per batch of arrived
+    /// frames) adds them on every core. An index failure drops the graph (the map is then
+    /// searched exactly) and is returned. Nothing to do on an exact map.
+    pub fn index_appended(&mut self) -> Result<(), MapError> {
+        let Some(ann) = self.ann.as_mut() else { return Ok(()) };
+        let from = ann.len();
+        let rows = MatRef::trusted(&self.data, self.seqs.len(), self.spec.dim);
+        if let Err(e) = ann.extend(rows, from) {
+            self.ann = None;
+            self.rebuild_screen();
+            return Err(e.into());
         }
         Ok(())
     }

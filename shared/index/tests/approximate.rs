@@ -224,6 +224,42 @@ fn the_approximate_index_reranks_exactly_and_finds_the_exact_neighbours() {
 }
 
 #[test]
+fn places_the_graph_has_not_taken_are_searched_exactly_then_taken_in_one_batch() {
+    let dim = 32;
+    let data = descriptors(3000, dim, 5);
+    let mut m = Map::new(spec(dim)).expect("map");
+    m.set_index(approximate()).expect("index");
+    for (s, d) in data.iter().take(2900).enumerate() {
+        m.append(s as u64, 0, d).expect("append");
+    }
+    let pending = m.unindexed();
+    assert!(pending < dejavu_index::ANN_BATCH, "{pending} waiting");
+    m.index_appended().expect("batch");
+    assert_eq!(m.unindexed(), 0);
+    // fewer than a batch: held back from the graph, yet each is its own nearest place
+    for (s, d) in data.iter().enumerate().skip(2900).take(dejavu_index::ANN_BATCH - 1) {
+        m.append(s as u64, 0, d).expect("append");
+    }
+    assert_eq!(m.unindexed(), dejavu_index::ANN_BATCH - 1);
+    for (s, d) in data.iter().enumerate().skip(2900).take(dejavu_index::ANN_BATCH - 1) {
+        let got = m.knn_by_descriptor(d, 1).expect("knn");
+        assert_eq!((got[0].seq, got[0].distance), (s as u64, 0.0), "place {s}");
+    }
+    // the loop rule's window holds for them too: the newest place is not its own candidate
+    let last = (2900 + dejavu_index::ANN_BATCH - 2) as u64;
+    let n = m.nearest_older(last, 10).expect("loops").expect("a candidate");
+    assert!(n.seq + 10 < last, "{} inside the window of {last}", n.seq);
+    // the append that fills the batch hands it to the graph, and the answers stay the same
+    let before: Vec<_> =
+        (2900..2963).map(|s| m.knn_by_descriptor(&data[s], 1).expect("knn")[0].seq).collect();
+    m.append(2963, 0, &data[2963]).expect("append");
+    assert_eq!(m.unindexed(), 0);
+    let after: Vec<_> =
+        (2900..2963).map(|s| m.knn_by_descriptor(&data[s], 1).expect("knn")[0].seq).collect();
+    assert_eq!(before, after);
+}
+
+#[test]
 fn candidate_rows_give_exact_distances_equal_to_the_rows() {
     let dim = 24;
     let data = descriptors(3000, dim, 4);

@@ -27,7 +27,8 @@ pub enum Stage {
     Forward = 5,
     /// Descriptor sample published (extractor).
     DescriptorPublish = 6,
-    /// Descriptor appended to the map and its file (mapper).
+    /// Descriptor appended to the map and its file, with its share of the approximate index's
+    /// batch insert (mapper).
     IndexInsert = 7,
     /// Loop-closure / query search (mapper).
     Search = 8,

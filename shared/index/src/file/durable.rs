@@ -145,6 +145,9 @@ impl DurableMap {
         if !self.map.is_approximate() || self.index_saved == self.map.len() {
             return Ok(());
         }
+        // the file covers what the graph holds: give it every row first (a failure leaves the
+        // map exact, with nothing to save)
+        let _ = self.map.index_appended();
         indexfile::save(&self.map, self.file.created_unix_ns(), &self.index_file).map_err(
             |reason| MapFileError::Io {
                 path: self.index_file.clone(),
@@ -288,6 +291,13 @@ impl DurableMap {
             }
         }
         Ok(())
+    }
+    /// [`Map::index_appended`]: the approximate index takes the records inserted since it last
+    /// took any, on every core (the mapper calls it once per batch of arrived frames). Not a
+    /// durability step: the records are in the file already. A failure leaves the map searched
+    /// exactly.
+    pub fn index_appended(&mut self) -> Result<(), MapError> {
+        self.map.index_appended()
     }
     /// The in-memory map (for searches).
     pub fn map(&self) -> &Map {
