@@ -72,7 +72,7 @@ run_pass() { # NAME FPS [none]   none: without the config's CPU layout
     layout=(-e "s#^split = .*#split = false#" -e "s#^ingest = .*#ingest = []#" -e "s#^extractor = .*#extractor = []#" \
             -e "s#^extractor_workers = .*#extractor_workers = []#" -e "s#^mapper = .*#mapper = []#" -e "s#^extractor_slice_us = .*#extractor_slice_us = 0#")
   fi
-  sed "${layout[@]}" -e "s#^loop = .*#loop = true#" -e "s#^max_frames = .*#max_frames = $FRAMES#" -e "s#^fps = .*#fps = $2#" \
+  sed "${layout[@]}" -e "s#^loop = .*#loop = true#" -e "s#^session_per_folder = .*#session_per_folder = false#" -e "s#^max_frames = .*#max_frames = $FRAMES#" -e "s#^fps = .*#fps = $2#" \
       -e "s#^prefix = \"\\([^\"]*\\)\"#prefix = \"\\1-bench-$1-$$\"#" \
       -e "s#^folders = .*#folders = [\"$TMP/frames/ref\", \"$TMP/frames/query\"]#" \
       -e "s#^map_file = .*#map_file = \"$TMP/$1.djm\"#" "$BASE" > "$CFG"

@@ -6,7 +6,8 @@
 //! a session only), so an early query frame closes on the start of the reference run. Then
 //! `dejavu map info`, `compact` and `merge` on that map, a session name reused out of turn, a
 //! bad session name, a map file of the previous format version, and a mapper killed in the
-//! second session (restarted into the same session, nothing lost).
+//! second session (restarted into the same session, nothing lost); and `source.session_per_folder`,
+//! one `dejavu up` storing each folder as a session of its own.
 
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
@@ -164,6 +165,46 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     assert_eq!(std::fs::read(&p.map_file).expect("read"), before, "the map is not modified");
     // no match at all has no session
     assert!(a.values().filter(|c| c.matched().is_none()).all(|c| c.match_session == NO_SESSION));
+}
+
+#[test]
+fn session_per_folder_maps_each_folder_as_a_session_and_a_rerun_skips_the_stored_one() {
+    let p = TestPipeline::with_mapper(
+        "perfolder",
+        "session_per_folder = true",
+        &format!("exclude_window = {WINDOW}\n"),
+    );
+    // one `dejavu up`, one client across both runs (the mapper stops and starts between them)
+    let seen = by_seq(&p.up_session("run").seen.decisions);
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let names: Vec<(&str, u64)> =
+        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, [("run.ref", 0), ("run.query", RUN)]);
+    assert_eq!(map.len() as u64, 2 * RUN);
+    assert_eq!(seen.keys().copied().collect::<Vec<_>>(), (0..2 * RUN).collect::<Vec<_>>());
+    // the query folder is judged against the whole reference folder, as two runs are
+    let query: Vec<&LoopClosure> = seen.values().filter(|c| c.query_seq >= RUN).collect();
+    for c in &query {
+        assert_eq!(c.query_session, 1, "{c:?}");
+        assert!(
+            c.status != decision::INSIDE_EXCLUSION_WINDOW
+                && c.status != decision::TOO_FEW_CANDIDATES,
+            "frame {} of the query folder: {}",
+            c.query_seq - RUN,
+            c.status_name()
+        );
+    }
+    let closed = query.iter().filter(|c| c.is_accepted()).count() as u64;
+    assert!(closed >= RUN / 2, "the query folder closes {closed} of {RUN} frames");
+
+    // again in the same sessions: the reference folder's is stored in full (skipped), the
+    // query folder's is the map's newest (continued: every frame already there)
+    let (st, err) = p.up_to_end_with(&["--session", "run"]);
+    assert!(st.success(), "{err}");
+    assert!(err.contains("skipped") && err.contains("\"run.ref\""), "{err}");
+    assert!(err.contains("as session run.query"), "{err}");
+    let (again, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    assert_eq!((again.len(), again.sessions().len()), (map.len(), 2));
 }
 
 #[test]

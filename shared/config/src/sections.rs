@@ -41,6 +41,14 @@ pub struct SourceConfig {
     /// then a query run).
     #[serde(default)]
     pub folders: Vec<PathBuf>,
+    /// Each folder of `folders` is a traversal of its own, stored as a map session of its
+    /// own: `dejavu up` runs the pipeline over one folder at a time, in order, each run in the
+    /// session `<session>.<folder name>` (docs/MAPFILE.md, Sessions), so the exclusion
+    /// window applies within a run and every frame of a later run is judged against the whole
+    /// of the earlier ones. A folder whose session the map already holds, not as its newest,
+    /// is skipped (it was stored in full). Default false: the folders are one stream.
+    #[serde(default)]
+    pub session_per_folder: bool,
     /// A dataset manifest (`configs/datasets/*.toml`): its traversal (single-run `images`, or
     /// `reference` then `query`). Exclusive with `folders`.
     #[serde(default)]

@@ -44,6 +44,12 @@ impl Config {
                 ));
             }
         }
+        if s.session_per_folder && (s.folders.is_empty() || s.repeat) {
+            return Err(self.invalid(
+                "source.session_per_folder",
+                "makes each of `source.folders` a session: only with folders, played once (not `loop`)",
+            ));
+        }
         if s.topic.is_some() && s.mcap.is_none() {
             return Err(
                 self.invalid("source.topic", "is a topic of a bag: only with `source.mcap`")
@@ -274,6 +280,16 @@ mod tests {
                 "source.live_policy",
             ),
             ("folders = [\"imgs\"]", "mcap = \"a.mcap\"\nloop = true", "source.loop"),
+            (
+                "folders = [\"imgs\"]",
+                "mcap = \"a.mcap\"\nsession_per_folder = true",
+                "source.session_per_folder",
+            ),
+            (
+                "folders = [\"imgs\"]",
+                "folders = [\"imgs\"]\nloop = true\nsession_per_folder = true",
+                "source.session_per_folder",
+            ),
             ("folders = [\"imgs\"]", "gstreamer = \"videotestsrc\"\nfps = 5.0", "source.fps"),
         ] {
             let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml"))

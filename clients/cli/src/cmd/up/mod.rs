@@ -2,7 +2,8 @@
 //! OS processes (binaries beside the `dejavu` executable), supervises them and prints a summary.
 //! The run's frames go into the map session `--session` names (default: the start time in
 //! UTC), passed to the mapper as `mapper.session` in the effective config, so that a restarted
-//! mapper continues the same session.
+//! mapper continues the same session. With `source.session_per_folder` each folder is a run
+//! of its own, in the session `<session>.<folder name>` ([`traversals`]), one after the other.
 //!
 //! Start: one pipeline per `system.prefix` (a lock in the private runtime folder, [`lock`]);
 //! resources of dead iceoryx2 nodes and run folders of a killed supervisor are removed; the
@@ -25,6 +26,7 @@ mod run_dir;
 mod service;
 mod summary;
 mod supervisor;
+mod traversals;
 mod watcher;
 
 use std::path::PathBuf;
@@ -82,10 +84,28 @@ pub fn run(a: Args) -> Result<()> {
     let session = a.session.or(cfg.mapper.session.take()).unwrap_or_else(|| utc_stamp(now));
     cfg.mapper.session = Some(session.clone());
     cfg.validate().map_err(|e| anyhow::anyhow!("--session {session:?}: {e}"))?;
-    let s = supervise(cfg, &Options { print_closures: a.print_closures, backend: None })?;
-    print!("{}", s.render());
-    if s.interrupted {
-        eprintln!("stopped by signal");
+    let runs = traversals::plan(&cfg, &session)?;
+    let opts = Options { print_closures: a.print_closures, backend: None };
+    for (i, run) in runs.into_iter().enumerate() {
+        if cfg.source.session_per_folder {
+            let folder = run.cfg.source.folders.first().map(|f| f.display().to_string());
+            eprintln!(
+                "[up] folder {}: {} as session {}",
+                i + 1,
+                folder.unwrap_or_default(),
+                run.session
+            );
+        }
+        if let Some(why) = &run.skipped {
+            eprintln!("[up] skipped: {why}");
+            continue;
+        }
+        let s = supervise(run.cfg, &opts)?;
+        print!("{}", s.render());
+        if s.interrupted {
+            eprintln!("stopped by signal");
+            break;
+        }
     }
     Ok(())
 }

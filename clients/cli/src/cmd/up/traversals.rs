@@ -1,0 +1,94 @@
+//! The runs of one `dejavu up`: the whole source in the run's session, or, with
+//! `source.session_per_folder`, one run per folder, each in a map session of its own
+//! (`<session>.<folder name>`), skipping a folder whose session the map already holds in full.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use dejavu_config::Config;
+use dejavu_index::{MAX_SESSION_NAME, MapFile};
+
+/// One pipeline run: its config (one folder when per folder) and what it is to the user.
+pub struct Traversal {
+    pub cfg: Config,
+    /// The map session its frames go into (`mapper.session`).
+    pub session: String,
+    /// Why it is not run, when it is not.
+    pub skipped: Option<String>,
+}
+
+/// `<session>.<name>`, with every character a session name may not hold replaced by `_` and
+/// cut to [`MAX_SESSION_NAME`] bytes; `taken` names get `-2`, `-3`, ... (two folders both
+/// called `images`).
+fn session_name(session: &str, folder: &Path, taken: &[String]) -> String {
+    let name: String = folder
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || "-_.:+@".contains(c) { c } else { '_' })
+        .collect();
+    let mut n = 1;
+    loop {
+        let suffix = if n == 1 { String::new() } else { format!("-{n}") };
+        let mut full = format!("{session}.{name}");
+        full.truncate(MAX_SESSION_NAME - suffix.len());
+        full.push_str(&suffix);
+        if !taken.contains(&full) {
+            return full;
+        }
+        n += 1;
+    }
+}
+
+/// The runs `cfg` makes, `session` being the run's session (`--session`, `mapper.session` or
+/// the start time).
+pub fn plan(cfg: &Config, session: &str) -> Result<Vec<Traversal>> {
+    if !cfg.source.session_per_folder {
+        let mut cfg = cfg.clone();
+        cfg.mapper.session = Some(session.to_owned());
+        return Ok(vec![Traversal { cfg, session: session.to_owned(), skipped: None }]);
+    }
+    // the sessions the map holds: one it holds, not as its newest, was stored in full
+    let map_file = &cfg.mapper.map_file;
+    let held: Vec<String> = if map_file.exists() {
+        let (map, _) = MapFile::load(map_file)
+            .with_context(|| format!("map file {} (its sessions)", map_file.display()))?;
+        map.sessions().iter().map(|s| s.name.clone()).collect()
+    } else {
+        Vec::new()
+    };
+    let mut runs: Vec<Traversal> = Vec::new();
+    for folder in &cfg.source.folders {
+        let taken: Vec<String> = runs.iter().map(|r| r.session.clone()).collect();
+        let name = session_name(session, folder, &taken);
+        let mut one = cfg.clone();
+        one.source.folders = vec![folder.clone()];
+        one.mapper.session = Some(name.clone());
+        one.validate()
+            .with_context(|| format!("session {name:?} of folder {}", folder.display()))?;
+        let stored = held.iter().position(|h| *h == name).is_some_and(|i| i + 1 < held.len());
+        let skipped = stored.then(|| {
+            format!("the map holds session {name:?} in full (a later session follows it)")
+        });
+        runs.push(Traversal { cfg: one, session: name, skipped });
+    }
+    Ok(runs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn folder_names_become_valid_distinct_session_names() {
+        let s = "2026-12-24T01:23:45Z";
+        assert_eq!(session_name(s, Path::new("/d/corridor/ref"), &[]), format!("{s}.ref"));
+        assert_eq!(session_name("demo", Path::new("/d/night run (2)"), &[]), "demo.night_run__2_");
+        let taken = vec!["demo.images".to_owned()];
+        assert_eq!(session_name("demo", Path::new("/b/images"), &taken), "demo.images-2");
+        let long = session_name(&"x".repeat(60), Path::new("/a/folder"), &[]);
+        assert_eq!(long.len(), MAX_SESSION_NAME);
+        assert!(dejavu_index::validate_session_name(&long).is_ok());
+    }
+}
