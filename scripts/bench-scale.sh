@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # The map at scale: for each size, build a map of real projected descriptors plus Gaussian
 # distractors (fitted to them in the projected space) through DurableMap (f16 codes,
-# approximate index), reload it in a fresh process and query it (approximate at several efforts, then exact), then faiss HNSWFlat and IVF-PQ on
-# the same vectors. Results: one JSON line per phase in $OUT/results.jsonl.
+# approximate index), reload it in a fresh process and query it (approximate at several efforts,
+# then exact), then faiss HNSWFlat and IVF-PQ (and with PEERS=1 hnsw_rs) on the same vectors.
+# Results: one JSON line per phase in $OUT/results.jsonl.
 #
 #   scripts/bench-scale.sh [SIZES...]          (default: 10000 100000)
 #   env: DIM=256 CACHE=(dejavu eval's cache folder) OUT=target/bench-scale THREADS=2 QUERIES=500
 #        REBUILD=1 WHITEN= (a shrinkage: whiten the projection, the nearly isotropic worst case;
-#        empty: train-projection's default PCA)
+#        empty: train-projection's default PCA) PEERS=1 (also hnsw_rs on the same vectors:
+#        scripts/ann-peers, a crate of its own outside the workspace)
 #
 # docs/PERFORMANCE.md (Map at scale) records the figures and the machine.
 set -euo pipefail
@@ -19,10 +21,15 @@ THREADS=${THREADS:-2}
 QUERIES=${QUERIES:-500}
 REBUILD=${REBUILD:-1}
 WHITEN=${WHITEN:-}
+PEERS=${PEERS:-0}
 SIZES=("$@")
 [ ${#SIZES[@]} -gt 0 ] || SIZES=(10000 100000)
 python3 -c "import faiss" 2>/dev/null || { echo "faiss missing: pip install faiss-cpu" >&2; exit 1; }
 cargo build --release -p dejavu-index --example scale
+if [ "$PEERS" = 1 ]; then
+  cargo build --release --manifest-path scripts/ann-peers/Cargo.toml
+  PEER_BIN=scripts/ann-peers/target/release/ann-peers
+fi
 BIN=$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')/release/examples/scale
 mkdir -p "$OUT"
 echo "# $(date -u +%FT%TZ) $(hostname) $(nproc) CPUs, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" >> "$OUT/results.jsonl"
@@ -34,5 +41,8 @@ for n in "${SIZES[@]}"; do
   "$BIN" build --places "$n" --dim "$DIM" --cache "$CACHE" --out "$dir" --queries "$QUERIES" --threads "$THREADS" "${rb[@]}" | tee -a "$OUT/results.jsonl"
   "$BIN" query --out "$dir" --threads "$THREADS" | tee -a "$OUT/results.jsonl"
   python3 scripts/bench-scale-faiss.py "$dir" "$DIM" "$THREADS" | tee -a "$OUT/results.jsonl"
+  if [ "$PEERS" = 1 ]; then
+    "$PEER_BIN" "$dir" "$DIM" "$THREADS" | tee -a "$OUT/results.jsonl"
+  fi
   rm -f "$dir/base.f32"
 done
