@@ -16,7 +16,9 @@
 //!   search efforts (top-10, p50/p99), then the exact search on the same map (ground truth and its
 //!   own p50/p99), and prints recall@1/@10 of each effort. `--graph f32` holds the graph's
 //!   vectors at f32 instead of the default f16 (an index file of the other precision is
-//!   refused and the graph rebuilt from the map file, as the mapper does).
+//!   refused and the graph rebuilt from the map file, as the mapper does). `--expansion-add N`
+//!   builds the graph at that `expansion_add` (default the map's, 128); `query` needs the same
+//!   (a graph of other parameters is refused and rebuilt).
 //!
 //! Output: one JSON object per phase on stdout.
 
@@ -25,8 +27,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use dejavu_index::{
-    DurableMap, FlushPolicy, IndexKind, IndexOptions, MapFile, MapFormat, MapSpec, Precision,
-    index_path,
+    AnnParams, DurableMap, FlushPolicy, IndexKind, IndexOptions, MapFile, MapFormat, MapSpec,
+    Precision, index_path,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -42,6 +44,7 @@ struct Args {
     rebuild: bool,
     threads: usize,
     graph: Precision,
+    expansion_add: usize,
     whiten: Option<f64>,
 }
 
@@ -69,6 +72,7 @@ fn parse() -> Result<Args, String> {
         rebuild: false,
         threads: 2,
         graph: Precision::F16,
+        expansion_add: AnnParams::default().expansion_add,
         whiten: None,
     };
     let mut it = std::env::args().skip(1);
@@ -85,6 +89,7 @@ fn parse() -> Result<Args, String> {
             "--cache" => a.cache = PathBuf::from(v()?),
             "--out" => a.out = PathBuf::from(v()?),
             "--rebuild" => a.rebuild = true,
+            "--expansion-add" => a.expansion_add = num(v()?)?,
             "--whiten" => {
                 let s = v()?;
                 a.whiten = Some(s.parse::<f64>().map_err(|e| format!("{k} {s}: {e}"))?);
@@ -110,15 +115,17 @@ fn format() -> MapFormat {
     MapFormat { precision: Precision::F16, projection: "bench-pca".into() }
 }
 
-fn approximate(graph: Precision) -> IndexOptions {
+fn approximate(a: &Args) -> IndexOptions {
     let mut o = IndexOptions { kind: IndexKind::Approximate, ..IndexOptions::default() };
-    o.params.quantization = graph;
+    o.params.quantization = a.graph;
+    o.params.expansion_add = a.expansion_add;
     o
 }
 
-/// The bench's map file, opened with the approximate index (its graph at `graph`).
-fn open_map(path: &Path, spec: &MapSpec, graph: Precision) -> Result<DurableMap, String> {
-    DurableMap::open_indexed(path, spec, &format(), FlushPolicy::Never, approximate(graph))
+/// The bench's map file, opened with the approximate index (its graph at `--graph`, built at
+/// `--expansion-add`).
+fn open_map(path: &Path, spec: &MapSpec, a: &Args) -> Result<DurableMap, String> {
+    DurableMap::open_indexed(path, spec, &format(), FlushPolicy::Never, approximate(a))
         .map(|(dm, _)| dm)
         .map_err(|e| e.to_string())
 }
@@ -286,7 +293,7 @@ fn build(a: &Args) -> Result<(), String> {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     // real places spread evenly through the map, distractors around them
     let every = (a.places / real_places.len().max(1)).max(1);
-    let mut dm = open_map(&map_path, &spec(d), a.graph)?;
+    let mut dm = open_map(&map_path, &spec(d), &a)?;
     let mut real = real_places.iter();
     let t1 = Instant::now();
     let mut gen_s = 0.0;
@@ -313,7 +320,7 @@ fn build(a: &Args) -> Result<(), String> {
         // without its index file: rebuilt from the map file (and saved again on drop)
         std::fs::remove_file(index_path(&map_path)).map_err(|e| e.to_string())?;
         let tr = Instant::now();
-        let dm = open_map(&map_path, &spec(d), a.graph)?;
+        let dm = open_map(&map_path, &spec(d), &a)?;
         rebuild_s = tr.elapsed().as_secs_f64();
         drop(dm);
     }
@@ -343,7 +350,7 @@ fn query(a: &Args) -> Result<(), String> {
     let d = spec_in_file.dim;
     let rss0 = status_kb("VmRSS:");
     let t0 = Instant::now();
-    let mut dm = open_map(&map_path, &spec_in_file, a.graph)?;
+    let mut dm = open_map(&map_path, &spec_in_file, &a)?;
     let reload_s = t0.elapsed().as_secs_f64();
     let idx = dm.index_report().map(|r| r.to_string()).unwrap_or_default();
     let rss = status_kb("VmRSS:");
