@@ -56,6 +56,18 @@ fn by_seq(all: &[LoopClosure]) -> std::collections::BTreeMap<u64, LoopClosure> {
     all.iter().map(|c| (c.query_seq, *c)).collect()
 }
 
+/// A decision of the second session's frame, judged against every place of the first: neither
+/// inside the exclusion window nor short of candidates.
+fn judged_against_the_whole_first_session(c: &LoopClosure) {
+    assert_eq!(c.query_session, 1, "{c:?}");
+    assert!(
+        c.status != decision::INSIDE_EXCLUSION_WINDOW && c.status != decision::TOO_FEW_CANDIDATES,
+        "frame {} of the second session: {}",
+        c.query_seq - RUN,
+        c.status_name()
+    );
+}
+
 #[test]
 fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     let p = TestPipeline::with_mapper("sessions", "", &format!("exclude_window = {WINDOW}\n"));
@@ -80,14 +92,7 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     assert!(a.values().all(|c| c.query_session == 0 && !c.cross_session()));
     // session b: every frame is judged against all of session a from its first frame on
     for c in b.values() {
-        assert_eq!(c.query_session, 1, "{c:?}");
-        assert!(
-            c.status != decision::INSIDE_EXCLUSION_WINDOW
-                && c.status != decision::TOO_FEW_CANDIDATES,
-            "frame {} of b: {}",
-            c.query_seq - RUN,
-            c.status_name()
-        );
+        judged_against_the_whole_first_session(c);
         assert!(c.match_session == 0 && c.cross_session(), "{c:?}");
         assert!(c.match_seq < RUN, "b's own places stay inside its window: {c:?}");
     }
@@ -184,16 +189,7 @@ fn session_per_folder_maps_each_folder_as_a_session_and_a_rerun_skips_the_stored
     assert_eq!(seen.keys().copied().collect::<Vec<_>>(), (0..2 * RUN).collect::<Vec<_>>());
     // the query folder is judged against the whole reference folder, as two runs are
     let query: Vec<&LoopClosure> = seen.values().filter(|c| c.query_seq >= RUN).collect();
-    for c in &query {
-        assert_eq!(c.query_session, 1, "{c:?}");
-        assert!(
-            c.status != decision::INSIDE_EXCLUSION_WINDOW
-                && c.status != decision::TOO_FEW_CANDIDATES,
-            "frame {} of the query folder: {}",
-            c.query_seq - RUN,
-            c.status_name()
-        );
-    }
+    query.iter().for_each(|c| judged_against_the_whole_first_session(c));
     let closed = query.iter().filter(|c| c.is_accepted()).count() as u64;
     assert!(closed >= RUN / 2, "the query folder closes {closed} of {RUN} frames");
 

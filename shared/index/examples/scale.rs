@@ -293,7 +293,7 @@ fn build(a: &Args) -> Result<(), String> {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     // real places spread evenly through the map, distractors around them
     let every = (a.places / real_places.len().max(1)).max(1);
-    let mut dm = open_map(&map_path, &spec(d), &a)?;
+    let mut dm = open_map(&map_path, &spec(d), a)?;
     let mut real = real_places.iter();
     let t1 = Instant::now();
     let mut gen_s = 0.0;
@@ -320,7 +320,7 @@ fn build(a: &Args) -> Result<(), String> {
         // without its index file: rebuilt from the map file (and saved again on drop)
         std::fs::remove_file(index_path(&map_path)).map_err(|e| e.to_string())?;
         let tr = Instant::now();
-        let dm = open_map(&map_path, &spec(d), &a)?;
+        let dm = open_map(&map_path, &spec(d), a)?;
         rebuild_s = tr.elapsed().as_secs_f64();
         drop(dm);
     }
@@ -350,7 +350,7 @@ fn query(a: &Args) -> Result<(), String> {
     let d = spec_in_file.dim;
     let rss0 = status_kb("VmRSS:");
     let t0 = Instant::now();
-    let mut dm = open_map(&map_path, &spec_in_file, &a)?;
+    let mut dm = open_map(&map_path, &spec_in_file, a)?;
     let reload_s = t0.elapsed().as_secs_f64();
     let idx = dm.index_report().map(|r| r.to_string()).unwrap_or_default();
     let rss = status_kb("VmRSS:");

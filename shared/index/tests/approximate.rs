@@ -39,6 +39,16 @@ fn approximate() -> IndexOptions {
     IndexOptions { kind: IndexKind::Approximate, ..IndexOptions::default() }
 }
 
+/// A map with the approximate index from its first place, holding `data` as seqs 0, 1, ...
+fn approximate_map(data: &[Vec<f32>]) -> Map {
+    let mut m = Map::new(spec(data[0].len())).expect("map");
+    m.set_index(approximate()).expect("index");
+    for (s, d) in data.iter().enumerate() {
+        m.append(s as u64, 0, d).expect("append");
+    }
+    m
+}
+
 fn exact_nearest(m: &Map, q: &[f32], k: usize) -> Vec<(u64, f32)> {
     let mut all: Vec<(u64, f32)> = m
         .records()
@@ -180,11 +190,7 @@ fn a_version_1_map_is_refused_naming_file_and_version_then_migrated() {
 fn the_approximate_index_reranks_exactly_and_finds_the_exact_neighbours() {
     let dim = 32;
     let data = descriptors(6000, dim, 3);
-    let mut m = Map::new(spec(dim)).expect("map");
-    m.set_index(approximate()).expect("index");
-    for (s, d) in data.iter().enumerate() {
-        m.append(s as u64, 0, d).expect("append");
-    }
+    let mut m = approximate_map(&data);
     assert!(m.is_approximate() && m.index_bytes() > 0 && m.screen_bytes() == 0);
     let mut exact = Map::new(spec(dim)).expect("map");
     for (s, d) in data.iter().enumerate() {
@@ -227,11 +233,7 @@ fn the_approximate_index_reranks_exactly_and_finds_the_exact_neighbours() {
 fn places_the_graph_has_not_taken_are_searched_exactly_then_taken_in_one_batch() {
     let dim = 32;
     let data = descriptors(3000, dim, 5);
-    let mut m = Map::new(spec(dim)).expect("map");
-    m.set_index(approximate()).expect("index");
-    for (s, d) in data.iter().take(2900).enumerate() {
-        m.append(s as u64, 0, d).expect("append");
-    }
+    let mut m = approximate_map(&data[..2900]);
     let pending = m.unindexed();
     assert!(pending < dejavu_index::ANN_BATCH, "{pending} waiting");
     m.index_appended().expect("batch");
