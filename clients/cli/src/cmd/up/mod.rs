@@ -88,7 +88,9 @@ pub fn run(a: Args) -> Result<()> {
     let opts = Options { print_closures: a.print_closures, backend: None };
     for (i, run) in runs.into_iter().enumerate() {
         if cfg.source.session_per_folder {
-            let folder = run.cfg.source.folders.first().map(|f| f.display().to_string());
+            let folder = run.cfg.source.folders.first().map(|f| {
+                std::fs::canonicalize(f).unwrap_or_else(|_| f.clone()).display().to_string()
+            });
             eprintln!(
                 "[up] folder {}: {} as session {}",
                 i + 1,
