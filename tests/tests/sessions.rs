@@ -56,6 +56,16 @@ fn by_seq(all: &[LoopClosure]) -> std::collections::BTreeMap<u64, LoopClosure> {
     all.iter().map(|c| (c.query_seq, *c)).collect()
 }
 
+/// The test pipeline's map file, loaded, after checking that its session table is `want`
+/// (name, first seq).
+fn with_sessions(p: &TestPipeline, want: &[(&str, u64)]) -> dejavu_index::Map {
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let names: Vec<(&str, u64)> =
+        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
+    assert_eq!(names, want, "{}", p.map_file.display());
+    map
+}
+
 /// A decision of the second session's frame, judged against every place of the first: neither
 /// inside the exclusion window nor short of candidates.
 fn judged_against_the_whole_first_session(c: &LoopClosure) {
@@ -77,10 +87,7 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     let b = by_seq(&p.up_session("b").seen.decisions);
 
     // the records carry their sessions; b's frame n is stored as seq 111 + n
-    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
-    let names: Vec<(&str, u64)> =
-        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
-    assert_eq!(names, [("a", 0), ("b", RUN)]);
+    let map = with_sessions(&p, &[("a", 0), ("b", RUN)]);
     assert_eq!(map.len() as u64, 2 * RUN);
     for r in map.records() {
         assert_eq!(r.session, u32::from(r.seq >= RUN), "seq {}", r.seq);
@@ -181,10 +188,7 @@ fn session_per_folder_maps_each_folder_as_a_session_and_a_rerun_skips_the_stored
     );
     // one `dejavu up`, one client across both runs (the mapper stops and starts between them)
     let seen = by_seq(&p.up_session("run").seen.decisions);
-    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
-    let names: Vec<(&str, u64)> =
-        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
-    assert_eq!(names, [("run.ref", 0), ("run.query", RUN)]);
+    let map = with_sessions(&p, &[("run.ref", 0), ("run.query", RUN)]);
     assert_eq!(map.len() as u64, 2 * RUN);
     assert_eq!(seen.keys().copied().collect::<Vec<_>>(), (0..2 * RUN).collect::<Vec<_>>());
     // the query folder is judged against the whole reference folder, as two runs are
@@ -326,10 +330,8 @@ fn a_mapper_killed_in_the_second_session_is_restarted_into_it_and_loses_nothing(
     config_session(&p, "b");
     // every seq of both sessions once (0..222), no frame of b acknowledged as stored twice
     dejavu_tests::faults::signal_in(&p, "dejavu-mapper", 0, 40, libc::SIGKILL);
-    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
-    let names: Vec<(&str, u64)> =
-        map.sessions().iter().map(|s| (s.name.as_str(), s.seq_base)).collect();
-    assert_eq!(names, [("a", 0), ("b", RUN)], "the restarted mapper continued session b");
+    // the restarted mapper continued session b
+    let map = with_sessions(&p, &[("a", 0), ("b", RUN)]);
     for r in map.records() {
         assert_eq!(r.session, u32::from(r.seq >= RUN), "seq {}", r.seq);
     }

@@ -58,6 +58,12 @@ fn main() -> Result<(), String> {
     let base = read_f32(&format!("{dir}/base.f32"), dim)?;
     let queries = read_f32(&format!("{dir}/queries.f32"), dim)?;
     let n = base.len();
+    if n <= K || queries.is_empty() {
+        return Err(format!(
+            "{dir}: {n} places and {} queries; the benchmark needs more than {K} places and a query",
+            queries.len()
+        ));
+    }
     let truth: Vec<Vec<usize>> = queries.par_iter().map(|q| exact(&base, q)).collect();
 
     let rss_before = rss_mb();

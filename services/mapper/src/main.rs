@@ -178,8 +178,8 @@ struct Mapper {
     model: String,
     /// Frames stored (and acked) whose loop test has not run yet, oldest first.
     pending: Vec<Pending>,
-    /// The file-and-map insert times (ns) of the frames stored since the approximate index
-    /// last took the map's new places ([`Mapper::store_arrived`]).
+    /// The file-and-map insert times (ns) of the frames stored in the batch
+    /// [`Mapper::store_arrived`] receives, recorded with their share of the graph's batch insert.
     inserted_ns: Vec<u64>,
     /// The headers of frames loop-tested whose decision waits for the sequence matcher's
     /// look-ahead (`mapper.sequence.lookahead`), oldest first, each with when its loop test

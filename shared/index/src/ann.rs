@@ -35,10 +35,11 @@ pub enum IndexKind {
 /// nor index file.
 pub const AUTO_MIN_PLACES: usize = 20_000;
 
-/// Rows a map appends before its graph takes them ([`crate::Map::index_appended`]), all at once
-/// and on every core of rayon's pool: the graph's insert is one thread's search, so adding a
-/// batch concurrently is what lets the map insert on more than one core. Until then a query
-/// scans those rows exactly (64 distances: a few microseconds at 256 values).
+/// Rows a map holds past its graph's end before the graph takes them
+/// ([`crate::Map::index_appended`]), all at once and on every core of rayon's pool: the graph's
+/// insert is one thread's search, so adding a batch concurrently is what lets the map insert on
+/// more than one core. A query scans the rows past the graph's end exactly (under 64 distances:
+/// a few microseconds at 256 values).
 pub const ANN_BATCH: usize = 64;
 
 /// Longest descriptors `auto` indexes approximately. Beyond it (e.g. the raw 50 176-d pool5

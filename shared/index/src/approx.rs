@@ -51,8 +51,8 @@ impl Map {
         self.ann.is_some()
     }
 
-    /// Places appended since the approximate index last took any ([`Map::index_appended`]),
-    /// searched exactly until it does; 0 when exact.
+    /// Places past the approximate index's end (fewer than [`crate::ANN_BATCH`]), which queries
+    /// scan exactly and [`Map::index_appended`] adds to it; 0 when exact.
     pub fn unindexed(&self) -> usize {
         self.ann.as_ref().map_or(0, |a| self.len().saturating_sub(a.len()))
     }
@@ -114,7 +114,7 @@ impl Map {
                 .filter_map(|i| Some((exact_sq_distance(q, rows.row(i)?), i)))
                 .collect()
         } else {
-            // the graph's candidates, and the rows appended since it last took any, exactly
+            // the graph's candidates, and the rows past its end, exactly
             let count = k.max(ann.params().candidates);
             let graph = ann.candidates(q, count, |i| i < end && allowed(i))?;
             graph

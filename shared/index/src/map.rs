@@ -388,9 +388,9 @@ impl Map {
     }
 
     /// Adds a map session named `name`, started at `start_unix_ns`, to the session table with the
-    /// next id: every record appended from then on belongs to it, and its frame 0 is stored as the
-    /// seq after the map's last (0 in an empty map). Refuses an invalid name or one already in the
-    /// map.
+    /// next id: the records appended while it has the highest id belong to it, and its frame 0 is
+    /// stored as the seq after the map's last (0 in an empty map). Refuses an invalid name or one
+    /// already in the map.
     pub fn start_session(&mut self, name: &str, start_unix_ns: u64) -> Result<&Session, MapError> {
         let seq_base = self.seq_range().map_or(0, |(_, l)| l.saturating_add(1));
         let id = u32::try_from(self.sessions.len()).unwrap_or(u32::MAX);
@@ -503,9 +503,10 @@ impl Map {
     /// Appends a record; fails (leaving the map unchanged) on a wrong dim, a NaN or infinite
     /// value (or, at f16, one beyond its range), a seq already present, or a seq not greater than
     /// the last one. At f16 the values are rounded to f16 before they are stored. With an
-    /// approximate index the record is added to it (and the index is built when `auto` reaches
-    /// its size); an index failure is returned after the record is stored (the map then answers
-    /// exactly).
+    /// approximate index the record is one of its unindexed rows ([`Map::unindexed`], searched
+    /// exactly) until [`ANN_BATCH`] of them hand over to the graph, and `auto` builds the graph
+    /// when the map reaches its size; an index failure is returned after the record is stored
+    /// (the map then answers exactly).
     pub fn append(
         &mut self,
         seq: u64,
@@ -544,7 +545,9 @@ impl Map {
         self.after_append()
     }
 
-    /// Keeps the search structure of the newly appended last row.
+    /// The search structure for the row at the map's end: the 8-bit screen takes it; with a
+    /// graph, the unindexed rows go to it when [`ANN_BATCH`] of them wait; under `auto` the
+    /// graph is built when the map reaches its size.
     fn after_append(&mut self) -> Result<(), MapError> {
         let i = self.len() - 1;
         let d = self.spec.dim;
@@ -564,11 +567,10 @@ impl Map {
         Ok(())
     }
 
-    /// Adds the rows appended since the approximate index last took any (at most
-    /// [`ANN_BATCH`] - 1 of them: an append that reaches the batch adds it) to the graph,
-    /// concurrently on rayon's pool. Queries are exact over such rows until then, so calling
-    /// this changes no answer's correctness, only the cost of later queries: a caller that
-    /// appends several rows before it queries (the mapper, one call per batch of arrived
+    /// Adds the unindexed rows ([`Map::unindexed`]: the rows past the graph's end, fewer than
+    /// [`ANN_BATCH`]) to the graph, concurrently on rayon's pool. Queries scan unindexed rows
+    /// exactly, so this changes no answer, only the cost of the queries that follow: a caller
+    /// that appends several rows before it queries (the mapper, one call per batch of arrived
     /// frames) adds them on every core. An index failure drops the graph (the map is then
     /// searched exactly) and is returned. Nothing to do on an exact map.
     pub fn index_appended(&mut self) -> Result<(), MapError> {
@@ -701,8 +703,8 @@ impl Map {
 
     /// Number of records that `seq` may match under the loop-closure rule: every record of a map
     /// session of a lower id than its own, and those of its own with `s + exclude_window < seq`
-    /// (a prefix of the map, since a map session's records are contiguous, in id order, and
-    /// seqs increase).
+    /// (a prefix of the map: a map session's records are contiguous, in id order, and seqs
+    /// increase).
     pub fn loop_candidates(&self, seq: u64, exclude_window: u64) -> usize {
         let older = self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq);
         older.max(self.session_rows(seq).start)
@@ -745,7 +747,7 @@ impl Map {
     }
 
     /// [`Map::nearest_older`] for several stored records in one pass over the map: the codes are
-    /// read from memory once per group of queries. The dot products still grow with the batch
+    /// read from memory once per group of queries. The dot products grow with the batch all the same
     /// (4 frames cost ~2.2 single ones at 1000 × 50176: docs/PERFORMANCE.md, Index).
     pub fn nearest_older_many(
         &self,

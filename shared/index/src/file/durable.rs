@@ -292,8 +292,8 @@ impl DurableMap {
         }
         Ok(())
     }
-    /// [`Map::index_appended`]: the approximate index takes the records inserted since it last
-    /// took any, on every core (the mapper calls it once per batch of arrived frames). Not a
+    /// [`Map::index_appended`]: the approximate index takes the records past its end, on every
+    /// core (the mapper calls it once per batch of arrived frames). Not a
     /// durability step: the records are in the file already. A failure leaves the map searched
     /// exactly.
     pub fn index_appended(&mut self) -> Result<(), MapError> {
