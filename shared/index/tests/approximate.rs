@@ -314,10 +314,13 @@ fn the_index_file_is_reloaded_extended_or_rebuilt_and_no_place_is_lost() {
     let dim = 16;
     let data = descriptors(3000, dim, 5);
     let fmt = f16_format("p");
+    // a search effort at which a place the graph holds is found from its own vector: the
+    // checks below ask whether the places are in the graph, not how well it ranks (a graph
+    // built concurrently leaves a place in a few hundred unreached at the default ef 64)
+    let mut opts = approximate();
+    (opts.params.expansion_search, opts.params.candidates) = (512, 512);
     let open = || {
-        DurableMap::open_indexed(&path, &spec(dim), &fmt, FlushPolicy::Never, approximate())
-            .expect("open")
-            .0
+        DurableMap::open_indexed(&path, &spec(dim), &fmt, FlushPolicy::Never, opts).expect("open").0
     };
     {
         let mut m = open();
