@@ -7,7 +7,8 @@
 //! `dejavu map info`, `compact` and `merge` on that map, a session name reused out of turn, a
 //! bad session name, a map file of the previous format version, and a mapper killed in the
 //! second session (restarted into the same session, nothing lost); and `source.session_per_folder`,
-//! one `dejavu up` storing each folder as a session of its own.
+//! one `dejavu up` storing each folder, or each traversal of a two-run manifest, as a session
+//! of its own.
 
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
@@ -205,6 +206,59 @@ fn session_per_folder_maps_each_folder_as_a_session_and_a_rerun_skips_the_stored
     assert!(err.contains("as session run.query"), "{err}");
     let (again, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     assert_eq!((again.len(), again.sessions().len()), (map.len(), 2));
+}
+
+/// A manifest in the test's folder over Corridor's bundled folders: two-run (reference `ref`,
+/// query `query`, frame-aligned), or single-run over `ref` alone.
+fn corridor_manifest(p: &TestPipeline, kind: &str) -> std::path::PathBuf {
+    let r = repo_root().display().to_string();
+    let path = p.dir.path().join(format!("corridor-{kind}.toml"));
+    let body = match kind {
+        "two-run" => format!(
+            "reference = \"{r}/data/corridor/ref\"\nquery = \"{r}/data/corridor/query\"\nground_truth = \"same-index\"\n"
+        ),
+        _ => {
+            std::fs::write(p.dir.path().join("pairs.txt"), "").expect("write the pairs");
+            format!(
+                "images = \"{r}/data/corridor/ref\"\nground_truth = \"pairs.txt\"\nexclude_recent = 10\n"
+            )
+        }
+    };
+    std::fs::write(&path, format!("name = \"corridor\"\nkind = \"{kind}\"\n{body}"))
+        .expect("write the manifest");
+    path
+}
+
+#[test]
+fn session_per_folder_maps_a_manifests_reference_and_query_as_two_sessions() {
+    let p = TestPipeline::with_mapper(
+        "permanifest",
+        "session_per_folder = true",
+        &format!("exclude_window = {WINDOW}\n"),
+    );
+    let manifest = corridor_manifest(&p, "two-run");
+    p.replace_corridor_folders(&format!("manifest = \"{}\"", manifest.display()));
+    let seen = by_seq(&p.up_session("run").seen.decisions);
+    let map = with_sessions(&p, &[("run.ref", 0), ("run.query", RUN)]);
+    assert_eq!(map.len() as u64, 2 * RUN);
+    assert_eq!(seen.keys().copied().collect::<Vec<_>>(), (0..2 * RUN).collect::<Vec<_>>());
+    let query: Vec<&LoopClosure> = seen.values().filter(|c| c.query_seq >= RUN).collect();
+    query.iter().for_each(|c| judged_against_the_whole_first_session(c));
+    let closed = query.iter().filter(|c| c.is_accepted()).count() as u64;
+    assert!(closed >= RUN / 2, "the query traversal closes {closed} of {RUN} frames");
+
+    // one traversal of a single-run manifest does not exist: ingest's error names the key
+    let single = corridor_manifest(&p, "single-run");
+    let text = std::fs::read_to_string(&p.config).expect("read the config");
+    let text = text
+        .replace(&manifest.display().to_string(), &single.display().to_string())
+        .replace("session_per_folder = true", "traversal = \"reference\"");
+    std::fs::write(&p.config, text).expect("write the config");
+    let (st, err) = p.up_to_end_with(&["--session", "single"]);
+    assert!(!st.success(), "{err}");
+    assert!(err.contains("source.traversal") && err.contains("single-run"), "{err}");
+    let (after, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    assert_eq!(after.len(), map.len(), "nothing stored, nothing lost");
 }
 
 #[test]

@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use clap::Parser;
-use dejavu_config::Config;
+use dejavu_config::{Config, TraversalPart};
 use dejavu_ingest::bag_source::BagSource;
 use dejavu_ingest::images::Images;
 use dejavu_ingest::traversal;
@@ -96,13 +96,24 @@ fn source_images(cfg: &Config) -> Result<Vec<PathBuf>> {
         let manifest =
             dejavu_dataset::Manifest::load(m, dejavu_dataset::resolve_data_root(None).as_deref())
                 .map_err(|e| permanent(format!("source.manifest {}: {e}", m.display())))?;
+        if cfg.source.traversal != TraversalPart::All
+            && matches!(manifest.layout, dejavu_dataset::manifest::Layout::SingleRun { .. })
+        {
+            return Err(permanent(format!(
+                "source.traversal = {:?}: manifest {} is single-run (one traversal: give \"all\")",
+                cfg.source.traversal.name(),
+                m.display()
+            )));
+        }
         // a manifest's ground truth indexes frames by number: its numbering check stays an error
         let ds = dejavu_dataset::Dataset::open(&manifest)
             .map_err(|e| permanent(format!("source.manifest {}: {e}", m.display())))?;
-        // two-run: reference traversal first, then the query traversal
-        let mut v = ds.references.clone();
-        v.extend(ds.queries.iter().cloned());
-        return Ok(v);
+        return Ok(match cfg.source.traversal {
+            // two-run: reference traversal first, then the query traversal
+            TraversalPart::All => ds.references.iter().chain(&ds.queries).cloned().collect(),
+            TraversalPart::Reference => ds.references,
+            TraversalPart::Query => ds.queries,
+        });
     }
     let mut v = Vec::new();
     for f in &cfg.source.folders {

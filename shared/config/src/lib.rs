@@ -31,5 +31,5 @@ pub use dejavu_protocol::ConfigFileError as ConfigError;
 pub use dejavu_protocol::{SystemConfig, TransportConfig};
 pub use sections::{
     Config, KeyframeMode, LivePolicy, MapperConfig, MatcherKind, ModelConfig, SequenceMatcherKind,
-    SourceConfig,
+    SourceConfig, TraversalPart,
 };

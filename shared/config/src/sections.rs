@@ -41,18 +41,25 @@ pub struct SourceConfig {
     /// then a query run).
     #[serde(default)]
     pub folders: Vec<PathBuf>,
-    /// Each folder of `folders` is a traversal of its own, stored as a map session of its
-    /// own: `dejavu up` runs the pipeline over one folder at a time, in order, each run in the
-    /// session `<session>.<folder name>` (docs/MAPFILE.md, Sessions), so the exclusion
-    /// window applies within a run and every frame of a later run is judged against the whole
-    /// of the earlier ones. A folder whose session the map already holds, not as its newest,
-    /// is skipped (it was stored in full). Default false: the folders are one stream.
+    /// Each folder of `folders`, or each traversal of a two-run `manifest` (its reference,
+    /// then its query), is a traversal of its own, stored as a map session of its own: `dejavu
+    /// up` runs the pipeline over one at a time, in order, each run in the session
+    /// `<session>.<folder name>` (docs/MAPFILE.md, Sessions), so the exclusion window applies
+    /// within a run and every frame of a later run is judged against the whole of the earlier
+    /// ones. A traversal whose session the map already holds, not as its newest, is skipped (it
+    /// was stored in full). Default false: the folders (the manifest's traversals) are one
+    /// stream.
     #[serde(default)]
     pub session_per_folder: bool,
     /// A dataset manifest (`configs/datasets/*.toml`): its traversal (single-run `images`, or
     /// `reference` then `query`). Exclusive with `folders`.
     #[serde(default)]
     pub manifest: Option<PathBuf>,
+    /// With a two-run `manifest`: which of its traversals ingest plays ("all", the default:
+    /// the reference then the query; "reference"; "query"). `dejavu up` sets it for each run
+    /// of `session_per_folder`.
+    #[serde(default)]
+    pub traversal: TraversalPart,
     /// Frames per second; 0 = as fast as the pipeline takes them (back-pressure).
     #[serde(default)]
     pub fps: f64,
@@ -83,6 +90,30 @@ pub struct SourceConfig {
     /// the extractor). A non-live pipeline (a file) always waits.
     #[serde(default)]
     pub live_policy: Option<LivePolicy>,
+}
+
+/// `source.traversal`: the part of a two-run manifest played.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TraversalPart {
+    /// The whole manifest: the reference traversal, then the query traversal.
+    #[default]
+    All,
+    /// The reference traversal only.
+    Reference,
+    /// The query traversal only.
+    Query,
+}
+
+impl TraversalPart {
+    /// The config value.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::All => "all",
+            Self::Reference => "reference",
+            Self::Query => "query",
+        }
+    }
 }
 
 /// `source.live_policy`.

@@ -44,10 +44,16 @@ impl Config {
                 ));
             }
         }
-        if s.session_per_folder && (s.folders.is_empty() || s.repeat) {
+        if s.session_per_folder && ((s.folders.is_empty() && s.manifest.is_none()) || s.repeat) {
             return Err(self.invalid(
                 "source.session_per_folder",
-                "makes each of `source.folders` a session: only with folders, played once (not `loop`)",
+                "makes each of `source.folders` (or each traversal of `source.manifest`) a session: only with folders or a manifest, played once (not `loop`)",
+            ));
+        }
+        if s.traversal != crate::TraversalPart::All && s.manifest.is_none() {
+            return Err(self.invalid(
+                "source.traversal",
+                "picks a traversal of a two-run manifest: only with `source.manifest`",
             ));
         }
         if s.topic.is_some() && s.mcap.is_none() {
@@ -290,6 +296,12 @@ mod tests {
                 "folders = [\"imgs\"]\nloop = true\nsession_per_folder = true",
                 "source.session_per_folder",
             ),
+            (
+                "folders = [\"imgs\"]",
+                "folders = [\"imgs\"]\ntraversal = \"query\"",
+                "source.traversal",
+            ),
+            ("folders = [\"imgs\"]", "manifest = \"m.toml\"\ntraversal = \"queries\"", "traversal"),
             ("folders = [\"imgs\"]", "gstreamer = \"videotestsrc\"\nfps = 5.0", "source.fps"),
         ] {
             let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml"))

@@ -119,14 +119,16 @@ pub fn info(file: &Path) -> Result<String> {
         );
     }
     let _ = writeln!(s, "sessions       {}", map.sessions().len());
-    let _ = writeln!(s, "  id  name                          started               records  seqs");
+    // the name column as wide as the longest name (session names are up to 64 bytes)
+    let w = map.sessions().iter().map(|x| x.name.len()).max().unwrap_or(0).max(28);
+    let _ = writeln!(s, "  id  {:<w$}  started               records  seqs", "name");
     for sess in map.sessions() {
         let rows = map.session_range(sess.id).unwrap_or(0..0);
         let n = rows.len();
         let seqs = session_seqs(&map, rows);
         let _ = writeln!(
             s,
-            "  {:>2}  {:<28}  {}  {n:>7}  {seqs}",
+            "  {:>2}  {:<w$}  {}  {n:>7}  {seqs}",
             sess.id,
             sess.name,
             stamp(sess.start_unix_ns)

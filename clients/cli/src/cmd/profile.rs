@@ -1,6 +1,8 @@
 //! `dejavu profile --config FILE --out reports/latency.md [--backends cpu,gpu,software]`: runs
 //! the configured (finite) sequence through the real processes once per backend and writes the
 //! per-stage latency table side by side: the running system's version of the paper's Table III.
+//! The source is one run per backend, its traversals one stream even with
+//! `source.session_per_folder` (which `dejavu up` plays as a session each).
 //!
 //! Before a run, the backend's device is probed in this process (wgpu adapter enumeration): a
 //! backend whose device is missing (`gpu` on a machine without a hardware GPU, `software`
@@ -135,11 +137,15 @@ fn render(a: &Args, base: &Config, cols: &[Column]) -> String {
         Some(m) => format!("manifest {}", m.display()),
         None => format!("folders {:?}", base.source.folders),
     };
-    let limit = if base.source.max_frames > 0 {
+    let mut limit = if base.source.max_frames > 0 {
         format!(", first {} frames", base.source.max_frames)
     } else {
         String::new()
     };
+    if base.source.session_per_folder {
+        // `dejavu up` runs each traversal as a session; the stages' times are one run's
+        limit.push_str(", its traversals as one stream (one run per backend)");
+    }
     let _ = writeln!(
         md,
         "Model {} layers {:?}, source {source}{limit}.  ",

@@ -2,8 +2,9 @@
 //! OS processes (binaries beside the `dejavu` executable), supervises them and prints a summary.
 //! The run's frames go into the map session `--session` names (default: the start time in
 //! UTC), passed to the mapper as `mapper.session` in the effective config, so that a restarted
-//! mapper continues the same session. With `source.session_per_folder` each folder is a run
-//! of its own, in the session `<session>.<folder name>` ([`traversals`]), one after the other.
+//! mapper continues the same session. With `source.session_per_folder` each folder (each
+//! traversal of a two-run manifest) is a run of its own, in the session `<session>.<folder
+//! name>` ([`traversals`]), one after the other.
 //!
 //! Start: one pipeline per `system.prefix` (a lock in the private runtime folder, [`lock`]);
 //! resources of dead iceoryx2 nodes and run folders of a killed supervisor are removed; the
@@ -88,15 +89,7 @@ pub fn run(a: Args) -> Result<()> {
     let opts = Options { print_closures: a.print_closures, backend: None };
     for (i, run) in runs.into_iter().enumerate() {
         if cfg.source.session_per_folder {
-            let folder = run.cfg.source.folders.first().map(|f| {
-                std::fs::canonicalize(f).unwrap_or_else(|_| f.clone()).display().to_string()
-            });
-            eprintln!(
-                "[up] folder {}: {} as session {}",
-                i + 1,
-                folder.unwrap_or_default(),
-                run.session
-            );
+            eprintln!("[up] folder {}: {} as session {}", i + 1, run.label, run.session);
         }
         if let Some(why) = &run.skipped {
             eprintln!("[up] skipped: {why}");

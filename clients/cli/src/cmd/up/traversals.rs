@@ -1,20 +1,43 @@
 //! The runs of one `dejavu up`: the whole source in the run's session, or, with
-//! `source.session_per_folder`, one run per folder, each in a map session of its own
-//! (`<session>.<folder name>`), skipping a folder whose session the map already holds in full.
+//! `source.session_per_folder`, one run per folder (per traversal of a manifest: its reference,
+//! then its query), each in a map session of its own (`<session>.<folder name>`), skipping a
+//! traversal whose session the map already holds in full.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use dejavu_config::Config;
+use dejavu_config::{Config, TraversalPart};
+use dejavu_dataset::manifest::Layout;
+use dejavu_dataset::{Manifest, resolve_data_root};
 use dejavu_index::{MAX_SESSION_NAME, MapFile};
 
-/// One pipeline run: its config (one folder when per folder) and what it is to the user.
+/// One pipeline run: its config (one folder, or one traversal of the manifest, when per
+/// folder) and what it is to the user.
 pub struct Traversal {
     pub cfg: Config,
     /// The map session its frames go into (`mapper.session`).
     pub session: String,
+    /// What the run plays, for the user (per folder: the folder, canonical; empty otherwise).
+    pub label: String,
     /// Why it is not run, when it is not.
     pub skipped: Option<String>,
+}
+
+/// The traversals of a per-folder source: each folder of `source.folders`, or the manifest's
+/// reference and query folders (a single-run manifest: its one folder), with the config change
+/// that plays it alone.
+fn parts(cfg: &Config) -> Result<Vec<(PathBuf, TraversalPart)>> {
+    let Some(m) = &cfg.source.manifest else {
+        return Ok(cfg.source.folders.iter().map(|f| (f.clone(), TraversalPart::All)).collect());
+    };
+    let manifest = Manifest::load(m, resolve_data_root(None).as_deref())
+        .with_context(|| format!("source.manifest {} (its traversals)", m.display()))?;
+    Ok(match manifest.layout {
+        Layout::SingleRun { images, .. } => vec![(images, TraversalPart::All)],
+        Layout::TwoRun { reference, query } => {
+            vec![(reference, TraversalPart::Reference), (query, TraversalPart::Query)]
+        }
+    })
 }
 
 /// `<session>.<name>`, with every character a session name may not hold replaced by `_` and
@@ -47,7 +70,8 @@ pub fn plan(cfg: &Config, session: &str) -> Result<Vec<Traversal>> {
     if !cfg.source.session_per_folder {
         let mut cfg = cfg.clone();
         cfg.mapper.session = Some(session.to_owned());
-        return Ok(vec![Traversal { cfg, session: session.to_owned(), skipped: None }]);
+        let session = session.to_owned();
+        return Ok(vec![Traversal { cfg, session, label: String::new(), skipped: None }]);
     }
     // the sessions the map holds: one it holds, not as its newest, was stored in full
     let map_file = &cfg.mapper.map_file;
@@ -59,11 +83,15 @@ pub fn plan(cfg: &Config, session: &str) -> Result<Vec<Traversal>> {
         Vec::new()
     };
     let mut runs: Vec<Traversal> = Vec::new();
-    for folder in &cfg.source.folders {
+    for (folder, part) in parts(cfg)? {
         let taken: Vec<String> = runs.iter().map(|r| r.session.clone()).collect();
-        let name = session_name(session, folder, &taken);
+        let name = session_name(session, &folder, &taken);
         let mut one = cfg.clone();
-        one.source.folders = vec![folder.clone()];
+        if cfg.source.manifest.is_some() {
+            one.source.traversal = part;
+        } else {
+            one.source.folders = vec![folder.clone()];
+        }
         one.mapper.session = Some(name.clone());
         one.validate()
             .with_context(|| format!("session {name:?} of folder {}", folder.display()))?;
@@ -71,7 +99,12 @@ pub fn plan(cfg: &Config, session: &str) -> Result<Vec<Traversal>> {
         let skipped = stored.then(|| {
             format!("the map holds session {name:?} in full (a later session follows it)")
         });
-        runs.push(Traversal { cfg: one, session: name, skipped });
+        let path = std::fs::canonicalize(&folder).unwrap_or(folder).display().to_string();
+        let label = match part {
+            TraversalPart::All => path,
+            p => format!("{} {path}", p.name()),
+        };
+        runs.push(Traversal { cfg: one, session: name, label, skipped });
     }
     Ok(runs)
 }
