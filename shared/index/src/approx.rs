@@ -142,15 +142,7 @@ impl Map {
         exclude_window: u64,
         k: usize,
     ) -> Result<Vec<Vec<Neighbour>>, MapError> {
-        let mut queries = Vec::with_capacity(seqs.len());
-        for &seq in seqs {
-            let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
-            queries.push(Query {
-                values: rec.descriptor,
-                end: self.loop_candidates(seq, exclude_window),
-            });
-        }
-        self.candidates_of(&queries, k)
+        self.candidates_of(&self.loop_queries(seqs, exclude_window)?, k)
     }
 
     /// [`Map::candidate_rows`] for frames `(seq, descriptor)` that are not stored (a frame the

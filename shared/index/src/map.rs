@@ -701,6 +701,21 @@ impl Map {
         self.search(descriptor, k, self.len(), |_| true)
     }
 
+    /// The loop-closure queries of stored `seqs`: each record's descriptor (in place: nothing is
+    /// copied) with the [`Map::loop_candidates`] it may match. Fails on a seq not in the map.
+    pub(crate) fn loop_queries(
+        &self,
+        seqs: &[u64],
+        exclude_window: u64,
+    ) -> Result<Vec<Query<'_>>, MapError> {
+        seqs.iter()
+            .map(|&seq| {
+                let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
+                Ok(Query { values: rec.descriptor, end: self.loop_candidates(seq, exclude_window) })
+            })
+            .collect()
+    }
+
     /// Number of records that `seq` may match under the loop-closure rule: every record of a map
     /// session of a lower id than its own, and those of its own with `s + exclude_window < seq`
     /// (a prefix of the map: a map session's records are contiguous, in id order, and seqs
@@ -765,15 +780,7 @@ impl Map {
         exclude_window: u64,
         max_d2: f64,
     ) -> Result<Vec<Option<Match>>, MapError> {
-        let mut queries = Vec::with_capacity(seqs.len());
-        for &seq in seqs {
-            let Some(rec) = self.get(seq) else { return Err(self.unknown(seq)) };
-            // The stored rows themselves, in place: nothing is copied.
-            queries.push(Query {
-                values: rec.descriptor,
-                end: self.loop_candidates(seq, exclude_window),
-            });
-        }
+        let queries = self.loop_queries(seqs, exclude_window)?;
         if let Some(ann) = &self.ann {
             return queries
                 .iter()
