@@ -56,6 +56,12 @@ impl Config {
                 "picks a traversal of a two-run manifest: only with `source.manifest`",
             ));
         }
+        if s.traversal != crate::TraversalPart::All && s.session_per_folder {
+            return Err(self.invalid(
+                "source.traversal",
+                "is chosen for each run by `source.session_per_folder = true`: give one of them",
+            ));
+        }
         if s.topic.is_some() && s.mcap.is_none() {
             return Err(
                 self.invalid("source.topic", "is a topic of a bag: only with `source.mcap`")
@@ -302,6 +308,11 @@ mod tests {
                 "source.traversal",
             ),
             ("folders = [\"imgs\"]", "manifest = \"m.toml\"\ntraversal = \"queries\"", "traversal"),
+            (
+                "folders = [\"imgs\"]",
+                "manifest = \"m.toml\"\ntraversal = \"query\"\nsession_per_folder = true",
+                "source.traversal",
+            ),
             ("folders = [\"imgs\"]", "gstreamer = \"videotestsrc\"\nfps = 5.0", "source.fps"),
         ] {
             let e = Config::parse(&MIN.replace(from, to), Path::new("a.toml"))

@@ -86,7 +86,9 @@ pub fn plan(cfg: &Config, session: &str) -> Result<Vec<Traversal>> {
     for (folder, part) in parts(cfg)? {
         let taken: Vec<String> = runs.iter().map(|r| r.session.clone()).collect();
         let name = session_name(session, &folder, &taken);
+        // each run's config plays one traversal, as one stream
         let mut one = cfg.clone();
+        one.source.session_per_folder = false;
         if cfg.source.manifest.is_some() {
             one.source.traversal = part;
         } else {
