@@ -180,6 +180,22 @@ fn two_runs_are_two_sessions_and_the_second_sees_the_whole_first() {
     assert!(a.values().filter(|c| c.matched().is_none()).all(|c| c.match_session == NO_SESSION));
 }
 
+/// One `dejavu up --session run` of a per-folder source over Corridor's two runs, one client
+/// across both (the mapper stops and starts between them): the map holds `run.ref` then
+/// `run.query`, every frame is decided, and the query run is judged against the whole
+/// reference run, as two runs are, closing at least half its frames. The map, loaded.
+fn up_as_sessions_ref_and_query(p: &TestPipeline) -> dejavu_index::Map {
+    let seen = by_seq(&p.up_session("run").seen.decisions);
+    let map = with_sessions(p, &[("run.ref", 0), ("run.query", RUN)]);
+    assert_eq!(map.len() as u64, 2 * RUN);
+    assert_eq!(seen.keys().copied().collect::<Vec<_>>(), (0..2 * RUN).collect::<Vec<_>>());
+    let query: Vec<&LoopClosure> = seen.values().filter(|c| c.query_seq >= RUN).collect();
+    query.iter().for_each(|c| judged_against_the_whole_first_session(c));
+    let closed = query.iter().filter(|c| c.is_accepted()).count() as u64;
+    assert!(closed >= RUN / 2, "the query run closes {closed} of {RUN} frames");
+    map
+}
+
 #[test]
 fn session_per_folder_maps_each_folder_as_a_session_and_a_rerun_skips_the_stored_one() {
     let p = TestPipeline::with_mapper(
@@ -187,16 +203,7 @@ fn session_per_folder_maps_each_folder_as_a_session_and_a_rerun_skips_the_stored
         "session_per_folder = true",
         &format!("exclude_window = {WINDOW}\n"),
     );
-    // one `dejavu up`, one client across both runs (the mapper stops and starts between them)
-    let seen = by_seq(&p.up_session("run").seen.decisions);
-    let map = with_sessions(&p, &[("run.ref", 0), ("run.query", RUN)]);
-    assert_eq!(map.len() as u64, 2 * RUN);
-    assert_eq!(seen.keys().copied().collect::<Vec<_>>(), (0..2 * RUN).collect::<Vec<_>>());
-    // the query folder is judged against the whole reference folder, as two runs are
-    let query: Vec<&LoopClosure> = seen.values().filter(|c| c.query_seq >= RUN).collect();
-    query.iter().for_each(|c| judged_against_the_whole_first_session(c));
-    let closed = query.iter().filter(|c| c.is_accepted()).count() as u64;
-    assert!(closed >= RUN / 2, "the query folder closes {closed} of {RUN} frames");
+    let map = up_as_sessions_ref_and_query(&p);
 
     // again in the same sessions: the reference folder's is stored in full (skipped), the
     // query folder's is the map's newest (continued: every frame already there)
@@ -238,14 +245,7 @@ fn session_per_folder_maps_a_manifests_reference_and_query_as_two_sessions() {
     );
     let manifest = corridor_manifest(&p, "two-run");
     p.replace_corridor_folders(&format!("manifest = \"{}\"", manifest.display()));
-    let seen = by_seq(&p.up_session("run").seen.decisions);
-    let map = with_sessions(&p, &[("run.ref", 0), ("run.query", RUN)]);
-    assert_eq!(map.len() as u64, 2 * RUN);
-    assert_eq!(seen.keys().copied().collect::<Vec<_>>(), (0..2 * RUN).collect::<Vec<_>>());
-    let query: Vec<&LoopClosure> = seen.values().filter(|c| c.query_seq >= RUN).collect();
-    query.iter().for_each(|c| judged_against_the_whole_first_session(c));
-    let closed = query.iter().filter(|c| c.is_accepted()).count() as u64;
-    assert!(closed >= RUN / 2, "the query traversal closes {closed} of {RUN} frames");
+    let map = up_as_sessions_ref_and_query(&p);
 
     // one traversal of a single-run manifest does not exist: ingest's error names the key
     let single = corridor_manifest(&p, "single-run");
