@@ -10,7 +10,9 @@ is seq R+q; for a single-run manifest seq i is image i.
 
 Output:
 - the accepted closures: how many, how many correct, precision, recall (correct query frames /
-  frames that have a true loop the mapper could find);
+  frames that have a true loop the mapper could find), and the false ones by how far their match
+  is from the query's nearest true match (within 5 frames, 6-20, farther, or a frame with no
+  true loop);
 - the decisions the confidence decides (accepted closures and, with --all, the candidates
   rejected for low confidence; a frame rejected for another reason is rejected at any
   min_confidence) ranked by confidence (ties broken by the lower log_expected_false; with the
@@ -127,6 +129,16 @@ class Truth:
             q -= self.refs
         return any(abs(m - t) <= self.tol for t in self.truth.get(q, ()))
 
+    def offset(self, q, m):
+        """Frames from m to the nearest true match of q; None where q has no true loop to find
+        (two-run: also where q is not a query frame or m not a reference frame)."""
+        if self.kind == "two-run":
+            if q < self.refs or m >= self.refs:
+                return None
+            q -= self.refs
+        t = self.truth.get(q)
+        return min(abs(m - r) for r in t) if t else None
+
 
 TEXT = re.compile(
     r"closure: frame (\d+) -> frame (\d+) \(distance ([0-9.]+)\)(?: confidence ([0-9.]+))?"
@@ -190,6 +202,18 @@ def main():
         statuses[d.get("status", "?")] = statuses.get(d.get("status", "?"), 0) + 1
     print(f"{len(run)} frames decided ({', '.join(f'{k} {v}' for k, v in sorted(statuses.items()))}); {P} frames with a true loop")
     print(f"accepted closures: {len(accepted)}, correct {ok}: precision {prec:.3f}, recall {ok / P:.3f}")
+    # How far off the false closures are: a few frames (a line trailing the true place) or
+    # elsewhere on the route (aliasing) are different failures for a pose graph.
+    bins = {"near": 0, "off": 0, "far": 0, "none": 0}
+    for d in accepted:
+        if truth.correct(d["query_seq"], d["match_seq"]):
+            continue
+        o = truth.offset(d["query_seq"], d["match_seq"])
+        bins["none" if o is None else "near" if o <= 5 else "off" if o <= 20 else "far"] += 1
+    if len(accepted) > ok:
+        print(f"false closures {len(accepted) - ok}: {bins['near']} within 5 frames of a true match, "
+              f"{bins['off']} 6-20 frames off, {bins['far']} farther, "
+              f"{bins['none']} at frames with no true loop")
 
     # The decisions the confidence decides: accepted and low_confidence ones (a frame rejected
     # for another reason, too few candidates or no recent support, is rejected at any
