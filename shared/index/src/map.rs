@@ -504,9 +504,9 @@ impl Map {
     /// value (or, at f16, one beyond its range), a seq already present, or a seq not greater than
     /// the last one. At f16 the values are rounded to f16 before they are stored. With an
     /// approximate index the record is one of its unindexed rows ([`Map::unindexed`], searched
-    /// exactly) until [`ANN_BATCH`] of them hand over to the graph, and `auto` builds the graph
-    /// when the map reaches its size; an index failure is returned after the record is stored
-    /// (the map then answers exactly).
+    /// exactly), which go to the graph [`ANN_BATCH`] at a time, and `auto` builds the graph at
+    /// its size; an index failure is returned with the record stored (and the map answering
+    /// exactly).
     pub fn append(
         &mut self,
         seq: u64,
@@ -571,7 +571,7 @@ impl Map {
     /// [`ANN_BATCH`]) to the graph, concurrently on rayon's pool. Queries scan unindexed rows
     /// exactly, so this changes no answer, only the cost of the queries that follow: a caller
     /// that appends several rows before it queries (the mapper, one call per batch of arrived
-    /// frames) adds them on every core. An index failure drops the graph (the map is then
+    /// frames) adds them on every core. An index failure drops the graph (leaving the map
     /// searched exactly) and is returned. Nothing to do on an exact map.
     pub fn index_appended(&mut self) -> Result<(), MapError> {
         let Some(ann) = self.ann.as_mut() else { return Ok(()) };
@@ -762,7 +762,7 @@ impl Map {
     }
 
     /// [`Map::nearest_older`] for several stored records in one pass over the map: the codes are
-    /// read from memory once per group of queries. The dot products grow with the batch all the same
+    /// read from memory once per group of queries. The dot products grow with the batch
     /// (4 frames cost ~2.2 single ones at 1000 × 50176: docs/PERFORMANCE.md, Index).
     pub fn nearest_older_many(
         &self,
