@@ -14,8 +14,8 @@
 //!   is then deleted and the map reopened: the rebuild time.
 //! - `query`: reopens the map (reload time, resident memory), runs every query at several
 //!   search efforts (top-10, p50/p99), then the exact search on the same map (ground truth and its
-//!   own p50/p99), and prints recall@1/@10 of each effort. `--graph f32` holds the graph's
-//!   vectors at f32 instead of the default f16 (an index file of the other precision is
+//!   own p50/p99), and prints recall@1/@10 of each effort. `--graph f32|f16` holds the graph's
+//!   vectors at that precision instead of the default 8-bit codes (an index file of the other precision is
 //!   refused and the graph rebuilt from the map file, as the mapper does). `--expansion-add N`
 //!   builds the graph at that `expansion_add` (default the map's, 128); `query` needs the same
 //!   (a graph of other parameters is refused and rebuilt).
@@ -28,7 +28,7 @@ use std::time::Instant;
 
 use dejavu_index::{
     AnnParams, DurableMap, FlushPolicy, IndexKind, IndexOptions, MapFile, MapFormat, MapSpec,
-    Precision, index_path,
+    GraphPrecision, Precision, index_path,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -43,7 +43,7 @@ struct Args {
     queries: usize,
     rebuild: bool,
     threads: usize,
-    graph: Precision,
+    graph: GraphPrecision,
     expansion_add: usize,
     whiten: Option<f64>,
 }
@@ -71,7 +71,7 @@ fn parse() -> Result<Args, String> {
         queries: 500,
         rebuild: false,
         threads: 2,
-        graph: Precision::F16,
+        graph: GraphPrecision::default(),
         expansion_add: AnnParams::default().expansion_add,
         whiten: None,
     };
@@ -94,13 +94,7 @@ fn parse() -> Result<Args, String> {
                 let s = v()?;
                 a.whiten = Some(s.parse::<f64>().map_err(|e| format!("{k} {s}: {e}"))?);
             }
-            "--graph" => {
-                a.graph = match v()?.as_str() {
-                    "f16" => Precision::F16,
-                    "f32" => Precision::F32,
-                    g => return Err(format!("--graph {g}: f16 or f32")),
-                }
-            }
+            "--graph" => a.graph = v()?.parse().map_err(|e| format!("--graph: {e}"))?,
             _ => return Err(format!("unknown argument {k}")),
         }
     }

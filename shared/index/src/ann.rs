@@ -3,8 +3,9 @@
 //! `docs/algorithms/search.md` (Approximate index).
 //!
 //! Keys are the map's insertion indices. The graph stores the vectors at [`AnnParams::quantization`]
-//! (f16 by default: half the memory of f32; the exact re-ranking makes the returned distances
-//! exact whatever the graph's precision).
+//! (8-bit codes by default, [`GraphPrecision::I8`]: a quarter of the memory of f32 and the
+//! fastest distances; the exact re-ranking makes the returned distances exact whatever the
+//! graph's precision).
 
 use std::fmt;
 use std::str::FromStr;
@@ -12,8 +13,78 @@ use std::str::FromStr;
 use rayon::prelude::*;
 use usearch::{Index, IndexOptions as NativeOptions, MetricKind, ScalarKind};
 
-use crate::format::Precision;
 use crate::search::MatRef;
+
+/// Precision of the vectors the graph holds (its own copy: the map keeps its exact values and
+/// re-ranks the graph's candidates on them).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GraphPrecision {
+    /// IEEE binary32 (4 bytes a value).
+    F32,
+    /// IEEE binary16 (2 bytes a value).
+    F16,
+    /// 8-bit codes (1 byte a value): `round(x · s)` clamped to ±127, one scale `s` for the
+    /// whole graph (127 over the largest magnitude of the rows it was first built over), so
+    /// that the graph's squared distances are those of the codes, in proportion to the
+    /// values' own (docs/algorithms/search.md, Approximate index).
+    #[default]
+    I8,
+}
+
+impl GraphPrecision {
+    /// The index meta's code (1 = f32, 2 = f16, 3 = i8).
+    pub(crate) fn code(self) -> u32 {
+        match self {
+            Self::F32 => 1,
+            Self::F16 => 2,
+            Self::I8 => 3,
+        }
+    }
+
+    /// The precision of a meta code.
+    pub(crate) fn from_code(code: u32) -> Option<Self> {
+        [Self::F32, Self::F16, Self::I8].into_iter().find(|p| p.code() == code)
+    }
+}
+
+impl fmt::Display for GraphPrecision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::F32 => "f32",
+            Self::F16 => "f16",
+            Self::I8 => "i8",
+        })
+    }
+}
+
+/// A graph precision text that is not `f32`, `f16` or `i8`.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("invalid graph precision {text:?}: expected f32, f16 or i8")]
+pub struct GraphPrecisionParseError {
+    /// The rejected text.
+    pub text: String,
+}
+
+impl FromStr for GraphPrecision {
+    type Err = GraphPrecisionParseError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "f32" => Ok(Self::F32),
+            "f16" => Ok(Self::F16),
+            "i8" => Ok(Self::I8),
+            _ => Err(GraphPrecisionParseError { text: s.to_owned() }),
+        }
+    }
+}
+
+/// Largest code magnitude of [`GraphPrecision::I8`].
+const CODE_MAX: f32 = 127.0;
+
+/// Rows below which an 8-bit graph whose new rows exceed its scale's range is rebuilt at the
+/// wider scale (at most a few tenths of a second there); a larger graph keeps its scale and
+/// clamps the values beyond it, which only makes the graph's distances to those rows
+/// approximate (the candidates are re-ranked exactly).
+pub const RESCALE_MAX_ROWS: usize = 4096;
 
 /// `mapper.index`: which search answers the map's queries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -102,7 +173,7 @@ pub struct AnnParams {
     /// asked).
     pub candidates: usize,
     /// Precision of the vectors held by the graph (its own copy; the map's exact copy is kept).
-    pub quantization: Precision,
+    pub quantization: GraphPrecision,
 }
 
 impl Default for AnnParams {
@@ -112,7 +183,7 @@ impl Default for AnnParams {
             expansion_add: 128,
             expansion_search: 64,
             candidates: 64,
-            quantization: Precision::F16,
+            quantization: GraphPrecision::I8,
         }
     }
 }
@@ -148,11 +219,17 @@ pub(crate) struct Ann {
     params: AnnParams,
     /// Threads the graph holds insertion contexts for (0: none reserved by this process).
     threads: usize,
+    /// The 8-bit codes' scale ([`GraphPrecision::I8`]; 0 until the first rows set it).
+    scale: f32,
 }
 
 impl fmt::Debug for Ann {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("Ann").field("len", &self.len()).field("params", &self.params).finish()
+        f.debug_struct("Ann")
+            .field("len", &self.len())
+            .field("params", &self.params)
+            .field("scale", &self.scale)
+            .finish()
     }
 }
 
@@ -162,8 +239,9 @@ impl Ann {
             dimensions: dim,
             metric: MetricKind::L2sq,
             quantization: match params.quantization {
-                Precision::F32 => ScalarKind::F32,
-                Precision::F16 => ScalarKind::F16,
+                GraphPrecision::F32 => ScalarKind::F32,
+                GraphPrecision::F16 => ScalarKind::F16,
+                GraphPrecision::I8 => ScalarKind::I8,
             },
             connectivity: params.connectivity,
             expansion_add: params.expansion_add,
@@ -175,7 +253,7 @@ impl Ann {
     /// An empty graph for `dim`-value vectors.
     pub(crate) fn new(dim: usize, params: AnnParams) -> Result<Self, AnnError> {
         let index = Index::new(&Self::options(dim, &params)).map_err(native)?;
-        Ok(Self { index, params, threads: 0 })
+        Ok(Self { index, params, threads: 0, scale: 0.0 })
     }
 
     /// A graph over every row of `rows`, built on rayon's pool (rows inserted concurrently).
@@ -187,12 +265,32 @@ impl Ann {
 
     /// Inserts rows `from..` of `rows` (keys = row indices) concurrently, on rayon's pool. The
     /// capacity grows geometrically (at least doubling), so a map that adds its rows in small
-    /// batches does not re-allocate the graph at every batch.
+    /// batches does not re-allocate the graph at every batch. An 8-bit graph takes its scale
+    /// from its first rows, and one of fewer than [`RESCALE_MAX_ROWS`] rows whose new rows
+    /// exceed its range is rebuilt over `0..` at the wider scale.
     pub(crate) fn extend(&mut self, rows: MatRef<'_>, from: usize) -> Result<(), AnnError> {
         let n = rows.rows();
         if from >= n {
             return Ok(());
         }
+        if self.params.quantization == GraphPrecision::I8 {
+            let largest = max_abs(rows, from..n);
+            if self.scale == 0.0 {
+                self.scale = scale_for(largest);
+            } else if (largest * self.scale).round() > CODE_MAX && self.len() < RESCALE_MAX_ROWS {
+                let mut wider = Self::new(rows.dim(), self.params)?;
+                wider.scale = scale_for(max_abs(rows, 0..n));
+                wider.insert(rows, 0)?;
+                *self = wider;
+                return Ok(());
+            }
+        }
+        self.insert(rows, from)
+    }
+
+    /// Inserts rows `from..` of `rows` at the graph's scale, growing its capacity.
+    fn insert(&mut self, rows: MatRef<'_>, from: usize) -> Result<(), AnnError> {
+        let n = rows.rows();
         let cap = self.index.capacity();
         let threads = rayon::current_num_threads().max(1);
         if n > cap || threads > self.threads {
@@ -203,8 +301,22 @@ impl Ann {
         }
         (from..n).into_par_iter().try_for_each(|i| {
             let r = rows.row(i).ok_or_else(|| AnnError(format!("row {i} out of range")))?;
-            self.index.add(i as u64, r).map_err(native)
+            match self.params.quantization {
+                GraphPrecision::I8 => self.index.add(i as u64, &self.codes(r)),
+                _ => self.index.add(i as u64, r),
+            }
+            .map_err(native)
         })
+    }
+
+    /// The 8-bit codes of `v` at the graph's scale.
+    fn codes(&self, v: &[f32]) -> Vec<i8> {
+        v.iter().map(|&x| (x * self.scale).round().clamp(-CODE_MAX, CODE_MAX) as i8).collect()
+    }
+
+    /// The 8-bit codes' scale (0 for a graph of floats, or an 8-bit graph given no rows yet).
+    pub(crate) fn scale(&self) -> f32 {
+        self.scale
     }
 
     /// Changes the search effort (no rebuild).
@@ -238,18 +350,28 @@ impl Ann {
         allowed: impl Fn(usize) -> bool,
     ) -> Result<Vec<usize>, AnnError> {
         // (usearch searches with max(expansion_search, count) candidates)
-        let m = self
-            .index
-            .filtered_search(q, count, |k: u64| usize::try_from(k).is_ok_and(&allowed))
-            .map_err(native)?;
+        let keep = |k: u64| usize::try_from(k).is_ok_and(&allowed);
+        let m = match self.params.quantization {
+            GraphPrecision::I8 => self.index.filtered_search(&self.codes(q)[..], count, keep),
+            _ => self.index.filtered_search(q, count, keep),
+        }
+        .map_err(native)?;
         Ok(m.keys.into_iter().filter_map(|k| usize::try_from(k).ok()).collect())
     }
 
-    /// The stored (quantised) vector of `key`, as f32.
-    pub(crate) fn vector(&self, key: usize, dim: usize) -> Option<Vec<f32>> {
-        let mut out = vec![0f32; dim];
-        let n = self.index.get(key as u64, &mut out).ok()?;
-        (n > 0).then_some(out)
+    /// Whether the graph holds `row` as the vector of `key` (at its precision: the same 8-bit
+    /// codes, or floats within the rounding of f16); `None` when it holds no vector for `key`.
+    pub(crate) fn holds(&self, key: usize, row: &[f32]) -> Option<bool> {
+        if self.params.quantization == GraphPrecision::I8 {
+            let mut got = vec![0i8; row.len()];
+            let n = self.index.get(key as u64, &mut got[..]).ok()?;
+            return (n > 0).then(|| got == self.codes(row));
+        }
+        let mut got = vec![0f32; row.len()];
+        let n = self.index.get(key as u64, &mut got).ok()?;
+        (n > 0).then(|| {
+            got.iter().zip(row).all(|(a, b)| (a - b).abs() <= 1e-3 * b.abs().max(1e-3) + 1e-6)
+        })
     }
 
     /// Writes the graph to `path` (the native format).
@@ -257,10 +379,17 @@ impl Ann {
         self.index.save(path).map_err(native)
     }
 
-    /// Reads a graph written by [`Ann::save`], for `dim`-value vectors with `params`; fails when
-    /// the file holds another dim or quantisation.
-    pub(crate) fn load(path: &str, dim: usize, params: AnnParams) -> Result<Self, AnnError> {
-        let ann = Self::new(dim, params)?;
+    /// Reads a graph written by [`Ann::save`], for `dim`-value vectors with `params` (and the
+    /// 8-bit codes' `scale` it was saved with); fails when the file holds another dim or
+    /// quantisation.
+    pub(crate) fn load(
+        path: &str,
+        dim: usize,
+        params: AnnParams,
+        scale: f32,
+    ) -> Result<Self, AnnError> {
+        let mut ann = Self::new(dim, params)?;
+        ann.scale = scale;
         ann.index.load(path).map_err(native)?;
         let (d, q) = (ann.index.dimensions(), ann.index.scalar_kind());
         let want = Self::options(dim, &params).quantization;
@@ -278,8 +407,19 @@ impl Ann {
     pub(crate) fn duplicate(&self, dim: usize) -> Result<Self, AnnError> {
         let mut buf = vec![0u8; self.index.serialized_length()];
         self.index.save_to_buffer(&mut buf).map_err(native)?;
-        let ann = Self::new(dim, self.params)?;
+        let mut ann = Self::new(dim, self.params)?;
         ann.index.load_from_buffer(&buf).map_err(native)?;
+        ann.scale = self.scale;
         Ok(ann)
     }
+}
+
+/// The largest magnitude among rows `range` of `rows`.
+fn max_abs(rows: MatRef<'_>, range: std::ops::Range<usize>) -> f32 {
+    range.filter_map(|i| rows.row(i)).flatten().fold(0f32, |m, &x| m.max(x.abs()))
+}
+
+/// The scale that codes `largest` as [`CODE_MAX`] (1 for rows of zeros).
+fn scale_for(largest: f32) -> f32 {
+    if largest > 0.0 && largest.is_finite() { CODE_MAX / largest } else { 1.0 }
 }

@@ -4,23 +4,23 @@
 //! the index file is a cache of it, checked against it on load and rebuilt from it when it does
 //! not match (`docs/MAPFILE.md`, The index file).
 //!
-//! Meta layout (little-endian): magic `DJVUIDX\0`, u32 version = 1, u64 the map file's
-//! creation stamp, u32 dim, u32 quantisation (1 = f32, 2 = f16), u32 connectivity, u32
-//! expansion_add, u64 rows covered `n`, u64 seq of row `n − 1`, u64 index file length, u32
-//! CRC-32C of the index file, u32 CRC-32C of everything before it.
+//! Meta layout (little-endian): magic `DJVUIDX\0`, u32 version = 2, u64 the map file's
+//! creation stamp, u32 dim, u32 quantisation (1 = f32, 2 = f16, 3 = 8-bit codes), f32 the
+//! codes' scale (0 for floats), u32 connectivity, u32 expansion_add, u64 rows covered `n`, u64
+//! seq of row `n − 1`, u64 index file length, u32 CRC-32C of the index file, u32 CRC-32C of
+//! everything before it. A meta of another version is refused (the graph is rebuilt).
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, Read, Write};
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
-use crate::ann::{Ann, AnnParams};
-use crate::format::Precision;
+use crate::ann::{Ann, AnnParams, GraphPrecision};
 use crate::map::Map;
 
 const MAGIC: [u8; 8] = *b"DJVUIDX\0";
-const VERSION: u32 = 1;
-const META_LEN: usize = 8 + 4 + 8 + 4 + 4 + 4 + 4 + 8 + 8 + 8 + 4 + 4;
+const VERSION: u32 = 2;
+const META_LEN: usize = 8 + 4 + 8 + 4 + 4 + 4 + 4 + 4 + 8 + 8 + 8 + 4 + 4;
 
 /// What loading (or rebuilding) the approximate index found and cost.
 #[derive(Debug, Clone, PartialEq)]
@@ -72,6 +72,7 @@ struct Meta {
     created: u64,
     dim: u32,
     quantization: u32,
+    scale: f32,
     connectivity: u32,
     expansion_add: u32,
     rows: u64,
@@ -88,6 +89,7 @@ impl Meta {
         b.extend_from_slice(&self.created.to_le_bytes());
         b.extend_from_slice(&self.dim.to_le_bytes());
         b.extend_from_slice(&self.quantization.to_le_bytes());
+        b.extend_from_slice(&self.scale.to_le_bytes());
         b.extend_from_slice(&self.connectivity.to_le_bytes());
         b.extend_from_slice(&self.expansion_add.to_le_bytes());
         b.extend_from_slice(&self.rows.to_le_bytes());
@@ -127,6 +129,7 @@ impl Meta {
             created: u(8),
             dim: u(4) as u32,
             quantization: u(4) as u32,
+            scale: f32::from_bits(u(4) as u32),
             connectivity: u(4) as u32,
             expansion_add: u(4) as u32,
             rows: u(8),
@@ -177,6 +180,7 @@ pub(crate) fn save(map: &Map, created: u64, index: &Path) -> Result<(), String> 
             created,
             dim: map.dim() as u32,
             quantization: ann.params().quantization.code(),
+            scale: ann.scale(),
             connectivity: ann.params().connectivity as u32,
             expansion_add: ann.params().expansion_add as u32,
             rows: rows as u64,
@@ -234,9 +238,9 @@ pub(crate) fn load(
     if m.created != created {
         return Err("it was saved for another map file (creation stamps differ)".into());
     }
-    let q = Precision::from_code(m.quantization).unwrap_or(Precision::F32);
+    let q = GraphPrecision::from_code(m.quantization);
     if m.dim as usize != map.dim()
-        || q != params.quantization
+        || q != Some(params.quantization)
         || m.connectivity as usize != params.connectivity
         || m.expansion_add as usize != params.expansion_add
     {
@@ -271,19 +275,19 @@ pub(crate) fn load(
             m.file_len, m.file_crc
         ));
     }
-    let ann = Ann::load(path_str(index)?, map.dim(), params).map_err(|e| e.to_string())?;
+    if q == Some(GraphPrecision::I8) && !(m.scale.is_finite() && m.scale > 0.0) {
+        return Err(format!("its 8-bit codes' scale is {}, not a positive number", m.scale));
+    }
+    let ann =
+        Ann::load(path_str(index)?, map.dim(), params, m.scale).map_err(|e| e.to_string())?;
     if ann.len() != rows {
         return Err(format!("it holds {} vectors, its meta says {rows}", ann.len()));
     }
     // the last covered vector is the map's (at the graph's precision)
-    if let (Some(v), Some(r)) = (ann.vector(rows - 1, map.dim()), last) {
-        let far = v
-            .iter()
-            .zip(r.descriptor)
-            .any(|(a, b)| (a - b).abs() > 1e-3 * b.abs().max(1e-3) + 1e-6);
-        if far {
-            return Err(format!("its vector of place {} is not the map's", rows - 1));
-        }
+    if let Some(r) = last
+        && ann.holds(rows - 1, r.descriptor) == Some(false)
+    {
+        return Err(format!("its vector of place {} is not the map's", rows - 1));
     }
     Ok(Some(ann))
 }

@@ -37,8 +37,8 @@ mod search;
 mod session;
 
 pub use ann::{
-    ANN_BATCH, AUTO_MAX_DIM, AUTO_MIN_PLACES, AnnError, AnnParams, IndexKind, IndexKindParseError,
-    IndexOptions,
+    ANN_BATCH, AUTO_MAX_DIM, AUTO_MIN_PLACES, AnnError, AnnParams, GraphPrecision,
+    GraphPrecisionParseError, IndexKind, IndexKindParseError, IndexOptions, RESCALE_MAX_ROWS,
 };
 pub use distances::distance_matrix;
 pub use file::{
