@@ -27,8 +27,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use dejavu_index::{
-    AnnParams, DurableMap, FlushPolicy, IndexKind, IndexOptions, MapFile, MapFormat, MapSpec,
-    GraphPrecision, Precision, index_path,
+    AnnParams, DurableMap, FlushPolicy, GraphPrecision, IndexKind, IndexOptions, MapFile,
+    MapFormat, MapSpec, Precision, index_path,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -423,3 +423,93 @@ fn max_abs(rows: MatRef<'_>, range: std::ops::Range<usize>) -> f32 {
 fn scale_for(largest: f32) -> f32 {
     if largest > 0.0 && largest.is_finite() { CODE_MAX / largest } else { 1.0 }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `n` rows of `dim` values in [-amp, amp] (a fixed sequence).
+    fn rows(n: usize, dim: usize, amp: f32) -> Vec<f32> {
+        let mut x = 0x2545_f491_u32;
+        (0..n * dim)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                amp * (f32::from((x >> 16) as u16) / 32767.5 - 1.0)
+            })
+            .collect()
+    }
+
+    fn largest(data: &[f32]) -> f32 {
+        data.iter().fold(0f32, |m, x| m.max(x.abs()))
+    }
+
+    #[test]
+    fn an_8bit_graph_takes_its_scale_from_its_first_rows_and_widens_it_while_small() {
+        let dim = 8;
+        let mut data = rows(100, dim, 0.5);
+        let mut ann = Ann::build(MatRef::trusted(&data, 100, dim), AnnParams::default())
+            .expect("graph");
+        let first = largest(&data);
+        assert_eq!(ann.scale(), CODE_MAX / first);
+        // rows within the range keep the scale
+        data.extend(rows(1, dim, 0.1));
+        ann.extend(MatRef::trusted(&data, 101, dim), 100).expect("extend");
+        assert_eq!(ann.scale(), CODE_MAX / first);
+        // a row twice as large: the graph of 101 rows is rebuilt at the wider scale
+        let mut big = vec![0.0; dim];
+        big[3] = 2.0 * first;
+        data.extend(&big);
+        ann.extend(MatRef::trusted(&data, 102, dim), 101).expect("extend");
+        assert_eq!(ann.scale(), CODE_MAX / (2.0 * first));
+        assert_eq!(ann.len(), 102);
+        for (i, r) in data.chunks(dim).enumerate() {
+            assert_eq!(ann.holds(i, r), Some(true), "row {i} at the new scale");
+        }
+        assert_eq!(ann.candidates(&big, 1, |_| true).expect("search"), vec![101]);
+    }
+
+    #[test]
+    fn a_large_8bit_graph_keeps_its_scale_and_clamps_the_values_beyond_it() {
+        let dim = 4;
+        let n = RESCALE_MAX_ROWS;
+        let mut data = rows(n, dim, 0.5);
+        let mut ann =
+            Ann::build(MatRef::trusted(&data, n, dim), AnnParams::default()).expect("graph");
+        let scale = ann.scale();
+        let big = [3.0, -3.0, 0.0, 0.0];
+        data.extend(big);
+        ann.extend(MatRef::trusted(&data, n + 1, dim), n).expect("extend");
+        assert_eq!((ann.scale(), ann.len()), (scale, n + 1), "no rebuild");
+        assert_eq!(ann.codes(&big), vec![127, -127, 0, 0], "clamped");
+        assert_eq!(ann.holds(n, &big), Some(true));
+        assert_eq!(ann.holds(n, &[0.0; 4]), Some(false));
+        assert_eq!(ann.candidates(&big, 1, |_| true).expect("search"), vec![n]);
+    }
+
+    #[test]
+    fn graphs_of_floats_hold_their_rows_within_rounding_and_have_no_scale() {
+        let dim = 8;
+        let data = rows(50, dim, 0.5);
+        for q in [GraphPrecision::F32, GraphPrecision::F16] {
+            let params = AnnParams { quantization: q, ..AnnParams::default() };
+            let ann = Ann::build(MatRef::trusted(&data, 50, dim), params).expect("graph");
+            assert_eq!(ann.scale(), 0.0);
+            assert_eq!(ann.holds(7, &data[7 * dim..8 * dim]), Some(true), "{q}");
+            assert_eq!(ann.holds(7, &data[8 * dim..9 * dim]), Some(false), "{q}");
+            assert_eq!(ann.holds(50, &data[..dim]), None, "{q}: no such key");
+        }
+    }
+
+    #[test]
+    fn graph_precisions_round_trip_through_their_codes_and_texts() {
+        for p in [GraphPrecision::F32, GraphPrecision::F16, GraphPrecision::I8] {
+            assert_eq!(GraphPrecision::from_code(p.code()), Some(p));
+            assert_eq!(p.to_string().parse::<GraphPrecision>(), Ok(p));
+        }
+        assert_eq!(GraphPrecision::from_code(0), None);
+        let e = "int4".parse::<GraphPrecision>().expect_err("refused");
+        assert!(e.to_string().contains("int4"), "{e}");
+    }
+}

@@ -278,8 +278,7 @@ pub(crate) fn load(
     if q == Some(GraphPrecision::I8) && !(m.scale.is_finite() && m.scale > 0.0) {
         return Err(format!("its 8-bit codes' scale is {}, not a positive number", m.scale));
     }
-    let ann =
-        Ann::load(path_str(index)?, map.dim(), params, m.scale).map_err(|e| e.to_string())?;
+    let ann = Ann::load(path_str(index)?, map.dim(), params, m.scale).map_err(|e| e.to_string())?;
     if ann.len() != rows {
         return Err(format!("it holds {} vectors, its meta says {rows}", ann.len()));
     }

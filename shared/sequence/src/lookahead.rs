@@ -83,7 +83,9 @@ impl<T> Lookahead<T> {
     /// stored: `stored` false) and the length of its distance row, and appends to `out` every
     /// frame whose decision is final now, oldest first: the lines moved `lookahead` frames past
     /// it, or `2 · lookahead` frames of any kind came after it (a robot that stops waits no
-    /// longer, and a frame traced back fewer moves is placed as far as the line reaches). `distance(token, place)` gives a
+    /// longer, and a frame traced back fewer moves is placed as far as the line reaches). A
+    /// frame whose row holds no place, with no frame waiting before it, is final at once: no
+    /// line could place it anywhere. `distance(token, place)` gives a
     /// frame's raw distance to a place, for a decision traced back to another place than its
     /// own row's best. Only stored frames move the look-ahead (a restart replays those alone).
     pub fn record(
@@ -104,6 +106,13 @@ impl<T> Lookahead<T> {
         if stored && moved {
             self.moves += 1;
             self.latest = Some(causal);
+        }
+        if places == 0 && self.waiting.is_empty() {
+            // no place to trace it back to, and no frame before it to wait for: final now (a
+            // single run's frames inside the exclusion window, a first session's)
+            self.arrivals += 1;
+            out.push((token, causal));
+            return;
         }
         self.waiting.push_back(Waiting { token, causal, at, places, arrived: self.arrivals });
         self.arrivals += 1;
@@ -320,6 +329,33 @@ mod tests {
         let (_, d0) = out[0];
         assert_eq!(d0.best.unwrap().support_z, 3.0, "frame 0's own support");
         assert_eq!(d0.best.unwrap().index, 10);
+    }
+
+    #[test]
+    fn a_frame_with_no_place_and_none_waiting_before_it_is_final_at_once() {
+        let mut la = Lookahead::new(&ahead(3));
+        let mut out = Vec::new();
+        let mut dist = |_: &u64, _: usize| 0.5;
+        let empty = |t: u64| Decision {
+            frame: t,
+            status: Status::TooFewCandidates,
+            best: None,
+            stationary: false,
+        };
+        // a single run's first frames: rows of no place, each out as it comes
+        for t in 0..4 {
+            la.record(t, empty(t), 0, true, &mut dist, &mut out);
+            assert_eq!(out.len(), t as usize + 1, "frame {t} at once");
+            assert_eq!(la.waiting(), 0);
+        }
+        // a frame with places waits; an empty one after it waits its turn (frame order)
+        la.record(4, decision(4, 0, 1.0, 5), 1, true, &mut dist, &mut out);
+        la.record(5, empty(5), 0, true, &mut dist, &mut out);
+        assert_eq!((out.len(), la.waiting()), (4, 2));
+        la.flush(&mut dist, &mut out);
+        let toks: Vec<u64> = out.iter().map(|(t, _)| *t).collect();
+        assert_eq!(toks, vec![0, 1, 2, 3, 4, 5]);
+        assert_eq!(out[0].1, empty(0), "its own decision, unchanged");
     }
 
     #[test]
