@@ -101,8 +101,8 @@ pub enum IndexKind {
 }
 
 /// Places from which `auto` builds and uses the approximate index. Below it the exact search
-/// of a 256-d map answers in under a millisecond (docs/PERFORMANCE.md, Map at scale: 0.31 ms
-/// p50 at 10^4 places, 3.1 ms at 10^5, 35 ms at 10^6), is exact, and needs no index building
+/// of a 256-d map answers in under a millisecond (docs/PERFORMANCE.md, Map at scale: 0.40 ms
+/// p50 at 10^4 places, 4.3 ms at 10^5, 57 ms at 10^6), is exact, and needs no index building
 /// nor index file.
 pub const AUTO_MIN_PLACES: usize = 20_000;
 
