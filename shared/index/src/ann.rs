@@ -449,8 +449,8 @@ mod tests {
     fn an_8bit_graph_takes_its_scale_from_its_first_rows_and_widens_it_while_small() {
         let dim = 8;
         let mut data = rows(100, dim, 0.5);
-        let mut ann = Ann::build(MatRef::trusted(&data, 100, dim), AnnParams::default())
-            .expect("graph");
+        let mut ann =
+            Ann::build(MatRef::trusted(&data, 100, dim), AnnParams::default()).expect("graph");
         let first = largest(&data);
         assert_eq!(ann.scale(), CODE_MAX / first);
         // rows within the range keep the scale
