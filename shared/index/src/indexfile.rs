@@ -212,16 +212,60 @@ pub(crate) fn save(map: &Map, created: u64, index: &Path) -> Result<(), String> 
     result.map_err(|e| format!("index file {}: saving: {e}", index.display()))
 }
 
-/// Reads the graph saved for this map: `Ok(None)` when there is no index file, `Err(why)`
-/// when there is one that does not match the map (another map file, other parameters, more rows
-/// than the map holds, a checksum or content mismatch). The graph covers rows `0..n` of the map,
-/// `n <= map.len()`.
-pub(crate) fn load(
-    map: &Map,
-    created: u64,
-    params: AnnParams,
-    index: &Path,
-) -> Result<Option<Ann>, String> {
+/// What the index file beside a map file holds, from its meta (the graph is not loaded):
+/// `dejavu map info`'s line on it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum IndexFileState {
+    /// No index file: a mapper searching the map approximately builds the graph when it opens it.
+    Absent,
+    /// An index file whose meta and checksum match this map file.
+    Saved(IndexFileInfo),
+    /// An index file a mapper refuses, and why (it rebuilds the graph from the map file).
+    Refused(String),
+}
+
+/// A saved graph's parameters and extent (docs/MAPFILE.md, The index file).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IndexFileInfo {
+    /// Places it covers: the map's first `places` rows (those inserted since are added on open).
+    pub places: u64,
+    /// Values per vector.
+    pub dim: u32,
+    /// The graph's vectors' precision (`None`: a code this build does not know).
+    pub precision: Option<GraphPrecision>,
+    /// The 8-bit codes' scale (0 for floats).
+    pub scale: f32,
+    /// HNSW `M`.
+    pub connectivity: u32,
+    /// HNSW `efConstruction`.
+    pub expansion_add: u32,
+    /// The index file's length in bytes.
+    pub bytes: u64,
+}
+
+/// The state of the index file `index` beside the map `map` (created at `created`): whether a
+/// mapper would use it, and what it holds. The graph's parameters are shown, not compared with
+/// any configuration's.
+pub fn index_file_state(map: &Map, created: u64, index: &Path) -> IndexFileState {
+    match checked_meta(map, created, index) {
+        Ok(None) => IndexFileState::Absent,
+        Ok(Some(m)) => IndexFileState::Saved(IndexFileInfo {
+            places: m.rows,
+            dim: m.dim,
+            precision: GraphPrecision::from_code(m.quantization),
+            scale: m.scale,
+            connectivity: m.connectivity,
+            expansion_add: m.expansion_add,
+            bytes: m.file_len,
+        }),
+        Err(why) => IndexFileState::Refused(why),
+    }
+}
+
+/// The meta of the index file for this map, checked against the map file (its creation stamp,
+/// its rows and the seq of the last one covered) and against the index file (length and
+/// checksum): `Ok(None)` when there is no index file, `Err(why)` when it does not match.
+fn checked_meta(map: &Map, created: u64, index: &Path) -> Result<Option<Meta>, String> {
     let meta = meta_path(index);
     let bytes = match std::fs::read(&meta) {
         Ok(b) => b,
@@ -237,24 +281,6 @@ pub(crate) fn load(
     let m = Meta::decode(&bytes)?;
     if m.created != created {
         return Err("it was saved for another map file (creation stamps differ)".into());
-    }
-    let q = GraphPrecision::from_code(m.quantization);
-    if m.dim as usize != map.dim()
-        || q != Some(params.quantization)
-        || m.connectivity as usize != params.connectivity
-        || m.expansion_add as usize != params.expansion_add
-    {
-        return Err(format!(
-            "it holds {}-d vectors (connectivity {}, expansion_add {}, quantisation code {}), the configuration asks for {}-d ({}, {}, {})",
-            m.dim,
-            m.connectivity,
-            m.expansion_add,
-            m.quantization,
-            map.dim(),
-            params.connectivity,
-            params.expansion_add,
-            params.quantization.code()
-        ));
     }
     let rows = usize::try_from(m.rows).unwrap_or(usize::MAX);
     if rows > map.len() {
@@ -275,6 +301,40 @@ pub(crate) fn load(
             m.file_len, m.file_crc
         ));
     }
+    Ok(Some(m))
+}
+
+/// Reads the graph saved for this map: `Ok(None)` when there is no index file, `Err(why)`
+/// when there is one that does not match the map (another map file, other parameters, more rows
+/// than the map holds, a checksum or content mismatch). The graph covers rows `0..n` of the map,
+/// `n <= map.len()`.
+pub(crate) fn load(
+    map: &Map,
+    created: u64,
+    params: AnnParams,
+    index: &Path,
+) -> Result<Option<Ann>, String> {
+    let Some(m) = checked_meta(map, created, index)? else { return Ok(None) };
+    let q = GraphPrecision::from_code(m.quantization);
+    if m.dim as usize != map.dim()
+        || q != Some(params.quantization)
+        || m.connectivity as usize != params.connectivity
+        || m.expansion_add as usize != params.expansion_add
+    {
+        return Err(format!(
+            "it holds {}-d vectors (connectivity {}, expansion_add {}, quantisation code {}), the configuration asks for {}-d ({}, {}, {})",
+            m.dim,
+            m.connectivity,
+            m.expansion_add,
+            m.quantization,
+            map.dim(),
+            params.connectivity,
+            params.expansion_add,
+            params.quantization.code()
+        ));
+    }
+    let rows = usize::try_from(m.rows).unwrap_or(usize::MAX);
+    let last = rows.checked_sub(1).and_then(|i| map.record_at(i));
     if q == Some(GraphPrecision::I8) && !(m.scale.is_finite() && m.scale > 0.0) {
         return Err(format!("its 8-bit codes' scale is {}, not a positive number", m.scale));
     }

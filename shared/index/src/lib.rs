@@ -47,7 +47,7 @@ pub use file::{
     Merged, TornTail, record_len, record_len_as,
 };
 pub use format::{F16_MAX, MapFormat, Precision, PrecisionParseError};
-pub use indexfile::{IndexReport, index_path};
+pub use indexfile::{IndexFileInfo, IndexFileState, IndexReport, index_file_state, index_path};
 pub use link::Link;
 pub use map::{Map, MapError, MapSpec, Match, RecordRef};
 pub use search::{MatRef, Neighbour, knn, knn_single_run};

@@ -9,7 +9,7 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow, bail};
-use dejavu_index::{Map, MapFile, index_path};
+use dejavu_index::{GraphPrecision, IndexFileState, Map, MapFile, index_file_state, index_path};
 
 use super::up::utc_stamp;
 
@@ -21,8 +21,9 @@ pub struct Args {
 
 #[derive(clap::Subcommand)]
 pub enum MapCommand {
-    /// What a map file holds: format, model, layer, dim, size, its records and links, and each
-    /// session with its record count, seq range and start time.
+    /// What a map file holds: format, model, layer, dim, size, its records and links, the
+    /// approximate index saved beside it, and each session with its record count, seq range and
+    /// start time.
     Info {
         /// The map file.
         file: PathBuf,
@@ -111,6 +112,7 @@ pub fn info(file: &Path) -> Result<String> {
         "links          {} (places joined by the sequence matcher's accepted closures)",
         map.links().len()
     );
+    let _ = writeln!(s, "index file     {}", index_line(&map, report.created_unix_ns, file));
     if let Some(t) = &report.torn_tail {
         let _ = writeln!(
             s,
@@ -135,6 +137,35 @@ pub fn info(file: &Path) -> Result<String> {
         );
     }
     Ok(s)
+}
+
+/// What the approximate index saved beside the map file holds, or why a mapper would rebuild it.
+fn index_line(map: &Map, created: u64, file: &Path) -> String {
+    let index = index_path(file);
+    match index_file_state(map, created, &index) {
+        IndexFileState::Absent => {
+            "none (a mapper that searches the map approximately builds the graph on open)".into()
+        }
+        IndexFileState::Refused(why) => {
+            format!("{}: refused, {why} (a mapper rebuilds it from the map file)", index.display())
+        }
+        IndexFileState::Saved(i) => {
+            let vectors = match i.precision {
+                Some(GraphPrecision::I8) => format!("8-bit codes (scale {:.1})", i.scale),
+                Some(p) => format!("{p} vectors"),
+                None => "vectors of an unknown precision".into(),
+            };
+            format!(
+                "{}: {} places, {}-d {vectors}, M {} ef_construction {}, {:.1} MB",
+                index.display(),
+                i.places,
+                i.dim,
+                i.connectivity,
+                i.expansion_add,
+                i.bytes as f64 / 1e6
+            )
+        }
+    }
 }
 
 fn session_seqs(map: &Map, rows: std::ops::Range<usize>) -> String {
@@ -198,4 +229,52 @@ fn compact(file: &Path, out: Option<PathBuf>, drop_sessions: &[String]) -> Resul
     drop(lock);
     println!("{}: compacted, {n} of {} records kept", file.display(), report.records);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dejavu_index::{DurableMap, FlushPolicy, IndexKind, IndexOptions, MapFormat, MapSpec};
+
+    fn line(out: &str) -> &str {
+        out.lines().find(|l| l.starts_with("index file")).expect("an index file line")
+    }
+
+    #[test]
+    fn map_info_shows_the_saved_graph_or_why_a_mapper_rebuilds_it() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let file = dir.path().join("m.djm");
+        let spec = MapSpec { model: "m".into(), layer: "l".into(), dim: 8 };
+        let opts = IndexOptions { kind: IndexKind::Approximate, ..IndexOptions::default() };
+        let fmt = MapFormat::default();
+        {
+            let (mut dm, _) =
+                DurableMap::open_indexed(&file, &spec, &fmt, FlushPolicy::Never, opts)
+                    .expect("open");
+            for s in 0..100u64 {
+                let d: Vec<f32> = (0..8).map(|i| ((s * 8 + i) as f32 * 0.37).sin()).collect();
+                dm.insert(s, 0, &d).expect("insert");
+            }
+            dm.sync().expect("sync saves the graph");
+        }
+        let out = info(&file).expect("info");
+        let l = line(&out);
+        assert!(l.contains("m.djm.index: 100 places, 8-d 8-bit codes (scale"), "{l}");
+        assert!(l.contains("M 16 ef_construction 128"), "{l}");
+        // a damaged index file: what a mapper will do about it
+        let index = index_path(&file);
+        let mut bytes = std::fs::read(&index).expect("index");
+        bytes[0] ^= 0xff;
+        std::fs::write(&index, &bytes).expect("damage");
+        let out = info(&file).expect("info");
+        let l = line(&out);
+        assert!(l.contains("refused, checksum mismatch") && l.contains("rebuilds it"), "{l}");
+        // none at all
+        std::fs::remove_file(&index).expect("rm");
+        let mut meta = index.into_os_string();
+        meta.push(".meta");
+        std::fs::remove_file(meta).expect("rm meta");
+        let out = info(&file).expect("info");
+        assert!(line(&out).starts_with("index file     none"), "{out}");
+    }
 }
