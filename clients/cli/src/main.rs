@@ -70,7 +70,7 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", dejavu_telemetry::error_chain(e.as_ref()));
             // a service's permanent error: a supervisor of `dejavu up` must not restart it either
             if e.downcast_ref::<cmd::up::Permanent>().is_some() {
                 std::process::ExitCode::from(dejavu_protocol::EXIT_PERMANENT)

@@ -82,7 +82,7 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::from(dejavu_protocol::EXIT_STOPPED)
         }
         Err(e) => {
-            tracing::error!("{e:#}");
+            tracing::error!("{}", dejavu_telemetry::error_chain(e.as_ref()));
             if e.downcast_ref::<Permanent>().is_some() {
                 std::process::ExitCode::from(dejavu_protocol::EXIT_PERMANENT)
             } else {

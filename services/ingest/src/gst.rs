@@ -24,6 +24,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow, bail};
 use dejavu_config::{Config, LivePolicy};
 use dejavu_protocol::{PixelFormat, now_ns};
+use dejavu_telemetry::error_chain;
 use gstreamer as gst;
 use gstreamer::prelude::*;
 use gstreamer_app as gst_app;
@@ -231,14 +232,14 @@ impl GstSource {
                 Ok(f) => f,
                 Err(e) => {
                     errors += 1;
-                    warn!("skipping seq {seq}: {e:#}");
+                    warn!("skipping seq {seq}: {}", error_chain(e.as_ref()));
                     seq += 1;
                     continue;
                 }
             };
             if let Err(e) = link.publish(seq, read_ns, frame) {
                 errors += 1;
-                warn!("skipping seq {seq}: {e:#}");
+                warn!("skipping seq {seq}: {}", error_chain(e.as_ref()));
             }
             seq += 1;
         }
@@ -332,7 +333,7 @@ fn bus_error(pipeline: &gst::Pipeline) -> Option<String> {
     let bus = pipeline.bus()?;
     while let Some(msg) = bus.pop() {
         if let Err(e) = check_bus(&msg) {
-            return Some(format!("{e:#}"));
+            return Some(error_chain(e.as_ref()));
         }
     }
     None

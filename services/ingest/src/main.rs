@@ -38,6 +38,7 @@ use dejavu_ingest::bag_source::BagSource;
 use dejavu_ingest::images::Images;
 use dejavu_ingest::traversal;
 use dejavu_protocol::{EXIT_PERMANENT, EXIT_STOPPED};
+use dejavu_telemetry::error_chain;
 use tracing::{info, warn};
 
 mod folders;
@@ -71,7 +72,7 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::from(EXIT_STOPPED)
         }
         Err(e) => {
-            tracing::error!("{e:#}");
+            tracing::error!("{}", error_chain(e.as_ref()));
             if e.downcast_ref::<Permanent>().is_some() {
                 std::process::ExitCode::from(EXIT_PERMANENT)
             } else {
@@ -132,11 +133,13 @@ fn run(config: &Path, resume_after: Option<u64>) -> Result<()> {
     let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
     dejavu_sched::pin_process("cpu.ingest", &layout.ingest)?;
     if dejavu_ingest::stream::is_stream(&cfg) {
-        let src = dejavu_ingest::stream::open(&cfg).map_err(|e| permanent(format!("{e:#}")))?;
+        let src =
+            dejavu_ingest::stream::open(&cfg).map_err(|e| permanent(error_chain(e.as_ref())))?;
         return dejavu_ingest::stream::run(&cfg, src, resume_after);
     }
     if let Some(file) = &cfg.source.mcap {
-        let mut bag = BagSource::open(&cfg, file).map_err(|e| permanent(format!("{e:#}")))?;
+        let mut bag =
+            BagSource::open(&cfg, file).map_err(|e| permanent(error_chain(e.as_ref())))?;
         return traversal::run(&cfg, &mut bag, resume_after);
     }
     let images = source_images(&cfg)?;

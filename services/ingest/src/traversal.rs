@@ -17,6 +17,7 @@ use anyhow::{Result, anyhow, bail};
 use dejavu_config::Config;
 use dejavu_protocol::ports::AckSubscriber;
 use dejavu_protocol::{NO_SEQ, Ports, now_ns};
+use dejavu_telemetry::error_chain;
 use tracing::{info, info_span, warn};
 
 use crate::link::{Frame, Link, Stopped};
@@ -182,7 +183,7 @@ pub fn run(cfg: &Config, source: &mut dyn Source, resume_after: Option<u64>) -> 
             Ok(()) => prev_seq = seq,
             Err(e) => {
                 c.skipped += 1;
-                warn!("skipping seq {seq} ({}): {e:#}", source.describe(seq));
+                warn!("skipping seq {seq} ({}): {}", source.describe(seq), error_chain(e.as_ref()));
             }
         }
         seq += 1;

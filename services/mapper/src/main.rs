@@ -83,7 +83,7 @@ fn main() -> std::process::ExitCode {
     match run(&args.config) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            tracing::error!("{e:#}");
+            tracing::error!("{}", dejavu_telemetry::error_chain(e.as_ref()));
             if e.downcast_ref::<Permanent>().is_some() {
                 std::process::ExitCode::from(EXIT_PERMANENT)
             } else {

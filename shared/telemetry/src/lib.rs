@@ -9,6 +9,7 @@
 //!   for frames/s; [`StageHistograms::summary`] gives a stage's fixed-size `#[repr(C)]`
 //!   [`StageSummary`] a service can send over shared memory to `dejavu stats`.
 //! - [`render_table`]: the markdown latency table (stage | count | p50 | p90 | p99 | max | mean).
+//! - [`error_chain`]: an error and its causes as one line, each cause once.
 //! - [`now_ns`]: `CLOCK_MONOTONIC` in nanoseconds, comparable across processes on one machine
 //!   (unlike `std::time::Instant`), for stamps carried in messages.
 
@@ -18,6 +19,7 @@ mod clock;
 mod error;
 mod histograms;
 mod logging;
+mod report;
 mod stage;
 mod summary;
 
@@ -25,5 +27,6 @@ pub use clock::{elapsed_ns, now_ns, split_transport};
 pub use error::TelemetryError;
 pub use histograms::StageHistograms;
 pub use logging::{init_tracing, log_filter};
+pub use report::error_chain;
 pub use stage::{Stage, UnknownStage};
 pub use summary::{StageSummary, format_ns, render_table};

@@ -98,10 +98,11 @@ pub fn run(a: Args) -> Result<()> {
                 match r {
                     Ok(s) => Some(s),
                     Err(e) => {
-                        eprintln!("backend {b}: run failed: {e:#}");
+                        let why = dejavu_telemetry::error_chain(e.as_ref());
+                        eprintln!("backend {b}: run failed: {why}");
                         cols.push(Column {
                             backend: b,
-                            device: Err(format!("run failed: {e:#}")),
+                            device: Err(format!("run failed: {why}")),
                             summary: None,
                         });
                         continue;
