@@ -2,7 +2,8 @@
 //! by credits (`fps = 0`) and at a camera's rate (`fps = 30`), and ingest and the extractor
 //! stopped alone with SIGTERM (which they take for "restart me", not "done"): every seq of the
 //! sequence is stored exactly once, none missing (the restarted service, the rewinding ingest
-//! and the mapper's gap refusals between them); what can never work is refused by the service
+//! and the mapper's gap refusals between them), the mapper's also with the approximate index
+//! (its graph rebuilt from the map file and saved whole at the end); what can never work is refused by the service
 //! at start-up with `EXIT_PERMANENT`, naming the key (a layer the model lacks, more threads than
 //! CPUs, `max_descriptor_dim` below the layer's size, a map folder that cannot be written, a
 //! missing source); a truncated JPEG is a skipped frame; a second run over a map with another
@@ -124,6 +125,30 @@ fn killed_mapper_loses_nothing_at_fps_0() {
 #[test]
 fn killed_mapper_loses_nothing_at_fps_30() {
     kill_mid_run("dejavu-mapper", 30);
+}
+
+/// The mapper with the approximate index (`mapper.index = "approximate"`: the HNSW graph of
+/// 8-bit codes from the first place) SIGKILLed mid-run: the restarted mapper rebuilds or
+/// reloads its graph from the map file, every seq is stored once, and the end of the stream
+/// leaves an index file that covers the whole map.
+#[test]
+fn a_killed_mapper_with_the_approximate_index_loses_nothing_and_saves_its_graph() {
+    let p = TestPipeline::with_mapper(
+        "kill-mapper-ann",
+        "fps = 0",
+        "exclude_window = 30\nmatcher = \"single\"\nthreshold = 0.68\nindex = \"approximate\"\n",
+    );
+    kill_in(&p, "dejavu-mapper", 0, 60);
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let index = dejavu_index::index_path(&p.map_file);
+    match dejavu_index::index_file_state(&map, report.created_unix_ns, &index) {
+        dejavu_index::IndexFileState::Saved(info) => {
+            assert_eq!((info.places, info.dim), (FRAMES, 50_176), "{info:?}");
+            assert_eq!(info.precision, Some(dejavu_index::GraphPrecision::I8), "{info:?}");
+            assert!(info.scale > 0.0, "{info:?}");
+        }
+        other => panic!("{}: {other:?}", index.display()),
+    }
 }
 
 /// The test pipeline's config with `from` replaced by `to` (each must occur).

@@ -102,6 +102,13 @@ impl Meta {
     }
 
     fn decode(b: &[u8]) -> Result<Self, String> {
+        // the version first: a meta of another version has another length too
+        let version = b.get(8..12).map(|v| u32::from_le_bytes(v.try_into().unwrap_or_default()));
+        if b.starts_with(&MAGIC)
+            && let Some(v) = version.filter(|&v| v != VERSION)
+        {
+            return Err(format!("meta version {v}, this build reads {VERSION}"));
+        }
         if b.len() != META_LEN {
             return Err(format!("meta file is {} bytes, not {META_LEN}", b.len()));
         }
@@ -349,4 +356,41 @@ pub(crate) fn load(
         return Err(format!("its vector of place {} is not the map's", rows - 1));
     }
     Ok(Some(ann))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta() -> Meta {
+        Meta {
+            created: 7,
+            dim: 256,
+            quantization: GraphPrecision::I8.code(),
+            scale: 150.25,
+            connectivity: 16,
+            expansion_add: 128,
+            rows: 1000,
+            last_seq: 999,
+            file_len: 4096,
+            file_crc: 0xdead_beef,
+        }
+    }
+
+    #[test]
+    fn a_meta_round_trips_and_one_of_another_version_or_damaged_is_refused_saying_so() {
+        let bytes = meta().encode();
+        assert_eq!(bytes.len(), META_LEN);
+        let m = Meta::decode(&bytes).expect("decodes");
+        assert_eq!((m.scale, m.rows, m.quantization), (150.25, 1000, 3));
+        // a version 1 meta (no scale, 4 bytes shorter)
+        let mut v1 = bytes[..META_LEN - 4].to_vec();
+        v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let e = Meta::decode(&v1).err().expect("refused");
+        assert_eq!(e, "meta version 1, this build reads 2");
+        let mut bad = bytes.clone();
+        bad[30] ^= 1;
+        assert!(Meta::decode(&bad).err().expect("refused").contains("checksum"));
+        assert!(Meta::decode(&bytes[..20]).err().expect("refused").contains("bytes, not"));
+    }
 }
