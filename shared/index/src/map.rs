@@ -135,7 +135,9 @@ pub enum MapError {
     #[error(transparent)]
     SessionName(#[from] SessionNameError),
     /// A map session of this name is already in the map.
-    #[error("session '{name}' is already in the map (session {id}); session names are unique")]
+    #[error(
+        "map session '{name}' is already in the map (map session {id}); map session names are unique"
+    )]
     DuplicateSession {
         /// The name.
         name: String,
@@ -144,7 +146,7 @@ pub enum MapError {
     },
     /// A map session that cannot be appended to the map's session table (its id or its first
     /// seq).
-    #[error("session {id} '{name}': {reason}")]
+    #[error("map session {id} '{name}': {reason}")]
     BadSession {
         /// Its id.
         id: u32,
@@ -370,14 +372,14 @@ impl Map {
             return Err(MapError::BadSession {
                 id: s.id,
                 name: s.name.clone(),
-                reason: format!("seq {seq} is below the session's first seq {}", s.seq_base),
+                reason: format!("seq {seq} is below the map session's first seq {}", s.seq_base),
             });
         }
         Ok(())
     }
 
-    /// The map's sessions, by id (empty for a map without sessions: all its records are then
-    /// one map session, id 0).
+    /// The map's sessions, by id (empty for a map without a session table: all its records are
+    /// then one map session, id 0).
     pub fn sessions(&self) -> &[Session] {
         &self.sessions
     }
@@ -404,7 +406,7 @@ impl Map {
         validate_session_name(&s.name)?;
         let bad = |reason: String| MapError::BadSession { id: s.id, name: s.name.clone(), reason };
         if self.sessions.is_empty() && !self.is_empty() {
-            return Err(bad(format!("the map holds {} records of no session", self.len())));
+            return Err(bad(format!("the map holds {} records of no map session", self.len())));
         }
         if s.id as usize != self.sessions.len() {
             return Err(bad(format!(
@@ -518,7 +520,8 @@ impl Map {
     }
 
     /// [`Map::append`] of a record that names its map session, which must be the one appends go
-    /// to, the highest id of the session table (a map without sessions takes session 0 only).
+    /// to, the highest id of the session table (a map without a session table takes only
+    /// map session 0).
     pub(crate) fn append_in(
         &mut self,
         session: u32,
@@ -716,10 +719,10 @@ impl Map {
             .collect()
     }
 
-    /// Number of records that `seq` may match under the loop-closure rule: every record of a map
-    /// session of a lower id than its own, and those of its own with `s + exclude_window < seq`
-    /// (a prefix of the map: a map session's records are contiguous, in id order, and seqs
-    /// increase).
+    /// Number of records that `seq` may match under the loop-closure rule: every record of a
+    /// map session of a lower id than its own, and those of its own with
+    /// `s + exclude_window < seq` (a prefix of the map: a map session's records are contiguous,
+    /// in id order, and seqs increase).
     pub fn loop_candidates(&self, seq: u64, exclude_window: u64) -> usize {
         let older = self.seqs.partition_point(|&s| s.saturating_add(exclude_window) < seq);
         older.max(self.session_rows(seq).start)
