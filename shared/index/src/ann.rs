@@ -441,17 +441,13 @@ mod tests {
             .collect()
     }
 
-    fn largest(data: &[f32]) -> f32 {
-        data.iter().fold(0f32, |m, x| m.max(x.abs()))
-    }
-
     #[test]
     fn an_8bit_graph_takes_its_scale_from_its_first_rows_and_widens_it_while_small() {
         let dim = 8;
         let mut data = rows(100, dim, 0.5);
         let mut ann =
             Ann::build(MatRef::trusted(&data, 100, dim), AnnParams::default()).expect("graph");
-        let first = largest(&data);
+        let first = max_abs(MatRef::trusted(&data, 100, dim), 0..100);
         assert_eq!(ann.scale(), CODE_MAX / first);
         // rows within the range keep the scale
         data.extend(rows(1, dim, 0.1));
