@@ -7,8 +7,10 @@
 //! at start-up with `EXIT_PERMANENT`, naming the key (a layer the model lacks, more threads than
 //! CPUs, `max_descriptor_dim` below the layer's size, a map folder that cannot be written, a
 //! missing source); a truncated JPEG is a skipped frame; a second run over a map with another
-//! folder is refused instead of storing nothing.
+//! folder is refused instead of storing nothing; a map file that stops taking writes (as a full
+//! disk does) holds the pipeline without losing or duplicating a frame.
 
+use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -149,6 +151,106 @@ fn a_killed_mapper_with_the_approximate_index_loses_nothing_and_saves_its_graph(
         }
         other => panic!("{}: {other:?}", index.display()),
     }
+}
+
+/// Sets the soft file-size limit (`RLIMIT_FSIZE`) of process `pid`.
+fn set_file_size_limit(pid: i32, bytes: libc::rlim_t) {
+    let mut old = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: prlimit on a live process of this user, with valid pointers.
+    let rc = unsafe { libc::prlimit(pid, libc::RLIMIT_FSIZE, std::ptr::null(), &mut old) };
+    assert_eq!(rc, 0, "prlimit read {pid}: {}", std::io::Error::last_os_error());
+    let new = libc::rlimit { rlim_cur: bytes.min(old.rlim_max), rlim_max: old.rlim_max };
+    // SAFETY: as above.
+    let rc = unsafe { libc::prlimit(pid, libc::RLIMIT_FSIZE, &new, std::ptr::null_mut()) };
+    assert_eq!(rc, 0, "prlimit set {pid}: {}", std::io::Error::last_os_error());
+}
+
+/// The map file stops taking the mapper's writes mid-run, as a full disk does: the running
+/// mapper's file-size limit (`RLIMIT_FSIZE`, set from outside with prlimit(2)) is put at the
+/// file's length, so every further write fails (`EFBIG`, where a full disk gives `ENOSPC`). The
+/// mapper neither exits nor acknowledges the frame it could not write: it stays the same
+/// process, answers a statistics query flagged `write_blocked` with the map as it was, and takes
+/// nothing more. Once the limit is lifted it writes the held frame, and the run ends with every
+/// seq stored exactly once. The writes are refused twice: in the reference run (the frame's
+/// record refused), and inside the revisit (the sequence matcher closing query frames on the
+/// reference), where the decisions of the frames stored before it link places (their links may
+/// be what is refused first): every closure published has its link in the map file, and every
+/// link its closure.
+#[test]
+fn a_mapper_whose_map_file_refuses_writes_holds_the_frame_and_goes_on_when_it_can() {
+    let p = TestPipeline::with_mapper(
+        "write-refused",
+        "fps = 0",
+        "exclude_window = 30\nmatcher = \"sequence\"\n",
+    );
+    let cfg = p.load_config();
+    let client = Client::connect(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
+        .expect("connect a test client to the pipeline");
+    let mut up = Running::start(&p);
+    let mut stored = Vec::new();
+    let mut closures = Vec::new();
+    let mut blocks = Vec::new();
+    let t = Instant::now();
+    let status = loop {
+        let _ = client.wait(Duration::from_millis(100));
+        closures.extend(client.closures().unwrap_or_default());
+        for a in client.acks().unwrap_or_default() {
+            if !a.is_end_of_stream() && !a.is_control() && a.flags & ACK_DUPLICATE == 0 {
+                stored.push(a.seq);
+            }
+        }
+        if let Some(&at) = [60, 170].get(blocks.len())
+            && stored.len() >= at
+        {
+            let pid = up.service("dejavu-mapper");
+            let len = std::fs::metadata(&p.map_file).expect("map file").len();
+            set_file_size_limit(pid, len);
+            // refused writes: the mapper stays, holds the frame, serves, takes nothing more
+            std::thread::sleep(Duration::from_secs(3));
+            let first = client.stats(Duration::from_secs(5)).expect("stats while blocked");
+            let acked = stored.len() + client.acks().unwrap_or_default().len();
+            std::thread::sleep(Duration::from_secs(2));
+            let second = client.stats(Duration::from_secs(5)).expect("stats while blocked");
+            assert!(first.stats.write_blocked() && second.stats.write_blocked(), "{first:?}");
+            assert_eq!(first.stats.frames, second.stats.frames, "nothing stored while blocked");
+            assert!(client.acks().unwrap_or_default().is_empty(), "nothing acknowledged");
+            assert_eq!(up.service("dejavu-mapper"), pid, "the same mapper process");
+            set_file_size_limit(pid, libc::RLIM_INFINITY);
+            blocks.push((pid, second.stats.frames, acked));
+        }
+        if let Some(st) = up.exited() {
+            break st;
+        }
+        if t.elapsed() > Duration::from_secs(400) {
+            up.give_up("write-refused: dejavu up did not finish");
+        }
+    };
+    std::thread::sleep(Duration::from_millis(200));
+    let err = up.stderr();
+    assert!(status.success(), "dejavu up failed: {status}\n{err}");
+    closures.extend(client.closures().unwrap_or_default());
+    assert_eq!(blocks.len(), 2, "ended before 170 acks\n{err}");
+    let refusals: Vec<&str> = err.lines().filter(|l| l.contains("could not be written")).collect();
+    assert_eq!(refusals.len(), 2, "each block's refusal is logged once\n{err}");
+    assert!(refusals[0].contains("it is held, not acknowledged"), "a record first\n{err}");
+    let ends = err.lines().filter(|l| l.contains("writable again")).count();
+    assert_eq!(ends, 2, "and each block's end\n{err}");
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
+    assert_eq!(
+        seqs,
+        (0..FRAMES).collect::<Vec<u64>>(),
+        "mapper blocked twice ({blocks:?}: pid, places, acks): every seq once ({report})\n{err}"
+    );
+    let published: BTreeSet<(u64, u64)> =
+        closures.iter().map(|c| (c.query_seq, c.match_seq)).collect();
+    let linked: BTreeSet<(u64, u64)> = map.links().iter().map(|l| (l.seq, l.to)).collect();
+    assert!(published.len() > 20, "the revisit closes: {} closures", published.len());
+    assert_eq!(published, linked, "each closure published has its link, each link its closure");
+    for line in err.lines().filter(|l| l.contains("written") || l.contains("writable")) {
+        eprintln!("{line}");
+    }
+    drop(client);
 }
 
 /// The test pipeline's config with `from` replaced by `to` (each must occur).

@@ -225,6 +225,9 @@ typedef struct dejavu_map_stats {
     uint32_t dim;
     // Entries of `stages` filled.
     uint32_t stage_count;
+    // 1 while the map file refuses the mapper's writes (the disk full): it holds the frame it
+    // could not store, takes no more descriptors and tries again every second; else 0.
+    uint32_t write_blocked;
     // The model and layer the map's descriptors come from.
     char model[DEJAVU_TEXT_CAPACITY];
     char layer[DEJAVU_TEXT_CAPACITY];

@@ -145,6 +145,9 @@ pub struct DejavuMapStats {
     pub dim: u32,
     /// Entries of `stages` filled.
     pub stage_count: u32,
+    /// 1 while the map file refuses the mapper's writes (the disk full): it holds the frame it
+    /// could not store, takes no more descriptors and tries again every second; else 0.
+    pub write_blocked: u32,
     /// The model and layer the map's descriptors come from.
     pub model: [c_char; DEJAVU_TEXT_CAPACITY],
     pub layer: [c_char; DEJAVU_TEXT_CAPACITY],
@@ -242,6 +245,7 @@ impl DejavuMapStats {
             frames_per_s: s.frames_per_s,
             dim: s.dim,
             stage_count: 0,
+            write_blocked: u32::from(s.write_blocked()),
             model: text(s.model.as_str()),
             layer: text(s.layer.as_str()),
             stages: [empty; DEJAVU_MAX_STAGES],

@@ -166,6 +166,9 @@ class MapStats:
     skipped: int
     #: Frames loop-tested but not stored (not keyframes) by this mapper process.
     not_stored: int
+    #: The map file refuses the mapper's writes (the disk full): it holds the frame it could
+    #: not store, takes no more descriptors and tries again every second.
+    write_blocked: bool
 
     @staticmethod
     def from_wire(s: wire.MapStats) -> MapStats:
@@ -184,6 +187,7 @@ class MapStats:
             gaps=s.gaps,
             skipped=s.skipped,
             not_stored=s.not_stored,
+            write_blocked=bool(s.flags & wire.STATS_WRITE_BLOCKED),
         )
 
 

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 #: Version of the message layouts (``dejavu_protocol::PROTOCOL_VERSION``).
-PROTOCOL_VERSION = 7
+PROTOCOL_VERSION = 8
 #: "No seq" (``dejavu_protocol::NO_SEQ``).
 NO_SEQ = 2**64 - 1
 #: "No session" (``dejavu_protocol::NO_SESSION``): a closure's ``match_session`` with no place.
@@ -28,6 +28,8 @@ ACK_DUPLICATE = 4
 ACK_GAP = 8
 ACK_RESET = 16
 ACK_NOT_STORED = 32
+#: ``MapStats.flags`` bit: the map file refuses the mapper's writes (``dejavu_protocol::STATS_WRITE_BLOCKED``).
+STATS_WRITE_BLOCKED = 1
 #: Maximum number of stage summaries a stats response carries.
 MAX_STAGES = 16
 
@@ -255,7 +257,7 @@ class MapStats(_Wire):
         ("rejected", u64),
         ("received", u64),
         ("dim", u32),
-        ("_pad", u32),
+        ("flags", u32),
         ("first_seq", u64),
         ("last_seq", u64),
         ("frames_per_s", f64),

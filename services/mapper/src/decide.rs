@@ -2,6 +2,7 @@
 //! (a closure or a rejected candidate) with its frame's stage latencies.
 
 use anyhow::{Result, anyhow};
+use dejavu_index::{InsertError, MapFileError};
 use dejavu_protocol::{DescriptorHeader, LoopClosure, Name, now_ns, update_event};
 use dejavu_telemetry::Stage;
 use iceoryx2::prelude::*;
@@ -87,27 +88,68 @@ impl Mapper {
 
     /// Writes the links of the decisions made (accepted closures) to the map file, then
     /// publishes each decision (a closure, or a rejected candidate) with its frame's header
-    /// stamps (`headers`: those of the frames they may be for, with their loop test's time),
-    /// recording each frame's end-to-end latency and its look-ahead wait. A decision with no
-    /// header is a replayed frame's (a restart's replay ended before its look-ahead came): it
-    /// is published only when the frame's descriptor came again, as a duplicate from the
-    /// extractor's history (a frame waiting when the mapper was killed), and not otherwise
-    /// (the mapper stopped or saw the end of the stream after it, and decided it then).
+    /// stamps (`headers`: those of the frames they may be for, with their loop test's time).
+    /// Links the map file refuses are held with the decisions after them ([`crate::held`]):
+    /// those are published once the links are written.
     pub(crate) fn publish(
         &mut self,
         found: &[LoopClosure],
         headers: &[(DescriptorHeader, u64)],
     ) -> Result<()> {
-        let links = self.rule.take_links();
-        let Some(dm) = self.map.as_mut() else { return Ok(()) };
-        // the accepted closures' links go to the map file before the closures are published
-        if let Err(e) = dm.add_links(&links) {
-            let file = self.cfg.mapper.map_file.display();
-            if matches!(e, dejavu_index::InsertError::File(_)) {
-                return Err(anyhow!("map file {file}: writing {} links: {e}", links.len()));
-            }
-            warn!("map file {file}: links not stored: {e}");
+        self.held_links.extend(self.rule.take_links());
+        self.held_decisions.push((found.to_vec(), headers.to_vec()));
+        if self.blocked.is_some() && !self.held_links.is_empty() {
+            return Ok(()); // tried again with the held frame, every held::RETRY
         }
+        self.release_decisions()
+    }
+
+    /// Writes the held links (the accepted closures' links go to the map file before the
+    /// closures are published), then publishes the held decisions, oldest first.
+    pub(crate) fn release_decisions(&mut self) -> Result<()> {
+        let Some(dm) = self.map.as_mut() else { return Ok(()) };
+        match dm.add_links(&self.held_links) {
+            Ok(()) => self.held_links.clear(),
+            Err(InsertError::File(e @ MapFileError::NotWritten { .. })) => {
+                let n = self.held_links.len();
+                let what = format!(
+                    "{n} link{} could not be written: the decisions that made them are held, \
+                     published once they are",
+                    if n == 1 { "" } else { "s" }
+                );
+                self.refused(&what, &e);
+                return Ok(());
+            }
+            Err(e @ InsertError::File(_)) => {
+                let file = self.cfg.mapper.map_file.display();
+                return Err(anyhow!(
+                    "map file {file}: writing {} links: {e}",
+                    self.held_links.len()
+                ));
+            }
+            Err(e) => {
+                let file = self.cfg.mapper.map_file.display();
+                warn!("map file {file}: links not stored: {e}");
+                self.held_links.clear();
+            }
+        }
+        for (found, headers) in std::mem::take(&mut self.held_decisions) {
+            self.publish_now(&found, &headers)?;
+        }
+        Ok(())
+    }
+
+    /// Publishes each decision (its links written), recording each frame's end-to-end latency
+    /// and its look-ahead wait. A decision with no header is a replayed frame's (a restart's
+    /// replay ended before its look-ahead came): it is published only when the frame's
+    /// descriptor came again, as a duplicate from the extractor's history (a frame waiting when
+    /// the mapper was killed), and not otherwise (the mapper stopped or saw the end of the
+    /// stream after it, and decided it then).
+    fn publish_now(
+        &mut self,
+        found: &[LoopClosure],
+        headers: &[(DescriptorHeader, u64)],
+    ) -> Result<()> {
         let base = self.session.as_ref().map_or(0, |s| s.seq_base);
         let mut any_candidate = false;
         for d in found {

@@ -41,20 +41,23 @@
 //! with an error status; the mapper keeps running.
 
 mod decide;
+mod held;
 mod loops;
 mod queries;
 mod startup;
 mod store;
 
-use startup::{check_start, enter_session, open_existing, start_keyframes, start_rule};
+use startup::{
+    catch_file_size_signal, check_start, enter_session, open_existing, start_keyframes, start_rule,
+};
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Result, anyhow};
 use clap::Parser;
 use dejavu_config::Config;
-use dejavu_index::{DurableMap, Session};
+use dejavu_index::{DurableMap, Link, Session};
 use dejavu_protocol::ports::{AckPublisher, ClosurePublisher, IpcNotifier};
 use dejavu_protocol::{ACK_RESET, DescriptorHeader, EXIT_PERMANENT, Ports, update_event};
 use dejavu_sequence::Keyframes;
@@ -151,6 +154,18 @@ struct Mapper {
     /// The last frame (source numbering) decided not to be stored after the map's end: acks'
     /// `last_seq` count it. A restarted mapper forgets it, and ingest sends such frames again.
     decided: Option<u64>,
+    /// The frame whose record the map file refused ([`held`]), written again every
+    /// [`held::RETRY`]; no descriptor is taken meanwhile.
+    held_place: Option<held::Place<'static>>,
+    /// Links the map file refused, written again before the decisions that made them are
+    /// published.
+    held_links: Vec<Link>,
+    /// Decisions waiting for their links to be written, oldest first.
+    held_decisions: Vec<held::Decisions>,
+    /// The end of the stream, held while decisions wait for their links.
+    held_end: Option<DescriptorHeader>,
+    /// Since when writes to the map file are refused (`None`: they are not).
+    blocked: Option<held::Blocked>,
 }
 
 /// A frame stored in the map whose loop test has not run yet.
@@ -166,6 +181,7 @@ struct Pending {
 fn run(config: &Path) -> Result<()> {
     let cfg = Config::load(config).map_err(permanent)?;
     check_start(&cfg)?;
+    catch_file_size_signal()?;
     // Before the search pool starts, so that its threads inherit it.
     let layout = cfg.cpu.resolved(&dejavu_sched::current_affinity()?);
     dejavu_sched::pin_process("cpu.mapper", &layout.mapper)?;
@@ -227,6 +243,11 @@ fn run(config: &Path) -> Result<()> {
         keyframes,
         not_stored: 0,
         decided: None,
+        held_place: None,
+        held_links: Vec::new(),
+        held_decisions: Vec::new(),
+        held_end: None,
+        blocked: None,
         cfg: cfg.clone(),
     };
     let ws = ports.waitset()?;
@@ -264,11 +285,10 @@ fn run(config: &Path) -> Result<()> {
             m.serve_queries(&server)?;
         }
         m.serve_queries(&server)?;
+        // a held write is tried again every held::RETRY, events or not
+        let wait = if m.blocked.is_some() { held::RETRY / 4 } else { Duration::from_secs(1) };
         let r = ws
-            .wait_and_process_once_with_timeout(
-                |_| CallbackProgression::Continue,
-                Duration::from_secs(1),
-            )
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, wait)
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
         let _ = desc_ready.try_wait(|_| {});
         let _ = query_ready.try_wait(|_| {});
@@ -279,9 +299,8 @@ fn run(config: &Path) -> Result<()> {
         }
     }
     m.decide_waiting()?;
-    if let Some(d) = m.map.as_mut() {
-        d.sync().context("final map sync")?;
-    }
+    m.stop_held();
+    m.sync_map("final map sync")?;
     info!(
         records = m.map.as_ref().map_or(0, |d| d.map().len()),
         closures = m.closures,

@@ -3,7 +3,8 @@
 
 use anyhow::{Result, anyhow};
 use dejavu_protocol::{
-    MapStats, Match, Name, QueryKind, ResponseHeader, now_ns, status, update_event,
+    MapStats, Match, Name, QueryKind, ResponseHeader, STATS_WRITE_BLOCKED, now_ns, status,
+    update_event,
 };
 use dejavu_telemetry::Stage;
 use tracing::warn;
@@ -55,7 +56,7 @@ impl Mapper {
             gaps: self.gaps,
             skipped: self.skipped,
             not_stored: self.not_stored,
-            ..Default::default()
+            flags: if self.blocked.is_some() { STATS_WRITE_BLOCKED } else { 0 },
         };
         if !stages {
             return (s, Vec::new());

@@ -11,6 +11,16 @@ use tracing::{info, warn};
 
 use crate::{loops, permanent};
 
+/// A write past the process's file-size limit (`RLIMIT_FSIZE`) raises SIGXFSZ, whose default
+/// action ends the process: caught instead, the write fails (`EFBIG`) like one to a full disk,
+/// and the mapper holds what it could not write ([`crate::held`]).
+pub(crate) fn catch_file_size_signal() -> Result<()> {
+    let seen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGXFSZ, seen)
+        .map(drop)
+        .map_err(|e| anyhow!("catching SIGXFSZ: {e}"))
+}
+
 /// Refuses, before any descriptor, what can never work: more search threads than CPUs, a map
 /// folder that is missing, not a folder or not writable, a map file that cannot be written.
 pub(crate) fn check_start(cfg: &Config) -> Result<()> {

@@ -1,8 +1,10 @@
 //! Storing: each arrived descriptor validated, appended to the map file (or, not a keyframe,
 //! only loop-tested), and acknowledged; gaps refused so that ingest rewinds.
 
+use std::borrow::Cow;
+
 use anyhow::{Context, Result, anyhow};
-use dejavu_index::{DurableMap, FlushPolicy, MapSpec, UNNAMED_SESSION};
+use dejavu_index::{DurableMap, FlushPolicy, InsertError, MapFileError, MapSpec, UNNAMED_SESSION};
 use dejavu_protocol::{
     ACK_DUPLICATE, ACK_DURABLE, ACK_GAP, ACK_NOT_STORED, DescriptorHeader, FLAG_END_OF_STREAM,
     MapAck, NO_SEQ, PROTOCOL_VERSION, now_ns, update_event,
@@ -11,6 +13,7 @@ use dejavu_sequence::KeyframeRule;
 use dejavu_telemetry::Stage;
 use tracing::{debug, info, info_span, warn};
 
+use crate::held::{Blocked, Place};
 use crate::startup::{
     enter_session, index_options, log_index, new_format, session_last, start_keyframes,
 };
@@ -84,8 +87,9 @@ impl Mapper {
         &mut self,
         sub: &dejavu_protocol::ports::DescriptorSubscriber,
     ) -> Result<()> {
-        let mut any = false;
-        while self.pending.len() < self.cfg.mapper.max_backlog
+        let mut any = self.retry_held()?;
+        while self.blocked.is_none()
+            && self.pending.len() < self.cfg.mapper.max_backlog
             && let Some(sample) =
                 sub.receive().map_err(|e| anyhow!("descriptors receive: {e:?}"))?
         {
@@ -129,16 +133,7 @@ impl Mapper {
             let all = std::mem::take(&mut self.pending);
             self.test_loops(all)?;
             self.decide_waiting()?;
-            if let Some(d) = self.map.as_mut() {
-                d.sync().context("map sync at end of stream")?;
-            }
-            info!(
-                seq = h.seq,
-                records = self.map.as_ref().map_or(0, |d| d.map().len()),
-                "end of stream"
-            );
-            self.ack(h, FLAG_END_OF_STREAM | ACK_DURABLE)?;
-            return Ok(true);
+            return self.end_stream(h);
         }
         if h.layer.as_str() != self.cfg.mapper.layer {
             debug!(layer = %h.layer, "not the mapped layer; ignored");
@@ -237,7 +232,6 @@ impl Mapper {
         if !self.follows_the_map(h) {
             return self.refuse_gap(h);
         }
-        let Some(dm) = self.map.as_mut() else { return Ok(false) };
         // seqs between this frame and the one before it (or the session's end) the source skipped
         let end = last.and_then(|l| l.checked_sub(base)).max(self.decided);
         let after = [h.prev_seq, end.unwrap_or(NO_SEQ)].into_iter().filter(|&s| s != NO_SEQ).max();
@@ -258,23 +252,132 @@ impl Mapper {
             self.pending.push(Pending { h: *h, recv, seq, unstored: Some(payload.to_vec()) });
             return Ok(true);
         }
+        let payload = Cow::Borrowed(payload);
+        let place = Place { h: *h, payload, recv, seq, source_skipped, durable };
+        self.write_place(place)
+    }
+
+    /// Stores a keyframe and acks it; one the map file refuses ([`MapFileError::NotWritten`])
+    /// is held ([`crate::held`]). Returns whether an ack was sent.
+    fn write_place(&mut self, place: Place<'_>) -> Result<bool> {
+        let Some(dm) = self.map.as_mut() else { return Ok(false) };
+        let Place { h, seq, .. } = place;
         let t0 = now_ns();
-        if let Err(e) = dm.insert(seq, h.stamp_ns, payload) {
-            self.rejected += 1;
-            warn!("descriptor seq {} not stored: {e}", h.seq);
-            if matches!(e, dejavu_index::InsertError::File(_)) {
+        match dm.insert(seq, h.stamp_ns, &place.payload) {
+            Ok(()) => {}
+            Err(InsertError::File(e @ MapFileError::NotWritten { .. })) => {
+                let what = format!(
+                    "frame {} (seq {seq}) could not be written: it is held, not acknowledged",
+                    h.seq
+                );
+                self.refused(&what, &e);
+                self.held_place = Some(place.into_owned());
+                return Ok(false);
+            }
+            Err(e @ InsertError::File(_)) => {
                 return Err(anyhow!("map file {}: {e}", self.cfg.mapper.map_file.display()));
             }
-            return Ok(false);
+            Err(e) => {
+                self.rejected += 1;
+                warn!("descriptor seq {} not stored: {e}", h.seq);
+                return Ok(false);
+            }
         }
         self.inserted_ns.push(now_ns().saturating_sub(t0));
         // the place as the map holds it (its codes), as a restart reads it back
         if let Some(r) = dm.map().get(seq) {
             self.keyframes.stored(r.descriptor);
         }
-        self.skipped += source_skipped;
-        self.ack(h, durable)?;
-        self.pending.push(Pending { h: *h, recv, seq, unstored: None });
+        self.skipped += place.source_skipped;
+        self.ack(&h, place.durable)?;
+        self.pending.push(Pending { h, recv: place.recv, seq, unstored: None });
         Ok(true)
+    }
+
+    /// Acknowledges the end of the stream, every frame before it decided and published and the
+    /// map synced; held while decisions wait for their links ([`crate::held`]), so that the
+    /// run does not end before they are published.
+    fn end_stream(&mut self, h: &DescriptorHeader) -> Result<bool> {
+        if self.blocked.is_some() {
+            self.held_end = Some(*h);
+            return Ok(false);
+        }
+        self.sync_map("map sync at end of stream")?;
+        info!(
+            seq = h.seq,
+            records = self.map.as_ref().map_or(0, |d| d.map().len()),
+            "end of stream"
+        );
+        self.ack(h, FLAG_END_OF_STREAM | ACK_DURABLE)?;
+        Ok(true)
+    }
+
+    /// A write the map file refused: the block starts, or goes on.
+    pub(crate) fn refused(&mut self, what: &str, e: &MapFileError) {
+        match self.blocked.as_mut() {
+            Some(b) => b.refused_again(what, e),
+            None => self.blocked = Some(Blocked::new(what, e)),
+        }
+    }
+
+    /// Tries what is held again when it is due: the links (and then the decisions that wait
+    /// for them), then the frame. Returns whether an ack was sent.
+    fn retry_held(&mut self) -> Result<bool> {
+        if !self.blocked.as_ref().is_some_and(Blocked::due) {
+            return Ok(false);
+        }
+        self.release_decisions()?;
+        let mut acked = false;
+        if self.held_links.is_empty()
+            && let Some(place) = self.held_place.take()
+        {
+            acked = self.write_place(place)?;
+        }
+        if self.held_place.is_none()
+            && self.held_links.is_empty()
+            && let Some(b) = self.blocked.take()
+        {
+            b.ended(&self.cfg.mapper.map_file.display().to_string());
+            if let Some(end) = self.held_end.take() {
+                acked |= self.end_stream(&end)?;
+            }
+        }
+        Ok(acked)
+    }
+
+    /// The mapper stops: what is held is tried once more; what is still refused is reported
+    /// (the held frame was never acknowledged: ingest sends it again to the next mapper).
+    pub(crate) fn stop_held(&mut self) {
+        if self.blocked.is_none() {
+            return;
+        }
+        if let Some(b) = self.blocked.as_mut() {
+            b.make_due();
+        }
+        if let Err(e) = self.retry_held() {
+            warn!("writing what was held at stop: {e}");
+        }
+        if self.blocked.is_some() {
+            let decisions: usize = self.held_decisions.iter().map(|(d, _)| d.len()).sum();
+            warn!(
+                frame_held = self.held_place.is_some(),
+                links = self.held_links.len(),
+                decisions,
+                "stopping with writes to the map file still refused: the held frame is sent \
+                 again to the next mapper; the held decisions are not published"
+            );
+        }
+    }
+
+    /// Forces the map's records to stable storage; the approximate index is saved too, and a
+    /// failure to save it is a warning (the index file is rebuilt from the map file when it is
+    /// missing or stale, docs/MAPFILE.md).
+    pub(crate) fn sync_map(&mut self, what: &'static str) -> Result<()> {
+        let Some(d) = self.map.as_mut() else { return Ok(()) };
+        d.sync_records().context(what)?;
+        if let Err(e) = d.save_index() {
+            warn!("{what}: the approximate index not saved (rebuilt at the next start): {e}");
+        }
+        Ok(())
     }
 }

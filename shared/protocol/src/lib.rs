@@ -46,7 +46,9 @@ pub use ports::{Ipc, Ports, PortsError};
 /// 5: `LoopClosure::query_session` and `match_session` (map sessions) in place of its pads.
 /// 6: `ACK_NOT_STORED` (a frame loop-tested but not stored: not a keyframe), `MapAck::last_seq`
 /// counts such frames, `MapStats::not_stored`.
-pub const PROTOCOL_VERSION: u32 = 7;
+/// 7: the `lookahead` stage (the sequence matcher's decision latency) in the stage summaries.
+/// 8: `MapStats::flags` (a pad before) with [`STATS_WRITE_BLOCKED`].
+pub const PROTOCOL_VERSION: u32 = 8;
 
 /// The exit status of a service that stopped on an error no restart can fix (a missing source,
 /// a layer the model lacks, an unwritable map folder): `dejavu up` does not restart it, stops the

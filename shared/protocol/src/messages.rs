@@ -906,6 +906,12 @@ impl From<StageStat> for dejavu_telemetry::StageSummary {
     }
 }
 
+/// [`MapStats::flags`]: the map file refuses the mapper's writes (the disk full, the file-size
+/// limit, an I/O error). The mapper holds the frame it could not store (not acknowledged) and
+/// the decisions whose links it could not write, takes no more descriptors, and tries again
+/// every second; the map's places are all still there and queries are answered.
+pub const STATS_WRITE_BLOCKED: u32 = 1;
+
 /// Map statistics, filled in every response.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
@@ -921,8 +927,8 @@ pub struct MapStats {
     pub received: u64,
     /// Descriptor length of the map's records.
     pub dim: u32,
-    /// Zero (alignment).
-    pub _pad: u32,
+    /// [`STATS_WRITE_BLOCKED`] while the map file refuses the mapper's writes, else 0.
+    pub flags: u32,
     /// The smallest seq in the map (0 when it is empty).
     pub first_seq: u64,
     /// The highest seq in the map (0 when it is empty).
@@ -944,6 +950,13 @@ pub struct MapStats {
     /// Frames received, loop-tested and not stored because they differed too little from the
     /// last stored place (not keyframes, [`ACK_NOT_STORED`]), by this mapper process.
     pub not_stored: u64,
+}
+
+impl MapStats {
+    /// Whether the map file refuses the mapper's writes ([`STATS_WRITE_BLOCKED`]).
+    pub fn write_blocked(&self) -> bool {
+        self.flags & STATS_WRITE_BLOCKED != 0
+    }
 }
 
 #[repr(C)]

@@ -154,7 +154,7 @@ fn layouts() -> Vec<TypeLayout> {
             rejected,
             received,
             dim,
-            _pad,
+            flags,
             first_seq,
             last_seq,
             frames_per_s,

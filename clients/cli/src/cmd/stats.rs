@@ -37,6 +37,11 @@ pub fn run(a: Args) -> Result<()> {
         s.closures,
         s.frames_per_s
     );
+    if s.write_blocked() {
+        println!(
+            "writes to the map file are refused (the disk full?): the mapper holds the frame it could not store, takes no more descriptors and tries again every second"
+        );
+    }
     println!("\n{}", dejavu_telemetry::render_table(&r.stages));
     Ok(())
 }

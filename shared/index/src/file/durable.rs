@@ -309,8 +309,13 @@ impl DurableMap {
     }
     /// Forces every inserted record to stable storage (and saves the approximate index).
     pub fn sync(&mut self) -> Result<(), MapFileError> {
-        self.file.sync()?;
+        self.sync_records()?;
         self.save_index()
+    }
+    /// Forces every inserted record to stable storage, the approximate index left as it is
+    /// (a service that must go on when the index file cannot be written saves it apart).
+    pub fn sync_records(&mut self) -> Result<(), MapFileError> {
+        self.file.sync()
     }
 }
 

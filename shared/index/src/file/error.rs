@@ -119,6 +119,18 @@ pub enum MapFileError {
         /// The map file.
         path: PathBuf,
     },
+    /// A write failed and was undone: the file still ends at its last whole entry, holding
+    /// nothing of the entry, so the same entry may be written again (the disk full, the
+    /// process's file-size limit, an I/O error).
+    #[error("map file {path}: {op}: {source} (nothing written: the file ends at its last entry)")]
+    NotWritten {
+        /// The map file.
+        path: PathBuf,
+        /// What was being written.
+        op: &'static str,
+        /// What the OS reported.
+        source: io::Error,
+    },
     /// A previous write failed and the file could not be restored to its last record boundary.
     #[error(
         "map file {path}: unusable after a failed write that could not be undone ({reason}); reopen it to recover"

@@ -780,8 +780,9 @@ impl MapFile {
                     "write failed ({e}) and truncating back to {} failed ({u})",
                     self.end
                 ));
+                return Err(MapFileError::Io { path: self.path.clone(), op, source: e });
             }
-            return Err(MapFileError::Io { path: self.path.clone(), op, source: e });
+            return Err(MapFileError::NotWritten { path: self.path.clone(), op, source: e });
         }
         self.end += bytes.len() as u64;
         Ok(())
