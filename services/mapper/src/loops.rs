@@ -367,6 +367,8 @@ impl SequenceState {
         if self.sparse_from.is_some_and(|from| map.len() >= from) {
             self.go_sparse(map, exclude_window, &mut out)?;
         }
+        // no line runs from one map session's places into the next's
+        self.matcher.set_segments(map.session_starts());
         let mut asked = Vec::with_capacity(frames.len());
         for f in frames {
             let d = match f.unstored {
@@ -869,6 +871,9 @@ mod tests {
         let seqs: Vec<u64> = (0..120).collect();
         let mut rule = Rule::new(&cfg("sequence"), 256).expect("rule");
         let got: Vec<LoopClosure> = rule.decide(&map, &stored(&seqs), w).expect("decide");
+        // no line runs from a's places into b's
+        let Rule::Sequence(st) = &rule else { panic!("the sequence rule") };
+        assert_eq!(st.matcher.segments(), &[60]);
         assert!(got[..60].iter().all(|c| c.status == decision::INSIDE_EXCLUSION_WINDOW));
         let closed: Vec<&LoopClosure> = got[60..].iter().filter(|c| c.is_accepted()).collect();
         assert!(closed.len() >= 30, "b closes on a: {} of 60", closed.len());

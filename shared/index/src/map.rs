@@ -502,6 +502,13 @@ impl Map {
         Some(start..self.session_starts.get(i + 1).copied().unwrap_or(self.len()))
     }
 
+    /// The row of each map session's first record, by session id (a session with no record
+    /// yet starts at the map's end): where the map's traversals meet, places consecutive in the
+    /// map that need not be near each other in the world.
+    pub fn session_starts(&self) -> &[usize] {
+        &self.session_starts
+    }
+
     /// Appends a record; fails (leaving the map unchanged) on a wrong dim, a NaN or infinite
     /// value (or, at f16, one beyond its range), a seq already present, or a seq not greater than
     /// the last one. At f16 the values are rounded to f16 before they are stored. With an

@@ -47,6 +47,23 @@ impl EitherMatcher {
         }
     }
 
+    /// The places fall apart into segments beginning at `starts` (the map's sessions): no line
+    /// runs from one into the next ([`SequenceMatcher::set_segments`]).
+    pub fn set_segments(&mut self, starts: &[usize]) {
+        match self {
+            Self::Dense(m) => m.set_segments(starts),
+            Self::Sparse(m) => m.set_segments(starts),
+        }
+    }
+
+    /// The segments' starts, ascending.
+    pub fn segments(&self) -> &[usize] {
+        match self {
+            Self::Dense(m) => m.segments(),
+            Self::Sparse(m) => m.segments(),
+        }
+    }
+
     /// A frame's decision from its whole distance row, taken in (`commit`) or only looked at
     /// (the state unchanged): the dense matcher's input as it is; the sparse matcher takes the
     /// row's [`SPARSE_CANDIDATES`] nearest places (ties by lower index) as an index would

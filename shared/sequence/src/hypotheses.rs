@@ -6,6 +6,8 @@
 //! the lines worth keeping are kept (the best [`HYPOTHESES`] with a history better than
 //! neutral), which is what bounds the work by the candidates and not by the map.
 
+use crate::segments::Segments;
+
 /// Lines kept from one frame to the next: the best this many by score. With the index's 32
 /// candidates of a frame and 17 velocities a frame spawns at most 544 lines, so a fresh line
 /// has about four frames' worth of room before it must beat the lines already held: a true
@@ -45,16 +47,17 @@ impl Hypotheses {
         self.all.clear();
     }
 
-    /// Moves every line one frame on by its velocity, drops those that leave the `n` places,
-    /// and keeps one line per place and velocity (the best: the dense matcher has one).
-    /// Leaves the lines sorted by (place, velocity).
-    pub(crate) fn advance(&mut self, velocities: &[f64], n: usize) {
-        for h in &mut self.all {
+    /// Moves every line one frame on by its velocity, drops those that leave the `n` places or
+    /// their segment (`segments`: the map's sessions), and keeps one line per place and velocity
+    /// (the best: the dense matcher has one). Leaves the lines sorted by (place, velocity).
+    pub(crate) fn advance(&mut self, velocities: &[f64], n: usize, segments: &Segments) {
+        self.all.retain_mut(|h| {
+            let from = h.place;
             h.pos += velocities[usize::from(h.line)];
             // pos >= 0: rounded half up, as `f64::round` (a libm call on baseline x86-64)
             h.place = (h.pos + 0.5) as usize;
-        }
-        self.all.retain(|h| h.place < n);
+            h.place < n && segments.same(from, h.place)
+        });
         self.all.sort_unstable_by(|a, b| {
             (a.place, a.line).cmp(&(b.place, b.line)).then(a.score.total_cmp(&b.score))
         });

@@ -42,6 +42,7 @@ mod matcher;
 mod params;
 mod pool;
 pub mod reference;
+mod segments;
 mod sparse;
 mod stationary;
 mod windows;

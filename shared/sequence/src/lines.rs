@@ -186,77 +186,118 @@ impl Line {
     /// that the frames counted lie on a line of the velocity itself; always the same neighbour
     /// would count a line of the rounded velocity (a revisit at half speed, on a line of 0.5,
     /// restarting its count wherever a line of slope 1 restarts). A place with no source at t − 1
-    /// (a new place, or one less than v from the start) begins neutral. Each place's new line is
-    /// offered to `best` in the same pass. The new lines are written beside the state, which
-    /// [`Line::commit`] then replaces.
+    /// (a new place, one less than v from the start, or one less than v past a segment's first
+    /// place in `seams`: no line crosses into another segment) begins neutral. Each place's new
+    /// line is offered to `best` in the same pass. The new lines are written beside the state,
+    /// which [`Line::commit`] then replaces.
     #[inline(always)]
-    pub(crate) fn advance(&mut self, z: &[f32], decay: f32, short: f32, best: &mut Best<'_>) {
+    pub(crate) fn advance(
+        &mut self,
+        z: &[f32],
+        decay: f32,
+        short: f32,
+        seams: &[usize],
+        best: &mut Best<'_>,
+    ) {
         let n = z.len();
         let prev = self.score.len().min(n);
         let (whole, frac) = (self.whole, self.frac);
-        // Places whose source (both neighbours for a fractional velocity) held frame t − 1.
-        let a = if frac > 0.0 { whole + 1 } else { whole };
+        // Places whose source (both neighbours for a fractional velocity) held frame t − 1: from
+        // `reach` past the start (and past each seam) up to `b`.
+        let reach = if frac > 0.0 { whole + 1 } else { whole };
         let b = n.min(prev + whole);
         self.next_score.resize(n, 0.0);
         self.next_recent.resize(n, 0.0);
         self.next_length.resize(n, 0);
         let (keep, fresh) = (1.0 - decay, 1.0 - short);
-        let v = self.velocity as f32;
-        for j in (0..a.min(n)).chain(b.max(a).min(n)..n) {
-            let (s, r) = (keep * z[j], fresh * z[j]);
-            self.next_score[j] = s;
-            self.next_recent[j] = r;
-            self.next_length[j] = 1;
-            best.keep(j, v, s, r, 1);
+        for j in (0..reach.min(n)).chain(b.max(reach).min(n)..n) {
+            self.begin(j, z, keep, fresh, best);
         }
-        if a < b {
-            let len = b - a;
-            let (hi, lo) = (a - whole, a - whole - usize::from(frac > 0.0));
-            let (s_hi, s_lo) = (&self.score[hi..hi + len], &self.score[lo..lo + len]);
-            let (r_hi, r_lo) = (&self.recent[hi..hi + len], &self.recent[lo..lo + len]);
-            let fr = self.velocity.fract();
-            let t = self.frames as f64;
-            let back = ((t + 1.0) * fr).floor() > (t * fr).floor();
-            let src = if back { lo } else { hi };
-            let l_src = &self.length[src..src + len];
-            let zs = &z[a..b];
-            let out_s = &mut self.next_score[a..b];
-            let out_r = &mut self.next_recent[a..b];
-            let out_l = &mut self.next_length[a..b];
-            let bs = &mut best.score[a..b];
-            let bv = &mut best.velocity[a..b];
-            let bl = &mut best.length[a..b];
-            let br = &mut best.recent[a..b];
-            let k = Kernel { frac, w_hi: 1.0 - frac, decay, keep, short, fresh };
-            // Fixed-width chunks of plain arrays, which LLVM vectorises (the same loop over 13
-            // slices of one unknown length it leaves scalar), then the remainder one by one.
-            let chunked = len / W * W;
-            for c in (0..chunked).step_by(W) {
-                let ch = c..c + W;
-                chunk(
-                    &k,
-                    v,
-                    [
-                        &s_lo[ch.clone()],
-                        &s_hi[ch.clone()],
-                        &r_lo[ch.clone()],
-                        &r_hi[ch.clone()],
-                        &zs[ch.clone()],
-                    ],
-                    &l_src[ch.clone()],
-                    [&mut out_s[ch.clone()], &mut out_r[ch.clone()]],
-                    &mut out_l[ch.clone()],
-                    [&mut bs[ch.clone()], &mut bv[ch.clone()], &mut br[ch.clone()]],
-                    &mut bl[ch],
-                );
+        // Carried places: [reach, b) less [s, s + reach) for each seam s, which begin afresh.
+        let mut from = reach;
+        for &s in seams.iter().filter(|&&s| s < b).chain(std::iter::once(&b)) {
+            if from < s {
+                self.carry(from, s, z, decay, short, best);
             }
-            for i in chunked..len {
-                let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
-                out_s[i] = s;
-                out_r[i] = r;
-                out_l[i] = l as u16;
-                best.keep(a + i, v, s, r, l);
+            let fresh_end = (s + reach).min(b);
+            for j in s.max(from)..fresh_end {
+                self.begin(j, z, keep, fresh, best);
             }
+            from = from.max(fresh_end);
+        }
+    }
+
+    /// A line begun at place `j` this frame, neutral before it.
+    #[inline(always)]
+    fn begin(&mut self, j: usize, z: &[f32], keep: f32, fresh: f32, best: &mut Best<'_>) {
+        let (s, r) = (keep * z[j], fresh * z[j]);
+        self.next_score[j] = s;
+        self.next_recent[j] = r;
+        self.next_length[j] = 1;
+        best.keep(j, self.velocity as f32, s, r, 1);
+    }
+
+    /// The carried lines of places `a..b` (each place's source, both neighbours, held frame
+    /// t − 1 in the same segment), in vectorised chunks.
+    #[inline(always)]
+    fn carry(
+        &mut self,
+        a: usize,
+        b: usize,
+        z: &[f32],
+        decay: f32,
+        short: f32,
+        best: &mut Best<'_>,
+    ) {
+        let (whole, frac) = (self.whole, self.frac);
+        let (keep, fresh) = (1.0 - decay, 1.0 - short);
+        let v = self.velocity as f32;
+        let len = b - a;
+        let (hi, lo) = (a - whole, a - whole - usize::from(frac > 0.0));
+        let (s_hi, s_lo) = (&self.score[hi..hi + len], &self.score[lo..lo + len]);
+        let (r_hi, r_lo) = (&self.recent[hi..hi + len], &self.recent[lo..lo + len]);
+        let fr = self.velocity.fract();
+        let t = self.frames as f64;
+        let back = ((t + 1.0) * fr).floor() > (t * fr).floor();
+        let src = if back { lo } else { hi };
+        let l_src = &self.length[src..src + len];
+        let zs = &z[a..b];
+        let out_s = &mut self.next_score[a..b];
+        let out_r = &mut self.next_recent[a..b];
+        let out_l = &mut self.next_length[a..b];
+        let bs = &mut best.score[a..b];
+        let bv = &mut best.velocity[a..b];
+        let bl = &mut best.length[a..b];
+        let br = &mut best.recent[a..b];
+        let k = Kernel { frac, w_hi: 1.0 - frac, decay, keep, short, fresh };
+        // Fixed-width chunks of plain arrays, which LLVM vectorises (the same loop over 13
+        // slices of one unknown length it leaves scalar), then the remainder one by one.
+        let chunked = len / W * W;
+        for c in (0..chunked).step_by(W) {
+            let ch = c..c + W;
+            chunk(
+                &k,
+                v,
+                [
+                    &s_lo[ch.clone()],
+                    &s_hi[ch.clone()],
+                    &r_lo[ch.clone()],
+                    &r_hi[ch.clone()],
+                    &zs[ch.clone()],
+                ],
+                &l_src[ch.clone()],
+                [&mut out_s[ch.clone()], &mut out_r[ch.clone()]],
+                &mut out_l[ch.clone()],
+                [&mut bs[ch.clone()], &mut bv[ch.clone()], &mut br[ch.clone()]],
+                &mut bl[ch],
+            );
+        }
+        for i in chunked..len {
+            let (s, r, l) = k.step(s_lo[i], s_hi[i], r_lo[i], r_hi[i], l_src[i], zs[i]);
+            out_s[i] = s;
+            out_r[i] = r;
+            out_l[i] = l as u16;
+            best.keep(a + i, v, s, r, l);
         }
     }
 

@@ -6,6 +6,7 @@ use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::lines::{Best, Line};
 use crate::params::{ParamError, Params};
 use crate::pool::Pool;
+use crate::segments::Segments;
 use crate::stationary::{Stationary, Verdict};
 
 /// Errors of [`SequenceMatcher::push`]. Each names the frame and the offending value.
@@ -66,6 +67,9 @@ pub struct SequenceMatcher {
     last: Option<Decision>,
     /// The places known to be one (accepted closures between places): kept across `reset`.
     aliases: Aliases,
+    /// Where the rows' places fall apart into segments (the map's sessions): no line crosses
+    /// from one into the next. Kept across `reset`.
+    segments: Segments,
 }
 
 impl SequenceMatcher {
@@ -89,6 +93,7 @@ impl SequenceMatcher {
             stationary: Stationary::default(),
             last: None,
             aliases: Aliases::default(),
+            segments: Segments::default(),
         })
     }
 
@@ -128,6 +133,22 @@ impl SequenceMatcher {
     /// well as the best. A two-run matcher (a fixed reference) has nothing to link.
     pub fn link(&mut self, a: usize, b: usize) {
         self.aliases.link(a, b);
+    }
+
+    /// Tells the matcher that the rows' places fall apart into segments beginning at `starts`
+    /// (the first place of each of the map's sessions after the first; any order, 0 ignored):
+    /// consecutive places of one segment are consecutive frames of one traversal, and the
+    /// last place of a segment need not be near the next one's first in the world, so from the
+    /// next frame on no line runs from one segment into the next (a line reaching a segment's
+    /// first places begins there, neutral). Kept across [`SequenceMatcher::reset`] (it is about
+    /// the places); the map's places being appended in order, a new session adds its start.
+    pub fn set_segments(&mut self, starts: &[usize]) {
+        self.segments = Segments::new(starts);
+    }
+
+    /// The segments' starts ([`SequenceMatcher::set_segments`]), ascending.
+    pub fn segments(&self) -> &[usize] {
+        self.segments.starts()
     }
 
     /// The sequence scores after the last frame, one per place (lower is better).
@@ -199,12 +220,12 @@ impl SequenceMatcher {
         rows.reset(distances.len());
         let mut best = rows.best();
         // The line updates are plain loops: compiled for the widest vectors this CPU has.
-        let (lines, z) = (&mut self.lines, &self.z);
+        let (lines, z, seams) = (&mut self.lines, &self.z, self.segments.starts());
         dejavu_simd::simd(
             #[inline(always)]
             || {
                 for line in lines.iter_mut() {
-                    line.advance(z, decay, short, &mut best);
+                    line.advance(z, decay, short, seams, &mut best);
                 }
             },
         );

@@ -8,11 +8,23 @@ use crate::calibrate::{Decision, NullState, PathRow, decide};
 use crate::matcher::normalise;
 use crate::params::Params;
 use crate::pool::Pool;
+use crate::segments::Segments;
 
 /// The decisions of `rows` (one distance row per frame), each frame's line scores computed
 /// from scratch (the normalisation and the decision, which are not sums along lines, are the
 /// matcher's own). Panics on a fractional velocity.
 pub fn decisions(params: &Params, rows: &[Vec<f32>]) -> Vec<Decision> {
+    decisions_in_segments(params, rows, &[])
+}
+
+/// [`decisions`] with the places in segments beginning at `starts`
+/// (`SequenceMatcher::set_segments`): a line's places all lie in the segment of its end.
+pub fn decisions_in_segments(
+    params: &Params,
+    rows: &[Vec<f32>],
+    starts: &[usize],
+) -> Vec<Decision> {
+    let segments = Segments::new(starts);
     let velocities: Vec<usize> = params
         .velocities()
         .into_iter()
@@ -44,7 +56,8 @@ pub fn decisions(params: &Params, rows: &[Vec<f32>]) -> Vec<Decision> {
                     // The line's places back from (t, j), while they exist.
                     let mut places = Vec::new();
                     for k in 0..=t {
-                        match j.checked_sub(v * k).filter(|&p| p < z[t - k].len()) {
+                        let back = j.checked_sub(v * k);
+                        match back.filter(|&p| p < z[t - k].len() && segments.same(p, j)) {
                             Some(p) => places.push(p),
                             None => break,
                         }

@@ -10,6 +10,7 @@ use crate::hypotheses::{HYPOTHESES, Hypotheses};
 use crate::matcher::SeqError;
 use crate::params::Params;
 use crate::pool::Pool;
+use crate::segments::Segments;
 use crate::stationary::Stationary;
 use crate::windows::{WINDOW, WINDOWS, Windows};
 
@@ -103,6 +104,7 @@ pub struct SparseMatcher {
     excluded: Vec<(usize, usize)>,
     roots: Vec<u32>,
     tail: Vec<f64>,
+    segments: Segments,
 }
 
 /// The distance callback, checked and counted.
@@ -162,6 +164,7 @@ impl SparseMatcher {
             excluded: Vec::new(),
             roots: Vec::new(),
             tail: Vec::new(),
+            segments: Segments::default(),
         })
     }
 
@@ -213,6 +216,18 @@ impl SparseMatcher {
     /// between two of the map's places), as [`crate::SequenceMatcher::link`].
     pub fn link(&mut self, a: usize, b: usize) {
         self.aliases.link(a, b);
+    }
+
+    /// The places fall apart into segments beginning at `starts` (the map's sessions), as
+    /// [`crate::SequenceMatcher::set_segments`]: no line hypothesis, and no line of the
+    /// windows, runs from one segment into the next.
+    pub fn set_segments(&mut self, starts: &[usize]) {
+        self.segments = Segments::new(starts);
+    }
+
+    /// The segments' starts, ascending.
+    pub fn segments(&self) -> &[usize] {
+        self.segments.starts()
     }
 
     /// Forgets every frame (a new traversal against the same places); the places' links stay.
@@ -318,9 +333,9 @@ impl SparseMatcher {
         let decay = self.params.decay() as f32;
         let short = self.params.support_decay() as f32;
         for w in &mut self.windows.all {
-            w.advance(&self.velocities, z, decay, short, &self.correction);
+            w.advance(&self.velocities, z, decay, short, &self.correction, &self.segments);
         }
-        self.hypotheses.advance(&self.velocities, n);
+        self.hypotheses.advance(&self.velocities, n, &self.segments);
         self.hypotheses.score(candidates, |j| scorer.get(j))?;
         self.hypotheses.update(self.velocities.len(), z, decay, short);
         let decision = self.decide(frame, n);

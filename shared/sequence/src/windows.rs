@@ -9,6 +9,7 @@
 //! compares it with every place, and with lines of the same kind as the best.
 
 use crate::params::Params;
+use crate::segments::Segments;
 
 /// Windows of the sample.
 pub(crate) const WINDOWS: usize = 4;
@@ -130,6 +131,7 @@ impl Window {
         decay: f32,
         short: f32,
         correction: &[f32],
+        segments: &Segments,
     ) {
         let len = self.distance.len();
         self.z.clear();
@@ -152,7 +154,9 @@ impl Window {
                 let pos = s.pos + vf;
                 // pos >= 0: rounded half up, as `f32::round` (a libm call on baseline x86-64)
                 let o = (pos + 0.5) as usize;
+                let from = self.start + (s.pos + 0.5) as usize;
                 if let Some(t) = new.get_mut(o).filter(|_| o < len)
+                    && segments.same(from, self.start + o)
                     && (t.length == 0 || s.score < t.score)
                 {
                     *t = Slot { pos, ..*s };

@@ -73,6 +73,48 @@ fn equals_the_brute_force_reference_on_a_growing_single_run() {
     }
 }
 
+#[test]
+fn equals_the_brute_force_reference_with_segments() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    for (trial, starts) in
+        [vec![1], vec![5, 11, 12], vec![3, 9, 17, 23], vec![30]].iter().enumerate()
+    {
+        let params = Params { length: 3 + trial, ..small_params() };
+        for rows in [random_rows(&mut rng, 9, |_| 24), random_rows(&mut rng, 7, |t| 10 + 3 * t)] {
+            let mut m = SequenceMatcher::new(params).expect("params");
+            m.set_segments(starts);
+            let fast: Vec<_> = rows.iter().map(|r| m.push(r).expect("row")).collect();
+            assert_same(&fast, &reference::decisions_in_segments(&params, &rows, starts));
+        }
+    }
+}
+
+/// A traversal that runs on from the last places of one segment (a map session) into the
+/// first of the next, as if the second session had begun where the first ended: with the
+/// segments given, the line there begins at the second segment's first place (no line crosses
+/// from one session into the next); without, it runs on from the first segment.
+#[test]
+fn no_line_crosses_from_one_segment_into_the_next() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let truth = |t: usize| Some(20 + t);
+    let rows = traversal(&mut rng, 200, 80, truth);
+    let at_45 = |starts: &[usize]| {
+        let mut m =
+            SequenceMatcher::new(Params { lookahead: 0, ..Params::default() }).expect("params");
+        m.set_segments(starts);
+        assert_eq!(
+            m.segments(),
+            &starts.iter().copied().filter(|&s| s > 0).collect::<Vec<_>>()[..]
+        );
+        let d: Vec<_> = rows.iter().map(|r| m.push(r).expect("row")).collect();
+        d[45].best.expect("a best place")
+    };
+    let (cut, whole) = (at_45(&[60, 0]), at_45(&[]));
+    assert!(cut.index.abs_diff(65) <= 1 && whole.index.abs_diff(65) <= 1, "both on the traversal");
+    assert!(cut.length <= 7, "a line begun at place 60 (frame 39 on): {} frames", cut.length);
+    assert!(whole.length >= 40, "the line from the first segment: {} frames", whole.length);
+}
+
 fn correct_accepted(
     decisions: &[dejavu_sequence::Decision],
     truth: impl Fn(usize) -> Option<usize>,

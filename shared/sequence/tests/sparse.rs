@@ -156,6 +156,34 @@ fn run_hashed(
     (most, right, wrong)
 }
 
+/// As the dense matcher's `no_line_crosses_from_one_segment_into_the_next`: at 3 000 places
+/// (the windows at random places of their strata), a traversal runs on from the last places
+/// of one segment into the first of the next; with the segments given its line begins again
+/// at the seam (a line that young needs frames to stand out among 3 000 places: checked 35
+/// frames on).
+#[test]
+fn no_line_crosses_from_one_segment_into_the_next() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let truth = |t: usize| Some(2_440 + t);
+    let rows = traversal(&mut rng, 3_000, 80, truth);
+    let at_75 = |starts: &[usize]| {
+        let mut m =
+            SparseMatcher::new(Params { lookahead: 0, ..Params::default() }).expect("params");
+        m.set_segments(starts);
+        assert_eq!(m.segments(), starts);
+        let d: Vec<Decision> = rows
+            .iter()
+            .map(|r| m.push(r.len(), &top_k(r, SPARSE_CANDIDATES), |j| r[j]).expect("row"))
+            .collect();
+        d[75].best.expect("a best place")
+    };
+    let (cut, whole) = (at_75(&[2_480]), at_75(&[]));
+    let on = |c: &dejavu_sequence::Candidate| c.index.abs_diff(2_515) <= 1;
+    assert!(on(&cut) && on(&whole), "both on the traversal: {cut:?} {whole:?}");
+    assert!(cut.length <= 37, "a line begun at place 2 480 (frame 39 on): {} frames", cut.length);
+    assert!(whole.length >= 70, "the line from the first segment: {} frames", whole.length);
+}
+
 #[test]
 fn per_frame_rescoring_is_bounded_by_a_constant_not_the_map() {
     let bound = SparseMatcher::max_rescorings();
