@@ -1,4 +1,4 @@
-"""ctypes mirrors of dejavu's wire types (``shared/protocol/src/messages.rs``).
+"""ctypes mirrors of dejavu's wire types (``shared/protocol/src/messages/``).
 
 Every structure here has the size, alignment and field offsets of its ``#[repr(C)]`` Rust
 twin and the iceoryx2 type name the Rust side gives it (``#[type_name("dejavu::...")]``), so
