@@ -3,7 +3,8 @@
 # distractors (fitted to them in the projected space) through DurableMap (f16 codes,
 # approximate index), reload it in a fresh process and query it (approximate at several efforts,
 # then exact), then faiss HNSWFlat and IVF-PQ (and with PEERS=1 hnsw_rs) on the same vectors.
-# Results: one JSON line per phase in $OUT/results.jsonl.
+# Results: one JSON line per phase in $OUT/results.jsonl, plotted (recall@10 against query time,
+# scripts/plot-scale.py) to $OUT/recall-latency.png and .svg.
 #
 #   scripts/bench-scale.sh [SIZES...]          (default: 10000 100000)
 #   env: DIM=256 CACHE=(dejavu eval's cache folder) OUT=target/bench-scale THREADS=2 QUERIES=500
@@ -46,3 +47,8 @@ for n in "${SIZES[@]}"; do
   fi
   rm -f "$dir/base.f32"
 done
+if python3 -c "import matplotlib" 2>/dev/null; then
+  python3 scripts/plot-scale.py "$OUT/results.jsonl" "$OUT/recall-latency"
+else
+  echo "matplotlib missing (pip install matplotlib): no plot of $OUT/results.jsonl" >&2
+fi
