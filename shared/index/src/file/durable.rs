@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 
 use super::error::MapFileError;
 use super::flush::FlushPolicy;
-use super::mapfile::{LoadReport, MapFile, unix_ns_now};
+use super::load::LoadReport;
+use super::mapfile::{MapFile, unix_ns_now};
 use crate::ann::IndexOptions;
 use crate::format::MapFormat;
 use crate::indexfile::{self, IndexReport, index_path};

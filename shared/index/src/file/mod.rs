@@ -6,7 +6,9 @@ mod codec;
 mod durable;
 mod error;
 mod flush;
+mod load;
 mod mapfile;
+mod rewrite;
 
 pub use codec::{
     FORMAT_VERSION, FORMAT_VERSION_1, FORMAT_VERSION_2, FORMAT_VERSION_3, MAGIC, record_len,
@@ -15,4 +17,6 @@ pub use codec::{
 pub use durable::{DurableMap, INDEX_SAVE_EVERY, InsertError};
 pub use error::MapFileError;
 pub use flush::{FlushPolicy, FlushPolicyParseError};
-pub use mapfile::{LoadReport, MapFile, Merged, TornTail};
+pub use load::{LoadReport, TornTail};
+pub use mapfile::MapFile;
+pub use rewrite::Merged;
