@@ -38,7 +38,9 @@
 //! A map file that cannot be read (bad magic, header, or a corrupt record followed by valid
 //! ones) stops the mapper with an error naming the file; the file is left as it is. Bad
 //! descriptors (wrong dim, NaN, other protocol version) and bad queries are logged / answered
-//! with an error status; the mapper keeps running.
+//! with an error status; the mapper keeps running. A write the map file refuses (a full disk)
+//! is undone, held and tried again every second ([`held`]), the mapper answering queries
+//! meanwhile and taking no descriptors.
 
 mod decide;
 mod held;
