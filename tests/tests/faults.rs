@@ -253,6 +253,88 @@ fn a_mapper_whose_map_file_refuses_writes_holds_the_frame_and_goes_on_when_it_ca
     drop(client);
 }
 
+/// A mapper started on a full disk with a new session (as every `dejavu up` begins one, named
+/// by its start time): the session's entry is the first thing it writes, and the map file
+/// refuses it (the mapper's file-size limit, set before it starts, at the file's length). The
+/// mapper stays up on the map as it is, answers a statistics query flagged `write_blocked`, and
+/// once the limit is lifted writes the entry: the map then holds the new session after the
+/// old one, and the mapper stops cleanly on SIGTERM.
+#[test]
+fn a_mapper_started_on_a_full_disk_holds_its_new_session_until_it_can_write() {
+    // a map of pool5 places, 20 MB: the limit at its length leaves room for the shared memory
+    // the mapper's ports create (the limit is the whole process's)
+    const DIM: usize = 50_176;
+    const PLACES: u64 = 100;
+    let p = TestPipeline::new("write-refused-start", "fps = 0", 0.68, 30);
+    {
+        let spec =
+            dejavu_index::MapSpec { model: "squeezenet".into(), layer: "pool5".into(), dim: DIM };
+        let policy = dejavu_index::FlushPolicy::EveryRecord;
+        let (mut dm, _) = dejavu_index::DurableMap::open(&p.map_file, &spec, policy).expect("map");
+        dm.start_session("test", 1).expect("the earlier run's session");
+        for s in 0..PLACES {
+            let mut d = vec![0.0f32; DIM];
+            d[s as usize] = 1.0;
+            dm.insert(s, s, &d).expect("insert");
+        }
+    }
+    edit_config(&p, &[("session = \"test\"", "session = \"second\"")]);
+    let len = std::fs::metadata(&p.map_file).expect("map file").len();
+    let mut cmd = Command::new(dejavu_tests::bin_dir().join("dejavu-mapper"));
+    cmd.arg("--config")
+        .arg(&p.config)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    // SAFETY: between fork and exec the closure calls setrlimit only (async-signal-safe).
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        cmd.pre_exec(move || {
+            let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+            if libc::getrlimit(libc::RLIMIT_FSIZE, &mut lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            lim.rlim_cur = len.min(lim.rlim_max);
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let mut mapper = Running::spawn(&mut cmd);
+    let cfg = p.load_config();
+    let client = Client::connect_queries(&cfg.endpoint(), &format!("{}-test-client", p.prefix))
+        .expect("connect a test client to the pipeline");
+    let stats = |client: &Client| client.stats(Duration::from_secs(2)).map(|r| r.stats);
+    let t = Instant::now();
+    let blocked = loop {
+        if let Ok(s) = stats(&client) {
+            break s;
+        }
+        if let Some(st) = mapper.exited() {
+            panic!("the mapper exited ({st}) instead of holding\n{}", mapper.stderr());
+        }
+        assert!(t.elapsed() < Duration::from_secs(60), "no answer\n{}", mapper.stderr());
+    };
+    assert!(blocked.write_blocked(), "{blocked:?}\n{}", mapper.stderr());
+    assert_eq!(blocked.frames, PLACES, "the map as it was");
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(mapper.exited().is_none(), "still up\n{}", mapper.stderr());
+    set_file_size_limit(mapper.pid(), libc::RLIM_INFINITY);
+    mapper.wait_until("the session entry written", Duration::from_secs(30), |_| {
+        stats(&client).is_ok_and(|s| !s.write_blocked())
+    });
+    signal(mapper.pid(), libc::SIGTERM);
+    let status = mapper.wait(Duration::from_secs(30));
+    let err = mapper.stderr();
+    assert!(status.success(), "the mapper stops cleanly: {status}\n{err}");
+    assert!(err.contains("the session entry could not be written"), "{err}");
+    assert!(err.contains("writable again"), "{err}");
+    let (map, _) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    let names: Vec<&str> = map.sessions().iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["test", "second"], "the new session after the old one");
+    assert_eq!(map.len(), PLACES as usize);
+}
+
 /// The test pipeline's config with `from` replaced by `to` (each must occur).
 fn edit_config(p: &TestPipeline, edits: &[(&str, &str)]) {
     let mut text = std::fs::read_to_string(&p.config).expect("config");

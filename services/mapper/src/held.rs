@@ -7,7 +7,9 @@
 //! ack window and ingest's credits hold every frame after it where it is), and the decisions
 //! whose links were refused (accepted closures are published only once their links are in the
 //! file, so that a restarted mapper rebuilds the same links), and with them the end of the
-//! stream when it comes meanwhile (its ack ends the run). While anything is held the mapper
+//! stream when it comes meanwhile (its ack ends the run); at the start, the entry of the new
+//! session the run stores its frames in, and the links of frames the replay decided for the
+//! first time. While anything is held the mapper
 //! takes no more descriptors, answers queries (its statistics flag the block,
 //! `STATS_WRITE_BLOCKED`), and tries the write again every [`RETRY`]. Nothing acknowledged is
 //! at risk: the records already written are untouched, and a frame held when the mapper stops
@@ -16,9 +18,18 @@
 use std::borrow::Cow;
 use std::time::{Duration, Instant};
 
-use dejavu_index::MapFileError;
+use dejavu_index::{InsertError, MapFileError};
 use dejavu_protocol::{DescriptorHeader, LoopClosure};
 use tracing::{info, warn};
+
+/// The refusal in `e`'s chain when it is a write the map file undid
+/// ([`MapFileError::NotWritten`]): what the mapper holds instead of exiting on.
+pub(crate) fn not_written(e: &anyhow::Error) -> Option<&MapFileError> {
+    e.chain().find_map(|c| match c.downcast_ref::<InsertError>() {
+        Some(InsertError::File(m @ MapFileError::NotWritten { .. })) => Some(m),
+        _ => None,
+    })
+}
 
 /// How often a refused write is tried again.
 pub(crate) const RETRY: Duration = Duration::from_secs(1);

@@ -166,6 +166,9 @@ struct Mapper {
     held_decisions: Vec<held::Decisions>,
     /// The end of the stream, held while decisions wait for their links.
     held_end: Option<DescriptorHeader>,
+    /// The session this run is to store its frames in, whose entry the map file refused at the
+    /// start: entered once the write succeeds.
+    held_session: bool,
     /// Since when writes to the map file are refused (`None`: they are not).
     blocked: Option<held::Blocked>,
 }
@@ -210,11 +213,19 @@ fn run(config: &Path) -> Result<()> {
         )));
     }
     let mut map = map;
-    let session = match map.as_mut() {
-        Some(dm) => Some(enter_session(dm, &cfg)?),
+    // a new session's entry, or the replay's links, that the map file refuses (a full disk) are
+    // held as the frames' writes are ([`held`])
+    let mut refused_session = None;
+    let session = match map.as_mut().map(|dm| enter_session(dm, &cfg)) {
+        Some(Ok(s)) => Some(s),
+        Some(Err(e)) if held::not_written(&e).is_some() => {
+            refused_session = Some(e);
+            None
+        }
+        Some(Err(e)) => return Err(e),
         None => None,
     };
-    let rule = start_rule(&cfg, map.as_mut())?;
+    let (rule, unwritten) = start_rule(&cfg, map.as_mut())?;
     let keyframes = start_keyframes(&cfg, map.as_ref(), session.as_ref());
     let ports = Ports::new(&cfg.endpoint(), "dejavu-mapper")?;
     let sub = ports.descriptor_subscriber()?;
@@ -249,9 +260,19 @@ fn run(config: &Path) -> Result<()> {
         held_links: Vec::new(),
         held_decisions: Vec::new(),
         held_end: None,
+        held_session: refused_session.is_some(),
         blocked: None,
         cfg: cfg.clone(),
     };
+    if let Some(m_err) = refused_session.as_ref().and_then(held::not_written) {
+        let what = "the session entry could not be written: the session starts once it is";
+        m.refused(what, m_err);
+    }
+    if let Some((links, e)) = unwritten {
+        let what = format!("{} links of the replayed frames could not be written", links.len());
+        m.refused(&what, &e);
+        m.held_links = links;
+    }
     let ws = ports.waitset()?;
     let _g1 = ws.attach_notification(&desc_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;
     let _g2 = ws.attach_notification(&query_ready).map_err(|e| anyhow!("waitset attach: {e:?}"))?;

@@ -2,11 +2,15 @@
 //! entering this run's session, and rebuilding the keyframe rule and the loop-closure rule from
 //! the stored map.
 
+use std::path::Path;
+
 use anyhow::{Result, anyhow};
 use dejavu_config::{Config, MatcherKind};
-use dejavu_index::{DurableMap, IndexOptions, MapFile, MapFormat, Session, UNNAMED_SESSION};
+use dejavu_index::{
+    DurableMap, IndexOptions, InsertError, Link, MapFile, MapFileError, MapFormat, Session,
+    UNNAMED_SESSION,
+};
 use dejavu_sequence::Keyframes;
-use std::path::Path;
 use tracing::{info, warn};
 
 use crate::{loops, permanent};
@@ -86,9 +90,9 @@ pub(crate) fn enter_session(dm: &mut DurableMap, cfg: &Config) -> Result<Session
             dm.map().sessions().len()
         )));
     }
-    let s = dm
-        .start_session(name, unix_ns_now())
-        .map_err(|e| anyhow!("map file {file}: starting session '{name}': {e}"))?;
+    let s = dm.start_session(name, unix_ns_now()).map_err(|e| {
+        anyhow::Error::new(e).context(format!("map file {file}: starting session '{name}'"))
+    })?;
     info!(session = %s.name, id = s.id, first_seq = s.seq_base, "new session");
     Ok(s)
 }
@@ -166,10 +170,18 @@ pub(crate) fn session_last(dm: &DurableMap, session: &Session) -> Option<u64> {
     last.checked_sub(session.seq_base)
 }
 
+/// Links the map file refused to take, with its refusal: what the mapper holds
+/// ([`crate::held`]).
+pub(crate) type Unwritten = (Vec<Link>, MapFileError);
+
 /// The configured loop-closure rule, its state rebuilt from the stored map (the sequence
 /// matcher takes the map's links and replays its last `mapper.replay_frames` frames) before the
-/// mapper serves; the links of replayed frames whose loop test never ran are written then.
-pub(crate) fn start_rule(cfg: &Config, map: Option<&mut DurableMap>) -> Result<loops::Rule> {
+/// mapper serves; the links of replayed frames whose loop test never ran are written then, or
+/// returned when the map file refuses them.
+pub(crate) fn start_rule(
+    cfg: &Config,
+    map: Option<&mut DurableMap>,
+) -> Result<(loops::Rule, Option<Unwritten>)> {
     let mp = &cfg.mapper;
     if mp.matcher == MatcherKind::Sequence && mp.threshold.is_some() {
         warn!(
@@ -184,6 +196,7 @@ pub(crate) fn start_rule(cfg: &Config, map: Option<&mut DurableMap>) -> Result<l
     let resend = t.descriptor_history + t.descriptor_in_flight + mp.max_backlog + mp.search_batch;
     let keep = usize::try_from(mp.replay_frames()).unwrap_or(usize::MAX).min(1 << 20).max(resend);
     let mut rule = loops::Rule::new(mp, keep).map_err(permanent)?;
+    let mut unwritten = None;
     if let Some(dm) = map {
         let t0 = std::time::Instant::now();
         let file = mp.map_file.display();
@@ -191,8 +204,15 @@ pub(crate) fn start_rule(cfg: &Config, map: Option<&mut DurableMap>) -> Result<l
             .restore(dm.map(), mp.exclude_window, mp.replay_frames())
             .map_err(|e| anyhow!("map file {file}: rebuilding the sequence matcher: {e}"))?;
         let new = rule.take_links();
-        dm.add_links(&new)
-            .map_err(|e| anyhow!("map file {file}: writing the replayed frames' links: {e}"))?;
+        match dm.add_links(&new) {
+            Ok(()) => {}
+            Err(InsertError::File(e @ MapFileError::NotWritten { .. })) => {
+                unwritten = Some((new.clone(), e));
+            }
+            Err(e) => {
+                return Err(anyhow!("map file {file}: writing the replayed frames' links: {e}"));
+            }
+        }
         if replayed > 0 {
             info!(
                 frames = replayed,
@@ -204,5 +224,5 @@ pub(crate) fn start_rule(cfg: &Config, map: Option<&mut DurableMap>) -> Result<l
             );
         }
     }
-    Ok(rule)
+    Ok((rule, unwritten))
 }

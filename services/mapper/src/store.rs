@@ -13,7 +13,7 @@ use dejavu_sequence::KeyframeRule;
 use dejavu_telemetry::Stage;
 use tracing::{debug, info, info_span, warn};
 
-use crate::held::{Blocked, Place};
+use crate::held::{Blocked, Place, not_written};
 use crate::startup::{
     enter_session, index_options, log_index, new_format, session_last, start_keyframes,
 };
@@ -326,6 +326,9 @@ impl Mapper {
         if !self.blocked.as_ref().is_some_and(Blocked::due) {
             return Ok(false);
         }
+        if self.held_session {
+            self.enter_held_session()?;
+        }
         self.release_decisions()?;
         let mut acked = false;
         if self.held_links.is_empty()
@@ -335,6 +338,7 @@ impl Mapper {
         }
         if self.held_place.is_none()
             && self.held_links.is_empty()
+            && !self.held_session
             && let Some(b) = self.blocked.take()
         {
             b.ended(&self.cfg.mapper.map_file.display().to_string());
@@ -343,6 +347,24 @@ impl Mapper {
             }
         }
         Ok(acked)
+    }
+
+    /// Writes the entry of the session this run stores its frames in, refused at the start,
+    /// and rebuilds the keyframe rule's state for it.
+    fn enter_held_session(&mut self) -> Result<()> {
+        let Some(dm) = self.map.as_mut() else { return Ok(()) };
+        match enter_session(dm, &self.cfg) {
+            Ok(s) => {
+                self.keyframes = start_keyframes(&self.cfg, Some(dm), Some(&s));
+                self.session = Some(s);
+                self.held_session = false;
+            }
+            Err(e) => match not_written(&e) {
+                Some(m) => self.refused("the session entry could not be written", m),
+                None => return Err(e),
+            },
+        }
+        Ok(())
     }
 
     /// The mapper stops: what is held is tried once more; what is still refused is reported
