@@ -24,6 +24,8 @@ def load(path):
                 rec = json.loads(line)
             except json.JSONDecodeError as e:
                 sys.exit(f"{path}:{n}: not JSON: {e}")
+            if not isinstance(rec, dict) or "places" not in rec or "phase" not in rec:
+                sys.exit(f"{path}:{n}: a result without 'places' and 'phase'")
             runs.setdefault(rec["places"], {})[rec["phase"]] = rec
     return runs
 

@@ -90,24 +90,48 @@ impl Mapper {
     /// publishes each decision (a closure, or a rejected candidate) with its frame's header
     /// stamps (`headers`: those of the frames they may be for, with their loop test's time).
     /// Links the map file refuses are held with the decisions after them ([`crate::held`]):
-    /// those are published once the links are written.
+    /// those are copied and published once the links are written.
     pub(crate) fn publish(
         &mut self,
         found: &[LoopClosure],
         headers: &[(DescriptorHeader, u64)],
     ) -> Result<()> {
         self.held_links.extend(self.rule.take_links());
-        self.held_decisions.push((found.to_vec(), headers.to_vec()));
-        if self.blocked.is_some() && !self.held_links.is_empty() {
-            return Ok(()); // tried again with the held frame, every held::RETRY
+        // while blocked, links are tried again with the held frame, every held::RETRY
+        let written =
+            (self.blocked.is_none() || self.held_links.is_empty()) && self.write_held_links()?;
+        if !written {
+            self.held_decisions.push((found.to_vec(), headers.to_vec()));
+            return Ok(());
         }
-        self.release_decisions()
+        self.publish_held()?;
+        self.publish_now(found, headers)
     }
 
-    /// Writes the held links (the accepted closures' links go to the map file before the
-    /// closures are published), then publishes the held decisions, oldest first.
+    /// Writes the held links, then publishes the decisions held for them, oldest first.
     pub(crate) fn release_decisions(&mut self) -> Result<()> {
-        let Some(dm) = self.map.as_mut() else { return Ok(()) };
+        if self.write_held_links()? {
+            self.publish_held()?;
+        }
+        Ok(())
+    }
+
+    /// Publishes the decisions held for their links (written by now), oldest first.
+    fn publish_held(&mut self) -> Result<()> {
+        for (found, headers) in std::mem::take(&mut self.held_decisions) {
+            self.publish_now(&found, &headers)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the held links to the map file (the accepted closures' links go there before the
+    /// closures are published); returns whether none is held any more. A refusal
+    /// ([`MapFileError::NotWritten`]) keeps them held; an invalid link drops them with a warning.
+    fn write_held_links(&mut self) -> Result<bool> {
+        if self.held_links.is_empty() {
+            return Ok(true);
+        }
+        let Some(dm) = self.map.as_mut() else { return Ok(true) };
         match dm.add_links(&self.held_links) {
             Ok(()) => self.held_links.clear(),
             Err(InsertError::File(e @ MapFileError::NotWritten { .. })) => {
@@ -118,7 +142,7 @@ impl Mapper {
                     if n == 1 { "" } else { "s" }
                 );
                 self.refused(&what, &e);
-                return Ok(());
+                return Ok(false);
             }
             Err(e @ InsertError::File(_)) => {
                 let file = self.cfg.mapper.map_file.display();
@@ -133,10 +157,7 @@ impl Mapper {
                 self.held_links.clear();
             }
         }
-        for (found, headers) in std::mem::take(&mut self.held_decisions) {
-            self.publish_now(&found, &headers)?;
-        }
-        Ok(())
+        Ok(true)
     }
 
     /// Publishes each decision (its links written), recording each frame's end-to-end latency

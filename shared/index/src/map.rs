@@ -166,7 +166,7 @@ pub enum MapError {
     /// A record of another map session than the one appends go to, the one of the highest id
     /// in the map's session table (a map session's records are contiguous).
     #[error(
-        "seq {seq} belongs to session {session}, but records are appended to session {current}, the highest id of the map's session table"
+        "seq {seq} belongs to map session {session}, but records are appended to map session {current}, the highest id of the map's session table"
     )]
     WrongSession {
         /// The record's seq.
@@ -527,8 +527,8 @@ impl Map {
     }
 
     /// [`Map::append`] of a record that names its map session, which must be the one appends go
-    /// to, the highest id of the session table (a map without a session table takes only
-    /// map session 0).
+    /// to, the highest id of the session table (a map without a session table takes only records
+    /// of the first map session).
     pub(crate) fn append_in(
         &mut self,
         session: u32,

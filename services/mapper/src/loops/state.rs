@@ -83,8 +83,12 @@ impl SequenceState {
         if self.sparse_from.is_some_and(|from| map.len() >= from) {
             self.go_sparse(map, exclude_window, &mut out)?;
         }
-        // no line runs from one map session's places into the next's
-        self.matcher.set_segments(map.session_starts());
+        // no line runs from one map session's places into the next's (set when a session
+        // begins: the matcher keeps them sorted, without 0)
+        let starts = map.session_starts();
+        if self.matcher.segments() != starts.strip_prefix(&[0]).unwrap_or(starts) {
+            self.matcher.set_segments(starts);
+        }
         let mut asked = Vec::with_capacity(frames.len());
         for f in frames {
             let d = match f.unstored {
