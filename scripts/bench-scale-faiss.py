@@ -46,7 +46,7 @@ def main():
     hnsw.add(base)
     add_s = time.perf_counter() - t
     runs = []
-    for ef in (32, 64, 128, 256, 512):
+    for ef in (32, 64, 128, 256, 512, 1024):
         hnsw.hnsw.efSearch = ef
         p50, p99, found = timed_queries(hnsw, queries)
         r1, r10 = recall(found, truth)

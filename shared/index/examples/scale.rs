@@ -350,7 +350,7 @@ fn query(a: &Args) -> Result<(), String> {
     let rss = status_kb("VmRSS:");
     let hwm = status_kb("VmHWM:");
     let queries = read_f32(&a.out.join("queries.f32"), d)?;
-    let efforts = [(32usize, 32usize), (64, 64), (128, 128), (256, 256), (512, 512)];
+    let efforts = [(32usize, 32usize), (64, 64), (128, 128), (256, 256), (512, 512), (1024, 1024)];
     let mut runs = Vec::new();
     for &(ef, cand) in &efforts {
         dm.set_search_params(ef, cand);
