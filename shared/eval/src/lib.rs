@@ -5,11 +5,12 @@
 //! this crate's signatures take are re-exported here): the matching [`protocol`] (exact nearest
 //! neighbour on L2-normalised descriptors through `dejavu-index`), the [`metrics`] (PR curve, non-interpolated AP, recall
 //! at 100 % precision, recall@K), the on-disk descriptor [`cache`], compact descriptors through a
-//! trained [`projection`], [`plot`]s and [`report`]s.
+//! trained [`projection`], [`plot`]s, [`report`]s and the sequence matcher's [`decisions`], explained.
 //! The algorithm and its definitions are in `docs/algorithms/evaluation.md`.
 #![warn(missing_docs)]
 
 pub mod cache;
+pub mod decisions;
 pub mod describers;
 pub mod error;
 pub mod metrics;

@@ -1,9 +1,11 @@
-//! Writing an evaluation's outputs atomically: `results.csv`, `report.md` and the PR plots are
-//! written into a temporary folder beside `DIR` and renamed into place only when all are
-//! complete, so an error leaves either the previous `DIR` or none, never a half-written one.
+//! Writing an evaluation's outputs atomically: `results.csv`, `report.md`, the PR plots and,
+//! when the decisions were kept, `decisions.csv` are written into a temporary folder beside
+//! `DIR` and renamed into place only when all are complete, so an error leaves either the
+//! previous `DIR` or none, never a half-written one.
 
 use std::path::{Path, PathBuf};
 
+use crate::decisions;
 use crate::error::{EvalError, Result};
 use crate::plot;
 use crate::report::{self, RunInfo};
@@ -63,6 +65,11 @@ pub fn write_outputs(dir: &Path, eval: &Evaluation, info: &RunInfo) -> Result<Ve
         .map_err(|e| out_err(dir, e))?;
     std::fs::write(tmp.path().join("report.md"), report::to_markdown(&eval.rows, info))
         .map_err(|e| out_err(dir, e))?;
+    if !eval.decisions.is_empty() {
+        std::fs::write(tmp.path().join("decisions.csv"), decisions::to_csv(&eval.decisions))
+            .map_err(|e| out_err(dir, e))?;
+        files.push("decisions.csv".to_string());
+    }
     for p in eval.plots.iter().filter(|p| !p.curves.is_empty()) {
         let stem = plot_stem(&p.dataset, &p.pairing);
         let title = format!("{} - {}", p.dataset, p.pairing);

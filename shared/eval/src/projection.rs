@@ -94,6 +94,7 @@ pub fn cached_descriptors(
         engine: Default::default(),
         speed: false,
         keyframes: dejavu_sequence::KeyframeRule::Off,
+        decisions: false,
     };
     let keys = run::ensure_cached(describer, images, None, label, &opts)?;
     Ok(run::load(&opts, &describer.cache_id(), layer, "", &keys)?.matrix)

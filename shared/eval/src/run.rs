@@ -9,16 +9,17 @@ use image::RgbImage;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
-use dejavu_dataset::{Dataset, Kind};
+use dejavu_dataset::{Dataset, GroundTruth, Kind};
 use dejavu_image::photometric::{self, Transform};
 
 use crate::cache::{self, Cache};
+use crate::decisions::{DecisionTable, explain};
 use crate::error::{EvalError, Result};
 use crate::plot::Curve;
 use crate::protocol::{self, DescriptorMatrix};
 use crate::report::ResultRow;
 use crate::sequence::{self, Matcher, Speed};
-use dejavu_sequence::KeyframeRule;
+use dejavu_sequence::{Decision, KeyframeRule};
 
 /// Seed of the synthetic lighting suite (image `i` uses `LIGHTING_SEED + i`).
 pub const LIGHTING_SEED: u64 = 20150801;
@@ -72,6 +73,8 @@ pub struct Options {
     /// the kept frames; two runs: the kept reference frames) and the pairing is tagged
     /// ` [keyframes]`. Off: every frame is a place.
     pub keyframes: KeyframeRule,
+    /// Keep every sequence decision, explained ([`Evaluation::decisions`], `decisions.csv`).
+    pub decisions: bool,
 }
 
 /// A plot to draw: one per (dataset, pairing).
@@ -94,6 +97,34 @@ pub struct Evaluation {
     pub plots: Vec<PlotSpec>,
     /// With keyframes: per evaluated traversal (label), the places kept and the frames.
     pub keyframes: Vec<(String, usize, usize)>,
+    /// With [`Options::decisions`]: the sequence matcher's decisions of every evaluated
+    /// traversal at its main tolerance, explained.
+    pub decisions: Vec<DecisionTable>,
+}
+
+/// Where a traversal's decisions were made: (dataset, model, layer).
+type Origin<'a> = (&'a str, &'a str, &'a str);
+
+/// With `opts.decisions`, keeps one traversal's decisions, explained against `truth`
+/// (`frames[q]`: query q's recorded frame, for a re-timed traversal).
+fn keep_decisions(
+    eval: &mut Evaluation,
+    opts: &Options,
+    (dataset, model, layer): Origin<'_>,
+    pairing: &str,
+    truth: &GroundTruth,
+    decisions: &[Decision],
+    frames: Option<&[usize]>,
+) {
+    if opts.decisions {
+        eval.decisions.push(DecisionTable {
+            dataset: dataset.to_string(),
+            pairing: pairing.to_string(),
+            model: model.to_string(),
+            layer: layer.to_string(),
+            rows: explain(truth, decisions, frames),
+        });
+    }
 }
 
 /// The cache keys of one image set for one describer, and whether each layer is present.
@@ -314,6 +345,7 @@ pub fn evaluate_projected(
                 };
                 let single = opts.matchers.contains(&Matcher::Single);
                 let seq = opts.matchers.contains(&Matcher::Sequence);
+                let origin = (m.name.as_str(), model.as_str(), layer.as_str());
                 let kept = (opts.keyframes != KeyframeRule::Off)
                     .then(|| sequence::keyframes(opts.keyframes, refs.view()));
                 if let Some(k) = &kept {
@@ -370,6 +402,9 @@ pub fn evaluate_projected(
                     if let Some(dec) = &decisions {
                         let o = sequence::score_decisions(&truth, exclude, dec);
                         let pairing = pairing_label(*t);
+                        if *t == main_tol {
+                            keep_decisions(&mut eval, opts, origin, &pairing, &truth, dec, None);
+                        }
                         let op = o.operating_point;
                         results.push((
                             row(pairing, &o.scores, Matcher::Sequence, op, None, None),
@@ -419,6 +454,7 @@ pub fn evaluate_projected(
                             exclude.is_some(),
                         )?;
                         let o = sequence::score_decisions(&truth, exclude, &dec);
+                        keep_decisions(&mut eval, opts, origin, &pairing, &truth, &dec, None);
                         let (op, synthetic) = (o.operating_point, Some(t.name.to_string()));
                         eval.rows.push(row(
                             pairing,
@@ -489,6 +525,10 @@ pub fn evaluate_projected(
                                 )?,
                             };
                             let o = sequence::score_decisions(&vtruth, exclude, &dec);
+                            let frames = Some(order.as_slice());
+                            keep_decisions(
+                                &mut eval, opts, origin, &pairing, &vtruth, &dec, frames,
+                            );
                             let op = o.operating_point;
                             eval.rows.push(row(
                                 pairing,

@@ -61,6 +61,7 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
         engine: Default::default(),
         speed: false,
         keyframes: dejavu_sequence::KeyframeRule::Off,
+        decisions: false,
     };
     let eval = run::evaluate(&[dataset], &mut describers, &opts).expect("the evaluation runs");
     for (layer, want) in expected {

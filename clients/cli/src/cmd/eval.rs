@@ -77,6 +77,12 @@ pub struct Args {
     /// random stops, random drops; seeded), AP per variant.
     #[arg(long)]
     pub speed: bool,
+    /// Also write `decisions.csv`: every sequence decision at the main tolerance, one line per
+    /// query frame of each evaluated traversal (the speed suite's re-timings and the lighting
+    /// suite's included), with its place, whether the truth counts it right, how far outside
+    /// the truth it fell, its status, confidence, velocity and line length.
+    #[arg(long)]
+    pub decisions: bool,
     /// A projection (`dejavu train-projection`, docs/algorithms/projection.md) applied to the
     /// cached descriptors of its model's layer before matching: the rows of that layer then
     /// have its D dimensions.
@@ -241,6 +247,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         engine: args.sequence_matcher,
         speed: args.speed,
         keyframes: args.keyframe_rule()?,
+        decisions: args.decisions,
     };
     let mut notes = Vec::new();
     let projection = match &args.projection {
