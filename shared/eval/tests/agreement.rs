@@ -4,23 +4,17 @@
 //! scoring - on ../shared data; skips with a printed reason when the data or weights are absent
 //! (fails under `DEJAVU_REQUIRE_DATA=1`).
 
-use std::path::{Path, PathBuf};
+mod common;
 
+use common::{data_root, options, workspace};
 use dejavu_dataset::test_support::missing;
-use dejavu_eval::cache::Cache;
 use dejavu_eval::describers::CnnDescriber;
 use dejavu_eval::run::{self, Describer};
 use dejavu_eval::{Dataset, Manifest};
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 #[test]
 fn squeezenet_day_right_night_right_matches_numpy_reference() {
-    let root = std::env::var_os("DEJAVU_DATA_ROOT")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace().join("../shared/datasets"));
+    let root = data_root();
     if !root.join("gardens_point_walking/night_right").is_dir() {
         missing(&format!(
             "Gardens Point not found under {} (set DEJAVU_DATA_ROOT)",
@@ -51,18 +45,7 @@ fn squeezenet_day_right_night_right_matches_numpy_reference() {
     let d = CnnDescriber::new(extractor, layers, 8).expect("the describer builds");
     let mut describers: Vec<Box<dyn Describer>> = vec![Box::new(d)];
     let cache_dir = tempfile::tempdir().expect("tempdir");
-    let opts = run::Options {
-        cache: Cache::new(cache_dir.path()),
-        tolerance: None,
-        lighting: false,
-        progress: false,
-        matchers: vec![dejavu_eval::sequence::Matcher::Single],
-        sequence: Default::default(),
-        engine: Default::default(),
-        speed: false,
-        keyframes: dejavu_sequence::KeyframeRule::Off,
-        decisions: false,
-    };
+    let opts = options(cache_dir.path(), vec![dejavu_eval::sequence::Matcher::Single]);
     let eval = run::evaluate(&[dataset], &mut describers, &opts).expect("the evaluation runs");
     for (layer, want) in expected {
         let row = eval

@@ -4,24 +4,18 @@
 //! traversal names each query's recorded frame, and `decisions.csv` holds them all. Skips with a
 //! printed reason when the data or weights are absent (fails under `DEJAVU_REQUIRE_DATA=1`).
 
-use std::path::{Path, PathBuf};
+mod common;
 
+use common::{data_root, options, workspace};
 use dejavu_dataset::test_support::missing;
-use dejavu_eval::cache::Cache;
 use dejavu_eval::describers::CnnDescriber;
 use dejavu_eval::run::{self, Describer};
 use dejavu_eval::sequence::{Matcher, Speed};
 use dejavu_eval::{Dataset, Manifest};
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 #[test]
 fn every_sequence_decision_is_explained_and_agrees_with_the_scores() {
-    let root = std::env::var_os("DEJAVU_DATA_ROOT")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace().join("../shared/datasets"));
+    let root = data_root();
     if !root.join("vprbench_corridor/query").is_dir() {
         missing(&format!("Corridor not found under {} (set DEJAVU_DATA_ROOT)", root.display()));
         return;
@@ -38,16 +32,9 @@ fn every_sequence_decision_is_explained_and_agrees_with_the_scores() {
     let mut describers: Vec<Box<dyn Describer>> = vec![Box::new(d)];
     let cache_dir = tempfile::tempdir().expect("tempdir");
     let opts = run::Options {
-        cache: Cache::new(cache_dir.path()),
-        tolerance: None,
-        lighting: false,
-        progress: false,
-        matchers: vec![Matcher::Sequence],
-        sequence: Default::default(),
-        engine: Default::default(),
         speed: true,
-        keyframes: dejavu_sequence::KeyframeRule::Off,
         decisions: true,
+        ..options(cache_dir.path(), vec![Matcher::Sequence])
     };
     let eval = run::evaluate(&[dataset], &mut describers, &opts).expect("the evaluation runs");
 
