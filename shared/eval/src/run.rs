@@ -373,7 +373,7 @@ pub fn evaluate_projected(
                         &label,
                         opts.engine,
                         &opts.sequence,
-                        rows,
+                        (rows, &[]),
                         k,
                         exclude.is_some(),
                     )?),
@@ -507,23 +507,16 @@ pub fn evaluate_projected(
                             ));
                         }
                         if seq {
-                            let dec = match &vkept {
-                                Some(k) => sequence::keyframe_decisions(
-                                    &label,
-                                    opts.engine,
-                                    &opts.sequence,
-                                    &rows,
-                                    k,
-                                    exclude.is_some(),
-                                )?,
-                                None => sequence::decisions(
-                                    &label,
-                                    opts.engine,
-                                    &opts.sequence,
-                                    &rows,
-                                    exclude.is_some(),
-                                )?,
-                            };
+                            let k = vkept.clone().unwrap_or_else(|| sequence::every_place(&rows));
+                            let elapsed = v.elapsed(&order);
+                            let dec = sequence::keyframe_decisions(
+                                &label,
+                                opts.engine,
+                                &opts.sequence,
+                                (&rows, &elapsed),
+                                &k,
+                                exclude.is_some(),
+                            )?;
                             let o = sequence::score_decisions(&vtruth, exclude, &dec);
                             let frames = Some(order.as_slice());
                             keep_decisions(

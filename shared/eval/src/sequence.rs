@@ -94,11 +94,15 @@ pub enum Speed {
     Stops,
     /// 10 % of the frames dropped at random.
     Drops,
+    /// The same drops, the matcher told each frame's gap (as a camera's capture times tell it:
+    /// `SequenceMatcher::push_elapsed`).
+    StampedDrops,
 }
 
 impl Speed {
     /// The suite, in report order.
-    pub const ALL: [Speed; 4] = [Speed::Every2nd, Speed::Twice, Speed::Stops, Speed::Drops];
+    pub const ALL: [Speed; 5] =
+        [Speed::Every2nd, Speed::Twice, Speed::Stops, Speed::Drops, Speed::StampedDrops];
 
     /// Its name in reports.
     pub fn name(self) -> &'static str {
@@ -107,6 +111,21 @@ impl Speed {
             Speed::Twice => "every frame twice",
             Speed::Stops => "stops of 5-20 frames",
             Speed::Drops => "10 % dropped",
+            Speed::StampedDrops => "10 % dropped, stamped",
+        }
+    }
+
+    /// The frames elapsed before each new frame of `order` ([`Speed::order`]) as the matcher is
+    /// told them: the gaps in the original frames for [`Speed::StampedDrops`] (the first frame
+    /// 1), else 1 for every frame (the other re-timings are the robot's own speed, which no
+    /// capture time reveals).
+    pub fn elapsed(self, order: &[usize]) -> Vec<u32> {
+        match self {
+            Speed::StampedDrops => std::iter::once(1)
+                .chain(order.windows(2).map(|w| (w[1] - w[0]).max(1) as u32))
+                .take(order.len())
+                .collect(),
+            _ => vec![1; order.len()],
         }
     }
 
@@ -127,7 +146,9 @@ impl Speed {
                 }
                 out
             }
-            Speed::Drops => (0..n).filter(|_| rng.random_range(0..10) != 0).collect(),
+            Speed::Drops | Speed::StampedDrops => {
+                (0..n).filter(|_| rng.random_range(0..10) != 0).collect()
+            }
         }
     }
 }
@@ -168,9 +189,13 @@ pub fn decisions(
     rows: &[Vec<f32>],
     single_run: bool,
 ) -> Result<Vec<Decision>> {
-    let places = rows.iter().map(Vec::len).max().unwrap_or(0).max(rows.len());
-    let all: Vec<usize> = (0..places).collect();
-    keyframe_decisions(what, engine, params, rows, &all, single_run)
+    keyframe_decisions(what, engine, params, (rows, &[]), &every_place(rows), single_run)
+}
+
+/// Every place of `rows` (and of a single run's frames) kept: `0..` the longest row or the
+/// frames, whichever is more.
+pub fn every_place(rows: &[Vec<f32>]) -> Vec<usize> {
+    (0..rows.iter().map(Vec::len).max().unwrap_or(0).max(rows.len())).collect()
 }
 
 /// The places a traversal keeps under the keyframe rule (`dejavu_sequence::keyframes`, as the
@@ -193,12 +218,13 @@ pub fn kept_rows(rows: &[Vec<f32>], kept: &[usize]) -> Vec<Vec<f32>> {
 /// matcher the kept frames and decides the others without taking them in
 /// (`SequenceMatcher::peek`), as the mapper does; two runs feed every query (only the
 /// reference traversal is thinned). With `params.lookahead` each frame is decided that many
-/// moving frames late ([`Lookahead`]), an accepted closure linking its places then.
+/// moving frames late ([`Lookahead`]), an accepted closure linking its places then. `elapsed`:
+/// the frames elapsed before each row (`SequenceMatcher::push_elapsed`), or empty: 1 each.
 pub fn keyframe_decisions(
     what: &str,
     engine: Engine,
     params: &Params,
-    rows: &[Vec<f32>],
+    (rows, elapsed): (&[Vec<f32>], &[u32]),
     kept: &[usize],
     single_run: bool,
 ) -> Result<Vec<Decision>> {
@@ -224,8 +250,9 @@ pub fn keyframe_decisions(
     };
     for (i, r) in rows.iter().enumerate() {
         let stored = !single_run || next.next_if(|&&k| k == i).is_some();
-        let d = m.step_row(r, stored).map_err(|e| err(e.to_string()))?;
-        lookahead.record((i, stored), d, r.len(), stored, &mut distance, &mut done);
+        let e = elapsed.get(i).copied().unwrap_or(1);
+        let d = m.step_row(r, stored, e).map_err(|e| err(e.to_string()))?;
+        lookahead.record_elapsed((i, stored), d, r.len(), (stored, e), &mut distance, &mut done);
         take(&mut m, &mut done);
     }
     lookahead.flush(&mut distance, &mut done);
@@ -388,6 +415,17 @@ mod tests {
         let drops = Speed::Drops.order(1000);
         assert!((850..950).contains(&drops.len()), "{}", drops.len());
         assert_eq!(Speed::Drops.order(1000), drops, "seeded");
+        // the stamped drops are the same drops, told their gaps; no other re-timing is
+        let stamped = Speed::StampedDrops.order(1000);
+        assert_eq!(stamped, drops);
+        let elapsed = Speed::StampedDrops.elapsed(&stamped);
+        assert_eq!(elapsed[0], 1);
+        for (i, w) in stamped.windows(2).enumerate() {
+            assert_eq!(elapsed[i + 1] as usize, w[1] - w[0], "frame {}", i + 1);
+        }
+        assert!(elapsed.iter().any(|&e| e > 1));
+        assert!(Speed::Drops.elapsed(&drops).iter().all(|&e| e == 1));
+        assert!(Speed::Every2nd.elapsed(&Speed::Every2nd.order(9)).iter().all(|&e| e == 1));
     }
 
     #[test]

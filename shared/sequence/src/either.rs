@@ -67,17 +67,27 @@ impl EitherMatcher {
     /// A frame's decision from its whole distance row, taken in (`commit`) or only looked at
     /// (the state unchanged): the dense matcher's input as it is; the sparse matcher takes the
     /// row's [`SPARSE_CANDIDATES`] nearest places (ties by lower index) as an index would
-    /// return them, and the row itself as the exact distance to any place.
-    pub fn step_row(&mut self, row: &[f32], commit: bool) -> Result<Decision, SparseError> {
+    /// return them, and the row itself as the exact distance to any place. The frame comes
+    /// `elapsed` frames after the last (`SequenceMatcher::push_elapsed`; 1: the next frame).
+    pub fn step_row(
+        &mut self,
+        row: &[f32],
+        commit: bool,
+        elapsed: u32,
+    ) -> Result<Decision, SparseError> {
         match self {
-            Self::Dense(m) => Ok(if commit { m.push(row) } else { m.peek(row) }?),
+            Self::Dense(m) => Ok(if commit {
+                m.push_elapsed(row, elapsed)
+            } else {
+                m.peek_elapsed(row, elapsed)
+            }?),
             Self::Sparse(_) => {
                 let near = nearest(row, SPARSE_CANDIDATES);
                 self.step_candidates(
                     row.len(),
                     &near,
                     |j| row.get(j).copied().unwrap_or(f32::NAN),
-                    commit,
+                    (commit, elapsed),
                 )
             }
         }
@@ -86,24 +96,24 @@ impl EitherMatcher {
     /// A frame's decision from its `places`-place row given as its nearest places with their
     /// distances and `distance`, the exact distance to any place: the sparse matcher's input.
     /// The dense matcher needs every distance, so it is given the whole row through
-    /// `distance` (`places` calls).
+    /// `distance` (`places` calls). `(commit, elapsed)` as [`EitherMatcher::step_row`]'s.
     pub fn step_candidates<F: FnMut(usize) -> f32>(
         &mut self,
         places: usize,
         candidates: &[(usize, f32)],
         mut distance: F,
-        commit: bool,
+        (commit, elapsed): (bool, u32),
     ) -> Result<Decision, SparseError> {
         match self {
             Self::Dense(_) => {
                 let row: Vec<f32> = (0..places).map(&mut distance).collect();
-                self.step_row(&row, commit)
+                self.step_row(&row, commit, elapsed)
             }
             Self::Sparse(m) => {
                 if commit {
-                    m.push(places, candidates, distance)
+                    m.push_elapsed((places, elapsed), candidates, distance)
                 } else {
-                    m.peek(places, candidates, distance)
+                    m.peek_elapsed((places, elapsed), candidates, distance)
                 }
             }
         }
@@ -148,9 +158,10 @@ mod tests {
             for row in rows() {
                 let near = nearest(&row, SPARSE_CANDIDATES);
                 let at = |j: usize| row[j];
-                let peeked = by_row.step_row(&row, false).expect("peek");
-                let a = by_row.step_row(&row, true).expect("row");
-                let b = by_candidates.step_candidates(row.len(), &near, at, true).expect("cand");
+                let peeked = by_row.step_row(&row, false, 1).expect("peek");
+                let a = by_row.step_row(&row, true, 1).expect("row");
+                let b =
+                    by_candidates.step_candidates(row.len(), &near, at, (true, 1)).expect("cand");
                 let want = if sparse {
                     direct_sparse.push(row.len(), &near, at).expect("sparse")
                 } else {

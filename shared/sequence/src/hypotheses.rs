@@ -47,13 +47,19 @@ impl Hypotheses {
         self.all.clear();
     }
 
-    /// Moves every line one frame on by its velocity, drops those that leave the `n` places or
+    /// Moves every line one frame on by its velocity times the frames `elapsed`, drops those that leave the `n` places or
     /// their segment (`segments`: the map's sessions), and keeps one line per place and velocity
     /// (the best: the dense matcher has one). Leaves the lines sorted by (place, velocity).
-    pub(crate) fn advance(&mut self, velocities: &[f64], n: usize, segments: &Segments) {
+    pub(crate) fn advance(
+        &mut self,
+        (velocities, elapsed): (&[f64], u32),
+        n: usize,
+        segments: &Segments,
+    ) {
+        let e = f64::from(elapsed);
         self.all.retain_mut(|h| {
             let from = h.place;
-            h.pos += velocities[usize::from(h.line)];
+            h.pos += velocities[usize::from(h.line)] * e;
             // pos >= 0: rounded half up, as `f64::round` (a libm call on baseline x86-64)
             h.place = (h.pos + 0.5) as usize;
             h.place < n && segments.same(from, h.place)

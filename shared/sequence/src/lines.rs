@@ -138,12 +138,11 @@ fn load<T: Copy>(x: &[T]) -> [T; W] {
 pub(crate) struct Line {
     /// Places advanced per frame.
     pub(crate) velocity: f64,
-    /// Whole and fractional part of the velocity: the line through (t, j) came from
-    /// position `j - whole - frac` at t − 1, interpolated between its two neighbours.
-    whole: usize,
-    frac: f32,
-    /// Frames committed: which neighbour a line's length comes from (see [`Line::advance`]).
-    frames: u64,
+    /// Frames elapsed over the frames committed (a frame after `e − 1` dropped ones counts
+    /// `e`): which neighbour a line's length comes from (see [`Line::advance`]).
+    travelled: u64,
+    /// The frames elapsed of the frame advanced but not yet committed.
+    pending: u64,
     pub(crate) score: Vec<f32>,
     pub(crate) recent: Vec<f32>,
     pub(crate) length: Vec<u16>,
@@ -156,9 +155,8 @@ impl Line {
     pub(crate) fn new(velocity: f64) -> Self {
         Self {
             velocity,
-            whole: velocity.floor() as usize,
-            frac: (velocity - velocity.floor()) as f32,
-            frames: 0,
+            travelled: 0,
+            pending: 0,
             score: Vec::new(),
             recent: Vec::new(),
             length: Vec::new(),
@@ -170,30 +168,33 @@ impl Line {
 
     /// Forgets every frame.
     pub(crate) fn clear(&mut self) {
-        self.frames = 0;
+        self.travelled = 0;
         self.score.clear();
         self.recent.clear();
         self.length.clear();
     }
 
-    /// Advances the lines ending at places `0..z.len()` by the frame of z-scores `z`:
+    /// Advances the lines ending at places `0..z.len()` by the frame of z-scores `z`, which
+    /// comes `elapsed` frames after the last one (1: the next frame; 2: one frame between them
+    /// was dropped), so that a line moves `o = v · elapsed` places:
     ///
-    /// `S[j] ← λ · min(0, S[j − v]) + (1 − λ) · z[j]` (λ = `decay`; `S[j − v]` linearly
+    /// `S[j] ← λ · min(0, S[j − o]) + (1 − λ) · z[j]` (λ = `decay`; `S[j − o]` linearly
     /// interpolated), the recent support likewise with `short`, and a line whose history is no
     /// better than neutral begins again (length 1). Its length goes on from one neighbour of the
-    /// source: the lower one on the frames where the velocity's fractional parts, summed over the
-    /// frames, pass a whole number (the lower on every 2nd frame at 0.5, on 7 of 8 at 0.875), so
-    /// that the frames counted lie on a line of the velocity itself; always the same neighbour
-    /// would count a line of the rounded velocity (a revisit at half speed, on a line of 0.5,
-    /// restarting its count wherever a line of slope 1 restarts). A place with no source at t − 1
-    /// (a new place, one less than v from the start, or one less than v past a segment's first
-    /// place in `seams`: no line crosses into another segment) begins neutral. Each place's new
-    /// line is offered to `best` in the same pass. The new lines are written beside the state,
-    /// which [`Line::commit`] then replaces.
+    /// source: the lower one where the line's whole position (`v` times the frames elapsed
+    /// since the first) moves one place more than `o`'s whole part (the lower on every 2nd frame
+    /// at 0.5, on 7 of 8 at 0.875), so that the frames counted lie on a line of the velocity
+    /// itself; always the same neighbour would count a line of the rounded velocity (a revisit
+    /// at half speed, on a line of 0.5, restarting its count wherever a line of slope 1
+    /// restarts). A place with no source at t − 1 (a new place, one less than o from the start,
+    /// or one less than o past a segment's first place in `seams`: no line crosses into another
+    /// segment) begins neutral. Each place's new line is offered to `best` in the same pass. The
+    /// new lines are written beside the state, which [`Line::commit`] then replaces.
     #[inline(always)]
     pub(crate) fn advance(
         &mut self,
         z: &[f32],
+        elapsed: u64,
         decay: f32,
         short: f32,
         seams: &[usize],
@@ -201,7 +202,9 @@ impl Line {
     ) {
         let n = z.len();
         let prev = self.score.len().min(n);
-        let (whole, frac) = (self.whole, self.frac);
+        self.pending = elapsed;
+        let o = self.velocity * elapsed as f64;
+        let (whole, frac) = (o.floor() as usize, (o - o.floor()) as f32);
         // Places whose source (both neighbours for a fractional velocity) held frame t − 1: from
         // `reach` past the start (and past each seam) up to `b`.
         let reach = if frac > 0.0 { whole + 1 } else { whole };
@@ -217,7 +220,7 @@ impl Line {
         let mut from = reach;
         for &s in seams.iter().filter(|&&s| s < b).chain(std::iter::once(&b)) {
             if from < s {
-                self.carry(from, s, z, decay, short, best);
+                self.carry((from, s), (whole, frac), z, decay, short, best);
             }
             let fresh_end = (s + reach).min(b);
             for j in s.max(from)..fresh_end {
@@ -238,27 +241,27 @@ impl Line {
     }
 
     /// The carried lines of places `a..b` (each place's source, both neighbours, held frame
-    /// t − 1 in the same segment), in vectorised chunks.
+    /// t − 1 in the same segment), their source `whole + frac` places back, in vectorised
+    /// chunks.
     #[inline(always)]
     fn carry(
         &mut self,
-        a: usize,
-        b: usize,
+        (a, b): (usize, usize),
+        (whole, frac): (usize, f32),
         z: &[f32],
         decay: f32,
         short: f32,
         best: &mut Best<'_>,
     ) {
-        let (whole, frac) = (self.whole, self.frac);
         let (keep, fresh) = (1.0 - decay, 1.0 - short);
         let v = self.velocity as f32;
         let len = b - a;
         let (hi, lo) = (a - whole, a - whole - usize::from(frac > 0.0));
         let (s_hi, s_lo) = (&self.score[hi..hi + len], &self.score[lo..lo + len]);
         let (r_hi, r_lo) = (&self.recent[hi..hi + len], &self.recent[lo..lo + len]);
-        let fr = self.velocity.fract();
-        let t = self.frames as f64;
-        let back = ((t + 1.0) * fr).floor() > (t * fr).floor();
+        // The lower neighbour where the line's whole position moves one place more than `whole`.
+        let (t, e) = (self.travelled as f64, self.pending as f64);
+        let back = ((t + e) * self.velocity).floor() - (t * self.velocity).floor() > whole as f64;
         let src = if back { lo } else { hi };
         let l_src = &self.length[src..src + len];
         let zs = &z[a..b];
@@ -304,7 +307,7 @@ impl Line {
     /// Makes the frame [`Line::advance`] computed the lines' state (until then the state is
     /// still frame t − 1's: an advance that is not committed is a look at a frame only).
     pub(crate) fn commit(&mut self) {
-        self.frames += 1;
+        self.travelled += self.pending;
         std::mem::swap(&mut self.score, &mut self.next_score);
         std::mem::swap(&mut self.recent, &mut self.next_recent);
         std::mem::swap(&mut self.length, &mut self.next_length);

@@ -31,6 +31,9 @@ struct Waiting<T> {
     causal: Decision,
     /// Line moves up to and including this frame's position.
     at: u64,
+    /// Frames elapsed over those moves (the lines' travel, in frames: a frame after a drop
+    /// counts the frames it stands for).
+    at_travel: u64,
     /// Places of its row: a traced-back place must be one of them.
     places: usize,
     /// Frames recorded before it.
@@ -48,6 +51,8 @@ pub struct Lookahead<T> {
     neighbourhood: usize,
     /// Line moves so far: stored frames that moved the lines (not stationary).
     moves: u64,
+    /// The frames elapsed over those moves (`SequenceMatcher::push_elapsed`).
+    travel: u64,
     /// Frames recorded so far, of every kind.
     arrivals: u64,
     /// The decision of the last frame that moved the lines.
@@ -63,6 +68,7 @@ impl<T> Lookahead<T> {
             min_support_z: params.min_support_z,
             neighbourhood: params.neighbourhood,
             moves: 0,
+            travel: 0,
             arrivals: 0,
             latest: None,
             waiting: VecDeque::new(),
@@ -97,14 +103,31 @@ impl<T> Lookahead<T> {
         distance: &mut impl FnMut(&T, usize) -> f32,
         out: &mut Vec<(T, Decision)>,
     ) {
+        self.record_elapsed(token, causal, places, (stored, 1), distance, out);
+    }
+
+    /// [`Lookahead::record`] of a frame that came `elapsed` frames after the last one
+    /// (`SequenceMatcher::push_elapsed`): a later line traces back to it by its velocity times
+    /// the frames elapsed since, not the moves. The look-ahead's wait still counts moves.
+    pub fn record_elapsed(
+        &mut self,
+        token: T,
+        causal: Decision,
+        places: usize,
+        (stored, elapsed): (bool, u32),
+        distance: &mut impl FnMut(&T, usize) -> f32,
+        out: &mut Vec<(T, Decision)>,
+    ) {
         let moved = !causal.stationary;
         if self.frames == 0 {
             out.push((token, causal));
             return;
         }
         let at = self.moves + u64::from(moved);
+        let at_travel = self.travel + if moved { u64::from(elapsed) } else { 0 };
         if stored && moved {
             self.moves += 1;
+            self.travel += u64::from(elapsed);
             self.latest = Some(causal);
         }
         if places == 0 && self.waiting.is_empty() {
@@ -114,7 +137,14 @@ impl<T> Lookahead<T> {
             out.push((token, causal));
             return;
         }
-        self.waiting.push_back(Waiting { token, causal, at, places, arrived: self.arrivals });
+        self.waiting.push_back(Waiting {
+            token,
+            causal,
+            at,
+            at_travel,
+            places,
+            arrived: self.arrivals,
+        });
         self.arrivals += 1;
         while self.waiting.front().is_some_and(|w| {
             self.moves >= w.at + self.frames || self.arrivals >= w.arrived + 2 * self.frames
@@ -136,11 +166,13 @@ impl<T> Lookahead<T> {
             out.push(self.decide(w, distance));
         }
         self.moves = 0;
+        self.travel = 0;
         self.arrivals = 0;
         self.latest = None;
     }
 
-    /// A waiting frame's decision from the latest line, traced back `moves - at` moves.
+    /// A waiting frame's decision from the latest line, traced back over the frames elapsed in
+    /// the `moves - at` moves since.
     fn decide(&self, w: Waiting<T>, distance: &mut impl FnMut(&T, usize) -> f32) -> (T, Decision) {
         let k = self.moves.saturating_sub(w.at);
         let traced = self.latest.filter(|_| k > 0).and_then(|now| {
@@ -148,7 +180,8 @@ impl<T> Lookahead<T> {
             if u64::from(c.length) <= 2 * k {
                 return None; // fewer of the line's frames before the frame than after it
             }
-            let place = (c.index as f64 - f64::from(c.velocity) * k as f64).round();
+            let travelled = self.travel.saturating_sub(w.at_travel);
+            let place = (c.index as f64 - f64::from(c.velocity) * travelled as f64).round();
             if !(0.0..w.places as f64).contains(&place) {
                 return None;
             }
@@ -329,6 +362,22 @@ mod tests {
         let (_, d0) = out[0];
         assert_eq!(d0.best.unwrap().support_z, 3.0, "frame 0's own support");
         assert_eq!(d0.best.unwrap().index, 10);
+    }
+
+    #[test]
+    fn a_frame_is_traced_back_by_the_frames_elapsed_not_the_moves() {
+        let mut la = Lookahead::new(&ahead(3));
+        let (mut out, mut dist) = (Vec::new(), |_: &u64, _: usize| 0.5);
+        // frames 0-3, each two frames after the one before (one dropped between), on a line of
+        // velocity 1: two places a frame
+        for t in 0..4u64 {
+            let d = decision(t, 10 + 2 * t as usize, 1.0, 20);
+            la.record_elapsed(t, d, 50, (true, 2), &mut dist, &mut out);
+        }
+        // three moves on, frame 0 is traced from place 16 back over 6 frames elapsed (3 moves
+        // would place it at 13)
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].1.best.expect("traced").index, 10);
     }
 
     #[test]

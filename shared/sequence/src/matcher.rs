@@ -22,6 +22,12 @@ pub enum SeqError {
         /// The value.
         value: f32,
     },
+    /// Zero frames elapsed since the last frame ([`SequenceMatcher::push_elapsed`]).
+    #[error("frame {frame}: 0 frames elapsed since the last frame (must be >= 1)")]
+    NoTimeElapsed {
+        /// The frame's number.
+        frame: u64,
+    },
     /// Settings refused.
     #[error("sequence matcher: {0}")]
     Params(#[from] ParamError),
@@ -176,24 +182,47 @@ impl SequenceMatcher {
     /// stored frames alone. Costs what a push costs and allocates nothing once warm; only a
     /// row shorter than the last (places removed) is decided on a copy of the state.
     pub fn peek(&mut self, distances: &[f32]) -> Result<Decision, SeqError> {
+        self.peek_elapsed(distances, 1)
+    }
+
+    /// [`SequenceMatcher::peek`] of a frame that comes `elapsed` frames after the last one
+    /// ([`SequenceMatcher::push_elapsed`]).
+    pub fn peek_elapsed(&mut self, distances: &[f32], elapsed: u32) -> Result<Decision, SeqError> {
         if distances.len() < self.best.score.len() {
-            return self.clone().push(distances);
+            return self.clone().push_elapsed(distances, elapsed);
         }
-        self.step(distances, false)
+        self.step(distances, false, elapsed)
     }
 
     /// Takes the next query frame's distance row and returns its decision. A row shorter than
     /// the previous one (places removed) forgets the lines and links of the places beyond it.
     pub fn push(&mut self, distances: &[f32]) -> Result<Decision, SeqError> {
-        self.step(distances, true)
+        self.push_elapsed(distances, 1)
+    }
+
+    /// [`SequenceMatcher::push`] of a frame that comes `elapsed` frames after the last one
+    /// pushed (1: the next frame; 2: one frame between them was dropped, as the frames'
+    /// capture times say): every line moves `velocity · elapsed` places, so a line of the
+    /// traversal's own speed stays on it across the gap. A stationary frame moves no line
+    /// whatever its `elapsed`. `elapsed` 0 is refused.
+    pub fn push_elapsed(&mut self, distances: &[f32], elapsed: u32) -> Result<Decision, SeqError> {
+        self.step(distances, true, elapsed)
     }
 
     /// A frame's decision; `commit`: the frame is taken in (its lines, statistics and decision
     /// become the state), else only looked at.
-    fn step(&mut self, distances: &[f32], commit: bool) -> Result<Decision, SeqError> {
+    fn step(
+        &mut self,
+        distances: &[f32],
+        commit: bool,
+        elapsed: u32,
+    ) -> Result<Decision, SeqError> {
         let frame = self.frames;
         if let Some(place) = distances.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
             return Err(SeqError::BadDistance { frame, place, value: distances[place] });
+        }
+        if elapsed == 0 {
+            return Err(SeqError::NoTimeElapsed { frame });
         }
         if commit && distances.len() < self.best.score.len() {
             self.aliases.truncate(distances.len());
@@ -225,7 +254,7 @@ impl SequenceMatcher {
             #[inline(always)]
             || {
                 for line in lines.iter_mut() {
-                    line.advance(z, decay, short, seams, &mut best);
+                    line.advance(z, u64::from(elapsed), decay, short, seams, &mut best);
                 }
             },
         );

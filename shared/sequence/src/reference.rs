@@ -24,6 +24,32 @@ pub fn decisions_in_segments(
     rows: &[Vec<f32>],
     starts: &[usize],
 ) -> Vec<Decision> {
+    all_decisions(params, rows, starts, &vec![1; rows.len()])
+}
+
+/// [`decisions`] of frames that come `elapsed[t]` frames after the frame before them
+/// (`SequenceMatcher::push_elapsed`): the line of velocity v through (t, j) was at place
+/// `j − v · (frames elapsed between t − k and t)` at frame t − k. Panics when `elapsed` is
+/// not one value per row.
+pub fn decisions_elapsed(params: &Params, rows: &[Vec<f32>], elapsed: &[u32]) -> Vec<Decision> {
+    assert_eq!(rows.len(), elapsed.len(), "one elapsed count per row");
+    all_decisions(params, rows, &[], elapsed)
+}
+
+fn all_decisions(
+    params: &Params,
+    rows: &[Vec<f32>],
+    starts: &[usize],
+    elapsed: &[u32],
+) -> Vec<Decision> {
+    // The frames elapsed from the first frame to each.
+    let clock: Vec<usize> = elapsed
+        .iter()
+        .scan(0usize, |t, &e| {
+            *t += e as usize;
+            Some(*t)
+        })
+        .collect();
     let segments = Segments::new(starts);
     let velocities: Vec<usize> = params
         .velocities()
@@ -56,7 +82,7 @@ pub fn decisions_in_segments(
                     // The line's places back from (t, j), while they exist.
                     let mut places = Vec::new();
                     for k in 0..=t {
-                        let back = j.checked_sub(v * k);
+                        let back = j.checked_sub(v * (clock[t] - clock[t - k]));
                         match back.filter(|&p| p < z[t - k].len() && segments.same(p, j)) {
                             Some(p) => places.push(p),
                             None => break,

@@ -257,6 +257,17 @@ impl SparseMatcher {
         self.clone().push(places, candidates, distance)
     }
 
+    /// [`SparseMatcher::peek`] of a frame that comes `elapsed` frames after the last one
+    /// ([`SparseMatcher::push_elapsed`]).
+    pub fn peek_elapsed<F: FnMut(usize) -> f32>(
+        &self,
+        (places, elapsed): (usize, u32),
+        candidates: &[(usize, f32)],
+        distance: F,
+    ) -> Result<Decision, SparseError> {
+        self.clone().push_elapsed((places, elapsed), candidates, distance)
+    }
+
     /// Takes the next query frame: its row's `places` (the places `0..places` it may match),
     /// the index's `candidates` among them as `(place, exact distance)` (any order; the
     /// nearest [`SPARSE_CANDIDATES`] are what the matcher is built for), and `distance`, the
@@ -270,7 +281,22 @@ impl SparseMatcher {
         candidates: &[(usize, f32)],
         distance: F,
     ) -> Result<Decision, SparseError> {
+        self.push_elapsed((places, 1), candidates, distance)
+    }
+
+    /// [`SparseMatcher::push`] of a frame that comes `elapsed` frames after the last one
+    /// pushed (as `SequenceMatcher::push_elapsed`: every line moves `velocity · elapsed`
+    /// places; a stationary frame moves none). `elapsed` 0 is refused.
+    pub fn push_elapsed<F: FnMut(usize) -> f32>(
+        &mut self,
+        (places, elapsed): (usize, u32),
+        candidates: &[(usize, f32)],
+        distance: F,
+    ) -> Result<Decision, SparseError> {
         let frame = self.frames;
+        if elapsed == 0 {
+            return Err(SeqError::NoTimeElapsed { frame }.into());
+        }
         for &(place, d) in candidates {
             if place >= places {
                 return Err(SparseError::CandidateOutOfRange { frame, place, places });
@@ -280,14 +306,14 @@ impl SparseMatcher {
             }
         }
         let mut scorer = Scorer { f: distance, frame, calls: 0 };
-        let result = self.frame(places, candidates, &mut scorer);
+        let result = self.frame((places, elapsed), candidates, &mut scorer);
         self.rescored = scorer.calls;
         Ok(result?)
     }
 
     fn frame<F: FnMut(usize) -> f32>(
         &mut self,
-        n: usize,
+        (n, elapsed): (usize, u32),
         candidates: &[(usize, f32)],
         scorer: &mut Scorer<F>,
     ) -> Result<Decision, SeqError> {
@@ -333,9 +359,16 @@ impl SparseMatcher {
         let decay = self.params.decay() as f32;
         let short = self.params.support_decay() as f32;
         for w in &mut self.windows.all {
-            w.advance(&self.velocities, z, decay, short, &self.correction, &self.segments);
+            w.advance(
+                (&self.velocities, elapsed),
+                z,
+                decay,
+                short,
+                &self.correction,
+                &self.segments,
+            );
         }
-        self.hypotheses.advance(&self.velocities, n, &self.segments);
+        self.hypotheses.advance((&self.velocities, elapsed), n, &self.segments);
         self.hypotheses.score(candidates, |j| scorer.get(j))?;
         self.hypotheses.update(self.velocities.len(), z, decay, short);
         let decision = self.decide(frame, n);

@@ -123,10 +123,11 @@ impl Window {
     /// [`Window::score`] gave) as the hypotheses advance (each line moves by its velocity to the place its position rounds
     /// to, the best of those reaching a place and velocity goes on, and a place and velocity
     /// no line reaches begins a fresh one), keeping each place's best line, its recent support
-    /// bias-corrected by `correction`.
+    /// bias-corrected by `correction`. The frame comes `elapsed` frames after the last: a line
+    /// moves `velocity · elapsed` places.
     pub(crate) fn advance(
         &mut self,
-        velocities: &[f64],
+        (velocities, elapsed): (&[f64], u32),
         z: impl Fn(f32) -> f32,
         decay: f32,
         short: f32,
@@ -147,7 +148,7 @@ impl Window {
         let (keep, fresh) = (1.0 - decay, 1.0 - short);
         self.next.fill(EMPTY);
         for (vi, &v) in velocities.iter().enumerate() {
-            let vf = v as f32;
+            let vf = (v * f64::from(elapsed)) as f32;
             let old = &self.slots[vi * WINDOW..(vi + 1) * WINDOW];
             let new = &mut self.next[vi * WINDOW..(vi + 1) * WINDOW];
             for s in old.iter().filter(|s| s.length > 0) {

@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 mod common;
-use common::{lap_row, on_route, traversal};
+use common::{dropped, lap_row, on_route, traversal};
 
 fn random_rows(
     rng: &mut ChaCha8Rng,
@@ -86,6 +86,20 @@ fn equals_the_brute_force_reference_with_segments() {
             let fast: Vec<_> = rows.iter().map(|r| m.push(r).expect("row")).collect();
             assert_same(&fast, &reference::decisions_in_segments(&params, &rows, starts));
         }
+    }
+}
+
+#[test]
+fn equals_the_brute_force_reference_with_frames_elapsed() {
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    for trial in 0..4 {
+        let rows = random_rows(&mut rng, 9, |t| 20 + 2 * t);
+        let elapsed: Vec<u32> = (0..rows.len()).map(|_| rng.random_range(1..=3)).collect();
+        let params = Params { length: 3 + trial, ..small_params() };
+        let mut m = SequenceMatcher::new(params).expect("params");
+        let fast: Vec<_> =
+            rows.iter().zip(&elapsed).map(|(r, &e)| m.push_elapsed(r, e).expect("row")).collect();
+        assert_same(&fast, &reference::decisions_elapsed(&params, &rows, &elapsed));
     }
 }
 
@@ -182,7 +196,7 @@ fn a_minimum_line_length_accepts_no_decision_on_a_shorter_line_and_ranks_those_l
             .expect("params");
     let mut closed = 0;
     for row in &rows {
-        let d = sparse.step_row(row, true).expect("row");
+        let d = sparse.step_row(row, true, 1).expect("row");
         if let Some(c) = d.accepted() {
             assert!(c.length >= 20, "frame {} accepted on {} frames", d.frame, c.length);
             closed += 1;
@@ -210,6 +224,49 @@ fn stops_and_dropped_frames_keep_the_sequence() {
     // at the change to double speed go undecided, none goes wrong; the revisit's first
     // `min_length` (10) frames are not accepted.
     assert!(right >= 90, "only {right} of 130 frames closed");
+}
+
+#[test]
+fn frames_known_to_be_dropped_move_the_lines_across_the_gap() {
+    let mut rng = ChaCha8Rng::seed_from_u64(19);
+    let (elapsed, place) = dropped(&mut rng, 100, 120);
+    let truth = |t: usize| Some(place[t]);
+    let rows = traversal(&mut rng, 400, 120, truth);
+    let params = Params { lookahead: 0, ..Params::default() };
+    let mut told = SequenceMatcher::new(params).expect("params");
+    let known: Vec<_> =
+        rows.iter().zip(&elapsed).map(|(r, &e)| told.push_elapsed(r, e).expect("row")).collect();
+    let (right, wrong) = correct_accepted(&known, truth);
+    let (unknown_right, unknown_wrong) = correct_accepted(&run(params, &rows), truth);
+    // Told the gaps, the lines of velocity 1 stay on the traversal and report velocity 1;
+    // counting every frame as one, the drops are an uneven speed no one line follows, and the
+    // line's end runs off the true place.
+    eprintln!("told: {right} right, {wrong} wrong; not told: {unknown_right}, {unknown_wrong}");
+    assert_eq!(wrong, 0);
+    assert!(right >= 100 && right > unknown_right, "{right} (told) vs {unknown_right} of 120");
+    let v = known[110].best.expect("a best place").velocity;
+    assert!((v - 1.0).abs() < 0.2, "velocity {v}");
+    // The look-ahead traces a frame back by the frames elapsed, not the frames received.
+    let ahead = Params::default();
+    let mut m = SequenceMatcher::new(ahead).expect("params");
+    let mut la = Lookahead::new(&ahead);
+    let (mut out, mut dist) = (Vec::new(), |&t: &usize, j: usize| rows[t][j]);
+    for (t, (r, &e)) in rows.iter().zip(&elapsed).enumerate() {
+        la.record_elapsed(
+            t,
+            m.push_elapsed(r, e).expect("row"),
+            r.len(),
+            (true, e),
+            &mut dist,
+            &mut out,
+        );
+    }
+    la.flush(&mut dist, &mut out);
+    let decided: Vec<_> = out.into_iter().map(|(_, d)| d).collect();
+    let (ahead_right, ahead_wrong) = correct_accepted(&decided, truth);
+    eprintln!("with the look-ahead: {ahead_right} right, {ahead_wrong} wrong");
+    assert_eq!(ahead_wrong, 0);
+    assert!(ahead_right >= right, "{ahead_right} with the look-ahead, {right} without");
 }
 
 #[test]
@@ -282,6 +339,9 @@ fn bad_rows_and_settings_are_refused_naming_what_is_wrong() {
     assert!(matches!(err, SeqError::BadDistance { frame: 0, place: 1, .. }), "{err}");
     assert!(err.to_string().contains("place 1"), "{err}");
     assert!(m.push(&[0.5, -1.0]).is_err());
+    let err = m.push_elapsed(&[0.5, 0.7], 0).expect_err("no time elapsed");
+    assert!(matches!(err, SeqError::NoTimeElapsed { frame: 0 }), "{err}");
+    assert!(err.to_string().contains("0 frames elapsed"), "{err}");
     for (p, key) in [
         (Params { length: 0, ..Params::default() }, "length"),
         (Params { min_velocity: 0.0, ..Params::default() }, "min_velocity"),

@@ -11,7 +11,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 mod common;
-use common::{lap_row, on_route, traversal};
+use common::{dropped, lap_row, on_route, traversal};
 
 /// The `k` nearest places of a row, as the index gives them (here: exactly).
 fn top_k(row: &[f32], k: usize) -> Vec<(usize, f32)> {
@@ -161,6 +161,27 @@ fn run_hashed(
 /// of one segment into the first of the next; with the segments given its line begins again
 /// at the seam (a line that young needs frames to stand out among 3 000 places: checked 35
 /// frames on).
+#[test]
+fn frames_known_to_be_dropped_move_the_hypotheses_across_the_gap() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let (elapsed, place) = dropped(&mut rng, 12_000, 120);
+    let truth = move |t: usize| Some(place[t]);
+    let rows = traversal(&mut rng, 20_000, 120, &truth);
+    let mut m = SparseMatcher::new(Params { lookahead: 0, ..Params::default() }).expect("params");
+    let decisions: Vec<Decision> = rows
+        .iter()
+        .zip(&elapsed)
+        .map(|(r, &e)| {
+            m.push_elapsed((r.len(), e), &top_k(r, SPARSE_CANDIDATES), |j| r[j]).expect("row")
+        })
+        .collect();
+    let (right, wrong) = accepted(&decisions, &truth);
+    assert!(wrong.is_empty(), "false closures at frames {wrong:?}");
+    assert!(right.len() >= 100, "only {} of 120 frames closed", right.len());
+    let zero = m.push_elapsed((3, 0), &[], |_| 0.5);
+    assert!(matches!(zero, Err(SparseError::Seq(SeqError::NoTimeElapsed { .. }))), "{zero:?}");
+}
+
 #[test]
 fn no_line_crosses_from_one_segment_into_the_next() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);

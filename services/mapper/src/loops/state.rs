@@ -58,10 +58,10 @@ pub(super) fn step(
     commit: bool,
 ) -> Result<Decision, LoopError> {
     Ok(match input {
-        Input::Row(row) => matcher.step_row(row, commit)?,
+        Input::Row(row) => matcher.step_row(row, commit, 1)?,
         Input::Candidates { places, candidates, descriptor } => {
             let distance = |j| map.distance_to(descriptor, j).unwrap_or(f32::NAN);
-            matcher.step_candidates(*places, candidates, distance, commit)?
+            matcher.step_candidates(*places, candidates, distance, (commit, 1))?
         }
     })
 }

@@ -45,3 +45,20 @@ pub fn on_route(route: usize, a: usize, b: usize, tolerance: usize) -> bool {
     let off = (a % route).abs_diff(b % route);
     off.min(route - off) <= tolerance
 }
+
+/// A traversal at the reference's speed with about a fifth of its frames dropped in runs of
+/// one to three, from reference place `from`: the frame after `e − 1` dropped ones is `e`
+/// places on. Returns each frame's frames elapsed and its place.
+pub fn dropped(rng: &mut ChaCha8Rng, from: usize, frames: usize) -> (Vec<u32>, Vec<usize>) {
+    let elapsed: Vec<u32> = (0..frames)
+        .map(|t| if t > 0 && rng.random_range(0..5) == 0 { rng.random_range(2..=4) } else { 1 })
+        .collect();
+    let place = elapsed
+        .iter()
+        .scan(from, |p, &e| {
+            *p += e as usize;
+            Some(*p - 1)
+        })
+        .collect();
+    (elapsed, place)
+}
