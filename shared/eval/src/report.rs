@@ -278,8 +278,9 @@ fn speed_table(md: &mut String, speed: &[&ResultRow], real: &[&ResultRow]) {
     let _ = writeln!(
         md,
         "Queries re-timed (seeded): every 2nd frame, every frame twice, random stops of 5-20 \
-         frames, 10 % random drops; a single run is re-timed as a whole. `constant` is the \
-         original timing.\n"
+         frames, 10 % random drops, and the same drops with the matcher told each frame's gap \
+         (`stamped`, as capture times tell it); a single run is re-timed as a whole. \
+         `constant` is the original timing.\n"
     );
     let mut variants: Vec<String> = Vec::new();
     for r in speed {
