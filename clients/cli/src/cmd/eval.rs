@@ -74,7 +74,8 @@ pub struct Args {
     #[arg(long, default_value = "dense")]
     pub sequence_matcher: dejavu_eval::sequence::Engine,
     /// Also run the speed suite: the queries re-timed (every 2nd frame, every frame twice,
-    /// random stops, random drops; seeded), AP per variant.
+    /// random stops, random drops, and the same drops with each gap told to the matcher as
+    /// capture times would; seeded), AP per variant.
     #[arg(long)]
     pub speed: bool,
     /// Also write `decisions.csv`: every sequence decision at the main tolerance, one line per
