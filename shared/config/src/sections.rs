@@ -255,10 +255,27 @@ pub struct MapperConfig {
     /// is stored, in place of the rule's own (a finite distance > 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub keyframe_distance: Option<f64>,
+    /// Whether the sequence matcher is told the frames dropped before each stored frame:
+    /// "off" (every frame is the next one) or "stamps" (from the gaps between the stored frames'
+    /// timestamps, for a source whose stamps are capture times: a bag, a video; needs
+    /// `keyframes = "off"`; docs/algorithms/sequence.md, "Frames known to be dropped").
+    #[serde(default)]
+    pub frame_gaps: FrameGaps,
     /// The sequence matcher's settings (`[mapper.sequence]`; dejavu-sequence `Params`, every key
     /// optional, unknown keys refused).
     #[serde(default)]
     pub sequence: dejavu_sequence::Params,
+}
+
+/// `mapper.frame_gaps`: where the sequence matcher's frames elapsed come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameGaps {
+    /// Every stored frame comes one frame after the last.
+    #[default]
+    Off,
+    /// From the stored frames' timestamps: each gap in periods of the session's recent frames.
+    Stamps,
 }
 
 /// `mapper.matcher`: the loop-closure rule.

@@ -1,7 +1,7 @@
 //! [`Config::validate`]: every value checked, the error naming the key.
 
 use crate::cpu::MAX_CPU;
-use crate::{Config, ConfigError, KeyframeMode, MatcherKind};
+use crate::{Config, ConfigError, FrameGaps, KeyframeMode, MatcherKind};
 
 /// The config key of a `[mapper.sequence]` setting named by `dejavu_sequence::ParamError`
 /// (`mapper.sequence.KEY`). Leaked: made once, for the error that stops the process.
@@ -144,6 +144,13 @@ impl Config {
         if let Some(Err(e)) = mp.session.as_deref().map(dejavu_index::validate_session_name) {
             return Err(self.invalid("mapper.session", e.to_string()));
         }
+        if mp.frame_gaps == FrameGaps::Stamps && mp.keyframes != KeyframeMode::Off {
+            return Err(self.invalid(
+                "mapper.frame_gaps",
+                "\"stamps\" needs mapper.keyframes = \"off\": a keyframe stands for a stretch of \
+                 appearance, not a frame period",
+            ));
+        }
         if let Some(d) = mp.keyframe_distance {
             if !(d.is_finite() && d > 0.0) {
                 return Err(self.invalid(
@@ -233,6 +240,8 @@ mod tests {
                 "mapper.keyframe_distance",
             ),
             ("threshold = 1.0", "keyframes = \"sometimes\"", "keyframes"),
+            ("threshold = 1.0", "threshold = 1.0\nframe_gaps = \"stamps\"", "mapper.frame_gaps"),
+            ("threshold = 1.0", "threshold = 1.0\nframe_gaps = \"pts\"", "frame_gaps"),
             ("threshold = 1.0", "threshold = 1.0\nsession = \"a b\"", "mapper.session"),
             ("threshold = 1.0", "threshold = 1.0\nsession = \"\"", "mapper.session"),
             ("threshold = 1.0", "[mapper.sequence]\nlength = 0", "mapper.sequence.length"),

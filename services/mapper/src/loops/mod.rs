@@ -32,13 +32,14 @@
 //!   `dejavu eval`'s single-frame matching); a duplicate is tested again.
 
 mod closure;
+mod gaps;
 mod state;
 #[cfg(test)]
 mod tests;
 
 use std::collections::VecDeque;
 
-use dejavu_config::{MapperConfig, MatcherKind, SequenceMatcherKind};
+use dejavu_config::{FrameGaps, MapperConfig, MatcherKind, SequenceMatcherKind};
 use dejavu_index::{Link, Map, MapError};
 use dejavu_protocol::LoopClosure;
 use dejavu_sequence::{
@@ -96,6 +97,9 @@ pub struct SequenceState {
     params: Params,
     /// Frames the switch replays (`mapper.replay_frames`).
     replay: usize,
+    /// `mapper.frame_gaps = "stamps"`: each stored frame is fed with the frames elapsed since
+    /// the one before, from the map's timestamps (`gaps::elapsed`); else 1.
+    stamped_gaps: bool,
     /// Frames decided, waiting for `lookahead` frames more (all decided at once with 0).
     lookahead: Lookahead<Waiter>,
     /// The frames the look-ahead has just decided (scratch, kept to reuse its allocation).
@@ -132,6 +136,7 @@ impl Rule {
                     .then_some(AUTO_SPARSE_FROM),
                 params: cfg.sequence,
                 replay: usize::try_from(cfg.replay_frames()).unwrap_or(usize::MAX),
+                stamped_gaps: cfg.frame_gaps == FrameGaps::Stamps,
                 lookahead: Lookahead::new(&cfg.sequence),
                 done: Vec::new(),
                 last_fed: None,

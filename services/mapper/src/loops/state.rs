@@ -50,18 +50,18 @@ pub(super) fn inputs<'a>(
 }
 
 /// A frame's decision, taken in (`commit`) or only looked at (the dense matcher's peek commits
-/// nothing and copies nothing).
+/// nothing and copies nothing), `elapsed` frames after the last one.
 pub(super) fn step(
     matcher: &mut EitherMatcher,
     map: &Map,
     input: &Input<'_>,
-    commit: bool,
+    (commit, elapsed): (bool, u32),
 ) -> Result<Decision, LoopError> {
     Ok(match input {
-        Input::Row(row) => matcher.step_row(row, commit, 1)?,
+        Input::Row(row) => matcher.step_row(row, commit, elapsed)?,
         Input::Candidates { places, candidates, descriptor } => {
             let distance = |j| map.distance_to(descriptor, j).unwrap_or(f32::NAN);
-            matcher.step_candidates(*places, candidates, distance, (commit, 1))?
+            matcher.step_candidates(*places, candidates, distance, (commit, elapsed))?
         }
     })
 }
@@ -119,21 +119,23 @@ impl SequenceState {
                 let d = if other_session {
                     let mut fresh = self.matcher.clone();
                     fresh.reset();
-                    step(&mut fresh, map, row, true)?
+                    step(&mut fresh, map, row, (true, 1))?
                 } else {
-                    step(&mut self.matcher, map, row, false)?
+                    step(&mut self.matcher, map, row, (false, 1))?
                 };
                 let w = Waiter { seq, unstored: f.unstored.map(<[f32]>::to_vec) };
-                self.record(map, w, d, places, false, &mut out);
+                self.record(map, w, d, places, (false, 1), &mut out);
                 continue;
             }
             if other_session {
                 self.matcher.reset();
             }
             self.last_session = session;
-            let d = step(&mut self.matcher, map, row, true)?;
+            let elapsed = self.elapsed(map, seq);
+            let d = step(&mut self.matcher, map, row, (true, elapsed))?;
             self.last_fed = Some(seq);
-            self.record(map, Waiter { seq, unstored: None }, d, places, true, &mut out);
+            let w = Waiter { seq, unstored: None };
+            self.record(map, w, d, places, (true, elapsed), &mut out);
         }
         Ok(out)
     }
@@ -183,7 +185,7 @@ impl SequenceState {
             for (input, &(seq, _)) in
                 inputs(&sparse, map, &asked, exclude_window)?.iter().zip(&asked)
             {
-                step(&mut sparse, map, input, true)?;
+                step(&mut sparse, map, input, (true, self.elapsed(map, seq)))?;
                 link_to(&mut sparse, seq);
             }
         }
@@ -199,18 +201,24 @@ impl SequenceState {
         Ok(())
     }
 
-    /// Hands a frame's causal decision to the look-ahead and finishes every decision final now.
+    /// The frames elapsed before the stored frame `seq` (`mapper.frame_gaps`).
+    fn elapsed(&self, map: &Map, seq: u64) -> u32 {
+        if self.stamped_gaps { super::gaps::elapsed(map, seq) } else { 1 }
+    }
+
+    /// Hands a frame's causal decision to the look-ahead (`(stored, elapsed)`) and finishes
+    /// every decision final now.
     fn record(
         &mut self,
         map: &Map,
         w: Waiter,
         d: Decision,
         places: usize,
-        stored: bool,
+        took: (bool, u32),
         out: &mut Vec<LoopClosure>,
     ) {
         let mut done = std::mem::take(&mut self.done);
-        self.lookahead.record(w, d, places, stored, &mut distance_of(map), &mut done);
+        self.lookahead.record_elapsed(w, d, places, took, &mut distance_of(map), &mut done);
         for (w, d) in done.drain(..) {
             out.push(self.finish(map, &w, &d));
         }

@@ -487,3 +487,113 @@ fn a_lookahead_decides_each_frame_once_as_the_offline_matcher_does_whatever_the_
     let later: Vec<Link> = accepted.iter().copied().filter(|l| l.seq >= k - 10).collect();
     assert_eq!(relinked, later, "the links the file lacks, each once");
 }
+
+/// Stamp period of [`dropped_lap`]'s frames (30 fps).
+const PERIOD: u64 = 33_333_333;
+
+/// A route of 100 places driven twice in one session at 30 fps, the second lap with about a
+/// fifth of its frames dropped at random (runs of one to three): each stored frame's stamp is
+/// that of the frame the camera took. Returns the map and each stored frame's route place.
+fn dropped_lap() -> (Map, Vec<u64>) {
+    let route = drive(1, 100);
+    let mut m = Map::new(route.spec().clone()).expect("map");
+    let mut x = 7u64;
+    let mut shown = Vec::new();
+    for t in 0..200u64 {
+        x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        if t >= 100 && (x >> 33).is_multiple_of(5) && !t.is_multiple_of(100) {
+            continue; // dropped: the camera took it, the pipeline never got it
+        }
+        let place = route.record_at((t % 100) as usize).expect("place");
+        let mut d: Vec<f32> = place.descriptor.to_vec();
+        if t >= 100 {
+            // the second lap sees the place again, not the same image
+            let y = x.rotate_left(17);
+            d.iter_mut()
+                .enumerate()
+                .for_each(|(i, v)| *v += 0.05 * (((y >> (i % 60)) & 1) as f32 - 0.5));
+            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            d.iter_mut().for_each(|v| *v /= n);
+        }
+        m.append(shown.len() as u64, 1_000 + t * PERIOD, &d).expect("append");
+        shown.push(t % 100);
+    }
+    (m, shown)
+}
+
+#[test]
+fn frame_gaps_from_the_stamps_feed_the_matcher_as_the_offline_one_is_told_them() {
+    let (map, place) = dropped_lap();
+    let seqs: Vec<u64> = (0..map.len() as u64).collect();
+    // the frames elapsed as the camera took them (none more than 3 in a row dropped)
+    let stamp = |s: u64| map.get(s).expect("frame").timestamp_ns;
+    let elapsed: Vec<u32> = seqs
+        .iter()
+        .map(|&s| if s == 0 { 1 } else { ((stamp(s) - stamp(s - 1)) / PERIOD) as u32 })
+        .collect();
+    assert!(elapsed.iter().any(|&e| e > 1) && elapsed.iter().all(|&e| e <= 4));
+    let text = "[source]\nfolders = [\"f\"]\n[model]\nlayers = [\"l\"]\n[mapper]\nlayer = \"l\"\n\
+                map_file = \"m\"\nexclude_window = 5\nkeyframes = \"off\"\nframe_gaps = \"stamps\"\n";
+    let stamped =
+        dejavu_config::Config::parse(text, std::path::Path::new("a.toml")).expect("config").mapper;
+    let rows = map.distance_rows(&seqs, 5).expect("rows");
+    for lookahead in [0, 10] {
+        let mut c = stamped.clone();
+        c.sequence.lookahead = lookahead;
+        // offline: told each gap, decisions through the look-ahead, accepted closures linked
+        let mut m = SequenceMatcher::new(c.sequence).expect("matcher");
+        let mut la = Lookahead::new(&c.sequence);
+        let mut dist = |&i: &usize, j: usize| rows[i][j];
+        let (mut done, mut want) = (Vec::new(), Vec::new());
+        for (i, row) in rows.iter().enumerate() {
+            let d = m.push_elapsed(row, elapsed[i]).expect("push");
+            la.record_elapsed(i, d, row.len(), (true, elapsed[i]), &mut dist, &mut done);
+            for (i, d) in done.drain(..) {
+                if let Some(c) = d.accepted() {
+                    m.link(i, c.index);
+                }
+                want.push(sequence(&map, i as u64, &d));
+            }
+        }
+        la.flush(&mut dist, &mut done);
+        want.extend(done.iter().map(|(i, d)| sequence(&map, *i as u64, d)));
+        // the mapper, in batches of 4, its gaps from the map's stamps
+        let mut rule = Rule::new(&c, 512).expect("rule");
+        let mut got: Vec<LoopClosure> =
+            seqs.chunks(4).flat_map(|b| all(&mut rule, &map, b)).collect();
+        got.extend(rule.flush(&map));
+        assert_eq!(got, want, "lookahead {lookahead}: the offline matcher's decisions");
+        // the second lap's closures each on its place, more of them than without the gaps
+        let right = |c: &[LoopClosure]| {
+            let ok = |c: &LoopClosure| place[c.query_seq as usize].abs_diff(c.match_seq) <= 2;
+            let accepted: Vec<&LoopClosure> =
+                c.iter().filter(|c| c.query_seq >= 100 && c.is_accepted()).collect();
+            (accepted.iter().filter(|c| ok(c)).count(), accepted.len())
+        };
+        let mut plain = c.clone();
+        plain.frame_gaps = FrameGaps::Off;
+        let mut rule = Rule::new(&plain, 512).expect("rule");
+        let mut without: Vec<LoopClosure> =
+            seqs.chunks(4).flat_map(|b| all(&mut rule, &map, b)).collect();
+        without.extend(rule.flush(&map));
+        let ((with_right, with_all), (plain_right, plain_all)) = (right(&got), right(&without));
+        assert_eq!(with_right, with_all, "lookahead {lookahead}: a closure off its place");
+        eprintln!("lookahead {lookahead}: {with_right} told, {plain_right} of {plain_all} not");
+        assert!(
+            with_right > plain_right,
+            "lookahead {lookahead}: {with_right} closed told the gaps, {plain_right} of {plain_all} not"
+        );
+    }
+    // a restart replaying the map's first frames gives the later frames the same decisions
+    let mut c0 = stamped.clone();
+    c0.sequence.lookahead = 0;
+    let mut one_run = Rule::new(&c0, 512).expect("rule");
+    let want: Vec<LoopClosure> = seqs.chunks(4).flat_map(|b| all(&mut one_run, &map, b)).collect();
+    let k = 150;
+    let mut restarted = Rule::new(&c0, 512).expect("rule");
+    restarted.restore(&prefix(&map, k, &[]), 5, 1_000).expect("restore");
+    let later: Vec<u64> = (k as u64..map.len() as u64).collect();
+    let got: Vec<LoopClosure> =
+        later.chunks(4).flat_map(|b| all(&mut restarted, &map, b)).collect();
+    assert_eq!(got, want[k..].to_vec(), "the replay's gaps are the live run's");
+}
