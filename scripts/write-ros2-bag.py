@@ -11,7 +11,9 @@ STAMP0 + i * PERIOD (header stamp and log time).
 --raw reads binary PPM (P6, for rgb8 bgr8 rgba8 bgra8) or PGM (P5, for mono8) files;
 --compressed copies JPEG / PNG files verbatim (format "jpeg" / "png"). Files are taken in
 file-name order, folder after folder. Another --raw encoding name (e.g. 16UC1) carries a PPM's
-bytes under that name, to test readers' refusals.
+bytes under that name, to test readers' refusals. With --index-from-name a frame is stamped
+STAMP0 + N * PERIOD, N the number its file name holds (00017.ppm: 17), so that files left out
+of a folder are frames the camera took and the recording lost: gaps in the stamps.
 """
 
 import argparse
@@ -79,6 +81,14 @@ def read_pnm(path):
     return magic, w, h, pixels
 
 
+def name_index(path):
+    """The number a file's name holds (00017.ppm: 17)."""
+    digits = "".join(c for c in os.path.splitext(os.path.basename(path))[0] if c.isdigit())
+    if not digits:
+        sys.exit(f"write-ros2-bag.py: --index-from-name: {path} holds no number")
+    return int(digits)
+
+
 def raw_message(path, encoding, stamp):
     magic, w, h, px = read_pnm(path)
     want = b"P5" if encoding == "mono8" else b"P6"
@@ -116,6 +126,8 @@ def main():
                     help="a CompressedImage topic: topic, folders of JPEG/PNG files")
     ap.add_argument("--stamp0", type=float, default=1_700_000_000.0, help="first stamp (s)")
     ap.add_argument("--period", type=float, default=0.1, help="seconds between frames")
+    ap.add_argument("--index-from-name", action="store_true",
+                    help="stamp each frame by the number in its file name, not its position")
     a = ap.parse_args()
     topics = []
     for spec in a.raw:
@@ -135,12 +147,13 @@ def main():
         compressed = w.register_msgdef("sensor_msgs/msg/CompressedImage", COMPRESSED)
         n = max(len(t[3]) for t in topics)
         for i in range(n):
-            ns = int(round(a.stamp0 * 1e9)) + int(round(i * a.period * 1e9))
-            stamp = {"stamp": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
-                     "frame_id": "camera"}
             for kind, topic, enc, paths in topics:
                 if i >= len(paths):
                     continue
+                k = name_index(paths[i]) if a.index_from_name else i
+                ns = int(round(a.stamp0 * 1e9)) + int(round(k * a.period * 1e9))
+                stamp = {"stamp": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
+                         "frame_id": "camera"}
                 if kind == "raw":
                     w.write_message(topic, image, raw_message(paths[i], enc, stamp), ns, ns, i)
                 else:

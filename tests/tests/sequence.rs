@@ -5,8 +5,10 @@
 //! batch); a mapper killed with SIGKILL and restarted rebuilds the matcher from the map and
 //! changes no decision, and the map file holds each accepted closure's link once; a mapper
 //! restarted over a map far longer than its replay keeps the links of the frames it does not
-//! replay, so that a route driven again keeps closing as in an unbroken run; bad
-//! `[mapper.sequence]` values are refused naming the key.
+//! replay, so that a route driven again keeps closing as in an unbroken run; a ROS 2 bag whose
+//! recording lost frames (written by the independent Python writer, stamped as the camera took
+//! them) with `mapper.frame_gaps = "stamps"` gets the decisions of the offline matcher told each
+//! gap; bad `[mapper.sequence]` values are refused naming the key.
 
 use std::collections::BTreeMap;
 
@@ -68,6 +70,16 @@ fn offline(p: &TestPipeline) -> BTreeMap<u64, Verdict> {
 /// started afresh at a session's first frame, each accepted closure linking its frame's place
 /// to its match): each frame's decision, and the links in the order they were made.
 fn unbroken(p: &TestPipeline, map: &Map) -> (BTreeMap<u64, Verdict>, Vec<Link>) {
+    unbroken_told(p, map, &vec![1; map.len()])
+}
+
+/// [`unbroken`] with the matcher told the frames elapsed before each frame of `map`
+/// (`SequenceMatcher::push_elapsed`, `Lookahead::record_elapsed`).
+fn unbroken_told(
+    p: &TestPipeline,
+    map: &Map,
+    elapsed: &[u32],
+) -> (BTreeMap<u64, Verdict>, Vec<Link>) {
     let cfg = p.load_config();
     let seqs: Vec<u64> = map.records().map(|r| r.seq).collect();
     let rows =
@@ -98,8 +110,8 @@ fn unbroken(p: &TestPipeline, map: &Map) -> (BTreeMap<u64, Verdict>, Vec<Link>) 
             m.reset();
         }
         session = now;
-        let d = m.push(row).expect("the matcher takes the row");
-        ahead.record(i, d, row.len(), true, &mut dist, &mut done);
+        let d = m.push_elapsed(row, elapsed[i]).expect("the matcher takes the row");
+        ahead.record_elapsed(i, d, row.len(), (true, elapsed[i]), &mut dist, &mut done);
         finish(&mut m, &mut done);
     }
     ahead.flush(&mut dist, &mut done);
@@ -288,6 +300,77 @@ fn a_restarted_mapper_keeps_the_links_of_the_frames_it_does_not_replay() {
         .collect();
     eprintln!("closures per pass of {PASS} frames: {per_pass:?}, {} links", links.len());
     assert!(per_pass[4] as u64 >= PASS / 2, "the fifth pass closes: {per_pass:?}");
+}
+
+/// Corridor as a ROS 2 bag (its JPEGs as a CompressedImage topic, 0.1 s apart) whose query run
+/// lost about a tenth of its frames (seeded), each kept frame stamped as the camera took it:
+/// the mapper, with `frame_gaps = "stamps"`, finds the gaps in the stored stamps and its live
+/// decisions are those of the offline matcher told each frame's gap.
+#[test]
+fn a_bag_that_lost_frames_gets_the_decisions_of_the_matcher_told_its_gaps() {
+    let writer =
+        std::process::Command::new("python3").args(["-c", "import mcap_ros2.writer"]).output();
+    if !writer.is_ok_and(|o| o.status.success()) {
+        dejavu_dataset::test_support::missing(
+            "python3 with the mcap and mcap-ros2-support packages (pip install mcap mcap-ros2-support)",
+        );
+        return;
+    }
+    let root = dejavu_tests::repo_root();
+    let mut images = Vec::new();
+    for d in ["ref", "query"] {
+        let dir = root.join("data/corridor").join(d);
+        images.extend(dejavu_dataset::list_images(&dir).expect("the image folder lists"));
+    }
+    let mut x = 11u64;
+    let kept: Vec<usize> = (0..images.len())
+        .filter(|&i| {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            i < 111 || !(x >> 33).is_multiple_of(10)
+        })
+        .collect();
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    let jpeg = dir.path().join("jpeg");
+    std::fs::create_dir(&jpeg).expect("the folder is created");
+    for &i in &kept {
+        std::fs::copy(&images[i], jpeg.join(format!("{i:05}.jpg"))).expect("the image is copied");
+    }
+    let bag = dir.path().join("lost.mcap");
+    let out = std::process::Command::new("python3")
+        .arg(root.join("scripts/write-ros2-bag.py"))
+        .arg(&bag)
+        .args(["--index-from-name", "--compressed", "/camera/image_raw/compressed"])
+        .arg(&jpeg)
+        .output()
+        .expect("python3 starts");
+    assert!(out.status.success(), "write-ros2-bag.py: {}", String::from_utf8_lossy(&out.stderr));
+    let p = TestPipeline::with_mapper(
+        "seq-gaps",
+        "",
+        &format!("exclude_window = {WINDOW}\nkeyframes = \"off\"\nframe_gaps = \"stamps\"\n"),
+    );
+    p.replace_corridor_folders(&format!(
+        "mcap = \"{}\"\ntopic = \"/camera/image_raw/compressed\"",
+        bag.display()
+    ));
+    let client = connect(&p);
+    let run = follow(&client, &mut p.up_command(), |_| {}).seen;
+    let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
+    assert_eq!(map.len(), kept.len(), "every message stored ({report})");
+    let lost = images.len() - kept.len();
+    assert!((8..=20).contains(&lost), "{lost} of the query run's 111 frames lost");
+    let elapsed: Vec<u32> =
+        std::iter::once(1).chain(kept.windows(2).map(|w| (w[1] - w[0]) as u32)).collect();
+    let (want, _) = unbroken_told(&p, &map, &elapsed);
+    let accepted = want.values().filter(|v| v.status == decision::ACCEPTED).count();
+    assert!(accepted >= 40, "the query run closes loops: {accepted} accepted offline");
+    assert_same(&by_seq(&run.decisions), &want, "live, told the gaps by the stamps");
+    // and they are the gaps' decisions, not every frame counted as one
+    let (plain, _) = unbroken(&p, &map);
+    let counted = plain.values().filter(|v| v.status == decision::ACCEPTED).count();
+    eprintln!("{accepted} closures told the gaps, {counted} counting every frame as one");
+    assert_ne!(plain, want, "the gaps change decisions");
+    drop(client);
 }
 
 #[test]
