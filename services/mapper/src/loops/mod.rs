@@ -22,6 +22,9 @@
 //!   frame's 32 nearest places of that row (`Map::candidate_rows_of`) and the frame's exact
 //!   distance to any place of it (`Map::distance_to`): the same decisions' kind at a per-frame
 //!   cost bounded whatever the map's size (docs/algorithms/sequence.md, "At a million places").
+//!   With `mapper.frame_gaps = "stamps"` each stored frame is fed with the frames elapsed since
+//!   the one stored before it, from the gaps between the map's stamps (`gaps`), so that the
+//!   lines follow frames the camera took and the pipeline never got.
 //!   With `"auto"` (the default) the dense matcher runs until the map holds
 //!   `dejavu_sequence::AUTO_SPARSE_FROM` places, then the sparse one, once and for good: the
 //!   frames waiting for their look-ahead are decided with the dense lines, and the sparse
