@@ -416,6 +416,31 @@ fn without_the_maps_links_a_restarted_mappers_later_laps_fade() {
     );
 }
 
+/// Offline: the matcher over the map's rows (exclusion window 5), told `elapsed[i]` frames before
+/// frame i, each decision through the look-ahead, an accepted closure linking its places when
+/// it is made (as `dejavu eval` does).
+fn offline(map: &Map, params: dejavu_sequence::Params, elapsed: &[u32]) -> Vec<LoopClosure> {
+    let seqs: Vec<u64> = (0..map.len() as u64).collect();
+    let rows = map.distance_rows(&seqs, 5).expect("rows");
+    let mut m = SequenceMatcher::new(params).expect("matcher");
+    let mut la = Lookahead::new(&params);
+    let mut dist = |&i: &usize, j: usize| rows[i][j];
+    let (mut done, mut want) = (Vec::new(), Vec::new());
+    for (i, row) in rows.iter().enumerate() {
+        let d = m.push_elapsed(row, elapsed[i]).expect("push");
+        la.record_elapsed(i, d, row.len(), (true, elapsed[i]), &mut dist, &mut done);
+        for (i, d) in done.drain(..) {
+            if let Some(c) = d.accepted() {
+                m.link(i, c.index);
+            }
+            want.push(sequence(map, i as u64, &d));
+        }
+    }
+    la.flush(&mut dist, &mut done);
+    want.extend(done.iter().map(|(i, d)| sequence(map, *i as u64, d)));
+    want
+}
+
 /// The mapper's configuration with the sequence matcher's look-ahead.
 fn ahead(lookahead: usize) -> MapperConfig {
     let mut c = cfg("sequence");
@@ -427,25 +452,7 @@ fn ahead(lookahead: usize) -> MapperConfig {
 fn a_lookahead_decides_each_frame_once_as_the_offline_matcher_does_whatever_the_batches() {
     let map = laps(3);
     let seqs: Vec<u64> = (0..map.len() as u64).collect();
-    // offline: the matcher over the map's rows, each decision through the look-ahead, an
-    // accepted closure linking its places when it is made (as `dejavu eval` does)
-    let params = ahead(10).sequence;
-    let rows = map.distance_rows(&seqs, 5).expect("rows");
-    let mut m = SequenceMatcher::new(params).expect("matcher");
-    let mut la = Lookahead::new(&params);
-    let mut dist = |&i: &usize, j: usize| rows[i][j];
-    let (mut done, mut want) = (Vec::new(), Vec::new());
-    for (i, row) in rows.iter().enumerate() {
-        la.record(i, m.push(row).expect("push"), row.len(), true, &mut dist, &mut done);
-        for (i, d) in done.drain(..) {
-            if let Some(c) = d.accepted() {
-                m.link(i, c.index);
-            }
-            want.push(sequence(&map, i as u64, &d));
-        }
-    }
-    la.flush(&mut dist, &mut done);
-    want.extend(done.iter().map(|(i, d)| sequence(&map, *i as u64, d)));
+    let want = offline(&map, ahead(10).sequence, &vec![1; seqs.len()]);
     assert_eq!(want.len(), seqs.len());
     let closed = want.iter().filter(|c| c.is_accepted()).count();
     assert!(closed >= 80, "laps 2 and 3 close {closed} of 120");
@@ -536,27 +543,10 @@ fn frame_gaps_from_the_stamps_feed_the_matcher_as_the_offline_one_is_told_them()
                 map_file = \"m\"\nexclude_window = 5\nkeyframes = \"off\"\nframe_gaps = \"stamps\"\n";
     let stamped =
         dejavu_config::Config::parse(text, std::path::Path::new("a.toml")).expect("config").mapper;
-    let rows = map.distance_rows(&seqs, 5).expect("rows");
     for lookahead in [0, 10] {
         let mut c = stamped.clone();
         c.sequence.lookahead = lookahead;
-        // offline: told each gap, decisions through the look-ahead, accepted closures linked
-        let mut m = SequenceMatcher::new(c.sequence).expect("matcher");
-        let mut la = Lookahead::new(&c.sequence);
-        let mut dist = |&i: &usize, j: usize| rows[i][j];
-        let (mut done, mut want) = (Vec::new(), Vec::new());
-        for (i, row) in rows.iter().enumerate() {
-            let d = m.push_elapsed(row, elapsed[i]).expect("push");
-            la.record_elapsed(i, d, row.len(), (true, elapsed[i]), &mut dist, &mut done);
-            for (i, d) in done.drain(..) {
-                if let Some(c) = d.accepted() {
-                    m.link(i, c.index);
-                }
-                want.push(sequence(&map, i as u64, &d));
-            }
-        }
-        la.flush(&mut dist, &mut done);
-        want.extend(done.iter().map(|(i, d)| sequence(&map, *i as u64, d)));
+        let want = offline(&map, c.sequence, &elapsed);
         // the mapper, in batches of 4, its gaps from the map's stamps
         let mut rule = Rule::new(&c, 512).expect("rule");
         let mut got: Vec<LoopClosure> =
