@@ -47,9 +47,10 @@ impl Hypotheses {
         self.all.clear();
     }
 
-    /// Moves every line one frame on by its velocity times the frames `elapsed`, drops those that leave the `n` places or
-    /// their segment (`segments`: the map's sessions), and keeps one line per place and velocity
-    /// (the best: the dense matcher has one). Leaves the lines sorted by (place, velocity).
+    /// Moves every line one frame on by its velocity times the frames `elapsed`, drops those
+    /// that leave the `n` places or their segment (`segments`: the map's sessions), and keeps
+    /// one line per place and velocity (the best: the dense matcher has one). Leaves the lines
+    /// sorted by (place, velocity).
     pub(crate) fn advance(
         &mut self,
         (velocities, elapsed): (&[f64], u32),
