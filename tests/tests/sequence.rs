@@ -366,6 +366,19 @@ fn a_bag_that_lost_frames_gets_the_decisions_of_the_matcher_told_its_gaps() {
     assert!(accepted >= 40, "the query run closes loops: {accepted} accepted offline");
     assert_same(&by_seq(&run.decisions), &want, "live, told the gaps by the stamps");
     // and they are the gaps' decisions, not every frame counted as one
+    // `dejavu map info` counts the frames the stamps say were lost
+    let info = std::process::Command::new(dejavu_tests::bin_dir().join("dejavu"))
+        .args(["map", "info"])
+        .arg(&p.map_file)
+        .output()
+        .expect("dejavu map info runs");
+    let text = String::from_utf8_lossy(&info.stdout);
+    let row: Vec<&str> = text
+        .lines()
+        .find(|l| l.split_whitespace().nth(3) == Some(&kept.len().to_string()))
+        .map(|l| l.split_whitespace().collect())
+        .unwrap_or_default();
+    assert_eq!(row.get(5..8), Some(&["100.0", "ms", &lost.to_string()][..]), "{text}");
     let (plain, _) = unbroken(&p, &map);
     let counted = plain.values().filter(|v| v.status == decision::ACCEPTED).count();
     eprintln!("{accepted} closures told the gaps, {counted} counting every frame as one");

@@ -21,6 +21,8 @@
 //!   crate) whose candidates are re-ranked exactly, saved beside the map file and checked
 //!   against it on reload ([`IndexReport`]); [`Map::candidate_rows`] gives a sequence matcher
 //!   each frame's candidate places with exact distances. `docs/algorithms/search.md`.
+//! - [`Map::frames_elapsed`] / [`Map::stamp_gaps`]: the frames a stored frame's stamp says were
+//!   never stored before it (capture stamps: a bag's, a video's), and their sum per session.
 #![warn(missing_docs)]
 
 mod ann;
@@ -35,6 +37,7 @@ mod rows;
 mod screen;
 mod search;
 mod session;
+mod stamps;
 
 pub use ann::{
     ANN_BATCH, AUTO_MAX_DIM, AUTO_MIN_PLACES, AnnError, AnnParams, GraphPrecision,
@@ -54,6 +57,7 @@ pub use search::{MatRef, Neighbour, knn, knn_single_run};
 pub use session::{
     MAX_SESSION_NAME, Session, SessionNameError, UNNAMED_SESSION, validate_session_name,
 };
+pub use stamps::{MAX_GAP, MIN_STAMP_PERIODS, STAMP_PERIODS, StampGaps};
 
 /// Errors of the search functions: malformed matrices.
 #[derive(Debug, thiserror::Error, PartialEq)]

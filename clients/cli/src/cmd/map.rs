@@ -9,7 +9,9 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow, bail};
-use dejavu_index::{GraphPrecision, IndexFileState, Map, MapFile, index_file_state, index_path};
+use dejavu_index::{
+    GraphPrecision, IndexFileState, Map, MapFile, StampGaps, index_file_state, index_path,
+};
 
 use super::up::utc_stamp;
 
@@ -123,19 +125,30 @@ pub fn info(file: &Path) -> Result<String> {
     let _ = writeln!(s, "sessions       {}", map.sessions().len());
     // the name column as wide as the longest name (session names are up to 64 bytes)
     let w = map.sessions().iter().map(|x| x.name.len()).max().unwrap_or(0).max(28);
-    let _ = writeln!(s, "  id  {:<w$}  started               records  seqs", "name");
+    let _ = writeln!(
+        s,
+        "  id  {:<w$}  started               records  seqs                 stamp period  missing",
+        "name"
+    );
     for sess in map.sessions() {
         let rows = map.session_range(sess.id).unwrap_or(0..0);
         let n = rows.len();
         let seqs = session_seqs(&map, rows);
+        let (period, missing) = stamp_columns(map.stamp_gaps(sess.id));
         let _ = writeln!(
             s,
-            "  {:>2}  {:<w$}  {}  {n:>7}  {seqs}",
+            "  {:>2}  {:<w$}  {}  {n:>7}  {seqs:<19}  {period:>12}  {missing:>7}",
             sess.id,
             sess.name,
             stamp(sess.start_unix_ns)
         );
     }
+    let _ = writeln!(
+        s,
+        "(stamp period: the median step between stored stamps; missing: the frames those steps say \
+         were never stored, counting for capture stamps such as a bag's or a video's, \
+         docs/algorithms/sequence.md, \"Frames known to be dropped\")"
+    );
     Ok(s)
 }
 
@@ -165,6 +178,16 @@ fn index_line(map: &Map, created: u64, file: &Path) -> String {
                 i.bytes as f64 / 1e6
             )
         }
+    }
+}
+
+/// A session's stamp period (ms) and the frames its stamps say were never stored.
+fn stamp_columns(gaps: Option<StampGaps>) -> (String, String) {
+    match gaps {
+        Some(StampGaps { period_ns: Some(p), missing }) => {
+            (format!("{:.1} ms", p as f64 / 1e6), missing.to_string())
+        }
+        _ => ("-".into(), "-".into()),
     }
 }
 

@@ -22,20 +22,19 @@
 //!   frame's 32 nearest places of that row (`Map::candidate_rows_of`) and the frame's exact
 //!   distance to any place of it (`Map::distance_to`): the same decisions' kind at a per-frame
 //!   cost bounded whatever the map's size (docs/algorithms/sequence.md, "At a million places").
-//!   With `mapper.frame_gaps = "stamps"` each stored frame is fed with the frames elapsed since
-//!   the one stored before it, from the gaps between the map's stamps (`gaps`), so that the
-//!   lines follow frames the camera took and the pipeline never got.
 //!   With `"auto"` (the default) the dense matcher runs until the map holds
 //!   `dejavu_sequence::AUTO_SPARSE_FROM` places, then the sparse one, once and for good: the
 //!   frames waiting for their look-ahead are decided with the dense lines, and the sparse
 //!   matcher takes the map's links and the last `mapper.replay_frames` frames fed (as a
 //!   restart's replay does) before it decides the next frame. A restarted mapper on a map of
 //!   that size starts with the sparse matcher.
+//!   With `mapper.frame_gaps = "stamps"` each stored frame is fed with the frames elapsed since
+//!   the one stored before it, from the gaps between the map's stamps (`Map::frames_elapsed`),
+//!   so that the lines follow frames the camera took and the pipeline never got.
 //! - `"single"`: the nearest older frame, accepted under `mapper.threshold` (the rule of
 //!   `dejavu eval`'s single-frame matching); a duplicate is tested again.
 
 mod closure;
-mod gaps;
 mod state;
 #[cfg(test)]
 mod tests;
@@ -101,7 +100,7 @@ pub struct SequenceState {
     /// Frames the switch replays (`mapper.replay_frames`).
     replay: usize,
     /// `mapper.frame_gaps = "stamps"`: each stored frame is fed with the frames elapsed since
-    /// the one before, from the map's timestamps (`gaps::elapsed`); else 1.
+    /// the one before, from the map's timestamps (`Map::frames_elapsed`); else 1.
     stamped_gaps: bool,
     /// Frames decided, waiting for `lookahead` frames more (all decided at once with 0).
     lookahead: Lookahead<Waiter>,

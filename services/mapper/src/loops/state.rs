@@ -203,7 +203,7 @@ impl SequenceState {
 
     /// The frames elapsed before the stored frame `seq` (`mapper.frame_gaps`).
     fn elapsed(&self, map: &Map, seq: u64) -> u32 {
-        if self.stamped_gaps { super::gaps::elapsed(map, seq) } else { 1 }
+        if self.stamped_gaps { map.frames_elapsed(seq) } else { 1 }
     }
 
     /// Hands a frame's causal decision to the look-ahead (`(stored, elapsed)`) and finishes
