@@ -366,7 +366,7 @@ fn a_bag_that_lost_frames_gets_the_decisions_of_the_matcher_told_its_gaps() {
     assert!(accepted >= 40, "the query run closes loops: {accepted} accepted offline");
     assert_same(&by_seq(&run.decisions), &want, "live, told the gaps by the stamps");
     // and they are the gaps' decisions, not every frame counted as one
-    // `dejavu map info` counts the frames the stamps say were lost
+    // `dejavu map info` counts the frames the stored stamps say were lost
     let info = std::process::Command::new(dejavu_tests::bin_dir().join("dejavu"))
         .args(["map", "info"])
         .arg(&p.map_file)
@@ -379,6 +379,17 @@ fn a_bag_that_lost_frames_gets_the_decisions_of_the_matcher_told_its_gaps() {
         .map(|l| l.split_whitespace().collect())
         .unwrap_or_default();
     assert_eq!(row.get(5..8), Some(&["100.0", "ms", &lost.to_string()][..]), "{text}");
+    // and so does `dejavu bag info --stamps`, from the bag's header stamps
+    let info = std::process::Command::new(dejavu_tests::bin_dir().join("dejavu"))
+        .args(["bag", "info", "--stamps"])
+        .arg(&bag)
+        .output()
+        .expect("dejavu bag info runs");
+    let text = String::from_utf8_lossy(&info.stdout);
+    let topic = text.lines().find(|l| l.starts_with("/camera/image_raw/compressed "));
+    let fields: Vec<&str> = topic.map(|l| l.split_whitespace().collect()).unwrap_or_default();
+    let (n, lost_text) = (kept.len().to_string(), lost.to_string());
+    assert_eq!(fields.get(2..), Some(&[n.as_str(), "100.0", "ms", &lost_text][..]), "{text}");
     let (plain, _) = unbroken(&p, &map);
     let counted = plain.values().filter(|v| v.status == decision::ACCEPTED).count();
     eprintln!("{accepted} closures told the gaps, {counted} counting every frame as one");

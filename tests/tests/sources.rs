@@ -1,7 +1,8 @@
 //! Real sensor sources through `dejavu up`: a ROS 2 bag written by an independent writer
 //! (PyPI `mcap` + `mcap-ros2-support`, scripts/write-ros2-bag.py) holding Corridor as an Image
 //! (rgb8 and bgr8) and a CompressedImage (jpeg) topic gives the folder source's closures, with
-//! the messages' header stamps on them; `dejavu bag info` lists the topics; a missing topic, an
+//! the messages' header stamps on them; `dejavu bag info` lists the topics (with `--stamps`, each
+//! topic's stamp period and the frames its stamps say were lost); a missing topic, an
 //! unsupported encoding and a truncated bag fail naming file, topic and problem. GStreamer
 //! (dejavu-ingest built with `--features gstreamer`, which these tests build into the binaries'
 //! folder when the GStreamer development packages are there): a videotestsrc pipeline, a live one
@@ -221,6 +222,12 @@ fn bag_info_lists_the_image_topics_with_counts() {
         assert_eq!(fields, [topic, ty, "222"], "{topic} in:\n{out}");
     }
     assert!(out.contains("3 image topics"), "{out}");
+    // --stamps: every frame 0.1 s after the last, none lost
+    let (ok, out, err) = dejavu(&["bag", "info", "--stamps", &bag.to_string_lossy()]);
+    assert!(ok, "{err}");
+    let line = out.lines().find(|l| l.starts_with("/camera/image_raw/compressed "));
+    let fields: Vec<&str> = line.map(|l| l.split_whitespace().collect()).unwrap_or_default();
+    assert_eq!(fields.get(2..), Some(&["222", "100.0", "ms", "0"][..]), "{out}");
 }
 
 /// `dejavu up` over `source` fails; its stderr.

@@ -97,6 +97,12 @@ pub enum RosImage<'a> {
 }
 
 /// `std_msgs/msg/Header`: the stamp in ns (the frame id is read past).
+/// The header stamp (ns) of an Image or CompressedImage message, whose CDR data begin with the
+/// `std_msgs/Header`: the frame's capture time, without reading the rest.
+pub fn header_stamp(msg: &[u8]) -> Result<u64, RosError> {
+    header(&mut CdrReader::new(msg)?)
+}
+
 fn header(r: &mut CdrReader<'_>) -> Result<u64, RosError> {
     let sec = r.i32("header.stamp.sec")?;
     let nanosec = r.u32("header.stamp.nanosec")?;
@@ -290,6 +296,14 @@ mod tests {
         let m = image_msg("mono8", 3, 1, 3, &[1, 2, 3]);
         let img = RawImage::parse(&m).expect("parses");
         assert_eq!(img.encoding.format(), PixelFormat::Gray8);
+    }
+
+    #[test]
+    fn the_header_stamp_is_read_alone_and_a_short_header_refused() {
+        let m = image_msg("rgb8", 1, 1, 3, &[1, 2, 3]);
+        assert_eq!(header_stamp(&m).expect("a stamp"), 7_000_000_005);
+        let e = header_stamp(&m[..10]).expect_err("a header cut short").to_string();
+        assert!(e.contains("header"), "{e}");
     }
 
     #[test]

@@ -57,7 +57,7 @@ pub use search::{MatRef, Neighbour, knn, knn_single_run};
 pub use session::{
     MAX_SESSION_NAME, Session, SessionNameError, UNNAMED_SESSION, validate_session_name,
 };
-pub use stamps::{MAX_GAP, MIN_STAMP_PERIODS, STAMP_PERIODS, StampGaps};
+pub use stamps::{MAX_GAP, MIN_STAMP_PERIODS, STAMP_PERIODS, StampGaps, stamp_gaps};
 
 /// Errors of the search functions: malformed matrices.
 #[derive(Debug, thiserror::Error, PartialEq)]

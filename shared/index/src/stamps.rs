@@ -4,7 +4,7 @@
 //! capture times (a bag's header stamps, a video's presentation times), not read times (an
 //! image folder's). The mapper's `mapper.frame_gaps = "stamps"` feeds these to the sequence
 //! matcher (docs/algorithms/sequence.md, "Frames known to be dropped"); `dejavu map info` sums
-//! them per session. Read from the records alone, so a reloaded map gives what the live one did.
+//! them per session, `dejavu bag info --stamps` per topic ([`stamp_gaps`]). Read from the records alone, so a reloaded map gives what the live one did.
 
 use crate::map::Map;
 
@@ -35,7 +35,9 @@ impl Map {
     /// or a stamp that goes back.
     pub fn frames_elapsed(&self, seq: u64) -> u32 {
         let Some(at) = self.position(seq) else { return 1 };
-        self.elapsed_at(at, self.session_start(seq))
+        let id = self.session_of(seq).map_or(0, |s| s.id);
+        let start = self.session_range(id).map_or(0, |r| r.start);
+        elapsed_at(&|i| self.record_at(i).map(|r| r.timestamp_ns), at, start)
     }
 
     /// The stamps of session `id` (0: the whole of a map without sessions): their median period
@@ -43,42 +45,42 @@ impl Map {
     pub fn stamp_gaps(&self, id: u32) -> Option<StampGaps> {
         let whole = (id == 0 && self.sessions().is_empty()).then(|| 0..self.len());
         let rows = self.session_range(id).or(whole)?;
-        let mut diffs: Vec<u64> =
-            (rows.start + 1..rows.end).filter_map(|i| self.stamp_step(i)).collect();
-        diffs.sort_unstable();
-        let period_ns = diffs.get(diffs.len() / 2).copied();
-        let missing = rows.clone().map(|i| u64::from(self.elapsed_at(i, rows.start)) - 1).sum();
-        Some(StampGaps { period_ns, missing })
+        let stamps: Vec<u64> =
+            rows.filter_map(|i| self.record_at(i)).map(|r| r.timestamp_ns).collect();
+        Some(stamp_gaps(&stamps))
     }
+}
 
-    /// The first insertion index of the session of `seq` (0 in a map without sessions).
-    fn session_start(&self, seq: u64) -> usize {
-        let id = self.session_of(seq).map_or(0, |s| s.id);
-        self.session_range(id).map_or(0, |r| r.start)
-    }
+/// The median period and the frames missing of one traversal's stamps, in order (as
+/// [`Map::stamp_gaps`] for a session: a bag topic's header stamps, say).
+pub fn stamp_gaps(stamps: &[u64]) -> StampGaps {
+    let stamp = |i: usize| stamps.get(i).copied();
+    let mut diffs: Vec<u64> = (1..stamps.len()).filter_map(|i| step(&stamp, i)).collect();
+    diffs.sort_unstable();
+    let period_ns = diffs.get(diffs.len() / 2).copied();
+    let missing = (0..stamps.len()).map(|i| u64::from(elapsed_at(&stamp, i, 0)) - 1).sum();
+    StampGaps { period_ns, missing }
+}
 
-    /// [`Map::frames_elapsed`] of the record at index `at` of a session starting at `start`.
-    fn elapsed_at(&self, at: usize, start: usize) -> u32 {
-        let from = at.saturating_sub(STAMP_PERIODS).max(start + 1);
-        let mut periods: Vec<u64> = (from..at).filter_map(|i| self.stamp_step(i)).collect();
-        if at <= start || periods.len() < MIN_STAMP_PERIODS {
-            return 1;
-        }
-        periods.sort_unstable();
-        let period = periods[periods.len() / 2];
-        match self.stamp_step(at) {
-            Some(gap) if period > 0 => {
-                ((gap as f64 / period as f64).round() as u32).clamp(1, MAX_GAP)
-            }
-            _ => 1,
-        }
+/// [`Map::frames_elapsed`] of the frame at index `at` of a traversal starting at `start`,
+/// `stamp(i)` the stamp of the frame at index `i`.
+fn elapsed_at(stamp: &dyn Fn(usize) -> Option<u64>, at: usize, start: usize) -> u32 {
+    let from = at.saturating_sub(STAMP_PERIODS).max(start + 1);
+    let mut periods: Vec<u64> = (from..at).filter_map(|i| step(stamp, i)).collect();
+    if at <= start || periods.len() < MIN_STAMP_PERIODS {
+        return 1;
     }
+    periods.sort_unstable();
+    let period = periods[periods.len() / 2];
+    match step(stamp, at) {
+        Some(gap) if period > 0 => ((gap as f64 / period as f64).round() as u32).clamp(1, MAX_GAP),
+        _ => 1,
+    }
+}
 
-    /// The stamp of record `i` less that of record `i − 1`; `None` when it goes back.
-    fn stamp_step(&self, i: usize) -> Option<u64> {
-        let stamp = |i: usize| self.record_at(i).map(|r| r.timestamp_ns);
-        stamp(i)?.checked_sub(stamp(i.checked_sub(1)?)?)
-    }
+/// The stamp of frame `i` less that of frame `i − 1`; `None` when it goes back.
+fn step(stamp: &dyn Fn(usize) -> Option<u64>, i: usize) -> Option<u64> {
+    stamp(i)?.checked_sub(stamp(i.checked_sub(1)?)?)
 }
 
 #[cfg(test)]
@@ -126,5 +128,7 @@ mod tests {
         assert!((0..10).all(|s| stamped(&[7; 10]).frames_elapsed(s) == 1), "a period of 0");
         assert_eq!(m.stamp_gaps(0).map(|g| g.missing), Some(u64::from(MAX_GAP) - 1));
         assert_eq!(m.stamp_gaps(1), None);
+        assert_eq!(stamp_gaps(&stamps), m.stamp_gaps(0).expect("the whole map"));
+        assert_eq!(stamp_gaps(&[]), StampGaps { period_ns: None, missing: 0 });
     }
 }
