@@ -508,7 +508,10 @@ pub fn evaluate_projected(
                         }
                         if seq {
                             let k = vkept.clone().unwrap_or_else(|| sequence::every_place(&rows));
-                            let elapsed = v.elapsed(&order);
+                            // with keyframes a place stands for a stretch of appearance, not a
+                            // frame period: no gaps told (as the mapper's frame_gaps refuses)
+                            let elapsed =
+                                if vkept.is_some() { Vec::new() } else { v.elapsed(&order) };
                             let dec = sequence::keyframe_decisions(
                                 &label,
                                 opts.engine,
