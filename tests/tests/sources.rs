@@ -371,11 +371,27 @@ fn gstreamer_live_latest_drops_what_the_extractor_cannot_take_and_counts_it() {
         "src-gst-live",
         "gstreamer = \"videotestsrc is-live=true num-buffers=90 ! video/x-raw,width=640,height=480,framerate=30/1 ! videoconvert\"\nlive_policy = \"latest\"",
     );
+    // every frame a place, so that the map's stamps show what was dropped
+    let text = std::fs::read_to_string(&p.config).expect("the test config reads");
+    let text = text.replacen("[mapper]\n", "[mapper]\nkeyframes = \"off\"\n", 1);
+    std::fs::write(&p.config, text).expect("the test config is written");
     let r = run(&p);
     let (frames, dropped) = done_counts(&r.stderr);
     assert_eq!(r.acked as u64, frames, "every published frame stored\n{}", r.stderr);
     // the last buffer may be in the slot at end of stream, unpublished
     assert!((89..=90).contains(&(frames + dropped)), "{frames} + {dropped} of 90\n{}", r.stderr);
+    // the buffers' presentation times are capture times: `dejavu map info` reads the frame
+    // period from the stored stamps, and no frame missing that ingest did not drop (it counts
+    // the drops in the stamps' gaps, but for those among a session's first frames, before its
+    // period is known, and beyond 16 in a row)
+    let (ok, out, err) = dejavu(&["map", "info", &p.map_file.to_string_lossy()]);
+    assert!(ok, "{err}");
+    let row = out.lines().find(|l| l.split_whitespace().nth(3) == Some(&frames.to_string()));
+    let fields: Vec<&str> = row.map(|l| l.split_whitespace().collect()).unwrap_or_default();
+    assert_eq!(fields.get(5..7), Some(&["33.3", "ms"][..]), "{out}");
+    let missing: u64 = fields.get(7).and_then(|m| m.parse().ok()).unwrap_or(u64::MAX);
+    eprintln!("ingest dropped {dropped}, the stamps miss {missing}");
+    assert!(missing <= dropped, "{missing} missing, {dropped} dropped\n{out}");
 }
 
 #[test]
