@@ -66,7 +66,14 @@ pub fn stamp_gaps(stamps: &[u64]) -> StampGaps {
 /// `stamp(i)` the stamp of the frame at index `i`.
 fn elapsed_at(stamp: &dyn Fn(usize) -> Option<u64>, at: usize, start: usize) -> u32 {
     let from = at.saturating_sub(STAMP_PERIODS).max(start + 1);
-    let mut periods: Vec<u64> = (from..at).filter_map(|i| step(stamp, i)).collect();
+    // on the stack: the mapper asks once per stored frame
+    let mut buf = [0u64; STAMP_PERIODS];
+    let mut n = 0;
+    for d in (from..at).filter_map(|i| step(stamp, i)) {
+        buf[n] = d;
+        n += 1;
+    }
+    let periods = &mut buf[..n];
     if at <= start || periods.len() < MIN_STAMP_PERIODS {
         return 1;
     }

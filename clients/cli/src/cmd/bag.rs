@@ -62,7 +62,8 @@ fn info(file: &std::path::Path, stamps: bool) -> Result<()> {
 
 /// A topic's stamp period and the frames its header stamps say were lost, as columns.
 fn stamp_columns(bag: &Bag, topic: &TopicInfo) -> Result<String> {
-    let mut stamps = Vec::with_capacity(usize::try_from(topic.count).unwrap_or(0));
+    // the summary's count is the file's word, not a size to allocate
+    let mut stamps = Vec::new();
     for m in bag.frames(topic)? {
         let m = m?;
         let stamp = header_stamp(&m.data).with_context(|| {
