@@ -1,6 +1,9 @@
 #!/usr/bin/env python3
-"""faiss on the vectors of one `scale build` run (scripts/bench-scale.sh): HNSWFlat and IVF-PQ,
-2 threads, the same queries, recall@1/@10 against faiss's exact IndexFlatL2. One JSON line."""
+"""faiss on the vectors of one `scale build` run (scripts/bench-scale.sh): HNSWFlat (at the map's
+M and efConstruction) and IVF-PQ, 2 threads, the same queries, recall@1/@10 against faiss's exact
+IndexFlatL2. One JSON line.
+
+    bench-scale-faiss.py DIR DIM THREADS M EF_CONSTRUCTION"""
 import json
 import resource
 import sys
@@ -29,7 +32,10 @@ def recall(found, truth):
 
 
 def main():
+    if len(sys.argv) != 6:
+        sys.exit(__doc__)
     out, dim, threads = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    m_links, ef_construction = int(sys.argv[4]), int(sys.argv[5])
     faiss.omp_set_num_threads(threads)
     base = np.fromfile(f"{out}/base.f32", dtype=np.float32).reshape(-1, dim)
     queries = np.fromfile(f"{out}/queries.f32", dtype=np.float32).reshape(-1, dim)
@@ -40,8 +46,8 @@ def main():
     del flat
     result = {"phase": "faiss", "places": n, "dim": dim, "threads": threads}
 
-    hnsw = faiss.IndexHNSWFlat(dim, 16)
-    hnsw.hnsw.efConstruction = 128
+    hnsw = faiss.IndexHNSWFlat(dim, m_links)
+    hnsw.hnsw.efConstruction = ef_construction
     t = time.perf_counter()
     hnsw.add(base)
     add_s = time.perf_counter() - t
@@ -52,7 +58,7 @@ def main():
         r1, r10 = recall(found, truth)
         runs.append({"ef": ef, "p50_ms": round(p50, 3), "p99_ms": round(p99, 3),
                      "recall1": round(r1, 4), "recall10": round(r10, 4)})
-    result["hnsw"] = {"M": 16, "efConstruction": 128, "add_s": round(add_s, 2),
+    result["hnsw"] = {"M": m_links, "efConstruction": ef_construction, "add_s": round(add_s, 2),
                       "add_per_s": round(n / add_s), "bytes": int(faiss.serialize_index(hnsw).nbytes),
                       "efforts": runs}
     del hnsw

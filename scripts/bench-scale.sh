@@ -40,10 +40,12 @@ for n in "${SIZES[@]}"; do
   [ "$REBUILD" = 1 ] && rb=(--rebuild)
   [ -n "$WHITEN" ] && rb+=(--whiten "$WHITEN")
   "$BIN" build --places "$n" --dim "$DIM" --cache "$CACHE" --out "$dir" --queries "$QUERIES" --threads "$THREADS" "${rb[@]}" | tee -a "$OUT/results.jsonl"
+  # the peers build their graphs with the map's M and ef_construction (the build line's)
+  read -r M EFC < <(tail -n 1 "$OUT/results.jsonl" | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["connectivity"], d["expansion_add"])')
   "$BIN" query --out "$dir" --threads "$THREADS" | tee -a "$OUT/results.jsonl"
-  python3 scripts/bench-scale-faiss.py "$dir" "$DIM" "$THREADS" | tee -a "$OUT/results.jsonl"
+  python3 scripts/bench-scale-faiss.py "$dir" "$DIM" "$THREADS" "$M" "$EFC" | tee -a "$OUT/results.jsonl"
   if [ "$PEERS" = 1 ]; then
-    "$PEER_BIN" "$dir" "$DIM" "$THREADS" | tee -a "$OUT/results.jsonl"
+    "$PEER_BIN" "$dir" "$DIM" "$THREADS" "$M" "$EFC" | tee -a "$OUT/results.jsonl"
   fi
   rm -f "$dir/base.f32"
 done

@@ -1,9 +1,9 @@
-//! hnsw_rs on the vectors of one `scale build` run: `ann-peers DIR DIM THREADS` reads
+//! hnsw_rs on the vectors of one `scale build` run: `ann-peers DIR DIM THREADS M EFC` reads
 //! `DIR/base.f32` and `DIR/queries.f32` (the f16-rounded places and the held-out queries that
 //! `scale build` wrote for faiss), inserts the places in batches of 64 on THREADS threads (the
 //! map's own pattern: `ANN_BATCH` rows at a time on rayon's pool), then answers every query one
 //! at a time at several search efforts, top 10, against the exact top 10 of a brute-force scan.
-//! M = 16, ef_construction = 128, as the map's graph and faiss in the same run. One JSON line.
+//! M and ef_construction as the map's graph and faiss in the same run. One JSON line.
 
 use std::time::Instant;
 
@@ -46,9 +46,11 @@ fn exact(base: &[Vec<f32>], q: &[f32]) -> Vec<usize> {
 
 fn main() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let [dir, dim, threads] = args.as_slice() else {
-        return Err("usage: ann-peers DIR DIM THREADS".into());
+    let [dir, dim, threads, m, efc] = args.as_slice() else {
+        return Err("usage: ann-peers DIR DIM THREADS M EF_CONSTRUCTION".into());
     };
+    let m: usize = m.parse().map_err(|e| format!("M {m}: {e}"))?;
+    let efc: usize = efc.parse().map_err(|e| format!("EF_CONSTRUCTION {efc}: {e}"))?;
     let dim: usize = dim.parse().map_err(|e| format!("DIM {dim}: {e}"))?;
     let threads: usize = threads.parse().map_err(|e| format!("THREADS {threads}: {e}"))?;
     rayon::ThreadPoolBuilder::new()
@@ -68,7 +70,7 @@ fn main() -> Result<(), String> {
 
     let rss_before = rss_mb();
     let layers = 16.min((n.max(2) as f64).ln().ceil() as usize);
-    let hnsw: Hnsw<f32, DistL2> = Hnsw::new(16, n, layers, 128, DistL2 {});
+    let hnsw: Hnsw<f32, DistL2> = Hnsw::new(m, n, layers, efc, DistL2 {});
     let t = Instant::now();
     for (c, chunk) in base.chunks(BATCH).enumerate() {
         let batch: Vec<(&Vec<f32>, usize)> =
@@ -103,7 +105,7 @@ fn main() -> Result<(), String> {
         ));
     }
     println!(
-        "{{\"phase\":\"hnsw_rs\",\"places\":{n},\"dim\":{dim},\"threads\":{threads},\"M\":16,\"ef_construction\":128,\"batch\":{BATCH},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"graph_rss_mb\":{graph_mb},\"efforts\":[{}]}}",
+        "{{\"phase\":\"hnsw_rs\",\"places\":{n},\"dim\":{dim},\"threads\":{threads},\"M\":{m},\"ef_construction\":{efc},\"batch\":{BATCH},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"graph_rss_mb\":{graph_mb},\"efforts\":[{}]}}",
         n as f64 / insert_s,
         efforts.join(",")
     );

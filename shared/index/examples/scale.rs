@@ -17,8 +17,9 @@
 //!   own p50/p99), and prints recall@1/@10 of each effort. `--graph f32|f16` holds the graph's
 //!   vectors at that precision instead of the default 8-bit codes (an index file of the other precision is
 //!   refused and the graph rebuilt from the map file, as the mapper does). `--expansion-add N`
-//!   builds the graph at that `expansion_add` (default the map's, 128); `query` needs the same
-//!   (a graph of other parameters is refused and rebuilt).
+//!   builds the graph at that `expansion_add` (default the map's, 128), `--connectivity M` at
+//!   that M (default the map's, 16); `query` needs the same (a graph of other parameters is
+//!   refused and rebuilt).
 //!
 //! Output: one JSON object per phase on stdout.
 
@@ -45,6 +46,7 @@ struct Args {
     threads: usize,
     graph: GraphPrecision,
     expansion_add: usize,
+    connectivity: usize,
     whiten: Option<f64>,
 }
 
@@ -73,6 +75,7 @@ fn parse() -> Result<Args, String> {
         threads: 2,
         graph: GraphPrecision::default(),
         expansion_add: AnnParams::default().expansion_add,
+        connectivity: AnnParams::default().connectivity,
         whiten: None,
     };
     let mut it = std::env::args().skip(1);
@@ -90,6 +93,7 @@ fn parse() -> Result<Args, String> {
             "--out" => a.out = PathBuf::from(v()?),
             "--rebuild" => a.rebuild = true,
             "--expansion-add" => a.expansion_add = num(v()?)?,
+            "--connectivity" => a.connectivity = num(v()?)?,
             "--whiten" => {
                 let s = v()?;
                 a.whiten = Some(s.parse::<f64>().map_err(|e| format!("{k} {s}: {e}"))?);
@@ -113,11 +117,12 @@ fn approximate(a: &Args) -> IndexOptions {
     let mut o = IndexOptions { kind: IndexKind::Approximate, ..IndexOptions::default() };
     o.params.quantization = a.graph;
     o.params.expansion_add = a.expansion_add;
+    o.params.connectivity = a.connectivity;
     o
 }
 
 /// The bench's map file, opened with the approximate index (its graph at `--graph`, built at
-/// `--expansion-add`).
+/// `--expansion-add` and `--connectivity`).
 fn open_map(path: &Path, spec: &MapSpec, a: &Args) -> Result<DurableMap, String> {
     DurableMap::open_indexed(path, spec, &format(), FlushPolicy::Never, approximate(a))
         .map(|(dm, _)| dm)
@@ -319,11 +324,13 @@ fn build(a: &Args) -> Result<(), String> {
         drop(dm);
     }
     println!(
-        "{{\"phase\":\"build\",\"places\":{},\"dim\":{d},\"whiten\":{},\"real_places\":{},\"queries\":{},\"prepare_s\":{prep_s:.1},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"final_save_s\":{save_s:.2},\"rebuild_s\":{rebuild_s:.2},\"map_file_bytes\":{},\"index_file_bytes\":{}}}",
+        "{{\"phase\":\"build\",\"places\":{},\"dim\":{d},\"whiten\":{},\"real_places\":{},\"queries\":{},\"connectivity\":{},\"expansion_add\":{},\"prepare_s\":{prep_s:.1},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"final_save_s\":{save_s:.2},\"rebuild_s\":{rebuild_s:.2},\"map_file_bytes\":{},\"index_file_bytes\":{}}}",
         a.places,
         a.whiten.map_or("null".to_string(), |r| r.to_string()),
         real_places.len().min(a.places),
         queries.len(),
+        a.connectivity,
+        a.expansion_add,
         a.places as f64 / insert_s,
         file_len(&map_path),
         file_len(&index_path(&map_path)),
