@@ -33,16 +33,22 @@
 //! projection names is published as its D projected, L2-normalised values instead of the full
 //! layer; the projection runs on this thread right after the forward pass and counts in its time.
 
+mod duty;
+mod publish;
+mod startup;
+
 use std::collections::VecDeque;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use dejavu_config::Config;
 use dejavu_engine::Extractor;
-use dejavu_protocol::ports::DescriptorPublisher;
+use dejavu_protocol::frame_events::{
+    DONE_LEAVING, DONE_RESET, READY_FINISHED, credit as credit_id,
+};
 use dejavu_protocol::{
     DescriptorHeader, FLAG_END_OF_STREAM, FrameHeader, Name, PixelFormat, Ports, now_ns,
 };
@@ -51,13 +57,15 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use tracing::{info, info_span, warn};
 
+use crate::duty::Duty;
+use crate::publish::{Stamps, publish};
+use crate::startup::{
+    Permanent, check_layers, load_projection, permanent, place_main_thread, repo_models,
+};
+
 /// While the ack window is full, a warning this often (the extractor keeps waiting: going on
 /// would overflow the descriptor queue; a restarted mapper's reset ack releases the window).
 const ACK_WAIT_WARNING: Duration = Duration::from_secs(10);
-
-use dejavu_protocol::frame_events::{
-    DONE_LEAVING, DONE_RESET, READY_FINISHED, credit as credit_id,
-};
 
 #[derive(Parser)]
 #[command(name = "dejavu-extractor", version, about = "Turn frames into CNN descriptors")]
@@ -90,118 +98,6 @@ fn main() -> std::process::ExitCode {
             }
         }
     }
-}
-
-/// An error no restart can fix: exit status `EXIT_PERMANENT`, not retried by the supervisor.
-#[derive(Debug)]
-struct Permanent(String);
-
-impl std::fmt::Display for Permanent {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for Permanent {}
-
-fn permanent(e: impl std::fmt::Display) -> anyhow::Error {
-    anyhow::Error::new(Permanent(e.to_string()))
-}
-
-/// The descriptor size of each configured layer, refusing a layer the model lacks or one larger
-/// than a descriptor sample can hold.
-fn check_layers(cfg: &Config, model: &dejavu_net::Model) -> Result<Vec<usize>> {
-    let shapes = model
-        .net
-        .blob_shapes()
-        .map_err(|e| permanent(format!("model.name '{}': {e}", cfg.model.name)))?;
-    let mut dims = Vec::new();
-    for layer in &cfg.model.layers {
-        let tap = shapes.resolve_tap(&model.net, layer).map_err(|e| {
-            permanent(format!(
-                "model.layers: '{layer}' is not a layer of model '{}': {e}",
-                model.name
-            ))
-        })?;
-        let dim = tap.shape.len();
-        if dim > cfg.transport.max_descriptor_dim {
-            return Err(permanent(format!(
-                "transport.max_descriptor_dim = {} is below the {dim} values of layer '{layer}' \
-                 (model.layers): raise it to at least {dim}",
-                cfg.transport.max_descriptor_dim
-            )));
-        }
-        dims.push(dim);
-    }
-    Ok(dims)
-}
-
-/// The `model.projection` file, loaded and checked against the model and the configured
-/// layers: which of `model.layers` it projects, and the projection.
-fn load_projection(
-    cfg: &Config,
-    model: &dejavu_net::Model,
-    dims: &[usize],
-) -> Result<Option<(usize, dejavu_projection::Projection)>> {
-    let Some(path) = &cfg.model.projection else { return Ok(None) };
-    let key = format!("model.projection = {}", path.display());
-    let p =
-        dejavu_projection::Projection::load(path).map_err(|e| permanent(format!("{key}: {e}")))?;
-    let layer = &p.meta().layer;
-    let Some(index) = cfg.model.layers.iter().position(|l| l == layer) else {
-        return Err(permanent(format!(
-            "{key}: projects layer '{layer}', which model.layers ({}) does not include",
-            cfg.model.layers.join(", ")
-        )));
-    };
-    p.check(&model.name, layer, dims[index], "model.name / model.layers")
-        .map_err(|e| permanent(format!("{key}: {e}")))?;
-    info!(
-        id = p.id(),
-        layer = %layer,
-        from = p.input_dim(),
-        to = p.out_dim(),
-        kind = p.meta().kind.name(),
-        "descriptors of this layer are projected"
-    );
-    Ok(Some((index, p)))
-}
-
-/// The repository's `models/` folder, found from the config file's folder (`configs/../models`).
-fn repo_models(config: &Path) -> Vec<PathBuf> {
-    let dir = config.parent().unwrap_or(Path::new("."));
-    [dir.join("../models"), dir.join("models")].into_iter().filter(|p| p.is_dir()).collect()
-}
-
-/// Puts this thread, which waits for frames and runs its share of each forward pass, where the
-/// layout says (else back on the CPUs the process started with, when the workers were pinned),
-/// with the scheduler slice `cpu.extractor_slice_us` asks for.
-fn place_main_thread(
-    layout: &dejavu_config::CpuLayout,
-    slice_us: u64,
-    start_cpus: &[usize],
-) -> Result<()> {
-    if !layout.extractor.is_empty() {
-        dejavu_sched::pin_current_thread("cpu.extractor", &layout.extractor)?;
-    } else if !layout.extractor_workers.is_empty() {
-        dejavu_sched::pin_current_thread("cpu.extractor", start_cpus)?;
-    }
-    if !layout.extractor.is_empty() {
-        info!(cpus = ?layout.extractor, workers = ?layout.extractor_workers, "CPU layout of the extractor");
-    }
-    if slice_us > 0 {
-        // A hint: the extractor runs without it (a kernel or sandbox that refuses it is logged).
-        match dejavu_sched::set_current_slice("cpu.extractor_slice_us", slice_us) {
-            Ok(dejavu_sched::Slice::Set(us)) => {
-                info!(slice_us = us, "scheduler slice of the frame-receiving thread")
-            }
-            Ok(dejavu_sched::Slice::Ignored) => warn!(
-                "cpu.extractor_slice_us = {slice_us}: this kernel keeps its own slice (Linux >= 6.12 takes it)"
-            ),
-            Err(e) => warn!("{e}; going on with the kernel's slice"),
-        }
-    }
-    Ok(())
 }
 
 fn run(args: &Args) -> Result<()> {
@@ -502,89 +398,3 @@ impl std::fmt::Display for Stopped {
 }
 
 impl std::error::Error for Stopped {}
-
-/// Where the extractor's wall time went, from its first frame to its stop: the pipeline's
-/// overhead beyond CNN compute, split (logged at the stop; `scripts/bench-pipeline.sh` prints it).
-#[derive(Default)]
-struct Duty {
-    /// When the first frame was received.
-    start: Option<u64>,
-    /// Preprocessing and forward passes (with the credit handed back in between).
-    compute: u64,
-    /// Descriptor publishing and the mapper's wake-up.
-    publish: u64,
-    /// Asleep with no frame to take.
-    frame_wait: u64,
-    /// Held back by the ack window (`transport.descriptor_in_flight`).
-    ack_wait: u64,
-}
-
-impl Duty {
-    fn log(&self, frames: u64) {
-        let Some(start) = self.start.filter(|_| frames > 0) else { return };
-        let total = now_ns().saturating_sub(start);
-        let other =
-            total.saturating_sub(self.compute + self.publish + self.frame_wait + self.ack_wait);
-        let per = |ns: u64| ns as f64 / 1e3 / frames as f64;
-        info!(
-            "time per frame over {frames} frames: {:.1} us = compute {:.1} + publish {:.1} + waiting for frames {:.1} + waiting for acks {:.1} + other {:.1}",
-            per(total),
-            per(self.compute),
-            per(self.publish),
-            per(self.frame_wait),
-            per(self.ack_wait),
-            per(other)
-        );
-    }
-}
-
-/// What the extractor measured for one frame.
-struct Stamps {
-    idle: u64,
-    recv: u64,
-    preprocess_ns: u64,
-    forward_ns: u64,
-    prev_publish_ns: u64,
-}
-
-#[allow(clippy::too_many_arguments)]
-fn publish(
-    publisher: &DescriptorPublisher,
-    d: &dejavu_engine::Descriptors,
-    row: Option<&[f32]>,
-    h: &FrameHeader,
-    index: usize,
-    count: usize,
-    model: Name,
-    layer: Name,
-    st: &Stamps,
-) -> Result<u64> {
-    let Some(row) = row else { return Err(anyhow!("layer {}: empty descriptor", d.layer)) };
-    let mut s = publisher
-        .loan_slice_uninit(row.len())
-        .map_err(|e| anyhow!("loan {} f32 for layer {}: {e:?}", row.len(), d.layer))?;
-    *s.user_header_mut() = DescriptorHeader {
-        stamp_ns: h.stamp_ns,
-        model,
-        layer,
-        dim: row.len() as u32,
-        layer_index: index as u16,
-        layer_count: count as u16,
-        decode_ns: h.decode_ns,
-        frame_publish_ns: h.prev_publish_ns,
-        frame_sent_ns: h.sent_ns,
-        extractor_idle_ns: st.idle,
-        frame_received_ns: st.recv,
-        preprocess_ns: st.preprocess_ns,
-        forward_ns: st.forward_ns,
-        prev_publish_ns: st.prev_publish_ns,
-        prev_seq: h.prev_seq,
-        generation: h.generation,
-        ..DescriptorHeader::new(h.seq)
-    };
-    let mut s = s.write_from_slice(row); // loaned with row.len() values: the lengths match
-    let t = now_ns();
-    s.user_header_mut().sent_ns = t;
-    s.send().map_err(|e| anyhow!("send descriptor {}: {e:?}", h.seq))?;
-    Ok(now_ns() - t)
-}
