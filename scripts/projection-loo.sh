@@ -8,11 +8,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=$1; NAME=$2; shift 2
-B=${DEJAVU_BIN:-target/release/dejavu}
-C=()
-if [ -n "${CACHE:-}" ]; then C=(--cache "$CACHE"); fi
-S=${DEJAVU_DATA_ROOT:-../shared/datasets}
-GP=$S/gardens_point_walking; L6=$S/lip6_outdoor/images; CO=$S/vprbench_corridor; D=configs/datasets
+. scripts/projection-common.sh
 declare -A TRAIN=(
   [corridor]="$GP/day_left,$GP/day_right,$GP/night_right,$L6"
   [gardens_point]="$L6,$CO/ref,$CO/query"

@@ -11,11 +11,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=$1; NAME=$2; shift 2
-B=${DEJAVU_BIN:-target/release/dejavu}
-C=()
-if [ -n "${CACHE:-}" ]; then C=(--cache "$CACHE"); fi
-S=${DEJAVU_DATA_ROOT:-../shared/datasets}
-GP=$S/gardens_point_walking; L6=$S/lip6_outdoor/images; CO=$S/vprbench_corridor; D=configs/datasets
+. scripts/projection-common.sh
 OTHERS="$L6,$CO/ref,$CO/query"
 # pairing -> the route's run it leaves out
 declare -A THIRD=(
