@@ -21,6 +21,7 @@ pub mod protocol;
 pub mod report;
 pub mod run;
 pub mod sequence;
+pub mod speed_plot;
 
 pub use dejavu_dataset::{Dataset, GroundTruth, Kind, Manifest};
 pub use error::{EvalError, Result};

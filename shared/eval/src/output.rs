@@ -1,5 +1,5 @@
-//! Writing an evaluation's outputs atomically: `results.csv`, `report.md`, the PR plots and,
-//! when the decisions were kept, `decisions.csv` are written into a temporary folder beside
+//! Writing an evaluation's outputs atomically: `results.csv`, `report.md`, the PR plots, the
+//! speed suite's plot when it ran and, when the decisions were kept, `decisions.csv` are written into a temporary folder beside
 //! `DIR` and renamed into place only when all are complete, so an error leaves either the
 //! previous `DIR` or none, never a half-written one.
 
@@ -10,6 +10,17 @@ use crate::error::{EvalError, Result};
 use crate::plot;
 use crate::report::{self, RunInfo};
 use crate::run::Evaluation;
+use crate::speed_plot;
+
+/// An output error renamed to the file's final place, `dir/file` (a plot is drawn in the
+/// staging folder).
+fn named(dir: &Path, file: &str) -> impl Fn(EvalError) -> EvalError {
+    let path = dir.join(file);
+    move |e| match e {
+        EvalError::Output { message, .. } => EvalError::Output { path: path.clone(), message },
+        other => other,
+    }
+}
 
 /// Draws one plot into the staging folder `tmp`; errors name the file's final place in `dir`.
 fn write_plot(
@@ -20,12 +31,8 @@ fn write_plot(
     curves: &[plot::Curve],
     files: &mut Vec<String>,
 ) -> Result<()> {
-    plot::write_pr_plot(&tmp.join(stem), title, curves).map_err(|e| match e {
-        EvalError::Output { message, .. } => {
-            EvalError::Output { path: dir.join(format!("{stem}.png")), message }
-        }
-        other => other,
-    })?;
+    plot::write_pr_plot(&tmp.join(stem), title, curves)
+        .map_err(named(dir, &format!("{stem}.png")))?;
     files.push(format!("{stem}.png"));
     files.push(format!("{stem}.svg"));
     Ok(())
@@ -86,6 +93,14 @@ pub fn write_outputs(dir: &Path, eval: &Evaluation, info: &RunInfo) -> Result<Ve
                 &mut files,
             )?;
         }
+    }
+    let suite = report::speed_suite(&eval.rows);
+    if !suite.lines.is_empty() {
+        let title = "Speed suite: AP per re-timing of the queries";
+        speed_plot::write_speed_plot(&tmp.path().join("speed"), title, &suite)
+            .map_err(named(dir, "speed.png"))?;
+        files.push("speed.png".to_string());
+        files.push("speed.svg".to_string());
     }
     // Swap into place: old DIR aside, new one in, old one removed.
     let staged = tmp.keep();

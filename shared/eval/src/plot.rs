@@ -13,7 +13,7 @@ use crate::metrics::PrCurve;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 static REGISTER: Once = Once::new();
-const FAMILY: &str = "sans-serif";
+pub(crate) const FAMILY: &str = "sans-serif";
 
 /// One curve of a plot.
 #[derive(Clone, Debug)]
@@ -46,7 +46,7 @@ pub fn best_per_group(curves: &[Curve]) -> Vec<Curve> {
 const LEGEND_ROW: u32 = 22;
 const LEGEND_TOP: u32 = 50;
 
-fn register_font() {
+pub(crate) fn register_font() {
     REGISTER.call_once(|| {
         // The font is compiled in; a failure here would be a broken build, and plotters then
         // reports the missing font on first use.
@@ -80,7 +80,7 @@ pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
 
 /// Hues spaced by the golden ratio, so neighbouring legend entries (adjacent layers) differ
 /// clearly however many curves there are; lightness alternates for a second cue.
-fn colour(i: usize) -> RGBColor {
+pub(crate) fn colour(i: usize) -> RGBColor {
     let hue = (i as f64 * 0.618_033_988_75).fract();
     let light = if i.is_multiple_of(2) { 0.40 } else { 0.55 };
     let hsl = HSLColor(hue, 0.8, light);

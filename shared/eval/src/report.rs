@@ -127,7 +127,6 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
     );
     let real: Vec<&ResultRow> =
         rows.iter().filter(|r| r.synthetic.is_none() && r.speed.is_none()).collect();
-    let speed: Vec<&ResultRow> = rows.iter().filter(|r| r.speed.is_some()).collect();
     let synthetic: Vec<&ResultRow> = rows.iter().filter(|r| r.synthetic.is_some()).collect();
 
     // Table I, one per model.
@@ -170,7 +169,7 @@ pub fn to_markdown(rows: &[ResultRow], info: &RunInfo) -> String {
         let _ = writeln!(md);
     }
     matchers_table(&mut md, &real);
-    speed_table(&mut md, &speed, &real);
+    speed_table(&mut md, rows);
     if !synthetic.is_empty() {
         let _ = writeln!(md, "## SYNTHETIC lighting suite - AP per transform (not real data)\n");
         let _ = writeln!(
@@ -269,32 +268,47 @@ fn matchers_table(md: &mut String, real: &[&ResultRow]) {
     let _ = writeln!(md);
 }
 
-/// The speed suite: AP per re-timing of the queries, beside AP at constant speed.
-fn speed_table(md: &mut String, speed: &[&ResultRow], real: &[&ResultRow]) {
-    if speed.is_empty() {
-        return;
-    }
-    let _ = writeln!(md, "## Speed suite - AP per re-timing of the queries\n");
-    let _ = writeln!(
-        md,
-        "Queries re-timed (seeded): every 2nd frame, every frame twice, random stops of 5-20 \
-         frames, 10 % random drops, and the same drops with the matcher told each frame's gap \
-         (`stamped`, as capture times tell it); a single run is re-timed as a whole. \
-         `constant` is the original timing.\n"
-    );
+/// The speed suite's AP, one line per evaluated (dataset, pairing, descriptor) that was
+/// re-timed: what the report's table and the `speed` plot show.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SpeedSuite {
+    /// The re-timings, in the order they were run.
+    pub variants: Vec<String>,
+    /// One line per re-timed (dataset, pairing, descriptor).
+    pub lines: Vec<SpeedLine>,
+}
+
+/// One (dataset, pairing, descriptor) of the speed suite.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SpeedLine {
+    /// The manifest's `name`.
+    pub dataset: String,
+    /// The pairing label.
+    pub pairing: String,
+    /// [`ResultRow::label`].
+    pub label: String,
+    /// AP at the original timing.
+    pub constant: f64,
+    /// AP per [`SpeedSuite::variants`] entry (`None`: not run for this line).
+    pub ap: Vec<Option<f64>>,
+}
+
+/// The speed suite among `rows` (empty when none was run).
+pub fn speed_suite(rows: &[ResultRow]) -> SpeedSuite {
+    let speed: Vec<&ResultRow> = rows.iter().filter(|r| r.speed.is_some()).collect();
+    let real: Vec<&ResultRow> =
+        rows.iter().filter(|r| r.synthetic.is_none() && r.speed.is_none()).collect();
     let mut variants: Vec<String> = Vec::new();
-    for r in speed {
+    for r in &speed {
         let v = r.speed.clone().unwrap_or_default();
         if !variants.contains(&v) {
             variants.push(v);
         }
     }
-    let _ =
-        writeln!(md, "| dataset | pairing | descriptor | constant | {} |", variants.join(" | "));
-    let _ = writeln!(md, "| --- | --- | --- | ---: |{}", " ---: |".repeat(variants.len()));
-    for ((d, p), group) in group_rows(real) {
+    let mut lines = Vec::new();
+    for ((d, p), group) in group_rows(&real) {
         for base in group {
-            let cells: Vec<String> = variants
+            let ap: Vec<Option<f64>> = variants
                 .iter()
                 .map(|v| {
                     speed
@@ -305,20 +319,56 @@ fn speed_table(md: &mut String, speed: &[&ResultRow], real: &[&ResultRow]) {
                                 && base_speed_pairing(&r.pairing) == base.pairing
                                 && r.label() == base.label()
                         })
-                        .map_or("-".into(), |r| format!("{:.3}", r.ap))
+                        .map(|r| r.ap)
                 })
                 .collect();
-            if cells.iter().all(|c| c == "-") {
+            if ap.iter().all(Option::is_none) {
                 continue;
             }
-            let _ = writeln!(
-                md,
-                "| {d} | {p} | {} | {:.3} | {} |",
-                base.label(),
-                base.ap,
-                cells.join(" | ")
-            );
+            lines.push(SpeedLine {
+                dataset: d.clone(),
+                pairing: p.clone(),
+                label: base.label(),
+                constant: base.ap,
+                ap,
+            });
         }
+    }
+    SpeedSuite { variants, lines }
+}
+
+/// The speed suite: AP per re-timing of the queries, beside AP at constant speed.
+fn speed_table(md: &mut String, rows: &[ResultRow]) {
+    let suite = speed_suite(rows);
+    if suite.lines.is_empty() {
+        return;
+    }
+    let _ = writeln!(md, "## Speed suite - AP per re-timing of the queries\n");
+    let _ = writeln!(
+        md,
+        "Queries re-timed (seeded): every 2nd frame, every frame twice, random stops of 5-20 \
+         frames, 10 % random drops, and the same drops with the matcher told each frame's gap \
+         (`stamped`, as capture times tell it); a single run is re-timed as a whole. \
+         `constant` is the original timing. Plotted in `speed.png` / `speed.svg`.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| dataset | pairing | descriptor | constant | {} |",
+        suite.variants.join(" | ")
+    );
+    let _ = writeln!(md, "| --- | --- | --- | ---: |{}", " ---: |".repeat(suite.variants.len()));
+    for l in &suite.lines {
+        let cells: Vec<String> =
+            l.ap.iter().map(|a| a.map_or("-".into(), |a| format!("{a:.3}"))).collect();
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {:.3} | {} |",
+            l.dataset,
+            l.pairing,
+            l.label,
+            l.constant,
+            cells.join(" | ")
+        );
     }
     let _ = writeln!(md);
 }

@@ -75,7 +75,8 @@ pub struct Args {
     pub sequence_matcher: dejavu_eval::sequence::Engine,
     /// Also run the speed suite: the queries re-timed (every 2nd frame, every frame twice,
     /// random stops, random drops, and the same drops with each gap told to the matcher as
-    /// capture times would; seeded), AP per variant.
+    /// capture times would; seeded), AP per variant, tabulated in report.md and plotted in
+    /// speed.png / speed.svg.
     #[arg(long)]
     pub speed: bool,
     /// Also write `decisions.csv`: every sequence decision at the main tolerance, one line per
