@@ -136,6 +136,26 @@ mod tests {
     }
 
     #[test]
+    fn a_speed_suite_is_plotted_beside_the_report() {
+        use crate::report::tests::retimed;
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join("report");
+        let eval = Evaluation {
+            rows: vec![
+                retimed("a->b tol2", None, 1.0),
+                retimed("a->b tol2", Some("10 % dropped"), 0.95),
+            ],
+            ..Evaluation::default()
+        };
+        let files = write_outputs(&out, &eval, &RunInfo::default()).expect("write");
+        for f in ["speed.png", "speed.svg"] {
+            assert!(files.contains(&out.join(f)) && out.join(f).is_file(), "{f}");
+        }
+        let without = write_outputs(&out, &Evaluation::default(), &RunInfo::default());
+        assert!(!without.expect("write").iter().any(|f| f.ends_with("speed.png")));
+    }
+
+    #[test]
     fn replaces_previous_outputs_whole() {
         let dir = tempfile::tempdir().expect("tempdir");
         let out = dir.path().join("report");

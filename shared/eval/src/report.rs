@@ -450,7 +450,7 @@ fn table(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn row(d: &str, p: &str, layer: &str, ap: f64) -> ResultRow {
@@ -491,6 +491,45 @@ mod tests {
         let csv = to_csv(&[seq]);
         assert!(csv.ends_with(",sequence,1.0000,0.8250\n"), "{csv}");
         assert_eq!(csv_field("a,b"), "\"a,b\"");
+    }
+
+    /// A sequence row of `p`, re-timed by `variant` when given.
+    pub(crate) fn retimed(p: &str, variant: Option<&str>, ap: f64) -> ResultRow {
+        let pairing = variant.map_or(p.to_string(), |v| format!("{p} [speed: {v}]"));
+        ResultRow {
+            matcher: "sequence".into(),
+            speed: variant.map(str::to_string),
+            ..row("gp", &pairing, "pool5", ap)
+        }
+    }
+
+    #[test]
+    fn the_speed_suite_lines_each_retiming_up_with_its_constant_row() {
+        let rows = vec![
+            retimed("a->b tol2", None, 1.0),
+            retimed("a->b tol2", Some("every 2nd frame"), 0.97),
+            retimed("c->d tol2", None, 0.9),
+            retimed("a->b tol2", Some("10 % dropped"), 0.95),
+            retimed("c->d tol2", Some("10 % dropped"), 0.8),
+            row("gp", "e->f tol2", "pool5", 0.5),
+        ];
+        let suite = speed_suite(&rows);
+        assert_eq!(suite.variants, ["every 2nd frame", "10 % dropped"]);
+        let got: Vec<(&str, f64, &[Option<f64>])> =
+            suite.lines.iter().map(|l| (l.pairing.as_str(), l.constant, &l.ap[..])).collect();
+        assert_eq!(
+            got,
+            [
+                ("a->b tol2", 1.0, &[Some(0.97), Some(0.95)][..]),
+                ("c->d tol2", 0.9, &[None, Some(0.8)][..])
+            ]
+        );
+        let md = to_markdown(&rows, &RunInfo::default());
+        assert!(
+            md.contains("| gp | c->d tol2 | squeezenet pool5 + sequence | 0.900 | - | 0.800 |"),
+            "{md}"
+        );
+        assert!(speed_suite(&rows[2..3]).lines.is_empty());
     }
 
     #[test]
