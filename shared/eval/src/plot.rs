@@ -46,7 +46,7 @@ pub fn best_per_group(curves: &[Curve]) -> Vec<Curve> {
 const LEGEND_ROW: u32 = 22;
 const LEGEND_TOP: u32 = 50;
 
-pub(crate) fn register_font() {
+fn register_font() {
     REGISTER.call_once(|| {
         // The font is compiled in; a failure here would be a broken build, and plotters then
         // reports the missing font on first use.
@@ -54,28 +54,55 @@ pub(crate) fn register_font() {
     });
 }
 
-/// Draws `curves` into `path.png` and `path.svg` (`stem` without extension).
-pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
+/// A figure drawn the same on any plotters backend.
+pub(crate) trait Figure {
+    /// Draws the whole figure on `root`; an error is plotters' message.
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String>;
+}
+
+/// Draws `figure` at `size` pixels into `stem.png` and `stem.svg`; errors name the file.
+pub(crate) fn write_png_and_svg(stem: &Path, size: (u32, u32), figure: &impl Figure) -> Result<()> {
     register_font();
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
-    // Tall enough for a legend row per curve (every layer of three networks is ~50 curves).
-    let size = (1200, 720u32.max(LEGEND_TOP + LEGEND_ROW * curves.len() as u32 + 16));
+    let err =
+        |path: &Path, message: String| EvalError::Output { path: path.to_path_buf(), message };
     {
         let root = BitMapBackend::new(&png, size).into_drawing_area();
-        draw(&root, title, curves)
-            .map_err(|message| EvalError::Output { path: png.clone(), message })?;
-        root.present()
-            .map_err(|e| EvalError::Output { path: png.clone(), message: e.to_string() })?;
+        figure.draw(&root).map_err(|m| err(&png, m))?;
+        root.present().map_err(|e| err(&png, e.to_string()))?;
     }
     {
         let root = SVGBackend::new(&svg, size).into_drawing_area();
-        draw(&root, title, curves)
-            .map_err(|message| EvalError::Output { path: svg.clone(), message })?;
-        root.present()
-            .map_err(|e| EvalError::Output { path: svg.clone(), message: e.to_string() })?;
+        figure.draw(&root).map_err(|m| err(&svg, m))?;
+        root.present().map_err(|e| err(&svg, e.to_string()))?;
     }
     Ok(())
+}
+
+/// A PR plot: its title and curves.
+struct PrFigure<'a> {
+    title: &'a str,
+    curves: &'a [Curve],
+}
+
+impl Figure for PrFigure<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        draw(root, self.title, self.curves)
+    }
+}
+
+/// Draws `curves` into `path.png` and `path.svg` (`stem` without extension).
+pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
+    // Tall enough for a legend row per curve (every layer of three networks is ~50 curves).
+    let size = (1200, 720u32.max(LEGEND_TOP + LEGEND_ROW * curves.len() as u32 + 16));
+    write_png_and_svg(stem, size, &PrFigure { title, curves })
 }
 
 /// Hues spaced by the golden ratio, so neighbouring legend entries (adjacent layers) differ

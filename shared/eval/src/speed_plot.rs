@@ -8,7 +8,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::error::{EvalError, Result};
-use crate::plot::{FAMILY, colour, register_font};
+use crate::plot::{FAMILY, Figure, colour, write_png_and_svg};
 use crate::report::SpeedSuite;
 
 /// Pixels per bar, between bands, and for the labels left of the bars.
@@ -20,30 +20,28 @@ const HEAD: u32 = 80;
 
 /// Draws `suite` into `stem.png` and `stem.svg`; nothing to draw (no line) is an error.
 pub fn write_speed_plot(stem: &Path, title: &str, suite: &SpeedSuite) -> Result<()> {
-    register_font();
-    let png = stem.with_extension("png");
-    let svg = stem.with_extension("svg");
     if suite.lines.is_empty() {
-        return Err(EvalError::Output { path: png, message: "no speed-suite results".into() });
+        let path = stem.with_extension("png");
+        return Err(EvalError::Output { path, message: "no speed-suite results".into() });
     }
     let bars = suite.variants.len() as u32 + 1;
     let height = HEAD + 90 + suite.lines.len() as u32 * (bars * BAR + BAND_GAP);
-    let size = (1200, height);
-    {
-        let root = BitMapBackend::new(&png, size).into_drawing_area();
-        draw(&root, title, suite)
-            .map_err(|message| EvalError::Output { path: png.clone(), message })?;
-        root.present()
-            .map_err(|e| EvalError::Output { path: png.clone(), message: e.to_string() })?;
+    write_png_and_svg(stem, (1200, height), &SpeedFigure { title, suite })
+}
+
+/// The speed suite's figure: its title and lines.
+struct SpeedFigure<'a> {
+    title: &'a str,
+    suite: &'a SpeedSuite,
+}
+
+impl Figure for SpeedFigure<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        draw(root, self.title, self.suite)
     }
-    {
-        let root = SVGBackend::new(&svg, size).into_drawing_area();
-        draw(&root, title, suite)
-            .map_err(|message| EvalError::Output { path: svg.clone(), message })?;
-        root.present()
-            .map_err(|e| EvalError::Output { path: svg.clone(), message: e.to_string() })?;
-    }
-    Ok(())
 }
 
 fn draw<DB: DrawingBackend>(
