@@ -1,7 +1,7 @@
 //! Writing an evaluation's outputs atomically: `results.csv`, `report.md`, the PR plots, the
-//! speed suite's plot when it ran and, when the decisions were kept, `decisions.csv` are written into a temporary folder beside
-//! `DIR` and renamed into place only when all are complete, so an error leaves either the
-//! previous `DIR` or none, never a half-written one.
+//! speed suite's plot when it ran and, when the decisions were kept, `decisions.csv` are
+//! written into a temporary folder beside `DIR` and renamed into place only when all are
+//! complete, so an error leaves either the previous `DIR` or none, never a half-written one.
 
 use std::path::{Path, PathBuf};
 
