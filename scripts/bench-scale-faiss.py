@@ -25,6 +25,11 @@ def timed_queries(index, queries, k=10):
     return pct(0.5), pct(0.99), np.array(found)
 
 
+def progress(what):
+    """A line on stderr (stdout carries the result)."""
+    print(f"faiss: {what}", file=sys.stderr, flush=True)
+
+
 def recall(found, truth):
     r1 = float(np.mean(found[:, 0] == truth[:, 0]))
     r10 = float(np.mean([len(set(f) & set(t)) / 10 for f, t in zip(found, truth)]))
@@ -48,11 +53,13 @@ def main():
 
     hnsw = faiss.IndexHNSWFlat(dim, m_links)
     hnsw.hnsw.efConstruction = ef_construction
+    progress(f"HNSWFlat: adding {n} vectors (M {m_links}, efConstruction {ef_construction})")
     t = time.perf_counter()
     hnsw.add(base)
     add_s = time.perf_counter() - t
     runs = []
     for ef in (32, 64, 128, 256, 512, 1024):
+        progress(f"HNSWFlat: querying at ef {ef}")
         hnsw.hnsw.efSearch = ef
         p50, p99, found = timed_queries(hnsw, queries)
         r1, r10 = recall(found, truth)
@@ -68,6 +75,7 @@ def main():
     quant = faiss.IndexFlatL2(dim)
     ivf = faiss.IndexIVFPQ(quant, dim, nlist, m, 8)
     train = base[np.random.default_rng(0).choice(n, min(n, max(40 * nlist, 10000)), replace=False)]
+    progress(f"IVF-PQ: training {nlist} lists on {train.shape[0]} vectors, adding {n}")
     t = time.perf_counter()
     ivf.train(train)
     train_s = time.perf_counter() - t

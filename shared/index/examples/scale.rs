@@ -21,7 +21,7 @@
 //!   that M (default the map's, 16); `query` needs the same (a graph of other parameters is
 //!   refused and rebuilt).
 //!
-//! Output: one JSON object per phase on stdout.
+//! Output: one JSON object per phase on stdout; progress on stderr.
 
 use std::io::{BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
@@ -307,6 +307,7 @@ fn build(a: &Args) -> Result<(), String> {
         write_f32(&mut bf, &stored).map_err(|e| e.to_string())?;
         gen_s += tg.elapsed().as_secs_f64();
         dm.insert(i as u64, i as u64, &v).map_err(|e| e.to_string())?;
+        progress("inserted", i + 1, a.places, t1.elapsed().as_secs_f64() - gen_s);
     }
     let insert_s = t1.elapsed().as_secs_f64() - gen_s;
     bf.flush().map_err(|e| e.to_string())?;
@@ -338,6 +339,14 @@ fn build(a: &Args) -> Result<(), String> {
     Ok(())
 }
 
+/// A line on stderr at every tenth of `total` (stdout carries the results).
+fn progress(what: &str, done: usize, total: usize, secs: f64) {
+    let step = (total / 10).max(1);
+    if done.is_multiple_of(step) || done == total {
+        eprintln!("scale: {what} {done} of {total} ({:.0}/s)", done as f64 / secs.max(1e-9));
+    }
+}
+
 fn read_f32(p: &Path, d: usize) -> Result<Vec<Vec<f32>>, String> {
     let b = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
     Ok(b.chunks_exact(4 * d)
@@ -360,6 +369,7 @@ fn query(a: &Args) -> Result<(), String> {
     let efforts = [(32usize, 32usize), (64, 64), (128, 128), (256, 256), (512, 512), (1024, 1024)];
     let mut runs = Vec::new();
     for &(ef, cand) in &efforts {
+        eprintln!("scale: querying at ef {ef}");
         dm.set_search_params(ef, cand);
         let mut times = Vec::new();
         let mut found = Vec::new();
