@@ -91,7 +91,7 @@ fn draw<DB: DrawingBackend>(
         let top = b as f64 * per_band;
         let values = std::iter::once(Some(line.constant)).chain(line.ap.iter().copied());
         for (v, ap) in values.enumerate() {
-            let Some(ap) = ap else { continue };
+            let Some(ap) = ap.filter(|a| a.is_finite()) else { continue };
             let (y0, y1) = (top + v as f64 + 0.1, top + v as f64 + 0.9);
             let bar = Rectangle::new([(0.0, y0), (ap, y1)], colour(v).filled());
             chart.draw_series(std::iter::once(bar)).map_err(e)?;
@@ -153,6 +153,25 @@ mod tests {
         ] {
             assert!(svg.contains(text), "{text} missing from the plot");
         }
+    }
+
+    #[test]
+    fn an_ap_that_is_not_a_number_is_left_out_not_drawn() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let suite = SpeedSuite {
+            variants: vec!["10 % dropped".into()],
+            lines: vec![SpeedLine {
+                dataset: "d".into(),
+                pairing: "p".into(),
+                label: "l".into(),
+                constant: f64::NAN,
+                ap: vec![Some(0.5)],
+            }],
+        };
+        let stem = dir.path().join("speed");
+        write_speed_plot(&stem, "t", &suite).expect("plot");
+        let svg = std::fs::read_to_string(stem.with_extension("svg")).expect("svg");
+        assert!(svg.contains("0.500") && !svg.contains("NaN"), "{svg}");
     }
 
     #[test]
