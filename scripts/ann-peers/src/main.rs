@@ -72,10 +72,16 @@ fn main() -> Result<(), String> {
     let layers = 16.min((n.max(2) as f64).ln().ceil() as usize);
     let hnsw: Hnsw<f32, DistL2> = Hnsw::new(m, n, layers, efc, DistL2 {});
     let t = Instant::now();
+    let tenth = (n / 10).max(1);
     for (c, chunk) in base.chunks(BATCH).enumerate() {
         let batch: Vec<(&Vec<f32>, usize)> =
             chunk.iter().enumerate().map(|(i, v)| (v, c * BATCH + i)).collect();
         hnsw.parallel_insert(&batch);
+        let done = c * BATCH + chunk.len();
+        if done / tenth != (done - chunk.len()) / tenth {
+            // progress on stderr (stdout carries the result)
+            eprintln!("ann-peers: inserted {done} of {n}");
+        }
     }
     let insert_s = t.elapsed().as_secs_f64();
     let graph_mb = rss_mb().saturating_sub(rss_before);
@@ -84,6 +90,7 @@ fn main() -> Result<(), String> {
     hnsw.set_searching_mode(true);
     let mut efforts = Vec::new();
     for ef in [32usize, 64, 128, 256, 512] {
+        eprintln!("ann-peers: querying at ef {ef}");
         let mut times = Vec::with_capacity(queries.len());
         let (mut r1, mut r10) = (0usize, 0usize);
         for (q, want) in queries.iter().zip(&truth) {
