@@ -366,6 +366,10 @@ fn a_bag_that_lost_frames_gets_the_decisions_of_the_matcher_told_its_gaps() {
     assert!(accepted >= 40, "the query run closes loops: {accepted} accepted offline");
     assert_same(&by_seq(&run.decisions), &want, "live, told the gaps by the stamps");
     // and they are the gaps' decisions, not every frame counted as one
+    let (plain, _) = unbroken(&p, &map);
+    let counted = plain.values().filter(|v| v.status == decision::ACCEPTED).count();
+    eprintln!("{accepted} closures told the gaps, {counted} counting every frame as one");
+    assert_ne!(plain, want, "the gaps change decisions");
     // `dejavu map info` counts the frames the stored stamps say were lost
     let info = std::process::Command::new(dejavu_tests::bin_dir().join("dejavu"))
         .args(["map", "info"])
@@ -390,10 +394,6 @@ fn a_bag_that_lost_frames_gets_the_decisions_of_the_matcher_told_its_gaps() {
     let fields: Vec<&str> = topic.map(|l| l.split_whitespace().collect()).unwrap_or_default();
     let (n, lost_text) = (kept.len().to_string(), lost.to_string());
     assert_eq!(fields.get(2..), Some(&[n.as_str(), "100.0", "ms", &lost_text][..]), "{text}");
-    let (plain, _) = unbroken(&p, &map);
-    let counted = plain.values().filter(|v| v.status == decision::ACCEPTED).count();
-    eprintln!("{accepted} closures told the gaps, {counted} counting every frame as one");
-    assert_ne!(plain, want, "the gaps change decisions");
     drop(client);
 }
 

@@ -96,13 +96,13 @@ pub enum RosImage<'a> {
     Compressed(CompressedImage<'a>),
 }
 
-/// `std_msgs/msg/Header`: the stamp in ns (the frame id is read past).
 /// The header stamp (ns) of an Image or CompressedImage message, whose CDR data begin with the
 /// `std_msgs/Header`: the frame's capture time, without reading the rest.
 pub fn header_stamp(msg: &[u8]) -> Result<u64, RosError> {
     header(&mut CdrReader::new(msg)?)
 }
 
+/// `std_msgs/msg/Header`: the stamp in ns (the frame id is read past).
 fn header(r: &mut CdrReader<'_>) -> Result<u64, RosError> {
     let sec = r.i32("header.stamp.sec")?;
     let nanosec = r.u32("header.stamp.nanosec")?;

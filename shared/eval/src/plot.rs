@@ -89,15 +89,6 @@ struct PrFigure<'a> {
     curves: &'a [Curve],
 }
 
-impl Figure for PrFigure<'_> {
-    fn draw<DB: DrawingBackend>(
-        &self,
-        root: &DrawingArea<DB, Shift>,
-    ) -> std::result::Result<(), String> {
-        draw(root, self.title, self.curves)
-    }
-}
-
 /// Draws `curves` into `path.png` and `path.svg` (`stem` without extension).
 pub fn write_pr_plot(stem: &Path, title: &str, curves: &[Curve]) -> Result<()> {
     // Tall enough for a legend row per curve (every layer of three networks is ~50 curves).
@@ -115,62 +106,64 @@ pub(crate) fn colour(i: usize) -> RGBColor {
     RGBColor(r, g, b)
 }
 
-fn draw<DB: DrawingBackend>(
-    root: &DrawingArea<DB, Shift>,
-    title: &str,
-    curves: &[Curve],
-) -> std::result::Result<(), String> {
-    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
-    root.fill(&WHITE).map_err(e)?;
-    let (w, _) = root.dim_in_pixel();
-    let (plot, legend) = root.split_horizontally(w.saturating_sub(380));
-    let mut chart = ChartBuilder::on(&plot)
-        .caption(title, (FAMILY, 22))
-        .margin(16)
-        .x_label_area_size(48)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0f64..1f64, 0f64..1.02f64)
-        .map_err(e)?;
-    chart
-        .configure_mesh()
-        .x_desc("recall")
-        .y_desc("precision")
-        .label_style((FAMILY, 15))
-        .axis_desc_style((FAMILY, 18))
-        .x_labels(11)
-        .y_labels(11)
-        .draw()
-        .map_err(e)?;
-    for (i, c) in curves.iter().enumerate() {
-        let col = colour(i);
-        // Step curve: precision holds until the next recall level.
-        let mut pts: Vec<(f64, f64)> = Vec::with_capacity(c.curve.points.len() * 2 + 1);
-        let mut prev_r = 0.0;
-        for p in &c.curve.points {
-            if pts.is_empty() {
-                pts.push((0.0, p.precision));
-            }
-            pts.push((prev_r, p.precision));
-            pts.push((p.recall, p.precision));
-            prev_r = p.recall;
-        }
-        chart.draw_series(LineSeries::new(pts, col.stroke_width(2))).map_err(e)?;
-    }
-    legend.fill(&WHITE).map_err(e)?;
-    let (row, top) = (LEGEND_ROW as i32, LEGEND_TOP as i32);
-    legend
-        .draw(&Text::new("descriptor / layer (AP)", (8, top - 28), (FAMILY, 16).into_font()))
-        .map_err(e)?;
-    for (i, c) in curves.iter().enumerate() {
-        let y = top + row * i as i32;
-        let col = colour(i);
-        legend
-            .draw(&PathElement::new(vec![(8, y + 8), (38, y + 8)], col.stroke_width(3)))
+impl Figure for PrFigure<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        let (title, curves) = (self.title, self.curves);
+        let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
+        root.fill(&WHITE).map_err(e)?;
+        let (w, _) = root.dim_in_pixel();
+        let (plot, legend) = root.split_horizontally(w.saturating_sub(380));
+        let mut chart = ChartBuilder::on(&plot)
+            .caption(title, (FAMILY, 22))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..1f64, 0f64..1.02f64)
             .map_err(e)?;
-        let label = format!("{} ({:.3})", c.label, c.curve.average_precision());
-        legend.draw(&Text::new(label, (46, y), (FAMILY, 14).into_font())).map_err(e)?;
+        chart
+            .configure_mesh()
+            .x_desc("recall")
+            .y_desc("precision")
+            .label_style((FAMILY, 15))
+            .axis_desc_style((FAMILY, 18))
+            .x_labels(11)
+            .y_labels(11)
+            .draw()
+            .map_err(e)?;
+        for (i, c) in curves.iter().enumerate() {
+            let col = colour(i);
+            // Step curve: precision holds until the next recall level.
+            let mut pts: Vec<(f64, f64)> = Vec::with_capacity(c.curve.points.len() * 2 + 1);
+            let mut prev_r = 0.0;
+            for p in &c.curve.points {
+                if pts.is_empty() {
+                    pts.push((0.0, p.precision));
+                }
+                pts.push((prev_r, p.precision));
+                pts.push((p.recall, p.precision));
+                prev_r = p.recall;
+            }
+            chart.draw_series(LineSeries::new(pts, col.stroke_width(2))).map_err(e)?;
+        }
+        legend.fill(&WHITE).map_err(e)?;
+        let (row, top) = (LEGEND_ROW as i32, LEGEND_TOP as i32);
+        legend
+            .draw(&Text::new("descriptor / layer (AP)", (8, top - 28), (FAMILY, 16).into_font()))
+            .map_err(e)?;
+        for (i, c) in curves.iter().enumerate() {
+            let y = top + row * i as i32;
+            let col = colour(i);
+            legend
+                .draw(&PathElement::new(vec![(8, y + 8), (38, y + 8)], col.stroke_width(3)))
+                .map_err(e)?;
+            let label = format!("{} ({:.3})", c.label, c.curve.average_precision());
+            legend.draw(&Text::new(label, (46, y), (FAMILY, 14).into_font())).map_err(e)?;
+        }
+        Ok(())
     }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -40,72 +40,67 @@ impl Figure for SpeedFigure<'_> {
         &self,
         root: &DrawingArea<DB, Shift>,
     ) -> std::result::Result<(), String> {
-        draw(root, self.title, self.suite)
-    }
-}
-
-fn draw<DB: DrawingBackend>(
-    root: &DrawingArea<DB, Shift>,
-    title: &str,
-    suite: &SpeedSuite,
-) -> std::result::Result<(), String> {
-    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
-    root.fill(&WHITE).map_err(e)?;
-    let names: Vec<&str> =
-        std::iter::once("constant").chain(suite.variants.iter().map(String::as_str)).collect();
-    // the title and the legend (one swatch per re-timing) above the bars
-    let (head, body) = root.split_vertically(HEAD);
-    let (w, _) = head.dim_in_pixel();
-    let title_font: TextStyle = (FAMILY, 22).into();
-    let (tw, _) = head.estimate_text_size(title, &title_font).map_err(e)?;
-    head.draw(&Text::new(title, ((w as i32 - tw as i32) / 2, 12), title_font)).map_err(e)?;
-    let font: TextStyle = (FAMILY, 14).into();
-    let mut x = 24;
-    for (v, name) in names.iter().enumerate() {
-        head.draw(&Rectangle::new([(x, 52), (x + 14, 66)], colour(v).filled())).map_err(e)?;
-        head.draw(&Text::new(name.to_string(), (x + 20, 52), font.clone())).map_err(e)?;
-        let (nw, _) = head.estimate_text_size(name, &font).map_err(e)?;
-        x += 20 + nw as i32 + 18;
-    }
-    let per_band = names.len() as f64 + BAND_GAP as f64 / BAR as f64;
-    let span = suite.lines.len() as f64 * per_band;
-    let mut chart = ChartBuilder::on(&body)
-        .margin(16)
-        .x_label_area_size(56)
-        .y_label_area_size(LABEL_WIDTH)
-        .build_cartesian_2d(0f64..1.12f64, span..0f64)
-        .map_err(e)?;
-    chart
-        .configure_mesh()
-        .x_desc("AP")
-        .label_style((FAMILY, 15))
-        .axis_desc_style((FAMILY, 18))
-        .x_labels(12)
-        .x_label_formatter(&|x| if *x <= 1.0 { format!("{x:.1}") } else { String::new() })
-        .y_labels(0)
-        .disable_y_mesh()
-        .light_line_style(WHITE)
-        .draw()
-        .map_err(e)?;
-    for (b, line) in suite.lines.iter().enumerate() {
-        let top = b as f64 * per_band;
-        let values = std::iter::once(Some(line.constant)).chain(line.ap.iter().copied());
-        for (v, ap) in values.enumerate() {
-            let Some(ap) = ap.filter(|a| a.is_finite()) else { continue };
-            let (y0, y1) = (top + v as f64 + 0.1, top + v as f64 + 0.9);
-            let bar = Rectangle::new([(0.0, y0), (ap, y1)], colour(v).filled());
-            chart.draw_series(std::iter::once(bar)).map_err(e)?;
-            let value = Text::new(format!("{ap:.3}"), (ap + 0.005, y0), (FAMILY, 12).into_font());
-            chart.draw_series(std::iter::once(value)).map_err(e)?;
+        let (title, suite) = (self.title, self.suite);
+        let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
+        root.fill(&WHITE).map_err(e)?;
+        let names: Vec<&str> =
+            std::iter::once("constant").chain(suite.variants.iter().map(String::as_str)).collect();
+        // the title and the legend (one swatch per re-timing) above the bars
+        let (head, body) = root.split_vertically(HEAD);
+        let (w, _) = head.dim_in_pixel();
+        let title_font: TextStyle = (FAMILY, 22).into();
+        let (tw, _) = head.estimate_text_size(title, &title_font).map_err(e)?;
+        head.draw(&Text::new(title, ((w as i32 - tw as i32) / 2, 12), title_font)).map_err(e)?;
+        let font: TextStyle = (FAMILY, 14).into();
+        let mut x = 24;
+        for (v, name) in names.iter().enumerate() {
+            head.draw(&Rectangle::new([(x, 52), (x + 14, 66)], colour(v).filled())).map_err(e)?;
+            head.draw(&Text::new(name.to_string(), (x + 20, 52), font.clone())).map_err(e)?;
+            let (nw, _) = head.estimate_text_size(name, &font).map_err(e)?;
+            x += 20 + nw as i32 + 18;
         }
-        // the band's name, left of its bars (backend coordinates: drawn on the root)
-        let (x, y) = chart.backend_coord(&(0.0, top + 0.2));
-        let at = |dy: i32| (x - LABEL_WIDTH as i32 + 8, y + dy);
-        let label = format!("{} {}", line.dataset, line.pairing);
-        root.draw(&Text::new(label, at(0), (FAMILY, 14).into_font())).map_err(e)?;
-        root.draw(&Text::new(line.label.clone(), at(18), (FAMILY, 12).into_font())).map_err(e)?;
+        let per_band = names.len() as f64 + BAND_GAP as f64 / BAR as f64;
+        let span = suite.lines.len() as f64 * per_band;
+        let mut chart = ChartBuilder::on(&body)
+            .margin(16)
+            .x_label_area_size(56)
+            .y_label_area_size(LABEL_WIDTH)
+            .build_cartesian_2d(0f64..1.12f64, span..0f64)
+            .map_err(e)?;
+        chart
+            .configure_mesh()
+            .x_desc("AP")
+            .label_style((FAMILY, 15))
+            .axis_desc_style((FAMILY, 18))
+            .x_labels(12)
+            .x_label_formatter(&|x| if *x <= 1.0 { format!("{x:.1}") } else { String::new() })
+            .y_labels(0)
+            .disable_y_mesh()
+            .light_line_style(WHITE)
+            .draw()
+            .map_err(e)?;
+        for (b, line) in suite.lines.iter().enumerate() {
+            let top = b as f64 * per_band;
+            let values = std::iter::once(Some(line.constant)).chain(line.ap.iter().copied());
+            for (v, ap) in values.enumerate() {
+                let Some(ap) = ap.filter(|a| a.is_finite()) else { continue };
+                let (y0, y1) = (top + v as f64 + 0.1, top + v as f64 + 0.9);
+                let bar = Rectangle::new([(0.0, y0), (ap, y1)], colour(v).filled());
+                chart.draw_series(std::iter::once(bar)).map_err(e)?;
+                let value =
+                    Text::new(format!("{ap:.3}"), (ap + 0.005, y0), (FAMILY, 12).into_font());
+                chart.draw_series(std::iter::once(value)).map_err(e)?;
+            }
+            // the band's name, left of its bars (backend coordinates: drawn on the root)
+            let (x, y) = chart.backend_coord(&(0.0, top + 0.2));
+            let at = |dy: i32| (x - LABEL_WIDTH as i32 + 8, y + dy);
+            let label = format!("{} {}", line.dataset, line.pairing);
+            root.draw(&Text::new(label, at(0), (FAMILY, 14).into_font())).map_err(e)?;
+            root.draw(&Text::new(line.label.clone(), at(18), (FAMILY, 12).into_font()))
+                .map_err(e)?;
+        }
+        Ok(())
     }
-    Ok(())
 }
 
 #[cfg(test)]

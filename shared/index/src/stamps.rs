@@ -4,7 +4,8 @@
 //! capture times (a bag's header stamps, a video's presentation times), not read times (an
 //! image folder's). The mapper's `mapper.frame_gaps = "stamps"` feeds these to the sequence
 //! matcher (docs/algorithms/sequence.md, "Frames known to be dropped"); `dejavu map info` sums
-//! them per session, `dejavu bag info --stamps` per topic ([`stamp_gaps`]). Read from the records alone, so a reloaded map gives what the live one did.
+//! them per session, `dejavu bag info --stamps` per topic ([`stamp_gaps`]). Read from the
+//! records alone, so a reloaded map gives what the live one did.
 
 use crate::map::Map;
 
