@@ -9,8 +9,10 @@
 #   scripts/bench-scale.sh [SIZES...]          (default: 10000 100000)
 #   env: DIM=256 CACHE=(dejavu eval's cache folder) OUT=target/bench-scale THREADS=2 QUERIES=500
 #        REBUILD=1 WHITEN= (a shrinkage: whiten the projection, the nearly isotropic worst case;
-#        empty: train-projection's default PCA) PEERS=1 (also hnsw_rs on the same vectors:
-#        scripts/ann-peers, a crate of its own outside the workspace)
+#        empty: train-projection's default PCA) LEADING=N (the graph over each place's first N
+#        values, `[mapper.graph] leading_values`; faiss and hnsw_rs keep all) PEERS=1 (also
+#        hnsw_rs on the same vectors: scripts/ann-peers, a crate of its own outside the
+#        workspace)
 #
 # docs/PERFORMANCE.md (Map at scale) records the figures and the machine.
 set -euo pipefail
@@ -23,6 +25,7 @@ QUERIES=${QUERIES:-500}
 REBUILD=${REBUILD:-1}
 WHITEN=${WHITEN:-}
 PEERS=${PEERS:-0}
+LEADING=${LEADING:-}
 SIZES=("$@")
 [ ${#SIZES[@]} -gt 0 ] || SIZES=(10000 100000)
 python3 -c "import faiss" 2>/dev/null || { echo "faiss missing: pip install faiss-cpu" >&2; exit 1; }
@@ -39,10 +42,12 @@ for n in "${SIZES[@]}"; do
   rb=()
   [ "$REBUILD" = 1 ] && rb=(--rebuild)
   [ -n "$WHITEN" ] && rb+=(--whiten "$WHITEN")
-  "$BIN" build --places "$n" --dim "$DIM" --cache "$CACHE" --out "$dir" --queries "$QUERIES" --threads "$THREADS" "${rb[@]}" | tee -a "$OUT/results.jsonl"
+  lead=()
+  [ -n "$LEADING" ] && lead=(--leading-values "$LEADING")
+  "$BIN" build --places "$n" --dim "$DIM" --cache "$CACHE" --out "$dir" --queries "$QUERIES" --threads "$THREADS" "${rb[@]}" "${lead[@]}" | tee -a "$OUT/results.jsonl"
   # the peers build their graphs with the map's M and ef_construction (the build line's)
   read -r M EFC < <(tail -n 1 "$OUT/results.jsonl" | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["connectivity"], d["expansion_add"])')
-  "$BIN" query --out "$dir" --threads "$THREADS" | tee -a "$OUT/results.jsonl"
+  "$BIN" query --out "$dir" --threads "$THREADS" "${lead[@]}" | tee -a "$OUT/results.jsonl"
   python3 scripts/bench-scale-faiss.py "$dir" "$DIM" "$THREADS" "$M" "$EFC" | tee -a "$OUT/results.jsonl"
   if [ "$PEERS" = 1 ]; then
     "$PEER_BIN" "$dir" "$DIM" "$THREADS" "$M" "$EFC" | tee -a "$OUT/results.jsonl"

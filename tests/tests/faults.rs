@@ -138,19 +138,28 @@ fn a_killed_mapper_with_the_approximate_index_loses_nothing_and_saves_its_graph(
     let p = TestPipeline::with_mapper(
         "kill-mapper-ann",
         "fps = 0",
-        "exclude_window = 30\nmatcher = \"single\"\nthreshold = 0.68\nindex = \"approximate\"\n",
+        // (the graph over each place's first 4096 values: `[mapper.graph]` reaches the index)
+        "exclude_window = 30\nmatcher = \"single\"\nthreshold = 0.68\nindex = \"approximate\"\n[mapper.graph]\nleading_values = 4096\n",
     );
     kill_in(&p, "dejavu-mapper", 0, 60);
     let (map, report) = dejavu_index::MapFile::load(&p.map_file).expect("the map file loads");
     let index = dejavu_index::index_path(&p.map_file);
     match dejavu_index::index_file_state(&map, report.created_unix_ns, &index) {
         dejavu_index::IndexFileState::Saved(info) => {
-            assert_eq!((info.places, info.dim), (FRAMES, 50_176), "{info:?}");
+            assert_eq!((info.places, info.dim, info.graph_dim), (FRAMES, 50_176, 4096), "{info:?}");
             assert_eq!(info.precision, Some(dejavu_index::GraphPrecision::I8), "{info:?}");
             assert!(info.scale > 0.0, "{info:?}");
         }
         other => panic!("{}: {other:?}", index.display()),
     }
+    // and `dejavu map info` says what the graph holds
+    let out = Command::new(dejavu_tests::bin_dir().join("dejavu"))
+        .args(["map", "info"])
+        .arg(&p.map_file)
+        .output()
+        .expect("run dejavu map info");
+    let info = String::from_utf8_lossy(&out.stdout);
+    assert!(info.contains("4096-d (the first of 50176) 8-bit codes"), "{info}");
 }
 
 /// Sets the soft file-size limit (`RLIMIT_FSIZE`) of process `pid`.

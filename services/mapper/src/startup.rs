@@ -119,9 +119,9 @@ pub(crate) fn start_keyframes(
     k
 }
 
-/// The map's search (`mapper.index`, the graph's default parameters).
+/// The map's search (`mapper.index` and `[mapper.graph]`).
 pub(crate) fn index_options(cfg: &Config) -> IndexOptions {
-    IndexOptions { kind: cfg.mapper.index, ..IndexOptions::default() }
+    IndexOptions { kind: cfg.mapper.index, params: cfg.mapper.graph.params() }
 }
 
 /// The format of a new map file: `mapper.codes` and `mapper.projection`.

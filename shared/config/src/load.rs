@@ -215,6 +215,23 @@ threshold = 1.0
     }
 
     #[test]
+    fn the_graph_keys_set_the_index_parameters_over_its_defaults_and_round_trip() {
+        let c = Config::parse(MIN, Path::new("a.toml")).expect("valid");
+        assert_eq!(c.mapper.graph.params(), dejavu_index::AnnParams::default());
+        let text = MIN.replace(
+            "threshold = 1.0",
+            "threshold = 1.0\n[mapper.graph]\neffort = 512\nleading_values = 128",
+        );
+        let c = Config::parse(&text, Path::new("a.toml")).expect("valid");
+        let p = c.mapper.graph.params();
+        assert_eq!((p.expansion_search, p.candidates, p.leading_values), (512, 64, Some(128)));
+        assert_eq!(p.connectivity, dejavu_index::AnnParams::default().connectivity);
+        let again = Config::parse(&c.to_toml().expect("serialises"), Path::new("a.toml"))
+            .expect("round trip");
+        assert_eq!(again.mapper.graph, c.mapper.graph);
+    }
+
+    #[test]
     fn the_sequence_matcher_is_the_default_and_round_trips() {
         let text = MIN.replace("threshold = 1.0", "[mapper.sequence]\nlength = 7");
         let c = Config::parse(&text, Path::new("a.toml")).expect("valid");

@@ -182,6 +182,9 @@ pub struct MapperConfig {
     /// above `AUTO_MAX_DIM` values, approximate beyond). docs/algorithms/search.md.
     #[serde(default)]
     pub index: dejavu_index::IndexKind,
+    /// The approximate index's graph (`[mapper.graph]`), when `index` searches approximately.
+    #[serde(default)]
+    pub graph: GraphConfig,
     /// Precision of the stored descriptor values: "f32" or "f16" (half the memory and disk;
     /// distances computed exactly on the stored codes). Only for a new map file: an existing
     /// one keeps its own, and one of another precision is refused naming the file.
@@ -265,6 +268,43 @@ pub struct MapperConfig {
     /// optional, unknown keys refused).
     #[serde(default)]
     pub sequence: dejavu_sequence::Params,
+}
+
+/// `[mapper.graph]`: how the approximate index's graph searches and what it holds
+/// (dejavu-index `AnnParams`; docs/algorithms/search.md). Every key optional, unknown keys refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GraphConfig {
+    /// Candidate list of a graph search (HNSW `ef`): recall against query time, no rebuild.
+    pub effort: usize,
+    /// Candidates taken from the graph and re-ranked exactly on the stored values, per query.
+    pub candidates: usize,
+    /// The graph holds each place's first N values only (absent: all of them); its candidates
+    /// are re-ranked on all of them. For a PCA projection without whitening (values ordered by
+    /// variance) 128 of 256 doubles the speed at equal recall at 10^6 places; for whitened
+    /// (nearly isotropic) values it loses recall. Another value than the saved graph's
+    /// rebuilds it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub leading_values: Option<usize>,
+}
+
+impl Default for GraphConfig {
+    fn default() -> Self {
+        let p = dejavu_index::AnnParams::default();
+        Self { effort: p.expansion_search, candidates: p.candidates, leading_values: None }
+    }
+}
+
+impl GraphConfig {
+    /// The graph's parameters: these keys over dejavu-index's defaults.
+    pub fn params(&self) -> dejavu_index::AnnParams {
+        dejavu_index::AnnParams {
+            expansion_search: self.effort,
+            candidates: self.candidates,
+            leading_values: self.leading_values,
+            ..dejavu_index::AnnParams::default()
+        }
+    }
 }
 
 /// `mapper.frame_gaps`: where the sequence matcher's frames elapsed come from.

@@ -126,6 +126,15 @@ impl Config {
             }
             _ => {}
         }
+        for (key, v) in [
+            ("mapper.graph.effort", Some(mp.graph.effort)),
+            ("mapper.graph.candidates", Some(mp.graph.candidates)),
+            ("mapper.graph.leading_values", mp.graph.leading_values),
+        ] {
+            if v == Some(0) {
+                return Err(self.invalid(key, "must be >= 1"));
+            }
+        }
         if let Err(e) = mp.sequence.validate() {
             return Err(self.invalid(sequence_key(e.key), e.to_string()));
         }
@@ -257,6 +266,14 @@ mod tests {
             ),
             ("threshold = 1.0", "[mapper.sequence]\nmin_null = 1", "mapper.sequence.min_null"),
             ("threshold = 1.0", "[mapper.sequence]\nlenght = 5", "lenght"),
+            ("threshold = 1.0", "[mapper.graph]\neffort = 0", "mapper.graph.effort"),
+            ("threshold = 1.0", "[mapper.graph]\ncandidates = 0", "mapper.graph.candidates"),
+            (
+                "threshold = 1.0",
+                "[mapper.graph]\nleading_values = 0",
+                "mapper.graph.leading_values",
+            ),
+            ("threshold = 1.0", "[mapper.graph]\nef = 64", "ef"),
             ("threshold = 1.0", "[mapper.sequence]\nlookahead = 40", "mapper.sequence.lookahead"),
             (
                 "threshold = 1.0",

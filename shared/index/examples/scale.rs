@@ -18,8 +18,9 @@
 //!   vectors at that precision instead of the default 8-bit codes (an index file of the other precision is
 //!   refused and the graph rebuilt from the map file, as the mapper does). `--expansion-add N`
 //!   builds the graph at that `expansion_add` (default the map's, 128), `--connectivity M` at
-//!   that M (default the map's, 16); `query` needs the same (a graph of other parameters is
-//!   refused and rebuilt).
+//!   that M (default the map's, 16), `--leading-values N` over each place's first N values
+//!   (default all); `query` needs the same (a graph of other parameters is refused and
+//!   rebuilt).
 //!
 //! Output: one JSON object per phase on stdout; progress on stderr.
 
@@ -47,6 +48,7 @@ struct Args {
     graph: GraphPrecision,
     expansion_add: usize,
     connectivity: usize,
+    leading_values: Option<usize>,
     whiten: Option<f64>,
 }
 
@@ -76,6 +78,7 @@ fn parse() -> Result<Args, String> {
         graph: GraphPrecision::default(),
         expansion_add: AnnParams::default().expansion_add,
         connectivity: AnnParams::default().connectivity,
+        leading_values: None,
         whiten: None,
     };
     let mut it = std::env::args().skip(1);
@@ -94,6 +97,7 @@ fn parse() -> Result<Args, String> {
             "--rebuild" => a.rebuild = true,
             "--expansion-add" => a.expansion_add = num(v()?)?,
             "--connectivity" => a.connectivity = num(v()?)?,
+            "--leading-values" => a.leading_values = Some(num(v()?)?),
             "--whiten" => {
                 let s = v()?;
                 a.whiten = Some(s.parse::<f64>().map_err(|e| format!("{k} {s}: {e}"))?);
@@ -118,6 +122,7 @@ fn approximate(a: &Args) -> IndexOptions {
     o.params.quantization = a.graph;
     o.params.expansion_add = a.expansion_add;
     o.params.connectivity = a.connectivity;
+    o.params.leading_values = a.leading_values;
     o
 }
 
@@ -325,13 +330,14 @@ fn build(a: &Args) -> Result<(), String> {
         drop(dm);
     }
     println!(
-        "{{\"phase\":\"build\",\"places\":{},\"dim\":{d},\"whiten\":{},\"real_places\":{},\"queries\":{},\"connectivity\":{},\"expansion_add\":{},\"prepare_s\":{prep_s:.1},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"final_save_s\":{save_s:.2},\"rebuild_s\":{rebuild_s:.2},\"map_file_bytes\":{},\"index_file_bytes\":{}}}",
+        "{{\"phase\":\"build\",\"places\":{},\"dim\":{d},\"whiten\":{},\"real_places\":{},\"queries\":{},\"connectivity\":{},\"expansion_add\":{},\"graph_dim\":{},\"prepare_s\":{prep_s:.1},\"insert_s\":{insert_s:.2},\"insert_per_s\":{:.0},\"final_save_s\":{save_s:.2},\"rebuild_s\":{rebuild_s:.2},\"map_file_bytes\":{},\"index_file_bytes\":{}}}",
         a.places,
         a.whiten.map_or("null".to_string(), |r| r.to_string()),
         real_places.len().min(a.places),
         queries.len(),
         a.connectivity,
         a.expansion_add,
+        approximate(a).params.graph_dim(d),
         a.places as f64 / insert_s,
         file_len(&map_path),
         file_len(&index_path(&map_path)),

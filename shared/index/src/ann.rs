@@ -174,6 +174,12 @@ pub struct AnnParams {
     pub candidates: usize,
     /// Precision of the vectors held by the graph (its own copy; the map's exact copy is kept).
     pub quantization: GraphPrecision,
+    /// The graph holds each descriptor's first `n` values only (`None`: all of them), and its
+    /// candidates are re-ranked on all of them. For descriptors whose leading values carry most
+    /// of their variance (a PCA projection without whitening) this makes the walk's distances
+    /// cheaper for little loss; for nearly isotropic ones (whitened) it loses recall
+    /// (docs/algorithms/search.md, "The graph's values").
+    pub leading_values: Option<usize>,
 }
 
 impl Default for AnnParams {
@@ -184,7 +190,15 @@ impl Default for AnnParams {
             expansion_search: 64,
             candidates: 64,
             quantization: GraphPrecision::I8,
+            leading_values: None,
         }
+    }
+}
+
+impl AnnParams {
+    /// Values of a `dim`-value descriptor the graph holds (`leading_values` within `1..=dim`).
+    pub fn graph_dim(&self, dim: usize) -> usize {
+        self.leading_values.map_or(dim, |n| n.clamp(1, dim.max(1)))
     }
 }
 
@@ -217,6 +231,8 @@ fn native(e: impl fmt::Display) -> AnnError {
 pub(crate) struct Ann {
     index: Index,
     params: AnnParams,
+    /// Values the graph holds of each row: its first `dim` ([`AnnParams::graph_dim`]).
+    dim: usize,
     /// Threads the graph holds insertion contexts for (0: none reserved by this process).
     threads: usize,
     /// The 8-bit codes' scale ([`GraphPrecision::I8`]; 0 until the first rows set it).
@@ -228,6 +244,7 @@ impl fmt::Debug for Ann {
         f.debug_struct("Ann")
             .field("len", &self.len())
             .field("params", &self.params)
+            .field("dim", &self.dim)
             .field("scale", &self.scale)
             .finish()
     }
@@ -236,7 +253,7 @@ impl fmt::Debug for Ann {
 impl Ann {
     fn options(dim: usize, params: &AnnParams) -> NativeOptions {
         NativeOptions {
-            dimensions: dim,
+            dimensions: params.graph_dim(dim),
             metric: MetricKind::L2sq,
             quantization: match params.quantization {
                 GraphPrecision::F32 => ScalarKind::F32,
@@ -250,10 +267,20 @@ impl Ann {
         }
     }
 
-    /// An empty graph for `dim`-value vectors.
+    /// An empty graph for `dim`-value rows (holding their first [`AnnParams::graph_dim`]).
     pub(crate) fn new(dim: usize, params: AnnParams) -> Result<Self, AnnError> {
         let index = Index::new(&Self::options(dim, &params)).map_err(native)?;
-        Ok(Self { index, params, threads: 0, scale: 0.0 })
+        Ok(Self { index, params, dim: params.graph_dim(dim), threads: 0, scale: 0.0 })
+    }
+
+    /// The values of `row` the graph holds (its first [`Ann::dim`]).
+    fn lead<'a>(&self, row: &'a [f32]) -> &'a [f32] {
+        row.get(..self.dim).unwrap_or(row)
+    }
+
+    /// Values the graph holds of each row.
+    pub(crate) fn dim(&self) -> usize {
+        self.dim
     }
 
     /// A graph over every row of `rows`, built on rayon's pool (rows inserted concurrently).
@@ -274,12 +301,12 @@ impl Ann {
             return Ok(());
         }
         if self.params.quantization == GraphPrecision::I8 {
-            let largest = max_abs(rows, from..n);
+            let largest = max_abs(rows, from..n, self.dim);
             if self.scale == 0.0 {
                 self.scale = scale_for(largest);
             } else if (largest * self.scale).round() > CODE_MAX && self.len() < RESCALE_MAX_ROWS {
                 let mut wider = Self::new(rows.dim(), self.params)?;
-                wider.scale = scale_for(max_abs(rows, 0..n));
+                wider.scale = scale_for(max_abs(rows, 0..n, self.dim));
                 wider.insert(rows, 0)?;
                 *self = wider;
                 return Ok(());
@@ -301,6 +328,7 @@ impl Ann {
         }
         (from..n).into_par_iter().try_for_each(|i| {
             let r = rows.row(i).ok_or_else(|| AnnError(format!("row {i} out of range")))?;
+            let r = self.lead(r);
             match self.params.quantization {
                 GraphPrecision::I8 => self.index.add(i as u64, &self.codes(r)),
                 _ => self.index.add(i as u64, r),
@@ -309,9 +337,12 @@ impl Ann {
         })
     }
 
-    /// The 8-bit codes of `v` at the graph's scale.
+    /// The 8-bit codes of `v`'s leading values at the graph's scale.
     fn codes(&self, v: &[f32]) -> Vec<i8> {
-        v.iter().map(|&x| (x * self.scale).round().clamp(-CODE_MAX, CODE_MAX) as i8).collect()
+        self.lead(v)
+            .iter()
+            .map(|&x| (x * self.scale).round().clamp(-CODE_MAX, CODE_MAX) as i8)
+            .collect()
     }
 
     /// The 8-bit codes' scale (0 for a graph of floats, or an 8-bit graph given no rows yet).
@@ -353,7 +384,7 @@ impl Ann {
         let keep = |k: u64| usize::try_from(k).is_ok_and(&allowed);
         let m = match self.params.quantization {
             GraphPrecision::I8 => self.index.filtered_search(&self.codes(q)[..], count, keep),
-            _ => self.index.filtered_search(q, count, keep),
+            _ => self.index.filtered_search(self.lead(q), count, keep),
         }
         .map_err(native)?;
         Ok(m.keys.into_iter().filter_map(|k| usize::try_from(k).ok()).collect())
@@ -362,6 +393,7 @@ impl Ann {
     /// Whether the graph holds `row` as the vector of `key` (at its precision: the same 8-bit
     /// codes, or floats within the rounding of f16); `None` when it holds no vector for `key`.
     pub(crate) fn holds(&self, key: usize, row: &[f32]) -> Option<bool> {
+        let row = self.lead(row);
         if self.params.quantization == GraphPrecision::I8 {
             let mut got = vec![0i8; row.len()];
             let n = self.index.get(key as u64, &mut got[..]).ok()?;
@@ -379,9 +411,9 @@ impl Ann {
         self.index.save(path).map_err(native)
     }
 
-    /// Reads a graph written by [`Ann::save`], for `dim`-value vectors with `params` (and the
-    /// 8-bit codes' `scale` it was saved with); fails when the file holds another dim or
-    /// quantisation.
+    /// Reads a graph written by [`Ann::save`], for `dim`-value rows with `params` (and the
+    /// 8-bit codes' `scale` it was saved with); fails when the file holds vectors of another
+    /// length ([`AnnParams::graph_dim`]) or quantisation.
     pub(crate) fn load(
         path: &str,
         dim: usize,
@@ -393,9 +425,10 @@ impl Ann {
         ann.index.load(path).map_err(native)?;
         let (d, q) = (ann.index.dimensions(), ann.index.scalar_kind());
         let want = Self::options(dim, &params).quantization;
-        if d != dim || q != want {
+        if d != ann.dim || q != want {
             return Err(AnnError(format!(
-                "holds {d}-d vectors at {q:?}, the map needs {dim}-d at {want:?}"
+                "holds {d}-d vectors at {q:?}, the map needs {}-d at {want:?}",
+                ann.dim
             )));
         }
         ann.index.change_expansion_add(params.expansion_add);
@@ -414,9 +447,12 @@ impl Ann {
     }
 }
 
-/// The largest magnitude among rows `range` of `rows`.
-fn max_abs(rows: MatRef<'_>, range: std::ops::Range<usize>) -> f32 {
-    range.filter_map(|i| rows.row(i)).flatten().fold(0f32, |m, &x| m.max(x.abs()))
+/// The largest magnitude among the first `dim` values of rows `range` of `rows`.
+fn max_abs(rows: MatRef<'_>, range: std::ops::Range<usize>, dim: usize) -> f32 {
+    range
+        .filter_map(|i| rows.row(i))
+        .flat_map(|r| r.iter().take(dim))
+        .fold(0f32, |m, &x| m.max(x.abs()))
 }
 
 /// The scale that codes `largest` as [`CODE_MAX`] (1 for rows of zeros).
@@ -447,7 +483,7 @@ mod tests {
         let mut data = rows(100, dim, 0.5);
         let mut ann =
             Ann::build(MatRef::trusted(&data, 100, dim), AnnParams::default()).expect("graph");
-        let first = max_abs(MatRef::trusted(&data, 100, dim), 0..100);
+        let first = max_abs(MatRef::trusted(&data, 100, dim), 0..100, dim);
         assert_eq!(ann.scale(), CODE_MAX / first);
         // rows within the range keep the scale
         data.extend(rows(1, dim, 0.1));
@@ -496,6 +532,39 @@ mod tests {
             assert_eq!(ann.holds(7, &data[8 * dim..9 * dim]), Some(false), "{q}");
             assert_eq!(ann.holds(50, &data[..dim]), None, "{q}: no such key");
         }
+    }
+
+    #[test]
+    fn a_graph_of_leading_values_holds_and_finds_rows_by_their_first_values() {
+        let (n, dim) = (200, 8);
+        let data = rows(n, dim, 0.5);
+        for q in [GraphPrecision::I8, GraphPrecision::F16] {
+            let params =
+                AnnParams { leading_values: Some(3), quantization: q, ..AnnParams::default() };
+            let ann = Ann::build(MatRef::trusted(&data, n, dim), params).expect("graph");
+            assert_eq!(ann.dim(), 3, "{q}");
+            if q == GraphPrecision::I8 {
+                let lead = max_abs(MatRef::trusted(&data, n, dim), 0..n, 3);
+                assert_eq!(ann.scale(), CODE_MAX / lead, "the scale of the leading values");
+            }
+            let row = &data[7 * dim..8 * dim];
+            let (mut tail, mut head) = (row.to_vec(), row.to_vec());
+            tail[5] += 0.3;
+            head[0] += 0.3;
+            assert_eq!(ann.holds(7, row), Some(true), "{q}");
+            assert_eq!(
+                ann.holds(7, &tail),
+                Some(true),
+                "{q}: the values past the third are not held"
+            );
+            assert_eq!(ann.holds(7, &head), Some(false), "{q}");
+            assert!(ann.candidates(row, 5, |_| true).expect("search").contains(&7), "{q}");
+        }
+        let p = |n| AnnParams { leading_values: n, ..AnnParams::default() };
+        assert_eq!(
+            [p(None), p(Some(0)), p(Some(3)), p(Some(99))].map(|p| p.graph_dim(8)),
+            [8, 1, 3, 8]
+        );
     }
 
     #[test]

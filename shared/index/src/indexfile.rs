@@ -4,8 +4,8 @@
 //! the index file is a cache of it, checked against it on load and rebuilt from it when it does
 //! not match (`docs/MAPFILE.md`, The index file).
 //!
-//! Meta layout (little-endian): magic `DJVUIDX\0`, u32 version = 2, u64 the map file's
-//! creation stamp, u32 dim, u32 quantisation (1 = f32, 2 = f16, 3 = 8-bit codes), f32 the
+//! Meta layout (little-endian): magic `DJVUIDX\0`, u32 version = 3, u64 the map file's
+//! creation stamp, u32 dim, u32 the graph's values per vector (its leading `dim'` ≤ dim), u32 quantisation (1 = f32, 2 = f16, 3 = 8-bit codes), f32 the
 //! codes' scale (0 for floats), u32 connectivity, u32 expansion_add, u64 rows covered `n`, u64
 //! seq of row `n − 1`, u64 index file length, u32 CRC-32C of the index file, u32 CRC-32C of
 //! everything before it. A meta of another version is refused (the graph is rebuilt).
@@ -19,8 +19,8 @@ use crate::ann::{Ann, AnnParams, GraphPrecision};
 use crate::map::Map;
 
 const MAGIC: [u8; 8] = *b"DJVUIDX\0";
-const VERSION: u32 = 2;
-const META_LEN: usize = 8 + 4 + 8 + 4 + 4 + 4 + 4 + 4 + 8 + 8 + 8 + 4 + 4;
+const VERSION: u32 = 3;
+const META_LEN: usize = 8 + 4 + 8 + 4 + 4 + 4 + 4 + 4 + 4 + 8 + 8 + 8 + 4 + 4;
 
 /// What loading (or rebuilding) the approximate index found and cost.
 #[derive(Debug, Clone, PartialEq)]
@@ -71,6 +71,7 @@ fn tmp_path(p: &Path) -> PathBuf {
 struct Meta {
     created: u64,
     dim: u32,
+    graph_dim: u32,
     quantization: u32,
     scale: f32,
     connectivity: u32,
@@ -88,6 +89,7 @@ impl Meta {
         b.extend_from_slice(&VERSION.to_le_bytes());
         b.extend_from_slice(&self.created.to_le_bytes());
         b.extend_from_slice(&self.dim.to_le_bytes());
+        b.extend_from_slice(&self.graph_dim.to_le_bytes());
         b.extend_from_slice(&self.quantization.to_le_bytes());
         b.extend_from_slice(&self.scale.to_le_bytes());
         b.extend_from_slice(&self.connectivity.to_le_bytes());
@@ -135,6 +137,7 @@ impl Meta {
         Ok(Self {
             created: u(8),
             dim: u(4) as u32,
+            graph_dim: u(4) as u32,
             quantization: u(4) as u32,
             scale: f32::from_bits(u(4) as u32),
             connectivity: u(4) as u32,
@@ -186,6 +189,7 @@ pub(crate) fn save(map: &Map, created: u64, index: &Path) -> Result<(), String> 
         let m = Meta {
             created,
             dim: map.dim() as u32,
+            graph_dim: ann.dim() as u32,
             quantization: ann.params().quantization.code(),
             scale: ann.scale(),
             connectivity: ann.params().connectivity as u32,
@@ -236,8 +240,10 @@ pub enum IndexFileState {
 pub struct IndexFileInfo {
     /// Places it covers: the map's first `places` rows (those inserted since are added on open).
     pub places: u64,
-    /// Values per vector.
+    /// Values per descriptor.
     pub dim: u32,
+    /// Values per vector of the graph (the descriptors' first `graph_dim`).
+    pub graph_dim: u32,
     /// The graph's vectors' precision (`None`: a code this build does not know).
     pub precision: Option<GraphPrecision>,
     /// The 8-bit codes' scale (0 for floats).
@@ -259,6 +265,7 @@ pub fn index_file_state(map: &Map, created: u64, index: &Path) -> IndexFileState
         Ok(Some(m)) => IndexFileState::Saved(IndexFileInfo {
             places: m.rows,
             dim: m.dim,
+            graph_dim: m.graph_dim,
             precision: GraphPrecision::from_code(m.quantization),
             scale: m.scale,
             connectivity: m.connectivity,
@@ -324,16 +331,19 @@ pub(crate) fn load(
     let Some(m) = checked_meta(map, created, index)? else { return Ok(None) };
     let q = GraphPrecision::from_code(m.quantization);
     if m.dim as usize != map.dim()
+        || m.graph_dim as usize != params.graph_dim(map.dim())
         || q != Some(params.quantization)
         || m.connectivity as usize != params.connectivity
         || m.expansion_add as usize != params.expansion_add
     {
         return Err(format!(
-            "it holds {}-d vectors (connectivity {}, expansion_add {}, quantisation code {}), the configuration asks for {}-d ({}, {}, {})",
+            "it holds {}-d vectors of {}-d places (connectivity {}, expansion_add {}, quantisation code {}), the configuration asks for {}-d of {}-d ({}, {}, {})",
+            m.graph_dim,
             m.dim,
             m.connectivity,
             m.expansion_add,
             m.quantization,
+            params.graph_dim(map.dim()),
             map.dim(),
             params.connectivity,
             params.expansion_add,
@@ -366,6 +376,7 @@ mod tests {
         Meta {
             created: 7,
             dim: 256,
+            graph_dim: 128,
             quantization: GraphPrecision::I8.code(),
             scale: 150.25,
             connectivity: 16,
@@ -382,12 +393,12 @@ mod tests {
         let bytes = meta().encode();
         assert_eq!(bytes.len(), META_LEN);
         let m = Meta::decode(&bytes).expect("decodes");
-        assert_eq!((m.scale, m.rows, m.quantization), (150.25, 1000, 3));
-        // a version 1 meta (no scale, 4 bytes shorter)
-        let mut v1 = bytes[..META_LEN - 4].to_vec();
-        v1[8..12].copy_from_slice(&1u32.to_le_bytes());
-        let e = Meta::decode(&v1).err().expect("refused");
-        assert_eq!(e, "meta version 1, this build reads 2");
+        assert_eq!((m.graph_dim, m.scale, m.rows, m.quantization), (128, 150.25, 1000, 3));
+        // a version 2 meta (no graph_dim, 4 bytes shorter)
+        let mut v2 = bytes[..META_LEN - 4].to_vec();
+        v2[8..12].copy_from_slice(&2u32.to_le_bytes());
+        let e = Meta::decode(&v2).err().expect("refused");
+        assert_eq!(e, "meta version 2, this build reads 3");
         let mut bad = bytes.clone();
         bad[30] ^= 1;
         assert!(Meta::decode(&bad).err().expect("refused").contains("checksum"));

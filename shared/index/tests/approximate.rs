@@ -391,3 +391,60 @@ fn auto_is_exact_for_small_maps() {
     assert_eq!("approximate".parse::<IndexKind>(), Ok(IndexKind::Approximate));
     assert!("hnsw".parse::<IndexKind>().is_err());
 }
+
+#[test]
+fn a_graph_of_leading_values_reranks_on_all_of_them_and_another_choice_rebuilds_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("lead.djv");
+    let dim = 32;
+    let data = descriptors(3000, dim, 9);
+    let fmt = f16_format("p");
+    let with = |lead| {
+        let mut o = approximate();
+        (o.params.expansion_search, o.params.candidates) = (256, 256);
+        o.params.leading_values = lead;
+        o
+    };
+    let open = |lead| {
+        DurableMap::open_indexed(&path, &spec(dim), &fmt, FlushPolicy::Never, with(lead))
+            .expect("open")
+            .0
+    };
+    {
+        let mut m = open(Some(8));
+        for (s, d) in data.iter().enumerate() {
+            m.insert(s as u64, 0, d).expect("insert");
+        }
+        m.sync().expect("sync saves the index");
+        // every returned distance is the exact one over all 32 values
+        let stored = m.map();
+        for q in [3usize, 1500, 2999] {
+            let got = stored.knn_by_descriptor(&data[q], 5).expect("knn");
+            let all = exact_nearest(stored, &data[q], 3000);
+            for g in &got {
+                let d = all.iter().find(|w| w.0 == g.seq).expect("a stored place").1;
+                assert!((g.distance - d).abs() <= 1e-5, "seq {}: {} vs {d}", g.seq, g.distance);
+            }
+            assert_eq!(got[0].seq, q as u64, "a place is its own nearest");
+        }
+    }
+    let (map, created) = {
+        let (m, r) = MapFile::load(&path).expect("load");
+        (m, r.created_unix_ns)
+    };
+    match dejavu_index::index_file_state(&map, created, &index_path(&path)) {
+        dejavu_index::IndexFileState::Saved(i) => assert_eq!((i.dim, i.graph_dim), (32, 8)),
+        other => panic!("{other:?}"),
+    }
+    let m = open(Some(8));
+    let r = m.index_report().expect("report");
+    assert_eq!((r.loaded, r.added, r.refused.clone()), (3000, 0, None), "{r}");
+    drop(m);
+    // a graph of all the values asked for: the saved one is refused saying why, and rebuilt
+    let m = open(None);
+    let r = m.index_report().expect("report");
+    assert_eq!((r.loaded, r.added), (0, 3000), "{r}");
+    let why = r.refused.clone().expect("refused");
+    assert!(why.contains("8-d vectors of 32-d places"), "{why}");
+    assert_eq!(m.map().knn_by_descriptor(&data[77], 1).expect("knn")[0].seq, 77);
+}

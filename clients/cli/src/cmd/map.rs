@@ -168,11 +168,15 @@ fn index_line(map: &Map, created: u64, file: &Path) -> String {
                 Some(p) => format!("{p} vectors"),
                 None => "vectors of an unknown precision".into(),
             };
+            let dim = if i.graph_dim == i.dim {
+                format!("{}-d", i.dim)
+            } else {
+                format!("{}-d (the first of {})", i.graph_dim, i.dim)
+            };
             format!(
-                "{}: {} places, {}-d {vectors}, M {} ef_construction {}, {:.1} MB",
+                "{}: {} places, {dim} {vectors}, M {} ef_construction {}, {:.1} MB",
                 index.display(),
                 i.places,
-                i.dim,
                 i.connectivity,
                 i.expansion_add,
                 i.bytes as f64 / 1e6
