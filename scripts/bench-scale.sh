@@ -10,7 +10,8 @@
 #   env: DIM=256 CACHE=(dejavu eval's cache folder) OUT=target/bench-scale THREADS=2 QUERIES=500
 #        REBUILD=1 WHITEN= (a shrinkage: whiten the projection, the nearly isotropic worst case;
 #        empty: train-projection's default PCA) LEADING=N (the graph over each place's first N
-#        values, `[mapper.graph] leading_values`; faiss and hnsw_rs keep all) PEERS=1 (also
+#        values, `[mapper.graph] leading_values`; faiss and hnsw_rs keep all; and what exact
+#        search on those values finds: scripts/bench-scale-leading.py) PEERS=1 (also
 #        hnsw_rs on the same vectors: scripts/ann-peers, a crate of its own outside the
 #        workspace)
 #
@@ -49,6 +50,9 @@ for n in "${SIZES[@]}"; do
   read -r M EFC < <(tail -n 1 "$OUT/results.jsonl" | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["connectivity"], d["expansion_add"])')
   "$BIN" query --out "$dir" --threads "$THREADS" "${lead[@]}" | tee -a "$OUT/results.jsonl"
   python3 scripts/bench-scale-faiss.py "$dir" "$DIM" "$THREADS" "$M" "$EFC" | tee -a "$OUT/results.jsonl"
+  if [ -n "$LEADING" ]; then
+    python3 scripts/bench-scale-leading.py "$dir" "$DIM" "$LEADING" "$THREADS" | tee -a "$OUT/results.jsonl"
+  fi
   if [ "$PEERS" = 1 ]; then
     "$PEER_BIN" "$dir" "$DIM" "$THREADS" "$M" "$EFC" | tee -a "$OUT/results.jsonl"
   fi

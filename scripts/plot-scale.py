@@ -36,7 +36,10 @@ def curves(phases):
     q = phases.get("query")
     if q:
         pts = [(e["p50_ms"], e["p99_ms"], e["recall10"]) for e in q["efforts"]]
-        out.append(("dejavu (usearch HNSW, 8-bit codes, re-ranked)", pts))
+        b = phases.get("build", {})
+        lead = b.get("graph_dim", b.get("dim"))
+        values = f"first {lead} of {b['dim']} values, " if lead != b.get("dim") else ""
+        out.append((f"dejavu (usearch HNSW, {values}8-bit codes, re-ranked)", pts))
     f = phases.get("faiss")
     if f:
         pts = [(e["p50_ms"], e["p99_ms"], e["recall10"]) for e in f["hnsw"]["efforts"]]
@@ -61,7 +64,7 @@ def main():
     sizes = sorted(runs)
     if not sizes:
         sys.exit(f"{sys.argv[1]}: no results")
-    fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(sizes), figsize=(max(5 * len(sizes), 7), 4.2), squeeze=False)
     colours = ["tab:blue", "tab:orange", "tab:green"]
     for ax, n in zip(axes[0], sizes):
         for (label, pts), c in zip(curves(runs[n]), colours):

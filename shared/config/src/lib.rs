@@ -30,6 +30,6 @@ pub use cpu::{CpuConfig, CpuLayout, MAX_CPU};
 pub use dejavu_protocol::ConfigFileError as ConfigError;
 pub use dejavu_protocol::{SystemConfig, TransportConfig};
 pub use sections::{
-    Config, FrameGaps, KeyframeMode, LivePolicy, MapperConfig, MatcherKind, ModelConfig,
-    SequenceMatcherKind, SourceConfig, TraversalPart,
+    Config, FrameGaps, GraphConfig, KeyframeMode, LivePolicy, MapperConfig, MatcherKind,
+    ModelConfig, SequenceMatcherKind, SourceConfig, TraversalPart,
 };

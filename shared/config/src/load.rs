@@ -176,6 +176,12 @@ threshold = 1.0
         assert_eq!(doc.lines().count(), keys.lines().count(), "every key documented:\n{doc}");
         let c = Config::load(&path).expect("valid");
         assert!(text.contains(&format!("# replay_frames = {}", c.mapper.replay_frames())));
+        // and [mapper.graph]'s, its example of leading_values aside
+        let graph = crate::GraphConfig::default();
+        for (key, v) in [("effort", graph.effort), ("candidates", graph.candidates)] {
+            assert!(text.contains(&format!("# {key} = {v} ")), "[mapper.graph] {key} = {v}");
+        }
+        assert!(graph.leading_values.is_none() && text.contains("# leading_values = "));
         assert_eq!((c.mapper.matcher, c.mapper.threshold), (MatcherKind::Sequence, None));
     }
 

@@ -281,9 +281,9 @@ pub struct GraphConfig {
     pub candidates: usize,
     /// The graph holds each place's first N values only (absent: all of them); its candidates
     /// are re-ranked on all of them. For a PCA projection without whitening (values ordered by
-    /// variance) 128 of 256 doubles the speed at equal recall at 10^6 places; for whitened
-    /// (nearly isotropic) values it loses recall. Another value than the saved graph's
-    /// rebuilds it.
+    /// variance) 128 of 256 about halves the query time at equal recall at 10^6 places; for
+    /// whitened (nearly isotropic) values it loses recall (docs/algorithms/search.md, "The
+    /// graph's values"). Another value than the saved graph's rebuilds it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub leading_values: Option<usize>,
 }

@@ -176,9 +176,9 @@ pub struct AnnParams {
     pub quantization: GraphPrecision,
     /// The graph holds each descriptor's first `n` values only (`None`: all of them), and its
     /// candidates are re-ranked on all of them. For descriptors whose leading values carry most
-    /// of their variance (a PCA projection without whitening) this makes the walk's distances
-    /// cheaper for little loss; for nearly isotropic ones (whitened) it loses recall
-    /// (docs/algorithms/search.md, "The graph's values").
+    /// of their variance (a PCA projection without whitening) the walk in fewer dimensions
+    /// finds more of the true nearest at the same effort; for nearly isotropic ones (whitened)
+    /// it loses them (docs/algorithms/search.md, "The graph's values").
     pub leading_values: Option<usize>,
 }
 
