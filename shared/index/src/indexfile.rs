@@ -5,10 +5,11 @@
 //! not match (`docs/MAPFILE.md`, The index file).
 //!
 //! Meta layout (little-endian): magic `DJVUIDX\0`, u32 version = 3, u64 the map file's
-//! creation stamp, u32 dim, u32 the graph's values per vector (its leading `dim'` ≤ dim), u32 quantisation (1 = f32, 2 = f16, 3 = 8-bit codes), f32 the
-//! codes' scale (0 for floats), u32 connectivity, u32 expansion_add, u64 rows covered `n`, u64
-//! seq of row `n − 1`, u64 index file length, u32 CRC-32C of the index file, u32 CRC-32C of
-//! everything before it. A meta of another version is refused (the graph is rebuilt).
+//! creation stamp, u32 dim, u32 the graph's values per vector (the leading `dim'` ≤ dim), u32
+//! quantisation (1 = f32, 2 = f16, 3 = 8-bit codes), f32 the codes' scale (0 for floats), u32
+//! connectivity, u32 expansion_add, u64 rows covered `n`, u64 seq of row `n − 1`, u64 index
+//! file length, u32 CRC-32C of the index file, u32 CRC-32C of everything before it. A meta of
+//! another version is refused (the graph is rebuilt).
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, Read, Write};
