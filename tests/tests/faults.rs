@@ -130,7 +130,7 @@ fn killed_mapper_loses_nothing_at_fps_30() {
 }
 
 /// The mapper with the approximate index (`mapper.index = "approximate"`: the HNSW graph of
-/// 8-bit codes from the first place) SIGKILLed mid-run: the restarted mapper rebuilds or
+/// 8-bit codes from the first place, over each place's first 4096 values) SIGKILLed mid-run: the restarted mapper rebuilds or
 /// reloads its graph from the map file, every seq is stored once, and the end of the stream
 /// leaves an index file that covers the whole map.
 #[test]
@@ -138,7 +138,7 @@ fn a_killed_mapper_with_the_approximate_index_loses_nothing_and_saves_its_graph(
     let p = TestPipeline::with_mapper(
         "kill-mapper-ann",
         "fps = 0",
-        // (the graph over each place's first 4096 values: `[mapper.graph]` reaches the index)
+        // (`[mapper.graph]` reaches the mapper's index)
         "exclude_window = 30\nmatcher = \"single\"\nthreshold = 0.68\nindex = \"approximate\"\n[mapper.graph]\nleading_values = 4096\n",
     );
     kill_in(&p, "dejavu-mapper", 0, 60);
