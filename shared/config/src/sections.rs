@@ -279,11 +279,12 @@ pub struct GraphConfig {
     pub effort: usize,
     /// Candidates taken from the graph and re-ranked exactly on the stored values, per query.
     pub candidates: usize,
-    /// The graph holds each place's first N values only (absent: all of them); its candidates
-    /// are re-ranked on all of them. For a PCA projection without whitening (values ordered by
-    /// variance) 128 of 256 about halves the query time at equal recall at 10^6 places; for
-    /// whitened (nearly isotropic) values it loses recall (docs/algorithms/search.md, "The
-    /// graph's values"). Another value than the saved graph's rebuilds it.
+    /// The graph holds each place's first N values only (absent, or N at least the places'
+    /// values: all of them); its candidates are re-ranked on all of them. For a PCA projection
+    /// without whitening (values ordered by variance) 128 of 256 about halves the query time at
+    /// equal recall at 10^6 places; for whitened (nearly isotropic) values it loses recall
+    /// (docs/algorithms/search.md, "The graph's values"). Another value than the saved graph's
+    /// rebuilds it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub leading_values: Option<usize>,
 }
